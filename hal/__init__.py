@@ -1,0 +1,1 @@
+"""Hardware abstraction: one contract per device kind, backends chosen by URL."""

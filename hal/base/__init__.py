@@ -1,0 +1,187 @@
+"""The mobile-base contract, and `open_base(url)` which picks a backend by URL scheme.
+
+Backends (imported lazily, so `sim://` needs no pyserial and `arcos://` no world files):
+- ``arcos:///dev/ttyS0?baud=auto``  ARCOS/P2OS over a serial port (hal.base.arcos)
+- ``arcos+tcp://127.0.0.1:8101``     ARCOS over TCP, as MobileSim/AMRISim and our emulator serve it
+- ``sim://?world=demo&place=P&x=0&y=0&heading=37&seed=1``  the simulated base (hal.base.sim)
+
+Public methods check arguments and timeouts; backends implement the protected ``_hooks``.
+Headings are degrees, counter-clockwise positive, as ARCOS odometry.
+"""
+
+from __future__ import annotations
+
+import importlib
+import time
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+from types import TracebackType
+from urllib.parse import urlsplit
+
+from robotd.errors import HalError, UrlError
+
+_BACKENDS = {
+    "arcos": "hal.base.arcos:ArcosBase",
+    "arcos+tcp": "hal.base.arcos:ArcosBase",
+    "sim": "hal.base.sim:SimBase",
+}
+
+
+@dataclass(frozen=True)
+class Pose:
+    """Odometry pose: millimetres and degrees (CCW positive, wrapped to [-180, 180))."""
+
+    x_mm: float
+    y_mm: float
+    heading_deg: float
+
+
+@dataclass(frozen=True)
+class BaseStatus:
+    """One snapshot of the base, as of `stamp_s` (time.monotonic())."""
+
+    pose: Pose
+    trans_vel_mm_s: float
+    rot_vel_deg_s: float
+    battery_v: float
+    left_stall: bool
+    right_stall: bool
+    bumpers_front: int
+    bumpers_rear: int
+    motors_enabled: bool
+    estop: bool
+    stamp_s: float
+
+    @property
+    def moving(self) -> bool:
+        return abs(self.trans_vel_mm_s) > 1.0 or abs(self.rot_vel_deg_s) > 0.5
+
+    @property
+    def safety_fault(self) -> str | None:
+        """A reason the base must not move (e-stop, stall, bumper), or None."""
+        if self.estop:
+            return "e-stop pressed"
+        if self.left_stall or self.right_stall:
+            return "wheel stall"
+        if self.bumpers_front or self.bumpers_rear:
+            return "bumper pressed"
+        return None
+
+
+@dataclass(frozen=True)
+class BaseInfo:
+    """What the base said about itself at connect."""
+
+    name: str
+    robot_class: str
+    subclass: str
+    firmware: str = ""
+    baud: int | None = None
+
+
+class Base(ABC):
+    """A differential-drive base that can turn on the spot. A context manager."""
+
+    def __init__(self, url: str) -> None:
+        self.url = url
+        self._closed = False
+
+    # --- public API -----------------------------------------------------------------
+    def connect(self, timeout_s: float = 10.0) -> BaseInfo:
+        """Connect, stop any motion left over, enable motors. Raises HalTimeoutError."""
+        _check_timeout(timeout_s)
+        return self._connect(timeout_s)
+
+    def status(self) -> BaseStatus:
+        """The latest status (non-blocking: the newest snapshot the backend has)."""
+        return self._status()
+
+    def rotate_by(
+        self, angle_deg: float, timeout_s: float = 30.0, tolerance_deg: float = 1.5
+    ) -> BaseStatus:
+        """Turn on the spot by `angle_deg` (CCW positive) and return once the turn is
+        within `tolerance_deg` and the wheels have stopped.
+
+        Raises HalTimeoutError when not done within `timeout_s` (the base is stopped),
+        SafetyStopError on e-stop, stall or bumper (the base is stopped).
+        """
+        _check_timeout(timeout_s)
+        if not -360.0 <= angle_deg <= 360.0:
+            raise ValueError(f"angle_deg must be within [-360, 360], got {angle_deg}")
+        return self._rotate_by(angle_deg, timeout_s, tolerance_deg)
+
+    def stop(self, timeout_s: float = 2.0) -> None:
+        """Stop with the normal deceleration; motors stay enabled."""
+        _check_timeout(timeout_s)
+        self._stop(timeout_s)
+
+    def emergency_stop(self) -> None:
+        """Stop at once, overriding deceleration. Never raises for a closed link."""
+        self._emergency_stop()
+
+    def close(self) -> None:
+        """Stop, disable motors, end the session. Safe to call twice."""
+        if self._closed:
+            return
+        self._closed = True
+        self._close()
+
+    def __enter__(self) -> Base:
+        return self
+
+    def __exit__(
+        self, et: type[BaseException] | None, ev: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self.close()
+
+    # --- backend hooks --------------------------------------------------------------
+    @abstractmethod
+    def _connect(self, timeout_s: float) -> BaseInfo: ...
+
+    @abstractmethod
+    def _status(self) -> BaseStatus: ...
+
+    @abstractmethod
+    def _rotate_by(self, angle_deg: float, timeout_s: float, tolerance_deg: float) -> BaseStatus: ...
+
+    @abstractmethod
+    def _stop(self, timeout_s: float) -> None: ...
+
+    @abstractmethod
+    def _emergency_stop(self) -> None: ...
+
+    @abstractmethod
+    def _close(self) -> None: ...
+
+
+def _check_timeout(timeout_s: float) -> None:
+    if not timeout_s > 0:
+        raise ValueError(f"timeout_s must be > 0, got {timeout_s}")
+
+
+def wait_until(predicate, timeout_s: float, interval_s: float = 0.01) -> bool:  # type: ignore[no-untyped-def]
+    """Poll `predicate` until true or `timeout_s` passes; returns its last value."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        if predicate():
+            return True
+        if time.monotonic() >= deadline:
+            return False
+        time.sleep(interval_s)
+
+
+def open_base(url: str) -> Base:
+    """Make (not connect) the base backend named by `url`'s scheme."""
+    scheme = urlsplit(url).scheme
+    target = _BACKENDS.get(scheme)
+    if target is None:
+        raise UrlError(
+            f"unknown base URL scheme {scheme!r} in {url!r}: expected one of "
+            "arcos:///dev/ttyS0?baud=auto, arcos+tcp://HOST:8101, sim://?world=demo"
+        )
+    module, cls = target.split(":")
+    try:
+        backend = getattr(importlib.import_module(module), cls)
+    except ImportError as err:
+        raise HalError(f"base backend {scheme!r} is not available: {err}") from err
+    return backend(url)  # type: ignore[no-any-return]

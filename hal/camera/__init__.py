@@ -1,0 +1,105 @@
+"""The camera contract, and `open_camera(url)` which picks a backend by URL scheme.
+
+Backends (imported lazily):
+- ``v4l2:///dev/video0?width=640&height=480&fps=15``  a V4L2 camera through OpenCV (hal.camera.v4l2)
+- ``file:///path/video.mp4``                           frames from a video file (tests, replays)
+- ``sim://?robot=sim`` or ``sim://?pose_file=PATH``     renders the sim world at the sim
+  base's true pose (hal.camera.sim)
+"""
+
+from __future__ import annotations
+
+import importlib
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+from types import TracebackType
+from urllib.parse import urlsplit
+
+import numpy as np
+
+from robotd.errors import HalError, UrlError
+
+_BACKENDS = {
+    "v4l2": "hal.camera.v4l2:V4l2Camera",
+    "file": "hal.camera.v4l2:V4l2Camera",
+    "sim": "hal.camera.sim:SimCamera",
+}
+
+
+@dataclass(frozen=True)
+class Frame:
+    """One image: BGR uint8 HxWx3, taken at `stamp_s` (time.monotonic())."""
+
+    image: np.ndarray
+    stamp_s: float
+    seq: int
+
+    @property
+    def width(self) -> int:
+        return int(self.image.shape[1])
+
+    @property
+    def height(self) -> int:
+        return int(self.image.shape[0])
+
+
+class Camera(ABC):
+    """A camera. A context manager; `close()` is safe to call twice."""
+
+    def __init__(self, url: str) -> None:
+        self.url = url
+        self._closed = False
+
+    def open(self, timeout_s: float = 5.0) -> None:
+        """Open the device. Raises DeviceNotFoundError, DeviceBusyError, HalTimeoutError."""
+        if not timeout_s > 0:
+            raise ValueError(f"timeout_s must be > 0, got {timeout_s}")
+        self._open(timeout_s)
+
+    def grab(self, timeout_s: float = 2.0, not_before_s: float | None = None) -> Frame:
+        """A frame taken at or after `not_before_s` (time.monotonic(); default: now), so
+        frames buffered while the robot was still turning are dropped.
+        Raises HalTimeoutError when none comes within `timeout_s`."""
+        if not timeout_s > 0:
+            raise ValueError(f"timeout_s must be > 0, got {timeout_s}")
+        return self._grab(timeout_s, not_before_s)
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        self._close()
+
+    def __enter__(self) -> Camera:
+        return self
+
+    def __exit__(
+        self, et: type[BaseException] | None, ev: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self.close()
+
+    @abstractmethod
+    def _open(self, timeout_s: float) -> None: ...
+
+    @abstractmethod
+    def _grab(self, timeout_s: float, not_before_s: float | None) -> Frame: ...
+
+    @abstractmethod
+    def _close(self) -> None: ...
+
+
+def open_camera(url: str) -> Camera:
+    """Make (not open) the camera backend named by `url`'s scheme."""
+    scheme = urlsplit(url).scheme
+    target = _BACKENDS.get(scheme)
+    if target is None:
+        raise UrlError(
+            f"unknown camera URL scheme {scheme!r} in {url!r}: expected one of "
+            "v4l2:///dev/video0?width=640&height=480, file:///path/video.mp4, sim://"
+        )
+    module, cls = target.split(":")
+    try:
+        backend = getattr(importlib.import_module(module), cls)
+    except ImportError as err:
+        raise HalError(f"camera backend {scheme!r} is not available: {err}") from err
+    return backend(url)  # type: ignore[no-any-return]

@@ -1,0 +1,80 @@
+"""Where the simulated robot truly is, shared between a sim base and the sim camera.
+
+The sim camera renders at the base's *true* pose (not its drifting odometry). In one
+process the sim base registers itself by name (``sim://?robot=NAME``); across processes
+(the ARCOS emulator drives the base, robotd runs the camera) the emulator writes the true
+pose to a small JSON file, replaced atomically, and the camera reads it (``pose_file=PATH``).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+import threading
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Protocol
+
+from robotd.errors import HalError
+
+
+@dataclass(frozen=True)
+class TruePose:
+    """World pose: metres in the world frame, heading in degrees CCW; `place` is the
+    world place the robot was put down in; `moving` while the wheels turn."""
+
+    world: str
+    place: str
+    x_m: float
+    y_m: float
+    heading_deg: float
+    moving: bool = False
+
+
+class PoseSource(Protocol):
+    def true_pose(self) -> TruePose: ...
+
+
+_registry: dict[str, PoseSource] = {}
+_lock = threading.Lock()
+
+
+def register(name: str, source: PoseSource) -> None:
+    with _lock:
+        _registry[name] = source
+
+
+def unregister(name: str) -> None:
+    with _lock:
+        _registry.pop(name, None)
+
+
+def lookup(name: str) -> PoseSource:
+    with _lock:
+        src = _registry.get(name)
+    if src is None:
+        raise HalError(f"no sim base named {name!r} in this process (start the sim base first)")
+    return src
+
+
+def write_pose_file(path: str | os.PathLike[str], pose: TruePose) -> None:
+    """Replace `path` atomically with `pose` as JSON (readers never see half a file)."""
+    p = Path(path)
+    fd, tmp = tempfile.mkstemp(dir=p.parent, prefix=p.name, suffix=".tmp")
+    with os.fdopen(fd, "w") as f:
+        json.dump(asdict(pose), f)
+    os.replace(tmp, p)
+
+
+class FilePoseSource:
+    """Reads the pose another process writes with `write_pose_file`."""
+
+    def __init__(self, path: str | os.PathLike[str]) -> None:
+        self.path = Path(path)
+
+    def true_pose(self) -> TruePose:
+        try:
+            return TruePose(**json.loads(self.path.read_text()))
+        except (OSError, ValueError, TypeError) as err:
+            raise HalError(f"cannot read the sim pose file {self.path}: {err}") from err

@@ -1,0 +1,1 @@
+"""The simulated world: panorama manifests, the camera-view renderer, imperfections."""

@@ -1,0 +1,1 @@
+"""Offload: the wire protocol, the SIFT worker, the robot-side client and the laptop CLI."""

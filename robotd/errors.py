@@ -1,0 +1,67 @@
+"""The project's one error tree.
+
+Every error the project raises is a RobotdError; each child also inherits the builtin it
+resembles, so callers that only know builtins (TimeoutError, ValueError ...) still catch it.
+Foreign exceptions are translated at the boundary with ``raise ... from err``.
+"""
+
+from __future__ import annotations
+
+
+class RobotdError(Exception):
+    """Base of every error raised by robotd, hal, vision and offload."""
+
+
+# --- configuration and input -------------------------------------------------------------
+class ConfigError(RobotdError, ValueError):
+    """A setting is missing, misspelt or out of range; the message names the key."""
+
+
+class DatasetError(RobotdError, ValueError):
+    """A dataset or world folder is malformed; the message names the offending file."""
+
+
+class DatabaseError(RobotdError, RuntimeError):
+    """The keypoint database or the job store is unusable (schema, corruption, conflict)."""
+
+
+# --- hardware -----------------------------------------------------------------------------
+class HalError(RobotdError, RuntimeError):
+    """A device failed or refused."""
+
+
+class HalTimeoutError(HalError, TimeoutError):
+    """A device did not answer or finish within the given timeout."""
+
+
+class DeviceNotFoundError(HalError, FileNotFoundError):
+    """The device named by a URL does not exist (no such port or camera)."""
+
+
+class DeviceBusyError(HalError, PermissionError):
+    """The device exists but cannot be opened (busy, or no permission)."""
+
+
+class SafetyStopError(HalError):
+    """Motion was stopped because of an e-stop, a stall or a bumper."""
+
+
+class UrlError(RobotdError, ValueError):
+    """A device or endpoint URL is malformed; the message repeats the expected format."""
+
+
+# --- protocols ----------------------------------------------------------------------------
+class ProtocolError(RobotdError, ValueError):
+    """Bytes on a link do not form a valid packet or message."""
+
+
+class OffloadError(RobotdError, RuntimeError):
+    """The offload link failed."""
+
+
+class WorkerUnavailableError(OffloadError, TimeoutError):
+    """No offload worker answered within the retry budget."""
+
+
+class JobError(RobotdError, RuntimeError):
+    """A job could not be queued, run or cancelled."""

@@ -1,0 +1,1 @@
+"""Vision library: SIFT extraction, keypoint database, matching, scoring, pruning, decisions."""
