@@ -21,8 +21,10 @@ from robotd.errors import HalError
 
 @dataclass(frozen=True)
 class TruePose:
-    """World pose: metres in the world frame, heading in degrees CCW; `place` is the
-    world place the robot was put down in; `moving` while the wheels turn."""
+    """Where the sim robot truly is. `place` is the world place it was put down in;
+    `x_m`, `y_m` are metres from that place's reference panorama (the first the manifest
+    lists for it), along the world frame's axes; `heading_deg` is CCW in the world frame;
+    `moving` is true while the wheels turn (the camera blurs then)."""
 
     world: str
     place: str
