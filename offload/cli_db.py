@@ -1,7 +1,105 @@
-"""Placeholder until its owner fills it in: registers no commands yet."""
+"""`offload db import|stats|prune|reextract`: manage a keypoint database file."""
+
+from __future__ import annotations
 
 import argparse
+import json
+import sys
+from pathlib import Path
 
 
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
-    """Add this group's subcommands to `sub`."""
+    db = sub.add_parser("db", help="manage a keypoint database")
+    dsub = db.add_subparsers(dest="db_command", required=True, metavar="DB_COMMAND")
+
+    imp = dsub.add_parser("import", help="import a dataset folder DATASET/<place>/<visit>/<heading>.jpg")
+    imp.add_argument("dataset", type=Path)
+    imp.add_argument("--db", type=Path, required=True, help="database file (created if absent)")
+    imp.add_argument("--config", default="default", help="vision configuration (default: default)")
+    imp.add_argument("--replace", action="store_true", help="replace visits already stored")
+    imp.set_defaults(func=_import)
+
+    st = dsub.add_parser("stats", help="places, visits, sets, keypoints, bytes")
+    st.add_argument("--db", type=Path, required=True)
+    st.add_argument("--json", action="store_true")
+    st.set_defaults(func=_stats)
+
+    pr = dsub.add_parser("prune", help="recompute the pruning flags (thesis section 3.3)")
+    pr.add_argument("--db", type=Path, required=True)
+    pr.add_argument("--config", default="default")
+    pr.add_argument("--json", action="store_true")
+    pr.set_defaults(func=_prune)
+
+    rx = dsub.add_parser("reextract", help="re-extract every set from its stored frame")
+    rx.add_argument("--db", type=Path, required=True)
+    rx.add_argument("--config", default="default")
+    rx.add_argument("--json", action="store_true")
+    rx.set_defaults(func=_reextract)
+
+
+def _import(args: argparse.Namespace) -> int:
+    from rich.progress import Progress
+
+    from vision.config import preset
+    from vision.database import KeypointDB, prepare_visit
+    from vision.dataset import scan
+
+    cfg = preset(args.config)
+    visits = scan(args.dataset, int(cfg.score.step_deg))  # refuses a bad folder up front
+    prepared = []
+    with Progress(transient=True) as progress:
+        task = progress.add_task("extracting", total=len(visits))
+        for v in visits:
+            names = [str(p) for _, p in v.frames]
+            prepared.append(prepare_visit(v.place, v.visit, v.load(), cfg, names))
+            progress.advance(task)
+    with KeypointDB(args.db) as db:
+        infos = db.write_visits(prepared, cfg, replace=args.replace)
+    kp = sum(i.keypoints for i in infos)
+    kept = sum(i.keypoints_pruned for i in infos)
+    print(f"imported {len(infos)} visits of {len({i.place for i in infos})} places into "
+          f"{args.db}: {kp} keypoints, {kept} after pruning")
+    return 0
+
+
+def _print_stats(stats, as_json: bool) -> None:  # type: ignore[no-untyped-def]
+    if as_json:
+        json.dump(stats.model_dump(), sys.stdout, indent=2)
+        print()
+        return
+    from rich.console import Console
+    from rich.table import Table
+
+    t = Table(show_header=False)
+    for key in ("places", "visits", "sets", "keypoints", "keypoints_pruned", "bytes"):
+        t.add_row(key.replace("_pruned", " after pruning").replace("_", " "), f"{getattr(stats, key):,}")
+    ratio = stats.keypoints / stats.keypoints_pruned if stats.keypoints_pruned else float("nan")
+    t.add_row("pruning ratio", f"{ratio:.2f}x")
+    Console().print(t)
+
+
+def _stats(args: argparse.Namespace) -> int:
+    from vision.database import KeypointDB
+
+    with KeypointDB(args.db, create=False) as db:
+        _print_stats(db.stats(), args.json)
+    return 0
+
+
+def _prune(args: argparse.Namespace) -> int:
+    from vision.config import preset
+    from vision.database import KeypointDB
+
+    cfg = preset(args.config)
+    with KeypointDB(args.db, create=False) as db:
+        _print_stats(db.prune(cfg.match.threshold, cfg.score.step_deg), args.json)
+    return 0
+
+
+def _reextract(args: argparse.Namespace) -> int:
+    from vision.config import preset
+    from vision.database import KeypointDB
+
+    with KeypointDB(args.db, create=False) as db:
+        _print_stats(db.reextract(preset(args.config)), args.json)
+    return 0

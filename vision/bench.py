@@ -1,0 +1,242 @@
+"""The thesis's experiments on any dataset (DESIGN.md "Benchmark").
+
+Protocols:
+- ``loo``  leave-one-visit-out: each visit of a place with two or more visits is a query
+  against all other visits; single-visit places are distractors (the default).
+- ``kfold`` visits named alike across places (A-D): for each name V the database is every
+  other visit and every place's V sweep is a query (the thesis's benchmark).
+- ``robustness`` the database is the k-fold visits, the queries a later visit (E).
+Each runs with the unpruned and the pruned database. Features are extracted once per
+extraction setting and shared by every run.
+"""
+
+from __future__ import annotations
+
+import statistics
+import time
+from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from robotd.errors import DatasetError
+from vision.config import VisionConfig
+from vision.database import SetRecord
+from vision.dataset import VisitDir, scan
+from vision.extract import Features, extract
+from vision.heading import wrap180
+from vision.prune import keep_masks
+from vision.session import Sweep, build_model
+
+SCHEMA = "placerec-bench/1"
+
+
+@dataclass
+class Corpus:
+    """Every visit of a dataset with its features, for one extraction setting."""
+
+    visits: list[VisitDir]
+    features: dict[tuple[str, str], list[Features]]
+    records: dict[tuple[str, str], list[SetRecord]]
+    extract_ms: float  # mean per frame
+
+
+def load_corpus(root: str | Path, config: VisionConfig, workers: int = 2,
+                progress: Callable[[int, int], None] | None = None) -> Corpus:
+    visits = scan(root, int(config.score.step_deg))
+    jobs = [(v, h, p) for v in visits for h, p in v.frames]
+
+    def one(job: tuple[VisitDir, int, Path]) -> Features:
+        img = cv2.imread(str(job[2]), cv2.IMREAD_COLOR)
+        if img is None:
+            raise DatasetError(f"{job[2]}: not a decodable image")
+        return extract(img, config.extract)
+
+    t0 = time.perf_counter()
+    feats: list[Features] = []
+    with ThreadPoolExecutor(workers) as pool:
+        for i, f in enumerate(pool.map(one, jobs)):
+            feats.append(f)
+            if progress:
+                progress(i + 1, len(jobs))
+    extract_ms = (time.perf_counter() - t0) * 1e3 * workers / max(1, len(jobs))
+    by_visit: dict[tuple[str, str], list[Features]] = {}
+    for (v, _, _), f in zip(jobs, feats, strict=True):
+        by_visit.setdefault((v.place, v.visit), []).append(f)
+    records = {}
+    for v in visits:
+        fs = by_visit[(v.place, v.visit)]
+        headings = [float(h) for h, _ in v.frames]
+        masks = keep_masks([f.descriptors for f in fs], headings, config.match.threshold,
+                           config.score.step_deg)
+        records[(v.place, v.visit)] = [
+            SetRecord(v.place, v.visit, h, f.keypoints, f.descriptors, m)
+            for h, f, m in zip(headings, fs, masks, strict=True)
+        ]
+    return Corpus(visits, by_visit, records, extract_ms)
+
+
+@dataclass(frozen=True)
+class Fold:
+    name: str
+    db: list[tuple[str, str]]
+    queries: list[tuple[str, str]]
+
+
+def folds(visits: Sequence[VisitDir], protocol: str) -> list[Fold]:
+    keys = [(v.place, v.visit) for v in visits]
+    by_place: dict[str, list[str]] = {}
+    for p, v in keys:
+        by_place.setdefault(p, []).append(v)
+    if protocol == "loo":
+        out = []
+        for p, vs in sorted(by_place.items()):
+            if len(vs) < 2:
+                continue
+            for v in vs:
+                out.append(Fold(f"{p}/{v}", [k for k in keys if k != (p, v)], [(p, v)]))
+        return out
+    names = sorted({v for _, v in keys})
+    if protocol == "kfold":
+        later = names[-1] if len(names) > 4 else None  # A-D fold, E is the later visit
+        kf = [n for n in names if n != later]
+        return [Fold(n, [k for k in keys if k[1] != n and k[1] != later],
+                     [k for k in keys if k[1] == n]) for n in kf]
+    if protocol == "robustness":
+        if len(names) < 2:
+            raise DatasetError("robustness needs a later visit beside the k-fold visits")
+        later = names[-1]
+        return [Fold(later, [k for k in keys if k[1] != later], [k for k in keys if k[1] == later])]
+    raise ValueError(f"unknown protocol {protocol!r}: expected loo, kfold or robustness")
+
+
+def run_query(sweep: Sweep, feats: Sequence[Features], headings: Sequence[float]) -> dict:
+    frames = []
+    for f, h in zip(feats, headings, strict=True):
+        d = sweep.add_features(f, h)
+        frames.append({"heading_deg": h, "scores": d.scores, "best": d.best_place,
+                       "ratio": d.ratio, "status": d.status, "heading_est_deg": d.heading_deg,
+                       "match_ms": d.timings_ms.get("match", 0.0)})
+    final = sweep.finish()
+    return {"frames": frames, "final": final}
+
+
+def truth_offset(corpus: Corpus, query: tuple[str, str], stored_visit: tuple[str, str]) -> float | None:
+    """Ground truth: stored-frame heading minus query-frame heading, from truth.json."""
+    t = {(v.place, v.visit): v.truth for v in corpus.visits}
+    q, s = t.get(query) or {}, t.get(stored_visit) or {}
+    if "start_heading_deg" not in q or "start_heading_deg" not in s:
+        return None
+    return wrap180(float(q["start_heading_deg"]) - float(s["start_heading_deg"]))
+
+
+def run_protocol(corpus: Corpus, config: VisionConfig, protocol: str, pruned: bool) -> dict:
+    cfg = config.model_copy(update={"score": config.score.model_copy(update={"use_pruned": pruned})})
+    results, per_fold = [], []
+    for fold in folds(corpus.visits, protocol):
+        model = build_model([r for k in fold.db for r in corpus.records[k]], cfg)
+        correct = 0
+        for q in fold.queries:
+            vd = next(v for v in corpus.visits if (v.place, v.visit) == q)
+            sweep = Sweep(model, cfg)
+            out = run_query(sweep, corpus.features[q], [float(h) for h, _ in vd.frames])
+            final = out["final"]
+            first = next((f for f in out["frames"] if f["status"] == "confident"), None)
+            heading_err = None
+            bv = sweep.best_visit()
+            if final.best_place == q[0] and bv is not None and final.heading_deg is not None:
+                off = truth_offset(corpus, q, model.visit_names[bv])
+                if off is not None:
+                    # estimate of the last frame vs truth (last query heading + true offset)
+                    heading_err = abs(wrap180(final.heading_deg - (out["frames"][-1]["heading_deg"] + off)))
+            ok = final.best_place == q[0]
+            correct += ok
+            results.append({
+                "fold": fold.name, "place": q[0], "visit": q[1], "correct": ok,
+                "final_ranking": final.ranking, "ratio": final.ratio,
+                "confident": None if first is None else {
+                    "place": first["best"], "frame": out["frames"].index(first) + 1,
+                    "correct": first["best"] == q[0]},
+                "heading_error_deg": heading_err,
+                "frames": out["frames"],
+            })
+        per_fold.append({"fold": fold.name, "queries": len(fold.queries), "top1": correct})
+    model_all = build_model([r for rs in corpus.records.values() for r in rs], cfg)
+    return {"protocol": protocol, "pruned": pruned, "folds": per_fold, "queries": results,
+            "summary": summarise(results, corpus, model_all.desc.shape[0])}
+
+
+def summarise(results: list[dict], corpus: Corpus, db_keypoints: int) -> dict:
+    n = len(results)
+    conf = [r["confident"] for r in results]
+    right = sum(1 for c in conf if c and c["correct"])
+    wrong = sum(1 for c in conf if c and not c["correct"])
+    frames_needed = [c["frame"] for c in conf if c]
+    herr = [r["heading_error_deg"] for r in results if r["heading_error_deg"] is not None]
+    match_ms = [f["match_ms"] for r in results for f in r["frames"]]
+    return {
+        "queries": n,
+        "top1": sum(r["correct"] for r in results),
+        "top1_rate": (sum(r["correct"] for r in results) / n) if n else None,
+        "confident_right": right,
+        "confident_wrong": wrong,
+        "unknown": n - right - wrong,
+        "confident_rate": (right + wrong) / n if n else None,
+        "frames_to_decision": frames_needed,
+        "frames_to_decision_median": statistics.median(frames_needed) if frames_needed else None,
+        "heading_error_median_deg": statistics.median(herr) if herr else None,
+        "db_keypoints": db_keypoints,
+        "extract_ms_per_frame": corpus.extract_ms,
+        "match_ms_per_frame": float(np.mean(match_ms)) if match_ms else None,
+    }
+
+
+def keypoint_counts(corpus: Corpus) -> dict[str, dict[str, int]]:
+    out: dict[str, dict[str, int]] = {}
+    for (p, _), recs in corpus.records.items():
+        d = out.setdefault(p, {"unpruned": 0, "pruned": 0})
+        d["unpruned"] += sum(len(r.keep) for r in recs)
+        d["pruned"] += sum(int(r.keep.sum()) for r in recs)
+    return out
+
+
+def run_benchmark(root: str | Path, configs: Sequence[str] = ("thesis", "default"),
+                  protocols: Sequence[str] = ("loo",),
+                  pruned: Sequence[bool] = (False, True)) -> dict:
+    """Every (configuration, protocol, pruned) run on the dataset at `root`, as one dict
+    (the JSON schema of docs/bench.md)."""
+    from rich.progress import Progress
+
+    from vision.config import preset
+
+    cfgs = [preset(c) for c in configs]
+    corpora: dict[str, Corpus] = {}
+    out_cfgs = []
+    with Progress(transient=True) as progress:
+        for cfg in cfgs:
+            key = cfg.extract.model_dump_json() + str(cfg.match.threshold)
+            if key not in corpora:
+                task = progress.add_task(f"extracting ({cfg.name})", total=None)
+                corpora[key] = load_corpus(
+                    root, cfg, progress=lambda i, n, t=task: progress.update(t, completed=i, total=n))
+            corpus = corpora[key]
+            runs = []
+            for protocol in protocols:
+                for pr in pruned:
+                    t0 = time.perf_counter()
+                    run = run_protocol(corpus, cfg, protocol, pr)
+                    run["seconds"] = time.perf_counter() - t0
+                    runs.append(run)
+            out_cfgs.append({"config": cfg.name, "settings": cfg.model_dump(), "runs": runs,
+                             "keypoints_per_place": keypoint_counts(corpus)})
+    any_corpus = next(iter(corpora.values()))
+    return {
+        "schema": SCHEMA,
+        "dataset": str(root),
+        "places": sorted({v.place for v in any_corpus.visits}),
+        "visits": len(any_corpus.visits),
+        "configs": out_cfgs,
+    }

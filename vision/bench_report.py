@@ -1,0 +1,138 @@
+"""Tables and plots of benchmark results (the thesis's figures 4, 6 and 8, and ours).
+
+Plots: percentual place-score matrix per fold (fig. 4), cumulative score progress of a
+query (fig. 6), next-best/best ratio per place (fig. 8), frames to a confident decision,
+and accuracy against frames seen.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+
+def summary_rows(result: dict) -> list[list[str]]:
+    rows = []
+    for cfg in result["configs"]:
+        for run in cfg["runs"]:
+            s = run["summary"]
+            rows.append([
+                cfg["config"], run["protocol"], "pruned" if run["pruned"] else "unpruned",
+                f"{s['top1']}/{s['queries']}", f"{s['confident_right']}", f"{s['confident_wrong']}",
+                f"{s['unknown']}", _fmt(s["frames_to_decision_median"]),
+                _fmt(s["heading_error_median_deg"]), f"{s['db_keypoints']:,}",
+                _fmt(s["extract_ms_per_frame"]), _fmt(s["match_ms_per_frame"]),
+            ])
+    return rows
+
+
+HEADER = ["config", "protocol", "db", "top-1", "conf. right", "conf. wrong", "unknown",
+          "frames (median)", "heading err (deg)", "db keypoints", "extract ms", "match ms"]
+
+
+def _fmt(v: float | None) -> str:
+    return "-" if v is None else f"{v:.1f}"
+
+
+def print_table(result: dict) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    console = Console(width=None if Console().is_terminal else 170)
+    t = Table(title=f"offload bench {result['dataset']}")
+    for h in HEADER:
+        t.add_column(h, justify="right" if h not in ("config", "protocol", "db") else "left")
+    for row in summary_rows(result):
+        t.add_row(*row)
+    console.print(t)
+    for cfg in result["configs"]:
+        for run in cfg["runs"]:
+            if len(run["folds"]) > 1 and run["protocol"] == "kfold":
+                folds = ", ".join(f"{f['fold']}: {f['top1']}/{f['queries']}" for f in run["folds"])
+                console.print(f"{cfg['config']} {run['protocol']} "
+                                f"{'pruned' if run['pruned'] else 'unpruned'} per fold: {folds}")
+
+
+def write_report(result: dict, out: Path) -> list[Path]:
+    """PNG plots of every run into `out`; returns the files written."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out.mkdir(parents=True, exist_ok=True)
+    written = []
+    places = result["places"]
+    for cfg in result["configs"]:
+        for run in cfg["runs"]:
+            tag = f"{cfg['config']}-{run['protocol']}-{'pruned' if run['pruned'] else 'unpruned'}"
+            qs = run["queries"]
+            # fig. 4: percentual place scores, one column per query
+            m = np.zeros((len(places), len(qs)))
+            for j, q in enumerate(qs):
+                sc = q["frames"][-1]["scores"]
+                tot = sum(sc.values()) or 1.0
+                for i, p in enumerate(places):
+                    m[i, j] = sc.get(p, 0.0) / tot
+            fig, ax = plt.subplots(figsize=(max(6, len(qs) * 0.35), max(4, len(places) * 0.3)))
+            ax.imshow(m, aspect="auto", cmap="gray", origin="lower", vmin=0, vmax=max(m.max(), 1e-9))
+            for j, q in enumerate(qs):
+                ax.plot(j, int(np.argmax(m[:, j])), "o", color="lime", ms=4)
+                ax.plot(j, places.index(q["place"]), "x", color="red", ms=4)
+            ax.set_xticks(range(len(qs)), [f"{q['place']}/{q['visit']}" for q in qs],
+                          rotation=90, fontsize=6)
+            ax.set_yticks(range(len(places)), places, fontsize=6)
+            ax.set_title(f"percentual place scores ({tag}); o = best, x = true")
+            fig.tight_layout()
+            written.append(_save(fig, out / f"{tag}-scores.png"))
+            # fig. 8: next-best/best ratio per query
+            fig, ax = plt.subplots(figsize=(8, 3))
+            ratios = [q["ratio"] if q["ratio"] is not None else 1.0 for q in qs]
+            colours = ["tab:green" if q["correct"] else "tab:red" for q in qs]
+            ax.scatter(range(len(qs)), ratios, c=colours)
+            ax.axhline(0.6, ls="--", color="gray")
+            ax.set_ylim(0, 1.05)
+            ax.set_ylabel("next-best / best")
+            ax.set_title(f"final ratio per query ({tag}); green = correct")
+            fig.tight_layout()
+            written.append(_save(fig, out / f"{tag}-ratio.png"))
+            # fig. 6: cumulative score progress of the first query
+            if qs:
+                q = qs[0]
+                fig, ax = plt.subplots(figsize=(7, 4))
+                for p in places:
+                    ys = [f["scores"].get(p, 0.0) for f in q["frames"]]
+                    ax.plot(range(1, len(ys) + 1), ys, lw=2.5 if p == q["place"] else 0.8,
+                            label=p if p == q["place"] else None)
+                ax.set_xlabel("frames")
+                ax.set_ylabel("cumulative place score")
+                ax.set_title(f"score progress of {q['place']}/{q['visit']} ({tag})")
+                ax.legend()
+                fig.tight_layout()
+                written.append(_save(fig, out / f"{tag}-progress.png"))
+            # ours: accuracy vs frames, and frames to a confident decision
+            n_frames = max((len(q["frames"]) for q in qs), default=0)
+            acc = [np.mean([q["frames"][k]["best"] == q["place"] for q in qs])
+                   for k in range(n_frames)]
+            fig, (a1, a2) = plt.subplots(1, 2, figsize=(10, 3.5))
+            a1.plot(range(1, n_frames + 1), acc)
+            a1.set_ylim(0, 1.02)
+            a1.set_xlabel("frames seen")
+            a1.set_ylabel("top-1 accuracy")
+            ftd = run["summary"]["frames_to_decision"]
+            a2.hist(ftd, bins=range(1, n_frames + 2))
+            a2.set_xlabel("frames to a confident decision")
+            a2.set_title(f"{len(ftd)}/{len(qs)} confident")
+            fig.suptitle(tag)
+            fig.tight_layout()
+            written.append(_save(fig, out / f"{tag}-frames.png"))
+    return written
+
+
+def _save(fig, path: Path) -> Path:  # type: ignore[no-untyped-def]
+    import matplotlib.pyplot as plt
+
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

@@ -1,0 +1,91 @@
+"""Named presets for the whole pipeline, as frozen pydantic models.
+
+`thesis` is the 2006 model exactly (DESIGN.md "The model"); `default` is our best settings,
+chosen by `offload bench` (see docs/bench.md for how and on which split).
+Every constant of the model is a field here, so a researcher can vary any of them.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from robotd.errors import ConfigError
+
+_FROZEN = ConfigDict(frozen=True, extra="forbid")
+
+
+class ExtractConfig(BaseModel):
+    """SIFT through OpenCV (Lowe 2004: sigma 1.6, 3 layers per octave)."""
+
+    model_config = _FROZEN
+    n_features: int = Field(0, ge=0, description="keep the N strongest; 0 = all")
+    n_octave_layers: int = Field(3, ge=1)
+    contrast_threshold: float = Field(0.04, gt=0)
+    edge_threshold: float = Field(10.0, gt=0)
+    sigma: float = Field(1.6, gt=0)
+    upright: bool = Field(False, description="zero every keypoint's angle (the camera does not roll)")
+    root_sift: bool = Field(False, description="RootSIFT (Hellinger) descriptors")
+    max_side_px: int = Field(0, ge=0, description="downscale larger frames first; 0 = never")
+
+
+class MatchConfig(BaseModel):
+    """Threshold matching of unit-length descriptors (thesis: Euclidean distance < 0.35)."""
+
+    model_config = _FROZEN
+    threshold: float = Field(0.35, gt=0, le=2.0)
+    suppress_multiple: bool = Field(
+        True, description="a database keypoint counts at most once per query frame"
+    )
+    method: Literal["auto", "plain", "blas", "faiss"] = "auto"
+
+
+class ScoreConfig(BaseModel):
+    """Orientation, spread, visit and place scores (thesis equations 1-3)."""
+
+    model_config = _FROZEN
+    min_matches: int = Field(3, ge=0, description="orientation score is 0 unless m > this")
+    step_deg: float = Field(10.0, gt=0)
+    spread: bool = True
+    visit_combine: Literal["sum", "max"] = "sum"
+    use_pruned: bool = Field(False, description="match against the pruned keypoints only")
+
+
+class DecideConfig(BaseModel):
+    """When a decision is safe enough for the robot to stop turning."""
+
+    model_config = _FROZEN
+    max_ratio: float = Field(0.6, gt=0, le=1.0, description="safe when next-best/best below")
+    min_frames: int = Field(1, ge=1)
+    min_best_score: float = Field(0.0, ge=0)
+
+
+class VisionConfig(BaseModel):
+    model_config = _FROZEN
+    name: str = "custom"
+    extract: ExtractConfig = ExtractConfig()
+    match: MatchConfig = MatchConfig()
+    score: ScoreConfig = ScoreConfig()
+    decide: DecideConfig = DecideConfig()
+
+
+def _thesis() -> VisionConfig:
+    return VisionConfig(name="thesis")
+
+
+def _default() -> VisionConfig:
+    return VisionConfig(name="default")
+
+
+PRESETS = {"thesis": _thesis, "default": _default}
+
+
+def preset(name: str) -> VisionConfig:
+    """The named configuration ("thesis" or "default")."""
+    try:
+        return PRESETS[name]()
+    except KeyError:
+        raise ConfigError(
+            f"unknown vision configuration {name!r}: expected one of {sorted(PRESETS)}"
+        ) from None

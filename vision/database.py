@@ -1,0 +1,334 @@
+"""The keypoint database: one SQLite file (WAL), schema versioned with migrations.
+
+places -> visits (one stored sweep each) -> sets (place, visit, heading) holding the
+keypoints (float32 N x 6: x, y, size, angle, response, octave), their uint8 descriptors,
+the pruning flag per keypoint, and the source frame (JPEG/PNG bytes) so that features can
+be re-extracted with other settings. Every write is one transaction: a visit is stored
+whole or not at all.
+"""
+
+from __future__ import annotations
+
+import sqlite3
+import time
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from types import TracebackType
+
+import numpy as np
+from pydantic import BaseModel
+
+from robotd.errors import DatabaseError, DatasetError
+from vision.config import ExtractConfig, VisionConfig
+from vision.extract import Features, decode, extract
+from vision.prune import keep_masks
+
+# Each entry migrates from version i to i+1; PRAGMA user_version holds the version.
+MIGRATIONS: tuple[str, ...] = (
+    """
+    CREATE TABLE meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
+    CREATE TABLE places (id INTEGER PRIMARY KEY, name TEXT NOT NULL UNIQUE);
+    CREATE TABLE visits (
+        id INTEGER PRIMARY KEY,
+        place_id INTEGER NOT NULL REFERENCES places(id) ON DELETE CASCADE,
+        name TEXT NOT NULL,
+        created_at REAL NOT NULL,
+        UNIQUE (place_id, name));
+    CREATE TABLE sets (
+        id INTEGER PRIMARY KEY,
+        visit_id INTEGER NOT NULL REFERENCES visits(id) ON DELETE CASCADE,
+        heading_deg REAL NOT NULL,
+        width INTEGER NOT NULL, height INTEGER NOT NULL,
+        n_keypoints INTEGER NOT NULL, n_kept INTEGER NOT NULL,
+        keypoints BLOB NOT NULL, descriptors BLOB NOT NULL, keep BLOB NOT NULL,
+        UNIQUE (visit_id, heading_deg));
+    CREATE TABLE frames (
+        set_id INTEGER PRIMARY KEY REFERENCES sets(id) ON DELETE CASCADE,
+        encoding TEXT NOT NULL, data BLOB NOT NULL);
+    """,
+)
+SCHEMA_VERSION = len(MIGRATIONS)
+
+
+class DbStats(BaseModel):
+    places: int
+    visits: int
+    sets: int
+    keypoints: int
+    keypoints_pruned: int
+    bytes: int
+    extract_config: dict[str, object] | None = None
+
+
+class VisitInfo(BaseModel):
+    place: str
+    visit: str
+    sets: int
+    keypoints: int
+    keypoints_pruned: int
+
+
+@dataclass(frozen=True)
+class SetRecord:
+    """One stored set, as the localiser loads it."""
+
+    place: str
+    visit: str
+    heading_deg: float
+    keypoints: np.ndarray
+    descriptors: np.ndarray
+    keep: np.ndarray
+
+
+@dataclass(frozen=True)
+class PreparedVisit:
+    """A visit extracted and pruned, ready to be written."""
+
+    place: str
+    visit: str
+    headings: list[float]
+    frames: list[bytes]
+    features: list[Features]
+    keep: list[np.ndarray]
+
+
+def frame_encoding(data: bytes) -> str:
+    return "png" if data[:8] == b"\x89PNG\r\n\x1a\n" else "jpeg"
+
+
+def prepare_visit(
+    place: str,
+    visit: str,
+    frames: Sequence[tuple[float, bytes]],
+    config: VisionConfig,
+    names: Sequence[str] | None = None,
+) -> PreparedVisit:
+    """Decode, extract and prune one sweep (no database access). DatasetError names the
+    frame that does not decode; `names` are the frames' file names for the message."""
+    if not frames:
+        raise DatasetError(f"visit {place}/{visit}: no frames")
+    headings = [float(h) for h, _ in frames]
+    if len(set(headings)) != len(headings):
+        raise DatasetError(f"visit {place}/{visit}: a heading appears twice")
+    feats = []
+    for i, (h, data) in enumerate(frames):
+        label = names[i] if names else f"{place}/{visit} heading {h:g}"
+        feats.append(extract(decode(data, label), config.extract))
+    keep = keep_masks([f.descriptors for f in feats], headings, config.match.threshold,
+                      config.score.step_deg)
+    return PreparedVisit(place, visit, headings, [d for _, d in frames], feats, keep)
+
+
+class KeypointDB:
+    """The keypoint database in one SQLite file. A context manager."""
+
+    def __init__(self, path: str | Path, *, create: bool = True) -> None:
+        self.path = Path(path)
+        if not create and not self.path.exists():
+            raise DatabaseError(f"no keypoint database at {self.path}")
+        try:
+            self._conn = sqlite3.connect(self.path, isolation_level=None, timeout=30.0)
+            self._conn.execute("PRAGMA journal_mode=WAL")
+            self._conn.execute("PRAGMA foreign_keys=ON")
+            self._migrate()
+        except sqlite3.DatabaseError as err:
+            raise DatabaseError(f"{self.path}: not a usable keypoint database: {err}") from err
+
+    # --- schema ---------------------------------------------------------------------
+    def _migrate(self) -> None:
+        version = self._conn.execute("PRAGMA user_version").fetchone()[0]
+        if version > SCHEMA_VERSION:
+            raise DatabaseError(
+                f"{self.path} has schema version {version}, newer than this program's "
+                f"{SCHEMA_VERSION}: upgrade the program"
+            )
+        for v in range(version, SCHEMA_VERSION):
+            with self._tx():
+                for stmt in MIGRATIONS[v].split(";"):
+                    if stmt.strip():
+                        self._conn.execute(stmt)
+                self._conn.execute(f"PRAGMA user_version = {v + 1}")
+
+    def _tx(self):  # type: ignore[no-untyped-def]
+        return _Transaction(self._conn)
+
+    # --- writing --------------------------------------------------------------------
+    def add_visit(
+        self,
+        place: str,
+        visit: str,
+        frames: Sequence[tuple[float, bytes]],
+        config: VisionConfig | None = None,
+        replace: bool = False,
+    ) -> VisitInfo:
+        """Extract, prune and store one sweep in one transaction."""
+        cfg = config or VisionConfig()
+        return self.write_visits([prepare_visit(place, visit, frames, cfg)], cfg, replace)[0]
+
+    def write_visits(
+        self, visits: Iterable[PreparedVisit], config: VisionConfig, replace: bool = False
+    ) -> list[VisitInfo]:
+        """Store prepared visits, all in one transaction (all or nothing)."""
+        infos = []
+        with self._tx():
+            self._check_extract_config(config.extract)
+            for pv in visits:
+                infos.append(self._insert_visit(pv, replace))
+        return infos
+
+    def _check_extract_config(self, cfg: ExtractConfig) -> None:
+        row = self._conn.execute("SELECT value FROM meta WHERE key='extract_config'").fetchone()
+        wanted = cfg.model_dump_json()
+        if row is None:
+            self._conn.execute("INSERT INTO meta VALUES ('extract_config', ?)", (wanted,))
+        elif row[0] != wanted:
+            raise DatabaseError(
+                f"{self.path} holds features extracted with {row[0]}; these use {wanted}: "
+                "re-extract the database (offload db reextract) or use another file"
+            )
+
+    def _insert_visit(self, pv: PreparedVisit, replace: bool) -> VisitInfo:
+        c = self._conn
+        c.execute("INSERT OR IGNORE INTO places(name) VALUES (?)", (pv.place,))
+        place_id = c.execute("SELECT id FROM places WHERE name=?", (pv.place,)).fetchone()[0]
+        old = c.execute(
+            "SELECT id FROM visits WHERE place_id=? AND name=?", (place_id, pv.visit)
+        ).fetchone()
+        if old is not None:
+            if not replace:
+                raise DatabaseError(
+                    f"visit {pv.place}/{pv.visit} is already in {self.path} (use replace)"
+                )
+            c.execute("DELETE FROM visits WHERE id=?", (old[0],))
+        visit_id = c.execute(
+            "INSERT INTO visits(place_id, name, created_at) VALUES (?, ?, ?)",
+            (place_id, pv.visit, time.time()),
+        ).lastrowid
+        total = kept = 0
+        for h, data, f, keep in zip(pv.headings, pv.frames, pv.features, pv.keep, strict=True):
+            set_id = c.execute(
+                "INSERT INTO sets(visit_id, heading_deg, width, height, n_keypoints, n_kept,"
+                " keypoints, descriptors, keep) VALUES (?,?,?,?,?,?,?,?,?)",
+                (visit_id, h, f.width, f.height, len(f), int(keep.sum()),
+                 f.keypoints.astype(np.float32).tobytes(), f.descriptors.tobytes(),
+                 keep.astype(np.uint8).tobytes()),
+            ).lastrowid
+            c.execute("INSERT INTO frames VALUES (?, ?, ?)", (set_id, frame_encoding(data), data))
+            total += len(f)
+            kept += int(keep.sum())
+        return VisitInfo(place=pv.place, visit=pv.visit, sets=len(pv.headings),
+                         keypoints=total, keypoints_pruned=kept)
+
+    def prune(self, threshold: float = 0.35, step_deg: float = 10.0) -> DbStats:
+        """Recompute every set's pruning flags (one transaction)."""
+        with self._tx():
+            for visit_id in [r[0] for r in self._conn.execute("SELECT id FROM visits")]:
+                rows = self._conn.execute(
+                    "SELECT id, heading_deg, descriptors FROM sets WHERE visit_id=?"
+                    " ORDER BY heading_deg", (visit_id,)).fetchall()
+                descs = [np.frombuffer(r[2], np.uint8).reshape(-1, 128) for r in rows]
+                masks = keep_masks(descs, [r[1] for r in rows], threshold, step_deg)
+                for (set_id, _, _), m in zip(rows, masks, strict=True):
+                    self._conn.execute("UPDATE sets SET keep=?, n_kept=? WHERE id=?",
+                                       (m.astype(np.uint8).tobytes(), int(m.sum()), set_id))
+        return self.stats()
+
+    def reextract(self, config: VisionConfig) -> DbStats:
+        """Re-extract every set from its stored frame with `config` (one transaction)."""
+        with self._tx():
+            visits = self._conn.execute("SELECT id FROM visits").fetchall()
+            for (visit_id,) in visits:
+                rows = self._conn.execute(
+                    "SELECT s.id, s.heading_deg, f.data FROM sets s JOIN frames f ON f.set_id=s.id"
+                    " WHERE s.visit_id=? ORDER BY s.heading_deg", (visit_id,)).fetchall()
+                feats = [extract(decode(r[2], f"set {r[0]}"), config.extract) for r in rows]
+                masks = keep_masks([f.descriptors for f in feats], [r[1] for r in rows],
+                                   config.match.threshold, config.score.step_deg)
+                for r, f, m in zip(rows, feats, masks, strict=True):
+                    self._conn.execute(
+                        "UPDATE sets SET n_keypoints=?, n_kept=?, keypoints=?, descriptors=?,"
+                        " keep=? WHERE id=?",
+                        (len(f), int(m.sum()), f.keypoints.tobytes(), f.descriptors.tobytes(),
+                         m.astype(np.uint8).tobytes(), r[0]))
+            self._conn.execute("INSERT OR REPLACE INTO meta VALUES ('extract_config', ?)",
+                               (config.extract.model_dump_json(),))
+        return self.stats()
+
+    # --- reading --------------------------------------------------------------------
+    def places(self) -> list[str]:
+        return [r[0] for r in self._conn.execute("SELECT name FROM places ORDER BY name")]
+
+    def visits(self) -> list[tuple[str, str]]:
+        return [(r[0], r[1]) for r in self._conn.execute(
+            "SELECT p.name, v.name FROM visits v JOIN places p ON p.id=v.place_id"
+            " ORDER BY p.name, v.name")]
+
+    def extract_config(self) -> ExtractConfig | None:
+        row = self._conn.execute("SELECT value FROM meta WHERE key='extract_config'").fetchone()
+        return None if row is None else ExtractConfig.model_validate_json(row[0])
+
+    def sets(self) -> list[SetRecord]:
+        rows = self._conn.execute(
+            "SELECT p.name, v.name, s.heading_deg, s.keypoints, s.descriptors, s.keep"
+            " FROM sets s JOIN visits v ON v.id=s.visit_id JOIN places p ON p.id=v.place_id"
+            " ORDER BY p.name, v.name, s.heading_deg").fetchall()
+        return [SetRecord(r[0], r[1], float(r[2]),
+                          np.frombuffer(r[3], np.float32).reshape(-1, 6),
+                          np.frombuffer(r[4], np.uint8).reshape(-1, 128),
+                          np.frombuffer(r[5], np.uint8).astype(bool)) for r in rows]
+
+    def frame(self, place: str, visit: str, heading_deg: float) -> bytes:
+        row = self._conn.execute(
+            "SELECT f.data FROM frames f JOIN sets s ON s.id=f.set_id JOIN visits v"
+            " ON v.id=s.visit_id JOIN places p ON p.id=v.place_id WHERE p.name=? AND v.name=?"
+            " AND abs(s.heading_deg - ?) < 1e-6", (place, visit, heading_deg)).fetchone()
+        if row is None:
+            raise DatabaseError(f"no frame {place}/{visit} at {heading_deg:g} deg in {self.path}")
+        return bytes(row[0])
+
+    def stats(self) -> DbStats:
+        c = self._conn
+        one = lambda sql: c.execute(sql).fetchone()[0] or 0  # noqa: E731
+        cfg = self.extract_config()
+        size = sum(p.stat().st_size for p in self.path.parent.glob(self.path.name + "*"))
+        return DbStats(
+            places=one("SELECT count(*) FROM places"),
+            visits=one("SELECT count(*) FROM visits"),
+            sets=one("SELECT count(*) FROM sets"),
+            keypoints=one("SELECT sum(n_keypoints) FROM sets"),
+            keypoints_pruned=one("SELECT sum(n_kept) FROM sets"),
+            bytes=size,
+            extract_config=None if cfg is None else cfg.model_dump(),
+        )
+
+    def close(self) -> None:
+        if self._conn is not None:
+            self._conn.close()
+            self._conn = None  # type: ignore[assignment]
+
+    def __enter__(self) -> KeypointDB:
+        return self
+
+    def __exit__(self, et: type[BaseException] | None, ev: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        self.close()
+
+
+class _Transaction:
+    """BEGIN IMMEDIATE ... COMMIT, or ROLLBACK on any exception."""
+
+    def __init__(self, conn: sqlite3.Connection) -> None:
+        self.conn = conn
+
+    def __enter__(self) -> sqlite3.Connection:
+        self.conn.execute("BEGIN IMMEDIATE")
+        return self.conn
+
+    def __exit__(self, et: type[BaseException] | None, ev: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        if et is None:
+            self.conn.execute("COMMIT")
+        else:
+            self.conn.execute("ROLLBACK")
+

@@ -1,0 +1,100 @@
+"""SIFT extraction through OpenCV.
+
+Keypoints come back as a float32 array (N, 6): x, y, size, angle, response, octave;
+descriptors as uint8 (N, 128) exactly as OpenCV computes them (their Euclidean length is
+~512; matching normalises them, see vision.match.unit_descriptors).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+
+import cv2
+import numpy as np
+
+from robotd.errors import DatasetError
+from vision.config import ExtractConfig
+
+KP_FIELDS = ("x", "y", "size", "angle", "response", "octave")
+
+
+@dataclass(frozen=True)
+class Features:
+    """The keypoints and descriptors of one image."""
+
+    keypoints: np.ndarray  # float32 (N, 6)
+    descriptors: np.ndarray  # uint8 (N, 128)
+    width: int
+    height: int
+
+    def __len__(self) -> int:
+        return int(self.keypoints.shape[0])
+
+
+@lru_cache(maxsize=8)
+def _sift(cfg: ExtractConfig) -> cv2.SIFT:
+    return cv2.SIFT_create(
+        nfeatures=cfg.n_features,
+        nOctaveLayers=cfg.n_octave_layers,
+        contrastThreshold=cfg.contrast_threshold,
+        edgeThreshold=cfg.edge_threshold,
+        sigma=cfg.sigma,
+    )
+
+
+def to_gray(image: np.ndarray) -> np.ndarray:
+    """uint8 grayscale of a BGR, BGRA or gray image."""
+    if image.ndim == 2:
+        return image if image.dtype == np.uint8 else image.astype(np.uint8)
+    if image.ndim == 3 and image.shape[2] == 3:
+        return cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+    if image.ndim == 3 and image.shape[2] == 4:
+        return cv2.cvtColor(image, cv2.COLOR_BGRA2GRAY)
+    raise ValueError(f"expected a gray or BGR image, got shape {image.shape}")
+
+
+def decode(data: bytes, name: str = "image") -> np.ndarray:
+    """Decode JPEG/PNG bytes to BGR; DatasetError naming `name` if they do not decode."""
+    arr = np.frombuffer(data, dtype=np.uint8)
+    image = cv2.imdecode(arr, cv2.IMREAD_COLOR) if arr.size else None
+    if image is None:
+        raise DatasetError(f"{name}: not a decodable JPEG/PNG image")
+    return image
+
+
+def extract(image: np.ndarray, cfg: ExtractConfig | None = None) -> Features:
+    """SIFT keypoints and descriptors of `image` (BGR or gray uint8)."""
+    cfg = cfg or ExtractConfig()
+    gray = to_gray(image)
+    h, w = gray.shape
+    scale = 1.0
+    if cfg.max_side_px and max(h, w) > cfg.max_side_px:
+        scale = cfg.max_side_px / max(h, w)
+        gray = cv2.resize(gray, (round(w * scale), round(h * scale)), interpolation=cv2.INTER_AREA)
+    sift = _sift(cfg)
+    kps = sift.detect(gray, None)
+    if cfg.upright:
+        # The camera does not roll: one orientation per location, so a feature is described
+        # the same way in every frame (and duplicates at other angles disappear).
+        seen: dict[tuple[float, float, float], cv2.KeyPoint] = {}
+        for k in kps:
+            k.angle = 0.0
+            seen.setdefault((round(k.pt[0], 2), round(k.pt[1], 2), round(k.size, 2)), k)
+        kps = list(seen.values())
+    kps, desc = sift.compute(gray, kps) if kps else ((), None)
+    if desc is None or not len(kps):
+        return Features(np.zeros((0, 6), np.float32), np.zeros((0, 128), np.uint8), w, h)
+    kp = np.array(
+        [(k.pt[0] / scale, k.pt[1] / scale, k.size / scale, k.angle, k.response, k.octave)
+         for k in kps],
+        dtype=np.float32,
+    )
+    if cfg.root_sift:
+        # RootSIFT (Arandjelovic & Zisserman 2012): L1-normalise, square-root; stored as
+        # uint8 scaled so the unit-normalised vector is what matching sees.
+        d = desc.astype(np.float32)
+        d /= d.sum(axis=1, keepdims=True) + 1e-7
+        desc = np.sqrt(d) * 255.0
+    descriptors = np.clip(np.rint(desc), 0, 255).astype(np.uint8)
+    return Features(kp, descriptors, w, h)
