@@ -1,0 +1,76 @@
+"""Real images for the vision tests: synthetic panoramas drawn with OpenCV (no data files).
+
+Each place is a seeded panorama of shapes and text; a second visit of a place is the same
+panorama turned (rolled) and re-exposed with noise, as a robot put down again would see it.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from hal.world.equirect import render_view
+
+
+def make_pano(seed: int, width: int = 1024, height: int = 512) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    img = np.full((height, width, 3), 200, np.uint8)
+    img[:] = rng.integers(60, 200, 3)
+    for _ in range(160):
+        colour = tuple(int(c) for c in rng.integers(0, 256, 3))
+        x, y = int(rng.integers(0, width)), int(rng.integers(height // 5, 4 * height // 5))
+        kind = rng.integers(0, 3)
+        if kind == 0:
+            cv2.rectangle(img, (x, y), (x + int(rng.integers(8, 60)), y + int(rng.integers(8, 60))),
+                          colour, -1)
+        elif kind == 1:
+            cv2.circle(img, (x, y), int(rng.integers(4, 30)), colour, -1)
+        else:
+            cv2.putText(img, str(int(rng.integers(0, 9999))), (x, y), cv2.FONT_HERSHEY_SIMPLEX,
+                        float(rng.uniform(0.4, 1.2)), colour, 2)
+    return img
+
+
+def visit_of(pano: np.ndarray, turn_deg: float, seed: int) -> np.ndarray:
+    """The panorama as seen by a robot put down turned by `turn_deg`, with noise."""
+    shift = int(round(turn_deg / 360.0 * pano.shape[1]))
+    rng = np.random.default_rng(seed)
+    out = np.roll(pano, shift, axis=1).astype(np.float32) * float(rng.uniform(0.85, 1.15))
+    out += rng.normal(0, 4, out.shape)
+    return np.clip(out, 0, 255).astype(np.uint8)
+
+
+def sweep_frames(pano: np.ndarray, size: tuple[int, int] = (320, 240)) -> list[tuple[float, bytes]]:
+    frames = []
+    for h in range(0, 360, 10):
+        view = render_view(pano, h, *size)
+        ok, buf = cv2.imencode(".jpg", view, [cv2.IMWRITE_JPEG_QUALITY, 90])
+        assert ok
+        frames.append((float(h), buf.tobytes()))
+    return frames
+
+
+def write_dataset(root: Path, places: dict[str, list[np.ndarray]]) -> Path:
+    for place, visits in places.items():
+        for vi, pano in enumerate(visits):
+            d = root / place / "ABCDE"[vi]
+            d.mkdir(parents=True)
+            for h, data in sweep_frames(pano):
+                (d / f"{int(h):03d}.jpg").write_bytes(data)
+    return root
+
+
+@pytest.fixture(scope="session")
+def panos() -> dict[str, np.ndarray]:
+    return {f"room{i}": make_pano(100 + i) for i in range(3)}
+
+
+@pytest.fixture(scope="session")
+def dataset(tmp_path_factory: pytest.TempPathFactory, panos: dict[str, np.ndarray]) -> Path:
+    """3 places x 2 visits (B turned 37 deg), in the dataset layout."""
+    root = tmp_path_factory.mktemp("dataset")
+    return write_dataset(root, {p: [img, visit_of(img, 37.0, i)]
+                                for i, (p, img) in enumerate(panos.items())})

@@ -1,0 +1,102 @@
+"""Threshold matching: the definition, and fast paths that must give the same pairs."""
+
+import cv2
+import numpy as np
+
+from vision.extract import extract
+from vision.match import (
+    faiss_index,
+    match,
+    match_blas,
+    match_faiss,
+    match_plain,
+    matches_per_set,
+    unit_descriptors,
+)
+
+
+def _unit(v):
+    v = np.asarray(v, np.float32)
+    return v / np.linalg.norm(v)
+
+
+def _pair(angle_dist: float) -> tuple[np.ndarray, np.ndarray]:
+    """Two unit vectors whose Euclidean distance is `angle_dist`."""
+    theta = 2 * np.arcsin(angle_dist / 2)
+    a = np.zeros(128, np.float32)
+    a[0] = 1
+    b = np.zeros(128, np.float32)
+    b[0], b[1] = np.cos(theta), np.sin(theta)
+    return a[None], b[None]
+
+
+def test_unit_descriptors_have_length_one():
+    """OpenCV's ~512-long descriptors become unit rows."""
+    d = np.full((3, 128), 45, np.uint8)
+    assert np.allclose(1.0, np.linalg.norm(unit_descriptors(d), axis=1))
+
+
+def test_distance_below_threshold_matches():
+    """Distance 0.30 < 0.35: one pair."""
+    q, db = _pair(0.30)
+    assert 1 == len(match_plain(q, db, 0.35))
+
+
+def test_distance_above_threshold_does_not_match():
+    """Distance 0.40 > 0.35: no pair."""
+    q, db = _pair(0.40)
+    assert 0 == len(match_plain(q, db, 0.35))
+
+
+def test_fast_paths_agree_on_the_boundary():
+    """Distances a hair either side of 0.35 are decided the same by all three paths."""
+    qs, dbs = [], []
+    for d in (0.3499, 0.34999, 0.35001, 0.3501, 0.2, 0.5):
+        q, db = _pair(d)
+        qs.append(q[0])
+        dbs.append(db[0])
+    q, db = np.array(qs), np.array(dbs)
+    plain = match_plain(q, db, 0.35)
+    for fast in (match_blas(q, db, 0.35), match_faiss(q, db, 0.35)):
+        assert (plain.q.tolist(), plain.d.tolist()) == (fast.q.tolist(), fast.d.tolist())
+
+
+def test_fast_paths_give_the_same_pairs_on_real_images(panos):
+    """BLAS and faiss find exactly the plain path's pairs between two real frames."""
+    from hal.world.equirect import render_view
+
+    pano = panos["room0"]
+    a = unit_descriptors(extract(render_view(pano, 0, 320, 240)).descriptors)
+    b = unit_descriptors(extract(render_view(pano, 10, 320, 240)).descriptors)
+    plain = match_plain(a, b, 0.35)
+    blas = match_blas(a, b, 0.35)
+    fai = match_faiss(a, b, 0.35, faiss_index(b))
+    assert len(plain) > 20
+    assert (plain.q.tolist(), plain.d.tolist()) == (blas.q.tolist(), blas.d.tolist())
+    assert (plain.q.tolist(), plain.d.tolist()) == (fai.q.tolist(), fai.d.tolist())
+
+
+def test_auto_uses_blas_for_small_databases():
+    """auto gives the same pairs as plain."""
+    rng = np.random.default_rng(0)
+    base = rng.normal(size=(50, 128)).astype(np.float32)
+    q = unit_descriptors(np.abs(base + rng.normal(0, 0.05, base.shape)))
+    db = unit_descriptors(np.abs(base))
+    assert match_plain(q, db, 0.35).d.tolist() == match(q, db, 0.35).d.tolist()
+
+
+def test_suppression_counts_a_database_keypoint_once():
+    """Two query keypoints matching one database keypoint: m = 1 (suppressed), 2 (thesis)."""
+    v = _unit(np.arange(128))
+    q = np.stack([v, v])
+    db = np.stack([v, _unit(np.arange(128)[::-1])])
+    pairs = match_plain(q, db, 0.35)
+    sets = np.array([0, 1])
+    assert [1, 0] == matches_per_set(pairs, sets, 2, suppress_multiple=True).tolist()
+    assert [2, 0] == matches_per_set(pairs, sets, 2, suppress_multiple=False).tolist()
+
+
+def test_extract_returns_keypoint_fields_and_uint8_descriptors(panos):
+    """x, y, size, angle, response, octave per keypoint; 128 uint8 per descriptor."""
+    f = extract(cv2.cvtColor(panos["room1"][:240, :320], cv2.COLOR_BGR2GRAY))
+    assert (f.keypoints.shape[1], f.descriptors.shape[1], f.descriptors.dtype) == (6, 128, np.uint8)
