@@ -73,7 +73,7 @@ def load_corpus(root: str | Path, config: VisionConfig, workers: int = 2,
         masks = keep_masks([f.descriptors for f in fs], headings, config.match.threshold,
                            config.score.step_deg)
         records[(v.place, v.visit)] = [
-            SetRecord(v.place, v.visit, h, f.keypoints, f.descriptors, m)
+            SetRecord(v.place, v.visit, h, f.keypoints, f.descriptors, m, f.width, f.height)
             for h, f, m in zip(headings, fs, masks, strict=True)
         ]
     return Corpus(visits, by_visit, records, extract_ms)

@@ -42,14 +42,32 @@ class MatchConfig(BaseModel):
 
 
 class ScoreConfig(BaseModel):
-    """Orientation, spread, visit and place scores (thesis equations 1-3)."""
+    """Orientation, spread, visit and place scores (thesis equations 1-3), or votes."""
 
     model_config = _FROZEN
+    model: Literal["thesis", "votes"] = Field(
+        "thesis", description="thesis: equations 1-3; votes: vision.votes (ours)")
     min_matches: int = Field(3, ge=0, description="orientation score is 0 unless m > this")
     step_deg: float = Field(10.0, gt=0)
     spread: bool = True
     visit_combine: Literal["sum", "max"] = "sum"
     use_pruned: bool = Field(False, description="match against the pruned keypoints only")
+
+
+class VoteConfig(BaseModel):
+    """The `votes` scoring model (vision.votes): cross-place ratio test, then every match
+    votes for the rotation between the query and a stored sweep; only votes that agree
+    across frames (a sequence consistent in heading) and in elevation count."""
+
+    model_config = _FROZEN
+    ratio: float = Field(0.8, gt=0, le=1.0, description="best / best-of-another-place distance")
+    max_distance: float = Field(0.7, gt=0, le=2.0, description="unit-descriptor distance bound")
+    offset_window_deg: float = Field(6.0, gt=0, description="votes within +- this agree")
+    max_elevation_deg: float = Field(4.0, gt=0, description="|elevation change| of a match")
+    hfov_deg: float = Field(48.8, gt=0, lt=180)
+    geometry: Literal["rotation", "planar"] = Field(
+        "rotation", description="rotation: matches vote for a turn only; planar: for a turn "
+        "and a translation direction (vision.planar)")
 
 
 class DecideConfig(BaseModel):
@@ -67,6 +85,7 @@ class VisionConfig(BaseModel):
     extract: ExtractConfig = ExtractConfig()
     match: MatchConfig = MatchConfig()
     score: ScoreConfig = ScoreConfig()
+    votes: VoteConfig = VoteConfig()
     decide: DecideConfig = DecideConfig()
 
 
@@ -75,7 +94,16 @@ def _thesis() -> VisionConfig:
 
 
 def _default() -> VisionConfig:
-    return VisionConfig(name="default")
+    return VisionConfig(
+        name="default",
+        extract=ExtractConfig(upright=True),
+        score=ScoreConfig(model="votes"),
+        votes=VoteConfig(geometry="planar"),
+        # chosen on the odd-numbered ZInD rooms with margin, reported on the even ones
+        # (docs/bench.md): the loosest rule without a confident mistake there was ratio
+        # < 0.38 at >= 42 votes.
+        decide=DecideConfig(max_ratio=0.3, min_frames=2, min_best_score=60.0),
+    )
 
 
 PRESETS = {"thesis": _thesis, "default": _default}

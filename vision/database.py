@@ -79,6 +79,8 @@ class SetRecord:
     keypoints: np.ndarray
     descriptors: np.ndarray
     keep: np.ndarray
+    width: int = 640
+    height: int = 480
 
 
 @dataclass(frozen=True)
@@ -162,8 +164,11 @@ class KeypointDB:
         config: VisionConfig | None = None,
         replace: bool = False,
     ) -> VisitInfo:
-        """Extract, prune and store one sweep in one transaction."""
-        cfg = config or VisionConfig()
+        """Extract, prune and store one sweep in one transaction (default configuration
+        unless `config` is given)."""
+        from vision.config import preset
+
+        cfg = config or preset("default")
         return self.write_visits([prepare_visit(place, visit, frames, cfg)], cfg, replace)[0]
 
     def write_visits(
@@ -270,13 +275,15 @@ class KeypointDB:
 
     def sets(self) -> list[SetRecord]:
         rows = self._conn.execute(
-            "SELECT p.name, v.name, s.heading_deg, s.keypoints, s.descriptors, s.keep"
+            "SELECT p.name, v.name, s.heading_deg, s.keypoints, s.descriptors, s.keep,"
+            " s.width, s.height"
             " FROM sets s JOIN visits v ON v.id=s.visit_id JOIN places p ON p.id=v.place_id"
             " ORDER BY p.name, v.name, s.heading_deg").fetchall()
         return [SetRecord(r[0], r[1], float(r[2]),
                           np.frombuffer(r[3], np.float32).reshape(-1, 6),
                           np.frombuffer(r[4], np.uint8).reshape(-1, 128),
-                          np.frombuffer(r[5], np.uint8).astype(bool)) for r in rows]
+                          np.frombuffer(r[5], np.uint8).astype(bool), int(r[6]), int(r[7]))
+                for r in rows]
 
     def frame(self, place: str, visit: str, heading_deg: float) -> bytes:
         row = self._conn.execute(

@@ -13,13 +13,24 @@ from vision.session import Localiser
 from .conftest import sweep_frames, visit_of
 
 
+def _make_db(tmp_path_factory, panos, config):
+    path = tmp_path_factory.mktemp("db") / "k.sqlite"
+    kdb = KeypointDB(path)
+    for place, pano in panos.items():
+        kdb.add_visit(place, "A", sweep_frames(pano), preset(config))
+    return kdb
+
+
 @pytest.fixture(scope="module")
 def db(tmp_path_factory, panos):
-    path = tmp_path_factory.mktemp("db") / "k.sqlite"
-    with KeypointDB(path) as kdb:
-        for place, pano in panos.items():
-            kdb.add_visit(place, "A", sweep_frames(pano))
-    kdb = KeypointDB(path)
+    kdb = _make_db(tmp_path_factory, panos, "default")
+    yield kdb
+    kdb.close()
+
+
+@pytest.fixture(scope="module")
+def thesis_db(tmp_path_factory, panos):
+    kdb = _make_db(tmp_path_factory, panos, "thesis")
     yield kdb
     kdb.close()
 
@@ -30,9 +41,9 @@ def _query(pano, start_deg, n, seed=5):
 
 
 @pytest.mark.parametrize("config", ["thesis", "default"])
-def test_sweep_finds_the_right_place(db, panos, config):
+def test_sweep_finds_the_right_place(db, thesis_db, panos, config):
     """Six frames from room2, started at 23 deg: room2 ranks first."""
-    sweep = Localiser(db, preset(config)).start()
+    sweep = Localiser(thesis_db if config == "thesis" else db, preset(config)).start()
     for img, h in _query(panos["room2"], 23.0, 6):
         d = sweep.add_frame(img, h)
     assert "room2" == d.ranking[0]
@@ -55,10 +66,16 @@ def test_heading_estimate_recovers_the_start_offset(db, panos):
 
 def test_finish_without_confidence_is_unknown(db):
     """Frames of a blank wall: the final answer is unknown, not a guess."""
-    sweep = Localiser(db, preset("thesis")).start()
+    sweep = Localiser(db).start()
     blank = np.full((240, 320, 3), 128, np.uint8)
     sweep.add_frame(blank, 0.0)
     assert "unknown" == sweep.finish().status
+
+
+def test_other_extraction_settings_are_refused(thesis_db):
+    """A database extracted for `thesis` is refused by `default`, naming re-extraction."""
+    with pytest.raises(DatabaseError, match="reextract"):
+        Localiser(thesis_db, preset("default"))
 
 
 def test_empty_database_is_refused(tmp_path):

@@ -1,0 +1,99 @@
+"""Planar two-view geometry votes for the `votes` model (geometry = "planar").
+
+A robot's camera moves in a horizontal plane at a fixed height: between a stored sweep
+and the query sweep there is one turn theta about the vertical and one horizontal
+translation direction phi. A match (query bearing b_q, stored bearing b_s, both 3-D unit
+rays in their sweep's frame) is consistent with (theta, phi) when b_s, t and
+u = Rz(theta) b_q are coplanar (the epipolar constraint) and both rays see the point in
+front (positive depths). For every theta bin a match with enough elevation fixes phi; it
+votes there. Matches that agree with a pure turn (small translation, far features) vote
+for every phi at that theta. A visit's score is the largest windowed vote count.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+THETA_BINS = 180  # 2 degrees
+PHI_BINS = 36  # 10 degrees
+_THETA = np.radians(np.arange(THETA_BINS) * (360.0 / THETA_BINS))
+
+
+def rays(xy: np.ndarray, heading_deg: np.ndarray, size: np.ndarray, hfov_deg: float) -> np.ndarray:
+    """Unit 3-D rays (N, 3) in the sweep frame (x at heading 0, y left, z up)."""
+    w, h = size[:, 0], size[:, 1]
+    f = (w / 2.0) / math.tan(math.radians(hfov_deg) / 2.0)
+    fwd, left, up = np.ones_like(w), -(xy[:, 0] - w / 2.0) / f, -(xy[:, 1] - h / 2.0) / f
+    c, s = np.cos(np.radians(heading_deg)), np.sin(np.radians(heading_deg))
+    r = np.stack([c * fwd - s * left, s * fwd + c * left, up], axis=1)
+    return r / np.linalg.norm(r, axis=1, keepdims=True)
+
+
+def votes(b_q: np.ndarray, b_s: np.ndarray, rot_tol_deg: float, min_sin_el: float = 0.05):
+    """(theta_bin, phi_bin or -1 for 'every phi') index arrays of the votes of N matches."""
+    n = b_q.shape[0]
+    if n == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.int64)
+    ct, st = np.cos(_THETA)[None, :], np.sin(_THETA)[None, :]
+    ux = ct * b_q[:, 0:1] - st * b_q[:, 1:2]
+    uy = st * b_q[:, 0:1] + ct * b_q[:, 1:2]
+    uz = np.repeat(b_q[:, 2:3], THETA_BINS, axis=1)
+    sx, sy, sz = b_s[:, 0:1], b_s[:, 1:2], b_s[:, 2:3]
+    # pure turn: u close to b_s
+    cos_tol = math.cos(math.radians(rot_tol_deg))
+    turn = (ux * sx + uy * sy + uz * sz) > cos_tol
+    # epipolar plane normal n = u x b_s; t = (cos phi, sin phi, 0) must be orthogonal to n
+    nx = uy * sz - uz * sy
+    ny = uz * sx - ux * sz
+    nxy = np.hypot(nx, ny)
+    informative = (nxy > min_sin_el) & ~turn
+    phi = np.arctan2(nx, -ny)  # one of the two t directions
+    tx, ty = np.cos(phi), np.sin(phi)
+    # depths from the horizontal components: lam_s b_s - lam_q u = t
+    det = ux * sy - sx * uy
+    with np.errstate(divide="ignore", invalid="ignore"):
+        lam_s = (ux * ty - uy * tx) / det
+        lam_q = (sx * ty - sy * tx) / det
+    flip = lam_s < 0  # the other sign of t gives positive depths if both flip
+    ok = informative & (np.sign(lam_s) == np.sign(lam_q)) & np.isfinite(lam_s) & (np.abs(det) > 1e-6)
+    phi = np.where(flip, phi + math.pi, phi)
+    phi_bin = (np.floor(np.mod(phi, 2 * math.pi) / (2 * math.pi) * PHI_BINS)).astype(np.int64) % PHI_BINS
+    mi, ti = np.nonzero(ok)
+    ri, rti = np.nonzero(turn)
+    theta_bins = np.concatenate([ti, rti])
+    phi_bins = np.concatenate([phi_bin[mi, ti], np.full(rti.size, -1, np.int64)])
+    match_idx = np.concatenate([mi, ri])
+    return theta_bins, phi_bins, match_idx
+
+
+class PlanarAccumulator:
+    """Votes per visit over (theta, phi), summed over the frames of a sweep."""
+
+    def __init__(self, n_visits: int, theta_window: int = 2, phi_window: int = 1) -> None:
+        self.acc = np.zeros((n_visits, THETA_BINS, PHI_BINS), np.float32)
+        self.turn = np.zeros((n_visits, THETA_BINS), np.float32)
+        self.tw, self.pw = theta_window, phi_window
+
+    def add(self, visit: np.ndarray, theta_bins: np.ndarray, phi_bins: np.ndarray,
+            weight: np.ndarray) -> None:
+        sel = phi_bins >= 0
+        np.add.at(self.acc, (visit[sel], theta_bins[sel], phi_bins[sel]), weight[sel])
+        np.add.at(self.turn, (visit[~sel], theta_bins[~sel]), weight[~sel])
+
+    def windowed(self) -> np.ndarray:
+        """(V, THETA, PHI) votes within the window around each cell (circular)."""
+        a = self.acc + self.turn[:, :, None]
+        for axis, w in ((1, self.tw), (2, self.pw)):
+            if w:
+                a = sum(np.roll(a, k, axis=axis) for k in range(-w, w + 1))
+        return a
+
+    def visit_scores(self) -> np.ndarray:
+        return self.windowed().reshape(self.acc.shape[0], -1).max(axis=1)
+
+    def best_theta_deg(self, visit: int) -> float:
+        w = self.windowed()[visit]
+        t, _ = np.unravel_index(int(np.argmax(w)), w.shape)
+        return float(t * 360.0 / THETA_BINS)

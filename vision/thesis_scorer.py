@@ -1,0 +1,75 @@
+"""The thesis's scoring model (DESIGN.md "The model"), frame by frame.
+
+Threshold matching, orientation score per set (m/k), spread factor per visit, visits
+combined per place, summed over the frames of the sweep. The heading estimate comes from
+which stored heading of the best visit each frame scored highest on.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from vision.config import VisionConfig
+from vision.extract import Features
+from vision.heading import robust_offset, wrap180
+from vision.match import match, matches_per_set, unit_descriptors
+from vision.score import orientation_score, place_score, visit_score
+
+
+class ThesisScorer:
+    def __init__(self, model, config: VisionConfig) -> None:  # type: ignore[no-untyped-def]
+        self.model = model
+        self.config = config
+        self.cumulative = np.zeros(len(model.places))
+        self.visit_cumulative = np.zeros(len(model.visit_names))
+        self.orientations: list[np.ndarray] = []
+        self.query_headings: list[float] = []
+
+    def add(self, feats: Features, heading_deg: float) -> dict[str, float]:
+        m_, cfg = self.model, self.config
+        t0 = time.perf_counter()
+        q = unit_descriptors(feats.descriptors)
+        pairs = match(q, m_.desc, cfg.match.threshold, cfg.match.method, m_.index)
+        m = matches_per_set(pairs, m_.kp_set, m_.n_sets, cfg.match.suppress_multiple)
+        t1 = time.perf_counter()
+        sc = cfg.score
+        orient = np.asarray(orientation_score(m, m_.set_k, sc.min_matches), dtype=np.float64)
+        visit = np.zeros(len(m_.visit_names))
+        for v in range(visit.size):
+            sel = m_.set_visit == v
+            visit[v] = visit_score(orient[sel], m_.set_heading[sel], sc.step_deg, sc.spread)
+        place = np.array([place_score(visit[m_.visit_place == p], sc.visit_combine)
+                          for p in range(len(m_.places))])
+        self.cumulative += place
+        self.visit_cumulative += visit
+        self.orientations.append(orient)
+        self.query_headings.append(heading_deg)
+        t2 = time.perf_counter()
+        return {"match": (t1 - t0) * 1e3, "score": (t2 - t1) * 1e3}
+
+    def place_scores(self) -> np.ndarray:
+        return self.cumulative
+
+    def best_visit(self) -> int | None:
+        if not self.orientations or self.cumulative.max() <= 0:
+            return None
+        best_place = int(np.argmax(self.cumulative))
+        visits = np.nonzero(self.model.visit_place == best_place)[0]
+        return int(visits[np.argmax(self.visit_cumulative[visits])])
+
+    def heading_estimate(self) -> float | None:
+        """Heading of the latest frame in the best visit's stored frame (degrees)."""
+        v = self.best_visit()
+        if v is None:
+            return None
+        sel = np.nonzero(self.model.set_visit == v)[0]
+        offsets, weights = [], []
+        for o_all, hq in zip(self.orientations, self.query_headings, strict=True):
+            o = o_all[sel]
+            if o.max() > 0:
+                offsets.append(wrap180(self.model.set_heading[sel][int(np.argmax(o))] - hq))
+                weights.append(float(o.max()))
+        off = robust_offset(offsets, weights)
+        return None if off is None else float((self.query_headings[-1] + off) % 360.0)

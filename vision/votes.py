@@ -1,0 +1,176 @@
+"""Our scoring model: matches that survive a cross-place ratio test vote for the rotation
+between the query sweep and a stored sweep; only votes that agree count.
+
+Why: on real rooms seen metres apart, the thesis's m/k scores reward sets with few
+keypoints and any place with many visits. Here, for every query keypoint and every stored
+visit, the nearest keypoint of that visit is a candidate match if it is clearly nearer than
+the nearest keypoint of any *other place* (Lowe's ratio test, but the same feature seen in
+the adjoining stored heading or another visit of the same place is not ambiguity). Each
+candidate gives the bearing of the feature in both sweeps; their difference is the turn
+between the sweeps. A robot turning on the spot keeps that turn constant over its frames
+(the thesis's unbuilt "orientation sequence factor") and keeps a feature's elevation
+(geometric check), so a visit's score is the largest number of matches, over all frames so
+far, whose turns agree within a window and whose elevation barely changed. The place score
+is its best visit's (summing visits favours places taught more often). The heading estimate
+is that agreed turn, refined as the mean of its votes.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+
+from vision.config import VisionConfig
+from vision.extract import Features
+from vision.match import unit_descriptors
+
+BINS = 360  # one-degree offset bins
+
+
+def bearings(xy: np.ndarray, heading_deg: np.ndarray, size: np.ndarray, hfov_deg: float):  # type: ignore[no-untyped-def]
+    """World bearing (deg, CCW) and elevation (deg) of image points of a level camera at
+    `heading_deg`; `size` (N, 2) = width, height of each point's image."""
+    w, h = size[:, 0], size[:, 1]
+    f = (w / 2.0) / math.tan(math.radians(hfov_deg) / 2.0)
+    dx = xy[:, 0] - w / 2.0
+    dy = xy[:, 1] - h / 2.0
+    az = heading_deg - np.degrees(np.arctan2(dx, f))
+    el = np.degrees(np.arctan2(-dy, np.hypot(f, dx)))
+    return az, el
+
+
+class VoteScorer:
+    def __init__(self, model, config: VisionConfig) -> None:  # type: ignore[no-untyped-def]
+        self.model = model
+        self.cfg = config.votes
+        n_v = len(model.visit_names)
+        self.hist = np.zeros((n_v, BINS))
+        self.offset_sum = np.zeros((n_v, BINS, 2))  # sin/cos sums for the refined mean
+        self.last_heading = 0.0
+        self.frames = 0
+        kp_visit = model.set_visit[model.kp_set] if model.kp_set.size else np.zeros(0, np.int64)
+        self.kp_visit = kp_visit
+        self.az_s, self.el_s = bearings(
+            model.kp_xy.astype(np.float64), model.set_heading[model.kp_set],
+            model.set_size[model.kp_set], self.cfg.hfov_deg)
+        # visits are ordered by place: the first visit column of every place
+        vp = model.visit_place
+        self.place_first_visit = np.nonzero(np.r_[True, vp[1:] != vp[:-1]])[0] if vp.size else vp
+        self.window = int(round(self.cfg.offset_window_deg))
+        self.planar = None
+        if self.cfg.geometry == "planar":
+            from vision.planar import PlanarAccumulator, rays
+
+            self.planar = PlanarAccumulator(n_v, theta_window=0, phi_window=1)
+            self.rays_s = rays(model.kp_xy.astype(np.float64), model.set_heading[model.kp_set],
+                               model.set_size[model.kp_set], self.cfg.hfov_deg)
+
+    def add(self, feats: Features, heading_deg: float) -> dict[str, float]:
+        t0 = time.perf_counter()
+        self.frames += 1
+        self.last_heading = heading_deg
+        m, cfg = self.model, self.cfg
+        n_v = len(m.visit_names)
+        if len(feats) == 0 or m.desc.shape[0] == 0:
+            return {"match": 0.0, "score": 0.0}
+        q = unit_descriptors(feats.descriptors)
+        dots = q @ m.desc.T
+        n = q.shape[0]
+        vbest = np.full((n, n_v), -1.0, np.float32)
+        vidx = np.zeros((n, n_v), np.int64)
+        for v, (a, b) in enumerate(m.visit_rows):
+            if b > a:
+                j = np.argmax(dots[:, a:b], axis=1)
+                vidx[:, v] = j + a
+                vbest[:, v] = dots[np.arange(n), j + a]
+        t1 = time.perf_counter()
+        pbest = np.maximum.reduceat(vbest, self.place_first_visit, axis=1)  # (n, P)
+        if pbest.shape[1] > 1:
+            top2 = np.partition(pbest, pbest.shape[1] - 2, axis=1)[:, -2:]
+            second, first = top2[:, 0], top2[:, 1]
+        else:
+            first = pbest[:, 0]
+            second = np.full(n, -1.0, np.float32)
+        p_of_v = m.visit_place
+        # best of another place: the first unless this place holds it
+        other = np.where(pbest[:, p_of_v] >= first[:, None], second[:, None], first[:, None])
+        d = np.sqrt(np.maximum(0.0, 2.0 - 2.0 * vbest))
+        d_other = np.sqrt(np.maximum(0.0, 2.0 - 2.0 * other))
+        ok = (d < cfg.max_distance) & (d < cfg.ratio * d_other)
+        qi, vi = np.nonzero(ok)
+        if qi.size:
+            j = vidx[qi, vi]
+            # a stored keypoint counts once per frame: keep its closest query keypoint
+            order = np.lexsort((d[qi, vi], j))
+            first_of_j = np.r_[True, j[order][1:] != j[order][:-1]]
+            keep = order[first_of_j]
+            qi, vi, j = qi[keep], vi[keep], j[keep]
+            size = np.array([[feats.width, feats.height]], np.float64).repeat(qi.size, 0)
+            if self.planar is not None:
+                self._add_planar(feats, heading_deg, qi, vi, j, size)
+                t2 = time.perf_counter()
+                return {"match": (t1 - t0) * 1e3, "score": (t2 - t1) * 1e3}
+            az_q, el_q = bearings(feats.keypoints[qi, :2].astype(np.float64),
+                                  np.full(qi.size, heading_deg), size, cfg.hfov_deg)
+            good = np.abs(el_q - self.el_s[j]) < cfg.max_elevation_deg
+            off = np.mod(self.az_s[j][good] - az_q[good], 360.0)
+            bins = np.rint(off).astype(np.int64) % BINS
+            np.add.at(self.hist, (vi[good], bins), 1.0)
+            rad = np.radians(off)
+            np.add.at(self.offset_sum, (vi[good], bins, 0), np.sin(rad))
+            np.add.at(self.offset_sum, (vi[good], bins, 1), np.cos(rad))
+        t2 = time.perf_counter()
+        return {"match": (t1 - t0) * 1e3, "score": (t2 - t1) * 1e3}
+
+    def _add_planar(self, feats, heading_deg, qi, vi, j, size) -> None:  # type: ignore[no-untyped-def]
+        from vision.planar import votes
+
+        from vision.planar import rays
+
+        b_q = rays(feats.keypoints[qi, :2].astype(np.float64), np.full(qi.size, heading_deg),
+                   size, self.cfg.hfov_deg)
+        tb, pb, mi = votes(b_q, self.rays_s[j], self.cfg.offset_window_deg)
+        self.planar.add(vi[mi], tb, pb, np.ones(mi.size, np.float32))
+
+    def _windowed(self) -> np.ndarray:
+        """Votes within +- window of every offset bin (circular), per visit."""
+        w = self.window
+        padded = np.concatenate([self.hist[:, -w:], self.hist, self.hist[:, :w]], axis=1)
+        c = np.cumsum(np.concatenate([np.zeros((self.hist.shape[0], 1)), padded], axis=1), axis=1)
+        return c[:, 2 * w + 1:] - c[:, : -2 * w - 1]
+
+    def visit_scores(self) -> np.ndarray:
+        if not self.hist.size:
+            return np.zeros(0)
+        if self.planar is not None:
+            return self.planar.visit_scores()
+        return self._windowed().max(axis=1)
+
+    def place_scores(self) -> np.ndarray:
+        vs = self.visit_scores()
+        if not vs.size:
+            return np.zeros(len(self.model.places))
+        return np.maximum.reduceat(vs, self.place_first_visit)
+
+    def best_visit(self) -> int | None:
+        vs = self.visit_scores()
+        if not vs.size or vs.max() <= 0:
+            return None
+        best_place = int(np.argmax(self.place_scores()))
+        visits = np.nonzero(self.model.visit_place == best_place)[0]
+        return int(visits[np.argmax(vs[visits])])
+
+    def heading_estimate(self) -> float | None:
+        """The latest frame's heading in the best visit's stored frame (degrees)."""
+        v = self.best_visit()
+        if v is None:
+            return None
+        if self.planar is not None:
+            return float((self.last_heading + self.planar.best_theta_deg(v)) % 360.0)
+        centre = int(np.argmax(self._windowed()[v]))
+        idx = np.arange(centre - self.window, centre + self.window + 1) % BINS
+        s, c = self.offset_sum[v, idx, 0].sum(), self.offset_sum[v, idx, 1].sum()
+        offset = math.degrees(math.atan2(s, c))
+        return float((self.last_heading + offset) % 360.0)
