@@ -85,6 +85,9 @@ class Base(ABC):
     def __init__(self, url: str) -> None:
         self.url = url
         self._closed = False
+        # Bumped by stop() and emergency_stop(), so a rotate_by running in another thread
+        # gives up at once instead of finishing (or re-trying) its turn.
+        self._interrupts = 0
 
     # --- public API -----------------------------------------------------------------
     def connect(self, timeout_s: float = 10.0) -> BaseInfo:
@@ -103,7 +106,8 @@ class Base(ABC):
         within `tolerance_deg` and the wheels have stopped.
 
         Raises HalTimeoutError when not done within `timeout_s` (the base is stopped),
-        SafetyStopError on e-stop, stall or bumper (the base is stopped).
+        SafetyStopError on e-stop, stall or bumper, or when stop()/emergency_stop() is
+        called meanwhile from another thread (the base is stopped).
         """
         _check_timeout(timeout_s)
         if not -360.0 <= angle_deg <= 360.0:
@@ -113,11 +117,19 @@ class Base(ABC):
     def stop(self, timeout_s: float = 2.0) -> None:
         """Stop with the normal deceleration; motors stay enabled."""
         _check_timeout(timeout_s)
+        self._interrupts += 1
         self._stop(timeout_s)
 
     def emergency_stop(self) -> None:
-        """Stop at once, overriding deceleration. Never raises for a closed link."""
+        """Stop at once, overriding deceleration. Never raises for a closed link.
+        A rotate_by running in another thread raises SafetyStopError."""
+        self._interrupts += 1
         self._emergency_stop()
+
+    def _interrupted_since(self, mark: int) -> bool:
+        """True when stop() or emergency_stop() was called after `mark` was read
+        from `self._interrupts` (backends poll this while turning)."""
+        return self._interrupts != mark
 
     def close(self) -> None:
         """Stop, disable motors, end the session. Safe to call twice."""

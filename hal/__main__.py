@@ -1,0 +1,109 @@
+"""``python -m hal check``: bring-up check for a new robot and camera.
+
+    python -m hal check --base arcos:///dev/ttyS0?baud=auto --camera v4l2:///dev/video0
+    python -m hal check --base arcos+tcp://127.0.0.1:8101 --camera sim://?pose_file=/tmp/p.json
+    python -m hal check --base sim:// --camera sim://?robot=sim --out frame.jpg --json
+
+Connects, prints what the robot said about itself (name, class, subclass, firmware,
+baud, battery, motors), turns 10 degrees and back, grabs one frame taken after the robot
+came to rest and saves it. Exit status 0 when every step worked, 1 otherwise (the error
+says which step failed and why).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from typing import Any
+
+import structlog
+
+from hal.base import open_base
+from hal.camera import open_camera
+from robotd.errors import RobotdError
+
+
+def _check(args: argparse.Namespace, report: dict[str, Any], say: Any) -> None:
+    step = "open base"
+    try:
+        with open_base(args.base) as base:
+            step = "connect base"
+            t = time.monotonic()
+            info = base.connect(timeout_s=args.timeout)
+            st = base.status()
+            report["base"] = {
+                "url": args.base, "name": info.name, "class": info.robot_class,
+                "subclass": info.subclass, "firmware": info.firmware, "baud": info.baud,
+                "battery_v": st.battery_v, "motors_enabled": st.motors_enabled,
+                "estop": st.estop, "connect_s": round(time.monotonic() - t, 2),
+            }  # fmt: skip
+            say(f"base      {info.name} / {info.robot_class} / {info.subclass}"
+                f"  firmware {info.firmware or '?'}  baud {info.baud or '-'}")
+            say(f"          battery {st.battery_v:.1f} V  motors {'on' if st.motors_enabled else 'OFF'}"
+                f"  e-stop {'PRESSED' if st.estop else 'off'}")
+            for angle in (args.angle, -args.angle):
+                step = f"turn {angle:+.0f} deg"
+                before = base.status().pose.heading_deg
+                t = time.monotonic()
+                st = base.rotate_by(angle, timeout_s=args.timeout)
+                turned = (st.pose.heading_deg - before + 180.0) % 360.0 - 180.0
+                report.setdefault("turns", []).append(
+                    {"commanded_deg": angle, "odometry_deg": round(turned, 2),
+                     "seconds": round(time.monotonic() - t, 2)})  # fmt: skip
+                say(f"turn      {angle:+.0f} deg -> odometry {turned:+.2f} deg in {time.monotonic() - t:.2f} s")
+            rest = base.status().stamp_s
+            if args.camera:
+                step = "open camera"
+                with open_camera(args.camera) as cam:
+                    cam.open(timeout_s=args.timeout)
+                    step = "grab frame"
+                    frame = cam.grab(timeout_s=args.timeout, not_before_s=rest)
+                    import cv2
+
+                    step = f"save {args.out}"
+                    if not cv2.imwrite(args.out, frame.image):
+                        raise OSError(f"cv2.imwrite could not write {args.out}")
+                report["camera"] = {"url": args.camera, "width": frame.width,
+                                    "height": frame.height, "saved": args.out,
+                                    "age_s": round(time.monotonic() - frame.stamp_s, 3)}  # fmt: skip
+                say(f"camera    {frame.width}x{frame.height} frame saved to {args.out}")
+    except (RobotdError, OSError) as err:
+        report["error"] = {"step": step, "message": str(err), "type": type(err).__name__}
+        raise
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m hal", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = parser.add_subparsers(dest="command", required=True)
+    c = sub.add_parser("check", help="connect, report, turn 10 deg and back, grab a frame")
+    c.add_argument("--base", required=True, help="arcos:///dev/ttyS0?baud=auto, arcos+tcp://HOST:8101, sim://")
+    c.add_argument("--camera", default=None, help="v4l2:///dev/video0, file:///x.mp4, sim://")
+    c.add_argument("--out", default="hal-check.jpg", help="where to save the frame")
+    c.add_argument("--angle", type=float, default=10.0, help="degrees to turn (and back)")
+    c.add_argument("--timeout", type=float, default=15.0, help="seconds per step")
+    c.add_argument("--json", action="store_true", help="print one JSON report instead")
+    args = parser.parse_args(argv)
+    structlog.configure(logger_factory=structlog.PrintLoggerFactory(sys.stderr))
+    report: dict[str, Any] = {}
+    say = (lambda _m: None) if args.json else print
+    try:
+        _check(args, report, say)
+        ok = True
+    except (RobotdError, OSError):
+        ok = False
+    report["ok"] = ok
+    if args.json:
+        print(json.dumps(report, indent=2))
+    elif not ok:
+        e = report["error"]
+        print(f"FAILED at '{e['step']}': {e['message']}", file=sys.stderr)
+    else:
+        print("all checks passed")
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

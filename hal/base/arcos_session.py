@@ -1,0 +1,187 @@
+"""Opening an ARCOS session: the port, baud detection, handshake, OPEN, CONFIG, ENABLE.
+
+A mixin of hal.base.arcos.ArcosBase, split out to keep each file about one thing; it
+runs on the driver's I/O thread (the only reader of the port), at connect and at every
+reconnect.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import time
+from typing import TYPE_CHECKING
+
+import serial
+import structlog
+
+from hal.arcos import Cmd, OdometryIntegrator, encode_command, factors_for, frame
+from hal.arcos.commands import HOSTBAUD_CODES
+from hal.arcos.config import CONFIG_TYPE, ArcosConfig, parse_config
+from hal.arcos.handshake import SessionOpen, read_packet, sync
+from hal.arcos.sip import SIP_TYPES
+from robotd.errors import DeviceBusyError, DeviceNotFoundError, HalError, HalTimeoutError
+
+if TYPE_CHECKING:
+    from hal.base.arcos import ArcosBase as _Self
+else:
+    _Self = object
+
+log = structlog.get_logger("hal.base.arcos")
+
+
+class ArcosSession(_Self):
+    """Session set-up for ArcosBase (uses its port, packetizer and state)."""
+
+    def _open_port(self, baud: int) -> serial.SerialBase:
+        kw: dict[str, object] = {"baudrate": baud, "timeout": 0.02, "write_timeout": 1.0}
+        if not self.cfg.tcp:
+            kw["exclusive"] = True
+        try:
+            return serial.serial_for_url(self.cfg.port_url, **kw)
+        except serial.SerialException as err:
+            text = str(err)
+            no = getattr(err, "errno", None)
+            if no == 2 or "No such file" in text:
+                raise DeviceNotFoundError(f"no serial port {self.cfg.where}: {text}") from err
+            if no in (13, 16) or "lock" in text or "Permission" in text or "busy" in text:
+                raise DeviceBusyError(f"serial port {self.cfg.where} is busy or not permitted "
+                                      f"(is another driver using it? are you in the dialout group?): {text}") from err
+            if self.cfg.tcp:
+                raise DeviceNotFoundError(f"cannot connect to {self.cfg.where}: {text} "
+                                          "(is MobileSim/AMRISim or the emulator running?)") from err
+            raise HalError(f"cannot open {self.cfg.where}: {text}") from err
+
+    def _candidate_bauds(self) -> list[int]:
+        """Rates to try, the last one that worked first: after a HOSTBAUD switch, a
+        session that is still open runs at the switched rate."""
+        if self.cfg.tcp:
+            return [9600]  # ignored by a socket
+        rates = [self.baud] if self.baud else []
+        rates += list(self.cfg.bauds)
+        if self.cfg.switch_baud:
+            rates.append(self.cfg.switch_baud)
+        return list(dict.fromkeys(rates))
+
+    def _establish(self, deadline: float) -> None:
+        """Open the port, find the baud, handshake, OPEN, CONFIG, zero velocity, ENABLE."""
+        self._close_port()
+        with self._cond:
+            self._last_sip = None
+        tried: list[int] = []
+        ident = None
+        for baud in self._candidate_bauds():
+            port = self._open_port(baud)
+            self._port = port
+            tried.append(baud)
+            with contextlib.suppress(serial.SerialException):
+                port.reset_input_buffer()
+            # Scanning rates, two silent SYNC0s mean "not this rate"; at one known rate we
+            # keep trying longer, since on a noisy line a reply can be lost.
+            tries = 2 if len(self._candidate_bauds()) > 1 else 6
+            for _ in range(4):  # each still-open session costs one CLOSE and a new try
+                try:
+                    ident = sync(port, self.cfg.sync_timeout_ms / 1000.0, deadline, tries)
+                    break
+                except SessionOpen:
+                    self.sessions_closed += 1
+                    log.warning("arcos.session_was_open", port=self.cfg.where, action="CLOSE and re-sync")
+                    if self.cfg.tcp:  # AMRISim hangs up on CLOSE: dial again
+                        self._close_port()
+                        port = self._port = self._open_port(baud)
+            if ident is not None:
+                self.baud = None if self.cfg.tcp else baud
+                break
+            self._close_port()
+            if time.monotonic() >= deadline:
+                break
+        if ident is None:
+            rates = ", ".join(map(str, tried))
+            if self.cfg.tcp:
+                raise HalTimeoutError(f"no reply to SYNC0 from {self.cfg.where}: "
+                                      "is the simulator serving ARCOS on that port?")
+            raise HalTimeoutError(f"no reply to SYNC0 at {rates} baud on {self.cfg.where}: is the robot on?")
+        self.identity = ident
+        factors = factors_for(ident.subclass)
+        if not factors.known:
+            log.warning("arcos.unknown_subclass", subclass=ident.subclass, using="ARCOS mm units")
+        self._odo = OdometryIntegrator(factors)
+        assert self._port is not None
+        port = self._port
+        port.write(frame(encode_command(Cmd.OPEN)))
+        # Zero velocity first thing in the session, before anything that could resume motion.
+        self._write(Cmd.VEL, 0)
+        self._write(Cmd.RVEL, 0)
+        self._write(Cmd.CONFIG, 1)
+        self.config = self._await_config(port)
+        if self.config and self.config.watchdog_ms:
+            self._pulse_s = min(self.cfg.pulse_ms / 1000.0, self.config.watchdog_ms / 4000.0)
+        if self.cfg.switch_baud and not self.cfg.tcp:
+            self._switch_baud(port, self.cfg.switch_baud)
+        self._write(Cmd.ENABLE, 1)
+        if self.cfg.rot_vel:
+            self._write(Cmd.SETRV, self.cfg.rot_vel)
+        if self.cfg.rot_accel:
+            self._write(Cmd.SETRA, self.cfg.rot_accel)
+            self._write(Cmd.SETRA, -self.cfg.rot_accel)
+        self._last_sip_at = time.monotonic()
+        self._await_motors(port)
+        log.info("arcos.connected", port=self.cfg.where, name=ident.name, subclass=ident.subclass,
+                 baud=self.baud, firmware=self._info().firmware, sessions_closed=self.sessions_closed)
+
+    def _await_config(self, port: serial.SerialBase) -> ArcosConfig | None:
+        backlog: list[bytes] = []
+        start = time.monotonic()
+        end = start + 1.0  # ARIA waits 1 s; P2OS before 1.4 never answers
+        asked_again = False
+        while (left := end - time.monotonic()) > 0:
+            payload = read_packet(port, self._pk, min(left, 0.1), backlog)
+            if not asked_again and time.monotonic() - start > 0.5:
+                self._write(Cmd.CONFIG, 1)  # the request or its reply may have been lost
+                asked_again = True
+            if payload is None:
+                continue
+            if payload[0] == CONFIG_TYPE:
+                return parse_config(payload)
+            self._dispatch(payload)
+        log.warning("arcos.no_config", port=self.cfg.where, note="old firmware? watchdog assumed 2000 ms")
+        return None
+
+    def _await_motors(self, port: serial.SerialBase) -> None:
+        backlog: list[bytes] = []
+        end = time.monotonic() + 1.0
+        asked = time.monotonic()
+        while (left := end - time.monotonic()) > 0:
+            payload = read_packet(port, self._pk, min(left, 0.1), backlog)
+            if payload is not None:
+                self._dispatch(payload)
+            sip = self._last_sip
+            if sip is not None and sip.motors_enabled:
+                return
+            if time.monotonic() - asked > 0.3:  # ENABLE lost on a noisy line: ask again
+                self._write(Cmd.ENABLE, 1)
+                asked = time.monotonic()
+        sip = self._last_sip
+        why = "e-stop pressed" if sip is not None and sip.estop else "no SIP shows them on"
+        log.warning("arcos.motors_not_enabled", port=self.cfg.where, why=why)
+
+    def _switch_baud(self, port: serial.SerialBase, rate: int) -> None:
+        if not (self.config and self.config.can_change_baud):
+            log.warning("arcos.baud_switch_unsupported", wanted=rate)
+            return
+        old = port.baudrate
+        self._write(Cmd.HOSTBAUD, HOSTBAUD_CODES[rate])
+        time.sleep(0.05)
+        port.baudrate = rate
+        self._pk.reset()
+        self._write(Cmd.PULSE)
+        backlog: list[bytes] = []
+        end = time.monotonic() + 0.9
+        while time.monotonic() < end:
+            p = read_packet(port, self._pk, end - time.monotonic(), backlog)
+            if p is not None and p[0] in SIP_TYPES:
+                self.baud = rate
+                log.info("arcos.baud_switched", baud=rate)
+                return
+        port.baudrate = old  # as ARIA: no answer at the new rate, go back
+        self._pk.reset()
+        log.warning("arcos.baud_switch_failed", wanted=rate, staying=old)

@@ -1,0 +1,216 @@
+"""The simulated camera: renders the sim world at the sim base's *true* pose.
+
+    sim://?robot=sim                       the pose source registered in this process
+    sim://?pose_file=/run/placerec/pose.json   the pose another process writes
+
+Options (all optional): world (demo or a world folder; default: the pose's own world),
+width (640), height (480), hfov (48.8 deg), fps (15), seed (0), imperfect (robot | none:
+the preset the options below start from), noise (grey levels sd), exposure (sd, stops),
+wb (white-balance sd), blur (px while moving), jpeg (quality, 0 = off), tilt and roll
+(sd of the fixed mount error, deg), env (0 | 1: the environment-changed scene).
+
+Frames come on a clock of `fps` from open(); grab(not_before_s) waits for the first frame
+instant at or after max(now, not_before_s), samples the true pose then (so a frame is
+never from before the robot stopped), renders the place's nearest panorama with parallax
+where the layout is known, and applies the imperfections (motion blur while moving).
+The frame's stamp is that instant. HalTimeoutError if the instant lies beyond timeout_s.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from dataclasses import dataclass
+from urllib.parse import parse_qsl, urlsplit
+
+import numpy as np
+
+from hal import sim_pose
+from hal.camera import Camera, Frame
+from hal.world.envchange import apply_env_change
+from hal.world.imperfect import Imperfections, apply_photometric
+from hal.world.manifest import World, load_world
+from hal.world.render import CameraModel, ViewRenderer
+from robotd.errors import DatasetError, DeviceNotFoundError, HalError, HalTimeoutError, UrlError
+
+_FORMAT = (
+    "sim://?robot=NAME or sim://?pose_file=PATH, options world, width, height, hfov, fps, "
+    "seed, imperfect=robot|none, noise, exposure, wb, blur, jpeg, tilt, roll, env"
+)
+_IMPERFECTION_KEYS = {
+    "noise": "noise_sd", "exposure": "exposure_sd_ev", "wb": "white_balance_sd",
+    "blur": "motion_blur_px", "jpeg": "jpeg_quality", "tilt": "tilt_sd_deg", "roll": "roll_sd_deg",
+}  # fmt: skip
+_KEYS = {
+    "robot",
+    "pose_file",
+    "world",
+    "width",
+    "height",
+    "hfov",
+    "fps",
+    "seed",
+    "imperfect",
+    "env",
+}
+
+
+@dataclass(frozen=True)
+class SimCameraOptions:
+    """The parsed options of a sim camera URL."""
+
+    robot: str
+    pose_file: str
+    world: str
+    camera: CameraModel
+    fps: float
+    seed: int
+    env: bool
+    imperfections: Imperfections
+
+
+def parse_camera_url(url: str) -> SimCameraOptions:
+    """Typed options of a sim camera URL. Raises UrlError repeating the expected format."""
+    parts = urlsplit(url)
+    if parts.scheme != "sim":
+        raise UrlError(f"not a sim camera URL: {url!r}; expected {_FORMAT}")
+    given = dict(parse_qsl(parts.query, keep_blank_values=True))
+    unknown = sorted(set(given) - _KEYS - set(_IMPERFECTION_KEYS))
+    if unknown:
+        raise UrlError(f"unknown option(s) {unknown} in {url!r}; expected {_FORMAT}")
+    if "robot" in given and "pose_file" in given:
+        raise UrlError(f"give robot or pose_file, not both, in {url!r}; expected {_FORMAT}")
+    preset = given.get("imperfect", "robot")
+    if preset not in ("robot", "none"):
+        raise UrlError(f"imperfect must be robot or none in {url!r}, got {preset!r}")
+    try:
+        base = Imperfections() if preset == "robot" else Imperfections.none()
+        upd: dict[str, float | int] = {}
+        for key, name in _IMPERFECTION_KEYS.items():
+            if key in given:
+                upd[name] = int(given[key]) if name == "jpeg_quality" else float(given[key])
+        opts = SimCameraOptions(
+            robot=given.get("robot", "" if "pose_file" in given else "sim"),
+            pose_file=given.get("pose_file", ""),
+            world=given.get("world", ""),
+            camera=CameraModel(
+                int(given.get("width", 640)),
+                int(given.get("height", 480)),
+                float(given.get("hfov", 48.8)),
+            ),
+            fps=float(given.get("fps", 15.0)),
+            seed=int(given.get("seed", 0)),
+            env=bool(int(given.get("env", 0))),
+            imperfections=Imperfections.model_validate({**base.model_dump(), **upd}),
+        )
+    except ValueError as err:  # pydantic's ValidationError is a ValueError too
+        raise UrlError(f"bad option value in {url!r}: {err}; expected {_FORMAT}") from None
+    if not opts.fps > 0:
+        raise UrlError(f"fps must be > 0 in {url!r}, got {opts.fps}")
+    return opts
+
+
+class SimCamera(Camera):
+    """A camera that shows what the sim robot would see."""
+
+    def __init__(self, url: str) -> None:
+        super().__init__(url)
+        self.opts = parse_camera_url(url)
+        self._imp = self.opts.imperfections
+        self._lock = threading.Lock()
+        self._renderers: dict[str, ViewRenderer] = {}
+        self._source: sim_pose.PoseSource | None = None
+        self._seq = 0
+        self._t0 = 0.0
+        self._rng = np.random.default_rng(self.opts.seed)
+        # The mount's tilt and roll are fixed for this camera: drawn once from the seed.
+        imp = self._imp
+        self._pitch = float(self._rng.normal(0, imp.tilt_sd_deg)) if imp.tilt_sd_deg else 0.0
+        self._roll = float(self._rng.normal(0, imp.roll_sd_deg)) if imp.roll_sd_deg else 0.0
+
+    # --- the contract -----------------------------------------------------------------
+    def _open(self, timeout_s: float) -> None:
+        if self._closed:
+            raise HalError("sim camera is closed")
+        if self.opts.pose_file:
+            self._source = sim_pose.FilePoseSource(self.opts.pose_file)
+        else:
+            self._source = _NamedSource(self.opts.robot)
+        if self.opts.world:
+            self._renderer(self.opts.world)  # load now: fail at open, not mid-sweep
+        self._t0 = time.monotonic()
+
+    def _grab(self, timeout_s: float, not_before_s: float | None) -> Frame:
+        if self._closed:
+            raise HalError("sim camera is closed")
+        source = self._source
+        if source is None:
+            raise HalError("sim camera is not open: open() first")
+        now = time.monotonic()
+        deadline = now + timeout_s
+        wanted = max(now, not_before_s if not_before_s is not None else now)
+        period = 1.0 / self.opts.fps
+        instant = self._t0 + math.ceil((wanted - self._t0) / period - 1e-9) * period
+        if instant > deadline:
+            time.sleep(max(0.0, deadline - time.monotonic()))
+            raise HalTimeoutError(
+                f"sim camera: next frame at {instant:.3f} s (not_before_s={not_before_s}) is "
+                f"beyond the {timeout_s} s timeout"
+            )
+        time.sleep(max(0.0, instant - time.monotonic()))
+        pose = source.true_pose()
+        with self._lock:
+            image = self._render(pose)
+            self._seq += 1
+            return Frame(image=image, stamp_s=instant, seq=self._seq)
+
+    def _close(self) -> None:
+        self._renderers.clear()
+
+    # --- rendering --------------------------------------------------------------------
+    def _renderer(self, world_ref: str) -> ViewRenderer:
+        r = self._renderers.get(world_ref)
+        if r is None:
+            try:
+                world = load_world(world_ref or "demo")
+            except DatasetError as err:
+                raise DeviceNotFoundError(
+                    f"sim camera: cannot load world {world_ref!r}: {err}"
+                ) from err
+            r = ViewRenderer(world, self.opts.camera)
+            if self.opts.env:
+                _change_environment(world, r, self.opts.seed)
+            self._renderers[world_ref] = r
+        return r
+
+    def _render(self, pose: sim_pose.TruePose) -> np.ndarray:
+        r = self._renderer(self.opts.world or pose.world)
+        place = pose.place or r.world.places[0].id
+        try:
+            view = r.render_offset(
+                place, pose.x_m, pose.y_m, pose.heading_deg, self._pitch, self._roll
+            )
+        except DatasetError as err:
+            raise HalError(f"sim camera: {err}") from err
+        return apply_photometric(view.image, self._rng, self._imp, moving=pose.moving)
+
+
+class _NamedSource:
+    """The pose source registered under `name`, looked up at each grab (so the camera may
+    be opened before the base connects)."""
+
+    def __init__(self, name: str) -> None:
+        self.name = name
+
+    def true_pose(self) -> sim_pose.TruePose:
+        return sim_pose.lookup(self.name).true_pose()
+
+
+def _change_environment(world: World, renderer: ViewRenderer, seed: int) -> None:
+    """Apply one seeded environment change to every panorama of `world` (robustness runs)."""
+    for i, place in enumerate(world.places):
+        for j, pano in enumerate(place.panoramas):
+            rng = np.random.default_rng([seed, 7, i, j])
+            img = apply_env_change(renderer.panorama_image(place, pano), place, pano, rng)
+            renderer.set_override(place.id, pano.id, img)

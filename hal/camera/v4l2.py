@@ -1,0 +1,211 @@
+"""V4L2 cameras through OpenCV (CAP_V4L2), and video files for tests and replays.
+
+    v4l2:///dev/video0?width=640&height=480&fps=15&exposure=auto
+    v4l2:///dev/video0?exposure=150&fourcc=MJPG
+    file:///path/to/video.avi?loop=1&fps=15
+
+v4l2 options: width, height, fps, exposure (``auto``, or an absolute value in the
+driver's units, typically 100 us), fourcc (e.g. MJPG, YUYV). file options: loop (1: start
+again at the end, 0: end), fps (pace playback; default the file's own rate).
+
+A grabber thread reads continuously, so the driver's buffers never hold old frames, and
+each frame is stamped with time.monotonic() when its read completes. `grab()` waits
+(bounded) for a frame whose stamp is at least one frame period after `not_before_s`, so
+its exposure began after the robot came to rest. A v4l2 device that stops delivering
+(unplugged) is released and reopened when it comes back.
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+import time
+from urllib.parse import parse_qsl, unquote, urlsplit
+
+import cv2
+import numpy as np
+import structlog
+
+from hal.camera import Camera, Frame
+from robotd.errors import DeviceBusyError, DeviceNotFoundError, HalError, HalTimeoutError, UrlError
+
+log = structlog.get_logger(__name__)
+
+_V4L2_OPTS = ("width", "height", "fps", "exposure", "fourcc")
+_FILE_OPTS = ("loop", "fps")
+FAILS_BEFORE_REOPEN = 10
+
+
+class V4l2Camera(Camera):
+    """A camera read through cv2.VideoCapture: a V4L2 device or a video file."""
+
+    def __init__(self, url: str) -> None:
+        super().__init__(url)
+        parts = urlsplit(url)
+        self.kind = parts.scheme
+        opts = dict(parse_qsl(parts.query, keep_blank_values=True))
+        valid = _V4L2_OPTS if self.kind == "v4l2" else _FILE_OPTS
+        unknown = sorted(set(opts) - set(valid))
+        if unknown:
+            raise UrlError(f"unknown option(s) {unknown} in {url!r}; valid options: {', '.join(valid)}")
+        if self.kind not in ("v4l2", "file") or parts.netloc or not parts.path:
+            raise UrlError(f"bad camera URL {url!r}; expected v4l2:///dev/video0?width=640&height=480 "
+                           "or file:///path/video.avi (three slashes)")
+        self.path = unquote(parts.path)
+        try:
+            self.width = int(opts["width"]) if "width" in opts else None
+            self.height = int(opts["height"]) if "height" in opts else None
+            self.fps = float(opts["fps"]) if "fps" in opts else None
+            self.loop = opts.get("loop", "1") not in ("0", "false", "no")
+        except ValueError as err:
+            raise UrlError(f"bad number in {url!r}: {err}") from None
+        self.exposure = opts.get("exposure", "auto")
+        self.fourcc = opts.get("fourcc")
+        if self.fourcc is not None and len(self.fourcc) != 4:
+            raise UrlError(f"fourcc in {url!r} must be 4 characters, e.g. MJPG")
+        self._cap: cv2.VideoCapture | None = None
+        self._cond = threading.Condition()
+        self._latest: Frame | None = None
+        self._seq = 0
+        self._ended = False
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._period_s = 1.0 / 15
+        self.reopens = 0
+
+    # --- opening ----------------------------------------------------------------------------
+    def _make_capture(self) -> cv2.VideoCapture:
+        if not os.path.exists(self.path):
+            what = "video file" if self.kind == "file" else "camera device"
+            raise DeviceNotFoundError(f"no {what} {self.path} (is it plugged in?)")
+        if not os.access(self.path, os.R_OK):
+            raise DeviceBusyError(f"no permission to read {self.path} (are you in the video group?)")
+        if self.kind == "file":
+            cap = cv2.VideoCapture(self.path)
+        else:
+            cap = cv2.VideoCapture(self.path, cv2.CAP_V4L2)
+        if not cap.isOpened():
+            cap.release()
+            raise DeviceBusyError(
+                f"{self.path} exists but OpenCV cannot open it "
+                f"({'not a video file OpenCV reads' if self.kind == 'file' else 'busy in another program, or not a capture device'})")
+        if self.kind == "v4l2":
+            self._configure(cap)
+        fps = self.fps or cap.get(cv2.CAP_PROP_FPS) or 15.0
+        self._period_s = 1.0 / (fps if 0 < fps < 1000 else 15.0)
+        return cap
+
+    def _configure(self, cap: cv2.VideoCapture) -> None:
+        if self.fourcc:
+            cap.set(cv2.CAP_PROP_FOURCC, cv2.VideoWriter_fourcc(*self.fourcc))
+        if self.width:
+            cap.set(cv2.CAP_PROP_FRAME_WIDTH, self.width)
+        if self.height:
+            cap.set(cv2.CAP_PROP_FRAME_HEIGHT, self.height)
+        if self.fps:
+            cap.set(cv2.CAP_PROP_FPS, self.fps)
+        cap.set(cv2.CAP_PROP_BUFFERSIZE, 1)  # fewer frames queued in the driver
+        # V4L2 auto exposure: 3 = aperture priority (auto), 1 = manual.
+        if self.exposure == "auto":
+            cap.set(cv2.CAP_PROP_AUTO_EXPOSURE, 3)
+        else:
+            try:
+                value = float(self.exposure)
+            except ValueError:
+                raise UrlError(f"exposure in {self.url!r} must be auto or a number") from None
+            cap.set(cv2.CAP_PROP_AUTO_EXPOSURE, 1)
+            cap.set(cv2.CAP_PROP_EXPOSURE, value)
+
+    def _open(self, timeout_s: float) -> None:
+        if self._closed:
+            raise HalError(f"camera {self.url} is closed")
+        if self._thread is not None:
+            return
+        self._cap = self._make_capture()
+        self._thread = threading.Thread(target=self._grabber, name=f"camera {self.path}", daemon=True)
+        self._thread.start()
+        with self._cond:
+            if not self._cond.wait_for(lambda: self._latest is not None or self._ended, timeout_s):
+                raise HalTimeoutError(f"camera {self.path} delivered no frame within {timeout_s} s")
+
+    # --- the grabber thread -----------------------------------------------------------------
+    def _grabber(self) -> None:
+        fails = 0
+        next_at = time.monotonic()
+        while not self._stop.is_set():
+            cap = self._cap
+            if cap is None:
+                self._reopen()
+                continue
+            if self.kind == "file":  # pace playback like a live camera
+                delay = next_at - time.monotonic()
+                if delay > 0 and self._stop.wait(delay):
+                    return
+                next_at = max(next_at + self._period_s, time.monotonic() - self._period_s)
+            ok, image = cap.read()
+            stamp = time.monotonic()
+            if ok and image is not None:
+                fails = 0
+                self._publish(np.ascontiguousarray(image), stamp)
+                continue
+            if self.kind == "file":
+                if self.loop and cap.set(cv2.CAP_PROP_POS_FRAMES, 0) and cap.read()[0]:
+                    cap.set(cv2.CAP_PROP_POS_FRAMES, 0)
+                    continue
+                with self._cond:
+                    self._ended = True
+                    self._cond.notify_all()
+                return
+            fails += 1
+            if fails >= FAILS_BEFORE_REOPEN:
+                log.warning("camera.lost", device=self.path, note="unplugged? reopening")
+                cap.release()
+                self._cap = None
+            else:
+                self._stop.wait(0.02)
+
+    def _reopen(self) -> None:
+        try:
+            self._cap = self._make_capture()
+            self.reopens += 1
+            log.info("camera.reopened", device=self.path)
+        except HalError:
+            self._stop.wait(0.5)
+
+    def _publish(self, image: np.ndarray, stamp: float) -> None:
+        with self._cond:
+            self._seq += 1
+            self._latest = Frame(image=image, stamp_s=stamp, seq=self._seq)
+            self._cond.notify_all()
+
+    # --- the contract -------------------------------------------------------------------------
+    def _grab(self, timeout_s: float, not_before_s: float | None) -> Frame:
+        if self._thread is None:
+            raise HalError(f"camera {self.path} is not open: open() first")
+        since = time.monotonic() if not_before_s is None else not_before_s
+        # A frame whose read completed a full period after `since` was exposed after it.
+        earliest = since + self._period_s
+
+        def ready() -> bool:
+            f = self._latest
+            return self._ended or self._closed or (f is not None and f.stamp_s >= earliest)
+
+        with self._cond:
+            if not self._cond.wait_for(ready, timeout_s):
+                lost = " (device lost, reconnecting)" if self._cap is None else ""
+                raise HalTimeoutError(f"no new frame from {self.path} within {timeout_s} s{lost}")
+            f = self._latest
+            if f is None or f.stamp_s < earliest:
+                raise HalTimeoutError(f"{self.path}: video ended" if self._ended
+                                      else f"camera {self.path} was closed")
+            return f
+
+    def _close(self) -> None:
+        self._stop.set()
+        with self._cond:
+            self._cond.notify_all()
+        if self._thread is not None:
+            self._thread.join(2.0)
+        if self._cap is not None:
+            self._cap.release()
+            self._cap = None

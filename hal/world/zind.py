@@ -1,0 +1,167 @@
+"""Import a Zillow Indoor Dataset tour (its zind_data.json) as a world.
+
+Each partial room is a place; its panoramas (the primary first, as the place's
+reference) are the place's panoramas, and the primary's ``layout_raw`` is the place's
+layout (the room). Each panorama also keeps its own ``layout_visible`` as its depth
+layout: it reaches through doorways and openings, so what a panorama sees through them
+moves with the right parallax instead of being painted onto a fake wall.
+
+Frames. ZInD gives every panorama a local frame in which its room polygon is drawn
+(units of camera height) and the azimuth of a local point (x, y) is atan2(-x, y), so the
+middle column looks along local +y and local +x is to its left: a left-handed frame.
+``floor_plan_transformation`` takes local to floor-plan coordinates,
+g = (local . R) * scale + translation with R = [[cos r, sin r], [-sin r, cos r]], and
+``scale_meters_per_coordinate`` takes floor-plan units to metres. Our world must be
+right-handed with CCW headings, so world = (g_x, -g_y) * metres_per_unit. Then:
+- a panorama stands at world (t_x, -t_y) * m, with yaw (world azimuth of its middle
+  column) = -90 - rotation degrees;
+- its camera height is camera_height * scale * m metres, the ceiling likewise.
+Same-room panoramas are thus related by the known rotation (yaw difference) and
+translation. The panoramas stay where they are (ZInD's licence forbids copying them):
+world.json refers to them by relative path.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from pathlib import Path
+from typing import Any
+
+from hal.world.manifest import (
+    Layout,
+    Panorama,
+    Place,
+    WorldManifest,
+    load_world,
+    point_in_polygon,
+    save_world,
+)
+from robotd.errors import DatasetError
+
+DEFAULT_ZIND_DIR = Path(__file__).resolve().parents[2] / ".." / "shared" / "data" / "zind"
+
+
+def zind_dir() -> Path:
+    """ZInD's folder: $PLACEREC_ZIND, else ../shared/data/zind next to the repository."""
+    env = os.environ.get("PLACEREC_ZIND")
+    return Path(env) if env else DEFAULT_ZIND_DIR.resolve()
+
+
+def to_world(
+    local_xy: tuple[float, float], transform: dict[str, Any], m_per_unit: float
+) -> tuple[float, float]:
+    """A ZInD local point -> world metres (right-handed; see the module docstring)."""
+    r = math.radians(float(transform["rotation"]))
+    s = float(transform["scale"])
+    tx, ty = (float(v) for v in transform["translation"])
+    x, y = local_xy
+    gx = (x * math.cos(r) - y * math.sin(r)) * s + tx
+    gy = (x * math.sin(r) + y * math.cos(r)) * s + ty
+    return (gx * m_per_unit, -gy * m_per_unit)
+
+
+def yaw_deg(transform: dict[str, Any]) -> float:
+    """World azimuth of a ZInD panorama's middle column, in [-180, 180)."""
+    return (-90.0 - float(transform["rotation"]) + 180.0) % 360.0 - 180.0
+
+
+def build_manifest(zind: Path, out: Path) -> WorldManifest:
+    """The world manifest of the ZInD tour in `zind`, with panorama paths relative to `out`."""
+    path = zind / "zind_data.json"
+    try:
+        data = json.loads(path.read_text())
+        merger = data["merger"]
+        scales = data["scale_meters_per_coordinate"]
+    except FileNotFoundError:
+        raise DatasetError(f"{path}: not found (is {zind} a ZInD tour folder?)") from None
+    except (OSError, ValueError, KeyError) as err:
+        raise DatasetError(f"{path}: cannot read ZInD annotations: {err}") from err
+    places: list[Place] = []
+    floors = sorted(merger)
+    for floor in floors:
+        m = scales.get(floor)
+        if m is None:
+            raise DatasetError(f"{path}: scale_meters_per_coordinate has no {floor!r}")
+        for complete in sorted(merger[floor]):
+            for partial, panos in sorted(merger[floor][complete].items()):
+                pid = partial if len(floors) == 1 else f"{floor}.{partial}"
+                places.append(
+                    _place(path, zind, out, pid, f"{floor}/{complete}/{partial}", panos, float(m))
+                )
+    return WorldManifest(
+        name=f"zind:{zind.name}",
+        description=f"Imported from {path} by hal.world.zind: one place per partial room.",
+        licence="ZInD Terms of Use: academic, non-commercial research only; do not redistribute",
+        places=places,
+    )
+
+
+def _place(
+    path: Path, zind: Path, out: Path, pid: str, where: str, panos: dict[str, Any], m: float
+) -> Place:
+    # The primary panorama is the place's reference (first); the rest by name.
+    names = sorted(panos, key=lambda n: (not panos[n].get("is_primary", False), _num(n)))
+    try:
+        ref = panos[names[0]]
+        tf = ref["floor_plan_transformation"]
+        poly = [to_world((float(x), float(y)), tf, m) for x, y in ref["layout_raw"]["vertices"]]
+        unit = float(tf["scale"]) * m  # metres per local unit (= camera height units)
+        layout = Layout(
+            floor_polygon_m=[(round(x, 4), round(y, 4)) for x, y in poly],
+            camera_height_m=round(float(ref.get("camera_height", 1.0)) * unit, 4),
+            ceiling_height_m=round(float(ref["ceiling_height"]) * unit, 4),
+        )
+        entries = []
+        for name in names:
+            p = panos[name]
+            ptf = p["floor_plan_transformation"]
+            x, y = to_world((0.0, 0.0), ptf, m)
+            punit = float(ptf["scale"]) * m
+            visible = None
+            if "layout_visible" in p:
+                visible = Layout(
+                    floor_polygon_m=[
+                        (round(wx, 4), round(wy, 4))
+                        for wx, wy in (
+                            to_world((float(vx), float(vy)), ptf, m)
+                            for vx, vy in p["layout_visible"]["vertices"]
+                        )
+                    ],
+                    camera_height_m=round(float(p.get("camera_height", 1.0)) * punit, 4),
+                    ceiling_height_m=round(float(p["ceiling_height"]) * punit, 4),
+                )
+            file = os.path.relpath((zind / p["image_path"]).resolve(), out.resolve())
+            entries.append(
+                Panorama(
+                    id=name,
+                    file=file,
+                    x_m=round(x, 4),
+                    y_m=round(y, 4),
+                    yaw_deg=round(yaw_deg(ptf), 4),
+                    camera_height_m=round(float(p.get("camera_height", 1.0)) * punit, 4),
+                    layout=visible,
+                )
+            )
+    except (KeyError, TypeError, ValueError) as err:
+        raise DatasetError(f"{path}: merger/{where}: malformed ({err!r})") from err
+    # A panorama outside the reference's polygon (annotation slack) would break parallax
+    # rays; keep the place but drop the layout rather than invent one.
+    inside = all(point_in_polygon(p.x_m, p.y_m, layout.floor_polygon_m) for p in entries)
+    label = str(ref.get("label", ""))
+    return Place(id=pid, label=label, layout=layout if inside else None, panoramas=entries)
+
+
+def _num(name: str) -> tuple[int, str]:
+    digits = "".join(c for c in name if c.isdigit())
+    return (int(digits) if digits else 0, name)
+
+
+def import_zind(zind: str | os.PathLike[str], out: str | os.PathLike[str]) -> Path:
+    """Write OUT/world.json for the ZInD tour in `zind`; validates it; returns its path."""
+    zdir, odir = Path(zind), Path(out)
+    odir.mkdir(parents=True, exist_ok=True)
+    path = save_world(odir, build_manifest(zdir, odir))
+    load_world(odir)  # refuse to leave behind a world that does not load
+    return path

@@ -1,0 +1,50 @@
+"""`python -m hal check`: the bring-up tool against the emulator, a video file and errors."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+
+def _run(*args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "hal", "check", *args], capture_output=True,
+                          text=True, timeout=60)  # fmt: skip
+
+
+def _video(path: Path) -> Path:
+    w = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 30.0, (64, 48))
+    for _ in range(5):
+        w.write(np.full((48, 64, 3), 99, np.uint8))
+    w.release()
+    return path
+
+
+def test_check_reports_emulator_and_saves_frame(make_emulator, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    """Against the emulator over TCP with a video camera: JSON report, turns, frame saved."""
+    emu = make_emulator(firmware="EMU-9")
+    host, port = emu.start_tcp()
+    out = tmp_path / "frame.jpg"
+    res = _run("--base", f"arcos+tcp://{host}:{port}", "--camera", f"file://{_video(tmp_path / 'v.avi')}",
+               "--out", str(out), "--json")  # fmt: skip
+    rep = json.loads(res.stdout)
+    got = (rep["ok"], rep["base"]["firmware"], [t["commanded_deg"] for t in rep["turns"]],
+           cv2.imread(str(out)).shape)  # fmt: skip
+    assert (True, "EMU-9", [10.0, -10.0], (48, 64, 3)) == got
+
+
+def test_check_text_output_names_robot(make_emulator) -> None:  # type: ignore[no-untyped-def]
+    """The human output names the robot's class and subclass."""
+    emu = make_emulator()
+    res = _run("--base", f"arcos://{emu.start_pty()}?baud=9600")
+    assert "emulator / Pioneer / p2dx" in res.stdout
+
+
+def test_check_failure_exit_status_and_step() -> None:
+    """A missing port fails with exit status 1 and names the step that failed."""
+    res = _run("--base", "arcos:///dev/nonexistent-tty", "--timeout", "2")
+    assert (1, True) == (res.returncode, "FAILED at 'connect base'" in res.stderr)

@@ -1,0 +1,65 @@
+"""URL parsing for the ARCOS and sim backends: good URLs, and errors that say what is wrong."""
+
+from __future__ import annotations
+
+import re
+
+import pytest
+
+from hal.arcos.url import BAUDS, parse_arcos_url
+from hal.base import open_base
+from hal.base.sim import parse_sim_url
+from robotd.errors import UrlError
+
+
+def test_serial_url_auto_baud() -> None:
+    """arcos:///dev/ttyS0?baud=auto scans every ARCOS rate on /dev/ttyS0."""
+    u = parse_arcos_url("arcos:///dev/ttyS0?baud=auto")
+    assert ("/dev/ttyS0", BAUDS, False) == (u.port_url, u.bauds, u.tcp)
+
+
+def test_tcp_url_default_port() -> None:
+    """arcos+tcp://host goes to socket://host:8101."""
+    assert "socket://sim.local:8101" == parse_arcos_url("arcos+tcp://sim.local").port_url
+
+
+def test_unknown_option_lists_valid_ones() -> None:
+    """A misspelt option is an error that lists the valid ones."""
+    with pytest.raises(UrlError, match="valid options: baud, switch_baud"):
+        parse_arcos_url("arcos:///dev/ttyS0?bau=9600")
+
+
+def test_non_arcos_baud_refused() -> None:
+    """A rate an ARCOS robot cannot run at is refused."""
+    with pytest.raises(UrlError, match="one of"):
+        parse_arcos_url("arcos:///dev/ttyS0?baud=4800")
+
+
+def test_tcp_baud_refused() -> None:
+    """baud on a TCP URL is an error (it only applies to serial ports)."""
+    with pytest.raises(UrlError, match="serial"):
+        parse_arcos_url("arcos+tcp://127.0.0.1:8101?baud=9600")
+
+
+def test_two_slash_serial_url_refused() -> None:
+    """arcos://dev/ttyS0 (two slashes) is an error that shows the expected form."""
+    with pytest.raises(UrlError, match="three slashes"):
+        parse_arcos_url("arcos://dev/ttyS0")
+
+
+def test_sim_url_defaults() -> None:
+    """sim:// alone starts at a heading that is not a multiple of 10, seed 1."""
+    o = parse_sim_url("sim://")
+    assert (37.0, 1, "demo") == (o["heading"], o["seed"], o["world"])
+
+
+def test_sim_unknown_option_lists_valid_ones() -> None:
+    """A misspelt sim option is an error that lists the valid ones."""
+    with pytest.raises(UrlError, match="valid options: world, place"):
+        parse_sim_url("sim://?headng=10")
+
+
+def test_unknown_scheme() -> None:
+    """An unknown scheme names the supported URL forms."""
+    with pytest.raises(UrlError, match=re.escape("arcos+tcp://HOST:8101")):
+        open_base("ros://robot")
