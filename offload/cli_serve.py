@@ -1,7 +1,134 @@
-"""Placeholder until its owner fills it in: registers no commands yet."""
+"""`offload serve`, `offload pool`, `offload keys`: run the worker, the pool broker, make keys.
+
+    offload keys init keys/                    # worker + robot key pairs
+    offload serve --db places.sqlite --bind tcp://0.0.0.0:5555 --keys keys/
+    offload pool --frontend tcp://*:5555 --backend tcp://*:5556 --keys keys/
+    offload serve --db places.sqlite --connect tcp://broker:5556 --keys keys/
+
+Secure by default: without --keys a worker or broker refuses to start unless --insecure.
+SIGTERM and SIGINT stop the loop cleanly (signal handlers only set a flag).
+"""
+
+from __future__ import annotations
 
 import argparse
+import signal
+import sys
+import threading
+from pathlib import Path
+
+from robotd.errors import ConfigError
 
 
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
-    """Add this group's subcommands to `sub`."""
+    """Add serve, pool and keys to `sub`."""
+    p = sub.add_parser("serve", help="run an offload worker (SIFT, matching, scoring)")
+    where = p.add_mutually_exclusive_group(required=True)
+    where.add_argument("--bind", help="serve robots directly, e.g. tcp://0.0.0.0:5555")
+    where.add_argument("--connect", help="join a pool broker's backend, e.g. tcp://broker:5556")
+    p.add_argument("--db", required=True, type=Path, help="keypoint database (SQLite; created)")
+    p.add_argument("--config", default="default", help="vision preset: default | thesis")
+    p.add_argument("--max-image-mb", type=float, default=4.0, help="largest image part (MB)")
+    p.add_argument("--heartbeat-s", type=float, default=1.0, help="pool heartbeat interval")
+    _security_args(p)
+    p.set_defaults(func=_serve)
+
+    p = sub.add_parser("pool", help="run a sticky load balancer in front of several workers")
+    p.add_argument("--frontend", default="tcp://*:5555", help="where robots connect")
+    p.add_argument("--backend", default="tcp://*:5556", help="where workers connect")
+    p.add_argument("--heartbeat-s", type=float, default=1.0, help="heartbeat interval")
+    p.add_argument("--liveness", type=int, default=10,
+                   help="missed heartbeats before a worker is dropped")
+    _security_args(p)
+    p.set_defaults(func=_pool)
+
+    p = sub.add_parser("keys", help="CURVE key pairs for workers and robots")
+    ks = p.add_subparsers(dest="keys_command", required=True, metavar="ACTION")
+    q = ks.add_parser("init", help="make the worker key pair and robot key pairs in DIR")
+    q.add_argument("dir", type=Path)
+    q.add_argument("--robot", action="append", default=None,
+                   help="robot name (repeatable; default: robot)")
+    q.set_defaults(func=_keys_init)
+    q = ks.add_parser("add", help="make and authorise another robot's key pair")
+    q.add_argument("dir", type=Path)
+    q.add_argument("name")
+    q.set_defaults(func=_keys_add)
+    q = ks.add_parser("show", help="list the keys in DIR and which robots are authorised")
+    q.add_argument("dir", type=Path)
+    q.set_defaults(func=_keys_show)
+
+
+def _security_args(p: argparse.ArgumentParser) -> None:
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--keys", type=Path, help="key folder from `offload keys init` (CURVE)")
+    g.add_argument("--insecure", action="store_true", help="no encryption, anyone may connect")
+    p.add_argument("--log-level", default="info")
+    p.add_argument("--json-logs", action="store_true", default=None, help="JSON logs even on a tty")
+
+
+def _setup(args: argparse.Namespace) -> threading.Event:
+    from offload.logs import configure_logging
+
+    configure_logging(args.log_level, json=args.json_logs)
+    if args.keys is None and not args.insecure:
+        raise ConfigError("no --keys DIR given: make keys with `offload keys init DIR` and pass "
+                          "--keys DIR, or pass --insecure to serve unauthenticated robots")
+    stop = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: stop.set())
+    return stop
+
+
+def _serve(args: argparse.Namespace) -> int:
+    from offload.pool import serve_connect
+    from offload.worker import Worker, serve_bind
+    from vision.config import preset
+
+    stop = _setup(args)
+    worker = Worker(args.db, preset(args.config), max_image_bytes=int(args.max_image_mb * 2**20))
+    try:
+        if args.bind:
+            serve_bind(worker, args.bind, args.keys, args.insecure, stop=stop)
+        else:
+            serve_connect(worker, args.connect, args.keys, args.insecure, stop=stop,
+                          heartbeat_s=args.heartbeat_s)
+    finally:
+        worker.close()
+    return 0
+
+
+def _pool(args: argparse.Namespace) -> int:
+    from offload.pool import Broker
+
+    stop = _setup(args)
+    Broker(args.frontend, args.backend, args.keys, args.insecure,
+           heartbeat_s=args.heartbeat_s, liveness=args.liveness).run(stop)
+    return 0
+
+
+def _keys_init(args: argparse.Namespace) -> int:
+    from offload.keys import init_keys
+
+    for path in init_keys(args.dir, tuple(args.robot or ["robot"])):
+        print(path)
+    print(f"copy {args.dir / 'worker.key'} and a robot's NAME.key_secret to the robot",
+          file=sys.stderr)
+    return 0
+
+
+def _keys_add(args: argparse.Namespace) -> int:
+    from offload.keys import add_robot
+
+    for path in add_robot(args.dir, args.name):
+        print(path)
+    print("restart `offload serve` / `offload pool` to pick up the new key", file=sys.stderr)
+    return 0
+
+
+def _keys_show(args: argparse.Namespace) -> int:
+    from offload.keys import ROBOTS_DIR, load_public
+
+    for path in sorted(args.dir.glob("*.key")):
+        tag = "authorised" if (args.dir / ROBOTS_DIR / path.name).exists() else ""
+        print(f"{path.stem:20s} {load_public(path).decode()} {tag}".rstrip())
+    return 0

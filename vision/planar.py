@@ -75,19 +75,25 @@ class PlanarAccumulator:
         self.acc = np.zeros((n_visits, THETA_BINS, PHI_BINS), np.float32)
         self.turn = np.zeros((n_visits, THETA_BINS), np.float32)
         self.tw, self.pw = theta_window, phi_window
+        self._windowed: np.ndarray | None = None
 
     def add(self, visit: np.ndarray, theta_bins: np.ndarray, phi_bins: np.ndarray,
             weight: np.ndarray) -> None:
         sel = phi_bins >= 0
         np.add.at(self.acc, (visit[sel], theta_bins[sel], phi_bins[sel]), weight[sel])
         np.add.at(self.turn, (visit[~sel], theta_bins[~sel]), weight[~sel])
+        self._windowed = None
 
     def windowed(self) -> np.ndarray:
-        """(V, THETA, PHI) votes within the window around each cell (circular)."""
+        """(V, THETA, PHI) votes within the window around each cell (circular); cached
+        until the next votes arrive."""
+        if self._windowed is not None:
+            return self._windowed
         a = self.acc + self.turn[:, :, None]
         for axis, w in ((1, self.tw), (2, self.pw)):
             if w:
                 a = sum(np.roll(a, k, axis=axis) for k in range(-w, w + 1))
+        self._windowed = a
         return a
 
     def visit_scores(self) -> np.ndarray:

@@ -60,6 +60,7 @@ def load_model(db: KeypointDB, config: VisionConfig) -> Model:
 def build_model(records: Sequence[SetRecord], config: VisionConfig) -> Model:
     """The model of `records`, pruned or not as `config.score.use_pruned` says."""
     records = sorted(records, key=lambda r: (r.place, r.visit, r.heading_deg))
+    masks = _row_masks(records, config)
     places = sorted({r.place for r in records})
     visit_names = sorted({(r.place, r.visit) for r in records})
     vindex = {v: i for i, v in enumerate(visit_names)}
@@ -67,8 +68,7 @@ def build_model(records: Sequence[SetRecord], config: VisionConfig) -> Model:
     descs, xys, kp_set, set_visit, set_heading, set_k, set_size = [], [], [], [], [], [], []
     visit_rows = np.zeros((len(visit_names), 2), np.int64)
     row = 0
-    for s, r in enumerate(records):
-        sel = r.keep if config.score.use_pruned else np.ones(len(r.keep), bool)
+    for s, (r, sel) in enumerate(zip(records, masks, strict=True)):
         d = r.descriptors[sel]
         v = vindex[(r.place, r.visit)]
         if not set_visit or set_visit[-1] != v:
@@ -102,6 +102,34 @@ def build_model(records: Sequence[SetRecord], config: VisionConfig) -> Model:
     ):
         model.index = faiss_index(desc)
     return model
+
+
+def _row_masks(records: Sequence[SetRecord], config: VisionConfig) -> list[np.ndarray]:
+    """Which keypoints of each set are matched: all, the pruned ones, and for the votes
+    model with `dedupe` one row per feature of a visit (vision.dedupe)."""
+    masks = [r.keep.copy() if config.score.use_pruned else np.ones(len(r.keep), bool)
+             for r in records]
+    if config.score.model != "votes" or not config.votes.dedupe:
+        return masks
+    from vision.dedupe import representatives
+
+    start = 0
+    while start < len(records):
+        end = start
+        key = (records[start].place, records[start].visit)
+        while end < len(records) and (records[end].place, records[end].visit) == key:
+            end += 1
+        group = records[start:end]
+        reps = representatives(
+            [r.descriptors[m] for r, m in zip(group, masks[start:end], strict=True)],
+            [r.keypoints[m, 0] for r, m in zip(group, masks[start:end], strict=True)],
+            [float(r.width) for r in group], [r.heading_deg for r in group],
+            config.match.threshold, config.score.step_deg)
+        for k, rep in enumerate(reps):
+            idx = np.nonzero(masks[start + k])[0]
+            masks[start + k][idx[~rep]] = False
+        start = end
+    return masks
 
 
 def make_scorer(model: Model, config: VisionConfig):  # type: ignore[no-untyped-def]

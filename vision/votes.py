@@ -125,9 +125,7 @@ class VoteScorer:
         return {"match": (t1 - t0) * 1e3, "score": (t2 - t1) * 1e3}
 
     def _add_planar(self, feats, heading_deg, qi, vi, j, size) -> None:  # type: ignore[no-untyped-def]
-        from vision.planar import votes
-
-        from vision.planar import rays
+        from vision.planar import rays, votes
 
         b_q = rays(feats.keypoints[qi, :2].astype(np.float64), np.full(qi.size, heading_deg),
                    size, self.cfg.hfov_deg)

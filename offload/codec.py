@@ -1,0 +1,150 @@
+"""Pure codec between protocol models and ZeroMQ multipart messages, plus image coding.
+
+A message is ``[header]`` or, for a frame, ``[header, image]``; the header is a msgpack map.
+Unpacking is bounded (``max_buffer_size``, ``strict_map_key``) and never executes anything;
+every failure is a `WireError` whose ``code`` is the protocol error code to answer with.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import cv2
+import msgpack
+import numpy as np
+from pydantic import ValidationError
+
+from offload.protocol import KINDS, PROTOCOL_VERSION, REQUEST_KINDS, ErrorCode, Frame, Message
+from robotd.errors import ProtocolError
+
+MAX_HEADER_BYTES = 64 * 1024  # decisions for thousands of places still fit
+DEFAULT_MAX_IMAGE_BYTES = 4 * 1024 * 1024
+_RAW_CHANNELS = {"gray8": 1, "bgr8": 3}
+
+
+class WireError(ProtocolError):
+    """A message that cannot be used; ``code`` is the protocol's error code."""
+
+    def __init__(self, code: ErrorCode, message: str) -> None:
+        super().__init__(message)
+        self.code: ErrorCode = code
+
+
+def pack(msg: Message) -> bytes:
+    """The msgpack header of `msg` (no image)."""
+    return msgpack.packb(msg.model_dump(mode="python"), use_bin_type=True)
+
+
+def encode(msg: Message, image: bytes | None = None) -> list[bytes]:
+    """`msg` as ZeroMQ parts: ``[header]`` or ``[header, image]`` for a frame."""
+    if isinstance(msg, Frame):
+        if image is None or len(image) != msg.nbytes:
+            raise ValueError("a frame needs its image part, of nbytes bytes")
+        return [pack(msg), image]
+    if image is not None:
+        raise ValueError(f"a {msg.kind} message has no image part")
+    return [pack(msg)]
+
+
+def unpack_header(data: bytes) -> dict[str, Any]:
+    """The header as a dict, bounded; raises WireError(bad_message | too_large)."""
+    if len(data) > MAX_HEADER_BYTES:
+        raise WireError("too_large", f"header of {len(data)} bytes > {MAX_HEADER_BYTES}")
+    try:
+        # The length check above bounds everything unpackb allocates (its str/bin/array
+        # limits default to the input's length); strict_map_key refuses non-string keys.
+        obj = msgpack.unpackb(data, raw=False, strict_map_key=True)
+    except Exception as err:  # msgpack raises several unrelated types for garbage
+        raise WireError("bad_message", f"header is not msgpack: {err}") from err
+    if not isinstance(obj, dict):
+        raise WireError("bad_message", f"header is a msgpack {type(obj).__name__}, not a map")
+    return obj
+
+
+def decode(
+    parts: Sequence[bytes],
+    *,
+    max_image_bytes: int = DEFAULT_MAX_IMAGE_BYTES,
+    requests_only: bool = False,
+) -> tuple[Message, bytes | None]:
+    """Parse ZeroMQ parts into (message, image or None).
+
+    Raises WireError with code bad_message, bad_version or too_large. With
+    `requests_only` (the worker side) only hello, frame and end are accepted.
+    """
+    if not parts:
+        raise WireError("bad_message", "empty message")
+    obj = unpack_header(parts[0])
+    version = obj.get("v")
+    if version != PROTOCOL_VERSION:
+        raise WireError("bad_version",
+                        f"protocol version {version!r}, this side speaks {PROTOCOL_VERSION}")
+    kind = obj.get("kind")
+    allowed = REQUEST_KINDS if requests_only else KINDS.keys()
+    if not isinstance(kind, str) or kind not in allowed:
+        raise WireError("bad_message", f"unknown kind {kind!r}; expected one of {sorted(allowed)}")
+    want_parts = 2 if kind == "frame" else 1
+    if len(parts) != want_parts:
+        raise WireError("bad_message",
+                        f"a {kind} message has {want_parts} part(s), got {len(parts)}")
+    image = parts[1] if kind == "frame" else None
+    if image is not None and len(image) > max_image_bytes:
+        raise WireError("too_large", f"image of {len(image)} bytes > limit {max_image_bytes}")
+    try:
+        msg: Message = KINDS[kind].model_validate(obj)  # type: ignore[assignment]
+    except ValidationError as err:
+        raise WireError("bad_message", _summary(err)) from err
+    if isinstance(msg, Frame) and image is not None and msg.nbytes != len(image):
+        raise WireError("bad_message", f"nbytes {msg.nbytes} but image part has {len(image)}")
+    return msg, image
+
+
+def _summary(err: ValidationError) -> str:
+    # One line naming each bad field, e.g. "seq: Field required; colour: Extra inputs ...".
+    return "; ".join(
+        f"{'.'.join(str(p) for p in e['loc']) or '<root>'}: {e['msg']}" for e in err.errors()
+    )
+
+
+# --- images ---------------------------------------------------------------------------
+def encode_image(image: np.ndarray, encoding: str = "jpeg", quality: int = 90) -> bytes:
+    """Encode a BGR or gray uint8 image; raw encodings are the pixel bytes as they are."""
+    if encoding in _RAW_CHANNELS:
+        channels = 1 if image.ndim == 2 else image.shape[2]
+        if channels != _RAW_CHANNELS[encoding]:
+            raise ValueError(f"{encoding} needs {_RAW_CHANNELS[encoding]} channel(s)")
+        return np.ascontiguousarray(image, dtype=np.uint8).tobytes()
+    ext, params = {
+        "jpeg": (".jpg", [cv2.IMWRITE_JPEG_QUALITY, quality]),
+        "png": (".png", [cv2.IMWRITE_PNG_COMPRESSION, 1]),
+    }[encoding]
+    ok, buf = cv2.imencode(ext, image, params)
+    if not ok:
+        raise ValueError(f"OpenCV could not encode a {image.shape} image as {encoding}")
+    return buf.tobytes()
+
+
+def decode_image(data: bytes, encoding: str, width: int, height: int) -> np.ndarray:
+    """Decode image bytes to a uint8 BGR/gray array of the announced size.
+
+    Raises WireError("bad_image") when the bytes do not decode or the size differs.
+    """
+    if encoding in _RAW_CHANNELS:
+        channels = _RAW_CHANNELS[encoding]
+        if len(data) != width * height * channels:
+            raise WireError(
+                "bad_image", f"{encoding} {width}x{height} needs {width * height * channels} bytes"
+            )
+        shape = (height, width) if channels == 1 else (height, width, channels)
+        return np.frombuffer(data, dtype=np.uint8).reshape(shape)
+    # IMREAD_COLOR as vision.extract.decode does, so a frame scores exactly as the
+    # same bytes did when they were taught (gray JPEGs decode a little differently).
+    img = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_COLOR)
+    if img is None:
+        raise WireError("bad_image", f"{len(data)} bytes do not decode as {encoding}")
+    if (img.shape[1], img.shape[0]) != (width, height):
+        raise WireError(
+            "bad_image", f"decoded {img.shape[1]}x{img.shape[0]}, header says {width}x{height}"
+        )
+    return img

@@ -1,0 +1,253 @@
+"""A pool of offload workers behind a sticky load balancer (zguide Paranoid Pirate).
+
+`offload pool --frontend tcp://*:5555 --backend tcp://*:5556` runs a `Broker`: robots
+connect DEALER sockets to the frontend ROUTER exactly as they would to one worker;
+workers (`offload serve --connect tcp://broker:5556`, `serve_connect` here) connect
+DEALER sockets to the backend ROUTER, say READY and exchange heartbeats.
+
+Routing: the broker reads only the ``sweep_id`` of each request's header and pins the
+sweep to one worker (the least loaded when it first appears), because a sweep's state
+lives in that worker's memory. A worker whose connection is gone (a dead process:
+noticed at once, the backend being ROUTER_MANDATORY) or that misses `liveness`
+heartbeats (a dead host; generous by default, because a worker answers nothing while it
+extracts a whole learn sweep) is dropped with its pins; the client's retry of that sweep then lands
+on another worker, which answers `unknown_sweep`, and the client replays the sweep
+there from its spool. With no worker at all the broker answers `no_worker` at once.
+
+Backend frames: worker -> broker ``[READY]``, ``[HEARTBEAT]`` or ``[client_id, reply]``;
+broker -> worker ``[HEARTBEAT]`` or ``[client_id, header, (image)]``.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import msgpack
+import structlog
+import zmq
+
+from offload import keys
+from offload.codec import MAX_HEADER_BYTES, pack
+from offload.protocol import Error
+from offload.worker import Worker, server_socket, start_auth
+
+log = structlog.get_logger("offload.pool")
+READY = b"\x01"
+HEARTBEAT = b"\x02"
+
+
+@dataclass
+class _Member:
+    ident: bytes
+    expiry: float
+    sweeps: set[str] = field(default_factory=set)  # pinned and not yet final: its load
+    assigned: int = 0  # sweeps ever given; breaks ties so new sweeps rotate
+
+
+def peek(header: bytes) -> tuple[str | None, str | None, int | None]:
+    """(kind, sweep_id, seq) from a header, each None when absent; never raises."""
+    if len(header) > MAX_HEADER_BYTES:
+        return None, None, None
+    try:
+        obj = msgpack.unpackb(header, raw=False, strict_map_key=True)
+    except Exception:  # garbage: a worker will answer it with a proper error
+        return None, None, None
+    if not isinstance(obj, dict):
+        return None, None, None
+    kind, sid, seq = obj.get("kind"), obj.get("sweep_id"), obj.get("seq")
+    return ((kind if isinstance(kind, str) else None), (sid if isinstance(sid, str) else None),
+            (seq if isinstance(seq, int) else None))
+
+
+class Broker:
+    """The pool's load balancer; `run()` until `stop` is set. See the module docstring."""
+
+    def __init__(self, frontend: str, backend: str, keys_dir: Path | None = None,
+                 insecure: bool = False, heartbeat_s: float = 1.0, liveness: int = 10,
+                 pin_ttl_s: float = 900.0, max_message_bytes: int = 32 * 2**20) -> None:
+        self.frontend_addr, self.backend_addr = frontend, backend
+        self.keys_dir, self.insecure = keys_dir, insecure
+        self.heartbeat_s, self.liveness, self.pin_ttl_s = heartbeat_s, liveness, pin_ttl_s
+        self.max_message_bytes = max_message_bytes
+        self.members: dict[bytes, _Member] = {}
+        self.pins: dict[str, tuple[bytes, float]] = {}  # sweep -> (worker, last used)
+        self._rr = 0
+
+    def run(self, stop: threading.Event | None = None,
+            ready: Callable[[str, str], Any] | None = None) -> None:
+        """Serve until `stop`; `ready(frontend_endpoint, backend_endpoint)` once bound."""
+        ctx = zmq.Context()
+        auth = start_auth(ctx, self.keys_dir)
+        front = server_socket(ctx, zmq.ROUTER, self.keys_dir, self.insecure, "robots")
+        back = server_socket(ctx, zmq.ROUTER, self.keys_dir, self.insecure, "workers")
+        back.router_mandatory = True  # a send to a vanished worker raises instead of vanishing
+        front.maxmsgsize = self.max_message_bytes  # workers give too_large; this stops absurd ones
+        try:
+            front.bind(self.frontend_addr)
+            back.bind(self.backend_addr)
+            eps = (front.getsockopt_string(zmq.LAST_ENDPOINT),
+                   back.getsockopt_string(zmq.LAST_ENDPOINT))
+            log.info("pool_serving", frontend=eps[0], backend=eps[1],
+                     secure=self.keys_dir is not None)
+            if ready is not None:
+                ready(*eps)
+            poller = zmq.Poller()
+            poller.register(front, zmq.POLLIN)
+            poller.register(back, zmq.POLLIN)
+            beat_at = time.monotonic() + self.heartbeat_s
+            while stop is None or not stop.is_set():
+                events = dict(poller.poll(int(self.heartbeat_s * 1000 / 2)))
+                if back in events:
+                    self._from_worker(back.recv_multipart(), front)
+                if front in events:
+                    self._from_client(front.recv_multipart(), back, front)
+                now = time.monotonic()
+                if now >= beat_at:
+                    for ident in list(self.members):
+                        self._send_worker(back, ident, [HEARTBEAT])
+                    beat_at = now + self.heartbeat_s
+                self._purge(now)
+        finally:
+            log.info("pool_stopped", workers=len(self.members))
+            front.close(linger=0)
+            back.close(linger=0)
+            if auth is not None:
+                auth.stop()
+            ctx.term()
+
+    def _from_worker(self, msg: list[bytes], front: zmq.Socket) -> None:
+        ident, *rest = msg
+        m = self.members.get(ident)
+        if m is None:  # READY, or a worker that outlived a broker restart: either way it is live
+            m = self.members[ident] = _Member(ident, 0.0)
+            log.info("worker_ready", worker=ident.decode(errors="replace"),
+                     workers=len(self.members))
+        m.expiry = time.monotonic() + self.heartbeat_s * self.liveness
+        if len(rest) >= 2:
+            kind, sweep, _ = peek(rest[1])
+            if kind == "final" and sweep is not None:
+                m.sweeps.discard(sweep)  # no longer load; the pin stays for a repeated end
+            front.send_multipart(rest)
+
+    def _from_client(self, msg: list[bytes], back: zmq.Socket, front: zmq.Socket) -> None:
+        client, *parts = msg
+        _, sweep, seq = peek(parts[0]) if parts else (None, None, None)
+        for _ in range(2):  # a second go when the chosen worker turns out to be gone
+            m = self._choose(sweep)
+            if m is None:
+                front.send_multipart([client, pack(Error(
+                    code="no_worker", message="no offload worker has joined the pool",
+                    sweep_id=sweep, seq=seq, worker="broker"))])
+                return
+            if self._send_worker(back, m.ident, [client, *parts]):
+                return
+
+    def _send_worker(self, back: zmq.Socket, ident: bytes, parts: list[bytes]) -> bool:
+        try:
+            back.send_multipart([ident, *parts], flags=zmq.NOBLOCK)
+            return True
+        except zmq.ZMQError as err:  # EHOSTUNREACH (gone) or EAGAIN (hopelessly behind)
+            self._drop(ident, f"send failed: {err}")
+            return False
+
+    def _choose(self, sweep: str | None) -> _Member | None:
+        now = time.monotonic()
+        if sweep is not None and sweep in self.pins:
+            ident, _ = self.pins[sweep]
+            if ident in self.members:
+                self.pins[sweep] = (ident, now)
+                return self.members[ident]
+        if not self.members:
+            return None
+        if sweep is None:  # hello and garbage: any worker, in turn
+            self._rr += 1
+            return list(self.members.values())[self._rr % len(self.members)]
+        m = min(self.members.values(), key=lambda w: (len(w.sweeps), w.assigned))
+        m.sweeps.add(sweep)
+        m.assigned += 1
+        self.pins[sweep] = (m.ident, now)
+        log.info("sweep_pinned", sweep=sweep, worker=m.ident.decode(errors="replace"))
+        return m
+
+    def _drop(self, ident: bytes, why: str) -> None:
+        m = self.members.pop(ident, None)
+        if m is None:
+            return
+        for s in m.sweeps:
+            self.pins.pop(s, None)
+        log.warning("worker_lost", worker=ident.decode(errors="replace"), why=why,
+                    sweeps=sorted(m.sweeps), workers=len(self.members))
+
+    def _purge(self, now: float) -> None:
+        for ident in [i for i, m in self.members.items() if m.expiry < now]:
+            self._drop(ident, "missed heartbeats")
+        for s in [s for s, (_, t) in self.pins.items() if now - t > self.pin_ttl_s]:
+            ident, _ = self.pins.pop(s)
+            if ident in self.members:
+                self.members[ident].sweeps.discard(s)
+
+
+def serve_connect(worker: Worker, connect: str, keys_dir: Path | None = None,
+                  insecure: bool = False, stop: threading.Event | None = None,
+                  heartbeat_s: float = 1.0, liveness: int = 3,
+                  backoff_s: tuple[float, float] = (1.0, 32.0)) -> None:
+    """Serve `worker` to a pool broker at `connect` (Paranoid Pirate worker) until `stop`.
+
+    Reconnects with exponential backoff (`backoff_s` = first, max) when the broker misses
+    `liveness` heartbeats. With `keys_dir` the worker authenticates with
+    ``worker.key_secret`` and accepts only a broker holding the worker key.
+    """
+    ctx = zmq.Context()
+
+    def open_socket() -> zmq.Socket:
+        sock = ctx.socket(zmq.DEALER)
+        sock.linger = 0
+        sock.identity = worker.name.encode()
+        if keys_dir is not None:
+            pair = keys.load_keypair(keys_dir / "worker")
+            keys.make_client(sock, pair, pair.public)
+        elif not insecure:
+            sock.close()
+            from robotd.errors import ConfigError
+
+            raise ConfigError("no --keys DIR given: pass --keys or --insecure")
+        sock.connect(connect)
+        sock.send(READY)
+        return sock
+
+    sock = open_socket()
+    log.info("pool_worker", broker=connect, worker=worker.name, secure=keys_dir is not None)
+    lives, delay = liveness, backoff_s[0]
+    beat_at = time.monotonic() + heartbeat_s
+    try:
+        while stop is None or not stop.is_set():
+            if sock.poll(int(heartbeat_s * 1000)):
+                parts = sock.recv_multipart()
+                lives, delay = liveness, backoff_s[0]
+                if len(parts) >= 2:
+                    client, *req = parts
+                    sock.send_multipart([client, worker.handle(req)])
+            else:
+                lives -= 1
+                if lives <= 0:
+                    log.warning("broker_silent", broker=connect, retry_in_s=delay)
+                    if stop is not None and stop.wait(delay):
+                        break
+                    if stop is None:
+                        time.sleep(delay)
+                    delay = min(delay * 2, backoff_s[1])
+                    sock.close(linger=0)
+                    sock = open_socket()
+                    lives = liveness
+            if time.monotonic() >= beat_at:
+                sock.send(HEARTBEAT)
+                beat_at = time.monotonic() + heartbeat_s
+    finally:
+        sock.close(linger=0)
+        ctx.term()
+        log.info("stopped", worker=worker.name)

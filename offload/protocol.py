@@ -1,0 +1,176 @@
+"""The offload wire schema: versioned, frozen pydantic models, one per message kind.
+
+Every message is a msgpack map with ``v`` (protocol version) and ``kind``; the codec
+(`offload.codec`) turns them into ZeroMQ multipart messages. A ``frame`` message is the
+only one with a second part: the image bytes travel as their own ZeroMQ frame, never
+inside the msgpack header (pyzmq serialization howto: small header + zero-copy payload).
+
+Robot -> worker: hello, frame, end.   Worker -> robot: welcome, stored, decision, final, error.
+See docs/protocol.md for the byte-level layout.
+"""
+
+from __future__ import annotations
+
+import re
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, model_validator
+
+PROTOCOL_VERSION: Literal[1] = 1
+
+# Sweep ids name spool folders on the robot, so they are restricted to filename-safe text.
+SWEEP_ID_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$")
+_NAME = Annotated[str, Field(min_length=1, max_length=128, pattern=r"^[^/\\\x00]+$")]
+SweepId = Annotated[str, Field(pattern=SWEEP_ID_RE.pattern)]
+Mode = Literal["learn", "localise"]
+Encoding = Literal["jpeg", "png", "gray8", "bgr8"]
+ErrorCode = Literal[
+    "bad_message",  # not msgpack, not a map, unknown/missing/mistyped fields, wrong part count
+    "bad_version",  # v is not PROTOCOL_VERSION
+    "too_large",  # header or image over the worker's limit
+    "bad_image",  # image bytes do not decode, or decode to another size
+    "unknown_sweep",  # the worker holds no state for this sweep: replay it from seq 0
+    "out_of_order",  # a seq beyond the next expected one: resend from expected_seq
+    "sweep_conflict",  # same sweep id, different mode/place/visit
+    "no_worker",  # (broker) no live worker to take the message
+    "db_error",  # the database refused the visit
+    "internal",  # a bug in the worker; it stays up
+]
+
+
+def _to_tuple(value: Any) -> Any:
+    # msgpack has one array type; strict pydantic wants a tuple for fixed-length fields.
+    return tuple(value) if isinstance(value, list) else value
+
+
+Odometry = Annotated[tuple[float, float, float], BeforeValidator(_to_tuple)]
+
+
+class _Msg(BaseModel):
+    """Common base: frozen, strict types, unknown fields rejected, version checked."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid", strict=True)
+    v: Literal[1] = PROTOCOL_VERSION
+
+
+# --- robot -> worker ------------------------------------------------------------------
+class Hello(_Msg):
+    """A liveness probe; any worker answers `Welcome`."""
+
+    kind: Literal["hello"] = "hello"
+    client: str = Field(default="", max_length=128)
+
+
+class Frame(_Msg):
+    """Header of one captured frame; the encoded image is the message's second part."""
+
+    kind: Literal["frame"] = "frame"
+    sweep_id: SweepId
+    seq: int = Field(ge=0, le=100_000)
+    mode: Mode
+    place: _NAME | None = None  # learn only
+    visit: _NAME | None = None  # learn only
+    heading_deg: float = Field(allow_inf_nan=False)
+    odometry: Odometry | None = None  # (x_mm, y_mm, theta_deg) from ARCOS
+    capture_time: float = Field(default=0.0, allow_inf_nan=False)  # unix seconds on the robot
+    encoding: Encoding = "jpeg"
+    width: int = Field(gt=0, le=8192)
+    height: int = Field(gt=0, le=8192)
+    nbytes: int = Field(ge=0)  # length of the image part, checked by the codec
+
+    @model_validator(mode="after")
+    def _learn_needs_names(self) -> Frame:
+        if self.mode == "learn" and (self.place is None or self.visit is None):
+            raise ValueError("a learn frame needs place and visit")
+        if self.mode == "localise" and (self.place is not None or self.visit is not None):
+            raise ValueError("a localise frame takes no place or visit")
+        return self
+
+
+class End(_Msg):
+    """The sweep is complete: `frame_count` frames, seq 0 .. frame_count-1."""
+
+    kind: Literal["end"] = "end"
+    sweep_id: SweepId
+    frame_count: int = Field(ge=0, le=100_001)
+
+
+# --- worker -> robot ------------------------------------------------------------------
+class Welcome(_Msg):
+    """Answer to `Hello`: who answered and its limits."""
+
+    kind: Literal["welcome"] = "welcome"
+    worker: str
+    max_image_bytes: int
+    places: list[str] = Field(default_factory=list)
+
+
+class DecisionFields(BaseModel):
+    """The fields of `vision.decide.Decision`, as they travel on the wire."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid", strict=True)
+    frame_count: int
+    scores: dict[str, float]
+    ranking: list[str]
+    best_place: str | None
+    ratio: float | None
+    status: Literal["not_yet", "confident", "unknown"]
+    safe: bool
+    confidence: float
+    heading_deg: float | None
+    timings_ms: dict[str, float]
+
+
+class Stored(_Msg):
+    """Answer to a learn frame: it decoded and is held until `End`."""
+
+    kind: Literal["stored"] = "stored"
+    sweep_id: SweepId
+    seq: int
+    worker: str
+    frames_stored: int
+
+
+class DecisionMsg(DecisionFields):
+    """Answer to a localise frame: the incremental decision after this frame."""
+
+    v: Literal[1] = PROTOCOL_VERSION
+    kind: Literal["decision"] = "decision"
+    sweep_id: SweepId
+    seq: int
+    worker: str
+
+
+class Final(_Msg):
+    """Answer to `End`: the final decision (localise) or the stored visit (learn)."""
+
+    kind: Literal["final"] = "final"
+    sweep_id: SweepId
+    mode: Mode
+    worker: str
+    frame_count: int
+    decision: DecisionFields | None = None  # localise
+    visit: dict[str, Any] | None = None  # learn: vision.database.VisitInfo as a dict
+
+
+class Error(_Msg):
+    """Answer to a message the worker could not use; the worker stays up."""
+
+    kind: Literal["error"] = "error"
+    code: ErrorCode
+    message: str
+    sweep_id: str | None = None
+    seq: int | None = None
+    expected_seq: int | None = None  # with out_of_order: resend from here
+    worker: str = ""
+
+
+Request = Hello | Frame | End
+Reply = Welcome | Stored | DecisionMsg | Final | Error
+Message = Request | Reply
+
+KINDS: dict[str, type[BaseModel]] = {
+    m.model_fields["kind"].default: m
+    for m in (Hello, Frame, End, Welcome, Stored, DecisionMsg, Final, Error)
+}
+REQUEST_KINDS = frozenset({"hello", "frame", "end"})

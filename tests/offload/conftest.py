@@ -1,0 +1,186 @@
+"""Fixtures for the offload tests: rendered views of the demo world, a taught database,
+workers in threads and in real processes, and bounded raw-socket helpers."""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import cv2
+import pytest
+import zmq
+
+from hal.world.equirect import render_view
+from offload.codec import encode_image
+from offload.worker import Worker, serve_bind
+
+ROOT = Path(__file__).resolve().parents[2]
+PANOS = ROOT / "hal" / "world" / "demo" / "panos"
+W, H = 320, 240  # small views keep SIFT quick on a shared 2-core machine
+QUERY_HEADINGS = [7.0 + 10 * i for i in range(8)]
+
+
+def render(pano: str, headings: list[float]) -> list[tuple[float, bytes]]:
+    """JPEG views of a demo panorama at the given headings."""
+    img = cv2.imread(str(PANOS / f"{pano}.jpg"))
+    assert img is not None, f"demo panorama {pano} missing"
+    return [(float(h), encode_image(render_view(img, h, W, H), "jpeg")) for h in headings]
+
+
+@pytest.fixture(scope="session")
+def query_frames() -> list[tuple[float, bytes]]:
+    """Eight views of the kitchen from visit B (the database holds visit A)."""
+    return render("kitchen_B", QUERY_HEADINGS)
+
+
+@pytest.fixture(scope="session")
+def learn_frames() -> dict[str, list[tuple[float, bytes]]]:
+    """Full 36-view sweeps of visit A of two places."""
+    return {p: render(f"{p}_A", list(range(0, 360, 10))) for p in ("kitchen", "office")}
+
+
+@pytest.fixture(scope="session")
+def taught_db(tmp_path_factory: pytest.TempPathFactory,
+              learn_frames: dict[str, list[tuple[float, bytes]]]) -> Path:
+    """A keypoint database holding kitchen/A and office/A (made once per session)."""
+    from vision.config import preset
+    from vision.database import KeypointDB
+
+    path = tmp_path_factory.mktemp("db") / "taught.sqlite"
+    with KeypointDB(path) as db:
+        for place, frames in learn_frames.items():
+            db.add_visit(place, "A", frames, config=preset("default"))
+    return path
+
+
+@pytest.fixture
+def db_copy(tmp_path: Path, taught_db: Path) -> Path:
+    """A private copy of the taught database."""
+    dst = tmp_path / "db.sqlite"
+    shutil.copy(taught_db, dst)
+    return dst
+
+
+@pytest.fixture(scope="session")
+def oracle(taught_db: Path, query_frames: list[tuple[float, bytes]]) -> list[dict]:
+    """The decisions the vision library itself gives for the query sweep, then the final."""
+    from vision.config import preset
+    from vision.database import KeypointDB
+    from vision.extract import decode
+    from vision.session import Localiser
+
+    with KeypointDB(taught_db) as db:
+        sweep = Localiser(db, preset("default")).start()
+        out = [sweep.add_frame(decode(b), h).model_dump() for h, b in query_frames]
+        out.append(sweep.finish().model_dump())
+    return out
+
+
+def same_decision(a: dict, b: dict) -> bool:
+    """Decisions agree on everything but timings."""
+    keys = ("frame_count", "scores", "ranking", "best_place", "ratio", "status", "safe",
+            "heading_deg")
+    return {k: a[k] for k in keys} == {k: b[k] for k in keys}
+
+
+@contextlib.contextmanager
+def thread_worker(db: Path, keys_dir: Path | None = None, insecure: bool = True,
+                  **kw: object) -> Iterator[str]:
+    """A worker serving in a thread of this process; yields its endpoint."""
+    stop, eps, errors = threading.Event(), [], []
+
+    def run() -> None:
+        try:
+            w = Worker(db, **kw)  # type: ignore[arg-type]  # SQLite wants its own thread
+            try:
+                serve_bind(w, "tcp://127.0.0.1:*", keys_dir, insecure, stop, eps.append)
+            finally:
+                w.close()
+        except BaseException as err:  # surfaced to the test below
+            errors.append(err)
+
+    t = threading.Thread(target=run, daemon=True)
+    t.start()
+    deadline = time.monotonic() + 30
+    while not eps and not errors and time.monotonic() < deadline:
+        time.sleep(0.02)
+    if errors:
+        raise errors[0]
+    try:
+        yield eps[0]
+    finally:
+        stop.set()
+        t.join(10)
+
+
+def free_port() -> int:
+    """A TCP port free right now on 127.0.0.1."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def spawn(args: list[str], log: Path) -> subprocess.Popen:
+    """Run `offload ARGS` as a real process, logging to `log`."""
+    out = open(log, "ab")  # noqa: SIM115 - owned by the process
+    return subprocess.Popen([sys.executable, "-m", "offload.cli", *args], stdout=out,
+                            stderr=subprocess.STDOUT, cwd=ROOT,
+                            env={**os.environ, "PYTHONUNBUFFERED": "1"})
+
+
+def wait_welcome(endpoint: str, timeout_s: float = 30.0) -> None:
+    """Block until an insecure worker at `endpoint` answers hello."""
+    from offload.codec import decode, pack
+    from offload.protocol import Hello
+
+    deadline = time.monotonic() + timeout_s
+    with dealer(endpoint) as s:
+        while time.monotonic() < deadline:
+            s.send(pack(Hello()))
+            if s.poll(500):
+                decode(s.recv_multipart())
+                return
+    raise TimeoutError(f"no worker at {endpoint}")
+
+
+def kill(proc: subprocess.Popen) -> None:
+    """SIGKILL a process we started and reap it."""
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGKILL)
+    proc.wait(10)
+
+
+@contextlib.contextmanager
+def dealer(endpoint: str, ctx: zmq.Context | None = None,
+           setup: object = None) -> Iterator[zmq.Socket]:
+    """A raw DEALER socket (linger 0), optionally configured by setup(sock)."""
+    own = ctx is None
+    c = ctx or zmq.Context()
+    s = c.socket(zmq.DEALER)
+    s.linger = 0
+    if callable(setup):
+        setup(s)
+    s.connect(endpoint)
+    try:
+        yield s
+    finally:
+        s.close(linger=0)
+        if own:
+            c.term()
+
+
+def request(sock: zmq.Socket, parts: list[bytes], timeout_s: float = 10.0) -> list[bytes] | None:
+    """Send parts, return the reply parts, or None if none came within timeout_s."""
+    sock.send_multipart(parts)
+    if not sock.poll(int(timeout_s * 1000)):
+        return None
+    return sock.recv_multipart()

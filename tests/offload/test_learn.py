@@ -1,0 +1,82 @@
+"""Learn sweeps: one transaction at the end, idempotent across retries, replays and restarts."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from offload.client import OffloadClient
+from offload.codec import decode, encode, pack
+from offload.protocol import End, Frame
+from tests.offload.conftest import H, W, dealer, free_port, kill, request, spawn, wait_welcome
+
+
+def _learn_parts(sweep: str, frames: list, place: str = "lab", visit: str = "A") -> list:
+    out = []
+    for seq, (h, jpeg) in enumerate(frames):
+        out.append(encode(Frame(sweep_id=sweep, seq=seq, mode="learn", place=place, visit=visit,
+                                heading_deg=h, width=W, height=H, nbytes=len(jpeg)), jpeg))
+    out.append([pack(End(sweep_id=sweep, frame_count=len(frames)))])
+    return out
+
+
+def _stats(db: Path) -> tuple[int, int]:
+    from vision.database import KeypointDB
+
+    with KeypointDB(db) as kdb:
+        st = kdb.stats()
+    return st.visits, st.sets
+
+
+def test_replayed_learn_sweep_is_stored_once(tmp_path: Path, learn_frames: dict) -> None:
+    """The same learn sweep sent to a second worker on the same database is not stored twice."""
+    from tests.offload.conftest import thread_worker
+
+    frames = learn_frames["office"][:6]
+    db = tmp_path / "db.sqlite"
+    finals = []
+    for _ in range(2):  # two workers in turn: the second one never saw the first's sweep
+        with thread_worker(db) as ep, dealer(ep) as s:
+            for parts in _learn_parts("teach-1", frames):
+                reply = request(s, parts, timeout_s=30)
+            finals.append(decode(reply or [])[0])
+    assert ((1, 6), [None, True]) == (_stats(db), [f.visit.get("already_stored")  # type: ignore[union-attr]
+                                                   for f in finals])
+
+
+def test_other_sweep_for_taught_visit_is_refused(tmp_path: Path, learn_frames: dict) -> None:
+    """A different sweep claiming an existing place/visit gets db_error, not an overwrite."""
+    from tests.offload.conftest import thread_worker
+
+    db = tmp_path / "db.sqlite"
+    with thread_worker(db) as ep, dealer(ep) as s:
+        for parts in _learn_parts("teach-1", learn_frames["office"][:6]):
+            request(s, parts, timeout_s=30)
+        for parts in _learn_parts("teach-2", learn_frames["kitchen"][:6], place="lab"):
+            reply = request(s, parts, timeout_s=30)
+    msg, _ = decode(reply or [])
+    assert ("error", "db_error", (1, 6)) == (msg.kind, msg.code, _stats(db))  # type: ignore[union-attr]
+
+
+def test_learn_survives_worker_restart(tmp_path: Path, learn_frames: dict) -> None:
+    """A worker killed mid-learn-sweep and restarted: the visit is stored whole, once."""
+    db = tmp_path / "db.sqlite"
+    ep = f"tcp://127.0.0.1:{free_port()}"
+    args = ["serve", "--db", str(db), "--bind", ep, "--insecure"]
+    procs = [spawn(args, tmp_path / "w1.log")]
+    frames = learn_frames["office"]
+    try:
+        wait_welcome(ep)
+        with OffloadClient([ep], tmp_path / "spool", insecure=True, timeout_s=1.0,
+                           retries=30) as c:
+            c.start_sweep("teach", "learn", "office", "A")
+            for seq, (h, jpeg) in enumerate(frames):
+                c.send_frame("teach", seq, h, None, jpeg, W, H)
+                if seq == 10:
+                    assert c.decision_for("teach", seq, 30) is not None
+                    kill(procs[0])
+                    procs.append(spawn(args, tmp_path / "w2.log"))
+            final = c.end_sweep("teach", timeout_s=60)
+    finally:
+        for p in procs:
+            kill(p)
+    assert (36, (1, 36)) == (final.visit["sets"], _stats(db))  # type: ignore[index]
