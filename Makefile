@@ -13,7 +13,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/python -m offload.demo
+	$(BIN)/python -m robotd.demo
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q

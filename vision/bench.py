@@ -29,6 +29,7 @@ from vision.dataset import VisitDir, scan
 from vision.extract import Features, extract
 from vision.heading import wrap180
 from vision.prune import keep_masks
+from vision.match import unit_descriptors
 from vision.session import Sweep, build_model
 
 SCHEMA = "placerec-bench/1"
@@ -113,15 +114,9 @@ def folds(visits: Sequence[VisitDir], protocol: str) -> list[Fold]:
     raise ValueError(f"unknown protocol {protocol!r}: expected loo, kfold or robustness")
 
 
-def run_query(sweep: Sweep, feats: Sequence[Features], headings: Sequence[float]) -> dict:
-    frames = []
-    for f, h in zip(feats, headings, strict=True):
-        d = sweep.add_features(f, h)
-        frames.append({"heading_deg": h, "scores": d.scores, "best": d.best_place,
-                       "ratio": d.ratio, "status": d.status, "heading_est_deg": d.heading_deg,
-                       "match_ms": d.timings_ms.get("match", 0.0)})
-    final = sweep.finish()
-    return {"frames": frames, "final": final}
+def _frame_row(d, h: float) -> dict:  # type: ignore[no-untyped-def]
+    return {"heading_deg": h, "scores": d.scores, "best": d.best_place, "ratio": d.ratio,
+            "status": d.status, "heading_est_deg": d.heading_deg}
 
 
 def truth_offset(corpus: Corpus, query: tuple[str, str], stored_visit: tuple[str, str]) -> float | None:
@@ -133,40 +128,78 @@ def truth_offset(corpus: Corpus, query: tuple[str, str], stored_visit: tuple[str
     return wrap180(float(q["start_heading_deg"]) - float(s["start_heading_deg"]))
 
 
-def run_protocol(corpus: Corpus, config: VisionConfig, protocol: str, pruned: bool) -> dict:
-    cfg = config.model_copy(update={"score": config.score.model_copy(update={"use_pruned": pruned})})
-    results, per_fold = [], []
+def run_protocol(corpus: Corpus, config: VisionConfig, protocol: str,
+                 pruned: Sequence[bool] = (False, True), timing_frames: int = 72) -> list[dict]:
+    """One run per entry of `pruned`, in lockstep: each query frame's descriptor products
+    with the unpruned database are computed once and sliced for the pruned one. Matching
+    time is measured honestly on the first `timing_frames` frames of each run, where each
+    run computes its own products."""
+    cfgs = {p: config.model_copy(update={"score": config.score.model_copy(
+        update={"use_pruned": p})}) for p in pruned}
+    results: dict[bool, list[dict]] = {p: [] for p in pruned}
+    per_fold: dict[bool, list[dict]] = {p: [] for p in pruned}
+    match_ms: dict[bool, list[float]] = {p: [] for p in pruned}
+    base_flag = min(pruned)  # the unpruned database holds every row of the pruned one
     for fold in folds(corpus.visits, protocol):
-        model = build_model([r for k in fold.db for r in corpus.records[k]], cfg)
-        correct = 0
+        records = [r for k in fold.db for r in corpus.records[k]]
+        models = {p: build_model(records, cfgs[p]) for p in pruned}
+        base = models[base_flag]
+        cols = {p: np.searchsorted(base.source_rows, models[p].source_rows) for p in pruned}
+        correct = dict.fromkeys(pruned, 0)
         for q in fold.queries:
             vd = next(v for v in corpus.visits if (v.place, v.visit) == q)
-            sweep = Sweep(model, cfg)
-            out = run_query(sweep, corpus.features[q], [float(h) for h, _ in vd.frames])
-            final = out["final"]
-            first = next((f for f in out["frames"] if f["status"] == "confident"), None)
-            heading_err = None
-            bv = sweep.best_visit()
-            if final.best_place == q[0] and bv is not None and final.heading_deg is not None:
-                off = truth_offset(corpus, q, model.visit_names[bv])
-                if off is not None:
-                    # estimate of the last frame vs truth (last query heading + true offset)
-                    heading_err = abs(wrap180(final.heading_deg - (out["frames"][-1]["heading_deg"] + off)))
-            ok = final.best_place == q[0]
-            correct += ok
-            results.append({
-                "fold": fold.name, "place": q[0], "visit": q[1], "correct": ok,
-                "final_ranking": final.ranking, "ratio": final.ratio,
-                "confident": None if first is None else {
-                    "place": first["best"], "frame": out["frames"].index(first) + 1,
-                    "correct": first["best"] == q[0]},
-                "heading_error_deg": heading_err,
-                "frames": out["frames"],
-            })
-        per_fold.append({"fold": fold.name, "queries": len(fold.queries), "top1": correct})
-    model_all = build_model([r for rs in corpus.records.values() for r in rs], cfg)
-    return {"protocol": protocol, "pruned": pruned, "folds": per_fold, "queries": results,
-            "summary": summarise(results, corpus, model_all.desc.shape[0])}
+            headings = [float(h) for h, _ in vd.frames]
+            sweeps = {p: Sweep(models[p], cfgs[p]) for p in pruned}
+            rows: dict[bool, list[dict]] = {p: [] for p in pruned}
+            for f, h in zip(corpus.features[q], headings, strict=True):
+                shared = None
+                for p in pruned:
+                    if len(match_ms[p]) < timing_frames:
+                        d = sweeps[p].add_features(f, h)
+                        match_ms[p].append(d.timings_ms["match"] + d.timings_ms["score"])
+                    else:
+                        if shared is None:
+                            shared = unit_descriptors(f.descriptors) @ base.desc.T
+                        dots = shared if p == base_flag else shared[:, cols[p]]
+                        d = sweeps[p].add_features(f, h, dots=dots)
+                    rows[p].append(_frame_row(d, h))
+            for p in pruned:
+                res = _query_result(corpus, fold, q, sweeps[p], rows[p], models[p])
+                correct[p] += res["correct"]
+                results[p].append(res)
+        for p in pruned:
+            per_fold[p].append({"fold": fold.name, "queries": len(fold.queries),
+                                "top1": correct[p]})
+    runs = []
+    for p in pruned:
+        db_rows = build_model([r for rs in corpus.records.values() for r in rs], cfgs[p]).desc.shape[0]
+        summary = summarise(results[p], corpus, db_rows)
+        summary["match_ms_per_frame"] = float(np.mean(match_ms[p])) if match_ms[p] else None
+        runs.append({"protocol": protocol, "pruned": p, "folds": per_fold[p],
+                     "queries": results[p], "summary": summary})
+    return runs
+
+
+def _query_result(corpus: Corpus, fold: Fold, q: tuple[str, str], sweep: Sweep,
+                  frames: list[dict], model) -> dict:  # type: ignore[no-untyped-def]
+    final = sweep.finish()
+    first = next((f for f in frames if f["status"] == "confident"), None)
+    heading_err = None
+    bv = sweep.best_visit()
+    if final.best_place == q[0] and bv is not None and final.heading_deg is not None:
+        off = truth_offset(corpus, q, model.visit_names[bv])
+        if off is not None:
+            # the last frame's estimate against the truth: its own heading + true offset
+            heading_err = abs(wrap180(final.heading_deg - (frames[-1]["heading_deg"] + off)))
+    return {
+        "fold": fold.name, "place": q[0], "visit": q[1], "correct": final.best_place == q[0],
+        "final_ranking": final.ranking, "ratio": final.ratio,
+        "confident": None if first is None else {
+            "place": first["best"], "frame": frames.index(first) + 1,
+            "correct": first["best"] == q[0]},
+        "heading_error_deg": heading_err,
+        "frames": frames,
+    }
 
 
 def summarise(results: list[dict], corpus: Corpus, db_keypoints: int) -> dict:
@@ -176,7 +209,6 @@ def summarise(results: list[dict], corpus: Corpus, db_keypoints: int) -> dict:
     wrong = sum(1 for c in conf if c and not c["correct"])
     frames_needed = [c["frame"] for c in conf if c]
     herr = [r["heading_error_deg"] for r in results if r["heading_error_deg"] is not None]
-    match_ms = [f["match_ms"] for r in results for f in r["frames"]]
     return {
         "queries": n,
         "top1": sum(r["correct"] for r in results),
@@ -190,7 +222,7 @@ def summarise(results: list[dict], corpus: Corpus, db_keypoints: int) -> dict:
         "heading_error_median_deg": statistics.median(herr) if herr else None,
         "db_keypoints": db_keypoints,
         "extract_ms_per_frame": corpus.extract_ms,
-        "match_ms_per_frame": float(np.mean(match_ms)) if match_ms else None,
+        "match_ms_per_frame": None,
     }
 
 
@@ -225,9 +257,8 @@ def run_benchmark(root: str | Path, configs: Sequence[str] = ("thesis", "default
             corpus = corpora[key]
             runs = []
             for protocol in protocols:
-                for pr in pruned:
-                    t0 = time.perf_counter()
-                    run = run_protocol(corpus, cfg, protocol, pr)
+                t0 = time.perf_counter()
+                for run in run_protocol(corpus, cfg, protocol, pruned):
                     run["seconds"] = time.perf_counter() - t0
                     runs.append(run)
             out_cfgs.append({"config": cfg.name, "settings": cfg.model_dump(), "runs": runs,

@@ -85,6 +85,13 @@ def match_blas(q: np.ndarray, db: np.ndarray, threshold: float, chunk: int = 655
     return _exact(q, db, qi, dj, threshold)
 
 
+def match_dots(q: np.ndarray, db: np.ndarray, dots: np.ndarray, threshold: float) -> Pairs:
+    """The BLAS path with the products `dots` = q @ db.T already computed (the benchmark
+    shares them between the unpruned database and its pruned subset)."""
+    i, j = np.nonzero(dots > cos_threshold(threshold) - _EPS)
+    return _exact(q, db, i.astype(np.int64), j.astype(np.int64), threshold)
+
+
 def faiss_index(db: np.ndarray):  # type: ignore[no-untyped-def]
     """An exact inner-product faiss index over unit descriptors."""
     import faiss

@@ -38,6 +38,7 @@ class Model:
     kp_xy: np.ndarray  # float32 (M, 2)
     visit_place: np.ndarray  # place index per visit
     visit_rows: np.ndarray  # (V, 2) first and end row of each visit
+    source_rows: np.ndarray  # each row's index among all keypoints of the records
     index: object | None = None
 
     @property
@@ -66,6 +67,8 @@ def build_model(records: Sequence[SetRecord], config: VisionConfig) -> Model:
     vindex = {v: i for i, v in enumerate(visit_names)}
     pindex = {p: i for i, p in enumerate(places)}
     descs, xys, kp_set, set_visit, set_heading, set_k, set_size = [], [], [], [], [], [], []
+    sources = []
+    base = 0
     visit_rows = np.zeros((len(visit_names), 2), np.int64)
     row = 0
     for s, (r, sel) in enumerate(zip(records, masks, strict=True)):
@@ -76,6 +79,8 @@ def build_model(records: Sequence[SetRecord], config: VisionConfig) -> Model:
         row += d.shape[0]
         visit_rows[v, 1] = row
         descs.append(d)
+        sources.append(base + np.nonzero(sel)[0])
+        base += len(sel)
         xys.append(r.keypoints[sel, :2])
         kp_set.append(np.full(d.shape[0], s, np.int64))
         set_visit.append(v)
@@ -95,6 +100,7 @@ def build_model(records: Sequence[SetRecord], config: VisionConfig) -> Model:
         kp_xy=np.concatenate(xys) if xys else np.zeros((0, 2), np.float32),
         visit_place=np.asarray([pindex[p] for p, _ in visit_names], np.int64),
         visit_rows=visit_rows,
+        source_rows=np.concatenate(sources) if sources else np.zeros(0, np.int64),
     )
     method = config.match.method
     if config.score.model == "thesis" and (
@@ -179,8 +185,11 @@ class Sweep:
         extract_ms = (time.perf_counter() - t0) * 1e3
         return self.add_features(feats, heading_deg, extract_ms)
 
-    def add_features(self, feats: Features, heading_deg: float, extract_ms: float = 0.0) -> Decision:
-        timings = self.scorer.add(feats, float(heading_deg))
+    def add_features(self, feats: Features, heading_deg: float, extract_ms: float = 0.0,
+                     dots: np.ndarray | None = None) -> Decision:
+        """Score features already extracted; `dots` = unit query descriptors x model.desc.T
+        when the caller computed them (the benchmark shares them across databases)."""
+        timings = self.scorer.add(feats, float(heading_deg), dots)
         timings["extract"] = extract_ms
         self._timings = timings
         self.frame_count += 1

@@ -67,7 +67,8 @@ class VoteScorer:
             self.rays_s = rays(model.kp_xy.astype(np.float64), model.set_heading[model.kp_set],
                                model.set_size[model.kp_set], self.cfg.hfov_deg)
 
-    def add(self, feats: Features, heading_deg: float) -> dict[str, float]:
+    def add(self, feats: Features, heading_deg: float, dots: np.ndarray | None = None) -> dict[str, float]:
+        """Score one frame; `dots` (query x database products) may be given precomputed."""
         t0 = time.perf_counter()
         self.frames += 1
         self.last_heading = heading_deg
@@ -76,7 +77,8 @@ class VoteScorer:
         if len(feats) == 0 or m.desc.shape[0] == 0:
             return {"match": 0.0, "score": 0.0}
         q = unit_descriptors(feats.descriptors)
-        dots = q @ m.desc.T
+        if dots is None:
+            dots = q @ m.desc.T
         n = q.shape[0]
         vbest = np.full((n, n_v), -1.0, np.float32)
         vidx = np.zeros((n, n_v), np.int64)

@@ -1,0 +1,318 @@
+"""The control API: newline-delimited JSON over a local Unix socket, plus an event stream.
+
+A request is one JSON object on one line, ``{"cmd": "status"}``; the reply is one line,
+``{"ok": true, ...}`` or ``{"ok": false, "error": "...", "code": "bad_request"}``. A malformed
+or oversized line gets an error reply, never a crash. ``{"cmd": "subscribe"}`` turns the
+connection into an event stream: the server then writes one event object a line
+(``{"event": "decision", ...}``) until the client hangs up.
+
+The socket is chmod 0660 and chgrp'd to the configured group (``robotd``), so only that group
+may drive the robot. One thread per connection; the handler must be thread-safe.
+"""
+
+from __future__ import annotations
+
+import collections
+import contextlib
+import grp
+import json
+import os
+import queue
+import socket
+import threading
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+from robotd.errors import ConfigError, JobError, RobotdError
+
+MAX_LINE = 64 * 1024
+MAX_CONNECTIONS = 32  # robotctl needs two per command; more means something is leaking
+
+
+def _log() -> Any:
+    # Imported here, not at the top: robotctl uses this module and must start fast (its
+    # `stop` is part of the 0.5 s it takes to halt the robot).
+    import structlog
+
+    return structlog.get_logger("robotd.control")
+
+Handler = Callable[[dict[str, Any]], dict[str, Any]]
+
+
+class EventBus:
+    """Fan-out of events to subscribers, with a short history for late readers. A slow
+    subscriber loses its oldest events rather than slowing the robot down."""
+
+    def __init__(self, history: int = 500, per_subscriber: int = 1000) -> None:
+        self._lock = threading.Lock()
+        self._subs: list[queue.Queue[dict[str, Any]]] = []
+        self._history: collections.deque[dict[str, Any]] = collections.deque(maxlen=history)
+        self._per_sub = per_subscriber
+
+    def publish(self, event: str, **fields: Any) -> None:
+        item = {"event": event, "time_s": time.time(), **fields}
+        with self._lock:
+            self._history.append(item)
+            subs = list(self._subs)
+        for q in subs:
+            while True:
+                try:
+                    q.put_nowait(item)
+                    break
+                except queue.Full:
+                    with contextlib.suppress(queue.Empty):
+                        q.get_nowait()
+
+    def subscribe(self) -> queue.Queue[dict[str, Any]]:
+        q: queue.Queue[dict[str, Any]] = queue.Queue(maxsize=self._per_sub)
+        with self._lock:
+            self._subs.append(q)
+        return q
+
+    def unsubscribe(self, q: queue.Queue[dict[str, Any]]) -> None:
+        with self._lock:
+            if q in self._subs:
+                self._subs.remove(q)
+
+    def recent(self, limit: int = 100, event: str | None = None) -> list[dict[str, Any]]:
+        with self._lock:
+            items = [e for e in self._history if event is None or e["event"] == event]
+        return items[-limit:]
+
+
+def bus_log_processor(bus: EventBus) -> Callable[[Any, str, dict[str, Any]], dict[str, Any]]:
+    """A structlog processor copying each log line to the bus (for `robotctl logs`)."""
+
+    def proc(_logger: Any, _name: str, event_dict: dict[str, Any]) -> dict[str, Any]:
+        fields = {k: _jsonable(v) for k, v in event_dict.items() if k != "event"}
+        bus.publish("log", message=str(event_dict.get("event", "")), **fields)
+        return event_dict
+
+    return proc
+
+
+def _jsonable(v: Any) -> Any:
+    try:
+        json.dumps(v)
+        return v
+    except (TypeError, ValueError):
+        return str(v)
+
+
+class ControlServer:
+    """Serves `handler` on the Unix socket `path`. start() binds and returns; close() stops."""
+
+    def __init__(self, path: Path, handler: Handler, bus: EventBus, group: str | None) -> None:
+        self.path = Path(path)
+        self._handler = handler
+        self._bus = bus
+        self._group = group
+        self._sock: socket.socket | None = None
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._conns: set[socket.socket] = set()
+        self._conns_lock = threading.Lock()
+
+    def start(self) -> None:
+        """Bind the socket (replacing a stale one), set 0660 and the group. Raises ConfigError
+        when the directory is missing or the group unknown."""
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        with contextlib.suppress(FileNotFoundError):
+            self.path.unlink()
+        sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM | socket.SOCK_CLOEXEC)
+        old = os.umask(0o117)  # no window where the socket is world-writable
+        try:
+            sock.bind(str(self.path))
+        except OSError as err:
+            raise ConfigError(f"control_socket: cannot bind {self.path}: {err}") from err
+        finally:
+            os.umask(old)
+        os.chmod(self.path, 0o660)
+        if self._group:
+            try:
+                gid = grp.getgrnam(self._group).gr_gid
+            except KeyError:
+                gid = None
+                _log().warning("control_group_missing", group=self._group, socket=str(self.path))
+            if gid is not None:
+                try:
+                    os.chown(self.path, -1, gid)
+                except PermissionError as err:
+                    raise ConfigError(
+                        f"control_group: cannot give {self.path} to group {self._group}: {err}"
+                    ) from err
+        sock.listen(16)
+        sock.settimeout(0.2)  # so close() is seen promptly
+        self._sock = sock
+        self._thread = threading.Thread(target=self._accept_loop, name="control", daemon=True)
+        self._thread.start()
+
+    def _accept_loop(self) -> None:
+        assert self._sock is not None
+        while not self._stop.is_set():
+            try:
+                conn, _ = self._sock.accept()
+            except TimeoutError:
+                continue
+            except OSError:
+                break
+            with self._conns_lock:
+                full = len(self._conns) >= MAX_CONNECTIONS
+                if not full:
+                    self._conns.add(conn)
+            if full:
+                with contextlib.suppress(OSError):
+                    _send(conn, _error("busy", f"more than {MAX_CONNECTIONS} connections"))
+                    conn.close()
+                continue
+            threading.Thread(target=self._serve, args=(conn,), daemon=True).start()
+
+    def _serve(self, conn: socket.socket) -> None:
+        conn.settimeout(None)
+        reader = conn.makefile("rb")
+        try:
+            while not self._stop.is_set():
+                line = reader.readline(MAX_LINE + 1)
+                if not line:
+                    return
+                if len(line) > MAX_LINE:
+                    _send(conn, _error("bad_request", f"request longer than {MAX_LINE} bytes"))
+                    return
+                try:
+                    req = json.loads(line)
+                    if not isinstance(req, dict) or not isinstance(req.get("cmd"), str):
+                        raise ValueError("a request is a JSON object with a string 'cmd'")
+                except ValueError as err:
+                    _send(conn, _error("bad_request", f"malformed request: {err}"))
+                    continue
+                if req["cmd"] == "subscribe":
+                    self._stream(conn, req)
+                    return
+                _send(conn, self._dispatch(req))
+        except OSError:
+            return
+        finally:
+            with self._conns_lock:
+                self._conns.discard(conn)
+            with contextlib.suppress(OSError):
+                reader.close()
+                conn.close()
+
+    def _dispatch(self, req: dict[str, Any]) -> dict[str, Any]:
+        try:
+            return {"ok": True, **self._handler(req)}
+        except JobError as err:
+            return _error("job", str(err))
+        except (ValueError, TypeError, KeyError) as err:
+            return _error("bad_request", str(err))
+        except RobotdError as err:
+            return _error("failed", str(err))
+        except Exception as err:  # a handler bug must not take the control socket down
+            _log().exception("control_handler_failed", cmd=req.get("cmd"))
+            return _error("internal", f"{type(err).__name__}: {err}")
+
+    def _stream(self, conn: socket.socket, req: dict[str, Any]) -> None:
+        q = self._bus.subscribe()
+        try:
+            _send(conn, {"ok": True, "subscribed": True})
+            while not self._stop.is_set():
+                try:
+                    item = q.get(timeout=0.5)
+                except queue.Empty:
+                    continue
+                _send(conn, item)
+        finally:
+            self._bus.unsubscribe(q)
+
+    def close(self) -> None:
+        self._stop.set()
+        if self._sock is not None:
+            with contextlib.suppress(OSError):
+                self._sock.close()
+        with self._conns_lock:
+            for c in list(self._conns):
+                with contextlib.suppress(OSError):
+                    c.shutdown(socket.SHUT_RDWR)
+        if self._thread is not None:
+            self._thread.join(timeout=2)
+        with contextlib.suppress(FileNotFoundError):
+            self.path.unlink()
+
+
+def _send(conn: socket.socket, obj: dict[str, Any]) -> None:
+    conn.sendall(json.dumps(obj, default=str).encode() + b"\n")
+
+
+def _error(code: str, message: str) -> dict[str, Any]:
+    return {"ok": False, "code": code, "error": message}
+
+
+class ControlClient:
+    """robotctl's side: one connection, bounded receives. Raises ConnectionError when robotd
+    is not listening or hangs up, TimeoutError when it does not answer within `timeout_s`."""
+
+    def __init__(self, path: Path, timeout_s: float = 5.0) -> None:
+        self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM | socket.SOCK_CLOEXEC)
+        self._sock.settimeout(timeout_s)
+        self._timeout_s = timeout_s
+        try:
+            self._sock.connect(str(path))
+        except (FileNotFoundError, ConnectionRefusedError) as err:
+            self._sock.close()
+            raise ConnectionError(f"robotd is not listening on {path}: {err}") from err
+        self._buf = b""
+        self._subscribed = False
+
+    def request(self, req: dict[str, Any]) -> dict[str, Any]:
+        self._sock.sendall(json.dumps(req).encode() + b"\n")
+        line = self._read_line(self._timeout_s)
+        if line is None:
+            raise TimeoutError(f"no reply to {req.get('cmd')!r} within {self._timeout_s} s")
+        return line
+
+    def _read_line(self, timeout_s: float) -> dict[str, Any] | None:
+        """The next line as JSON, or None when none completes within `timeout_s`."""
+        deadline = time.monotonic() + timeout_s
+        while b"\n" not in self._buf:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                return None
+            self._sock.settimeout(left)
+            try:
+                chunk = self._sock.recv(65536)
+            except TimeoutError:
+                return None
+            if not chunk:
+                raise ConnectionError("robotd closed the control connection")
+            self._buf += chunk
+            if len(self._buf) > 16 * MAX_LINE and b"\n" not in self._buf:
+                raise ConnectionError("robotd sent an over-long line")
+        line, self._buf = self._buf.split(b"\n", 1)
+        return json.loads(line)  # type: ignore[no-any-return]
+
+    def subscribe(self) -> None:
+        """Turn this connection into an event stream (events are queued from now on)."""
+        reply = self.request({"cmd": "subscribe"})
+        if not reply.get("ok"):
+            raise ConnectionError(f"robotd refused the subscription: {reply.get('error')}")
+        self._subscribed = True
+
+    def events(self, timeout_s: float) -> Iterator[dict[str, Any] | None]:
+        """Yield events (subscribing first if needed); yields None when none came within
+        `timeout_s`, so the caller can check its own deadline."""
+        if not self._subscribed:
+            self.subscribe()
+        while True:
+            yield self._read_line(timeout_s)
+
+    def close(self) -> None:
+        with contextlib.suppress(OSError):
+            self._sock.close()
+
+    def __enter__(self) -> ControlClient:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

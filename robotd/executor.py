@@ -1,0 +1,305 @@
+"""The executor: runs one claimed job on the base, the camera and the offload link.
+
+A sweep turns by the step, lets the robot settle, grabs a frame taken after the turn,
+encodes it as JPEG and hands it to the offload client (which spools it durably, then sends).
+Decisions are read between steps; a localise sweep stops as soon as the worker's decision is
+``safe`` (the worker owns the rule: the thesis' next-best/best ratio under 0.6) once
+``sweep.min_frames`` frames are in, unless the job asks for the full turn. Learn sweeps always
+take every frame. Motion stops on e-stop, stall or bumper (the base raises SafetyStopError),
+on ``robotctl stop`` (the abort event) and at the end; the daemon also stops it on any error.
+
+Durable progress (frames spooled, the sweep's start heading) is written to the job store
+after every frame, so a job cut short by a crash resumes from its last spooled frame: the
+client replays the spool to the worker and the turn continues from the robot's odometry.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import cv2
+import structlog
+
+from hal.base import Base
+from hal.camera import Camera
+from robotd.errors import HalError, JobError, SafetyStopError
+from robotd.jobs import Job, JobStore
+from robotd.settings import Settings
+
+log = structlog.get_logger("robotd.executor")
+
+
+class Aborted(JobError):
+    """The job was stopped from outside: `robotctl stop`, cancel, or shutdown."""
+
+    def __init__(self, reason: str) -> None:
+        super().__init__(reason)
+        self.reason = reason
+
+
+class OffloadLink(Protocol):
+    """What the executor needs of offload.client.OffloadClient."""
+
+    def start_sweep(
+        self, sweep_id: str, mode: str, place: str | None = None, visit: str | None = None
+    ) -> Any: ...
+
+    def send_frame(
+        self,
+        sweep_id: str,
+        seq: int,
+        heading_deg: float,
+        odometry: tuple[float, float, float] | None,
+        jpeg_bytes: bytes,
+        width: int,
+        height: int,
+        capture_time: float,
+    ) -> Any: ...
+
+    def decisions(self, timeout_s: float) -> Any: ...
+
+    def decision_for(self, sweep_id: str, seq: int, timeout_s: float) -> Any: ...
+
+    def end_sweep(self, sweep_id: str, timeout_s: float) -> Any: ...
+
+    def resume(self, sweep_id: str) -> Any: ...
+
+
+def wrap_deg(a: float) -> float:
+    """`a` wrapped to [-180, 180)."""
+    return (a + 180.0) % 360.0 - 180.0
+
+
+def as_dict(obj: Any) -> dict[str, Any]:
+    """A decision (pydantic model, dataclass or dict) as a plain dict."""
+    if obj is None:
+        return {}
+    if isinstance(obj, dict):
+        return obj
+    if hasattr(obj, "model_dump"):
+        return obj.model_dump(mode="json")  # type: ignore[no-any-return]
+    if hasattr(obj, "__dataclass_fields__"):
+        import dataclasses
+
+        return dataclasses.asdict(obj)
+    return dict(vars(obj))
+
+
+@dataclass
+class Abort:
+    """Set by the control thread (stop, cancel, shutdown); read by the executor."""
+
+    event: threading.Event = field(default_factory=threading.Event)
+    reason: str = ""
+
+    def set(self, reason: str) -> None:
+        self.reason = reason
+        self.event.set()
+
+    def clear(self) -> None:
+        self.reason = ""
+        self.event.clear()
+
+    def check(self) -> None:
+        if self.event.is_set():
+            raise Aborted(self.reason or "aborted")
+
+
+class Executor:
+    """Runs jobs. `publish(event, **fields)` feeds the event stream; `heartbeat()` is called
+    between steps (the systemd watchdog)."""
+
+    def __init__(
+        self,
+        settings: Settings,
+        base: Base,
+        camera: Camera,
+        link: OffloadLink,
+        store: JobStore,
+        publish: Callable[..., None],
+        abort: Abort,
+        heartbeat: Callable[..., None] = lambda grace_s=0.0: None,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self.s = settings
+        self.base = base
+        self.camera = camera
+        self.link = link
+        self.store = store
+        self.publish = publish
+        self.abort = abort
+        self.heartbeat = heartbeat
+        self.clock = clock
+        self.last_decision: dict[str, Any] = {}
+
+    def run(self, job: Job) -> dict[str, Any]:
+        """Run `job` to its end and return its result. Raises Aborted, SafetyStopError,
+        HalError, OffloadError; the caller stops the motors and records the failure."""
+        if job.kind == "rotate":
+            return self._rotate(job)
+        if job.kind in ("learn", "localise"):
+            return self._sweep(job)
+        raise JobError(f"unknown job kind {job.kind!r}")
+
+    # --- steps ----------------------------------------------------------------------
+    def _check(self, job: Job) -> None:
+        self.abort.check()
+        if self.store.cancel_requested(job.id):
+            raise Aborted("cancelled by robotctl cancel")
+        fault = self.base.status().safety_fault
+        if fault:
+            raise SafetyStopError(fault)
+        self.heartbeat()
+
+    def _turn(self, angle_deg: float) -> None:
+        if abs(angle_deg) < 0.05:
+            return
+        self.base.rotate_by(
+            angle_deg, timeout_s=self.s.base.rotate_timeout_s, tolerance_deg=self.s.base.tolerance_deg
+        )
+        # A stop during the turn makes rotate_by return early; do not grab that frame.
+        self.abort.check()
+
+    def _rotate(self, job: Job) -> dict[str, Any]:
+        angle = float(job.params["angle_deg"])
+        self._check(job)
+        before = self.base.status().pose.heading_deg
+        self._turn(angle)
+        after = self.base.status().pose
+        return {
+            "angle_deg": angle,
+            "turned_deg": round(wrap_deg(after.heading_deg - before), 2),
+            "heading_deg": round(after.heading_deg, 2),
+        }
+
+    def _sweep(self, job: Job) -> dict[str, Any]:
+        p = job.params
+        mode = job.kind
+        sweep_id: str = p["sweep_id"]
+        step = float(p.get("step_deg") or self.s.sweep.step_deg)
+        frames = int(p.get("frames") or self.s.sweep.frames)
+        early = (
+            mode == "localise" and self.s.sweep.early_stop and not p.get("full", False)
+        )
+        progress = dict(job.progress)
+        resumed = "start_heading_deg" in progress
+        t0 = self.clock()
+        self._check(job)
+        sent = 0
+        if resumed:
+            # The spool, not the job row, is the truth: a frame is spooled (fsynced) before
+            # it is sent, and the job row is updated just after.
+            seqs = list(self.link.resume(sweep_id))
+            if seqs != list(range(len(seqs))):
+                raise JobError(f"sweep {sweep_id}: spooled frames {seqs} are not 0..n-1")
+            sent = len(seqs)
+            progress["frames_sent"] = sent
+            log.info("sweep_resumed", frames_spooled=sent, frames=frames)
+        else:
+            self.link.start_sweep(sweep_id, mode, p.get("place"), p.get("visit"))
+            progress["start_heading_deg"] = self.base.status().pose.heading_deg
+            self.store.set_progress(job.id, progress)
+        h0 = float(progress["start_heading_deg"])
+        self.publish(
+            "sweep_started", job_id=job.id, sweep_id=sweep_id, mode=mode, frames=frames,
+            step_deg=step, resumed_at=sent, place=p.get("place"), visit=p.get("visit"),
+        )
+        decision: dict[str, Any] = dict(progress.get("decision") or {})
+        stopped_early = False
+        for seq in range(sent, frames):
+            if early and self._safe(decision):
+                stopped_early = True
+                break
+            self._check(job)
+            # Turn to the frame's nominal heading from the odometry, so a resumed sweep
+            # (or a turn that over- or undershot) does not accumulate error.
+            now = self.base.status().pose.heading_deg
+            self._turn(wrap_deg(h0 + seq * step - now))
+            decision = self._drain(job, decision, 0.0)
+            if early and self._safe(decision):
+                stopped_early = True
+                break
+            if self.s.sweep.settle_s and self.abort.event.wait(self.s.sweep.settle_s):
+                self.abort.check()
+            self._grab_and_send(job, sweep_id, seq, h0)
+            progress.update(frames_sent=seq + 1, decision=decision)
+            self.store.set_progress(job.id, progress)
+            if early and seq + 1 >= self.s.sweep.min_frames:
+                # Once a stop is possible, wait for this frame's decision before the next
+                # turn: a turn made while the answer is already safe is a wasted frame.
+                self.link.decision_for(sweep_id, seq, timeout_s=self.s.worker.reply_timeout_s)
+            decision = self._drain(job, decision, 0.0)
+        self.base.stop()
+        # The worker may take a while (a learn end stores and prunes the visit): tell the
+        # watchdog this wait is expected.
+        w = self.s.worker
+        self.heartbeat(grace_s=w.decision_timeout_s * (w.retries + 1) + 10.0)
+        final = self.link.end_sweep(sweep_id, timeout_s=w.decision_timeout_s)
+        final_d = as_dict(final)
+        decision = self._drain(job, decision, 0.0)
+        done = int(progress.get("frames_sent", 0))
+        result: dict[str, Any] = {
+            "mode": mode,
+            "sweep_id": sweep_id,
+            "frames": done,
+            "frames_planned": frames,
+            "frames_saved": frames - done,
+            "stopped_early": stopped_early,
+            "resumed": resumed,
+            "elapsed_s": round(self.clock() - t0, 2),
+        }
+        if mode == "localise":
+            result["decision"] = final_d.get("decision", final_d) or decision
+        else:
+            result["place"], result["visit"] = p.get("place"), p.get("visit")
+            result["stored"] = final_d.get("visit", final_d)
+        return result
+
+    def _safe(self, decision: dict[str, Any]) -> bool:
+        if not decision or int(decision.get("frame_count", 0)) < self.s.sweep.min_frames:
+            return False
+        if self.s.sweep.require_safe:
+            return bool(decision.get("safe"))
+        return decision.get("status") == "confident"
+
+    def _grab_and_send(self, job: Job, sweep_id: str, seq: int, h0: float) -> None:
+        st = self.base.status()
+        frame = self.camera.grab(timeout_s=self.s.camera.grab_timeout_s, not_before_s=st.stamp_s)
+        ok, buf = cv2.imencode(
+            ".jpg", frame.image, [cv2.IMWRITE_JPEG_QUALITY, self.s.camera.jpeg_quality]
+        )
+        if not ok:
+            raise HalError(f"JPEG encoding failed for frame {seq}")
+        heading = wrap_deg(st.pose.heading_deg - h0) % 360.0
+        self.link.send_frame(
+            sweep_id, seq, heading, (st.pose.x_mm, st.pose.y_mm, st.pose.heading_deg),
+            buf.tobytes(), frame.width, frame.height, time.time(),
+        )
+        self.publish(
+            "frame", job_id=job.id, sweep_id=sweep_id, seq=seq, heading_deg=round(heading, 2)
+        )
+
+    def _drain(self, job: Job, decision: dict[str, Any], timeout_s: float) -> dict[str, Any]:
+        """Read the decisions that have arrived; return the newest."""
+        got = self.link.decisions(timeout_s=timeout_s) or []
+        if not isinstance(got, (list, tuple)):
+            got = [got]
+        for d in got:
+            dd = as_dict(d)
+            if "frame_count" not in dd:
+                continue  # a learn frame's "stored" answer carries no decision
+            if int(dd.get("frame_count", 0)) >= int(decision.get("frame_count", 0)):
+                decision = dd
+            self.last_decision = dd
+            self.publish("decision", job_id=job.id, **_brief(dd))
+        return decision
+
+
+def _brief(d: dict[str, Any]) -> dict[str, Any]:
+    keys = ("sweep_id", "seq", "frame_count", "scores", "ranking", "best_place", "ratio",
+            "status", "safe", "confidence", "heading_deg", "timings_ms")
+    return {k: d.get(k) for k in keys if k in d}

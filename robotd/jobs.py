@@ -1,0 +1,334 @@
+"""The durable job queue: SQLite (WAL) under the state directory, after huey's storage.
+
+Jobs are ``learn`` (sweep to learn a place, params place/visit), ``localise`` (sweep to
+localise) and ``rotate`` (params angle_deg). States: queued -> running -> succeeded | failed |
+cancelled; a job found ``running`` when robotd starts was cut short by a crash or a reboot and
+becomes ``interrupted``, then is resumed (claimed again) or failed, per ``jobs.on_interrupted``.
+Every job moves the robot, so at most one is running at a time (the dequeue is exclusive).
+History is kept with results, pruned to the newest ``history_keep`` finished jobs.
+Times are seconds from an injectable clock (``time.time`` by default).
+"""
+
+from __future__ import annotations
+
+import json
+import sqlite3
+import threading
+import time
+import uuid
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+from robotd.errors import DatabaseError, JobError
+
+KINDS = ("learn", "localise", "rotate")
+STATES = ("queued", "running", "succeeded", "failed", "cancelled", "interrupted")
+FINISHED = ("succeeded", "failed", "cancelled")
+
+_SCHEMA = """
+CREATE TABLE IF NOT EXISTS jobs (
+    id INTEGER PRIMARY KEY AUTOINCREMENT,
+    kind TEXT NOT NULL,
+    params TEXT NOT NULL,
+    state TEXT NOT NULL,
+    created_s REAL NOT NULL,
+    started_s REAL,
+    finished_s REAL,
+    attempts INTEGER NOT NULL DEFAULT 0,
+    interruptions INTEGER NOT NULL DEFAULT 0,
+    cancel_requested INTEGER NOT NULL DEFAULT 0,
+    progress TEXT NOT NULL DEFAULT '{}',
+    result TEXT,
+    error TEXT
+);
+CREATE INDEX IF NOT EXISTS jobs_state ON jobs(state, id);
+"""
+
+
+@dataclass(frozen=True)
+class Job:
+    """One row of the queue. `progress` survives crashes (frames acknowledged, headings)."""
+
+    id: int
+    kind: str
+    params: dict[str, Any]
+    state: str
+    created_s: float
+    started_s: float | None = None
+    finished_s: float | None = None
+    attempts: int = 0
+    interruptions: int = 0
+    cancel_requested: bool = False
+    progress: dict[str, Any] = field(default_factory=dict)
+    result: dict[str, Any] | None = None
+    error: str | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def _row_to_job(row: sqlite3.Row) -> Job:
+    return Job(
+        id=row["id"],
+        kind=row["kind"],
+        params=json.loads(row["params"]),
+        state=row["state"],
+        created_s=row["created_s"],
+        started_s=row["started_s"],
+        finished_s=row["finished_s"],
+        attempts=row["attempts"],
+        interruptions=row["interruptions"],
+        cancel_requested=bool(row["cancel_requested"]),
+        progress=json.loads(row["progress"]),
+        result=json.loads(row["result"]) if row["result"] is not None else None,
+        error=row["error"],
+    )
+
+
+class JobStore:
+    """The queue in one SQLite file. Thread-safe (one connection behind a lock): the control
+    server's threads enqueue and cancel while the daemon loop claims and finishes."""
+
+    def __init__(
+        self,
+        path: str | Path,
+        clock: Callable[[], float] = time.time,
+        history_keep: int = 1000,
+    ) -> None:
+        self.path = Path(path)
+        self._clock = clock
+        self._history_keep = history_keep
+        self._lock = threading.Lock()
+        try:
+            if str(path) != ":memory:":
+                self.path.parent.mkdir(parents=True, exist_ok=True)
+            self._db = sqlite3.connect(str(path), isolation_level=None, check_same_thread=False)
+            self._db.row_factory = sqlite3.Row
+            self._db.execute("PRAGMA journal_mode=WAL")
+            # FULL: an acknowledged state change survives a power cut, not just a crash.
+            self._db.execute("PRAGMA synchronous=FULL")
+            self._db.execute("PRAGMA busy_timeout=5000")
+            self._db.executescript(_SCHEMA)
+        except sqlite3.Error as err:
+            raise DatabaseError(f"cannot open the job store {path}: {err}") from err
+
+    # --- helpers --------------------------------------------------------------------
+    def _tx(self, fn: Callable[[sqlite3.Connection], Any]) -> Any:
+        with self._lock:
+            try:
+                self._db.execute("BEGIN IMMEDIATE")
+                try:
+                    out = fn(self._db)
+                except BaseException:
+                    self._db.execute("ROLLBACK")
+                    raise
+                self._db.execute("COMMIT")
+                return out
+            except sqlite3.Error as err:
+                raise DatabaseError(f"job store {self.path}: {err}") from err
+
+    def _get(self, db: sqlite3.Connection, job_id: int) -> Job:
+        row = db.execute("SELECT * FROM jobs WHERE id = ?", (job_id,)).fetchone()
+        if row is None:
+            raise JobError(f"no job with id {job_id}")
+        return _row_to_job(row)
+
+    # --- API ------------------------------------------------------------------------
+    def enqueue(self, kind: str, params: dict[str, Any] | None = None) -> Job:
+        """Queue a job. Sweeps get a stable `sweep_id`, so a resumed job continues the same
+        sweep on the worker. Raises JobError for an unknown kind."""
+        if kind not in KINDS:
+            raise JobError(f"unknown job kind {kind!r}: expected one of {', '.join(KINDS)}")
+        params = dict(params or {})
+        if kind in ("learn", "localise"):
+            params.setdefault("sweep_id", uuid.uuid4().hex)
+
+        def fn(db: sqlite3.Connection) -> Job:
+            cur = db.execute(
+                "INSERT INTO jobs (kind, params, state, created_s) VALUES (?, ?, 'queued', ?)",
+                (kind, json.dumps(params), self._clock()),
+            )
+            return self._get(db, int(cur.lastrowid or 0))
+
+        return self._tx(fn)  # type: ignore[no-any-return]
+
+    def get(self, job_id: int) -> Job:
+        """The job `job_id`. Raises JobError when there is none."""
+        return self._tx(lambda db: self._get(db, job_id))  # type: ignore[no-any-return]
+
+    def list(self, limit: int = 50, states: tuple[str, ...] | None = None) -> list[Job]:
+        """The newest `limit` jobs, newest first, optionally only in `states`."""
+
+        def fn(db: sqlite3.Connection) -> list[Job]:
+            if states:
+                marks = ",".join("?" * len(states))
+                rows = db.execute(
+                    f"SELECT * FROM jobs WHERE state IN ({marks}) ORDER BY id DESC LIMIT ?",
+                    (*states, limit),
+                ).fetchall()
+            else:
+                rows = db.execute("SELECT * FROM jobs ORDER BY id DESC LIMIT ?", (limit,))
+            return [_row_to_job(r) for r in rows]
+
+        return self._tx(fn)  # type: ignore[no-any-return]
+
+    def running(self) -> Job | None:
+        jobs = self.list(limit=1, states=("running",))
+        return jobs[0] if jobs else None
+
+    def recover(self, on_interrupted: str = "resume") -> list[Job]:
+        """At start-up: every job left `running` by a crash becomes `interrupted`; with
+        on_interrupted == "fail" it is then failed with the reason. Returns those jobs."""
+
+        def fn(db: sqlite3.Connection) -> list[Job]:
+            ids = [r["id"] for r in db.execute("SELECT id FROM jobs WHERE state = 'running'")]
+            for job_id in ids:
+                db.execute(
+                    "UPDATE jobs SET state = 'interrupted', interruptions = interruptions + 1 "
+                    "WHERE id = ?",
+                    (job_id,),
+                )
+                if on_interrupted == "fail":
+                    job = self._get(db, job_id)
+                    done = job.progress.get("frames_acked", 0)
+                    db.execute(
+                        "UPDATE jobs SET state = 'failed', finished_s = ?, error = ? WHERE id = ?",
+                        (
+                            self._clock(),
+                            f"interrupted by a crash or reboot after {done} acknowledged "
+                            "frames (jobs.on_interrupted = fail)",
+                            job_id,
+                        ),
+                    )
+            return [self._get(db, i) for i in ids]
+
+        return self._tx(fn)  # type: ignore[no-any-return]
+
+    def claim_next(self) -> Job | None:
+        """Mark the next job running and return it: interrupted jobs first (they resume),
+        then the oldest queued one. None while a job runs or nothing waits."""
+
+        def fn(db: sqlite3.Connection) -> Job | None:
+            if db.execute("SELECT 1 FROM jobs WHERE state = 'running'").fetchone():
+                return None
+            row = db.execute(
+                "SELECT id FROM jobs WHERE state IN ('interrupted', 'queued') "
+                "ORDER BY state = 'queued', id LIMIT 1"
+            ).fetchone()
+            if row is None:
+                return None
+            db.execute(
+                "UPDATE jobs SET state = 'running', attempts = attempts + 1, error = NULL, "
+                "started_s = COALESCE(started_s, ?) WHERE id = ?",
+                (self._clock(), row["id"]),
+            )
+            return self._get(db, row["id"])
+
+        return self._tx(fn)  # type: ignore[no-any-return]
+
+    def set_progress(self, job_id: int, progress: dict[str, Any]) -> None:
+        """Replace the job's durable progress (committed before the call returns)."""
+        self._tx(
+            lambda db: db.execute(
+                "UPDATE jobs SET progress = ? WHERE id = ?", (json.dumps(progress), job_id)
+            )
+        )
+
+    def finish(
+        self,
+        job_id: int,
+        state: str,
+        result: dict[str, Any] | None = None,
+        error: str | None = None,
+    ) -> Job:
+        """End a running job as succeeded, failed or cancelled. Raises JobError otherwise."""
+        if state not in FINISHED:
+            raise JobError(f"cannot finish a job as {state!r}: expected one of {FINISHED}")
+
+        def fn(db: sqlite3.Connection) -> Job:
+            job = self._get(db, job_id)
+            if job.state in FINISHED:
+                return job  # already ended (e.g. cancelled by a stop); keep the first ending
+            db.execute(
+                "UPDATE jobs SET state = ?, finished_s = ?, result = ?, error = ? WHERE id = ?",
+                (
+                    state,
+                    self._clock(),
+                    json.dumps(result) if result is not None else None,
+                    error,
+                    job_id,
+                ),
+            )
+            self._prune(db)
+            return self._get(db, job_id)
+
+        return self._tx(fn)  # type: ignore[no-any-return]
+
+    def interrupt(self, job_id: int, reason: str | None = None) -> Job:
+        """Mark a running job interrupted (robotd is shutting down, or the worker is away);
+        it resumes like one a crash cut short. `reason` is kept in `error` meanwhile."""
+
+        def fn(db: sqlite3.Connection) -> Job:
+            db.execute(
+                "UPDATE jobs SET state = 'interrupted', interruptions = interruptions + 1, "
+                "error = ? WHERE id = ? AND state = 'running'",
+                (reason, job_id),
+            )
+            return self._get(db, job_id)
+
+        return self._tx(fn)  # type: ignore[no-any-return]
+
+    def cancel_all_waiting(self, reason: str) -> list[int]:
+        """Cancel every queued or interrupted job (a stop means: nothing moves next)."""
+
+        def fn(db: sqlite3.Connection) -> list[int]:
+            ids = [
+                r["id"]
+                for r in db.execute(
+                    "SELECT id FROM jobs WHERE state IN ('queued', 'interrupted') ORDER BY id"
+                )
+            ]
+            db.execute(
+                "UPDATE jobs SET state = 'cancelled', finished_s = ?, error = ? "
+                "WHERE state IN ('queued', 'interrupted')",
+                (self._clock(), reason),
+            )
+            return ids
+
+        return self._tx(fn)  # type: ignore[no-any-return]
+
+    def cancel(self, job_id: int) -> Job:
+        """Cancel a queued or interrupted job at once; a running one is asked to stop (the
+        executor sees `cancel_requested` between steps). Raises JobError for a finished job."""
+
+        def fn(db: sqlite3.Connection) -> Job:
+            job = self._get(db, job_id)
+            if job.state in FINISHED:
+                raise JobError(f"job {job_id} already {job.state}")
+            if job.state == "running":
+                db.execute("UPDATE jobs SET cancel_requested = 1 WHERE id = ?", (job_id,))
+            else:
+                db.execute(
+                    "UPDATE jobs SET state = 'cancelled', finished_s = ?, error = ? WHERE id = ?",
+                    (self._clock(), "cancelled before it ran", job_id),
+                )
+            return self._get(db, job_id)
+
+        return self._tx(fn)  # type: ignore[no-any-return]
+
+    def cancel_requested(self, job_id: int) -> bool:
+        return self.get(job_id).cancel_requested
+
+    def _prune(self, db: sqlite3.Connection) -> None:
+        db.execute(
+            "DELETE FROM jobs WHERE state IN ('succeeded', 'failed', 'cancelled') AND id NOT IN "
+            "(SELECT id FROM jobs WHERE state IN ('succeeded', 'failed', 'cancelled') "
+            "ORDER BY id DESC LIMIT ?)",
+            (self._history_keep,),
+        )
+
+    def close(self) -> None:
+        with self._lock:
+            self._db.close()

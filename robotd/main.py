@@ -1,0 +1,138 @@
+"""`robotd`: the robot daemon (systemd service). Usage::
+
+    robotd [--config /etc/robotd/robotd.toml] [--print-config]
+
+Start-up: settings (a typo or bad value exits 2 naming the key), logging, the job store,
+the devices (motors stopped), crash recovery, the control socket, then READY=1. SIGTERM and
+SIGINT only set flags; the loop stops the robot, marks a running job interrupted (it resumes
+at the next start), sends STOPPING=1 and exits 0.
+"""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+from types import FrameType
+from typing import Any
+
+import structlog
+import tomli_w
+
+from robotd import logs
+from robotd.control import ControlServer, EventBus, bus_log_processor
+from robotd.errors import ConfigError, RobotdError
+from robotd.notify import Heartbeat, Notifier, watchdog_interval_s
+from robotd.settings import Settings, effective_toml, load_settings
+
+log = structlog.get_logger("robotd")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="robotd", description="Visual place recognition daemon.")
+    p.add_argument("--config", help="TOML settings file (default /etc/robotd/robotd.toml)")
+    p.add_argument(
+        "--print-config", action="store_true", help="print the effective settings and exit"
+    )
+    return p
+
+
+def make_link(s: Settings) -> Any:
+    """The offload client from the settings (CURVE unless worker.insecure)."""
+    from offload.client import OffloadClient
+
+    kwargs: dict[str, Any] = {
+        "spool_dir": s.spool_dir,
+        "max_in_flight": s.worker.max_in_flight,
+        "insecure": s.worker.insecure,
+        "timeout_s": s.worker.reply_timeout_s,
+        "retries": s.worker.retries,
+    }
+    if not s.worker.insecure:
+        for key in ("server_public_key", "client_key"):
+            if not getattr(s.worker, key).is_file():
+                raise ConfigError(
+                    f"worker.{key}: {getattr(s.worker, key)} does not exist (make keys with "
+                    "`offload keys init DIR`, or set worker.insecure = true)"
+                )
+        kwargs["server_public_key"] = s.worker.server_public_key
+        kwargs["client_keys"] = s.worker.client_key
+    return OffloadClient(list(s.worker.endpoints), **kwargs)
+
+
+def run(s: Settings) -> int:
+    from hal.base import open_base
+    from hal.camera import open_camera
+    from robotd.daemon import Daemon
+    from robotd.jobs import JobStore
+
+    # Signals first: a SIGTERM while robotd is still connecting must end it cleanly too.
+    # The handler only sets flags (and e-stops through the daemon, one non-blocking write).
+    pending: list[str] = []
+    daemon: Daemon | None = None
+
+    def on_signal(signum: int, _frame: FrameType | None) -> None:
+        reason = f"signal {signal.Signals(signum).name}"
+        if daemon is None:
+            pending.append(reason)
+        else:
+            daemon.shutdown(reason)
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    notifier = Notifier()
+    heartbeat = Heartbeat(notifier, watchdog_interval_s(s.watchdog_s))
+    s.state_dir.mkdir(parents=True, exist_ok=True)
+    store = JobStore(s.jobs_db, history_keep=s.jobs.history_keep)
+    bus = _BUS
+    camera = open_camera(s.camera.url)
+    daemon = Daemon(s, store, bus, lambda: open_base(s.base.url), camera,
+                    lambda: make_link(s), heartbeat=heartbeat)
+    if pending:
+        daemon.shutdown(pending[0])
+    server = ControlServer(s.control_socket, daemon.handle, bus, s.control_group)
+
+    try:
+        notifier.status("connecting to the base and camera")
+        daemon.start()
+        server.start()
+        notifier.ready(f"listening on {s.control_socket}")
+        log.info("robotd_ready", control_socket=str(s.control_socket))
+        daemon.run(heartbeat)
+        notifier.stopping()
+        log.info("robotd_stopping")
+    finally:
+        server.close()
+        daemon.close()
+        store.close()
+        heartbeat.close()
+        notifier.close()
+    return 0
+
+
+_BUS = EventBus()
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        s = load_settings(args.config)
+    except ConfigError as err:
+        print(f"robotd: {err}", file=sys.stderr)
+        return 2
+    if args.print_config:
+        sys.stdout.write(tomli_w.dumps(effective_toml(s)))
+        return 0
+    logs.configure(s.log.format, s.log.level, extra=[bus_log_processor(_BUS)])
+    try:
+        return run(s)
+    except ConfigError as err:
+        log.error("robotd_config_error", error=str(err))
+        return 2
+    except RobotdError as err:
+        log.error("robotd_failed", error=str(err), error_type=type(err).__name__)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

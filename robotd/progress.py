@@ -1,0 +1,117 @@
+"""robotctl's live view of a job: a progress bar while the robot turns (frames done, current
+best place and its next-best/best ratio), then a table of the places' scores and the decision.
+With --json: one object per decision, then one for the finished job."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from collections.abc import Iterator
+from typing import Any
+
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.table import Table
+
+OK, FAILED, CANCELLED, TIMEOUT, NOT_SURE = 0, 1, 4, 5, 6
+
+
+def follow(
+    args: argparse.Namespace,
+    job: dict[str, Any],
+    stream: Iterator[dict[str, Any] | None],
+    deadline: float,
+) -> int:
+    """Show `job`'s events from `stream` until it ends or `deadline` (time.monotonic())."""
+    import time
+
+    job_id = job["id"]
+    total = int(job["params"].get("frames") or 0) or None
+    console = Console(stderr=False)
+    quiet = args.json
+    progress = Progress(
+        TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
+        TextColumn("{task.fields[best]}"), TimeElapsedColumn(),
+        console=console, transient=False, disable=quiet or job["kind"] == "rotate",
+    )
+    what = job["kind"] if job["kind"] != "learn" else f"learn {job['params'].get('place')}"
+    task = progress.add_task(f"job {job_id} {what}", total=total, best="")
+    decision: dict[str, Any] = {}
+    finished: dict[str, Any] | None = None
+    with progress:
+        for ev in stream:
+            if time.monotonic() > deadline:
+                break
+            if ev is None or _job_of(ev) != job_id:
+                continue
+            kind = ev["event"]
+            if kind == "sweep_started":
+                progress.update(task, total=ev["frames"], completed=ev.get("resumed_at", 0))
+            elif kind == "frame":
+                progress.update(task, completed=ev["seq"] + 1)
+            elif kind == "decision":
+                decision = ev
+                if quiet:
+                    print(json.dumps(ev), flush=True)
+                ratio = ev.get("ratio")
+                best = (f"best {ev.get('best_place')}  ratio "
+                        f"{'-' if ratio is None else f'{ratio:.2f}'}"
+                        f"{'  SAFE' if ev.get('safe') else ''}")
+                progress.update(task, best=best)
+            elif kind == "job_finished":
+                finished = ev["job"]
+                break
+    if finished is None:
+        print(json.dumps({"ok": False, "code": "timeout", "job_id": job_id}) if quiet
+              else f"robotctl: timed out waiting for job {job_id}; it goes on (robotctl jobs)")
+        return TIMEOUT
+    if quiet:
+        print(json.dumps({"event": "job_finished", "job": finished}), flush=True)
+    else:
+        _report(console, finished, decision)
+    if finished["state"] == "cancelled":
+        return CANCELLED
+    if finished["state"] != "succeeded":
+        return FAILED
+    if finished["kind"] == "localise":
+        d = (finished.get("result") or {}).get("decision") or decision
+        return OK if d.get("safe") or d.get("status") == "confident" else NOT_SURE
+    return OK
+
+
+def _job_of(ev: dict[str, Any]) -> int | None:
+    if "job_id" in ev:
+        return ev["job_id"]  # type: ignore[no-any-return]
+    job = ev.get("job")
+    return job.get("id") if isinstance(job, dict) else None
+
+
+def _report(console: Console, job: dict[str, Any], last: dict[str, Any]) -> None:
+    res = job.get("result") or {}
+    if job["state"] != "succeeded":
+        console.print(f"[bold red]job {job['id']} {job['state']}[/]: {job.get('error')}")
+        return
+    if job["kind"] == "rotate":
+        console.print(f"turned {res.get('turned_deg')} deg, heading {res.get('heading_deg')} deg")
+        return
+    if job["kind"] == "learn":
+        console.print(f"learnt {res.get('place')}/{res.get('visit')} from {res.get('frames')}"
+                      f" frames")
+        return
+    d = res.get("decision") or last
+    scores: dict[str, float] = d.get("scores") or {}
+    total = sum(scores.values()) or 1.0
+    t = Table("place", "score", "share", title="place scores")
+    for place in sorted(scores, key=lambda k: -scores[k]):
+        t.add_row(place, f"{scores[place]:.3f}", f"{100 * scores[place] / total:.1f}%")
+    console.print(t)
+    ratio = d.get("ratio")
+    heading = d.get("heading_deg")
+    console.print(
+        f"[bold]decision: {d.get('best_place')}[/] ({d.get('status')}, "
+        f"{'safe' if d.get('safe') else 'not safe'}), ratio "
+        f"{'-' if ratio is None else f'{ratio:.2f}'}, after {res.get('frames')} of "
+        f"{res.get('frames_planned')} frames"
+        f"{' (stopped early)' if res.get('stopped_early') else ''}"
+        + ("" if heading is None else f", heading {heading:.0f} deg vs the stored sweep")
+    )

@@ -1,0 +1,232 @@
+"""`robotctl`: drive robotd from a shell. Every command takes --json.
+
+    robotctl status
+    robotctl sweep [--learn PLACE [--visit V]] [--full]    live progress, then scores + decision
+    robotctl rotate DEG
+    robotctl stop                                           immediate, bypasses the queue
+    robotctl jobs [--limit N]
+    robotctl cancel ID
+    robotctl logs [--follow]
+
+Exit codes: 0 done; 1 the job failed or robotd refused the request; 2 usage; 3 robotd is not
+reachable; 4 the job was cancelled or stopped; 5 timed out waiting; 6 a localise sweep ended
+without a safe decision (the place is not known for sure).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from robotd.control import ControlClient
+
+OK, FAILED, USAGE, UNREACHABLE, CANCELLED, TIMEOUT, NOT_SURE = 0, 1, 2, 3, 4, 5, 6
+DEFAULT_SOCKET = "/run/robotd/control.sock"
+
+
+def build_parser() -> argparse.ArgumentParser:
+    top = argparse.ArgumentParser(add_help=False)
+    top.add_argument("--json", action="store_true", help="machine-readable output")
+    top.add_argument(
+        "--socket",
+        default=os.environ.get("ROBOTD_CONTROL_SOCKET", DEFAULT_SOCKET),
+        help=f"robotd's control socket (default $ROBOTD_CONTROL_SOCKET or {DEFAULT_SOCKET})",
+    )
+    # The same options after the command; SUPPRESS, so `robotctl --json status` keeps them.
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("--json", action="store_true", default=argparse.SUPPRESS,
+                        help="machine-readable output")
+    common.add_argument("--socket", default=argparse.SUPPRESS, help="robotd's control socket")
+    p = argparse.ArgumentParser(prog="robotctl", description="Drive robotd.", parents=[top])
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    sub.add_parser("status", parents=[common], help="daemon, base and current job")
+    sw = sub.add_parser("sweep", parents=[common], help="turn and localise (or learn a place)")
+    sw.add_argument("--learn", metavar="PLACE", help="learn PLACE instead of localising")
+    sw.add_argument("--visit", metavar="V", help="visit name for --learn (default: a timestamp)")
+    sw.add_argument("--full", action="store_true", help="turn all the way (no early stop)")
+    sw.add_argument("--frames", type=int, help="frames in the sweep (default: the setting)")
+    sw.add_argument("--no-wait", action="store_true", help="queue the job and return")
+    sw.add_argument("--timeout", type=float, default=900.0, help="seconds to wait (900)")
+    rot = sub.add_parser("rotate", parents=[common], help="turn on the spot by DEG (CCW +)")
+    rot.add_argument("deg", type=float)
+    rot.add_argument("--no-wait", action="store_true")
+    rot.add_argument("--timeout", type=float, default=120.0)
+    sub.add_parser("stop", parents=[common], help="stop the robot now, cancel waiting jobs")
+    jobs = sub.add_parser("jobs", parents=[common], help="the queue and its history")
+    jobs.add_argument("--limit", type=int, default=20)
+    can = sub.add_parser("cancel", parents=[common], help="cancel a job")
+    can.add_argument("id", type=int)
+    lg = sub.add_parser("logs", parents=[common], help="robotd's recent log lines")
+    lg.add_argument("--limit", type=int, default=50)
+    lg.add_argument("-f", "--follow", action="store_true", help="keep printing new lines")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return int(_COMMANDS[args.command](args))
+    except ConnectionError as err:
+        _err(args, "unreachable", str(err))
+        return UNREACHABLE
+    except TimeoutError as err:
+        _err(args, "timeout", f"robotd did not answer in time: {err}")
+        return TIMEOUT
+    except KeyboardInterrupt:
+        return 130
+
+
+def _err(args: argparse.Namespace, code: str, msg: str) -> None:
+    if args.json:
+        print(json.dumps({"ok": False, "code": code, "error": msg}))
+    else:
+        print(f"robotctl: {msg}", file=sys.stderr)
+
+
+def _request(args: argparse.Namespace, req: dict[str, Any]) -> dict[str, Any]:
+    with ControlClient(Path(args.socket)) as c:
+        return c.request(req)
+
+
+def _simple(args: argparse.Namespace, req: dict[str, Any], show: Any) -> int:
+    reply = _request(args, req)
+    if args.json:
+        print(json.dumps(reply))
+    elif reply.get("ok"):
+        show(reply)
+    else:
+        print(f"robotctl: {reply.get('error')}", file=sys.stderr)
+    return OK if reply.get("ok") else FAILED
+
+
+# --- commands -----------------------------------------------------------------------------
+def cmd_status(args: argparse.Namespace) -> int:
+    def show(r: dict[str, Any]) -> None:
+        b = r["base"]
+        job = r.get("job")
+        print(f"robotd: {r['state']}, up {r['uptime_s']:.0f} s, {r['queued']} waiting")
+        if job:
+            print(f"job {job['id']} {job['kind']} ({job['progress'].get('frames_sent', 0)} frames)")
+        print(f"base: {b['url']} heading {b['heading_deg']:.1f} deg, battery {b['battery_v']} V,"
+              f" {'moving' if b['moving'] else 'still'}, fault: {b['safety_fault'] or 'none'}")
+        print(f"camera: {r['camera']['url']}")
+        print(f"worker: {', '.join(r['worker']['endpoints'])}"
+              f"{' (INSECURE)' if r['worker']['insecure'] else ''}")
+        d = r.get("last_decision")
+        if d:
+            print(f"last decision: {d.get('best_place')} ratio {_fmt_ratio(d.get('ratio'))}"
+                  f" ({d.get('status')})")
+
+    return _simple(args, {"cmd": "status"}, show)
+
+
+def cmd_stop(args: argparse.Namespace) -> int:
+    def show(r: dict[str, Any]) -> None:
+        job = f", job {r['job_id']} stopped" if r.get("job_id") else ""
+        print(f"stopped{job}; cancelled waiting jobs: {r['cancelled'] or 'none'}")
+
+    return _simple(args, {"cmd": "stop"}, show)
+
+
+def cmd_jobs(args: argparse.Namespace) -> int:
+    def show(r: dict[str, Any]) -> None:
+        from rich.console import Console
+        from rich.table import Table
+
+        t = Table("id", "kind", "state", "what", "frames", "result")
+        for j in r["jobs"]:
+            p, res = j["params"], j.get("result") or {}
+            what = p.get("place") and f"{p['place']}/{p.get('visit')}" or (
+                f"{p['angle_deg']:+.0f} deg" if "angle_deg" in p else ("full" if p.get("full") else "")
+            )
+            dec = res.get("decision") or {}
+            out = j.get("error") or (dec and f"{dec.get('best_place')} ({dec.get('status')})") or ""
+            t.add_row(str(j["id"]), j["kind"], j["state"], what,
+                      str(res.get("frames", j["progress"].get("frames_sent", ""))), str(out))
+        Console().print(t)
+
+    return _simple(args, {"cmd": "jobs", "limit": args.limit}, show)
+
+
+def cmd_cancel(args: argparse.Namespace) -> int:
+    return _simple(args, {"cmd": "cancel", "id": args.id},
+                   lambda r: print(f"job {r['job']['id']}: {r['job']['state']}"
+                                   f"{' (stopping)' if r['job']['cancel_requested'] else ''}"))
+
+
+def cmd_logs(args: argparse.Namespace) -> int:
+    def line(e: dict[str, Any]) -> str:
+        if args.json:
+            return json.dumps(e)
+        extra = " ".join(f"{k}={v}" for k, v in e.items()
+                         if k not in ("event", "message", "time_s", "timestamp", "level"))
+        ts = time.strftime("%H:%M:%S", time.localtime(e.get("time_s", 0)))
+        return f"{ts} {e.get('level', ''):7} {e.get('message', '')} {extra}"
+
+    with ControlClient(Path(args.socket)) as c:
+        reply = c.request({"cmd": "logs", "limit": args.limit})
+        if not reply.get("ok"):
+            _err(args, "failed", str(reply.get("error")))
+            return FAILED
+        for e in reply["lines"]:
+            print(line(e), flush=True)
+        if args.follow:
+            for e in c.events(timeout_s=1.0):
+                if e is not None and e.get("event") == "log":
+                    print(line(e), flush=True)
+    return OK
+
+
+def cmd_rotate(args: argparse.Namespace) -> int:
+    return _submit(args, {"cmd": "rotate", "angle_deg": args.deg})
+
+
+def cmd_sweep(args: argparse.Namespace) -> int:
+    if args.visit and not args.learn:
+        print("robotctl: --visit needs --learn PLACE", file=sys.stderr)
+        return USAGE
+    req: dict[str, Any] = {"cmd": "sweep", "full": args.full, "frames": args.frames}
+    if args.learn:
+        req.update(place=args.learn, visit=args.visit)
+    return _submit(args, req)
+
+
+def _submit(args: argparse.Namespace, req: dict[str, Any]) -> int:
+    """Queue a job; unless --no-wait, follow its events to the end."""
+    if args.no_wait:
+        return _simple(args, req, lambda r: print(f"queued job {r['job']['id']}"))
+    # Subscribe before queueing, so no event of the job is missed.
+    with ControlClient(Path(args.socket)) as events:
+        events.subscribe()
+        stream = events.events(timeout_s=0.5)
+        reply = _request(args, req)
+        if not reply.get("ok"):
+            _err(args, reply.get("code", "failed"), str(reply.get("error")))
+            return FAILED
+        job = reply["job"]
+        from robotd.progress import follow
+
+        return follow(args, job, stream, time.monotonic() + args.timeout)
+
+
+def _fmt_ratio(r: float | None) -> str:
+    return "-" if r is None else f"{r:.2f}"
+
+
+_COMMANDS = {
+    "status": cmd_status,
+    "sweep": cmd_sweep,
+    "rotate": cmd_rotate,
+    "stop": cmd_stop,
+    "jobs": cmd_jobs,
+    "cancel": cmd_cancel,
+    "logs": cmd_logs,
+}
+
+if __name__ == "__main__":
+    sys.exit(main())

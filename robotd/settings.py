@@ -1,0 +1,208 @@
+"""robotd's settings: a TOML file plus ROBOTD_... environment variables (pydantic-settings).
+
+Precedence, highest first: environment (``ROBOTD_SWEEP__STEP_DEG=5``, ``__`` nests), the TOML
+file (``/etc/robotd/robotd.toml`` by default, ``robotd --config FILE`` to override), defaults.
+Every model forbids unknown keys, so a typo stops start-up with a ConfigError naming the key.
+Built once in ``main()`` and passed down; nothing else reads the environment.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic_settings import (
+    BaseSettings,
+    PydanticBaseSettingsSource,
+    SettingsConfigDict,
+    TomlConfigSettingsSource,
+)
+
+from robotd.errors import ConfigError
+
+DEFAULT_CONFIG = Path("/etc/robotd/robotd.toml")
+ENV_PREFIX = "ROBOTD_"
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class BaseSettingsSection(_Section):
+    """The mobile base (hal.base URL)."""
+
+    url: str = "arcos:///dev/ttyS0?baud=auto"
+    connect_timeout_s: float = Field(10.0, gt=0)
+    rotate_timeout_s: float = Field(15.0, gt=0)
+    tolerance_deg: float = Field(1.5, gt=0, le=10)
+
+
+class CameraSection(_Section):
+    """The camera (hal.camera URL) and how frames are encoded for the worker."""
+
+    url: str = "v4l2:///dev/video0?width=640&height=480"
+    open_timeout_s: float = Field(5.0, gt=0)
+    grab_timeout_s: float = Field(2.0, gt=0)
+    jpeg_quality: int = Field(90, ge=10, le=100)
+
+
+class WorkerSection(_Section):
+    """The offload worker(s): ZeroMQ endpoints and CURVE keys (secure unless `insecure`)."""
+
+    endpoints: list[str] = Field(default_factory=lambda: ["tcp://127.0.0.1:5555"], min_length=1)
+    # From `offload keys init DIR`: DIR/worker.key (the worker's public key) and
+    # DIR/robot.key_secret (this robot's pair). Not read with insecure = true.
+    server_public_key: Path = Path("/etc/robotd/keys/worker.key")
+    client_key: Path = Path("/etc/robotd/keys/robot.key_secret")
+    insecure: bool = False
+    max_in_flight: int = Field(4, ge=1, le=64)
+    reply_timeout_s: float = Field(5.0, gt=0)  # no reply that long: reconnect and resend
+    retries: int = Field(3, ge=0, le=100)  # reconnects in a row before the worker is "down"
+    decision_timeout_s: float = Field(60.0, gt=0)  # the end of a sweep (a learn stores it)
+    spool_dir: Path | None = None  # default: <state_dir>/spool
+
+
+class SweepSection(_Section):
+    """Sweep defaults. Early stop follows the worker's `safe` flag; robotd adds no rule."""
+
+    step_deg: float = Field(10.0, gt=0, le=90)
+    frames: int = Field(36, ge=1, le=360)
+    settle_s: float = Field(0.3, ge=0, le=10)
+    early_stop: bool = True
+    min_frames: int = Field(3, ge=1)
+    require_safe: bool = True  # stop only on the worker's safe flag (the thesis' ratio < 0.6)
+
+    @model_validator(mode="after")
+    def _min_frames_fit(self) -> SweepSection:
+        if self.min_frames > self.frames:
+            raise ValueError(f"min_frames ({self.min_frames}) exceeds frames ({self.frames})")
+        return self
+
+
+class JobsSection(_Section):
+    """The durable job queue."""
+
+    # What a job found running after a crash becomes: resumed from its last acknowledged frame,
+    # or failed with a clear reason.
+    on_interrupted: Literal["resume", "fail"] = "resume"
+    history_keep: int = Field(1000, ge=10)
+    poll_s: float = Field(0.2, gt=0, le=5)
+    # A job whose worker is unreachable waits (interrupted) and is retried; after this many
+    # tries it fails. Spooled frames are kept between tries, so a lost network costs no work.
+    max_attempts: int = Field(5, ge=1)
+    retry_after_s: float = Field(10.0, ge=0)
+
+
+class LogSection(_Section):
+    format: Literal["auto", "json", "console"] = "auto"
+    level: Literal["debug", "info", "warning", "error"] = "info"
+
+
+class Settings(BaseSettings):
+    """Everything robotd needs. See docs/robotd.md for each key."""
+
+    model_config = SettingsConfigDict(
+        env_prefix=ENV_PREFIX,
+        env_nested_delimiter="__",
+        extra="forbid",
+        frozen=True,
+        case_sensitive=False,
+    )
+
+    state_dir: Path = Path("/var/lib/robotd")
+    control_socket: Path = Path("/run/robotd/control.sock")
+    control_group: str | None = "robotd"  # socket group; None keeps the process's group
+    watchdog_s: float = Field(0.0, ge=0)  # 0: use WATCHDOG_USEC from systemd if set
+    base: BaseSettingsSection = BaseSettingsSection()
+    camera: CameraSection = CameraSection()
+    worker: WorkerSection = WorkerSection()
+    sweep: SweepSection = SweepSection()
+    jobs: JobsSection = JobsSection()
+    log: LogSection = LogSection()
+
+    @classmethod
+    def settings_customise_sources(
+        cls,
+        settings_cls: type[BaseSettings],
+        init_settings: PydanticBaseSettingsSource,
+        env_settings: PydanticBaseSettingsSource,
+        dotenv_settings: PydanticBaseSettingsSource,
+        file_secret_settings: PydanticBaseSettingsSource,
+    ) -> tuple[PydanticBaseSettingsSource, ...]:
+        sources: list[PydanticBaseSettingsSource] = [init_settings, env_settings]
+        toml_file = settings_cls.model_config.get("toml_file")
+        if toml_file:
+            sources.append(TomlConfigSettingsSource(settings_cls, toml_file=toml_file))
+        return tuple(sources)
+
+    @property
+    def spool_dir(self) -> Path:
+        return self.worker.spool_dir or self.state_dir / "spool"
+
+    @property
+    def jobs_db(self) -> Path:
+        return self.state_dir / "jobs.sqlite"
+
+
+def _describe(err: ValidationError, origin: str) -> str:
+    lines = []
+    for e in err.errors():
+        key = ".".join(str(p) for p in e["loc"]) or "(top level)"
+        msg = e["msg"]
+        if e["type"] == "extra_forbidden":
+            msg = "unknown key (typo?)"
+        lines.append(f"{key}: {msg}")
+    return f"invalid settings ({origin}): " + "; ".join(lines)
+
+
+def _check_env_keys() -> None:
+    # pydantic-settings silently ignores unknown top-level ROBOTD_* variables; a typo there
+    # must stop start-up like one in the file does.
+    known = {name.upper() for name in Settings.model_fields}
+    for name in os.environ:
+        if name.upper().startswith(ENV_PREFIX):
+            head = name[len(ENV_PREFIX) :].split("__", 1)[0].upper()
+            if head not in known:
+                raise ConfigError(
+                    f"invalid settings (environment): {name}: unknown key (typo?); "
+                    f"known: {', '.join(sorted(ENV_PREFIX + k for k in known))}"
+                )
+
+
+def load_settings(config: str | os.PathLike[str] | None = None, **overrides: Any) -> Settings:
+    """The effective settings from `config` (default /etc/robotd/robotd.toml, skipped when
+    absent), the environment and `overrides`. Raises ConfigError naming the bad key."""
+    _check_env_keys()
+    explicit = config is not None
+    path = Path(config) if explicit else DEFAULT_CONFIG
+    if explicit and not path.is_file():
+        raise ConfigError(f"config file {path} does not exist")
+    toml_file = path if path.is_file() else None
+    origin = f"{toml_file} and {ENV_PREFIX}* environment" if toml_file else "environment"
+    cls = type(
+        "Settings",
+        (Settings,),
+        {"model_config": {**Settings.model_config, "toml_file": toml_file}, "__doc__": None},
+    )
+    try:
+        settings = cls(**overrides)
+    except ValidationError as err:
+        raise ConfigError(_describe(err, origin)) from err
+    except ValueError as err:  # tomllib.TOMLDecodeError is a ValueError
+        raise ConfigError(f"cannot read settings ({origin}): {err}") from err
+    return settings
+
+
+def effective_toml(settings: Settings) -> dict[str, Any]:
+    """The settings as a TOML-ready dict (None dropped: TOML has no null)."""
+
+    def clean(v: Any) -> Any:
+        if isinstance(v, dict):
+            return {k: clean(x) for k, x in v.items() if x is not None}
+        if isinstance(v, list):
+            return [clean(x) for x in v]
+        return v
+
+    return clean(settings.model_dump(mode="json"))  # type: ignore[no-any-return]

@@ -1,0 +1,131 @@
+"""The durable job queue: states, exclusivity, recovery after a crash, history."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from robotd.errors import JobError
+from robotd.jobs import JobStore
+
+
+@pytest.fixture
+def store(tmp_path: Path) -> JobStore:
+    s = JobStore(tmp_path / "jobs.sqlite", history_keep=10)
+    yield s
+    s.close()
+
+
+def test_enqueue_starts_queued(store: JobStore) -> None:
+    """A new job is queued."""
+    assert "queued" == store.enqueue("localise").state
+
+
+def test_sweeps_get_a_sweep_id(store: JobStore) -> None:
+    """A sweep job gets a stable sweep id at enqueue."""
+    job = store.enqueue("learn", {"place": "P", "visit": "A"})
+    assert job.params["sweep_id"] == store.get(job.id).params["sweep_id"]
+
+
+def test_unknown_kind_is_refused(store: JobStore) -> None:
+    """An unknown job kind is a JobError."""
+    with pytest.raises(JobError):
+        store.enqueue("dance")
+
+
+def test_one_motion_job_at_a_time(store: JobStore) -> None:
+    """While one job runs, no other is claimed."""
+    store.enqueue("rotate", {"angle_deg": 10})
+    store.enqueue("rotate", {"angle_deg": 20})
+    store.claim_next()
+    assert store.claim_next() is None
+
+
+def test_fifo_order(store: JobStore) -> None:
+    """Jobs are claimed oldest first."""
+    a = store.enqueue("rotate", {"angle_deg": 10})
+    store.enqueue("rotate", {"angle_deg": 20})
+    assert a.id == store.claim_next().id  # type: ignore[union-attr]
+
+
+def test_finish_keeps_the_result(store: JobStore) -> None:
+    """A finished job keeps its result in the history."""
+    job = store.enqueue("rotate", {"angle_deg": 10})
+    store.claim_next()
+    store.finish(job.id, "succeeded", {"turned_deg": 9.8})
+    assert {"turned_deg": 9.8} == store.get(job.id).result
+
+
+def test_running_job_becomes_interrupted_after_a_crash(tmp_path: Path) -> None:
+    """Reopening the store after a crash marks the running job interrupted."""
+    path = tmp_path / "jobs.sqlite"
+    s1 = JobStore(path)
+    job = s1.enqueue("localise")
+    s1.claim_next()
+    s1.set_progress(job.id, {"frames_sent": 7})
+    # No close: the process "died". A new store on the same file recovers.
+    s2 = JobStore(path)
+    s2.recover("resume")
+    assert ("interrupted", 7) == (s2.get(job.id).state, s2.get(job.id).progress["frames_sent"])
+
+
+def test_interrupted_job_is_resumed_first(tmp_path: Path) -> None:
+    """An interrupted job is claimed before older queued ones."""
+    s = JobStore(tmp_path / "jobs.sqlite")
+    s.enqueue("rotate", {"angle_deg": 1})
+    s.claim_next()
+    later = s.enqueue("rotate", {"angle_deg": 2})
+    s.recover("resume")
+    s.enqueue("rotate", {"angle_deg": 3})
+    first = s.claim_next()
+    assert (1, "running", 2) == (first.id, first.state, first.attempts)  # type: ignore[union-attr]
+    assert later.id == 2
+
+
+def test_interrupted_job_fails_clearly_when_configured(tmp_path: Path) -> None:
+    """With on_interrupted = fail the crashed job is failed with a reason."""
+    s = JobStore(tmp_path / "jobs.sqlite")
+    job = s.enqueue("localise")
+    s.claim_next()
+    s.recover("fail")
+    got = s.get(job.id)
+    assert ("failed", True) == (got.state, "interrupted by a crash" in (got.error or ""))
+
+
+def test_cancel_queued_is_immediate(store: JobStore) -> None:
+    """Cancelling a queued job ends it at once."""
+    job = store.enqueue("localise")
+    assert "cancelled" == store.cancel(job.id).state
+
+
+def test_cancel_running_requests_a_stop(store: JobStore) -> None:
+    """Cancelling a running job flags it for the executor."""
+    job = store.enqueue("localise")
+    store.claim_next()
+    assert (True, "running") == (store.cancel(job.id).cancel_requested, store.get(job.id).state)
+
+
+def test_cancel_finished_is_an_error(store: JobStore) -> None:
+    """A finished job cannot be cancelled."""
+    job = store.enqueue("localise")
+    store.cancel(job.id)
+    with pytest.raises(JobError, match="already cancelled"):
+        store.cancel(job.id)
+
+
+def test_history_is_pruned(store: JobStore) -> None:
+    """Only the newest history_keep finished jobs are kept."""
+    for _ in range(15):
+        j = store.enqueue("rotate", {"angle_deg": 1})
+        store.claim_next()
+        store.finish(j.id, "succeeded", {})
+    assert 10 == len(store.list(limit=100))
+
+
+def test_shutdown_interrupt_leaves_job_to_resume(store: JobStore) -> None:
+    """A job interrupted by shutdown is claimed again next."""
+    job = store.enqueue("localise")
+    store.claim_next()
+    store.interrupt(job.id)
+    assert job.id == store.claim_next().id  # type: ignore[union-attr]
