@@ -35,16 +35,21 @@ def _robotctl(sock: Path, *args: str, timeout_s: float = 300.0) -> int:
     return subprocess.run(cmd, timeout=timeout_s, check=False).returncode
 
 
-def teach(stack: Stack, endpoint: str, places: list, visits: list[str], console: Console) -> None:
-    """Learn sweeps through robotd on the sim base, one robotd per place and visit."""
+def teach(stack: Stack, endpoint: str, places: list, visits: list[str], console: Console,
+          rng: random.Random) -> dict[tuple[str, str], float]:
+    """Learn sweeps through robotd on the sim base, one robotd per place and visit.
+    Returns the world heading each learn sweep started at (its stored frame's 0)."""
+    starts: dict[tuple[str, str], float] = {}
     for place in places:
         ref = place.panoramas[0]
         for pano in place.panoramas:
             if pano.id not in visits:
                 continue
             dx, dy = pano.x_m - ref.x_m, pano.y_m - ref.y_m
+            start = round(rng.uniform(0, 360), 1)
+            starts[(place.id, pano.id)] = start
             base = (f"sim://?world=demo&place={place.id}&x={dx:.3f}&y={dy:.3f}"
-                    f"&heading={random.uniform(0, 360):.1f}&speed=6&robot=sim")
+                    f"&heading={start:.1f}&speed=6&robot=sim")
             cfg = stack.robotd_config("robotd-learn", base, "sim://?robot=sim", endpoint,
                                       sweep=FAST_SWEEP)
             sock = stack.robotd(cfg, name="robotd-learn")
@@ -54,6 +59,7 @@ def teach(stack: Stack, endpoint: str, places: list, visits: list[str], console:
             if rc != 0:
                 raise SystemExit(f"learn sweep of {place.id}/{pano.id} failed (exit {rc}); "
                                  f"see {stack.root / 'robotd-learn.log'}")
+    return starts
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -77,7 +83,7 @@ def main(argv: list[str] | None = None) -> int:
                       f"{len(places)} places")
         endpoint = stack.worker(tmp / "places.sqlite", free_port())
         console.print(f"offload worker on {endpoint} (CURVE keys in {tmp / 'keys'})")
-        teach(stack, endpoint, places, args.visits.split(","), console)
+        starts = teach(stack, endpoint, places, args.visits.split(","), console, rng)
 
         place = rng.choice(places)
         a, b = rng.sample(place.panoramas, 2) if len(place.panoramas) > 1 else (place.panoramas[0],) * 2
@@ -97,8 +103,19 @@ def main(argv: list[str] | None = None) -> int:
         decision = (job.get("result") or {}).get("decision") or {}
         answer = decision.get("best_place")
         verdict = "[green]right[/]" if answer == place.id else "[red]wrong[/]"
-        console.print(f"truth: {place.id} at ({x:+.2f}, {y:+.2f}) m, heading {heading:.0f} deg; "
-                      f"robotd says {answer} -> {verdict} (robotctl exit {rc})")
+        console.print(f"truth: {place.id} at ({x:+.2f}, {y:+.2f}) m, start heading "
+                      f"{heading:.0f} deg; robotd says {answer} -> {verdict} (robotctl exit {rc})")
+        taught = [v for (p_, v) in starts if p_ == place.id]
+        if answer == place.id and decision.get("heading_deg") is not None and len(taught) == 1:
+            # where the robot truly faces now (the emulator's pose file), in the frame of
+            # the sweep it was taught with (0 = that sweep's start)
+            from hal.sim_pose import FilePoseSource
+
+            now = FilePoseSource(pose).true_pose().heading_deg
+            true = (now - starts[(place.id, taught[0])]) % 360.0
+            err = (float(decision["heading_deg"]) - true + 180.0) % 360.0 - 180.0
+            console.print(f"heading: {float(decision['heading_deg']):.0f} deg in the stored "
+                          f"sweep's frame, truth {true:.0f} deg (error {err:+.1f} deg)")
         return 0 if answer == place.id else 1
     finally:
         stack.close()
