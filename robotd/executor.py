@@ -3,7 +3,7 @@
 A sweep turns by the step, lets the robot settle, grabs a frame taken after the turn,
 encodes it as JPEG and hands it to the offload client (which spools it durably, then sends).
 Decisions are read between steps; a localise sweep stops as soon as the worker's decision is
-``safe`` (the worker owns the rule: the thesis' next-best/best ratio under 0.6) once
+``safe`` (the worker owns the rule: its vision configuration's decide settings) once
 ``sweep.min_frames`` frames are in, unless the job asks for the full turn. Learn sweeps always
 take every frame. Motion stops on e-stop, stall or bumper (the base raises SafetyStopError),
 on ``robotctl stop`` (the abort event) and at the end; the daemon also stops it on any error.

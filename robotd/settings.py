@@ -72,7 +72,7 @@ class SweepSection(_Section):
     settle_s: float = Field(0.3, ge=0, le=10)
     early_stop: bool = True
     min_frames: int = Field(3, ge=1)
-    require_safe: bool = True  # stop only on the worker's safe flag (the thesis' ratio < 0.6)
+    require_safe: bool = True  # stop only on the worker's safe flag (its decision rule)
 
     @model_validator(mode="after")
     def _min_frames_fit(self) -> SweepSection:
