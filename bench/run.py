@@ -70,7 +70,7 @@ def main() -> int:
     else:
         console.print(f"[yellow]skipping the ZInD benchmarks: no ZInD at {zind} "
                       "(set PLACEREC_ZIND)[/yellow]")
-    bench(dataset("demo", "demo", "real", (640, 480)), "demo-real", ["loo"])
+    bench(dataset("demo", "demo", "real", (320, 240)), "demo-real", ["loo"])
     done["demo-real"] = time.perf_counter() - started
     for module in ("bench.parallax", "bench.offload_bench"):
         subprocess.run([sys.executable, "-m", module], check=True)

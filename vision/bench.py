@@ -42,11 +42,12 @@ class Corpus:
     visits: list[VisitDir]
     features: dict[tuple[str, str], list[Features]]
     records: dict[tuple[str, str], list[SetRecord]]
-    extract_ms: float  # mean per frame
+    extract_ms: float  # mean per frame, frames extracted one after another
 
 
 def load_corpus(root: str | Path, config: VisionConfig, workers: int = 2,
-                progress: Callable[[int, int], None] | None = None) -> Corpus:
+                progress: Callable[[int, int], None] | None = None,
+                timed_frames: int = 36) -> Corpus:
     visits = scan(root, int(config.score.step_deg))
     jobs = [(v, h, p) for v in visits for h, p in v.frames]
 
@@ -56,14 +57,17 @@ def load_corpus(root: str | Path, config: VisionConfig, workers: int = 2,
             raise DatasetError(f"{job[2]}: not a decodable image")
         return extract(img, config.extract)
 
+    # The first frames one after another, as a worker extracts them: the per-frame time
+    # that matching time is compared with. The rest in parallel.
+    n_timed = min(timed_frames, len(jobs))
     t0 = time.perf_counter()
-    feats: list[Features] = []
+    feats: list[Features] = [one(job) for job in jobs[:n_timed]]
+    extract_ms = (time.perf_counter() - t0) * 1e3 / max(1, n_timed)
     with ThreadPoolExecutor(workers) as pool:
-        for i, f in enumerate(pool.map(one, jobs)):
+        for f in pool.map(one, jobs[n_timed:]):
             feats.append(f)
             if progress:
-                progress(i + 1, len(jobs))
-    extract_ms = (time.perf_counter() - t0) * 1e3 * workers / max(1, len(jobs))
+                progress(len(feats), len(jobs))
     by_visit: dict[tuple[str, str], list[Features]] = {}
     for (v, _, _), f in zip(jobs, feats, strict=True):
         by_visit.setdefault((v.place, v.visit), []).append(f)
@@ -175,6 +179,9 @@ def run_protocol(corpus: Corpus, config: VisionConfig, protocol: str,
         db_rows = build_model([r for rs in corpus.records.values() for r in rs], cfgs[p]).desc.shape[0]
         summary = summarise(results[p], corpus, db_rows)
         summary["match_ms_per_frame"] = float(np.mean(match_ms[p])) if match_ms[p] else None
+        if summary["match_ms_per_frame"] is not None and corpus.extract_ms > 0:
+            # the worker's per-frame time (extract + match + score) over extraction alone
+            summary["worker_over_extract"] = 1.0 + summary["match_ms_per_frame"] / corpus.extract_ms
         runs.append({"protocol": protocol, "pruned": p, "folds": per_fold[p],
                      "queries": results[p], "summary": summary})
     return runs
