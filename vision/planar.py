@@ -100,6 +100,11 @@ class PlanarAccumulator:
         return self.windowed().reshape(self.acc.shape[0], -1).max(axis=1)
 
     def best_theta_deg(self, visit: int) -> float:
+        """The turn with the most votes, refined between bins by a parabola through the
+        peak and its neighbours (the bins are 2 degrees wide)."""
         w = self.windowed()[visit]
-        t, _ = np.unravel_index(int(np.argmax(w)), w.shape)
-        return float(t * 360.0 / THETA_BINS)
+        t, p = np.unravel_index(int(np.argmax(w)), w.shape)
+        left, centre, right = w[(t - 1) % THETA_BINS, p], w[t, p], w[(t + 1) % THETA_BINS, p]
+        curve = left - 2.0 * centre + right
+        shift = 0.5 * (left - right) / curve if curve < 0 else 0.0
+        return float(((t + shift) * 360.0 / THETA_BINS) % 360.0)
