@@ -98,7 +98,8 @@ def _default() -> VisionConfig:
     return VisionConfig(
         name="default",
         extract=ExtractConfig(upright=True),
-        score=ScoreConfig(model="votes"),
+        # the thesis's pruning: same ZInD results, 21% fewer rows to match
+        score=ScoreConfig(model="votes", use_pruned=True),
         votes=VoteConfig(geometry="planar"),
         # chosen on the odd-numbered ZInD rooms with margin, reported on the even ones
         # (docs/bench.md): the loosest rule without a confident mistake there was ratio

@@ -12,7 +12,7 @@ Two modes:
   its visits stand at the reference panorama (rotation only, truth says so).
 
 Each visit folder also gets ``truth.json``: where the visit truly stood (offset from the
-place's reference panorama, world axes, metres) and the true heading of every frame in
+place's reference panorama, world axes, metres; and `world_x_m`, `world_y_m` absolute) and the true heading of every frame in
 the reference panorama's frame (``start_heading_deg``, ``headings_deg``), so a benchmark
 can measure heading error. File names are the nominal headings in the visit's own frame.
 DATASET/dataset.json summarises the run.
@@ -216,6 +216,9 @@ def _render_visit(
         "frame": f"reference panorama {ref.id!r} of the place (heading 0 = its middle column)",
         "x_m": round(visit.dx_m, 4),
         "y_m": round(visit.dy_m, 4),
+        # absolute world position, so a benchmark can tell which taught viewpoint is nearest
+        "world_x_m": round(ref.x_m + visit.dx_m, 4),
+        "world_y_m": round(ref.y_m + visit.dy_m, 4),
         "start_heading_deg": visit.plan.start_heading_deg,
         "headings_deg": visit.plan.headings_deg,
         "pitch_deg": visit.plan.pitch_deg,

@@ -1,0 +1,39 @@
+"""Fixtures: the embedded demo world, a small world made from two of its places, and the
+ZInD tour imported as a world (skipped where ../shared/data/zind is absent)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from hal.world.manifest import World, WorldManifest, load_world, save_world
+from hal.world.zind import import_zind, zind_dir
+
+
+@pytest.fixture(scope="session")
+def demo() -> World:
+    return load_world("demo")
+
+
+@pytest.fixture()
+def small_world(tmp_path: Path, demo: World) -> World:
+    """Two demo places (kitchen, hallway) with two panoramas each, by absolute path."""
+    places = []
+    for pid in ("kitchen", "hallway"):
+        place = demo.place(pid)
+        panos = [p.model_copy(update={"file": str(demo.pano_path(p))}) for p in place.panoramas[:2]]
+        places.append(place.model_copy(update={"panoramas": panos}))
+    root = tmp_path / "small"
+    save_world(root, WorldManifest(name="small", places=places))
+    return load_world(root)
+
+
+@pytest.fixture(scope="session")
+def zind(tmp_path_factory: pytest.TempPathFactory) -> World:
+    zdir = zind_dir()
+    if not (zdir / "zind_data.json").is_file():
+        pytest.skip(f"ZInD not found at {zdir} (set PLACEREC_ZIND)")
+    out = tmp_path_factory.mktemp("zind_world")
+    import_zind(zdir, out)
+    return load_world(out)

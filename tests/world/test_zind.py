@@ -1,0 +1,64 @@
+"""The ZInD importer: places, frames and the parallax check on real same-room pairs."""
+
+from __future__ import annotations
+
+import csv
+
+import pytest
+
+from bench.parallax import Verifier, measure_pair
+from hal.world.manifest import World
+from hal.world.render import CameraModel, ViewRenderer
+from hal.world.zind import zind_dir
+
+pytestmark = pytest.mark.zind
+
+
+def test_every_partial_room_is_a_place(zind: World) -> None:
+    """19 partial rooms become 19 places, 9 of them with two or more panoramas."""
+    assert (19, 9) == (len(zind.places), sum(len(p.panoramas) > 1 for p in zind.places))
+
+
+def test_positions_are_the_floor_plan_mirrored_to_a_right_handed_frame(zind: World) -> None:
+    """Each panorama stands at ZInD's (x, -y) in metres (pano_positions.csv)."""
+    rows = list(csv.DictReader((zind_dir() / "pano_positions.csv").open()))
+    want = {(r["partial_room"], r["pano"]): (float(r["x_m"]), -float(r["y_m"])) for r in rows}
+    got = {
+        (pl.id, p.id): (round(p.x_m, 3), round(p.y_m, 3))
+        for pl in zind.places
+        for p in pl.panoramas
+    }
+    assert {
+        k: (pytest.approx(x, abs=2e-3), pytest.approx(y, abs=2e-3)) for k, (x, y) in want.items()
+    } == got
+
+
+def test_reference_is_the_primary_panorama(zind: World) -> None:
+    """The first panorama of each place is ZInD's primary one."""
+    rows = list(csv.DictReader((zind_dir() / "pano_positions.csv").open()))
+    primary = {r["partial_room"]: r["pano"] for r in rows if r["is_primary"] == "True"}
+    assert primary == {pl.id: pl.reference.id for pl in zind.places}
+
+
+def test_yaw_is_minus_90_minus_the_floor_plan_rotation(zind: World) -> None:
+    """Each panorama's middle column looks at world azimuth -90 - rotation (mirrored frame)."""
+    rows = list(csv.DictReader((zind_dir() / "pano_positions.csv").open()))
+    want = {
+        r["pano"]: round((-90.0 - float(r["rotation_deg"]) + 180.0) % 360.0 - 180.0, 1)
+        for r in rows
+    }
+    assert want == {p.id: round(p.yaw_deg, 1) for pl in zind.places for p in pl.panoramas}
+
+
+def test_moving_towards_b_matches_b_better(zind: World) -> None:
+    """Panorama A rendered moved towards B correlates with B's real view better than unmoved."""
+    place = zind.place("partial_room_06")
+    res = measure_pair(
+        ViewRenderer(zind, CameraModel(320, 240)),
+        Verifier(),
+        place,
+        "pano_12",
+        "pano_11",
+        [0.0, 60.0, 120.0, 180.0, 240.0, 300.0],
+    )
+    assert res["ncc"]["unmoved"] < res["ncc"]["moved_0.5m"] < res["ncc"]["moved_to_B"]
