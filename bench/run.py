@@ -1,10 +1,11 @@
-"""`make bench`: every benchmark, results as JSON (bench/results/*.json) and tables.
+"""`make bench`: the benchmarks, results as JSON (bench/results/*.json) and tables.
 
 1. Place recognition on ZInD's real panoramas (leave-one-visit-out; `thesis` and
-   `default`, unpruned and pruned) and on the thesis-like 4-visit renders of ZInD
-   (k-fold A-D and the robustness visit E), where ../shared/data/zind exists.
+   `default`, unpruned and pruned), where ../shared/data/zind exists.
 2. The same on the embedded demo world (always).
 3. The renderer's parallax check (bench.parallax) and the offload link (bench.offload_bench).
+`make bench-thesis` (``--thesis``) runs the thesis-like 4-visit renders of ZInD instead
+(k-fold A-D and the robustness visit E): about 16 minutes on 2 cores, so it is apart.
 Rendered datasets are cached under bench/cache/ (ZInD images never enter the repository).
 ZInD frames are rendered at 320x240: a 48.8 deg view of a 2048-pixel panorama holds about
 280 pixels of detail, so larger frames would only be upsampled.
@@ -53,7 +54,8 @@ def bench(ds: Path, name: str, protocols: list[str]) -> dict:
     return result
 
 
-def main() -> int:
+def main(argv: list[str] | None = None) -> int:
+    thesis = "--thesis" in (sys.argv[1:] if argv is None else argv)
     RESULTS.mkdir(parents=True, exist_ok=True)
     CACHE.mkdir(parents=True, exist_ok=True)
     started = time.perf_counter()
@@ -63,19 +65,29 @@ def main() -> int:
         world = CACHE / "zind-world"
         if not (world / "world.json").exists():
             import_zind(zind, world)
-        bench(dataset(world, "zind", "real", (320, 240)), "zind-real", ["loo"])
-        done["zind-real"] = time.perf_counter() - started
-        bench(dataset(world, "zind", "thesis", (320, 240)), "zind-thesis", ["kfold", "robustness"])
-        done["zind-thesis"] = time.perf_counter() - started
+        if thesis:
+            bench(dataset(world, "zind", "thesis", (320, 240)), "zind-thesis",
+                  ["kfold", "robustness"])
+            done["zind-thesis"] = time.perf_counter() - started
+        else:
+            bench(dataset(world, "zind", "real", (320, 240)), "zind-real", ["loo"])
+            done["zind-real"] = time.perf_counter() - started
     else:
         console.print(f"[yellow]skipping the ZInD benchmarks: no ZInD at {zind} "
                       "(set PLACEREC_ZIND)[/yellow]")
+    if thesis:
+        return _finish(done, started)
     bench(dataset("demo", "demo", "real", (320, 240)), "demo-real", ["loo"])
     done["demo-real"] = time.perf_counter() - started
     for module in ("bench.parallax", "bench.offload_bench"):
         subprocess.run([sys.executable, "-m", module], check=True)
         done[module] = time.perf_counter() - started
-    (RESULTS / "timing.json").write_text(json.dumps(done, indent=1))
+    return _finish(done, started)
+
+
+def _finish(done: dict[str, float], started: float) -> int:
+    name = "timing-thesis.json" if "zind-thesis" in done else "timing.json"
+    (RESULTS / name).write_text(json.dumps(done, indent=1))
     console.print(f"bench finished in {time.perf_counter() - started:.0f} s; results in {RESULTS}")
     return 0
 

@@ -198,11 +198,8 @@ def _query_result(corpus: Corpus, fold: Fold, q: tuple[str, str], sweep: Sweep,
         if off is not None:
             # the last frame's estimate against the truth: its own heading + true offset
             heading_err = abs(wrap180(final.heading_deg - (frames[-1]["heading_deg"] + off)))
-    nearest = nearest_place(corpus, q, fold.db)
     return {
         "fold": fold.name, "place": q[0], "visit": q[1], "correct": final.best_place == q[0],
-        "nearest_place": nearest,
-        "correct_nearest": None if nearest is None else final.best_place == nearest,
         "final_ranking": final.ranking, "ratio": final.ratio,
         "confident": None if first is None else {
             "place": first["best"], "frame": frames.index(first) + 1,
@@ -210,27 +207,6 @@ def _query_result(corpus: Corpus, fold: Fold, q: tuple[str, str], sweep: Sweep,
         "heading_error_deg": heading_err,
         "frames": frames,
     }
-
-
-def nearest_place(corpus: Corpus, query: tuple[str, str],
-                  db: Sequence[tuple[str, str]]) -> str | None:
-    """The place of the database visit that stood nearest the query (truth.json's world
-    position), or None without positions. In open-plan homes a room's label and the
-    nearest taught viewpoint differ; the benchmark reports both."""
-    pos = {(v.place, v.visit): (v.truth.get("world_x_m"), v.truth.get("world_y_m"))
-           for v in corpus.visits}
-    qx, qy = pos.get(query, (None, None))
-    if qx is None or qy is None:
-        return None
-    best, best_d = None, float("inf")
-    for k in db:
-        x, y = pos.get(k, (None, None))
-        if x is None or y is None:
-            return None
-        d = (float(x) - float(qx)) ** 2 + (float(y) - float(qy)) ** 2
-        if d < best_d:
-            best, best_d = k[0], d
-    return best
 
 
 def summarise(results: list[dict], corpus: Corpus, db_keypoints: int) -> dict:
@@ -244,9 +220,6 @@ def summarise(results: list[dict], corpus: Corpus, db_keypoints: int) -> dict:
         "queries": n,
         "top1": sum(r["correct"] for r in results),
         "top1_rate": (sum(r["correct"] for r in results) / n) if n else None,
-        "top1_nearest": (sum(bool(r["correct_nearest"]) for r in results)
-                         if results and all(r["correct_nearest"] is not None for r in results)
-                         else None),
         "confident_right": right,
         "confident_wrong": wrong,
         "unknown": n - right - wrong,

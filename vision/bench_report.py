@@ -20,7 +20,6 @@ def summary_rows(result: dict) -> list[list[str]]:
             rows.append([
                 cfg["config"], run["protocol"], "pruned" if run["pruned"] else "unpruned",
                 f"{s['top1']}/{s['queries']}",
-                "-" if s.get("top1_nearest") is None else f"{s['top1_nearest']}/{s['queries']}",
                 f"{s['confident_right']}", f"{s['confident_wrong']}",
                 f"{s['unknown']}", _fmt(s["frames_to_decision_median"]),
                 _fmt(s["heading_error_median_deg"]), f"{s['db_keypoints']:,}",
@@ -29,7 +28,7 @@ def summary_rows(result: dict) -> list[list[str]]:
     return rows
 
 
-HEADER = ["config", "protocol", "db", "top-1", "top-1 nearest", "conf. right", "conf. wrong", "unknown",
+HEADER = ["config", "protocol", "db", "top-1", "conf. right", "conf. wrong", "unknown",
           "frames (median)", "heading err (deg)", "db keypoints", "extract ms", "match ms"]
 
 

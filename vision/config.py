@@ -65,7 +65,6 @@ class VoteConfig(BaseModel):
     offset_window_deg: float = Field(6.0, gt=0, description="votes within +- this agree")
     max_elevation_deg: float = Field(4.0, gt=0, description="|elevation change| of a match")
     hfov_deg: float = Field(48.8, gt=0, lt=180)
-    dedupe: bool = Field(False, description="match one row per feature of a stored sweep")
     geometry: Literal["rotation", "planar"] = Field(
         "rotation", description="rotation: matches vote for a turn only; planar: for a turn "
         "and a translation direction (vision.planar)")

@@ -111,31 +111,9 @@ def build_model(records: Sequence[SetRecord], config: VisionConfig) -> Model:
 
 
 def _row_masks(records: Sequence[SetRecord], config: VisionConfig) -> list[np.ndarray]:
-    """Which keypoints of each set are matched: all, the pruned ones, and for the votes
-    model with `dedupe` one row per feature of a visit (vision.dedupe)."""
-    masks = [r.keep.copy() if config.score.use_pruned else np.ones(len(r.keep), bool)
-             for r in records]
-    if config.score.model != "votes" or not config.votes.dedupe:
-        return masks
-    from vision.dedupe import representatives
-
-    start = 0
-    while start < len(records):
-        end = start
-        key = (records[start].place, records[start].visit)
-        while end < len(records) and (records[end].place, records[end].visit) == key:
-            end += 1
-        group = records[start:end]
-        reps = representatives(
-            [r.descriptors[m] for r, m in zip(group, masks[start:end], strict=True)],
-            [r.keypoints[m, 0] for r, m in zip(group, masks[start:end], strict=True)],
-            [float(r.width) for r in group], [r.heading_deg for r in group],
-            config.match.threshold, config.score.step_deg)
-        for k, rep in enumerate(reps):
-            idx = np.nonzero(masks[start + k])[0]
-            masks[start + k][idx[~rep]] = False
-        start = end
-    return masks
+    """Which keypoints of each set are matched: all, or the pruned ones."""
+    return [r.keep.copy() if config.score.use_pruned else np.ones(len(r.keep), bool)
+            for r in records]
 
 
 def make_scorer(model: Model, config: VisionConfig):  # type: ignore[no-untyped-def]

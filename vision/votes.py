@@ -80,13 +80,12 @@ class VoteScorer:
         if dots is None:
             dots = q @ m.desc.T
         n = q.shape[0]
+        # best product per visit: one reduceat, as build_model lays the visits' rows out
+        # one after another (a visit without rows keeps -1)
         vbest = np.full((n, n_v), -1.0, np.float32)
-        vidx = np.zeros((n, n_v), np.int64)
-        for v, (a, b) in enumerate(m.visit_rows):
-            if b > a:
-                j = np.argmax(dots[:, a:b], axis=1)
-                vidx[:, v] = j + a
-                vbest[:, v] = dots[np.arange(n), j + a]
+        nonempty = np.nonzero(m.visit_rows[:, 1] > m.visit_rows[:, 0])[0]
+        if nonempty.size:
+            vbest[:, nonempty] = np.maximum.reduceat(dots, m.visit_rows[nonempty, 0], axis=1)
         t1 = time.perf_counter()
         pbest = np.maximum.reduceat(vbest, self.place_first_visit, axis=1)  # (n, P)
         if pbest.shape[1] > 1:
@@ -103,7 +102,12 @@ class VoteScorer:
         ok = (d < cfg.max_distance) & (d < cfg.ratio * d_other)
         qi, vi = np.nonzero(ok)
         if qi.size:
-            j = vidx[qi, vi]
+            # which stored keypoint is the best: only for the accepted (query, visit) pairs
+            j = np.zeros(qi.size, np.int64)
+            for v in np.unique(vi):
+                sel = np.nonzero(vi == v)[0]
+                a, b = m.visit_rows[v]
+                j[sel] = a + np.argmax(dots[qi[sel], a:b], axis=1)
             # a stored keypoint counts once per frame: keep its closest query keypoint
             order = np.lexsort((d[qi, vi], j))
             first_of_j = np.r_[True, j[order][1:] != j[order][:-1]]

@@ -11,14 +11,11 @@ Headings are degrees, counter-clockwise positive, as ARCOS odometry.
 
 from __future__ import annotations
 
-import importlib
 import time
-from abc import ABC, abstractmethod
+from abc import abstractmethod
 from dataclasses import dataclass
-from types import TracebackType
-from urllib.parse import urlsplit
 
-from robotd.errors import HalError, UrlError
+from hal.device import Device, load_backend
 
 _BACKENDS = {
     "arcos": "hal.base.arcos:ArcosBase",
@@ -79,12 +76,11 @@ class BaseInfo:
     baud: int | None = None
 
 
-class Base(ABC):
+class Base(Device):
     """A differential-drive base that can turn on the spot. A context manager."""
 
     def __init__(self, url: str) -> None:
-        self.url = url
-        self._closed = False
+        super().__init__(url)
         # Bumped by stop() and emergency_stop(), so a rotate_by running in another thread
         # gives up at once instead of finishing (or re-trying) its turn.
         self._interrupts = 0
@@ -133,18 +129,7 @@ class Base(ABC):
 
     def close(self) -> None:
         """Stop, disable motors, end the session. Safe to call twice."""
-        if self._closed:
-            return
-        self._closed = True
-        self._close()
-
-    def __enter__(self) -> Base:
-        return self
-
-    def __exit__(
-        self, et: type[BaseException] | None, ev: BaseException | None, tb: TracebackType | None
-    ) -> None:
-        self.close()
+        super().close()
 
     # --- backend hooks --------------------------------------------------------------
     @abstractmethod
@@ -162,8 +147,6 @@ class Base(ABC):
     @abstractmethod
     def _emergency_stop(self) -> None: ...
 
-    @abstractmethod
-    def _close(self) -> None: ...
 
 
 def _check_timeout(timeout_s: float) -> None:
@@ -184,16 +167,6 @@ def wait_until(predicate, timeout_s: float, interval_s: float = 0.01) -> bool:  
 
 def open_base(url: str) -> Base:
     """Make (not connect) the base backend named by `url`'s scheme."""
-    scheme = urlsplit(url).scheme
-    target = _BACKENDS.get(scheme)
-    if target is None:
-        raise UrlError(
-            f"unknown base URL scheme {scheme!r} in {url!r}: expected one of "
-            "arcos:///dev/ttyS0?baud=auto, arcos+tcp://HOST:8101, sim://?world=demo"
-        )
-    module, cls = target.split(":")
-    try:
-        backend = getattr(importlib.import_module(module), cls)
-    except ImportError as err:
-        raise HalError(f"base backend {scheme!r} is not available: {err}") from err
-    return backend(url)  # type: ignore[no-any-return]
+    return load_backend(  # type: ignore[return-value]
+        "base", url, _BACKENDS,
+        "arcos:///dev/ttyS0?baud=auto, arcos+tcp://HOST:8101, sim://?world=demo")

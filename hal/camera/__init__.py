@@ -9,15 +9,12 @@ Backends (imported lazily):
 
 from __future__ import annotations
 
-import importlib
-from abc import ABC, abstractmethod
+from abc import abstractmethod
 from dataclasses import dataclass
-from types import TracebackType
-from urllib.parse import urlsplit
 
 import numpy as np
 
-from robotd.errors import HalError, UrlError
+from hal.device import Device, load_backend
 
 _BACKENDS = {
     "v4l2": "hal.camera.v4l2:V4l2Camera",
@@ -43,12 +40,8 @@ class Frame:
         return int(self.image.shape[0])
 
 
-class Camera(ABC):
+class Camera(Device):
     """A camera. A context manager; `close()` is safe to call twice."""
-
-    def __init__(self, url: str) -> None:
-        self.url = url
-        self._closed = False
 
     def open(self, timeout_s: float = 5.0) -> None:
         """Open the device. Raises DeviceNotFoundError, DeviceBusyError, HalTimeoutError."""
@@ -64,42 +57,16 @@ class Camera(ABC):
             raise ValueError(f"timeout_s must be > 0, got {timeout_s}")
         return self._grab(timeout_s, not_before_s)
 
-    def close(self) -> None:
-        if self._closed:
-            return
-        self._closed = True
-        self._close()
-
-    def __enter__(self) -> Camera:
-        return self
-
-    def __exit__(
-        self, et: type[BaseException] | None, ev: BaseException | None, tb: TracebackType | None
-    ) -> None:
-        self.close()
-
     @abstractmethod
     def _open(self, timeout_s: float) -> None: ...
 
     @abstractmethod
     def _grab(self, timeout_s: float, not_before_s: float | None) -> Frame: ...
 
-    @abstractmethod
-    def _close(self) -> None: ...
 
 
 def open_camera(url: str) -> Camera:
     """Make (not open) the camera backend named by `url`'s scheme."""
-    scheme = urlsplit(url).scheme
-    target = _BACKENDS.get(scheme)
-    if target is None:
-        raise UrlError(
-            f"unknown camera URL scheme {scheme!r} in {url!r}: expected one of "
-            "v4l2:///dev/video0?width=640&height=480, file:///path/video.mp4, sim://"
-        )
-    module, cls = target.split(":")
-    try:
-        backend = getattr(importlib.import_module(module), cls)
-    except ImportError as err:
-        raise HalError(f"camera backend {scheme!r} is not available: {err}") from err
-    return backend(url)  # type: ignore[no-any-return]
+    return load_backend(  # type: ignore[return-value]
+        "camera", url, _BACKENDS,
+        "v4l2:///dev/video0?width=640&height=480, file:///path/video.mp4, sim://")

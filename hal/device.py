@@ -1,0 +1,54 @@
+"""What every device kind shares: a URL, a safe-to-repeat close(), the context manager,
+and the lazy backend registry that maps a URL scheme to the class implementing it."""
+
+from __future__ import annotations
+
+import importlib
+from abc import ABC, abstractmethod
+from types import TracebackType
+from typing import Self
+from urllib.parse import urlsplit
+
+from robotd.errors import HalError, UrlError
+
+
+class Device(ABC):
+    """A device opened from a URL. A context manager; `close()` is safe to call twice."""
+
+    def __init__(self, url: str) -> None:
+        self.url = url
+        self._closed = False
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        self._close()
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(
+        self, et: type[BaseException] | None, ev: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self.close()
+
+    @abstractmethod
+    def _close(self) -> None: ...
+
+
+def load_backend(kind: str, url: str, backends: dict[str, str], examples: str) -> Device:
+    """Instantiate the backend `backends[scheme]` ("module:Class", imported only now, so
+    one backend's dependencies are never needed by another). UrlError lists `examples`."""
+    scheme = urlsplit(url).scheme
+    target = backends.get(scheme)
+    if target is None:
+        raise UrlError(
+            f"unknown {kind} URL scheme {scheme!r} in {url!r}: expected one of {examples}"
+        )
+    module, cls = target.split(":")
+    try:
+        backend = getattr(importlib.import_module(module), cls)
+    except ImportError as err:
+        raise HalError(f"{kind} backend {scheme!r} is not available: {err}") from err
+    return backend(url)  # type: ignore[no-any-return]
