@@ -66,15 +66,17 @@ def main(argv: list[str] | None = None) -> int:
         if not (world / "world.json").exists():
             import_zind(zind, world)
         if thesis:
-            bench(dataset(world, "zind", "thesis", (320, 240)), "zind-thesis",
-                  ["kfold", "robustness"])
+            bench(
+                dataset(world, "zind", "thesis", (320, 240)), "zind-thesis", ["kfold", "robustness"]
+            )
             done["zind-thesis"] = time.perf_counter() - started
         else:
             bench(dataset(world, "zind", "real", (320, 240)), "zind-real", ["loo"])
             done["zind-real"] = time.perf_counter() - started
     else:
-        console.print(f"[yellow]skipping the ZInD benchmarks: no ZInD at {zind} "
-                      "(set PLACEREC_ZIND)[/yellow]")
+        console.print(
+            f"[yellow]skipping the ZInD benchmarks: no ZInD at {zind} (set PLACEREC_ZIND)[/yellow]"
+        )
     if thesis:
         return _finish(done, started)
     bench(dataset("demo", "demo", "real", (320, 240)), "demo-real", ["loo"])

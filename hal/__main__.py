@@ -39,10 +39,14 @@ def _check(args: argparse.Namespace, report: dict[str, Any], say: Any) -> None:
                 "battery_v": st.battery_v, "motors_enabled": st.motors_enabled,
                 "estop": st.estop, "connect_s": round(time.monotonic() - t, 2),
             }  # fmt: skip
-            say(f"base      {info.name} / {info.robot_class} / {info.subclass}"
-                f"  firmware {info.firmware or '?'}  baud {info.baud or '-'}")
-            say(f"          battery {st.battery_v:.1f} V  motors {'on' if st.motors_enabled else 'OFF'}"
-                f"  e-stop {'PRESSED' if st.estop else 'off'}")
+            say(
+                f"base      {info.name} / {info.robot_class} / {info.subclass}"
+                f"  firmware {info.firmware or '?'}  baud {info.baud or '-'}"
+            )
+            say(
+                f"          battery {st.battery_v:.1f} V  motors {'on' if st.motors_enabled else 'OFF'}"
+                f"  e-stop {'PRESSED' if st.estop else 'off'}"
+            )
             for angle in (args.angle, -args.angle):
                 step = f"turn {angle:+.0f} deg"
                 before = base.status().pose.heading_deg
@@ -52,7 +56,9 @@ def _check(args: argparse.Namespace, report: dict[str, Any], say: Any) -> None:
                 report.setdefault("turns", []).append(
                     {"commanded_deg": angle, "odometry_deg": round(turned, 2),
                      "seconds": round(time.monotonic() - t, 2)})  # fmt: skip
-                say(f"turn      {angle:+.0f} deg -> odometry {turned:+.2f} deg in {time.monotonic() - t:.2f} s")
+                say(
+                    f"turn      {angle:+.0f} deg -> odometry {turned:+.2f} deg in {time.monotonic() - t:.2f} s"
+                )
             rest = base.status().stamp_s
             if args.camera:
                 step = "open camera"
@@ -75,11 +81,16 @@ def _check(args: argparse.Namespace, report: dict[str, Any], say: Any) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m hal", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        prog="python -m hal",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     sub = parser.add_subparsers(dest="command", required=True)
     c = sub.add_parser("check", help="connect, report, turn 10 deg and back, grab a frame")
-    c.add_argument("--base", required=True, help="arcos:///dev/ttyS0?baud=auto, arcos+tcp://HOST:8101, sim://")
+    c.add_argument(
+        "--base", required=True, help="arcos:///dev/ttyS0?baud=auto, arcos+tcp://HOST:8101, sim://"
+    )
     c.add_argument("--camera", default=None, help="v4l2:///dev/video0, file:///x.mp4, sim://")
     c.add_argument("--out", default="hal-check.jpg", help="where to save the frame")
     c.add_argument("--angle", type=float, default=10.0, help="degrees to turn (and back)")

@@ -47,9 +47,11 @@ class ErrorModel:
     seed: int | None = 0
 
     def draw_scale(self, rng: random.Random) -> float:
-        return 1.0 + (self.rot_bias_deg + rng.gauss(0.0, self.rot_sd_deg)) / 10.0 if (
-            self.rot_sd_deg or self.rot_bias_deg
-        ) else 1.0
+        return (
+            1.0 + (self.rot_bias_deg + rng.gauss(0.0, self.rot_sd_deg)) / 10.0
+            if (self.rot_sd_deg or self.rot_bias_deg)
+            else 1.0
+        )
 
 
 def _approach(v: float, target: float, up: float, down: float, dt: float) -> float:
@@ -143,8 +145,10 @@ class DiffDriveModel:
     @property
     def busy(self) -> bool:
         """Moving, or still having somewhere to go."""
-        return self.moving or self.heading_target_deg is not None or bool(
-            self.rot_target_vel or self.trans_target_vel
+        return (
+            self.moving
+            or self.heading_target_deg is not None
+            or bool(self.rot_target_vel or self.trans_target_vel)
         )
 
     def step(self, dt: float) -> None:
@@ -157,7 +161,9 @@ class DiffDriveModel:
             err = self.heading_target_deg - self.odo_heading_deg
             # Braking curve, one step early so the discrete brake still lands on target.
             d = max(0.0, abs(err) - abs(self.rot_vel_deg_s) * dt)
-            want = math.copysign(min(lim.rot_vel_max_deg_s, math.sqrt(2 * lim.rot_decel_deg_s2 * d)), err)
+            want = math.copysign(
+                min(lim.rot_vel_max_deg_s, math.sqrt(2 * lim.rot_decel_deg_s2 * d)), err
+            )
             v = _approach(self.rot_vel_deg_s, want, lim.rot_accel_deg_s2, decel, dt)
             if abs(err) <= abs(v) * dt or (abs(err) < 0.02 and abs(v) < 1.0):
                 # Lands this step: settle exactly on the target and end the segment.

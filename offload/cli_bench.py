@@ -10,10 +10,16 @@ from pathlib import Path
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     b = sub.add_parser("bench", help="run the benchmark on a dataset folder")
     b.add_argument("dataset", type=Path)
-    b.add_argument("--config", default="thesis,default",
-                   help="comma-separated configurations (default: thesis,default)")
-    b.add_argument("--protocol", default="loo",
-                   help="comma-separated: loo (leave-one-visit-out), kfold, robustness")
+    b.add_argument(
+        "--config",
+        default="thesis,default",
+        help="comma-separated configurations (default: thesis,default)",
+    )
+    b.add_argument(
+        "--protocol",
+        default="loo",
+        help="comma-separated: loo (leave-one-visit-out), kfold, robustness",
+    )
     b.add_argument("--db", choices=("both", "unpruned", "pruned"), default="both")
     b.add_argument("--json", type=Path, help="write the full results as JSON here")
     b.add_argument("--report", type=Path, help="write PNG plots into this folder")

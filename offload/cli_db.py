@@ -12,7 +12,9 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     db = sub.add_parser("db", help="manage a keypoint database")
     dsub = db.add_subparsers(dest="db_command", required=True, metavar="DB_COMMAND")
 
-    imp = dsub.add_parser("import", help="import a dataset folder DATASET/<place>/<visit>/<heading>.jpg")
+    imp = dsub.add_parser(
+        "import", help="import a dataset folder DATASET/<place>/<visit>/<heading>.jpg"
+    )
     imp.add_argument("dataset", type=Path)
     imp.add_argument("--db", type=Path, required=True, help="database file (created if absent)")
     imp.add_argument("--config", default="default", help="vision configuration (default: default)")
@@ -57,8 +59,10 @@ def _import(args: argparse.Namespace) -> int:
         infos = db.write_visits(prepared, cfg, replace=args.replace)
     kp = sum(i.keypoints for i in infos)
     kept = sum(i.keypoints_pruned for i in infos)
-    print(f"imported {len(infos)} visits of {len({i.place for i in infos})} places into "
-          f"{args.db}: {kp} keypoints, {kept} after pruning")
+    print(
+        f"imported {len(infos)} visits of {len({i.place for i in infos})} places into "
+        f"{args.db}: {kp} keypoints, {kept} after pruning"
+    )
     return 0
 
 
@@ -72,7 +76,9 @@ def _print_stats(stats, as_json: bool) -> None:  # type: ignore[no-untyped-def]
 
     t = Table(show_header=False)
     for key in ("places", "visits", "sets", "keypoints", "keypoints_pruned", "bytes"):
-        t.add_row(key.replace("_pruned", " after pruning").replace("_", " "), f"{getattr(stats, key):,}")
+        t.add_row(
+            key.replace("_pruned", " after pruning").replace("_", " "), f"{getattr(stats, key):,}"
+        )
     ratio = stats.keypoints / stats.keypoints_pruned if stats.keypoints_pruned else float("nan")
     t.add_row("pruning ratio", f"{ratio:.2f}x")
     Console().print(t)

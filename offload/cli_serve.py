@@ -37,8 +37,9 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--frontend", default="tcp://*:5555", help="where robots connect")
     p.add_argument("--backend", default="tcp://*:5556", help="where workers connect")
     p.add_argument("--heartbeat-s", type=float, default=1.0, help="heartbeat interval")
-    p.add_argument("--liveness", type=int, default=10,
-                   help="missed heartbeats before a worker is dropped")
+    p.add_argument(
+        "--liveness", type=int, default=10, help="missed heartbeats before a worker is dropped"
+    )
     _security_args(p)
     p.set_defaults(func=_pool)
 
@@ -46,8 +47,9 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     ks = p.add_subparsers(dest="keys_command", required=True, metavar="ACTION")
     q = ks.add_parser("init", help="make the worker key pair and robot key pairs in DIR")
     q.add_argument("dir", type=Path)
-    q.add_argument("--robot", action="append", default=None,
-                   help="robot name (repeatable; default: robot)")
+    q.add_argument(
+        "--robot", action="append", default=None, help="robot name (repeatable; default: robot)"
+    )
     q.set_defaults(func=_keys_init)
     q = ks.add_parser("add", help="make and authorise another robot's key pair")
     q.add_argument("dir", type=Path)
@@ -71,8 +73,10 @@ def _setup(args: argparse.Namespace) -> threading.Event:
 
     configure_logging(args.log_level, json=args.json_logs)
     if args.keys is None and not args.insecure:
-        raise ConfigError("no --keys DIR given: make keys with `offload keys init DIR` and pass "
-                          "--keys DIR, or pass --insecure to serve unauthenticated robots")
+        raise ConfigError(
+            "no --keys DIR given: make keys with `offload keys init DIR` and pass "
+            "--keys DIR, or pass --insecure to serve unauthenticated robots"
+        )
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
@@ -90,8 +94,14 @@ def _serve(args: argparse.Namespace) -> int:
         if args.bind:
             serve_bind(worker, args.bind, args.keys, args.insecure, stop=stop)
         else:
-            serve_connect(worker, args.connect, args.keys, args.insecure, stop=stop,
-                          heartbeat_s=args.heartbeat_s)
+            serve_connect(
+                worker,
+                args.connect,
+                args.keys,
+                args.insecure,
+                stop=stop,
+                heartbeat_s=args.heartbeat_s,
+            )
     finally:
         worker.close()
     return 0
@@ -101,8 +111,14 @@ def _pool(args: argparse.Namespace) -> int:
     from offload.pool import Broker
 
     stop = _setup(args)
-    Broker(args.frontend, args.backend, args.keys, args.insecure,
-           heartbeat_s=args.heartbeat_s, liveness=args.liveness).run(stop)
+    Broker(
+        args.frontend,
+        args.backend,
+        args.keys,
+        args.insecure,
+        heartbeat_s=args.heartbeat_s,
+        liveness=args.liveness,
+    ).run(stop)
     return 0
 
 
@@ -111,8 +127,10 @@ def _keys_init(args: argparse.Namespace) -> int:
 
     for path in init_keys(args.dir, tuple(args.robot or ["robot"])):
         print(path)
-    print(f"copy {args.dir / 'worker.key'} and a robot's NAME.key_secret to the robot",
-          file=sys.stderr)
+    print(
+        f"copy {args.dir / 'worker.key'} and a robot's NAME.key_secret to the robot",
+        file=sys.stderr,
+    )
     return 0
 
 

@@ -83,12 +83,20 @@ class OffloadClient:
         self._client_keys: keys.KeyPair | None = None
         if not insecure:
             if server_public_key is None or client_keys is None:
-                raise ConfigError("offload client: give server_public_key and client_keys "
-                                  "(offload keys init), or insecure=True")
-            self._server_key = (server_public_key if isinstance(server_public_key, bytes)
-                                else keys.load_public(server_public_key))
-            self._client_keys = (client_keys if isinstance(client_keys, keys.KeyPair)
-                                 else keys.load_keypair(client_keys))
+                raise ConfigError(
+                    "offload client: give server_public_key and client_keys "
+                    "(offload keys init), or insecure=True"
+                )
+            self._server_key = (
+                server_public_key
+                if isinstance(server_public_key, bytes)
+                else keys.load_public(server_public_key)
+            )
+            self._client_keys = (
+                client_keys
+                if isinstance(client_keys, keys.KeyPair)
+                else keys.load_keypair(client_keys)
+            )
         self.endpoints = list(endpoints)
         self.spool = Spool(spool_dir)
         self.max_in_flight = max_in_flight
@@ -108,8 +116,9 @@ class OffloadClient:
         self._connect()
 
     # --- public API ---------------------------------------------------------------------
-    def start_sweep(self, sweep_id: str, mode: Mode, place: str | None = None,
-                    visit: str | None = None) -> None:
+    def start_sweep(
+        self, sweep_id: str, mode: Mode, place: str | None = None, visit: str | None = None
+    ) -> None:
         """Open a sweep (spooled at once). Learn sweeps need `place` and `visit`."""
         if sweep_id in self._sweeps:
             raise OffloadError(f"sweep {sweep_id} is already open")
@@ -119,10 +128,18 @@ class OffloadClient:
         self._sweeps[sweep_id] = _SweepState(mode, place, visit)
         log.info("sweep_start", sweep=sweep_id, mode=mode, place=place, visit=visit)
 
-    def send_frame(self, sweep_id: str, seq: int, heading_deg: float,
-                   odometry: tuple[float, float, float] | None, jpeg_bytes: bytes,
-                   width: int, height: int, capture_time: float | None = None,
-                   encoding: str = "jpeg") -> None:
+    def send_frame(
+        self,
+        sweep_id: str,
+        seq: int,
+        heading_deg: float,
+        odometry: tuple[float, float, float] | None,
+        jpeg_bytes: bytes,
+        width: int,
+        height: int,
+        capture_time: float | None = None,
+        encoding: str = "jpeg",
+    ) -> None:
         """Spool frame `seq` durably, then send it.
 
         Returns without waiting for the answer unless `max_in_flight` requests are
@@ -134,13 +151,22 @@ class OffloadClient:
         if seq in self.spool.seqs(sweep_id):
             raise OffloadError(f"sweep {sweep_id} already has seq {seq}")
         try:
-            frame = Frame(sweep_id=sweep_id, seq=seq, mode=st.mode, place=st.place,
-                          visit=st.visit, heading_deg=float(heading_deg),
-                          odometry=None if odometry is None else (
-                              float(odometry[0]), float(odometry[1]), float(odometry[2])),
-                          capture_time=time.time() if capture_time is None else capture_time,
-                          encoding=encoding, width=width, height=height,  # type: ignore[arg-type]
-                          nbytes=len(jpeg_bytes))
+            frame = Frame(
+                sweep_id=sweep_id,
+                seq=seq,
+                mode=st.mode,
+                place=st.place,
+                visit=st.visit,
+                heading_deg=float(heading_deg),
+                odometry=None
+                if odometry is None
+                else (float(odometry[0]), float(odometry[1]), float(odometry[2])),
+                capture_time=time.time() if capture_time is None else capture_time,
+                encoding=encoding,
+                width=width,
+                height=height,  # type: ignore[arg-type]
+                nbytes=len(jpeg_bytes),
+            )
         except ValidationError as err:
             raise ProtocolError(f"frame {seq} of sweep {sweep_id}: {err}") from err
         self.spool.put(frame, jpeg_bytes)
@@ -182,8 +208,10 @@ class OffloadClient:
             self._outbox.append((sweep_id, END))
         # The retry budget normally raises first; this deadline is only a backstop, and
         # bounds the whole call by about timeout_s * (retries + 1) (robotd's watchdog grace).
-        self._pump(time.monotonic() + timeout_s * (self.retries + 1) + 1.0,
-                   lambda: st.final is not None or st.error is not None)
+        self._pump(
+            time.monotonic() + timeout_s * (self.retries + 1) + 1.0,
+            lambda: st.final is not None or st.error is not None,
+        )
         self._raise_if_failed(st)
         if st.final is None:
             raise self._unavailable(f"no final answer to sweep {sweep_id}")
@@ -256,7 +284,8 @@ class OffloadClient:
     def _unavailable(self, detail: str) -> WorkerUnavailableError:
         return WorkerUnavailableError(
             f"no offload worker answered at {', '.join(self.endpoints)} ({detail}){self._note}: "
-            "is `offload serve` running there, and does it hold this robot's key?")
+            "is `offload serve` running there, and does it hold this robot's key?"
+        )
 
     def _connect(self) -> None:
         sock = self._ctx.socket(zmq.DEALER)
@@ -280,8 +309,9 @@ class OffloadClient:
         self._outbox.extendleft(reversed(resend))
         self._in_flight.clear()
         self._deadline = None
-        log.warning("reconnect", was=old, now=self.endpoint, attempt=self._failures,
-                    resend=len(resend))
+        log.warning(
+            "reconnect", was=old, now=self.endpoint, attempt=self._failures, resend=len(resend)
+        )
 
     def _pump(self, deadline: float | None, done: Callable[[], bool]) -> None:
         """Send what the window allows and handle replies until `done()` or `deadline`.
@@ -325,8 +355,9 @@ class OffloadClient:
 
     def _arm(self) -> None:
         # The reply clock restarts on every reply, so a slow but working worker is fine.
-        self._deadline = (time.monotonic() + max(self._in_flight.values())
-                          if self._in_flight else None)
+        self._deadline = (
+            time.monotonic() + max(self._in_flight.values()) if self._in_flight else None
+        )
 
     def _on_reply(self, parts: list[bytes]) -> None:
         try:
@@ -360,8 +391,12 @@ class OffloadClient:
             if st.final is None:
                 st.final = msg
                 self.spool.drop(msg.sweep_id)
-                log.info("sweep_final", sweep=msg.sweep_id, worker=msg.worker,
-                         best=msg.decision.best_place if msg.decision else None)
+                log.info(
+                    "sweep_final",
+                    sweep=msg.sweep_id,
+                    worker=msg.worker,
+                    best=msg.decision.best_place if msg.decision else None,
+                )
         elif isinstance(msg, Error):
             self._on_error(msg, st)
 
@@ -382,13 +417,21 @@ class OffloadClient:
             if st.frame_count is not None:
                 todo.append((err.sweep_id, END))
             self._outbox.extendleft(reversed(todo))
-            log.warning("replay", sweep=err.sweep_id, code=err.code, from_seq=start,
-                        frames=len(todo), worker=err.worker)
+            log.warning(
+                "replay",
+                sweep=err.sweep_id,
+                code=err.code,
+                from_seq=start,
+                frames=len(todo),
+                worker=err.worker,
+            )
             self._arm()
             return
         what = "end" if err.seq is None else f"frame {err.seq}"
-        st.error = OffloadError(f"worker {err.worker} rejected {what} of sweep {err.sweep_id}: "
-                                f"{err.code}: {err.message}")
+        st.error = OffloadError(
+            f"worker {err.worker} rejected {what} of sweep {err.sweep_id}: "
+            f"{err.code}: {err.message}"
+        )
         self._forget(err.sweep_id)
 
     def _forget(self, sweep_id: str) -> None:
@@ -397,4 +440,3 @@ class OffloadClient:
         for it in [it for it in self._in_flight if it[0] == sweep_id]:
             del self._in_flight[it]
         self._arm()
-

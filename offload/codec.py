@@ -78,16 +78,18 @@ def decode(
     obj = unpack_header(parts[0])
     version = obj.get("v")
     if version != PROTOCOL_VERSION:
-        raise WireError("bad_version",
-                        f"protocol version {version!r}, this side speaks {PROTOCOL_VERSION}")
+        raise WireError(
+            "bad_version", f"protocol version {version!r}, this side speaks {PROTOCOL_VERSION}"
+        )
     kind = obj.get("kind")
     allowed = REQUEST_KINDS if requests_only else KINDS.keys()
     if not isinstance(kind, str) or kind not in allowed:
         raise WireError("bad_message", f"unknown kind {kind!r}; expected one of {sorted(allowed)}")
     want_parts = 2 if kind == "frame" else 1
     if len(parts) != want_parts:
-        raise WireError("bad_message",
-                        f"a {kind} message has {want_parts} part(s), got {len(parts)}")
+        raise WireError(
+            "bad_message", f"a {kind} message has {want_parts} part(s), got {len(parts)}"
+        )
     image = parts[1] if kind == "frame" else None
     if image is not None and len(image) > max_image_bytes:
         raise WireError("too_large", f"image of {len(image)} bytes > limit {max_image_bytes}")

@@ -44,10 +44,14 @@ def load_keypair(path: str | os.PathLike[str]) -> KeyPair:
     Raises ConfigError naming the file when it is missing or malformed.
     """
     p = Path(path)
-    candidates = [p] if p.suffix in (".key", ".key_secret") else [
-        p.with_name(p.name + ".key_secret"),
-        p.with_name(p.name + ".key"),
-    ]
+    candidates = (
+        [p]
+        if p.suffix in (".key", ".key_secret")
+        else [
+            p.with_name(p.name + ".key_secret"),
+            p.with_name(p.name + ".key"),
+        ]
+    )
     for c in candidates:
         if c.is_file():
             try:

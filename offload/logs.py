@@ -14,8 +14,9 @@ from typing import TextIO
 import structlog
 
 
-def configure_logging(level: str = "info", json: bool | None = None,
-                      stream: TextIO | None = None) -> None:
+def configure_logging(
+    level: str = "info", json: bool | None = None, stream: TextIO | None = None
+) -> None:
     """Configure structlog; `json=None` picks JSON unless `stream` is a terminal."""
     out = stream or sys.stderr
     if json is None:

@@ -60,16 +60,27 @@ def peek(header: bytes) -> tuple[str | None, str | None, int | None]:
     if not isinstance(obj, dict):
         return None, None, None
     kind, sid, seq = obj.get("kind"), obj.get("sweep_id"), obj.get("seq")
-    return ((kind if isinstance(kind, str) else None), (sid if isinstance(sid, str) else None),
-            (seq if isinstance(seq, int) else None))
+    return (
+        (kind if isinstance(kind, str) else None),
+        (sid if isinstance(sid, str) else None),
+        (seq if isinstance(seq, int) else None),
+    )
 
 
 class Broker:
     """The pool's load balancer; `run()` until `stop` is set. See the module docstring."""
 
-    def __init__(self, frontend: str, backend: str, keys_dir: Path | None = None,
-                 insecure: bool = False, heartbeat_s: float = 1.0, liveness: int = 10,
-                 pin_ttl_s: float = 900.0, max_message_bytes: int = 32 * 2**20) -> None:
+    def __init__(
+        self,
+        frontend: str,
+        backend: str,
+        keys_dir: Path | None = None,
+        insecure: bool = False,
+        heartbeat_s: float = 1.0,
+        liveness: int = 10,
+        pin_ttl_s: float = 900.0,
+        max_message_bytes: int = 32 * 2**20,
+    ) -> None:
         self.frontend_addr, self.backend_addr = frontend, backend
         self.keys_dir, self.insecure = keys_dir, insecure
         self.heartbeat_s, self.liveness, self.pin_ttl_s = heartbeat_s, liveness, pin_ttl_s
@@ -78,8 +89,9 @@ class Broker:
         self.pins: dict[str, tuple[bytes, float]] = {}  # sweep -> (worker, last used)
         self._rr = 0
 
-    def run(self, stop: threading.Event | None = None,
-            ready: Callable[[str, str], Any] | None = None) -> None:
+    def run(
+        self, stop: threading.Event | None = None, ready: Callable[[str, str], Any] | None = None
+    ) -> None:
         """Serve until `stop`; `ready(frontend_endpoint, backend_endpoint)` once bound."""
         ctx = zmq.Context()
         auth = start_auth(ctx, self.keys_dir)
@@ -90,10 +102,13 @@ class Broker:
         try:
             front.bind(self.frontend_addr)
             back.bind(self.backend_addr)
-            eps = (front.getsockopt_string(zmq.LAST_ENDPOINT),
-                   back.getsockopt_string(zmq.LAST_ENDPOINT))
-            log.info("pool_serving", frontend=eps[0], backend=eps[1],
-                     secure=self.keys_dir is not None)
+            eps = (
+                front.getsockopt_string(zmq.LAST_ENDPOINT),
+                back.getsockopt_string(zmq.LAST_ENDPOINT),
+            )
+            log.info(
+                "pool_serving", frontend=eps[0], backend=eps[1], secure=self.keys_dir is not None
+            )
             if ready is not None:
                 ready(*eps)
             poller = zmq.Poller()
@@ -125,8 +140,9 @@ class Broker:
         m = self.members.get(ident)
         if m is None:  # READY, or a worker that outlived a broker restart: either way it is live
             m = self.members[ident] = _Member(ident, 0.0)
-            log.info("worker_ready", worker=ident.decode(errors="replace"),
-                     workers=len(self.members))
+            log.info(
+                "worker_ready", worker=ident.decode(errors="replace"), workers=len(self.members)
+            )
         m.expiry = time.monotonic() + self.heartbeat_s * self.liveness
         if len(rest) >= 2:
             kind, sweep, _ = peek(rest[1])
@@ -140,9 +156,20 @@ class Broker:
         for _ in range(2):  # a second go when the chosen worker turns out to be gone
             m = self._choose(sweep)
             if m is None:
-                front.send_multipart([client, pack(Error(
-                    code="no_worker", message="no offload worker has joined the pool",
-                    sweep_id=sweep, seq=seq, worker="broker"))])
+                front.send_multipart(
+                    [
+                        client,
+                        pack(
+                            Error(
+                                code="no_worker",
+                                message="no offload worker has joined the pool",
+                                sweep_id=sweep,
+                                seq=seq,
+                                worker="broker",
+                            )
+                        ),
+                    ]
+                )
                 return
             if self._send_worker(back, m.ident, [client, *parts]):
                 return
@@ -180,8 +207,13 @@ class Broker:
             return
         for s in m.sweeps:
             self.pins.pop(s, None)
-        log.warning("worker_lost", worker=ident.decode(errors="replace"), why=why,
-                    sweeps=sorted(m.sweeps), workers=len(self.members))
+        log.warning(
+            "worker_lost",
+            worker=ident.decode(errors="replace"),
+            why=why,
+            sweeps=sorted(m.sweeps),
+            workers=len(self.members),
+        )
 
     def _purge(self, now: float) -> None:
         for ident in [i for i, m in self.members.items() if m.expiry < now]:
@@ -192,10 +224,16 @@ class Broker:
                 self.members[ident].sweeps.discard(s)
 
 
-def serve_connect(worker: Worker, connect: str, keys_dir: Path | None = None,
-                  insecure: bool = False, stop: threading.Event | None = None,
-                  heartbeat_s: float = 1.0, liveness: int = 3,
-                  backoff_s: tuple[float, float] = (1.0, 32.0)) -> None:
+def serve_connect(
+    worker: Worker,
+    connect: str,
+    keys_dir: Path | None = None,
+    insecure: bool = False,
+    stop: threading.Event | None = None,
+    heartbeat_s: float = 1.0,
+    liveness: int = 3,
+    backoff_s: tuple[float, float] = (1.0, 32.0),
+) -> None:
     """Serve `worker` to a pool broker at `connect` (Paranoid Pirate worker) until `stop`.
 
     Reconnects with exponential backoff (`backoff_s` = first, max) when the broker misses

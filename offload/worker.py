@@ -119,8 +119,13 @@ class Worker:
             sweep_id = getattr(msg, "sweep_id", None)
             seq = getattr(msg, "seq", None)
             if isinstance(msg, Hello):
-                return pack(Welcome(worker=self.name, max_image_bytes=self.max_image_bytes,
-                                    places=self.db.places()))
+                return pack(
+                    Welcome(
+                        worker=self.name,
+                        max_image_bytes=self.max_image_bytes,
+                        places=self.db.places(),
+                    )
+                )
             self._expire()
             if isinstance(msg, Frame):
                 assert image is not None
@@ -137,10 +142,24 @@ class Worker:
             log.exception("internal_error", sweep=sweep_id, seq=seq)
             return self._error("internal", f"{type(err).__name__}: {err}", sweep_id, seq)
 
-    def _error(self, code: Any, message: str, sweep_id: str | None, seq: int | None,
-               expected_seq: int | None = None) -> bytes:
-        return pack(Error(code=code, message=message, sweep_id=sweep_id, seq=seq,
-                          expected_seq=expected_seq, worker=self.name))
+    def _error(
+        self,
+        code: Any,
+        message: str,
+        sweep_id: str | None,
+        seq: int | None,
+        expected_seq: int | None = None,
+    ) -> bytes:
+        return pack(
+            Error(
+                code=code,
+                message=message,
+                sweep_id=sweep_id,
+                seq=seq,
+                expected_seq=expected_seq,
+                worker=self.name,
+            )
+        )
 
     def _frame(self, f: Frame, image: bytes) -> bytes:
         st = self.sweeps.get(f.sweep_id)
@@ -149,18 +168,26 @@ class Worker:
                 raise _unknown(f.sweep_id)
             st = self._open(f)
         if (st.mode, st.place, st.visit) != (f.mode, f.place, f.visit):
-            raise WireError("sweep_conflict",
-                            f"sweep {f.sweep_id} is {st.mode} {st.place}/{st.visit}; "
-                            f"this frame says {f.mode} {f.place}/{f.visit}")
+            raise WireError(
+                "sweep_conflict",
+                f"sweep {f.sweep_id} is {st.mode} {st.place}/{st.visit}; "
+                f"this frame says {f.mode} {f.place}/{f.visit}",
+            )
         st.touched = time.monotonic()
         if f.seq < st.next_seq:  # a retry or a replay: the same answer again
             return st.replies[f.seq]
         if f.seq > st.next_seq or st.final is not None:
-            return self._error("out_of_order", f"sweep {f.sweep_id} expects seq {st.next_seq}",
-                               f.sweep_id, f.seq, expected_seq=st.next_seq)
+            return self._error(
+                "out_of_order",
+                f"sweep {f.sweep_id} expects seq {st.next_seq}",
+                f.sweep_id,
+                f.seq,
+                expected_seq=st.next_seq,
+            )
         if f.seq >= self.max_frames_per_sweep:
-            raise WireError("too_large",
-                            f"a sweep takes at most {self.max_frames_per_sweep} frames")
+            raise WireError(
+                "too_large", f"a sweep takes at most {self.max_frames_per_sweep} frames"
+            )
         t0 = time.perf_counter()
         img = decode_image(image, f.encoding, f.width, f.height)
         decode_ms = (time.perf_counter() - t0) * 1e3
@@ -168,19 +195,44 @@ class Worker:
             # The database stores encoded frames; raw ones are kept as lossless PNG.
             data = image if f.encoding in ("jpeg", "png") else encode_image(img, "png")
             st.frames.append((f.heading_deg, data))
-            reply = pack(Stored(sweep_id=f.sweep_id, seq=f.seq, worker=self.name,
-                                frames_stored=len(st.frames)))
-            log.info("stored", sweep=f.sweep_id, seq=f.seq, place=f.place, visit=f.visit,
-                     heading_deg=f.heading_deg)
+            reply = pack(
+                Stored(
+                    sweep_id=f.sweep_id, seq=f.seq, worker=self.name, frames_stored=len(st.frames)
+                )
+            )
+            log.info(
+                "stored",
+                sweep=f.sweep_id,
+                seq=f.seq,
+                place=f.place,
+                visit=f.visit,
+                heading_deg=f.heading_deg,
+            )
         else:
             d = st.vsweep.add_frame(img, f.heading_deg)
-            timings = {**d.timings_ms, "decode": decode_ms,
-                       "total": (time.perf_counter() - t0) * 1e3}
-            reply = pack(DecisionMsg(**{**_fields(d), "timings_ms": timings},
-                                     sweep_id=f.sweep_id, seq=f.seq, worker=self.name))
-            log.info("decision", sweep=f.sweep_id, seq=f.seq, best=d.best_place,
-                     ratio=d.ratio, safe=d.safe, heading_deg=d.heading_deg,
-                     ms=round(timings["total"], 1))
+            timings = {
+                **d.timings_ms,
+                "decode": decode_ms,
+                "total": (time.perf_counter() - t0) * 1e3,
+            }
+            reply = pack(
+                DecisionMsg(
+                    **{**_fields(d), "timings_ms": timings},
+                    sweep_id=f.sweep_id,
+                    seq=f.seq,
+                    worker=self.name,
+                )
+            )
+            log.info(
+                "decision",
+                sweep=f.sweep_id,
+                seq=f.seq,
+                best=d.best_place,
+                ratio=d.ratio,
+                safe=d.safe,
+                heading_deg=d.heading_deg,
+                ms=round(timings["total"], 1),
+            )
         st.replies[f.seq] = reply
         st.next_seq += 1
         return reply
@@ -209,25 +261,46 @@ class Worker:
         if st.final is not None:
             return st.final
         if e.frame_count > st.next_seq:
-            return self._error("out_of_order",
-                               f"sweep {e.sweep_id} has {st.next_seq} of {e.frame_count} frames",
-                               e.sweep_id, None, expected_seq=st.next_seq)
+            return self._error(
+                "out_of_order",
+                f"sweep {e.sweep_id} has {st.next_seq} of {e.frame_count} frames",
+                e.sweep_id,
+                None,
+                expected_seq=st.next_seq,
+            )
         if e.frame_count < st.next_seq:
-            raise WireError("sweep_conflict", f"end says {e.frame_count} frames, sweep "
-                            f"{e.sweep_id} has {st.next_seq}")
+            raise WireError(
+                "sweep_conflict",
+                f"end says {e.frame_count} frames, sweep {e.sweep_id} has {st.next_seq}",
+            )
         if st.mode == "learn":
-            final = Final(sweep_id=e.sweep_id, mode="learn", worker=self.name,
-                          frame_count=st.next_seq, visit=self._write_visit(st))
+            final = Final(
+                sweep_id=e.sweep_id,
+                mode="learn",
+                worker=self.name,
+                frame_count=st.next_seq,
+                visit=self._write_visit(st),
+            )
             st.frames = []
         else:
             d = st.vsweep.finish()
-            final = Final(sweep_id=e.sweep_id, mode="localise", worker=self.name,
-                          frame_count=st.next_seq, decision=DecisionFields(**_fields(d)))
+            final = Final(
+                sweep_id=e.sweep_id,
+                mode="localise",
+                worker=self.name,
+                frame_count=st.next_seq,
+                decision=DecisionFields(**_fields(d)),
+            )
             st.vsweep = None
-        log.info("sweep_final", sweep=e.sweep_id, mode=st.mode, frames=st.next_seq,
-                 best=final.decision.best_place if final.decision else None,
-                 status=final.decision.status if final.decision else "stored",
-                 seconds=round(time.monotonic() - st.started, 2))
+        log.info(
+            "sweep_final",
+            sweep=e.sweep_id,
+            mode=st.mode,
+            frames=st.next_seq,
+            best=final.decision.best_place if final.decision else None,
+            status=final.decision.status if final.decision else "stored",
+            seconds=round(time.monotonic() - st.started, 2),
+        )
         st.final = pack(final)
         return st.final
 
@@ -248,8 +321,12 @@ class Worker:
             if not same:
                 raise
             log.info("visit_already_stored", place=st.place, visit=st.visit)
-            return {"place": st.place, "visit": st.visit, "sets": len(st.frames),
-                    "already_stored": True}
+            return {
+                "place": st.place,
+                "visit": st.visit,
+                "sets": len(st.frames),
+                "already_stored": True,
+            }
         self.localiser.reload()
         self._loaded_visits = self.db.visits()
         return info.model_dump()
@@ -272,8 +349,9 @@ def _fields(d: Any) -> dict[str, Any]:
 
 
 # --- transport: `offload serve --bind` ---------------------------------------------------
-def server_socket(ctx: zmq.Context, kind: int, keys_dir: Path | None, insecure: bool,
-                  domain: str = "robots") -> zmq.Socket:
+def server_socket(
+    ctx: zmq.Context, kind: int, keys_dir: Path | None, insecure: bool, domain: str = "robots"
+) -> zmq.Socket:
     """A socket that is a CURVE server for `keys_dir`, or plain only when `insecure`."""
     sock = ctx.socket(kind)
     sock.linger = 0
@@ -281,8 +359,10 @@ def server_socket(ctx: zmq.Context, kind: int, keys_dir: Path | None, insecure: 
         keys.make_server(sock, keys.load_keypair(keys_dir / "worker"), domain)
     elif not insecure:
         sock.close()
-        raise ConfigError("no --keys DIR given: pass --keys (see `offload keys init`) or "
-                          "--insecure to serve unauthenticated robots")
+        raise ConfigError(
+            "no --keys DIR given: pass --keys (see `offload keys init`) or "
+            "--insecure to serve unauthenticated robots"
+        )
     return sock
 
 
@@ -290,12 +370,19 @@ def start_auth(ctx: zmq.Context, keys_dir: Path | None) -> Any:
     """The ZAP handler for a CURVE server, or None when insecure."""
     if keys_dir is None:
         return None
-    return keys.start_authenticator(ctx, {"robots": keys_dir / keys.ROBOTS_DIR,
-                                          "workers": keys_dir / keys.WORKERS_DIR})
+    return keys.start_authenticator(
+        ctx, {"robots": keys_dir / keys.ROBOTS_DIR, "workers": keys_dir / keys.WORKERS_DIR}
+    )
 
 
-def serve_bind(worker: Worker, bind: str, keys_dir: Path | None = None, insecure: bool = False,
-               stop: threading.Event | None = None, ready: Any = None) -> None:
+def serve_bind(
+    worker: Worker,
+    bind: str,
+    keys_dir: Path | None = None,
+    insecure: bool = False,
+    stop: threading.Event | None = None,
+    ready: Any = None,
+) -> None:
     """Serve `worker` on a ROUTER bound at `bind` until `stop` is set.
 
     `ready`, if given, is called with the bound endpoint (useful with port ``*``).
@@ -309,8 +396,13 @@ def serve_bind(worker: Worker, bind: str, keys_dir: Path | None = None, insecure
     try:
         sock.bind(bind)
         endpoint = sock.getsockopt_string(zmq.LAST_ENDPOINT)
-        log.info("serving", endpoint=endpoint, worker=worker.name,
-                 secure=keys_dir is not None, places=len(worker.db.places()))
+        log.info(
+            "serving",
+            endpoint=endpoint,
+            worker=worker.name,
+            secure=keys_dir is not None,
+            places=len(worker.db.places()),
+        )
         if ready is not None:
             ready(endpoint)
         while stop is None or not stop.is_set():

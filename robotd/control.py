@@ -38,6 +38,7 @@ def _log() -> Any:
 
     return structlog.get_logger("robotd.control")
 
+
 Handler = Callable[[dict[str, Any]], dict[str, Any]]
 
 

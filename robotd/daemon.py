@@ -68,11 +68,20 @@ class Daemon:
         info = self._connect_base()
         self.camera.open(timeout_s=self.s.camera.open_timeout_s)
         recovered = self.store.recover(self.s.jobs.on_interrupted)
-        log.info("robotd_started", base=info.name, base_url=self.s.base.url,
-                 camera_url=self.s.camera.url, recovered=[j.id for j in recovered])
+        log.info(
+            "robotd_started",
+            base=info.name,
+            base_url=self.s.base.url,
+            camera_url=self.s.camera.url,
+            recovered=[j.id for j in recovered],
+        )
         for j in recovered:
-            self.bus.publish("job_interrupted", job_id=j.id, state=j.state,
-                             frames_sent=j.progress.get("frames_sent", 0))
+            self.bus.publish(
+                "job_interrupted",
+                job_id=j.id,
+                state=j.state,
+                frames_sent=j.progress.get("frames_sent", 0),
+            )
         return recovered
 
     def _connect_base(self) -> Any:
@@ -151,8 +160,11 @@ class Daemon:
                 # job and its spooled frames, to resume next start or after a pause.
                 done = self.store.interrupt(job.id, error)
                 if state == "retry":
-                    log.warning("job_waiting_for_worker", error=error,
-                                retry_after_s=self.s.jobs.retry_after_s)
+                    log.warning(
+                        "job_waiting_for_worker",
+                        error=error,
+                        retry_after_s=self.s.jobs.retry_after_s,
+                    )
                     self._renew_link()
                     self._shutdown.wait(self.s.jobs.retry_after_s)
             else:
@@ -188,10 +200,16 @@ class Daemon:
         r = job.result or {}
         d = r.get("decision") or {}
         fields = dict(
-            state=job.state, elapsed_s=round(elapsed_s, 2), error=job.error,
-            frames=r.get("frames"), frames_saved=r.get("frames_saved"),
-            stopped_early=r.get("stopped_early"), best_place=d.get("best_place"),
-            ratio=d.get("ratio"), status=d.get("status"), attempts=job.attempts,
+            state=job.state,
+            elapsed_s=round(elapsed_s, 2),
+            error=job.error,
+            frames=r.get("frames"),
+            frames_saved=r.get("frames_saved"),
+            stopped_early=r.get("stopped_early"),
+            best_place=d.get("best_place"),
+            ratio=d.get("ratio"),
+            status=d.get("status"),
+            attempts=job.attempts,
             interruptions=job.interruptions,
         )
         log.info("job_summary", **{k: v for k, v in fields.items() if v is not None})
@@ -219,8 +237,12 @@ class Daemon:
         cancelled = self.store.cancel_all_waiting("cancelled by robotctl stop")
         log.warning("stop_requested", running_job=job.id if job else None, cancelled=cancelled)
         self.bus.publish("stopped", job_id=job.id if job else None, cancelled=cancelled)
-        return {"stopped": True, "job_id": job.id if job else None, "cancelled": cancelled,
-                "latency_ms": round((time.monotonic() - t0) * 1000, 1)}
+        return {
+            "stopped": True,
+            "job_id": job.id if job else None,
+            "cancelled": cancelled,
+            "latency_ms": round((time.monotonic() - t0) * 1000, 1),
+        }
 
     def _cmd_status(self, req: dict[str, Any]) -> dict[str, Any]:
         st = self.base.status()

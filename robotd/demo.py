@@ -35,8 +35,14 @@ def _robotctl(sock: Path, *args: str, timeout_s: float = 300.0) -> int:
     return subprocess.run(cmd, timeout=timeout_s, check=False).returncode
 
 
-def teach(stack: Stack, endpoint: str, places: list, visits: list[str], console: Console,
-          rng: random.Random) -> dict[tuple[str, str], float]:
+def teach(
+    stack: Stack,
+    endpoint: str,
+    places: list,
+    visits: list[str],
+    console: Console,
+    rng: random.Random,
+) -> dict[tuple[str, str], float]:
     """Learn sweeps through robotd on the sim base, one robotd per place and visit.
     Returns the world heading each learn sweep started at (its stored frame's 0)."""
     starts: dict[tuple[str, str], float] = {}
@@ -48,17 +54,22 @@ def teach(stack: Stack, endpoint: str, places: list, visits: list[str], console:
             dx, dy = pano.x_m - ref.x_m, pano.y_m - ref.y_m
             start = round(rng.uniform(0, 360), 1)
             starts[(place.id, pano.id)] = start
-            base = (f"sim://?world=demo&place={place.id}&x={dx:.3f}&y={dy:.3f}"
-                    f"&heading={start:.1f}&speed=6&robot=sim")
-            cfg = stack.robotd_config("robotd-learn", base, "sim://?robot=sim", endpoint,
-                                      sweep=FAST_SWEEP)
+            base = (
+                f"sim://?world=demo&place={place.id}&x={dx:.3f}&y={dy:.3f}"
+                f"&heading={start:.1f}&speed=6&robot=sim"
+            )
+            cfg = stack.robotd_config(
+                "robotd-learn", base, "sim://?robot=sim", endpoint, sweep=FAST_SWEEP
+            )
             sock = stack.robotd(cfg, name="robotd-learn")
             console.print(f"[bold]teach[/] {place.id} visit {pano.id}")
             rc = _robotctl(sock, "sweep", "--learn", place.id, "--visit", pano.id)
             stack.stop("robotd-learn")
             if rc != 0:
-                raise SystemExit(f"learn sweep of {place.id}/{pano.id} failed (exit {rc}); "
-                                 f"see {stack.root / 'robotd-learn.log'}")
+                raise SystemExit(
+                    f"learn sweep of {place.id}/{pano.id} failed (exit {rc}); "
+                    f"see {stack.root / 'robotd-learn.log'}"
+                )
     return starts
 
 
@@ -79,32 +90,46 @@ def main(argv: list[str] | None = None) -> int:
     tmp = Path(tempfile.mkdtemp(prefix="robotd-demo-"))
     stack = Stack(tmp)
     try:
-        console.print(f"[bold]robotd demo[/] in {tmp}: world {world.name!r}, "
-                      f"{len(places)} places")
+        console.print(f"[bold]robotd demo[/] in {tmp}: world {world.name!r}, {len(places)} places")
         endpoint = stack.worker(tmp / "places.sqlite", free_port())
         console.print(f"offload worker on {endpoint} (CURVE keys in {tmp / 'keys'})")
         starts = teach(stack, endpoint, places, args.visits.split(","), console, rng)
 
         place = rng.choice(places)
-        a, b = rng.sample(place.panoramas, 2) if len(place.panoramas) > 1 else (place.panoramas[0],) * 2
+        a, b = (
+            rng.sample(place.panoramas, 2)
+            if len(place.panoramas) > 1
+            else (place.panoramas[0],) * 2
+        )
         t = rng.uniform(0.3, 0.7)
         ref = place.panoramas[0]
         x = a.x_m + t * (b.x_m - a.x_m) - ref.x_m
         y = a.y_m + t * (b.y_m - a.y_m) - ref.y_m
         heading = rng.uniform(0, 360)
-        base_url, pose = stack.emulator(free_port(), place.id, x, y, heading, seed=rng.randrange(1000),
-                                        extra=["--rot-vel-max", "120", "--rot-accel", "240"])
+        base_url, pose = stack.emulator(
+            free_port(),
+            place.id,
+            x,
+            y,
+            heading,
+            seed=rng.randrange(1000),
+            extra=["--rot-vel-max", "120", "--rot-accel", "240"],
+        )
         cfg = stack.robotd_config("robotd", base_url, f"sim://?pose_file={pose}", endpoint)
         sock = stack.robotd(cfg)
-        console.print(f"[bold]localise[/]: the robot is put down somewhere (ARCOS emulator on "
-                      f"{base_url}); robotctl sweep{' --full' if args.full else ''}")
+        console.print(
+            f"[bold]localise[/]: the robot is put down somewhere (ARCOS emulator on "
+            f"{base_url}); robotctl sweep{' --full' if args.full else ''}"
+        )
         rc = _robotctl(sock, "sweep", *(["--full"] if args.full else []))
         job = request(sock, {"cmd": "jobs", "limit": 1})["jobs"][0]
         decision = (job.get("result") or {}).get("decision") or {}
         answer = decision.get("best_place")
         verdict = "[green]right[/]" if answer == place.id else "[red]wrong[/]"
-        console.print(f"truth: {place.id} at ({x:+.2f}, {y:+.2f}) m, start heading "
-                      f"{heading:.0f} deg; robotd says {answer} -> {verdict} (robotctl exit {rc})")
+        console.print(
+            f"truth: {place.id} at ({x:+.2f}, {y:+.2f}) m, start heading "
+            f"{heading:.0f} deg; robotd says {answer} -> {verdict} (robotctl exit {rc})"
+        )
         taught = [v for (p_, v) in starts if p_ == place.id]
         if answer == place.id and decision.get("heading_deg") is not None and len(taught) == 1:
             # where the robot truly faces now (the emulator's pose file), in the frame of
@@ -114,13 +139,17 @@ def main(argv: list[str] | None = None) -> int:
             now = FilePoseSource(pose).true_pose().heading_deg
             true = (now - starts[(place.id, taught[0])]) % 360.0
             err = (float(decision["heading_deg"]) - true + 180.0) % 360.0 - 180.0
-            console.print(f"heading: {float(decision['heading_deg']):.0f} deg in the stored "
-                          f"sweep's frame, truth {true:.0f} deg (error {err:+.1f} deg)")
+            console.print(
+                f"heading: {float(decision['heading_deg']):.0f} deg in the stored "
+                f"sweep's frame, truth {true:.0f} deg (error {err:+.1f} deg)"
+            )
         return 0 if answer == place.id else 1
     finally:
         stack.close()
-        console.print(f"all processes stopped; {time.monotonic() - t0:.0f} s in all"
-                      + (f"; logs in {tmp}" if args.keep else ""))
+        console.print(
+            f"all processes stopped; {time.monotonic() - t0:.0f} s in all"
+            + (f"; logs in {tmp}" if args.keep else "")
+        )
         if not args.keep:
             import shutil
 

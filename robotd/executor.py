@@ -159,7 +159,9 @@ class Executor:
         if abs(angle_deg) < 0.05:
             return
         self.base.rotate_by(
-            angle_deg, timeout_s=self.s.base.rotate_timeout_s, tolerance_deg=self.s.base.tolerance_deg
+            angle_deg,
+            timeout_s=self.s.base.rotate_timeout_s,
+            tolerance_deg=self.s.base.tolerance_deg,
         )
         # A stop during the turn makes rotate_by return early; do not grab that frame.
         self.abort.check()
@@ -182,9 +184,7 @@ class Executor:
         sweep_id: str = p["sweep_id"]
         step = float(p.get("step_deg") or self.s.sweep.step_deg)
         frames = int(p.get("frames") or self.s.sweep.frames)
-        early = (
-            mode == "localise" and self.s.sweep.early_stop and not p.get("full", False)
-        )
+        early = mode == "localise" and self.s.sweep.early_stop and not p.get("full", False)
         progress = dict(job.progress)
         resumed = "start_heading_deg" in progress
         t0 = self.clock()
@@ -205,8 +205,15 @@ class Executor:
             self.store.set_progress(job.id, progress)
         h0 = float(progress["start_heading_deg"])
         self.publish(
-            "sweep_started", job_id=job.id, sweep_id=sweep_id, mode=mode, frames=frames,
-            step_deg=step, resumed_at=sent, place=p.get("place"), visit=p.get("visit"),
+            "sweep_started",
+            job_id=job.id,
+            sweep_id=sweep_id,
+            mode=mode,
+            frames=frames,
+            step_deg=step,
+            resumed_at=sent,
+            place=p.get("place"),
+            visit=p.get("visit"),
         )
         decision: dict[str, Any] = dict(progress.get("decision") or {})
         stopped_early = False
@@ -276,8 +283,14 @@ class Executor:
             raise HalError(f"JPEG encoding failed for frame {seq}")
         heading = wrap_deg(st.pose.heading_deg - h0) % 360.0
         self.link.send_frame(
-            sweep_id, seq, heading, (st.pose.x_mm, st.pose.y_mm, st.pose.heading_deg),
-            buf.tobytes(), frame.width, frame.height, time.time(),
+            sweep_id,
+            seq,
+            heading,
+            (st.pose.x_mm, st.pose.y_mm, st.pose.heading_deg),
+            buf.tobytes(),
+            frame.width,
+            frame.height,
+            time.time(),
         )
         self.publish(
             "frame", job_id=job.id, sweep_id=sweep_id, seq=seq, heading_deg=round(heading, 2)
@@ -300,6 +313,18 @@ class Executor:
 
 
 def _brief(d: dict[str, Any]) -> dict[str, Any]:
-    keys = ("sweep_id", "seq", "frame_count", "scores", "ranking", "best_place", "ratio",
-            "status", "safe", "confidence", "heading_deg", "timings_ms")
+    keys = (
+        "sweep_id",
+        "seq",
+        "frame_count",
+        "scores",
+        "ranking",
+        "best_place",
+        "ratio",
+        "status",
+        "safe",
+        "confidence",
+        "heading_deg",
+        "timings_ms",
+    )
     return {k: d.get(k) for k in keys if k in d}

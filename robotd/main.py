@@ -86,8 +86,15 @@ def run(s: Settings) -> int:
     store = JobStore(s.jobs_db, history_keep=s.jobs.history_keep)
     bus = _BUS
     camera = open_camera(s.camera.url)
-    daemon = Daemon(s, store, bus, lambda: open_base(s.base.url), camera,
-                    lambda: make_link(s), heartbeat=heartbeat)
+    daemon = Daemon(
+        s,
+        store,
+        bus,
+        lambda: open_base(s.base.url),
+        camera,
+        lambda: make_link(s),
+        heartbeat=heartbeat,
+    )
     if pending:
         daemon.shutdown(pending[0])
     server = ControlServer(s.control_socket, daemon.handle, bus, s.control_group)

@@ -30,9 +30,14 @@ def follow(
     console = Console(stderr=False)
     quiet = args.json
     progress = Progress(
-        TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
-        TextColumn("{task.fields[best]}"), TimeElapsedColumn(),
-        console=console, transient=False, disable=quiet or job["kind"] == "rotate",
+        TextColumn("[bold]{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("{task.fields[best]}"),
+        TimeElapsedColumn(),
+        console=console,
+        transient=False,
+        disable=quiet or job["kind"] == "rotate",
     )
     what = job["kind"] if job["kind"] != "learn" else f"learn {job['params'].get('place')}"
     task = progress.add_task(f"job {job_id} {what}", total=total, best="")
@@ -54,16 +59,21 @@ def follow(
                 if quiet:
                     print(json.dumps(ev), flush=True)
                 ratio = ev.get("ratio")
-                best = (f"best {ev.get('best_place')}  ratio "
-                        f"{'-' if ratio is None else f'{ratio:.2f}'}"
-                        f"{'  SAFE' if ev.get('safe') else ''}")
+                best = (
+                    f"best {ev.get('best_place')}  ratio "
+                    f"{'-' if ratio is None else f'{ratio:.2f}'}"
+                    f"{'  SAFE' if ev.get('safe') else ''}"
+                )
                 progress.update(task, best=best)
             elif kind == "job_finished":
                 finished = ev["job"]
                 break
     if finished is None:
-        print(json.dumps({"ok": False, "code": "timeout", "job_id": job_id}) if quiet
-              else f"robotctl: timed out waiting for job {job_id}; it goes on (robotctl jobs)")
+        print(
+            json.dumps({"ok": False, "code": "timeout", "job_id": job_id})
+            if quiet
+            else f"robotctl: timed out waiting for job {job_id}; it goes on (robotctl jobs)"
+        )
         return TIMEOUT
     if quiet:
         print(json.dumps({"event": "job_finished", "job": finished}), flush=True)
@@ -95,8 +105,9 @@ def _report(console: Console, job: dict[str, Any], last: dict[str, Any]) -> None
         console.print(f"turned {res.get('turned_deg')} deg, heading {res.get('heading_deg')} deg")
         return
     if job["kind"] == "learn":
-        console.print(f"learnt {res.get('place')}/{res.get('visit')} from {res.get('frames')}"
-                      f" frames")
+        console.print(
+            f"learnt {res.get('place')}/{res.get('visit')} from {res.get('frames')} frames"
+        )
         return
     d = res.get("decision") or last
     scores: dict[str, float] = d.get("scores") or {}

@@ -39,8 +39,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     # The same options after the command; SUPPRESS, so `robotctl --json status` keeps them.
     common = argparse.ArgumentParser(add_help=False)
-    common.add_argument("--json", action="store_true", default=argparse.SUPPRESS,
-                        help="machine-readable output")
+    common.add_argument(
+        "--json", action="store_true", default=argparse.SUPPRESS, help="machine-readable output"
+    )
     common.add_argument("--socket", default=argparse.SUPPRESS, help="robotd's control socket")
     p = argparse.ArgumentParser(prog="robotctl", description="Drive robotd.", parents=[top])
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
@@ -112,15 +113,21 @@ def cmd_status(args: argparse.Namespace) -> int:
         print(f"robotd: {r['state']}, up {r['uptime_s']:.0f} s, {r['queued']} waiting")
         if job:
             print(f"job {job['id']} {job['kind']} ({job['progress'].get('frames_sent', 0)} frames)")
-        print(f"base: {b['url']} heading {b['heading_deg']:.1f} deg, battery {b['battery_v']} V,"
-              f" {'moving' if b['moving'] else 'still'}, fault: {b['safety_fault'] or 'none'}")
+        print(
+            f"base: {b['url']} heading {b['heading_deg']:.1f} deg, battery {b['battery_v']} V,"
+            f" {'moving' if b['moving'] else 'still'}, fault: {b['safety_fault'] or 'none'}"
+        )
         print(f"camera: {r['camera']['url']}")
-        print(f"worker: {', '.join(r['worker']['endpoints'])}"
-              f"{' (INSECURE)' if r['worker']['insecure'] else ''}")
+        print(
+            f"worker: {', '.join(r['worker']['endpoints'])}"
+            f"{' (INSECURE)' if r['worker']['insecure'] else ''}"
+        )
         d = r.get("last_decision")
         if d:
-            print(f"last decision: {d.get('best_place')} ratio {_fmt_ratio(d.get('ratio'))}"
-                  f" ({d.get('status')})")
+            print(
+                f"last decision: {d.get('best_place')} ratio {_fmt_ratio(d.get('ratio'))}"
+                f" ({d.get('status')})"
+            )
 
     return _simple(args, {"cmd": "status"}, show)
 
@@ -141,30 +148,50 @@ def cmd_jobs(args: argparse.Namespace) -> int:
         t = Table("id", "kind", "state", "what", "frames", "result")
         for j in r["jobs"]:
             p, res = j["params"], j.get("result") or {}
-            what = p.get("place") and f"{p['place']}/{p.get('visit')}" or (
-                f"{p['angle_deg']:+.0f} deg" if "angle_deg" in p else ("full" if p.get("full") else "")
+            what = (
+                (p.get("place")
+                and f"{p['place']}/{p.get('visit')}")
+                or (
+                    f"{p['angle_deg']:+.0f} deg"
+                    if "angle_deg" in p
+                    else ("full" if p.get("full") else "")
+                )
             )
             dec = res.get("decision") or {}
             out = j.get("error") or (dec and f"{dec.get('best_place')} ({dec.get('status')})") or ""
-            t.add_row(str(j["id"]), j["kind"], j["state"], what,
-                      str(res.get("frames", j["progress"].get("frames_sent", ""))), str(out))
+            t.add_row(
+                str(j["id"]),
+                j["kind"],
+                j["state"],
+                what,
+                str(res.get("frames", j["progress"].get("frames_sent", ""))),
+                str(out),
+            )
         Console().print(t)
 
     return _simple(args, {"cmd": "jobs", "limit": args.limit}, show)
 
 
 def cmd_cancel(args: argparse.Namespace) -> int:
-    return _simple(args, {"cmd": "cancel", "id": args.id},
-                   lambda r: print(f"job {r['job']['id']}: {r['job']['state']}"
-                                   f"{' (stopping)' if r['job']['cancel_requested'] else ''}"))
+    return _simple(
+        args,
+        {"cmd": "cancel", "id": args.id},
+        lambda r: print(
+            f"job {r['job']['id']}: {r['job']['state']}"
+            f"{' (stopping)' if r['job']['cancel_requested'] else ''}"
+        ),
+    )
 
 
 def cmd_logs(args: argparse.Namespace) -> int:
     def line(e: dict[str, Any]) -> str:
         if args.json:
             return json.dumps(e)
-        extra = " ".join(f"{k}={v}" for k, v in e.items()
-                         if k not in ("event", "message", "time_s", "timestamp", "level"))
+        extra = " ".join(
+            f"{k}={v}"
+            for k, v in e.items()
+            if k not in ("event", "message", "time_s", "timestamp", "level")
+        )
         ts = time.strftime("%H:%M:%S", time.localtime(e.get("time_s", 0)))
         return f"{ts} {e.get('level', ''):7} {e.get('message', '')} {extra}"
 

@@ -48,8 +48,12 @@ class Stack:
             raise RobotdError(f"{name} is already running")
         log = open(self.root / f"{name}.log", "ab")  # noqa: SIM115 (closed with the process)
         proc = subprocess.Popen(
-            [sys.executable, *argv], stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-            env={**self.env, **(env or {})}, cwd=self.root,
+            [sys.executable, *argv],
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            stdin=subprocess.DEVNULL,
+            env={**self.env, **(env or {})},
+            cwd=self.root,
         )
         log.close()
         self.procs[name] = proc
@@ -98,24 +102,71 @@ class Stack:
         """Start `offload serve` on 127.0.0.1:`port`; returns its endpoint."""
         sec = ["--insecure"] if insecure else ["--keys", str(self.keys())]
         endpoint = f"tcp://127.0.0.1:{port}"
-        self.start(name, ["-m", "offload.cli", "serve", "--db", str(db), "--bind", endpoint,
-                          *sec, "--json-logs"])
+        self.start(
+            name,
+            [
+                "-m",
+                "offload.cli",
+                "serve",
+                "--db",
+                str(db),
+                "--bind",
+                endpoint,
+                *sec,
+                "--json-logs",
+            ],
+        )
         return endpoint
 
-    def emulator(self, port: int, place: str, x_m: float = 0.0, y_m: float = 0.0,
-                 heading_deg: float = 0.0, seed: int = 1, extra: list[str] | None = None,
-                 name: str = "emulator") -> tuple[str, Path]:
+    def emulator(
+        self,
+        port: int,
+        place: str,
+        x_m: float = 0.0,
+        y_m: float = 0.0,
+        heading_deg: float = 0.0,
+        seed: int = 1,
+        extra: list[str] | None = None,
+        name: str = "emulator",
+    ) -> tuple[str, Path]:
         """Start the ARCOS emulator at a place; returns (base URL, true-pose file)."""
         pose = self.root / f"{name}.pose.json"
-        self.start(name, ["-m", "hal.arcos_emulator", "--tcp", f"127.0.0.1:{port}",
-                          "--world", "demo", "--place", place, "--x", str(x_m), "--y", str(y_m),
-                          "--heading", str(heading_deg), "--seed", str(seed),
-                          "--pose-file", str(pose), *(extra or [])])
+        self.start(
+            name,
+            [
+                "-m",
+                "hal.arcos_emulator",
+                "--tcp",
+                f"127.0.0.1:{port}",
+                "--world",
+                "demo",
+                "--place",
+                place,
+                "--x",
+                str(x_m),
+                "--y",
+                str(y_m),
+                "--heading",
+                str(heading_deg),
+                "--seed",
+                str(seed),
+                "--pose-file",
+                str(pose),
+                *(extra or []),
+            ],
+        )
         wait_for(lambda: _port_open(port), 20.0, f"ARCOS emulator on port {port}")
         return f"arcos+tcp://127.0.0.1:{port}", pose
 
-    def robotd_config(self, name: str, base_url: str, camera_url: str, endpoint: str,
-                      insecure: bool = False, **sections: dict[str, Any]) -> Path:
+    def robotd_config(
+        self,
+        name: str,
+        base_url: str,
+        camera_url: str,
+        endpoint: str,
+        insecure: bool = False,
+        **sections: dict[str, Any],
+    ) -> Path:
         """Write robotd's TOML for this stack; `sections` override (e.g. sweep={...})."""
         cfg: dict[str, Any] = {
             "state_dir": str(self.root / f"{name}-state"),
@@ -128,8 +179,9 @@ class Stack:
         }
         if not insecure:
             k = self.keys()
-            cfg["worker"].update(server_public_key=str(k / "worker.key"),
-                                 client_key=str(k / "robot.key_secret"))
+            cfg["worker"].update(
+                server_public_key=str(k / "worker.key"), client_key=str(k / "robot.key_secret")
+            )
         for section, values in sections.items():
             cfg.setdefault(section, {}).update(values)
         path = self.root / f"{name}.toml"

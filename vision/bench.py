@@ -28,8 +28,8 @@ from vision.database import SetRecord
 from vision.dataset import VisitDir, scan
 from vision.extract import Features, extract
 from vision.heading import wrap180
-from vision.prune import keep_masks
 from vision.match import unit_descriptors
+from vision.prune import keep_masks
 from vision.session import Sweep, build_model
 
 SCHEMA = "placerec-bench/1"
@@ -45,9 +45,13 @@ class Corpus:
     extract_ms: float  # mean per frame, frames extracted one after another
 
 
-def load_corpus(root: str | Path, config: VisionConfig, workers: int = 2,
-                progress: Callable[[int, int], None] | None = None,
-                timed_frames: int = 36) -> Corpus:
+def load_corpus(
+    root: str | Path,
+    config: VisionConfig,
+    workers: int = 2,
+    progress: Callable[[int, int], None] | None = None,
+    timed_frames: int = 36,
+) -> Corpus:
     visits = scan(root, int(config.score.step_deg))
     jobs = [(v, h, p) for v in visits for h, p in v.frames]
 
@@ -75,8 +79,9 @@ def load_corpus(root: str | Path, config: VisionConfig, workers: int = 2,
     for v in visits:
         fs = by_visit[(v.place, v.visit)]
         headings = [float(h) for h, _ in v.frames]
-        masks = keep_masks([f.descriptors for f in fs], headings, config.match.threshold,
-                           config.score.step_deg)
+        masks = keep_masks(
+            [f.descriptors for f in fs], headings, config.match.threshold, config.score.step_deg
+        )
         records[(v.place, v.visit)] = [
             SetRecord(v.place, v.visit, h, f.keypoints, f.descriptors, m, f.width, f.height)
             for h, f, m in zip(headings, fs, masks, strict=True)
@@ -108,8 +113,12 @@ def folds(visits: Sequence[VisitDir], protocol: str) -> list[Fold]:
     if protocol == "kfold":
         later = names[-1] if len(names) > 4 else None  # A-D fold, E is the later visit
         kf = [n for n in names if n != later]
-        return [Fold(n, [k for k in keys if k[1] != n and k[1] != later],
-                     [k for k in keys if k[1] == n]) for n in kf]
+        return [
+            Fold(
+                n, [k for k in keys if k[1] != n and k[1] != later], [k for k in keys if k[1] == n]
+            )
+            for n in kf
+        ]
     if protocol == "robustness":
         if len(names) < 2:
             raise DatasetError("robustness needs a later visit beside the k-fold visits")
@@ -119,11 +128,19 @@ def folds(visits: Sequence[VisitDir], protocol: str) -> list[Fold]:
 
 
 def _frame_row(d, h: float) -> dict:  # type: ignore[no-untyped-def]
-    return {"heading_deg": h, "scores": d.scores, "best": d.best_place, "ratio": d.ratio,
-            "status": d.status, "heading_est_deg": d.heading_deg}
+    return {
+        "heading_deg": h,
+        "scores": d.scores,
+        "best": d.best_place,
+        "ratio": d.ratio,
+        "status": d.status,
+        "heading_est_deg": d.heading_deg,
+    }
 
 
-def truth_offset(corpus: Corpus, query: tuple[str, str], stored_visit: tuple[str, str]) -> float | None:
+def truth_offset(
+    corpus: Corpus, query: tuple[str, str], stored_visit: tuple[str, str]
+) -> float | None:
     """Ground truth: stored-frame heading minus query-frame heading, from truth.json."""
     t = {(v.place, v.visit): v.truth for v in corpus.visits}
     q, s = t.get(query) or {}, t.get(stored_visit) or {}
@@ -132,14 +149,21 @@ def truth_offset(corpus: Corpus, query: tuple[str, str], stored_visit: tuple[str
     return wrap180(float(q["start_heading_deg"]) - float(s["start_heading_deg"]))
 
 
-def run_protocol(corpus: Corpus, config: VisionConfig, protocol: str,
-                 pruned: Sequence[bool] = (False, True), timing_frames: int = 72) -> list[dict]:
+def run_protocol(
+    corpus: Corpus,
+    config: VisionConfig,
+    protocol: str,
+    pruned: Sequence[bool] = (False, True),
+    timing_frames: int = 72,
+) -> list[dict]:
     """One run per entry of `pruned`, in lockstep: each query frame's descriptor products
     with the unpruned database are computed once and sliced for the pruned one. Matching
     time is measured honestly on the first `timing_frames` frames of each run, where each
     run computes its own products."""
-    cfgs = {p: config.model_copy(update={"score": config.score.model_copy(
-        update={"use_pruned": p})}) for p in pruned}
+    cfgs = {
+        p: config.model_copy(update={"score": config.score.model_copy(update={"use_pruned": p})})
+        for p in pruned
+    }
     results: dict[bool, list[dict]] = {p: [] for p in pruned}
     per_fold: dict[bool, list[dict]] = {p: [] for p in pruned}
     match_ms: dict[bool, list[float]] = {p: [] for p in pruned}
@@ -172,23 +196,34 @@ def run_protocol(corpus: Corpus, config: VisionConfig, protocol: str,
                 correct[p] += res["correct"]
                 results[p].append(res)
         for p in pruned:
-            per_fold[p].append({"fold": fold.name, "queries": len(fold.queries),
-                                "top1": correct[p]})
+            per_fold[p].append(
+                {"fold": fold.name, "queries": len(fold.queries), "top1": correct[p]}
+            )
     runs = []
     for p in pruned:
-        db_rows = build_model([r for rs in corpus.records.values() for r in rs], cfgs[p]).desc.shape[0]
+        db_rows = build_model(
+            [r for rs in corpus.records.values() for r in rs], cfgs[p]
+        ).desc.shape[0]
         summary = summarise(results[p], corpus, db_rows)
         summary["match_ms_per_frame"] = float(np.mean(match_ms[p])) if match_ms[p] else None
         if summary["match_ms_per_frame"] is not None and corpus.extract_ms > 0:
             # the worker's per-frame time (extract + match + score) over extraction alone
             summary["worker_over_extract"] = 1.0 + summary["match_ms_per_frame"] / corpus.extract_ms
-        runs.append({"protocol": protocol, "pruned": p, "folds": per_fold[p],
-                     "queries": results[p], "summary": summary})
+        runs.append(
+            {
+                "protocol": protocol,
+                "pruned": p,
+                "folds": per_fold[p],
+                "queries": results[p],
+                "summary": summary,
+            }
+        )
     return runs
 
 
-def _query_result(corpus: Corpus, fold: Fold, q: tuple[str, str], sweep: Sweep,
-                  frames: list[dict], model) -> dict:  # type: ignore[no-untyped-def]
+def _query_result(
+    corpus: Corpus, fold: Fold, q: tuple[str, str], sweep: Sweep, frames: list[dict], model
+) -> dict:  # type: ignore[no-untyped-def]
     final = sweep.finish()
     first = next((f for f in frames if f["status"] == "confident"), None)
     heading_err = None
@@ -199,11 +234,19 @@ def _query_result(corpus: Corpus, fold: Fold, q: tuple[str, str], sweep: Sweep,
             # the last frame's estimate against the truth: its own heading + true offset
             heading_err = abs(wrap180(final.heading_deg - (frames[-1]["heading_deg"] + off)))
     return {
-        "fold": fold.name, "place": q[0], "visit": q[1], "correct": final.best_place == q[0],
-        "final_ranking": final.ranking, "ratio": final.ratio,
-        "confident": None if first is None else {
-            "place": first["best"], "frame": frames.index(first) + 1,
-            "correct": first["best"] == q[0]},
+        "fold": fold.name,
+        "place": q[0],
+        "visit": q[1],
+        "correct": final.best_place == q[0],
+        "final_ranking": final.ranking,
+        "ratio": final.ratio,
+        "confident": None
+        if first is None
+        else {
+            "place": first["best"],
+            "frame": frames.index(first) + 1,
+            "correct": first["best"] == q[0],
+        },
         "heading_error_deg": heading_err,
         "frames": frames,
     }
@@ -242,9 +285,12 @@ def keypoint_counts(corpus: Corpus) -> dict[str, dict[str, int]]:
     return out
 
 
-def run_benchmark(root: str | Path, configs: Sequence[str] = ("thesis", "default"),
-                  protocols: Sequence[str] = ("loo",),
-                  pruned: Sequence[bool] = (False, True)) -> dict:
+def run_benchmark(
+    root: str | Path,
+    configs: Sequence[str] = ("thesis", "default"),
+    protocols: Sequence[str] = ("loo",),
+    pruned: Sequence[bool] = (False, True),
+) -> dict:
     """Every (configuration, protocol, pruned) run on the dataset at `root`, as one dict
     (the JSON schema of docs/bench.md)."""
     from rich.progress import Progress
@@ -260,7 +306,10 @@ def run_benchmark(root: str | Path, configs: Sequence[str] = ("thesis", "default
             if key not in corpora:
                 task = progress.add_task(f"extracting ({cfg.name})", total=None)
                 corpora[key] = load_corpus(
-                    root, cfg, progress=lambda i, n, t=task: progress.update(t, completed=i, total=n))
+                    root,
+                    cfg,
+                    progress=lambda i, n, t=task: progress.update(t, completed=i, total=n),
+                )
             corpus = corpora[key]
             runs = []
             for protocol in protocols:
@@ -268,8 +317,14 @@ def run_benchmark(root: str | Path, configs: Sequence[str] = ("thesis", "default
                 for run in run_protocol(corpus, cfg, protocol, pruned):
                     run["seconds"] = time.perf_counter() - t0
                     runs.append(run)
-            out_cfgs.append({"config": cfg.name, "settings": cfg.model_dump(), "runs": runs,
-                             "keypoints_per_place": keypoint_counts(corpus)})
+            out_cfgs.append(
+                {
+                    "config": cfg.name,
+                    "settings": cfg.model_dump(),
+                    "runs": runs,
+                    "keypoints_per_place": keypoint_counts(corpus),
+                }
+            )
     any_corpus = next(iter(corpora.values()))
     return {
         "schema": SCHEMA,

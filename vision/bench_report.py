@@ -17,19 +17,39 @@ def summary_rows(result: dict) -> list[list[str]]:
     for cfg in result["configs"]:
         for run in cfg["runs"]:
             s = run["summary"]
-            rows.append([
-                cfg["config"], run["protocol"], "pruned" if run["pruned"] else "unpruned",
-                f"{s['top1']}/{s['queries']}",
-                f"{s['confident_right']}", f"{s['confident_wrong']}",
-                f"{s['unknown']}", _fmt(s["frames_to_decision_median"]),
-                _fmt(s["heading_error_median_deg"]), f"{s['db_keypoints']:,}",
-                _fmt(s["extract_ms_per_frame"]), _fmt(s["match_ms_per_frame"]),
-            ])
+            rows.append(
+                [
+                    cfg["config"],
+                    run["protocol"],
+                    "pruned" if run["pruned"] else "unpruned",
+                    f"{s['top1']}/{s['queries']}",
+                    f"{s['confident_right']}",
+                    f"{s['confident_wrong']}",
+                    f"{s['unknown']}",
+                    _fmt(s["frames_to_decision_median"]),
+                    _fmt(s["heading_error_median_deg"]),
+                    f"{s['db_keypoints']:,}",
+                    _fmt(s["extract_ms_per_frame"]),
+                    _fmt(s["match_ms_per_frame"]),
+                ]
+            )
     return rows
 
 
-HEADER = ["config", "protocol", "db", "top-1", "conf. right", "conf. wrong", "unknown",
-          "frames (median)", "heading err (deg)", "db keypoints", "extract ms", "match ms"]
+HEADER = [
+    "config",
+    "protocol",
+    "db",
+    "top-1",
+    "conf. right",
+    "conf. wrong",
+    "unknown",
+    "frames (median)",
+    "heading err (deg)",
+    "db keypoints",
+    "extract ms",
+    "match ms",
+]
 
 
 def _fmt(v: float | None) -> str:
@@ -51,8 +71,10 @@ def print_table(result: dict) -> None:
         for run in cfg["runs"]:
             if len(run["folds"]) > 1 and run["protocol"] == "kfold":
                 folds = ", ".join(f"{f['fold']}: {f['top1']}/{f['queries']}" for f in run["folds"])
-                console.print(f"{cfg['config']} {run['protocol']} "
-                                f"{'pruned' if run['pruned'] else 'unpruned'} per fold: {folds}")
+                console.print(
+                    f"{cfg['config']} {run['protocol']} "
+                    f"{'pruned' if run['pruned'] else 'unpruned'} per fold: {folds}"
+                )
 
 
 def write_report(result: dict, out: Path) -> list[Path]:
@@ -77,12 +99,15 @@ def write_report(result: dict, out: Path) -> list[Path]:
                 for i, p in enumerate(places):
                     m[i, j] = sc.get(p, 0.0) / tot
             fig, ax = plt.subplots(figsize=(max(6, len(qs) * 0.35), max(4, len(places) * 0.3)))
-            ax.imshow(m, aspect="auto", cmap="gray", origin="lower", vmin=0, vmax=max(m.max(), 1e-9))
+            ax.imshow(
+                m, aspect="auto", cmap="gray", origin="lower", vmin=0, vmax=max(m.max(), 1e-9)
+            )
             for j, q in enumerate(qs):
                 ax.plot(j, int(np.argmax(m[:, j])), "o", color="lime", ms=4)
                 ax.plot(j, places.index(q["place"]), "x", color="red", ms=4)
-            ax.set_xticks(range(len(qs)), [f"{q['place']}/{q['visit']}" for q in qs],
-                          rotation=90, fontsize=6)
+            ax.set_xticks(
+                range(len(qs)), [f"{q['place']}/{q['visit']}" for q in qs], rotation=90, fontsize=6
+            )
             ax.set_yticks(range(len(places)), places, fontsize=6)
             ax.set_title(f"percentual place scores ({tag}); o = best, x = true")
             fig.tight_layout()
@@ -104,8 +129,12 @@ def write_report(result: dict, out: Path) -> list[Path]:
                 fig, ax = plt.subplots(figsize=(7, 4))
                 for p in places:
                     ys = [f["scores"].get(p, 0.0) for f in q["frames"]]
-                    ax.plot(range(1, len(ys) + 1), ys, lw=2.5 if p == q["place"] else 0.8,
-                            label=p if p == q["place"] else None)
+                    ax.plot(
+                        range(1, len(ys) + 1),
+                        ys,
+                        lw=2.5 if p == q["place"] else 0.8,
+                        label=p if p == q["place"] else None,
+                    )
                 ax.set_xlabel("frames")
                 ax.set_ylabel("cumulative place score")
                 ax.set_title(f"score progress of {q['place']}/{q['visit']} ({tag})")
@@ -114,8 +143,9 @@ def write_report(result: dict, out: Path) -> list[Path]:
                 written.append(_save(fig, out / f"{tag}-progress.png"))
             # ours: accuracy vs frames, and frames to a confident decision
             n_frames = max((len(q["frames"]) for q in qs), default=0)
-            acc = [np.mean([q["frames"][k]["best"] == q["place"] for q in qs])
-                   for k in range(n_frames)]
+            acc = [
+                np.mean([q["frames"][k]["best"] == q["place"] for q in qs]) for k in range(n_frames)
+            ]
             fig, (a1, a2) = plt.subplots(1, 2, figsize=(10, 3.5))
             a1.plot(range(1, n_frames + 1), acc)
             a1.set_ylim(0, 1.02)

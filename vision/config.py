@@ -25,7 +25,9 @@ class ExtractConfig(BaseModel):
     contrast_threshold: float = Field(0.04, gt=0)
     edge_threshold: float = Field(10.0, gt=0)
     sigma: float = Field(1.6, gt=0)
-    upright: bool = Field(False, description="zero every keypoint's angle (the camera does not roll)")
+    upright: bool = Field(
+        False, description="zero every keypoint's angle (the camera does not roll)"
+    )
     root_sift: bool = Field(False, description="RootSIFT (Hellinger) descriptors")
     max_side_px: int = Field(0, ge=0, description="downscale larger frames first; 0 = never")
 
@@ -46,7 +48,8 @@ class ScoreConfig(BaseModel):
 
     model_config = _FROZEN
     model: Literal["thesis", "votes"] = Field(
-        "thesis", description="thesis: equations 1-3; votes: vision.votes (ours)")
+        "thesis", description="thesis: equations 1-3; votes: vision.votes (ours)"
+    )
     min_matches: int = Field(3, ge=0, description="orientation score is 0 unless m > this")
     step_deg: float = Field(10.0, gt=0)
     spread: bool = True
@@ -66,8 +69,10 @@ class VoteConfig(BaseModel):
     max_elevation_deg: float = Field(4.0, gt=0, description="|elevation change| of a match")
     hfov_deg: float = Field(48.8, gt=0, lt=180)
     geometry: Literal["rotation", "planar"] = Field(
-        "rotation", description="rotation: matches vote for a turn only; planar: for a turn "
-        "and a translation direction (vision.planar)")
+        "rotation",
+        description="rotation: matches vote for a turn only; planar: for a turn "
+        "and a translation direction (vision.planar)",
+    )
 
 
 class DecideConfig(BaseModel):

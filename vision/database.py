@@ -117,8 +117,9 @@ def prepare_visit(
     for i, (h, data) in enumerate(frames):
         label = names[i] if names else f"{place}/{visit} heading {h:g}"
         feats.append(extract(decode(data, label), config.extract))
-    keep = keep_masks([f.descriptors for f in feats], headings, config.match.threshold,
-                      config.score.step_deg)
+    keep = keep_masks(
+        [f.descriptors for f in feats], headings, config.match.threshold, config.score.step_deg
+    )
     return PreparedVisit(place, visit, headings, [d for _, d in frames], feats, keep)
 
 
@@ -215,15 +216,28 @@ class KeypointDB:
             set_id = c.execute(
                 "INSERT INTO sets(visit_id, heading_deg, width, height, n_keypoints, n_kept,"
                 " keypoints, descriptors, keep) VALUES (?,?,?,?,?,?,?,?,?)",
-                (visit_id, h, f.width, f.height, len(f), int(keep.sum()),
-                 f.keypoints.astype(np.float32).tobytes(), f.descriptors.tobytes(),
-                 keep.astype(np.uint8).tobytes()),
+                (
+                    visit_id,
+                    h,
+                    f.width,
+                    f.height,
+                    len(f),
+                    int(keep.sum()),
+                    f.keypoints.astype(np.float32).tobytes(),
+                    f.descriptors.tobytes(),
+                    keep.astype(np.uint8).tobytes(),
+                ),
             ).lastrowid
             c.execute("INSERT INTO frames VALUES (?, ?, ?)", (set_id, frame_encoding(data), data))
             total += len(f)
             kept += int(keep.sum())
-        return VisitInfo(place=pv.place, visit=pv.visit, sets=len(pv.headings),
-                         keypoints=total, keypoints_pruned=kept)
+        return VisitInfo(
+            place=pv.place,
+            visit=pv.visit,
+            sets=len(pv.headings),
+            keypoints=total,
+            keypoints_pruned=kept,
+        )
 
     def prune(self, threshold: float = 0.35, step_deg: float = 10.0) -> DbStats:
         """Recompute every set's pruning flags (one transaction)."""
@@ -231,12 +245,16 @@ class KeypointDB:
             for visit_id in [r[0] for r in self._conn.execute("SELECT id FROM visits")]:
                 rows = self._conn.execute(
                     "SELECT id, heading_deg, descriptors FROM sets WHERE visit_id=?"
-                    " ORDER BY heading_deg", (visit_id,)).fetchall()
+                    " ORDER BY heading_deg",
+                    (visit_id,),
+                ).fetchall()
                 descs = [np.frombuffer(r[2], np.uint8).reshape(-1, 128) for r in rows]
                 masks = keep_masks(descs, [r[1] for r in rows], threshold, step_deg)
                 for (set_id, _, _), m in zip(rows, masks, strict=True):
-                    self._conn.execute("UPDATE sets SET keep=?, n_kept=? WHERE id=?",
-                                       (m.astype(np.uint8).tobytes(), int(m.sum()), set_id))
+                    self._conn.execute(
+                        "UPDATE sets SET keep=?, n_kept=? WHERE id=?",
+                        (m.astype(np.uint8).tobytes(), int(m.sum()), set_id),
+                    )
         return self.stats()
 
     def reextract(self, config: VisionConfig) -> DbStats:
@@ -246,18 +264,33 @@ class KeypointDB:
             for (visit_id,) in visits:
                 rows = self._conn.execute(
                     "SELECT s.id, s.heading_deg, f.data FROM sets s JOIN frames f ON f.set_id=s.id"
-                    " WHERE s.visit_id=? ORDER BY s.heading_deg", (visit_id,)).fetchall()
+                    " WHERE s.visit_id=? ORDER BY s.heading_deg",
+                    (visit_id,),
+                ).fetchall()
                 feats = [extract(decode(r[2], f"set {r[0]}"), config.extract) for r in rows]
-                masks = keep_masks([f.descriptors for f in feats], [r[1] for r in rows],
-                                   config.match.threshold, config.score.step_deg)
+                masks = keep_masks(
+                    [f.descriptors for f in feats],
+                    [r[1] for r in rows],
+                    config.match.threshold,
+                    config.score.step_deg,
+                )
                 for r, f, m in zip(rows, feats, masks, strict=True):
                     self._conn.execute(
                         "UPDATE sets SET n_keypoints=?, n_kept=?, keypoints=?, descriptors=?,"
                         " keep=? WHERE id=?",
-                        (len(f), int(m.sum()), f.keypoints.tobytes(), f.descriptors.tobytes(),
-                         m.astype(np.uint8).tobytes(), r[0]))
-            self._conn.execute("INSERT OR REPLACE INTO meta VALUES ('extract_config', ?)",
-                               (config.extract.model_dump_json(),))
+                        (
+                            len(f),
+                            int(m.sum()),
+                            f.keypoints.tobytes(),
+                            f.descriptors.tobytes(),
+                            m.astype(np.uint8).tobytes(),
+                            r[0],
+                        ),
+                    )
+            self._conn.execute(
+                "INSERT OR REPLACE INTO meta VALUES ('extract_config', ?)",
+                (config.extract.model_dump_json(),),
+            )
         return self.stats()
 
     # --- reading --------------------------------------------------------------------
@@ -265,9 +298,13 @@ class KeypointDB:
         return [r[0] for r in self._conn.execute("SELECT name FROM places ORDER BY name")]
 
     def visits(self) -> list[tuple[str, str]]:
-        return [(r[0], r[1]) for r in self._conn.execute(
-            "SELECT p.name, v.name FROM visits v JOIN places p ON p.id=v.place_id"
-            " ORDER BY p.name, v.name")]
+        return [
+            (r[0], r[1])
+            for r in self._conn.execute(
+                "SELECT p.name, v.name FROM visits v JOIN places p ON p.id=v.place_id"
+                " ORDER BY p.name, v.name"
+            )
+        ]
 
     def extract_config(self) -> ExtractConfig | None:
         row = self._conn.execute("SELECT value FROM meta WHERE key='extract_config'").fetchone()
@@ -278,18 +315,29 @@ class KeypointDB:
             "SELECT p.name, v.name, s.heading_deg, s.keypoints, s.descriptors, s.keep,"
             " s.width, s.height"
             " FROM sets s JOIN visits v ON v.id=s.visit_id JOIN places p ON p.id=v.place_id"
-            " ORDER BY p.name, v.name, s.heading_deg").fetchall()
-        return [SetRecord(r[0], r[1], float(r[2]),
-                          np.frombuffer(r[3], np.float32).reshape(-1, 6),
-                          np.frombuffer(r[4], np.uint8).reshape(-1, 128),
-                          np.frombuffer(r[5], np.uint8).astype(bool), int(r[6]), int(r[7]))
-                for r in rows]
+            " ORDER BY p.name, v.name, s.heading_deg"
+        ).fetchall()
+        return [
+            SetRecord(
+                r[0],
+                r[1],
+                float(r[2]),
+                np.frombuffer(r[3], np.float32).reshape(-1, 6),
+                np.frombuffer(r[4], np.uint8).reshape(-1, 128),
+                np.frombuffer(r[5], np.uint8).astype(bool),
+                int(r[6]),
+                int(r[7]),
+            )
+            for r in rows
+        ]
 
     def frame(self, place: str, visit: str, heading_deg: float) -> bytes:
         row = self._conn.execute(
             "SELECT f.data FROM frames f JOIN sets s ON s.id=f.set_id JOIN visits v"
             " ON v.id=s.visit_id JOIN places p ON p.id=v.place_id WHERE p.name=? AND v.name=?"
-            " AND abs(s.heading_deg - ?) < 1e-6", (place, visit, heading_deg)).fetchone()
+            " AND abs(s.heading_deg - ?) < 1e-6",
+            (place, visit, heading_deg),
+        ).fetchone()
         if row is None:
             raise DatabaseError(f"no frame {place}/{visit} at {heading_deg:g} deg in {self.path}")
         return bytes(row[0])
@@ -317,8 +365,9 @@ class KeypointDB:
     def __enter__(self) -> KeypointDB:
         return self
 
-    def __exit__(self, et: type[BaseException] | None, ev: BaseException | None,
-                 tb: TracebackType | None) -> None:
+    def __exit__(
+        self, et: type[BaseException] | None, ev: BaseException | None, tb: TracebackType | None
+    ) -> None:
         self.close()
 
 
@@ -332,10 +381,10 @@ class _Transaction:
         self.conn.execute("BEGIN IMMEDIATE")
         return self.conn
 
-    def __exit__(self, et: type[BaseException] | None, ev: BaseException | None,
-                 tb: TracebackType | None) -> None:
+    def __exit__(
+        self, et: type[BaseException] | None, ev: BaseException | None, tb: TracebackType | None
+    ) -> None:
         if et is None:
             self.conn.execute("COMMIT")
         else:
             self.conn.execute("ROLLBACK")
-

@@ -86,8 +86,10 @@ def extract(image: np.ndarray, cfg: ExtractConfig | None = None) -> Features:
     if desc is None or not len(kps):
         return Features(np.zeros((0, 6), np.float32), np.zeros((0, 128), np.uint8), w, h)
     kp = np.array(
-        [(k.pt[0] / scale, k.pt[1] / scale, k.size / scale, k.angle, k.response, k.octave)
-         for k in kps],
+        [
+            (k.pt[0] / scale, k.pt[1] / scale, k.size / scale, k.angle, k.response, k.octave)
+            for k in kps
+        ],
         dtype=np.float32,
     )
     if cfg.root_sift:

@@ -23,8 +23,9 @@ def wrap180(angle_deg: float) -> float:
     return float((angle_deg + 180.0) % 360.0 - 180.0)
 
 
-def robust_offset(offsets_deg: Sequence[float], weights: Sequence[float],
-                  inlier_deg: float = 15.0) -> float | None:
+def robust_offset(
+    offsets_deg: Sequence[float], weights: Sequence[float], inlier_deg: float = 15.0
+) -> float | None:
     """Weighted circular mean of the offsets that agree (within `inlier_deg`) with the
     best-supported one; None without any."""
     if not offsets_deg:

@@ -53,7 +53,9 @@ def _exact(q: np.ndarray, db: np.ndarray, qi: np.ndarray, dj: np.ndarray, t: flo
     dist = np.sqrt(np.einsum("ij,ij->i", diff, diff))
     keep = dist < t
     order = np.lexsort((dj[keep], qi[keep]))
-    return Pairs(qi[keep][order].astype(np.int64), dj[keep][order].astype(np.int64), dist[keep][order])
+    return Pairs(
+        qi[keep][order].astype(np.int64), dj[keep][order].astype(np.int64), dist[keep][order]
+    )
 
 
 def match_plain(q: np.ndarray, db: np.ndarray, threshold: float) -> Pairs:
@@ -111,7 +113,9 @@ def match_faiss(q: np.ndarray, db: np.ndarray, threshold: float, index=None) -> 
     return _exact(q, db, qi, ids.astype(np.int64), threshold)
 
 
-def match(q: np.ndarray, db: np.ndarray, threshold: float, method: Method = "auto", index=None) -> Pairs:  # type: ignore[no-untyped-def]
+def match(
+    q: np.ndarray, db: np.ndarray, threshold: float, method: Method = "auto", index=None
+) -> Pairs:  # type: ignore[no-untyped-def]
     """Every pair (query, database keypoint) whose unit descriptors are closer than
     `threshold`. `q` and `db` are float32 unit rows (see unit_descriptors)."""
     if method == "auto":

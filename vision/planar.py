@@ -57,9 +57,13 @@ def votes(b_q: np.ndarray, b_s: np.ndarray, rot_tol_deg: float, min_sin_el: floa
         lam_s = (ux * ty - uy * tx) / det
         lam_q = (sx * ty - sy * tx) / det
     flip = lam_s < 0  # the other sign of t gives positive depths if both flip
-    ok = informative & (np.sign(lam_s) == np.sign(lam_q)) & np.isfinite(lam_s) & (np.abs(det) > 1e-6)
+    ok = (
+        informative & (np.sign(lam_s) == np.sign(lam_q)) & np.isfinite(lam_s) & (np.abs(det) > 1e-6)
+    )
     phi = np.where(flip, phi + math.pi, phi)
-    phi_bin = (np.floor(np.mod(phi, 2 * math.pi) / (2 * math.pi) * PHI_BINS)).astype(np.int64) % PHI_BINS
+    phi_bin = (np.floor(np.mod(phi, 2 * math.pi) / (2 * math.pi) * PHI_BINS)).astype(
+        np.int64
+    ) % PHI_BINS
     mi, ti = np.nonzero(ok)
     ri, rti = np.nonzero(turn)
     theta_bins = np.concatenate([ti, rti])
@@ -77,8 +81,9 @@ class PlanarAccumulator:
         self.tw, self.pw = theta_window, phi_window
         self._windowed: np.ndarray | None = None
 
-    def add(self, visit: np.ndarray, theta_bins: np.ndarray, phi_bins: np.ndarray,
-            weight: np.ndarray) -> None:
+    def add(
+        self, visit: np.ndarray, theta_bins: np.ndarray, phi_bins: np.ndarray, weight: np.ndarray
+    ) -> None:
         sel = phi_bins >= 0
         np.add.at(self.acc, (visit[sel], theta_bins[sel], phi_bins[sel]), weight[sel])
         np.add.at(self.turn, (visit[~sel], theta_bins[~sel]), weight[~sel])

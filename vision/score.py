@@ -55,8 +55,9 @@ def top_headings(scores: np.ndarray, headings_deg: np.ndarray, n: int = 3) -> li
     return [float(headings_deg[i]) for i in order]
 
 
-def visit_score(scores: np.ndarray, headings_deg: np.ndarray, step_deg: float = 10.0,
-                use_spread: bool = True) -> float:
+def visit_score(
+    scores: np.ndarray, headings_deg: np.ndarray, step_deg: float = 10.0, use_spread: bool = True
+) -> float:
     """spread x sum of one stored sweep's orientation scores for one query frame."""
     total = float(np.sum(scores))
     if total == 0.0 or not use_spread:

@@ -112,8 +112,9 @@ def build_model(records: Sequence[SetRecord], config: VisionConfig) -> Model:
 
 def _row_masks(records: Sequence[SetRecord], config: VisionConfig) -> list[np.ndarray]:
     """Which keypoints of each set are matched: all, or the pruned ones."""
-    return [r.keep.copy() if config.score.use_pruned else np.ones(len(r.keep), bool)
-            for r in records]
+    return [
+        r.keep.copy() if config.score.use_pruned else np.ones(len(r.keep), bool) for r in records
+    ]
 
 
 def make_scorer(model: Model, config: VisionConfig):  # type: ignore[no-untyped-def]
@@ -163,8 +164,13 @@ class Sweep:
         extract_ms = (time.perf_counter() - t0) * 1e3
         return self.add_features(feats, heading_deg, extract_ms)
 
-    def add_features(self, feats: Features, heading_deg: float, extract_ms: float = 0.0,
-                     dots: np.ndarray | None = None) -> Decision:
+    def add_features(
+        self,
+        feats: Features,
+        heading_deg: float,
+        extract_ms: float = 0.0,
+        dots: np.ndarray | None = None,
+    ) -> Decision:
         """Score features already extracted; `dots` = unit query descriptors x model.desc.T
         when the caller computed them (the benchmark shares them across databases)."""
         timings = self.scorer.add(feats, float(heading_deg), dots)
@@ -185,7 +191,14 @@ class Sweep:
         return self.scorer.best_visit()
 
     def _decision(self, final: bool) -> Decision:
-        scores = {p: float(s) for p, s in
-                  zip(self.model.places, self.scorer.place_scores(), strict=True)}
-        return decide(scores, self.frame_count, self.config.decide, final=final,
-                      heading_deg=self.scorer.heading_estimate(), timings_ms=dict(self._timings))
+        scores = {
+            p: float(s) for p, s in zip(self.model.places, self.scorer.place_scores(), strict=True)
+        }
+        return decide(
+            scores,
+            self.frame_count,
+            self.config.decide,
+            final=final,
+            heading_deg=self.scorer.heading_estimate(),
+            timings_ms=dict(self._timings),
+        )

@@ -27,7 +27,9 @@ class ThesisScorer:
         self.orientations: list[np.ndarray] = []
         self.query_headings: list[float] = []
 
-    def add(self, feats: Features, heading_deg: float, dots: np.ndarray | None = None) -> dict[str, float]:
+    def add(
+        self, feats: Features, heading_deg: float, dots: np.ndarray | None = None
+    ) -> dict[str, float]:
         """Score one frame; `dots` (query x database products) may be given precomputed."""
         m_, cfg = self.model, self.config
         t0 = time.perf_counter()
@@ -44,8 +46,12 @@ class ThesisScorer:
         for v in range(visit.size):
             sel = m_.set_visit == v
             visit[v] = visit_score(orient[sel], m_.set_heading[sel], sc.step_deg, sc.spread)
-        place = np.array([place_score(visit[m_.visit_place == p], sc.visit_combine)
-                          for p in range(len(m_.places))])
+        place = np.array(
+            [
+                place_score(visit[m_.visit_place == p], sc.visit_combine)
+                for p in range(len(m_.places))
+            ]
+        )
         self.cumulative += place
         self.visit_cumulative += visit
         self.orientations.append(orient)

@@ -53,8 +53,11 @@ class VoteScorer:
         kp_visit = model.set_visit[model.kp_set] if model.kp_set.size else np.zeros(0, np.int64)
         self.kp_visit = kp_visit
         self.az_s, self.el_s = bearings(
-            model.kp_xy.astype(np.float64), model.set_heading[model.kp_set],
-            model.set_size[model.kp_set], self.cfg.hfov_deg)
+            model.kp_xy.astype(np.float64),
+            model.set_heading[model.kp_set],
+            model.set_size[model.kp_set],
+            self.cfg.hfov_deg,
+        )
         # visits are ordered by place: the first visit column of every place
         vp = model.visit_place
         self.place_first_visit = np.nonzero(np.r_[True, vp[1:] != vp[:-1]])[0] if vp.size else vp
@@ -64,10 +67,16 @@ class VoteScorer:
             from vision.planar import PlanarAccumulator, rays
 
             self.planar = PlanarAccumulator(n_v, theta_window=0, phi_window=1)
-            self.rays_s = rays(model.kp_xy.astype(np.float64), model.set_heading[model.kp_set],
-                               model.set_size[model.kp_set], self.cfg.hfov_deg)
+            self.rays_s = rays(
+                model.kp_xy.astype(np.float64),
+                model.set_heading[model.kp_set],
+                model.set_size[model.kp_set],
+                self.cfg.hfov_deg,
+            )
 
-    def add(self, feats: Features, heading_deg: float, dots: np.ndarray | None = None) -> dict[str, float]:
+    def add(
+        self, feats: Features, heading_deg: float, dots: np.ndarray | None = None
+    ) -> dict[str, float]:
         """Score one frame; `dots` (query x database products) may be given precomputed."""
         t0 = time.perf_counter()
         self.frames += 1
@@ -118,8 +127,12 @@ class VoteScorer:
                 self._add_planar(feats, heading_deg, qi, vi, j, size)
                 t2 = time.perf_counter()
                 return {"match": (t1 - t0) * 1e3, "score": (t2 - t1) * 1e3}
-            az_q, el_q = bearings(feats.keypoints[qi, :2].astype(np.float64),
-                                  np.full(qi.size, heading_deg), size, cfg.hfov_deg)
+            az_q, el_q = bearings(
+                feats.keypoints[qi, :2].astype(np.float64),
+                np.full(qi.size, heading_deg),
+                size,
+                cfg.hfov_deg,
+            )
             good = np.abs(el_q - self.el_s[j]) < cfg.max_elevation_deg
             off = np.mod(self.az_s[j][good] - az_q[good], 360.0)
             bins = np.rint(off).astype(np.int64) % BINS
@@ -133,8 +146,12 @@ class VoteScorer:
     def _add_planar(self, feats, heading_deg, qi, vi, j, size) -> None:  # type: ignore[no-untyped-def]
         from vision.planar import rays, votes
 
-        b_q = rays(feats.keypoints[qi, :2].astype(np.float64), np.full(qi.size, heading_deg),
-                   size, self.cfg.hfov_deg)
+        b_q = rays(
+            feats.keypoints[qi, :2].astype(np.float64),
+            np.full(qi.size, heading_deg),
+            size,
+            self.cfg.hfov_deg,
+        )
         tb, pb, mi = votes(b_q, self.rays_s[j], self.cfg.offset_window_deg)
         self.planar.add(vi[mi], tb, pb, np.ones(mi.size, np.float32))
 
@@ -143,7 +160,7 @@ class VoteScorer:
         w = self.window
         padded = np.concatenate([self.hist[:, -w:], self.hist, self.hist[:, :w]], axis=1)
         c = np.cumsum(np.concatenate([np.zeros((self.hist.shape[0], 1)), padded], axis=1), axis=1)
-        return c[:, 2 * w + 1:] - c[:, : -2 * w - 1]
+        return c[:, 2 * w + 1 :] - c[:, : -2 * w - 1]
 
     def visit_scores(self) -> np.ndarray:
         if not self.hist.size:

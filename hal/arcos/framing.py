@@ -52,7 +52,9 @@ def frame(payload: bytes) -> bytes:
 def unframe(packet: bytes) -> bytes:
     """The payload of one complete packet. Raises ProtocolError naming what is wrong."""
     if len(packet) < MIN_COUNT + 3 or packet[:2] != HEADER:
-        raise ProtocolError(f"not an ARCOS packet (no FA FB header or too short): {packet.hex(' ')}")
+        raise ProtocolError(
+            f"not an ARCOS packet (no FA FB header or too short): {packet.hex(' ')}"
+        )
     count = packet[2]
     if count + 3 != len(packet):
         raise ProtocolError(
@@ -62,7 +64,9 @@ def unframe(packet: bytes) -> bytes:
     got = (packet[-2] << 8) | packet[-1]
     want = checksum(payload)
     if got != want:
-        raise ProtocolError(f"ARCOS checksum mismatch: packet has {got:04X}, payload gives {want:04X}")
+        raise ProtocolError(
+            f"ARCOS checksum mismatch: packet has {got:04X}, payload gives {want:04X}"
+        )
     return payload
 
 

@@ -32,7 +32,9 @@ class SessionOpen(Exception):
     """The robot answered with SIPs: an earlier session is still open (CLOSE was sent)."""
 
 
-def read_packet(t: Transport, pk: Packetizer, timeout_s: float, backlog: list[bytes]) -> bytes | None:
+def read_packet(
+    t: Transport, pk: Packetizer, timeout_s: float, backlog: list[bytes]
+) -> bytes | None:
     """The next valid payload within `timeout_s`, or None."""
     deadline = time.monotonic() + timeout_s
     while not backlog:
@@ -54,7 +56,9 @@ def drain(t: Transport, pk: Packetizer, quiet_s: float, max_s: float = 1.0) -> N
     pk.reset()
 
 
-def sync(t: Transport, reply_timeout_s: float, deadline: float, tries_at_sync0: int = 2) -> Identity | None:
+def sync(
+    t: Transport, reply_timeout_s: float, deadline: float, tries_at_sync0: int = 2
+) -> Identity | None:
     """Run the handshake. Returns the identity, or None when nothing answered SYNC0
     `tries_at_sync0` times in a row (wrong baud, robot off). Raises SessionOpen after
     sending CLOSE when a session was still open (the caller may need to reopen a TCP link

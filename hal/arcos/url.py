@@ -67,7 +67,9 @@ def parse_arcos_url(url: str) -> ArcosUrl:
     opts = dict(parse_qsl(parts.query, keep_blank_values=True))
     unknown = sorted(set(opts) - set(OPTIONS))
     if unknown:
-        raise UrlError(f"unknown option(s) {unknown} in {url!r}; valid options: {', '.join(OPTIONS)}")
+        raise UrlError(
+            f"unknown option(s) {unknown} in {url!r}; valid options: {', '.join(OPTIONS)}"
+        )
     tcp = parts.scheme == "arcos+tcp"
     if tcp:
         if not parts.hostname:
@@ -79,7 +81,9 @@ def parse_arcos_url(url: str) -> ArcosUrl:
         where = f"{parts.hostname}:{port}"
         port_url = f"socket://{where}"
         if "baud" in opts:
-            raise UrlError(f"option baud in {url!r} only applies to serial ports (arcos:///dev/...)")
+            raise UrlError(
+                f"option baud in {url!r} only applies to serial ports (arcos:///dev/...)"
+            )
     else:
         if parts.netloc or not parts.path:
             raise UrlError(f"bad serial port in {url!r}; expected {FORMAT} (three slashes)")

@@ -27,8 +27,11 @@ def _host_port(text: str) -> tuple[str, int]:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m hal.arcos_emulator", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        prog="python -m hal.arcos_emulator",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     where = p.add_mutually_exclusive_group(required=True)
     where.add_argument("--pty", action="store_true", help="serve on a new pseudo-terminal")
     where.add_argument("--tcp", type=_host_port, metavar="HOST:PORT", help="serve on TCP")
@@ -51,8 +54,13 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--corrupt", type=float, default=0.0, help="P(a flipped bit in a packet)")
     f.add_argument("--drop", type=float, default=0.0, help="P(a packet lost), both ways")
     f.add_argument("--latency-ms", type=float, default=0.0)
-    f.add_argument("--disconnect-after", type=float, default=None, metavar="S",
-                   help="the link dies S seconds after OPEN ...")
+    f.add_argument(
+        "--disconnect-after",
+        type=float,
+        default=None,
+        metavar="S",
+        help="the link dies S seconds after OPEN ...",
+    )
     f.add_argument("--disconnect-for", type=float, default=3.0, metavar="S", help="... for S s")
     w = p.add_argument_group("sim world (true pose for the sim camera)")
     w.add_argument("--world", default="demo")

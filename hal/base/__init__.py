@@ -139,14 +139,15 @@ class Base(Device):
     def _status(self) -> BaseStatus: ...
 
     @abstractmethod
-    def _rotate_by(self, angle_deg: float, timeout_s: float, tolerance_deg: float) -> BaseStatus: ...
+    def _rotate_by(
+        self, angle_deg: float, timeout_s: float, tolerance_deg: float
+    ) -> BaseStatus: ...
 
     @abstractmethod
     def _stop(self, timeout_s: float) -> None: ...
 
     @abstractmethod
     def _emergency_stop(self) -> None: ...
-
 
 
 def _check_timeout(timeout_s: float) -> None:
@@ -168,5 +169,8 @@ def wait_until(predicate, timeout_s: float, interval_s: float = 0.01) -> bool:  
 def open_base(url: str) -> Base:
     """Make (not connect) the base backend named by `url`'s scheme."""
     return load_backend(  # type: ignore[return-value]
-        "base", url, _BACKENDS,
-        "arcos:///dev/ttyS0?baud=auto, arcos+tcp://HOST:8101, sim://?world=demo")
+        "base",
+        url,
+        _BACKENDS,
+        "arcos:///dev/ttyS0?baud=auto, arcos+tcp://HOST:8101, sim://?world=demo",
+    )

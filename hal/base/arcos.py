@@ -103,13 +103,15 @@ class ArcosBase(ArcosSession, Base):
         self._connected_once.clear()
         self._connect_error = None
         self._stop_io.clear()
-        self._thread = threading.Thread(target=self._io_loop, args=(timeout_s,),
-                                        name=f"arcos-io {self.cfg.where}", daemon=True)
+        self._thread = threading.Thread(
+            target=self._io_loop, args=(timeout_s,), name=f"arcos-io {self.cfg.where}", daemon=True
+        )
         self._thread.start()
         self._connected_once.wait(timeout_s + 1.0)
         if self._connect_error is not None or not self._up:
             err = self._connect_error or HalTimeoutError(
-                f"connecting to the robot on {self.cfg.where} took longer than {timeout_s} s")
+                f"connecting to the robot on {self.cfg.where} took longer than {timeout_s} s"
+            )
             self._stop_io.set()
             self._thread.join(2.0)
             self._thread = None
@@ -243,7 +245,9 @@ class ArcosBase(ArcosSession, Base):
         with self._cond:
             self._up = False
             self._cond.notify_all()
-        self._connect_error = HalError(f"connect to {self.cfg.where} cancelled by a shutdown signal")
+        self._connect_error = HalError(
+            f"connect to {self.cfg.where} cancelled by a shutdown signal"
+        )
         self._connected_once.set()
 
     def _goodbye(self) -> None:
@@ -278,8 +282,10 @@ class ArcosBase(ArcosSession, Base):
     def _next_sip(self, seq: int, timeout_s: float) -> int:
         """Wait for a SIP newer than `seq`; returns the new sequence number (or `seq`)."""
         with self._cond:
-            self._cond.wait_for(lambda: self._sip_seq > seq or not self._up or self._closed,
-                                timeout=max(0.0, timeout_s))
+            self._cond.wait_for(
+                lambda: self._sip_seq > seq or not self._up or self._closed,
+                timeout=max(0.0, timeout_s),
+            )
             return self._sip_seq
 
     def _heading(self) -> tuple[float, BaseStatus]:
@@ -327,12 +333,17 @@ class ArcosBase(ArcosSession, Base):
                 self._quiet_stop()
                 raise HalTimeoutError(
                     f"turn of {angle_deg:+.1f} deg on {self.cfg.where} not done within {timeout_s} s "
-                    f"({now_heading - start:+.1f} deg turned); the base was stopped")
+                    f"({now_heading - start:+.1f} deg turned); the base was stopped"
+                )
             if not st.moving and now - sent_at > patience:
                 step = max(-170.0, min(170.0, err))  # DHEAD of 180+ would turn the short way
                 if round(step) == 0:
                     # DHEAD takes whole degrees: this is as close as the firmware gets.
-                    log.warning("arcos.turn_residual", residual_deg=round(err, 2), tolerance_deg=tolerance_deg)
+                    log.warning(
+                        "arcos.turn_residual",
+                        residual_deg=round(err, 2),
+                        tolerance_deg=tolerance_deg,
+                    )
                     return st
                 self._write(Cmd.DHEAD, round(step))
                 sent_at = now
@@ -356,7 +367,9 @@ class ArcosBase(ArcosSession, Base):
             if not self._status_or_raise().moving:
                 return
             if time.monotonic() >= deadline:
-                raise HalTimeoutError(f"robot on {self.cfg.where} still moving {timeout_s} s after STOP")
+                raise HalTimeoutError(
+                    f"robot on {self.cfg.where} still moving {timeout_s} s after STOP"
+                )
 
     def _status_or_raise(self) -> BaseStatus:
         self._require_up()

@@ -44,11 +44,15 @@ class ArcosSession(_Self):
             if no == 2 or "No such file" in text:
                 raise DeviceNotFoundError(f"no serial port {self.cfg.where}: {text}") from err
             if no in (13, 16) or "lock" in text or "Permission" in text or "busy" in text:
-                raise DeviceBusyError(f"serial port {self.cfg.where} is busy or not permitted "
-                                      f"(is another driver using it? are you in the dialout group?): {text}") from err
+                raise DeviceBusyError(
+                    f"serial port {self.cfg.where} is busy or not permitted "
+                    f"(is another driver using it? are you in the dialout group?): {text}"
+                ) from err
             if self.cfg.tcp:
-                raise DeviceNotFoundError(f"cannot connect to {self.cfg.where}: {text} "
-                                          "(is MobileSim/AMRISim or the emulator running?)") from err
+                raise DeviceNotFoundError(
+                    f"cannot connect to {self.cfg.where}: {text} "
+                    "(is MobileSim/AMRISim or the emulator running?)"
+                ) from err
             raise HalError(f"cannot open {self.cfg.where}: {text}") from err
 
     def _candidate_bauds(self) -> list[int]:
@@ -84,7 +88,9 @@ class ArcosSession(_Self):
                     break
                 except SessionOpen:
                     self.sessions_closed += 1
-                    log.warning("arcos.session_was_open", port=self.cfg.where, action="CLOSE and re-sync")
+                    log.warning(
+                        "arcos.session_was_open", port=self.cfg.where, action="CLOSE and re-sync"
+                    )
                     if self.cfg.tcp:  # AMRISim hangs up on CLOSE: dial again
                         self._close_port()
                         port = self._port = self._open_port(baud)
@@ -97,9 +103,13 @@ class ArcosSession(_Self):
         if ident is None:
             rates = ", ".join(map(str, tried))
             if self.cfg.tcp:
-                raise HalTimeoutError(f"no reply to SYNC0 from {self.cfg.where}: "
-                                      "is the simulator serving ARCOS on that port?")
-            raise HalTimeoutError(f"no reply to SYNC0 at {rates} baud on {self.cfg.where}: is the robot on?")
+                raise HalTimeoutError(
+                    f"no reply to SYNC0 from {self.cfg.where}: "
+                    "is the simulator serving ARCOS on that port?"
+                )
+            raise HalTimeoutError(
+                f"no reply to SYNC0 at {rates} baud on {self.cfg.where}: is the robot on?"
+            )
         self.identity = ident
         factors = factors_for(ident.subclass)
         if not factors.known:
@@ -125,8 +135,15 @@ class ArcosSession(_Self):
             self._write(Cmd.SETRA, -self.cfg.rot_accel)
         self._last_sip_at = time.monotonic()
         self._await_motors(port)
-        log.info("arcos.connected", port=self.cfg.where, name=ident.name, subclass=ident.subclass,
-                 baud=self.baud, firmware=self._info().firmware, sessions_closed=self.sessions_closed)
+        log.info(
+            "arcos.connected",
+            port=self.cfg.where,
+            name=ident.name,
+            subclass=ident.subclass,
+            baud=self.baud,
+            firmware=self._info().firmware,
+            sessions_closed=self.sessions_closed,
+        )
 
     def _await_config(self, port: serial.SerialBase) -> ArcosConfig | None:
         backlog: list[bytes] = []
@@ -143,7 +160,9 @@ class ArcosSession(_Self):
             if payload[0] == CONFIG_TYPE:
                 return parse_config(payload)
             self._dispatch(payload)
-        log.warning("arcos.no_config", port=self.cfg.where, note="old firmware? watchdog assumed 2000 ms")
+        log.warning(
+            "arcos.no_config", port=self.cfg.where, note="old firmware? watchdog assumed 2000 ms"
+        )
         return None
 
     def _await_motors(self, port: serial.SerialBase) -> None:

@@ -44,7 +44,9 @@ def parse_sim_url(url: str) -> dict[str, object]:
     given = dict(parse_qsl(parts.query, keep_blank_values=True))
     unknown = sorted(set(given) - set(_DEFAULTS))
     if unknown:
-        raise UrlError(f"unknown option(s) {unknown} in {url!r}; valid options: {', '.join(_DEFAULTS)}")
+        raise UrlError(
+            f"unknown option(s) {unknown} in {url!r}; valid options: {', '.join(_DEFAULTS)}"
+        )
     raw = {**_DEFAULTS, **given}
     out: dict[str, object] = {k: raw[k] for k in ("world", "place", "robot", "pose_file")}
     try:
@@ -68,8 +70,11 @@ class SimBase(Base):
         o = self.opts = parse_sim_url(url)
         self._lock = threading.RLock()
         self.model = DiffDriveModel(
-            MotionLimits(rot_vel_max_deg_s=o["rot_vel"], rot_accel_deg_s2=o["rot_accel"],  # type: ignore[arg-type]
-                         rot_decel_deg_s2=o["rot_accel"]),  # type: ignore[arg-type]
+            MotionLimits(
+                rot_vel_max_deg_s=o["rot_vel"],
+                rot_accel_deg_s2=o["rot_accel"],  # type: ignore[arg-type]
+                rot_decel_deg_s2=o["rot_accel"],
+            ),  # type: ignore[arg-type]
             ErrorModel(o["rot_sd_deg"], o["rot_bias_deg"], o["seed"]),  # type: ignore[arg-type]
             true_heading_deg=o["heading"],  # type: ignore[arg-type]
         )
@@ -105,8 +110,12 @@ class SimBase(Base):
     def _true_pose(self) -> sim_pose.TruePose:
         m, o = self.model, self.opts
         return sim_pose.TruePose(
-            str(o["world"]), str(o["place"]), float(o["x"]) + m.true_x_mm / 1000.0,  # type: ignore[arg-type]
-            float(o["y"]) + m.true_y_mm / 1000.0, wrap_deg(m.true_heading_deg), m.moving,  # type: ignore[arg-type]
+            str(o["world"]),
+            str(o["place"]),
+            float(o["x"]) + m.true_x_mm / 1000.0,  # type: ignore[arg-type]
+            float(o["y"]) + m.true_y_mm / 1000.0,
+            wrap_deg(m.true_heading_deg),
+            m.moving,  # type: ignore[arg-type]
         )
 
     def inject_fault(self, kind: str) -> None:
@@ -147,8 +156,9 @@ class SimBase(Base):
         sim_pose.register(str(self.opts["robot"]), self)
         if self.opts["pose_file"]:
             sim_pose.write_pose_file(str(self.opts["pose_file"]), self._true_pose())
-        return BaseInfo(name=str(self.opts["robot"]), robot_class="Pioneer", subclass="p2dx",
-                        firmware="sim")
+        return BaseInfo(
+            name=str(self.opts["robot"]), robot_class="Pioneer", subclass="p2dx", firmware="sim"
+        )
 
     def _status(self) -> BaseStatus:
         self._require()
@@ -189,7 +199,8 @@ class SimBase(Base):
             if time.monotonic() >= deadline:
                 self._halt()
                 raise HalTimeoutError(
-                    f"sim turn of {angle_deg:+.1f} deg not done within {timeout_s} s; stopped")
+                    f"sim turn of {angle_deg:+.1f} deg not done within {timeout_s} s; stopped"
+                )
             time.sleep(0.002)
 
     def _check_safe(self, st: BaseStatus) -> None:

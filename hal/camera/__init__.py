@@ -64,9 +64,11 @@ class Camera(Device):
     def _grab(self, timeout_s: float, not_before_s: float | None) -> Frame: ...
 
 
-
 def open_camera(url: str) -> Camera:
     """Make (not open) the camera backend named by `url`'s scheme."""
     return load_backend(  # type: ignore[return-value]
-        "camera", url, _BACKENDS,
-        "v4l2:///dev/video0?width=640&height=480, file:///path/video.mp4, sim://")
+        "camera",
+        url,
+        _BACKENDS,
+        "v4l2:///dev/video0?width=640&height=480, file:///path/video.mp4, sim://",
+    )

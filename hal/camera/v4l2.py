@@ -47,10 +47,14 @@ class V4l2Camera(Camera):
         valid = _V4L2_OPTS if self.kind == "v4l2" else _FILE_OPTS
         unknown = sorted(set(opts) - set(valid))
         if unknown:
-            raise UrlError(f"unknown option(s) {unknown} in {url!r}; valid options: {', '.join(valid)}")
+            raise UrlError(
+                f"unknown option(s) {unknown} in {url!r}; valid options: {', '.join(valid)}"
+            )
         if self.kind not in ("v4l2", "file") or parts.netloc or not parts.path:
-            raise UrlError(f"bad camera URL {url!r}; expected v4l2:///dev/video0?width=640&height=480 "
-                           "or file:///path/video.avi (three slashes)")
+            raise UrlError(
+                f"bad camera URL {url!r}; expected v4l2:///dev/video0?width=640&height=480 "
+                "or file:///path/video.avi (three slashes)"
+            )
         self.path = unquote(parts.path)
         try:
             self.width = int(opts["width"]) if "width" in opts else None
@@ -79,7 +83,9 @@ class V4l2Camera(Camera):
             what = "video file" if self.kind == "file" else "camera device"
             raise DeviceNotFoundError(f"no {what} {self.path} (is it plugged in?)")
         if not os.access(self.path, os.R_OK):
-            raise DeviceBusyError(f"no permission to read {self.path} (are you in the video group?)")
+            raise DeviceBusyError(
+                f"no permission to read {self.path} (are you in the video group?)"
+            )
         if self.kind == "file":
             cap = cv2.VideoCapture(self.path)
         else:
@@ -88,7 +94,8 @@ class V4l2Camera(Camera):
             cap.release()
             raise DeviceBusyError(
                 f"{self.path} exists but OpenCV cannot open it "
-                f"({'not a video file OpenCV reads' if self.kind == 'file' else 'busy in another program, or not a capture device'})")
+                f"({'not a video file OpenCV reads' if self.kind == 'file' else 'busy in another program, or not a capture device'})"
+            )
         if self.kind == "v4l2":
             self._configure(cap)
         fps = self.fps or cap.get(cv2.CAP_PROP_FPS) or 15.0
@@ -122,7 +129,9 @@ class V4l2Camera(Camera):
         if self._thread is not None:
             return
         self._cap = self._make_capture()
-        self._thread = threading.Thread(target=self._grabber, name=f"camera {self.path}", daemon=True)
+        self._thread = threading.Thread(
+            target=self._grabber, name=f"camera {self.path}", daemon=True
+        )
         self._thread.start()
         with self._cond:
             if not self._cond.wait_for(lambda: self._latest is not None or self._ended, timeout_s):
@@ -196,8 +205,9 @@ class V4l2Camera(Camera):
                 raise HalTimeoutError(f"no new frame from {self.path} within {timeout_s} s{lost}")
             f = self._latest
             if f is None or f.stamp_s < earliest:
-                raise HalTimeoutError(f"{self.path}: video ended" if self._ended
-                                      else f"camera {self.path} was closed")
+                raise HalTimeoutError(
+                    f"{self.path}: video ended" if self._ended else f"camera {self.path} was closed"
+                )
             return f
 
     def _close(self) -> None:

@@ -42,9 +42,7 @@ WORKED_COMMANDS = [
     (42, "hi", "FA FB 07 2A 2B 02 68 69 2C FA"),
 ]
 
-SYNC2_REPLY = (
-    "FA FB 18 02 41 4D 52 49 53 69 6D 00 50 69 6F 6E 65 65 72 00 70 32 64 78 00 EA BD"
-)
+SYNC2_REPLY = "FA FB 18 02 41 4D 52 49 53 69 6D 00 50 69 6F 6E 65 65 72 00 70 32 64 78 00 EA BD"
 AMRISIM_SIP = (
     "FA FB 26 32 00 00 00 00 00 00 00 00 00 00 82 00 00 00 00 01 00 00 00 00 00 00 FF FF "
     "82 00 00 00 00 00 00 00 00 81 00 B5 03"
@@ -76,7 +74,9 @@ def test_sync2_reply_checksum() -> None:
 
 def test_sync2_reply_identity() -> None:
     """The SYNC2 reply decodes to name, class and subclass."""
-    assert Identity("AMRISim", "Pioneer", "p2dx") == parse_identity(unframe(bytes.fromhex(SYNC2_REPLY)))
+    assert Identity("AMRISim", "Pioneer", "p2dx") == parse_identity(
+        unframe(bytes.fromhex(SYNC2_REPLY))
+    )
 
 
 def test_amrisim_sip_decodes_field_by_field() -> None:
@@ -111,7 +111,9 @@ def test_driving_sip_fragment() -> None:
 
 def test_p2os_sip_without_extras() -> None:
     """An original P2OS SIP (ends after DIGOUT) parses with the extras None."""
-    payload = bytes.fromhex("32 00 00 00 00 00 00 00 00 00 00 78 00 00 00 00 01 00 00 00 00 00 00 FF FF")
+    payload = bytes.fromhex(
+        "32 00 00 00 00 00 00 00 00 00 00 78 00 00 00 00 01 00 00 00 00 00 00 FF FF"
+    )
     sip = parse_sip(payload)
     assert (0xFF, None) == (sip.digout, sip.battery_x10)
 

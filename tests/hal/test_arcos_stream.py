@@ -148,7 +148,10 @@ def test_config_round_trip_amrisim_like() -> None:
         )
     )  # fmt: skip
     assert (2000, "E.1", True, "p2dx") == (
-        cfg.watchdog_ms, cfg.firmware_version, cfg.can_change_baud, cfg.get("subclass")
+        cfg.watchdog_ms,
+        cfg.firmware_version,
+        cfg.can_change_baud,
+        cfg.get("subclass"),
     )
 
 
@@ -188,7 +191,9 @@ def test_odometry_full_turn_counts_360() -> None:
 def test_factors_by_subclass_case_insensitive() -> None:
     """P2DX and p2dx select the same 0.84 mm/count factor."""
     assert (0.84, 0.268, True) == (
-        factors_for("P2DX").dist_mm, factors_for("p2dx").range_mm, factors_for("p2dx").known
+        factors_for("P2DX").dist_mm,
+        factors_for("p2dx").range_mm,
+        factors_for("p2dx").known,
     )
 
 

@@ -106,7 +106,9 @@ def test_close_twice_is_safe(tmp_path: Path) -> None:
     assert cam._closed
 
 
-@pytest.mark.skipif(not os.environ.get("HAL_TEST_V4L2_DEVICE"), reason="set HAL_TEST_V4L2_DEVICE=/dev/videoN")
+@pytest.mark.skipif(
+    not os.environ.get("HAL_TEST_V4L2_DEVICE"), reason="set HAL_TEST_V4L2_DEVICE=/dev/videoN"
+)
 def test_real_device_grabs_requested_size() -> None:
     """A real camera delivers a fresh 640x480 frame."""
     dev = os.environ["HAL_TEST_V4L2_DEVICE"]

@@ -49,8 +49,9 @@ def learn_frames() -> dict[str, list[tuple[float, bytes]]]:
 
 
 @pytest.fixture(scope="session")
-def taught_db(tmp_path_factory: pytest.TempPathFactory,
-              learn_frames: dict[str, list[tuple[float, bytes]]]) -> Path:
+def taught_db(
+    tmp_path_factory: pytest.TempPathFactory, learn_frames: dict[str, list[tuple[float, bytes]]]
+) -> Path:
     """A keypoint database holding kitchen/A and office/A (made once per session)."""
     from vision.config import preset
     from vision.database import KeypointDB
@@ -87,14 +88,23 @@ def oracle(taught_db: Path, query_frames: list[tuple[float, bytes]]) -> list[dic
 
 def same_decision(a: dict, b: dict) -> bool:
     """Decisions agree on everything but timings."""
-    keys = ("frame_count", "scores", "ranking", "best_place", "ratio", "status", "safe",
-            "heading_deg")
+    keys = (
+        "frame_count",
+        "scores",
+        "ranking",
+        "best_place",
+        "ratio",
+        "status",
+        "safe",
+        "heading_deg",
+    )
     return {k: a[k] for k in keys} == {k: b[k] for k in keys}
 
 
 @contextlib.contextmanager
-def thread_worker(db: Path, keys_dir: Path | None = None, insecure: bool = True,
-                  **kw: object) -> Iterator[str]:
+def thread_worker(
+    db: Path, keys_dir: Path | None = None, insecure: bool = True, **kw: object
+) -> Iterator[str]:
     """A worker serving in a thread of this process; yields its endpoint."""
     stop, eps, errors = threading.Event(), [], []
 
@@ -132,9 +142,13 @@ def free_port() -> int:
 def spawn(args: list[str], log: Path) -> subprocess.Popen:
     """Run `offload ARGS` as a real process, logging to `log`."""
     out = open(log, "ab")  # noqa: SIM115 - owned by the process
-    return subprocess.Popen([sys.executable, "-m", "offload.cli", *args], stdout=out,
-                            stderr=subprocess.STDOUT, cwd=ROOT,
-                            env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    return subprocess.Popen(
+        [sys.executable, "-m", "offload.cli", *args],
+        stdout=out,
+        stderr=subprocess.STDOUT,
+        cwd=ROOT,
+        env={**os.environ, "PYTHONUNBUFFERED": "1"},
+    )
 
 
 def wait_welcome(endpoint: str, timeout_s: float = 30.0) -> None:
@@ -160,8 +174,9 @@ def kill(proc: subprocess.Popen) -> None:
 
 
 @contextlib.contextmanager
-def dealer(endpoint: str, ctx: zmq.Context | None = None,
-           setup: object = None) -> Iterator[zmq.Socket]:
+def dealer(
+    endpoint: str, ctx: zmq.Context | None = None, setup: object = None
+) -> Iterator[zmq.Socket]:
     """A raw DEALER socket (linger 0), optionally configured by setup(sock)."""
     own = ctx is None
     c = ctx or zmq.Context()

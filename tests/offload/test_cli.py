@@ -11,8 +11,10 @@ from tests.offload.conftest import free_port, kill, spawn, wait_welcome
 def test_serve_stops_cleanly_on_sigterm(db_copy: Path, tmp_path: Path) -> None:
     """SIGTERM makes `offload serve` leave its loop and exit 0."""
     ep = f"tcp://127.0.0.1:{free_port()}"
-    proc = spawn(["serve", "--db", str(db_copy), "--bind", ep, "--insecure", "--json-logs"],
-                 tmp_path / "w.log")
+    proc = spawn(
+        ["serve", "--db", str(db_copy), "--bind", ep, "--insecure", "--json-logs"],
+        tmp_path / "w.log",
+    )
     try:
         wait_welcome(ep)
         proc.send_signal(signal.SIGTERM)

@@ -23,8 +23,17 @@ from offload.protocol import DecisionMsg, End, Error, Final, Frame, Hello, Store
 
 
 def _frame(**kw: object) -> Frame:
-    base = dict(sweep_id="s1", seq=0, mode="localise", heading_deg=10.0, width=4, height=2,
-                nbytes=3, odometry=(1.0, 2.0, 3.0), capture_time=1.5)
+    base = dict(
+        sweep_id="s1",
+        seq=0,
+        mode="localise",
+        heading_deg=10.0,
+        width=4,
+        height=2,
+        nbytes=3,
+        odometry=(1.0, 2.0, 3.0),
+        capture_time=1.5,
+    )
     return Frame(**{**base, **kw})  # type: ignore[arg-type]
 
 
@@ -42,17 +51,32 @@ def test_frame_round_trip(seq: int, heading: float, image: bytes, learn: bool) -
     assert (f, image) == decode(encode(f, image))
 
 
-@pytest.mark.parametrize("msg", [
-    Hello(client="r1"),
-    End(sweep_id="s1", frame_count=3),
-    Welcome(worker="w", max_image_bytes=10, places=["a"]),
-    Stored(sweep_id="s1", seq=2, worker="w", frames_stored=3),
-    DecisionMsg(sweep_id="s1", seq=0, worker="w", frame_count=1, scores={"a": 1.0},
-                ranking=["a"], best_place="a", ratio=None, status="not_yet", safe=False,
-                confidence=0.0, heading_deg=None, timings_ms={"match": 1.0}),
-    Final(sweep_id="s1", mode="learn", worker="w", frame_count=3, visit={"sets": 3}),
-    Error(code="bad_image", message="x", sweep_id="s1", seq=1),
-])
+@pytest.mark.parametrize(
+    "msg",
+    [
+        Hello(client="r1"),
+        End(sweep_id="s1", frame_count=3),
+        Welcome(worker="w", max_image_bytes=10, places=["a"]),
+        Stored(sweep_id="s1", seq=2, worker="w", frames_stored=3),
+        DecisionMsg(
+            sweep_id="s1",
+            seq=0,
+            worker="w",
+            frame_count=1,
+            scores={"a": 1.0},
+            ranking=["a"],
+            best_place="a",
+            ratio=None,
+            status="not_yet",
+            safe=False,
+            confidence=0.0,
+            heading_deg=None,
+            timings_ms={"match": 1.0},
+        ),
+        Final(sweep_id="s1", mode="learn", worker="w", frame_count=3, visit={"sets": 3}),
+        Error(code="bad_image", message="x", sweep_id="s1", seq=1),
+    ],
+)
 def test_message_round_trip(msg: object) -> None:
     """Every reply and request kind survives encode/decode unchanged."""
     assert (msg, None) == decode(encode(msg))  # type: ignore[arg-type]
@@ -66,13 +90,25 @@ def test_garbage_header_only_raises_wire_error(data: bytes) -> None:
         decode([data])
 
 
-_VALUES = st.one_of(st.integers(-(2**63), 2**63 - 1), st.text(max_size=8), st.none(),
-                    st.floats(), st.binary(max_size=8), st.lists(st.integers(0, 9), max_size=4))
+_VALUES = st.one_of(
+    st.integers(-(2**63), 2**63 - 1),
+    st.text(max_size=8),
+    st.none(),
+    st.floats(),
+    st.binary(max_size=8),
+    st.lists(st.integers(0, 9), max_size=4),
+)
 
 
-@given(kind=st.sampled_from(["hello", "frame", "end", "welcome", "nope"]),
-       obj=st.dictionaries(st.sampled_from(["sweep_id", "seq", "mode", "heading_deg", "width",
-                                            "height", "nbytes", "odometry", "x"]), _VALUES))
+@given(
+    kind=st.sampled_from(["hello", "frame", "end", "welcome", "nope"]),
+    obj=st.dictionaries(
+        st.sampled_from(
+            ["sweep_id", "seq", "mode", "heading_deg", "width", "height", "nbytes", "odometry", "x"]
+        ),
+        _VALUES,
+    ),
+)
 @settings(max_examples=300, deadline=None)
 def test_garbage_map_only_raises_wire_error(kind: str, obj: dict) -> None:
     """Arbitrary msgpack maps with v=1 are rejected with a WireError, never a crash."""
@@ -125,8 +161,9 @@ def test_non_string_map_key_is_bad_message() -> None:
 
 def test_reply_kind_refused_by_worker_side() -> None:
     """The worker side accepts requests only."""
-    assert "bad_message" == _code(encode(Welcome(worker="w", max_image_bytes=1)),
-                                  requests_only=True)
+    assert "bad_message" == _code(
+        encode(Welcome(worker="w", max_image_bytes=1)), requests_only=True
+    )
 
 
 def test_wrong_part_count_is_bad_message() -> None:

@@ -41,16 +41,17 @@ def _run_sweep_killing(c: OffloadClient, frames: list, kill_after: int, on_kill)
     return dumps, final.worker
 
 
-def test_worker_restarted_mid_sweep(db_copy: Path, tmp_path: Path, query_frames: list,
-                                    oracle: list) -> None:
+def test_worker_restarted_mid_sweep(
+    db_copy: Path, tmp_path: Path, query_frames: list, oracle: list
+) -> None:
     """A worker SIGKILLed after frame 3 and restarted: the sweep ends as if nothing happened."""
     ep = f"tcp://127.0.0.1:{free_port()}"
     args = ["serve", "--db", str(db_copy), "--bind", ep, "--insecure"]
     procs = [spawn(args, tmp_path / "w1.log")]
     try:
         wait_welcome(ep)
-        with OffloadClient([ep], tmp_path / "spool", insecure=True, timeout_s=1.0,
-                           retries=30) as c:
+        with OffloadClient([ep], tmp_path / "spool", insecure=True, timeout_s=1.0, retries=30) as c:
+
             def restart(_: str) -> None:
                 kill(procs[0])
                 procs.append(spawn(args, tmp_path / "w2.log"))
@@ -60,31 +61,51 @@ def test_worker_restarted_mid_sweep(db_copy: Path, tmp_path: Path, query_frames:
         for p in procs:
             kill(p)
     assert ([True] * len(oracle), procs[1].pid) == (
-        [same_decision(a, b) for a, b in zip(oracle, got, strict=True)], _pid(final_by))
+        [same_decision(a, b) for a, b in zip(oracle, got, strict=True)],
+        _pid(final_by),
+    )
 
 
-def test_pool_worker_killed_mid_sweep(db_copy: Path, tmp_path: Path, query_frames: list,
-                                      oracle: list) -> None:
+def test_pool_worker_killed_mid_sweep(
+    db_copy: Path, tmp_path: Path, query_frames: list, oracle: list
+) -> None:
     """In a pool of two, killing the sweep's worker moves the sweep to the other one."""
     stop, eps = threading.Event(), []
-    broker = Broker("tcp://127.0.0.1:*", "tcp://127.0.0.1:*", insecure=True,
-                    heartbeat_s=0.3, liveness=3)
-    t = threading.Thread(target=broker.run, args=(stop, lambda f, b: eps.extend([f, b])),
-                         daemon=True)
+    broker = Broker(
+        "tcp://127.0.0.1:*", "tcp://127.0.0.1:*", insecure=True, heartbeat_s=0.3, liveness=3
+    )
+    t = threading.Thread(
+        target=broker.run, args=(stop, lambda f, b: eps.extend([f, b])), daemon=True
+    )
     t.start()
     procs = []
     try:
         while len(eps) < 2:
             time.sleep(0.02)
         for i in (1, 2):
-            procs.append(spawn(["serve", "--db", str(db_copy), "--connect", eps[1], "--insecure",
-                                "--heartbeat-s", "0.3"], tmp_path / f"w{i}.log"))
+            procs.append(
+                spawn(
+                    [
+                        "serve",
+                        "--db",
+                        str(db_copy),
+                        "--connect",
+                        eps[1],
+                        "--insecure",
+                        "--heartbeat-s",
+                        "0.3",
+                    ],
+                    tmp_path / f"w{i}.log",
+                )
+            )
         deadline = time.monotonic() + 30
         while len(broker.members) < 2 and time.monotonic() < deadline:
             time.sleep(0.05)
         killed: list[int] = []
-        with OffloadClient([eps[0]], tmp_path / "spool", insecure=True, timeout_s=1.0,
-                           retries=10) as c:
+        with OffloadClient(
+            [eps[0]], tmp_path / "spool", insecure=True, timeout_s=1.0, retries=10
+        ) as c:
+
             def kill_it(worker: str) -> None:
                 victim = next(p for p in procs if p.pid == _pid(worker))
                 kill(victim)
@@ -98,11 +119,14 @@ def test_pool_worker_killed_mid_sweep(db_copy: Path, tmp_path: Path, query_frame
             kill(p)
     survivor = next(p.pid for p in procs if p.pid not in killed)
     assert ([True] * len(oracle), survivor) == (
-        [same_decision(a, b) for a, b in zip(oracle, got, strict=True)], _pid(final_by))
+        [same_decision(a, b) for a, b in zip(oracle, got, strict=True)],
+        _pid(final_by),
+    )
 
 
-def test_failover_to_second_endpoint(db_copy: Path, tmp_path: Path, query_frames: list,
-                                     oracle: list) -> None:
+def test_failover_to_second_endpoint(
+    db_copy: Path, tmp_path: Path, query_frames: list, oracle: list
+) -> None:
     """With two endpoints and no broker, the client moves to the second worker and replays."""
     import shutil
     from contextlib import ExitStack
@@ -113,8 +137,11 @@ def test_failover_to_second_endpoint(db_copy: Path, tmp_path: Path, query_frames
     shutil.copy(db_copy, db2)
     with ExitStack() as first, thread_worker(db2, name="second") as ep2:
         ep1 = first.enter_context(thread_worker(db_copy, name="first"))
-        with OffloadClient([ep1, ep2], tmp_path / "spool", insecure=True, timeout_s=1.0,
-                           retries=5) as c:
+        with OffloadClient(
+            [ep1, ep2], tmp_path / "spool", insecure=True, timeout_s=1.0, retries=5
+        ) as c:
             got, final_by = _run_sweep_killing(c, query_frames, 3, lambda _: first.close())
     assert ([True] * len(oracle), "second") == (
-        [same_decision(a, b) for a, b in zip(oracle, got, strict=True)], final_by)
+        [same_decision(a, b) for a, b in zip(oracle, got, strict=True)],
+        final_by,
+    )

@@ -16,8 +16,14 @@ def test_init_layout(tmp_path: Path) -> None:
     """init makes worker and robot pairs and authorises each in its folder."""
     init_keys(tmp_path)
     names = sorted(str(p.relative_to(tmp_path)) for p in tmp_path.rglob("*") if p.is_file())
-    assert ["robot.key", "robot.key_secret", "robots/robot.key", "worker.key",
-            "worker.key_secret", "workers/worker.key"] == names
+    assert [
+        "robot.key",
+        "robot.key_secret",
+        "robots/robot.key",
+        "worker.key",
+        "worker.key_secret",
+        "workers/worker.key",
+    ] == names
 
 
 def test_secret_keys_private(tmp_path: Path) -> None:
@@ -37,8 +43,10 @@ def test_cli_add_robot_authorises_it(tmp_path: Path) -> None:
     """`offload keys add DIR NAME` makes a pair and authorises its public key."""
     main(["keys", "init", str(tmp_path)])
     main(["keys", "add", str(tmp_path), "pioneer2"])
-    assert load_keypair(tmp_path / "pioneer2").public == load_keypair(
-        tmp_path / "robots" / "pioneer2.key").public
+    assert (
+        load_keypair(tmp_path / "pioneer2").public
+        == load_keypair(tmp_path / "robots" / "pioneer2.key").public
+    )
 
 
 def test_missing_key_names_file(tmp_path: Path) -> None:

@@ -13,8 +13,22 @@ from tests.offload.conftest import H, W, dealer, free_port, kill, request, spawn
 def _learn_parts(sweep: str, frames: list, place: str = "lab", visit: str = "A") -> list:
     out = []
     for seq, (h, jpeg) in enumerate(frames):
-        out.append(encode(Frame(sweep_id=sweep, seq=seq, mode="learn", place=place, visit=visit,
-                                heading_deg=h, width=W, height=H, nbytes=len(jpeg)), jpeg))
+        out.append(
+            encode(
+                Frame(
+                    sweep_id=sweep,
+                    seq=seq,
+                    mode="learn",
+                    place=place,
+                    visit=visit,
+                    heading_deg=h,
+                    width=W,
+                    height=H,
+                    nbytes=len(jpeg),
+                ),
+                jpeg,
+            )
+        )
     out.append([pack(End(sweep_id=sweep, frame_count=len(frames)))])
     return out
 
@@ -39,8 +53,13 @@ def test_replayed_learn_sweep_is_stored_once(tmp_path: Path, learn_frames: dict)
             for parts in _learn_parts("teach-1", frames):
                 reply = request(s, parts, timeout_s=30)
             finals.append(decode(reply or [])[0])
-    assert ((1, 6), [None, True]) == (_stats(db), [f.visit.get("already_stored")  # type: ignore[union-attr]
-                                                   for f in finals])
+    assert ((1, 6), [None, True]) == (
+        _stats(db),
+        [
+            f.visit.get("already_stored")  # type: ignore[union-attr]
+            for f in finals
+        ],
+    )
 
 
 def test_other_sweep_for_taught_visit_is_refused(tmp_path: Path, learn_frames: dict) -> None:
@@ -66,8 +85,7 @@ def test_learn_survives_worker_restart(tmp_path: Path, learn_frames: dict) -> No
     frames = learn_frames["office"]
     try:
         wait_welcome(ep)
-        with OffloadClient([ep], tmp_path / "spool", insecure=True, timeout_s=1.0,
-                           retries=30) as c:
+        with OffloadClient([ep], tmp_path / "spool", insecure=True, timeout_s=1.0, retries=30) as c:
             c.start_sweep("teach", "learn", "office", "A")
             for seq, (h, jpeg) in enumerate(frames):
                 c.send_frame("teach", seq, h, None, jpeg, W, H)

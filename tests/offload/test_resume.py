@@ -25,8 +25,9 @@ ROBOT = textwrap.dedent(f"""
 """)
 
 
-def test_resume_after_robot_killed(db_copy: Path, tmp_path: Path, query_frames: list,
-                                   oracle: list) -> None:
+def test_resume_after_robot_killed(
+    db_copy: Path, tmp_path: Path, query_frames: list, oracle: list
+) -> None:
     """Frames spooled by a killed process are replayed by a new client; the final is unchanged."""
     first = tmp_path / "first"
     first.mkdir()
@@ -34,8 +35,11 @@ def test_resume_after_robot_killed(db_copy: Path, tmp_path: Path, query_frames: 
         (first / f"{h:07.2f}.jpg").write_bytes(jpeg)
         assert i == sorted(first.glob("*.jpg")).index(first / f"{h:07.2f}.jpg")
     with thread_worker(db_copy) as ep:
-        robot = subprocess.Popen([sys.executable, "-c", ROBOT, ep, str(tmp_path / "spool"),
-                                  str(first)], stdout=subprocess.PIPE, cwd=ROOT)
+        robot = subprocess.Popen(
+            [sys.executable, "-c", ROBOT, ep, str(tmp_path / "spool"), str(first)],
+            stdout=subprocess.PIPE,
+            cwd=ROOT,
+        )
         try:
             assert robot.stdout is not None
             lines = iter(robot.stdout.readline, b"")  # structlog lines come first

@@ -29,8 +29,13 @@ def key_dir(tmp_path: Path) -> Path:
 
 
 def _client(ep: str, key_dir: Path, tmp_path: Path, **kw: object) -> OffloadClient:
-    return OffloadClient([ep], tmp_path / "spool", server_public_key=key_dir / "worker.key",
-                         client_keys=key_dir / "robot.key_secret", **kw)  # type: ignore[arg-type]
+    return OffloadClient(
+        [ep],
+        tmp_path / "spool",
+        server_public_key=key_dir / "worker.key",
+        client_keys=key_dir / "robot.key_secret",
+        **kw,
+    )  # type: ignore[arg-type]
 
 
 def test_known_robot_is_served(db_copy: Path, key_dir: Path, tmp_path: Path) -> None:
@@ -50,8 +55,10 @@ def test_unknown_key_gets_no_reply(db_copy: Path, key_dir: Path, tmp_path: Path)
     _, secret = zmq.auth.create_certificates(tmp_path, "stranger")
     stranger = keys.load_keypair(secret)
     server = keys.load_public(key_dir / "worker.key")
-    with thread_worker(db_copy, key_dir, insecure=False) as ep, dealer(
-            ep, setup=lambda s: keys.make_client(s, stranger, server)) as s:
+    with (
+        thread_worker(db_copy, key_dir, insecure=False) as ep,
+        dealer(ep, setup=lambda s: keys.make_client(s, stranger, server)) as s,
+    ):
         assert request(s, [pack(Hello())], timeout_s=1.5) is None
 
 
@@ -59,9 +66,11 @@ def test_robot_refuses_unknown_worker(db_copy: Path, key_dir: Path, tmp_path: Pa
     """A worker with another key cannot answer the robot: WorkerUnavailableError."""
     other = tmp_path / "other"
     keys.init_keys(other)
-    with thread_worker(db_copy, other, insecure=False) as ep, _client(
-            ep, key_dir, tmp_path, timeout_s=0.5, retries=0) as c, pytest.raises(
-            WorkerUnavailableError):
+    with (
+        thread_worker(db_copy, other, insecure=False) as ep,
+        _client(ep, key_dir, tmp_path, timeout_s=0.5, retries=0) as c,
+        pytest.raises(WorkerUnavailableError),
+    ):
         c.ping(timeout_s=1.5)
 
 
@@ -74,8 +83,11 @@ def test_secure_pool_serves_known_robot(db_copy: Path, key_dir: Path, tmp_path: 
     """Through a CURVE broker (robots in front, workers behind) a known robot is served."""
     stop, eps = threading.Event(), []
     broker = Broker("tcp://127.0.0.1:*", "tcp://127.0.0.1:*", key_dir, heartbeat_s=0.3)
-    threads = [threading.Thread(target=broker.run, args=(stop, lambda f, b: eps.extend([f, b])),
-                                daemon=True)]
+    threads = [
+        threading.Thread(
+            target=broker.run, args=(stop, lambda f, b: eps.extend([f, b])), daemon=True
+        )
+    ]
     threads[0].start()
     while len(eps) < 2:
         time.sleep(0.02)
@@ -108,8 +120,9 @@ def test_pool_refuses_unknown_worker(key_dir: Path, tmp_path: Path) -> None:
 
     stop, eps = threading.Event(), []
     broker = Broker("tcp://127.0.0.1:*", "tcp://127.0.0.1:*", key_dir, heartbeat_s=0.3)
-    t = threading.Thread(target=broker.run, args=(stop, lambda f, b: eps.extend([f, b])),
-                         daemon=True)
+    t = threading.Thread(
+        target=broker.run, args=(stop, lambda f, b: eps.extend([f, b])), daemon=True
+    )
     t.start()
     while len(eps) < 2:
         time.sleep(0.02)

@@ -12,8 +12,9 @@ from robotd.errors import OffloadError
 
 
 def _frame(seq: int) -> Frame:
-    return Frame(sweep_id="s1", seq=seq, mode="localise", heading_deg=seq * 10.0, width=2,
-                 height=2, nbytes=4)
+    return Frame(
+        sweep_id="s1", seq=seq, mode="localise", heading_deg=seq * 10.0, width=2, height=2, nbytes=4
+    )
 
 
 def test_frame_round_trip(tmp_path: Path) -> None:

@@ -13,11 +13,14 @@ from robotd.errors import ConfigError, WorkerUnavailableError
 from tests.offload.conftest import H, W, same_decision, thread_worker
 
 
-def test_localise_sweep_matches_vision(db_copy: Path, tmp_path: Path, query_frames: list,
-                                       oracle: list) -> None:
+def test_localise_sweep_matches_vision(
+    db_copy: Path, tmp_path: Path, query_frames: list, oracle: list
+) -> None:
     """Every incremental decision and the final equal the vision library's own."""
-    with thread_worker(db_copy) as ep, OffloadClient([ep], tmp_path / "spool", insecure=True,
-                                                     timeout_s=20) as c:
+    with (
+        thread_worker(db_copy) as ep,
+        OffloadClient([ep], tmp_path / "spool", insecure=True, timeout_s=20) as c,
+    ):
         c.start_sweep("s1", "localise")
         for seq, (h, jpeg) in enumerate(query_frames):
             c.send_frame("s1", seq, h, (0.0, 0.0, h), jpeg, W, H)
@@ -27,23 +30,31 @@ def test_localise_sweep_matches_vision(db_copy: Path, tmp_path: Path, query_fram
     assert [True] * len(oracle) == [same_decision(a, b) for a, b in zip(oracle, dumps, strict=True)]
 
 
-def test_decisions_carry_sweep_seq_and_timings(db_copy: Path, tmp_path: Path,
-                                               query_frames: list) -> None:
+def test_decisions_carry_sweep_seq_and_timings(
+    db_copy: Path, tmp_path: Path, query_frames: list
+) -> None:
     """A decision names its sweep and seq and reports per-stage timings."""
-    with thread_worker(db_copy) as ep, OffloadClient([ep], tmp_path / "spool", insecure=True,
-                                                     timeout_s=20) as c:
+    with (
+        thread_worker(db_copy) as ep,
+        OffloadClient([ep], tmp_path / "spool", insecure=True, timeout_s=20) as c,
+    ):
         c.start_sweep("s2", "localise")
         h, jpeg = query_frames[0]
         c.send_frame("s2", 0, h, None, jpeg, W, H)
         d = c.decisions(timeout_s=20)[0]
     assert ("s2", 0, {"decode", "extract", "match", "score", "total"}) == (
-        d.sweep_id, d.seq, set(d.timings_ms) & {"decode", "extract", "match", "score", "total"})
+        d.sweep_id,
+        d.seq,
+        set(d.timings_ms) & {"decode", "extract", "match", "score", "total"},
+    )
 
 
 def test_spool_emptied_after_final(db_copy: Path, tmp_path: Path, query_frames: list) -> None:
     """Once the final arrives the sweep's frames leave the spool."""
-    with thread_worker(db_copy) as ep, OffloadClient([ep], tmp_path / "spool", insecure=True,
-                                                     timeout_s=20) as c:
+    with (
+        thread_worker(db_copy) as ep,
+        OffloadClient([ep], tmp_path / "spool", insecure=True, timeout_s=20) as c,
+    ):
         c.start_sweep("s3", "localise")
         for seq, (h, jpeg) in enumerate(query_frames[:2]):
             c.send_frame("s3", seq, h, None, jpeg, W, H)
@@ -53,8 +64,10 @@ def test_spool_emptied_after_final(db_copy: Path, tmp_path: Path, query_frames: 
 
 def test_learn_then_localise(tmp_path: Path, learn_frames: dict, query_frames: list) -> None:
     """Two places taught through the link are then recognised through it."""
-    with thread_worker(tmp_path / "new.sqlite") as ep, OffloadClient(
-            [ep], tmp_path / "spool", insecure=True, timeout_s=20) as c:
+    with (
+        thread_worker(tmp_path / "new.sqlite") as ep,
+        OffloadClient([ep], tmp_path / "spool", insecure=True, timeout_s=20) as c,
+    ):
         infos = []
         for place, frames in learn_frames.items():
             c.start_sweep(f"learn-{place}", "learn", place, "A")
@@ -74,8 +87,14 @@ def test_window_bounds_frames_in_flight(tmp_path: Path, query_frames: list) -> N
     peer = ctx.socket(zmq.ROUTER)
     peer.linger = 0
     port = peer.bind_to_random_port("tcp://127.0.0.1")
-    c = OffloadClient([f"tcp://127.0.0.1:{port}"], tmp_path / "spool", insecure=True,
-                      max_in_flight=2, timeout_s=0.5, retries=0)
+    c = OffloadClient(
+        [f"tcp://127.0.0.1:{port}"],
+        tmp_path / "spool",
+        insecure=True,
+        max_in_flight=2,
+        timeout_s=0.5,
+        retries=0,
+    )
     try:
         c.start_sweep("s", "localise")
         for seq in (0, 1):
@@ -107,16 +126,24 @@ def test_no_worker_is_a_clear_error(tmp_path: Path, query_frames: list) -> None:
             c.end_sweep("s", timeout_s=0.3)
     finally:
         c.close()
-    assert (True, True, True) == (ep in str(info.value), "offload serve" in str(info.value),
-                                  time.monotonic() - t0 < 5)
+    assert (True, True, True) == (
+        ep in str(info.value),
+        "offload serve" in str(info.value),
+        time.monotonic() - t0 < 5,
+    )
 
 
 def test_frame_stays_spooled_when_no_worker(tmp_path: Path, query_frames: list) -> None:
     """A frame the robot captured is on disk even when no worker ever answered."""
     from tests.offload.conftest import free_port
 
-    c = OffloadClient([f"tcp://127.0.0.1:{free_port()}"], tmp_path / "spool", insecure=True,
-                      timeout_s=0.2, retries=0)
+    c = OffloadClient(
+        [f"tcp://127.0.0.1:{free_port()}"],
+        tmp_path / "spool",
+        insecure=True,
+        timeout_s=0.2,
+        retries=0,
+    )
     try:
         c.start_sweep("s", "localise")
         c.send_frame("s", 0, 0.0, None, query_frames[0][1], W, H)
@@ -137,8 +164,10 @@ def test_rejected_frame_raises_offload_error(db_copy: Path, tmp_path: Path) -> N
     """A frame the worker cannot decode surfaces as an OffloadError naming bad_image."""
     from robotd.errors import OffloadError
 
-    with thread_worker(db_copy) as ep, OffloadClient([ep], tmp_path / "spool", insecure=True,
-                                                     timeout_s=20) as c:
+    with (
+        thread_worker(db_copy) as ep,
+        OffloadClient([ep], tmp_path / "spool", insecure=True, timeout_s=20) as c,
+    ):
         c.start_sweep("bad", "localise")
         c.send_frame("bad", 0, 0.0, None, b"\xff\xd8 not a jpeg", W, H)
         with pytest.raises(OffloadError, match="bad_image"):
@@ -153,8 +182,9 @@ def test_empty_pool_is_a_clear_error(tmp_path: Path, query_frames: list) -> None
 
     stop, eps = threading.Event(), []
     broker = Broker("tcp://127.0.0.1:*", "tcp://127.0.0.1:*", insecure=True)
-    t = threading.Thread(target=broker.run, args=(stop, lambda f, b: eps.extend([f, b])),
-                         daemon=True)
+    t = threading.Thread(
+        target=broker.run, args=(stop, lambda f, b: eps.extend([f, b])), daemon=True
+    )
     t.start()
     while len(eps) < 2:
         time.sleep(0.02)

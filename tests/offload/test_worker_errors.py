@@ -13,8 +13,16 @@ from tests.offload.conftest import H, W, dealer, request, thread_worker
 
 
 def _frame(seq: int, data: bytes, **kw: object) -> list[bytes]:
-    f = Frame(sweep_id=str(kw.pop("sweep_id", "s1")), seq=seq, mode="localise",
-              heading_deg=7.0 + 10 * seq, width=W, height=H, nbytes=len(data), **kw)  # type: ignore[arg-type]
+    f = Frame(
+        sweep_id=str(kw.pop("sweep_id", "s1")),
+        seq=seq,
+        mode="localise",
+        heading_deg=7.0 + 10 * seq,
+        width=W,
+        height=H,
+        nbytes=len(data),
+        **kw,
+    )  # type: ignore[arg-type]
     return encode(f, data)
 
 
@@ -51,10 +59,17 @@ BAD = {
     "three_parts": lambda j: [*_frame(0, j), b"extra"],
 }
 CODES = {
-    "not_msgpack": "bad_message", "not_a_map": "bad_message", "wrong_version": "bad_version",
-    "unknown_field": "bad_message", "missing_field": "bad_message", "wrong_type": "bad_message",
-    "too_large": "too_large", "bad_image": "bad_image", "wrong_size": "bad_image",
-    "unknown_sweep_frame": "unknown_sweep", "unknown_sweep_end": "unknown_sweep",
+    "not_msgpack": "bad_message",
+    "not_a_map": "bad_message",
+    "wrong_version": "bad_version",
+    "unknown_field": "bad_message",
+    "missing_field": "bad_message",
+    "wrong_type": "bad_message",
+    "too_large": "too_large",
+    "bad_image": "bad_image",
+    "wrong_size": "bad_image",
+    "unknown_sweep_frame": "unknown_sweep",
+    "unknown_sweep_end": "unknown_sweep",
     "three_parts": "bad_message",
 }
 
@@ -79,8 +94,7 @@ def test_valid_sweep_after_bad_inputs(worker: str, query_frames: list) -> None:
             msg, _ = decode(request(s, _frame(seq, jpeg, sweep_id="good")) or [])
             kinds.append(msg.kind)
         final, _ = decode(request(s, [pack(End(sweep_id="good", frame_count=3))]) or [])
-    assert (["decision"] * 3, "final", "kitchen") == (kinds, final.kind,
-                                                      final.decision.best_place)  # type: ignore[union-attr]
+    assert (["decision"] * 3, "final", "kitchen") == (kinds, final.kind, final.decision.best_place)  # type: ignore[union-attr]
 
 
 def test_repeated_seq_answers_same_reply(worker: str, query_frames: list) -> None:

@@ -19,14 +19,24 @@ def settings_for(stack: Stack, name: str, endpoint: str, **sections: dict[str, A
     return load_settings(cfg)
 
 
-def sim_url(world: Any, place_id: str, pano_id: str, heading_deg: float, dx: float = 0.0,
-            dy: float = 0.0, robot: str = "sim", speed: float = 8.0) -> str:
+def sim_url(
+    world: Any,
+    place_id: str,
+    pano_id: str,
+    heading_deg: float,
+    dx: float = 0.0,
+    dy: float = 0.0,
+    robot: str = "sim",
+    speed: float = 8.0,
+) -> str:
     """A sim:// base URL at a panorama's spot (plus an offset), metres from the reference."""
     place = world.place(place_id)
     ref, pano = place.panoramas[0], place.panorama(pano_id)
     x, y = pano.x_m - ref.x_m + dx, pano.y_m - ref.y_m + dy
-    return (f"sim://?world=demo&place={place_id}&x={x:.3f}&y={y:.3f}&heading={heading_deg:.1f}"
-            f"&speed={speed}&robot={robot}&seed={random.randrange(10_000)}")
+    return (
+        f"sim://?world=demo&place={place_id}&x={x:.3f}&y={y:.3f}&heading={heading_deg:.1f}"
+        f"&speed={speed}&robot={robot}&seed={random.randrange(10_000)}"
+    )
 
 
 class InProcess:
@@ -40,8 +50,14 @@ class InProcess:
         self.url = url
         self.store = JobStore(Path(s.jobs_db))
         self.bus = EventBus()
-        self.daemon = Daemon(s, self.store, self.bus, lambda: open_base(self.url),
-                             open_camera(s.camera.url), lambda: make_link(s))
+        self.daemon = Daemon(
+            s,
+            self.store,
+            self.bus,
+            lambda: open_base(self.url),
+            open_camera(s.camera.url),
+            lambda: make_link(s),
+        )
         self.daemon.start()
 
     def put_down(self, url: str) -> None:
@@ -58,8 +74,9 @@ class InProcess:
         self.store.close()
 
 
-def teach_in_process(stack: Stack, endpoint: str, world: Any, visits: tuple[str, ...],
-                     rng: random.Random) -> None:
+def teach_in_process(
+    stack: Stack, endpoint: str, world: Any, visits: tuple[str, ...], rng: random.Random
+) -> None:
     """Learn sweeps of `visits` of every place, through the Daemon on the sim base."""
     s = settings_for(stack, "teacher", endpoint, sweep={"settle_s": 0.0})
     first = world.places[0]

@@ -25,9 +25,14 @@ def rp(tmp_path: Path) -> Any:
     """robotd in-process on the sim base; the worker endpoint has nobody listening."""
     stack = Stack(tmp_path)
     cfg = stack.robotd_config(
-        "d", "sim://", "sim://?robot=sim", f"tcp://127.0.0.1:{free_port()}", insecure=True,
+        "d",
+        "sim://",
+        "sim://?robot=sim",
+        f"tcp://127.0.0.1:{free_port()}",
+        insecure=True,
         worker={"reply_timeout_s": 0.3, "retries": 0},
-        jobs={"retry_after_s": 0.0, "max_attempts": 2}, sweep={"settle_s": 0.0},
+        jobs={"retry_after_s": 0.0, "max_attempts": 2},
+        sweep={"settle_s": 0.0},
     )
     r = InProcess(load_settings(cfg), "sim://?world=demo&place=kitchen&speed=4&heading=37")
     yield r
@@ -56,8 +61,11 @@ def test_stop_cancels_a_turn_in_progress(rp: Any) -> None:
         time.sleep(0.005)
     reply = rp.daemon.handle({"cmd": "stop"})
     t.join(5.0)
-    assert (False, "cancelled", job.id) == (t.is_alive(), rp.store.get(job.id).state,
-                                            reply["job_id"])
+    assert (False, "cancelled", job.id) == (
+        t.is_alive(),
+        rp.store.get(job.id).state,
+        reply["job_id"],
+    )
 
 
 def test_stop_cancels_waiting_jobs(rp: Any) -> None:
@@ -96,8 +104,11 @@ def test_visit_without_place_is_refused(rp: Any) -> None:
 def test_sweep_request_queues_a_learn_job(rp: Any) -> None:
     """`sweep` with a place queues a learn job for that place and visit."""
     job = rp.daemon.handle({"cmd": "sweep", "place": "kitchen", "visit": "B"})["job"]
-    assert ("learn", "kitchen", "B") == (job["kind"], job["params"]["place"],
-                                         job["params"]["visit"])
+    assert ("learn", "kitchen", "B") == (
+        job["kind"],
+        job["params"]["place"],
+        job["params"]["visit"],
+    )
 
 
 def _notify_socket(tmp_path: Path) -> socket.socket:
@@ -111,8 +122,13 @@ def test_robotd_notifies_systemd_and_stops_cleanly(tmp_path: Path) -> None:
     """robotd sends READY=1 and WATCHDOG=1, and on SIGTERM STOPPING=1 and exits 0."""
     stack = Stack(tmp_path)
     listener = _notify_socket(tmp_path)
-    cfg = stack.robotd_config("robotd", "sim://?speed=4", "sim://?robot=sim",
-                              f"tcp://127.0.0.1:{free_port()}", insecure=True)
+    cfg = stack.robotd_config(
+        "robotd",
+        "sim://?speed=4",
+        "sim://?robot=sim",
+        f"tcp://127.0.0.1:{free_port()}",
+        insecure=True,
+    )
     text = cfg.read_text().replace("watchdog_s = 0.0", "") + "watchdog_s = 0.4\n"
     cfg.write_text("watchdog_s = 0.4\n" + text.replace("watchdog_s = 0.4\n", ""))
     stack.env["NOTIFY_SOCKET"] = str(tmp_path / "notify.sock")
@@ -129,7 +145,11 @@ def test_robotd_notifies_systemd_and_stops_cleanly(tmp_path: Path) -> None:
         if proc.poll() is None:
             os.kill(proc.pid, signal.SIGKILL)
         listener.close()
-    assert (0, True, True) == (rc, "READY=1" in seen, seen.index("READY=1") < seen.index("STOPPING=1"))
+    assert (0, True, True) == (
+        rc,
+        "READY=1" in seen,
+        seen.index("READY=1") < seen.index("STOPPING=1"),
+    )
 
 
 def test_shutdown_mid_turn_leaves_the_job_to_resume(rp: Any) -> None:
@@ -152,14 +172,23 @@ def test_robotctl_against_a_robotd_process(tmp_path: Path) -> None:
     import sys
 
     stack = Stack(tmp_path)
-    cfg = stack.robotd_config("robotd", "sim://?speed=4", "sim://?robot=sim",
-                              f"tcp://127.0.0.1:{free_port()}", insecure=True)
+    cfg = stack.robotd_config(
+        "robotd",
+        "sim://?speed=4",
+        "sim://?robot=sim",
+        f"tcp://127.0.0.1:{free_port()}",
+        insecure=True,
+    )
     try:
         sock = stack.robotd(cfg)
 
         def ctl(*args: str) -> Any:
-            r = subprocess.run([sys.executable, "-m", "robotd.robotctl", *args, "--json",
-                                "--socket", str(sock)], capture_output=True, text=True, timeout=60)
+            r = subprocess.run(
+                [sys.executable, "-m", "robotd.robotctl", *args, "--json", "--socket", str(sock)],
+                capture_output=True,
+                text=True,
+                timeout=60,
+            )
             return r.returncode, [json.loads(x) for x in r.stdout.splitlines()]
 
         rc, out = ctl("rotate", "30")

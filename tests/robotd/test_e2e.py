@@ -23,7 +23,9 @@ pytestmark = pytest.mark.timeout(240)
 def _robotctl(sock: Path, *args: str, timeout_s: float = 120.0) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
         [sys.executable, "-m", "robotd.robotctl", *args, "--socket", str(sock)],
-        capture_output=True, text=True, timeout=timeout_s,
+        capture_output=True,
+        text=True,
+        timeout=timeout_s,
     )
 
 
@@ -45,8 +47,9 @@ def test_sim_sweep_through_robotd_finds_the_place(
 ) -> None:
     """robotd on the sim HAL, driven by robotctl sweep --json, names the right place."""
     base = sim_url(world, "bedroom", "B", 123.0)
-    cfg = stack.robotd_config("robotd", base, "sim://?robot=sim", taught[1],
-                              sweep={"settle_s": 0.0})
+    cfg = stack.robotd_config(
+        "robotd", base, "sim://?robot=sim", taught[1], sweep={"settle_s": 0.0}
+    )
     sock = stack.robotd(cfg)
     out = _robotctl(sock, "sweep", "--json")
     final = _lines(out.stdout)[-1]["job"]["result"]["decision"]
@@ -59,10 +62,17 @@ def test_arcos_sweep_through_robotd_finds_the_place(
     """The same through the ARCOS emulator (real ARCOS bytes over TCP)."""
     kitchen = world.place("kitchen")
     c, ref = kitchen.panorama("C"), kitchen.panoramas[0]
-    url, pose = stack.emulator(free_port(), "kitchen", c.x_m - ref.x_m, c.y_m - ref.y_m, 211.0,
-                               extra=["--rot-vel-max", "200", "--rot-accel", "400"])
-    cfg = stack.robotd_config("robotd", url, f"sim://?pose_file={pose}", taught[1],
-                              sweep={"settle_s": 0.1})
+    url, pose = stack.emulator(
+        free_port(),
+        "kitchen",
+        c.x_m - ref.x_m,
+        c.y_m - ref.y_m,
+        211.0,
+        extra=["--rot-vel-max", "200", "--rot-accel", "400"],
+    )
+    cfg = stack.robotd_config(
+        "robotd", url, f"sim://?pose_file={pose}", taught[1], sweep={"settle_s": 0.1}
+    )
     sock = stack.robotd(cfg)
     out = _robotctl(sock, "sweep", "--json")
     decisions = [e for e in _lines(out.stdout) if e.get("event") == "decision"]
@@ -85,8 +95,9 @@ def test_early_stop_saves_frames_and_is_never_wrong(
             for pano in ("B", "C"):
                 rp.put_down(sim_url(world, place.id, pano, rng.uniform(0, 360)))
                 r = rp.run("localise").result
-                outcomes.append((place.id, r["decision"]["best_place"], r["frames"],
-                                 r["stopped_early"]))
+                outcomes.append(
+                    (place.id, r["decision"]["best_place"], r["frames"], r["stopped_early"])
+                )
     finally:
         rp.close()
     wrong_early = [o for o in outcomes if o[3] and o[0] != o[1]]
@@ -100,16 +111,24 @@ def test_sigkill_mid_sweep_resumes_with_no_frame_lost(
     """robotd SIGKILLed mid-sweep and restarted resumes the job and finishes every frame."""
     lab = world.place("lab")
     b, ref = lab.panorama("B"), lab.panoramas[0]
-    url, _pose = stack.emulator(free_port(), "lab", b.x_m - ref.x_m, b.y_m - ref.y_m, 77.0,
-                                extra=["--rot-vel-max", "200", "--rot-accel", "400"])
-    cfg = stack.robotd_config("robotd", url, "sim://?pose_file=" + str(_pose), taught[1],
-                              sweep={"settle_s": 0.05})
+    url, _pose = stack.emulator(
+        free_port(),
+        "lab",
+        b.x_m - ref.x_m,
+        b.y_m - ref.y_m,
+        77.0,
+        extra=["--rot-vel-max", "200", "--rot-accel", "400"],
+    )
+    cfg = stack.robotd_config(
+        "robotd", url, "sim://?pose_file=" + str(_pose), taught[1], sweep={"settle_s": 0.05}
+    )
     sock = stack.robotd(cfg)
     job = request(sock, {"cmd": "sweep", "full": True, "frames": 20})["job"]
 
     def sent() -> int:
-        return int(request(sock, {"cmd": "job", "id": job["id"]})["job"]["progress"]
-                   .get("frames_sent", 0))
+        return int(
+            request(sock, {"cmd": "job", "id": job["id"]})["job"]["progress"].get("frames_sent", 0)
+        )
 
     wait_for(lambda: sent() >= 8, 120.0, "8 frames")
     stack.kill("robotd")
@@ -117,7 +136,10 @@ def test_sigkill_mid_sweep_resumes_with_no_frame_lost(
     done = wait_job(sock, job["id"], 150.0)
     r = done["result"]
     assert ("succeeded", 20, 20, True, 1) == (
-        done["state"], r["frames"], r["decision"]["frame_count"], r["resumed"],
+        done["state"],
+        r["frames"],
+        r["decision"]["frame_count"],
+        r["resumed"],
         done["interruptions"],
     )
 
@@ -126,10 +148,12 @@ def test_stop_halts_a_running_sweep_within_half_a_second(
     stack: Stack, taught: tuple[Stack, str]
 ) -> None:
     """robotctl stop mid-turn: the emulated robot's true heading is still within 0.5 s."""
-    url, pose = stack.emulator(free_port(), "hallway", 0.0, 0.0, 10.0,
-                               extra=["--rot-vel-max", "40", "--rot-accel", "400"])
-    cfg = stack.robotd_config("robotd", url, f"sim://?pose_file={pose}", taught[1],
-                              sweep={"settle_s": 0.0})
+    url, pose = stack.emulator(
+        free_port(), "hallway", 0.0, 0.0, 10.0, extra=["--rot-vel-max", "40", "--rot-accel", "400"]
+    )
+    cfg = stack.robotd_config(
+        "robotd", url, f"sim://?pose_file={pose}", taught[1], sweep={"settle_s": 0.0}
+    )
     sock = stack.robotd(cfg)
     job = request(sock, {"cmd": "sweep", "full": True})["job"]
     wait_for(lambda: _true_pose(pose)["moving"], 60.0, "the robot turning", interval_s=0.005)
@@ -142,7 +166,10 @@ def test_stop_halts_a_running_sweep_within_half_a_second(
     h2 = _true_pose(pose)["heading_deg"]
     state = wait_job(sock, job["id"], 10.0)["state"]
     assert (0, True, "cancelled", True) == (
-        out.returncode, halted_s < 0.5, state, abs(h2 - h1) < 0.2
+        out.returncode,
+        halted_s < 0.5,
+        state,
+        abs(h2 - h1) < 0.2,
     ), halted_s
 
 
@@ -161,8 +188,12 @@ def _lost_worker(stack: Stack) -> None:
     db = stack.root / "empty.sqlite"
     endpoint = stack.worker(db, port, name="w")
     cfg = stack.robotd_config(
-        "robotd", "sim://?world=demo&place=office&speed=8", "sim://?robot=sim", endpoint,
-        sweep={"settle_s": 0.1}, worker={"reply_timeout_s": 1.0, "retries": 1},
+        "robotd",
+        "sim://?world=demo&place=office&speed=8",
+        "sim://?robot=sim",
+        endpoint,
+        sweep={"settle_s": 0.1},
+        worker={"reply_timeout_s": 1.0, "retries": 1},
         jobs={"retry_after_s": 0.5, "max_attempts": 10},
     )
     sock = stack.robotd(cfg)
@@ -170,16 +201,23 @@ def _lost_worker(stack: Stack) -> None:
     job = request(sock, {"cmd": "sweep", "place": "office", "visit": "T", "frames": 12})["job"]
 
     def sent() -> int:
-        return int(request(sock, {"cmd": "job", "id": job["id"]})["job"]["progress"]
-                   .get("frames_sent", 0))
+        return int(
+            request(sock, {"cmd": "job", "id": job["id"]})["job"]["progress"].get("frames_sent", 0)
+        )
 
     wait_for(lambda: sent() >= 4, 60.0, "4 frames")
     stack.kill("w")
-    wait_for(lambda: request(sock, {"cmd": "job", "id": job["id"]})["job"]["state"]
-             == "interrupted", 30.0, "the job to wait for the worker")
+    wait_for(
+        lambda: request(sock, {"cmd": "job", "id": job["id"]})["job"]["state"] == "interrupted",
+        30.0,
+        "the job to wait for the worker",
+    )
     stack.worker(db, port, name="w")
     done = wait_job(sock, job["id"], 90.0)
     frames = [e for e in _lines(stack.log_text("robotd")) if e.get("event") == "frame"]
     assert ("succeeded", 12, 12, True) == (
-        done["state"], done["result"]["frames"], done["result"]["stored"]["sets"],
-        done["interruptions"] >= 1), frames
+        done["state"],
+        done["result"]["frames"],
+        done["result"]["stored"]["sets"],
+        done["interruptions"] >= 1,
+    ), frames

@@ -59,9 +59,7 @@ def test_heartbeat_pings_while_the_loop_ticks(tmp_path: Path, listener: socket.s
         hb.close()
 
 
-def test_heartbeat_goes_quiet_when_the_loop_wedges(
-    tmp_path: Path, listener: socket.socket
-) -> None:
+def test_heartbeat_goes_quiet_when_the_loop_wedges(tmp_path: Path, listener: socket.socket) -> None:
     """Without calls for 2 intervals the pings stop, so systemd's watchdog fires."""
     import time
 

@@ -91,10 +91,13 @@ def test_min_frames_above_frames_is_an_error(tmp_path: Path) -> None:
 
 def test_print_config_round_trips(tmp_path: Path) -> None:
     """`robotd --print-config` prints TOML that loads back to the same settings."""
-    cfg = _toml(tmp_path, '[sweep]\nframes = 12\n[worker]\ninsecure = true\n')
+    cfg = _toml(tmp_path, "[sweep]\nframes = 12\n[worker]\ninsecure = true\n")
     out = subprocess.run(
         [sys.executable, "-m", "robotd.main", "--config", str(cfg), "--print-config"],
-        capture_output=True, text=True, timeout=30, check=True,
+        capture_output=True,
+        text=True,
+        timeout=30,
+        check=True,
     ).stdout
     again = load_settings(_toml(tmp_path, out))
     assert load_settings(cfg).model_dump() == again.model_dump()
@@ -105,7 +108,9 @@ def test_robotd_exits_2_naming_the_key(tmp_path: Path) -> None:
     cfg = _toml(tmp_path, "[sweep]\nstep_dg = 5\n")
     r = subprocess.run(
         [sys.executable, "-m", "robotd.main", "--config", str(cfg), "--print-config"],
-        capture_output=True, text=True, timeout=30,
+        capture_output=True,
+        text=True,
+        timeout=30,
     )
     assert (2, True) == (r.returncode, "sweep.step_dg" in r.stderr)
 

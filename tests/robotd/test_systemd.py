@@ -17,7 +17,11 @@ pytestmark = pytest.mark.skipif(ANALYZE is None, reason="systemd-analyze is not 
 def _verify(unit: str, tmp_path: Path) -> subprocess.CompletedProcess[str]:
     # verify checks that ExecStart's binary exists: point it at this checkout's venv, the
     # same substitution the install steps in docs/robotd.md make with their own prefix.
-    text = (SYSTEMD / unit).read_text().replace("/opt/robotd/venv/bin", str(Path(sys.executable).parent))
+    text = (
+        (SYSTEMD / unit)
+        .read_text()
+        .replace("/opt/robotd/venv/bin", str(Path(sys.executable).parent))
+    )
     (tmp_path / unit).write_text(text)
     return subprocess.run(
         [ANALYZE, "verify", str(tmp_path / unit)], capture_output=True, text=True, timeout=60
@@ -39,8 +43,13 @@ def test_offload_worker_service_verifies(tmp_path: Path) -> None:
 def test_robotd_service_is_type_notify_with_watchdog() -> None:
     """robotd.service is Type=notify with a watchdog and restarts on failure."""
     text = (SYSTEMD / "robotd.service").read_text()
-    wanted = ["Type=notify", "WatchdogSec=30", "Restart=on-failure", "StateDirectory=robotd",
-              "SupplementaryGroups=dialout video"]
+    wanted = [
+        "Type=notify",
+        "WatchdogSec=30",
+        "Restart=on-failure",
+        "StateDirectory=robotd",
+        "SupplementaryGroups=dialout video",
+    ]
     assert wanted == [w for w in wanted if w in text.splitlines()]
 
 
@@ -51,8 +60,17 @@ def test_sysusers_makes_robotd_a_member_of_dialout_and_video(tmp_path: Path) -> 
     etc.mkdir()
     (etc / "passwd").write_text("root:x:0:0:root:/root:/bin/sh\n")
     (etc / "group").write_text("root:x:0:\ndialout:x:20:\nvideo:x:44:\n")
-    subprocess.run([shutil.which("systemd-sysusers"), f"--root={tmp_path}",
-                    str(SYSTEMD / "robotd.sysusers.conf")], check=True, capture_output=True,
-                   timeout=60)
-    groups = {line.split(":")[0]: line.split(":")[3] for line in (etc / "group").read_text().split()}
+    subprocess.run(
+        [
+            shutil.which("systemd-sysusers"),
+            f"--root={tmp_path}",
+            str(SYSTEMD / "robotd.sysusers.conf"),
+        ],
+        check=True,
+        capture_output=True,
+        timeout=60,
+    )
+    groups = {
+        line.split(":")[0]: line.split(":")[3] for line in (etc / "group").read_text().split()
+    }
     assert ("robotd", "robotd") == (groups["dialout"], groups["video"])

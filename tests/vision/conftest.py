@@ -24,13 +24,25 @@ def make_pano(seed: int, width: int = 1024, height: int = 512) -> np.ndarray:
         x, y = int(rng.integers(0, width)), int(rng.integers(height // 5, 4 * height // 5))
         kind = rng.integers(0, 3)
         if kind == 0:
-            cv2.rectangle(img, (x, y), (x + int(rng.integers(8, 60)), y + int(rng.integers(8, 60))),
-                          colour, -1)
+            cv2.rectangle(
+                img,
+                (x, y),
+                (x + int(rng.integers(8, 60)), y + int(rng.integers(8, 60))),
+                colour,
+                -1,
+            )
         elif kind == 1:
             cv2.circle(img, (x, y), int(rng.integers(4, 30)), colour, -1)
         else:
-            cv2.putText(img, str(int(rng.integers(0, 9999))), (x, y), cv2.FONT_HERSHEY_SIMPLEX,
-                        float(rng.uniform(0.4, 1.2)), colour, 2)
+            cv2.putText(
+                img,
+                str(int(rng.integers(0, 9999))),
+                (x, y),
+                cv2.FONT_HERSHEY_SIMPLEX,
+                float(rng.uniform(0.4, 1.2)),
+                colour,
+                2,
+            )
     return img
 
 
@@ -72,5 +84,6 @@ def panos() -> dict[str, np.ndarray]:
 def dataset(tmp_path_factory: pytest.TempPathFactory, panos: dict[str, np.ndarray]) -> Path:
     """3 places x 2 visits (B turned 37 deg), in the dataset layout."""
     root = tmp_path_factory.mktemp("dataset")
-    return write_dataset(root, {p: [img, visit_of(img, 37.0, i)]
-                                for i, (p, img) in enumerate(panos.items())})
+    return write_dataset(
+        root, {p: [img, visit_of(img, 37.0, i)] for i, (p, img) in enumerate(panos.items())}
+    )

@@ -53,7 +53,19 @@ def test_every_query_has_per_frame_scores(result):
 def test_cli_writes_json_and_plots(tmp_path, dataset, capsys):
     """`offload bench --json --report` writes the results file and PNG plots."""
     out, rep = tmp_path / "r.json", tmp_path / "rep"
-    assert 0 == offload(["bench", str(dataset), "--config", "default", "--db", "pruned",
-                         "--json", str(out), "--report", str(rep)])
+    assert 0 == offload(
+        [
+            "bench",
+            str(dataset),
+            "--config",
+            "default",
+            "--db",
+            "pruned",
+            "--json",
+            str(out),
+            "--report",
+            str(rep),
+        ]
+    )
     assert "placerec-bench/1" == json.loads(out.read_text())["schema"]
     assert 4 == len(list(rep.glob("*.png")))

@@ -15,8 +15,10 @@ from .conftest import sweep_frames
 
 def _snapshot(path):
     with sqlite3.connect(path) as c:
-        return [c.execute(f"SELECT count(*) FROM {t}").fetchone()[0]
-                for t in ("places", "visits", "sets", "frames")]
+        return [
+            c.execute(f"SELECT count(*) FROM {t}").fetchone()[0]
+            for t in ("places", "visits", "sets", "frames")
+        ]
 
 
 def test_add_visit_stores_every_heading(tmp_path, panos):
@@ -31,8 +33,10 @@ def test_database_is_wal_and_versioned(tmp_path):
     """The file uses WAL and carries the schema version."""
     KeypointDB(tmp_path / "k.sqlite").close()
     with sqlite3.connect(tmp_path / "k.sqlite") as c:
-        assert ("wal", SCHEMA_VERSION) == (c.execute("PRAGMA journal_mode").fetchone()[0],
-                                           c.execute("PRAGMA user_version").fetchone()[0])
+        assert ("wal", SCHEMA_VERSION) == (
+            c.execute("PRAGMA journal_mode").fetchone()[0],
+            c.execute("PRAGMA user_version").fetchone()[0],
+        )
 
 
 def test_newer_schema_is_refused(tmp_path):
@@ -76,7 +80,8 @@ def test_other_extraction_settings_are_refused(tmp_path, panos):
     """Features of two extraction settings never mix in one file."""
     frames = sweep_frames(panos["room0"])
     root = preset("thesis").model_copy(
-        update={"extract": preset("thesis").extract.model_copy(update={"root_sift": True})})
+        update={"extract": preset("thesis").extract.model_copy(update={"root_sift": True})}
+    )
     with KeypointDB(tmp_path / "k.sqlite") as db:
         db.add_visit("room0", "A", frames)
         with pytest.raises(DatabaseError, match="re-extract"):
@@ -99,14 +104,24 @@ def _broken_copy(tmp_path, dataset, breaker):
     return copy, breaker(copy)
 
 
-@pytest.mark.parametrize("breaker, message", [
-    (lambda d: (d / "room1" / "B" / "120.jpg").write_bytes(b"\xff\xd8garbage") or "120.jpg",
-     "120.jpg"),
-    (lambda d: (d / "room2" / "A" / "070.jpg").rename(d / "room2" / "A" / "seventy.jpg")
-     or "seventy.jpg", "seventy.jpg"),
-    (lambda d: (d / "room0" / "B" / "340.jpg").unlink() or "B", "missing heading"),
-    (lambda d: (d / "room0" / "A").rename(d / "room0" / "A b") or "A b", "A b"),
-])
+@pytest.mark.parametrize(
+    "breaker, message",
+    [
+        (
+            lambda d: (d / "room1" / "B" / "120.jpg").write_bytes(b"\xff\xd8garbage") or "120.jpg",
+            "120.jpg",
+        ),
+        (
+            lambda d: (
+                (d / "room2" / "A" / "070.jpg").rename(d / "room2" / "A" / "seventy.jpg")
+                or "seventy.jpg"
+            ),
+            "seventy.jpg",
+        ),
+        (lambda d: (d / "room0" / "B" / "340.jpg").unlink() or "B", "missing heading"),
+        (lambda d: (d / "room0" / "A").rename(d / "room0" / "A b") or "A b", "A b"),
+    ],
+)
 def test_bad_dataset_is_refused_and_db_unchanged(tmp_path, dataset, capsys, breaker, message):
     """Corrupt image, bad name, missing heading: error naming the file, DB as it was."""
     db = tmp_path / "k.sqlite"

@@ -110,8 +110,9 @@ def test_visit_score_is_spread_times_sum():
 
 def test_visit_score_without_spread_is_the_sum():
     """spread off: the plain sum."""
-    assert 1.1 == pytest.approx(visit_score(np.array([0.5, 0.3, 0.2, 0.1]),
-                                            np.array([0.0, 10, 180, 90]), use_spread=False))
+    assert 1.1 == pytest.approx(
+        visit_score(np.array([0.5, 0.3, 0.2, 0.1]), np.array([0.0, 10, 180, 90]), use_spread=False)
+    )
 
 
 def test_place_score_sums_visits_by_default():
