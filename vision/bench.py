@@ -201,9 +201,10 @@ def run_protocol(
             )
     runs = []
     for p in pruned:
-        db_rows = build_model(
-            [r for rs in corpus.records.values() for r in rs], cfgs[p]
-        ).desc.shape[0]
+        # rows the full database would match: every keypoint, or the pruned ones
+        db_rows = sum(
+            int(r.keep.sum()) if p else len(r.keep) for rs in corpus.records.values() for r in rs
+        )
         summary = summarise(results[p], corpus, db_rows)
         summary["match_ms_per_frame"] = float(np.mean(match_ms[p])) if match_ms[p] else None
         if summary["match_ms_per_frame"] is not None and corpus.extract_ms > 0:

@@ -40,6 +40,8 @@ class Model:
     visit_rows: np.ndarray  # (V, 2) first and end row of each visit
     source_rows: np.ndarray  # each row's index among all keypoints of the records
     index: object | None = None
+    # per-keypoint geometry the scorers derive once per model (see vision.votes)
+    derived: dict[tuple[str, float], object] = field(default_factory=dict)
 
     @property
     def n_sets(self) -> int:

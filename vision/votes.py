@@ -41,6 +41,26 @@ def bearings(xy: np.ndarray, heading_deg: np.ndarray, size: np.ndarray, hfov_deg
     return az, el
 
 
+def _stored(model, kind: str, hfov_deg: float):  # type: ignore[no-untyped-def]
+    """The database keypoints' bearings or rays, computed once per model (every sweep
+    against the same database shares them)."""
+    key = (kind, hfov_deg)
+    if key not in model.derived:
+        args = (
+            model.kp_xy.astype(np.float64),
+            model.set_heading[model.kp_set],
+            model.set_size[model.kp_set],
+            hfov_deg,
+        )
+        if kind == "rays":
+            from vision.planar import rays
+
+            model.derived[key] = rays(*args)
+        else:
+            model.derived[key] = bearings(*args)
+    return model.derived[key]
+
+
 class VoteScorer:
     def __init__(self, model, config: VisionConfig) -> None:  # type: ignore[no-untyped-def]
         self.model = model
@@ -49,37 +69,24 @@ class VoteScorer:
         self.hist = np.zeros((n_v, BINS))
         self.offset_sum = np.zeros((n_v, BINS, 2))  # sin/cos sums for the refined mean
         self.last_heading = 0.0
-        self.frames = 0
-        kp_visit = model.set_visit[model.kp_set] if model.kp_set.size else np.zeros(0, np.int64)
-        self.kp_visit = kp_visit
-        self.az_s, self.el_s = bearings(
-            model.kp_xy.astype(np.float64),
-            model.set_heading[model.kp_set],
-            model.set_size[model.kp_set],
-            self.cfg.hfov_deg,
-        )
         # visits are ordered by place: the first visit column of every place
         vp = model.visit_place
         self.place_first_visit = np.nonzero(np.r_[True, vp[1:] != vp[:-1]])[0] if vp.size else vp
         self.window = int(round(self.cfg.offset_window_deg))
         self.planar = None
         if self.cfg.geometry == "planar":
-            from vision.planar import PlanarAccumulator, rays
+            from vision.planar import PlanarAccumulator
 
             self.planar = PlanarAccumulator(n_v, theta_window=0, phi_window=1)
-            self.rays_s = rays(
-                model.kp_xy.astype(np.float64),
-                model.set_heading[model.kp_set],
-                model.set_size[model.kp_set],
-                self.cfg.hfov_deg,
-            )
+            self.rays_s = _stored(model, "rays", self.cfg.hfov_deg)
+        else:
+            self.az_s, self.el_s = _stored(model, "bearings", self.cfg.hfov_deg)
 
     def add(
         self, feats: Features, heading_deg: float, dots: np.ndarray | None = None
     ) -> dict[str, float]:
         """Score one frame; `dots` (query x database products) may be given precomputed."""
         t0 = time.perf_counter()
-        self.frames += 1
         self.last_heading = heading_deg
         m, cfg = self.model, self.cfg
         n_v = len(m.visit_names)
