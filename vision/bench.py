@@ -12,6 +12,7 @@ extraction setting and shared by every run.
 
 from __future__ import annotations
 
+import math
 import statistics
 import time
 from collections.abc import Callable, Sequence
@@ -185,6 +186,8 @@ def run_protocol(
                     if len(match_ms[p]) < timing_frames:
                         d = sweeps[p].add_features(f, h)
                         match_ms[p].append(d.timings_ms["match"] + d.timings_ms["score"])
+                    elif not sweeps[p].takes_products:  # it searches an index instead
+                        d = sweeps[p].add_features(f, h)
                     else:
                         if shared is None:
                             shared = unit_descriptors(f.descriptors) @ base.desc.T
@@ -239,6 +242,7 @@ def _query_result(
         "place": q[0],
         "visit": q[1],
         "correct": final.best_place == q[0],
+        **nearest_taught(corpus, fold, q, final.best_place),
         "final_ranking": final.ranking,
         "ratio": final.ratio,
         "confident": None
@@ -253,6 +257,26 @@ def _query_result(
     }
 
 
+def nearest_taught(corpus: Corpus, fold: Fold, q: tuple[str, str], answer: str | None) -> dict:
+    """How far (m) the query stood from the nearest stored visit of its own place and of
+    the answered place, where truth.json gives world positions: a wrong answer that names
+    a place taught nearer to the robot than its own is a mistake of the labels' kind (open
+    plan, doorways), not a far-off one."""
+    pos = {
+        (v.place, v.visit): (v.truth["world_x_m"], v.truth["world_y_m"])
+        for v in corpus.visits
+        if v.truth and "world_x_m" in v.truth
+    }
+    if q not in pos:
+        return {"nearest_own_m": None, "nearest_answer_m": None}
+
+    def nearest(place: str | None) -> float | None:
+        d = [math.dist(pos[q], pos[k]) for k in fold.db if k[0] == place and k in pos]
+        return round(min(d), 3) if d else None
+
+    return {"nearest_own_m": nearest(q[0]), "nearest_answer_m": nearest(answer)}
+
+
 def summarise(results: list[dict], corpus: Corpus, db_keypoints: int) -> dict:
     n = len(results)
     conf = [r["confident"] for r in results]
@@ -260,6 +284,14 @@ def summarise(results: list[dict], corpus: Corpus, db_keypoints: int) -> dict:
     wrong = sum(1 for c in conf if c and not c["correct"])
     frames_needed = [c["frame"] for c in conf if c]
     herr = [r["heading_error_deg"] for r in results if r["heading_error_deg"] is not None]
+    nearer = [
+        r
+        for r in results
+        if not r["correct"]
+        and r["nearest_answer_m"] is not None
+        and r["nearest_own_m"] is not None
+        and r["nearest_answer_m"] <= r["nearest_own_m"]
+    ]
     return {
         "queries": n,
         "top1": sum(r["correct"] for r in results),
@@ -271,6 +303,8 @@ def summarise(results: list[dict], corpus: Corpus, db_keypoints: int) -> dict:
         "frames_to_decision": frames_needed,
         "frames_to_decision_median": statistics.median(frames_needed) if frames_needed else None,
         "heading_error_median_deg": statistics.median(herr) if herr else None,
+        # top-1 mistakes naming a place taught at least as near as the query's own
+        "wrong_answer_taught_nearer": len(nearer),
         "db_keypoints": db_keypoints,
         "extract_ms_per_frame": corpus.extract_ms,
         "match_ms_per_frame": None,

@@ -68,6 +68,14 @@ class VoteConfig(BaseModel):
     offset_window_deg: float = Field(6.0, gt=0, description="votes within +- this agree")
     max_elevation_deg: float = Field(4.0, gt=0, description="|elevation change| of a match")
     hfov_deg: float = Field(48.8, gt=0, lt=180)
+    search: Literal["exact", "hnsw"] = Field(
+        "exact",
+        description="exact: every stored keypoint (one matrix product); hnsw: the "
+        "`neighbours` nearest from a faiss HNSW graph (approximate, faster)",
+    )
+    neighbours: int = Field(32, ge=2, description="hnsw: neighbours per query keypoint")
+    hnsw_m: int = Field(16, ge=4, description="hnsw: graph degree")
+    ef_search: int = Field(64, ge=8, description="hnsw: search breadth")
     geometry: Literal["rotation", "planar"] = Field(
         "rotation",
         description="rotation: matches vote for a turn only; planar: for a turn "
@@ -104,11 +112,12 @@ def _default() -> VisionConfig:
         extract=ExtractConfig(upright=True),
         # the thesis's pruning: same ZInD results, 21% fewer rows to match
         score=ScoreConfig(model="votes", use_pruned=True),
-        votes=VoteConfig(geometry="planar"),
+        # HNSW search: the same ZInD answers at half the match time (docs/bench.md)
+        votes=VoteConfig(geometry="planar", search="hnsw"),
         # chosen on the odd-numbered ZInD rooms with margin, reported on the even ones
         # (docs/bench.md): the loosest rule without a confident mistake there was ratio
-        # < 0.38 at >= 42 votes.
-        decide=DecideConfig(max_ratio=0.3, min_frames=2, min_best_score=60.0),
+        # < 0.35 at >= 20 votes.
+        decide=DecideConfig(max_ratio=0.3, min_frames=2, min_best_score=30.0),
     )
 
 

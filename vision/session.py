@@ -41,7 +41,7 @@ class Model:
     source_rows: np.ndarray  # each row's index among all keypoints of the records
     index: object | None = None
     # per-keypoint geometry the scorers derive once per model (see vision.votes)
-    derived: dict[tuple[str, float], object] = field(default_factory=dict)
+    derived: dict[object, object] = field(default_factory=dict)
 
     @property
     def n_sets(self) -> int:
@@ -135,10 +135,14 @@ class Localiser:
     def __init__(self, db: KeypointDB, config: VisionConfig | None = None) -> None:
         self.db = db
         self.config = config or preset("default")
-        self.model = load_model(db, self.config)
+        self.reload()
 
     def reload(self) -> None:
         self.model = load_model(self.db, self.config)
+        if self.model.places:
+            # build what the scorer derives once per model (an HNSW graph takes seconds)
+            # now, not on the first frame of the next sweep
+            make_scorer(self.model, self.config)
 
     def start(self) -> Sweep:
         if not self.model.places:
@@ -191,6 +195,11 @@ class Sweep:
 
     def best_visit(self) -> int | None:
         return self.scorer.best_visit()
+
+    @property
+    def takes_products(self) -> bool:
+        """Whether `add_features(dots=...)` saves work (not when an index is searched)."""
+        return self.scorer.takes_products
 
     def _decision(self, final: bool) -> Decision:
         scores = {

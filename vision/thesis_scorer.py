@@ -19,6 +19,8 @@ from vision.score import orientation_score, place_score, visit_score
 
 
 class ThesisScorer:
+    takes_products = True  # `add(dots=...)` skips the matrix product
+
     def __init__(self, model, config: VisionConfig) -> None:  # type: ignore[no-untyped-def]
         self.model = model
         self.config = config

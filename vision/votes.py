@@ -61,6 +61,28 @@ def _stored(model, kind: str, hfov_deg: float):  # type: ignore[no-untyped-def]
     return model.derived[key]
 
 
+def _row_visit(model) -> np.ndarray:  # type: ignore[no-untyped-def]
+    if "row_visit" not in model.derived:
+        model.derived["row_visit"] = model.set_visit[model.kp_set]
+    return model.derived["row_visit"]
+
+
+def _hnsw(model, cfg):  # type: ignore[no-untyped-def]
+    """An HNSW graph over the database's unit descriptors (inner product), built once
+    per model: per frame it visits a few thousand rows instead of all of them."""
+    key = ("hnsw", cfg.hnsw_m)
+    if key not in model.derived:
+        import faiss
+
+        index = faiss.IndexHNSWFlat(model.desc.shape[1], cfg.hnsw_m, faiss.METRIC_INNER_PRODUCT)
+        index.hnsw.efConstruction = 2 * cfg.hnsw_m
+        index.add(model.desc)
+        model.derived[key] = index
+    index = model.derived[key]
+    index.hnsw.efSearch = cfg.ef_search
+    return index
+
+
 class VoteScorer:
     def __init__(self, model, config: VisionConfig) -> None:  # type: ignore[no-untyped-def]
         self.model = model
@@ -81,28 +103,75 @@ class VoteScorer:
             self.rays_s = _stored(model, "rays", self.cfg.hfov_deg)
         else:
             self.az_s, self.el_s = _stored(model, "bearings", self.cfg.hfov_deg)
+        self.index = _hnsw(model, self.cfg) if self.cfg.search == "hnsw" else None
+        self._kth = np.zeros(0, np.float32)
 
-    def add(
-        self, feats: Features, heading_deg: float, dots: np.ndarray | None = None
-    ) -> dict[str, float]:
-        """Score one frame; `dots` (query x database products) may be given precomputed."""
-        t0 = time.perf_counter()
-        self.last_heading = heading_deg
-        m, cfg = self.model, self.cfg
-        n_v = len(m.visit_names)
-        if len(feats) == 0 or m.desc.shape[0] == 0:
-            return {"match": 0.0, "score": 0.0}
-        q = unit_descriptors(feats.descriptors)
+    @property
+    def takes_products(self) -> bool:
+        """Whether `add` uses precomputed products (an index searches without them)."""
+        return self.index is None
+
+    def _exact_best(self, q: np.ndarray, dots: np.ndarray | None):  # type: ignore[no-untyped-def]
+        """Every query keypoint's best product with each visit, from the full product."""
+        m = self.model
         if dots is None:
             dots = q @ m.desc.T
-        n = q.shape[0]
-        # best product per visit: one reduceat, as build_model lays the visits' rows out
-        # one after another (a visit without rows keeps -1)
+        n, n_v = dots.shape[0], len(m.visit_names)
+        # one reduceat, as build_model lays the visits' rows out one after another (a
+        # visit without rows keeps -1)
         vbest = np.full((n, n_v), -1.0, np.float32)
         nonempty = np.nonzero(m.visit_rows[:, 1] > m.visit_rows[:, 0])[0]
         if nonempty.size:
             vbest[:, nonempty] = np.maximum.reduceat(dots, m.visit_rows[nonempty, 0], axis=1)
+
+        def best_j(qi: np.ndarray, vi: np.ndarray) -> np.ndarray:
+            # which stored keypoint is the best: only for the accepted (query, visit) pairs
+            j = np.zeros(qi.size, np.int64)
+            for v in np.unique(vi):
+                sel = np.nonzero(vi == v)[0]
+                a, b = m.visit_rows[v]
+                j[sel] = a + np.argmax(dots[qi[sel], a:b], axis=1)
+            return j
+
+        return vbest, best_j
+
+    def _knn_best(self, q: np.ndarray):  # type: ignore[no-untyped-def]
+        """The same from each query keypoint's k nearest stored keypoints (faiss HNSW):
+        visits without a neighbour keep -1, so they cannot match."""
+        m, k = self.model, self.cfg.neighbours
+        sims, ids = self.index.search(q, k)
+        n, n_v = q.shape[0], len(m.visit_names)
+        valid = ids >= 0
+        self._kth = np.where(valid[:, -1], sims[:, -1], -1.0).astype(np.float32)
+        qi = np.repeat(np.arange(n), k)[valid.ravel()]
+        rows = ids[valid]
+        vi = _row_visit(m)[rows]
+        # neighbours come best first: the first of each (query, visit) is its best
+        key = qi * n_v + vi
+        _, first = np.unique(key, return_index=True)
+        vbest = np.full((n, n_v), -1.0, np.float32)
+        jbest = np.zeros((n, n_v), np.int64)
+        vbest[qi[first], vi[first]] = sims[valid][first]
+        jbest[qi[first], vi[first]] = rows[first]
+        return vbest, lambda a, b: jbest[a, b]
+
+    def add(
+        self, feats: Features, heading_deg: float, dots: np.ndarray | None = None
+    ) -> dict[str, float]:
+        """Score one frame; `dots` (query x database products) may be given precomputed
+        (ignored when searching an index, see `takes_products`)."""
+        t0 = time.perf_counter()
+        self.last_heading = heading_deg
+        m, cfg = self.model, self.cfg
+        if len(feats) == 0 or m.desc.shape[0] == 0:
+            return {"match": 0.0, "score": 0.0}
+        q = unit_descriptors(feats.descriptors)
+        if self.index is not None:
+            vbest, best_j = self._knn_best(q)
+        else:
+            vbest, best_j = self._exact_best(q, dots)
         t1 = time.perf_counter()
+        n = q.shape[0]
         pbest = np.maximum.reduceat(vbest, self.place_first_visit, axis=1)  # (n, P)
         if pbest.shape[1] > 1:
             top2 = np.partition(pbest, pbest.shape[1] - 2, axis=1)[:, -2:]
@@ -113,17 +182,16 @@ class VoteScorer:
         p_of_v = m.visit_place
         # best of another place: the first unless this place holds it
         other = np.where(pbest[:, p_of_v] >= first[:, None], second[:, None], first[:, None])
+        if self.index is not None:
+            # beyond the k neighbours every product is at most the k-th: a bound that
+            # can only make the ratio test stricter
+            other = np.maximum(other, self._kth[:, None])
         d = np.sqrt(np.maximum(0.0, 2.0 - 2.0 * vbest))
         d_other = np.sqrt(np.maximum(0.0, 2.0 - 2.0 * other))
         ok = (d < cfg.max_distance) & (d < cfg.ratio * d_other)
         qi, vi = np.nonzero(ok)
         if qi.size:
-            # which stored keypoint is the best: only for the accepted (query, visit) pairs
-            j = np.zeros(qi.size, np.int64)
-            for v in np.unique(vi):
-                sel = np.nonzero(vi == v)[0]
-                a, b = m.visit_rows[v]
-                j[sel] = a + np.argmax(dots[qi[sel], a:b], axis=1)
+            j = best_j(qi, vi)
             # a stored keypoint counts once per frame: keep its closest query keypoint
             order = np.lexsort((d[qi, vi], j))
             first_of_j = np.r_[True, j[order][1:] != j[order][:-1]]

@@ -1,0 +1,59 @@
+"""The benchmark's check of a wrong answer against where the places were taught."""
+
+from pathlib import Path
+
+from vision.bench import Corpus, Fold, nearest_taught, summarise
+from vision.dataset import VisitDir
+
+
+def _visit(place: str, visit: str, x: float, y: float | None = 0.0) -> VisitDir:
+    truth = {} if y is None else {"world_x_m": x, "world_y_m": y}
+    return VisitDir(place, visit, Path("."), (), truth)
+
+
+def _corpus(visits: list[VisitDir]) -> Corpus:
+    return Corpus(visits, {}, {}, 0.0)
+
+
+def test_distances_to_the_nearest_stored_visit_of_each_place():
+    """Query at x = 0: its own place was taught 2 m and 5 m away, the answer 1 m away."""
+    visits = [
+        _visit("kitchen", "q", 0.0),
+        _visit("kitchen", "a", 2.0),
+        _visit("kitchen", "b", 5.0),
+        _visit("dining", "c", 0.6, 0.8),
+    ]
+    corpus = _corpus(visits)
+    fold = Fold("kitchen/q", [("kitchen", "a"), ("kitchen", "b"), ("dining", "c")], [])
+    got = nearest_taught(corpus, fold, ("kitchen", "q"), "dining")
+    assert {"nearest_own_m": 2.0, "nearest_answer_m": 1.0} == got
+
+
+def test_without_positions_there_is_no_distance():
+    visits = [_visit("kitchen", "q", 0.0, None), _visit("kitchen", "a", 2.0)]
+    fold = Fold("kitchen/q", [("kitchen", "a")], [])
+    got = nearest_taught(_corpus(visits), fold, ("kitchen", "q"), "kitchen")
+    assert {"nearest_own_m": None, "nearest_answer_m": None} == got
+
+
+def _result(correct: bool, own: float | None, answer: float | None) -> dict:
+    return {
+        "correct": correct,
+        "confident": None,
+        "heading_error_deg": None,
+        "nearest_own_m": own,
+        "nearest_answer_m": answer,
+    }
+
+
+def test_summary_counts_wrong_answers_taught_nearer():
+    """Two wrong answers name a place taught nearer than (or as near as) the query's own,
+    one names a farther place; right answers never count."""
+    results = [
+        _result(False, 2.0, 1.0),
+        _result(False, 1.5, 1.5),
+        _result(False, 1.0, 3.0),
+        _result(True, 1.0, 1.0),
+        _result(False, None, None),
+    ]
+    assert 2 == summarise(results, _corpus([]), 0)["wrong_answer_taught_nearer"]

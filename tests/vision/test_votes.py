@@ -1,0 +1,67 @@
+"""The votes model's two searches: every stored keypoint (exact) and a faiss HNSW graph."""
+
+import numpy as np
+import pytest
+
+from hal.world.equirect import render_view
+from vision.config import preset
+from vision.database import KeypointDB
+from vision.session import Localiser
+
+from .conftest import sweep_frames, visit_of
+
+
+def _config(search: str):
+    cfg = preset("default")
+    return cfg.model_copy(update={"votes": cfg.votes.model_copy(update={"search": search})})
+
+
+@pytest.fixture(scope="module")
+def db(tmp_path_factory, panos):
+    kdb = KeypointDB(tmp_path_factory.mktemp("votes") / "k.sqlite")
+    for place, pano in panos.items():
+        kdb.add_visit(place, "A", sweep_frames(pano), preset("default"))
+    yield kdb
+    kdb.close()
+
+
+def _sweep(db, search: str, pano, start_deg: float, n: int):
+    sweep = Localiser(db, _config(search)).start()
+    seen = visit_of(pano, 0.0, seed=7)
+    for i in range(n):
+        sweep.add_frame(render_view(seen, start_deg + 10 * i, 320, 240), 10.0 * i)
+    return sweep
+
+
+def test_hnsw_search_agrees_with_every_keypoint(db, panos):
+    """Eight frames of room1 started at 23 deg: both searches rank room1 first with the
+    same stored visit and heading, and HNSW keeps nearly every vote."""
+    exact = _sweep(db, "exact", panos["room1"], 23.0, 8)
+    hnsw = _sweep(db, "hnsw", panos["room1"], 23.0, 8)
+    e, h = exact.finish(), hnsw.finish()
+    assert e.best_place == h.best_place == "room1"
+    assert exact.best_visit() == hnsw.best_visit()
+    assert abs((e.heading_deg - h.heading_deg + 180) % 360 - 180) < 1.0
+    ve, vh = exact.scorer.visit_scores(), hnsw.scorer.visit_scores()
+    best = exact.best_visit()
+    assert vh[best] >= 0.9 * ve[best]
+    assert e.status == h.status == "confident"
+
+
+def test_hnsw_never_accepts_more_than_it_saw(db, panos):
+    """A query keypoint can only vote for visits among its k neighbours: with k = 2 the
+    ratio test sees at most two candidates, and the scores stay below the exact ones."""
+    cfg = _config("hnsw")
+    cfg = cfg.model_copy(update={"votes": cfg.votes.model_copy(update={"neighbours": 2})})
+    sweep = Localiser(db, cfg).start()
+    seen = visit_of(panos["room2"], 0.0, seed=7)
+    for i in range(4):
+        sweep.add_frame(render_view(seen, 10.0 * i, 320, 240), 10.0 * i)
+    exact = _sweep(db, "exact", panos["room2"], 0.0, 4)
+    assert np.all(sweep.scorer.visit_scores() <= exact.scorer.visit_scores() + 1e-6)
+    assert sweep.finish().ranking[0] == "room2"
+
+
+@pytest.mark.parametrize(("config", "takes"), [("exact", True), ("hnsw", False)])
+def test_only_the_exact_search_takes_products(db, config, takes):
+    assert Localiser(db, _config(config)).start().takes_products is takes
