@@ -7,7 +7,8 @@ and moved all the way to B (beyond that range, for information). Metrics: normal
 cross-correlation of the blurred grey images, and verified SIFT matches (Lowe ratio 0.75,
 one match per keypoint of B, then inliers of a RANSAC fundamental matrix, 1.5 px;
 fewer than 10 inliers count as 0).
-Writes bench/results/parallax.json and prints a table. Skips (exit 0) without ZInD.
+Rooms are measured in parallel processes (one per core), each panorama's own views once per
+room. Writes bench/results/parallax.json and prints a table. Skips (exit 0) without ZInD.
 """
 
 from __future__ import annotations
@@ -16,9 +17,13 @@ import argparse
 import itertools
 import json
 import math
+import multiprocessing
+import os
 import sys
 import tempfile
 import time
+from concurrent.futures import ProcessPoolExecutor
+from itertools import repeat
 from pathlib import Path
 from typing import Any
 
@@ -91,35 +96,52 @@ def pairs(world: World) -> list[tuple[Place, str, str]]:
     return out
 
 
-def measure_pair(
-    renderer: ViewRenderer,
-    verifier: Verifier,
-    place: Place,
-    a_id: str,
-    b_id: str,
-    headings: list[float],
-) -> dict[str, Any]:
+class Views:
+    """Grey views of one room and their SIFT features. A panorama's own view at a heading
+    (a pair's target, or the unmoved condition) is made once for all the room's pairs."""
+
+    def __init__(self, renderer: ViewRenderer, verifier: Verifier, place: Place) -> None:
+        self.renderer, self.verifier, self.place = renderer, verifier, place
+        self._own: dict[tuple[str, float], tuple[np.ndarray, tuple[Any, Any]]] = {}
+
+    def own(self, pano_id: str, heading: float) -> tuple[np.ndarray, tuple[Any, Any]]:
+        """The view of panorama `pano_id` from its own centre."""
+        if (pano_id, heading) not in self._own:
+            p = self.place.panorama(pano_id)
+            self._own[(pano_id, heading)] = self.at(pano_id, p.x_m, p.y_m, heading)
+        return self._own[(pano_id, heading)]
+
+    def at(
+        self, pano_id: str, x: float, y: float, heading: float
+    ) -> tuple[np.ndarray, tuple[Any, Any]]:
+        """The view rendered from panorama `pano_id` at world (x, y)."""
+        img = self.renderer.render(self.place.id, x, y, heading, pano_id=pano_id).image
+        grey = _grey(img)
+        return grey, self.verifier.features(grey)
+
+
+def measure_pair(views: Views, a_id: str, b_id: str, headings: list[float]) -> dict[str, Any]:
     """Per-condition mean NCC and total verified matches against B's real views."""
-    a, b = place.panorama(a_id), place.panorama(b_id)
+    a, b = views.place.panorama(a_id), views.place.panorama(b_id)
     dist = math.hypot(b.x_m - a.x_m, b.y_m - a.y_m)
     ux, uy = (b.x_m - a.x_m) / dist, (b.y_m - a.y_m) / dist
     step = min(STEP_M, dist)
-    where = {
-        "unmoved": (a.x_m, a.y_m),
+    moved = {
         "moved_0.5m": (a.x_m + step * ux, a.y_m + step * uy),
         "moved_to_B": (b.x_m, b.y_m),
     }
     nccs: dict[str, list[float]] = {c: [] for c in CONDITIONS}
     matches = dict.fromkeys(CONDITIONS, 0)
     for h in headings:
-        target = _grey(renderer.render(place.id, b.x_m, b.y_m, h, pano_id=b.id).image)
-        ft = verifier.features(target)
-        for cond, (x, y) in where.items():
-            view = _grey(renderer.render(place.id, x, y, h, pano_id=a.id).image)
+        target, ft = views.own(b.id, h)
+        seen = {"unmoved": views.own(a.id, h)}
+        seen.update({c: views.at(a.id, x, y, h) for c, (x, y) in moved.items()})
+        for cond in CONDITIONS:
+            view, fv = seen[cond]
             nccs[cond].append(ncc(view, target))
-            matches[cond] += verifier.verified(verifier.features(view), ft)
+            matches[cond] += views.verifier.verified(fv, ft)
     return {
-        "place": place.id,
+        "place": views.place.id,
         "a": a_id,
         "b": b_id,
         "distance_m": round(dist, 3),
@@ -128,14 +150,40 @@ def measure_pair(
     }
 
 
+def measure_room(
+    world: World,
+    camera: CameraModel,
+    place_id: str,
+    ab: list[tuple[str, str]],
+    headings: list[float],
+) -> list[dict[str, Any]]:
+    """Every pair (A, B) of one room; a worker process's task."""
+    views = Views(ViewRenderer(world, camera), Verifier(), world.place(place_id))
+    return [measure_pair(views, a, b, headings) for a, b in ab]
+
+
 def run(
-    world: World, headings: list[float], camera: CameraModel, limit: int | None = None
+    world: World,
+    headings: list[float],
+    camera: CameraModel,
+    limit: int | None = None,
+    workers: int = 1,
 ) -> dict[str, Any]:
-    """The whole benchmark over `world`'s pairs (the first `limit` of them if given)."""
-    renderer, verifier = ViewRenderer(world, camera), Verifier()
+    """The whole benchmark over `world`'s pairs (the first `limit` of them if given), rooms
+    in `workers` processes."""
     todo = pairs(world)[:limit] if limit else pairs(world)
+    rooms = list(dict.fromkeys(p.id for p, _, _ in todo))
+    ab = [[(a, b) for p, a, b in todo if p.id == r] for r in rooms]
     t0 = time.perf_counter()
-    rows = [measure_pair(renderer, verifier, p, a, b, headings) for p, a, b in todo]
+    args = (repeat(world), repeat(camera), rooms, ab, repeat(headings))
+    if workers > 1:
+        # spawn, not fork: a forked child inherits BLAS and OpenMP thread state unsafely
+        context = multiprocessing.get_context("spawn")
+        with ProcessPoolExecutor(workers, mp_context=context) as pool:
+            per_room = list(pool.map(measure_room, *args))
+    else:
+        per_room = list(map(measure_room, *args))
+    rows = [row for room in per_room for row in room]
     totals = {c: sum(r["verified_matches"][c] for r in rows) for c in CONDITIONS}
     mean_ncc = (
         {c: round(float(np.mean([r["ncc"][c] for r in rows])), 4) for c in CONDITIONS}
@@ -196,7 +244,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     headings = [float(h) for h in np.arange(0.0, 360.0, args.step_deg)]
     if args.world:
-        res = run(load_world(args.world), headings, CameraModel())
+        res = run(load_world(args.world), headings, CameraModel(), workers=os.cpu_count() or 1)
     else:
         zdir = args.zind or zind_dir()
         if not (zdir / "zind_data.json").is_file():
@@ -204,7 +252,7 @@ def main(argv: list[str] | None = None) -> int:
             return 0
         with tempfile.TemporaryDirectory() as tmp:
             import_zind(zdir, tmp)
-            res = run(load_world(tmp), headings, CameraModel())
+            res = run(load_world(tmp), headings, CameraModel(), workers=os.cpu_count() or 1)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(res, indent=1) + "\n")
     print(_table(res))

@@ -2,22 +2,27 @@
 
 1. Place recognition on ZInD's real panoramas (leave-one-visit-out; `thesis` and
    `default`, unpruned and pruned), where ../shared/data/zind exists.
-2. The same on the embedded demo world (always).
-3. The renderer's parallax check (bench.parallax) and the offload link (bench.offload_bench).
-`make bench-thesis` (``--thesis``) runs the thesis-like 4-visit renders of ZInD instead
-(k-fold A-D and the robustness visit E): about 16 minutes on 2 cores, so it is apart.
-Rendered datasets are cached under bench/cache/ (ZInD images never enter the repository).
-ZInD frames are rendered at 320x240: a 48.8 deg view of a 2048-pixel panorama holds about
-280 pixels of detail, so larger frames would only be upsampled.
+2. The thesis's experiments on thesis-like 4-visit renders of ZInD (k-fold over visits
+   A-D, robustness on the later visit E), where ZInD exists.
+3. The same as 1 on the embedded demo world (always).
+4. The renderer's parallax check (bench.parallax) and the offload link (bench.offload_bench).
+``--thesis`` (`make bench-thesis`) runs 2 alone. bench/results/timing.json holds the
+seconds of every phase (import, render, benchmark). Rendered datasets are cached under
+bench/cache/ (ZInD images never enter the repository). ZInD frames are rendered at
+320x240: a 48.8 deg view of a 2048-pixel panorama holds about 280 pixels of detail, so
+larger frames would only be upsampled.
 """
 
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import TypeVar
 
 from rich.console import Console
 
@@ -31,66 +36,84 @@ from vision.bench_report import print_table, write_report
 HERE = Path(__file__).resolve().parent
 RESULTS = HERE / "results"
 CACHE = HERE / "cache"
+SIZE = (320, 240)
+WORKERS = os.cpu_count() or 1  # render processes
 console = Console()
+T = TypeVar("T")
 
 
-def dataset(world_dir: Path | str, name: str, mode: str, size: tuple[int, int]) -> Path:
-    """Render (once) the world into a dataset folder under bench/cache."""
-    out = CACHE / f"{name}-{mode}-{size[0]}x{size[1]}"
-    if (out / "dataset.json").exists():
+class Phases:
+    """Wall-clock seconds of each named phase, in the order they ran."""
+
+    def __init__(self) -> None:
+        self.seconds: dict[str, float] = {}
+
+    def run(self, name: str, fn: Callable[[], T]) -> T:
+        t0 = time.perf_counter()
+        out = fn()
+        self.seconds[name] = round(time.perf_counter() - t0, 1)
+        console.print(f"[dim]{name}: {self.seconds[name]:.0f} s[/dim]")
         return out
-    world = load_world(world_dir)
-    render_dataset(world, out, RenderOptions(mode=mode, camera=CameraModel(*size), seed=0))
+
+
+def dataset(phases: Phases, world_dir: Path | str, name: str, mode: str) -> Path:
+    """Render (once) the world into a dataset folder under bench/cache."""
+    out = CACHE / f"{name}-{mode}-{SIZE[0]}x{SIZE[1]}"
+    if not (out / "dataset.json").exists():
+        opts = RenderOptions(mode=mode, camera=CameraModel(*SIZE), seed=0)
+        world = load_world(world_dir)
+        phases.run(
+            f"{name}-{mode} render", lambda: render_dataset(world, out, opts, workers=WORKERS)
+        )
     return out
 
 
-def bench(ds: Path, name: str, protocols: list[str]) -> dict:
-    t0 = time.perf_counter()
-    result = run_benchmark(ds, ("thesis", "default"), protocols, (False, True))
-    result["seconds"] = time.perf_counter() - t0
+def bench(phases: Phases, ds: Path, name: str, protocols: list[str]) -> None:
+    result = phases.run(
+        f"{name} bench", lambda: run_benchmark(ds, ("thesis", "default"), protocols, (False, True))
+    )
+    result["seconds"] = phases.seconds[f"{name} bench"]
     print_table(result)
     (RESULTS / f"{name}.json").write_text(json.dumps(result, indent=1))
     write_report(result, RESULTS / name)
-    return result
 
 
-def main(argv: list[str] | None = None) -> int:
-    thesis = "--thesis" in (sys.argv[1:] if argv is None else argv)
-    RESULTS.mkdir(parents=True, exist_ok=True)
-    CACHE.mkdir(parents=True, exist_ok=True)
-    started = time.perf_counter()
-    done: dict[str, float] = {}
+def zind_world(phases: Phases) -> Path | None:
+    """ZInD imported as a world under bench/cache (once), or None where ZInD is absent."""
     zind = zind_dir()
-    if (zind / "zind_data.json").exists():
-        world = CACHE / "zind-world"
-        if not (world / "world.json").exists():
-            import_zind(zind, world)
-        if thesis:
-            bench(
-                dataset(world, "zind", "thesis", (320, 240)), "zind-thesis", ["kfold", "robustness"]
-            )
-            done["zind-thesis"] = time.perf_counter() - started
-        else:
-            bench(dataset(world, "zind", "real", (320, 240)), "zind-real", ["loo"])
-            done["zind-real"] = time.perf_counter() - started
-    else:
+    if not (zind / "zind_data.json").exists():
         console.print(
             f"[yellow]skipping the ZInD benchmarks: no ZInD at {zind} (set PLACEREC_ZIND)[/yellow]"
         )
-    if thesis:
-        return _finish(done, started)
-    bench(dataset("demo", "demo", "real", (320, 240)), "demo-real", ["loo"])
-    done["demo-real"] = time.perf_counter() - started
-    for module in ("bench.parallax", "bench.offload_bench"):
-        subprocess.run([sys.executable, "-m", module], check=True)
-        done[module] = time.perf_counter() - started
-    return _finish(done, started)
+        return None
+    world = CACHE / "zind-world"
+    if not (world / "world.json").exists():
+        phases.run("zind import", lambda: import_zind(zind, world))
+    return world
 
 
-def _finish(done: dict[str, float], started: float) -> int:
-    name = "timing-thesis.json" if "zind-thesis" in done else "timing.json"
-    (RESULTS / name).write_text(json.dumps(done, indent=1))
-    console.print(f"bench finished in {time.perf_counter() - started:.0f} s; results in {RESULTS}")
+def main(argv: list[str] | None = None) -> int:
+    thesis_only = "--thesis" in (sys.argv[1:] if argv is None else argv)
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    CACHE.mkdir(parents=True, exist_ok=True)
+    started = time.perf_counter()
+    phases = Phases()
+    world = zind_world(phases)
+    if world is not None and not thesis_only:
+        bench(phases, dataset(phases, world, "zind", "real"), "zind-real", ["loo"])
+    if world is not None:
+        ds = dataset(phases, world, "zind", "thesis")
+        bench(phases, ds, "zind-thesis", ["kfold", "robustness"])
+    if not thesis_only:
+        bench(phases, dataset(phases, "demo", "demo", "real"), "demo-real", ["loo"])
+        for module in ("bench.parallax", "bench.offload_bench"):
+            phases.run(
+                module, lambda m=module: subprocess.run([sys.executable, "-m", m], check=True)
+            )
+    total = round(time.perf_counter() - started, 1)
+    name = "timing-thesis.json" if thesis_only else "timing.json"
+    (RESULTS / name).write_text(json.dumps({"phases": phases.seconds, "total": total}, indent=1))
+    console.print(f"bench finished in {total:.0f} s; results in {RESULTS}")
     return 0
 
 

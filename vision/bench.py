@@ -24,10 +24,11 @@ import cv2
 import numpy as np
 
 from robotd.errors import DatasetError
-from vision.config import VisionConfig
+from vision.bench_pairs import VisitPairs, share
+from vision.config import ExtractConfig, VisionConfig
 from vision.database import SetRecord
 from vision.dataset import VisitDir, scan
-from vision.extract import Features, extract
+from vision.extract import Features, extract, extract_all
 from vision.heading import wrap180
 from vision.match import unit_descriptors
 from vision.prune import keep_masks
@@ -53,28 +54,68 @@ def load_corpus(
     progress: Callable[[int, int], None] | None = None,
     timed_frames: int = 36,
 ) -> Corpus:
-    visits = scan(root, int(config.score.step_deg))
-    jobs = [(v, h, p) for v in visits for h, p in v.frames]
+    """Every visit of the dataset at `root`, extracted and pruned as `config` says."""
+    return load_corpora(root, [config], workers, progress, timed_frames)[0]
 
-    def one(job: tuple[VisitDir, int, Path]) -> Features:
-        img = cv2.imread(str(job[2]), cv2.IMREAD_COLOR)
-        if img is None:
-            raise DatasetError(f"{job[2]}: not a decodable image")
-        return extract(img, config.extract)
 
-    # The first frames one after another, as a worker extracts them: the per-frame time
-    # that matching time is compared with. The rest in parallel.
-    n_timed = min(timed_frames, len(jobs))
-    t0 = time.perf_counter()
-    feats: list[Features] = [one(job) for job in jobs[:n_timed]]
-    extract_ms = (time.perf_counter() - t0) * 1e3 / max(1, n_timed)
+def load_corpora(
+    root: str | Path,
+    configs: Sequence[VisionConfig],
+    workers: int = 2,
+    progress: Callable[[int, int], None] | None = None,
+    timed_frames: int = 36,
+) -> list[Corpus]:
+    """A Corpus for each configuration (configurations that extract and prune alike share
+    one). Each frame is read once and its keypoints detected once for every extraction
+    setting (vision.extract.extract_all), in `workers` threads; the first `timed_frames`
+    frames are extracted for each setting apart, one after another as a worker extracts
+    them: the per-frame time that matching time is compared with."""
+    visits = scan(root, int(configs[0].score.step_deg))
+    paths = [p for v in visits for _, p in v.frames]
+    settings = list(dict.fromkeys(c.extract for c in configs))
+    n_timed = min(timed_frames, len(paths))
+    timed = {s: _extract_timed(paths[:n_timed], s) for s in settings}
+    rest: list[list[Features]] = []
     with ThreadPoolExecutor(workers) as pool:
-        for f in pool.map(one, jobs[n_timed:]):
-            feats.append(f)
+        for fs in pool.map(lambda p: extract_all(_read(p), settings), paths[n_timed:]):
+            rest.append(fs)
             if progress:
-                progress(len(feats), len(jobs))
+                progress(n_timed + len(rest), len(paths))
+    corpora: dict[tuple[object, ...], Corpus] = {}
+    for c in configs:
+        if _corpus_key(c) not in corpora:
+            i = settings.index(c.extract)
+            feats, ms = timed[c.extract]
+            corpora[_corpus_key(c)] = _corpus(visits, feats + [fs[i] for fs in rest], c, ms)
+    return [corpora[_corpus_key(c)] for c in configs]
+
+
+def _corpus_key(config: VisionConfig) -> tuple[object, ...]:
+    """What a corpus depends on: extraction, and the pruning's threshold and step."""
+    return (config.extract, config.match.threshold, config.score.step_deg)
+
+
+def _read(path: Path) -> np.ndarray:
+    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if img is None:
+        raise DatasetError(f"{path}: not a decodable image")
+    return img
+
+
+def _extract_timed(paths: Sequence[Path], setting: ExtractConfig) -> tuple[list[Features], float]:
+    """The frames' features and the mean ms per frame (read and extract)."""
+    t0 = time.perf_counter()
+    feats = [extract(_read(p), setting) for p in paths]
+    return feats, (time.perf_counter() - t0) * 1e3 / max(1, len(paths))
+
+
+def _corpus(
+    visits: list[VisitDir], feats: list[Features], config: VisionConfig, extract_ms: float
+) -> Corpus:
+    """The visits' features (in scan order) as stored sets, pruned as `config` says."""
     by_visit: dict[tuple[str, str], list[Features]] = {}
-    for (v, _, _), f in zip(jobs, feats, strict=True):
+    frames = [(v, h) for v in visits for h, _ in v.frames]
+    for (v, _), f in zip(frames, feats, strict=True):
         by_visit.setdefault((v.place, v.visit), []).append(f)
     records = {}
     for v in visits:
@@ -157,10 +198,11 @@ def run_protocol(
     pruned: Sequence[bool] = (False, True),
     timing_frames: int = 72,
 ) -> list[dict]:
-    """One run per entry of `pruned`, in lockstep: each query frame's descriptor products
-    with the unpruned database are computed once and sliced for the pruned one. Matching
-    time is measured honestly on the first `timing_frames` frames of each run, where each
-    run computes its own products."""
+    """One run per entry of `pruned`, in lockstep. Matching time is measured honestly on
+    the first `timing_frames` frames of each run, where each run matches on its own; after
+    them the runs share the work: the thesis model's pairs are found ahead for a whole
+    query sweep (vision.bench_pairs), and a scorer that takes products gets each frame's
+    products with the unpruned database, computed once and sliced for the pruned one."""
     cfgs = {
         p: config.model_copy(update={"score": config.score.model_copy(update={"use_pruned": p})})
         for p in pruned
@@ -169,7 +211,12 @@ def run_protocol(
     per_fold: dict[bool, list[dict]] = {p: [] for p in pruned}
     match_ms: dict[bool, list[float]] = {p: [] for p in pruned}
     base_flag = min(pruned)  # the unpruned database holds every row of the pruned one
-    for fold in folds(corpus.visits, protocol):
+    protocol_folds = folds(corpus.visits, protocol)
+    visit_pairs = None
+    if config.score.model == "thesis" and not base_flag:  # found ahead (vision.bench_pairs)
+        uses = ((q, s) for f in protocol_folds for q in f.queries for s in f.db)
+        visit_pairs = VisitPairs(corpus.features, config.match.threshold, uses)
+    for fold in protocol_folds:
         records = [r for k in fold.db for r in corpus.records[k]]
         models = {p: build_model(records, cfgs[p]) for p in pruned}
         base = models[base_flag]
@@ -178,6 +225,9 @@ def run_protocol(
         for q in fold.queries:
             vd = next(v for v in corpus.visits if (v.place, v.visit) == q)
             headings = [float(h) for h, _ in vd.frames]
+            if visit_pairs is not None and min(map(len, match_ms.values())) >= timing_frames:
+                found = visit_pairs.sweep(q, base)
+                share(models, base, cols, visit_pairs.frames[q], found)
             sweeps = {p: Sweep(models[p], cfgs[p]) for p in pruned}
             rows: dict[bool, list[dict]] = {p: [] for p in pruned}
             for f, h in zip(corpus.features[q], headings, strict=True):
@@ -333,38 +383,34 @@ def run_benchmark(
     from vision.config import preset
 
     cfgs = [preset(c) for c in configs]
-    corpora: dict[str, Corpus] = {}
-    out_cfgs = []
+    t0 = time.perf_counter()
     with Progress(transient=True) as progress:
-        for cfg in cfgs:
-            key = cfg.extract.model_dump_json() + str(cfg.match.threshold)
-            if key not in corpora:
-                task = progress.add_task(f"extracting ({cfg.name})", total=None)
-                corpora[key] = load_corpus(
-                    root,
-                    cfg,
-                    progress=lambda i, n, t=task: progress.update(t, completed=i, total=n),
-                )
-            corpus = corpora[key]
-            runs = []
-            for protocol in protocols:
-                t0 = time.perf_counter()
-                for run in run_protocol(corpus, cfg, protocol, pruned):
-                    run["seconds"] = time.perf_counter() - t0
-                    runs.append(run)
-            out_cfgs.append(
-                {
-                    "config": cfg.name,
-                    "settings": cfg.model_dump(),
-                    "runs": runs,
-                    "keypoints_per_place": keypoint_counts(corpus),
-                }
-            )
-    any_corpus = next(iter(corpora.values()))
+        task = progress.add_task("extracting", total=None)
+        corpora = load_corpora(
+            root, cfgs, progress=lambda i, n: progress.update(task, completed=i, total=n)
+        )
+    extract_seconds = time.perf_counter() - t0
+    out_cfgs = []
+    for cfg, corpus in zip(cfgs, corpora, strict=True):
+        runs = []
+        for protocol in protocols:
+            t0 = time.perf_counter()
+            for run in run_protocol(corpus, cfg, protocol, pruned):
+                run["seconds"] = time.perf_counter() - t0
+                runs.append(run)
+        out_cfgs.append(
+            {
+                "config": cfg.name,
+                "settings": cfg.model_dump(),
+                "runs": runs,
+                "keypoints_per_place": keypoint_counts(corpus),
+            }
+        )
     return {
         "schema": SCHEMA,
         "dataset": str(root),
-        "places": sorted({v.place for v in any_corpus.visits}),
-        "visits": len(any_corpus.visits),
+        "places": sorted({v.place for v in corpora[0].visits}),
+        "visits": len(corpora[0].visits),
+        "extract_seconds": extract_seconds,
         "configs": out_cfgs,
     }

@@ -7,6 +7,7 @@ descriptors as uint8 (N, 128) exactly as OpenCV computes them (their Euclidean l
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -65,24 +66,56 @@ def decode(data: bytes, name: str = "image") -> np.ndarray:
 
 def extract(image: np.ndarray, cfg: ExtractConfig | None = None) -> Features:
     """SIFT keypoints and descriptors of `image` (BGR or gray uint8)."""
-    cfg = cfg or ExtractConfig()
+    return extract_all(image, [cfg or ExtractConfig()])[0]
+
+
+def extract_all(image: np.ndarray, cfgs: Sequence[ExtractConfig]) -> list[Features]:
+    """`extract(image, cfg)` for each of `cfgs`, detecting once for all configurations that
+    differ only in how keypoints are described (`upright`, `root_sift`): detection is
+    about two thirds of the time."""
     gray = to_gray(image)
+    found: dict[ExtractConfig, tuple[np.ndarray, float, tuple[cv2.KeyPoint, ...]]] = {}
+    out = []
+    for cfg in cfgs:
+        detector = cfg.model_copy(update={"upright": False, "root_sift": False})
+        if detector not in found:
+            found[detector] = _detect(gray, cfg)
+        out.append(_describe(*found[detector], cfg, gray.shape))
+    return out
+
+
+def _detect(
+    gray: np.ndarray, cfg: ExtractConfig
+) -> tuple[np.ndarray, float, tuple[cv2.KeyPoint, ...]]:
+    """The image SIFT sees (downscaled if `max_side_px` says so), its scale, its keypoints."""
     h, w = gray.shape
     scale = 1.0
     if cfg.max_side_px and max(h, w) > cfg.max_side_px:
         scale = cfg.max_side_px / max(h, w)
         gray = cv2.resize(gray, (round(w * scale), round(h * scale)), interpolation=cv2.INTER_AREA)
-    sift = _sift(cfg)
-    kps = sift.detect(gray, None)
+    return gray, scale, tuple(_sift(cfg).detect(gray, None))
+
+
+def _describe(
+    gray: np.ndarray,
+    scale: float,
+    kps: tuple[cv2.KeyPoint, ...],
+    cfg: ExtractConfig,
+    shape: tuple[int, ...],
+) -> Features:
+    h, w = shape[:2]
     if cfg.upright:
         # The camera does not roll: one orientation per location, so a feature is described
-        # the same way in every frame (and duplicates at other angles disappear).
+        # the same way in every frame (and duplicates at other angles disappear). New
+        # keypoints: the detected ones may be described another way too.
         seen: dict[tuple[float, float, float], cv2.KeyPoint] = {}
         for k in kps:
-            k.angle = 0.0
             seen.setdefault((round(k.pt[0], 2), round(k.pt[1], 2), round(k.size, 2)), k)
-        kps = list(seen.values())
-    kps, desc = sift.compute(gray, kps) if kps else ((), None)
+        kps = tuple(
+            cv2.KeyPoint(k.pt[0], k.pt[1], k.size, 0.0, k.response, k.octave, k.class_id)
+            for k in seen.values()
+        )
+    kps, desc = _sift(cfg).compute(gray, kps) if kps else ((), None)
     if desc is None or not len(kps):
         return Features(np.zeros((0, 6), np.float32), np.zeros((0, 128), np.uint8), w, h)
     kp = np.array(

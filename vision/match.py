@@ -2,23 +2,37 @@
 unit-length descriptors), as small pure functions.
 
 Three ways to find every (query, database) pair under the threshold give the same pairs:
-- `plain`: the definition, float64 distances, chunked (the reference; slow).
-- `blas`: one float32 matrix product (cosine > 1 - t^2/2), candidates near the threshold
-  re-checked with the exact distance, so rounding can never add or drop a pair.
-- `faiss`: a faiss range search over an inner-product index, re-checked the same way; it
+- `plain`: the definition, float64 distances (the reference; slow).
+- `blas`: float32 matrix products (cosine > 1 - t^2/2), one block of rows at a time. A
+  product clear of the threshold by the rounding margin decides its pair; only the pairs
+  within the margin get the exact distance, so rounding can never add or drop a pair.
+  Many query frames can be matched at once (rows one after another, `split_frames`).
+- `faiss`: a faiss range search over an inner-product index, decided the same way; it
   pays for databases of thousands of places.
+A model's index may also be `KnownPairs`: the answers of frames matched ahead.
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
 
 Method = Literal["auto", "plain", "blas", "faiss"]
-# Margin on the cosine within which float32 products are re-checked exactly.
+# Margin on the cosine around the threshold within which the exact distance decides. A
+# float32 product of two unit 128-d rows is off by less than 128 * 2^-24 < 1e-5, and the
+# rows' float32 norms by less than 1e-6, so outside the margin the product is never wrong.
 _EPS = 1e-4
+# Products per block (query rows x database rows): a block this small stays in cache and
+# its memory is reused, where one product with the whole database is a fresh array of tens
+# of MB per frame (on the thesis-like ZInD renders 2.9x faster, docs/bench.md). A frame of
+# ~60 keypoints meets ~8,000 database rows per block.
+BLOCK_CELLS = 1 << 19
+# Query rows per block: many frames matched at once share each database block (a taller
+# product runs about twice as fast per row as one frame's).
+QUERY_ROWS = 1024
 # Above this many database keypoints `auto` uses faiss (measured: bench/results/match.json).
 FAISS_MIN_KEYPOINTS = 400_000
 
@@ -38,60 +52,109 @@ def cos_threshold(threshold: float) -> float:
 
 @dataclass(frozen=True)
 class Pairs:
-    """All matching pairs: query keypoint index `q` with database keypoint index `d`."""
+    """All matching pairs, sorted: query keypoint index `q` with database keypoint `d`."""
 
     q: np.ndarray  # int64
     d: np.ndarray  # int64
-    dist: np.ndarray  # float64
 
     def __len__(self) -> int:
         return int(self.q.size)
 
+    def swapped(self) -> Pairs:
+        """The same pairs with the two sides' roles exchanged, sorted."""
+        return _sorted(self.d, self.q, int(self.q.max()) + 1 if self.q.size else 0)
 
-def _exact(q: np.ndarray, db: np.ndarray, qi: np.ndarray, dj: np.ndarray, t: float) -> Pairs:
+
+def _sorted(qi: np.ndarray, dj: np.ndarray, n_db: int) -> Pairs:
+    """Pairs in (query, database) order; one key per pair sorts 5x faster than lexsort."""
+    qi, dj = qi.astype(np.int64), dj.astype(np.int64)
+    order = np.argsort(qi * max(1, n_db) + dj)
+    return Pairs(qi[order], dj[order])
+
+
+def _exact(q: np.ndarray, db: np.ndarray, qi: np.ndarray, dj: np.ndarray, t: float) -> np.ndarray:
+    """Which of the pairs (qi, dj) are closer than `t`, by the float64 distance."""
     diff = q[qi].astype(np.float64) - db[dj].astype(np.float64)
-    dist = np.sqrt(np.einsum("ij,ij->i", diff, diff))
-    keep = dist < t
-    order = np.lexsort((dj[keep], qi[keep]))
-    return Pairs(
-        qi[keep][order].astype(np.int64), dj[keep][order].astype(np.int64), dist[keep][order]
-    )
+    return np.sqrt(np.einsum("ij,ij->i", diff, diff)) < t
+
+
+def _decide(
+    q: np.ndarray,
+    db: np.ndarray,
+    qi: np.ndarray,
+    dj: np.ndarray,
+    products: np.ndarray,
+    threshold: float,
+) -> Pairs:
+    """The matches among candidate pairs (float32 product above the cosine threshold less
+    the margin): a product above it plus the margin is a match, the rest are measured."""
+    near = products <= cos_threshold(threshold) + _EPS
+    keep = ~near
+    keep[near] = _exact(q, db, qi[near], dj[near], threshold)
+    return _sorted(qi[keep], dj[keep], db.shape[0])
 
 
 def match_plain(q: np.ndarray, db: np.ndarray, threshold: float) -> Pairs:
     """Reference: exact float64 distance of every pair."""
-    qs, ds = [], []
+    qs, ds = [np.zeros(0, np.int64)], [np.zeros(0, np.int64)]
     db64 = db.astype(np.float64)
     for i in range(q.shape[0]):
         diff = db64 - q[i].astype(np.float64)
-        dist = np.sqrt(np.einsum("ij,ij->i", diff, diff))
-        j = np.nonzero(dist < threshold)[0]
+        j = np.nonzero(np.sqrt(np.einsum("ij,ij->i", diff, diff)) < threshold)[0]
         qs.append(np.full(j.size, i, np.int64))
         ds.append(j.astype(np.int64))
-    qi = np.concatenate(qs) if qs else np.zeros(0, np.int64)
-    dj = np.concatenate(ds) if ds else np.zeros(0, np.int64)
-    return _exact(q, db, qi, dj, threshold)
+    return _sorted(np.concatenate(qs), np.concatenate(ds), db.shape[0])
 
 
-def match_blas(q: np.ndarray, db: np.ndarray, threshold: float, chunk: int = 65536) -> Pairs:
-    """One float32 product per database chunk, candidates re-checked exactly."""
-    c = cos_threshold(threshold) - _EPS
-    qs, ds = [], []
-    for start in range(0, db.shape[0], chunk):
-        dots = q @ db[start : start + chunk].T
-        i, j = np.nonzero(dots > c)
-        qs.append(i)
-        ds.append(j + start)
-    qi = np.concatenate(qs) if qs else np.zeros(0, np.int64)
-    dj = np.concatenate(ds) if ds else np.zeros(0, np.int64)
-    return _exact(q, db, qi, dj, threshold)
+def _candidates(dots: np.ndarray, threshold: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(row, column, product) of every product above the cosine threshold less the margin."""
+    flat = np.flatnonzero(dots > cos_threshold(threshold) - _EPS)
+    i, j = np.divmod(flat, dots.shape[1])
+    return i, j, dots.ravel()[flat]
+
+
+def match_blas(q: np.ndarray, db: np.ndarray, threshold: float, block: int = 0) -> Pairs:
+    """float32 products of up to QUERY_ROWS query rows with `block` database rows at a
+    time (0: as many as make BLOCK_CELLS products), decided by `_decide`."""
+    rows = block or max(1, BLOCK_CELLS // max(1, min(q.shape[0], QUERY_ROWS)))
+    qs, ds, ps = [np.zeros(0, np.int64)], [np.zeros(0, np.int64)], [np.zeros(0, np.float32)]
+    for a in range(0, q.shape[0], QUERY_ROWS):
+        for b in range(0, db.shape[0], rows):
+            i, j, p = _candidates(q[a : a + QUERY_ROWS] @ db[b : b + rows].T, threshold)
+            qs.append(i + a)
+            ds.append(j + b)
+            ps.append(p)
+    return _decide(q, db, np.concatenate(qs), np.concatenate(ds), np.concatenate(ps), threshold)
+
+
+def split_frames(pairs: Pairs, sizes: Sequence[int]) -> list[Pairs]:
+    """The pairs of query rows that are frames of `sizes` rows one after another, per
+    frame (query rows counted from each frame's first)."""
+    start = np.concatenate([[0], np.cumsum(sizes, dtype=np.int64)])
+    cut = np.searchsorted(pairs.q, start)  # pairs are sorted by query row
+    return [
+        Pairs(pairs.q[cut[f] : cut[f + 1]] - start[f], pairs.d[cut[f] : cut[f + 1]])
+        for f in range(len(sizes))
+    ]
+
+
+@dataclass(frozen=True)
+class KnownPairs:
+    """The pairs of query frames matched ahead, by the frames' unit descriptors. As a
+    model's `index`, `match` answers those frames from here and matches any other (the
+    benchmark matches whole query sweeps ahead: vision.bench_pairs)."""
+
+    answers: dict[bytes, Pairs]
+
+    @classmethod
+    def of(cls, qs: Sequence[np.ndarray], pairs: Sequence[Pairs]) -> KnownPairs:
+        return cls({q.tobytes(): p for q, p in zip(qs, pairs, strict=True)})
 
 
 def match_dots(q: np.ndarray, db: np.ndarray, dots: np.ndarray, threshold: float) -> Pairs:
-    """The BLAS path with the products `dots` = q @ db.T already computed (the benchmark
-    shares them between the unpruned database and its pruned subset)."""
-    i, j = np.nonzero(dots > cos_threshold(threshold) - _EPS)
-    return _exact(q, db, i.astype(np.int64), j.astype(np.int64), threshold)
+    """The BLAS path with the products `dots` = q @ db.T already computed (a caller may
+    share them between databases)."""
+    return _decide(q, db, *_candidates(dots, threshold), threshold)
 
 
 def faiss_index(db: np.ndarray):  # type: ignore[no-untyped-def]
@@ -104,20 +167,27 @@ def faiss_index(db: np.ndarray):  # type: ignore[no-untyped-def]
 
 
 def match_faiss(q: np.ndarray, db: np.ndarray, threshold: float, index=None) -> Pairs:  # type: ignore[no-untyped-def]
-    """faiss range search (inner product > cosine threshold), re-checked exactly."""
+    """faiss range search (inner product > cosine threshold less the margin), decided by
+    `_decide`."""
     index = index if index is not None else faiss_index(db)
     if q.shape[0] == 0 or db.shape[0] == 0:
-        return _exact(q, db, np.zeros(0, np.int64), np.zeros(0, np.int64), threshold)
-    lims, _, ids = index.range_search(np.ascontiguousarray(q), cos_threshold(threshold) - _EPS)
+        return _sorted(np.zeros(0, np.int64), np.zeros(0, np.int64), 0)
+    lims, sims, ids = index.range_search(np.ascontiguousarray(q), cos_threshold(threshold) - _EPS)
     qi = np.repeat(np.arange(q.shape[0], dtype=np.int64), np.diff(lims).astype(np.int64))
-    return _exact(q, db, qi, ids.astype(np.int64), threshold)
+    return _decide(q, db, qi, ids.astype(np.int64), sims, threshold)
 
 
 def match(
     q: np.ndarray, db: np.ndarray, threshold: float, method: Method = "auto", index=None
 ) -> Pairs:  # type: ignore[no-untyped-def]
     """Every pair (query, database keypoint) whose unit descriptors are closer than
-    `threshold`. `q` and `db` are float32 unit rows (see unit_descriptors)."""
+    `threshold`. `q` and `db` are float32 unit rows (see unit_descriptors); `index` is a
+    faiss index over `db` or KnownPairs."""
+    if isinstance(index, KnownPairs):
+        known = index.answers.get(np.ascontiguousarray(q).tobytes())
+        if known is not None:
+            return known
+        index = None
     if method == "auto":
         method = "faiss" if index is not None or db.shape[0] >= FAISS_MIN_KEYPOINTS else "blas"
     if method == "plain":
@@ -137,5 +207,8 @@ def matches_per_set(
     With `suppress_multiple` (default) a database keypoint counts once however many query
     keypoints match it, so m_s <= k_s; without it every pair counts (the thesis's bug, which
     gave orientation scores above 1.0)."""
-    d = np.unique(pairs.d) if suppress_multiple else pairs.d
+    d = pairs.d
+    if suppress_multiple:
+        d = np.sort(d)  # then the distinct ones: 15x faster than np.unique's hash table
+        d = d[np.r_[True, d[1:] != d[:-1]]] if d.size else d
     return np.bincount(set_of_keypoint[d], minlength=n_sets).astype(np.int64)

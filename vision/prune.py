@@ -42,6 +42,6 @@ def keep_masks(
         keep = np.zeros(units[i].shape[0], dtype=bool)
         for j in nbs:
             if units[i].shape[0] and units[j].shape[0]:
-                keep[np.unique(match(units[i], units[j], threshold, "blas").q)] = True
+                keep[match(units[i], units[j], threshold, "blas").q] = True
         masks.append(keep)
     return masks

@@ -19,7 +19,9 @@ from vision.score import orientation_score, place_score, visit_score
 
 
 class ThesisScorer:
-    takes_products = True  # `add(dots=...)` skips the matrix product
+    # `add(dots=...)` works, but its own products block by block (vision.match) are 2.7x
+    # faster than one full product shared with the pruned database (docs/bench.md)
+    takes_products = False
 
     def __init__(self, model, config: VisionConfig) -> None:  # type: ignore[no-untyped-def]
         self.model = model

@@ -12,19 +12,24 @@ Two modes:
   its visits stand at the reference panorama (rotation only, truth says so).
 
 Each visit folder also gets ``truth.json``: where the visit truly stood (offset from the
-place's reference panorama, world axes, metres; and `world_x_m`, `world_y_m` absolute) and the true heading of every frame in
-the reference panorama's frame (``start_heading_deg``, ``headings_deg``), so a benchmark
-can measure heading error. File names are the nominal headings in the visit's own frame.
-DATASET/dataset.json summarises the run.
+place's reference panorama, world axes, metres; and `world_x_m`, `world_y_m` absolute)
+and the true heading of every frame in the reference panorama's frame
+(``start_heading_deg``, ``headings_deg``), so a benchmark can measure heading error.
+File names are the nominal headings in the visit's own frame. DATASET/dataset.json
+summarises the run. Places can be rendered in parallel processes (`workers`): every
+random draw is seeded per place and visit, so the files are the same byte for byte.
 """
 
 from __future__ import annotations
 
 import json
 import math
+import multiprocessing
 import zlib
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
+from itertools import repeat
 from pathlib import Path
 from typing import Literal
 
@@ -76,28 +81,61 @@ def plan_size(world: World, mode: str) -> int:
 
 
 def render_dataset(
-    world: World, out: Path, opts: RenderOptions, progress: Progress | None = None
+    world: World,
+    out: Path,
+    opts: RenderOptions,
+    progress: Progress | None = None,
+    workers: int = 1,
 ) -> DatasetSummary:
-    """Write the dataset of `world` under `out`. Raises DatasetError (thesis mode without
-    a layout, unreadable panorama)."""
+    """Write the dataset of `world` under `out`, places in `workers` processes. Raises
+    DatasetError (thesis mode without a layout, unreadable panorama)."""
     if opts.mode == "thesis" and all(p.layout is None for p in world.places):
         raise DatasetError(
             f"{world.root}: thesis mode needs room layouts (to render displaced visits); "
             "this world has none (use --mode real)"
         )
     out.mkdir(parents=True, exist_ok=True)
-    renderer = ViewRenderer(world, opts.camera)
     summary = DatasetSummary(out)
-    for place in world.places:
-        visits = _real_visits(place) if opts.mode == "real" else _thesis_visits(place, opts)
-        for visit in visits:
-            n = _render_visit(renderer, place, visit, out, opts)
-            summary.visits.setdefault(place.id, []).append(visit.name)
+    for place_id, visits in _render_places(world, out, opts, workers):
+        for name, n in visits:
+            summary.visits.setdefault(place_id, []).append(name)
             summary.frames += n
             if progress:
-                progress(f"{place.id}/{visit.name}", n)
+                progress(f"{place_id}/{name}", n)
     _write_summary(world, out, opts, summary)
     return summary
+
+
+def _render_places(
+    world: World, out: Path, opts: RenderOptions, workers: int
+) -> Iterator[tuple[str, list[tuple[str, int]]]]:
+    """(place id, [(visit, frames written)]) for every place, in the world's order."""
+    ids = [p.id for p in world.places]
+    if workers <= 1:
+        renderer = ViewRenderer(world, opts.camera)
+        for pid in ids:
+            yield pid, _render_place(renderer, world.place(pid), out, opts)
+        return
+    # spawn, not fork: the parent may already run BLAS and OpenMP threads, which a fork
+    # does not carry over safely
+    context = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(workers, mp_context=context) as pool:
+        done = pool.map(_render_place_alone, repeat(world), ids, repeat(out), repeat(opts))
+        yield from zip(ids, done, strict=True)
+
+
+def _render_place_alone(
+    world: World, place_id: str, out: Path, opts: RenderOptions
+) -> list[tuple[str, int]]:
+    """One place in a worker process, with a renderer of its own."""
+    return _render_place(ViewRenderer(world, opts.camera), world.place(place_id), out, opts)
+
+
+def _render_place(
+    renderer: ViewRenderer, place: Place, out: Path, opts: RenderOptions
+) -> list[tuple[str, int]]:
+    visits = _real_visits(place) if opts.mode == "real" else _thesis_visits(place, opts)
+    return [(v.name, _render_visit(renderer, place, v, out, opts)) for v in visits]
 
 
 @dataclass(frozen=True)

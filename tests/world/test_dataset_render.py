@@ -55,6 +55,18 @@ def test_seeded_thesis_sweep_repeats_byte_for_byte(small_world: World, tmp_path:
     ]
 
 
+def test_parallel_render_writes_the_serial_files(small_world: World, tmp_path: Path) -> None:
+    """Places rendered in two processes give the serial render's files byte for byte."""
+    for name, workers in (("serial", 1), ("parallel", 2)):
+        opts = RenderOptions(mode="thesis", camera=SMALL, seed=7)
+        render_dataset(small_world, tmp_path / name, opts, workers=workers)
+    serial, parallel = (
+        {p.relative_to(root): p.read_bytes() for p in root.rglob("*") if p.is_file()}
+        for root in (tmp_path / "serial", tmp_path / "parallel")
+    )
+    assert serial == parallel
+
+
 def test_thesis_mode_visits_and_displacements(small_world: World, tmp_path: Path) -> None:
     """Thesis mode writes visits A-E, each within 0.3 m of the reference, E with env change."""
     render_dataset(small_world, tmp_path / "ds", RenderOptions(mode="thesis", camera=SMALL, seed=1))

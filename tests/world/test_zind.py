@@ -6,7 +6,7 @@ import csv
 
 import pytest
 
-from bench.parallax import Verifier, measure_pair
+from bench.parallax import Verifier, Views, measure_pair
 from hal.world.manifest import World
 from hal.world.render import CameraModel, ViewRenderer
 from hal.world.zind import zind_dir
@@ -54,9 +54,7 @@ def test_moving_towards_b_matches_b_better(zind: World) -> None:
     """Panorama A rendered moved towards B correlates with B's real view better than unmoved."""
     place = zind.place("partial_room_06")
     res = measure_pair(
-        ViewRenderer(zind, CameraModel(320, 240)),
-        Verifier(),
-        place,
+        Views(ViewRenderer(zind, CameraModel(320, 240)), Verifier(), place),
         "pano_12",
         "pano_11",
         [0.0, 60.0, 120.0, 180.0, 240.0, 300.0],
