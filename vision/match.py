@@ -27,8 +27,8 @@ Method = Literal["auto", "plain", "blas", "faiss"]
 _EPS = 1e-4
 # Products per block (query rows x database rows): a block this small stays in cache and
 # its memory is reused, where one product with the whole database is a fresh array of tens
-# of MB per frame (on the thesis-like ZInD renders 2.9x faster, docs/bench.md). A frame of
-# ~60 keypoints meets ~8,000 database rows per block.
+# of MB per frame (with the margin's shortcut, 3.0x faster a frame: docs/bench.md "Time").
+# A frame of ~60 keypoints meets ~8,000 database rows per block.
 BLOCK_CELLS = 1 << 19
 # Query rows per block: many frames matched at once share each database block (a taller
 # product runs about twice as fast per row as one frame's).

@@ -19,8 +19,9 @@ from vision.score import orientation_score, place_score, visit_score
 
 
 class ThesisScorer:
-    # `add(dots=...)` works, but its own products block by block (vision.match) are 2.7x
-    # faster than one full product shared with the pruned database (docs/bench.md)
+    # `add(dots=...)` works, but its own products block by block (vision.match) beat one
+    # full product shared with the pruned database: 63 against 170 ms a frame for both
+    # databases of the thesis-like k-fold
     takes_products = False
 
     def __init__(self, model, config: VisionConfig) -> None:  # type: ignore[no-untyped-def]
