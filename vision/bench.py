@@ -225,17 +225,19 @@ def run_protocol(
         for q in fold.queries:
             vd = next(v for v in corpus.visits if (v.place, v.visit) == q)
             headings = [float(h) for h, _ in vd.frames]
+            known = None
             if visit_pairs is not None and min(map(len, match_ms.values())) >= timing_frames:
-                found = visit_pairs.sweep(q, base)
-                share(models, base, cols, visit_pairs.frames[q], found)
+                known = share(models, base, cols, visit_pairs.sweep(q, base))
             sweeps = {p: Sweep(models[p], cfgs[p]) for p in pruned}
             rows: dict[bool, list[dict]] = {p: [] for p in pruned}
-            for f, h in zip(corpus.features[q], headings, strict=True):
+            for i, (f, h) in enumerate(zip(corpus.features[q], headings, strict=True)):
                 shared = None
                 for p in pruned:
                     if len(match_ms[p]) < timing_frames:
                         d = sweeps[p].add_features(f, h)
                         match_ms[p].append(d.timings_ms["match"] + d.timings_ms["score"])
+                    elif known is not None:  # the thesis model's pairs, found ahead
+                        d = sweeps[p].add_features(f, h, pairs=known[p][i])
                     elif not sweeps[p].takes_products:  # it searches an index instead
                         d = sweeps[p].add_features(f, h)
                     else:

@@ -9,8 +9,8 @@ exactly the same (vision.match decides every pair exactly):
 - once for both directions of a pair of visits: a k-fold or leave-one-visit-out protocol
   meets visit A's frames with visit B's keypoints when A is the query, and again the other
   way round when B is.
-They reach the scorer as its model's index (vision.match.KnownPairs), as shared products
-reach the votes scorer through `dots=`.
+They reach the scorer through `Sweep.add_features(pairs=...)`, as shared products reach
+it through `dots=`.
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ from collections.abc import Iterable
 import numpy as np
 
 from vision.extract import Features
-from vision.match import KnownPairs, Pairs, match_blas, split_frames, unit_descriptors
+from vision.match import Pairs, match_blas, split_frames, unit_descriptors
 from vision.session import Model
 
 Visit = tuple[str, str]
@@ -79,18 +79,16 @@ class VisitPairs:
 
 
 def share(
-    models: dict[bool, Model],
-    base: Model,
-    cols: dict[bool, np.ndarray],
-    qs: list[np.ndarray],
-    found: list[Pairs],
-) -> None:
-    """Leave the pairs `found` of the query frames `qs` with the unpruned database `base`
-    in each model's index, each model's share (`cols`: the base row of each of its rows)."""
-    for p, model in models.items():
+    models: dict[bool, Model], base: Model, cols: dict[bool, np.ndarray], found: list[Pairs]
+) -> dict[bool, list[Pairs]]:
+    """Each model's share of the pairs `found` of a query sweep's frames with the unpruned
+    database `base` (`cols`: the base row of each of a model's rows), per frame."""
+    out = {}
+    for p in models:
         row = np.full(base.desc.shape[0], -1, np.int64)
         row[cols[p]] = np.arange(cols[p].size)
-        model.index = KnownPairs.of(qs, [_kept(pairs, row) for pairs in found])
+        out[p] = [_kept(pairs, row) for pairs in found]
+    return out
 
 
 def _kept(pairs: Pairs, row: np.ndarray) -> Pairs:

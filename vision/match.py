@@ -9,7 +9,6 @@ Three ways to find every (query, database) pair under the threshold give the sam
   Many query frames can be matched at once (rows one after another, `split_frames`).
 - `faiss`: a faiss range search over an inner-product index, decided the same way; it
   pays for databases of thousands of places.
-A model's index may also be `KnownPairs`: the answers of frames matched ahead.
 """
 
 from __future__ import annotations
@@ -138,19 +137,6 @@ def split_frames(pairs: Pairs, sizes: Sequence[int]) -> list[Pairs]:
     ]
 
 
-@dataclass(frozen=True)
-class KnownPairs:
-    """The pairs of query frames matched ahead, by the frames' unit descriptors. As a
-    model's `index`, `match` answers those frames from here and matches any other (the
-    benchmark matches whole query sweeps ahead: vision.bench_pairs)."""
-
-    answers: dict[bytes, Pairs]
-
-    @classmethod
-    def of(cls, qs: Sequence[np.ndarray], pairs: Sequence[Pairs]) -> KnownPairs:
-        return cls({q.tobytes(): p for q, p in zip(qs, pairs, strict=True)})
-
-
 def match_dots(q: np.ndarray, db: np.ndarray, dots: np.ndarray, threshold: float) -> Pairs:
     """The BLAS path with the products `dots` = q @ db.T already computed (a caller may
     share them between databases)."""
@@ -182,12 +168,7 @@ def match(
 ) -> Pairs:  # type: ignore[no-untyped-def]
     """Every pair (query, database keypoint) whose unit descriptors are closer than
     `threshold`. `q` and `db` are float32 unit rows (see unit_descriptors); `index` is a
-    faiss index over `db` or KnownPairs."""
-    if isinstance(index, KnownPairs):
-        known = index.answers.get(np.ascontiguousarray(q).tobytes())
-        if known is not None:
-            return known
-        index = None
+    faiss index over `db`."""
     if method == "auto":
         method = "faiss" if index is not None or db.shape[0] >= FAISS_MIN_KEYPOINTS else "blas"
     if method == "plain":

@@ -19,7 +19,7 @@ from vision.config import VisionConfig, preset
 from vision.database import KeypointDB, SetRecord
 from vision.decide import Decision, decide
 from vision.extract import Features, extract
-from vision.match import FAISS_MIN_KEYPOINTS, faiss_index, unit_descriptors
+from vision.match import FAISS_MIN_KEYPOINTS, Pairs, faiss_index, unit_descriptors
 
 
 @dataclass
@@ -176,10 +176,12 @@ class Sweep:
         heading_deg: float,
         extract_ms: float = 0.0,
         dots: np.ndarray | None = None,
+        pairs: Pairs | None = None,
     ) -> Decision:
-        """Score features already extracted; `dots` = unit query descriptors x model.desc.T
-        when the caller computed them (the benchmark shares them across databases)."""
-        timings = self.scorer.add(feats, float(heading_deg), dots)
+        """Score features already extracted; `dots` = unit query descriptors x model.desc.T,
+        or the thesis model's threshold `pairs` with model.desc, when the caller found them
+        (the benchmark shares them across databases and folds)."""
+        timings = self.scorer.add(feats, float(heading_deg), dots, pairs)
         timings["extract"] = extract_ms
         self._timings = timings
         self.frame_count += 1

@@ -14,7 +14,7 @@ import numpy as np
 from vision.config import VisionConfig
 from vision.extract import Features
 from vision.heading import robust_offset, wrap180
-from vision.match import match, match_dots, matches_per_set, unit_descriptors
+from vision.match import Pairs, match, match_dots, matches_per_set, unit_descriptors
 from vision.score import orientation_score, place_score, visit_score
 
 
@@ -33,16 +33,22 @@ class ThesisScorer:
         self.query_headings: list[float] = []
 
     def add(
-        self, feats: Features, heading_deg: float, dots: np.ndarray | None = None
+        self,
+        feats: Features,
+        heading_deg: float,
+        dots: np.ndarray | None = None,
+        pairs: Pairs | None = None,
     ) -> dict[str, float]:
-        """Score one frame; `dots` (query x database products) may be given precomputed."""
+        """Score one frame; its `pairs` with the database, or `dots` (query x database
+        products), may be given precomputed."""
         m_, cfg = self.model, self.config
         t0 = time.perf_counter()
-        q = unit_descriptors(feats.descriptors)
-        if dots is not None:
-            pairs = match_dots(q, m_.desc, dots, cfg.match.threshold)
-        else:
-            pairs = match(q, m_.desc, cfg.match.threshold, cfg.match.method, m_.index)
+        if pairs is None:
+            q = unit_descriptors(feats.descriptors)
+            if dots is not None:
+                pairs = match_dots(q, m_.desc, dots, cfg.match.threshold)
+            else:
+                pairs = match(q, m_.desc, cfg.match.threshold, cfg.match.method, m_.index)
         m = matches_per_set(pairs, m_.kp_set, m_.n_sets, cfg.match.suppress_multiple)
         t1 = time.perf_counter()
         sc = cfg.score

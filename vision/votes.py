@@ -104,7 +104,6 @@ class VoteScorer:
         else:
             self.az_s, self.el_s = _stored(model, "bearings", self.cfg.hfov_deg)
         self.index = _hnsw(model, self.cfg) if self.cfg.search == "hnsw" else None
-        self._kth = np.zeros(0, np.float32)
 
     @property
     def takes_products(self) -> bool:
@@ -112,7 +111,9 @@ class VoteScorer:
         return self.index is None
 
     def _exact_best(self, q: np.ndarray, dots: np.ndarray | None):  # type: ignore[no-untyped-def]
-        """Every query keypoint's best product with each visit, from the full product."""
+        """Every query keypoint's best product with each visit, from the full product; a
+        function giving the best stored keypoint of (query, visit) pairs; no floor (see
+        `_knn_best`)."""
         m = self.model
         if dots is None:
             dots = q @ m.desc.T
@@ -133,16 +134,17 @@ class VoteScorer:
                 j[sel] = a + np.argmax(dots[qi[sel], a:b], axis=1)
             return j
 
-        return vbest, best_j
+        return vbest, best_j, None
 
     def _knn_best(self, q: np.ndarray):  # type: ignore[no-untyped-def]
         """The same from each query keypoint's k nearest stored keypoints (faiss HNSW):
-        visits without a neighbour keep -1, so they cannot match."""
+        visits without a neighbour keep -1, so they cannot match. The floor is the k-th
+        product: beyond the k neighbours every product is at most that, so as the best of
+        another place it can only make the ratio test stricter."""
         m, k = self.model, self.cfg.neighbours
         sims, ids = self.index.search(q, k)
         n, n_v = q.shape[0], len(m.visit_names)
         valid = ids >= 0
-        self._kth = np.where(valid[:, -1], sims[:, -1], -1.0).astype(np.float32)
         qi = np.repeat(np.arange(n), k)[valid.ravel()]
         rows = ids[valid]
         vi = _row_visit(m)[rows]
@@ -153,13 +155,20 @@ class VoteScorer:
         jbest = np.zeros((n, n_v), np.int64)
         vbest[qi[first], vi[first]] = sims[valid][first]
         jbest[qi[first], vi[first]] = rows[first]
-        return vbest, lambda a, b: jbest[a, b]
+        floor = np.where(valid[:, -1], sims[:, -1], -1.0).astype(np.float32)
+        return vbest, lambda a, b: jbest[a, b], floor
 
     def add(
-        self, feats: Features, heading_deg: float, dots: np.ndarray | None = None
+        self,
+        feats: Features,
+        heading_deg: float,
+        dots: np.ndarray | None = None,
+        pairs: object | None = None,
     ) -> dict[str, float]:
         """Score one frame; `dots` (query x database products) may be given precomputed
         (ignored when searching an index, see `takes_products`)."""
+        if pairs is not None:
+            raise ValueError("the votes model takes nearest neighbours, not threshold pairs")
         t0 = time.perf_counter()
         self.last_heading = heading_deg
         m, cfg = self.model, self.cfg
@@ -167,9 +176,9 @@ class VoteScorer:
             return {"match": 0.0, "score": 0.0}
         q = unit_descriptors(feats.descriptors)
         if self.index is not None:
-            vbest, best_j = self._knn_best(q)
+            vbest, best_j, floor = self._knn_best(q)
         else:
-            vbest, best_j = self._exact_best(q, dots)
+            vbest, best_j, floor = self._exact_best(q, dots)
         t1 = time.perf_counter()
         n = q.shape[0]
         pbest = np.maximum.reduceat(vbest, self.place_first_visit, axis=1)  # (n, P)
@@ -182,10 +191,8 @@ class VoteScorer:
         p_of_v = m.visit_place
         # best of another place: the first unless this place holds it
         other = np.where(pbest[:, p_of_v] >= first[:, None], second[:, None], first[:, None])
-        if self.index is not None:
-            # beyond the k neighbours every product is at most the k-th: a bound that
-            # can only make the ratio test stricter
-            other = np.maximum(other, self._kth[:, None])
+        if floor is not None:
+            other = np.maximum(other, floor[:, None])
         d = np.sqrt(np.maximum(0.0, 2.0 - 2.0 * vbest))
         d_other = np.sqrt(np.maximum(0.0, 2.0 - 2.0 * other))
         ok = (d < cfg.max_distance) & (d < cfg.ratio * d_other)

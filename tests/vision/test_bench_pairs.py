@@ -1,12 +1,13 @@
 """The thesis model's pairs found ahead in the benchmark: the same as matching each frame."""
 
+import numpy as np
 import pytest
 
 from vision.bench import load_corpus, run_protocol
 from vision.bench_pairs import VisitPairs, share
 from vision.config import preset
-from vision.match import match, match_blas
-from vision.session import build_model
+from vision.match import Pairs, match_blas
+from vision.session import Sweep, build_model
 
 A, B = ("room0", "A"), ("room0", "B")
 
@@ -38,7 +39,7 @@ def test_a_sweep_gets_each_frames_pairs_with_the_model(corpus):
 
 
 def test_the_pruned_database_gets_its_share(corpus):
-    """Shared into the pruned model's index, each frame's pairs are its own with that model."""
+    """The pruned model's share: each frame's pairs are its own with that model."""
     records = [r for k in corpus.records if k != B for r in corpus.records[k]]
     cfg = preset("thesis")
     models = {
@@ -51,11 +52,30 @@ def test_the_pruned_database_gets_its_share(corpus):
     base = models[False]
     cols = {p: base.source_rows.searchsorted(m.source_rows) for p, m in models.items()}
     visit_pairs = VisitPairs(corpus.features, 0.35, [])
-    share(models, base, cols, visit_pairs.frames[B], visit_pairs.sweep(B, base))
-    pruned = models[True]
-    got = [match(q, pruned.desc, 0.35, index=pruned.index) for q in visit_pairs.frames[B]]
-    want = [match_blas(q, pruned.desc, 0.35) for q in visit_pairs.frames[B]]
+    got = share(models, base, cols, visit_pairs.sweep(B, base))[True]
+    want = [match_blas(q, models[True].desc, 0.35) for q in visit_pairs.frames[B]]
     assert _lists(want) == _lists(got)
+
+
+def test_a_frame_given_its_pairs_scores_as_if_matched(corpus):
+    """A sweep fed each frame's pairs found ahead decides as one that matches them."""
+    model = build_model(
+        [r for k in corpus.records if k != B for r in corpus.records[k]], preset("thesis")
+    )
+    found = VisitPairs(corpus.features, 0.35, []).sweep(B, model)
+    matched, given = Sweep(model, preset("thesis")), Sweep(model, preset("thesis"))
+    for i, f in enumerate(corpus.features[B]):
+        want = matched.add_features(f, 10.0 * i)
+        got = given.add_features(f, 10.0 * i, pairs=found[i])
+        assert (want.scores, want.ranking, want.status) == (got.scores, got.ranking, got.status)
+
+
+def test_the_votes_model_refuses_threshold_pairs(corpus):
+    cfg = preset("default")
+    model = build_model(corpus.records[A], cfg)
+    none = np.zeros(0, np.int64)
+    with pytest.raises(ValueError, match="nearest neighbours"):
+        Sweep(model, cfg).add_features(corpus.features[B][0], 0.0, pairs=Pairs(none, none))
 
 
 def test_shared_work_gives_the_results_of_matching_each_frame_alone(corpus):

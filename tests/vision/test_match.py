@@ -7,7 +7,6 @@ import pytest
 from vision.config import ExtractConfig, preset
 from vision.extract import extract, extract_all
 from vision.match import (
-    KnownPairs,
     faiss_index,
     match,
     match_blas,
@@ -118,20 +117,6 @@ def test_frames_matched_together_get_their_own_pairs(real_frames):
     assert [(w.q.tolist(), w.d.tolist()) for w in want] == [
         (g.q.tolist(), g.d.tolist()) for g in got
     ]
-
-
-def test_known_pairs_answer_the_frames_matched_ahead(real_frames):
-    """A frame matched ahead is answered from KnownPairs, not matched again."""
-    a, b = real_frames
-    ahead = match_blas(a, b, 0.35)
-    assert match(a, b, 0.35, index=KnownPairs.of([a], [ahead])) is ahead
-
-
-def test_known_pairs_match_any_other_frame(real_frames):
-    """A frame KnownPairs does not hold is matched against the database."""
-    a, b = real_frames
-    index = KnownPairs.of([a], [match_blas(a, b, 0.35)])
-    assert match_plain(b, b, 0.35).d.tolist() == match(b, b, 0.35, index=index).d.tolist()
 
 
 def test_swapped_pairs_are_the_other_sides_pairs(real_frames):
