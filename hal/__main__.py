@@ -44,7 +44,8 @@ def _check(args: argparse.Namespace, report: dict[str, Any], say: Any) -> None:
                 f"  firmware {info.firmware or '?'}  baud {info.baud or '-'}"
             )
             say(
-                f"          battery {st.battery_v:.1f} V  motors {'on' if st.motors_enabled else 'OFF'}"
+                f"          battery {st.battery_v:.1f} V"
+                f"  motors {'on' if st.motors_enabled else 'OFF'}"
                 f"  e-stop {'PRESSED' if st.estop else 'off'}"
             )
             for angle in (args.angle, -args.angle):
@@ -57,7 +58,8 @@ def _check(args: argparse.Namespace, report: dict[str, Any], say: Any) -> None:
                     {"commanded_deg": angle, "odometry_deg": round(turned, 2),
                      "seconds": round(time.monotonic() - t, 2)})  # fmt: skip
                 say(
-                    f"turn      {angle:+.0f} deg -> odometry {turned:+.2f} deg in {time.monotonic() - t:.2f} s"
+                    f"turn      {angle:+.0f} deg -> odometry {turned:+.2f} deg"
+                    f" in {time.monotonic() - t:.2f} s"
                 )
             rest = base.status().stamp_s
             if args.camera:
@@ -71,9 +73,10 @@ def _check(args: argparse.Namespace, report: dict[str, Any], say: Any) -> None:
                     step = f"save {args.out}"
                     if not cv2.imwrite(args.out, frame.image):
                         raise OSError(f"cv2.imwrite could not write {args.out}")
+                age_s = round(time.monotonic() - frame.stamp_s, 3)
                 report["camera"] = {"url": args.camera, "width": frame.width,
                                     "height": frame.height, "saved": args.out,
-                                    "age_s": round(time.monotonic() - frame.stamp_s, 3)}  # fmt: skip
+                                    "age_s": age_s}  # fmt: skip
                 say(f"camera    {frame.width}x{frame.height} frame saved to {args.out}")
     except (RobotdError, OSError) as err:
         report["error"] = {"step": step, "message": str(err), "type": type(err).__name__}

@@ -148,14 +148,10 @@ def cmd_jobs(args: argparse.Namespace) -> int:
         t = Table("id", "kind", "state", "what", "frames", "result")
         for j in r["jobs"]:
             p, res = j["params"], j.get("result") or {}
-            what = (
-                (p.get("place")
-                and f"{p['place']}/{p.get('visit')}")
-                or (
-                    f"{p['angle_deg']:+.0f} deg"
-                    if "angle_deg" in p
-                    else ("full" if p.get("full") else "")
-                )
+            what = (p.get("place") and f"{p['place']}/{p.get('visit')}") or (
+                f"{p['angle_deg']:+.0f} deg"
+                if "angle_deg" in p
+                else ("full" if p.get("full") else "")
             )
             dec = res.get("decision") or {}
             out = j.get("error") or (dec and f"{dec.get('best_place')} ({dec.get('status')})") or ""

@@ -180,15 +180,17 @@ def _frame_row(d, h: float) -> dict:  # type: ignore[no-untyped-def]
     }
 
 
-def truth_offset(
+def true_heading(
     corpus: Corpus, query: tuple[str, str], stored_visit: tuple[str, str]
 ) -> float | None:
-    """Ground truth: stored-frame heading minus query-frame heading, from truth.json."""
+    """Ground truth from truth.json: where the query's last frame truly pointed, in the
+    frame of the stored sweep's first (both headings are the renderer's true ones, so a
+    robot whose turns drift from its odometry is judged by where it points)."""
     t = {(v.place, v.visit): v.truth for v in corpus.visits}
     q, s = t.get(query) or {}, t.get(stored_visit) or {}
-    if "start_heading_deg" not in q or "start_heading_deg" not in s:
+    if not q.get("headings_deg") or "start_heading_deg" not in s:
         return None
-    return wrap180(float(q["start_heading_deg"]) - float(s["start_heading_deg"]))
+    return wrap180(float(q["headings_deg"][-1]) - float(s["start_heading_deg"]))
 
 
 def run_protocol(
@@ -235,7 +237,9 @@ def run_protocol(
                 for p in pruned:
                     if len(match_ms[p]) < timing_frames:
                         d = sweeps[p].add_features(f, h)
-                        match_ms[p].append(d.timings_ms["match"] + d.timings_ms["score"])
+                        # all a worker does with a frame after extracting it
+                        t = d.timings_ms
+                        match_ms[p].append(sum(v for k, v in t.items() if k != "extract"))
                     elif known is not None:  # the thesis model's pairs, found ahead
                         d = sweeps[p].add_features(f, h, pairs=known[p][i])
                     elif not sweeps[p].takes_products:  # it searches an index instead
@@ -285,10 +289,9 @@ def _query_result(
     heading_err = None
     bv = sweep.best_visit()
     if final.best_place == q[0] and bv is not None and final.heading_deg is not None:
-        off = truth_offset(corpus, q, model.visit_names[bv])
-        if off is not None:
-            # the last frame's estimate against the truth: its own heading + true offset
-            heading_err = abs(wrap180(final.heading_deg - (frames[-1]["heading_deg"] + off)))
+        true = true_heading(corpus, q, model.visit_names[bv])
+        if true is not None:
+            heading_err = abs(wrap180(final.heading_deg - true))
     return {
         "fold": fold.name,
         "place": q[0],

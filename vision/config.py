@@ -40,7 +40,7 @@ class MatchConfig(BaseModel):
     suppress_multiple: bool = Field(
         True, description="a database keypoint counts at most once per query frame"
     )
-    method: Literal["auto", "plain", "blas", "faiss"] = "auto"
+    method: Literal["auto", "plain", "blas"] = "auto"
 
 
 class ScoreConfig(BaseModel):
@@ -81,6 +81,19 @@ class VoteConfig(BaseModel):
         description="rotation: matches vote for a turn only; planar: for a turn "
         "and a translation direction (vision.planar)",
     )
+    visual_turns: bool = Field(
+        False,
+        description="place keypoints with the turns measured between neighbouring "
+        "frames of a sweep, not the odometry's (vision.turns)",
+    )
+    refine_heading: bool = Field(
+        False,
+        description="planar: refine the voted turn to the one whose two-view geometry "
+        "fits the most matches (vision.planar.refine_turn)",
+    )
+    refine_span_deg: float = Field(10.0, gt=0, le=180, description="refine within +- this")
+    refine_tol_deg: float = Field(0.6, gt=0, description="refine: epipolar distance of a fit")
+    refine_max_matches: int = Field(400, ge=10, description="refine on at most this many")
 
 
 class DecideConfig(BaseModel):
@@ -113,7 +126,11 @@ def _default() -> VisionConfig:
         # the thesis's pruning: same ZInD results, 21% fewer rows to match
         score=ScoreConfig(model="votes", use_pruned=True),
         # HNSW search: the same ZInD answers at half the match time (docs/bench.md)
-        votes=VoteConfig(geometry="planar", search="hnsw"),
+        # headings from the turns measured between frames, and refined on the matches'
+        # two-view geometry within 0.6 deg (chosen on ZInD's odd rooms over 0.3 and 1.0):
+        # median heading error there 5.3 -> 0.9 deg, on the even rooms 1.4 -> 0.2
+        # (docs/bench.md)
+        votes=VoteConfig(geometry="planar", search="hnsw", refine_heading=True, visual_turns=True),
         # chosen on the odd-numbered ZInD rooms with margin, reported on the even ones
         # (docs/bench.md): the loosest rule without a confident mistake there was ratio
         # < 0.35 at >= 20 votes.

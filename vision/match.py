@@ -1,14 +1,14 @@
 """Threshold matching of SIFT descriptors (thesis: Euclidean distance < 0.35 between
 unit-length descriptors), as small pure functions.
 
-Three ways to find every (query, database) pair under the threshold give the same pairs:
+Two ways to find every (query, database) pair under the threshold give the same pairs:
 - `plain`: the definition, float64 distances (the reference; slow).
 - `blas`: float32 matrix products (cosine > 1 - t^2/2), one block of rows at a time. A
   product clear of the threshold by the rounding margin decides its pair; only the pairs
   within the margin get the exact distance, so rounding can never add or drop a pair.
   Many query frames can be matched at once (rows one after another, `split_frames`).
-- `faiss`: a faiss range search over an inner-product index, decided the same way; it
-  pays for databases of thousands of places.
+(A faiss range search, decided the same way, was 5-7x slower than `blas` at 140,000 and
+460,000 rows: docs/bench.md "Time". It was removed.)
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ from typing import Literal
 
 import numpy as np
 
-Method = Literal["auto", "plain", "blas", "faiss"]
+Method = Literal["auto", "plain", "blas"]
 # Margin on the cosine around the threshold within which the exact distance decides. A
 # float32 product of two unit 128-d rows is off by less than 128 * 2^-24 < 1e-5, and the
 # rows' float32 norms by less than 1e-6, so outside the margin the product is never wrong.
@@ -32,8 +32,6 @@ BLOCK_CELLS = 1 << 19
 # Query rows per block: many frames matched at once share each database block (a taller
 # product runs about twice as fast per row as one frame's).
 QUERY_ROWS = 1024
-# Above this many database keypoints `auto` uses faiss (measured: bench/results/match.json).
-FAISS_MIN_KEYPOINTS = 400_000
 
 
 def unit_descriptors(desc: np.ndarray) -> np.ndarray:
@@ -143,41 +141,15 @@ def match_dots(q: np.ndarray, db: np.ndarray, dots: np.ndarray, threshold: float
     return _decide(q, db, *_candidates(dots, threshold), threshold)
 
 
-def faiss_index(db: np.ndarray):  # type: ignore[no-untyped-def]
-    """An exact inner-product faiss index over unit descriptors."""
-    import faiss
-
-    index = faiss.IndexFlatIP(db.shape[1])
-    index.add(np.ascontiguousarray(db, dtype=np.float32))
-    return index
-
-
-def match_faiss(q: np.ndarray, db: np.ndarray, threshold: float, index=None) -> Pairs:  # type: ignore[no-untyped-def]
-    """faiss range search (inner product > cosine threshold less the margin), decided by
-    `_decide`."""
-    index = index if index is not None else faiss_index(db)
-    if q.shape[0] == 0 or db.shape[0] == 0:
-        return _sorted(np.zeros(0, np.int64), np.zeros(0, np.int64), 0)
-    lims, sims, ids = index.range_search(np.ascontiguousarray(q), cos_threshold(threshold) - _EPS)
-    qi = np.repeat(np.arange(q.shape[0], dtype=np.int64), np.diff(lims).astype(np.int64))
-    return _decide(q, db, qi, ids.astype(np.int64), sims, threshold)
-
-
-def match(
-    q: np.ndarray, db: np.ndarray, threshold: float, method: Method = "auto", index=None
-) -> Pairs:  # type: ignore[no-untyped-def]
+def match(q: np.ndarray, db: np.ndarray, threshold: float, method: Method = "auto") -> Pairs:
     """Every pair (query, database keypoint) whose unit descriptors are closer than
-    `threshold`. `q` and `db` are float32 unit rows (see unit_descriptors); `index` is a
-    faiss index over `db`."""
-    if method == "auto":
-        method = "faiss" if index is not None or db.shape[0] >= FAISS_MIN_KEYPOINTS else "blas"
+    `threshold`. `q` and `db` are float32 unit rows (see unit_descriptors); `auto` is
+    `blas`."""
     if method == "plain":
         return match_plain(q, db, threshold)
-    if method == "blas":
+    if method in ("auto", "blas"):
         return match_blas(q, db, threshold)
-    if method == "faiss":
-        return match_faiss(q, db, threshold, index)
-    raise ValueError(f"unknown match method {method!r}: expected auto, plain, blas or faiss")
+    raise ValueError(f"unknown match method {method!r}: expected auto, plain or blas")
 
 
 def matches_per_set(

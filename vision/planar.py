@@ -113,3 +113,86 @@ class PlanarAccumulator:
         curve = left - 2.0 * centre + right
         shift = 0.5 * (left - right) / curve if curve < 0 else 0.0
         return float(((t + shift) * 360.0 / THETA_BINS) % 360.0)
+
+
+PHI_FINE_DEG = 0.5  # translation directions are counted in bins this wide
+COARSE_MATCHES = 150  # refine_turn's whole-span search looks at about this many
+
+
+def fit_counts(b_q: np.ndarray, b_s: np.ndarray, theta: np.ndarray, tol_deg: float) -> np.ndarray:
+    """For each turn theta[i] (radians), how many matches (b_q, b_s) its best translation
+    direction explains: the stored ray within `tol_deg` of the epipolar plane through t
+    and the turned query ray, in front of both cameras; a far feature (the two rays agree
+    within 2 tol) fits every direction.
+
+    For one turn, a match fits the directions within w of the phi where the plane holds,
+    sin w = tol |t x u| / |(u x b_s)_xy| (|t x u| taken at the arc's middle): an arc. The
+    best direction is where most arcs overlap, counted in PHI_FINE_DEG bins on a doubled
+    circle (an arc that wraps past 360 is whole on it), so a turn costs one pass over the
+    matches, not one per direction."""
+    n_t, n = theta.size, b_q.shape[0]
+    if n == 0:
+        return np.zeros(n_t, np.int64)
+    tol = math.radians(tol_deg)
+    c, s = np.cos(theta)[:, None], np.sin(theta)[:, None]
+    qx, qy, qz = b_q[None, :, 0], b_q[None, :, 1], b_q[None, :, 2]
+    sx, sy, sz = b_s[None, :, 0], b_s[None, :, 1], b_s[None, :, 2]
+    ux, uy = c * qx - s * qy, s * qx + c * qy
+    pure = (ux * sx + uy * sy + qz * sz) > math.cos(2.0 * tol)
+    # n = u x b_s; t is orthogonal to it: phi = atan2(nx, -ny), or opposite
+    nx, ny = uy * sz - qz * sy, qz * sx - ux * sz
+    nxy = np.hypot(nx, ny)
+    phi = np.arctan2(nx, -ny)
+    tx, ty = np.cos(phi), np.sin(phi)
+    # depths from the horizontal components (lam_s b_s - lam_q u = t): both positive, or
+    # both negative and t is the opposite direction
+    det = ux * sy - sx * uy
+    lam_s, lam_q = (ux * ty - uy * tx) * det, (sx * ty - sy * tx) * det
+    phi = np.where(lam_s < 0, phi + math.pi, phi)
+    arc = ~pure & (lam_s * lam_q > 0) & (nxy > 1e-9)
+    tu = tx * ux + ty * uy
+    with np.errstate(divide="ignore", invalid="ignore"):
+        w = np.arcsin(np.clip(tol * np.sqrt(np.maximum(0.0, 1.0 - tu * tu)) / nxy, 0.0, 1.0))
+    bins = round(360.0 / PHI_FINE_DEG)
+    step = math.radians(PHI_FINE_DEG)
+    ti, mi = np.nonzero(arc)
+    start = np.floor(np.mod(phi[ti, mi] - w[ti, mi], 2 * math.pi) / step).astype(np.int64)
+    start %= bins
+    length = np.floor(2.0 * w[ti, mi] / step).astype(np.int64) + 1
+    width = 2 * bins + bins // 2 + 2  # an arc is at most half the circle long
+    base = ti * width
+    # +1 where an arc starts, -1 after it ends, each arc twice: cumsum = arcs over a bin
+    idx = np.concatenate(
+        [base + start, base + start + length, base + start + bins, base + start + bins + length]
+    )
+    val = np.concatenate([np.ones(ti.size), -np.ones(ti.size), np.ones(ti.size), -np.ones(ti.size)])
+    cover = np.cumsum(np.bincount(idx, val, n_t * width).reshape(n_t, width), axis=1)
+    return np.rint(cover[:, : 2 * bins].max(axis=1)).astype(np.int64) + pure.sum(axis=1)
+
+
+def refine_turn(
+    b_q: np.ndarray,
+    b_s: np.ndarray,
+    theta0_deg: float,
+    span_deg: float = 10.0,
+    tol_deg: float = 0.6,
+) -> float | None:
+    """The turn (degrees) whose best translation direction explains the most matches
+    (`fit_counts`), searched within `span_deg` of the voted turn `theta0_deg`; None
+    without matches.
+
+    Why: the votes pick the place and the turn to a few degrees, but every feature with
+    little parallax votes for its apparent turn at every translation direction, which pulls
+    the peak towards the parallax of near features (8 deg in ZInD's garage, 2.5 m apart).
+    Counting matches that fit one exact two-view geometry within a fraction of a degree
+    does not. A grid, not a local fit: the voted turn can be 10-20 deg off."""
+    if b_q.shape[0] == 0:
+        return None
+    coarse = math.radians(theta0_deg) + np.radians(np.arange(-span_deg, span_deg + 1e-9, 0.5))
+    # the coarse grid only has to find the peak: a third of the matches, spread evenly
+    every = max(1, b_q.shape[0] // COARSE_MATCHES)
+    k = fit_counts(b_q[::every], b_s[::every], coarse, tol_deg)
+    fine = coarse[int(np.argmax(k))] + np.radians(np.arange(-0.6, 0.6 + 1e-9, 0.1))
+    k = fit_counts(b_q, b_s, fine, tol_deg)
+    best = fine[k == k.max()]  # the middle of the plateau of best turns
+    return float(math.degrees(math.atan2(np.sin(best).mean(), np.cos(best).mean())) % 360.0)

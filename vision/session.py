@@ -19,7 +19,7 @@ from vision.config import VisionConfig, preset
 from vision.database import KeypointDB, SetRecord
 from vision.decide import Decision, decide
 from vision.extract import Features, extract
-from vision.match import FAISS_MIN_KEYPOINTS, Pairs, faiss_index, unit_descriptors
+from vision.match import Pairs, unit_descriptors
 
 
 @dataclass
@@ -39,7 +39,6 @@ class Model:
     visit_place: np.ndarray  # place index per visit
     visit_rows: np.ndarray  # (V, 2) first and end row of each visit
     source_rows: np.ndarray  # each row's index among all keypoints of the records
-    index: object | None = None
     # per-keypoint geometry the scorers derive once per model (see vision.votes)
     derived: dict[object, object] = field(default_factory=dict)
 
@@ -90,6 +89,8 @@ def build_model(records: Sequence[SetRecord], config: VisionConfig) -> Model:
         set_k.append(d.shape[0])
         set_size.append((r.width, r.height))
     desc = unit_descriptors(np.concatenate(descs)) if descs else np.zeros((0, 128), np.float32)
+    if config.score.model == "votes" and config.votes.visual_turns:
+        set_heading = _measured_headings(records, config.votes.hfov_deg)
     model = Model(
         places=places,
         visit_names=visit_names,
@@ -104,12 +105,24 @@ def build_model(records: Sequence[SetRecord], config: VisionConfig) -> Model:
         visit_rows=visit_rows,
         source_rows=np.concatenate(sources) if sources else np.zeros(0, np.int64),
     )
-    method = config.match.method
-    if config.score.model == "thesis" and (
-        method == "faiss" or (method == "auto" and desc.shape[0] >= FAISS_MIN_KEYPOINTS)
-    ):
-        model.index = faiss_index(desc)
     return model
+
+
+def _measured_headings(records: Sequence[SetRecord], hfov_deg: float) -> list[float]:
+    """Each set's heading with the turns measured between neighbouring sets of its
+    visit (vision.turns); `records` are in (place, visit, heading) order."""
+    from vision.turns import CACHE
+
+    out: list[float] = []
+    start = 0
+    for k in range(1, len(records) + 1):
+        if k == len(records) or (records[k].place, records[k].visit) != (
+            records[start].place,
+            records[start].visit,
+        ):
+            out.extend(CACHE.get(records[start:k], hfov_deg).tolist())
+            start = k
+    return out
 
 
 def _row_masks(records: Sequence[SetRecord], config: VisionConfig) -> list[np.ndarray]:
@@ -162,6 +175,11 @@ class Sweep:
     def __post_init__(self) -> None:
         self.scorer = make_scorer(self.model, self.config)
         self._timings: dict[str, float] = {}
+        self._turns = None
+        if self.config.score.model == "votes" and self.config.votes.visual_turns:
+            from vision.turns import SweepTurns
+
+            self._turns = SweepTurns(self.config.votes.hfov_deg)
 
     def add_frame(self, image: np.ndarray, heading_deg: float) -> Decision:
         """Extract, match and score one frame taken at odometry heading `heading_deg`."""
@@ -181,7 +199,12 @@ class Sweep:
         """Score features already extracted; `dots` = unit query descriptors x model.desc.T,
         or the thesis model's threshold `pairs` with model.desc, when the caller found them
         (the benchmark shares them across databases and folds)."""
-        timings = self.scorer.add(feats, float(heading_deg), dots, pairs)
+        t0 = time.perf_counter()
+        if self._turns is not None:
+            heading_deg = self._turns.heading(feats, float(heading_deg))
+        turn_ms = (time.perf_counter() - t0) * 1e3
+        timings = self.scorer.add(feats, heading_deg, dots, pairs)
+        timings["turn"] = turn_ms
         timings["extract"] = extract_ms
         self._timings = timings
         self.frame_count += 1
@@ -204,14 +227,14 @@ class Sweep:
         return self.scorer.takes_products
 
     def _decision(self, final: bool) -> Decision:
+        """The decision with its heading: refined (vision.votes) once it is confident and
+        at the end, when the robot acts on it; a frame that is not yet sure gets the
+        quicker voted estimate."""
+        t0 = time.perf_counter()
         scores = {
             p: float(s) for p, s in zip(self.model.places, self.scorer.place_scores(), strict=True)
         }
-        return decide(
-            scores,
-            self.frame_count,
-            self.config.decide,
-            final=final,
-            heading_deg=self.scorer.heading_estimate(),
-            timings_ms=dict(self._timings),
-        )
+        d = decide(scores, self.frame_count, self.config.decide, final=final)
+        heading = self.scorer.heading_estimate(refine=final or d.status == "confident")
+        timings = {**self._timings, "decide": (time.perf_counter() - t0) * 1e3}
+        return d.model_copy(update={"heading_deg": heading, "timings_ms": timings})

@@ -48,7 +48,7 @@ class ThesisScorer:
             if dots is not None:
                 pairs = match_dots(q, m_.desc, dots, cfg.match.threshold)
             else:
-                pairs = match(q, m_.desc, cfg.match.threshold, cfg.match.method, m_.index)
+                pairs = match(q, m_.desc, cfg.match.threshold, cfg.match.method)
         m = matches_per_set(pairs, m_.kp_set, m_.n_sets, cfg.match.suppress_multiple)
         t1 = time.perf_counter()
         sc = cfg.score
@@ -80,7 +80,7 @@ class ThesisScorer:
         visits = np.nonzero(self.model.visit_place == best_place)[0]
         return int(visits[np.argmax(self.visit_cumulative[visits])])
 
-    def heading_estimate(self) -> float | None:
+    def heading_estimate(self, refine: bool = True) -> float | None:
         """Heading of the latest frame in the best visit's stored frame (degrees)."""
         v = self.best_visit()
         if v is None:

@@ -94,13 +94,17 @@ class VoteScorer:
         # visits are ordered by place: the first visit column of every place
         vp = model.visit_place
         self.place_first_visit = np.nonzero(np.r_[True, vp[1:] != vp[:-1]])[0] if vp.size else vp
-        self.window = int(round(self.cfg.offset_window_deg))
+        self.window = round(self.cfg.offset_window_deg)
         self.planar = None
         if self.cfg.geometry == "planar":
             from vision.planar import PlanarAccumulator
 
             self.planar = PlanarAccumulator(n_v, theta_window=0, phi_window=1)
             self.rays_s = _stored(model, "rays", self.cfg.hfov_deg)
+            # every frame's matches (visit, query ray, stored ray): the heading is refined
+            # on the best visit's (vision.planar.refine_turn)
+            self.matches: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+            self._refined: tuple[tuple[int, int], float] | None = None
         else:
             self.az_s, self.el_s = _stored(model, "bearings", self.cfg.hfov_deg)
         self.index = _hnsw(model, self.cfg) if self.cfg.search == "hnsw" else None
@@ -234,8 +238,30 @@ class VoteScorer:
             size,
             self.cfg.hfov_deg,
         )
-        tb, pb, mi = votes(b_q, self.rays_s[j], self.cfg.offset_window_deg)
+        b_s = self.rays_s[j]
+        tb, pb, mi = votes(b_q, b_s, self.cfg.offset_window_deg)
         self.planar.add(vi[mi], tb, pb, np.ones(mi.size, np.float32))
+        self.matches.append((vi, b_q, b_s))
+
+    def _refined_turn(self, v: int) -> float:
+        """The turn to visit `v`: the voted one refined on the visit's matches, once per
+        (visit, number of frames)."""
+        key = (v, len(self.matches))
+        if self._refined is None or self._refined[0] != key:
+            from vision.planar import refine_turn
+
+            voted = self.planar.best_theta_deg(v)
+            sel = [(q[vi == v], s[vi == v]) for vi, q, s in self.matches]
+            b_q = np.concatenate([q for q, _ in sel])
+            b_s = np.concatenate([s for _, s in sel])
+            # evenly spread over the sweep: the cost stays bounded as frames add matches
+            every = -(-b_q.shape[0] // self.cfg.refine_max_matches)
+            b_q, b_s = b_q[::every], b_s[::every]
+            refined = refine_turn(
+                b_q, b_s, voted, self.cfg.refine_span_deg, self.cfg.refine_tol_deg
+            )
+            self._refined = (key, voted if refined is None else refined)
+        return self._refined[1]
 
     def _windowed(self) -> np.ndarray:
         """Votes within +- window of every offset bin (circular), per visit."""
@@ -265,13 +291,16 @@ class VoteScorer:
         visits = np.nonzero(self.model.visit_place == best_place)[0]
         return int(visits[np.argmax(vs[visits])])
 
-    def heading_estimate(self) -> float | None:
-        """The latest frame's heading in the best visit's stored frame (degrees)."""
+    def heading_estimate(self, refine: bool = True) -> float | None:
+        """The latest frame's heading in the best visit's stored frame (degrees); with
+        `refine` and `refine_heading`, on the exact two-view geometry (vision.planar)."""
         v = self.best_visit()
         if v is None:
             return None
         if self.planar is not None:
-            return float((self.last_heading + self.planar.best_theta_deg(v)) % 360.0)
+            refined = refine and self.cfg.refine_heading
+            turn = self._refined_turn(v) if refined else self.planar.best_theta_deg(v)
+            return float((self.last_heading + turn) % 360.0)
         centre = int(np.argmax(self._windowed()[v]))
         idx = np.arange(centre - self.window, centre + self.window + 1) % BINS
         s, c = self.offset_sum[v, idx, 0].sum(), self.offset_sum[v, idx, 1].sum()

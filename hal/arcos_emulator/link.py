@@ -36,7 +36,7 @@ class Link(ABC):
         """The rate the client set on its end, where a link has one."""
         return None
 
-    def drop_client(self) -> None:
+    def drop_client(self) -> None:  # noqa: B027 (a no-op where the link has no client to drop)
         """Hang up on the current client (TCP only)."""
 
     def take_hangup(self) -> bool:

@@ -394,8 +394,10 @@ class ArcosEmulator:
         return encode_config(
             {
                 "robot_class": o.robot_class, "subclass": o.subclass, "serial": "EMU",
-                "rot_vel_top": int(lim.rot_vel_max_deg_s), "trans_vel_top": int(lim.trans_vel_max_mm_s),
-                "name": o.name, "sip_cycle_ms": o.sip_ms, "host_baud": HOSTBAUD_CODES.get(o.baud, 0),
+                "rot_vel_top": int(lim.rot_vel_max_deg_s),
+                "trans_vel_top": int(lim.trans_vel_max_mm_s),
+                "name": o.name, "sip_cycle_ms": o.sip_ms,
+                "host_baud": HOSTBAUD_CODES.get(o.baud, 0),
                 "watchdog_ms": o.watchdog_ms, "rot_vel_max": int(lim.rot_vel_max_deg_s),
                 "rot_accel": int(lim.rot_accel_deg_s2), "rot_decel": int(lim.rot_decel_deg_s2),
                 "auto_baud": 2, "firmware_version": o.firmware,

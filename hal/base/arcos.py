@@ -332,7 +332,8 @@ class ArcosBase(ArcosSession, Base):
             if now >= deadline:
                 self._quiet_stop()
                 raise HalTimeoutError(
-                    f"turn of {angle_deg:+.1f} deg on {self.cfg.where} not done within {timeout_s} s "
+                    f"turn of {angle_deg:+.1f} deg on {self.cfg.where} not done within "
+                    f"{timeout_s} s "
                     f"({now_heading - start:+.1f} deg turned); the base was stopped"
                 )
             if not st.moving and now - sent_at > patience:

@@ -94,7 +94,11 @@ class V4l2Camera(Camera):
             cap.release()
             raise DeviceBusyError(
                 f"{self.path} exists but OpenCV cannot open it "
-                f"({'not a video file OpenCV reads' if self.kind == 'file' else 'busy in another program, or not a capture device'})"
+                + (
+                    "(not a video file OpenCV reads)"
+                    if self.kind == "file"
+                    else "(busy in another program, or not a capture device)"
+                )
             )
         if self.kind == "v4l2":
             self._configure(cap)

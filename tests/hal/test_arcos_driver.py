@@ -177,7 +177,7 @@ def test_reconnect_after_pty_disconnect_sends_stop_first(make_emulator, make_bas
     emu.inject_disconnect(1.2)
     back = emu._dead_until
     assert wait_until(lambda: base.reconnects == 1 and base._up, 8.0)
-    first_after = [c for t, c, _ in emu.command_log() if t >= back][0]
+    first_after = next(c for t, c, _ in emu.command_log() if t >= back)
     time.sleep(0.3)
     assert (Cmd.STOP, False, 1) == (first_after, emu.model.moving, base.sessions_closed)
 

@@ -3,6 +3,7 @@ SIP, CONFIG and odometry round trips and wraps."""
 
 from __future__ import annotations
 
+import contextlib
 import math
 
 from hypothesis import given, settings
@@ -125,10 +126,8 @@ def test_sip_parser_garbage_only_protocol_error(data: bytes) -> None:
     """parse_sip on any bytes returns a Sip or raises ProtocolError, nothing else."""
     from robotd.errors import ProtocolError
 
-    try:
+    with contextlib.suppress(ProtocolError):
         parse_sip(b"\x32" + data)
-    except ProtocolError:
-        pass
 
 
 @settings(max_examples=300, deadline=None)

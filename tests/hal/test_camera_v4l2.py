@@ -71,7 +71,7 @@ def test_file_without_loop_ends_with_timeout(tmp_path: Path) -> None:
 def test_missing_file_is_not_found(tmp_path: Path) -> None:
     """A missing video file raises DeviceNotFoundError naming it."""
     cam = open_camera(f"file://{tmp_path}/none.avi")
-    with pytest.raises(DeviceNotFoundError, match="none.avi"):
+    with pytest.raises(DeviceNotFoundError, match=r"none\.avi"):
         cam.open(timeout_s=1)
 
 

@@ -29,7 +29,8 @@ def test_check_reports_emulator_and_saves_frame(make_emulator, tmp_path: Path) -
     emu = make_emulator(firmware="EMU-9")
     host, port = emu.start_tcp()
     out = tmp_path / "frame.jpg"
-    res = _run("--base", f"arcos+tcp://{host}:{port}", "--camera", f"file://{_video(tmp_path / 'v.avi')}",
+    video = _video(tmp_path / "v.avi")
+    res = _run("--base", f"arcos+tcp://{host}:{port}", "--camera", f"file://{video}",
                "--out", str(out), "--json")  # fmt: skip
     rep = json.loads(res.stdout)
     got = (rep["ok"], rep["base"]["firmware"], [t["commanded_deg"] for t in rep["turns"]],

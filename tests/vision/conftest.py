@@ -48,7 +48,7 @@ def make_pano(seed: int, width: int = 1024, height: int = 512) -> np.ndarray:
 
 def visit_of(pano: np.ndarray, turn_deg: float, seed: int) -> np.ndarray:
     """The panorama as seen by a robot put down turned by `turn_deg`, with noise."""
-    shift = int(round(turn_deg / 360.0 * pano.shape[1]))
+    shift = round(turn_deg / 360.0 * pano.shape[1])
     rng = np.random.default_rng(seed)
     out = np.roll(pano, shift, axis=1).astype(np.float32) * float(rng.uniform(0.85, 1.15))
     out += rng.normal(0, 4, out.shape)

@@ -7,11 +7,9 @@ import pytest
 from vision.config import ExtractConfig, preset
 from vision.extract import extract, extract_all
 from vision.match import (
-    faiss_index,
     match,
     match_blas,
     match_dots,
-    match_faiss,
     match_plain,
     matches_per_set,
     split_frames,
@@ -65,7 +63,6 @@ def test_fast_paths_agree_on_the_boundary():
         match_blas(q, db, 0.35),
         match_blas(q, db, 0.35, block=4),
         match_dots(q, db, q @ db.T, 0.35),
-        match_faiss(q, db, 0.35),
     )
     for fast in fast_paths:
         assert (plain.q.tolist(), plain.d.tolist()) == (fast.q.tolist(), fast.d.tolist())
@@ -83,14 +80,12 @@ def real_frames(panos) -> tuple[np.ndarray, np.ndarray]:
 
 
 def test_fast_paths_give_the_same_pairs_on_real_images(real_frames):
-    """BLAS and faiss find exactly the plain path's pairs between two real frames."""
+    """BLAS finds exactly the plain path's pairs between two real frames."""
     a, b = real_frames
     plain = match_plain(a, b, 0.35)
     blas = match_blas(a, b, 0.35)
-    fai = match_faiss(a, b, 0.35, faiss_index(b))
     assert len(plain) > 20
     assert (plain.q.tolist(), plain.d.tolist()) == (blas.q.tolist(), blas.d.tolist())
-    assert (plain.q.tolist(), plain.d.tolist()) == (fai.q.tolist(), fai.d.tolist())
 
 
 def test_blocks_of_database_rows_give_the_same_pairs(real_frames):

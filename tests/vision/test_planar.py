@@ -1,0 +1,104 @@
+"""Planar two-view geometry: the exact-fit count and the heading refinement built on it."""
+
+import math
+
+import numpy as np
+import pytest
+
+from vision.planar import PlanarAccumulator, fit_counts, refine_turn, votes
+
+
+def _rz(deg: float) -> np.ndarray:
+    c, s = math.cos(math.radians(deg)), math.sin(math.radians(deg))
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    return v / np.linalg.norm(v, axis=1, keepdims=True)
+
+
+def _scene(turn_deg, t_xy, n=300, outliers=0.3, noise_deg=0.03, near=(1.0, 3.0), seed=0):
+    """Matches of points in a room seen from a query camera at the origin and a stored
+    camera at `t_xy` (m); `turn_deg` takes query rays into the stored frame (the scorer's
+    theta). Points 1-3 m away, elevations within +-25 deg, a share of random outliers."""
+    rng = np.random.default_rng(seed)
+    az = rng.uniform(0, 2 * math.pi, n)
+    el = rng.uniform(-0.45, 0.45, n)
+    r = rng.uniform(*near, n)
+    p_s = np.stack([r * np.cos(el) * np.cos(az), r * np.cos(el) * np.sin(az), r * np.sin(el)], 1)
+    b_s = _unit(p_s)
+    # the query camera stands at -t in the stored frame, turned by -turn
+    p_q = (p_s + np.array([t_xy[0], t_xy[1], 0.0])) @ _rz(turn_deg)  # R^T (p + t)
+    b_q = _unit(p_q)
+    b_q = _unit(b_q + rng.normal(0, math.radians(noise_deg), b_q.shape))
+    bad = rng.random(n) < outliers
+    b_q[bad] = _unit(rng.normal(size=(bad.sum(), 3)) * [1, 1, 0.3])
+    return b_q, b_s, ~bad
+
+
+def _brute(b_q, b_s, theta_rad, tol_deg, phi_step_deg=0.05):
+    """Inliers of the best translation direction, every direction tried."""
+    tol = math.radians(tol_deg)
+    u = b_q @ _rz(math.degrees(theta_rad)).T
+    best = 0
+    pure = (u * b_s).sum(1) > math.cos(2 * tol)
+    for phi in np.radians(np.arange(0, 360, phi_step_deg)):
+        t = np.array([math.cos(phi), math.sin(phi), 0.0])
+        n = np.cross(t, u)
+        dist = np.abs((n * b_s).sum(1)) / np.linalg.norm(n, axis=1)
+        # lam_s b_s - lam_q u = t, least squares in the horizontal plane
+        a = np.stack([b_s[:, :2], -u[:, :2]], axis=2)
+        lam = np.linalg.solve(a, np.broadcast_to(t[:2], (len(u), 2))[..., None])[..., 0]
+        front = (lam[:, 0] > 0) & (lam[:, 1] > 0)
+        best = max(best, int(((dist < tol) & front | pure).sum()))
+    return best
+
+
+@pytest.mark.parametrize("turn, t", [(37.0, (1.5, 0.8)), (-120.0, (-0.4, 2.0)), (5.0, (0.0, 0.0))])
+def test_fit_counts_agrees_with_trying_every_direction(turn, t):
+    b_q, b_s, _ = _scene(turn, t, n=200)
+    theta = np.radians([turn, turn + 0.3, turn + 2.0])
+    got = fit_counts(b_q, b_s, theta, 0.3)
+    want = [_brute(b_q, b_s, th, 0.3) for th in theta]
+    # arcs counted in 0.5 deg bins may take in a match or two at their ends; away from
+    # the true turn, wide arcs (their width taken at the middle) a few more
+    assert np.all(np.abs(got[:2] - want[:2]) <= 3), (got, want)
+    assert abs(got[2] - want[2]) <= 0.05 * len(b_q), (got, want)
+    assert got[0] > got[2]
+
+
+def test_the_true_turn_fits_the_most_matches():
+    b_q, b_s, inl = _scene(64.0, (1.2, -1.7))
+    theta = np.radians(np.arange(44.0, 84.0, 0.5))
+    k = fit_counts(b_q, b_s, theta, 0.3)
+    assert abs(math.degrees(theta[int(np.argmax(k))]) - 64.0) <= 0.5
+    assert k.max() >= 0.95 * inl.sum()
+
+
+@pytest.mark.parametrize("start_offset", [-9.0, 0.0, 7.5])
+def test_refine_turn_recovers_the_turn_from_a_voted_guess(start_offset):
+    """Near features 2.5 m apart, as in ZInD's garage: from a guess up to 9 deg off, the
+    refined turn is within 0.1 deg."""
+    b_q, b_s, _ = _scene(212.0, (2.0, 1.5), near=(0.8, 2.5))
+    got = refine_turn(b_q, b_s, 212.0 + start_offset, span_deg=10.0, tol_deg=0.3)
+    assert abs((got - 212.0 + 180) % 360 - 180) < 0.1
+
+
+def test_refine_turn_beats_the_votes_where_near_features_have_parallax():
+    """The accumulator's peak is pulled by features whose parallax is inside its turn
+    window; the refined turn is not."""
+    true = 30.0
+    b_q, b_s, _ = _scene(true, (2.4, 0.3), n=400, near=(1.0, 2.0), seed=3)
+    acc = PlanarAccumulator(1, theta_window=0, phi_window=1)
+    tb, pb, mi = votes(b_q, b_s, 6.0)
+    acc.add(np.zeros(mi.size, np.int64), tb, pb, np.ones(mi.size, np.float32))
+    voted = acc.best_theta_deg(0)
+    refined = refine_turn(b_q, b_s, voted)
+    assert abs(refined - true) < 0.2
+    assert abs(refined - true) < abs(voted - true)
+
+
+def test_refine_turn_without_matches_is_none():
+    empty = np.zeros((0, 3))
+    assert refine_turn(empty, empty, 10.0) is None
+    assert fit_counts(empty, empty, np.radians([1.0, 2.0]), 0.3).tolist() == [0, 0]
