@@ -30,6 +30,22 @@ MAX_ELEVATION_CHANGE_DEG = 1.0
 CLOSING_MAX_ERROR_DEG = 25.0  # a sweep's drift: 0.3 deg a step for the simulated robot
 
 
+def _one_blas_thread():  # type: ignore[no-untyped-def]
+    """A context with OpenBLAS on one thread. Why: a product this small gains nothing from
+    two threads, and OpenBLAS's threads spin on after it, taking the CPU from faiss's
+    OpenMP threads in the HNSW search that follows: with two, the default model's
+    per-frame time on ZInD was 9.2 ms, with one 3.5 ms (search 6.5 -> 2.0 ms)."""
+    global _CONTROLLER
+    if _CONTROLLER is None:
+        from threadpoolctl import ThreadpoolController
+
+        _CONTROLLER = ThreadpoolController()
+    return _CONTROLLER.limit(limits=1, user_api="blas")
+
+
+_CONTROLLER = None
+
+
 def measured_turn(
     a_xy: np.ndarray,
     a_desc: np.ndarray,
@@ -46,7 +62,8 @@ def measured_turn(
     texture)."""
     if len(a_desc) < 2 or len(b_desc) < 2:
         return None
-    dots = unit_descriptors(a_desc) @ unit_descriptors(b_desc).T
+    with _one_blas_thread():
+        dots = unit_descriptors(a_desc) @ unit_descriptors(b_desc).T
     # mutual nearest neighbours whose nearest is clearly nearer than the second
     ib = np.argmax(dots, axis=1)
     top2 = np.partition(dots, dots.shape[1] - 2, axis=1)[:, -2:]

@@ -27,6 +27,7 @@ from vision.extract import Features
 from vision.match import unit_descriptors
 
 BINS = 360  # one-degree offset bins
+REFINE_GROWTH = 1.25  # the heading is refined again once a visit's matches grew this much
 
 
 def bearings(xy: np.ndarray, heading_deg: np.ndarray, size: np.ndarray, hfov_deg: float):  # type: ignore[no-untyped-def]
@@ -104,7 +105,7 @@ class VoteScorer:
             # every frame's matches (visit, query ray, stored ray): the heading is refined
             # on the best visit's (vision.planar.refine_turn)
             self.matches: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
-            self._refined: tuple[tuple[int, int], float] | None = None
+            self._refined: dict[int, tuple[int, float]] = {}  # visit: (matches, turn)
         else:
             self.az_s, self.el_s = _stored(model, "bearings", self.cfg.hfov_deg)
         self.index = _hnsw(model, self.cfg) if self.cfg.search == "hnsw" else None
@@ -244,10 +245,13 @@ class VoteScorer:
         self.matches.append((vi, b_q, b_s))
 
     def _refined_turn(self, v: int) -> float:
-        """The turn to visit `v`: the voted one refined on the visit's matches, once per
-        (visit, number of frames)."""
-        key = (v, len(self.matches))
-        if self._refined is None or self._refined[0] != key:
+        """The turn to visit `v`: the voted one refined on the visit's matches. Refined
+        again only once the visit's matches have grown by REFINE_GROWTH since (a few more
+        matches move it by hundredths of a degree; a confident sweep that goes on turning
+        would pay ~3 ms a frame)."""
+        n = int(sum(np.count_nonzero(vi == v) for vi, _, _ in self.matches))
+        last = self._refined.get(v)
+        if last is None or n >= REFINE_GROWTH * last[0]:
             from vision.planar import refine_turn
 
             voted = self.planar.best_theta_deg(v)
@@ -260,8 +264,8 @@ class VoteScorer:
             refined = refine_turn(
                 b_q, b_s, voted, self.cfg.refine_span_deg, self.cfg.refine_tol_deg
             )
-            self._refined = (key, voted if refined is None else refined)
-        return self._refined[1]
+            self._refined[v] = (max(n, 1), voted if refined is None else refined)
+        return self._refined[v][1]
 
     def _windowed(self) -> np.ndarray:
         """Votes within +- window of every offset bin (circular), per visit."""
