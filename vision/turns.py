@@ -15,6 +15,7 @@ from __future__ import annotations
 
 from collections import OrderedDict
 from collections.abc import Sequence
+from typing import Protocol
 
 import numpy as np
 
@@ -46,20 +47,23 @@ def _one_blas_thread():  # type: ignore[no-untyped-def]
 _CONTROLLER = None
 
 
+class Frame(Protocol):
+    """What a turn is measured from: a query's Features or a stored SetRecord."""
+
+    keypoints: np.ndarray
+    descriptors: np.ndarray
+    width: int
+    height: int
+
+
 def measured_turn(
-    a_xy: np.ndarray,
-    a_desc: np.ndarray,
-    b_xy: np.ndarray,
-    b_desc: np.ndarray,
-    size: tuple[int, int],
-    hfov_deg: float,
-    odometry_deg: float,
-    max_error_deg: float = 3.0,
+    a: Frame, b: Frame, hfov_deg: float, odometry_deg: float, max_error_deg: float = 3.0
 ) -> float | None:
     """How far (deg, CCW) the camera turned from frame a to frame b, from the keypoints
     both see; None when fewer than MIN_AGREEING matches agree or the measurement is more
     than `max_error_deg` from the odometry's `odometry_deg` (no overlap, a repeated
     texture)."""
+    a_xy, a_desc, b_xy, b_desc = a.keypoints, a.descriptors, b.keypoints, b.descriptors
     if len(a_desc) < 2 or len(b_desc) < 2:
         return None
     with _one_blas_thread():
@@ -73,7 +77,7 @@ def measured_turn(
     ib = ib[ia]
     if ia.size < MIN_AGREEING:
         return None
-    wh = np.tile(np.asarray(size, np.float64), (ia.size, 1))
+    wh = np.tile(np.asarray((a.width, a.height), np.float64), (ia.size, 1))
     zero = np.zeros(ia.size)
     az_a, el_a = bearings(a_xy[ia, :2].astype(np.float64), zero, wh, hfov_deg)
     az_b, el_b = bearings(b_xy[ib, :2].astype(np.float64), zero, wh, hfov_deg)
@@ -102,32 +106,17 @@ def visit_headings(records: Sequence[SetRecord], hfov_deg: float) -> np.ndarray:
     measured = np.zeros(n - 1, bool)
     for k in range(n - 1):
         a, b = records[k], records[k + 1]
-        turn = _turn(a, b, hfov_deg, float(steps[k]))
+        turn = measured_turn(a, b, hfov_deg, float(steps[k]))
         if turn is not None:
             steps[k], measured[k] = turn, True
     closing = 360.0 - (odo[-1] - odo[0])
     if 0.0 < closing < 90.0 and not measured.all():
         # the whole sweep's drift is in this step: allow for it
-        back = _turn(records[-1], records[0], hfov_deg, closing, CLOSING_MAX_ERROR_DEG)
+        back = measured_turn(records[-1], records[0], hfov_deg, closing, CLOSING_MAX_ERROR_DEG)
         if back is not None:
             free = ~measured
             steps[free] += (360.0 - back - steps.sum()) / free.sum()
     return np.r_[odo[0], odo[0] + np.cumsum(steps)]
-
-
-def _turn(
-    a: SetRecord, b: SetRecord, hfov_deg: float, odometry_deg: float, max_error_deg: float = 3.0
-) -> float | None:
-    return measured_turn(
-        a.keypoints,
-        a.descriptors,
-        b.keypoints,
-        b.descriptors,
-        (a.width, a.height),
-        hfov_deg,
-        odometry_deg,
-        max_error_deg,
-    )
 
 
 class SweepTurns:
@@ -148,28 +137,16 @@ class SweepTurns:
         else:
             p_feats, p_odometry, p_heading = self._prev
             step = odometry_deg - p_odometry
-            turn = self._turn(p_feats, feats, step)
+            turn = measured_turn(p_feats, feats, self.hfov_deg, step)
             heading = p_heading + (step if turn is None else turn)
             f_feats, f_odometry = self._first
             closing = 360.0 - (odometry_deg - f_odometry)
             if 0.0 < closing < 90.0:
-                back = self._turn(feats, f_feats, closing, CLOSING_MAX_ERROR_DEG)
+                back = measured_turn(feats, f_feats, self.hfov_deg, closing, CLOSING_MAX_ERROR_DEG)
                 if back is not None:
                     heading = f_odometry + 360.0 - back
         self._prev = (feats, odometry_deg, heading)
         return heading
-
-    def _turn(self, a: Features, b: Features, odometry_deg: float, max_error_deg: float = 3.0):
-        return measured_turn(
-            a.keypoints,
-            a.descriptors,
-            b.keypoints,
-            b.descriptors,
-            (a.width, a.height),
-            self.hfov_deg,
-            odometry_deg,
-            max_error_deg,
-        )
 
 
 class VisitHeadingCache:

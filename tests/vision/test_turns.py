@@ -22,9 +22,7 @@ def _feats(pano, heading):
 
 
 def _turn(a, b, odometry):
-    return measured_turn(
-        a.keypoints, a.descriptors, b.keypoints, b.descriptors, (320, 240), HFOV_DEG, odometry
-    )
+    return measured_turn(a, b, HFOV_DEG, odometry)
 
 
 @pytest.mark.parametrize("true_turn", [10.0, 10.7, 8.6, -10.4])
