@@ -169,7 +169,8 @@ def folds(visits: Sequence[VisitDir], protocol: str) -> list[Fold]:
     raise ValueError(f"unknown protocol {protocol!r}: expected loo, kfold or robustness")
 
 
-def _frame_row(d, h: float) -> dict:  # type: ignore[no-untyped-def]
+def _frame_row(d, h: float, sweep: Sweep) -> dict:  # type: ignore[no-untyped-def]
+    v = sweep.best_visit()
     return {
         "heading_deg": h,
         "scores": d.scores,
@@ -177,20 +178,23 @@ def _frame_row(d, h: float) -> dict:  # type: ignore[no-untyped-def]
         "ratio": d.ratio,
         "status": d.status,
         "heading_est_deg": d.heading_deg,
+        # the stored sweep the heading is in
+        "heading_visit": None if v is None else list(sweep.model.visit_names[v]),
     }
 
 
 def true_heading(
-    corpus: Corpus, query: tuple[str, str], stored_visit: tuple[str, str]
+    corpus: Corpus, query: tuple[str, str], stored_visit: tuple[str, str], frame: int = -1
 ) -> float | None:
-    """Ground truth from truth.json: where the query's last frame truly pointed, in the
-    frame of the stored sweep's first (both headings are the renderer's true ones, so a
-    robot whose turns drift from its odometry is judged by where it points)."""
+    """Ground truth from truth.json: where the query's `frame` truly pointed (the last by
+    default), in the frame of the stored sweep's first (both headings are the renderer's
+    true ones, so a robot whose turns drift from its odometry is judged by where it
+    points)."""
     t = {(v.place, v.visit): v.truth for v in corpus.visits}
     q, s = t.get(query) or {}, t.get(stored_visit) or {}
     if not q.get("headings_deg") or "start_heading_deg" not in s:
         return None
-    return wrap180(float(q["headings_deg"][-1]) - float(s["start_heading_deg"]))
+    return wrap180(float(q["headings_deg"][frame]) - float(s["start_heading_deg"]))
 
 
 def run_protocol(
@@ -249,7 +253,7 @@ def run_protocol(
                             shared = unit_descriptors(f.descriptors) @ base.desc.T
                         dots = shared if p == base_flag else shared[:, cols[p]]
                         d = sweeps[p].add_features(f, h, dots=dots)
-                    rows[p].append(_frame_row(d, h))
+                    rows[p].append(_frame_row(d, h, sweeps[p]))
             for p in pruned:
                 res = _query_result(corpus, fold, q, sweeps[p], rows[p], models[p])
                 correct[p] += res["correct"]
@@ -292,6 +296,13 @@ def _query_result(
         true = true_heading(corpus, q, model.visit_names[bv])
         if true is not None:
             heading_err = abs(wrap180(final.heading_deg - true))
+    # the heading the robot acts on: at its first confident decision, in that frame's visit
+    decision_err = None
+    if first is not None and first["best"] == q[0] and first["heading_est_deg"] is not None:
+        k = frames.index(first)
+        true = true_heading(corpus, q, tuple(first["heading_visit"]), k)
+        if true is not None:
+            decision_err = abs(wrap180(first["heading_est_deg"] - true))
     return {
         "fold": fold.name,
         "place": q[0],
@@ -308,6 +319,7 @@ def _query_result(
             "correct": first["best"] == q[0],
         },
         "heading_error_deg": heading_err,
+        "heading_error_at_decision_deg": decision_err,
         "frames": frames,
     }
 
@@ -339,6 +351,11 @@ def summarise(results: list[dict], corpus: Corpus, db_keypoints: int) -> dict:
     wrong = sum(1 for c in conf if c and not c["correct"])
     frames_needed = [c["frame"] for c in conf if c]
     herr = [r["heading_error_deg"] for r in results if r["heading_error_deg"] is not None]
+    derr = [
+        r["heading_error_at_decision_deg"]
+        for r in results
+        if r.get("heading_error_at_decision_deg") is not None
+    ]
     nearer = [
         r
         for r in results
@@ -358,6 +375,7 @@ def summarise(results: list[dict], corpus: Corpus, db_keypoints: int) -> dict:
         "frames_to_decision": frames_needed,
         "frames_to_decision_median": statistics.median(frames_needed) if frames_needed else None,
         "heading_error_median_deg": statistics.median(herr) if herr else None,
+        "heading_error_at_decision_median_deg": statistics.median(derr) if derr else None,
         # top-1 mistakes naming a place taught at least as near as the query's own
         "wrong_answer_taught_nearer": len(nearer),
         "db_keypoints": db_keypoints,

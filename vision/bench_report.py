@@ -29,6 +29,7 @@ def summary_rows(result: dict) -> list[list[str]]:
                     f"{s['unknown']}",
                     _fmt(s["frames_to_decision_median"]),
                     _fmt(s["heading_error_median_deg"]),
+                    _fmt(s.get("heading_error_at_decision_median_deg")),
                     f"{s['db_keypoints']:,}",
                     _fmt(s["extract_ms_per_frame"]),
                     _fmt(s["match_ms_per_frame"]),
@@ -48,9 +49,10 @@ HEADER = [
     "unknown",
     "frames (median)",
     "heading err (deg)",
+    "at decision (deg)",
     "db keypoints",
     "extract ms",
-    "match ms",
+    "per frame ms",
 ]
 
 

@@ -69,3 +69,35 @@ def test_cli_writes_json_and_plots(tmp_path, dataset, capsys):
     )
     assert "placerec-bench/1" == json.loads(out.read_text())["schema"]
     assert 4 == len(list(rep.glob("*.png")))
+
+
+def test_the_heading_is_judged_by_where_the_robot_truly_points(tmp_path, panos):
+    """Visits rendered at true headings that drift from the nominal ones in their file
+    names (0.3 deg too far a step, as the simulated robot turns), with truth.json: the
+    heading `default` reports, at its first confident decision and at the end, is within
+    1 deg of where the query truly points in the matched sweep's frame."""
+    import cv2
+    import numpy as np
+
+    from hal.world.equirect import render_view
+
+    for place in ("room0", "room1"):
+        for visit, start in (("A", 0.0), ("B", 23.0)):
+            d = tmp_path / "ds" / place / visit
+            d.mkdir(parents=True)
+            true = [start + k * 10.3 for k in range(36)]
+            for k, h in enumerate(true):
+                _, buf = cv2.imencode(".jpg", render_view(panos[place], h, 320, 240))
+                (d / f"{k * 10:03d}.jpg").write_bytes(buf.tobytes())
+            truth = {"start_heading_deg": start, "headings_deg": [h % 360 for h in true]}
+            (d / "truth.json").write_text(json.dumps(truth))
+    res = run_benchmark(tmp_path / "ds", ("default",), ("loo",), (True,))
+    queries = res["configs"][0]["runs"][0]["queries"]
+    assert len(queries) == 4 and all(q["correct"] for q in queries)
+    final = [q["heading_error_deg"] for q in queries]
+    decided = [q["heading_error_at_decision_deg"] for q in queries]
+    assert max(final) < 1.0, final
+    assert max(decided) < 1.0, decided
+    assert np.isfinite(
+        res["configs"][0]["runs"][0]["summary"]["heading_error_at_decision_median_deg"]
+    )
