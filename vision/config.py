@@ -94,6 +94,9 @@ class VoteConfig(BaseModel):
     refine_span_deg: float = Field(10.0, gt=0, le=180, description="refine within +- this")
     refine_tol_deg: float = Field(0.6, gt=0, description="refine: epipolar distance of a fit")
     refine_max_matches: int = Field(400, ge=10, description="refine on at most this many")
+    refine_min_view_deg: float = Field(
+        90.0, ge=0, le=360, description="refine once the matches span this much azimuth"
+    )
 
 
 class DecideConfig(BaseModel):

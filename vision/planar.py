@@ -105,10 +105,21 @@ class PlanarAccumulator:
         return self.windowed().reshape(self.acc.shape[0], -1).max(axis=1)
 
     def best_theta_deg(self, visit: int) -> float:
-        """The turn with the most votes, refined between bins by a parabola through the
-        peak and its neighbours (the bins are 2 degrees wide)."""
+        """The turn with the most votes: the middle of the run of turns that all hold the
+        most (matches that agree with a pure turn vote for every turn within the window
+        about theirs, so a robot that only turned gets a flat top), else refined between
+        bins by a parabola through the peak and its neighbours (the bins are 2 degrees
+        wide)."""
         w = self.windowed()[visit]
         t, p = np.unravel_index(int(np.argmax(w)), w.shape)
+        top = w[t, p]
+        lo = hi = 0
+        while lo < THETA_BINS // 2 and w[(t - lo - 1) % THETA_BINS, p] >= top:
+            lo += 1
+        while hi < THETA_BINS // 2 and w[(t + hi + 1) % THETA_BINS, p] >= top:
+            hi += 1
+        if lo or hi:
+            return float(((t + (hi - lo) / 2.0) * 360.0 / THETA_BINS) % 360.0)
         left, centre, right = w[(t - 1) % THETA_BINS, p], w[t, p], w[(t + 1) % THETA_BINS, p]
         curve = left - 2.0 * centre + right
         shift = 0.5 * (left - right) / curve if curve < 0 else 0.0

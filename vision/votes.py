@@ -84,6 +84,15 @@ def _hnsw(model, cfg):  # type: ignore[no-untyped-def]
     return index
 
 
+def _azimuth_span_deg(rays: np.ndarray) -> float:
+    """How wide (deg) the rays' azimuths are spread: 360 less the widest gap."""
+    if rays.shape[0] < 2:
+        return 0.0
+    az = np.sort(np.degrees(np.arctan2(rays[:, 1], rays[:, 0])) % 360.0)
+    gaps = np.diff(np.r_[az, az[0] + 360.0])
+    return float(360.0 - gaps.max())
+
+
 class VoteScorer:
     def __init__(self, model, config: VisionConfig) -> None:  # type: ignore[no-untyped-def]
         self.model = model
@@ -261,9 +270,13 @@ class VoteScorer:
             # evenly spread over the sweep: the cost stays bounded as frames add matches
             every = -(-b_q.shape[0] // self.cfg.refine_max_matches)
             b_q, b_s = b_q[::every], b_s[::every]
-            refined = refine_turn(
-                b_q, b_s, voted, self.cfg.refine_span_deg, self.cfg.refine_tol_deg
-            )
+            refined = None
+            # over a narrower view (a sweep's first frames) a turn and a sideways
+            # translation fit about equally well: the votes' turn is steadier there
+            if _azimuth_span_deg(b_q) >= self.cfg.refine_min_view_deg:
+                refined = refine_turn(
+                    b_q, b_s, voted, self.cfg.refine_span_deg, self.cfg.refine_tol_deg
+                )
             self._refined[v] = (max(n, 1), voted if refined is None else refined)
         return self._refined[v][1]
 
