@@ -200,7 +200,7 @@ def refine_turn(
     if b_q.shape[0] == 0:
         return None
     coarse = math.radians(theta0_deg) + np.radians(np.arange(-span_deg, span_deg + 1e-9, 0.5))
-    # the coarse grid only has to find the peak: a third of the matches, spread evenly
+    # the coarse grid only has to find the peak: about COARSE_MATCHES, spread evenly
     every = max(1, b_q.shape[0] // COARSE_MATCHES)
     k = fit_counts(b_q[::every], b_s[::every], coarse, tol_deg)
     fine = coarse[int(np.argmax(k))] + np.radians(np.arange(-0.6, 0.6 + 1e-9, 0.1))

@@ -11,6 +11,7 @@ from __future__ import annotations
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from itertools import groupby
 
 import numpy as np
 
@@ -89,7 +90,7 @@ def build_model(records: Sequence[SetRecord], config: VisionConfig) -> Model:
         set_k.append(d.shape[0])
         set_size.append((r.width, r.height))
     desc = unit_descriptors(np.concatenate(descs)) if descs else np.zeros((0, 128), np.float32)
-    if config.score.model == "votes" and config.votes.visual_turns:
+    if _measures_turns(config):
         set_heading = _measured_headings(records, config.votes.hfov_deg)
     model = Model(
         places=places,
@@ -108,20 +109,19 @@ def build_model(records: Sequence[SetRecord], config: VisionConfig) -> Model:
     return model
 
 
+def _measures_turns(config: VisionConfig) -> bool:
+    """Whether headings come from turns measured between frames (vision.turns)."""
+    return config.score.model == "votes" and config.votes.visual_turns
+
+
 def _measured_headings(records: Sequence[SetRecord], hfov_deg: float) -> list[float]:
     """Each set's heading with the turns measured between neighbouring sets of its
     visit (vision.turns); `records` are in (place, visit, heading) order."""
     from vision.turns import CACHE
 
     out: list[float] = []
-    start = 0
-    for k in range(1, len(records) + 1):
-        if k == len(records) or (records[k].place, records[k].visit) != (
-            records[start].place,
-            records[start].visit,
-        ):
-            out.extend(CACHE.get(records[start:k], hfov_deg).tolist())
-            start = k
+    for _, visit in groupby(records, key=lambda r: (r.place, r.visit)):
+        out.extend(CACHE.get(list(visit), hfov_deg).tolist())
     return out
 
 
@@ -176,7 +176,7 @@ class Sweep:
         self.scorer = make_scorer(self.model, self.config)
         self._timings: dict[str, float] = {}
         self._turns = None
-        if self.config.score.model == "votes" and self.config.votes.visual_turns:
+        if _measures_turns(self.config):
             from vision.turns import SweepTurns
 
             self._turns = SweepTurns(self.config.votes.hfov_deg)

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 from collections import OrderedDict
 from collections.abc import Sequence
+from functools import lru_cache
 from typing import Protocol
 
 import numpy as np
@@ -36,15 +37,22 @@ def _one_blas_thread():  # type: ignore[no-untyped-def]
     two threads, and OpenBLAS's threads spin on after it, taking the CPU from faiss's
     OpenMP threads in the HNSW search that follows: with two, the default model's
     per-frame time on ZInD was 9.2 ms, with one 3.5 ms (search 6.5 -> 2.0 ms)."""
-    global _CONTROLLER
-    if _CONTROLLER is None:
-        from threadpoolctl import ThreadpoolController
-
-        _CONTROLLER = ThreadpoolController()
-    return _CONTROLLER.limit(limits=1, user_api="blas")
+    return _controller().limit(limits=1, user_api="blas")
 
 
-_CONTROLLER = None
+@lru_cache(maxsize=1)
+def _controller():  # type: ignore[no-untyped-def]
+    """The process's thread pools, looked up once (a lookup walks the loaded libraries)."""
+    from threadpoolctl import ThreadpoolController
+
+    return ThreadpoolController()
+
+
+def _closing_step(turned_deg: float) -> float | None:
+    """The step from a frame `turned_deg` round from a sweep's first back on to it, when
+    the sweep has come most of the way round (the two frames can share a view)."""
+    closing = 360.0 - turned_deg
+    return closing if 0.0 < closing < 90.0 else None
 
 
 class Frame(Protocol):
@@ -109,8 +117,8 @@ def visit_headings(records: Sequence[SetRecord], hfov_deg: float) -> np.ndarray:
         turn = measured_turn(a, b, hfov_deg, float(steps[k]))
         if turn is not None:
             steps[k], measured[k] = turn, True
-    closing = 360.0 - (odo[-1] - odo[0])
-    if 0.0 < closing < 90.0 and not measured.all():
+    closing = _closing_step(odo[-1] - odo[0])
+    if closing is not None and not measured.all():
         # the whole sweep's drift is in this step: allow for it
         back = measured_turn(records[-1], records[0], hfov_deg, closing, CLOSING_MAX_ERROR_DEG)
         if back is not None:
@@ -140,8 +148,8 @@ class SweepTurns:
             turn = measured_turn(p_feats, feats, self.hfov_deg, step)
             heading = p_heading + (step if turn is None else turn)
             f_feats, f_odometry = self._first
-            closing = 360.0 - (odometry_deg - f_odometry)
-            if 0.0 < closing < 90.0:
+            closing = _closing_step(odometry_deg - f_odometry)
+            if closing is not None:
                 back = measured_turn(feats, f_feats, self.hfov_deg, closing, CLOSING_MAX_ERROR_DEG)
                 if back is not None:
                     heading = f_odometry + 360.0 - back
@@ -155,12 +163,12 @@ class VisitHeadingCache:
 
     def __init__(self, size: int = 4096) -> None:
         self._size = size
-        self._items: OrderedDict[tuple[int, ...], tuple[Sequence[SetRecord], np.ndarray]] = (
+        self._items: OrderedDict[tuple[float, ...], tuple[Sequence[SetRecord], np.ndarray]] = (
             OrderedDict()
         )
 
     def get(self, records: Sequence[SetRecord], hfov_deg: float) -> np.ndarray:
-        key = (*map(id, records), hash(hfov_deg))
+        key = (*map(id, records), hfov_deg)
         hit = self._items.get(key)
         if hit is not None:
             self._items.move_to_end(key)
