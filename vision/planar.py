@@ -31,6 +31,33 @@ def rays(xy: np.ndarray, heading_deg: np.ndarray, size: np.ndarray, hfov_deg: fl
     return r / np.linalg.norm(r, axis=1, keepdims=True)
 
 
+def _epipolar(ux, uy, uz, sx, sy, sz):  # type: ignore[no-untyped-def]
+    """Per match and turn (arrays of any one shape): the epipolar plane through the turned
+    query ray u and the stored ray b_s, and the horizontal translation direction t in it
+    that puts the point in front of both cameras.
+
+    n = u x b_s; t = (cos phi, sin phi, 0) is orthogonal to n, phi = atan2(nx, -ny) or the
+    opposite. The depths come from the horizontal components, lam_s b_s - lam_q u = t:
+    lam_s = (ux ty - uy tx) / det, lam_q = (sx ty - sy tx) / det, det = ux sy - sx uy. Both
+    positive, or both negative and t is the opposite direction: `front` where they share a
+    sign, `flip` where t is the opposite. No trigonometry: t = (-ny, nx) / |n_xy|.
+    Returns nx, ny, |n_xy|, det, front, flip."""
+    nx = uy * sz - uz * sy
+    ny = uz * sx - ux * sz
+    nxy = np.hypot(nx, ny)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        tx, ty = -ny / nxy, nx / nxy
+    det = ux * sy - sx * uy
+    a = ux * ty - uy * tx  # lam_s * det
+    b = sx * ty - sy * tx  # lam_q * det
+    return nx, ny, nxy, det, a * b > 0, a * det < 0
+
+
+def _phi(nx, ny, flip):  # type: ignore[no-untyped-def]
+    """The translation direction (radians) of `_epipolar`'s t."""
+    return np.arctan2(nx, -ny) + np.where(flip, math.pi, 0.0)
+
+
 def votes(b_q: np.ndarray, b_s: np.ndarray, rot_tol_deg: float, min_sin_el: float = 0.05):
     """(theta_bin, phi_bin or -1 for 'every phi') index arrays of the votes of N matches."""
     n = b_q.shape[0]
@@ -39,35 +66,19 @@ def votes(b_q: np.ndarray, b_s: np.ndarray, rot_tol_deg: float, min_sin_el: floa
     ct, st = np.cos(_THETA)[None, :], np.sin(_THETA)[None, :]
     ux = ct * b_q[:, 0:1] - st * b_q[:, 1:2]
     uy = st * b_q[:, 0:1] + ct * b_q[:, 1:2]
-    uz = np.repeat(b_q[:, 2:3], THETA_BINS, axis=1)
+    uz = b_q[:, 2:3]
     sx, sy, sz = b_s[:, 0:1], b_s[:, 1:2], b_s[:, 2:3]
     # pure turn: u close to b_s
     cos_tol = math.cos(math.radians(rot_tol_deg))
     turn = (ux * sx + uy * sy + uz * sz) > cos_tol
-    # epipolar plane normal n = u x b_s; t = (cos phi, sin phi, 0) must be orthogonal to n
-    nx = uy * sz - uz * sy
-    ny = uz * sx - ux * sz
-    nxy = np.hypot(nx, ny)
-    informative = (nxy > min_sin_el) & ~turn
-    phi = np.arctan2(nx, -ny)  # one of the two t directions
-    tx, ty = np.cos(phi), np.sin(phi)
-    # depths from the horizontal components: lam_s b_s - lam_q u = t
-    det = ux * sy - sx * uy
-    with np.errstate(divide="ignore", invalid="ignore"):
-        lam_s = (ux * ty - uy * tx) / det
-        lam_q = (sx * ty - sy * tx) / det
-    flip = lam_s < 0  # the other sign of t gives positive depths if both flip
-    ok = (
-        informative & (np.sign(lam_s) == np.sign(lam_q)) & np.isfinite(lam_s) & (np.abs(det) > 1e-6)
-    )
-    phi = np.where(flip, phi + math.pi, phi)
-    phi_bin = (np.floor(np.mod(phi, 2 * math.pi) / (2 * math.pi) * PHI_BINS)).astype(
-        np.int64
-    ) % PHI_BINS
+    nx, ny, nxy, det, front, flip = _epipolar(ux, uy, uz, sx, sy, sz)
+    ok = (nxy > min_sin_el) & ~turn & front & (np.abs(det) > 1e-6)
     mi, ti = np.nonzero(ok)
+    phi = _phi(nx[mi, ti], ny[mi, ti], flip[mi, ti])
+    phi_bin = np.floor(np.mod(phi, 2 * math.pi) / (2 * math.pi) * PHI_BINS).astype(np.int64)
     ri, rti = np.nonzero(turn)
     theta_bins = np.concatenate([ti, rti])
-    phi_bins = np.concatenate([phi_bin[mi, ti], np.full(rti.size, -1, np.int64)])
+    phi_bins = np.concatenate([phi_bin % PHI_BINS, np.full(rti.size, -1, np.int64)])
     match_idx = np.concatenate([mi, ri])
     return theta_bins, phi_bins, match_idx
 
@@ -79,7 +90,11 @@ class PlanarAccumulator:
         self.acc = np.zeros((n_visits, THETA_BINS, PHI_BINS), np.float32)
         self.turn = np.zeros((n_visits, THETA_BINS), np.float32)
         self.tw, self.pw = theta_window, phi_window
-        self._windowed: np.ndarray | None = None
+        # the windowed votes and each visit's best, brought up to date for the visits
+        # that got votes since (a frame's matches reach a few of a database's visits)
+        self._windowed = np.zeros_like(self.acc)
+        self._best = np.zeros(n_visits, np.float32)
+        self._stale = np.zeros(n_visits, bool)
 
     def add(
         self, visit: np.ndarray, theta_bins: np.ndarray, phi_bins: np.ndarray, weight: np.ndarray
@@ -87,22 +102,27 @@ class PlanarAccumulator:
         sel = phi_bins >= 0
         np.add.at(self.acc, (visit[sel], theta_bins[sel], phi_bins[sel]), weight[sel])
         np.add.at(self.turn, (visit[~sel], theta_bins[~sel]), weight[~sel])
-        self._windowed = None
+        self._stale[visit] = True
 
     def windowed(self) -> np.ndarray:
-        """(V, THETA, PHI) votes within the window around each cell (circular); cached
-        until the next votes arrive."""
-        if self._windowed is not None:
-            return self._windowed
-        a = self.acc + self.turn[:, :, None]
-        for axis, w in ((1, self.tw), (2, self.pw)):
-            if w:
-                a = sum(np.roll(a, k, axis=axis) for k in range(-w, w + 1))
-        self._windowed = a
-        return a
+        """(V, THETA, PHI) votes within the window around each cell (circular). A vote
+        for every phi (a pure turn) is in every cell of the window: it counts 2 pw + 1
+        times, which measured better than once (pure turns are the near-certain matches
+        of a robot put down close to where it was taught)."""
+        stale = np.nonzero(self._stale)[0]
+        if stale.size:
+            a = self.acc[stale] + self.turn[stale, :, None]
+            for axis, w in ((1, self.tw), (2, self.pw)):
+                if w:
+                    a = sum(np.roll(a, k, axis=axis) for k in range(-w, w + 1))
+            self._windowed[stale] = a
+            self._best[stale] = a.reshape(stale.size, -1).max(axis=1)
+            self._stale[stale] = False
+        return self._windowed
 
     def visit_scores(self) -> np.ndarray:
-        return self.windowed().reshape(self.acc.shape[0], -1).max(axis=1)
+        self.windowed()
+        return self._best.copy()
 
     def best_theta_deg(self, visit: int) -> float:
         """The turn with the most votes: the middle of the run of turns that all hold the
@@ -150,26 +170,19 @@ def fit_counts(b_q: np.ndarray, b_s: np.ndarray, theta: np.ndarray, tol_deg: flo
     sx, sy, sz = b_s[None, :, 0], b_s[None, :, 1], b_s[None, :, 2]
     ux, uy = c * qx - s * qy, s * qx + c * qy
     pure = (ux * sx + uy * sy + qz * sz) > math.cos(2.0 * tol)
-    # n = u x b_s; t is orthogonal to it: phi = atan2(nx, -ny), or opposite
-    nx, ny = uy * sz - qz * sy, qz * sx - ux * sz
-    nxy = np.hypot(nx, ny)
-    phi = np.arctan2(nx, -ny)
-    tx, ty = np.cos(phi), np.sin(phi)
-    # depths from the horizontal components (lam_s b_s - lam_q u = t): both positive, or
-    # both negative and t is the opposite direction
-    det = ux * sy - sx * uy
-    lam_s, lam_q = (ux * ty - uy * tx) * det, (sx * ty - sy * tx) * det
-    phi = np.where(lam_s < 0, phi + math.pi, phi)
-    arc = ~pure & (lam_s * lam_q > 0) & (nxy > 1e-9)
-    tu = tx * ux + ty * uy
-    with np.errstate(divide="ignore", invalid="ignore"):
-        w = np.arcsin(np.clip(tol * np.sqrt(np.maximum(0.0, 1.0 - tu * tu)) / nxy, 0.0, 1.0))
+    nx, ny, nxy, _, front, flip = _epipolar(ux, uy, qz, sx, sy, sz)
+    arc = ~pure & front & (nxy > 1e-9)
+    ti, mi = np.nonzero(arc)
+    nx, ny, nxy = nx[ti, mi], ny[ti, mi], nxy[ti, mi]
+    phi = _phi(nx, ny, flip[ti, mi])
+    # |t x u| at the arc's middle: t there is (-ny, nx) / |n_xy| up to its sign
+    tu = (nx * uy[ti, mi] - ny * ux[ti, mi]) / nxy
+    w = np.arcsin(np.clip(tol * np.sqrt(np.maximum(0.0, 1.0 - tu * tu)) / nxy, 0.0, 1.0))
     bins = round(360.0 / PHI_FINE_DEG)
     step = math.radians(PHI_FINE_DEG)
-    ti, mi = np.nonzero(arc)
-    start = np.floor(np.mod(phi[ti, mi] - w[ti, mi], 2 * math.pi) / step).astype(np.int64)
+    start = np.floor(np.mod(phi - w, 2 * math.pi) / step).astype(np.int64)
     start %= bins
-    length = np.floor(2.0 * w[ti, mi] / step).astype(np.int64) + 1
+    length = np.floor(2.0 * w / step).astype(np.int64) + 1
     width = 2 * bins + bins // 2 + 2  # an arc is at most half the circle long
     base = ti * width
     # +1 where an arc starts, -1 after it ends, each arc twice: cumsum = arcs over a bin

@@ -102,3 +102,45 @@ def test_refine_turn_without_matches_is_none():
     empty = np.zeros((0, 3))
     assert refine_turn(empty, empty, 10.0) is None
     assert fit_counts(empty, empty, np.radians([1.0, 2.0]), 0.3).tolist() == [0, 0]
+
+
+def test_votes_peak_at_the_true_turn_and_translation_direction():
+    # the query camera 1.5 m along -x of the stored one: phi, the direction from the
+    # stored camera to the query camera in the stored frame, is 180 deg
+    b_q, b_s, _ = _scene(35.0, (1.5, 0.0), outliers=0.0)
+    acc = PlanarAccumulator(1, theta_window=0, phi_window=1)
+    tb, pb, mi = votes(b_q, b_s, 6.0)
+    acc.add(np.zeros(mi.size, np.int64), tb, pb, np.ones(mi.size, np.float32))
+    t, p = np.unravel_index(int(np.argmax(acc.windowed()[0])), acc.windowed()[0].shape)
+    assert abs(t * 2.0 - 35.0) <= 2.0
+    assert abs(p * 10.0 + 5.0 - 180.0) <= 10.0
+
+
+def test_accumulator_keeps_the_windowed_votes_of_every_visit_up_to_date():
+    # votes added in batches to some visits at a time: the windowed votes and the visit
+    # scores must equal those computed from all the votes at once
+    rng = np.random.default_rng(3)
+    batches = []
+    for _ in range(6):
+        n = 400
+        batches.append(
+            (
+                rng.integers(0, 5, n),
+                rng.integers(0, 180, n),
+                np.where(rng.random(n) < 0.3, -1, rng.integers(0, 36, n)),
+                rng.random(n).astype(np.float32),
+            )
+        )
+    live = PlanarAccumulator(5, theta_window=1, phi_window=1)
+    for i, b in enumerate(batches):
+        live.add(*b)
+        if i % 2:
+            live.visit_scores()  # read in between, as a sweep does after each frame
+    whole = PlanarAccumulator(5, theta_window=1, phi_window=1)
+    whole.add(*(np.concatenate(x) for x in zip(*batches, strict=True)))
+    assert np.allclose(live.windowed(), whole.windowed(), atol=1e-4)
+    assert np.allclose(live.visit_scores(), whole.visit_scores(), atol=1e-4)
+    # from first principles: a pure-turn vote fills every phi, then the window sums
+    a = whole.acc + whole.turn[:, :, None]
+    want = sum(np.roll(np.roll(a, i, 1), j, 2) for i in (-1, 0, 1) for j in (-1, 0, 1))
+    assert np.allclose(whole.windowed(), want, atol=1e-3)
