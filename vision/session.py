@@ -228,13 +228,13 @@ class Sweep:
 
     def _decision(self, final: bool) -> Decision:
         """The decision with its heading: refined (vision.votes) once it is confident and
-        at the end, when the robot acts on it; a frame that is not yet sure gets the
-        quicker voted estimate."""
+        at the end (on every match: the answer the sweep ends with), when the robot acts
+        on it; a frame that is not yet sure gets the quicker voted estimate."""
         t0 = time.perf_counter()
         scores = {
             p: float(s) for p, s in zip(self.model.places, self.scorer.place_scores(), strict=True)
         }
         d = decide(scores, self.frame_count, self.config.decide, final=final)
-        heading = self.scorer.heading_estimate(refine=final or d.status == "confident")
+        heading = self.scorer.heading_estimate(refine=final or d.status == "confident", fresh=final)
         timings = {**self._timings, "decide": (time.perf_counter() - t0) * 1e3}
         return d.model_copy(update={"heading_deg": heading, "timings_ms": timings})

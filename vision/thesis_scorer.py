@@ -80,8 +80,9 @@ class ThesisScorer:
         visits = np.nonzero(self.model.visit_place == best_place)[0]
         return int(visits[np.argmax(self.visit_cumulative[visits])])
 
-    def heading_estimate(self, refine: bool = True) -> float | None:
-        """Heading of the latest frame in the best visit's stored frame (degrees)."""
+    def heading_estimate(self, refine: bool = True, fresh: bool = False) -> float | None:
+        """Heading of the latest frame in the best visit's stored frame (degrees); the
+        thesis model has nothing to refine (`refine`, `fresh` are the votes model's)."""
         v = self.best_visit()
         if v is None:
             return None

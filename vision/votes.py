@@ -253,14 +253,15 @@ class VoteScorer:
         self.planar.add(vi[mi], tb, pb, np.ones(mi.size, np.float32))
         self.matches.append((vi, b_q, b_s))
 
-    def _refined_turn(self, v: int) -> float:
+    def _refined_turn(self, v: int, fresh: bool = False) -> float:
         """The turn to visit `v`: the voted one refined on the visit's matches. Refined
         again only once the visit's matches have grown by REFINE_GROWTH since (a few more
         matches move it by hundredths of a degree; a confident sweep that goes on turning
-        would pay ~3 ms a frame)."""
+        would pay ~3 ms a frame), or when `fresh` (the sweep's final answer: frames after
+        the circle closed carry the headings corrected by it)."""
         n = int(sum(np.count_nonzero(vi == v) for vi, _, _ in self.matches))
         last = self._refined.get(v)
-        if last is None or n >= REFINE_GROWTH * last[0]:
+        if fresh or last is None or n >= REFINE_GROWTH * last[0]:
             from vision.planar import refine_turn
 
             voted = self.planar.best_theta_deg(v)
@@ -308,15 +309,16 @@ class VoteScorer:
         visits = np.nonzero(self.model.visit_place == best_place)[0]
         return int(visits[np.argmax(vs[visits])])
 
-    def heading_estimate(self, refine: bool = True) -> float | None:
+    def heading_estimate(self, refine: bool = True, fresh: bool = False) -> float | None:
         """The latest frame's heading in the best visit's stored frame (degrees); with
-        `refine` and `refine_heading`, on the exact two-view geometry (vision.planar)."""
+        `refine` and `refine_heading`, on the exact two-view geometry (vision.planar), on
+        every match so far when `fresh`."""
         v = self.best_visit()
         if v is None:
             return None
         if self.planar is not None:
             refined = refine and self.cfg.refine_heading
-            turn = self._refined_turn(v) if refined else self.planar.best_theta_deg(v)
+            turn = self._refined_turn(v, fresh) if refined else self.planar.best_theta_deg(v)
             return float((self.last_heading + turn) % 360.0)
         centre = int(np.argmax(self._windowed()[v]))
         idx = np.arange(centre - self.window, centre + self.window + 1) % BINS

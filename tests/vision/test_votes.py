@@ -65,3 +65,17 @@ def test_hnsw_never_accepts_more_than_it_saw(db, panos):
 @pytest.mark.parametrize(("config", "takes"), [("exact", True), ("hnsw", False)])
 def test_only_the_exact_search_takes_products(db, config, takes):
     assert Localiser(db, _config(config)).start().takes_products is takes
+
+
+def test_the_final_heading_is_refined_on_every_match(db, panos):
+    """A sweep that goes on turning after its confident frames refines its heading again
+    only once the matches have grown by a quarter; its final answer is refined afresh on
+    every match."""
+    sweep = _sweep(db, "hnsw", panos["room2"], 41.0, 14)
+    scorer = sweep.scorer
+    v = scorer.best_visit()
+    fresh = scorer.heading_estimate(refine=True, fresh=True)
+    # a refinement from earlier frames, not due again for a long while
+    scorer._refined[v] = (10**9, (fresh - scorer.last_heading + 7.0) % 360.0)
+    assert scorer.heading_estimate(refine=True) == pytest.approx((fresh + 7.0) % 360.0)
+    assert sweep.finish().heading_deg == pytest.approx(fresh, abs=1e-9)
