@@ -18,6 +18,7 @@ import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 
 import cv2
@@ -124,9 +125,20 @@ def _corpus(
         masks = keep_masks(
             [f.descriptors for f in fs], headings, config.match.threshold, config.score.step_deg
         )
+        # a set's image is read again only where a turn needs it (a bare wall)
         records[(v.place, v.visit)] = [
-            SetRecord(v.place, v.visit, h, f.keypoints, f.descriptors, m, f.width, f.height)
-            for h, f, m in zip(headings, fs, masks, strict=True)
+            SetRecord(
+                v.place,
+                v.visit,
+                h,
+                f.keypoints,
+                f.descriptors,
+                m,
+                f.width,
+                f.height,
+                partial(_read, path),
+            )
+            for (h, path), f, m in zip(v.frames, fs, masks, strict=True)
         ]
     return Corpus(visits, by_visit, records, extract_ms)
 
@@ -231,6 +243,8 @@ def run_protocol(
         for q in fold.queries:
             vd = next(v for v in corpus.visits if (v.place, v.visit) == q)
             headings = [float(h) for h, _ in vd.frames]
+            # the query's frames, read again only where a turn needs the whole image
+            images = [partial(_read, path) for _, path in vd.frames]
             known = None
             if visit_pairs is not None and min(map(len, match_ms.values())) >= timing_frames:
                 known = share(models, base, cols, visit_pairs.sweep(q, base))
@@ -240,19 +254,20 @@ def run_protocol(
                 shared = None
                 for p in pruned:
                     if len(match_ms[p]) < timing_frames:
-                        d = sweeps[p].add_features(f, h)
+                        # decoded ahead, as a worker holds the frame it extracted
+                        d = sweeps[p].add_features(f, h, image=images[i]())
                         # all a worker does with a frame after extracting it
                         t = d.timings_ms
                         match_ms[p].append(sum(v for k, v in t.items() if k != "extract"))
                     elif known is not None:  # the thesis model's pairs, found ahead
-                        d = sweeps[p].add_features(f, h, pairs=known[p][i])
+                        d = sweeps[p].add_features(f, h, pairs=known[p][i], image=images[i])
                     elif not sweeps[p].takes_products:  # it searches an index instead
-                        d = sweeps[p].add_features(f, h)
+                        d = sweeps[p].add_features(f, h, image=images[i])
                     else:
                         if shared is None:
                             shared = unit_descriptors(f.descriptors) @ base.desc.T
                         dots = shared if p == base_flag else shared[:, cols[p]]
-                        d = sweeps[p].add_features(f, h, dots=dots)
+                        d = sweeps[p].add_features(f, h, dots=dots, image=images[i])
                     rows[p].append(_frame_row(d, h, sweeps[p]))
             for p in pruned:
                 res = _query_result(corpus, fold, q, sweeps[p], rows[p], models[p])

@@ -11,8 +11,9 @@ from __future__ import annotations
 
 import sqlite3
 import time
-from collections.abc import Iterable, Sequence
-from dataclasses import dataclass
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 from types import TracebackType
 
@@ -81,6 +82,8 @@ class SetRecord:
     keep: np.ndarray
     width: int = 640
     height: int = 480
+    # loads the set's frame (BGR) when a turn cannot be measured from its keypoints
+    image: Callable[[], np.ndarray | None] | None = field(default=None, compare=False, repr=False)
 
 
 @dataclass(frozen=True)
@@ -313,7 +316,7 @@ class KeypointDB:
     def sets(self) -> list[SetRecord]:
         rows = self._conn.execute(
             "SELECT p.name, v.name, s.heading_deg, s.keypoints, s.descriptors, s.keep,"
-            " s.width, s.height"
+            " s.width, s.height, s.id"
             " FROM sets s JOIN visits v ON v.id=s.visit_id JOIN places p ON p.id=v.place_id"
             " ORDER BY p.name, v.name, s.heading_deg"
         ).fetchall()
@@ -327,9 +330,15 @@ class KeypointDB:
                 np.frombuffer(r[5], np.uint8).astype(bool),
                 int(r[6]),
                 int(r[7]),
+                partial(self._set_image, int(r[8])),
             )
             for r in rows
         ]
+
+    def _set_image(self, set_id: int) -> np.ndarray | None:
+        """A set's stored frame, decoded (None if the database no longer holds it)."""
+        row = self._conn.execute("SELECT data FROM frames WHERE set_id=?", (set_id,)).fetchone()
+        return None if row is None else decode(bytes(row[0]), f"{self.path} set {set_id}")
 
     def frame(self, place: str, visit: str, heading_deg: float) -> bytes:
         row = self._conn.execute(

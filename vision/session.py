@@ -21,6 +21,7 @@ from vision.database import KeypointDB, SetRecord
 from vision.decide import Decision, decide
 from vision.extract import Features, extract
 from vision.match import Pairs, unit_descriptors
+from vision.turns import ImageSource
 
 
 @dataclass
@@ -186,7 +187,7 @@ class Sweep:
         t0 = time.perf_counter()
         feats = extract(image, self.config.extract)
         extract_ms = (time.perf_counter() - t0) * 1e3
-        return self.add_features(feats, heading_deg, extract_ms)
+        return self.add_features(feats, heading_deg, extract_ms, image=image)
 
     def add_features(
         self,
@@ -195,13 +196,15 @@ class Sweep:
         extract_ms: float = 0.0,
         dots: np.ndarray | None = None,
         pairs: Pairs | None = None,
+        image: ImageSource = None,
     ) -> Decision:
         """Score features already extracted; `dots` = unit query descriptors x model.desc.T,
         or the thesis model's threshold `pairs` with model.desc, when the caller found them
-        (the benchmark shares them across databases and folds)."""
+        (the benchmark shares them across databases and folds). `image` (the frame, or what
+        loads it) lets a turn over a bare wall be measured from the whole frame."""
         t0 = time.perf_counter()
         if self._turns is not None:
-            heading_deg = self._turns.heading(feats, float(heading_deg))
+            heading_deg = self._turns.heading(feats, float(heading_deg), image)
         turn_ms = (time.perf_counter() - t0) * 1e3
         timings = self.scorer.add(feats, heading_deg, dots, pairs)
         timings["turn"] = turn_ms

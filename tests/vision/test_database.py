@@ -53,6 +53,10 @@ def test_stored_frame_round_trips(tmp_path, panos):
     with KeypointDB(tmp_path / "k.sqlite") as db:
         db.add_visit("room0", "A", frames)
         assert frames[3][1] == db.frame("room0", "A", 30.0)
+        # a loaded set decodes its frame when asked (a turn over a bare wall needs it)
+        record = db.sets()[3]
+        assert record.heading_deg == 30.0
+        assert record.image().shape == (240, 320, 3)
 
 
 def test_bad_frame_writes_nothing(tmp_path, panos):

@@ -10,7 +10,7 @@ from vision.database import KeypointDB, SetRecord
 from vision.extract import extract
 from vision.heading import wrap180
 from vision.session import Localiser
-from vision.turns import measured_turn, visit_headings
+from vision.turns import SweepTurns, measured_turn, phase_turn, turn_image, visit_headings
 
 from .conftest import visit_of
 
@@ -99,3 +99,79 @@ def test_a_drifting_robot_is_told_where_it_points(tmp_path, panos):
     db.close()
     assert errors[True] < 1.0
     assert errors[False] > 3.0
+
+
+def _bare_room(width=1024, height=512, seed=0):
+    """A white room as SIFT sees nothing in it: four walls shaded a little differently
+    (soft corners), a brighter ceiling, a door frame, the plaster's faint grain."""
+    rng = np.random.default_rng(seed)
+    x = np.arange(width)
+    shade = np.full(width, 225.0)
+    for i, c in enumerate(np.sort(rng.choice(width, 4, replace=False))[1:]):
+        shade = np.where(x >= c, 212.0 + 6 * i, shade)
+    shade = cv2.GaussianBlur(shade[None, :].astype(np.float32), (0, 0), 3)[0]
+    img = np.repeat(np.repeat(shade[None, :, None], height, 0), 3, 2)
+    img[: height // 3] *= 1.06
+    door = int(rng.integers(0, width - 60))
+    cv2.rectangle(img, (door, height // 3), (door + 50, 4 * height // 5), (170, 170, 170), 3)
+    img += rng.normal(0, 1.5, img.shape)
+    return np.clip(img, 0, 255).astype(np.uint8)
+
+
+@pytest.mark.parametrize("true_turn", [10.4, 9.3, -10.2])
+def test_a_turn_over_a_bare_wall_is_measured_from_the_whole_frames(true_turn):
+    room = _bare_room()
+    a, b = render_view(room, 200.0, 320, 240), render_view(room, 200.0 + true_turn, 320, 240)
+    odometry = 10.0 if true_turn > 0 else -10.0
+    assert _turn(extract(a, CFG.extract), extract(b, CFG.extract), odometry) is None
+    got = phase_turn(turn_image(a, HFOV_DEG), turn_image(b, HFOV_DEG), HFOV_DEG, odometry)
+    assert got is not None
+    assert abs(got - true_turn) < 0.1
+    # a frame twice the size is halved first, and measures the same
+    big = [cv2.resize(v, (640, 480), interpolation=cv2.INTER_CUBIC) for v in (a, b)]
+    got_big = phase_turn(*(turn_image(v, HFOV_DEG) for v in big), HFOV_DEG, odometry)
+    assert got_big is not None and abs(got_big - true_turn) < 0.1
+
+
+def test_a_blank_frame_keeps_the_odometry():
+    grey = np.full((240, 320, 3), 128, np.uint8)
+    rng = np.random.default_rng(0)
+    noisy = np.clip(grey + rng.normal(0, 2, grey.shape), 0, 255).astype(np.uint8)
+    a, b = turn_image(grey, HFOV_DEG), turn_image(noisy, HFOV_DEG)
+    assert phase_turn(a, b, HFOV_DEG, 10.0) is None
+    # and a shift far from the odometry's is not believed
+    room = _bare_room()
+    c, d = (turn_image(render_view(room, h, 320, 240), HFOV_DEG) for h in (0.0, 10.0))
+    assert phase_turn(c, d, HFOV_DEG, 20.0) is None
+
+
+def test_a_bare_visit_is_placed_with_its_frames():
+    """A drifting robot sweeping a bare room: with its frames, every step is measured (the
+    stored sweep from the images its database holds, the live sweep from the frames it
+    takes); from keypoints alone the odometry's drift stays."""
+    room = _bare_room(seed=2)
+    true = _drifting(seed=4)
+    views = [render_view(room, float(h), 320, 240) for h in true]
+    feats = [extract(v, CFG.extract) for v in views]
+
+    def records(with_images):
+        return [
+            SetRecord(
+                "bare",
+                "A",
+                10.0 * k,
+                f.keypoints,
+                f.descriptors,
+                np.ones(len(f), bool),
+                320,
+                240,
+                (lambda v=v: v) if with_images else None,
+            )
+            for k, (f, v) in enumerate(zip(feats, views, strict=True))
+        ]
+
+    assert np.abs(visit_headings(records(True), HFOV_DEG) - true).max() < 0.5
+    assert np.abs(visit_headings(records(False), HFOV_DEG) - true).max() > 3.0
+    live = SweepTurns(HFOV_DEG)
+    got = [live.heading(f, 10.0 * k, v) for k, (f, v) in enumerate(zip(feats, views, strict=True))]
+    assert np.abs(np.asarray(got) - true).max() < 0.5
