@@ -19,6 +19,7 @@ neither measures keeps the odometry's.
 
 from __future__ import annotations
 
+import hashlib
 import math
 from collections import OrderedDict
 from collections.abc import Callable, Sequence
@@ -286,27 +287,32 @@ class SweepTurns:
 
 
 class VisitHeadingCache:
-    """Measured headings per visit, kept while the same record objects come back (the
-    benchmark builds a model per fold from one corpus): measuring costs ~0.3 ms a step."""
+    """Measured headings per visit, kept while the same sets come back: the benchmark
+    builds a model per fold from one corpus, and a worker reloads its whole database after
+    every visit it learns. A visit is known by its sets' headings and a digest of their
+    descriptors (what it was measured from), not by the objects that carry them; measuring
+    costs ~0.3 ms a step from keypoints and ~3 ms over a bare wall (two frames decoded
+    and phase-correlated), the digest ~0.2 ms a set."""
 
     def __init__(self, size: int = 4096) -> None:
         self._size = size
-        self._items: OrderedDict[tuple[float, ...], tuple[Sequence[SetRecord], np.ndarray]] = (
-            OrderedDict()
-        )
+        self._items: OrderedDict[tuple[object, ...], np.ndarray] = OrderedDict()
 
     def get(self, records: Sequence[SetRecord], hfov_deg: float) -> np.ndarray:
-        key = (*map(id, records), hfov_deg)
+        key = (hfov_deg, *((r.heading_deg, _digest(r.descriptors)) for r in records))
         hit = self._items.get(key)
         if hit is not None:
             self._items.move_to_end(key)
-            return hit[1]
+            return hit
         headings = visit_headings(records, hfov_deg)
-        # the records are held with their headings, so their ids stay theirs
-        self._items[key] = (list(records), headings)
+        self._items[key] = headings
         if len(self._items) > self._size:
             self._items.popitem(last=False)
         return headings
+
+
+def _digest(a: np.ndarray) -> bytes:
+    return hashlib.blake2b(np.ascontiguousarray(a).data, digest_size=16).digest()
 
 
 CACHE = VisitHeadingCache()

@@ -175,3 +175,20 @@ def test_a_bare_visit_is_placed_with_its_frames():
     live = SweepTurns(HFOV_DEG)
     got = [live.heading(f, 10.0 * k, v) for k, (f, v) in enumerate(zip(feats, views, strict=True))]
     assert np.abs(np.asarray(got) - true).max() < 0.5
+
+
+def test_a_reloaded_database_does_not_measure_its_visits_again(tmp_path, panos):
+    """The worker reloads its database after every visit it learns: the same stored sets
+    (new objects) keep their measured headings; a visit learned again is measured anew."""
+    from vision.turns import VisitHeadingCache
+
+    cache = VisitHeadingCache()
+    db = KeypointDB(tmp_path / "k.sqlite")
+    db.add_visit("room1", "A", _frames(panos["room1"], _drifting(seed=1)), CFG)
+    first = cache.get(db.sets(), HFOV_DEG)
+    assert cache.get(db.sets(), HFOV_DEG) is first
+    db.add_visit("room1", "A", _frames(panos["room1"], _drifting(seed=6)), CFG, replace=True)
+    again = cache.get(db.sets(), HFOV_DEG)
+    assert again is not first
+    assert np.abs(again - _drifting(seed=6)).max() < 1.0
+    db.close()
