@@ -19,6 +19,7 @@ import numpy as np
 THETA_BINS = 180  # 2 degrees
 PHI_BINS = 36  # 10 degrees
 _THETA = np.radians(np.arange(THETA_BINS) * (360.0 / THETA_BINS))
+_COS_THETA, _SIN_THETA = np.cos(_THETA).astype(np.float32), np.sin(_THETA).astype(np.float32)
 
 
 def rays(xy: np.ndarray, heading_deg: np.ndarray, size: np.ndarray, hfov_deg: float) -> np.ndarray:
@@ -63,7 +64,9 @@ def votes(b_q: np.ndarray, b_s: np.ndarray, rot_tol_deg: float, min_sin_el: floa
     n = b_q.shape[0]
     if n == 0:
         return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.int64)
-    ct, st = np.cos(_THETA)[None, :], np.sin(_THETA)[None, :]
+    # float32: (N, 180) arrays at half the memory traffic; the bins are 2 x 10 deg wide
+    b_q, b_s = b_q.astype(np.float32), b_s.astype(np.float32)
+    ct, st = _COS_THETA[None, :], _SIN_THETA[None, :]
     ux = ct * b_q[:, 0:1] - st * b_q[:, 1:2]
     uy = st * b_q[:, 0:1] + ct * b_q[:, 1:2]
     uz = b_q[:, 2:3]
