@@ -18,7 +18,7 @@ import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
-from functools import partial
+from functools import cache, partial
 from pathlib import Path
 
 import cv2
@@ -243,8 +243,9 @@ def run_protocol(
         for q in fold.queries:
             vd = next(v for v in corpus.visits if (v.place, v.visit) == q)
             headings = [float(h) for h, _ in vd.frames]
-            # the query's frames, read again only where a turn needs the whole image
-            images = [partial(_read, path) for _, path in vd.frames]
+            # the query's frames, read again only where a turn needs the whole image, and
+            # once for every run
+            images = [cache(partial(_read, path)) for _, path in vd.frames]
             known = None
             if visit_pairs is not None and min(map(len, match_ms.values())) >= timing_frames:
                 known = share(models, base, cols, visit_pairs.sweep(q, base))

@@ -176,6 +176,10 @@ class _TurnImages:
             self._made[key] = None if img is None else turn_image(img, self.hfov_deg)
         return self._made[key]
 
+    def pair(self, i: int, a: ImageSource, j: int, b: ImageSource):  # type: ignore[no-untyped-def]
+        """Frames i and j's turn images, each made only if `step_turn` asks for it."""
+        return (lambda: self.get(i, a), lambda: self.get(j, b))
+
     def keep_only(self, keys: set[int]) -> None:
         for k in [k for k in self._made if k not in keys]:
             del self._made[k]
@@ -217,7 +221,7 @@ def visit_headings(records: Sequence[SetRecord], hfov_deg: float) -> np.ndarray:
     made = _TurnImages(hfov_deg)
 
     def images(i: int, j: int):  # type: ignore[no-untyped-def]
-        return (lambda: made.get(i, records[i].image), lambda: made.get(j, records[j].image))
+        return made.pair(i, records[i].image, j, records[j].image)
 
     steps = np.diff(odo)
     measured = np.zeros(n - 1, bool)
@@ -261,7 +265,7 @@ class SweepTurns:
         else:
             p_i, p_feats, p_odometry, p_image, p_heading = self._prev
             step = odometry_deg - p_odometry
-            pair = self._images(p_i, p_image, i, image)
+            pair = self._made.pair(p_i, p_image, i, image)
             turn = step_turn(p_feats, feats, self.hfov_deg, step, pair)
             heading = p_heading + (step if turn is None else turn)
             f_i, f_feats, f_odometry, f_image = self._first
@@ -272,7 +276,7 @@ class SweepTurns:
                     f_feats,
                     self.hfov_deg,
                     closing,
-                    self._images(i, image, f_i, f_image),
+                    self._made.pair(i, image, f_i, f_image),
                     CLOSING_MAX_ERROR_DEG,
                 )
                 if back is not None:
@@ -281,9 +285,6 @@ class SweepTurns:
             self._made.keep_only({f_i, i})
         self._prev = (i, feats, odometry_deg, image, heading)
         return heading
-
-    def _images(self, i: int, a: ImageSource, j: int, b: ImageSource):  # type: ignore[no-untyped-def]
-        return (lambda: self._made.get(i, a), lambda: self._made.get(j, b))
 
 
 class VisitHeadingCache:
@@ -299,7 +300,11 @@ class VisitHeadingCache:
         self._items: OrderedDict[tuple[object, ...], np.ndarray] = OrderedDict()
 
     def get(self, records: Sequence[SetRecord], hfov_deg: float) -> np.ndarray:
-        key = (hfov_deg, *((r.heading_deg, _digest(r.descriptors)) for r in records))
+        # sets without their frames measure fewer steps: another entry
+        key = (
+            hfov_deg,
+            *((r.heading_deg, r.image is not None, _digest(r.descriptors)) for r in records),
+        )
         hit = self._items.get(key)
         if hit is not None:
             self._items.move_to_end(key)
