@@ -351,13 +351,20 @@ def nearest_taught(corpus: Corpus, fold: Fold, q: tuple[str, str], answer: str |
         if v.truth and "world_x_m" in v.truth
     }
     if q not in pos:
-        return {"nearest_own_m": None, "nearest_answer_m": None}
+        return {"nearest_own_m": None, "nearest_answer_m": None, "nearest_place": None}
 
     def nearest(place: str | None) -> float | None:
         d = [math.dist(pos[q], pos[k]) for k in fold.db if k[0] == place and k in pos]
         return round(min(d), 3) if d else None
 
-    return {"nearest_own_m": nearest(q[0]), "nearest_answer_m": nearest(answer)}
+    taught = [(math.dist(pos[q], pos[k]), k[0]) for k in fold.db if k in pos]
+    return {
+        "nearest_own_m": nearest(q[0]),
+        "nearest_answer_m": nearest(answer),
+        # the place of the nearest stored visit: what a robot that knew exactly where it
+        # stood would answer by position alone
+        "nearest_place": min(taught)[1] if taught else None,
+    }
 
 
 def summarise(results: list[dict], corpus: Corpus, db_keypoints: int) -> dict:
@@ -380,6 +387,7 @@ def summarise(results: list[dict], corpus: Corpus, db_keypoints: int) -> dict:
         and r["nearest_own_m"] is not None
         and r["nearest_answer_m"] <= r["nearest_own_m"]
     ]
+    placed = [r for r in results if r.get("nearest_place") is not None]
     return {
         "queries": n,
         "top1": sum(r["correct"] for r in results),
@@ -394,6 +402,11 @@ def summarise(results: list[dict], corpus: Corpus, db_keypoints: int) -> dict:
         "heading_error_at_decision_median_deg": statistics.median(derr) if derr else None,
         # top-1 mistakes naming a place taught at least as near as the query's own
         "wrong_answer_taught_nearer": len(nearer),
+        # a reference, not ours: how many queries the place taught nearest to them names
+        # (how far labels follow position on this dataset)
+        "nearest_place_top1": sum(r["nearest_place"] == r["place"] for r in placed)
+        if placed
+        else None,
         "db_keypoints": db_keypoints,
         "extract_ms_per_frame": corpus.extract_ms,
         "match_ms_per_frame": None,

@@ -23,6 +23,7 @@ def summary_rows(result: dict) -> list[list[str]]:
                     run["protocol"],
                     "pruned" if run["pruned"] else "unpruned",
                     f"{s['top1']}/{s['queries']}",
+                    _count(s.get("nearest_place_top1"), s["queries"]),
                     f"{s.get('wrong_answer_taught_nearer', '-')}",
                     f"{s['confident_right']}",
                     f"{s['confident_wrong']}",
@@ -43,6 +44,7 @@ HEADER = [
     "protocol",
     "db",
     "top-1",
+    "nearest taught (reference)",
     "wrong, taught nearer",
     "conf. right",
     "conf. wrong",
@@ -54,6 +56,10 @@ HEADER = [
     "extract ms",
     "per frame ms",
 ]
+
+
+def _count(v: int | None, n: int) -> str:
+    return "-" if v is None else f"{v}/{n}"
 
 
 def _fmt(v: float | None) -> str:

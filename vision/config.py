@@ -117,6 +117,11 @@ class VisionConfig(BaseModel):
     votes: VoteConfig = VoteConfig()
     decide: DecideConfig = DecideConfig()
 
+    @property
+    def measures_turns(self) -> bool:
+        """Whether headings come from turns measured between frames (vision.turns)."""
+        return self.score.model == "votes" and self.votes.visual_turns
+
 
 def _thesis() -> VisionConfig:
     return VisionConfig(name="thesis")

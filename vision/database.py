@@ -48,6 +48,16 @@ MIGRATIONS: tuple[str, ...] = (
         set_id INTEGER PRIMARY KEY REFERENCES sets(id) ON DELETE CASCADE,
         encoding TEXT NOT NULL, data BLOB NOT NULL);
     """,
+    # each visit's headings measured from its frames (vision.turns) when it is written, so
+    # a worker does not measure every visit again when it loads the database
+    """
+    CREATE TABLE measured_headings (
+        visit_id INTEGER NOT NULL REFERENCES visits(id) ON DELETE CASCADE,
+        hfov_deg REAL NOT NULL,
+        method INTEGER NOT NULL,
+        headings BLOB NOT NULL,
+        PRIMARY KEY (visit_id, hfov_deg, method));
+    """,
 )
 SCHEMA_VERSION = len(MIGRATIONS)
 
@@ -84,6 +94,18 @@ class SetRecord:
     height: int = 480
     # loads the set's frame (BGR) when a turn cannot be measured from its keypoints
     image: Callable[[], np.ndarray | None] | None = field(default=None, compare=False, repr=False)
+    # the heading measured from the visit's frames (vision.turns), where the database holds
+    # it for the field of view the sets were read for
+    measured_heading_deg: float | None = None
+
+
+@dataclass(frozen=True)
+class MeasuredHeadings:
+    """A visit's set headings (heading order) measured with vision.turns `method`."""
+
+    hfov_deg: float
+    method: int
+    headings: np.ndarray
 
 
 @dataclass(frozen=True)
@@ -96,6 +118,7 @@ class PreparedVisit:
     frames: list[bytes]
     features: list[Features]
     keep: list[np.ndarray]
+    measured: MeasuredHeadings | None = None
 
 
 def frame_encoding(data: bytes) -> str:
@@ -123,7 +146,42 @@ def prepare_visit(
     keep = keep_masks(
         [f.descriptors for f in feats], headings, config.match.threshold, config.score.step_deg
     )
-    return PreparedVisit(place, visit, headings, [d for _, d in frames], feats, keep)
+    data = [d for _, d in frames]
+    measured = measure_headings(place, visit, headings, data, feats, keep, config)
+    return PreparedVisit(place, visit, headings, data, feats, keep, measured)
+
+
+def measure_headings(
+    place: str,
+    visit: str,
+    headings: Sequence[float],
+    frames: Sequence[bytes],
+    feats: Sequence[Features],
+    keep: Sequence[np.ndarray],
+    config: VisionConfig,
+) -> MeasuredHeadings | None:
+    """The visit's headings measured between its frames, where `config` uses them."""
+    if not config.measures_turns:
+        return None
+    from vision import turns
+
+    order = np.argsort(headings)
+    records = [
+        SetRecord(
+            place,
+            visit,
+            float(headings[i]),
+            feats[i].keypoints,
+            feats[i].descriptors,
+            keep[i],
+            feats[i].width,
+            feats[i].height,
+            partial(decode, frames[i], f"{place}/{visit} heading {headings[i]:g}"),
+        )
+        for i in order
+    ]
+    hfov = config.votes.hfov_deg
+    return MeasuredHeadings(hfov, turns.METHOD, turns.visit_headings(records, hfov))
 
 
 class KeypointDB:
@@ -234,12 +292,20 @@ class KeypointDB:
             c.execute("INSERT INTO frames VALUES (?, ?, ?)", (set_id, frame_encoding(data), data))
             total += len(f)
             kept += int(keep.sum())
+        if pv.measured is not None:
+            self._store_measured(visit_id, pv.measured)
         return VisitInfo(
             place=pv.place,
             visit=pv.visit,
             sets=len(pv.headings),
             keypoints=total,
             keypoints_pruned=kept,
+        )
+
+    def _store_measured(self, visit_id: int, m: MeasuredHeadings) -> None:
+        self._conn.execute(
+            "INSERT OR REPLACE INTO measured_headings VALUES (?, ?, ?, ?)",
+            (visit_id, m.hfov_deg, m.method, np.asarray(m.headings, np.float64).tobytes()),
         )
 
     def prune(self, threshold: float = 0.35, step_deg: float = 10.0) -> DbStats:
@@ -261,10 +327,15 @@ class KeypointDB:
         return self.stats()
 
     def reextract(self, config: VisionConfig) -> DbStats:
-        """Re-extract every set from its stored frame with `config` (one transaction)."""
+        """Re-extract every set from its stored frame with `config`, and measure each
+        visit's headings again (one transaction)."""
         with self._tx():
-            visits = self._conn.execute("SELECT id FROM visits").fetchall()
-            for (visit_id,) in visits:
+            # measured from the old keypoints
+            self._conn.execute("DELETE FROM measured_headings")
+            visits = self._conn.execute(
+                "SELECT v.id, p.name, v.name FROM visits v JOIN places p ON p.id=v.place_id"
+            ).fetchall()
+            for visit_id, place, visit in visits:
                 rows = self._conn.execute(
                     "SELECT s.id, s.heading_deg, f.data FROM sets s JOIN frames f ON f.set_id=s.id"
                     " WHERE s.visit_id=? ORDER BY s.heading_deg",
@@ -277,6 +348,17 @@ class KeypointDB:
                     config.match.threshold,
                     config.score.step_deg,
                 )
+                measured = measure_headings(
+                    place,
+                    visit,
+                    [r[1] for r in rows],
+                    [bytes(r[2]) for r in rows],
+                    feats,
+                    masks,
+                    config,
+                )
+                if measured is not None:
+                    self._store_measured(visit_id, measured)
                 for r, f, m in zip(rows, feats, masks, strict=True):
                     self._conn.execute(
                         "UPDATE sets SET n_keypoints=?, n_kept=?, keypoints=?, descriptors=?,"
@@ -313,27 +395,51 @@ class KeypointDB:
         row = self._conn.execute("SELECT value FROM meta WHERE key='extract_config'").fetchone()
         return None if row is None else ExtractConfig.model_validate_json(row[0])
 
-    def sets(self) -> list[SetRecord]:
+    def sets(self, hfov_deg: float | None = None) -> list[SetRecord]:
+        """Every set in (place, visit, heading) order; with `hfov_deg`, each carries the
+        heading measured for that field of view where the database holds it (measured by
+        this program's vision.turns METHOD, for every set of the visit)."""
         rows = self._conn.execute(
             "SELECT p.name, v.name, s.heading_deg, s.keypoints, s.descriptors, s.keep,"
-            " s.width, s.height, s.id"
+            " s.width, s.height, s.id, s.visit_id"
             " FROM sets s JOIN visits v ON v.id=s.visit_id JOIN places p ON p.id=v.place_id"
             " ORDER BY p.name, v.name, s.heading_deg"
         ).fetchall()
-        return [
-            SetRecord(
-                r[0],
-                r[1],
-                float(r[2]),
-                np.frombuffer(r[3], np.float32).reshape(-1, 6),
-                np.frombuffer(r[4], np.uint8).reshape(-1, 128),
-                np.frombuffer(r[5], np.uint8).astype(bool),
-                int(r[6]),
-                int(r[7]),
-                partial(self._set_image, int(r[8])),
+        measured = {} if hfov_deg is None else self._measured(hfov_deg)
+        sizes: dict[int, int] = {}
+        for r in rows:
+            sizes[r[9]] = sizes.get(r[9], 0) + 1
+        nth: dict[int, int] = {}
+        out = []
+        for r in rows:
+            k = nth[r[9]] = nth.get(r[9], -1) + 1
+            m = measured.get(r[9])
+            out.append(
+                SetRecord(
+                    r[0],
+                    r[1],
+                    float(r[2]),
+                    np.frombuffer(r[3], np.float32).reshape(-1, 6),
+                    np.frombuffer(r[4], np.uint8).reshape(-1, 128),
+                    np.frombuffer(r[5], np.uint8).astype(bool),
+                    int(r[6]),
+                    int(r[7]),
+                    partial(self._set_image, int(r[8])),
+                    None if m is None or m.size != sizes[r[9]] else float(m[k]),
+                )
             )
-            for r in rows
-        ]
+        return out
+
+    def _measured(self, hfov_deg: float) -> dict[int, np.ndarray]:
+        from vision.turns import METHOD
+
+        return {
+            r[0]: np.frombuffer(r[1], np.float64)
+            for r in self._conn.execute(
+                "SELECT visit_id, headings FROM measured_headings WHERE hfov_deg=? AND method=?",
+                (hfov_deg, METHOD),
+            )
+        }
 
     def _set_image(self, set_id: int) -> np.ndarray | None:
         """A set's stored frame, decoded (None if the database no longer holds it)."""

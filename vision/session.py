@@ -58,7 +58,9 @@ def load_model(db: KeypointDB, config: VisionConfig) -> Model:
             f"{config.name!r} extracts with {config.extract.model_dump()}: "
             "run `offload db reextract` or pick the matching configuration"
         )
-    return build_model(db.sets(), config)
+    # the headings measured when each visit was written, where they were
+    hfov = config.votes.hfov_deg if config.measures_turns else None
+    return build_model(db.sets(hfov), config)
 
 
 def build_model(records: Sequence[SetRecord], config: VisionConfig) -> Model:
@@ -91,7 +93,7 @@ def build_model(records: Sequence[SetRecord], config: VisionConfig) -> Model:
         set_k.append(d.shape[0])
         set_size.append((r.width, r.height))
     desc = unit_descriptors(np.concatenate(descs)) if descs else np.zeros((0, 128), np.float32)
-    if _measures_turns(config):
+    if config.measures_turns:
         set_heading = _measured_headings(records, config.votes.hfov_deg)
     model = Model(
         places=places,
@@ -110,19 +112,20 @@ def build_model(records: Sequence[SetRecord], config: VisionConfig) -> Model:
     return model
 
 
-def _measures_turns(config: VisionConfig) -> bool:
-    """Whether headings come from turns measured between frames (vision.turns)."""
-    return config.score.model == "votes" and config.votes.visual_turns
-
-
 def _measured_headings(records: Sequence[SetRecord], hfov_deg: float) -> list[float]:
     """Each set's heading with the turns measured between neighbouring sets of its
-    visit (vision.turns); `records` are in (place, visit, heading) order."""
+    visit (vision.turns): as the database stored them, else measured now; `records` are in
+    (place, visit, heading) order."""
     from vision.turns import CACHE
 
     out: list[float] = []
-    for _, visit in groupby(records, key=lambda r: (r.place, r.visit)):
-        out.extend(CACHE.get(list(visit), hfov_deg).tolist())
+    for _, group in groupby(records, key=lambda r: (r.place, r.visit)):
+        visit = list(group)
+        stored = [r.measured_heading_deg for r in visit]
+        if all(h is not None for h in stored):
+            out.extend(stored)  # type: ignore[arg-type]
+        else:
+            out.extend(CACHE.get(visit, hfov_deg).tolist())
     return out
 
 
@@ -177,7 +180,7 @@ class Sweep:
         self.scorer = make_scorer(self.model, self.config)
         self._timings: dict[str, float] = {}
         self._turns = None
-        if _measures_turns(self.config):
+        if self.config.measures_turns:
             from vision.turns import SweepTurns
 
             self._turns = SweepTurns(self.config.votes.hfov_deg)

@@ -41,6 +41,9 @@ MAX_ELEVATION_CHANGE_DEG = 1.0
 CLOSING_MAX_ERROR_DEG = 25.0  # a sweep's drift: 0.3 deg a step for the simulated robot
 MIN_RESPONSE = 0.2  # phase correlation's peak: below it a bare wall's shift is a guess
 TURN_IMAGE_WIDTH = 320  # larger frames are halved first: the shift is found to 0.05 px
+# The version of how a visit's headings are measured: a database stores them with it when
+# a visit is written (vision.database), and headings of another version are measured again
+METHOD = 1
 
 # A frame's image, or what loads it when it is needed (a stored set's is in the database)
 ImageSource = np.ndarray | Callable[[], np.ndarray | None] | None

@@ -26,14 +26,14 @@ def test_distances_to_the_nearest_stored_visit_of_each_place():
     corpus = _corpus(visits)
     fold = Fold("kitchen/q", [("kitchen", "a"), ("kitchen", "b"), ("dining", "c")], [])
     got = nearest_taught(corpus, fold, ("kitchen", "q"), "dining")
-    assert {"nearest_own_m": 2.0, "nearest_answer_m": 1.0} == got
+    assert {"nearest_own_m": 2.0, "nearest_answer_m": 1.0, "nearest_place": "dining"} == got
 
 
 def test_without_positions_there_is_no_distance():
     visits = [_visit("kitchen", "q", 0.0, None), _visit("kitchen", "a", 2.0)]
     fold = Fold("kitchen/q", [("kitchen", "a")], [])
     got = nearest_taught(_corpus(visits), fold, ("kitchen", "q"), "kitchen")
-    assert {"nearest_own_m": None, "nearest_answer_m": None} == got
+    assert {"nearest_own_m": None, "nearest_answer_m": None, "nearest_place": None} == got
 
 
 def _result(correct: bool, own: float | None, answer: float | None) -> dict:
@@ -57,3 +57,23 @@ def test_summary_counts_wrong_answers_taught_nearer():
         _result(False, None, None),
     ]
     assert 2 == summarise(results, _corpus([]), 0)["wrong_answer_taught_nearer"]
+
+
+def test_the_nearest_taught_place_is_reported_and_counted():
+    """The query at x = 0 stands nearest to dining's visit (1 m), not its own (2 m): the
+    reference names dining; a query whose own place is nearest counts."""
+    visits = [
+        _visit("kitchen", "q", 0.0),
+        _visit("kitchen", "a", 2.0),
+        _visit("dining", "c", 0.6, 0.8),
+    ]
+    fold = Fold("kitchen/q", [("kitchen", "a"), ("dining", "c")], [])
+    got = nearest_taught(_corpus(visits), fold, ("kitchen", "q"), "kitchen")
+    assert "dining" == got["nearest_place"]
+    results = [
+        {**_result(True, 2.0, 2.0), "place": "kitchen", "nearest_place": "dining"},
+        {**_result(True, 1.0, 1.0), "place": "hall", "nearest_place": "hall"},
+        {**_result(False, 1.0, 3.0), "place": "attic", "nearest_place": "attic"},
+    ]
+    assert 2 == summarise(results, _corpus([]), 0)["nearest_place_top1"]
+    assert summarise([_result(True, None, None)], _corpus([]), 0)["nearest_place_top1"] is None

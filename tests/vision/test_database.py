@@ -3,6 +3,7 @@
 import shutil
 import sqlite3
 
+import numpy as np
 import pytest
 
 from offload.cli import main as offload
@@ -151,3 +152,22 @@ def test_prune_reports_fewer_keypoints(tmp_path, dataset, capsys):
     with KeypointDB(db) as kdb:
         s = kdb.prune()
     assert 0 < s.keypoints_pruned < s.keypoints
+
+
+def test_a_version_1_file_is_migrated_and_its_visits_measured_on_load(tmp_path, panos):
+    """A file written before measured headings were stored (schema 1) gains their table;
+    its visits carry none and are measured when loaded."""
+    from vision.session import load_model
+
+    path = tmp_path / "k.sqlite"
+    with KeypointDB(path) as db:
+        db.add_visit("room0", "A", sweep_frames(panos["room0"]))
+        measured = load_model(db, preset("default")).set_heading
+    with sqlite3.connect(path) as c:
+        c.execute("DROP TABLE measured_headings")
+        c.execute("PRAGMA user_version = 1")
+    with KeypointDB(path) as db:
+        with sqlite3.connect(path) as c:
+            assert SCHEMA_VERSION == c.execute("PRAGMA user_version").fetchone()[0]
+        assert all(r.measured_heading_deg is None for r in db.sets(48.8))
+        assert np.allclose(load_model(db, preset("default")).set_heading, measured, atol=1e-6)

@@ -192,3 +192,44 @@ def test_a_reloaded_database_does_not_measure_its_visits_again(tmp_path, panos):
     assert again is not first
     assert np.abs(again - _drifting(seed=6)).max() < 1.0
     db.close()
+
+
+def _stored_headings(db, hfov=HFOV_DEG):
+    return [r.measured_heading_deg for r in db.sets(hfov)]
+
+
+def test_a_written_visit_keeps_the_headings_measured_from_its_frames(tmp_path, panos):
+    """A visit's headings are measured once, when it is written, and loading reads them (a
+    worker starting on a database of hundreds of visits does not measure them all again):
+    for the field of view and the method they were measured with; a visit written again or
+    re-extracted is measured anew."""
+    true = _drifting(seed=2)
+    with KeypointDB(tmp_path / "k.sqlite") as db:
+        db.add_visit("room2", "A", _frames(panos["room2"], true), CFG)
+        stored = np.asarray(_stored_headings(db), np.float64)
+        assert np.abs(stored - visit_headings(db.sets(), HFOV_DEG)).max() < 1e-6
+        assert np.abs(stored - true).max() < 1.0
+        assert [None] * 36 == _stored_headings(db, HFOV_DEG + 10.0)
+        assert [None] * 36 == [r.measured_heading_deg for r in db.sets()]
+        # loading takes what is stored: headings altered in the file come back altered
+        with db._conn as c:
+            c.execute("UPDATE measured_headings SET headings=?", ((stored + 1.0).tobytes(),))
+        assert np.allclose(Localiser(db, CFG).model.set_heading, stored + 1.0)
+        # headings measured by another version of vision.turns are measured again
+        with db._conn as c:
+            c.execute("UPDATE measured_headings SET method=method + 1")
+        assert np.abs(Localiser(db, CFG).model.set_heading - stored).max() < 1e-6
+        other = _drifting(seed=8)
+        db.add_visit("room2", "A", _frames(panos["room2"], other), CFG, replace=True)
+        assert np.abs(np.asarray(_stored_headings(db)) - other).max() < 1.0
+        assert 1 == db._conn.execute("SELECT count(*) FROM measured_headings").fetchone()[0]
+        db.reextract(CFG)
+        again = np.asarray(_stored_headings(db), np.float64)
+        assert np.abs(again - other).max() < 1.0
+
+
+def test_a_thesis_database_stores_no_measured_headings(tmp_path, panos):
+    """The thesis model takes the odometry's headings: nothing is measured or stored."""
+    with KeypointDB(tmp_path / "k.sqlite") as db:
+        db.add_visit("room2", "A", _frames(panos["room2"], _drifting()), preset("thesis"))
+        assert 0 == db._conn.execute("SELECT count(*) FROM measured_headings").fetchone()[0]
