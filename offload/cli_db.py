@@ -81,6 +81,7 @@ def _print_stats(stats, as_json: bool) -> None:  # type: ignore[no-untyped-def]
         )
     ratio = stats.keypoints / stats.keypoints_pruned if stats.keypoints_pruned else float("nan")
     t.add_row("pruning ratio", f"{ratio:.2f}x")
+    t.add_row("visits with stored headings", f"{stats.visits_measured:,} of {stats.visits:,}")
     Console().print(t)
 
 

@@ -69,6 +69,9 @@ class DbStats(BaseModel):
     keypoints: int
     keypoints_pruned: int
     bytes: int
+    # visits whose headings this program measured when they were written (the rest are
+    # measured at every load: `offload db reextract` stores them)
+    visits_measured: int = 0
     extract_config: dict[str, object] | None = None
 
 
@@ -458,6 +461,8 @@ class KeypointDB:
         return bytes(row[0])
 
     def stats(self) -> DbStats:
+        from vision.turns import METHOD
+
         c = self._conn
         one = lambda sql: c.execute(sql).fetchone()[0] or 0  # noqa: E731
         cfg = self.extract_config()
@@ -469,6 +474,9 @@ class KeypointDB:
             keypoints=one("SELECT sum(n_keypoints) FROM sets"),
             keypoints_pruned=one("SELECT sum(n_kept) FROM sets"),
             bytes=size,
+            visits_measured=one(
+                f"SELECT count(DISTINCT visit_id) FROM measured_headings WHERE method={METHOD:d}"
+            ),
             extract_config=None if cfg is None else cfg.model_dump(),
         )
 

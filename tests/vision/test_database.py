@@ -170,4 +170,5 @@ def test_a_version_1_file_is_migrated_and_its_visits_measured_on_load(tmp_path, 
         with sqlite3.connect(path) as c:
             assert SCHEMA_VERSION == c.execute("PRAGMA user_version").fetchone()[0]
         assert all(r.measured_heading_deg is None for r in db.sets(48.8))
+        assert (1, 0) == (db.stats().visits, db.stats().visits_measured)
         assert np.allclose(load_model(db, preset("default")).set_heading, measured, atol=1e-6)

@@ -207,6 +207,7 @@ def test_a_written_visit_keeps_the_headings_measured_from_its_frames(tmp_path, p
     with KeypointDB(tmp_path / "k.sqlite") as db:
         db.add_visit("room2", "A", _frames(panos["room2"], true), CFG)
         stored = np.asarray(_stored_headings(db), np.float64)
+        assert 1 == db.stats().visits_measured
         assert np.abs(stored - visit_headings(db.sets(), HFOV_DEG)).max() < 1e-6
         assert np.abs(stored - true).max() < 1.0
         assert [None] * 36 == _stored_headings(db, HFOV_DEG + 10.0)
