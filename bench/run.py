@@ -1,7 +1,8 @@
 """`make bench`: the benchmarks, results as JSON (bench/results/*.json) and tables.
 
-1. Place recognition on ZInD's real panoramas (leave-one-visit-out; `thesis` and
-   `default`, unpruned and pruned), where ../shared/data/zind exists.
+1. Place recognition on ZInD's real panoramas (leave-one-visit-out, and leave-one-place-out:
+   a robot in a place never taught; `thesis` and `default`, unpruned and pruned), where
+   ../shared/data/zind exists.
 2. The thesis's experiments on thesis-like 4-visit renders of ZInD (k-fold over visits
    A-D, robustness on the later visit E), where ZInD exists.
 3. The same as 1 on the embedded demo world (always).
@@ -100,12 +101,12 @@ def main(argv: list[str] | None = None) -> int:
     phases = Phases()
     world = zind_world(phases)
     if world is not None and not thesis_only:
-        bench(phases, dataset(phases, world, "zind", "real"), "zind-real", ["loo"])
+        bench(phases, dataset(phases, world, "zind", "real"), "zind-real", ["loo", "lopo"])
     if world is not None:
         ds = dataset(phases, world, "zind", "thesis")
         bench(phases, ds, "zind-thesis", ["kfold", "robustness"])
     if not thesis_only:
-        bench(phases, dataset(phases, "demo", "demo", "real"), "demo-real", ["loo"])
+        bench(phases, dataset(phases, "demo", "demo", "real"), "demo-real", ["loo", "lopo"])
         for module in ("bench.parallax", "bench.offload_bench"):
             phases.run(
                 module, lambda m=module: subprocess.run([sys.executable, "-m", m], check=True)

@@ -18,7 +18,8 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     b.add_argument(
         "--protocol",
         default="loo",
-        help="comma-separated: loo (leave-one-visit-out), kfold, robustness",
+        help="comma-separated: loo (leave-one-visit-out), lopo (leave-one-place-out: "
+        "every place's visits with the place untaught), kfold, robustness",
     )
     b.add_argument("--db", choices=("both", "unpruned", "pruned"), default="both")
     b.add_argument("--json", type=Path, help="write the full results as JSON here")

@@ -163,6 +163,15 @@ def folds(visits: Sequence[VisitDir], protocol: str) -> list[Fold]:
             for v in vs:
                 out.append(Fold(f"{p}/{v}", [k for k in keys if k != (p, v)], [(p, v)]))
         return out
+    if protocol == "lopo":
+        # every visit of a place against the others' visits: the place was never taught,
+        # so the right answer is no confident one
+        if len(by_place) < 2:
+            raise DatasetError("lopo needs two or more places")
+        return [
+            Fold(p, [k for k in keys if k[0] != p], [(p, v) for v in vs])
+            for p, vs in sorted(by_place.items())
+        ]
     names = sorted({v for _, v in keys})
     if protocol == "kfold":
         later = names[-1] if len(names) > 4 else None  # A-D fold, E is the later visit
@@ -178,7 +187,7 @@ def folds(visits: Sequence[VisitDir], protocol: str) -> list[Fold]:
             raise DatasetError("robustness needs a later visit beside the k-fold visits")
         later = names[-1]
         return [Fold(later, [k for k in keys if k[1] != later], [k for k in keys if k[1] == later])]
-    raise ValueError(f"unknown protocol {protocol!r}: expected loo, kfold or robustness")
+    raise ValueError(f"unknown protocol {protocol!r}: expected loo, lopo, kfold or robustness")
 
 
 def _frame_row(d, h: float, sweep: Sweep) -> dict:  # type: ignore[no-untyped-def]

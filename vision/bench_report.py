@@ -17,14 +17,17 @@ def summary_rows(result: dict) -> list[list[str]]:
     for cfg in result["configs"]:
         for run in cfg["runs"]:
             s = run["summary"]
+            # lopo: the query's place is not in the database, so no answer is right but
+            # "unknown"; a confident one is a false alarm
+            untaught = run["protocol"] == "lopo"
             rows.append(
                 [
                     cfg["config"],
                     run["protocol"],
                     "pruned" if run["pruned"] else "unpruned",
-                    f"{s['top1']}/{s['queries']}",
-                    _count(s.get("nearest_place_top1"), s["queries"]),
-                    f"{s.get('wrong_answer_taught_nearer', '-')}",
+                    "-" if untaught else f"{s['top1']}/{s['queries']}",
+                    "-" if untaught else _count(s.get("nearest_place_top1"), s["queries"]),
+                    "-" if untaught else f"{s.get('wrong_answer_taught_nearer', '-')}",
                     f"{s['confident_right']}",
                     f"{s['confident_wrong']}",
                     f"{s['unknown']}",

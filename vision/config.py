@@ -106,6 +106,13 @@ class DecideConfig(BaseModel):
     max_ratio: float = Field(0.6, gt=0, le=1.0, description="safe when next-best/best below")
     min_frames: int = Field(1, ge=1)
     min_best_score: float = Field(0.0, ge=0)
+    min_agreement: float = Field(
+        0.0,
+        ge=0,
+        le=1,
+        description="votes (planar): safe only when this fraction of the best visit's "
+        "matches agree on its turn and translation direction (vision.votes agreement)",
+    )
 
 
 class VisionConfig(BaseModel):
@@ -127,6 +134,9 @@ def _thesis() -> VisionConfig:
     return VisionConfig(name="thesis")
 
 
+AGREEMENT = 0.6
+
+
 def _default() -> VisionConfig:
     return VisionConfig(
         name="default",
@@ -142,7 +152,11 @@ def _default() -> VisionConfig:
         # chosen on the odd-numbered ZInD rooms with margin, reported on the even ones
         # (docs/bench.md): the loosest rule without a confident mistake there was ratio
         # < 0.35 at >= 20 votes.
-        decide=DecideConfig(max_ratio=0.3, min_frames=2, min_best_score=30.0),
+        # and most of the named visit's matches agreeing on one geometry: matches to an
+        # untaught room's look-alike agree by chance (docs/bench.md "Untaught places")
+        decide=DecideConfig(
+            max_ratio=0.3, min_frames=2, min_best_score=30.0, min_agreement=AGREEMENT
+        ),
     )
 
 

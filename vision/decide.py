@@ -7,6 +7,7 @@ would act on).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Literal
 
 from pydantic import BaseModel, ConfigDict
@@ -38,6 +39,11 @@ def confidence_of(ratio: float | None) -> float:
     return 0.0 if ratio is None else max(0.0, min(1.0, 1.0 - ratio))
 
 
+def _agreement(agreement: Callable[[], float | None] | None) -> float:
+    value = agreement() if agreement is not None else None
+    return 0.0 if value is None else value
+
+
 def decide(
     scores: dict[str, float],
     frame_count: int,
@@ -45,8 +51,11 @@ def decide(
     final: bool = False,
     heading_deg: float | None = None,
     timings_ms: dict[str, float] | None = None,
+    agreement: Callable[[], float | None] | None = None,
 ) -> Decision:
-    """Apply the decision rule to the cumulative scores after `frame_count` frames."""
+    """Apply the decision rule to the cumulative scores after `frame_count` frames;
+    `agreement` gives the scorer's (vision.votes), asked only where the rule sets
+    min_agreement and the rest of it holds (it looks at every match of the best visit)."""
     order = ranking(scores)
     ratio = next_best_ratio(scores)
     best = order[0] if order and ratio is not None else None
@@ -56,6 +65,7 @@ def decide(
         and ratio is not None
         and ratio < rule.max_ratio
         and scores[best] >= rule.min_best_score
+        and (rule.min_agreement <= 0 or _agreement(agreement) >= rule.min_agreement)
     )
     status: Status = "confident" if safe else ("unknown" if final else "not_yet")
     return Decision(

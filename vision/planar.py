@@ -59,14 +59,22 @@ def _phi(nx, ny, flip):  # type: ignore[no-untyped-def]
     return np.arctan2(nx, -ny) + np.where(flip, math.pi, 0.0)
 
 
-def votes(b_q: np.ndarray, b_s: np.ndarray, rot_tol_deg: float, min_sin_el: float = 0.05):
-    """(theta_bin, phi_bin or -1 for 'every phi') index arrays of the votes of N matches."""
+def votes(
+    b_q: np.ndarray,
+    b_s: np.ndarray,
+    rot_tol_deg: float,
+    min_sin_el: float = 0.05,
+    theta_bins: np.ndarray | None = None,
+):
+    """(theta_bin, phi_bin or -1 for 'every phi', match) index arrays of the votes of N
+    matches, at every turn or only at `theta_bins`."""
     n = b_q.shape[0]
     if n == 0:
         return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.int64)
     # float32: (N, 180) arrays at half the memory traffic; the bins are 2 x 10 deg wide
     b_q, b_s = b_q.astype(np.float32), b_s.astype(np.float32)
-    ct, st = _COS_THETA[None, :], _SIN_THETA[None, :]
+    bins = np.arange(THETA_BINS) if theta_bins is None else np.asarray(theta_bins, np.int64)
+    ct, st = _COS_THETA[None, bins], _SIN_THETA[None, bins]
     ux = ct * b_q[:, 0:1] - st * b_q[:, 1:2]
     uy = st * b_q[:, 0:1] + ct * b_q[:, 1:2]
     uz = b_q[:, 2:3]
@@ -80,10 +88,22 @@ def votes(b_q: np.ndarray, b_s: np.ndarray, rot_tol_deg: float, min_sin_el: floa
     phi = _phi(nx[mi, ti], ny[mi, ti], flip[mi, ti])
     phi_bin = np.floor(np.mod(phi, 2 * math.pi) / (2 * math.pi) * PHI_BINS).astype(np.int64)
     ri, rti = np.nonzero(turn)
-    theta_bins = np.concatenate([ti, rti])
+    theta_out = bins[np.concatenate([ti, rti])]
     phi_bins = np.concatenate([phi_bin % PHI_BINS, np.full(rti.size, -1, np.int64)])
     match_idx = np.concatenate([mi, ri])
-    return theta_bins, phi_bins, match_idx
+    return theta_out, phi_bins, match_idx
+
+
+def agreeing(
+    b_q: np.ndarray, b_s: np.ndarray, theta_bin: int, phi_bin: int, rot_tol_deg: float, pw: int
+) -> np.ndarray:
+    """Which matches vote in the windowed cell (theta_bin, phi_bin) of PlanarAccumulator
+    (a pure turn at theta_bin, or a translation direction within pw bins of phi_bin)."""
+    _, pb, mi = votes(b_q, b_s, rot_tol_deg, theta_bins=np.array([theta_bin]))
+    dphi = np.abs((pb - phi_bin + PHI_BINS // 2) % PHI_BINS - PHI_BINS // 2)
+    ok = np.zeros(b_q.shape[0], bool)
+    ok[mi[(pb < 0) | (dphi <= pw)]] = True
+    return ok
 
 
 class PlanarAccumulator:
@@ -126,6 +146,12 @@ class PlanarAccumulator:
     def visit_scores(self) -> np.ndarray:
         self.windowed()
         return self._best.copy()
+
+    def peak(self, visit: int) -> tuple[int, int]:
+        """The (theta_bin, phi_bin) cell with the visit's most windowed votes."""
+        w = self.windowed()[visit]
+        t, p = np.unravel_index(int(np.argmax(w)), w.shape)
+        return int(t), int(p)
 
     def best_theta_deg(self, visit: int) -> float:
         """The turn with the most votes: the middle of the run of turns that all hold the

@@ -240,7 +240,13 @@ class Sweep:
         scores = {
             p: float(s) for p, s in zip(self.model.places, self.scorer.place_scores(), strict=True)
         }
-        d = decide(scores, self.frame_count, self.config.decide, final=final)
+        d = decide(
+            scores,
+            self.frame_count,
+            self.config.decide,
+            final=final,
+            agreement=getattr(self.scorer, "agreement", None),
+        )
         heading = self.scorer.heading_estimate(refine=final or d.status == "confident", fresh=final)
         timings = {**self._timings, "decide": (time.perf_counter() - t0) * 1e3}
         return d.model_copy(update={"heading_deg": heading, "timings_ms": timings})

@@ -309,6 +309,25 @@ class VoteScorer:
         visits = np.nonzero(self.model.visit_place == best_place)[0]
         return int(visits[np.argmax(vs[visits])])
 
+    def agreement(self) -> float | None:
+        """The fraction of the best visit's matches (every frame so far) that vote in its
+        best cell, the turn and translation direction it scores: near 1 where the place
+        is seen again, a fraction where matches to an untaught look-alike agree by
+        chance (planar geometry only; None before any match)."""
+        v = self.best_visit()
+        if self.planar is None or v is None:
+            return None
+        from vision.planar import agreeing
+
+        sel = [(q[vi == v], s[vi == v]) for vi, q, s in self.matches]
+        b_q = np.concatenate([q for q, _ in sel])
+        if not b_q.shape[0]:
+            return None
+        b_s = np.concatenate([s for _, s in sel])
+        t, p = self.planar.peak(v)
+        ok = agreeing(b_q, b_s, t, p, self.cfg.offset_window_deg, self.planar.pw)
+        return float(ok.mean())
+
     def heading_estimate(self, refine: bool = True, fresh: bool = False) -> float | None:
         """The latest frame's heading in the best visit's stored frame (degrees); with
         `refine` and `refine_heading`, on the exact two-view geometry (vision.planar), on

@@ -21,9 +21,28 @@ def test_kfold_folds_by_visit_name(dataset):
     assert [("A", 3), ("B", 3)] == [(f.name, len(f.queries)) for f in fs]
 
 
+def test_lopo_folds_leave_every_visit_of_a_place_out(dataset):
+    """Leave-one-place-out: one fold per place, all its visits the queries, none stored."""
+    fs = folds(scan(dataset), "lopo")
+    assert [(p, 2) for p in ("room0", "room1", "room2")] == [(f.name, len(f.queries)) for f in fs]
+    assert all(k[0] != f.name for f in fs for k in f.db)
+
+
+def test_a_robot_in_an_untaught_room_is_not_told_it_is_elsewhere(dataset):
+    """lopo on rooms that share nothing: `default` names no place with confidence (all six
+    queries end unknown); the table has no top-1 for it (no answer but unknown is right)."""
+    from vision.bench_report import summary_rows
+
+    result = run_benchmark(dataset, ("default",), ("lopo",), (True,))
+    s = result["configs"][0]["runs"][0]["summary"]
+    assert (6, 0, 6) == (s["queries"], s["confident_wrong"], s["unknown"])
+    row = summary_rows(result)[0][:9]
+    assert ["default", "lopo", "pruned", "-", "-", "-", "0", "0", "6"] == row
+
+
 def test_unknown_protocol_is_refused(dataset):
     """A misspelt protocol names the valid ones."""
-    with pytest.raises(ValueError, match="loo, kfold or robustness"):
+    with pytest.raises(ValueError, match="loo, lopo, kfold or robustness"):
         folds(scan(dataset), "lou")
 
 

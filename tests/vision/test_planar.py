@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from vision.planar import PlanarAccumulator, fit_counts, refine_turn, votes
+from vision.planar import PlanarAccumulator, agreeing, fit_counts, refine_turn, votes
 
 
 def _rz(deg: float) -> np.ndarray:
@@ -114,6 +114,24 @@ def test_votes_peak_at_the_true_turn_and_translation_direction():
     t, p = np.unravel_index(int(np.argmax(acc.windowed()[0])), acc.windowed()[0].shape)
     assert abs(t * 2.0 - 35.0) <= 2.0
     assert abs(p * 10.0 + 5.0 - 180.0) <= 10.0
+
+
+def test_the_matches_of_the_true_geometry_agree_and_random_ones_mostly_do_not():
+    """At the accumulator's peak, the matches of the scene agree (they vote there) and few
+    of the random ones do: the fraction a decision rule can ask for (vision.votes)."""
+    b_q, b_s, inl = _scene(35.0, (1.5, 0.0), outliers=0.3, seed=4)
+    acc = PlanarAccumulator(1, theta_window=0, phi_window=1)
+    tb, pb, mi = votes(b_q, b_s, 6.0)
+    acc.add(np.zeros(mi.size, np.int64), tb, pb, np.ones(mi.size, np.float32))
+    t, p = acc.peak(0)
+    ok = agreeing(b_q, b_s, t, p, 6.0, 1)
+    # (a match near the horizon fixes no translation direction: it agrees as a turn only)
+    assert ok[inl].mean() > 0.8
+    assert ok[~inl].mean() < 0.25
+    # the votes at one turn are those of every turn there
+    one = votes(b_q, b_s, 6.0, theta_bins=np.array([t]))
+    at_t = tb == t
+    assert sorted(zip(one[2], one[1], strict=True)) == sorted(zip(mi[at_t], pb[at_t], strict=True))
 
 
 def test_accumulator_keeps_the_windowed_votes_of_every_visit_up_to_date():
