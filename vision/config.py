@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from robotd.errors import ConfigError
 
@@ -123,6 +123,17 @@ class VisionConfig(BaseModel):
     score: ScoreConfig = ScoreConfig()
     votes: VoteConfig = VoteConfig()
     decide: DecideConfig = DecideConfig()
+
+    @model_validator(mode="after")
+    def _agreement_needs_planar_votes(self) -> VisionConfig:
+        if self.decide.min_agreement > 0 and not (
+            self.score.model == "votes" and self.votes.geometry == "planar"
+        ):
+            raise ValueError(
+                "decide.min_agreement needs score.model 'votes' with votes.geometry "
+                "'planar' (only their matches vote for one turn and translation direction)"
+            )
+        return self
 
     @property
     def measures_turns(self) -> bool:

@@ -265,9 +265,7 @@ class VoteScorer:
             from vision.planar import refine_turn
 
             voted = self.planar.best_theta_deg(v)
-            sel = [(q[vi == v], s[vi == v]) for vi, q, s in self.matches]
-            b_q = np.concatenate([q for q, _ in sel])
-            b_s = np.concatenate([s for _, s in sel])
+            b_q, b_s = self._visit_matches(v)
             # evenly spread over the sweep: the cost stays bounded as frames add matches
             every = -(-b_q.shape[0] // self.cfg.refine_max_matches)
             b_q, b_s = b_q[::every], b_s[::every]
@@ -280,6 +278,11 @@ class VoteScorer:
                 )
             self._refined[v] = (max(n, 1), voted if refined is None else refined)
         return self._refined[v][1]
+
+    def _visit_matches(self, v: int) -> tuple[np.ndarray, np.ndarray]:
+        """The query and stored rays of visit v's matches, every frame so far."""
+        sel = [(q[vi == v], s[vi == v]) for vi, q, s in self.matches]
+        return np.concatenate([q for q, _ in sel]), np.concatenate([s for _, s in sel])
 
     def _windowed(self) -> np.ndarray:
         """Votes within +- window of every offset bin (circular), per visit."""
@@ -319,11 +322,9 @@ class VoteScorer:
             return None
         from vision.planar import agreeing
 
-        sel = [(q[vi == v], s[vi == v]) for vi, q, s in self.matches]
-        b_q = np.concatenate([q for q, _ in sel])
+        b_q, b_s = self._visit_matches(v)
         if not b_q.shape[0]:
             return None
-        b_s = np.concatenate([s for _, s in sel])
         t, p = self.planar.peak(v)
         ok = agreeing(b_q, b_s, t, p, self.cfg.offset_window_deg, self.planar.pw)
         return float(ok.mean())

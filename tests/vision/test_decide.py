@@ -1,6 +1,9 @@
 """The decision rule after each frame: confident, not yet, or unknown at the end."""
 
-from vision.config import DecideConfig, preset
+import pytest
+from pydantic import ValidationError
+
+from vision.config import DecideConfig, VisionConfig, preset
 from vision.decide import decide
 
 RULE = DecideConfig(max_ratio=0.3, min_frames=2, min_best_score=30.0, min_agreement=0.6)
@@ -52,3 +55,10 @@ def test_a_sweep_that_ends_unsure_answers_unknown():
     d = decide({"kitchen": 100.0, "hall": 60.0}, 36, RULE, final=True, agreement=lambda: 0.9)
     assert ("unknown", "kitchen") == (d.status, d.best_place)
     assert decide({}, 36, RULE, final=True).best_place is None
+
+
+def test_agreement_is_refused_where_the_scorer_has_none():
+    """Only the planar votes say how a visit's matches agree: asking the thesis model
+    for it is an error naming the settings, not a localiser that is never sure."""
+    with pytest.raises(ValidationError, match=r"min_agreement needs score\.model 'votes'"):
+        VisionConfig(decide=DecideConfig(min_agreement=0.5))
