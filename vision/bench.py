@@ -26,7 +26,7 @@ import numpy as np
 
 from robotd.errors import DatasetError
 from vision.bench_pairs import VisitPairs, share
-from vision.config import ExtractConfig, VisionConfig
+from vision.config import VisionConfig
 from vision.database import SetRecord
 from vision.dataset import VisitDir, scan
 from vision.extract import Features, extract, extract_all
@@ -45,7 +45,6 @@ class Corpus:
     visits: list[VisitDir]
     features: dict[tuple[str, str], list[Features]]
     records: dict[tuple[str, str], list[SetRecord]]
-    extract_ms: float  # mean per frame, frames extracted one after another
 
 
 def load_corpus(
@@ -53,10 +52,9 @@ def load_corpus(
     config: VisionConfig,
     workers: int = 2,
     progress: Callable[[int, int], None] | None = None,
-    timed_frames: int = 36,
 ) -> Corpus:
     """Every visit of the dataset at `root`, extracted and pruned as `config` says."""
-    return load_corpora(root, [config], workers, progress, timed_frames)[0]
+    return load_corpora(root, [config], workers, progress)[0]
 
 
 def load_corpora(
@@ -64,30 +62,25 @@ def load_corpora(
     configs: Sequence[VisionConfig],
     workers: int = 2,
     progress: Callable[[int, int], None] | None = None,
-    timed_frames: int = 36,
 ) -> list[Corpus]:
     """A Corpus for each configuration (configurations that extract and prune alike share
     one). Each frame is read once and its keypoints detected once for every extraction
-    setting (vision.extract.extract_all), in `workers` threads; the first `timed_frames`
-    frames are extracted for each setting apart, one after another as a worker extracts
-    them: the per-frame time that matching time is compared with."""
+    setting (vision.extract.extract_all), in `workers` threads. (Extraction is timed
+    where matching is, frame by frame: `run_protocol`.)"""
     visits = scan(root, int(configs[0].score.step_deg))
     paths = [p for v in visits for _, p in v.frames]
     settings = list(dict.fromkeys(c.extract for c in configs))
-    n_timed = min(timed_frames, len(paths))
-    timed = {s: _extract_timed(paths[:n_timed], s) for s in settings}
-    rest: list[list[Features]] = []
+    feats: list[list[Features]] = []
     with ThreadPoolExecutor(workers) as pool:
-        for fs in pool.map(lambda p: extract_all(_read(p), settings), paths[n_timed:]):
-            rest.append(fs)
+        for fs in pool.map(lambda p: extract_all(_read(p), settings), paths):
+            feats.append(fs)
             if progress:
-                progress(n_timed + len(rest), len(paths))
+                progress(len(feats), len(paths))
     corpora: dict[tuple[object, ...], Corpus] = {}
     for c in configs:
         if _corpus_key(c) not in corpora:
             i = settings.index(c.extract)
-            feats, ms = timed[c.extract]
-            corpora[_corpus_key(c)] = _corpus(visits, feats + [fs[i] for fs in rest], c, ms)
+            corpora[_corpus_key(c)] = _corpus(visits, [fs[i] for fs in feats], c)
     return [corpora[_corpus_key(c)] for c in configs]
 
 
@@ -103,16 +96,7 @@ def _read(path: Path) -> np.ndarray:
     return img
 
 
-def _extract_timed(paths: Sequence[Path], setting: ExtractConfig) -> tuple[list[Features], float]:
-    """The frames' features and the mean ms per frame (read and extract)."""
-    t0 = time.perf_counter()
-    feats = [extract(_read(p), setting) for p in paths]
-    return feats, (time.perf_counter() - t0) * 1e3 / max(1, len(paths))
-
-
-def _corpus(
-    visits: list[VisitDir], feats: list[Features], config: VisionConfig, extract_ms: float
-) -> Corpus:
+def _corpus(visits: list[VisitDir], feats: list[Features], config: VisionConfig) -> Corpus:
     """The visits' features (in scan order) as stored sets, pruned as `config` says."""
     by_visit: dict[tuple[str, str], list[Features]] = {}
     frames = [(v, h) for v in visits for h, _ in v.frames]
@@ -140,7 +124,7 @@ def _corpus(
             )
             for (h, path), f, m in zip(v.frames, fs, masks, strict=True)
         ]
-    return Corpus(visits, by_visit, records, extract_ms)
+    return Corpus(visits, by_visit, records)
 
 
 @dataclass(frozen=True)
@@ -226,7 +210,9 @@ def run_protocol(
     timing_frames: int = 72,
 ) -> list[dict]:
     """One run per entry of `pruned`, in lockstep. Matching time is measured honestly on
-    the first `timing_frames` frames of each run, where each run matches on its own; after
+    the first `timing_frames` frames of each run, where each run matches on its own, each
+    frame read and extracted just before it is matched (the baseline it is compared with,
+    on the same frames at the same moment: the machine's load moves both alike); after
     them the runs share the work: the thesis model's pairs are found ahead for a whole
     query sweep (vision.bench_pairs), and a scorer that takes products gets each frame's
     products with the unpruned database, computed once and sliced for the pruned one."""
@@ -237,6 +223,7 @@ def run_protocol(
     results: dict[bool, list[dict]] = {p: [] for p in pruned}
     per_fold: dict[bool, list[dict]] = {p: [] for p in pruned}
     match_ms: dict[bool, list[float]] = {p: [] for p in pruned}
+    extract_ms: dict[bool, list[float]] = {p: [] for p in pruned}
     base_flag = min(pruned)  # the unpruned database holds every row of the pruned one
     protocol_folds = folds(corpus.visits, protocol)
     visit_pairs = None
@@ -264,6 +251,11 @@ def run_protocol(
                 shared = None
                 for p in pruned:
                     if len(match_ms[p]) < timing_frames:
+                        # read and extracted as a worker does (the features are those
+                        # extracted ahead: the same)
+                        t0 = time.perf_counter()
+                        extract(_read(vd.frames[i][1]), config.extract)
+                        extract_ms[p].append((time.perf_counter() - t0) * 1e3)
                         # decoded ahead, as a worker holds the frame it extracted
                         d = sweeps[p].add_features(f, h, image=images[i]())
                         # all a worker does with a frame after extracting it
@@ -295,9 +287,12 @@ def run_protocol(
         )
         summary = summarise(results[p], corpus, db_rows)
         summary["match_ms_per_frame"] = float(np.mean(match_ms[p])) if match_ms[p] else None
-        if summary["match_ms_per_frame"] is not None and corpus.extract_ms > 0:
+        summary["extract_ms_per_frame"] = float(np.mean(extract_ms[p])) if extract_ms[p] else None
+        if summary["match_ms_per_frame"] is not None and summary["extract_ms_per_frame"]:
             # the worker's per-frame time (extract + match + score) over extraction alone
-            summary["worker_over_extract"] = 1.0 + summary["match_ms_per_frame"] / corpus.extract_ms
+            summary["worker_over_extract"] = (
+                1.0 + summary["match_ms_per_frame"] / summary["extract_ms_per_frame"]
+            )
         runs.append(
             {
                 "protocol": protocol,
@@ -417,7 +412,7 @@ def summarise(results: list[dict], corpus: Corpus, db_keypoints: int) -> dict:
         if placed
         else None,
         "db_keypoints": db_keypoints,
-        "extract_ms_per_frame": corpus.extract_ms,
+        "extract_ms_per_frame": None,
         "match_ms_per_frame": None,
     }
 

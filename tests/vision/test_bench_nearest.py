@@ -12,7 +12,7 @@ def _visit(place: str, visit: str, x: float, y: float | None = 0.0) -> VisitDir:
 
 
 def _corpus(visits: list[VisitDir]) -> Corpus:
-    return Corpus(visits, {}, {}, 0.0)
+    return Corpus(visits, {}, {})
 
 
 def test_distances_to_the_nearest_stored_visit_of_each_place():
