@@ -31,6 +31,7 @@ from hal.world.dataset_render import RenderOptions, render_dataset
 from hal.world.manifest import load_world
 from hal.world.render import CameraModel
 from hal.world.zind import import_zind, zind_dir
+from vision.alloc import tune_for_frames
 from vision.bench import run_benchmark
 from vision.bench_report import print_table, write_report
 
@@ -95,6 +96,7 @@ def zind_world(phases: Phases) -> Path | None:
 
 def main(argv: list[str] | None = None) -> int:
     thesis_only = "--thesis" in (sys.argv[1:] if argv is None else argv)
+    tune_for_frames()  # as `offload serve` runs (vision.alloc)
     RESULTS.mkdir(parents=True, exist_ok=True)
     CACHE.mkdir(parents=True, exist_ok=True)
     started = time.perf_counter()

@@ -30,7 +30,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from vision.alloc import tune_for_frames
+
     args = build_parser().parse_args(argv)
+    # every command that extracts (serve, db import, bench) extracts faster (vision.alloc)
+    tune_for_frames()
     try:
         return int(args.func(args) or 0)
     except RobotdError as err:
