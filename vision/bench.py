@@ -254,10 +254,11 @@ def run_protocol(
                         # read and extracted as a worker does (the features are those
                         # extracted ahead: the same)
                         t0 = time.perf_counter()
-                        extract(_read(vd.frames[i][1]), config.extract)
+                        frame = _read(vd.frames[i][1])
+                        extract(frame, config.extract)
                         extract_ms[p].append((time.perf_counter() - t0) * 1e3)
-                        # decoded ahead, as a worker holds the frame it extracted
-                        d = sweeps[p].add_features(f, h, image=images[i]())
+                        # the frame it extracted, as a worker holds it
+                        d = sweeps[p].add_features(f, h, image=frame)
                         # all a worker does with a frame after extracting it
                         t = d.timings_ms
                         match_ms[p].append(sum(v for k, v in t.items() if k != "extract"))
@@ -285,7 +286,7 @@ def run_protocol(
         db_rows = sum(
             int(r.keep.sum()) if p else len(r.keep) for rs in corpus.records.values() for r in rs
         )
-        summary = summarise(results[p], corpus, db_rows)
+        summary = summarise(results[p], db_rows)
         summary["match_ms_per_frame"] = float(np.mean(match_ms[p])) if match_ms[p] else None
         summary["extract_ms_per_frame"] = float(np.mean(extract_ms[p])) if extract_ms[p] else None
         if summary["match_ms_per_frame"] is not None and summary["extract_ms_per_frame"]:
@@ -357,11 +358,12 @@ def nearest_taught(corpus: Corpus, fold: Fold, q: tuple[str, str], answer: str |
     if q not in pos:
         return {"nearest_own_m": None, "nearest_answer_m": None, "nearest_place": None}
 
+    taught = [(math.dist(pos[q], pos[k]), k[0]) for k in fold.db if k in pos]
+
     def nearest(place: str | None) -> float | None:
-        d = [math.dist(pos[q], pos[k]) for k in fold.db if k[0] == place and k in pos]
+        d = [m for m, p in taught if p == place]
         return round(min(d), 3) if d else None
 
-    taught = [(math.dist(pos[q], pos[k]), k[0]) for k in fold.db if k in pos]
     return {
         "nearest_own_m": nearest(q[0]),
         "nearest_answer_m": nearest(answer),
@@ -371,7 +373,7 @@ def nearest_taught(corpus: Corpus, fold: Fold, q: tuple[str, str], answer: str |
     }
 
 
-def summarise(results: list[dict], corpus: Corpus, db_keypoints: int) -> dict:
+def summarise(results: list[dict], db_keypoints: int) -> dict:
     n = len(results)
     conf = [r["confident"] for r in results]
     right = sum(1 for c in conf if c and c["correct"])

@@ -14,6 +14,7 @@ import time
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from functools import partial
+from itertools import groupby
 from pathlib import Path
 from types import TracebackType
 
@@ -142,23 +143,28 @@ def prepare_visit(
     headings = [float(h) for h, _ in frames]
     if len(set(headings)) != len(headings):
         raise DatasetError(f"visit {place}/{visit}: a heading appears twice")
-    feats = []
-    for i, (h, data) in enumerate(frames):
-        label = names[i] if names else f"{place}/{visit} heading {h:g}"
-        feats.append(extract(decode(data, label), config.extract))
+    # decoded once: extraction, and the bare-wall turns of measure_headings
+    images = [
+        decode(data, names[i] if names else f"{place}/{visit} heading {h:g}")
+        for i, (h, data) in enumerate(frames)
+    ]
+    feats = [extract(img, config.extract) for img in images]
     keep = keep_masks(
         [f.descriptors for f in feats], headings, config.match.threshold, config.score.step_deg
     )
-    data = [d for _, d in frames]
-    measured = measure_headings(place, visit, headings, data, feats, keep, config)
-    return PreparedVisit(place, visit, headings, data, feats, keep, measured)
+    measured = measure_headings(place, visit, headings, images, feats, keep, config)
+    return PreparedVisit(place, visit, headings, [d for _, d in frames], feats, keep, measured)
+
+
+def _held(image: np.ndarray) -> np.ndarray:
+    return image
 
 
 def measure_headings(
     place: str,
     visit: str,
     headings: Sequence[float],
-    frames: Sequence[bytes],
+    images: Sequence[np.ndarray],
     feats: Sequence[Features],
     keep: Sequence[np.ndarray],
     config: VisionConfig,
@@ -179,7 +185,7 @@ def measure_headings(
             keep[i],
             feats[i].width,
             feats[i].height,
-            partial(decode, frames[i], f"{place}/{visit} heading {headings[i]:g}"),
+            partial(_held, images[i]),
         )
         for i in order
     ]
@@ -344,7 +350,8 @@ class KeypointDB:
                     " WHERE s.visit_id=? ORDER BY s.heading_deg",
                     (visit_id,),
                 ).fetchall()
-                feats = [extract(decode(r[2], f"set {r[0]}"), config.extract) for r in rows]
+                images = [decode(r[2], f"set {r[0]}") for r in rows]
+                feats = [extract(img, config.extract) for img in images]
                 masks = keep_masks(
                     [f.descriptors for f in feats],
                     [r[1] for r in rows],
@@ -352,13 +359,7 @@ class KeypointDB:
                     config.score.step_deg,
                 )
                 measured = measure_headings(
-                    place,
-                    visit,
-                    [r[1] for r in rows],
-                    [bytes(r[2]) for r in rows],
-                    feats,
-                    masks,
-                    config,
+                    place, visit, [r[1] for r in rows], images, feats, masks, config
                 )
                 if measured is not None:
                     self._store_measured(visit_id, measured)
@@ -409,15 +410,14 @@ class KeypointDB:
             " ORDER BY p.name, v.name, s.heading_deg"
         ).fetchall()
         measured = {} if hfov_deg is None else self._measured(hfov_deg)
-        sizes: dict[int, int] = {}
-        for r in rows:
-            sizes[r[9]] = sizes.get(r[9], 0) + 1
-        nth: dict[int, int] = {}
         out = []
-        for r in rows:
-            k = nth[r[9]] = nth.get(r[9], -1) + 1
-            m = measured.get(r[9])
-            out.append(
+        # the rows of a visit are consecutive, in heading order like its stored headings
+        for visit_id, group in groupby(rows, key=lambda r: r[9]):
+            visit = list(group)
+            m = measured.get(visit_id)
+            if m is not None and m.size != len(visit):
+                m = None
+            out.extend(
                 SetRecord(
                     r[0],
                     r[1],
@@ -428,8 +428,9 @@ class KeypointDB:
                     int(r[6]),
                     int(r[7]),
                     partial(self._set_image, int(r[8])),
-                    None if m is None or m.size != sizes[r[9]] else float(m[k]),
+                    None if m is None else float(m[k]),
                 )
+                for k, r in enumerate(visit)
             )
         return out
 

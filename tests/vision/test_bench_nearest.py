@@ -56,7 +56,7 @@ def test_summary_counts_wrong_answers_taught_nearer():
         _result(True, 1.0, 1.0),
         _result(False, None, None),
     ]
-    assert 2 == summarise(results, _corpus([]), 0)["wrong_answer_taught_nearer"]
+    assert 2 == summarise(results, 0)["wrong_answer_taught_nearer"]
 
 
 def test_the_nearest_taught_place_is_reported_and_counted():
@@ -75,5 +75,5 @@ def test_the_nearest_taught_place_is_reported_and_counted():
         {**_result(True, 1.0, 1.0), "place": "hall", "nearest_place": "hall"},
         {**_result(False, 1.0, 3.0), "place": "attic", "nearest_place": "attic"},
     ]
-    assert 2 == summarise(results, _corpus([]), 0)["nearest_place_top1"]
-    assert summarise([_result(True, None, None)], _corpus([]), 0)["nearest_place_top1"] is None
+    assert 2 == summarise(results, 0)["nearest_place_top1"]
+    assert summarise([_result(True, None, None)], 0)["nearest_place_top1"] is None
