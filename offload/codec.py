@@ -16,7 +16,7 @@ import numpy as np
 from pydantic import ValidationError
 
 from offload.protocol import KINDS, PROTOCOL_VERSION, REQUEST_KINDS, ErrorCode, Frame, Message
-from robotd.errors import ProtocolError
+from robotd.errors import ProtocolError, field_errors
 
 MAX_HEADER_BYTES = 64 * 1024  # decisions for thousands of places still fit
 DEFAULT_MAX_IMAGE_BYTES = 4 * 1024 * 1024
@@ -96,17 +96,10 @@ def decode(
     try:
         msg: Message = KINDS[kind].model_validate(obj)  # type: ignore[assignment]
     except ValidationError as err:
-        raise WireError("bad_message", _summary(err)) from err
+        raise WireError("bad_message", field_errors(err)) from err
     if isinstance(msg, Frame) and image is not None and msg.nbytes != len(image):
         raise WireError("bad_message", f"nbytes {msg.nbytes} but image part has {len(image)}")
     return msg, image
-
-
-def _summary(err: ValidationError) -> str:
-    # One line naming each bad field, e.g. "seq: Field required; colour: Extra inputs ...".
-    return "; ".join(
-        f"{'.'.join(str(p) for p in e['loc']) or '<root>'}: {e['msg']}" for e in err.errors()
-    )
 
 
 # --- images ---------------------------------------------------------------------------

@@ -65,3 +65,14 @@ class WorkerUnavailableError(OffloadError, TimeoutError):
 
 class JobError(RobotdError, RuntimeError):
     """A job could not be queued, run or cancelled."""
+
+
+def field_errors(err: Exception) -> str:
+    """A pydantic ValidationError as one line naming each bad field, e.g.
+    "sweep.step_dg: unknown key (typo?); seq: Field required"."""
+    lines = []
+    for e in err.errors():  # type: ignore[attr-defined]
+        key = ".".join(str(p) for p in e["loc"]) or "(top level)"
+        msg = "unknown key (typo?)" if e["type"] == "extra_forbidden" else e["msg"]
+        lines.append(f"{key}: {msg}")
+    return "; ".join(lines)

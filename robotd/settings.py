@@ -20,7 +20,7 @@ from pydantic_settings import (
     TomlConfigSettingsSource,
 )
 
-from robotd.errors import ConfigError
+from robotd.errors import ConfigError, field_errors
 
 DEFAULT_CONFIG = Path("/etc/robotd/robotd.toml")
 ENV_PREFIX = "ROBOTD_"
@@ -147,14 +147,7 @@ class Settings(BaseSettings):
 
 
 def _describe(err: ValidationError, origin: str) -> str:
-    lines = []
-    for e in err.errors():
-        key = ".".join(str(p) for p in e["loc"]) or "(top level)"
-        msg = e["msg"]
-        if e["type"] == "extra_forbidden":
-            msg = "unknown key (typo?)"
-        lines.append(f"{key}: {msg}")
-    return f"invalid settings ({origin}): " + "; ".join(lines)
+    return f"invalid settings ({origin}): {field_errors(err)}"
 
 
 def _check_env_keys() -> None:
