@@ -6,6 +6,8 @@ import argparse
 import json
 from pathlib import Path
 
+from vision.config import SPEC_HELP
+
 
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     b = sub.add_parser("bench", help="run the benchmark on a dataset folder")
@@ -13,7 +15,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     b.add_argument(
         "--config",
         default="thesis,default",
-        help="comma-separated configurations (default: thesis,default)",
+        help="comma-separated; each a " + SPEC_HELP + " (default: thesis,default)",
     )
     b.add_argument(
         "--protocol",

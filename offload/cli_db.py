@@ -7,6 +7,8 @@ import json
 import sys
 from pathlib import Path
 
+from vision.config import SPEC_HELP
+
 
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     db = sub.add_parser("db", help="manage a keypoint database")
@@ -17,7 +19,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     )
     imp.add_argument("dataset", type=Path)
     imp.add_argument("--db", type=Path, required=True, help="database file (created if absent)")
-    imp.add_argument("--config", default="default", help="vision configuration (default: default)")
+    imp.add_argument("--config", default="default", help=SPEC_HELP + " (default: default)")
     imp.add_argument("--replace", action="store_true", help="replace visits already stored")
     imp.set_defaults(func=_import)
 
@@ -28,13 +30,13 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
 
     pr = dsub.add_parser("prune", help="recompute the pruning flags (thesis section 3.3)")
     pr.add_argument("--db", type=Path, required=True)
-    pr.add_argument("--config", default="default")
+    pr.add_argument("--config", default="default", help=SPEC_HELP)
     pr.add_argument("--json", action="store_true")
     pr.set_defaults(func=_prune)
 
     rx = dsub.add_parser("reextract", help="re-extract every set from its stored frame")
     rx.add_argument("--db", type=Path, required=True)
-    rx.add_argument("--config", default="default")
+    rx.add_argument("--config", default="default", help=SPEC_HELP)
     rx.add_argument("--json", action="store_true")
     rx.set_defaults(func=_reextract)
 

@@ -18,6 +18,7 @@ import threading
 from pathlib import Path
 
 from robotd.errors import ConfigError
+from vision.config import SPEC_HELP
 
 
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
@@ -27,7 +28,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     where.add_argument("--bind", help="serve robots directly, e.g. tcp://0.0.0.0:5555")
     where.add_argument("--connect", help="join a pool broker's backend, e.g. tcp://broker:5556")
     p.add_argument("--db", required=True, type=Path, help="keypoint database (SQLite; created)")
-    p.add_argument("--config", default="default", help="vision preset: default | thesis")
+    p.add_argument("--config", default="default", help=SPEC_HELP + " (default: default)")
     p.add_argument("--max-image-mb", type=float, default=4.0, help="largest image part (MB)")
     p.add_argument("--heartbeat-s", type=float, default=1.0, help="pool heartbeat interval")
     _security_args(p)

@@ -16,7 +16,8 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, model_validator
 
-PROTOCOL_VERSION: Literal[1] = 1
+# 2: a decision carries the evidence its rule asked for (agreement, view_deg)
+PROTOCOL_VERSION: Literal[2] = 2
 
 # Sweep ids name spool folders on the robot, so they are restricted to filename-safe text.
 SWEEP_ID_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$")
@@ -50,7 +51,7 @@ class _Msg(BaseModel):
     """Common base: frozen, strict types, unknown fields rejected, version checked."""
 
     model_config = ConfigDict(frozen=True, extra="forbid", strict=True)
-    v: Literal[1] = PROTOCOL_VERSION
+    v: Literal[2] = PROTOCOL_VERSION
 
 
 # --- robot -> worker ------------------------------------------------------------------
@@ -118,6 +119,8 @@ class DecisionFields(BaseModel):
     safe: bool
     confidence: float
     heading_deg: float | None
+    agreement: float | None = None
+    view_deg: float | None = None
     timings_ms: dict[str, float]
 
 
@@ -134,7 +137,7 @@ class Stored(_Msg):
 class DecisionMsg(DecisionFields):
     """Answer to a localise frame: the incremental decision after this frame."""
 
-    v: Literal[1] = PROTOCOL_VERSION
+    v: Literal[2] = PROTOCOL_VERSION
     kind: Literal["decision"] = "decision"
     sweep_id: SweepId
     seq: int

@@ -325,6 +325,8 @@ def _brief(d: dict[str, Any]) -> dict[str, Any]:
         "safe",
         "confidence",
         "heading_deg",
+        "agreement",
+        "view_deg",
         "timings_ms",
     )
     return {k: d.get(k) for k in keys if k in d}

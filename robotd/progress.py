@@ -58,11 +58,16 @@ def follow(
                 decision = ev
                 if quiet:
                     print(json.dumps(ev), flush=True)
-                ratio = ev.get("ratio")
+                ratio, agreement = ev.get("ratio"), ev.get("agreement")
                 best = (
                     f"best {ev.get('best_place')}  ratio "
                     f"{'-' if ratio is None else f'{ratio:.2f}'}"
-                    f"{'  SAFE' if ev.get('safe') else ''}"
+                    + (
+                        ""
+                        if agreement is None
+                        else f"  agree {100 * agreement:.0f}% over {ev['view_deg']:.0f} deg"
+                    )
+                    + ("  SAFE" if ev.get("safe") else "")
                 )
                 progress.update(task, best=best)
             elif kind == "job_finished":
@@ -126,3 +131,9 @@ def _report(console: Console, job: dict[str, Any], last: dict[str, Any]) -> None
         f"{' (stopped early)' if res.get('stopped_early') else ''}"
         + ("" if heading is None else f", heading {heading:.0f} deg vs the stored sweep")
     )
+    agreement, view = d.get("agreement"), d.get("view_deg")
+    if agreement is not None and view is not None:
+        console.print(
+            f"evidence: {100 * agreement:.0f}% of the best visit's matches agree on one "
+            f"geometry, over {view:.0f} deg of the view"
+        )

@@ -9,9 +9,9 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from robotd.errors import ConfigError
+from robotd.errors import ConfigError, field_errors
 
 _FROZEN = ConfigDict(frozen=True, extra="forbid")
 
@@ -111,7 +111,15 @@ class DecideConfig(BaseModel):
         ge=0,
         le=1,
         description="votes (planar): safe only when this fraction of the best visit's "
-        "matches agree on its turn and translation direction (vision.votes agreement)",
+        "matches agree on its turn and translation direction (vision.votes evidence)",
+    )
+    min_view_deg: float = Field(
+        0.0,
+        ge=0,
+        le=360,
+        description="votes (planar): safe only once those agreeing matches span this "
+        "much of the sweep's azimuth (a look-alike seen through a doorway or an open "
+        "plan fills a narrow part of the view; docs/bench.md 'Untaught places')",
     )
 
 
@@ -125,12 +133,13 @@ class VisionConfig(BaseModel):
     decide: DecideConfig = DecideConfig()
 
     @model_validator(mode="after")
-    def _agreement_needs_planar_votes(self) -> VisionConfig:
-        if self.decide.min_agreement > 0 and not (
-            self.score.model == "votes" and self.votes.geometry == "planar"
-        ):
+    def _evidence_needs_planar_votes(self) -> VisionConfig:
+        asked = [
+            f"decide.{k}" for k in ("min_agreement", "min_view_deg") if getattr(self.decide, k) > 0
+        ]
+        if asked and not (self.score.model == "votes" and self.votes.geometry == "planar"):
             raise ValueError(
-                "decide.min_agreement needs score.model 'votes' with votes.geometry "
+                f"{' and '.join(asked)} needs score.model 'votes' with votes.geometry "
                 "'planar' (only their matches vote for one turn and translation direction)"
             )
         return self
@@ -171,14 +180,66 @@ def _default() -> VisionConfig:
     )
 
 
-PRESETS = {"thesis": _thesis, "default": _default}
+# chosen on the odd-numbered ZInD rooms (docs/bench.md "Untaught places"): the narrowest
+# view at which their untaught false alarms stop falling without losing a confident
+# answer on their taught queries
+CAUTIOUS_VIEW_DEG = 60.0
 
 
-def preset(name: str) -> VisionConfig:
-    """The named configuration ("thesis" or "default")."""
+def _cautious() -> VisionConfig:
+    """`default` for a robot that may be put down in rooms it was never taught: a
+    decision also waits until the named visit's agreeing matches span a wider view."""
+    base = _default()
+    return base.model_copy(
+        update={
+            "name": "cautious",
+            "decide": base.decide.model_copy(update={"min_view_deg": CAUTIOUS_VIEW_DEG}),
+        }
+    )
+
+
+PRESETS = {"thesis": _thesis, "default": _default, "cautious": _cautious}
+SECTIONS = ("extract", "match", "score", "votes", "decide")
+SPEC_HELP = (
+    "vision configuration: thesis, default or cautious, with settings changed after +, "
+    "e.g. default+decide.max_ratio=0.2 (docs/bench.md 'Configurations')"
+)
+
+
+def preset(spec: str) -> VisionConfig:
+    """A named configuration, with settings changed after `+`: "default",
+    "default+decide.max_ratio=0.2+votes.ef_search=32". The result is named `spec`."""
+    name, *changes = (part.strip() for part in spec.split("+"))
     try:
-        return PRESETS[name]()
+        base = PRESETS[name]()
     except KeyError:
         raise ConfigError(
             f"unknown vision configuration {name!r}: expected one of {sorted(PRESETS)}"
         ) from None
+    if not changes:
+        return base
+    data = base.model_dump()
+    for change in changes:
+        key, eq, value = change.partition("=")
+        section, dot, field = key.strip().partition(".")
+        if not (eq and dot and value.strip()):
+            raise ConfigError(
+                f"{change!r} in vision configuration {spec!r}: expected section.field=value, "
+                "e.g. decide.max_ratio=0.2"
+            )
+        if section not in SECTIONS:
+            raise ConfigError(
+                f"{key!r} in vision configuration {spec!r}: no section {section!r}, "
+                f"expected one of {list(SECTIONS)}"
+            )
+        fields = type(getattr(base, section)).model_fields
+        if field not in fields:
+            raise ConfigError(
+                f"{key!r} in vision configuration {spec!r}: {section} has no setting "
+                f"{field!r}, expected one of {sorted(fields)}"
+            )
+        data[section][field] = value.strip()  # pydantic parses it as the field's type
+    try:
+        return VisionConfig.model_validate({**data, "name": spec})
+    except ValidationError as err:
+        raise ConfigError(f"vision configuration {spec!r}: {field_errors(err)}") from None

@@ -8,7 +8,7 @@ would act on).
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Literal
+from typing import Literal, NamedTuple
 
 from pydantic import BaseModel, ConfigDict
 
@@ -31,6 +31,9 @@ class Decision(BaseModel):
     safe: bool
     confidence: float
     heading_deg: float | None = None
+    # the best visit's evidence (vision.decide.Evidence), where the rule asked for it
+    agreement: float | None = None
+    view_deg: float | None = None
     timings_ms: dict[str, float] = {}
 
 
@@ -39,9 +42,17 @@ def confidence_of(ratio: float | None) -> float:
     return 0.0 if ratio is None else max(0.0, min(1.0, 1.0 - ratio))
 
 
-def _agreement(agreement: Callable[[], float | None] | None) -> float:
-    value = agreement() if agreement is not None else None
-    return 0.0 if value is None else value
+class Evidence(NamedTuple):
+    """How the best visit's matches (every frame so far) support it (vision.votes):
+    the fraction that agree on its turn and translation direction, and how wide a view
+    (degrees of the sweep's azimuth) those agreeing matches span."""
+
+    agreement: float
+    view_deg: float
+
+
+def _holds(rule: DecideConfig, e: Evidence | None) -> bool:
+    return e is not None and e.agreement >= rule.min_agreement and e.view_deg >= rule.min_view_deg
 
 
 def decide(
@@ -51,11 +62,12 @@ def decide(
     final: bool = False,
     heading_deg: float | None = None,
     timings_ms: dict[str, float] | None = None,
-    agreement: Callable[[], float | None] | None = None,
+    evidence: Callable[[], Evidence | None] | None = None,
 ) -> Decision:
     """Apply the decision rule to the cumulative scores after `frame_count` frames;
-    `agreement` gives the scorer's (vision.votes), asked only where the rule sets
-    min_agreement and the rest of it holds (it looks at every match of the best visit)."""
+    `evidence` gives the scorer's (vision.votes), asked only where the rule sets
+    min_agreement or min_view_deg and the rest of it holds (it looks at every match of
+    the best visit); the decision carries it where it was asked."""
     order = ranking(scores)
     ratio = next_best_ratio(scores)
     best = order[0] if order and ratio is not None else None
@@ -65,8 +77,11 @@ def decide(
         and ratio is not None
         and ratio < rule.max_ratio
         and scores[best] >= rule.min_best_score
-        and (rule.min_agreement <= 0 or _agreement(agreement) >= rule.min_agreement)
     )
+    e = None
+    if safe and (rule.min_agreement > 0 or rule.min_view_deg > 0):
+        e = evidence() if evidence is not None else None
+        safe = _holds(rule, e)
     status: Status = "confident" if safe else ("unknown" if final else "not_yet")
     return Decision(
         frame_count=frame_count,
@@ -78,5 +93,7 @@ def decide(
         safe=safe,
         confidence=confidence_of(ratio),
         heading_deg=heading_deg,
+        agreement=None if e is None else e.agreement,
+        view_deg=None if e is None else e.view_deg,
         timings_ms=timings_ms or {},
     )

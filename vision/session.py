@@ -245,7 +245,7 @@ class Sweep:
             self.frame_count,
             self.config.decide,
             final=final,
-            agreement=getattr(self.scorer, "agreement", None),
+            evidence=getattr(self.scorer, "evidence", None),
         )
         heading = self.scorer.heading_estimate(refine=final or d.status == "confident", fresh=final)
         timings = {**self._timings, "decide": (time.perf_counter() - t0) * 1e3}

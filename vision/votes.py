@@ -23,6 +23,7 @@ import time
 import numpy as np
 
 from vision.config import VisionConfig
+from vision.decide import Evidence
 from vision.extract import Features
 from vision.match import unit_descriptors
 
@@ -312,11 +313,12 @@ class VoteScorer:
         visits = np.nonzero(self.model.visit_place == best_place)[0]
         return int(visits[np.argmax(vs[visits])])
 
-    def agreement(self) -> float | None:
-        """The fraction of the best visit's matches (every frame so far) that vote in its
-        best cell, the turn and translation direction it scores: near 1 where the place
-        is seen again, a fraction where matches to an untaught look-alike agree by
-        chance (planar geometry only; None before any match)."""
+    def evidence(self) -> Evidence | None:
+        """How the best visit's matches (every frame so far) support it: the fraction that
+        vote in its best cell, the turn and translation direction it scores (near 1 where
+        the place is seen again, a fraction where matches to an untaught look-alike agree
+        by chance), and the azimuth those agreeing matches span (planar geometry only;
+        None before any match)."""
         v = self.best_visit()
         if self.planar is None or v is None:
             return None
@@ -327,7 +329,7 @@ class VoteScorer:
             return None
         t, p = self.planar.peak(v)
         ok = agreeing(b_q, b_s, t, p, self.cfg.offset_window_deg, self.planar.pw)
-        return float(ok.mean())
+        return Evidence(float(ok.mean()), _azimuth_span_deg(b_q[ok]))
 
     def heading_estimate(self, refine: bool = True, fresh: bool = False) -> float | None:
         """The latest frame's heading in the best visit's stored frame (degrees); with

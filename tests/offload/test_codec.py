@@ -19,7 +19,17 @@ from offload.codec import (
     encode_image,
     pack,
 )
-from offload.protocol import DecisionMsg, End, Error, Final, Frame, Hello, Stored, Welcome
+from offload.protocol import (
+    PROTOCOL_VERSION,
+    DecisionMsg,
+    End,
+    Error,
+    Final,
+    Frame,
+    Hello,
+    Stored,
+    Welcome,
+)
 
 
 def _frame(**kw: object) -> Frame:
@@ -71,6 +81,8 @@ def test_frame_round_trip(seq: int, heading: float, image: bytes, learn: bool) -
             safe=False,
             confidence=0.0,
             heading_deg=None,
+            agreement=0.84,
+            view_deg=120.0,
             timings_ms={"match": 1.0},
         ),
         Final(sweep_id="s1", mode="learn", worker="w", frame_count=3, visit={"sets": 3}),
@@ -111,9 +123,11 @@ _VALUES = st.one_of(
 )
 @settings(max_examples=300, deadline=None)
 def test_garbage_map_only_raises_wire_error(kind: str, obj: dict) -> None:
-    """Arbitrary msgpack maps with v=1 are rejected with a WireError, never a crash."""
+    """Arbitrary msgpack maps of this version are rejected with a WireError, never a crash."""
     with contextlib.suppress(WireError):
-        decode([msgpack.packb({**obj, "v": 1, "kind": kind}), b""], requests_only=True)
+        decode(
+            [msgpack.packb({**obj, "v": PROTOCOL_VERSION, "kind": kind}), b""], requests_only=True
+        )
 
 
 def _code(parts: list[bytes], **kw: object) -> str:
@@ -128,13 +142,16 @@ def test_not_msgpack_is_bad_message() -> None:
 
 
 def test_wrong_version_is_bad_version() -> None:
-    """v=2 is refused as bad_version before any field is looked at."""
-    assert "bad_version" == _code([msgpack.packb({"v": 2, "kind": "hello"})])
+    """A peer of version 1 (decisions without their evidence) is refused as bad_version
+    before any field is looked at."""
+    assert "bad_version" == _code([msgpack.packb({"v": 1, "kind": "hello"})])
 
 
 def test_unknown_field_is_bad_message() -> None:
     """A field the schema does not have is refused."""
-    assert "bad_message" == _code([msgpack.packb({"v": 1, "kind": "hello", "colour": 1})])
+    assert "bad_message" == _code(
+        [msgpack.packb({"v": PROTOCOL_VERSION, "kind": "hello", "colour": 1})]
+    )
 
 
 def test_missing_field_is_bad_message() -> None:

@@ -54,6 +54,10 @@ def test_sim_sweep_through_robotd_finds_the_place(
     out = _robotctl(sock, "sweep", "--json")
     final = _lines(out.stdout)[-1]["job"]["result"]["decision"]
     assert ("bedroom", 0) == (final["best_place"], out.returncode)
+    # a confident answer of default's rule says how well its matches agreed, and over
+    # how wide a view
+    assert "confident" == final["status"]
+    assert final["agreement"] >= 0.6 and 0 <= final["view_deg"] <= 360
 
 
 def test_arcos_sweep_through_robotd_finds_the_place(

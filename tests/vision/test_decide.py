@@ -4,7 +4,7 @@ import pytest
 from pydantic import ValidationError
 
 from vision.config import DecideConfig, VisionConfig, preset
-from vision.decide import decide
+from vision.decide import Evidence, decide
 
 RULE = DecideConfig(max_ratio=0.3, min_frames=2, min_best_score=30.0, min_agreement=0.6)
 
@@ -12,53 +12,75 @@ RULE = DecideConfig(max_ratio=0.3, min_frames=2, min_best_score=30.0, min_agreem
 def _called(value):
     calls = []
 
-    def agreement():
+    def evidence():
         calls.append(1)
         return value
 
-    return agreement, calls
+    return evidence, calls
+
+
+WIDE = Evidence(agreement=0.9, view_deg=120.0)
 
 
 def test_a_clear_lead_with_agreeing_matches_is_confident():
     """kitchen 100, hall 20: ratio 0.2 < 0.3, 100 >= 30 votes, frame 2, 0.9 of the
     kitchen visit's matches agree."""
-    d = decide({"kitchen": 100.0, "hall": 20.0}, 2, RULE, agreement=lambda: 0.9)
+    d = decide({"kitchen": 100.0, "hall": 20.0}, 2, RULE, evidence=lambda: WIDE)
     assert ("confident", "kitchen", 0.2) == (d.status, d.best_place, round(d.ratio, 6))
     assert abs(d.confidence - 0.8) < 1e-9
+    # the evidence the rule asked for travels with the decision
+    assert (0.9, 120.0) == (d.agreement, d.view_deg)
+    far = decide({"kitchen": 100.0, "hall": 40.0}, 2, RULE, evidence=lambda: WIDE)
+    assert (None, None) == (far.agreement, far.view_deg)
 
 
 def test_each_condition_of_the_rule_holds_it_back():
     scores = {"kitchen": 100.0, "hall": 20.0}
-    assert "not_yet" == decide(scores, 1, RULE, agreement=lambda: 0.9).status  # frame 1
+    assert "not_yet" == decide(scores, 1, RULE, evidence=lambda: WIDE).status  # frame 1
     assert "not_yet" == decide({"kitchen": 100.0, "hall": 40.0}, 2, RULE).status  # 0.4
     assert "not_yet" == decide({"kitchen": 25.0, "hall": 5.0}, 2, RULE).status  # 25 < 30
-    assert "not_yet" == decide(scores, 2, RULE, agreement=lambda: 0.5).status  # 0.5 < 0.6
+    few_agree = Evidence(agreement=0.5, view_deg=120.0)  # 0.5 < 0.6
+    assert "not_yet" == decide(scores, 2, RULE, evidence=lambda: few_agree).status
     # a scorer that cannot say how its matches agree gives no confident answer
-    assert "not_yet" == decide(scores, 2, RULE, agreement=lambda: None).status
+    assert "not_yet" == decide(scores, 2, RULE, evidence=lambda: None).status
     assert "not_yet" == decide(scores, 2, RULE).status
 
 
 def test_the_agreement_is_asked_for_only_where_the_rest_of_the_rule_holds():
-    agreement, calls = _called(0.9)
-    decide({"kitchen": 100.0, "hall": 40.0}, 2, RULE, agreement=agreement)
+    evidence, calls = _called(WIDE)
+    decide({"kitchen": 100.0, "hall": 40.0}, 2, RULE, evidence=evidence)
     assert [] == calls
-    decide({"kitchen": 100.0, "hall": 20.0}, 2, RULE, agreement=agreement)
+    decide({"kitchen": 100.0, "hall": 20.0}, 2, RULE, evidence=evidence)
     assert [1] == calls
-    # a rule without min_agreement never asks
+    # a rule without min_agreement or min_view_deg never asks
     thesis = preset("thesis").decide
-    agreement, calls = _called(0.0)
-    assert "confident" == decide({"a": 10.0, "b": 1.0}, 1, thesis, agreement=agreement).status
+    evidence, calls = _called(Evidence(0.0, 0.0))
+    assert "confident" == decide({"a": 10.0, "b": 1.0}, 1, thesis, evidence=evidence).status
     assert [] == calls
 
 
 def test_a_sweep_that_ends_unsure_answers_unknown():
-    d = decide({"kitchen": 100.0, "hall": 60.0}, 36, RULE, final=True, agreement=lambda: 0.9)
+    d = decide({"kitchen": 100.0, "hall": 60.0}, 36, RULE, final=True, evidence=lambda: WIDE)
     assert ("unknown", "kitchen") == (d.status, d.best_place)
     assert decide({}, 36, RULE, final=True).best_place is None
 
 
-def test_agreement_is_refused_where_the_scorer_has_none():
+def test_a_narrow_view_holds_a_cautious_rule_back():
+    """cautious asks the agreeing matches to span 60 deg of the sweep: 45 deg of a
+    doorway's look-alike is not yet enough, however well they agree."""
+    rule = preset("cautious").decide
+    scores = {"kitchen": 100.0, "hall": 20.0}
+    assert 60.0 == rule.min_view_deg
+    assert "not_yet" == decide(scores, 5, rule, evidence=lambda: Evidence(0.95, 45.0)).status
+    assert "confident" == decide(scores, 8, rule, evidence=lambda: Evidence(0.95, 60.0)).status
+    # default decides on the narrow view
+    assert "confident" == decide(scores, 5, RULE, evidence=lambda: Evidence(0.95, 45.0)).status
+
+
+def test_evidence_is_refused_where_the_scorer_has_none():
     """Only the planar votes say how a visit's matches agree: asking the thesis model
     for it is an error naming the settings, not a localiser that is never sure."""
     with pytest.raises(ValidationError, match=r"min_agreement needs score\.model 'votes'"):
         VisionConfig(decide=DecideConfig(min_agreement=0.5))
+    with pytest.raises(ValidationError, match=r"min_view_deg needs score\.model 'votes'"):
+        VisionConfig(decide=DecideConfig(min_view_deg=90))
