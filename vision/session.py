@@ -155,8 +155,14 @@ class Localiser:
         self.reload()
 
     def reload(self) -> None:
+        old = getattr(self, "model", None)
         self.model = load_model(self.db, self.config)
         if self.model.places:
+            if old is not None and self.config.votes.search == "hnsw":
+                from vision.hnsw import extend
+
+                # after a learn: the last graph with the new visit's rows, not a new one
+                extend(old, self.model, self.config.votes)
             # build what the scorer derives once per model (an HNSW graph takes seconds)
             # now, not on the first frame of the next sweep
             make_scorer(self.model, self.config)

@@ -25,6 +25,7 @@ import numpy as np
 from vision.config import VisionConfig
 from vision.decide import Evidence
 from vision.extract import Features
+from vision.hnsw import row_index
 from vision.match import unit_descriptors
 
 BINS = 360  # one-degree offset bins
@@ -69,22 +70,6 @@ def _row_visit(model) -> np.ndarray:  # type: ignore[no-untyped-def]
     return model.derived["row_visit"]
 
 
-def _hnsw(model, cfg):  # type: ignore[no-untyped-def]
-    """An HNSW graph over the database's unit descriptors (inner product), built once
-    per model: per frame it visits a few thousand rows instead of all of them."""
-    key = ("hnsw", cfg.hnsw_m)
-    if key not in model.derived:
-        import faiss
-
-        index = faiss.IndexHNSWFlat(model.desc.shape[1], cfg.hnsw_m, faiss.METRIC_INNER_PRODUCT)
-        index.hnsw.efConstruction = 2 * cfg.hnsw_m
-        index.add(model.desc)
-        model.derived[key] = index
-    index = model.derived[key]
-    index.hnsw.efSearch = cfg.ef_search
-    return index
-
-
 def _azimuth_span_deg(rays: np.ndarray) -> float:
     """How wide (deg) the rays' azimuths are spread: 360 less the widest gap."""
     if rays.shape[0] < 2:
@@ -118,7 +103,7 @@ class VoteScorer:
             self._refined: dict[int, tuple[int, float]] = {}  # visit: (matches, turn)
         else:
             self.az_s, self.el_s = _stored(model, "bearings", self.cfg.hfov_deg)
-        self.index = _hnsw(model, self.cfg) if self.cfg.search == "hnsw" else None
+        self.index = row_index(model, self.cfg) if self.cfg.search == "hnsw" else None
 
     @property
     def takes_products(self) -> bool:
@@ -157,11 +142,11 @@ class VoteScorer:
         product: beyond the k neighbours every product is at most that, so as the best of
         another place it can only make the ratio test stricter."""
         m, k = self.model, self.cfg.neighbours
-        sims, ids = self.index.search(q, k)
+        sims, ids = self.index.index.search(q, k)
         n, n_v = q.shape[0], len(m.visit_names)
         valid = ids >= 0
         qi = np.repeat(np.arange(n), k)[valid.ravel()]
-        rows = ids[valid]
+        rows = self.index.rows[ids[valid]]
         vi = _row_visit(m)[rows]
         # neighbours come best first: the first of each (query, visit) is its best
         key = qi * n_v + vi

@@ -1,0 +1,119 @@
+"""A learn's cost to the worker's HNSW graph: extended by the new visit (vision.hnsw.extend,
+what a worker does) against built anew (what it did before), as the database grows.
+
+    python -m bench.learn_index [DATASET] [--copies 1,4,16] [--out bench/results/learn_index.json]
+
+The database is `copies` copies of the dataset's visits (a copy's descriptors jittered, so
+copies are distinct features as other houses' would be) less the last visit, which is then
+learned. Both graphs are checked against exact search: of 500 stored descriptors with
+noise added, how many of their 32 exact nearest rows each graph returns (recall@32).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from vision.alloc import tune_for_frames
+from vision.bench import load_corpus
+from vision.config import preset
+from vision.hnsw import extend, row_index
+from vision.match import unit_descriptors
+from vision.session import build_model
+
+ROOT = Path(__file__).resolve().parents[1]
+K = 32
+
+
+def _records(base, copies: int):  # type: ignore[no-untyped-def]
+    rng = np.random.default_rng(0)
+    out = []
+    for c in range(copies):
+        for r in base:
+            d = r.descriptors
+            if c:
+                noisy = d.astype(np.float32) + rng.normal(0, 4, d.shape)
+                d = np.clip(noisy, 0, 255).astype(d.dtype)
+            # a heading stands in for the measured one: the graph does not use it, and
+            # measuring a copy's turns would be most of this benchmark's time
+            out.append(
+                dataclasses.replace(
+                    r, place=f"{c:02d}-{r.place}", descriptors=d, measured_heading_deg=r.heading_deg
+                )
+            )
+    return out
+
+
+def _recall(model, built, rng) -> float:  # type: ignore[no-untyped-def]
+    rows = rng.choice(model.desc.shape[0], min(500, model.desc.shape[0]), replace=False)
+    q = unit_descriptors(model.desc[rows] + rng.normal(0, 0.02, (rows.size, 128)))
+    # in chunks: 500 x a million rows of products would be 2 GB
+    exact = np.concatenate(
+        [np.argpartition(-(c @ model.desc.T), K, axis=1)[:, :K] for c in np.array_split(q, 20)]
+    )
+    _, ids = built.index.search(q, K)
+    found = np.where(ids >= 0, built.rows[np.maximum(ids, 0)], -1)
+    return float(np.mean([np.isin(e, f).mean() for e, f in zip(exact, found, strict=True)]))
+
+
+def measure(base, copies: int, cfg) -> dict:  # type: ignore[no-untyped-def]
+    records = _records(base, copies)
+    last = (records[-1].place, records[-1].visit)
+    old = build_model([r for r in records if (r.place, r.visit) != last], cfg)
+    row_index(old, cfg.votes)
+    grown, fresh = build_model(records, cfg), build_model(records, cfg)
+    t0 = time.perf_counter()
+    extended = extend(old, grown, cfg.votes)
+    t_extend = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    row_index(fresh, cfg.votes)
+    t_build = time.perf_counter() - t0
+    rng = np.random.default_rng(1)
+    return {
+        "copies": copies,
+        "rows": int(grown.desc.shape[0]),
+        "visits": len(grown.visit_names),
+        "learned_rows": int(np.diff(grown.visit_rows[-1])[0]),
+        "extended": extended,
+        "extend_s": round(t_extend, 3),
+        "build_s": round(t_build, 3),
+        "speedup": round(t_build / t_extend, 1),
+        "recall_extended": round(_recall(grown, row_index(grown, cfg.votes), rng), 4),
+        "recall_built": round(_recall(fresh, row_index(fresh, cfg.votes), rng), 4),
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("dataset", nargs="?", type=Path, default=ROOT / "bench/cache/demo-real-320x240")
+    p.add_argument("--copies", default="1,4,16")
+    p.add_argument("--out", type=Path, default=ROOT / "bench/results/learn_index.json")
+    args = p.parse_args(argv)
+    if not (args.dataset / "dataset.json").exists():
+        raise SystemExit(f"no dataset at {args.dataset}: `make bench` renders it (bench/cache)")
+    tune_for_frames()
+    cfg = preset("default")
+    corpus = load_corpus(args.dataset, cfg)
+    base = [r for k in corpus.records for r in corpus.records[k]]
+    rows = [measure(base, int(c), cfg) for c in args.copies.split(",")]
+    print(f"learn: HNSW graph extended vs built anew ({args.dataset.name})")
+    head = ("rows", "visits", "extend s", "build s", "x", "recall ext", "recall new")
+    print(" ".join(f"{h:>{w}}" for h, w in zip(head, (9, 6, 9, 8, 5, 10, 10), strict=True)))
+    for r in rows:
+        print(
+            f"{r['rows']:>9,} {r['visits']:>6} {r['extend_s']:>9.3f} {r['build_s']:>8.3f} "
+            f"{r['speedup']:>5.1f} {r['recall_extended']:>10.3f} {r['recall_built']:>10.3f}"
+        )
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps({"dataset": str(args.dataset), "k": K, "rows": rows}, indent=1))
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
