@@ -357,8 +357,11 @@ def nearest_taught(corpus: Corpus, fold: Fold, q: tuple[str, str], answer: str |
     }
     if q not in pos:
         return {"nearest_own_m": None, "nearest_answer_m": None, "nearest_place": None}
-
-    taught = [(math.dist(pos[q], pos[k]), k[0]) for k in fold.db if k in pos]
+    # another floor's places share x and y: positions compare within the query's level
+    level = {(v.place, v.visit): v.truth.get("level", "") for v in corpus.visits if v.truth}
+    taught = [
+        (math.dist(pos[q], pos[k]), k[0]) for k in fold.db if k in pos and level[k] == level[q]
+    ]
 
     def nearest(place: str | None) -> float | None:
         d = [m for m, p in taught if p == place]

@@ -257,6 +257,7 @@ def _render_visit(
         # absolute world position, so a benchmark can tell which taught viewpoint is nearest
         "world_x_m": round(ref.x_m + visit.dx_m, 4),
         "world_y_m": round(ref.y_m + visit.dy_m, 4),
+        "level": place.level,
         "start_heading_deg": visit.plan.start_heading_deg,
         "headings_deg": visit.plan.headings_deg,
         "pitch_deg": visit.plan.pitch_deg,

@@ -76,6 +76,9 @@ class Place(BaseModel):
 
     id: str = Field(min_length=1, pattern=r"^[A-Za-z0-9_.-]+$")
     label: str = ""
+    # the floor of a building the place is on (ZInD's floor_01 ...): positions of places on
+    # different levels share x and y, so only those on one level compare
+    level: str = ""
     layout: Layout | None = None
     panoramas: list[Panorama] = Field(min_length=1)
 

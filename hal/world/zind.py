@@ -87,9 +87,10 @@ def build_manifest(zind: Path, out: Path) -> WorldManifest:
         for complete in sorted(merger[floor]):
             for partial, panos in sorted(merger[floor][complete].items()):
                 pid = partial if len(floors) == 1 else f"{floor}.{partial}"
-                places.append(
-                    _place(path, zind, out, pid, f"{floor}/{complete}/{partial}", panos, float(m))
+                place = _place(
+                    path, zind, out, pid, f"{floor}/{complete}/{partial}", panos, float(m)
                 )
+                places.append(place.model_copy(update={"level": floor}))
     return WorldManifest(
         name=f"zind:{zind.name}",
         description=f"Imported from {path} by hal.world.zind: one place per partial room.",

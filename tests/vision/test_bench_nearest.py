@@ -77,3 +77,19 @@ def test_the_nearest_taught_place_is_reported_and_counted():
     ]
     assert 2 == summarise(results, 0)["nearest_place_top1"]
     assert summarise([_result(True, None, None)], 0)["nearest_place_top1"] is None
+
+
+def test_places_on_another_level_are_not_near():
+    """A multi-floor house: the bedroom upstairs stands right above the query, but only
+    the places on the query's own floor compare."""
+    visits = [
+        _visit("kitchen", "q", 0.0),
+        _visit("kitchen", "a", 2.0),
+        _visit("bedroom", "b", 0.1),
+        _visit("hall", "c", 1.0),
+    ]
+    for v, level in zip(visits, ("floor_01", "floor_01", "floor_02", "floor_01"), strict=True):
+        v.truth["level"] = level
+    fold = Fold("kitchen/q", [("kitchen", "a"), ("bedroom", "b"), ("hall", "c")], [])
+    got = nearest_taught(_corpus(visits), fold, ("kitchen", "q"), "bedroom")
+    assert {"nearest_own_m": 2.0, "nearest_answer_m": None, "nearest_place": "hall"} == got

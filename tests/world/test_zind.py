@@ -17,6 +17,8 @@ pytestmark = pytest.mark.zind
 def test_every_partial_room_is_a_place(zind: World) -> None:
     """19 partial rooms become 19 places, 9 of them with two or more panoramas."""
     assert (19, 9) == (len(zind.places), sum(len(p.panoramas) > 1 for p in zind.places))
+    # each on its floor (positions compare within one)
+    assert {"floor_01"} == {p.level for p in zind.places}
 
 
 def test_positions_are_the_floor_plan_mirrored_to_a_right_handed_frame(zind: World) -> None:
