@@ -1,12 +1,13 @@
 """`make bench`: the benchmarks, results as JSON (bench/results/*.json) and tables.
 
 1. Place recognition on ZInD's real panoramas (leave-one-visit-out, and leave-one-place-out:
-   a robot in a place never taught; `thesis` and `default`, unpruned and pruned), where
-   ../shared/data/zind exists.
+   a robot in a place never taught; `thesis` and `default`, unpruned and pruned, and
+   `cautious` pruned), where ../shared/data/zind exists.
 2. The thesis's experiments on thesis-like 4-visit renders of ZInD (k-fold over visits
    A-D, robustness on the later visit E), where ZInD exists.
 3. The same as 1 on the embedded demo world (always).
-4. The renderer's parallax check (bench.parallax) and the offload link (bench.offload_bench).
+4. The renderer's parallax check (bench.parallax), the offload link (bench.offload_bench)
+   and a learn's cost to the worker's HNSW graph as the database grows (bench.learn_index).
 ``--thesis`` (`make bench-thesis`) runs 2 alone. bench/results/timing.json holds the
 seconds of every phase (import, render, benchmark). Rendered datasets are cached under
 bench/cache/ (ZInD images never enter the repository). ZInD frames are rendered at
@@ -71,9 +72,15 @@ def dataset(phases: Phases, world_dir: Path | str, name: str, mode: str) -> Path
 
 
 def bench(phases: Phases, ds: Path, name: str, protocols: list[str]) -> None:
-    result = phases.run(
-        f"{name} bench", lambda: run_benchmark(ds, ("thesis", "default"), protocols, (False, True))
-    )
+    def both() -> dict:
+        result = run_benchmark(ds, ("thesis", "default"), protocols, (False, True))
+        # cautious differs from default only in when it decides: its own (pruned) database
+        extra = run_benchmark(ds, ("cautious",), protocols, (True,))
+        result["configs"] += extra["configs"]
+        result["extract_seconds"] += extra["extract_seconds"]
+        return result
+
+    result = phases.run(f"{name} bench", both)
     result["seconds"] = phases.seconds[f"{name} bench"]
     print_table(result)
     (RESULTS / f"{name}.json").write_text(json.dumps(result, indent=1))
@@ -109,7 +116,7 @@ def main(argv: list[str] | None = None) -> int:
         bench(phases, ds, "zind-thesis", ["kfold", "robustness"])
     if not thesis_only:
         bench(phases, dataset(phases, "demo", "demo", "real"), "demo-real", ["loo", "lopo"])
-        for module in ("bench.parallax", "bench.offload_bench"):
+        for module in ("bench.parallax", "bench.offload_bench", "bench.learn_index"):
             phases.run(
                 module, lambda m=module: subprocess.run([sys.executable, "-m", m], check=True)
             )
