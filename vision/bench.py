@@ -12,6 +12,7 @@ extraction setting and shared by every run.
 
 from __future__ import annotations
 
+import json
 import math
 import statistics
 import time
@@ -431,6 +432,24 @@ def keypoint_counts(corpus: Corpus) -> dict[str, dict[str, int]]:
     return out
 
 
+def for_camera(config: VisionConfig, root: str | Path) -> VisionConfig:
+    """`config` with the field of view of the camera the dataset was rendered with, where
+    its dataset.json records one: the votes place keypoints by their bearing, which only
+    the camera's field of view gives (a robot's worker is told it by its configuration,
+    e.g. default+votes.hfov_deg=60)."""
+    meta = Path(root) / "dataset.json"
+    if not meta.exists():
+        return config
+    try:
+        hfov = json.loads(meta.read_text()).get("hfov_deg")
+    except (OSError, ValueError) as err:
+        raise DatasetError(f"{meta}: unreadable ({err})") from err
+    if hfov is None or float(hfov) == config.votes.hfov_deg:
+        return config
+    votes = config.votes.model_copy(update={"hfov_deg": float(hfov)})
+    return config.model_copy(update={"votes": votes})
+
+
 def run_benchmark(
     root: str | Path,
     configs: Sequence[str] = ("thesis", "default"),
@@ -443,7 +462,7 @@ def run_benchmark(
 
     from vision.config import preset
 
-    cfgs = [preset(c) for c in configs]
+    cfgs = [for_camera(preset(c), root) for c in configs]
     t0 = time.perf_counter()
     with Progress(transient=True) as progress:
         task = progress.add_task("extracting", total=None)

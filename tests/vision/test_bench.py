@@ -122,3 +122,21 @@ def test_the_heading_is_judged_by_where_the_robot_truly_points(tmp_path, panos):
     assert np.isfinite(
         res["configs"][0]["runs"][0]["summary"]["heading_error_at_decision_median_deg"]
     )
+
+
+def test_the_votes_take_the_field_of_view_the_dataset_was_rendered_with(tmp_path):
+    """A dataset rendered at 60 deg is scored with bearings of a 60 deg camera; without a
+    dataset.json, or with the same field of view, the configuration is left as it is."""
+    from robotd.errors import DatasetError
+    from vision.bench import for_camera
+    from vision.config import preset
+
+    cfg = preset("default")
+    assert for_camera(cfg, tmp_path) is cfg
+    (tmp_path / "dataset.json").write_text('{"hfov_deg": 60.0}')
+    assert (60.0, "default") == (for_camera(cfg, tmp_path).votes.hfov_deg, cfg.name)
+    (tmp_path / "dataset.json").write_text('{"hfov_deg": 48.8}')
+    assert for_camera(cfg, tmp_path) is cfg
+    (tmp_path / "dataset.json").write_text("{not json")
+    with pytest.raises(DatasetError, match=r"dataset\.json: unreadable"):
+        for_camera(cfg, tmp_path)
