@@ -3,8 +3,8 @@ with `search: hnsw`: per frame it visits a few thousand rows instead of all of t
 
 It is built once per model, and when a visit is learned the next model takes the last
 one's graph extended by the new visit's rows instead of building its own: a build grows
-with the database (0.9 s for ZInD's 54,000 rows, a minute or more at millions), an
-extension with the visit.
+with the database (0.45 s at 43,000 rows, 14-16 s at 690,000), an extension with the
+visit and the copy (0.07 and 2.1 s there; bench.learn_index).
 """
 
 from __future__ import annotations
