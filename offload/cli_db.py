@@ -1,4 +1,4 @@
-"""`offload db import|stats|prune|reextract`: manage a keypoint database file."""
+"""`offload db import|stats|prune|reextract|area`: manage a keypoint database file."""
 
 from __future__ import annotations
 
@@ -40,16 +40,33 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     rx.add_argument("--json", action="store_true")
     rx.set_defaults(func=_reextract)
 
+    ar = dsub.add_parser(
+        "area",
+        help="put places in an area (one open-plan space): decisions then also say how "
+        "sure they are of the area",
+    )
+    ar.add_argument("places", nargs="+", help="places already taught")
+    ar.add_argument("--db", type=Path, required=True)
+    which = ar.add_mutually_exclusive_group(required=True)
+    which.add_argument("--area", help="the area's name")
+    which.add_argument("--none", action="store_true", help="take the places out of their area")
+    ar.set_defaults(func=_area)
+
 
 def _import(args: argparse.Namespace) -> int:
     from rich.progress import Progress
 
+    from robotd.errors import DatasetError
     from vision.config import preset
     from vision.database import KeypointDB, prepare_visit
-    from vision.dataset import scan
+    from vision.dataset import dataset_areas, scan
 
     cfg = preset(args.config)
     visits = scan(args.dataset, int(cfg.score.step_deg))  # refuses a bad folder up front
+    areas = dataset_areas(args.dataset)
+    strays = sorted(set(areas) - {v.place for v in visits})
+    if strays:
+        raise DatasetError(f"{args.dataset}/dataset.json: areas name places it lacks: {strays}")
     prepared = []
     with Progress(transient=True) as progress:
         task = progress.add_task("extracting", total=len(visits))
@@ -59,12 +76,26 @@ def _import(args: argparse.Namespace) -> int:
             progress.advance(task)
     with KeypointDB(args.db) as db:
         infos = db.write_visits(prepared, cfg, replace=args.replace)
+        for area in sorted(set(areas.values())):
+            db.set_area(area, sorted(p for p, a in areas.items() if a == area))
     kp = sum(i.keypoints for i in infos)
     kept = sum(i.keypoints_pruned for i in infos)
     print(
         f"imported {len(infos)} visits of {len({i.place for i in infos})} places into "
         f"{args.db}: {kp} keypoints, {kept} after pruning"
     )
+    return 0
+
+
+def _area(args: argparse.Namespace) -> int:
+    from vision.database import KeypointDB
+
+    with KeypointDB(args.db, create=False) as db:
+        areas = db.set_area(None if args.none else args.area, args.places)
+    for area in sorted(set(areas.values())):
+        print(f"{area}: {', '.join(sorted(p for p, a in areas.items() if a == area))}")
+    if not areas:
+        print("no areas")
     return 0
 
 
@@ -84,6 +115,8 @@ def _print_stats(stats, as_json: bool) -> None:  # type: ignore[no-untyped-def]
     ratio = stats.keypoints / stats.keypoints_pruned if stats.keypoints_pruned else float("nan")
     t.add_row("pruning ratio", f"{ratio:.2f}x")
     t.add_row("visits with stored headings", f"{stats.visits_measured:,} of {stats.visits:,}")
+    for area in sorted(set(stats.areas.values())):
+        t.add_row(f"area {area}", ", ".join(sorted(p for p, a in stats.areas.items() if a == area)))
     Console().print(t)
 
 

@@ -16,7 +16,8 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, model_validator
 
-# 2: a decision carries the evidence its rule asked for (agreement, view_deg)
+# 2: a decision carries the evidence its rule asked for (agreement, view_deg) and the area
+# answer (area, area_ratio, area_safe)
 PROTOCOL_VERSION: Literal[2] = 2
 
 # Sweep ids name spool folders on the robot, so they are restricted to filename-safe text.
@@ -121,6 +122,9 @@ class DecisionFields(BaseModel):
     heading_deg: float | None
     agreement: float | None = None
     view_deg: float | None = None
+    area: str | None = None
+    area_ratio: float | None = None
+    area_safe: bool = False
     timings_ms: dict[str, float]
 
 

@@ -103,7 +103,7 @@ class Worker:
         self.sweep_ttl_s = sweep_ttl_s
         self.db = KeypointDB(Path(db_path))
         self.localiser = Localiser(self.db, self.config)
-        self._loaded_visits = self.db.visits()
+        self._loaded = self._catalogue()
         self.sweeps: dict[str, _Sweep] = {}
 
     def close(self) -> None:
@@ -240,10 +240,10 @@ class Worker:
     def _open(self, f: Frame) -> _Sweep:
         st = _Sweep(mode=f.mode, place=f.place, visit=f.visit)
         if f.mode == "localise":
-            visits = self.db.visits()
-            if visits != self._loaded_visits:  # another worker (or process) taught a place
+            catalogue = self._catalogue()
+            if catalogue != self._loaded:  # another worker or process taught or grouped
                 self.localiser.reload()
-                self._loaded_visits = visits
+                self._loaded = catalogue
             st.vsweep = self.localiser.start()
         if len(self.sweeps) >= self.max_sweeps:
             oldest = min(self.sweeps, key=lambda k: self.sweeps[k].touched)
@@ -328,7 +328,7 @@ class Worker:
                 "already_stored": True,
             }
         self.localiser.reload()
-        self._loaded_visits = self.db.visits()
+        self._loaded = self._catalogue()
         return info.model_dump()
 
     def _expire(self) -> None:
@@ -336,6 +336,10 @@ class Worker:
         for sid in [s for s, st in self.sweeps.items() if now - st.touched > self.sweep_ttl_s]:
             log.info("sweep_expired", sweep=sid)
             del self.sweeps[sid]
+
+    def _catalogue(self) -> tuple[list[tuple[str, str]], dict[str, str]]:
+        """What the loaded model depends on besides the rows: the visits and the areas."""
+        return self.db.visits(), self.db.areas()
 
 
 def _unknown(sweep_id: str) -> WireError:

@@ -327,6 +327,9 @@ def _brief(d: dict[str, Any]) -> dict[str, Any]:
         "heading_deg",
         "agreement",
         "view_deg",
+        "area",
+        "area_ratio",
+        "area_safe",
         "timings_ms",
     )
     return {k: d.get(k) for k in keys if k in d}

@@ -68,6 +68,11 @@ def follow(
                         else f"  agree {100 * agreement:.0f}% over {ev['view_deg']:.0f} deg"
                     )
                     + ("  SAFE" if ev.get("safe") else "")
+                    + (
+                        f"  area {ev['area']}{' SAFE' if ev.get('area_safe') else ''}"
+                        if ev.get("area")
+                        else ""
+                    )
                 )
                 progress.update(task, best=best)
             elif kind == "job_finished":
@@ -131,6 +136,13 @@ def _report(console: Console, job: dict[str, Any], last: dict[str, Any]) -> None
         f"{' (stopped early)' if res.get('stopped_early') else ''}"
         + ("" if heading is None else f", heading {heading:.0f} deg vs the stored sweep")
     )
+    if d.get("area"):
+        ratio_a = d.get("area_ratio")
+        console.print(
+            f"area: {d['area']} ({'sure' if d.get('area_safe') else 'not sure'}; "
+            f"best place outside it / best "
+            f"{'-' if ratio_a is None else f'{ratio_a:.2f}'})"
+        )
     agreement, view = d.get("agreement"), d.get("view_deg")
     if agreement is not None and view is not None:
         console.print(

@@ -18,7 +18,7 @@ import statistics
 import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import cache, partial
 from pathlib import Path
 
@@ -29,7 +29,7 @@ from robotd.errors import DatasetError
 from vision.bench_pairs import VisitPairs, share
 from vision.config import VisionConfig
 from vision.database import SetRecord
-from vision.dataset import VisitDir, scan
+from vision.dataset import VisitDir, dataset_areas, scan
 from vision.extract import Features, extract, extract_all
 from vision.heading import wrap180
 from vision.match import unit_descriptors
@@ -46,6 +46,8 @@ class Corpus:
     visits: list[VisitDir]
     features: dict[tuple[str, str], list[Features]]
     records: dict[tuple[str, str], list[SetRecord]]
+    # place -> area (dataset.json `areas`), for the places that belong to one
+    areas: dict[str, str] = field(default_factory=dict)
 
 
 def load_corpus(
@@ -78,10 +80,11 @@ def load_corpora(
             if progress:
                 progress(len(feats), len(paths))
     corpora: dict[tuple[object, ...], Corpus] = {}
+    areas = dataset_areas(root)
     for c in configs:
         if _corpus_key(c) not in corpora:
             i = settings.index(c.extract)
-            corpora[_corpus_key(c)] = _corpus(visits, [fs[i] for fs in feats], c)
+            corpora[_corpus_key(c)] = _corpus(visits, [fs[i] for fs in feats], c, areas)
     return [corpora[_corpus_key(c)] for c in configs]
 
 
@@ -97,7 +100,9 @@ def _read(path: Path) -> np.ndarray:
     return img
 
 
-def _corpus(visits: list[VisitDir], feats: list[Features], config: VisionConfig) -> Corpus:
+def _corpus(
+    visits: list[VisitDir], feats: list[Features], config: VisionConfig, areas: dict[str, str]
+) -> Corpus:
     """The visits' features (in scan order) as stored sets, pruned as `config` says."""
     by_visit: dict[tuple[str, str], list[Features]] = {}
     frames = [(v, h) for v in visits for h, _ in v.frames]
@@ -125,7 +130,7 @@ def _corpus(visits: list[VisitDir], feats: list[Features], config: VisionConfig)
             )
             for (h, path), f, m in zip(v.frames, fs, masks, strict=True)
         ]
-    return Corpus(visits, by_visit, records)
+    return Corpus(visits, by_visit, records, areas)
 
 
 @dataclass(frozen=True)
@@ -183,6 +188,7 @@ def _frame_row(d, h: float, sweep: Sweep) -> dict:  # type: ignore[no-untyped-de
         "best": d.best_place,
         "ratio": d.ratio,
         "status": d.status,
+        "area_safe": d.area_safe,
         "heading_est_deg": d.heading_deg,
         # the stored sweep the heading is in
         "heading_visit": None if v is None else list(sweep.model.visit_names[v]),
@@ -233,7 +239,7 @@ def run_protocol(
         visit_pairs = VisitPairs(corpus.features, config.match.threshold, uses)
     for fold in protocol_folds:
         records = [r for k in fold.db for r in corpus.records[k]]
-        models = {p: build_model(records, cfgs[p]) for p in pruned}
+        models = {p: build_model(records, cfgs[p], corpus.areas) for p in pruned}
         base = models[base_flag]
         cols = {p: np.searchsorted(base.source_rows, models[p].source_rows) for p in pruned}
         correct = dict.fromkeys(pruned, 0)
@@ -312,6 +318,12 @@ def _query_result(
 ) -> dict:  # type: ignore[no-untyped-def]
     final = sweep.finish()
     first = next((f for f in frames if f["status"] == "confident"), None)
+    # the area the robot is sure of first (a sure place is a sure area)
+    sure = next((f for f in frames if f["area_safe"] or f["status"] == "confident"), None)
+
+    def area_of(place: str | None) -> str | None:
+        return corpus.areas.get(place, place) if place else place  # else its own
+
     heading_err = None
     bv = sweep.best_visit()
     if final.best_place == q[0] and bv is not None and final.heading_deg is not None:
@@ -342,6 +354,15 @@ def _query_result(
         },
         "heading_error_deg": heading_err,
         "heading_error_at_decision_deg": decision_err,
+        # where the dataset has areas: the final answer's area, and the first sure one
+        "area_correct": area_of(final.best_place) == area_of(q[0]) if corpus.areas else None,
+        "area_confident": None
+        if not corpus.areas or sure is None
+        else {
+            "area": area_of(sure["best"]),
+            "frame": frames.index(sure) + 1,
+            "correct": area_of(sure["best"]) == area_of(q[0]),
+        },
         "frames": frames,
     }
 
@@ -398,6 +419,8 @@ def summarise(results: list[dict], db_keypoints: int) -> dict:
         and r["nearest_answer_m"] <= r["nearest_own_m"]
     ]
     placed = [r for r in results if r.get("nearest_place") is not None]
+    in_areas = [r for r in results if r.get("area_correct") is not None]
+    sure = [r["area_confident"] for r in in_areas if r["area_confident"]]
     return {
         "queries": n,
         "top1": sum(r["correct"] for r in results),
@@ -416,6 +439,14 @@ def summarise(results: list[dict], db_keypoints: int) -> dict:
         # (how far labels follow position on this dataset)
         "nearest_place_top1": sum(r["nearest_place"] == r["place"] for r in placed)
         if placed
+        else None,
+        # where the dataset has areas (open-plan spaces of several places): the same
+        # judged by area, a place outside any being its own
+        "area_top1": sum(r["area_correct"] for r in in_areas) if in_areas else None,
+        "area_confident_right": sum(c["correct"] for c in sure) if in_areas else None,
+        "area_confident_wrong": sum(not c["correct"] for c in sure) if in_areas else None,
+        "area_frames_to_decision_median": statistics.median(c["frame"] for c in sure)
+        if sure
         else None,
         "db_keypoints": db_keypoints,
         "extract_ms_per_frame": None,

@@ -34,6 +34,8 @@ def summary_rows(result: dict) -> list[list[str]]:
                     _fmt(s["frames_to_decision_median"]),
                     _fmt(s["heading_error_median_deg"]),
                     _fmt(s.get("heading_error_at_decision_median_deg")),
+                    _count(s.get("area_top1"), s["queries"]),
+                    _areas_sure(s),
                     f"{s['db_keypoints']:,}",
                     _fmt(s["extract_ms_per_frame"]),
                     _fmt(s["match_ms_per_frame"]),
@@ -55,6 +57,8 @@ HEADER = [
     "frames (median)",
     "heading err (deg)",
     "at decision (deg)",
+    "area top-1",
+    "area sure right / wrong",
     "db keypoints",
     "extract ms",
     "per frame ms",
@@ -63,6 +67,12 @@ HEADER = [
 
 def _count(v: int | None, n: int) -> str:
     return "-" if v is None else f"{v}/{n}"
+
+
+def _areas_sure(s: dict) -> str:
+    if s.get("area_confident_right") is None:
+        return "-"
+    return f"{s['area_confident_right']} / {s['area_confident_wrong']}"
 
 
 def _fmt(v: float | None) -> str:

@@ -59,6 +59,11 @@ MIGRATIONS: tuple[str, ...] = (
         headings BLOB NOT NULL,
         PRIMARY KEY (visit_id, hfov_deg, method));
     """,
+    # the area a place belongs to (an open-plan space of several places; NULL: none), so a
+    # decision can be sure of the area where the places in it split the votes
+    """
+    ALTER TABLE places ADD COLUMN area TEXT;
+    """,
 )
 SCHEMA_VERSION = len(MIGRATIONS)
 
@@ -73,6 +78,8 @@ class DbStats(BaseModel):
     # visits whose headings this program measured when they were written (the rest are
     # measured at every load: `offload db reextract` stores them)
     visits_measured: int = 0
+    # place -> area, for the places that belong to one
+    areas: dict[str, str] = {}
     extract_config: dict[str, object] | None = None
 
 
@@ -395,6 +402,26 @@ class KeypointDB:
             )
         ]
 
+    def areas(self) -> dict[str, str]:
+        """place -> area, for the places that belong to one."""
+        rows = self._conn.execute("SELECT name, area FROM places WHERE area IS NOT NULL")
+        return {r[0]: r[1] for r in rows}
+
+    def set_area(self, area: str | None, places: Sequence[str]) -> dict[str, str]:
+        """Put `places` in `area` (None: in none), all or none of them: a place not in
+        the database is refused by name. Returns the areas after."""
+        if area is not None and not area.strip():
+            raise DatabaseError("an area needs a name (or none, to take places out of theirs)")
+        with self._tx() as c:
+            known = {r[0] for r in c.execute("SELECT name FROM places")}
+            unknown = sorted(set(places) - known)
+            if unknown:
+                raise DatabaseError(
+                    f"no place {', '.join(map(repr, unknown))} in {self.path}: teach it first"
+                )
+            c.executemany("UPDATE places SET area=? WHERE name=?", [(area, p) for p in places])
+        return self.areas()
+
     def extract_config(self) -> ExtractConfig | None:
         row = self._conn.execute("SELECT value FROM meta WHERE key='extract_config'").fetchone()
         return None if row is None else ExtractConfig.model_validate_json(row[0])
@@ -478,6 +505,7 @@ class KeypointDB:
             visits_measured=one(
                 f"SELECT count(DISTINCT visit_id) FROM measured_headings WHERE method={METHOD:d}"
             ),
+            areas=self.areas(),
             extract_config=None if cfg is None else cfg.model_dump(),
         )
 

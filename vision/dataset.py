@@ -2,7 +2,8 @@
 
 `scan` checks the whole folder before anything is extracted or written: a bad name, a
 missing heading or an unreadable file is refused with an error naming the file. A visit
-folder may also hold `truth.json` (ground truth written by the renderer, see docs/world.md).
+folder may also hold `truth.json` (ground truth written by the renderer, see docs/world.md),
+and DATASET/dataset.json the renderer's settings and the places' `areas`.
 """
 
 from __future__ import annotations
@@ -89,3 +90,19 @@ def _scan_visit(place: str, visit_dir: Path, expected: set[int]) -> VisitDir:
         shown = ", ".join(f"{h:03d}" for h in missing[:5]) + (" ..." if len(missing) > 5 else "")
         raise DatasetError(f"{visit_dir}: missing heading(s) {shown}")
     return VisitDir(place, visit_dir.name, visit_dir, tuple(sorted(frames.items())), truth)
+
+
+def dataset_areas(root: str | Path) -> dict[str, str]:
+    """place -> area, as the dataset's dataset.json says (`areas`), else none."""
+    meta = Path(root) / "dataset.json"
+    if not meta.exists():
+        return {}
+    try:
+        areas = json.loads(meta.read_text()).get("areas") or {}
+    except (OSError, ValueError) as err:
+        raise DatasetError(f"{meta}: unreadable ({err})") from err
+    if not isinstance(areas, dict) or not all(
+        isinstance(k, str) and isinstance(v, str) and v for k, v in areas.items()
+    ):
+        raise DatasetError(f"{meta}: areas must map place names to area names")
+    return areas

@@ -3,6 +3,11 @@
 A decision is `confident` once the rule of `DecideConfig` holds; until then `not_yet`; a
 sweep that ends without a confident decision answers `unknown` (never a guess the robot
 would act on).
+
+Where the best place belongs to an area (places of one open-plan space, declared with
+`offload db area`), the same rule is also applied to the area: its ratio is the best place
+outside the area over the best place. `area_safe` says the robot is sure of the area even
+where the places in it split the votes and it is not sure which of them.
 """
 
 from __future__ import annotations
@@ -34,6 +39,10 @@ class Decision(BaseModel):
     # the best visit's evidence (vision.decide.Evidence), where the rule asked for it
     agreement: float | None = None
     view_deg: float | None = None
+    # the best place's area, where it belongs to one, and whether the rule holds for it
+    area: str | None = None
+    area_ratio: float | None = None
+    area_safe: bool = False
     timings_ms: dict[str, float] = {}
 
 
@@ -63,25 +72,41 @@ def decide(
     heading_deg: float | None = None,
     timings_ms: dict[str, float] | None = None,
     evidence: Callable[[], Evidence | None] | None = None,
+    areas: dict[str, str] | None = None,
 ) -> Decision:
     """Apply the decision rule to the cumulative scores after `frame_count` frames;
     `evidence` gives the scorer's (vision.votes), asked only where the rule sets
     min_agreement or min_view_deg and the rest of it holds (it looks at every match of
-    the best visit); the decision carries it where it was asked."""
+    the best visit); the decision carries it where it was asked. `areas` (place -> area)
+    gives the area answer."""
     order = ranking(scores)
     ratio = next_best_ratio(scores)
     best = order[0] if order and ratio is not None else None
-    safe = (
-        best is not None
-        and frame_count >= rule.min_frames
-        and ratio is not None
-        and ratio < rule.max_ratio
-        and scores[best] >= rule.min_best_score
-    )
-    e = None
-    if safe and (rule.min_agreement > 0 or rule.min_view_deg > 0):
-        e = evidence() if evidence is not None else None
-        safe = _holds(rule, e)
+    area = (areas or {}).get(best) if best is not None else None
+    area_ratio = None
+    if area is not None and scores[best] > 0:
+        outside = [s for p, s in scores.items() if (areas or {}).get(p) != area]
+        area_ratio = max(outside, default=0.0) / scores[best]
+    asks = rule.min_agreement > 0 or rule.min_view_deg > 0
+    asked: list[Evidence | None] = []  # the evidence, once it was asked for
+
+    def holds(r: float | None) -> bool:
+        ok = (
+            best is not None
+            and frame_count >= rule.min_frames
+            and r is not None
+            and r < rule.max_ratio
+            and scores[best] >= rule.min_best_score
+        )
+        if ok and asks:
+            if not asked:
+                asked.append(evidence() if evidence is not None else None)
+            ok = _holds(rule, asked[0])
+        return ok
+
+    safe = holds(ratio)
+    area_safe = area is not None and (safe or holds(area_ratio))
+    e = asked[0] if asked else None
     status: Status = "confident" if safe else ("unknown" if final else "not_yet")
     return Decision(
         frame_count=frame_count,
@@ -95,5 +120,8 @@ def decide(
         heading_deg=heading_deg,
         agreement=None if e is None else e.agreement,
         view_deg=None if e is None else e.view_deg,
+        area=area,
+        area_ratio=area_ratio,
+        area_safe=area_safe,
         timings_ms=timings_ms or {},
     )

@@ -41,6 +41,8 @@ class Model:
     visit_place: np.ndarray  # place index per visit
     visit_rows: np.ndarray  # (V, 2) first and end row of each visit
     source_rows: np.ndarray  # each row's index among all keypoints of the records
+    # place -> area, for the places that belong to one (the decision's area answer)
+    areas: dict[str, str] = field(default_factory=dict)
     # per-keypoint geometry the scorers derive once per model (see vision.votes)
     derived: dict[object, object] = field(default_factory=dict)
 
@@ -60,11 +62,14 @@ def load_model(db: KeypointDB, config: VisionConfig) -> Model:
         )
     # the headings measured when each visit was written, where they were
     hfov = config.votes.hfov_deg if config.measures_turns else None
-    return build_model(db.sets(hfov), config)
+    return build_model(db.sets(hfov), config, db.areas())
 
 
-def build_model(records: Sequence[SetRecord], config: VisionConfig) -> Model:
-    """The model of `records`, pruned or not as `config.score.use_pruned` says."""
+def build_model(
+    records: Sequence[SetRecord], config: VisionConfig, areas: dict[str, str] | None = None
+) -> Model:
+    """The model of `records`, pruned or not as `config.score.use_pruned` says, with the
+    `areas` (place -> area) of its places that belong to one."""
     records = sorted(records, key=lambda r: (r.place, r.visit, r.heading_deg))
     masks = _row_masks(records, config)
     places = sorted({r.place for r in records})
@@ -108,6 +113,7 @@ def build_model(records: Sequence[SetRecord], config: VisionConfig) -> Model:
         visit_place=np.asarray([pindex[p] for p, _ in visit_names], np.int64),
         visit_rows=visit_rows,
         source_rows=np.concatenate(sources) if sources else np.zeros(0, np.int64),
+        areas={p: a for p, a in (areas or {}).items() if p in pindex},
     )
     return model
 
@@ -252,6 +258,7 @@ class Sweep:
             self.config.decide,
             final=final,
             evidence=getattr(self.scorer, "evidence", None),
+            areas=self.model.areas,
         )
         heading = self.scorer.heading_estimate(refine=final or d.status == "confident", fresh=final)
         timings = {**self._timings, "decide": (time.perf_counter() - t0) * 1e3}

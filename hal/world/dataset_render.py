@@ -282,6 +282,9 @@ def _write_summary(world: World, out: Path, opts: RenderOptions, summary: Datase
         "headings_deg": [int(k * STEP_DEG) for k in range(STEPS)],
         "places": summary.visits,
         "distractors": sorted(p for p, v in summary.visits.items() if len(v) < 2),
+        # the places' areas (open-plan spaces of several places), for `offload db import`
+        # and the benchmark's area answers
+        "areas": {p.id: p.area for p in world.places if p.area and p.id in summary.visits},
         "rotation_only_places": sorted(p.id for p in world.places if p.layout is None),
         "imperfections": opts.imperfections.model_dump() if opts.mode == "thesis" else None,
         "env_change": opts.env_change.model_dump() if opts.mode == "thesis" else None,

@@ -79,6 +79,9 @@ class Place(BaseModel):
     # the floor of a building the place is on (ZInD's floor_01 ...): positions of places on
     # different levels share x and y, so only those on one level compare
     level: str = ""
+    # the open-plan space of several places it belongs to ("" for none): a localiser can
+    # be sure of the area where its places' looks run into each other
+    area: str = ""
     layout: Layout | None = None
     panoramas: list[Panorama] = Field(min_length=1)
 

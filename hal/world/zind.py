@@ -90,7 +90,12 @@ def build_manifest(zind: Path, out: Path) -> WorldManifest:
                 place = _place(
                     path, zind, out, pid, f"{floor}/{complete}/{partial}", panos, float(m)
                 )
-                places.append(place.model_copy(update={"level": floor}))
+                # a ZInD complete room of several partial rooms is the open-plan space
+                # they share
+                area = ""
+                if len(merger[floor][complete]) > 1:
+                    area = complete if len(floors) == 1 else f"{floor}.{complete}"
+                places.append(place.model_copy(update={"level": floor, "area": area}))
     return WorldManifest(
         name=f"zind:{zind.name}",
         description=f"Imported from {path} by hal.world.zind: one place per partial room.",

@@ -84,3 +84,28 @@ def test_evidence_is_refused_where_the_scorer_has_none():
         VisionConfig(decide=DecideConfig(min_agreement=0.5))
     with pytest.raises(ValidationError, match=r"min_view_deg needs score\.model 'votes'"):
         VisionConfig(decide=DecideConfig(min_view_deg=90))
+
+
+AREAS = {"kitchen": "open plan", "dining": "open plan"}
+
+
+def test_an_area_is_sure_where_its_places_split_the_votes():
+    """kitchen 100, dining 80 (one open plan), hall 20: the place is not sure (ratio 0.8)
+    but the area is (hall / kitchen = 0.2 < 0.3), with the same evidence asked once."""
+    evidence, calls = _called(WIDE)
+    scores = {"kitchen": 100.0, "dining": 80.0, "hall": 20.0}
+    d = decide(scores, 3, RULE, evidence=evidence, areas=AREAS)
+    assert ("not_yet", False) == (d.status, d.safe)
+    assert ("open plan", 0.2, True) == (d.area, round(d.area_ratio, 6), d.area_safe)
+    assert [1] == calls
+    # the rest of the rule holds the area back too
+    assert not decide(scores, 3, RULE, evidence=lambda: Evidence(0.5, 120.0), areas=AREAS).area_safe
+    near = {"kitchen": 100.0, "dining": 80.0, "hall": 40.0}  # 0.4
+    assert not decide(near, 3, RULE, evidence=lambda: WIDE, areas=AREAS).area_safe
+
+
+def test_a_place_without_an_area_answers_none_and_a_sure_place_is_a_sure_area():
+    d = decide({"hall": 100.0, "kitchen": 20.0}, 3, RULE, evidence=lambda: WIDE, areas=AREAS)
+    assert ("confident", None, False) == (d.status, d.area, d.area_safe)
+    d = decide({"kitchen": 100.0, "hall": 20.0}, 3, RULE, evidence=lambda: WIDE, areas=AREAS)
+    assert ("confident", "open plan", True) == (d.status, d.area, d.area_safe)

@@ -17,8 +17,12 @@ pytestmark = pytest.mark.zind
 def test_every_partial_room_is_a_place(zind: World) -> None:
     """19 partial rooms become 19 places, 9 of them with two or more panoramas."""
     assert (19, 9) == (len(zind.places), sum(len(p.panoramas) > 1 for p in zind.places))
-    # each on its floor (positions compare within one)
+    # each on its floor (positions compare within one); the one complete room of several
+    # partial rooms (kitchen, dining, hallway, living) is their area
     assert {"floor_01"} == {p.level for p in zind.places}
+    areas = {p.id: p.area for p in zind.places if p.area}
+    assert {f"partial_room_{n}" for n in ("06", "09", "10", "12", "17")} == set(areas)
+    assert {"complete_room_06"} == set(areas.values())
 
 
 def test_positions_are_the_floor_plan_mirrored_to_a_right_handed_frame(zind: World) -> None:
