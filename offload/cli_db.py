@@ -1,4 +1,4 @@
-"""`offload db import|stats|prune|reextract|area`: manage a keypoint database file."""
+"""`offload db import|stats|prune|reextract|area|camera`: manage a keypoint database file."""
 
 from __future__ import annotations
 
@@ -52,6 +52,14 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     which.add_argument("--none", action="store_true", help="take the places out of their area")
     ar.set_defaults(func=_area)
 
+    cam = dsub.add_parser(
+        "camera", help="measure the camera's field of view from every stored visit's turn"
+    )
+    cam.add_argument("--db", type=Path, required=True)
+    cam.add_argument("--config", default="default", help=SPEC_HELP)
+    cam.add_argument("--json", action="store_true")
+    cam.set_defaults(func=_camera)
+
 
 def _import(args: argparse.Namespace) -> int:
     from rich.progress import Progress
@@ -96,6 +104,57 @@ def _area(args: argparse.Namespace) -> int:
         print(f"{area}: {', '.join(sorted(p for p, a in areas.items() if a == area))}")
     if not areas:
         print("no areas")
+    return 0
+
+
+def _camera(args: argparse.Namespace) -> int:
+    import statistics
+    from itertools import groupby
+
+    from vision.camera import camera_differs, estimate_hfov
+    from vision.config import preset
+    from vision.database import KeypointDB
+
+    assumed = preset(args.config).votes.hfov_deg
+    rows = []
+    with KeypointDB(args.db, create=False) as db:
+        for (place, visit), sets in groupby(db.sets(), key=lambda r: (r.place, r.visit)):
+            est = estimate_hfov(sorted(sets, key=lambda r: r.heading_deg), assumed)
+            rows.append(
+                {
+                    "place": place,
+                    "visit": visit,
+                    "hfov_deg": None if est is None else est.hfov_deg,
+                    "steps": None if est is None else est.steps,
+                    "closed": None if est is None else est.closed,
+                }
+            )
+    found = [r["hfov_deg"] for r in rows if r["hfov_deg"] is not None]
+    median = statistics.median(found) if found else None
+    if args.json:
+        json.dump({"assumed_deg": assumed, "median_deg": median, "visits": rows}, sys.stdout)
+        print()
+        return 0
+    for r in rows:
+        got = (
+            "too few steps measured"
+            if r["hfov_deg"] is None
+            else (
+                f"{r['hfov_deg']:.1f} deg from {r['steps']} steps"
+                + (", the circle closed" if r["closed"] else "")
+            )
+        )
+        print(f"{r['place']}/{r['visit']}: {got}")
+    if median is None:
+        print("no visit measured the field of view")
+        return 0
+    print(f"median {median:.1f} deg over {len(found)} visits; {args.config} assumes {assumed:.1f}")
+    if camera_differs(median, assumed):
+        print(
+            f"the camera differs: serve with --config {args.config}+votes.hfov_deg={median:.1f}"
+            " (the stored sweeps are read at it; `offload db reextract` with that"
+            " configuration stores their headings for it)"
+        )
     return 0
 
 

@@ -329,6 +329,14 @@ class Worker:
             }
         self.localiser.reload()
         self._loaded = self._catalogue()
+        if info.camera_differs:
+            log.warning(
+                "camera_field_of_view_differs",
+                measured_deg=info.camera_hfov_deg,
+                assumed_deg=info.assumed_hfov_deg,
+                hint=f"serve with --config {self.config.name}+votes.hfov_deg="
+                f"{info.camera_hfov_deg:.1f} (the stored sweeps are read at it)",
+            )
         return info.model_dump()
 
     def _expire(self) -> None:

@@ -106,6 +106,25 @@ def _job_of(ev: dict[str, Any]) -> int | None:
     return job.get("id") if isinstance(job, dict) else None
 
 
+def _camera(console: Console, stored: dict[str, Any]) -> None:
+    """The camera's field of view the worker measured from a learn sweep, and a warning
+    where the worker assumes another (vision.camera)."""
+    measured, assumed = stored.get("camera_hfov_deg"), stored.get("assumed_hfov_deg")
+    if measured is None:
+        return
+    console.print(
+        f"camera field of view measured from the sweep: {measured:.1f} deg"
+        f"{'' if stored.get('camera_hfov_closed') else ' (the turn did not close: +-1.5 deg)'}"
+        f", the worker assumes {assumed:.1f}"
+    )
+    if stored.get("camera_differs"):
+        console.print(
+            f"[bold yellow]warning[/]: serve the worker with --config default+votes.hfov_deg="
+            f"{measured:.1f} (or its configuration +votes.hfov_deg=...): the places taught "
+            "are read at it, no need to teach them again"
+        )
+
+
 def _report(console: Console, job: dict[str, Any], last: dict[str, Any]) -> None:
     res = job.get("result") or {}
     if job["state"] != "succeeded":
@@ -118,6 +137,7 @@ def _report(console: Console, job: dict[str, Any], last: dict[str, Any]) -> None
         console.print(
             f"learnt {res.get('place')}/{res.get('visit')} from {res.get('frames')} frames"
         )
+        _camera(console, res.get("stored") or {})
         return
     d = res.get("decision") or last
     scores: dict[str, float] = d.get("scores") or {}

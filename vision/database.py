@@ -17,6 +17,7 @@ from functools import partial
 from itertools import groupby
 from pathlib import Path
 from types import TracebackType
+from typing import TYPE_CHECKING
 
 import numpy as np
 from pydantic import BaseModel
@@ -25,6 +26,9 @@ from robotd.errors import DatabaseError, DatasetError
 from vision.config import ExtractConfig, VisionConfig
 from vision.extract import Features, decode, extract
 from vision.prune import keep_masks
+
+if TYPE_CHECKING:  # vision.camera measures SetRecords
+    from vision.camera import FovEstimate
 
 # Each entry migrates from version i to i+1; PRAGMA user_version holds the version.
 MIGRATIONS: tuple[str, ...] = (
@@ -89,6 +93,12 @@ class VisitInfo(BaseModel):
     sets: int
     keypoints: int
     keypoints_pruned: int
+    # the camera's field of view measured from the sweep (vision.camera), and the one the
+    # configuration assumes: a lab's camera is told to the worker by `votes.hfov_deg`
+    camera_hfov_deg: float | None = None
+    camera_hfov_closed: bool | None = None
+    assumed_hfov_deg: float | None = None
+    camera_differs: bool = False  # by more than a sweep's measurement can be off
 
 
 @dataclass(frozen=True)
@@ -130,6 +140,7 @@ class PreparedVisit:
     features: list[Features]
     keep: list[np.ndarray]
     measured: MeasuredHeadings | None = None
+    camera: FovEstimate | None = None
 
 
 def frame_encoding(data: bytes) -> str:
@@ -160,7 +171,15 @@ def prepare_visit(
         [f.descriptors for f in feats], headings, config.match.threshold, config.score.step_deg
     )
     measured = measure_headings(place, visit, headings, images, feats, keep, config)
-    return PreparedVisit(place, visit, headings, [d for _, d in frames], feats, keep, measured)
+    camera = None
+    if config.measures_turns:  # the configuration places keypoints by their bearing
+        from vision.camera import estimate_hfov
+
+        records = _records(place, visit, headings, images, feats, keep)
+        camera = estimate_hfov(records, config.votes.hfov_deg)
+    return PreparedVisit(
+        place, visit, headings, [d for _, d in frames], feats, keep, measured, camera
+    )
 
 
 def _held(image: np.ndarray) -> np.ndarray:
@@ -181,8 +200,21 @@ def measure_headings(
         return None
     from vision import turns
 
-    order = np.argsort(headings)
-    records = [
+    records = _records(place, visit, headings, images, feats, keep)
+    hfov = config.votes.hfov_deg
+    return MeasuredHeadings(hfov, turns.METHOD, turns.visit_headings(records, hfov))
+
+
+def _records(
+    place: str,
+    visit: str,
+    headings: Sequence[float],
+    images: Sequence[np.ndarray],
+    feats: Sequence[Features],
+    keep: Sequence[np.ndarray],
+) -> list[SetRecord]:
+    """A visit being written as the sets it will be, in heading order, its frames held."""
+    return [
         SetRecord(
             place,
             visit,
@@ -194,10 +226,8 @@ def measure_headings(
             feats[i].height,
             partial(_held, images[i]),
         )
-        for i in order
+        for i in np.argsort(headings)
     ]
-    hfov = config.votes.hfov_deg
-    return MeasuredHeadings(hfov, turns.METHOD, turns.visit_headings(records, hfov))
 
 
 class KeypointDB:
@@ -272,6 +302,8 @@ class KeypointDB:
             )
 
     def _insert_visit(self, pv: PreparedVisit, replace: bool) -> VisitInfo:
+        from vision.camera import camera_differs
+
         c = self._conn
         c.execute("INSERT OR IGNORE INTO places(name) VALUES (?)", (pv.place,))
         place_id = c.execute("SELECT id FROM places WHERE name=?", (pv.place,)).fetchone()[0]
@@ -316,6 +348,12 @@ class KeypointDB:
             sets=len(pv.headings),
             keypoints=total,
             keypoints_pruned=kept,
+            camera_hfov_deg=None if pv.camera is None else pv.camera.hfov_deg,
+            camera_hfov_closed=None if pv.camera is None else pv.camera.closed,
+            assumed_hfov_deg=None if pv.measured is None else pv.measured.hfov_deg,
+            camera_differs=pv.camera is not None
+            and pv.measured is not None
+            and camera_differs(pv.camera.hfov_deg, pv.measured.hfov_deg),
         )
 
     def _store_measured(self, visit_id: int, m: MeasuredHeadings) -> None:

@@ -98,3 +98,31 @@ def test_learn_survives_worker_restart(tmp_path: Path, learn_frames: dict) -> No
         for p in procs:
             kill(p)
     assert (36, (1, 36)) == (final.visit["sets"], _stats(db))  # type: ignore[index]
+
+
+def test_a_learn_measures_the_cameras_field_of_view(tmp_path: Path) -> None:
+    """A learn sweep from a 60 deg camera served by a worker assuming 48.8: the stored
+    visit says the camera measured 60 deg and that it differs; from a 48.8 deg camera it
+    does not. The worker also logs the hint to serve with votes.hfov_deg."""
+    import cv2
+
+    from hal.world.equirect import render_view
+    from offload.codec import encode_image
+    from tests.offload.conftest import PANOS, thread_worker
+
+    pano = cv2.imread(str(PANOS / "office_A.jpg"))
+    db = tmp_path / "db.sqlite"
+    stored = {}
+    with thread_worker(db) as ep, dealer(ep) as s:
+        for hfov, place in ((60.0, "wide"), (48.8, "usual")):
+            frames = [
+                (float(h), encode_image(render_view(pano, h, W, H, hfov), "jpeg"))
+                for h in range(0, 360, 10)
+            ]
+            for parts in _learn_parts(f"teach-{place}", frames, place=place):
+                reply = request(s, parts, timeout_s=60)
+            stored[place] = decode(reply or [])[0].visit  # type: ignore[union-attr]
+    wide, usual = stored["wide"], stored["usual"]
+    assert abs(wide["camera_hfov_deg"] - 60.0) < 0.5 and wide["camera_differs"]
+    assert abs(usual["camera_hfov_deg"] - 48.8) < 0.5 and not usual["camera_differs"]
+    assert 48.8 == wide["assumed_hfov_deg"]

@@ -1,0 +1,91 @@
+"""The camera's horizontal field of view, measured from a sweep turning on the spot.
+
+Why: `default` places every keypoint by its bearing, which the field of view gives
+(`votes.hfov_deg`, 48.8 deg unless set), and a lab's webcam rarely comes with its own. A
+turn moves the shared features of two frames by f x the turn (f the focal length in
+pixels), so turns measured assuming a field of view h come out scaled by
+f_true / f(h). A sweep measured all the way round must add up to 360 deg, whatever the
+odometry says; where a step cannot be measured (a bare wall) the measured steps are
+compared with the odometry's instead (a robot that turns 3 % too far then reads 3 % too
+far). Iterating h until the scale is 1 gives the camera's field of view: on renders at
+40-75 deg, within 0.1 deg where the circle closes, within 1.3 deg from a robot's odometry
+that turns 0.3 deg a step too far.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+from vision.database import SetRecord
+from vision.turns import CLOSING_MAX_ERROR_DEG, _closing_step, _TurnImages, step_turn
+
+STEP_MAX_ERROR_DEG = 6.0  # a step measured with a field of view 25 % off is 2.5 deg off
+MIN_STEPS = 12  # fewer measured steps say too little
+ITERATIONS = 8
+TOLERANCE_DEG = 0.05
+
+
+# measured this far from the assumed field of view, a sweep says the worker is told another
+# camera's (a sweep that does not close measures within about 1.5 deg)
+DIFFERS_DEG = 3.0
+
+
+def camera_differs(measured_deg: float | None, assumed_deg: float | None) -> bool:
+    return (
+        measured_deg is not None
+        and assumed_deg is not None
+        and abs(measured_deg - assumed_deg) > DIFFERS_DEG
+    )
+
+
+@dataclass(frozen=True)
+class FovEstimate:
+    """A sweep's measured field of view: from `steps` measured steps; `closed` when every
+    step round the circle was measured (independent of the odometry)."""
+
+    hfov_deg: float
+    steps: int
+    closed: bool
+
+
+def _scale(records: Sequence[SetRecord], hfov_deg: float) -> tuple[float, int, bool] | None:
+    """Measured turns over true turns, with `hfov_deg` assumed; the steps and closure."""
+    odo = [r.heading_deg for r in records]
+    made = _TurnImages(hfov_deg)
+    pairs = [(k, k + 1, odo[k + 1] - odo[k], STEP_MAX_ERROR_DEG) for k in range(len(odo) - 1)]
+    closing = _closing_step(odo[-1] - odo[0])
+    if closing is not None:
+        pairs.append((len(odo) - 1, 0, closing, CLOSING_MAX_ERROR_DEG))
+    measured = odometry = 0.0
+    steps = 0
+    for i, j, step, max_error in pairs:
+        images = made.pair(i, records[i].image, j, records[j].image)
+        turn = step_turn(records[i], records[j], hfov_deg, step, images, max_error)
+        if turn is not None:
+            measured, odometry, steps = measured + turn, odometry + step, steps + 1
+    if steps < MIN_STEPS:
+        return None
+    closed = closing is not None and steps == len(pairs)
+    return (measured / 360.0 if closed else measured / odometry), steps, closed
+
+
+def estimate_hfov(records: Sequence[SetRecord], assumed_deg: float) -> FovEstimate | None:
+    """The field of view of the camera that took one visit's sets (heading order, with
+    their images where a bare wall needs them), starting from `assumed_deg`; None where
+    too few steps can be measured."""
+    h = assumed_deg
+    found = None
+    for _ in range(ITERATIONS):
+        got = _scale(records, h)
+        if got is None:
+            return None
+        scale, steps, closed = got
+        # measured = true x f_true / f(h) and f = (w / 2) / tan(h / 2)
+        new = math.degrees(2.0 * math.atan(math.tan(math.radians(h) / 2.0) / scale))
+        found = FovEstimate(round(new, 2), steps, closed)
+        if abs(new - h) < TOLERANCE_DEG:
+            break
+        h = new
+    return found
