@@ -465,11 +465,11 @@ def keypoint_counts(corpus: Corpus) -> dict[str, dict[str, int]]:
 
 def for_camera(config: VisionConfig, root: str | Path) -> VisionConfig:
     """`config` with the field of view of the camera the dataset was rendered with, where
-    its dataset.json records one: the votes place keypoints by their bearing, which only
-    the camera's field of view gives (a robot's worker is told it by its configuration,
-    e.g. default+votes.hfov_deg=60)."""
+    its dataset.json records one and the configuration does not set its own: the votes
+    place keypoints by their bearing, which only the camera's field of view gives (a
+    robot's worker is told it by its configuration, e.g. default+votes.hfov_deg=60)."""
     meta = Path(root) / "dataset.json"
-    if not meta.exists():
+    if not meta.exists() or "+votes.hfov_deg=" in config.name:  # set on purpose: kept
         return config
     try:
         hfov = json.loads(meta.read_text()).get("hfov_deg")

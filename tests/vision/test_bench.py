@@ -137,6 +137,10 @@ def test_the_votes_take_the_field_of_view_the_dataset_was_rendered_with(tmp_path
     assert (60.0, "default") == (for_camera(cfg, tmp_path).votes.hfov_deg, cfg.name)
     (tmp_path / "dataset.json").write_text('{"hfov_deg": 48.8}')
     assert for_camera(cfg, tmp_path) is cfg
+    # a configuration that sets its own keeps it (to measure what a wrong one costs)
+    (tmp_path / "dataset.json").write_text('{"hfov_deg": 60.0}')
+    own = preset("default+votes.hfov_deg=50")
+    assert 50.0 == for_camera(own, tmp_path).votes.hfov_deg
     (tmp_path / "dataset.json").write_text("{not json")
     with pytest.raises(DatasetError, match=r"dataset\.json: unreadable"):
         for_camera(cfg, tmp_path)
