@@ -7,9 +7,10 @@ pixels), so turns measured assuming a field of view h come out scaled by
 f_true / f(h). A sweep measured all the way round must add up to 360 deg, whatever the
 odometry says; where a step cannot be measured (a bare wall) the measured steps are
 compared with the odometry's instead (a robot that turns 3 % too far then reads 3 % too
-far). Iterating h until the scale is 1 gives the camera's field of view: on renders at
-40-75 deg, within 0.1 deg where the circle closes, within 1.3 deg from a robot's odometry
-that turns 0.3 deg a step too far.
+far; where the step back on to the first frame is measured, the odometry enters only
+through the steps that were not). Iterating h until the scale is 1 gives the camera's
+field of view: on renders at 40-75 deg, within 0.1 deg where the circle closes, within
+1.3 deg from a robot's odometry that turns 0.3 deg a step too far.
 """
 
 from __future__ import annotations
@@ -43,7 +44,8 @@ def camera_differs(measured_deg: float | None, assumed_deg: float | None) -> boo
 @dataclass(frozen=True)
 class FovEstimate:
     """A sweep's measured field of view: from `steps` measured steps; `closed` when every
-    step round the circle was measured (independent of the odometry)."""
+    step round the circle was measured (independent of the odometry; where only the
+    closing step and most others were, the odometry enters through the rest alone)."""
 
     hfov_deg: float
     steps: int
@@ -60,15 +62,23 @@ def _scale(records: Sequence[SetRecord], hfov_deg: float) -> tuple[float, int, b
         pairs.append((len(odo) - 1, 0, closing, CLOSING_MAX_ERROR_DEG))
     measured = odometry = 0.0
     steps = 0
-    for i, j, step, max_error in pairs:
+    round_the_circle = False  # the closing step back on to the first frame was measured
+    for n, (i, j, step, max_error) in enumerate(pairs):
         images = made.pair(i, records[i].image, j, records[j].image)
         turn = step_turn(records[i], records[j], hfov_deg, step, images, max_error)
         if turn is not None:
             measured, odometry, steps = measured + turn, odometry + step, steps + 1
+            round_the_circle = closing is not None and n == len(pairs) - 1
     if steps < MIN_STEPS:
         return None
     closed = closing is not None and steps == len(pairs)
-    return (measured / 360.0 if closed else measured / odometry), steps, closed
+    if round_the_circle:
+        assert closing is not None
+        # round the circle: the measured steps make 360 less what the odometry says of the
+        # few it could not measure (so its error enters only through those)
+        rest = sum(step for _, _, step, _ in pairs[:-1]) - (odometry - closing)
+        return measured / (360.0 - rest), steps, closed
+    return measured / odometry, steps, closed
 
 
 def estimate_hfov(records: Sequence[SetRecord], assumed_deg: float) -> FovEstimate | None:
