@@ -43,9 +43,10 @@ def camera_differs(measured_deg: float | None, assumed_deg: float | None) -> boo
 
 @dataclass(frozen=True)
 class FovEstimate:
-    """A sweep's measured field of view: from `steps` measured steps; `closed` when every
-    step round the circle was measured (independent of the odometry; where only the
-    closing step and most others were, the odometry enters through the rest alone)."""
+    """A sweep's measured field of view: from `steps` measured steps; `closed` where the
+    step back on to the first frame was measured too, so the circle's 360 deg, not the
+    odometry, scales the measured steps (the odometry enters only through the steps
+    that could not be measured)."""
 
     hfov_deg: float
     steps: int
@@ -71,14 +72,13 @@ def _scale(records: Sequence[SetRecord], hfov_deg: float) -> tuple[float, int, b
             round_the_circle = closing is not None and n == len(pairs) - 1
     if steps < MIN_STEPS:
         return None
-    closed = closing is not None and steps == len(pairs)
     if round_the_circle:
         assert closing is not None
         # round the circle: the measured steps make 360 less what the odometry says of the
         # few it could not measure (so its error enters only through those)
         rest = sum(step for _, _, step, _ in pairs[:-1]) - (odometry - closing)
-        return measured / (360.0 - rest), steps, closed
-    return measured / odometry, steps, closed
+        return measured / (360.0 - rest), steps, True
+    return measured / odometry, steps, False
 
 
 def estimate_hfov(records: Sequence[SetRecord], assumed_deg: float) -> FovEstimate | None:
