@@ -83,9 +83,7 @@ def _import(args: argparse.Namespace) -> int:
             prepared.append(prepare_visit(v.place, v.visit, v.load(), cfg, names))
             progress.advance(task)
     with KeypointDB(args.db) as db:
-        infos = db.write_visits(prepared, cfg, replace=args.replace)
-        for area in sorted(set(areas.values())):
-            db.set_area(area, sorted(p for p, a in areas.items() if a == area))
+        infos = db.write_visits(prepared, cfg, replace=args.replace, areas=areas)
     kp = sum(i.keypoints for i in infos)
     kept = sum(i.keypoints_pruned for i in infos)
     print(

@@ -280,14 +280,21 @@ class KeypointDB:
         return self.write_visits([prepare_visit(place, visit, frames, cfg)], cfg, replace)[0]
 
     def write_visits(
-        self, visits: Iterable[PreparedVisit], config: VisionConfig, replace: bool = False
+        self,
+        visits: Iterable[PreparedVisit],
+        config: VisionConfig,
+        replace: bool = False,
+        areas: dict[str, str] | None = None,
     ) -> list[VisitInfo]:
-        """Store prepared visits, all in one transaction (all or nothing)."""
+        """Store prepared visits and the `areas` (place -> area) of their places, all in
+        one transaction (all or nothing)."""
         infos = []
         with self._tx():
             self._check_extract_config(config.extract)
             for pv in visits:
                 infos.append(self._insert_visit(pv, replace))
+            for area in sorted(set((areas or {}).values())):
+                self._set_area(area, [p for p, a in (areas or {}).items() if a == area])
         return infos
 
     def _check_extract_config(self, cfg: ExtractConfig) -> None:
@@ -448,17 +455,21 @@ class KeypointDB:
     def set_area(self, area: str | None, places: Sequence[str]) -> dict[str, str]:
         """Put `places` in `area` (None: in none), all or none of them: a place not in
         the database is refused by name. Returns the areas after."""
+        with self._tx():
+            self._set_area(area, places)
+        return self.areas()
+
+    def _set_area(self, area: str | None, places: Sequence[str]) -> None:
         if area is not None and not area.strip():
             raise DatabaseError("an area needs a name (or none, to take places out of theirs)")
-        with self._tx() as c:
-            known = {r[0] for r in c.execute("SELECT name FROM places")}
-            unknown = sorted(set(places) - known)
-            if unknown:
-                raise DatabaseError(
-                    f"no place {', '.join(map(repr, unknown))} in {self.path}: teach it first"
-                )
-            c.executemany("UPDATE places SET area=? WHERE name=?", [(area, p) for p in places])
-        return self.areas()
+        c = self._conn
+        known = {r[0] for r in c.execute("SELECT name FROM places")}
+        unknown = sorted(set(places) - known)
+        if unknown:
+            raise DatabaseError(
+                f"no place {', '.join(map(repr, unknown))} in {self.path}: teach it first"
+            )
+        c.executemany("UPDATE places SET area=? WHERE name=?", [(area, p) for p in places])
 
     def extract_config(self) -> ExtractConfig | None:
         row = self._conn.execute("SELECT value FROM meta WHERE key='extract_config'").fetchone()
