@@ -1,0 +1,69 @@
+"""robotctl's report of a finished job: what a lab reads after a sweep."""
+
+from __future__ import annotations
+
+from rich.console import Console
+
+from robotd.progress import _report
+
+
+def _printed(job: dict, last: dict | None = None) -> str:
+    console = Console(record=True, width=200)
+    _report(console, job, last or {})
+    return console.export_text()
+
+
+def test_a_learn_reports_the_cameras_field_of_view_and_warns_where_it_differs():
+    stored = {"camera_hfov_deg": 60.1, "camera_hfov_closed": True, "assumed_hfov_deg": 48.8}
+    job = {"id": 1, "state": "succeeded", "kind": "learn"}
+    same = _printed(
+        {
+            **job,
+            "result": {
+                "place": "lab",
+                "visit": "A",
+                "frames": 36,
+                "stored": {**stored, "camera_differs": False},
+            },
+        }
+    )
+    assert "camera field of view measured from the sweep: 60.1 deg, the worker assumes 48.8" in same
+    assert "warning" not in same
+    differs = _printed(
+        {
+            **job,
+            "result": {
+                "place": "lab",
+                "visit": "A",
+                "frames": 36,
+                "stored": {**stored, "camera_differs": True},
+            },
+        }
+    )
+    assert "serve the worker with --config default+votes.hfov_deg=60.1" in differs
+
+
+def test_a_localise_reports_its_area_and_evidence():
+    decision = {
+        "best_place": "kitchen",
+        "status": "unknown",
+        "safe": False,
+        "ratio": 0.8,
+        "scores": {"kitchen": 100.0, "dining": 80.0, "hall": 20.0},
+        "heading_deg": 12.0,
+        "area": "ground floor",
+        "area_ratio": 0.2,
+        "area_safe": True,
+        "agreement": 0.92,
+        "view_deg": 140.0,
+    }
+    job = {
+        "id": 2,
+        "state": "succeeded",
+        "kind": "localise",
+        "result": {"decision": decision, "frames": 36, "frames_planned": 36},
+    }
+    out = _printed(job)
+    assert "decision: kitchen (unknown, not safe), ratio 0.80" in out
+    assert "area: ground floor (sure; best place outside it / best 0.20)" in out
+    assert "evidence: 92% of the best visit's matches agree on one geometry, over 140 deg" in out
