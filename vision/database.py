@@ -170,12 +170,12 @@ def prepare_visit(
     keep = keep_masks(
         [f.descriptors for f in feats], headings, config.match.threshold, config.score.step_deg
     )
-    measured = measure_headings(place, visit, headings, images, feats, keep, config)
-    camera = None
+    measured, camera = None, None
     if config.measures_turns:  # the configuration places keypoints by their bearing
         from vision.camera import estimate_hfov
 
         records = _records(place, visit, headings, images, feats, keep)
+        measured = measure_headings(records, config.votes.hfov_deg)
         camera = estimate_hfov(records, config.votes.hfov_deg)
     return PreparedVisit(
         place, visit, headings, [d for _, d in frames], feats, keep, measured, camera
@@ -186,23 +186,11 @@ def _held(image: np.ndarray) -> np.ndarray:
     return image
 
 
-def measure_headings(
-    place: str,
-    visit: str,
-    headings: Sequence[float],
-    images: Sequence[np.ndarray],
-    feats: Sequence[Features],
-    keep: Sequence[np.ndarray],
-    config: VisionConfig,
-) -> MeasuredHeadings | None:
-    """The visit's headings measured between its frames, where `config` uses them."""
-    if not config.measures_turns:
-        return None
+def measure_headings(records: Sequence[SetRecord], hfov_deg: float) -> MeasuredHeadings:
+    """The visit's headings measured between its frames (`_records`)."""
     from vision import turns
 
-    records = _records(place, visit, headings, images, feats, keep)
-    hfov = config.votes.hfov_deg
-    return MeasuredHeadings(hfov, turns.METHOD, turns.visit_headings(records, hfov))
+    return MeasuredHeadings(hfov_deg, turns.METHOD, turns.visit_headings(records, hfov_deg))
 
 
 def _records(
@@ -410,11 +398,9 @@ class KeypointDB:
                     config.match.threshold,
                     config.score.step_deg,
                 )
-                measured = measure_headings(
-                    place, visit, [r[1] for r in rows], images, feats, masks, config
-                )
-                if measured is not None:
-                    self._store_measured(visit_id, measured)
+                if config.measures_turns:
+                    records = _records(place, visit, [r[1] for r in rows], images, feats, masks)
+                    self._store_measured(visit_id, measure_headings(records, config.votes.hfov_deg))
                 for r, f, m in zip(rows, feats, masks, strict=True):
                     self._conn.execute(
                         "UPDATE sets SET n_keypoints=?, n_kept=?, keypoints=?, descriptors=?,"

@@ -13,34 +13,18 @@ def _printed(job: dict, last: dict | None = None) -> str:
     return console.export_text()
 
 
-def test_a_learn_reports_the_cameras_field_of_view_and_warns_where_it_differs():
+def _learn(differs: bool) -> str:
     stored = {"camera_hfov_deg": 60.1, "camera_hfov_closed": True, "assumed_hfov_deg": 48.8}
+    result = {"place": "lab", "visit": "A", "frames": 36}
     job = {"id": 1, "state": "succeeded", "kind": "learn"}
-    same = _printed(
-        {
-            **job,
-            "result": {
-                "place": "lab",
-                "visit": "A",
-                "frames": 36,
-                "stored": {**stored, "camera_differs": False},
-            },
-        }
-    )
+    return _printed({**job, "result": {**result, "stored": {**stored, "camera_differs": differs}}})
+
+
+def test_a_learn_reports_the_cameras_field_of_view_and_warns_where_it_differs():
+    same = _learn(differs=False)
     assert "camera field of view measured from the sweep: 60.1 deg, the worker assumes 48.8" in same
     assert "warning" not in same
-    differs = _printed(
-        {
-            **job,
-            "result": {
-                "place": "lab",
-                "visit": "A",
-                "frames": 36,
-                "stored": {**stored, "camera_differs": True},
-            },
-        }
-    )
-    assert "serve the worker with --config default+votes.hfov_deg=60.1" in differs
+    assert "serve the worker with --config default+votes.hfov_deg=60.1" in _learn(differs=True)
 
 
 def test_a_localise_reports_its_area_and_evidence():
