@@ -66,3 +66,53 @@ def test_moving_towards_b_matches_b_better(zind: World) -> None:
         [0.0, 60.0, 120.0, 180.0, 240.0, 300.0],
     )
     assert res["ncc"]["unmoved"] < res["ncc"]["moved_0.5m"] < res["ncc"]["moved_to_B"]
+
+
+def test_a_house_of_two_floors_keeps_its_floors_apart(tmp_path) -> None:
+    """Another home may have several floors, each with its own partial rooms numbered
+    from 01: the sample tour's floor copied as a second one gives places named by floor,
+    each on its level, with an area per floor's open plan; rendered, the benchmark's
+    nearest-taught reference compares only within a floor."""
+    import json
+
+    from hal.world.dataset_render import RenderOptions, render_dataset
+    from hal.world.manifest import WorldManifest, load_world, save_world
+    from hal.world.zind import import_zind
+    from vision.bench import Fold, load_corpus, nearest_taught
+    from vision.config import preset
+
+    data = json.loads((zind_dir() / "zind_data.json").read_text())
+    data["merger"]["floor_02"] = data["merger"]["floor_01"]
+    scales = data["scale_meters_per_coordinate"]
+    scales["floor_02"] = scales["floor_01"]
+    tour = tmp_path / "tour"
+    tour.mkdir()
+    (tour / "zind_data.json").write_text(json.dumps(data))
+    (tour / "panos").symlink_to(zind_dir() / "panos")
+    world = load_world(import_zind(tour, tmp_path / "world").parent)
+    ids = {p.id for p in world.places}
+    assert 38 == len(ids) and {"floor_01.partial_room_06", "floor_02.partial_room_06"} <= ids
+    assert {"floor_01", "floor_02"} == {p.level for p in world.places}
+    kitchen = world.place("floor_02.partial_room_06")
+    assert ("floor_02", "floor_02.complete_room_06") == (kitchen.level, kitchen.area)
+    # the two floors' kitchens stand at the same x, y: only the query's own floor counts
+    keep = ("floor_01.partial_room_06", "floor_02.partial_room_06")
+    places = [
+        p.model_copy(
+            update={
+                "panoramas": [
+                    q.model_copy(update={"file": str(world.pano_path(q))}) for q in p.panoramas
+                ]
+            }
+        )
+        for p in world.places
+        if p.id in keep
+    ]
+    save_world(tmp_path / "two", WorldManifest(name="two", places=places))
+    opts = RenderOptions(mode="real", camera=CameraModel(160, 120))
+    render_dataset(load_world(tmp_path / "two"), tmp_path / "ds", opts, workers=2)
+    corpus = load_corpus(tmp_path / "ds", preset("default"))
+    q = ("floor_01.partial_room_06", "pano_11")
+    db = [(v.place, v.visit) for v in corpus.visits if (v.place, v.visit) != q]
+    got = nearest_taught(corpus, Fold("q", db, [q]), q, "floor_02.partial_room_06")
+    assert got["nearest_answer_m"] is None and got["nearest_place"] == keep[0]
