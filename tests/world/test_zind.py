@@ -68,11 +68,12 @@ def test_moving_towards_b_matches_b_better(zind: World) -> None:
     assert res["ncc"]["unmoved"] < res["ncc"]["moved_0.5m"] < res["ncc"]["moved_to_B"]
 
 
-def test_a_house_of_two_floors_keeps_its_floors_apart(tmp_path) -> None:
+def test_a_house_of_two_floors_keeps_its_floors_apart(zind: World, tmp_path) -> None:
     """Another home may have several floors, each with its own partial rooms numbered
     from 01: the sample tour's floor copied as a second one gives places named by floor,
     each on its level, with an area per floor's open plan; rendered, the benchmark's
-    nearest-taught reference compares only within a floor."""
+    nearest-taught reference compares only within a floor. (Takes the `zind` fixture for
+    its skip where the sample is absent.)"""
     import json
 
     from hal.world.dataset_render import RenderOptions, render_dataset
