@@ -23,7 +23,7 @@ from robotd.control import EventBus
 from robotd.errors import JobError, RobotdError, SafetyStopError, WorkerUnavailableError
 from robotd.executor import Abort, Aborted, Executor, OffloadLink
 from robotd.jobs import FINISHED, Job, JobStore
-from robotd.settings import Settings
+from robotd.settings import STOP_ON, Settings
 
 log = structlog.get_logger("robotd")
 
@@ -273,6 +273,13 @@ class Daemon:
         for key in ("frames", "step_deg"):
             if req.get(key) is not None:
                 params[key] = req[key]
+        stop_on = req.get("stop_on")
+        if stop_on is not None:
+            if stop_on not in STOP_ON:
+                raise ValueError(f"stop_on must be one of {list(STOP_ON)}, got {stop_on!r}")
+            if place is not None:
+                raise ValueError("stop_on is for localising; a learn sweep turns all the way")
+            params["stop_on"] = stop_on
         if place is not None:
             if not isinstance(place, str) or not place:
                 raise ValueError("place must be a non-empty string")

@@ -185,6 +185,7 @@ class Executor:
         step = float(p.get("step_deg") or self.s.sweep.step_deg)
         frames = int(p.get("frames") or self.s.sweep.frames)
         early = mode == "localise" and self.s.sweep.early_stop and not p.get("full", False)
+        stop_on = p.get("stop_on") or self.s.sweep.stop_on
         progress = dict(job.progress)
         resumed = "start_heading_deg" in progress
         t0 = self.clock()
@@ -218,7 +219,7 @@ class Executor:
         decision: dict[str, Any] = dict(progress.get("decision") or {})
         stopped_early = False
         for seq in range(sent, frames):
-            if early and self._safe(decision):
+            if early and self._safe(decision, stop_on):
                 stopped_early = True
                 break
             self._check(job)
@@ -227,7 +228,7 @@ class Executor:
             now = self.base.status().pose.heading_deg
             self._turn(wrap_deg(h0 + seq * step - now))
             decision = self._drain(job, decision, 0.0)
-            if early and self._safe(decision):
+            if early and self._safe(decision, stop_on):
                 stopped_early = True
                 break
             if self.s.sweep.settle_s and self.abort.event.wait(self.s.sweep.settle_s):
@@ -261,14 +262,17 @@ class Executor:
         }
         if mode == "localise":
             result["decision"] = final_d.get("decision", final_d) or decision
+            result["stop_on"] = stop_on
         else:
             result["place"], result["visit"] = p.get("place"), p.get("visit")
             result["stored"] = final_d.get("visit", final_d)
         return result
 
-    def _safe(self, decision: dict[str, Any]) -> bool:
+    def _safe(self, decision: dict[str, Any], stop_on: str) -> bool:
         if not decision or int(decision.get("frame_count", 0)) < self.s.sweep.min_frames:
             return False
+        if stop_on == "area" and decision.get("area_safe"):
+            return True
         if self.s.sweep.require_safe:
             return bool(decision.get("safe"))
         return decision.get("status") == "confident"

@@ -94,8 +94,10 @@ def follow(
     if finished["state"] != "succeeded":
         return FAILED
     if finished["kind"] == "localise":
-        d = (finished.get("result") or {}).get("decision") or decision
-        return OK if d.get("safe") or d.get("status") == "confident" else NOT_SURE
+        res = finished.get("result") or {}
+        d = res.get("decision") or decision
+        sure_of_area = res.get("stop_on") == "area" and d.get("area_safe")
+        return OK if d.get("safe") or d.get("status") == "confident" or sure_of_area else NOT_SURE
     return OK
 
 
@@ -123,6 +125,14 @@ def _camera(console: Console, stored: dict[str, Any]) -> None:
             f"{measured:.1f} (or its configuration +votes.hfov_deg=...): the places taught "
             "are read at it, no need to teach them again"
         )
+
+
+def _stopped(res: dict[str, Any], d: dict[str, Any]) -> str:
+    if not res.get("stopped_early"):
+        return ""
+    if res.get("stop_on") == "area" and d.get("area_safe") and not d.get("safe"):
+        return " (stopped early: sure of the area)"
+    return " (stopped early)"
 
 
 def _report(console: Console, job: dict[str, Any], last: dict[str, Any]) -> None:
@@ -153,7 +163,7 @@ def _report(console: Console, job: dict[str, Any], last: dict[str, Any]) -> None
         f"{'safe' if d.get('safe') else 'not safe'}), ratio "
         f"{'-' if ratio is None else f'{ratio:.2f}'}, after {res.get('frames')} of "
         f"{res.get('frames_planned')} frames"
-        f"{' (stopped early)' if res.get('stopped_early') else ''}"
+        f"{_stopped(res, d)}"
         + ("" if heading is None else f", heading {heading:.0f} deg vs the stored sweep")
     )
     if d.get("area"):

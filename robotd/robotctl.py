@@ -1,7 +1,8 @@
 """`robotctl`: drive robotd from a shell. Every command takes --json.
 
     robotctl status
-    robotctl sweep [--learn PLACE [--visit V]] [--full]    live progress, then scores + decision
+    robotctl sweep [--learn PLACE [--visit V]] [--full] [--stop-on place|area]
+                                                            live progress, then scores + decision
     robotctl rotate DEG
     robotctl stop                                           immediate, bypasses the queue
     robotctl jobs [--limit N]
@@ -10,7 +11,8 @@
 
 Exit codes: 0 done; 1 the job failed or robotd refused the request; 2 usage; 3 robotd is not
 reachable; 4 the job was cancelled or stopped; 5 timed out waiting; 6 a localise sweep ended
-without a safe decision (the place is not known for sure).
+without a safe decision (the place is not known for sure; with --stop-on area, nor its
+area).
 """
 
 from __future__ import annotations
@@ -50,6 +52,12 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--learn", metavar="PLACE", help="learn PLACE instead of localising")
     sw.add_argument("--visit", metavar="V", help="visit name for --learn (default: a timestamp)")
     sw.add_argument("--full", action="store_true", help="turn all the way (no early stop)")
+    sw.add_argument(
+        "--stop-on",
+        choices=("place", "area"),
+        help="stop early once sure of the place (default) or of its area, where one is "
+        "declared (default: robotd's sweep.stop_on)",
+    )
     sw.add_argument("--frames", type=int, help="frames in the sweep (default: the setting)")
     sw.add_argument("--no-wait", action="store_true", help="queue the job and return")
     sw.add_argument("--timeout", type=float, default=900.0, help="seconds to wait (900)")
@@ -215,7 +223,14 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         return USAGE
     req: dict[str, Any] = {"cmd": "sweep", "full": args.full, "frames": args.frames}
     if args.learn:
+        if args.stop_on:
+            print(
+                "robotctl: --stop-on is for localising (a learn turns all the way)", file=sys.stderr
+            )
+            return USAGE
         req.update(place=args.learn, visit=args.visit)
+    elif args.stop_on:
+        req["stop_on"] = args.stop_on
     return _submit(args, req)
 
 

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, get_args
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 from pydantic_settings import (
@@ -64,6 +64,10 @@ class WorkerSection(_Section):
     spool_dir: Path | None = None  # default: <state_dir>/spool
 
 
+StopOn = Literal["place", "area"]
+STOP_ON: tuple[str, ...] = get_args(StopOn)
+
+
 class SweepSection(_Section):
     """Sweep defaults. Early stop follows the worker's `safe` flag; robotd adds no rule."""
 
@@ -73,6 +77,10 @@ class SweepSection(_Section):
     early_stop: bool = True
     min_frames: int = Field(3, ge=1)
     require_safe: bool = True  # stop only on the worker's safe flag (its decision rule)
+    # "area": a localise sweep also stops once the worker is sure of the open-plan area the
+    # best place belongs to (`area_safe`; areas are declared with `offload db area`), where a
+    # lab acts on the area and the place inside it would need more turning, or never comes.
+    stop_on: StopOn = "place"
 
     @model_validator(mode="after")
     def _min_frames_fit(self) -> SweepSection:

@@ -101,6 +101,17 @@ def test_visit_without_place_is_refused(rp: Any) -> None:
         rp.daemon.handle({"cmd": "sweep", "visit": "A"})
 
 
+def test_stop_on_is_checked_and_kept_with_the_job(rp: Any) -> None:
+    """`sweep` may ask a localise to stop on the area; any other value, or asking it of a
+    learn, is refused by name."""
+    job = rp.daemon.handle({"cmd": "sweep", "stop_on": "area"})["job"]
+    assert ("localise", "area") == (job["kind"], job["params"]["stop_on"])
+    with pytest.raises(ValueError, match=r"stop_on must be one of \['place', 'area'\], got 'room'"):
+        rp.daemon.handle({"cmd": "sweep", "stop_on": "room"})
+    with pytest.raises(ValueError, match="stop_on is for localising"):
+        rp.daemon.handle({"cmd": "sweep", "place": "kitchen", "stop_on": "area"})
+
+
 def test_sweep_request_queues_a_learn_job(rp: Any) -> None:
     """`sweep` with a place queues a learn job for that place and visit."""
     job = rp.daemon.handle({"cmd": "sweep", "place": "kitchen", "visit": "B"})["job"]

@@ -225,3 +225,45 @@ def _lost_worker(stack: Stack) -> None:
         done["result"]["stored"]["sets"],
         done["interruptions"] >= 1,
     ), frames
+
+
+def test_a_sweep_told_to_stop_on_the_area_stops_once_sure_of_it(
+    tmp_path: Path, taught: tuple[Stack, str], world: Any
+) -> None:
+    """Where places share an open-plan area (declared with `offload db area`), `robotctl
+    sweep --stop-on area` stops at the first frame sure of the area (or of the place), names
+    the area, and exits 0."""
+    import sqlite3
+
+    db = tmp_path / "areas.sqlite"
+    with sqlite3.connect(taught[0].root / "places.sqlite") as src, sqlite3.connect(db) as dst:
+        src.backup(dst)
+    cli = [sys.executable, "-m", "offload.cli", "db", "area", "bedroom", "kitchen"]
+    subprocess.run([*cli, "--area", "sleep-cook", "--db", str(db)], check=True, timeout=60)
+    stack = Stack(tmp_path)
+    (tmp_path / "keys").symlink_to(taught[0].root / "keys")
+    try:
+        endpoint = stack.worker(db, free_port())
+        base = sim_url(world, "kitchen", "B", 40.0)
+        cfg = stack.robotd_config(
+            "robotd", base, "sim://?robot=sim", endpoint, sweep={"settle_s": 0.0}
+        )
+        sock = stack.robotd(cfg)
+        out = _robotctl(sock, "sweep", "--stop-on", "area", "--json")
+    finally:
+        stack.close()
+    lines = _lines(out.stdout)
+    res = lines[-1]["job"]["result"]
+    sure = [
+        e["frame_count"]
+        for e in lines
+        if e.get("event") == "decision" and e["frame_count"] >= 3 and (e["area_safe"] or e["safe"])
+    ]
+    assert (0, True, "area", "sleep-cook", True) == (
+        out.returncode,
+        res["stopped_early"],
+        res["stop_on"],
+        res["decision"]["area"],
+        res["decision"]["area_safe"],
+    ), out.stdout[-2000:]
+    assert sure[0] == res["frames"]

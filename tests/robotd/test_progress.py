@@ -51,3 +51,13 @@ def test_a_localise_reports_its_area_and_evidence():
     assert "decision: kitchen (unknown, not safe), ratio 0.80" in out
     assert "area: ground floor (sure; best place outside it / best 0.20)" in out
     assert "evidence: 92% of the best visit's matches agree on one geometry, over 140 deg" in out
+
+
+def test_a_sweep_stopped_on_its_area_says_so():
+    decision = {"best_place": "kitchen", "status": "not_yet", "safe": False, "ratio": 0.7}
+    decision.update(scores={"kitchen": 90.0, "dining": 60.0}, area="open plan", area_safe=True)
+    result = {"decision": decision, "frames": 5, "frames_planned": 36, "stopped_early": True}
+    job = {"id": 3, "state": "succeeded", "kind": "localise"}
+    out = _printed({**job, "result": {**result, "stop_on": "area"}})
+    assert "after 5 of 36 frames (stopped early: sure of the area)" in out
+    assert "(stopped early)" in _printed({**job, "result": {**result, "stop_on": "place"}})

@@ -59,6 +59,13 @@ def test_bad_value_names_the_key(tmp_path: Path) -> None:
         load_settings(_toml(tmp_path, "[camera]\njpeg_quality = 500\n"))
 
 
+def test_stop_on_is_place_or_area(tmp_path: Path) -> None:
+    """`sweep.stop_on` is read, and anything but place or area is refused by name."""
+    assert "area" == load_settings(_toml(tmp_path, '[sweep]\nstop_on = "area"\n')).sweep.stop_on
+    with pytest.raises(ConfigError, match=r"sweep\.stop_on"):
+        load_settings(_toml(tmp_path, '[sweep]\nstop_on = "room"\n'))
+
+
 def test_typo_in_environment_names_the_variable(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
