@@ -109,7 +109,7 @@ def _camera(args: argparse.Namespace) -> int:
     import statistics
     from itertools import groupby
 
-    from vision.camera import camera_differs, estimate_hfov
+    from vision.camera import camera_differs, choose_hfov, estimate_hfov
     from vision.config import preset
     from vision.database import KeypointDB
 
@@ -129,8 +129,19 @@ def _camera(args: argparse.Namespace) -> int:
             )
     found = [r["hfov_deg"] for r in rows if r["hfov_deg"] is not None]
     median = statistics.median(found) if found else None
+    # what a worker not told its camera reads the sweeps at (offload.worker)
+    choice = choose_hfov([(r["hfov_deg"], r["closed"]) for r in rows if r["hfov_deg"]], assumed)
     if args.json:
-        json.dump({"assumed_deg": assumed, "median_deg": median, "visits": rows}, sys.stdout)
+        json.dump(
+            {
+                "assumed_deg": assumed,
+                "median_deg": median,
+                "worker_reads_at_deg": choice.hfov_deg,
+                "closed_agree": choice.agree,
+                "visits": rows,
+            },
+            sys.stdout,
+        )
         print()
         return 0
     for r in rows:
@@ -147,11 +158,20 @@ def _camera(args: argparse.Namespace) -> int:
         print("no visit measured the field of view")
         return 0
     print(f"median {median:.1f} deg over {len(found)} visits; {args.config} assumes {assumed:.1f}")
-    if camera_differs(median, assumed):
+    if choice.adopted:
+        print(
+            f"a worker served with --config {args.config} reads the sweeps at "
+            f"{choice.hfov_deg:.1f} deg: its {choice.closed} closed sweeps agree on it"
+        )
+    elif not choice.agree:
+        print(
+            f"the closed sweeps disagree (different cameras?): a worker reads them at "
+            f"{assumed:.1f} unless served with --config {args.config}+votes.hfov_deg=N"
+        )
+    elif camera_differs(median, assumed):
         print(
             f"the camera differs: serve with --config {args.config}+votes.hfov_deg={median:.1f}"
-            " (the stored sweeps are read at it; `offload db reextract` with that"
-            " configuration stores their headings for it)"
+            " (no sweep closed its circle, so the worker does not choose it itself)"
         )
     return 0
 

@@ -87,10 +87,16 @@ def _setup(args: argparse.Namespace) -> threading.Event:
 def _serve(args: argparse.Namespace) -> int:
     from offload.pool import serve_connect
     from offload.worker import Worker, serve_bind
-    from vision.config import preset
+    from vision.config import changed_settings, preset
 
     stop = _setup(args)
-    worker = Worker(args.db, preset(args.config), max_image_bytes=int(args.max_image_mb * 2**20))
+    worker = Worker(
+        args.db,
+        preset(args.config),
+        max_image_bytes=int(args.max_image_mb * 2**20),
+        # a field of view given is the camera's; else the stored sweeps say it
+        camera_auto="votes.hfov_deg" not in changed_settings(args.config),
+    )
     try:
         if args.bind:
             serve_bind(worker, args.bind, args.keys, args.insecure, stop=stop)

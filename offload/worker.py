@@ -10,6 +10,13 @@ Sweep rules: seq 0 opens a sweep; frames must arrive in order (a later seq answe
 > 0 of a sweep this worker does not hold answers `unknown_sweep`, so the client replays
 the sweep from its spool. A learn sweep's frames are held in memory and written by `end`
 with one `KeypointDB.add_visit` (one transaction); a repeated `end` answers the same final.
+
+The camera: every learn measures the camera's field of view from its sweep
+(vision.camera). Unless its configuration was given one (`camera_auto=False`; `offload
+serve --config ...+votes.hfov_deg=N`), the worker reads the stored sweeps and new frames at
+the one its stored sweeps agree on, from its start and from the learn that measured it on:
+a lab's webcam works without being told, and a database taught by two cameras keeps the
+configured one (with a warning).
 """
 
 from __future__ import annotations
@@ -77,7 +84,9 @@ class Worker:
     `db_path` is the keypoint database (created if absent); `config` a VisionConfig
     (default preset "default"). At most `max_sweeps` sweeps are held; the least recently
     used is dropped first, and any sweep idle for `sweep_ttl_s` seconds. A sweep takes at
-    most `max_frames_per_sweep` frames, which bounds a learn sweep's memory.
+    most `max_frames_per_sweep` frames, which bounds a learn sweep's memory. With
+    `camera_auto`, the field of view is the one the stored sweeps measured (module
+    docstring).
     """
 
     def __init__(
@@ -90,18 +99,21 @@ class Worker:
         max_sweeps: int = 64,
         max_frames_per_sweep: int = 720,
         sweep_ttl_s: float = 900.0,
+        camera_auto: bool = True,
     ) -> None:
         from vision.config import preset  # heavy imports only in the worker process
         from vision.database import KeypointDB
         from vision.session import Localiser
 
         self.name = name or worker_name()
-        self.config = config or preset("default")
+        self.configured = config or preset("default")
+        self.camera_auto = camera_auto and self.configured.measures_turns
         self.max_image_bytes = max_image_bytes
         self.max_sweeps = max_sweeps
         self.max_frames_per_sweep = max_frames_per_sweep
         self.sweep_ttl_s = sweep_ttl_s
         self.db = KeypointDB(Path(db_path))
+        self.config = self._camera_config()
         self.localiser = Localiser(self.db, self.config)
         self._loaded = self._catalogue()
         self.sweeps: dict[str, _Sweep] = {}
@@ -242,8 +254,7 @@ class Worker:
         if f.mode == "localise":
             catalogue = self._catalogue()
             if catalogue != self._loaded:  # another worker or process taught or grouped
-                self.localiser.reload()
-                self._loaded = catalogue
+                self._reload()
             st.vsweep = self.localiser.start()
         if len(self.sweeps) >= self.max_sweeps:
             oldest = min(self.sweeps, key=lambda k: self.sweeps[k].touched)
@@ -327,17 +338,70 @@ class Worker:
                 "sets": len(st.frames),
                 "already_stored": True,
             }
-        self.localiser.reload()
-        self._loaded = self._catalogue()
-        if info.camera_differs:
+        from vision.camera import camera_differs
+
+        was = self.config.votes.hfov_deg
+        self._reload()
+        now = self.config.votes.hfov_deg
+        # what the worker reads the sweeps at from now on
+        out = {**info.model_dump(), "assumed_hfov_deg": now}
+        out["camera_differs"] = camera_differs(info.camera_hfov_deg, now)
+        if now != was and now != self.configured.votes.hfov_deg:
+            out["adopted_hfov_deg"] = now
+        elif out["camera_differs"]:
             log.warning(
                 "camera_field_of_view_differs",
                 measured_deg=info.camera_hfov_deg,
-                assumed_deg=info.assumed_hfov_deg,
-                hint=f"serve with --config {self.config.name}+votes.hfov_deg="
+                assumed_deg=now,
+                hint=f"serve with --config {self.configured.name}+votes.hfov_deg="
                 f"{info.camera_hfov_deg:.1f} (the stored sweeps are read at it)",
             )
-        return info.model_dump()
+        return out
+
+    def _reload(self) -> None:
+        """Load the database again after it changed (a learn here, or another process's
+        learn or areas), at the camera's field of view as it stands now."""
+        from vision.session import Localiser
+
+        config = self._camera_config()
+        if config.votes.hfov_deg != self.config.votes.hfov_deg:
+            # every stored bearing moves: a new model, not the last one extended
+            self.config = config
+            self.localiser = Localiser(self.db, config)
+        else:
+            self.localiser.reload()
+        self._loaded = self._catalogue()
+
+    def _camera_config(self) -> Any:
+        """The configuration, at the field of view the stored sweeps agree on where the
+        worker chooses it (vision.camera.choose_hfov)."""
+        if not self.camera_auto:
+            return self.configured
+        from vision.camera import choose_hfov
+
+        conf = self.configured
+        choice = choose_hfov([(h, c) for _, _, h, c in self.db.cameras()], conf.votes.hfov_deg)
+        current = getattr(self, "config", conf).votes.hfov_deg
+        if not choice.agree:
+            log.warning(
+                "camera_fields_of_view_disagree",
+                closed_sweeps=choice.closed,
+                median_deg=choice.measured,
+                using_deg=conf.votes.hfov_deg,
+                hint="the database holds sweeps of different cameras (offload db camera)",
+            )
+        if choice.hfov_deg == conf.votes.hfov_deg:
+            return conf
+        if choice.hfov_deg != current:
+            log.info(
+                "camera_field_of_view_adopted",
+                hfov_deg=choice.hfov_deg,
+                configured_deg=conf.votes.hfov_deg,
+                closed_sweeps=choice.closed,
+            )
+        votes = conf.votes.model_copy(update={"hfov_deg": choice.hfov_deg})
+        name = f"{conf.name}+votes.hfov_deg={choice.hfov_deg:g}"
+        return conf.model_copy(update={"votes": votes, "name": name})
 
     def _expire(self) -> None:
         now = time.monotonic()

@@ -114,10 +114,12 @@ def _camera(console: Console, stored: dict[str, Any]) -> None:
     measured, assumed = stored.get("camera_hfov_deg"), stored.get("assumed_hfov_deg")
     if measured is None:
         return
+    adopted = stored.get("adopted_hfov_deg") is not None
     console.print(
         f"camera field of view measured from the sweep: {measured:.1f} deg"
         f"{'' if stored.get('camera_hfov_closed') else ' (the turn did not close: +-1.5 deg)'}"
         f", the worker assumes {assumed:.1f}"
+        + (" (adopted now: the stored sweeps agree on it)" if adopted else "")
     )
     if stored.get("camera_differs"):
         console.print(

@@ -16,6 +16,7 @@ field of view: on renders at 40-75 deg, within 0.1 deg where the circle closes, 
 from __future__ import annotations
 
 import math
+import statistics
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -39,6 +40,41 @@ def camera_differs(measured_deg: float | None, assumed_deg: float | None) -> boo
         and assumed_deg is not None
         and abs(measured_deg - assumed_deg) > DIFFERS_DEG
     )
+
+
+# closed sweeps measure within 0.3 deg of the truth (renders at 40-75 deg, the
+# overshooting robot): sweeps further apart than this were taken by different cameras
+AGREE_DEG = 1.0
+
+
+@dataclass(frozen=True)
+class CameraChoice:
+    """The field of view to read the stored sweeps at: the configured one, or the one the
+    stored sweeps measured (`measured`, their median) where every sweep that closed its
+    circle agrees on one (`agree`) and it differs from the configured by more than a
+    sweep can be off."""
+
+    hfov_deg: float
+    measured: float | None
+    closed: int
+    agree: bool
+
+    @property
+    def adopted(self) -> bool:
+        return self.measured is not None and self.hfov_deg == self.measured
+
+
+def choose_hfov(measured: Sequence[tuple[float, bool]], configured_deg: float) -> CameraChoice:
+    """What a worker reads its sweeps at, from the (field of view, closed) its stored
+    visits measured (KeypointDB.cameras). Only closed sweeps count: a sweep that did not
+    close leans on the odometry, which a robot's wheels make 1-3 % wrong."""
+    closed = sorted(h for h, c in measured if c)
+    if not closed:
+        return CameraChoice(configured_deg, None, 0, True)
+    median = round(statistics.median(closed), 1)
+    agree = all(abs(h - median) <= AGREE_DEG for h in closed)
+    use = median if agree and camera_differs(median, configured_deg) else configured_deg
+    return CameraChoice(use, median, len(closed), agree)
 
 
 @dataclass(frozen=True)

@@ -206,6 +206,11 @@ SPEC_HELP = (
 )
 
 
+def changed_settings(spec: str) -> set[str]:
+    """The `section.field` keys a configuration spec sets after its preset's name."""
+    return {part.partition("=")[0].strip() for part in spec.split("+")[1:]}
+
+
 def preset(spec: str) -> VisionConfig:
     """A named configuration, with settings changed after `+`: "default",
     "default+decide.max_ratio=0.2+votes.ef_search=32". The result is named `spec`."""

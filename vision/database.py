@@ -68,6 +68,12 @@ MIGRATIONS: tuple[str, ...] = (
     """
     ALTER TABLE places ADD COLUMN area TEXT;
     """,
+    # the camera's field of view each visit's sweep measured (vision.camera; NULL: too few
+    # steps), and whether its circle closed, so a worker can read the sweeps at the camera's
+    """
+    ALTER TABLE visits ADD COLUMN camera_hfov_deg REAL;
+    ALTER TABLE visits ADD COLUMN camera_closed INTEGER;
+    """,
 )
 SCHEMA_VERSION = len(MIGRATIONS)
 
@@ -337,6 +343,8 @@ class KeypointDB:
             kept += int(keep.sum())
         if pv.measured is not None:
             self._store_measured(visit_id, pv.measured)
+        if pv.camera is not None:
+            self._store_camera(visit_id, pv.camera)
         return VisitInfo(
             place=pv.place,
             visit=pv.visit,
@@ -349,6 +357,16 @@ class KeypointDB:
             camera_differs=pv.camera is not None
             and pv.measured is not None
             and camera_differs(pv.camera.hfov_deg, pv.measured.hfov_deg),
+        )
+
+    def _store_camera(self, visit_id: int, camera: FovEstimate | None) -> None:
+        self._conn.execute(
+            "UPDATE visits SET camera_hfov_deg=?, camera_closed=? WHERE id=?",
+            (
+                None if camera is None else camera.hfov_deg,
+                None if camera is None else int(camera.closed),
+                visit_id,
+            ),
         )
 
     def _store_measured(self, visit_id: int, m: MeasuredHeadings) -> None:
@@ -399,8 +417,11 @@ class KeypointDB:
                     config.score.step_deg,
                 )
                 if config.measures_turns:
+                    from vision.camera import estimate_hfov
+
                     records = _records(place, visit, [r[1] for r in rows], images, feats, masks)
                     self._store_measured(visit_id, measure_headings(records, config.votes.hfov_deg))
+                    self._store_camera(visit_id, estimate_hfov(records, config.votes.hfov_deg))
                 for r, f, m in zip(rows, feats, masks, strict=True):
                     self._conn.execute(
                         "UPDATE sets SET n_keypoints=?, n_kept=?, keypoints=?, descriptors=?,"
@@ -429,6 +450,18 @@ class KeypointDB:
             (r[0], r[1])
             for r in self._conn.execute(
                 "SELECT p.name, v.name FROM visits v JOIN places p ON p.id=v.place_id"
+                " ORDER BY p.name, v.name"
+            )
+        ]
+
+    def cameras(self) -> list[tuple[str, str, float, bool]]:
+        """(place, visit, field of view, closed) of every visit whose sweep measured its
+        camera's field of view when it was written (vision.camera)."""
+        return [
+            (r[0], r[1], float(r[2]), bool(r[3]))
+            for r in self._conn.execute(
+                "SELECT p.name, v.name, v.camera_hfov_deg, v.camera_closed FROM visits v"
+                " JOIN places p ON p.id=v.place_id WHERE v.camera_hfov_deg IS NOT NULL"
                 " ORDER BY p.name, v.name"
             )
         ]

@@ -100,10 +100,88 @@ def test_learn_survives_worker_restart(tmp_path: Path, learn_frames: dict) -> No
     assert (36, (1, 36)) == (final.visit["sets"], _stats(db))  # type: ignore[index]
 
 
+def _views(hfov: float, offset_deg: float = 0.0, pano: str = "office_A") -> list:
+    """A sweep of 36 frames of a demo panorama through a camera of `hfov`, the robot's
+    odometry 0 pointing at the panorama's `offset_deg`."""
+    import cv2
+
+    from hal.world.equirect import render_view
+    from offload.codec import encode_image
+    from tests.offload.conftest import PANOS
+
+    image = cv2.imread(str(PANOS / f"{pano}.jpg"))
+    return [
+        (float(h), encode_image(render_view(image, h + offset_deg, W, H, hfov), "jpeg"))
+        for h in range(0, 360, 10)
+    ]
+
+
+def _localise_parts(sweep: str, frames: list) -> list:
+    out = [
+        encode(
+            Frame(
+                sweep_id=sweep,
+                seq=seq,
+                mode="localise",
+                heading_deg=h,
+                width=W,
+                height=H,
+                nbytes=len(jpeg),
+            ),
+            jpeg,
+        )
+        for seq, (h, jpeg) in enumerate(frames)
+    ]
+    return [*out, [pack(End(sweep_id=sweep, frame_count=len(frames)))]]
+
+
+def test_a_worker_reads_its_sweeps_at_the_field_of_view_they_measured(tmp_path: Path) -> None:
+    """Taught by a 60 deg camera, a worker not told its camera (`default`) adopts the 60
+    deg its learn measured, at once and when started again on the database, and its
+    heading is then right where told 48.8 it is degrees off; a second camera's sweep
+    (48.8) puts it back on the configured field of view."""
+    from offload.worker import Worker
+    from tests.offload.conftest import thread_worker
+    from vision.config import preset
+
+    db = tmp_path / "db.sqlite"
+    query = _views(60.0, offset_deg=30.0)  # its last frame points at 350 + 30 = 20 deg
+    errors = {}
+    with thread_worker(db) as ep, dealer(ep) as s:
+        for parts in _learn_parts("teach-wide", _views(60.0), place="office"):
+            reply = request(s, parts, timeout_s=60)
+        wide = decode(reply or [])[0].visit  # type: ignore[union-attr]
+        for parts in _localise_parts("where", query):
+            reply = request(s, parts, timeout_s=60)
+        final = decode(reply or [])[0].decision  # type: ignore[union-attr]
+        errors["adopted"] = abs((final.heading_deg - 20.0 + 180.0) % 360.0 - 180.0)
+    assert abs(wide["adopted_hfov_deg"] - 60.0) < 0.5 and not wide["camera_differs"]
+    assert wide["adopted_hfov_deg"] == wide["assumed_hfov_deg"]
+    again = Worker(db)
+    try:
+        assert wide["adopted_hfov_deg"] == again.config.votes.hfov_deg
+        assert again.config.name.startswith("default+votes.hfov_deg=")
+    finally:
+        again.close()
+    told = preset("default+votes.hfov_deg=48.8")
+    with thread_worker(db, config=told, camera_auto=False) as ep, dealer(ep) as s:
+        for parts in _localise_parts("where-told", query):
+            reply = request(s, parts, timeout_s=60)
+        final = decode(reply or [])[0].decision  # type: ignore[union-attr]
+        errors["told 48.8"] = abs((final.heading_deg - 20.0 + 180.0) % 360.0 - 180.0)
+    assert errors["adopted"] < 1.0 < 3.0 < errors["told 48.8"], errors
+    with thread_worker(db) as ep, dealer(ep) as s:
+        for parts in _learn_parts("teach-usual", _views(48.8), place="usual"):
+            reply = request(s, parts, timeout_s=60)
+        usual = decode(reply or [])[0].visit  # type: ignore[union-attr]
+    # two cameras: the configured field of view, nothing adopted
+    assert (48.8, None) == (usual["assumed_hfov_deg"], usual.get("adopted_hfov_deg"))
+
+
 def test_a_learn_measures_the_cameras_field_of_view(tmp_path: Path) -> None:
-    """A learn sweep from a 60 deg camera served by a worker assuming 48.8: the stored
-    visit says the camera measured 60 deg and that it differs; from a 48.8 deg camera it
-    does not. The worker also logs the hint to serve with votes.hfov_deg."""
+    """A learn sweep from a 60 deg camera served by a worker told 48.8: the stored visit
+    says the camera measured 60 deg and that it differs; from a 48.8 deg camera it does
+    not. The worker also logs the hint to serve with votes.hfov_deg."""
     import cv2
 
     from hal.world.equirect import render_view
@@ -113,7 +191,7 @@ def test_a_learn_measures_the_cameras_field_of_view(tmp_path: Path) -> None:
     pano = cv2.imread(str(PANOS / "office_A.jpg"))
     db = tmp_path / "db.sqlite"
     stored = {}
-    with thread_worker(db) as ep, dealer(ep) as s:
+    with thread_worker(db, camera_auto=False) as ep, dealer(ep) as s:
         for hfov, place in ((60.0, "wide"), (48.8, "usual")):
             frames = [
                 (float(h), encode_image(render_view(pano, h, W, H, hfov), "jpeg"))

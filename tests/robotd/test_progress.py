@@ -27,6 +27,15 @@ def test_a_learn_reports_the_cameras_field_of_view_and_warns_where_it_differs():
     assert "serve the worker with --config default+votes.hfov_deg=60.1" in _learn(differs=True)
 
 
+def test_a_learn_says_when_the_worker_adopted_the_cameras_field_of_view():
+    stored = {"camera_hfov_deg": 60.1, "camera_hfov_closed": True, "assumed_hfov_deg": 60.1}
+    stored.update(adopted_hfov_deg=60.1, camera_differs=False)
+    job = {"id": 1, "state": "succeeded", "kind": "learn"}
+    out = _printed({**job, "result": {"place": "lab", "visit": "A", "stored": stored}})
+    assert "the worker assumes 60.1 (adopted now: the stored sweeps agree on it)" in out
+    assert "warning" not in out
+
+
 def test_a_localise_reports_its_area_and_evidence():
     decision = {
         "best_place": "kitchen",

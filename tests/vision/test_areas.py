@@ -47,6 +47,8 @@ def test_a_schema_2_file_gains_areas(tmp_path, panos):
         kdb.add_visit("room0", "A", sweep_frames(panos["room0"]))
     with sqlite3.connect(path) as c:
         c.execute("ALTER TABLE places DROP COLUMN area")
+        c.execute("ALTER TABLE visits DROP COLUMN camera_hfov_deg")  # schema 4's
+        c.execute("ALTER TABLE visits DROP COLUMN camera_closed")
         c.execute("PRAGMA user_version = 2")
     with KeypointDB(path) as kdb:
         assert {"room0": "open"} == kdb.set_area("open", ["room0"])

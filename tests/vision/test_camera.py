@@ -57,6 +57,25 @@ def test_too_few_measured_steps_say_nothing():
     assert estimate_hfov(records, 48.8) is None
 
 
+def test_the_worker_reads_at_what_the_closed_sweeps_agree_on():
+    """Hand cases of choose_hfov: only closed sweeps count, they must agree within 1 deg
+    of their median, and it must differ from the configured by more than 3 deg."""
+    from vision.camera import choose_hfov
+
+    # two closed sweeps at 60.0 and 60.4: their median, rounded to 0.1
+    c = choose_hfov([(60.0, True), (60.4, True), (52.0, False)], 48.8)
+    assert (60.2, True, True, 2) == (c.hfov_deg, c.adopted, c.agree, c.closed)
+    # within 3 deg of the configured: the configured
+    c = choose_hfov([(50.5, True)], 48.8)
+    assert (48.8, False, 50.5) == (c.hfov_deg, c.adopted, c.measured)
+    # two cameras: the configured, and they disagree
+    c = choose_hfov([(60.0, True), (48.8, True)], 48.8)
+    assert (48.8, False, False) == (c.hfov_deg, c.adopted, c.agree)
+    # no closed sweep: nothing measured to adopt
+    c = choose_hfov([(60.0, False)], 48.8)
+    assert (48.8, None, True) == (c.hfov_deg, c.measured, c.agree)
+
+
 def test_offload_db_camera_measures_every_stored_visit(tmp_path, capsys):
     """A database taught by a 60 deg camera: `offload db camera` measures it from the
     stored sweeps and says how to serve it; a learn says the same (VisitInfo)."""
@@ -78,5 +97,11 @@ def test_offload_db_camera_measures_every_stored_visit(tmp_path, capsys):
     assert 0 == offload(["db", "camera", "--db", path, "--json"])
     got = json.loads(capsys.readouterr().out)
     assert 48.8 == got["assumed_deg"] and abs(got["median_deg"] - 60.0) < 0.5
+    assert got["closed_agree"] and abs(got["worker_reads_at_deg"] - 60.0) < 0.5
     assert 0 == offload(["db", "camera", "--db", path])
-    assert "serve with --config default+votes.hfov_deg=60." in capsys.readouterr().out
+    assert "a worker served with --config default reads the sweeps at 60." in (
+        capsys.readouterr().out
+    )
+    with KeypointDB(tmp_path / "k.sqlite") as db:  # stored with the visit
+        ((place, visit, hfov, closed),) = db.cameras()
+    assert ("kitchen", "A", True) == (place, visit, closed) and abs(hfov - 60.0) < 0.5

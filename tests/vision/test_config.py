@@ -6,7 +6,7 @@ import sys
 import pytest
 
 from robotd.errors import ConfigError
-from vision.config import preset
+from vision.config import changed_settings, preset
 
 
 def test_settings_change_after_a_plus_and_the_result_is_named_by_them():
@@ -21,6 +21,9 @@ def test_settings_change_after_a_plus_and_the_result_is_named_by_them():
     # the rest is default's
     assert preset("default").votes.geometry == cfg.votes.geometry == "planar"
     assert preset("default").decide.min_agreement == cfg.decide.min_agreement
+    # what a spec sets (a worker given votes.hfov_deg keeps it: offload.worker)
+    assert {"decide.max_ratio", "votes.search", "extract.upright"} == changed_settings(spec)
+    assert set() == changed_settings("default")
 
 
 def test_cautious_is_default_waiting_for_a_wider_view():

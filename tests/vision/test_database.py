@@ -166,6 +166,8 @@ def test_a_version_1_file_is_migrated_and_its_visits_measured_on_load(tmp_path, 
     with sqlite3.connect(path) as c:
         c.execute("DROP TABLE measured_headings")
         c.execute("ALTER TABLE places DROP COLUMN area")  # schema 3's
+        c.execute("ALTER TABLE visits DROP COLUMN camera_hfov_deg")  # schema 4's
+        c.execute("ALTER TABLE visits DROP COLUMN camera_closed")
         c.execute("PRAGMA user_version = 1")
     with KeypointDB(path) as db:
         with sqlite3.connect(path) as c:

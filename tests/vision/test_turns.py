@@ -224,9 +224,13 @@ def test_a_written_visit_keeps_the_headings_measured_from_its_frames(tmp_path, p
         db.add_visit("room2", "A", _frames(panos["room2"], other), CFG, replace=True)
         assert np.abs(np.asarray(_stored_headings(db)) - other).max() < 1.0
         assert 1 == db._conn.execute("SELECT count(*) FROM measured_headings").fetchone()[0]
+        with db._conn as c:
+            c.execute("UPDATE visits SET camera_hfov_deg=NULL")
         db.reextract(CFG)
         again = np.asarray(_stored_headings(db), np.float64)
         assert np.abs(again - other).max() < 1.0
+        # and its camera's field of view measured anew
+        assert [("room2", "A")] == [(p, v) for p, v, _, _ in db.cameras()]
 
 
 def test_a_thesis_database_stores_no_measured_headings(tmp_path, panos):
