@@ -1,4 +1,5 @@
-"""`offload db import|stats|prune|reextract|area|camera`: manage a keypoint database file."""
+"""`offload db import|export|stats|prune|reextract|area|camera`: manage a keypoint database
+file."""
 
 from __future__ import annotations
 
@@ -22,6 +23,21 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     imp.add_argument("--config", default="default", help=SPEC_HELP + " (default: default)")
     imp.add_argument("--replace", action="store_true", help="replace visits already stored")
     imp.set_defaults(func=_import)
+
+    ex = dsub.add_parser(
+        "export",
+        help="write the stored sweeps as a dataset folder (for offload bench on a lab's own "
+        "places)",
+    )
+    ex.add_argument("--db", type=Path, required=True)
+    ex.add_argument("--out", type=Path, required=True, help="a new folder")
+    ex.add_argument(
+        "--config",
+        default="default",
+        help=SPEC_HELP + " (its votes.hfov_deg, or the one the sweeps agree on, goes into "
+        "dataset.json, as a worker would read them)",
+    )
+    ex.set_defaults(func=_export)
 
     st = dsub.add_parser("stats", help="places, visits, sets, keypoints, bytes")
     st.add_argument("--db", type=Path, required=True)
@@ -90,6 +106,33 @@ def _import(args: argparse.Namespace) -> int:
         f"imported {len(infos)} visits of {len({i.place for i in infos})} places into "
         f"{args.db}: {kp} keypoints, {kept} after pruning"
     )
+    return 0
+
+
+def _export(args: argparse.Namespace) -> int:
+    from vision.camera import choose_hfov
+    from vision.config import changed_settings, preset
+    from vision.database import KeypointDB
+    from vision.dataset import write_dataset
+
+    config = preset(args.config)
+    with KeypointDB(args.db, create=False) as db:
+        hfov = config.votes.hfov_deg
+        if "votes.hfov_deg" not in changed_settings(args.config):  # as a worker chooses it
+            hfov = choose_hfov([(h, c) for _, _, h, c in db.cameras()], hfov).hfov_deg
+        visits = db.visit_headings()
+        info = {
+            "source": f"offload db export of {args.db}",
+            "hfov_deg": hfov,
+            "areas": db.areas(),
+            "visits": len(visits),
+            # a robot's frames are named by their nominal heading; its odometry's stays
+            # in the database (the default model measures the turns from the frames)
+            "headings": "nominal",
+        }
+        write_dataset(args.out, visits, db.visit_frames, info)
+    places = len({p for p, _, _ in visits})
+    print(f"{args.out}: {len(visits)} visits of {places} places, field of view {hfov:g} deg")
     return 0
 
 

@@ -24,6 +24,7 @@ from pydantic import BaseModel
 
 from robotd.errors import DatabaseError, DatasetError
 from vision.config import ExtractConfig, VisionConfig
+from vision.dataset import frame_encoding
 from vision.extract import Features, decode, extract
 from vision.prune import keep_masks
 
@@ -147,10 +148,6 @@ class PreparedVisit:
     keep: list[np.ndarray]
     measured: MeasuredHeadings | None = None
     camera: FovEstimate | None = None
-
-
-def frame_encoding(data: bytes) -> str:
-    return "png" if data[:8] == b"\x89PNG\r\n\x1a\n" else "jpeg"
 
 
 def prepare_visit(
@@ -544,6 +541,27 @@ class KeypointDB:
         """A set's stored frame, decoded (None if the database no longer holds it)."""
         row = self._conn.execute("SELECT data FROM frames WHERE set_id=?", (set_id,)).fetchone()
         return None if row is None else decode(bytes(row[0]), f"{self.path} set {set_id}")
+
+    def visit_headings(self) -> list[tuple[str, str, list[float]]]:
+        """(place, visit, its sets' headings in order) of every visit."""
+        rows = self._conn.execute(
+            "SELECT p.name, v.name, s.heading_deg FROM sets s JOIN visits v ON v.id=s.visit_id"
+            " JOIN places p ON p.id=v.place_id ORDER BY p.name, v.name, s.heading_deg"
+        )
+        return [
+            (place, visit, [r[2] for r in group])
+            for (place, visit), group in groupby(rows, key=lambda r: (r[0], r[1]))
+        ]
+
+    def visit_frames(self, place: str, visit: str) -> list[bytes]:
+        """The stored images of one visit, in heading order, as they were sent."""
+        rows = self._conn.execute(
+            "SELECT f.data FROM frames f JOIN sets s ON s.id=f.set_id JOIN visits v"
+            " ON v.id=s.visit_id JOIN places p ON p.id=v.place_id WHERE p.name=? AND v.name=?"
+            " ORDER BY s.heading_deg",
+            (place, visit),
+        )
+        return [bytes(r[0]) for r in rows]
 
     def frame(self, place: str, visit: str, heading_deg: float) -> bytes:
         row = self._conn.execute(

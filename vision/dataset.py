@@ -9,7 +9,10 @@ and DATASET/dataset.json the renderer's settings and the places' `areas`.
 from __future__ import annotations
 
 import json
+import os
 import re
+import shutil
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -106,3 +109,61 @@ def dataset_areas(root: str | Path) -> dict[str, str]:
     ):
         raise DatasetError(f"{meta}: areas must map place names to area names")
     return areas
+
+
+def frame_encoding(data: bytes) -> str:
+    return "png" if data[:8] == b"\x89PNG\r\n\x1a\n" else "jpeg"
+
+
+def nominal_headings(headings: Sequence[float], step_deg: int = 10) -> list[int] | None:
+    """The file names of a sweep's frames: each heading (odometry, within half a step of
+    its nominal one) to the nearest multiple of `step_deg`; None unless that gives every one
+    of 0, step, ... 360 - step exactly once."""
+    names = [round(h / step_deg) * step_deg % 360 for h in headings]
+    return names if sorted(names) == list(range(0, 360, step_deg)) else None
+
+
+def write_dataset(
+    out: str | Path,
+    visits: Sequence[tuple[str, str, Sequence[float]]],
+    frames: Callable[[str, str], Sequence[bytes]],
+    info: dict[str, object],
+    step_deg: int = 10,
+) -> Path:
+    """Write the (place, visit, frame headings) of `visits`, their images from `frames`
+    (place, visit -> image bytes in heading order; read one visit at a time), as a dataset
+    at `out` with `info` as its dataset.json: all or nothing (checked first, written beside
+    `out`, then renamed). A visit whose sweep is not one frame at each of 0, step, ... (a
+    shorter sweep), or a name the layout cannot hold, is refused by name."""
+    out = Path(out)
+    if out.exists():
+        raise DatasetError(f"{out}: already exists (export into a new folder)")
+    problems, named = [], []
+    for place, visit, headings in visits:
+        bad = [n for n in (place, visit) if not NAME_RE.match(n)]
+        names = nominal_headings(headings, step_deg)
+        if bad:
+            problems.append(f"{place}/{visit}: name {bad[0]!r} cannot be a folder name")
+        elif names is None:
+            problems.append(
+                f"{place}/{visit}: its {len(headings)} frames are not one at each of 0, "
+                f"{step_deg}, ... {360 - step_deg} deg"
+            )
+        else:
+            named.append((place, visit, names))
+    if problems:
+        raise DatasetError("cannot export: " + "; ".join(problems))
+    partial = out.with_name(f".{out.name}.partial-{os.getpid()}")
+    try:
+        for place, visit, names in named:
+            folder = partial / place / visit
+            folder.mkdir(parents=True)
+            for name, data in zip(names, frames(place, visit), strict=True):
+                ext = "png" if frame_encoding(data) == "png" else "jpg"
+                (folder / f"{name:03d}.{ext}").write_bytes(data)
+        (partial / "dataset.json").write_text(json.dumps(info, indent=1) + "\n")
+        partial.rename(out)
+    except BaseException:
+        shutil.rmtree(partial, ignore_errors=True)
+        raise
+    return out
