@@ -232,19 +232,21 @@ def test_a_sweep_told_to_stop_on_the_area_stops_once_sure_of_it(
 ) -> None:
     """Where places share an open-plan area (declared with `offload db area`), `robotctl
     sweep --stop-on area` stops at the first frame sure of the area (or of the place), names
-    the area, and exits 0."""
+    the area, and exits 0: put down in the kitchen, whose look-alikes are the lab and the
+    living room, it is sure of an area of the three long before it is of the kitchen."""
+    import re
     import sqlite3
 
     db = tmp_path / "areas.sqlite"
     with sqlite3.connect(taught[0].root / "places.sqlite") as src, sqlite3.connect(db) as dst:
         src.backup(dst)
-    cli = [sys.executable, "-m", "offload.cli", "db", "area", "bedroom", "kitchen"]
-    subprocess.run([*cli, "--area", "sleep-cook", "--db", str(db)], check=True, timeout=60)
+    cli = [sys.executable, "-m", "offload.cli", "db", "area", "kitchen", "lab", "living"]
+    subprocess.run([*cli, "--area", "open-plan", "--db", str(db)], check=True, timeout=60)
     stack = Stack(tmp_path)
     (tmp_path / "keys").symlink_to(taught[0].root / "keys")
     try:
         endpoint = stack.worker(db, free_port())
-        base = sim_url(world, "kitchen", "B", 40.0)
+        base = re.sub(r"seed=\d+", "seed=5", sim_url(world, "kitchen", "B", 40.0))
         cfg = stack.robotd_config(
             "robotd", base, "sim://?robot=sim", endpoint, sweep={"settle_s": 0.0}
         )
@@ -259,11 +261,13 @@ def test_a_sweep_told_to_stop_on_the_area_stops_once_sure_of_it(
         for e in lines
         if e.get("event") == "decision" and e["frame_count"] >= 3 and (e["area_safe"] or e["safe"])
     ]
-    assert (0, True, "area", "sleep-cook", True) == (
+    assert (0, True, "area", "open-plan", True) == (
         out.returncode,
         res["stopped_early"],
         res["stop_on"],
         res["decision"]["area"],
         res["decision"]["area_safe"],
     ), out.stdout[-2000:]
-    assert sure[0] == res["frames"]
+    # stopped on the area, the kitchen itself not yet sure (measured: after 3 frames, its
+    # look-alikes at 0.52-0.56 of its score, the best place outside the area at 0.22-0.29)
+    assert (sure[0], False) == (res["frames"], res["decision"]["safe"])
