@@ -121,6 +121,13 @@ class DecideConfig(BaseModel):
         "much of the sweep's azimuth (a look-alike seen through a doorway or an open "
         "plan fills a narrow part of the view; docs/bench.md 'Untaught places')",
     )
+    hold_frames: int = Field(
+        1,
+        ge=1,
+        description="safe only once the rest of the rule has held for this many frames in "
+        "a row naming the same place (a look-alike's picture seen in a frame or two: "
+        "docs/bench.md 'Held for two frames')",
+    )
 
 
 class VisionConfig(BaseModel):
@@ -155,6 +162,7 @@ def _thesis() -> VisionConfig:
 
 
 AGREEMENT = 0.6
+HOLD_FRAMES = 2
 
 
 def _default() -> VisionConfig:
@@ -173,9 +181,15 @@ def _default() -> VisionConfig:
         # (docs/bench.md): the loosest rule without a confident mistake there was ratio
         # < 0.35 at >= 20 votes.
         # and most of the named visit's matches agreeing on one geometry: matches to an
-        # untaught room's look-alike agree by chance (docs/bench.md "Untaught places")
+        # untaught room's look-alike agree by chance (docs/bench.md "Untaught places");
+        # and all of it on two frames in a row: a robot-taught room was named after a
+        # look-alike's shared picture filled one frame (docs/bench.md "Held for two frames")
         decide=DecideConfig(
-            max_ratio=0.3, min_frames=2, min_best_score=30.0, min_agreement=AGREEMENT
+            max_ratio=0.3,
+            min_frames=2,
+            min_best_score=30.0,
+            min_agreement=AGREEMENT,
+            hold_frames=HOLD_FRAMES,
         ),
     )
 

@@ -44,6 +44,10 @@ class Decision(BaseModel):
     area_ratio: float | None = None
     area_safe: bool = False
     timings_ms: dict[str, float] = {}
+    # frames in a row (this one last) the rule has held for this best place, and for its
+    # area: what `DecideConfig.hold_frames` asks of (not on the wire)
+    held_frames: int = 0
+    area_held_frames: int = 0
 
 
 def confidence_of(ratio: float | None) -> float:
@@ -73,12 +77,14 @@ def decide(
     timings_ms: dict[str, float] | None = None,
     evidence: Callable[[], Evidence | None] | None = None,
     areas: dict[str, str] | None = None,
+    previous: Decision | None = None,
 ) -> Decision:
     """Apply the decision rule to the cumulative scores after `frame_count` frames;
     `evidence` gives the scorer's (vision.votes), asked only where the rule sets
     min_agreement or min_view_deg and the rest of it holds (it looks at every match of
     the best visit); the decision carries it where it was asked. `areas` (place -> area)
-    gives the area answer."""
+    gives the area answer. `previous` is the decision after the frame before, for
+    `hold_frames`."""
     order = ranking(scores)
     ratio = next_best_ratio(scores)
     best = order[0] if order and ratio is not None else None
@@ -104,8 +110,13 @@ def decide(
             ok = _holds(rule, asked[0])
         return ok
 
-    safe = holds(ratio)
-    area_safe = area is not None and (safe or holds(area_ratio))
+    place_holds = holds(ratio)
+    area_holds = area is not None and (place_holds or holds(area_ratio))
+    p = previous
+    held = _streak(place_holds, best, p and p.best_place, p.held_frames if p else 0)
+    area_held = _streak(area_holds, area, p and p.area, p.area_held_frames if p else 0)
+    safe = place_holds and held >= rule.hold_frames
+    area_safe = area is not None and (safe or (area_holds and area_held >= rule.hold_frames))
     e = asked[0] if asked else None
     status: Status = "confident" if safe else ("unknown" if final else "not_yet")
     return Decision(
@@ -124,4 +135,13 @@ def decide(
         area_ratio=area_ratio,
         area_safe=area_safe,
         timings_ms=timings_ms or {},
+        held_frames=held,
+        area_held_frames=area_held,
     )
+
+
+def _streak(holds_now: bool, name: str | None, before: str | None, held_before: int) -> int:
+    """Frames in a row the rule has held for `name`, this one last."""
+    if not holds_now:
+        return 0
+    return held_before + 1 if name is not None and name == before else 1

@@ -259,6 +259,10 @@ class Sweep:
             final=final,
             evidence=getattr(self.scorer, "evidence", None),
             areas=self.model.areas,
+            # the decision after the frame before (the final one follows the last frame's)
+            previous=next(
+                (p for p in reversed(self.decisions) if p.frame_count < self.frame_count), None
+            ),
         )
         heading = self.scorer.heading_estimate(refine=final or d.status == "confident", fresh=final)
         timings = {**self._timings, "decide": (time.perf_counter() - t0) * 1e3}

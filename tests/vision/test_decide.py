@@ -68,13 +68,42 @@ def test_a_sweep_that_ends_unsure_answers_unknown():
 def test_a_narrow_view_holds_a_cautious_rule_back():
     """cautious asks the agreeing matches to span 60 deg of the sweep: 45 deg of a
     doorway's look-alike is not yet enough, however well they agree."""
-    rule = preset("cautious").decide
+    # (on one frame: the two frames in a row it also asks are below)
+    rule = preset("cautious").decide.model_copy(update={"hold_frames": 1})
     scores = {"kitchen": 100.0, "hall": 20.0}
     assert 60.0 == rule.min_view_deg
     assert "not_yet" == decide(scores, 5, rule, evidence=lambda: Evidence(0.95, 45.0)).status
     assert "confident" == decide(scores, 8, rule, evidence=lambda: Evidence(0.95, 60.0)).status
     # default decides on the narrow view
     assert "confident" == decide(scores, 5, RULE, evidence=lambda: Evidence(0.95, 45.0)).status
+
+
+def test_default_asks_the_rule_to_hold_on_two_frames_in_a_row_for_one_place():
+    """hold_frames 2: frame 2 holds for the kitchen (held 1, not yet), frame 3 again
+    (held 2, confident); had frame 2 named the hall, frame 3 starts the count again; a
+    frame where the rule fails starts it from 0. The area counts alike."""
+    rule = preset("default").decide
+    assert (2, 1) == (rule.hold_frames, preset("thesis").decide.hold_frames)
+    kitchen, hall = {"kitchen": 100.0, "hall": 20.0}, {"hall": 100.0, "kitchen": 20.0}
+    d2 = decide(kitchen, 2, rule, evidence=lambda: WIDE)
+    d3 = decide(kitchen, 3, rule, evidence=lambda: WIDE, previous=d2)
+    assert [("not_yet", 1, False), ("confident", 2, True)] == [
+        (d.status, d.held_frames, d.safe) for d in (d2, d3)
+    ]
+    h2 = decide(hall, 2, rule, evidence=lambda: WIDE)
+    assert 1 == decide(kitchen, 3, rule, evidence=lambda: WIDE, previous=h2).held_frames
+    unsure = decide({"kitchen": 100.0, "hall": 50.0}, 3, rule, evidence=lambda: WIDE, previous=d2)
+    assert (0, "not_yet") == (unsure.held_frames, unsure.status)
+    # the final decision after the last frame is judged with the frame before it
+    end = decide(kitchen, 3, rule, final=True, evidence=lambda: WIDE, previous=d2)
+    assert ("confident", 2) == (end.status, end.held_frames)
+    # an area: kitchen and dining split the votes, the area holds on frames 3 and 4
+    split = {"kitchen": 100.0, "dining": 80.0, "hall": 20.0}
+    a3 = decide(split, 3, rule, evidence=lambda: WIDE, areas=AREAS)
+    a4 = decide(split, 4, rule, evidence=lambda: WIDE, areas=AREAS, previous=a3)
+    assert [(1, False, False), (2, True, False)] == [
+        (d.area_held_frames, d.area_safe, d.safe) for d in (a3, a4)
+    ]
 
 
 def test_evidence_is_refused_where_the_scorer_has_none():
