@@ -27,14 +27,15 @@ def test_serve_stops_cleanly_on_sigterm(db_copy: Path, tmp_path: Path) -> None:
 def test_serve_decides_with_a_changed_configuration(
     db_copy: Path, tmp_path: Path, query_frames: list
 ) -> None:
-    """`offload serve --config cautious+decide.min_view_deg=75`: its decisions follow that
-    rule and say the evidence it asked for. Measured on these frames: the kitchen's
-    agreeing matches span 74 deg after 4 frames (enough for cautious's 60) and 79 after 6."""
+    """`offload serve --config cautious+decide.min_view_deg=75+decide.hold_frames=1`: its
+    decisions follow that rule (on each frame alone) and say the evidence it asked for.
+    Measured on these frames: the kitchen's agreeing matches span 74 deg after 4 frames
+    (enough for cautious's 60) and 79 after 6."""
     from offload.client import OffloadClient
     from tests.offload.conftest import H, W
 
     ep = f"tcp://127.0.0.1:{free_port()}"
-    spec = "cautious+decide.min_view_deg=75"
+    spec = "cautious+decide.min_view_deg=75+decide.hold_frames=1"
     proc = spawn(
         ["serve", "--db", str(db_copy), "--bind", ep, "--insecure", "--config", spec],
         tmp_path / "w.log",
