@@ -381,6 +381,7 @@ class Worker:
 
         conf = self.configured
         choice = choose_hfov([(h, c) for _, _, h, c in self.db.cameras()], conf.votes.hfov_deg)
+        # (at start there is no configuration in use yet: the configured one)
         current = getattr(self, "config", conf).votes.hfov_deg
         if not choice.agree:
             log.warning(
