@@ -115,6 +115,7 @@ class Worker:
         self.db = KeypointDB(Path(db_path))
         self.config = self._camera_config()
         self.localiser = Localiser(self.db, self.config)
+        self._store_adopted_headings()
         self._loaded = self._catalogue()
         self.sweeps: dict[str, _Sweep] = {}
 
@@ -368,9 +369,19 @@ class Worker:
             # every stored bearing moves: a new model, not the last one extended
             self.config = config
             self.localiser = Localiser(self.db, config)
+            self._store_adopted_headings()
         else:
             self.localiser.reload()
         self._loaded = self._catalogue()
+
+    def _store_adopted_headings(self) -> None:
+        """At an adopted field of view, store the visits' headings measured at it (the
+        load just measured them), so the next start reads them instead."""
+        hfov = self.config.votes.hfov_deg
+        if self.config.measures_turns and hfov != self.configured.votes.hfov_deg:
+            stored = self.db.store_headings(hfov)
+            if stored:
+                log.info("measured_headings_stored", hfov_deg=hfov, visits=stored)
 
     def _camera_config(self) -> Any:
         """The configuration, at the field of view the stored sweeps agree on where the

@@ -356,6 +356,32 @@ class KeypointDB:
             and camera_differs(pv.camera.hfov_deg, pv.measured.hfov_deg),
         )
 
+    def store_headings(self, hfov_deg: float) -> int:
+        """Store, at `hfov_deg`, the measured headings of every visit that has none at it (a
+        worker that adopted its camera's field of view reads visits stored at the one it
+        assumed when they were learnt), measured as a load measures them (vision.turns
+        CACHE: after a load, nothing is measured twice). One transaction; returns how many
+        visits."""
+        from vision.turns import CACHE, METHOD
+
+        have = set(self._measured(hfov_deg))
+        todo = {
+            (r[1], r[2]): r[0]
+            for r in self._conn.execute(
+                "SELECT v.id, p.name, v.name FROM visits v JOIN places p ON p.id=v.place_id"
+            )
+            if r[0] not in have
+        }
+        if todo:
+            with self._tx():
+                for key, group in groupby(self.sets(), key=lambda r: (r.place, r.visit)):
+                    if key in todo:
+                        headings = CACHE.get(list(group), hfov_deg)
+                        self._store_measured(
+                            todo[key], MeasuredHeadings(hfov_deg, METHOD, headings)
+                        )
+        return len(todo)
+
     def _store_camera(self, visit_id: int, camera: FovEstimate | None) -> None:
         self._conn.execute(
             "UPDATE visits SET camera_hfov_deg=?, camera_closed=? WHERE id=?",

@@ -161,6 +161,9 @@ def test_a_worker_reads_its_sweeps_at_the_field_of_view_they_measured(tmp_path: 
     try:
         assert wide["adopted_hfov_deg"] == again.config.votes.hfov_deg
         assert again.config.name.startswith("default+votes.hfov_deg=")
+        # the visit's headings stored at the adopted field of view: read, not measured
+        sets = again.db.sets(again.config.votes.hfov_deg)
+        assert all(r.measured_heading_deg is not None for r in sets)
     finally:
         again.close()
     told = preset("default+votes.hfov_deg=48.8")
