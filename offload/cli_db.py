@@ -110,7 +110,7 @@ def _import(args: argparse.Namespace) -> int:
 
 
 def _export(args: argparse.Namespace) -> int:
-    from vision.camera import choose_hfov
+    from vision.camera import stored_choice
     from vision.config import changed_settings, preset
     from vision.database import KeypointDB
     from vision.dataset import write_dataset
@@ -119,7 +119,7 @@ def _export(args: argparse.Namespace) -> int:
     with KeypointDB(args.db, create=False) as db:
         hfov = config.votes.hfov_deg
         if "votes.hfov_deg" not in changed_settings(args.config):  # as a worker chooses it
-            hfov = choose_hfov([(h, c) for _, _, h, c in db.cameras()], hfov).hfov_deg
+            hfov = stored_choice(db, hfov).hfov_deg
         visits = db.visit_headings()
         info = {
             "source": f"offload db export of {args.db}",

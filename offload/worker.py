@@ -388,10 +388,10 @@ class Worker:
         worker chooses it (vision.camera.choose_hfov)."""
         if not self.camera_auto:
             return self.configured
-        from vision.camera import choose_hfov
+        from vision.camera import stored_choice
 
         conf = self.configured
-        choice = choose_hfov([(h, c) for _, _, h, c in self.db.cameras()], conf.votes.hfov_deg)
+        choice = stored_choice(self.db, conf.votes.hfov_deg)
         # (at start there is no configuration in use yet: the configured one)
         current = getattr(self, "config", conf).votes.hfov_deg
         if not choice.agree:

@@ -27,7 +27,7 @@ import numpy as np
 
 from robotd.errors import DatasetError
 from vision.bench_pairs import VisitPairs, share
-from vision.config import VisionConfig
+from vision.config import VisionConfig, changed_settings
 from vision.database import SetRecord
 from vision.dataset import VisitDir, dataset_areas, scan
 from vision.extract import Features, extract, extract_all
@@ -469,7 +469,7 @@ def for_camera(config: VisionConfig, root: str | Path) -> VisionConfig:
     place keypoints by their bearing, which only the camera's field of view gives (a
     robot's worker is told it by its configuration, e.g. default+votes.hfov_deg=60)."""
     meta = Path(root) / "dataset.json"
-    if not meta.exists() or "+votes.hfov_deg=" in config.name:  # set on purpose: kept
+    if not meta.exists() or "votes.hfov_deg" in changed_settings(config.name):  # kept
         return config
     try:
         hfov = json.loads(meta.read_text()).get("hfov_deg")

@@ -20,7 +20,7 @@ import statistics
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-from vision.database import SetRecord
+from vision.database import KeypointDB, SetRecord
 from vision.turns import CLOSING_MAX_ERROR_DEG, _closing_step, _TurnImages, step_turn
 
 STEP_MAX_ERROR_DEG = 6.0  # a step measured with a field of view 25 % off is 2.5 deg off
@@ -62,6 +62,11 @@ class CameraChoice:
     @property
     def adopted(self) -> bool:
         return self.measured is not None and self.hfov_deg == self.measured
+
+
+def stored_choice(db: KeypointDB, configured_deg: float) -> CameraChoice:
+    """choose_hfov over what the visits of `db` measured when they were written."""
+    return choose_hfov([(h, closed) for _, _, h, closed in db.cameras()], configured_deg)
 
 
 def choose_hfov(measured: Sequence[tuple[float, bool]], configured_deg: float) -> CameraChoice:

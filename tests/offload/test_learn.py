@@ -3,34 +3,48 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
+
+import zmq
 
 from offload.client import OffloadClient
 from offload.codec import decode, encode, pack
 from offload.protocol import End, Frame
 from tests.offload.conftest import H, W, dealer, free_port, kill, request, spawn, wait_welcome
+from vision.heading import wrap180
+
+
+def _sweep_parts(sweep: str, frames: list, mode: str, **names: str) -> list:
+    """A whole sweep's requests: a frame each (a learn's with its place and visit), then
+    the end."""
+    out = [
+        encode(
+            Frame(
+                sweep_id=sweep,
+                seq=seq,
+                mode=mode,
+                heading_deg=h,
+                width=W,
+                height=H,
+                nbytes=len(jpeg),
+                **names,
+            ),
+            jpeg,
+        )
+        for seq, (h, jpeg) in enumerate(frames)
+    ]
+    return [*out, [pack(End(sweep_id=sweep, frame_count=len(frames)))]]
 
 
 def _learn_parts(sweep: str, frames: list, place: str = "lab", visit: str = "A") -> list:
-    out = []
-    for seq, (h, jpeg) in enumerate(frames):
-        out.append(
-            encode(
-                Frame(
-                    sweep_id=sweep,
-                    seq=seq,
-                    mode="learn",
-                    place=place,
-                    visit=visit,
-                    heading_deg=h,
-                    width=W,
-                    height=H,
-                    nbytes=len(jpeg),
-                ),
-                jpeg,
-            )
-        )
-    out.append([pack(End(sweep_id=sweep, frame_count=len(frames)))])
-    return out
+    return _sweep_parts(sweep, frames, "learn", place=place, visit=visit)
+
+
+def _final(sock: zmq.Socket, parts: list, timeout_s: float = 60.0) -> Any:
+    """Send a sweep's requests; the final answer to its end."""
+    for p in parts:
+        reply = request(sock, p, timeout_s=timeout_s)
+    return decode(reply or [])[0]
 
 
 def _stats(db: Path) -> tuple[int, int]:
@@ -50,9 +64,7 @@ def test_replayed_learn_sweep_is_stored_once(tmp_path: Path, learn_frames: dict)
     finals = []
     for _ in range(2):  # two workers in turn: the second one never saw the first's sweep
         with thread_worker(db) as ep, dealer(ep) as s:
-            for parts in _learn_parts("teach-1", frames):
-                reply = request(s, parts, timeout_s=30)
-            finals.append(decode(reply or [])[0])
+            finals.append(_final(s, _learn_parts("teach-1", frames), timeout_s=30))
     assert ((1, 6), [None, True]) == (
         _stats(db),
         [
@@ -68,11 +80,9 @@ def test_other_sweep_for_taught_visit_is_refused(tmp_path: Path, learn_frames: d
 
     db = tmp_path / "db.sqlite"
     with thread_worker(db) as ep, dealer(ep) as s:
-        for parts in _learn_parts("teach-1", learn_frames["office"][:6]):
-            request(s, parts, timeout_s=30)
-        for parts in _learn_parts("teach-2", learn_frames["kitchen"][:6], place="lab"):
-            reply = request(s, parts, timeout_s=30)
-    msg, _ = decode(reply or [])
+        _final(s, _learn_parts("teach-1", learn_frames["office"][:6]), timeout_s=30)
+        parts = _learn_parts("teach-2", learn_frames["kitchen"][:6], place="lab")
+        msg = _final(s, parts, timeout_s=30)
     assert ("error", "db_error", (1, 6)) == (msg.kind, msg.code, _stats(db))  # type: ignore[union-attr]
 
 
@@ -116,25 +126,6 @@ def _views(hfov: float, offset_deg: float = 0.0, pano: str = "office_A") -> list
     ]
 
 
-def _localise_parts(sweep: str, frames: list) -> list:
-    out = [
-        encode(
-            Frame(
-                sweep_id=sweep,
-                seq=seq,
-                mode="localise",
-                heading_deg=h,
-                width=W,
-                height=H,
-                nbytes=len(jpeg),
-            ),
-            jpeg,
-        )
-        for seq, (h, jpeg) in enumerate(frames)
-    ]
-    return [*out, [pack(End(sweep_id=sweep, frame_count=len(frames)))]]
-
-
 def test_a_worker_reads_its_sweeps_at_the_field_of_view_they_measured(tmp_path: Path) -> None:
     """Taught by a 60 deg camera, a worker not told its camera (`default`) adopts the 60
     deg its learn measured, at once and when started again on the database, and its
@@ -148,13 +139,9 @@ def test_a_worker_reads_its_sweeps_at_the_field_of_view_they_measured(tmp_path: 
     query = _views(60.0, offset_deg=30.0)  # its last frame points at 350 + 30 = 20 deg
     errors = {}
     with thread_worker(db) as ep, dealer(ep) as s:
-        for parts in _learn_parts("teach-wide", _views(60.0), place="office"):
-            reply = request(s, parts, timeout_s=60)
-        wide = decode(reply or [])[0].visit  # type: ignore[union-attr]
-        for parts in _localise_parts("where", query):
-            reply = request(s, parts, timeout_s=60)
-        final = decode(reply or [])[0].decision  # type: ignore[union-attr]
-        errors["adopted"] = abs((final.heading_deg - 20.0 + 180.0) % 360.0 - 180.0)
+        wide = _final(s, _learn_parts("teach-wide", _views(60.0), place="office")).visit
+        final = _final(s, _sweep_parts("where", query, "localise")).decision
+        errors["adopted"] = abs(wrap180(final.heading_deg - 20.0))
     assert abs(wide["adopted_hfov_deg"] - 60.0) < 0.5 and not wide["camera_differs"]
     assert wide["adopted_hfov_deg"] == wide["assumed_hfov_deg"]
     again = Worker(db)
@@ -168,15 +155,11 @@ def test_a_worker_reads_its_sweeps_at_the_field_of_view_they_measured(tmp_path: 
         again.close()
     told = preset("default+votes.hfov_deg=48.8")
     with thread_worker(db, config=told, camera_auto=False) as ep, dealer(ep) as s:
-        for parts in _localise_parts("where-told", query):
-            reply = request(s, parts, timeout_s=60)
-        final = decode(reply or [])[0].decision  # type: ignore[union-attr]
-        errors["told 48.8"] = abs((final.heading_deg - 20.0 + 180.0) % 360.0 - 180.0)
+        final = _final(s, _sweep_parts("where-told", query, "localise")).decision
+        errors["told 48.8"] = abs(wrap180(final.heading_deg - 20.0))
     assert errors["adopted"] < 1.0 < 3.0 < errors["told 48.8"], errors
     with thread_worker(db) as ep, dealer(ep) as s:
-        for parts in _learn_parts("teach-usual", _views(48.8), place="usual"):
-            reply = request(s, parts, timeout_s=60)
-        usual = decode(reply or [])[0].visit  # type: ignore[union-attr]
+        usual = _final(s, _learn_parts("teach-usual", _views(48.8), place="usual")).visit
     # two cameras: the configured field of view, nothing adopted
     assert (48.8, None) == (usual["assumed_hfov_deg"], usual.get("adopted_hfov_deg"))
 
@@ -185,24 +168,14 @@ def test_a_learn_measures_the_cameras_field_of_view(tmp_path: Path) -> None:
     """A learn sweep from a 60 deg camera served by a worker told 48.8: the stored visit
     says the camera measured 60 deg and that it differs; from a 48.8 deg camera it does
     not. The worker also logs the hint to serve with votes.hfov_deg."""
-    import cv2
+    from tests.offload.conftest import thread_worker
 
-    from hal.world.equirect import render_view
-    from offload.codec import encode_image
-    from tests.offload.conftest import PANOS, thread_worker
-
-    pano = cv2.imread(str(PANOS / "office_A.jpg"))
     db = tmp_path / "db.sqlite"
     stored = {}
     with thread_worker(db, camera_auto=False) as ep, dealer(ep) as s:
         for hfov, place in ((60.0, "wide"), (48.8, "usual")):
-            frames = [
-                (float(h), encode_image(render_view(pano, h, W, H, hfov), "jpeg"))
-                for h in range(0, 360, 10)
-            ]
-            for parts in _learn_parts(f"teach-{place}", frames, place=place):
-                reply = request(s, parts, timeout_s=60)
-            stored[place] = decode(reply or [])[0].visit  # type: ignore[union-attr]
+            parts = _learn_parts(f"teach-{place}", _views(hfov), place=place)
+            stored[place] = _final(s, parts).visit
     wide, usual = stored["wide"], stored["usual"]
     assert abs(wide["camera_hfov_deg"] - 60.0) < 0.5 and wide["camera_differs"]
     assert abs(usual["camera_hfov_deg"] - 48.8) < 0.5 and not usual["camera_differs"]
