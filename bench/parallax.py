@@ -32,7 +32,7 @@ import numpy as np
 
 from hal.world.manifest import Place, World, load_world
 from hal.world.render import CameraModel, ViewRenderer
-from hal.world.zind import import_zind, zind_dir
+from hal.world.zind import import_zind, zind_dir, zind_tours
 
 RESULTS = Path(__file__).resolve().parent / "results" / "parallax.json"
 CONDITIONS = ("unmoved", "moved_0.5m", "moved_to_B")
@@ -234,7 +234,8 @@ def main(argv: list[str] | None = None) -> int:
         "--zind",
         type=Path,
         default=None,
-        help="ZInD tour folder (default: $PLACEREC_ZIND or ../shared/data/zind)",
+        help="ZInD tour folder, or a folder of tours (the first is measured; default:"
+        " $PLACEREC_ZIND or ../shared/data/zind)",
     )
     parser.add_argument(
         "--world", default=None, help="measure another world instead (a folder, or demo)"
@@ -247,11 +248,12 @@ def main(argv: list[str] | None = None) -> int:
         res = run(load_world(args.world), headings, CameraModel(), workers=os.cpu_count() or 1)
     else:
         zdir = args.zind or zind_dir()
-        if not (zdir / "zind_data.json").is_file():
+        tours = zind_tours(zdir)
+        if not tours:
             print(f"parallax benchmark skipped: no ZInD at {zdir} (set PLACEREC_ZIND)")
             return 0
         with tempfile.TemporaryDirectory() as tmp:
-            import_zind(zdir, tmp)
+            import_zind(tours[0], tmp)
             res = run(load_world(tmp), headings, CameraModel(), workers=os.cpu_count() or 1)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(res, indent=1) + "\n")

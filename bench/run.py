@@ -2,7 +2,8 @@
 
 1. Place recognition on ZInD's real panoramas (leave-one-visit-out, and leave-one-place-out:
    a robot in a place never taught; `thesis` and `default`, unpruned and pruned, and
-   `cautious` pruned), where ../shared/data/zind exists.
+   `cautious` pruned), where ../shared/data/zind (or $PLACEREC_ZIND) exists: one tour, or
+   a folder of tours (ZInD's 000, 001, ...), each home benched on its own.
 2. The thesis's experiments on thesis-like 4-visit renders of ZInD (k-fold over visits
    A-D, robustness on the later visit E), where ZInD exists.
 3. The same as 1 on the embedded demo world (always).
@@ -10,13 +11,15 @@
    and a learn's cost to the worker's HNSW graph as the database grows (bench.learn_index).
 ``--thesis`` (`make bench-thesis`) runs 2 alone. bench/results/timing.json holds the
 seconds of every phase (import, render, benchmark). Rendered datasets are cached under
-bench/cache/ (ZInD images never enter the repository). ZInD frames are rendered at
-320x240: a 48.8 deg view of a 2048-pixel panorama holds about 280 pixels of detail, so
-larger frames would only be upsampled.
+bench/cache/, a tour's under a key of its path and annotations, so another home put at
+the same path is imported and rendered afresh (ZInD images never enter the repository).
+ZInD frames are rendered at 320x240: a 48.8 deg view of a 2048-pixel panorama holds about
+280 pixels of detail, so larger frames would only be upsampled.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import subprocess
@@ -31,7 +34,7 @@ from rich.console import Console
 from hal.world.dataset_render import RenderOptions, render_dataset
 from hal.world.manifest import load_world
 from hal.world.render import CameraModel
-from hal.world.zind import import_zind, zind_dir
+from hal.world.zind import import_zind, zind_dir, zind_tours
 from vision.alloc import tune_for_frames
 from vision.bench import run_benchmark
 from vision.bench_report import print_table, write_report
@@ -60,7 +63,7 @@ class Phases:
 
 
 def dataset(phases: Phases, world_dir: Path | str, name: str, mode: str) -> Path:
-    """Render (once) the world into a dataset folder under bench/cache."""
+    """Render (once) the world into a dataset folder under bench/cache (`name` keys it)."""
     out = CACHE / f"{name}-{mode}-{SIZE[0]}x{SIZE[1]}"
     if not (out / "dataset.json").exists():
         opts = RenderOptions(mode=mode, camera=CameraModel(*SIZE), seed=0)
@@ -87,18 +90,28 @@ def bench(phases: Phases, ds: Path, name: str, protocols: list[str]) -> None:
     write_report(result, RESULTS / name)
 
 
-def zind_world(phases: Phases) -> Path | None:
-    """ZInD imported as a world under bench/cache (once), or None where ZInD is absent."""
-    zind = zind_dir()
-    if not (zind / "zind_data.json").exists():
+def zind_worlds(phases: Phases) -> list[tuple[str, str, Path]]:
+    """(result name, cache name, world folder) of every ZInD tour, each imported once
+    under bench/cache; none where ZInD is absent. A lone tour's results are `zind-*`, a
+    folder of tours' `zind-<tour>-*`."""
+    root = zind_dir()
+    tours = zind_tours(root)
+    if not tours:
         console.print(
-            f"[yellow]skipping the ZInD benchmarks: no ZInD at {zind} (set PLACEREC_ZIND)[/yellow]"
+            f"[yellow]skipping the ZInD benchmarks: no ZInD at {root} (set PLACEREC_ZIND)[/yellow]"
         )
-        return None
-    world = CACHE / "zind-world"
-    if not (world / "world.json").exists():
-        phases.run("zind import", lambda: import_zind(zind, world))
-    return world
+        return []
+    worlds = []
+    for tour in tours:
+        digest = hashlib.sha256(str(tour.resolve()).encode())
+        digest.update((tour / "zind_data.json").read_bytes())
+        name = "zind" if len(tours) == 1 else f"zind-{tour.name}"
+        cache = f"{name}-{digest.hexdigest()[:10]}"
+        world = CACHE / f"{cache}-world"
+        if not (world / "world.json").exists():
+            phases.run(f"{name} import", lambda t=tour, w=world: import_zind(t, w))
+        worlds.append((name, cache, world))
+    return worlds
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -108,12 +121,12 @@ def main(argv: list[str] | None = None) -> int:
     CACHE.mkdir(parents=True, exist_ok=True)
     started = time.perf_counter()
     phases = Phases()
-    world = zind_world(phases)
-    if world is not None and not thesis_only:
-        bench(phases, dataset(phases, world, "zind", "real"), "zind-real", ["loo", "lopo"])
-    if world is not None:
-        ds = dataset(phases, world, "zind", "thesis")
-        bench(phases, ds, "zind-thesis", ["kfold", "robustness"])
+    for name, cache, world in zind_worlds(phases):
+        if not thesis_only:
+            ds = dataset(phases, world, cache, "real")
+            bench(phases, ds, f"{name}-real", ["loo", "lopo"])
+        ds = dataset(phases, world, cache, "thesis")
+        bench(phases, ds, f"{name}-thesis", ["kfold", "robustness"])
     if not thesis_only:
         bench(phases, dataset(phases, "demo", "demo", "real"), "demo-real", ["loo", "lopo"])
         for module in ("bench.parallax", "bench.offload_bench", "bench.learn_index"):

@@ -212,9 +212,12 @@ def save_world(root: str | os.PathLike[str], manifest: WorldManifest) -> Path:
     """Write `manifest` as ROOT/world.json (pretty, stable key order); returns the path."""
     path = Path(root) / MANIFEST_NAME
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(
+    # written beside and renamed: a reader never sees half a manifest
+    part = path.with_name(f".{MANIFEST_NAME}.partial")
+    part.write_text(
         json.dumps(manifest.model_dump(mode="json", exclude_none=True), indent=1) + "\n"
     )
+    os.replace(part, path)
     return path
 
 

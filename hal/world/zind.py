@@ -26,10 +26,14 @@ from __future__ import annotations
 import json
 import math
 import os
+import shutil
+import statistics
+import tempfile
 from pathlib import Path
 from typing import Any
 
 from hal.world.manifest import (
+    MANIFEST_NAME,
     Layout,
     Panorama,
     Place,
@@ -41,12 +45,27 @@ from hal.world.manifest import (
 from robotd.errors import DatasetError
 
 DEFAULT_ZIND_DIR = Path(__file__).resolve().parents[2] / ".." / "shared" / "data" / "zind"
+# ZInD may give no metric scale for a floor ("calibration or annotation issues", its
+# data_organization.md). Its local units are camera heights, and every panorama of the
+# sample tour stands 1.435 m above the floor (camera_height * scale * metres per unit), so
+# such a floor is scaled by that height instead of refused.
+ZIND_CAMERA_HEIGHT_M = 1.435
 
 
 def zind_dir() -> Path:
     """ZInD's folder: $PLACEREC_ZIND, else ../shared/data/zind next to the repository."""
     env = os.environ.get("PLACEREC_ZIND")
     return Path(env) if env else DEFAULT_ZIND_DIR.resolve()
+
+
+def zind_tours(root: Path) -> list[Path]:
+    """The ZInD tours in `root`: itself where it holds zind_data.json, else its
+    subfolders that do (ZInD ships one folder per home: 000, 001, ...), by name."""
+    if (root / "zind_data.json").is_file():
+        return [root]
+    if not root.is_dir():
+        return []
+    return sorted(d for d in root.iterdir() if (d / "zind_data.json").is_file())
 
 
 def to_world(
@@ -75,15 +94,23 @@ def build_manifest(zind: Path, out: Path) -> WorldManifest:
         merger = data["merger"]
         scales = data["scale_meters_per_coordinate"]
     except FileNotFoundError:
-        raise DatasetError(f"{path}: not found (is {zind} a ZInD tour folder?)") from None
+        tours = [t.name for t in zind_tours(zind)]
+        hint = (
+            f"it holds the tours {', '.join(tours)}: import each"
+            if tours
+            else (f"is {zind} a ZInD tour folder?")
+        )
+        raise DatasetError(f"{path}: not found ({hint})") from None
     except (OSError, ValueError, KeyError) as err:
         raise DatasetError(f"{path}: cannot read ZInD annotations: {err}") from err
     places: list[Place] = []
     floors = sorted(merger)
+    assumed = []
     for floor in floors:
         m = scales.get(floor)
         if m is None:
-            raise DatasetError(f"{path}: scale_meters_per_coordinate has no {floor!r}")
+            m = _scale_from_camera_height(path, floor, merger[floor])
+            assumed.append(floor)
         for complete in sorted(merger[floor]):
             for partial, panos in sorted(merger[floor][complete].items()):
                 pid = partial if len(floors) == 1 else f"{floor}.{partial}"
@@ -96,12 +123,35 @@ def build_manifest(zind: Path, out: Path) -> WorldManifest:
                 if len(merger[floor][complete]) > 1:
                     area = complete if len(floors) == 1 else f"{floor}.{complete}"
                 places.append(place.model_copy(update={"level": floor, "area": area}))
+    description = f"Imported from {path} by hal.world.zind: one place per partial room."
+    if assumed:
+        description += (
+            f" {', '.join(assumed)}: no metric scale in the annotations; metres assume the"
+            f" camera {ZIND_CAMERA_HEIGHT_M} m above the floor."
+        )
     return WorldManifest(
         name=f"zind:{zind.name}",
-        description=f"Imported from {path} by hal.world.zind: one place per partial room.",
+        description=description,
         licence="ZInD Terms of Use: academic, non-commercial research only; do not redistribute",
         places=places,
     )
+
+
+def _scale_from_camera_height(path: Path, floor: str, rooms: dict[str, Any]) -> float:
+    """Metres per floor-plan unit where ZInD gives none: the camera assumed at
+    ZIND_CAMERA_HEIGHT_M (the median over the floor's panoramas)."""
+    try:
+        units = [
+            float(p.get("camera_height", 1.0)) * float(p["floor_plan_transformation"]["scale"])
+            for partials in rooms.values()
+            for panos in partials.values()
+            for p in panos.values()
+        ]
+    except (KeyError, TypeError, ValueError, AttributeError) as err:
+        raise DatasetError(f"{path}: merger/{floor}: malformed ({err!r})") from err
+    if not units or min(units) <= 0:
+        raise DatasetError(f"{path}: {floor} has no metric scale nor camera heights to assume one")
+    return ZIND_CAMERA_HEIGHT_M / statistics.median(units)
 
 
 def _place(
@@ -165,9 +215,16 @@ def _num(name: str) -> tuple[int, str]:
 
 
 def import_zind(zind: str | os.PathLike[str], out: str | os.PathLike[str]) -> Path:
-    """Write OUT/world.json for the ZInD tour in `zind`; validates it; returns its path."""
+    """Write OUT/world.json for the ZInD tour in `zind` and return its path, or raise
+    DatasetError and leave OUT as it was: the world is checked (every panorama file there)
+    in a folder beside OUT, whose relative paths are OUT's, before it is moved in."""
     zdir, odir = Path(zind), Path(out)
-    odir.mkdir(parents=True, exist_ok=True)
-    path = save_world(odir, build_manifest(zdir, odir))
-    load_world(odir)  # refuse to leave behind a world that does not load
-    return path
+    manifest = build_manifest(zdir, odir)
+    odir.parent.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(prefix=f".{odir.name}.", dir=odir.parent) as staging:
+        try:
+            load_world(save_world(staging, manifest).parent)
+        except DatasetError as err:  # named as where it was to be written
+            raise DatasetError(str(err).replace(staging, str(odir))) from None
+        odir.mkdir(exist_ok=True)
+        return Path(shutil.move(Path(staging) / MANIFEST_NAME, odir / MANIFEST_NAME))

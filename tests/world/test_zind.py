@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import math
 
 import pytest
 
@@ -14,8 +15,24 @@ from hal.world.zind import zind_dir
 pytestmark = pytest.mark.zind
 
 
-def test_every_partial_room_is_a_place(zind: World) -> None:
+def _positions() -> list[dict[str, str]]:
+    """pano_positions.csv's rows (the data folder's own table, not ZInD's), else skip."""
+    path = zind_dir() / "pano_positions.csv"
+    if not path.is_file():
+        pytest.skip(f"{path} is absent: the positions are checked against it")
+    return list(csv.DictReader(path.open()))
+
+
+def _place_id(row: dict[str, str], rows: list[dict[str, str]]) -> str:
+    """The place a row's panorama belongs to: its partial room, named by floor where the
+    home has several (hal.world.zind)."""
+    one_floor = len({r["floor"] for r in rows}) == 1
+    return row["partial_room"] if one_floor else f"{row['floor']}.{row['partial_room']}"
+
+
+def test_every_partial_room_is_a_place(zind_sample: World) -> None:
     """19 partial rooms become 19 places, 9 of them with two or more panoramas."""
+    zind = zind_sample
     assert (19, 9) == (len(zind.places), sum(len(p.panoramas) > 1 for p in zind.places))
     # each on its floor (positions compare within one); the one complete room of several
     # partial rooms (kitchen, dining, hallway, living) is their area
@@ -27,8 +44,8 @@ def test_every_partial_room_is_a_place(zind: World) -> None:
 
 def test_positions_are_the_floor_plan_mirrored_to_a_right_handed_frame(zind: World) -> None:
     """Each panorama stands at ZInD's (x, -y) in metres (pano_positions.csv)."""
-    rows = list(csv.DictReader((zind_dir() / "pano_positions.csv").open()))
-    want = {(r["partial_room"], r["pano"]): (float(r["x_m"]), -float(r["y_m"])) for r in rows}
+    rows = _positions()
+    want = {(_place_id(r, rows), r["pano"]): (float(r["x_m"]), -float(r["y_m"])) for r in rows}
     got = {
         (pl.id, p.id): (round(p.x_m, 3), round(p.y_m, 3))
         for pl in zind.places
@@ -40,27 +57,30 @@ def test_positions_are_the_floor_plan_mirrored_to_a_right_handed_frame(zind: Wor
 
 
 def test_reference_is_the_primary_panorama(zind: World) -> None:
-    """The first panorama of each place is ZInD's primary one."""
-    rows = list(csv.DictReader((zind_dir() / "pano_positions.csv").open()))
-    primary = {r["partial_room"]: r["pano"] for r in rows if r["is_primary"] == "True"}
-    assert primary == {pl.id: pl.reference.id for pl in zind.places}
+    """The first panorama of each place is ZInD's primary one (where it has one)."""
+    rows = _positions()
+    primary = {_place_id(r, rows): r["pano"] for r in rows if r["is_primary"] == "True"}
+    assert primary == {pl.id: pl.reference.id for pl in zind.places if pl.id in primary}
 
 
 def test_yaw_is_minus_90_minus_the_floor_plan_rotation(zind: World) -> None:
     """Each panorama's middle column looks at world azimuth -90 - rotation (mirrored frame)."""
-    rows = list(csv.DictReader((zind_dir() / "pano_positions.csv").open()))
+    rows = _positions()
     want = {
-        r["pano"]: round((-90.0 - float(r["rotation_deg"]) + 180.0) % 360.0 - 180.0, 1)
+        (_place_id(r, rows), r["pano"]): round(
+            (-90.0 - float(r["rotation_deg"]) + 180.0) % 360.0 - 180.0, 1
+        )
         for r in rows
     }
-    assert want == {p.id: round(p.yaw_deg, 1) for pl in zind.places for p in pl.panoramas}
+    got = {(pl.id, p.id): round(p.yaw_deg, 1) for pl in zind.places for p in pl.panoramas}
+    assert want == got
 
 
-def test_moving_towards_b_matches_b_better(zind: World) -> None:
+def test_moving_towards_b_matches_b_better(zind_sample: World) -> None:
     """Panorama A rendered moved towards B correlates with B's real view better than unmoved."""
-    place = zind.place("partial_room_06")
+    place = zind_sample.place("partial_room_06")
     res = measure_pair(
-        Views(ViewRenderer(zind, CameraModel(320, 240)), Verifier(), place),
+        Views(ViewRenderer(zind_sample, CameraModel(320, 240)), Verifier(), place),
         "pano_12",
         "pano_11",
         [0.0, 60.0, 120.0, 180.0, 240.0, 300.0],
@@ -68,12 +88,12 @@ def test_moving_towards_b_matches_b_better(zind: World) -> None:
     assert res["ncc"]["unmoved"] < res["ncc"]["moved_0.5m"] < res["ncc"]["moved_to_B"]
 
 
-def test_a_house_of_two_floors_keeps_its_floors_apart(zind: World, tmp_path) -> None:
+def test_a_house_of_two_floors_keeps_its_floors_apart(zind_sample: World, tmp_path) -> None:
     """Another home may have several floors, each with its own partial rooms numbered
     from 01: the sample tour's floor copied as a second one gives places named by floor,
     each on its level, with an area per floor's open plan; rendered, the benchmark's
-    nearest-taught reference compares only within a floor. (Takes the `zind` fixture for
-    its skip where the sample is absent.)"""
+    nearest-taught reference compares only within a floor. (Takes the `zind_sample`
+    fixture for its skip where the sample is absent.)"""
     import json
 
     from hal.world.dataset_render import RenderOptions, render_dataset
@@ -117,3 +137,64 @@ def test_a_house_of_two_floors_keeps_its_floors_apart(zind: World, tmp_path) -> 
     db = [(v.place, v.visit) for v in corpus.visits if (v.place, v.visit) != q]
     got = nearest_taught(corpus, Fold("q", db, [q]), q, "floor_02.partial_room_06")
     assert got["nearest_answer_m"] is None and got["nearest_place"] == keep[0]
+
+
+def test_a_floor_without_a_metric_scale_assumes_the_camera_height(zind: World, tmp_path) -> None:
+    """ZInD gives some floors no metric scale (null): the import scales them by the camera
+    height the sample's panoramas all stand at (1.435 m) instead of refusing the home, and
+    says so in the world's description; on the sample that is the annotated scale."""
+    import json
+
+    from hal.world.manifest import load_world
+    from hal.world.zind import import_zind
+
+    data = json.loads((zind_dir() / "zind_data.json").read_text())
+    floors = list(data["scale_meters_per_coordinate"])
+    data["scale_meters_per_coordinate"] = {floor: None for floor in floors}
+    tour = tmp_path / "tour"
+    tour.mkdir()
+    (tour / "zind_data.json").write_text(json.dumps(data))
+    (tour / "panos").symlink_to(zind_dir() / "panos")
+    world = load_world(import_zind(tour, tmp_path / "world").parent)
+    assert "metres assume the camera 1.435 m above the floor" in world.manifest.description
+    got = {(pl.id, p.id): (p.x_m, p.y_m) for pl in world.places for p in pl.panoramas}
+    want = {(pl.id, p.id): (p.x_m, p.y_m) for pl in zind.places for p in pl.panoramas}
+    assert got.keys() == want.keys()
+    # the sample's annotated scale puts every camera at 1.435 m: the same positions
+    worst = max(math.dist(got[k], want[k]) for k in want)
+    assert worst < 0.05
+
+
+def test_a_folder_of_homes_is_refused_by_the_import_with_its_tours_named(tmp_path) -> None:
+    """ZInD ships one folder per home; given their parent, the import names them, and the
+    benchmark finds each (hal.world.zind.zind_tours)."""
+    from hal.world.zind import import_zind, zind_tours
+    from robotd.errors import DatasetError
+
+    for name in ("001", "000"):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "zind_data.json").write_text("{}")
+    (tmp_path / "notes").mkdir()
+    assert [tmp_path / "000", tmp_path / "001"] == zind_tours(tmp_path)
+    assert [tmp_path / "000"] == zind_tours(tmp_path / "000")
+    with pytest.raises(DatasetError, match="it holds the tours 000, 001: import each"):
+        import_zind(tmp_path, tmp_path / "world")
+
+
+def test_an_import_that_fails_leaves_no_world_behind(zind: World, tmp_path) -> None:
+    """A panorama the annotations name but the folder lacks is refused by name, and the
+    output folder keeps what it held (a benchmark's cache must not keep a broken world)."""
+    from hal.world.zind import import_zind
+    from robotd.errors import DatasetError
+
+    tour = tmp_path / "tour"
+    (tour / "panos").mkdir(parents=True)
+    (tour / "zind_data.json").symlink_to(zind_dir() / "zind_data.json")
+    for f in sorted((zind_dir() / "panos").iterdir())[1:]:
+        (tour / "panos" / f.name).symlink_to(f)
+    missing = sorted((zind_dir() / "panos").iterdir())[0].name
+    want = f"world/world.json: place .* file '../tour/panos/{missing}' does not exist"
+    with pytest.raises(DatasetError, match=want):
+        import_zind(tour, tmp_path / "world")
+    assert not (tmp_path / "world").exists()
+    assert [] == [p for p in tmp_path.iterdir() if p.name.startswith(".")]
