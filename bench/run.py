@@ -36,7 +36,7 @@ from hal.world.manifest import load_world
 from hal.world.render import CameraModel
 from hal.world.zind import import_zind, zind_dir, zind_tours
 from vision.alloc import tune_for_frames
-from vision.bench import run_benchmark
+from vision.bench import pool, run_benchmark
 from vision.bench_report import print_table, write_report
 
 HERE = Path(__file__).resolve().parent
@@ -74,7 +74,7 @@ def dataset(phases: Phases, world_dir: Path | str, name: str, mode: str) -> Path
     return out
 
 
-def bench(phases: Phases, ds: Path, name: str, protocols: list[str]) -> None:
+def bench(phases: Phases, ds: Path, name: str, protocols: list[str]) -> dict:
     def both() -> dict:
         result = run_benchmark(ds, ("thesis", "default"), protocols, (False, True))
         # cautious differs from default only in when it decides: its own (pruned) database
@@ -85,6 +85,11 @@ def bench(phases: Phases, ds: Path, name: str, protocols: list[str]) -> None:
 
     result = phases.run(f"{name} bench", both)
     result["seconds"] = phases.seconds[f"{name} bench"]
+    report(result, name)
+    return result
+
+
+def report(result: dict, name: str) -> None:
     print_table(result)
     (RESULTS / f"{name}.json").write_text(json.dumps(result, indent=1))
     write_report(result, RESULTS / name)
@@ -121,12 +126,16 @@ def main(argv: list[str] | None = None) -> int:
     CACHE.mkdir(parents=True, exist_ok=True)
     started = time.perf_counter()
     phases = Phases()
+    homes: dict[str, list[dict]] = {"real": [], "thesis": []}
     for name, cache, world in zind_worlds(phases):
         if not thesis_only:
             ds = dataset(phases, world, cache, "real")
-            bench(phases, ds, f"{name}-real", ["loo", "lopo"])
+            homes["real"].append(bench(phases, ds, f"{name}-real", ["loo", "lopo"]))
         ds = dataset(phases, world, cache, "thesis")
-        bench(phases, ds, f"{name}-thesis", ["kfold", "robustness"])
+        homes["thesis"].append(bench(phases, ds, f"{name}-thesis", ["kfold", "robustness"]))
+    for mode, results in homes.items():
+        if len(results) > 1:  # a folder of homes: every home's queries together
+            report(pool(results, f"ZInD, {len(results)} homes ({mode})"), f"zind-all-{mode}")
     if not thesis_only:
         bench(phases, dataset(phases, "demo", "demo", "real"), "demo-real", ["loo", "lopo"])
         for module in ("bench.parallax", "bench.offload_bench", "bench.learn_index"):

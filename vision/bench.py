@@ -525,3 +525,45 @@ def run_benchmark(
         "extract_seconds": extract_seconds,
         "configs": out_cfgs,
     }
+
+
+def pool(results: Sequence[dict], name: str) -> dict:
+    """Several datasets' results (each home of a folder of ZInD tours) as one: every
+    (configuration, protocol, database) run's queries together, summarised afresh; times
+    are the mean of the datasets' (each home has its own database)."""
+    runs: dict[tuple[str, str, bool], list[dict]] = {}
+    settings: dict[str, dict] = {}
+    for result in results:
+        for cfg in result["configs"]:
+            settings.setdefault(cfg["config"], cfg["settings"])
+            for run in cfg["runs"]:
+                runs.setdefault((cfg["config"], run["protocol"], run["pruned"]), []).append(run)
+    configs: dict[str, list[dict]] = {}
+    for (config, protocol, pruned), parts in runs.items():
+        queries = [q for run in parts for q in run["queries"]]
+        summary = summarise(queries, sum(r["summary"]["db_keypoints"] for r in parts))
+        for key in ("extract_ms_per_frame", "match_ms_per_frame", "worker_over_extract"):
+            values = [r["summary"][key] for r in parts if r["summary"].get(key) is not None]
+            summary[key] = float(np.mean(values)) if values else None
+        configs.setdefault(config, []).append(
+            {
+                "protocol": protocol,
+                "pruned": pruned,
+                "seconds": sum(r["seconds"] for r in parts),
+                "folds": [f for r in parts for f in r["folds"]],
+                "summary": summary,
+                "queries": queries,
+            }
+        )
+    return {
+        "schema": SCHEMA,
+        "dataset": name,
+        "datasets": [r["dataset"] for r in results],
+        "places": sorted({p for r in results for p in r["places"]}),
+        "visits": sum(r["visits"] for r in results),
+        "extract_seconds": sum(r["extract_seconds"] for r in results),
+        "configs": [
+            {"config": c, "settings": settings[c], "runs": rs, "keypoints_per_place": {}}
+            for c, rs in configs.items()
+        ],
+    }

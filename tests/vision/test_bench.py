@@ -69,6 +69,33 @@ def test_every_query_has_per_frame_scores(result):
     assert (36, set(result["places"])) == (len(q["frames"]), set(q["frames"][-1]["scores"]))
 
 
+def test_several_homes_pool_into_one_summary(result, tmp_path):
+    """A folder of homes (bench.run) is also summarised as one: every run's queries
+    together, so two homes' counts add and the rates stay those of the queries; the
+    pooled result is written and plotted like any other."""
+    from vision.bench import pool
+    from vision.bench_report import write_report
+
+    pooled = pool([result, result], "two homes")
+    runs = {(c["config"], r["pruned"]): r for c in pooled["configs"] for r in c["runs"]}
+    one = {(c["config"], r["pruned"]): r for c in result["configs"] for r in c["runs"]}
+    assert one.keys() == runs.keys()
+    for key, run in runs.items():
+        s, s1 = run["summary"], one[key]["summary"]
+        assert (2 * s1["queries"], 2 * s1["top1"]) == (s["queries"], s["top1"])
+        assert (2 * s1["confident_right"], 2 * s1["unknown"]) == (
+            s["confident_right"],
+            s["unknown"],
+        )
+        assert (s1["top1_rate"], s1["frames_to_decision_median"]) == (
+            s["top1_rate"],
+            s["frames_to_decision_median"],
+        )
+        assert s1["match_ms_per_frame"] == pytest.approx(s["match_ms_per_frame"])
+    assert 2 * result["visits"] == pooled["visits"]
+    assert write_report(pooled, tmp_path / "rep")
+
+
 def test_cli_writes_json_and_plots(tmp_path, dataset, capsys):
     """`offload bench --json --report` writes the results file and PNG plots."""
     out, rep = tmp_path / "r.json", tmp_path / "rep"
