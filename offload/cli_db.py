@@ -152,13 +152,14 @@ def _camera(args: argparse.Namespace) -> int:
     import statistics
     from itertools import groupby
 
-    from vision.camera import camera_differs, choose_hfov, estimate_hfov
+    from vision.camera import camera_differs, estimate_hfov, stored_choice
     from vision.config import preset
     from vision.database import KeypointDB
 
     assumed = preset(args.config).votes.hfov_deg
     rows = []
     with KeypointDB(args.db, create=False) as db:
+        stored = {(p, v): h for p, v, h, _ in db.cameras()}
         for (place, visit), sets in groupby(db.sets(), key=lambda r: (r.place, r.visit)):
             est = estimate_hfov(sorted(sets, key=lambda r: r.heading_deg), assumed)
             rows.append(
@@ -168,12 +169,16 @@ def _camera(args: argparse.Namespace) -> int:
                     "hfov_deg": None if est is None else est.hfov_deg,
                     "steps": None if est is None else est.steps,
                     "closed": None if est is None else est.closed,
+                    # what the visit measured when it was written: what a worker reads
+                    "stored_hfov_deg": stored.get((place, visit)),
                 }
             )
+        # what a worker not told its camera reads the sweeps at (offload.worker): the
+        # estimates stored with the visits, not these measured afresh
+        choice = stored_choice(db, assumed)
     found = [r["hfov_deg"] for r in rows if r["hfov_deg"] is not None]
     median = statistics.median(found) if found else None
-    # what a worker not told its camera reads the sweeps at (offload.worker)
-    choice = choose_hfov([(r["hfov_deg"], r["closed"]) for r in rows if r["hfov_deg"]], assumed)
+    unstored = [r for r in rows if r["hfov_deg"] is not None and r["stored_hfov_deg"] is None]
     if args.json:
         json.dump(
             {
@@ -181,6 +186,7 @@ def _camera(args: argparse.Namespace) -> int:
                 "median_deg": median,
                 "worker_reads_at_deg": choice.hfov_deg,
                 "closed_agree": choice.agree,
+                "visits_without_stored_estimate": len(unstored),
                 "visits": rows,
             },
             sys.stdout,
@@ -196,7 +202,15 @@ def _camera(args: argparse.Namespace) -> int:
                 + (", the circle closed" if r["closed"] else "")
             )
         )
+        if r["hfov_deg"] is not None and r["stored_hfov_deg"] is None:
+            got += " (none stored with the visit)"
         print(f"{r['place']}/{r['visit']}: {got}")
+    if unstored:
+        print(
+            f"{len(unstored)} visits hold no estimate of their own (written before the"
+            " database stored them): a worker does not count them; `offload db reextract`"
+            " stores them"
+        )
     if median is None:
         print("no visit measured the field of view")
         return 0

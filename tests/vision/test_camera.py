@@ -105,3 +105,41 @@ def test_offload_db_camera_measures_every_stored_visit(tmp_path, capsys):
     with KeypointDB(tmp_path / "k.sqlite") as db:  # stored with the visit
         ((place, visit, hfov, closed),) = db.cameras()
     assert ("kitchen", "A", True) == (place, visit, closed) and abs(hfov - 60.0) < 0.5
+
+
+def test_offload_db_camera_says_what_a_worker_reads_an_old_database_at(tmp_path, capsys):
+    """A visit written before the database stored each sweep's estimate (schema < 4, its
+    column empty): `offload db camera` still measures it, but says a worker reads the
+    sweeps at the configured 48.8 deg (it counts only stored estimates) and how to store
+    one; after `offload db reextract` both say 60."""
+    import json
+    import sqlite3
+
+    from offload.cli import main as offload
+    from offload.codec import encode_image
+    from vision.database import KeypointDB
+
+    pano = cv2.imread(str(PANO))
+    frames = [
+        (float(h), encode_image(render_view(pano, h, 320, 240, 60.0), "jpeg"))
+        for h in range(0, 360, 10)
+    ]
+    path = tmp_path / "k.sqlite"
+    with KeypointDB(path) as db:
+        db.add_visit("kitchen", "A", frames)
+    with sqlite3.connect(path) as conn:  # as a visit stored before schema 4 holds it
+        conn.execute("UPDATE visits SET camera_hfov_deg = NULL, camera_closed = NULL")
+    assert 0 == offload(["db", "camera", "--db", str(path), "--json"])
+    got = json.loads(capsys.readouterr().out)
+    assert abs(got["median_deg"] - 60.0) < 0.5 and 48.8 == got["worker_reads_at_deg"]
+    assert 1 == got["visits_without_stored_estimate"]
+    assert [None] == [v["stored_hfov_deg"] for v in got["visits"]]
+    assert 0 == offload(["db", "camera", "--db", str(path)])
+    out = capsys.readouterr().out
+    assert "(none stored with the visit)" in out and "`offload db reextract` stores" in out
+    assert 0 == offload(["db", "reextract", "--db", str(path)])
+    capsys.readouterr()
+    assert 0 == offload(["db", "camera", "--db", str(path), "--json"])
+    got = json.loads(capsys.readouterr().out)
+    assert abs(got["worker_reads_at_deg"] - 60.0) < 0.5
+    assert 0 == got["visits_without_stored_estimate"]
