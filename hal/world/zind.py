@@ -32,6 +32,8 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
+from pydantic import ValidationError
+
 from hal.world.manifest import (
     MANIFEST_NAME,
     Layout,
@@ -164,10 +166,10 @@ def _place(
         tf = ref["floor_plan_transformation"]
         poly = [to_world((float(x), float(y)), tf, m) for x, y in ref["layout_raw"]["vertices"]]
         unit = float(tf["scale"]) * m  # metres per local unit (= camera height units)
-        layout = Layout(
-            floor_polygon_m=[(round(x, 4), round(y, 4)) for x, y in poly],
-            camera_height_m=round(float(ref.get("camera_height", 1.0)) * unit, 4),
-            ceiling_height_m=round(float(ref["ceiling_height"]) * unit, 4),
+        layout = _layout(
+            poly,
+            float(ref.get("camera_height", 1.0)) * unit,
+            float(ref["ceiling_height"]) * unit,
         )
         entries = []
         for name in names:
@@ -177,16 +179,13 @@ def _place(
             punit = float(ptf["scale"]) * m
             visible = None
             if "layout_visible" in p:
-                visible = Layout(
-                    floor_polygon_m=[
-                        (round(wx, 4), round(wy, 4))
-                        for wx, wy in (
-                            to_world((float(vx), float(vy)), ptf, m)
-                            for vx, vy in p["layout_visible"]["vertices"]
-                        )
+                visible = _layout(
+                    [
+                        to_world((float(vx), float(vy)), ptf, m)
+                        for vx, vy in p["layout_visible"]["vertices"]
                     ],
-                    camera_height_m=round(float(p.get("camera_height", 1.0)) * punit, 4),
-                    ceiling_height_m=round(float(p["ceiling_height"]) * punit, 4),
+                    float(p.get("camera_height", 1.0)) * punit,
+                    float(p["ceiling_height"]) * punit,
                 )
             file = os.path.relpath((zind / p["image_path"]).resolve(), out.resolve())
             entries.append(
@@ -204,9 +203,25 @@ def _place(
         raise DatasetError(f"{path}: merger/{where}: malformed ({err!r})") from err
     # A panorama outside the reference's polygon (annotation slack) would break parallax
     # rays; keep the place but drop the layout rather than invent one.
-    inside = all(point_in_polygon(p.x_m, p.y_m, layout.floor_polygon_m) for p in entries)
+    inside = layout is not None and all(
+        point_in_polygon(p.x_m, p.y_m, layout.floor_polygon_m) for p in entries
+    )
     label = str(ref.get("label", ""))
     return Place(id=pid, label=label, layout=layout if inside else None, panoramas=entries)
+
+
+def _layout(poly: list[tuple[float, float]], camera_m: float, ceiling_m: float) -> Layout | None:
+    """The room as the renderer's parallax needs it, or None where the annotation cannot
+    be one (a ceiling annotated below the camera, a polygon of no area): the place keeps
+    its panoramas and is rendered by rotation only, as a panorama outside its room is."""
+    try:
+        return Layout(
+            floor_polygon_m=[(round(x, 4), round(y, 4)) for x, y in poly],
+            camera_height_m=round(camera_m, 4),
+            ceiling_height_m=round(ceiling_m, 4),
+        )
+    except ValidationError:
+        return None
 
 
 def _num(name: str) -> tuple[int, str]:

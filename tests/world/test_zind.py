@@ -198,3 +198,33 @@ def test_an_import_that_fails_leaves_no_world_behind(zind: World, tmp_path) -> N
         import_zind(tour, tmp_path / "world")
     assert not (tmp_path / "world").exists()
     assert [] == [p for p in tmp_path.iterdir() if p.name.startswith(".")]
+
+
+def test_a_room_annotated_with_its_ceiling_below_the_camera_is_rendered_by_rotation(
+    zind: World, tmp_path
+) -> None:
+    """An annotation the renderer cannot use as a room (here a ceiling below the camera)
+    costs that room its parallax, not the home its import: the place keeps its
+    panoramas with no layout, every other place its own."""
+    import json
+
+    from hal.world.manifest import load_world
+    from hal.world.zind import import_zind
+
+    data = json.loads((zind_dir() / "zind_data.json").read_text())
+    floor = next(iter(data["merger"].values()))
+    partial, panos = next(
+        (p, panos) for rooms in floor.values() for p, panos in rooms.items() if len(panos) > 1
+    )
+    for pano in panos.values():
+        pano["ceiling_height"] = 0.5 * float(pano["camera_height"])
+    tour = tmp_path / "tour"
+    tour.mkdir()
+    (tour / "zind_data.json").write_text(json.dumps(data))
+    (tour / "panos").symlink_to(zind_dir() / "panos")
+    world = load_world(import_zind(tour, tmp_path / "world").parent)
+    bad = next(p for p in world.places if p.id.endswith(partial))
+    assert bad.layout is None and all(p.layout is None for p in bad.panoramas)
+    assert len(bad.panoramas) == len(panos)
+    others = {p.id: p.layout is None for p in world.places if p.id != bad.id}
+    assert others == {p.id: p.layout is None for p in zind.places if p.id != bad.id}
