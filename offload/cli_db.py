@@ -1,5 +1,5 @@
-"""`offload db import|export|stats|prune|reextract|area|camera`: manage a keypoint database
-file."""
+"""`offload db import|export|stats|prune|reextract|area|camera|lookalikes`: manage a keypoint
+database file."""
 
 from __future__ import annotations
 
@@ -76,6 +76,10 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     cam.add_argument("--json", action="store_true")
     cam.set_defaults(func=_camera)
 
+    from offload.cli_lookalikes import add_parser
+
+    add_parser(dsub)
+
 
 def _import(args: argparse.Namespace) -> int:
     from rich.progress import Progress
@@ -110,16 +114,13 @@ def _import(args: argparse.Namespace) -> int:
 
 
 def _export(args: argparse.Namespace) -> int:
-    from vision.camera import stored_choice
-    from vision.config import changed_settings, preset
+    from vision.camera import worker_config
+    from vision.config import preset
     from vision.database import KeypointDB
     from vision.dataset import write_dataset
 
-    config = preset(args.config)
     with KeypointDB(args.db, create=False) as db:
-        hfov = config.votes.hfov_deg
-        if "votes.hfov_deg" not in changed_settings(args.config):  # as a worker chooses it
-            hfov = stored_choice(db, hfov).hfov_deg
+        hfov = worker_config(db, preset(args.config)).votes.hfov_deg
         visits = db.visit_headings()
         info = {
             "source": f"offload db export of {args.db}",

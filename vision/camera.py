@@ -20,6 +20,7 @@ import statistics
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+from vision.config import VisionConfig, changed_settings
 from vision.database import KeypointDB, SetRecord
 from vision.turns import CLOSING_MAX_ERROR_DEG, _closing_step, _TurnImages, step_turn
 
@@ -67,6 +68,15 @@ class CameraChoice:
 def stored_choice(db: KeypointDB, configured_deg: float) -> CameraChoice:
     """choose_hfov over what the visits of `db` measured when they were written."""
     return choose_hfov([(h, closed) for _, _, h, closed in db.cameras()], configured_deg)
+
+
+def worker_config(db: KeypointDB, config: VisionConfig) -> VisionConfig:
+    """`config` at the field of view a worker served with it reads the sweeps of `db` at:
+    its own where its spec sets votes.hfov_deg, else the stored visits' choice."""
+    if "votes.hfov_deg" in changed_settings(config.name):
+        return config
+    hfov = stored_choice(db, config.votes.hfov_deg).hfov_deg
+    return config.model_copy(update={"votes": config.votes.model_copy(update={"hfov_deg": hfov})})
 
 
 def choose_hfov(measured: Sequence[tuple[float, bool]], configured_deg: float) -> CameraChoice:

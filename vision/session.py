@@ -51,8 +51,8 @@ class Model:
         return int(self.set_visit.size)
 
 
-def load_model(db: KeypointDB, config: VisionConfig) -> Model:
-    """Load every set of `db`, checking it was extracted as `config` extracts."""
+def check_extracted(db: KeypointDB, config: VisionConfig) -> None:
+    """Refuse a database extracted otherwise than `config` extracts a query frame."""
     stored = db.extract_config()
     if stored is not None and stored != config.extract:
         raise DatabaseError(
@@ -60,6 +60,11 @@ def load_model(db: KeypointDB, config: VisionConfig) -> Model:
             f"{config.name!r} extracts with {config.extract.model_dump()}: "
             "run `offload db reextract` or pick the matching configuration"
         )
+
+
+def load_model(db: KeypointDB, config: VisionConfig) -> Model:
+    """Load every set of `db`, checking it was extracted as `config` extracts."""
+    check_extracted(db, config)
     # the headings measured when each visit was written, where they were
     hfov = config.votes.hfov_deg if config.measures_turns else None
     return build_model(db.sets(hfov), config, db.areas())
