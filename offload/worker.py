@@ -8,8 +8,9 @@ behind a ROUTER socket; `offload.pool.serve_connect` behind a pool broker.
 Sweep rules: seq 0 opens a sweep; frames must arrive in order (a later seq answers
 `out_of_order` with the seq expected, an earlier one answers the same reply again); a seq
 > 0 of a sweep this worker does not hold answers `unknown_sweep`, so the client replays
-the sweep from its spool. A learn sweep's frames are held in memory and written by `end`
-with one `KeypointDB.add_visit` (one transaction); a repeated `end` answers the same final.
+the sweep from its spool. A learn sweep's frames are held in memory; `end` localises them
+against the places stored before (the reply's `told_before`, vision.lookalikes) and writes
+the visit in one transaction; a repeated `end` answers the same final.
 
 The camera: every learn measures the camera's field of view from its sweep
 (vision.camera). Unless its configuration was given one (`camera_auto=False`; `offload
@@ -26,7 +27,7 @@ import socket
 import threading
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -318,10 +319,13 @@ class Worker:
 
     def _write_visit(self, st: _Sweep) -> dict[str, Any]:
         from robotd.errors import DatabaseError
+        from vision.database import prepare_visit
 
         assert st.place is not None and st.visit is not None
+        visit = prepare_visit(st.place, st.visit, st.frames, self.config)
+        before = self._told_before(visit)
         try:
-            info = self.db.add_visit(st.place, st.visit, st.frames, config=self.config)
+            info = self.db.write_visits([visit], self.config)[0]
         except DatabaseError:
             # A replayed end after a worker died between commit and reply: the visit is
             # there already; it is ours if its first stored frame is byte-identical.
@@ -345,7 +349,7 @@ class Worker:
         self._reload()
         now = self.config.votes.hfov_deg
         # what the worker reads the sweeps at from now on
-        out = {**info.model_dump(), "assumed_hfov_deg": now}
+        out = {**info.model_dump(), "assumed_hfov_deg": now, **before}
         out["camera_differs"] = camera_differs(info.camera_hfov_deg, now)
         if now != was and now != self.configured.votes.hfov_deg:
             out["adopted_hfov_deg"] = now
@@ -358,6 +362,34 @@ class Worker:
                 f"{info.camera_hfov_deg:.1f} (the stored sweeps are read at it)",
             )
         return out
+
+    def _told_before(self, visit: Any) -> dict[str, Any]:
+        """What the learn sweep was told against the places stored before it (vision.
+        lookalikes): told another place with confidence, the robot put down here would
+        have been told that one (`lookalike`)."""
+        if not self.localiser.model.places:
+            return {}
+        from functools import partial
+
+        from vision.extract import decode
+        from vision.lookalikes import told
+
+        frames = [
+            (f, h, partial(decode, data, f"{visit.place}/{visit.visit} heading {h:g}"))
+            for f, h, data in zip(visit.features, visit.headings, visit.frames, strict=True)
+        ]
+        t = told(self.localiser.model, self.config, frames)
+        lookalike = t.confident if t.confident not in (None, visit.place) else None
+        if lookalike is not None:
+            log.warning(
+                "learn_sweep_told_another_place",
+                place=visit.place,
+                visit=visit.visit,
+                told=lookalike,
+                frame=t.frame,
+                hint="offload db lookalikes",
+            )
+        return {"told_before": asdict(t), "lookalike": lookalike}
 
     def _reload(self) -> None:
         """Load the database again after it changed (a learn here, or another process's

@@ -129,6 +129,32 @@ def _camera(console: Console, stored: dict[str, Any]) -> None:
         )
 
 
+def _told_before(console: Console, place: str | None, stored: dict[str, Any]) -> None:
+    """What the learn sweep was told against the places taught before it: where another
+    place with confidence, a robot put down here would have been told that one."""
+    t = stored.get("told_before")
+    if not t:
+        return  # the first place taught, or an older worker
+    other = stored.get("lookalike")
+    if other:
+        console.print(
+            f"[bold yellow]look-alike[/]: against the places taught before, this sweep was"
+            f" told {other} with confidence after {t.get('frame')} frames: from here {place}"
+            f" looks like {other}. If they are one open space, `offload db area {place}"
+            f" {other} --area NAME`; otherwise teach {place} from more spots"
+            " (`offload db lookalikes` checks every visit)"
+        )
+    elif t.get("confident") == place:
+        console.print(
+            f"before it was stored, this sweep was told {place} after {t.get('frame')} frames"
+        )
+    else:
+        console.print(
+            "no place taught before was told with confidence from this sweep"
+            + ("" if t.get("answer") is None else f" (best {t['answer']})")
+        )
+
+
 def _stopped(res: dict[str, Any], d: dict[str, Any]) -> str:
     if not res.get("stopped_early"):
         return ""
@@ -150,6 +176,7 @@ def _report(console: Console, job: dict[str, Any], last: dict[str, Any]) -> None
             f"learnt {res.get('place')}/{res.get('visit')} from {res.get('frames')} frames"
         )
         _camera(console, res.get("stored") or {})
+        _told_before(console, res.get("place"), res.get("stored") or {})
         return
     d = res.get("decision") or last
     scores: dict[str, float] = d.get("scores") or {}

@@ -16,7 +16,7 @@ the robot will be put down.
 from __future__ import annotations
 
 from collections import Counter
-from collections.abc import Callable
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from itertools import groupby
 
@@ -24,6 +24,9 @@ from vision.config import VisionConfig
 from vision.database import KeypointDB, SetRecord
 from vision.extract import Features
 from vision.session import Model, Sweep, build_model, check_extracted
+from vision.turns import ImageSource
+
+Frame = tuple[Features, float, ImageSource]
 
 
 @dataclass(frozen=True)
@@ -96,20 +99,20 @@ def check_visits(
             taught = None
             if per_place[place] > 1:
                 rest = [r for r in records if (r.place, r.visit) != (place, visit)]
-                taught = _told(sets, build_model(rest, config, areas), config)
-            out.append(VisitCheck(place, visit, taught, _told(sets, without, config)))
+                taught = told(build_model(rest, config, areas), config, _frames(sets))
+            out.append(VisitCheck(place, visit, taught, told(without, config, _frames(sets))))
             if progress:
                 progress(len(out), len(visits))
     return out
 
 
-def _told(sets: list[SetRecord], model: Model, config: VisionConfig) -> Told:
-    """One stored sweep fed frame by frame to a sweep against `model`."""
+def told(model: Model, config: VisionConfig, frames: Iterable[Frame]) -> Told:
+    """What a sweep of `frames` (features, odometry heading, the image or what loads it)
+    is told against `model`, frame by frame as a worker answers them."""
     sweep = Sweep(model, config)
     first = None
-    for r in sets:
-        feats = Features(r.keypoints, r.descriptors, r.width, r.height)
-        d = sweep.add_features(feats, r.heading_deg, image=r.image)
+    for feats, heading, image in frames:
+        d = sweep.add_features(feats, heading, image=image)
         if first is None and d.status == "confident":
             first = d
     final = sweep.finish()
@@ -119,6 +122,11 @@ def _told(sets: list[SetRecord], model: Model, config: VisionConfig) -> Told:
         None if first is None else first.best_place,
         None if first is None else first.frame_count,
     )
+
+
+def _frames(sets: list[SetRecord]) -> Iterator[Frame]:
+    for r in sets:
+        yield Features(r.keypoints, r.descriptors, r.width, r.height), r.heading_deg, r.image
 
 
 def lookalikes(checks: list[VisitCheck], areas: dict[str, str]) -> list[Lookalike]:

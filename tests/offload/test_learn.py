@@ -180,3 +180,39 @@ def test_a_learn_measures_the_cameras_field_of_view(tmp_path: Path) -> None:
     assert abs(wide["camera_hfov_deg"] - 60.0) < 0.5 and wide["camera_differs"]
     assert abs(usual["camera_hfov_deg"] - 48.8) < 0.5 and not usual["camera_differs"]
     assert 48.8 == wide["assumed_hfov_deg"]
+
+
+def test_a_learn_says_what_its_sweep_was_told_before_it_was_stored(
+    tmp_path: Path, db_copy: Path
+) -> None:
+    """Against the places taught before it, a learn sweep of a place taught again is told
+    that place; the same sweep taught as a new place is told the old one: a look-alike,
+    which robotctl names with the area command. The first learn of a database has no
+    places to be told."""
+    from rich.console import Console
+
+    from robotd.progress import _report
+    from tests.offload.conftest import render, thread_worker
+
+    kitchen_b = render("kitchen_B", list(range(0, 360, 10)))
+    with thread_worker(db_copy) as ep, dealer(ep) as s:
+        again = _final(s, _learn_parts("again", kitchen_b, place="kitchen", visit="B")).visit
+        twin = _final(s, _learn_parts("twin", kitchen_b, place="pantry")).visit
+    assert "kitchen" == again["told_before"]["confident"] and again["lookalike"] is None
+    assert again["told_before"]["frame"] <= 8
+    assert "kitchen" == twin["lookalike"] == twin["told_before"]["confident"]
+
+    def printed(place: str, stored: dict) -> str:
+        console = Console(record=True, width=300)
+        result = {"place": place, "visit": "A", "frames": 36, "stored": stored}
+        _report(console, {"id": 1, "state": "succeeded", "kind": "learn", "result": result}, {})
+        return console.export_text()
+
+    assert "before it was stored, this sweep was told kitchen after" in printed("kitchen", again)
+    out = printed("pantry", twin)
+    assert "look-alike: against the places taught before, this sweep was told kitchen" in out
+    assert "`offload db area pantry kitchen --area NAME`" in out
+    with thread_worker(tmp_path / "new.sqlite") as ep, dealer(ep) as s:
+        first = _final(s, _learn_parts("first", kitchen_b, place="kitchen")).visit
+    assert "told_before" not in first and "lookalike" not in first
+    assert "told" not in printed("kitchen", first)
