@@ -64,7 +64,8 @@ class VisitCheck:
 
 @dataclass(frozen=True)
 class Lookalike:
-    """Two places, one's visits told the other with confidence where it was not taught."""
+    """Two places: visits of one told the other with confidence, where their own place was
+    left out (`visits`) or even where it was taught (`mistaken`)."""
 
     places: tuple[str, str]  # sorted
     visits: tuple[str, ...]  # "place/visit" told the other, its own left out
@@ -78,8 +79,8 @@ def check_visits(
     progress: Callable[[int, int], None] | None = None,
 ) -> list[VisitCheck]:
     """Every visit of `db` as a query against the others, with and without its place's
-    other visits (`config` read at the field of view it sets; the caller chooses it as a
-    worker does, vision.camera.stored_choice)."""
+    other visits, read at the field of view `config` sets (vision.camera.worker_config
+    gives a worker's)."""
     check_extracted(db, config)
     hfov = config.votes.hfov_deg if config.measures_turns else None
     records = db.sets(hfov)
