@@ -378,7 +378,11 @@ class Worker:
             (f, h, partial(decode, data, f"{visit.place}/{visit.visit} heading {h:g}"))
             for f, h, data in zip(visit.features, visit.headings, visit.frames, strict=True)
         ]
-        t = told(self.localiser.model, self.config, frames)
+        try:
+            t = told(self.localiser.model, self.config, frames)
+        except Exception:  # advice only: it must never cost the lab the visit it taught
+            log.exception("learn_check_failed", place=visit.place, visit=visit.visit)
+            return {}
         lookalike = t.confident if t.confident not in (None, visit.place) else None
         if lookalike is not None:
             log.warning(
