@@ -1,5 +1,5 @@
-"""`offload db import|export|stats|prune|reextract|area|camera|lookalikes`: manage a keypoint
-database file."""
+"""`offload db import|export|stats|prune|reextract|area|camera|lookalikes|remove`: manage a
+keypoint database file."""
 
 from __future__ import annotations
 
@@ -76,6 +76,15 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     cam.add_argument("--json", action="store_true")
     cam.set_defaults(func=_camera)
 
+    rm = dsub.add_parser(
+        "remove",
+        help="remove visits (place/visit) or whole places, in one transaction (a learn gone "
+        "wrong, a room that is no more)",
+    )
+    rm.add_argument("names", nargs="+", help="places, or visits as place/visit")
+    rm.add_argument("--db", type=Path, required=True)
+    rm.set_defaults(func=_remove)
+
     from offload.cli_lookalikes import add_parser
 
     add_parser(dsub)
@@ -134,6 +143,20 @@ def _export(args: argparse.Namespace) -> int:
         write_dataset(args.out, visits, db.visit_frames, info)
     places = len({p for p, _, _ in visits})
     print(f"{args.out}: {len(visits)} visits of {places} places, field of view {hfov:g} deg")
+    return 0
+
+
+def _remove(args: argparse.Namespace) -> int:
+    from vision.database import KeypointDB
+
+    with KeypointDB(args.db, create=False) as db:
+        gone = db.remove(args.names)
+        left = db.stats()
+    print(
+        f"removed {len(gone)} visits from {args.db}: {', '.join(f'{p}/{v}' for p, v in gone)};"
+        f" {left.visits} visits of {left.places} places left (workers reload at their next"
+        " sweep)"
+    )
     return 0
 
 

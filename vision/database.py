@@ -311,7 +311,8 @@ class KeypointDB:
         if old is not None:
             if not replace:
                 raise DatabaseError(
-                    f"visit {pv.place}/{pv.visit} is already in {self.path} (use replace)"
+                    f"visit {pv.place}/{pv.visit} is already in {self.path}: replace it, or"
+                    f" `offload db remove {pv.place}/{pv.visit}` first"
                 )
             c.execute("DELETE FROM visits WHERE id=?", (old[0],))
         visit_id = c.execute(
@@ -512,6 +513,36 @@ class KeypointDB:
                 f"no place {', '.join(map(repr, unknown))} in {self.path}: teach it first"
             )
         c.executemany("UPDATE places SET area=? WHERE name=?", [(area, p) for p in places])
+
+    def remove(self, names: Sequence[str]) -> list[tuple[str, str]]:
+        """Remove visits ("place/visit") and whole places ("place") in one transaction,
+        with their sets, frames and measured headings; a name the database lacks is
+        refused by name and nothing is removed. A place left without visits goes too (and
+        with it its area). Returns the (place, visit) pairs removed."""
+        stored = self.visits()
+        gone: list[tuple[str, str]] = []
+        unknown = []
+        for name in names:
+            place, _, visit = name.partition("/")
+            hit = [k for k in stored if k[0] == place and (not visit or k[1] == visit)]
+            if not hit:
+                unknown.append(name)
+            gone.extend(k for k in hit if k not in gone)
+        if unknown:
+            raise DatabaseError(
+                f"no {' or '.join(map(repr, unknown))} in {self.path} (name a place, or a"
+                " visit as place/visit: `offload db stats`)"
+            )
+        with self._tx():
+            c = self._conn
+            for place, visit in gone:
+                c.execute(
+                    "DELETE FROM visits WHERE name=? AND place_id=(SELECT id FROM places"
+                    " WHERE name=?)",
+                    (visit, place),
+                )
+            c.execute("DELETE FROM places WHERE id NOT IN (SELECT place_id FROM visits)")
+        return gone
 
     def extract_config(self) -> ExtractConfig | None:
         row = self._conn.execute("SELECT value FROM meta WHERE key='extract_config'").fetchone()

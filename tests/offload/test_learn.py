@@ -216,3 +216,16 @@ def test_a_learn_says_what_its_sweep_was_told_before_it_was_stored(
         first = _final(s, _learn_parts("first", kitchen_b, place="kitchen")).visit
     assert "told_before" not in first and "lookalike" not in first
     assert "told" not in printed("kitchen", first)
+
+
+def test_a_serving_worker_forgets_a_place_removed_behind_it(db_copy: Path, query_frames) -> None:
+    """`offload db remove` while a worker serves: its next sweep scores only what is left."""
+    from offload.cli import main as offload
+    from tests.offload.conftest import thread_worker
+
+    with thread_worker(db_copy) as ep, dealer(ep) as s:
+        before = _final(s, _sweep_parts("before", query_frames, "localise")).decision
+        assert 0 == offload(["db", "remove", "office", "--db", str(db_copy)])
+        after = _final(s, _sweep_parts("after", query_frames, "localise")).decision
+    assert {"kitchen", "office"} == set(before.scores)
+    assert ["kitchen"] == list(after.scores) and "kitchen" == after.best_place

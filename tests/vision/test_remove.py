@@ -1,0 +1,68 @@
+"""offload db remove: visits and whole places out of the database, in one transaction."""
+
+import sqlite3
+
+import pytest
+
+from offload.cli import main as offload
+from robotd.errors import DatabaseError
+from vision.config import preset
+from vision.database import KeypointDB
+from vision.session import Localiser
+
+from .conftest import sweep_frames, visit_of
+
+
+@pytest.fixture
+def db(tmp_path, panos):
+    kdb = KeypointDB(tmp_path / "k.sqlite")
+    for place, pano in panos.items():
+        kdb.add_visit(place, "A", sweep_frames(pano))
+    kdb.add_visit("room0", "B", sweep_frames(visit_of(panos["room0"], 37.0, seed=1)))
+    kdb.set_area("open", ["room1", "room2"])
+    yield kdb
+    kdb.close()
+
+
+def _rows(path, table):
+    with sqlite3.connect(path) as c:
+        return c.execute(f"SELECT COUNT(*) FROM {table}").fetchone()[0]
+
+
+def test_a_visit_goes_with_its_sets_frames_and_headings(db):
+    sets, frames = _rows(db.path, "sets"), _rows(db.path, "frames")
+    headings = _rows(db.path, "measured_headings")
+    assert [("room0", "B")] == db.remove(["room0/B"])
+    assert [("room0", "A"), ("room1", "A"), ("room2", "A")] == db.visits()
+    assert (sets - 36, frames - 36) == (_rows(db.path, "sets"), _rows(db.path, "frames"))
+    assert headings - 1 == _rows(db.path, "measured_headings")
+    model = Localiser(db, preset("default")).model
+    assert [("room0", "A"), ("room1", "A"), ("room2", "A")] == model.visit_names
+
+
+def test_a_place_goes_whole_and_a_place_left_without_visits_goes_with_its_area(db):
+    assert [("room0", "A"), ("room0", "B")] == db.remove(["room0"])
+    assert [("room2", "A")] == db.remove(["room2/A"])
+    assert ["room1"] == Localiser(db, preset("default")).model.places
+    assert {"room1": "open"} == db.areas()
+    assert 1 == db.stats().places
+
+
+def test_a_name_the_database_lacks_is_refused_by_name_and_nothing_goes(db):
+    with pytest.raises(DatabaseError, match=r"no 'hall' or 'room0/C' in .*k\.sqlite"):
+        db.remove(["room0/B", "hall", "room0/C"])
+    assert 4 == len(db.visits())
+
+
+def test_the_command_line_removes_and_says_what_is_left(db, capsys):
+    path = str(db.path)
+    assert 0 == offload(["db", "remove", "room0/B", "room2", "--db", path])
+    out = capsys.readouterr().out
+    assert "removed 2 visits from" in out and "room0/B, room2/A; 2 visits of 2 places left" in out
+    assert 2 == offload(["db", "remove", "room9", "--db", path])
+    assert "no 'room9' in" in capsys.readouterr().err
+
+
+def test_a_visit_taught_again_is_refused_with_how_to_remove_it(db, panos):
+    with pytest.raises(DatabaseError, match=r"`offload db remove room1/A` first"):
+        db.add_visit("room1", "A", sweep_frames(panos["room1"]))
