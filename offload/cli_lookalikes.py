@@ -24,6 +24,12 @@ def add_parser(dsub: argparse._SubParsersAction) -> None:  # type: ignore[type-a
         default="default",
         help=SPEC_HELP + " (default: default, read at the field of view a worker would)",
     )
+    la.add_argument(
+        "--place",
+        action="append",
+        metavar="PLACE",
+        help="check only this place's visits (repeatable; against the whole database)",
+    )
     la.add_argument("--json", action="store_true")
     la.set_defaults(func=_lookalikes)
 
@@ -41,7 +47,10 @@ def _lookalikes(args: argparse.Namespace) -> int:
         with Progress(transient=True) as progress:
             task = progress.add_task("localising each visit", total=None)
             checks = check_visits(
-                db, config, lambda i, n: progress.update(task, completed=i, total=n)
+                db,
+                config,
+                lambda i, n: progress.update(task, completed=i, total=n),
+                places=args.place,
             )
         areas = db.areas()
     pairs = lookalikes(checks, areas)

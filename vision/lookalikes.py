@@ -16,10 +16,11 @@ the robot will be put down.
 from __future__ import annotations
 
 from collections import Counter
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from itertools import groupby
 
+from robotd.errors import DatabaseError
 from vision.config import VisionConfig
 from vision.database import KeypointDB, SetRecord
 from vision.extract import Features
@@ -77,10 +78,12 @@ def check_visits(
     db: KeypointDB,
     config: VisionConfig,
     progress: Callable[[int, int], None] | None = None,
+    places: Sequence[str] | None = None,
 ) -> list[VisitCheck]:
-    """Every visit of `db` as a query against the others, with and without its place's
-    other visits, read at the field of view `config` sets (vision.camera.worker_config
-    gives a worker's)."""
+    """Every visit of `db` (of `places` only, where given: a large database's check
+    costs a search graph a visit) as a query against the others, with and without its
+    place's other visits, read at the field of view `config` sets
+    (vision.camera.worker_config gives a worker's)."""
     check_extracted(db, config)
     hfov = config.votes.hfov_deg if config.measures_turns else None
     records = db.sets(hfov)
@@ -89,8 +92,13 @@ def check_visits(
         (key, list(group)) for key, group in groupby(records, key=lambda r: (r.place, r.visit))
     ]
     per_place = Counter(place for (place, _), _ in visits)
+    unknown = sorted(set(places or ()) - set(per_place))
+    if unknown:
+        raise DatabaseError(f"no place {', '.join(map(repr, unknown))} in {db.path}")
     if len(per_place) < 2:
         return []  # nothing to tell a place from
+    if places:
+        visits = [v for v in visits if v[0][0] in places]
     out = []
     # visits come in place order: one model without the place for all of its visits, built
     # when its first comes (a search graph each: not all at once)

@@ -133,3 +133,13 @@ def test_a_database_extracted_otherwise_is_refused_by_name(imported, capsys):
 def test_a_missing_database_is_refused(tmp_path, capsys):
     assert 2 == offload(["db", "lookalikes", "--db", str(tmp_path / "none.sqlite")])
     assert "none.sqlite" in capsys.readouterr().err
+
+
+def test_only_the_places_asked_for_are_checked(twins, capsys):
+    db = str(twins)
+    assert 0 == offload(["db", "lookalikes", "--db", db, "--place", "annex", "--json"])
+    got = json.loads(capsys.readouterr().out)
+    assert [("annex", "A")] == [(v["place"], v["visit"]) for v in got["visits"]]
+    assert ["annex", "room0"] == got["lookalikes"][0]["places"]
+    assert 2 == offload(["db", "lookalikes", "--db", db, "--place", "hall"])
+    assert "no place 'hall' in" in capsys.readouterr().err
