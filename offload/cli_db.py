@@ -8,6 +8,7 @@ import json
 import sys
 from pathlib import Path
 
+from offload.cli_lookalikes import add_parser as add_lookalikes_parser
 from vision.config import SPEC_HELP
 
 
@@ -85,9 +86,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     rm.add_argument("--db", type=Path, required=True)
     rm.set_defaults(func=_remove)
 
-    from offload.cli_lookalikes import add_parser
-
-    add_parser(dsub)
+    add_lookalikes_parser(dsub)
 
 
 def _import(args: argparse.Namespace) -> int:

@@ -85,18 +85,19 @@ def check_visits(
     place's other visits, read at the field of view `config` sets
     (vision.camera.worker_config gives a worker's)."""
     check_extracted(db, config)
+    # from the catalogue, before every set's keypoints are read
+    per_place = Counter(place for place, _ in db.visits())
+    unknown = sorted(set(places or ()) - set(per_place))
+    if unknown:
+        raise DatabaseError(f"no place {', '.join(map(repr, unknown))} in {db.path}")
+    if len(per_place) < 2:
+        return []  # nothing to tell a place from
     hfov = config.votes.hfov_deg if config.measures_turns else None
     records = db.sets(hfov)
     areas = db.areas()
     visits = [
         (key, list(group)) for key, group in groupby(records, key=lambda r: (r.place, r.visit))
     ]
-    per_place = Counter(place for (place, _), _ in visits)
-    unknown = sorted(set(places or ()) - set(per_place))
-    if unknown:
-        raise DatabaseError(f"no place {', '.join(map(repr, unknown))} in {db.path}")
-    if len(per_place) < 2:
-        return []  # nothing to tell a place from
     if places:
         visits = [v for v in visits if v[0][0] in places]
     out = []
