@@ -163,13 +163,12 @@ def _place(
     names = sorted(panos, key=lambda n: (not panos[n].get("is_primary", False), _num(n)))
     try:
         ref = panos[names[0]]
-        tf = ref["floor_plan_transformation"]
-        poly = [to_world((float(x), float(y)), tf, m) for x, y in ref["layout_raw"]["vertices"]]
-        unit = float(tf["scale"]) * m  # metres per local unit (= camera height units)
-        layout = _layout(
-            poly,
-            float(ref.get("camera_height", 1.0)) * unit,
-            float(ref["ceiling_height"]) * unit,
+        # ZInD leaves layouts out where it has none to give ("expected behavior ... e.g.
+        # small closet", its floor_plan.py): the room is the first panorama's raw layout
+        # there is, the reference's where it has one; without any the place is rendered by
+        # rotation only
+        layout = next(
+            (r for r in (_annotated(panos[n], "layout_raw", m) for n in names) if r), None
         )
         entries = []
         for name in names:
@@ -177,16 +176,6 @@ def _place(
             ptf = p["floor_plan_transformation"]
             x, y = to_world((0.0, 0.0), ptf, m)
             punit = float(ptf["scale"]) * m
-            visible = None
-            if "layout_visible" in p:
-                visible = _layout(
-                    [
-                        to_world((float(vx), float(vy)), ptf, m)
-                        for vx, vy in p["layout_visible"]["vertices"]
-                    ],
-                    float(p.get("camera_height", 1.0)) * punit,
-                    float(p["ceiling_height"]) * punit,
-                )
             file = os.path.relpath((zind / p["image_path"]).resolve(), out.resolve())
             entries.append(
                 Panorama(
@@ -196,7 +185,7 @@ def _place(
                     y_m=round(y, 4),
                     yaw_deg=round(yaw_deg(ptf), 4),
                     camera_height_m=round(float(p.get("camera_height", 1.0)) * punit, 4),
-                    layout=visible,
+                    layout=_annotated(p, "layout_visible", m),
                 )
             )
     except (KeyError, TypeError, ValueError) as err:
@@ -208,6 +197,20 @@ def _place(
     )
     label = str(ref.get("label", ""))
     return Place(id=pid, label=label, layout=layout if inside else None, panoramas=entries)
+
+
+def _annotated(pano: dict[str, Any], key: str, m: float) -> Layout | None:
+    """The panorama's layout `key` (layout_raw, layout_visible) in world metres, or None
+    where it has none (or no ceiling height to make it a room of)."""
+    if key not in pano or "ceiling_height" not in pano:
+        return None
+    tf = pano["floor_plan_transformation"]
+    unit = float(tf["scale"]) * m  # metres per local unit (= camera height units)
+    return _layout(
+        [to_world((float(x), float(y)), tf, m) for x, y in pano[key]["vertices"]],
+        float(pano.get("camera_height", 1.0)) * unit,
+        float(pano["ceiling_height"]) * unit,
+    )
 
 
 def _layout(poly: list[tuple[float, float]], camera_m: float, ceiling_m: float) -> Layout | None:

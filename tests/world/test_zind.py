@@ -228,3 +228,46 @@ def test_a_room_annotated_with_its_ceiling_below_the_camera_is_rendered_by_rotat
     assert len(bad.panoramas) == len(panos)
     others = {p.id: p.layout is None for p in world.places if p.id != bad.id}
     assert others == {p.id: p.layout is None for p in zind.places if p.id != bad.id}
+
+
+def test_a_room_without_layouts_is_imported_from_what_ZInD_gives(zind: World, tmp_path) -> None:
+    """ZInD leaves layouts out for some rooms (a closet annotated from outside): a place
+    whose primary panorama has no raw layout takes its room from another panorama's, one
+    whose panoramas have none is rendered by rotation, and a panorama without a visible
+    layout keeps none; the home is imported all the same, every other place as before."""
+    import json
+
+    from hal.world.manifest import load_world
+    from hal.world.zind import import_zind
+
+    data = json.loads((zind_dir() / "zind_data.json").read_text())
+    floor = next(iter(data["merger"].values()))
+    several = [
+        (p, panos) for rooms in floor.values() for p, panos in rooms.items() if len(panos) > 1
+    ]
+    (moved, moved_panos), (bare, bare_panos) = several[0], several[1]
+    primary = next(n for n, p in moved_panos.items() if p.get("is_primary"))
+    del moved_panos[primary]["layout_raw"], moved_panos[primary]["layout_visible"]
+    for pano in bare_panos.values():
+        pano.pop("layout_raw"), pano.pop("layout_visible", None), pano.pop("layout_complete", None)
+    tour = tmp_path / "tour"
+    tour.mkdir()
+    (tour / "zind_data.json").write_text(json.dumps(data))
+    (tour / "panos").symlink_to(zind_dir() / "panos")
+    world = load_world(import_zind(tour, tmp_path / "world").parent)
+    by_id = {p.id: p for p in world.places}
+    was = {p.id: p for p in zind.places}
+    m = next(i for i in by_id if i.endswith(moved))
+    b = next(i for i in by_id if i.endswith(bare))
+    assert by_id[m].panoramas[0].id == primary and by_id[m].panoramas[0].layout is None
+    assert by_id[m].layout is not None
+    # the same room as annotated from another panorama (in the sample, the very same)
+    got, ref = by_id[m].layout.floor_polygon_m, was[m].layout.floor_polygon_m
+    assert len(got) == len(ref)
+    assert max(math.dist(min(ref, key=lambda r: math.dist(r, g)), g) for g in got) < 0.05
+    assert by_id[b].layout is None and all(p.layout is None for p in by_id[b].panoramas)
+    assert len(by_id[b].panoramas) == len(bare_panos)
+    for i, p in was.items():
+        if i not in (m, b):
+            assert by_id[i].layout == p.layout
+            assert [q.layout for q in by_id[i].panoramas] == [q.layout for q in p.panoramas]
