@@ -3,7 +3,8 @@
 1. Place recognition on ZInD's real panoramas (leave-one-visit-out, and leave-one-place-out:
    a robot in a place never taught; `thesis` and `default`, unpruned and pruned, and
    `cautious` pruned), where ../shared/data/zind (or $PLACEREC_ZIND) exists: one tour, or
-   a folder of tours (ZInD's 000, 001, ...), each home benched on its own.
+   a folder of tours (ZInD's 000, 001, ...), each home benched on its own (one that
+   cannot be is named with why, the others benched all the same, and the run exits 1).
 2. The thesis's experiments on thesis-like 4-visit renders of ZInD (k-fold over visits
    A-D, robustness on the later visit E), where ZInD exists.
 3. The same as 1 on the embedded demo world (always).
@@ -95,10 +96,10 @@ def report(result: dict, name: str) -> None:
     write_report(result, RESULTS / name)
 
 
-def zind_worlds(phases: Phases) -> list[tuple[str, str, Path]]:
-    """(result name, cache name, world folder) of every ZInD tour, each imported once
-    under bench/cache; none where ZInD is absent. A lone tour's results are `zind-*`, a
-    folder of tours' `zind-<tour>-*`."""
+def zind_tours_here() -> list[tuple[str, str, Path]]:
+    """(result name, cache name, tour folder) of every ZInD tour; none where ZInD is
+    absent. A lone tour's results are `zind-*`, a folder of tours' `zind-<tour>-*`; the
+    cache name keys the tour's path and annotations."""
     root = zind_dir()
     tours = zind_tours(root)
     if not tours:
@@ -106,17 +107,43 @@ def zind_worlds(phases: Phases) -> list[tuple[str, str, Path]]:
             f"[yellow]skipping the ZInD benchmarks: no ZInD at {root} (set PLACEREC_ZIND)[/yellow]"
         )
         return []
-    worlds = []
+    out = []
     for tour in tours:
         digest = hashlib.sha256(str(tour.resolve()).encode())
         digest.update((tour / "zind_data.json").read_bytes())
         name = "zind" if len(tours) == 1 else f"zind-{tour.name}"
-        cache = f"{name}-{digest.hexdigest()[:10]}"
-        world = CACHE / f"{cache}-world"
-        if not (world / "world.json").exists():
-            phases.run(f"{name} import", lambda t=tour, w=world: import_zind(t, w))
-        worlds.append((name, cache, world))
-    return worlds
+        out.append((name, f"{name}-{digest.hexdigest()[:10]}", tour))
+    return out
+
+
+def zind_world(phases: Phases, name: str, cache: str, tour: Path) -> Path:
+    """The tour imported (once) as a world under bench/cache."""
+    world = CACHE / f"{cache}-world"
+    if not (world / "world.json").exists():
+        phases.run(f"{name} import", lambda: import_zind(tour, world))
+    return world
+
+
+def bench_homes(
+    phases: Phases, tours: list[tuple[str, str, Path]], thesis_only: bool
+) -> tuple[dict[str, list[dict]], dict[str, str]]:
+    """Every home's results by mode (real, thesis), and the homes that could not be
+    benched with why: one home that cannot be imported, rendered or benched must not cost
+    a folder of homes the others' results (the run fails at the end, naming it)."""
+    homes: dict[str, list[dict]] = {"real": [], "thesis": []}
+    failed: dict[str, str] = {}  # what (a home's folder): why
+    for name, cache, tour in tours:
+        try:
+            world = zind_world(phases, name, cache, tour)
+            if not thesis_only:
+                ds = dataset(phases, world, cache, "real")
+                homes["real"].append(bench(phases, ds, f"{name}-real", ["loo", "lopo"]))
+            ds = dataset(phases, world, cache, "thesis")
+            homes["thesis"].append(bench(phases, ds, f"{name}-thesis", ["kfold", "robustness"]))
+        except Exception as err:  # named, and the run fails at its end
+            failed[str(tour)] = f"{type(err).__name__}: {err}"
+            console.print(f"[red]{tour}: not benched: {failed[str(tour)]}[/red]")
+    return homes, failed
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -126,27 +153,24 @@ def main(argv: list[str] | None = None) -> int:
     CACHE.mkdir(parents=True, exist_ok=True)
     started = time.perf_counter()
     phases = Phases()
-    homes: dict[str, list[dict]] = {"real": [], "thesis": []}
-    for name, cache, world in zind_worlds(phases):
-        if not thesis_only:
-            ds = dataset(phases, world, cache, "real")
-            homes["real"].append(bench(phases, ds, f"{name}-real", ["loo", "lopo"]))
-        ds = dataset(phases, world, cache, "thesis")
-        homes["thesis"].append(bench(phases, ds, f"{name}-thesis", ["kfold", "robustness"]))
+    homes, failed = bench_homes(phases, zind_tours_here(), thesis_only)
     for mode, results in homes.items():
         if len(results) > 1:  # a folder of homes: every home's queries together
             report(pool(results, f"ZInD, {len(results)} homes ({mode})"), f"zind-all-{mode}")
     if not thesis_only:
         bench(phases, dataset(phases, "demo", "demo", "real"), "demo-real", ["loo", "lopo"])
         for module in ("bench.parallax", "bench.offload_bench", "bench.learn_index"):
-            phases.run(
-                module, lambda m=module: subprocess.run([sys.executable, "-m", m], check=True)
-            )
+            done = phases.run(module, lambda m=module: subprocess.run([sys.executable, "-m", m]))
+            if done.returncode:
+                failed[module] = f"exited {done.returncode} (its output above)"
     total = round(time.perf_counter() - started, 1)
     name = "timing-thesis.json" if thesis_only else "timing.json"
-    (RESULTS / name).write_text(json.dumps({"phases": phases.seconds, "total": total}, indent=1))
+    timing = {"phases": phases.seconds, "total": total, "failed": failed}
+    (RESULTS / name).write_text(json.dumps(timing, indent=1))
     console.print(f"bench finished in {total:.0f} s; results in {RESULTS}")
-    return 0
+    for what, why in failed.items():
+        console.print(f"[red]not benched: {what}: {why}[/red]")
+    return 1 if failed else 0
 
 
 if __name__ == "__main__":
