@@ -232,10 +232,6 @@ class OffloadClient:
         log.info("sweep_resume", sweep=sweep_id, frames=len(seqs))
         return seqs
 
-    def spooled_sweeps(self) -> list[str]:
-        """Sweeps in the spool without a final answer (candidates for `resume`)."""
-        return self.spool.sweeps()
-
     def abandon(self, sweep_id: str) -> None:
         """Forget a sweep and delete its spooled frames (e.g. the job was cancelled)."""
         self._sweeps.pop(sweep_id, None)

@@ -115,10 +115,6 @@ class Daemon:
         with contextlib.suppress(Exception):
             self.base.emergency_stop()
 
-    @property
-    def shutting_down(self) -> bool:
-        return self._shutdown.is_set()
-
     def close(self) -> None:
         for dev in (self.base, self.camera, self.link):
             with contextlib.suppress(Exception):

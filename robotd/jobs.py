@@ -174,10 +174,6 @@ class JobStore:
 
         return self._tx(fn)  # type: ignore[no-any-return]
 
-    def running(self) -> Job | None:
-        jobs = self.list(limit=1, states=("running",))
-        return jobs[0] if jobs else None
-
     def recover(self, on_interrupted: str = "resume") -> list[Job]:
         """At start-up: every job left `running` by a crash becomes `interrupted`; with
         on_interrupted == "fail" it is then failed with the reason. Returns those jobs."""

@@ -22,10 +22,6 @@ class Notifier:
         if self._addr:
             self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC)
 
-    @property
-    def enabled(self) -> bool:
-        return self._sock is not None
-
     def notify(self, *lines: str) -> bool:
         """Send `lines` (e.g. "READY=1") in one datagram. Returns False when not sent;
         never raises, because losing a status line must not stop the robot."""

@@ -126,10 +126,6 @@ class TcpLink(Link):
                 self._hung_up = True
         return out
 
-    @property
-    def has_client(self) -> bool:
-        return self._client is not None
-
     def write(self, data: bytes) -> None:
         if self._client is None:
             return
