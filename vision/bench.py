@@ -166,18 +166,44 @@ def folds(visits: Sequence[VisitDir], protocol: str) -> list[Fold]:
     if protocol == "kfold":
         later = names[-1] if len(names) > 4 else None  # A-D fold, E is the later visit
         kf = [n for n in names if n != later]
-        return [
-            Fold(
-                n, [k for k in keys if k[1] != n and k[1] != later], [k for k in keys if k[1] == n]
-            )
-            for n in kf
-        ]
+        return _taught(
+            protocol,
+            by_place,
+            [
+                Fold(
+                    n,
+                    [k for k in keys if k[1] != n and k[1] != later],
+                    [k for k in keys if k[1] == n],
+                )
+                for n in kf
+            ],
+        )
     if protocol == "robustness":
         if len(names) < 2:
             raise DatasetError("robustness needs a later visit beside the k-fold visits")
         later = names[-1]
-        return [Fold(later, [k for k in keys if k[1] != later], [k for k in keys if k[1] == later])]
+        db, queries = [k for k in keys if k[1] != later], [k for k in keys if k[1] == later]
+        return _taught(protocol, by_place, [Fold(later, db, queries)])
     raise ValueError(f"unknown protocol {protocol!r}: expected loo, lopo, kfold or robustness")
+
+
+def _taught(protocol: str, by_place: dict[str, list[str]], out: list[Fold]) -> list[Fold]:
+    """The folds, where every query's place keeps a visit in the fold's database; else
+    DatasetError: k-fold and robustness are for visits named alike across places (the
+    thesis's A-D, and E the later one), and a query whose place is left without a visit
+    is an untaught one (lopo's), counted wrong whatever the robot says."""
+    for f in out:
+        taught = {p for p, _ in f.db}
+        bare = sorted({p for p, _ in f.queries if p not in taught})
+        if bare:
+            shown = ", ".join(f"{p} ({', '.join(sorted(by_place[p]))})" for p in bare[:3])
+            more = f" and {len(bare) - 3} more" if len(bare) > 3 else ""
+            raise DatasetError(
+                f"{protocol} fold {f.name}: {shown}{more} would have no visit left in the "
+                f"database; {protocol} needs every place's visits named alike (A, B, C, D; "
+                "E the later one): use loo for places with uneven visits"
+            )
+    return out
 
 
 def _frame_row(d, h: float, sweep: Sweep) -> dict:  # type: ignore[no-untyped-def]

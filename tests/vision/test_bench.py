@@ -5,6 +5,7 @@ import json
 import pytest
 
 from offload.cli import main as offload
+from robotd.errors import DatasetError
 from vision.bench import folds, run_benchmark
 from vision.dataset import scan
 
@@ -19,6 +20,24 @@ def test_kfold_folds_by_visit_name(dataset):
     """k-fold: one fold per visit name; its visits are the queries."""
     fs = folds(scan(dataset), "kfold")
     assert [("A", 3), ("B", 3)] == [(f.name, len(f.queries)) for f in fs]
+
+
+def test_kfold_is_refused_where_a_place_would_be_left_untaught(dataset, tmp_path):
+    """Visits not named alike across places (ZInD's panorama names, a place taught once):
+    a k-fold or robustness query whose place keeps no visit in the database would be an
+    untaught one counted wrong, so the protocol is refused naming the place and loo."""
+    import shutil
+
+    uneven = tmp_path / "uneven"
+    shutil.copytree(dataset, uneven)
+    shutil.rmtree(uneven / "room1" / "A")
+    (uneven / "room1" / "B").rename(uneven / "room1" / "C")  # room1 taught once, as C
+    with pytest.raises(DatasetError, match=r"kfold fold C: room1 \(C\) would have no visit"):
+        folds(scan(uneven), "kfold")
+    with pytest.raises(DatasetError, match=r"robustness fold C: room1 \(C\)"):
+        folds(scan(uneven), "robustness")
+    with pytest.raises(DatasetError, match="use loo"):
+        run_benchmark(uneven, ("default",), ("kfold",), (True,))
 
 
 def test_lopo_folds_leave_every_visit_of_a_place_out(dataset):
