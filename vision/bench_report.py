@@ -90,6 +90,11 @@ def print_table(result: dict) -> None:
     for row in summary_rows(result):
         t.add_row(*row)
     console.print(t)
+    empty = sorted(
+        {r["protocol"] for c in result["configs"] for r in c["runs"] if not r["queries"]}
+    )
+    if "loo" in empty:  # a table of 0/0 would look like a result
+        console.print("loo: no queries, no place holds two or more visits (teach one twice)")
     for cfg in result["configs"]:
         for run in cfg["runs"]:
             if len(run["folds"]) > 1 and run["protocol"] == "kfold":

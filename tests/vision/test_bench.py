@@ -115,6 +115,20 @@ def test_several_homes_pool_into_one_summary(result, tmp_path):
     assert write_report(pooled, tmp_path / "rep")
 
 
+def test_a_loo_without_queries_says_why(tmp_path, dataset, capsys):
+    """Places taught once each: leave-one-visit-out has nothing to query, and says so
+    rather than print a table of 0/0 as if it were a result."""
+    import shutil
+
+    once = tmp_path / "once"
+    shutil.copytree(dataset, once)
+    for room in once.iterdir():
+        if (room / "B").is_dir():
+            shutil.rmtree(room / "B")
+    assert 0 == offload(["bench", str(once), "--config", "default", "--db", "pruned"])
+    assert "loo: no queries, no place holds two or more visits" in capsys.readouterr().out
+
+
 def test_cli_writes_json_and_plots(tmp_path, dataset, capsys):
     """`offload bench --json --report` writes the results file and PNG plots."""
     out, rep = tmp_path / "r.json", tmp_path / "rep"
