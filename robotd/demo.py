@@ -126,12 +126,16 @@ def main(argv: list[str] | None = None) -> int:
         decision = (job.get("result") or {}).get("decision") or {}
         answer = decision.get("best_place")
         verdict = "[green]right[/]" if answer == place.id else "[red]wrong[/]"
+        if decision.get("status") != "confident":  # a guess is not an answer
+            verdict = f"[yellow]not sure[/] (the guess is {verdict})"
+            answer = f"unknown, best guess {answer}"
         console.print(
             f"truth: {place.id} at ({x:+.2f}, {y:+.2f}) m, start heading "
             f"{heading:.0f} deg; robotd says {answer} -> {verdict} (robotctl exit {rc})"
         )
         taught = [v for (p_, v) in starts if p_ == place.id]
-        if answer == place.id and decision.get("heading_deg") is not None and len(taught) == 1:
+        right = decision.get("best_place") == place.id
+        if right and decision.get("heading_deg") is not None and len(taught) == 1:
             # where the robot truly faces now (the emulator's pose file), in the frame of
             # the sweep it was taught with (0 = that sweep's start)
             from hal.sim_pose import FilePoseSource
@@ -143,7 +147,7 @@ def main(argv: list[str] | None = None) -> int:
                 f"heading: {float(decision['heading_deg']):.0f} deg in the stored "
                 f"sweep's frame, truth {true:.0f} deg (error {err:+.1f} deg)"
             )
-        return 0 if answer == place.id else 1
+        return 0 if right else 1
     finally:
         stack.close()
         console.print(

@@ -187,13 +187,20 @@ def _report(console: Console, job: dict[str, Any], last: dict[str, Any]) -> None
     console.print(t)
     ratio = d.get("ratio")
     heading = d.get("heading_deg")
+    sure = bool(d.get("safe")) or d.get("status") == "confident"
+    # a place the robot is not sure of is said to be a guess: a lab must not act on it
+    if sure:
+        said, sweep = f"{d.get('best_place')}[/] ({d.get('status')}, safe)", "the stored sweep"
+    else:
+        what = "unknown place" if d.get("status") == "unknown" else "not yet sure of the place"
+        said = f"{what}[/] (best guess {d.get('best_place')}, not safe)"
+        sweep = "the best guess's stored sweep"
     console.print(
-        f"[bold]decision: {d.get('best_place')}[/] ({d.get('status')}, "
-        f"{'safe' if d.get('safe') else 'not safe'}), ratio "
+        f"[bold]decision: {said}, ratio "
         f"{'-' if ratio is None else f'{ratio:.2f}'}, after {res.get('frames')} of "
         f"{res.get('frames_planned')} frames"
         f"{_stopped(res, d)}"
-        + ("" if heading is None else f", heading {heading:.0f} deg vs the stored sweep")
+        + ("" if heading is None else f", heading {heading:.0f} deg vs {sweep}")
     )
     if d.get("area"):
         ratio_a = d.get("area_ratio")

@@ -57,7 +57,8 @@ def test_a_localise_reports_its_area_and_evidence():
         "result": {"decision": decision, "frames": 36, "frames_planned": 36},
     }
     out = _printed(job)
-    assert "decision: kitchen (unknown, not safe), ratio 0.80" in out
+    assert "decision: unknown place (best guess kitchen, not safe), ratio 0.80" in out
+    assert "heading 12 deg vs the best guess's stored sweep" in out
     assert "area: ground floor (sure; best place outside it / best 0.20)" in out
     assert "evidence: 92% of the best visit's matches agree on one geometry, over 140 deg" in out
 
@@ -68,5 +69,15 @@ def test_a_sweep_stopped_on_its_area_says_so():
     result = {"decision": decision, "frames": 5, "frames_planned": 36, "stopped_early": True}
     job = {"id": 3, "state": "succeeded", "kind": "localise"}
     out = _printed({**job, "result": {**result, "stop_on": "area"}})
+    assert "decision: not yet sure of the place (best guess kitchen, not safe)" in out
     assert "after 5 of 36 frames (stopped early: sure of the area)" in out
     assert "(stopped early)" in _printed({**job, "result": {**result, "stop_on": "place"}})
+
+
+def test_a_confident_localise_names_its_place():
+    decision = {"best_place": "office", "status": "confident", "safe": True, "ratio": 0.04}
+    decision.update(scores={"office": 90.0, "lab": 4.0}, heading_deg=225.0)
+    result = {"decision": decision, "frames": 3, "frames_planned": 36, "stopped_early": True}
+    out = _printed({"id": 4, "state": "succeeded", "kind": "localise", "result": result})
+    assert "decision: office (confident, safe), ratio 0.04, after 3 of 36 frames (stopped" in out
+    assert "heading 225 deg vs the stored sweep" in out and "guess" not in out
