@@ -121,6 +121,14 @@ class DecideConfig(BaseModel):
         "much of the sweep's azimuth (a look-alike seen through a doorway or an open "
         "plan fills a narrow part of the view; docs/bench.md 'Untaught places')",
     )
+    view_waived_below: float = Field(
+        0.0,
+        ge=0,
+        le=1.0,
+        description="min_view_deg is not asked where the ratio is below this (0: always "
+        "asked): one place far ahead of all others is trusted early, a closer race waits "
+        "for the wider view (docs/bench.md 'A wide view unless far ahead')",
+    )
     hold_frames: int = Field(
         1,
         ge=1,
@@ -163,51 +171,37 @@ def _thesis() -> VisionConfig:
 
 AGREEMENT = 0.6
 HOLD_FRAMES = 2
+VIEW_DEG = 60.0
+VIEW_WAIVED_BELOW = 0.15
 
 
 def _default() -> VisionConfig:
     return VisionConfig(
         name="default",
         extract=ExtractConfig(upright=True),
-        # the thesis's pruning: same ZInD results, 21% fewer rows to match
         score=ScoreConfig(model="votes", use_pruned=True),
-        # HNSW search: the same ZInD answers at half the match time (docs/bench.md)
-        # headings from the turns measured between frames, and refined on the matches'
-        # two-view geometry within 0.6 deg (chosen on ZInD's odd rooms over 0.3 and 1.0):
-        # median heading error there 5.3 -> 0.9 deg, on the even rooms 1.4 -> 0.2
-        # (docs/bench.md)
         votes=VoteConfig(geometry="planar", search="hnsw", refine_heading=True, visual_turns=True),
-        # chosen on the odd-numbered ZInD rooms with margin, reported on the even ones
-        # (docs/bench.md): the loosest rule without a confident mistake there was ratio
-        # < 0.35 at >= 20 votes.
-        # and most of the named visit's matches agreeing on one geometry: matches to an
-        # untaught room's look-alike agree by chance (docs/bench.md "Untaught places");
-        # and all of it on two frames in a row: a robot-taught room was named after a
-        # look-alike's shared picture filled one frame (docs/bench.md "Held for two frames")
         decide=DecideConfig(
             max_ratio=0.3,
             min_frames=2,
             min_best_score=30.0,
             min_agreement=AGREEMENT,
+            min_view_deg=VIEW_DEG,
+            view_waived_below=VIEW_WAIVED_BELOW,
             hold_frames=HOLD_FRAMES,
         ),
     )
 
 
-# chosen on the odd-numbered ZInD rooms (docs/bench.md "Untaught places"): the narrowest
-# view at which their untaught false alarms stop falling without losing a confident
-# answer on their taught queries
-CAUTIOUS_VIEW_DEG = 60.0
-
-
 def _cautious() -> VisionConfig:
     """`default` for a robot that may be put down in rooms it was never taught: a
-    decision also waits until the named visit's agreeing matches span a wider view."""
+    decision always waits until the named visit's agreeing matches span the wider view,
+    however far ahead its place is."""
     base = _default()
     return base.model_copy(
         update={
             "name": "cautious",
-            "decide": base.decide.model_copy(update={"min_view_deg": CAUTIOUS_VIEW_DEG}),
+            "decide": base.decide.model_copy(update={"view_waived_below": 0.0}),
         }
     )
 

@@ -64,8 +64,9 @@ class Evidence(NamedTuple):
     view_deg: float
 
 
-def _holds(rule: DecideConfig, e: Evidence | None) -> bool:
-    return e is not None and e.agreement >= rule.min_agreement and e.view_deg >= rule.min_view_deg
+def _holds(rule: DecideConfig, e: Evidence | None, ratio: float) -> bool:
+    view = rule.min_view_deg if ratio >= rule.view_waived_below else 0.0
+    return e is not None and e.agreement >= rule.min_agreement and e.view_deg >= view
 
 
 def decide(
@@ -107,7 +108,7 @@ def decide(
         if ok and asks:
             if not asked:
                 asked.append(evidence() if evidence is not None else None)
-            ok = _holds(rule, asked[0])
+            ok = _holds(rule, asked[0], r)
         return ok
 
     place_holds = holds(ratio)

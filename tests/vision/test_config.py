@@ -28,7 +28,12 @@ def test_settings_change_after_a_plus_and_the_result_is_named_by_them():
 
 def test_cautious_is_default_waiting_for_a_wider_view():
     default, cautious = preset("default"), preset("cautious")
-    assert 0 == default.decide.min_view_deg < cautious.decide.min_view_deg
+    assert default.decide.min_view_deg == cautious.decide.min_view_deg == 60.0
+    # default trusts a place far ahead on a narrower view; cautious never does
+    assert cautious.decide.view_waived_below == 0 < default.decide.view_waived_below
+    assert default.decide.model_dump(exclude={"view_waived_below"}) == cautious.decide.model_dump(
+        exclude={"view_waived_below"}
+    )
     assert default.model_dump(exclude={"name", "decide"}) == cautious.model_dump(
         exclude={"name", "decide"}
     )

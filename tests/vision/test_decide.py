@@ -74,8 +74,30 @@ def test_a_narrow_view_holds_a_cautious_rule_back():
     assert 60.0 == rule.min_view_deg
     assert "not_yet" == decide(scores, 5, rule, evidence=lambda: Evidence(0.95, 45.0)).status
     assert "confident" == decide(scores, 8, rule, evidence=lambda: Evidence(0.95, 60.0)).status
-    # default decides on the narrow view
+    # a rule without min_view_deg decides on the narrow view
     assert "confident" == decide(scores, 5, RULE, evidence=lambda: Evidence(0.95, 45.0)).status
+
+
+def test_default_waits_for_the_wide_view_only_where_the_race_is_close():
+    """default asks cautious's 60 deg of view unless the best place is far ahead (ratio
+    below 0.15): kitchen 100 against hall 14 decides on 45 deg of a view, against hall
+    20 (ratio 0.2) it waits for 60 deg; cautious waits either way."""
+    rule = preset("default").decide.model_copy(update={"hold_frames": 1})
+    assert (60.0, 0.15) == (rule.min_view_deg, rule.view_waived_below)
+    narrow, wide = (lambda: Evidence(0.95, 45.0)), (lambda: Evidence(0.95, 60.0))
+    far_ahead, close = {"kitchen": 100.0, "hall": 14.0}, {"kitchen": 100.0, "hall": 20.0}
+    assert "confident" == decide(far_ahead, 3, rule, evidence=narrow).status
+    assert "not_yet" == decide(close, 3, rule, evidence=narrow).status
+    assert "confident" == decide(close, 5, rule, evidence=wide).status
+    # exactly at the threshold the view is asked (below, not at or below, is far ahead)
+    assert "not_yet" == decide({"kitchen": 100.0, "hall": 15.0}, 3, rule, evidence=narrow).status
+    cautious = preset("cautious").decide.model_copy(update={"hold_frames": 1})
+    assert "not_yet" == decide(far_ahead, 3, cautious, evidence=narrow).status
+    # the area's ratio is judged alike: sure of the area far ahead of the rest
+    areas = {"kitchen": "ground", "dining": "ground"}
+    split = {"kitchen": 100.0, "dining": 90.0, "hall": 10.0}
+    d = decide(split, 3, rule, evidence=narrow, areas=areas)
+    assert (d.status, d.area_safe) == ("not_yet", True)
 
 
 def test_default_asks_the_rule_to_hold_on_two_frames_in_a_row_for_one_place():
