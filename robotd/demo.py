@@ -125,7 +125,8 @@ def main(argv: list[str] | None = None) -> int:
         job = request(sock, {"cmd": "jobs", "limit": 1})["jobs"][0]
         decision = (job.get("result") or {}).get("decision") or {}
         answer = decision.get("best_place")
-        verdict = "[green]right[/]" if answer == place.id else "[red]wrong[/]"
+        right = answer == place.id
+        verdict = "[green]right[/]" if right else "[red]wrong[/]"
         if decision.get("status") != "confident":  # a guess is not an answer
             verdict = f"[yellow]not sure[/] (the guess is {verdict})"
             answer = f"unknown, best guess {answer}"
@@ -134,7 +135,6 @@ def main(argv: list[str] | None = None) -> int:
             f"{heading:.0f} deg; robotd says {answer} -> {verdict} (robotctl exit {rc})"
         )
         taught = [v for (p_, v) in starts if p_ == place.id]
-        right = decision.get("best_place") == place.id
         if right and decision.get("heading_deg") is not None and len(taught) == 1:
             # where the robot truly faces now (the emulator's pose file), in the frame of
             # the sweep it was taught with (0 = that sweep's start)

@@ -97,8 +97,13 @@ def follow(
         res = finished.get("result") or {}
         d = res.get("decision") or decision
         sure_of_area = res.get("stop_on") == "area" and d.get("area_safe")
-        return OK if d.get("safe") or d.get("status") == "confident" or sure_of_area else NOT_SURE
+        return OK if _sure(d) or sure_of_area else NOT_SURE
     return OK
+
+
+def _sure(d: dict[str, Any]) -> bool:
+    """Whether a decision names its place with confidence (safe to act on)."""
+    return bool(d.get("safe")) or d.get("status") == "confident"
 
 
 def _job_of(ev: dict[str, Any]) -> int | None:
@@ -187,9 +192,8 @@ def _report(console: Console, job: dict[str, Any], last: dict[str, Any]) -> None
     console.print(t)
     ratio = d.get("ratio")
     heading = d.get("heading_deg")
-    sure = bool(d.get("safe")) or d.get("status") == "confident"
     # a place the robot is not sure of is said to be a guess: a lab must not act on it
-    if sure:
+    if _sure(d):
         said, sweep = f"{d.get('best_place')}[/] ({d.get('status')}, safe)", "the stored sweep"
     else:
         what = "unknown place" if d.get("status") == "unknown" else "not yet sure of the place"

@@ -90,10 +90,8 @@ def print_table(result: dict) -> None:
     for row in summary_rows(result):
         t.add_row(*row)
     console.print(t)
-    empty = sorted(
-        {r["protocol"] for c in result["configs"] for r in c["runs"] if not r["queries"]}
-    )
-    if "loo" in empty:  # a table of 0/0 would look like a result
+    runs = [r for c in result["configs"] for r in c["runs"]]
+    if any(r["protocol"] == "loo" and not r["queries"] for r in runs):  # not a 0/0 result
         console.print("loo: no queries, no place holds two or more visits (teach one twice)")
     for cfg in result["configs"]:
         for run in cfg["runs"]:
