@@ -2,9 +2,11 @@
 
 1. Place recognition on ZInD's real panoramas (leave-one-visit-out, and leave-one-place-out:
    a robot in a place never taught; `thesis` and `default`, unpruned and pruned, and
-   `cautious` pruned), where ../shared/data/zind (or $PLACEREC_ZIND) exists: one tour, or
-   a folder of tours (ZInD's 000, 001, ...), each home benched on its own (one that
-   cannot be is named with why, the others benched all the same, and the run exits 1).
+   `cautious` pruned; `default` and `cautious` pruned again with the queries' frames taken
+   coarse first, as `robotctl sweep --coarse 30` turns), where ../shared/data/zind (or
+   $PLACEREC_ZIND) exists: one tour, or a folder of tours (ZInD's 000, 001, ...), each
+   home benched on its own (one that cannot be is named with why, the others benched all
+   the same, and the run exits 1).
 2. The thesis's experiments on thesis-like 4-visit renders of ZInD (k-fold over visits
    A-D, robustness on the later visit E), where ZInD exists.
 3. The same as 1 on the embedded demo world (always).
@@ -44,6 +46,7 @@ HERE = Path(__file__).resolve().parent
 RESULTS = HERE / "results"
 CACHE = HERE / "cache"
 SIZE = (320, 240)
+COARSE_DEG = 30.0  # the coarse-first sweep benched beside the one-step one (robotd.order)
 WORKERS = os.cpu_count() or 1  # render processes
 console = Console()
 T = TypeVar("T")
@@ -80,8 +83,10 @@ def bench(phases: Phases, ds: Path, name: str, protocols: list[str]) -> dict:
         result = run_benchmark(ds, ("thesis", "default"), protocols, (False, True))
         # cautious differs from default only in when it decides: its own (pruned) database
         extra = run_benchmark(ds, ("cautious",), protocols, (True,))
-        result["configs"] += extra["configs"]
-        result["extract_seconds"] += extra["extract_seconds"]
+        coarse = run_benchmark(ds, ("default", "cautious"), protocols, (True,), COARSE_DEG)
+        for more in (extra, coarse):
+            result["configs"] += more["configs"]
+            result["extract_seconds"] += more["extract_seconds"]
         return result
 
     result = phases.run(f"{name} bench", both)

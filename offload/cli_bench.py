@@ -24,6 +24,14 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
         "every place's visits with the place untaught), kfold, robustness",
     )
     b.add_argument("--db", choices=("both", "unpruned", "pruned"), default="both")
+    b.add_argument(
+        "--coarse",
+        type=float,
+        default=0.0,
+        metavar="DEG",
+        help="take each query's frames coarse first, every DEG deg round, then in between, "
+        "as `robotctl sweep --coarse DEG` turns (robotd.order); 0 = one step at a time",
+    )
     b.add_argument("--json", type=Path, help="write the full results as JSON here")
     b.add_argument("--report", type=Path, help="write PNG plots into this folder")
     b.set_defaults(func=_bench)
@@ -38,6 +46,7 @@ def _bench(args: argparse.Namespace) -> int:
         configs=[c.strip() for c in args.config.split(",") if c.strip()],
         protocols=[p.strip() for p in args.protocol.split(",") if p.strip()],
         pruned={"both": (False, True), "unpruned": (False,), "pruned": (True,)}[args.db],
+        coarse_deg=args.coarse,
     )
     print_table(result)
     if args.json:

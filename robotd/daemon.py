@@ -23,6 +23,7 @@ from robotd.control import EventBus
 from robotd.errors import JobError, RobotdError, SafetyStopError, WorkerUnavailableError
 from robotd.executor import Abort, Aborted, Executor, OffloadLink
 from robotd.jobs import FINISHED, Job, JobStore
+from robotd.order import sweep_order
 from robotd.settings import STOP_ON, Settings
 
 log = structlog.get_logger("robotd")
@@ -276,6 +277,20 @@ class Daemon:
             if place is not None:
                 raise ValueError("stop_on is for localising; a learn sweep turns all the way")
             params["stop_on"] = stop_on
+        coarse = req.get("coarse_deg")
+        if coarse is not None:
+            if place is not None:
+                raise ValueError("coarse_deg is for localising; a learn sweep turns a step a time")
+            coarse = float(coarse)
+            if not 0.0 <= coarse < 360.0:
+                raise ValueError(f"coarse_deg must be within [0, 360), got {coarse:g}")
+            # refused now, by name, not when the job runs
+            sweep_order(
+                int(params.get("frames") or self.s.sweep.frames),
+                float(params.get("step_deg") or self.s.sweep.step_deg),
+                coarse,
+            )
+            params["coarse_deg"] = coarse
         if place is not None:
             if not isinstance(place, str) or not place:
                 raise ValueError("place must be a non-empty string")

@@ -28,6 +28,7 @@ from hal.base import Base
 from hal.camera import Camera
 from robotd.errors import HalError, JobError, SafetyStopError
 from robotd.jobs import Job, JobStore
+from robotd.order import sweep_order
 from robotd.settings import Settings
 
 log = structlog.get_logger("robotd.executor")
@@ -188,6 +189,11 @@ class Executor:
         stop_on = p.get("stop_on") or self.s.sweep.stop_on
         progress = dict(job.progress)
         resumed = "start_heading_deg" in progress
+        if mode == "localise" and not resumed:
+            coarse = p.get("coarse_deg")
+            progress["coarse_deg"] = float(self.s.sweep.coarse_deg if coarse is None else coarse)
+        # the order it began with: a resumed sweep goes on in it whatever the settings now
+        order = sweep_order(frames, step, float(progress.get("coarse_deg") or 0.0))
         t0 = self.clock()
         self._check(job)
         sent = 0
@@ -212,6 +218,7 @@ class Executor:
             mode=mode,
             frames=frames,
             step_deg=step,
+            coarse_deg=progress.get("coarse_deg", 0.0),
             resumed_at=sent,
             place=p.get("place"),
             visit=p.get("visit"),
@@ -226,7 +233,7 @@ class Executor:
             # Turn to the frame's nominal heading from the odometry, so a resumed sweep
             # (or a turn that over- or undershot) does not accumulate error.
             now = self.base.status().pose.heading_deg
-            self._turn(wrap_deg(h0 + seq * step - now))
+            self._turn(wrap_deg(h0 + order[seq] * step - now))
             decision = self._drain(job, decision, 0.0)
             if early and self._safe(decision, stop_on):
                 stopped_early = True

@@ -59,6 +59,13 @@ def build_parser() -> argparse.ArgumentParser:
         "declared (default: robotd's sweep.stop_on)",
     )
     sw.add_argument("--frames", type=int, help="frames in the sweep (default: the setting)")
+    sw.add_argument(
+        "--coarse",
+        type=float,
+        metavar="DEG",
+        help="look round every DEG deg first, then in between (a multiple of the step; 0: "
+        "one step at a time; default: robotd's sweep.coarse_deg)",
+    )
     sw.add_argument("--no-wait", action="store_true", help="queue the job and return")
     sw.add_argument("--timeout", type=float, default=900.0, help="seconds to wait (900)")
     rot = sub.add_parser("rotate", parents=[common], help="turn on the spot by DEG (CCW +)")
@@ -223,14 +230,20 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         return USAGE
     req: dict[str, Any] = {"cmd": "sweep", "full": args.full, "frames": args.frames}
     if args.learn:
-        if args.stop_on:
-            print(
-                "robotctl: --stop-on is for localising (a learn turns all the way)", file=sys.stderr
-            )
-            return USAGE
+        for flag, given in (("--stop-on", args.stop_on), ("--coarse", args.coarse)):
+            if given is not None:
+                print(
+                    f"robotctl: {flag} is for localising (a learn turns a step at a time, all"
+                    " the way)",
+                    file=sys.stderr,
+                )
+                return USAGE
         req.update(place=args.learn, visit=args.visit)
-    elif args.stop_on:
-        req["stop_on"] = args.stop_on
+    else:
+        if args.stop_on:
+            req["stop_on"] = args.stop_on
+        if args.coarse is not None:
+            req["coarse_deg"] = args.coarse
     return _submit(args, req)
 
 

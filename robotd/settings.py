@@ -21,6 +21,7 @@ from pydantic_settings import (
 )
 
 from robotd.errors import ConfigError, field_errors
+from robotd.order import sweep_order
 
 DEFAULT_CONFIG = Path("/etc/robotd/robotd.toml")
 ENV_PREFIX = "ROBOTD_"
@@ -81,11 +82,18 @@ class SweepSection(_Section):
     # best place belongs to (`area_safe`; areas are declared with `offload db area`), where a
     # lab acts on the area and the place inside it would need more turning, or never comes.
     stop_on: StopOn = "place"
+    # A localise sweep that looks round coarse first: every coarse_deg deg round, then the
+    # next lap one step on (robotd.order; a multiple of step_deg): sure sooner and less
+    # often wrong in a room never taught, but its heading is only as good as the base's
+    # turns over three laps (docs/bench.md "Coarse first"). 0: one step at a time, as the
+    # thesis. Learn sweeps always go one step at a time.
+    coarse_deg: float = Field(0.0, ge=0, lt=360)
 
     @model_validator(mode="after")
     def _min_frames_fit(self) -> SweepSection:
         if self.min_frames > self.frames:
             raise ValueError(f"min_frames ({self.min_frames}) exceeds frames ({self.frames})")
+        sweep_order(self.frames, self.step_deg, self.coarse_deg)  # a multiple of the step
         return self
 
 

@@ -26,6 +26,7 @@ import cv2
 import numpy as np
 
 from robotd.errors import DatasetError
+from robotd.order import sweep_order
 from vision.bench_pairs import VisitPairs, share
 from vision.config import VisionConfig, changed_settings
 from vision.database import SetRecord
@@ -241,6 +242,7 @@ def run_protocol(
     protocol: str,
     pruned: Sequence[bool] = (False, True),
     timing_frames: int = 72,
+    coarse_deg: float = 0.0,
 ) -> list[dict]:
     """One run per entry of `pruned`, in lockstep. Matching time is measured honestly on
     the first `timing_frames` frames of each run, where each run matches on its own, each
@@ -272,6 +274,9 @@ def run_protocol(
         for q in fold.queries:
             vd = next(v for v in corpus.visits if (v.place, v.visit) == q)
             headings = [float(h) for h, _ in vd.frames]
+            # in the order the robot takes them (robotd.order: coarse first, or one step at
+            # a time)
+            order = sweep_order(len(headings), 360.0 / len(headings), coarse_deg)
             # the query's frames, read again only where a turn needs the whole image, and
             # once for every run
             images = [cache(partial(_read, path)) for _, path in vd.frames]
@@ -280,7 +285,8 @@ def run_protocol(
                 known = share(models, base, cols, visit_pairs.sweep(q, base))
             sweeps = {p: Sweep(models[p], cfgs[p]) for p in pruned}
             rows: dict[bool, list[dict]] = {p: [] for p in pruned}
-            for i, (f, h) in enumerate(zip(corpus.features[q], headings, strict=True)):
+            for i in order:
+                f, h = corpus.features[q][i], headings[i]
                 shared = None
                 for p in pruned:
                     if len(match_ms[p]) < timing_frames:
@@ -304,7 +310,7 @@ def run_protocol(
                             shared = unit_descriptors(f.descriptors) @ base.desc.T
                         dots = shared if p == base_flag else shared[:, cols[p]]
                         d = sweeps[p].add_features(f, h, dots=dots, image=images[i])
-                    rows[p].append(_frame_row(d, h, sweeps[p]))
+                    rows[p].append({**_frame_row(d, h, sweeps[p]), "index": i})
             for p in pruned:
                 res = _query_result(corpus, fold, q, sweeps[p], rows[p], models[p])
                 correct[p] += res["correct"]
@@ -353,14 +359,13 @@ def _query_result(
     heading_err = None
     bv = sweep.best_visit()
     if final.best_place == q[0] and bv is not None and final.heading_deg is not None:
-        true = true_heading(corpus, q, model.visit_names[bv])
+        true = true_heading(corpus, q, model.visit_names[bv], frames[-1]["index"])
         if true is not None:
             heading_err = abs(wrap180(final.heading_deg - true))
     # the heading the robot acts on: at its first confident decision, in that frame's visit
     decision_err = None
     if first is not None and first["best"] == q[0] and first["heading_est_deg"] is not None:
-        k = frames.index(first)
-        true = true_heading(corpus, q, tuple(first["heading_visit"]), k)
+        true = true_heading(corpus, q, tuple(first["heading_visit"]), first["index"])
         if true is not None:
             decision_err = abs(wrap180(first["heading_est_deg"] - true))
     return {
@@ -512,14 +517,19 @@ def run_benchmark(
     configs: Sequence[str] = ("thesis", "default"),
     protocols: Sequence[str] = ("loo",),
     pruned: Sequence[bool] = (False, True),
+    coarse_deg: float = 0.0,
 ) -> dict:
     """Every (configuration, protocol, pruned) run on the dataset at `root`, as one dict
-    (the JSON schema of docs/bench.md)."""
+    (the JSON schema of docs/bench.md). With `coarse_deg` the queries' frames are taken
+    coarse first (robotd.order), and each configuration is named with it
+    ("default@coarse30")."""
     from rich.progress import Progress
 
     from vision.config import preset
 
     cfgs = [for_camera(preset(c), root) for c in configs]
+    step = cfgs[0].score.step_deg  # a dataset holds a visit's frames at every step round
+    sweep_order(round(360.0 / step), step, coarse_deg)  # refused before anything is extracted
     t0 = time.perf_counter()
     with Progress(transient=True) as progress:
         task = progress.add_task("extracting", total=None)
@@ -532,13 +542,14 @@ def run_benchmark(
         runs = []
         for protocol in protocols:
             t0 = time.perf_counter()
-            for run in run_protocol(corpus, cfg, protocol, pruned):
+            for run in run_protocol(corpus, cfg, protocol, pruned, coarse_deg=coarse_deg):
                 run["seconds"] = time.perf_counter() - t0
                 runs.append(run)
         out_cfgs.append(
             {
-                "config": cfg.name,
+                "config": f"{cfg.name}@coarse{coarse_deg:g}" if coarse_deg else cfg.name,
                 "settings": cfg.model_dump(),
+                "coarse_deg": coarse_deg,
                 "runs": runs,
                 "keypoints_per_place": keypoint_counts(corpus),
             }

@@ -39,6 +39,10 @@ MIN_AGREEING = 8  # matches within AGREE_DEG of the median shift
 AGREE_DEG = 0.5
 MAX_ELEVATION_CHANGE_DEG = 1.0
 CLOSING_MAX_ERROR_DEG = 25.0  # a sweep's drift: 0.3 deg a step for the simulated robot
+# how far one turn of a robot may be off its odometry's, per degree turned (the simulated
+# robot's turns are off by 1 deg a 10 deg step, hal.kinematics)
+ODOMETRY_SD_PER_DEG = 0.1
+MEASURED_WEIGHT = 100.0  # a measured turn, to 0.1 deg (1 / 0.1 ** 2)
 MIN_RESPONSE = 0.2  # phase correlation's peak: below it a bare wall's shift is a guess
 TURN_IMAGE_WIDTH = 320  # larger frames are halved first: the shift is found to 0.05 px
 # The version of how a visit's headings are measured: a database stores them with it when
@@ -245,49 +249,164 @@ def visit_headings(records: Sequence[SetRecord], hfov_deg: float) -> np.ndarray:
 
 
 class SweepTurns:
-    """A sweep's headings frame by frame, as it turns: each frame's turn from the one
-    before measured where it can be (keypoints, else the frames' images where given), and
-    once the sweep has come most of the way round, the turn on to its first frame closes
-    the circle."""
+    """A sweep's headings frame by frame, as it turns: each frame's turn from the one before
+    measured where it can be (keypoints, else the frames' images where given), and once the
+    sweep has come most of the way round, the turn on to its first frame closes the circle.
+
+    A sweep that looks round coarse first (robotd.order) comes back a lap later beside a
+    frame it took, which shares most of its view where the frame before (30-40 deg away,
+    more than half the view) shares little: its turn from that frame is measured too.
+    Such turns make loops, and the headings are then the least-squares fit of every turn
+    measured so far (each to 0.1 deg) and the odometry's steps (each to 0.5 deg and 10 % of
+    the step), so a step of the first lap that could not be measured is put right by the
+    laps after it."""
 
     def __init__(self, hfov_deg: float) -> None:
         self.hfov_deg = hfov_deg
         self._made = _TurnImages(hfov_deg)
-        self._n = 0
-        # features, odometry, image source (+ heading for the previous), by frame number
-        self._first: tuple[int, Features, float, ImageSource] | None = None
-        self._prev: tuple[int, Features, float, ImageSource, float] | None = None
+        # by frame number: features, odometry, image source, and how far the odometry says
+        # the robot had turned (either way) since the first frame
+        self._frames: list[tuple[Features, float, ImageSource, float]] = []
+        self._headings: list[float] = []
+        # turns (a, b, deg from frame a to frame b, weight) and whether any make a loop
+        self._turns: list[tuple[int, int, float, float]] = []
+        self._loops = False
 
     def heading(self, feats: Features, odometry_deg: float, image: ImageSource = None) -> float:
         """This frame's heading in the frame of the sweep's first."""
-        i = self._n
-        self._n += 1
-        if self._prev is None:
+        i = len(self._frames)
+        turned = 0.0
+        if not self._frames:
             heading = odometry_deg
-            self._first = (i, feats, odometry_deg, image)
         else:
-            p_i, p_feats, p_odometry, p_image, p_heading = self._prev
-            step = odometry_deg - p_odometry
-            pair = self._made.pair(p_i, p_image, i, image)
-            turn = step_turn(p_feats, feats, self.hfov_deg, step, pair)
-            heading = p_heading + (step if turn is None else turn)
-            f_i, f_feats, f_odometry, f_image = self._first
-            closing = _closing_step(odometry_deg - f_odometry)
-            if closing is not None:
-                back = step_turn(
-                    feats,
-                    f_feats,
-                    self.hfov_deg,
-                    closing,
-                    self._made.pair(i, image, f_i, f_image),
-                    CLOSING_MAX_ERROR_DEG,
+            p_feats, p_odometry, p_image, p_turned = self._frames[-1]
+            step = _wrap180(odometry_deg - p_odometry)
+            turned = p_turned + abs(step)
+            turn = step_turn(
+                p_feats,
+                feats,
+                self.hfov_deg,
+                step,
+                self._made.pair(i - 1, p_image, i, image),
+                _allowed(abs(step)),
+            )
+            if turn is None:
+                self._turns.append(
+                    (i - 1, i, step, 1.0 / (0.5 + ODOMETRY_SD_PER_DEG * abs(step)) ** 2)
                 )
-                if back is not None:
-                    heading = f_odometry + 360.0 - back
-            # only the first frame's and this one's turn images can be needed again
-            self._made.keep_only({f_i, i})
-        self._prev = (i, feats, odometry_deg, image, heading)
+            else:
+                self._turns.append((i - 1, i, turn, MEASURED_WEIGHT))
+            heading = self._headings[-1] + (step if turn is None else turn)
+            if abs(step) > self.hfov_deg / 2.0:
+                # the frame before shares less than half the view: look beside
+                self._beside(i, feats, odometry_deg, image, turned, heading)
+            heading = self._closing(i, feats, odometry_deg, image, heading)
+            if self._loops:
+                heading = self._fit(heading)
+            # the first frame's and this one's turn images are the likeliest needed again
+            self._made.keep_only({0, i})
+        # any frame may be beside a later one: keep a small grey copy of its image (what its
+        # turn image is made from), not the frame itself
+        self._frames.append((feats, odometry_deg, _reduced(image), turned))
+        self._headings.append(heading)
         return heading
+
+    def _beside(
+        self,
+        i: int,
+        feats: Features,
+        odometry_deg: float,
+        image: ImageSource,
+        turned: float,
+        heading: float,
+    ) -> None:
+        """The turn from the earlier frame nearest this one by the headings as they stand
+        (`heading` this one's guess; the latest of equals), where that is not the frame
+        before, nor the first where the closing step measures it. By the headings, not
+        the odometry: after a lap a robot's odometry may be tens of degrees off where it
+        points."""
+        closes = _closing_step(odometry_deg - self._frames[0][1]) is not None
+        gaps = [abs(_wrap180(heading - h)) for h in self._headings]
+        candidates = range(1 if closes else 0, i)
+        if not candidates:
+            return
+        r = min(candidates, key=lambda k: (gaps[k], -k))
+        if r == i - 1:
+            return
+        r_feats, _, r_image, r_turned = self._frames[r]
+        turn = step_turn(
+            r_feats,
+            feats,
+            self.hfov_deg,
+            _wrap180(heading - self._headings[r]),
+            self._made.pair(r, r_image, i, image),
+            _allowed(turned - r_turned),
+        )
+        if turn is not None:
+            self._turns.append((r, i, turn, MEASURED_WEIGHT))
+            self._loops = True
+
+    def _closing(
+        self, i: int, feats: Features, odometry_deg: float, image: ImageSource, heading: float
+    ) -> float:
+        """Once the sweep has come most of the way round, the turn on to its first frame:
+        the heading it gives, or `heading` where it cannot be measured."""
+        f_feats, f_odometry, f_image, _ = self._frames[0]
+        closing = _closing_step(odometry_deg - f_odometry)
+        if closing is None:
+            return heading
+        back = step_turn(
+            feats,
+            f_feats,
+            self.hfov_deg,
+            closing,
+            self._made.pair(i, image, 0, f_image),
+            CLOSING_MAX_ERROR_DEG,
+        )
+        if back is None:
+            return heading
+        self._turns.append((i, 0, back, MEASURED_WEIGHT))
+        return f_odometry + 360.0 - back
+
+    def _fit(self, heading: float) -> float:
+        """Every frame's heading refitted to all the turns (the first frame's held), and
+        this frame's (`heading` its guess)."""
+        x = np.asarray([*self._headings, heading], np.float64)
+        n, m = x.size, len(self._turns)
+        a = np.zeros((m, n))
+        b = np.zeros(m)
+        for k, (u, v, turn, w) in enumerate(self._turns):
+            # the turn as the difference of the headings as they stand, +- 360
+            now = x[v] - x[u]
+            sw = math.sqrt(w)
+            a[k, v], a[k, u] = sw, -sw
+            b[k] = sw * (now + _wrap180(turn - now))
+        fitted = np.linalg.lstsq(a[:, 1:], b - a[:, 0] * x[0], rcond=None)[0]
+        self._headings[1:] = [float(h) for h in fitted[:-1]]
+        return float(fitted[-1])
+
+
+def _allowed(turned_deg: float) -> float:
+    """How far a measured turn may be from the odometry's guess after the robot turned
+    `turned_deg` (either way) between the two frames: 3 deg for every 10 deg turned (three
+    times the simulated robot's 1 deg a 10 deg step, which grows with the turn), at most a
+    sweep's drift."""
+    return min(CLOSING_MAX_ERROR_DEG, 3.0 * max(1.0, turned_deg / 10.0))
+
+
+def _wrap180(deg: float) -> float:
+    return (deg + 180.0) % 360.0 - 180.0
+
+
+def _reduced(source: ImageSource) -> ImageSource:
+    """An image as `turn_image` first reduces it (grey, at most TURN_IMAGE_WIDTH wide), so
+    its turn image is the same; a source that loads the image on demand stays as it is."""
+    if not isinstance(source, np.ndarray):
+        return source
+    grey = source if source.ndim == 2 else cv2.cvtColor(source, cv2.COLOR_BGR2GRAY)
+    while grey.shape[1] > TURN_IMAGE_WIDTH:
+        grey = cv2.pyrDown(grey)
+    return grey
 
 
 class VisitHeadingCache:

@@ -112,6 +112,17 @@ def test_stop_on_is_checked_and_kept_with_the_job(rp: Any) -> None:
         rp.daemon.handle({"cmd": "sweep", "place": "kitchen", "stop_on": "area"})
 
 
+def test_a_coarse_sweep_is_checked_and_kept_with_the_job(rp: Any) -> None:
+    """`sweep` may ask a localise to look round coarse first; a step that is no multiple of
+    the sweep's, or asking it of a learn, is refused by name when asked, not when run."""
+    job = rp.daemon.handle({"cmd": "sweep", "coarse_deg": 30})["job"]
+    assert ("localise", 30.0) == (job["kind"], job["params"]["coarse_deg"])
+    with pytest.raises(ValueError, match="coarse_deg 25 is not a multiple of the sweep's step 10"):
+        rp.daemon.handle({"cmd": "sweep", "coarse_deg": 25})
+    with pytest.raises(ValueError, match="coarse_deg is for localising"):
+        rp.daemon.handle({"cmd": "sweep", "place": "kitchen", "coarse_deg": 30})
+
+
 def test_sweep_request_queues_a_learn_job(rp: Any) -> None:
     """`sweep` with a place queues a learn job for that place and visit."""
     job = rp.daemon.handle({"cmd": "sweep", "place": "kitchen", "visit": "B"})["job"]

@@ -271,3 +271,33 @@ def test_a_sweep_told_to_stop_on_the_area_stops_once_sure_of_it(
     # stopped on the area, the kitchen itself not yet sure (measured: after 3 frames, its
     # look-alikes at 0.52-0.56 of its score, the best place outside the area at 0.22-0.29)
     assert (sure[0], False) == (res["frames"], res["decision"]["safe"])
+
+
+def test_a_sweep_that_looks_round_coarse_first_names_the_place(
+    tmp_path: Path, taught: tuple[Stack, str], world: Any
+) -> None:
+    """`sweep --coarse 30` (robotd.order) takes its frames at 0, 30, ... 330 from where it
+    was put down, then 10, 40, ... 340, then 20, 50, ... 350, each turned to from the
+    odometry, and the worker names the place from frames in that order."""
+    import re
+
+    stack = Stack(tmp_path)
+    (tmp_path / "keys").symlink_to(taught[0].root / "keys")
+    s = settings_for(stack, "coarse", taught[1], sweep={"settle_s": 0.0})
+    url = re.sub(r"seed=\d+", "seed=5", sim_url(world, "office", "B", 75.0))
+    rp = InProcess(s, url)
+    events = rp.bus.subscribe()
+    try:
+        job = rp.run("localise", full=True, coarse_deg=30)
+    finally:
+        rp.close()
+    assert job.state == "succeeded", job.error
+    assert (36, "office") == (job.result["frames"], job.result["decision"]["best_place"])
+    headings = []
+    while not events.empty():
+        e = events.get()
+        if e.get("event") == "frame":
+            headings.append(e["heading_deg"])
+    want = [0, 30, 60, 90, 120, 150, 180, 210, 240, 270, 300, 330, 10, 40]
+    assert all(abs((h - w + 180) % 360 - 180) < 1.0 for h, w in zip(headings, want, strict=False))
+    assert 36 == len(headings)

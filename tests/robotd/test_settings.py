@@ -29,9 +29,9 @@ def _toml(tmp_path: Path, text: str) -> Path:
 
 
 def test_defaults_are_the_thesis_sweep(tmp_path: Path) -> None:
-    """With an empty file the sweep is 36 frames of 10 degrees."""
+    """With an empty file the sweep is 36 frames of 10 degrees, taken one after another."""
     s = load_settings(_toml(tmp_path, ""))
-    assert (36, 10.0) == (s.sweep.frames, s.sweep.step_deg)
+    assert (36, 10.0, 0.0) == (s.sweep.frames, s.sweep.step_deg, s.sweep.coarse_deg)
 
 
 def test_toml_values_are_read(tmp_path: Path) -> None:
@@ -94,6 +94,13 @@ def test_min_frames_above_frames_is_an_error(tmp_path: Path) -> None:
     """min_frames larger than frames is rejected."""
     with pytest.raises(ConfigError, match="min_frames"):
         load_settings(_toml(tmp_path, "[sweep]\nframes = 4\nmin_frames = 5\n"))
+
+
+def test_a_coarse_step_must_be_a_multiple_of_the_step(tmp_path: Path) -> None:
+    """sweep.coarse_deg 30 over 10 deg steps is a sweep order; 25 is refused at load."""
+    assert 30.0 == load_settings(_toml(tmp_path, "[sweep]\ncoarse_deg = 30\n")).sweep.coarse_deg
+    with pytest.raises(ConfigError, match=r"sweep.*coarse_deg 25 is not a multiple"):
+        load_settings(_toml(tmp_path, "[sweep]\ncoarse_deg = 25\n"))
 
 
 def test_print_config_round_trips(tmp_path: Path) -> None:

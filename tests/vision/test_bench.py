@@ -150,6 +150,25 @@ def test_cli_writes_json_and_plots(tmp_path, dataset, capsys):
     assert 4 == len(list(rep.glob("*.png")))
 
 
+def test_a_coarse_first_sweep_is_benched_in_its_order(tmp_path, dataset, capsys):
+    """`offload bench --coarse 30` feeds each query's frames as `robotctl sweep --coarse
+    30` takes them (0, 30, ... then 10, 40, ...), names the configuration with it, and
+    still finds every place; a step that is no multiple of the dataset's is refused."""
+    out = tmp_path / "r.json"
+    argv = ["bench", str(dataset), "--config", "default", "--db", "pruned", "--json", str(out)]
+    assert 0 == offload([*argv, "--coarse", "30"])
+    cfg = json.loads(out.read_text())["configs"][0]
+    assert ("default@coarse30", 30.0) == (cfg["config"], cfg["coarse_deg"])
+    run = cfg["runs"][0]
+    frames = run["queries"][0]["frames"]
+    assert [0, 3, 6] == [f["index"] for f in frames[:3]]
+    assert [0.0, 30.0, 60.0] == [f["heading_deg"] for f in frames[:3]]
+    assert [1, 4] == [f["index"] for f in frames[12:14]]
+    assert (6, 6) == (run["summary"]["top1"], run["summary"]["queries"])
+    assert 2 == offload([*argv, "--coarse", "25"])
+    assert "coarse_deg 25 is not a multiple of the sweep's step 10 deg" in capsys.readouterr().err
+
+
 def test_the_heading_is_judged_by_where_the_robot_truly_points(tmp_path, panos):
     """Visits rendered at true headings that drift from the nominal ones in their file
     names (0.3 deg too far a step, as the simulated robot turns), with truth.json: the

@@ -1,5 +1,7 @@
 """Turns measured between neighbouring frames, and what they do for a drifting robot."""
 
+import itertools
+
 import cv2
 import numpy as np
 import pytest
@@ -99,6 +101,34 @@ def test_a_drifting_robot_is_told_where_it_points(tmp_path, panos):
     db.close()
     assert errors[True] < 1.0
     assert errors[False] > 3.0
+
+
+def test_a_robot_looking_round_coarse_first_is_told_where_it_points(panos):
+    """A sweep in three laps of 30 deg steps (robotd.order) turns three times as far as
+    one a step at a time, and a robot whose turns overshoot by 3 % drifts three times as
+    far. From the second lap each frame's turn is measured from the frame 10 deg beside it
+    taken a lap before (the frame before is 40 deg away), and the loops those turns make
+    put right the first lap's steps that could not be measured (30 deg apart, the frames
+    share little): every heading from then on is within 0.5 deg of the truth, where the
+    odometry's drifts by over 10."""
+    from robotd.order import sweep_order
+
+    rng = np.random.default_rng(4)
+    order = sweep_order(36, 10.0, 30.0)
+    commanded = [10.0 * n for n in order]
+    true = [57.0]
+    for a, b in itertools.pairwise(commanded):
+        true.append(true[-1] + 1.03 * wrap180(b - a) + rng.normal(0.0, 0.3))
+    live = SweepTurns(HFOV_DEG)
+    got = [
+        live.heading(_feats(panos["room1"], t), c, render_view(panos["room1"], t, 320, 240))
+        for c, t in zip(commanded, true, strict=True)
+    ]
+    truth = np.asarray(true) - true[0]
+    error = np.abs([wrap180(g - t) for g, t in zip(got, truth, strict=True)])
+    assert error[12:].max() < 0.5
+    assert error[:12].max() < 3.0  # the first lap's own
+    assert np.abs([wrap180(c - t) for c, t in zip(commanded, truth, strict=True)]).max() > 10.0
 
 
 def _bare_room(width=1024, height=512, seed=0):
