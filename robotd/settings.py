@@ -84,9 +84,8 @@ class SweepSection(_Section):
     stop_on: StopOn = "place"
     # A localise sweep that looks round coarse first: every coarse_deg deg round, then the
     # next lap one step on (robotd.order; a multiple of step_deg): sure sooner and less
-    # often wrong in a room never taught, but its heading is only as good as the base's
-    # turns over three laps (docs/bench.md "Coarse first"). 0: one step at a time, as the
-    # thesis. Learn sweeps always go one step at a time.
+    # often wrong in a room never taught, for more turning (docs/bench.md "Coarse first").
+    # 0: one step at a time, as the thesis. Learn sweeps always go one step at a time.
     coarse_deg: float = Field(0.0, ge=0, lt=360)
 
     @model_validator(mode="after")

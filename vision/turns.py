@@ -325,7 +325,7 @@ class SweepTurns:
         before, nor the first where the closing step measures it. By the headings, not
         the odometry: after a lap a robot's odometry may be tens of degrees off where it
         points."""
-        closes = _closing_step(odometry_deg - self._frames[0][1]) is not None
+        closes = self._closing_guess(odometry_deg, heading) is not None
         gaps = [abs(_wrap180(heading - h)) for h in self._headings]
         candidates = range(1 if closes else 0, i)
         if not candidates:
@@ -352,7 +352,7 @@ class SweepTurns:
         """Once the sweep has come most of the way round, the turn on to its first frame:
         the heading it gives, or `heading` where it cannot be measured."""
         f_feats, f_odometry, f_image, _ = self._frames[0]
-        closing = _closing_step(odometry_deg - f_odometry)
+        closing = self._closing_guess(odometry_deg, heading)
         if closing is None:
             return heading
         back = step_turn(
@@ -367,6 +367,14 @@ class SweepTurns:
             return heading
         self._turns.append((i, 0, back, MEASURED_WEIGHT))
         return f_odometry + 360.0 - back
+
+    def _closing_guess(self, odometry_deg: float, heading: float) -> float | None:
+        """The step on to the first frame where the sweep has come most of the way round:
+        by the odometry, or once turns make loops (a coarse sweep's laps, over which the
+        odometry drifts by tens of degrees) by the headings as they stand."""
+        if self._loops:
+            return _closing_step((heading - self._headings[0]) % 360.0)
+        return _closing_step(odometry_deg - self._frames[0][1])
 
     def _fit(self, heading: float) -> float:
         """Every frame's heading refitted to all the turns (the first frame's held), and
