@@ -82,11 +82,11 @@ class SweepSection(_Section):
     # best place belongs to (`area_safe`; areas are declared with `offload db area`), where a
     # lab acts on the area and the place inside it would need more turning, or never comes.
     stop_on: StopOn = "place"
-    # A localise sweep that looks round coarse first: every coarse_deg deg round, then the
-    # next lap one step on (robotd.order; a multiple of step_deg): sure sooner and less
-    # often wrong in a room never taught, for more turning (docs/bench.md "Coarse first").
+    # A localise sweep looks round coarse first: every coarse_deg deg round, then the next
+    # lap one step on (robotd.order; a multiple of step_deg): sure sooner and less often
+    # wrong in a room never taught, for more turning (docs/bench.md "Coarse first").
     # 0: one step at a time, as the thesis. Learn sweeps always go one step at a time.
-    coarse_deg: float = Field(0.0, ge=0, lt=360)
+    coarse_deg: float = Field(30.0, ge=0, lt=360)
 
     @model_validator(mode="after")
     def _min_frames_fit(self) -> SweepSection:

@@ -29,9 +29,10 @@ def _toml(tmp_path: Path, text: str) -> Path:
 
 
 def test_defaults_are_the_thesis_sweep(tmp_path: Path) -> None:
-    """With an empty file the sweep is 36 frames of 10 degrees, taken one after another."""
+    """With an empty file the sweep is 36 frames of 10 degrees, a localise sweep taking
+    them every 30 degrees round first (robotd.order)."""
     s = load_settings(_toml(tmp_path, ""))
-    assert (36, 10.0, 0.0) == (s.sweep.frames, s.sweep.step_deg, s.sweep.coarse_deg)
+    assert (36, 10.0, 30.0) == (s.sweep.frames, s.sweep.step_deg, s.sweep.coarse_deg)
 
 
 def test_toml_values_are_read(tmp_path: Path) -> None:
