@@ -207,7 +207,7 @@ def _taught(protocol: str, by_place: dict[str, list[str]], out: list[Fold]) -> l
     return out
 
 
-def _frame_row(d, h: float, sweep: Sweep) -> dict:  # type: ignore[no-untyped-def]
+def _frame_row(d, h: float, index: int, sweep: Sweep) -> dict:  # type: ignore[no-untyped-def]
     v = sweep.best_visit()
     return {
         "heading_deg": h,
@@ -219,6 +219,8 @@ def _frame_row(d, h: float, sweep: Sweep) -> dict:  # type: ignore[no-untyped-de
         "heading_est_deg": d.heading_deg,
         # the stored sweep the heading is in
         "heading_visit": None if v is None else list(sweep.model.visit_names[v]),
+        # the frame's place in the visit's heading order (the robot may take them otherwise)
+        "index": index,
     }
 
 
@@ -310,7 +312,7 @@ def run_protocol(
                             shared = unit_descriptors(f.descriptors) @ base.desc.T
                         dots = shared if p == base_flag else shared[:, cols[p]]
                         d = sweeps[p].add_features(f, h, dots=dots, image=images[i])
-                    rows[p].append({**_frame_row(d, h, sweeps[p]), "index": i})
+                    rows[p].append(_frame_row(d, h, i, sweeps[p]))
             for p in pruned:
                 res = _query_result(corpus, fold, q, sweeps[p], rows[p], models[p])
                 correct[p] += res["correct"]

@@ -31,6 +31,7 @@ import numpy as np
 
 from vision.database import SetRecord
 from vision.extract import Features
+from vision.heading import wrap180
 from vision.match import unit_descriptors
 from vision.votes import bearings
 
@@ -139,9 +140,7 @@ def _cylinder_maps(width: int, height: int, hfov_deg: float):  # type: ignore[no
 def turn_image(image: np.ndarray, hfov_deg: float) -> np.ndarray:
     """The frame as phase correlation compares it: grey, at most TURN_IMAGE_WIDTH wide, on
     the cylinder, as gradient magnitude (edges, not brightness, which exposure changes)."""
-    grey = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
-    while grey.shape[1] > TURN_IMAGE_WIDTH:
-        grey = cv2.pyrDown(grey)
+    grey = _grey_reduced(image)
     h, w = grey.shape
     map_x, map_y, _, _ = _cylinder_maps(w, h, hfov_deg)
     cyl = cv2.remap(grey.astype(np.float32), map_x, map_y, cv2.INTER_LINEAR)
@@ -280,7 +279,7 @@ class SweepTurns:
             heading = odometry_deg
         else:
             p_feats, p_odometry, p_image, p_turned = self._frames[-1]
-            step = _wrap180(odometry_deg - p_odometry)
+            step = wrap180(odometry_deg - p_odometry)
             turned = p_turned + abs(step)
             turn = step_turn(
                 p_feats,
@@ -326,7 +325,7 @@ class SweepTurns:
         the odometry: after a lap a robot's odometry may be tens of degrees off where it
         points."""
         closes = self._closing_guess(odometry_deg, heading) is not None
-        gaps = [abs(_wrap180(heading - h)) for h in self._headings]
+        gaps = [abs(wrap180(heading - h)) for h in self._headings]
         candidates = range(1 if closes else 0, i)
         if not candidates:
             return
@@ -338,7 +337,7 @@ class SweepTurns:
             r_feats,
             feats,
             self.hfov_deg,
-            _wrap180(heading - self._headings[r]),
+            wrap180(heading - self._headings[r]),
             self._made.pair(r, r_image, i, image),
             _allowed(turned - r_turned),
         )
@@ -388,7 +387,7 @@ class SweepTurns:
             now = x[v] - x[u]
             sw = math.sqrt(w)
             a[k, v], a[k, u] = sw, -sw
-            b[k] = sw * (now + _wrap180(turn - now))
+            b[k] = sw * (now + wrap180(turn - now))
         fitted = np.linalg.lstsq(a[:, 1:], b - a[:, 0] * x[0], rcond=None)[0]
         self._headings[1:] = [float(h) for h in fitted[:-1]]
         return float(fitted[-1])
@@ -402,19 +401,19 @@ def _allowed(turned_deg: float) -> float:
     return min(CLOSING_MAX_ERROR_DEG, 3.0 * max(1.0, turned_deg / 10.0))
 
 
-def _wrap180(deg: float) -> float:
-    return (deg + 180.0) % 360.0 - 180.0
-
-
-def _reduced(source: ImageSource) -> ImageSource:
-    """An image as `turn_image` first reduces it (grey, at most TURN_IMAGE_WIDTH wide), so
-    its turn image is the same; a source that loads the image on demand stays as it is."""
-    if not isinstance(source, np.ndarray):
-        return source
-    grey = source if source.ndim == 2 else cv2.cvtColor(source, cv2.COLOR_BGR2GRAY)
+def _grey_reduced(image: np.ndarray) -> np.ndarray:
+    """The frame grey, halved until at most TURN_IMAGE_WIDTH wide: what a turn image is
+    made from."""
+    grey = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
     while grey.shape[1] > TURN_IMAGE_WIDTH:
         grey = cv2.pyrDown(grey)
     return grey
+
+
+def _reduced(source: ImageSource) -> ImageSource:
+    """An image as `turn_image` first reduces it, so its turn image is the same; a source
+    that loads the image on demand stays as it is."""
+    return _grey_reduced(source) if isinstance(source, np.ndarray) else source
 
 
 class VisitHeadingCache:
