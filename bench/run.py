@@ -10,8 +10,10 @@
 2. The thesis's experiments on thesis-like 4-visit renders of ZInD (k-fold over visits
    A-D, robustness on the later visit E), where ZInD exists.
 3. The same as 1 on the embedded demo world (always).
-4. The renderer's parallax check (bench.parallax), the offload link (bench.offload_bench)
-   and a learn's cost to the worker's HNSW graph as the database grows (bench.learn_index).
+4. The renderer's parallax check (bench.parallax), the offload link (bench.offload_bench),
+   a learn's cost to the worker's HNSW graph as the database grows (bench.learn_index),
+   and sweeps robotd turns on the sim base, one step at a time and coarse first, taught and
+   untaught (bench.robot_sweeps).
 ``--thesis`` (`make bench-thesis`) runs 2 alone. bench/results/timing.json holds the
 seconds of every phase (import, render, benchmark). Rendered datasets are cached under
 bench/cache/, a tour's under a key of its path and annotations, so another home put at
@@ -164,7 +166,13 @@ def main(argv: list[str] | None = None) -> int:
             report(pool(results, f"ZInD, {len(results)} homes ({mode})"), f"zind-all-{mode}")
     if not thesis_only:
         bench(phases, dataset(phases, "demo", "demo", "real"), "demo-real", ["loo", "lopo"])
-        for module in ("bench.parallax", "bench.offload_bench", "bench.learn_index"):
+        modules = (
+            "bench.parallax",
+            "bench.offload_bench",
+            "bench.learn_index",
+            "bench.robot_sweeps",
+        )
+        for module in modules:
             done = phases.run(module, lambda m=module: subprocess.run([sys.executable, "-m", m]))
             if done.returncode:
                 failed[module] = f"exited {done.returncode} (its output above)"

@@ -23,7 +23,7 @@ def world() -> Any:
 @pytest.fixture(scope="session")
 def taught(tmp_path_factory: pytest.TempPathFactory, world: Any) -> Iterator[tuple[Stack, str]]:
     """A running worker whose database holds visit A of every demo place."""
-    from tests.robotd.helpers import teach_in_process
+    from robotd.inprocess import teach_in_process
 
     stack = Stack(tmp_path_factory.mktemp("stack"))
     endpoint = stack.worker(stack.root / "places.sqlite", free_port())

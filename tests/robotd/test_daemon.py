@@ -13,9 +13,9 @@ from typing import Any
 
 import pytest
 
+from robotd.inprocess import InProcess
 from robotd.settings import load_settings
 from robotd.stack import Stack, free_port
-from tests.robotd.helpers import InProcess
 
 pytestmark = pytest.mark.timeout(120)
 

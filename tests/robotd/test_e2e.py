@@ -14,8 +14,8 @@ from typing import Any
 
 import pytest
 
+from robotd.inprocess import InProcess, settings_for, sim_url
 from robotd.stack import Stack, free_port, request, wait_for, wait_job
-from tests.robotd.helpers import InProcess, settings_for, sim_url
 
 pytestmark = pytest.mark.timeout(240)
 

@@ -1,5 +1,7 @@
-"""Test helpers: an in-process robotd (the real Daemon, settings, job store and offload
-client) on the sim base, driven by its injectable one-iteration loop."""
+"""An in-process robotd on the sim base: the real Daemon, settings, job store and offload
+client, driven one job at a time by its one-iteration loop (no control socket, no threads
+of ours). The tests and `bench.robot_sweeps` put the sim robot down anywhere in a world
+with it and run learn and localise jobs as robotd would."""
 
 from __future__ import annotations
 
@@ -9,12 +11,14 @@ from typing import Any
 
 from robotd.control import EventBus
 from robotd.daemon import Daemon
-from robotd.jobs import JobStore
+from robotd.errors import JobError
+from robotd.jobs import Job, JobStore
 from robotd.settings import Settings, load_settings
 from robotd.stack import Stack
 
 
 def settings_for(stack: Stack, name: str, endpoint: str, **sections: dict[str, Any]) -> Settings:
+    """robotd's settings for the sim base and camera and the worker at `endpoint`."""
     cfg = stack.robotd_config(name, "sim://", "sim://?robot=sim", endpoint, **sections)
     return load_settings(cfg)
 
@@ -28,14 +32,17 @@ def sim_url(
     dy: float = 0.0,
     robot: str = "sim",
     speed: float = 8.0,
+    seed: int | None = None,
 ) -> str:
-    """A sim:// base URL at a panorama's spot (plus an offset), metres from the reference."""
+    """A sim:// base URL at a panorama's spot (plus an offset in metres), true start heading
+    `heading_deg`; `seed` the base's turn errors (random unless given)."""
     place = world.place(place_id)
     ref, pano = place.panoramas[0], place.panorama(pano_id)
     x, y = pano.x_m - ref.x_m + dx, pano.y_m - ref.y_m + dy
+    seed = random.randrange(10_000) if seed is None else seed
     return (
-        f"sim://?world=demo&place={place_id}&x={x:.3f}&y={y:.3f}&heading={heading_deg:.1f}"
-        f"&speed={speed}&robot={robot}&seed={random.randrange(10_000)}"
+        f"sim://?world={world.name}&place={place_id}&x={x:.3f}&y={y:.3f}"
+        f"&heading={heading_deg:.1f}&speed={speed}&robot={robot}&seed={seed}"
     )
 
 
@@ -64,9 +71,11 @@ class InProcess:
         self.url = url
         self.daemon.reopen_base()
 
-    def run(self, kind: str, **params: Any) -> Any:
+    def run(self, kind: str, **params: Any) -> Job:
+        """Enqueue one job and run it to its end; returns the job as stored."""
         job = self.store.enqueue(kind, params)
-        assert self.daemon.run_once()
+        if not self.daemon.run_once():
+            raise JobError(f"job {job.id} ({kind}) was not run")
         return self.store.get(job.id)
 
     def close(self) -> None:
@@ -75,19 +84,35 @@ class InProcess:
 
 
 def teach_in_process(
-    stack: Stack, endpoint: str, world: Any, visits: tuple[str, ...], rng: random.Random
-) -> None:
-    """Learn sweeps of `visits` of every place, through the Daemon on the sim base."""
+    stack: Stack,
+    endpoint: str,
+    world: Any,
+    visits: tuple[str, ...],
+    rng: random.Random,
+    places: list[str] | None = None,
+) -> dict[tuple[str, str], float]:
+    """Learn sweeps of `visits` of every place (or of `places`), through the Daemon on the
+    sim base, each from a random true heading (its turn errors seeded from `rng` too).
+    Returns each learn's true start heading (deg; its stored frame's 0) per (place, visit).
+    Raises JobError naming a learn that failed."""
     s = settings_for(stack, "teacher", endpoint, sweep={"settle_s": 0.0})
     first = world.places[0]
     rp = InProcess(s, sim_url(world, first.id, first.panoramas[0].id, 0.0))
+    starts: dict[tuple[str, str], float] = {}
     try:
         for place in world.places:
+            if places is not None and place.id not in places:
+                continue
             for pano in place.panoramas:
                 if pano.id not in visits:
                     continue
-                rp.put_down(sim_url(world, place.id, pano.id, rng.uniform(0, 360)))
+                start = rng.uniform(0, 360)
+                url = sim_url(world, place.id, pano.id, start, seed=rng.randrange(10_000))
+                rp.put_down(url)
                 job = rp.run("learn", place=place.id, visit=pano.id)
-                assert "succeeded" == job.state, job.error
+                if job.state != "succeeded":
+                    raise JobError(f"learn of {place.id}/{pano.id} {job.state}: {job.error}")
+                starts[(place.id, pano.id)] = round(start, 1)
     finally:
         rp.close()
+    return starts
