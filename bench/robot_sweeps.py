@@ -20,7 +20,9 @@ Per order: top-1, confident right / wrong / unknown, frames to the confident ans
 (median), degrees turned, the heading error where the robot stopped (the answer's heading
 in the stored sweep's frame against where the sim robot truly faces then: the frame it
 decided on, or its last); untaught false alarms. Writes bench/results/robot_sweeps.json
-and prints a table.
+and prints a table. A seed and the same arguments give the same sweeps; other arguments
+(fewer orders, no full sweeps) give the sim camera's one noise stream other frames to draw
+for, so compare runs made with the same arguments only.
 """
 
 from __future__ import annotations
@@ -48,7 +50,9 @@ from vision.heading import wrap180
 
 RESULTS = Path(__file__).resolve().parent / "results" / "robot_sweeps.json"
 ORDERS = (0.0, 30.0)  # coarse_deg: one step at a time, robotd's default
+TAUGHT = "A"  # the visit taught of every place; the others are put-down spots
 SPOTS = ("B", "C")
+QUICK = {"settle_s": 0.0}  # the sim camera's frame is taken after the turn: no settling
 SCHEMA = "placerec-robot-sweeps/1"
 console = Console()
 
@@ -100,7 +104,8 @@ def _sweep(
         e = events.get()
         if e.get("event") == "frame":
             headings.append(float(e["heading_deg"]))
-    d = job.result["decision"]
+    result = job.result or {}  # a succeeded job has one
+    d = result["decision"]
     confident = d.get("status") == "confident"
     row: dict[str, Any] = {
         **put,
@@ -109,7 +114,7 @@ def _sweep(
         "answer": d.get("best_place"),
         "confident": confident,
         "right": d.get("best_place") == put["place"],
-        "frames": job.result["frames"],
+        "frames": result["frames"],
         "turned_deg": round(_turned_deg(headings), 1),
         "ratio": d.get("ratio"),
         "heading_error_deg": None,
@@ -117,7 +122,7 @@ def _sweep(
     if row["right"] and start_deg is not None and d.get("heading_deg") is not None:
         # it stopped on its last frame (the one it decided on, unless it turned all the
         # way): where it faces now, in the stored sweep's frame
-        true = (rp.daemon.base.true_pose().heading_deg - start_deg) % 360.0
+        true = (rp.true_heading_deg() - start_deg) % 360.0
         row["heading_error_deg"] = round(wrap180(float(d["heading_deg"]) - true), 2)
     return row
 
@@ -170,25 +175,28 @@ def run(
     unknown = sorted(set(names) - {p.id for p in world.places})
     if unknown:
         raise SystemExit(f"no place {', '.join(unknown)} in world {world.name!r}")
-    bad = sorted(
-        set(spots) - {q.id for p in world.places for q in p.panoramas} | ({"A"} & set(spots))
-    )
+    known = {q.id for p in world.places for q in p.panoramas} - {TAUGHT}
+    bad = sorted(set(spots) - known)
     if bad:
-        raise SystemExit(f"spot {', '.join(bad)}: put-downs are at B or C (A is taught)")
+        raise SystemExit(
+            f"spot {', '.join(bad)}: put-downs are at {' or '.join(sorted(known))}"
+            f" ({TAUGHT} is taught)"
+        )
+    kinds = (False, True) if full else (False,)  # stopping once sure; all the way round
     t0 = time.perf_counter()
     stack = Stack(root)
     db = root / "places.sqlite"
     try:
         endpoint = stack.worker(db, free_port())
-        starts = teach_in_process(stack, endpoint, world, ("A",), random.Random(seed), names)
+        starts = teach_in_process(stack, endpoint, world, (TAUGHT,), random.Random(seed), names)
         puts = _put_downs(world, names, spots, seed + 1)
         rows: dict[str, list[dict]] = {"taught": [], "untaught": []}
-        rp = InProcess(settings_for(stack, "robot", endpoint, sweep={"settle_s": 0.0}), "sim://")
+        rp = InProcess(settings_for(stack, "robot", endpoint, sweep=QUICK), "sim://")
         try:
-            for whole in (False, True) if full else (False,):
+            for whole in kinds:
                 for coarse in orders:
                     for put in puts:
-                        start = starts[(put["place"], "A")]
+                        start = starts[(put["place"], TAUGHT)]
                         rows["taught"].append(_sweep(rp, world, put, coarse, start, whole))
                         _progress("taught", rows["taught"][-1])
         finally:
@@ -199,9 +207,7 @@ def run(
                 other = stack.worker(
                     _without(db, place, root / f"without-{place}.sqlite"), free_port(), name=name
                 )
-                rp = InProcess(
-                    settings_for(stack, f"robot-{i}", other, sweep={"settle_s": 0.0}), "sim://"
-                )
+                rp = InProcess(settings_for(stack, f"robot-{i}", other, sweep=QUICK), "sim://")
                 try:
                     for coarse in orders:
                         for put in (p for p in puts if p["place"] == place):
@@ -213,7 +219,7 @@ def run(
     finally:
         stack.close()
     runs = []
-    for whole in (False, True) if full else (False,):
+    for whole in kinds:
         for coarse in orders:
             taught_rows = [
                 r for r in rows["taught"] if (r["coarse_deg"], r["full"]) == (coarse, whole)
@@ -282,7 +288,11 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.add_argument("--places", help="comma-separated places to teach and put down in (all)")
     p.add_argument("--spots", default=",".join(SPOTS), help="put-down spots per place (B,C)")
-    p.add_argument("--orders", default="0,30", help="coarse_deg per run (0: one step at a time)")
+    p.add_argument(
+        "--orders",
+        default=",".join(f"{o:g}" for o in ORDERS),
+        help="coarse_deg per run (0: one step at a time)",
+    )
     p.add_argument("--seed", type=int, default=0, help="start headings and turn errors")
     p.add_argument("--no-untaught", action="store_true", help="skip the untaught check")
     p.add_argument("--no-full", action="store_true", help="skip the sweeps all the way round")

@@ -71,6 +71,15 @@ class InProcess:
         self.url = url
         self.daemon.reopen_base()
 
+    def true_heading_deg(self) -> float:
+        """Where the sim robot truly faces now (deg, world frame), not its odometry."""
+        from hal.base.sim import SimBase
+
+        base = self.daemon.base
+        if not isinstance(base, SimBase):
+            raise TypeError(f"{self.url}: only the sim base knows its true pose")
+        return base.true_pose().heading_deg
+
     def run(self, kind: str, **params: Any) -> Job:
         """Enqueue one job and run it to its end; returns the job as stored."""
         job = self.store.enqueue(kind, params)
