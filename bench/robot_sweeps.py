@@ -20,9 +20,11 @@ Per order: top-1, confident right / wrong / unknown, frames to the confident ans
 (median), degrees turned, the heading error where the robot stopped (the answer's heading
 in the stored sweep's frame against where the sim robot truly faces then: the frame it
 decided on, or its last); untaught false alarms. Writes bench/results/robot_sweeps.json
-and prints a table. A seed and the same arguments give the same sweeps; other arguments
-(fewer orders, no full sweeps) give the sim camera's one noise stream other frames to draw
-for, so compare runs made with the same arguments only.
+and prints a table. Every learn and every sweep reseeds the sim camera's noise from its
+put-down's seed (`InProcess.put_down(camera_seed=...)`), so a seed gives the same sweeps
+whatever else the run sweeps: a run with other arguments (fewer orders, no full sweeps)
+repeats the sweeps they share, and a change to the code is measured against a run
+without it.
 """
 
 from __future__ import annotations
@@ -91,7 +93,10 @@ def _sweep(
 ) -> dict[str, Any]:
     """One localise sweep from `put`, stopping once sure unless `full`; `start_deg` the
     true heading its place's stored sweep began at (None where the place is untaught)."""
-    rp.put_down(sim_url(world, put["place"], put["spot"], put["heading"], seed=put["seed"]))
+    # the camera's noise from the put-down's seed: a sweep sees the same frames whatever
+    # else the run sweeps (other arguments, other orders before it)
+    url = sim_url(world, put["place"], put["spot"], put["heading"], seed=put["seed"])
+    rp.put_down(url, camera_seed=put["seed"])
     events = rp.bus.subscribe()
     try:
         job = rp.run("localise", coarse_deg=coarse_deg, full=full)

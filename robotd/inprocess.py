@@ -67,9 +67,18 @@ class InProcess:
         )
         self.daemon.start()
 
-    def put_down(self, url: str) -> None:
+    def put_down(self, url: str, camera_seed: int | None = None) -> None:
+        """The robot at the sim base `url`; with `camera_seed`, the sim camera's noise
+        from here on drawn from it (`SimCamera.reseed`), not from the run's one stream."""
         self.url = url
         self.daemon.reopen_base()
+        if camera_seed is not None:
+            from hal.camera.sim import SimCamera
+
+            camera = self.daemon.camera
+            if not isinstance(camera, SimCamera):
+                raise TypeError(f"{camera.url}: only the sim camera can be reseeded")
+            camera.reseed(camera_seed)
 
     def true_heading_deg(self) -> float:
         """Where the sim robot truly faces now (deg, world frame), not its odometry."""
@@ -116,8 +125,9 @@ def teach_in_process(
                 if pano.id not in visits:
                     continue
                 start = rng.uniform(0, 360)
-                url = sim_url(world, place.id, pano.id, start, seed=rng.randrange(10_000))
-                rp.put_down(url)
+                seed = rng.randrange(10_000)
+                # the base's turn errors and the camera's noise from the learn's own seed
+                rp.put_down(sim_url(world, place.id, pano.id, start, seed=seed), seed)
                 job = rp.run("learn", place=place.id, visit=pano.id)
                 if job.state != "succeeded":
                     raise JobError(f"learn of {place.id}/{pano.id} {job.state}: {job.error}")

@@ -129,6 +129,13 @@ class SimCamera(Camera):
         self._pitch = float(self._rng.normal(0, imp.tilt_sd_deg)) if imp.tilt_sd_deg else 0.0
         self._roll = float(self._rng.normal(0, imp.roll_sd_deg)) if imp.roll_sd_deg else 0.0
 
+    def reseed(self, seed: int) -> None:
+        """Draw the frames' noise and exposure from here on from `seed` (with the URL's),
+        the mount's tilt and roll kept: a benchmark that puts the robot down again reseeds
+        per put-down, so a sweep sees the same noise whatever other sweeps ran before it."""
+        with self._lock:
+            self._rng = np.random.default_rng([self.opts.seed, seed])
+
     # --- the contract -----------------------------------------------------------------
     def _open(self, timeout_s: float) -> None:
         if self._closed:

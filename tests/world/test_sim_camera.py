@@ -68,6 +68,25 @@ def test_same_seed_and_pose_give_the_same_frames(robot: Robot) -> None:
     assert frames[0] == frames[1]
 
 
+def test_a_reseeded_camera_shows_the_frames_of_its_seed_whatever_came_before(
+    robot: Robot,
+) -> None:
+    """After `reseed(n)` the frames' noise is drawn from n: the same frames whether the
+    camera grabbed none or several before, other frames for another n."""
+    with open_camera(URL) as cam:
+        cam.open()
+        cam.reseed(11)
+        fresh = cam.grab(2.0).image.tobytes()
+        for _ in range(3):
+            cam.grab(2.0)
+        cam.reseed(11)
+        again = cam.grab(2.0).image.tobytes()
+        cam.reseed(12)
+        other = cam.grab(2.0).image.tobytes()
+    assert fresh == again
+    assert fresh != other
+
+
 def test_turning_changes_the_view(robot: Robot) -> None:
     """The camera renders at the true heading: turning 90 degrees changes the picture."""
     with open_camera(URL + "&imperfect=none") as cam:
