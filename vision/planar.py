@@ -153,6 +153,29 @@ class PlanarAccumulator:
         t, p = np.unravel_index(int(np.argmax(w)), w.shape)
         return int(t), int(p)
 
+    def rival_turns_deg(
+        self, visit: int, share: float, apart_deg: float, most: int = 2
+    ) -> list[float]:
+        """Turns (degrees, bin centres) of the visit's other vote peaks: each with at least
+        `share` of the best turn's votes (at its best translation direction), more than
+        `apart_deg` from the best and from each other, at most `most`, best first."""
+        profile = self.windowed()[visit].max(axis=1)
+        top = float(profile.max())
+        if top <= 0:
+            return []
+        bins = np.arange(THETA_BINS)
+        apart = apart_deg * THETA_BINS / 360.0
+        taken = [int(np.argmax(profile))]
+        out: list[float] = []
+        for b in np.argsort(-profile, kind="stable"):
+            if len(out) >= most or profile[b] < share * top:
+                break
+            gaps = np.abs((bins[taken] - b + THETA_BINS // 2) % THETA_BINS - THETA_BINS // 2)
+            if gaps.min() > apart:
+                taken.append(int(b))
+                out.append(float(b) * 360.0 / THETA_BINS)
+        return out
+
     def best_theta_deg(self, visit: int) -> float:
         """The turn with the most votes: the middle of the run of turns that all hold the
         most (matches that agree with a pure turn vote for every turn within the window
@@ -249,3 +272,30 @@ def refine_turn(
     k = fit_counts(b_q, b_s, fine, tol_deg)
     best = fine[k == k.max()]  # the middle of the plateau of best turns
     return float(math.degrees(math.atan2(np.sin(best).mean(), np.cos(best).mean())) % 360.0)
+
+
+def refine_among(
+    b_q: np.ndarray,
+    b_s: np.ndarray,
+    turns_deg: list[float],
+    span_deg: float = 10.0,
+    tol_deg: float = 0.6,
+) -> float | None:
+    """`refine_turn` about each of `turns_deg` (the votes' best turn and its rivals), and
+    of what it finds the turn that fits the most matches; the first where they tie.
+
+    Why: the votes can favour a wrong turn by a wide margin where many matches each agree
+    loosely with it (a pure turn within the votes' 6 deg window counts at every
+    translation direction). On a thesis-like render of ZInD's room 10 the votes put the
+    turn 27 deg off (2,840 votes against 1,472 at the true turn) and the refinement,
+    searching 10 deg about it, never saw the true turn, which the exact two-view geometry
+    fits best (470 matches against fewer at the voted one)."""
+    best: tuple[int, float] | None = None
+    for t in turns_deg:
+        refined = refine_turn(b_q, b_s, t, span_deg, tol_deg)
+        if refined is None:
+            return None
+        k = int(fit_counts(b_q, b_s, np.radians([refined]), tol_deg)[0])
+        if best is None or k > best[0]:
+            best = (k, refined)
+    return None if best is None else best[1]

@@ -25,11 +25,15 @@ import numpy as np
 from vision.config import VisionConfig
 from vision.decide import Evidence
 from vision.extract import Features
+from vision.heading import wrap180
 from vision.hnsw import row_index
 from vision.match import unit_descriptors
 
 BINS = 360  # one-degree offset bins
 REFINE_GROWTH = 1.25  # the heading is refined again once a visit's matches grew this much
+REVOTED_DEG = 2.0  # ... or once its voted turn moved by more than a turn bin
+# other vote peaks with this share of the best's votes are refined too (vision.planar.refine_among)
+RIVAL_SHARE = 0.25
 
 
 def bearings(xy: np.ndarray, heading_deg: np.ndarray, size: np.ndarray, hfov_deg: float):  # type: ignore[no-untyped-def]
@@ -100,7 +104,8 @@ class VoteScorer:
             # every frame's matches (visit, query ray, stored ray): the heading is refined
             # on the best visit's (vision.planar.refine_turn)
             self.matches: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
-            self._refined: dict[int, tuple[int, float]] = {}  # visit: (matches, turn)
+            # visit: (matches, refined turn, the voted turn it was refined from)
+            self._refined: dict[int, tuple[int, float, float]] = {}
         else:
             self.az_s, self.el_s = _stored(model, "bearings", self.cfg.hfov_deg)
         self.index = row_index(model, self.cfg) if self.cfg.search == "hnsw" else None
@@ -243,14 +248,19 @@ class VoteScorer:
         """The turn to visit `v`: the voted one refined on the visit's matches. Refined
         again only once the visit's matches have grown by REFINE_GROWTH since (a few more
         matches move it by hundredths of a degree; a confident sweep that goes on turning
-        would pay ~3 ms a frame), or when `fresh` (the sweep's final answer: frames after
-        the circle closed carry the headings corrected by it)."""
+        would pay ~3 ms a frame), once the voted turn moved by more than REVOTED_DEG, or
+        when `fresh` (the sweep's final answer: frames after the circle closed carry the
+        headings corrected by it)."""
         n = int(sum(np.count_nonzero(vi == v) for vi, _, _ in self.matches))
         last = self._refined.get(v)
-        if fresh or last is None or n >= REFINE_GROWTH * last[0]:
-            from vision.planar import refine_turn
+        voted = self.planar.best_theta_deg(v)
+        # the votes can move to another turn before the matches grow (ZInD's room 06
+        # pano_11: 151 -> 57 deg in one frame), and a refinement of the old one is no
+        # answer for the new
+        moved = last is not None and abs(wrap180(voted - last[2])) > REVOTED_DEG
+        if fresh or last is None or moved or n >= REFINE_GROWTH * last[0]:
+            from vision.planar import refine_among
 
-            voted = self.planar.best_theta_deg(v)
             b_q, b_s = self._visit_matches(v)
             # evenly spread over the sweep: the cost stays bounded as frames add matches
             every = -(-b_q.shape[0] // self.cfg.refine_max_matches)
@@ -259,10 +269,11 @@ class VoteScorer:
             # over a narrower view (a sweep's first frames) a turn and a sideways
             # translation fit about equally well: the votes' turn is steadier there
             if _azimuth_span_deg(b_q) >= self.cfg.refine_min_view_deg:
-                refined = refine_turn(
-                    b_q, b_s, voted, self.cfg.refine_span_deg, self.cfg.refine_tol_deg
+                rivals = self.planar.rival_turns_deg(v, RIVAL_SHARE, 2.0 * self.cfg.refine_span_deg)
+                refined = refine_among(
+                    b_q, b_s, [voted, *rivals], self.cfg.refine_span_deg, self.cfg.refine_tol_deg
                 )
-            self._refined[v] = (max(n, 1), voted if refined is None else refined)
+            self._refined[v] = (max(n, 1), voted if refined is None else refined, voted)
         return self._refined[v][1]
 
     def _visit_matches(self, v: int) -> tuple[np.ndarray, np.ndarray]:

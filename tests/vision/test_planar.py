@@ -5,7 +5,14 @@ import math
 import numpy as np
 import pytest
 
-from vision.planar import PlanarAccumulator, agreeing, fit_counts, refine_turn, votes
+from vision.planar import (
+    PlanarAccumulator,
+    agreeing,
+    fit_counts,
+    refine_among,
+    refine_turn,
+    votes,
+)
 
 
 def _rz(deg: float) -> np.ndarray:
@@ -96,6 +103,51 @@ def test_refine_turn_beats_the_votes_where_near_features_have_parallax():
     refined = refine_turn(b_q, b_s, voted)
     assert abs(refined - true) < 0.2
     assert abs(refined - true) < abs(voted - true)
+
+
+def _loose(turn_deg, n, spread_deg, seed=5):
+    """Matches that agree with a pure turn only loosely (far features, each off by a few
+    degrees): each votes at every translation direction of the turns within the votes'
+    window, and fits no exact geometry."""
+    rng = np.random.default_rng(seed)
+    az, el = rng.uniform(0, 2 * math.pi, n), rng.uniform(-0.3, 0.3, n)
+    b_s = np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], 1)
+    b_q = _unit(b_s @ _rz(turn_deg) + rng.normal(0, math.radians(spread_deg), b_s.shape))
+    return b_q, b_s
+
+
+def test_a_rival_vote_peak_is_refined_too_and_the_better_fit_wins():
+    """Many loosely agreeing matches outvote the true turn's exact ones by far (the votes
+    put the turn 27 deg off on a thesis-like render of ZInD's room 10); the true turn is
+    a rival peak of the votes, and of the two refined turns it fits the most matches."""
+    true, wrong = 30.0, 57.0
+    b_q, b_s, _ = _scene(true, (1.6, 0.6), n=200, outliers=0.0, seed=4)
+    l_q, l_s = _loose(wrong, 150, 2.0)
+    b_q, b_s = np.vstack([b_q, l_q]), np.vstack([b_s, l_s])
+    acc = PlanarAccumulator(1, theta_window=0, phi_window=1)
+    tb, pb, mi = votes(b_q, b_s, 6.0)
+    acc.add(np.zeros(mi.size, np.int64), tb, pb, np.ones(mi.size, np.float32))
+    voted = acc.best_theta_deg(0)
+    assert abs(voted - wrong) < 4.0
+    rivals = acc.rival_turns_deg(0, share=0.25, apart_deg=20.0)
+    assert any(abs(r - true) < 10.0 for r in rivals), rivals  # within the refinement's span
+    alone = refine_turn(b_q, b_s, voted)
+    got = refine_among(b_q, b_s, [voted, *rivals])
+    assert abs(alone - true) > 15.0  # searching about the voted turn never sees it
+    assert abs(got - true) < 0.3
+
+
+def test_rivals_do_not_move_a_turn_the_votes_had_right():
+    """In a scene with one turn the votes' shoulders are rival peaks too (every match
+    fits some translation direction at any turn); refining them as well keeps the turn."""
+    b_q, b_s, _ = _scene(30.0, (1.6, 0.6), n=200, outliers=0.2, seed=4)
+    acc = PlanarAccumulator(1, theta_window=0, phi_window=1)
+    tb, pb, mi = votes(b_q, b_s, 6.0)
+    acc.add(np.zeros(mi.size, np.int64), tb, pb, np.ones(mi.size, np.float32))
+    voted = acc.best_theta_deg(0)
+    rivals = acc.rival_turns_deg(0, share=0.25, apart_deg=20.0)
+    assert rivals
+    assert refine_among(b_q, b_s, [voted, *rivals]) == refine_turn(b_q, b_s, voted)
 
 
 def test_refine_turn_without_matches_is_none():

@@ -76,6 +76,20 @@ def test_the_final_heading_is_refined_on_every_match(db, panos):
     v = scorer.best_visit()
     fresh = scorer.heading_estimate(refine=True, fresh=True)
     # a refinement from earlier frames, not due again for a long while
-    scorer._refined[v] = (10**9, (fresh - scorer.last_heading + 7.0) % 360.0)
+    voted = scorer.planar.best_theta_deg(v)
+    scorer._refined[v] = (10**9, (fresh - scorer.last_heading + 7.0) % 360.0, voted)
     assert scorer.heading_estimate(refine=True) == pytest.approx((fresh + 7.0) % 360.0)
     assert sweep.finish().heading_deg == pytest.approx(fresh, abs=1e-9)
+
+
+def test_a_heading_is_refined_again_once_its_votes_moved_to_another_turn(db, panos):
+    """The votes can move to another turn before the matches grow by a quarter: a
+    refinement of the turn they left is refined again, not kept."""
+    sweep = _sweep(db, "hnsw", panos["room2"], 41.0, 14)
+    scorer = sweep.scorer
+    v = scorer.best_visit()
+    now = scorer.heading_estimate(refine=True, fresh=True)
+    voted = scorer.planar.best_theta_deg(v)
+    # refined long ago from a voted turn 30 deg away, at a turn 40 deg away
+    scorer._refined[v] = (10**9, (voted + 40.0) % 360.0, (voted + 30.0) % 360.0)
+    assert scorer.heading_estimate(refine=True) == pytest.approx(now, abs=1e-9)
