@@ -221,6 +221,10 @@ def run(
                 finally:
                     rp.close()
                     stack.stop(name)
+    except Exception:
+        # robotd says only that no worker answered: say why, before the folder goes
+        _tell_exited(stack)
+        raise
     finally:
         stack.close()
     runs = []
@@ -249,6 +253,16 @@ def run(
         "runs": runs,
         "sweeps": rows["taught"] + rows["untaught"],
     }
+
+
+def _tell_exited(stack: Stack, lines: int = 20) -> None:
+    """The end of the log of every process of `stack` that has exited (a worker that
+    died at start: its log is in the run's temporary folder, gone once the run fails)."""
+    for name, proc in stack.procs.items():
+        if proc.poll() is not None:
+            tail = stack.log_text(name).splitlines()[-lines:]
+            console.print(f"[red]{name} exited with {proc.returncode}; its log ends:[/red]")
+            console.print("\n".join(tail), markup=False, highlight=False, soft_wrap=True)
 
 
 def _progress(kind: str, row: dict) -> None:

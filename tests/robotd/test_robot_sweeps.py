@@ -58,3 +58,27 @@ def test_a_spot_the_world_lacks_is_refused_by_name(tmp_path: Path) -> None:
         done.returncode,
         done.stderr.strip().splitlines()[-1].split(" (")[0],
     )
+
+
+def test_a_worker_that_died_is_told_with_the_end_of_its_log(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A worker that cannot open its database exits at start; robotd only says no worker
+    answered, so the bench prints the end of the worker's log (gone with its temporary
+    folder once the run fails)."""
+    from bench.robot_sweeps import _tell_exited
+    from robotd.stack import Stack, free_port, wait_for
+
+    db = tmp_path / "places.sqlite"
+    db.write_bytes(b"not a database at all")
+    stack = Stack(tmp_path / "stack")
+    try:
+        stack.worker(db, free_port())
+        proc = stack.procs["worker"]
+        wait_for(lambda: proc.poll() is not None, 30.0, "the worker to exit")
+        _tell_exited(stack)
+    finally:
+        stack.close()
+    out = capsys.readouterr().out
+    assert f"worker exited with {proc.returncode}" in out
+    assert "not a usable keypoint database" in out
