@@ -288,8 +288,8 @@ def refine_among(
     loosely with it (a pure turn within the votes' 6 deg window counts at every
     translation direction). On a thesis-like render of ZInD's room 10 the votes put the
     turn 27 deg off (2,840 votes against 1,472 at the true turn) and the refinement,
-    searching 10 deg about it, never saw the true turn, which the exact two-view geometry
-    fits best (470 matches against fewer at the voted one)."""
+    searching 10 deg about it, never saw the true turn, the one the exact two-view
+    geometry fits best of all turns round the circle (470 matches)."""
     best: tuple[int, float] | None = None
     for t in turns_deg:
         refined = refine_turn(b_q, b_s, t, span_deg, tol_deg)

@@ -32,8 +32,10 @@ from vision.match import unit_descriptors
 BINS = 360  # one-degree offset bins
 REFINE_GROWTH = 1.25  # the heading is refined again once a visit's matches grew this much
 REVOTED_DEG = 2.0  # ... or once its voted turn moved by more than a turn bin
-# other vote peaks with this share of the best's votes are refined too (vision.planar.refine_among)
+# other vote peaks with this share of the best's votes are refined too, at most RIVAL_MOST
+# of them (vision.planar.refine_among)
 RIVAL_SHARE = 0.25
+RIVAL_MOST = 2
 
 
 def bearings(xy: np.ndarray, heading_deg: np.ndarray, size: np.ndarray, hfov_deg: float):  # type: ignore[no-untyped-def]
@@ -269,7 +271,8 @@ class VoteScorer:
             # over a narrower view (a sweep's first frames) a turn and a sideways
             # translation fit about equally well: the votes' turn is steadier there
             if _azimuth_span_deg(b_q) >= self.cfg.refine_min_view_deg:
-                rivals = self.planar.rival_turns_deg(v, RIVAL_SHARE, 2.0 * self.cfg.refine_span_deg)
+                apart = 2.0 * self.cfg.refine_span_deg  # rivals' searches do not overlap
+                rivals = self.planar.rival_turns_deg(v, RIVAL_SHARE, apart, RIVAL_MOST)
                 refined = refine_among(
                     b_q, b_s, [voted, *rivals], self.cfg.refine_span_deg, self.cfg.refine_tol_deg
                 )
