@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sqlite3
 import sys
 from pathlib import Path
 
@@ -151,11 +152,18 @@ def _remove(args: argparse.Namespace) -> int:
     with KeypointDB(args.db, create=False) as db:
         gone = db.remove(args.names)
         left = db.stats()
-    print(
-        f"removed {len(gone)} visits from {args.db}: {', '.join(f'{p}/{v}' for p, v in gone)};"
-        f" {left.visits} visits of {left.places} places left (workers reload at their next"
-        " sweep)"
-    )
+        print(
+            f"removed {len(gone)} visits from {args.db}: "
+            f"{', '.join(f'{p}/{v}' for p, v in gone)}; {left.visits} visits of {left.places}"
+            " places left (workers reload at their next sweep)"
+        )
+        # the removal is committed: a file that cannot be compacted now only stays as large
+        try:
+            before, after = db.compact()
+        except sqlite3.OperationalError as err:
+            print(f"{args.db} not compacted ({err}): its freed pages are reused by later learns")
+        else:
+            print(f"{args.db}: {before / 1e6:.1f} -> {after / 1e6:.1f} MB on disk")
     return 0
 
 

@@ -544,6 +544,21 @@ class KeypointDB:
             c.execute("DELETE FROM places WHERE id NOT IN (SELECT place_id FROM visits)")
         return gone
 
+    def compact(self) -> tuple[int, int]:
+        """Give the pages freed by removals back to the file system (VACUUM, then the
+        write-ahead log checkpointed and truncated); a worker serving the file keeps
+        reading it meanwhile. Returns the bytes on disk (file and log) before and after.
+        Raises sqlite3.OperationalError where another process holds the file busy for
+        longer than the connection's timeout."""
+        before = self._bytes_on_disk()
+        self._conn.execute("VACUUM")
+        self._conn.execute("PRAGMA wal_checkpoint(TRUNCATE)")
+        return before, self._bytes_on_disk()
+
+    def _bytes_on_disk(self) -> int:
+        files = (self.path, self.path.with_name(self.path.name + "-wal"))
+        return sum(f.stat().st_size for f in files if f.exists())
+
     def extract_config(self) -> ExtractConfig | None:
         row = self._conn.execute("SELECT value FROM meta WHERE key='extract_config'").fetchone()
         return None if row is None else ExtractConfig.model_validate_json(row[0])

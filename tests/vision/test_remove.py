@@ -63,6 +63,26 @@ def test_the_command_line_removes_and_says_what_is_left(db, capsys):
     assert "no 'room9' in" in capsys.readouterr().err
 
 
+def test_the_file_gives_back_what_a_removal_freed(db):
+    """After a removal the file is compacted: the bytes on disk fall by about the share of
+    the visits removed, and what is left still loads."""
+    full = db.path.stat().st_size + db.path.with_name(db.path.name + "-wal").stat().st_size
+    db.remove(["room0", "room1"])
+    before, after = db.compact()
+    assert before >= full  # the deletions went to the write-ahead log first
+    assert after < 0.5 * full  # 1 of 4 visits left
+    assert not db.path.with_name(db.path.name + "-wal").stat().st_size  # log truncated
+    assert ["room2"] == Localiser(db, preset("default")).model.places
+
+
+def test_the_command_line_says_how_large_the_file_is_after(db, capsys):
+    assert 0 == offload(["db", "remove", "room0", "--db", str(db.path)])
+    line = capsys.readouterr().out.splitlines()[-1]
+    assert line.startswith(f"{db.path}: ") and line.endswith(" MB on disk")
+    before, after = (float(x) for x in line.split(": ")[1].split(" MB")[0].split(" -> "))
+    assert after < before
+
+
 def test_a_visit_taught_again_is_refused_with_how_to_remove_it(db, panos):
     with pytest.raises(DatabaseError, match=r"`offload db remove room1/A` first"):
         db.add_visit("room1", "A", sweep_frames(panos["room1"]))
