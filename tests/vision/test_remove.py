@@ -1,5 +1,6 @@
 """offload db remove: visits and whole places out of the database, in one transaction."""
 
+import shutil
 import sqlite3
 
 import pytest
@@ -13,13 +14,22 @@ from vision.session import Localiser
 from .conftest import sweep_frames, visit_of
 
 
+@pytest.fixture(scope="module")
+def built(tmp_path_factory, panos):
+    """The database every test starts from, built once (a learn extracts 36 frames)."""
+    path = tmp_path_factory.mktemp("remove") / "k.sqlite"
+    with KeypointDB(path) as kdb:
+        for place, pano in panos.items():
+            kdb.add_visit(place, "A", sweep_frames(pano))
+        kdb.add_visit("room0", "B", sweep_frames(visit_of(panos["room0"], 37.0, seed=1)))
+        kdb.set_area("open", ["room1", "room2"])
+    return path  # closed: its write-ahead log is in the file
+
+
 @pytest.fixture
-def db(tmp_path, panos):
-    kdb = KeypointDB(tmp_path / "k.sqlite")
-    for place, pano in panos.items():
-        kdb.add_visit(place, "A", sweep_frames(pano))
-    kdb.add_visit("room0", "B", sweep_frames(visit_of(panos["room0"], 37.0, seed=1)))
-    kdb.set_area("open", ["room1", "room2"])
+def db(tmp_path, built):
+    shutil.copyfile(built, tmp_path / "k.sqlite")
+    kdb = KeypointDB(tmp_path / "k.sqlite", create=False)
     yield kdb
     kdb.close()
 
