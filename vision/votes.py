@@ -104,7 +104,7 @@ class VoteScorer:
             self.planar = PlanarAccumulator(n_v, theta_window=0, phi_window=1)
             self.rays_s = _stored(model, "rays", self.cfg.hfov_deg)
             # every frame's matches (visit, query ray, stored ray): the heading is refined
-            # on the best visit's (vision.planar.refine_turn)
+            # on the best visit's (vision.planar.refine_among: the voted turn and its rivals)
             self.matches: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
             # visit: (matches, refined turn, the voted turn it was refined from)
             self._refined: dict[int, tuple[int, float, float]] = {}
