@@ -25,8 +25,9 @@ bench-thesis: $(STAMP)
 	$(BIN)/python -m bench.run --thesis
 
 lint: $(STAMP)
-	$(BIN)/pip install --quiet ruff
+	$(BIN)/pip install --quiet -e '.[dev]'
 	$(BIN)/ruff check .
+	$(BIN)/mypy
 
 clean:
 	rm -rf $(VENV) build *.egg-info

@@ -31,8 +31,9 @@ import subprocess
 import sys
 import time
 from collections.abc import Callable
+from functools import partial
 from pathlib import Path
-from typing import TypeVar
+from typing import Literal, TypeVar
 
 from rich.console import Console
 
@@ -68,7 +69,9 @@ class Phases:
         return out
 
 
-def dataset(phases: Phases, world_dir: Path | str, name: str, mode: str) -> Path:
+def dataset(
+    phases: Phases, world_dir: Path | str, name: str, mode: Literal["real", "thesis"]
+) -> Path:
     """Render (once) the world into a dataset folder under bench/cache (`name` keys it)."""
     out = CACHE / f"{name}-{mode}-{SIZE[0]}x{SIZE[1]}"
     if not (out / "dataset.json").exists():
@@ -173,7 +176,7 @@ def main(argv: list[str] | None = None) -> int:
             "bench.robot_sweeps",
         )
         for module in modules:
-            done = phases.run(module, lambda m=module: subprocess.run([sys.executable, "-m", m]))
+            done = phases.run(module, partial(subprocess.run, [sys.executable, "-m", module]))
             if done.returncode:
                 failed[module] = f"exited {done.returncode} (its output above)"
     total = round(time.perf_counter() - started, 1)

@@ -26,6 +26,7 @@ import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import cast
 
 import structlog
 import zmq
@@ -33,7 +34,18 @@ from pydantic import ValidationError
 
 from offload import keys
 from offload.codec import WireError, decode, pack
-from offload.protocol import DecisionMsg, End, Error, Final, Frame, Hello, Mode, Stored, Welcome
+from offload.protocol import (
+    DecisionMsg,
+    Encoding,
+    End,
+    Error,
+    Final,
+    Frame,
+    Hello,
+    Mode,
+    Stored,
+    Welcome,
+)
 from offload.spool import Spool
 from robotd.errors import ConfigError, OffloadError, ProtocolError, WorkerUnavailableError
 
@@ -162,9 +174,10 @@ class OffloadClient:
                 if odometry is None
                 else (float(odometry[0]), float(odometry[1]), float(odometry[2])),
                 capture_time=time.time() if capture_time is None else capture_time,
-                encoding=encoding,
+                # Frame validates it: a bad encoding is a ValidationError, raised below.
+                encoding=cast(Encoding, encoding),
                 width=width,
-                height=height,  # type: ignore[arg-type]
+                height=height,
                 nbytes=len(jpeg_bytes),
             )
         except ValidationError as err:

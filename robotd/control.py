@@ -21,11 +21,14 @@ import queue
 import socket
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, MutableMapping
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeAlias
 
 from robotd.errors import ConfigError, JobError, RobotdError
+
+# structlog.typing.EventDict, spelt out: robotctl must not import structlog (see _log)
+EventDict: TypeAlias = MutableMapping[str, Any]
 
 MAX_LINE = 64 * 1024
 MAX_CONNECTIONS = 32  # robotctl needs two per command; more means something is leaking
@@ -83,10 +86,10 @@ class EventBus:
         return items[-limit:]
 
 
-def bus_log_processor(bus: EventBus) -> Callable[[Any, str, dict[str, Any]], dict[str, Any]]:
+def bus_log_processor(bus: EventBus) -> Callable[[Any, str, EventDict], EventDict]:
     """A structlog processor copying each log line to the bus (for `robotctl logs`)."""
 
-    def proc(_logger: Any, _name: str, event_dict: dict[str, Any]) -> dict[str, Any]:
+    def proc(_logger: Any, _name: str, event_dict: EventDict) -> EventDict:
         fields = {k: _jsonable(v) for k, v in event_dict.items() if k != "event"}
         bus.publish("log", message=str(event_dict.get("event", "")), **fields)
         return event_dict

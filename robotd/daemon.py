@@ -104,7 +104,7 @@ class Daemon:
         # A client that gave up keeps counting its failures; start the next try afresh
         # (the spool is on disk, so nothing is lost with the old client).
         with contextlib.suppress(Exception):
-            self.link.close()  # type: ignore[attr-defined]
+            self.link.close()
         self.link = self._make_link()
         self.executor.link = self.link
 
@@ -119,7 +119,7 @@ class Daemon:
     def close(self) -> None:
         for dev in (self.base, self.camera, self.link):
             with contextlib.suppress(Exception):
-                dev.close()  # type: ignore[attr-defined]
+                dev.close()
 
     # --- the loop -------------------------------------------------------------------
     def run(self, heartbeat: Callable[..., None] = lambda grace_s=0.0: None) -> None:

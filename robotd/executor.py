@@ -69,6 +69,11 @@ class OffloadLink(Protocol):
 
     def resume(self, sweep_id: str) -> Any: ...
 
+    # The daemon's: give up a failed sweep, and drop a client before making a new one.
+    def abandon(self, sweep_id: str) -> Any: ...
+
+    def close(self) -> Any: ...
+
 
 def wrap_deg(a: float) -> float:
     """`a` wrapped to [-180, 180)."""

@@ -19,7 +19,10 @@ from robotd.stack import Stack
 
 def settings_for(stack: Stack, name: str, endpoint: str, **sections: dict[str, Any]) -> Settings:
     """robotd's settings for the sim base and camera and the worker at `endpoint`."""
-    cfg = stack.robotd_config(name, "sim://", "sim://?robot=sim", endpoint, **sections)
+    # insecure given (its default) so that no section can be taken for it
+    cfg = stack.robotd_config(
+        name, "sim://", "sim://?robot=sim", endpoint, insecure=False, **sections
+    )
     return load_settings(cfg)
 
 

@@ -11,12 +11,13 @@ Times are seconds from an injectable clock (``time.time`` by default).
 
 from __future__ import annotations
 
+import builtins
 import json
 import sqlite3
 import threading
 import time
 import uuid
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -162,6 +163,7 @@ class JobStore:
         """The newest `limit` jobs, newest first, optionally only in `states`."""
 
         def fn(db: sqlite3.Connection) -> list[Job]:
+            rows: Iterable[sqlite3.Row]
             if states:
                 marks = ",".join("?" * len(states))
                 rows = db.execute(
@@ -174,7 +176,8 @@ class JobStore:
 
         return self._tx(fn)  # type: ignore[no-any-return]
 
-    def recover(self, on_interrupted: str = "resume") -> list[Job]:
+    # `builtins.list`: in the class body after `def list`, a bare `list` names that method.
+    def recover(self, on_interrupted: str = "resume") -> builtins.list[Job]:
         """At start-up: every job left `running` by a crash becomes `interrupted`; with
         on_interrupted == "fail" it is then failed with the reason. Returns those jobs."""
 
@@ -276,7 +279,7 @@ class JobStore:
 
         return self._tx(fn)  # type: ignore[no-any-return]
 
-    def cancel_all_waiting(self, reason: str) -> list[int]:
+    def cancel_all_waiting(self, reason: str) -> builtins.list[int]:
         """Cancel every queued or interrupted job (a stop means: nothing moves next)."""
 
         def fn(db: sqlite3.Connection) -> list[int]:

@@ -184,7 +184,7 @@ def load_settings(config: str | os.PathLike[str] | None = None, **overrides: Any
     absent), the environment and `overrides`. Raises ConfigError naming the bad key."""
     _check_env_keys()
     explicit = config is not None
-    path = Path(config) if explicit else DEFAULT_CONFIG
+    path = Path(config) if config is not None else DEFAULT_CONFIG
     if explicit and not path.is_file():
         raise ConfigError(f"config file {path} does not exist")
     toml_file = path if path.is_file() else None

@@ -319,6 +319,7 @@ class KeypointDB:
             "INSERT INTO visits(place_id, name, created_at) VALUES (?, ?, ?)",
             (place_id, pv.visit, time.time()),
         ).lastrowid
+        assert visit_id is not None  # a successful INSERT sets it
         total = kept = 0
         for h, data, f, keep in zip(pv.headings, pv.frames, pv.features, pv.keep, strict=True):
             set_id = c.execute(
@@ -574,7 +575,7 @@ class KeypointDB:
             " ORDER BY p.name, v.name, s.heading_deg"
         ).fetchall()
         measured = {} if hfov_deg is None else self._measured(hfov_deg)
-        out = []
+        out: list[SetRecord] = []
         # the rows of a visit are consecutive, in heading order like its stored headings
         for visit_id, group in groupby(rows, key=lambda r: r[9]):
             visit = list(group)

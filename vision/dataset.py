@@ -15,6 +15,7 @@ import shutil
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TypedDict
 
 from robotd.errors import DatasetError
 
@@ -23,13 +24,34 @@ FRAME_RE = re.compile(r"^(\d{1,3})\.(jpg|jpeg|png)$", re.IGNORECASE)
 EXTRA_FILES = {"truth.json"}
 
 
+class Truth(TypedDict, total=False):
+    """A visit's truth.json, as the renderer writes it (docs/world.md); not validated."""
+
+    place: str
+    visit: str
+    mode: str
+    source_panorama: str
+    frame: str
+    x_m: float
+    y_m: float
+    world_x_m: float
+    world_y_m: float
+    level: str
+    start_heading_deg: float
+    headings_deg: list[float]
+    pitch_deg: float
+    roll_deg: float
+    parallax: bool
+    env_change: bool
+
+
 @dataclass(frozen=True)
 class VisitDir:
     place: str
     visit: str
     path: Path
     frames: tuple[tuple[int, Path], ...]  # (heading_deg, file), sorted by heading
-    truth: dict[str, object] = field(default_factory=dict)
+    truth: Truth = field(default_factory=Truth)
 
     def load(self) -> list[tuple[float, bytes]]:
         return [(float(h), p.read_bytes()) for h, p in self.frames]
@@ -69,7 +91,7 @@ def _check_name(path: Path, what: str) -> None:
 
 def _scan_visit(place: str, visit_dir: Path, expected: set[int]) -> VisitDir:
     frames: dict[int, Path] = {}
-    truth: dict[str, object] = {}
+    truth: Truth = {}
     for f in sorted(visit_dir.iterdir()):
         if f.name in EXTRA_FILES:
             try:

@@ -91,7 +91,7 @@ def decide(
     best = order[0] if order and ratio is not None else None
     area = (areas or {}).get(best) if best is not None else None
     area_ratio = None
-    if area is not None and scores[best] > 0:
+    if area is not None and best is not None and scores[best] > 0:
         outside = [s for p, s in scores.items() if (areas or {}).get(p) != area]
         area_ratio = max(outside, default=0.0) / scores[best]
     asks = rule.min_agreement > 0 or rule.min_view_deg > 0
@@ -106,6 +106,7 @@ def decide(
             and scores[best] >= rule.min_best_score
         )
         if ok and asks:
+            assert r is not None  # ok says so
             if not asked:
                 asked.append(evidence() if evidence is not None else None)
             ok = _holds(rule, asked[0], r)
@@ -114,8 +115,8 @@ def decide(
     place_holds = holds(ratio)
     area_holds = area is not None and (place_holds or holds(area_ratio))
     p = previous
-    held = _streak(place_holds, best, p and p.best_place, p.held_frames if p else 0)
-    area_held = _streak(area_holds, area, p and p.area, p.area_held_frames if p else 0)
+    held = _streak(place_holds, best, p.best_place if p else None, p.held_frames if p else 0)
+    area_held = _streak(area_holds, area, p.area if p else None, p.area_held_frames if p else 0)
     safe = place_holds and held >= rule.hold_frames
     area_safe = area is not None and (safe or (area_holds and area_held >= rule.hold_frames))
     e = asked[0] if asked else None

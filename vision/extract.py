@@ -35,7 +35,7 @@ class Features:
 
 @lru_cache(maxsize=8)
 def _sift(cfg: ExtractConfig) -> cv2.SIFT:
-    return cv2.SIFT_create(
+    return cv2.SIFT.create(
         nfeatures=cfg.n_features,
         nOctaveLayers=cfg.n_octave_layers,
         contrastThreshold=cfg.contrast_threshold,
@@ -99,7 +99,7 @@ def _detect(
 def _describe(
     gray: np.ndarray,
     scale: float,
-    kps: tuple[cv2.KeyPoint, ...],
+    kps: Sequence[cv2.KeyPoint],
     cfg: ExtractConfig,
     shape: tuple[int, ...],
 ) -> Features:

@@ -137,7 +137,10 @@ class PlanarAccumulator:
             a = self.acc[stale] + self.turn[stale, :, None]
             for axis, w in ((1, self.tw), (2, self.pw)):
                 if w:
-                    a = sum(np.roll(a, k, axis=axis) for k in range(-w, w + 1))
+                    rolled = [np.roll(a, k, axis=axis) for k in range(-w, w + 1)]
+                    a = rolled[0]
+                    for r in rolled[1:]:
+                        a = a + r
             self._windowed[stale] = a
             self._best[stale] = a.reshape(stale.size, -1).max(axis=1)
             self._stale[stale] = False

@@ -81,7 +81,8 @@ def build_model(
     visit_names = sorted({(r.place, r.visit) for r in records})
     vindex = {v: i for i, v in enumerate(visit_names)}
     pindex = {p: i for i, p in enumerate(places)}
-    descs, xys, kp_set, set_visit, set_heading, set_k, set_size = [], [], [], [], [], [], []
+    descs, xys, kp_set, set_heading, set_k, set_size = [], [], [], [], [], []
+    set_visit: list[int] = []
     sources = []
     base = 0
     visit_rows = np.zeros((len(visit_names), 2), np.int64)

@@ -80,10 +80,16 @@ def _closing_step(turned_deg: float) -> float | None:
 class Frame(Protocol):
     """What a turn is measured from: a query's Features or a stored SetRecord."""
 
-    keypoints: np.ndarray
-    descriptors: np.ndarray
-    width: int
-    height: int
+    # Read-only properties: both are frozen dataclasses, which plain attributes here
+    # (settable protocol members) would not match.
+    @property
+    def keypoints(self) -> np.ndarray: ...
+    @property
+    def descriptors(self) -> np.ndarray: ...
+    @property
+    def width(self) -> int: ...
+    @property
+    def height(self) -> int: ...
 
 
 def measured_turn(

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import math
 import time
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -28,6 +29,9 @@ from vision.extract import Features
 from vision.heading import wrap180
 from vision.hnsw import row_index
 from vision.match import unit_descriptors
+
+if TYPE_CHECKING:
+    from vision.planar import PlanarAccumulator
 
 BINS = 360  # one-degree offset bins
 REFINE_GROWTH = 1.25  # the heading is refined again once a visit's matches grew this much
@@ -97,7 +101,7 @@ class VoteScorer:
         vp = model.visit_place
         self.place_first_visit = np.nonzero(np.r_[True, vp[1:] != vp[:-1]])[0] if vp.size else vp
         self.window = round(self.cfg.offset_window_deg)
-        self.planar = None
+        self.planar: PlanarAccumulator | None = None
         if self.cfg.geometry == "planar":
             from vision.planar import PlanarAccumulator
 
@@ -149,6 +153,7 @@ class VoteScorer:
         product: beyond the k neighbours every product is at most that, so as the best of
         another place it can only make the ratio test stricter."""
         m, k = self.model, self.cfg.neighbours
+        assert self.index is not None  # add calls this only with an index
         sims, ids = self.index.index.search(q, k)
         n, n_v = q.shape[0], len(m.visit_names)
         valid = ids >= 0
@@ -243,6 +248,7 @@ class VoteScorer:
         )
         b_s = self.rays_s[j]
         tb, pb, mi = votes(b_q, b_s, self.cfg.offset_window_deg)
+        assert self.planar is not None  # add calls this only for the planar geometry
         self.planar.add(vi[mi], tb, pb, np.ones(mi.size, np.float32))
         self.matches.append((vi, b_q, b_s))
 
@@ -255,6 +261,7 @@ class VoteScorer:
         headings corrected by it)."""
         n = int(sum(np.count_nonzero(vi == v) for vi, _, _ in self.matches))
         last = self._refined.get(v)
+        assert self.planar is not None  # only the planar geometry refines
         voted = self.planar.best_theta_deg(v)
         # the votes can move to another turn before the matches grow (ZInD's room 06
         # pano_11: 151 -> 57 deg in one frame), and a refinement of the old one is no

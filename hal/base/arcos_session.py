@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import time
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import serial
 import structlog
@@ -22,18 +22,42 @@ from hal.arcos.sip import SIP_TYPES
 from robotd.errors import DeviceBusyError, DeviceNotFoundError, HalError, HalTimeoutError
 
 if TYPE_CHECKING:
-    from hal.base.arcos import ArcosBase as _Self
-else:
-    _Self = object
+    import threading
+
+    from hal.arcos import Packetizer, Sip
+    from hal.arcos.sip import Identity
+    from hal.arcos.url import ArcosUrl
+    from hal.base import BaseInfo
 
 log = structlog.get_logger("hal.base.arcos")
 
 
-class ArcosSession(_Self):
+class ArcosSession:
     """Session set-up for ArcosBase (uses its port, packetizer and state)."""
 
+    if TYPE_CHECKING:
+        # What this mixin uses of ArcosBase, declared here: naming ArcosBase as the base
+        # for type checking would make the two classes a cycle mypy cannot resolve.
+        cfg: ArcosUrl
+        _port: serial.SerialBase | None
+        _cond: threading.Condition
+        _pk: Packetizer
+        _last_sip: Sip | None
+        _last_sip_at: float
+        _odo: OdometryIntegrator | None
+        _pulse_s: float
+        identity: Identity | None
+        config: ArcosConfig | None
+        baud: int | None
+        sessions_closed: int
+
+        def _close_port(self) -> None: ...
+        def _dispatch(self, payload: bytes) -> None: ...
+        def _info(self) -> BaseInfo: ...
+        def _write(self, cmd: int, arg: int | None = None) -> None: ...
+
     def _open_port(self, baud: int) -> serial.SerialBase:
-        kw: dict[str, object] = {"baudrate": baud, "timeout": 0.02, "write_timeout": 1.0}
+        kw: dict[str, Any] = {"baudrate": baud, "timeout": 0.02, "write_timeout": 1.0}
         if not self.cfg.tcp:
             kw["exclusive"] = True
         try:
@@ -78,7 +102,8 @@ class ArcosSession(_Self):
             self._port = port
             tried.append(baud)
             with contextlib.suppress(serial.SerialException):
-                port.reset_input_buffer()
+                # Every port class serial_for_url returns has it; the stubs' SerialBase not.
+                port.reset_input_buffer()  # type: ignore[attr-defined]
             # Scanning rates, two silent SYNC0s mean "not this rate"; at one known rate we
             # keep trying longer, since on a noisy line a reply can be lost.
             tries = 2 if len(self._candidate_bauds()) > 1 else 6

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import threading
 import time
+from typing import TypedDict
 from urllib.parse import parse_qsl, urlsplit
 
 from hal import sim_pose
@@ -36,7 +37,25 @@ STEP_S = 0.005  # integration step (simulated seconds)
 POSE_FILE_PERIOD_S = 0.05
 
 
-def parse_sim_url(url: str) -> dict[str, object]:
+class SimOptions(TypedDict):
+    """The options of a sim:// URL, parsed (see the module docstring)."""
+
+    world: str
+    place: str
+    robot: str
+    pose_file: str
+    x: float
+    y: float
+    heading: float
+    speed: float
+    rot_vel: float
+    rot_accel: float
+    rot_sd_deg: float
+    rot_bias_deg: float
+    seed: int
+
+
+def parse_sim_url(url: str) -> SimOptions:
     """Options of a sim:// URL, typed. Raises UrlError listing the valid options."""
     parts = urlsplit(url)
     if parts.scheme != "sim":
@@ -48,17 +67,29 @@ def parse_sim_url(url: str) -> dict[str, object]:
             f"unknown option(s) {unknown} in {url!r}; valid options: {', '.join(_DEFAULTS)}"
         )
     raw = {**_DEFAULTS, **given}
-    out: dict[str, object] = {k: raw[k] for k in ("world", "place", "robot", "pose_file")}
     try:
-        for k in _FLOATS:
-            out[k] = float(raw[k])
-        out["seed"] = int(raw["seed"])
+        floats = {k: float(raw[k]) for k in _FLOATS}
+        seed = int(raw["seed"])
     except ValueError as err:
         raise UrlError(f"bad number in {url!r}: {err}") from None
     for k in ("speed", "rot_vel", "rot_accel"):
-        if not float(out[k]) > 0:  # type: ignore[arg-type]
-            raise UrlError(f"option {k} in {url!r} must be > 0, got {out[k]}")
-    return out
+        if not floats[k] > 0:
+            raise UrlError(f"option {k} in {url!r} must be > 0, got {floats[k]}")
+    return SimOptions(
+        world=raw["world"],
+        place=raw["place"],
+        robot=raw["robot"],
+        pose_file=raw["pose_file"],
+        x=floats["x"],
+        y=floats["y"],
+        heading=floats["heading"],
+        speed=floats["speed"],
+        rot_vel=floats["rot_vel"],
+        rot_accel=floats["rot_accel"],
+        rot_sd_deg=floats["rot_sd_deg"],
+        rot_bias_deg=floats["rot_bias_deg"],
+        seed=seed,
+    )
 
 
 class SimBase(Base):
@@ -72,13 +103,13 @@ class SimBase(Base):
         self.model = DiffDriveModel(
             MotionLimits(
                 rot_vel_max_deg_s=o["rot_vel"],
-                rot_accel_deg_s2=o["rot_accel"],  # type: ignore[arg-type]
+                rot_accel_deg_s2=o["rot_accel"],
                 rot_decel_deg_s2=o["rot_accel"],
-            ),  # type: ignore[arg-type]
-            ErrorModel(o["rot_sd_deg"], o["rot_bias_deg"], o["seed"]),  # type: ignore[arg-type]
-            true_heading_deg=o["heading"],  # type: ignore[arg-type]
+            ),
+            ErrorModel(o["rot_sd_deg"], o["rot_bias_deg"], o["seed"]),
+            true_heading_deg=o["heading"],
         )
-        self._speed = float(o["speed"])  # type: ignore[arg-type]
+        self._speed = float(o["speed"])
         self._t_last = time.monotonic()
         self._connected = False
         self.motors_enabled = False
@@ -112,10 +143,10 @@ class SimBase(Base):
         return sim_pose.TruePose(
             str(o["world"]),
             str(o["place"]),
-            float(o["x"]) + m.true_x_mm / 1000.0,  # type: ignore[arg-type]
+            float(o["x"]) + m.true_x_mm / 1000.0,
             float(o["y"]) + m.true_y_mm / 1000.0,
             wrap_deg(m.true_heading_deg),
-            m.moving,  # type: ignore[arg-type]
+            m.moving,
         )
 
     def inject_fault(self, kind: str) -> None:

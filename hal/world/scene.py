@@ -107,7 +107,8 @@ def render_panorama(
     rays = equirect_rays(width * ss, width * ss // 2, yaw_deg)
     hits = cast(position, rays, room.polygon, room.ceiling_height_m)
     pts = np.asarray(position) + rays * hits.t[..., None]
-    out = np.zeros((*hits.t.shape, 3), dtype=np.uint8)
+    # np.ndarray, not the uint8 zeros' narrower type: cv2.resize below returns a plain array.
+    out: np.ndarray = np.zeros((*hits.t.shape, 3), dtype=np.uint8)
     poly = np.asarray(room.polygon, dtype=np.float64)
     for i in range(len(poly)):
         mask = hits.surface == i
