@@ -51,4 +51,4 @@ def load_backend(kind: str, url: str, backends: dict[str, str], examples: str) -
         backend = getattr(importlib.import_module(module), cls)
     except ImportError as err:
         raise HalError(f"{kind} backend {scheme!r} is not available: {err}") from err
-    return backend(url)  # type: ignore[no-any-return]
+    return backend(url)

@@ -9,7 +9,7 @@ from pathlib import Path
 from vision.config import SPEC_HELP
 
 
-def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def register(sub: argparse._SubParsersAction) -> None:
     b = sub.add_parser("bench", help="run the benchmark on a dataset folder")
     b.add_argument("dataset", type=Path)
     b.add_argument(

@@ -12,7 +12,7 @@ from pathlib import Path
 from robotd.errors import ConfigError
 
 
-def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def register(sub: argparse._SubParsersAction) -> None:
     """Add the `dataset` and `world` command groups to `sub`."""
     ds = sub.add_parser("dataset", help="render sweep datasets from a world")
     ds_sub = ds.add_subparsers(dest="dataset_command", required=True, metavar="COMMAND")

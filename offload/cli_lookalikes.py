@@ -12,7 +12,7 @@ from pathlib import Path
 from vision.config import SPEC_HELP
 
 
-def add_parser(dsub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def add_parser(dsub: argparse._SubParsersAction) -> None:
     la = dsub.add_parser(
         "lookalikes",
         help="localise every stored visit against the others: which places a robot would be "

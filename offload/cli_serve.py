@@ -21,7 +21,7 @@ from robotd.errors import ConfigError
 from vision.config import SPEC_HELP
 
 
-def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def register(sub: argparse._SubParsersAction) -> None:
     """Add serve, pool and keys to `sub`."""
     p = sub.add_parser("serve", help="run an offload worker (SIFT, matching, scoring)")
     where = p.add_mutually_exclusive_group(required=True)

@@ -294,7 +294,7 @@ class ControlClient:
             if len(self._buf) > 16 * MAX_LINE and b"\n" not in self._buf:
                 raise ConnectionError("robotd sent an over-long line")
         line, self._buf = self._buf.split(b"\n", 1)
-        return json.loads(line)  # type: ignore[no-any-return]
+        return json.loads(line)
 
     def subscribe(self) -> None:
         """Turn this connection into an event stream (events are queued from now on)."""

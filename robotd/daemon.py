@@ -221,7 +221,7 @@ class Daemon:
                 f"unknown command {cmd!r}: expected status, sweep, rotate, stop, jobs, job, "
                 "cancel, logs, subscribe"
             )
-        return fn(req)  # type: ignore[no-any-return]
+        return fn(req)
 
     def _cmd_stop(self, req: dict[str, Any]) -> dict[str, Any]:
         t0 = time.monotonic()

@@ -87,7 +87,7 @@ def as_dict(obj: Any) -> dict[str, Any]:
     if isinstance(obj, dict):
         return obj
     if hasattr(obj, "model_dump"):
-        return obj.model_dump(mode="json")  # type: ignore[no-any-return]
+        return obj.model_dump(mode="json")
     if hasattr(obj, "__dataclass_fields__"):
         import dataclasses
 

@@ -153,11 +153,11 @@ class JobStore:
             )
             return self._get(db, int(cur.lastrowid or 0))
 
-        return self._tx(fn)  # type: ignore[no-any-return]
+        return self._tx(fn)
 
     def get(self, job_id: int) -> Job:
         """The job `job_id`. Raises JobError when there is none."""
-        return self._tx(lambda db: self._get(db, job_id))  # type: ignore[no-any-return]
+        return self._tx(lambda db: self._get(db, job_id))
 
     def list(self, limit: int = 50, states: tuple[str, ...] | None = None) -> list[Job]:
         """The newest `limit` jobs, newest first, optionally only in `states`."""
@@ -174,7 +174,7 @@ class JobStore:
                 rows = db.execute("SELECT * FROM jobs ORDER BY id DESC LIMIT ?", (limit,))
             return [_row_to_job(r) for r in rows]
 
-        return self._tx(fn)  # type: ignore[no-any-return]
+        return self._tx(fn)
 
     # `builtins.list`: in the class body after `def list`, a bare `list` names that method.
     def recover(self, on_interrupted: str = "resume") -> builtins.list[Job]:
@@ -203,7 +203,7 @@ class JobStore:
                     )
             return [self._get(db, i) for i in ids]
 
-        return self._tx(fn)  # type: ignore[no-any-return]
+        return self._tx(fn)
 
     def claim_next(self) -> Job | None:
         """Mark the next job running and return it: interrupted jobs first (they resume),
@@ -225,7 +225,7 @@ class JobStore:
             )
             return self._get(db, row["id"])
 
-        return self._tx(fn)  # type: ignore[no-any-return]
+        return self._tx(fn)
 
     def set_progress(self, job_id: int, progress: dict[str, Any]) -> None:
         """Replace the job's durable progress (committed before the call returns)."""
@@ -263,7 +263,7 @@ class JobStore:
             self._prune(db)
             return self._get(db, job_id)
 
-        return self._tx(fn)  # type: ignore[no-any-return]
+        return self._tx(fn)
 
     def interrupt(self, job_id: int, reason: str | None = None) -> Job:
         """Mark a running job interrupted (robotd is shutting down, or the worker is away);
@@ -277,7 +277,7 @@ class JobStore:
             )
             return self._get(db, job_id)
 
-        return self._tx(fn)  # type: ignore[no-any-return]
+        return self._tx(fn)
 
     def cancel_all_waiting(self, reason: str) -> builtins.list[int]:
         """Cancel every queued or interrupted job (a stop means: nothing moves next)."""
@@ -296,7 +296,7 @@ class JobStore:
             )
             return ids
 
-        return self._tx(fn)  # type: ignore[no-any-return]
+        return self._tx(fn)
 
     def cancel(self, job_id: int) -> Job:
         """Cancel a queued or interrupted job at once; a running one is asked to stop (the
@@ -315,7 +315,7 @@ class JobStore:
                 )
             return self._get(db, job_id)
 
-        return self._tx(fn)  # type: ignore[no-any-return]
+        return self._tx(fn)
 
     def cancel_requested(self, job_id: int) -> bool:
         return self.get(job_id).cancel_requested

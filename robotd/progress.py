@@ -108,7 +108,7 @@ def _sure(d: dict[str, Any]) -> bool:
 
 def _job_of(ev: dict[str, Any]) -> int | None:
     if "job_id" in ev:
-        return ev["job_id"]  # type: ignore[no-any-return]
+        return ev["job_id"]
     job = ev.get("job")
     return job.get("id") if isinstance(job, dict) else None
 

@@ -213,4 +213,4 @@ def effective_toml(settings: Settings) -> dict[str, Any]:
             return [clean(x) for x in v]
         return v
 
-    return clean(settings.model_dump(mode="json"))  # type: ignore[no-any-return]
+    return clean(settings.model_dump(mode="json"))

@@ -35,7 +35,7 @@ from vision.extract import Features, extract, extract_all
 from vision.heading import wrap180
 from vision.match import unit_descriptors
 from vision.prune import keep_masks
-from vision.session import Sweep, build_model
+from vision.session import Model, Sweep, build_model
 
 SCHEMA = "placerec-bench/1"
 
@@ -348,8 +348,8 @@ def run_protocol(
 
 
 def _query_result(
-    corpus: Corpus, fold: Fold, q: tuple[str, str], sweep: Sweep, frames: list[dict], model
-) -> dict:  # type: ignore[no-untyped-def]
+    corpus: Corpus, fold: Fold, q: tuple[str, str], sweep: Sweep, frames: list[dict], model: Model
+) -> dict:
     final = sweep.finish()
     first = next((f for f in frames if f["status"] == "confident"), None)
     # the area the robot is sure of first (a sure place is a sure area)

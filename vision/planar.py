@@ -65,7 +65,7 @@ def votes(
     rot_tol_deg: float,
     min_sin_el: float = 0.05,
     theta_bins: np.ndarray | None = None,
-):
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(theta_bin, phi_bin or -1 for 'every phi', match) index arrays of the votes of N
     matches, at every turn or only at `theta_bins`."""
     n = b_q.shape[0]
