@@ -183,9 +183,8 @@ def load_settings(config: str | os.PathLike[str] | None = None, **overrides: Any
     """The effective settings from `config` (default /etc/robotd/robotd.toml, skipped when
     absent), the environment and `overrides`. Raises ConfigError naming the bad key."""
     _check_env_keys()
-    explicit = config is not None
     path = Path(config) if config is not None else DEFAULT_CONFIG
-    if explicit and not path.is_file():
+    if config is not None and not path.is_file():
         raise ConfigError(f"config file {path} does not exist")
     toml_file = path if path.is_file() else None
     origin = f"{toml_file} and {ENV_PREFIX}* environment" if toml_file else "environment"

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import threading
 import time
-from typing import TypedDict
+from typing import TypedDict, cast
 from urllib.parse import parse_qsl, urlsplit
 
 from hal import sim_pose
@@ -75,21 +75,9 @@ def parse_sim_url(url: str) -> SimOptions:
     for k in ("speed", "rot_vel", "rot_accel"):
         if not floats[k] > 0:
             raise UrlError(f"option {k} in {url!r} must be > 0, got {floats[k]}")
-    return SimOptions(
-        world=raw["world"],
-        place=raw["place"],
-        robot=raw["robot"],
-        pose_file=raw["pose_file"],
-        x=floats["x"],
-        y=floats["y"],
-        heading=floats["heading"],
-        speed=floats["speed"],
-        rot_vel=floats["rot_vel"],
-        rot_accel=floats["rot_accel"],
-        rot_sd_deg=floats["rot_sd_deg"],
-        rot_bias_deg=floats["rot_bias_deg"],
-        seed=seed,
-    )
+    # the keys are _DEFAULTS', each converted as SimOptions says
+    strings = {k: raw[k] for k in ("world", "place", "robot", "pose_file")}
+    return cast(SimOptions, {**strings, **floats, "seed": seed})
 
 
 class SimBase(Base):
