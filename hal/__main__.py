@@ -4,15 +4,17 @@
     python -m hal check --base arcos+tcp://127.0.0.1:8101 --camera sim://?pose_file=/tmp/p.json
     python -m hal check --base sim:// --camera sim://?robot=sim --out frame.jpg --json
 
-Connects, prints what the robot said about itself (name, class, subclass, firmware,
-baud, battery, motors), turns 10 degrees and back, grabs one frame taken after the robot
-came to rest and saves it. Exit status 0 when every step worked, 1 otherwise (the error
+Checks both URLs, connects, prints what the robot said about itself (name, class,
+subclass, firmware, baud, battery, motors), opens the camera, turns 10 degrees and back,
+grabs one frame taken after the robot came to rest and saves it: nothing moves before the
+camera is open. Exit status 0 when every step worked, 1 otherwise (the error
 says which step failed and why).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import sys
 import time
@@ -20,15 +22,22 @@ from typing import Any
 
 import structlog
 
-from hal.base import open_base
-from hal.camera import open_camera
+from hal.base import check_base_url, open_base
+from hal.camera import check_camera_url, open_camera
 from robotd.errors import RobotdError
 
 
 def _check(args: argparse.Namespace, report: dict[str, Any], say: Any) -> None:
-    step = "open base"
+    step = "base URL"
     try:
-        with open_base(args.base) as base:
+        # Both URLs parsed, and the camera opened, before the robot moves: a camera that
+        # cannot work must not cost a turn to find out.
+        check_base_url(args.base)
+        if args.camera:
+            step = "camera URL"
+            check_camera_url(args.camera)
+        step = "open base"
+        with open_base(args.base) as base, contextlib.ExitStack() as devices:
             step = "connect base"
             t = time.monotonic()
             info = base.connect(timeout_s=args.timeout)
@@ -48,6 +57,11 @@ def _check(args: argparse.Namespace, report: dict[str, Any], say: Any) -> None:
                 f"  motors {'on' if st.motors_enabled else 'OFF'}"
                 f"  e-stop {'PRESSED' if st.estop else 'off'}"
             )
+            cam = None
+            if args.camera:
+                step = "open camera"
+                cam = devices.enter_context(open_camera(args.camera))
+                cam.open(timeout_s=args.timeout)
             for angle in (args.angle, -args.angle):
                 step = f"turn {angle:+.0f} deg"
                 before = base.status().pose.heading_deg
@@ -62,17 +76,14 @@ def _check(args: argparse.Namespace, report: dict[str, Any], say: Any) -> None:
                     f" in {time.monotonic() - t:.2f} s"
                 )
             rest = base.status().stamp_s
-            if args.camera:
-                step = "open camera"
-                with open_camera(args.camera) as cam:
-                    cam.open(timeout_s=args.timeout)
-                    step = "grab frame"
-                    frame = cam.grab(timeout_s=args.timeout, not_before_s=rest)
-                    import cv2
+            if cam is not None:
+                step = "grab frame"
+                frame = cam.grab(timeout_s=args.timeout, not_before_s=rest)
+                import cv2
 
-                    step = f"save {args.out}"
-                    if not cv2.imwrite(args.out, frame.image):
-                        raise OSError(f"cv2.imwrite could not write {args.out}")
+                step = f"save {args.out}"
+                if not cv2.imwrite(args.out, frame.image):
+                    raise OSError(f"cv2.imwrite could not write {args.out}")
                 age_s = round(time.monotonic() - frame.stamp_s, 3)
                 report["camera"] = {"url": args.camera, "width": frame.width,
                                     "height": frame.height, "saved": args.out,

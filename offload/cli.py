@@ -8,7 +8,9 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import sqlite3
 import sys
+from pathlib import Path
 
 from robotd.errors import RobotdError
 
@@ -30,6 +32,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run one command. Exit 2 with its message for the project's errors (RobotdError: a
+    bad input, named); exit 1 with a message for what the system refused (OSError, ZeroMQ,
+    SQLite's operational errors: a full disk, a locked or read-only file); any other
+    exception is a bug and keeps its traceback."""
     from vision.alloc import tune_for_frames
 
     args = build_parser().parse_args(argv)
@@ -43,6 +49,31 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("offload: interrupted", file=sys.stderr)
         return 130
+    except OSError as err:  # after RobotdError: some of its children are OSErrors too
+        print(f"offload: error: {os_message(err)}", file=sys.stderr)
+        return 1
+    except sqlite3.OperationalError as err:
+        # locked, read-only, unopenable, full, I/O error: the file's state, not a bug
+        # (vision.database translates what it expects; this is the backstop)
+        db = getattr(args, "db", None)  # the file of a command that has one
+        where = f"{db}: " if isinstance(db, Path) else ""
+        print(f"offload: error: {where}{err}", file=sys.stderr)
+        return 1
+    except Exception as err:
+        zmq = sys.modules.get("zmq")  # not imported: the error cannot be ZeroMQ's
+        if zmq is None or not isinstance(err, zmq.ZMQError):
+            raise  # a bug: its traceback
+        why = str(err) if err.errno is None else zmq.strerror(err.errno)  # without the address
+        print(f"offload: error: ZeroMQ: {why}", file=sys.stderr)
+        return 1
+
+
+def os_message(err: OSError) -> str:
+    """An OSError as "FILE: reason" (or "FILE -> OTHER: reason"), or its text."""
+    if not err.strerror:
+        return str(err)
+    names = [str(n) for n in (err.filename, err.filename2) if n is not None]
+    return f"{' -> '.join(names)}: {err.strerror}" if names else err.strerror
 
 
 if __name__ == "__main__":

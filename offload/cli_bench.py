@@ -4,8 +4,11 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
+import tempfile
 from pathlib import Path
 
+from robotd.errors import ConfigError
 from vision.config import SPEC_HELP
 
 
@@ -41,6 +44,15 @@ def _bench(args: argparse.Namespace) -> int:
     from vision.bench import run_benchmark
     from vision.bench_report import print_table, write_report
 
+    # refused before a minutes-long run, not after it
+    if args.json is not None:
+        if args.json.is_dir():
+            raise ConfigError(f"--json {args.json}: a folder; give the file to write")
+        _check_writable("--json", args.json, args.json.parent)
+    if args.report is not None:
+        if args.report.exists() and not args.report.is_dir():
+            raise ConfigError(f"--report {args.report}: a file; give a folder for the plots")
+        _check_writable("--report", args.report, args.report)
     result = run_benchmark(
         args.dataset,
         configs=[c.strip() for c in args.config.split(",") if c.strip()],
@@ -51,9 +63,30 @@ def _bench(args: argparse.Namespace) -> int:
     print_table(result)
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(result, indent=1))
+        # whole or not at all: written beside it, then renamed over it
+        partial = args.json.with_name(f".{args.json.name}.partial-{os.getpid()}")
+        try:
+            partial.write_text(json.dumps(result, indent=1))
+            partial.replace(args.json)
+        finally:
+            partial.unlink(missing_ok=True)
         print(f"wrote {args.json}")
     if args.report:
         files = write_report(result, args.report)
         print(f"wrote {len(files)} plots to {args.report}")
     return 0
+
+
+def _check_writable(flag: str, dest: Path, folder: Path) -> None:
+    """ConfigError naming `flag` and `dest` unless files can be made in `folder` (or,
+    where it is not there yet, in the nearest folder above it, where it will be made)."""
+    above = folder
+    while not above.exists() and above != above.parent:
+        above = above.parent
+    if not above.is_dir():
+        raise ConfigError(f"{flag} {dest}: {above} is a file, not a folder")
+    try:  # a real write: permissions, a read-only file system, root's as anyone's
+        with tempfile.NamedTemporaryFile(dir=above, prefix=".offload-bench-"):
+            pass
+    except OSError as err:
+        raise ConfigError(f"{flag} {dest}: cannot write into {above} ({err.strerror})") from err

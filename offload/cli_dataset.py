@@ -88,7 +88,7 @@ def _console():  # type: ignore[no-untyped-def]
 
 
 def _render(args: argparse.Namespace) -> int:
-    from hal.world.dataset_render import RenderOptions, plan_size, render_dataset
+    from hal.world.dataset_render import RenderOptions, check_new_out, plan_size, render_dataset
     from hal.world.imperfect import Imperfections
     from hal.world.manifest import load_world
     from hal.world.render import CameraModel
@@ -100,6 +100,7 @@ def _render(args: argparse.Namespace) -> int:
         camera = CameraModel(width, height, args.hfov)
     except ValueError as err:
         raise ConfigError(f"--hfov/--size: {err}") from err
+    check_new_out(args.out)  # before the world is loaded and the progress bar drawn
     world = load_world(args.world)
     opts = RenderOptions(
         mode=args.mode,

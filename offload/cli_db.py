@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import sqlite3
 import sys
 from pathlib import Path
 
@@ -91,27 +90,40 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _import(args: argparse.Namespace) -> int:
+    from contextlib import ExitStack
+
     from rich.progress import Progress
 
     from robotd.errors import DatasetError
     from vision.config import preset
     from vision.database import KeypointDB, prepare_visit
     from vision.dataset import dataset_areas, scan
+    from vision.db_file import check_path
 
     cfg = preset(args.config)
-    visits = scan(args.dataset, int(cfg.score.step_deg))  # refuses a bad folder up front
-    areas = dataset_areas(args.dataset)
-    strays = sorted(set(areas) - {v.place for v in visits})
-    if strays:
-        raise DatasetError(f"{args.dataset}/dataset.json: areas name places it lacks: {strays}")
-    prepared = []
-    with Progress(transient=True) as progress:
-        task = progress.add_task("extracting", total=len(visits))
-        for v in visits:
-            names = [str(p) for _, p in v.frames]
-            prepared.append(prepare_visit(v.place, v.visit, v.load(), cfg, names))
-            progress.advance(task)
-    with KeypointDB(args.db) as db:
+    with ExitStack() as stack:
+        # The database is checked before minutes of extraction: a file that is no keypoint
+        # database, locked, read-only, of another extraction or holding these visits is
+        # refused now. A new file is only created once the visits are ready (a failed
+        # import leaves none behind).
+        check_path(args.db)
+        db = stack.enter_context(KeypointDB(args.db)) if args.db.exists() else None
+        visits = scan(args.dataset, int(cfg.score.step_deg))  # refuses a bad folder up front
+        areas = dataset_areas(args.dataset)
+        strays = sorted(set(areas) - {v.place for v in visits})
+        if strays:
+            raise DatasetError(f"{args.dataset}/dataset.json: areas name places it lacks: {strays}")
+        if db is not None:
+            db.check_import(cfg, [(v.place, v.visit) for v in visits], args.replace)
+        prepared = []
+        with Progress(transient=True) as progress:
+            task = progress.add_task("extracting", total=len(visits))
+            for v in visits:
+                names = [str(p) for _, p in v.frames]
+                prepared.append(prepare_visit(v.place, v.visit, v.load(), cfg, names))
+                progress.advance(task)
+        if db is None:
+            db = stack.enter_context(KeypointDB(args.db))
         infos = db.write_visits(prepared, cfg, replace=args.replace, areas=areas)
     kp = sum(i.keypoints for i in infos)
     kept = sum(i.keypoints_pruned for i in infos)
@@ -123,6 +135,7 @@ def _import(args: argparse.Namespace) -> int:
 
 
 def _export(args: argparse.Namespace) -> int:
+    from robotd.errors import DatabaseError
     from vision.camera import worker_config
     from vision.config import preset
     from vision.database import KeypointDB
@@ -131,6 +144,8 @@ def _export(args: argparse.Namespace) -> int:
     with KeypointDB(args.db, create=False) as db:
         hfov = worker_config(db, preset(args.config)).votes.hfov_deg
         visits = db.visit_headings()
+        if not visits:
+            raise DatabaseError(f"{args.db} holds no visits to export: teach or import some first")
         info = {
             "source": f"offload db export of {args.db}",
             "hfov_deg": hfov,
@@ -147,6 +162,7 @@ def _export(args: argparse.Namespace) -> int:
 
 
 def _remove(args: argparse.Namespace) -> int:
+    from robotd.errors import DatabaseError
     from vision.database import KeypointDB
 
     with KeypointDB(args.db, create=False) as db:
@@ -160,8 +176,8 @@ def _remove(args: argparse.Namespace) -> int:
         # the removal is committed: a file that cannot be compacted now only stays as large
         try:
             before, after = db.compact()
-        except sqlite3.OperationalError as err:
-            print(f"{args.db} not compacted ({err}): its freed pages are reused by later learns")
+        except DatabaseError as err:
+            print(f"{err}; the removal stands")
         else:
             print(f"{args.db}: {before / 1e6:.1f} -> {after / 1e6:.1f} MB on disk")
     return 0
@@ -277,11 +293,14 @@ def _print_stats(stats, as_json: bool) -> None:  # type: ignore[no-untyped-def]
         t.add_row(
             key.replace("_pruned", " after pruning").replace("_", " "), f"{getattr(stats, key):,}"
         )
-    ratio = stats.keypoints / stats.keypoints_pruned if stats.keypoints_pruned else float("nan")
-    t.add_row("pruning ratio", f"{ratio:.2f}x")
+    ratio = stats.keypoints / stats.keypoints_pruned if stats.keypoints_pruned else None
+    t.add_row("pruning ratio", "-" if ratio is None else f"{ratio:.2f}x")
     t.add_row("visits with stored headings", f"{stats.visits_measured:,} of {stats.visits:,}")
     for area in sorted(set(stats.areas.values())):
         t.add_row(f"area {area}", ", ".join(sorted(p for p, a in stats.areas.items() if a == area)))
+    # the names `offload db remove` takes (a place, or place/visit)
+    for place, visits in stats.place_visits.items():
+        t.add_row(f"place {place}", ", ".join(visits))
     Console().print(t)
 
 

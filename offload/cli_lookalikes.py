@@ -8,6 +8,7 @@ import json
 import sys
 from dataclasses import asdict
 from pathlib import Path
+from shlex import quote
 
 from vision.config import SPEC_HELP
 
@@ -102,7 +103,8 @@ def _lookalikes(args: argparse.Namespace) -> int:
         if p.mistaken:
             said.append(f"even with its place taught, {', '.join(p.mistaken)}")
         print(f"  {a} ~ {b}: {'; '.join(said)}")
-        area = f"`offload db area {a} {b} --area NAME --db {args.db}`"
+        # quoted, so it pastes as it reads whatever the names hold (spaces, quotes)
+        area = f"`offload db area {quote(a)} {quote(b)} --area NAME --db {quote(str(args.db))}`"
         if p.same_area:
             print(
                 f"    one area already ({areas[a]}): the robot is sure of the area, not the place"

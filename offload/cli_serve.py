@@ -12,11 +12,14 @@ SIGTERM and SIGINT stop the loop cleanly (signal handlers only set a flag).
 from __future__ import annotations
 
 import argparse
+import math
 import signal
 import sys
 import threading
+from collections.abc import Callable
 from pathlib import Path
 
+from offload.logs import LEVELS
 from robotd.errors import ConfigError
 from vision.config import SPEC_HELP
 
@@ -29,17 +32,24 @@ def register(sub: argparse._SubParsersAction) -> None:
     where.add_argument("--connect", help="join a pool broker's backend, e.g. tcp://broker:5556")
     p.add_argument("--db", required=True, type=Path, help="keypoint database (SQLite; created)")
     p.add_argument("--config", default="default", help=SPEC_HELP + " (default: default)")
-    p.add_argument("--max-image-mb", type=float, default=4.0, help="largest image part (MB)")
-    p.add_argument("--heartbeat-s", type=float, default=1.0, help="pool heartbeat interval")
+    p.add_argument(
+        "--max-image-mb", type=_positive(float), default=4.0, help="largest image part (MB)"
+    )
+    p.add_argument(
+        "--heartbeat-s", type=_positive(float), default=1.0, help="pool heartbeat interval"
+    )
     _security_args(p)
     p.set_defaults(func=_serve)
 
     p = sub.add_parser("pool", help="run a sticky load balancer in front of several workers")
     p.add_argument("--frontend", default="tcp://*:5555", help="where robots connect")
     p.add_argument("--backend", default="tcp://*:5556", help="where workers connect")
-    p.add_argument("--heartbeat-s", type=float, default=1.0, help="heartbeat interval")
+    p.add_argument("--heartbeat-s", type=_positive(float), default=1.0, help="heartbeat interval")
     p.add_argument(
-        "--liveness", type=int, default=10, help="missed heartbeats before a worker is dropped"
+        "--liveness",
+        type=_positive(int),
+        default=10,
+        help="missed heartbeats before a worker is dropped",
     )
     _security_args(p)
     p.set_defaults(func=_pool)
@@ -61,11 +71,26 @@ def register(sub: argparse._SubParsersAction) -> None:
     q.set_defaults(func=_keys_show)
 
 
+def _positive(kind: type[float] | type[int]) -> Callable[[str], float]:
+    """An argparse type: a finite number above 0 of `kind`."""
+
+    def parse(text: str) -> float:
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+        if not (math.isfinite(value) and value > 0):
+            raise argparse.ArgumentTypeError(f"{text!r}: must be above 0")
+        return value
+
+    return parse
+
+
 def _security_args(p: argparse.ArgumentParser) -> None:
     g = p.add_mutually_exclusive_group()
     g.add_argument("--keys", type=Path, help="key folder from `offload keys init` (CURVE)")
     g.add_argument("--insecure", action="store_true", help="no encryption, anyone may connect")
-    p.add_argument("--log-level", default="info")
+    p.add_argument("--log-level", type=str.lower, choices=list(LEVELS), default="info")
     p.add_argument("--json-logs", action="store_true", default=None, help="JSON logs even on a tty")
 
 
@@ -85,32 +110,45 @@ def _setup(args: argparse.Namespace) -> threading.Event:
 
 
 def _serve(args: argparse.Namespace) -> int:
+    from offload.endpoints import check_endpoint
+    from offload.keys import load_keypair
     from offload.pool import serve_connect
-    from offload.worker import Worker, serve_bind
+    from offload.worker import Worker, max_message_bytes, router, serve_on
     from vision.config import changed_settings, preset
 
     stop = _setup(args)
-    worker = Worker(
-        args.db,
-        preset(args.config),
-        max_image_bytes=int(args.max_image_mb * 2**20),
-        # a field of view given is the camera's; else the stored sweeps say it
-        camera_auto="votes.hfov_deg" not in changed_settings(args.config),
-    )
+    config = preset(args.config)
+    max_image_bytes = int(args.max_image_mb * 2**20)
+
+    def worker() -> Worker:
+        return Worker(
+            args.db,
+            config,
+            max_image_bytes=max_image_bytes,
+            # a field of view given is the camera's; else the stored sweeps say it
+            camera_auto="votes.hfov_deg" not in changed_settings(args.config),
+        )
+
+    if args.bind:
+        # bound, its keys read, before the database is opened: a port in use or a bad key
+        # file is refused with no database file made
+        with router(args.bind, args.keys, args.insecure, max_message_bytes(max_image_bytes)) as s:
+            w = worker()
+            try:
+                serve_on(w, s, args.keys is not None, stop)
+            finally:
+                w.close()
+        return 0
+    check_endpoint(args.connect, bind=False)
+    if args.keys is not None:
+        load_keypair(args.keys / "worker")  # refused by name before the database is opened
+    w = worker()
     try:
-        if args.bind:
-            serve_bind(worker, args.bind, args.keys, args.insecure, stop=stop)
-        else:
-            serve_connect(
-                worker,
-                args.connect,
-                args.keys,
-                args.insecure,
-                stop=stop,
-                heartbeat_s=args.heartbeat_s,
-            )
+        serve_connect(
+            w, args.connect, args.keys, args.insecure, stop=stop, heartbeat_s=args.heartbeat_s
+        )
     finally:
-        worker.close()
+        w.close()
     return 0
 
 
@@ -124,7 +162,7 @@ def _pool(args: argparse.Namespace) -> int:
         args.keys,
         args.insecure,
         heartbeat_s=args.heartbeat_s,
-        liveness=args.liveness,
+        liveness=int(args.liveness),
     ).run(stop)
     return 0
 
@@ -151,9 +189,11 @@ def _keys_add(args: argparse.Namespace) -> int:
 
 
 def _keys_show(args: argparse.Namespace) -> int:
-    from offload.keys import ROBOTS_DIR, load_public
+    from offload.keys import describe_keys
 
-    for path in sorted(args.dir.glob("*.key")):
-        tag = "authorised" if (args.dir / ROBOTS_DIR / path.name).exists() else ""
-        print(f"{path.stem:20s} {load_public(path).decode()} {tag}".rstrip())
+    rows, bad = describe_keys(args.dir)
+    for name, public, note in rows:
+        print(f"{name:20s} {public.decode()} {note}".rstrip())
+    if bad:
+        raise ConfigError("; ".join(bad))
     return 0

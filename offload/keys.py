@@ -20,14 +20,18 @@ import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
+import structlog
 import zmq
 import zmq.auth
 from zmq.auth.thread import ThreadAuthenticator
+from zmq.utils import z85
 
 from robotd.errors import ConfigError
 
+log = structlog.get_logger("offload.keys")
 ROBOTS_DIR = "robots"
 WORKERS_DIR = "workers"
+WORKER = "worker"  # the worker's pair: worker.key, worker.key_secret
 
 
 @dataclass(frozen=True)
@@ -58,13 +62,46 @@ def load_keypair(path: str | os.PathLike[str]) -> KeyPair:
                 public, secret = zmq.auth.load_certificate(c)
             except (ValueError, OSError) as err:
                 raise ConfigError(f"{c}: not a CURVE certificate ({err})") from err
+            for what, key in (("public", public), ("secret", secret)):
+                if key is not None and not _is_z85_key(key):
+                    raise ConfigError(
+                        f"{c}: not a CURVE certificate (its {what} key is not 40 Z85 characters)"
+                    )
             return KeyPair(public, secret)
     raise ConfigError(f"no CURVE key at {p} (looked for {', '.join(map(str, candidates))})")
+
+
+def _is_z85_key(key: bytes) -> bool:
+    try:
+        return len(key) == 40 and len(z85.decode(key)) == 32
+    except (ValueError, KeyError):  # z85.decode raises KeyError on a character outside Z85
+        return False
 
 
 def load_public(path: str | os.PathLike[str]) -> bytes:
     """The public key in a certificate file (public or secret)."""
     return load_keypair(path).public
+
+
+def authorised_keys(folder: Path) -> dict[Path, bytes]:
+    """The public key of each certificate (``*.key``) in an authorised-key folder
+    (``robots/``, ``workers/``), by file. Raises ConfigError naming the folder when it is
+    missing, and every file that is not a certificate: ZeroMQ's authenticator, given
+    such a folder, authorises none of its keys."""
+    if not folder.is_dir():
+        raise ConfigError(f"no authorised-key folder {folder}")
+    found, bad = {}, []
+    for f in sorted(folder.glob("*.key")):
+        try:
+            found[f] = load_public(f)
+        except ConfigError as err:
+            bad.append(str(err))
+    if bad:
+        raise ConfigError(
+            "; ".join(bad) + f": no key in {folder} would be authorised; replace or remove "
+            f"{'it' if len(bad) == 1 else 'them'}"
+        )
+    return found
 
 
 def _make_pair(key_dir: Path, name: str) -> tuple[Path, Path]:
@@ -73,37 +110,105 @@ def _make_pair(key_dir: Path, name: str) -> tuple[Path, Path]:
     return Path(public), Path(secret)
 
 
+def check_robot_name(name: str) -> None:
+    """Raise ConfigError unless `name` can name a robot's key files."""
+    if not name.replace("-", "").replace("_", "").isalnum():
+        raise ConfigError(f"robot name {name!r}: use letters, digits, - and _")
+    if name == WORKER:
+        raise ConfigError(f"robot name {name!r}: taken by the worker's key pair")
+
+
 def init_keys(key_dir: str | os.PathLike[str], robots: tuple[str, ...] = ("robot",)) -> list[Path]:
     """Create the worker pair, one pair per robot name, and the authorised-key folders.
 
-    Refuses (ConfigError) to overwrite an existing worker key, so a re-run never
-    silently locks robots out. Returns the files written.
+    Every name and file is checked before anything is written: a bad or repeated robot
+    name, or a key file already there (a re-run would silently lock robots out), is
+    refused (ConfigError) with the folder left as it was. Returns the files written.
     """
     d = Path(key_dir)
-    if (d / "worker.key_secret").exists():
-        raise ConfigError(f"{d / 'worker.key_secret'} exists; remove it to make new keys")
+    for name in robots:
+        check_robot_name(name)
+    twice = sorted({n for n in robots if robots.count(n) > 1})
+    if twice:
+        raise ConfigError(f"robot name {twice[0]!r} given twice")
+    if d.exists() and not d.is_dir():
+        raise ConfigError(f"{d}: not a folder")
+    for name in (WORKER, *robots):
+        for f in (d / f"{name}.key_secret", d / f"{name}.key"):
+            if f.exists():
+                raise ConfigError(f"{f} exists; remove it to make new keys")
     d.mkdir(parents=True, exist_ok=True)
     (d / ROBOTS_DIR).mkdir(exist_ok=True)
     (d / WORKERS_DIR).mkdir(exist_ok=True)
-    written = list(_make_pair(d, "worker"))
+    written = list(_make_pair(d, WORKER))
     shutil.copy(d / "worker.key", d / WORKERS_DIR / "worker.key")
     written.append(d / WORKERS_DIR / "worker.key")
     for name in robots:
-        written += add_robot(d, name)
+        written += _authorise_new(d, name)
     return written
 
 
 def add_robot(key_dir: str | os.PathLike[str], name: str) -> list[Path]:
-    """Make a key pair for robot `name` and authorise its public key."""
+    """Make a key pair for robot `name` and authorise its public key, in a folder made by
+    `init_keys` (ConfigError otherwise, and for a bad name or a pair already there)."""
     d = Path(key_dir)
-    if not name.replace("-", "").replace("_", "").isalnum():
-        raise ConfigError(f"robot name {name!r}: use letters, digits, - and _")
-    if (d / f"{name}.key_secret").exists():
-        raise ConfigError(f"{d / (name + '.key_secret')} exists")
-    (d / ROBOTS_DIR).mkdir(parents=True, exist_ok=True)
+    check_robot_name(name)
+    if not (d / "worker.key_secret").is_file():
+        raise ConfigError(
+            f"{d}: no worker key pair (worker.key_secret) here: make the folder with "
+            f"`offload keys init {d}` first"
+        )
+    for f in (d / f"{name}.key_secret", d / f"{name}.key"):
+        if f.exists():
+            raise ConfigError(f"{f} exists")
+    return _authorise_new(d, name)
+
+
+def _authorise_new(d: Path, name: str) -> list[Path]:
+    (d / ROBOTS_DIR).mkdir(exist_ok=True)
     public, secret = _make_pair(d, name)
     shutil.copy(public, d / ROBOTS_DIR / public.name)
     return [public, secret, d / ROBOTS_DIR / public.name]
+
+
+def describe_keys(
+    key_dir: str | os.PathLike[str],
+) -> tuple[list[tuple[str, bytes, str]], list[str]]:
+    """(name, public key, note) for each key pair in `key_dir` and each authorised robot
+    key without one, the note saying whether a worker serves it ("authorised", or why
+    not); and the key files that cannot be read, each named with why. Raises
+    ConfigError naming the folder when it is missing or holds no keys."""
+    d = Path(key_dir)
+    if not d.is_dir():
+        raise ConfigError(f"{d}: no such key folder (make one with `offload keys init {d}`)")
+    rows, bad = [], []
+    authorised: dict[Path, bytes] = {}
+    if (d / ROBOTS_DIR).is_dir():
+        try:
+            authorised = authorised_keys(d / ROBOTS_DIR)
+        except ConfigError as err:  # then a worker serves none of them
+            bad.append(str(err))
+    by_name = {f.name: k for f, k in authorised.items()}
+    for path in sorted(d.glob("*.key")):
+        try:
+            public = load_public(path)
+        except ConfigError as err:
+            bad.append(str(err))
+            continue
+        held = by_name.pop(path.name, None)
+        if path.stem == WORKER:
+            note = ""
+        elif held == public:
+            note = "authorised"
+        elif held is not None:
+            note = f"not authorised: {d / ROBOTS_DIR / path.name} holds another key"
+        else:
+            note = "not authorised"
+        rows.append((path.stem, public, note))
+    rows += [(Path(n).stem, k, "authorised (public key only)") for n, k in by_name.items()]
+    if not rows and not bad:
+        raise ConfigError(f"{d}: no keys (make them with `offload keys init {d}`)")
+    return rows, bad
 
 
 def make_server(sock: zmq.Socket, server: KeyPair, domain: str) -> None:
@@ -129,11 +234,19 @@ def start_authenticator(ctx: zmq.Context, allowed: dict[str, Path]) -> ThreadAut
     """Start a ZAP handler allowing, per domain, the public keys in a folder.
 
     Keys are read once here; restart the process after adding a robot. A client whose
-    key is not listed fails the handshake and never gets a reply.
+    key is not listed fails the handshake and never gets a reply. Raises ConfigError
+    naming a missing folder or a file in it that is not a certificate (ZeroMQ would
+    authorise none of the folder's keys, and say so only in a bare log line); a folder
+    without keys is logged as a warning (`no_authorised_keys`).
     """
     for domain, folder in allowed.items():
-        if not folder.is_dir():
-            raise ConfigError(f"no authorised-key folder {folder} for {domain}")
+        if not authorised_keys(folder):  # every file a certificate, or refused by name
+            log.warning(
+                "no_authorised_keys",
+                domain=domain,
+                folder=str(folder),
+                consequence=f"no {domain.rstrip('s')} can connect",
+            )
     auth = ThreadAuthenticator(ctx)
     auth.start()
     for domain, folder in allowed.items():

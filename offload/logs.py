@@ -13,11 +13,23 @@ from typing import TextIO
 
 import structlog
 
+from robotd.errors import ConfigError
+
+LEVELS = {
+    "debug": logging.DEBUG,
+    "info": logging.INFO,
+    "warning": logging.WARNING,
+    "error": logging.ERROR,
+}
+
 
 def configure_logging(
     level: str = "info", json: bool | None = None, stream: TextIO | None = None
 ) -> None:
-    """Configure structlog; `json=None` picks JSON unless `stream` is a terminal."""
+    """Configure structlog; `json=None` picks JSON unless `stream` is a terminal. Raises
+    ConfigError naming `level` unless it is debug, info, warning or error."""
+    if level.lower() not in LEVELS:
+        raise ConfigError(f"log level {level!r}: expected one of {', '.join(LEVELS)}")
     out = stream or sys.stderr
     if json is None:
         json = not out.isatty()
@@ -34,9 +46,7 @@ def configure_logging(
             *([structlog.processors.format_exc_info] if json else []),
             renderer,
         ],
-        wrapper_class=structlog.make_filtering_bound_logger(
-            logging.getLevelNamesMapping()[level.upper()]
-        ),
+        wrapper_class=structlog.make_filtering_bound_logger(LEVELS[level.lower()]),
         logger_factory=structlog.PrintLoggerFactory(out),
         cache_logger_on_first_use=True,
     )

@@ -33,8 +33,15 @@ import zmq
 
 from offload import keys
 from offload.codec import MAX_HEADER_BYTES, pack
+from offload.endpoints import check_endpoint
 from offload.protocol import Error
-from offload.worker import Worker, server_socket, start_auth
+from offload.worker import (
+    Worker,
+    bind_socket,
+    connect_socket,
+    server_socket,
+    start_auth,
+)
 
 log = structlog.get_logger("offload.pool")
 READY = b"\x01"
@@ -92,23 +99,27 @@ class Broker:
     def run(
         self, stop: threading.Event | None = None, ready: Callable[[str, str], Any] | None = None
     ) -> None:
-        """Serve until `stop`; `ready(frontend_endpoint, backend_endpoint)` once bound."""
+        """Serve until `stop`; `ready(frontend_endpoint, backend_endpoint)` once bound.
+        Raises, before anything is served, UrlError or OffloadError naming an endpoint
+        that cannot be bound, ConfigError naming a key file."""
+        check_endpoint(self.frontend_addr, bind=True)
+        check_endpoint(self.backend_addr, bind=True)
         ctx = zmq.Context()
-        auth = start_auth(ctx, self.keys_dir)
-        front = server_socket(ctx, zmq.ROUTER, self.keys_dir, self.insecure, "robots")
-        back = server_socket(ctx, zmq.ROUTER, self.keys_dir, self.insecure, "workers")
-        back.router_mandatory = True  # a send to a vanished worker raises instead of vanishing
-        front.maxmsgsize = self.max_message_bytes  # workers give too_large; this stops absurd ones
+        auth: Any = None
+        front: zmq.Socket | None = None
+        back: zmq.Socket | None = None
+        serving = False
         try:
-            front.bind(self.frontend_addr)
-            back.bind(self.backend_addr)
-            eps = (
-                front.getsockopt_string(zmq.LAST_ENDPOINT),
-                back.getsockopt_string(zmq.LAST_ENDPOINT),
-            )
+            auth = start_auth(ctx, self.keys_dir)
+            front = server_socket(ctx, zmq.ROUTER, self.keys_dir, self.insecure, "robots")
+            back = server_socket(ctx, zmq.ROUTER, self.keys_dir, self.insecure, "workers")
+            back.router_mandatory = True  # a send to a vanished worker raises, not vanishes
+            front.maxmsgsize = self.max_message_bytes  # workers give too_large; this stops absurd
+            eps = bind_socket(front, self.frontend_addr), bind_socket(back, self.backend_addr)
             log.info(
                 "pool_serving", frontend=eps[0], backend=eps[1], secure=self.keys_dir is not None
             )
+            serving = True
             if ready is not None:
                 ready(*eps)
             poller = zmq.Poller()
@@ -128,9 +139,11 @@ class Broker:
                     beat_at = now + self.heartbeat_s
                 self._purge(now)
         finally:
-            log.info("pool_stopped", workers=len(self.members))
-            front.close(linger=0)
-            back.close(linger=0)
+            if serving:
+                log.info("pool_stopped", workers=len(self.members))
+            for sock in (front, back):
+                if sock is not None:
+                    sock.close(linger=0)
             if auth is not None:
                 auth.stop()
             ctx.term()
@@ -238,8 +251,10 @@ def serve_connect(
 
     Reconnects with exponential backoff (`backoff_s` = first, max) when the broker misses
     `liveness` heartbeats. With `keys_dir` the worker authenticates with
-    ``worker.key_secret`` and accepts only a broker holding the worker key.
+    ``worker.key_secret`` and accepts only a broker holding the worker key. Raises
+    UrlError naming `connect` where it is no endpoint to connect to.
     """
+    check_endpoint(connect, bind=False)
     ctx = zmq.Context()
 
     def open_socket() -> zmq.Socket:
@@ -254,7 +269,7 @@ def serve_connect(
             from robotd.errors import ConfigError
 
             raise ConfigError("no --keys DIR given: pass --keys or --insecure")
-        sock.connect(connect)
+        connect_socket(sock, connect)
         sock.send(READY)
         return sock
 

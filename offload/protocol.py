@@ -14,7 +14,9 @@ from __future__ import annotations
 import re
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, model_validator
+from pydantic import AfterValidator, BaseModel, BeforeValidator, ConfigDict, Field, model_validator
+
+from vision.names import check_name
 
 # 2: a decision carries the evidence its rule asked for (agreement, view_deg) and the area
 # answer (area, area_ratio, area_safe)
@@ -22,7 +24,9 @@ PROTOCOL_VERSION: Literal[2] = 2
 
 # Sweep ids name spool folders on the robot, so they are restricted to filename-safe text.
 SWEEP_ID_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$")
-_NAME = Annotated[str, Field(min_length=1, max_length=128, pattern=r"^[^/\\\x00]+$")]
+# Place and visit names become dataset folders (`offload db export`): one rule for both
+PlaceName = Annotated[str, AfterValidator(lambda n: check_name(n, "place"))]
+VisitName = Annotated[str, AfterValidator(lambda n: check_name(n, "visit"))]
 SweepId = Annotated[str, Field(pattern=SWEEP_ID_RE.pattern)]
 Mode = Literal["learn", "localise"]
 Encoding = Literal["jpeg", "png", "gray8", "bgr8"]
@@ -70,8 +74,8 @@ class Frame(_Msg):
     sweep_id: SweepId
     seq: int = Field(ge=0, le=100_000)
     mode: Mode
-    place: _NAME | None = None  # learn only
-    visit: _NAME | None = None  # learn only
+    place: PlaceName | None = None  # learn only
+    visit: VisitName | None = None  # learn only
     heading_deg: float = Field(allow_inf_nan=False)
     odometry: Odometry | None = None  # (x_mm, y_mm, theta_deg) from ARCOS
     capture_time: float = Field(default=0.0, allow_inf_nan=False)  # unix seconds on the robot

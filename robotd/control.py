@@ -19,6 +19,7 @@ import json
 import os
 import queue
 import socket
+import stat
 import threading
 import time
 from collections.abc import Callable, Iterator, MutableMapping
@@ -118,21 +119,33 @@ class ControlServer:
         self._thread: threading.Thread | None = None
         self._conns: set[socket.socket] = set()
         self._conns_lock = threading.Lock()
+        self._inode: tuple[int, int] | None = None  # the socket file this server bound
+
+    def check_free(self) -> None:
+        """Raise ConfigError when another live process listens on the path (or it is not a
+        socket); a stale socket a crash left is removed. start() checks again."""
+        _remove_stale(self.path)
 
     def start(self) -> None:
-        """Bind the socket (replacing a stale one), set 0660 and the group. Raises ConfigError
-        when the directory is missing or the group unknown."""
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        with contextlib.suppress(FileNotFoundError):
-            self.path.unlink()
+        """Bind the socket (replacing a stale one a crash left), set 0660 and the group.
+        Raises ConfigError when the path is another live process's socket or not a socket,
+        the directory cannot be made, or the group cannot be given."""
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as err:
+            raise ConfigError(f"control_socket: cannot make {self.path.parent}: {err}") from err
+        _remove_stale(self.path)
         sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM | socket.SOCK_CLOEXEC)
         old = os.umask(0o117)  # no window where the socket is world-writable
         try:
             sock.bind(str(self.path))
         except OSError as err:
+            sock.close()
             raise ConfigError(f"control_socket: cannot bind {self.path}: {err}") from err
         finally:
             os.umask(old)
+        st = os.stat(self.path)
+        self._inode = (st.st_dev, st.st_ino)
         os.chmod(self.path, 0o660)
         if self._group:
             try:
@@ -241,8 +254,59 @@ class ControlServer:
                     c.shutdown(socket.SHUT_RDWR)
         if self._thread is not None:
             self._thread.join(timeout=2)
+        # Only the file this server bound: another process may have bound the path since.
+        inode, self._inode = self._inode, None
+        with contextlib.suppress(OSError):
+            st = os.stat(self.path)
+            if inode == (st.st_dev, st.st_ino):
+                self.path.unlink()
+
+
+def _remove_stale(path: Path) -> None:
+    """Unlink `path` when it is a socket nobody listens on (left by a crash). Raises
+    ConfigError when a process listens there (another robotd), or it is not a socket."""
+    try:
+        st = os.lstat(path)
+    except FileNotFoundError:
+        return
+    except OSError as err:
+        raise ConfigError(f"control_socket: cannot use {path}: {err}") from err
+    if not stat.S_ISSOCK(st.st_mode):
+        raise ConfigError(f"control_socket: {path} exists and is not a socket; remove it")
+    probe = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM | socket.SOCK_CLOEXEC)
+    probe.settimeout(1.0)
+    try:
+        probe.connect(str(path))
+    except (ConnectionRefusedError, FileNotFoundError):
         with contextlib.suppress(FileNotFoundError):
-            self.path.unlink()
+            path.unlink()  # stale: nobody listens
+        return
+    except OSError as err:
+        raise ConfigError(f"control_socket: cannot probe {path}: {err}") from err
+    finally:
+        probe.close()
+    raise ConfigError(
+        f"control_socket: another process (another robotd?) is listening on {path}; "
+        "stop it or give this robotd another control_socket"
+    )
+
+
+def _connect_failure(path: Path, err: OSError) -> str:
+    """Why robotctl cannot reach robotd at `path`, in words a user can act on."""
+    if isinstance(err, (FileNotFoundError, ConnectionRefusedError)):
+        return f"robotd is not listening on {path}: {err.strerror or err}"
+    if isinstance(err, PermissionError):
+        group = "robotd"
+        for p in (path, path.parent):  # the socket, or the folder that keeps us out
+            try:
+                group = grp.getgrgid(os.stat(p).st_gid).gr_name
+                break
+            except (OSError, KeyError):
+                continue
+        return f"permission denied on {path}: join group {group} (docs/robotd.md)"
+    if isinstance(err, NotADirectoryError):
+        return f"robotd is not listening on {path}: a folder on that path is a file"
+    return f"cannot reach robotd at {path}: {err.strerror or err}"
 
 
 def _send(conn: socket.socket, obj: dict[str, Any]) -> None:
@@ -263,14 +327,18 @@ class ControlClient:
         self._timeout_s = timeout_s
         try:
             self._sock.connect(str(path))
-        except (FileNotFoundError, ConnectionRefusedError) as err:
+        except OSError as err:
             self._sock.close()
-            raise ConnectionError(f"robotd is not listening on {path}: {err}") from err
+            raise ConnectionError(_connect_failure(Path(path), err)) from None
         self._buf = b""
         self._subscribed = False
 
     def request(self, req: dict[str, Any]) -> dict[str, Any]:
-        self._sock.sendall(json.dumps(req).encode() + b"\n")
+        try:
+            self._sock.sendall(json.dumps(req).encode() + b"\n")
+        except OSError as err:
+            # as a plain ConnectionError: robotctl tells its own stdout's broken pipe apart
+            raise ConnectionError(f"robotd closed the control connection: {err}") from None
         line = self._read_line(self._timeout_s)
         if line is None:
             raise TimeoutError(f"no reply to {req.get('cmd')!r} within {self._timeout_s} s")
@@ -288,6 +356,8 @@ class ControlClient:
                 chunk = self._sock.recv(65536)
             except TimeoutError:
                 return None
+            except OSError as err:
+                raise ConnectionError(f"robotd closed the control connection: {err}") from None
             if not chunk:
                 raise ConnectionError("robotd closed the control connection")
             self._buf += chunk

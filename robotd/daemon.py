@@ -16,17 +16,28 @@ from collections.abc import Callable
 from typing import Any
 
 import structlog
+from pydantic import ValidationError
 
 from hal.base import Base
 from hal.camera import Camera
 from robotd.control import EventBus
-from robotd.errors import JobError, RobotdError, SafetyStopError, WorkerUnavailableError
+from robotd.errors import (
+    HalError,
+    JobError,
+    RobotdError,
+    SafetyStopError,
+    WorkerUnavailableError,
+    field_errors,
+)
 from robotd.executor import Abort, Aborted, Executor, OffloadLink
 from robotd.jobs import FINISHED, Job, JobStore
-from robotd.order import sweep_order
-from robotd.settings import STOP_ON, Settings
+from robotd.settings import STOP_ON, Settings, SweepSection
+from vision.names import NAME_RULE, check_name
 
 log = structlog.get_logger("robotd")
+# A base snapshot older than this means its link is down (ARCOS: a SIP every 100 ms).
+STALE_STATUS_S = 2.0
+SWEEP_OVERRIDES = ("frames", "step_deg", "coarse_deg")  # a sweep request's SweepSection keys
 
 
 class Daemon:
@@ -69,6 +80,12 @@ class Daemon:
         info = self._connect_base()
         self.camera.open(timeout_s=self.s.camera.open_timeout_s)
         recovered = self.store.recover(self.s.jobs.on_interrupted)
+        for j in recovered:
+            if j.state == "failed" and "sweep_id" in j.params:
+                # failed by on_interrupted = "fail": nothing will resume it, so its
+                # spooled frames go, as those of any sweep that ends without success
+                with contextlib.suppress(Exception):
+                    self.link.abandon(j.params["sweep_id"])
         log.info(
             "robotd_started",
             base=info.name,
@@ -154,21 +171,40 @@ class Daemon:
             sweep_id = job.params.get("sweep_id")
             if state == "retry" or (state == "cancelled" and self._shutdown.is_set()):
                 # Shutting down (systemctl stop, reboot) or the network is gone: keep the
-                # job and its spooled frames, to resume next start or after a pause.
+                # job and its spooled frames, to resume next start or after a pause. Not
+                # job_finished: the job is not over, and robotctl goes on following it
+                # (job_waiting) or says it resumes at the next start (job_interrupted).
                 done = self.store.interrupt(job.id, error)
+                self._summary(done, self._clock() - t0)
                 if state == "retry":
                     log.warning(
                         "job_waiting_for_worker",
                         error=error,
                         retry_after_s=self.s.jobs.retry_after_s,
                     )
+                    self.bus.publish(
+                        "job_waiting",
+                        job_id=job.id,
+                        reason=error,
+                        retry_after_s=self.s.jobs.retry_after_s,
+                        attempt=done.attempts,
+                        max_attempts=self.s.jobs.max_attempts,
+                    )
                     self._renew_link()
                     self._shutdown.wait(self.s.jobs.retry_after_s)
-            else:
-                done = self.store.finish(job.id, state, result, error)
-                if state != "succeeded" and sweep_id:
-                    with contextlib.suppress(Exception):
-                        self.link.abandon(sweep_id)  # nothing will resume it
+                else:
+                    self.bus.publish(
+                        "job_interrupted",
+                        job_id=job.id,
+                        state=done.state,
+                        reason=error,
+                        frames_sent=done.progress.get("frames_sent", 0),
+                    )
+                return True
+            done = self.store.finish(job.id, state, result, error)
+            if state != "succeeded" and sweep_id:
+                with contextlib.suppress(Exception):
+                    self.link.abandon(sweep_id)  # nothing will resume it
             self._summary(done, self._clock() - t0)
             self.bus.publish("job_finished", job=done.to_dict())
         return True
@@ -185,13 +221,25 @@ class Daemon:
                 return "cancelled", None, self.abort.reason
             if isinstance(err, WorkerUnavailableError):
                 retry = job.attempts < self.s.jobs.max_attempts and not self._shutdown.is_set()
-                return ("retry" if retry else "failed"), None, f"offload worker unavailable: {err}"
+                return ("retry" if retry else "failed"), None, self._unavailable(err)
             if isinstance(err, SafetyStopError):
                 return "failed", None, f"safety stop: {err}"
             if isinstance(err, RobotdError):
                 return "failed", None, f"{type(err).__name__}: {err}"
             log.exception("job_crashed")  # a bug: record it, and the motors are stopped
             return "failed", None, f"internal error: {type(err).__name__}: {err}"
+
+    def _unavailable(self, err: Exception) -> str:
+        why = f"offload worker unavailable: {err}"
+        if self.s.worker.insecure:
+            return why
+        # A CURVE key that does not match looks just like a worker that is down: the
+        # handshake fails without a word to either side.
+        return (
+            f"{why}; if it is running, check worker.server_public_key "
+            f"({self.s.worker.server_public_key}) matches the worker's worker.key and that "
+            "the worker authorises this robot's key (offload keys add)"
+        )
 
     def _summary(self, job: Job, elapsed_s: float) -> None:
         r = job.result or {}
@@ -242,34 +290,48 @@ class Daemon:
         }
 
     def _cmd_status(self, req: dict[str, Any]) -> dict[str, Any]:
-        st = self.base.status()
-        job = self._current
+        current = self._current
+        job = None
+        if current is not None:
+            # fresh from the store: the claim-time copy has the progress it started with
+            with contextlib.suppress(JobError):
+                job = self.store.get(current.id)
         return {
-            "state": "running" if job else "idle",
+            "state": "running" if current else "idle",
             "job": job.to_dict() if job else None,
             "queued": len(self.store.list(limit=1000, states=("queued", "interrupted"))),
             "uptime_s": round(self._clock() - self._started, 1),
-            "base": {
-                "url": self.s.base.url,
-                "heading_deg": round(st.pose.heading_deg, 2),
-                "x_mm": round(st.pose.x_mm, 1),
-                "y_mm": round(st.pose.y_mm, 1),
-                "battery_v": st.battery_v,
-                "moving": st.moving,
-                "motors_enabled": st.motors_enabled,
-                "safety_fault": st.safety_fault,
-            },
+            "base": self._base_status(),
             "camera": {"url": self.s.camera.url},
             "worker": {"endpoints": self.s.worker.endpoints, "insecure": self.s.worker.insecure},
             "last_decision": self.executor.last_decision or None,
         }
 
+    def _base_status(self) -> dict[str, Any]:
+        """The base's newest snapshot and how old it is: a base whose link is down keeps
+        its last one (ARCOS sends a SIP every 100 ms), which must not read as healthy."""
+        out: dict[str, Any] = {"url": self.s.base.url}
+        try:
+            st = self.base.status()
+        except HalError as err:
+            return {**out, "link": "down", "error": str(err)}
+        age_s = max(0.0, time.monotonic() - st.stamp_s)
+        return {
+            **out,
+            "link": "up" if age_s <= STALE_STATUS_S else "down",
+            "status_age_s": round(age_s, 1),
+            "heading_deg": round(st.pose.heading_deg, 2),
+            "x_mm": round(st.pose.x_mm, 1),
+            "y_mm": round(st.pose.y_mm, 1),
+            "battery_v": st.battery_v,
+            "moving": st.moving,
+            "motors_enabled": st.motors_enabled,
+            "safety_fault": st.safety_fault,
+        }
+
     def _cmd_sweep(self, req: dict[str, Any]) -> dict[str, Any]:
         place, visit = req.get("place"), req.get("visit")
         params: dict[str, Any] = {"full": bool(req.get("full", False))}
-        for key in ("frames", "step_deg"):
-            if req.get(key) is not None:
-                params[key] = req[key]
         stop_on = req.get("stop_on")
         if stop_on is not None:
             if stop_on not in STOP_ON:
@@ -277,24 +339,17 @@ class Daemon:
             if place is not None:
                 raise ValueError("stop_on is for localising; a learn sweep turns all the way")
             params["stop_on"] = stop_on
-        coarse = req.get("coarse_deg")
-        if coarse is not None:
-            if place is not None:
-                raise ValueError("coarse_deg is for localising; a learn sweep turns a step a time")
-            coarse = float(coarse)
-            if not 0.0 <= coarse < 360.0:
-                raise ValueError(f"coarse_deg must be within [0, 360), got {coarse:g}")
-            # refused now, by name, not when the job runs
-            sweep_order(
-                int(params.get("frames") or self.s.sweep.frames),
-                float(params.get("step_deg") or self.s.sweep.step_deg),
-                coarse,
-            )
-            params["coarse_deg"] = coarse
+        if req.get("coarse_deg") is not None and place is not None:
+            raise ValueError("coarse_deg is for localising; a learn sweep turns a step a time")
+        # refused now, by name, not when the job runs
+        params.update(self._sweep_overrides(req, learn=place is not None))
         if place is not None:
-            if not isinstance(place, str) or not place:
-                raise ValueError("place must be a non-empty string")
-            params.update(place=place, visit=str(visit) if visit else _default_visit())
+            # the worker's own rule for names (vision.names), so a learn it would refuse
+            # after the robot turned all the way is refused before it moves
+            params.update(
+                place=_name(place, "place"),
+                visit=_default_visit() if visit is None else _name(visit, "visit"),
+            )
             kind = "learn"
         else:
             if visit is not None:
@@ -304,6 +359,27 @@ class Daemon:
         self._wake.set()
         self.bus.publish("job_queued", job=job.to_dict())
         return {"job": job.to_dict()}
+
+    def _sweep_overrides(self, req: dict[str, Any], learn: bool) -> dict[str, Any]:
+        """The request's frames, step_deg and coarse_deg, checked by the settings' own rule
+        (SweepSection) over the sweep settings they override. Raises ValueError naming
+        the field."""
+        given = {k: req[k] for k in SWEEP_OVERRIDES if req.get(k) is not None}
+        if not given:
+            return {}
+        merged: dict[str, Any] = {**self.s.sweep.model_dump(), **given}
+        if learn:
+            merged["coarse_deg"] = 0.0  # a learn goes a step at a time, whatever the setting
+        # min_frames is where an early stop may begin, not a shortest sweep: a sweep of
+        # fewer frames is allowed (it just never stops early)
+        frames = merged["frames"]
+        if isinstance(frames, (int, float)) and not isinstance(frames, bool) and frames >= 1:
+            merged["min_frames"] = min(merged["min_frames"], int(frames))
+        try:
+            checked = SweepSection.model_validate(merged)
+        except ValidationError as err:
+            raise ValueError(f"sweep: {field_errors(err, plain=True)}") from None
+        return {k: getattr(checked, k) for k in given}
 
     def _cmd_rotate(self, req: dict[str, Any]) -> dict[str, Any]:
         angle = float(req["angle_deg"])
@@ -331,6 +407,14 @@ class Daemon:
 
     def _cmd_logs(self, req: dict[str, Any]) -> dict[str, Any]:
         return {"lines": self.bus.recent(int(req.get("limit", 100)), event="log")}
+
+
+def _name(value: Any, what: str) -> str:
+    """`value` where it is a place or visit name the worker takes (vision.names' rule);
+    ValueError naming it and the rule otherwise."""
+    if not isinstance(value, str):
+        raise ValueError(f"{what} must be a string ({NAME_RULE}), got {value!r}")
+    return check_name(value, what)
 
 
 def _default_visit() -> str:

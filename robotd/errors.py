@@ -67,12 +67,23 @@ class JobError(RobotdError, RuntimeError):
     """A job could not be queued, run or cancelled."""
 
 
-def field_errors(err: Exception) -> str:
+def field_errors(err: Exception, plain: bool = False) -> str:
     """A pydantic ValidationError as one line naming each bad field, e.g.
-    "sweep.step_dg: unknown key (typo?); seq: Field required"."""
+    "sweep.step_dg: unknown key (typo?); seq: Field required". With `plain`, a list item is
+    named by its index (``worker.endpoints[0]``) and a validator's own message is given
+    without pydantic's "Value error, " in front."""
     lines = []
     for e in err.errors():  # type: ignore[attr-defined]
-        key = ".".join(str(p) for p in e["loc"]) or "(top level)"
-        msg = "unknown key (typo?)" if e["type"] == "extra_forbidden" else e["msg"]
-        lines.append(f"{key}: {msg}")
+        if plain:
+            key = "".join(f"[{p}]" if isinstance(p, int) else f".{p}" for p in e["loc"])
+            key = key.removeprefix(".")
+        else:
+            key = ".".join(str(p) for p in e["loc"]) or "(top level)"
+        if e["type"] == "extra_forbidden":
+            msg = "unknown key (typo?)"
+        elif plain and e["type"] == "value_error" and "error" in e.get("ctx", {}):
+            msg = str(e["ctx"]["error"])
+        else:
+            msg = e["msg"]
+        lines.append(f"{key}: {msg}" if key else msg)
     return "; ".join(lines)

@@ -80,6 +80,14 @@ def wrap_deg(a: float) -> float:
     return (a + 180.0) % 360.0 - 180.0
 
 
+def turned_deg(commanded_deg: float, heading_change_deg: float) -> float:
+    """The turn a rotate made, unwrapped: the odometry's heading change (wrapped to a
+    half turn either way) plus the whole turns that bring it nearest `commanded_deg`, so
+    a full turn reads 360, not 0, and 270 reads 270, not -90. Exact while the turn ended
+    within half a turn of the command (rotate_by returns within `tolerance_deg` of it)."""
+    return commanded_deg + wrap_deg(heading_change_deg - commanded_deg)
+
+
 def as_dict(obj: Any) -> dict[str, Any]:
     """A decision (pydantic model, dataclass or dict) as a plain dict."""
     if obj is None:
@@ -180,7 +188,7 @@ class Executor:
         after = self.base.status().pose
         return {
             "angle_deg": angle,
-            "turned_deg": round(wrap_deg(after.heading_deg - before), 2),
+            "turned_deg": round(turned_deg(angle, after.heading_deg - before), 2),
             "heading_deg": round(after.heading_deg, 2),
         }
 
@@ -188,8 +196,11 @@ class Executor:
         p = job.params
         mode = job.kind
         sweep_id: str = p["sweep_id"]
-        step = float(p.get("step_deg") or self.s.sweep.step_deg)
-        frames = int(p.get("frames") or self.s.sweep.frames)
+        # `is None`, not `or`: a 0 in the params is an error to show, not the setting
+        step = float(self.s.sweep.step_deg if p.get("step_deg") is None else p["step_deg"])
+        frames = int(self.s.sweep.frames if p.get("frames") is None else p["frames"])
+        if frames < 1 or step <= 0:
+            raise JobError(f"sweep of {frames} frames {step:g} deg apart: nothing to turn")
         early = mode == "localise" and self.s.sweep.early_stop and not p.get("full", False)
         stop_on = p.get("stop_on") or self.s.sweep.stop_on
         progress = dict(job.progress)

@@ -50,7 +50,7 @@ CREATE INDEX IF NOT EXISTS jobs_state ON jobs(state, id);
 
 @dataclass(frozen=True)
 class Job:
-    """One row of the queue. `progress` survives crashes (frames acknowledged, headings)."""
+    """One row of the queue. `progress` survives crashes (frames_sent, start heading)."""
 
     id: int
     kind: str
@@ -179,7 +179,8 @@ class JobStore:
     # `builtins.list`: in the class body after `def list`, a bare `list` names that method.
     def recover(self, on_interrupted: str = "resume") -> builtins.list[Job]:
         """At start-up: every job left `running` by a crash becomes `interrupted`; with
-        on_interrupted == "fail" it is then failed with the reason. Returns those jobs."""
+        on_interrupted == "fail" it is then failed with the reason (the caller drops a failed
+        sweep's spool). Returns those jobs."""
 
         def fn(db: sqlite3.Connection) -> list[Job]:
             ids = [r["id"] for r in db.execute("SELECT id FROM jobs WHERE state = 'running'")]
@@ -191,13 +192,13 @@ class JobStore:
                 )
                 if on_interrupted == "fail":
                     job = self._get(db, job_id)
-                    done = job.progress.get("frames_acked", 0)
+                    done = job.progress.get("frames_sent", 0)  # the executor's progress key
                     db.execute(
                         "UPDATE jobs SET state = 'failed', finished_s = ?, error = ? WHERE id = ?",
                         (
                             self._clock(),
-                            f"interrupted by a crash or reboot after {done} acknowledged "
-                            "frames (jobs.on_interrupted = fail)",
+                            f"interrupted by a crash or reboot after {done} frames sent "
+                            "(jobs.on_interrupted = fail)",
                             job_id,
                         ),
                     )

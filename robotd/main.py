@@ -2,10 +2,11 @@
 
     robotd [--config /etc/robotd/robotd.toml] [--print-config]
 
-Start-up: settings (a typo or bad value exits 2 naming the key), logging, the job store,
-the devices (motors stopped), crash recovery, the control socket, then READY=1. SIGTERM and
-SIGINT only set flags; the loop stops the robot, marks a running job interrupted (it resumes
-at the next start), sends STOPPING=1 and exits 0.
+Start-up: settings and the base and camera URLs (a typo or bad value exits 2 naming the
+key), logging, the state directory's lock (another robotd on it: exit 1 naming its pid), the
+job store, the devices (motors stopped), crash recovery, the control socket, then READY=1.
+SIGTERM and SIGINT only set flags; the loop stops the robot, marks a running job interrupted
+(it resumes at the next start), sends STOPPING=1 and exits 0.
 """
 
 from __future__ import annotations
@@ -21,9 +22,10 @@ import tomli_w
 
 from robotd import logs
 from robotd.control import ControlServer, EventBus, bus_log_processor
-from robotd.errors import ConfigError, RobotdError
+from robotd.errors import ConfigError, RobotdError, UrlError
 from robotd.notify import Heartbeat, Notifier, watchdog_interval_s
 from robotd.settings import Settings, effective_toml, load_settings
+from robotd.statelock import StateLock
 
 log = structlog.get_logger("robotd")
 
@@ -60,6 +62,22 @@ def make_link(s: Settings) -> Any:
     return OffloadClient(list(s.worker.endpoints), **kwargs)
 
 
+def check_urls(s: Settings) -> None:
+    """Parse base.url and camera.url as their backends do, opening no device. Raises
+    ConfigError naming the key."""
+    from hal.base import check_base_url
+    from hal.camera import check_camera_url
+
+    for key, url, check in (
+        ("base.url", s.base.url, check_base_url),
+        ("camera.url", s.camera.url, check_camera_url),
+    ):
+        try:
+            check(url)
+        except UrlError as err:
+            raise ConfigError(f"{key}: {err}") from err
+
+
 def run(s: Settings) -> int:
     from hal.base import open_base
     from hal.camera import open_camera
@@ -80,26 +98,39 @@ def run(s: Settings) -> int:
 
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
+    try:
+        s.state_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise ConfigError(f"state_dir: cannot make {s.state_dir}: {err}") from err
+    # Held for the process's life, taken before the job store is recovered or the control
+    # socket touched: a second robotd here would run this one's job and take its socket.
+    lock = StateLock(s.state_dir)
+    lock.acquire()
     notifier = Notifier()
     heartbeat = Heartbeat(notifier, watchdog_interval_s(s.watchdog_s))
-    s.state_dir.mkdir(parents=True, exist_ok=True)
     store = JobStore(s.jobs_db, history_keep=s.jobs.history_keep)
     bus = _BUS
-    camera = open_camera(s.camera.url)
-    daemon = Daemon(
-        s,
-        store,
-        bus,
-        lambda: open_base(s.base.url),
-        camera,
-        lambda: make_link(s),
-        heartbeat=heartbeat,
-    )
+    try:
+        camera = open_camera(s.camera.url)
+        daemon = Daemon(
+            s,
+            store,
+            bus,
+            lambda: open_base(s.base.url),
+            camera,
+            lambda: make_link(s),
+            heartbeat=heartbeat,
+        )
+    except BaseException:
+        store.close()
+        lock.release()
+        raise
     if pending:
         daemon.shutdown(pending[0])
     server = ControlServer(s.control_socket, daemon.handle, bus, s.control_group)
 
     try:
+        server.check_free()  # another robotd on the socket: before this one moves anything
         notifier.status("connecting to the base and camera")
         daemon.start()
         server.start()
@@ -114,6 +145,7 @@ def run(s: Settings) -> int:
         store.close()
         heartbeat.close()
         notifier.close()
+        lock.release()
     return 0
 
 
@@ -124,6 +156,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         s = load_settings(args.config)
+        check_urls(s)
     except ConfigError as err:
         print(f"robotd: {err}", file=sys.stderr)
         return 2

@@ -1,6 +1,11 @@
 """robotctl's live view of a job: a progress bar while the robot turns (frames done, current
 best place and its next-best/best ratio), then a table of the places' scores and the decision.
-With --json: one object per decision, then one for the finished job."""
+With --json: one object per decision, then one for the finished job.
+
+A job whose offload worker is unreachable is not over: robotd keeps it (interrupted, its
+frames spooled) and tries again (`job_waiting`), so robotctl says it waits and goes on
+following it. A job robotd leaves because it is shutting down (`job_interrupted`) resumes
+at robotd's next start: robotctl says so and exits 7."""
 
 from __future__ import annotations
 
@@ -10,10 +15,11 @@ from collections.abc import Iterator
 from typing import Any
 
 from rich.console import Console
+from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
-OK, FAILED, CANCELLED, TIMEOUT, NOT_SURE = 0, 1, 4, 5, 6
+OK, FAILED, CANCELLED, TIMEOUT, NOT_SURE, INTERRUPTED = 0, 1, 4, 5, 6, 7
 
 
 def follow(
@@ -43,6 +49,7 @@ def follow(
     task = progress.add_task(f"job {job_id} {what}", total=total, best="")
     decision: dict[str, Any] = {}
     finished: dict[str, Any] | None = None
+    interrupted: dict[str, Any] | None = None
     with progress:
         for ev in stream:
             if time.monotonic() > deadline:
@@ -75,9 +82,28 @@ def follow(
                     )
                 )
                 progress.update(task, best=best)
+            elif kind == "job_waiting":
+                if quiet:
+                    print(json.dumps(ev), flush=True)
+                else:
+                    progress.console.print(_waiting(job_id, ev))
+            elif kind == "job_interrupted" and ev.get("state") == "interrupted":
+                interrupted = ev
+                break
             elif kind == "job_finished":
                 finished = ev["job"]
                 break
+    if interrupted is not None:
+        if quiet:
+            print(json.dumps(interrupted), flush=True)
+        else:
+            reason = escape(str(interrupted.get("reason")))
+            console.print(
+                f"[bold yellow]job {job_id} interrupted[/]: {reason}; robotd is stopping, and"
+                f" the job resumes from its {interrupted.get('frames_sent', 0)} frames when"
+                " robotd starts again (robotctl jobs)"
+            )
+        return INTERRUPTED
     if finished is None:
         print(
             json.dumps({"ok": False, "code": "timeout", "job_id": job_id})
@@ -99,6 +125,15 @@ def follow(
         sure_of_area = res.get("stop_on") == "area" and d.get("area_safe")
         return OK if _sure(d) or sure_of_area else NOT_SURE
     return OK
+
+
+def _waiting(job_id: int, ev: dict[str, Any]) -> str:
+    """What robotctl says while robotd waits for the offload worker to retry a job."""
+    return (
+        f"[yellow]job {job_id} waiting for the offload worker[/] (try {ev.get('attempt')} of "
+        f"{ev.get('max_attempts')} failed; robotd tries again in {ev.get('retry_after_s')} s,"
+        f" the frames so far are kept): {escape(str(ev.get('reason')))}"
+    )
 
 
 def _sure(d: dict[str, Any]) -> bool:

@@ -12,12 +12,16 @@
 Exit codes: 0 done; 1 the job failed or robotd refused the request; 2 usage; 3 robotd is not
 reachable; 4 the job was cancelled or stopped; 5 timed out waiting; 6 a localise sweep ended
 without a safe decision (the place is not known for sure; with --stop-on area, nor its
-area).
+area); 7 robotd stopped (shut down) during the job, which resumes when robotd starts again;
+141 the reader of robotctl's output went away (`robotctl jobs | head`), as a process killed
+by SIGPIPE. While the offload worker is unreachable robotd keeps the job and retries it:
+robotctl says so and goes on following it.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import sys
@@ -28,6 +32,8 @@ from typing import Any
 from robotd.control import ControlClient
 
 OK, FAILED, USAGE, UNREACHABLE, CANCELLED, TIMEOUT, NOT_SURE = 0, 1, 2, 3, 4, 5, 6
+INTERRUPTED = 7
+CLOSED_STDOUT = 128 + 13  # 141: a shell's code for a process killed by SIGPIPE
 DEFAULT_SOCKET = "/run/robotd/control.sock"
 
 
@@ -86,7 +92,17 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        return int(_COMMANDS[args.command](args))
+        rc = int(_COMMANDS[args.command](args))
+        sys.stdout.flush()  # a closed stdout shows here, not at exit
+        return rc
+    except BrokenPipeError:
+        # Our stdout's reader went away: ControlClient raises a plain ConnectionError for
+        # the socket, so a BrokenPipeError here is stdout's. Quietly, and without Python's
+        # own complaint when it flushes stdout at exit.
+        with contextlib.suppress(OSError, ValueError):
+            devnull = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(devnull, sys.stdout.fileno())
+        return CLOSED_STDOUT
     except ConnectionError as err:
         _err(args, "unreachable", str(err))
         return UNREACHABLE
@@ -128,10 +144,7 @@ def cmd_status(args: argparse.Namespace) -> int:
         print(f"robotd: {r['state']}, up {r['uptime_s']:.0f} s, {r['queued']} waiting")
         if job:
             print(f"job {job['id']} {job['kind']} ({job['progress'].get('frames_sent', 0)} frames)")
-        print(
-            f"base: {b['url']} heading {b['heading_deg']:.1f} deg, battery {b['battery_v']} V,"
-            f" {'moving' if b['moving'] else 'still'}, fault: {b['safety_fault'] or 'none'}"
-        )
+        print(_base_line(b))
         print(f"camera: {r['camera']['url']}")
         print(
             f"worker: {', '.join(r['worker']['endpoints'])}"
@@ -145,6 +158,21 @@ def cmd_status(args: argparse.Namespace) -> int:
             )
 
     return _simple(args, {"cmd": "status"}, show)
+
+
+def _base_line(b: dict[str, Any]) -> str:
+    """The base's line of `status`: a link that is down says so, and since when, rather
+    than show its last pose and battery as if they were now."""
+    if "heading_deg" not in b:  # no snapshot at all
+        return f"base: {b['url']} link down: {b.get('error')}"
+    age = b.get("status_age_s")
+    line = (
+        f"heading {b['heading_deg']:.1f} deg, battery {b['battery_v']} V,"
+        f" {'moving' if b['moving'] else 'still'}, fault: {b['safety_fault'] or 'none'}"
+    )
+    if b.get("link", "up") == "down":
+        return f"base: {b['url']} LINK DOWN: no status for {age} s (as of then: {line})"
+    return f"base: {b['url']} {line}"
 
 
 def cmd_stop(args: argparse.Namespace) -> int:
@@ -225,11 +253,15 @@ def cmd_rotate(args: argparse.Namespace) -> int:
 
 
 def cmd_sweep(args: argparse.Namespace) -> int:
-    if args.visit and not args.learn:
+    for flag, given in (("--learn", args.learn), ("--visit", args.visit)):
+        if given is not None and not given:
+            print(f"robotctl: {flag} needs a name, got an empty one", file=sys.stderr)
+            return USAGE
+    if args.visit is not None and args.learn is None:
         print("robotctl: --visit needs --learn PLACE", file=sys.stderr)
         return USAGE
     req: dict[str, Any] = {"cmd": "sweep", "full": args.full, "frames": args.frames}
-    if args.learn:
+    if args.learn is not None:
         for flag, given in (("--stop-on", args.stop_on), ("--coarse", args.coarse)):
             if given is not None:
                 print(

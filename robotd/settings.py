@@ -8,11 +8,13 @@ Built once in ``main()`` and passed down; nothing else reads the environment.
 
 from __future__ import annotations
 
+import json
 import os
+from functools import partial
 from pathlib import Path
-from typing import Any, Literal, get_args
+from typing import Annotated, Any, Literal, get_args, get_origin
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError, model_validator
 from pydantic_settings import (
     BaseSettings,
     PydanticBaseSettingsSource,
@@ -20,6 +22,7 @@ from pydantic_settings import (
     TomlConfigSettingsSource,
 )
 
+from offload.endpoints import check_endpoint
 from robotd.errors import ConfigError, field_errors
 from robotd.order import sweep_order
 
@@ -49,10 +52,15 @@ class CameraSection(_Section):
     jpeg_quality: int = Field(90, ge=10, le=100)
 
 
+Endpoint = Annotated[str, AfterValidator(partial(check_endpoint, bind=False))]
+
+
 class WorkerSection(_Section):
     """The offload worker(s): ZeroMQ endpoints and CURVE keys (secure unless `insecure`)."""
 
-    endpoints: list[str] = Field(default_factory=lambda: ["tcp://127.0.0.1:5555"], min_length=1)
+    endpoints: list[Endpoint] = Field(
+        default_factory=lambda: ["tcp://127.0.0.1:5555"], min_length=1
+    )
     # From `offload keys init DIR`: DIR/worker.key (the worker's public key) and
     # DIR/robot.key_secret (this robot's pair). Not read with insecure = true.
     server_public_key: Path = Path("/etc/robotd/keys/worker.key")
@@ -99,7 +107,7 @@ class SweepSection(_Section):
 class JobsSection(_Section):
     """The durable job queue."""
 
-    # What a job found running after a crash becomes: resumed from its last acknowledged frame,
+    # What a job found running after a crash becomes: resumed from its last spooled frame,
     # or failed with a clear reason.
     on_interrupted: Literal["resume", "fail"] = "resume"
     history_keep: int = Field(1000, ge=10)
@@ -162,7 +170,7 @@ class Settings(BaseSettings):
 
 
 def _describe(err: ValidationError, origin: str) -> str:
-    return f"invalid settings ({origin}): {field_errors(err)}"
+    return f"invalid settings ({origin}): {field_errors(err, plain=True)}"
 
 
 def _check_env_keys() -> None:
@@ -177,6 +185,33 @@ def _check_env_keys() -> None:
                     f"invalid settings (environment): {name}: unknown key (typo?); "
                     f"known: {', '.join(sorted(ENV_PREFIX + k for k in known))}"
                 )
+            _check_env_list(name, os.environ[name])
+
+
+def _check_env_list(name: str, value: str) -> None:
+    # A list in the environment is JSON; pydantic-settings' own error for anything else
+    # names only the section ('error parsing value for field "worker"'), not the key.
+    path = name[len(ENV_PREFIX) :].lower().split("__")
+    model: Any = Settings
+    annotation: Any = None
+    for part in path:
+        fields = getattr(model, "model_fields", {})
+        if part not in fields:
+            return  # an unknown nested key: pydantic names it
+        annotation = fields[part].annotation
+        model = annotation
+    if get_origin(annotation) is not list:
+        return
+    try:
+        ok = isinstance(json.loads(value), list)
+    except ValueError:
+        ok = False
+    if not ok:
+        example = '["tcp://laptop:5555"]' if path[-1] == "endpoints" else '["..."]'
+        raise ConfigError(
+            f"invalid settings (environment): {name}: {'.'.join(path)} needs a JSON list, "
+            f"e.g. {name}='{example}', got {value!r}"
+        )
 
 
 def load_settings(config: str | os.PathLike[str] | None = None, **overrides: Any) -> Settings:

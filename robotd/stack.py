@@ -7,7 +7,6 @@ its own pid; each one's output goes to a log file in the stack's folder.
 
 from __future__ import annotations
 
-import contextlib
 import os
 import signal
 import socket
@@ -192,9 +191,8 @@ class Stack:
         """Start robotd with `config`; returns its control socket once it answers."""
         import tomllib
 
+        # a socket a SIGKILLed robotd left behind is robotd's to replace (robotd.control)
         sock = Path(tomllib.loads(config.read_text())["control_socket"])
-        with contextlib.suppress(FileNotFoundError):
-            sock.unlink()  # a SIGKILLed robotd leaves its socket behind
         proc = self.start(name, ["-m", "robotd.main", "--config", str(config)])
 
         def up() -> bool:

@@ -22,22 +22,22 @@ from dataclasses import dataclass, field
 from functools import cache, partial
 from pathlib import Path
 
-import cv2
 import numpy as np
 
-from robotd.errors import DatasetError
+from robotd.errors import ConfigError, DatasetError
 from robotd.order import sweep_order
 from vision.bench_pairs import VisitPairs, share
-from vision.config import VisionConfig, changed_settings
+from vision.config import SPEC_HELP, VisionConfig, changed_settings, preset
 from vision.database import SetRecord
 from vision.dataset import VisitDir, dataset_areas, scan
-from vision.extract import Features, extract, extract_all
+from vision.extract import Features, decode, extract, extract_all
 from vision.heading import wrap180
 from vision.match import unit_descriptors
 from vision.prune import keep_masks
 from vision.session import Model, Sweep, build_model
 
 SCHEMA = "placerec-bench/1"
+PROTOCOLS = ("loo", "lopo", "kfold", "robustness")
 
 
 @dataclass
@@ -76,10 +76,14 @@ def load_corpora(
     settings = list(dict.fromkeys(c.extract for c in configs))
     feats: list[list[Features]] = []
     with ThreadPoolExecutor(workers) as pool:
-        for fs in pool.map(lambda p: extract_all(_read(p), settings), paths):
-            feats.append(fs)
-            if progress:
-                progress(len(feats), len(paths))
+        try:
+            for fs in pool.map(lambda p: extract_all(_read(p), settings), paths):
+                feats.append(fs)
+                if progress:
+                    progress(len(feats), len(paths))
+        except BaseException:  # a frame refused, or Ctrl-C: not after every other frame
+            pool.shutdown(wait=True, cancel_futures=True)
+            raise
     corpora: dict[tuple[object, ...], Corpus] = {}
     areas = dataset_areas(root)
     for c in configs:
@@ -95,10 +99,14 @@ def _corpus_key(config: VisionConfig) -> tuple[object, ...]:
 
 
 def _read(path: Path) -> np.ndarray:
-    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if img is None:
-        raise DatasetError(f"{path}: not a decodable image")
-    return img
+    """A frame decoded as `offload db import` and a worker decode it (vision.extract.decode):
+    a file they refuse, such as a truncated JPEG that OpenCV's imread fills out with grey,
+    is refused here too (DatasetError naming it)."""
+    try:
+        data = path.read_bytes()
+    except OSError as err:
+        raise DatasetError(f"{path}: unreadable ({err.strerror})") from err
+    return decode(data, str(path))
 
 
 def _corpus(
@@ -185,7 +193,10 @@ def folds(visits: Sequence[VisitDir], protocol: str) -> list[Fold]:
         later = names[-1]
         db, queries = [k for k in keys if k[1] != later], [k for k in keys if k[1] == later]
         return _taught(protocol, by_place, [Fold(later, db, queries)])
-    raise ValueError(f"unknown protocol {protocol!r}: expected loo, lopo, kfold or robustness")
+    raise ConfigError(f"unknown protocol {protocol!r}: expected {_PROTOCOLS_SAID}")
+
+
+_PROTOCOLS_SAID = f"{', '.join(PROTOCOLS[:-1])} or {PROTOCOLS[-1]}"
 
 
 def _taught(protocol: str, by_place: dict[str, list[str]], out: list[Fold]) -> list[Fold]:
@@ -501,17 +512,81 @@ def for_camera(config: VisionConfig, root: str | Path) -> VisionConfig:
     its dataset.json records one and the configuration does not set its own: the votes
     place keypoints by their bearing, which only the camera's field of view gives (a
     robot's worker is told it by its configuration, e.g. default+votes.hfov_deg=60)."""
-    meta = Path(root) / "dataset.json"
-    if not meta.exists() or "votes.hfov_deg" in changed_settings(config.name):  # kept
+    if "votes.hfov_deg" in changed_settings(config.name):  # kept
         return config
-    try:
-        hfov = json.loads(meta.read_text()).get("hfov_deg")
-    except (OSError, ValueError) as err:
-        raise DatasetError(f"{meta}: unreadable ({err})") from err
-    if hfov is None or float(hfov) == config.votes.hfov_deg:
+    hfov = dataset_meta(root).get("hfov_deg")
+    if not isinstance(hfov, int | float) or float(hfov) == config.votes.hfov_deg:
         return config
     votes = config.votes.model_copy(update={"hfov_deg": float(hfov)})
     return config.model_copy(update={"votes": votes})
+
+
+def dataset_meta(root: str | Path) -> dict[str, object]:
+    """The dataset's dataset.json (empty where it has none). Raises DatasetError naming it
+    unless it is a JSON object whose `hfov_deg`, where given, is a field of view in
+    degrees (its `areas` are vision.dataset.dataset_areas's)."""
+    meta = Path(root) / "dataset.json"
+    if not meta.exists():
+        return {}
+    try:
+        info = json.loads(meta.read_text())
+    except (OSError, ValueError) as err:
+        raise DatasetError(f"{meta}: unreadable ({err})") from err
+    if not isinstance(info, dict):
+        raise DatasetError(
+            f'{meta}: expected a JSON object ({{"hfov_deg": ..., "areas": ...}}), '
+            f"found {json.dumps(info)[:40]}"
+        )
+    hfov = info.get("hfov_deg")
+    if hfov is not None and (
+        isinstance(hfov, bool) or not isinstance(hfov, int | float) or not 0 < hfov < 180
+    ):
+        raise DatasetError(
+            f"{meta}: hfov_deg {json.dumps(hfov)[:40]} is not a field of view "
+            "(a number of degrees between 0 and 180)"
+        )
+    return info
+
+
+def check_request(
+    root: str | Path,
+    configs: Sequence[str],
+    protocols: Sequence[str],
+    coarse_deg: float,
+) -> list[VisionConfig]:
+    """The configurations of a benchmark run, each for the dataset's camera
+    (`for_camera`), once every part of the request is checked against the dataset:
+    ConfigError naming a missing or unknown configuration or protocol or a coarse step
+    out of range; DatasetError naming a malformed dataset.json, a dataset folder
+    `offload db import` refuses (vision.dataset.scan), areas naming places the dataset
+    lacks, or a protocol the dataset's visits cannot hold (k-fold on uneven visits). All
+    of it before anything is extracted."""
+    if not configs:
+        raise ConfigError(
+            "no vision configuration given: expected one or more, comma-separated, each a "
+            + SPEC_HELP
+        )
+    if not protocols:
+        raise ConfigError(f"no protocol given: expected {_PROTOCOLS_SAID} (comma-separated)")
+    for protocol in protocols:
+        if protocol not in PROTOCOLS:
+            raise ConfigError(f"unknown protocol {protocol!r}: expected {_PROTOCOLS_SAID}")
+    dataset_meta(root)
+    cfgs = [for_camera(preset(c), root) for c in configs]
+    step = cfgs[0].score.step_deg  # a dataset holds a visit's frames at every step round
+    if not (coarse_deg == 0 or step <= coarse_deg < 360):
+        raise ConfigError(
+            f"coarse_deg {coarse_deg:g} is out of range: 0 (one step at a time), or a "
+            f"multiple of the sweep's step {step:g} deg below 360"
+        )
+    sweep_order(round(360.0 / step), step, coarse_deg)  # a multiple of the step
+    visits = scan(root, int(step))
+    strays = sorted(set(dataset_areas(root)) - {v.place for v in visits})
+    if strays:  # as `offload db import` refuses them
+        raise DatasetError(f"{Path(root) / 'dataset.json'}: areas name places it lacks: {strays}")
+    for protocol in protocols:
+        folds(visits, protocol)
+    return cfgs
 
 
 def run_benchmark(
@@ -524,14 +599,10 @@ def run_benchmark(
     """Every (configuration, protocol, pruned) run on the dataset at `root`, as one dict
     (the JSON schema of docs/bench.md). With `coarse_deg` the queries' frames are taken
     coarse first (robotd.order), and each configuration is named with it
-    ("default@coarse30")."""
+    ("default@coarse30"). Everything asked is checked first (`check_request`)."""
     from rich.progress import Progress
 
-    from vision.config import preset
-
-    cfgs = [for_camera(preset(c), root) for c in configs]
-    step = cfgs[0].score.step_deg  # a dataset holds a visit's frames at every step round
-    sweep_order(round(360.0 / step), step, coarse_deg)  # refused before anything is extracted
+    cfgs = check_request(root, configs, protocols, coarse_deg)
     t0 = time.perf_counter()
     with Progress(transient=True) as progress:
         task = progress.add_task("extracting", total=None)

@@ -7,7 +7,9 @@ and accuracy against frames seen.
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -65,6 +67,9 @@ HEADER = [
 ]
 
 
+IDENTIFYING = ("config", "protocol", "db")  # the columns that say which run a row is
+
+
 def _count(v: int | None, n: int) -> str:
     return "-" if v is None else f"{v}/{n}"
 
@@ -80,15 +85,24 @@ def _fmt(v: float | None) -> str:
 
 
 def print_table(result: dict) -> None:
+    """The summary table on stdout, as wide as COLUMNS where set, else the terminal, else
+    (a file, a pipe) 170 characters; what names a run (config, protocol, db) is never cut
+    short, nor any value: the headers wrap between words where the table would be wider,
+    and a table that cannot fit even so is printed wider than asked."""
     from rich.console import Console
-    from rich.table import Table
+    from rich.measure import Measurement
 
-    console = Console(width=None if Console().is_terminal else 170)
-    t = Table(title=f"offload bench {result['dataset']}")
-    for h in HEADER:
-        t.add_column(h, justify="right" if h not in ("config", "protocol", "db") else "left")
-    for row in summary_rows(result):
-        t.add_row(*row)
+    console = Console()
+    if not console.is_terminal and not os.environ.get("COLUMNS", "").isdigit():
+        console = Console(width=170)
+    rows = summary_rows(result)
+    t = _table(result, rows, narrow=False)
+    unlimited = console.options.update_width(10_000)
+    if Measurement.get(console, unlimited, t).maximum > console.width:
+        t = _table(result, rows, narrow=True)
+        need = Measurement.get(console, unlimited, t).minimum
+        if need > console.width:
+            console = Console(width=need)
     console.print(t)
     runs = [r for c in result["configs"] for r in c["runs"]]
     if any(r["protocol"] == "loo" and not r["queries"] for r in runs):  # not a 0/0 result
@@ -101,6 +115,31 @@ def print_table(result: dict) -> None:
                     f"{cfg['config']} {run['protocol']} "
                     f"{'pruned' if run['pruned'] else 'unpruned'} per fold: {folds}"
                 )
+
+
+def _table(result: dict, rows: list[list[str]], narrow: bool) -> Any:
+    """The summary as a rich Table: each column as wide as its widest cell (and header),
+    or, `narrow`, its widest cell and header word, the headers wrapped between words."""
+    from rich.cells import cell_len
+    from rich.table import Table
+    from rich.text import Text
+
+    t = Table(title=f"offload bench {result['dataset']}")
+    for i, h in enumerate(HEADER):
+        ident = h in IDENTIFYING  # one line each, whatever the width
+        head = max(cell_len(w) for w in h.split()) if narrow and not ident else cell_len(h)
+        width = max([head, *(cell_len(row[i]) for row in rows)])
+        t.add_column(
+            h,
+            justify="left" if ident else "right",
+            no_wrap=ident,
+            min_width=width,
+            max_width=width,
+            overflow="fold",
+        )
+    for row in rows:
+        t.add_row(*(Text(cell) for cell in row))  # a name is text, never rich markup
+    return t
 
 
 def write_report(result: dict, out: Path) -> list[Path]:
@@ -188,8 +227,14 @@ def write_report(result: dict, out: Path) -> list[Path]:
 
 
 def _save(fig, path: Path) -> Path:  # type: ignore[no-untyped-def]
+    """Save `fig` as the PNG `path`, whole or not at all (written beside it, renamed)."""
     import matplotlib.pyplot as plt
 
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    partial = path.with_name(f".{path.name}.partial-{os.getpid()}")
+    try:
+        fig.savefig(partial, dpi=110, format="png")
+        partial.replace(path)
+    finally:
+        plt.close(fig)
+        partial.unlink(missing_ok=True)
     return path

@@ -232,9 +232,16 @@ def preset(spec: str) -> VisionConfig:
     if not changes:
         return base
     data = base.model_dump()
+    seen: dict[str, str] = {}
     for change in changes:
         key, eq, value = change.partition("=")
         section, dot, field = key.strip().partition(".")
+        if key.strip() in seen:  # which one was meant?
+            raise ConfigError(
+                f"{key.strip()!r} in vision configuration {spec!r}: set twice "
+                f"({seen[key.strip()]} and {value.strip()}); set it once"
+            )
+        seen[key.strip()] = value.strip()
         if not (eq and dot and value.strip()):
             raise ConfigError(
                 f"{change!r} in vision configuration {spec!r}: expected section.field=value, "

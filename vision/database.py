@@ -23,8 +23,18 @@ import numpy as np
 from pydantic import BaseModel
 
 from robotd.errors import DatabaseError, DatasetError
-from vision.config import ExtractConfig, VisionConfig
+from vision.config import PRESETS, ExtractConfig, VisionConfig, preset
 from vision.dataset import frame_encoding
+from vision.db_file import (
+    BUSY_TIMEOUT_S,
+    Transaction,
+    check_kind,
+    check_path,
+    connect,
+    is_busy,
+    wal_path,
+    writable,
+)
 from vision.extract import Features, decode, extract
 from vision.prune import keep_masks
 
@@ -79,6 +89,38 @@ MIGRATIONS: tuple[str, ...] = (
 SCHEMA_VERSION = len(MIGRATIONS)
 
 
+def extract_mismatch(path: Path, stored: ExtractConfig, config: VisionConfig) -> str:
+    """Why `path`, extracted with `stored`, cannot take or serve `config`: the settings
+    that differ, and a configuration that extracts as the file was (a preset, if one does),
+    for every command that refuses such a file to say alike."""
+    keys = [
+        k for k in ExtractConfig.model_fields if getattr(stored, k) != getattr(config.extract, k)
+    ]
+    diff = ", ".join(
+        f"extract.{k} is {getattr(stored, k)!r} there, {getattr(config.extract, k)!r} in "
+        f"{config.name}"
+        for k in keys
+    )
+    same = [name for name in PRESETS if preset(name).extract == stored]
+    spec = (
+        same[0]
+        if same
+        else config.name + "".join(f"+extract.{k}={getattr(stored, k)}" for k in keys)
+    )
+    which = (
+        "no preset extracts"
+        if not same
+        else f"presets {' and '.join(same)} extract"
+        if len(same) > 1
+        else f"preset {same[0]} extracts"
+    )
+    return (
+        f"{path} was extracted with other settings than configuration {config.name!r}: {diff};"
+        f" {which} as the file was: use --config {spec}, or re-extract the file with "
+        f"`offload db reextract --db {path} --config {config.name}`, or use another file"
+    )
+
+
 class DbStats(BaseModel):
     places: int
     visits: int
@@ -91,6 +133,8 @@ class DbStats(BaseModel):
     visits_measured: int = 0
     # place -> area, for the places that belong to one
     areas: dict[str, str] = {}
+    # place -> its visits' names (what `offload db remove` takes)
+    place_visits: dict[str, list[str]] = {}
     extract_config: dict[str, object] | None = None
 
 
@@ -222,19 +266,47 @@ def _records(
 
 
 class KeypointDB:
-    """The keypoint database in one SQLite file. A context manager."""
+    """The keypoint database in one SQLite file. A context manager.
+
+    Opened read-only where the file or its folder cannot be written (a read-only mount):
+    the reading commands work, a write is refused naming the file. Every error is a
+    DatabaseError naming the file and what is wrong."""
 
     def __init__(self, path: str | Path, *, create: bool = True) -> None:
         self.path = Path(path)
-        if not create and not self.path.exists():
-            raise DatabaseError(f"no keypoint database at {self.path}")
+        check_path(self.path, create)
+        self.read_only = not writable(self.path)
         try:
-            self._conn = sqlite3.connect(self.path, isolation_level=None, timeout=30.0)
-            self._conn.execute("PRAGMA journal_mode=WAL")
+            self._conn = connect(self.path, self.read_only)
+        except sqlite3.Error as err:
+            raise DatabaseError(f"{self.path}: cannot open it: {err}") from err
+        try:
+            fresh = check_kind(
+                self._conn, self.path, self.read_only
+            )  # before anything is written into a foreign file
+            if self.read_only:
+                self._check_read_only(fresh)
+            else:
+                self._conn.execute("PRAGMA journal_mode=WAL")
             self._conn.execute("PRAGMA foreign_keys=ON")
             self._migrate()
         except sqlite3.DatabaseError as err:
+            self.close()
             raise DatabaseError(f"{self.path}: not a usable keypoint database: {err}") from err
+        except BaseException:
+            self.close()
+            raise
+
+    def _check_read_only(self, fresh: bool) -> None:
+        version = self._conn.execute("PRAGMA user_version").fetchone()[0]
+        if fresh:
+            raise DatabaseError(f"{self.path} is empty and read-only here: nothing to read")
+        if version < SCHEMA_VERSION:
+            raise DatabaseError(
+                f"{self.path} has schema version {version}, older than this program's "
+                f"{SCHEMA_VERSION}, and is read-only here: open it once where it is writable "
+                "(it is migrated then)"
+            )
 
     # --- schema ---------------------------------------------------------------------
     def _migrate(self) -> None:
@@ -251,8 +323,13 @@ class KeypointDB:
                         self._conn.execute(stmt)
                 self._conn.execute(f"PRAGMA user_version = {v + 1}")
 
-    def _tx(self):  # type: ignore[no-untyped-def]
-        return _Transaction(self._conn)
+    def _tx(self) -> Transaction:
+        if self.read_only:
+            raise DatabaseError(
+                f"{self.path} is read-only here (its folder or the file cannot be written):"
+                " nothing was changed"
+            )
+        return Transaction(self._conn, self.path)
 
     # --- writing --------------------------------------------------------------------
     def add_visit(
@@ -265,8 +342,6 @@ class KeypointDB:
     ) -> VisitInfo:
         """Extract, prune and store one sweep in one transaction (default configuration
         unless `config` is given)."""
-        from vision.config import preset
-
         cfg = config or preset("default")
         return self.write_visits([prepare_visit(place, visit, frames, cfg)], cfg, replace)[0]
 
@@ -281,23 +356,48 @@ class KeypointDB:
         one transaction (all or nothing)."""
         infos = []
         with self._tx():
-            self._check_extract_config(config.extract)
+            self._check_extract_config(config)
             for pv in visits:
                 infos.append(self._insert_visit(pv, replace))
             for area in sorted(set((areas or {}).values())):
                 self._set_area(area, [p for p, a in (areas or {}).items() if a == area])
         return infos
 
-    def _check_extract_config(self, cfg: ExtractConfig) -> None:
-        row = self._conn.execute("SELECT value FROM meta WHERE key='extract_config'").fetchone()
-        wanted = cfg.model_dump_json()
-        if row is None:
-            self._conn.execute("INSERT INTO meta VALUES ('extract_config', ?)", (wanted,))
-        elif row[0] != wanted:
-            raise DatabaseError(
-                f"{self.path} holds features extracted with {row[0]}; these use {wanted}: "
-                "re-extract the database (offload db reextract) or use another file"
+    def _check_extract_config(self, config: VisionConfig) -> None:
+        stored = self.extract_config()
+        if stored is None:
+            self._conn.execute(
+                "INSERT INTO meta VALUES ('extract_config', ?)",
+                (config.extract.model_dump_json(),),
             )
+        elif stored != config.extract:
+            raise DatabaseError(extract_mismatch(self.path, stored, config))
+
+    def check_import(
+        self, config: VisionConfig, visits: Sequence[tuple[str, str]], replace: bool
+    ) -> None:
+        """Refuse before anything is extracted what `write_visits` of these (place, visit)
+        would refuse after: another extraction, visits already stored (unless `replace`),
+        a file read-only or locked by another process. Raises DatabaseError."""
+        stored = self.extract_config()
+        if stored is not None and stored != config.extract:
+            raise DatabaseError(extract_mismatch(self.path, stored, config))
+        taken = [f"{p}/{v}" for p, v in sorted(set(visits) & set(self.visits()))]
+        if taken and not replace:
+            if len(taken) == 1:
+                what, them = f"visit {taken[0]} is", "it"
+            else:
+                shown = ", ".join(taken[:5]) + (
+                    f" and {len(taken) - 5} more" if len(taken) > 5 else ""
+                )
+                what, them = f"{len(taken)} visits ({shown}) are", "them"
+            names = " ".join(taken) if len(taken) <= 5 else "PLACE/VISIT ..."
+            raise DatabaseError(
+                f"{what} already in {self.path}: import with --replace to replace {them}, or "
+                f"`offload db remove {names} --db {self.path}` first"
+            )
+        with self._tx():
+            pass  # the write lock can be had (read-only, locked: refused by name)
 
     def _insert_visit(self, pv: PreparedVisit, replace: bool) -> VisitInfo:
         from vision.camera import camera_differs
@@ -311,8 +411,8 @@ class KeypointDB:
         if old is not None:
             if not replace:
                 raise DatabaseError(
-                    f"visit {pv.place}/{pv.visit} is already in {self.path}: replace it, or"
-                    f" `offload db remove {pv.place}/{pv.visit}` first"
+                    f"visit {pv.place}/{pv.visit} is already in {self.path}: remove it first"
+                    f" (`offload db remove {pv.place}/{pv.visit} --db {self.path}`)"
                 )
             c.execute("DELETE FROM visits WHERE id=?", (old[0],))
         visit_id = c.execute(
@@ -532,7 +632,7 @@ class KeypointDB:
         if unknown:
             raise DatabaseError(
                 f"no {' or '.join(map(repr, unknown))} in {self.path} (name a place, or a"
-                " visit as place/visit: `offload db stats`)"
+                f" visit as place/visit: `offload db stats --db {self.path}` lists them)"
             )
         with self._tx():
             c = self._conn
@@ -549,15 +649,39 @@ class KeypointDB:
         """Give the pages freed by removals back to the file system (VACUUM, then the
         write-ahead log checkpointed and truncated); a worker serving the file keeps
         reading it meanwhile. Returns the bytes on disk (file and log) before and after.
-        Raises sqlite3.OperationalError where another process holds the file busy for
-        longer than the connection's timeout."""
+        Raises DatabaseError saying so where another process holds a read (or the write
+        lock) for longer than BUSY_TIMEOUT_S: the file is then not compacted."""
         before = self._bytes_on_disk()
-        self._conn.execute("VACUUM")
-        self._conn.execute("PRAGMA wal_checkpoint(TRUNCATE)")
+        # A reader's snapshot keeps the log from being checkpointed (the checkpoint says
+        # busy, it does not raise): VACUUM would then only add a copy of the whole file to
+        # the log, and the file would grow. So the log is checkpointed first.
+        kept = "not compacted (later learns reuse its freed pages)"
+        self._checkpoint(kept)
+        try:
+            self._conn.execute("VACUUM")
+        except sqlite3.OperationalError as err:
+            if not is_busy(err):
+                raise
+            raise self._busy_error(kept) from err
+        self._checkpoint(
+            "compacted into its write-ahead log only (the file shrinks once the"
+            " other process closes it)"
+        )
         return before, self._bytes_on_disk()
 
+    def _checkpoint(self, outcome: str) -> None:
+        busy, _, _ = self._conn.execute("PRAGMA wal_checkpoint(TRUNCATE)").fetchone()
+        if busy:
+            raise self._busy_error(outcome)
+
+    def _busy_error(self, outcome: str) -> DatabaseError:
+        return DatabaseError(
+            f"{self.path}: {outcome}: another process has it open (a read or a write held for"
+            f" over {BUSY_TIMEOUT_S:g} s); {self._bytes_on_disk() / 1e6:.1f} MB on disk"
+        )
+
     def _bytes_on_disk(self) -> int:
-        files = (self.path, self.path.with_name(self.path.name + "-wal"))
+        files = (self.path, wal_path(self.path))
         return sum(f.stat().st_size for f in files if f.exists())
 
     def extract_config(self) -> ExtractConfig | None:
@@ -665,6 +789,9 @@ class KeypointDB:
                 f"SELECT count(DISTINCT visit_id) FROM measured_headings WHERE method={METHOD:d}"
             ),
             areas=self.areas(),
+            place_visits={
+                p: [v for _, v in group] for p, group in groupby(self.visits(), key=lambda k: k[0])
+            },
             extract_config=None if cfg is None else cfg.model_dump(),
         )
 
@@ -680,22 +807,3 @@ class KeypointDB:
         self, et: type[BaseException] | None, ev: BaseException | None, tb: TracebackType | None
     ) -> None:
         self.close()
-
-
-class _Transaction:
-    """BEGIN IMMEDIATE ... COMMIT, or ROLLBACK on any exception."""
-
-    def __init__(self, conn: sqlite3.Connection) -> None:
-        self.conn = conn
-
-    def __enter__(self) -> sqlite3.Connection:
-        self.conn.execute("BEGIN IMMEDIATE")
-        return self.conn
-
-    def __exit__(
-        self, et: type[BaseException] | None, ev: BaseException | None, tb: TracebackType | None
-    ) -> None:
-        if et is None:
-            self.conn.execute("COMMIT")
-        else:
-            self.conn.execute("ROLLBACK")

@@ -18,8 +18,8 @@ from pathlib import Path
 from typing import TypedDict
 
 from robotd.errors import DatasetError
+from vision.names import NAME_RULE, is_name
 
-NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.\-]*$")
 FRAME_RE = re.compile(r"^(\d{1,3})\.(jpg|jpeg|png)$", re.IGNORECASE)
 EXTRA_FILES = {"truth.json"}
 
@@ -83,10 +83,8 @@ def scan(root: str | Path, step_deg: int = 10) -> list[VisitDir]:
 
 
 def _check_name(path: Path, what: str) -> None:
-    if not NAME_RE.match(path.name):
-        raise DatasetError(
-            f"{path}: bad {what} name {path.name!r} (letters, digits, '_', '-', '.' only)"
-        )
+    if not is_name(path.name):
+        raise DatasetError(f"{path}: bad {what} name {path.name!r} ({NAME_RULE})")
 
 
 def _scan_visit(place: str, visit_dir: Path, expected: set[int]) -> VisitDir:
@@ -123,9 +121,12 @@ def dataset_areas(root: str | Path) -> dict[str, str]:
     if not meta.exists():
         return {}
     try:
-        areas = json.loads(meta.read_text()).get("areas") or {}
+        doc = json.loads(meta.read_text())
     except (OSError, ValueError) as err:
         raise DatasetError(f"{meta}: unreadable ({err})") from err
+    if not isinstance(doc, dict):
+        raise DatasetError(f"{meta}: not a JSON object")
+    areas = doc.get("areas") or {}
     if not isinstance(areas, dict) or not all(
         isinstance(k, str) and isinstance(v, str) and v for k, v in areas.items()
     ):
@@ -160,12 +161,17 @@ def write_dataset(
     out = Path(out)
     if out.exists():
         raise DatasetError(f"{out}: already exists (export into a new folder)")
-    problems, named = [], []
+    if not out.parent.is_dir():
+        raise DatasetError(f"{out}: no folder {out.parent} to export into")
+    if not visits:
+        raise DatasetError(f"{out}: no visits to export")
+    problems, named, misnamed = [], [], False
     for place, visit, headings in visits:
-        bad = [n for n in (place, visit) if not NAME_RE.match(n)]
+        bad = [n for n in (place, visit) if not is_name(n)]
         names = nominal_headings(headings, step_deg)
         if bad:
             problems.append(f"{place}/{visit}: name {bad[0]!r} cannot be a folder name")
+            misnamed = True
         elif names is None:
             problems.append(
                 f"{place}/{visit}: its {len(headings)} frames are not one at each of 0, "
@@ -174,9 +180,11 @@ def write_dataset(
         else:
             named.append((place, visit, names))
     if problems:
-        raise DatasetError("cannot export: " + "; ".join(problems))
+        rule = f" (a name is {NAME_RULE})" if misnamed else ""
+        raise DatasetError("cannot export: " + "; ".join(problems) + rule)
     partial = out.with_name(f".{out.name}.partial-{os.getpid()}")
     try:
+        partial.mkdir()
         for place, visit, names in named:
             folder = partial / place / visit
             folder.mkdir(parents=True)

@@ -17,7 +17,7 @@ import numpy as np
 
 from robotd.errors import DatabaseError
 from vision.config import VisionConfig, preset
-from vision.database import KeypointDB, SetRecord
+from vision.database import KeypointDB, SetRecord, extract_mismatch
 from vision.decide import Decision, decide
 from vision.extract import Features, extract
 from vision.match import Pairs, unit_descriptors
@@ -55,11 +55,7 @@ def check_extracted(db: KeypointDB, config: VisionConfig) -> None:
     """Refuse a database extracted otherwise than `config` extracts a query frame."""
     stored = db.extract_config()
     if stored is not None and stored != config.extract:
-        raise DatabaseError(
-            f"{db.path} was extracted with {stored.model_dump()} but configuration "
-            f"{config.name!r} extracts with {config.extract.model_dump()}: "
-            "run `offload db reextract` or pick the matching configuration"
-        )
+        raise DatabaseError(extract_mismatch(db.path, stored, config))
 
 
 def load_model(db: KeypointDB, config: VisionConfig) -> Model:

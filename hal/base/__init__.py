@@ -11,9 +11,11 @@ Headings are degrees, counter-clockwise positive, as ARCOS odometry.
 
 from __future__ import annotations
 
+import importlib
 import time
 from abc import abstractmethod
 from dataclasses import dataclass
+from urllib.parse import urlsplit
 
 from hal.device import Device, load_backend
 
@@ -166,11 +168,27 @@ def wait_until(predicate, timeout_s: float, interval_s: float = 0.01) -> bool:  
         time.sleep(interval_s)
 
 
+_EXAMPLES = "arcos:///dev/ttyS0?baud=auto, arcos+tcp://HOST:8101, sim://?world=demo"
+# What each backend parses its URL with (pure: no device, no backend made).
+_PARSERS = {
+    "arcos": "hal.arcos.url:parse_arcos_url",
+    "arcos+tcp": "hal.arcos.url:parse_arcos_url",
+    "sim": "hal.base.sim:parse_sim_url",
+}
+
+
 def open_base(url: str) -> Base:
     """Make (not connect) the base backend named by `url`'s scheme."""
-    return load_backend(  # type: ignore[return-value]
-        "base",
-        url,
-        _BACKENDS,
-        "arcos:///dev/ttyS0?baud=auto, arcos+tcp://HOST:8101, sim://?world=demo",
-    )
+    return load_backend("base", url, _BACKENDS, _EXAMPLES)  # type: ignore[return-value]
+
+
+def check_base_url(url: str) -> None:
+    """Parse `url` as its backend would, touching no device and making no backend (a sim
+    base made and closed would unregister the live one of its name). Raises UrlError
+    saying what is wrong, as open_base would."""
+    target = _PARSERS.get(urlsplit(url).scheme)
+    if target is None:
+        open_base(url)  # an unknown scheme: its UrlError lists the known ones
+        return
+    module, fn = target.split(":")
+    getattr(importlib.import_module(module), fn)(url)

@@ -72,3 +72,9 @@ def open_camera(url: str) -> Camera:
         _BACKENDS,
         "v4l2:///dev/video0?width=640&height=480, file:///path/video.mp4, sim://",
     )
+
+
+def check_camera_url(url: str) -> None:
+    """Parse `url` as its backend does, opening no device (a camera backend only parses
+    its URL until open()). Raises UrlError saying what is wrong."""
+    open_camera(url).close()

@@ -80,8 +80,9 @@ class V4l2Camera(Camera):
     # --- opening ----------------------------------------------------------------------------
     def _make_capture(self) -> cv2.VideoCapture:
         if not os.path.exists(self.path):
-            what = "video file" if self.kind == "file" else "camera device"
-            raise DeviceNotFoundError(f"no {what} {self.path} (is it plugged in?)")
+            if self.kind == "file":
+                raise DeviceNotFoundError(f"video file {self.path} does not exist")
+            raise DeviceNotFoundError(f"no camera device {self.path} (is it plugged in?)")
         if not os.access(self.path, os.R_OK):
             raise DeviceBusyError(
                 f"no permission to read {self.path} (are you in the video group?)"

@@ -25,6 +25,8 @@ from __future__ import annotations
 import json
 import math
 import multiprocessing
+import os
+import shutil
 import zlib
 from collections.abc import Callable, Iterator
 from concurrent.futures import ProcessPoolExecutor
@@ -87,23 +89,47 @@ def render_dataset(
     progress: Progress | None = None,
     workers: int = 1,
 ) -> DatasetSummary:
-    """Write the dataset of `world` under `out`, places in `workers` processes. Raises
-    DatasetError (thesis mode without a layout, unreadable panorama)."""
+    """Write the dataset of `world` as the new folder `out` (or into an empty one), places
+    in `workers` processes: all or nothing. Raises DatasetError (`out` a file or a folder
+    not empty, thesis mode without a layout, unreadable panorama)."""
     if opts.mode == "thesis" and all(p.layout is None for p in world.places):
         raise DatasetError(
             f"{world.root}: thesis mode needs room layouts (to render displaced visits); "
             "this world has none (use --mode real)"
         )
-    out.mkdir(parents=True, exist_ok=True)
+    check_new_out(out)
+    # Rendered beside `out` and renamed into place: `out` holds a whole dataset or none,
+    # and a dataset.json there (which bench/run.py tests for its cache) means a whole one
+    staging = out.with_name(f".{out.name}.partial-{os.getpid()}")
     summary = DatasetSummary(out)
-    for place_id, visits in _render_places(world, out, opts, workers):
-        for name, n in visits:
-            summary.visits.setdefault(place_id, []).append(name)
-            summary.frames += n
-            if progress:
-                progress(f"{place_id}/{name}", n)
-    _write_summary(world, out, opts, summary)
+    try:
+        staging.mkdir(parents=True)
+        for place_id, visits in _render_places(world, staging, opts, workers):
+            for name, n in visits:
+                summary.visits.setdefault(place_id, []).append(name)
+                summary.frames += n
+                if progress:
+                    progress(f"{place_id}/{name}", n)
+        _write_summary(world, staging, opts, summary)
+        check_new_out(out)  # nothing came there while rendering
+        if out.exists():
+            out.rmdir()  # empty: the rename takes its place
+        staging.rename(out)
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
     return summary
+
+
+def check_new_out(out: Path) -> None:
+    """Refuse an `out` that is a file or a folder with anything in it (an empty one is
+    taken), as `offload db export` refuses an existing folder. Raises DatasetError."""
+    if out.is_dir() and not any(out.iterdir()):
+        return
+    if out.is_dir():
+        raise DatasetError(f"{out}: already exists and is not empty (render into a new folder)")
+    if out.exists() or out.is_symlink():
+        raise DatasetError(f"{out}: already exists and is a file (render into a new folder)")
 
 
 def _render_places(

@@ -49,3 +49,20 @@ def test_check_failure_exit_status_and_step() -> None:
     """A missing port fails with exit status 1 and names the step that failed."""
     res = _run("--base", "arcos:///dev/nonexistent-tty", "--timeout", "2")
     assert (1, True) == (res.returncode, "FAILED at 'connect base'" in res.stderr)
+
+
+def test_a_bad_camera_is_found_before_the_robot_moves(tmp_path: Path) -> None:
+    """A camera URL its backend refuses, or a video file that does not exist, fails the
+    check before any turn, saying what is wrong."""
+    got = []
+    for camera, _step, words in (
+        ("bogus://x", "camera URL", "unknown camera URL scheme 'bogus'"),
+        ("v4l2:///dev/video0?width=abc", "camera URL", "bad number"),
+        (f"file://{tmp_path}/nonexist.avi", "open camera", "nonexist.avi does not exist"),
+    ):
+        res = _run("--base", "sim://?speed=8", "--camera", camera, "--json")
+        rep = json.loads(res.stdout)
+        got.append((res.returncode, rep["error"]["step"], words in rep["error"]["message"],
+                    "turns" in rep))  # fmt: skip
+    assert [(1, "camera URL", True, False), (1, "camera URL", True, False),
+            (1, "open camera", True, False)] == got  # fmt: skip

@@ -4,6 +4,7 @@ robotd process under a fake systemd notify socket."""
 from __future__ import annotations
 
 import os
+import re
 import signal
 import socket
 import threading
@@ -14,6 +15,7 @@ from typing import Any
 import pytest
 
 from robotd.inprocess import InProcess
+from robotd.jobs import JobStore
 from robotd.settings import load_settings
 from robotd.stack import Stack, free_port
 
@@ -221,3 +223,232 @@ def test_robotctl_against_a_robotd_process(tmp_path: Path) -> None:
         stack.close()
     summary = [e for e in logs if e.get("message") == "job_summary"]
     assert (0, "succeeded", job_id) == (rc, jobs[0]["jobs"][0]["state"], summary[-1]["job_id"])
+
+
+def _events(q: Any) -> list[dict[str, Any]]:
+    out = []
+    while not q.empty():
+        out.append(q.get())
+    return out
+
+
+def test_a_job_waiting_for_the_worker_is_not_reported_finished(rp: Any) -> None:
+    """A sweep whose worker does not answer is published as waiting (attempt 1 of 2), not
+    as finished; only the last try's failure is a job_finished."""
+    q = rp.bus.subscribe()
+    job = rp.run("localise")
+    first = [e["event"] for e in _events(q) if e.get("event", "").startswith("job_")]
+    assert rp.daemon.run_once()
+    last = [e for e in _events(q) if e.get("event") == "job_finished"]
+    assert (["job_started", "job_waiting"], "failed") == (first, last[0]["job"]["state"])
+    assert job.id == last[0]["job"]["id"]
+
+
+def test_shutdown_mid_turn_publishes_the_job_interrupted_not_finished(rp: Any) -> None:
+    """A job left by shutdown() is published as job_interrupted (it resumes next start)."""
+    q = rp.bus.subscribe()
+    job = rp.store.enqueue("rotate", {"angle_deg": 300.0})
+    t = threading.Thread(target=rp.daemon.run_once)
+    t.start()
+    while not rp.daemon.base.status().moving:
+        time.sleep(0.005)
+    rp.daemon.shutdown("signal SIGTERM")
+    t.join(5.0)
+    ends = [e for e in _events(q) if e["event"] in ("job_finished", "job_interrupted")]
+    assert [("job_interrupted", job.id, "interrupted", "signal SIGTERM")] == [
+        (e["event"], e["job_id"], e["state"], e["reason"]) for e in ends
+    ]
+
+
+@pytest.mark.parametrize(
+    ("req", "message"),
+    [
+        ({"place": ""}, "bad place name ''"),
+        ({"place": "kitchen/B"}, "bad place name 'kitchen/B'"),
+        ({"place": "kitchen", "visit": ""}, "bad visit name ''"),
+        ({"place": "kitchen", "visit": "my visit"}, "bad visit name 'my visit'"),
+        ({"place": 3}, "place must be a string"),
+    ],
+)
+def test_a_name_the_worker_would_refuse_is_refused_when_asked(
+    rp: Any, req: dict[str, Any], message: str
+) -> None:
+    """A learn's place or visit name against the worker's rule (vision.names) is refused at
+    queue time, in words, and nothing is queued."""
+    with pytest.raises(ValueError, match=re.escape(message)):
+        rp.daemon.handle({"cmd": "sweep", **req})
+    assert [] == rp.store.list()
+
+
+@pytest.mark.parametrize(
+    ("req", "message"),
+    [
+        ({"frames": 1000}, "sweep: frames: Input should be less than or equal to 360"),
+        ({"frames": 0}, "sweep: frames: Input should be greater than or equal to 1"),
+        ({"frames": -1}, "sweep: frames: Input should be greater than or equal to 1"),
+        ({"frames": "many"}, "sweep: frames: Input should be a valid integer"),
+        ({"step_deg": 0}, "sweep: step_deg: Input should be greater than 0"),
+        ({"coarse_deg": 360}, "sweep: coarse_deg: Input should be less than 360"),
+        ({"step_deg": 20}, "coarse_deg 30 is not a multiple of the sweep's step 20"),
+    ],
+)
+def test_a_sweeps_frames_and_steps_are_checked_by_the_settings_rule(
+    rp: Any, req: dict[str, Any], message: str
+) -> None:
+    """A sweep request's frames, step_deg and coarse_deg go through SweepSection over the
+    sweep settings: refused naming the field, nothing queued."""
+    with pytest.raises(ValueError, match=re.escape(message)):
+        rp.daemon.handle({"cmd": "sweep", **req})
+    assert [] == rp.store.list()
+
+
+def test_a_short_sweep_and_a_learn_with_its_own_step_are_allowed(rp: Any) -> None:
+    """Fewer frames than sweep.min_frames is a short sweep, not an error; a learn's step is
+    not held to the localise's coarse_deg."""
+    short = rp.daemon.handle({"cmd": "sweep", "frames": 2})["job"]
+    learn = rp.daemon.handle({"cmd": "sweep", "place": "k", "visit": "A", "step_deg": 20})["job"]
+    assert (2, 20.0, None) == (
+        short["params"]["frames"],
+        learn["params"]["step_deg"],
+        learn["params"].get("coarse_deg"),
+    )
+
+
+def test_a_sweep_of_zero_frames_is_not_turned_into_the_default(rp: Any) -> None:
+    """frames 0 in a job's params fails the job by name, not a 36-frame sweep."""
+    job = rp.run("localise", frames=0)
+    assert ("failed", True) == (job.state, "0 frames" in (job.error or ""))
+
+
+def test_rotate_reports_the_turn_made_unwrapped(rp: Any) -> None:
+    """A full turn reads 360 deg turned (not 0), 270 reads 270 (not -90)."""
+    got = [round(rp.run("rotate", angle_deg=a).result["turned_deg"] / 10) * 10 for a in (360, 270)]
+    assert [360, 270] == got
+
+
+def test_turned_deg_unwraps_near_the_command() -> None:
+    """The heading change plus the whole turns nearest the command."""
+    from robotd.executor import turned_deg
+
+    assert [360.5, 270.0, -359.0, 9.8] == [
+        round(turned_deg(c, d), 1) for c, d in ((360, 0.5), (270, -90), (-360, 1.0), (10, 9.8))
+    ]
+
+
+def test_status_shows_the_link_and_the_running_jobs_frames_now(tmp_path: Path) -> None:
+    """`status` reports the base's link up with the snapshot's age, and the running job's
+    frames from the store, not those it was claimed with."""
+    stack = Stack(tmp_path)
+    cfg = stack.robotd_config(
+        "st",
+        "sim://",
+        "sim://?robot=sim",
+        f"tcp://127.0.0.1:{free_port()}",
+        insecure=True,
+        worker={"reply_timeout_s": 4.0, "retries": 0},
+        sweep={"settle_s": 0.0},
+    )
+    rp = InProcess(load_settings(cfg), "sim://?world=demo&place=kitchen&speed=8")
+    job = rp.store.enqueue("localise", {"full": False})
+    t = threading.Thread(target=rp.daemon.run_once)
+    t.start()
+    try:
+        # the worker never answers: the sweep waits for frame 2's decision (min_frames 3)
+        deadline = time.monotonic() + 30
+        while rp.store.get(job.id).progress.get("frames_sent", 0) < 3:
+            assert time.monotonic() < deadline
+            time.sleep(0.02)
+        st = rp.daemon.handle({"cmd": "status"})
+    finally:
+        rp.daemon.shutdown("test over")
+        t.join(30)
+        rp.close()
+    assert ("up", True, 3) == (
+        st["base"]["link"],
+        st["base"]["status_age_s"] < 2.0,
+        st["job"]["progress"]["frames_sent"],
+    )
+
+
+def test_status_says_the_link_is_down_once_the_robot_is_gone(tmp_path: Path) -> None:
+    """With the ARCOS emulator killed, `status` says the link is down and how long since the
+    last status, and robotctl shows that instead of a healthy base."""
+    from robotd.robotctl import _base_line
+
+    stack = Stack(tmp_path)
+    try:
+        url, pose = stack.emulator(free_port(), "kitchen")
+        cfg = stack.robotd_config(
+            "ar", url, f"sim://?pose_file={pose}", "tcp://127.0.0.1:1", insecure=True
+        )
+        rp = InProcess(load_settings(cfg), url)
+        try:
+            up = rp.daemon.handle({"cmd": "status"})["base"]
+            stack.kill("emulator")
+            time.sleep(2.5)
+            down = rp.daemon.handle({"cmd": "status"})["base"]
+        finally:
+            rp.close()
+    finally:
+        stack.close()
+    assert ("up", "down", True) == (up["link"], down["link"], down["status_age_s"] >= 2.0)
+    assert "LINK DOWN: no status for" in _base_line(down)
+
+
+def test_unreachable_worker_with_curve_hints_at_the_keys(tmp_path: Path) -> None:
+    """Over CURVE, a worker that does not answer may be one whose keys do not match: the
+    job's reason says which settings to check."""
+    stack = Stack(tmp_path)
+    cfg = stack.robotd_config(
+        "k",
+        "sim://",
+        "sim://?robot=sim",
+        f"tcp://127.0.0.1:{free_port()}",
+        worker={"reply_timeout_s": 0.3, "retries": 0},
+        jobs={"retry_after_s": 0.0, "max_attempts": 2},
+        sweep={"settle_s": 0.0},
+    )
+    rp = InProcess(load_settings(cfg), "sim://?world=demo&place=kitchen&speed=8")
+    try:
+        job = rp.run("localise")
+    finally:
+        rp.close()
+    hint = (
+        "check worker.server_public_key ({}) matches the worker's worker.key and that the "
+        "worker authorises this robot's key (offload keys add)"
+    ).format(stack.root / "keys" / "worker.key")
+    assert hint in (job.error or ""), job.error
+
+
+def test_a_sweep_failed_after_a_crash_says_its_frames_and_leaves_no_spool(tmp_path: Path) -> None:
+    """With jobs.on_interrupted = "fail", a sweep a crash left running is failed at start
+    with the frames it had sent, and its spooled frames are removed."""
+    from offload.spool import Spool
+
+    stack = Stack(tmp_path)
+    cfg = stack.robotd_config(
+        "f",
+        "sim://",
+        "sim://?robot=sim",
+        f"tcp://127.0.0.1:{free_port()}",
+        insecure=True,
+        jobs={"on_interrupted": "fail"},
+    )
+    s = load_settings(cfg)
+    store = JobStore(s.jobs_db)
+    job = store.enqueue("localise")
+    store.claim_next()
+    store.set_progress(job.id, {"frames_sent": 9, "start_heading_deg": 0.0})
+    store.close()  # the crash
+    Spool(s.spool_dir).open_sweep(job.params["sweep_id"], "localise", None, None)
+    assert [job.params["sweep_id"]] == Spool(s.spool_dir).sweeps()
+    rp = InProcess(s, "sim://")
+    try:
+        got = rp.store.get(job.id)
+    finally:
+        rp.close()
+    assert ("failed", True, []) == (
+        got.state,
+        "after 9 frames sent" in (got.error or ""),
+        Spool(s.spool_dir).sweeps(),
+    )

@@ -129,3 +129,13 @@ def test_shutdown_interrupt_leaves_job_to_resume(store: JobStore) -> None:
     store.claim_next()
     store.interrupt(job.id)
     assert job.id == store.claim_next().id  # type: ignore[union-attr]
+
+
+def test_a_failed_interrupted_sweep_says_how_many_frames_it_had_sent(tmp_path: Path) -> None:
+    """With on_interrupted = fail the reason counts the frames the sweep sent (frames_sent)."""
+    s = JobStore(tmp_path / "jobs.sqlite")
+    job = s.enqueue("localise")
+    s.claim_next()
+    s.set_progress(job.id, {"frames_sent": 9})
+    s.recover("fail")
+    assert "interrupted by a crash or reboot after 9 frames sent" in (s.get(job.id).error or "")

@@ -81,4 +81,4 @@ def test_a_worker_that_died_is_told_with_the_end_of_its_log(
         stack.close()
     out = capsys.readouterr().out
     assert f"worker exited with {proc.returncode}" in out
-    assert "not a usable keypoint database" in out
+    assert "is not a keypoint database (not an SQLite file)" in out

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import subprocess
 import sys
 import tomllib
@@ -135,3 +136,114 @@ def test_example_config_is_valid() -> None:
     example = Path(__file__).parents[2] / "systemd" / "robotd.toml.example"
     s = load_settings(example)
     assert tomllib.loads(example.read_text())["base"]["url"] == s.base.url
+
+
+@pytest.mark.parametrize(
+    ("endpoint", "message"),
+    [
+        ("127.0.0.1:5601", "worker.endpoints[0]: endpoint '127.0.0.1:5601' is not one"),
+        ("tcp://127.0.0.1", "worker.endpoints[0]: endpoint 'tcp://127.0.0.1': no HOST:PORT"),
+        ("tcp://h:0", "worker.endpoints[0]: endpoint 'tcp://h:0': port 0 is not 1-65535"),
+        ("tcp://h:70000", "worker.endpoints[0]: endpoint 'tcp://h:70000': port 70000 is not"),
+    ],
+)
+def test_a_bad_worker_endpoint_is_refused_naming_it(
+    tmp_path: Path, endpoint: str, message: str
+) -> None:
+    """An endpoint that is not tcp://HOST:PORT (1-65535) or ipc://PATH is refused at load."""
+    with pytest.raises(ConfigError, match=re.escape(message)):
+        load_settings(_toml(tmp_path, f'[worker]\nendpoints = ["{endpoint}"]\n'))
+
+
+def test_good_worker_endpoints_are_kept(tmp_path: Path) -> None:
+    """tcp with a host name, an IPv6 address, and ipc endpoints are taken as given."""
+    eps = ["tcp://laptop.local:5555", "tcp://[::1]:5555", "ipc:///run/offload.sock"]
+    text = "[worker]\nendpoints = [" + ", ".join(f'"{e}"' for e in eps) + "]\n"
+    assert eps == load_settings(_toml(tmp_path, text)).worker.endpoints
+
+
+def test_endpoints_in_the_environment_must_be_a_json_list(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """ROBOTD_WORKER__ENDPOINTS=tcp://a:5555 (no JSON list) is refused naming the key."""
+    monkeypatch.setenv("ROBOTD_WORKER__ENDPOINTS", "tcp://a:5555")
+    with pytest.raises(ConfigError, match=re.escape("worker.endpoints needs a JSON list, e.g.")):
+        load_settings(_toml(tmp_path, ""))
+    monkeypatch.setenv("ROBOTD_WORKER__ENDPOINTS", '["tcp://a:5555"]')
+    assert ["tcp://a:5555"] == load_settings(_toml(tmp_path, "")).worker.endpoints
+
+
+@pytest.mark.parametrize(
+    ("section", "url", "message"),
+    [
+        ("base", "serial://", "base.url: unknown base URL scheme 'serial'"),
+        ("base", "sim://?speeed=6", "base.url: unknown option(s) ['speeed']"),
+        ("camera", "usb://0", "camera.url: unknown camera URL scheme 'usb'"),
+        ("camera", "v4l2:///dev/video0?width=abc", "camera.url: bad number"),
+    ],
+)
+def test_print_config_refuses_a_bad_device_url_with_exit_2(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], section: str, url: str, message: str
+) -> None:
+    """A base or camera URL its backend would refuse exits 2 naming the key, opening no
+    device, with --print-config as at start-up."""
+    from robotd.main import main
+
+    cfg = _toml(tmp_path, f'[{section}]\nurl = "{url}"\n')
+    rc = main(["--config", str(cfg), "--print-config"])
+    assert (2, True) == (rc, message in capsys.readouterr().err)
+
+
+def test_robotd_exits_2_for_a_bad_endpoint_or_url_without_a_traceback(tmp_path: Path) -> None:
+    """robotd started (not --print-config) with a bad base URL or worker endpoint exits 2
+    naming the key, with no traceback."""
+    out = []
+    for text in ('[base]\nurl = "usb://0"\n', '[worker]\nendpoints = ["127.0.0.1:5601"]\n'):
+        cfg = _toml(tmp_path, f'state_dir = "{tmp_path / "state"}"\n{text}')
+        r = subprocess.run(
+            [sys.executable, "-m", "robotd.main", "--config", str(cfg)],
+            capture_output=True,
+            text=True,
+            timeout=30,
+        )
+        out.append((r.returncode, "Traceback" in r.stderr + r.stdout))
+    assert [(2, False), (2, False)] == out
+
+
+def _leaves(d: dict, prefix: str = "") -> dict[str, object]:
+    out: dict[str, object] = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_leaves(v, f"{prefix}{k}."))
+        else:
+            out[prefix + k] = v
+    return out
+
+
+def test_the_example_config_lists_every_key_with_its_default() -> None:
+    """systemd/robotd.toml.example holds every setting at its default (worker.endpoints an
+    example; a key without a TOML default commented out), and docs/robotd.md's table names
+    every key."""
+    from robotd.settings import Settings
+
+    root = Path(__file__).parents[2]
+    example = (root / "systemd" / "robotd.toml.example").read_text()
+    given = _leaves(tomllib.loads(example))
+    fields = {
+        f"{name}.{sub}" if sub else name
+        for name, f in Settings.model_fields.items()
+        for sub in (getattr(f.annotation, "model_fields", None) or {"": None})
+    }
+    defaults = _leaves(Settings.model_construct().model_dump(mode="json"))
+    commented = {k for k in fields - set(given) if f"# {k.split('.')[-1]} = " in example}
+    differs = {k for k, v in given.items() if defaults.get(k) != v}
+    docs = (root / "docs" / "robotd.md").read_text()
+    rows = "\n".join(line for line in docs.splitlines() if line.startswith("| `"))
+    undocumented = {
+        k for k in fields if f"`{k}`" not in rows and f"`{k.split('.')[-1]}`" not in rows
+    }
+    assert (fields, {"worker.endpoints"}, set()) == (
+        set(given) | commented,
+        differs,
+        undocumented,
+    )

@@ -47,10 +47,24 @@ def test_robotd_service_is_type_notify_with_watchdog() -> None:
         "Type=notify",
         "WatchdogSec=30",
         "Restart=on-failure",
+        "RestartPreventExitStatus=2",
         "StateDirectory=robotd",
         "SupplementaryGroups=dialout video",
     ]
     assert wanted == [w for w in wanted if w in text.splitlines()]
+
+
+def test_a_bad_setting_does_not_restart_either_service_forever() -> None:
+    """Both units restart on failure but not on exit 2 (a bad setting or argument)."""
+    units = ("robotd.service", "offload-worker.service")
+    got = [
+        [
+            w in (SYSTEMD / u).read_text().splitlines()
+            for w in ("Restart=on-failure", "RestartPreventExitStatus=2")
+        ]
+        for u in units
+    ]
+    assert [[True, True], [True, True]] == got
 
 
 @pytest.mark.skipif(shutil.which("systemd-sysusers") is None, reason="no systemd-sysusers")

@@ -130,8 +130,9 @@ def test_a_loo_without_queries_says_why(tmp_path, dataset, capsys):
 
 
 def test_cli_writes_json_and_plots(tmp_path, dataset, capsys):
-    """`offload bench --json --report` writes the results file and PNG plots."""
-    out, rep = tmp_path / "r.json", tmp_path / "rep"
+    """`offload bench --json --report` writes the results file (into a folder it makes)
+    and PNG plots, each whole: no partial file is left beside them."""
+    out, rep = tmp_path / "new" / "r.json", tmp_path / "rep"
     assert 0 == offload(
         [
             "bench",
@@ -148,6 +149,7 @@ def test_cli_writes_json_and_plots(tmp_path, dataset, capsys):
     )
     assert "placerec-bench/1" == json.loads(out.read_text())["schema"]
     assert 4 == len(list(rep.glob("*.png")))
+    assert [] == [p for p in tmp_path.rglob("*") if "partial" in p.name]
 
 
 def test_a_coarse_first_sweep_is_benched_in_its_order(tmp_path, dataset, capsys):

@@ -50,6 +50,10 @@ def test_cautious_is_default_waiting_for_a_wider_view():
         ("default+decide.max_ratio=abc", r"decide\.max_ratio: Input should be a valid number"),
         ("default+decide.max_ratio=2", r"decide\.max_ratio: Input should be less than or equal"),
         ("thesis+decide.min_view_deg=30", r"decide\.min_view_deg needs score\.model 'votes'"),
+        (
+            "default+decide.max_ratio=0.2+decide.max_ratio=0.3",
+            r"'decide\.max_ratio' in vision configuration .*: set twice \(0\.2 and 0\.3\)",
+        ),
     ],
 )
 def test_a_bad_change_is_refused_naming_it(spec, names):

@@ -5,10 +5,13 @@ from __future__ import annotations
 
 import json
 
+import pytest
+
 from offload.cli import main as offload
+from robotd.errors import DatasetError
 from tests.vision.conftest import sweep_frames
 from vision.database import KeypointDB
-from vision.dataset import nominal_headings, scan
+from vision.dataset import nominal_headings, scan, write_dataset
 
 
 def test_an_imported_dataset_comes_back_byte_for_byte_and_benches_alike(tmp_path, dataset, capsys):
@@ -77,3 +80,11 @@ def test_nominal_headings():
     assert list(range(0, 360, 10)) == nominal_headings(odo, 10)
     assert nominal_headings(odo[:12], 10) is None  # not the whole turn
     assert nominal_headings([*odo[:-1], 5.5], 10) is None  # two at 10, none at 350
+
+
+def test_nothing_to_export_or_no_folder_to_export_into_is_refused_and_nothing_written(tmp_path):
+    with pytest.raises(DatasetError, match=r"mine: no visits to export"):
+        write_dataset(tmp_path / "mine", [], lambda p, v: [], {})
+    with pytest.raises(DatasetError, match=r"mine: no folder .*nodir to export into"):
+        write_dataset(tmp_path / "nodir" / "mine", [], lambda p, v: [], {})
+    assert [] == list(tmp_path.iterdir())

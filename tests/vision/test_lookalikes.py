@@ -143,3 +143,20 @@ def test_only_the_places_asked_for_are_checked(twins, capsys):
     assert ["annex", "room0"] == got["lookalikes"][0]["places"]
     assert 2 == offload(["db", "lookalikes", "--db", db, "--place", "hall"])
     assert "no place 'hall' in" in capsys.readouterr().err
+
+
+def test_the_area_command_pastes_as_it_is_printed(twins, tmp_path, capsys):
+    """A database named with a space: the suggested `offload db area` command is quoted
+    for a shell, so it splits into the very arguments it names, and runs."""
+    import shlex
+    import shutil
+
+    db = tmp_path / "my lab.sqlite"
+    shutil.copy(twins, db)
+    assert 0 == offload(["db", "lookalikes", "--db", str(db)])
+    out = capsys.readouterr().out
+    command = out.split("`offload db area ")[1].split("`")[0]
+    args = shlex.split(command)
+    assert ["annex", "room0", "--area", "NAME", "--db", str(db)] == args
+    assert 0 == offload(["db", "area", *args[:2], "--area", "open plan", "--db", args[-1]])
+    assert "open plan: annex, room0" in capsys.readouterr().out

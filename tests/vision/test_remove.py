@@ -94,5 +94,7 @@ def test_the_command_line_says_how_large_the_file_is_after(db, capsys):
 
 
 def test_a_visit_taught_again_is_refused_with_how_to_remove_it(db, panos):
-    with pytest.raises(DatabaseError, match=r"`offload db remove room1/A` first"):
+    with pytest.raises(
+        DatabaseError, match=r"remove it first \(`offload db remove room1/A --db .*k\.sqlite`\)"
+    ):
         db.add_visit("room1", "A", sweep_frames(panos["room1"]))

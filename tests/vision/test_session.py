@@ -73,9 +73,14 @@ def test_finish_without_confidence_is_unknown(db):
 
 
 def test_other_extraction_settings_are_refused(thesis_db):
-    """A database extracted for `thesis` is refused by `default`, naming re-extraction."""
-    with pytest.raises(DatabaseError, match="reextract"):
+    """A database extracted for `thesis` is refused by `default`, naming the setting that
+    differs, the preset that extracts as the file was, and re-extraction."""
+    with pytest.raises(DatabaseError) as err:
         Localiser(thesis_db, preset("default"))
+    said = str(err.value)
+    assert "extract.upright is False there, True in default" in said
+    assert "preset thesis extracts as the file was: use --config thesis" in said
+    assert "offload db reextract" in said
 
 
 def test_empty_database_is_refused(tmp_path):

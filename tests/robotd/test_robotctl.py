@@ -1,0 +1,236 @@
+"""robotctl as a user meets it: refused arguments, a socket it cannot use, a closed stdout,
+a job waiting for the worker, and robotd stopping under a job it follows."""
+
+from __future__ import annotations
+
+import json
+import os
+import queue
+import shutil
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from robotd.control import ControlServer, EventBus
+from robotd.robotctl import main
+from robotd.stack import Stack, free_port, request, wait_for
+
+pytestmark = pytest.mark.timeout(120)
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def _ctl(*args: str, **kw: Any) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "robotd.robotctl", *args],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        cwd=ROOT,
+        **kw,
+    )
+
+
+def test_an_empty_place_or_visit_name_is_a_usage_error(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """`--learn ""` is refused (not run as a localise), and so is `--visit ""`, by name."""
+    sock = ["--socket", str(tmp_path / "none.sock")]
+    codes = [
+        main(["sweep", "--learn", "", *sock]),
+        main(["sweep", "--learn", "", "--visit", "B", *sock]),
+        main(["sweep", "--learn", "k", "--visit", "", *sock]),
+    ]
+    err = capsys.readouterr().err
+    assert ([2, 2, 2], 2, 1) == (
+        codes,
+        err.count("--learn needs a name, got an empty one"),
+        err.count("--visit needs a name"),
+    )
+
+
+def test_a_socket_under_a_file_is_unreachable_with_a_message(tmp_path: Path) -> None:
+    """A socket path under a file (not a folder) exits 3 with a message, no traceback."""
+    (tmp_path / "file").write_text("")
+    r = _ctl("status", "--socket", str(tmp_path / "file" / "control.sock"))
+    assert (3, True, False) == (
+        r.returncode,
+        "a folder on that path is a file" in r.stderr,
+        "Traceback" in r.stderr,
+    ), r.stderr
+
+
+@pytest.fixture
+def open_dir() -> Iterator[Path]:
+    """A folder any user may enter (pytest's tmp_path is its owner's only)."""
+    d = Path(tempfile.mkdtemp(prefix="robotctl-"))
+    d.chmod(0o755)
+    yield d
+    shutil.rmtree(d, ignore_errors=True)
+
+
+def test_a_user_outside_the_sockets_group_is_told_to_join_it(open_dir: Path) -> None:
+    """robotctl as a user robotd's socket (0660) keeps out: exit 3, "permission denied on
+    SOCKET: join group G", no traceback."""
+    import grp
+
+    srv = ControlServer(open_dir / "control.sock", lambda r: {}, EventBus(), group=None)
+    srv.start()
+    try:
+        cmd = [sys.executable, "-m", "robotd.robotctl", "status", "--socket", str(srv.path)]
+        if os.geteuid() == 0:  # root passes every permission: be nobody
+            if shutil.which("setpriv") is None:
+                pytest.skip("running as root and no setpriv to drop to another user")
+            cmd = ["setpriv", "--reuid=65534", "--regid=65534", "--clear-groups", *cmd]
+        else:
+            srv.path.chmod(0)
+        r = subprocess.run(cmd, capture_output=True, text=True, timeout=60, cwd=ROOT)
+        group = grp.getgrgid(srv.path.stat().st_gid).gr_name
+    finally:
+        srv.close()
+    want = f"robotctl: permission denied on {srv.path}: join group {group} (docs/robotd.md)"
+    assert (3, want) == (r.returncode, r.stderr.strip())
+
+
+def test_a_closed_stdout_ends_robotctl_quietly(tmp_path: Path) -> None:
+    """`robotctl --json jobs | head -c 0`: the reader gone, robotctl exits 141 with nothing on
+    stderr (no BrokenPipe traceback, no "unreachable")."""
+    jobs = [{"id": i, "kind": "rotate", "state": "succeeded"} for i in range(2000)]
+    srv = ControlServer(tmp_path / "c.sock", lambda r: {"jobs": jobs}, EventBus(), group=None)
+    srv.start()
+    read, write = os.pipe()
+    os.close(read)  # the reader is gone before robotctl writes
+    try:
+        r = subprocess.run(
+            [sys.executable, "-m", "robotd.robotctl", "--json", "jobs", "--socket", str(srv.path)],
+            stdout=write,
+            stderr=subprocess.PIPE,
+            text=True,
+            timeout=60,
+            cwd=ROOT,
+        )
+    finally:
+        os.close(write)
+        srv.close()
+    assert (141, "") == (r.returncode, r.stderr)
+
+
+def _lines(proc: subprocess.Popen[str]) -> queue.Queue[str]:
+    q: queue.Queue[str] = queue.Queue()
+
+    def pump() -> None:
+        assert proc.stdout is not None
+        for line in proc.stdout:
+            q.put(line)
+
+    threading.Thread(target=pump, daemon=True).start()
+    return q
+
+
+def _next_event(q: queue.Queue[str], event: str, timeout_s: float) -> dict[str, Any]:
+    deadline = time.monotonic() + timeout_s
+    while True:
+        line = q.get(timeout=max(0.01, deadline - time.monotonic()))
+        if line.strip() and json.loads(line).get("event") == event:
+            return dict(json.loads(line))
+
+
+def test_robotctl_follows_a_job_through_a_worker_outage_to_its_end(tmp_path: Path) -> None:
+    """A learn started while the worker is down: robotctl says the job waits for the worker
+    (not failed), goes on following it, and exits 0 once the worker is back and the job done."""
+    stack = Stack(tmp_path)
+    port = free_port()
+    cfg = stack.robotd_config(
+        "robotd",
+        "sim://?world=demo&place=office&speed=8",
+        "sim://?robot=sim",
+        f"tcp://127.0.0.1:{port}",
+        insecure=True,
+        sweep={"settle_s": 0.0},
+        worker={"reply_timeout_s": 1.0, "retries": 0, "decision_timeout_s": 3.0},
+        jobs={"retry_after_s": 0.5, "max_attempts": 30},
+    )
+    try:
+        sock = stack.robotd(cfg)
+        cmd = ["sweep", "--learn", "office", "--visit", "T", "--frames", "3", "--json"]
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "robotd.robotctl", *cmd, "--socket", str(sock)],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            cwd=ROOT,
+        )
+        lines = _lines(proc)
+        waiting = _next_event(lines, "job_waiting", 30.0)
+        stack.worker(stack.root / "empty.sqlite", port, insecure=True)
+        finished = _next_event(lines, "job_finished", 90.0)
+        rc = proc.wait(30)
+    finally:
+        if "proc" in locals() and proc.poll() is None:
+            proc.kill()
+        stack.close()
+    assert (True, "succeeded", 3, 0) == (
+        "offload worker unavailable" in waiting["reason"],
+        finished["job"]["state"],
+        finished["job"]["result"]["frames"],
+        rc,
+    )
+
+
+def test_robotctl_says_a_job_waits_for_the_worker_in_words(tmp_path: Path) -> None:
+    """Without --json the wait is said in words; after the last try the job fails (exit 1)."""
+    stack = Stack(tmp_path)
+    cfg = stack.robotd_config(
+        "robotd",
+        "sim://?speed=8",
+        "sim://?robot=sim",
+        f"tcp://127.0.0.1:{free_port()}",
+        insecure=True,
+        sweep={"settle_s": 0.0},
+        worker={"reply_timeout_s": 0.3, "retries": 0},
+        jobs={"retry_after_s": 0.0, "max_attempts": 2},
+    )
+    try:
+        sock = stack.robotd(cfg)
+        r = _ctl("sweep", "--socket", str(sock))
+    finally:
+        stack.close()
+    assert (1, True, True) == (
+        r.returncode,
+        "waiting for the offload worker (try 1 of 2 failed" in r.stdout,
+        "job 1 failed" in r.stdout,
+    ), r.stdout + r.stderr
+
+
+def test_robotctl_exits_7_when_robotd_stops_under_its_job(tmp_path: Path) -> None:
+    """SIGTERM to robotd mid-turn: robotctl says the job resumes at the next start, exit 7."""
+    stack = Stack(tmp_path)
+    cfg = stack.robotd_config(
+        "robotd", "sim://?speed=1", "sim://?robot=sim", "tcp://127.0.0.1:1", insecure=True
+    )
+    try:
+        sock = stack.robotd(cfg)
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "robotd.robotctl", "rotate", "300", "--socket", str(sock)],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            cwd=ROOT,
+        )
+        wait_for(lambda: request(sock, {"cmd": "status"})["base"]["moving"], 30.0, "the turn", 0.02)
+        stack.stop("robotd")
+        out, err = proc.communicate(timeout=30)
+    finally:
+        if "proc" in locals() and proc.poll() is None:
+            proc.kill()
+        stack.close()
+    assert (7, True) == (
+        proc.returncode,
+        "job 1 interrupted: signal SIGTERM; robotd is stopping, and the job resumes" in out,
+    ), out + err
