@@ -29,7 +29,7 @@ from robotd.order import sweep_order
 from vision.bench_pairs import VisitPairs, share
 from vision.config import SPEC_HELP, VisionConfig, changed_settings, preset
 from vision.database import SetRecord
-from vision.dataset import VisitDir, dataset_areas, scan
+from vision.dataset import VisitDir, dataset_areas, dataset_json, scan
 from vision.extract import Features, decode, extract, extract_all
 from vision.heading import wrap180
 from vision.match import unit_descriptors
@@ -526,17 +526,7 @@ def dataset_meta(root: str | Path) -> dict[str, object]:
     unless it is a JSON object whose `hfov_deg`, where given, is a field of view in
     degrees (its `areas` are vision.dataset.dataset_areas's)."""
     meta = Path(root) / "dataset.json"
-    if not meta.exists():
-        return {}
-    try:
-        info = json.loads(meta.read_text())
-    except (OSError, ValueError) as err:
-        raise DatasetError(f"{meta}: unreadable ({err})") from err
-    if not isinstance(info, dict):
-        raise DatasetError(
-            f'{meta}: expected a JSON object ({{"hfov_deg": ..., "areas": ...}}), '
-            f"found {json.dumps(info)[:40]}"
-        )
+    info = dataset_json(root)
     hfov = info.get("hfov_deg")
     if hfov is not None and (
         isinstance(hfov, bool) or not isinstance(hfov, int | float) or not 0 < hfov < 180

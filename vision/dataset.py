@@ -15,7 +15,7 @@ import shutil
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TypedDict
+from typing import Any, TypedDict
 
 from robotd.errors import DatasetError
 from vision.names import NAME_RULE, is_name
@@ -115,8 +115,9 @@ def _scan_visit(place: str, visit_dir: Path, expected: set[int]) -> VisitDir:
     return VisitDir(place, visit_dir.name, visit_dir, tuple(sorted(frames.items())), truth)
 
 
-def dataset_areas(root: str | Path) -> dict[str, str]:
-    """place -> area, as the dataset's dataset.json says (`areas`), else none."""
+def dataset_json(root: str | Path) -> dict[str, Any]:
+    """The dataset's dataset.json (empty where it has none); DatasetError naming it unless
+    it is a JSON object."""
     meta = Path(root) / "dataset.json"
     if not meta.exists():
         return {}
@@ -125,11 +126,20 @@ def dataset_areas(root: str | Path) -> dict[str, str]:
     except (OSError, ValueError) as err:
         raise DatasetError(f"{meta}: unreadable ({err})") from err
     if not isinstance(doc, dict):
-        raise DatasetError(f"{meta}: not a JSON object")
-    areas = doc.get("areas") or {}
+        raise DatasetError(
+            f'{meta}: expected a JSON object ({{"hfov_deg": ..., "areas": ...}}), '
+            f"found {json.dumps(doc)[:40]}"
+        )
+    return doc
+
+
+def dataset_areas(root: str | Path) -> dict[str, str]:
+    """place -> area, as the dataset's dataset.json says (`areas`), else none."""
+    areas = dataset_json(root).get("areas") or {}
     if not isinstance(areas, dict) or not all(
         isinstance(k, str) and isinstance(v, str) and v for k, v in areas.items()
     ):
+        meta = Path(root) / "dataset.json"
         raise DatasetError(f"{meta}: areas must map place names to area names")
     return areas
 

@@ -132,6 +132,17 @@ def thread_worker(
         t.join(10)
 
 
+def run_offload(*args: object, timeout_s: float = 120) -> subprocess.CompletedProcess[str]:
+    """`offload ARGS` as a real process of its own (bounded: a hang fails by its timeout)."""
+    return subprocess.run(
+        [sys.executable, "-m", "offload.cli", *map(str, args)],
+        capture_output=True,
+        text=True,
+        timeout=timeout_s,
+        cwd=ROOT,
+    )
+
+
 def free_port() -> int:
     """A TCP port free right now on 127.0.0.1."""
     with socket.socket() as s:

@@ -12,34 +12,19 @@ from pathlib import Path
 
 import pytest
 
-from tests.vision.conftest import make_pano, sweep_frames, visit_of
+from tests.offload.conftest import run_offload
+from tests.vision.conftest import three_visits
 from tests.vision.test_database_locks import held
 from vision.database import KeypointDB
 
 ROOT = Path(__file__).resolve().parents[2]
 
 
-def offload(*args: object, timeout_s: float = 120) -> subprocess.CompletedProcess[str]:
-    """`offload ARGS` in a process of its own."""
-    return subprocess.run(
-        [sys.executable, "-m", "offload.cli", *map(str, args)],
-        capture_output=True,
-        text=True,
-        cwd=ROOT,
-        timeout=timeout_s,
-    )
-
-
 @pytest.fixture(scope="module")
 def built(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """room0/A, room0/B and room1/A (small frames: quick)."""
     path = tmp_path_factory.mktemp("cli-db") / "k.sqlite"
-    pano = make_pano(100)
-    with KeypointDB(path) as db:
-        db.add_visit("room0", "A", sweep_frames(pano, (160, 120)))
-        db.add_visit("room0", "B", sweep_frames(visit_of(pano, 37.0, 1), (160, 120)))
-        db.add_visit("room1", "A", sweep_frames(make_pano(101), (160, 120)))
-    return path
+    return three_visits(path)
 
 
 @pytest.fixture
@@ -54,7 +39,7 @@ def test_stats_of_another_programs_sqlite_file_is_refused_and_the_file_left_as_i
         c.execute("CREATE TABLE jobs (id INTEGER PRIMARY KEY)")
     c.close()
     before = path.read_bytes()
-    run = offload("db", "stats", "--db", path)
+    run = run_offload("db", "stats", "--db", path)
     assert 2 == run.returncode
     assert f"offload: error: {path} is not a keypoint database (it holds tables jobs)" in run.stderr
     assert before == path.read_bytes()
@@ -63,26 +48,26 @@ def test_stats_of_another_programs_sqlite_file_is_refused_and_the_file_left_as_i
 
 def test_stats_lists_every_place_with_its_visits(db):
     """What `offload db remove` takes, in text and JSON."""
-    text = offload("db", "stats", "--db", db).stdout
+    text = run_offload("db", "stats", "--db", db).stdout
     assert "place room0" in text and "A, B" in text and "place room1" in text
-    stats = json.loads(offload("db", "stats", "--db", db, "--json").stdout)
+    stats = json.loads(run_offload("db", "stats", "--db", db, "--json").stdout)
     assert {"room0": ["A", "B"], "room1": ["A"]} == stats["place_visits"]
 
 
 def test_remove_of_a_name_not_stored_points_to_stats_of_that_file(db):
-    run = offload("db", "remove", "hall", "--db", db)
+    run = run_offload("db", "remove", "hall", "--db", db)
     assert 2 == run.returncode
     assert f"`offload db stats --db {db}` lists them" in run.stderr
 
 
 def test_a_path_in_a_missing_folder_says_the_folder_is_missing(tmp_path):
-    run = offload("db", "stats", "--db", tmp_path / "nodir" / "x.sqlite")
+    run = run_offload("db", "stats", "--db", tmp_path / "nodir" / "x.sqlite")
     assert 2 == run.returncode
     assert f"no keypoint database at {tmp_path}/nodir/x.sqlite: there is no folder" in run.stderr
 
 
 def test_a_directory_says_it_is_one(tmp_path):
-    run = offload("db", "stats", "--db", tmp_path)
+    run = run_offload("db", "stats", "--db", tmp_path)
     assert 2 == run.returncode
     assert f"{tmp_path} is a directory, not a keypoint database file" in run.stderr
 
@@ -92,7 +77,7 @@ def test_a_directory_says_it_is_one(tmp_path):
 )
 def test_a_locked_database_is_refused_naming_it(db, command):
     with held(db, "BEGIN IMMEDIATE"):
-        run = offload("db", *command, "--db", db)
+        run = run_offload("db", *command, "--db", db)
     assert 2 == run.returncode
     assert f"offload: error: {db} is locked by another process" in run.stderr
     assert "Traceback" not in run.stderr
@@ -100,7 +85,7 @@ def test_a_locked_database_is_refused_naming_it(db, command):
 
 def test_remove_while_another_process_reads_says_the_file_was_not_compacted(db):
     with held(db, "BEGIN", "SELECT count(*) FROM sets"):
-        run = offload("db", "remove", "room0/B", "--db", db)
+        run = run_offload("db", "remove", "room0/B", "--db", db)
     assert 0 == run.returncode  # the removal stands
     last = run.stdout.strip().splitlines()[-1]
     assert last.startswith(f"{db}: not compacted") and "another process has it open" in last
@@ -110,7 +95,7 @@ def test_remove_while_another_process_reads_says_the_file_was_not_compacted(db):
 
 def test_export_of_a_database_without_visits_says_so_and_writes_nothing(tmp_path):
     KeypointDB(tmp_path / "empty.sqlite").close()
-    run = offload("db", "export", "--db", tmp_path / "empty.sqlite", "--out", tmp_path / "mine")
+    run = run_offload("db", "export", "--db", tmp_path / "empty.sqlite", "--out", tmp_path / "mine")
     assert 2 == run.returncode
     assert "empty.sqlite holds no visits to export" in run.stderr
     assert ["empty.sqlite"] == [p.name for p in tmp_path.iterdir()]

@@ -4,8 +4,6 @@ flags out of range are refused by argparse before anything runs."""
 from __future__ import annotations
 
 import sqlite3
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -15,18 +13,7 @@ from offload import cli_bench, cli_db
 from offload.cli import main
 from offload.logs import configure_logging
 from robotd.errors import ConfigError
-from tests.offload.conftest import ROOT
-
-
-def run_offload(*args: str) -> subprocess.CompletedProcess[str]:
-    """`offload ARGS` as a real process (bounded)."""
-    return subprocess.run(
-        [sys.executable, "-m", "offload.cli", *args],
-        capture_output=True,
-        text=True,
-        timeout=60,
-        cwd=ROOT,
-    )
+from tests.offload.conftest import run_offload
 
 
 def test_an_os_error_is_a_message_naming_the_file(tmp_path: Path) -> None:

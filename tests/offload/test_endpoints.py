@@ -4,8 +4,6 @@ port in use or a bad URL refused by name before the database is made."""
 from __future__ import annotations
 
 import socket
-import subprocess
-import sys
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -13,18 +11,7 @@ import pytest
 
 from offload.endpoints import check_endpoint
 from robotd.errors import UrlError
-from tests.offload.conftest import ROOT
-
-
-def run_offload(*args: str) -> subprocess.CompletedProcess[str]:
-    """`offload ARGS` as a real process (bounded)."""
-    return subprocess.run(
-        [sys.executable, "-m", "offload.cli", *args],
-        capture_output=True,
-        text=True,
-        timeout=60,
-        cwd=ROOT,
-    )
+from tests.offload.conftest import run_offload
 
 
 @pytest.fixture

@@ -7,8 +7,6 @@ from __future__ import annotations
 import json
 import shutil
 import signal
-import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -17,18 +15,7 @@ import zmq
 
 from offload.keys import add_robot, init_keys, load_keypair, start_authenticator
 from robotd.errors import ConfigError
-from tests.offload.conftest import ROOT, free_port, kill, spawn
-
-
-def run_offload(*args: str) -> subprocess.CompletedProcess[str]:
-    """`offload ARGS` as a real process (bounded)."""
-    return subprocess.run(
-        [sys.executable, "-m", "offload.cli", *args],
-        capture_output=True,
-        text=True,
-        timeout=60,
-        cwd=ROOT,
-    )
+from tests.offload.conftest import free_port, kill, run_offload, spawn
 
 
 @pytest.mark.parametrize(

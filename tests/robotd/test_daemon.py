@@ -176,18 +176,6 @@ def test_robotd_notifies_systemd_and_stops_cleanly(tmp_path: Path) -> None:
     )
 
 
-def test_shutdown_mid_turn_leaves_the_job_to_resume(rp: Any) -> None:
-    """SIGTERM's shutdown() during a turn marks the job interrupted, not failed."""
-    job = rp.store.enqueue("rotate", {"angle_deg": 300.0})
-    t = threading.Thread(target=rp.daemon.run_once)
-    t.start()
-    while not rp.daemon.base.status().moving:
-        time.sleep(0.005)
-    rp.daemon.shutdown("signal SIGTERM")
-    t.join(5.0)
-    assert "interrupted" == rp.store.get(job.id).state
-
-
 def test_robotctl_against_a_robotd_process(tmp_path: Path) -> None:
     """robotctl rotate, jobs and logs --json against robotd: the job's summary line in the
     log carries its job id."""
@@ -245,7 +233,8 @@ def test_a_job_waiting_for_the_worker_is_not_reported_finished(rp: Any) -> None:
 
 
 def test_shutdown_mid_turn_publishes_the_job_interrupted_not_finished(rp: Any) -> None:
-    """A job left by shutdown() is published as job_interrupted (it resumes next start)."""
+    """SIGTERM's shutdown() during a turn marks the job interrupted, not failed, and
+    publishes it as job_interrupted (it resumes next start), not job_finished."""
     q = rp.bus.subscribe()
     job = rp.store.enqueue("rotate", {"angle_deg": 300.0})
     t = threading.Thread(target=rp.daemon.run_once)
@@ -258,6 +247,7 @@ def test_shutdown_mid_turn_publishes_the_job_interrupted_not_finished(rp: Any) -
     assert [("job_interrupted", job.id, "interrupted", "signal SIGTERM")] == [
         (e["event"], e["job_id"], e["state"], e["reason"]) for e in ends
     ]
+    assert "interrupted" == rp.store.get(job.id).state
 
 
 @pytest.mark.parametrize(

@@ -87,3 +87,16 @@ def dataset(tmp_path_factory: pytest.TempPathFactory, panos: dict[str, np.ndarra
     return write_dataset(
         root, {p: [img, visit_of(img, 37.0, i)] for i, (p, img) in enumerate(panos.items())}
     )
+
+
+def three_visits(path: Path) -> Path:
+    """A keypoint database at `path` with room0/A, room0/B and room1/A (small frames:
+    quick), for tests of the file rather than of the vision."""
+    from vision.database import KeypointDB
+
+    pano = make_pano(100)
+    with KeypointDB(path) as db:
+        db.add_visit("room0", "A", sweep_frames(pano, (160, 120)))
+        db.add_visit("room0", "B", sweep_frames(visit_of(pano, 37.0, 1), (160, 120)))
+        db.add_visit("room1", "A", sweep_frames(make_pano(101), (160, 120)))
+    return path

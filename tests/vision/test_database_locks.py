@@ -17,7 +17,7 @@ from robotd.errors import DatabaseError
 from vision.database import KeypointDB
 from vision.db_file import BUSY_TIMEOUT_S
 
-from .conftest import make_pano, sweep_frames, visit_of
+from .conftest import three_visits
 
 _HOLD = """
 import sqlite3, sys, time
@@ -50,12 +50,7 @@ def held(path: Path, *sql: str, hold_s: float = 120.0) -> Iterator[None]:
 @pytest.fixture(scope="module")
 def built(tmp_path_factory: pytest.TempPathFactory) -> Path:
     path = tmp_path_factory.mktemp("locks") / "k.sqlite"
-    pano = make_pano(100)
-    with KeypointDB(path) as db:
-        db.add_visit("room0", "A", sweep_frames(pano, (160, 120)))
-        db.add_visit("room0", "B", sweep_frames(visit_of(pano, 37.0, 1), (160, 120)))
-        db.add_visit("room1", "A", sweep_frames(make_pano(101), (160, 120)))
-    return path
+    return three_visits(path)
 
 
 @pytest.fixture
