@@ -249,7 +249,9 @@ def _camera(args: argparse.Namespace) -> int:
                 + (", the circle closed" if r["closed"] else "")
             )
         )
-        if r["hfov_deg"] is not None and r["stored_hfov_deg"] is None:
+        if r["stored_hfov_deg"] is not None:
+            got += f"; stored with the visit {r['stored_hfov_deg']:.1f}"
+        elif r["hfov_deg"] is not None:
             got += " (none stored with the visit)"
         print(f"{r['place']}/{r['visit']}: {got}")
     if unstored:

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.offload.test_cli_db import offload
+from tests.offload.conftest import run_offload
 
 SIZE = "32x24"  # the refusals are the point, not the frames
 
@@ -18,7 +18,7 @@ SIZE = "32x24"  # the refusals are the point, not the frames
 def world(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """Two generated places, one panorama each (tiny)."""
     out = tmp_path_factory.mktemp("render") / "world"
-    run = offload(
+    run = run_offload(
         "world", "generate", "--places", 2, "--visits", 1, "--pano-width", 64, "--out", out
     )
     assert 0 == run.returncode, run.stderr
@@ -26,7 +26,7 @@ def world(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def _render(world: Path, out: Path) -> object:
-    return offload("dataset", "render", "--world", world, "--out", out, "--size", SIZE)
+    return run_offload("dataset", "render", "--world", world, "--out", out, "--size", SIZE)
 
 
 def test_a_folder_with_something_in_it_is_refused_and_left_as_it_was(tmp_path, world):

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.offload.test_cli_db import offload
+from tests.offload.conftest import run_offload
 from tests.vision.conftest import make_pano, sweep_frames
 from tests.vision.test_database_locks import held
 from vision.config import preset
@@ -43,7 +43,7 @@ def stored(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def test_a_file_that_is_not_a_database_is_refused_before_extracting(tmp_path, dataset):
     key = tmp_path / "robot.key"
     key.write_text("public-key = abc\n")
-    run = offload("db", "import", dataset, "--db", key)
+    run = run_offload("db", "import", dataset, "--db", key)
     assert 2 == run.returncode
     assert f"{key} is not a keypoint database (not an SQLite file)" in run.stderr
     assert "public-key = abc\n" == key.read_text()
@@ -52,7 +52,7 @@ def test_a_file_that_is_not_a_database_is_refused_before_extracting(tmp_path, da
 def test_a_visit_already_stored_names_replace_and_the_remove_command(tmp_path, dataset, stored):
     db = tmp_path / "k.sqlite"
     shutil.copyfile(stored, db)
-    run = offload("db", "import", dataset, "--db", db)
+    run = run_offload("db", "import", dataset, "--db", db)
     assert 2 == run.returncode
     assert (
         f"visit room0/A is already in {db}: import with --replace to replace it, or "
@@ -65,7 +65,7 @@ def test_a_database_of_another_extraction_names_the_setting_and_the_preset(
 ):
     db = tmp_path / "k.sqlite"
     shutil.copyfile(stored, db)
-    run = offload("db", "import", dataset, "--db", db, "--config", "thesis", "--replace")
+    run = run_offload("db", "import", dataset, "--db", db, "--config", "thesis", "--replace")
     assert 2 == run.returncode
     assert "extract.upright is True there, False in thesis" in run.stderr
     assert "presets default and cautious extract as the file was: use --config default" in (
@@ -77,19 +77,19 @@ def test_a_locked_database_is_refused_before_extracting(tmp_path, dataset, store
     db = tmp_path / "k.sqlite"
     shutil.copyfile(stored, db)
     with held(db, "BEGIN IMMEDIATE"):
-        run = offload("db", "import", dataset, "--db", db, "--replace")
+        run = run_offload("db", "import", dataset, "--db", db, "--replace")
     assert 2 == run.returncode
     assert f"{db} is locked by another process" in run.stderr
 
 
 def test_a_new_file_in_a_missing_folder_is_refused_before_extracting(tmp_path, dataset):
-    run = offload("db", "import", dataset, "--db", tmp_path / "nodir" / "k.sqlite")
+    run = run_offload("db", "import", dataset, "--db", tmp_path / "nodir" / "k.sqlite")
     assert 2 == run.returncode
     assert f"cannot create {tmp_path}/nodir/k.sqlite: there is no folder" in run.stderr
 
 
 def test_a_failed_import_into_a_new_file_leaves_no_file(tmp_path, dataset):
-    run = offload("db", "import", dataset, "--db", tmp_path / "k.sqlite")
+    run = run_offload("db", "import", dataset, "--db", tmp_path / "k.sqlite")
     assert 2 == run.returncode
     assert BROKEN.split("/")[-1] in run.stderr
     assert [] == list(tmp_path.iterdir())
@@ -101,7 +101,7 @@ def test_the_checks_pass_a_database_that_takes_the_import(tmp_path, dataset, sto
     shutil.copyfile(stored, db)
     shutil.copytree(dataset, ds)
     (ds / BROKEN).write_bytes((ds / "room0" / "A" / "350.jpg").read_bytes())
-    run = offload("db", "import", ds, "--db", db, "--replace")
+    run = run_offload("db", "import", ds, "--db", db, "--replace")
     assert 0 == run.returncode, run.stderr
     with KeypointDB(db, create=False) as kdb:
         assert [("room0", "A"), ("room1", "A")] == kdb.visits()

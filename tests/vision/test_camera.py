@@ -111,7 +111,7 @@ def test_offload_db_camera_says_what_a_worker_reads_an_old_database_at(tmp_path,
     """A visit written before the database stored each sweep's estimate (schema < 4, its
     column empty): `offload db camera` still measures it, but says a worker reads the
     sweeps at the configured 48.8 deg (it counts only stored estimates) and how to store
-    one; after `offload db reextract` both say 60."""
+    one; after `offload db reextract` both say 60, the text one beside the other."""
     import json
     import sqlite3
 
@@ -143,3 +143,6 @@ def test_offload_db_camera_says_what_a_worker_reads_an_old_database_at(tmp_path,
     got = json.loads(capsys.readouterr().out)
     assert abs(got["worker_reads_at_deg"] - 60.0) < 0.5
     assert 0 == got["visits_without_stored_estimate"]
+    assert 0 == offload(["db", "camera", "--db", str(path)])  # both, side by side
+    line = capsys.readouterr().out.splitlines()[0]
+    assert line.startswith("kitchen/A: 60.") and "; stored with the visit 60." in line
