@@ -59,6 +59,9 @@ def test_a_run_stopped_by_ctrl_c_leaves_no_results_behind(tmp_path, dataset):
         stderr=subprocess.PIPE,
         text=True,
         cwd=ROOT,
+        # Ctrl-C's default back: a shell's background job (a CI runner's, say) starts
+        # with SIGINT ignored, and Python then installs no KeyboardInterrupt for it
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )
     try:
         time.sleep(4)  # imported, checked, extracting or running (the run takes ~20 s)
