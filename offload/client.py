@@ -51,6 +51,7 @@ from robotd.errors import ConfigError, OffloadError, ProtocolError, WorkerUnavai
 
 log = structlog.get_logger("offload.client")
 END = -1  # the outbox item (sweep, END) is the sweep's end message
+CANCEL_POLL_S = 0.2  # how soon a wait for the worker sees `cancelled`
 MAX_REPLAYS = 10  # per sweep: a worker that keeps forgetting it is a bug, not a glitch
 Ack = DecisionMsg | Stored
 
@@ -86,7 +87,12 @@ class OffloadClient:
         max_in_flight: int = 4,
         timeout_s: float = 5.0,
         retries: int = 3,
+        cancelled: Callable[[], bool] | None = None,
     ) -> None:
+        """`cancelled`, where given, is asked while a call waits for the worker: once it
+        says True the call raises OffloadError instead of waiting out its retries (robotd's
+        stop and shutdown, which must not wait `retries` x `timeout_s` for a worker that
+        is gone)."""
         if not endpoints:
             raise ConfigError("offload client: no endpoints")
         if max_in_flight < 1:
@@ -125,6 +131,7 @@ class OffloadClient:
         self._new: deque[DecisionMsg] = deque()
         self._sweeps: dict[str, _SweepState] = {}
         self._welcome: Welcome | None = None
+        self.cancelled = cancelled or (lambda: False)
         self._connect()
 
     # --- public API ---------------------------------------------------------------------
@@ -328,6 +335,8 @@ class OffloadClient:
         `deadline=None` waits as long as the retry budget allows (then raises).
         """
         while True:
+            if self.cancelled():
+                raise OffloadError("the wait for the offload worker was cancelled")
             self._fill()
             if done() or (deadline is None and not self._in_flight and not self._outbox):
                 return
@@ -340,7 +349,8 @@ class OffloadClient:
             ends = [t for t in (deadline, self._deadline) if t is not None]
             wait_s = min(ends) - now if ends else self.timeout_s
             assert self._sock is not None
-            if self._sock.poll(max(1, int(wait_s * 1000))):
+            # in slices, so that a cancel is seen within CANCEL_POLL_S
+            if self._sock.poll(max(1, int(min(wait_s, CANCEL_POLL_S) * 1000))):
                 while self._sock.poll(0):
                     self._on_reply(self._sock.recv_multipart())
 

@@ -62,8 +62,8 @@ class Daemon:
         self._lock = threading.Lock()  # claim + current job, against a concurrent stop
         self.camera = camera
         self._make_link = make_link
-        self.link = make_link()
         self.abort = Abort()
+        self.link = self._new_link()
         self._shutdown = threading.Event()
         self._wake = threading.Event()  # set when a job is queued, so it starts at once
         self._clock = clock
@@ -122,8 +122,15 @@ class Daemon:
         # (the spool is on disk, so nothing is lost with the old client).
         with contextlib.suppress(Exception):
             self.link.close()
-        self.link = self._make_link()
+        self.link = self._new_link()
         self.executor.link = self.link
+
+    def _new_link(self) -> OffloadLink:
+        link = self._make_link()
+        # a stop or shutdown ends a wait for the worker at once, not after its retries
+        # (reply_timeout_s x (retries + 1): 20 s by default, systemd's TimeoutStopSec)
+        link.cancelled = self.abort.event.is_set
+        return link
 
     def shutdown(self, reason: str = "shutdown") -> None:
         """Ask the loop to end; a running job is stopped and left to resume next start."""

@@ -45,6 +45,8 @@ class Aborted(JobError):
 class OffloadLink(Protocol):
     """What the executor needs of offload.client.OffloadClient."""
 
+    cancelled: Callable[[], bool]  # asked while a call waits for the worker
+
     def start_sweep(
         self, sweep_id: str, mode: str, place: str | None = None, visit: str | None = None
     ) -> Any: ...

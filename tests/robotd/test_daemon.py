@@ -442,3 +442,38 @@ def test_a_sweep_failed_after_a_crash_says_its_frames_and_leaves_no_spool(tmp_pa
         "after 9 frames sent" in (got.error or ""),
         Spool(s.spool_dir).sweeps(),
     )
+
+
+def test_shutdown_while_waiting_for_the_worker_ends_the_wait_at_once(tmp_path: Path) -> None:
+    """SIGTERM while a sweep waits for a worker that does not answer: the job is left to
+    resume (interrupted) within a second or two, not after the client's retries
+    (reply_timeout_s x (retries + 1), 20 s here), so systemd never needs SIGKILL."""
+    stack = Stack(tmp_path)
+    cfg = stack.robotd_config(
+        "d",
+        "sim://",
+        "sim://?robot=sim",
+        f"tcp://127.0.0.1:{free_port()}",
+        insecure=True,
+        worker={"reply_timeout_s": 5.0, "retries": 3},
+        sweep={"settle_s": 0.0},
+    )
+    r = InProcess(load_settings(cfg), "sim://?world=demo&place=kitchen&speed=4&heading=37")
+    try:
+        q = r.bus.subscribe()
+        job = r.store.enqueue("localise", {"full": False})
+        t = threading.Thread(target=r.daemon.run_once)
+        t.start()
+        deadline = time.monotonic() + 30
+        while not any(e.get("event") == "job_started" for e in _events(q)):
+            assert time.monotonic() < deadline
+            time.sleep(0.05)
+        time.sleep(1.0)  # the first frame sent: the client waits for its reply
+        t0 = time.monotonic()
+        r.daemon.shutdown("signal SIGTERM")
+        t.join(10.0)
+        took = time.monotonic() - t0
+        assert (False, "interrupted") == (t.is_alive(), r.store.get(job.id).state)
+        assert took < 2.0
+    finally:
+        r.close()
