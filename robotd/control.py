@@ -118,6 +118,7 @@ class ControlServer:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._conns: set[socket.socket] = set()
+        self._streaming: set[socket.socket] = set()  # subscribers, drained by close()
         self._conns_lock = threading.Lock()
         self._inode: tuple[int, int] | None = None  # the socket file this server bound
 
@@ -232,22 +233,34 @@ class ControlServer:
 
     def _stream(self, conn: socket.socket, req: dict[str, Any]) -> None:
         q = self._bus.subscribe()
+        with self._conns_lock:
+            self._streaming.add(conn)
         try:
             _send(conn, {"ok": True, "subscribed": True})
-            while not self._stop.is_set():
+            while True:
+                # once stopping, what is queued still goes out (the job_interrupted a
+                # shutdown publishes last), then the stream ends
                 try:
-                    item = q.get(timeout=0.5)
+                    item = q.get(timeout=0.05 if self._stop.is_set() else 0.5)
                 except queue.Empty:
+                    if self._stop.is_set():
+                        return
                     continue
                 _send(conn, item)
         finally:
             self._bus.unsubscribe(q)
+            with self._conns_lock:
+                self._streaming.discard(conn)
 
     def close(self) -> None:
         self._stop.set()
         if self._sock is not None:
             with contextlib.suppress(OSError):
                 self._sock.close()
+        # subscribers get the events published before the stop (up to a second)
+        deadline = time.monotonic() + 1.0
+        while self._streaming and time.monotonic() < deadline:
+            time.sleep(0.02)
         with self._conns_lock:
             for c in list(self._conns):
                 with contextlib.suppress(OSError):
