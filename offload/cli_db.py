@@ -94,7 +94,6 @@ def _import(args: argparse.Namespace) -> int:
 
     from rich.progress import Progress
 
-    from robotd.errors import DatasetError
     from vision.config import preset
     from vision.database import KeypointDB, prepare_visit
     from vision.dataset import dataset_areas, scan
@@ -109,10 +108,7 @@ def _import(args: argparse.Namespace) -> int:
         check_path(args.db)
         db = stack.enter_context(KeypointDB(args.db)) if args.db.exists() else None
         visits = scan(args.dataset, int(cfg.score.step_deg))  # refuses a bad folder up front
-        areas = dataset_areas(args.dataset)
-        strays = sorted(set(areas) - {v.place for v in visits})
-        if strays:
-            raise DatasetError(f"{args.dataset}/dataset.json: areas name places it lacks: {strays}")
+        areas = dataset_areas(args.dataset, visits)
         if db is not None:
             db.check_import(cfg, [(v.place, v.visit) for v in visits], args.replace)
         prepared = []

@@ -85,7 +85,7 @@ def load_corpora(
             pool.shutdown(wait=True, cancel_futures=True)
             raise
     corpora: dict[tuple[object, ...], Corpus] = {}
-    areas = dataset_areas(root)
+    areas = dataset_areas(root, visits)
     for c in configs:
         if _corpus_key(c) not in corpora:
             i = settings.index(c.extract)
@@ -571,9 +571,7 @@ def check_request(
         )
     sweep_order(round(360.0 / step), step, coarse_deg)  # a multiple of the step
     visits = scan(root, int(step))
-    strays = sorted(set(dataset_areas(root)) - {v.place for v in visits})
-    if strays:  # as `offload db import` refuses them
-        raise DatasetError(f"{Path(root) / 'dataset.json'}: areas name places it lacks: {strays}")
+    dataset_areas(root, visits)
     for protocol in protocols:
         folds(visits, protocol)
     return cfgs

@@ -133,14 +133,19 @@ def dataset_json(root: str | Path) -> dict[str, Any]:
     return doc
 
 
-def dataset_areas(root: str | Path) -> dict[str, str]:
-    """place -> area, as the dataset's dataset.json says (`areas`), else none."""
+def dataset_areas(root: str | Path, visits: Sequence[VisitDir]) -> dict[str, str]:
+    """place -> area, as the dataset's dataset.json says (`areas`), else none. Raises
+    DatasetError naming it unless it maps names to names, all of places among `visits`
+    (the dataset's, `scan`): import and bench refuse the same."""
+    meta = Path(root) / "dataset.json"
     areas = dataset_json(root).get("areas") or {}
     if not isinstance(areas, dict) or not all(
         isinstance(k, str) and isinstance(v, str) and v for k, v in areas.items()
     ):
-        meta = Path(root) / "dataset.json"
         raise DatasetError(f"{meta}: areas must map place names to area names")
+    strays = sorted(set(areas) - {v.place for v in visits})
+    if strays:
+        raise DatasetError(f"{meta}: areas name places it lacks: {strays}")
     return areas
 
 
