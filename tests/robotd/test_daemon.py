@@ -22,21 +22,35 @@ from robotd.stack import Stack, free_port
 pytestmark = pytest.mark.timeout(120)
 
 
-@pytest.fixture
-def rp(tmp_path: Path) -> Any:
-    """robotd in-process on the sim base; the worker endpoint has nobody listening."""
-    stack = Stack(tmp_path)
-    cfg = stack.robotd_config(
+KITCHEN = "sim://?world=demo&place=kitchen&speed=4&heading=37"
+
+
+def deaf_robotd(
+    tmp_path: Path, worker: dict[str, Any], sim: str = KITCHEN, **sections: dict[str, Any]
+) -> InProcess:
+    """robotd in-process on the sim base put down at `sim`, its worker endpoint one nobody
+    listens on, with `worker` (its timeouts) and the other `sections` set."""
+    cfg = Stack(tmp_path).robotd_config(
         "d",
         "sim://",
         "sim://?robot=sim",
         f"tcp://127.0.0.1:{free_port()}",
         insecure=True,
-        worker={"reply_timeout_s": 0.3, "retries": 0},
-        jobs={"retry_after_s": 0.0, "max_attempts": 2},
+        worker=worker,
         sweep={"settle_s": 0.0},
+        **sections,
     )
-    r = InProcess(load_settings(cfg), "sim://?world=demo&place=kitchen&speed=4&heading=37")
+    return InProcess(load_settings(cfg), sim)
+
+
+@pytest.fixture
+def rp(tmp_path: Path) -> Any:
+    """robotd in-process on the sim base; the worker endpoint has nobody listening."""
+    r = deaf_robotd(
+        tmp_path,
+        {"reply_timeout_s": 0.3, "retries": 0},
+        jobs={"retry_after_s": 0.0, "max_attempts": 2},
+    )
     yield r
     r.close()
 
@@ -328,17 +342,9 @@ def test_turned_deg_unwraps_near_the_command() -> None:
 def test_status_shows_the_link_and_the_running_jobs_frames_now(tmp_path: Path) -> None:
     """`status` reports the base's link up with the snapshot's age, and the running job's
     frames from the store, not those it was claimed with."""
-    stack = Stack(tmp_path)
-    cfg = stack.robotd_config(
-        "st",
-        "sim://",
-        "sim://?robot=sim",
-        f"tcp://127.0.0.1:{free_port()}",
-        insecure=True,
-        worker={"reply_timeout_s": 4.0, "retries": 0},
-        sweep={"settle_s": 0.0},
+    rp = deaf_robotd(
+        tmp_path, {"reply_timeout_s": 4.0, "retries": 0}, "sim://?world=demo&place=kitchen&speed=8"
     )
-    rp = InProcess(load_settings(cfg), "sim://?world=demo&place=kitchen&speed=8")
     job = rp.store.enqueue("localise", {"full": False})
     t = threading.Thread(target=rp.daemon.run_once)
     t.start()
@@ -448,17 +454,7 @@ def test_shutdown_while_waiting_for_the_worker_ends_the_wait_at_once(tmp_path: P
     """SIGTERM while a sweep waits for a worker that does not answer: the job is left to
     resume (interrupted) within a second or two, not after the client's retries
     (reply_timeout_s x (retries + 1), 20 s here), so systemd never needs SIGKILL."""
-    stack = Stack(tmp_path)
-    cfg = stack.robotd_config(
-        "d",
-        "sim://",
-        "sim://?robot=sim",
-        f"tcp://127.0.0.1:{free_port()}",
-        insecure=True,
-        worker={"reply_timeout_s": 5.0, "retries": 3},
-        sweep={"settle_s": 0.0},
-    )
-    r = InProcess(load_settings(cfg), "sim://?world=demo&place=kitchen&speed=4&heading=37")
+    r = deaf_robotd(tmp_path, {"reply_timeout_s": 5.0, "retries": 3})
     try:
         q = r.bus.subscribe()
         job = r.store.enqueue("localise", {"full": False})
