@@ -281,9 +281,8 @@ class KeypointDB:
         except sqlite3.Error as err:
             raise DatabaseError(f"{self.path}: cannot open it: {err}") from err
         try:
-            fresh = check_kind(
-                self._conn, self.path, self.read_only
-            )  # before anything is written into a foreign file
+            # before anything is written into a foreign file
+            fresh = check_kind(self._conn, self.path, self.read_only)
             if self.read_only:
                 self._check_read_only(fresh)
             else:
@@ -363,15 +362,21 @@ class KeypointDB:
                 self._set_area(area, [p for p, a in (areas or {}).items() if a == area])
         return infos
 
-    def _check_extract_config(self, config: VisionConfig) -> None:
+    def check_extracted(self, config: VisionConfig) -> ExtractConfig | None:
+        """The file's extraction settings (None for a file without features yet); raises
+        DatabaseError (`extract_mismatch`) where they are not how `config` extracts, for
+        every command that stores or matches features to refuse alike."""
         stored = self.extract_config()
-        if stored is None:
+        if stored is not None and stored != config.extract:
+            raise DatabaseError(extract_mismatch(self.path, stored, config))
+        return stored
+
+    def _check_extract_config(self, config: VisionConfig) -> None:
+        if self.check_extracted(config) is None:
             self._conn.execute(
                 "INSERT INTO meta VALUES ('extract_config', ?)",
                 (config.extract.model_dump_json(),),
             )
-        elif stored != config.extract:
-            raise DatabaseError(extract_mismatch(self.path, stored, config))
 
     def check_import(
         self, config: VisionConfig, visits: Sequence[tuple[str, str]], replace: bool
@@ -379,9 +384,7 @@ class KeypointDB:
         """Refuse before anything is extracted what `write_visits` of these (place, visit)
         would refuse after: another extraction, visits already stored (unless `replace`),
         a file read-only or locked by another process. Raises DatabaseError."""
-        stored = self.extract_config()
-        if stored is not None and stored != config.extract:
-            raise DatabaseError(extract_mismatch(self.path, stored, config))
+        self.check_extracted(config)
         taken = [f"{p}/{v}" for p, v in sorted(set(visits) & set(self.visits()))]
         if taken and not replace:
             if len(taken) == 1:

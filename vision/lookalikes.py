@@ -24,7 +24,7 @@ from robotd.errors import DatabaseError
 from vision.config import VisionConfig
 from vision.database import KeypointDB, SetRecord
 from vision.extract import Features
-from vision.session import Model, Sweep, build_model, check_extracted
+from vision.session import Model, Sweep, build_model
 from vision.turns import ImageSource
 
 Frame = tuple[Features, float, ImageSource]
@@ -84,7 +84,7 @@ def check_visits(
     costs a search graph a visit) as a query against the others, with and without its
     place's other visits, read at the field of view `config` sets
     (vision.camera.worker_config gives a worker's)."""
-    check_extracted(db, config)
+    db.check_extracted(config)
     # from the catalogue, before every set's keypoints are read
     per_place = Counter(place for place, _ in db.visits())
     unknown = sorted(set(places or ()) - set(per_place))

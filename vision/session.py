@@ -17,7 +17,7 @@ import numpy as np
 
 from robotd.errors import DatabaseError
 from vision.config import VisionConfig, preset
-from vision.database import KeypointDB, SetRecord, extract_mismatch
+from vision.database import KeypointDB, SetRecord
 from vision.decide import Decision, decide
 from vision.extract import Features, extract
 from vision.match import Pairs, unit_descriptors
@@ -51,16 +51,9 @@ class Model:
         return int(self.set_visit.size)
 
 
-def check_extracted(db: KeypointDB, config: VisionConfig) -> None:
-    """Refuse a database extracted otherwise than `config` extracts a query frame."""
-    stored = db.extract_config()
-    if stored is not None and stored != config.extract:
-        raise DatabaseError(extract_mismatch(db.path, stored, config))
-
-
 def load_model(db: KeypointDB, config: VisionConfig) -> Model:
     """Load every set of `db`, checking it was extracted as `config` extracts."""
-    check_extracted(db, config)
+    db.check_extracted(config)
     # the headings measured when each visit was written, where they were
     hfov = config.votes.hfov_deg if config.measures_turns else None
     return build_model(db.sets(hfov), config, db.areas())
