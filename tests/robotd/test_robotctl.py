@@ -87,7 +87,13 @@ def test_a_user_outside_the_sockets_group_is_told_to_join_it(open_dir: Path) -> 
         if os.geteuid() == 0:  # root passes every permission: be nobody
             if shutil.which("setpriv") is None:
                 pytest.skip("running as root and no setpriv to drop to another user")
-            cmd = ["setpriv", "--reuid=65534", "--regid=65534", "--clear-groups", *cmd]
+            nobody = ["setpriv", "--reuid=65534", "--regid=65534", "--clear-groups"]
+            probe = [*nobody, sys.executable, "-c", "import robotd.robotctl"]
+            if subprocess.run(probe, capture_output=True, timeout=60, cwd=ROOT).returncode:
+                # a checkout in a private folder (mktemp -d is 0700): nobody cannot even
+                # import robotctl there, so the socket's permission is never reached
+                pytest.skip(f"user nobody cannot read the checkout at {ROOT}")
+            cmd = [*nobody, *cmd]
         else:
             srv.path.chmod(0)
         r = subprocess.run(cmd, capture_output=True, text=True, timeout=60, cwd=ROOT)
