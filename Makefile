@@ -15,8 +15,10 @@ $(STAMP): pyproject.toml
 demo: $(STAMP)
 	$(BIN)/python -m robotd.demo
 
+# Two workers, one test file each (--dist loadfile keeps a module's fixtures in one
+# process): the suite is CPU-bound on one core otherwise (11.7 -> 7.7 min on 2 cores).
 test: $(STAMP)
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n 2 --dist loadfile
 
 bench: $(STAMP)
 	$(BIN)/python -m bench.run

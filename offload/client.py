@@ -299,8 +299,8 @@ class OffloadClient:
 
     def _unavailable(self, detail: str) -> WorkerUnavailableError:
         return WorkerUnavailableError(
-            f"no offload worker answered at {', '.join(self.endpoints)} ({detail}){self._note}: "
-            "is `offload serve` running there, and does it hold this robot's key?"
+            f"no offload worker answered at {', '.join(self.endpoints)} ({detail}){self._note}",
+            "is `offload serve` running there, and does it hold this robot's key?",
         )
 
     def _connect(self) -> None:

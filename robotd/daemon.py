@@ -236,14 +236,15 @@ class Daemon:
             log.exception("job_crashed")  # a bug: record it, and the motors are stopped
             return "failed", None, f"internal error: {type(err).__name__}: {err}"
 
-    def _unavailable(self, err: Exception) -> str:
-        why = f"offload worker unavailable: {err}"
+    def _unavailable(self, err: WorkerUnavailableError) -> str:
         if self.s.worker.insecure:
-            return why
+            return f"offload worker unavailable: {err}"
         # A CURVE key that does not match looks just like a worker that is down: the
-        # handshake fails without a word to either side.
+        # handshake fails without a word to either side. This hint names the settings, so
+        # it replaces the client's general one.
         return (
-            f"{why}; if it is running, check worker.server_public_key "
+            f"offload worker unavailable: {err.reason}; is `offload serve` running there? "
+            "If it is, check worker.server_public_key "
             f"({self.s.worker.server_public_key}) matches the worker's worker.key and that "
             "the worker authorises this robot's key (offload keys add)"
         )

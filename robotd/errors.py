@@ -60,7 +60,13 @@ class OffloadError(RobotdError, RuntimeError):
 
 
 class WorkerUnavailableError(OffloadError, TimeoutError):
-    """No offload worker answered within the retry budget."""
+    """No offload worker answered within the retry budget. `reason` says what was tried;
+    the message adds a hint for whoever reads it, which a caller that knows more (robotd
+    knows its key paths) replaces with its own."""
+
+    def __init__(self, reason: str, hint: str = "") -> None:
+        super().__init__(f"{reason}: {hint}" if hint else reason)
+        self.reason = reason
 
 
 class JobError(RobotdError, RuntimeError):

@@ -414,6 +414,10 @@ def test_unreachable_worker_with_curve_hints_at_the_keys(tmp_path: Path) -> None
         "worker authorises this robot's key (offload keys add)"
     ).format(stack.root / "keys" / "worker.key")
     assert hint in (job.error or ""), job.error
+    # One hint, robotd's: the client's general one ("does it hold this robot's key?") is
+    # replaced, not repeated beside it.
+    assert "does it hold" not in (job.error or ""), job.error
+    assert (job.error or "").startswith("offload worker unavailable: no offload worker answered")
 
 
 def test_a_sweep_failed_after_a_crash_says_its_frames_and_leaves_no_spool(tmp_path: Path) -> None:
