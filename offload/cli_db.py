@@ -95,9 +95,10 @@ def _import(args: argparse.Namespace) -> int:
     from rich.progress import Progress
 
     from vision.config import preset
-    from vision.database import KeypointDB, prepare_visit
+    from vision.database import KeypointDB
     from vision.dataset import dataset_areas, scan
     from vision.db_file import check_path
+    from vision.visits import prepare_visit
 
     cfg = preset(args.config)
     with ExitStack() as stack:

@@ -321,7 +321,7 @@ class Worker:
 
     def _write_visit(self, st: _Sweep) -> dict[str, Any]:
         from robotd.errors import DatabaseError
-        from vision.database import prepare_visit
+        from vision.visits import prepare_visit
 
         assert st.place is not None and st.visit is not None
         visit = prepare_visit(st.place, st.visit, st.frames, self.config)

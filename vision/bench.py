@@ -28,13 +28,13 @@ from robotd.errors import ConfigError, DatasetError
 from robotd.order import sweep_order
 from vision.bench_pairs import VisitPairs, share
 from vision.config import SPEC_HELP, VisionConfig, changed_settings, preset
-from vision.database import SetRecord
 from vision.dataset import VisitDir, dataset_areas, dataset_json, scan
 from vision.extract import Features, decode, extract, extract_all
 from vision.heading import wrap180
 from vision.match import unit_descriptors
 from vision.prune import keep_masks
 from vision.session import Model, Sweep, build_model
+from vision.visits import SetRecord
 
 SCHEMA = "placerec-bench/1"
 PROTOCOLS = ("loo", "lopo", "kfold", "robustness")

@@ -21,8 +21,9 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 from vision.config import VisionConfig, changed_settings
-from vision.database import KeypointDB, SetRecord
+from vision.database import KeypointDB
 from vision.turns import CLOSING_MAX_ERROR_DEG, _closing_step, _TurnImages, step_turn
+from vision.visits import SetRecord
 
 STEP_MAX_ERROR_DEG = 6.0  # a step measured with a field of view 25 % off is 2.5 deg off
 MIN_STEPS = 12  # fewer measured steps say too little

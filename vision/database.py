@@ -11,8 +11,7 @@ from __future__ import annotations
 
 import sqlite3
 import time
-from collections.abc import Callable, Iterable, Sequence
-from dataclasses import dataclass, field
+from collections.abc import Iterable, Sequence
 from functools import partial
 from itertools import groupby
 from pathlib import Path
@@ -22,7 +21,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 from pydantic import BaseModel
 
-from robotd.errors import DatabaseError, DatasetError
+from robotd.errors import DatabaseError
 from vision.config import PRESETS, ExtractConfig, VisionConfig, preset
 from vision.dataset import frame_encoding
 from vision.db_file import (
@@ -35,58 +34,20 @@ from vision.db_file import (
     wal_path,
     writable,
 )
-from vision.extract import Features, decode, extract
+from vision.extract import decode, extract
 from vision.prune import keep_masks
+from vision.schema import MIGRATIONS, SCHEMA_VERSION
+from vision.visits import (
+    MeasuredHeadings,
+    PreparedVisit,
+    SetRecord,
+    measure_headings,
+    prepare_visit,
+    visit_records,
+)
 
 if TYPE_CHECKING:  # vision.camera measures SetRecords
     from vision.camera import FovEstimate
-
-# Each entry migrates from version i to i+1; PRAGMA user_version holds the version.
-MIGRATIONS: tuple[str, ...] = (
-    """
-    CREATE TABLE meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
-    CREATE TABLE places (id INTEGER PRIMARY KEY, name TEXT NOT NULL UNIQUE);
-    CREATE TABLE visits (
-        id INTEGER PRIMARY KEY,
-        place_id INTEGER NOT NULL REFERENCES places(id) ON DELETE CASCADE,
-        name TEXT NOT NULL,
-        created_at REAL NOT NULL,
-        UNIQUE (place_id, name));
-    CREATE TABLE sets (
-        id INTEGER PRIMARY KEY,
-        visit_id INTEGER NOT NULL REFERENCES visits(id) ON DELETE CASCADE,
-        heading_deg REAL NOT NULL,
-        width INTEGER NOT NULL, height INTEGER NOT NULL,
-        n_keypoints INTEGER NOT NULL, n_kept INTEGER NOT NULL,
-        keypoints BLOB NOT NULL, descriptors BLOB NOT NULL, keep BLOB NOT NULL,
-        UNIQUE (visit_id, heading_deg));
-    CREATE TABLE frames (
-        set_id INTEGER PRIMARY KEY REFERENCES sets(id) ON DELETE CASCADE,
-        encoding TEXT NOT NULL, data BLOB NOT NULL);
-    """,
-    # each visit's headings measured from its frames (vision.turns) when it is written, so
-    # a worker does not measure every visit again when it loads the database
-    """
-    CREATE TABLE measured_headings (
-        visit_id INTEGER NOT NULL REFERENCES visits(id) ON DELETE CASCADE,
-        hfov_deg REAL NOT NULL,
-        method INTEGER NOT NULL,
-        headings BLOB NOT NULL,
-        PRIMARY KEY (visit_id, hfov_deg, method));
-    """,
-    # the area a place belongs to (an open-plan space of several places; NULL: none), so a
-    # decision can be sure of the area where the places in it split the votes
-    """
-    ALTER TABLE places ADD COLUMN area TEXT;
-    """,
-    # the camera's field of view each visit's sweep measured (vision.camera; NULL: too few
-    # steps), and whether its circle closed, so a worker can read the sweeps at the camera's
-    """
-    ALTER TABLE visits ADD COLUMN camera_hfov_deg REAL;
-    ALTER TABLE visits ADD COLUMN camera_closed INTEGER;
-    """,
-)
-SCHEMA_VERSION = len(MIGRATIONS)
 
 
 def extract_mismatch(path: Path, stored: ExtractConfig, config: VisionConfig) -> str:
@@ -150,119 +111,6 @@ class VisitInfo(BaseModel):
     camera_hfov_closed: bool | None = None
     assumed_hfov_deg: float | None = None
     camera_differs: bool = False  # by more than a sweep's measurement can be off
-
-
-@dataclass(frozen=True)
-class SetRecord:
-    """One stored set, as the localiser loads it."""
-
-    place: str
-    visit: str
-    heading_deg: float
-    keypoints: np.ndarray
-    descriptors: np.ndarray
-    keep: np.ndarray
-    width: int = 640
-    height: int = 480
-    # loads the set's frame (BGR) when a turn cannot be measured from its keypoints
-    image: Callable[[], np.ndarray | None] | None = field(default=None, compare=False, repr=False)
-    # the heading measured from the visit's frames (vision.turns), where the database holds
-    # it for the field of view the sets were read for
-    measured_heading_deg: float | None = None
-
-
-@dataclass(frozen=True)
-class MeasuredHeadings:
-    """A visit's set headings (heading order) measured with vision.turns `method`."""
-
-    hfov_deg: float
-    method: int
-    headings: np.ndarray
-
-
-@dataclass(frozen=True)
-class PreparedVisit:
-    """A visit extracted and pruned, ready to be written."""
-
-    place: str
-    visit: str
-    headings: list[float]
-    frames: list[bytes]
-    features: list[Features]
-    keep: list[np.ndarray]
-    measured: MeasuredHeadings | None = None
-    camera: FovEstimate | None = None
-
-
-def prepare_visit(
-    place: str,
-    visit: str,
-    frames: Sequence[tuple[float, bytes]],
-    config: VisionConfig,
-    names: Sequence[str] | None = None,
-) -> PreparedVisit:
-    """Decode, extract and prune one sweep (no database access). DatasetError names the
-    frame that does not decode; `names` are the frames' file names for the message."""
-    if not frames:
-        raise DatasetError(f"visit {place}/{visit}: no frames")
-    headings = [float(h) for h, _ in frames]
-    if len(set(headings)) != len(headings):
-        raise DatasetError(f"visit {place}/{visit}: a heading appears twice")
-    # decoded once: extraction, and the bare-wall turns of measure_headings
-    images = [
-        decode(data, names[i] if names else f"{place}/{visit} heading {h:g}")
-        for i, (h, data) in enumerate(frames)
-    ]
-    feats = [extract(img, config.extract) for img in images]
-    keep = keep_masks(
-        [f.descriptors for f in feats], headings, config.match.threshold, config.score.step_deg
-    )
-    measured, camera = None, None
-    if config.measures_turns:  # the configuration places keypoints by their bearing
-        from vision.camera import estimate_hfov
-
-        records = _records(place, visit, headings, images, feats, keep)
-        measured = measure_headings(records, config.votes.hfov_deg)
-        camera = estimate_hfov(records, config.votes.hfov_deg)
-    return PreparedVisit(
-        place, visit, headings, [d for _, d in frames], feats, keep, measured, camera
-    )
-
-
-def _held(image: np.ndarray) -> np.ndarray:
-    return image
-
-
-def measure_headings(records: Sequence[SetRecord], hfov_deg: float) -> MeasuredHeadings:
-    """The visit's headings measured between its frames (`_records`)."""
-    from vision import turns
-
-    return MeasuredHeadings(hfov_deg, turns.METHOD, turns.visit_headings(records, hfov_deg))
-
-
-def _records(
-    place: str,
-    visit: str,
-    headings: Sequence[float],
-    images: Sequence[np.ndarray],
-    feats: Sequence[Features],
-    keep: Sequence[np.ndarray],
-) -> list[SetRecord]:
-    """A visit being written as the sets it will be, in heading order, its frames held."""
-    return [
-        SetRecord(
-            place,
-            visit,
-            float(headings[i]),
-            feats[i].keypoints,
-            feats[i].descriptors,
-            keep[i],
-            feats[i].width,
-            feats[i].height,
-            partial(_held, images[i]),
-        )
-        for i in np.argsort(headings)
-    ]
 
 
 class KeypointDB:
@@ -547,7 +395,8 @@ class KeypointDB:
                 if config.measures_turns:
                     from vision.camera import estimate_hfov
 
-                    records = _records(place, visit, [r[1] for r in rows], images, feats, masks)
+                    headings = [r[1] for r in rows]
+                    records = visit_records(place, visit, headings, images, feats, masks)
                     self._store_measured(visit_id, measure_headings(records, config.votes.hfov_deg))
                     self._store_camera(visit_id, estimate_hfov(records, config.votes.hfov_deg))
                 for r, f, m in zip(rows, feats, masks, strict=True):

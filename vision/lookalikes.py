@@ -22,10 +22,11 @@ from itertools import groupby
 
 from robotd.errors import DatabaseError
 from vision.config import VisionConfig
-from vision.database import KeypointDB, SetRecord
+from vision.database import KeypointDB
 from vision.extract import Features
 from vision.session import Model, Sweep, build_model
 from vision.turns import ImageSource
+from vision.visits import SetRecord
 
 Frame = tuple[Features, float, ImageSource]
 

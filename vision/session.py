@@ -17,11 +17,12 @@ import numpy as np
 
 from robotd.errors import DatabaseError
 from vision.config import VisionConfig, preset
-from vision.database import KeypointDB, SetRecord
+from vision.database import KeypointDB
 from vision.decide import Decision, decide
 from vision.extract import Features, extract
 from vision.match import Pairs, unit_descriptors
 from vision.turns import ImageSource
+from vision.visits import SetRecord
 
 
 @dataclass

@@ -29,10 +29,10 @@ from typing import Protocol
 import cv2
 import numpy as np
 
-from vision.database import SetRecord
 from vision.extract import Features
 from vision.heading import wrap180
 from vision.match import unit_descriptors
+from vision.visits import SetRecord
 from vision.votes import bearings
 
 RATIO = 0.8  # Lowe's ratio test between the two frames' keypoints

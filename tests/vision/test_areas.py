@@ -11,7 +11,8 @@ from offload.cli import main as offload
 from robotd.errors import DatabaseError
 from vision.bench import run_benchmark
 from vision.config import preset
-from vision.database import SCHEMA_VERSION, KeypointDB
+from vision.database import KeypointDB
+from vision.schema import SCHEMA_VERSION
 from vision.session import Localiser
 
 from .conftest import sweep_frames, visit_of

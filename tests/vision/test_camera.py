@@ -10,8 +10,8 @@ import pytest
 from hal.world.equirect import render_view
 from vision.camera import estimate_hfov
 from vision.config import preset
-from vision.database import SetRecord
 from vision.extract import extract
+from vision.visits import SetRecord
 
 PANO = Path(__file__).resolve().parents[2] / "hal" / "world" / "demo" / "panos" / "kitchen_A.jpg"
 

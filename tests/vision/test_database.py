@@ -9,7 +9,8 @@ import pytest
 from offload.cli import main as offload
 from robotd.errors import DatabaseError, DatasetError
 from vision.config import preset
-from vision.database import SCHEMA_VERSION, KeypointDB
+from vision.database import KeypointDB
+from vision.schema import SCHEMA_VERSION
 
 from .conftest import sweep_frames
 

@@ -8,7 +8,8 @@ import sqlite3
 import pytest
 
 from robotd.errors import DatabaseError
-from vision.database import SCHEMA_VERSION, KeypointDB
+from vision.database import KeypointDB
+from vision.schema import SCHEMA_VERSION
 
 
 def _foreign(path, user_version=0):

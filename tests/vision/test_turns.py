@@ -8,11 +8,12 @@ import pytest
 
 from hal.world.equirect import HFOV_DEG, render_view
 from vision.config import preset
-from vision.database import KeypointDB, SetRecord
+from vision.database import KeypointDB
 from vision.extract import extract
 from vision.heading import wrap180
 from vision.session import Localiser
 from vision.turns import SweepTurns, measured_turn, phase_turn, turn_image, visit_headings
+from vision.visits import SetRecord
 
 from .conftest import visit_of
 
