@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from vision.alloc import tune_for_frames
-from vision.bench import load_corpus
+from vision.bench_corpus import load_corpus
 from vision.config import preset
 from vision.hnsw import extend, row_index
 from vision.match import unit_descriptors

@@ -6,7 +6,8 @@ import pytest
 
 from offload.cli import main as offload
 from robotd.errors import DatasetError
-from vision.bench import folds, run_benchmark
+from vision.bench import run_benchmark
+from vision.bench_corpus import folds
 from vision.dataset import scan
 
 

@@ -2,7 +2,8 @@
 
 from pathlib import Path
 
-from vision.bench import Corpus, Fold, nearest_taught, summarise
+from vision.bench import nearest_taught, summarise
+from vision.bench_corpus import Corpus, Fold
 from vision.dataset import VisitDir
 
 

@@ -3,7 +3,8 @@
 import numpy as np
 import pytest
 
-from vision.bench import load_corpus, run_protocol
+from vision.bench import run_protocol
+from vision.bench_corpus import load_corpus
 from vision.bench_pairs import VisitPairs, share
 from vision.config import preset
 from vision.match import Pairs, match_blas

@@ -81,7 +81,7 @@ def test_the_learn_benchmark_extends_and_finds_what_exact_search_finds(dataset):
     """bench.learn_index on the tests' dataset twice over: the graph is extended, and it
     returns nearly all of the 32 exact nearest rows, as a graph built anew does."""
     from bench.learn_index import measure
-    from vision.bench import load_corpus
+    from vision.bench_corpus import load_corpus
 
     corpus = load_corpus(dataset, CFG)
     base = [r for k in corpus.records for r in corpus.records[k]]

@@ -6,7 +6,8 @@ import pytest
 
 from offload.cli import main as offload
 from robotd.errors import DatabaseError
-from vision.bench import load_corpus, run_protocol
+from vision.bench import run_protocol
+from vision.bench_corpus import load_corpus
 from vision.config import preset
 from vision.database import KeypointDB
 from vision.lookalikes import check_visits, lookalikes
