@@ -26,16 +26,45 @@ from hal.base import check_base_url, open_base
 from hal.camera import check_camera_url, open_camera
 from robotd.errors import RobotdError
 
+# What a failed step raises (ValueError: a bad argument a device refused; cv2.error: the
+# image could not be encoded). Each is reported naming the step, never a traceback.
+_FAILURES: tuple[type[Exception], ...] = (RobotdError, OSError, ValueError)
+try:
+    import cv2 as _cv2
+
+    _FAILURES += (_cv2.error,)
+except ImportError:  # the camera steps need OpenCV; a base-only check does not
+    pass
+
+
+def seconds(text: str) -> float:
+    value = float(text)
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"must be > 0, got {text}")
+    return value
+
+
+def degrees(text: str) -> float:
+    value = float(text)
+    if not -360.0 <= value <= 360.0:
+        raise argparse.ArgumentTypeError(f"must be within [-360, 360], got {text}")
+    return value
+
 
 def _check(args: argparse.Namespace, report: dict[str, Any], say: Any) -> None:
     step = "base URL"
     try:
-        # Both URLs parsed, and the camera opened, before the robot moves: a camera that
-        # cannot work must not cost a turn to find out.
+        # Both URLs parsed, the output writable and the camera opened before the robot
+        # moves: a step that cannot work must not cost a turn to find out.
         check_base_url(args.base)
         if args.camera:
             step = "camera URL"
             check_camera_url(args.camera)
+            step = f"save {args.out}"
+            import cv2
+
+            if not cv2.haveImageWriter(args.out):
+                raise OSError(f"OpenCV has no image writer for {args.out} (try .jpg or .png)")
         step = "open base"
         with open_base(args.base) as base, contextlib.ExitStack() as devices:
             step = "connect base"
@@ -89,7 +118,7 @@ def _check(args: argparse.Namespace, report: dict[str, Any], say: Any) -> None:
                                     "height": frame.height, "saved": args.out,
                                     "age_s": age_s}  # fmt: skip
                 say(f"camera    {frame.width}x{frame.height} frame saved to {args.out}")
-    except (RobotdError, OSError) as err:
+    except _FAILURES as err:
         report["error"] = {"step": step, "message": str(err), "type": type(err).__name__}
         raise
 
@@ -107,8 +136,8 @@ def main(argv: list[str] | None = None) -> int:
     )
     c.add_argument("--camera", default=None, help="v4l2:///dev/video0, file:///x.mp4, sim://")
     c.add_argument("--out", default="hal-check.jpg", help="where to save the frame")
-    c.add_argument("--angle", type=float, default=10.0, help="degrees to turn (and back)")
-    c.add_argument("--timeout", type=float, default=15.0, help="seconds per step")
+    c.add_argument("--angle", type=degrees, default=10.0, help="degrees to turn (and back)")
+    c.add_argument("--timeout", type=seconds, default=15.0, help="seconds per step")
     c.add_argument("--json", action="store_true", help="print one JSON report instead")
     args = parser.parse_args(argv)
     structlog.configure(logger_factory=structlog.PrintLoggerFactory(sys.stderr))
@@ -117,7 +146,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         _check(args, report, say)
         ok = True
-    except (RobotdError, OSError):
+    except _FAILURES:
         ok = False
     report["ok"] = ok
     if args.json:

@@ -40,7 +40,8 @@ class BaseSettingsSection(_Section):
     url: str = "arcos:///dev/ttyS0?baud=auto"
     connect_timeout_s: float = Field(10.0, gt=0)
     rotate_timeout_s: float = Field(15.0, gt=0)
-    tolerance_deg: float = Field(1.5, gt=0, le=10)
+    # hal.base.MIN_TOLERANCE_DEG: the firmware takes headings in whole degrees
+    tolerance_deg: float = Field(1.5, ge=0.5, le=10)
 
 
 class CameraSection(_Section):

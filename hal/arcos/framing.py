@@ -4,7 +4,9 @@
 arbitrary byte stream (the pyserial `threaded.Packetizer` idea, without the I/O): it
 hunts for the header, trusts the count byte only as far as the checksum confirms it, and
 after a bad packet resumes the hunt one byte after the false header, so garbage,
-truncation and corruption cost at most the packets they touch.
+truncation and corruption cost at most the packets they touch. While it waits for the
+rest of a long packet, a complete, checksummed packet at a later header unmasks the first
+as noise: three noise bytes that look like a header never hold back the SIPs behind them.
 """
 
 from __future__ import annotations
@@ -14,9 +16,9 @@ from robotd.errors import ProtocolError
 HEADER = b"\xfa\xfb"
 #: Every source agrees that 200 bytes in total is safe (ARCOS.md §1.1).
 MAX_FRAME_BYTES = 200
-#: ARCOS ignores packets with a count over 204 (ARCOS.md §1.1); a longer claim is noise,
-#: and waiting for it would only delay the real packets behind it.
-MAX_COUNT = 204
+#: The robot never sends more than 200 bytes in all (ARCOS.md §1.1: count + 3 <= 200); a
+#: longer claim is noise, and waiting for it would only delay the real packets behind it.
+MAX_COUNT = MAX_FRAME_BYTES - 3
 #: A packet needs at least a type byte and the two checksum bytes.
 MIN_COUNT = 3
 
@@ -70,6 +72,20 @@ def unframe(packet: bytes) -> bytes:
     return payload
 
 
+def _valid_packet_after(buf: bytearray) -> int | None:
+    """Where the first complete, checksummed packet after offset 0 starts, or None."""
+    at = buf.find(HEADER, 1)
+    while at >= 0 and at + 3 <= len(buf):
+        count = buf[at + 2]
+        end = at + count + 3
+        complete = MIN_COUNT <= count <= MAX_COUNT and end <= len(buf)
+        got = (buf[end - 2] << 8) | buf[end - 1] if complete else -1
+        if complete and got == checksum(bytes(buf[at + 3 : end - 2])):
+            return at
+        at = buf.find(HEADER, at + 1)
+    return None
+
+
 class Packetizer:
     """Cuts checksummed payloads out of a byte stream. Feed it whatever arrived.
 
@@ -106,7 +122,15 @@ class Packetizer:
                 self._reject(buf)
                 continue
             if len(buf) < count + 3:
-                break  # wait for the rest
+                # Wait for the rest, unless a valid packet already follows inside what
+                # this header claims: then the header was noise.
+                later = _valid_packet_after(buf)
+                if later is None:
+                    break
+                self.bad_packets += 1
+                self.skipped_bytes += later
+                del buf[:later]
+                continue
             payload = bytes(buf[3 : count + 1])
             got = (buf[count + 1] << 8) | buf[count + 2]
             if got != checksum(payload):

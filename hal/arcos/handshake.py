@@ -10,6 +10,7 @@ SYNC0 (which in an open session is a PULSE) as the packet that resumes that moti
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from typing import Protocol
 
 from hal.arcos.commands import Cmd, encode_command
@@ -33,12 +34,16 @@ class SessionOpen(Exception):
 
 
 def read_packet(
-    t: Transport, pk: Packetizer, timeout_s: float, backlog: list[bytes]
+    t: Transport,
+    pk: Packetizer,
+    timeout_s: float,
+    backlog: list[bytes],
+    cancelled: Callable[[], bool] | None = None,
 ) -> bytes | None:
-    """The next valid payload within `timeout_s`, or None."""
+    """The next valid payload within `timeout_s`, or None (also as soon as `cancelled()`)."""
     deadline = time.monotonic() + timeout_s
     while not backlog:
-        if time.monotonic() >= deadline:
+        if time.monotonic() >= deadline or (cancelled is not None and cancelled()):
             return None
         data = t.read(256)
         if data:
@@ -57,19 +62,26 @@ def drain(t: Transport, pk: Packetizer, quiet_s: float, max_s: float = 1.0) -> N
 
 
 def sync(
-    t: Transport, reply_timeout_s: float, deadline: float, tries_at_sync0: int = 2
+    t: Transport,
+    reply_timeout_s: float,
+    deadline: float,
+    tries_at_sync0: int = 2,
+    cancelled: Callable[[], bool] | None = None,
 ) -> Identity | None:
     """Run the handshake. Returns the identity, or None when nothing answered SYNC0
-    `tries_at_sync0` times in a row (wrong baud, robot off). Raises SessionOpen after
+    `tries_at_sync0` times in a row (wrong baud, robot off), when `deadline` passes with
+    nothing answered, or as soon as `cancelled()` is true. Raises SessionOpen after
     sending CLOSE when a session was still open (the caller may need to reopen a TCP link
     and call again), and ProtocolError when `deadline` passes mid-handshake."""
     pk = Packetizer()
     backlog: list[bytes] = []
     expect = 0
     misses = 0
-    while time.monotonic() < deadline:
+    while (left := deadline - time.monotonic()) > 0:
+        if cancelled is not None and cancelled():
+            return None
         t.write((STOP_PKT if expect == 0 else b"") + SYNC_PKTS[expect])
-        payload = read_packet(t, pk, reply_timeout_s, backlog)
+        payload = read_packet(t, pk, min(reply_timeout_s, left), backlog, cancelled)
         if payload is None:
             if expect == 0:
                 misses += 1
@@ -89,4 +101,6 @@ def sync(
         else:  # out of order (or 0xFF reset): start over, as ARCOS itself does
             backlog.clear()
             expect = 0
+    if expect == 0:
+        return None  # nothing answered before the deadline: the same as a silent robot
     raise ProtocolError(f"handshake did not finish (stuck waiting for the SYNC{expect} reply)")

@@ -54,6 +54,13 @@ class OdometryIntegrator:
         self._last = None
 
     @property
+    def raw_heading_deg(self) -> float:
+        """The heading as the firmware counts it (the last THPOS, in degrees): what HEAD
+        is absolute to. Unlike the integrated heading it carries no rounding drift."""
+        th = self._last[2] if self._last is not None else 0
+        return _fold(th, self._th_mod) * self.factors.angle_deg
+
+    @property
     def heading_deg(self) -> float:
         """Heading wrapped to [-180, 180)."""
         return (self.heading_unwrapped_deg + 180.0) % 360.0 - 180.0

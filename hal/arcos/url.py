@@ -4,11 +4,13 @@
     arcos+tcp://127.0.0.1:8101?pulse_ms=300
 
 Options (all optional): baud (auto, or one of 9600 19200 38400 57600 115200; serial only),
-switch_baud (ask the robot to change to this rate after connecting, when its CONFIG
-says it can), pulse_ms (keep-alive period, default 300), link_timeout_ms (no SIP for this
+switch_baud (serial only: ask the robot to change to this rate after connecting, when its
+CONFIG says it can), pulse_ms (keep-alive period, default 300, at most 500: a quarter of
+the firmware's 2 s watchdog), link_timeout_ms (no SIP for this
 long means the link is lost, default 1000), sync_timeout_ms (wait per handshake reply,
 default 500), rot_vel (SETRV deg/s sent at connect), rot_accel (SETRA deg/s^2),
-reconnect (1 or 0, default 1).
+reconnect (1 or 0, default 1). An option given twice, or one that cannot apply (a path
+or switch_baud on arcos+tcp), is an error rather than silently ignored.
 """
 
 from __future__ import annotations
@@ -64,7 +66,11 @@ def parse_arcos_url(url: str) -> ArcosUrl:
     parts = urlsplit(url)
     if parts.scheme not in ("arcos", "arcos+tcp"):
         raise UrlError(f"not an ARCOS URL: {url!r}; expected {FORMAT}")
-    opts = dict(parse_qsl(parts.query, keep_blank_values=True))
+    pairs = parse_qsl(parts.query, keep_blank_values=True)
+    opts = dict(pairs)
+    twice = sorted({k for k, _ in pairs if [p for p, _ in pairs].count(k) > 1})
+    if twice:
+        raise UrlError(f"option(s) {twice} given more than once in {url!r}")
     unknown = sorted(set(opts) - set(OPTIONS))
     if unknown:
         raise UrlError(
@@ -80,9 +86,15 @@ def parse_arcos_url(url: str) -> ArcosUrl:
             raise UrlError(f"bad port in {url!r}; expected arcos+tcp://HOST:8101") from None
         where = f"{parts.hostname}:{port}"
         port_url = f"socket://{where}"
-        if "baud" in opts:
+        for name in ("baud", "switch_baud"):
+            if name in opts:
+                raise UrlError(
+                    f"option {name} in {url!r} only applies to serial ports (arcos:///dev/...)"
+                )
+        if parts.path not in ("", "/"):
             raise UrlError(
-                f"option baud in {url!r} only applies to serial ports (arcos:///dev/...)"
+                f"a path ({parts.path!r}) in {url!r} means nothing over TCP; "
+                "expected arcos+tcp://HOST:8101 (a serial port is arcos:///dev/...)"
             )
     else:
         if parts.netloc or not parts.path:
@@ -93,7 +105,7 @@ def parse_arcos_url(url: str) -> ArcosUrl:
     kw: dict[str, object] = {}
     if "switch_baud" in opts:
         kw["switch_baud"] = _baud("switch_baud", opts["switch_baud"], url)
-    for name, lo, hi in (("pulse_ms", 20, 1900), ("link_timeout_ms", 200, 60_000),
+    for name, lo, hi in (("pulse_ms", 20, 500), ("link_timeout_ms", 200, 60_000),
                          ("sync_timeout_ms", 50, 10_000), ("rot_vel", 1, 500),
                          ("rot_accel", 1, 2000)):  # fmt: skip
         if name in opts:

@@ -12,12 +12,18 @@ Headings are degrees, counter-clockwise positive, as ARCOS odometry.
 from __future__ import annotations
 
 import importlib
+import math
+import threading
 import time
 from abc import abstractmethod
 from dataclasses import dataclass
 from urllib.parse import urlsplit
 
 from hal.device import Device, load_backend
+
+#: The finest rotate_by tolerance: DHEAD and HEAD take whole degrees (ARCOS.md §3), so
+#: the firmware can land up to half a degree from a target.
+MIN_TOLERANCE_DEG = 0.5
 
 _BACKENDS = {
     "arcos": "hal.base.arcos:ArcosBase",
@@ -86,6 +92,10 @@ class Base(Device):
         # Bumped by stop() and emergency_stop(), so a rotate_by running in another thread
         # gives up at once instead of finishing (or re-trying) its turn.
         self._interrupts = 0
+        # Held while the counter is bumped, and by a backend while it checks the counter
+        # and sends a motion command: so a stop() can never slip in between a turn's
+        # check and its command and then be overtaken by that command on the wire.
+        self._motion_lock = threading.RLock()
 
     # --- public API -----------------------------------------------------------------
     def connect(self, timeout_s: float = 10.0) -> BaseInfo:
@@ -103,25 +113,37 @@ class Base(Device):
         """Turn on the spot by `angle_deg` (CCW positive) and return once the turn is
         within `tolerance_deg` and the wheels have stopped.
 
-        Raises HalTimeoutError when not done within `timeout_s` (the base is stopped),
+        `tolerance_deg` must be at least MIN_TOLERANCE_DEG: the firmware takes headings in
+        whole degrees, so nothing finer can be promised.
+
+        Raises ValueError for an angle beyond +-360 or a tolerance below the floor,
+        HalTimeoutError when not done within `timeout_s` (the base is stopped),
         SafetyStopError on e-stop, stall or bumper, or when stop()/emergency_stop() is
-        called meanwhile from another thread (the base is stopped).
+        called meanwhile from another thread (the base is stopped), and HalError when the
+        motors are disabled or the link is down.
         """
         _check_timeout(timeout_s)
         if not -360.0 <= angle_deg <= 360.0:
             raise ValueError(f"angle_deg must be within [-360, 360], got {angle_deg}")
+        if not (math.isfinite(tolerance_deg) and tolerance_deg >= MIN_TOLERANCE_DEG):
+            raise ValueError(
+                f"tolerance_deg must be a number >= {MIN_TOLERANCE_DEG} (DHEAD/HEAD take "
+                f"whole degrees), got {tolerance_deg}"
+            )
         return self._rotate_by(angle_deg, timeout_s, tolerance_deg)
 
     def stop(self, timeout_s: float = 2.0) -> None:
         """Stop with the normal deceleration; motors stay enabled."""
         _check_timeout(timeout_s)
-        self._interrupts += 1
+        with self._motion_lock:
+            self._interrupts += 1
         self._stop(timeout_s)
 
     def emergency_stop(self) -> None:
         """Stop at once, overriding deceleration. Never raises for a closed link.
         A rotate_by running in another thread raises SafetyStopError."""
-        self._interrupts += 1
+        with self._motion_lock:
+            self._interrupts += 1
         self._emergency_stop()
 
     def _interrupted_since(self, mark: int) -> bool:

@@ -10,9 +10,10 @@ every ~300 ms, and when SIPs stop (unplugged cable, dropped TCP, controller rese
 reconnects - sending STOP before every SYNC0 and zero velocity right after OPEN, so the
 firmware's "resume the last motion" cannot send the robot off. After OPEN it asks for
 CONFIG (watchdog period, firmware), picks conversion factors from the subclass, and
-ENABLEs the motors (they are off after every connect). Turning is DHEAD while watching
-odometry. `close()` sends STOP, ENABLE 0 and CLOSE; `install_signal_handlers()` makes
-SIGTERM do the same from the I/O thread (the handler itself only sets a flag).
+ENABLEs the motors (they are off after every connect). Turning (hal.base.arcos_turn) is
+DHEAD, then HEAD corrections, while watching odometry. `close()` sends STOP, ENABLE 0 and
+CLOSE; `install_signal_handlers()` makes SIGTERM do the same from the I/O thread (the
+handler itself only sets a flag).
 """
 
 from __future__ import annotations
@@ -35,6 +36,7 @@ from hal.arcos.sip import SIP_TYPES, Identity, parse_sip
 from hal.arcos.url import parse_arcos_url
 from hal.base import Base, BaseInfo, BaseStatus, Pose
 from hal.base.arcos_session import ArcosSession
+from hal.base.arcos_turn import ArcosTurn
 from robotd.errors import HalError, HalTimeoutError, ProtocolError, SafetyStopError
 
 log = structlog.get_logger(__name__)
@@ -63,7 +65,7 @@ def _close_all() -> None:
             base.close()
 
 
-class ArcosBase(ArcosSession, Base):
+class ArcosBase(ArcosSession, ArcosTurn, Base):
     """An ARCOS robot. Thread-safe: status() from anywhere, one motion call at a time."""
 
     def __init__(self, url: str) -> None:
@@ -92,6 +94,10 @@ class ArcosBase(ArcosSession, Base):
         self.sessions_closed = 0
         self.keepalive_paused = False  # tests: go silent to trip the robot's watchdog
         self._pulse_s = self.cfg.pulse_ms / 1000.0
+        self._connect_timeout_s = 0.0
+        self._dying: threading.Thread | None = None
+        self._fw_heading_deg = 0.0
+        self._estops = 0  # emergency stops so far: a turn they end repeats E_STOP last
 
     # --- connect --------------------------------------------------------------------------
     def _connect(self, timeout_s: float) -> BaseInfo:
@@ -99,24 +105,39 @@ class ArcosBase(ArcosSession, Base):
             raise HalError(f"base {self.cfg.where} is closed")
         if self._thread is not None:
             return self._info()
+        dying = self._dying
+        if dying is not None and dying.is_alive():
+            dying.join(3.0)  # the I/O thread of a failed connect, still saying goodbye
+            if dying.is_alive():
+                raise HalError(f"the last connect to {self.cfg.where} is still shutting down")
         # A fresh start, also when an earlier connect() failed.
         self._connected_once.clear()
         self._connect_error = None
         self._stop_io.clear()
+        self._connect_timeout_s = timeout_s
+        # Registered before the thread starts: the atexit goodbye must also end a session
+        # that a connect still running (or timed out) has opened.
+        _live.add(self)
         self._thread = threading.Thread(
-            target=self._io_loop, args=(timeout_s,), name=f"arcos-io {self.cfg.where}", daemon=True
-        )
+            target=self._io_loop, args=(time.monotonic() + timeout_s,),
+            name=f"arcos-io {self.cfg.where}", daemon=True,
+        )  # fmt: skip
         self._thread.start()
-        self._connected_once.wait(timeout_s + 1.0)
-        if self._connect_error is not None or not self._up:
+        # Every wait of the handshake and session set-up ends at the deadline; the margin
+        # covers the last poll.
+        self._connected_once.wait(timeout_s + 0.5)
+        if self._connect_error is not None or not self._up or self._closed:
             err = self._connect_error or HalTimeoutError(
                 f"connecting to the robot on {self.cfg.where} took longer than {timeout_s} s"
             )
+            if self._closed:
+                err = HalError(f"connect to {self.cfg.where} cancelled: the base was closed")
+            # The I/O thread owns the port: it sends CLOSE (a session OPEN may have
+            # started) and closes the port itself, so nothing is left open.
             self._stop_io.set()
-            self._thread.join(2.0)
-            self._thread = None
+            self._thread.join(1.0)
+            self._dying, self._thread = self._thread, None
             raise err
-        _live.add(self)
         return self._info()
 
     def _info(self) -> BaseInfo:
@@ -125,7 +146,15 @@ class ArcosBase(ArcosSession, Base):
         return BaseInfo(ident.name, ident.robot_class, ident.subclass, fw, self.baud)
 
     # --- the I/O thread -------------------------------------------------------------------
-    def _io_loop(self, first_timeout_s: float) -> None:
+    def _io_loop(self, first_deadline: float) -> None:
+        try:
+            self._io_run(first_deadline)
+        finally:
+            if self._closed:
+                # close() left the goodbye to this thread, the only user of the port.
+                self._goodbye()
+
+    def _io_run(self, first_deadline: float) -> None:
         first = True
         backoff = 0.2
         while not self._stop_io.is_set():
@@ -134,7 +163,7 @@ class ArcosBase(ArcosSession, Base):
                 return
             if not self._up:
                 try:
-                    self._establish(time.monotonic() + (first_timeout_s if first else 5.0))
+                    self._establish(first_deadline if first else time.monotonic() + 5.0)
                     with self._cond:
                         self._up = True
                         self._cond.notify_all()
@@ -143,9 +172,11 @@ class ArcosBase(ArcosSession, Base):
                         self._connected_once.set()
                     first = False
                 except Exception as err:  # a top loop: every failure is reported, none kills it
-                    self._close_port()
+                    # STOP, ENABLE 0 and CLOSE: a session that OPEN started must not stay
+                    # open with the motors enabled after a connect that failed.
+                    self._goodbye()
                     if first or not self.cfg.reconnect:
-                        self._connect_error = err
+                        self._connect_error = self._connect_failure(err)
                         self._connected_once.set()
                         return
                     log.warning("arcos.reconnect_failed", port=self.cfg.where, error=str(err))
@@ -153,6 +184,16 @@ class ArcosBase(ArcosSession, Base):
                     backoff = min(backoff * 2, 2.0)
                 continue
             self._pump()
+
+    def _connect_failure(self, err: Exception) -> HalError:
+        """`err` as a robotd error: foreign exceptions from the port are translated."""
+        if self._closed or self._stop_io.is_set():
+            return HalError(f"connect to {self.cfg.where} cancelled: the base was closed")
+        if isinstance(err, HalError):
+            return err
+        out = HalError(f"connecting to the robot on {self.cfg.where} failed: {err}")
+        out.__cause__ = err
+        return out
 
     def _pump(self) -> None:
         port = self._port
@@ -174,6 +215,9 @@ class ArcosBase(ArcosSession, Base):
             self._up = False
             self._cond.notify_all()
         log.error("arcos.link_lost", port=self.cfg.where, why=why, reconnect=self.cfg.reconnect)
+        # SIPs stopped, but our commands may still reach the robot (a failed RX line, a
+        # noisy link): stop whatever it was doing before giving the link up.
+        self._quiet_stop()
         if not self.cfg.reconnect:
             self._stop_io.set()
         self.reconnects += 1
@@ -200,6 +244,7 @@ class ArcosBase(ArcosSession, Base):
         if odo is None:
             return
         odo.update(sip.x_raw, sip.y_raw, sip.th_raw)
+        fw_heading = odo.raw_heading_deg
         f = odo.factors
         trans = (sip.left_vel + sip.right_vel) / 2.0 * f.vel_mm_s
         if sip.rot_vel_ddeg_s is not None:
@@ -218,6 +263,7 @@ class ArcosBase(ArcosSession, Base):
             self._last_sip = sip
             self._snapshot = st
             self._heading_unwrapped = odo.heading_unwrapped_deg
+            self._fw_heading_deg = fw_heading
             self._sip_seq += 1
             self._last_sip_at = now
             self._cond.notify_all()
@@ -228,7 +274,11 @@ class ArcosBase(ArcosSession, Base):
             raise HalError(f"not connected to the robot on {self.cfg.where}")
         data = frame(encode_command(cmd, arg))
         with self._wlock:
-            port.write(data)
+            try:
+                port.write(data)
+            except (serial.SerialException, OSError, TypeError, ValueError) as err:
+                # pyserial raises TypeError/ValueError for a port closed under the call.
+                raise HalError(f"write to the robot on {self.cfg.where} failed: {err}") from err
             self._last_tx = time.monotonic()
 
     def _close_port(self) -> None:
@@ -251,8 +301,9 @@ class ArcosBase(ArcosSession, Base):
         self._connected_once.set()
 
     def _goodbye(self) -> None:
-        # ARIA: ENABLE 0, 100 ms, CLOSE; p2os: STOP, CLOSE. We do all three.
-        if self._port is not None and self._up:
+        # ARIA: ENABLE 0, 100 ms, CLOSE; p2os: STOP, CLOSE. We do all three, whenever a
+        # port is open: also with the link "down", since the robot may still hear us.
+        if self._port is not None:
             with contextlib.suppress(Exception):
                 self._write(Cmd.STOP)
                 self._write(Cmd.ENABLE, 0)
@@ -288,66 +339,12 @@ class ArcosBase(ArcosSession, Base):
             )
             return self._sip_seq
 
-    def _heading(self) -> tuple[float, BaseStatus]:
+    def _heading(self) -> tuple[float, BaseStatus, float]:
+        """(unwrapped heading, newest status, heading as the firmware counts it)."""
         with self._cond:
-            assert self._snapshot is not None
-            return self._heading_unwrapped, self._snapshot
-
-    def _rotate_by(self, angle_deg: float, timeout_s: float, tolerance_deg: float) -> BaseStatus:
-        self._require_up()
-        deadline = time.monotonic() + timeout_s
-        seq = self._sip_seq
-        if time.monotonic() - self._last_sip_at > 0.25:  # a fresh SIP, not a stale one
-            seq = self._next_sip(seq, min(1.0, timeout_s))
-        start, st = self._heading()
-        self._check_safe(st)
-        if not st.motors_enabled:
-            self._write(Cmd.ENABLE, 1)
-        mark = self._interrupts
-        target = start + angle_deg
-        sent_at = -math.inf
-        if round(max(-170.0, min(170.0, angle_deg))) != 0 and not st.moving:
-            self._write(Cmd.DHEAD, round(max(-170.0, min(170.0, angle_deg))))
-            sent_at = time.monotonic()
-        # A DHEAD is re-sent when the robot sits still short of the target for this long:
-        # the command was lost, or the turn was longer than one DHEAD may be.
-        sip_s = (self.config.get("sip_cycle_ms") or 100) / 1000.0 if self.config else 0.1
-        patience = max(0.4, 4 * sip_s)
-        while True:
-            seq = self._next_sip(seq, min(0.3, deadline - time.monotonic()))
-            self._require_up()
-            now_heading, st = self._heading()
-            err = target - now_heading
-            try:
-                self._check_safe(st)
-                if self._interrupted_since(mark):
-                    raise SafetyStopError("turn interrupted by stop() or emergency_stop()")
-            except SafetyStopError:
-                if not self._interrupted_since(mark):
-                    self._quiet_stop()
-                raise
-            if abs(err) <= tolerance_deg and not st.moving:
-                return st
-            now = time.monotonic()
-            if now >= deadline:
-                self._quiet_stop()
-                raise HalTimeoutError(
-                    f"turn of {angle_deg:+.1f} deg on {self.cfg.where} not done within "
-                    f"{timeout_s} s "
-                    f"({now_heading - start:+.1f} deg turned); the base was stopped"
-                )
-            if not st.moving and now - sent_at > patience:
-                step = max(-170.0, min(170.0, err))  # DHEAD of 180+ would turn the short way
-                if round(step) == 0:
-                    # DHEAD takes whole degrees: this is as close as the firmware gets.
-                    log.warning(
-                        "arcos.turn_residual",
-                        residual_deg=round(err, 2),
-                        tolerance_deg=tolerance_deg,
-                    )
-                    return st
-                self._write(Cmd.DHEAD, round(step))
-                sent_at = now
+            if self._snapshot is None:
+                raise HalError(f"no status yet from the robot on {self.cfg.where}: no SIP")
+            return self._heading_unwrapped, self._snapshot, self._fw_heading_deg
 
     def _check_safe(self, st: BaseStatus) -> None:
         fault = st.safety_fault
@@ -359,8 +356,10 @@ class ArcosBase(ArcosSession, Base):
             self._write(Cmd.STOP)
 
     def _stop(self, timeout_s: float) -> None:
+        if not self._closed:
+            # Sent even while the link is down: on a serial line the robot may still hear it.
+            self._quiet_stop()
         self._require_up()
-        self._write(Cmd.STOP)
         deadline = time.monotonic() + timeout_s
         seq = self._sip_seq
         while True:
@@ -377,13 +376,25 @@ class ArcosBase(ArcosSession, Base):
         return self._status()
 
     def _emergency_stop(self) -> None:
+        self._estops += 1
+        # STOP first: E_STOP is P2OS 1.8+ (ARCOS.md §3) and older firmware ignores it;
+        # on newer firmware the E_STOP right behind it overrides the deceleration.
+        self._quiet_stop()
         with contextlib.suppress(Exception):
             self._write(Cmd.E_STOP)
 
     def _close(self) -> None:
         _live.discard(self)
         self._stop_io.set()
-        if self._thread is not None and self._thread is not threading.current_thread():
-            self._thread.join(2.0)
-        self._goodbye()
+        with self._cond:
+            self._cond.notify_all()  # a waiting rotate_by gives up now
+        threads = [t for t in (self._thread, self._dying) if t is not None]
+        me = threading.current_thread()
+        for t in threads:
+            if t is not me:
+                t.join(3.0)
+        # A live I/O thread says goodbye itself when it ends (it owns the port); only a
+        # port no thread uses any more is closed from here.
+        if not any(t.is_alive() for t in threads):
+            self._goodbye()
         self._up = False

@@ -14,12 +14,18 @@ from typing import TYPE_CHECKING, Any
 import serial
 import structlog
 
-from hal.arcos import Cmd, OdometryIntegrator, encode_command, factors_for, frame
+from hal.arcos import Cmd, OdometryIntegrator, factors_for
 from hal.arcos.commands import HOSTBAUD_CODES
 from hal.arcos.config import CONFIG_TYPE, ArcosConfig, parse_config
 from hal.arcos.handshake import SessionOpen, read_packet, sync
 from hal.arcos.sip import SIP_TYPES
-from robotd.errors import DeviceBusyError, DeviceNotFoundError, HalError, HalTimeoutError
+from robotd.errors import (
+    DeviceBusyError,
+    DeviceNotFoundError,
+    HalError,
+    HalTimeoutError,
+    ProtocolError,
+)
 
 if TYPE_CHECKING:
     import threading
@@ -31,9 +37,16 @@ if TYPE_CHECKING:
 
 log = structlog.get_logger("hal.base.arcos")
 
+#: Three SIP cycles of the firmware default (100 ms), plus a little: the wait for the first
+#: SIP after OPEN before OPEN is sent again (the SIP cycle is not known before CONFIG).
+OPEN_PATIENCE_S = 0.35
+
 
 class ArcosSession:
     """Session set-up for ArcosBase (uses its port, packetizer and state)."""
+
+    _open_sent_at = 0.0
+    _opens_sent = 0
 
     if TYPE_CHECKING:
         # What this mixin uses of ArcosBase, declared here: naming ArcosBase as the base
@@ -46,6 +59,8 @@ class ArcosSession:
         _last_sip_at: float
         _odo: OdometryIntegrator | None
         _pulse_s: float
+        _stop_io: threading.Event
+        _connect_timeout_s: float
         identity: Identity | None
         config: ArcosConfig | None
         baud: int | None
@@ -90,14 +105,29 @@ class ArcosSession:
             rates.append(self.cfg.switch_baud)
         return list(dict.fromkeys(rates))
 
+    def _check_cancel(self) -> None:
+        if self._stop_io.is_set():
+            raise HalError(f"connect to {self.cfg.where} cancelled: the base was closed")
+
+    def _past(self, deadline: float, doing: str) -> None:
+        if time.monotonic() >= deadline:
+            raise HalTimeoutError(
+                f"connecting to the robot on {self.cfg.where} took longer than "
+                f"{self._connect_timeout_s or 5.0} s ({doing})"
+            )
+
     def _establish(self, deadline: float) -> None:
-        """Open the port, find the baud, handshake, OPEN, CONFIG, zero velocity, ENABLE."""
+        """Open the port, find the baud, handshake, OPEN, CONFIG, zero velocity, ENABLE.
+        Every wait ends at `deadline` (HalTimeoutError) or when close() sets _stop_io."""
         self._close_port()
         with self._cond:
             self._last_sip = None
         tried: list[int] = []
         ident = None
+        stuck = ""
+        cancelled = self._stop_io.is_set
         for baud in self._candidate_bauds():
+            self._check_cancel()  # never open the next port after close()
             port = self._open_port(baud)
             self._port = port
             tried.append(baud)
@@ -109,7 +139,9 @@ class ArcosSession:
             tries = 2 if len(self._candidate_bauds()) > 1 else 6
             for _ in range(4):  # each still-open session costs one CLOSE and a new try
                 try:
-                    ident = sync(port, self.cfg.sync_timeout_ms / 1000.0, deadline, tries)
+                    ident = sync(
+                        port, self.cfg.sync_timeout_ms / 1000.0, deadline, tries, cancelled
+                    )
                     break
                 except SessionOpen:
                     self.sessions_closed += 1
@@ -118,7 +150,12 @@ class ArcosSession:
                     )
                     if self.cfg.tcp:  # AMRISim hangs up on CLOSE: dial again
                         self._close_port()
+                        self._check_cancel()
                         port = self._port = self._open_port(baud)
+                except ProtocolError as err:  # the deadline passed mid-handshake
+                    stuck = str(err)
+                    break
+            self._check_cancel()
             if ident is not None:
                 self.baud = None if self.cfg.tcp else baud
                 break
@@ -127,13 +164,16 @@ class ArcosSession:
                 break
         if ident is None:
             rates = ", ".join(map(str, tried))
+            if stuck:
+                self._past(deadline, f"{stuck} at {rates} baud")
+            late = "" if len(tried) == len(self._candidate_bauds()) else " before the timeout"
             if self.cfg.tcp:
                 raise HalTimeoutError(
-                    f"no reply to SYNC0 from {self.cfg.where}: "
+                    f"no reply to SYNC0 from {self.cfg.where}{late}: "
                     "is the simulator serving ARCOS on that port?"
                 )
             raise HalTimeoutError(
-                f"no reply to SYNC0 at {rates} baud on {self.cfg.where}: is the robot on?"
+                f"no reply to SYNC0 at {rates} baud on {self.cfg.where}{late}: is the robot on?"
             )
         self.identity = ident
         factors = factors_for(ident.subclass)
@@ -142,16 +182,14 @@ class ArcosSession:
         self._odo = OdometryIntegrator(factors)
         assert self._port is not None
         port = self._port
-        port.write(frame(encode_command(Cmd.OPEN)))
-        # Zero velocity first thing in the session, before anything that could resume motion.
-        self._write(Cmd.VEL, 0)
-        self._write(Cmd.RVEL, 0)
-        self._write(Cmd.CONFIG, 1)
-        self.config = self._await_config(port)
-        if self.config and self.config.watchdog_ms:
-            self._pulse_s = min(self.cfg.pulse_ms / 1000.0, self.config.watchdog_ms / 4000.0)
+        self._send_open()
+        self.config = self._await_config(port, deadline)
+        # Without CONFIG the firmware's watchdog is assumed to be the 2 s default, and the
+        # PULSE stays within a quarter of it either way: one lost PULSE must not trip it.
+        wd_ms = self.config.watchdog_ms if self.config and self.config.watchdog_ms else 2000
+        self._pulse_s = min(self.cfg.pulse_ms / 1000.0, wd_ms / 4000.0)
         if self.cfg.switch_baud and not self.cfg.tcp:
-            self._switch_baud(port, self.cfg.switch_baud)
+            self._switch_baud(port, self.cfg.switch_baud, deadline)
         self._write(Cmd.ENABLE, 1)
         if self.cfg.rot_vel:
             self._write(Cmd.SETRV, self.cfg.rot_vel)
@@ -159,7 +197,7 @@ class ArcosSession:
             self._write(Cmd.SETRA, self.cfg.rot_accel)
             self._write(Cmd.SETRA, -self.cfg.rot_accel)
         self._last_sip_at = time.monotonic()
-        self._await_motors(port)
+        self._await_motors(port, deadline)
         log.info(
             "arcos.connected",
             port=self.cfg.where,
@@ -170,13 +208,37 @@ class ArcosSession:
             sessions_closed=self.sessions_closed,
         )
 
-    def _await_config(self, port: serial.SerialBase) -> ArcosConfig | None:
+    def _send_open(self) -> None:
+        self._open_sent_at = time.monotonic()
+        self._opens_sent += 1
+        self._write(Cmd.OPEN)
+        # Zero velocity first thing in the session, before anything that could resume motion.
+        self._write(Cmd.VEL, 0)
+        self._write(Cmd.RVEL, 0)
+        self._write(Cmd.CONFIG, 1)
+
+    def _session_packet(
+        self, port: serial.SerialBase, backlog: list[bytes], end: float
+    ) -> bytes | None:
+        """The next packet before `end` (at most 0.1 s away). OPEN is sent again when no
+        SIP has come within three SIP cycles of it: on a noisy line it can be lost, and
+        the robot then waits for it for ever."""
+        self._check_cancel()
+        left = min(end - time.monotonic(), 0.1)
+        payload = read_packet(port, self._pk, max(0.0, left), backlog, self._stop_io.is_set)
+        if self._last_sip is None and time.monotonic() - self._open_sent_at > OPEN_PATIENCE_S:
+            log.warning("arcos.no_sip_after_open", port=self.cfg.where, action="OPEN again")
+            self._send_open()
+        return payload
+
+    def _await_config(self, port: serial.SerialBase, deadline: float) -> ArcosConfig | None:
         backlog: list[bytes] = []
         start = time.monotonic()
         end = start + 1.0  # ARIA waits 1 s; P2OS before 1.4 never answers
         asked_again = False
-        while (left := end - time.monotonic()) > 0:
-            payload = read_packet(port, self._pk, min(left, 0.1), backlog)
+        while end - time.monotonic() > 0:
+            self._past(deadline, "waiting for the CONFIG reply")
+            payload = self._session_packet(port, backlog, min(end, deadline))
             if not asked_again and time.monotonic() - start > 0.5:
                 self._write(Cmd.CONFIG, 1)  # the request or its reply may have been lost
                 asked_again = True
@@ -190,12 +252,12 @@ class ArcosSession:
         )
         return None
 
-    def _await_motors(self, port: serial.SerialBase) -> None:
+    def _await_motors(self, port: serial.SerialBase, deadline: float) -> None:
         backlog: list[bytes] = []
-        end = time.monotonic() + 1.0
+        end = min(deadline, time.monotonic() + 1.0)
         asked = time.monotonic()
-        while (left := end - time.monotonic()) > 0:
-            payload = read_packet(port, self._pk, min(left, 0.1), backlog)
+        while end - time.monotonic() > 0:
+            payload = self._session_packet(port, backlog, end)
             if payload is not None:
                 self._dispatch(payload)
             sip = self._last_sip
@@ -205,10 +267,16 @@ class ArcosSession:
                 self._write(Cmd.ENABLE, 1)
                 asked = time.monotonic()
         sip = self._last_sip
-        why = "e-stop pressed" if sip is not None and sip.estop else "no SIP shows them on"
+        if sip is None:
+            raise HalTimeoutError(
+                f"no SIP after OPEN from the robot on {self.cfg.where} "
+                f"(OPEN sent {self._opens_sent} times): is the link noisy, or one-way?"
+            )
+        # Connected all the same: status() shows the motors off, and rotate_by says why.
+        why = "e-stop pressed" if sip.estop else "no SIP shows them on"
         log.warning("arcos.motors_not_enabled", port=self.cfg.where, why=why)
 
-    def _switch_baud(self, port: serial.SerialBase, rate: int) -> None:
+    def _switch_baud(self, port: serial.SerialBase, rate: int, deadline: float) -> None:
         if not (self.config and self.config.can_change_baud):
             log.warning("arcos.baud_switch_unsupported", wanted=rate)
             return
@@ -219,9 +287,10 @@ class ArcosSession:
         self._pk.reset()
         self._write(Cmd.PULSE)
         backlog: list[bytes] = []
-        end = time.monotonic() + 0.9
+        end = min(deadline, time.monotonic() + 0.9)
         while time.monotonic() < end:
-            p = read_packet(port, self._pk, end - time.monotonic(), backlog)
+            self._check_cancel()
+            p = read_packet(port, self._pk, min(0.1, end - time.monotonic()), backlog)
             if p is not None and p[0] in SIP_TYPES:
                 self.baud = rate
                 log.info("arcos.baud_switched", baud=rate)

@@ -6,7 +6,9 @@
 
 v4l2 options: width, height, fps, exposure (``auto``, or an absolute value in the
 driver's units, typically 100 us), fourcc (e.g. MJPG, YUYV). file options: loop (1: start
-again at the end, 0: end), fps (pace playback; default the file's own rate).
+again at the end, 0: end), fps (pace playback; default the file's own rate). Sizes and
+rates must be > 0, and an option given twice is an error. A file:// path must be a
+regular file: a FIFO or device would block the open with no timeout.
 
 A grabber thread reads continuously, so the driver's buffers never hold old frames, and
 each frame is stamped with time.monotonic() when its read completes. `grab()` waits
@@ -17,6 +19,7 @@ its exposure began after the robot came to rest. A v4l2 device that stops delive
 
 from __future__ import annotations
 
+import math
 import os
 import threading
 import time
@@ -43,7 +46,11 @@ class V4l2Camera(Camera):
         super().__init__(url)
         parts = urlsplit(url)
         self.kind = parts.scheme
-        opts = dict(parse_qsl(parts.query, keep_blank_values=True))
+        pairs = parse_qsl(parts.query, keep_blank_values=True)
+        opts = dict(pairs)
+        twice = sorted({k for k, _ in pairs if [p for p, _ in pairs].count(k) > 1})
+        if twice:
+            raise UrlError(f"option(s) {twice} given more than once in {url!r}")
         valid = _V4L2_OPTS if self.kind == "v4l2" else _FILE_OPTS
         unknown = sorted(set(opts) - set(valid))
         if unknown:
@@ -56,14 +63,29 @@ class V4l2Camera(Camera):
                 "or file:///path/video.avi (three slashes)"
             )
         self.path = unquote(parts.path)
+        # Every option is checked here, not at open(): check_camera_url (and so
+        # `python -m hal check`) must refuse what open() would, before anything moves.
         try:
             self.width = int(opts["width"]) if "width" in opts else None
             self.height = int(opts["height"]) if "height" in opts else None
             self.fps = float(opts["fps"]) if "fps" in opts else None
-            self.loop = opts.get("loop", "1") not in ("0", "false", "no")
         except ValueError as err:
             raise UrlError(f"bad number in {url!r}: {err}") from None
+        for name, value in (("width", self.width), ("height", self.height), ("fps", self.fps)):
+            if value is not None and not (math.isfinite(value) and value > 0):
+                raise UrlError(f"option {name}={opts[name]} in {url!r} must be > 0")
+        if opts.get("loop", "1") not in ("0", "1"):
+            raise UrlError(f"option loop={opts['loop']!r} in {url!r} must be 0 or 1")
+        self.loop = opts.get("loop", "1") == "1"
         self.exposure = opts.get("exposure", "auto")
+        self.exposure_value: float | None = None
+        if self.exposure != "auto":
+            try:
+                self.exposure_value = float(self.exposure)
+            except ValueError:
+                raise UrlError(f"exposure in {url!r} must be auto or a number") from None
+            if not math.isfinite(self.exposure_value):
+                raise UrlError(f"exposure in {url!r} must be auto or a number")
         self.fourcc = opts.get("fourcc")
         if self.fourcc is not None and len(self.fourcc) != 4:
             raise UrlError(f"fourcc in {url!r} must be 4 characters, e.g. MJPG")
@@ -87,6 +109,12 @@ class V4l2Camera(Camera):
             raise DeviceBusyError(
                 f"no permission to read {self.path} (are you in the video group?)"
             )
+        if self.kind == "file" and not os.path.isfile(self.path):
+            # A FIFO or a device would make cv2.VideoCapture block with no timeout (a
+            # FIFO with no writer never opens): refused, so open(timeout_s) stays bounded.
+            raise DeviceBusyError(
+                f"{self.path} is not a regular file: file:// replays video files only"
+            )
         if self.kind == "file":
             cap = cv2.VideoCapture(self.path)
         else:
@@ -102,7 +130,11 @@ class V4l2Camera(Camera):
                 )
             )
         if self.kind == "v4l2":
-            self._configure(cap)
+            try:
+                self._configure(cap)
+            except BaseException:
+                cap.release()  # else the device stays busy for every later open
+                raise
         fps = self.fps or cap.get(cv2.CAP_PROP_FPS) or 15.0
         self._period_s = 1.0 / (fps if 0 < fps < 1000 else 15.0)
         return cap
@@ -118,15 +150,11 @@ class V4l2Camera(Camera):
             cap.set(cv2.CAP_PROP_FPS, self.fps)
         cap.set(cv2.CAP_PROP_BUFFERSIZE, 1)  # fewer frames queued in the driver
         # V4L2 auto exposure: 3 = aperture priority (auto), 1 = manual.
-        if self.exposure == "auto":
+        if self.exposure_value is None:
             cap.set(cv2.CAP_PROP_AUTO_EXPOSURE, 3)
         else:
-            try:
-                value = float(self.exposure)
-            except ValueError:
-                raise UrlError(f"exposure in {self.url!r} must be auto or a number") from None
             cap.set(cv2.CAP_PROP_AUTO_EXPOSURE, 1)
-            cap.set(cv2.CAP_PROP_EXPOSURE, value)
+            cap.set(cv2.CAP_PROP_EXPOSURE, self.exposure_value)
 
     def _open(self, timeout_s: float) -> None:
         if self._closed:

@@ -27,10 +27,12 @@ def fast_options(**kw: object) -> EmulatorOptions:
 
 @pytest.fixture
 def make_emulator() -> Iterator[Callable[..., ArcosEmulator]]:
+    """make(**options) -> a fast ArcosEmulator; make(cls=Subclass, ...) for one that acts
+    out a firmware or link condition. Each is stopped after the test."""
     made: list[ArcosEmulator] = []
 
-    def make(**kw: object) -> ArcosEmulator:
-        emu = ArcosEmulator(fast_options(**kw))
+    def make(cls: type[ArcosEmulator] = ArcosEmulator, **kw: object) -> ArcosEmulator:
+        emu = cls(fast_options(**kw))
         made.append(emu)
         return emu
 

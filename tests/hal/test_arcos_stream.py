@@ -41,7 +41,7 @@ def test_resync_after_garbage(garbage: bytes, packets: list[bytes]) -> None:
     """Valid packets after arbitrary garbage plus a flush gap are all recovered."""
     p = Packetizer()
     p.feed(garbage)
-    # A false header in the garbage may claim up to 204 bytes; real firmware's idle gap is
+    # A false header in the garbage may claim up to 197 bytes; real firmware's idle gap is
     # what lets the hunt move on, so we feed that many zero bytes, then the packets.
     p.feed(bytes(210))
     got: list[bytes] = []
@@ -238,3 +238,17 @@ def test_noise_without_header_bytes_loses_nothing(packets: list[bytes], noise: b
     p = Packetizer()
     clean = noise.replace(b"\xfa", b"")
     assert packets == p.feed(clean + b"".join(frame(x) for x in packets))
+
+
+def test_false_long_header_does_not_hold_back_a_packet() -> None:
+    """Noise FA FB C5 (a header claiming 200 bytes) in front of a valid packet does not
+    hold that packet back until 200 bytes have arrived."""
+    p = Packetizer()
+    assert [b"\x32\x01\x02"] == p.feed(b"\xfa\xfb\xc5" + frame(b"\x32\x01\x02"))
+
+
+def test_count_over_200_bytes_is_noise() -> None:
+    """A count that makes a packet longer than 200 bytes is rejected at once."""
+    p = Packetizer()
+    p.feed(b"\xfa\xfb\xc6")
+    assert (1, 0) == (p.bad_packets, p.pending)

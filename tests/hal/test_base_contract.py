@@ -147,3 +147,10 @@ def test_zero_timeout_raises(rig: Rig) -> None:
     """A non-positive timeout is a ValueError."""
     with pytest.raises(ValueError, match="timeout_s"):
         rig.base.rotate_by(10, timeout_s=0)
+
+
+@pytest.mark.parametrize("tolerance", [0.1, -1.0, float("nan")])
+def test_tolerance_below_floor_raises(rig: Rig, tolerance: float) -> None:
+    """A tolerance finer than the firmware's whole degrees (or not a number) is a ValueError."""
+    with pytest.raises(ValueError, match="tolerance_deg"):
+        rig.base.rotate_by(5, tolerance_deg=tolerance)

@@ -4,6 +4,7 @@ is tested only when HAL_TEST_V4L2_DEVICE names one (e.g. /dev/video0)."""
 from __future__ import annotations
 
 import os
+import threading
 import time
 from pathlib import Path
 
@@ -104,6 +105,56 @@ def test_close_twice_is_safe(tmp_path: Path) -> None:
     cam.close()
     cam.close()
     assert cam._closed
+
+
+def test_fifo_source_is_refused_within_the_timeout(tmp_path: Path) -> None:
+    """A file:// source that is a FIFO with no writer raises DeviceBusyError instead of
+    blocking open(timeout_s) for ever."""
+    fifo = tmp_path / "pipe.avi"
+    os.mkfifo(fifo)
+    cam = open_camera(f"file://{fifo}")
+    errors: list[BaseException] = []
+
+    def go() -> None:
+        try:
+            cam.open(timeout_s=1)
+        except BaseException as err:
+            errors.append(err)
+
+    t = threading.Thread(target=go, daemon=True)
+    t.start()
+    t.join(3)
+    assert [DeviceBusyError] == [type(e) for e in errors]
+
+
+def test_failed_configure_releases_the_device(tmp_path: Path, monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    """When setting up an opened V4L2 device fails, open() releases it (no device left
+    busy). No /dev/video here, so the capture is a stub that opens."""
+    import hal.camera.v4l2 as v4l2
+
+    live: list[int] = []
+
+    class StubCapture:
+        def __init__(self, *_: object) -> None:
+            live.append(1)
+
+        def isOpened(self) -> bool:
+            return True
+
+        def set(self, *_: object) -> bool:
+            raise cv2.error("the driver refused a setting")
+
+        def release(self) -> None:
+            live.pop()
+
+    dev = tmp_path / "video0"
+    dev.write_text("")
+    monkeypatch.setattr(v4l2.cv2, "VideoCapture", StubCapture)
+    cam = open_camera(f"v4l2://{dev}?width=640")
+    with pytest.raises(cv2.error):
+        cam.open(timeout_s=1)
+    cam.close()
+    assert [] == live
 
 
 @pytest.mark.skipif(

@@ -66,3 +66,18 @@ def test_a_bad_camera_is_found_before_the_robot_moves(tmp_path: Path) -> None:
                     "turns" in rep))  # fmt: skip
     assert [(1, "camera URL", True, False), (1, "camera URL", True, False),
             (1, "open camera", True, False)] == got  # fmt: skip
+
+
+def test_bad_timeout_is_a_usage_error() -> None:
+    """--timeout 0 is refused by the argument parser (status 2), before anything connects."""
+    res = _run("--base", "sim://?speed=8", "--timeout", "0", "--json")
+    assert (2, True) == (res.returncode, "--timeout: must be > 0" in res.stderr)
+
+
+def test_unwritable_out_fails_before_the_turn(tmp_path: Path) -> None:
+    """An --out extension OpenCV cannot write fails at its own step before any turn."""
+    res = _run("--base", "sim://?speed=8", "--camera", "sim://?robot=sim",
+               "--out", str(tmp_path / "x.xyz"), "--json")  # fmt: skip
+    rep = json.loads(res.stdout)
+    assert (1, f"save {tmp_path / 'x.xyz'}", False) == (
+        res.returncode, rep["error"]["step"], "turns" in rep)  # fmt: skip

@@ -63,3 +63,45 @@ def test_unknown_scheme() -> None:
     """An unknown scheme names the supported URL forms."""
     with pytest.raises(UrlError, match=re.escape("arcos+tcp://HOST:8101")):
         open_base("ros://robot")
+
+
+def test_tcp_switch_baud_refused() -> None:
+    """switch_baud on a TCP URL is an error (a socket has no baud rate to switch)."""
+    with pytest.raises(UrlError, match=r"switch_baud .* only applies to serial ports"):
+        parse_arcos_url("arcos+tcp://127.0.0.1:8101?switch_baud=38400")
+
+
+def test_tcp_path_refused() -> None:
+    """A path on a TCP URL is an error, not silently ignored."""
+    with pytest.raises(UrlError, match="means nothing over TCP"):
+        parse_arcos_url("arcos+tcp://127.0.0.1:8101/dev/ttyS0")
+
+
+def test_repeated_option_refused() -> None:
+    """An option given twice is an error naming it (not "the last one wins")."""
+    with pytest.raises(UrlError, match=r"\['baud'\] given more than once"):
+        parse_arcos_url("arcos:///dev/ttyS0?baud=9600&baud=38400")
+
+
+def test_pulse_beyond_quarter_watchdog_refused() -> None:
+    """pulse_ms over 500 (a quarter of the 2 s watchdog) is refused."""
+    with pytest.raises(UrlError, match=r"pulse_ms=1900 .* within 20\.\.500"):
+        parse_arcos_url("arcos:///dev/ttyS0?pulse_ms=1900")
+
+
+@pytest.mark.parametrize(
+    ("url", "words"),
+    [
+        ("v4l2:///dev/video0?exposure=fast", "exposure"),
+        ("v4l2:///dev/video0?width=-640", "width=-640"),
+        ("v4l2:///dev/video0?fps=0", "fps=0"),
+        ("file:///tmp/x.avi?loop=maybe", "loop='maybe'"),
+        ("v4l2:///dev/video0?width=640&width=320", "more than once"),
+    ],
+)
+def test_bad_camera_option_refused_by_check(url: str, words: str) -> None:
+    """check_camera_url refuses a camera option open() could not use, naming it."""
+    from hal.camera import check_camera_url
+
+    with pytest.raises(UrlError, match=re.escape(words)):
+        check_camera_url(url)

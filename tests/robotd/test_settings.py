@@ -61,6 +61,17 @@ def test_bad_value_names_the_key(tmp_path: Path) -> None:
         load_settings(_toml(tmp_path, "[camera]\njpeg_quality = 500\n"))
 
 
+def test_a_turn_tolerance_finer_than_the_firmware_is_refused_at_start(tmp_path: Path) -> None:
+    """base.tolerance_deg below hal.base's 0.5 deg floor (whole-degree headings) is named
+    when the settings are read, not by every turn failing later."""
+    from hal.base import MIN_TOLERANCE_DEG
+
+    with pytest.raises(ConfigError, match=r"base\.tolerance_deg"):
+        load_settings(_toml(tmp_path, "[base]\ntolerance_deg = 0.2\n"))
+    ok = load_settings(_toml(tmp_path, f"[base]\ntolerance_deg = {MIN_TOLERANCE_DEG}\n"))
+    assert MIN_TOLERANCE_DEG == ok.base.tolerance_deg
+
+
 def test_stop_on_is_place_or_area(tmp_path: Path) -> None:
     """`sweep.stop_on` is read, and anything but place or area is refused by name."""
     assert "area" == load_settings(_toml(tmp_path, '[sweep]\nstop_on = "area"\n')).sweep.stop_on
