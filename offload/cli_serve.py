@@ -36,6 +36,18 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--max-image-mb", type=_positive(float), default=4.0, help="largest image part (MB)"
     )
     p.add_argument(
+        "--max-pixels",
+        type=_positive(int),
+        default=1920 * 1080,
+        help="largest frame, width x height (default: 1920x1080 = 2073600)",
+    )
+    p.add_argument(
+        "--max-learn-mb",
+        type=_positive(float),
+        default=512.0,
+        help="learn frames held in memory, all sweeps together (MB; default 512)",
+    )
+    p.add_argument(
         "--heartbeat-s", type=_positive(float), default=1.0, help="pool heartbeat interval"
     )
     _security_args(p)
@@ -113,7 +125,8 @@ def _serve(args: argparse.Namespace) -> int:
     from offload.endpoints import check_endpoint
     from offload.keys import load_keypair
     from offload.pool import serve_connect
-    from offload.worker import Worker, max_message_bytes, router, serve_on
+    from offload.transport import max_message_bytes, router, serve_on
+    from offload.worker import Worker
     from vision.config import changed_settings, preset
 
     stop = _setup(args)
@@ -125,6 +138,8 @@ def _serve(args: argparse.Namespace) -> int:
             args.db,
             config,
             max_image_bytes=max_image_bytes,
+            max_pixels=int(args.max_pixels),
+            max_learn_bytes=int(args.max_learn_mb * 2**20),
             # a field of view given is the camera's; else the stored sweeps say it
             camera_auto="votes.hfov_deg" not in changed_settings(args.config),
         )

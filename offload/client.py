@@ -15,8 +15,11 @@ until the sweep's `final` arrives. At most `max_in_flight` requests are unanswer
 `timeout_s` passes without any reply, the socket is closed (linger 0), reopened to the
 next endpoint and everything unanswered is sent again (zguide Lazy Pirate). A worker that
 does not know the sweep (it restarted, or another one took over) answers `unknown_sweep`
-and the whole sweep is replayed from seq 0 out of the spool. After `retries` timeouts in
-a row with no reply at all, WorkerUnavailableError. Not thread-safe: use one thread.
+and the whole sweep is replayed from seq 0 out of the spool. A worker that answers `busy`
+(its database locked by another process; it still holds the sweep) gets the same request
+again after a backoff, up to `retries` times in a row, then WorkerBusyError: the sweep stays
+spooled and open, and the next call tries again. After `retries` timeouts in a row with no
+reply at all, WorkerUnavailableError. Not thread-safe: use one thread.
 """
 
 from __future__ import annotations
@@ -47,13 +50,25 @@ from offload.protocol import (
     Welcome,
 )
 from offload.spool import Spool
-from robotd.errors import ConfigError, OffloadError, ProtocolError, WorkerUnavailableError
+from robotd.errors import (
+    ConfigError,
+    OffloadError,
+    ProtocolError,
+    WorkerBusyError,
+    WorkerUnavailableError,
+)
 
 log = structlog.get_logger("offload.client")
 END = -1  # the outbox item (sweep, END) is the sweep's end message
 CANCEL_POLL_S = 0.2  # how soon a wait for the worker sees `cancelled`
 MAX_REPLAYS = 10  # per sweep: a worker that keeps forgetting it is a bug, not a glitch
+BUSY_BACKOFF_S = 0.5  # the first wait before a request the worker was busy for goes again
+# The worker's answer to a request it could not take yet (its database locked by another
+# process for longer than it waits); compared as a string, so a worker's older protocol
+# module without the code does not matter here.
+BUSY = "busy"
 Ack = DecisionMsg | Stored
+Item = tuple[str, int]  # (sweep_id, seq or END)
 
 
 @dataclass
@@ -67,6 +82,8 @@ class _SweepState:
     final: Final | None = None
     error: OffloadError | None = None
     replays: int = 0
+    busy: int = 0  # `busy` answers in a row
+    parked: Item | None = None  # the request given up on busy: the next call sends it again
 
 
 class OffloadClient:
@@ -123,14 +140,17 @@ class OffloadClient:
         self._ctx = zmq.Context()
         self._sock: zmq.Socket | None = None
         self._ep = 0
-        self._outbox: deque[tuple[str, int]] = deque()
-        self._in_flight: dict[tuple[str, int], float] = {}  # item -> its timeout_s
+        self._outbox: deque[Item] = deque()
+        self._in_flight: dict[Item, float] = {}  # item -> its timeout_s, oldest first
+        self._later: list[tuple[float, Item]] = []  # (when, item): sent again after a busy
         self._deadline: float | None = None  # no reply by then: reconnect and resend
         self._failures = 0
         self._note = ""  # why the last tries failed, for the error message
         self._new: deque[DecisionMsg] = deque()
         self._sweeps: dict[str, _SweepState] = {}
         self._welcome: Welcome | None = None
+        self._max_image_bytes: int | None = None  # the last Welcome's limit
+        self._refusal: Error | None = None  # an error answering nothing in flight (a hello)
         self.cancelled = cancelled or (lambda: False)
         self._connect()
 
@@ -164,11 +184,19 @@ class OffloadClient:
         Returns without waiting for the answer unless `max_in_flight` requests are
         unanswered; then it waits for room. Raises WorkerUnavailableError after the retry
         budget (the frame stays spooled: `resume` later), OffloadError if the worker
-        rejected an earlier frame of this sweep, ProtocolError for a malformed frame.
+        rejected an earlier frame of this sweep or, as the last worker to answer a hello
+        said, takes no image this large (nothing spooled then), ProtocolError for a
+        malformed frame.
         """
         st = self._state(sweep_id)
         if seq in self.spool.seqs(sweep_id):
             raise OffloadError(f"sweep {sweep_id} already has seq {seq}")
+        limit = self._max_image_bytes
+        if limit is not None and len(jpeg_bytes) > limit:
+            raise OffloadError(
+                f"frame {seq} of sweep {sweep_id}: image of {len(jpeg_bytes)} bytes > the "
+                f"worker's limit {limit} (offload serve --max-image-mb)"
+            )
         try:
             frame = Frame(
                 sweep_id=sweep_id,
@@ -217,7 +245,9 @@ class OffloadClient:
 
         `timeout_s` bounds the end's own reply (a learn end extracts the whole visit); the
         call takes at most about ``timeout_s * (retries + 1)``. Raises
-        WorkerUnavailableError, or OffloadError if the worker refused the sweep.
+        WorkerUnavailableError; WorkerBusyError (one of them) when the worker was busy
+        `retries` times in a row, the sweep kept for another call; OffloadError if the
+        worker refused the sweep.
         """
         st = self._state(sweep_id)
         seqs = self.spool.seqs(sweep_id)
@@ -259,11 +289,18 @@ class OffloadClient:
         self.spool.drop(sweep_id)
 
     def ping(self, timeout_s: float = 2.0) -> Welcome:
-        """Ask any worker who it is; WorkerUnavailableError if none answers in `timeout_s`."""
-        self._welcome = None
+        """Ask any worker who it is; WorkerUnavailableError if none answers in `timeout_s`,
+        OffloadError with the worker's message if it refused the hello (bad_version)."""
+        self._welcome = self._refusal = None
         assert self._sock is not None
         self._sock.send(pack(Hello(client=f"robot-{os.getpid()}")))
-        self._pump(time.monotonic() + timeout_s, lambda: self._welcome is not None)
+        self._pump(
+            time.monotonic() + timeout_s,
+            lambda: self._welcome is not None or self._refusal is not None,
+        )
+        if self._welcome is None and self._refusal is not None:
+            r = self._refusal
+            raise OffloadError(f"worker {r.worker} refused hello: {r.code}: {r.message}")
         if self._welcome is None:
             raise self._unavailable(f"no hello answered within {timeout_s:g} s")
         return self._welcome
@@ -294,8 +331,16 @@ class OffloadClient:
             raise OffloadError(f"sweep {sweep_id} is not open (start_sweep or resume)") from None
 
     def _raise_if_failed(self, st: _SweepState) -> None:
-        if st.error is not None:
-            raise st.error
+        err = st.error
+        if err is None:
+            return
+        if isinstance(err, WorkerBusyError) and st.parked is not None:
+            # Not the sweep's end: the worker holds it and the spool too, so the next call
+            # (or robotd's retry of the job) sends the request again with a fresh budget.
+            sweep_id, seq = st.parked
+            st.error, st.busy, st.parked = None, 0, None
+            self._requeue(sweep_id, st, seq)
+        raise err
 
     def _unavailable(self, detail: str) -> WorkerUnavailableError:
         return WorkerUnavailableError(
@@ -338,7 +383,8 @@ class OffloadClient:
             if self.cancelled():
                 raise OffloadError("the wait for the offload worker was cancelled")
             self._fill()
-            if done() or (deadline is None and not self._in_flight and not self._outbox):
+            idle = not self._in_flight and not self._outbox and not self._later
+            if done() or (deadline is None and idle):
                 return
             now = time.monotonic()
             if deadline is not None and now >= deadline:
@@ -347,6 +393,7 @@ class OffloadClient:
                 self._reconnect()
                 continue
             ends = [t for t in (deadline, self._deadline) if t is not None]
+            ends += [when for when, _ in self._later[:1]]
             wait_s = min(ends) - now if ends else self.timeout_s
             assert self._sock is not None
             # in slices, so that a cancel is seen within CANCEL_POLL_S
@@ -356,6 +403,11 @@ class OffloadClient:
 
     def _fill(self) -> None:
         assert self._sock is not None
+        now = time.monotonic()
+        due = [it for when, it in self._later if when <= now]
+        if due:  # their backoff is over: they go first, as they went before
+            self._later = [(when, it) for when, it in self._later if when > now]
+            self._outbox.extendleft(reversed(due))
         while self._outbox and len(self._in_flight) < self.max_in_flight:
             sweep_id, seq = item = self._outbox.popleft()
             st = self._sweeps.get(sweep_id)
@@ -388,14 +440,21 @@ class OffloadClient:
             # The broker is up but has no worker: not progress, so the budget still runs.
             self._note = f" (broker {self.endpoint}: no worker available)"
             return
+        if isinstance(msg, Error) and msg.sweep_id is None:
+            # Refused before the worker could read whose it was (too_large, bad_version ...):
+            # not progress either; the worker answers in order, so it is the oldest request.
+            self._on_refusal(msg)
+            return
         self._failures, self._note = 0, ""
         if isinstance(msg, Welcome):
-            self._welcome = msg
+            self._welcome, self._max_image_bytes = msg, msg.max_image_bytes
             return
         sweep_id = getattr(msg, "sweep_id", None)
         st = self._sweeps.get(sweep_id) if sweep_id is not None else None
         if st is None:
             return  # a late answer for a sweep already finished or abandoned
+        if not (isinstance(msg, Error) and msg.code == BUSY):
+            st.busy = 0
         if isinstance(msg, DecisionMsg | Stored):
             was_waited = self._in_flight.pop((msg.sweep_id, msg.seq), None) is not None
             if msg.seq not in st.acked:
@@ -419,11 +478,30 @@ class OffloadClient:
         elif isinstance(msg, Error):
             self._on_error(msg, st)
 
+    def _on_refusal(self, err: Error) -> None:
+        """An error naming no sweep: the answer to the oldest request in flight."""
+        if not self._in_flight:
+            self._refusal = err  # ping's hello, or a reply to nothing: said or logged there
+            log.warning("refused", code=err.code, error=err.message, worker=err.worker)
+            return
+        sweep_id, seq = next(iter(self._in_flight))
+        st = self._sweeps.get(sweep_id)
+        if st is None:  # cannot be: a sweep's requests go with it
+            del self._in_flight[(sweep_id, seq)]
+            self._arm()
+            return
+        self._on_error(
+            err.model_copy(update={"sweep_id": sweep_id, "seq": None if seq == END else seq}), st
+        )
+
     def _on_error(self, err: Error, st: _SweepState) -> None:
         assert err.sweep_id is not None
         item = (err.sweep_id, END if err.seq is None else err.seq)
         if item not in self._in_flight:
             return  # stale: answers to requests already re-sent after a replay
+        if err.code == BUSY:
+            self._on_busy(err, st, item)
+            return
         if err.code in ("unknown_sweep", "out_of_order"):
             st.replays += 1
             if st.replays > MAX_REPLAYS:
@@ -432,19 +510,15 @@ class OffloadClient:
                 return
             start = err.expected_seq if err.code == "out_of_order" and err.expected_seq else 0
             self._forget(err.sweep_id)
-            todo = [(err.sweep_id, s) for s in self.spool.seqs(err.sweep_id) if s >= start]
-            if st.frame_count is not None:
-                todo.append((err.sweep_id, END))
-            self._outbox.extendleft(reversed(todo))
+            todo = self._requeue(err.sweep_id, st, start)
             log.warning(
                 "replay",
                 sweep=err.sweep_id,
                 code=err.code,
                 from_seq=start,
-                frames=len(todo),
+                frames=todo,
                 worker=err.worker,
             )
-            self._arm()
             return
         what = "end" if err.seq is None else f"frame {err.seq}"
         st.error = OffloadError(
@@ -453,9 +527,42 @@ class OffloadClient:
         )
         self._forget(err.sweep_id)
 
+    def _on_busy(self, err: Error, st: _SweepState, item: Item) -> None:
+        """The worker could not take `item` yet (its database locked) and holds the sweep:
+        the same request again after a backoff, `retries` times in a row at most."""
+        del self._in_flight[item]
+        self._arm()
+        st.busy += 1
+        what = "end" if item[1] == END else f"frame {item[1]}"
+        if st.busy > self.retries:
+            st.error = WorkerBusyError(
+                f"worker {err.worker} was busy for the {what} of sweep {err.sweep_id} "
+                f"{st.busy} times in a row: {err.message}",
+                "the sweep is kept (spooled here, held there): try it again later",
+            )
+            st.parked = item
+            self._forget(item[0])
+            return
+        wait_s = min(BUSY_BACKOFF_S * 2 ** (st.busy - 1), self.timeout_s)
+        self._later.append((time.monotonic() + wait_s, item))
+        self._later.sort()
+        log.warning("worker_busy", sweep=item[0], what=what, retry_in_s=wait_s, attempt=st.busy)
+
+    def _requeue(self, sweep_id: str, st: _SweepState, start: int) -> int:
+        """Queue the sweep's spooled frames from seq `start` (END: none), then its end if
+        it was asked for, ahead of everything else; returns how many."""
+        todo = [(sweep_id, s) for s in self.spool.seqs(sweep_id) if start != END and s >= start]
+        if st.frame_count is not None:
+            todo.append((sweep_id, END))
+        self._outbox.extendleft(reversed(todo))
+        self._arm()
+        return len(todo)
+
     def _forget(self, sweep_id: str) -> None:
-        """Drop a sweep's queued and in-flight requests (their late replies are ignored)."""
+        """Drop a sweep's queued, waiting and in-flight requests (their late replies are
+        ignored)."""
         self._outbox = deque(it for it in self._outbox if it[0] != sweep_id)
+        self._later = [(when, it) for when, it in self._later if it[0] != sweep_id]
         for it in [it for it in self._in_flight if it[0] == sweep_id]:
             del self._in_flight[it]
         self._arm()

@@ -7,6 +7,7 @@ every failure is a `WireError` whose ``code`` is the protocol error code to answ
 
 from __future__ import annotations
 
+import struct
 from collections.abc import Sequence
 from typing import Any
 
@@ -15,10 +16,19 @@ import msgpack
 import numpy as np
 from pydantic import ValidationError
 
-from offload.protocol import KINDS, PROTOCOL_VERSION, REQUEST_KINDS, ErrorCode, Frame, Message
+from offload.protocol import (
+    KINDS,
+    PROTOCOL_VERSION,
+    REQUEST_KINDS,
+    SWEEP_ID_RE,
+    ErrorCode,
+    Frame,
+    Message,
+)
 from robotd.errors import ProtocolError, field_errors
 
-MAX_HEADER_BYTES = 64 * 1024  # decisions for thousands of places still fit
+# a decision names at most MAX_WIRE_PLACES places (offload.worker), so it stays far below
+MAX_HEADER_BYTES = 64 * 1024
 DEFAULT_MAX_IMAGE_BYTES = 4 * 1024 * 1024
 _RAW_CHANNELS = {"gray8": 1, "bgr8": 3}
 
@@ -60,6 +70,22 @@ def unpack_header(data: bytes) -> dict[str, Any]:
     if not isinstance(obj, dict):
         raise WireError("bad_message", f"header is a msgpack {type(obj).__name__}, not a map")
     return obj
+
+
+def peek_ids(parts: Sequence[bytes]) -> tuple[str | None, int | None]:
+    """The (sweep_id, seq) a request names, read from its raw header where it can be,
+    for an error reply to a message `decode` refused: None for each that is absent,
+    mistyped (a msgpack bool is no seq), not a sweep id, or where the header is over
+    MAX_HEADER_BYTES or not a msgpack map. Never raises."""
+    try:
+        obj = unpack_header(parts[0])
+    except (WireError, IndexError):
+        return None, None
+    sweep_id, seq = obj.get("sweep_id"), obj.get("seq")
+    ok_id = type(sweep_id) is str and SWEEP_ID_RE.match(sweep_id) is not None
+    # `type() is int`: a msgpack true unpacks as True, an int to isinstance
+    ok_seq = type(seq) is int and 0 <= seq <= 100_000
+    return (sweep_id if ok_id else None), (seq if ok_seq else None)
 
 
 def decode(
@@ -120,10 +146,65 @@ def encode_image(image: np.ndarray, encoding: str = "jpeg", quality: int = 90) -
     return buf.tobytes()
 
 
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+JPEG_MAGIC = b"\xff\xd8\xff"
+# JPEG start-of-frame markers (every coding process; not DHT C4, JPG C8, DAC CC)
+_SOF = frozenset({0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF})
+# a real JPEG has a dozen segments before its SOF; garbage made of tiny ones is not read on
+_MAX_JPEG_SEGMENTS = 256
+
+
+def image_size(data: bytes, encoding: str) -> tuple[int, int]:
+    """(width, height) as a JPEG's start of frame or a PNG's IHDR says, read from a few
+    bytes without decoding anything. Raises WireError("bad_image") for bytes that are
+    not of `encoding` (checked by its magic bytes) or whose header cannot be read."""
+    if encoding == "png":
+        if not data.startswith(PNG_SIGNATURE):
+            raise WireError("bad_image", "not a PNG: its bytes do not start with the signature")
+        if len(data) < 24 or data[12:16] != b"IHDR":
+            raise WireError("bad_image", "PNG without an IHDR chunk first")
+        width, height = struct.unpack(">II", data[16:24])
+        return width, height
+    if encoding != "jpeg":
+        raise ValueError(f"image_size reads jpeg or png, not {encoding}")
+    if not data.startswith(JPEG_MAGIC):
+        raise WireError("bad_image", "not a JPEG: its bytes do not start with FF D8 FF")
+    pos = 2
+    for _ in range(_MAX_JPEG_SEGMENTS):
+        if pos >= len(data) or data[pos] != 0xFF:  # not at a marker: not a JPEG after all
+            break
+        while pos < len(data) and data[pos] == 0xFF:  # the marker, after any fill bytes
+            pos += 1
+        if pos >= len(data):
+            break
+        marker = data[pos]
+        pos += 1
+        if marker == 0x01 or 0xD0 <= marker <= 0xD7:  # no length follows
+            continue
+        if marker in (0xD9, 0xDA):  # end of image, or scan data before any frame header
+            break
+        if pos + 2 > len(data):
+            break
+        (length,) = struct.unpack(">H", data[pos : pos + 2])
+        if marker in _SOF:
+            if length < 7 or pos + 7 > len(data):
+                break
+            height, width = struct.unpack(">HH", data[pos + 3 : pos + 7])
+            return width, height
+        if length < 2:
+            break
+        pos += length
+    raise WireError("bad_image", "JPEG without a readable frame header (SOF) before its scan")
+
+
 def decode_image(data: bytes, encoding: str, width: int, height: int) -> np.ndarray:
     """Decode image bytes to a uint8 BGR/gray array of the announced size.
 
-    Raises WireError("bad_image") when the bytes do not decode or the size differs.
+    A JPEG or PNG is checked before it is decoded: its magic bytes must be the declared
+    encoding's (no other OpenCV decoder is reached) and the size in its own header must be
+    `width` x `height`, so a small file claiming a huge picture is refused unread.
+    Raises WireError("bad_image") when the bytes are not of `encoding`, do not decode, or
+    the size differs.
     """
     if encoding in _RAW_CHANNELS:
         channels = _RAW_CHANNELS[encoding]
@@ -133,6 +214,11 @@ def decode_image(data: bytes, encoding: str, width: int, height: int) -> np.ndar
             )
         shape = (height, width) if channels == 1 else (height, width, channels)
         return np.frombuffer(data, dtype=np.uint8).reshape(shape)
+    said = image_size(data, encoding)
+    if said != (width, height):
+        raise WireError(
+            "bad_image", f"{encoding} header says {said[0]}x{said[1]}, frame says {width}x{height}"
+        )
     # IMREAD_COLOR as vision.extract.decode does, so a frame scores exactly as the
     # same bytes did when they were taught (gray JPEGs decode a little differently).
     img = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_COLOR)

@@ -5,9 +5,14 @@ connect DEALER sockets to the frontend ROUTER exactly as they would to one worke
 workers (`offload serve --connect tcp://broker:5556`, `serve_connect` here) connect
 DEALER sockets to the backend ROUTER, say READY and exchange heartbeats.
 
-Routing: the broker reads only the ``sweep_id`` of each request's header and pins the
-sweep to one worker (the least loaded when it first appears), because a sweep's state
-lives in that worker's memory. A worker whose connection is gone (a dead process:
+Routing: the broker reads only the ``kind``, ``sweep_id`` and ``seq`` of each request's
+header and pins a sweep's frames and end to one worker (the least loaded when the sweep
+first appears), because a sweep's state lives in that worker's memory. Only ids a worker
+would take (`SWEEP_ID_RE`) are pinned, and at most `max_pins` (the least recently used go
+first); anything else goes to any worker in turn, which answers it. A sweep counts as its
+worker's load until its final or an error reply that ends it (any but ``busy`` and
+``out_of_order``, after which the robot goes on with it there); a replayed seq 0 counts it
+again. A worker whose connection is gone (a dead process:
 noticed at once, the backend being ROUTER_MANDATORY) or that misses `liveness`
 heartbeats (a dead host; generous by default, because a worker answers nothing while it
 extracts a whole learn sweep) is dropped with its pins; the client's retry of that sweep then lands
@@ -22,6 +27,7 @@ from __future__ import annotations
 
 import threading
 import time
+from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -34,14 +40,9 @@ import zmq
 from offload import keys
 from offload.codec import MAX_HEADER_BYTES, pack
 from offload.endpoints import check_endpoint
-from offload.protocol import Error
-from offload.worker import (
-    Worker,
-    bind_socket,
-    connect_socket,
-    server_socket,
-    start_auth,
-)
+from offload.protocol import SWEEP_ID_RE, Error, ErrorCode
+from offload.transport import bind_socket, connect_socket, server_socket, start_auth
+from offload.worker import Worker
 
 log = structlog.get_logger("offload.pool")
 READY = b"\x01"
@@ -52,26 +53,46 @@ HEARTBEAT = b"\x02"
 class _Member:
     ident: bytes
     expiry: float
-    sweeps: set[str] = field(default_factory=set)  # pinned and not yet final: its load
+    sweeps: set[str] = field(default_factory=set)  # pinned, not yet ended: its load
     assigned: int = 0  # sweeps ever given; breaks ties so new sweeps rotate
 
 
-def peek(header: bytes) -> tuple[str | None, str | None, int | None]:
-    """(kind, sweep_id, seq) from a header, each None when absent; never raises."""
+def _fields(header: bytes) -> dict[str, Any]:
+    """The header's map, or {} for anything else (too long, not msgpack, not a map)."""
     if len(header) > MAX_HEADER_BYTES:
-        return None, None, None
+        return {}
     try:
         obj = msgpack.unpackb(header, raw=False, strict_map_key=True)
     except Exception:  # garbage: a worker will answer it with a proper error
-        return None, None, None
-    if not isinstance(obj, dict):
-        return None, None, None
-    kind, sid, seq = obj.get("kind"), obj.get("sweep_id"), obj.get("seq")
-    return (
-        (kind if isinstance(kind, str) else None),
-        (sid if isinstance(sid, str) else None),
-        (seq if isinstance(seq, int) else None),
-    )
+        return {}
+    return obj if isinstance(obj, dict) else {}
+
+
+def _typed(obj: dict[str, Any], key: str, kind: type) -> Any:
+    # `type(..) is`, not isinstance: msgpack's true and false are Python bools, which are ints
+    value = obj.get(key)
+    return value if type(value) is kind else None
+
+
+def peek(header: bytes) -> tuple[str | None, str | None, int | None]:
+    """(kind, sweep_id, seq) from a header, each None when absent or mistyped; never raises."""
+    obj = _fields(header)
+    return _typed(obj, "kind", str), _typed(obj, "sweep_id", str), _typed(obj, "seq", int)
+
+
+def valid_sweep(sweep: str | None) -> str | None:
+    """`sweep` where it is an id a worker would take (`SWEEP_ID_RE`), else None."""
+    # fullmatch: the pattern's `$` alone would let a trailing newline through
+    return sweep if sweep is not None and SWEEP_ID_RE.fullmatch(sweep) else None
+
+
+def pinnable(kind: str | None, sweep: str | None) -> str | None:
+    """The sweep id to pin a request by: a frame's or an end's, where a worker would take it."""
+    return valid_sweep(sweep) if kind in ("frame", "end") else None
+
+
+# Error codes after which the robot goes on with the sweep on the same worker: its load stays
+_SWEEP_GOES_ON = frozenset({"busy", "out_of_order"})
 
 
 class Broker:
@@ -87,13 +108,15 @@ class Broker:
         liveness: int = 10,
         pin_ttl_s: float = 900.0,
         max_message_bytes: int = 32 * 2**20,
+        max_pins: int = 4096,
     ) -> None:
         self.frontend_addr, self.backend_addr = frontend, backend
         self.keys_dir, self.insecure = keys_dir, insecure
         self.heartbeat_s, self.liveness, self.pin_ttl_s = heartbeat_s, liveness, pin_ttl_s
-        self.max_message_bytes = max_message_bytes
+        self.max_message_bytes, self.max_pins = max_message_bytes, max_pins
         self.members: dict[bytes, _Member] = {}
-        self.pins: dict[str, tuple[bytes, float]] = {}  # sweep -> (worker, last used)
+        # sweep -> (worker, last used), least recently used first
+        self.pins: OrderedDict[str, tuple[bytes, float]] = OrderedDict()
         self._rr = 0
 
     def run(
@@ -129,9 +152,18 @@ class Broker:
             while stop is None or not stop.is_set():
                 events = dict(poller.poll(int(self.heartbeat_s * 1000 / 2)))
                 if back in events:
-                    self._from_worker(back.recv_multipart(), front)
+                    msg = back.recv_multipart()
+                    try:
+                        self._from_worker(msg, front)
+                    except Exception:  # a bug; the broker goes on serving every other robot
+                        log.exception("worker_message_failed", parts=len(msg))
                 if front in events:
-                    self._from_client(front.recv_multipart(), back, front)
+                    msg = front.recv_multipart()
+                    try:
+                        self._from_client(msg, back, front)
+                    except Exception:  # no robot's message may end the broker
+                        log.exception("client_message_failed", parts=len(msg))
+                        self._answer_failed(front, msg)
                 now = time.monotonic()
                 if now >= beat_at:
                     for ident in list(self.members):
@@ -158,34 +190,55 @@ class Broker:
             )
         m.expiry = time.monotonic() + self.heartbeat_s * self.liveness
         if len(rest) >= 2:
-            kind, sweep, _ = peek(rest[1])
-            if kind == "final" and sweep is not None:
+            reply = _fields(rest[1])
+            kind, sweep = _typed(reply, "kind", str), _typed(reply, "sweep_id", str)
+            if sweep is not None and (
+                kind == "final"
+                or (kind == "error" and _typed(reply, "code", str) not in _SWEEP_GOES_ON)
+            ):
                 m.sweeps.discard(sweep)  # no longer load; the pin stays for a repeated end
             front.send_multipart(rest)
 
     def _from_client(self, msg: list[bytes], back: zmq.Socket, front: zmq.Socket) -> None:
         client, *parts = msg
-        _, sweep, seq = peek(parts[0]) if parts else (None, None, None)
+        kind, sweep, seq = peek(parts[0]) if parts else (None, None, None)
+        pin = pinnable(kind, sweep)
         for _ in range(2):  # a second go when the chosen worker turns out to be gone
-            m = self._choose(sweep)
+            m = self._choose(pin, opens=kind == "frame" and seq == 0)
             if m is None:
-                front.send_multipart(
-                    [
-                        client,
-                        pack(
-                            Error(
-                                code="no_worker",
-                                message="no offload worker has joined the pool",
-                                sweep_id=sweep,
-                                seq=seq,
-                                worker="broker",
-                            )
-                        ),
-                    ]
+                # only values the strict Error model takes: the id a worker would take or none
+                self._answer(
+                    front,
+                    client,
+                    "no_worker",
+                    "no offload worker has joined the pool",
+                    valid_sweep(sweep),
+                    seq,
                 )
                 return
             if self._send_worker(back, m.ident, [client, *parts]):
                 return
+
+    def _answer(
+        self,
+        front: zmq.Socket,
+        client: bytes,
+        code: ErrorCode,
+        message: str,
+        sweep: str | None = None,
+        seq: int | None = None,
+    ) -> None:
+        error = Error(code=code, message=message, sweep_id=sweep, seq=seq, worker="broker")
+        front.send_multipart([client, pack(error)], flags=zmq.NOBLOCK)
+
+    def _answer_failed(self, front: zmq.Socket, msg: list[bytes]) -> None:
+        """Tell the robot whose message made the broker fail, where it can be told."""
+        if len(msg) < 2:
+            return
+        try:
+            self._answer(front, msg[0], "internal", "the pool broker failed on this message")
+        except Exception:  # the robot is gone or the socket is full: it retries on its timeout
+            log.exception("client_answer_failed")
 
     def _send_worker(self, back: zmq.Socket, ident: bytes, parts: list[bytes]) -> bool:
         try:
@@ -195,13 +248,19 @@ class Broker:
             self._drop(ident, f"send failed: {err}")
             return False
 
-    def _choose(self, sweep: str | None) -> _Member | None:
+    def _choose(self, sweep: str | None, opens: bool = False) -> _Member | None:
+        """The worker for a request of `sweep` (None: any, in turn); None if there is none.
+        `opens` (a seq-0 frame: a new sweep or a replay) counts the sweep as its load."""
         now = time.monotonic()
         if sweep is not None and sweep in self.pins:
             ident, _ = self.pins[sweep]
             if ident in self.members:
                 self.pins[sweep] = (ident, now)
-                return self.members[ident]
+                self.pins.move_to_end(sweep)
+                m = self.members[ident]
+                if opens:
+                    m.sweeps.add(sweep)
+                return m
         if not self.members:
             return None
         if sweep is None:  # hello and garbage: any worker, in turn
@@ -211,8 +270,16 @@ class Broker:
         m.sweeps.add(sweep)
         m.assigned += 1
         self.pins[sweep] = (m.ident, now)
+        self.pins.move_to_end(sweep)
+        while len(self.pins) > self.max_pins:
+            self._unpin(next(iter(self.pins)))
         log.info("sweep_pinned", sweep=sweep, worker=m.ident.decode(errors="replace"))
         return m
+
+    def _unpin(self, sweep: str) -> None:
+        ident, _ = self.pins.pop(sweep)
+        if ident in self.members:
+            self.members[ident].sweeps.discard(sweep)
 
     def _drop(self, ident: bytes, why: str) -> None:
         m = self.members.pop(ident, None)
@@ -231,10 +298,9 @@ class Broker:
     def _purge(self, now: float) -> None:
         for ident in [i for i, m in self.members.items() if m.expiry < now]:
             self._drop(ident, "missed heartbeats")
-        for s in [s for s, (_, t) in self.pins.items() if now - t > self.pin_ttl_s]:
-            ident, _ = self.pins.pop(s)
-            if ident in self.members:
-                self.members[ident].sweeps.discard(s)
+        # least recently used first: the expired ones are at the front
+        while self.pins and now - next(iter(self.pins.values()))[1] > self.pin_ttl_s:
+            self._unpin(next(iter(self.pins)))
 
 
 def serve_connect(

@@ -33,13 +33,16 @@ Encoding = Literal["jpeg", "png", "gray8", "bgr8"]
 ErrorCode = Literal[
     "bad_message",  # not msgpack, not a map, unknown/missing/mistyped fields, wrong part count
     "bad_version",  # v is not PROTOCOL_VERSION
-    "too_large",  # header or image over the worker's limit
+    "too_large",  # header, image or pixels over the worker's limit, a sweep too long, or
+    # the learn frames held in memory over the worker's budget
     "bad_image",  # image bytes do not decode, or decode to another size
     "unknown_sweep",  # the worker holds no state for this sweep: replay it from seq 0
     "out_of_order",  # a seq beyond the next expected one: resend from expected_seq
     "sweep_conflict",  # same sweep id, different mode/place/visit
     "no_worker",  # (broker) no live worker to take the message
     "db_error",  # the database refused the visit
+    "busy",  # the database is locked by another process; the worker still holds the sweep:
+    # send the same end again after a pause
     "internal",  # a bug in the worker; it stays up
 ]
 

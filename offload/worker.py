@@ -1,16 +1,24 @@
-"""The offload worker: per-sweep state, one reply per request, and `offload serve --bind`.
+"""The offload worker: per-sweep state and one reply per request.
 
 `Worker.handle(parts)` is the whole behaviour and knows nothing of sockets: it takes one
 request's ZeroMQ parts and returns the reply header. It never raises: bad input becomes an
-`error` reply (offload.protocol.ErrorCode) and the worker stays up. `serve_bind` puts it
-behind a ROUTER socket; `offload.pool.serve_connect` behind a pool broker.
+`error` reply (offload.protocol.ErrorCode) and the worker stays up.
+`offload.transport.serve_bind` puts it behind a ROUTER socket (`offload serve --bind`),
+`offload.pool.serve_connect` behind a pool broker.
 
-Sweep rules: seq 0 opens a sweep; frames must arrive in order (a later seq answers
-`out_of_order` with the seq expected, an earlier one answers the same reply again); a seq
-> 0 of a sweep this worker does not hold answers `unknown_sweep`, so the client replays
-the sweep from its spool. A learn sweep's frames are held in memory; `end` localises them
-against the places stored before (the reply's `told_before`, vision.lookalikes) and writes
-the visit in one transaction; a repeated `end` answers the same final.
+Sweep rules: seq 0 opens a sweep, once its frame passed every check (a refused seq 0
+leaves nothing behind); frames must arrive in order (a later seq answers `out_of_order`
+with the seq expected, an earlier one answers the same reply again); a seq > 0 of a sweep
+this worker does not hold answers `unknown_sweep`, so the client replays the sweep from its
+spool; a new seq of a finished sweep answers `sweep_conflict`. A learn sweep's frames are
+held in memory (within `max_learn_bytes` over all sweeps) and extracted as they arrive;
+`end` localises them against the places stored before (the reply's `told_before`,
+vision.lookalikes) and writes the visit in one transaction; a repeated `end` answers the
+same final. A learn of a visit already stored is refused at the first frame that differs
+from the stored one (at seq 0 for another sweep), and is answered `already_stored` only
+when the whole sweep is the stored one (a replay after the reply was lost). A refusal of a
+learn is kept: every later request of that sweep gets it again, nothing recomputed. A
+database locked by another process answers `busy`, the sweep kept for the same `end` again.
 
 The camera: every learn measures the camera's field of view from its sweep
 (vision.camera). Unless its configuration was given one (`camera_auto=False`; `offload
@@ -22,20 +30,18 @@ configured one (with a warning).
 
 from __future__ import annotations
 
-import contextlib
+import functools
 import os
 import socket
-import threading
+import sqlite3
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
 import structlog
-import zmq
 
-from offload import keys
 from offload.codec import (
     DEFAULT_MAX_IMAGE_BYTES,
     MAX_HEADER_BYTES,
@@ -44,22 +50,33 @@ from offload.codec import (
     decode_image,
     encode_image,
     pack,
+    peek_ids,
 )
-from offload.endpoints import check_endpoint
 from offload.protocol import (
     DecisionFields,
     DecisionMsg,
     End,
     Error,
+    ErrorCode,
     Final,
     Frame,
     Hello,
     Stored,
     Welcome,
 )
-from robotd.errors import ConfigError, OffloadError, RobotdError, UrlError
+from robotd.errors import DatabaseError, RobotdError
 
 log = structlog.get_logger("offload.worker")
+
+DEFAULT_MAX_PIXELS = 1920 * 1080  # a frame's width x height; SIFT time and memory grow with it
+DEFAULT_MAX_LEARN_BYTES = 512 * 2**20  # learn frames (and their features) held, all sweeps
+# a sweep: one frame a degree all the way round, the most robotd's `sweep.frames` takes
+DEFAULT_MAX_FRAMES_PER_SWEEP = 360
+# A decision names at most this many places in `scores` and `ranking` (the best ones), so
+# a reply stays far inside MAX_HEADER_BYTES however many places the database holds.
+MAX_WIRE_PLACES = 50
+MAX_WELCOME_PLACES = 400  # names of up to 128 characters: about 52 KiB at most
+MAX_ERROR_CHARS = 2000  # an error's message may quote the request (field names)
 
 
 def worker_name() -> str:
@@ -75,6 +92,15 @@ class _Sweep:
     next_seq: int = 0
     replies: dict[int, bytes] = field(default_factory=dict)
     frames: list[tuple[float, bytes]] = field(default_factory=list)  # learn
+    # learn: each frame's vision.extract.Features as it arrived, extracted with `extract`
+    features: list[Any] = field(default_factory=list)
+    extract: Any = None
+    held_bytes: int = 0  # learn: frames and features held, towards max_learn_bytes
+    # learn of a visit already stored: its headings (every frame so far is the stored one)
+    stored: list[float] | None = None
+    refused: tuple[ErrorCode, str] | None = None  # a learn refused for good: answered again
+    # learn: (configuration, visit prepared, told_before) kept while the database is busy
+    prepared: tuple[Any, Any, dict[str, Any]] | None = None
     vsweep: Any = None  # vision.session.Sweep while localising
     final: bytes | None = None
     touched: float = field(default_factory=time.monotonic)
@@ -87,9 +113,10 @@ class Worker:
     `db_path` is the keypoint database (created if absent); `config` a VisionConfig
     (default preset "default"). At most `max_sweeps` sweeps are held; the least recently
     used is dropped first, and any sweep idle for `sweep_ttl_s` seconds. A sweep takes at
-    most `max_frames_per_sweep` frames, which bounds a learn sweep's memory. With
-    `camera_auto`, the field of view is the one the stored sweeps measured (module
-    docstring).
+    most `max_frames_per_sweep` frames, a frame at most `max_image_bytes` and
+    `max_pixels` (width x height), and the learn frames held, with their features, at most
+    `max_learn_bytes` over all sweeps (`too_large` beyond each). With `camera_auto`, the
+    field of view is the one the stored sweeps measured (module docstring).
     """
 
     def __init__(
@@ -99,8 +126,10 @@ class Worker:
         *,
         name: str | None = None,
         max_image_bytes: int = DEFAULT_MAX_IMAGE_BYTES,
+        max_pixels: int = DEFAULT_MAX_PIXELS,
         max_sweeps: int = 64,
-        max_frames_per_sweep: int = 720,
+        max_frames_per_sweep: int = DEFAULT_MAX_FRAMES_PER_SWEEP,
+        max_learn_bytes: int = DEFAULT_MAX_LEARN_BYTES,
         sweep_ttl_s: float = 900.0,
         camera_auto: bool = True,
     ) -> None:
@@ -112,8 +141,10 @@ class Worker:
         self.configured = config or preset("default")
         self.camera_auto = camera_auto and self.configured.measures_turns
         self.max_image_bytes = max_image_bytes
+        self.max_pixels = max_pixels
         self.max_sweeps = max_sweeps
         self.max_frames_per_sweep = max_frames_per_sweep
+        self.max_learn_bytes = max_learn_bytes
         self.sweep_ttl_s = sweep_ttl_s
         self.db = KeypointDB(Path(db_path))
         self.config = self._camera_config()
@@ -128,10 +159,15 @@ class Worker:
 
     # --- one request ------------------------------------------------------------------
     def handle(self, parts: Sequence[bytes]) -> bytes:
-        """Answer one request (its ZeroMQ parts) with one reply header. Never raises."""
-        sweep_id = seq = None
+        """Answer one request (its ZeroMQ parts) with one reply header, of at most
+        MAX_HEADER_BYTES. Never raises. An error names the sweep and seq of the request
+        even where the request was refused unread (peeked from its header)."""
+        sweep_id: str | None = None
+        seq: int | None = None
+        decoded = False
         try:
             msg, image = decode(parts, max_image_bytes=self.max_image_bytes, requests_only=True)
+            decoded = True
             sweep_id = getattr(msg, "sweep_id", None)
             seq = getattr(msg, "seq", None)
             if isinstance(msg, Hello):
@@ -139,21 +175,28 @@ class Worker:
                     Welcome(
                         worker=self.name,
                         max_image_bytes=self.max_image_bytes,
-                        places=self.db.places(),
+                        places=self.db.places()[:MAX_WELCOME_PLACES],
                     )
                 )
             self._expire()
             if isinstance(msg, Frame):
                 assert image is not None
-                return self._frame(msg, image)
-            assert isinstance(msg, End)
-            return self._end(msg)
+                reply = self._frame(msg, image)
+            else:
+                assert isinstance(msg, End)
+                reply = self._end(msg)
+            if len(reply) > MAX_HEADER_BYTES:  # the client would drop it unread
+                raise RuntimeError(f"reply of {len(reply)} bytes > {MAX_HEADER_BYTES}")
+            return reply
         except WireError as err:
+            if not decoded:
+                sweep_id, seq = peek_ids(parts)
             log.warning("rejected", code=err.code, error=str(err), sweep=sweep_id, seq=seq)
             return self._error(err.code, str(err), sweep_id, seq)
         except RobotdError as err:  # the database or vision refused
-            log.error("db_error", error=str(err), sweep=sweep_id, seq=seq)
-            return self._error("db_error", str(err), sweep_id, seq)
+            code: ErrorCode = "busy" if is_locked(err) else "db_error"
+            log.error(code, error=str(err), sweep=sweep_id, seq=seq)
+            return self._error(code, str(err), sweep_id, seq)
         except Exception as err:  # a bug: answer, log it, and keep serving
             log.exception("internal_error", sweep=sweep_id, seq=seq)
             return self._error("internal", f"{type(err).__name__}: {err}", sweep_id, seq)
@@ -166,6 +209,8 @@ class Worker:
         seq: int | None,
         expected_seq: int | None = None,
     ) -> bytes:
+        if len(message) > MAX_ERROR_CHARS:
+            message = message[: MAX_ERROR_CHARS - 3] + "..."
         return pack(
             Error(
                 code=code,
@@ -182,7 +227,7 @@ class Worker:
         if st is None:
             if f.seq != 0:
                 raise _unknown(f.sweep_id)
-            st = self._open(f)
+            return self._open(f, image)
         if (st.mode, st.place, st.visit) != (f.mode, f.place, f.visit):
             raise WireError(
                 "sweep_conflict",
@@ -190,9 +235,13 @@ class Worker:
                 f"this frame says {f.mode} {f.place}/{f.visit}",
             )
         st.touched = time.monotonic()
+        if st.refused is not None:
+            raise WireError(*st.refused)
         if f.seq < st.next_seq:  # a retry or a replay: the same answer again
             return st.replies[f.seq]
-        if f.seq > st.next_seq or st.final is not None:
+        if st.final is not None:
+            raise WireError("sweep_conflict", f"sweep {f.sweep_id} is finished; use a new sweep_id")
+        if f.seq > st.next_seq:
             return self._error(
                 "out_of_order",
                 f"sweep {f.sweep_id} expects seq {st.next_seq}",
@@ -200,17 +249,82 @@ class Worker:
                 f.seq,
                 expected_seq=st.next_seq,
             )
+        t0 = time.perf_counter()
+        img, data = self._check(st, f, image)
+        return self._take(st, f, img, data, t0)
+
+    def _open(self, f: Frame, image: bytes) -> bytes:
+        """Seq 0: the sweep is registered (evicting the least recently used one) only once
+        its frame passed every check, so a refused frame leaves nothing behind."""
+        st = _Sweep(mode=f.mode, place=f.place, visit=f.visit)
+        t0 = time.perf_counter()
+        if f.mode == "learn":
+            assert f.place is not None and f.visit is not None
+            st.stored = self._stored_headings(f.place, f.visit)
+        img, data = self._check(st, f, image)
+        if f.mode == "localise":
+            catalogue = self._catalogue()
+            if catalogue != self._loaded:  # another worker or process taught or grouped
+                self._reload()
+            st.vsweep = self.localiser.start()
+        if len(self.sweeps) >= self.max_sweeps:
+            oldest = min(self.sweeps, key=lambda k: self.sweeps[k].touched)
+            log.warning("sweep_evicted", sweep=oldest, reason="max_sweeps")
+            del self.sweeps[oldest]
+        self.sweeps[f.sweep_id] = st
+        log.info("sweep_open", sweep=f.sweep_id, mode=f.mode, place=f.place, visit=f.visit)
+        return self._take(st, f, img, data, t0)
+
+    def _check(self, st: _Sweep, f: Frame, image: bytes) -> tuple[Any, bytes]:
+        """The frame's limits, its image decoded (checked against its header first), and for
+        a learn the bytes to store, checked against the sweep and the stored visit. Raises
+        WireError; a learn refused for good keeps its refusal (`_refuse`)."""
         if f.seq >= self.max_frames_per_sweep:
             raise WireError(
                 "too_large", f"a sweep takes at most {self.max_frames_per_sweep} frames"
             )
-        t0 = time.perf_counter()
+        if f.width * f.height > self.max_pixels:
+            raise WireError(
+                "too_large",
+                f"frame of {f.width}x{f.height} = {f.width * f.height} pixels > limit "
+                f"{self.max_pixels} (offload serve --max-pixels)",
+            )
+        if f.mode == "learn":
+            held = self._held_bytes()
+            if held + len(image) > self.max_learn_bytes:
+                raise WireError(
+                    "too_large",
+                    f"learn frames held in memory would pass the worker's "
+                    f"{self.max_learn_bytes / 2**20:g} MiB (offload serve --max-learn-mb): "
+                    f"{held} bytes held; end the learn sweeps under way first",
+                )
         img = decode_image(image, f.encoding, f.width, f.height)
+        if f.mode != "learn":
+            return img, image
+        assert f.place is not None and f.visit is not None
+        # The database stores encoded frames; raw ones are kept as lossless PNG.
+        data = image if f.encoding in ("jpeg", "png") else encode_image(img, "png")
+        for seq, (h, _) in enumerate(st.frames):
+            if h == f.heading_deg:
+                raise self._refuse(
+                    st,
+                    f"visit {f.place}/{f.visit}: heading {f.heading_deg:g} appears twice "
+                    f"(seq {seq} and {f.seq})",
+                )
+        if st.stored is not None and not self._same_frame(
+            st.stored, f.place, f.visit, f.heading_deg, data
+        ):
+            raise self._refuse(st, self._taken(f.place, f.visit))
+        return img, data
+
+    def _take(self, st: _Sweep, f: Frame, img: Any, data: bytes, t0: float) -> bytes:
+        """Keep a checked frame: a learn's held (and extracted), a localise one decided."""
         decode_ms = (time.perf_counter() - t0) * 1e3
         if st.mode == "learn":
-            # The database stores encoded frames; raw ones are kept as lossless PNG.
-            data = image if f.encoding in ("jpeg", "png") else encode_image(img, "png")
             st.frames.append((f.heading_deg, data))
+            st.held_bytes += len(data)
+            if st.stored is None:  # a visit to write: extracted now, not all at its end
+                st.held_bytes += self._extract(st, img if f.encoding in ("jpeg", "png") else None)
             reply = pack(
                 Stored(
                     sweep_id=f.sweep_id, seq=f.seq, worker=self.name, frames_stored=len(st.frames)
@@ -253,27 +367,79 @@ class Worker:
         st.next_seq += 1
         return reply
 
-    def _open(self, f: Frame) -> _Sweep:
-        st = _Sweep(mode=f.mode, place=f.place, visit=f.visit)
-        if f.mode == "localise":
-            catalogue = self._catalogue()
-            if catalogue != self._loaded:  # another worker or process taught or grouped
-                self._reload()
-            st.vsweep = self.localiser.start()
-        if len(self.sweeps) >= self.max_sweeps:
-            oldest = min(self.sweeps, key=lambda k: self.sweeps[k].touched)
-            log.warning("sweep_evicted", sweep=oldest, reason="max_sweeps")
-            del self.sweeps[oldest]
-        self.sweeps[f.sweep_id] = st
-        log.info("sweep_open", sweep=f.sweep_id, mode=f.mode, place=f.place, visit=f.visit)
-        return st
+    def _extract(self, st: _Sweep, last: Any = None) -> int:
+        """Extract the learn sweep's frames not extracted yet (all of them again where the
+        extraction settings changed); `last` is the newest frame decoded, if it is as
+        vision.extract.decode gives it. Returns the bytes the new features hold."""
+        from vision.extract import decode as decode_frame
+        from vision.extract import extract
+
+        cfg = self.config.extract
+        if st.extract != cfg:
+            st.features, st.extract = [], cfg
+        added = 0
+        for i in range(len(st.features), len(st.frames)):
+            h, data = st.frames[i]
+            if last is not None and i == len(st.frames) - 1:
+                img = last
+            else:
+                img = decode_frame(data, f"{st.place}/{st.visit} heading {h:g}")
+            feats = extract(img, cfg)
+            st.features.append(feats)
+            added += feats.keypoints.nbytes + feats.descriptors.nbytes
+        return added
+
+    def _refuse(self, st: _Sweep, message: str) -> WireError:
+        """A learn refused for good: its frames dropped, the refusal kept for every later
+        request of the sweep (a refused seq 0 leaves no sweep to keep it in)."""
+        st.refused = ("db_error", message)
+        st.frames, st.features, st.held_bytes, st.prepared = [], [], 0, None
+        return WireError("db_error", message)
+
+    def _held_bytes(self) -> int:
+        return sum(s.held_bytes for s in self.sweeps.values())
+
+    def _stored_headings(self, place: str, visit: str) -> list[float] | None:
+        """The headings of the stored visit place/visit, or None where it is not stored."""
+        if (place, visit) not in self.db.visits():
+            return None
+        for p, v, headings in self.db.visit_headings():
+            if (p, v) == (place, visit):
+                return headings
+        return []
+
+    def _same_frame(
+        self, stored: list[float], place: str, visit: str, heading: float, data: bytes
+    ) -> bool:
+        """Whether the stored visit holds this frame at this heading, byte for byte."""
+        if not any(abs(h - heading) < 1e-6 for h in stored):
+            return False
+        try:
+            return self.db.frame(place, visit, heading) == data
+        except DatabaseError:
+            return False
+
+    def _taken(self, place: str, visit: str) -> str:
+        path = self.db.path
+        return (
+            f"visit {place}/{visit} is already in {path}: remove it first"
+            f" (`offload db remove {place}/{visit} --db {path}`)"
+        )
 
     def _end(self, e: End) -> bytes:
         st = self.sweeps.get(e.sweep_id)
         if st is None:
             raise _unknown(e.sweep_id)
         st.touched = time.monotonic()
+        if st.refused is not None:
+            raise WireError(*st.refused)
         if st.final is not None:
+            if e.frame_count != st.next_seq:
+                raise WireError(
+                    "sweep_conflict",
+                    f"sweep {e.sweep_id} finished with {st.next_seq} frames; this end says "
+                    f"{e.frame_count}: use a new sweep_id",
+                )
             return st.final
         if e.frame_count > st.next_seq:
             return self._error(
@@ -289,14 +455,20 @@ class Worker:
                 f"end says {e.frame_count} frames, sweep {e.sweep_id} has {st.next_seq}",
             )
         if st.mode == "learn":
+            try:
+                visit = self._write_visit(st)
+            except RobotdError as err:
+                if is_locked(err):  # for a while: the sweep is kept for the same end again
+                    raise
+                raise self._refuse(st, str(err)) from err
             final = Final(
                 sweep_id=e.sweep_id,
                 mode="learn",
                 worker=self.name,
                 frame_count=st.next_seq,
-                visit=self._write_visit(st),
+                visit=visit,
             )
-            st.frames = []
+            st.frames, st.features, st.held_bytes, st.prepared = [], [], 0, None
         else:
             d = st.vsweep.finish()
             final = Final(
@@ -320,31 +492,24 @@ class Worker:
         return st.final
 
     def _write_visit(self, st: _Sweep) -> dict[str, Any]:
-        from robotd.errors import DatabaseError
-        from vision.visits import prepare_visit
-
         assert st.place is not None and st.visit is not None
-        visit = prepare_visit(st.place, st.visit, st.frames, self.config)
-        before = self._told_before(visit)
+        if st.stored is not None and (st.place, st.visit) in self.db.visits():
+            # every frame so far was the stored visit's: ours, if it is all of them
+            if len(st.frames) != len(st.stored):
+                raise DatabaseError(self._taken(st.place, st.visit))
+            return self._already_stored(st)
+        if st.prepared is None or st.prepared[0] is not self.config:
+            visit = self._prepare(st)
+            st.prepared = (self.config, visit, self._told_before(visit))
+        _, visit, before = st.prepared
         try:
             info = self.db.write_visits([visit], self.config)[0]
-        except DatabaseError:
-            # A replayed end after a worker died between commit and reply: the visit is
-            # there already; it is ours if its first stored frame is byte-identical.
-            h0, data0 = st.frames[0]
-            try:
-                same = self.db.frame(st.place, st.visit, h0) == data0
-            except DatabaseError:
-                same = False
-            if not same:
+        except DatabaseError as err:
+            # Stored meanwhile: by this sweep, where a worker died between its commit and
+            # its reply (or another worker still storing it), if every frame is the same.
+            if is_locked(err) or not self._is_stored(st):
                 raise
-            log.info("visit_already_stored", place=st.place, visit=st.visit)
-            return {
-                "place": st.place,
-                "visit": st.visit,
-                "sets": len(st.frames),
-                "already_stored": True,
-            }
+            return self._already_stored(st)
         from vision.camera import camera_differs
 
         was = self.config.votes.hfov_deg
@@ -364,6 +529,43 @@ class Worker:
                 f"{info.camera_hfov_deg:.1f} (the stored sweeps are read at it)",
             )
         return out
+
+    def _already_stored(self, st: _Sweep) -> dict[str, Any]:
+        log.info("visit_already_stored", place=st.place, visit=st.visit)
+        return {
+            "place": st.place,
+            "visit": st.visit,
+            "sets": len(st.frames),
+            "already_stored": True,
+        }
+
+    def _is_stored(self, st: _Sweep) -> bool:
+        """Whether the database holds this learn sweep as its visit: every heading and
+        frame, byte for byte, and no other."""
+        assert st.place is not None and st.visit is not None
+        stored = self._stored_headings(st.place, st.visit)
+        return (
+            stored is not None
+            and len(stored) == len(st.frames)
+            and all(self._same_frame(stored, st.place, st.visit, h, d) for h, d in st.frames)
+        )
+
+    def _prepare(self, st: _Sweep) -> Any:
+        """The learn sweep as vision.visits.prepare_visit makes it, from the features
+        extracted as its frames arrived: pruned, its headings and the camera measured."""
+        from vision.extract import decode as decode_frame
+        from vision.visits import prepare_extracted
+
+        assert st.place is not None and st.visit is not None
+        self._extract(st)  # frames a replay did not extract, or the settings changed
+        # a frame decoded again only where a turn needs the whole image (a bare wall)
+        images = [
+            functools.cache(
+                functools.partial(decode_frame, data, f"{st.place}/{st.visit} heading {h:g}")
+            )
+            for h, data in st.frames
+        ]
+        return prepare_extracted(st.place, st.visit, st.frames, st.features, images, self.config)
 
     def _told_before(self, visit: Any) -> dict[str, Any]:
         """What the learn sweep was told against the places stored before it (vision.
@@ -468,138 +670,22 @@ def _unknown(sweep_id: str) -> WireError:
     return WireError("unknown_sweep", f"sweep {sweep_id} is not held here: replay it from seq 0")
 
 
+def is_locked(err: BaseException) -> bool:
+    """Whether a DatabaseError is another process's lock held past SQLite's busy timeout
+    (vision.db_file.locked_error): a refusal for a while, not for good."""
+    from vision.db_file import is_busy
+
+    cause = err.__cause__
+    return isinstance(err, DatabaseError) and isinstance(cause, sqlite3.Error) and is_busy(cause)
+
+
 def _fields(d: Any) -> dict[str, Any]:
-    # vision's Decision -> the wire's DecisionFields (plain floats, no numpy scalars).
+    """vision's Decision -> the wire's DecisionFields (plain floats, no numpy scalars), its
+    `scores` and `ranking` cut to the best MAX_WIRE_PLACES places."""
     raw = d.model_dump()
-    return {k: raw[k] for k in DecisionFields.model_fields}
-
-
-# --- transport: `offload serve --bind` ---------------------------------------------------
-def bind_socket(sock: zmq.Socket, url: str) -> str:
-    """Bind `sock` at `url` (checked first, `check_endpoint`); returns the endpoint bound
-    (the port chosen for ``*``). Raises UrlError, or OffloadError naming the endpoint and
-    why it could not be bound (a port in use, an address not this host's)."""
-    check_endpoint(url, bind=True)
-    try:
-        sock.bind(url)
-    except zmq.ZMQError as err:
-        raise OffloadError(f"cannot bind {url}: {zmq_reason(err)}") from err
-    return str(sock.getsockopt_string(zmq.LAST_ENDPOINT))
-
-
-def connect_socket(sock: zmq.Socket, url: str) -> None:
-    """Connect `sock` to `url` (checked first); UrlError naming it where ZeroMQ refuses."""
-    check_endpoint(url, bind=False)
-    try:
-        sock.connect(url)
-    except zmq.ZMQError as err:
-        raise UrlError(f"cannot connect to {url}: {zmq_reason(err)}") from err
-
-
-def zmq_reason(err: zmq.ZMQError) -> str:
-    """Why ZeroMQ refused, without the address pyzmq adds to its message."""
-    return str(err) if err.errno is None else str(zmq.strerror(err.errno))
-
-
-def max_message_bytes(max_image_bytes: int) -> int:
-    """The largest message a worker's socket takes: frames a little over the image limit
-    get a too_large reply; a peer sending something absurd is cut off by ZeroMQ before
-    the whole message is held in memory."""
-    return 4 * max_image_bytes + MAX_HEADER_BYTES
-
-
-def server_socket(
-    ctx: zmq.Context, kind: int, keys_dir: Path | None, insecure: bool, domain: str = "robots"
-) -> zmq.Socket:
-    """A socket that is a CURVE server for `keys_dir`, or plain only when `insecure`.
-    The keys are read before the socket is made: a socket left open by a bad key file
-    would block the context's term() for ever (a worker that never exits)."""
-    if keys_dir is None and not insecure:
-        raise ConfigError(
-            "no --keys DIR given: pass --keys (see `offload keys init`) or "
-            "--insecure to serve unauthenticated robots"
-        )
-    pair = keys.load_keypair(keys_dir / "worker") if keys_dir is not None else None
-    sock = ctx.socket(kind)
-    sock.linger = 0
-    if pair is not None:
-        keys.make_server(sock, pair, domain)
-    return sock
-
-
-def start_auth(ctx: zmq.Context, keys_dir: Path | None) -> Any:
-    """The ZAP handler for a CURVE server, or None when insecure."""
-    if keys_dir is None:
-        return None
-    return keys.start_authenticator(
-        ctx, {"robots": keys_dir / keys.ROBOTS_DIR, "workers": keys_dir / keys.WORKERS_DIR}
-    )
-
-
-@contextlib.contextmanager
-def router(
-    bind: str, keys_dir: Path | None, insecure: bool, max_message_bytes: int
-) -> Iterator[zmq.Socket]:
-    """A ROUTER bound at `bind`, a CURVE server for `keys_dir` (plain only when
-    `insecure`), closed with its context on exit. Raises, before anything is served,
-    UrlError or OffloadError naming the endpoint, ConfigError naming a key file."""
-    check_endpoint(bind, bind=True)
-    ctx = zmq.Context()
-    auth, sock = None, None
-    try:
-        auth = start_auth(ctx, keys_dir)
-        sock = server_socket(ctx, zmq.ROUTER, keys_dir, insecure)
-        sock.maxmsgsize = max_message_bytes
-        bind_socket(sock, bind)
-        yield sock
-    finally:
-        if sock is not None:
-            sock.close(linger=0)
-        if auth is not None:
-            auth.stop()
-        ctx.term()
-
-
-def serve_bind(
-    worker: Worker,
-    bind: str,
-    keys_dir: Path | None = None,
-    insecure: bool = False,
-    stop: threading.Event | None = None,
-    ready: Any = None,
-) -> None:
-    """Serve `worker` on a ROUTER bound at `bind` until `stop` is set.
-
-    `ready`, if given, is called with the bound endpoint (useful with port ``*``).
-    """
-    with router(bind, keys_dir, insecure, max_message_bytes(worker.max_image_bytes)) as sock:
-        serve_on(worker, sock, keys_dir is not None, stop, ready)
-
-
-def serve_on(
-    worker: Worker,
-    sock: zmq.Socket,
-    secure: bool,
-    stop: threading.Event | None = None,
-    ready: Any = None,
-) -> None:
-    """Serve `worker` on the bound ROUTER `sock` (`router`) until `stop` is set; `ready`,
-    if given, is called with the bound endpoint."""
-    endpoint = sock.getsockopt_string(zmq.LAST_ENDPOINT)
-    try:
-        log.info(
-            "serving",
-            endpoint=endpoint,
-            worker=worker.name,
-            secure=secure,
-            places=len(worker.db.places()),
-        )
-        if ready is not None:
-            ready(endpoint)
-        while stop is None or not stop.is_set():
-            if not sock.poll(200):  # wake up to notice `stop`
-                continue
-            ident, *parts = sock.recv_multipart(copy=True)
-            sock.send_multipart([ident, worker.handle(parts)])
-    finally:
-        log.info("stopped", worker=worker.name)
+    out = {k: raw[k] for k in DecisionFields.model_fields}
+    if len(out["scores"]) > MAX_WIRE_PLACES or len(out["ranking"]) > MAX_WIRE_PLACES:
+        best = out["ranking"][:MAX_WIRE_PLACES]
+        out["ranking"] = best
+        out["scores"] = {p: out["scores"][p] for p in best if p in out["scores"]}
+    return out

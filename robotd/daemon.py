@@ -26,6 +26,7 @@ from robotd.errors import (
     JobError,
     RobotdError,
     SafetyStopError,
+    WorkerBusyError,
     WorkerUnavailableError,
     field_errors,
 )
@@ -226,7 +227,7 @@ class Daemon:
             if self.abort.event.is_set():
                 # A stop or shutdown interrupted a motion call (the base raises then).
                 return "cancelled", None, self.abort.reason
-            if isinstance(err, WorkerUnavailableError):
+            if isinstance(err, WorkerUnavailableError):  # or WorkerBusyError: a retry too
                 retry = job.attempts < self.s.jobs.max_attempts and not self._shutdown.is_set()
                 return ("retry" if retry else "failed"), None, self._unavailable(err)
             if isinstance(err, SafetyStopError):
@@ -237,6 +238,10 @@ class Daemon:
             return "failed", None, f"internal error: {type(err).__name__}: {err}"
 
     def _unavailable(self, err: WorkerUnavailableError) -> str:
+        if isinstance(err, WorkerBusyError):
+            # It answered: its database was locked. The sweep is kept (spooled here, held
+            # there), so the job is retried like one whose worker is away; no key hint.
+            return f"offload worker busy: {err.reason}"
         if self.s.worker.insecure:
             return f"offload worker unavailable: {err}"
         # A CURVE key that does not match looks just like a worker that is down: the

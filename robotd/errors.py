@@ -69,6 +69,11 @@ class WorkerUnavailableError(OffloadError, TimeoutError):
         self.reason = reason
 
 
+class WorkerBusyError(WorkerUnavailableError):
+    """The worker answered `busy` (its database locked) to `retries` tries in a row. It still
+    holds the sweep, which stays spooled and open in the client: call again later."""
+
+
 class JobError(RobotdError, RuntimeError):
     """A job could not be queued, run or cancelled."""
 

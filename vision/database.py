@@ -41,6 +41,7 @@ from vision.visits import (
     MeasuredHeadings,
     PreparedVisit,
     SetRecord,
+    held,
     measure_headings,
     prepare_visit,
     visit_records,
@@ -396,7 +397,8 @@ class KeypointDB:
                     from vision.camera import estimate_hfov
 
                     headings = [r[1] for r in rows]
-                    records = visit_records(place, visit, headings, images, feats, masks)
+                    loaders = [held(img) for img in images]
+                    records = visit_records(place, visit, headings, loaders, feats, masks)
                     self._store_measured(visit_id, measure_headings(records, config.votes.hfov_deg))
                     self._store_camera(visit_id, estimate_hfov(records, config.votes.hfov_deg))
                 for r, f, m in zip(rows, feats, masks, strict=True):

@@ -74,8 +74,7 @@ def prepare_visit(
     frame that does not decode; `names` are the frames' file names for the message."""
     if not frames:
         raise DatasetError(f"visit {place}/{visit}: no frames")
-    headings = [float(h) for h, _ in frames]
-    if len(set(headings)) != len(headings):
+    if len({float(h) for h, _ in frames}) != len(frames):
         raise DatasetError(f"visit {place}/{visit}: a heading appears twice")
     # decoded once: extraction, and the bare-wall turns of measure_headings
     images = [
@@ -83,6 +82,21 @@ def prepare_visit(
         for i, (h, data) in enumerate(frames)
     ]
     feats = [extract(img, config.extract) for img in images]
+    return prepare_extracted(place, visit, frames, feats, [held(img) for img in images], config)
+
+
+def prepare_extracted(
+    place: str,
+    visit: str,
+    frames: Sequence[tuple[float, bytes]],
+    feats: Sequence[Features],
+    images: Sequence[Callable[[], np.ndarray | None]],
+    config: VisionConfig,
+) -> PreparedVisit:
+    """A sweep whose frames are extracted already (a worker extracts a learn's frames as
+    they arrive), pruned, with its headings and the camera measured; `images` load each
+    frame, called only where a turn needs the whole image (a bare wall)."""
+    headings = [float(h) for h, _ in frames]
     keep = keep_masks(
         [f.descriptors for f in feats], headings, config.match.threshold, config.score.step_deg
     )
@@ -94,12 +108,17 @@ def prepare_visit(
         measured = measure_headings(records, config.votes.hfov_deg)
         camera = estimate_hfov(records, config.votes.hfov_deg)
     return PreparedVisit(
-        place, visit, headings, [d for _, d in frames], feats, keep, measured, camera
+        place, visit, headings, [d for _, d in frames], list(feats), keep, measured, camera
     )
 
 
-def _held(image: np.ndarray) -> np.ndarray:
+def _same(image: np.ndarray) -> np.ndarray:
     return image
+
+
+def held(image: np.ndarray) -> Callable[[], np.ndarray]:
+    """A loader of a frame decoded already (a SetRecord's `image`)."""
+    return partial(_same, image)
 
 
 def measure_headings(records: Sequence[SetRecord], hfov_deg: float) -> MeasuredHeadings:
@@ -113,11 +132,12 @@ def visit_records(
     place: str,
     visit: str,
     headings: Sequence[float],
-    images: Sequence[np.ndarray],
+    images: Sequence[Callable[[], np.ndarray | None]],
     feats: Sequence[Features],
     keep: Sequence[np.ndarray],
 ) -> list[SetRecord]:
-    """A visit being written as the sets it will be, in heading order, its frames held."""
+    """A visit being written as the sets it will be, in heading order; `images` load its
+    frames."""
     return [
         SetRecord(
             place,
@@ -128,7 +148,7 @@ def visit_records(
             keep[i],
             feats[i].width,
             feats[i].height,
-            partial(_held, images[i]),
+            images[i],
         )
         for i in np.argsort(headings)
     ]

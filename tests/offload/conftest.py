@@ -21,7 +21,8 @@ import zmq
 
 from hal.world.equirect import render_view
 from offload.codec import encode_image
-from offload.worker import Worker, serve_bind
+from offload.transport import serve_bind
+from offload.worker import Worker
 
 ROOT = Path(__file__).resolve().parents[2]
 PANOS = ROOT / "hal" / "world" / "demo" / "panos"
@@ -86,19 +87,18 @@ def oracle(taught_db: Path, query_frames: list[tuple[float, bytes]]) -> list[dic
     return out
 
 
+HEADING_TOLERANCE_DEG = 1e-6
+
+
 def same_decision(a: dict, b: dict) -> bool:
-    """Decisions agree on everything but timings."""
-    keys = (
-        "frame_count",
-        "scores",
-        "ranking",
-        "best_place",
-        "ratio",
-        "status",
-        "safe",
-        "heading_deg",
+    """Decisions agree on everything but timings, their headings within
+    HEADING_TOLERANCE_DEG (two workers' refined headings differ by float noise, ~1e-8 deg)."""
+    keys = ("frame_count", "scores", "ranking", "best_place", "ratio", "status", "safe")
+    ha, hb = a["heading_deg"], b["heading_deg"]
+    close = (ha is None) == (hb is None) and (
+        ha is None or abs((ha - hb + 180.0) % 360.0 - 180.0) <= HEADING_TOLERANCE_DEG
     )
-    return {k: a[k] for k in keys} == {k: b[k] for k in keys}
+    return close and {k: a[k] for k in keys} == {k: b[k] for k in keys}
 
 
 @contextlib.contextmanager

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 
+import cv2
 import msgpack
 import numpy as np
 import pytest
@@ -17,7 +18,9 @@ from offload.codec import (
     decode_image,
     encode,
     encode_image,
+    image_size,
     pack,
+    peek_ids,
 )
 from offload.protocol import (
     PROTOCOL_VERSION,
@@ -213,3 +216,66 @@ def test_size_mismatch_is_bad_image() -> None:
     with pytest.raises(WireError) as info:
         decode_image(data, "jpeg", 16, 8)
     assert "bad_image" == info.value.code
+
+
+def _bad_image_message(data: bytes, encoding: str, width: int, height: int) -> str:
+    with pytest.raises(WireError) as info:
+        decode_image(data, encoding, width, height)
+    assert "bad_image" == info.value.code
+    return str(info.value)
+
+
+def test_a_png_sent_as_jpeg_is_bad_image() -> None:
+    """A PNG declared jpeg is refused by its magic bytes, not decoded by whatever sniffs it."""
+    png = encode_image(np.zeros((8, 8, 3), np.uint8), "png")
+    assert "not a JPEG: its bytes do not start with FF D8 FF" == _bad_image_message(
+        png, "jpeg", 8, 8
+    )
+
+
+def test_a_jpeg_sent_as_png_is_bad_image() -> None:
+    """A JPEG declared png is refused by the PNG signature."""
+    jpeg = encode_image(np.zeros((8, 8, 3), np.uint8), "jpeg")
+    assert "not a PNG: its bytes do not start with the signature" == _bad_image_message(
+        jpeg, "png", 8, 8
+    )
+
+
+def test_a_jpeg_claiming_a_huge_size_is_refused_by_its_sof() -> None:
+    """A small JPEG whose start of frame says 16000x16000 is refused before decoding."""
+    jpeg = bytearray(encode_image(np.zeros((8, 8, 3), np.uint8), "jpeg"))
+    sof = jpeg.index(b"\xff\xc0")
+    jpeg[sof + 5 : sof + 9] = (16000).to_bytes(2, "big") * 2  # height, width
+    assert "jpeg header says 16000x16000, frame says 8x8" == _bad_image_message(
+        bytes(jpeg), "jpeg", 8, 8
+    )
+
+
+def test_a_progressive_jpeg_decodes() -> None:
+    """A progressive JPEG's frame header (SOF2) is read like a baseline one's."""
+    img = np.random.default_rng(1).integers(0, 255, (24, 40, 3), dtype=np.uint8)
+    data = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_PROGRESSIVE, 1])[1].tobytes()
+    assert (24, 40, 3) == decode_image(data, "jpeg", 40, 24).shape
+
+
+@pytest.mark.parametrize(
+    "header, expected",
+    [
+        ({"sweep_id": "s9", "seq": 3}, ("s9", 3)),
+        ({"sweep_id": "s9", "seq": True}, ("s9", None)),
+        ({"sweep_id": "not a sweep id!", "seq": -1}, (None, None)),
+        ({"sweep_id": 7, "seq": 2.0}, (None, None)),
+    ],
+)
+def test_peek_ids_reads_only_well_typed_ids(header: dict, expected: tuple) -> None:
+    """The sweep id and seq peeked for an error reply are a valid id and a real int."""
+    assert expected == peek_ids([msgpack.packb({"v": 2, "kind": "frame", **header})])
+
+
+@given(st.binary(max_size=256))
+@settings(max_examples=200, deadline=None)
+def test_image_headers_of_garbage_only_raise_bad_image(data: bytes) -> None:
+    """Reading a JPEG or PNG header out of any bytes gives a size or bad_image, nothing else."""
+    for encoding, magic in (("jpeg", b"\xff\xd8\xff"), ("png", b"\x89PNG\r\n\x1a\n")):
+        with contextlib.suppress(WireError):
+            image_size(magic + data, encoding)

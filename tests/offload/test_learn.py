@@ -75,15 +75,16 @@ def test_replayed_learn_sweep_is_stored_once(tmp_path: Path, learn_frames: dict)
 
 
 def test_other_sweep_for_taught_visit_is_refused(tmp_path: Path, learn_frames: dict) -> None:
-    """A different sweep claiming an existing place/visit gets db_error, not an overwrite."""
+    """A different sweep claiming an existing place/visit gets db_error at its first
+    frame, not an overwrite."""
     from tests.offload.conftest import thread_worker
 
     db = tmp_path / "db.sqlite"
     with thread_worker(db) as ep, dealer(ep) as s:
         _final(s, _learn_parts("teach-1", learn_frames["office"][:6]), timeout_s=30)
         parts = _learn_parts("teach-2", learn_frames["kitchen"][:6], place="lab")
-        msg = _final(s, parts, timeout_s=30)
-    assert ("error", "db_error", (1, 6)) == (msg.kind, msg.code, _stats(db))  # type: ignore[union-attr]
+        msg = _final(s, parts[:1], timeout_s=30)
+    assert ("error", "db_error", 0, (1, 6)) == (msg.kind, msg.code, msg.seq, _stats(db))  # type: ignore[union-attr]
 
 
 def test_learn_survives_worker_restart(tmp_path: Path, learn_frames: dict) -> None:

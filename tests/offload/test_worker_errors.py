@@ -129,3 +129,50 @@ def test_sweep_over_frame_limit_is_too_large(worker: str, query_frames: list) ->
             request(s, _frame(seq, query_frames[seq][1], sweep_id="long"))
         msg, _ = decode(request(s, _frame(3, query_frames[3][1], sweep_id="long")) or [])
     assert "too_large" == msg.code  # type: ignore[union-attr]
+
+
+REFUSED_UNREAD = {
+    "too_large": lambda j: _frame(4, b"\xff" * 300_000, sweep_id="named"),
+    "bad_version": lambda j: _with({"v": 99, "sweep_id": "named", "seq": 4}, jpeg=j),
+    "bad_message": lambda j: _with({"colour": "red", "sweep_id": "named", "seq": 4}, jpeg=j),
+}
+
+
+@pytest.mark.parametrize("case", list(REFUSED_UNREAD))
+def test_error_refused_unread_names_its_sweep_and_seq(
+    worker: str, query_frames: list, case: str
+) -> None:
+    """A frame refused before its header is validated is answered with its sweep id and
+    seq, so the client can match the error to the frame it sent."""
+    with dealer(worker) as s:
+        msg, _ = decode(request(s, REFUSED_UNREAD[case](query_frames[0][1])) or [])
+    assert (case, "named", 4) == (msg.code, msg.sweep_id, msg.seq)  # type: ignore[union-attr]
+
+
+def test_a_bool_seq_is_not_named_as_a_seq(worker: str, query_frames: list) -> None:
+    """A msgpack true as seq is bad_message, its reply naming the sweep but no seq."""
+    with dealer(worker) as s:
+        reply = request(s, _with({"seq": True, "sweep_id": "boolseq"}, jpeg=query_frames[0][1]))
+    msg, _ = decode(reply or [])
+    assert ("bad_message", "boolseq", None) == (msg.code, msg.sweep_id, msg.seq)  # type: ignore[union-attr]
+
+
+def test_a_new_frame_of_a_finished_sweep_is_a_conflict(worker: str, query_frames: list) -> None:
+    """After its final, a sweep's next seq is sweep_conflict (use a new id), not out_of_order."""
+    with dealer(worker) as s:
+        request(s, _frame(0, query_frames[0][1], sweep_id="done"))
+        request(s, [pack(End(sweep_id="done", frame_count=1))])
+        msg, _ = decode(request(s, _frame(1, query_frames[1][1], sweep_id="done")) or [])
+    assert ("sweep_conflict", "sweep done is finished; use a new sweep_id") == (
+        msg.code,  # type: ignore[union-attr]
+        msg.message,  # type: ignore[union-attr]
+    )
+
+
+def test_a_repeated_end_with_another_count_is_a_conflict(worker: str, query_frames: list) -> None:
+    """An end of a finished sweep saying another frame count is refused, not the old final."""
+    with dealer(worker) as s:
+        request(s, _frame(0, query_frames[0][1], sweep_id="ended"))
+        request(s, [pack(End(sweep_id="ended", frame_count=1))])
+        msg, _ = decode(request(s, [pack(End(sweep_id="ended", frame_count=3))]) or [])
+    assert ("error", "sweep_conflict") == (msg.kind, msg.code)  # type: ignore[union-attr]

@@ -1,0 +1,154 @@
+"""The worker's sockets: binding and connecting with errors that name the endpoint, the
+CURVE server socket and its ZAP handler, and `offload serve --bind`'s loop that puts an
+offload.worker.Worker behind a ROUTER (offload.pool puts one behind a pool broker)."""
+
+from __future__ import annotations
+
+import contextlib
+import threading
+from collections.abc import Iterator
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import structlog
+import zmq
+
+from offload import keys
+from offload.codec import MAX_HEADER_BYTES
+from offload.endpoints import check_endpoint
+from robotd.errors import ConfigError, OffloadError, UrlError
+
+if TYPE_CHECKING:
+    from offload.worker import Worker
+
+log = structlog.get_logger("offload.worker")
+
+
+def bind_socket(sock: zmq.Socket, url: str) -> str:
+    """Bind `sock` at `url` (checked first, `check_endpoint`); returns the endpoint bound
+    (the port chosen for ``*``). Raises UrlError, or OffloadError naming the endpoint and
+    why it could not be bound (a port in use, an address not this host's)."""
+    check_endpoint(url, bind=True)
+    try:
+        sock.bind(url)
+    except zmq.ZMQError as err:
+        raise OffloadError(f"cannot bind {url}: {zmq_reason(err)}") from err
+    return str(sock.getsockopt_string(zmq.LAST_ENDPOINT))
+
+
+def connect_socket(sock: zmq.Socket, url: str) -> None:
+    """Connect `sock` to `url` (checked first); UrlError naming it where ZeroMQ refuses."""
+    check_endpoint(url, bind=False)
+    try:
+        sock.connect(url)
+    except zmq.ZMQError as err:
+        raise UrlError(f"cannot connect to {url}: {zmq_reason(err)}") from err
+
+
+def zmq_reason(err: zmq.ZMQError) -> str:
+    """Why ZeroMQ refused, without the address pyzmq adds to its message."""
+    return str(err) if err.errno is None else str(zmq.strerror(err.errno))
+
+
+def max_message_bytes(max_image_bytes: int) -> int:
+    """The largest message a worker's socket takes: frames a little over the image limit
+    get a too_large reply; a peer sending something absurd is cut off by ZeroMQ before
+    the whole message is held in memory."""
+    return 4 * max_image_bytes + MAX_HEADER_BYTES
+
+
+def server_socket(
+    ctx: zmq.Context, kind: int, keys_dir: Path | None, insecure: bool, domain: str = "robots"
+) -> zmq.Socket:
+    """A socket that is a CURVE server for `keys_dir`, or plain only when `insecure`.
+    The keys are read before the socket is made: a socket left open by a bad key file
+    would block the context's term() for ever (a worker that never exits)."""
+    if keys_dir is None and not insecure:
+        raise ConfigError(
+            "no --keys DIR given: pass --keys (see `offload keys init`) or "
+            "--insecure to serve unauthenticated robots"
+        )
+    pair = keys.load_keypair(keys_dir / "worker") if keys_dir is not None else None
+    sock = ctx.socket(kind)
+    sock.linger = 0
+    if pair is not None:
+        keys.make_server(sock, pair, domain)
+    return sock
+
+
+def start_auth(ctx: zmq.Context, keys_dir: Path | None) -> Any:
+    """The ZAP handler for a CURVE server, or None when insecure."""
+    if keys_dir is None:
+        return None
+    return keys.start_authenticator(
+        ctx, {"robots": keys_dir / keys.ROBOTS_DIR, "workers": keys_dir / keys.WORKERS_DIR}
+    )
+
+
+@contextlib.contextmanager
+def router(
+    bind: str, keys_dir: Path | None, insecure: bool, max_message_bytes: int
+) -> Iterator[zmq.Socket]:
+    """A ROUTER bound at `bind`, a CURVE server for `keys_dir` (plain only when
+    `insecure`), closed with its context on exit. Raises, before anything is served,
+    UrlError or OffloadError naming the endpoint, ConfigError naming a key file."""
+    check_endpoint(bind, bind=True)
+    ctx = zmq.Context()
+    auth, sock = None, None
+    try:
+        auth = start_auth(ctx, keys_dir)
+        sock = server_socket(ctx, zmq.ROUTER, keys_dir, insecure)
+        sock.maxmsgsize = max_message_bytes
+        bind_socket(sock, bind)
+        yield sock
+    finally:
+        if sock is not None:
+            sock.close(linger=0)
+        if auth is not None:
+            auth.stop()
+        ctx.term()
+
+
+def serve_bind(
+    worker: Worker,
+    bind: str,
+    keys_dir: Path | None = None,
+    insecure: bool = False,
+    stop: threading.Event | None = None,
+    ready: Any = None,
+) -> None:
+    """Serve `worker` on a ROUTER bound at `bind` until `stop` is set.
+
+    `ready`, if given, is called with the bound endpoint (useful with port ``*``).
+    """
+    with router(bind, keys_dir, insecure, max_message_bytes(worker.max_image_bytes)) as sock:
+        serve_on(worker, sock, keys_dir is not None, stop, ready)
+
+
+def serve_on(
+    worker: Worker,
+    sock: zmq.Socket,
+    secure: bool,
+    stop: threading.Event | None = None,
+    ready: Any = None,
+) -> None:
+    """Serve `worker` on the bound ROUTER `sock` (`router`) until `stop` is set; `ready`,
+    if given, is called with the bound endpoint."""
+    endpoint = sock.getsockopt_string(zmq.LAST_ENDPOINT)
+    try:
+        log.info(
+            "serving",
+            endpoint=endpoint,
+            worker=worker.name,
+            secure=secure,
+            places=len(worker.db.places()),
+        )
+        if ready is not None:
+            ready(endpoint)
+        while stop is None or not stop.is_set():
+            if not sock.poll(200):  # wake up to notice `stop`
+                continue
+            ident, *parts = sock.recv_multipart(copy=True)
+            sock.send_multipart([ident, worker.handle(parts)])
+    finally:
+        log.info("stopped", worker=worker.name)

@@ -1,0 +1,197 @@
+"""Learn sweeps checked as their frames arrive: a visit already stored, a heading twice,
+refusals kept, a locked database, and frames extracted before the end."""
+
+from __future__ import annotations
+
+import sqlite3
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from offload.codec import decode, encode, pack
+from offload.protocol import End, Frame
+from offload.worker import Worker
+from tests.offload.conftest import H, W, render
+
+Frames = list[tuple[float, bytes]]
+
+
+def _frame(sweep: str, seq: int, heading: float, data: bytes, visit: str = "A") -> list[bytes]:
+    f = Frame(
+        sweep_id=sweep,
+        seq=seq,
+        mode="learn",
+        place="lab",
+        visit=visit,
+        heading_deg=heading,
+        width=W,
+        height=H,
+        nbytes=len(data),
+    )
+    return encode(f, data)
+
+
+def _ask(w: Worker, parts: list[bytes]) -> Any:
+    return decode([w.handle(parts)])[0]
+
+
+def _send(w: Worker, sweep: str, frames: Frames) -> list[Any]:
+    """Every frame of a learn of lab/A; the replies."""
+    return [_ask(w, _frame(sweep, seq, h, d)) for seq, (h, d) in enumerate(frames)]
+
+
+def _end(w: Worker, sweep: str, count: int) -> Any:
+    return _ask(w, [pack(End(sweep_id=sweep, frame_count=count))])
+
+
+@pytest.fixture(scope="module")
+def lab() -> Frames:
+    """Six views of the living room, 30 deg apart."""
+    return render("living_A", [30.0 * i for i in range(6)])
+
+
+@pytest.fixture(scope="module")
+def other() -> Frames:
+    """Six views of the bedroom at the same headings."""
+    return render("bedroom_A", [30.0 * i for i in range(6)])
+
+
+@pytest.fixture
+def worker(tmp_path: Path) -> Iterator[Worker]:
+    """A worker on a database of its own (empty at first)."""
+    w = Worker(tmp_path / "db.sqlite")
+    try:
+        yield w
+    finally:
+        w.close()
+
+
+@pytest.fixture
+def taught(worker: Worker, lab: Frames) -> Worker:
+    """The worker, lab/A learned through it from `lab`."""
+    _send(worker, "teach-1", lab)
+    assert "final" == _end(worker, "teach-1", len(lab)).kind
+    return worker
+
+
+def test_a_sweep_differing_from_the_stored_visit_after_frame_0_is_refused_there(
+    taught: Worker, lab: Frames, other: Frames
+) -> None:
+    """Another sweep of lab/A with the same frame 0 is refused at the first frame that
+    differs, not answered already_stored."""
+    replies = _send(taught, "teach-2", [lab[0], *other[1:]])
+    assert (["stored", "error"], "db_error", 1) == (
+        [r.kind for r in replies[:2]],
+        replies[1].code,
+        replies[1].seq,
+    )
+
+
+def test_part_of_the_stored_sweep_again_is_refused_at_its_end(taught: Worker, lab: Frames) -> None:
+    """A sweep of only the first frames of the stored visit is not the stored sweep: its
+    end is db_error 'already in ... remove it first'."""
+    _send(taught, "teach-2", lab[:3])
+    reply = _end(taught, "teach-2", 3)
+    assert ("db_error", True) == (reply.code, "is already in" in reply.message)
+
+
+def test_the_whole_stored_sweep_again_is_already_stored(taught: Worker, lab: Frames) -> None:
+    """The stored sweep replayed under another id (its reply lost) is already_stored."""
+    _send(taught, "teach-2", lab)
+    assert (True, 6) == (
+        _end(taught, "teach-2", 6).visit["already_stored"],
+        taught.db.stats().sets,
+    )
+
+
+def test_a_heading_twice_is_refused_at_its_frame(worker: Worker, lab: Frames) -> None:
+    """A learn sending heading 0 again at seq 2 is refused at seq 2, not at its end."""
+    replies = _send(worker, "twice", [lab[0], lab[1], lab[0]])
+    assert ("db_error", 2, "heading 0 appears twice (seq 0 and 2)") == (
+        replies[2].code,
+        replies[2].seq,
+        replies[2].message.split(": ", 1)[1],
+    )
+
+
+def test_a_refused_learn_is_answered_its_refusal_again(worker: Worker, lab: Frames) -> None:
+    """After a refusal at a frame, the sweep's end gets the same refusal, nothing computed."""
+    refused = _send(worker, "twice", [lab[0], lab[1], lab[0]])[2]
+    again = _end(worker, "twice", 3)
+    assert (refused.code, refused.message) == (again.code, again.message)
+
+
+def test_a_refused_end_is_not_computed_again(
+    worker: Worker, tmp_path: Path, lab: Frames, other: Frames
+) -> None:
+    """A learn whose end was refused (its visit stored by another process meanwhile) gets
+    the refusal again, even once the visit is removed: the sweep is not recomputed."""
+    from vision.config import preset
+    from vision.database import KeypointDB
+
+    _send(worker, "late", lab)
+    with KeypointDB(worker.db.path) as db:
+        db.add_visit("lab", "A", other, config=preset("default"))
+    first = _end(worker, "late", 6)
+    with KeypointDB(worker.db.path) as db:
+        db.remove(["lab/A"])
+    assert ("db_error", first.message) == (first.code, _end(worker, "late", 6).message)
+
+
+def test_a_locked_database_at_the_end_is_busy_and_the_sweep_kept(
+    tmp_path: Path, lab: Frames, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A write lock held elsewhere at a learn's end answers busy; the same end once it is
+    gone stores the visit whole."""
+    import vision.db_file
+
+    monkeypatch.setattr(vision.db_file, "BUSY_TIMEOUT_S", 0.2)
+    db = tmp_path / "db.sqlite"
+    w = Worker(db)
+    other = sqlite3.connect(db, isolation_level=None)
+    try:
+        _send(w, "teach", lab)
+        other.execute("BEGIN IMMEDIATE")
+        busy = _end(w, "teach", 6)
+        other.execute("ROLLBACK")
+        final = _end(w, "teach", 6)
+    finally:
+        other.close()
+        w.close()
+    assert ("busy", "final", 6) == (busy.code, final.kind, final.visit["sets"])
+
+
+def test_a_learn_end_extracts_nothing(
+    worker: Worker, lab: Frames, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A learn's frames are extracted as they arrive, so its end does not extract them."""
+    import vision.extract
+    import vision.visits
+
+    _send(worker, "teach", lab)
+
+    def refuse(*_: object) -> None:
+        raise AssertionError("extracted at the end")
+
+    monkeypatch.setattr(vision.extract, "extract", refuse)
+    monkeypatch.setattr(vision.visits, "extract", refuse)
+    assert ("final", 6) == (_end(worker, "teach", 6).kind, worker.db.stats().sets)
+
+
+def test_a_learn_stores_what_add_visit_stores(worker: Worker, tmp_path: Path, lab: Frames) -> None:
+    """Extracted frame by frame, a learn stores the visit vision's add_visit stores: the
+    same keypoints kept, measured headings and camera."""
+    from vision.database import KeypointDB
+
+    _send(worker, "teach", lab)
+    learned = _end(worker, "teach", 6).visit
+    with KeypointDB(tmp_path / "direct.sqlite") as db:
+        direct = db.add_visit("lab", "A", lab, config=worker.config).model_dump()
+        heads = [r.measured_heading_deg for r in db.sets(worker.config.votes.hfov_deg)]
+    keys = ("sets", "keypoints", "keypoints_pruned", "camera_hfov_deg", "camera_hfov_closed")
+    assert ({k: direct[k] for k in keys}, heads) == (
+        {k: learned[k] for k in keys},
+        [r.measured_heading_deg for r in worker.db.sets(worker.config.votes.hfov_deg)],
+    )

@@ -1,0 +1,207 @@
+"""The pool broker against messages a robot should not send: it keeps serving, pins only
+sweeps a worker would take, holds a bounded pin table, and counts a sweep as load only
+until the worker has ended it."""
+
+from __future__ import annotations
+
+import contextlib
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import msgpack
+import pytest
+import zmq
+
+from offload.codec import encode, pack
+from offload.pool import Broker, peek, serve_connect
+from offload.protocol import End, Frame, Hello
+from offload.worker import Worker
+from tests.offload.conftest import H, W, dealer, free_port, kill, spawn
+
+WORKER = b"w1"
+
+
+def _start(broker: Broker, stop: threading.Event) -> tuple[threading.Thread, list[str]]:
+    eps: list[str] = []
+    t = threading.Thread(
+        target=broker.run, args=(stop, lambda f, b: eps.extend([f, b])), daemon=True
+    )
+    t.start()
+    deadline = time.monotonic() + 5
+    while len(eps) < 2 and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert 2 == len(eps), "the broker did not bind"
+    return t, eps
+
+
+@contextlib.contextmanager
+def pool(db: Path, **kw: Any) -> Iterator[tuple[Broker, str]]:
+    """A broker in a thread with one real Worker (w1) joined; yields it and its frontend."""
+    stop = threading.Event()
+    broker = Broker("tcp://127.0.0.1:*", "tcp://127.0.0.1:*", insecure=True, **kw)
+    t, eps = _start(broker, stop)
+
+    def serve() -> None:
+        w = Worker(db, name=WORKER.decode())  # SQLite wants its own thread
+        try:
+            serve_connect(w, eps[1], insecure=True, stop=stop, heartbeat_s=0.2)
+        finally:
+            w.close()
+
+    wt = threading.Thread(target=serve, daemon=True)
+    wt.start()
+    try:
+        deadline = time.monotonic() + 20
+        while WORKER not in broker.members and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert WORKER in broker.members, "the worker did not join"
+        yield broker, eps[0]
+    finally:
+        stop.set()
+        wt.join(10)
+        t.join(10)
+
+
+def ask(sock: zmq.Socket, parts: list[bytes], timeout_s: float = 3.0) -> dict[str, Any] | None:
+    """Send parts; the reply header as a dict, or None if none came within timeout_s."""
+    sock.send_multipart(parts)
+    if not sock.poll(int(timeout_s * 1000)):
+        return None
+    return msgpack.unpackb(sock.recv_multipart()[0])
+
+
+def frame(sweep: str, seq: int, jpeg: bytes, heading_deg: float = 0.0) -> list[bytes]:
+    f = Frame(
+        sweep_id=sweep,
+        seq=seq,
+        mode="localise",
+        heading_deg=heading_deg,
+        width=W,
+        height=H,
+        nbytes=len(jpeg),
+    )
+    return encode(f, jpeg)
+
+
+def code(reply: dict[str, Any] | None) -> str | None:
+    return None if reply is None else reply.get("code", reply.get("kind"))
+
+
+BOOL_SEQ = msgpack.packb({"v": 2, "kind": "frame", "sweep_id": "s", "seq": True})
+
+
+def test_peek_takes_no_bool_for_a_seq() -> None:
+    """peek reads a msgpack true as no seq, not as the int 1."""
+    assert ("frame", "s", None) == peek(BOOL_SEQ)
+
+
+def test_pool_process_answers_a_bool_seq_and_keeps_serving(tmp_path: Path) -> None:
+    """A real `offload pool` with no worker answers a frame whose seq is true, then a hello."""
+    front = f"tcp://127.0.0.1:{free_port()}"
+    back = f"tcp://127.0.0.1:{free_port()}"
+    proc = spawn(
+        ["pool", "--frontend", front, "--backend", back, "--insecure"], tmp_path / "pool.log"
+    )
+    try:
+        with dealer(front) as s:
+            deadline = time.monotonic() + 20
+            first = None
+            while first is None and time.monotonic() < deadline:
+                first = ask(s, [pack(Hello())], timeout_s=0.5)
+            got = [code(first), code(ask(s, [BOOL_SEQ])), code(ask(s, [pack(Hello())]))]
+        alive = proc.poll() is None
+    finally:
+        kill(proc)
+    assert (["no_worker"] * 3, True) == (got, alive)
+
+
+def test_a_message_the_broker_fails_on_is_answered_and_it_keeps_serving(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """A client message the broker's own code fails on gets `internal`; the next is served."""
+    stop = threading.Event()
+    broker = Broker("tcp://127.0.0.1:*", "tcp://127.0.0.1:*", insecure=True)
+    calls: list[int] = []
+    real = broker._choose
+
+    def fail_once(*a: Any, **kw: Any) -> Any:
+        calls.append(1)
+        if len(calls) == 1:
+            raise RuntimeError("a bug in the broker")
+        return real(*a, **kw)
+
+    monkeypatch.setattr(broker, "_choose", fail_once)
+    t, eps = _start(broker, stop)
+    try:
+        with dealer(eps[0]) as s:
+            got = [code(ask(s, [pack(Hello())])), code(ask(s, [pack(Hello())]))]
+    finally:
+        stop.set()
+        t.join(5)
+    assert ["internal", "no_worker"] == got
+
+
+def test_an_unknown_kind_is_not_pinned(db_copy: Path) -> None:
+    """A message of a kind no worker takes is answered and leaves no pin, whatever its id."""
+    with pool(db_copy) as (broker, front), dealer(front) as s:
+        reply = ask(s, [msgpack.packb({"v": 2, "kind": "nonsense", "sweep_id": "abc"})])
+        pins = dict(broker.pins)
+    assert ("bad_message", {}) == (code(reply), pins)
+
+
+def test_an_id_no_worker_takes_is_not_pinned(db_copy: Path) -> None:
+    """An end whose sweep id breaks the id rule (too long) is answered and leaves no pin."""
+    bad = msgpack.packb({"v": 2, "kind": "end", "sweep_id": "x" * 5000, "frame_count": 1})
+    with pool(db_copy) as (broker, front), dealer(front) as s:
+        reply = ask(s, [bad])
+        pins = dict(broker.pins)
+    assert ("bad_message", {}) == (code(reply), pins)
+
+
+def test_the_pin_table_keeps_the_most_recent_sweeps(db_copy: Path) -> None:
+    """With max_pins 3, five sweeps leave the last three pinned."""
+    with pool(db_copy, max_pins=3) as (broker, front), dealer(front) as s:
+        codes = [code(ask(s, [pack(End(sweep_id=f"s{i}", frame_count=1))])) for i in range(5)]
+        pins = list(broker.pins)
+    assert (["unknown_sweep"] * 5, ["s2", "s3", "s4"]) == (codes, pins)
+
+
+def test_unknown_sweep_releases_the_load(db_copy: Path) -> None:
+    """A sweep the worker answers unknown_sweep for no longer counts as its load."""
+    with pool(db_copy) as (broker, front), dealer(front) as s:
+        reply = ask(s, [pack(End(sweep_id="gone", frame_count=3))])
+        load = set(broker.members[WORKER].sweeps)
+    assert ("unknown_sweep", set()) == (code(reply), load)
+
+
+def test_an_error_to_an_end_releases_the_load(
+    db_copy: Path, query_frames: list[tuple[float, bytes]]
+) -> None:
+    """A sweep whose end is refused (sweep_conflict) no longer counts as its worker's load."""
+    h, jpeg = query_frames[0]
+    with pool(db_copy) as (broker, front), dealer(front) as s:
+        first = ask(s, frame("q", 0, jpeg, h), timeout_s=4)
+        during = set(broker.members[WORKER].sweeps)
+        reply = ask(s, [pack(End(sweep_id="q", frame_count=0))])
+        after = set(broker.members[WORKER].sweeps)
+    assert ("decision", {"q"}, "sweep_conflict", set()) == (
+        code(first),
+        during,
+        code(reply),
+        after,
+    )
+
+
+def test_out_of_order_to_an_end_keeps_the_load(
+    db_copy: Path, query_frames: list[tuple[float, bytes]]
+) -> None:
+    """An end sent before all its frames (out_of_order: the robot goes on) stays load."""
+    h, jpeg = query_frames[0]
+    with pool(db_copy) as (broker, front), dealer(front) as s:
+        ask(s, frame("q", 0, jpeg, h), timeout_s=4)
+        reply = ask(s, [pack(End(sweep_id="q", frame_count=2))])
+        load = set(broker.members[WORKER].sweeps)
+    assert ("out_of_order", {"q"}) == (code(reply), load)
