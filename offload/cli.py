@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sqlite3
 import sys
 from pathlib import Path
@@ -42,13 +43,21 @@ def main(argv: list[str] | None = None) -> int:
     # every command that extracts (serve, db import, bench) extracts faster (vision.alloc)
     tune_for_frames()
     try:
-        return int(args.func(args) or 0)
+        rc = int(args.func(args) or 0)
+        sys.stdout.flush()  # a closed pipe raises here, where it is caught, not at exit
+        return rc
     except RobotdError as err:
         print(f"offload: error: {err}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("offload: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:
+        # `offload db stats --json | head`: the reader has what it wanted. Quiet, 141 (as a
+        # shell reports SIGPIPE), as robotctl; stdout pointed at devnull so the
+        # interpreter's flush at exit cannot raise again.
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 141
     except OSError as err:  # after RobotdError: some of its children are OSErrors too
         print(f"offload: error: {os_message(err)}", file=sys.stderr)
         return 1

@@ -60,7 +60,12 @@ def load_keypair(path: str | os.PathLike[str]) -> KeyPair:
         if c.is_file():
             try:
                 public, secret = zmq.auth.load_certificate(c)
-            except (ValueError, OSError) as err:
+            except OSError as err:  # a valid file this user may not read (a missed chown)
+                raise ConfigError(
+                    f"cannot read {c}: {err.strerror} (run as its owner, or chown it to the "
+                    "service's user)"
+                ) from err
+            except ValueError as err:
                 raise ConfigError(f"{c}: not a CURVE certificate ({err})") from err
             for what, key in (("public", public), ("secret", secret)):
                 if key is not None and not _is_z85_key(key):

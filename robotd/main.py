@@ -51,15 +51,39 @@ def make_link(s: Settings) -> Any:
         "retries": s.worker.retries,
     }
     if not s.worker.insecure:
-        for key in ("server_public_key", "client_key"):
-            if not getattr(s.worker, key).is_file():
-                raise ConfigError(
-                    f"worker.{key}: {getattr(s.worker, key)} does not exist (make keys with "
-                    "`offload keys init DIR`, or set worker.insecure = true)"
-                )
-        kwargs["server_public_key"] = s.worker.server_public_key
-        kwargs["client_keys"] = s.worker.client_key
+        server_key, client_keys = check_keys(s)
+        kwargs["server_public_key"] = server_key
+        kwargs["client_keys"] = client_keys
     return OffloadClient(list(s.worker.endpoints), **kwargs)
+
+
+def check_keys(s: Settings) -> tuple[bytes, Any]:
+    """Read worker.server_public_key and worker.client_key (unless worker.insecure) as
+    start-up does: the worker's public key and this robot's key pair. Raises ConfigError
+    naming the setting and the file (missing, unreadable, not a certificate, or a public
+    key where this robot's secret one belongs)."""
+    from offload import keys
+
+    for key in ("server_public_key", "client_key"):
+        if not getattr(s.worker, key).is_file():
+            raise ConfigError(
+                f"worker.{key}: {getattr(s.worker, key)} does not exist (make keys with "
+                "`offload keys init DIR`, or set worker.insecure = true)"
+            )
+    try:
+        server_key = keys.load_public(s.worker.server_public_key)
+    except ConfigError as err:
+        raise ConfigError(f"worker.server_public_key: {err}") from err
+    try:
+        pair = keys.load_keypair(s.worker.client_key)
+    except ConfigError as err:
+        raise ConfigError(f"worker.client_key: {err}") from err
+    if pair.secret is None:
+        raise ConfigError(
+            f"worker.client_key: {s.worker.client_key} holds no secret key: give this "
+            "robot's NAME.key_secret (NAME.key is the public half, for the worker)"
+        )
+    return server_key, pair
 
 
 def check_urls(s: Settings) -> None:
@@ -157,6 +181,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         s = load_settings(args.config)
         check_urls(s)
+        if args.print_config and not s.worker.insecure:
+            check_keys(s)  # the install's check step catches what start-up would refuse
     except ConfigError as err:
         print(f"robotd: {err}", file=sys.stderr)
         return 2

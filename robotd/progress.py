@@ -180,9 +180,9 @@ def _told_before(console: Console, place: str | None, stored: dict[str, Any]) ->
         console.print(
             f"[bold yellow]look-alike[/]: against the places taught before, this sweep was"
             f" told {other} with confidence after {t.get('frame')} frames: from here {place}"
-            f" looks like {other}. If they are one open space, `offload db area {place}"
-            f" {other} --area NAME`; otherwise teach {place} from more spots"
-            " (`offload db lookalikes` checks every visit)"
+            f" looks like {other}. If they are one open space, `offload db area --db DB"
+            f" {place} {other} --area NAME` on the worker's database DB; otherwise teach"
+            f" {place} from more spots (`offload db lookalikes --db DB` checks every visit)"
         )
     elif t.get("confident") == place:
         console.print(

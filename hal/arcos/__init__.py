@@ -2,7 +2,7 @@
 
 Nothing here does I/O or imports `serial`; the driver (hal.base.arcos) and the robot
 emulator (hal.arcos_emulator) wrap these functions around their byte streams.
-See /work/shared/ARCOS.md for the protocol facts and their sources.
+See docs/ARCOS.md for the protocol facts and their sources.
 """
 
 from hal.arcos.commands import Cmd, decode_command, encode_command

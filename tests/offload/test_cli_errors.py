@@ -89,3 +89,20 @@ def test_flags_out_of_range_are_refused_by_name(tmp_path: Path) -> None:
     assert not db.exists()
     with pytest.raises(ConfigError, match="log level 'bogus': expected one of debug, info"):
         configure_logging("bogus")
+
+
+def test_output_cut_short_by_its_reader_exits_141_quietly(tmp_path: Path) -> None:
+    """`offload db stats --json | head`: the reader went away, so exit 141 (a shell's code
+    for SIGPIPE), as robotctl does, with no "Broken pipe" error."""
+    import subprocess
+    import sys
+
+    from tests.vision.conftest import three_visits
+
+    db = three_visits(tmp_path / "p.sqlite")
+    cmd = [sys.executable, "-m", "offload.cli", "db", "stats", "--json", "--db", str(db)]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    assert proc.stdout is not None
+    proc.stdout.close()  # before it has written anything: it imports for a second first
+    _, err = proc.communicate(timeout=60)
+    assert (141, "") == (proc.returncode, err)

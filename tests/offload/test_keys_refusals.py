@@ -167,3 +167,33 @@ def test_serve_warns_that_no_robot_can_connect(tmp_path: Path) -> None:
         warning["domain"],
         warning["consequence"],
     )
+
+
+def test_a_key_its_reader_may_not_read_says_so(tmp_path: Path) -> None:
+    """A valid secret key the service's user cannot read (the install's missed chown) is
+    named as unreadable, not as "not a CURVE certificate"."""
+    import os
+    import subprocess
+    import sys
+    import tempfile
+
+    if os.geteuid() != 0:
+        pytest.skip("needs root, to make a key another user cannot read")
+    if shutil.which("setpriv") is None:
+        pytest.skip("no setpriv to run as user nobody")
+    root = Path(__file__).resolve().parents[2]
+    nobody = ["setpriv", "--reuid=65534", "--regid=65534", "--clear-groups", sys.executable]
+    probe = subprocess.run([*nobody, "-c", "import offload.keys"], cwd=root, check=False)
+    if probe.returncode != 0:
+        pytest.skip(f"user nobody cannot read the checkout at {root}")
+    with tempfile.TemporaryDirectory() as d:  # /tmp, not the private tmp_path
+        os.chmod(d, 0o755)
+        init_keys(Path(d) / "keys")
+        os.chmod(Path(d) / "keys", 0o755)
+        secret = Path(d) / "keys" / "worker.key_secret"  # 0600, root's
+        code = f"from offload.keys import load_keypair; load_keypair({str(secret)!r})"
+        out = subprocess.run(
+            [*nobody, "-c", code], cwd=root, capture_output=True, text=True, check=False
+        )
+    assert f"cannot read {secret}: Permission denied (run as its owner" in out.stderr
+    assert "not a CURVE certificate" not in out.stderr

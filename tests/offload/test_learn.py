@@ -212,7 +212,8 @@ def test_a_learn_says_what_its_sweep_was_told_before_it_was_stored(
     assert "before it was stored, this sweep was told kitchen after" in printed("kitchen", again)
     out = printed("pantry", twin)
     assert "look-alike: against the places taught before, this sweep was told kitchen" in out
-    assert "`offload db area pantry kitchen --area NAME`" in out
+    # runnable as printed, given the worker's database (--db is required)
+    assert "`offload db area --db DB pantry kitchen --area NAME` on the worker's database" in out
     with thread_worker(tmp_path / "new.sqlite") as ep, dealer(ep) as s:
         first = _final(s, _learn_parts("first", kitchen_b, place="kitchen")).visit
     assert "told_before" not in first and "lookalike" not in first
