@@ -260,37 +260,28 @@ def test_the_example_config_lists_every_key_with_its_default() -> None:
     )
 
 
+def _print_config(cfg: Path) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "robotd.main", "--config", str(cfg), "--print-config"],
+        capture_output=True,
+        text=True,
+        check=False,
+    )
+
+
 def test_print_config_checks_the_key_files_start_up_reads(tmp_path: Path) -> None:
     """The install's check step (`--print-config`) exits 2 naming the setting where a key
     file is missing, or where the robot's key is the public half, as start-up would."""
     from offload.keys import init_keys
 
     init_keys(tmp_path / "keys")
+    k = tmp_path / "keys"
     cases = [
-        (tmp_path / "nope.key", tmp_path / "keys" / "robot.key_secret", "worker.server_public_key"),
-        (tmp_path / "keys" / "worker.key", tmp_path / "keys" / "robot.key", "holds no secret key"),
+        (tmp_path / "nope.key", k / "robot.key_secret", 2, "worker.server_public_key"),
+        (k / "worker.key", k / "robot.key", 2, "worker.client_key: " + str(k / "robot.key")),
+        (k / "worker.key", k / "robot.key_secret", 0, ""),
     ]
-    for server, client, said in cases:
-        cfg = _toml(
-            tmp_path,
-            f'[worker]\nserver_public_key = "{server}"\nclient_key = "{client}"\n',
-        )
-        out = subprocess.run(
-            [sys.executable, "-m", "robotd.main", "--config", str(cfg), "--print-config"],
-            capture_output=True,
-            text=True,
-            check=False,
-        )
-        assert (2, True) == (out.returncode, said in out.stderr), out.stderr
-    good = _toml(
-        tmp_path,
-        f'[worker]\nserver_public_key = "{tmp_path / "keys" / "worker.key"}"\n'
-        f'client_key = "{tmp_path / "keys" / "robot.key_secret"}"\n',
-    )
-    out = subprocess.run(
-        [sys.executable, "-m", "robotd.main", "--config", str(good), "--print-config"],
-        capture_output=True,
-        text=True,
-        check=False,
-    )
-    assert 0 == out.returncode, out.stderr
+    for server, client, code, said in cases:
+        text = f'[worker]\nserver_public_key = "{server}"\nclient_key = "{client}"\n'
+        out = _print_config(_toml(tmp_path, text))
+        assert (code, True) == (out.returncode, said in out.stderr), out.stderr
