@@ -18,7 +18,9 @@ class ConfigError(RobotdError, ValueError):
 
 
 class DatasetError(RobotdError, ValueError):
-    """A dataset or world folder is malformed; the message names the offending file."""
+    """Input data is malformed: a dataset or world folder (the message names the offending
+    file), or a frame or heading the vision cannot take (an empty, 16-bit or fractional
+    image; a NaN heading)."""
 
 
 class DatabaseError(RobotdError, RuntimeError):

@@ -45,14 +45,38 @@ def _sift(cfg: ExtractConfig) -> cv2.SIFT:
 
 
 def to_gray(image: np.ndarray) -> np.ndarray:
-    """uint8 grayscale of a BGR, BGRA or gray image."""
+    """uint8 grayscale of a BGR, BGRA or gray ((h, w) or (h, w, 1)) image. DatasetError
+    (a ValueError) for an empty image, another shape, or values that are not whole numbers
+    0-255 (a 16-bit or 0-1 float frame would otherwise be wrapped or crushed to black
+    unseen)."""
+    image = np.asarray(image)
+    if image.ndim == 3 and image.shape[2] == 1:
+        image = image[:, :, 0]
+    if not (image.ndim == 2 or (image.ndim == 3 and image.shape[2] in (3, 4))):
+        raise DatasetError(f"expected a gray, BGR or BGRA image, got shape {image.shape}")
+    if image.size == 0:
+        raise DatasetError(f"empty image (shape {image.shape})")
+    if image.dtype != np.uint8:
+        image = _uint8(image)
     if image.ndim == 2:
-        return image if image.dtype == np.uint8 else image.astype(np.uint8)
-    if image.ndim == 3 and image.shape[2] == 3:
-        return cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
-    if image.ndim == 3 and image.shape[2] == 4:
-        return cv2.cvtColor(image, cv2.COLOR_BGRA2GRAY)
-    raise ValueError(f"expected a gray or BGR image, got shape {image.shape}")
+        return image
+    code = cv2.COLOR_BGR2GRAY if image.shape[2] == 3 else cv2.COLOR_BGRA2GRAY
+    return cv2.cvtColor(image, code)
+
+
+def _uint8(image: np.ndarray) -> np.ndarray:
+    """The image as uint8 where its values are whole numbers 0-255 (a lossless `astype`)."""
+    if image.dtype.kind not in "biuf":
+        raise DatasetError(f"expected a uint8 image, got dtype {image.dtype}")
+    if image.dtype.kind == "f" and not np.isfinite(image).all():
+        raise DatasetError("image holds NaN or infinite values")
+    lo, hi = float(image.min()), float(image.max())
+    if lo < 0 or hi > 255 or (image.dtype.kind == "f" and not (image == np.rint(image)).all()):
+        raise DatasetError(
+            f"expected 8-bit values 0-255, got {image.dtype} from {lo:g} to {hi:g} "
+            "(convert the frame to uint8 first)"
+        )
+    return image.astype(np.uint8)
 
 
 def decode(data: bytes, name: str = "image") -> np.ndarray:

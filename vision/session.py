@@ -8,6 +8,7 @@ incremental decision. The scoring model is the thesis's (vision.thesis_scorer) o
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -15,7 +16,7 @@ from itertools import groupby
 
 import numpy as np
 
-from robotd.errors import DatabaseError
+from robotd.errors import DatabaseError, DatasetError
 from vision.config import VisionConfig, preset
 from vision.database import KeypointDB
 from vision.decide import Decision, decide
@@ -124,7 +125,8 @@ def _measured_headings(records: Sequence[SetRecord], hfov_deg: float) -> list[fl
     for _, group in groupby(records, key=lambda r: (r.place, r.visit)):
         visit = list(group)
         stored = [r.measured_heading_deg for r in visit]
-        if all(h is not None for h in stored):
+        # a NaN stored (a damaged file) would put the set's keypoints nowhere: measure again
+        if all(h is not None and math.isfinite(h) for h in stored):
             out.extend(stored)  # type: ignore[arg-type]
         else:
             out.extend(CACHE.get(visit, hfov_deg).tolist())
@@ -132,10 +134,17 @@ def _measured_headings(records: Sequence[SetRecord], hfov_deg: float) -> list[fl
 
 
 def _row_masks(records: Sequence[SetRecord], config: VisionConfig) -> list[np.ndarray]:
-    """Which keypoints of each set are matched: all, or the pruned ones."""
-    return [
-        r.keep.copy() if config.score.use_pruned else np.ones(len(r.keep), bool) for r in records
-    ]
+    """Which keypoints of each set are matched: all, or the pruned ones; never one whose
+    stored position or descriptor is NaN or infinite (a damaged file: its products would
+    spoil the best match of its whole visit, its position the votes)."""
+    masks = []
+    for r in records:
+        keep = r.keep.copy() if config.score.use_pruned else np.ones(len(r.keep), bool)
+        keep &= np.isfinite(r.keypoints[:, :2]).all(axis=1)
+        if r.descriptors.dtype.kind == "f":
+            keep &= np.isfinite(r.descriptors).all(axis=1)
+        masks.append(keep)
+    return masks
 
 
 def make_scorer(model: Model, config: VisionConfig):  # type: ignore[no-untyped-def]
@@ -194,7 +203,10 @@ class Sweep:
             self._turns = SweepTurns(self.config.votes.hfov_deg)
 
     def add_frame(self, image: np.ndarray, heading_deg: float) -> Decision:
-        """Extract, match and score one frame taken at odometry heading `heading_deg`."""
+        """Extract, match and score one frame taken at odometry heading `heading_deg`.
+        DatasetError (a ValueError) for an image that is not one (vision.extract.to_gray)
+        or a heading that is NaN or infinite."""
+        _check_heading(heading_deg)
         t0 = time.perf_counter()
         feats = extract(image, self.config.extract)
         extract_ms = (time.perf_counter() - t0) * 1e3
@@ -212,7 +224,9 @@ class Sweep:
         """Score features already extracted; `dots` = unit query descriptors x model.desc.T,
         or the thesis model's threshold `pairs` with model.desc, when the caller found them
         (the benchmark shares them across databases and folds). `image` (the frame, or what
-        loads it) lets a turn over a bare wall be measured from the whole frame."""
+        loads it) lets a turn over a bare wall be measured from the whole frame.
+        DatasetError (a ValueError) for a heading that is NaN or infinite."""
+        _check_heading(heading_deg)
         t0 = time.perf_counter()
         if self._turns is not None:
             heading_deg = self._turns.heading(feats, float(heading_deg), image)
@@ -263,3 +277,9 @@ class Sweep:
         heading = self.scorer.heading_estimate(refine=final or d.status == "confident", fresh=final)
         timings = {**self._timings, "decide": (time.perf_counter() - t0) * 1e3}
         return d.model_copy(update={"heading_deg": heading, "timings_ms": timings})
+
+
+def _check_heading(heading_deg: float) -> None:
+    """DatasetError unless the frame's heading is a finite number of degrees."""
+    if not math.isfinite(heading_deg):
+        raise DatasetError(f"frame heading {heading_deg!r} deg: expected a finite number")
