@@ -20,6 +20,7 @@ from pydantic import ValidationError
 
 from hal.base import Base
 from hal.camera import Camera
+from offload.spool import Spool
 from robotd.control import EventBus
 from robotd.errors import (
     HalError,
@@ -80,19 +81,21 @@ class Daemon:
         and recover jobs a crash left running. Returns the recovered jobs."""
         info = self._connect_base()
         self.camera.open(timeout_s=self.s.camera.open_timeout_s)
-        recovered = self.store.recover(self.s.jobs.on_interrupted)
+        recovered = self.store.recover(self.s.jobs.on_interrupted, self.s.jobs.max_attempts)
         for j in recovered:
             if j.state == "failed" and "sweep_id" in j.params:
                 # failed by on_interrupted = "fail": nothing will resume it, so its
                 # spooled frames go, as those of any sweep that ends without success
                 with contextlib.suppress(Exception):
                     self.link.abandon(j.params["sweep_id"])
+        orphans = self._drop_orphan_spools()
         log.info(
             "robotd_started",
             base=info.name,
             base_url=self.s.base.url,
             camera_url=self.s.camera.url,
             recovered=[j.id for j in recovered],
+            orphan_spools_removed=orphans,
         )
         for j in recovered:
             self.bus.publish(
@@ -102,6 +105,31 @@ class Daemon:
                 frames_sent=j.progress.get("frames_sent", 0),
             )
         return recovered
+
+    def _drop_orphan_spools(self) -> list[str]:
+        """Remove the spooled sweeps no queued or interrupted job will resume (a crash
+        between a job's end and its spool's removal leaves one); returns their ids.
+        Anything in the spool not named like a sweep is not robotd's and is left."""
+        try:
+            spool = Spool(self.s.spool_dir)
+            keep = self.store.unfinished_sweeps()
+            orphans = [d for d in spool.folders() if d not in keep]
+        except OSError as err:
+            log.warning("spool_unreadable", spool_dir=str(self.s.spool_dir), error=str(err))
+            return []
+        for sweep_id in orphans:
+            spool.drop(sweep_id)
+        return orphans
+
+    def _drop_spools(self, job_ids: list[int]) -> None:
+        """Remove the spooled frames of sweeps just cancelled while not running (nothing
+        will resume them). The loop's client does not hold them: only a running job's."""
+        spool = Spool(self.s.spool_dir)
+        for job_id in job_ids:
+            with contextlib.suppress(JobError):
+                sweep_id = self.store.get(job_id).params.get("sweep_id")
+                if sweep_id:
+                    spool.drop(sweep_id)
 
     def _connect_base(self) -> Any:
         info = self.base.connect(timeout_s=self.s.base.connect_timeout_s)
@@ -137,7 +165,7 @@ class Daemon:
         """Ask the loop to end; a running job is stopped and left to resume next start."""
         self._shutdown.set()
         self._wake.set()
-        self.abort.set(reason)
+        self.abort.set(reason, resumable=True)
         with contextlib.suppress(Exception):
             self.base.emergency_stop()
 
@@ -177,7 +205,10 @@ class Daemon:
                     self.base.stop()
                 self._current = None
             sweep_id = job.params.get("sweep_id")
-            if state == "retry" or (state == "cancelled" and self._shutdown.is_set()):
+            # Only a shutdown's abort leaves the job to resume: a stop or cancel before or
+            # during it ends the job, or the robot moves again at the next start.
+            stopping = self._shutdown.is_set() and self.abort.resumable
+            if state == "retry" or (state == "cancelled" and stopping):
                 # Shutting down (systemctl stop, reboot) or the network is gone: keep the
                 # job and its spooled frames, to resume next start or after a pause. Not
                 # job_finished: the job is not over, and robotctl goes on following it
@@ -293,6 +324,7 @@ class Daemon:
             self.abort.set("stopped by robotctl stop")
             job = self._current
         cancelled = self.store.cancel_all_waiting("cancelled by robotctl stop")
+        self._drop_spools(cancelled)
         log.warning("stop_requested", running_job=job.id if job else None, cancelled=cancelled)
         self.bus.publish("stopped", job_id=job.id if job else None, cancelled=cancelled)
         return {
@@ -416,6 +448,8 @@ class Daemon:
         current = self._current
         if current is not None and current.id == job_id:
             self.abort.set("cancelled by robotctl cancel")
+        if job.state == "cancelled":
+            self._drop_spools([job_id])  # an interrupted sweep's frames, spooled for nothing
         return {"job": job.to_dict()}
 
     def _cmd_logs(self, req: dict[str, Any]) -> dict[str, Any]:

@@ -11,6 +11,9 @@ on ``robotctl stop`` (the abort event) and at the end; the daemon also stops it 
 Durable progress (frames spooled, the sweep's start heading) is written to the job store
 after every frame, so a job cut short by a crash resumes from its last spooled frame: the
 client replays the spool to the worker and the turn continues from the robot's odometry.
+A rotate keeps its start heading the same way, so a resumed one turns only what is left,
+and the turn made once it is made, so a crash before its result is recorded turns nothing
+again.
 """
 
 from __future__ import annotations
@@ -26,6 +29,7 @@ import structlog
 
 from hal.base import Base
 from hal.camera import Camera
+from offload.spool import Spool
 from robotd.errors import HalError, JobError, SafetyStopError
 from robotd.jobs import Job, JobStore
 from robotd.order import sweep_order
@@ -90,6 +94,15 @@ def turned_deg(commanded_deg: float, heading_change_deg: float) -> float:
     return commanded_deg + wrap_deg(heading_change_deg - commanded_deg)
 
 
+def turned_so_far_deg(commanded_deg: float, heading_change_deg: float) -> float:
+    """How much of a turn of `commanded_deg` (within [-360, 360]) was made when the heading
+    changed by `heading_change_deg`: the whole turns added that bring it nearest the
+    commanded range (0 to the command), the lesser where two fit (a full turn not begun)."""
+    lo, hi = min(0.0, commanded_deg), max(0.0, commanded_deg)
+    cands = [wrap_deg(heading_change_deg) + 360.0 * k for k in range(-2, 3)]
+    return min(cands, key=lambda c: (max(lo - c, 0.0, c - hi), abs(c)))
+
+
 def as_dict(obj: Any) -> dict[str, Any]:
     """A decision (pydantic model, dataclass or dict) as a plain dict."""
     if obj is None:
@@ -107,17 +120,22 @@ def as_dict(obj: Any) -> dict[str, Any]:
 
 @dataclass
 class Abort:
-    """Set by the control thread (stop, cancel, shutdown); read by the executor."""
+    """Set by the control thread (stop, cancel, shutdown); read by the executor.
+    `resumable` is True only for a shutdown's abort (the job resumes at the next start):
+    a stop or cancel is kept over a shutdown that follows it, and wins over one before."""
 
     event: threading.Event = field(default_factory=threading.Event)
     reason: str = ""
+    resumable: bool = False
 
-    def set(self, reason: str) -> None:
-        self.reason = reason
+    def set(self, reason: str, resumable: bool = False) -> None:
+        if self.event.is_set() and (resumable or not self.resumable):
+            return  # the first reason stands, unless a stop comes after a shutdown
+        self.reason, self.resumable = reason, resumable
         self.event.set()
 
     def clear(self) -> None:
-        self.reason = ""
+        self.reason, self.resumable = "", False
         self.event.clear()
 
     def check(self) -> None:
@@ -185,14 +203,30 @@ class Executor:
     def _rotate(self, job: Job) -> dict[str, Any]:
         angle = float(job.params["angle_deg"])
         self._check(job)
-        before = self.base.status().pose.heading_deg
-        self._turn(angle)
+        progress = dict(job.progress)
+        if "turned_deg" in progress:
+            # the turn was made before a crash or shutdown: its result only was not recorded
+            log.info("rotate_already_made", turned_deg=progress["turned_deg"])
+            return {"angle_deg": angle, "turned_deg": progress["turned_deg"],
+                    "heading_deg": progress["heading_deg"]}  # fmt: skip
+        now = self.base.status().pose.heading_deg
+        if "start_heading_deg" in progress:
+            # resumed: only what is left of the turn, from the odometry (as a sweep does)
+            before = float(progress["start_heading_deg"])
+            done = turned_so_far_deg(angle, now - before)
+            log.info("rotate_resumed", turned_deg=round(done, 2), left_deg=round(angle - done, 2))
+        else:
+            before, done = now, 0.0
+            self.store.set_progress(job.id, {"start_heading_deg": before})
+        self._turn(angle - done)
         after = self.base.status().pose
-        return {
+        result = {
             "angle_deg": angle,
             "turned_deg": round(turned_deg(angle, after.heading_deg - before), 2),
             "heading_deg": round(after.heading_deg, 2),
         }
+        self.store.set_progress(job.id, {"start_heading_deg": before, **result})
+        return result
 
     def _sweep(self, job: Job) -> dict[str, Any]:
         p = job.params
@@ -218,6 +252,21 @@ class Executor:
         if resumed:
             # The spool, not the job row, is the truth: a frame is spooled (fsynced) before
             # it is sent, and the job row is updated just after.
+            spool = Spool(self.s.spool_dir)
+            if progress.get("ending") and not spool.has(sweep_id):
+                # The spool goes (its sweep.json first) only when the worker's final answer
+                # has come: robotd stopped after it and before the job's result was written.
+                raise JobError(
+                    f"sweep {sweep_id}: robotd stopped after the worker answered the sweep's "
+                    "end and before its result was recorded; the result is lost"
+                    + (
+                        f" (the worker stored {p.get('place')}/{p.get('visit')}: "
+                        "`offload db` shows it; do not learn it again)"
+                        if mode == "learn"
+                        else " (sweep again)"
+                    )
+                )
+            spool.check(sweep_id)  # a damaged file fails this job, named, before replay
             seqs = list(self.link.resume(sweep_id))
             if seqs != list(range(len(seqs))):
                 raise JobError(f"sweep {sweep_id}: spooled frames {seqs} are not 0..n-1")
@@ -271,6 +320,8 @@ class Executor:
         # watchdog this wait is expected.
         w = self.s.worker
         self.heartbeat(grace_s=w.decision_timeout_s * (w.retries + 1) + 10.0)
+        progress["ending"] = True  # from here the spool may go with the worker's final
+        self.store.set_progress(job.id, progress)
         final = self.link.end_sweep(sweep_id, timeout_s=w.decision_timeout_s)
         final_d = as_dict(final)
         decision = self._drain(job, decision, 0.0)

@@ -6,12 +6,15 @@ cancelled; a job found ``running`` when robotd starts was cut short by a crash o
 becomes ``interrupted``, then is resumed (claimed again) or failed, per ``jobs.on_interrupted``.
 Every job moves the robot, so at most one is running at a time (the dequeue is exclusive).
 History is kept with results, pruned to the newest ``history_keep`` finished jobs.
-Times are seconds from an injectable clock (``time.time`` by default).
+Times are seconds from an injectable clock (``time.time`` by default). The file carries
+its schema version (``PRAGMA user_version``): one from a newer robotd, or one that fails
+SQLite's ``quick_check``, is refused at open with a DatabaseError naming the file.
 """
 
 from __future__ import annotations
 
 import builtins
+import contextlib
 import json
 import sqlite3
 import threading
@@ -46,6 +49,12 @@ CREATE TABLE IF NOT EXISTS jobs (
 );
 CREATE INDEX IF NOT EXISTS jobs_state ON jobs(state, id);
 """
+SCHEMA_VERSION = 1  # PRAGMA user_version; 0 is a file made before it was set, the same schema
+_COLUMNS = {
+    "id", "kind", "params", "state", "created_s", "started_s", "finished_s", "attempts",
+    "interruptions", "cancel_requested", "progress", "result", "error",
+}  # fmt: skip
+_MOVE_ASIDE = "stop robotd and move it aside (robotd then starts an empty queue)"
 
 
 @dataclass(frozen=True)
@@ -106,14 +115,44 @@ class JobStore:
             if str(path) != ":memory:":
                 self.path.parent.mkdir(parents=True, exist_ok=True)
             self._db = sqlite3.connect(str(path), isolation_level=None, check_same_thread=False)
+        except (OSError, sqlite3.Error) as err:
+            raise DatabaseError(f"cannot open the job store {path}: {err}") from err
+        try:
             self._db.row_factory = sqlite3.Row
             self._db.execute("PRAGMA journal_mode=WAL")
             # FULL: an acknowledged state change survives a power cut, not just a crash.
             self._db.execute("PRAGMA synchronous=FULL")
             self._db.execute("PRAGMA busy_timeout=5000")
+            self._check_file()
             self._db.executescript(_SCHEMA)
-        except sqlite3.Error as err:
-            raise DatabaseError(f"cannot open the job store {path}: {err}") from err
+            self._db.execute(f"PRAGMA user_version = {SCHEMA_VERSION}")
+        except (sqlite3.Error, DatabaseError) as err:
+            self._db.close()
+            if isinstance(err, DatabaseError):
+                raise
+            raise DatabaseError(
+                f"cannot open the job store {path}: {err}; if it is damaged, {_MOVE_ASIDE}"
+            ) from err
+
+    def _check_file(self) -> None:
+        """Refuse a file robotd cannot use before anything is written to it: one SQLite
+        finds damaged, or one a newer robotd made (its rows may mean something else)."""
+        found = self._db.execute("PRAGMA quick_check").fetchone()[0]
+        if found != "ok":
+            raise DatabaseError(f"the job store {self.path} is damaged ({found}): {_MOVE_ASIDE}")
+        version = int(self._db.execute("PRAGMA user_version").fetchone()[0])
+        if version > SCHEMA_VERSION:
+            raise DatabaseError(
+                f"the job store {self.path} has schema version {version}, newer than this "
+                f"robotd's {SCHEMA_VERSION} (written by a newer robotd): run that one, or "
+                f"{_MOVE_ASIDE}"
+            )
+        cols = {r["name"] for r in self._db.execute("PRAGMA table_info(jobs)")}
+        if cols and not cols >= _COLUMNS:
+            raise DatabaseError(
+                f"the job store {self.path} has a jobs table without "
+                f"{', '.join(sorted(_COLUMNS - cols))}: not this robotd's; {_MOVE_ASIDE}"
+            )
 
     # --- helpers --------------------------------------------------------------------
     def _tx(self, fn: Callable[[sqlite3.Connection], Any]) -> Any:
@@ -122,10 +161,15 @@ class JobStore:
                 self._db.execute("BEGIN IMMEDIATE")
                 try:
                     out = fn(self._db)
+                    self._db.execute("COMMIT")
                 except BaseException:
-                    self._db.execute("ROLLBACK")
+                    # SQLite has already rolled back after some errors (a full disk): a
+                    # second ROLLBACK would fail and hide the error that matters. After a
+                    # failed COMMIT it has not, and the next BEGIN would fail for ever.
+                    if self._db.in_transaction:
+                        with contextlib.suppress(sqlite3.Error):
+                            self._db.execute("ROLLBACK")
                     raise
-                self._db.execute("COMMIT")
                 return out
             except sqlite3.Error as err:
                 raise DatabaseError(f"job store {self.path}: {err}") from err
@@ -177,10 +221,14 @@ class JobStore:
         return self._tx(fn)
 
     # `builtins.list`: in the class body after `def list`, a bare `list` names that method.
-    def recover(self, on_interrupted: str = "resume") -> builtins.list[Job]:
+    def recover(
+        self, on_interrupted: str = "resume", max_attempts: int | None = None
+    ) -> builtins.list[Job]:
         """At start-up: every job left `running` by a crash becomes `interrupted`; with
-        on_interrupted == "fail" it is then failed with the reason (the caller drops a failed
-        sweep's spool). Returns those jobs."""
+        on_interrupted == "fail", or once it has had `max_attempts` tries (a job that
+        brings robotd down each time would otherwise be resumed, and crash it, for ever),
+        it is then failed with the reason (the caller drops a failed sweep's spool).
+        Returns those jobs."""
 
         def fn(db: sqlite3.Connection) -> list[Job]:
             ids = [r["id"] for r in db.execute("SELECT id FROM jobs WHERE state = 'running'")]
@@ -190,18 +238,24 @@ class JobStore:
                     "WHERE id = ?",
                     (job_id,),
                 )
+                job = self._get(db, job_id)
+                done = job.progress.get("frames_sent", 0)  # the executor's progress key
                 if on_interrupted == "fail":
-                    job = self._get(db, job_id)
-                    done = job.progress.get("frames_sent", 0)  # the executor's progress key
-                    db.execute(
-                        "UPDATE jobs SET state = 'failed', finished_s = ?, error = ? WHERE id = ?",
-                        (
-                            self._clock(),
-                            f"interrupted by a crash or reboot after {done} frames sent "
-                            "(jobs.on_interrupted = fail)",
-                            job_id,
-                        ),
+                    why = (
+                        f"interrupted by a crash or reboot after {done} frames sent "
+                        "(jobs.on_interrupted = fail)"
                     )
+                elif max_attempts is not None and job.attempts >= max_attempts:
+                    why = (
+                        f"interrupted by a crash or reboot on its last of {job.attempts} tries "
+                        f"(jobs.max_attempts), after {done} frames sent: not resumed again"
+                    )
+                else:
+                    continue
+                db.execute(
+                    "UPDATE jobs SET state = 'failed', finished_s = ?, error = ? WHERE id = ?",
+                    (self._clock(), why, job_id),
+                )
             return [self._get(db, i) for i in ids]
 
         return self._tx(fn)
@@ -310,11 +364,30 @@ class JobStore:
             if job.state == "running":
                 db.execute("UPDATE jobs SET cancel_requested = 1 WHERE id = ?", (job_id,))
             else:
+                # an interrupted job has run (its spooled frames go with it: the caller's)
+                why = (
+                    "cancelled before it ran"
+                    if job.state == "queued"
+                    else ("cancelled by robotctl cancel while interrupted")
+                )
                 db.execute(
                     "UPDATE jobs SET state = 'cancelled', finished_s = ?, error = ? WHERE id = ?",
-                    (self._clock(), "cancelled before it ran", job_id),
+                    (self._clock(), why, job_id),
                 )
             return self._get(db, job_id)
+
+        return self._tx(fn)
+
+    def unfinished_sweeps(self) -> set[str]:
+        """The sweep ids of every queued, running or interrupted job: the sweeps whose
+        spooled frames may still be needed."""
+
+        def fn(db: sqlite3.Connection) -> set[str]:
+            rows = db.execute(
+                "SELECT params FROM jobs WHERE state IN ('queued', 'running', 'interrupted')"
+            )
+            out = {json.loads(r["params"]).get("sweep_id") for r in rows}
+            return {s for s in out if isinstance(s, str)}
 
         return self._tx(fn)
 

@@ -22,7 +22,7 @@ import tomli_w
 
 from robotd import logs
 from robotd.control import ControlServer, EventBus, bus_log_processor
-from robotd.errors import ConfigError, RobotdError, UrlError
+from robotd.errors import ConfigError, DatabaseError, RobotdError, UrlError
 from robotd.notify import Heartbeat, Notifier, watchdog_interval_s
 from robotd.settings import Settings, effective_toml, load_settings
 from robotd.statelock import StateLock
@@ -132,7 +132,13 @@ def run(s: Settings) -> int:
     lock.acquire()
     notifier = Notifier()
     heartbeat = Heartbeat(notifier, watchdog_interval_s(s.watchdog_s))
-    store = JobStore(s.jobs_db, history_keep=s.jobs.history_keep)
+    try:
+        store = JobStore(s.jobs_db, history_keep=s.jobs.history_keep)
+    except DatabaseError as err:
+        # damaged, foreign or a newer robotd's: the same at every restart, so exit 2 (no
+        # restart loop under systemd) until it is moved aside
+        lock.release()
+        raise ConfigError(str(err)) from err
     bus = _BUS
     try:
         camera = open_camera(s.camera.url)

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from robotd.errors import JobError
+from robotd.errors import DatabaseError, JobError
 from robotd.jobs import JobStore
 
 
@@ -139,3 +139,65 @@ def test_a_failed_interrupted_sweep_says_how_many_frames_it_had_sent(tmp_path: P
     s.set_progress(job.id, {"frames_sent": 9})
     s.recover("fail")
     assert "interrupted by a crash or reboot after 9 frames sent" in (s.get(job.id).error or "")
+
+
+def test_a_job_store_from_a_newer_robotd_is_refused_at_open(tmp_path: Path) -> None:
+    """A jobs.sqlite whose schema version is newer than this robotd's is refused by name."""
+    import sqlite3
+
+    path = tmp_path / "jobs.sqlite"
+    JobStore(path).close()
+    with sqlite3.connect(path) as db:
+        db.execute("PRAGMA user_version = 2")
+    with pytest.raises(DatabaseError, match="schema version 2, newer than this robotd's 1"):
+        JobStore(path)
+
+
+def test_a_damaged_job_store_is_refused_at_open(tmp_path: Path) -> None:
+    """A jobs.sqlite with a damaged page is refused at open, saying so, not mid-job."""
+    path = tmp_path / "jobs.sqlite"
+    s = JobStore(path)
+    for _ in range(200):
+        s.enqueue("localise", {"note": "x" * 200})
+    s.close()
+    data = bytearray(path.read_bytes())
+    page = 4096
+    data[3 * page : 4 * page] = b"\xff" * page  # a page of the jobs table, torn
+    path.write_bytes(bytes(data))
+    with pytest.raises(DatabaseError, match="is damaged"):
+        JobStore(path)
+
+
+def test_cancelling_an_interrupted_job_does_not_say_it_never_ran(store: JobStore) -> None:
+    """A job cancelled while interrupted says so, not `cancelled before it ran`."""
+    job = store.enqueue("localise")
+    store.claim_next()
+    store.interrupt(job.id, "worker away")
+    assert "cancelled by robotctl cancel while interrupted" == store.cancel(job.id).error
+
+
+def test_queued_jobs_keep_their_order_across_a_restart(tmp_path: Path) -> None:
+    """After a crash, the interrupted job goes first, then the queued ones oldest first."""
+    path = tmp_path / "jobs.sqlite"
+    s1 = JobStore(path)
+    ids = [s1.enqueue("rotate", {"angle_deg": i}).id for i in range(6)]
+    s1.claim_next()  # the first runs; then the crash
+    s2 = JobStore(path)
+    s2.recover("resume")
+    order = []
+    while (job := s2.claim_next()) is not None:
+        order.append(job.id)
+        s2.finish(job.id, "succeeded", {})
+    assert ids == order
+
+
+def test_a_job_queued_on_a_full_disk_is_refused_saying_so(store: JobStore) -> None:
+    """On a full disk (SQLite's limit on the file's pages) enqueue says the disk is full,
+    and no job is half-written."""
+    store._db.execute("PRAGMA max_page_count = 8")  # the file may grow no further
+    queued = 0
+    with pytest.raises(DatabaseError, match="database or disk is full"):
+        for _ in range(100):
+            store.enqueue("localise", {"note": "x" * 3000})
+            queued += 1
+    assert queued == len(store.list(limit=1000))

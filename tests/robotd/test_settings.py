@@ -285,3 +285,22 @@ def test_print_config_checks_the_key_files_start_up_reads(tmp_path: Path) -> Non
         text = f'[worker]\nserver_public_key = "{server}"\nclient_key = "{client}"\n'
         out = _print_config(_toml(tmp_path, text))
         assert (code, True) == (out.returncode, said in out.stderr), out.stderr
+
+
+def test_a_job_store_robotd_refuses_exits_2_so_systemd_does_not_loop(tmp_path: Path) -> None:
+    """A jobs.sqlite from a newer robotd (or damaged) is refused at every start alike:
+    exit 2 naming it (RestartPreventExitStatus=2), not 1 (restarted every 3 s)."""
+    import sqlite3
+
+    state = tmp_path / "state"
+    state.mkdir()
+    with sqlite3.connect(state / "jobs.sqlite") as db:
+        db.execute("PRAGMA user_version = 999")
+    cfg = _toml(tmp_path, f'state_dir = "{state}"\n')
+    r = subprocess.run(
+        [sys.executable, "-m", "robotd.main", "--config", str(cfg)],
+        capture_output=True,
+        text=True,
+        timeout=30,
+    )
+    assert (2, True) == (r.returncode, "schema version 999" in r.stderr + r.stdout), r.stderr
