@@ -105,11 +105,14 @@ class OffloadClient:
         timeout_s: float = 5.0,
         retries: int = 3,
         cancelled: Callable[[], bool] | None = None,
+        keep_final_spool: bool = False,
     ) -> None:
         """`cancelled`, where given, is asked while a call waits for the worker: once it
         says True the call raises OffloadError instead of waiting out its retries (robotd's
         stop and shutdown, which must not wait `retries` x `timeout_s` for a worker that
-        is gone)."""
+        is gone). With `keep_final_spool` a sweep's spool stays after its final answer
+        until `abandon` (robotd drops it once the job's result is recorded, so a crash in
+        between resumes the sweep instead of losing its result)."""
         if not endpoints:
             raise ConfigError("offload client: no endpoints")
         if max_in_flight < 1:
@@ -152,6 +155,7 @@ class OffloadClient:
         self._max_image_bytes: int | None = None  # the last Welcome's limit
         self._refusal: Error | None = None  # an error answering nothing in flight (a hello)
         self.cancelled = cancelled or (lambda: False)
+        self.keep_final_spool = keep_final_spool
         self._connect()
 
     # --- public API ---------------------------------------------------------------------
@@ -241,7 +245,8 @@ class OffloadClient:
         return st.acked.get(seq)
 
     def end_sweep(self, sweep_id: str, timeout_s: float = 60.0) -> Final:
-        """Send the end and wait for the final answer; then drop the sweep's spool.
+        """Send the end and wait for the final answer; then drop the sweep's spool (unless
+        `keep_final_spool`: then `abandon` drops it).
 
         `timeout_s` bounds the end's own reply (a learn end extracts the whole visit); the
         call takes at most about ``timeout_s * (retries + 1)``. Raises
@@ -468,7 +473,8 @@ class OffloadClient:
             self._arm()
             if st.final is None:
                 st.final = msg
-                self.spool.drop(msg.sweep_id)
+                if not self.keep_final_spool:
+                    self.spool.drop(msg.sweep_id)
                 log.info(
                     "sweep_final",
                     sweep=msg.sweep_id,

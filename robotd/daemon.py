@@ -241,9 +241,12 @@ class Daemon:
                     )
                 return True
             done = self.store.finish(job.id, state, result, error)
-            if state != "succeeded" and sweep_id:
+            if sweep_id:
+                # Recorded: nothing will resume it. A succeeded sweep's spool was kept past
+                # the worker's final (keep_final_spool) so that a crash before this line
+                # resumes the sweep and asks the worker again rather than losing the result.
                 with contextlib.suppress(Exception):
-                    self.link.abandon(sweep_id)  # nothing will resume it
+                    self.link.abandon(sweep_id)
             self._summary(done, self._clock() - t0)
             self.bus.publish("job_finished", job=done.to_dict())
         return True

@@ -49,6 +49,8 @@ def make_link(s: Settings) -> Any:
         "insecure": s.worker.insecure,
         "timeout_s": s.worker.reply_timeout_s,
         "retries": s.worker.retries,
+        # the spool outlives the final until the job's result is recorded (Daemon.run_once)
+        "keep_final_spool": True,
     }
     if not s.worker.insecure:
         server_key, client_keys = check_keys(s)

@@ -53,3 +53,27 @@ def test_resume_after_robot_killed(
                 c.send_frame("r1", seq, h, None, jpeg, W, H)
             final = c.end_sweep("r1")
     assert ([0, 1, 2, 3], True) == (seqs, same_decision(oracle[-1], final.decision.model_dump()))  # type: ignore[union-attr]
+
+
+def test_a_spool_kept_past_the_final_is_resumed_to_the_same_answer(
+    db_copy: Path, tmp_path: Path, query_frames: list, oracle: list
+) -> None:
+    """With keep_final_spool (robotd's client), a sweep's spool outlives its final until
+    abandon: robotd killed between the final and recording the job's result resumes the
+    sweep and gets the same answer, instead of losing it."""
+    with thread_worker(db_copy) as ep:
+        kw = {"insecure": True, "timeout_s": 20, "keep_final_spool": True}
+        with OffloadClient([ep], tmp_path / "spool", **kw) as c:  # type: ignore[arg-type]
+            c.start_sweep("r2", "localise")
+            for seq, (h, jpeg) in enumerate(query_frames):
+                c.send_frame("r2", seq, h, None, jpeg, W, H)
+            c.end_sweep("r2")
+            kept = c.spool.sweeps()
+        # a new process, as robotd after a crash: the spool is there to resume
+        with OffloadClient([ep], tmp_path / "spool", **kw) as c:  # type: ignore[arg-type]
+            seqs = c.resume("r2")
+            again = c.end_sweep("r2")
+            c.abandon("r2")
+            left = c.spool.sweeps()
+    assert (["r2"], len(query_frames), []) == (kept, len(seqs), left)
+    assert same_decision(oracle[-1], again.decision.model_dump())  # type: ignore[union-attr]

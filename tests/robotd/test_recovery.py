@@ -214,9 +214,13 @@ def test_a_stop_followed_by_a_shutdown_cancels_the_job(s: Settings) -> None:
 
 
 # --- a learn's end ---------------------------------------------------------------------------
-def test_a_learn_killed_after_its_final_answer_says_the_result_was_lost(tmp_path: Path) -> None:
-    """A learn whose final answer came (the spool gone) but whose result was not written
-    fails at the next start saying the worker stored it, not that its spool is missing."""
+def test_a_learn_killed_after_its_final_answer_is_resumed_to_its_stored_visit(
+    tmp_path: Path,
+) -> None:
+    """A learn whose final answer came but whose result was not written (robotd killed in
+    between) still has its spool (robotd's client keeps it until the result is recorded):
+    the next start replays it, the worker answers with the visit it stored (its final
+    again), and the job succeeds with nothing taught twice and no spool left."""
     stack = Stack(tmp_path)
     try:
         endpoint = stack.worker(tmp_path / "places.sqlite", free_port(), insecure=True)
@@ -232,10 +236,12 @@ def test_a_learn_killed_after_its_final_answer_says_the_result_was_lost(tmp_path
         got = _resume(s, job.id)
     finally:
         stack.close()
-    assert ("failed", True) == (
+    stored = (got.result or {}).get("stored") or {}
+    assert ("succeeded", ("kitchen", "A", 2), []) == (
         got.state,
-        "the worker stored kitchen/A" in (got.error or ""),
-    ), got.error
+        (stored.get("place"), stored.get("visit"), stored.get("sets")),
+        sorted(p.name for p in s.spool_dir.iterdir()) if s.spool_dir.exists() else [],
+    ), (got.error, stored)
 
 
 def test_a_sweep_killed_while_its_spool_was_removed_says_the_result_was_lost(
