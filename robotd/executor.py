@@ -291,8 +291,11 @@ class Executor:
             visit=p.get("visit"),
         )
         decision: dict[str, Any] = dict(progress.get("decision") or {})
-        stopped_early = False
-        for seq in range(sent, frames):
+        stopped_early = bool(progress.get("stopped_early", False))
+        # A sweep whose end had begun took every frame it was going to: resumed, it only
+        # ends (its last stored decision may lag its last frame's, and would turn again).
+        todo = range(0) if progress.get("ending") else range(sent, frames)
+        for seq in todo:
             if early and self._safe(decision, stop_on):
                 stopped_early = True
                 break
@@ -320,7 +323,9 @@ class Executor:
         # watchdog this wait is expected.
         w = self.s.worker
         self.heartbeat(grace_s=w.decision_timeout_s * (w.retries + 1) + 10.0)
-        progress["ending"] = True  # from here the spool may go with the worker's final
+        # From here the frames are all taken: a resume only ends the sweep. (The spool goes
+        # once the job's result is recorded, or with the final for a client not keeping it.)
+        progress.update(ending=True, stopped_early=stopped_early, decision=decision)
         self.store.set_progress(job.id, progress)
         final = self.link.end_sweep(sweep_id, timeout_s=w.decision_timeout_s)
         final_d = as_dict(final)

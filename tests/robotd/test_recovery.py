@@ -244,6 +244,44 @@ def test_a_learn_killed_after_its_final_answer_is_resumed_to_its_stored_visit(
     ), (got.error, stored)
 
 
+def test_an_early_stopped_sweep_killed_in_its_end_only_ends_when_resumed(
+    tmp_path: Path,
+) -> None:
+    """A localise that stopped early and was killed while ending (its final come, its
+    result not written) takes no more frames and turns no more when resumed: it only ends,
+    with the frames and the early stop it had."""
+    stack = Stack(tmp_path)
+    try:
+        endpoint = stack.worker(tmp_path / "places.sqlite", free_port(), insecure=True)
+        s = _settings(tmp_path, endpoint, worker={"reply_timeout_s": 5.0, "retries": 2})
+        rp = InProcess(s, KITCHEN)
+        try:
+            rp.run("learn", place="kitchen", visit="A")
+            job = rp.store.enqueue("localise", {})
+            claimed = rp.store.claim_next()
+            assert claimed is not None
+            first = rp.daemon.executor.run(claimed)  # then SIGKILL before its finish
+        finally:
+            rp.close()
+        rp = InProcess(s, KITCHEN)
+        try:
+            heading = rp.daemon.base.status().pose.heading_deg
+            rp.daemon.run_once()
+            got = rp.store.get(job.id)
+            turned = abs(wrap_deg(rp.daemon.base.status().pose.heading_deg - heading))
+        finally:
+            rp.close()
+    finally:
+        stack.close()
+    assert first["stopped_early"] and first["frames"] < 36, first
+    assert ("succeeded", first["frames"], True) == (
+        got.state,
+        (got.result or {}).get("frames"),
+        (got.result or {}).get("stopped_early"),
+    ), got.error
+    assert turned < 1.0
+
+
 def test_a_sweep_killed_while_its_spool_was_removed_says_the_result_was_lost(
     s: Settings,
 ) -> None:
