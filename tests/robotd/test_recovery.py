@@ -88,6 +88,19 @@ def _resume(s: Settings, job_id: int) -> Any:
         rp.close()
 
 
+def _killed_before_finish(s: Settings, kind: str, **params: Any) -> tuple[int, Any]:
+    """Run a `kind` job to its end but not its finish, as robotd SIGKILLed just before it
+    records the result; returns (job id, the result it would have recorded)."""
+    rp = InProcess(s, KITCHEN)
+    try:
+        job = rp.store.enqueue(kind, params)
+        claimed = rp.store.claim_next()
+        assert claimed is not None
+        return job.id, rp.daemon.executor.run(claimed)
+    finally:
+        rp.close()
+
+
 # --- cancel and stop of an interrupted sweep ------------------------------------------------
 def test_cancelling_an_interrupted_sweep_removes_its_spooled_frames(s: Settings) -> None:
     """`robotctl cancel` of a sweep waiting to resume removes its spool folder."""
@@ -173,20 +186,13 @@ def test_a_rotate_resumed_after_a_shutdown_turns_only_what_was_left(tmp_path: Pa
 def test_a_rotate_made_before_its_result_was_recorded_is_not_turned_again(s: Settings) -> None:
     """A rotate that turned and was killed before its end was written succeeds at the next
     start without turning the robot again."""
-    rp = InProcess(s, KITCHEN)
-    try:
-        job = rp.store.enqueue("rotate", {"angle_deg": 90.0})
-        claimed = rp.store.claim_next()
-        assert claimed is not None
-        rp.daemon.executor.run(claimed)  # turned; then SIGKILL before store.finish
-    finally:
-        rp.close()
+    job_id, _ = _killed_before_finish(s, "rotate", angle_deg=90.0)
     again = InProcess(s, KITCHEN)
     try:
         h0 = again.daemon.base.status().pose.heading_deg
         again.daemon.run_once()
         moved = again.daemon.base.status().pose.heading_deg - h0
-        state = again.store.get(job.id).state
+        state = again.store.get(job_id).state
     finally:
         again.close()
     assert ("succeeded", 0) == (state, round(moved))
@@ -225,15 +231,8 @@ def test_a_learn_killed_after_its_final_answer_is_resumed_to_its_stored_visit(
     try:
         endpoint = stack.worker(tmp_path / "places.sqlite", free_port(), insecure=True)
         s = _settings(tmp_path, endpoint, worker={"reply_timeout_s": 5.0, "retries": 2})
-        rp = InProcess(s, KITCHEN)
-        try:
-            job = rp.store.enqueue("learn", {"place": "kitchen", "visit": "A", "frames": 2})
-            claimed = rp.store.claim_next()
-            assert claimed is not None
-            rp.daemon.executor.run(claimed)  # the final came; then SIGKILL before finish
-        finally:
-            rp.close()
-        got = _resume(s, job.id)
+        job_id, _ = _killed_before_finish(s, "learn", place="kitchen", visit="A", frames=2)
+        got = _resume(s, job_id)
     finally:
         stack.close()
     stored = (got.result or {}).get("stored") or {}
@@ -254,20 +253,17 @@ def test_an_early_stopped_sweep_killed_in_its_end_only_ends_when_resumed(
     try:
         endpoint = stack.worker(tmp_path / "places.sqlite", free_port(), insecure=True)
         s = _settings(tmp_path, endpoint, worker={"reply_timeout_s": 5.0, "retries": 2})
-        rp = InProcess(s, KITCHEN)
+        taught = InProcess(s, KITCHEN)
         try:
-            rp.run("learn", place="kitchen", visit="A")
-            job = rp.store.enqueue("localise", {})
-            claimed = rp.store.claim_next()
-            assert claimed is not None
-            first = rp.daemon.executor.run(claimed)  # then SIGKILL before its finish
+            taught.run("learn", place="kitchen", visit="A")
         finally:
-            rp.close()
+            taught.close()
+        job_id, first = _killed_before_finish(s, "localise")  # the sweep killed while ending
         rp = InProcess(s, KITCHEN)
         try:
             heading = rp.daemon.base.status().pose.heading_deg
             rp.daemon.run_once()
-            got = rp.store.get(job.id)
+            got = rp.store.get(job_id)
             turned = abs(wrap_deg(rp.daemon.base.status().pose.heading_deg - heading))
         finally:
             rp.close()

@@ -29,6 +29,16 @@ def _toml(tmp_path: Path, text: str) -> Path:
     return p
 
 
+def _robotd(cfg: Path, *args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "robotd.main", "--config", str(cfg), *args],
+        capture_output=True,
+        text=True,
+        timeout=30,
+        check=False,
+    )
+
+
 def test_defaults_are_the_thesis_sweep(tmp_path: Path) -> None:
     """With an empty file the sweep is 36 frames of 10 degrees, a localise sweep taking
     them every 30 degrees round first (robotd.order)."""
@@ -210,13 +220,7 @@ def test_robotd_exits_2_for_a_bad_endpoint_or_url_without_a_traceback(tmp_path: 
     naming the key, with no traceback."""
     out = []
     for text in ('[base]\nurl = "usb://0"\n', '[worker]\nendpoints = ["127.0.0.1:5601"]\n'):
-        cfg = _toml(tmp_path, f'state_dir = "{tmp_path / "state"}"\n{text}')
-        r = subprocess.run(
-            [sys.executable, "-m", "robotd.main", "--config", str(cfg)],
-            capture_output=True,
-            text=True,
-            timeout=30,
-        )
+        r = _robotd(_toml(tmp_path, f'state_dir = "{tmp_path / "state"}"\n{text}'))
         out.append((r.returncode, "Traceback" in r.stderr + r.stdout))
     assert [(2, False), (2, False)] == out
 
@@ -260,15 +264,6 @@ def test_the_example_config_lists_every_key_with_its_default() -> None:
     )
 
 
-def _print_config(cfg: Path) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", "robotd.main", "--config", str(cfg), "--print-config"],
-        capture_output=True,
-        text=True,
-        check=False,
-    )
-
-
 def test_print_config_checks_the_key_files_start_up_reads(tmp_path: Path) -> None:
     """The install's check step (`--print-config`) exits 2 naming the setting where a key
     file is missing, or where the robot's key is the public half, as start-up would."""
@@ -283,7 +278,7 @@ def test_print_config_checks_the_key_files_start_up_reads(tmp_path: Path) -> Non
     ]
     for server, client, code, said in cases:
         text = f'[worker]\nserver_public_key = "{server}"\nclient_key = "{client}"\n'
-        out = _print_config(_toml(tmp_path, text))
+        out = _robotd(_toml(tmp_path, text), "--print-config")
         assert (code, True) == (out.returncode, said in out.stderr), out.stderr
 
 
@@ -296,11 +291,5 @@ def test_a_job_store_robotd_refuses_exits_2_so_systemd_does_not_loop(tmp_path: P
     state.mkdir()
     with sqlite3.connect(state / "jobs.sqlite") as db:
         db.execute("PRAGMA user_version = 999")
-    cfg = _toml(tmp_path, f'state_dir = "{state}"\n')
-    r = subprocess.run(
-        [sys.executable, "-m", "robotd.main", "--config", str(cfg)],
-        capture_output=True,
-        text=True,
-        timeout=30,
-    )
+    r = _robotd(_toml(tmp_path, f'state_dir = "{state}"\n'))
     assert (2, True) == (r.returncode, "schema version 999" in r.stderr + r.stdout), r.stderr
