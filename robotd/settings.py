@@ -22,6 +22,7 @@ from pydantic_settings import (
     TomlConfigSettingsSource,
 )
 
+from hal.base import MIN_TOLERANCE_DEG
 from offload.endpoints import check_endpoint
 from robotd.errors import ConfigError, field_errors
 from robotd.order import sweep_order
@@ -40,8 +41,8 @@ class BaseSettingsSection(_Section):
     url: str = "arcos:///dev/ttyS0?baud=auto"
     connect_timeout_s: float = Field(10.0, gt=0)
     rotate_timeout_s: float = Field(15.0, gt=0)
-    # hal.base.MIN_TOLERANCE_DEG: the firmware takes headings in whole degrees
-    tolerance_deg: float = Field(1.5, ge=0.5, le=10)
+    # at least what rotate_by takes: the firmware takes headings in whole degrees
+    tolerance_deg: float = Field(1.5, ge=MIN_TOLERANCE_DEG, le=10)
 
 
 class CameraSection(_Section):
