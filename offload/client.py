@@ -278,10 +278,11 @@ class OffloadClient:
 
         Continue with `send_frame(seq=max(seqs) + 1)` and `end_sweep`. Replies to the
         replayed frames arrive again through `decisions()` / `decision_for()`. Raises
-        OffloadError if the sweep is not spooled (never started, or its final was received).
+        OffloadError if the sweep is not spooled (never started, or its final was received),
+        ProtocolError naming a damaged file: the spool is read back whole first, so a torn
+        frame fails the sweep here, not midway through its replay.
         """
-        meta = self.spool.meta(sweep_id)
-        seqs = self.spool.seqs(sweep_id)
+        meta, seqs = self.spool.check(sweep_id)
         self._sweeps[sweep_id] = _SweepState(meta["mode"], meta["place"], meta["visit"])  # type: ignore[arg-type]
         self._outbox.extend((sweep_id, s) for s in seqs)
         log.info("sweep_resume", sweep=sweep_id, frames=len(seqs))

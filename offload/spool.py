@@ -88,12 +88,28 @@ class Spool:
         _write_atomic(d / "sweep.json", json.dumps({**meta, "started": time.time()}).encode())
 
     def meta(self, sweep_id: str) -> dict[str, object]:
-        """The sweep's settings; OffloadError if it is not spooled."""
-        path = self._dir(sweep_id) / "sweep.json"
+        """The sweep's settings; OffloadError if it is not spooled, ProtocolError naming
+        sweep.json where it is damaged (empty, torn, not a sweep's settings)."""
         try:
-            return dict(json.loads(path.read_bytes()))
+            raw = (self._dir(sweep_id) / "sweep.json").read_bytes()
         except FileNotFoundError as err:
             raise OffloadError(f"no spooled sweep {sweep_id} under {self.root}") from err
+        except OSError as err:
+            raise self._damaged(sweep_id, "sweep.json", err.strerror or str(err)) from err
+        try:
+            meta = json.loads(raw)
+        except ValueError as err:
+            raise self._damaged(
+                sweep_id, "sweep.json", f"not JSON ({len(raw)} bytes): {err}"
+            ) from err
+        if not isinstance(meta, dict) or meta.get("mode") not in ("learn", "localise"):
+            raise self._damaged(sweep_id, "sweep.json", f"not a sweep's settings: {meta!r:.200}")
+        return meta
+
+    def _damaged(self, sweep_id: str, name: str, why: str) -> ProtocolError:
+        return ProtocolError(
+            f"spooled sweep {sweep_id} is damaged: {self._dir(sweep_id) / name}: {why}"
+        )
 
     def put(self, frame: Frame, image: bytes) -> None:
         """Store one frame durably (returns after fsync)."""
@@ -115,27 +131,17 @@ class Spool:
             raise ProtocolError(f"spooled frame {sweep_id}/{seq} has a bad header: {err}") from err
         return frame, data[8 + n :]
 
-    def check(self, sweep_id: str) -> list[int]:
-        """Read the whole spooled sweep back (its settings and every frame) and return its
-        seqs. Raises OffloadError if it is not spooled, ProtocolError naming the first file
-        that is damaged (empty, torn, not a frame of this sweep, or not a file at all)."""
+    def check(self, sweep_id: str) -> tuple[dict[str, object], list[int]]:
+        """Read the whole spooled sweep back (its settings and every frame) and return
+        (its settings, its seqs). Raises OffloadError if it is not spooled, ProtocolError
+        naming the first file that is damaged (empty, torn, not a frame of this sweep, or
+        not a file at all)."""
+        meta = self.meta(sweep_id)
         d = self._dir(sweep_id)
 
         def damaged(name: str, why: str) -> ProtocolError:
-            return ProtocolError(f"spooled sweep {sweep_id} is damaged: {d / name}: {why}")
+            return self._damaged(sweep_id, name, why)
 
-        try:
-            raw = (d / "sweep.json").read_bytes()
-        except FileNotFoundError as err:
-            raise OffloadError(f"no spooled sweep {sweep_id} under {self.root}") from err
-        except OSError as err:
-            raise damaged("sweep.json", err.strerror or str(err)) from err
-        try:
-            meta = json.loads(raw)
-        except ValueError as err:
-            raise damaged("sweep.json", f"not JSON ({len(raw)} bytes): {err}") from err
-        if not isinstance(meta, dict) or meta.get("mode") not in ("learn", "localise"):
-            raise damaged("sweep.json", f"not a sweep's settings: {meta!r:.200}")
         for name in sorted(p.name for p in d.glob("*.frame")):
             stem = name.removesuffix(".frame")
             if not (stem.isdigit() and len(stem) == 6):
@@ -153,7 +159,7 @@ class Spool:
                 raise damaged(name, f"holds frame {frame.seq} of sweep {frame.sweep_id}")
             if frame.nbytes != len(image):
                 raise damaged(name, f"image of {len(image)} bytes, its header says {frame.nbytes}")
-        return seqs
+        return meta, seqs
 
     def seqs(self, sweep_id: str) -> list[int]:
         """Sequence numbers spooled for a sweep, ascending."""

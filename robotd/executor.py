@@ -266,7 +266,7 @@ class Executor:
                         else " (sweep again)"
                     )
                 )
-            spool.check(sweep_id)  # a damaged file fails this job, named, before replay
+            # (a damaged file fails this job there, named, before anything is replayed)
             seqs = list(self.link.resume(sweep_id))
             if seqs != list(range(len(seqs))):
                 raise JobError(f"sweep {sweep_id}: spooled frames {seqs} are not 0..n-1")
