@@ -27,7 +27,7 @@ from vision.config import VisionConfig
 from vision.dataset import VisitDir, dataset_areas, scan
 from vision.extract import Features, decode, extract_all
 from vision.prune import keep_masks
-from vision.visits import SetRecord
+from vision.visits import SetRecord, visit_records
 
 PROTOCOLS = ("loo", "lopo", "kfold", "robustness")
 PROTOCOLS_SAID = f"{', '.join(PROTOCOLS[:-1])} or {PROTOCOLS[-1]}"
@@ -118,20 +118,8 @@ def _corpus(
             [f.descriptors for f in fs], headings, config.match.threshold, config.score.step_deg
         )
         # a set's image is read again only where a turn needs it (a bare wall)
-        records[(v.place, v.visit)] = [
-            SetRecord(
-                v.place,
-                v.visit,
-                h,
-                f.keypoints,
-                f.descriptors,
-                m,
-                f.width,
-                f.height,
-                partial(read_frame, path),
-            )
-            for (h, path), f, m in zip(v.frames, fs, masks, strict=True)
-        ]
+        images = [partial(read_frame, path) for _, path in v.frames]
+        records[(v.place, v.visit)] = visit_records(v.place, v.visit, headings, images, fs, masks)
     return Corpus(visits, by_visit, records, areas)
 
 
