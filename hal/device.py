@@ -7,7 +7,7 @@ import importlib
 from abc import ABC, abstractmethod
 from types import TracebackType
 from typing import Self
-from urllib.parse import urlsplit
+from urllib.parse import parse_qsl, urlsplit
 
 from robotd.errors import HalError, UrlError
 
@@ -35,6 +35,17 @@ class Device(ABC):
 
     @abstractmethod
     def _close(self) -> None: ...
+
+
+def url_options(url: str) -> dict[str, str]:
+    """The query options of `url` (a blank value kept). UrlError naming any option given
+    twice: which one a backend took would be a guess."""
+    pairs = parse_qsl(urlsplit(url).query, keep_blank_values=True)
+    names = [k for k, _ in pairs]
+    twice = sorted({k for k in names if names.count(k) > 1})
+    if twice:
+        raise UrlError(f"option(s) {twice} given more than once in {url!r}")
+    return dict(pairs)
 
 
 def load_backend(kind: str, url: str, backends: dict[str, str], examples: str) -> Device:

@@ -16,8 +16,9 @@ or switch_baud on arcos+tcp), is an error rather than silently ignored.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from urllib.parse import parse_qsl, urlsplit
+from urllib.parse import urlsplit
 
+from hal.device import url_options
 from robotd.errors import UrlError
 
 BAUDS = (9600, 19200, 38400, 57600, 115200)
@@ -66,11 +67,7 @@ def parse_arcos_url(url: str) -> ArcosUrl:
     parts = urlsplit(url)
     if parts.scheme not in ("arcos", "arcos+tcp"):
         raise UrlError(f"not an ARCOS URL: {url!r}; expected {FORMAT}")
-    pairs = parse_qsl(parts.query, keep_blank_values=True)
-    opts = dict(pairs)
-    twice = sorted({k for k, _ in pairs if [p for p, _ in pairs].count(k) > 1})
-    if twice:
-        raise UrlError(f"option(s) {twice} given more than once in {url!r}")
+    opts = url_options(url)
     unknown = sorted(set(opts) - set(OPTIONS))
     if unknown:
         raise UrlError(

@@ -23,13 +23,14 @@ import math
 import os
 import threading
 import time
-from urllib.parse import parse_qsl, unquote, urlsplit
+from urllib.parse import unquote, urlsplit
 
 import cv2
 import numpy as np
 import structlog
 
 from hal.camera import Camera, Frame
+from hal.device import url_options
 from robotd.errors import DeviceBusyError, DeviceNotFoundError, HalError, HalTimeoutError, UrlError
 
 log = structlog.get_logger(__name__)
@@ -46,11 +47,7 @@ class V4l2Camera(Camera):
         super().__init__(url)
         parts = urlsplit(url)
         self.kind = parts.scheme
-        pairs = parse_qsl(parts.query, keep_blank_values=True)
-        opts = dict(pairs)
-        twice = sorted({k for k, _ in pairs if [p for p, _ in pairs].count(k) > 1})
-        if twice:
-            raise UrlError(f"option(s) {twice} given more than once in {url!r}")
+        opts = url_options(url)
         valid = _V4L2_OPTS if self.kind == "v4l2" else _FILE_OPTS
         unknown = sorted(set(opts) - set(valid))
         if unknown:
