@@ -303,12 +303,18 @@ class ArcosBase(ArcosSession, ArcosTurn, Base):
     def _goodbye(self) -> None:
         # ARIA: ENABLE 0, 100 ms, CLOSE; p2os: STOP, CLOSE. We do all three, whenever a
         # port is open: also with the link "down", since the robot may still hear us.
+        if self._port is None and self._opens_sent and not self.cfg.tcp:
+            # A reconnect closed the serial port (to reopen it) when close() came: the
+            # robot's session, OPENed before, may still be open with its motors enabled.
+            with contextlib.suppress(Exception):
+                self._port = self._open_port(self.baud or self._candidate_bauds()[0])
         if self._port is not None:
             with contextlib.suppress(Exception):
                 self._write(Cmd.STOP)
                 self._write(Cmd.ENABLE, 0)
                 time.sleep(0.1)
                 self._write(Cmd.CLOSE)
+                self._opens_sent = 0  # no session left to end
                 self._port.flush()
                 if self._port is not None:
                     drain(self._port, Packetizer(), quiet_s=0.05, max_s=0.2)
