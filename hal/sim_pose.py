@@ -47,9 +47,12 @@ def register(name: str, source: PoseSource) -> None:
         _registry[name] = source
 
 
-def unregister(name: str) -> None:
+def unregister(name: str, source: PoseSource | None = None) -> None:
+    """Forget `name`; given `source`, only while `name` is still that source (a base
+    closed after another of its name connected must not unregister the newer one)."""
     with _lock:
-        _registry.pop(name, None)
+        if source is None or _registry.get(name) is source:
+            _registry.pop(name, None)
 
 
 def lookup(name: str) -> PoseSource:
@@ -64,9 +67,13 @@ def write_pose_file(path: str | os.PathLike[str], pose: TruePose) -> None:
     """Replace `path` atomically with `pose` as JSON (readers never see half a file)."""
     p = Path(path)
     fd, tmp = tempfile.mkstemp(dir=p.parent, prefix=p.name, suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
-        json.dump(asdict(pose), f)
-    os.replace(tmp, p)
+    try:
+        with os.fdopen(fd, "w") as f:
+            json.dump(asdict(pose), f)
+        os.replace(tmp, p)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)  # no temporary files left beside it
+        raise
 
 
 class FilePoseSource:

@@ -17,13 +17,16 @@ thread runs and the same calls at the same times give the same result.
 
 from __future__ import annotations
 
+import contextlib
+import math
 import threading
 import time
 from typing import TypedDict, cast
-from urllib.parse import parse_qsl, urlsplit
+from urllib.parse import urlsplit
 
 from hal import sim_pose
 from hal.base import Base, BaseInfo, BaseStatus, Pose
+from hal.device import url_options
 from hal.kinematics import DiffDriveModel, ErrorModel, MotionLimits, wrap_deg
 from robotd.errors import HalError, HalTimeoutError, SafetyStopError, UrlError
 
@@ -56,25 +59,41 @@ class SimOptions(TypedDict):
 
 
 def parse_sim_url(url: str) -> SimOptions:
-    """Options of a sim:// URL, typed. Raises UrlError listing the valid options."""
+    """Options of a sim:// URL, typed. Raises UrlError naming the option that is wrong
+    (unknown, given twice, not a finite number, out of range), listing the valid ones."""
     parts = urlsplit(url)
     if parts.scheme != "sim":
         raise UrlError(f"not a sim URL: {url!r}; expected sim://?world=demo&place=NAME&heading=37")
-    given = dict(parse_qsl(parts.query, keep_blank_values=True))
+    given = url_options(url)
     unknown = sorted(set(given) - set(_DEFAULTS))
     if unknown:
         raise UrlError(
             f"unknown option(s) {unknown} in {url!r}; valid options: {', '.join(_DEFAULTS)}"
         )
     raw = {**_DEFAULTS, **given}
+    floats: dict[str, float] = {}
+    for k in _FLOATS:
+        try:
+            floats[k] = float(raw[k])
+        except ValueError:
+            raise UrlError(f"option {k} in {url!r} must be a number, got {raw[k]!r}") from None
+        # NaN or inf would pass every range check below and poison the pose
+        if not math.isfinite(floats[k]):
+            raise UrlError(f"option {k} in {url!r} must be a finite number, got {raw[k]!r}")
     try:
-        floats = {k: float(raw[k]) for k in _FLOATS}
         seed = int(raw["seed"])
-    except ValueError as err:
-        raise UrlError(f"bad number in {url!r}: {err}") from None
+    except ValueError:
+        raise UrlError(f"option seed in {url!r} must be an integer, got {raw['seed']!r}") from None
+    if seed < 0:
+        # random.Random takes |seed|: seed=-3 would silently repeat seed=3's run
+        raise UrlError(f"option seed in {url!r} must be >= 0, got {seed}")
     for k in ("speed", "rot_vel", "rot_accel"):
         if not floats[k] > 0:
             raise UrlError(f"option {k} in {url!r} must be > 0, got {floats[k]}")
+    if floats["rot_sd_deg"] < 0:
+        raise UrlError(f"option rot_sd_deg in {url!r} must be >= 0, got {floats['rot_sd_deg']}")
+    if not raw["robot"]:
+        raise UrlError(f"option robot in {url!r} must name the base (the sim camera's robot=)")
     # the keys are _DEFAULTS', each converted as SimOptions says
     strings = {k: raw[k] for k in ("world", "place", "robot", "pose_file")}
     return cast(SimOptions, {**strings, **floats, "seed": seed})
@@ -105,6 +124,7 @@ class SimBase(Base):
         self.stall = False
         self.bumper = 0
         self._pose_written = 0.0
+        self._pose_published: sim_pose.TruePose | None = None
 
     # --- simulation -----------------------------------------------------------------------
     def _advance(self) -> None:
@@ -116,9 +136,26 @@ class SimBase(Base):
                 dt = min(STEP_S, sim_dt)
                 self.model.step(dt)
                 sim_dt -= dt
-            if self.opts["pose_file"] and (now - self._pose_written >= POSE_FILE_PERIOD_S):
-                self._pose_written = now
-                sim_pose.write_pose_file(str(self.opts["pose_file"]), self._true_pose())
+            if self.opts["pose_file"]:
+                pose = self._true_pose()
+                # A pose at rest goes out at once: the camera in the other process renders
+                # it right after a turn returns, when no further call may come to write it.
+                # Mid-turn poses at most every POSE_FILE_PERIOD_S.
+                due = now - self._pose_written >= POSE_FILE_PERIOD_S
+                if pose != self._pose_published and (due or not pose.moving):
+                    self._publish(pose, now)
+
+    def _publish(self, pose: sim_pose.TruePose, now: float) -> None:
+        """Write `pose` to the pose file. HalError naming the file where it cannot be."""
+        path = str(self.opts["pose_file"])
+        try:
+            sim_pose.write_pose_file(path, pose)
+        except OSError as err:
+            raise HalError(
+                f"sim base: cannot write the pose file {path}: {err.strerror or err}"
+            ) from err
+        self._pose_written = now
+        self._pose_published = pose
 
     def true_pose(self) -> sim_pose.TruePose:
         """Where the robot truly is (what the sim camera renders)."""
@@ -170,11 +207,11 @@ class SimBase(Base):
         with self._lock:
             self._advance()
             self.model.hold()  # zero velocity on (re)connect, as the real driver does
+            if self.opts["pose_file"]:
+                self._publish(self._true_pose(), time.monotonic())
             self.motors_enabled = not self.estop
             self._connected = True
         sim_pose.register(str(self.opts["robot"]), self)
-        if self.opts["pose_file"]:
-            sim_pose.write_pose_file(str(self.opts["pose_file"]), self._true_pose())
         return BaseInfo(
             name=str(self.opts["robot"]), robot_class="Pioneer", subclass="p2dx", firmware="sim"
         )
@@ -194,33 +231,41 @@ class SimBase(Base):
 
     def _rotate_by(self, angle_deg: float, timeout_s: float, tolerance_deg: float) -> BaseStatus:
         deadline = time.monotonic() + timeout_s
+        mark = self._interrupts
         st = self._status()
         self._check_safe(st)
         if not st.motors_enabled:
             raise HalError("sim base motors are disabled")
-        mark = self._interrupts
-        with self._lock:
-            target = self.model.odo_heading_deg + angle_deg
-            self.model.turn_to(target)
-        while True:
-            st = self._status()
-            try:
+        try:
+            # Checked and commanded under the lock stop() counts itself under: a stop()
+            # that has returned is never overtaken by this turn's start.
+            with self._motion_lock, self._lock:
+                if self._interrupted_since(mark):
+                    raise SafetyStopError("turn interrupted by stop() or emergency_stop()")
+                target = self.model.odo_heading_deg + angle_deg
+                self.model.turn_to(target)
+            while True:
+                st = self._status()
                 self._check_safe(st)
                 if self._interrupted_since(mark):
                     raise SafetyStopError("turn interrupted by stop() or emergency_stop()")
-            except SafetyStopError:
-                self._halt()
-                raise
-            with self._lock:
-                err = target - self.model.odo_heading_deg
-            if abs(err) <= tolerance_deg and not st.moving:
-                return st
-            if time.monotonic() >= deadline:
-                self._halt()
-                raise HalTimeoutError(
-                    f"sim turn of {angle_deg:+.1f} deg not done within {timeout_s} s; stopped"
-                )
-            time.sleep(0.002)
+                with self._lock:
+                    err = target - self.model.odo_heading_deg
+                    # at rest by the model's own (finer) threshold, so the pose published
+                    # on return is the final one, not a last creep of the wheels
+                    settled = not self.model.moving
+                if abs(err) <= tolerance_deg and settled:
+                    return st
+                if time.monotonic() >= deadline:
+                    raise HalTimeoutError(
+                        f"sim turn of {angle_deg:+.1f} deg not done within {timeout_s} s; stopped"
+                    )
+                time.sleep(0.002)
+        except BaseException:
+            # whatever ends a turn early (a fault, stop(), a timeout, Ctrl-C, close() from
+            # another thread) leaves the base stopped, as the ARCOS driver does
+            self._halt()
+            raise
 
     def _check_safe(self, st: BaseStatus) -> None:
         fault = st.safety_fault
@@ -247,9 +292,13 @@ class SimBase(Base):
     def _close(self) -> None:
         with self._lock:
             if self._connected:
-                self._advance()
+                # close() never raises for a pose file it cannot write
+                with contextlib.suppress(HalError):
+                    self._advance()
                 self.model.hold()
+                if self.opts["pose_file"]:
+                    with contextlib.suppress(HalError):
+                        self._publish(self._true_pose(), time.monotonic())
             self.motors_enabled = False
-        if self.opts["pose_file"] and self._connected:
-            sim_pose.write_pose_file(str(self.opts["pose_file"]), self._true_pose())
-        sim_pose.unregister(str(self.opts["robot"]))
+        # only this base's own entry: another base of the name may have connected since
+        sim_pose.unregister(str(self.opts["robot"]), self)

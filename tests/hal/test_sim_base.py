@@ -2,9 +2,17 @@
 
 from __future__ import annotations
 
+import re
+import threading
+import time
+
+import pytest
+
 from hal import sim_pose
-from hal.base import open_base
+from hal.base import check_base_url, open_base
+from hal.base.sim import SimBase
 from hal.sim_pose import FilePoseSource
+from robotd.errors import HalError, UrlError
 
 
 def _sweep(url: str, steps: int = 6) -> tuple[float, float]:
@@ -53,10 +61,107 @@ def test_writes_pose_file(tmp_path) -> None:  # type: ignore[no-untyped-def]
 
 def test_speed_scales_time() -> None:
     """speed=8 makes a 90 deg turn take well under its real-time duration."""
-    import time
-
     with open_base("sim://?speed=8") as base:
         base.connect()
         t = time.monotonic()
         base.rotate_by(90)
         assert time.monotonic() - t < 0.5
+
+
+def test_pose_file_holds_the_final_pose_once_a_turn_returns(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """Right after rotate_by returns the pose file says where the robot came to rest (a
+    camera in another process renders it), not a pose from mid-turn."""
+    path = tmp_path / "pose.json"
+    url = f"sim://?pose_file={path}&speed=4&heading=0&rot_sd_deg=0&rot_bias_deg=0"
+    with open_base(url) as base:
+        base.connect()
+        base.rotate_by(10)
+        pose = FilePoseSource(path).true_pose()
+    assert (10.0, False) == (round(pose.heading_deg, 6), pose.moving)
+
+
+@pytest.mark.parametrize(
+    ("url", "words"),
+    [
+        ("sim://?heading=10&heading=20", "['heading'] given more than once"),
+        ("sim://?heading=nan", "heading"),
+        ("sim://?x=inf", "option x"),
+        ("sim://?y=abc", "option y"),
+        ("sim://?rot_sd_deg=-1", "rot_sd_deg"),
+        ("sim://?rot_bias_deg=nan", "rot_bias_deg"),
+        ("sim://?speed=inf", "speed"),
+        ("sim://?rot_accel=inf", "rot_accel"),
+        ("sim://?seed=-3", "seed"),
+        ("sim://?robot=", "robot"),
+    ],
+)
+def test_bad_option_is_refused_naming_it(url: str, words: str) -> None:
+    """check_base_url refuses a sim option that is repeated, not finite or out of range,
+    naming it, instead of running with it."""
+    with pytest.raises(UrlError, match=re.escape(words)):
+        check_base_url(url)
+
+
+def test_unwritable_pose_file_is_a_hal_error(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """A pose file in a folder that does not exist fails connect() with HalError naming it."""
+    path = tmp_path / "missing" / "pose.json"
+    with open_base(f"sim://?pose_file={path}") as base, pytest.raises(HalError, match="pose.json"):
+        base.connect()
+
+
+def test_closing_an_old_base_keeps_the_newer_one_of_its_name() -> None:
+    """A base closed after another of its robot name connected leaves the newer one
+    registered for the sim camera."""
+    old = open_base("sim://?robot=twice&heading=1")
+    old.connect()
+    with open_base("sim://?robot=twice&heading=2") as new:
+        new.connect()
+        old.close()
+        assert 2.0 == sim_pose.lookup("twice").true_pose().heading_deg
+
+
+class _InterruptedSimBase(SimBase):
+    """A sim base whose turn is hit by Ctrl-C in its third poll."""
+
+    polls = 0
+
+    def _check_safe(self, st) -> None:  # type: ignore[no-untyped-def]
+        self.polls += 1
+        if self.polls == 3:
+            raise KeyboardInterrupt
+        super()._check_safe(st)
+
+
+def test_a_turn_ended_by_ctrl_c_leaves_the_base_stopped() -> None:
+    """Whatever ends a turn early (here KeyboardInterrupt) leaves the base with nowhere
+    to go, as the ARCOS driver does."""
+    with _InterruptedSimBase("sim://?speed=4") as base:
+        base.connect()
+        with pytest.raises(KeyboardInterrupt):
+            base.rotate_by(90)
+        assert None is base.model.heading_target_deg
+
+
+def test_a_turn_checked_before_a_stop_never_starts() -> None:
+    """A turn whose start waits while stop() runs in another thread does not move the
+    robot once stop() has returned: it raises SafetyStopError where it stands."""
+    with open_base("sim://?speed=4&heading=37") as base:
+        base.connect()
+        errors: list[BaseException] = []
+
+        def turn() -> None:
+            try:
+                base.rotate_by(90, timeout_s=5.0)
+            except BaseException as err:  # noqa: BLE001 - reported below
+                errors.append(err)
+
+        with base._motion_lock:  # a stop() in progress holds it while it counts itself
+            worker = threading.Thread(target=turn)
+            worker.start()
+            time.sleep(0.1)
+            base.stop()
+        worker.join(5.0)
+        assert (["SafetyStopError"], 37.0) == (
+            [type(e).__name__ for e in errors],
+            round(base.true_pose().heading_deg, 6),  # type: ignore[attr-defined]
+        )
