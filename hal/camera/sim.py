@@ -22,15 +22,17 @@ import math
 import threading
 import time
 from dataclasses import dataclass
-from urllib.parse import parse_qsl, urlsplit
+from urllib.parse import urlsplit
 
 import numpy as np
+from pydantic import ValidationError
 
 from hal import sim_pose
 from hal.camera import Camera, Frame
+from hal.device import url_options
 from hal.world.envchange import apply_env_change
 from hal.world.imperfect import Imperfections, apply_photometric
-from hal.world.manifest import World, load_world
+from hal.world.manifest import World, load_world, point_in_polygon
 from hal.world.render import CameraModel, ViewRenderer
 from robotd.errors import DatasetError, DeviceNotFoundError, HalError, HalTimeoutError, UrlError
 
@@ -71,44 +73,77 @@ class SimCameraOptions:
 
 
 def parse_camera_url(url: str) -> SimCameraOptions:
-    """Typed options of a sim camera URL. Raises UrlError repeating the expected format."""
+    """Typed options of a sim camera URL. Raises UrlError naming the option that is wrong
+    (unknown, given twice, empty, not a finite number, out of range), repeating the
+    expected format."""
     parts = urlsplit(url)
     if parts.scheme != "sim":
         raise UrlError(f"not a sim camera URL: {url!r}; expected {_FORMAT}")
-    given = dict(parse_qsl(parts.query, keep_blank_values=True))
+    given = url_options(url)
     unknown = sorted(set(given) - _KEYS - set(_IMPERFECTION_KEYS))
     if unknown:
         raise UrlError(f"unknown option(s) {unknown} in {url!r}; expected {_FORMAT}")
     if "robot" in given and "pose_file" in given:
         raise UrlError(f"give robot or pose_file, not both, in {url!r}; expected {_FORMAT}")
+    for key in ("robot", "pose_file", "world"):
+        if key in given and not given[key]:
+            raise UrlError(f"option {key} in {url!r} is empty; expected {_FORMAT}")
     preset = given.get("imperfect", "robot")
     if preset not in ("robot", "none"):
         raise UrlError(f"imperfect must be robot or none in {url!r}, got {preset!r}")
+    env = given.get("env", "0")
+    if env not in ("0", "1"):
+        raise UrlError(f"option env in {url!r} must be 0 or 1, got {env!r}")
+
+    def number(key: str, default: float, integer: bool = False) -> float:
+        text = given.get(key)
+        if text is None:
+            return default
+        try:
+            value = int(text) if integer else float(text)
+        except ValueError:
+            kind = "an integer" if integer else "a number"
+            raise UrlError(f"option {key} in {url!r} must be {kind}, got {text!r}") from None
+        if not math.isfinite(value):  # inf passes >= 0 and then breaks the frame clock
+            raise UrlError(f"option {key} in {url!r} must be a finite number, got {text!r}")
+        return value
+
+    fps = number("fps", 15.0)
+    if not fps > 0:
+        raise UrlError(f"option fps in {url!r} must be > 0, got {fps}")
+    seed = int(number("seed", 0, integer=True))
+    if seed < 0:
+        raise UrlError(f"option seed in {url!r} must be >= 0, got {seed}")
+    width, height = int(number("width", 640, True)), int(number("height", 480, True))
+    hfov = number("hfov", 48.8)
     try:
-        base = Imperfections() if preset == "robot" else Imperfections.none()
-        upd: dict[str, float | int] = {}
-        for key, name in _IMPERFECTION_KEYS.items():
-            if key in given:
-                upd[name] = int(given[key]) if name == "jpeg_quality" else float(given[key])
-        opts = SimCameraOptions(
-            robot=given.get("robot", "" if "pose_file" in given else "sim"),
-            pose_file=given.get("pose_file", ""),
-            world=given.get("world", ""),
-            camera=CameraModel(
-                int(given.get("width", 640)),
-                int(given.get("height", 480)),
-                float(given.get("hfov", 48.8)),
-            ),
-            fps=float(given.get("fps", 15.0)),
-            seed=int(given.get("seed", 0)),
-            env=bool(int(given.get("env", 0))),
-            imperfections=Imperfections.model_validate({**base.model_dump(), **upd}),
-        )
-    except ValueError as err:  # pydantic's ValidationError is a ValueError too
-        raise UrlError(f"bad option value in {url!r}: {err}; expected {_FORMAT}") from None
-    if not opts.fps > 0:
-        raise UrlError(f"fps must be > 0 in {url!r}, got {opts.fps}")
-    return opts
+        camera = CameraModel(width, height, hfov)
+    except ValueError as err:
+        raise UrlError(f"bad width, height or hfov in {url!r}: {err}") from None
+    base = Imperfections() if preset == "robot" else Imperfections.none()
+    upd = {
+        name: number(key, 0, integer=name == "jpeg_quality")
+        for key, name in _IMPERFECTION_KEYS.items()
+        if key in given
+    }
+    try:
+        imperfections = Imperfections.model_validate({**base.model_dump(), **upd})
+    except ValidationError as err:
+        first = err.errors()[0]
+        key = next(k for k, n in _IMPERFECTION_KEYS.items() if n == first["loc"][0])
+        raise UrlError(
+            f"option {key} in {url!r}: {first['msg']}, got {given[key]!r}; expected {_FORMAT}"
+        ) from None
+    return SimCameraOptions(
+        robot=given.get("robot", "" if "pose_file" in given else "sim"),
+        pose_file=given.get("pose_file", ""),
+        world=given.get("world", ""),
+        camera=camera,
+        fps=fps,
+        seed=seed,
+        env=env == "1",
+        imperfections=imperfections,
+    )
 
 
 class SimCamera(Camera):
@@ -194,6 +229,19 @@ class SimCamera(Camera):
     def _render(self, pose: sim_pose.TruePose) -> np.ndarray:
         r = self._renderer(self.opts.world or pose.world)
         place = pose.place or r.world.places[0].id
+        try:
+            room = r.world.place(place).layout
+            ref = r.world.place(place).reference
+        except DatasetError as err:
+            raise HalError(f"sim camera: {err}") from err
+        if room is not None and not point_in_polygon(
+            ref.x_m + pose.x_m, ref.y_m + pose.y_m, room.floor_polygon_m
+        ):
+            # outside the walls every ray meets them from behind: a wrong view, silently
+            raise HalError(
+                f"sim camera: the robot at ({pose.x_m}, {pose.y_m}) m from place {place!r}'s "
+                "reference panorama is outside its room"
+            )
         try:
             view = r.render_offset(
                 place, pose.x_m, pose.y_m, pose.heading_deg, self._pitch, self._roll

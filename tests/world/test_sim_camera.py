@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -136,3 +137,38 @@ def test_grab_after_close_is_refused(robot: Robot) -> None:
     cam.close()
     with pytest.raises(HalError, match="closed"):
         cam.grab(1.0)
+
+
+@pytest.mark.parametrize(
+    ("url", "words"),
+    [
+        ("sim://?noise=1&noise=2", "['noise'] given more than once"),
+        ("sim://?fps=inf", "option fps"),
+        ("sim://?blur=inf", "option blur"),
+        ("sim://?exposure=nan", "option exposure"),
+        ("sim://?noise=-1", "option noise"),
+        ("sim://?jpeg=101", "option jpeg"),
+        ("sim://?env=2", "option env"),
+        ("sim://?seed=-1", "option seed"),
+        ("sim://?width=abc", "option width"),
+        ("sim://?robot=", "option robot"),
+        ("sim://?pose_file=", "option pose_file"),
+    ],
+)
+def test_bad_option_is_refused_naming_it(url: str, words: str) -> None:
+    """check_camera_url refuses a sim camera option that is repeated, empty, not finite
+    or out of range with a UrlError naming the URL's option (no traceback, no frame)."""
+    from hal.camera import check_camera_url
+
+    with pytest.raises(UrlError, match=re.escape(words)):
+        check_camera_url(url)
+
+
+def test_a_robot_outside_its_room_is_refused(robot: Robot) -> None:
+    """A pose outside the place's room is a HalError naming the place, not a view of
+    its walls from behind."""
+    robot.pose = sim_pose.TruePose("demo", "living", 30.0, 0.0, 37.0, False)
+    with open_camera(URL) as cam:
+        cam.open()
+        with pytest.raises(HalError, match="'living'.*outside its room"):
+            cam.grab(1.0)
