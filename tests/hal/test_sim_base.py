@@ -105,7 +105,10 @@ def test_bad_option_is_refused_naming_it(url: str, words: str) -> None:
 def test_unwritable_pose_file_is_a_hal_error(tmp_path) -> None:  # type: ignore[no-untyped-def]
     """A pose file in a folder that does not exist fails connect() with HalError naming it."""
     path = tmp_path / "missing" / "pose.json"
-    with open_base(f"sim://?pose_file={path}") as base, pytest.raises(HalError, match="pose.json"):
+    with (
+        open_base(f"sim://?pose_file={path}") as base,
+        pytest.raises(HalError, match=r"missing/pose\.json"),
+    ):
         base.connect()
 
 
@@ -152,7 +155,7 @@ def test_a_turn_checked_before_a_stop_never_starts() -> None:
         def turn() -> None:
             try:
                 base.rotate_by(90, timeout_s=5.0)
-            except BaseException as err:  # noqa: BLE001 - reported below
+            except BaseException as err:
                 errors.append(err)
 
         with base._motion_lock:  # a stop() in progress holds it while it counts itself

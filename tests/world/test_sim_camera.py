@@ -170,5 +170,5 @@ def test_a_robot_outside_its_room_is_refused(robot: Robot) -> None:
     robot.pose = sim_pose.TruePose("demo", "living", 30.0, 0.0, 37.0, False)
     with open_camera(URL) as cam:
         cam.open()
-        with pytest.raises(HalError, match="'living'.*outside its room"):
+        with pytest.raises(HalError, match=r"'living'.*outside its room"):
             cam.grab(1.0)
