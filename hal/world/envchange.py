@@ -27,7 +27,7 @@ from hal.world.scene import load_textures, sample_points
 class EnvChange(BaseModel):
     """Settings for one changed visit; zero turns an effect off."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
     exposure_ev: float = Field(default=-0.5, description="overall exposure shift, stops")
     color_temp: float = Field(default=0.08, description="> 0 warmer (more red, less blue)")

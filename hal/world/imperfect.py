@@ -22,7 +22,7 @@ from pydantic import BaseModel, ConfigDict, Field
 class Imperfections(BaseModel):
     """Settings; units in the names. Zero turns an effect off."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
     random_start: bool = True  # start heading uniform in [0, 360), never a multiple of 10
     rotation_sd_deg: float = Field(default=1.0, ge=0)

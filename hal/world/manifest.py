@@ -29,12 +29,15 @@ from robotd.errors import DatasetError
 MANIFEST_NAME = "world.json"
 FORMAT_NAME = "placerec-world"
 FORMAT_VERSION = 1
+#: Place and panorama ids name dataset folders: never "." or ".." (which would write
+#: outside the dataset) nor hidden, so the first character is a letter, digit or "_".
+ID_PATTERN = r"^[A-Za-z0-9_][A-Za-z0-9_.-]*$"
 
 
 class Layout(BaseModel):
     """A room: floor polygon (world metres, >= 3 vertices, either winding), heights in metres."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
     floor_polygon_m: list[tuple[float, float]] = Field(min_length=3)
     camera_height_m: float = Field(gt=0)
@@ -55,9 +58,9 @@ class Layout(BaseModel):
 class Panorama(BaseModel):
     """One equirectangular panorama (width = 2 x height) and where it was taken."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
-    id: str = Field(min_length=1, pattern=r"^[A-Za-z0-9_.-]+$")
+    id: str = Field(min_length=1, pattern=ID_PATTERN)
     file: str = Field(min_length=1)
     x_m: float
     y_m: float
@@ -72,9 +75,9 @@ class Panorama(BaseModel):
 class Place(BaseModel):
     """A place: panoramas (the first is the place's reference), optional layout."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
-    id: str = Field(min_length=1, pattern=r"^[A-Za-z0-9_.-]+$")
+    id: str = Field(min_length=1, pattern=ID_PATTERN)
     label: str = ""
     # the floor of a building the place is on (ZInD's floor_01 ...): positions of places on
     # different levels share x and y, so only those on one level compare
@@ -118,7 +121,7 @@ class Place(BaseModel):
 class WorldManifest(BaseModel):
     """The whole of world.json."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
     format: Literal["placerec-world"] = "placerec-world"
     version: Literal[1] = 1

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import cv2
 import numpy as np
+import pytest
+from pydantic import ValidationError
 
 from hal.world.envchange import EnvChange, apply_env_change
 from hal.world.manifest import World
@@ -44,3 +46,9 @@ def test_darker_lighting_lowers_brightness(demo: World) -> None:
     change = EnvChange(exposure_ev=-0.5, objects=0)
     out = apply_env_change(img, place, pano, np.random.default_rng(0), change)  # type: ignore[arg-type]
     assert float(out.mean()) < 0.85 * float(img.mean())
+
+
+def test_non_finite_setting_is_refused() -> None:
+    """An infinite exposure shift (which would make every pixel white) is refused."""
+    with pytest.raises(ValidationError, match="exposure_ev"):
+        EnvChange(exposure_ev=float("inf"))

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
+from pydantic import ValidationError
 
 from hal.world.imperfect import Imperfections, apply_photometric, plan_sweep
 
@@ -60,3 +62,9 @@ def test_motion_blur_only_while_moving() -> None:
         int(np.abs(still.astype(int) - img).max()),
         0 < int(moving[10, 18, 0]) < 255,
     )
+
+
+def test_non_finite_setting_is_refused() -> None:
+    """A NaN rotation bias (no range check of its own) is a validation error naming it."""
+    with pytest.raises(ValidationError, match="rotation_bias_deg"):
+        Imperfections(rotation_bias_deg=float("nan"))

@@ -87,3 +87,37 @@ def test_missing_manifest_is_named(tmp_path: Path) -> None:
     """A folder without world.json is refused, naming the expected file."""
     with pytest.raises(DatasetError, match=r"world\.json"):
         load_world(tmp_path)
+
+
+@pytest.mark.parametrize("bad", ["..", ".", ".hidden", "-x"])
+def test_place_id_that_is_not_a_folder_name_is_refused(tmp_path: Path, bad: str) -> None:
+    """A place id such as ".." (its dataset folder would be outside the dataset) is
+    refused naming places.0.id."""
+    with pytest.raises(DatasetError, match=r"places\.0\.id"):
+        load_world(_write(tmp_path / "w", _doc(id=bad)), check_files=False)
+
+
+def test_panorama_id_that_is_not_a_folder_name_is_refused(tmp_path: Path) -> None:
+    """A panorama id ".." (a real-mode visit folder) is refused naming it."""
+    doc = _doc(panoramas=[{"id": "..", "file": "a.jpg", "x_m": 1.0, "y_m": 1.0}])
+    with pytest.raises(DatasetError, match=r"places\.0\.panoramas\.0\.id"):
+        load_world(_write(tmp_path / "w", doc), check_files=False)
+
+
+def test_nan_in_world_json_is_refused(tmp_path: Path) -> None:
+    """NaN (which json reads) as a panorama's yaw is refused naming the key, not
+    rendered as garbage."""
+    doc = _doc(panoramas=[{"id": "A", "file": "a.jpg", "x_m": 1.0, "y_m": 1.0, "yaw_deg": "X"}])
+    root = _write(tmp_path / "w", doc)
+    (root / "world.json").write_text((root / "world.json").read_text().replace('"X"', "NaN"))
+    with pytest.raises(DatasetError, match=r"places\.0\.panoramas\.0\.yaw_deg"):
+        load_world(root, check_files=False)
+
+
+def test_nan_in_a_polygon_is_refused(tmp_path: Path) -> None:
+    """A floor polygon with Infinity in it is refused naming floor_polygon_m."""
+    root = _write(tmp_path / "w", _doc())
+    text = (root / "world.json").read_text().replace("[4, 3]", "[Infinity, 3]")
+    (root / "world.json").write_text(text)
+    with pytest.raises(DatasetError, match=r"floor_polygon_m"):
+        load_world(root, check_files=False)
