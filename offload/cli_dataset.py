@@ -4,9 +4,13 @@ the sweep datasets rendered from them (heavy imports happen inside the handlers)
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import re
+import signal
 import sys
+import threading
+from collections.abc import Iterator
 from pathlib import Path
 
 from robotd.errors import ConfigError
@@ -61,6 +65,30 @@ def parse_size(text: str) -> tuple[int, int]:
     return int(m.group(1)), int(m.group(2))
 
 
+@contextlib.contextmanager
+def _terminate_as_interrupt() -> Iterator[None]:
+    """While a command writes, SIGTERM (`kill`, a job runner's timeout) unwinds as Ctrl-C
+    does, so the folder it was writing is removed instead of left half-written. The
+    previous handler comes back after."""
+    if threading.current_thread() is not threading.main_thread():
+        yield  # signal handlers can only be set from the main thread
+        return
+
+    def interrupt(signum: int, frame: object) -> None:
+        raise KeyboardInterrupt(f"signal {signum}")
+
+    previous = signal.signal(signal.SIGTERM, interrupt)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def _check_seed(seed: int) -> None:
+    if seed < 0:  # numpy's generators take none below 0
+        raise ConfigError(f"--seed must be >= 0, got {seed}")
+
+
 def _progress(label: str):  # type: ignore[no-untyped-def]
     from rich.progress import (
         BarColumn,
@@ -94,6 +122,7 @@ def _render(args: argparse.Namespace) -> int:
     from hal.world.render import CameraModel
 
     width, height = parse_size(args.size)
+    _check_seed(args.seed)
     if not 0 <= args.jpeg_quality <= 100:
         raise ConfigError(f"--jpeg-quality must be 0-100, got {args.jpeg_quality}")
     try:
@@ -110,7 +139,7 @@ def _render(args: argparse.Namespace) -> int:
         imperfections=Imperfections.none() if args.perfect else Imperfections(),
     )
     total = plan_size(world, args.mode)
-    with _progress(f"rendering {world.name} ({args.mode})") as bar:
+    with _terminate_as_interrupt(), _progress(f"rendering {world.name} ({args.mode})") as bar:
         task = bar.add_task("", total=total)
         summary = render_dataset(
             world, args.out, opts, lambda what, n: bar.update(task, advance=n, description=what)
@@ -135,7 +164,8 @@ def _import_zind(args: argparse.Namespace) -> int:
     from hal.world.manifest import load_world
     from hal.world.zind import import_zind
 
-    path = import_zind(args.zind_dir, args.out)
+    with _terminate_as_interrupt():
+        path = import_zind(args.zind_dir, args.out)
     world = load_world(args.out)
     multi = sum(1 for p in world.places if len(p.panoramas) > 1)
     print(f"wrote {path}: {len(world.places)} places ({multi} with 2+ panoramas)")
@@ -149,8 +179,9 @@ def _generate(args: argparse.Namespace) -> int:
         raise ConfigError("--places must be >= 1 and --visits 1-26")
     if args.pano_width < 64 or args.pano_width % 2:
         raise ConfigError(f"--pano-width must be even and >= 64, got {args.pano_width}")
+    _check_seed(args.seed)
     total = args.places * args.visits
-    with _progress(f"generating {args.places} places") as bar:
+    with _terminate_as_interrupt(), _progress(f"generating {args.places} places") as bar:
         task = bar.add_task("", total=total)
         path = generate_world(
             args.out,

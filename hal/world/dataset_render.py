@@ -121,15 +121,18 @@ def render_dataset(
     return summary
 
 
-def check_new_out(out: Path) -> None:
+def check_new_out(out: Path, verb: str = "render") -> None:
     """Refuse an `out` that is a file or a folder with anything in it (an empty one is
-    taken), as `offload db export` refuses an existing folder. Raises DatasetError."""
+    taken), as `offload db export` refuses an existing folder. Raises DatasetError whose
+    hint says to `verb` into a new folder."""
+    if out.is_symlink():  # the finished folder is renamed over `out`, not into a link
+        raise DatasetError(f"{out}: is a symbolic link ({verb} into a new folder)")
     if out.is_dir() and not any(out.iterdir()):
         return
     if out.is_dir():
-        raise DatasetError(f"{out}: already exists and is not empty (render into a new folder)")
-    if out.exists() or out.is_symlink():
-        raise DatasetError(f"{out}: already exists and is a file (render into a new folder)")
+        raise DatasetError(f"{out}: already exists and is not empty ({verb} into a new folder)")
+    if out.exists():
+        raise DatasetError(f"{out}: already exists and is a file ({verb} into a new folder)")
 
 
 def _render_places(

@@ -13,15 +13,27 @@ world are the N places of a smaller one.
 from __future__ import annotations
 
 import math
+import os
+import shutil
 from collections.abc import Callable
 from pathlib import Path
 
 import cv2
 import numpy as np
 
+from hal.world.dataset_render import check_new_out
 from hal.world.envchange import photo_patch
-from hal.world.manifest import Layout, Panorama, Place, WorldManifest, demo_world_dir, save_world
+from hal.world.manifest import (
+    MANIFEST_NAME,
+    Layout,
+    Panorama,
+    Place,
+    WorldManifest,
+    demo_world_dir,
+    save_world,
+)
 from hal.world.scene import Door, Material, Picture, Room, load_textures, render_panorama
+from robotd.errors import DatasetError
 
 CAMERA_HEIGHT_M = 1.0
 
@@ -69,9 +81,38 @@ def generate_world(
     quality: int = 85,
     progress: Callable[[str], None] | None = None,
 ) -> Path:
-    """Write a world of `places` generated places into `out`; returns world.json's path."""
+    """Write a world of `places` generated places as the new folder `out` (or into an
+    empty one), all or nothing; returns world.json's path. Raises DatasetError for an
+    `out` that exists and is not empty (its world would be replaced, its old panoramas
+    left beside the new ones)."""
+    check_new_out(out, "generate")
+    # Written beside `out` and renamed into place, so an interrupted run leaves no half
+    # world (panoramas without world.json) to trip the next one.
+    staging = out.with_name(f".{out.name}.partial-{os.getpid()}")
+    try:
+        staging.mkdir(parents=True)
+        _generate_into(staging, places, seed, visits, pano_width, quality, progress)
+        check_new_out(out, "generate")  # nothing came there meanwhile
+        if out.exists():
+            out.rmdir()  # empty: the rename takes its place
+        staging.rename(out)
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
+    return out / MANIFEST_NAME
+
+
+def _generate_into(
+    out: Path,
+    places: int,
+    seed: int,
+    visits: int,
+    pano_width: int,
+    quality: int,
+    progress: Callable[[str], None] | None,
+) -> None:
     base = load_textures(demo_world_dir() / "textures")
-    (out / "panos").mkdir(parents=True, exist_ok=True)
+    (out / "panos").mkdir()
     entries = []
     for k in range(places):
         rng = np.random.default_rng([seed, k])
@@ -91,7 +132,8 @@ def generate_world(
                 room, {**base, **crops}, (x, y, CAMERA_HEIGHT_M), pano_width, yaw, supersample=1
             )
             rel = f"panos/{name}_{chr(65 + v)}.jpg"
-            cv2.imwrite(str(out / rel), img, [cv2.IMWRITE_JPEG_QUALITY, quality])
+            if not cv2.imwrite(str(out / rel), img, [cv2.IMWRITE_JPEG_QUALITY, quality]):
+                raise DatasetError(f"cannot write {out / rel}")
             panos.append(Panorama(id=chr(65 + v), file=rel, x_m=x + ox, y_m=y + oy, yaw_deg=yaw))
             if progress:
                 progress(f"{name}/{chr(65 + v)}")
@@ -108,4 +150,4 @@ def generate_world(
         licence="CC0 / public domain (derived from hal/world/demo/textures; see its LICENSES.md)",
         places=entries,
     )
-    return save_world(out, manifest)
+    save_world(out, manifest)

@@ -29,6 +29,9 @@ from hal.world.layout import cast
 from hal.world.manifest import Panorama, Place, World
 from robotd.errors import DatasetError
 
+#: The largest frame side: a typo of 64000 would otherwise take tens of GB per frame.
+MAX_SIDE_PX = 8192
+
 
 @dataclass(frozen=True)
 class CameraModel:
@@ -42,10 +45,15 @@ class CameraModel:
     cy_px: float = 0.0
 
     def __post_init__(self) -> None:
-        if self.width < 8 or self.height < 8:
-            raise ValueError(f"camera size must be at least 8x8, got {self.width}x{self.height}")
+        if not (8 <= self.width <= MAX_SIDE_PX and 8 <= self.height <= MAX_SIDE_PX):
+            raise ValueError(
+                f"camera size must be 8x8 to {MAX_SIDE_PX}x{MAX_SIDE_PX}, "
+                f"got {self.width}x{self.height}"
+            )
         if not 1.0 <= self.hfov_deg <= 170.0:
             raise ValueError(f"hfov_deg must be in [1, 170], got {self.hfov_deg}")
+        if not (math.isfinite(self.cx_px) and math.isfinite(self.cy_px)):
+            raise ValueError(f"principal point must be finite, got ({self.cx_px}, {self.cy_px})")
 
     @property
     def focal_px(self) -> float:

@@ -234,9 +234,13 @@ def _num(name: str) -> tuple[int, str]:
 
 def import_zind(zind: str | os.PathLike[str], out: str | os.PathLike[str]) -> Path:
     """Write OUT/world.json for the ZInD tour in `zind` and return its path, or raise
-    DatasetError and leave OUT as it was: the world is checked (every panorama file there)
-    in a folder beside OUT, whose relative paths are OUT's, before it is moved in."""
+    DatasetError (also where OUT holds a world.json already) and leave OUT as it was:
+    the world is checked (every panorama file there) in a folder beside OUT, whose
+    relative paths are OUT's, before it is moved in."""
     zdir, odir = Path(zind), Path(out)
+    if (odir / MANIFEST_NAME).exists():
+        # a world there (generated, or another home) would be replaced without a word
+        raise DatasetError(f"{odir / MANIFEST_NAME}: already exists (import into a new folder)")
     manifest = build_manifest(zdir, odir)
     odir.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(prefix=f".{odir.name}.", dir=odir.parent) as staging:

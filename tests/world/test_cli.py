@@ -3,6 +3,10 @@
 from __future__ import annotations
 
 import json
+import signal
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -52,4 +56,85 @@ def test_unknown_world_exits_with_an_error(
     assert (2, True) == (
         main(["world", "check", str(tmp_path)]),
         "world.json" in capsys.readouterr().err,
+    )
+
+
+@pytest.mark.parametrize(
+    "command", [["dataset", "render", "--mode", "thesis"], ["world", "generate", "--places", "1"]]
+)
+def test_negative_seed_is_a_usage_error(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], command: list[str]
+) -> None:
+    """--seed -1 exits 2 naming --seed (numpy's generators take none below 0), not a
+    traceback."""
+    args = [*command, "--seed", "-1", "--out", str(tmp_path / "out")]
+    if command[0] == "dataset":
+        args += ["--world", "demo"]
+    assert (2, True) == (main(args), "--seed must be >= 0" in capsys.readouterr().err)
+
+
+def test_huge_size_is_a_usage_error(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """--size 100000x100000 exits 2 naming the limit instead of allocating tens of GB."""
+    rc = main(
+        [
+            "dataset",
+            "render",
+            "--world",
+            "demo",
+            "--out",
+            str(tmp_path / "o"),
+            "--size",
+            "100000x100000",
+        ]
+    )
+    assert (2, True) == (rc, "8192x8192" in capsys.readouterr().err)
+
+
+def test_sigterm_during_a_render_leaves_no_partial_folder(
+    small_world: World, tmp_path: Path
+) -> None:
+    """`kill` (SIGTERM) during `offload dataset render` removes the folder it was
+    rendering into, as Ctrl-C does, instead of leaving it beside the dataset."""
+    out = tmp_path / "ds"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "offload.cli", "dataset", "render", "--world",
+         str(small_world.root), "--out", str(out), "--mode", "thesis", "--size", "320x240"],
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+    )  # fmt: skip
+    try:
+        deadline = time.monotonic() + 60.0
+        while not list(tmp_path.glob(".ds.partial-*/*/*/*.jpg")):  # rendering has begun
+            assert proc.poll() is None and time.monotonic() < deadline
+            time.sleep(0.02)
+        proc.send_signal(signal.SIGTERM)
+        rc = proc.wait(30.0)
+    finally:
+        proc.kill()
+        proc.wait(5.0)
+    assert (130, []) == (rc, sorted(p.name for p in tmp_path.iterdir() if p.name != "small"))
+
+
+def test_render_into_a_symlink_is_refused_before_rendering(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """--out a symbolic link (to an empty folder) exits 2 before anything renders,
+    rather than failing at the rename after the whole render."""
+    (tmp_path / "empty").mkdir()
+    (tmp_path / "link").symlink_to(tmp_path / "empty")
+    rc = main(["dataset", "render", "--world", "demo", "--out", str(tmp_path / "link")])
+    assert (2, True) == (rc, "symbolic link" in capsys.readouterr().err)
+
+
+def test_import_zind_over_a_world_is_refused(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """`world import-zind --out` a folder holding a world.json exits 2 and keeps that
+    world, instead of replacing it without a word."""
+    (tmp_path / "w").mkdir()
+    (tmp_path / "w" / "world.json").write_text("{}")
+    rc = main(["world", "import-zind", str(tmp_path / "zind"), "--out", str(tmp_path / "w")])
+    assert (2, True, "{}") == (
+        rc,
+        "already exists" in capsys.readouterr().err,
+        (tmp_path / "w" / "world.json").read_text(),
     )

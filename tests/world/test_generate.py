@@ -4,8 +4,11 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import pytest
+
 from hal.world.generate import generate_world
 from hal.world.manifest import load_world
+from robotd.errors import DatasetError
 
 
 def _bytes(root: Path) -> dict[str, bytes]:
@@ -36,3 +39,25 @@ def test_generated_world_validates_with_layouts(tmp_path: Path) -> None:
     assert [("g00000", 2, True), ("g00001", 2, True), ("g00002", 2, True)] == [
         (p.id, len(p.panoramas), p.layout is not None) for p in world.places
     ]
+
+
+def test_generating_into_a_world_that_exists_is_refused(tmp_path: Path) -> None:
+    """A second generate into a world's folder is refused (it replaced world.json and
+    left the old world's panoramas beside the new ones), and the world is kept."""
+    generate_world(tmp_path / "w", 2, seed=4, visits=1, pano_width=256)
+    before = _bytes(tmp_path / "w")
+    with pytest.raises(DatasetError, match="not empty"):
+        generate_world(tmp_path / "w", 1, seed=5, visits=1, pano_width=256)
+    assert before == _bytes(tmp_path / "w")
+
+
+def test_an_interrupted_generate_leaves_nothing(tmp_path: Path) -> None:
+    """Ctrl-C after the first panorama leaves no half world (panoramas without
+    world.json) where the world was to be, nor the folder it was written in."""
+
+    def interrupt(what: str) -> None:
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        generate_world(tmp_path / "w", 2, seed=4, visits=1, pano_width=256, progress=interrupt)
+    assert [] == sorted(p.name for p in tmp_path.iterdir())
