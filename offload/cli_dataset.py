@@ -51,7 +51,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     g.add_argument("--visits", type=int, default=2, help="panoramas per place (default 2)")
     g.add_argument("--pano-width", type=int, default=1024, help="panorama width, px (default 1024)")
     g.set_defaults(func=_generate)
-    c = w_sub.add_parser("check", help="validate a world and print its places")
+    c = w_sub.add_parser(
+        "check", help="validate a world (its panoramas decoded too) and print its places"
+    )
     c.add_argument("world")
     c.add_argument("--json", action="store_true")
     c.set_defaults(func=_check)
@@ -197,8 +199,10 @@ def _generate(args: argparse.Namespace) -> int:
 
 def _check(args: argparse.Namespace) -> int:
     from hal.world.manifest import load_world
+    from hal.world.render import check_panoramas
 
     world = load_world(args.world)
+    check_panoramas(world)
     rows = [
         {
             "place": p.id,

@@ -242,3 +242,16 @@ class ViewRenderer:
         return self.render(
             place_id, ref.x_m + dx_m, ref.y_m + dy_m, heading_deg, pitch_deg, roll_deg, pano_id
         )
+
+
+def check_panoramas(world: World) -> int:
+    """Decode every panorama of `world` as the renderer will, so a file that is not an
+    image or not equirectangular 2:1 is found before a render, not halfway through it.
+    Returns how many were checked; raises DatasetError naming the first bad one."""
+    renderer = ViewRenderer(world, cache=1)
+    n = 0
+    for place in world.places:
+        for pano in place.panoramas:
+            renderer.panorama_image(place, pano)
+            n += 1
+    return n

@@ -9,6 +9,8 @@ import sys
 import time
 from pathlib import Path
 
+import cv2
+import numpy as np
 import pytest
 
 from hal.world.manifest import World
@@ -138,3 +140,19 @@ def test_import_zind_over_a_world_is_refused(
         "already exists" in capsys.readouterr().err,
         (tmp_path / "w" / "world.json").read_text(),
     )
+
+
+def test_world_check_refuses_a_panorama_that_is_not_2_to_1(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """`world check` decodes the panoramas: a square one exits 2 naming the file, found
+    before a render would fail on it halfway."""
+    root = tmp_path / "w"
+    root.mkdir()
+    cv2.imwrite(str(root / "a.jpg"), np.zeros((100, 100, 3), np.uint8))
+    panos = [{"id": "A", "file": "a.jpg", "x_m": 0.0, "y_m": 0.0}]
+    (root / "world.json").write_text(
+        json.dumps({"name": "sq", "places": [{"id": "r", "panoramas": panos}]})
+    )
+    rc = main(["world", "check", str(root)])
+    assert (2, True) == (rc, "a.jpg is 100x100, not equirectangular" in capsys.readouterr().err)
