@@ -235,7 +235,10 @@ class SimBase(Base):
         st = self._status()
         self._check_safe(st)
         if not st.motors_enabled:
-            raise HalError("sim base motors are disabled")
+            # as the ARCOS driver sends ENABLE 1 (an e-stop released leaves them off); a
+            # pressed e-stop was refused just above
+            with self._lock:
+                self.motors_enabled = True
         try:
             # Checked and commanded under the lock stop() counts itself under: a stop()
             # that has returned is never overtaken by this turn's start.

@@ -168,3 +168,14 @@ def test_a_turn_checked_before_a_stop_never_starts() -> None:
             [type(e).__name__ for e in errors],
             round(base.true_pose().heading_deg, 6),  # type: ignore[attr-defined]
         )
+
+
+def test_a_turn_after_a_released_estop_enables_the_motors() -> None:
+    """Once the e-stop is released a turn turns the motors back on and turns, as the
+    ARCOS driver's ENABLE does, instead of refusing until a reconnect."""
+    with open_base("sim://?speed=4&heading=0&rot_sd_deg=0&rot_bias_deg=0") as base:
+        base.connect()
+        base.inject_fault("estop")  # type: ignore[attr-defined]
+        base.inject_fault("clear")  # type: ignore[attr-defined]
+        st = base.rotate_by(10)
+    assert (True, 10.0) == (st.motors_enabled, round(st.pose.heading_deg, 6))
