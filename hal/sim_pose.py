@@ -9,6 +9,7 @@ pose to a small JSON file, replaced atomically, and the camera reads it (``pose_
 from __future__ import annotations
 
 import json
+import math
 import os
 import tempfile
 import threading
@@ -83,7 +84,24 @@ class FilePoseSource:
         self.path = Path(path)
 
     def true_pose(self) -> TruePose:
+        """The pose in the file. HalError naming the file (and the key) where it cannot be
+        read or a value is not what TruePose holds: a string for a number would fail deep
+        in the renderer, a NaN heading would render a blank frame."""
         try:
-            return TruePose(**json.loads(self.path.read_text()))
+            raw = json.loads(self.path.read_text())
+            pose = TruePose(**raw)
         except (OSError, ValueError, TypeError) as err:
             raise HalError(f"cannot read the sim pose file {self.path}: {err}") from err
+        for key in ("world", "place"):
+            if not isinstance(raw[key], str):
+                raise HalError(f"sim pose file {self.path}: {key} must be a string")
+        for key in ("x_m", "y_m", "heading_deg"):
+            value = raw[key]
+            ok = isinstance(value, (int, float)) and not isinstance(value, bool)
+            if not (ok and math.isfinite(value)):
+                raise HalError(
+                    f"sim pose file {self.path}: {key} must be a finite number, got {value!r}"
+                )
+        if not isinstance(pose.moving, bool):
+            raise HalError(f"sim pose file {self.path}: moving must be true or false")
+        return pose

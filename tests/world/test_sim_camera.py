@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import re
 import time
 from collections.abc import Iterator
@@ -172,3 +173,18 @@ def test_a_robot_outside_its_room_is_refused(robot: Robot) -> None:
         cam.open()
         with pytest.raises(HalError, match=r"'living'.*outside its room"):
             cam.grab(1.0)
+
+
+@pytest.mark.parametrize(("key", "value"), [("x_m", "a"), ("heading_deg", float("nan"))])
+def test_a_bad_value_in_the_pose_file_is_a_hal_error(
+    tmp_path: Path, key: str, value: object
+) -> None:
+    """A pose file whose number is a string (a TypeError in the renderer) or NaN (a blank
+    frame) makes grab raise HalError naming the key."""
+    path = tmp_path / "pose.json"
+    pose = {"world": "demo", "place": "office", "x_m": 0.0, "y_m": 0.0, "heading_deg": 10.0}
+    path.write_text(json.dumps({**pose, key: value, "moving": False}))
+    with open_camera(f"sim://?pose_file={path}&width=64&height=48") as cam:
+        cam.open()
+        with pytest.raises(HalError, match=f"{key} must be a finite number"):
+            cam.grab(2.0)
