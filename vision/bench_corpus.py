@@ -135,6 +135,13 @@ def folds(visits: Sequence[VisitDir], protocol: str) -> list[Fold]:
     by_place: dict[str, list[str]] = {}
     for p, v in keys:
         by_place.setdefault(p, []).append(v)
+    if protocol in PROTOCOLS and len(by_place) < 2:
+        # one place taught: every answer names it, right whatever the robot saw (and a
+        # place left out leaves nothing to answer)
+        raise DatasetError(
+            f"{protocol} needs two or more places: the dataset holds only "
+            f"{next(iter(by_place))!r}, and with one place taught every answer names it"
+        )
     if protocol == "loo":
         out = []
         for p, vs in sorted(by_place.items()):
@@ -146,8 +153,6 @@ def folds(visits: Sequence[VisitDir], protocol: str) -> list[Fold]:
     if protocol == "lopo":
         # every visit of a place against the others' visits: the place was never taught,
         # so the right answer is no confident one
-        if len(by_place) < 2:
-            raise DatasetError("lopo needs two or more places")
         return [
             Fold(p, [k for k in keys if k[0] != p], [(p, v) for v in vs])
             for p, vs in sorted(by_place.items())

@@ -1,7 +1,10 @@
 """The dataset layout: DATASET/<place>/<visit>/<heading>.jpg|png, heading in whole degrees.
 
 `scan` checks the whole folder before anything is extracted or written: a bad name, a
-missing heading or an unreadable file is refused with an error naming the file. A visit
+missing heading, an unreadable file or one frame file in two visits (a symlinked or
+hard-linked copy: a visit benched against itself) is refused with an error naming the file.
+What file managers leave behind (hidden files such as .DS_Store, Thumbs.db, desktop.ini)
+is skipped at every level. A visit
 folder may also hold `truth.json` (ground truth written by the renderer, see docs/world.md),
 and DATASET/dataset.json the renderer's settings and the places' `areas`.
 """
@@ -22,6 +25,8 @@ from vision.names import NAME_RULE, is_name
 
 FRAME_RE = re.compile(r"^(\d{1,3})\.(jpg|jpeg|png)$", re.IGNORECASE)
 EXTRA_FILES = {"truth.json"}
+# what Windows' Explorer writes beside images (macOS's .DS_Store is hidden, skipped as such)
+OS_FILES = {"thumbs.db", "desktop.ini"}
 
 
 class Truth(TypedDict, total=False):
@@ -64,13 +69,13 @@ def scan(root: str | Path, step_deg: int = 10) -> list[VisitDir]:
         raise DatasetError(f"{root}: no such dataset folder")
     expected = set(range(0, 360, step_deg))
     visits: list[VisitDir] = []
-    for place_dir in sorted(p for p in root.iterdir() if not p.name.startswith(".")):
+    for place_dir in _entries(root):
         if not place_dir.is_dir():
             if place_dir.suffix.lower() in (".json", ".md", ".txt"):
                 continue  # dataset-level notes and manifests
             raise DatasetError(f"{place_dir}: expected a place folder, found a file")
         _check_name(place_dir, "place")
-        for visit_dir in sorted(p for p in place_dir.iterdir() if not p.name.startswith(".")):
+        for visit_dir in _entries(place_dir):
             if not visit_dir.is_dir():
                 raise DatasetError(f"{visit_dir}: expected a visit folder, found a file")
             _check_name(visit_dir, "visit")
@@ -79,7 +84,34 @@ def scan(root: str | Path, step_deg: int = 10) -> list[VisitDir]:
             raise DatasetError(f"{place_dir}: place has no visit folders")
     if not visits:
         raise DatasetError(f"{root}: no places found (expected DATASET/<place>/<visit>/000.jpg)")
+    _check_distinct(visits)
     return visits
+
+
+def _entries(folder: Path) -> list[Path]:
+    """A folder's entries, sorted, without hidden files and the OS's (`OS_FILES`)."""
+    return sorted(
+        p for p in folder.iterdir() if not p.name.startswith(".") and p.name.lower() not in OS_FILES
+    )
+
+
+def _check_distinct(visits: Sequence[VisitDir]) -> None:
+    """DatasetError naming a frame file that is another's too (the same inode: a symlinked
+    visit folder or frame, a hard link): such a visit would be a query against its own
+    frames, found with a certainty no robot put down again could have."""
+    seen: dict[tuple[int, int], Path] = {}
+    for v in visits:
+        for _, path in v.frames:
+            try:
+                st = path.stat()
+            except OSError as err:
+                raise DatasetError(f"{path}: unreadable ({err.strerror})") from err
+            other = seen.setdefault((st.st_dev, st.st_ino), path)
+            if other != path:
+                raise DatasetError(
+                    f"{path}: the same file as {other} (a symlink or hard link): each visit "
+                    "must be a sweep of its own"
+                )
 
 
 def _check_name(path: Path, what: str) -> None:
@@ -90,7 +122,7 @@ def _check_name(path: Path, what: str) -> None:
 def _scan_visit(place: str, visit_dir: Path, expected: set[int]) -> VisitDir:
     frames: dict[int, Path] = {}
     truth: Truth = {}
-    for f in sorted(visit_dir.iterdir()):
+    for f in _entries(visit_dir):
         if f.name in EXTRA_FILES:
             try:
                 truth = json.loads(f.read_text())
@@ -109,6 +141,10 @@ def _scan_visit(place: str, visit_dir: Path, expected: set[int]) -> VisitDir:
             raise DatasetError(f"{f}: heading {heading} appears twice ({frames[heading].name})")
         frames[heading] = f
     missing = sorted(expected - frames.keys())
+    if not frames:
+        raise DatasetError(
+            f"{visit_dir}: empty visit folder (expected 000.jpg ... {max(expected):03d}.jpg)"
+        )
     if missing:
         shown = ", ".join(f"{h:03d}" for h in missing[:5]) + (" ..." if len(missing) > 5 else "")
         raise DatasetError(f"{visit_dir}: missing heading(s) {shown}")
