@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import sys
 import tempfile
 from pathlib import Path
 
@@ -42,7 +43,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def _bench(args: argparse.Namespace) -> int:
     from vision.bench import run_benchmark
-    from vision.bench_report import print_table, write_report
+    from vision.bench_report import print_table, unplotted, write_report
 
     # refused before a minutes-long run, not after it
     if args.json is not None:
@@ -59,6 +60,8 @@ def _bench(args: argparse.Namespace) -> int:
         protocols=[p.strip() for p in args.protocol.split(",") if p.strip()],
         pruned={"both": (False, True), "unpruned": (False,), "pruned": (True,)}[args.db],
         coarse_deg=args.coarse,
+        # on stderr: stdout is the table (and a pipe's, `> results.txt`)
+        status=lambda line: print(f"offload bench: {line}", file=sys.stderr, flush=True),
     )
     print_table(result)
     if args.json:
@@ -73,7 +76,12 @@ def _bench(args: argparse.Namespace) -> int:
         print(f"wrote {args.json}")
     if args.report:
         files = write_report(result, args.report)
-        print(f"wrote {len(files)} plots to {args.report}")
+        empty = unplotted(result)
+        if files:
+            print(f"wrote {len(files)} plots to {args.report}")
+        if empty:
+            # said, not drawn as empty axes (nor a crash after the whole run)
+            print(f"no plots for {', '.join(empty)}: no queries")
     return 0
 
 

@@ -11,7 +11,7 @@ import json
 import math
 import statistics
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from functools import cache, partial
 from pathlib import Path
 
@@ -284,6 +284,7 @@ def summarise(results: list[dict], db_keypoints: int) -> dict:
         and r["nearest_answer_m"] <= r["nearest_own_m"]
     ]
     placed = [r for r in results if r.get("nearest_place") is not None]
+    positioned = placed or [r for r in results if r.get("nearest_own_m") is not None]
     in_areas = [r for r in results if r.get("area_correct") is not None]
     sure = [r["area_confident"] for r in in_areas if r["area_confident"]]
     return {
@@ -298,8 +299,9 @@ def summarise(results: list[dict], db_keypoints: int) -> dict:
         "frames_to_decision_median": statistics.median(frames_needed) if frames_needed else None,
         "heading_error_median_deg": statistics.median(herr) if herr else None,
         "heading_error_at_decision_median_deg": statistics.median(derr) if derr else None,
-        # top-1 mistakes naming a place taught at least as near as the query's own
-        "wrong_answer_taught_nearer": len(nearer),
+        # top-1 mistakes naming a place taught at least as near as the query's own; null
+        # where no query has positions (truth.json): not measured, rather than none found
+        "wrong_answer_taught_nearer": len(nearer) if positioned else None,
         # a reference, not ours: how many queries the place taught nearest to them names
         # (how far labels follow position on this dataset)
         "nearest_place_top1": sum(r["nearest_place"] == r["place"] for r in placed)
@@ -316,6 +318,7 @@ def summarise(results: list[dict], db_keypoints: int) -> dict:
         "db_keypoints": db_keypoints,
         "extract_ms_per_frame": None,
         "match_ms_per_frame": None,
+        "worker_over_extract": None,  # where a run timed frames (`run_protocol`)
     }
 
 
@@ -404,14 +407,18 @@ def run_benchmark(
     protocols: Sequence[str] = ("loo",),
     pruned: Sequence[bool] = (False, True),
     coarse_deg: float = 0.0,
+    status: Callable[[str], None] | None = None,
 ) -> dict:
     """Every (configuration, protocol, pruned) run on the dataset at `root`, as one dict
     (the JSON schema of docs/bench.md). With `coarse_deg` the queries' frames are taken
     coarse first (robotd.order), and each configuration is named with it
-    ("default@coarse30"). Everything asked is checked first (`check_request`)."""
+    ("default@coarse30"). Everything asked is checked first (`check_request`). `status`
+    is told, in a line, when extraction is done and as each run starts (a run takes
+    minutes, and an extraction bar only shows on a terminal)."""
     from rich.progress import Progress
 
     cfgs = check_request(root, configs, protocols, coarse_deg)
+    say = status or (lambda _: None)
     t0 = time.perf_counter()
     with Progress(transient=True) as progress:
         task = progress.add_task("extracting", total=None)
@@ -419,10 +426,16 @@ def run_benchmark(
             root, cfgs, progress=lambda i, n: progress.update(task, completed=i, total=n)
         )
     extract_seconds = time.perf_counter() - t0
+    say(
+        f"extracted {sum(len(v.frames) for v in corpora[0].visits)} frames of "
+        f"{len(corpora[0].visits)} visits in {extract_seconds:.1f} s"
+    )
     out_cfgs = []
-    for cfg, corpus in zip(cfgs, corpora, strict=True):
+    total = len(cfgs) * len(protocols)
+    for k, (cfg, corpus) in enumerate(zip(cfgs, corpora, strict=True)):
         runs = []
-        for protocol in protocols:
+        for j, protocol in enumerate(protocols):
+            say(f"running {cfg.name} {protocol} ({k * len(protocols) + j + 1}/{total})")
             t0 = time.perf_counter()
             for run in run_protocol(corpus, cfg, protocol, pruned, coarse_deg=coarse_deg):
                 run["seconds"] = time.perf_counter() - t0

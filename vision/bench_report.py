@@ -29,7 +29,7 @@ def summary_rows(result: dict) -> list[list[str]]:
                     "pruned" if run["pruned"] else "unpruned",
                     "-" if untaught else f"{s['top1']}/{s['queries']}",
                     "-" if untaught else _count(s.get("nearest_place_top1"), s["queries"]),
-                    "-" if untaught else f"{s.get('wrong_answer_taught_nearer', '-')}",
+                    "-" if untaught else _int(s.get("wrong_answer_taught_nearer")),
                     f"{s['confident_right']}",
                     f"{s['confident_wrong']}",
                     f"{s['unknown']}",
@@ -68,6 +68,10 @@ HEADER = [
 
 
 IDENTIFYING = ("config", "protocol", "db")  # the columns that say which run a row is
+
+
+def _int(v: int | None) -> str:
+    return "-" if v is None else f"{v}"
 
 
 def _count(v: int | None, n: int) -> str:
@@ -142,20 +146,34 @@ def _table(result: dict, rows: list[list[str]], narrow: bool) -> Any:
     return t
 
 
+def run_tag(cfg: dict, run: dict) -> str:
+    """What names a run's plots: config-protocol-db."""
+    return f"{cfg['config']}-{run['protocol']}-{'pruned' if run['pruned'] else 'unpruned'}"
+
+
+def unplotted(result: dict) -> list[str]:
+    """The runs `write_report` draws nothing for: those without queries (a
+    leave-one-visit-out on places taught once each), whose plots would be empty axes."""
+    return [run_tag(c, r) for c in result["configs"] for r in c["runs"] if not r["queries"]]
+
+
 def write_report(result: dict, out: Path) -> list[Path]:
-    """PNG plots of every run into `out`; returns the files written."""
+    """PNG plots of every run with queries into `out` (made only where there is one);
+    returns the files written."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    out.mkdir(parents=True, exist_ok=True)
-    written = []
+    written: list[Path] = []
     places = result["places"]
     for cfg in result["configs"]:
         for run in cfg["runs"]:
-            tag = f"{cfg['config']}-{run['protocol']}-{'pruned' if run['pruned'] else 'unpruned'}"
+            tag = run_tag(cfg, run)
             qs = run["queries"]
+            if not qs:  # nothing to draw (`unplotted`); an empty matrix has no maximum
+                continue
+            out.mkdir(parents=True, exist_ok=True)
             # fig. 4: percentual place scores, one column per query
             m = np.zeros((len(places), len(qs)))
             for j, q in enumerate(qs):
@@ -189,25 +207,24 @@ def write_report(result: dict, out: Path) -> list[Path]:
             fig.tight_layout()
             written.append(_save(fig, out / f"{tag}-ratio.png"))
             # fig. 6: cumulative score progress of the first query
-            if qs:
-                q = qs[0]
-                fig, ax = plt.subplots(figsize=(7, 4))
-                for p in places:
-                    ys = [f["scores"].get(p, 0.0) for f in q["frames"]]
-                    ax.plot(
-                        range(1, len(ys) + 1),
-                        ys,
-                        lw=2.5 if p == q["place"] else 0.8,
-                        label=p if p == q["place"] else None,
-                    )
-                ax.set_xlabel("frames")
-                ax.set_ylabel("cumulative place score")
-                ax.set_title(f"score progress of {q['place']}/{q['visit']} ({tag})")
-                ax.legend()
-                fig.tight_layout()
-                written.append(_save(fig, out / f"{tag}-progress.png"))
+            q = qs[0]
+            fig, ax = plt.subplots(figsize=(7, 4))
+            for p in places:
+                ys = [f["scores"].get(p, 0.0) for f in q["frames"]]
+                ax.plot(
+                    range(1, len(ys) + 1),
+                    ys,
+                    lw=2.5 if p == q["place"] else 0.8,
+                    label=p if p == q["place"] else None,
+                )
+            ax.set_xlabel("frames")
+            ax.set_ylabel("cumulative place score")
+            ax.set_title(f"score progress of {q['place']}/{q['visit']} ({tag})")
+            ax.legend()
+            fig.tight_layout()
+            written.append(_save(fig, out / f"{tag}-progress.png"))
             # ours: accuracy vs frames, and frames to a confident decision
-            n_frames = max((len(q["frames"]) for q in qs), default=0)
+            n_frames = max(len(q["frames"]) for q in qs)
             acc = [
                 np.mean([q["frames"][k]["best"] == q["place"] for q in qs]) for k in range(n_frames)
             ]
