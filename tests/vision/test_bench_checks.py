@@ -4,6 +4,8 @@ would (frames, dataset.json); and its table never cuts a run's name short."""
 
 from __future__ import annotations
 
+import os
+import select
 import shutil
 import signal
 import subprocess
@@ -14,6 +16,7 @@ from pathlib import Path
 import pytest
 
 from offload.cli import main as offload
+from tests.vision.conftest import sweep_frames, visit_of
 from vision.bench import summarise
 from vision.bench_report import print_table
 
@@ -46,32 +49,57 @@ def test_where_it_writes_is_checked_before_the_run(tmp_path, dataset, capsys):
         assert said in refused(capsys, ds, *args), args
 
 
-def test_a_run_stopped_by_ctrl_c_leaves_no_results_behind(tmp_path, dataset):
-    """SIGINT mid-run: exit 130, and neither the JSON file nor the plots folder (nor a
-    partial file) exists; the results are written whole or not at all."""
+def _wait_for_line(proc: subprocess.Popen, start: str, timeout_s: float) -> str:
+    """What `proc` wrote on stderr up to and including its first line starting with
+    `start`; AssertionError with what it wrote if none came within `timeout_s` or it
+    ended first."""
+    assert proc.stderr is not None
+    fd, seen = proc.stderr.fileno(), b""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        ready, _, _ = select.select([fd], [], [], max(0.0, deadline - time.monotonic()))
+        chunk = os.read(fd, 4096) if ready else b""
+        if ready and not chunk:
+            break  # it ended
+        seen += chunk
+        whole = seen[: seen.rfind(b"\n") + 1].decode()  # lines written to their end
+        if any(line.startswith(start) for line in whole.splitlines()):
+            return seen.decode()
+    raise AssertionError(f"no line {start!r} within {timeout_s} s; stderr: {seen.decode()!r}")
+
+
+def test_a_run_stopped_by_ctrl_c_leaves_no_results_behind(tmp_path, tmp_path_factory, panos):
+    """SIGINT mid-run (once the first run has started: its line on stderr, however long
+    the machine took to get there): exit 130, and neither the JSON file nor the plots
+    folder (nor a partial file) exists; the results are written whole or not at all."""
+    small = tmp_path_factory.mktemp("small")  # small frames: quick to extract
+    for i, (place, pano) in enumerate(list(panos.items())[:2]):
+        for visit, img in (("A", pano), ("B", visit_of(pano, 37.0, i))):
+            (small / place / visit).mkdir(parents=True)
+            for h, data in sweep_frames(img, (160, 120)):
+                (small / place / visit / f"{int(h):03d}.jpg").write_bytes(data)
     out, rep = tmp_path / "out" / "r.json", tmp_path / "rep"
     proc = subprocess.Popen(
         [
-            *(sys.executable, "-m", "offload.cli", "bench", str(dataset)),
+            *(sys.executable, "-m", "offload.cli", "bench", str(small)),
             *("--config", "thesis,default", "--json", str(out), "--report", str(rep)),
         ],
         stdout=subprocess.DEVNULL,
         stderr=subprocess.PIPE,
-        text=True,
         cwd=ROOT,
         # Ctrl-C's default back: a shell's background job (a CI runner's, say) starts
         # with SIGINT ignored, and Python then installs no KeyboardInterrupt for it
         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )
     try:
-        time.sleep(4)  # imported, checked, extracting or running (the run takes ~20 s)
-        assert proc.poll() is None
+        said = _wait_for_line(proc, "offload bench: running thesis loo (1/2)", 120)
         proc.send_signal(signal.SIGINT)
-        _, err = proc.communicate(timeout=60)
+        _, rest = proc.communicate(timeout=60)
     finally:
         proc.kill()
         proc.wait(10)
-    assert (130, "offload: interrupted\n") == (proc.returncode, err)
+    err = (said.encode() + rest).decode()
+    assert (130, "offload: interrupted") == (proc.returncode, err.splitlines()[-1])
     assert [] == list(tmp_path.rglob("*"))  # not even out/
 
 

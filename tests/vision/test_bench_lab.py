@@ -1,0 +1,184 @@
+"""`offload bench` on what a lab lays out by hand: hidden and OS files, linked visits,
+empty folders, one place, runs without queries; and its JSON against docs/bench.md."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import pytest
+
+from offload.cli import main as offload
+from robotd.errors import DatasetError
+from tests.vision.conftest import make_pano, sweep_frames, visit_of
+from vision.bench import run_benchmark, summarise
+from vision.bench_corpus import PROTOCOLS, folds
+from vision.bench_report import summary_rows
+from vision.dataset import scan
+
+
+def _layout(root: Path, visits: dict[str, list[str]]) -> Path:
+    """A dataset of placeholder frames (scan reads names, not images)."""
+    for place, names in visits.items():
+        for visit in names:
+            d = root / place / visit
+            d.mkdir(parents=True)
+            for h in range(0, 360, 10):
+                (d / f"{h:03d}.jpg").write_bytes(f"{place}/{visit}/{h}".encode())
+    return root
+
+
+def _real(root: Path, visits: dict[int, str]) -> Path:
+    """Real 160x120 frames (quick to extract): room<i> with each of its visits' letters,
+    B turned 37 deg from A."""
+    for i, names in visits.items():
+        pano = make_pano(100 + i)
+        for visit in names:
+            img = pano if visit == "A" else visit_of(pano, 37.0, i)
+            d = root / f"room{i}" / visit
+            d.mkdir(parents=True)
+            for h, data in sweep_frames(img, (160, 120)):
+                (d / f"{int(h):03d}.jpg").write_bytes(data)
+    return root
+
+
+@pytest.fixture(scope="module")
+def uneven(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """room0 taught twice, room1 once: two leave-one-visit-out queries."""
+    return _real(tmp_path_factory.mktemp("uneven"), {0: "AB", 1: "A"})
+
+
+@pytest.fixture(scope="module")
+def once(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """2 places taught once each: leave-one-visit-out has no queries."""
+    return _real(tmp_path_factory.mktemp("once"), {0: "A", 1: "A"})
+
+
+# the fields docs/bench.md's Output schema gives a run's summary, a query and a frame
+SUMMARY = {
+    *("queries", "top1", "top1_rate", "confident_right", "confident_wrong", "unknown"),
+    *("confident_rate", "frames_to_decision", "frames_to_decision_median"),
+    *("heading_error_median_deg", "heading_error_at_decision_median_deg"),
+    *("wrong_answer_taught_nearer", "nearest_place_top1", "area_top1"),
+    *("area_confident_right", "area_confident_wrong", "area_frames_to_decision_median"),
+    *("db_keypoints", "extract_ms_per_frame", "match_ms_per_frame", "worker_over_extract"),
+}
+QUERY = {
+    *("fold", "place", "visit", "correct", "final_ranking", "ratio", "confident"),
+    *("heading_error_deg", "heading_error_at_decision_deg", "nearest_own_m"),
+    *("nearest_answer_m", "nearest_place", "area_correct", "area_confident", "frames"),
+}
+FRAME = {
+    *("heading_deg", "scores", "best", "ratio", "status", "area_safe", "heading_est_deg"),
+    *("heading_visit", "index"),
+}
+
+
+def test_a_run_without_queries_has_every_documented_summary_field(once):
+    """Places taught once each: loo has no queries, and its summary still holds every
+    field docs/bench.md lists, those it cannot measure null (worker_over_extract was
+    missing)."""
+    result = run_benchmark(once, ("thesis",), ("loo",), (True,))
+    s = result["configs"][0]["runs"][0]["summary"]
+    assert SUMMARY == set(s)
+    assert (None, None, None) == (
+        s["worker_over_extract"],
+        s["match_ms_per_frame"],
+        s["wrong_answer_taught_nearer"],
+    )
+
+
+def test_a_run_with_queries_has_every_documented_field(uneven):
+    """A run's summary, a query and each of its frames carry exactly the fields
+    docs/bench.md lists."""
+    result = run_benchmark(uneven, ("thesis",), ("loo",), (True,))
+    run = result["configs"][0]["runs"][0]
+    assert (SUMMARY, QUERY, FRAME) == (
+        set(run["summary"]),
+        set(run["queries"][0]),
+        set(run["queries"][0]["frames"][0]),
+    )
+
+
+def test_without_positions_no_mistake_is_counted_as_taught_nearer():
+    """Without truth.json nothing says where a place was taught: the count of mistakes
+    naming a place taught nearer is null (the table's "-"), not 0 as if none were."""
+    wrong = {
+        "place": "kitchen",
+        "correct": False,
+        "confident": None,
+        "heading_error_deg": None,
+        "nearest_own_m": None,
+        "nearest_answer_m": None,
+        "nearest_place": None,
+        "area_correct": None,
+    }
+    s = summarise([wrong], 0)
+    assert s["wrong_answer_taught_nearer"] is None
+    result = {"configs": [{"config": "default", "runs": [{"protocol": "loo", "pruned": True}]}]}
+    result["configs"][0]["runs"][0]["summary"] = {**s, "db_keypoints": 0}
+    assert "-" == summary_rows(result)[0][5]
+
+
+def test_a_report_of_runs_without_queries_says_so_and_draws_nothing(tmp_path, once, capsys):
+    """`--report` where loo has no queries (places taught once): the command ends well,
+    says which run has no plots and why, and makes no folder of empty axes (it raised
+    after the whole run: an empty score matrix has no maximum)."""
+    rep = tmp_path / "rep"
+    rc = offload(["bench", str(once), "--config", "thesis", "--db", "pruned", "--report", str(rep)])
+    assert (0, False) == (rc, rep.exists())
+    assert "no plots for thesis-loo-pruned: no queries" in capsys.readouterr().out
+
+
+def test_hidden_and_os_files_are_skipped_everywhere(tmp_path):
+    """What a Mac or Windows leaves in a copied dataset (.DS_Store, ._000.jpg, Thumbs.db,
+    desktop.ini), at the top, in a place and in a visit folder, is not a frame or a place."""
+    ds = _layout(tmp_path / "ds", {"hall": ["A", "B"], "lab": ["A"]})
+    for folder in (ds, ds / "hall", ds / "hall" / "A"):
+        for junk in (".DS_Store", "Thumbs.db", "desktop.ini", "._000.jpg"):
+            (folder / junk).write_bytes(b"\0")
+    got = [(v.place, v.visit, len(v.frames)) for v in scan(ds)]
+    assert [("hall", "A", 36), ("hall", "B", 36), ("lab", "A", 36)] == got
+
+
+def test_a_visit_linked_to_another_is_refused(tmp_path):
+    """A visit folder symlinked to another (or frames linked one by one) is the same
+    sweep twice: benched, it is a query against its own frames (on the synthetic rooms a
+    ratio of 0.0015 where a second real visit gives 0.0095). Refused, naming both files."""
+    ds = _layout(tmp_path / "ds", {"hall": ["A"], "lab": ["A", "B"]})
+    (ds / "hall" / "B").symlink_to(ds / "hall" / "A")
+    said = f"{ds / 'hall' / 'B' / '000.jpg'}: the same file as {ds / 'hall' / 'A' / '000.jpg'}"
+    with pytest.raises(DatasetError, match=re.escape(said)):
+        scan(ds)
+    (ds / "hall" / "B").unlink()
+    (ds / "hall" / "B").mkdir()
+    for f in sorted((ds / "lab" / "A").iterdir()):
+        (ds / "hall" / "B" / f.name).hardlink_to(f)
+    with pytest.raises(DatasetError, match="a symlink or hard link"):
+        scan(ds)
+
+
+def test_a_visit_folder_kept_elsewhere_and_linked_in_is_read(tmp_path):
+    """A symlink to a visit stored outside the dataset is a visit like any other."""
+    ds = _layout(tmp_path / "ds", {"hall": ["A"], "lab": ["A"]})
+    _layout(tmp_path / "store", {"hall": ["B"]})
+    (ds / "hall" / "B").symlink_to(tmp_path / "store" / "hall" / "B")
+    assert [("hall", "A"), ("hall", "B"), ("lab", "A")] == [(v.place, v.visit) for v in scan(ds)]
+
+
+def test_an_empty_visit_folder_is_refused_as_empty(tmp_path):
+    """An empty visit folder (a copy that failed) says so, not 36 missing headings."""
+    ds = _layout(tmp_path / "ds", {"hall": ["A"], "lab": ["A"]})
+    (ds / "lab" / "B").mkdir()
+    with pytest.raises(DatasetError, match=re.escape(f"{ds / 'lab' / 'B'}: empty visit folder")):
+        scan(ds)
+
+
+@pytest.mark.parametrize("protocol", PROTOCOLS)
+def test_a_dataset_of_one_place_is_refused_by_every_protocol(tmp_path, protocol):
+    """One place taught twice: every answer names it, so loo, k-fold and robustness would
+    count each query right whatever the robot saw (2/2 top-1 and confident); every
+    protocol refuses it, naming the place."""
+    ds = _layout(tmp_path / "ds", {"hall": ["A", "B"]})
+    with pytest.raises(DatasetError, match=f"{protocol} needs two or more places: .*'hall'"):
+        folds(scan(ds), protocol)
