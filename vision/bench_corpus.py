@@ -161,7 +161,7 @@ def folds(visits: Sequence[VisitDir], protocol: str) -> list[Fold]:
     if protocol == "kfold":
         later = names[-1] if len(names) > 4 else None  # A-D fold, E is the later visit
         kf = [n for n in names if n != later]
-        return _taught(
+        out = _taught(
             protocol,
             by_place,
             [
@@ -173,6 +173,7 @@ def folds(visits: Sequence[VisitDir], protocol: str) -> list[Fold]:
                 for n in kf
             ],
         )
+        return _alike(out, later)
     if protocol == "robustness":
         if len(names) < 2:
             raise DatasetError("robustness needs a later visit beside the k-fold visits")
@@ -180,6 +181,24 @@ def folds(visits: Sequence[VisitDir], protocol: str) -> list[Fold]:
         db, queries = [k for k in keys if k[1] != later], [k for k in keys if k[1] == later]
         return _taught(protocol, by_place, [Fold(later, db, queries)])
     raise ConfigError(f"unknown protocol {protocol!r}: expected {PROTOCOLS_SAID}")
+
+
+def _alike(out: list[Fold], later: str | None) -> list[Fold]:
+    """The k-fold folds, where each is a visit name several places share; else
+    DatasetError naming one that is not: visits named apart (a robot names a visit by
+    the time it was taught) make each fold one visit of one place, a leave-one-visit-out
+    that leaves the last-named visit out of every fold as if it were the later one (E)."""
+    lone = [f for f in out if len({p for p, _ in f.queries}) < 2]
+    if lone:
+        f = lone[0]
+        also = f" (and {len(lone) - 1} more names)" if len(lone) > 1 else ""
+        left = f"; {later} would be left out of every fold as the later visit" if later else ""
+        raise DatasetError(
+            f"kfold fold {f.name}: only {f.queries[0][0]} has a visit {f.name}{also}{left}; "
+            "kfold needs every place's visits named alike (A, B, C, D; E the later one): "
+            "use loo for visits named apart"
+        )
+    return out
 
 
 def _taught(protocol: str, by_place: dict[str, list[str]], out: list[Fold]) -> list[Fold]:

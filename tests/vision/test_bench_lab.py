@@ -182,3 +182,30 @@ def test_a_dataset_of_one_place_is_refused_by_every_protocol(tmp_path, protocol)
     ds = _layout(tmp_path / "ds", {"hall": ["A", "B"]})
     with pytest.raises(DatasetError, match=f"{protocol} needs two or more places: .*'hall'"):
         folds(scan(ds), protocol)
+
+
+def test_kfold_on_visits_named_apart_is_refused(tmp_path):
+    """A robot's visits, named by when they were taught: each k-fold "fold" was one visit
+    of one place, and the last-named (office/...T3) was taken for the later visit E and
+    left out of every fold, query and database alike. Refused, naming it, and loo."""
+    ds = _layout(
+        tmp_path / "ds",
+        {
+            "kitchen": ["20261217T1", "20261218T1", "20261219T1"],
+            "office": ["20261217T2", "20261218T2", "20261219T3"],
+        },
+    )
+    said = (
+        "kfold fold 20261217T1: only kitchen has a visit 20261217T1 (and 4 more names); "
+        "20261219T3 would be left out of every fold as the later visit"
+    )
+    with pytest.raises(DatasetError, match=re.escape(said) + ".*use loo"):
+        folds(scan(ds), "kfold")
+
+
+def test_kfold_runs_on_visits_named_alike(tmp_path):
+    """The thesis's layout, A-D at every place and E the later: a fold per name, each
+    querying every place's visit of it against the other A-D visits."""
+    ds = _layout(tmp_path / "ds", {"hall": list("ABCDE"), "lab": list("ABCDE")})
+    got = [(f.name, len(f.queries), len(f.db)) for f in folds(scan(ds), "kfold")]
+    assert [("A", 2, 6), ("B", 2, 6), ("C", 2, 6), ("D", 2, 6)] == got
