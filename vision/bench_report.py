@@ -159,7 +159,26 @@ def unplotted(result: dict) -> list[str]:
 
 def write_report(result: dict, out: Path) -> list[Path]:
     """PNG plots of every run with queries into `out` (made only where there is one);
-    returns the files written."""
+    returns the files written. All or nothing: drawn into a hidden folder beside `out`
+    (in the nearest folder there is), then moved in, so Ctrl-C while drawing leaves
+    neither plots nor a folder."""
+    import shutil
+
+    above = out.parent
+    while not above.exists() and above != above.parent:
+        above = above.parent
+    staging = above / f".offload-report-{os.getpid()}"
+    try:
+        drawn = _draw(result, staging)
+        if drawn:
+            out.mkdir(parents=True, exist_ok=True)
+        return [path.replace(out / path.name) for path in drawn]
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+
+
+def _draw(result: dict, out: Path) -> list[Path]:
+    """`write_report`'s plots, drawn into `out` (made where there is one)."""
     import matplotlib
 
     matplotlib.use("Agg")

@@ -209,3 +209,22 @@ def test_kfold_runs_on_visits_named_alike(tmp_path):
     ds = _layout(tmp_path / "ds", {"hall": list("ABCDE"), "lab": list("ABCDE")})
     got = [(f.name, len(f.queries), len(f.db)) for f in folds(scan(ds), "kfold")]
     assert [("A", 2, 6), ("B", 2, 6), ("C", 2, 6), ("D", 2, 6)] == got
+
+
+def test_a_report_stopped_while_drawing_leaves_nothing(tmp_path):
+    """A report that fails (or is stopped) after its first run's plots: no plots folder,
+    nor the hidden one they were drawn in (the first run's four plots stayed)."""
+    from vision.bench_report import write_report
+
+    frame = {"scores": {"hall": 2.0, "lab": 1.0}, "best": "hall"}
+    query = {"place": "hall", "visit": "B", "ratio": 0.5, "correct": True, "frames": [frame]}
+    runs = [
+        {"protocol": "loo", "pruned": True, "queries": [query]},
+        {"protocol": "lopo", "pruned": True, "queries": [{"place": "hall"}]},  # no frames
+    ]
+    for run in runs:
+        run["summary"] = {"frames_to_decision": [1]}
+    result = {"places": ["hall", "lab"], "configs": [{"config": "default", "runs": runs}]}
+    with pytest.raises(KeyError, match="frames"):
+        write_report(result, tmp_path / "rep")
+    assert [] == list(tmp_path.iterdir())
