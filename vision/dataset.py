@@ -12,6 +12,7 @@ and DATASET/dataset.json the renderer's settings and the places' `areas`.
 from __future__ import annotations
 
 import json
+import math
 import os
 import re
 import shutil
@@ -30,7 +31,8 @@ OS_FILES = {"thumbs.db", "desktop.ini"}
 
 
 class Truth(TypedDict, total=False):
-    """A visit's truth.json, as the renderer writes it (docs/world.md); not validated."""
+    """A visit's truth.json, as the renderer writes it (docs/world.md); what the benchmark
+    reads of it is checked (`_check_truth`), the rest is kept as it is."""
 
     place: str
     visit: str
@@ -122,12 +124,14 @@ def _check_name(path: Path, what: str) -> None:
 def _scan_visit(place: str, visit_dir: Path, expected: set[int]) -> VisitDir:
     frames: dict[int, Path] = {}
     truth: Truth = {}
+    truth_file = None
     for f in _entries(visit_dir):
         if f.name in EXTRA_FILES:
             try:
                 truth = json.loads(f.read_text())
             except (OSError, ValueError) as err:
                 raise DatasetError(f"{f}: not valid JSON: {err}") from err
+            truth_file = f
             continue
         m = FRAME_RE.match(f.name)
         if not m:
@@ -148,7 +152,40 @@ def _scan_visit(place: str, visit_dir: Path, expected: set[int]) -> VisitDir:
     if missing:
         shown = ", ".join(f"{h:03d}" for h in missing[:5]) + (" ..." if len(missing) > 5 else "")
         raise DatasetError(f"{visit_dir}: missing heading(s) {shown}")
+    if truth_file is not None:
+        _check_truth(truth_file, truth, len(frames))
     return VisitDir(place, visit_dir.name, visit_dir, tuple(sorted(frames.items())), truth)
+
+
+def _number(v: object) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _check_truth(path: Path, doc: object, frames: int) -> None:
+    """DatasetError naming `path` and the field unless what the benchmark reads of a
+    truth.json is of its kind: an object whose `start_heading_deg`, `world_x_m` and
+    `world_y_m` (the two together) are numbers, `level` a name, `headings_deg` a number
+    for each of the visit's `frames` in heading order (a hand-written one cut short
+    was an IndexError after the whole extraction)."""
+    if not isinstance(doc, dict):
+        raise DatasetError(f"{path}: expected a JSON object, found {json.dumps(doc)[:40]}")
+    for key in ("start_heading_deg", "world_x_m", "world_y_m"):
+        if key in doc and not _number(doc[key]):
+            raise DatasetError(f"{path}: {key} {json.dumps(doc[key])[:40]} is not a number")
+    if ("world_x_m" in doc) != ("world_y_m" in doc):
+        raise DatasetError(f"{path}: world_x_m and world_y_m go together (a position)")
+    if "level" in doc and not isinstance(doc["level"], str):
+        raise DatasetError(f"{path}: level {json.dumps(doc['level'])[:40]} is not a name")
+    headings = doc.get("headings_deg")
+    if headings is not None and (
+        not isinstance(headings, list)
+        or len(headings) != frames
+        or not all(_number(h) for h in headings)
+    ):
+        raise DatasetError(
+            f"{path}: headings_deg must be {frames} numbers, one for each frame in heading "
+            f"order; found {json.dumps(headings)[:40]}"
+        )
 
 
 def dataset_json(root: str | Path) -> dict[str, Any]:

@@ -3,6 +3,7 @@ empty folders, one place, runs without queries; and its JSON against docs/bench.
 
 from __future__ import annotations
 
+import json
 import re
 from pathlib import Path
 
@@ -228,3 +229,36 @@ def test_a_report_stopped_while_drawing_leaves_nothing(tmp_path):
     with pytest.raises(KeyError, match="frames"):
         write_report(result, tmp_path / "rep")
     assert [] == list(tmp_path.iterdir())
+
+
+@pytest.mark.parametrize(
+    ("truth", "said"),
+    [
+        ("[]", "expected a JSON object, found []"),
+        ('{"headings_deg": [0, 10, 20]}', "headings_deg must be 36 numbers, one for each"),
+        ('{"headings_deg": "0-350"}', "headings_deg must be 36 numbers"),
+        ('{"start_heading_deg": "north"}', 'start_heading_deg "north" is not a number'),
+        ('{"world_x_m": 1.5}', "world_x_m and world_y_m go together"),
+        ('{"world_x_m": 1.5, "world_y_m": null}', "world_y_m null is not a number"),
+        ('{"level": 1}', "level 1 is not a name"),
+    ],
+)
+def test_a_hand_written_truth_json_is_checked_by_name(tmp_path, truth, said):
+    """A lab's own truth.json: what the benchmark reads of it must be of its kind, or it
+    is refused naming the file and the field before anything is extracted (three
+    headings for 36 frames was an IndexError once the whole run had extracted)."""
+    ds = _layout(tmp_path / "ds", {"hall": ["A", "B"], "lab": ["A"]})
+    (ds / "hall" / "B" / "truth.json").write_text(truth)
+    with pytest.raises(
+        DatasetError, match=re.escape(f"{ds / 'hall' / 'B' / 'truth.json'}: {said}")
+    ):
+        scan(ds)
+
+
+def test_a_truth_json_with_a_heading_for_each_frame_is_read(tmp_path):
+    """A whole truth.json (as the renderer writes it) is kept as it is."""
+    ds = _layout(tmp_path / "ds", {"hall": ["A"], "lab": ["A"]})
+    truth = {"start_heading_deg": 3.5, "headings_deg": [3.5 + 10 * k for k in range(36)]}
+    truth |= {"world_x_m": 1, "world_y_m": -2.25, "level": "floor_01", "notes": ["kept"]}
+    (ds / "hall" / "A" / "truth.json").write_text(json.dumps(truth))
+    assert truth == scan(ds)[0].truth
