@@ -433,16 +433,17 @@ def run_benchmark(
     out_cfgs = []
     total = len(cfgs) * len(protocols)
     for k, (cfg, corpus) in enumerate(zip(cfgs, corpora, strict=True)):
+        name = f"{cfg.name}@coarse{coarse_deg:g}" if coarse_deg else cfg.name
         runs = []
         for j, protocol in enumerate(protocols):
-            say(f"running {cfg.name} {protocol} ({k * len(protocols) + j + 1}/{total})")
+            say(f"running {name} {protocol} ({k * len(protocols) + j + 1}/{total})")
             t0 = time.perf_counter()
             for run in run_protocol(corpus, cfg, protocol, pruned, coarse_deg=coarse_deg):
                 run["seconds"] = time.perf_counter() - t0
                 runs.append(run)
         out_cfgs.append(
             {
-                "config": f"{cfg.name}@coarse{coarse_deg:g}" if coarse_deg else cfg.name,
+                "config": name,
                 "settings": cfg.model_dump(),
                 "coarse_deg": coarse_deg,
                 "runs": runs,
