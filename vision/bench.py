@@ -373,8 +373,8 @@ def check_request(
     ConfigError naming a missing or unknown configuration or protocol or a coarse step
     out of range; DatasetError naming a malformed dataset.json, a dataset folder
     `offload db import` refuses (vision.dataset.scan), areas naming places the dataset
-    lacks, or a protocol the dataset's visits cannot hold (k-fold on uneven visits). All
-    of it before anything is extracted."""
+    lacks, or a protocol the dataset's visits cannot hold (one place; k-fold on uneven
+    visits or visits named apart). All of it before anything is extracted."""
     if not configs:
         raise ConfigError(
             "no vision configuration given: expected one or more, comma-separated, each a "
