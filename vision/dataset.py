@@ -1,7 +1,10 @@
 """The dataset layout: DATASET/<place>/<visit>/<heading>.jpg|png, heading in whole degrees.
 
 `scan` checks the whole folder before anything is extracted or written: a bad name, a
-missing heading or an unreadable file is refused with an error naming the file. A visit
+missing heading, an unreadable file or one frame file in two visits (a symlinked or
+hard-linked copy: a visit benched against itself) is refused with an error naming the file.
+What file managers leave behind (hidden files such as .DS_Store, Thumbs.db, desktop.ini)
+is skipped at every level. A visit
 folder may also hold `truth.json` (ground truth written by the renderer, see docs/world.md),
 and DATASET/dataset.json the renderer's settings and the places' `areas`.
 """
@@ -9,6 +12,7 @@ and DATASET/dataset.json the renderer's settings and the places' `areas`.
 from __future__ import annotations
 
 import json
+import math
 import os
 import re
 import shutil
@@ -22,10 +26,13 @@ from vision.names import NAME_RULE, is_name
 
 FRAME_RE = re.compile(r"^(\d{1,3})\.(jpg|jpeg|png)$", re.IGNORECASE)
 EXTRA_FILES = {"truth.json"}
+# what Windows' Explorer writes beside images (macOS's .DS_Store is hidden, skipped as such)
+OS_FILES = {"thumbs.db", "desktop.ini"}
 
 
 class Truth(TypedDict, total=False):
-    """A visit's truth.json, as the renderer writes it (docs/world.md); not validated."""
+    """A visit's truth.json, as the renderer writes it (docs/world.md); what the benchmark
+    reads of it is checked (`_check_truth`), the rest is kept as it is."""
 
     place: str
     visit: str
@@ -64,13 +71,13 @@ def scan(root: str | Path, step_deg: int = 10) -> list[VisitDir]:
         raise DatasetError(f"{root}: no such dataset folder")
     expected = set(range(0, 360, step_deg))
     visits: list[VisitDir] = []
-    for place_dir in sorted(p for p in root.iterdir() if not p.name.startswith(".")):
+    for place_dir in _entries(root):
         if not place_dir.is_dir():
             if place_dir.suffix.lower() in (".json", ".md", ".txt"):
                 continue  # dataset-level notes and manifests
             raise DatasetError(f"{place_dir}: expected a place folder, found a file")
         _check_name(place_dir, "place")
-        for visit_dir in sorted(p for p in place_dir.iterdir() if not p.name.startswith(".")):
+        for visit_dir in _entries(place_dir):
             if not visit_dir.is_dir():
                 raise DatasetError(f"{visit_dir}: expected a visit folder, found a file")
             _check_name(visit_dir, "visit")
@@ -79,7 +86,34 @@ def scan(root: str | Path, step_deg: int = 10) -> list[VisitDir]:
             raise DatasetError(f"{place_dir}: place has no visit folders")
     if not visits:
         raise DatasetError(f"{root}: no places found (expected DATASET/<place>/<visit>/000.jpg)")
+    _check_distinct(visits)
     return visits
+
+
+def _entries(folder: Path) -> list[Path]:
+    """A folder's entries, sorted, without hidden files and the OS's (`OS_FILES`)."""
+    return sorted(
+        p for p in folder.iterdir() if not p.name.startswith(".") and p.name.lower() not in OS_FILES
+    )
+
+
+def _check_distinct(visits: Sequence[VisitDir]) -> None:
+    """DatasetError naming a frame file that is another's too (the same inode: a symlinked
+    visit folder or frame, a hard link): such a visit would be a query against its own
+    frames, found with a certainty no robot put down again could have."""
+    seen: dict[tuple[int, int], Path] = {}
+    for v in visits:
+        for _, path in v.frames:
+            try:
+                st = path.stat()
+            except OSError as err:
+                raise DatasetError(f"{path}: unreadable ({err.strerror})") from err
+            other = seen.setdefault((st.st_dev, st.st_ino), path)
+            if other != path:
+                raise DatasetError(
+                    f"{path}: the same file as {other} (a symlink or hard link): each visit "
+                    "must be a sweep of its own"
+                )
 
 
 def _check_name(path: Path, what: str) -> None:
@@ -90,12 +124,14 @@ def _check_name(path: Path, what: str) -> None:
 def _scan_visit(place: str, visit_dir: Path, expected: set[int]) -> VisitDir:
     frames: dict[int, Path] = {}
     truth: Truth = {}
-    for f in sorted(visit_dir.iterdir()):
+    truth_file = None
+    for f in _entries(visit_dir):
         if f.name in EXTRA_FILES:
             try:
                 truth = json.loads(f.read_text())
             except (OSError, ValueError) as err:
                 raise DatasetError(f"{f}: not valid JSON: {err}") from err
+            truth_file = f
             continue
         m = FRAME_RE.match(f.name)
         if not m:
@@ -109,10 +145,47 @@ def _scan_visit(place: str, visit_dir: Path, expected: set[int]) -> VisitDir:
             raise DatasetError(f"{f}: heading {heading} appears twice ({frames[heading].name})")
         frames[heading] = f
     missing = sorted(expected - frames.keys())
+    if not frames:
+        raise DatasetError(
+            f"{visit_dir}: empty visit folder (expected 000.jpg ... {max(expected):03d}.jpg)"
+        )
     if missing:
         shown = ", ".join(f"{h:03d}" for h in missing[:5]) + (" ..." if len(missing) > 5 else "")
         raise DatasetError(f"{visit_dir}: missing heading(s) {shown}")
+    if truth_file is not None:
+        _check_truth(truth_file, truth, len(frames))
     return VisitDir(place, visit_dir.name, visit_dir, tuple(sorted(frames.items())), truth)
+
+
+def _number(v: object) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _check_truth(path: Path, doc: object, frames: int) -> None:
+    """DatasetError naming `path` and the field unless what the benchmark reads of a
+    truth.json is of its kind: an object whose `start_heading_deg`, `world_x_m` and
+    `world_y_m` (the two together) are numbers, `level` a name, `headings_deg` a number
+    for each of the visit's `frames` in heading order (a hand-written one cut short
+    was an IndexError after the whole extraction)."""
+    if not isinstance(doc, dict):
+        raise DatasetError(f"{path}: expected a JSON object, found {json.dumps(doc)[:40]}")
+    for key in ("start_heading_deg", "world_x_m", "world_y_m"):
+        if key in doc and not _number(doc[key]):
+            raise DatasetError(f"{path}: {key} {json.dumps(doc[key])[:40]} is not a number")
+    if ("world_x_m" in doc) != ("world_y_m" in doc):
+        raise DatasetError(f"{path}: world_x_m and world_y_m go together (a position)")
+    if "level" in doc and not isinstance(doc["level"], str):
+        raise DatasetError(f"{path}: level {json.dumps(doc['level'])[:40]} is not a name")
+    headings = doc.get("headings_deg")
+    if headings is not None and (
+        not isinstance(headings, list)
+        or len(headings) != frames
+        or not all(_number(h) for h in headings)
+    ):
+        raise DatasetError(
+            f"{path}: headings_deg must be {frames} numbers, one for each frame in heading "
+            f"order; found {json.dumps(headings)[:40]}"
+        )
 
 
 def dataset_json(root: str | Path) -> dict[str, Any]:
