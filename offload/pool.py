@@ -7,7 +7,12 @@ DEALER sockets to the backend ROUTER, say READY and exchange heartbeats.
 
 Routing: the broker reads only the ``kind``, ``sweep_id`` and ``seq`` of each request's
 header and pins a sweep's frames and end to one worker (the least loaded when the sweep
-first appears), because a sweep's state lives in that worker's memory. Only ids a worker
+first appears), because a sweep's state lives in that worker's memory. A sweep is the
+robot's own: with CURVE it is keyed by the robot's authenticated key (ZAP's User-Id) and
+its id, here and in the worker, which is told the key as a part of its own the broker
+adds (a worker trusts that part only from its broker connection: its DEALER, which
+authenticated the broker as holding the worker key; never from a robot). Without CURVE
+there is no identity and the key is "" (docs/offload.md). Only ids a worker
 would take (`SWEEP_ID_RE`) are pinned, and at most `max_pins` (the least recently used go
 first); anything else goes to any worker in turn, which answers it. A sweep counts as its
 worker's load until its final or an error reply that ends it (any but ``busy`` and
@@ -19,8 +24,10 @@ extracts a whole learn sweep) is dropped with its pins; the client's retry of th
 on another worker, which answers `unknown_sweep`, and the client replays the sweep
 there from its spool. With no worker at all the broker answers `no_worker` at once.
 
-Backend frames: worker -> broker ``[READY]``, ``[HEARTBEAT]`` or ``[client_id, reply]``;
-broker -> worker ``[HEARTBEAT]`` or ``[client_id, header, (image)]``.
+Backend frames: worker -> broker ``[READY]``, ``[HEARTBEAT]`` or ``[client_id, peer,
+reply]``; broker -> worker ``[HEARTBEAT]`` or ``[client_id, peer, header, (image)]``, where
+`peer` is the robot's z85 public key, empty without CURVE (before December 2026 there was
+no `peer` part: a worker and broker of different layouts say so in their answers).
 """
 
 from __future__ import annotations
@@ -41,7 +48,7 @@ from offload import keys
 from offload.codec import MAX_HEADER_BYTES, pack
 from offload.endpoints import check_endpoint
 from offload.protocol import SWEEP_ID_RE, Error, ErrorCode
-from offload.transport import bind_socket, connect_socket, server_socket, start_auth
+from offload.transport import bind_socket, connect_socket, peer_of, server_socket, start_auth
 from offload.worker import Worker
 
 log = structlog.get_logger("offload.pool")
@@ -53,7 +60,8 @@ HEARTBEAT = b"\x02"
 class _Member:
     ident: bytes
     expiry: float
-    sweeps: set[str] = field(default_factory=set)  # pinned, not yet ended: its load
+    # (peer, sweep_id) pinned, not yet ended: its load
+    sweeps: set[tuple[str, str]] = field(default_factory=set)
     assigned: int = 0  # sweeps ever given; breaks ties so new sweeps rotate
 
 
@@ -115,8 +123,8 @@ class Broker:
         self.heartbeat_s, self.liveness, self.pin_ttl_s = heartbeat_s, liveness, pin_ttl_s
         self.max_message_bytes, self.max_pins = max_message_bytes, max_pins
         self.members: dict[bytes, _Member] = {}
-        # sweep -> (worker, last used), least recently used first
-        self.pins: OrderedDict[str, tuple[bytes, float]] = OrderedDict()
+        # (peer, sweep) -> (worker, last used), least recently used first
+        self.pins: OrderedDict[tuple[str, str], tuple[bytes, float]] = OrderedDict()
         self._rr = 0
 
     def run(
@@ -158,9 +166,12 @@ class Broker:
                     except Exception:  # a bug; the broker goes on serving every other robot
                         log.exception("worker_message_failed", parts=len(msg))
                 if front in events:
-                    msg = front.recv_multipart()
+                    frames = front.recv_multipart(copy=False)
+                    # the robot's authenticated key, read off its message, never from it
+                    peer = peer_of(frames[1:]) if self.keys_dir is not None else ""
+                    msg = [f.bytes for f in frames]
                     try:
-                        self._from_client(msg, back, front)
+                        self._from_client(msg, peer, back, front)
                     except Exception:  # no robot's message may end the broker
                         log.exception("client_message_failed", parts=len(msg))
                         self._answer_failed(front, msg)
@@ -189,20 +200,28 @@ class Broker:
                 "worker_ready", worker=ident.decode(errors="replace"), workers=len(self.members)
             )
         m.expiry = time.monotonic() + self.heartbeat_s * self.liveness
-        if len(rest) >= 2:
-            reply = _fields(rest[1])
+        if len(rest) == 2:  # a worker of the layout without `peer`: its answer goes through
+            log.warning("worker_outdated", worker=ident.decode(errors="replace"))
+            front.send_multipart(rest)
+        elif len(rest) >= 3:
+            client, peer, header = rest[:3]
+            reply = _fields(header)
             kind, sweep = _typed(reply, "kind", str), _typed(reply, "sweep_id", str)
             if sweep is not None and (
                 kind == "final"
                 or (kind == "error" and _typed(reply, "code", str) not in _SWEEP_GOES_ON)
             ):
-                m.sweeps.discard(sweep)  # no longer load; the pin stays for a repeated end
-            front.send_multipart(rest)
+                # no longer load; the pin stays for a repeated end
+                m.sweeps.discard((peer.decode(errors="replace"), sweep))
+            front.send_multipart([client, header])
 
-    def _from_client(self, msg: list[bytes], back: zmq.Socket, front: zmq.Socket) -> None:
+    def _from_client(
+        self, msg: list[bytes], peer: str, back: zmq.Socket, front: zmq.Socket
+    ) -> None:
         client, *parts = msg
         kind, sweep, seq = peek(parts[0]) if parts else (None, None, None)
-        pin = pinnable(kind, sweep)
+        valid = pinnable(kind, sweep)
+        pin = None if valid is None else (peer, valid)
         for _ in range(2):  # a second go when the chosen worker turns out to be gone
             m = self._choose(pin, opens=kind == "frame" and seq == 0)
             if m is None:
@@ -216,7 +235,7 @@ class Broker:
                     seq,
                 )
                 return
-            if self._send_worker(back, m.ident, [client, *parts]):
+            if self._send_worker(back, m.ident, [client, peer.encode(), *parts]):
                 return
 
     def _answer(
@@ -248,8 +267,9 @@ class Broker:
             self._drop(ident, f"send failed: {err}")
             return False
 
-    def _choose(self, sweep: str | None, opens: bool = False) -> _Member | None:
-        """The worker for a request of `sweep` (None: any, in turn); None if there is none.
+    def _choose(self, sweep: tuple[str, str] | None, opens: bool = False) -> _Member | None:
+        """The worker for a request of `sweep` ((peer, sweep_id); None: any, in turn); None
+        if there is none.
         `opens` (a seq-0 frame: a new sweep or a replay) counts the sweep as its load."""
         now = time.monotonic()
         if sweep is not None and sweep in self.pins:
@@ -273,10 +293,15 @@ class Broker:
         self.pins.move_to_end(sweep)
         while len(self.pins) > self.max_pins:
             self._unpin(next(iter(self.pins)))
-        log.info("sweep_pinned", sweep=sweep, worker=m.ident.decode(errors="replace"))
+        log.info(
+            "sweep_pinned",
+            sweep=sweep[1],
+            robot=sweep[0][:8] or None,
+            worker=m.ident.decode(errors="replace"),
+        )
         return m
 
-    def _unpin(self, sweep: str) -> None:
+    def _unpin(self, sweep: tuple[str, str]) -> None:
         ident, _ = self.pins.pop(sweep)
         if ident in self.members:
             self.members[ident].sweeps.discard(sweep)
@@ -291,7 +316,7 @@ class Broker:
             "worker_lost",
             worker=ident.decode(errors="replace"),
             why=why,
-            sweeps=sorted(m.sweeps),
+            sweeps=sorted(s for _, s in m.sweeps),
             workers=len(self.members),
         )
 
@@ -348,9 +373,14 @@ def serve_connect(
             if sock.poll(int(heartbeat_s * 1000)):
                 parts = sock.recv_multipart()
                 lives, delay = liveness, backoff_s[0]
-                if len(parts) >= 2:
-                    client, *req = parts
-                    sock.send_multipart([client, worker.handle(req)])
+                if len(parts) >= 3:
+                    # the peer part is the broker's word: this socket authenticated the
+                    # broker as holding the worker key (a robot cannot speak on it)
+                    client, peer, *req = parts
+                    reply = worker.handle(req, peer.decode(errors="replace"))
+                    sock.send_multipart([client, peer, reply])
+                elif len(parts) == 2:  # a broker of the layout without `peer`
+                    sock.send_multipart([parts[0], _outdated_broker(worker)])
             else:
                 lives -= 1
                 if lives <= 0:
@@ -370,3 +400,15 @@ def serve_connect(
         sock.close(linger=0)
         ctx.term()
         log.info("stopped", worker=worker.name)
+
+
+def _outdated_broker(worker: Worker) -> bytes:
+    """The answer to a request from a broker that adds no `peer` part (module docstring)."""
+    log.error("broker_outdated", worker=worker.name)
+    error = Error(
+        code="internal",
+        message="the pool broker sends no robot key to its workers: upgrade `offload pool` "
+        "to the workers' version",
+        worker=worker.name,
+    )
+    return pack(error)

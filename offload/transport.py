@@ -50,6 +50,18 @@ def zmq_reason(err: zmq.ZMQError) -> str:
     return str(err) if err.errno is None else str(zmq.strerror(err.errno))
 
 
+def peer_of(parts: list[zmq.Frame]) -> str:
+    """The sender of a message received on a CURVE server socket: the User-Id the ZAP
+    handler gave its connection, which pyzmq's authenticator sets to the client's public
+    key (z85). "" where there is none (no CURVE, or no part to read it from)."""
+    if not parts:
+        return ""
+    try:
+        return str(parts[0].get("User-Id") or "")
+    except zmq.ZMQError:  # no metadata: a plain connection
+        return ""
+
+
 def max_message_bytes(max_image_bytes: int) -> int:
     """The largest message a worker's socket takes: frames a little over the image limit
     get a too_large reply; a peer sending something absurd is cut off by ZeroMQ before
@@ -148,7 +160,9 @@ def serve_on(
         while stop is None or not stop.is_set():
             if not sock.poll(200):  # wake up to notice `stop`
                 continue
-            ident, *parts = sock.recv_multipart(copy=True)
-            sock.send_multipart([ident, worker.handle(parts)])
+            ident, *parts = sock.recv_multipart(copy=False)
+            # with CURVE the sweep is the robot's own: keyed by the key ZAP authenticated
+            peer = peer_of(parts) if secure else ""
+            sock.send_multipart([ident.bytes, worker.handle([p.bytes for p in parts], peer)])
     finally:
         log.info("stopped", worker=worker.name)

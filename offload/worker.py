@@ -151,17 +151,23 @@ class Worker:
         self.localiser = Localiser(self.db, self.config)
         self._store_adopted_headings()
         self._loaded = self._catalogue()
-        self.sweeps: dict[str, _Sweep] = {}
+        # (peer, sweep_id) -> sweep: the peer is the robot's authenticated CURVE key (z85),
+        # "" without CURVE, so a robot never reaches another's sweep by its id
+        self.sweeps: dict[tuple[str, str], _Sweep] = {}
 
     def close(self) -> None:
         """Close the database (safe to call twice)."""
         self.db.close()
 
     # --- one request ------------------------------------------------------------------
-    def handle(self, parts: Sequence[bytes]) -> bytes:
+    def handle(self, parts: Sequence[bytes], peer: str = "") -> bytes:
         """Answer one request (its ZeroMQ parts) with one reply header, of at most
         MAX_HEADER_BYTES. Never raises. An error names the sweep and seq of the request
-        even where the request was refused unread (peeked from its header)."""
+        even where the request was refused unread (peeked from its header).
+
+        `peer` is who sent it: the robot's CURVE public key (z85, ZAP's User-Id), or ""
+        where there is no authenticated identity (--insecure). Sweeps are held per peer:
+        another peer's sweep of the same id is unknown here (`unknown_sweep`)."""
         sweep_id: str | None = None
         seq: int | None = None
         decoded = False
@@ -181,10 +187,10 @@ class Worker:
             self._expire()
             if isinstance(msg, Frame):
                 assert image is not None
-                reply = self._frame(msg, image)
+                reply = self._frame(peer, msg, image)
             else:
                 assert isinstance(msg, End)
-                reply = self._end(msg)
+                reply = self._end(peer, msg)
             if len(reply) > MAX_HEADER_BYTES:  # the client would drop it unread
                 raise RuntimeError(f"reply of {len(reply)} bytes > {MAX_HEADER_BYTES}")
             return reply
@@ -222,12 +228,12 @@ class Worker:
             )
         )
 
-    def _frame(self, f: Frame, image: bytes) -> bytes:
-        st = self.sweeps.get(f.sweep_id)
+    def _frame(self, peer: str, f: Frame, image: bytes) -> bytes:
+        st = self.sweeps.get((peer, f.sweep_id))
         if st is None:
             if f.seq != 0:
                 raise _unknown(f.sweep_id)
-            return self._open(f, image)
+            return self._open(peer, f, image)
         if (st.mode, st.place, st.visit) != (f.mode, f.place, f.visit):
             raise WireError(
                 "sweep_conflict",
@@ -253,7 +259,7 @@ class Worker:
         img, data = self._check(st, f, image)
         return self._take(st, f, img, data, t0)
 
-    def _open(self, f: Frame, image: bytes) -> bytes:
+    def _open(self, peer: str, f: Frame, image: bytes) -> bytes:
         """Seq 0: the sweep is registered (evicting the least recently used one) only once
         its frame passed every check, so a refused frame leaves nothing behind."""
         st = _Sweep(mode=f.mode, place=f.place, visit=f.visit)
@@ -269,10 +275,19 @@ class Worker:
             st.vsweep = self.localiser.start()
         if len(self.sweeps) >= self.max_sweeps:
             oldest = min(self.sweeps, key=lambda k: self.sweeps[k].touched)
-            log.warning("sweep_evicted", sweep=oldest, reason="max_sweeps")
+            log.warning(
+                "sweep_evicted", sweep=oldest[1], robot=_short(oldest[0]), reason="max_sweeps"
+            )
             del self.sweeps[oldest]
-        self.sweeps[f.sweep_id] = st
-        log.info("sweep_open", sweep=f.sweep_id, mode=f.mode, place=f.place, visit=f.visit)
+        self.sweeps[(peer, f.sweep_id)] = st
+        log.info(
+            "sweep_open",
+            sweep=f.sweep_id,
+            robot=_short(peer),
+            mode=f.mode,
+            place=f.place,
+            visit=f.visit,
+        )
         return self._take(st, f, img, data, t0)
 
     def _check(self, st: _Sweep, f: Frame, image: bytes) -> tuple[Any, bytes]:
@@ -426,8 +441,8 @@ class Worker:
             f" (`offload db remove {place}/{visit} --db {path}`)"
         )
 
-    def _end(self, e: End) -> bytes:
-        st = self.sweeps.get(e.sweep_id)
+    def _end(self, peer: str, e: End) -> bytes:
+        st = self.sweeps.get((peer, e.sweep_id))
         if st is None:
             raise _unknown(e.sweep_id)
         st.touched = time.monotonic()
@@ -657,13 +672,18 @@ class Worker:
 
     def _expire(self) -> None:
         now = time.monotonic()
-        for sid in [s for s, st in self.sweeps.items() if now - st.touched > self.sweep_ttl_s]:
-            log.info("sweep_expired", sweep=sid)
-            del self.sweeps[sid]
+        for key in [k for k, st in self.sweeps.items() if now - st.touched > self.sweep_ttl_s]:
+            log.info("sweep_expired", sweep=key[1], robot=_short(key[0]))
+            del self.sweeps[key]
 
     def _catalogue(self) -> tuple[list[tuple[str, str]], dict[str, str]]:
         """What the loaded model depends on besides the rows: the visits and the areas."""
         return self.db.visits(), self.db.areas()
+
+
+def _short(peer: str) -> str | None:
+    """A peer's key as logged: its first 8 characters (enough to tell robots apart)."""
+    return peer[:8] or None
 
 
 def _unknown(sweep_id: str) -> WireError:

@@ -166,7 +166,7 @@ def test_the_pin_table_keeps_the_most_recent_sweeps(db_copy: Path) -> None:
     with pool(db_copy, max_pins=3) as (broker, front), dealer(front) as s:
         codes = [code(ask(s, [pack(End(sweep_id=f"s{i}", frame_count=1))])) for i in range(5)]
         pins = list(broker.pins)
-    assert (["unknown_sweep"] * 5, ["s2", "s3", "s4"]) == (codes, pins)
+    assert (["unknown_sweep"] * 5, [("", "s2"), ("", "s3"), ("", "s4")]) == (codes, pins)
 
 
 def test_unknown_sweep_releases_the_load(db_copy: Path) -> None:
@@ -187,7 +187,7 @@ def test_an_error_to_an_end_releases_the_load(
         during = set(broker.members[WORKER].sweeps)
         reply = ask(s, [pack(End(sweep_id="q", frame_count=0))])
         after = set(broker.members[WORKER].sweeps)
-    assert ("decision", {"q"}, "sweep_conflict", set()) == (
+    assert ("decision", {("", "q")}, "sweep_conflict", set()) == (
         code(first),
         during,
         code(reply),
@@ -204,4 +204,4 @@ def test_out_of_order_to_an_end_keeps_the_load(
         ask(s, frame("q", 0, jpeg, h), timeout_s=4)
         reply = ask(s, [pack(End(sweep_id="q", frame_count=2))])
         load = set(broker.members[WORKER].sweeps)
-    assert ("out_of_order", {"q"}) == (code(reply), load)
+    assert ("out_of_order", {("", "q")}) == (code(reply), load)
