@@ -20,7 +20,7 @@ worker's load until its final or an error reply that ends it (any but ``busy`` a
 again. A worker whose connection is gone (a dead process:
 noticed at once, the backend being ROUTER_MANDATORY) or that misses `liveness`
 heartbeats (a dead host; generous by default, because a worker answers nothing while it
-extracts a whole learn sweep) is dropped with its pins; the client's retry of that sweep then lands
+extracts a large frame) is dropped with its pins; the client's retry of that sweep then lands
 on another worker, which answers `unknown_sweep`, and the client replays the sweep
 there from its spool. With no worker at all the broker answers `no_worker` at once.
 
@@ -48,7 +48,14 @@ from offload import keys
 from offload.codec import MAX_HEADER_BYTES, pack
 from offload.endpoints import check_endpoint
 from offload.protocol import SWEEP_ID_RE, Error, ErrorCode
-from offload.transport import bind_socket, connect_socket, peer_of, server_socket, start_auth
+from offload.transport import (
+    LEARN_POLL_MS,
+    bind_socket,
+    connect_socket,
+    peer_of,
+    server_socket,
+    start_auth,
+)
 from offload.worker import Worker
 
 log = structlog.get_logger("offload.pool")
@@ -366,37 +373,46 @@ def serve_connect(
 
     sock = open_socket()
     log.info("pool_worker", broker=connect, worker=worker.name, secure=keys_dir is not None)
-    lives, delay = liveness, backoff_s[0]
+    delay = backoff_s[0]
+    heard = time.monotonic()  # the broker's last message; silent for `liveness` beats: gone
     beat_at = time.monotonic() + heartbeat_s
+    # learns are stored on a thread of their own: the loop answers frames meanwhile
+    worker.start_learner()
     try:
         while stop is None or not stop.is_set():
-            if sock.poll(int(heartbeat_s * 1000)):
+            wait_s = LEARN_POLL_MS / 1000 if worker.learning else heartbeat_s
+            if sock.poll(int(wait_s * 1000)):
                 parts = sock.recv_multipart()
-                lives, delay = liveness, backoff_s[0]
+                heard, delay = time.monotonic(), backoff_s[0]
                 if len(parts) >= 3:
                     # the peer part is the broker's word: this socket authenticated the
                     # broker as holding the worker key (a robot cannot speak on it)
                     client, peer, *req = parts
-                    reply = worker.handle(req, peer.decode(errors="replace"))
-                    sock.send_multipart([client, peer, reply])
+                    route = (client, peer)
+                    reply = worker.handle(req, peer.decode(errors="replace"), route=route)
+                    if reply is not None:
+                        sock.send_multipart([client, peer, reply])
                 elif len(parts) == 2:  # a broker of the layout without `peer`
                     sock.send_multipart([parts[0], _outdated_broker(worker)])
-            else:
-                lives -= 1
-                if lives <= 0:
-                    log.warning("broker_silent", broker=connect, retry_in_s=delay)
-                    if stop is not None and stop.wait(delay):
-                        break
-                    if stop is None:
-                        time.sleep(delay)
-                    delay = min(delay * 2, backoff_s[1])
-                    sock.close(linger=0)
-                    sock = open_socket()
-                    lives = liveness
+            for (client, peer), reply in worker.finished():
+                sock.send_multipart([client, peer, reply])
+            if time.monotonic() - heard > heartbeat_s * liveness:
+                log.warning("broker_silent", broker=connect, retry_in_s=delay)
+                if stop is not None and stop.wait(delay):
+                    break
+                if stop is None:
+                    time.sleep(delay)
+                delay = min(delay * 2, backoff_s[1])
+                sock.close(linger=0)
+                sock = open_socket()
+                heard = time.monotonic()
             if time.monotonic() >= beat_at:
                 sock.send(HEARTBEAT)
                 beat_at = time.monotonic() + heartbeat_s
     finally:
+        # a learn being stored is finished and answered before the socket closes
+        for (client, peer), reply in worker.stop_learner():
+            sock.send_multipart([client, peer, reply], flags=zmq.NOBLOCK)
         sock.close(linger=0)
         ctx.term()
         log.info("stopped", worker=worker.name)

@@ -22,6 +22,8 @@ if TYPE_CHECKING:
     from offload.worker import Worker
 
 log = structlog.get_logger("offload.worker")
+# how often a serving loop looks for a stored learn's reply while one is being stored
+LEARN_POLL_MS = 20
 
 
 def bind_socket(sock: zmq.Socket, url: str) -> str:
@@ -157,12 +159,21 @@ def serve_on(
         )
         if ready is not None:
             ready(endpoint)
+        # learns are stored on a thread of their own: the loop answers frames meanwhile
+        worker.start_learner()
         while stop is None or not stop.is_set():
-            if not sock.poll(200):  # wake up to notice `stop`
-                continue
-            ident, *parts = sock.recv_multipart(copy=False)
-            # with CURVE the sweep is the robot's own: keyed by the key ZAP authenticated
-            peer = peer_of(parts) if secure else ""
-            sock.send_multipart([ident.bytes, worker.handle([p.bytes for p in parts], peer)])
+            # wake up to notice `stop`, and often while a learn is stored to answer it
+            if sock.poll(LEARN_POLL_MS if worker.learning else 200):
+                ident, *parts = sock.recv_multipart(copy=False)
+                # with CURVE the sweep is the robot's own: keyed by the key ZAP authenticated
+                peer = peer_of(parts) if secure else ""
+                reply = worker.handle([p.bytes for p in parts], peer, route=ident.bytes)
+                if reply is not None:
+                    sock.send_multipart([ident.bytes, reply])
+            for route, reply in worker.finished():
+                sock.send_multipart([route, reply])
     finally:
+        # a learn being stored is finished and answered before the socket closes
+        for route, reply in worker.stop_learner():
+            sock.send_multipart([route, reply], flags=zmq.NOBLOCK)
         log.info("stopped", worker=worker.name)

@@ -2,7 +2,8 @@
 
 `Worker.handle(parts)` is the whole behaviour and knows nothing of sockets: it takes one
 request's ZeroMQ parts and returns the reply header. It never raises: bad input becomes an
-`error` reply (offload.protocol.ErrorCode) and the worker stays up.
+`error` reply (offload.protocol.ErrorCode) and the worker stays up; only a learn's `end`, where
+the learn thread runs, answers later (`finished`).
 `offload.transport.serve_bind` puts it behind a ROUTER socket (`offload serve --bind`),
 `offload.pool.serve_connect` behind a pool broker.
 
@@ -20,6 +21,13 @@ when the whole sweep is the stored one (a replay after the reply was lost). A re
 learn is kept: every later request of that sweep gets it again, nothing recomputed. A
 database locked by another process answers `busy`, the sweep kept for the same `end` again.
 
+Where a learn is stored: the serving loops (offload.transport, offload.pool) start a learn
+thread (`start_learner`, offload.learner) with its own database connection, the one that
+writes; a learn's `end` is handed to it and the loop goes on answering frames, then sends
+the reply `finished()` gives. The job reads the configuration and model it was handed
+and changes only its own sweep, which takes no frame meanwhile; what the localise path
+reads (configuration, model, catalogue) is swapped in whole on the loop (`_apply`).
+
 The camera: every learn measures the camera's field of view from its sweep
 (vision.camera). Unless its configuration was given one (`camera_auto=False`; `offload
 serve --config ...+votes.hfov_deg=N`), the worker reads the stored sweeps and new frames at
@@ -30,6 +38,7 @@ configured one (with a warning).
 
 from __future__ import annotations
 
+import copy
 import functools
 import os
 import socket
@@ -52,6 +61,7 @@ from offload.codec import (
     pack,
     peek_ids,
 )
+from offload.learner import Learner
 from offload.protocol import (
     DecisionFields,
     DecisionMsg,
@@ -102,9 +112,46 @@ class _Sweep:
     # learn: (configuration, visit prepared, told_before) kept while the database is busy
     prepared: tuple[Any, Any, dict[str, Any]] | None = None
     vsweep: Any = None  # vision.session.Sweep while localising
+    # learn: its end is with the learn thread; who to answer when it is done (routes)
+    ending: bool = False
+    waiters: list[Any] = field(default_factory=list)
     final: bytes | None = None
     touched: float = field(default_factory=time.monotonic)
     started: float = field(default_factory=time.monotonic)
+
+
+@dataclass(frozen=True)
+class _Loaded:
+    """What the localise path reads, as one database load made it: swapped in whole."""
+
+    config: Any  # vision.config.VisionConfig, at the camera's field of view
+    localiser: Any  # vision.session.Localiser
+    catalogue: tuple[list[tuple[str, str]], dict[str, str]]  # Worker._catalogue
+
+
+@dataclass(frozen=True)
+class _Job:
+    """A learn sweep to store, with the configuration and model it is checked against."""
+
+    sweep_id: str
+    st: _Sweep
+    config: Any
+    localiser: Any
+
+
+@dataclass(frozen=True)
+class _Outcome:
+    """A learn job's result: the final's `visit` and the database it left, or the error."""
+
+    visit: dict[str, Any] | None = None
+    loaded: _Loaded | None = None
+    error: Exception | None = None
+
+
+def _open_db(path: Path) -> Any:
+    from vision.database import KeypointDB
+
+    return KeypointDB(path, create=False)
 
 
 class Worker:
@@ -147,27 +194,85 @@ class Worker:
         self.max_learn_bytes = max_learn_bytes
         self.sweep_ttl_s = sweep_ttl_s
         self.db = KeypointDB(Path(db_path))
-        self.config = self._camera_config()
+        # what the localise path reads: swapped in whole (_apply), never seen half-updated
+        self.config = self._camera_config(self.db, self.configured.votes.hfov_deg)
         self.localiser = Localiser(self.db, self.config)
-        self._store_adopted_headings()
-        self._loaded = self._catalogue()
+        self._store_adopted_headings(self.db, self.config)
+        self._loaded = self._catalogue(self.db)
+        self.learner: Learner[_Job] | None = None
         # (peer, sweep_id) -> sweep: the peer is the robot's authenticated CURVE key (z85),
         # "" without CURVE, so a robot never reaches another's sweep by its id
         self.sweeps: dict[tuple[str, str], _Sweep] = {}
 
     def close(self) -> None:
-        """Close the database (safe to call twice)."""
+        """Stop the learn thread (`stop_learner`) and close the database (safe to call
+        twice)."""
+        self.stop_learner()
         self.db.close()
 
+    # --- the learn thread ---------------------------------------------------------------
+    def start_learner(self) -> None:
+        """Store learns on a thread of their own (offload.learner): a learn's `end` handed
+        a `route` then answers None, and its reply comes from `finished()`. The serving
+        loops start it; without it `handle` stores a learn before it returns."""
+        if self.learner is None:
+            path = self.db.path
+            self.learner = Learner(lambda: _open_db(path), self._learn_job)
+
+    @property
+    def learning(self) -> bool:
+        """Whether the learn thread holds a learn whose reply `finished()` has not given."""
+        return self.learner is not None and self.learner.busy
+
+    def finished(self) -> list[tuple[Any, bytes]]:
+        """(route, reply) for every request waiting on a learn stored since the last call
+        (each `end` of it that was handed a route); the loop sends them. Never raises."""
+        if self.learner is None:
+            return []
+        return self._answer(self.learner.done())
+
+    def stop_learner(self, timeout_s: float = 120.0) -> list[tuple[Any, bytes]]:
+        """Stop the learn thread, waiting up to `timeout_s` for the learn it is storing
+        (one transaction: stored whole or not at all); learns not begun are left as they
+        were, their sweeps open, so a client sending the same `end` again (to this
+        worker restarted: `unknown_sweep`, a replay) gets them stored. Returns the replies
+        to send, as `finished`."""
+        if self.learner is None:
+            return []
+        learner, self.learner = self.learner, None
+        finished, abandoned = learner.stop(timeout_s)
+        for job in abandoned:
+            job.st.ending, job.st.waiters = False, []
+            log.warning("learn_not_stored", sweep=job.sweep_id, reason="worker stopping")
+        return self._answer(finished)
+
+    def _answer(self, finished: list[tuple[_Job, Any]]) -> list[tuple[Any, bytes]]:
+        out = []
+        for job, outcome in finished:
+            st = job.st
+            st.ending = False
+            try:
+                reply = self._finish_learn(job.sweep_id, st, outcome)
+            except Exception as err:
+                reply = self._reply_for(err, job.sweep_id, None)
+            waiters, st.waiters = st.waiters, []
+            out += [(route, reply) for route in waiters]
+        return out
+
     # --- one request ------------------------------------------------------------------
-    def handle(self, parts: Sequence[bytes], peer: str = "") -> bytes:
+    def handle(self, parts: Sequence[bytes], peer: str = "", route: Any = None) -> bytes | None:
         """Answer one request (its ZeroMQ parts) with one reply header, of at most
         MAX_HEADER_BYTES. Never raises. An error names the sweep and seq of the request
         even where the request was refused unread (peeked from its header).
 
         `peer` is who sent it: the robot's CURVE public key (z85, ZAP's User-Id), or ""
         where there is no authenticated identity (--insecure). Sweeps are held per peer:
-        another peer's sweep of the same id is unknown here (`unknown_sweep`)."""
+        another peer's sweep of the same id is unknown here (`unknown_sweep`).
+
+        With the learn thread started (`start_learner`), a learn's `end` that has to be
+        stored answers None: the reply goes to `route` (anything the caller can send to)
+        from `finished()` once it is stored. A repeated `end` meanwhile adds its route,
+        and starts nothing again."""
         sweep_id: str | None = None
         seq: int | None = None
         decoded = False
@@ -187,25 +292,32 @@ class Worker:
             self._expire()
             if isinstance(msg, Frame):
                 assert image is not None
-                reply = self._frame(peer, msg, image)
+                reply: bytes | None = self._frame(peer, msg, image)
             else:
                 assert isinstance(msg, End)
-                reply = self._end(peer, msg)
+                reply = self._end(peer, msg, route)
+            if reply is None:  # a learn's end, answered by `finished()` once it is stored
+                return None
             if len(reply) > MAX_HEADER_BYTES:  # the client would drop it unread
                 raise RuntimeError(f"reply of {len(reply)} bytes > {MAX_HEADER_BYTES}")
             return reply
-        except WireError as err:
-            if not decoded:
+        except Exception as err:
+            if isinstance(err, WireError) and not decoded:
                 sweep_id, seq = peek_ids(parts)
+            return self._reply_for(err, sweep_id, seq)
+
+    def _reply_for(self, err: Exception, sweep_id: str | None, seq: int | None) -> bytes:
+        """The error reply for an exception answering a request (logged)."""
+        if isinstance(err, WireError):
             log.warning("rejected", code=err.code, error=str(err), sweep=sweep_id, seq=seq)
             return self._error(err.code, str(err), sweep_id, seq)
-        except RobotdError as err:  # the database or vision refused
+        if isinstance(err, RobotdError):  # the database or vision refused
             code: ErrorCode = "busy" if is_locked(err) else "db_error"
             log.error(code, error=str(err), sweep=sweep_id, seq=seq)
             return self._error(code, str(err), sweep_id, seq)
-        except Exception as err:  # a bug: answer, log it, and keep serving
-            log.exception("internal_error", sweep=sweep_id, seq=seq)
-            return self._error("internal", f"{type(err).__name__}: {err}", sweep_id, seq)
+        # a bug: answer, log it, and keep serving
+        log.error("internal_error", sweep=sweep_id, seq=seq, exc_info=err)
+        return self._error("internal", f"{type(err).__name__}: {err}", sweep_id, seq)
 
     def _error(
         self,
@@ -247,6 +359,8 @@ class Worker:
             return st.replies[f.seq]
         if st.final is not None:
             raise WireError("sweep_conflict", f"sweep {f.sweep_id} is finished; use a new sweep_id")
+        if st.ending:  # its frames are being stored: none may join them
+            raise WireError("sweep_conflict", f"sweep {f.sweep_id} is ending; use a new sweep_id")
         if f.seq > st.next_seq:
             return self._error(
                 "out_of_order",
@@ -266,15 +380,18 @@ class Worker:
         t0 = time.perf_counter()
         if f.mode == "learn":
             assert f.place is not None and f.visit is not None
-            st.stored = self._stored_headings(f.place, f.visit)
+            st.stored = self._stored_headings(self.db, f.place, f.visit)
         img, data = self._check(st, f, image)
         if f.mode == "localise":
-            catalogue = self._catalogue()
-            if catalogue != self._loaded:  # another worker or process taught or grouped
-                self._reload()
+            # another worker or process taught or grouped; a learn being stored here
+            # brings the database as it leaves it (_finish_learn)
+            learning = self.learner is not None and self.learner.busy
+            if not learning and self._catalogue(self.db) != self._loaded:
+                self._apply(self._load(self.db, self.localiser, self.config))
             st.vsweep = self.localiser.start()
         if len(self.sweeps) >= self.max_sweeps:
-            oldest = min(self.sweeps, key=lambda k: self.sweeps[k].touched)
+            # a sweep being stored is not dropped: the learn thread answers it
+            oldest = min(self.sweeps, key=lambda k: (self.sweeps[k].ending, self.sweeps[k].touched))
             log.warning(
                 "sweep_evicted", sweep=oldest[1], robot=_short(oldest[0]), reason="max_sweeps"
             )
@@ -327,7 +444,7 @@ class Worker:
                     f"(seq {seq} and {f.seq})",
                 )
         if st.stored is not None and not self._same_frame(
-            st.stored, f.place, f.visit, f.heading_deg, data
+            self.db, st.stored, f.place, f.visit, f.heading_deg, data
         ):
             raise self._refuse(st, self._taken(f.place, f.visit))
         return img, data
@@ -339,7 +456,9 @@ class Worker:
             st.frames.append((f.heading_deg, data))
             st.held_bytes += len(data)
             if st.stored is None:  # a visit to write: extracted now, not all at its end
-                st.held_bytes += self._extract(st, img if f.encoding in ("jpeg", "png") else None)
+                st.held_bytes += self._extract(
+                    st, self.config, img if f.encoding in ("jpeg", "png") else None
+                )
             reply = pack(
                 Stored(
                     sweep_id=f.sweep_id, seq=f.seq, worker=self.name, frames_stored=len(st.frames)
@@ -382,14 +501,14 @@ class Worker:
         st.next_seq += 1
         return reply
 
-    def _extract(self, st: _Sweep, last: Any = None) -> int:
+    def _extract(self, st: _Sweep, config: Any, last: Any = None) -> int:
         """Extract the learn sweep's frames not extracted yet (all of them again where the
         extraction settings changed); `last` is the newest frame decoded, if it is as
         vision.extract.decode gives it. Returns the bytes the new features hold."""
         from vision.extract import decode as decode_frame
         from vision.extract import extract
 
-        cfg = self.config.extract
+        cfg = config.extract
         if st.extract != cfg:
             st.features, st.extract = [], cfg
         added = 0
@@ -414,23 +533,23 @@ class Worker:
     def _held_bytes(self) -> int:
         return sum(s.held_bytes for s in self.sweeps.values())
 
-    def _stored_headings(self, place: str, visit: str) -> list[float] | None:
+    def _stored_headings(self, db: Any, place: str, visit: str) -> list[float] | None:
         """The headings of the stored visit place/visit, or None where it is not stored."""
-        if (place, visit) not in self.db.visits():
+        if (place, visit) not in db.visits():
             return None
-        for p, v, headings in self.db.visit_headings():
+        for p, v, headings in db.visit_headings():
             if (p, v) == (place, visit):
                 return headings
         return []
 
     def _same_frame(
-        self, stored: list[float], place: str, visit: str, heading: float, data: bytes
+        self, db: Any, stored: list[float], place: str, visit: str, heading: float, data: bytes
     ) -> bool:
         """Whether the stored visit holds this frame at this heading, byte for byte."""
         if not any(abs(h - heading) < 1e-6 for h in stored):
             return False
         try:
-            return self.db.frame(place, visit, heading) == data
+            return bool(db.frame(place, visit, heading) == data)
         except DatabaseError:
             return False
 
@@ -441,7 +560,7 @@ class Worker:
             f" (`offload db remove {place}/{visit} --db {path}`)"
         )
 
-    def _end(self, peer: str, e: End) -> bytes:
+    def _end(self, peer: str, e: End, route: Any = None) -> bytes | None:
         st = self.sweeps.get((peer, e.sweep_id))
         if st is None:
             raise _unknown(e.sweep_id)
@@ -470,33 +589,34 @@ class Worker:
                 f"end says {e.frame_count} frames, sweep {e.sweep_id} has {st.next_seq}",
             )
         if st.mode == "learn":
-            try:
-                visit = self._write_visit(st)
-            except RobotdError as err:
-                if is_locked(err):  # for a while: the sweep is kept for the same end again
-                    raise
-                raise self._refuse(st, str(err)) from err
-            final = Final(
-                sweep_id=e.sweep_id,
-                mode="learn",
-                worker=self.name,
-                frame_count=st.next_seq,
-                visit=visit,
-            )
-            st.frames, st.features, st.held_bytes, st.prepared = [], [], 0, None
-        else:
-            d = st.vsweep.finish()
-            final = Final(
+            if self.learner is None or route is None:  # stored here and now
+                outcome = self._learn_job(
+                    self.db, _Job(e.sweep_id, st, self.config, self.localiser)
+                )
+                return self._finish_learn(e.sweep_id, st, outcome)
+            if not st.ending:  # a repeated end of a learn being stored starts nothing again
+                st.ending = True
+                self.learner.submit(_Job(e.sweep_id, st, self.config, self.localiser))
+            if route not in st.waiters:
+                st.waiters.append(route)
+            return None
+        d = st.vsweep.finish()
+        st.vsweep = None
+        return self._final(
+            st,
+            Final(
                 sweep_id=e.sweep_id,
                 mode="localise",
                 worker=self.name,
                 frame_count=st.next_seq,
                 decision=DecisionFields(**_fields(d)),
-            )
-            st.vsweep = None
+            ),
+        )
+
+    def _final(self, st: _Sweep, final: Final) -> bytes:
         log.info(
             "sweep_final",
-            sweep=e.sweep_id,
+            sweep=final.sweep_id,
             mode=st.mode,
             frames=st.next_seq,
             best=final.decision.best_place if final.decision else None,
@@ -506,30 +626,67 @@ class Worker:
         st.final = pack(final)
         return st.final
 
-    def _write_visit(self, st: _Sweep) -> dict[str, Any]:
+    def _finish_learn(self, sweep_id: str, st: _Sweep, outcome: _Outcome) -> bytes:
+        """On the serving loop: a learn job's outcome applied (the database as it left it
+        swapped in) and answered; raises as `handle` answers (a refusal kept for good, a
+        locked database `busy` with the sweep kept for the same end again)."""
+        if outcome.error is not None:
+            err = outcome.error
+            if isinstance(err, RobotdError) and not is_locked(err):
+                raise self._refuse(st, str(err)) from err
+            raise err
+        if outcome.loaded is not None:
+            self._apply(outcome.loaded)
+        assert outcome.visit is not None
+        st.frames, st.features, st.held_bytes, st.prepared = [], [], 0, None
+        return self._final(
+            st,
+            Final(
+                sweep_id=sweep_id,
+                mode="learn",
+                worker=self.name,
+                frame_count=st.next_seq,
+                visit=outcome.visit,
+            ),
+        )
+
+    # --- storing a learn: on the learn thread (its own `db`), or in `handle` -------------
+    def _learn_job(self, db: Any, job: _Job) -> _Outcome:
+        """Store the learn sweep `job.st` in `db`; never raises. It reads the configuration
+        and model the job was given, and changes nothing the serving loop reads but the
+        sweep's own extraction (`_extract`) and `prepared`: the sweep takes no frame
+        while it ends. The database as the learn leaves it comes back as `loaded`."""
+        try:
+            visit, loaded = self._write_visit(db, job)
+            return _Outcome(visit=visit, loaded=loaded)
+        except Exception as err:
+            return _Outcome(error=err)
+
+    def _write_visit(self, db: Any, job: _Job) -> tuple[dict[str, Any], _Loaded | None]:
+        st, config = job.st, job.config
         assert st.place is not None and st.visit is not None
-        if st.stored is not None and (st.place, st.visit) in self.db.visits():
+        if st.stored is not None and (st.place, st.visit) in db.visits():
             # every frame so far was the stored visit's: ours, if it is all of them
             if len(st.frames) != len(st.stored):
                 raise DatabaseError(self._taken(st.place, st.visit))
-            return self._already_stored(st)
-        if st.prepared is None or st.prepared[0] is not self.config:
-            visit = self._prepare(st)
-            st.prepared = (self.config, visit, self._told_before(visit))
+            return self._already_stored(st), None
+        if st.prepared is None or st.prepared[0] is not config:
+            visit = self._prepare(st, config)
+            st.prepared = (config, visit, self._told_before(visit, config, job.localiser))
         _, visit, before = st.prepared
         try:
-            info = self.db.write_visits([visit], self.config)[0]
+            info = db.write_visits([visit], config)[0]
         except DatabaseError as err:
             # Stored meanwhile: by this sweep, where a worker died between its commit and
             # its reply (or another worker still storing it), if every frame is the same.
-            if is_locked(err) or not self._is_stored(st):
+            if is_locked(err) or not self._is_stored(db, st):
                 raise
-            return self._already_stored(st)
+            return self._already_stored(st), None
         from vision.camera import camera_differs
 
-        was = self.config.votes.hfov_deg
-        self._reload()
-        now = self.config.votes.hfov_deg
+        was = config.votes.hfov_deg
+        loaded = self._load(db, job.localiser, config)
+        now = loaded.config.votes.hfov_deg
         # what the worker reads the sweeps at from now on
         out = {**info.model_dump(), "assumed_hfov_deg": now, **before}
         out["camera_differs"] = camera_differs(info.camera_hfov_deg, now)
@@ -543,7 +700,7 @@ class Worker:
                 hint=f"serve with --config {self.configured.name}+votes.hfov_deg="
                 f"{info.camera_hfov_deg:.1f} (the stored sweeps are read at it)",
             )
-        return out
+        return out, loaded
 
     def _already_stored(self, st: _Sweep) -> dict[str, Any]:
         log.info("visit_already_stored", place=st.place, visit=st.visit)
@@ -554,25 +711,25 @@ class Worker:
             "already_stored": True,
         }
 
-    def _is_stored(self, st: _Sweep) -> bool:
+    def _is_stored(self, db: Any, st: _Sweep) -> bool:
         """Whether the database holds this learn sweep as its visit: every heading and
         frame, byte for byte, and no other."""
         assert st.place is not None and st.visit is not None
-        stored = self._stored_headings(st.place, st.visit)
+        stored = self._stored_headings(db, st.place, st.visit)
         return (
             stored is not None
             and len(stored) == len(st.frames)
-            and all(self._same_frame(stored, st.place, st.visit, h, d) for h, d in st.frames)
+            and all(self._same_frame(db, stored, st.place, st.visit, h, d) for h, d in st.frames)
         )
 
-    def _prepare(self, st: _Sweep) -> Any:
+    def _prepare(self, st: _Sweep, config: Any) -> Any:
         """The learn sweep as vision.visits.prepare_visit makes it, from the features
         extracted as its frames arrived: pruned, its headings and the camera measured."""
         from vision.extract import decode as decode_frame
         from vision.visits import prepare_extracted
 
         assert st.place is not None and st.visit is not None
-        self._extract(st)  # frames a replay did not extract, or the settings changed
+        self._extract(st, config)  # frames a replay did not extract, or the settings changed
         # a frame decoded again only where a turn needs the whole image (a bare wall)
         images = [
             functools.cache(
@@ -580,13 +737,13 @@ class Worker:
             )
             for h, data in st.frames
         ]
-        return prepare_extracted(st.place, st.visit, st.frames, st.features, images, self.config)
+        return prepare_extracted(st.place, st.visit, st.frames, st.features, images, config)
 
-    def _told_before(self, visit: Any) -> dict[str, Any]:
+    def _told_before(self, visit: Any, config: Any, localiser: Any) -> dict[str, Any]:
         """What the learn sweep was told against the places stored before it (vision.
         lookalikes): told another place with confidence, the robot put down here would
         have been told that one (`lookalike`)."""
-        if not self.localiser.model.places:
+        if not localiser.model.places:
             return {}
         from functools import partial
 
@@ -598,7 +755,7 @@ class Worker:
             for f, h, data in zip(visit.features, visit.headings, visit.frames, strict=True)
         ]
         try:
-            t = told(self.localiser.model, self.config, frames)
+            t = told(localiser.model, config, frames)
         except Exception:  # advice only: it must never cost the lab the visit it taught
             log.exception("learn_check_failed", place=visit.place, visit=visit.visit)
             return {}
@@ -614,41 +771,50 @@ class Worker:
             )
         return {"told_before": asdict(t), "lookalike": lookalike}
 
-    def _reload(self) -> None:
-        """Load the database again after it changed (a learn here, or another process's
-        learn or areas), at the camera's field of view as it stands now."""
+    def _load(self, db: Any, localiser: Any, config: Any) -> _Loaded:
+        """The database loaded again from `db` after it changed (a learn here, or another
+        process's learn or areas), at the camera's field of view as it stands now: a new
+        model beside `localiser`'s, which is not touched (sweeps under way keep it)."""
         from vision.session import Localiser
 
-        config = self._camera_config()
-        if config.votes.hfov_deg != self.config.votes.hfov_deg:
+        new_config = self._camera_config(db, config.votes.hfov_deg)
+        if new_config.votes.hfov_deg != config.votes.hfov_deg:
             # every stored bearing moves: a new model, not the last one extended
-            self.config = config
-            self.localiser = Localiser(self.db, config)
-            self._store_adopted_headings()
+            new = Localiser(db, new_config)
+            self._store_adopted_headings(db, new_config)
         else:
-            self.localiser.reload()
-        self._loaded = self._catalogue()
+            new = copy.copy(localiser)  # its model kept as the one to extend
+            new.db = db
+            new.reload()
+        return _Loaded(new_config, new, self._catalogue(db))
 
-    def _store_adopted_headings(self) -> None:
+    def _apply(self, loaded: _Loaded) -> None:
+        """Swap in what the localise path reads, whole (on the serving loop)."""
+        loaded.localiser.db = self.db  # the loop's connection: a later reload runs here
+        self.config, self.localiser, self._loaded = (
+            loaded.config,
+            loaded.localiser,
+            loaded.catalogue,
+        )
+
+    def _store_adopted_headings(self, db: Any, config: Any) -> None:
         """At an adopted field of view, store the visits' headings measured at it (the
         load just measured them), so the next start reads them instead."""
-        hfov = self.config.votes.hfov_deg
-        if self.config.measures_turns and hfov != self.configured.votes.hfov_deg:
-            stored = self.db.store_headings(hfov)
+        hfov = config.votes.hfov_deg
+        if config.measures_turns and hfov != self.configured.votes.hfov_deg:
+            stored = db.store_headings(hfov)
             if stored:
                 log.info("measured_headings_stored", hfov_deg=hfov, visits=stored)
 
-    def _camera_config(self) -> Any:
+    def _camera_config(self, db: Any, current_hfov_deg: float) -> Any:
         """The configuration, at the field of view the stored sweeps agree on where the
-        worker chooses it (vision.camera.choose_hfov)."""
+        worker chooses it (vision.camera.choose_hfov); `current_hfov_deg` is the one in use."""
         if not self.camera_auto:
             return self.configured
         from vision.camera import stored_choice
 
         conf = self.configured
-        choice = stored_choice(self.db, conf.votes.hfov_deg)
-        # (at start there is no configuration in use yet: the configured one)
-        current = getattr(self, "config", conf).votes.hfov_deg
+        choice = stored_choice(db, conf.votes.hfov_deg)
         if not choice.agree:
             log.warning(
                 "camera_fields_of_view_disagree",
@@ -659,7 +825,7 @@ class Worker:
             )
         if choice.hfov_deg == conf.votes.hfov_deg:
             return conf
-        if choice.hfov_deg != current:
+        if choice.hfov_deg != current_hfov_deg:
             log.info(
                 "camera_field_of_view_adopted",
                 hfov_deg=choice.hfov_deg,
@@ -676,9 +842,9 @@ class Worker:
             log.info("sweep_expired", sweep=key[1], robot=_short(key[0]))
             del self.sweeps[key]
 
-    def _catalogue(self) -> tuple[list[tuple[str, str]], dict[str, str]]:
+    def _catalogue(self, db: Any) -> tuple[list[tuple[str, str]], dict[str, str]]:
         """What the loaded model depends on besides the rows: the visits and the areas."""
-        return self.db.visits(), self.db.areas()
+        return db.visits(), db.areas()
 
 
 def _short(peer: str) -> str | None:

@@ -1,0 +1,148 @@
+"""A learn's end is stored on the worker's learn thread: the serving loop answers other
+robots meanwhile, a repeated end starts nothing again, and stopping the worker finishes
+and answers the learn in progress (tests/offload/learn_block.py measures the latency)."""
+
+from __future__ import annotations
+
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import msgpack
+import pytest
+import zmq
+
+from offload.codec import encode, pack
+from offload.protocol import End, Frame
+from offload.transport import serve_bind
+from offload.worker import Worker
+from tests.offload.conftest import H, W, dealer, render, thread_worker
+
+HEADINGS = [float(h) for h in range(0, 360, 20)]  # 18 frames: an end of ~0.5-1 s
+
+
+@pytest.fixture(scope="module")
+def bedroom() -> list[tuple[float, bytes]]:
+    """Views of the bedroom, visit A (a place the taught database lacks)."""
+    return render("bedroom_A", HEADINGS)
+
+
+def learn(sweep: str, seq: int, shot: tuple[float, bytes]) -> list[bytes]:
+    h, jpeg = shot
+    f = Frame(
+        sweep_id=sweep,
+        seq=seq,
+        mode="learn",
+        place="bedroom",
+        visit="A",
+        heading_deg=h,
+        width=W,
+        height=H,
+        nbytes=len(jpeg),
+    )
+    return encode(f, jpeg)
+
+
+def localise(sweep: str, seq: int, shot: tuple[float, bytes]) -> list[bytes]:
+    h, jpeg = shot
+    f = Frame(
+        sweep_id=sweep, seq=seq, mode="localise", heading_deg=h, width=W, height=H, nbytes=len(jpeg)
+    )
+    return encode(f, jpeg)
+
+
+def ask(s: zmq.Socket, parts: list[bytes], timeout_s: float = 20.0) -> dict[str, Any]:
+    s.send_multipart(parts)
+    assert s.poll(int(timeout_s * 1000)), "no reply"
+    return dict(msgpack.unpackb(s.recv_multipart()[0]))
+
+
+def teach(s: zmq.Socket, frames: list[tuple[float, bytes]]) -> None:
+    for seq, shot in enumerate(frames):
+        assert "stored" == ask(s, learn("L", seq, shot))["kind"]
+
+
+def test_a_learn_end_does_not_hold_up_another_robot(
+    db_copy: Path, bedroom: list, query_frames: list
+) -> None:
+    """A localise frame sent just after another robot's learn end is answered first."""
+    with thread_worker(db_copy) as ep, dealer(ep) as lsock, dealer(ep) as qsock:
+        teach(lsock, bedroom)
+        lsock.send_multipart([pack(End(sweep_id="L", frame_count=len(bedroom)))])
+        qsock.send_multipart(localise("Q", 0, query_frames[0]))
+        poller = zmq.Poller()
+        poller.register(lsock, zmq.POLLIN)
+        poller.register(qsock, zmq.POLLIN)
+        order: list[str] = []
+        deadline = time.monotonic() + 30
+        while len(order) < 2 and time.monotonic() < deadline:
+            for sock, _ in poller.poll(500):
+                kind = msgpack.unpackb(sock.recv_multipart()[0])["kind"]
+                order.append(str(kind))
+    assert ["decision", "final"] == order
+
+
+def test_a_repeated_end_gets_the_one_learn_stored(db_copy: Path, bedroom: list) -> None:
+    """An end sent again (a new connection) while the learn is stored gets the same final."""
+    with thread_worker(db_copy) as ep, dealer(ep) as first, dealer(ep) as again:
+        teach(first, bedroom)
+        end = [pack(End(sweep_id="L", frame_count=len(bedroom)))]
+        first.send_multipart(end)
+        again.send_multipart(end)
+        replies = []
+        for s in (first, again):
+            assert s.poll(30_000), "no final"
+            replies.append(s.recv_multipart()[0])
+    visit = msgpack.unpackb(replies[0])["visit"]
+    assert (True, len(bedroom), False) == (
+        replies[0] == replies[1],
+        visit["sets"],
+        "already_stored" in visit,
+    )
+
+
+def test_a_frame_of_a_sweep_being_stored_is_refused(db_copy: Path, bedroom: list) -> None:
+    """A new frame of a learn whose end is being stored is a sweep_conflict."""
+    with thread_worker(db_copy, max_frames_per_sweep=64) as ep, dealer(ep) as s:
+        teach(s, bedroom[:-1])
+        s.send_multipart([pack(End(sweep_id="L", frame_count=len(bedroom) - 1))])
+        late = ask(s, learn("L", len(bedroom) - 1, bedroom[-1]))
+        assert s.poll(30_000), "no final"
+        final = msgpack.unpackb(s.recv_multipart()[0])
+    assert (("sweep_conflict", "sweep L is ending; use a new sweep_id"), "final") == (
+        (late["code"], late["message"]),
+        final["kind"],
+    )
+
+
+def test_stopping_the_worker_finishes_and_answers_the_learn_in_progress(
+    db_copy: Path, bedroom: list
+) -> None:
+    """A worker stopped while a learn is stored stores it whole and sends its final."""
+    from vision.database import KeypointDB
+
+    stop, eps = threading.Event(), []
+
+    def run() -> None:
+        w = Worker(db_copy)  # SQLite wants its own thread
+        try:
+            serve_bind(w, "tcp://127.0.0.1:*", None, True, stop, eps.append)
+        finally:
+            w.close()
+
+    t = threading.Thread(target=run, daemon=True)
+    t.start()
+    deadline = time.monotonic() + 30
+    while not eps and time.monotonic() < deadline:
+        time.sleep(0.02)
+    with dealer(eps[0]) as s:
+        teach(s, bedroom)
+        s.send_multipart([pack(End(sweep_id="L", frame_count=len(bedroom)))])
+        time.sleep(0.1)  # the learn thread has it
+        stop.set()
+        got = msgpack.unpackb(s.recv_multipart()[0]) if s.poll(30_000) else {}
+    t.join(30)
+    with KeypointDB(db_copy) as db:
+        stored = ("bedroom", "A") in db.visits()
+    assert ("final", True, False) == (got.get("kind"), stored, t.is_alive())
