@@ -3,7 +3,8 @@
 `Worker.handle(parts)` is the whole behaviour and knows nothing of sockets: it takes one
 request's ZeroMQ parts and returns the reply header. It never raises: bad input becomes an
 `error` reply (offload.protocol.ErrorCode) and the worker stays up; only a learn's `end`, where
-the learn thread runs, answers later (`finished`).
+the learn thread runs, answers later (`finished`). What storing a learn does, and loading
+the database the localise path reads, is offload.learn_store.
 `offload.transport.serve_bind` puts it behind a ROUTER socket (`offload serve --bind`),
 `offload.pool.serve_connect` behind a pool broker.
 
@@ -38,14 +39,11 @@ configured one (with a warning).
 
 from __future__ import annotations
 
-import copy
-import functools
 import os
 import socket
-import sqlite3
 import time
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -61,6 +59,20 @@ from offload.codec import (
     pack,
     peek_ids,
 )
+from offload.learn_store import (
+    LearnJob,
+    LearnOutcome,
+    Loaded,
+    Loads,
+    catalogue,
+    extract_held,
+    is_locked,
+    open_db,
+    same_frame,
+    store_learn,
+    stored_headings,
+    taken,
+)
 from offload.learner import Learner
 from offload.protocol import (
     DecisionFields,
@@ -74,7 +86,7 @@ from offload.protocol import (
     Stored,
     Welcome,
 )
-from robotd.errors import DatabaseError, RobotdError
+from robotd.errors import RobotdError
 
 log = structlog.get_logger("offload.worker")
 
@@ -120,40 +132,6 @@ class _Sweep:
     started: float = field(default_factory=time.monotonic)
 
 
-@dataclass(frozen=True)
-class _Loaded:
-    """What the localise path reads, as one database load made it: swapped in whole."""
-
-    config: Any  # vision.config.VisionConfig, at the camera's field of view
-    localiser: Any  # vision.session.Localiser
-    catalogue: tuple[list[tuple[str, str]], dict[str, str]]  # Worker._catalogue
-
-
-@dataclass(frozen=True)
-class _Job:
-    """A learn sweep to store, with the configuration and model it is checked against."""
-
-    sweep_id: str
-    st: _Sweep
-    config: Any
-    localiser: Any
-
-
-@dataclass(frozen=True)
-class _Outcome:
-    """A learn job's result: the final's `visit` and the database it left, or the error."""
-
-    visit: dict[str, Any] | None = None
-    loaded: _Loaded | None = None
-    error: Exception | None = None
-
-
-def _open_db(path: Path) -> Any:
-    from vision.database import KeypointDB
-
-    return KeypointDB(path, create=False)
-
-
 class Worker:
     """The vision side of the link; see the module docstring for the sweep rules.
 
@@ -182,11 +160,9 @@ class Worker:
     ) -> None:
         from vision.config import preset  # heavy imports only in the worker process
         from vision.database import KeypointDB
-        from vision.session import Localiser
 
         self.name = name or worker_name()
-        self.configured = config or preset("default")
-        self.camera_auto = camera_auto and self.configured.measures_turns
+        self.loads = Loads(config or preset("default"), camera_auto)
         self.max_image_bytes = max_image_bytes
         self.max_pixels = max_pixels
         self.max_sweeps = max_sweeps
@@ -195,11 +171,9 @@ class Worker:
         self.sweep_ttl_s = sweep_ttl_s
         self.db = KeypointDB(Path(db_path))
         # what the localise path reads: swapped in whole (_apply), never seen half-updated
-        self.config = self._camera_config(self.db, self.configured.votes.hfov_deg)
-        self.localiser = Localiser(self.db, self.config)
-        self._store_adopted_headings(self.db, self.config)
-        self._loaded = self._catalogue(self.db)
-        self.learner: Learner[_Job] | None = None
+        first = self.loads.first(self.db)
+        self.config, self.localiser, self._loaded = first.config, first.localiser, first.catalogue
+        self.learner: Learner[LearnJob] | None = None
         # (peer, sweep_id) -> sweep: the peer is the robot's authenticated CURVE key (z85),
         # "" without CURVE, so a robot never reaches another's sweep by its id
         self.sweeps: dict[tuple[str, str], _Sweep] = {}
@@ -217,7 +191,7 @@ class Worker:
         loops start it; without it `handle` stores a learn before it returns."""
         if self.learner is None:
             path = self.db.path
-            self.learner = Learner(lambda: _open_db(path), self._learn_job)
+            self.learner = Learner(lambda: open_db(path), self._learn_job)
 
     @property
     def learning(self) -> bool:
@@ -246,7 +220,7 @@ class Worker:
             log.warning("learn_not_stored", sweep=job.sweep_id, reason="worker stopping")
         return self._answer(finished)
 
-    def _answer(self, finished: list[tuple[_Job, Any]]) -> list[tuple[Any, bytes]]:
+    def _answer(self, finished: list[tuple[LearnJob, Any]]) -> list[tuple[Any, bytes]]:
         out = []
         for job, outcome in finished:
             st = job.st
@@ -380,14 +354,14 @@ class Worker:
         t0 = time.perf_counter()
         if f.mode == "learn":
             assert f.place is not None and f.visit is not None
-            st.stored = self._stored_headings(self.db, f.place, f.visit)
+            st.stored = stored_headings(self.db, f.place, f.visit)
         img, data = self._check(st, f, image)
         if f.mode == "localise":
             # another worker or process taught or grouped; a learn being stored here
             # brings the database as it leaves it (_finish_learn)
             learning = self.learner is not None and self.learner.busy
-            if not learning and self._catalogue(self.db) != self._loaded:
-                self._apply(self._load(self.db, self.localiser, self.config))
+            if not learning and catalogue(self.db) != self._loaded:
+                self._apply(self.loads.again(self.db, self.localiser, self.config))
             st.vsweep = self.localiser.start()
         if len(self.sweeps) >= self.max_sweeps:
             # a sweep being stored is not dropped: the learn thread answers it
@@ -443,10 +417,10 @@ class Worker:
                     f"visit {f.place}/{f.visit}: heading {f.heading_deg:g} appears twice "
                     f"(seq {seq} and {f.seq})",
                 )
-        if st.stored is not None and not self._same_frame(
+        if st.stored is not None and not same_frame(
             self.db, st.stored, f.place, f.visit, f.heading_deg, data
         ):
-            raise self._refuse(st, self._taken(f.place, f.visit))
+            raise self._refuse(st, taken(self.db, f.place, f.visit))
         return img, data
 
     def _take(self, st: _Sweep, f: Frame, img: Any, data: bytes, t0: float) -> bytes:
@@ -456,7 +430,7 @@ class Worker:
             st.frames.append((f.heading_deg, data))
             st.held_bytes += len(data)
             if st.stored is None:  # a visit to write: extracted now, not all at its end
-                st.held_bytes += self._extract(
+                st.held_bytes += extract_held(
                     st, self.config, img if f.encoding in ("jpeg", "png") else None
                 )
             reply = pack(
@@ -501,28 +475,6 @@ class Worker:
         st.next_seq += 1
         return reply
 
-    def _extract(self, st: _Sweep, config: Any, last: Any = None) -> int:
-        """Extract the learn sweep's frames not extracted yet (all of them again where the
-        extraction settings changed); `last` is the newest frame decoded, if it is as
-        vision.extract.decode gives it. Returns the bytes the new features hold."""
-        from vision.extract import decode as decode_frame
-        from vision.extract import extract
-
-        cfg = config.extract
-        if st.extract != cfg:
-            st.features, st.extract = [], cfg
-        added = 0
-        for i in range(len(st.features), len(st.frames)):
-            h, data = st.frames[i]
-            if last is not None and i == len(st.frames) - 1:
-                img = last
-            else:
-                img = decode_frame(data, f"{st.place}/{st.visit} heading {h:g}")
-            feats = extract(img, cfg)
-            st.features.append(feats)
-            added += feats.keypoints.nbytes + feats.descriptors.nbytes
-        return added
-
     def _refuse(self, st: _Sweep, message: str) -> WireError:
         """A learn refused for good: its frames dropped, the refusal kept for every later
         request of the sweep (a refused seq 0 leaves no sweep to keep it in)."""
@@ -532,33 +484,6 @@ class Worker:
 
     def _held_bytes(self) -> int:
         return sum(s.held_bytes for s in self.sweeps.values())
-
-    def _stored_headings(self, db: Any, place: str, visit: str) -> list[float] | None:
-        """The headings of the stored visit place/visit, or None where it is not stored."""
-        if (place, visit) not in db.visits():
-            return None
-        for p, v, headings in db.visit_headings():
-            if (p, v) == (place, visit):
-                return headings
-        return []
-
-    def _same_frame(
-        self, db: Any, stored: list[float], place: str, visit: str, heading: float, data: bytes
-    ) -> bool:
-        """Whether the stored visit holds this frame at this heading, byte for byte."""
-        if not any(abs(h - heading) < 1e-6 for h in stored):
-            return False
-        try:
-            return bool(db.frame(place, visit, heading) == data)
-        except DatabaseError:
-            return False
-
-    def _taken(self, place: str, visit: str) -> str:
-        path = self.db.path
-        return (
-            f"visit {place}/{visit} is already in {path}: remove it first"
-            f" (`offload db remove {place}/{visit} --db {path}`)"
-        )
 
     def _end(self, peer: str, e: End, route: Any = None) -> bytes | None:
         st = self.sweeps.get((peer, e.sweep_id))
@@ -591,12 +516,12 @@ class Worker:
         if st.mode == "learn":
             if self.learner is None or route is None:  # stored here and now
                 outcome = self._learn_job(
-                    self.db, _Job(e.sweep_id, st, self.config, self.localiser)
+                    self.db, LearnJob(e.sweep_id, st, self.config, self.localiser)
                 )
                 return self._finish_learn(e.sweep_id, st, outcome)
             if not st.ending:  # a repeated end of a learn being stored starts nothing again
                 st.ending = True
-                self.learner.submit(_Job(e.sweep_id, st, self.config, self.localiser))
+                self.learner.submit(LearnJob(e.sweep_id, st, self.config, self.localiser))
             if route not in st.waiters:
                 st.waiters.append(route)
             return None
@@ -626,7 +551,7 @@ class Worker:
         st.final = pack(final)
         return st.final
 
-    def _finish_learn(self, sweep_id: str, st: _Sweep, outcome: _Outcome) -> bytes:
+    def _finish_learn(self, sweep_id: str, st: _Sweep, outcome: LearnOutcome) -> bytes:
         """On the serving loop: a learn job's outcome applied (the database as it left it
         swapped in) and answered; raises as `handle` answers (a refusal kept for good, a
         locked database `busy` with the sweep kept for the same end again)."""
@@ -650,145 +575,12 @@ class Worker:
             ),
         )
 
-    # --- storing a learn: on the learn thread (its own `db`), or in `handle` -------------
-    def _learn_job(self, db: Any, job: _Job) -> _Outcome:
-        """Store the learn sweep `job.st` in `db`; never raises. It reads the configuration
-        and model the job was given, and changes nothing the serving loop reads but the
-        sweep's own extraction (`_extract`) and `prepared`: the sweep takes no frame
-        while it ends. The database as the learn leaves it comes back as `loaded`."""
-        try:
-            visit, loaded = self._write_visit(db, job)
-            return _Outcome(visit=visit, loaded=loaded)
-        except Exception as err:
-            return _Outcome(error=err)
+    def _learn_job(self, db: Any, job: LearnJob) -> LearnOutcome:
+        """Store a learn in `db` (the learn thread's connection, or the loop's own without
+        the thread): offload.learn_store.store_learn; never raises."""
+        return store_learn(db, job, self.loads)
 
-    def _write_visit(self, db: Any, job: _Job) -> tuple[dict[str, Any], _Loaded | None]:
-        st, config = job.st, job.config
-        assert st.place is not None and st.visit is not None
-        if st.stored is not None and (st.place, st.visit) in db.visits():
-            # every frame so far was the stored visit's: ours, if it is all of them
-            if len(st.frames) != len(st.stored):
-                raise DatabaseError(self._taken(st.place, st.visit))
-            return self._already_stored(st), None
-        if st.prepared is None or st.prepared[0] is not config:
-            visit = self._prepare(st, config)
-            st.prepared = (config, visit, self._told_before(visit, config, job.localiser))
-        _, visit, before = st.prepared
-        try:
-            info = db.write_visits([visit], config)[0]
-        except DatabaseError as err:
-            # Stored meanwhile: by this sweep, where a worker died between its commit and
-            # its reply (or another worker still storing it), if every frame is the same.
-            if is_locked(err) or not self._is_stored(db, st):
-                raise
-            return self._already_stored(st), None
-        from vision.camera import camera_differs
-
-        was = config.votes.hfov_deg
-        loaded = self._load(db, job.localiser, config)
-        now = loaded.config.votes.hfov_deg
-        # what the worker reads the sweeps at from now on
-        out = {**info.model_dump(), "assumed_hfov_deg": now, **before}
-        out["camera_differs"] = camera_differs(info.camera_hfov_deg, now)
-        if now != was and now != self.configured.votes.hfov_deg:
-            out["adopted_hfov_deg"] = now
-        elif out["camera_differs"]:
-            log.warning(
-                "camera_field_of_view_differs",
-                measured_deg=info.camera_hfov_deg,
-                assumed_deg=now,
-                hint=f"serve with --config {self.configured.name}+votes.hfov_deg="
-                f"{info.camera_hfov_deg:.1f} (the stored sweeps are read at it)",
-            )
-        return out, loaded
-
-    def _already_stored(self, st: _Sweep) -> dict[str, Any]:
-        log.info("visit_already_stored", place=st.place, visit=st.visit)
-        return {
-            "place": st.place,
-            "visit": st.visit,
-            "sets": len(st.frames),
-            "already_stored": True,
-        }
-
-    def _is_stored(self, db: Any, st: _Sweep) -> bool:
-        """Whether the database holds this learn sweep as its visit: every heading and
-        frame, byte for byte, and no other."""
-        assert st.place is not None and st.visit is not None
-        stored = self._stored_headings(db, st.place, st.visit)
-        return (
-            stored is not None
-            and len(stored) == len(st.frames)
-            and all(self._same_frame(db, stored, st.place, st.visit, h, d) for h, d in st.frames)
-        )
-
-    def _prepare(self, st: _Sweep, config: Any) -> Any:
-        """The learn sweep as vision.visits.prepare_visit makes it, from the features
-        extracted as its frames arrived: pruned, its headings and the camera measured."""
-        from vision.extract import decode as decode_frame
-        from vision.visits import prepare_extracted
-
-        assert st.place is not None and st.visit is not None
-        self._extract(st, config)  # frames a replay did not extract, or the settings changed
-        # a frame decoded again only where a turn needs the whole image (a bare wall)
-        images = [
-            functools.cache(
-                functools.partial(decode_frame, data, f"{st.place}/{st.visit} heading {h:g}")
-            )
-            for h, data in st.frames
-        ]
-        return prepare_extracted(st.place, st.visit, st.frames, st.features, images, config)
-
-    def _told_before(self, visit: Any, config: Any, localiser: Any) -> dict[str, Any]:
-        """What the learn sweep was told against the places stored before it (vision.
-        lookalikes): told another place with confidence, the robot put down here would
-        have been told that one (`lookalike`)."""
-        if not localiser.model.places:
-            return {}
-        from functools import partial
-
-        from vision.extract import decode
-        from vision.lookalikes import told
-
-        frames = [
-            (f, h, partial(decode, data, f"{visit.place}/{visit.visit} heading {h:g}"))
-            for f, h, data in zip(visit.features, visit.headings, visit.frames, strict=True)
-        ]
-        try:
-            t = told(localiser.model, config, frames)
-        except Exception:  # advice only: it must never cost the lab the visit it taught
-            log.exception("learn_check_failed", place=visit.place, visit=visit.visit)
-            return {}
-        lookalike = t.confident if t.confident not in (None, visit.place) else None
-        if lookalike is not None:
-            log.warning(
-                "learn_sweep_told_another_place",
-                place=visit.place,
-                visit=visit.visit,
-                told=lookalike,
-                frame=t.frame,
-                hint="offload db lookalikes",
-            )
-        return {"told_before": asdict(t), "lookalike": lookalike}
-
-    def _load(self, db: Any, localiser: Any, config: Any) -> _Loaded:
-        """The database loaded again from `db` after it changed (a learn here, or another
-        process's learn or areas), at the camera's field of view as it stands now: a new
-        model beside `localiser`'s, which is not touched (sweeps under way keep it)."""
-        from vision.session import Localiser
-
-        new_config = self._camera_config(db, config.votes.hfov_deg)
-        if new_config.votes.hfov_deg != config.votes.hfov_deg:
-            # every stored bearing moves: a new model, not the last one extended
-            new = Localiser(db, new_config)
-            self._store_adopted_headings(db, new_config)
-        else:
-            new = copy.copy(localiser)  # its model kept as the one to extend
-            new.db = db
-            new.reload()
-        return _Loaded(new_config, new, self._catalogue(db))
-
-    def _apply(self, loaded: _Loaded) -> None:
+    def _apply(self, loaded: Loaded) -> None:
         """Swap in what the localise path reads, whole (on the serving loop)."""
         loaded.localiser.db = self.db  # the loop's connection: a later reload runs here
         self.config, self.localiser, self._loaded = (
@@ -797,54 +589,11 @@ class Worker:
             loaded.catalogue,
         )
 
-    def _store_adopted_headings(self, db: Any, config: Any) -> None:
-        """At an adopted field of view, store the visits' headings measured at it (the
-        load just measured them), so the next start reads them instead."""
-        hfov = config.votes.hfov_deg
-        if config.measures_turns and hfov != self.configured.votes.hfov_deg:
-            stored = db.store_headings(hfov)
-            if stored:
-                log.info("measured_headings_stored", hfov_deg=hfov, visits=stored)
-
-    def _camera_config(self, db: Any, current_hfov_deg: float) -> Any:
-        """The configuration, at the field of view the stored sweeps agree on where the
-        worker chooses it (vision.camera.choose_hfov); `current_hfov_deg` is the one in use."""
-        if not self.camera_auto:
-            return self.configured
-        from vision.camera import stored_choice
-
-        conf = self.configured
-        choice = stored_choice(db, conf.votes.hfov_deg)
-        if not choice.agree:
-            log.warning(
-                "camera_fields_of_view_disagree",
-                closed_sweeps=choice.closed,
-                median_deg=choice.measured,
-                using_deg=conf.votes.hfov_deg,
-                hint="the database holds sweeps of different cameras (offload db camera)",
-            )
-        if choice.hfov_deg == conf.votes.hfov_deg:
-            return conf
-        if choice.hfov_deg != current_hfov_deg:
-            log.info(
-                "camera_field_of_view_adopted",
-                hfov_deg=choice.hfov_deg,
-                configured_deg=conf.votes.hfov_deg,
-                closed_sweeps=choice.closed,
-            )
-        votes = conf.votes.model_copy(update={"hfov_deg": choice.hfov_deg})
-        name = f"{conf.name}+votes.hfov_deg={choice.hfov_deg:g}"
-        return conf.model_copy(update={"votes": votes, "name": name})
-
     def _expire(self) -> None:
         now = time.monotonic()
         for key in [k for k, st in self.sweeps.items() if now - st.touched > self.sweep_ttl_s]:
             log.info("sweep_expired", sweep=key[1], robot=_short(key[0]))
             del self.sweeps[key]
-
-    def _catalogue(self, db: Any) -> tuple[list[tuple[str, str]], dict[str, str]]:
-        """What the loaded model depends on besides the rows: the visits and the areas."""
-        return db.visits(), db.areas()
 
 
 def _short(peer: str) -> str | None:
@@ -854,15 +603,6 @@ def _short(peer: str) -> str | None:
 
 def _unknown(sweep_id: str) -> WireError:
     return WireError("unknown_sweep", f"sweep {sweep_id} is not held here: replay it from seq 0")
-
-
-def is_locked(err: BaseException) -> bool:
-    """Whether a DatabaseError is another process's lock held past SQLite's busy timeout
-    (vision.db_file.locked_error): a refusal for a while, not for good."""
-    from vision.db_file import is_busy
-
-    cause = err.__cause__
-    return isinstance(err, DatabaseError) and isinstance(cause, sqlite3.Error) and is_busy(cause)
 
 
 def _fields(d: Any) -> dict[str, Any]:

@@ -1,0 +1,328 @@
+"""Storing a learn sweep, and loading the database the localise path reads.
+
+What the worker's learn thread (offload.learner) runs for a learn's `end`, and what the
+serving loop runs without it: the visit prepared from the features extracted as its frames
+arrived, told against the places stored before it (vision.lookalikes), written in one
+transaction, and the database loaded again at the camera's field of view as it then stands
+(`Loads`). Nothing here touches a socket or the state the serving loop reads: a job reads
+the configuration and model it was handed and changes only its own sweep; the loop swaps
+in the `Loaded` it gives back (offload.worker).
+"""
+
+from __future__ import annotations
+
+import copy
+import functools
+import sqlite3
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import structlog
+
+from robotd.errors import DatabaseError
+
+if TYPE_CHECKING:
+    from offload.worker import _Sweep
+
+log = structlog.get_logger("offload.worker")
+
+
+@dataclass(frozen=True)
+class Loaded:
+    """What the localise path reads, as one database load made it: swapped in whole."""
+
+    config: Any  # vision.config.VisionConfig, at the camera's field of view
+    localiser: Any  # vision.session.Localiser
+    catalogue: tuple[list[tuple[str, str]], dict[str, str]]  # catalogue()
+
+
+@dataclass(frozen=True)
+class LearnJob:
+    """A learn sweep to store, with the configuration and model it is checked against."""
+
+    sweep_id: str
+    st: _Sweep
+    config: Any
+    localiser: Any
+
+
+@dataclass(frozen=True)
+class LearnOutcome:
+    """A learn job's result: the final's `visit` and the database it left, or the error."""
+
+    visit: dict[str, Any] | None = None
+    loaded: Loaded | None = None
+    error: Exception | None = None
+
+
+def open_db(path: Path) -> Any:
+    """The learn thread's own connection (SQLite connections belong to their thread)."""
+    from vision.database import KeypointDB
+
+    return KeypointDB(path, create=False)
+
+
+def is_locked(err: BaseException) -> bool:
+    """Whether a DatabaseError is another process's lock held past SQLite's busy timeout
+    (vision.db_file.locked_error): a refusal for a while, not for good."""
+    from vision.db_file import is_busy
+
+    cause = err.__cause__
+    return isinstance(err, DatabaseError) and isinstance(cause, sqlite3.Error) and is_busy(cause)
+
+
+def catalogue(db: Any) -> tuple[list[tuple[str, str]], dict[str, str]]:
+    """What the loaded model depends on besides the rows: the visits and the areas."""
+    return db.visits(), db.areas()
+
+
+def taken(db: Any, place: str, visit: str) -> str:
+    """The refusal of a learn of a visit the database holds already."""
+    return (
+        f"visit {place}/{visit} is already in {db.path}: remove it first"
+        f" (`offload db remove {place}/{visit} --db {db.path}`)"
+    )
+
+
+def stored_headings(db: Any, place: str, visit: str) -> list[float] | None:
+    """The headings of the stored visit place/visit, or None where it is not stored."""
+    if (place, visit) not in db.visits():
+        return None
+    for p, v, headings in db.visit_headings():
+        if (p, v) == (place, visit):
+            return headings
+    return []
+
+
+def same_frame(
+    db: Any, stored: list[float], place: str, visit: str, heading: float, data: bytes
+) -> bool:
+    """Whether the stored visit holds this frame at this heading, byte for byte."""
+    if not any(abs(h - heading) < 1e-6 for h in stored):
+        return False
+    try:
+        return bool(db.frame(place, visit, heading) == data)
+    except DatabaseError:
+        return False
+
+
+def extract_held(st: _Sweep, config: Any, last: Any = None) -> int:
+    """Extract the learn sweep's frames not extracted yet (all of them again where the
+    extraction settings changed); `last` is the newest frame decoded, if it is as
+    vision.extract.decode gives it. Returns the bytes the new features hold."""
+    from vision.extract import decode as decode_frame
+    from vision.extract import extract
+
+    cfg = config.extract
+    if st.extract != cfg:
+        st.features, st.extract = [], cfg
+    added = 0
+    for i in range(len(st.features), len(st.frames)):
+        h, data = st.frames[i]
+        if last is not None and i == len(st.frames) - 1:
+            img = last
+        else:
+            img = decode_frame(data, f"{st.place}/{st.visit} heading {h:g}")
+        feats = extract(img, cfg)
+        st.features.append(feats)
+        added += feats.keypoints.nbytes + feats.descriptors.nbytes
+    return added
+
+
+class Loads:
+    """Loading the database at the camera's field of view: the configured one, or with
+    `camera_auto` the one the stored sweeps agree on (offload.worker's module docstring)."""
+
+    def __init__(self, configured: Any, camera_auto: bool) -> None:
+        self.configured = configured
+        self.camera_auto = camera_auto and configured.measures_turns
+
+    def first(self, db: Any) -> Loaded:
+        """The database as the worker starts on it."""
+        from vision.session import Localiser
+
+        config = self.camera_config(db, self.configured.votes.hfov_deg)
+        localiser = Localiser(db, config)
+        self.store_adopted_headings(db, config)
+        return Loaded(config, localiser, catalogue(db))
+
+    def again(self, db: Any, localiser: Any, config: Any) -> Loaded:
+        """The database loaded again from `db` after it changed (a learn here, or another
+        process's learn or areas), at the camera's field of view as it stands now: a new
+        model beside `localiser`'s, which is not touched (sweeps under way keep it)."""
+        from vision.session import Localiser
+
+        new_config = self.camera_config(db, config.votes.hfov_deg)
+        if new_config.votes.hfov_deg != config.votes.hfov_deg:
+            # every stored bearing moves: a new model, not the last one extended
+            new = Localiser(db, new_config)
+            self.store_adopted_headings(db, new_config)
+        else:
+            new = copy.copy(localiser)  # its model kept as the one to extend
+            new.db = db
+            new.reload()
+        return Loaded(new_config, new, catalogue(db))
+
+    def store_adopted_headings(self, db: Any, config: Any) -> None:
+        """At an adopted field of view, store the visits' headings measured at it (the
+        load just measured them), so the next start reads them instead."""
+        hfov = config.votes.hfov_deg
+        if config.measures_turns and hfov != self.configured.votes.hfov_deg:
+            stored = db.store_headings(hfov)
+            if stored:
+                log.info("measured_headings_stored", hfov_deg=hfov, visits=stored)
+
+    def camera_config(self, db: Any, current_hfov_deg: float) -> Any:
+        """The configuration, at the field of view the stored sweeps agree on where the
+        worker chooses it (vision.camera.choose_hfov); `current_hfov_deg` is the one in use."""
+        if not self.camera_auto:
+            return self.configured
+        from vision.camera import stored_choice
+
+        conf = self.configured
+        choice = stored_choice(db, conf.votes.hfov_deg)
+        if not choice.agree:
+            log.warning(
+                "camera_fields_of_view_disagree",
+                closed_sweeps=choice.closed,
+                median_deg=choice.measured,
+                using_deg=conf.votes.hfov_deg,
+                hint="the database holds sweeps of different cameras (offload db camera)",
+            )
+        if choice.hfov_deg == conf.votes.hfov_deg:
+            return conf
+        if choice.hfov_deg != current_hfov_deg:
+            log.info(
+                "camera_field_of_view_adopted",
+                hfov_deg=choice.hfov_deg,
+                configured_deg=conf.votes.hfov_deg,
+                closed_sweeps=choice.closed,
+            )
+        votes = conf.votes.model_copy(update={"hfov_deg": choice.hfov_deg})
+        name = f"{conf.name}+votes.hfov_deg={choice.hfov_deg:g}"
+        return conf.model_copy(update={"votes": votes, "name": name})
+
+
+def store_learn(db: Any, job: LearnJob, loads: Loads) -> LearnOutcome:
+    """Store the learn sweep `job.st` in `db`; never raises. It reads the configuration
+    and model the job was given, and changes nothing the serving loop reads but the
+    sweep's own extraction (`extract_held`) and `prepared`: the sweep takes no frame
+    while it ends. The database as the learn leaves it comes back as `loaded`."""
+    try:
+        visit, loaded = _write_visit(db, job, loads)
+        return LearnOutcome(visit=visit, loaded=loaded)
+    except Exception as err:
+        return LearnOutcome(error=err)
+
+
+def _write_visit(db: Any, job: LearnJob, loads: Loads) -> tuple[dict[str, Any], Loaded | None]:
+    st, config = job.st, job.config
+    assert st.place is not None and st.visit is not None
+    if st.stored is not None and (st.place, st.visit) in db.visits():
+        # every frame so far was the stored visit's: ours, if it is all of them
+        if len(st.frames) != len(st.stored):
+            raise DatabaseError(taken(db, st.place, st.visit))
+        return _already_stored(st), None
+    if st.prepared is None or st.prepared[0] is not config:
+        visit = _prepare(st, config)
+        st.prepared = (config, visit, _told_before(visit, config, job.localiser))
+    _, visit, before = st.prepared
+    try:
+        info = db.write_visits([visit], config)[0]
+    except DatabaseError as err:
+        # Stored meanwhile: by this sweep, where a worker died between its commit and
+        # its reply (or another worker still storing it), if every frame is the same.
+        if is_locked(err) or not _is_stored(db, st):
+            raise
+        return _already_stored(st), None
+    from vision.camera import camera_differs
+
+    was = config.votes.hfov_deg
+    loaded = loads.again(db, job.localiser, config)
+    now = loaded.config.votes.hfov_deg
+    # what the worker reads the sweeps at from now on
+    out = {**info.model_dump(), "assumed_hfov_deg": now, **before}
+    out["camera_differs"] = camera_differs(info.camera_hfov_deg, now)
+    if now != was and now != loads.configured.votes.hfov_deg:
+        out["adopted_hfov_deg"] = now
+    elif out["camera_differs"]:
+        log.warning(
+            "camera_field_of_view_differs",
+            measured_deg=info.camera_hfov_deg,
+            assumed_deg=now,
+            hint=f"serve with --config {loads.configured.name}+votes.hfov_deg="
+            f"{info.camera_hfov_deg:.1f} (the stored sweeps are read at it)",
+        )
+    return out, loaded
+
+
+def _already_stored(st: _Sweep) -> dict[str, Any]:
+    log.info("visit_already_stored", place=st.place, visit=st.visit)
+    return {
+        "place": st.place,
+        "visit": st.visit,
+        "sets": len(st.frames),
+        "already_stored": True,
+    }
+
+
+def _is_stored(db: Any, st: _Sweep) -> bool:
+    """Whether the database holds this learn sweep as its visit: every heading and
+    frame, byte for byte, and no other."""
+    assert st.place is not None and st.visit is not None
+    stored = stored_headings(db, st.place, st.visit)
+    return (
+        stored is not None
+        and len(stored) == len(st.frames)
+        and all(same_frame(db, stored, st.place, st.visit, h, d) for h, d in st.frames)
+    )
+
+
+def _prepare(st: _Sweep, config: Any) -> Any:
+    """The learn sweep as vision.visits.prepare_visit makes it, from the features
+    extracted as its frames arrived: pruned, its headings and the camera measured."""
+    from vision.extract import decode as decode_frame
+    from vision.visits import prepare_extracted
+
+    assert st.place is not None and st.visit is not None
+    extract_held(st, config)  # frames a replay did not extract, or the settings changed
+    # a frame decoded again only where a turn needs the whole image (a bare wall)
+    images = [
+        functools.cache(
+            functools.partial(decode_frame, data, f"{st.place}/{st.visit} heading {h:g}")
+        )
+        for h, data in st.frames
+    ]
+    return prepare_extracted(st.place, st.visit, st.frames, st.features, images, config)
+
+
+def _told_before(visit: Any, config: Any, localiser: Any) -> dict[str, Any]:
+    """What the learn sweep was told against the places stored before it (vision.
+    lookalikes): told another place with confidence, the robot put down here would
+    have been told that one (`lookalike`)."""
+    if not localiser.model.places:
+        return {}
+    from vision.extract import decode
+    from vision.lookalikes import told
+
+    frames = [
+        (f, h, functools.partial(decode, data, f"{visit.place}/{visit.visit} heading {h:g}"))
+        for f, h, data in zip(visit.features, visit.headings, visit.frames, strict=True)
+    ]
+    try:
+        t = told(localiser.model, config, frames)
+    except Exception:  # advice only: it must never cost the lab the visit it taught
+        log.exception("learn_check_failed", place=visit.place, visit=visit.visit)
+        return {}
+    lookalike = t.confident if t.confident not in (None, visit.place) else None
+    if lookalike is not None:
+        log.warning(
+            "learn_sweep_told_another_place",
+            place=visit.place,
+            visit=visit.visit,
+            told=lookalike,
+            frame=t.frame,
+            hint="offload db lookalikes",
+        )
+    return {"told_before": asdict(t), "lookalike": lookalike}
