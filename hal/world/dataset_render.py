@@ -22,6 +22,7 @@ random draw is seeded per place and visit, so the files are the same byte for by
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import multiprocessing
@@ -100,10 +101,8 @@ def render_dataset(
     check_new_out(out)
     # Rendered beside `out` and renamed into place: `out` holds a whole dataset or none,
     # and a dataset.json there (which bench/run.py tests for its cache) means a whole one
-    staging = out.with_name(f".{out.name}.partial-{os.getpid()}")
     summary = DatasetSummary(out)
-    try:
-        staging.mkdir(parents=True)
+    with staged_out(out) as staging:
         for place_id, visits in _render_places(world, staging, opts, workers):
             for name, n in visits:
                 summary.visits.setdefault(place_id, []).append(name)
@@ -111,14 +110,25 @@ def render_dataset(
                 if progress:
                     progress(f"{place_id}/{name}", n)
         _write_summary(world, staging, opts, summary)
-        check_new_out(out)  # nothing came there while rendering
+    return summary
+
+
+@contextlib.contextmanager
+def staged_out(out: Path, verb: str = "render") -> Iterator[Path]:
+    """A hidden folder beside `out` to write into, renamed to `out` when the block ends
+    (`out` checked again first: nothing may have come there meanwhile), removed where it
+    raises (Ctrl-C, SIGTERM unwound): `out` holds the whole result or nothing."""
+    staging = out.with_name(f".{out.name}.partial-{os.getpid()}")
+    try:
+        staging.mkdir(parents=True)
+        yield staging
+        check_new_out(out, verb)
         if out.exists():
             out.rmdir()  # empty: the rename takes its place
         staging.rename(out)
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)
         raise
-    return summary
 
 
 def check_new_out(out: Path, verb: str = "render") -> None:

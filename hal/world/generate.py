@@ -13,15 +13,13 @@ world are the N places of a smaller one.
 from __future__ import annotations
 
 import math
-import os
-import shutil
 from collections.abc import Callable
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-from hal.world.dataset_render import check_new_out
+from hal.world.dataset_render import check_new_out, staged_out
 from hal.world.envchange import photo_patch
 from hal.world.manifest import (
     MANIFEST_NAME,
@@ -88,17 +86,8 @@ def generate_world(
     check_new_out(out, "generate")
     # Written beside `out` and renamed into place, so an interrupted run leaves no half
     # world (panoramas without world.json) to trip the next one.
-    staging = out.with_name(f".{out.name}.partial-{os.getpid()}")
-    try:
-        staging.mkdir(parents=True)
+    with staged_out(out, "generate") as staging:
         _generate_into(staging, places, seed, visits, pano_width, quality, progress)
-        check_new_out(out, "generate")  # nothing came there meanwhile
-        if out.exists():
-            out.rmdir()  # empty: the rename takes its place
-        staging.rename(out)
-    except BaseException:
-        shutil.rmtree(staging, ignore_errors=True)
-        raise
     return out / MANIFEST_NAME
 
 
