@@ -42,6 +42,7 @@ from __future__ import annotations
 import os
 import socket
 import time
+from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -136,8 +137,9 @@ class Worker:
     """The vision side of the link; see the module docstring for the sweep rules.
 
     `db_path` is the keypoint database (created if absent); `config` a VisionConfig
-    (default preset "default"). At most `max_sweeps` sweeps are held; the least recently
-    used is dropped first, and any sweep idle for `sweep_ttl_s` seconds. A sweep takes at
+    (default preset "default"). At most `max_sweeps` sweeps are held; beyond it the least
+    recently used sweep of the robot holding the most is dropped (`_evict_for`), and any
+    sweep idle for `sweep_ttl_s` seconds. A sweep takes at
     most `max_frames_per_sweep` frames, a frame at most `max_image_bytes` and
     `max_pixels` (width x height), and the learn frames held, with their features, at most
     `max_learn_bytes` over all sweeps (`too_large` beyond each). With `camera_auto`, the
@@ -364,12 +366,7 @@ class Worker:
                 self._apply(self.loads.again(self.db, self.localiser, self.config))
             st.vsweep = self.localiser.start()
         if len(self.sweeps) >= self.max_sweeps:
-            # a sweep being stored is not dropped: the learn thread answers it
-            oldest = min(self.sweeps, key=lambda k: (self.sweeps[k].ending, self.sweeps[k].touched))
-            log.warning(
-                "sweep_evicted", sweep=oldest[1], robot=_short(oldest[0]), reason="max_sweeps"
-            )
-            del self.sweeps[oldest]
+            self._evict_for(peer)
         self.sweeps[(peer, f.sweep_id)] = st
         log.info(
             "sweep_open",
@@ -588,6 +585,21 @@ class Worker:
             loaded.localiser,
             loaded.catalogue,
         )
+
+    def _evict_for(self, peer: str) -> None:
+        """Make room for a sweep `peer` opens: drop the least recently used sweep of the
+        robot holding the most (the opener counting its new one), so a robot that opens
+        sweeps without ending them drops its own, not another robot's live one. A sweep
+        being stored is not dropped: the learn thread answers it. Without CURVE every
+        robot is the peer "", and this is the least recently used sweep of all."""
+        held = Counter(k[0] for k in self.sweeps)
+        held[peer] += 1
+        victim = min(
+            self.sweeps,
+            key=lambda k: (self.sweeps[k].ending, -held[k[0]], self.sweeps[k].touched),
+        )
+        log.warning("sweep_evicted", sweep=victim[1], robot=_short(victim[0]), reason="max_sweeps")
+        del self.sweeps[victim]
 
     def _expire(self) -> None:
         now = time.monotonic()

@@ -152,3 +152,20 @@ def test_a_decision_names_at_most_the_best_50_places(tmp_path: Path, query_frame
     finally:
         w.close()
     assert (50, 50) == (len(reply.ranking), len(reply.scores))
+
+
+def test_a_robot_opening_sweeps_drops_its_own_not_another_robots(
+    db_copy: Path, query_frames: list
+) -> None:
+    """At max_sweeps, a robot opening new sweeps evicts its own oldest, not another
+    robot's live sweep (even where that one is the least recently used of all)."""
+    w = Worker(db_copy, max_sweeps=2)
+    try:
+        w.handle(_parts("mine", 0, query_frames[0][1]), "robot-b")
+        for i in range(3):
+            w.handle(_parts(f"flood{i}", 0, query_frames[0][1]), "robot-a")
+        mine = decode([w.handle(_parts("mine", 1, query_frames[1][1]), "robot-b")])[0]
+        first = decode([w.handle(_parts("flood0", 1, query_frames[1][1]), "robot-a")])[0]
+    finally:
+        w.close()
+    assert (("decision", 2), "unknown_sweep") == ((mine.kind, mine.frame_count), first.code)
