@@ -385,6 +385,8 @@ def check_request(
     for protocol in protocols:
         if protocol not in PROTOCOLS:
             raise ConfigError(f"unknown protocol {protocol!r}: expected {PROTOCOLS_SAID}")
+    _once("protocol", protocols)
+    _once("configuration", configs)
     dataset_meta(root)
     cfgs = [for_camera(preset(c), root) for c in configs]
     step = cfgs[0].score.step_deg  # a dataset holds a visit's frames at every step round
@@ -399,6 +401,14 @@ def check_request(
     for protocol in protocols:
         folds(visits, protocol)
     return cfgs
+
+
+def _once(what: str, given: Sequence[str]) -> None:
+    """ConfigError naming an entry given twice: its runs would be the same twice over,
+    two rows alike in the table and the JSON."""
+    twice = sorted({g for g in given if list(given).count(g) > 1})
+    if twice:
+        raise ConfigError(f"{what} {twice[0]!r} is given twice: name each once")
 
 
 def run_benchmark(

@@ -111,6 +111,8 @@ def test_a_run_stopped_by_ctrl_c_leaves_no_results_behind(tmp_path, tmp_path_fac
         (["--protocol", " , "], "no protocol given"),
         (["--config", ""], "no vision configuration given: expected one or more"),
         (["--config", "default,nope"], "unknown vision configuration 'nope'"),
+        (["--protocol", "loo,kfold,loo"], "protocol 'loo' is given twice: name each once"),
+        (["--config", "default,thesis,default"], "configuration 'default' is given twice"),
         (["--coarse", "-10"], "coarse_deg -10 is out of range: 0 (one step at a time), or a"),
         (["--coarse", "400"], "coarse_deg 400 is out of range"),
         (["--coarse", "nan"], "coarse_deg nan is out of range"),
