@@ -12,8 +12,9 @@ import pytest
 from offload.cli import main as offload
 from robotd.errors import DatasetError
 from tests.vision.conftest import make_pano, sweep_frames, visit_of
-from vision.bench import run_benchmark, summarise
+from vision.bench import run_benchmark
 from vision.bench_corpus import PROTOCOLS, folds
+from vision.bench_judge import summarise
 from vision.bench_report import summary_rows
 from vision.dataset import scan
 

@@ -2,8 +2,8 @@
 
 from pathlib import Path
 
-from vision.bench import nearest_taught, summarise
 from vision.bench_corpus import Corpus, Fold
+from vision.bench_judge import nearest_taught, summarise
 from vision.dataset import VisitDir
 
 

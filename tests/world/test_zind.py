@@ -99,8 +99,8 @@ def test_a_house_of_two_floors_keeps_its_floors_apart(zind_sample: World, tmp_pa
     from hal.world.dataset_render import RenderOptions, render_dataset
     from hal.world.manifest import WorldManifest, load_world, save_world
     from hal.world.zind import import_zind
-    from vision.bench import nearest_taught
     from vision.bench_corpus import Fold, load_corpus
+    from vision.bench_judge import nearest_taught
     from vision.config import preset
 
     data = json.loads((zind_dir() / "zind_data.json").read_text())
