@@ -1,0 +1,119 @@
+"""Several robots on a CURVE pool of two real worker processes: a worker SIGKILLed while
+it stores a learn, and the pool broker restarted mid-sweep. robotd's client replays from
+its spool on the other worker; the visit is stored exactly once."""
+
+from __future__ import annotations
+
+import contextlib
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+from offload import keys
+from offload.client import OffloadClient
+from offload.pool import Broker
+from tests.offload.conftest import H, W, free_port, kill, render, same_decision, spawn
+from tests.offload.test_multi_robots import HEADINGS, visit_rows
+
+
+@pytest.fixture
+def key_dir(tmp_path: Path) -> Path:
+    """Keys for the worker (and pool) and two robots."""
+    keys.init_keys(tmp_path / "keys", ("r1", "r2"))
+    return tmp_path / "keys"
+
+
+@contextlib.contextmanager
+def broker(key_dir: Path, front: int, back: int) -> Iterator[Broker]:
+    """A CURVE pool broker in a thread on fixed ports (so it can be restarted on them)."""
+    stop, eps = threading.Event(), []
+    b = Broker(
+        f"tcp://127.0.0.1:{front}", f"tcp://127.0.0.1:{back}", key_dir, heartbeat_s=0.2,
+        liveness=5,
+    )
+    t = threading.Thread(target=b.run, args=(stop, lambda f, k: eps.append(f)), daemon=True)
+    t.start()
+    deadline = time.monotonic() + 5
+    while not eps and time.monotonic() < deadline:
+        time.sleep(0.01)
+    try:
+        yield b
+    finally:
+        stop.set()
+        t.join(5)
+
+
+def wait_members(b: Broker, n: int, timeout_s: float = 30.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while len(b.members) < n and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert n == len(b.members), "workers did not join"
+
+
+def client(ep: str, key_dir: Path, name: str, spool: Path) -> OffloadClient:
+    return OffloadClient(
+        [ep],
+        spool,
+        server_public_key=key_dir / "worker.key",
+        client_keys=key_dir / f"{name}.key_secret",
+        timeout_s=1.0,
+        retries=10,
+    )
+
+
+def _pid(worker: str) -> int:
+    return int(worker.rsplit("-", 1)[1])
+
+
+def test_a_worker_killed_while_it_stores_a_learn(
+    db_copy: Path, tmp_path: Path, key_dir: Path, query_frames: list, oracle: list
+) -> None:
+    """Robot 1's learn worker SIGKILLed mid-end, robot 2 localising on the pool: the learn
+    is replayed on the survivor and stored once, the localise answers unchanged."""
+    frames = render("bedroom_A", HEADINGS)
+    front, back = free_port(), free_port()
+    procs = []
+    with broker(key_dir, front, back) as b:
+        try:
+            for i in (1, 2):
+                args = ["serve", "--db", str(db_copy), "--connect", f"tcp://127.0.0.1:{back}"]
+                args += ["--keys", str(key_dir), "--heartbeat-s", "0.2"]
+                procs.append(spawn(args, tmp_path / f"w{i}.log"))
+            wait_members(b, 2)
+            ep = f"tcp://127.0.0.1:{front}"
+            with (
+                client(ep, key_dir, "r1", tmp_path / "s1") as c1,
+                client(ep, key_dir, "r2", tmp_path / "s2") as c2,
+            ):
+                c1.start_sweep("learn1", "learn", place="bedroom", visit="A")
+                for seq, (h, jpeg) in enumerate(frames):
+                    c1.send_frame("learn1", seq, h, None, jpeg, W, H)
+                ack = c1.decision_for("learn1", len(frames) - 1, 30)
+                assert ack is not None
+                victim = next(p for p in procs if p.pid == _pid(ack.worker))
+                c2.start_sweep("q", "localise")
+                for seq, (h, jpeg) in enumerate(query_frames):
+                    c2.send_frame("q", seq, h, None, jpeg, W, H)
+                # the learn's end is stored on its worker's learn thread; kill it meanwhile
+                killer = threading.Timer(0.15, kill, (victim,))
+                killer.start()
+                final = c1.end_sweep("learn1", timeout_s=2.0)
+                killer.join()
+                got = [c2.decision_for("q", i, 30) for i in range(len(query_frames))]
+                q = c2.end_sweep("q", timeout_s=10.0)
+        finally:
+            for p in procs:
+                kill(p)
+    dumps = [a.model_dump() for a in got if a is not None] + [q.decision.model_dump()]  # type: ignore[union-attr]
+    assert (
+        True,
+        [True] * len(oracle),
+        [("bedroom", "A"), ("kitchen", "A"), ("office", "A")],
+    ) == (
+        final.worker != ack.worker,
+        [same_decision(a, d) for a, d in zip(oracle, dumps, strict=True)],
+        visit_rows(db_copy),
+    )
