@@ -117,3 +117,71 @@ def test_a_worker_killed_while_it_stores_a_learn(
         [same_decision(a, d) for a, d in zip(oracle, dumps, strict=True)],
         visit_rows(db_copy),
     )
+
+
+def test_a_worker_stopped_while_it_stores_a_learn_answers_it(
+    db_copy: Path, tmp_path: Path, key_dir: Path
+) -> None:
+    """SIGTERM while a learn is on the learn thread: the robot gets its own final (not a
+    replay's `already_stored`) before the worker exits, and the visit is stored once."""
+    import signal
+
+    from tests.offload.test_isolation import robot
+    from tests.offload.test_multi_robots import ask, end, kind, learn, recv
+
+    frames = render("bedroom_A", HEADINGS)
+    ep = f"tcp://127.0.0.1:{free_port()}"
+    proc = spawn(["serve", "--db", str(db_copy), "--bind", ep, "--keys", str(key_dir)],
+                 tmp_path / "w.log")
+    try:
+        with robot(ep, key_dir, "r1") as r1:
+            first = ask(r1, learn("s", 0, frames[0], "bedroom"), timeout_s=30)
+            for seq, shot in enumerate(frames[1:], 1):
+                assert "stored" == kind(ask(r1, learn("s", seq, shot, "bedroom")))
+            r1.send_multipart(end("s", len(frames)))
+            time.sleep(0.1)
+            proc.send_signal(signal.SIGTERM)
+            final = recv(r1)
+        proc.wait(20)
+    finally:
+        kill(proc)
+    assert ("stored", "final", None, 0, [("bedroom", "A"), ("kitchen", "A"), ("office", "A")]) == (
+        kind(first),
+        kind(final),
+        final["visit"].get("already_stored"),
+        proc.returncode,
+        visit_rows(db_copy),
+    )
+
+
+def test_a_pool_worker_stopped_while_it_stores_a_learn_answers_it(
+    db_copy: Path, tmp_path: Path, key_dir: Path
+) -> None:
+    """The same through a pool: the stopping worker's final reaches the robot."""
+    import signal
+
+    from tests.offload.test_isolation import robot
+    from tests.offload.test_multi_robots import ask, end, kind, learn, recv
+
+    frames = render("bedroom_A", HEADINGS)
+    front, back = free_port(), free_port()
+    with broker(key_dir, front, back) as b:
+        args = ["serve", "--db", str(db_copy), "--connect", f"tcp://127.0.0.1:{back}"]
+        proc = spawn([*args, "--keys", str(key_dir), "--heartbeat-s", "0.2"], tmp_path / "w.log")
+        try:
+            wait_members(b, 1)
+            with robot(f"tcp://127.0.0.1:{front}", key_dir, "r1") as r1:
+                for seq, shot in enumerate(frames):
+                    assert "stored" == kind(ask(r1, learn("s", seq, shot, "bedroom")))
+                r1.send_multipart(end("s", len(frames)))
+                time.sleep(0.1)
+                proc.send_signal(signal.SIGTERM)
+                final = recv(r1, timeout_s=10)
+            proc.wait(20)
+        finally:
+            kill(proc)
+    assert ("final", None, [("bedroom", "A"), ("kitchen", "A"), ("office", "A")]) == (
+        kind(final),
+        final["visit"].get("already_stored"),
+        visit_rows(db_copy),
+    )
