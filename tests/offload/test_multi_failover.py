@@ -185,3 +185,36 @@ def test_a_pool_worker_stopped_while_it_stores_a_learn_answers_it(
         final["visit"].get("already_stored"),
         visit_rows(db_copy),
     )
+
+
+def test_a_pool_restarted_mid_sweep(
+    db_copy: Path, tmp_path: Path, key_dir: Path, query_frames: list, oracle: list
+) -> None:
+    """The broker restarted on its ports after frame 3 of a localise sweep (two workers):
+    the sweep ends with the answers it would have had, and the workers rejoin."""
+    front, back = free_port(), free_port()
+    ep = f"tcp://127.0.0.1:{front}"
+    procs = []
+    try:
+        with broker(key_dir, front, back) as b:
+            for i in (1, 2):
+                args = ["serve", "--db", str(db_copy), "--connect", f"tcp://127.0.0.1:{back}"]
+                args += ["--keys", str(key_dir), "--heartbeat-s", "0.2"]
+                procs.append(spawn(args, tmp_path / f"w{i}.log"))
+            wait_members(b, 2)
+            c = client(ep, key_dir, "r1", tmp_path / "s1")
+            c.start_sweep("q", "localise")
+            for seq, (h, jpeg) in enumerate(query_frames[:4]):
+                c.send_frame("q", seq, h, None, jpeg, W, H)
+            first = [c.decision_for("q", i, 30) for i in range(4)]
+        with c, broker(key_dir, front, back) as b:
+            for seq, (h, jpeg) in enumerate(query_frames[4:], 4):
+                c.send_frame("q", seq, h, None, jpeg, W, H)
+            rest = [c.decision_for("q", i, 30) for i in range(4, len(query_frames))]
+            q = c.end_sweep("q", timeout_s=10.0)
+            wait_members(b, 2)
+    finally:
+        for p in procs:
+            kill(p)
+    dumps = [a.model_dump() for a in first + rest if a is not None] + [q.decision.model_dump()]  # type: ignore[union-attr]
+    assert [True] * len(oracle) == [same_decision(a, d) for a, d in zip(oracle, dumps, strict=True)]
