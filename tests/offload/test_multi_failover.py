@@ -31,7 +31,10 @@ def broker(key_dir: Path, front: int, back: int) -> Iterator[Broker]:
     """A CURVE pool broker in a thread on fixed ports (so it can be restarted on them)."""
     stop, eps = threading.Event(), []
     b = Broker(
-        f"tcp://127.0.0.1:{front}", f"tcp://127.0.0.1:{back}", key_dir, heartbeat_s=0.2,
+        f"tcp://127.0.0.1:{front}",
+        f"tcp://127.0.0.1:{back}",
+        key_dir,
+        heartbeat_s=0.2,
         liveness=5,
     )
     t = threading.Thread(target=b.run, args=(stop, lambda f, k: eps.append(f)), daemon=True)
@@ -131,8 +134,9 @@ def test_a_worker_stopped_while_it_stores_a_learn_answers_it(
 
     frames = render("bedroom_A", HEADINGS)
     ep = f"tcp://127.0.0.1:{free_port()}"
-    proc = spawn(["serve", "--db", str(db_copy), "--bind", ep, "--keys", str(key_dir)],
-                 tmp_path / "w.log")
+    proc = spawn(
+        ["serve", "--db", str(db_copy), "--bind", ep, "--keys", str(key_dir)], tmp_path / "w.log"
+    )
     try:
         with robot(ep, key_dir, "r1") as r1:
             first = ask(r1, learn("s", 0, frames[0], "bedroom"), timeout_s=30)

@@ -123,10 +123,8 @@ def test_a_learn_ends_while_one_robot_localises_and_a_third_learns(
     )
 
 
-def test_two_robots_teaching_one_visit_at_once(
-    db_copy: Path, key_dir: Path, bedroom: list
-) -> None:
-    """Two robots learn bedroom/A at once: the first end is stored, the second refused
+def test_two_robots_teaching_one_visit_at_once(db_copy: Path, key_dir: Path, bedroom: list) -> None:
+    """Two robots learn bedroom/A at once: the end read first is stored, the other refused
     by name with the command to remove it, and the visit is stored once."""
     other = render("bedroom_B", HEADINGS)  # another robot's view of the same room
     with (
