@@ -1,0 +1,224 @@
+"""Several robots on a CURVE pool of two real worker processes: a worker SIGKILLed while
+it stores a learn, and the pool broker restarted mid-sweep. robotd's client replays from
+its spool on the other worker; the visit is stored exactly once."""
+
+from __future__ import annotations
+
+import contextlib
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+from offload import keys
+from offload.client import OffloadClient
+from offload.pool import Broker
+from tests.offload.conftest import H, W, free_port, kill, render, same_decision, spawn
+from tests.offload.test_multi_robots import HEADINGS, visit_rows
+
+
+@pytest.fixture
+def key_dir(tmp_path: Path) -> Path:
+    """Keys for the worker (and pool) and two robots."""
+    keys.init_keys(tmp_path / "keys", ("r1", "r2"))
+    return tmp_path / "keys"
+
+
+@contextlib.contextmanager
+def broker(key_dir: Path, front: int, back: int) -> Iterator[Broker]:
+    """A CURVE pool broker in a thread on fixed ports (so it can be restarted on them)."""
+    stop, eps = threading.Event(), []
+    b = Broker(
+        f"tcp://127.0.0.1:{front}",
+        f"tcp://127.0.0.1:{back}",
+        key_dir,
+        heartbeat_s=0.2,
+        liveness=5,
+    )
+    t = threading.Thread(target=b.run, args=(stop, lambda f, k: eps.append(f)), daemon=True)
+    t.start()
+    deadline = time.monotonic() + 5
+    while not eps and time.monotonic() < deadline:
+        time.sleep(0.01)
+    try:
+        yield b
+    finally:
+        stop.set()
+        t.join(5)
+
+
+def wait_members(b: Broker, n: int, timeout_s: float = 30.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while len(b.members) < n and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert n == len(b.members), "workers did not join"
+
+
+def client(ep: str, key_dir: Path, name: str, spool: Path) -> OffloadClient:
+    return OffloadClient(
+        [ep],
+        spool,
+        server_public_key=key_dir / "worker.key",
+        client_keys=key_dir / f"{name}.key_secret",
+        timeout_s=1.0,
+        retries=10,
+    )
+
+
+def _pid(worker: str) -> int:
+    return int(worker.rsplit("-", 1)[1])
+
+
+def test_a_worker_killed_while_it_stores_a_learn(
+    db_copy: Path, tmp_path: Path, key_dir: Path, query_frames: list, oracle: list
+) -> None:
+    """Robot 1's learn worker SIGKILLed mid-end, robot 2 localising on the pool: the learn
+    is replayed on the survivor and stored once, the localise answers unchanged."""
+    frames = render("bedroom_A", HEADINGS)
+    front, back = free_port(), free_port()
+    procs = []
+    with broker(key_dir, front, back) as b:
+        try:
+            for i in (1, 2):
+                args = ["serve", "--db", str(db_copy), "--connect", f"tcp://127.0.0.1:{back}"]
+                args += ["--keys", str(key_dir), "--heartbeat-s", "0.2"]
+                procs.append(spawn(args, tmp_path / f"w{i}.log"))
+            wait_members(b, 2)
+            ep = f"tcp://127.0.0.1:{front}"
+            with (
+                client(ep, key_dir, "r1", tmp_path / "s1") as c1,
+                client(ep, key_dir, "r2", tmp_path / "s2") as c2,
+            ):
+                c1.start_sweep("learn1", "learn", place="bedroom", visit="A")
+                for seq, (h, jpeg) in enumerate(frames):
+                    c1.send_frame("learn1", seq, h, None, jpeg, W, H)
+                ack = c1.decision_for("learn1", len(frames) - 1, 30)
+                assert ack is not None
+                victim = next(p for p in procs if p.pid == _pid(ack.worker))
+                c2.start_sweep("q", "localise")
+                for seq, (h, jpeg) in enumerate(query_frames):
+                    c2.send_frame("q", seq, h, None, jpeg, W, H)
+                # the learn's end is stored on its worker's learn thread; kill it meanwhile
+                killer = threading.Timer(0.15, kill, (victim,))
+                killer.start()
+                final = c1.end_sweep("learn1", timeout_s=2.0)
+                killer.join()
+                got = [c2.decision_for("q", i, 30) for i in range(len(query_frames))]
+                q = c2.end_sweep("q", timeout_s=10.0)
+        finally:
+            for p in procs:
+                kill(p)
+    dumps = [a.model_dump() for a in got if a is not None] + [q.decision.model_dump()]  # type: ignore[union-attr]
+    assert (
+        True,
+        [True] * len(oracle),
+        [("bedroom", "A"), ("kitchen", "A"), ("office", "A")],
+    ) == (
+        final.worker != ack.worker,
+        [same_decision(a, d) for a, d in zip(oracle, dumps, strict=True)],
+        visit_rows(db_copy),
+    )
+
+
+def test_a_worker_stopped_while_it_stores_a_learn_answers_it(
+    db_copy: Path, tmp_path: Path, key_dir: Path
+) -> None:
+    """SIGTERM while a learn is on the learn thread: the robot gets its own final (not a
+    replay's `already_stored`) before the worker exits, and the visit is stored once."""
+    import signal
+
+    from tests.offload.test_isolation import robot
+    from tests.offload.test_multi_robots import ask, end, kind, learn, recv
+
+    frames = render("bedroom_A", HEADINGS)
+    ep = f"tcp://127.0.0.1:{free_port()}"
+    proc = spawn(
+        ["serve", "--db", str(db_copy), "--bind", ep, "--keys", str(key_dir)], tmp_path / "w.log"
+    )
+    try:
+        with robot(ep, key_dir, "r1") as r1:
+            first = ask(r1, learn("s", 0, frames[0], "bedroom"), timeout_s=30)
+            for seq, shot in enumerate(frames[1:], 1):
+                assert "stored" == kind(ask(r1, learn("s", seq, shot, "bedroom")))
+            r1.send_multipart(end("s", len(frames)))
+            time.sleep(0.1)
+            proc.send_signal(signal.SIGTERM)
+            final = recv(r1)
+        proc.wait(20)
+    finally:
+        kill(proc)
+    assert ("stored", "final", None, 0, [("bedroom", "A"), ("kitchen", "A"), ("office", "A")]) == (
+        kind(first),
+        kind(final),
+        final["visit"].get("already_stored"),
+        proc.returncode,
+        visit_rows(db_copy),
+    )
+
+
+def test_a_pool_worker_stopped_while_it_stores_a_learn_answers_it(
+    db_copy: Path, tmp_path: Path, key_dir: Path
+) -> None:
+    """The same through a pool: the stopping worker's final reaches the robot."""
+    import signal
+
+    from tests.offload.test_isolation import robot
+    from tests.offload.test_multi_robots import ask, end, kind, learn, recv
+
+    frames = render("bedroom_A", HEADINGS)
+    front, back = free_port(), free_port()
+    with broker(key_dir, front, back) as b:
+        args = ["serve", "--db", str(db_copy), "--connect", f"tcp://127.0.0.1:{back}"]
+        proc = spawn([*args, "--keys", str(key_dir), "--heartbeat-s", "0.2"], tmp_path / "w.log")
+        try:
+            wait_members(b, 1)
+            with robot(f"tcp://127.0.0.1:{front}", key_dir, "r1") as r1:
+                for seq, shot in enumerate(frames):
+                    assert "stored" == kind(ask(r1, learn("s", seq, shot, "bedroom")))
+                r1.send_multipart(end("s", len(frames)))
+                time.sleep(0.1)
+                proc.send_signal(signal.SIGTERM)
+                final = recv(r1, timeout_s=10)
+            proc.wait(20)
+        finally:
+            kill(proc)
+    assert ("final", None, [("bedroom", "A"), ("kitchen", "A"), ("office", "A")]) == (
+        kind(final),
+        final["visit"].get("already_stored"),
+        visit_rows(db_copy),
+    )
+
+
+def test_a_pool_restarted_mid_sweep(
+    db_copy: Path, tmp_path: Path, key_dir: Path, query_frames: list, oracle: list
+) -> None:
+    """The broker restarted on its ports after frame 3 of a localise sweep (two workers):
+    the sweep ends with the answers it would have had, and the workers rejoin."""
+    front, back = free_port(), free_port()
+    ep = f"tcp://127.0.0.1:{front}"
+    procs = []
+    try:
+        with broker(key_dir, front, back) as b:
+            for i in (1, 2):
+                args = ["serve", "--db", str(db_copy), "--connect", f"tcp://127.0.0.1:{back}"]
+                args += ["--keys", str(key_dir), "--heartbeat-s", "0.2"]
+                procs.append(spawn(args, tmp_path / f"w{i}.log"))
+            wait_members(b, 2)
+            c = client(ep, key_dir, "r1", tmp_path / "s1")
+            c.start_sweep("q", "localise")
+            for seq, (h, jpeg) in enumerate(query_frames[:4]):
+                c.send_frame("q", seq, h, None, jpeg, W, H)
+            first = [c.decision_for("q", i, 30) for i in range(4)]
+        with c, broker(key_dir, front, back) as b:
+            for seq, (h, jpeg) in enumerate(query_frames[4:], 4):
+                c.send_frame("q", seq, h, None, jpeg, W, H)
+            rest = [c.decision_for("q", i, 30) for i in range(4, len(query_frames))]
+            q = c.end_sweep("q", timeout_s=10.0)
+            wait_members(b, 2)
+    finally:
+        for p in procs:
+            kill(p)
+    dumps = [a.model_dump() for a in first + rest if a is not None] + [q.decision.model_dump()]  # type: ignore[union-attr]
+    assert [True] * len(oracle) == [same_decision(a, d) for a, d in zip(oracle, dumps, strict=True)]
