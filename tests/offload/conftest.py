@@ -20,7 +20,8 @@ import pytest
 import zmq
 
 from hal.world.equirect import render_view
-from offload.codec import encode_image
+from offload.codec import encode, encode_image
+from offload.protocol import Frame
 from offload.transport import serve_bind
 from offload.worker import Worker
 
@@ -35,6 +36,25 @@ def render(pano: str, headings: list[float]) -> list[tuple[float, bytes]]:
     img = cv2.imread(str(PANOS / f"{pano}.jpg"))
     assert img is not None, f"demo panorama {pano} missing"
     return [(float(h), encode_image(render_view(img, h, W, H), "jpeg")) for h in headings]
+
+
+def frame_parts(
+    sweep: str, seq: int, shot: tuple[float, bytes], mode: str = "localise", **names: str
+) -> list[bytes]:
+    """A frame request as a robot sends it: the header of a W x H JPEG view `shot`
+    (heading, bytes) and the image; `names` the place and visit of a learn."""
+    h, jpeg = shot
+    f = Frame(
+        sweep_id=sweep,
+        seq=seq,
+        mode=mode,  # type: ignore[arg-type]
+        heading_deg=h,
+        width=W,
+        height=H,
+        nbytes=len(jpeg),
+        **names,  # type: ignore[arg-type]
+    )
+    return encode(f, jpeg)
 
 
 @pytest.fixture(scope="session")

@@ -16,11 +16,11 @@ import pytest
 import zmq
 
 from offload import keys
-from offload.codec import encode, pack
+from offload.codec import pack
 from offload.pool import Broker, serve_connect
-from offload.protocol import End, Frame
+from offload.protocol import End
 from offload.worker import Worker
-from tests.offload.conftest import H, W, dealer, thread_worker
+from tests.offload.conftest import dealer, frame_parts, thread_worker
 
 
 @pytest.fixture
@@ -94,17 +94,7 @@ def ask(sock: zmq.Socket, parts: list[bytes], timeout_s: float = 10.0) -> dict[s
 
 
 def frame(sweep: str, seq: int, shot: tuple[float, bytes]) -> list[bytes]:
-    h, jpeg = shot
-    f = Frame(
-        sweep_id=sweep,
-        seq=seq,
-        mode="localise",
-        heading_deg=h,
-        width=W,
-        height=H,
-        nbytes=len(jpeg),
-    )
-    return encode(f, jpeg)
+    return frame_parts(sweep, seq, shot)
 
 
 def end(sweep: str, frame_count: int) -> list[bytes]:

@@ -13,11 +13,11 @@ import msgpack
 import pytest
 import zmq
 
-from offload.codec import encode, pack
-from offload.protocol import End, Frame
+from offload.codec import pack
+from offload.protocol import End
 from offload.transport import serve_bind
 from offload.worker import Worker
-from tests.offload.conftest import H, W, dealer, render, thread_worker
+from tests.offload.conftest import dealer, frame_parts, render, thread_worker
 
 HEADINGS = [float(h) for h in range(0, 360, 20)]  # 18 frames: an end of ~0.5-1 s
 
@@ -29,27 +29,11 @@ def bedroom() -> list[tuple[float, bytes]]:
 
 
 def learn(sweep: str, seq: int, shot: tuple[float, bytes]) -> list[bytes]:
-    h, jpeg = shot
-    f = Frame(
-        sweep_id=sweep,
-        seq=seq,
-        mode="learn",
-        place="bedroom",
-        visit="A",
-        heading_deg=h,
-        width=W,
-        height=H,
-        nbytes=len(jpeg),
-    )
-    return encode(f, jpeg)
+    return frame_parts(sweep, seq, shot, "learn", place="bedroom", visit="A")
 
 
 def localise(sweep: str, seq: int, shot: tuple[float, bytes]) -> list[bytes]:
-    h, jpeg = shot
-    f = Frame(
-        sweep_id=sweep, seq=seq, mode="localise", heading_deg=h, width=W, height=H, nbytes=len(jpeg)
-    )
-    return encode(f, jpeg)
+    return frame_parts(sweep, seq, shot)
 
 
 def ask(s: zmq.Socket, parts: list[bytes], timeout_s: float = 20.0) -> dict[str, Any]:

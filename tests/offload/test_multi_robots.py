@@ -13,9 +13,9 @@ import pytest
 import zmq
 
 from offload import keys
-from offload.codec import encode, pack
-from offload.protocol import End, Frame
-from tests.offload.conftest import H, W, render, same_decision, thread_worker
+from offload.codec import pack
+from offload.protocol import End
+from tests.offload.conftest import frame_parts, render, same_decision, thread_worker
 from tests.offload.test_isolation import robot
 
 HEADINGS = [float(h) for h in range(0, 360, 30)]  # 12 frames: an end of well under a second
@@ -41,27 +41,11 @@ def living() -> list[tuple[float, bytes]]:
 
 
 def learn(sweep: str, seq: int, shot: tuple[float, bytes], place: str, visit: str = "A") -> list:
-    h, jpeg = shot
-    f = Frame(
-        sweep_id=sweep,
-        seq=seq,
-        mode="learn",
-        place=place,
-        visit=visit,
-        heading_deg=h,
-        width=W,
-        height=H,
-        nbytes=len(jpeg),
-    )
-    return encode(f, jpeg)
+    return frame_parts(sweep, seq, shot, "learn", place=place, visit=visit)
 
 
 def localise(sweep: str, seq: int, shot: tuple[float, bytes]) -> list:
-    h, jpeg = shot
-    f = Frame(
-        sweep_id=sweep, seq=seq, mode="localise", heading_deg=h, width=W, height=H, nbytes=len(jpeg)
-    )
-    return encode(f, jpeg)
+    return frame_parts(sweep, seq, shot)
 
 
 def end(sweep: str, n: int) -> list:
