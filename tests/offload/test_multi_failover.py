@@ -76,7 +76,9 @@ def test_a_worker_killed_while_it_stores_a_learn(
 ) -> None:
     """Robot 1's learn worker SIGKILLed mid-end, robot 2 localising on the pool: the learn
     is replayed on the survivor and stored once, the localise answers unchanged."""
-    frames = render("bedroom_A", HEADINGS)
+    # 36 frames: the end (pruning, headings, the look-alike check) takes well over the
+    # 0.05 s before the kill even on a fast machine (12 frames' end could beat 0.15 s)
+    frames = render("bedroom_A", [float(h) for h in range(0, 360, 10)])
     front, back = free_port(), free_port()
     procs = []
     with broker(key_dir, front, back) as b:
@@ -101,9 +103,9 @@ def test_a_worker_killed_while_it_stores_a_learn(
                 for seq, (h, jpeg) in enumerate(query_frames):
                     c2.send_frame("q", seq, h, None, jpeg, W, H)
                 # the learn's end is stored on its worker's learn thread; kill it meanwhile
-                killer = threading.Timer(0.15, kill, (victim,))
+                killer = threading.Timer(0.05, kill, (victim,))
                 killer.start()
-                final = c1.end_sweep("learn1", timeout_s=2.0)
+                final = c1.end_sweep("learn1", timeout_s=3.0)
                 killer.join()
                 got = [c2.decision_for("q", i, 30) for i in range(len(query_frames))]
                 q = c2.end_sweep("q", timeout_s=10.0)
