@@ -25,13 +25,15 @@ from typing import Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from robotd.errors import DatasetError
+from vision.names import NAME_RE
 
 MANIFEST_NAME = "world.json"
 FORMAT_NAME = "placerec-world"
 FORMAT_VERSION = 1
-#: Place and panorama ids name dataset folders: never "." or ".." (which would write
-#: outside the dataset) nor hidden, so the first character is a letter, digit or "_".
-ID_PATTERN = r"^[A-Za-z0-9_][A-Za-z0-9_.-]*$"
+#: Place and panorama ids name dataset folders (a real-mode visit is its panorama's id),
+#: so they follow the names a dataset takes (vision.names): never "." or ".." (which would
+#: write outside the dataset) nor hidden, and a render `offload bench` and `db import` read.
+ID_PATTERN = rf"^(?:{NAME_RE.pattern})$"
 
 
 class Layout(BaseModel):

@@ -89,10 +89,11 @@ def test_missing_manifest_is_named(tmp_path: Path) -> None:
         load_world(tmp_path)
 
 
-@pytest.mark.parametrize("bad", ["..", ".", ".hidden", "-x"])
+@pytest.mark.parametrize("bad", ["..", ".", ".hidden", "-x", "_x", "x" * 129])
 def test_place_id_that_is_not_a_folder_name_is_refused(tmp_path: Path, bad: str) -> None:
-    """A place id such as ".." (its dataset folder would be outside the dataset) is
-    refused naming places.0.id."""
+    """A place id such as ".." (its dataset folder would be outside the dataset), or one
+    a dataset's name rule refuses (vision.names: "_x" would render a dataset that `offload
+    bench` cannot read), is refused naming places.0.id."""
     with pytest.raises(DatasetError, match=r"places\.0\.id"):
         load_world(_write(tmp_path / "w", _doc(id=bad)), check_files=False)
 
