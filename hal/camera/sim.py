@@ -230,10 +230,10 @@ class SimCamera(Camera):
         r = self._renderer(self.opts.world or pose.world)
         place = pose.place or r.world.places[0].id
         try:
-            room = r.world.place(place).layout
-            ref = r.world.place(place).reference
+            here = r.world.place(place)
         except DatasetError as err:
             raise HalError(f"sim camera: {err}") from err
+        room, ref = here.layout, here.reference
         if room is not None and not point_in_polygon(
             ref.x_m + pose.x_m, ref.y_m + pose.y_m, room.floor_polygon_m
         ):
