@@ -174,7 +174,11 @@ class Worker:
         self.db = KeypointDB(Path(db_path))
         # what the localise path reads: swapped in whole (_apply), never seen half-updated
         first = self.loads.first(self.db)
-        self.config, self.localiser, self._loaded = first.config, first.localiser, first.catalogue
+        self.config, self.localiser, self._catalogue = (
+            first.config,
+            first.localiser,
+            first.catalogue,
+        )
         self.learner: Learner[LearnJob] | None = None
         # (peer, sweep_id) -> sweep: the peer is the robot's authenticated CURVE key (z85),
         # "" without CURVE, so a robot never reaches another's sweep by its id
@@ -361,8 +365,7 @@ class Worker:
         if f.mode == "localise":
             # another worker or process taught or grouped; a learn being stored here
             # brings the database as it leaves it (_finish_learn)
-            learning = self.learner is not None and self.learner.busy
-            if not learning and catalogue(self.db) != self._loaded:
+            if not self.learning and catalogue(self.db) != self._catalogue:
                 self._apply(self.loads.again(self.db, self.localiser, self.config))
             st.vsweep = self.localiser.start()
         if len(self.sweeps) >= self.max_sweeps:
@@ -580,7 +583,7 @@ class Worker:
     def _apply(self, loaded: Loaded) -> None:
         """Swap in what the localise path reads, whole (on the serving loop)."""
         loaded.localiser.db = self.db  # the loop's connection: a later reload runs here
-        self.config, self.localiser, self._loaded = (
+        self.config, self.localiser, self._catalogue = (
             loaded.config,
             loaded.localiser,
             loaded.catalogue,
