@@ -7,10 +7,14 @@ heavy imports (OpenCV, faiss, ZeroMQ) happen only when that command runs.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
 import os
+import signal
 import sqlite3
 import sys
+import threading
+from collections.abc import Iterator
 from pathlib import Path
 
 from robotd.errors import RobotdError
@@ -43,7 +47,8 @@ def main(argv: list[str] | None = None) -> int:
     # every command that extracts (serve, db import, bench) extracts faster (vision.alloc)
     tune_for_frames()
     try:
-        rc = int(args.func(args) or 0)
+        with _terminate_as_interrupt():
+            rc = int(args.func(args) or 0)
         sys.stdout.flush()  # a closed pipe raises here, where it is caught, not at exit
         return rc
     except RobotdError as err:
@@ -75,6 +80,27 @@ def main(argv: list[str] | None = None) -> int:
         why = str(err) if err.errno is None else zmq.strerror(err.errno)  # without the address
         print(f"offload: error: ZeroMQ: {why}", file=sys.stderr)
         return 1
+
+
+@contextlib.contextmanager
+def _terminate_as_interrupt() -> Iterator[None]:
+    """While a command runs, SIGTERM (`kill`, a job runner's timeout) unwinds as Ctrl-C
+    does, so what a command was writing is cleaned up as it is on Ctrl-C (a render's or a
+    report's hidden folder removed, a transaction rolled back) instead of left half-written.
+    `offload serve` and `pool` set their own handlers (a clean stop). The previous handler
+    comes back after."""
+    if threading.current_thread() is not threading.main_thread():
+        yield  # signal handlers can only be set from the main thread
+        return
+
+    def interrupt(signum: int, frame: object) -> None:
+        raise KeyboardInterrupt(f"signal {signum}")
+
+    previous = signal.signal(signal.SIGTERM, interrupt)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 def os_message(err: OSError) -> str:

@@ -4,13 +4,9 @@ the sweep datasets rendered from them (heavy imports happen inside the handlers)
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import re
-import signal
 import sys
-import threading
-from collections.abc import Iterator
 from pathlib import Path
 
 from robotd.errors import ConfigError
@@ -65,25 +61,6 @@ def parse_size(text: str) -> tuple[int, int]:
     if not m or int(m.group(1)) < 8 or int(m.group(2)) < 8:
         raise ConfigError(f"--size must be WIDTHxHEIGHT (e.g. 640x480, each >= 8), got {text!r}")
     return int(m.group(1)), int(m.group(2))
-
-
-@contextlib.contextmanager
-def _terminate_as_interrupt() -> Iterator[None]:
-    """While a command writes, SIGTERM (`kill`, a job runner's timeout) unwinds as Ctrl-C
-    does, so the folder it was writing is removed instead of left half-written. The
-    previous handler comes back after."""
-    if threading.current_thread() is not threading.main_thread():
-        yield  # signal handlers can only be set from the main thread
-        return
-
-    def interrupt(signum: int, frame: object) -> None:
-        raise KeyboardInterrupt(f"signal {signum}")
-
-    previous = signal.signal(signal.SIGTERM, interrupt)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGTERM, previous)
 
 
 def _check_seed(seed: int) -> None:
@@ -141,7 +118,7 @@ def _render(args: argparse.Namespace) -> int:
         imperfections=Imperfections.none() if args.perfect else Imperfections(),
     )
     total = plan_size(world, args.mode)
-    with _terminate_as_interrupt(), _progress(f"rendering {world.name} ({args.mode})") as bar:
+    with _progress(f"rendering {world.name} ({args.mode})") as bar:
         task = bar.add_task("", total=total)
         summary = render_dataset(
             world, args.out, opts, lambda what, n: bar.update(task, advance=n, description=what)
@@ -166,8 +143,7 @@ def _import_zind(args: argparse.Namespace) -> int:
     from hal.world.manifest import load_world
     from hal.world.zind import import_zind
 
-    with _terminate_as_interrupt():
-        path = import_zind(args.zind_dir, args.out)
+    path = import_zind(args.zind_dir, args.out)
     world = load_world(args.out)
     multi = sum(1 for p in world.places if len(p.panoramas) > 1)
     print(f"wrote {path}: {len(world.places)} places ({multi} with 2+ panoramas)")
@@ -183,7 +159,7 @@ def _generate(args: argparse.Namespace) -> int:
         raise ConfigError(f"--pano-width must be even and >= 64, got {args.pano_width}")
     _check_seed(args.seed)
     total = args.places * args.visits
-    with _terminate_as_interrupt(), _progress(f"generating {args.places} places") as bar:
+    with _progress(f"generating {args.places} places") as bar:
         task = bar.add_task("", total=total)
         path = generate_world(
             args.out,

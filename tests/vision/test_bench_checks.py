@@ -68,10 +68,12 @@ def _wait_for_line(proc: subprocess.Popen, start: str, timeout_s: float) -> str:
     raise AssertionError(f"no line {start!r} within {timeout_s} s; stderr: {seen.decode()!r}")
 
 
-def test_a_run_stopped_by_ctrl_c_leaves_no_results_behind(tmp_path, tmp_path_factory, panos):
-    """SIGINT mid-run (once the first run has started: its line on stderr, however long
-    the machine took to get there): exit 130, and neither the JSON file nor the plots
-    folder (nor a partial file) exists; the results are written whole or not at all."""
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_a_run_stopped_by_ctrl_c_leaves_no_results_behind(tmp_path, tmp_path_factory, panos, sig):
+    """SIGINT (Ctrl-C) or SIGTERM (`kill`) mid-run (once the first run has started: its
+    line on stderr, however long the machine took to get there): exit 130, and neither the
+    JSON file nor the plots folder (nor a partial file) exists; the results are written
+    whole or not at all."""
     small = tmp_path_factory.mktemp("small")  # small frames: quick to extract
     for i, (place, pano) in enumerate(list(panos.items())[:2]):
         for visit, img in (("A", pano), ("B", visit_of(pano, 37.0, i))):
@@ -93,7 +95,7 @@ def test_a_run_stopped_by_ctrl_c_leaves_no_results_behind(tmp_path, tmp_path_fac
     )
     try:
         said = _wait_for_line(proc, "offload bench: running thesis loo (1/2)", 120)
-        proc.send_signal(signal.SIGINT)
+        proc.send_signal(sig)
         _, rest = proc.communicate(timeout=60)
     finally:
         proc.kill()
