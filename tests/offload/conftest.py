@@ -20,7 +20,9 @@ import pytest
 import zmq
 
 from hal.world.equirect import render_view
+from offload import keys
 from offload.codec import encode, encode_image
+from offload.pool import Broker, serve_connect
 from offload.protocol import Frame
 from offload.transport import serve_bind
 from offload.worker import Worker
@@ -230,3 +232,50 @@ def request(sock: zmq.Socket, parts: list[bytes], timeout_s: float = 10.0) -> li
     if not sock.poll(int(timeout_s * 1000)):
         return None
     return sock.recv_multipart()
+
+
+@contextlib.contextmanager
+def robot(ep: str, key_dir: Path, name: str) -> Iterator[zmq.Socket]:
+    """A raw CURVE DEALER holding robot `name`'s key pair."""
+    pair = keys.load_keypair(key_dir / f"{name}.key_secret")
+    server = keys.load_public(key_dir / "worker.key")
+    with dealer(ep, setup=lambda s: keys.make_client(s, pair, server)) as s:
+        yield s
+
+
+@contextlib.contextmanager
+def secure_pool(db: Path, key_dir: Path, heartbeat_s: float = 0.2) -> Iterator[tuple[Broker, str]]:
+    """A CURVE broker in a thread with one real Worker joined (in a thread of its own, with
+    the worker key of `key_dir`), both beating every `heartbeat_s`; yields the broker and
+    its frontend."""
+    stop, eps = threading.Event(), []
+    broker = Broker("tcp://127.0.0.1:*", "tcp://127.0.0.1:*", key_dir, heartbeat_s=heartbeat_s)
+    threads = [
+        threading.Thread(
+            target=broker.run, args=(stop, lambda f, b: eps.extend([f, b])), daemon=True
+        )
+    ]
+    threads[0].start()
+    deadline = time.monotonic() + 5
+    while len(eps) < 2 and time.monotonic() < deadline:
+        time.sleep(0.01)
+
+    def work() -> None:
+        w = Worker(db)  # SQLite wants its own thread
+        try:
+            serve_connect(w, eps[1], key_dir, stop=stop, heartbeat_s=heartbeat_s)
+        finally:
+            w.close()
+
+    threads.append(threading.Thread(target=work, daemon=True))
+    threads[1].start()
+    try:
+        deadline = time.monotonic() + 20
+        while not broker.members and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert broker.members, "the worker did not join"
+        yield broker, eps[0]
+    finally:
+        stop.set()
+        for t in threads:
+            t.join(10)

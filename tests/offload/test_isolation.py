@@ -17,10 +17,10 @@ import zmq
 
 from offload import keys
 from offload.codec import pack
-from offload.pool import Broker, serve_connect
+from offload.pool import serve_connect
 from offload.protocol import End
 from offload.worker import Worker
-from tests.offload.conftest import dealer, frame_parts, thread_worker
+from tests.offload.conftest import frame_parts, robot, secure_pool, thread_worker
 
 
 @pytest.fixture
@@ -28,51 +28,6 @@ def key_dir(tmp_path: Path) -> Path:
     """Keys for the worker and two robots, `robot` and `other`."""
     keys.init_keys(tmp_path / "keys", ("robot", "other"))
     return tmp_path / "keys"
-
-
-@contextlib.contextmanager
-def robot(ep: str, key_dir: Path, name: str) -> Iterator[zmq.Socket]:
-    """A raw CURVE DEALER holding robot `name`'s key pair."""
-    pair = keys.load_keypair(key_dir / f"{name}.key_secret")
-    server = keys.load_public(key_dir / "worker.key")
-    with dealer(ep, setup=lambda s: keys.make_client(s, pair, server)) as s:
-        yield s
-
-
-@contextlib.contextmanager
-def secure_pool(db: Path, key_dir: Path) -> Iterator[tuple[Broker, str]]:
-    """A CURVE broker in a thread with one real Worker joined; yields it and its frontend."""
-    stop, eps = threading.Event(), []
-    broker = Broker("tcp://127.0.0.1:*", "tcp://127.0.0.1:*", key_dir, heartbeat_s=0.2)
-    threads = [
-        threading.Thread(
-            target=broker.run, args=(stop, lambda f, b: eps.extend([f, b])), daemon=True
-        )
-    ]
-    threads[0].start()
-    deadline = time.monotonic() + 5
-    while len(eps) < 2 and time.monotonic() < deadline:
-        time.sleep(0.01)
-
-    def work() -> None:
-        w = Worker(db)  # SQLite wants its own thread
-        try:
-            serve_connect(w, eps[1], key_dir, stop=stop, heartbeat_s=0.2)
-        finally:
-            w.close()
-
-    threads.append(threading.Thread(target=work, daemon=True))
-    threads[1].start()
-    try:
-        deadline = time.monotonic() + 20
-        while not broker.members and time.monotonic() < deadline:
-            time.sleep(0.02)
-        assert broker.members, "the worker did not join"
-        yield broker, eps[0]
-    finally:
-        stop.set()
-        for t in threads:
-            t.join(10)
 
 
 @contextlib.contextmanager

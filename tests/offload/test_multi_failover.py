@@ -131,7 +131,7 @@ def test_a_worker_stopped_while_it_stores_a_learn_answers_it(
     replay's `already_stored`) before the worker exits, and the visit is stored once."""
     import signal
 
-    from tests.offload.test_isolation import robot
+    from tests.offload.conftest import robot
     from tests.offload.test_multi_robots import ask, end, kind, learn, recv
 
     frames = render("bedroom_A", HEADINGS)
@@ -166,7 +166,7 @@ def test_a_pool_worker_stopped_while_it_stores_a_learn_answers_it(
     """The same through a pool: the stopping worker's final reaches the robot."""
     import signal
 
-    from tests.offload.test_isolation import robot
+    from tests.offload.conftest import robot
     from tests.offload.test_multi_robots import ask, end, kind, learn, recv
 
     frames = render("bedroom_A", HEADINGS)

@@ -16,8 +16,7 @@ from offload import keys
 from offload.pool import serve_connect
 from offload.worker import Worker
 from robotd.errors import WorkerUnavailableError
-from tests.offload.conftest import free_port, thread_worker
-from tests.offload.test_isolation import robot
+from tests.offload.conftest import free_port, robot, thread_worker
 from tests.offload.test_multi_failover import broker, wait_members
 from tests.offload.test_multi_robots import ask, end, kind, localise
 

@@ -15,8 +15,7 @@ import zmq
 from offload import keys
 from offload.codec import pack
 from offload.protocol import End
-from tests.offload.conftest import frame_parts, render, same_decision, thread_worker
-from tests.offload.test_isolation import robot
+from tests.offload.conftest import frame_parts, render, robot, same_decision, thread_worker
 
 HEADINGS = [float(h) for h in range(0, 360, 30)]  # 12 frames: an end of well under a second
 

@@ -14,11 +14,10 @@ from offload import keys
 from offload.cli import main
 from offload.client import OffloadClient
 from offload.codec import pack
-from offload.pool import Broker, serve_connect
+from offload.pool import Broker
 from offload.protocol import Hello
-from offload.worker import Worker
 from robotd.errors import WorkerUnavailableError
-from tests.offload.conftest import dealer, request, thread_worker
+from tests.offload.conftest import dealer, request, secure_pool, thread_worker
 
 
 @pytest.fixture
@@ -81,36 +80,11 @@ def test_serve_without_keys_refuses_to_start(db_copy: Path) -> None:
 
 def test_secure_pool_serves_known_robot(db_copy: Path, key_dir: Path, tmp_path: Path) -> None:
     """Through a CURVE broker (robots in front, workers behind) a known robot is served."""
-    stop, eps = threading.Event(), []
-    broker = Broker("tcp://127.0.0.1:*", "tcp://127.0.0.1:*", key_dir, heartbeat_s=0.3)
-    threads = [
-        threading.Thread(
-            target=broker.run, args=(stop, lambda f, b: eps.extend([f, b])), daemon=True
-        )
-    ]
-    threads[0].start()
-    while len(eps) < 2:
-        time.sleep(0.02)
-
-    def work() -> None:
-        w = Worker(db_copy)
-        try:
-            serve_connect(w, eps[1], key_dir, stop=stop, heartbeat_s=0.3)
-        finally:
-            w.close()
-
-    threads.append(threading.Thread(target=work, daemon=True))
-    threads[1].start()
-    try:
-        deadline = time.monotonic() + 20
-        while not broker.members and time.monotonic() < deadline:
-            time.sleep(0.05)
-        with _client(eps[0], key_dir, tmp_path) as c:
-            places = c.ping(timeout_s=5).places
-    finally:
-        stop.set()
-        for t in threads:
-            t.join(5)
+    with (
+        secure_pool(db_copy, key_dir, heartbeat_s=0.3) as (_, ep),
+        _client(ep, key_dir, tmp_path) as c,
+    ):
+        places = c.ping(timeout_s=5).places
     assert ["kitchen", "office"] == places
 
 
