@@ -24,6 +24,7 @@ ZInD frames are rendered at 320x240: a 48.8 deg view of a 2048-pixel panorama ho
 
 from __future__ import annotations
 
+import argparse
 import hashlib
 import json
 import os
@@ -157,7 +158,17 @@ def bench_homes(
 
 
 def main(argv: list[str] | None = None) -> int:
-    thesis_only = "--thesis" in (sys.argv[1:] if argv is None else argv)
+    # argparse: `--help` prints this rather than starting a half-hour run, and a mistyped
+    # flag is an error rather than ignored
+    parser = argparse.ArgumentParser(
+        prog="python -m bench.run", description=(__doc__ or "").split("\n\n")[0]
+    )
+    parser.add_argument(
+        "--thesis",
+        action="store_true",
+        help="only the thesis's experiments on thesis-like renders (make bench-thesis)",
+    )
+    thesis_only = parser.parse_args(argv).thesis
     tune_for_frames()  # as `offload serve` runs (vision.alloc)
     RESULTS.mkdir(parents=True, exist_ok=True)
     CACHE.mkdir(parents=True, exist_ok=True)

@@ -20,9 +20,11 @@ worker's load until its final or an error reply that ends it (any but ``busy`` a
 again. A worker whose connection is gone (a dead process:
 noticed at once, the backend being ROUTER_MANDATORY) or that misses `liveness`
 heartbeats (a dead host; generous by default, because a worker answers nothing while it
-extracts a large frame) is dropped with its pins; the client's retry of that sweep then lands
-on another worker, which answers `unknown_sweep`, and the client replays the sweep
-there from its spool. With no worker at all the broker answers `no_worker` at once.
+extracts a large frame) is dropped with its pins. The broker keeps which requests of each
+pinned sweep its worker has not answered yet, and answers every sweep so left waiting
+`unknown_sweep` itself when the worker is dropped: the robot replays the sweep from its
+spool on another worker at once, instead of waiting out its timeout (a learn's end: a
+minute). With no worker at all the broker answers `no_worker` at once.
 
 Backend frames: worker -> broker ``[READY]``, ``[HEARTBEAT]`` or ``[client_id, peer,
 reply]``; broker -> worker ``[HEARTBEAT]`` or ``[client_id, peer, header, (image)]``, where
@@ -63,6 +65,18 @@ READY = b"\x01"
 HEARTBEAT = b"\x02"
 
 
+# A sweep's requests a worker was sent and has not answered: frames by seq, the end as
+# END. At most MAX_WAITING a sweep are kept (the lowest is the one the robot waits on).
+END = -1
+MAX_WAITING = 64
+
+
+@dataclass
+class _Waiting:
+    client: bytes  # the robot connection that sent them (a reconnect sends them again)
+    seqs: set[int] = field(default_factory=set)
+
+
 @dataclass
 class _Member:
     ident: bytes
@@ -70,6 +84,22 @@ class _Member:
     # (peer, sweep_id) pinned, not yet ended: its load
     sweeps: set[tuple[str, str]] = field(default_factory=set)
     assigned: int = 0  # sweeps ever given; breaks ties so new sweeps rotate
+    # (peer, sweep_id) -> its requests not yet answered, answered by the broker if it is lost
+    waiting: dict[tuple[str, str], _Waiting] = field(default_factory=dict)
+
+    def sent(self, sweep: tuple[str, str], client: bytes, seq: int) -> None:
+        w = self.waiting.get(sweep)
+        if w is None or w.client != client:
+            w = self.waiting[sweep] = _Waiting(client)
+        if len(w.seqs) < MAX_WAITING:
+            w.seqs.add(seq)
+
+    def answered(self, sweep: tuple[str, str], seq: int) -> None:
+        w = self.waiting.get(sweep)
+        if w is not None:
+            w.seqs.discard(seq)
+            if not w.seqs:
+                del self.waiting[sweep]
 
 
 def _fields(header: bytes) -> dict[str, Any]:
@@ -130,6 +160,7 @@ class Broker:
         self.heartbeat_s, self.liveness, self.pin_ttl_s = heartbeat_s, liveness, pin_ttl_s
         self.max_message_bytes, self.max_pins = max_message_bytes, max_pins
         self.members: dict[bytes, _Member] = {}
+        self._front: zmq.Socket | None = None  # where a lost worker's robots are told
         # (peer, sweep) -> (worker, last used), least recently used first
         self.pins: OrderedDict[tuple[str, str], tuple[bytes, float]] = OrderedDict()
         self._rr = 0
@@ -154,6 +185,7 @@ class Broker:
             back.router_mandatory = True  # a send to a vanished worker raises, not vanishes
             front.maxmsgsize = self.max_message_bytes  # workers give too_large; this stops absurd
             eps = bind_socket(front, self.frontend_addr), bind_socket(back, self.backend_addr)
+            self._front = front
             log.info(
                 "pool_serving", frontend=eps[0], backend=eps[1], secure=self.keys_dir is not None
             )
@@ -214,12 +246,16 @@ class Broker:
             client, peer, header = rest[:3]
             reply = _fields(header)
             kind, sweep = _typed(reply, "kind", str), _typed(reply, "sweep_id", str)
-            if sweep is not None and (
-                kind == "final"
-                or (kind == "error" and _typed(reply, "code", str) not in _SWEEP_GOES_ON)
-            ):
-                # no longer load; the pin stays for a repeated end
-                m.sweeps.discard((peer.decode(errors="replace"), sweep))
+            if sweep is not None:
+                key = (peer.decode(errors="replace"), sweep)
+                code = _typed(reply, "code", str)
+                seq = _typed(reply, "seq", int)
+                if kind == "final" or (kind == "error" and code not in _SWEEP_GOES_ON):
+                    # no longer load, nothing left waiting; the pin stays for a repeated end
+                    m.sweeps.discard(key)
+                    m.waiting.pop(key, None)
+                else:  # a frame's stored or decision; busy or out_of_order: sent again
+                    m.answered(key, END if seq is None else seq)
             front.send_multipart([client, header])
 
     def _from_client(
@@ -243,6 +279,10 @@ class Broker:
                 )
                 return
             if self._send_worker(back, m.ident, [client, peer.encode(), *parts]):
+                if pin is not None and kind == "end":
+                    m.sent(pin, client, END)
+                elif pin is not None and seq is not None:
+                    m.sent(pin, client, seq)
                 return
 
     def _answer(
@@ -312,6 +352,7 @@ class Broker:
         ident, _ = self.pins.pop(sweep)
         if ident in self.members:
             self.members[ident].sweeps.discard(sweep)
+            self.members[ident].waiting.pop(sweep, None)
 
     def _drop(self, ident: bytes, why: str) -> None:
         m = self.members.pop(ident, None)
@@ -324,8 +365,32 @@ class Broker:
             worker=ident.decode(errors="replace"),
             why=why,
             sweeps=sorted(s for _, s in m.sweeps),
+            waiting=len(m.waiting),
             workers=len(self.members),
         )
+        self._tell_lost(m, why)
+
+    def _tell_lost(self, m: _Member, why: str) -> None:
+        """Answer each sweep left waiting on the lost worker `m` with `unknown_sweep`, for
+        the oldest request the robot waits on (one answer a sweep: the client replays it
+        whole on the first), so it replays there and then rather than on its timeout."""
+        if self._front is None:
+            return
+        name = m.ident.decode(errors="replace")
+        for (_, sweep), w in m.waiting.items():
+            frames = sorted(s for s in w.seqs if s != END)
+            try:
+                self._answer(
+                    self._front,
+                    w.client,
+                    "unknown_sweep",
+                    f"worker {name} was lost ({why}) before it answered: replay the sweep "
+                    "from seq 0",
+                    sweep,
+                    frames[0] if frames else None,
+                )
+            except zmq.ZMQError:  # the robot is gone or its queue full: its timeout is left
+                log.warning("lost_answer_failed", sweep=sweep)
 
     def _purge(self, now: float) -> None:
         for ident in [i for i, m in self.members.items() if m.expiry < now]:

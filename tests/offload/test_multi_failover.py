@@ -1,6 +1,8 @@
 """Several robots on a CURVE pool of two real worker processes: a worker SIGKILLed while
-it stores a learn, and the pool broker restarted mid-sweep. robotd's client replays from
-its spool on the other worker; the visit is stored exactly once."""
+it stores a learn or in the middle of a localise sweep, and the pool broker restarted
+mid-sweep. robotd's client replays from its spool on the other worker; the visit is
+stored exactly once. A lost worker's robots are told by the broker: their clients here
+have no retry (`retries=0`), so waiting out a timeout would fail the test."""
 
 from __future__ import annotations
 
@@ -56,15 +58,24 @@ def wait_members(b: Broker, n: int, timeout_s: float = 30.0) -> None:
     assert n == len(b.members), "workers did not join"
 
 
-def client(ep: str, key_dir: Path, name: str, spool: Path) -> OffloadClient:
+def client(
+    ep: str, key_dir: Path, name: str, spool: Path, timeout_s: float = 1.0, retries: int = 10
+) -> OffloadClient:
     return OffloadClient(
         [ep],
         spool,
         server_public_key=key_dir / "worker.key",
         client_keys=key_dir / f"{name}.key_secret",
-        timeout_s=1.0,
-        retries=10,
+        timeout_s=timeout_s,
+        retries=retries,
     )
+
+
+def pool_of_two(db: Path, key_dir: Path, back: int, logs: Path) -> list:
+    """Two `offload serve --connect` processes on the broker's backend port."""
+    args = ["serve", "--db", str(db), "--connect", f"tcp://127.0.0.1:{back}"]
+    args += ["--keys", str(key_dir), "--heartbeat-s", "0.2"]
+    return [spawn(args, logs / f"w{i}.log") for i in (1, 2)]
 
 
 def _pid(worker: str) -> int:
@@ -75,7 +86,9 @@ def test_a_worker_killed_while_it_stores_a_learn(
     db_copy: Path, tmp_path: Path, key_dir: Path, query_frames: list, oracle: list
 ) -> None:
     """Robot 1's learn worker SIGKILLed mid-end, robot 2 localising on the pool: the learn
-    is replayed on the survivor and stored once, the localise answers unchanged."""
+    is replayed on the survivor and stored once, the localise answers unchanged. Robot 1
+    has no retry and a 30 s end timeout: the broker's word that its worker is lost starts
+    the replay (before it, the robot waited out the end's timeout, a minute in robotd)."""
     # 36 frames: the end (pruning, headings, the look-alike check) takes well over the
     # 0.05 s before the kill even on a fast machine (12 frames' end could beat 0.15 s)
     frames = render("bedroom_A", [float(h) for h in range(0, 360, 10)])
@@ -83,14 +96,11 @@ def test_a_worker_killed_while_it_stores_a_learn(
     procs = []
     with broker(key_dir, front, back) as b:
         try:
-            for i in (1, 2):
-                args = ["serve", "--db", str(db_copy), "--connect", f"tcp://127.0.0.1:{back}"]
-                args += ["--keys", str(key_dir), "--heartbeat-s", "0.2"]
-                procs.append(spawn(args, tmp_path / f"w{i}.log"))
+            procs = pool_of_two(db_copy, key_dir, back, tmp_path)
             wait_members(b, 2)
             ep = f"tcp://127.0.0.1:{front}"
             with (
-                client(ep, key_dir, "r1", tmp_path / "s1") as c1,
+                client(ep, key_dir, "r1", tmp_path / "s1", timeout_s=30.0, retries=0) as c1,
                 client(ep, key_dir, "r2", tmp_path / "s2") as c2,
             ):
                 c1.start_sweep("learn1", "learn", place="bedroom", visit="A")
@@ -105,7 +115,7 @@ def test_a_worker_killed_while_it_stores_a_learn(
                 # the learn's end is stored on its worker's learn thread; kill it meanwhile
                 killer = threading.Timer(0.05, kill, (victim,))
                 killer.start()
-                final = c1.end_sweep("learn1", timeout_s=3.0)
+                final = c1.end_sweep("learn1", timeout_s=30.0)
                 killer.join()
                 got = [c2.decision_for("q", i, 30) for i in range(len(query_frames))]
                 q = c2.end_sweep("q", timeout_s=10.0)
@@ -121,6 +131,42 @@ def test_a_worker_killed_while_it_stores_a_learn(
         final.worker != ack.worker,
         [same_decision(a, d) for a, d in zip(oracle, dumps, strict=True)],
         visit_rows(db_copy),
+    )
+
+
+def test_a_worker_killed_mid_sweep(
+    db_copy: Path, tmp_path: Path, key_dir: Path, query_frames: list, oracle: list
+) -> None:
+    """A localise sweep's worker SIGKILLed with frames in flight: the broker tells the
+    robot (no retry, 30 s timeout), which replays on the survivor; every decision is the
+    one it would have had."""
+    front, back = free_port(), free_port()
+    procs = []
+    with broker(key_dir, front, back) as b:
+        try:
+            procs = pool_of_two(db_copy, key_dir, back, tmp_path)
+            wait_members(b, 2)
+            ep = f"tcp://127.0.0.1:{front}"
+            with client(ep, key_dir, "r1", tmp_path / "s1", timeout_s=30.0, retries=0) as c:
+                c.start_sweep("q", "localise")
+                for seq, (h, jpeg) in enumerate(query_frames[:4]):
+                    c.send_frame("q", seq, h, None, jpeg, W, H)
+                first = [c.decision_for("q", i, 30) for i in range(4)]
+                assert first[-1] is not None
+                for seq, (h, jpeg) in enumerate(query_frames[4:], 4):
+                    c.send_frame("q", seq, h, None, jpeg, W, H)
+                c.decisions(0.0)  # sent now, not when the next call waits
+                kill(next(p for p in procs if p.pid == _pid(first[-1].worker)))
+                rest = [c.decision_for("q", i, 30) for i in range(4, len(query_frames))]
+                q = c.end_sweep("q", timeout_s=30.0)
+        finally:
+            for p in procs:
+                kill(p)
+    got = [*first, *rest]
+    dumps = [a.model_dump() for a in got if a is not None] + [q.decision.model_dump()]  # type: ignore[union-attr]
+    assert (True, [True] * len(oracle)) == (
+        q.worker != first[-1].worker,
+        [same_decision(a, d) for a, d in zip(oracle, dumps, strict=True)],
     )
 
 
@@ -203,10 +249,7 @@ def test_a_pool_restarted_mid_sweep(
     procs = []
     try:
         with broker(key_dir, front, back) as b:
-            for i in (1, 2):
-                args = ["serve", "--db", str(db_copy), "--connect", f"tcp://127.0.0.1:{back}"]
-                args += ["--keys", str(key_dir), "--heartbeat-s", "0.2"]
-                procs.append(spawn(args, tmp_path / f"w{i}.log"))
+            procs = pool_of_two(db_copy, key_dir, back, tmp_path)
             wait_members(b, 2)
             c = client(ep, key_dir, "r1", tmp_path / "s1")
             c.start_sweep("q", "localise")

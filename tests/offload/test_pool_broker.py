@@ -205,3 +205,53 @@ def test_out_of_order_to_an_end_keeps_the_load(
         reply = ask(s, [pack(End(sweep_id="q", frame_count=2))])
         load = set(broker.members[WORKER].sweeps)
     assert ("out_of_order", {("", "q")}) == (code(reply), load)
+
+
+def test_an_answered_request_leaves_nothing_waiting(
+    db_copy: Path, query_frames: list[tuple[float, bytes]]
+) -> None:
+    """The broker forgets a request once its worker answered it, and a sweep once ended."""
+    h, jpeg = query_frames[0]
+    with pool(db_copy) as (broker, front), dealer(front) as s:
+        first = ask(s, frame("q", 0, jpeg, h), timeout_s=4)
+        after_frame = dict(broker.members[WORKER].waiting)
+        final = ask(s, [pack(End(sweep_id="q", frame_count=1))], timeout_s=4)
+        after_end = dict(broker.members[WORKER].waiting)
+    assert ("decision", {}, "final", {}) == (code(first), after_frame, code(final), after_end)
+
+
+def test_a_silent_worker_s_robot_is_told_to_replay(query_frames: list[tuple[float, bytes]]) -> None:
+    """A worker that takes a frame and then falls silent (its host gone: no reply, no
+    heartbeat) is dropped after `liveness` beats, and the broker itself answers the frame
+    it left waiting with `unknown_sweep`, so the robot replays at once."""
+    h, jpeg = query_frames[0]
+    stop = threading.Event()
+    broker = Broker(
+        "tcp://127.0.0.1:*", "tcp://127.0.0.1:*", insecure=True, heartbeat_s=0.1, liveness=3
+    )
+    t, (front, back) = _start(broker, stop)
+    try:
+        with dealer(back, setup=lambda d: setattr(d, "identity", b"mute")) as mute:
+            mute.send(b"\x01")  # READY, then never a word
+            deadline = time.monotonic() + 5
+            while b"mute" not in broker.members and time.monotonic() < deadline:
+                time.sleep(0.01)
+            with dealer(front) as robot:
+                robot.send_multipart(frame("q", 3, jpeg, h))
+                took = []
+                while not took and mute.poll(3000):
+                    parts = mute.recv_multipart()
+                    took = parts if len(parts) > 2 else []  # not a heartbeat
+                assert robot.poll(5000), "the robot was not told"
+                reply = msgpack.unpackb(robot.recv_multipart()[0])
+    finally:
+        stop.set()
+        t.join(10)
+    assert (True, "unknown_sweep", "q", 3, "broker", {}) == (
+        bool(took),
+        reply["code"],
+        reply["sweep_id"],
+        reply["seq"],
+        reply["worker"],
+        broker.members,
+    )
