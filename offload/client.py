@@ -13,7 +13,9 @@
 Every frame is written to the spool (fsync + rename) before it is sent and stays there
 until the sweep's `final` arrives. At most `max_in_flight` requests are unanswered; when
 `timeout_s` passes without any reply, the socket is closed (linger 0), reopened to the
-next endpoint and everything unanswered is sent again (zguide Lazy Pirate). A worker that
+next endpoint and everything unanswered is sent again (zguide Lazy Pirate); so it is at once
+when the connection to a worker or broker that had answered the handshake drops (the
+process gone: `offload.connection`). A worker that
 does not know the sweep (it restarted, or another one took over) answers `unknown_sweep`
 and the whole sweep is replayed from seq 0 out of the spool. A worker that answers `busy`
 (its database locked by another process; it still holds the sweep) gets the same request
@@ -37,6 +39,7 @@ from pydantic import ValidationError
 
 from offload import keys
 from offload.codec import WireError, decode, pack
+from offload.connection import Connection
 from offload.protocol import (
     DecisionMsg,
     Encoding,
@@ -141,7 +144,8 @@ class OffloadClient:
         self.timeout_s = timeout_s
         self.retries = retries
         self._ctx = zmq.Context()
-        self._sock: zmq.Socket | None = None
+        self._conn: Connection | None = None
+        self._sock: zmq.Socket | None = None  # the connection's socket
         self._ep = 0
         self._outbox: deque[Item] = deque()
         self._in_flight: dict[Item, float] = {}  # item -> its timeout_s, oldest first
@@ -318,9 +322,9 @@ class OffloadClient:
 
     def close(self) -> None:
         """Close the socket (linger 0); spooled sweeps stay on disk. Safe to call twice."""
-        if self._sock is not None:
-            self._sock.close(linger=0)
-            self._sock = None
+        if self._conn is not None:
+            self._conn.close()
+            self._conn = self._sock = None
             self._ctx.term()
 
     def __enter__(self) -> OffloadClient:
@@ -355,19 +359,15 @@ class OffloadClient:
         )
 
     def _connect(self) -> None:
-        sock = self._ctx.socket(zmq.DEALER)
-        sock.linger = 0
-        if self._client_keys is not None and self._server_key is not None:
-            keys.make_client(sock, self._client_keys, self._server_key)
-        sock.connect(self.endpoint)
-        self._sock = sock
+        self._conn = Connection(self._ctx, self.endpoint, self._client_keys, self._server_key)
+        self._sock = self._conn.sock
 
     def _reconnect(self) -> None:
         self._failures += 1
         if self._failures > self.retries:
             raise self._unavailable(f"{self._failures} tries, {self.timeout_s:g} s each")
-        assert self._sock is not None
-        self._sock.close(linger=0)
+        assert self._conn is not None
+        self._conn.close()
         old = self.endpoint
         self._ep = (self._ep + 1) % len(self.endpoints)
         self._connect()
@@ -401,11 +401,19 @@ class OffloadClient:
             ends = [t for t in (deadline, self._deadline) if t is not None]
             ends += [when for when, _ in self._later[:1]]
             wait_s = min(ends) - now if ends else self.timeout_s
-            assert self._sock is not None
+            assert self._conn is not None and self._sock is not None
             # in slices, so that a cancel is seen within CANCEL_POLL_S
-            if self._sock.poll(max(1, int(min(wait_s, CANCEL_POLL_S) * 1000))):
+            replies, dropped = self._conn.wait(max(1, int(min(wait_s, CANCEL_POLL_S) * 1000)))
+            if replies:
                 while self._sock.poll(0):
                     self._on_reply(self._sock.recv_multipart())
+            if dropped and self._in_flight:
+                # what was on the dropped connection is lost: send it again now (a new
+                # socket, as on a timeout), not when the timeout would have said so
+                log.warning(
+                    "connection_dropped", endpoint=self.endpoint, unanswered=len(self._in_flight)
+                )
+                self._deadline = time.monotonic()
 
     def _fill(self) -> None:
         assert self._sock is not None

@@ -145,3 +145,45 @@ def test_failover_to_second_endpoint(
         [same_decision(a, b) for a, b in zip(oracle, got, strict=True)],
         final_by,
     )
+
+
+def test_a_robot_resends_at_once_when_its_worker_restarts_mid_end(
+    db_copy: Path, tmp_path: Path
+) -> None:
+    """The worker SIGKILLed 0.05 s into a 36-frame learn's end and started again on its
+    port (as systemd does): the client sees the connection drop, resends the end at once,
+    and the restarted worker's `unknown_sweep` replays the learn, stored once. Without the
+    drop noticed the robot waits out the end's timeout (here 30 s) first."""
+    from tests.offload.conftest import render
+    from tests.offload.test_multi_robots import visit_rows
+
+    frames = render("bedroom_A", [float(h) for h in range(0, 360, 10)])
+    ep = f"tcp://127.0.0.1:{free_port()}"
+    args = ["serve", "--db", str(db_copy), "--bind", ep, "--insecure"]
+    procs = [spawn(args, tmp_path / "w1.log")]
+    try:
+        wait_welcome(ep)
+        with OffloadClient([ep], tmp_path / "spool", insecure=True, timeout_s=30.0, retries=1) as c:
+            c.start_sweep("learn1", "learn", place="bedroom", visit="A")
+            for seq, (h, jpeg) in enumerate(frames):
+                c.send_frame("learn1", seq, h, None, jpeg, W, H)
+            assert c.decision_for("learn1", len(frames) - 1, 30) is not None
+
+            def restart() -> None:
+                kill(procs[0])
+                procs.append(spawn(args, tmp_path / "w2.log"))
+
+            killer = threading.Timer(0.05, restart)
+            killer.start()
+            t0 = time.monotonic()
+            final = c.end_sweep("learn1", timeout_s=30.0)
+            took = time.monotonic() - t0
+            killer.join()
+    finally:
+        for p in procs:
+            kill(p)
+    assert (procs[1].pid, True, [("bedroom", "A"), ("kitchen", "A"), ("office", "A")]) == (
+        _pid(final.worker),
+        took < 30.0,
+        visit_rows(db_copy),
+    )

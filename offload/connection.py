@@ -1,0 +1,61 @@
+"""A robot's connection to one worker or pool broker: its DEALER socket and a monitor that
+says when an established connection dropped.
+
+ZeroMQ hides a dropped connection (the DEALER reconnects by itself) and the requests that
+were on it are lost: without being told, the client would wait out its timeout (a learn's
+end: a minute in robotd) before sending them again. The monitor's DISCONNECTED after a
+HANDSHAKE_SUCCEEDED is a worker or broker process gone (killed, restarted by systemd) or
+its host's connection reset; a handshake that never succeeds (a key the worker does not
+hold, nothing listening) is not counted, so it still fails by the timeout and the
+`retries` budget as before.
+"""
+
+from __future__ import annotations
+
+import zmq
+from zmq.utils.monitor import recv_monitor_message
+
+from offload import keys
+
+_WATCHED = zmq.EVENT_HANDSHAKE_SUCCEEDED | zmq.EVENT_DISCONNECTED
+
+
+class Connection:
+    """A DEALER (linger 0) connected to `endpoint`, CURVE where `client_keys` are given."""
+
+    def __init__(
+        self,
+        ctx: zmq.Context,
+        endpoint: str,
+        client_keys: keys.KeyPair | None,
+        server_key: bytes | None,
+    ) -> None:
+        self.sock = ctx.socket(zmq.DEALER)
+        self.sock.linger = 0
+        if client_keys is not None and server_key is not None:
+            keys.make_client(self.sock, client_keys, server_key)
+        self._monitor = self.sock.get_monitor_socket(_WATCHED)
+        self.sock.connect(endpoint)
+        self._poller = zmq.Poller()
+        self._poller.register(self.sock, zmq.POLLIN)
+        self._poller.register(self._monitor, zmq.POLLIN)
+        self._up = False  # a handshake succeeded and its connection has not dropped since
+
+    def wait(self, timeout_ms: int) -> tuple[bool, bool]:
+        """Wait up to `timeout_ms` for a reply or a connection event: (a reply is waiting,
+        an established connection dropped)."""
+        events = dict(self._poller.poll(timeout_ms))
+        dropped = False
+        if self._monitor in events:
+            while self._monitor.poll(0):
+                event = recv_monitor_message(self._monitor)["event"]
+                if event == zmq.EVENT_HANDSHAKE_SUCCEEDED:
+                    self._up = True
+                elif event == zmq.EVENT_DISCONNECTED and self._up:
+                    self._up, dropped = False, True
+        return self.sock in events, dropped
+
+    def close(self) -> None:
+        self.sock.disable_monitor()
+        self._monitor.close(linger=0)
+        self.sock.close(linger=0)
