@@ -278,7 +278,19 @@ class Broker:
                     seq,
                 )
                 return
-            if self._send_worker(back, m.ident, [client, peer.encode(), *parts]):
+            sent = self._send_worker(back, m.ident, [client, peer.encode(), *parts])
+            if sent is None:  # the robot sends it again after a pause, as for a locked db
+                self._answer(
+                    front,
+                    client,
+                    "busy",
+                    f"worker {m.ident.decode(errors='replace')} has {back.sndhwm} requests "
+                    "queued: send again after a pause",
+                    valid_sweep(sweep),
+                    seq,
+                )
+                return
+            if sent:
                 if pin is not None and kind == "end":
                     m.sent(pin, client, END)
                 elif pin is not None and seq is not None:
@@ -306,11 +318,17 @@ class Broker:
         except Exception:  # the robot is gone or the socket is full: it retries on its timeout
             log.exception("client_answer_failed")
 
-    def _send_worker(self, back: zmq.Socket, ident: bytes, parts: list[bytes]) -> bool:
+    def _send_worker(self, back: zmq.Socket, ident: bytes, parts: list[bytes]) -> bool | None:
+        """True where sent; False where the worker is gone (EHOSTUNREACH: dropped); None
+        where its queue is full (EAGAIN at ZeroMQ's high-water mark: alive but behind, as
+        a robot sending far more than its window makes it), nothing sent and the worker
+        kept: one robot's flood must not take a worker from every other robot."""
         try:
             back.send_multipart([ident, *parts], flags=zmq.NOBLOCK)
             return True
-        except zmq.ZMQError as err:  # EHOSTUNREACH (gone) or EAGAIN (hopelessly behind)
+        except zmq.Again:
+            return None
+        except zmq.ZMQError as err:
             self._drop(ident, f"send failed: {err}")
             return False
 
