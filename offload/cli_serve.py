@@ -74,13 +74,27 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--robot", action="append", default=None, help="robot name (repeatable; default: robot)"
     )
     q.set_defaults(func=_keys_init)
-    q = ks.add_parser("add", help="make and authorise another robot's key pair")
+    q = ks.add_parser(
+        "add",
+        help="make and authorise another robot's key pair (running workers accept it in ~2 s)",
+    )
     q.add_argument("dir", type=Path)
     q.add_argument("name")
     q.set_defaults(func=_keys_add)
     q = ks.add_parser("show", help="list the keys in DIR and which robots are authorised")
     q.add_argument("dir", type=Path)
     q.set_defaults(func=_keys_show)
+    q = ks.add_parser(
+        "revoke",
+        help="stop serving a robot: remove its key from DIR/robots/ (its pair is kept)",
+        description="Remove robot NAME's key from DIR/robots/ (and any copy there holding "
+        "it). Running workers and pool brokers refuse it within about 2 s, its open "
+        "connection too: its requests go unanswered. NAME.key and NAME.key_secret stay in "
+        "DIR: copy NAME.key into DIR/robots/ to authorise it again.",
+    )
+    q.add_argument("dir", type=Path)
+    q.add_argument("name")
+    q.set_defaults(func=_keys_revoke)
 
 
 def _positive(kind: type[float] | type[int]) -> Callable[[str], float]:
@@ -147,10 +161,11 @@ def _serve(args: argparse.Namespace) -> int:
     if args.bind:
         # bound, its keys read, before the database is opened: a port in use or a bad key
         # file is refused with no database file made
-        with router(args.bind, args.keys, args.insecure, max_message_bytes(max_image_bytes)) as s:
+        most = max_message_bytes(max_image_bytes)
+        with router(args.bind, args.keys, args.insecure, most) as (s, robots):
             w = worker()
             try:
-                serve_on(w, s, args.keys is not None, stop)
+                serve_on(w, s, robots, stop)
             finally:
                 w.close()
         return 0
@@ -199,7 +214,20 @@ def _keys_add(args: argparse.Namespace) -> int:
 
     for path in add_robot(args.dir, args.name):
         print(path)
-    print("restart `offload serve` / `offload pool` to pick up the new key", file=sys.stderr)
+    print("running workers and pool brokers accept it within about 2 s", file=sys.stderr)
+    return 0
+
+
+def _keys_revoke(args: argparse.Namespace) -> int:
+    from offload.keys import revoke_robot
+
+    for path in revoke_robot(args.dir, args.name):
+        print(f"removed {path}")
+    said = f"running workers and pool brokers refuse {args.name} within about 2 s"
+    pair = args.dir / f"{args.name}.key"
+    if pair.is_file():
+        said += f"; its pair is kept: copy {pair} into {args.dir / 'robots'} to authorise it again"
+    print(said, file=sys.stderr)
     return 0
 
 

@@ -10,7 +10,8 @@
     DIR/workers/            public keys of the workers a pool broker accepts
 
 The files are pyzmq's ZPL certificates (`zmq.auth.create_certificates`); secret files
-are mode 0600. A worker serves only robots whose public key is in ``robots/``.
+are mode 0600. A worker serves only robots whose public key is in ``robots/``, looked at
+while it serves (offload.authorised): `revoke_robot` takes effect without a restart.
 """
 
 from __future__ import annotations
@@ -20,15 +21,12 @@ import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
-import structlog
 import zmq
 import zmq.auth
-from zmq.auth.thread import ThreadAuthenticator
 from zmq.utils import z85
 
 from robotd.errors import ConfigError
 
-log = structlog.get_logger("offload.keys")
 ROBOTS_DIR = "robots"
 WORKERS_DIR = "workers"
 WORKER = "worker"  # the worker's pair: worker.key, worker.key_secret
@@ -176,6 +174,42 @@ def _authorise_new(d: Path, name: str) -> list[Path]:
     return [public, secret, d / ROBOTS_DIR / public.name]
 
 
+def revoke_robot(key_dir: str | os.PathLike[str], name: str) -> list[Path]:
+    """Take robot `name`'s authorisation away: remove ``robots/NAME.key`` and every other
+    file in ``robots/`` holding its public key (the pair's ``NAME.key``, a copy under
+    another name), so no copy keeps it served. Running workers and brokers refuse it
+    within `offload.authorised.CHECK_S`. The pair itself is kept (`describe_keys` says
+    "not authorised"; copying ``NAME.key`` into ``robots/`` authorises it again).
+    Returns the files removed. Raises ConfigError for a bad name or `worker`, a missing
+    folder, and naming ``robots/NAME.key`` when NAME is not authorised (nothing removed).
+    """
+    d = Path(key_dir)
+    check_robot_name(name)
+    if not d.is_dir():
+        raise ConfigError(f"{d}: no such key folder")
+    own = d / ROBOTS_DIR / f"{name}.key"
+    # own may be junk, which authorises nothing: it is removed by its name alone
+    held = {k for f in (own, d / f"{name}.key") if (k := _public_or_none(f)) is not None}
+    gone = [own] if own.is_file() else []
+    gone += [
+        f for f in sorted((d / ROBOTS_DIR).glob("*.key")) if f != own and _public_or_none(f) in held
+    ]
+    if not gone:
+        raise ConfigError(
+            f"{own}: no such file: robot {name!r} is not authorised (nothing removed)"
+        )
+    for f in gone:
+        f.unlink()
+    return gone
+
+
+def _public_or_none(path: Path) -> bytes | None:
+    try:
+        return load_public(path)
+    except ConfigError:
+        return None
+
+
 def describe_keys(
     key_dir: str | os.PathLike[str],
 ) -> tuple[list[tuple[str, bytes, str]], list[str]]:
@@ -233,27 +267,3 @@ def make_client(sock: zmq.Socket, client: KeyPair, server_public: bytes) -> None
     sock.curve_secretkey = client.secret
     sock.curve_publickey = client.public
     sock.curve_serverkey = server_public
-
-
-def start_authenticator(ctx: zmq.Context, allowed: dict[str, Path]) -> ThreadAuthenticator:
-    """Start a ZAP handler allowing, per domain, the public keys in a folder.
-
-    Keys are read once here; restart the process after adding a robot. A client whose
-    key is not listed fails the handshake and never gets a reply. Raises ConfigError
-    naming a missing folder or a file in it that is not a certificate (ZeroMQ would
-    authorise none of the folder's keys, and say so only in a bare log line); a folder
-    without keys is logged as a warning (`no_authorised_keys`).
-    """
-    for domain, folder in allowed.items():
-        if not authorised_keys(folder):  # every file a certificate, or refused by name
-            log.warning(
-                "no_authorised_keys",
-                domain=domain,
-                folder=str(folder),
-                consequence=f"no {domain.rstrip('s')} can connect",
-            )
-    auth = ThreadAuthenticator(ctx)
-    auth.start()
-    for domain, folder in allowed.items():
-        auth.configure_curve(domain=domain, location=str(folder))
-    return auth

@@ -148,7 +148,8 @@ class Broker:
         back: zmq.Socket | None = None
         serving = False
         try:
-            auth = start_auth(ctx, self.keys_dir)
+            auth, allowed = start_auth(ctx, self.keys_dir)
+            robots, workers = allowed.get("robots"), allowed.get("workers")
             front = server_socket(ctx, zmq.ROUTER, self.keys_dir, self.insecure, "robots")
             back = server_socket(ctx, zmq.ROUTER, self.keys_dir, self.insecure, "workers")
             back.router_mandatory = True  # a send to a vanished worker raises, not vanishes
@@ -167,21 +168,27 @@ class Broker:
             while stop is None or not stop.is_set():
                 events = dict(poller.poll(int(self.heartbeat_s * 1000 / 2)))
                 if back in events:
-                    msg = back.recv_multipart()
-                    try:
-                        self._from_worker(msg, front)
-                    except Exception:  # a bug; the broker goes on serving every other robot
-                        log.exception("worker_message_failed", parts=len(msg))
+                    frames = back.recv_multipart(copy=False)
+                    msg = [f.bytes for f in frames]
+                    # ZAP checked the key at the handshake only: a worker revoked since leaves
+                    if workers is not None and not workers.admits(peer_of(frames[1:])):
+                        self._drop(msg[0], "its key was revoked")
+                    else:
+                        try:
+                            self._from_worker(msg, front)
+                        except Exception:  # a bug; the broker goes on serving every other robot
+                            log.exception("worker_message_failed", parts=len(msg))
                 if front in events:
                     frames = front.recv_multipart(copy=False)
                     # the robot's authenticated key, read off its message, never from it
-                    peer = peer_of(frames[1:]) if self.keys_dir is not None else ""
+                    peer = peer_of(frames[1:]) if robots is not None else ""
                     msg = [f.bytes for f in frames]
-                    try:
-                        self._from_client(msg, peer, back, front)
-                    except Exception:  # no robot's message may end the broker
-                        log.exception("client_message_failed", parts=len(msg))
-                        self._answer_failed(front, msg)
+                    if robots is None or robots.admits(peer):  # else revoked: unanswered
+                        try:
+                            self._from_client(msg, peer, back, front)
+                        except Exception:  # no robot's message may end the broker
+                            log.exception("client_message_failed", parts=len(msg))
+                            self._answer_failed(front, msg)
                 now = time.monotonic()
                 if now >= beat_at:
                     for ident in list(self.members):

@@ -1,6 +1,8 @@
 """The worker's sockets: binding and connecting with errors that name the endpoint, the
 CURVE server socket and its ZAP handler, and `offload serve --bind`'s loop that puts an
-offload.worker.Worker behind a ROUTER (offload.pool puts one behind a pool broker)."""
+offload.worker.Worker behind a ROUTER (offload.pool puts one behind a pool broker). With
+CURVE the loop serves a message only while its sender's key is authorised
+(offload.authorised): a robot revoked while connected gets no more answers."""
 
 from __future__ import annotations
 
@@ -12,8 +14,10 @@ from typing import TYPE_CHECKING, Any
 
 import structlog
 import zmq
+from zmq.auth.thread import ThreadAuthenticator
 
 from offload import keys
+from offload.authorised import AuthorisedKeys, start_authenticator
 from offload.codec import MAX_HEADER_BYTES
 from offload.endpoints import check_endpoint
 from robotd.errors import ConfigError, OffloadError, UrlError
@@ -90,11 +94,14 @@ def server_socket(
     return sock
 
 
-def start_auth(ctx: zmq.Context, keys_dir: Path | None) -> Any:
-    """The ZAP handler for a CURVE server, or None when insecure."""
+def start_auth(
+    ctx: zmq.Context, keys_dir: Path | None
+) -> tuple[ThreadAuthenticator | None, dict[str, AuthorisedKeys]]:
+    """The ZAP handler for a CURVE server and the keys it authorises by domain ("robots",
+    "workers"), for the serving loops to check each sender by; (None, {}) when insecure."""
     if keys_dir is None:
-        return None
-    return keys.start_authenticator(
+        return None, {}
+    return start_authenticator(
         ctx, {"robots": keys_dir / keys.ROBOTS_DIR, "workers": keys_dir / keys.WORKERS_DIR}
     )
 
@@ -102,19 +109,20 @@ def start_auth(ctx: zmq.Context, keys_dir: Path | None) -> Any:
 @contextlib.contextmanager
 def router(
     bind: str, keys_dir: Path | None, insecure: bool, max_message_bytes: int
-) -> Iterator[zmq.Socket]:
+) -> Iterator[tuple[zmq.Socket, AuthorisedKeys | None]]:
     """A ROUTER bound at `bind`, a CURVE server for `keys_dir` (plain only when
-    `insecure`), closed with its context on exit. Raises, before anything is served,
+    `insecure`), closed with its context on exit; yielded with the robots' keys it
+    authorises (None when insecure) for `serve_on`. Raises, before anything is served,
     UrlError or OffloadError naming the endpoint, ConfigError naming a key file."""
     check_endpoint(bind, bind=True)
     ctx = zmq.Context()
     auth, sock = None, None
     try:
-        auth = start_auth(ctx, keys_dir)
+        auth, allowed = start_auth(ctx, keys_dir)
         sock = server_socket(ctx, zmq.ROUTER, keys_dir, insecure)
         sock.maxmsgsize = max_message_bytes
         bind_socket(sock, bind)
-        yield sock
+        yield sock, allowed.get("robots")
     finally:
         if sock is not None:
             sock.close(linger=0)
@@ -135,26 +143,28 @@ def serve_bind(
 
     `ready`, if given, is called with the bound endpoint (useful with port ``*``).
     """
-    with router(bind, keys_dir, insecure, max_message_bytes(worker.max_image_bytes)) as sock:
-        serve_on(worker, sock, keys_dir is not None, stop, ready)
+    most = max_message_bytes(worker.max_image_bytes)
+    with router(bind, keys_dir, insecure, most) as (sock, robots):
+        serve_on(worker, sock, robots, stop, ready)
 
 
 def serve_on(
     worker: Worker,
     sock: zmq.Socket,
-    secure: bool,
+    robots: AuthorisedKeys | None,
     stop: threading.Event | None = None,
     ready: Any = None,
 ) -> None:
-    """Serve `worker` on the bound ROUTER `sock` (`router`) until `stop` is set; `ready`,
-    if given, is called with the bound endpoint."""
+    """Serve `worker` on the bound ROUTER `sock` (`router`) until `stop` is set, with
+    CURVE only the messages of robots `robots` authorises now (None: insecure, all);
+    `ready`, if given, is called with the bound endpoint."""
     endpoint = sock.getsockopt_string(zmq.LAST_ENDPOINT)
     try:
         log.info(
             "serving",
             endpoint=endpoint,
             worker=worker.name,
-            secure=secure,
+            secure=robots is not None,
             places=len(worker.db.places()),
         )
         if ready is not None:
@@ -166,10 +176,12 @@ def serve_on(
             if sock.poll(LEARN_POLL_MS if worker.learning else 200):
                 ident, *parts = sock.recv_multipart(copy=False)
                 # with CURVE the sweep is the robot's own: keyed by the key ZAP authenticated
-                peer = peer_of(parts) if secure else ""
-                reply = worker.handle([p.bytes for p in parts], peer, route=ident.bytes)
-                if reply is not None:
-                    sock.send_multipart([ident.bytes, reply])
+                peer = peer_of(parts) if robots is not None else ""
+                # ZAP checked the key at the handshake only: one revoked since goes unanswered
+                if robots is None or robots.admits(peer):
+                    reply = worker.handle([p.bytes for p in parts], peer, route=ident.bytes)
+                    if reply is not None:
+                        sock.send_multipart([ident.bytes, reply])
             for route, reply in worker.finished():
                 sock.send_multipart([route, reply])
     finally:

@@ -13,7 +13,8 @@ from pathlib import Path
 import pytest
 import zmq
 
-from offload.keys import add_robot, init_keys, load_keypair, start_authenticator
+from offload.authorised import start_authenticator
+from offload.keys import add_robot, init_keys, load_keypair
 from robotd.errors import ConfigError
 from tests.offload.conftest import free_port, kill, run_offload, spawn
 

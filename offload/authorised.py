@@ -1,0 +1,173 @@
+"""Who may talk to a CURVE server while it serves: the public keys in an authorised-key
+folder (``robots/``, ``workers/``, offload.keys), re-read when the folder changes.
+
+ZeroMQ's ZAP handler checks a key only at the handshake, so a key removed from the folder
+would go on being served on its open connection. `AuthorisedKeys` is therefore asked
+twice, from one key set: by the ZAP handler (`start_authenticator`) at each handshake, and
+by the serving loops (`admits`) for each message's sender (offload.transport `peer_of`).
+The folder is looked at at most every `CHECK_S`: its listing (names, inodes, sizes,
+modification times) compared, and the keys re-read only when it changed. A folder that
+cannot be read, or a file in it that is not a certificate, keeps the last good set (an
+error logged once, naming it), as a worker refuses to start on one: ZeroMQ's own loader
+would then have authorised none of the folder's keys.
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import structlog
+import zmq
+from zmq.auth.thread import ThreadAuthenticator
+
+from offload import keys
+from robotd.errors import ConfigError
+
+log = structlog.get_logger("offload.keys")
+# how often, at most, a folder is looked at: a revocation takes effect within about this
+CHECK_S = 1.0
+
+Listing = tuple[tuple[str, int, int, int], ...]
+
+
+def _listing(folder: Path) -> Listing:
+    """(name, inode, size, mtime ns) of each ``*.key`` in `folder`. Raises ConfigError
+    naming the folder where it is gone or cannot be read."""
+    try:
+        with os.scandir(folder) as entries:
+            found = []
+            for e in entries:
+                if not e.name.endswith(".key"):
+                    continue
+                try:
+                    st = e.stat()
+                except FileNotFoundError:  # removed while listed: the next look sees it gone
+                    continue
+                found.append((e.name, st.st_ino, st.st_size, st.st_mtime_ns))
+    except (FileNotFoundError, NotADirectoryError) as err:
+        raise ConfigError(f"no authorised-key folder {folder}") from err
+    except OSError as err:
+        raise ConfigError(f"cannot read {folder}: {err.strerror}") from err
+    return tuple(sorted(found))
+
+
+class AuthorisedKeys:
+    """The public keys (Z85) authorised in `folder` for ZAP `domain` ("robots",
+    "workers"), kept current while serving (module docstring); thread-safe, as the ZAP
+    handler's thread and a serving loop ask it.
+
+    Raises ConfigError naming the folder when it is missing or unreadable, and every file
+    in it that is not a certificate: a server refuses to start on those. `clock` (seconds,
+    monotonic) is for tests.
+    """
+
+    def __init__(
+        self, domain: str, folder: Path, clock: Callable[[], float] = time.monotonic
+    ) -> None:
+        self.domain, self.folder, self._clock = domain, folder, clock
+        self._lock = threading.Lock()
+        self._listing = _listing(folder)
+        self._keys = frozenset(keys.authorised_keys(folder).values())
+        self._due = clock() + CHECK_S
+        self._reported = ""  # the error last logged, so a lasting one is logged once
+        self._told: set[bytes] = set()  # revoked keys whose messages were logged as dropped
+        if not self._keys:
+            self._warn_empty()
+
+    def allows(self, key: str | bytes) -> bool:
+        """Whether `key` (Z85) is authorised now (the folder looked at first if due)."""
+        key = key.encode() if isinstance(key, str) else key
+        with self._lock:
+            self._refresh()
+            return key in self._keys
+
+    def callback(self, domain: str, key: bytes) -> bool:
+        """pyzmq's CURVE credentials provider (`configure_curve_callback`): at a handshake."""
+        return self.allows(key)
+
+    def admits(self, key: str) -> bool:
+        """`allows` for a message's sender (`peer_of`), which ZAP admitted at its handshake:
+        a refused one has been revoked since, and is logged once (`robot_revoked`,
+        `worker_revoked`, with the key's first characters) until it is authorised again."""
+        if self.allows(key):
+            return True
+        with self._lock:
+            first = key.encode() not in self._told
+            self._told.add(key.encode())
+        if first:
+            log.warning(
+                f"{self.domain.rstrip('s')}_revoked",
+                key=key[:8],
+                folder=str(self.folder),
+                consequence="its messages are dropped unanswered",
+            )
+        return False
+
+    def _refresh(self) -> None:
+        """Re-read the folder if due and its listing changed (the caller holds the lock)."""
+        now = self._clock()
+        if now < self._due:
+            return
+        self._due = now + CHECK_S
+        try:
+            listing = _listing(self.folder)
+            if listing == self._listing:
+                return
+            found = frozenset(keys.authorised_keys(self.folder).values())
+        except ConfigError as err:
+            # the listing is left as it was: the folder is read again at each look until fixed
+            if str(err) != self._reported:
+                self._reported = str(err)
+                log.error(
+                    "authorised_keys_not_reloaded",
+                    domain=self.domain,
+                    error=str(err),
+                    consequence="the keys read before stay authorised, its changes are "
+                    "not applied until it is fixed",
+                )
+            return
+        self._listing = listing
+        if found != self._keys or self._reported:
+            log.info(
+                "authorised_keys_reloaded",
+                domain=self.domain,
+                folder=str(self.folder),
+                keys=len(found),
+                added=sorted(k[:8].decode() for k in found - self._keys),
+                removed=sorted(k[:8].decode() for k in self._keys - found),
+            )
+            if not found:
+                self._warn_empty()
+        self._keys, self._reported = found, ""
+        self._told -= found
+
+    def _warn_empty(self) -> None:
+        log.warning(
+            "no_authorised_keys",
+            domain=self.domain,
+            folder=str(self.folder),
+            consequence=f"no {self.domain.rstrip('s')} can connect",
+        )
+
+
+def start_authenticator(
+    ctx: zmq.Context, allowed: dict[str, Path]
+) -> tuple[ThreadAuthenticator, dict[str, AuthorisedKeys]]:
+    """Start a ZAP handler allowing, per domain, the public keys in a folder, and return
+    it with each domain's `AuthorisedKeys` for the serving loops to check senders by.
+
+    A client whose key is not authorised fails the handshake and never gets a reply.
+    Raises ConfigError (before any thread is started) naming a missing folder or a file
+    in it that is not a certificate; a folder without keys is logged as a warning
+    (`no_authorised_keys`).
+    """
+    sets = {domain: AuthorisedKeys(domain, folder) for domain, folder in allowed.items()}
+    auth = ThreadAuthenticator(ctx)
+    auth.start()
+    for domain, authorised in sets.items():
+        auth.configure_curve_callback(domain, authorised)
+    return auth, sets
