@@ -5,10 +5,13 @@ command line and the logs."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import shutil
 import signal
+import threading
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -19,8 +22,10 @@ from offload import keys
 from offload.authorised import CHECK_S
 from offload.cli import main
 from offload.codec import pack, unpack_header
+from offload.pool import HEARTBEAT, READY, Broker
 from offload.protocol import Hello
 from tests.offload.conftest import (
+    dealer,
     free_port,
     kill,
     request,
@@ -53,20 +58,28 @@ def hello(sock: object, timeout_s: float = 10.0) -> str | None:
 
 
 def handshake(ep: str, key_dir: Path, name: str, timeout_s: float = 5.0) -> str:
-    """How robot `name`'s CURVE handshake with `ep` ends: "succeeded" or "refused" (ZAP)."""
+    """How the CURVE handshake with `ep` of a client holding `name`'s pair ends:
+    "succeeded" or "refused" (by ZAP)."""
     ends = {zmq.EVENT_HANDSHAKE_SUCCEEDED: "succeeded", zmq.EVENT_HANDSHAKE_FAILED_AUTH: "refused"}
-    with robot(ep, key_dir, name) as s:
-        monitor = s.get_monitor_socket()
+    pair = keys.load_keypair(key_dir / name)
+    server = keys.load_public(key_dir / "worker.key")
+    monitors = []
+
+    def setup(s: zmq.Socket) -> None:  # watched from before it connects
+        keys.make_client(s, pair, server)
+        monitors.append(s.get_monitor_socket())
+
+    with dealer(ep, setup=setup) as s:
         try:
             deadline = time.monotonic() + timeout_s
-            while monitor.poll(max(0, int((deadline - time.monotonic()) * 1000))):
-                event = recv_monitor_message(monitor)["event"]
+            while monitors[0].poll(max(0, int((deadline - time.monotonic()) * 1000))):
+                event = recv_monitor_message(monitors[0])["event"]
                 if event in ends:
                     return ends[event]
             return "no end"
         finally:
             s.disable_monitor()
-            monitor.close(linger=0)
+            monitors[0].close(linger=0)
 
 
 def check_revocation(ep: str, key_dir: Path) -> dict[str, object]:
@@ -119,28 +132,56 @@ def test_a_pool_broker_stops_serving_a_revoked_robot_without_restart(
     assert SERVED_THEN_REVOKED == seen
 
 
-def test_a_revoked_worker_leaves_the_pool_and_rejoins_when_authorised(
-    tmp_path: Path, key_dir: Path
-) -> None:
+@contextlib.contextmanager
+def lone_broker(key_dir: Path) -> Iterator[tuple[Broker, str, str]]:
+    """A CURVE broker in a thread with no worker, dropping none for missed heartbeats
+    within a test; yields it, its frontend and its backend."""
+    stop, eps = threading.Event(), []
+    b = Broker("tcp://127.0.0.1:*", "tcp://127.0.0.1:*", key_dir, heartbeat_s=0.2, liveness=300)
+    t = threading.Thread(target=b.run, args=(stop, lambda f, k: eps.extend([f, k])), daemon=True)
+    t.start()
+    deadline = time.monotonic() + 5
+    while len(eps) < 2 and time.monotonic() < deadline:
+        time.sleep(0.01)
+    try:
+        yield b, eps[0], eps[1]
+    finally:
+        stop.set()
+        t.join(5)
+
+
+def members_after(b: Broker, want: int, timeout_s: float) -> int:
+    """The broker's number of workers once it is `want`, or after `timeout_s`."""
+    deadline = time.monotonic() + timeout_s
+    while len(b.members) != want and time.monotonic() < deadline:
+        time.sleep(0.02)
+    return len(b.members)
+
+
+def test_a_revoked_worker_key_is_dropped_from_the_pool(key_dir: Path) -> None:
     """A worker key removed from workers/: the broker drops the worker at its next message
-    (robots are told `no_worker`); copied back, the worker rejoins and serves."""
-    with (
-        secure_pool(tmp_path / "p.sqlite", key_dir) as (broker, ep),
-        robot(ep, key_dir, "r1") as r1,
-    ):
-        (key_dir / keys.WORKERS_DIR / "worker.key").unlink()
-        deadline = time.monotonic() + SEEN_S + 1
-        while broker.members and time.monotonic() < deadline:
-            time.sleep(0.05)
-        gone = len(broker.members), hello(r1)
-        time.sleep(1.0)  # its heartbeats and reconnections meanwhile do not bring it back
-        still_gone = len(broker.members)
+    and ignores the ones after (robots are told `no_worker`), a new connection with it is
+    refused; copied back, a worker holding it joins again. (A raw socket speaks for the
+    worker: `serve_connect` cannot send once its handshake is refused.)"""
+    with lone_broker(key_dir) as (b, front, back), robot(front, key_dir, "r1") as r1:
+        with robot(back, key_dir, "worker") as w:
+            w.send(READY, zmq.NOBLOCK)
+            joined = members_after(b, 1, 5)
+            (key_dir / keys.WORKERS_DIR / "worker.key").unlink()
+            time.sleep(SEEN_S)
+            w.send(HEARTBEAT, zmq.NOBLOCK)
+            dropped = members_after(b, 0, 2)
+            w.send(READY, zmq.NOBLOCK)
+            w.send(HEARTBEAT, zmq.NOBLOCK)
+            time.sleep(0.5)
+            still = len(b.members), hello(r1)
+        refused = handshake(back, key_dir, "worker")
         shutil.copy(key_dir / "worker.key", key_dir / keys.WORKERS_DIR)
-        deadline = time.monotonic() + 20
-        while not broker.members and time.monotonic() < deadline:
-            time.sleep(0.05)
-        back = len(broker.members), hello(r1)
-    assert ((0, "no_worker"), 0, (1, "welcome")) == (gone, still_gone, back)
+        time.sleep(SEEN_S)
+        with robot(back, key_dir, "worker") as w:
+            w.send(READY, zmq.NOBLOCK)
+            again = members_after(b, 1, 5)
+    assert (1, 0, (0, "no_worker"), "refused", 1) == (joined, dropped, still, refused, again)
 
 
 def _events(log: Path, name: str) -> list[dict]:
