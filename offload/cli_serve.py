@@ -92,8 +92,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         "connection too: its requests go unanswered. NAME.key and NAME.key_secret stay in "
         "DIR: copy NAME.key into DIR/robots/ to authorise it again.",
     )
-    q.add_argument("dir", type=Path)
-    q.add_argument("name")
+    q.add_argument("dir", type=Path, metavar="DIR")
+    q.add_argument("name", metavar="NAME")
     q.set_defaults(func=_keys_revoke)
 
 
