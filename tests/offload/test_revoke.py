@@ -1,0 +1,237 @@
+"""A robot (or a pool's worker) revoked while it is connected, with no restart: its
+messages go unanswered and a new connection fails, others go on being served, and its key
+copied back it is served again. Real CURVE sockets on loopback, real processes for the
+command line and the logs."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import shutil
+import signal
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+import zmq
+from zmq.utils.monitor import recv_monitor_message
+
+from offload import keys
+from offload.authorised import CHECK_S
+from offload.cli import main
+from offload.codec import pack, unpack_header
+from offload.pool import HEARTBEAT, READY, Broker
+from offload.protocol import Hello
+from tests.offload.conftest import (
+    dealer,
+    free_port,
+    kill,
+    request,
+    robot,
+    run_offload,
+    secure_pool,
+    spawn,
+    thread_worker,
+)
+
+# a change to a key folder is seen at the next look, at most CHECK_S after it
+SEEN_S = CHECK_S + 0.3
+SILENT_S = 1.5  # waited for a reply that must not come (a welcome takes milliseconds)
+
+
+@pytest.fixture
+def key_dir(tmp_path: Path) -> Path:
+    """Keys for the worker and robots r1, r2."""
+    keys.init_keys(tmp_path / "keys", ("r1", "r2"))
+    return tmp_path / "keys"
+
+
+def hello(sock: object, timeout_s: float = 10.0) -> str | None:
+    """The kind of the answer to a hello, or None when none came within `timeout_s`."""
+    reply = request(sock, [pack(Hello())], timeout_s)  # type: ignore[arg-type]
+    if reply is None:
+        return None
+    header = unpack_header(reply[0])
+    return str(header.get("code", header["kind"]))  # an error by its code: no_worker
+
+
+def handshake(ep: str, key_dir: Path, name: str, timeout_s: float = 5.0) -> str:
+    """How the CURVE handshake with `ep` of a client holding `name`'s pair ends:
+    "succeeded" or "refused" (by ZAP)."""
+    ends = {zmq.EVENT_HANDSHAKE_SUCCEEDED: "succeeded", zmq.EVENT_HANDSHAKE_FAILED_AUTH: "refused"}
+    pair = keys.load_keypair(key_dir / name)
+    server = keys.load_public(key_dir / "worker.key")
+    monitors = []
+
+    def setup(s: zmq.Socket) -> None:  # watched from before it connects
+        keys.make_client(s, pair, server)
+        monitors.append(s.get_monitor_socket())
+
+    with dealer(ep, setup=setup) as s:
+        try:
+            deadline = time.monotonic() + timeout_s
+            while monitors[0].poll(max(0, int((deadline - time.monotonic()) * 1000))):
+                event = recv_monitor_message(monitors[0])["event"]
+                if event in ends:
+                    return ends[event]
+            return "no end"
+        finally:
+            s.disable_monitor()
+            monitors[0].close(linger=0)
+
+
+def check_revocation(ep: str, key_dir: Path) -> dict[str, object]:
+    """Robots r1 and r2 served at `ep`; r1 revoked with `offload keys revoke` while
+    connected, then its key copied back, and r3 added with `offload keys add`: what each
+    connection was answered, and how new connections' handshakes ended."""
+    seen: dict[str, object] = {}
+    with robot(ep, key_dir, "r1") as r1, robot(ep, key_dir, "r2") as r2:
+        seen["before"] = hello(r1), hello(r2)
+        assert 0 == main(["keys", "revoke", str(key_dir), "r1"])
+        time.sleep(SEEN_S)
+        seen["revoked"] = hello(r1, SILENT_S), hello(r2)
+        with robot(ep, key_dir, "r1") as again, robot(ep, key_dir, "r2") as other:
+            seen["new connections"] = hello(again, SILENT_S), hello(other)
+        seen["handshakes"] = handshake(ep, key_dir, "r1"), handshake(ep, key_dir, "r2")
+        shutil.copy(key_dir / "r1.key", key_dir / "robots")
+        assert 0 == main(["keys", "add", str(key_dir), "r3"])
+        time.sleep(SEEN_S)
+        with robot(ep, key_dir, "r1") as again, robot(ep, key_dir, "r3") as new:
+            seen["re-authorised, added"] = hello(r1), hello(again), hello(new)
+    return seen
+
+
+SERVED_THEN_REVOKED = {
+    "before": ("welcome", "welcome"),
+    "revoked": (None, "welcome"),
+    "new connections": (None, "welcome"),
+    "handshakes": ("refused", "succeeded"),
+    "re-authorised, added": ("welcome", "welcome", "welcome"),
+}
+
+
+def test_a_worker_stops_serving_a_revoked_robot_without_restart(
+    tmp_path: Path, key_dir: Path
+) -> None:
+    """`offload serve --bind`: revoked, r1's open connection and a new one get no answer
+    while r2 is served; its key back, r1 is served again; the worker never restarted."""
+    with thread_worker(tmp_path / "p.sqlite", key_dir, insecure=False) as ep:
+        seen = check_revocation(ep, key_dir)
+    assert SERVED_THEN_REVOKED == seen
+
+
+def test_a_pool_broker_stops_serving_a_revoked_robot_without_restart(
+    tmp_path: Path, key_dir: Path
+) -> None:
+    """The same through `offload pool`: the broker checks the robot's key, the worker
+    behind it trusts the broker."""
+    with secure_pool(tmp_path / "p.sqlite", key_dir) as (_, ep):
+        seen = check_revocation(ep, key_dir)
+    assert SERVED_THEN_REVOKED == seen
+
+
+@contextlib.contextmanager
+def lone_broker(key_dir: Path) -> Iterator[tuple[Broker, str, str]]:
+    """A CURVE broker in a thread with no worker, dropping none for missed heartbeats
+    within a test; yields it, its frontend and its backend."""
+    stop, eps = threading.Event(), []
+    b = Broker("tcp://127.0.0.1:*", "tcp://127.0.0.1:*", key_dir, heartbeat_s=0.2, liveness=300)
+    t = threading.Thread(target=b.run, args=(stop, lambda f, k: eps.extend([f, k])), daemon=True)
+    t.start()
+    deadline = time.monotonic() + 5
+    while len(eps) < 2 and time.monotonic() < deadline:
+        time.sleep(0.01)
+    try:
+        yield b, eps[0], eps[1]
+    finally:
+        stop.set()
+        t.join(5)
+
+
+def members_after(b: Broker, want: int, timeout_s: float) -> int:
+    """The broker's number of workers once it is `want`, or after `timeout_s`."""
+    deadline = time.monotonic() + timeout_s
+    while len(b.members) != want and time.monotonic() < deadline:
+        time.sleep(0.02)
+    return len(b.members)
+
+
+def test_a_revoked_worker_key_is_dropped_from_the_pool(key_dir: Path) -> None:
+    """A worker key removed from workers/: the broker drops the worker at its next message
+    and ignores the ones after (robots are told `no_worker`), a new connection with it is
+    refused; copied back, a worker holding it joins again. (A raw socket speaks for the
+    worker: `serve_connect` cannot send once its handshake is refused.)"""
+    with lone_broker(key_dir) as (b, front, back), robot(front, key_dir, "r1") as r1:
+        with robot(back, key_dir, "worker") as w:
+            w.send(READY, zmq.NOBLOCK)
+            joined = members_after(b, 1, 5)
+            (key_dir / keys.WORKERS_DIR / "worker.key").unlink()
+            time.sleep(SEEN_S)
+            w.send(HEARTBEAT, zmq.NOBLOCK)
+            dropped = members_after(b, 0, 2)
+            w.send(READY, zmq.NOBLOCK)
+            w.send(HEARTBEAT, zmq.NOBLOCK)
+            time.sleep(0.5)
+            still = len(b.members), hello(r1)
+        refused = handshake(back, key_dir, "worker")
+        shutil.copy(key_dir / "worker.key", key_dir / keys.WORKERS_DIR)
+        time.sleep(SEEN_S)
+        with robot(back, key_dir, "worker") as w:
+            w.send(READY, zmq.NOBLOCK)
+            again = members_after(b, 1, 5)
+    assert (1, 0, (0, "no_worker"), "refused", 1) == (joined, dropped, still, refused, again)
+
+
+def _events(log: Path, name: str) -> list[dict]:
+    lines = log.read_text().splitlines()
+    return [
+        e for e in map(json.loads, filter(lambda s: s.startswith("{"), lines)) if e["event"] == name
+    ]
+
+
+def test_a_serving_process_logs_a_revoked_robot_once_and_keeps_keys_over_a_junk_file(
+    tmp_path: Path, key_dir: Path
+) -> None:
+    """`offload serve` as a process, `offload keys revoke` as another: the revoked robot's
+    requests are dropped and logged once (`robot_revoked`); a junk file put in robots/
+    then is logged once, naming it, and keeps the keys read before: r2 served, r1 copied
+    back not yet; the junk removed, r1 is served."""
+    log = tmp_path / "w.log"
+    ep = f"tcp://127.0.0.1:{free_port()}"
+    db = tmp_path / "p.sqlite"
+    proc = spawn(
+        ["serve", "--db", str(db), "--bind", ep, "--keys", str(key_dir), "--json-logs"], log
+    )
+    try:
+        deadline = time.monotonic() + 30
+        while not _events(log, "serving") and time.monotonic() < deadline:
+            assert proc.poll() is None, log.read_text()
+            time.sleep(0.1)
+        with robot(ep, key_dir, "r1") as r1, robot(ep, key_dir, "r2") as r2:
+            served = hello(r1), hello(r2)
+            revoked = run_offload("keys", "revoke", key_dir, "r1")
+            time.sleep(SEEN_S)
+            dropped = [hello(r1, SILENT_S) for _ in range(3)]
+            junk = key_dir / "robots" / "junk.key"
+            junk.write_text("junk\n")
+            shutil.copy(key_dir / "r1.key", key_dir / "robots")
+            time.sleep(3 * CHECK_S)  # three looks at the folder
+            kept = hello(r1, SILENT_S), hello(r2)
+            junk.unlink()
+            time.sleep(SEEN_S)
+            fixed = hello(r1)
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(10)
+    finally:
+        kill(proc)
+    assert (0, f"removed {key_dir / 'robots' / 'r1.key'}\n") == (revoked.returncode, revoked.stdout)
+    assert (("welcome", "welcome"), [None] * 3) == (served, dropped)
+    assert ((None, "welcome"), "welcome") == (kept, fixed)
+    r1_key = keys.load_public(key_dir / "r1.key").decode()
+    assert [r1_key[:8]] == [e["key"] for e in _events(log, "robot_revoked")]
+    (error,) = _events(log, "authorised_keys_not_reloaded")
+    assert f"{junk}: not a CURVE certificate" in error["error"]
+    reloads = [(e["added"], e["removed"]) for e in _events(log, "authorised_keys_reloaded")]
+    assert [([], [r1_key[:8]]), ([r1_key[:8]], [])] == reloads
