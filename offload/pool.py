@@ -458,7 +458,7 @@ def serve_connect(
 
             raise ConfigError("no --keys DIR given: pass --keys or --insecure")
         connect_socket(sock, connect)
-        sock.send(READY)
+        _to_broker(sock, [READY])
         return sock
 
     sock = open_socket()
@@ -481,11 +481,11 @@ def serve_connect(
                     route = (client, peer)
                     reply = worker.handle(req, peer.decode(errors="replace"), route=route)
                     if reply is not None:
-                        sock.send_multipart([client, peer, reply])
+                        _to_broker(sock, [client, peer, reply])
                 elif len(parts) == 2:  # a broker of the layout without `peer`
-                    sock.send_multipart([parts[0], _outdated_broker(worker)])
+                    _to_broker(sock, [parts[0], _outdated_broker(worker)])
             for (client, peer), reply in worker.finished():
-                sock.send_multipart([client, peer, reply])
+                _to_broker(sock, [client, peer, reply])
             if time.monotonic() - heard > heartbeat_s * liveness:
                 log.warning("broker_silent", broker=connect, retry_in_s=delay)
                 if stop is not None and stop.wait(delay):
@@ -497,15 +497,26 @@ def serve_connect(
                 sock = open_socket()
                 heard = time.monotonic()
             if time.monotonic() >= beat_at:
-                sock.send(HEARTBEAT)
+                _to_broker(sock, [HEARTBEAT])
                 beat_at = time.monotonic() + heartbeat_s
     finally:
         # a learn being stored is finished and answered before the socket closes
         for (client, peer), reply in worker.stop_learner():
-            sock.send_multipart([client, peer, reply], flags=zmq.NOBLOCK)
+            _to_broker(sock, [client, peer, reply])
         sock.close(linger=0)
         ctx.term()
         log.info("stopped", worker=worker.name)
+
+
+def _to_broker(sock: zmq.Socket, parts: list[bytes]) -> None:
+    """Send without blocking: a DEALER with no connection (the broker refused this
+    worker's key at the handshake, or is gone) would block a send for ever, and with it
+    the worker's stop (SIGTERM) and its reconnecting. What cannot be sent is dropped: the
+    broker's silence then reopens the socket, and a lost reply's robot replays its sweep."""
+    try:
+        sock.send_multipart(parts, flags=zmq.NOBLOCK)
+    except zmq.Again:
+        log.debug("broker_unreachable", parts=len(parts))  # broker_silent says it
 
 
 def _outdated_broker(worker: Worker) -> bytes:

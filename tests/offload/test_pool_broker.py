@@ -255,3 +255,35 @@ def test_a_silent_worker_s_robot_is_told_to_replay(query_frames: list[tuple[floa
         reply["worker"],
         broker.members,
     )
+
+
+def test_a_flooded_worker_is_kept_and_the_flood_answered_busy() -> None:
+    """A robot sending far beyond its window to a worker that cannot keep up fills the
+    worker's queue (ZeroMQ's high-water mark): the broker answers the overflow `busy`
+    (the robot sends again after a pause) and keeps the worker, where it used to drop it
+    with every other robot's sweeps."""
+    stop = threading.Event()
+    broker = Broker(
+        "tcp://127.0.0.1:*", "tcp://127.0.0.1:*", insecure=True, heartbeat_s=0.2, liveness=100
+    )
+    t, (front, back) = _start(broker, stop)
+    end = pack(End(sweep_id="s", frame_count=1))
+    codes: dict[str, int] = {}
+    try:
+        with dealer(back, setup=lambda d: setattr(d, "identity", b"slow")) as slow:
+            slow.send(b"\x01")  # READY; it then reads nothing
+            deadline = time.monotonic() + 5
+            while b"slow" not in broker.members and time.monotonic() < deadline:
+                time.sleep(0.01)
+            with dealer(front) as robot:
+                # 32 KiB a request: the socket buffers between them fill after a few hundred
+                for _ in range(4000):
+                    robot.send_multipart([end, bytes(32768)])
+                while robot.poll(1000):
+                    c = str(msgpack.unpackb(robot.recv_multipart()[0])["code"])
+                    codes[c] = codes.get(c, 0) + 1
+            kept = list(broker.members)
+    finally:
+        stop.set()
+        t.join(10)
+    assert (["busy"], True, [b"slow"]) == (list(codes), codes.get("busy", 0) > 100, kept)

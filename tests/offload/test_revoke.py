@@ -235,3 +235,27 @@ def test_a_serving_process_logs_a_revoked_robot_once_and_keeps_keys_over_a_junk_
     assert f"{junk}: not a CURVE certificate" in error["error"]
     reloads = [(e["added"], e["removed"]) for e in _events(log, "authorised_keys_reloaded")]
     assert [([], [r1_key[:8]]), ([r1_key[:8]], [])] == reloads
+
+
+def test_a_revoked_pool_worker_process_rejoins_once_restored_and_stops(
+    tmp_path: Path, key_dir: Path
+) -> None:
+    """A real `offload serve --connect`: its key removed from workers/, the broker drops
+    it and refuses its reconnections; its key copied back, it joins again by itself (its
+    sends never block on a connection the broker refused), and SIGTERM stops it (exit 0).
+    Before, its first send after the refused handshake blocked for ever, even SIGTERM."""
+    with lone_broker(key_dir) as (b, _, back):
+        args = ["serve", "--db", str(tmp_path / "p.sqlite"), "--connect", back]
+        proc = spawn([*args, "--keys", str(key_dir), "--heartbeat-s", "0.2"], tmp_path / "w.log")
+        try:
+            joined = members_after(b, 1, 30)
+            (key_dir / keys.WORKERS_DIR / "worker.key").unlink()
+            dropped = members_after(b, 0, 5)
+            time.sleep(2.0)  # its handshakes refused meanwhile
+            shutil.copy(key_dir / "worker.key", key_dir / keys.WORKERS_DIR)
+            again = members_after(b, 1, 20)
+            proc.send_signal(signal.SIGTERM)
+            code = proc.wait(10)
+        finally:
+            kill(proc)
+    assert (1, 0, 1, 0) == (joined, dropped, again, code)
