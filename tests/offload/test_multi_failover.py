@@ -78,6 +78,22 @@ def pool_of_two(db: Path, key_dir: Path, back: int, logs: Path) -> list:
     return [spawn(args, logs / f"w{i}.log") for i in (1, 2)]
 
 
+@contextlib.contextmanager
+def joined_pool(db: Path, key_dir: Path, logs: Path) -> Iterator[tuple[str, list]]:
+    """A CURVE broker with two worker processes joined; yields its frontend and the
+    processes (killed on the way out)."""
+    front, back = free_port(), free_port()
+    procs: list = []
+    with broker(key_dir, front, back) as b:
+        try:
+            procs += pool_of_two(db, key_dir, back, logs)
+            wait_members(b, 2)
+            yield f"tcp://127.0.0.1:{front}", procs
+        finally:
+            for p in procs:
+                kill(p)
+
+
 def _pid(worker: str) -> int:
     return int(worker.rsplit("-", 1)[1])
 
@@ -92,36 +108,27 @@ def test_a_worker_killed_while_it_stores_a_learn(
     # 36 frames: the end (pruning, headings, the look-alike check) takes well over the
     # 0.05 s before the kill even on a fast machine (12 frames' end could beat 0.15 s)
     frames = render("bedroom_A", [float(h) for h in range(0, 360, 10)])
-    front, back = free_port(), free_port()
-    procs = []
-    with broker(key_dir, front, back) as b:
-        try:
-            procs = pool_of_two(db_copy, key_dir, back, tmp_path)
-            wait_members(b, 2)
-            ep = f"tcp://127.0.0.1:{front}"
-            with (
-                client(ep, key_dir, "r1", tmp_path / "s1", timeout_s=30.0, retries=0) as c1,
-                client(ep, key_dir, "r2", tmp_path / "s2") as c2,
-            ):
-                c1.start_sweep("learn1", "learn", place="bedroom", visit="A")
-                for seq, (h, jpeg) in enumerate(frames):
-                    c1.send_frame("learn1", seq, h, None, jpeg, W, H)
-                ack = c1.decision_for("learn1", len(frames) - 1, 30)
-                assert ack is not None
-                victim = next(p for p in procs if p.pid == _pid(ack.worker))
-                c2.start_sweep("q", "localise")
-                for seq, (h, jpeg) in enumerate(query_frames):
-                    c2.send_frame("q", seq, h, None, jpeg, W, H)
-                # the learn's end is stored on its worker's learn thread; kill it meanwhile
-                killer = threading.Timer(0.05, kill, (victim,))
-                killer.start()
-                final = c1.end_sweep("learn1", timeout_s=30.0)
-                killer.join()
-                got = [c2.decision_for("q", i, 30) for i in range(len(query_frames))]
-                q = c2.end_sweep("q", timeout_s=10.0)
-        finally:
-            for p in procs:
-                kill(p)
+    with (
+        joined_pool(db_copy, key_dir, tmp_path) as (ep, procs),
+        client(ep, key_dir, "r1", tmp_path / "s1", timeout_s=30.0, retries=0) as c1,
+        client(ep, key_dir, "r2", tmp_path / "s2") as c2,
+    ):
+        c1.start_sweep("learn1", "learn", place="bedroom", visit="A")
+        for seq, (h, jpeg) in enumerate(frames):
+            c1.send_frame("learn1", seq, h, None, jpeg, W, H)
+        ack = c1.decision_for("learn1", len(frames) - 1, 30)
+        assert ack is not None
+        victim = next(p for p in procs if p.pid == _pid(ack.worker))
+        c2.start_sweep("q", "localise")
+        for seq, (h, jpeg) in enumerate(query_frames):
+            c2.send_frame("q", seq, h, None, jpeg, W, H)
+        # the learn's end is stored on its worker's learn thread; kill it meanwhile
+        killer = threading.Timer(0.05, kill, (victim,))
+        killer.start()
+        final = c1.end_sweep("learn1", timeout_s=30.0)
+        killer.join()
+        got = [c2.decision_for("q", i, 30) for i in range(len(query_frames))]
+        q = c2.end_sweep("q", timeout_s=10.0)
     dumps = [a.model_dump() for a in got if a is not None] + [q.decision.model_dump()]  # type: ignore[union-attr]
     assert (
         True,
@@ -140,28 +147,21 @@ def test_a_worker_killed_mid_sweep(
     """A localise sweep's worker SIGKILLed with frames in flight: the broker tells the
     robot (no retry, 30 s timeout), which replays on the survivor; every decision is the
     one it would have had."""
-    front, back = free_port(), free_port()
-    procs = []
-    with broker(key_dir, front, back) as b:
-        try:
-            procs = pool_of_two(db_copy, key_dir, back, tmp_path)
-            wait_members(b, 2)
-            ep = f"tcp://127.0.0.1:{front}"
-            with client(ep, key_dir, "r1", tmp_path / "s1", timeout_s=30.0, retries=0) as c:
-                c.start_sweep("q", "localise")
-                for seq, (h, jpeg) in enumerate(query_frames[:4]):
-                    c.send_frame("q", seq, h, None, jpeg, W, H)
-                first = [c.decision_for("q", i, 30) for i in range(4)]
-                assert first[-1] is not None
-                for seq, (h, jpeg) in enumerate(query_frames[4:], 4):
-                    c.send_frame("q", seq, h, None, jpeg, W, H)
-                c.decisions(0.0)  # sent now, not when the next call waits
-                kill(next(p for p in procs if p.pid == _pid(first[-1].worker)))
-                rest = [c.decision_for("q", i, 30) for i in range(4, len(query_frames))]
-                q = c.end_sweep("q", timeout_s=30.0)
-        finally:
-            for p in procs:
-                kill(p)
+    with (
+        joined_pool(db_copy, key_dir, tmp_path) as (ep, procs),
+        client(ep, key_dir, "r1", tmp_path / "s1", timeout_s=30.0, retries=0) as c,
+    ):
+        c.start_sweep("q", "localise")
+        for seq, (h, jpeg) in enumerate(query_frames[:4]):
+            c.send_frame("q", seq, h, None, jpeg, W, H)
+        first = [c.decision_for("q", i, 30) for i in range(4)]
+        assert first[-1] is not None
+        for seq, (h, jpeg) in enumerate(query_frames[4:], 4):
+            c.send_frame("q", seq, h, None, jpeg, W, H)
+        c.decisions(0.0)  # sent now, not when the next call waits
+        kill(next(p for p in procs if p.pid == _pid(first[-1].worker)))
+        rest = [c.decision_for("q", i, 30) for i in range(4, len(query_frames))]
+        q = c.end_sweep("q", timeout_s=30.0)
     got = [*first, *rest]
     dumps = [a.model_dump() for a in got if a is not None] + [q.decision.model_dump()]  # type: ignore[union-attr]
     assert (True, [True] * len(oracle)) == (

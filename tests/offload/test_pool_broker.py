@@ -220,40 +220,49 @@ def test_an_answered_request_leaves_nothing_waiting(
     assert ("decision", {}, "final", {}) == (code(first), after_frame, code(final), after_end)
 
 
+@contextlib.contextmanager
+def raw_worker(liveness: int) -> Iterator[tuple[Broker, str, zmq.Socket]]:
+    """A broker in a thread (heartbeats every 0.1 s) with a raw DEALER "raw" joined as
+    its one worker, which does only what the test makes it do; yields the broker, its
+    frontend and that socket."""
+    stop = threading.Event()
+    broker = Broker(
+        "tcp://127.0.0.1:*", "tcp://127.0.0.1:*", insecure=True, heartbeat_s=0.1, liveness=liveness
+    )
+    t, (front, back) = _start(broker, stop)
+    try:
+        with dealer(back, setup=lambda d: setattr(d, "identity", b"raw")) as raw:
+            raw.send(b"\x01")  # READY
+            deadline = time.monotonic() + 5
+            while b"raw" not in broker.members and time.monotonic() < deadline:
+                time.sleep(0.01)
+            yield broker, front, raw
+    finally:
+        stop.set()
+        t.join(10)
+
+
 def test_a_silent_worker_s_robot_is_told_to_replay(query_frames: list[tuple[float, bytes]]) -> None:
     """A worker that takes a frame and then falls silent (its host gone: no reply, no
     heartbeat) is dropped after `liveness` beats, and the broker itself answers the frame
     it left waiting with `unknown_sweep`, so the robot replays at once."""
     h, jpeg = query_frames[0]
-    stop = threading.Event()
-    broker = Broker(
-        "tcp://127.0.0.1:*", "tcp://127.0.0.1:*", insecure=True, heartbeat_s=0.1, liveness=3
-    )
-    t, (front, back) = _start(broker, stop)
-    try:
-        with dealer(back, setup=lambda d: setattr(d, "identity", b"mute")) as mute:
-            mute.send(b"\x01")  # READY, then never a word
-            deadline = time.monotonic() + 5
-            while b"mute" not in broker.members and time.monotonic() < deadline:
-                time.sleep(0.01)
-            with dealer(front) as robot:
-                robot.send_multipart(frame("q", 3, jpeg, h))
-                took = []
-                while not took and mute.poll(3000):
-                    parts = mute.recv_multipart()
-                    took = parts if len(parts) > 2 else []  # not a heartbeat
-                assert robot.poll(5000), "the robot was not told"
-                reply = msgpack.unpackb(robot.recv_multipart()[0])
-    finally:
-        stop.set()
-        t.join(10)
+    with raw_worker(liveness=3) as (broker, front, mute), dealer(front) as robot:
+        robot.send_multipart(frame("q", 3, jpeg, h))
+        took = []
+        while not took and mute.poll(3000):
+            parts = mute.recv_multipart()
+            took = parts if len(parts) > 2 else []  # not a heartbeat
+        assert robot.poll(5000), "the robot was not told"
+        reply = msgpack.unpackb(robot.recv_multipart()[0])
+        left = dict(broker.members)
     assert (True, "unknown_sweep", "q", 3, "broker", {}) == (
         bool(took),
         reply["code"],
         reply["sweep_id"],
         reply["seq"],
         reply["worker"],
-        broker.members,
+        left,
     )
 
 
@@ -262,28 +271,15 @@ def test_a_flooded_worker_is_kept_and_the_flood_answered_busy() -> None:
     worker's queue (ZeroMQ's high-water mark): the broker answers the overflow `busy`
     (the robot sends again after a pause) and keeps the worker, where it used to drop it
     with every other robot's sweeps."""
-    stop = threading.Event()
-    broker = Broker(
-        "tcp://127.0.0.1:*", "tcp://127.0.0.1:*", insecure=True, heartbeat_s=0.2, liveness=100
-    )
-    t, (front, back) = _start(broker, stop)
     end = pack(End(sweep_id="s", frame_count=1))
     codes: dict[str, int] = {}
-    try:
-        with dealer(back, setup=lambda d: setattr(d, "identity", b"slow")) as slow:
-            slow.send(b"\x01")  # READY; it then reads nothing
-            deadline = time.monotonic() + 5
-            while b"slow" not in broker.members and time.monotonic() < deadline:
-                time.sleep(0.01)
-            with dealer(front) as robot:
-                # 32 KiB a request: the socket buffers between them fill after a few hundred
-                for _ in range(4000):
-                    robot.send_multipart([end, bytes(32768)])
-                while robot.poll(1000):
-                    c = str(msgpack.unpackb(robot.recv_multipart()[0])["code"])
-                    codes[c] = codes.get(c, 0) + 1
-            kept = list(broker.members)
-    finally:
-        stop.set()
-        t.join(10)
-    assert (["busy"], True, [b"slow"]) == (list(codes), codes.get("busy", 0) > 100, kept)
+    with raw_worker(liveness=1000) as (broker, front, _), dealer(front) as robot:
+        # 32 KiB a request: the socket buffers between them fill after a few hundred; the
+        # worker reads nothing
+        for _ in range(4000):
+            robot.send_multipart([end, bytes(32768)])
+        while robot.poll(1000):
+            c = str(msgpack.unpackb(robot.recv_multipart()[0])["code"])
+            codes[c] = codes.get(c, 0) + 1
+        kept = list(broker.members)
+    assert (["busy"], True, [b"raw"]) == (list(codes), codes.get("busy", 0) > 100, kept)
