@@ -78,6 +78,13 @@ class AuthorisedKeys:
         if not self._keys:
             self._warn_empty()
 
+    def look(self) -> None:
+        """Look at the folder if due: the serving loops call it as they wake, so a change
+        is applied and logged (`authorised_keys_reloaded`) within about CHECK_S, not only
+        when a robot next speaks."""
+        with self._lock:
+            self._refresh()
+
     def allows(self, key: str | bytes) -> bool:
         """Whether `key` (Z85) is authorised now (the folder looked at first if due)."""
         key = key.encode() if isinstance(key, str) else key

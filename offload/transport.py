@@ -172,6 +172,8 @@ def serve_on(
         # learns are stored on a thread of their own: the loop answers frames meanwhile
         worker.start_learner()
         while stop is None or not stop.is_set():
+            if robots is not None:
+                robots.look()
             # wake up to notice `stop`, and often while a learn is stored to answer it
             if sock.poll(LEARN_POLL_MS if worker.learning else 200):
                 ident, *parts = sock.recv_multipart(copy=False)

@@ -259,3 +259,26 @@ def test_a_revoked_pool_worker_process_rejoins_once_restored_and_stops(
         finally:
             kill(proc)
     assert (1, 0, 1, 0) == (joined, dropped, again, code)
+
+
+def test_a_revocation_is_logged_while_no_robot_speaks(tmp_path: Path, key_dir: Path) -> None:
+    """`offload keys revoke` beside a serving `offload serve` that no robot talks to: the
+    worker logs the change (`authorised_keys_reloaded`, the key removed) within about a
+    second, so the lab sees it took, not only once the robot next speaks."""
+    log = tmp_path / "w.log"
+    ep = f"tcp://127.0.0.1:{free_port()}"
+    args = ["serve", "--db", str(tmp_path / "p.sqlite"), "--bind", ep, "--keys", str(key_dir)]
+    proc = spawn([*args, "--json-logs"], log)
+    try:
+        deadline = time.monotonic() + 30
+        while not _events(log, "serving") and time.monotonic() < deadline:
+            assert proc.poll() is None, log.read_text()
+            time.sleep(0.1)
+        assert 0 == run_offload("keys", "revoke", key_dir, "r2").returncode
+        deadline = time.monotonic() + 3 * CHECK_S
+        while not _events(log, "authorised_keys_reloaded") and time.monotonic() < deadline:
+            time.sleep(0.1)
+        reloads = [e["removed"] for e in _events(log, "authorised_keys_reloaded")]
+    finally:
+        kill(proc)
+    assert [[keys.load_public(key_dir / "r2.key").decode()[:8]]] == reloads
