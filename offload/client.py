@@ -70,6 +70,9 @@ BUSY_BACKOFF_S = 0.5  # the first wait before a request the worker was busy for 
 # process for longer than it waits); compared as a string, so a worker's older protocol
 # module without the code does not matter here.
 BUSY = "busy"
+# The name a pool broker answers in for itself (offload.pool): its `unknown_sweep` says the
+# worker holding the sweep was lost, the pool's counterpart of a dropped connection.
+BROKER = "broker"
 Ack = DecisionMsg | Stored
 Item = tuple[str, int]  # (sweep_id, seq or END)
 
@@ -85,6 +88,7 @@ class _SweepState:
     final: Final | None = None
     error: OffloadError | None = None
     replays: int = 0
+    progressed: bool = False  # a new answer since the sweep's last replay
     busy: int = 0  # `busy` answers in a row
     parked: Item | None = None  # the request given up on busy: the next call sends it again
 
@@ -151,6 +155,8 @@ class OffloadClient:
         self._in_flight: dict[Item, float] = {}  # item -> its timeout_s, oldest first
         self._later: list[tuple[float, Item]] = []  # (when, item): sent again after a busy
         self._deadline: float | None = None  # no reply by then: reconnect and resend
+        # tries in a row that brought no new answer: timeouts, dropped connections and workers
+        # a broker lost; answers that only repeat (a replay's) do not reset it
         self._failures = 0
         self._note = ""  # why the last tries failed, for the error message
         self._new: deque[DecisionMsg] = deque()
@@ -362,10 +368,14 @@ class OffloadClient:
         self._conn = Connection(self._ctx, self.endpoint, self._client_keys, self._server_key)
         self._sock = self._conn.sock
 
-    def _reconnect(self) -> None:
+    def _failed_try(self) -> None:
+        """Count a try that brought no new answer; WorkerUnavailableError past `retries`."""
         self._failures += 1
         if self._failures > self.retries:
             raise self._unavailable(f"{self._failures} tries, {self.timeout_s:g} s each")
+
+    def _reconnect(self) -> None:
+        self._failed_try()
         assert self._conn is not None
         self._conn.close()
         old = self.endpoint
@@ -413,6 +423,7 @@ class OffloadClient:
                 log.warning(
                     "connection_dropped", endpoint=self.endpoint, unanswered=len(self._in_flight)
                 )
+                self._note = f" (the connection to {self.endpoint} dropped before an answer)"
                 self._deadline = time.monotonic()
 
     def _fill(self) -> None:
@@ -451,22 +462,30 @@ class OffloadClient:
             log.warning("bad_reply", error=str(err))
             return
         if isinstance(msg, Error) and msg.code == "no_worker":
-            # The broker is up but has no worker: not progress, so the budget still runs.
+            # The broker is up but has no worker: not progress, so the budget still runs,
+            # but the next try comes after a backoff rather than the whole timeout (a learn's
+            # end: a minute), so a worker that rejoins (restarted by systemd) is used at once.
             self._note = f" (broker {self.endpoint}: no worker available)"
+            if self._deadline is not None:
+                retry_s = min(BUSY_BACKOFF_S * 2**self._failures, self.timeout_s)
+                self._deadline = min(self._deadline, time.monotonic() + retry_s)
             return
         if isinstance(msg, Error) and msg.sweep_id is None:
             # Refused before the worker could read whose it was (too_large, bad_version ...):
             # not progress either; the worker answers in order, so it is the oldest request.
             self._on_refusal(msg)
             return
-        self._failures, self._note = 0, ""
         if isinstance(msg, Welcome):
+            self._progress()
             self._welcome, self._max_image_bytes = msg, msg.max_image_bytes
             return
         sweep_id = getattr(msg, "sweep_id", None)
         st = self._sweeps.get(sweep_id) if sweep_id is not None else None
         if st is None:
             return  # a late answer for a sweep already finished or abandoned
+        if _is_progress(msg, st):
+            self._progress()
+            st.progressed = True
         if not (isinstance(msg, Error) and msg.code == BUSY):
             st.busy = 0
         if isinstance(msg, DecisionMsg | Stored):
@@ -493,6 +512,9 @@ class OffloadClient:
         elif isinstance(msg, Error):
             self._on_error(msg, st)
 
+    def _progress(self) -> None:
+        self._failures, self._note = 0, ""
+
     def _on_refusal(self, err: Error) -> None:
         """An error naming no sweep: the answer to the oldest request in flight."""
         if not self._in_flight:
@@ -518,7 +540,10 @@ class OffloadClient:
             self._on_busy(err, st, item)
             return
         if err.code in ("unknown_sweep", "out_of_order"):
-            st.replays += 1
+            # A pool lost the worker again before the sweep got one new answer: a try (the
+            # first loss is not, as a worker killed once moves the sweep even at retries=0).
+            stalled = st.replays > 0 and not st.progressed
+            st.replays, st.progressed = st.replays + 1, False
             if st.replays > MAX_REPLAYS:
                 st.error = OffloadError(f"sweep {err.sweep_id}: replayed {MAX_REPLAYS} times")
                 self._forget(err.sweep_id)
@@ -534,6 +559,9 @@ class OffloadClient:
                 frames=todo,
                 worker=err.worker,
             )
+            if stalled and err.code == "unknown_sweep" and err.worker == BROKER:
+                self._note = f" (broker {self.endpoint}: {err.message})"
+                self._failed_try()
             return
         what = "end" if err.seq is None else f"frame {err.seq}"
         st.error = OffloadError(
@@ -581,3 +609,14 @@ class OffloadClient:
         for it in [it for it in self._in_flight if it[0] == sweep_id]:
             del self._in_flight[it]
         self._arm()
+
+
+def _is_progress(msg: object, st: _SweepState) -> bool:
+    """Whether a reply of sweep `st` is news. A replay's repeated answers and the
+    `unknown_sweep` or `out_of_order` that start one are not: a worker that dies on the
+    same frame every time (restarted each time) would otherwise reset the tries for ever."""
+    if isinstance(msg, DecisionMsg | Stored):
+        return msg.seq not in st.acked
+    if isinstance(msg, Final):
+        return st.final is None
+    return not (isinstance(msg, Error) and msg.code in ("unknown_sweep", "out_of_order"))
