@@ -8,6 +8,13 @@ HANDSHAKE_SUCCEEDED is a worker or broker process gone (killed, restarted by sys
 its host's connection reset; a handshake that never succeeds (a key the worker does not
 hold, nothing listening) is not counted, so it still fails by the timeout and the
 `retries` budget as before.
+
+A network that goes silent instead (a Wi-Fi link lost, a route gone: no reset ever comes)
+is found by ZeroMQ's own heartbeats: the DEALER pings every HEARTBEAT_IVL_S and closes
+the connection when no traffic came for HEARTBEAT_TIMEOUT_S, which the monitor reports
+as a drop. The worker's ZeroMQ I/O thread answers the pings, so a worker busy storing a
+learn for a minute still answers them; without them a robot waiting on a learn's end
+would wait out that minute first.
 """
 
 from __future__ import annotations
@@ -18,6 +25,8 @@ from zmq.utils.monitor import recv_monitor_message
 from offload import keys
 
 _WATCHED = zmq.EVENT_HANDSHAKE_SUCCEEDED | zmq.EVENT_DISCONNECTED
+HEARTBEAT_IVL_S = 1.0
+HEARTBEAT_TIMEOUT_S = 5.0  # a silent link is dropped this long after its last traffic
 
 
 class Connection:
@@ -32,6 +41,8 @@ class Connection:
     ) -> None:
         self.sock = ctx.socket(zmq.DEALER)
         self.sock.linger = 0
+        self.sock.heartbeat_ivl = int(HEARTBEAT_IVL_S * 1000)
+        self.sock.heartbeat_timeout = int(HEARTBEAT_TIMEOUT_S * 1000)
         if client_keys is not None and server_key is not None:
             keys.make_client(self.sock, client_keys, server_key)
         self._monitor = self.sock.get_monitor_socket(_WATCHED)
