@@ -419,12 +419,13 @@ class OffloadClient:
                     self._on_reply(self._sock.recv_multipart())
             if dropped and self._in_flight:
                 # what was on the dropped connection is lost: send it again now (a new
-                # socket, as on a timeout), not when the timeout would have said so
+                # socket, as on a timeout), not when the timeout would have said so. Here,
+                # not by the deadline: the next frame sent would push that back again.
                 log.warning(
                     "connection_dropped", endpoint=self.endpoint, unanswered=len(self._in_flight)
                 )
                 self._note = f" (the connection to {self.endpoint} dropped before an answer)"
-                self._deadline = time.monotonic()
+                self._reconnect()
 
     def _fill(self) -> None:
         assert self._sock is not None

@@ -182,3 +182,4 @@ def _wait_members(broker: Broker, n: int) -> None:
             return
         time.sleep(0.01)
     raise TimeoutError(f"the broker has {len(broker.members)} workers, not {n}")
+
