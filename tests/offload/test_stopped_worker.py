@@ -1,0 +1,81 @@
+"""A pool worker dropped for missed heartbeats while in fact alive (SIGSTOPped for longer
+than heartbeat x liveness, then SIGCONTed) in the middle of storing a learn: the robot
+replays on the other worker at once, and the woken worker's late answer changes nothing."""
+
+from __future__ import annotations
+
+import signal
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from offload import keys
+from tests.offload.conftest import H, W, render
+from tests.offload.test_multi_failover import _pid, client, joined_pool
+from tests.offload.test_multi_robots import visit_rows
+
+pytestmark = pytest.mark.timeout(60)
+
+
+@pytest.fixture
+def key_dir(tmp_path: Path) -> Path:
+    """Keys for the worker (and pool) and two robots."""
+    keys.init_keys(tmp_path / "keys", ("r1", "r2"))
+    return tmp_path / "keys"
+
+
+def _wait_log(path: Path, text: str, timeout_s: float) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if text in path.read_text(errors="replace"):
+            return True
+        time.sleep(0.05)
+    return False
+
+
+def test_a_worker_stopped_while_it_stores_a_learn(
+    db_copy: Path,
+    tmp_path: Path,
+    key_dir: Path,
+    query_frames: list,
+) -> None:
+    """Stopped 0.05 s into a learn's end for 3 s (the broker drops it after 1 s): the robot's
+    final comes from the other worker; woken, the worker finds the visit stored (answered
+    `already_stored`, to no one), the visit is stored once, and the pool serves on."""
+    frames = render("bedroom_A", [float(h) for h in range(0, 360, 10)])
+    with (
+        joined_pool(db_copy, key_dir, tmp_path) as (ep, procs),
+        client(ep, key_dir, "r1", tmp_path / "s1", timeout_s=30.0, retries=0) as c1,
+        client(ep, key_dir, "r2", tmp_path / "s2") as c2,
+    ):
+        c1.start_sweep("learn1", "learn", place="bedroom", visit="A")
+        for seq, (h, jpeg) in enumerate(frames):
+            c1.send_frame("learn1", seq, h, None, jpeg, W, H)
+        ack = c1.decision_for("learn1", len(frames) - 1, 30)
+        assert ack is not None
+        victim = next(p for p in procs if p.pid == _pid(ack.worker))
+        log = tmp_path / f"w{procs.index(victim) + 1}.log"
+        # the learn's end is stored on its worker's learn thread; stop it meanwhile
+        stopper = threading.Timer(0.05, victim.send_signal, (signal.SIGSTOP,))
+        t0 = time.monotonic()
+        stopper.start()
+        try:
+            final = c1.end_sweep("learn1", timeout_s=30.0)
+            took_s = time.monotonic() - t0
+        finally:
+            stopper.join()
+            time.sleep(max(0.0, 3.0 - (time.monotonic() - t0)))
+            victim.send_signal(signal.SIGCONT)
+        woke = _wait_log(log, "visit_already_stored", 15)
+        c2.start_sweep("q", "localise")
+        for seq, (h, jpeg) in enumerate(query_frames):
+            c2.send_frame("q", seq, h, None, jpeg, W, H)
+        q = c2.end_sweep("q", timeout_s=10.0)
+    assert (True, True, "kitchen", [("bedroom", "A"), ("kitchen", "A"), ("office", "A")]) == (
+        final.worker != ack.worker and took_s < 6.0,
+        woke,
+        q.decision.best_place if q.decision else None,
+        visit_rows(db_copy),
+    )
