@@ -413,7 +413,10 @@ class OffloadClient:
             wait_s = min(ends) - now if ends else self.timeout_s
             assert self._conn is not None and self._sock is not None
             # in slices, so that a cancel is seen within CANCEL_POLL_S
+            was_up = self._conn.up
             replies, dropped = self._conn.wait(max(1, int(min(wait_s, CANCEL_POLL_S) * 1000)))
+            if self._conn.up and not was_up:
+                self._arm()  # connected: what is in flight gets its own timeout from now
             if replies:
                 while self._sock.poll(0):
                     self._on_reply(self._sock.recv_multipart())
@@ -452,9 +455,14 @@ class OffloadClient:
 
     def _arm(self) -> None:
         # The reply clock restarts on every reply, so a slow but working worker is fine.
-        self._deadline = (
-            time.monotonic() + max(self._in_flight.values()) if self._in_flight else None
-        )
+        # An end's long timeout is for a worker working on it: with no connection up (the
+        # worker gone, not back yet) none is, and the frame timeout applies until one is.
+        if not self._in_flight:
+            self._deadline = None
+            return
+        up = self._conn is not None and self._conn.up
+        wait_s = max(self._in_flight.values()) if up else self.timeout_s
+        self._deadline = time.monotonic() + wait_s
 
     def _on_reply(self, parts: list[bytes]) -> None:
         try:

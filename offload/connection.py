@@ -50,7 +50,7 @@ class Connection:
         self._poller = zmq.Poller()
         self._poller.register(self.sock, zmq.POLLIN)
         self._poller.register(self._monitor, zmq.POLLIN)
-        self._up = False  # a handshake succeeded and its connection has not dropped since
+        self.up = False  # a handshake succeeded and its connection has not dropped since
 
     def wait(self, timeout_ms: int) -> tuple[bool, bool]:
         """Wait up to `timeout_ms` for a reply or a connection event: (a reply is waiting,
@@ -61,9 +61,9 @@ class Connection:
             while self._monitor.poll(0):
                 event = recv_monitor_message(self._monitor)["event"]
                 if event == zmq.EVENT_HANDSHAKE_SUCCEEDED:
-                    self._up = True
-                elif event == zmq.EVENT_DISCONNECTED and self._up:
-                    self._up, dropped = False, True
+                    self.up = True
+                elif event == zmq.EVENT_DISCONNECTED and self.up:
+                    self.up, dropped = False, True
         return self.sock in events, dropped
 
     def close(self) -> None:

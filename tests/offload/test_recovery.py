@@ -183,3 +183,27 @@ def _wait_members(broker: Broker, n: int) -> None:
         time.sleep(0.01)
     raise TimeoutError(f"the broker has {len(broker.members)} workers, not {n}")
 
+
+def test_end_to_a_worker_gone_for_good_fails_by_the_frame_timeout(
+    db_copy: Path, tmp_path: Path, query_frames: list
+) -> None:
+    """The end sent after the only worker was killed, none restarted: with no connection up
+    no worker can be storing it, so each try lasts the frame timeout (1 s), not the end's
+    (20 s here, a minute in robotd)."""
+    ep = f"tcp://127.0.0.1:{free_port()}"
+    proc = spawn(["serve", "--db", str(db_copy), "--bind", ep, "--insecure"], tmp_path / "w.log")
+    try:
+        wait_welcome(ep)
+        with OffloadClient([ep], tmp_path / "spool", insecure=True, timeout_s=1.0, retries=1) as c:
+            c.start_sweep("s", "localise")
+            for seq, (h, jpeg) in enumerate(query_frames):
+                c.send_frame("s", seq, h, None, jpeg, W, H)
+            assert c.decision_for("s", len(query_frames) - 1, 30) is not None
+            kill(proc)
+            t0 = time.monotonic()
+            with pytest.raises(WorkerUnavailableError):
+                c.end_sweep("s", timeout_s=20)
+            took_s = time.monotonic() - t0
+    finally:
+        kill(proc)
+    assert took_s < 5.0, took_s
