@@ -12,16 +12,19 @@
 
 Every frame is written to the spool (fsync + rename) before it is sent and stays there
 until the sweep's `final` arrives. At most `max_in_flight` requests are unanswered; when
-`timeout_s` passes without any reply, the socket is closed (linger 0), reopened to the
-next endpoint and everything unanswered is sent again (zguide Lazy Pirate); so it is at once
-when the connection to a worker or broker that had answered the handshake drops (the
-process gone: `offload.connection`). A worker that
+`timeout_s` passes without any reply (an end: its own timeout, once a connection is up),
+the socket is closed (linger 0), reopened to the next endpoint and everything unanswered is
+sent again (zguide Lazy Pirate); so it is at once when the connection to a worker or broker
+that had answered the handshake drops (the process gone, or the network silent for
+`offload.connection`'s heartbeat timeout). A worker that
 does not know the sweep (it restarted, or another one took over) answers `unknown_sweep`
 and the whole sweep is replayed from seq 0 out of the spool. A worker that answers `busy`
 (its database locked by another process; it still holds the sweep) gets the same request
 again after a backoff, up to `retries` times in a row, then WorkerBusyError: the sweep stays
-spooled and open, and the next call tries again. After `retries` timeouts in a row with no
-reply at all, WorkerUnavailableError. Not thread-safe: use one thread.
+spooled and open, and the next call tries again. After `retries` tries in a row that
+brought no new answer (timeouts, drops, a broker's `no_worker`, a pool worker lost again
+before the sweep moved on; a replay's repeated answers are not new), WorkerUnavailableError.
+Not thread-safe: use one thread.
 """
 
 from __future__ import annotations
