@@ -198,6 +198,9 @@ class Broker:
             poller.register(back, zmq.POLLIN)
             beat_at = time.monotonic() + self.heartbeat_s
             while stop is None or not stop.is_set():
+                for authorised in (robots, workers):  # a change applied and logged at once
+                    if authorised is not None:
+                        authorised.look()
                 events = dict(poller.poll(int(self.heartbeat_s * 1000 / 2)))
                 if back in events:
                     frames = back.recv_multipart(copy=False)
