@@ -375,7 +375,11 @@ class OffloadClient:
         """Count a try that brought no new answer; WorkerUnavailableError past `retries`."""
         self._failures += 1
         if self._failures > self.retries:
-            raise self._unavailable(f"{self._failures} tries, {self.timeout_s:g} s each")
+            # a try ends by its reply timeout, a dropped connection or a pool without worker
+            raise self._unavailable(
+                f"{self._failures} tries in a row without a new answer, {self.timeout_s:g} s "
+                "a reply timeout"
+            )
 
     def _reconnect(self) -> None:
         self._failed_try()
