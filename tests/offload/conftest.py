@@ -244,38 +244,81 @@ def robot(ep: str, key_dir: Path, name: str) -> Iterator[zmq.Socket]:
 
 
 @contextlib.contextmanager
-def secure_pool(db: Path, key_dir: Path, heartbeat_s: float = 0.2) -> Iterator[tuple[Broker, str]]:
-    """A CURVE broker in a thread with one real Worker joined (in a thread of its own, with
-    the worker key of `key_dir`), both beating every `heartbeat_s`; yields the broker and
-    its frontend."""
+def broker_thread(
+    keys_dir: Path | None = None,
+    frontend: str = "tcp://127.0.0.1:*",
+    backend: str = "tcp://127.0.0.1:*",
+    heartbeat_s: float = 0.2,
+    liveness: int = 10,
+) -> Iterator[tuple[Broker, str, str]]:
+    """A pool broker serving in a thread (CURVE with `keys_dir`, else insecure); yields it
+    and its bound frontend and backend, and stops it on the way out."""
     stop, eps = threading.Event(), []
-    broker = Broker("tcp://127.0.0.1:*", "tcp://127.0.0.1:*", key_dir, heartbeat_s=heartbeat_s)
-    threads = [
-        threading.Thread(
-            target=broker.run, args=(stop, lambda f, b: eps.extend([f, b])), daemon=True
-        )
-    ]
-    threads[0].start()
+    broker = Broker(
+        frontend,
+        backend,
+        keys_dir,
+        insecure=keys_dir is None,
+        heartbeat_s=heartbeat_s,
+        liveness=liveness,
+    )
+    t = threading.Thread(
+        target=broker.run, args=(stop, lambda f, b: eps.extend([f, b])), daemon=True
+    )
+    t.start()
     deadline = time.monotonic() + 5
     while len(eps) < 2 and time.monotonic() < deadline:
         time.sleep(0.01)
+    assert 2 == len(eps), "the broker did not bind"
+    try:
+        yield broker, eps[0], eps[1]
+    finally:
+        stop.set()
+        t.join(10)
+
+
+@contextlib.contextmanager
+def joined_worker(
+    broker: Broker,
+    backend: str,
+    db: Path,
+    keys_dir: Path | None = None,
+    heartbeat_s: float = 0.2,
+    name: str | None = None,
+) -> Iterator[None]:
+    """A real Worker on `db` (named `name`) serving `broker` from a thread, with the
+    worker key of `keys_dir` or insecure, until the block ends."""
+    stop = threading.Event()
 
     def work() -> None:
-        w = Worker(db)  # SQLite wants its own thread
+        w = Worker(db) if name is None else Worker(db, name=name)  # SQLite: its own thread
         try:
-            serve_connect(w, eps[1], key_dir, stop=stop, heartbeat_s=heartbeat_s)
+            serve_connect(
+                w, backend, keys_dir, keys_dir is None, stop=stop, heartbeat_s=heartbeat_s
+            )
         finally:
             w.close()
 
-    threads.append(threading.Thread(target=work, daemon=True))
-    threads[1].start()
+    t = threading.Thread(target=work, daemon=True)
+    t.start()
     try:
         deadline = time.monotonic() + 20
         while not broker.members and time.monotonic() < deadline:
             time.sleep(0.02)
         assert broker.members, "the worker did not join"
-        yield broker, eps[0]
+        yield
     finally:
         stop.set()
-        for t in threads:
-            t.join(10)
+        t.join(10)
+
+
+@contextlib.contextmanager
+def secure_pool(db: Path, key_dir: Path, heartbeat_s: float = 0.2) -> Iterator[tuple[Broker, str]]:
+    """A CURVE broker in a thread with one real Worker joined (in a thread of its own, with
+    the worker key of `key_dir`), both beating every `heartbeat_s`; yields the broker and
+    its frontend."""
+    with (
+        broker_thread(key_dir, heartbeat_s=heartbeat_s) as (broker, front, back),
+        joined_worker(broker, back, db, keys_dir=key_dir, heartbeat_s=heartbeat_s),
+    ):
+        yield broker, front

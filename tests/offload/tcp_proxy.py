@@ -1,9 +1,9 @@
 """A TCP forwarder for tests: a network between robot and worker that can go silent.
 
-    with Proxy(("127.0.0.1", worker_port)) as p:   # p.endpoint: tcp://127.0.0.1:PORT
-        p.freeze()   # nothing forwarded or accepted, every socket kept open (a cable pulled)
-        p.resume()   # what was held goes on
-        p.close()    # every connection closed, nothing listening (the route gone)
+with Proxy(("127.0.0.1", worker_port)) as p:   # p.endpoint: tcp://127.0.0.1:PORT
+    p.freeze()   # nothing forwarded or accepted, every socket kept open (a cable pulled)
+    p.resume()   # what was held goes on
+    p.close()    # every connection closed, nothing listening (the route gone)
 """
 
 from __future__ import annotations

@@ -11,13 +11,23 @@ import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 
 from offload import keys
 from offload.client import OffloadClient
 from offload.pool import Broker
-from tests.offload.conftest import H, W, free_port, kill, render, same_decision, spawn
+from tests.offload.conftest import (
+    H,
+    W,
+    broker_thread,
+    free_port,
+    kill,
+    render,
+    same_decision,
+    spawn,
+)
 from tests.offload.test_multi_robots import HEADINGS, visit_rows
 
 
@@ -31,24 +41,10 @@ def key_dir(tmp_path: Path) -> Path:
 @contextlib.contextmanager
 def broker(key_dir: Path, front: int, back: int) -> Iterator[Broker]:
     """A CURVE pool broker in a thread on fixed ports (so it can be restarted on them)."""
-    stop, eps = threading.Event(), []
-    b = Broker(
-        f"tcp://127.0.0.1:{front}",
-        f"tcp://127.0.0.1:{back}",
-        key_dir,
-        heartbeat_s=0.2,
-        liveness=5,
-    )
-    t = threading.Thread(target=b.run, args=(stop, lambda f, k: eps.append(f)), daemon=True)
-    t.start()
-    deadline = time.monotonic() + 5
-    while not eps and time.monotonic() < deadline:
-        time.sleep(0.01)
-    try:
+    with broker_thread(
+        key_dir, f"tcp://127.0.0.1:{front}", f"tcp://127.0.0.1:{back}", liveness=5
+    ) as (b, _, _):
         yield b
-    finally:
-        stop.set()
-        t.join(5)
 
 
 def wait_members(b: Broker, n: int, timeout_s: float = 30.0) -> None:
@@ -98,6 +94,19 @@ def _pid(worker: str) -> int:
     return int(worker.rsplit("-", 1)[1])
 
 
+def teach_bedroom(c: OffloadClient, procs: list) -> tuple[Any, Any]:
+    """Send a 36-frame learn of bedroom/A as sweep `learn1` (its end not yet); returns the
+    last frame's ack and the worker process holding the sweep. 36 frames: its end (pruning,
+    headings, the look-alike check) takes well over 0.05 s even on a fast machine."""
+    frames = render("bedroom_A", [float(h) for h in range(0, 360, 10)])
+    c.start_sweep("learn1", "learn", place="bedroom", visit="A")
+    for seq, (h, jpeg) in enumerate(frames):
+        c.send_frame("learn1", seq, h, None, jpeg, W, H)
+    ack = c.decision_for("learn1", len(frames) - 1, 30)
+    assert ack is not None
+    return ack, next(p for p in procs if p.pid == _pid(ack.worker))
+
+
 def test_a_worker_killed_while_it_stores_a_learn(
     db_copy: Path, tmp_path: Path, key_dir: Path, query_frames: list, oracle: list
 ) -> None:
@@ -105,20 +114,12 @@ def test_a_worker_killed_while_it_stores_a_learn(
     is replayed on the survivor and stored once, the localise answers unchanged. Robot 1
     has no retry and a 30 s end timeout: the broker's word that its worker is lost starts
     the replay (before it, the robot waited out the end's timeout, a minute in robotd)."""
-    # 36 frames: the end (pruning, headings, the look-alike check) takes well over the
-    # 0.05 s before the kill even on a fast machine (12 frames' end could beat 0.15 s)
-    frames = render("bedroom_A", [float(h) for h in range(0, 360, 10)])
     with (
         joined_pool(db_copy, key_dir, tmp_path) as (ep, procs),
         client(ep, key_dir, "r1", tmp_path / "s1", timeout_s=30.0, retries=0) as c1,
         client(ep, key_dir, "r2", tmp_path / "s2") as c2,
     ):
-        c1.start_sweep("learn1", "learn", place="bedroom", visit="A")
-        for seq, (h, jpeg) in enumerate(frames):
-            c1.send_frame("learn1", seq, h, None, jpeg, W, H)
-        ack = c1.decision_for("learn1", len(frames) - 1, 30)
-        assert ack is not None
-        victim = next(p for p in procs if p.pid == _pid(ack.worker))
+        ack, victim = teach_bedroom(c1, procs)
         c2.start_sweep("q", "localise")
         for seq, (h, jpeg) in enumerate(query_frames):
             c2.send_frame("q", seq, h, None, jpeg, W, H)

@@ -5,7 +5,6 @@ until the worker has ended it."""
 from __future__ import annotations
 
 import contextlib
-import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -16,53 +15,29 @@ import pytest
 import zmq
 
 from offload.codec import encode, pack
-from offload.pool import Broker, peek, serve_connect
+from offload.pool import Broker, peek
 from offload.protocol import End, Frame, Hello
-from offload.worker import Worker
-from tests.offload.conftest import H, W, dealer, free_port, kill, spawn
+from tests.offload.conftest import (
+    H,
+    W,
+    broker_thread,
+    dealer,
+    free_port,
+    joined_worker,
+    kill,
+    spawn,
+)
 
 WORKER = b"w1"
 
 
-def _start(broker: Broker, stop: threading.Event) -> tuple[threading.Thread, list[str]]:
-    eps: list[str] = []
-    t = threading.Thread(
-        target=broker.run, args=(stop, lambda f, b: eps.extend([f, b])), daemon=True
-    )
-    t.start()
-    deadline = time.monotonic() + 5
-    while len(eps) < 2 and time.monotonic() < deadline:
-        time.sleep(0.01)
-    assert 2 == len(eps), "the broker did not bind"
-    return t, eps
-
-
 @contextlib.contextmanager
-def pool(db: Path, **kw: Any) -> Iterator[tuple[Broker, str]]:
+def pool(db: Path, max_pins: int = 4096) -> Iterator[tuple[Broker, str]]:
     """A broker in a thread with one real Worker (w1) joined; yields it and its frontend."""
-    stop = threading.Event()
-    broker = Broker("tcp://127.0.0.1:*", "tcp://127.0.0.1:*", insecure=True, **kw)
-    t, eps = _start(broker, stop)
-
-    def serve() -> None:
-        w = Worker(db, name=WORKER.decode())  # SQLite wants its own thread
-        try:
-            serve_connect(w, eps[1], insecure=True, stop=stop, heartbeat_s=0.2)
-        finally:
-            w.close()
-
-    wt = threading.Thread(target=serve, daemon=True)
-    wt.start()
-    try:
-        deadline = time.monotonic() + 20
-        while WORKER not in broker.members and time.monotonic() < deadline:
-            time.sleep(0.02)
-        assert WORKER in broker.members, "the worker did not join"
-        yield broker, eps[0]
-    finally:
-        stop.set()
-        wt.join(10)
-        t.join(10)
+    with broker_thread() as (broker, front, back):
+        broker.max_pins = max_pins
+        with joined_worker(broker, back, db, name=WORKER.decode()):
+            yield broker, front
 
 
 def ask(sock: zmq.Socket, parts: list[bytes], timeout_s: float = 3.0) -> dict[str, Any] | None:
@@ -122,25 +97,19 @@ def test_a_message_the_broker_fails_on_is_answered_and_it_keeps_serving(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
     """A client message the broker's own code fails on gets `internal`; the next is served."""
-    stop = threading.Event()
-    broker = Broker("tcp://127.0.0.1:*", "tcp://127.0.0.1:*", insecure=True)
     calls: list[int] = []
-    real = broker._choose
+    with broker_thread() as (broker, front, _):
+        real = broker._choose
 
-    def fail_once(*a: Any, **kw: Any) -> Any:
-        calls.append(1)
-        if len(calls) == 1:
-            raise RuntimeError("a bug in the broker")
-        return real(*a, **kw)
+        def fail_once(*a: Any, **kw: Any) -> Any:
+            calls.append(1)
+            if len(calls) == 1:
+                raise RuntimeError("a bug in the broker")
+            return real(*a, **kw)
 
-    monkeypatch.setattr(broker, "_choose", fail_once)
-    t, eps = _start(broker, stop)
-    try:
-        with dealer(eps[0]) as s:
+        monkeypatch.setattr(broker, "_choose", fail_once)
+        with dealer(front) as s:
             got = [code(ask(s, [pack(Hello())])), code(ask(s, [pack(Hello())]))]
-    finally:
-        stop.set()
-        t.join(5)
     assert ["internal", "no_worker"] == got
 
 
@@ -225,21 +194,15 @@ def raw_worker(liveness: int) -> Iterator[tuple[Broker, str, zmq.Socket]]:
     """A broker in a thread (heartbeats every 0.1 s) with a raw DEALER "raw" joined as
     its one worker, which does only what the test makes it do; yields the broker, its
     frontend and that socket."""
-    stop = threading.Event()
-    broker = Broker(
-        "tcp://127.0.0.1:*", "tcp://127.0.0.1:*", insecure=True, heartbeat_s=0.1, liveness=liveness
-    )
-    t, (front, back) = _start(broker, stop)
-    try:
-        with dealer(back, setup=lambda d: setattr(d, "identity", b"raw")) as raw:
-            raw.send(b"\x01")  # READY
-            deadline = time.monotonic() + 5
-            while b"raw" not in broker.members and time.monotonic() < deadline:
-                time.sleep(0.01)
-            yield broker, front, raw
-    finally:
-        stop.set()
-        t.join(10)
+    with (
+        broker_thread(heartbeat_s=0.1, liveness=liveness) as (broker, front, back),
+        dealer(back, setup=lambda d: setattr(d, "identity", b"raw")) as raw,
+    ):
+        raw.send(b"\x01")  # READY
+        deadline = time.monotonic() + 5
+        while b"raw" not in broker.members and time.monotonic() < deadline:
+            time.sleep(0.01)
+        yield broker, front, raw
 
 
 def test_a_silent_worker_s_robot_is_told_to_replay(query_frames: list[tuple[float, bytes]]) -> None:

@@ -22,6 +22,7 @@ from tests.offload.conftest import (
     ROOT,
     H,
     W,
+    broker_thread,
     free_port,
     kill,
     same_decision,
@@ -101,22 +102,8 @@ def test_worker_dying_on_one_frame_gives_up_within_retries(
 @pytest.fixture
 def pool() -> Iterator[tuple[Broker, str, str]]:
     """A broker in a thread (beating every 0.2 s); yields it, its frontend and backend."""
-    stop, eps = threading.Event(), []
-    broker = Broker(
-        "tcp://127.0.0.1:*", "tcp://127.0.0.1:*", insecure=True, heartbeat_s=0.2, liveness=5
-    )
-    t = threading.Thread(
-        target=broker.run, args=(stop, lambda f, b: eps.extend([f, b])), daemon=True
-    )
-    t.start()
-    deadline = time.monotonic() + 5
-    while len(eps) < 2 and time.monotonic() < deadline:
-        time.sleep(0.02)
-    try:
-        yield broker, eps[0], eps[1]
-    finally:
-        stop.set()
-        t.join(5)
+    with broker_thread(liveness=5) as b:
+        yield b
 
 
 def test_pool_worker_dying_on_one_frame_gives_up_within_retries(

@@ -9,7 +9,6 @@ import contextlib
 import json
 import shutil
 import signal
-import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -25,6 +24,7 @@ from offload.codec import pack, unpack_header
 from offload.pool import HEARTBEAT, READY, Broker
 from offload.protocol import Hello
 from tests.offload.conftest import (
+    broker_thread,
     dealer,
     free_port,
     kill,
@@ -136,18 +136,8 @@ def test_a_pool_broker_stops_serving_a_revoked_robot_without_restart(
 def lone_broker(key_dir: Path) -> Iterator[tuple[Broker, str, str]]:
     """A CURVE broker in a thread with no worker, dropping none for missed heartbeats
     within a test; yields it, its frontend and its backend."""
-    stop, eps = threading.Event(), []
-    b = Broker("tcp://127.0.0.1:*", "tcp://127.0.0.1:*", key_dir, heartbeat_s=0.2, liveness=300)
-    t = threading.Thread(target=b.run, args=(stop, lambda f, k: eps.extend([f, k])), daemon=True)
-    t.start()
-    deadline = time.monotonic() + 5
-    while len(eps) < 2 and time.monotonic() < deadline:
-        time.sleep(0.01)
-    try:
-        yield b, eps[0], eps[1]
-    finally:
-        stop.set()
-        t.join(5)
+    with broker_thread(key_dir, liveness=300) as b:
+        yield b
 
 
 def members_after(b: Broker, want: int, timeout_s: float) -> int:

@@ -12,8 +12,8 @@ from pathlib import Path
 import pytest
 
 from offload import keys
-from tests.offload.conftest import H, W, render
-from tests.offload.test_multi_failover import _pid, client, joined_pool
+from tests.offload.conftest import H, W
+from tests.offload.test_multi_failover import client, joined_pool, teach_bedroom
 from tests.offload.test_multi_robots import visit_rows
 
 pytestmark = pytest.mark.timeout(60)
@@ -44,18 +44,12 @@ def test_a_worker_stopped_while_it_stores_a_learn(
     """Stopped 0.05 s into a learn's end for 3 s (the broker drops it after 1 s): the robot's
     final comes from the other worker; woken, the worker finds the visit stored (answered
     `already_stored`, to no one), the visit is stored once, and the pool serves on."""
-    frames = render("bedroom_A", [float(h) for h in range(0, 360, 10)])
     with (
         joined_pool(db_copy, key_dir, tmp_path) as (ep, procs),
         client(ep, key_dir, "r1", tmp_path / "s1", timeout_s=30.0, retries=0) as c1,
         client(ep, key_dir, "r2", tmp_path / "s2") as c2,
     ):
-        c1.start_sweep("learn1", "learn", place="bedroom", visit="A")
-        for seq, (h, jpeg) in enumerate(frames):
-            c1.send_frame("learn1", seq, h, None, jpeg, W, H)
-        ack = c1.decision_for("learn1", len(frames) - 1, 30)
-        assert ack is not None
-        victim = next(p for p in procs if p.pid == _pid(ack.worker))
+        ack, victim = teach_bedroom(c1, procs)
         log = tmp_path / f"w{procs.index(victim) + 1}.log"
         # the learn's end is stored on its worker's learn thread; stop it meanwhile
         stopper = threading.Timer(0.05, victim.send_signal, (signal.SIGSTOP,))
