@@ -277,6 +277,14 @@ def broker_thread(
         t.join(10)
 
 
+def members_after(b: Broker, want: int, timeout_s: float) -> int:
+    """The broker's number of workers once it is `want`, or after `timeout_s`."""
+    deadline = time.monotonic() + timeout_s
+    while len(b.members) != want and time.monotonic() < deadline:
+        time.sleep(0.02)
+    return len(b.members)
+
+
 @contextlib.contextmanager
 def joined_worker(
     broker: Broker,

@@ -24,6 +24,7 @@ from tests.offload.conftest import (
     broker_thread,
     free_port,
     kill,
+    members_after,
     render,
     same_decision,
     spawn,
@@ -48,10 +49,7 @@ def broker(key_dir: Path, front: int, back: int) -> Iterator[Broker]:
 
 
 def wait_members(b: Broker, n: int, timeout_s: float = 30.0) -> None:
-    deadline = time.monotonic() + timeout_s
-    while len(b.members) < n and time.monotonic() < deadline:
-        time.sleep(0.05)
-    assert n == len(b.members), "workers did not join"
+    assert n == members_after(b, n, timeout_s), "workers did not join"
 
 
 def client(

@@ -28,6 +28,7 @@ from tests.offload.conftest import (
     dealer,
     free_port,
     kill,
+    members_after,
     request,
     robot,
     run_offload,
@@ -138,14 +139,6 @@ def lone_broker(key_dir: Path) -> Iterator[tuple[Broker, str, str]]:
     within a test; yields it, its frontend and its backend."""
     with broker_thread(key_dir, liveness=300) as b:
         yield b
-
-
-def members_after(b: Broker, want: int, timeout_s: float) -> int:
-    """The broker's number of workers once it is `want`, or after `timeout_s`."""
-    deadline = time.monotonic() + timeout_s
-    while len(b.members) != want and time.monotonic() < deadline:
-        time.sleep(0.02)
-    return len(b.members)
 
 
 def test_a_revoked_worker_key_is_dropped_from_the_pool(key_dir: Path) -> None:
