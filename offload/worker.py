@@ -139,10 +139,11 @@ class Worker:
     `db_path` is the keypoint database (created if absent); `config` a VisionConfig
     (default preset "default"). At most `max_sweeps` sweeps are held; beyond it the least
     recently used sweep of the robot holding the most is dropped (`_evict_for`), and any
-    sweep idle for `sweep_ttl_s` seconds. A sweep takes at
-    most `max_frames_per_sweep` frames, a frame at most `max_image_bytes` and
-    `max_pixels` (width x height), and the learn frames held, with their features, at most
-    `max_learn_bytes` over all sweeps (`too_large` beyond each). With `camera_auto`, the
+    sweep idle for `sweep_ttl_s` seconds (a learn being stored is not idle until its final
+    is answered: `_expire`). A sweep takes at most `max_frames_per_sweep` frames, a frame
+    at most `max_image_bytes` and `max_pixels` (width x height), and the learn frames
+    held, with their features, at most `max_learn_bytes` over all sweeps (`too_large`
+    beyond each). With `camera_auto`, the
     field of view is the one the stored sweeps measured (module docstring).
     """
 
@@ -230,7 +231,8 @@ class Worker:
         out = []
         for job, outcome in finished:
             st = job.st
-            st.ending = False
+            # idle from its answer on, however long it queued (_expire)
+            st.ending, st.touched = False, time.monotonic()
             try:
                 reply = self._finish_learn(job.sweep_id, st, outcome)
             except Exception as err:
@@ -605,8 +607,16 @@ class Worker:
         del self.sweeps[victim]
 
     def _expire(self) -> None:
+        """Drop the sweeps idle for `sweep_ttl_s`, but not a learn whose end is with the
+        learn thread: queued behind other learns or a slow disk, it is still the robot's
+        (a repeated end waits for its final), and idle only once that is answered."""
         now = time.monotonic()
-        for key in [k for k, st in self.sweeps.items() if now - st.touched > self.sweep_ttl_s]:
+        idle = [
+            k
+            for k, st in self.sweeps.items()
+            if not st.ending and now - st.touched > self.sweep_ttl_s
+        ]
+        for key in idle:
             log.info("sweep_expired", sweep=key[1], robot=_short(key[0]))
             del self.sweeps[key]
 

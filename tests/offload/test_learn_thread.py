@@ -1,11 +1,15 @@
 """A learn's end is stored on the worker's learn thread: the serving loop answers other
-robots meanwhile, a repeated end starts nothing again, and stopping the worker finishes
-and answers the learn in progress (tests/offload/learn_block.py measures the latency)."""
+robots meanwhile, a repeated end starts nothing again, a learn queued for storing does not
+expire, and stopping the worker finishes and answers the learn in progress
+(tests/offload/learn_block.py measures the latency)."""
 
 from __future__ import annotations
 
+import contextlib
+import sqlite3
 import threading
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -130,3 +134,70 @@ def test_stopping_the_worker_finishes_and_answers_the_learn_in_progress(
     with KeypointDB(db_copy) as db:
         stored = ("bedroom", "A") in db.visits()
     assert ("final", True, False) == (got.get("kind"), stored, t.is_alive())
+
+
+TTL_S = 0.5  # the workers' idle time below: far shorter than a learn held up storing
+
+
+@contextlib.contextmanager
+def write_locked(db: Path) -> Iterator[None]:
+    """Hold the database's write lock from this process (as another worker storing a learn
+    does) until the block ends: a learn thread's write waits for it (up to 5 s)."""
+    conn = sqlite3.connect(db, isolation_level=None)
+    try:
+        conn.execute("BEGIN IMMEDIATE")
+        yield
+        conn.execute("ROLLBACK")
+    finally:
+        conn.close()
+
+
+def end_held_past_the_ttl(
+    db: Path, ep: str, sockets: tuple[zmq.Socket, zmq.Socket], bedroom: list, query: list
+) -> bytes:
+    """Teach L on the first socket and end it while `db`'s write lock is held for twice
+    TTL_S, another robot's frame meanwhile (the worker drops idle sweeps as a request
+    comes), then the same end again on the second socket, and the lock held for twice
+    TTL_S more. Returns the final the first socket gets once the lock is gone."""
+    first, again = sockets
+    teach(first, bedroom)
+    end = [pack(End(sweep_id="L", frame_count=len(bedroom)))]
+    with write_locked(db), dealer(ep) as other:
+        first.send_multipart(end)
+        time.sleep(2 * TTL_S)
+        assert "decision" == ask(other, localise("Q", 0, query[0]))["kind"]
+        again.send_multipart(end)
+        time.sleep(2 * TTL_S)
+    assert first.poll(30_000), "no final"
+    return first.recv_multipart()[0]
+
+
+def test_a_learn_queued_for_storing_does_not_expire(
+    db_copy: Path, bedroom: list, query_frames: list
+) -> None:
+    """A learn's end held up storing for longer than the idle time: its sweep is not
+    dropped, so the same end sent again waits for the one final, not `unknown_sweep`."""
+    with thread_worker(db_copy, sweep_ttl_s=TTL_S) as ep, dealer(ep) as first, dealer(ep) as again:
+        final = end_held_past_the_ttl(db_copy, ep, (first, again), bedroom, query_frames)
+        assert again.poll(30_000), "no reply to the repeated end"
+        repeated = again.recv_multipart()[0]
+    assert ("final", True) == (msgpack.unpackb(final)["kind"], repeated == final)
+
+
+def test_a_learn_is_idle_from_its_final_on(
+    db_copy: Path, bedroom: list, query_frames: list
+) -> None:
+    """Once answered, a learn that queued longer than the idle time keeps its final for
+    the idle time (the end sent again gets it), then expires as any sweep."""
+    with thread_worker(db_copy, sweep_ttl_s=TTL_S) as ep, dealer(ep) as first, dealer(ep) as again:
+        final = end_held_past_the_ttl(db_copy, ep, (first, again), bedroom, query_frames)
+        assert again.poll(30_000), "no reply to the repeated end"
+        end = [pack(End(sweep_id="L", frame_count=len(bedroom)))]
+        kept = ask(first, end)
+        time.sleep(2 * TTL_S)
+        gone = ask(first, end)
+    assert ("final", "final", "unknown_sweep") == (
+        msgpack.unpackb(final)["kind"],
+        kept["kind"],
+        gone.get("code"),
+    )
