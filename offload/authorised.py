@@ -14,7 +14,6 @@ would then have authorised none of the folder's keys.
 
 from __future__ import annotations
 
-import os
 import threading
 import time
 from collections.abc import Callable
@@ -35,24 +34,18 @@ Listing = tuple[tuple[str, int, int, int], ...]
 
 
 def _listing(folder: Path) -> Listing:
-    """(name, inode, size, mtime ns) of each ``*.key`` in `folder`. Raises ConfigError
-    naming the folder where it is gone or cannot be read."""
-    try:
-        with os.scandir(folder) as entries:
-            found = []
-            for e in entries:
-                if not e.name.endswith(".key"):
-                    continue
-                try:
-                    st = e.stat()
-                except FileNotFoundError:  # removed while listed: the next look sees it gone
-                    continue
-                found.append((e.name, st.st_ino, st.st_size, st.st_mtime_ns))
-    except (FileNotFoundError, NotADirectoryError) as err:
-        raise ConfigError(f"no authorised-key folder {folder}") from err
-    except OSError as err:
-        raise ConfigError(f"cannot read {folder}: {err.strerror}") from err
-    return tuple(sorted(found))
+    """(name, inode, size, mtime ns) of each ``*.key`` in `folder` (keys.key_files).
+    Raises ConfigError naming the folder where it is gone or cannot be read."""
+    found = []
+    for e in keys.key_files(folder):
+        try:
+            st = e.stat()
+        except FileNotFoundError:  # removed while listed: the next look sees it gone
+            continue
+        except OSError as err:
+            raise ConfigError(f"cannot read {e.path}: {err.strerror}") from err
+        found.append((e.name, st.st_ino, st.st_size, st.st_mtime_ns))
+    return tuple(found)
 
 
 class AuthorisedKeys:

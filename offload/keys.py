@@ -86,15 +86,30 @@ def load_public(path: str | os.PathLike[str]) -> bytes:
     return load_keypair(path).public
 
 
+def key_files(folder: Path) -> list[os.DirEntry[str]]:
+    """The ``*.key`` entries of an authorised-key folder (``robots/``, ``workers/``), by
+    name: what a worker serves, and what `offload keys` shows and revokes. Raises
+    ConfigError naming the folder where it is missing, not a folder or cannot be read
+    (os.scandir says so; Path.glob would list nothing, as of an empty folder)."""
+    try:
+        with os.scandir(folder) as entries:
+            found = [e for e in entries if e.name.endswith(".key")]
+    except FileNotFoundError as err:
+        raise ConfigError(f"no authorised-key folder {folder}") from err
+    except NotADirectoryError as err:
+        raise ConfigError(f"cannot read {folder}: it is a file, not a folder") from err
+    except OSError as err:
+        raise ConfigError(f"cannot read {folder}: {err.strerror}") from err
+    return sorted(found, key=lambda e: e.name)
+
+
 def authorised_keys(folder: Path) -> dict[Path, bytes]:
     """The public key of each certificate (``*.key``) in an authorised-key folder
     (``robots/``, ``workers/``), by file. Raises ConfigError naming the folder when it is
-    missing, and every file that is not a certificate: ZeroMQ's authenticator, given
-    such a folder, authorises none of its keys."""
-    if not folder.is_dir():
-        raise ConfigError(f"no authorised-key folder {folder}")
+    missing or cannot be read (`key_files`), and every file that is not a certificate:
+    ZeroMQ's authenticator, given such a folder, authorises none of its keys."""
     found, bad = {}, []
-    for f in sorted(folder.glob("*.key")):
+    for f in (Path(e.path) for e in key_files(folder)):
         try:
             found[f] = load_public(f)
         except ConfigError as err:
@@ -187,13 +202,12 @@ def revoke_robot(key_dir: str | os.PathLike[str], name: str) -> list[Path]:
     check_robot_name(name)
     if not d.is_dir():
         raise ConfigError(f"{d}: no such key folder")
+    listed = [Path(e.path) for e in key_files(d / ROBOTS_DIR)]
     own = d / ROBOTS_DIR / f"{name}.key"
     # own may be junk, which authorises nothing: it is removed by its name alone
     held = {k for f in (own, d / f"{name}.key") if (k := _public_or_none(f)) is not None}
     gone = [own] if own.is_file() else []
-    gone += [
-        f for f in sorted((d / ROBOTS_DIR).glob("*.key")) if f != own and _public_or_none(f) in held
-    ]
+    gone += [f for f in listed if f != own and _public_or_none(f) in held]
     if not gone:
         raise ConfigError(
             f"{own}: no such file: robot {name!r} is not authorised (nothing removed)"
@@ -215,17 +229,19 @@ def describe_keys(
 ) -> tuple[list[tuple[str, bytes, str]], list[str]]:
     """(name, public key, note) for each key pair in `key_dir` and each authorised robot
     key without one, the note saying whether a worker serves it ("authorised", or why
-    not); and the key files that cannot be read, each named with why. Raises
+    not); and the key files, or a ``robots/`` folder, that cannot be read, each named
+    with why. A folder without ``robots/`` (a robot's copy) authorises no robot. Raises
     ConfigError naming the folder when it is missing or holds no keys."""
     d = Path(key_dir)
     if not d.is_dir():
         raise ConfigError(f"{d}: no such key folder (make one with `offload keys init {d}`)")
     rows, bad = [], []
     authorised: dict[Path, bytes] = {}
-    if (d / ROBOTS_DIR).is_dir():
+    robots = d / ROBOTS_DIR
+    if robots.exists() or robots.is_symlink():
         try:
-            authorised = authorised_keys(d / ROBOTS_DIR)
-        except ConfigError as err:  # then a worker serves none of them
+            authorised = authorised_keys(robots)
+        except ConfigError as err:  # a worker refuses to start on it: it serves none
             bad.append(str(err))
     by_name = {f.name: k for f, k in authorised.items()}
     for path in sorted(d.glob("*.key")):

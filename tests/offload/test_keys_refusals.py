@@ -96,6 +96,40 @@ def test_show_refuses_a_folder_that_is_not_there(tmp_path: Path) -> None:
     assert f"offload: error: {tmp_path / 'nosuchdir'}: no such key folder" in proc.stderr
 
 
+def test_show_names_a_robots_folder_it_cannot_read(tmp_path: Path) -> None:
+    """`keys show` with robots/ that cannot be listed (a file here: tests run as root,
+    so no mode makes a folder unreadable) is an error naming it, rc 2, not every robot
+    quietly `not authorised`."""
+    keys = tmp_path / "keys"
+    init_keys(keys)
+    shutil.rmtree(keys / "robots")
+    (keys / "robots").write_text("not a folder\n")
+    proc = run_offload("keys", "show", str(keys))
+    said = f"offload: error: cannot read {keys / 'robots'}: it is a file, not a folder"
+    assert (2, True, False) == (proc.returncode, said in proc.stderr, "Traceback" in proc.stderr)
+
+
+@pytest.mark.parametrize("reader", ["revoke", "serve"])
+def test_revoke_and_serve_name_a_robots_folder_they_cannot_read(
+    tmp_path: Path, reader: str
+) -> None:
+    """`keys revoke` and a serving process list robots/ as `keys show` does: one that is
+    not a folder is refused by name (revoke: not "robot is not authorised")."""
+    from offload.authorised import AuthorisedKeys
+    from offload.keys import revoke_robot
+
+    keys = tmp_path / "keys"
+    init_keys(keys)
+    shutil.rmtree(keys / "robots")
+    (keys / "robots").write_text("not a folder\n")
+    said = f"cannot read {keys / 'robots'}: it is a file, not a folder"
+    with pytest.raises(ConfigError, match=said):
+        if reader == "revoke":
+            revoke_robot(keys, "robot")
+        else:
+            AuthorisedKeys("robots", keys / "robots")
+
+
 def test_serve_refuses_a_bad_robot_key_before_the_database(tmp_path: Path) -> None:
     """One junk file in robots/ would have ZeroMQ authorise no robot at all: the worker
     refuses to start, naming it, and makes no database."""
