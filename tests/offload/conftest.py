@@ -172,16 +172,27 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def spawn(args: list[str], log: Path) -> subprocess.Popen:
-    """Run `offload ARGS` as a real process, logging to `log`."""
+def spawn(args: list[str], log: Path, module: str = "offload.cli") -> subprocess.Popen:
+    """Run `offload ARGS` (`python -m MODULE ARGS`) as a real process, logging to `log`."""
     out = open(log, "ab")  # noqa: SIM115 - owned by the process
     return subprocess.Popen(
-        [sys.executable, "-m", "offload.cli", *args],
+        [sys.executable, "-m", module, *args],
         stdout=out,
         stderr=subprocess.STDOUT,
         cwd=ROOT,
         env={**os.environ, "PYTHONUNBUFFERED": "1"},
     )
+
+
+def wait_log(path: Path, text: str, timeout_s: float) -> bool:
+    """Whether `text` appears in the log file `path` (a spawned process's) within
+    `timeout_s`."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if text in path.read_text(errors="replace"):
+            return True
+        time.sleep(0.02)
+    return False
 
 
 def wait_welcome(endpoint: str, timeout_s: float = 30.0) -> None:

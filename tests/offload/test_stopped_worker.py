@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 
 from offload import keys
-from tests.offload.conftest import H, W
+from tests.offload.conftest import H, W, wait_log
 from tests.offload.test_multi_failover import client, joined_pool, teach_bedroom
 from tests.offload.test_multi_robots import visit_rows
 
@@ -24,15 +24,6 @@ def key_dir(tmp_path: Path) -> Path:
     """Keys for the worker (and pool) and two robots."""
     keys.init_keys(tmp_path / "keys", ("r1", "r2"))
     return tmp_path / "keys"
-
-
-def _wait_log(path: Path, text: str, timeout_s: float) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if text in path.read_text(errors="replace"):
-            return True
-        time.sleep(0.05)
-    return False
 
 
 def test_a_worker_stopped_while_it_stores_a_learn(
@@ -62,7 +53,7 @@ def test_a_worker_stopped_while_it_stores_a_learn(
             stopper.join()
             time.sleep(max(0.0, 3.0 - (time.monotonic() - t0)))
             victim.send_signal(signal.SIGCONT)
-        woke = _wait_log(log, "visit_already_stored", 15)
+        woke = wait_log(log, "visit_already_stored", 15)
         c2.start_sweep("q", "localise")
         for seq, (h, jpeg) in enumerate(query_frames):
             c2.send_frame("q", seq, h, None, jpeg, W, H)
