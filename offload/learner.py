@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import queue
 import threading
+import time
 from collections.abc import Callable
 from typing import Any, Generic, TypeVar
 
@@ -64,10 +65,14 @@ class Learner(Generic[J]):
         self._pending -= len(out)
         return out
 
-    def stop(self, timeout_s: float) -> tuple[list[tuple[J, Any]], list[J]]:
+    def stop(
+        self, timeout_s: float, tick: Callable[[], None] | None = None, tick_s: float = 1.0
+    ) -> tuple[list[tuple[J, Any]], list[J]]:
         """Stop the thread: the job in progress runs to its end (for up to `timeout_s`;
         its write is one transaction, so a job cut off leaves nothing half-written), the
-        jobs not started are abandoned. Returns (finished, abandoned) jobs."""
+        jobs not started are abandoned. `tick`, where given, is called every `tick_s`
+        while it waits (a pool worker's heartbeat: its broker would drop it mid-store and
+        send its robot elsewhere). Returns (finished, abandoned) jobs."""
         abandoned = []
         while True:
             try:
@@ -77,7 +82,11 @@ class Learner(Generic[J]):
             if job is not _STOP:
                 abandoned.append(job)
         self._jobs.put(_STOP)
-        self._thread.join(timeout_s)
+        until = time.monotonic() + timeout_s
+        while self._thread.is_alive() and (left := until - time.monotonic()) > 0:
+            self._thread.join(min(left, tick_s) if tick is not None else left)
+            if tick is not None and self._thread.is_alive():
+                tick()
         if self._thread.is_alive():
             log.error("learn_abandoned", waited_s=timeout_s)
         self._pending -= len(abandoned)

@@ -503,8 +503,12 @@ def serve_connect(
                 _to_broker(sock, [HEARTBEAT])
                 beat_at = time.monotonic() + heartbeat_s
     finally:
-        # a learn being stored is finished and answered before the socket closes
-        for (client, peer), reply in worker.stop_learner():
+        # a learn being stored is finished and answered before the socket closes, and the
+        # worker beats meanwhile: a broker dropping it would send its robot elsewhere
+        def beat() -> None:
+            _to_broker(sock, [HEARTBEAT])
+
+        for (client, peer), reply in worker.stop_learner(tick=beat, tick_s=heartbeat_s):
             _to_broker(sock, [client, peer, reply])
         sock.close(linger=0)
         ctx.term()

@@ -43,7 +43,7 @@ import os
 import socket
 import time
 from collections import Counter
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -212,16 +212,19 @@ class Worker:
             return []
         return self._answer(self.learner.done())
 
-    def stop_learner(self, timeout_s: float = 120.0) -> list[tuple[Any, bytes]]:
+    def stop_learner(
+        self, timeout_s: float = 120.0, tick: Callable[[], None] | None = None, tick_s: float = 1.0
+    ) -> list[tuple[Any, bytes]]:
         """Stop the learn thread, waiting up to `timeout_s` for the learn it is storing
         (one transaction: stored whole or not at all); learns not begun are left as they
         were, their sweeps open, so a client sending the same `end` again (to this
-        worker restarted: `unknown_sweep`, a replay) gets them stored. Returns the replies
-        to send, as `finished`."""
+        worker restarted: `unknown_sweep`, a replay) gets them stored. `tick` is called
+        every `tick_s` meanwhile (`Learner.stop`). Returns the replies to send, as
+        `finished`."""
         if self.learner is None:
             return []
         learner, self.learner = self.learner, None
-        finished, abandoned = learner.stop(timeout_s)
+        finished, abandoned = learner.stop(timeout_s, tick, tick_s)
         for job in abandoned:
             job.st.ending, job.st.waiters = False, []
             log.warning("learn_not_stored", sweep=job.sweep_id, reason="worker stopping")

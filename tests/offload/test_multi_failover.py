@@ -238,6 +238,45 @@ def test_a_pool_worker_stopped_while_it_stores_a_learn_answers_it(
     )
 
 
+def test_a_pool_worker_stopped_beats_while_its_learn_waits_for_the_database(
+    db_copy: Path, tmp_path: Path, key_dir: Path
+) -> None:
+    """SIGTERM while the learn thread waits 2.5 s for the write lock (another process
+    holds it), longer than the broker's 1 s of missed beats: the stopping worker goes on
+    beating, so the broker keeps it and the robot gets its final, not `unknown_sweep`."""
+    import signal
+
+    from tests.offload.conftest import robot
+    from tests.offload.test_learn_thread import write_locked
+    from tests.offload.test_multi_robots import ask, end, kind, learn, recv
+
+    frames = render("bedroom_A", HEADINGS)
+    front, back = free_port(), free_port()
+    with broker(key_dir, front, back) as b:
+        args = ["serve", "--db", str(db_copy), "--connect", f"tcp://127.0.0.1:{back}"]
+        proc = spawn([*args, "--keys", str(key_dir), "--heartbeat-s", "0.2"], tmp_path / "w.log")
+        try:
+            wait_members(b, 1)
+            with robot(f"tcp://127.0.0.1:{front}", key_dir, "r1") as r1:
+                for seq, shot in enumerate(frames):
+                    assert "stored" == kind(ask(r1, learn("s", seq, shot, "bedroom")))
+                with write_locked(db_copy):
+                    r1.send_multipart(end("s", len(frames)))
+                    time.sleep(0.1)
+                    proc.send_signal(signal.SIGTERM)
+                    time.sleep(2.5)
+                    kept = len(b.members)
+                final = recv(r1, timeout_s=20)
+            proc.wait(20)
+        finally:
+            kill(proc)
+    assert (1, "final", [("bedroom", "A"), ("kitchen", "A"), ("office", "A")]) == (
+        kept,
+        kind(final),
+        visit_rows(db_copy),
+    )
+
+
 def test_a_pool_restarted_mid_sweep(
     db_copy: Path, tmp_path: Path, key_dir: Path, query_frames: list, oracle: list
 ) -> None:
