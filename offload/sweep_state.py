@@ -1,0 +1,192 @@
+"""The robot-side client's book of its open sweeps: each sweep's state, their requests
+(queued, in flight, waiting out a busy backoff), the reply deadline, and the tries.
+
+Tries: a try that brings no new answer is one that ends by its reply timeout, by a dropped
+connection, by a pool broker's `no_worker`, or by a pool worker lost again before the
+sweep moved on (offload.replies); the answers a replay gets again are not new, nor are
+the `unknown_sweep` and `out_of_order` that start one (`is_progress`). After `retries`
+such tries in a row, WorkerUnavailableError; any new answer starts the count again.
+A replay puts the sweep's spooled frames, then its end if it was asked for, ahead of
+everything else (`requeue`); a sweep replayed more than MAX_REPLAYS times fails.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+from offload.protocol import DecisionMsg, Error, Final, Mode, Stored
+from offload.spool import Spool
+from robotd.errors import OffloadError, WorkerBusyError, WorkerUnavailableError
+
+END = -1  # the request (sweep, END) is the sweep's end message
+MAX_REPLAYS = 10  # per sweep: a worker that keeps forgetting it is a bug, not a glitch
+Ack = DecisionMsg | Stored
+Item = tuple[str, int]  # (sweep_id, seq or END)
+
+
+@dataclass
+class SweepState:
+    """One open sweep: what it is, the answers it got and how its tries went."""
+
+    mode: Mode
+    place: str | None
+    visit: str | None
+    acked: dict[int, Ack] = field(default_factory=dict)
+    frame_count: int | None = None  # set by end_sweep
+    end_timeout_s: float = 60.0
+    final: Final | None = None
+    error: OffloadError | None = None
+    replays: int = 0
+    progressed: bool = False  # a new answer since the sweep's last replay
+    busy: int = 0  # `busy` answers in a row
+    parked: Item | None = None  # the request given up on busy: the next call sends it again
+
+
+def is_progress(msg: object, st: SweepState) -> bool:
+    """Whether a reply of sweep `st` is news. A replay's repeated answers and the
+    `unknown_sweep` or `out_of_order` that start one are not: a worker that dies on the
+    same frame every time (restarted each time) would otherwise reset the tries for ever."""
+    if isinstance(msg, DecisionMsg | Stored):
+        return msg.seq not in st.acked
+    if isinstance(msg, Final):
+        return st.final is None
+    return not (isinstance(msg, Error) and msg.code in ("unknown_sweep", "out_of_order"))
+
+
+class SweepBook:
+    """The open sweeps by id, their requests and the tries in a row without a new answer.
+
+    A request in flight waits `timeout_s` for its reply (an end its own timeout, but only
+    while `up()` says a connection is up); a replay reads the frames from `spool`;
+    `endpoints` are named in the unavailable error.
+    """
+
+    def __init__(
+        self,
+        spool: Spool,
+        endpoints: list[str],
+        timeout_s: float,
+        retries: int,
+        up: Callable[[], bool],
+    ) -> None:
+        self.spool = spool
+        self.endpoints = endpoints
+        self.timeout_s = timeout_s
+        self.retries = retries
+        self._up = up
+        self.open: dict[str, SweepState] = {}
+        self.outbox: deque[Item] = deque()
+        self.in_flight: dict[Item, float] = {}  # item -> its timeout_s, oldest first
+        self.later: list[tuple[float, Item]] = []  # (when, item): sent again after a busy
+        self.deadline: float | None = None  # no reply by then: reconnect and resend
+        # tries in a row that brought no new answer: timeouts, dropped connections and workers
+        # a broker lost; answers that only repeat (a replay's) do not reset it
+        self.failures = 0
+        self.note = ""  # why the last tries failed, for the error message
+
+    @property
+    def idle(self) -> bool:
+        """Nothing queued, in flight or waiting out a backoff."""
+        return not self.in_flight and not self.outbox and not self.later
+
+    def state(self, sweep_id: str) -> SweepState:
+        """The open sweep `sweep_id`; OffloadError if it is not open."""
+        try:
+            return self.open[sweep_id]
+        except KeyError:
+            raise OffloadError(f"sweep {sweep_id} is not open (start_sweep or resume)") from None
+
+    def raise_if_failed(self, st: SweepState) -> None:
+        """Raise the sweep's error, if it has one."""
+        err = st.error
+        if err is None:
+            return
+        if isinstance(err, WorkerBusyError) and st.parked is not None:
+            # Not the sweep's end: the worker holds it and the spool too, so the next call
+            # (or robotd's retry of the job) sends the request again with a fresh budget.
+            sweep_id, seq = st.parked
+            st.error, st.busy, st.parked = None, 0, None
+            self.requeue(sweep_id, st, seq)
+        raise err
+
+    # --- tries --------------------------------------------------------------------------
+    def progress(self) -> None:
+        """A new answer: the tries start again."""
+        self.failures, self.note = 0, ""
+
+    def failed_try(self) -> None:
+        """Count a try that brought no new answer; WorkerUnavailableError past `retries`."""
+        self.failures += 1
+        if self.failures > self.retries:
+            # a try ends by its reply timeout, a dropped connection or a pool without worker
+            raise self.unavailable(
+                f"{self.failures} tries in a row without a new answer, {self.timeout_s:g} s "
+                "a reply timeout"
+            )
+
+    def unavailable(self, detail: str) -> WorkerUnavailableError:
+        return WorkerUnavailableError(
+            f"no offload worker answered at {', '.join(self.endpoints)} ({detail}){self.note}",
+            "is `offload serve` running there, and does it hold this robot's key?",
+        )
+
+    # --- requests -----------------------------------------------------------------------
+    def sent(self, item: Item, timeout_s: float) -> None:
+        """`item` went out and waits `timeout_s` for its reply."""
+        self.in_flight[item] = timeout_s
+        self.arm()
+
+    def arm(self) -> None:
+        """Set the reply deadline for what is in flight (none: no deadline)."""
+        # The reply clock restarts on every reply, so a slow but working worker is fine.
+        # An end's long timeout is for a worker working on it: with no connection up (the
+        # worker gone, not back yet) none is, and the frame timeout applies until one is.
+        if not self.in_flight:
+            self.deadline = None
+            return
+        wait_s = max(self.in_flight.values()) if self._up() else self.timeout_s
+        self.deadline = time.monotonic() + wait_s
+
+    def resend_unanswered(self) -> int:
+        """Queue everything in flight again, oldest first, ahead of the rest (a new
+        connection: workers answer repeats idempotently); returns how many."""
+        resend = sorted(self.in_flight, key=lambda it: (it[0], it[1] if it[1] >= 0 else 1 << 30))
+        self.outbox.extendleft(reversed(resend))
+        self.in_flight.clear()
+        self.deadline = None
+        return len(resend)
+
+    def release_due(self) -> None:
+        """Queue the requests whose busy backoff is over, first, as they went before."""
+        now = time.monotonic()
+        due = [it for when, it in self.later if when <= now]
+        if due:
+            self.later = [(when, it) for when, it in self.later if when > now]
+            self.outbox.extendleft(reversed(due))
+
+    def retry_later(self, item: Item, wait_s: float) -> None:
+        """Send `item` again `wait_s` from now (a busy worker's backoff)."""
+        self.later.append((time.monotonic() + wait_s, item))
+        self.later.sort()
+
+    def requeue(self, sweep_id: str, st: SweepState, start: int) -> int:
+        """Queue the sweep's spooled frames from seq `start` (END: none), then its end if
+        it was asked for, ahead of everything else; returns how many."""
+        todo = [(sweep_id, s) for s in self.spool.seqs(sweep_id) if start != END and s >= start]
+        if st.frame_count is not None:
+            todo.append((sweep_id, END))
+        self.outbox.extendleft(reversed(todo))
+        self.arm()
+        return len(todo)
+
+    def forget(self, sweep_id: str) -> None:
+        """Drop a sweep's queued, waiting and in-flight requests (their late replies are
+        ignored)."""
+        self.outbox = deque(it for it in self.outbox if it[0] != sweep_id)
+        self.later = [(when, it) for when, it in self.later if it[0] != sweep_id]
+        for it in [it for it in self.in_flight if it[0] == sweep_id]:
+            del self.in_flight[it]
+        self.arm()
