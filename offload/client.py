@@ -15,11 +15,13 @@ until the sweep's `final` arrives. At most `max_in_flight` requests are unanswer
 `timeout_s` passes without any reply (an end: its own timeout, once a connection is up),
 the socket is closed (linger 0), reopened to the next endpoint and everything unanswered is
 sent again (zguide Lazy Pirate); so it is at once when the connection to a worker or broker
-that had answered the handshake drops (the process gone, or the network silent for
-`offload.connection`'s heartbeat timeout). Each such reconnect is a try; after `retries`
-tries in a row that brought no new answer, WorkerUnavailableError (offload.sweep_state
-counts them). What each reply does (a decision, a final, a replay on `unknown_sweep`, a
-backoff on `busy` ...) is offload.replies'. Not thread-safe: use one thread.
+that had answered the handshake drops (the process gone, or the network silent: ZeroMQ
+heartbeats, a ping every `heartbeat_ivl_s`, drop a link that sends nothing back within
+`heartbeat_timeout_s` of one, offload.connection). Each such reconnect is a try; after
+`retries` tries in a row that brought no new answer, WorkerUnavailableError
+(offload.sweep_state counts them). What each reply does (a decision, a final, a replay
+on `unknown_sweep`, a backoff on `busy` ...) is offload.replies'. Not thread-safe: use
+one thread.
 """
 
 from __future__ import annotations
@@ -35,7 +37,7 @@ from pydantic import ValidationError
 
 from offload import keys
 from offload.codec import pack
-from offload.connection import Connection
+from offload.connection import HEARTBEAT_IVL_S, HEARTBEAT_TIMEOUT_S, Connection
 from offload.protocol import DecisionMsg, Encoding, End, Final, Frame, Hello, Mode, Welcome
 from offload.replies import Replies
 from offload.spool import Spool
@@ -66,17 +68,27 @@ class OffloadClient:
         retries: int = 3,
         cancelled: Callable[[], bool] | None = None,
         keep_final_spool: bool = False,
+        heartbeat_ivl_s: float = HEARTBEAT_IVL_S,
+        heartbeat_timeout_s: float = HEARTBEAT_TIMEOUT_S,
     ) -> None:
         """`cancelled`, where given, is asked while a call waits for the worker: once it
         says True the call raises OffloadError instead of waiting out its retries (robotd's
         stop and shutdown, which must not wait `retries` x `timeout_s` for a worker that
         is gone). With `keep_final_spool` a sweep's spool stays after its final answer
         until `abandon` (robotd drops it once the job's result is recorded, so a crash in
-        between resumes the sweep instead of losing its result)."""
+        between resumes the sweep instead of losing its result). The connection pings
+        every `heartbeat_ivl_s` and is dropped (a try, as a process gone) when a ping gets
+        no traffic back within `heartbeat_timeout_s`, which must exceed the interval:
+        a network gone silent is seen within their sum."""
         if not endpoints:
             raise ConfigError("offload client: no endpoints")
         if max_in_flight < 1:
             raise ConfigError("offload client: max_in_flight must be >= 1")
+        if not 0 < heartbeat_ivl_s < heartbeat_timeout_s:
+            raise ConfigError(
+                f"offload client: heartbeat_ivl_s ({heartbeat_ivl_s:g}) must be > 0 and "
+                f"heartbeat_timeout_s ({heartbeat_timeout_s:g}) must exceed it"
+            )
         self._server_key: bytes | None = None
         self._client_keys: keys.KeyPair | None = None
         if not insecure:
@@ -98,6 +110,7 @@ class OffloadClient:
         self.endpoints = list(endpoints)
         self.spool = Spool(spool_dir)
         self.max_in_flight = max_in_flight
+        self.heartbeat_ivl_s, self.heartbeat_timeout_s = heartbeat_ivl_s, heartbeat_timeout_s
         self._ctx = zmq.Context()
         self._conn: Connection | None = None
         self._sock: zmq.Socket | None = None  # the connection's socket
@@ -298,7 +311,14 @@ class OffloadClient:
 
     # --- machinery ---------------------------------------------------------------------
     def _connect(self) -> None:
-        self._conn = Connection(self._ctx, self.endpoint, self._client_keys, self._server_key)
+        self._conn = Connection(
+            self._ctx,
+            self.endpoint,
+            self._client_keys,
+            self._server_key,
+            self.heartbeat_ivl_s,
+            self.heartbeat_timeout_s,
+        )
         self._sock = self._conn.sock
 
     def _up(self) -> bool:

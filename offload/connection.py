@@ -10,11 +10,12 @@ hold, nothing listening) is not counted, so it still fails by the timeout and th
 `retries` budget as before.
 
 A network that goes silent instead (a Wi-Fi link lost, a route gone: no reset ever comes)
-is found by ZeroMQ's own heartbeats: the DEALER pings every HEARTBEAT_IVL_S and closes
-the connection when no traffic came for HEARTBEAT_TIMEOUT_S, which the monitor reports
-as a drop. The worker's ZeroMQ I/O thread answers the pings, so a worker busy storing a
-learn for a minute still answers them; without them a robot waiting on a learn's end
-would wait out that minute first.
+is found by ZeroMQ's own heartbeats: the DEALER pings every `heartbeat_ivl_s` and closes
+the connection when no traffic came for `heartbeat_timeout_s` after a ping, which the
+monitor reports as a drop: a silent link is dropped at most `heartbeat_ivl_s` +
+`heartbeat_timeout_s` after its last traffic. The worker's ZeroMQ I/O thread answers the
+pings, so a worker busy storing a learn for a minute still answers them; without them a
+robot waiting on a learn's end would wait out that minute first.
 """
 
 from __future__ import annotations
@@ -25,12 +26,15 @@ from zmq.utils.monitor import recv_monitor_message
 from offload import keys
 
 _WATCHED = zmq.EVENT_HANDSHAKE_SUCCEEDED | zmq.EVENT_DISCONNECTED
+# OffloadClient's defaults (robotd: worker.heartbeat_ivl_s and worker.heartbeat_timeout_s)
 HEARTBEAT_IVL_S = 1.0
-HEARTBEAT_TIMEOUT_S = 5.0  # a silent link is dropped this long after its last traffic
+HEARTBEAT_TIMEOUT_S = 5.0
 
 
 class Connection:
-    """A DEALER (linger 0) connected to `endpoint`, CURVE where `client_keys` are given."""
+    """A DEALER (linger 0) connected to `endpoint`, CURVE where `client_keys` are given,
+    pinging every `heartbeat_ivl_s` and dropping a link silent `heartbeat_timeout_s` after
+    a ping (both > 0: ZeroMQ takes 0 as no heartbeats)."""
 
     def __init__(
         self,
@@ -38,11 +42,14 @@ class Connection:
         endpoint: str,
         client_keys: keys.KeyPair | None,
         server_key: bytes | None,
+        heartbeat_ivl_s: float,
+        heartbeat_timeout_s: float,
     ) -> None:
         self.sock = ctx.socket(zmq.DEALER)
         self.sock.linger = 0
-        self.sock.heartbeat_ivl = int(HEARTBEAT_IVL_S * 1000)
-        self.sock.heartbeat_timeout = int(HEARTBEAT_TIMEOUT_S * 1000)
+        # whole ms, at least 1: a value rounded down to 0 would turn the heartbeats off
+        self.sock.heartbeat_ivl = max(1, round(heartbeat_ivl_s * 1000))
+        self.sock.heartbeat_timeout = max(1, round(heartbeat_timeout_s * 1000))
         if client_keys is not None and server_key is not None:
             keys.make_client(self.sock, client_keys, server_key)
         self._monitor = self.sock.get_monitor_socket(_WATCHED)

@@ -49,6 +49,8 @@ def make_link(s: Settings) -> Any:
         "insecure": s.worker.insecure,
         "timeout_s": s.worker.reply_timeout_s,
         "retries": s.worker.retries,
+        "heartbeat_ivl_s": s.worker.heartbeat_ivl_s,
+        "heartbeat_timeout_s": s.worker.heartbeat_timeout_s,
         # the spool outlives the final until the job's result is recorded (Daemon.run_once)
         "keep_final_spool": True,
     }

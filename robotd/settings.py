@@ -73,6 +73,21 @@ class WorkerSection(_Section):
     retries: int = Field(3, ge=0, le=100)  # reconnects in a row before the worker is "down"
     decision_timeout_s: float = Field(60.0, gt=0)  # the end of a sweep (a learn stores it)
     spool_dir: Path | None = None  # default: <state_dir>/spool
+    # ZeroMQ heartbeats on the link: a ping every heartbeat_ivl_s; a link silent for
+    # heartbeat_timeout_s after one is dropped, a try as a worker gone is: a network gone
+    # silent (no reset ever comes) is seen within their sum, not after a reply timeout.
+    heartbeat_ivl_s: float = Field(1.0, gt=0)
+    heartbeat_timeout_s: float = Field(5.0, gt=0)
+
+    @model_validator(mode="after")
+    def _heartbeat_timeout_exceeds_interval(self) -> WorkerSection:
+        if self.heartbeat_timeout_s <= self.heartbeat_ivl_s:
+            raise ValueError(
+                f"heartbeat_timeout_s ({self.heartbeat_timeout_s:g}) must exceed "
+                f"heartbeat_ivl_s ({self.heartbeat_ivl_s:g}), so that a link is pinged again "
+                "before it is dropped"
+            )
+        return self
 
 
 StopOn = Literal["place", "area"]

@@ -4,6 +4,7 @@ with Proxy(("127.0.0.1", worker_port)) as p:   # p.endpoint: tcp://127.0.0.1:POR
     p.freeze()   # nothing forwarded or accepted, every socket kept open (a cable pulled)
     p.resume()   # what was held goes on
     p.close()    # every connection closed, nothing listening (the route gone)
+    p.accepted_at  # time.monotonic() of each connection accepted, in order
 """
 
 from __future__ import annotations
@@ -12,6 +13,7 @@ import contextlib
 import selectors
 import socket
 import threading
+import time
 
 
 class Proxy:
@@ -26,7 +28,7 @@ class Proxy:
         self._flowing = threading.Event()
         self._flowing.set()
         self._stop = threading.Event()
-        self.accepted = 0
+        self.accepted_at: list[float] = []
         self._thread = threading.Thread(target=self._run, daemon=True)
         self._thread.start()
 
@@ -55,7 +57,7 @@ class Proxy:
     def _accept(self) -> None:
         down, _ = self._listen.accept()
         up = socket.create_connection(self.upstream, timeout=5)
-        self.accepted += 1
+        self.accepted_at.append(time.monotonic())
         for a, b in ((down, up), (up, down)):
             a.setblocking(True)
             self._sel.register(a, selectors.EVENT_READ, b)

@@ -12,6 +12,7 @@ from pathlib import Path
 import pytest
 
 from offload.client import OffloadClient
+from robotd.errors import ConfigError
 from tests.offload.conftest import H, W, same_decision, thread_worker
 from tests.offload.tcp_proxy import Proxy
 
@@ -79,3 +80,53 @@ def test_link_frozen_for_good_during_the_end_moves_to_the_next_endpoint(
         took_s = time.monotonic() - t0
     assert [True] * len(oracle) == [same_decision(a, b) for a, b in zip(oracle, got, strict=True)]
     assert took_s < 10.0, took_s
+
+
+def test_a_short_heartbeat_timeout_fails_over_within_it(
+    worker: str, tmp_path: Path, query_frames: list, oracle: list
+) -> None:
+    """With heartbeats every 0.2 s and a 1 s timeout, a link frozen for good while the end
+    is unanswered is given up for the second endpoint within their sum (and some slack for
+    a loaded machine), well before the 5 s the default timeout alone would take."""
+    ivl_s, timeout_s = 0.2, 1.0
+    bound_s = ivl_s + timeout_s + 2.0
+    with (
+        Proxy(("127.0.0.1", _port(worker))) as p,
+        Proxy(("127.0.0.1", _port(worker))) as second,
+        OffloadClient(
+            [p.endpoint, second.endpoint],
+            tmp_path / "spool",
+            insecure=True,
+            timeout_s=1.0,
+            retries=3,
+            heartbeat_ivl_s=ivl_s,
+            heartbeat_timeout_s=timeout_s,
+        ) as c,
+    ):
+        c.start_sweep("s", "localise")
+        for seq, (h, jpeg) in enumerate(query_frames):
+            c.send_frame("s", seq, h, None, jpeg, W, H)
+        got = _answers(c, len(query_frames))
+        p.freeze()
+        frozen_at = time.monotonic()
+        got.append(c.end_sweep("s", timeout_s=20).decision.model_dump())  # type: ignore[union-attr]
+        # the client connects to its second endpoint only when it fails over
+        failover_s = second.accepted_at[0] - frozen_at
+    assert [True] * len(oracle) == [same_decision(a, b) for a, b in zip(oracle, got, strict=True)]
+    assert failover_s < bound_s, failover_s
+
+
+@pytest.mark.parametrize(("ivl_s", "timeout_s"), [(2.0, 1.0), (1.0, 1.0), (0.0, 5.0)])
+def test_a_heartbeat_timeout_not_above_a_positive_interval_is_refused(
+    tmp_path: Path, ivl_s: float, timeout_s: float
+) -> None:
+    """The client refuses heartbeats whose timeout does not exceed their interval, or
+    whose interval is not positive, naming both, before it connects anywhere."""
+    with pytest.raises(ConfigError, match=r"heartbeat_ivl_s \(.*heartbeat_timeout_s \("):
+        OffloadClient(
+            ["tcp://127.0.0.1:9"],
+            tmp_path / "spool",
+            insecure=True,
+            heartbeat_ivl_s=ivl_s,
+            heartbeat_timeout_s=timeout_s,
+        )

@@ -159,6 +159,35 @@ def test_example_config_is_valid() -> None:
     assert tomllib.loads(example.read_text())["base"]["url"] == s.base.url
 
 
+def test_a_heartbeat_timeout_not_above_its_interval_is_refused_naming_both(
+    tmp_path: Path,
+) -> None:
+    """worker.heartbeat_timeout_s at or below worker.heartbeat_ivl_s is refused at load,
+    the error naming both keys and their values."""
+    cfg = _toml(tmp_path, "[worker]\nheartbeat_ivl_s = 2\nheartbeat_timeout_s = 1\n")
+    with pytest.raises(
+        ConfigError, match=r"worker: heartbeat_timeout_s \(1\) must exceed heartbeat_ivl_s \(2\)"
+    ):
+        load_settings(cfg)
+
+
+def test_a_heartbeat_interval_of_zero_is_refused_naming_it(tmp_path: Path) -> None:
+    """worker.heartbeat_ivl_s = 0 (ZeroMQ's "no heartbeats") is refused naming the key."""
+    with pytest.raises(ConfigError, match=r"worker\.heartbeat_ivl_s: Input should be greater"):
+        load_settings(_toml(tmp_path, "[worker]\nheartbeat_ivl_s = 0\n"))
+
+
+def test_the_heartbeat_settings_reach_the_client(tmp_path: Path) -> None:
+    """worker.heartbeat_ivl_s and heartbeat_timeout_s are what robotd's client is built with."""
+    from robotd.main import make_link
+
+    cfg = "[worker]\ninsecure = true\nheartbeat_ivl_s = 0.5\nheartbeat_timeout_s = 3\n"
+    s = load_settings(_toml(tmp_path, cfg), state_dir=tmp_path)
+    with make_link(s) as link:
+        got = (link.heartbeat_ivl_s, link.heartbeat_timeout_s)
+    assert (0.5, 3.0) == got
+
+
 @pytest.mark.parametrize(
     ("endpoint", "message"),
     [
