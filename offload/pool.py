@@ -160,7 +160,10 @@ class Broker:
         self.heartbeat_s, self.liveness, self.pin_ttl_s = heartbeat_s, liveness, pin_ttl_s
         self.max_message_bytes, self.max_pins = max_message_bytes, max_pins
         self.members: dict[bytes, _Member] = {}
-        self._front: zmq.Socket | None = None  # where a lost worker's robots are told
+        # The bound sockets while `run` serves, None otherwise: every handler sends on
+        # these, including those reached with no message in hand (a worker lost).
+        self._front: zmq.Socket | None = None  # robots
+        self._back: zmq.Socket | None = None  # workers
         # (peer, sweep) -> (worker, last used), least recently used first
         self.pins: OrderedDict[tuple[str, str], tuple[bytes, float]] = OrderedDict()
         self._rr = 0
@@ -186,7 +189,7 @@ class Broker:
             back.router_mandatory = True  # a send to a vanished worker raises, not vanishes
             front.maxmsgsize = self.max_message_bytes  # workers give too_large; this stops absurd
             eps = bind_socket(front, self.frontend_addr), bind_socket(back, self.backend_addr)
-            self._front = front
+            self._front, self._back = front, back  # for the handlers; closed here
             log.info(
                 "pool_serving", frontend=eps[0], backend=eps[1], secure=self.keys_dir is not None
             )
@@ -210,7 +213,7 @@ class Broker:
                         self._drop(msg[0], "its key was revoked")
                     else:
                         try:
-                            self._from_worker(msg, front)
+                            self._from_worker(msg)
                         except Exception:  # a bug; the broker goes on serving every other robot
                             log.exception("worker_message_failed", parts=len(msg))
                 if front in events:
@@ -220,19 +223,20 @@ class Broker:
                     msg = [f.bytes for f in frames]
                     if robots is None or robots.admits(peer):  # else revoked: unanswered
                         try:
-                            self._from_client(msg, peer, back, front)
+                            self._from_client(msg, peer)
                         except Exception:  # no robot's message may end the broker
                             log.exception("client_message_failed", parts=len(msg))
-                            self._answer_failed(front, msg)
+                            self._answer_failed(msg)
                 now = time.monotonic()
                 if now >= beat_at:
                     for ident in list(self.members):
-                        self._send_worker(back, ident, [HEARTBEAT])
+                        self._send_worker(ident, [HEARTBEAT])
                     beat_at = now + self.heartbeat_s
                 self._purge(now)
         finally:
             if serving:
                 log.info("pool_stopped", workers=len(self.members))
+            self._front = self._back = None
             for sock in (front, back):
                 if sock is not None:
                     sock.close(linger=0)
@@ -240,7 +244,8 @@ class Broker:
                 auth.stop()
             ctx.term()
 
-    def _from_worker(self, msg: list[bytes], front: zmq.Socket) -> None:
+    def _from_worker(self, msg: list[bytes]) -> None:
+        assert self._front is not None
         ident, *rest = msg
         m = self.members.get(ident)
         if m is None:  # READY, or a worker that outlived a broker restart: either way it is live
@@ -251,7 +256,7 @@ class Broker:
         m.expiry = time.monotonic() + self.heartbeat_s * self.liveness
         if len(rest) == 2:  # a worker of the layout without `peer`: its answer goes through
             log.warning("worker_outdated", worker=ident.decode(errors="replace"))
-            front.send_multipart(rest)
+            self._front.send_multipart(rest)
         elif len(rest) >= 3:
             client, peer, header = rest[:3]
             reply = _fields(header)
@@ -266,11 +271,10 @@ class Broker:
                     m.waiting.pop(key, None)
                 else:  # a frame's stored or decision; busy or out_of_order: sent again
                     m.answered(key, END if seq is None else seq)
-            front.send_multipart([client, header])
+            self._front.send_multipart([client, header])
 
-    def _from_client(
-        self, msg: list[bytes], peer: str, back: zmq.Socket, front: zmq.Socket
-    ) -> None:
+    def _from_client(self, msg: list[bytes], peer: str) -> None:
+        assert self._back is not None
         client, *parts = msg
         kind, sweep, seq = peek(parts[0]) if parts else (None, None, None)
         valid = pinnable(kind, sweep)
@@ -280,7 +284,6 @@ class Broker:
             if m is None:
                 # only values the strict Error model takes: the id a worker would take or none
                 self._answer(
-                    front,
                     client,
                     "no_worker",
                     "no offload worker has joined the pool",
@@ -288,13 +291,12 @@ class Broker:
                     seq,
                 )
                 return
-            sent = self._send_worker(back, m.ident, [client, peer.encode(), *parts])
+            sent = self._send_worker(m.ident, [client, peer.encode(), *parts])
             if sent is None:  # the robot sends it again after a pause, as for a locked db
                 self._answer(
-                    front,
                     client,
                     "busy",
-                    f"worker {m.ident.decode(errors='replace')} has {back.sndhwm} requests "
+                    f"worker {m.ident.decode(errors='replace')} has {self._back.sndhwm} requests "
                     "queued: send again after a pause",
                     valid_sweep(sweep),
                     seq,
@@ -309,32 +311,33 @@ class Broker:
 
     def _answer(
         self,
-        front: zmq.Socket,
         client: bytes,
         code: ErrorCode,
         message: str,
         sweep: str | None = None,
         seq: int | None = None,
     ) -> None:
+        assert self._front is not None
         error = Error(code=code, message=message, sweep_id=sweep, seq=seq, worker="broker")
-        front.send_multipart([client, pack(error)], flags=zmq.NOBLOCK)
+        self._front.send_multipart([client, pack(error)], flags=zmq.NOBLOCK)
 
-    def _answer_failed(self, front: zmq.Socket, msg: list[bytes]) -> None:
+    def _answer_failed(self, msg: list[bytes]) -> None:
         """Tell the robot whose message made the broker fail, where it can be told."""
         if len(msg) < 2:
             return
         try:
-            self._answer(front, msg[0], "internal", "the pool broker failed on this message")
+            self._answer(msg[0], "internal", "the pool broker failed on this message")
         except Exception:  # the robot is gone or the socket is full: it retries on its timeout
             log.exception("client_answer_failed")
 
-    def _send_worker(self, back: zmq.Socket, ident: bytes, parts: list[bytes]) -> bool | None:
+    def _send_worker(self, ident: bytes, parts: list[bytes]) -> bool | None:
         """True where sent; False where the worker is gone (EHOSTUNREACH: dropped); None
         where its queue is full (EAGAIN at ZeroMQ's high-water mark: alive but behind, as
         a robot sending far more than its window makes it), nothing sent and the worker
         kept: one robot's flood must not take a worker from every other robot."""
+        assert self._back is not None
         try:
-            back.send_multipart([ident, *parts], flags=zmq.NOBLOCK)
+            self._back.send_multipart([ident, *parts], flags=zmq.NOBLOCK)
             return True
         except zmq.Again:
             return None
@@ -402,14 +405,11 @@ class Broker:
         """Answer each sweep left waiting on the lost worker `m` with `unknown_sweep`, for
         the oldest request the robot waits on (one answer a sweep: the client replays it
         whole on the first), so it replays there and then rather than on its timeout."""
-        if self._front is None:
-            return
         name = m.ident.decode(errors="replace")
         for (_, sweep), w in m.waiting.items():
             frames = sorted(s for s in w.seqs if s != END)
             try:
                 self._answer(
-                    self._front,
                     w.client,
                     "unknown_sweep",
                     f"worker {name} was lost ({why}) before it answered: replay the sweep "
