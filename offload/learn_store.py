@@ -166,10 +166,17 @@ class Loads:
 
     def store_adopted_headings(self, db: Any, config: Any) -> None:
         """At an adopted field of view, store the visits' headings measured at it (the
-        load just measured them), so the next start reads them instead."""
+        load just measured them), so the next start reads them instead. Only a cache: a
+        file read-only here or locked by another worker's learn is not waited for (this
+        runs on the serving loop, and at a start) and the headings are measured again at
+        the next load."""
         hfov = config.votes.hfov_deg
         if config.measures_turns and hfov != self.configured.votes.hfov_deg:
-            stored = db.store_headings(hfov)
+            try:
+                stored = db.store_headings(hfov, wait_s=0.0)
+            except DatabaseError as err:
+                log.warning("measured_headings_not_stored", hfov_deg=hfov, error=str(err))
+                return
             if stored:
                 log.info("measured_headings_stored", hfov_deg=hfov, visits=stored)
 

@@ -171,13 +171,13 @@ class KeypointDB:
                         self._conn.execute(stmt)
                 self._conn.execute(f"PRAGMA user_version = {v + 1}")
 
-    def _tx(self) -> Transaction:
+    def _tx(self, wait_s: float = BUSY_TIMEOUT_S) -> Transaction:
         if self.read_only:
             raise DatabaseError(
                 f"{self.path} is read-only here (its folder or the file cannot be written):"
                 " nothing was changed"
             )
-        return Transaction(self._conn, self.path)
+        return Transaction(self._conn, self.path, wait_s)
 
     # --- writing --------------------------------------------------------------------
     def add_visit(
@@ -310,11 +310,12 @@ class KeypointDB:
             and camera_differs(pv.camera.hfov_deg, pv.measured.hfov_deg),
         )
 
-    def store_headings(self, hfov_deg: float) -> int:
+    def store_headings(self, hfov_deg: float, wait_s: float = BUSY_TIMEOUT_S) -> int:
         """Store, at `hfov_deg`, the measured headings of every visit that has none at it (a
         worker that adopted its camera's field of view reads visits stored at the one it
         assumed when they were learnt), measured as a load measures them (vision.turns
-        CACHE: after a load, nothing is measured twice). One transaction; returns how many
+        CACHE: after a load, nothing is measured twice). One transaction, waiting up to
+        `wait_s` for another process's write lock (DatabaseError after); returns how many
         visits."""
         from vision.turns import CACHE, METHOD
 
@@ -327,7 +328,7 @@ class KeypointDB:
             if r[0] not in have
         }
         if todo:
-            with self._tx():
+            with self._tx(wait_s):
                 for key, group in groupby(self.sets(), key=lambda r: (r.place, r.visit)):
                     if key in todo:
                         headings = CACHE.get(list(group), hfov_deg)

@@ -54,9 +54,9 @@ def is_busy(err: sqlite3.Error) -> bool:
     return getattr(err, "sqlite_errorcode", 0) & 0xFF == sqlite3.SQLITE_BUSY
 
 
-def locked_error(path: Path) -> DatabaseError:
+def locked_error(path: Path, waited_s: float = BUSY_TIMEOUT_S) -> DatabaseError:
     return DatabaseError(
-        f"{path} is locked by another process (waited {BUSY_TIMEOUT_S:g} s for its write lock:"
+        f"{path} is locked by another process (waited {waited_s:g} s for its write lock:"
         " a worker storing a learn, another `offload db` command?): nothing was changed; try"
         " again when it is done"
     )
@@ -110,32 +110,45 @@ def check_kind(conn: sqlite3.Connection, path: Path, read_only: bool) -> bool:
 
 class Transaction:
     """BEGIN IMMEDIATE ... COMMIT, or ROLLBACK on any exception; another process's lock
-    held past BUSY_TIMEOUT_S is a DatabaseError naming the file."""
+    held past `wait_s` (BUSY_TIMEOUT_S, the connection's) is a DatabaseError naming the
+    file."""
 
-    def __init__(self, conn: sqlite3.Connection, path: Path) -> None:
+    def __init__(
+        self, conn: sqlite3.Connection, path: Path, wait_s: float = BUSY_TIMEOUT_S
+    ) -> None:
         self.conn = conn
         self.path = path
+        self.wait_s = wait_s
 
     def __enter__(self) -> sqlite3.Connection:
+        self._wait(self.wait_s)
         try:
             self.conn.execute("BEGIN IMMEDIATE")
         except sqlite3.OperationalError as err:
+            self._wait(BUSY_TIMEOUT_S)
             if is_busy(err):
-                raise locked_error(self.path) from err
+                raise locked_error(self.path, self.wait_s) from err
             raise
         return self.conn
+
+    def _wait(self, wait_s: float) -> None:
+        if self.wait_s != BUSY_TIMEOUT_S:  # the connection's own, set by `connect`
+            self.conn.execute(f"PRAGMA busy_timeout = {int(wait_s * 1000)}")
 
     def __exit__(
         self, et: type[BaseException] | None, ev: BaseException | None, tb: TracebackType | None
     ) -> None:
-        if et is not None:
-            self.conn.execute("ROLLBACK")
-            return
         try:
-            self.conn.execute("COMMIT")
-        except sqlite3.OperationalError as err:
-            if self.conn.in_transaction:
+            if et is not None:
                 self.conn.execute("ROLLBACK")
-            if is_busy(err):
-                raise locked_error(self.path) from err
-            raise
+                return
+            try:
+                self.conn.execute("COMMIT")
+            except sqlite3.OperationalError as err:
+                if self.conn.in_transaction:
+                    self.conn.execute("ROLLBACK")
+                if is_busy(err):
+                    raise locked_error(self.path, self.wait_s) from err
+                raise
+        finally:
+            self._wait(BUSY_TIMEOUT_S)

@@ -165,6 +165,42 @@ def test_a_worker_reads_its_sweeps_at_the_field_of_view_they_measured(tmp_path: 
     assert (48.8, None) == (usual["assumed_hfov_deg"], usual.get("adopted_hfov_deg"))
 
 
+def test_a_worker_starts_on_a_locked_file_without_storing_its_adopted_headings(
+    tmp_path: Path,
+) -> None:
+    """The headings at an adopted field of view are only a cache: a worker started while
+    another process holds the file's write lock starts at once at that field of view
+    (measured, not read), and stores them at a later start (before, it waited 5 s for the
+    lock and failed)."""
+    import sqlite3
+    import time
+
+    from offload.worker import Worker
+    from tests.offload.conftest import thread_worker
+    from tests.offload.test_learn_thread import write_locked
+
+    db = tmp_path / "db.sqlite"
+    with thread_worker(db) as ep, dealer(ep) as s:
+        wide = _final(s, _learn_parts("teach-wide", _views(60.0), place="office")).visit
+    hfov = wide["adopted_hfov_deg"]
+    with sqlite3.connect(db) as c:
+        c.execute("DELETE FROM measured_headings WHERE hfov_deg=?", (hfov,))
+    with write_locked(db):
+        t0 = time.monotonic()
+        locked = Worker(db)
+        started_s = time.monotonic() - t0
+        served = locked.config.votes.hfov_deg  # at the adopted field of view
+        locked.close()
+    with sqlite3.connect(db) as c:
+        before = c.execute("SELECT count(*) FROM measured_headings WHERE hfov_deg=?", (hfov,))
+        left = before.fetchone()[0]
+    Worker(db).close()
+    with sqlite3.connect(db) as c:
+        after = c.execute("SELECT count(*) FROM measured_headings WHERE hfov_deg=?", (hfov,))
+        stored = after.fetchone()[0]
+    assert (True, hfov, 0, 1) == (started_s < 4.0, served, left, stored), started_s
+
+
 def test_a_learn_measures_the_cameras_field_of_view(tmp_path: Path) -> None:
     """A learn sweep from a 60 deg camera served by a worker told 48.8: the stored visit
     says the camera measured 60 deg and that it differs; from a 48.8 deg camera it does

@@ -80,6 +80,21 @@ def test_a_write_waits_out_a_short_writer(path):
         assert {"room0": "open"} == db.set_area("open", ["room0"])
 
 
+def test_a_write_that_does_not_wait_is_refused_at_once_and_the_next_one_waits(path):
+    """`store_headings(wait_s=0)` (a worker's optional cache) is refused at once, naming
+    the file and its 0 s; the connection's next write waits BUSY_TIMEOUT_S as before."""
+    with KeypointDB(path, create=False) as db:
+        with db._conn:  # no headings stored at 60 deg: store_headings has visits to write
+            db._conn.execute("DELETE FROM measured_headings")
+        with held(path, "BEGIN IMMEDIATE", hold_s=1.0):
+            t0 = time.monotonic()
+            with pytest.raises(DatabaseError, match=r"k\.sqlite is locked .*waited 0 s"):
+                db.store_headings(60.0, wait_s=0.0)
+            refused_s = time.monotonic() - t0
+            area = db.set_area("open", ["room0"])  # waits the holder's 1 s out
+    assert (True, {"room0": "open"}) == (refused_s < 0.5, area)
+
+
 def test_a_compaction_a_reader_prevents_says_so_and_the_file_does_not_grow(path):
     """A read held across the removal keeps the log; the file is left as the removal left
     it (a VACUUM then would add a copy of the whole file to the log) and that is said."""
