@@ -22,7 +22,8 @@ from typing import Any
 import pytest
 
 from offload import keys
-from offload.client import OffloadClient, WorkerBusyError
+from offload.client import OffloadClient
+from robotd.errors import WorkerBusyError
 from tests.offload.conftest import H, W, free_port, kill, render, spawn, wait_log
 from tests.offload.test_multi_failover import broker, client, teach_bedroom, wait_members
 from tests.offload.test_multi_robots import visit_rows
