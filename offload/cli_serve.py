@@ -138,7 +138,7 @@ def _setup(args: argparse.Namespace) -> threading.Event:
 def _serve(args: argparse.Namespace) -> int:
     from offload.endpoints import check_endpoint
     from offload.keys import load_keypair
-    from offload.pool import serve_connect
+    from offload.pool_worker import serve_connect
     from offload.transport import max_message_bytes, router, serve_on
     from offload.worker import Worker
     from vision.config import changed_settings, preset

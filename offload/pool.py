@@ -2,7 +2,7 @@
 
 `offload pool --frontend tcp://*:5555 --backend tcp://*:5556` runs a `Broker`: robots
 connect DEALER sockets to the frontend ROUTER exactly as they would to one worker;
-workers (`offload serve --connect tcp://broker:5556`, `serve_connect` here) connect
+workers (`offload serve --connect tcp://broker:5556`, offload.pool_worker) connect
 DEALER sockets to the backend ROUTER, say READY and exchange heartbeats.
 
 Routing: the broker reads only the ``kind``, ``sweep_id`` and ``seq`` of each request's
@@ -26,10 +26,8 @@ pinned sweep its worker has not answered yet, and answers every sweep so left wa
 spool on another worker at once, instead of waiting out its timeout (a learn's end: a
 minute). With no worker at all the broker answers `no_worker` at once.
 
-Backend frames: worker -> broker ``[READY]``, ``[HEARTBEAT]`` or ``[client_id, peer,
-reply]``; broker -> worker ``[HEARTBEAT]`` or ``[client_id, peer, header, (image)]``, where
-`peer` is the robot's z85 public key, empty without CURVE (before December 2026 there was
-no `peer` part: a worker and broker of different layouts say so in their answers).
+The backend's frames (READY, HEARTBEAT, the `peer` part the broker adds) are
+offload.protocol's; docs/protocol.md lays them out.
 """
 
 from __future__ import annotations
@@ -46,23 +44,13 @@ import msgpack
 import structlog
 import zmq
 
-from offload import keys
+from offload.authorised import AuthorisedKeys
 from offload.codec import MAX_HEADER_BYTES, pack
 from offload.endpoints import check_endpoint
-from offload.protocol import SWEEP_ID_RE, Error, ErrorCode
-from offload.transport import (
-    LEARN_POLL_MS,
-    bind_socket,
-    connect_socket,
-    peer_of,
-    server_socket,
-    start_auth,
-)
-from offload.worker import Worker
+from offload.protocol import HEARTBEAT, SWEEP_ID_RE, Error, ErrorCode
+from offload.transport import bind_socket, peer_of, server_socket, start_auth
 
 log = structlog.get_logger("offload.pool")
-READY = b"\x01"
-HEARTBEAT = b"\x02"
 
 
 # A sweep's requests a worker was sent and has not answered: frames by seq, the end as
@@ -183,7 +171,6 @@ class Broker:
         serving = False
         try:
             auth, allowed = start_auth(ctx, self.keys_dir)
-            robots, workers = allowed.get("robots"), allowed.get("workers")
             front = server_socket(ctx, zmq.ROUTER, self.keys_dir, self.insecure, "robots")
             back = server_socket(ctx, zmq.ROUTER, self.keys_dir, self.insecure, "workers")
             back.router_mandatory = True  # a send to a vanished worker raises, not vanishes
@@ -196,43 +183,7 @@ class Broker:
             serving = True
             if ready is not None:
                 ready(*eps)
-            poller = zmq.Poller()
-            poller.register(front, zmq.POLLIN)
-            poller.register(back, zmq.POLLIN)
-            beat_at = time.monotonic() + self.heartbeat_s
-            while stop is None or not stop.is_set():
-                for authorised in (robots, workers):  # a change applied and logged at once
-                    if authorised is not None:
-                        authorised.look()
-                events = dict(poller.poll(int(self.heartbeat_s * 1000 / 2)))
-                if back in events:
-                    frames = back.recv_multipart(copy=False)
-                    msg = [f.bytes for f in frames]
-                    # ZAP checked the key at the handshake only: a worker revoked since leaves
-                    if workers is not None and not workers.admits(peer_of(frames[1:])):
-                        self._drop(msg[0], "its key was revoked")
-                    else:
-                        try:
-                            self._from_worker(msg)
-                        except Exception:  # a bug; the broker goes on serving every other robot
-                            log.exception("worker_message_failed", parts=len(msg))
-                if front in events:
-                    frames = front.recv_multipart(copy=False)
-                    # the robot's authenticated key, read off its message, never from it
-                    peer = peer_of(frames[1:]) if robots is not None else ""
-                    msg = [f.bytes for f in frames]
-                    if robots is None or robots.admits(peer):  # else revoked: unanswered
-                        try:
-                            self._from_client(msg, peer)
-                        except Exception:  # no robot's message may end the broker
-                            log.exception("client_message_failed", parts=len(msg))
-                            self._answer_failed(msg)
-                now = time.monotonic()
-                if now >= beat_at:
-                    for ident in list(self.members):
-                        self._send_worker(ident, [HEARTBEAT])
-                    beat_at = now + self.heartbeat_s
-                self._purge(now)
+            self._serve(stop, allowed.get("robots"), allowed.get("workers"))
         finally:
             if serving:
                 log.info("pool_stopped", workers=len(self.members))
@@ -243,6 +194,65 @@ class Broker:
             if auth is not None:
                 auth.stop()
             ctx.term()
+
+    def _serve(
+        self,
+        stop: threading.Event | None,
+        robots: AuthorisedKeys | None,
+        workers: AuthorisedKeys | None,
+    ) -> None:
+        """The loop on the bound sockets until `stop`: each side's messages, the heartbeats
+        and the purge. `robots` and `workers` are the keys authorised (None: insecure)."""
+        front, back = self._front, self._back
+        assert front is not None and back is not None
+        poller = zmq.Poller()
+        poller.register(front, zmq.POLLIN)
+        poller.register(back, zmq.POLLIN)
+        beat_at = time.monotonic() + self.heartbeat_s
+        while stop is None or not stop.is_set():
+            for authorised in (robots, workers):  # a change applied and logged at once
+                if authorised is not None:
+                    authorised.look()
+            events = dict(poller.poll(int(self.heartbeat_s * 1000 / 2)))
+            if back in events:
+                self._recv_worker(workers)
+            if front in events:
+                self._recv_client(robots)
+            now = time.monotonic()
+            if now >= beat_at:
+                for ident in list(self.members):
+                    self._send_worker(ident, [HEARTBEAT])
+                beat_at = now + self.heartbeat_s
+            self._purge(now)
+
+    def _recv_worker(self, workers: AuthorisedKeys | None) -> None:
+        """One message from a worker: its worker dropped where its key was revoked."""
+        assert self._back is not None
+        frames = self._back.recv_multipart(copy=False)
+        msg = [f.bytes for f in frames]
+        # ZAP checked the key at the handshake only: a worker revoked since leaves
+        if workers is not None and not workers.admits(peer_of(frames[1:])):
+            self._drop(msg[0], "its key was revoked")
+            return
+        try:
+            self._from_worker(msg)
+        except Exception:  # a bug; the broker goes on serving every other robot
+            log.exception("worker_message_failed", parts=len(msg))
+
+    def _recv_client(self, robots: AuthorisedKeys | None) -> None:
+        """One message from a robot: unanswered where its key was revoked."""
+        assert self._front is not None
+        frames = self._front.recv_multipart(copy=False)
+        # the robot's authenticated key, read off its message, never from it
+        peer = peer_of(frames[1:]) if robots is not None else ""
+        msg = [f.bytes for f in frames]
+        if robots is not None and not robots.admits(peer):  # revoked: unanswered
+            return
+        try:
+            self._from_client(msg, peer)
+        except Exception:  # no robot's message may end the broker
+            log.exception("client_message_failed", parts=len(msg))
+            self._answer_failed(msg)
 
     def _from_worker(self, msg: list[bytes]) -> None:
         assert self._front is not None
@@ -427,112 +437,3 @@ class Broker:
         while self.pins and now - next(iter(self.pins.values()))[1] > self.pin_ttl_s:
             self._unpin(next(iter(self.pins)))
 
-
-def serve_connect(
-    worker: Worker,
-    connect: str,
-    keys_dir: Path | None = None,
-    insecure: bool = False,
-    stop: threading.Event | None = None,
-    heartbeat_s: float = 1.0,
-    liveness: int = 3,
-    backoff_s: tuple[float, float] = (1.0, 32.0),
-) -> None:
-    """Serve `worker` to a pool broker at `connect` (Paranoid Pirate worker) until `stop`.
-
-    Reconnects with exponential backoff (`backoff_s` = first, max) when the broker misses
-    `liveness` heartbeats. With `keys_dir` the worker authenticates with
-    ``worker.key_secret`` and accepts only a broker holding the worker key. Raises
-    UrlError naming `connect` where it is no endpoint to connect to.
-    """
-    check_endpoint(connect, bind=False)
-    ctx = zmq.Context()
-
-    def open_socket() -> zmq.Socket:
-        sock = ctx.socket(zmq.DEALER)
-        sock.linger = 0
-        sock.identity = worker.name.encode()
-        if keys_dir is not None:
-            pair = keys.load_keypair(keys_dir / "worker")
-            keys.make_client(sock, pair, pair.public)
-        elif not insecure:
-            sock.close()
-            from robotd.errors import ConfigError
-
-            raise ConfigError("no --keys DIR given: pass --keys or --insecure")
-        connect_socket(sock, connect)
-        _to_broker(sock, [READY])
-        return sock
-
-    sock = open_socket()
-    log.info("pool_worker", broker=connect, worker=worker.name, secure=keys_dir is not None)
-    delay = backoff_s[0]
-    heard = time.monotonic()  # the broker's last message; silent for `liveness` beats: gone
-    beat_at = time.monotonic() + heartbeat_s
-    # learns are stored on a thread of their own: the loop answers frames meanwhile
-    worker.start_learner()
-    try:
-        while stop is None or not stop.is_set():
-            wait_s = LEARN_POLL_MS / 1000 if worker.learning else heartbeat_s
-            if sock.poll(int(wait_s * 1000)):
-                parts = sock.recv_multipart()
-                heard, delay = time.monotonic(), backoff_s[0]
-                if len(parts) >= 3:
-                    # the peer part is the broker's word: this socket authenticated the
-                    # broker as holding the worker key (a robot cannot speak on it)
-                    client, peer, *req = parts
-                    route = (client, peer)
-                    reply = worker.handle(req, peer.decode(errors="replace"), route=route)
-                    if reply is not None:
-                        _to_broker(sock, [client, peer, reply])
-                elif len(parts) == 2:  # a broker of the layout without `peer`
-                    _to_broker(sock, [parts[0], _outdated_broker(worker)])
-            for (client, peer), reply in worker.finished():
-                _to_broker(sock, [client, peer, reply])
-            if time.monotonic() - heard > heartbeat_s * liveness:
-                log.warning("broker_silent", broker=connect, retry_in_s=delay)
-                if stop is not None and stop.wait(delay):
-                    break
-                if stop is None:
-                    time.sleep(delay)
-                delay = min(delay * 2, backoff_s[1])
-                sock.close(linger=0)
-                sock = open_socket()
-                heard = time.monotonic()
-            if time.monotonic() >= beat_at:
-                _to_broker(sock, [HEARTBEAT])
-                beat_at = time.monotonic() + heartbeat_s
-    finally:
-        # a learn being stored is finished and answered before the socket closes, and the
-        # worker beats meanwhile: a broker dropping it would send its robot elsewhere
-        def beat() -> None:
-            _to_broker(sock, [HEARTBEAT])
-
-        for (client, peer), reply in worker.stop_learner(tick=beat, tick_s=heartbeat_s):
-            _to_broker(sock, [client, peer, reply])
-        sock.close(linger=0)
-        ctx.term()
-        log.info("stopped", worker=worker.name)
-
-
-def _to_broker(sock: zmq.Socket, parts: list[bytes]) -> None:
-    """Send without blocking: a DEALER with no connection (the broker refused this
-    worker's key at the handshake, or is gone) would block a send for ever, and with it
-    the worker's stop (SIGTERM) and its reconnecting. What cannot be sent is dropped: the
-    broker's silence then reopens the socket, and a lost reply's robot replays its sweep."""
-    try:
-        sock.send_multipart(parts, flags=zmq.NOBLOCK)
-    except zmq.Again:
-        log.debug("broker_unreachable", parts=len(parts))  # broker_silent says it
-
-
-def _outdated_broker(worker: Worker) -> bytes:
-    """The answer to a request from a broker that adds no `peer` part (module docstring)."""
-    log.error("broker_outdated", worker=worker.name)
-    error = Error(
-        code="internal",
-        message="the pool broker sends no robot key to its workers: upgrade `offload pool` "
-        "to the workers' version",
-        worker=worker.name,
-    )
-    return pack(error)

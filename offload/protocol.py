@@ -6,6 +6,7 @@ only one with a second part: the image bytes travel as their own ZeroMQ frame, n
 inside the msgpack header (pyzmq serialization howto: small header + zero-copy payload).
 
 Robot -> worker: hello, frame, end.   Worker -> robot: welcome, stored, decision, final, error.
+A pool's backend (broker <-> worker) adds two one-byte frames of its own: READY, HEARTBEAT.
 See docs/protocol.md for the byte-level layout.
 """
 
@@ -188,3 +189,12 @@ KINDS: dict[str, type[BaseModel]] = {
     for m in (Hello, Frame, End, Welcome, Stored, DecisionMsg, Final, Error)
 }
 REQUEST_KINDS = frozenset({"hello", "frame", "end"})
+
+
+# Pool backend (offload.pool's broker <-> offload.pool_worker's worker): worker -> broker
+# ``[READY]`` (on connecting), ``[HEARTBEAT]`` or ``[client_id, peer, reply]``; broker ->
+# worker ``[HEARTBEAT]`` or ``[client_id, peer, header, (image)]``, where `peer` is the
+# robot's z85 public key, empty without CURVE (before December 2026 there was no `peer`
+# part: a worker and broker of different layouts say so in their answers).
+READY = b"\x01"
+HEARTBEAT = b"\x02"

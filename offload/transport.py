@@ -1,6 +1,6 @@
 """The worker's sockets: binding and connecting with errors that name the endpoint, the
 CURVE server socket and its ZAP handler, and `offload serve --bind`'s loop that puts an
-offload.worker.Worker behind a ROUTER (offload.pool puts one behind a pool broker). With
+offload.worker.Worker behind a ROUTER (offload.pool_worker puts one behind a pool broker). With
 CURVE the loop serves a message only while its sender's key is authorised
 (offload.authorised): a robot revoked while connected gets no more answers."""
 

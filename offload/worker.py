@@ -6,7 +6,7 @@ request's ZeroMQ parts and returns the reply header. It never raises: bad input 
 the learn thread runs, answers later (`finished`). What storing a learn does, and loading
 the database the localise path reads, is offload.learn_store.
 `offload.transport.serve_bind` puts it behind a ROUTER socket (`offload serve --bind`),
-`offload.pool.serve_connect` behind a pool broker.
+`offload.pool_worker.serve_connect` behind a pool broker.
 
 Sweep rules: seq 0 opens a sweep, once its frame passed every check (a refused seq 0
 leaves nothing behind); frames must arrive in order (a later seq answers `out_of_order`
@@ -22,7 +22,7 @@ when the whole sweep is the stored one (a replay after the reply was lost). A re
 learn is kept: every later request of that sweep gets it again, nothing recomputed. A
 database locked by another process answers `busy`, the sweep kept for the same `end` again.
 
-Where a learn is stored: the serving loops (offload.transport, offload.pool) start a learn
+Where a learn is stored: the serving loops (offload.transport, offload.pool_worker) start a learn
 thread (`start_learner`, offload.learner) with its own database connection, the one that
 writes; a learn's `end` is handed to it and the loop goes on answering frames, then sends
 the reply `finished()` gives. The job reads the configuration and model it was handed

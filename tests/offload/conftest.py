@@ -22,7 +22,8 @@ import zmq
 from hal.world.equirect import render_view
 from offload import keys
 from offload.codec import encode, encode_image
-from offload.pool import Broker, serve_connect
+from offload.pool import Broker
+from offload.pool_worker import serve_connect
 from offload.protocol import Frame
 from offload.transport import serve_bind
 from offload.worker import Worker

@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from offload.codec import decode
-from offload.pool import serve_connect
+from offload.pool_worker import serve_connect
 from offload.protocol import DecisionMsg, Stored
 from offload.transport import serve_bind
 from offload.worker import Worker

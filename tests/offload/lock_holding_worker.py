@@ -17,7 +17,7 @@ from typing import Any
 import structlog
 
 from offload.logs import configure_logging
-from offload.pool import serve_connect
+from offload.pool_worker import serve_connect
 from offload.worker import Worker
 from vision.database import KeypointDB
 

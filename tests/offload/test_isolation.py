@@ -17,7 +17,7 @@ import zmq
 
 from offload import keys
 from offload.codec import pack
-from offload.pool import serve_connect
+from offload.pool_worker import serve_connect
 from offload.protocol import End
 from offload.worker import Worker
 from tests.offload.conftest import frame_parts, robot, secure_pool, thread_worker
@@ -164,7 +164,7 @@ def test_the_broker_pins_per_robot(db_copy: Path, key_dir: Path, query_frames: l
 
 def test_a_worker_tells_a_broker_of_the_old_layout_to_upgrade(db_copy: Path) -> None:
     """A request from a broker that adds no peer part is answered with an error saying so."""
-    from offload.pool import READY
+    from offload.protocol import READY
 
     stop = threading.Event()
     ctx = zmq.Context()

@@ -15,7 +15,7 @@ import pytest
 
 from offload import keys
 from offload.authorised import CHECK_S
-from offload.pool import serve_connect
+from offload.pool_worker import serve_connect
 from offload.worker import Worker
 from robotd.errors import WorkerUnavailableError
 from tests.offload.conftest import free_port, request, robot, thread_worker

@@ -21,8 +21,8 @@ from offload import keys
 from offload.authorised import CHECK_S
 from offload.cli import main
 from offload.codec import pack, unpack_header
-from offload.pool import HEARTBEAT, READY, Broker
-from offload.protocol import Hello
+from offload.pool import Broker
+from offload.protocol import HEARTBEAT, READY, Hello
 from tests.offload.conftest import (
     broker_thread,
     dealer,

@@ -90,7 +90,7 @@ def test_secure_pool_serves_known_robot(db_copy: Path, key_dir: Path, tmp_path: 
 
 def test_pool_refuses_unknown_worker(key_dir: Path, tmp_path: Path) -> None:
     """A process that knows the (public) worker key but not its secret cannot join a pool."""
-    from offload.pool import READY
+    from offload.protocol import READY
 
     stop, eps = threading.Event(), []
     broker = Broker("tcp://127.0.0.1:*", "tcp://127.0.0.1:*", key_dir, heartbeat_s=0.3)
