@@ -27,7 +27,7 @@ from offload.protocol import (
 )
 from robotd.errors import ProtocolError, field_errors
 
-# a decision names at most MAX_WIRE_PLACES places (offload.worker), so it stays far below
+# a decision names at most MAX_WIRE_PLACES places (offload.worker_replies), so it stays far below
 MAX_HEADER_BYTES = 64 * 1024
 DEFAULT_MAX_IMAGE_BYTES = 4 * 1024 * 1024
 _RAW_CHANNELS = {"gray8": 1, "bgr8": 3}

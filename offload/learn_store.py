@@ -23,7 +23,7 @@ import structlog
 from robotd.errors import DatabaseError
 
 if TYPE_CHECKING:
-    from offload.worker import _Sweep
+    from offload.worker_sweeps import HeldSweep
 
 log = structlog.get_logger("offload.worker")
 
@@ -42,7 +42,7 @@ class LearnJob:
     """A learn sweep to store, with the configuration and model it is checked against."""
 
     sweep_id: str
-    st: _Sweep
+    st: HeldSweep
     config: Any
     localiser: Any
 
@@ -107,7 +107,7 @@ def same_frame(
         return False
 
 
-def extract_held(st: _Sweep, config: Any, last: Any = None) -> int:
+def extract_held(st: HeldSweep, config: Any, last: Any = None) -> int:
     """Extract the learn sweep's frames not extracted yet (all of them again where the
     extraction settings changed); `last` is the newest frame decoded, if it is as
     vision.extract.decode gives it. Returns the bytes the new features hold."""
@@ -257,7 +257,7 @@ def _write_visit(db: Any, job: LearnJob, loads: Loads) -> tuple[dict[str, Any], 
     return out, loaded
 
 
-def _already_stored(st: _Sweep) -> dict[str, Any]:
+def _already_stored(st: HeldSweep) -> dict[str, Any]:
     log.info("visit_already_stored", place=st.place, visit=st.visit)
     return {
         "place": st.place,
@@ -267,7 +267,7 @@ def _already_stored(st: _Sweep) -> dict[str, Any]:
     }
 
 
-def _is_stored(db: Any, st: _Sweep) -> bool:
+def _is_stored(db: Any, st: HeldSweep) -> bool:
     """Whether the database holds this learn sweep as its visit: every heading and
     frame, byte for byte, and no other."""
     assert st.place is not None and st.visit is not None
@@ -279,7 +279,7 @@ def _is_stored(db: Any, st: _Sweep) -> bool:
     )
 
 
-def _prepare(st: _Sweep, config: Any) -> Any:
+def _prepare(st: HeldSweep, config: Any) -> Any:
     """The learn sweep as vision.visits.prepare_visit makes it, from the features
     extracted as its frames arrived: pruned, its headings and the camera measured."""
     from vision.extract import decode as decode_frame

@@ -436,4 +436,3 @@ class Broker:
         # least recently used first: the expired ones are at the front
         while self.pins and now - next(iter(self.pins.values()))[1] > self.pin_ttl_s:
             self._unpin(next(iter(self.pins)))
-

@@ -1,10 +1,12 @@
-"""The offload worker: per-sweep state and one reply per request.
+"""The offload worker: the sweep rules, one reply per request.
 
 `Worker.handle(parts)` is the whole behaviour and knows nothing of sockets: it takes one
 request's ZeroMQ parts and returns the reply header. It never raises: bad input becomes an
-`error` reply (offload.protocol.ErrorCode) and the worker stays up; only a learn's `end`, where
-the learn thread runs, answers later (`finished`). What storing a learn does, and loading
-the database the localise path reads, is offload.learn_store.
+`error` reply (offload.protocol.ErrorCode, offload.worker_replies) and the worker stays up;
+only a learn's `end`, where the learn thread runs, answers later (`finished`). The sweeps it
+holds and their bounds are offload.worker_sweeps; where a learn's end is stored and how it
+is answered, offload.learn_ends; what storing a learn does, and loading the database the
+localise path reads, offload.learn_store.
 `offload.transport.serve_bind` puts it behind a ROUTER socket (`offload serve --bind`),
 `offload.pool_worker.serve_connect` behind a pool broker.
 
@@ -22,12 +24,10 @@ when the whole sweep is the stored one (a replay after the reply was lost). A re
 learn is kept: every later request of that sweep gets it again, nothing recomputed. A
 database locked by another process answers `busy`, the sweep kept for the same `end` again.
 
-Where a learn is stored: the serving loops (offload.transport, offload.pool_worker) start a learn
-thread (`start_learner`, offload.learner) with its own database connection, the one that
-writes; a learn's `end` is handed to it and the loop goes on answering frames, then sends
-the reply `finished()` gives. The job reads the configuration and model it was handed
-and changes only its own sweep, which takes no frame meanwhile; what the localise path
-reads (configuration, model, catalogue) is swapped in whole on the loop (`_apply`).
+Where a learn is stored: on a learn thread of its own once the serving loop started it
+(`start_learner`), the loop answering frames meanwhile (offload.learn_ends); what the
+localise path reads (configuration, model, catalogue) is swapped in whole on the loop
+(`_apply`).
 
 The camera: every learn measures the camera's field of view from its sweep
 (vision.camera). Unless its configuration was given one (`camera_auto=False`; `offload
@@ -42,9 +42,7 @@ from __future__ import annotations
 import os
 import socket
 import time
-from collections import Counter
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -60,34 +58,20 @@ from offload.codec import (
     pack,
     peek_ids,
 )
+from offload.learn_ends import LearnEnds
 from offload.learn_store import (
     LearnJob,
-    LearnOutcome,
     Loaded,
     Loads,
     catalogue,
     extract_held,
-    is_locked,
-    open_db,
     same_frame,
-    store_learn,
     stored_headings,
     taken,
 )
-from offload.learner import Learner
-from offload.protocol import (
-    DecisionFields,
-    DecisionMsg,
-    End,
-    Error,
-    ErrorCode,
-    Final,
-    Frame,
-    Hello,
-    Stored,
-    Welcome,
-)
-from robotd.errors import RobotdError
+from offload.protocol import DecisionFields, DecisionMsg, End, Final, Frame, Hello, Stored, Welcome
+from offload.worker_replies import decision_fields, error, reply_for
+from offload.worker_sweeps import HeldSweep, HeldSweeps, short
 
 log = structlog.get_logger("offload.worker")
 
@@ -95,11 +79,7 @@ DEFAULT_MAX_PIXELS = 1920 * 1080  # a frame's width x height; SIFT time and memo
 DEFAULT_MAX_LEARN_BYTES = 512 * 2**20  # learn frames (and their features) held, all sweeps
 # a sweep: one frame a degree all the way round, the most robotd's `sweep.frames` takes
 DEFAULT_MAX_FRAMES_PER_SWEEP = 360
-# A decision names at most this many places in `scores` and `ranking` (the best ones), so
-# a reply stays far inside MAX_HEADER_BYTES however many places the database holds.
-MAX_WIRE_PLACES = 50
 MAX_WELCOME_PLACES = 400  # names of up to 128 characters: about 52 KiB at most
-MAX_ERROR_CHARS = 2000  # an error's message may quote the request (field names)
 
 
 def worker_name() -> str:
@@ -107,44 +87,18 @@ def worker_name() -> str:
     return f"{socket.gethostname()}-{os.getpid()}"
 
 
-@dataclass
-class _Sweep:
-    mode: str
-    place: str | None
-    visit: str | None
-    next_seq: int = 0
-    replies: dict[int, bytes] = field(default_factory=dict)
-    frames: list[tuple[float, bytes]] = field(default_factory=list)  # learn
-    # learn: each frame's vision.extract.Features as it arrived, extracted with `extract`
-    features: list[Any] = field(default_factory=list)
-    extract: Any = None
-    held_bytes: int = 0  # learn: frames and features held, towards max_learn_bytes
-    # learn of a visit already stored: its headings (every frame so far is the stored one)
-    stored: list[float] | None = None
-    refused: tuple[ErrorCode, str] | None = None  # a learn refused for good: answered again
-    # learn: (configuration, visit prepared, told_before) kept while the database is busy
-    prepared: tuple[Any, Any, dict[str, Any]] | None = None
-    vsweep: Any = None  # vision.session.Sweep while localising
-    # learn: its end is with the learn thread; who to answer when it is done (routes)
-    ending: bool = False
-    waiters: list[Any] = field(default_factory=list)
-    final: bytes | None = None
-    touched: float = field(default_factory=time.monotonic)
-    started: float = field(default_factory=time.monotonic)
-
-
 class Worker:
     """The vision side of the link; see the module docstring for the sweep rules.
 
     `db_path` is the keypoint database (created if absent); `config` a VisionConfig
     (default preset "default"). At most `max_sweeps` sweeps are held; beyond it the least
-    recently used sweep of the robot holding the most is dropped (`_evict_for`), and any
-    sweep idle for `sweep_ttl_s` seconds (a learn being stored is not idle until its final
-    is answered: `_expire`). A sweep takes at most `max_frames_per_sweep` frames, a frame
+    recently used sweep of the robot holding the most is dropped, and any sweep idle for
+    `sweep_ttl_s` seconds (a learn being stored is not idle until its final is answered:
+    offload.worker_sweeps). A sweep takes at most `max_frames_per_sweep` frames, a frame
     at most `max_image_bytes` and `max_pixels` (width x height), and the learn frames
     held, with their features, at most `max_learn_bytes` over all sweeps (`too_large`
-    beyond each). With `camera_auto`, the
-    field of view is the one the stored sweeps measured (module docstring).
+    beyond each). With `camera_auto`, the field of view is the one the stored sweeps
+    measured (module docstring).
     """
 
     def __init__(
@@ -180,10 +134,8 @@ class Worker:
             first.localiser,
             first.catalogue,
         )
-        self.learner: Learner[LearnJob] | None = None
-        # (peer, sweep_id) -> sweep: the peer is the robot's authenticated CURVE key (z85),
-        # "" without CURVE, so a robot never reaches another's sweep by its id
-        self.sweeps: dict[tuple[str, str], _Sweep] = {}
+        self.learns = LearnEnds(self.name, self.db, self.loads, self._apply)
+        self.sweeps = HeldSweeps()
 
     def close(self) -> None:
         """Stop the learn thread (`stop_learner`) and close the database (safe to call
@@ -191,26 +143,22 @@ class Worker:
         self.stop_learner()
         self.db.close()
 
-    # --- the learn thread ---------------------------------------------------------------
+    # --- the learn thread (offload.learn_ends) ---------------------------------------
     def start_learner(self) -> None:
         """Store learns on a thread of their own (offload.learner): a learn's `end` handed
         a `route` then answers None, and its reply comes from `finished()`. The serving
         loops start it; without it `handle` stores a learn before it returns."""
-        if self.learner is None:
-            path = self.db.path
-            self.learner = Learner(lambda: open_db(path), self._learn_job)
+        self.learns.start()
 
     @property
     def learning(self) -> bool:
         """Whether the learn thread holds a learn whose reply `finished()` has not given."""
-        return self.learner is not None and self.learner.busy
+        return self.learns.busy
 
     def finished(self) -> list[tuple[Any, bytes]]:
         """(route, reply) for every request waiting on a learn stored since the last call
         (each `end` of it that was handed a route); the loop sends them. Never raises."""
-        if self.learner is None:
-            return []
-        return self._answer(self.learner.done())
+        return self.learns.finished()
 
     def stop_learner(
         self, timeout_s: float = 120.0, tick: Callable[[], None] | None = None, tick_s: float = 1.0
@@ -221,28 +169,7 @@ class Worker:
         worker restarted: `unknown_sweep`, a replay) gets them stored. `tick` is called
         every `tick_s` meanwhile (`Learner.stop`). Returns the replies to send, as
         `finished`."""
-        if self.learner is None:
-            return []
-        learner, self.learner = self.learner, None
-        finished, abandoned = learner.stop(timeout_s, tick, tick_s)
-        for job in abandoned:
-            job.st.ending, job.st.waiters = False, []
-            log.warning("learn_not_stored", sweep=job.sweep_id, reason="worker stopping")
-        return self._answer(finished)
-
-    def _answer(self, finished: list[tuple[LearnJob, Any]]) -> list[tuple[Any, bytes]]:
-        out = []
-        for job, outcome in finished:
-            st = job.st
-            # idle from its answer on, however long it queued (_expire)
-            st.ending, st.touched = False, time.monotonic()
-            try:
-                reply = self._finish_learn(job.sweep_id, st, outcome)
-            except Exception as err:
-                reply = self._reply_for(err, job.sweep_id, None)
-            waiters, st.waiters = st.waiters, []
-            out += [(route, reply) for route in waiters]
-        return out
+        return self.learns.stop(timeout_s, tick, tick_s)
 
     # --- one request ------------------------------------------------------------------
     def handle(self, parts: Sequence[bytes], peer: str = "", route: Any = None) -> bytes | None:
@@ -274,7 +201,7 @@ class Worker:
                         places=self.db.places()[:MAX_WELCOME_PLACES],
                     )
                 )
-            self._expire()
+            self.sweeps.expire(self.sweep_ttl_s)
             if isinstance(msg, Frame):
                 assert image is not None
                 reply: bytes | None = self._frame(peer, msg, image)
@@ -289,41 +216,7 @@ class Worker:
         except Exception as err:
             if isinstance(err, WireError) and not decoded:
                 sweep_id, seq = peek_ids(parts)
-            return self._reply_for(err, sweep_id, seq)
-
-    def _reply_for(self, err: Exception, sweep_id: str | None, seq: int | None) -> bytes:
-        """The error reply for an exception answering a request (logged)."""
-        if isinstance(err, WireError):
-            log.warning("rejected", code=err.code, error=str(err), sweep=sweep_id, seq=seq)
-            return self._error(err.code, str(err), sweep_id, seq)
-        if isinstance(err, RobotdError):  # the database or vision refused
-            code: ErrorCode = "busy" if is_locked(err) else "db_error"
-            log.error(code, error=str(err), sweep=sweep_id, seq=seq)
-            return self._error(code, str(err), sweep_id, seq)
-        # a bug: answer, log it, and keep serving
-        log.error("internal_error", sweep=sweep_id, seq=seq, exc_info=err)
-        return self._error("internal", f"{type(err).__name__}: {err}", sweep_id, seq)
-
-    def _error(
-        self,
-        code: Any,
-        message: str,
-        sweep_id: str | None,
-        seq: int | None,
-        expected_seq: int | None = None,
-    ) -> bytes:
-        if len(message) > MAX_ERROR_CHARS:
-            message = message[: MAX_ERROR_CHARS - 3] + "..."
-        return pack(
-            Error(
-                code=code,
-                message=message,
-                sweep_id=sweep_id,
-                seq=seq,
-                expected_seq=expected_seq,
-                worker=self.name,
-            )
-        )
+            return reply_for(self.name, err, sweep_id, seq)
 
     def _frame(self, peer: str, f: Frame, image: bytes) -> bytes:
         st = self.sweeps.get((peer, f.sweep_id))
@@ -347,7 +240,8 @@ class Worker:
         if st.ending:  # its frames are being stored: none may join them
             raise WireError("sweep_conflict", f"sweep {f.sweep_id} is ending; use a new sweep_id")
         if f.seq > st.next_seq:
-            return self._error(
+            return error(
+                self.name,
                 "out_of_order",
                 f"sweep {f.sweep_id} expects seq {st.next_seq}",
                 f.sweep_id,
@@ -361,7 +255,7 @@ class Worker:
     def _open(self, peer: str, f: Frame, image: bytes) -> bytes:
         """Seq 0: the sweep is registered (evicting the least recently used one) only once
         its frame passed every check, so a refused frame leaves nothing behind."""
-        st = _Sweep(mode=f.mode, place=f.place, visit=f.visit)
+        st = HeldSweep(mode=f.mode, place=f.place, visit=f.visit)
         t0 = time.perf_counter()
         if f.mode == "learn":
             assert f.place is not None and f.visit is not None
@@ -369,27 +263,27 @@ class Worker:
         img, data = self._check(st, f, image)
         if f.mode == "localise":
             # another worker or process taught or grouped; a learn being stored here
-            # brings the database as it leaves it (_finish_learn)
+            # brings the database as it leaves it (offload.learn_ends)
             if not self.learning and catalogue(self.db) != self._catalogue:
                 self._apply(self.loads.again(self.db, self.localiser, self.config))
             st.vsweep = self.localiser.start()
         if len(self.sweeps) >= self.max_sweeps:
-            self._evict_for(peer)
+            self.sweeps.evict_for(peer)
         self.sweeps[(peer, f.sweep_id)] = st
         log.info(
             "sweep_open",
             sweep=f.sweep_id,
-            robot=_short(peer),
+            robot=short(peer),
             mode=f.mode,
             place=f.place,
             visit=f.visit,
         )
         return self._take(st, f, img, data, t0)
 
-    def _check(self, st: _Sweep, f: Frame, image: bytes) -> tuple[Any, bytes]:
+    def _check(self, st: HeldSweep, f: Frame, image: bytes) -> tuple[Any, bytes]:
         """The frame's limits, its image decoded (checked against its header first), and for
         a learn the bytes to store, checked against the sweep and the stored visit. Raises
-        WireError; a learn refused for good keeps its refusal (`_refuse`)."""
+        WireError; a learn refused for good keeps its refusal (`HeldSweep.refuse`)."""
         if f.seq >= self.max_frames_per_sweep:
             raise WireError(
                 "too_large", f"a sweep takes at most {self.max_frames_per_sweep} frames"
@@ -401,7 +295,7 @@ class Worker:
                 f"{self.max_pixels} (offload serve --max-pixels)",
             )
         if f.mode == "learn":
-            held = self._held_bytes()
+            held = self.sweeps.held_bytes()
             if held + len(image) > self.max_learn_bytes:
                 raise WireError(
                     "too_large",
@@ -417,18 +311,17 @@ class Worker:
         data = image if f.encoding in ("jpeg", "png") else encode_image(img, "png")
         for seq, (h, _) in enumerate(st.frames):
             if h == f.heading_deg:
-                raise self._refuse(
-                    st,
+                raise st.refuse(
                     f"visit {f.place}/{f.visit}: heading {f.heading_deg:g} appears twice "
                     f"(seq {seq} and {f.seq})",
                 )
         if st.stored is not None and not same_frame(
             self.db, st.stored, f.place, f.visit, f.heading_deg, data
         ):
-            raise self._refuse(st, taken(self.db, f.place, f.visit))
+            raise st.refuse(taken(self.db, f.place, f.visit))
         return img, data
 
-    def _take(self, st: _Sweep, f: Frame, img: Any, data: bytes, t0: float) -> bytes:
+    def _take(self, st: HeldSweep, f: Frame, img: Any, data: bytes, t0: float) -> bytes:
         """Keep a checked frame: a learn's held (and extracted), a localise one decided."""
         decode_ms = (time.perf_counter() - t0) * 1e3
         if st.mode == "learn":
@@ -460,7 +353,7 @@ class Worker:
             }
             reply = pack(
                 DecisionMsg(
-                    **{**_fields(d), "timings_ms": timings},
+                    **{**decision_fields(d), "timings_ms": timings},
                     sweep_id=f.sweep_id,
                     seq=f.seq,
                     worker=self.name,
@@ -480,16 +373,6 @@ class Worker:
         st.next_seq += 1
         return reply
 
-    def _refuse(self, st: _Sweep, message: str) -> WireError:
-        """A learn refused for good: its frames dropped, the refusal kept for every later
-        request of the sweep (a refused seq 0 leaves no sweep to keep it in)."""
-        st.refused = ("db_error", message)
-        st.frames, st.features, st.held_bytes, st.prepared = [], [], 0, None
-        return WireError("db_error", message)
-
-    def _held_bytes(self) -> int:
-        return sum(s.held_bytes for s in self.sweeps.values())
-
     def _end(self, peer: str, e: End, route: Any = None) -> bytes | None:
         st = self.sweeps.get((peer, e.sweep_id))
         if st is None:
@@ -506,7 +389,8 @@ class Worker:
                 )
             return st.final
         if e.frame_count > st.next_seq:
-            return self._error(
+            return error(
+                self.name,
                 "out_of_order",
                 f"sweep {e.sweep_id} has {st.next_seq} of {e.frame_count} frames",
                 e.sweep_id,
@@ -519,71 +403,18 @@ class Worker:
                 f"end says {e.frame_count} frames, sweep {e.sweep_id} has {st.next_seq}",
             )
         if st.mode == "learn":
-            if self.learner is None or route is None:  # stored here and now
-                outcome = self._learn_job(
-                    self.db, LearnJob(e.sweep_id, st, self.config, self.localiser)
-                )
-                return self._finish_learn(e.sweep_id, st, outcome)
-            if not st.ending:  # a repeated end of a learn being stored starts nothing again
-                st.ending = True
-                self.learner.submit(LearnJob(e.sweep_id, st, self.config, self.localiser))
-            if route not in st.waiters:
-                st.waiters.append(route)
-            return None
+            return self.learns.end(LearnJob(e.sweep_id, st, self.config, self.localiser), route)
         d = st.vsweep.finish()
         st.vsweep = None
-        return self._final(
-            st,
+        return st.finish(
             Final(
                 sweep_id=e.sweep_id,
                 mode="localise",
                 worker=self.name,
                 frame_count=st.next_seq,
-                decision=DecisionFields(**_fields(d)),
+                decision=DecisionFields(**decision_fields(d)),
             ),
         )
-
-    def _final(self, st: _Sweep, final: Final) -> bytes:
-        log.info(
-            "sweep_final",
-            sweep=final.sweep_id,
-            mode=st.mode,
-            frames=st.next_seq,
-            best=final.decision.best_place if final.decision else None,
-            status=final.decision.status if final.decision else "stored",
-            seconds=round(time.monotonic() - st.started, 2),
-        )
-        st.final = pack(final)
-        return st.final
-
-    def _finish_learn(self, sweep_id: str, st: _Sweep, outcome: LearnOutcome) -> bytes:
-        """On the serving loop: a learn job's outcome applied (the database as it left it
-        swapped in) and answered; raises as `handle` answers (a refusal kept for good, a
-        locked database `busy` with the sweep kept for the same end again)."""
-        if outcome.error is not None:
-            err = outcome.error
-            if isinstance(err, RobotdError) and not is_locked(err):
-                raise self._refuse(st, str(err)) from err
-            raise err
-        if outcome.loaded is not None:
-            self._apply(outcome.loaded)
-        assert outcome.visit is not None
-        st.frames, st.features, st.held_bytes, st.prepared = [], [], 0, None
-        return self._final(
-            st,
-            Final(
-                sweep_id=sweep_id,
-                mode="learn",
-                worker=self.name,
-                frame_count=st.next_seq,
-                visit=outcome.visit,
-            ),
-        )
-
-    def _learn_job(self, db: Any, job: LearnJob) -> LearnOutcome:
-        """Store a learn in `db` (the learn thread's connection, or the loop's own without
-        the thread): offload.learn_store.store_learn; never raises."""
-        return store_learn(db, job, self.loads)
 
     def _apply(self, loaded: Loaded) -> None:
         """Swap in what the localise path reads, whole (on the serving loop)."""
@@ -594,52 +425,6 @@ class Worker:
             loaded.catalogue,
         )
 
-    def _evict_for(self, peer: str) -> None:
-        """Make room for a sweep `peer` opens: drop the least recently used sweep of the
-        robot holding the most (the opener counting its new one), so a robot that opens
-        sweeps without ending them drops its own, not another robot's live one. A sweep
-        being stored is not dropped: the learn thread answers it. Without CURVE every
-        robot is the peer "", and this is the least recently used sweep of all."""
-        held = Counter(k[0] for k in self.sweeps)
-        held[peer] += 1
-        victim = min(
-            self.sweeps,
-            key=lambda k: (self.sweeps[k].ending, -held[k[0]], self.sweeps[k].touched),
-        )
-        log.warning("sweep_evicted", sweep=victim[1], robot=_short(victim[0]), reason="max_sweeps")
-        del self.sweeps[victim]
-
-    def _expire(self) -> None:
-        """Drop the sweeps idle for `sweep_ttl_s`, but not a learn whose end is with the
-        learn thread: queued behind other learns or a slow disk, it is still the robot's
-        (a repeated end waits for its final), and idle only once that is answered."""
-        now = time.monotonic()
-        idle = [
-            k
-            for k, st in self.sweeps.items()
-            if not st.ending and now - st.touched > self.sweep_ttl_s
-        ]
-        for key in idle:
-            log.info("sweep_expired", sweep=key[1], robot=_short(key[0]))
-            del self.sweeps[key]
-
-
-def _short(peer: str) -> str | None:
-    """A peer's key as logged: its first 8 characters (enough to tell robots apart)."""
-    return peer[:8] or None
-
 
 def _unknown(sweep_id: str) -> WireError:
     return WireError("unknown_sweep", f"sweep {sweep_id} is not held here: replay it from seq 0")
-
-
-def _fields(d: Any) -> dict[str, Any]:
-    """vision's Decision -> the wire's DecisionFields (plain floats, no numpy scalars), its
-    `scores` and `ranking` cut to the best MAX_WIRE_PLACES places."""
-    raw = d.model_dump()
-    out = {k: raw[k] for k in DecisionFields.model_fields}
-    if len(out["scores"]) > MAX_WIRE_PLACES or len(out["ranking"]) > MAX_WIRE_PLACES:
-        best = out["ranking"][:MAX_WIRE_PLACES]
-        out["ranking"] = best
-        out["scores"] = {p: out["scores"][p] for p in best if p in out["scores"]}
-    return out
