@@ -40,12 +40,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import msgpack
 import structlog
 import zmq
 
 from offload.authorised import AuthorisedKeys
-from offload.codec import MAX_HEADER_BYTES, pack
+from offload.codec import WireError, pack, unpack_header
 from offload.endpoints import check_endpoint
 from offload.protocol import HEARTBEAT, SWEEP_ID_RE, Error, ErrorCode
 from offload.transport import bind_socket, peer_of, server_socket, start_auth
@@ -92,13 +91,10 @@ class _Member:
 
 def _fields(header: bytes) -> dict[str, Any]:
     """The header's map, or {} for anything else (too long, not msgpack, not a map)."""
-    if len(header) > MAX_HEADER_BYTES:
-        return {}
     try:
-        obj = msgpack.unpackb(header, raw=False, strict_map_key=True)
-    except Exception:  # garbage: a worker will answer it with a proper error
+        return unpack_header(header)
+    except WireError:  # garbage: a worker will answer it with a proper error
         return {}
-    return obj if isinstance(obj, dict) else {}
 
 
 def _typed(obj: dict[str, Any], key: str, kind: type) -> Any:
