@@ -205,32 +205,49 @@ def test_a_worker_stopped_while_it_stores_a_learn_answers_it(
     )
 
 
-def test_a_pool_worker_stopped_while_it_stores_a_learn_answers_it(
-    db_copy: Path, tmp_path: Path, key_dir: Path
-) -> None:
-    """The same through a pool: the stopping worker's final reaches the robot."""
+def _stop_a_pool_worker_mid_learn(
+    db: Path, tmp_path: Path, key_dir: Path, held_s: float = 0.0
+) -> tuple[int, dict]:
+    """A pool of one worker process (beats every 0.2 s; the broker drops it after 1 s of
+    none) teaches bedroom A; SIGTERM 0.1 s after the end, the write lock held by this
+    process for `held_s` from just before the end. Returns the broker's workers after
+    `held_s` and the robot's answer to the end."""
     import signal
 
     from tests.offload.conftest import robot
+    from tests.offload.test_learn_thread import write_locked
     from tests.offload.test_multi_robots import ask, end, kind, learn, recv
 
     frames = render("bedroom_A", HEADINGS)
     front, back = free_port(), free_port()
     with broker(key_dir, front, back) as b:
-        args = ["serve", "--db", str(db_copy), "--connect", f"tcp://127.0.0.1:{back}"]
+        args = ["serve", "--db", str(db), "--connect", f"tcp://127.0.0.1:{back}"]
         proc = spawn([*args, "--keys", str(key_dir), "--heartbeat-s", "0.2"], tmp_path / "w.log")
         try:
             wait_members(b, 1)
             with robot(f"tcp://127.0.0.1:{front}", key_dir, "r1") as r1:
                 for seq, shot in enumerate(frames):
                     assert "stored" == kind(ask(r1, learn("s", seq, shot, "bedroom")))
-                r1.send_multipart(end("s", len(frames)))
-                time.sleep(0.1)
-                proc.send_signal(signal.SIGTERM)
-                final = recv(r1, timeout_s=10)
+                with write_locked(db) if held_s else contextlib.nullcontext():
+                    r1.send_multipart(end("s", len(frames)))
+                    time.sleep(0.1)
+                    proc.send_signal(signal.SIGTERM)
+                    time.sleep(held_s)
+                    kept = len(b.members)
+                final = recv(r1, timeout_s=20)
             proc.wait(20)
         finally:
             kill(proc)
+    return kept, final
+
+
+def test_a_pool_worker_stopped_while_it_stores_a_learn_answers_it(
+    db_copy: Path, tmp_path: Path, key_dir: Path
+) -> None:
+    """The same through a pool: the stopping worker's final reaches the robot."""
+    from tests.offload.test_multi_robots import kind
+
+    _, final = _stop_a_pool_worker_mid_learn(db_copy, tmp_path, key_dir)
     assert ("final", None, [("bedroom", "A"), ("kitchen", "A"), ("office", "A")]) == (
         kind(final),
         final["visit"].get("already_stored"),
@@ -244,32 +261,9 @@ def test_a_pool_worker_stopped_beats_while_its_learn_waits_for_the_database(
     """SIGTERM while the learn thread waits 2.5 s for the write lock (another process
     holds it), longer than the broker's 1 s of missed beats: the stopping worker goes on
     beating, so the broker keeps it and the robot gets its final, not `unknown_sweep`."""
-    import signal
+    from tests.offload.test_multi_robots import kind
 
-    from tests.offload.conftest import robot
-    from tests.offload.test_learn_thread import write_locked
-    from tests.offload.test_multi_robots import ask, end, kind, learn, recv
-
-    frames = render("bedroom_A", HEADINGS)
-    front, back = free_port(), free_port()
-    with broker(key_dir, front, back) as b:
-        args = ["serve", "--db", str(db_copy), "--connect", f"tcp://127.0.0.1:{back}"]
-        proc = spawn([*args, "--keys", str(key_dir), "--heartbeat-s", "0.2"], tmp_path / "w.log")
-        try:
-            wait_members(b, 1)
-            with robot(f"tcp://127.0.0.1:{front}", key_dir, "r1") as r1:
-                for seq, shot in enumerate(frames):
-                    assert "stored" == kind(ask(r1, learn("s", seq, shot, "bedroom")))
-                with write_locked(db_copy):
-                    r1.send_multipart(end("s", len(frames)))
-                    time.sleep(0.1)
-                    proc.send_signal(signal.SIGTERM)
-                    time.sleep(2.5)
-                    kept = len(b.members)
-                final = recv(r1, timeout_s=20)
-            proc.wait(20)
-        finally:
-            kill(proc)
+    kept, final = _stop_a_pool_worker_mid_learn(db_copy, tmp_path, key_dir, held_s=2.5)
     assert (1, "final", [("bedroom", "A"), ("kitchen", "A"), ("office", "A")]) == (
         kept,
         kind(final),

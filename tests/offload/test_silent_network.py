@@ -34,6 +34,19 @@ def _answers(c: OffloadClient, n: int) -> list[dict]:
     return [a.model_dump() for a in answers]  # type: ignore[union-attr]
 
 
+def _frozen_at_the_end(c: OffloadClient, p: Proxy, frames: list) -> tuple[list[dict], float]:
+    """A localise sweep of `frames`, the link through `p` frozen for good once every frame
+    is answered; the answers with the final's decision, and when the link froze."""
+    c.start_sweep("s", "localise")
+    for seq, (h, jpeg) in enumerate(frames):
+        c.send_frame("s", seq, h, None, jpeg, W, H)
+    got = _answers(c, len(frames))
+    p.freeze()
+    frozen_at = time.monotonic()
+    got.append(c.end_sweep("s", timeout_s=20).decision.model_dump())  # type: ignore[union-attr]
+    return got, frozen_at
+
+
 def test_link_frozen_mid_sweep_then_resumed(
     worker: str, tmp_path: Path, query_frames: list, oracle: list
 ) -> None:
@@ -70,14 +83,8 @@ def test_link_frozen_for_good_during_the_end_moves_to_the_next_endpoint(
             [p.endpoint, worker], tmp_path / "spool", insecure=True, timeout_s=1.0, retries=3
         ) as c,
     ):
-        c.start_sweep("s", "localise")
-        for seq, (h, jpeg) in enumerate(query_frames):
-            c.send_frame("s", seq, h, None, jpeg, W, H)
-        got = _answers(c, len(query_frames))
-        p.freeze()
-        t0 = time.monotonic()
-        got.append(c.end_sweep("s", timeout_s=20).decision.model_dump())  # type: ignore[union-attr]
-        took_s = time.monotonic() - t0
+        got, frozen_at = _frozen_at_the_end(c, p, query_frames)
+        took_s = time.monotonic() - frozen_at
     assert [True] * len(oracle) == [same_decision(a, b) for a, b in zip(oracle, got, strict=True)]
     assert took_s < 10.0, took_s
 
@@ -103,13 +110,7 @@ def test_a_short_heartbeat_timeout_fails_over_within_it(
             heartbeat_timeout_s=timeout_s,
         ) as c,
     ):
-        c.start_sweep("s", "localise")
-        for seq, (h, jpeg) in enumerate(query_frames):
-            c.send_frame("s", seq, h, None, jpeg, W, H)
-        got = _answers(c, len(query_frames))
-        p.freeze()
-        frozen_at = time.monotonic()
-        got.append(c.end_sweep("s", timeout_s=20).decision.model_dump())  # type: ignore[union-attr]
+        got, frozen_at = _frozen_at_the_end(c, p, query_frames)
         # the client connects to its second endpoint only when it fails over
         failover_s = second.accepted_at[0] - frozen_at
     assert [True] * len(oracle) == [same_decision(a, b) for a, b in zip(oracle, got, strict=True)]
