@@ -70,6 +70,7 @@ class OffloadClient:
         keep_final_spool: bool = False,
         heartbeat_ivl_s: float = HEARTBEAT_IVL_S,
         heartbeat_timeout_s: float = HEARTBEAT_TIMEOUT_S,
+        diagnose: bool = False,
     ) -> None:
         """`cancelled`, where given, is asked while a call waits for the worker: once it
         says True the call raises OffloadError instead of waiting out its retries (robotd's
@@ -79,7 +80,9 @@ class OffloadClient:
         between resumes the sweep instead of losing its result). The connection pings
         every `heartbeat_ivl_s` and is dropped (a try, as a process gone) when a ping gets
         no traffic back within `heartbeat_timeout_s`, which must exceed the interval:
-        a network gone silent is seen within their sum."""
+        a network gone silent is seen within their sum. With `diagnose` (offload.linkcheck)
+        the connection records its handshake events (`link_events`) and a failed handshake
+        ends a `ping` at once."""
         if not endpoints:
             raise ConfigError("offload client: no endpoints")
         if max_in_flight < 1:
@@ -118,6 +121,7 @@ class OffloadClient:
         self._book = SweepBook(self.spool, self.endpoints, timeout_s, retries, self._up)
         self._replies = Replies(self._book, keep_final_spool, lambda: self.endpoint)
         self.cancelled = cancelled or (lambda: False)
+        self._diagnose = diagnose
         self._connect()
 
     # --- public API ---------------------------------------------------------------------
@@ -260,21 +264,31 @@ class OffloadClient:
 
     def ping(self, timeout_s: float = 2.0) -> Welcome:
         """Ask any worker who it is; WorkerUnavailableError if none answers in `timeout_s`,
-        OffloadError with the worker's message if it refused the hello (bad_version)."""
+        OffloadError with the worker's message if it refused the hello (bad_version). With
+        `diagnose`, a failed handshake raises WorkerUnavailableError at once."""
         got = self._replies
         got.welcome = got.refusal = None
-        assert self._sock is not None
+        assert self._sock is not None and self._conn is not None
+        conn = self._conn  # a ping sends no sweep's request, so nothing reconnects it
         self._sock.send(pack(Hello(client=f"robot-{os.getpid()}")))
         self._pump(
             time.monotonic() + timeout_s,
-            lambda: got.welcome is not None or got.refusal is not None,
+            lambda: got.welcome is not None or got.refusal is not None or conn.handshake_failed,
         )
         if got.welcome is None and got.refusal is not None:
             r = got.refusal
             raise OffloadError(f"worker {r.worker} refused hello: {r.code}: {r.message}")
+        if got.welcome is None and conn.handshake_failed:
+            raise self._book.unavailable("the handshake failed")
         if got.welcome is None:
             raise self._book.unavailable(f"no hello answered within {timeout_s:g} s")
         return got.welcome
+
+    @property
+    def link_events(self) -> list[tuple[zmq.Event, int]]:
+        """The current connection's monitor events and their values, in order; recorded
+        only with `diagnose` (offload.linkcheck)."""
+        return [] if self._conn is None else list(self._conn.events)
 
     @property
     def timeout_s(self) -> float:
@@ -318,6 +332,7 @@ class OffloadClient:
             self._server_key,
             self.heartbeat_ivl_s,
             self.heartbeat_timeout_s,
+            self._diagnose,
         )
         self._sock = self._conn.sock
 

@@ -16,6 +16,12 @@ monitor reports as a drop: a silent link is dropped at most `heartbeat_ivl_s` +
 `heartbeat_timeout_s` after its last traffic. The worker's ZeroMQ I/O thread answers the
 pings, so a worker busy storing a learn for a minute still answers them; without them a
 robot waiting on a learn's end would wait out that minute first.
+
+A connection made with `diagnose` (offload.linkcheck's, never a sweep's) also records how
+its handshakes went, and `handshake_failed` ends a ping at once (see offload.linkcheck for
+the events each failure gives). A sweep's connection leaves them unwatched: their monitor
+messages would queue up unread while robotd waits between tries, and the queue, once full,
+would drop the HANDSHAKE_SUCCEEDED the sweep's timeouts wait for.
 """
 
 from __future__ import annotations
@@ -26,6 +32,13 @@ from zmq.utils.monitor import recv_monitor_message
 from offload import keys
 
 _WATCHED = zmq.EVENT_HANDSHAKE_SUCCEEDED | zmq.EVENT_DISCONNECTED
+HANDSHAKE_FAILED = (
+    zmq.EVENT_HANDSHAKE_FAILED_AUTH
+    | zmq.EVENT_HANDSHAKE_FAILED_PROTOCOL
+    | zmq.EVENT_HANDSHAKE_FAILED_NO_DETAIL
+)
+_DIAGNOSED = _WATCHED | zmq.EVENT_CONNECTED | zmq.EVENT_CONNECT_RETRIED | HANDSHAKE_FAILED
+MAX_EVENTS = 100  # a diagnosing connection's record: enough for a ping's few seconds
 # OffloadClient's defaults (robotd: worker.heartbeat_ivl_s and worker.heartbeat_timeout_s)
 HEARTBEAT_IVL_S = 1.0
 HEARTBEAT_TIMEOUT_S = 5.0
@@ -34,7 +47,8 @@ HEARTBEAT_TIMEOUT_S = 5.0
 class Connection:
     """A DEALER (linger 0) connected to `endpoint`, CURVE where `client_keys` are given,
     pinging every `heartbeat_ivl_s` and dropping a link silent `heartbeat_timeout_s` after
-    a ping (both > 0: ZeroMQ takes 0 as no heartbeats)."""
+    a ping (both > 0: ZeroMQ takes 0 as no heartbeats). With `diagnose`, `events` records
+    the monitor's (event, value) pairs, the first MAX_EVENTS of them."""
 
     def __init__(
         self,
@@ -44,6 +58,7 @@ class Connection:
         server_key: bytes | None,
         heartbeat_ivl_s: float,
         heartbeat_timeout_s: float,
+        diagnose: bool = False,
     ) -> None:
         self.sock = ctx.socket(zmq.DEALER)
         self.sock.linger = 0
@@ -52,7 +67,9 @@ class Connection:
         self.sock.heartbeat_timeout = max(1, round(heartbeat_timeout_s * 1000))
         if client_keys is not None and server_key is not None:
             keys.make_client(self.sock, client_keys, server_key)
-        self._monitor = self.sock.get_monitor_socket(_WATCHED)
+        self._monitor = self.sock.get_monitor_socket(_DIAGNOSED if diagnose else _WATCHED)
+        self._diagnose = diagnose
+        self.events: list[tuple[zmq.Event, int]] = []
         self.sock.connect(endpoint)
         self._poller = zmq.Poller()
         self._poller.register(self.sock, zmq.POLLIN)
@@ -66,12 +83,20 @@ class Connection:
         dropped = False
         if self._monitor in events:
             while self._monitor.poll(0):
-                event = recv_monitor_message(self._monitor)["event"]
+                msg = recv_monitor_message(self._monitor)
+                event = msg["event"]
+                if self._diagnose and len(self.events) < MAX_EVENTS:
+                    self.events.append((zmq.Event(event), int(msg["value"])))
                 if event == zmq.EVENT_HANDSHAKE_SUCCEEDED:
                     self.up = True
                 elif event == zmq.EVENT_DISCONNECTED and self.up:
                     self.up, dropped = False, True
         return self.sock in events, dropped
+
+    @property
+    def handshake_failed(self) -> bool:
+        """Whether a handshake failed (seen only with `diagnose`)."""
+        return any(e & HANDSHAKE_FAILED for e, _ in self.events)
 
     def close(self) -> None:
         self.sock.disable_monitor()

@@ -1,0 +1,149 @@
+"""Checking the link to one worker or pool broker: a hello answered, or why not.
+
+`check_link` pings `endpoint` with a short-lived OffloadClient of its own (retries 0, a
+spool in a temporary folder removed afterwards) whose connection records ZeroMQ's monitor
+events, and tells from them why no welcome came. What the robot's DEALER gets, measured
+on loopback (libzmq 4.3.5, tests/robotd/test_worker_check.py):
+
+- nothing listening: CONNECT_DELAYED, CLOSED, CONNECT_RETRIED, again every ~0.1-0.2 s;
+  never CONNECTED (a firewall that drops the SYNs: not even a retry);
+- the robot's key not authorised: CONNECTED, HANDSHAKE_FAILED_AUTH (value 400, ZAP's
+  status), DISCONNECTED, and ZeroMQ does not try again;
+- `server_public_key` not the worker's key, or a CURVE robot and an insecure worker (or
+  the other way round): CONNECTED, HANDSHAKE_FAILED_NO_DETAIL (now and then
+  HANDSHAKE_FAILED_PROTOCOL, a mechanism mismatch), DISCONNECTED, CONNECT_RETRIED, again;
+- a port that accepts and never speaks ZMTP (a worker SIGSTOPped: the kernel accepts for
+  it): CONNECTED alone;
+- a worker or broker that completes the handshake but does not answer: CONNECTED,
+  HANDSHAKE_SUCCEEDED.
+
+A failed handshake ends the check at once; the others wait out `timeout_s`.
+"""
+
+from __future__ import annotations
+
+import tempfile
+import time
+from dataclasses import asdict, dataclass, field
+from typing import Any, Literal
+
+import zmq
+
+from offload import keys
+from offload.client import OffloadClient
+from offload.connection import HANDSHAKE_FAILED
+from robotd.errors import OffloadError, WorkerUnavailableError
+
+Problem = Literal["no_listener", "unauthorised", "handshake_failed", "no_handshake", "no_welcome"]
+Kind = Literal["ok", "refused", Problem]
+
+
+@dataclass(frozen=True)
+class LinkReport:
+    """What one endpoint answered: `ok` with the worker's name, its places (sorted) and
+    image limit and how soon it answered (ms), or `kind` and `error` saying why not.
+    `events` names the monitor events seen, each once, in the order first seen."""
+
+    endpoint: str
+    ok: bool
+    kind: Kind
+    worker: str | None = None
+    places: list[str] = field(default_factory=list)
+    max_image_bytes: int | None = None
+    answered_ms: float | None = None
+    error: str | None = None
+    events: list[str] = field(default_factory=list)
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def check_link(
+    endpoint: str,
+    timeout_s: float,
+    server_public_key: bytes | None = None,
+    client_keys: keys.KeyPair | None = None,
+    insecure: bool = False,
+    **client: Any,
+) -> LinkReport:
+    """Ping `endpoint` and wait up to `timeout_s` for its welcome. `client` are further
+    OffloadClient arguments (the heartbeats). Raises ConfigError for keys missing where not
+    `insecure`, as OffloadClient does; every answer or silence of the worker is a report."""
+    with (
+        tempfile.TemporaryDirectory(prefix="offload-linkcheck-") as spool,
+        OffloadClient(
+            [endpoint],
+            spool,
+            server_public_key=server_public_key,
+            client_keys=client_keys,
+            insecure=insecure,
+            retries=0,
+            diagnose=True,
+            **client,
+        ) as c,
+    ):
+        t0 = time.monotonic()
+        try:
+            welcome = c.ping(timeout_s)
+        except WorkerUnavailableError:
+            kind, error = diagnose(endpoint, c.link_events, timeout_s)
+            return LinkReport(endpoint, False, kind, error=error, events=_names(c.link_events))
+        except OffloadError as err:  # the hello refused (bad_version)
+            return LinkReport(
+                endpoint, False, "refused", error=str(err), events=_names(c.link_events)
+            )
+        return LinkReport(
+            endpoint,
+            True,
+            "ok",
+            worker=welcome.worker,
+            places=sorted(welcome.places),
+            max_image_bytes=welcome.max_image_bytes,
+            answered_ms=round((time.monotonic() - t0) * 1000, 1),
+            events=_names(c.link_events),
+        )
+
+
+def diagnose(
+    endpoint: str, events: list[tuple[zmq.Event, int]], timeout_s: float
+) -> tuple[Problem, str]:
+    """Why no welcome came from `endpoint`, from its connection's monitor `events`: the
+    kind and a sentence naming the endpoint and what to check."""
+    seen = {e for e, _ in events}
+    failed = [(e, v) for e, v in events if e & HANDSHAKE_FAILED]
+    if zmq.EVENT_HANDSHAKE_FAILED_AUTH in seen:
+        status = next(v for e, v in failed if e == zmq.EVENT_HANDSHAKE_FAILED_AUTH)
+        return "unauthorised", (
+            f"{endpoint} refused this robot's key at the CURVE handshake (ZAP status "
+            f"{status}): authorise the robot on the worker's host: `offload keys add DIR "
+            "NAME` there, this robot given NAME.key_secret (docs/offload.md)"
+        )
+    if failed:
+        return "handshake_failed", (
+            f"the handshake with {endpoint} failed ({_names(failed)[0]}): the worker's public "
+            "key given is not that worker's, or one side uses CURVE and the other is insecure"
+        )
+    if zmq.EVENT_HANDSHAKE_SUCCEEDED in seen:
+        return "no_welcome", (
+            f"{endpoint} took the connection but did not answer hello within {timeout_s:g} s "
+            "(a worker stuck, or a pool broker with no worker)"
+        )
+    if zmq.EVENT_CONNECTED in seen:
+        return "no_handshake", (
+            f"{endpoint} accepted the TCP connection but no ZeroMQ handshake came within "
+            f"{timeout_s:g} s: a worker stopped (SIGSTOP), or not an offload worker's port"
+        )
+    tries = sum(1 for e, _ in events if e == zmq.EVENT_CONNECT_RETRIED)
+    return "no_listener", (
+        f"nothing accepted a TCP connection at {endpoint} within {timeout_s:g} s "
+        f"({tries} tries): is `offload serve` running there on that port, and does no "
+        "firewall stop it?"
+    )
+
+
+def _names(events: list[tuple[zmq.Event, int]]) -> list[str]:
+    names = [e.name or str(int(e)) for e, _ in events]
+    return list(dict.fromkeys(n.removeprefix("EVENT_") for n in names))
+
+
+__all__ = ["LinkReport", "check_link", "diagnose"]
