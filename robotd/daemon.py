@@ -314,7 +314,7 @@ class Daemon:
         if fn is None:
             raise ValueError(
                 f"unknown command {cmd!r}: expected status, sweep, rotate, stop, jobs, job, "
-                "cancel, logs, subscribe"
+                "cancel, logs, worker, subscribe"
             )
         return fn(req)
 
@@ -457,6 +457,15 @@ class Daemon:
 
     def _cmd_logs(self, req: dict[str, Any]) -> dict[str, Any]:
         return {"lines": self.bus.recent(int(req.get("limit", 100)), event="log")}
+
+    def _cmd_worker(self, req: dict[str, Any]) -> dict[str, Any]:
+        """Ping each worker endpoint with a client of its own (robotd.workercheck): on the
+        control server's thread, blocking up to the request's `timeout_s`; the loop's
+        client is not thread-safe and is left alone."""
+        from robotd.workercheck import check_workers
+
+        endpoints = check_workers(self.s, float(req.get("timeout_s", 2.0)))
+        return {"all_ok": all(e["ok"] for e in endpoints), "endpoints": endpoints}
 
 
 def _name(value: Any, what: str) -> str:

@@ -43,22 +43,29 @@ def make_link(s: Settings) -> Any:
     """The offload client from the settings (CURVE unless worker.insecure)."""
     from offload.client import OffloadClient
 
+    return OffloadClient(
+        list(s.worker.endpoints),
+        spool_dir=s.spool_dir,
+        max_in_flight=s.worker.max_in_flight,
+        timeout_s=s.worker.reply_timeout_s,
+        retries=s.worker.retries,
+        # the spool outlives the final until the job's result is recorded (Daemon.run_once)
+        keep_final_spool=True,
+        **link_security(s),
+    )
+
+
+def link_security(s: Settings) -> dict[str, Any]:
+    """The OffloadClient arguments every link of this robot shares, a sweep's or a check's
+    (robotd.workercheck): its keys (read by `check_keys`), or insecure, and the heartbeats."""
     kwargs: dict[str, Any] = {
-        "spool_dir": s.spool_dir,
-        "max_in_flight": s.worker.max_in_flight,
         "insecure": s.worker.insecure,
-        "timeout_s": s.worker.reply_timeout_s,
-        "retries": s.worker.retries,
         "heartbeat_ivl_s": s.worker.heartbeat_ivl_s,
         "heartbeat_timeout_s": s.worker.heartbeat_timeout_s,
-        # the spool outlives the final until the job's result is recorded (Daemon.run_once)
-        "keep_final_spool": True,
     }
     if not s.worker.insecure:
-        server_key, client_keys = check_keys(s)
-        kwargs["server_public_key"] = server_key
-        kwargs["client_keys"] = client_keys
-    return OffloadClient(list(s.worker.endpoints), **kwargs)
+        kwargs["server_public_key"], kwargs["client_keys"] = check_keys(s)
+    return kwargs
 
 
 def check_keys(s: Settings) -> tuple[bytes, Any]:

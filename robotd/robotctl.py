@@ -8,14 +8,17 @@
     robotctl jobs [--limit N]
     robotctl cancel ID
     robotctl logs [--follow]
+    robotctl worker [--timeout S]                           can robotd reach each worker?
 
 Exit codes: 0 done; 1 the job failed or robotd refused the request; 2 usage; 3 robotd is not
 reachable; 4 the job was cancelled or stopped; 5 timed out waiting; 6 a localise sweep ended
 without a safe decision (the place is not known for sure; with --stop-on area, nor its
 area); 7 robotd stopped (shut down) during the job, which resumes when robotd starts again;
 141 the reader of robotctl's output went away (`robotctl jobs | head`), as a process killed
-by SIGPIPE. While the offload worker is unreachable robotd keeps the job and retries it:
-robotctl says so and goes on following it.
+by SIGPIPE. `robotctl worker` exits 0 when every endpoint of worker.endpoints answered, 1
+when one did not (its line says why), 3 when robotd is unreachable. While the offload
+worker is unreachable robotd keeps the job and retries it: robotctl says so and goes on
+following it.
 """
 
 from __future__ import annotations
@@ -86,6 +89,18 @@ def build_parser() -> argparse.ArgumentParser:
     lg = sub.add_parser("logs", parents=[common], help="robotd's recent log lines")
     lg.add_argument("--limit", type=int, default=50)
     lg.add_argument("-f", "--follow", action="store_true", help="keep printing new lines")
+    wk = sub.add_parser(
+        "worker",
+        parents=[common],
+        help="ping each offload worker endpoint: who answered, its places, or why not",
+        description="Ping each of robotd's worker.endpoints with robotd's keys: the worker's "
+        "name, places and image limit, or why it did not answer (nothing listening, this "
+        "robot's key not authorised, a failed handshake, no answer). Exit 0 when every "
+        "endpoint answered, 1 when one did not, 3 when robotd is unreachable.",
+    )
+    wk.add_argument(
+        "--timeout", type=float, default=2.0, help="seconds to wait for each endpoint (2)"
+    )
     return p
 
 
@@ -248,6 +263,31 @@ def cmd_logs(args: argparse.Namespace) -> int:
     return OK
 
 
+def cmd_worker(args: argparse.Namespace) -> int:
+    req = {"cmd": "worker", "timeout_s": args.timeout}
+    with ControlClient(Path(args.socket), timeout_s=args.timeout + 5.0) as c:
+        reply = c.request(req)
+    if args.json:
+        print(json.dumps(reply))
+    elif not reply.get("ok"):
+        print(f"robotctl: {reply.get('error')}", file=sys.stderr)
+    else:
+        for e in reply["endpoints"]:
+            print(_worker_line(e))
+    return OK if reply.get("ok") and reply.get("all_ok") else FAILED
+
+
+def _worker_line(e: dict[str, Any]) -> str:
+    if not e["ok"]:
+        return f"{e['endpoint']}: FAILED ({e['kind']}): {e['error']}"
+    places = e["places"]
+    return (
+        f"{e['endpoint']}: ok, worker {e['worker']}, {len(places)} places"
+        f"{' (' + ', '.join(places) + ')' if places else ''}, images up to "
+        f"{e['max_image_bytes'] / 1e6:.1f} MB, answered in {e['answered_ms']:.0f} ms"
+    )
+
+
 def cmd_rotate(args: argparse.Namespace) -> int:
     return _submit(args, {"cmd": "rotate", "angle_deg": args.deg})
 
@@ -309,6 +349,7 @@ _COMMANDS = {
     "jobs": cmd_jobs,
     "cancel": cmd_cancel,
     "logs": cmd_logs,
+    "worker": cmd_worker,
 }
 
 if __name__ == "__main__":
