@@ -19,9 +19,9 @@ robot waiting on a learn's end would wait out that minute first.
 
 A connection made with `diagnose` (offload.linkcheck's, never a sweep's) also records how
 its handshakes went, and `handshake_failed` ends a ping at once (see offload.linkcheck for
-the events each failure gives). A sweep's connection leaves them unwatched: their monitor
-messages would queue up unread while robotd waits between tries, and the queue, once full,
-would drop the HANDSHAKE_SUCCEEDED the sweep's timeouts wait for.
+the events each failure gives). A sweep's connection leaves them unwatched: a retry's
+monitor message every ~0.15 s would queue up unread while robotd waits between tries, and
+a full monitor queue drops events, the HANDSHAKE_SUCCEEDED its timeouts wait for among them.
 """
 
 from __future__ import annotations
@@ -38,7 +38,7 @@ HANDSHAKE_FAILED = (
     | zmq.EVENT_HANDSHAKE_FAILED_NO_DETAIL
 )
 _DIAGNOSED = _WATCHED | zmq.EVENT_CONNECTED | zmq.EVENT_CONNECT_RETRIED | HANDSHAKE_FAILED
-MAX_EVENTS = 100  # a diagnosing connection's record: enough for a ping's few seconds
+MAX_EVENTS = 1000  # a diagnosing connection's record: a 60 s check's retries (~7/s) fit
 # OffloadClient's defaults (robotd: worker.heartbeat_ivl_s and worker.heartbeat_timeout_s)
 HEARTBEAT_IVL_S = 1.0
 HEARTBEAT_TIMEOUT_S = 5.0

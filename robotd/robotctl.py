@@ -92,14 +92,18 @@ def build_parser() -> argparse.ArgumentParser:
     wk = sub.add_parser(
         "worker",
         parents=[common],
-        help="ping each offload worker endpoint: who answered, its places, or why not",
+        help="ping each worker endpoint: who answered, or why not",
         description="Ping each of robotd's worker.endpoints with robotd's keys: the worker's "
         "name, places and image limit, or why it did not answer (nothing listening, this "
         "robot's key not authorised, a failed handshake, no answer). Exit 0 when every "
         "endpoint answered, 1 when one did not, 3 when robotd is unreachable.",
     )
     wk.add_argument(
-        "--timeout", type=float, default=2.0, help="seconds to wait for each endpoint (2)"
+        "--timeout",
+        type=float,
+        default=2.0,
+        metavar="S",
+        help="seconds to wait for each endpoint (2, at most 60)",
     )
     return p
 

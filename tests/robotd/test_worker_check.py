@@ -5,6 +5,7 @@ does not authorise, the wrong worker public key; and robotctl worker's output an
 from __future__ import annotations
 
 import json
+import socket
 import subprocess
 import sys
 import time
@@ -135,6 +136,21 @@ def test_the_wrong_worker_key_names_the_setting(
     want = f"check that worker.server_public_key ({strangers / 'worker.key'}) is that worker's"
     assert (False, "handshake_failed", True) == (e["ok"], e["kind"], want in e["error"]), e
     assert took_s < 1.0
+
+
+def test_a_port_that_never_speaks_zeromq_is_no_handshake(
+    tmp_path: Path, lab: tuple[Path, str]
+) -> None:
+    """A TCP port that accepts and says nothing (a worker SIGSTOPped; the kernel accepts
+    for it): no_handshake after the timeout, only CONNECTED seen."""
+    key_dir, _ = lab
+    with socket.socket() as mute:
+        mute.bind(("127.0.0.1", 0))
+        mute.listen(4)
+        ep = f"tcp://127.0.0.1:{mute.getsockname()[1]}"
+        reply, _ = _check(tmp_path, [ep], key_dir, key_dir)
+    e = reply["endpoints"][0]
+    assert (False, "no_handshake", ["CONNECTED"]) == (e["ok"], e["kind"], e["events"]), e
 
 
 def test_each_endpoint_is_checked_and_reported_in_order(
