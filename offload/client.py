@@ -270,7 +270,7 @@ class OffloadClient:
         got.welcome = got.refusal = None
         assert self._sock is not None and self._conn is not None
         conn = self._conn  # a ping sends no sweep's request, so nothing reconnects it
-        self._sock.send(pack(Hello(client=f"robot-{os.getpid()}")))
+        self._send([pack(Hello(client=f"robot-{os.getpid()}"))])
         self._pump(
             time.monotonic() + timeout_s,
             lambda: got.welcome is not None or got.refusal is not None or conn.handshake_failed,
@@ -402,10 +402,23 @@ class OffloadClient:
                 continue
             if seq == END:
                 assert st.frame_count is not None
-                self._sock.send(pack(End(sweep_id=sweep_id, frame_count=st.frame_count)))
+                parts = [pack(End(sweep_id=sweep_id, frame_count=st.frame_count))]
                 timeout = st.end_timeout_s
             else:
                 frame, image = self.spool.get(sweep_id, seq)
-                self._sock.send_multipart([pack(frame), image], copy=False)
+                parts = [pack(frame), image]
                 timeout = self.timeout_s
+            self._send(parts)
             book.sent(item, timeout)
+
+    def _send(self, parts: list[bytes]) -> None:
+        """Send without blocking. A DEALER with no connection to queue on blocks a send for
+        ever: ZeroMQ does not reconnect after a worker refused this robot's key at the
+        handshake (not authorised, or revoked), and robotd's job would hang there. What
+        cannot be queued counts as sent and lost: its reply timeout reconnects (a try), as
+        for a message a worker never answered."""
+        assert self._sock is not None
+        try:
+            self._sock.send_multipart(parts, flags=zmq.NOBLOCK, copy=False)
+        except zmq.Again:
+            log.warning("no_connection_to_send_on", endpoint=self.endpoint)

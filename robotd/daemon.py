@@ -40,6 +40,10 @@ log = structlog.get_logger("robotd")
 # A base snapshot older than this means its link is down (ARCOS: a SIP every 100 ms).
 STALE_STATUS_S = 2.0
 SWEEP_OVERRIDES = ("frames", "step_deg", "coarse_deg")  # a sweep request's SweepSection keys
+# A job waiting for its worker checks why the link failed within its wait: up to this long,
+# and not at all in a wait shorter than MIN_LINK_CHECK_S (a connection takes a few ms)
+LINK_CHECK_S = 2.0
+MIN_LINK_CHECK_S = 0.2
 
 
 class Daemon:
@@ -216,21 +220,27 @@ class Daemon:
                 done = self.store.interrupt(job.id, error)
                 self._summary(done, self._clock() - t0)
                 if state == "retry":
+                    t_wait = self._clock()
+                    why = self._why_unreachable(self.s.jobs.retry_after_s)
                     log.warning(
                         "job_waiting_for_worker",
                         error=error,
                         retry_after_s=self.s.jobs.retry_after_s,
+                        link=why,
                     )
                     self.bus.publish(
                         "job_waiting",
                         job_id=job.id,
                         reason=error,
+                        link=why,
                         retry_after_s=self.s.jobs.retry_after_s,
                         attempt=done.attempts,
                         max_attempts=self.s.jobs.max_attempts,
                     )
                     self._renew_link()
-                    self._shutdown.wait(self.s.jobs.retry_after_s)
+                    # the check was part of the wait
+                    waited_s = self._clock() - t_wait
+                    self._shutdown.wait(max(0.0, self.s.jobs.retry_after_s - waited_s))
                 else:
                     self.bus.publish(
                         "job_interrupted",
@@ -457,6 +467,22 @@ class Daemon:
 
     def _cmd_logs(self, req: dict[str, Any]) -> dict[str, Any]:
         return {"lines": self.bus.recent(int(req.get("limit", 100)), event="log")}
+
+    def _why_unreachable(self, budget_s: float) -> list[dict[str, Any]]:
+        """Why each endpoint that did not answer did not (robotd.workercheck: a key not
+        authorised, nothing listening ...), checked within the wait before a job's next
+        try, for the lab to read in robotctl and the log instead of only "no answer";
+        [] where the wait is too short to check, or the check itself failed (logged)."""
+        if budget_s < MIN_LINK_CHECK_S:
+            return []
+        from robotd.workercheck import check_workers
+
+        try:
+            reports = check_workers(self.s, min(LINK_CHECK_S, budget_s))
+        except Exception as err:  # a diagnosis only: the job waits and retries regardless
+            log.warning("link_check_failed", error=str(err))
+            return []
+        return [{k: r[k] for k in ("endpoint", "kind", "error")} for r in reports if not r["ok"]]
 
     def _cmd_worker(self, req: dict[str, Any]) -> dict[str, Any]:
         """Ping each worker endpoint with a client of its own (robotd.workercheck): on the

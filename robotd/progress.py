@@ -129,10 +129,14 @@ def follow(
 
 def _waiting(job_id: int, ev: dict[str, Any]) -> str:
     """What robotctl says while robotd waits for the offload worker to retry a job."""
+    why = "".join(
+        f"\n  {escape(str(link.get('endpoint')))}: {escape(str(link.get('error')))}"
+        for link in ev.get("link") or []
+    )
     return (
         f"[yellow]job {job_id} waiting for the offload worker[/] (try {ev.get('attempt')} of "
         f"{ev.get('max_attempts')} failed; robotd tries again in {ev.get('retry_after_s')} s,"
-        f" the frames so far are kept): {escape(str(ev.get('reason')))}"
+        f" the frames so far are kept): {escape(str(ev.get('reason')))}{why}"
     )
 
 

@@ -61,6 +61,44 @@ def test_unknown_key_gets_no_reply(db_copy: Path, key_dir: Path, tmp_path: Path)
         assert request(s, [pack(Hello())], timeout_s=1.5) is None
 
 
+def test_a_robot_whose_key_is_refused_gives_up_instead_of_hanging(
+    db_copy: Path, key_dir: Path, tmp_path: Path, query_frames: list
+) -> None:
+    """A robot key the worker refuses at the handshake: ZeroMQ does not reconnect, so the
+    DEALER has nothing to queue on, and a blocking send hung robotd's job for ever. Its
+    frames now count as lost: WorkerUnavailableError after its tries."""
+    from tests.offload.conftest import H, W
+
+    stranger = tmp_path / "stranger"
+    keys.init_keys(stranger)
+    (h, jpeg), sent = query_frames[0], threading.Event()
+    with (
+        thread_worker(db_copy, key_dir, insecure=False) as ep,
+        OffloadClient(
+            [ep],
+            tmp_path / "spool",
+            server_public_key=key_dir / "worker.key",
+            client_keys=stranger / "robot.key_secret",
+            timeout_s=0.5,
+            retries=1,
+        ) as c,
+    ):
+        c.start_sweep("s", "localise")
+        time.sleep(0.5)  # the handshake refused: the connection is gone
+
+        def sweep() -> None:
+            with pytest.raises(WorkerUnavailableError):
+                for seq in range(3):
+                    c.send_frame("s", seq, h, None, jpeg, W, H)
+                c.decision_for("s", 2, timeout_s=10)
+            sent.set()
+
+        t = threading.Thread(target=sweep, daemon=True)
+        t.start()
+        t.join(15)
+    assert sent.is_set()
+
+
 def test_robot_refuses_unknown_worker(db_copy: Path, key_dir: Path, tmp_path: Path) -> None:
     """A worker with another key cannot answer the robot: WorkerUnavailableError."""
     other = tmp_path / "other"

@@ -81,3 +81,18 @@ def test_a_confident_localise_names_its_place():
     out = _printed({"id": 4, "state": "succeeded", "kind": "localise", "result": result})
     assert "decision: office (confident, safe), ratio 0.04, after 3 of 36 frames (stopped" in out
     assert "heading 225 deg vs the stored sweep" in out and "guess" not in out
+
+
+def test_the_waiting_line_says_why_each_endpoint_failed() -> None:
+    """A job_waiting with the link check's reports gets a line per endpoint that failed."""
+    from robotd.progress import _waiting
+
+    ev = {
+        "attempt": 1,
+        "max_attempts": 5,
+        "retry_after_s": 10.0,
+        "reason": "offload worker unavailable: 1 tries in a row without a new answer",
+        "link": [{"endpoint": "tcp://laptop:5555", "kind": "unauthorised", "error": "refused"}],
+    }
+    lines = _waiting(29, ev).splitlines()
+    assert ["  tcp://laptop:5555: refused"] == lines[1:]

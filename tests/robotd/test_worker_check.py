@@ -232,3 +232,37 @@ def test_robotctl_worker_without_robotd_exits_3(tmp_path: Path) -> None:
     """No robotd on the socket: exit 3, as every command."""
     r = _ctl(tmp_path / "none.sock")
     assert 3 == r.returncode, r.stderr
+
+
+def test_a_job_waiting_for_its_worker_says_why(
+    tmp_path: Path, lab: tuple[Path, str], strangers: Path
+) -> None:
+    """A sweep whose robot key the worker does not authorise waits for the worker as
+    before, and its job_waiting says why: the link check's `unauthorised`, in the wait."""
+    _, ep = lab
+    cfg = Stack(tmp_path).robotd_config(
+        "r",
+        "sim://?speed=8",
+        "sim://?robot=sim",
+        ep,
+        worker={
+            "server_public_key": str(lab[0] / "worker.key"),
+            "client_key": str(strangers / "robot.key_secret"),
+            "reply_timeout_s": 0.5,
+            "retries": 0,
+            "decision_timeout_s": 2.0,
+        },
+        sweep={"settle_s": 0.0},
+        jobs={"retry_after_s": 1.0, "max_attempts": 2},
+    )
+    rp = InProcess(load_settings(cfg), SIM)
+    q = rp.bus.subscribe()
+    try:
+        rp.run("localise", frames=3)
+    finally:
+        rp.close()
+    events = []
+    while not q.empty():
+        events.append(q.get())
+    (waiting,) = [e for e in events if e.get("event") == "job_waiting"]
+    assert [(ep, "unauthorised")] == [(w["endpoint"], w["kind"]) for w in waiting["link"]]
