@@ -38,7 +38,17 @@ from pydantic import ValidationError
 from offload import keys
 from offload.codec import pack
 from offload.connection import HEARTBEAT_IVL_S, HEARTBEAT_TIMEOUT_S, Connection
-from offload.protocol import DecisionMsg, Encoding, End, Final, Frame, Hello, Mode, Welcome
+from offload.protocol import (
+    DecisionMsg,
+    Encoding,
+    End,
+    Error,
+    Final,
+    Frame,
+    Hello,
+    Mode,
+    Welcome,
+)
 from offload.replies import Replies
 from offload.spool import Spool
 from offload.sweep_state import END, Ack, SweepBook, SweepState
@@ -277,12 +287,20 @@ class OffloadClient:
         )
         if got.welcome is None and got.refusal is not None:
             r = got.refusal
+            if r.code == "no_worker":  # a pool broker, up, with no worker joined
+                raise self._book.unavailable(f"the pool broker answered: {r.message}")
             raise OffloadError(f"worker {r.worker} refused hello: {r.code}: {r.message}")
         if got.welcome is None and conn.handshake_failed:
             raise self._book.unavailable("the handshake failed")
         if got.welcome is None:
             raise self._book.unavailable(f"no hello answered within {timeout_s:g} s")
         return got.welcome
+
+    @property
+    def refusal(self) -> Error | None:
+        """The error the last `ping`'s hello was answered with (bad_version, a pool's
+        no_worker), or None."""
+        return self._replies.refusal
 
     @property
     def link_events(self) -> list[tuple[zmq.Event, int]]:

@@ -15,7 +15,8 @@ on loopback (libzmq 4.3.5, tests/robotd/test_worker_check.py):
 - a port that accepts and never speaks ZMTP (a worker SIGSTOPped: the kernel accepts for
   it): CONNECTED alone;
 - a worker or broker that completes the handshake but does not answer: CONNECTED,
-  HANDSHAKE_SUCCEEDED.
+  HANDSHAKE_SUCCEEDED;
+- a pool broker with no worker joined answers the hello `no_worker` (`no_worker`).
 
 A failed handshake ends the check at once; the others wait out `timeout_s`.
 """
@@ -34,7 +35,9 @@ from offload.client import OffloadClient
 from offload.connection import HANDSHAKE_FAILED
 from robotd.errors import OffloadError, WorkerUnavailableError
 
-Problem = Literal["no_listener", "unauthorised", "handshake_failed", "no_handshake", "no_welcome"]
+Problem = Literal[
+    "no_listener", "unauthorised", "handshake_failed", "no_handshake", "no_welcome", "no_worker"
+]
 Kind = Literal["ok", "refused", Problem]
 
 
@@ -86,6 +89,15 @@ def check_link(
         try:
             welcome = c.ping(timeout_s)
         except WorkerUnavailableError:
+            refusal = c.refusal
+            if refusal is not None and refusal.code == "no_worker":
+                error = (
+                    f"{endpoint} is a pool broker with no worker joined ({refusal.message}): "
+                    "start `offload serve --connect` on a worker host"
+                )
+                return LinkReport(
+                    endpoint, False, "no_worker", error=error, events=_names(c.link_events)
+                )
             kind, error = diagnose(endpoint, c.link_events, timeout_s)
             return LinkReport(endpoint, False, kind, error=error, events=_names(c.link_events))
         except OffloadError as err:  # the hello refused (bad_version)
@@ -126,7 +138,7 @@ def diagnose(
     if zmq.EVENT_HANDSHAKE_SUCCEEDED in seen:
         return "no_welcome", (
             f"{endpoint} took the connection but did not answer hello within {timeout_s:g} s "
-            "(a worker stuck, or a pool broker with no worker)"
+            "(a worker stuck)"
         )
     if zmq.EVENT_CONNECTED in seen:
         return "no_handshake", (

@@ -68,6 +68,8 @@ class Replies:
             # but the next try comes after a backoff rather than the whole timeout (a learn's
             # end: a minute), so a worker that rejoins (restarted by systemd) is used at once.
             book.note = f" (broker {self._endpoint()}: no worker available)"
+            if not book.in_flight:
+                self.refusal = msg  # the answer to ping's hello: said there
             if book.deadline is not None:
                 retry_s = min(BUSY_BACKOFF_S * 2**book.failures, book.timeout_s)
                 book.deadline = min(book.deadline, time.monotonic() + retry_s)

@@ -246,3 +246,18 @@ def test_a_flooded_worker_is_kept_and_the_flood_answered_busy() -> None:
             codes[c] = codes.get(c, 0) + 1
         kept = list(broker.members)
     assert (["busy"], True, [b"raw"]) == (list(codes), codes.get("busy", 0) > 100, kept)
+
+
+def test_the_link_check_of_a_pool_with_no_worker_says_so_at_once() -> None:
+    """offload.linkcheck against a broker no worker has joined: `no_worker` at once (its
+    hello answered no_worker), not a timeout's `no_welcome`."""
+    import time
+
+    from offload.linkcheck import check_link
+    from tests.offload.conftest import broker_thread
+
+    with broker_thread(None) as (_, front, _):
+        t0 = time.monotonic()
+        report = check_link(front, 5.0, insecure=True)
+        took_s = time.monotonic() - t0
+    assert (False, "no_worker", True) == (report.ok, report.kind, took_s < 2.0), report
