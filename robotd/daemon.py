@@ -479,7 +479,7 @@ class Daemon:
 
         try:
             reports = check_workers(self.s, min(LINK_CHECK_S, budget_s))
-        except Exception as err:  # a diagnosis only: the job waits and retries regardless
+        except RobotdError as err:  # a key file unreadable now: the job waits and retries
             log.warning("link_check_failed", error=str(err))
             return []
         return [{k: r[k] for k in ("endpoint", "kind", "error")} for r in reports if not r["ok"]]

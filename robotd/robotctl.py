@@ -139,20 +139,30 @@ def _err(args: argparse.Namespace, code: str, msg: str) -> None:
         print(f"robotctl: {msg}", file=sys.stderr)
 
 
-def _request(args: argparse.Namespace, req: dict[str, Any]) -> dict[str, Any]:
-    with ControlClient(Path(args.socket)) as c:
+def _request(
+    args: argparse.Namespace, req: dict[str, Any], timeout_s: float = 5.0
+) -> dict[str, Any]:
+    with ControlClient(Path(args.socket), timeout_s=timeout_s) as c:
         return c.request(req)
 
 
-def _simple(args: argparse.Namespace, req: dict[str, Any], show: Any) -> int:
-    reply = _request(args, req)
+def _simple(
+    args: argparse.Namespace,
+    req: dict[str, Any],
+    show: Any,
+    timeout_s: float = 5.0,
+    done: Any = lambda reply: True,
+) -> int:
+    """Send `req`, print its reply (`show`, or JSON); OK where robotd did it and `done`
+    (the reply) says it went well, else FAILED."""
+    reply = _request(args, req, timeout_s)
     if args.json:
         print(json.dumps(reply))
     elif reply.get("ok"):
         show(reply)
     else:
         print(f"robotctl: {reply.get('error')}", file=sys.stderr)
-    return OK if reply.get("ok") else FAILED
+    return OK if reply.get("ok") and done(reply) else FAILED
 
 
 # --- commands -----------------------------------------------------------------------------
@@ -268,17 +278,13 @@ def cmd_logs(args: argparse.Namespace) -> int:
 
 
 def cmd_worker(args: argparse.Namespace) -> int:
-    req = {"cmd": "worker", "timeout_s": args.timeout}
-    with ControlClient(Path(args.socket), timeout_s=args.timeout + 5.0) as c:
-        reply = c.request(req)
-    if args.json:
-        print(json.dumps(reply))
-    elif not reply.get("ok"):
-        print(f"robotctl: {reply.get('error')}", file=sys.stderr)
-    else:
-        for e in reply["endpoints"]:
+    def show(r: dict[str, Any]) -> None:
+        for e in r["endpoints"]:
             print(_worker_line(e))
-    return OK if reply.get("ok") and reply.get("all_ok") else FAILED
+
+    req = {"cmd": "worker", "timeout_s": args.timeout}
+    # robotd answers once every endpoint answered or timed out: about args.timeout
+    return _simple(args, req, show, args.timeout + 5.0, lambda r: bool(r.get("all_ok")))
 
 
 def _worker_line(e: dict[str, Any]) -> str:

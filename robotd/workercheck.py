@@ -5,6 +5,7 @@ check takes about `timeout_s` however many there are."""
 
 from __future__ import annotations
 
+import dataclasses
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
@@ -41,4 +42,4 @@ def _with_setting(s: Settings, r: LinkReport) -> LinkReport:
             f"check that worker.server_public_key ({s.worker.server_public_key}) is that "
             "worker's worker.key, and that it does not serve --insecure"
         )
-    return LinkReport(**{**r.to_dict(), "error": f"{r.error}; {hint}"})
+    return dataclasses.replace(r, error=f"{r.error}; {hint}")

@@ -110,8 +110,8 @@ def check_kind(conn: sqlite3.Connection, path: Path, read_only: bool) -> bool:
 
 class Transaction:
     """BEGIN IMMEDIATE ... COMMIT, or ROLLBACK on any exception; another process's lock
-    held past `wait_s` (BUSY_TIMEOUT_S, the connection's) is a DatabaseError naming the
-    file."""
+    held past `wait_s` (the connection's BUSY_TIMEOUT_S unless given) is a DatabaseError
+    naming the file."""
 
     def __init__(
         self, conn: sqlite3.Connection, path: Path, wait_s: float = BUSY_TIMEOUT_S
@@ -121,34 +121,33 @@ class Transaction:
         self.wait_s = wait_s
 
     def __enter__(self) -> sqlite3.Connection:
-        self._wait(self.wait_s)
+        # the write lock is waited for at BEGIN: another wait than the connection's is set
+        # for it alone, and the connection's put back whatever BEGIN did
+        other = self.wait_s != BUSY_TIMEOUT_S
+        if other:
+            self.conn.execute(f"PRAGMA busy_timeout = {int(self.wait_s * 1000)}")
         try:
             self.conn.execute("BEGIN IMMEDIATE")
         except sqlite3.OperationalError as err:
-            self._wait(BUSY_TIMEOUT_S)
             if is_busy(err):
                 raise locked_error(self.path, self.wait_s) from err
             raise
+        finally:
+            if other:
+                self.conn.execute(f"PRAGMA busy_timeout = {int(BUSY_TIMEOUT_S * 1000)}")
         return self.conn
-
-    def _wait(self, wait_s: float) -> None:
-        if self.wait_s != BUSY_TIMEOUT_S:  # the connection's own, set by `connect`
-            self.conn.execute(f"PRAGMA busy_timeout = {int(wait_s * 1000)}")
 
     def __exit__(
         self, et: type[BaseException] | None, ev: BaseException | None, tb: TracebackType | None
     ) -> None:
+        if et is not None:
+            self.conn.execute("ROLLBACK")
+            return
         try:
-            if et is not None:
+            self.conn.execute("COMMIT")
+        except sqlite3.OperationalError as err:
+            if self.conn.in_transaction:
                 self.conn.execute("ROLLBACK")
-                return
-            try:
-                self.conn.execute("COMMIT")
-            except sqlite3.OperationalError as err:
-                if self.conn.in_transaction:
-                    self.conn.execute("ROLLBACK")
-                if is_busy(err):
-                    raise locked_error(self.path, self.wait_s) from err
-                raise
-        finally:
-            self._wait(BUSY_TIMEOUT_S)
+            if is_busy(err):
+                raise locked_error(self.path) from err
+            raise
