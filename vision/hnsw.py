@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
 
@@ -28,6 +28,22 @@ class RowIndex:
 
     index: Any  # faiss.IndexHNSWFlat
     rows: np.ndarray
+    # the graph ids searched, as a bitmap (faiss.IDSelectorBitmap's): None for all; else
+    # the graph of a larger model, searched without the rows this one leaves out (`share`)
+    allowed: np.ndarray | None = None
+
+    def search(self, q: np.ndarray, k: int, ef_search: int) -> tuple[np.ndarray, np.ndarray]:
+        """The `k` nearest rows' products and graph ids (-1 past the last) of each of `q`."""
+        if self.allowed is None:
+            return cast("tuple[np.ndarray, np.ndarray]", self.index.search(q, k))
+        import faiss
+
+        params = faiss.SearchParametersHNSW()
+        params.efSearch = ef_search
+        # held in a name of its own: params does not keep the selector alive
+        sel = faiss.IDSelectorBitmap(self.rows.size, faiss.swig_ptr(self.allowed))
+        params.sel = sel
+        return cast("tuple[np.ndarray, np.ndarray]", self.index.search(q, k, params=params))
 
 
 def key(cfg: VoteConfig) -> tuple[str, int]:
@@ -50,13 +66,35 @@ def row_index(model: Model, cfg: VoteConfig) -> RowIndex:
     return built
 
 
+def share(full: Model, new: Model, cfg: VoteConfig) -> None:
+    """Give model `new`, whose visits are all in model `full` with the same rows (`full`
+    less some visits), `full`'s graph searched only over `new`'s rows. For a check that
+    leaves each visit out in turn (vision.lookalikes): one graph, where building one per
+    left-out visit was most of the time (66 of 86 s over ZInD's 32 visits). The search
+    passes through the left-out rows without returning them, so its neighbours are close
+    to, not always the same as, those of a graph built without them."""
+    built = row_index(full, cfg)
+    where = {name: v for v, name in enumerate(full.visit_names)}
+    new_row = np.full(full.desc.shape[0], -1, np.int64)  # per row of `full`
+    for nv, name in enumerate(new.visit_names):
+        if name not in where:
+            raise ValueError(f"visit {name} is not in the model whose graph is shared")
+        (a, b), (c, d) = full.visit_rows[where[name]], new.visit_rows[nv]
+        if b - a != d - c or not np.array_equal(full.desc[a:b], new.desc[c:d]):
+            raise ValueError(f"visit {name} has other rows in the model whose graph is shared")
+        new_row[a:b] = np.arange(c, d)
+    rows = new_row[built.rows]
+    allowed = np.packbits(rows >= 0, bitorder="little")
+    new.derived[key(cfg)] = RowIndex(built.index, rows, allowed)
+
+
 def extend(old: Model, new: Model, cfg: VoteConfig) -> bool:
     """Give model `new` the graph of model `old` extended by the visits only `new` holds,
     where `old` has a graph and each of its visits is in `new` with the same rows (visits
     were learned); False where not (a visit replaced, pruned again or removed: `new`
     builds its own). `old`'s graph is copied, not changed: sweeps begun on it go on."""
     built: RowIndex | None = old.derived.get(key(cfg))
-    if built is None:
+    if built is None or built.allowed is not None:  # none, or a larger model's (`share`)
         return False
     rows = zip(old.visit_names, old.visit_rows, strict=True)
     held = [(name, int(a), int(b)) for name, (a, b) in rows]

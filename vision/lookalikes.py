@@ -24,6 +24,7 @@ from robotd.errors import DatabaseError
 from vision.config import VisionConfig
 from vision.database import KeypointDB
 from vision.extract import Features
+from vision.hnsw import share
 from vision.session import Model, Sweep, build_model
 from vision.turns import ImageSource
 from vision.visits import SetRecord
@@ -81,10 +82,10 @@ def check_visits(
     progress: Callable[[int, int], None] | None = None,
     places: Sequence[str] | None = None,
 ) -> list[VisitCheck]:
-    """Every visit of `db` (of `places` only, where given: a large database's check
-    costs a search graph a visit) as a query against the others, with and without its
-    place's other visits, read at the field of view `config` sets
-    (vision.camera.worker_config gives a worker's)."""
+    """Every visit of `db` (of `places` only, where given) as a query against the
+    others, with and without its place's other visits, read at the field of view `config`
+    sets (vision.camera.worker_config gives a worker's). One search graph of the whole
+    database serves every check (vision.hnsw.share), searched without what it leaves out."""
     db.check_extracted(config)
     # from the catalogue, before every set's keypoints are read
     per_place = Counter(place for place, _ in db.visits())
@@ -101,16 +102,25 @@ def check_visits(
     ]
     if places:
         visits = [v for v in visits if v[0][0] in places]
+    # one search graph, of every visit, searched without those each check leaves out
+    graph = config.score.model == "votes" and config.votes.search == "hnsw"
+    full = build_model(records, config, areas) if graph else None
+
+    def model_of(kept: list[SetRecord]) -> Model:
+        model = build_model(kept, config, areas)
+        if full is not None:
+            share(full, model, config.votes)
+        return model
+
     out = []
-    # visits come in place order: one model without the place for all of its visits, built
-    # when its first comes (a search graph each: not all at once)
+    # visits come in place order: one model without the place for all of its visits
     for place, group in groupby(visits, key=lambda kv: kv[0][0]):
-        without = build_model([r for r in records if r.place != place], config, areas)
+        without = model_of([r for r in records if r.place != place])
         for (_, visit), sets in group:
             taught = None
             if per_place[place] > 1:
-                rest = [r for r in records if (r.place, r.visit) != (place, visit)]
-                taught = told(build_model(rest, config, areas), config, _frames(sets))
+                rest = model_of([r for r in records if (r.place, r.visit) != (place, visit)])
+                taught = told(rest, config, _frames(sets))
             out.append(VisitCheck(place, visit, taught, told(without, config, _frames(sets))))
             if progress:
                 progress(len(out), len(visits))

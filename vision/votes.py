@@ -171,7 +171,7 @@ class VoteScorer:
         another place it can only make the ratio test stricter."""
         m, k = self.model, self.cfg.neighbours
         assert self.index is not None  # add calls this only with an index
-        sims, ids = self.index.index.search(q, k)
+        sims, ids = self.index.search(q, k, self.cfg.ef_search)
         n, n_v = q.shape[0], len(m.visit_names)
         valid = ids >= 0
         qi = np.repeat(np.arange(n), k)[valid.ravel()]

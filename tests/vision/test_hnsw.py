@@ -5,8 +5,8 @@ import pytest
 
 from hal.world.equirect import render_view
 from vision.config import preset
-from vision.hnsw import row_index
-from vision.session import Localiser
+from vision.hnsw import extend, row_index, share
+from vision.session import Localiser, build_model
 
 from .conftest import make_pano, sweep_frames, visit_of
 
@@ -70,6 +70,42 @@ def test_a_visit_changed_behind_the_workers_back_gets_a_graph_of_its_own(db, pan
     after = row_index(loc.model, CFG.votes)
     assert after.index is not before.index
     assert np.array_equal(np.arange(loc.model.desc.shape[0]), after.rows)
+
+
+def test_a_model_less_a_visit_searches_the_whole_graph_without_its_rows(db, panos):
+    """`share` (one graph for a check that leaves each visit out in turn): the model
+    without room0 searches the graph of all three rooms, gets back rows of its own only,
+    at their place in it, and as near as exact search gets them; the left-out room's own
+    descriptors, which the graph holds, are never returned."""
+    db.add_visit("room1", "A", sweep_frames(panos["room1"]), CFG)
+    records = db.sets()
+    full = build_model(records, CFG)
+    rest = build_model([r for r in records if r.place != "room0"], CFG)
+    share(full, rest, CFG.votes)
+    shared = row_index(rest, CFG.votes)
+    assert shared.index is row_index(full, CFG.votes).index  # one graph, not a new one
+    gone = full.desc[slice(*full.visit_rows[0])]
+    for q in (gone, rest.desc[::5]):
+        _, ids = shared.search(q, CFG.votes.neighbours, CFG.votes.ef_search)
+        rows = shared.rows[ids[ids >= 0]]
+        assert rows.size and (rows >= 0).all() and (rows < rest.desc.shape[0]).all()
+        exact = np.argmax(q @ rest.desc.T, axis=1)
+        got = shared.rows[ids[:, 0]]
+        assert np.mean(np.all(rest.desc[got] == rest.desc[exact], axis=1)) > 0.97
+    # a learn never grows a graph that is another model's
+    assert not extend(rest, build_model(records, CFG), CFG.votes)
+
+
+def test_a_graph_is_shared_only_with_a_model_of_the_same_rows(db, panos):
+    """A model holding a visit the graph's model does not (or that visit with other rows)
+    is refused, by the visit's name: its rows would be found at others' places."""
+    records = db.sets()
+    full = build_model([r for r in records if r.place != "room2"], CFG)
+    with pytest.raises(ValueError, match=r"room2.*not in the model"):
+        share(full, build_model(records, CFG), CFG.votes)
+    db.add_visit("room0", "A", sweep_frames(make_pano(999)), CFG, replace=True)
+    with pytest.raises(ValueError, match=r"room0.*other rows"):
+        share(full, build_model(db.sets(), CFG), CFG.votes)
 
 
 def test_the_learn_benchmark_extends_and_finds_what_exact_search_finds(dataset):

@@ -24,7 +24,9 @@ def imported(tmp_path_factory, dataset):
 
 def test_a_visit_is_told_what_the_benchmark_tells_it(imported, dataset):
     """With its place's other visits a visit is the benchmark's leave-one-visit-out query,
-    with its place left out its leave-one-place-out query, frame for frame."""
+    with its place left out its leave-one-place-out query, frame for frame (here: the
+    check's one shared search graph finds near, not always the same, neighbours as the
+    benchmark's graph per query, docs/offload.md)."""
     config = preset("default")
     with KeypointDB(imported, create=False) as db:
         checks = check_visits(db, config)
