@@ -27,6 +27,7 @@ from offload import client_defaults as client
 from offload.endpoints import check_endpoint
 from robotd.errors import ConfigError, field_errors
 from robotd.order import sweep_order
+from robotd.toml_keys import duplicate_key
 
 DEFAULT_CONFIG = Path("/etc/robotd/robotd.toml")
 ENV_PREFIX = "ROBOTD_"
@@ -262,6 +263,10 @@ def load_settings(config: str | os.PathLike[str] | None = None, **overrides: Any
     except ValidationError as err:
         raise ConfigError(_describe(err, origin)) from err
     except ValueError as err:  # tomllib.TOMLDecodeError is a ValueError
+        # tomllib names a duplicate key's line and column only: name the key
+        twice = duplicate_key(toml_file.read_text(), str(err)) if toml_file else None
+        if twice:
+            raise ConfigError(f"cannot read settings ({toml_file}): {twice}") from err
         raise ConfigError(f"cannot read settings ({origin}): {err}") from err
     return settings
 
