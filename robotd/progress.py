@@ -1,6 +1,8 @@
 """robotctl's live view of a job: a progress bar while the robot turns (frames done, current
 best place and its next-best/best ratio), then a table of the places' scores and the decision.
-With --json: one object per decision, then one for the finished job.
+With --json: one object per decision, then one for the finished job. Where stdout is no
+terminal (`robotctl sweep | tee log`), a whole line per frame instead of the live bar, and
+no line wrapped at rich's 80-column fallback.
 
 A job whose offload worker is unreachable is not over: robotd keeps it (interrupted, its
 frames spooled) and tries again (`job_waiting`), so robotctl says it waits and goes on
@@ -16,8 +18,17 @@ from typing import Any, cast
 
 from rich.console import Console
 from rich.markup import escape
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.progress import (
+    BarColumn,
+    MofNCompleteColumn,
+    Progress,
+    ProgressColumn,
+    Task,
+    TextColumn,
+    TimeElapsedColumn,
+)
 from rich.table import Table
+from rich.text import Text
 
 OK, FAILED, CANCELLED, TIMEOUT, NOT_SURE, INTERRUPTED = 0, 1, 4, 5, 6, 7
 
@@ -34,16 +45,25 @@ def follow(
     job_id = job["id"]
     total = int(job["params"].get("frames") or 0) or None
     console = Console(stderr=False)
+    # Not a terminal (a pipe, a log file): rich would draw the live bar once, at the end, cut
+    # to the 80 columns it assumes, and wrap every other line there. Whole lines instead.
+    live = console.is_terminal and not console.is_dumb_terminal
+    console.soft_wrap = not live
     quiet = args.json
-    progress = Progress(
+    shown = not quiet and job["kind"] != "rotate"
+    columns = (
         TextColumn("[bold]{task.description}"),
-        BarColumn(),
         MofNCompleteColumn(),
         TextColumn("{task.fields[best]}"),
         TimeElapsedColumn(),
+    )
+    progress = Progress(
+        *columns[:1],
+        BarColumn(),
+        *columns[1:],
         console=console,
         transient=False,
-        disable=quiet or job["kind"] == "rotate",
+        disable=not (shown and live),
     )
     what = job["kind"] if job["kind"] != "learn" else f"learn {job['params'].get('place')}"
     task = progress.add_task(f"job {job_id} {what}", total=total, best="")
@@ -61,6 +81,8 @@ def follow(
                 progress.update(task, total=ev["frames"], completed=ev.get("resumed_at", 0))
             elif kind == "frame":
                 progress.update(task, completed=ev["seq"] + 1)
+                if shown and not live:
+                    console.print(_line(columns, progress.tasks[0]))
             elif kind == "decision":
                 decision = ev
                 if quiet:
@@ -130,6 +152,12 @@ def follow(
         sure_of_area = res.get("stop_on") == "area" and d.get("area_safe")
         return OK if _sure(d) or sure_of_area else NOT_SURE
     return OK
+
+
+def _line(columns: tuple[ProgressColumn, ...], task: Task) -> Text:
+    """The live bar's columns but the bar, as one line: what a log gets for each frame."""
+    parts = [column.render(task) for column in columns]
+    return Text("  ").join(part for part in parts if isinstance(part, Text) and part.plain)
 
 
 def _waiting(job_id: int, ev: dict[str, Any]) -> str:

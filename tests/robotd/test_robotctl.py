@@ -321,3 +321,79 @@ def test_robotd_killed_under_a_job_says_what_becomes_of_it(tmp_path: Path) -> No
     code, out, err, _ = _following_a_turn(tmp_path, kill)
     said = "during job 1: at robotd's next start the job resumes (or fails, with jobs.on_int"
     assert (3, True, False) == (code, said in err, "Traceback" in err), out + err
+
+
+LONG_PLACE = "second-floor-east-wing-corridor-by-the-lifts-opposite-the-seminar-room"
+
+
+def _learning_a_long_name(tmp_path: Path, stdout: Any) -> int:
+    """`robotctl sweep --learn LONG_PLACE --frames 3` on a real robotd and worker, its stdout
+    to `stdout`; returns its exit code."""
+    stack = Stack(tmp_path)
+    port = free_port()
+    cfg = stack.robotd_config(
+        "robotd",
+        "sim://?world=demo&place=office&speed=8",
+        "sim://?robot=sim",
+        f"tcp://127.0.0.1:{port}",
+        insecure=True,
+        sweep={"settle_s": 0.0},
+    )
+    try:
+        stack.worker(stack.root / "empty.sqlite", port, insecure=True)
+        sock = stack.robotd(cfg)
+        cmd = ["sweep", "--learn", LONG_PLACE, "--visit", "T", "--frames", "3"]
+        return subprocess.run(
+            [sys.executable, "-m", "robotd.robotctl", *cmd, "--socket", str(sock)],
+            stdout=stdout,
+            stderr=subprocess.PIPE,
+            timeout=90,
+            cwd=ROOT,
+            check=False,
+        ).returncode
+    finally:
+        stack.close()
+
+
+def test_a_pipe_gets_a_whole_progress_line_per_frame(tmp_path: Path) -> None:
+    """`robotctl sweep | tee log`: one whole line per frame (rich's live bar would be drawn
+    once, at the end, cut to 80 columns), no cursor codes."""
+    log = tmp_path / "log"
+    with log.open("w") as out:
+        rc = _learning_a_long_name(tmp_path, out)
+    text = log.read_text()
+    frames = [line.split("  ")[:2] for line in text.splitlines() if line.startswith("job 1")]
+    assert (0, [[f"job 1 learn {LONG_PLACE}", f"{n}/3"] for n in (1, 2, 3)], False) == (
+        rc,
+        frames,
+        "\x1b" in text,
+    ), text
+
+
+def test_a_terminal_keeps_the_live_progress_line(tmp_path: Path) -> None:
+    """On a terminal the progress is rich's live bar, redrawn in place (cursor codes)."""
+    import pty
+
+    master, slave = pty.openpty()
+    chunks: list[bytes] = []
+
+    def read() -> None:
+        while True:
+            try:
+                chunk = os.read(master, 65536)
+            except OSError:  # EIO: the terminal's last writer closed it
+                return
+            if not chunk:
+                return
+            chunks.append(chunk)
+
+    reader = threading.Thread(target=read, daemon=True)
+    reader.start()
+    try:
+        rc = _learning_a_long_name(tmp_path, slave)
+    finally:
+        os.close(slave)
+        reader.join(10)
+        os.close(master)
+    text = b"".join(chunks).decode(errors="replace")
+    assert (0, True, True) == (rc, "\x1b[?25l" in text, "\x1b[2K" in text), text
