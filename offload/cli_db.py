@@ -14,6 +14,7 @@ from vision.config import SPEC_HELP
 
 if TYPE_CHECKING:
     from vision.database import DbStats
+    from vision.hnsw_file import GraphFile
 
 
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -44,8 +45,18 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     )
     ex.set_defaults(func=_export)
 
-    st = dsub.add_parser("stats", help="places, visits, sets, keypoints, bytes")
+    st = dsub.add_parser(
+        "stats",
+        help="places, visits, sets, keypoints, bytes, and the search graph file DB-hnsw: "
+        "whether the next `offload serve` reads, extends or rebuilds it",
+    )
     st.add_argument("--db", type=Path, required=True)
+    st.add_argument(
+        "--config",
+        default="default",
+        help=SPEC_HELP + "; the one `offload serve` is given (default: default): its "
+        "votes.hnsw_m and score.use_pruned decide whether the graph file fits",
+    )
     st.add_argument("--json", action="store_true")
     st.set_defaults(func=_stats)
 
@@ -283,9 +294,13 @@ def _camera(args: argparse.Namespace) -> int:
     return 0
 
 
-def _print_stats(stats: DbStats, as_json: bool) -> None:
+def _print_stats(
+    stats: DbStats, as_json: bool, graph: GraphFile | None = None, config: str = ""
+) -> None:
+    """`stats`, and with `graph` the search graph file as a start configured `config` sees it."""
     if as_json:
-        json.dump(stats.model_dump(), sys.stdout, indent=2)
+        got = stats.model_dump() | ({} if graph is None else {"graph_file": graph.model_dump()})
+        json.dump(got, sys.stdout, indent=2)
         print()
         return
     from rich.console import Console
@@ -305,13 +320,43 @@ def _print_stats(stats: DbStats, as_json: bool) -> None:
     for place, visits in stats.place_visits.items():
         t.add_row(f"place {place}", ", ".join(visits))
     Console().print(t)
+    if graph is not None:  # lines of their own, not wrapped in a table's cell
+        print(f"search graph file: {_graph_file(graph)}")
+        print(
+            f"next start (offload serve --config {config}): {graph.next_start}, "
+            f"{_NEXT[graph.next_start]} ({graph.why})"
+        )
+
+
+# what the next start does with the graph file, by its `search_graph` log event's word
+_NEXT = {
+    "loaded": "reads the graph from the file",
+    "extended": "reads the graph from the file, adds the visits learned since, writes it again",
+    "built": "builds the graph and writes the file",
+    "rebuilt": "builds the graph anew and replaces the file",
+    "unused": "neither reads nor writes the file",
+}
+
+
+def _graph_file(graph: GraphFile) -> str:
+    if graph.bytes is None:
+        return f"none at {graph.path}"
+    got = f"{graph.path}, {graph.bytes / 1e6:.1f} MB"
+    if graph.graph_degree is not None:
+        got += f", graph degree {graph.graph_degree}, {graph.visits} visits, {graph.rows:,} rows"
+    return got
 
 
 def _stats(args: argparse.Namespace) -> int:
+    from vision.config import preset
     from vision.database import KeypointDB
+    from vision.hnsw_file import graph_path, next_start
 
+    cfg = preset(args.config)
     with KeypointDB(args.db, create=False) as db:
-        _print_stats(db.stats(), args.json)
+        rows = db.visit_keypoints(pruned=cfg.score.use_pruned)
+        graph = next_start(graph_path(args.db), rows, cfg.votes)
+        _print_stats(db.stats(), args.json, graph, args.config)
     return 0
 
 

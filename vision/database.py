@@ -35,6 +35,7 @@ from vision.db_file import (
     writable,
 )
 from vision.extract import decode, extract
+from vision.hnsw_file import graph_path
 from vision.prune import keep_masks
 from vision.schema import MIGRATIONS, SCHEMA_VERSION
 from vision.visits import (
@@ -436,6 +437,16 @@ class KeypointDB:
             )
         ]
 
+    def visit_keypoints(self, pruned: bool) -> dict[tuple[str, str], int]:
+        """Each visit's keypoints, those pruning keeps where `pruned`: the rows a model of
+        the database holds for it (vision.session), counted without reading a descriptor."""
+        count = "sum(s.n_kept)" if pruned else "sum(s.n_keypoints)"
+        rows = self._conn.execute(
+            f"SELECT p.name, v.name, {count} FROM sets s JOIN visits v ON v.id=s.visit_id"
+            " JOIN places p ON p.id=v.place_id GROUP BY v.id"
+        )
+        return {(r[0], r[1]): int(r[2]) for r in rows}
+
     def cameras(self) -> list[tuple[str, str, float, bool]]:
         """(place, visit, field of view, closed) of every visit whose sweep measured its
         camera's field of view when it was written (vision.camera)."""
@@ -634,7 +645,14 @@ class KeypointDB:
         c = self._conn
         one: Callable[[str], int] = lambda sql: c.execute(sql).fetchone()[0] or 0  # noqa: E731
         cfg = self.extract_config()
-        size = sum(p.stat().st_size for p in self.path.parent.glob(self.path.name + "*"))
+        # the database's own files (its -wal, -shm), not the search graph file beside it,
+        # which stats reports apart (offload.cli_db)
+        graph = graph_path(self.path).name
+        size = sum(
+            p.stat().st_size
+            for p in self.path.parent.glob(self.path.name + "*")
+            if not p.name.startswith(graph)
+        )
         return DbStats(
             places=one("SELECT count(*) FROM places"),
             visits=one("SELECT count(*) FROM visits"),

@@ -11,7 +11,8 @@ as `vision.hnsw.extend` adds a learned visit. Anything else (a visit removed, re
 pruned again; another graph degree; a file damaged or of another faiss) is `stale`, and
 the model builds its own.
 The file is only a cache: written whole to a file of its own and renamed over the last
-one (a reader sees one or the other), and never needed.
+one (a reader sees one or the other), and never needed. `next_start` tells from its header
+alone what the next start makes of it (`offload db stats`).
 """
 
 from __future__ import annotations
@@ -26,9 +27,10 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, BinaryIO, Literal
 
 import numpy as np
+from pydantic import BaseModel
 
 from vision.hnsw import RowIndex, graft, kept_visits, key, moved_rows, row_index
 
@@ -122,6 +124,21 @@ def save(
         raise
 
 
+# what a header or graph not of this program raises as it is read; faiss raises
+# RuntimeError for a truncated or foreign graph
+_BAD = (ValueError, KeyError, TypeError, struct.error, RuntimeError)
+
+
+def _header(f: BinaryIO) -> dict[str, Any] | None:
+    """The header at the start of the open file `f`, or None where it is no graph file;
+    raises one of _BAD for a header cut short or damaged."""
+    if f.read(len(MAGIC)) != MAGIC:
+        return None
+    (n,) = struct.unpack("<Q", f.read(8))
+    header = json.loads(f.read(n))
+    return header if isinstance(header, dict) else None
+
+
 def _read(path: Path, cfg: VoteConfig, dim: int) -> tuple[dict[str, Any], np.ndarray, Any] | str:
     """The file's header, graph-id -> row map and graph (its vectors not yet given), or
     why not: "absent" or "stale" (another graph degree or size, damaged, cut short)."""
@@ -135,11 +152,8 @@ def _read(path: Path, cfg: VoteConfig, dim: int) -> tuple[dict[str, Any], np.nda
         return "stale"
     with f:
         try:
-            if f.read(len(MAGIC)) != MAGIC:
-                return "stale"
-            (n,) = struct.unpack("<Q", f.read(8))
-            header = json.loads(f.read(n))
-            if header["m"] != cfg.hnsw_m or header["dim"] != dim:
+            header = _header(f)
+            if header is None or header["m"] != cfg.hnsw_m or header["dim"] != dim:
                 return "stale"
             count = int(header["rows"])
             body = _Summed(f)
@@ -150,8 +164,7 @@ def _read(path: Path, cfg: VoteConfig, dim: int) -> tuple[dict[str, Any], np.nda
             index = faiss.read_index(reader, faiss.IO_FLAG_SKIP_STORAGE)
             if f.read(16) != body.sum.digest():
                 return "stale"
-        # faiss raises RuntimeError for a truncated or foreign graph
-        except (ValueError, KeyError, TypeError, struct.error, RuntimeError):
+        except _BAD:
             return "stale"
     if (
         not isinstance(index, faiss.IndexHNSWFlat)
@@ -233,3 +246,110 @@ def attach(path: Path, model: Model, cfg: VoteConfig) -> Attached:
     except OSError as err:
         return Attached(source, time.perf_counter() - t0, False, f"{path}: {err.strerror or err}")
     return Attached(source, time.perf_counter() - t0, True)
+
+
+
+# what the `search_graph` log event of a start says (Attached.source), or that it has none
+NextStart = Literal["loaded", "extended", "built", "rebuilt", "unused"]
+
+
+class GraphFile(BaseModel):
+    """The graph file as `offload db stats` reports it, read from its header alone (not its
+    links, no descriptor digested: stats stays quick on a large database). `next_start` is
+    what the next start's `search_graph` log event should say ("loaded", "extended", "built"
+    where there is no file, "rebuilt"), or "unused" (a configuration searching exactly, or
+    no visits); `why` says why. A visit whose keypoints changed but not their count
+    (re-extracted, pruned again), or links damaged, only the start's digests and sum find:
+    it then rebuilds."""
+
+    path: str
+    bytes: int | None  # None: no file
+    graph_degree: int | None
+    visits: int | None  # the visits it holds
+    rows: int | None
+    next_start: NextStart
+    why: str
+
+
+@dataclass(frozen=True)
+class _Head:
+    m: int
+    rows: int
+    held: list[tuple[tuple[str, str], int, int]]  # (place, visit), first and end row
+    end: int  # the header's end in the file
+
+
+def _head(path: Path) -> _Head | str | None:
+    """The header of the file at `path`, or why it has none; None: no file."""
+    try:
+        with path.open("rb") as f:
+            header = _header(f)
+            if header is None:
+                return "not a graph file of this program"
+            held = [((str(p), str(v)), int(a), int(b)) for p, v, a, b, _ in header["visits"]]
+            return _Head(int(header["m"]), int(header["rows"]), held, f.tell())
+    except FileNotFoundError:
+        return None
+    except OSError as err:
+        return f"cannot be read: {err.strerror or err}"
+    except _BAD:
+        return "its header is damaged"
+
+
+def _visits(n: int) -> str:
+    return f"{n} visit{'' if n == 1 else 's'}"
+
+
+def _names(names: list[tuple[str, str]], most: int = 5) -> str:
+    shown = ", ".join(f"{p}/{v}" for p, v in names[:most])
+    return shown + (f" and {len(names) - most} more" if len(names) > most else "")
+
+
+def _verdict(
+    head: _Head | str | None, size: int, visit_rows: dict[tuple[str, str], int], cfg: VoteConfig
+) -> tuple[NextStart, str]:
+    """What `load` and `attach` make of the file, as far as its header tells."""
+    if cfg.search != "hnsw":
+        return "unused", "its votes.search is exact"
+    if not visit_rows:
+        return "unused", "the database holds no visits"
+    if head is None:
+        return "built", "there is none"
+    if isinstance(head, str):
+        return "rebuilt", head
+    if head.m != cfg.hnsw_m:
+        return "rebuilt", f"its graph degree is {head.m}, votes.hnsw_m {cfg.hnsw_m}"
+    if size < head.end + 8 * head.rows + 16:  # its row map and sum, the links not counted
+        return "rebuilt", "cut short"
+    gone = [name for name, _, _ in head.held if name not in visit_rows]
+    if gone:
+        return "rebuilt", f"visits removed since: {_names(gone)}"
+    other = [name for name, a, b in head.held if visit_rows[name] != b - a]
+    if other:
+        return "rebuilt", f"visits with other keypoints now (pruned, replaced): {_names(other)}"
+    new = sorted(set(visit_rows) - {name for name, _, _ in head.held})
+    if new:
+        return "extended", f"{_visits(len(new))} learned since: {_names(new)}"
+    return "loaded", f"it holds the database's {_visits(len(head.held))}"
+
+
+def next_start(path: Path, visit_rows: dict[tuple[str, str], int], cfg: VoteConfig) -> GraphFile:
+    """What a start on the database whose visits hold `visit_rows` (place, visit -> model
+    rows: KeypointDB.visit_keypoints), configured `cfg`, does with the graph file at
+    `path` (GraphFile). Never raises for what the file holds."""
+    head = _head(path)
+    try:
+        size: int | None = path.stat().st_size
+    except OSError:
+        size = None
+    verdict, why = _verdict(head, size or 0, visit_rows, cfg)
+    known = head if isinstance(head, _Head) else None
+    return GraphFile(
+        path=str(path),
+        bytes=size,
+        graph_degree=None if known is None else known.m,
+        visits=None if known is None else len(known.held),
+        rows=None if known is None else known.rows,
+        next_start=verdict,
+        why=why,
+    )

@@ -54,6 +54,39 @@ def test_stats_lists_every_place_with_its_visits(db):
     assert {"room0": ["A", "B"], "room1": ["A"]} == stats["place_visits"]
 
 
+def test_stats_says_what_the_next_start_does_with_the_search_graph_file(db):
+    """The graph file beside the database: none (the next start builds it), then its size
+    and header and that the next start reads it, in text and JSON; the database's own bytes
+    do not count it."""
+    from vision.config import preset
+    from vision.hnsw_file import graph_path
+    from vision.session import Localiser
+
+    before = json.loads(run_offload("db", "stats", "--db", db, "--json").stdout)
+    with KeypointDB(db) as kdb:
+        rows = int(Localiser(kdb, preset("default"), graph_path(db)).model.desc.shape[0])
+    after = json.loads(run_offload("db", "stats", "--db", db, "--json").stdout)
+    text = run_offload("db", "stats", "--db", db).stdout
+    size = graph_path(db).stat().st_size
+    assert ("built", None) == (before["graph_file"]["next_start"], before["graph_file"]["bytes"])
+    assert {
+        "path": str(graph_path(db)),
+        "bytes": size,
+        "graph_degree": 16,
+        "visits": 3,
+        "rows": rows,
+        "next_start": "loaded",
+        "why": "it holds the database's 3 visits",
+    } == after["graph_file"]
+    assert before["bytes"] == after["bytes"]
+    assert [
+        f"search graph file: {graph_path(db)}, {size / 1e6:.1f} MB, graph degree 16, 3 visits, "
+        f"{rows:,} rows",
+        "next start (offload serve --config default): loaded, reads the graph from the file (it"
+        " holds the database's 3 visits)",
+    ] == text.splitlines()[-2:]
+
+
 def test_remove_of_a_name_not_stored_points_to_stats_of_that_file(db):
     run = run_offload("db", "remove", "hall", "--db", db)
     assert 2 == run.returncode

@@ -9,7 +9,7 @@ import pytest
 from hal.world.equirect import render_view
 from vision.config import preset
 from vision.hnsw import row_index
-from vision.hnsw_file import graph_path
+from vision.hnsw_file import graph_path, next_start
 from vision.session import Localiser
 
 from .conftest import make_pano, sweep_frames, visit_of
@@ -157,3 +157,37 @@ def test_without_a_file_nothing_is_written(db, tmp_path):
     """Localiser's default (bench, tests, library callers): the graph is built in memory."""
     loc = Localiser(db, CFG)
     assert loc.graph is None and not graph_path(db.path).exists()
+
+
+@pytest.mark.parametrize(
+    ("change", "spec"),
+    [
+        ("none", "default"),
+        ("learned", "default"),
+        ("removed", "default"),
+        ("replaced", "default"),
+        ("none", "default+votes.hnsw_m=24"),
+        ("no_file", "default"),
+        ("cut_in_header", "default"),
+        ("none", "default+votes.search=exact"),
+    ],
+)
+def test_stats_foresees_from_the_header_what_the_next_start_does(db, panos, change, spec):
+    """`next_start` (what `offload db stats` says) from the file's header and the
+    database's keypoint counts alone is what a start then does with the file."""
+    path = graph_path(db.path)
+    Localiser(db, CFG, path)
+    if change == "learned":
+        db.add_visit("room1", "A", sweep_frames(panos["room1"]), CFG)
+    elif change == "removed":
+        db.remove(["room2/A"])
+    elif change == "replaced":
+        db.add_visit("room0", "A", sweep_frames(make_pano(999)), CFG, replace=True)
+    elif change == "no_file":
+        path.unlink()
+    elif change == "cut_in_header":
+        path.write_bytes(path.read_bytes()[:40])
+    cfg = preset(spec)
+    said = next_start(path, db.visit_keypoints(cfg.score.use_pruned), cfg.votes)
+    graph = Localiser(db, cfg, path).graph
+    assert said.next_start == ("unused" if graph is None else graph.source), said.why
