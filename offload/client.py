@@ -131,6 +131,7 @@ class OffloadClient:
         self, sweep_id: str, mode: Mode, place: str | None = None, visit: str | None = None
     ) -> None:
         """Open a sweep (spooled at once). Learn sweeps need `place` and `visit`."""
+        self._check_open(f"start sweep {sweep_id}")
         if sweep_id in self._book.open:
             raise OffloadError(f"sweep {sweep_id} is already open")
         if (mode == "learn") != (place is not None and visit is not None):
@@ -160,6 +161,7 @@ class OffloadClient:
         said, takes no image this large (nothing spooled then), ProtocolError for a
         malformed frame.
         """
+        self._check_open(f"send frame {seq} of sweep {sweep_id}")
         st = self._book.state(sweep_id)
         if seq in self.spool.seqs(sweep_id):
             raise OffloadError(f"sweep {sweep_id} already has seq {seq}")
@@ -199,6 +201,7 @@ class OffloadClient:
 
         Waits up to `timeout_s` for the first one; returns [] if none came.
         """
+        self._check_open("wait for decisions")
         new = self._replies.new
         self._pump(time.monotonic() + timeout_s, lambda: bool(new))
         out = list(new)
@@ -208,6 +211,7 @@ class OffloadClient:
     def decision_for(self, sweep_id: str, seq: int, timeout_s: float) -> Ack | None:
         """The reply to frame `seq` (DecisionMsg, or Stored for a learn frame), waiting up
         to `timeout_s`; None if it has not come yet."""
+        self._check_open(f"wait for frame {seq} of sweep {sweep_id}")
         st = self._book.state(sweep_id)
         self._pump(time.monotonic() + timeout_s, lambda: seq in st.acked or st.error is not None)
         self._book.raise_if_failed(st)
@@ -223,6 +227,7 @@ class OffloadClient:
         `retries` times in a row, the sweep kept for another call; OffloadError if the
         worker refused the sweep.
         """
+        self._check_open(f"end sweep {sweep_id}")
         st = self._book.state(sweep_id)
         seqs = self.spool.seqs(sweep_id)
         if not seqs or seqs != list(range(len(seqs))):
@@ -251,6 +256,7 @@ class OffloadClient:
         ProtocolError naming a damaged file: the spool is read back whole first, so a torn
         frame fails the sweep here, not midway through its replay.
         """
+        self._check_open(f"resume sweep {sweep_id}")
         meta, seqs = self.spool.check(sweep_id)
         state = SweepState(meta["mode"], meta["place"], meta["visit"])  # type: ignore[arg-type]
         self._book.open[sweep_id] = state
@@ -268,6 +274,7 @@ class OffloadClient:
         """Ask any worker who it is; WorkerUnavailableError if none answers in `timeout_s`,
         OffloadError with the worker's message if it refused the hello (bad_version). With
         `diagnose`, a failed handshake raises WorkerUnavailableError at once."""
+        self._check_open("ping")
         got = self._replies
         got.welcome = got.refusal = None
         conn = self._link.conn  # a ping sends no sweep's request, so nothing reconnects it
@@ -320,7 +327,8 @@ class OffloadClient:
         return self._link.endpoint
 
     def close(self) -> None:
-        """Close the socket (linger 0); spooled sweeps stay on disk. Safe to call twice."""
+        """Close the socket (linger 0); spooled sweeps stay on disk (a new client resumes
+        them). Safe to call twice. Every call but `abandon` then raises OffloadError."""
         self._link.close()
 
     def __enter__(self) -> OffloadClient:
@@ -330,6 +338,15 @@ class OffloadClient:
         self.close()
 
     # --- machinery ---------------------------------------------------------------------
+    def _check_open(self, what: str) -> None:
+        # checked before anything is spooled or queued: with the socket gone, the first
+        # send would fail on it (an AssertionError), a frame already spooled
+        if self._link.closed:
+            raise OffloadError(
+                f"offload client closed: cannot {what}; make a new OffloadClient (the sweeps"
+                " spooled stay, and resume there)"
+            )
+
     def _reconnect(self) -> None:
         self._book.failed_try()
         old = self._link.fail_over()

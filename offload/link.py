@@ -84,6 +84,11 @@ class Link:
         return self._conn
 
     @property
+    def closed(self) -> bool:
+        """Whether `close` was called (or `open` not yet)."""
+        return self._conn is None
+
+    @property
     def endpoint(self) -> str:
         """The endpoint currently connected to."""
         return self.endpoints[self._ep]
