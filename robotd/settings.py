@@ -27,7 +27,6 @@ from offload import client_defaults as client
 from offload.endpoints import check_endpoint
 from robotd.errors import ConfigError, field_errors
 from robotd.order import sweep_order
-from robotd.toml_keys import duplicate_key
 
 DEFAULT_CONFIG = Path("/etc/robotd/robotd.toml")
 ENV_PREFIX = "ROBOTD_"
@@ -263,12 +262,26 @@ def load_settings(config: str | os.PathLike[str] | None = None, **overrides: Any
     except ValidationError as err:
         raise ConfigError(_describe(err, origin)) from err
     except ValueError as err:  # tomllib.TOMLDecodeError is a ValueError
-        # tomllib names a duplicate key's line and column only: name the key
-        twice = duplicate_key(toml_file.read_text(), str(err)) if toml_file else None
+        twice = _key_set_twice(toml_file, err)
         if twice:
             raise ConfigError(f"cannot read settings ({toml_file}): {twice}") from err
         raise ConfigError(f"cannot read settings ({origin}): {err}") from err
     return settings
+
+
+def _key_set_twice(toml_file: Path | None, err: ValueError) -> str | None:
+    """tomllib's "Cannot overwrite a value (at line 4, column 10)" says where, not which
+    key: tomlkit's parser names it ('Key "url" already exists. at line 4 col 0')."""
+    if toml_file is None or not str(err).startswith("Cannot overwrite a value"):
+        return None
+    import tomlkit
+    from tomlkit.exceptions import ParseError
+
+    try:
+        tomlkit.parse(toml_file.read_text())
+    except ParseError as named:
+        return str(named)
+    return None
 
 
 def effective_toml(settings: Settings) -> dict[str, Any]:

@@ -119,29 +119,32 @@ def test_nested_typo_in_environment_names_the_variable_not_the_file(
     assert want == str(err.value)
 
 
-def test_a_key_set_twice_is_named_with_its_file_line_and_table(tmp_path: Path) -> None:
-    """A duplicate key names the file, the line, the key and its table, where tomllib says
-    only "Cannot overwrite a value (at line 4, column 10)"."""
+def test_a_key_set_twice_is_named_with_its_file_and_line(tmp_path: Path) -> None:
+    """A duplicate key names the file, the key and its line, where tomllib says only
+    "Cannot overwrite a value (at line 4, column 10)"."""
     cfg = _toml(tmp_path, '[base]\nurl = "sim://"\nconnect_timeout_s = 5\nurl = "sim://?x=1"\n')
     with pytest.raises(ConfigError) as err:
         load_settings(cfg)
-    twice = "line 4: key 'url' in [base] is set twice (first at line 2)"
-    assert f"cannot read settings ({cfg}): {twice}" == str(err.value)
+    assert f'cannot read settings ({cfg}): Key "url" already exists. at line 4 col 0' == str(
+        err.value
+    )
 
 
-def test_a_key_set_twice_over_several_lines_is_named_at_its_own_line(tmp_path: Path) -> None:
-    """A duplicate whose value spans lines is named at its key's line, not at the line
-    tomllib names (the value's last)."""
-    text = '[worker]\nendpoints = ["tcp://a:5555"]\nendpoints = [\n  "tcp://b:5555",\n]\n'
-    with pytest.raises(ConfigError, match=r"line 3: key 'endpoints' in \[worker\] is set twice"):
+@pytest.mark.parametrize(
+    ("text", "key"),
+    [
+        (
+            '[worker]\nendpoints = ["tcp://a:5555"]\nendpoints = [\n  "tcp://b:5555",\n]\n',
+            "endpoints",
+        ),
+        ('log = 1\nlog.level = "info"\n', "log"),
+        ('base = 1\n[base]\nurl = "sim://"\n', "base"),
+    ],
+)
+def test_a_key_set_twice_in_other_shapes_is_named(tmp_path: Path, text: str, key: str) -> None:
+    """Over several lines, a dotted key below a value, a table over a value: each named."""
+    with pytest.raises(ConfigError, match=f'Key "{key}" already exists'):
         load_settings(_toml(tmp_path, text))
-
-
-def test_a_dotted_key_below_a_value_is_named(tmp_path: Path) -> None:
-    """`log = 1` then `log.level = ...` names both lines' keys, not only a position."""
-    below = r"line 2: key 'log\.level' at the top level goes below 'log', a value set at line 1"
-    with pytest.raises(ConfigError, match=below):
-        load_settings(_toml(tmp_path, 'log = 1\nlog.level = "info"\n'))
 
 
 def test_other_toml_syntax_errors_keep_tomllib_message(tmp_path: Path) -> None:
