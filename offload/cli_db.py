@@ -13,7 +13,8 @@ from offload.cli_lookalikes import add_parser as add_lookalikes_parser
 from vision.config import SPEC_HELP
 
 if TYPE_CHECKING:
-    from vision.database import DbStats
+    from vision.config import VisionConfig
+    from vision.database import DbStats, KeypointDB
     from vision.hnsw_file import GraphFile
 
 
@@ -294,12 +295,11 @@ def _camera(args: argparse.Namespace) -> int:
     return 0
 
 
-def _print_stats(
-    stats: DbStats, as_json: bool, graph: GraphFile | None = None, config: str = ""
-) -> None:
-    """`stats`, and with `graph` the search graph file as a start configured `config` sees it."""
+def _print_stats(stats: DbStats, as_json: bool, graph: GraphFile, config: str) -> None:
+    """`stats`, and the search graph file as a start configured `config` sees it (after a
+    prune or re-extraction: rebuilt)."""
     if as_json:
-        got = stats.model_dump() | ({} if graph is None else {"graph_file": graph.model_dump()})
+        got = stats.model_dump() | {"graph_file": graph.model_dump()}
         json.dump(got, sys.stdout, indent=2)
         print()
         return
@@ -320,12 +320,12 @@ def _print_stats(
     for place, visits in stats.place_visits.items():
         t.add_row(f"place {place}", ", ".join(visits))
     Console().print(t)
-    if graph is not None:  # lines of their own, not wrapped in a table's cell
-        print(f"search graph file: {_graph_file(graph)}")
-        print(
-            f"next start (offload serve --config {config}): {graph.next_start}, "
-            f"{_NEXT[graph.next_start]} ({graph.why})"
-        )
+    # lines of their own, not wrapped in a table's cell
+    print(f"search graph file: {_graph_file(graph)}")
+    print(
+        f"next start (offload serve --config {config}): {graph.next_start}, "
+        f"{_NEXT[graph.next_start]} ({graph.why})"
+    )
 
 
 # what the next start does with the graph file, by its `search_graph` log event's word
@@ -350,14 +350,18 @@ def _graph_file(graph: GraphFile) -> str:
 def _stats(args: argparse.Namespace) -> int:
     from vision.config import preset
     from vision.database import KeypointDB
+
+    with KeypointDB(args.db, create=False) as db:
+        _print_stats(db.stats(), args.json, _graph(db, preset(args.config)), args.config)
+    return 0
+
+
+def _graph(db: KeypointDB, cfg: VisionConfig) -> GraphFile:
+    """The search graph file beside `db` as a start configured `cfg` sees it."""
     from vision.hnsw_file import graph_path, next_start
 
-    cfg = preset(args.config)
-    with KeypointDB(args.db, create=False) as db:
-        rows = db.visit_keypoints(pruned=cfg.score.use_pruned)
-        graph = next_start(graph_path(args.db), rows, cfg.votes)
-        _print_stats(db.stats(), args.json, graph, args.config)
-    return 0
+    rows = db.visit_keypoints(pruned=cfg.score.use_pruned)
+    return next_start(graph_path(db.path), rows, cfg.votes)
 
 
 def _prune(args: argparse.Namespace) -> int:
@@ -366,7 +370,8 @@ def _prune(args: argparse.Namespace) -> int:
 
     cfg = preset(args.config)
     with KeypointDB(args.db, create=False) as db:
-        _print_stats(db.prune(cfg.match.threshold, cfg.score.step_deg), args.json)
+        stats = db.prune(cfg.match.threshold, cfg.score.step_deg)
+        _print_stats(stats, args.json, _graph(db, cfg), args.config)
     return 0
 
 
@@ -374,6 +379,7 @@ def _reextract(args: argparse.Namespace) -> int:
     from vision.config import preset
     from vision.database import KeypointDB
 
+    cfg = preset(args.config)
     with KeypointDB(args.db, create=False) as db:
-        _print_stats(db.reextract(preset(args.config)), args.json)
+        _print_stats(db.reextract(cfg), args.json, _graph(db, cfg), args.config)
     return 0

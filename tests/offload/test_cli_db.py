@@ -87,6 +87,23 @@ def test_stats_says_what_the_next_start_does_with_the_search_graph_file(db):
     ] == text.splitlines()[-2:]
 
 
+def test_a_prune_says_the_next_start_builds_the_search_graph_anew(db):
+    """Pruned at another threshold, the visits keep other rows than the graph file holds:
+    prune's report says the next start rebuilds it, and why."""
+    from vision.config import preset
+    from vision.hnsw_file import graph_path
+    from vision.session import Localiser
+
+    with KeypointDB(db) as kdb:
+        Localiser(kdb, preset("default"), graph_path(db))
+    spec = "default+match.threshold=0.2"
+    got = json.loads(run_offload("db", "prune", "--db", db, "--config", spec, "--json").stdout)
+    assert "rebuilt" == got["graph_file"]["next_start"]
+    assert got["graph_file"]["why"].startswith("visits with other keypoints now")
+    text = run_offload("db", "prune", "--db", db, "--config", spec).stdout
+    assert text.splitlines()[-1].startswith(f"next start (offload serve --config {spec}): rebuilt")
+
+
 def test_remove_of_a_name_not_stored_points_to_stats_of_that_file(db):
     run = run_offload("db", "remove", "hall", "--db", db)
     assert 2 == run.returncode
