@@ -148,18 +148,27 @@ def _next_event(q: queue.Queue[str], event: str, timeout_s: float) -> dict[str, 
             return dict(json.loads(line))
 
 
-def test_robotctl_follows_a_job_through_a_worker_outage_to_its_end(tmp_path: Path) -> None:
-    """A learn started while the worker is down: robotctl says the job waits for the worker
-    (not failed), goes on following it, and exits 0 once the worker is back and the job done."""
-    stack = Stack(tmp_path)
-    port = free_port()
-    cfg = stack.robotd_config(
+def _in_the_office(stack: Stack, port: int, **sections: Any) -> Path:
+    """robotd's config: the sim base in the demo world's office (quick turns, no settling),
+    a worker without CURVE at `port`, and `sections` besides."""
+    return stack.robotd_config(
         "robotd",
         "sim://?world=demo&place=office&speed=8",
         "sim://?robot=sim",
         f"tcp://127.0.0.1:{port}",
         insecure=True,
         sweep={"settle_s": 0.0},
+        **sections,
+    )
+
+
+def test_robotctl_follows_a_job_through_a_worker_outage_to_its_end(tmp_path: Path) -> None:
+    """A learn started while the worker is down: robotctl says the job waits for the worker
+    (not failed), goes on following it, and exits 0 once the worker is back and the job done."""
+    stack, port = Stack(tmp_path), free_port()
+    cfg = _in_the_office(
+        stack,
+        port,
         worker={"reply_timeout_s": 1.0, "retries": 0, "decision_timeout_s": 3.0},
         jobs={"retry_after_s": 0.5, "max_attempts": 30},
     )
@@ -329,16 +338,8 @@ LONG_PLACE = "second-floor-east-wing-corridor-by-the-lifts-opposite-the-seminar-
 def _learning_a_long_name(tmp_path: Path, stdout: Any) -> int:
     """`robotctl sweep --learn LONG_PLACE --frames 3` on a real robotd and worker, its stdout
     to `stdout`; returns its exit code."""
-    stack = Stack(tmp_path)
-    port = free_port()
-    cfg = stack.robotd_config(
-        "robotd",
-        "sim://?world=demo&place=office&speed=8",
-        "sim://?robot=sim",
-        f"tcp://127.0.0.1:{port}",
-        insecure=True,
-        sweep={"settle_s": 0.0},
-    )
+    stack, port = Stack(tmp_path), free_port()
+    cfg = _in_the_office(stack, port)
     try:
         stack.worker(stack.root / "empty.sqlite", port, insecure=True)
         sock = stack.robotd(cfg)
