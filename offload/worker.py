@@ -4,9 +4,10 @@
 request's ZeroMQ parts and returns the reply header. It never raises: bad input becomes an
 `error` reply (offload.protocol.ErrorCode, offload.worker_replies) and the worker stays up;
 only a learn's `end`, where the learn thread runs, answers later (`finished`). The sweeps it
-holds and their bounds are offload.worker_sweeps; where a learn's end is stored and how it
-is answered, offload.learn_ends; what storing a learn does, and loading the database the
-localise path reads, offload.learn_store.
+holds and their bounds are offload.worker_sweeps; the checks a frame passes and what taking
+it does (a learn's held, a localise one decided), offload.worker_frames; where a learn's end
+is stored and how it is answered, offload.learn_ends; what storing a learn does, and
+loading the database the localise path reads, offload.learn_store.
 `offload.transport.serve_bind` puts it behind a ROUTER socket (`offload serve --bind`),
 `offload.pool_worker.serve_connect` behind a pool broker.
 
@@ -56,23 +57,13 @@ from offload.codec import (
     MAX_HEADER_BYTES,
     WireError,
     decode,
-    decode_image,
-    encode_image,
     pack,
     peek_ids,
 )
 from offload.learn_ends import LearnEnds
-from offload.learn_store import (
-    LearnJob,
-    Loaded,
-    Loads,
-    catalogue,
-    extract_held,
-    same_frame,
-    stored_headings,
-    taken,
-)
-from offload.protocol import DecisionFields, DecisionMsg, End, Final, Frame, Hello, Stored, Welcome
+from offload.learn_store import LearnJob, Loaded, Loads, catalogue
+from offload.protocol import DecisionFields, End, Final, Frame, Hello, Welcome
+from offload.worker_frames import check_frame, open_learn, take_frame
 from offload.worker_replies import decision_fields, error, reply_for
 from offload.worker_sweeps import HeldSweep, HeldSweeps, short
 
@@ -82,9 +73,6 @@ DEFAULT_MAX_PIXELS = 1920 * 1080  # a frame's width x height; SIFT time and memo
 DEFAULT_MAX_LEARN_BYTES = 512 * 2**20  # learn frames (and their features) held, all sweeps
 # a sweep: one frame a degree all the way round, the most robotd's `sweep.frames` takes
 DEFAULT_MAX_FRAMES_PER_SWEEP = 360
-# another robot's learn of the same new visit with a frame this recently is under way: a
-# robot turns a frame every few seconds, and one silent this long has likely gone
-LEARN_UNDER_WAY_S = 60.0
 MAX_WELCOME_PLACES = 400  # names of up to 128 characters: about 52 KiB at most
 
 
@@ -258,7 +246,7 @@ class Worker:
             )
         t0 = time.perf_counter()
         img, data = self._check(st, f, image)
-        return self._take(st, f, img, data, t0)
+        return take_frame(st, f, img, data, t0, self.config, self.name)
 
     def _open(self, peer: str, f: Frame, image: bytes) -> bytes:
         """Seq 0: the sweep is registered (evicting the least recently used one) only once
@@ -266,22 +254,7 @@ class Worker:
         st = HeldSweep(mode=f.mode, place=f.place, visit=f.visit)
         t0 = time.perf_counter()
         if f.mode == "learn":
-            assert f.place is not None and f.visit is not None
-            st.stored = stored_headings(self.db, f.place, f.visit)
-            # a new visit is refused now where its end would be, after the whole turn
-            if st.stored is None:
-                other = self.sweeps.teaching(peer, f.place, f.visit, LEARN_UNDER_WAY_S)
-                if other is not None:  # the first of the two to end stores the visit
-                    raise st.refuse(
-                        f"visit {f.place}/{f.visit} is being taught right now by another "
-                        f"robot (its sweep {other}): teach this place under another visit name"
-                    )
-                if self.db.read_only:
-                    raise st.refuse(
-                        f"cannot learn {f.place}/{f.visit}: {self.db.path} is read-only here"
-                        " (its folder or the file cannot be written): serve a writable copy"
-                        " to learn"
-                    )
+            open_learn(st, peer, f, self.db, self.sweeps)
         img, data = self._check(st, f, image)
         if f.mode == "localise":
             # another worker or process taught or grouped; a learn being stored here
@@ -300,100 +273,20 @@ class Worker:
             place=f.place,
             visit=f.visit,
         )
-        return self._take(st, f, img, data, t0)
+        return take_frame(st, f, img, data, t0, self.config, self.name)
 
     def _check(self, st: HeldSweep, f: Frame, image: bytes) -> tuple[Any, bytes]:
-        """The frame's limits, its image decoded (checked against its header first), and for
-        a learn the bytes to store, checked against the sweep and the stored visit. Raises
-        WireError; a learn refused for good keeps its refusal (`HeldSweep.refuse`)."""
-        if f.seq >= self.max_frames_per_sweep:
-            raise WireError(
-                "too_large", f"a sweep takes at most {self.max_frames_per_sweep} frames"
-            )
-        if f.width * f.height > self.max_pixels:
-            raise WireError(
-                "too_large",
-                f"frame of {f.width}x{f.height} = {f.width * f.height} pixels > limit "
-                f"{self.max_pixels} (offload serve --max-pixels)",
-            )
-        if f.mode == "learn":
-            held = self.sweeps.held_bytes()
-            if held + len(image) > self.max_learn_bytes:
-                raise WireError(
-                    "too_large",
-                    f"learn frames held in memory would pass the worker's "
-                    f"{self.max_learn_bytes / 2**20:g} MiB (offload serve --max-learn-mb): "
-                    f"{held} bytes held; end the learn sweeps under way first",
-                )
-        img = decode_image(image, f.encoding, f.width, f.height)
-        if f.mode != "learn":
-            return img, image
-        assert f.place is not None and f.visit is not None
-        # The database stores encoded frames; raw ones are kept as lossless PNG.
-        data = image if f.encoding in ("jpeg", "png") else encode_image(img, "png")
-        for seq, (h, _) in enumerate(st.frames):
-            if h == f.heading_deg:
-                raise st.refuse(
-                    f"visit {f.place}/{f.visit}: heading {f.heading_deg:g} appears twice "
-                    f"(seq {seq} and {f.seq})",
-                )
-        if st.stored is not None and not same_frame(
-            self.db, st.stored, f.place, f.visit, f.heading_deg, data
-        ):
-            raise st.refuse(taken(self.db, f.place, f.visit))
-        return img, data
-
-    def _take(self, st: HeldSweep, f: Frame, img: Any, data: bytes, t0: float) -> bytes:
-        """Keep a checked frame: a learn's held (and extracted), a localise one decided."""
-        decode_ms = (time.perf_counter() - t0) * 1e3
-        if st.mode == "learn":
-            st.frames.append((f.heading_deg, data))
-            st.held_bytes += len(data)
-            if st.stored is None:  # a visit to write: extracted now, not all at its end
-                st.held_bytes += extract_held(
-                    st, self.config, img if f.encoding in ("jpeg", "png") else None
-                )
-            reply = pack(
-                Stored(
-                    sweep_id=f.sweep_id, seq=f.seq, worker=self.name, frames_stored=len(st.frames)
-                )
-            )
-            log.info(
-                "stored",
-                sweep=f.sweep_id,
-                seq=f.seq,
-                place=f.place,
-                visit=f.visit,
-                heading_deg=f.heading_deg,
-            )
-        else:
-            d = st.vsweep.add_frame(img, f.heading_deg)
-            timings = {
-                **d.timings_ms,
-                "decode": decode_ms,
-                "total": (time.perf_counter() - t0) * 1e3,
-            }
-            reply = pack(
-                DecisionMsg(
-                    **{**decision_fields(d), "timings_ms": timings},
-                    sweep_id=f.sweep_id,
-                    seq=f.seq,
-                    worker=self.name,
-                )
-            )
-            log.info(
-                "decision",
-                sweep=f.sweep_id,
-                seq=f.seq,
-                best=d.best_place,
-                ratio=d.ratio,
-                safe=d.safe,
-                heading_deg=d.heading_deg,
-                ms=round(timings["total"], 1),
-            )
-        st.replies[f.seq] = reply
-        st.next_seq += 1
-        return reply
+        """`check_frame` within this worker's limits, against its sweeps and database."""
+        return check_frame(
+            st,
+            f,
+            image,
+            self.sweeps,
+            self.db,
+            max_frames_per_sweep=self.max_frames_per_sweep,
+            max_pixels=self.max_pixels,
+            max_learn_bytes=self.max_learn_bytes,
+        )
 
     def _end(self, peer: str, e: End, route: Any = None) -> bytes | None:
         st = self.sweeps.get((peer, e.sweep_id))
