@@ -26,7 +26,10 @@ pinned sweep its worker has not answered yet, and answers every sweep so left wa
 spool on another worker at once, instead of waiting out its timeout (a learn's end: a
 minute). With no worker at all the broker answers `no_worker` at once.
 
-The backend's frames (READY, HEARTBEAT, the `peer` part the broker adds) are
+Which workers are live, the pins, each worker's load and what it has not answered are
+offload.pool_members'; this module is the broker's sockets and loop: each side's messages
+read, routed and answered, the heartbeats sent and the lost workers' robots told. The
+backend's frames (READY, HEARTBEAT, the `peer` part the broker adds) are
 offload.protocol's; docs/protocol.md lays them out.
 """
 
@@ -34,9 +37,7 @@ from __future__ import annotations
 
 import threading
 import time
-from collections import OrderedDict
 from collections.abc import Callable
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -46,48 +47,12 @@ import zmq
 from offload.authorised import AuthorisedKeys
 from offload.codec import WireError, pack, unpack_header
 from offload.endpoints import check_endpoint
+from offload.pool_members import END, Member, Members
 from offload.protocol import HEARTBEAT, SWEEP_ID_RE, Error, ErrorCode
 from offload.transport import bind_socket, peer_of, server_socket, start_auth
 from robotd.errors import UrlError
 
 log = structlog.get_logger("offload.pool")
-
-
-# A sweep's requests a worker was sent and has not answered: frames by seq, the end as
-# END. At most MAX_WAITING a sweep are kept (the lowest is the one the robot waits on).
-END = -1
-MAX_WAITING = 64
-
-
-@dataclass
-class _Waiting:
-    client: bytes  # the robot connection that sent them (a reconnect sends them again)
-    seqs: set[int] = field(default_factory=set)
-
-
-@dataclass
-class _Member:
-    ident: bytes
-    expiry: float
-    # (peer, sweep_id) pinned, not yet ended: its load
-    sweeps: set[tuple[str, str]] = field(default_factory=set)
-    assigned: int = 0  # sweeps ever given; breaks ties so new sweeps rotate
-    # (peer, sweep_id) -> its requests not yet answered, answered by the broker if it is lost
-    waiting: dict[tuple[str, str], _Waiting] = field(default_factory=dict)
-
-    def sent(self, sweep: tuple[str, str], client: bytes, seq: int) -> None:
-        w = self.waiting.get(sweep)
-        if w is None or w.client != client:
-            w = self.waiting[sweep] = _Waiting(client)
-        if len(w.seqs) < MAX_WAITING:
-            w.seqs.add(seq)
-
-    def answered(self, sweep: tuple[str, str], seq: int) -> None:
-        w = self.waiting.get(sweep)
-        if w is not None:
-            w.seqs.discard(seq)
-            if not w.seqs:
-                del self.waiting[sweep]
 
 
 def _fields(header: bytes) -> dict[str, Any]:
@@ -121,10 +86,6 @@ def pinnable(kind: str | None, sweep: str | None) -> str | None:
     return valid_sweep(sweep) if kind in ("frame", "end") else None
 
 
-# Error codes after which the robot goes on with the sweep on the same worker: its load stays
-_SWEEP_GOES_ON = frozenset({"busy", "out_of_order"})
-
-
 class Broker:
     """The pool's load balancer; `run()` until `stop` is set. See the module docstring."""
 
@@ -143,15 +104,12 @@ class Broker:
         self.frontend_addr, self.backend_addr = frontend, backend
         self.keys_dir, self.insecure = keys_dir, insecure
         self.heartbeat_s, self.liveness, self.pin_ttl_s = heartbeat_s, liveness, pin_ttl_s
-        self.max_message_bytes, self.max_pins = max_message_bytes, max_pins
-        self.members: dict[bytes, _Member] = {}
+        self.max_message_bytes = max_message_bytes
+        self.members = Members(max_pins)  # the workers and the sweeps pinned to them
         # The bound sockets while `run` serves, None otherwise: every handler sends on
         # these, including those reached with no message in hand (a worker lost).
         self._front: zmq.SyncSocket | None = None  # robots
         self._back: zmq.SyncSocket | None = None  # workers
-        # (peer, sweep) -> (worker, last used), least recently used first
-        self.pins: OrderedDict[tuple[str, str], tuple[bytes, float]] = OrderedDict()
-        self._rr = 0
 
     def run(
         self, stop: threading.Event | None = None, ready: Callable[[str, str], Any] | None = None
@@ -260,13 +218,7 @@ class Broker:
     def _from_worker(self, msg: list[bytes]) -> None:
         assert self._front is not None
         ident, *rest = msg
-        m = self.members.get(ident)
-        if m is None:  # READY, or a worker that outlived a broker restart: either way it is live
-            m = self.members[ident] = _Member(ident, 0.0)
-            log.info(
-                "worker_ready", worker=ident.decode(errors="replace"), workers=len(self.members)
-            )
-        m.expiry = time.monotonic() + self.heartbeat_s * self.liveness
+        m = self.members.heard(ident, self.heartbeat_s * self.liveness)
         if len(rest) == 2:  # a worker of the layout without `peer`: its answer goes through
             log.warning("worker_outdated", worker=ident.decode(errors="replace"))
             self._front.send_multipart(rest)
@@ -275,15 +227,12 @@ class Broker:
             reply = _fields(header)
             kind, sweep = _typed(reply, "kind", str), _typed(reply, "sweep_id", str)
             if sweep is not None:
-                key = (peer.decode(errors="replace"), sweep)
-                code = _typed(reply, "code", str)
-                seq = _typed(reply, "seq", int)
-                if kind == "final" or (kind == "error" and code not in _SWEEP_GOES_ON):
-                    # no longer load, nothing left waiting; the pin stays for a repeated end
-                    m.sweeps.discard(key)
-                    m.waiting.pop(key, None)
-                else:  # a frame's stored or decision; busy or out_of_order: sent again
-                    m.answered(key, END if seq is None else seq)
+                m.replied(
+                    (peer.decode(errors="replace"), sweep),
+                    kind,
+                    _typed(reply, "code", str),
+                    _typed(reply, "seq", int),
+                )
             self._front.send_multipart([client, header])
 
     def _from_client(self, msg: list[bytes], peer: str) -> None:
@@ -293,7 +242,7 @@ class Broker:
         valid = pinnable(kind, sweep)
         pin = None if valid is None else (peer, valid)
         for _ in range(2):  # a second go when the chosen worker turns out to be gone
-            m = self._choose(pin, opens=kind == "frame" and seq == 0)
+            m = self.members.choose(pin, opens=kind == "frame" and seq == 0)
             if m is None:
                 # only values the strict Error model takes: the id a worker would take or none
                 self._answer(
@@ -358,63 +307,12 @@ class Broker:
             self._drop(ident, f"send failed: {err}")
             return False
 
-    def _choose(self, sweep: tuple[str, str] | None, opens: bool = False) -> _Member | None:
-        """The worker for a request of `sweep` ((peer, sweep_id); None: any, in turn); None
-        if there is none.
-        `opens` (a seq-0 frame: a new sweep or a replay) counts the sweep as its load."""
-        now = time.monotonic()
-        if sweep is not None and sweep in self.pins:
-            ident, _ = self.pins[sweep]
-            if ident in self.members:
-                self.pins[sweep] = (ident, now)
-                self.pins.move_to_end(sweep)
-                m = self.members[ident]
-                if opens:
-                    m.sweeps.add(sweep)
-                return m
-        if not self.members:
-            return None
-        if sweep is None:  # hello and garbage: any worker, in turn
-            self._rr += 1
-            return list(self.members.values())[self._rr % len(self.members)]
-        m = min(self.members.values(), key=lambda w: (len(w.sweeps), w.assigned))
-        m.sweeps.add(sweep)
-        m.assigned += 1
-        self.pins[sweep] = (m.ident, now)
-        self.pins.move_to_end(sweep)
-        while len(self.pins) > self.max_pins:
-            self._unpin(next(iter(self.pins)))
-        log.info(
-            "sweep_pinned",
-            sweep=sweep[1],
-            robot=sweep[0][:8] or None,
-            worker=m.ident.decode(errors="replace"),
-        )
-        return m
-
-    def _unpin(self, sweep: tuple[str, str]) -> None:
-        ident, _ = self.pins.pop(sweep)
-        if ident in self.members:
-            self.members[ident].sweeps.discard(sweep)
-            self.members[ident].waiting.pop(sweep, None)
-
     def _drop(self, ident: bytes, why: str) -> None:
-        m = self.members.pop(ident, None)
-        if m is None:
-            return
-        for s in m.sweeps:
-            self.pins.pop(s, None)
-        log.warning(
-            "worker_lost",
-            worker=ident.decode(errors="replace"),
-            why=why,
-            sweeps=sorted(s for _, s in m.sweeps),
-            waiting=len(m.waiting),
-            workers=len(self.members),
-        )
-        self._tell_lost(m, why)
+        m = self.members.drop(ident, why)
+        if m is not None:
+            self._tell_lost(m, why)
 
-    def _tell_lost(self, m: _Member, why: str) -> None:
+    def _tell_lost(self, m: Member, why: str) -> None:
         """Answer each sweep left waiting on the lost worker `m` with `unknown_sweep`, for
         the oldest request the robot waits on (one answer a sweep: the client replays it
         whole on the first), so it replays there and then rather than on its timeout."""
@@ -434,8 +332,6 @@ class Broker:
                 log.warning("lost_answer_failed", sweep=sweep)
 
     def _purge(self, now: float) -> None:
-        for ident in [i for i, m in self.members.items() if m.expiry < now]:
+        for ident in self.members.expired(now):
             self._drop(ident, "missed heartbeats")
-        # least recently used first: the expired ones are at the front
-        while self.pins and now - next(iter(self.pins.values()))[1] > self.pin_ttl_s:
-            self._unpin(next(iter(self.pins)))
+        self.members.unpin_idle(now, self.pin_ttl_s)

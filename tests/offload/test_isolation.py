@@ -158,7 +158,7 @@ def test_the_broker_pins_per_robot(db_copy: Path, key_dir: Path, query_frames: l
     ):
         ask(a, frame("s", 0, query_frames[0]))
         ask(b, frame("s", 0, query_frames[0]))
-        pins = set(broker.pins)
+        pins = set(broker.members.pins)
     assert {(ka, "s"), (kb, "s")} == pins
 
 

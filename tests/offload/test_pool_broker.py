@@ -35,7 +35,7 @@ WORKER = b"w1"
 def pool(db: Path, max_pins: int = 4096) -> Iterator[tuple[Broker, str]]:
     """A broker in a thread with one real Worker (w1) joined; yields it and its frontend."""
     with broker_thread() as (broker, front, back):
-        broker.max_pins = max_pins
+        broker.members.max_pins = max_pins
         with joined_worker(broker, back, db, name=WORKER.decode()):
             yield broker, front
 
@@ -99,7 +99,7 @@ def test_a_message_the_broker_fails_on_is_answered_and_it_keeps_serving(
     """A client message the broker's own code fails on gets `internal`; the next is served."""
     calls: list[int] = []
     with broker_thread() as (broker, front, _):
-        real = broker._choose
+        real = broker.members.choose
 
         def fail_once(*a: Any, **kw: Any) -> Any:
             calls.append(1)
@@ -107,7 +107,7 @@ def test_a_message_the_broker_fails_on_is_answered_and_it_keeps_serving(
                 raise RuntimeError("a bug in the broker")
             return real(*a, **kw)
 
-        monkeypatch.setattr(broker, "_choose", fail_once)
+        monkeypatch.setattr(broker.members, "choose", fail_once)
         with dealer(front) as s:
             got = [code(ask(s, [pack(Hello())])), code(ask(s, [pack(Hello())]))]
     assert ["internal", "no_worker"] == got
@@ -117,7 +117,7 @@ def test_an_unknown_kind_is_not_pinned(db_copy: Path) -> None:
     """A message of a kind no worker takes is answered and leaves no pin, whatever its id."""
     with pool(db_copy) as (broker, front), dealer(front) as s:
         reply = ask(s, [msgpack.packb({"v": 2, "kind": "nonsense", "sweep_id": "abc"})])
-        pins = dict(broker.pins)
+        pins = dict(broker.members.pins)
     assert ("bad_message", {}) == (code(reply), pins)
 
 
@@ -126,7 +126,7 @@ def test_an_id_no_worker_takes_is_not_pinned(db_copy: Path) -> None:
     bad = msgpack.packb({"v": 2, "kind": "end", "sweep_id": "x" * 5000, "frame_count": 1})
     with pool(db_copy) as (broker, front), dealer(front) as s:
         reply = ask(s, [bad])
-        pins = dict(broker.pins)
+        pins = dict(broker.members.pins)
     assert ("bad_message", {}) == (code(reply), pins)
 
 
@@ -134,7 +134,7 @@ def test_the_pin_table_keeps_the_most_recent_sweeps(db_copy: Path) -> None:
     """With max_pins 3, five sweeps leave the last three pinned."""
     with pool(db_copy, max_pins=3) as (broker, front), dealer(front) as s:
         codes = [code(ask(s, [pack(End(sweep_id=f"s{i}", frame_count=1))])) for i in range(5)]
-        pins = list(broker.pins)
+        pins = list(broker.members.pins)
     assert (["unknown_sweep"] * 5, [("", "s2"), ("", "s3"), ("", "s4")]) == (codes, pins)
 
 

@@ -1,0 +1,161 @@
+"""The pool broker's workers: who is live, which sweeps are pinned to whom, what is owed.
+
+`Members` maps each live worker's connection id to its `Member`: the time by which it must
+be heard from again (its heartbeats, `heard`), the sweeps it holds (its load: pinned, not
+yet ended) and, for each, the requests it was sent and has not answered (`Waiting`), which
+the broker (offload.pool) answers itself when the worker is lost (`drop`). `Members.pins`
+pins a sweep, (peer, sweep_id), to the worker first given it, so its frames and end go
+where its state is (`choose`); at most `max_pins` are kept, the least recently used going
+first, and pins idle for long are dropped (`unpin_idle`).
+"""
+
+from __future__ import annotations
+
+import time
+from collections import OrderedDict
+from dataclasses import dataclass, field
+
+import structlog
+
+log = structlog.get_logger("offload.pool")
+
+# A sweep's requests a worker was sent and has not answered: frames by seq, the end as
+# END. At most MAX_WAITING a sweep are kept (the lowest is the one the robot waits on).
+END = -1
+MAX_WAITING = 64
+
+# Error codes after which the robot goes on with the sweep on the same worker: its load stays
+_SWEEP_GOES_ON = frozenset({"busy", "out_of_order"})
+
+
+@dataclass
+class Waiting:
+    client: bytes  # the robot connection that sent them (a reconnect sends them again)
+    seqs: set[int] = field(default_factory=set)
+
+
+@dataclass
+class Member:
+    ident: bytes
+    expiry: float
+    # (peer, sweep_id) pinned, not yet ended: its load
+    sweeps: set[tuple[str, str]] = field(default_factory=set)
+    assigned: int = 0  # sweeps ever given; breaks ties so new sweeps rotate
+    # (peer, sweep_id) -> its requests not yet answered, answered by the broker if it is lost
+    waiting: dict[tuple[str, str], Waiting] = field(default_factory=dict)
+
+    def sent(self, sweep: tuple[str, str], client: bytes, seq: int) -> None:
+        w = self.waiting.get(sweep)
+        if w is None or w.client != client:
+            w = self.waiting[sweep] = Waiting(client)
+        if len(w.seqs) < MAX_WAITING:
+            w.seqs.add(seq)
+
+    def answered(self, sweep: tuple[str, str], seq: int) -> None:
+        w = self.waiting.get(sweep)
+        if w is not None:
+            w.seqs.discard(seq)
+            if not w.seqs:
+                del self.waiting[sweep]
+
+    def replied(
+        self, sweep: tuple[str, str], kind: str | None, code: str | None, seq: int | None
+    ) -> None:
+        """The worker answered a request of `sweep` with a reply of `kind` (and an error's
+        `code`) for `seq` (None: the end)."""
+        if kind == "final" or (kind == "error" and code not in _SWEEP_GOES_ON):
+            # no longer load, nothing left waiting; the pin stays for a repeated end
+            self.sweeps.discard(sweep)
+            self.waiting.pop(sweep, None)
+        else:  # a frame's stored or decision; busy or out_of_order: sent again
+            self.answered(sweep, END if seq is None else seq)
+
+
+class Members(dict[bytes, Member]):
+    """A worker's connection id -> its Member, and the sweeps pinned to them (module
+    docstring)."""
+
+    def __init__(self, max_pins: int) -> None:
+        super().__init__()
+        self.max_pins = max_pins
+        # (peer, sweep) -> (worker, last used), least recently used first
+        self.pins: OrderedDict[tuple[str, str], tuple[bytes, float]] = OrderedDict()
+        self._rr = 0
+
+    def heard(self, ident: bytes, liveness_s: float) -> Member:
+        """The worker `ident` was heard from (joining where it is new): live for another
+        `liveness_s` seconds."""
+        m = self.get(ident)
+        if m is None:  # READY, or a worker that outlived a broker restart: either way it is live
+            m = self[ident] = Member(ident, 0.0)
+            log.info("worker_ready", worker=ident.decode(errors="replace"), workers=len(self))
+        m.expiry = time.monotonic() + liveness_s
+        return m
+
+    def choose(self, sweep: tuple[str, str] | None, opens: bool = False) -> Member | None:
+        """The worker for a request of `sweep` ((peer, sweep_id); None: any, in turn); None
+        if there is none.
+        `opens` (a seq-0 frame: a new sweep or a replay) counts the sweep as its load."""
+        now = time.monotonic()
+        if sweep is not None and sweep in self.pins:
+            ident, _ = self.pins[sweep]
+            if ident in self:
+                self.pins[sweep] = (ident, now)
+                self.pins.move_to_end(sweep)
+                m = self[ident]
+                if opens:
+                    m.sweeps.add(sweep)
+                return m
+        if not self:
+            return None
+        if sweep is None:  # hello and garbage: any worker, in turn
+            self._rr += 1
+            return list(self.values())[self._rr % len(self)]
+        m = min(self.values(), key=lambda w: (len(w.sweeps), w.assigned))
+        m.sweeps.add(sweep)
+        m.assigned += 1
+        self.pins[sweep] = (m.ident, now)
+        self.pins.move_to_end(sweep)
+        while len(self.pins) > self.max_pins:
+            self.unpin(next(iter(self.pins)))
+        log.info(
+            "sweep_pinned",
+            sweep=sweep[1],
+            robot=sweep[0][:8] or None,
+            worker=m.ident.decode(errors="replace"),
+        )
+        return m
+
+    def unpin(self, sweep: tuple[str, str]) -> None:
+        ident, _ = self.pins.pop(sweep)
+        if ident in self:
+            self[ident].sweeps.discard(sweep)
+            self[ident].waiting.pop(sweep, None)
+
+    def drop(self, ident: bytes, why: str) -> Member | None:
+        """Drop the worker `ident` (lost: `why`) with its pins; the Member dropped, whose
+        `waiting` the broker answers, or None where it was not a member."""
+        m = self.pop(ident, None)
+        if m is None:
+            return None
+        for s in m.sweeps:
+            self.pins.pop(s, None)
+        log.warning(
+            "worker_lost",
+            worker=ident.decode(errors="replace"),
+            why=why,
+            sweeps=sorted(s for _, s in m.sweeps),
+            waiting=len(m.waiting),
+            workers=len(self),
+        )
+        return m
+
+    def expired(self, now: float) -> list[bytes]:
+        """The workers not heard from in time (`heard`) at `now` (time.monotonic())."""
+        return [i for i, m in self.items() if m.expiry < now]
+
+    def unpin_idle(self, now: float, ttl_s: float) -> None:
+        """Drop the pins unused for `ttl_s` seconds at `now` (time.monotonic())."""
+        # least recently used first: the expired ones are at the front
+        while self.pins and now - next(iter(self.pins.values()))[1] > ttl_s:
+            self.unpin(next(iter(self.pins)))
