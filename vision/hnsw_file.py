@@ -248,7 +248,6 @@ def attach(path: Path, model: Model, cfg: VoteConfig) -> Attached:
     return Attached(source, time.perf_counter() - t0, True)
 
 
-
 # what the `search_graph` log event of a start says (Attached.source), or that it has none
 NextStart = Literal["loaded", "extended", "built", "rebuilt", "unused"]
 
