@@ -6,6 +6,7 @@ panorama turned (rolled) and re-exposed with noise, as a robot put down again wo
 
 from __future__ import annotations
 
+import shutil
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -91,16 +92,28 @@ def dataset(tmp_path_factory: pytest.TempPathFactory, panos: dict[str, np.ndarra
     )
 
 
-@pytest.fixture
-def two_rooms(tmp_path: Path, panos: dict[str, np.ndarray]) -> Iterator[Any]:
-    """A keypoint database of room0/A and room2/A (`default`), room1 left to learn: its
-    rows then fall between theirs."""
+@pytest.fixture(scope="session")
+def two_rooms_file(tmp_path_factory: pytest.TempPathFactory, panos: dict[str, np.ndarray]) -> Path:
+    """`two_rooms`' file, extracted once (2-3 s) and copied for each test that changes it."""
     from vision.config import preset
     from vision.database import KeypointDB
 
+    path = tmp_path_factory.mktemp("two_rooms") / "k.sqlite"
+    with KeypointDB(path) as kdb:
+        for place in ("room0", "room2"):
+            kdb.add_visit(place, "A", sweep_frames(panos[place]), preset("default"))
+    return path
+
+
+@pytest.fixture
+def two_rooms(tmp_path: Path, two_rooms_file: Path) -> Iterator[Any]:
+    """A keypoint database of room0/A and room2/A (`default`), room1 left to learn: its
+    rows then fall between theirs."""
+    from vision.database import KeypointDB
+
+    for part in two_rooms_file.parent.glob("k.sqlite*"):  # with any -wal beside it
+        shutil.copy(part, tmp_path / part.name)
     kdb = KeypointDB(tmp_path / "k.sqlite")
-    for place in ("room0", "room2"):
-        kdb.add_visit(place, "A", sweep_frames(panos[place]), preset("default"))
     yield kdb
     kdb.close()
 
