@@ -21,6 +21,7 @@ import typing  # typing.cast: `cast` here is hal.world.layout's ray cast
 from collections import OrderedDict
 from dataclasses import dataclass
 from functools import lru_cache
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -179,9 +180,12 @@ class ViewRenderer:
         img = self._cache.get(key)
         if img is None:
             path = self.world.pano_path(pano)
-            img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+            img = _decode_panorama(path)
             if img is None:
-                raise DatasetError(f"cannot read panorama {path} (place {place.id!r})")
+                raise DatasetError(
+                    f"cannot read panorama {path} (place {place.id!r}): not an image OpenCV "
+                    "decodes, or cut short (an interrupted copy?)"
+                )
             if img.shape[1] != 2 * img.shape[0]:
                 raise DatasetError(
                     f"panorama {path} is {img.shape[1]}x{img.shape[0]}, not equirectangular 2:1"
@@ -243,6 +247,18 @@ class ViewRenderer:
         return self.render(
             place_id, ref.x_m + dx_m, ref.y_m + dy_m, heading_deg, pitch_deg, roll_deg, pano_id
         )
+
+
+def _decode_panorama(path: Path) -> np.ndarray | None:
+    """The file decoded as BGR, or None where it is not an image. From its bytes, as the
+    benchmark reads its frames (vision.bench_corpus.read_frame): cv2.imread fills a JPEG
+    cut short with grey and returns it, with only libjpeg's warning on stderr, so a
+    truncated copy would render as grey walls and pass `offload world check`."""
+    try:
+        data = np.frombuffer(path.read_bytes(), dtype=np.uint8)
+    except OSError as err:
+        raise DatasetError(f"cannot read panorama {path}: {err.strerror}") from err
+    return cv2.imdecode(data, cv2.IMREAD_COLOR) if data.size else None
 
 
 def check_panoramas(world: World) -> int:

@@ -156,3 +156,22 @@ def test_world_check_refuses_a_panorama_that_is_not_2_to_1(
     )
     rc = main(["world", "check", str(root)])
     assert (2, True) == (rc, "a.jpg is 100x100, not equirectangular" in capsys.readouterr().err)
+
+
+def test_world_check_refuses_a_panorama_cut_short(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """`world check` refuses a JPEG panorama cut short (an interrupted copy), naming it,
+    where cv2.imread would fill its missing rows with grey and a render show grey walls."""
+    root = tmp_path / "w"
+    root.mkdir()
+    pano = np.random.default_rng(0).integers(0, 256, (64, 128, 3), dtype=np.uint8)
+    ok, jpeg = cv2.imencode(".jpg", pano)
+    (root / "a.jpg").write_bytes(jpeg.tobytes()[: jpeg.size * 3 // 4])
+    panos = [{"id": "A", "file": "a.jpg", "x_m": 0.0, "y_m": 0.0}]
+    (root / "world.json").write_text(
+        json.dumps({"name": "cut", "places": [{"id": "r", "panoramas": panos}]})
+    )
+    rc = main(["world", "check", str(root)])
+    assert (True, 2, True) == (ok, rc, "a.jpg (place 'r'): not an image" in capsys.readouterr().err)
+
