@@ -6,9 +6,9 @@ import argparse
 import json
 import os
 import sys
-import tempfile
 from pathlib import Path
 
+from offload.cli_paths import check_writable
 from robotd.errors import ConfigError
 from vision.config import SPEC_HELP
 
@@ -49,11 +49,11 @@ def _bench(args: argparse.Namespace) -> int:
     if args.json is not None:
         if args.json.is_dir():
             raise ConfigError(f"--json {args.json}: a folder; give the file to write")
-        _check_writable("--json", args.json, args.json.parent)
+        check_writable("--json", args.json, args.json.parent)
     if args.report is not None:
         if args.report.exists() and not args.report.is_dir():
             raise ConfigError(f"--report {args.report}: a file; give a folder for the plots")
-        _check_writable("--report", args.report, args.report)
+        check_writable("--report", args.report, args.report)
     result = run_benchmark(
         args.dataset,
         configs=[c.strip() for c in args.config.split(",") if c.strip()],
@@ -84,17 +84,3 @@ def _bench(args: argparse.Namespace) -> int:
             print(f"no plots for {', '.join(empty)}: no queries")
     return 0
 
-
-def _check_writable(flag: str, dest: Path, folder: Path) -> None:
-    """ConfigError naming `flag` and `dest` unless files can be made in `folder` (or,
-    where it is not there yet, in the nearest folder above it, where it will be made)."""
-    above = folder
-    while not above.exists() and above != above.parent:
-        above = above.parent
-    if not above.is_dir():
-        raise ConfigError(f"{flag} {dest}: {above} is a file, not a folder")
-    try:  # a real write: permissions, a read-only file system, root's as anyone's
-        with tempfile.NamedTemporaryFile(dir=above, prefix=".offload-bench-"):
-            pass
-    except OSError as err:
-        raise ConfigError(f"{flag} {dest}: cannot write into {above} ({err.strerror})") from err

@@ -10,6 +10,7 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from offload.cli_paths import check_writable
 from robotd.errors import ConfigError
 
 if TYPE_CHECKING:
@@ -114,6 +115,7 @@ def _render(args: argparse.Namespace) -> int:
     except ValueError as err:
         raise ConfigError(f"--hfov/--size: {err}") from err
     check_new_out(args.out)  # before the world is loaded and the progress bar drawn
+    check_writable("--out", args.out, args.out.parent)
     world = load_world(args.world)
     opts = RenderOptions(
         mode=args.mode,
@@ -148,6 +150,7 @@ def _import_zind(args: argparse.Namespace) -> int:
     from hal.world.manifest import load_world
     from hal.world.zind import import_zind
 
+    check_writable("--out", args.out, args.out)
     path = import_zind(args.zind_dir, args.out)
     world = load_world(args.out)
     multi = sum(1 for p in world.places if len(p.panoramas) > 1)
@@ -156,6 +159,7 @@ def _import_zind(args: argparse.Namespace) -> int:
 
 
 def _generate(args: argparse.Namespace) -> int:
+    from hal.world.dataset_render import check_new_out
     from hal.world.generate import generate_world
 
     if args.places < 1 or args.visits < 1 or args.visits > 26:
@@ -163,6 +167,8 @@ def _generate(args: argparse.Namespace) -> int:
     if args.pano_width < 64 or args.pano_width % 2:
         raise ConfigError(f"--pano-width must be even and >= 64, got {args.pano_width}")
     _check_seed(args.seed)
+    check_new_out(args.out, "generate")  # before the progress bar is drawn
+    check_writable("--out", args.out, args.out.parent)
     total = args.places * args.visits
     with _progress(f"generating {args.places} places") as bar:
         task = bar.add_task("", total=total)

@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from offload.cli_lookalikes import add_parser as add_lookalikes_parser
+from offload.cli_paths import check_writable
 from vision.config import SPEC_HELP
 
 if TYPE_CHECKING:
@@ -154,6 +155,7 @@ def _export(args: argparse.Namespace) -> int:
     from vision.database import KeypointDB
     from vision.dataset import write_dataset
 
+    check_writable("--out", args.out, args.out.parent)
     with KeypointDB(args.db, create=False) as db:
         hfov = worker_config(db, preset(args.config)).votes.hfov_deg
         visits = db.visit_headings()

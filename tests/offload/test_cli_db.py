@@ -196,6 +196,18 @@ def test_a_database_on_a_read_only_mount_is_read_and_refuses_writes(tmp_path, bu
     assert ["k.sqlite"] == [p.name for p in ro.iterdir()]
 
 
+def test_an_export_into_a_read_only_folder_is_refused_naming_out(tmp_path, built):
+    """--out in a folder that cannot be written exits 2 naming --out and the folder, not
+    an OSError naming the hidden folder the export would have been written in."""
+    if not _can_mount_read_only(tmp_path):
+        pytest.skip("no private read-only mount here (unshare -rm)")
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    export = _read_only(ro, "db", "export", "--db", built, "--out", ro / "mine")
+    said = f"offload: error: --out {ro / 'mine'}: cannot write into {ro} (Read-only file system)"
+    assert (2, said, []) == (export.returncode, export.stderr.strip(), list(ro.iterdir()))
+
+
 _CRASH = """
 import os, sqlite3, sys
 c = sqlite3.connect(sys.argv[1], isolation_level=None)

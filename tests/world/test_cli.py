@@ -175,3 +175,25 @@ def test_world_check_refuses_a_panorama_cut_short(
     rc = main(["world", "check", str(root)])
     assert (True, 2, True) == (ok, rc, "a.jpg (place 'r'): not an image" in capsys.readouterr().err)
 
+
+@pytest.mark.parametrize(
+    "command",
+    [
+        ["dataset", "render", "--world", "demo", "--size", "64x48"],
+        ["world", "generate", "--places", "1"],
+        ["world", "import-zind", "ZIND"],
+    ],
+    ids=["render", "generate", "import-zind"],
+)
+def test_an_out_under_a_file_is_refused_naming_out_before_anything_runs(
+    command: list[str], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """An --out whose folder is a file exits 2 naming --out and that file, before any
+    progress bar, leaving nothing beside it (not an OSError naming a hidden staging folder)."""
+    (tmp_path / "f").write_text("")
+    out = tmp_path / "f" / "out"
+    argv = [str(tmp_path / "zind") if a == "ZIND" else a for a in command]
+    rc = main([*argv, "--out", str(out)])
+    said = f"offload: error: --out {out}: {tmp_path / 'f'} is a file, not a folder\n"
+    left = sorted(p.name for p in tmp_path.iterdir())
+    assert (2, said, ["f"]) == (rc, capsys.readouterr().err, left)
