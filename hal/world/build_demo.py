@@ -303,6 +303,16 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--width", type=int, default=PANO_WIDTH)
     parser.add_argument("--quality", type=int, default=JPEG_QUALITY)
     args = parser.parse_args(argv)
+    try:
+        import skimage.data  # noqa: F401  # checked before anything is written
+    except ImportError:
+        print(
+            "python -m hal.world.build_demo: needs scikit-image 0.26 (the photographs' "
+            "source, demo/LICENSES.md), a build-time tool the project does not install: "
+            "pip install 'scikit-image>=0.26,<0.27' into the venv",
+            file=sys.stderr,
+        )
+        return 2
     out = build(args.out, args.width, args.quality)
     print(f"demo world written to {out}")
     return 0
