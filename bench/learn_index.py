@@ -129,10 +129,22 @@ def _kept(fresh: Model, old: Model, records: list[SetRecord], cfg: VisionConfig)
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("dataset", nargs="?", type=Path, default=ROOT / "bench/cache/demo-real-320x240")
-    p.add_argument("--copies", default="1,4,16")
-    p.add_argument("--out", type=Path, default=ROOT / "bench/results/learn_index.json")
+    # the first paragraph: its first line alone stops mid-sentence
+    description = " ".join(__doc__.split("\n\n")[0].split())
+    p = argparse.ArgumentParser(prog="python -m bench.learn_index", description=description)
+    p.add_argument(
+        "dataset",
+        nargs="?",
+        type=Path,
+        default=ROOT / "bench/cache/demo-real-320x240",
+        help="a dataset folder whose visits are copied (default: make bench's demo render)",
+    )
+    p.add_argument(
+        "--copies", default="1,4,16", help="database sizes, in copies of the dataset (1,4,16)"
+    )
+    p.add_argument(
+        "--out", type=Path, default=ROOT / "bench/results/learn_index.json", help="results file"
+    )
     args = p.parse_args(argv)
     if not (args.dataset / "dataset.json").exists():
         raise SystemExit(f"no dataset at {args.dataset}: `make bench` renders it (bench/cache)")

@@ -244,7 +244,9 @@ def _table(res: dict[str, Any]) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     """CLI entry: run, write JSON, print the table."""
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(
+        prog="python -m bench.offload_bench", description=__doc__.splitlines()[0]
+    )
     p.add_argument("--frames", type=int, default=12, help="frames per sweep per robot")
     p.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "offload.json")
     args = p.parse_args(argv)

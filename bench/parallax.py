@@ -229,7 +229,9 @@ def _table(res: dict[str, Any]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(
+        prog="python -m bench.parallax", description=__doc__.splitlines()[0]
+    )
     parser.add_argument(
         "--zind",
         type=Path,
