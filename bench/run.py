@@ -113,13 +113,7 @@ def zind_tours_here() -> list[tuple[str, str, Path]]:
     """(result name, cache name, tour folder) of every ZInD tour; none where ZInD is
     absent. A lone tour's results are `zind-*`, a folder of tours' `zind-<tour>-*`; the
     cache name keys the tour's path and annotations."""
-    root = zind_dir()
-    tours = zind_tours(root)
-    if not tours:
-        console.print(
-            f"[yellow]skipping the ZInD benchmarks: no ZInD at {root} (set PLACEREC_ZIND)[/yellow]"
-        )
-        return []
+    tours = zind_tours(zind_dir())
     out = []
     for tour in tours:
         digest = hashlib.sha256(str(tour.resolve()).encode())
@@ -183,6 +177,11 @@ def main(argv: list[str] | None = None) -> int:
     tours = zind_tours_here()
     if args.real and not tours:
         parser.error(f"--real: no ZInD tour in {zind_dir()} (set PLACEREC_ZIND)")
+    if not tours:  # said once: --real is refused above, not skipped
+        console.print(
+            f"[yellow]skipping the ZInD benchmarks: no ZInD at {zind_dir()} "
+            "(set PLACEREC_ZIND)[/yellow]"
+        )
     tune_for_frames()  # as `offload serve` runs (vision.alloc)
     RESULTS.mkdir(parents=True, exist_ok=True)
     CACHE.mkdir(parents=True, exist_ok=True)
