@@ -176,6 +176,11 @@ def _place(
             ptf = p["floor_plan_transformation"]
             x, y = to_world((0.0, 0.0), ptf, m)
             punit = float(ptf["scale"]) * m
+            if not (zind / p["image_path"]).is_file():  # named in the tour, not in a world
+                raise DatasetError(
+                    f"{zind}: zind_data.json names {p['image_path']} (place {pid!r}), which "
+                    "is not there: is the tour's copy complete?"
+                )
             file = os.path.relpath((zind / p["image_path"]).resolve(), out.resolve())
             entries.append(
                 Panorama(
@@ -188,6 +193,8 @@ def _place(
                     layout=_annotated(p, "layout_visible", m),
                 )
             )
+    except DatasetError:
+        raise  # names what is wrong already (and is a ValueError, caught below)
     except (KeyError, TypeError, ValueError) as err:
         raise DatasetError(f"{path}: merger/{where}: malformed ({err!r})") from err
     # A panorama outside the reference's polygon (annotation slack) would break parallax

@@ -194,7 +194,7 @@ def test_an_import_that_fails_leaves_no_world_behind(zind: World, tmp_path) -> N
     for f in sorted((zind_dir() / "panos").iterdir())[1:]:
         (tour / "panos" / f.name).symlink_to(f)
     missing = sorted((zind_dir() / "panos").iterdir())[0].name
-    want = f"world/world.json: place .* file '../tour/panos/{missing}' does not exist"
+    want = f"tour: zind_data.json names panos/{missing} \\(place .*\\), which is not there"
     with pytest.raises(DatasetError, match=want):
         import_zind(tour, tmp_path / "world")
     assert not (tmp_path / "world").exists()
