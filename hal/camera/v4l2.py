@@ -23,6 +23,7 @@ import math
 import os
 import threading
 import time
+from typing import TypeVar
 from urllib.parse import unquote, urlsplit
 
 import cv2
@@ -38,6 +39,21 @@ log = structlog.get_logger(__name__)
 _V4L2_OPTS = ("width", "height", "fps", "exposure", "fourcc")
 _FILE_OPTS = ("loop", "fps")
 FAILS_BEFORE_REOPEN = 10
+
+
+_Num = TypeVar("_Num", int, float)
+
+
+def _number(url: str, opts: dict[str, str], name: str, kind: type[_Num]) -> _Num | None:
+    """Option `name` of `url` as `kind`, None where it is not given; UrlError naming the
+    option (not int()'s "invalid literal for int() with base 10") where it is no number."""
+    if name not in opts:
+        return None
+    try:
+        return kind(opts[name])
+    except ValueError:
+        what = "a whole number" if kind is int else "a number"
+        raise UrlError(f"option {name} in {url!r} must be {what}, got {opts[name]!r}") from None
 
 
 class V4l2Camera(Camera):
@@ -62,12 +78,9 @@ class V4l2Camera(Camera):
         self.path = unquote(parts.path)
         # Every option is checked here, not at open(): check_camera_url (and so
         # `python -m hal check`) must refuse what open() would, before anything moves.
-        try:
-            self.width = int(opts["width"]) if "width" in opts else None
-            self.height = int(opts["height"]) if "height" in opts else None
-            self.fps = float(opts["fps"]) if "fps" in opts else None
-        except ValueError as err:
-            raise UrlError(f"bad number in {url!r}: {err}") from None
+        self.width = _number(url, opts, "width", int)
+        self.height = _number(url, opts, "height", int)
+        self.fps = _number(url, opts, "fps", float)
         for name, value in (("width", self.width), ("height", self.height), ("fps", self.fps)):
             if value is not None and not (math.isfinite(value) and value > 0):
                 raise UrlError(f"option {name}={opts[name]} in {url!r} must be > 0")
