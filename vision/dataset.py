@@ -67,6 +67,8 @@ class VisitDir:
 def scan(root: str | Path, step_deg: int = 10) -> list[VisitDir]:
     """Every visit of the dataset at `root`, validated. Raises DatasetError."""
     root = Path(root)
+    if root.exists() and not root.is_dir():
+        raise DatasetError(f"{root}: a file, not a dataset folder (<place>/<visit>/000.jpg)")
     if not root.is_dir():
         raise DatasetError(f"{root}: no such dataset folder")
     expected = set(range(0, 360, step_deg))

@@ -95,7 +95,7 @@ def build_manifest(zind: Path, out: Path) -> WorldManifest:
         data = json.loads(path.read_text())
         merger = data["merger"]
         scales = data["scale_meters_per_coordinate"]
-    except FileNotFoundError:
+    except (FileNotFoundError, NotADirectoryError):  # no such folder, or a file given
         tours = [t.name for t in zind_tours(zind)]
         hint = (
             f"it holds the tours {', '.join(tours)}: import each"

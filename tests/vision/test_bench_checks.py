@@ -49,6 +49,14 @@ def test_where_it_writes_is_checked_before_the_run(tmp_path, dataset, capsys):
         assert said in refused(capsys, ds, *args), args
 
 
+def test_a_file_given_as_the_dataset_is_called_a_file(tmp_path, capsys):
+    """A file (a zip of the dataset) given as DATASET is called a file, not "no such
+    dataset folder", which it would seem to contradict."""
+    (tmp_path / "mine.zip").write_text("")
+    said = f"{tmp_path / 'mine.zip'}: a file, not a dataset folder"
+    assert said in refused(capsys, str(tmp_path / "mine.zip"))
+
+
 def _wait_for_line(proc: subprocess.Popen, start: str, timeout_s: float) -> str:
     """What `proc` wrote on stderr up to and including its first line starting with
     `start`; AssertionError with what it wrote if none came within `timeout_s` or it

@@ -166,6 +166,18 @@ def test_a_floor_without_a_metric_scale_assumes_the_camera_height(zind: World, t
     assert worst < 0.05
 
 
+def test_a_file_given_as_the_tour_is_asked_whether_it_is_a_tour_folder(tmp_path) -> None:
+    """A file (a video, a zip of the tour) given as the tour folder is refused as a missing
+    zind_data.json is, not with the OS's "[Errno 20] Not a directory"."""
+    from hal.world.zind import import_zind
+    from robotd.errors import DatasetError
+
+    (tmp_path / "tour.zip").write_text("")
+    want = f"tour.zip/zind_data.json: not found \\(is {tmp_path}/tour.zip a ZInD tour folder\\?\\)"
+    with pytest.raises(DatasetError, match=want):
+        import_zind(tmp_path / "tour.zip", tmp_path / "world")
+
+
 def test_a_folder_of_homes_is_refused_by_the_import_with_its_tours_named(tmp_path) -> None:
     """ZInD ships one folder per home; given their parent, the import names them, and the
     benchmark finds each (hal.world.zind.zind_tours)."""
