@@ -25,9 +25,15 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         "--protocol",
         default="loo",
         help="comma-separated: loo (leave-one-visit-out), lopo (leave-one-place-out: "
-        "every place's visits with the place untaught), kfold, robustness",
+        "every place's visits with the place untaught), kfold, robustness (default: loo)",
     )
-    b.add_argument("--db", choices=("both", "unpruned", "pruned"), default="both")
+    b.add_argument(
+        "--db",
+        choices=("both", "unpruned", "pruned"),
+        default="both",
+        help="run each protocol with the unpruned database, the pruned one or both "
+        "(default: both)",
+    )
     b.add_argument(
         "--coarse",
         type=float,
