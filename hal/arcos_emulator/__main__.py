@@ -17,12 +17,15 @@ import structlog
 
 from hal.arcos_emulator.robot import ArcosEmulator, EmulatorOptions
 from hal.kinematics import MotionLimits
+from robotd.errors import HalError
 
 
 def _host_port(text: str) -> tuple[str, int]:
     host, sep, port = text.rpartition(":")
-    if not sep or not port.isdigit():
-        raise argparse.ArgumentTypeError(f"expected HOST:PORT (e.g. 127.0.0.1:8101), got {text!r}")
+    if not sep or not port.isdigit() or int(port) > 65535:
+        raise argparse.ArgumentTypeError(
+            f"expected HOST:PORT, a port 0-65535 (e.g. 127.0.0.1:8101), got {text!r}"
+        )
     return host or "127.0.0.1", int(port)
 
 
@@ -97,11 +100,15 @@ def main(argv: list[str] | None = None) -> int:
     # Handlers only set a flag; the main thread does the shutdown.
     signal.signal(signal.SIGTERM, lambda *_: done.set())
     signal.signal(signal.SIGINT, lambda *_: done.set())
-    if args.pty:
-        print(emu.start_pty(), flush=True)
-    else:
-        host, port = emu.start_tcp(*args.tcp)
-        print(f"arcos+tcp://{host}:{port}", flush=True)
+    try:
+        if args.pty:
+            print(emu.start_pty(), flush=True)
+        else:
+            host, port = emu.start_tcp(*args.tcp)
+            print(f"arcos+tcp://{host}:{port}", flush=True)
+    except HalError as err:  # the port taken, the pose file's folder not one
+        print(err, file=sys.stderr)
+        return 1
     try:
         while not done.wait(0.2):
             pass

@@ -18,6 +18,7 @@ sim camera (hal.sim_pose), so the whole chain runs over real bytes.
 from __future__ import annotations
 
 import math
+import os
 import random
 import threading
 import time
@@ -42,6 +43,7 @@ from hal.arcos import (
 from hal.arcos.commands import HOSTBAUD_CODES
 from hal.arcos_emulator.link import Link, PtyLink, TcpLink
 from hal.kinematics import DiffDriveModel, ErrorModel, MotionLimits
+from robotd.errors import HalError
 
 log = structlog.get_logger(__name__)
 
@@ -123,16 +125,41 @@ class ArcosEmulator:
 
     # --- life cycle -------------------------------------------------------------------
     def start_pty(self) -> str:
-        """Serve on a new pty; returns the path a client opens (e.g. /dev/pts/5)."""
+        """Serve on a new pty; returns the path a client opens (e.g. /dev/pts/5). Raises
+        HalError where the pose file cannot be written."""
+        self._publish_pose()
         link = PtyLink()
         self._start(link)
         return link.path
 
     def start_tcp(self, host: str = "127.0.0.1", port: int = 0) -> tuple[str, int]:
-        """Serve on TCP; port 0 picks a free one. Returns (host, port)."""
-        link = TcpLink(host, port)
+        """Serve on TCP; port 0 picks a free one. Returns (host, port). Raises HalError
+        where the port is taken (or not ours to bind) or the pose file cannot be written."""
+        self._publish_pose()
+        try:
+            link = TcpLink(host, port)
+        except OSError as err:
+            raise HalError(
+                # os.strerror: create_server's own text repeats the address
+                f"emulator: cannot serve on {host}:{port}: {os.strerror(err.errno or 0)} "
+                "(is another emulator or MobileSim/AMRISim on it?)"
+            ) from err
         self._start(link)
         return link.address
+
+    def _publish_pose(self) -> None:
+        """Write the true pose before serving, not first at a client's OPEN: a sim camera
+        reading the file finds the robot before any driver connects, and a path that
+        cannot take it is refused here, not by the serving thread dying with a traceback
+        while its client is told the link went quiet."""
+        if not self.opts.pose_file:
+            return
+        try:
+            sim_pose.write_pose_file(self.opts.pose_file, self.true_pose())
+        except OSError as err:
+            raise HalError(
+                f"emulator: cannot write the pose file {self.opts.pose_file}: {err.strerror}"
+            ) from err
 
     def _start(self, link: Link) -> None:
         self._link = link

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -77,3 +78,56 @@ base.connect(timeout_s=10)
     subprocess.run([PY, "-c", script], timeout=20, check=True)
     time.sleep(0.2)
     assert [0] == emu.received(Cmd.ENABLE)[-1:]
+
+
+def _emulator(*args: str) -> subprocess.CompletedProcess[str]:
+    """`python -m hal.arcos_emulator ARGS` expected to end by itself (bounded)."""
+    return subprocess.run(
+        [PY, "-m", "hal.arcos_emulator", *args], capture_output=True, text=True, timeout=30
+    )
+
+
+def test_emulator_on_a_port_in_use_says_so_without_a_traceback() -> None:
+    """--tcp on a port another program holds exits 1 with one line naming the address,
+    not OSError's traceback."""
+    import socket
+
+    with socket.create_server(("127.0.0.1", 0)) as taken:
+        port = taken.getsockname()[1]
+        run = _emulator("--tcp", f"127.0.0.1:{port}")
+    said = f"emulator: cannot serve on 127.0.0.1:{port}: Address already in use (is another"
+    assert (1, "", True, 1) == (
+        run.returncode, run.stdout, run.stderr.startswith(said), len(run.stderr.splitlines())
+    )  # fmt: skip
+
+
+def test_emulator_port_beyond_65535_is_a_usage_error() -> None:
+    """--tcp HOST:99999 is refused by the argument parser (exit 2), not bind()'s
+    OverflowError traceback."""
+    run = _emulator("--tcp", "127.0.0.1:99999")
+    assert (2, True) == (run.returncode, "a port 0-65535" in run.stderr.splitlines()[-1])
+
+
+def test_emulator_pose_file_that_cannot_be_written_is_refused_at_start(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """--pose-file under a file exits 1 naming it before serving, where the serving
+    thread died at the client's OPEN and the driver was told the link went quiet."""
+    (tmp_path / "f").write_text("")
+    run = _emulator("--pty", "--pose-file", str(tmp_path / "f" / "pose.json"))
+    said = f"emulator: cannot write the pose file {tmp_path / 'f' / 'pose.json'}: Not a directory"
+    assert (1, "", said) == (run.returncode, run.stdout, run.stderr.strip())
+
+
+def test_emulator_publishes_its_pose_before_any_client(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """The pose file holds where the robot stands as soon as the emulator prints its
+    address, so a sim camera opened before the driver connects finds it."""
+    pose = tmp_path / "pose.json"
+    proc = subprocess.Popen(
+        [PY, "-m", "hal.arcos_emulator", "--pty", "--place", "kitchen", "--pose-file", str(pose)],
+        stdout=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    try:
+        proc.stdout.readline()  # type: ignore[union-attr]
+        assert (True, "kitchen") == (pose.is_file(), json.loads(pose.read_text())["place"])
+    finally:
+        proc.terminate()
+        proc.wait(5)
