@@ -64,6 +64,11 @@ def parse_sim_url(url: str) -> SimOptions:
     parts = urlsplit(url)
     if parts.scheme != "sim":
         raise UrlError(f"not a sim URL: {url!r}; expected sim://?world=demo&place=NAME&heading=37")
+    if parts.netloc or parts.path not in ("", "/"):  # sim://demo is not world=demo
+        raise UrlError(
+            f"{parts.netloc + parts.path!r} in {url!r} means nothing: options follow ?; "
+            "expected sim://?world=demo&place=NAME&heading=37"
+        )
     given = url_options(url)
     unknown = sorted(set(given) - set(_DEFAULTS))
     if unknown:

@@ -79,6 +79,9 @@ def parse_camera_url(url: str) -> SimCameraOptions:
     parts = urlsplit(url)
     if parts.scheme != "sim":
         raise UrlError(f"not a sim camera URL: {url!r}; expected {_FORMAT}")
+    if parts.netloc or parts.path not in ("", "/"):  # sim://demo is not world=demo
+        where = parts.netloc + parts.path
+        raise UrlError(f"{where!r} in {url!r} means nothing: options follow ?; expected {_FORMAT}")
     given = url_options(url)
     unknown = sorted(set(given) - _KEYS - set(_IMPERFECTION_KEYS))
     if unknown:

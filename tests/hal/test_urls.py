@@ -77,6 +77,21 @@ def test_tcp_path_refused() -> None:
         parse_arcos_url("arcos+tcp://127.0.0.1:8101/dev/ttyS0")
 
 
+@pytest.mark.parametrize("url", ["sim://demo?place=kitchen", "sim:///kitchen?robot=sim"])
+def test_sim_host_or_path_refused_by_base_and_camera(url: str) -> None:
+    """A host or path on a sim URL (sim://demo, meant as world=demo) is an error naming
+    it, for the base and the camera alike, not silently the default world."""
+    from hal.base import check_base_url
+    from hal.camera import check_camera_url
+
+    said = []
+    for check in (check_base_url, check_camera_url):
+        with pytest.raises(UrlError) as err:
+            check(url.replace("robot=sim", "") if check is check_base_url else url)
+        said.append("means nothing: options follow ?" in str(err.value))
+    assert [True, True] == said
+
+
 def test_repeated_option_refused() -> None:
     """An option given twice is an error naming it (not "the last one wins")."""
     with pytest.raises(UrlError, match=r"\['baud'\] given more than once"):
