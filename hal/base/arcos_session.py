@@ -172,8 +172,11 @@ class ArcosSession:
                     f"no reply to SYNC0 from {self.cfg.where}{late}: "
                     "is the simulator serving ARCOS on that port?"
                 )
+            # one rate asked for (baud=9600): a robot on at another rate answers nothing too
+            other = "" if len(self._candidate_bauds()) > 1 else " (or at another rate: baud=auto)"
             raise HalTimeoutError(
                 f"no reply to SYNC0 at {rates} baud on {self.cfg.where}{late}: is the robot on?"
+                + other
             )
         self.identity = ident
         factors = factors_for(ident.subclass)

@@ -55,13 +55,16 @@ def test_baud_auto_detects_38400(make_emulator, make_base) -> None:  # type: ign
 
 
 def test_wrong_baud_says_what_happened(make_emulator, make_base) -> None:  # type: ignore[no-untyped-def]
-    """A robot at 38400 asked at 9600 only: the error names SYNC0, the rate and the port."""
+    """A robot at 38400 asked at 9600 only: the error names SYNC0, the rate and the port,
+    and that the robot may be on at another rate (baud=auto finds it)."""
     emu = make_emulator(baud=38400)
     path = emu.start_pty()
     base = make_base(f"arcos://{path}?baud=9600&sync_timeout_ms=200")
     with pytest.raises(HalTimeoutError) as info:
         base.connect(timeout_s=5)
-    assert f"no reply to SYNC0 at 9600 baud on {path}: is the robot on?" == str(info.value)
+    said = f"no reply to SYNC0 at 9600 baud on {path}: is the robot on? (or at another rate: "
+    said += "baud=auto)"
+    assert said == str(info.value)
 
 
 def test_switch_baud(make_emulator, make_base) -> None:  # type: ignore[no-untyped-def]
