@@ -156,3 +156,44 @@ def test_world_check_refuses_a_panorama_that_is_not_2_to_1(
     )
     rc = main(["world", "check", str(root)])
     assert (2, True) == (rc, "a.jpg is 100x100, not equirectangular" in capsys.readouterr().err)
+
+
+def test_world_check_refuses_a_panorama_cut_short(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """`world check` refuses a JPEG panorama cut short (an interrupted copy), naming it,
+    where cv2.imread would fill its missing rows with grey and a render show grey walls."""
+    root = tmp_path / "w"
+    root.mkdir()
+    pano = np.random.default_rng(0).integers(0, 256, (64, 128, 3), dtype=np.uint8)
+    ok, jpeg = cv2.imencode(".jpg", pano)
+    (root / "a.jpg").write_bytes(jpeg.tobytes()[: jpeg.size * 3 // 4])
+    panos = [{"id": "A", "file": "a.jpg", "x_m": 0.0, "y_m": 0.0}]
+    (root / "world.json").write_text(
+        json.dumps({"name": "cut", "places": [{"id": "r", "panoramas": panos}]})
+    )
+    rc = main(["world", "check", str(root)])
+    assert (True, 2, True) == (ok, rc, "a.jpg (place 'r'): not an image" in capsys.readouterr().err)
+
+
+@pytest.mark.parametrize(
+    "command",
+    [
+        ["dataset", "render", "--world", "demo", "--size", "64x48"],
+        ["world", "generate", "--places", "1"],
+        ["world", "import-zind", "ZIND"],
+    ],
+    ids=["render", "generate", "import-zind"],
+)
+def test_an_out_under_a_file_is_refused_naming_out_before_anything_runs(
+    command: list[str], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """An --out whose folder is a file exits 2 naming --out and that file, before any
+    progress bar, leaving nothing beside it (not an OSError naming a hidden staging folder)."""
+    (tmp_path / "f").write_text("")
+    out = tmp_path / "f" / "out"
+    argv = [str(tmp_path / "zind") if a == "ZIND" else a for a in command]
+    rc = main([*argv, "--out", str(out)])
+    said = f"offload: error: --out {out}: {tmp_path / 'f'} is a file, not a folder\n"
+    left = sorted(p.name for p in tmp_path.iterdir())
+    assert (2, said, ["f"]) == (rc, capsys.readouterr().err, left)
