@@ -31,8 +31,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         "--db",
         choices=("both", "unpruned", "pruned"),
         default="both",
-        help="run each protocol with the unpruned database, the pruned one or both "
-        "(default: both)",
+        help="run each protocol with the unpruned database, the pruned one or both (default: both)",
     )
     b.add_argument(
         "--coarse",
@@ -89,4 +88,3 @@ def _bench(args: argparse.Namespace) -> int:
             # said, not drawn as empty axes (nor a crash after the whole run)
             print(f"no plots for {', '.join(empty)}: no queries")
     return 0
-

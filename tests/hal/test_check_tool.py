@@ -57,8 +57,11 @@ def test_a_bad_camera_is_found_before_the_robot_moves(tmp_path: Path) -> None:
     got = []
     for camera, _step, words in (
         ("bogus://x", "camera URL", "unknown camera URL scheme 'bogus'"),
-        ("v4l2:///dev/video0?width=abc", "camera URL", "option width in "
-         "'v4l2:///dev/video0?width=abc' must be a whole number, got 'abc'"),
+        (
+            "v4l2:///dev/video0?width=abc",
+            "camera URL",
+            "option width in 'v4l2:///dev/video0?width=abc' must be a whole number, got 'abc'",
+        ),
         (f"file://{tmp_path}/nonexist.avi", "open camera", "nonexist.avi does not exist"),
     ):
         res = _run("--base", "sim://?speed=8", "--camera", camera, "--json")
