@@ -281,7 +281,7 @@ def test_endpoints_in_the_environment_must_be_a_json_list(
         ("base", "serial://", "base.url: unknown base URL scheme 'serial'"),
         ("base", "sim://?speeed=6", "base.url: unknown option(s) ['speeed']"),
         ("camera", "usb://0", "camera.url: unknown camera URL scheme 'usb'"),
-        ("camera", "v4l2:///dev/video0?width=abc", "camera.url: bad number"),
+        ("camera", "v4l2:///dev/video0?width=abc", "camera.url: option width"),
     ],
 )
 def test_print_config_refuses_a_bad_device_url_with_exit_2(
