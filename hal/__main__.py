@@ -91,6 +91,10 @@ def _check(args: argparse.Namespace, report: dict[str, Any], say: Any) -> None:
                 step = "open camera"
                 cam = devices.enter_context(open_camera(args.camera))
                 cam.open(timeout_s=args.timeout)
+                # a camera can open and still give no frame (a sim camera's pose file or
+                # place missing, a device that streams nothing): found before the robot moves
+                step = "first frame"
+                cam.grab(timeout_s=args.timeout)
             for angle in (args.angle, -args.angle):
                 step = f"turn {angle:+.0f} deg"
                 before = base.status().pose.heading_deg

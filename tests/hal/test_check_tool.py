@@ -63,13 +63,15 @@ def test_a_bad_camera_is_found_before_the_robot_moves(tmp_path: Path) -> None:
             "option width in 'v4l2:///dev/video0?width=abc' must be a whole number, got 'abc'",
         ),
         (f"file://{tmp_path}/nonexist.avi", "open camera", "nonexist.avi does not exist"),
+        # opens, but gives no frame: its pose file is not there
+        (f"sim://?pose_file={tmp_path}/pose.json", "first frame", "cannot read the sim pose"),
     ):
         res = _run("--base", "sim://?speed=8", "--camera", camera, "--json")
         rep = json.loads(res.stdout)
         got.append((res.returncode, rep["error"]["step"], words in rep["error"]["message"],
                     "turns" in rep))  # fmt: skip
     assert [(1, "camera URL", True, False), (1, "camera URL", True, False),
-            (1, "open camera", True, False)] == got  # fmt: skip
+            (1, "open camera", True, False), (1, "first frame", True, False)] == got  # fmt: skip
 
 
 def test_bad_timeout_is_a_usage_error() -> None:
