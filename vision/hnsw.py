@@ -75,15 +75,16 @@ def share(full: Model, new: Model, cfg: VoteConfig) -> None:
     to, not always the same as, those of a graph built without them."""
     built = row_index(full, cfg)
     where = {name: v for v, name in enumerate(full.visit_names)}
-    new_row = np.full(full.desc.shape[0], -1, np.int64)  # per row of `full`
+    kept = []  # as `moved_rows` takes them: each of new's visits where it is in `full`
     for nv, name in enumerate(new.visit_names):
         if name not in where:
             raise ValueError(f"visit {name} is not in the model whose graph is shared")
-        (a, b), (c, d) = full.visit_rows[where[name]], new.visit_rows[nv]
-        if b - a != d - c or not np.array_equal(full.desc[a:b], new.desc[c:d]):
+        v = where[name]
+        if not _same_rows(full, v, new, nv):
             raise ValueError(f"visit {name} has other rows in the model whose graph is shared")
-        new_row[a:b] = np.arange(c, d)
-    rows = new_row[built.rows]
+        a, b = full.visit_rows[v]
+        kept.append((int(a), int(b), nv))
+    rows = moved_rows(kept, full.desc.shape[0], new)[built.rows]
     allowed = np.packbits(rows >= 0, bitorder="little")
     new.derived[key(cfg)] = RowIndex(built.index, rows, allowed)
 
@@ -99,15 +100,17 @@ def extend(old: Model, new: Model, cfg: VoteConfig) -> bool:
     rows = zip(old.visit_names, old.visit_rows, strict=True)
     held = [(name, int(a), int(b)) for name, (a, b) in rows]
 
-    def same(i: int, nv: int) -> bool:
-        (a, b), (c, d) = old.visit_rows[i], new.visit_rows[nv]
-        return bool(np.array_equal(old.desc[a:b], new.desc[c:d]))
-
-    kept = kept_visits(held, new, same)
+    kept = kept_visits(held, new, lambda i, nv: _same_rows(old, i, new, nv))
     if kept is None:
         return False
     graft(built, kept, new, cfg, copy=True)
     return True
+
+
+def _same_rows(m: Model, v: int, other: Model, ov: int) -> bool:
+    """Whether visit `v` of model `m` holds the rows visit `ov` of `other` does."""
+    (a, b), (c, d) = m.visit_rows[v], other.visit_rows[ov]
+    return bool(np.array_equal(m.desc[a:b], other.desc[c:d]))
 
 
 def kept_visits(
@@ -152,8 +155,9 @@ def graft(
 
 def moved_rows(kept: list[tuple[int, int, int]], n: int, new: Model) -> np.ndarray:
     """Per row of the model a graph was built for (`n` rows, `kept` as `graft` takes
-    it), the row of model `new` that holds its descriptor."""
-    moved = np.empty(n, np.int64)
+    it), the row of model `new` that holds its descriptor; -1 for rows of visits not in
+    `kept` (those `share` leaves out)."""
+    moved = np.full(n, -1, np.int64)
     for a, b, nv in kept:
         c, _ = new.visit_rows[nv]
         moved[a:b] = np.arange(c, c + b - a)

@@ -139,6 +139,12 @@ def _header(f: BinaryIO) -> dict[str, Any] | None:
     return header if isinstance(header, dict) else None
 
 
+def _held(header: dict[str, Any]) -> list[tuple[tuple[str, str], int, int]]:
+    """The visits the header says the graph holds, as `vision.hnsw.kept_visits` takes
+    them: (place, visit), first and end row; raises one of _BAD where they are malformed."""
+    return [((str(p), str(v)), int(a), int(b)) for p, v, a, b, _ in header["visits"]]
+
+
 def _read(path: Path, cfg: VoteConfig, dim: int) -> tuple[dict[str, Any], np.ndarray, Any] | str:
     """The file's header, graph-id -> row map and graph (its vectors not yet given), or
     why not: "absent" or "stale" (another graph degree or size, damaged, cut short)."""
@@ -191,7 +197,7 @@ def load(
     header, rows, index = got
     of = digests or visit_digests(model)
     try:
-        held = [((str(p), str(v)), int(a), int(b)) for p, v, a, b, _ in header["visits"]]
+        held = _held(header)
         stored = [str(d) for *_, d in header["visits"]]
     except (KeyError, ValueError, TypeError):  # a header without them, or not of five each
         return "stale"
@@ -285,8 +291,7 @@ def _head(path: Path) -> _Head | str | None:
             header = _header(f)
             if header is None:
                 return "not a graph file of this program"
-            held = [((str(p), str(v)), int(a), int(b)) for p, v, a, b, _ in header["visits"]]
-            return _Head(int(header["m"]), int(header["rows"]), held, f.tell())
+            return _Head(int(header["m"]), int(header["rows"]), _held(header), f.tell())
     except FileNotFoundError:
         return None
     except OSError as err:
