@@ -48,6 +48,15 @@ def url_options(url: str) -> dict[str, str]:
     return dict(pairs)
 
 
+def check_no_location(url: str, expected: str) -> None:
+    """UrlError where `url` has a host or path (a sim URL takes options only: `sim://demo`
+    is not `world=demo`), saying what was `expected`."""
+    parts = urlsplit(url)
+    if parts.netloc or parts.path not in ("", "/"):
+        where = parts.netloc + parts.path
+        raise UrlError(f"{where!r} in {url!r} means nothing: options follow ?; expected {expected}")
+
+
 def load_backend(kind: str, url: str, backends: dict[str, str], examples: str) -> Device:
     """Instantiate the backend `backends[scheme]` ("module:Class", imported only now, so
     one backend's dependencies are never needed by another). UrlError lists `examples`."""

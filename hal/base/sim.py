@@ -26,7 +26,7 @@ from urllib.parse import urlsplit
 
 from hal import sim_pose
 from hal.base import Base, BaseInfo, BaseStatus, Pose
-from hal.device import url_options
+from hal.device import check_no_location, url_options
 from hal.kinematics import DiffDriveModel, ErrorModel, MotionLimits, wrap_deg
 from robotd.errors import HalError, HalTimeoutError, SafetyStopError, UrlError
 
@@ -64,11 +64,7 @@ def parse_sim_url(url: str) -> SimOptions:
     parts = urlsplit(url)
     if parts.scheme != "sim":
         raise UrlError(f"not a sim URL: {url!r}; expected sim://?world=demo&place=NAME&heading=37")
-    if parts.netloc or parts.path not in ("", "/"):  # sim://demo is not world=demo
-        raise UrlError(
-            f"{parts.netloc + parts.path!r} in {url!r} means nothing: options follow ?; "
-            "expected sim://?world=demo&place=NAME&heading=37"
-        )
+    check_no_location(url, "sim://?world=demo&place=NAME&heading=37")
     given = url_options(url)
     unknown = sorted(set(given) - set(_DEFAULTS))
     if unknown:

@@ -29,7 +29,7 @@ from pydantic import ValidationError
 
 from hal import sim_pose
 from hal.camera import Camera, Frame
-from hal.device import url_options
+from hal.device import check_no_location, url_options
 from hal.world.envchange import apply_env_change
 from hal.world.imperfect import Imperfections, apply_photometric
 from hal.world.manifest import World, load_world, point_in_polygon
@@ -79,9 +79,7 @@ def parse_camera_url(url: str) -> SimCameraOptions:
     parts = urlsplit(url)
     if parts.scheme != "sim":
         raise UrlError(f"not a sim camera URL: {url!r}; expected {_FORMAT}")
-    if parts.netloc or parts.path not in ("", "/"):  # sim://demo is not world=demo
-        where = parts.netloc + parts.path
-        raise UrlError(f"{where!r} in {url!r} means nothing: options follow ?; expected {_FORMAT}")
+    check_no_location(url, _FORMAT)
     given = url_options(url)
     unknown = sorted(set(given) - _KEYS - set(_IMPERFECTION_KEYS))
     if unknown:

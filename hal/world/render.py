@@ -30,6 +30,7 @@ from hal.world.equirect import HFOV_DEG, _rotation
 from hal.world.layout import cast
 from hal.world.manifest import Panorama, Place, World
 from robotd.errors import DatasetError
+from vision.extract import decode
 
 #: The largest frame side: a typo of 64000 would otherwise take tens of GB per frame.
 MAX_SIDE_PX = 8192
@@ -180,12 +181,7 @@ class ViewRenderer:
         img = self._cache.get(key)
         if img is None:
             path = self.world.pano_path(pano)
-            img = _decode_panorama(path)
-            if img is None:
-                raise DatasetError(
-                    f"cannot read panorama {path} (place {place.id!r}): not an image OpenCV "
-                    "decodes, or cut short (an interrupted copy?)"
-                )
+            img = _decode_panorama(path, place.id)
             if img.shape[1] != 2 * img.shape[0]:
                 raise DatasetError(
                     f"panorama {path} is {img.shape[1]}x{img.shape[0]}, not equirectangular 2:1"
@@ -249,16 +245,22 @@ class ViewRenderer:
         )
 
 
-def _decode_panorama(path: Path) -> np.ndarray | None:
-    """The file decoded as BGR, or None where it is not an image. From its bytes, as the
-    benchmark reads its frames (vision.bench_corpus.read_frame): cv2.imread fills a JPEG
-    cut short with grey and returns it, with only libjpeg's warning on stderr, so a
-    truncated copy would render as grey walls and pass `offload world check`."""
+def _decode_panorama(path: Path, place: str) -> np.ndarray:
+    """The file decoded as BGR; DatasetError naming it (and `place`) where it is not an
+    image. From its bytes, as a worker decodes frames (vision.extract.decode): cv2.imread
+    fills a JPEG cut short with grey and returns it, with only libjpeg's warning on stderr,
+    so a truncated copy would render as grey walls and pass `offload world check`."""
     try:
-        data = np.frombuffer(path.read_bytes(), dtype=np.uint8)
+        data = path.read_bytes()
     except OSError as err:
         raise DatasetError(f"cannot read panorama {path}: {err.strerror}") from err
-    return cv2.imdecode(data, cv2.IMREAD_COLOR) if data.size else None
+    try:
+        return decode(data)
+    except DatasetError:
+        raise DatasetError(
+            f"cannot read panorama {path} (place {place!r}): not an image OpenCV decodes, or "
+            "cut short (an interrupted copy?)"
+        ) from None
 
 
 def check_panoramas(world: World) -> int:
