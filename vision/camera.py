@@ -22,7 +22,8 @@ from dataclasses import dataclass
 
 from vision.config import VisionConfig, changed_settings
 from vision.database import KeypointDB
-from vision.turns import CLOSING_MAX_ERROR_DEG, _closing_step, _TurnImages, step_turn
+from vision.phase_turn import TurnImages
+from vision.turns import CLOSING_MAX_ERROR_DEG, closing_step, step_turn
 from vision.visits import SetRecord
 
 STEP_MAX_ERROR_DEG = 6.0  # a step measured with a field of view 25 % off is 2.5 deg off
@@ -108,9 +109,9 @@ class FovEstimate:
 def _scale(records: Sequence[SetRecord], hfov_deg: float) -> tuple[float, int, bool] | None:
     """Measured turns over true turns, with `hfov_deg` assumed; the steps and closure."""
     odo = [r.heading_deg for r in records]
-    made = _TurnImages(hfov_deg)
+    made = TurnImages(hfov_deg)
     pairs = [(k, k + 1, odo[k + 1] - odo[k], STEP_MAX_ERROR_DEG) for k in range(len(odo) - 1)]
-    closing = _closing_step(odo[-1] - odo[0])
+    closing = closing_step(odo[-1] - odo[0])
     if closing is not None:
         pairs.append((len(odo) - 1, 0, closing, CLOSING_MAX_ERROR_DEG))
     measured = odometry = 0.0

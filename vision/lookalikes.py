@@ -25,8 +25,8 @@ from vision.config import VisionConfig
 from vision.database import KeypointDB
 from vision.extract import Features
 from vision.hnsw import share
+from vision.phase_turn import ImageSource
 from vision.session import Model, Sweep, build_model
-from vision.turns import ImageSource
 from vision.visits import SetRecord
 
 Frame = tuple[Features, float, ImageSource]

@@ -24,7 +24,7 @@ from vision.database import KeypointDB
 from vision.decide import Decision, decide
 from vision.extract import Features, extract
 from vision.match import Pairs, unit_descriptors
-from vision.turns import ImageSource
+from vision.phase_turn import ImageSource
 from vision.visits import SetRecord
 
 if TYPE_CHECKING:

@@ -9,12 +9,8 @@ the turn in azimuth at the same elevation: the median shift of their matches mea
 turn to a few hundredths of a degree. Chaining the measured turns gives headings in the
 frame of the sweep's first frame.
 
-Where a step has too few keypoints (a bare wall), the two frames are compared whole: warped
-onto a cylinder about the vertical axis, a turn of a level camera is a sideways shift of the
-image, which phase correlation of their gradient images finds to a fraction of a pixel from
-the wall's edges and shading (cv2.phaseCorrelate). On the thesis-like renders it measured
-879 of the 1,688 steps SIFT could not (peak response >= 0.2), each within 0.13 deg. A step
-neither measures keeps the odometry's.
+Where a step has too few keypoints (a bare wall), the two frames are compared whole
+(vision.phase_turn). A step neither measures keeps the odometry's.
 """
 
 from __future__ import annotations
@@ -22,16 +18,22 @@ from __future__ import annotations
 import hashlib
 import math
 from collections import OrderedDict
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from functools import lru_cache
 from typing import Any, Protocol, cast
 
-import cv2
 import numpy as np
 
 from vision.extract import Features
 from vision.heading import wrap180
 from vision.match import unit_descriptors
+from vision.phase_turn import (
+    ImageSource,
+    TurnImagePair,
+    TurnImages,
+    phase_turn,
+    reduced,
+)
 from vision.visits import SetRecord
 from vision.votes import bearings
 
@@ -44,16 +46,9 @@ CLOSING_MAX_ERROR_DEG = 25.0  # a sweep's drift: 0.3 deg a step for the simulate
 # robot's turns are off by 1 deg a 10 deg step, hal.kinematics)
 ODOMETRY_SD_PER_DEG = 0.1
 MEASURED_WEIGHT = 100.0  # a measured turn, to 0.1 deg (1 / 0.1 ** 2)
-MIN_RESPONSE = 0.2  # phase correlation's peak: below it a bare wall's shift is a guess
-TURN_IMAGE_WIDTH = 320  # larger frames are halved first: the shift is found to 0.05 px
 # The version of how a visit's headings are measured: a database stores them with it when
 # a visit is written (vision.database), and headings of another version are measured again
 METHOD = 1
-
-# A frame's image, or what loads it when it is needed (a stored set's is in the database)
-ImageSource = np.ndarray | Callable[[], np.ndarray | None] | None
-# Two frames' turn images, each made when called (`_TurnImages.pair`)
-TurnImagePair = tuple[Callable[[], np.ndarray | None], Callable[[], np.ndarray | None]]
 
 
 # threadpoolctl is untyped: its controller and the limit context it returns are Any
@@ -73,7 +68,7 @@ def _controller() -> Any:
     return ThreadpoolController()
 
 
-def _closing_step(turned_deg: float) -> float | None:
+def closing_step(turned_deg: float) -> float | None:
     """The step from a frame `turned_deg` round from a sweep's first back on to it, when
     the sweep has come most of the way round (the two frames can share a view)."""
     closing = 360.0 - turned_deg
@@ -131,77 +126,6 @@ def measured_turn(
     return turn if abs(turn - odometry_deg) <= max_error_deg else None
 
 
-@lru_cache(maxsize=8)
-def _cylinder_maps(
-    width: int, height: int, hfov_deg: float
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
-    """remap tables from a pinhole image to a cylinder about the camera's vertical axis,
-    one column per (hfov / width) of azimuth; and that angle in degrees."""
-    f = (width / 2.0) / math.tan(math.radians(hfov_deg) / 2.0)
-    step = math.radians(hfov_deg) / width
-    az = (np.arange(width) - width / 2.0 + 0.5) * step
-    rows = np.arange(height) - height / 2.0 + 0.5
-    a, r = np.meshgrid(az, rows)
-    map_x = (f * np.tan(a) + width / 2.0 - 0.5).astype(np.float32)
-    map_y = (r / np.cos(a) + height / 2.0 - 0.5).astype(np.float32)
-    window = cv2.createHanningWindow((width, height), cv2.CV_32F)
-    return map_x, map_y, window, math.degrees(step)
-
-
-def turn_image(image: np.ndarray, hfov_deg: float) -> np.ndarray:
-    """The frame as phase correlation compares it: grey, at most TURN_IMAGE_WIDTH wide, on
-    the cylinder, as gradient magnitude (edges, not brightness, which exposure changes)."""
-    grey = _grey_reduced(image)
-    h, w = grey.shape
-    map_x, map_y, _, _ = _cylinder_maps(w, h, hfov_deg)
-    cyl = cv2.remap(grey.astype(np.float32), map_x, map_y, cv2.INTER_LINEAR)
-    return cv2.magnitude(cv2.Sobel(cyl, cv2.CV_32F, 1, 0), cv2.Sobel(cyl, cv2.CV_32F, 0, 1))
-
-
-def phase_turn(
-    a: np.ndarray, b: np.ndarray, hfov_deg: float, odometry_deg: float, max_error_deg: float = 3.0
-) -> float | None:
-    """How far (deg, CCW) the camera turned from turn image a to turn image b (`turn_image`),
-    from the whole images' shift; None where the peak is weak or the shift is more than
-    `max_error_deg` from the odometry's (a blank wall, no overlap)."""
-    if a.shape != b.shape:
-        return None
-    h, w = a.shape
-    _, _, window, deg_per_px = _cylinder_maps(w, h, hfov_deg)
-    (dx, _), response = cv2.phaseCorrelate(a, b, window)
-    # turning CCW moves the scene to the right in the image
-    turn = float(dx) * deg_per_px
-    if response < MIN_RESPONSE or abs(turn - odometry_deg) > max_error_deg:
-        return None
-    return turn
-
-
-def _image(source: ImageSource) -> np.ndarray | None:
-    return source() if callable(source) else source
-
-
-class _TurnImages:
-    """Turn images made when a step first needs them, at most once per frame."""
-
-    def __init__(self, hfov_deg: float) -> None:
-        self.hfov_deg = hfov_deg
-        self._made: dict[int, np.ndarray | None] = {}
-
-    def get(self, key: int, source: ImageSource) -> np.ndarray | None:
-        if key not in self._made:
-            img = _image(source)
-            self._made[key] = None if img is None else turn_image(img, self.hfov_deg)
-        return self._made[key]
-
-    def pair(self, i: int, a: ImageSource, j: int, b: ImageSource) -> TurnImagePair:
-        """Frames i and j's turn images, each made only if `step_turn` asks for it."""
-        return (lambda: self.get(i, a), lambda: self.get(j, b))
-
-    def keep_only(self, keys: set[int]) -> None:
-        for k in [k for k in self._made if k not in keys]:
-            del self._made[k]
-
-
 def step_turn(
     a: Frame,
     b: Frame,
@@ -235,7 +159,7 @@ def visit_headings(records: Sequence[SetRecord], hfov_deg: float) -> np.ndarray:
     n = len(records)
     if n < 2:
         return odo.copy()
-    made = _TurnImages(hfov_deg)
+    made = TurnImages(hfov_deg)
 
     def images(i: int, j: int) -> TurnImagePair:
         return made.pair(i, records[i].image, j, records[j].image)
@@ -246,7 +170,7 @@ def visit_headings(records: Sequence[SetRecord], hfov_deg: float) -> np.ndarray:
         turn = step_turn(records[k], records[k + 1], hfov_deg, float(steps[k]), images(k, k + 1))
         if turn is not None:
             steps[k], measured[k] = turn, True
-    closing = _closing_step(odo[-1] - odo[0])
+    closing = closing_step(odo[-1] - odo[0])
     if closing is not None and not measured.all():
         # the whole sweep's drift is in this step: allow for it
         back = step_turn(
@@ -273,7 +197,7 @@ class SweepTurns:
 
     def __init__(self, hfov_deg: float) -> None:
         self.hfov_deg = hfov_deg
-        self._made = _TurnImages(hfov_deg)
+        self._made = TurnImages(hfov_deg)
         # by frame number: features, odometry, image source, and how far the odometry says
         # the robot had turned (either way) since the first frame
         self._frames: list[tuple[Features, float, ImageSource, float]] = []
@@ -317,7 +241,7 @@ class SweepTurns:
             self._made.keep_only({0, i})
         # any frame may be beside a later one: keep a small grey copy of its image (what its
         # turn image is made from), not the frame itself
-        self._frames.append((feats, odometry_deg, _reduced(image), turned))
+        self._frames.append((feats, odometry_deg, reduced(image), turned))
         self._headings.append(heading)
         return heading
 
@@ -383,8 +307,8 @@ class SweepTurns:
         by the odometry, or once turns make loops (a coarse sweep's laps, over which the
         odometry drifts by tens of degrees) by the headings as they stand."""
         if self._loops:
-            return _closing_step((heading - self._headings[0]) % 360.0)
-        return _closing_step(odometry_deg - self._frames[0][1])
+            return closing_step((heading - self._headings[0]) % 360.0)
+        return closing_step(odometry_deg - self._frames[0][1])
 
     def _fit(self, heading: float) -> float:
         """Every frame's heading refitted to all the turns (the first frame's held), and
@@ -410,21 +334,6 @@ def _allowed(turned_deg: float) -> float:
     times the simulated robot's 1 deg a 10 deg step, which grows with the turn), at most a
     sweep's drift."""
     return min(CLOSING_MAX_ERROR_DEG, 3.0 * max(1.0, turned_deg / 10.0))
-
-
-def _grey_reduced(image: np.ndarray) -> np.ndarray:
-    """The frame grey, halved until at most TURN_IMAGE_WIDTH wide: what a turn image is
-    made from."""
-    grey = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
-    while grey.shape[1] > TURN_IMAGE_WIDTH:
-        grey = cv2.pyrDown(grey)
-    return grey
-
-
-def _reduced(source: ImageSource) -> ImageSource:
-    """An image as `turn_image` first reduces it, so its turn image is the same; a source
-    that loads the image on demand stays as it is."""
-    return _grey_reduced(source) if isinstance(source, np.ndarray) else source
 
 
 class VisitHeadingCache:

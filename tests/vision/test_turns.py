@@ -11,8 +11,9 @@ from vision.config import preset
 from vision.database import KeypointDB
 from vision.extract import extract
 from vision.heading import wrap180
+from vision.phase_turn import phase_turn, turn_image
 from vision.session import Localiser
-from vision.turns import SweepTurns, measured_turn, phase_turn, turn_image, visit_headings
+from vision.turns import SweepTurns, measured_turn, visit_headings
 from vision.visits import SetRecord
 
 from .conftest import visit_of
