@@ -10,10 +10,14 @@ again at the end, 0: end), fps (pace playback; default the file's own rate). Siz
 rates must be > 0, and an option given twice is an error. A file:// path must be a
 regular file: a FIFO or device would block the open with no timeout.
 
-A grabber thread reads continuously, so the driver's buffers never hold old frames, and
-each frame is stamped with time.monotonic() when its read completes. `grab()` waits
-(bounded) for a frame whose stamp is at least one frame period after `not_before_s`, so
-its exposure began after the robot came to rest. A v4l2 device that stops delivering
+A grabber thread takes every frame from the driver as it comes (cv2's grab: V4L2's
+DQBUF), so the driver's buffers never hold old frames, and stamps each with
+time.monotonic(). It decodes a frame (cv2's retrieve: the MJPEG decode or the YUYV
+conversion, and a copy) only while a `grab()` waits for one: robotd keeps its camera open
+for as long as it runs, and decoding the 15 frames a second nobody asked for is CPU the
+robot's slow PC does not have (a 640x480 MJPEG frame takes 3.8 ms to decode here, so 6 %
+of a core all the time). `grab()` waits (bounded) for a frame whose stamp is at least one
+frame period after `not_before_s`, so its exposure began after the robot came to rest. A v4l2 device that stops delivering
 (unplugged) is released and reopened when it comes back.
 """
 
@@ -104,10 +108,14 @@ class V4l2Camera(Camera):
         self._latest: Frame | None = None
         self._seq = 0
         self._ended = False
+        # the earliest stamp each waiting grab() (and open()) accepts: a frame is decoded
+        # only when one of them would take it
+        self._waiting: list[float] = []
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._period_s = 1.0 / 15
         self.reopens = 0
+        self.decoded = 0  # frames decoded (retrieved): the first at open, then one a grab()
 
     # --- opening ----------------------------------------------------------------------------
     def _make_capture(self) -> cv2.VideoCapture:
@@ -175,10 +183,19 @@ class V4l2Camera(Camera):
         self._thread = threading.Thread(
             target=self._grabber, name=f"camera {self.path}", daemon=True
         )
+        with self._cond:
+            self._waiting.append(-math.inf)  # any first frame: it shows the camera delivers
         self._thread.start()
         with self._cond:
-            if not self._cond.wait_for(lambda: self._latest is not None or self._ended, timeout_s):
-                raise HalTimeoutError(f"camera {self.path} delivered no frame within {timeout_s} s")
+            try:
+                if not self._cond.wait_for(
+                    lambda: self._latest is not None or self._ended, timeout_s
+                ):
+                    raise HalTimeoutError(
+                        f"camera {self.path} delivered no frame within {timeout_s} s"
+                    )
+            finally:
+                self._waiting.remove(-math.inf)
 
     # --- the grabber thread -----------------------------------------------------------------
     def _grabber(self) -> None:
@@ -194,9 +211,14 @@ class V4l2Camera(Camera):
                 if delay > 0 and self._stop.wait(delay):
                     return
                 next_at = max(next_at + self._period_s, time.monotonic() - self._period_s)
-            ok, image = cap.read()
+            ok = cap.grab()
             stamp = time.monotonic()
-            if ok and image is not None:
+            if ok and not self._wanted(stamp):
+                fails = 0
+                self._count()
+                continue
+            image = cap.retrieve()[1] if ok else None
+            if image is not None:
                 fails = 0
                 self._publish(np.ascontiguousarray(image), stamp)
                 continue
@@ -224,9 +246,20 @@ class V4l2Camera(Camera):
         except HalError:
             self._stop.wait(0.5)
 
+    def _wanted(self, stamp: float) -> bool:
+        """Whether a waiting grab() would take a frame stamped `stamp`."""
+        with self._cond:
+            return any(stamp >= earliest for earliest in self._waiting)
+
+    def _count(self) -> None:
+        """A frame came and went undecoded: no one waited for it."""
+        with self._cond:
+            self._seq += 1
+
     def _publish(self, image: np.ndarray, stamp: float) -> None:
         with self._cond:
             self._seq += 1
+            self.decoded += 1
             self._latest = Frame(image=image, stamp_s=stamp, seq=self._seq)
             self._cond.notify_all()
 
@@ -243,9 +276,15 @@ class V4l2Camera(Camera):
             return self._ended or self._closed or (f is not None and f.stamp_s >= earliest)
 
         with self._cond:
-            if not self._cond.wait_for(ready, timeout_s):
-                lost = " (device lost, reconnecting)" if self._cap is None else ""
-                raise HalTimeoutError(f"no new frame from {self.path} within {timeout_s} s{lost}")
+            self._waiting.append(earliest)
+            try:
+                if not self._cond.wait_for(ready, timeout_s):
+                    lost = " (device lost, reconnecting)" if self._cap is None else ""
+                    raise HalTimeoutError(
+                        f"no new frame from {self.path} within {timeout_s} s{lost}"
+                    )
+            finally:
+                self._waiting.remove(earliest)
             f = self._latest
             if f is None or f.stamp_s < earliest:
                 raise HalTimeoutError(

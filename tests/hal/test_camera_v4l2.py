@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from hal.camera import open_camera
+from hal.camera.v4l2 import V4l2Camera
 from robotd.errors import DeviceBusyError, DeviceNotFoundError, HalTimeoutError, UrlError
 
 
@@ -49,6 +50,21 @@ def test_frames_are_sequenced(tmp_path: Path) -> None:
         a = cam.grab(timeout_s=2)
         b = cam.grab(timeout_s=2)
     assert b.seq > a.seq
+
+
+def test_frames_are_decoded_only_for_a_waiting_grab(tmp_path: Path) -> None:
+    """The grabber takes every frame from the source but decodes only the one a grab()
+    waits for (and the first, at open): robotd keeps its camera open while idle, and
+    decoding frames nobody asked for is CPU the robot's PC does not have."""
+    with open_camera(f"file://{_video(tmp_path / 'v.avi', frames=30)}?fps=60") as cam:
+        cam.open(timeout_s=5)
+        time.sleep(0.5)  # about 30 frames come and go
+        f = cam.grab(timeout_s=2)
+        g = cam.grab(timeout_s=2)
+    assert isinstance(cam, V4l2Camera)
+    assert f.seq > 20 and g.seq > f.seq  # every frame taken from the source, and counted
+    assert 3 == cam.decoded  # the first and the two grabbed: not the 20 and more between
+    assert (120, 160) == f.image.shape[:2]
 
 
 def test_file_loops_by_default(tmp_path: Path) -> None:
