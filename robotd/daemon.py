@@ -24,6 +24,7 @@ from hal.base import Base
 from hal.camera import Camera
 from offload.spool import Spool
 from robotd import commands
+from robotd.abort import Abort, Aborted
 from robotd.control import EventBus
 from robotd.errors import (
     JobError,
@@ -32,7 +33,7 @@ from robotd.errors import (
     WorkerBusyError,
     WorkerUnavailableError,
 )
-from robotd.executor import Abort, Aborted, Executor, OffloadLink
+from robotd.executor import Executor, OffloadLink
 from robotd.jobs import Job, JobStore
 from robotd.settings import Settings
 

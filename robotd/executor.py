@@ -18,10 +18,8 @@ again.
 
 from __future__ import annotations
 
-import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
 from typing import Any, Protocol, cast
 
 import cv2
@@ -30,20 +28,14 @@ import structlog
 from hal.base import Base
 from hal.camera import Camera
 from offload.spool import Spool
+from robotd.abort import Abort, Aborted
 from robotd.errors import HalError, JobError, SafetyStopError
+from robotd.headings import turned_deg, turned_so_far_deg, wrap_deg
 from robotd.jobs import Job, JobStore
 from robotd.order import sweep_order
 from robotd.settings import Settings
 
 log = structlog.get_logger("robotd.executor")
-
-
-class Aborted(JobError):
-    """The job was stopped from outside: `robotctl stop`, cancel, or shutdown."""
-
-    def __init__(self, reason: str) -> None:
-        super().__init__(reason)
-        self.reason = reason
 
 
 class OffloadLink(Protocol):
@@ -81,28 +73,6 @@ class OffloadLink(Protocol):
     def close(self) -> Any: ...
 
 
-def wrap_deg(a: float) -> float:
-    """`a` wrapped to [-180, 180)."""
-    return (a + 180.0) % 360.0 - 180.0
-
-
-def turned_deg(commanded_deg: float, heading_change_deg: float) -> float:
-    """The turn a rotate made, unwrapped: the odometry's heading change (wrapped to a
-    half turn either way) plus the whole turns that bring it nearest `commanded_deg`, so
-    a full turn reads 360, not 0, and 270 reads 270, not -90. Exact while the turn ended
-    within half a turn of the command (rotate_by returns within `tolerance_deg` of it)."""
-    return commanded_deg + wrap_deg(heading_change_deg - commanded_deg)
-
-
-def turned_so_far_deg(commanded_deg: float, heading_change_deg: float) -> float:
-    """How much of a turn of `commanded_deg` (within [-360, 360]) was made when the heading
-    changed by `heading_change_deg`: the whole turns added that bring it nearest the
-    commanded range (0 to the command), the lesser where two fit (a full turn not begun)."""
-    lo, hi = min(0.0, commanded_deg), max(0.0, commanded_deg)
-    cands = [wrap_deg(heading_change_deg) + 360.0 * k for k in range(-2, 3)]
-    return min(cands, key=lambda c: (max(lo - c, 0.0, c - hi), abs(c)))
-
-
 def as_dict(obj: Any) -> dict[str, Any]:
     """A decision (pydantic model, dataclass or dict) as a plain dict."""
     if obj is None:
@@ -116,31 +86,6 @@ def as_dict(obj: Any) -> dict[str, Any]:
 
         return dataclasses.asdict(obj)
     return dict(vars(obj))
-
-
-@dataclass
-class Abort:
-    """Set by the control thread (stop, cancel, shutdown); read by the executor.
-    `resumable` is True only for a shutdown's abort (the job resumes at the next start):
-    a stop or cancel is kept over a shutdown that follows it, and wins over one before."""
-
-    event: threading.Event = field(default_factory=threading.Event)
-    reason: str = ""
-    resumable: bool = False
-
-    def set(self, reason: str, resumable: bool = False) -> None:
-        if self.event.is_set() and (resumable or not self.resumable):
-            return  # the first reason stands, unless a stop comes after a shutdown
-        self.reason, self.resumable = reason, resumable
-        self.event.set()
-
-    def clear(self) -> None:
-        self.reason, self.resumable = "", False
-        self.event.clear()
-
-    def check(self) -> None:
-        if self.event.is_set():
-            raise Aborted(self.reason or "aborted")
 
 
 class Executor:

@@ -333,7 +333,7 @@ def test_rotate_reports_the_turn_made_unwrapped(rp: Any) -> None:
 
 def test_turned_deg_unwraps_near_the_command() -> None:
     """The heading change plus the whole turns nearest the command."""
-    from robotd.executor import turned_deg
+    from robotd.headings import turned_deg
 
     assert [360.5, 270.0, -359.0, 9.8] == [
         round(turned_deg(c, d), 1) for c, d in ((360, 0.5), (270, -90), (-360, 1.0), (10, 9.8))

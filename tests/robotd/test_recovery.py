@@ -13,7 +13,7 @@ from typing import Any
 import pytest
 
 from offload.spool import Spool
-from robotd.executor import wrap_deg
+from robotd.headings import wrap_deg
 from robotd.inprocess import InProcess
 from robotd.jobs import JobStore
 from robotd.settings import Settings, load_settings
