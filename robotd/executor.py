@@ -74,18 +74,12 @@ class OffloadLink(Protocol):
 
 
 def as_dict(obj: Any) -> dict[str, Any]:
-    """A decision (pydantic model, dataclass or dict) as a plain dict."""
+    """A decision (pydantic model or dict) as a plain dict."""
     if obj is None:
         return {}
     if isinstance(obj, dict):
         return obj
-    if hasattr(obj, "model_dump"):
-        return cast(dict[str, Any], obj.model_dump(mode="json"))
-    if hasattr(obj, "__dataclass_fields__"):
-        import dataclasses
-
-        return dataclasses.asdict(obj)
-    return dict(vars(obj))
+    return cast(dict[str, Any], obj.model_dump(mode="json"))
 
 
 class Executor:
