@@ -8,7 +8,8 @@ Every job moves the robot, so at most one is running at a time (the dequeue is e
 History is kept with results, pruned to the newest ``history_keep`` finished jobs.
 Times are seconds from an injectable clock (``time.time`` by default). The file carries
 its schema version (``PRAGMA user_version``): one from a newer robotd, or one that fails
-SQLite's ``quick_check``, is refused at open with a DatabaseError naming the file.
+SQLite's ``quick_check``, is refused at open with a DatabaseError naming the file
+(robotd.jobs_file, which holds the schema).
 """
 
 from __future__ import annotations
@@ -26,37 +27,12 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 from robotd.errors import DatabaseError, JobError
+from robotd.jobs_file import open_jobs_db
 
 _T = TypeVar("_T")
 
 KINDS = ("learn", "localise", "rotate")
-STATES = ("queued", "running", "succeeded", "failed", "cancelled", "interrupted")
 FINISHED = ("succeeded", "failed", "cancelled")
-
-_SCHEMA = """
-CREATE TABLE IF NOT EXISTS jobs (
-    id INTEGER PRIMARY KEY AUTOINCREMENT,
-    kind TEXT NOT NULL,
-    params TEXT NOT NULL,
-    state TEXT NOT NULL,
-    created_s REAL NOT NULL,
-    started_s REAL,
-    finished_s REAL,
-    attempts INTEGER NOT NULL DEFAULT 0,
-    interruptions INTEGER NOT NULL DEFAULT 0,
-    cancel_requested INTEGER NOT NULL DEFAULT 0,
-    progress TEXT NOT NULL DEFAULT '{}',
-    result TEXT,
-    error TEXT
-);
-CREATE INDEX IF NOT EXISTS jobs_state ON jobs(state, id);
-"""
-SCHEMA_VERSION = 1  # PRAGMA user_version; 0 is a file made before it was set, the same schema
-_COLUMNS = {
-    "id", "kind", "params", "state", "created_s", "started_s", "finished_s", "attempts",
-    "interruptions", "cancel_requested", "progress", "result", "error",
-}  # fmt: skip
-_MOVE_ASIDE = "stop robotd and move it aside (robotd then starts an empty queue)"
 
 
 @dataclass(frozen=True)
@@ -113,48 +89,7 @@ class JobStore:
         self._clock = clock
         self._history_keep = history_keep
         self._lock = threading.Lock()
-        try:
-            if str(path) != ":memory:":
-                self.path.parent.mkdir(parents=True, exist_ok=True)
-            self._db = sqlite3.connect(str(path), isolation_level=None, check_same_thread=False)
-        except (OSError, sqlite3.Error) as err:
-            raise DatabaseError(f"cannot open the job store {path}: {err}") from err
-        try:
-            self._db.row_factory = sqlite3.Row
-            self._db.execute("PRAGMA journal_mode=WAL")
-            # FULL: an acknowledged state change survives a power cut, not just a crash.
-            self._db.execute("PRAGMA synchronous=FULL")
-            self._db.execute("PRAGMA busy_timeout=5000")
-            self._check_file()
-            self._db.executescript(_SCHEMA)
-            self._db.execute(f"PRAGMA user_version = {SCHEMA_VERSION}")
-        except (sqlite3.Error, DatabaseError) as err:
-            self._db.close()
-            if isinstance(err, DatabaseError):
-                raise
-            raise DatabaseError(
-                f"cannot open the job store {path}: {err}; if it is damaged, {_MOVE_ASIDE}"
-            ) from err
-
-    def _check_file(self) -> None:
-        """Refuse a file robotd cannot use before anything is written to it: one SQLite
-        finds damaged, or one a newer robotd made (its rows may mean something else)."""
-        found = self._db.execute("PRAGMA quick_check").fetchone()[0]
-        if found != "ok":
-            raise DatabaseError(f"the job store {self.path} is damaged ({found}): {_MOVE_ASIDE}")
-        version = int(self._db.execute("PRAGMA user_version").fetchone()[0])
-        if version > SCHEMA_VERSION:
-            raise DatabaseError(
-                f"the job store {self.path} has schema version {version}, newer than this "
-                f"robotd's {SCHEMA_VERSION} (written by a newer robotd): run that one, or "
-                f"{_MOVE_ASIDE}"
-            )
-        cols = {r["name"] for r in self._db.execute("PRAGMA table_info(jobs)")}
-        if cols and not cols >= _COLUMNS:
-            raise DatabaseError(
-                f"the job store {self.path} has a jobs table without "
-                f"{', '.join(sorted(_COLUMNS - cols))}: not this robotd's; {_MOVE_ASIDE}"
-            )
+        self._db = open_jobs_db(path)
 
     # --- helpers --------------------------------------------------------------------
     def _tx(self, fn: Callable[[sqlite3.Connection], _T]) -> _T:

@@ -1,0 +1,90 @@
+"""The job store's SQLite file: opened as the queue needs it, its schema, and what is refused.
+
+`open_jobs_db` opens (or makes) the file in WAL mode with FULL synchronous writes, so an
+acknowledged state change survives a power cut; before anything is written it refuses, with
+a DatabaseError naming the file and what to do, one SQLite finds damaged (``quick_check``),
+one a newer robotd made (``PRAGMA user_version`` above SCHEMA_VERSION) and one whose jobs
+table lacks this robotd's columns. robotd.jobs (JobStore) keeps the connection.
+"""
+
+from __future__ import annotations
+
+import sqlite3
+from pathlib import Path
+
+from robotd.errors import DatabaseError
+
+_SCHEMA = """
+CREATE TABLE IF NOT EXISTS jobs (
+    id INTEGER PRIMARY KEY AUTOINCREMENT,
+    kind TEXT NOT NULL,
+    params TEXT NOT NULL,
+    state TEXT NOT NULL,
+    created_s REAL NOT NULL,
+    started_s REAL,
+    finished_s REAL,
+    attempts INTEGER NOT NULL DEFAULT 0,
+    interruptions INTEGER NOT NULL DEFAULT 0,
+    cancel_requested INTEGER NOT NULL DEFAULT 0,
+    progress TEXT NOT NULL DEFAULT '{}',
+    result TEXT,
+    error TEXT
+);
+CREATE INDEX IF NOT EXISTS jobs_state ON jobs(state, id);
+"""
+SCHEMA_VERSION = 1  # PRAGMA user_version; 0 is a file made before it was set, the same schema
+_COLUMNS = {
+    "id", "kind", "params", "state", "created_s", "started_s", "finished_s", "attempts",
+    "interruptions", "cancel_requested", "progress", "result", "error",
+}  # fmt: skip
+_MOVE_ASIDE = "stop robotd and move it aside (robotd then starts an empty queue)"
+
+
+def open_jobs_db(path: str | Path) -> sqlite3.Connection:
+    """The job store at `path` (``:memory:`` for none on disk), its folder made, the schema
+    in place: rows as sqlite3.Row, autocommit (the store begins its own transactions), for
+    any thread (the store locks). Raises DatabaseError naming the file."""
+    try:
+        if str(path) != ":memory:":
+            Path(path).parent.mkdir(parents=True, exist_ok=True)
+        db = sqlite3.connect(str(path), isolation_level=None, check_same_thread=False)
+    except (OSError, sqlite3.Error) as err:
+        raise DatabaseError(f"cannot open the job store {path}: {err}") from err
+    try:
+        db.row_factory = sqlite3.Row
+        db.execute("PRAGMA journal_mode=WAL")
+        # FULL: an acknowledged state change survives a power cut, not just a crash.
+        db.execute("PRAGMA synchronous=FULL")
+        db.execute("PRAGMA busy_timeout=5000")
+        _check_file(db, Path(path))
+        db.executescript(_SCHEMA)
+        db.execute(f"PRAGMA user_version = {SCHEMA_VERSION}")
+    except (sqlite3.Error, DatabaseError) as err:
+        db.close()
+        if isinstance(err, DatabaseError):
+            raise
+        raise DatabaseError(
+            f"cannot open the job store {path}: {err}; if it is damaged, {_MOVE_ASIDE}"
+        ) from err
+    return db
+
+
+def _check_file(db: sqlite3.Connection, path: Path) -> None:
+    """Refuse a file robotd cannot use before anything is written to it: one SQLite
+    finds damaged, or one a newer robotd made (its rows may mean something else)."""
+    found = db.execute("PRAGMA quick_check").fetchone()[0]
+    if found != "ok":
+        raise DatabaseError(f"the job store {path} is damaged ({found}): {_MOVE_ASIDE}")
+    version = int(db.execute("PRAGMA user_version").fetchone()[0])
+    if version > SCHEMA_VERSION:
+        raise DatabaseError(
+            f"the job store {path} has schema version {version}, newer than this "
+            f"robotd's {SCHEMA_VERSION} (written by a newer robotd): run that one, or "
+            f"{_MOVE_ASIDE}"
+        )
+    cols = {r["name"] for r in db.execute("PRAGMA table_info(jobs)")}
+    if cols and not cols >= _COLUMNS:
+        raise DatabaseError(
+            f"the job store {path} has a jobs table without "
+            f"{', '.join(sorted(_COLUMNS - cols))}: not this robotd's; {_MOVE_ASIDE}"
+        )
