@@ -33,7 +33,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from robotd.control import ControlClient
+from robotd.control_client import ControlClient
 
 OK, FAILED, USAGE, UNREACHABLE, CANCELLED, TIMEOUT, NOT_SURE = 0, 1, 2, 3, 4, 5, 6
 INTERRUPTED = 7

@@ -18,7 +18,7 @@ from typing import Any
 
 import tomli_w
 
-from robotd.control import ControlClient
+from robotd.control_client import ControlClient
 from robotd.errors import RobotdError
 
 

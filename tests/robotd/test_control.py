@@ -11,7 +11,8 @@ from typing import Any
 
 import pytest
 
-from robotd.control import ControlClient, ControlServer, EventBus
+from robotd.control import ControlServer, EventBus
+from robotd.control_client import ControlClient
 from robotd.errors import JobError
 
 
