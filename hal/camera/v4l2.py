@@ -17,8 +17,8 @@ conversion, and a copy) only while a `grab()` waits for one: robotd keeps its ca
 for as long as it runs, and decoding the 15 frames a second nobody asked for is CPU the
 robot's slow PC does not have (a 640x480 MJPEG frame takes 3.8 ms to decode here, so 6 %
 of a core all the time). `grab()` waits (bounded) for a frame whose stamp is at least one
-frame period after `not_before_s`, so its exposure began after the robot came to rest. A v4l2 device that stops delivering
-(unplugged) is released and reopened when it comes back.
+frame period after `not_before_s`, so its exposure began after the robot came to rest. A
+v4l2 device that stops delivering (unplugged) is released and reopened when it comes back.
 """
 
 from __future__ import annotations
