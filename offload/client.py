@@ -61,7 +61,7 @@ from offload.protocol import (
 from offload.replies import Replies
 from offload.spool import Spool
 from offload.sweep_state import END, Ack, SweepBook, SweepState
-from robotd.errors import ConfigError, OffloadError, ProtocolError
+from robotd.errors import ConfigError, OffloadError, ProtocolError, field_errors
 
 log = structlog.get_logger("offload.client")
 CANCEL_POLL_S = 0.2  # how soon a wait for the worker sees `cancelled`
@@ -190,7 +190,9 @@ class OffloadClient:
                 nbytes=len(jpeg_bytes),
             )
         except ValidationError as err:
-            raise ProtocolError(f"frame {seq} of sweep {sweep_id}: {err}") from err
+            raise ProtocolError(
+                f"frame {seq} of sweep {sweep_id}: {field_errors(err, plain=True)}"
+            ) from err
         self.spool.put(frame, jpeg_bytes)
         self._book.outbox.append((sweep_id, seq))
         self._pump(None, lambda: not self._book.outbox or st.error is not None)

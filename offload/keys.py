@@ -66,7 +66,7 @@ def load_keypair(path: str | os.PathLike[str]) -> KeyPair:
             except ValueError as err:
                 raise ConfigError(f"{c}: not a CURVE certificate ({err})") from err
             for what, key in (("public", public), ("secret", secret)):
-                if key is not None and not _is_z85_key(key):
+                if key is not None and not is_z85_key(key):
                     raise ConfigError(
                         f"{c}: not a CURVE certificate (its {what} key is not 40 Z85 characters)"
                     )
@@ -74,7 +74,8 @@ def load_keypair(path: str | os.PathLike[str]) -> KeyPair:
     raise ConfigError(f"no CURVE key at {p} (looked for {', '.join(map(str, candidates))})")
 
 
-def _is_z85_key(key: bytes) -> bool:
+def is_z85_key(key: bytes) -> bool:
+    """Whether `key` is a 32-byte CURVE key in Z85 (40 characters)."""
     try:
         return len(key) == 40 and len(z85.decode(key)) == 32
     except (ValueError, KeyError):  # z85.decode raises KeyError on a character outside Z85

@@ -16,7 +16,8 @@ import zmq
 
 from offload import keys
 from offload.connection import Connection
-from robotd.errors import ConfigError
+from offload.endpoints import check_endpoint
+from robotd.errors import ConfigError, UrlError
 
 log = structlog.get_logger("offload.client")
 
@@ -26,8 +27,10 @@ class Link:
 
     Secure unless `insecure`: `server_public_key` (Z85 bytes or a path to ``worker.key``)
     and `client_keys` (a `keys.KeyPair` or a path to ``robot.key_secret``) are loaded here,
-    ConfigError where one is missing; `heartbeat_ivl_s` must be > 0 and below
-    `heartbeat_timeout_s` (ConfigError). `diagnose` as for offload.connection.Connection.
+    ConfigError where one is missing or bytes are not a Z85 key; each endpoint must be
+    tcp://HOST:PORT or ipc://PATH (ConfigError naming it); `heartbeat_ivl_s` must be > 0
+    and below `heartbeat_timeout_s` (ConfigError). `diagnose` as for
+    offload.connection.Connection.
     """
 
     def __init__(
@@ -40,6 +43,12 @@ class Link:
         heartbeat_timeout_s: float,
         diagnose: bool,
     ) -> None:
+        for url in endpoints:
+            try:
+                check_endpoint(url, bind=False)
+            except UrlError as err:
+                # ZeroMQ says only "Invalid argument" here, and connects port 99999 as 34463
+                raise ConfigError(f"offload client: {err}") from err
         if not 0 < heartbeat_ivl_s < heartbeat_timeout_s:
             raise ConfigError(
                 f"offload client: heartbeat_ivl_s ({heartbeat_ivl_s:g}) must be > 0 and "
@@ -54,7 +63,7 @@ class Link:
                     "(offload keys init), or insecure=True"
                 )
             self._server_key = (
-                server_public_key
+                _z85_key(server_public_key)
                 if isinstance(server_public_key, bytes)
                 else keys.load_public(server_public_key)
             )
@@ -143,3 +152,14 @@ class Link:
             self.heartbeat_timeout_s,
             self._diagnose,
         )
+
+
+def _z85_key(key: bytes) -> bytes:
+    """`key` where it is a CURVE public key in Z85 (40 characters); ConfigError otherwise,
+    where ZeroMQ would say only "Invalid argument" (a path given as bytes, a binary key)."""
+    if not keys.is_z85_key(key):
+        raise ConfigError(
+            f"offload client: server_public_key {key[:60]!r} is not a Z85 public key (40 "
+            "characters): give the bytes keys.load_public returns, or the path to worker.key"
+        )
+    return key

@@ -28,7 +28,7 @@ from pydantic import ValidationError
 
 from offload.codec import pack, unpack_header
 from offload.protocol import SWEEP_ID_RE, Frame, Mode
-from robotd.errors import OffloadError, ProtocolError
+from robotd.errors import ConfigError, OffloadError, ProtocolError
 
 _MAGIC = b"OFS1"
 _LEN = struct.Struct(">I")
@@ -67,12 +67,19 @@ class Spool:
     """Frames of open sweeps on disk, one file per frame (see module docstring)."""
 
     def __init__(self, root: str | os.PathLike[str]) -> None:
+        """The spool in folder `root`, made if absent; ConfigError naming it where it
+        cannot be (a file there, no permission)."""
         self.root = Path(root)
-        self.root.mkdir(parents=True, exist_ok=True)
+        try:
+            self.root.mkdir(parents=True, exist_ok=True)
+        except FileExistsError as err:
+            raise ConfigError(f"spool folder {self.root} is a file, not a folder") from err
+        except OSError as err:
+            raise ConfigError(f"cannot make the spool folder {self.root}: {err.strerror}") from err
 
     def _dir(self, sweep_id: str) -> Path:
         if not SWEEP_ID_RE.match(sweep_id):
-            raise ValueError(f"sweep id {sweep_id!r} must match {SWEEP_ID_RE.pattern}")
+            raise ProtocolError(f"sweep id {sweep_id!r} must match {SWEEP_ID_RE.pattern}")
         return self.root / sweep_id
 
     def open_sweep(self, sweep_id: str, mode: Mode, place: str | None, visit: str | None) -> None:

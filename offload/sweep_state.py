@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 
 from offload.protocol import DecisionMsg, Error, Final, Mode, Stored
 from offload.spool import Spool
-from robotd.errors import OffloadError, WorkerBusyError, WorkerUnavailableError
+from robotd.errors import ConfigError, OffloadError, WorkerBusyError, WorkerUnavailableError
 
 END = -1  # the request (sweep, END) is the sweep's end message
 MAX_REPLAYS = 10  # per sweep: a worker that keeps forgetting it is a bug, not a glitch
@@ -61,7 +61,8 @@ class SweepBook:
 
     A request in flight waits `timeout_s` for its reply (an end its own timeout, but only
     while `up()` says a connection is up); a replay reads the frames from `spool`;
-    `endpoints` are named in the unavailable error.
+    `endpoints` are named in the unavailable error. ConfigError unless `timeout_s` > 0
+    (0 would reconnect at every wait) and `retries` >= 0.
     """
 
     def __init__(
@@ -72,6 +73,11 @@ class SweepBook:
         retries: int,
         up: Callable[[], bool],
     ) -> None:
+        if not timeout_s > 0 or retries < 0:
+            raise ConfigError(
+                f"offload client: timeout_s ({timeout_s:g}) must be > 0 and retries "
+                f"({retries}) >= 0"
+            )
         self.spool = spool
         self.endpoints = endpoints
         self.timeout_s = timeout_s
