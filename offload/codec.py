@@ -66,7 +66,9 @@ def unpack_header(data: bytes) -> dict[str, Any]:
         # limits default to the input's length); strict_map_key refuses non-string keys.
         obj = msgpack.unpackb(data, raw=False, strict_map_key=True)
     except Exception as err:  # msgpack raises several unrelated types for garbage
-        raise WireError("bad_message", f"header is not msgpack: {err}") from err
+        # msgpack's FormatError (a byte 0xc1, which no value starts with) has no text
+        why = str(err) or "a byte no msgpack value starts with (0xc1)"
+        raise WireError("bad_message", f"header is not msgpack: {why}") from err
     if not isinstance(obj, dict):
         raise WireError("bad_message", f"header is a msgpack {type(obj).__name__}, not a map")
     return obj

@@ -144,6 +144,14 @@ def test_not_msgpack_is_bad_message() -> None:
     assert "bad_message" == _code([b"\xc1\xc1 not msgpack"])
 
 
+def test_a_header_msgpack_gives_no_reason_for_still_says_why() -> None:
+    """0xc1, which no msgpack value starts with, raises a FormatError with no text: the
+    error says what is wrong instead of ending at "header is not msgpack: "."""
+    with pytest.raises(WireError) as info:
+        decode([b"\xc1\xc1", b""])
+    assert "header is not msgpack: a byte no msgpack value starts with (0xc1)" == str(info.value)
+
+
 def test_wrong_version_is_bad_version() -> None:
     """A peer of version 1 (decisions without their evidence) is refused as bad_version
     before any field is looked at."""
