@@ -86,8 +86,21 @@ class AuthorisedKeys:
             return key in self._keys
 
     def callback(self, domain: str, key: bytes) -> bool:
-        """pyzmq's CURVE credentials provider (`configure_curve_callback`): at a handshake."""
-        return self.allows(key)
+        """pyzmq's CURVE credentials provider (`configure_curve_callback`): at a handshake.
+        A key refused is logged (`robot_refused`, `worker_refused`, with its first
+        characters): its client only times out, so the server's log is where a key not
+        copied into the folder shows. A handshake is one per connection (a client's try),
+        not one per message, so each is logged."""
+        if self.allows(key):
+            return True
+        log.warning(
+            f"{self.domain.rstrip('s')}_refused",
+            key=key[:8].decode(errors="replace"),
+            folder=str(self.folder),
+            consequence="its CURVE handshake failed: no reply; copy its public key "
+            f"(NAME.key) into {self.folder} to serve it",
+        )
+        return False
 
     def admits(self, key: str) -> bool:
         """`allows` for a message's sender (`peer_of`), which ZAP admitted at its handshake:

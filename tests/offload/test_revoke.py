@@ -15,6 +15,7 @@ from pathlib import Path
 
 import pytest
 import zmq
+import zmq.auth
 from zmq.utils.monitor import recv_monitor_message
 
 from offload import keys
@@ -265,3 +266,28 @@ def test_a_revocation_is_logged_while_no_robot_speaks(tmp_path: Path, key_dir: P
     finally:
         kill(proc)
     assert [[keys.load_public(key_dir / "r2.key").decode()[:8]]] == reloads
+
+
+def test_a_robot_key_never_authorised_is_refused_and_logged_naming_it(
+    tmp_path: Path, key_dir: Path
+) -> None:
+    """A robot whose pair was made but never copied into robots/ gets no reply (its client
+    only times out), and `offload serve` logs the refusal (`robot_refused`) with the key's
+    first characters, so the lab can tell which robot it was; r1 is served meanwhile."""
+    zmq.auth.create_certificates(key_dir, "stranger")  # beside r1 and r2, not in robots/
+    log = tmp_path / "w.log"
+    ep = f"tcp://127.0.0.1:{free_port()}"
+    args = ["serve", "--db", str(tmp_path / "p.sqlite"), "--bind", ep, "--keys", str(key_dir)]
+    proc = spawn([*args, "--json-logs"], log)
+    try:
+        deadline = time.monotonic() + 30
+        while not _events(log, "serving") and time.monotonic() < deadline:
+            assert proc.poll() is None, log.read_text()
+            time.sleep(0.1)
+        with robot(ep, key_dir, "stranger") as stranger, robot(ep, key_dir, "r1") as r1:
+            answers = hello(stranger, SILENT_S), hello(r1)
+        refused = [e["key"] for e in _events(log, "robot_refused")]
+    finally:
+        kill(proc)
+    stranger_key = keys.load_public(key_dir / "stranger.key").decode()
+    assert ((None, "welcome"), [stranger_key[:8]]) == (answers, refused)
