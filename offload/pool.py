@@ -47,7 +47,7 @@ import zmq
 from offload.authorised import AuthorisedKeys
 from offload.codec import WireError, pack, unpack_header
 from offload.endpoints import check_endpoint
-from offload.pool_members import END, Member, Members
+from offload.pool_members import END, Member, Members, ident_name
 from offload.protocol import HEARTBEAT, SWEEP_ID_RE, Error, ErrorCode
 from offload.transport import bind_socket, peer_of, server_socket, start_auth
 from robotd.errors import UrlError
@@ -220,7 +220,7 @@ class Broker:
         ident, *rest = msg
         m = self.members.heard(ident, self.heartbeat_s * self.liveness)
         if len(rest) == 2:  # a worker of the layout without `peer`: its answer goes through
-            log.warning("worker_outdated", worker=ident.decode(errors="replace"))
+            log.warning("worker_outdated", worker=ident_name(ident))
             self._front.send_multipart(rest)
         elif len(rest) >= 3:
             client, peer, header = rest[:3]
@@ -258,7 +258,7 @@ class Broker:
                 self._answer(
                     client,
                     "busy",
-                    f"worker {m.ident.decode(errors='replace')} has {self._back.sndhwm} requests "
+                    f"worker {ident_name(m.ident)} has {self._back.sndhwm} requests "
                     "queued: send again after a pause",
                     valid_sweep(sweep),
                     seq,
@@ -316,7 +316,7 @@ class Broker:
         """Answer each sweep left waiting on the lost worker `m` with `unknown_sweep`, for
         the oldest request the robot waits on (one answer a sweep: the client replays it
         whole on the first), so it replays there and then rather than on its timeout."""
-        name = m.ident.decode(errors="replace")
+        name = ident_name(m.ident)
         for (_, sweep), w in m.waiting.items():
             frames = sorted(s for s in w.seqs if s != END)
             try:

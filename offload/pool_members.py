@@ -28,6 +28,14 @@ MAX_WAITING = 64
 _SWEEP_GOES_ON = frozenset({"busy", "out_of_order"})
 
 
+def ident_name(ident: bytes) -> str:
+    """A worker's ZeroMQ identity as its logs and errors name it: the name our workers give
+    themselves (`offload serve --connect` sets its name as its identity), else, for a
+    socket that set none (ZeroMQ's five binary bytes), its hex."""
+    text = ident.decode("utf-8", errors="replace")
+    return text if text.isprintable() and "\ufffd" not in text else "0x" + ident.hex()
+
+
 @dataclass
 class Waiting:
     client: bytes  # the robot connection that sent them (a reconnect sends them again)
@@ -88,7 +96,7 @@ class Members(dict[bytes, Member]):
         m = self.get(ident)
         if m is None:  # READY, or a worker that outlived a broker restart: either way it is live
             m = self[ident] = Member(ident, 0.0)
-            log.info("worker_ready", worker=ident.decode(errors="replace"), workers=len(self))
+            log.info("worker_ready", worker=ident_name(ident), workers=len(self))
         m.expiry = time.monotonic() + liveness_s
         return m
 
@@ -122,7 +130,7 @@ class Members(dict[bytes, Member]):
             "sweep_pinned",
             sweep=sweep[1],
             robot=sweep[0][:8] or None,
-            worker=m.ident.decode(errors="replace"),
+            worker=ident_name(m.ident),
         )
         return m
 
@@ -142,7 +150,7 @@ class Members(dict[bytes, Member]):
             self.pins.pop(s, None)
         log.warning(
             "worker_lost",
-            worker=ident.decode(errors="replace"),
+            worker=ident_name(ident),
             why=why,
             sweeps=sorted(s for _, s in m.sweeps),
             waiting=len(m.waiting),

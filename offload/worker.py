@@ -223,8 +223,8 @@ class Worker:
         if (st.mode, st.place, st.visit) != (f.mode, f.place, f.visit):
             raise WireError(
                 "sweep_conflict",
-                f"sweep {f.sweep_id} is {st.mode} {st.place}/{st.visit}; "
-                f"this frame says {f.mode} {f.place}/{f.visit}",
+                f"sweep {f.sweep_id} is {_what(st.mode, st.place, st.visit)}; "
+                f"this frame says {_what(f.mode, f.place, f.visit)}",
             )
         st.touched = time.monotonic()
         if st.refused is not None:
@@ -339,6 +339,11 @@ class Worker:
             loaded.localiser,
             loaded.catalogue,
         )
+
+
+def _what(mode: str, place: str | None, visit: str | None) -> str:
+    """A sweep as a conflict names it: a learn with its place and visit, a localise alone."""
+    return f"a learn of {place}/{visit}" if mode == "learn" else "a localise"
 
 
 def _unknown(sweep_id: str) -> WireError:

@@ -261,3 +261,12 @@ def test_the_link_check_of_a_pool_with_no_worker_says_so_at_once() -> None:
         report = check_link(front, 5.0, insecure=True)
         took_s = time.monotonic() - t0
     assert (False, "no_worker", True) == (report.ok, report.kind, took_s < 2.0), report
+
+
+def test_a_worker_identity_is_named_as_text_or_hex() -> None:
+    """Our workers name themselves (their identity is their name); a socket that set no
+    identity has ZeroMQ's five binary bytes, named in hex rather than as garbled text."""
+    from offload.pool_members import ident_name
+
+    assert "laptop-4021" == ident_name(b"laptop-4021")
+    assert "0x00e7c13c69" == ident_name(b"\x00\xe7\xc1\x3c\x69")

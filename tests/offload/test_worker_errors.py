@@ -176,3 +176,18 @@ def test_a_repeated_end_with_another_count_is_a_conflict(worker: str, query_fram
         request(s, [pack(End(sweep_id="ended", frame_count=1))])
         msg, _ = decode(request(s, [pack(End(sweep_id="ended", frame_count=3))]) or [])
     assert ("error", "sweep_conflict") == (msg.kind, msg.code)  # type: ignore[union-attr]
+
+
+def test_a_frame_of_another_kind_of_sweep_names_both(worker: str, query_frames: list) -> None:
+    """A frame saying learn for a sweep begun as a localise is refused naming each as a lab
+    would (a localise has no place or visit to show: not 'localise None/None')."""
+    with dealer(worker) as s:
+        request(s, _frame(0, query_frames[0][1], sweep_id="mixed"))
+        bad = _frame(1, query_frames[1][1], sweep_id="mixed")
+        h = msgpack.unpackb(bad[0])
+        h.update(mode="learn", place="kitchen", visit="B")
+        msg, _ = decode(request(s, [msgpack.packb(h), bad[1]]) or [])
+    assert (
+        "sweep_conflict",
+        "sweep mixed is a localise; this frame says a learn of kitchen/B",
+    ) == (msg.code, msg.message)  # type: ignore[union-attr]
