@@ -47,6 +47,7 @@ import zmq
 from offload.authorised import AuthorisedKeys
 from offload.codec import WireError, pack, unpack_header
 from offload.endpoints import check_endpoint
+from offload.handshakes import RefusedHandshakes
 from offload.pool_members import END, Member, Members, ident_name
 from offload.protocol import HEARTBEAT, SWEEP_ID_RE, Error, ErrorCode
 from offload.transport import bind_socket, peer_of, server_socket, start_auth
@@ -170,21 +171,33 @@ class Broker:
         poller.register(front, zmq.POLLIN)
         poller.register(back, zmq.POLLIN)
         beat_at = time.monotonic() + self.heartbeat_s
-        while stop is None or not stop.is_set():
-            for authorised in (robots, workers):  # a change applied and logged at once
-                if authorised is not None:
-                    authorised.look()
-            events = dict(poller.poll(int(self.heartbeat_s * 1000 / 2)))
-            if back in events:
-                self._recv_worker(workers)
-            if front in events:
-                self._recv_client(robots)
-            now = time.monotonic()
-            if now >= beat_at:
-                for ident in list(self.members):
-                    self._send_worker(ident, [HEARTBEAT])
-                beat_at = now + self.heartbeat_s
-            self._purge(now)
+        # with CURVE: a robot or worker refused before any key check is logged
+        refused = [
+            RefusedHandshakes(sock, client, "broker")
+            for sock, client, keys in ((front, "robot", robots), (back, "worker", workers))
+            if keys is not None
+        ]
+        try:
+            while stop is None or not stop.is_set():
+                for authorised in (robots, workers):  # a change applied and logged at once
+                    if authorised is not None:
+                        authorised.look()
+                events = dict(poller.poll(int(self.heartbeat_s * 1000 / 2)))
+                if back in events:
+                    self._recv_worker(workers)
+                if front in events:
+                    self._recv_client(robots)
+                now = time.monotonic()
+                if now >= beat_at:
+                    for ident in list(self.members):
+                        self._send_worker(ident, [HEARTBEAT])
+                    beat_at = now + self.heartbeat_s
+                self._purge(now)
+                for r in refused:
+                    r.drain()
+        finally:
+            for r in refused:
+                r.close()
 
     def _recv_worker(self, workers: AuthorisedKeys | None) -> None:
         """One message from a worker: its worker dropped where its key was revoked."""

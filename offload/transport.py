@@ -20,6 +20,7 @@ from offload import keys
 from offload.authorised import AuthorisedKeys, start_authenticator
 from offload.codec import MAX_HEADER_BYTES
 from offload.endpoints import check_endpoint
+from offload.handshakes import RefusedHandshakes
 from robotd.errors import ConfigError, OffloadError, UrlError
 
 if TYPE_CHECKING:
@@ -159,6 +160,7 @@ def serve_on(
     CURVE only the messages of robots `robots` authorises now (None: insecure, all);
     `ready`, if given, is called with the bound endpoint."""
     endpoint = sock.getsockopt_string(zmq.LAST_ENDPOINT)
+    refused = None if robots is None else RefusedHandshakes(sock, "robot", "worker")
     try:
         log.info(
             "serving",
@@ -186,7 +188,11 @@ def serve_on(
                         sock.send_multipart([ident.bytes, reply])
             for route, reply in worker.finished():
                 sock.send_multipart([route, reply])
+            if refused is not None:
+                refused.drain()
     finally:
+        if refused is not None:
+            refused.close()
         # a learn being stored is finished and answered before the socket closes
         for route, reply in worker.stop_learner():
             sock.send_multipart([route, reply], flags=zmq.NOBLOCK)

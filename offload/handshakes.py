@@ -1,0 +1,82 @@
+"""CURVE handshakes a secure worker or pool broker refuses before any key is checked, logged.
+
+A robot with no CURVE (robotd's `worker.insecure = true`) or with another worker's public
+key fails its handshake inside ZeroMQ, before the ZAP handler that logs a key it does not
+know (offload.authorised). ZeroMQ then tells no one but the socket's monitor, and the
+robot only times out: without this the worker's log said nothing of it. The monitor gives
+no peer address (its endpoint is the bound one), so the log says what kind of client it
+was and what to change. A refused client reconnects every 0.1 s, so each kind is logged
+at once and then at most every QUIET_S, with how many were refused in between.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections import Counter
+from collections.abc import Callable
+
+import structlog
+import zmq
+from zmq.utils.monitor import recv_monitor_message
+
+log = structlog.get_logger("offload.handshakes")
+QUIET_S = 60.0
+
+# the protocol errors a client's settings cause, and what the lab changes
+_WHY: dict[int, tuple[str, str]] = {
+    zmq.PROTOCOL_ERROR_ZMTP_MECHANISM_MISMATCH: (
+        "no_curve",
+        "a {client} connected without CURVE (started insecure: robotd's worker.insecure, "
+        "offload serve --connect --insecure); give it the keys, or run this {server} "
+        "--insecure too",
+    ),
+    zmq.PROTOCOL_ERROR_ZMTP_CRYPTOGRAPHIC: (
+        "wrong_server_key",
+        "a {client} connected with another server key than this {server}'s: give it this "
+        "{server}'s public key (worker.key: robotd's worker.server_public_key)",
+    ),
+}
+
+
+class RefusedHandshakes:
+    """The handshakes bound socket `sock` refuses, logged by `drain` (call it in the serve
+    loop). `client` and `server` name the two sides in the log ("robot", "worker")."""
+
+    def __init__(
+        self,
+        sock: zmq.SyncSocket,
+        client: str,
+        server: str,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self._sock = sock
+        self._mon = sock.get_monitor_socket(zmq.EVENT_HANDSHAKE_FAILED_PROTOCOL)
+        self._client, self._server, self._clock = client, server, clock
+        self._logged_at: dict[int, float] = {}
+        self._since: Counter[int] = Counter()
+
+    def drain(self) -> None:
+        """Log the refusals the monitor holds (at once; then each kind once a QUIET_S)."""
+        while self._mon.poll(0):
+            event = recv_monitor_message(self._mon)
+            code = int(event["value"])
+            self._since[code] += 1
+            now = self._clock()
+            if now - self._logged_at.get(code, -math.inf) < QUIET_S:
+                continue
+            kind, why = _WHY.get(code, ("protocol_error", "a {client}'s handshake failed"))
+            log.warning(
+                f"{self._client}_handshake_refused",
+                reason=kind,
+                code=hex(code),
+                endpoint=event["endpoint"].decode(errors="replace"),
+                refused=self._since.pop(code),
+                consequence=why.format(client=self._client, server=self._server)
+                + f"; logged again at most every {QUIET_S:g} s",
+            )
+            self._logged_at[code] = now
+
+    def close(self) -> None:
+        self._sock.disable_monitor()
+        self._mon.close(linger=0)
