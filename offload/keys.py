@@ -294,6 +294,13 @@ def make_client(sock: zmq.SyncSocket, client: KeyPair, server_public: bytes) -> 
     """Make `sock` a CURVE client that only completes a handshake with `server_public`."""
     if client.secret is None:
         raise ConfigError("a CURVE client needs its secret key (NAME.key_secret)")
+    for half, key in (("public", client.public), ("secret", client.secret)):
+        if not is_z85_key(key):  # else ZeroMQ says only "Invalid argument"
+            raise ConfigError(
+                # its value is not shown: a secret key stays out of logs
+                f"the client's {half} key ({len(key)} bytes) is not a Z85 CURVE key (40 "
+                "characters): load the pair with keys.load_keypair(NAME.key_secret)"
+            )
     sock.curve_secretkey = client.secret
     sock.curve_publickey = client.public
     sock.curve_serverkey = server_public

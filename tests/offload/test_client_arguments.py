@@ -9,6 +9,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
+from zmq.utils import z85
 
 from offload import keys
 from offload.client import OffloadClient
@@ -87,3 +88,23 @@ def test_a_sweep_id_that_names_no_spool_folder_is_a_protocol_error(tmp_path: Pat
     ):
         c.start_sweep("../x", "localise")
     assert [] == list((tmp_path / "spool").iterdir())
+
+
+@pytest.mark.parametrize("half", ["public", "secret"])
+def test_a_hand_built_key_pair_that_is_no_z85_is_named(tmp_path: Path, half: str) -> None:
+    """A KeyPair made by hand from the raw 32 bytes instead of Z85 is a ConfigError naming
+    which half is wrong (ZeroMQ said only 'Invalid argument'), the secret's value unshown."""
+    keys.init_keys(tmp_path / "keys", ("r1",))
+    good = keys.load_keypair(tmp_path / "keys" / "r1.key_secret")
+    assert good.secret is not None
+    raw = z85.decode(good.public if half == "public" else good.secret)
+    pair = keys.KeyPair(
+        raw if half == "public" else good.public, raw if half == "secret" else good.secret
+    )
+    with pytest.raises(ConfigError, match=f"client's {half} key \\(32 bytes\\) is not a Z85"):
+        OffloadClient(
+            ["tcp://127.0.0.1:5555"],
+            tmp_path / "spool",
+            server_public_key=tmp_path / "keys" / "worker.key",
+            client_keys=pair,
+        )
