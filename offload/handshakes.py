@@ -5,8 +5,11 @@ key fails its handshake inside ZeroMQ, before the ZAP handler that logs a key it
 know (offload.authorised). ZeroMQ then tells no one but the socket's monitor, and the
 robot only times out: without this the worker's log said nothing of it. The monitor gives
 no peer address (its endpoint is the bound one), so the log says what kind of client it
-was and what to change. A refused client reconnects every 0.1 s, so each kind is logged
-at once and then at most every QUIET_S, with how many were refused in between.
+was and what to change. A client without CURVE may close before the server has read
+its greeting (it sees the mismatch too): ZeroMQ then reports a handshake broken off, with
+no detail, and that is logged as most likely such a client. A refused client reconnects
+every 0.1 s, so each kind is logged at once and then at most every QUIET_S, with how many
+were refused in between.
 """
 
 from __future__ import annotations
@@ -24,19 +27,25 @@ log = structlog.get_logger("offload.handshakes")
 QUIET_S = 60.0
 
 # the protocol errors a client's settings cause, and what the lab changes
+_NO_CURVE = (
+    "a {client} connected without CURVE (started insecure: robotd's worker.insecure, "
+    "offload serve --connect --insecure); give it the keys, or run this {server} "
+    "--insecure too"
+)
 _WHY: dict[int, tuple[str, str]] = {
-    zmq.PROTOCOL_ERROR_ZMTP_MECHANISM_MISMATCH: (
-        "no_curve",
-        "a {client} connected without CURVE (started insecure: robotd's worker.insecure, "
-        "offload serve --connect --insecure); give it the keys, or run this {server} "
-        "--insecure too",
-    ),
+    zmq.PROTOCOL_ERROR_ZMTP_MECHANISM_MISMATCH: ("no_curve", _NO_CURVE),
     zmq.PROTOCOL_ERROR_ZMTP_CRYPTOGRAPHIC: (
         "wrong_server_key",
         "a {client} connected with another server key than this {server}'s: give it this "
         "{server}'s public key (worker.key: robotd's worker.server_public_key)",
     ),
 }
+_BROKEN_OFF = (
+    "handshake_broken_off",
+    "a {client} closed its connection during the handshake: most likely "
+    + _NO_CURVE.removeprefix("a {client} connected ")
+    + " (or a port check)",
+)
 
 
 class RefusedHandshakes:
@@ -51,31 +60,36 @@ class RefusedHandshakes:
         clock: Callable[[], float] = time.monotonic,
     ) -> None:
         self._sock = sock
-        self._mon = sock.get_monitor_socket(zmq.EVENT_HANDSHAKE_FAILED_PROTOCOL)
+        self._mon = sock.get_monitor_socket(
+            zmq.EVENT_HANDSHAKE_FAILED_PROTOCOL | zmq.EVENT_HANDSHAKE_FAILED_NO_DETAIL
+        )
         self._client, self._server, self._clock = client, server, clock
-        self._logged_at: dict[int, float] = {}
-        self._since: Counter[int] = Counter()
+        self._logged_at: dict[str, float] = {}
+        self._since: Counter[str] = Counter()
 
     def drain(self) -> None:
         """Log the refusals the monitor holds (at once; then each kind once a QUIET_S)."""
         while self._mon.poll(0):
             event = recv_monitor_message(self._mon)
-            code = int(event["value"])
-            self._since[code] += 1
+            code = int(event["value"])  # a protocol error's code; errno for no detail
+            if event["event"] == zmq.EVENT_HANDSHAKE_FAILED_NO_DETAIL:
+                kind, why = _BROKEN_OFF
+            else:
+                kind, why = _WHY.get(code, ("protocol_error", "a {client}'s handshake failed"))
+            self._since[kind] += 1
             now = self._clock()
-            if now - self._logged_at.get(code, -math.inf) < QUIET_S:
+            if now - self._logged_at.get(kind, -math.inf) < QUIET_S:
                 continue
-            kind, why = _WHY.get(code, ("protocol_error", "a {client}'s handshake failed"))
             log.warning(
                 f"{self._client}_handshake_refused",
                 reason=kind,
                 code=hex(code),
                 endpoint=event["endpoint"].decode(errors="replace"),
-                refused=self._since.pop(code),
+                refused=self._since.pop(kind),
                 consequence=why.format(client=self._client, server=self._server)
                 + f"; logged again at most every {QUIET_S:g} s",
             )
-            self._logged_at[code] = now
+            self._logged_at[kind] = now
 
     def close(self) -> None:
         self._sock.disable_monitor()

@@ -185,6 +185,24 @@ def spawn(args: list[str], log: Path, module: str = "offload.cli") -> subprocess
     )
 
 
+@contextlib.contextmanager
+def secure_serve(tmp_path: Path, key_dir: Path) -> Iterator[tuple[str, Path]]:
+    """A real `offload serve` (JSON logs) with the keys of `key_dir` on a free loopback
+    port, once it logs `serving`; yields its endpoint and its log, and kills it after."""
+    log = tmp_path / "w.log"
+    ep = f"tcp://127.0.0.1:{free_port()}"
+    args = ["serve", "--db", str(tmp_path / "p.sqlite"), "--bind", ep, "--keys", str(key_dir)]
+    proc = spawn([*args, "--json-logs"], log)
+    try:
+        deadline = time.monotonic() + 30
+        while '"serving"' not in log.read_text() and time.monotonic() < deadline:
+            assert proc.poll() is None, log.read_text()
+            time.sleep(0.1)
+        yield ep, log
+    finally:
+        kill(proc)
+
+
 def wait_log(path: Path, text: str, timeout_s: float) -> bool:
     """Whether `text` appears in the log file `path` (a spawned process's) within
     `timeout_s`."""

@@ -17,11 +17,8 @@ from offload.protocol import READY
 from tests.offload.conftest import (
     broker_thread,
     dealer,
-    free_port,
-    kill,
     robot,
-    spawn,
-    wait_log,
+    secure_serve,
 )
 from tests.offload.test_revoke import SILENT_S, hello
 
@@ -36,14 +33,9 @@ def test_a_robot_without_curve_or_with_another_workers_key_is_logged(tmp_path: P
     each (each refused many times over SILENT_S), naming what to change; r1 is served."""
     keys.init_keys(tmp_path / "keys", ("r1",))
     key_dir = tmp_path / "keys"
-    log = tmp_path / "w.log"
-    ep = f"tcp://127.0.0.1:{free_port()}"
-    args = ["serve", "--db", str(tmp_path / "p.sqlite"), "--bind", ep, "--keys", str(key_dir)]
-    proc = spawn([*args, "--json-logs"], log)
     other_worker, _ = zmq.curve_keypair()
     pair = keys.load_keypair(key_dir / "r1.key_secret")
-    try:
-        assert wait_log(log, '"serving"', 30), log.read_text()
+    with secure_serve(tmp_path, key_dir) as (ep, log):
         with (
             dealer(ep) as plain,
             dealer(ep, setup=lambda s: keys.make_client(s, pair, other_worker)) as stray,
@@ -53,13 +45,15 @@ def test_a_robot_without_curve_or_with_another_workers_key_is_logged(tmp_path: P
             answers = hello(plain, SILENT_S), hello(stray, SILENT_S), hello(r1)
         time.sleep(0.5)  # the worker's loop drains its monitor every 0.2 s
         refusals = _refusals(log)
-    finally:
-        kill(proc)
     assert (None, None, "welcome") == answers
     by_reason = {e["reason"]: e for e in refusals}
-    # one line each, however often the two were refused in the first QUIET_S
-    assert ["no_curve", "wrong_server_key"] == sorted(e["reason"] for e in refusals)
-    assert "worker.insecure" in by_reason["no_curve"]["consequence"]
+    # the plain robot: ZeroMQ names the mismatch where the worker read the robot's greeting
+    # before the robot, seeing it too, closed; else it reports the handshake broken off
+    plain = sorted(set(by_reason) & {"no_curve", "handshake_broken_off"})
+    assert plain and "wrong_server_key" in by_reason, refusals
+    # one line for each kind, however often it was refused in the first QUIET_S
+    assert len(refusals) == len(by_reason) == len(plain) + 1
+    assert all("worker.insecure" in by_reason[k]["consequence"] for k in plain)
     assert "worker.server_public_key" in by_reason["wrong_server_key"]["consequence"]
     assert all(e["refused"] == 1 and e["endpoint"] == ep for e in refusals)
 
@@ -79,5 +73,6 @@ def test_a_pool_worker_without_curve_is_logged_by_the_broker(tmp_path: Path) -> 
         ):
             time.sleep(0.05)
         members = len(broker.members)
-    refused = [e for e in logs if e["event"] == "worker_handshake_refused"]
-    assert (0, ["no_curve"]) == (members, [e["reason"] for e in refused])
+    refused = {e["reason"] for e in logs if e["event"] == "worker_handshake_refused"}
+    assert 0 == members
+    assert refused and refused <= {"no_curve", "handshake_broken_off"}, logs

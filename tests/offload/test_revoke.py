@@ -34,6 +34,7 @@ from tests.offload.conftest import (
     robot,
     run_offload,
     secure_pool,
+    secure_serve,
     spawn,
     thread_worker,
 )
@@ -249,22 +250,12 @@ def test_a_revocation_is_logged_while_no_robot_speaks(tmp_path: Path, key_dir: P
     """`offload keys revoke` beside a serving `offload serve` that no robot talks to: the
     worker logs the change (`authorised_keys_reloaded`, the key removed) within about a
     second, so the lab sees it took, not only once the robot next speaks."""
-    log = tmp_path / "w.log"
-    ep = f"tcp://127.0.0.1:{free_port()}"
-    args = ["serve", "--db", str(tmp_path / "p.sqlite"), "--bind", ep, "--keys", str(key_dir)]
-    proc = spawn([*args, "--json-logs"], log)
-    try:
-        deadline = time.monotonic() + 30
-        while not _events(log, "serving") and time.monotonic() < deadline:
-            assert proc.poll() is None, log.read_text()
-            time.sleep(0.1)
+    with secure_serve(tmp_path, key_dir) as (_, log):
         assert 0 == run_offload("keys", "revoke", key_dir, "r2").returncode
         deadline = time.monotonic() + 3 * CHECK_S
         while not _events(log, "authorised_keys_reloaded") and time.monotonic() < deadline:
             time.sleep(0.1)
         reloads = [e["removed"] for e in _events(log, "authorised_keys_reloaded")]
-    finally:
-        kill(proc)
     assert [[keys.load_public(key_dir / "r2.key").decode()[:8]]] == reloads
 
 
@@ -275,19 +266,9 @@ def test_a_robot_key_never_authorised_is_refused_and_logged_naming_it(
     only times out), and `offload serve` logs the refusal (`robot_refused`) with the key's
     first characters, so the lab can tell which robot it was; r1 is served meanwhile."""
     zmq.auth.create_certificates(key_dir, "stranger")  # beside r1 and r2, not in robots/
-    log = tmp_path / "w.log"
-    ep = f"tcp://127.0.0.1:{free_port()}"
-    args = ["serve", "--db", str(tmp_path / "p.sqlite"), "--bind", ep, "--keys", str(key_dir)]
-    proc = spawn([*args, "--json-logs"], log)
-    try:
-        deadline = time.monotonic() + 30
-        while not _events(log, "serving") and time.monotonic() < deadline:
-            assert proc.poll() is None, log.read_text()
-            time.sleep(0.1)
+    with secure_serve(tmp_path, key_dir) as (ep, log):
         with robot(ep, key_dir, "stranger") as stranger, robot(ep, key_dir, "r1") as r1:
             answers = hello(stranger, SILENT_S), hello(r1)
         refused = [e["key"] for e in _events(log, "robot_refused")]
-    finally:
-        kill(proc)
     stranger_key = keys.load_public(key_dir / "stranger.key").decode()
     assert ((None, "welcome"), [stranger_key[:8]]) == (answers, refused)
