@@ -30,11 +30,9 @@ from __future__ import annotations
 import os
 import time
 from collections.abc import Callable
-from typing import cast
 
 import structlog
 import zmq
-from pydantic import ValidationError
 
 from offload import keys
 from offload.client_defaults import (
@@ -49,11 +47,9 @@ from offload.codec import pack
 from offload.link import Link
 from offload.protocol import (
     DecisionMsg,
-    Encoding,
     End,
     Error,
     Final,
-    Frame,
     Hello,
     Mode,
     Welcome,
@@ -61,7 +57,7 @@ from offload.protocol import (
 from offload.replies import Replies
 from offload.spool import Spool
 from offload.sweep_state import END, Ack, SweepBook, SweepState
-from robotd.errors import ConfigError, OffloadError, ProtocolError, field_errors
+from robotd.errors import ConfigError, OffloadError
 
 log = structlog.get_logger("offload.client")
 CANCEL_POLL_S = 0.2  # how soon a wait for the worker sees `cancelled`
@@ -171,28 +167,8 @@ class OffloadClient:
                 f"frame {seq} of sweep {sweep_id}: image of {len(jpeg_bytes)} bytes > the "
                 f"worker's limit {limit} (offload serve --max-image-mb)"
             )
-        try:
-            frame = Frame(
-                sweep_id=sweep_id,
-                seq=seq,
-                mode=st.mode,
-                place=st.place,
-                visit=st.visit,
-                heading_deg=float(heading_deg),
-                odometry=None
-                if odometry is None
-                else (float(odometry[0]), float(odometry[1]), float(odometry[2])),
-                capture_time=time.time() if capture_time is None else capture_time,
-                # Frame validates it: a bad encoding is a ValidationError, raised below.
-                encoding=cast(Encoding, encoding),
-                width=width,
-                height=height,
-                nbytes=len(jpeg_bytes),
-            )
-        except ValidationError as err:
-            raise ProtocolError(
-                f"frame {seq} of sweep {sweep_id}: {field_errors(err, plain=True)}"
-            ) from err
+        size = (len(jpeg_bytes), width, height)  # nbytes, width, height
+        frame = st.frame(sweep_id, seq, heading_deg, odometry, *size, capture_time, encoding)
         self.spool.put(frame, jpeg_bytes)
         self._book.outbox.append((sweep_id, seq))
         self._pump(None, lambda: not self._book.outbox or st.error is not None)

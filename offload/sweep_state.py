@@ -16,10 +16,20 @@ import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import cast
 
-from offload.protocol import DecisionMsg, Error, Final, Mode, Stored
+from pydantic import ValidationError
+
+from offload.protocol import DecisionMsg, Encoding, Error, Final, Frame, Mode, Stored
 from offload.spool import Spool
-from robotd.errors import ConfigError, OffloadError, WorkerBusyError, WorkerUnavailableError
+from robotd.errors import (
+    ConfigError,
+    OffloadError,
+    ProtocolError,
+    WorkerBusyError,
+    WorkerUnavailableError,
+    field_errors,
+)
 
 END = -1  # the request (sweep, END) is the sweep's end message
 MAX_REPLAYS = 10  # per sweep: a worker that keeps forgetting it is a bug, not a glitch
@@ -43,6 +53,43 @@ class SweepState:
     progressed: bool = False  # a new answer since the sweep's last replay
     busy: int = 0  # `busy` answers in a row
     parked: Item | None = None  # the request given up on busy: the next call sends it again
+
+    def frame(
+        self,
+        sweep_id: str,
+        seq: int,
+        heading_deg: float,
+        odometry: tuple[float, float, float] | None,
+        nbytes: int,
+        width: int,
+        height: int,
+        capture_time: float | None,
+        encoding: str,
+    ) -> Frame:
+        """The header of this sweep's frame `seq`; ProtocolError naming the field that
+        is wrong (one line, not pydantic's layout)."""
+        try:
+            return Frame(
+                sweep_id=sweep_id,
+                seq=seq,
+                mode=self.mode,
+                place=self.place,
+                visit=self.visit,
+                heading_deg=float(heading_deg),
+                odometry=None
+                if odometry is None
+                else (float(odometry[0]), float(odometry[1]), float(odometry[2])),
+                capture_time=time.time() if capture_time is None else capture_time,
+                # Frame validates it: a bad encoding is a ValidationError, raised below.
+                encoding=cast(Encoding, encoding),
+                width=width,
+                height=height,
+                nbytes=nbytes,
+            )
+        except ValidationError as err:
+            raise ProtocolError(
+                f"frame {seq} of sweep {sweep_id}: {field_errors(err, plain=True)}"
+            ) from err
 
 
 def is_progress(msg: object, st: SweepState) -> bool:
