@@ -91,7 +91,15 @@ class Spool:
             if {k: old.get(k) for k in meta} != meta:
                 raise OffloadError(f"sweep {sweep_id} is already spooled as {old}; use resume()")
             return
-        d.mkdir(exist_ok=True)
+        try:
+            d.mkdir(exist_ok=True)
+        except OSError as err:
+            # a spool folder made read-only, or a file where the sweep's folder goes: the
+            # job fails saying so, as for a frame that cannot be written (not a traceback)
+            what = " (a file is where the sweep's folder goes)" if d.exists() else ""
+            raise OffloadError(
+                f"cannot spool sweep {sweep_id} under {self.root}: {err.strerror or err}{what}"
+            ) from err
         _write_atomic(d / "sweep.json", json.dumps({**meta, "started": time.time()}).encode())
 
     def meta(self, sweep_id: str) -> dict[str, object]:

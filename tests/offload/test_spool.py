@@ -64,3 +64,15 @@ def test_unsafe_sweep_id_refused(tmp_path: Path) -> None:
     """Sweep ids that could leave the spool folder are refused."""
     with pytest.raises(ValueError):
         Spool(tmp_path).open_sweep("../etc", "localise", None, None)
+
+
+def test_a_file_where_the_sweeps_folder_goes_is_an_offload_error(tmp_path: Path) -> None:
+    """A sweep whose folder cannot be made is an OffloadError naming it (robotd's job fails
+    saying so), not a bare FileExistsError that robotd records as an internal error."""
+    (tmp_path / "s1").write_text("not a folder")
+    with pytest.raises(OffloadError) as err:
+        Spool(tmp_path).open_sweep("s1", "localise", None, None)
+    assert (
+        f"cannot spool sweep s1 under {tmp_path}: File exists (a file is where the sweep's "
+        "folder goes)"
+    ) == str(err.value)
