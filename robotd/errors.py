@@ -27,6 +27,11 @@ class DatabaseError(RobotdError, RuntimeError):
     """The keypoint database or the job store is unusable (schema, corruption, conflict)."""
 
 
+class DatabaseBusyError(DatabaseError):
+    """Another process holds the file locked: unlike a damaged or foreign file, this may
+    clear by itself, so it is worth trying again."""
+
+
 # --- hardware -----------------------------------------------------------------------------
 class HalError(RobotdError, RuntimeError):
     """A device failed or refused."""

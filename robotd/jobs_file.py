@@ -12,7 +12,7 @@ from __future__ import annotations
 import sqlite3
 from pathlib import Path
 
-from robotd.errors import DatabaseError
+from robotd.errors import DatabaseBusyError, DatabaseError
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS jobs (
@@ -37,6 +37,7 @@ _COLUMNS = {
     "id", "kind", "params", "state", "created_s", "started_s", "finished_s", "attempts",
     "interruptions", "cancel_requested", "progress", "result", "error",
 }  # fmt: skip
+BUSY_TIMEOUT_S = 5.0  # how long a statement waits for another process's lock
 _MOVE_ASIDE = "stop robotd and move it aside (robotd then starts an empty queue)"
 
 
@@ -47,7 +48,9 @@ def open_jobs_db(path: str | Path) -> sqlite3.Connection:
     try:
         if str(path) != ":memory:":
             Path(path).parent.mkdir(parents=True, exist_ok=True)
-        db = sqlite3.connect(str(path), isolation_level=None, check_same_thread=False)
+        db = sqlite3.connect(
+            str(path), isolation_level=None, check_same_thread=False, timeout=BUSY_TIMEOUT_S
+        )
     except (OSError, sqlite3.Error) as err:
         raise DatabaseError(f"cannot open the job store {path}: {err}") from err
     try:
@@ -55,7 +58,6 @@ def open_jobs_db(path: str | Path) -> sqlite3.Connection:
         db.execute("PRAGMA journal_mode=WAL")
         # FULL: an acknowledged state change survives a power cut, not just a crash.
         db.execute("PRAGMA synchronous=FULL")
-        db.execute("PRAGMA busy_timeout=5000")
         _check_file(db, Path(path))
         db.executescript(_SCHEMA)
         db.execute(f"PRAGMA user_version = {SCHEMA_VERSION}")
@@ -63,6 +65,13 @@ def open_jobs_db(path: str | Path) -> sqlite3.Connection:
         db.close()
         if isinstance(err, DatabaseError):
             raise
+        if getattr(err, "sqlite_errorcode", 0) & 0xFF == sqlite3.SQLITE_BUSY:
+            # a transient state, not a damaged file: moving it aside would lose the queue
+            raise DatabaseBusyError(
+                f"the job store {path} is locked by another process (waited "
+                f"{BUSY_TIMEOUT_S:g} s; `fuser {path}` names it): let it finish or stop it, "
+                "then start robotd again (systemd does, after RestartSec)"
+            ) from err
         raise DatabaseError(
             f"cannot open the job store {path}: {err}; if it is damaged, {_MOVE_ASIDE}"
         ) from err

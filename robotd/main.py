@@ -4,9 +4,10 @@
 
 Start-up: settings and the base and camera URLs (a typo or bad value exits 2 naming the
 key), logging, the state directory's lock (another robotd on it: exit 1 naming its pid), the
-job store, the devices (motors stopped), crash recovery, the control socket, then READY=1.
-SIGTERM and SIGINT only set flags; the loop stops the robot, marks a running job interrupted
-(it resumes at the next start), sends STOPPING=1 and exits 0.
+job store (damaged or foreign: exit 2; locked by another process: exit 1), the devices
+(motors stopped), crash recovery, the control socket, then READY=1. SIGTERM and SIGINT only
+set flags; the loop stops the robot, marks a running job interrupted (it resumes at the next
+start), sends STOPPING=1 and exits 0.
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ import tomli_w
 
 from robotd import logs
 from robotd.control import ControlServer, EventBus, bus_log_processor
-from robotd.errors import ConfigError, DatabaseError, RobotdError, UrlError
+from robotd.errors import ConfigError, DatabaseBusyError, DatabaseError, RobotdError, UrlError
 from robotd.notify import Heartbeat, Notifier, watchdog_interval_s
 from robotd.settings import Settings, effective_toml, load_settings
 from robotd.statelock import StateLock
@@ -159,6 +160,10 @@ def run(s: Settings) -> int:
     heartbeat = Heartbeat(notifier, watchdog_interval_s(s.watchdog_s))
     try:
         store = JobStore(s.jobs_db, history_keep=s.jobs.history_keep)
+    except DatabaseBusyError:
+        # locked by another process: that may end, so exit 1 (systemd starts it again)
+        lock.release()
+        raise
     except DatabaseError as err:
         # damaged, foreign or a newer robotd's: the same at every restart, so exit 2 (no
         # restart loop under systemd) until it is moved aside

@@ -122,3 +122,40 @@ def test_a_stale_socket_is_replaced_and_a_live_one_left_alone(tmp_path: Path) ->
     finally:
         other.close()
     assert (False, True, True) == (stale.exists(), kept, newcomer_kept)
+
+
+def test_a_job_store_another_process_holds_locked_exits_1_to_be_tried_again(
+    tmp_path: Path,
+) -> None:
+    """robotd started on a jobs.sqlite another process holds a write lock on exits 1 (systemd
+    starts it again; exit 2 would not) saying it is locked, not that it may be damaged and
+    should be moved aside (which would lose the queue)."""
+    stack = Stack(tmp_path)
+    cfg = _config(stack, "r")
+    store = tmp_path / "r-state" / "jobs.sqlite"
+    from robotd.jobs import JobStore
+
+    JobStore(store).close()
+    holder = subprocess.Popen(
+        [
+            sys.executable,
+            "-c",
+            "import sqlite3, sys, time\n"
+            f"db = sqlite3.connect({str(store)!r}, isolation_level=None)\n"
+            "db.execute('BEGIN IMMEDIATE'); db.execute('UPDATE jobs SET error = error')\n"
+            "print('locked', flush=True); time.sleep(60)\n",
+        ],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        assert holder.stdout is not None and "locked" == holder.stdout.readline().strip()
+        run = _second(cfg)
+    finally:
+        holder.kill()
+        holder.wait(5)
+    assert (1, True, False) == (
+        run.returncode,
+        f"the job store {store} is locked by another process (waited 5 s" in run.stdout,
+        "move it aside" in run.stdout,
+    ), run.stdout + run.stderr
