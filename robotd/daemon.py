@@ -370,11 +370,17 @@ class Daemon:
 
     def cancel(self, job_id: int) -> Job:
         """robotctl cancel: a waiting job is cancelled at once, the running one is stopped
-        (it ends cancelled). Raises JobError for a job unknown or already finished."""
+        (a turn in progress ends at once; the job ends cancelled). Raises JobError for a
+        job unknown or already finished."""
         job = self.store.cancel(job_id)
         current = self._current
         if current is not None and current.id == job_id:
             self.abort.set("cancelled by robotctl cancel")
+            # and a turn in progress ends now, as with stop, not at the next step: a
+            # rotate 360 cancelled mid-turn turned all the way, then said cancelled. The
+            # flag is set first, so the turn's SafetyStopError reads as this cancel.
+            with contextlib.suppress(Exception):
+                self.base.emergency_stop()
         if job.state == "cancelled":
             self._drop_spools([job_id])  # an interrupted sweep's frames, spooled for nothing
         return job

@@ -84,6 +84,26 @@ def test_stop_cancels_a_turn_in_progress(rp: Any) -> None:
     )
 
 
+def test_cancel_of_the_running_rotate_ends_its_turn_at_once(rp: Any) -> None:
+    """`cancel` of the running job ends a turn in progress (as `stop` does), not only at the
+    next step: a rotate 300 cancelled as it starts turns far less than 300 deg."""
+    job = rp.store.enqueue("rotate", {"angle_deg": 300.0})
+    before = rp.daemon.base.status().pose.heading_deg
+    t = threading.Thread(target=rp.daemon.run_once)
+    t.start()
+    while not rp.daemon.base.status().moving:
+        time.sleep(0.005)
+    rp.daemon.handle({"cmd": "cancel", "id": job.id})
+    t.join(5.0)
+    turned = (rp.daemon.base.status().pose.heading_deg - before) % 360.0
+    assert (False, "cancelled", "cancelled by robotctl cancel", True) == (
+        t.is_alive(),
+        rp.store.get(job.id).state,
+        rp.store.get(job.id).error,
+        turned < 90.0,
+    ), turned
+
+
 def test_stop_cancels_waiting_jobs(rp: Any) -> None:
     """`stop` also cancels queued jobs, so nothing moves next."""
     job = rp.store.enqueue("rotate", {"angle_deg": 10.0})
