@@ -264,11 +264,12 @@ class Daemon:
         try:
             return "succeeded", self.executor.run(job), None
         except Aborted as err:
-            return "cancelled", None, err.reason
+            return "cancelled", None, self._cancelled(job, err.reason)
         except Exception as err:
             if self.abort.event.is_set():
-                # A stop or shutdown interrupted a motion call (the base raises then).
-                return "cancelled", None, self.abort.reason
+                # A stop or shutdown interrupted a motion call (the base raises then), or
+                # the wait for the worker's answer.
+                return "cancelled", None, self._cancelled(job, self.abort.reason)
             if isinstance(err, WorkerUnavailableError):  # or WorkerBusyError: a retry too
                 retry = job.attempts < self.s.jobs.max_attempts and not self._shutdown.is_set()
                 return ("retry" if retry else "failed"), None, self._unavailable(err)
@@ -280,6 +281,23 @@ class Daemon:
                 return "failed", None, str(err)
             log.exception("job_crashed")  # a bug: record it, and the motors are stopped
             return "failed", None, f"internal error: {type(err).__name__}: {err}"
+
+    def _cancelled(self, job: Job, reason: str) -> str:
+        """Why `job` was cancelled; for a learn stopped or cancelled once its end was sent,
+        also that the worker may store the visit all the same (it was asked to; nothing
+        tells it otherwise), and how to take it out, as the lab would otherwise think it
+        untaught. A shutdown's abort resumes the job instead: `reason` alone."""
+        if job.kind != "learn" or self.abort.resumable:
+            return reason
+        with contextlib.suppress(JobError):
+            if not self.store.get(job.id).progress.get("ending"):
+                return reason
+        name = f"{job.params.get('place')}/{job.params.get('visit')}"
+        return (
+            f"{reason} after the sweep's end was sent: the worker may store {name} all "
+            f"the same (`offload db stats` on the worker shows it; `offload db remove "
+            f"{name}` takes it out)"
+        )
 
     def _unavailable(self, err: WorkerUnavailableError) -> str:
         if isinstance(err, WorkerBusyError):

@@ -498,3 +498,29 @@ def test_shutdown_while_waiting_for_the_worker_ends_the_wait_at_once(tmp_path: P
         assert took < 2.0
     finally:
         r.close()
+
+
+def test_a_learn_cancelled_while_its_end_waits_says_the_worker_may_store_it(
+    tmp_path: Path,
+) -> None:
+    """A learn cancelled while it waits for the worker's answer to its end is cancelled
+    saying the worker may store the visit all the same, and how to take it out."""
+    r = deaf_robotd(tmp_path, {"reply_timeout_s": 5.0, "retries": 0, "decision_timeout_s": 5.0})
+    try:
+        job = r.store.enqueue("learn", {"place": "kitchen", "visit": "B", "frames": 3})
+        t = threading.Thread(target=r.daemon.run_once)
+        t.start()
+        deadline = time.monotonic() + 30
+        while not r.store.get(job.id).progress.get("ending"):
+            assert time.monotonic() < deadline
+            time.sleep(0.02)
+        r.daemon.handle({"cmd": "cancel", "id": job.id})
+        t.join(5.0)
+        assert (False, "cancelled") == (t.is_alive(), r.store.get(job.id).state)
+        assert (
+            "cancelled by robotctl cancel after the sweep's end was sent: the worker may store "
+            "kitchen/B all the same (`offload db stats` on the worker shows it; `offload db "
+            "remove kitchen/B` takes it out)"
+        ) == r.store.get(job.id).error
+    finally:
+        r.close()
