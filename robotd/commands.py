@@ -56,9 +56,12 @@ def _status(d: Daemon, req: dict[str, Any]) -> dict[str, Any]:
         # fresh from the store: the claim-time copy has the progress it started with
         with contextlib.suppress(JobError):
             job = d.store.get(current.id)
+    # between a try that found no worker and the next the loop is not idle: it waits
+    waiting = d.waiting
     return {
-        "state": "running" if current else "idle",
+        "state": "running" if current else ("waiting" if waiting else "idle"),
         "job": job.to_dict() if job else None,
+        "waiting": waiting,
         "queued": len(d.store.list(limit=1000, states=("queued", "interrupted"))),
         "uptime_s": round(d.uptime_s, 1),
         "base": _base_status(d),

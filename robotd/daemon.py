@@ -73,6 +73,8 @@ class Daemon:
         self._clock = clock
         self._started = clock()
         self._current: Job | None = None
+        # the job waiting for its worker between tries, for `status` to say why (or None)
+        self._waiting: dict[str, Any] | None = None
         self.executor = Executor(
             settings, self.base, camera, self.link, store, bus.publish, self.abort, heartbeat, clock
         )
@@ -237,8 +239,19 @@ class Daemon:
                     )
                     self._renew_link()
                     # the check was part of the wait
-                    waited_s = self._clock() - t_wait
-                    self._shutdown.wait(max(0.0, self.s.jobs.retry_after_s - waited_s))
+                    left_s = max(0.0, self.s.jobs.retry_after_s - (self._clock() - t_wait))
+                    self._waiting = {
+                        "job_id": job.id,
+                        "reason": error,
+                        "link": why,
+                        "attempt": done.attempts,
+                        "max_attempts": self.s.jobs.max_attempts,
+                        "retry_at_s": self._clock() + left_s,
+                    }
+                    try:
+                        self._shutdown.wait(left_s)
+                    finally:
+                        self._waiting = None
                 else:
                     self.bus.publish(
                         "job_interrupted",
@@ -359,6 +372,17 @@ class Daemon:
     def current(self) -> Job | None:
         """The running job as it was claimed (the store has its progress since)."""
         return self._current
+
+    @property
+    def waiting(self) -> dict[str, Any] | None:
+        """The job waiting for its worker between two tries (`job_id`, `reason`, `link`,
+        `attempt`, `max_attempts`, `retry_in_s`), or None."""
+        w = self._waiting
+        if w is None:
+            return None
+        out = {k: v for k, v in w.items() if k != "retry_at_s"}
+        out["retry_in_s"] = round(max(0.0, w["retry_at_s"] - self._clock()), 1)
+        return out
 
     @property
     def uptime_s(self) -> float:

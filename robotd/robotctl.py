@@ -180,9 +180,18 @@ def cmd_status(args: argparse.Namespace) -> int:
     def show(r: dict[str, Any]) -> None:
         b = r["base"]
         job = r.get("job")
-        print(f"robotd: {r['state']}, up {r['uptime_s']:.0f} s, {r['queued']} waiting")
+        print(f"robotd: {r['state']}, up {r['uptime_s']:.0f} s, {r['queued']} queued")
         if job:
             print(f"job {job['id']} {job['kind']} ({job['progress'].get('frames_sent', 0)} frames)")
+        w = r.get("waiting")
+        if w:
+            print(
+                f"job {w['job_id']} waiting for the offload worker (try {w['attempt']} of "
+                f"{w['max_attempts']} failed; robotd tries again in {w['retry_in_s']} s, the "
+                f"frames so far are kept): {w['reason']}"
+            )
+            for link in w.get("link") or []:
+                print(f"  {link['endpoint']}: {link['error']}")
         print(_base_line(b))
         print(f"camera: {r['camera']['url']}")
         print(

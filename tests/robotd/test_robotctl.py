@@ -224,6 +224,38 @@ def test_robotctl_says_a_job_waits_for_the_worker_in_words(tmp_path: Path) -> No
     ), r.stdout + r.stderr
 
 
+def test_robotctl_status_says_a_job_waits_for_the_worker_and_why(tmp_path: Path) -> None:
+    """Between two tries of a job whose worker is away, `robotctl status` says the job waits
+    for the worker, which try failed, when the next is and why, not "idle"."""
+    stack = Stack(tmp_path)
+    cfg = stack.robotd_config(
+        "robotd",
+        "sim://?speed=8",
+        "sim://?robot=sim",
+        f"tcp://127.0.0.1:{free_port()}",
+        insecure=True,
+        sweep={"settle_s": 0.0},
+        worker={"reply_timeout_s": 0.3, "retries": 0},
+        jobs={"retry_after_s": 60.0, "max_attempts": 2},
+    )
+    try:
+        sock = stack.robotd(cfg)
+        _ctl("sweep", "--no-wait", "--socket", str(sock))
+        wait_for(lambda: request(sock, {"cmd": "status"})["state"] == "waiting", 30.0, "the wait")
+        r = _ctl("status", "--socket", str(sock))
+    finally:
+        stack.close()
+    first = r.stdout.splitlines()[:2]
+    assert (0, True, True, True) == (
+        r.returncode,
+        first[0].startswith("robotd: waiting, up "),
+        first[1].startswith(
+            "job 1 waiting for the offload worker (try 1 of 2 failed; robotd tries again in "
+        ),
+        "the frames so far are kept): offload worker unavailable: " in first[1],
+    ), r.stdout + r.stderr
+
+
 def _following_a_turn(
     tmp_path: Path, then: Any, as_typed: bool = False
 ) -> tuple[int, str, str, Any]:
