@@ -72,6 +72,12 @@ def open_jobs_db(path: str | Path) -> sqlite3.Connection:
                 f"{BUSY_TIMEOUT_S:g} s; `fuser {path}` names it): let it finish or stop it, "
                 "then start robotd again (systemd does, after RestartSec)"
             ) from err
+        if getattr(err, "sqlite_errorcode", 0) & 0xFF in (
+            sqlite3.SQLITE_CORRUPT,
+            sqlite3.SQLITE_NOTADB,
+        ):
+            # SQLite's own verdict, met before quick_check could give one
+            raise DatabaseError(f"the job store {path} is damaged ({err}): {_MOVE_ASIDE}") from err
         raise DatabaseError(
             f"cannot open the job store {path}: {err}; if it is damaged, {_MOVE_ASIDE}"
         ) from err

@@ -164,8 +164,34 @@ def test_a_damaged_job_store_is_refused_at_open(tmp_path: Path) -> None:
     page = 4096
     data[3 * page : 4 * page] = b"\xff" * page  # a page of the jobs table, torn
     path.write_bytes(bytes(data))
-    with pytest.raises(DatabaseError, match="is damaged"):
+    with pytest.raises(DatabaseError) as err:
         JobStore(path)
+    assert str(err.value).startswith(f"the job store {path} is damaged ("), str(err.value)
+
+
+@pytest.mark.parametrize(
+    ("damage", "found"),
+    [("torn", "database disk image is malformed"), ("zeroed", "file is not a database")],
+)
+def test_a_job_store_sqlite_cannot_read_is_said_to_be_damaged(
+    tmp_path: Path, damage: str, found: str
+) -> None:
+    """A jobs.sqlite cut in half or overwritten with zeros (what SQLite refuses before its
+    quick_check runs) is said to be damaged, with SQLite's words and what to do, as the
+    docs say, not 'cannot open it ...; if it is damaged'."""
+    path = tmp_path / "jobs.sqlite"
+    s = JobStore(path)
+    for _ in range(200):
+        s.enqueue("localise", {"note": "x" * 200})
+    s.close()
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 2 + 100] if damage == "torn" else bytes(len(data)))
+    with pytest.raises(DatabaseError) as err:
+        JobStore(path)
+    assert (
+        f"the job store {path} is damaged ({found}): stop robotd and move it aside (robotd "
+        "then starts an empty queue)"
+    ) == str(err.value)
 
 
 def test_cancelling_an_interrupted_job_does_not_say_it_never_ran(store: JobStore) -> None:
