@@ -199,10 +199,10 @@ def test_robotctl_follows_a_job_through_a_worker_outage_to_its_end(tmp_path: Pat
     )
 
 
-def test_robotctl_says_a_job_waits_for_the_worker_in_words(tmp_path: Path) -> None:
-    """Without --json the wait is said in words; after the last try the job fails (exit 1)."""
-    stack = Stack(tmp_path)
-    cfg = stack.robotd_config(
+def _no_worker(stack: Stack, retry_after_s: float) -> Path:
+    """robotd's config on the sim base with no worker at its endpoint: each try fails
+    after 0.3 s, and a job is tried twice, `retry_after_s` apart."""
+    return stack.robotd_config(
         "robotd",
         "sim://?speed=8",
         "sim://?robot=sim",
@@ -210,8 +210,14 @@ def test_robotctl_says_a_job_waits_for_the_worker_in_words(tmp_path: Path) -> No
         insecure=True,
         sweep={"settle_s": 0.0},
         worker={"reply_timeout_s": 0.3, "retries": 0},
-        jobs={"retry_after_s": 0.0, "max_attempts": 2},
+        jobs={"retry_after_s": retry_after_s, "max_attempts": 2},
     )
+
+
+def test_robotctl_says_a_job_waits_for_the_worker_in_words(tmp_path: Path) -> None:
+    """Without --json the wait is said in words; after the last try the job fails (exit 1)."""
+    stack = Stack(tmp_path)
+    cfg = _no_worker(stack, retry_after_s=0.0)
     try:
         sock = stack.robotd(cfg)
         r = _ctl("sweep", "--socket", str(sock))
@@ -228,16 +234,7 @@ def test_robotctl_status_says_a_job_waits_for_the_worker_and_why(tmp_path: Path)
     """Between two tries of a job whose worker is away, `robotctl status` says the job waits
     for the worker, which try failed, when the next is and why, not "idle"."""
     stack = Stack(tmp_path)
-    cfg = stack.robotd_config(
-        "robotd",
-        "sim://?speed=8",
-        "sim://?robot=sim",
-        f"tcp://127.0.0.1:{free_port()}",
-        insecure=True,
-        sweep={"settle_s": 0.0},
-        worker={"reply_timeout_s": 0.3, "retries": 0},
-        jobs={"retry_after_s": 60.0, "max_attempts": 2},
-    )
+    cfg = _no_worker(stack, retry_after_s=60.0)
     try:
         sock = stack.robotd(cfg)
         _ctl("sweep", "--no-wait", "--socket", str(sock))
