@@ -13,6 +13,7 @@ import sqlite3
 from pathlib import Path
 
 from robotd.errors import DatabaseBusyError, DatabaseError
+from vision.db_file import BUSY_TIMEOUT_S, is_busy
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS jobs (
@@ -37,7 +38,6 @@ _COLUMNS = {
     "id", "kind", "params", "state", "created_s", "started_s", "finished_s", "attempts",
     "interruptions", "cancel_requested", "progress", "result", "error",
 }  # fmt: skip
-BUSY_TIMEOUT_S = 5.0  # how long a statement waits for another process's lock
 _MOVE_ASIDE = "stop robotd and move it aside (robotd then starts an empty queue)"
 
 
@@ -65,7 +65,7 @@ def open_jobs_db(path: str | Path) -> sqlite3.Connection:
         db.close()
         if isinstance(err, DatabaseError):
             raise
-        if getattr(err, "sqlite_errorcode", 0) & 0xFF == sqlite3.SQLITE_BUSY:
+        if is_busy(err):
             # a transient state, not a damaged file: moving it aside would lose the queue
             raise DatabaseBusyError(
                 f"the job store {path} is locked by another process (waited "
