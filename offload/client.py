@@ -167,8 +167,17 @@ class OffloadClient:
                 f"frame {seq} of sweep {sweep_id}: image of {len(jpeg_bytes)} bytes > the "
                 f"worker's limit {limit} (offload serve --max-image-mb)"
             )
-        size = (len(jpeg_bytes), width, height)  # nbytes, width, height
-        frame = st.frame(sweep_id, seq, heading_deg, odometry, *size, capture_time, encoding)
+        frame = st.frame(
+            sweep_id,
+            seq,
+            heading_deg,
+            odometry,
+            capture_time,
+            encoding,
+            nbytes=len(jpeg_bytes),
+            width=width,
+            height=height,
+        )
         self.spool.put(frame, jpeg_bytes)
         self._book.outbox.append((sweep_id, seq))
         self._pump(None, lambda: not self._book.outbox or st.error is not None)

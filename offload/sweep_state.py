@@ -60,11 +60,12 @@ class SweepState:
         seq: int,
         heading_deg: float,
         odometry: tuple[float, float, float] | None,
+        capture_time: float | None,
+        encoding: str,
+        *,
         nbytes: int,
         width: int,
         height: int,
-        capture_time: float | None,
-        encoding: str,
     ) -> Frame:
         """The header of this sweep's frame `seq`; ProtocolError naming the field that
         is wrong (one line, not pydantic's layout)."""
