@@ -398,8 +398,12 @@ class Daemon:
     def stop(self) -> tuple[Job | None, list[int]]:
         """robotctl stop: end the running job (cancelled) and cancel every waiting one.
         Returns the job that was running, or None, and the ids of those cancelled."""
-        # The e-stop first: a turn in progress in the loop thread ends at once (the base
-        # raises SafetyStopError there), and the abort flag keeps the job from going on.
+        # The flag first, then the e-stop: a turn in progress in the loop thread ends at
+        # once (the base raises SafetyStopError there), and the job reads that as this stop
+        # only with the flag already set; the other way round it was now and then recorded
+        # as failed (a clean clone's e2e test, once). The flag again under the lock: a job
+        # claimed meanwhile (a claim clears it) is stopped too.
+        self.abort.set("stopped by robotctl stop")
         self.base.emergency_stop()
         with self._lock:
             self.abort.set("stopped by robotctl stop")
