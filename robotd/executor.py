@@ -180,6 +180,7 @@ class Executor:
         stop_on = p.get("stop_on") or self.s.sweep.stop_on
         progress = dict(job.progress)
         resumed = "start_heading_deg" in progress
+        progress["frames_planned"] = frames  # for a robotctl that follows it midway
         if mode == "localise" and not resumed:
             coarse = p.get("coarse_deg")
             progress["coarse_deg"] = float(self.s.sweep.coarse_deg if coarse is None else coarse)

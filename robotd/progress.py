@@ -38,12 +38,17 @@ def follow(
     job: dict[str, Any],
     stream: Iterator[dict[str, Any] | None],
     deadline: float,
+    resumes: bool = False,
 ) -> int:
-    """Show `job`'s events from `stream` until it ends or `deadline` (time.monotonic())."""
+    """Show `job`'s events from `stream` until it ends or `deadline` (time.monotonic()).
+    `resumes`: the caller follows the job again once robotd is back (robotctl wait), so an
+    interruption says robotctl waits rather than how to follow it later."""
     import time
 
     job_id = job["id"]
-    total = int(job["params"].get("frames") or 0) or None
+    progressed = job.get("progress") or {}
+    # a job already under way (robotctl wait): its bar starts where the job is
+    total = int(job["params"].get("frames") or progressed.get("frames_planned") or 0) or None
     console = Console(stderr=False)
     # Not a terminal (a pipe, a log file): rich would draw the live bar once, at the end, cut
     # to the 80 columns it assumes, and wrap every other line there. Whole lines instead.
@@ -66,7 +71,9 @@ def follow(
         disable=not (shown and live),
     )
     what = job["kind"] if job["kind"] != "learn" else f"learn {job['params'].get('place')}"
-    task = progress.add_task(f"job {job_id} {what}", total=total, best="")
+    task = progress.add_task(
+        f"job {job_id} {what}", total=total, completed=progressed.get("frames_sent", 0), best=""
+    )
     decision: dict[str, Any] = {}
     finished: dict[str, Any] | None = None
     interrupted: dict[str, Any] | None = None
@@ -108,7 +115,7 @@ def follow(
                 if quiet:
                     print(json.dumps(ev), flush=True)
                 else:
-                    progress.console.print(_waiting(job_id, ev))
+                    progress.console.print(waiting_line(job_id, ev))
             elif kind == "job_interrupted" and ev.get("state") == "interrupted":
                 interrupted = ev
                 break
@@ -126,28 +133,44 @@ def follow(
                 if job["kind"] == "rotate"
                 else f"from its {interrupted.get('frames_sent', 0)} frames"
             )
+            then = "robotctl waits for it" if resumes else f"robotctl wait {job_id} follows it then"
             console.print(
                 f"[bold yellow]job {job_id} interrupted[/]: {reason}; robotd is stopping, and"
-                f" the job resumes {rest} when robotd starts again (robotctl jobs)"
+                f" the job resumes {rest} when robotd starts again ({then})"
             )
         return INTERRUPTED
     if finished is None:
         print(
             json.dumps({"ok": False, "code": "timeout", "job_id": job_id})
             if quiet
-            else f"robotctl: timed out waiting for job {job_id}; it goes on (robotctl jobs)"
+            else f"robotctl: timed out waiting for job {job_id}; it goes on (robotctl wait"
+            f" {job_id} follows it again)"
         )
         return TIMEOUT
-    if quiet:
-        print(json.dumps({"event": "job_finished", "job": finished}), flush=True)
+    return report(args, finished, decision, console)
+
+
+def report(
+    args: argparse.Namespace,
+    job: dict[str, Any],
+    decision: dict[str, Any],
+    console: Console | None = None,
+) -> int:
+    """Show an ended `job` (its last live `decision`, where it was followed) and return
+    robotctl's exit code for it."""
+    if args.json:
+        print(json.dumps({"event": "job_finished", "job": job}), flush=True)
     else:
-        _report(console, finished, decision)
-    if finished["state"] == "cancelled":
+        if console is None:
+            console = Console()
+            console.soft_wrap = not (console.is_terminal and not console.is_dumb_terminal)
+        _report(console, job, decision)
+    if job["state"] == "cancelled":
         return CANCELLED
-    if finished["state"] != "succeeded":
+    if job["state"] != "succeeded":
         return FAILED
-    if finished["kind"] == "localise":
-        res = finished.get("result") or {}
+    if job["kind"] == "localise":
+        res = job.get("result") or {}
         d = res.get("decision") or decision
         sure_of_area = res.get("stop_on") == "area" and d.get("area_safe")
         return OK if _sure(d) or sure_of_area else NOT_SURE
@@ -160,7 +183,7 @@ def _line(columns: tuple[ProgressColumn, ...], task: Task) -> Text:
     return Text("  ").join(part for part in parts if isinstance(part, Text) and part.plain)
 
 
-def _waiting(job_id: int, ev: dict[str, Any]) -> str:
+def waiting_line(job_id: int, ev: dict[str, Any]) -> str:
     """What robotctl says while robotd waits for the offload worker to retry a job."""
     why = "".join(
         f"\n  {escape(str(link.get('endpoint')))}: {escape(str(link.get('error')))}"

@@ -7,6 +7,8 @@
     robotctl stop                                           immediate, bypasses the queue
     robotctl jobs [--limit N]
     robotctl cancel ID
+    robotctl wait ID [--timeout S]                          follow a job to its end, through
+                                                            robotd restarts
     robotctl logs [--follow]
     robotctl worker [--timeout S]                           can robotd reach each worker?
 
@@ -34,6 +36,7 @@ from pathlib import Path
 from typing import Any
 
 from robotd.control_client import ControlClient
+from robotd.wait import cmd_wait
 
 OK, FAILED, USAGE, UNREACHABLE, CANCELLED, TIMEOUT, NOT_SURE = 0, 1, 2, 3, 4, 5, 6
 INTERRUPTED = 7
@@ -88,6 +91,17 @@ def build_parser() -> argparse.ArgumentParser:
     jobs.add_argument("--limit", type=int, default=20)
     can = sub.add_parser("cancel", parents=[common], help="cancel a job")
     can.add_argument("id", type=int)
+    wt = sub.add_parser(
+        "wait",
+        parents=[common],
+        help="follow a job to its end (one queued with --no-wait, or resumed after a restart)",
+        description="Follow job ID from where it is to its end, with the live progress and "
+        "answer `robotctl sweep` shows, and exit with its code; a job that has ended is "
+        "shown at once. Where robotd goes away meanwhile (restarted, killed), wait for it to "
+        "come back and follow the resumed job.",
+    )
+    wt.add_argument("id", type=int)
+    wt.add_argument("--timeout", type=float, default=900.0, help="seconds to wait (900)")
     lg = sub.add_parser("logs", parents=[common], help="robotd's recent log lines")
     lg.add_argument("--limit", type=int, default=50)
     lg.add_argument("-f", "--follow", action="store_true", help="keep printing new lines")
@@ -139,6 +153,8 @@ def main(argv: list[str] | None = None) -> int:
                 "interrupted before robotd answered: the job may have been queued all the same"
                 " (robotctl jobs shows it, robotctl cancel ID stops it)",
             )
+        elif args.command == "wait":
+            _err(args, "interrupted", _goes_on(args.id))
         return CTRL_C
 
 
@@ -182,7 +198,10 @@ def cmd_status(args: argparse.Namespace) -> int:
         job = r.get("job")
         print(f"robotd: {r['state']}, up {r['uptime_s']:.0f} s, {r['queued']} queued")
         if job:
-            print(f"job {job['id']} {job['kind']} ({job['progress'].get('frames_sent', 0)} frames)")
+            print(
+                f"job {job['id']} {job['kind']} ({job['progress'].get('frames_sent', 0)} frames"
+                f"{', ' + again if (again := _resumed(job)) else ''})"
+            )
         w = r.get("waiting")
         if w:
             print(
@@ -223,6 +242,16 @@ def _base_line(b: dict[str, Any]) -> str:
     return f"base: {b['url']} {line}"
 
 
+def _resumed(job: dict[str, Any]) -> str:
+    """How often a job was interrupted (robotd stopped or crashed, or the worker was away)
+    and resumed from its spooled frames, e.g. "resumed 2x"; "" for a job never cut short."""
+    n = int(job.get("interruptions") or 0)
+    if not n:
+        return ""
+    what = "interrupted" if job["state"] in ("queued", "interrupted") else "resumed"
+    return f"{what}{f' {n}x' if n > 1 else ''}"
+
+
 def cmd_stop(args: argparse.Namespace) -> int:
     def show(r: dict[str, Any]) -> None:
         job = f", job {r['job_id']} stopped" if r.get("job_id") else ""
@@ -249,7 +278,7 @@ def cmd_jobs(args: argparse.Namespace) -> int:
             t.add_row(
                 str(j["id"]),
                 j["kind"],
-                j["state"],
+                j["state"] + (f" ({again})" if (again := _resumed(j)) else ""),
                 what,
                 str(res.get("frames", j["progress"].get("frames_sent", ""))),
                 str(out),
@@ -371,18 +400,22 @@ def _submit(args: argparse.Namespace, req: dict[str, Any]) -> int:
                 args,
                 "unreachable",
                 f"{err} during job {job['id']}: at robotd's next start the job resumes (or"
-                " fails, with jobs.on_interrupted = fail): robotctl jobs",
+                f" fails, with jobs.on_interrupted = fail): robotctl wait {job['id']} follows"
+                " it",
             )
             return UNREACHABLE
         except KeyboardInterrupt:
             # Ctrl-C ends robotctl, not the job: a user may think the robot stops, so say.
-            _err(
-                args,
-                "interrupted",
-                f"stopped following job {job['id']}; robotd goes on with it (robotctl cancel"
-                f" {job['id']} stops it, robotctl jobs shows it)",
-            )
+            _err(args, "interrupted", _goes_on(job["id"]))
             return CTRL_C
+
+
+def _goes_on(job_id: int) -> str:
+    """What Ctrl-C of robotctl following a job says: the job goes on without it."""
+    return (
+        f"stopped following job {job_id}; robotd goes on with it (robotctl cancel {job_id}"
+        f" stops it, robotctl wait {job_id} follows it again)"
+    )
 
 
 def _fmt_ratio(r: float | None) -> str:
@@ -398,6 +431,7 @@ _COMMANDS = {
     "cancel": cmd_cancel,
     "logs": cmd_logs,
     "worker": cmd_worker,
+    "wait": cmd_wait,
 }
 
 if __name__ == "__main__":

@@ -85,7 +85,7 @@ def test_a_confident_localise_names_its_place():
 
 def test_the_waiting_line_says_why_each_endpoint_failed() -> None:
     """A job_waiting with the link check's reports gets a line per endpoint that failed."""
-    from robotd.progress import _waiting
+    from robotd.progress import waiting_line
 
     ev = {
         "attempt": 1,
@@ -94,5 +94,5 @@ def test_the_waiting_line_says_why_each_endpoint_failed() -> None:
         "reason": "offload worker unavailable: 1 tries in a row without a new answer",
         "link": [{"endpoint": "tcp://laptop:5555", "kind": "unauthorised", "error": "refused"}],
     }
-    lines = _waiting(29, ev).splitlines()
+    lines = waiting_line(29, ev).splitlines()
     assert ["  tcp://laptop:5555: refused"] == lines[1:]

@@ -292,7 +292,8 @@ def test_robotctl_exits_7_when_robotd_stops_under_its_job(tmp_path: Path) -> Non
     assert (7, True) == (
         code,
         "job 1 interrupted: signal SIGTERM; robotd is stopping, and the job resumes with the"
-        " rest of its turn when robotd starts again (robotctl jobs)" in " ".join(out.split()),
+        " rest of its turn when robotd starts again (robotctl wait 1 follows it then)"
+        in " ".join(out.split()),
     ), out + err
 
 
@@ -309,7 +310,7 @@ def test_ctrl_c_says_the_job_goes_on_and_how_to_cancel_it(tmp_path: Path) -> Non
     code, out, err, state = _following_a_turn(tmp_path, ctrl_c, as_typed=True)
     want = (
         "robotctl: stopped following job 1; robotd goes on with it (robotctl cancel 1 stops"
-        " it, robotctl jobs shows it)"
+        " it, robotctl wait 1 follows it again)"
     )
     assert (130, want, "running") == (code, err.strip(), state), out + err
 

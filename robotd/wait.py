@@ -1,0 +1,110 @@
+"""`robotctl wait ID`: follow a job robotctl did not start, or no longer follows, to its end.
+
+A lab queues a sweep with `--no-wait`, or its `robotctl sweep` ended when robotd went away
+(a crash, `systemctl restart`), and the job resumes at robotd's next start: `wait` shows
+the job from where it is (its live progress, or its answer if it has ended already) and
+exits with the job's own code, as `robotctl sweep` would have. Where robotd goes away
+under it, `wait` waits for robotd to come back, until its timeout, and follows the resumed
+job: a restart is not the job's end.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from rich.console import Console
+
+from robotd.control_client import ControlClient
+from robotd.progress import INTERRUPTED, TIMEOUT, follow, report, waiting_line
+
+FAILED, UNREACHABLE = 1, 3
+RECONNECT_S = 0.5  # how often to knock while robotd is away: systemd restarts it in ~1 s
+
+
+def cmd_wait(args: argparse.Namespace) -> int:
+    """Raises ConnectionError where robotd is not reachable at the start (exit 3)."""
+    deadline = time.monotonic() + args.timeout
+    away, seen = False, [False]
+    while True:
+        try:
+            rc = _follow_once(args, deadline, seen)
+        except ConnectionError as err:
+            if not seen[0]:
+                raise  # not reachable at all: robotctl's usual exit 3, not a long wait
+            if not away and time.monotonic() < deadline:
+                # robotd went away (killed, restarted): its next start resumes the job
+                _say(args, "robotd_away", err, f"{err} during job {args.id}")
+            rc, away = None, True
+        if rc is not None:
+            return rc
+        if not _back(Path(args.socket), deadline):
+            if args.json:
+                print(json.dumps({"ok": False, "code": "unreachable", "job_id": args.id}))
+            else:
+                print(
+                    f"robotctl: robotd did not come back within the timeout; job {args.id}"
+                    " resumes at its next start (robotctl wait ID follows it then)"
+                )
+            return UNREACHABLE
+
+
+def _follow_once(args: argparse.Namespace, deadline: float, seen: list[bool]) -> int | None:
+    """Follow the job on one connection: its exit code, or None where robotd is stopping
+    and the job resumes at its next start. `seen[0]` is set once robotd has been reached."""
+    with ControlClient(Path(args.socket)) as events:
+        seen[0] = True  # robotd is there: from now on, its going away is waited out
+        # Subscribe before reading the job, so no event after the read is missed.
+        events.subscribe()
+        stream = events.events(timeout_s=0.5)
+        with ControlClient(Path(args.socket)) as c:
+            reply = c.request({"cmd": "job", "id": args.id})
+            waiting = c.request({"cmd": "status"}).get("waiting") if reply.get("ok") else None
+        if not reply.get("ok"):
+            if args.json:
+                print(json.dumps(reply))
+            else:
+                print(f"robotctl: {reply.get('error')}", file=sys.stderr)
+            return FAILED
+        job: dict[str, Any] = reply["job"]
+        if job["state"] in ("succeeded", "failed", "cancelled"):
+            return report(args, job, {})
+        if waiting and waiting.get("job_id") == args.id:
+            # between two tries: nothing comes from the job until the next, so say why now
+            ev = {**waiting, "event": "job_waiting", "retry_after_s": waiting["retry_in_s"]}
+            if args.json:
+                print(json.dumps(ev), flush=True)
+            else:
+                Console(soft_wrap=True).print(waiting_line(args.id, ev))
+        rc = follow(args, job, stream, deadline, resumes=True)
+        if rc == INTERRUPTED:
+            return TIMEOUT if time.monotonic() >= deadline else None
+        return rc
+
+
+def _back(sock: Path, deadline: float) -> bool:
+    """Wait for robotd's socket to answer again; False at `deadline`."""
+    while time.monotonic() < deadline:
+        try:
+            with ControlClient(sock, timeout_s=2.0) as c:
+                if c.request({"cmd": "status"}).get("ok"):
+                    return True
+        except (ConnectionError, TimeoutError):
+            pass
+        time.sleep(RECONNECT_S)
+    return False
+
+
+def _say(args: argparse.Namespace, event: str, err: object, msg: str) -> None:
+    if args.json:
+        print(json.dumps({"event": event, "job_id": args.id, "error": str(err)}), flush=True)
+    else:
+        print(
+            f"robotctl: {msg}; waiting for robotd to come back and resume it (Ctrl-C stops "
+            "waiting, not the job)",
+            flush=True,
+        )

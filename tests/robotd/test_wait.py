@@ -1,0 +1,142 @@
+"""`robotctl wait ID` on a real robotd: a job queued with --no-wait followed to its end, an
+ended job shown at once, and a job followed through robotd stopping and through robotd
+killed, to the resumed job's end."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from robotd.stack import Stack, free_port, request, wait_for
+from tests.robotd.test_robotctl import ROOT, _ctl, _lines, _next_event
+
+pytestmark = pytest.mark.timeout(120)
+
+
+def _turning(stack: Stack, speed: int) -> Path:
+    return stack.robotd_config(
+        "robotd", f"sim://?speed={speed}", "sim://?robot=sim", "tcp://127.0.0.1:1", insecure=True
+    )
+
+
+def _wait(sock: Path, *args: str) -> subprocess.Popen[str]:
+    return subprocess.Popen(
+        [sys.executable, "-m", "robotd.robotctl", "wait", *args, "--socket", str(sock)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=ROOT,
+    )
+
+
+def test_wait_follows_a_queued_job_and_shows_an_ended_one_at_once(tmp_path: Path) -> None:
+    """`rotate --no-wait`, then `wait 1`: the turn's answer, exit 0; `wait 1` again once it
+    has ended says the same at once; an unknown job is refused by id (exit 1)."""
+    stack = Stack(tmp_path)
+    try:
+        sock = stack.robotd(_turning(stack, 8))
+        _ctl("rotate", "90", "--no-wait", "--socket", str(sock))
+        first = _ctl("wait", "1", "--socket", str(sock))
+        again = _ctl("wait", "1", "--socket", str(sock))
+        unknown = _ctl("wait", "9", "--socket", str(sock))
+    finally:
+        stack.close()
+    assert (0, True, 0, first.stdout, 1, "robotctl: no job with id 9") == (
+        first.returncode,
+        first.stdout.startswith("turned 90.0 deg"),
+        again.returncode,
+        again.stdout,
+        unknown.returncode,
+        unknown.stderr.strip(),
+    ), first.stdout + first.stderr + again.stderr
+
+
+def test_wait_without_robotd_is_unreachable_at_once(tmp_path: Path) -> None:
+    """No robotd on the socket: exit 3 with robotctl's usual words, not a wait of 900 s."""
+    r = _ctl("wait", "1", "--socket", str(tmp_path / "none.sock"))
+    assert (3, True) == (r.returncode, "robotd is not listening on" in r.stderr), r.stderr
+
+
+def test_wait_follows_a_turn_through_a_robotd_restart(tmp_path: Path) -> None:
+    """SIGTERM to robotd under a `rotate 300` that `wait` follows, then robotd started
+    again: wait says it waits, follows the resumed turn and exits 0 with its answer, and
+    `robotctl jobs` marks the job resumed."""
+    stack = Stack(tmp_path)
+    cfg = _turning(stack, 1)
+    proc = None
+    try:
+        sock = stack.robotd(cfg)
+        _ctl("rotate", "300", "--no-wait", "--socket", str(sock))
+        wait_for(lambda: request(sock, {"cmd": "status"})["base"]["moving"], 30.0, "the turn", 0.02)
+        proc = _wait(sock, "1")
+        time.sleep(1.0)  # of the 3 s turn: robotctl is up and follows it
+        stack.stop("robotd")
+        sock = stack.robotd(cfg)
+        out, err = proc.communicate(timeout=60)
+        jobs = _ctl("jobs", "--socket", str(sock))
+    finally:
+        if proc is not None and proc.poll() is None:
+            proc.kill()
+        stack.close()
+    said = " ".join(out.split())
+    assert (0, True, True, True) == (
+        proc.returncode,
+        "job 1 interrupted: signal SIGTERM; robotd is stopping, and the job resumes with the"
+        " rest of its turn when robotd starts again (robotctl waits for it)" in said,
+        "turned 300.0 deg" in said,
+        "succeeded (resumed)" in jobs.stdout,
+    ), out + err + jobs.stdout
+
+
+def test_wait_follows_a_sweep_through_robotd_killed(tmp_path: Path) -> None:
+    """`wait --json` on a learn; robotd SIGKILLed a few frames in and started again: wait
+    says robotd went away, follows the sweep robotd resumes from its spool, and exits 0
+    with the finished job, all its frames taken, marked resumed."""
+    stack, port = Stack(tmp_path), free_port()
+    cfg = stack.robotd_config(
+        "robotd",
+        "sim://?world=demo&place=office&speed=8",
+        "sim://?robot=sim",
+        f"tcp://127.0.0.1:{port}",
+        insecure=True,
+        sweep={"settle_s": 0.4},  # about 0.5 s a frame: time to kill it midway
+    )
+    proc = None
+    try:
+        stack.worker(stack.root / "empty.sqlite", port, insecure=True)
+        sock = stack.robotd(cfg)
+        cmd = ["sweep", "--learn", "office", "--visit", "W", "--frames", "10", "--no-wait"]
+        _ctl(*cmd, "--socket", str(sock))
+        proc = _wait(sock, "1", "--json")
+        lines = _lines(proc)
+        time.sleep(1.0)  # robotctl is up and follows the job
+
+        def sent() -> int:
+            return int(
+                request(sock, {"cmd": "job", "id": 1})["job"]["progress"].get("frames_sent", 0)
+            )
+
+        wait_for(lambda: sent() >= 3, 30.0, "three frames", 0.02)
+        stack.kill("robotd")
+        away = _next_event(lines, "robotd_away", 30.0)
+        stack.robotd(cfg)
+        finished: dict[str, Any] = _next_event(lines, "job_finished", 90.0)["job"]
+        rc = proc.wait(30)
+    finally:
+        if proc is not None and proc.poll() is None:
+            proc.kill()
+        stack.close()
+    assert (0, 1, "succeeded", 10, True, 1) == (
+        rc,
+        away["job_id"],
+        finished["state"],
+        finished["result"]["frames"],
+        finished["result"]["resumed"],
+        finished["interruptions"],
+    ), json.dumps(finished)
