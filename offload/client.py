@@ -30,6 +30,7 @@ from __future__ import annotations
 import os
 import time
 from collections.abc import Callable
+from typing import Any
 
 import structlog
 import zmq
@@ -307,6 +308,11 @@ class OffloadClient:
     def keep_final_spool(self) -> bool:
         """Whether a sweep's spool stays after its final answer, until `abandon`."""
         return self._replies.keep_final_spool
+
+    def waiting(self) -> dict[str, Any] | None:
+        """What waits for the worker now (SweepBook.waiting), and at which endpoint."""
+        got = self._book.waiting()
+        return got and {**got, "endpoint": self.endpoint}
 
     @property
     def endpoint(self) -> str:

@@ -16,7 +16,7 @@ import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import cast
+from typing import Any, cast
 
 from pydantic import ValidationError
 
@@ -140,6 +140,9 @@ class SweepBook:
         # a broker lost; answers that only repeat (a replay's) do not reset it
         self.failures = 0
         self.note = ""  # why the last tries failed, for the error message
+        # since when the client waits for a new answer: the last new answer, or the first
+        # request after one (for robotctl status, read from another thread: `waiting`)
+        self.since_s = time.monotonic()
 
     @property
     def idle(self) -> bool:
@@ -170,6 +173,23 @@ class SweepBook:
     def progress(self) -> None:
         """A new answer: the tries start again."""
         self.failures, self.note = 0, ""
+        self.since_s = time.monotonic()
+
+    def waiting(self) -> dict[str, Any] | None:
+        """While requests wait for the worker: how many, for how long without a new answer
+        (s), and the tries failed so far of those allowed; None with nothing to wait for.
+        Plain reads, so another thread (robotd's status) may call it mid-wait."""
+        unanswered = len(self.in_flight) + len(self.outbox) + len(self.later)
+        if not unanswered:
+            return None
+        return {
+            "unanswered": unanswered,
+            "silent_s": round(max(0.0, time.monotonic() - self.since_s), 1),
+            "failed_tries": self.failures,
+            "tries": self.retries + 1,
+            # a sweep's end: the worker may work on it long (a learn stores the visit)
+            "end": any(seq == END for _, seq in list(self.in_flight)),  # list(): one C call
+        }
 
     def failed_try(self) -> None:
         """Count a try that brought no new answer; WorkerUnavailableError past `retries`."""
@@ -190,6 +210,8 @@ class SweepBook:
     # --- requests -----------------------------------------------------------------------
     def sent(self, item: Item, timeout_s: float) -> None:
         """`item` went out and waits `timeout_s` for its reply."""
+        if not self.in_flight and not self.failures:
+            self.since_s = time.monotonic()  # the first request after an answer, or idle
         self.in_flight[item] = timeout_s
         self.arm()
 

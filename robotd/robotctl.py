@@ -43,6 +43,8 @@ INTERRUPTED = 7
 CLOSED_STDOUT = 128 + 13  # 141: a shell's code for a process killed by SIGPIPE
 CTRL_C = 128 + 2  # 130: a shell's code for a process ended by Ctrl-C (SIGINT)
 DEFAULT_SOCKET = "/run/robotd/control.sock"
+# A worker answers a frame in well under a second (docs/bench.md): this long is news.
+QUIET_WORKER_S = 2.0
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -213,10 +215,7 @@ def cmd_status(args: argparse.Namespace) -> int:
                 print(f"  {link['endpoint']}: {link['error']}")
         print(_base_line(b))
         print(f"camera: {r['camera']['url']}")
-        print(
-            f"worker: {', '.join(r['worker']['endpoints'])}"
-            f"{' (INSECURE)' if r['worker']['insecure'] else ''}"
-        )
+        print(_worker_status(r["worker"]))
         d = r.get("last_decision")
         if d:
             print(
@@ -225,6 +224,22 @@ def cmd_status(args: argparse.Namespace) -> int:
             )
 
     return _simple(args, {"cmd": "status"}, show)
+
+
+def _worker_status(w: dict[str, Any]) -> str:
+    """The worker's line of `status`: where a running job's requests have waited for an
+    answer longer than a working worker takes, how long, and the tries left."""
+    line = f"worker: {', '.join(w['endpoints'])}{' (INSECURE)' if w['insecure'] else ''}"
+    u = w.get("unanswered")
+    if not u or u["silent_s"] < QUIET_WORKER_S:
+        return line
+    if u["end"] and not u["failed_tries"]:
+        return f"{line}; the sweep's end sent {u['silent_s']:.0f} s ago, the worker on it"
+    return (
+        f"{line}; NO ANSWER from {u['endpoint']} for {u['silent_s']:.0f} s ({u['unanswered']}"
+        f" requests waiting; try {u['failed_tries'] + 1} of {u['tries']}, then the job waits"
+        " for the worker)"
+    )
 
 
 def _base_line(b: dict[str, Any]) -> str:
