@@ -122,9 +122,11 @@ class VoteScorer:
 
             self.planar = PlanarAccumulator(n_v, theta_window=0, phi_window=1)
             self.rays_s = _stored(model, "rays", self.cfg.hfov_deg)
-            # every frame's matches (visit, query ray, stored ray): the heading is refined
-            # on the best visit's (vision.planar.refine_among: the voted turn and its rivals)
-            self.matches: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+            # every frame's matches per visit, in frame order (query rays, stored rays): the
+            # heading is refined on the best visit's (vision.planar.refine_among: the voted
+            # turn and its rivals). Per visit, so a frame's look costs what the visit holds,
+            # not every match of the sweep so far.
+            self.matches = VisitMatches()
             # visit: (matches, refined turn, the voted turn it was refined from)
             self._refined: dict[int, tuple[int, float, float]] = {}
         else:
@@ -275,7 +277,7 @@ class VoteScorer:
         tb, pb, mi = votes(b_q, b_s, self.cfg.offset_window_deg)
         assert self.planar is not None  # add calls this only for the planar geometry
         self.planar.add(vi[mi], tb, pb, np.ones(mi.size, np.float32))
-        self.matches.append((vi, b_q, b_s))
+        self.matches.add(vi, b_q, b_s)
 
     def _refined_turn(self, v: int, fresh: bool = False) -> float:
         """The turn to visit `v`: the voted one refined on the visit's matches. Refined
@@ -284,7 +286,7 @@ class VoteScorer:
         would pay ~3 ms a frame), once the voted turn moved by more than REVOTED_DEG, or
         when `fresh` (the sweep's final answer: frames after the circle closed carry the
         headings corrected by it)."""
-        n = int(sum(np.count_nonzero(vi == v) for vi, _, _ in self.matches))
+        n = self.matches.count(v)
         last = self._refined.get(v)
         assert self.planar is not None  # only the planar geometry refines
         voted = self.planar.best_theta_deg(v)
@@ -295,7 +297,7 @@ class VoteScorer:
         if fresh or last is None or moved or n >= REFINE_GROWTH * last[0]:
             from vision.planar import refine_among
 
-            b_q, b_s = self._visit_matches(v)
+            b_q, b_s = self.matches.of(v)
             # evenly spread over the sweep: the cost stays bounded as frames add matches
             every = -(-b_q.shape[0] // self.cfg.refine_max_matches)
             b_q, b_s = b_q[::every], b_s[::every]
@@ -310,11 +312,6 @@ class VoteScorer:
                 )
             self._refined[v] = (max(n, 1), voted if refined is None else refined, voted)
         return self._refined[v][1]
-
-    def _visit_matches(self, v: int) -> tuple[np.ndarray, np.ndarray]:
-        """The query and stored rays of visit v's matches, every frame so far."""
-        sel = [(q[vi == v], s[vi == v]) for vi, q, s in self.matches]
-        return np.concatenate([q for q, _ in sel]), np.concatenate([s for _, s in sel])
 
     def _windowed(self) -> np.ndarray:
         """Votes within +- window of every offset bin (circular), per visit."""
@@ -355,7 +352,7 @@ class VoteScorer:
             return None
         from vision.planar import agreeing
 
-        b_q, b_s = self._visit_matches(v)
+        b_q, b_s = self.matches.of(v)
         if not b_q.shape[0]:
             return None
         t, p = self.planar.peak(v)
@@ -378,3 +375,37 @@ class VoteScorer:
         s, c = self.offset_sum[v, idx, 0].sum(), self.offset_sum[v, idx, 1].sum()
         offset = math.degrees(math.atan2(s, c))
         return float((self.last_heading + offset) % 360.0)
+
+
+class VisitMatches:
+    """A sweep's matches so far by visit, in frame order: each visit's query and stored
+    rays, the frames' parts joined into one when asked for."""
+
+    def __init__(self) -> None:
+        self._parts: dict[int, list[tuple[np.ndarray, np.ndarray]]] = {}
+        self._count: dict[int, int] = {}
+
+    def add(self, vi: np.ndarray, b_q: np.ndarray, b_s: np.ndarray) -> None:
+        """One frame's matches: visit, query ray and stored ray of each."""
+        if not vi.size:
+            return
+        order = np.argsort(vi, kind="stable")  # stable: each visit's in the frame's order
+        visits, starts = np.unique(vi[order], return_index=True)
+        for v, rows in zip(visits.tolist(), np.split(order, starts[1:]), strict=True):
+            self._parts.setdefault(v, []).append((b_q[rows], b_s[rows]))
+            self._count[v] = self._count.get(v, 0) + rows.size
+
+    def count(self, v: int) -> int:
+        return self._count.get(v, 0)
+
+    def of(self, v: int) -> tuple[np.ndarray, np.ndarray]:
+        """Visit v's query and stored rays, every frame so far ((0, 3) arrays for none)."""
+        parts = self._parts.get(v)
+        if not parts:
+            return np.zeros((0, 3)), np.zeros((0, 3))
+        if len(parts) > 1:
+            # joined once: the next join copies only this and what came since
+            parts[:] = [
+                (np.concatenate([q for q, _ in parts]), np.concatenate([s for _, s in parts]))
+            ]
+        return parts[0]

@@ -93,3 +93,27 @@ def test_a_heading_is_refined_again_once_its_votes_moved_to_another_turn(db, pan
     # refined long ago from a voted turn 30 deg away, at a turn 40 deg away
     scorer._refined[v] = (10**9, (voted + 40.0) % 360.0, (voted + 30.0) % 360.0)
     assert scorer.heading_estimate(refine=True) == pytest.approx(now, abs=1e-9)
+
+
+def test_visit_matches_keeps_each_visits_matches_in_frame_order() -> None:
+    """Frames' matches of interleaved visits: each visit's rays are its own, in the order
+    the frames and their matches came, however often they are asked for between frames."""
+    from vision.votes import VisitMatches
+
+    rng = np.random.default_rng(3)
+    vm, frames = VisitMatches(), []
+    for n in (5, 0, 7, 4):
+        vi = rng.integers(0, 3, n)
+        b_q, b_s = rng.normal(size=(n, 3)), rng.normal(size=(n, 3))
+        vm.add(vi, b_q, b_s)
+        frames.append((vi, b_q, b_s))
+        vm.of(1)  # asked for midway: later frames still join on
+    for v in (0, 1, 2, 7):
+        want_q = np.concatenate([q[vi == v] for vi, q, _ in frames])
+        want_s = np.concatenate([s[vi == v] for vi, _, s in frames])
+        got_q, got_s = vm.of(v)
+        assert (want_q.shape[0], True, True) == (
+            vm.count(v),
+            np.array_equal(got_q, want_q),
+            np.array_equal(got_s, want_s),
+        ), v
