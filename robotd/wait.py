@@ -20,7 +20,7 @@ from typing import Any
 from rich.console import Console
 
 from robotd.control_client import ControlClient
-from robotd.progress import INTERRUPTED, TIMEOUT, follow, report, waiting_line
+from robotd.progress import INTERRUPTED, follow, report, waiting_line
 
 FAILED, UNREACHABLE = 1, 3
 RECONNECT_S = 0.5  # how often to knock while robotd is away: systemd restarts it in ~1 s
@@ -43,14 +43,16 @@ def cmd_wait(args: argparse.Namespace) -> int:
         if rc is not None:
             return rc
         if not _back(Path(args.socket), deadline):
+            msg = (
+                f"robotd did not come back within the timeout; job {args.id} resumes at its"
+                f" next start (robotctl wait {args.id} follows it then)"
+            )
             if args.json:
-                print(json.dumps({"ok": False, "code": "unreachable", "job_id": args.id}))
+                print(json.dumps({"ok": False, "code": "unreachable", "error": msg}))
             else:
-                print(
-                    f"robotctl: robotd did not come back within the timeout; job {args.id}"
-                    " resumes at its next start (robotctl wait ID follows it then)"
-                )
+                print(f"robotctl: {msg}", file=sys.stderr)
             return UNREACHABLE
+        away = False  # back: a later going away is said again
 
 
 def _follow_once(args: argparse.Namespace, deadline: float, seen: list[bool]) -> int | None:
@@ -81,9 +83,7 @@ def _follow_once(args: argparse.Namespace, deadline: float, seen: list[bool]) ->
             else:
                 Console(soft_wrap=True).print(waiting_line(args.id, ev))
         rc = follow(args, job, stream, deadline, resumes=True)
-        if rc == INTERRUPTED:
-            return TIMEOUT if time.monotonic() >= deadline else None
-        return rc
+        return None if rc == INTERRUPTED else rc
 
 
 def _back(sock: Path, deadline: float) -> bool:
