@@ -129,6 +129,8 @@ class VoteScorer:
             self.matches = VisitMatches()
             # visit: (matches, refined turn, the voted turn it was refined from)
             self._refined: dict[int, tuple[int, float, float]] = {}
+            # visit: (theta bin, phi bin, which of its matches agree with that cell)
+            self._agreeing: dict[int, tuple[int, int, np.ndarray]] = {}
         else:
             self.az_s, self.el_s = _stored(model, "bearings", self.cfg.hfov_deg)
         self.index = row_index(model, self.cfg) if self.cfg.search == "hnsw" else None
@@ -356,7 +358,15 @@ class VoteScorer:
         if not b_q.shape[0]:
             return None
         t, p = self.planar.peak(v)
-        ok = agreeing(b_q, b_s, t, p, self.cfg.offset_window_deg, self.planar.pw)
+        # Whether a match agrees depends on it and the cell alone: while the visit's peak
+        # stays in its cell, only the matches since the last look are new to test.
+        seen = self._agreeing.get(v)
+        done = seen[2] if seen is not None and seen[:2] == (t, p) else np.zeros(0, bool)
+        new = agreeing(
+            b_q[done.size :], b_s[done.size :], t, p, self.cfg.offset_window_deg, self.planar.pw
+        )
+        ok = np.concatenate([done, new])
+        self._agreeing[v] = (t, p, ok)
         return Evidence(float(ok.mean()), _azimuth_span_deg(b_q[ok]))
 
     def heading_estimate(self, refine: bool = True, fresh: bool = False) -> float | None:

@@ -117,3 +117,29 @@ def test_visit_matches_keeps_each_visits_matches_in_frame_order() -> None:
             np.array_equal(got_q, want_q),
             np.array_equal(got_s, want_s),
         ), v
+
+
+def test_evidence_looked_at_each_frame_is_the_evidence_of_every_match(db, panos):
+    """Twelve frames of room2 from 40 deg, the evidence asked after each: the same
+    agreement and view as testing every match of the best visit afresh, and a look made
+    while the visit's peak was in another cell is not reused."""
+    from vision.planar import agreeing
+    from vision.votes import Evidence, _azimuth_span_deg
+
+    sweep = Localiser(db, _config("hnsw")).start()
+    seen = visit_of(panos["room2"], 0.0, seed=7)
+    got, want = [], []
+    for i in range(12):
+        sweep.add_frame(render_view(seen, 40.0 + 10 * i, 320, 240), 10.0 * i)
+        s = sweep.scorer
+        v = s.best_visit()
+        if v is None:
+            continue
+        got.append(s.evidence())
+        b_q, b_s = s.matches.of(v)
+        t, p = s.planar.peak(v)
+        ok = agreeing(b_q, b_s, t, p, s.cfg.offset_window_deg, s.planar.pw)
+        want.append(Evidence(float(ok.mean()), _azimuth_span_deg(b_q[ok])))
+    # a look made at another cell of the peak (it moved) is not taken for this one's
+    s._agreeing[v] = ((t + 1) % 180, p, ~ok)
+    assert (len(want) >= 10, want, want[-1]) == (True, got, s.evidence())
