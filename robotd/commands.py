@@ -91,9 +91,13 @@ def _base_status(d: Daemon) -> dict[str, Any]:
     except HalError as err:
         return {**out, "link": "down", "error": str(err)}
     age_s = max(0.0, time.monotonic() - st.stamp_s)
+    # down as soon as the backend knows it (a lost link it reconnects), else once stale
+    why = d.base.link_down()
+    if why is not None:
+        out["error"] = why
     return {
         **out,
-        "link": "up" if age_s <= STALE_STATUS_S else "down",
+        "link": "up" if why is None and age_s <= STALE_STATUS_S else "down",
         "status_age_s": round(age_s, 1),
         "heading_deg": round(st.pose.heading_deg, 2),
         "x_mm": round(st.pose.x_mm, 1),

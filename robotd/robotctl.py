@@ -253,7 +253,8 @@ def _base_line(b: dict[str, Any]) -> str:
         f" {'moving' if b['moving'] else 'still'}, fault: {b['safety_fault'] or 'none'}"
     )
     if b.get("link", "up") == "down":
-        return f"base: {b['url']} LINK DOWN: no status for {age} s (as of then: {line})"
+        why = f" ({b['error']})" if b.get("error") else ""
+        return f"base: {b['url']} LINK DOWN{why}: no status for {age} s (as of then: {line})"
     return f"base: {b['url']} {line}"
 
 

@@ -108,6 +108,11 @@ class Base(Device):
         """The latest status (non-blocking: the newest snapshot the backend has)."""
         return self._status()
 
+    def link_down(self) -> str | None:
+        """Why the backend knows its link to the robot is down now (lost and reconnecting,
+        closed), or None: `status()` then still gives the last snapshot, which is old."""
+        return None
+
     def rotate_by(
         self, angle_deg: float, timeout_s: float = 30.0, tolerance_deg: float = 1.5
     ) -> BaseStatus:

@@ -328,13 +328,19 @@ class ArcosBase(ArcosSession, ArcosTurn, Base):
             raise HalError(f"no status yet from the robot on {self.cfg.where}: connect() first")
         return st
 
-    def _require_up(self) -> None:
+    def link_down(self) -> str | None:
         if self._closed:
             why = " (shut down by signal)" if _shutdown.is_set() else ""
-            raise HalError(f"base {self.cfg.where} is closed{why}")
+            return f"base {self.cfg.where} is closed{why}"
         if not self._up:
             what = "reconnecting" if self.cfg.reconnect else "reconnect=0, so it stays down"
-            raise HalError(f"link to the robot on {self.cfg.where} is down ({what})")
+            return f"link to the robot on {self.cfg.where} is down ({what})"
+        return None
+
+    def _require_up(self) -> None:
+        why = self.link_down()
+        if why is not None:
+            raise HalError(why)
 
     def _next_sip(self, seq: int, timeout_s: float) -> int:
         """Wait for a SIP newer than `seq`; returns the new sequence number (or `seq`)."""

@@ -17,7 +17,7 @@ import pytest
 from robotd.inprocess import InProcess
 from robotd.jobs import JobStore
 from robotd.settings import load_settings
-from robotd.stack import Stack, free_port
+from robotd.stack import Stack, free_port, wait_for
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -388,8 +388,9 @@ def test_status_shows_the_link_and_the_running_jobs_frames_now(tmp_path: Path) -
 
 
 def test_status_says_the_link_is_down_once_the_robot_is_gone(tmp_path: Path) -> None:
-    """With the ARCOS emulator killed, `status` says the link is down and how long since the
-    last status, and robotctl shows that instead of a healthy base."""
+    """With the ARCOS emulator killed, `status` says the link is down as soon as the base
+    knows (no SIP for its link_timeout_ms, 1 s: not the 2 s a snapshot takes to be stale),
+    why, and how long since the last status; robotctl shows that, not a healthy base."""
     from robotd.robotctl import _base_line
 
     stack = Stack(tmp_path)
@@ -402,14 +403,20 @@ def test_status_says_the_link_is_down_once_the_robot_is_gone(tmp_path: Path) -> 
         try:
             up = rp.daemon.handle({"cmd": "status"})["base"]
             stack.kill("emulator")
-            time.sleep(2.5)
+            wait_for(
+                lambda: rp.daemon.handle({"cmd": "status"})["base"]["link"] == "down",
+                10.0,
+                "the link down",
+            )
             down = rp.daemon.handle({"cmd": "status"})["base"]
         finally:
             rp.close()
     finally:
         stack.close()
-    assert ("up", "down", True) == (up["link"], down["link"], down["status_age_s"] >= 2.0)
-    assert "LINK DOWN: no status for" in _base_line(down)
+    assert ("up", "down", True) == (up["link"], down["link"], down["status_age_s"] < 2.0)
+    assert f"LINK DOWN (link to the robot on {url.split('//')[1]} is down (reconnecting)): " in (
+        _base_line(down)
+    ), _base_line(down)
 
 
 def test_unreachable_worker_with_curve_hints_at_the_keys(tmp_path: Path) -> None:
