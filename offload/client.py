@@ -362,6 +362,11 @@ class OffloadClient:
                 return
             now = time.monotonic()
             if deadline is not None and now >= deadline:
+                # What has come meanwhile is taken all the same, without waiting: robotd
+                # reads the decisions between frames with a timeout of 0, and answers left
+                # in the socket until the window filled lagged its live view by frames
+                # and showed a worker that had answered as one not answering (`waiting`).
+                self._receive(0)
                 return
             if book.deadline is not None and now >= book.deadline:
                 self._reconnect()
@@ -369,24 +374,28 @@ class OffloadClient:
             ends = [t for t in (deadline, book.deadline) if t is not None]
             ends += [when for when, _ in book.later[:1]]
             wait_s = min(ends) - now if ends else self.timeout_s
-            conn = self._link.conn
             # in slices, so that a cancel is seen within CANCEL_POLL_S
-            was_up = conn.up
-            replies, dropped = conn.wait(max(1, int(min(wait_s, CANCEL_POLL_S) * 1000)))
-            if conn.up and not was_up:
-                book.arm()  # connected: what is in flight gets its own timeout from now
-            if replies:
-                while conn.sock.poll(0):
-                    self._replies.take(conn.sock.recv_multipart())
-            if dropped and book.in_flight:
-                # what was on the dropped connection is lost: send it again now (a new
-                # socket, as on a timeout), not when the timeout would have said so. Here,
-                # not by the deadline: the next frame sent would push that back again.
-                log.warning(
-                    "connection_dropped", endpoint=self.endpoint, unanswered=len(book.in_flight)
-                )
-                book.note = f" (the connection to {self.endpoint} dropped before an answer)"
-                self._reconnect()
+            self._receive(max(1, int(min(wait_s, CANCEL_POLL_S) * 1000)))
+
+    def _receive(self, timeout_ms: int) -> None:
+        """Wait up to `timeout_ms` for replies and connection events; take the replies."""
+        book, conn = self._book, self._link.conn
+        was_up = conn.up
+        replies, dropped = conn.wait(timeout_ms)
+        if conn.up and not was_up:
+            book.arm()  # connected: what is in flight gets its own timeout from now
+        if replies:
+            while conn.sock.poll(0):
+                self._replies.take(conn.sock.recv_multipart())
+        if dropped and book.in_flight:
+            # what was on the dropped connection is lost: send it again now (a new
+            # socket, as on a timeout), not when the timeout would have said so. Here,
+            # not by the deadline: the next frame sent would push that back again.
+            log.warning(
+                "connection_dropped", endpoint=self.endpoint, unanswered=len(book.in_flight)
+            )
+            book.note = f" (the connection to {self.endpoint} dropped before an answer)"
+            self._reconnect()
 
     def _fill(self) -> None:
         book = self._book

@@ -49,6 +49,27 @@ def test_decisions_carry_sweep_seq_and_timings(
     )
 
 
+def test_decisions_without_waiting_takes_an_answer_that_came(
+    db_copy: Path, tmp_path: Path, query_frames: list
+) -> None:
+    """decisions(0), as robotd reads them between frames, returns the answers that have
+    come, and the client no longer counts them as waiting (robotctl status)."""
+    with (
+        thread_worker(db_copy) as ep,
+        OffloadClient([ep], tmp_path / "spool", insecure=True, timeout_s=20) as c,
+    ):
+        c.start_sweep("s4", "localise")
+        h, jpeg = query_frames[0]
+        c.send_frame("s4", 0, h, None, jpeg, W, H)
+        got: list = []
+        deadline = time.monotonic() + 20  # the worker answers in well under a second
+        while not got and time.monotonic() < deadline:
+            time.sleep(0.1)  # the robot turning to its next frame
+            got = c.decisions(timeout_s=0.0)
+        left = c.waiting()
+    assert ([0], None) == ([d.seq for d in got], left)
+
+
 def test_spool_emptied_after_final(db_copy: Path, tmp_path: Path, query_frames: list) -> None:
     """Once the final arrives the sweep's frames leave the spool."""
     with (
