@@ -220,36 +220,39 @@ class Daemon:
                 done = self.store.interrupt(job.id, error)
                 self._summary(done, self._clock() - t0)
                 if state == "retry":
-                    t_wait = self._clock()
-                    why = self._why_unreachable(self.s.jobs.retry_after_s)
-                    log.warning(
-                        "job_waiting_for_worker",
-                        error=error,
-                        retry_after_s=self.s.jobs.retry_after_s,
-                        link=why,
-                    )
-                    self.bus.publish(
-                        "job_waiting",
-                        job_id=job.id,
-                        reason=error,
-                        link=why,
-                        retry_after_s=self.s.jobs.retry_after_s,
-                        attempt=done.attempts,
-                        max_attempts=self.s.jobs.max_attempts,
-                    )
-                    self._renew_link()
-                    # the check was part of the wait
-                    left_s = max(0.0, self.s.jobs.retry_after_s - (self._clock() - t_wait))
-                    self._waiting = {
+                    retry_at_s = self._clock() + self.s.jobs.retry_after_s
+                    waiting: dict[str, Any] = {
                         "job_id": job.id,
                         "reason": error,
-                        "link": why,
+                        "link": [],
                         "attempt": done.attempts,
                         "max_attempts": self.s.jobs.max_attempts,
-                        "retry_at_s": self._clock() + left_s,
+                        "retry_at_s": retry_at_s,
                     }
+                    # said from now: the link check below takes up to LINK_CHECK_S, in
+                    # which status said idle with the job only counted as queued
+                    self._waiting = waiting
                     try:
-                        self._shutdown.wait(left_s)
+                        why = self._why_unreachable(self.s.jobs.retry_after_s)
+                        log.warning(
+                            "job_waiting_for_worker",
+                            error=error,
+                            retry_after_s=self.s.jobs.retry_after_s,
+                            link=why,
+                        )
+                        self.bus.publish(
+                            "job_waiting",
+                            job_id=job.id,
+                            reason=error,
+                            link=why,
+                            retry_after_s=self.s.jobs.retry_after_s,
+                            attempt=done.attempts,
+                            max_attempts=self.s.jobs.max_attempts,
+                        )
+                        self._renew_link()
+                        self._waiting = {**waiting, "link": why}
+                        # the check was part of the wait
+                        self._shutdown.wait(max(0.0, retry_at_s - self._clock()))
                     finally:
                         self._waiting = None
                 else:

@@ -253,6 +253,26 @@ def test_robotctl_status_says_a_job_waits_for_the_worker_and_why(tmp_path: Path)
     ), r.stdout + r.stderr
 
 
+def test_robotd_status_is_waiting_from_the_failed_try_on(tmp_path: Path) -> None:
+    """From the try that found no worker to the next, status says `waiting`, also while
+    robotd checks why the worker did not answer (up to 2 s), never `idle`."""
+    stack = Stack(tmp_path)
+    cfg = _no_worker(stack, retry_after_s=60.0)
+    states: list[str] = []
+    try:
+        sock = stack.robotd(cfg)
+        _ctl("sweep", "--no-wait", "--socket", str(sock))
+        deadline = time.monotonic() + 30
+        while "waiting" not in states[-1:] and time.monotonic() < deadline:
+            states.append(request(sock, {"cmd": "status"})["state"])
+            time.sleep(0.05)
+    finally:
+        stack.close()
+    # a state only when it changes: running while the try lasts, then waiting
+    said = [s for i, s in enumerate(states) if i == 0 or states[i - 1] != s]
+    assert ["running", "waiting"] == said[-2:] and "idle" not in said[1:], states
+
+
 def _following_a_turn(
     tmp_path: Path, then: Any, as_typed: bool = False
 ) -> tuple[int, str, str, Any]:
