@@ -259,11 +259,13 @@ def _base_line(b: dict[str, Any]) -> str:
 
 def _resumed(job: dict[str, Any]) -> str:
     """How often a job was interrupted (robotd stopped or crashed, or the worker was away)
-    and resumed from its spooled frames, e.g. "resumed 2x"; "" for a job never cut short."""
+    and resumed from its spooled frames, e.g. "resumed 2x"; "" for a job never cut short.
+    Only a job running or succeeded was resumed after each: one failed or cancelled may
+    have ended at its last (jobs.on_interrupted = fail, a cancel while it waited)."""
     n = int(job.get("interruptions") or 0)
     if not n:
         return ""
-    what = "interrupted" if job["state"] in ("queued", "interrupted") else "resumed"
+    what = "resumed" if job["state"] in ("running", "succeeded") else "interrupted"
     return f"{what}{f' {n}x' if n > 1 else ''}"
 
 

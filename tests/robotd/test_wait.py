@@ -140,3 +140,39 @@ def test_wait_follows_a_sweep_through_robotd_killed(tmp_path: Path) -> None:
         finished["result"]["resumed"],
         finished["interruptions"],
     ), json.dumps(finished)
+
+
+def test_wait_reports_a_turn_failed_at_restart_by_on_interrupted_fail(tmp_path: Path) -> None:
+    """robotd SIGKILLed under a turn `wait` follows, started again with jobs.on_interrupted
+    = fail: wait exits 1 with the failure, and `robotctl jobs` says the job was interrupted,
+    not resumed (nothing resumed it)."""
+    stack = Stack(tmp_path)
+    proc = None
+    try:
+        sock = stack.robotd(_turning(stack, 1))
+        _ctl("rotate", "300", "--no-wait", "--socket", str(sock))
+        wait_for(lambda: request(sock, {"cmd": "status"})["base"]["moving"], 30.0, "the turn", 0.02)
+        proc = _wait(sock, "1")
+        time.sleep(1.0)  # of the 3 s turn: robotctl is up and follows it
+        stack.kill("robotd")
+        fail = stack.robotd_config(
+            "robotd",
+            "sim://?speed=1",
+            "sim://?robot=sim",
+            "tcp://127.0.0.1:1",
+            insecure=True,
+            jobs={"on_interrupted": "fail"},
+        )
+        sock = stack.robotd(fail)
+        out, err = proc.communicate(timeout=60)
+        jobs = _ctl("jobs", "--socket", str(sock))
+    finally:
+        if proc is not None and proc.poll() is None:
+            proc.kill()
+        stack.close()
+    said = " ".join(out.split())
+    assert (1, True, True) == (
+        proc.returncode,
+        "job 1 failed: interrupted by a crash or reboot" in said,
+        "failed (interrupted)" in jobs.stdout,
+    ), out + err + jobs.stdout
