@@ -48,7 +48,7 @@ def cmd_wait(args: argparse.Namespace) -> int:
             else:
                 print(
                     f"robotctl: robotd did not come back within the timeout; job {args.id}"
-                    " resumes at its next start (robotctl wait ID follows it then)"
+                    f" resumes at its next start (robotctl wait {args.id} follows it then)"
                 )
             return UNREACHABLE
 

@@ -176,3 +176,29 @@ def test_wait_reports_a_turn_failed_at_restart_by_on_interrupted_fail(tmp_path: 
         "job 1 failed: interrupted by a crash or reboot" in said,
         "failed (interrupted)" in jobs.stdout,
     ), out + err + jobs.stdout
+
+
+def test_wait_for_a_robotd_stopped_for_good_ends_at_its_timeout(tmp_path: Path) -> None:
+    """robotd stopped under a turn `wait --timeout 4` follows, and not started again: wait
+    exits 3 at its timeout, naming the job and the command that follows it later."""
+    stack = Stack(tmp_path)
+    proc = None
+    try:
+        sock = stack.robotd(_turning(stack, 1))
+        _ctl("rotate", "300", "--no-wait", "--socket", str(sock))
+        wait_for(lambda: request(sock, {"cmd": "status"})["base"]["moving"], 30.0, "the turn", 0.02)
+        proc = _wait(sock, "1", "--timeout", "4")
+        time.sleep(1.0)  # robotctl is up and follows the turn
+        stack.stop("robotd")
+        out, err = proc.communicate(timeout=30)
+    finally:
+        if proc is not None and proc.poll() is None:
+            proc.kill()
+        stack.close()
+    assert (3, True) == (
+        proc.returncode,
+        out.endswith(
+            "robotctl: robotd did not come back within the timeout; job 1 resumes at its next"
+            " start (robotctl wait 1 follows it then)\n"
+        ),
+    ), out + err
