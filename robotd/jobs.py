@@ -114,6 +114,13 @@ class JobStore:
     def _get(self, db: sqlite3.Connection, job_id: int) -> Job:
         row = db.execute("SELECT * FROM jobs WHERE id = ?", (job_id,)).fetchone()
         if row is None:
+            # AUTOINCREMENT: ids are never reused, so one below the last given was pruned
+            last = db.execute("SELECT seq FROM sqlite_sequence WHERE name = 'jobs'").fetchone()
+            if last is not None and 0 < job_id <= last["seq"]:
+                raise JobError(
+                    f"job {job_id} is no longer in robotd's history: it keeps the newest "
+                    f"{self._history_keep} finished jobs (jobs.history_keep)"
+                )
             raise JobError(f"no job with id {job_id}")
         return _row_to_job(row)
 

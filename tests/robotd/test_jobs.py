@@ -123,6 +123,25 @@ def test_history_is_pruned(store: JobStore) -> None:
     assert 10 == len(store.list(limit=100))
 
 
+def test_a_pruned_job_is_said_pruned_not_unknown(store: JobStore) -> None:
+    """A job pruned from the history is refused as such (robotctl wait 1 of a job that was),
+    one never made as unknown."""
+    for _ in range(11):
+        j = store.enqueue("rotate", {"angle_deg": 1})
+        store.claim_next()
+        store.finish(j.id, "succeeded", {})
+    said = []
+    for job_id in (1, 12):
+        with pytest.raises(JobError) as err:
+            store.get(job_id)
+        said.append(str(err.value))
+    assert [
+        "job 1 is no longer in robotd's history: it keeps the newest 10 finished jobs"
+        " (jobs.history_keep)",
+        "no job with id 12",
+    ] == said
+
+
 def test_shutdown_interrupt_leaves_job_to_resume(store: JobStore) -> None:
     """A job interrupted by shutdown is claimed again next."""
     job = store.enqueue("localise")
