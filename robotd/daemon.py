@@ -26,22 +26,13 @@ from offload.spool import Spool
 from robotd import commands
 from robotd.abort import Abort, Aborted
 from robotd.control import EventBus
-from robotd.errors import (
-    JobError,
-    RobotdError,
-    SafetyStopError,
-    WorkerBusyError,
-    WorkerUnavailableError,
-)
+from robotd.errors import JobError, RobotdError, SafetyStopError, WorkerUnavailableError
 from robotd.executor import Executor, OffloadLink
 from robotd.jobs import Job, JobStore
 from robotd.settings import Settings
+from robotd.unreachable import unavailable, why_unreachable
 
 log = structlog.get_logger("robotd")
-# A job waiting for its worker checks why the link failed within its wait: up to this long,
-# and not at all in a wait shorter than MIN_LINK_CHECK_S (a connection takes a few ms)
-LINK_CHECK_S = 2.0
-MIN_LINK_CHECK_S = 0.2
 
 
 class Daemon:
@@ -229,11 +220,11 @@ class Daemon:
                         "max_attempts": self.s.jobs.max_attempts,
                         "retry_at_s": retry_at_s,
                     }
-                    # said from now: the link check below takes up to LINK_CHECK_S, in
-                    # which status said idle with the job only counted as queued
+                    # said from now: the link check below takes up to 2 s (LINK_CHECK_S),
+                    # in which status said idle with the job only counted as queued
                     self._waiting = waiting
                     try:
-                        why = self._why_unreachable(self.s.jobs.retry_after_s)
+                        why = why_unreachable(self.s, self.s.jobs.retry_after_s)
                         log.warning(
                             "job_waiting_for_worker",
                             error=error,
@@ -288,7 +279,7 @@ class Daemon:
                 return "cancelled", None, self._cancelled(job, self.abort.reason)
             if isinstance(err, WorkerUnavailableError):  # or WorkerBusyError: a retry too
                 retry = job.attempts < self.s.jobs.max_attempts and not self._shutdown.is_set()
-                return ("retry" if retry else "failed"), None, self._unavailable(err)
+                return ("retry" if retry else "failed"), None, unavailable(self.s, err)
             if isinstance(err, SafetyStopError):
                 return "failed", None, f"safety stop: {err}"
             if isinstance(err, RobotdError):
@@ -315,23 +306,6 @@ class Daemon:
             f"{name}` takes it out)"
         )
 
-    def _unavailable(self, err: WorkerUnavailableError) -> str:
-        if isinstance(err, WorkerBusyError):
-            # It answered: its database was locked. The sweep is kept (spooled here, held
-            # there), so the job is retried like one whose worker is away; no key hint.
-            return f"offload worker busy: {err.reason}"
-        if self.s.worker.insecure:
-            return f"offload worker unavailable: {err}"
-        # A CURVE key that does not match looks just like a worker that is down: the
-        # handshake fails without a word to either side. This hint names the settings, so
-        # it replaces the client's general one.
-        return (
-            f"offload worker unavailable: {err.reason}; is `offload serve` running there? "
-            "If it is, check worker.server_public_key "
-            f"({self.s.worker.server_public_key}) matches the worker's worker.key and that "
-            "the worker authorises this robot's key (offload keys add)"
-        )
-
     def _summary(self, job: Job, elapsed_s: float) -> None:
         r = job.result or {}
         d = r.get("decision") or {}
@@ -349,22 +323,6 @@ class Daemon:
             interruptions=job.interruptions,
         )
         log.info("job_summary", **{k: v for k, v in fields.items() if v is not None})
-
-    def _why_unreachable(self, budget_s: float) -> list[dict[str, Any]]:
-        """Why each endpoint that did not answer did not (robotd.workercheck: a key not
-        authorised, nothing listening ...), checked within the wait before a job's next
-        try, for the lab to read in robotctl and the log instead of only "no answer";
-        [] where the wait is too short to check, or the check itself failed (logged)."""
-        if budget_s < MIN_LINK_CHECK_S:
-            return []
-        from robotd.workercheck import check_workers
-
-        try:
-            reports = check_workers(self.s, min(LINK_CHECK_S, budget_s))
-        except RobotdError as err:  # a key file unreadable now: the job waits and retries
-            log.warning("link_check_failed", error=str(err))
-            return []
-        return [{k: r[k] for k in ("endpoint", "kind", "error")} for r in reports if not r["ok"]]
 
     # --- what the control commands do (robotd.commands) ------------------------------
     def handle(self, req: dict[str, Any]) -> dict[str, Any]:
