@@ -148,16 +148,16 @@ def _next_event(q: queue.Queue[str], event: str, timeout_s: float) -> dict[str, 
             return dict(json.loads(line))
 
 
-def _in_the_office(stack: Stack, port: int, **sections: Any) -> Path:
-    """robotd's config: the sim base in the demo world's office (quick turns, no settling),
-    a worker without CURVE at `port`, and `sections` besides."""
+def _in_the_office(stack: Stack, port: int, settle_s: float = 0.0, **sections: Any) -> Path:
+    """robotd's config: the sim base in the demo world's office (quick turns, settling
+    `settle_s` a frame), a worker without CURVE at `port`, and `sections` besides."""
     return stack.robotd_config(
         "robotd",
         "sim://?world=demo&place=office&speed=8",
         "sim://?robot=sim",
         f"tcp://127.0.0.1:{port}",
         insecure=True,
-        sweep={"settle_s": 0.0},
+        sweep={"settle_s": settle_s},
         **sections,
     )
 

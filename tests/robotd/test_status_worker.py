@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 from robotd.stack import Stack, free_port, request, wait_for
-from tests.robotd.test_robotctl import _ctl
+from tests.robotd.test_robotctl import _ctl, _in_the_office
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -19,15 +19,7 @@ def test_status_says_the_worker_has_not_answered_for_a_while(tmp_path: Path) -> 
     has not answered for N s, at which try; the worker continued, the job succeeds and
     `status` says no more of it."""
     stack, port = Stack(tmp_path), free_port()
-    cfg = stack.robotd_config(
-        "robotd",
-        "sim://?world=demo&place=office&speed=8",
-        "sim://?robot=sim",
-        f"tcp://127.0.0.1:{port}",
-        insecure=True,
-        sweep={"settle_s": 0.2},
-        worker={"reply_timeout_s": 4.0, "retries": 3},
-    )
+    cfg = _in_the_office(stack, port, settle_s=0.2, worker={"reply_timeout_s": 4.0, "retries": 3})
     try:
         stack.worker(stack.root / "empty.sqlite", port, insecure=True)
         sock = stack.robotd(cfg)

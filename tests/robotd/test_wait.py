@@ -14,14 +14,20 @@ from typing import Any
 import pytest
 
 from robotd.stack import Stack, free_port, request, wait_for
-from tests.robotd.test_robotctl import ROOT, _ctl, _lines, _next_event
+from tests.robotd.test_robotctl import ROOT, _ctl, _in_the_office, _lines, _next_event
 
 pytestmark = pytest.mark.timeout(120)
 
 
-def _turning(stack: Stack, speed: int) -> Path:
+def _turning(stack: Stack, speed: int, **sections: Any) -> Path:
+    """robotd's config: the sim base turning at `speed`, no worker, `sections` besides."""
     return stack.robotd_config(
-        "robotd", f"sim://?speed={speed}", "sim://?robot=sim", "tcp://127.0.0.1:1", insecure=True
+        "robotd",
+        f"sim://?speed={speed}",
+        "sim://?robot=sim",
+        "tcp://127.0.0.1:1",
+        insecure=True,
+        **sections,
     )
 
 
@@ -33,6 +39,39 @@ def _wait(sock: Path, *args: str) -> subprocess.Popen[str]:
         text=True,
         cwd=ROOT,
     )
+
+
+def _waiting_on_a_turn(stack: Stack, cfg: Path, *wait_args: str) -> tuple[Path, Any]:
+    """robotd started with `cfg`, a `rotate 300` queued and turning, and `robotctl wait 1
+    WAIT_ARGS` following it (1 s in, of the 3 s turn): robotd's socket and robotctl."""
+    sock = stack.robotd(cfg)
+    _ctl("rotate", "300", "--no-wait", "--socket", str(sock))
+    wait_for(lambda: request(sock, {"cmd": "status"})["base"]["moving"], 30.0, "the turn", 0.02)
+    proc = _wait(sock, "1", *wait_args)
+    time.sleep(1.0)  # robotctl is up and follows the turn
+    return sock, proc
+
+
+def _restarted_under_a_turn(tmp_path: Path, how: str, **sections: Any) -> tuple[int, str, str]:
+    """robotd stopped ("stop", SIGTERM) or killed ("kill") under a turn `robotctl wait`
+    follows, then started again with `sections` in its config: wait's exit code, what it
+    said (stdout and stderr, whitespace collapsed) and `robotctl jobs`' table after."""
+    stack = Stack(tmp_path)
+    proc = None
+    try:
+        _, proc = _waiting_on_a_turn(stack, _turning(stack, 1))
+        if how == "stop":
+            stack.stop("robotd")
+        else:
+            stack.kill("robotd")
+        sock = stack.robotd(_turning(stack, 1, **sections))
+        out, err = proc.communicate(timeout=60)
+        jobs = _ctl("jobs", "--socket", str(sock)).stdout
+    finally:
+        if proc is not None and proc.poll() is None:
+            proc.kill()
+        stack.close()
+    return proc.returncode, " ".join((out + err).split()), jobs
 
 
 def test_wait_follows_a_queued_job_and_shows_an_ended_one_at_once(tmp_path: Path) -> None:
@@ -67,31 +106,14 @@ def test_wait_follows_a_turn_through_a_robotd_restart(tmp_path: Path) -> None:
     """SIGTERM to robotd under a `rotate 300` that `wait` follows, then robotd started
     again: wait says it waits, follows the resumed turn and exits 0 with its answer, and
     `robotctl jobs` marks the job resumed."""
-    stack = Stack(tmp_path)
-    cfg = _turning(stack, 1)
-    proc = None
-    try:
-        sock = stack.robotd(cfg)
-        _ctl("rotate", "300", "--no-wait", "--socket", str(sock))
-        wait_for(lambda: request(sock, {"cmd": "status"})["base"]["moving"], 30.0, "the turn", 0.02)
-        proc = _wait(sock, "1")
-        time.sleep(1.0)  # of the 3 s turn: robotctl is up and follows it
-        stack.stop("robotd")
-        sock = stack.robotd(cfg)
-        out, err = proc.communicate(timeout=60)
-        jobs = _ctl("jobs", "--socket", str(sock))
-    finally:
-        if proc is not None and proc.poll() is None:
-            proc.kill()
-        stack.close()
-    said = " ".join(out.split())
+    rc, said, jobs = _restarted_under_a_turn(tmp_path, "stop")
     assert (0, True, True, True) == (
-        proc.returncode,
+        rc,
         "job 1 interrupted: signal SIGTERM; robotd is stopping, and the job resumes with the"
         " rest of its turn when robotd starts again (robotctl waits for it)" in said,
         "turned 300.0 deg" in said,
-        "succeeded (resumed)" in jobs.stdout,
-    ), out + err + jobs.stdout
+        "succeeded (resumed)" in jobs,
+    ), said + jobs
 
 
 def test_wait_follows_a_sweep_through_robotd_killed(tmp_path: Path) -> None:
@@ -99,14 +121,7 @@ def test_wait_follows_a_sweep_through_robotd_killed(tmp_path: Path) -> None:
     says robotd went away, follows the sweep robotd resumes from its spool, and exits 0
     with the finished job, all its frames taken, marked resumed."""
     stack, port = Stack(tmp_path), free_port()
-    cfg = stack.robotd_config(
-        "robotd",
-        "sim://?world=demo&place=office&speed=8",
-        "sim://?robot=sim",
-        f"tcp://127.0.0.1:{port}",
-        insecure=True,
-        sweep={"settle_s": 0.4},  # about 0.5 s a frame: time to kill it midway
-    )
+    cfg = _in_the_office(stack, port, settle_s=0.4)  # 0.5 s a frame: time to kill
     proc = None
     try:
         stack.worker(stack.root / "empty.sqlite", port, insecure=True)
@@ -146,36 +161,12 @@ def test_wait_reports_a_turn_failed_at_restart_by_on_interrupted_fail(tmp_path: 
     """robotd SIGKILLed under a turn `wait` follows, started again with jobs.on_interrupted
     = fail: wait exits 1 with the failure, and `robotctl jobs` says the job was interrupted,
     not resumed (nothing resumed it)."""
-    stack = Stack(tmp_path)
-    proc = None
-    try:
-        sock = stack.robotd(_turning(stack, 1))
-        _ctl("rotate", "300", "--no-wait", "--socket", str(sock))
-        wait_for(lambda: request(sock, {"cmd": "status"})["base"]["moving"], 30.0, "the turn", 0.02)
-        proc = _wait(sock, "1")
-        time.sleep(1.0)  # of the 3 s turn: robotctl is up and follows it
-        stack.kill("robotd")
-        fail = stack.robotd_config(
-            "robotd",
-            "sim://?speed=1",
-            "sim://?robot=sim",
-            "tcp://127.0.0.1:1",
-            insecure=True,
-            jobs={"on_interrupted": "fail"},
-        )
-        sock = stack.robotd(fail)
-        out, err = proc.communicate(timeout=60)
-        jobs = _ctl("jobs", "--socket", str(sock))
-    finally:
-        if proc is not None and proc.poll() is None:
-            proc.kill()
-        stack.close()
-    said = " ".join(out.split())
+    rc, said, jobs = _restarted_under_a_turn(tmp_path, "kill", jobs={"on_interrupted": "fail"})
     assert (1, True, True) == (
-        proc.returncode,
+        rc,
         "job 1 failed: interrupted by a crash or reboot" in said,
-        "failed (interrupted)" in jobs.stdout,
-    ), out + err + jobs.stdout
+        "failed (interrupted)" in jobs,
+    ), said + jobs
 
 
 def test_wait_for_a_robotd_stopped_for_good_ends_at_its_timeout(tmp_path: Path) -> None:
@@ -184,11 +175,7 @@ def test_wait_for_a_robotd_stopped_for_good_ends_at_its_timeout(tmp_path: Path) 
     stack = Stack(tmp_path)
     proc = None
     try:
-        sock = stack.robotd(_turning(stack, 1))
-        _ctl("rotate", "300", "--no-wait", "--socket", str(sock))
-        wait_for(lambda: request(sock, {"cmd": "status"})["base"]["moving"], 30.0, "the turn", 0.02)
-        proc = _wait(sock, "1", "--timeout", "4")
-        time.sleep(1.0)  # robotctl is up and follows the turn
+        _, proc = _waiting_on_a_turn(stack, _turning(stack, 1), "--timeout", "4")
         stack.stop("robotd")
         out, err = proc.communicate(timeout=30)
     finally:
