@@ -183,16 +183,18 @@ class JobStore:
                     (job_id,),
                 )
                 job = self._get(db, job_id)
-                done = job.progress.get("frames_sent", 0)  # the executor's progress key
+                # a sweep's frames sent (the executor's progress key); a turn has none
+                done = (
+                    "mid-turn"
+                    if job.kind == "rotate"
+                    else f"after {job.progress.get('frames_sent', 0)} frames sent"
+                )
                 if on_interrupted == "fail":
-                    why = (
-                        f"interrupted by a crash or reboot after {done} frames sent "
-                        "(jobs.on_interrupted = fail)"
-                    )
+                    why = f"interrupted by a crash or reboot {done} (jobs.on_interrupted = fail)"
                 elif max_attempts is not None and job.attempts >= max_attempts:
                     why = (
                         f"interrupted by a crash or reboot on its last of {job.attempts} tries "
-                        f"(jobs.max_attempts), after {done} frames sent: not resumed again"
+                        f"(jobs.max_attempts), {done}: not resumed again"
                     )
                 else:
                     continue

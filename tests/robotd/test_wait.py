@@ -164,7 +164,8 @@ def test_wait_reports_a_turn_failed_at_restart_by_on_interrupted_fail(tmp_path: 
     rc, said, jobs = _restarted_under_a_turn(tmp_path, "kill", jobs={"on_interrupted": "fail"})
     assert (1, True, True) == (
         rc,
-        "job 1 failed: interrupted by a crash or reboot" in said,
+        "job 1 failed: interrupted by a crash or reboot mid-turn (jobs.on_interrupted = fail)"
+        in said,
         "failed (interrupted)" in jobs,
     ), said + jobs
 
