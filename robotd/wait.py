@@ -65,7 +65,7 @@ def _follow_once(args: argparse.Namespace, deadline: float, seen: list[bool]) ->
         stream = events.events(timeout_s=0.5)
         with ControlClient(Path(args.socket)) as c:
             reply = c.request({"cmd": "job", "id": args.id})
-            waiting = c.request({"cmd": "status"}).get("waiting") if reply.get("ok") else None
+            status = c.request({"cmd": "status"}) if reply.get("ok") else {}
         if not reply.get("ok"):
             if args.json:
                 print(json.dumps(reply))
@@ -75,6 +75,10 @@ def _follow_once(args: argparse.Namespace, deadline: float, seen: list[bool]) ->
         job: dict[str, Any] = reply["job"]
         if job["state"] in ("succeeded", "failed", "cancelled"):
             return report(args, job, {})
+        waiting, running = status.get("waiting"), status.get("job")
+        if job["state"] == "queued" and running and not args.json:
+            # nothing comes from a queued job until it runs: say what it waits behind
+            print(f"job {args.id} is queued behind job {running['id']} ({running['kind']})")
         if waiting and waiting.get("job_id") == args.id:
             # between two tries: nothing comes from the job until the next, so say why now
             ev = {**waiting, "event": "job_waiting", "retry_after_s": waiting["retry_in_s"]}

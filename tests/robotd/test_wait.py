@@ -96,6 +96,23 @@ def test_wait_follows_a_queued_job_and_shows_an_ended_one_at_once(tmp_path: Path
     ), first.stdout + first.stderr + again.stderr
 
 
+def test_wait_on_a_queued_job_says_what_it_waits_behind(tmp_path: Path) -> None:
+    """A turn queued behind a running one: wait says so first, then the turn's answer."""
+    stack = Stack(tmp_path)
+    try:
+        sock = stack.robotd(_turning(stack, 1))
+        _ctl("rotate", "360", "--no-wait", "--socket", str(sock))  # 3.6 s: wait comes first
+        _ctl("rotate", "90", "--no-wait", "--socket", str(sock))
+        r = _ctl("wait", "2", "--socket", str(sock))
+    finally:
+        stack.close()
+    assert (0, "job 2 is queued behind job 1 (rotate)", True) == (
+        r.returncode,
+        r.stdout.splitlines()[0],
+        "turned 90.0 deg" in r.stdout,
+    ), r.stdout + r.stderr
+
+
 def test_wait_without_robotd_is_unreachable_at_once(tmp_path: Path) -> None:
     """No robotd on the socket: exit 3 with robotctl's usual words, not a wait of 900 s."""
     r = _ctl("wait", "1", "--socket", str(tmp_path / "none.sock"))
