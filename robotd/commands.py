@@ -62,7 +62,11 @@ def _status(d: Daemon, req: dict[str, Any]) -> dict[str, Any]:
         "state": "running" if current else ("waiting" if waiting else "idle"),
         "job": job.to_dict() if job else None,
         "waiting": waiting,
-        "queued": len(d.store.list(limit=1000, states=("queued", "interrupted"))),
+        # the jobs that wait their turn: not the one waiting for its worker (said above)
+        "queued": sum(
+            j.id != (waiting or {}).get("job_id")
+            for j in d.store.list(limit=1000, states=("queued", "interrupted"))
+        ),
         "uptime_s": round(d.uptime_s, 1),
         "base": _base_status(d),
         "camera": {"url": d.s.camera.url},

@@ -245,7 +245,7 @@ def test_robotctl_status_says_a_job_waits_for_the_worker_and_why(tmp_path: Path)
     first = r.stdout.splitlines()[:2]
     assert (0, True, True, True) == (
         r.returncode,
-        first[0].startswith("robotd: waiting, up "),
+        first[0].startswith("robotd: waiting, up ") and first[0].endswith(" s, 0 queued"),
         first[1].startswith(
             "job 1 waiting for the offload worker (try 1 of 2 failed; robotd tries again in "
         ),
