@@ -36,6 +36,7 @@ from pathlib import Path
 from typing import Any
 
 from robotd.control_client import ControlClient
+from robotd.status_view import resumed, status_lines
 from robotd.wait import cmd_wait
 
 OK, FAILED, USAGE, UNREACHABLE, CANCELLED, TIMEOUT, NOT_SURE = 0, 1, 2, 3, 4, 5, 6
@@ -43,8 +44,6 @@ INTERRUPTED = 7
 CLOSED_STDOUT = 128 + 13  # 141: a shell's code for a process killed by SIGPIPE
 CTRL_C = 128 + 2  # 130: a shell's code for a process ended by Ctrl-C (SIGINT)
 DEFAULT_SOCKET = "/run/robotd/control.sock"
-# A worker answers a frame in well under a second (docs/bench.md): this long is news.
-QUIET_WORKER_S = 2.0
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -195,79 +194,7 @@ def _simple(
 
 # --- commands -----------------------------------------------------------------------------
 def cmd_status(args: argparse.Namespace) -> int:
-    def show(r: dict[str, Any]) -> None:
-        b = r["base"]
-        job = r.get("job")
-        print(f"robotd: {r['state']}, up {r['uptime_s']:.0f} s, {r['queued']} queued")
-        if job:
-            print(
-                f"job {job['id']} {job['kind']} ({job['progress'].get('frames_sent', 0)} frames"
-                f"{', ' + again if (again := _resumed(job)) else ''})"
-            )
-        w = r.get("waiting")
-        if w:
-            print(
-                f"job {w['job_id']} waiting for the offload worker (try {w['attempt']} of "
-                f"{w['max_attempts']} failed; robotd tries again in {w['retry_in_s']} s, the "
-                f"frames so far are kept): {w['reason']}"
-            )
-            for link in w.get("link") or []:
-                print(f"  {link['endpoint']}: {link['error']}")
-        print(_base_line(b))
-        print(f"camera: {r['camera']['url']}")
-        print(_worker_status(r["worker"]))
-        d = r.get("last_decision")
-        if d:
-            print(
-                f"last decision: {d.get('best_place')} ratio {_fmt_ratio(d.get('ratio'))}"
-                f" ({d.get('status')})"
-            )
-
-    return _simple(args, {"cmd": "status"}, show)
-
-
-def _worker_status(w: dict[str, Any]) -> str:
-    """The worker's line of `status`: where a running job's requests have waited for an
-    answer longer than a working worker takes, how long, and the tries left."""
-    line = f"worker: {', '.join(w['endpoints'])}{' (INSECURE)' if w['insecure'] else ''}"
-    u = w.get("unanswered")
-    if not u or u["silent_s"] < QUIET_WORKER_S:
-        return line
-    if u["end"] and not u["failed_tries"]:
-        return f"{line}; the sweep's end sent {u['silent_s']:.0f} s ago, the worker on it"
-    return (
-        f"{line}; NO ANSWER from {u['endpoint']} for {u['silent_s']:.0f} s ({u['unanswered']}"
-        f" requests waiting; try {u['failed_tries'] + 1} of {u['tries']}, then the job waits"
-        " for the worker)"
-    )
-
-
-def _base_line(b: dict[str, Any]) -> str:
-    """The base's line of `status`: a link that is down says so, and since when, rather
-    than show its last pose and battery as if they were now."""
-    if "heading_deg" not in b:  # no snapshot at all
-        return f"base: {b['url']} link down: {b.get('error')}"
-    age = b.get("status_age_s")
-    line = (
-        f"heading {b['heading_deg']:.1f} deg, battery {b['battery_v']} V,"
-        f" {'moving' if b['moving'] else 'still'}, fault: {b['safety_fault'] or 'none'}"
-    )
-    if b.get("link", "up") == "down":
-        why = f" ({b['error']})" if b.get("error") else ""
-        return f"base: {b['url']} LINK DOWN{why}: no status for {age} s (as of then: {line})"
-    return f"base: {b['url']} {line}"
-
-
-def _resumed(job: dict[str, Any]) -> str:
-    """How often a job was interrupted (robotd stopped or crashed, or the worker was away)
-    and resumed from its spooled frames, e.g. "resumed 2x"; "" for a job never cut short.
-    Only a job running or succeeded was resumed after each: one failed or cancelled may
-    have ended at its last (jobs.on_interrupted = fail, a cancel while it waited)."""
-    n = int(job.get("interruptions") or 0)
-    if not n:
-        return ""
-    what = "resumed" if job["state"] in ("running", "succeeded") else "interrupted"
-    return f"{what}{f' {n}x' if n > 1 else ''}"
+    return _simple(args, {"cmd": "status"}, lambda r: print("\n".join(status_lines(r))))
 
 
 def cmd_stop(args: argparse.Namespace) -> int:
@@ -296,7 +223,7 @@ def cmd_jobs(args: argparse.Namespace) -> int:
             t.add_row(
                 str(j["id"]),
                 j["kind"],
-                j["state"] + (f" ({again})" if (again := _resumed(j)) else ""),
+                j["state"] + (f" ({again})" if (again := resumed(j)) else ""),
                 what,
                 str(res.get("frames", j["progress"].get("frames_sent", ""))),
                 str(out),
@@ -434,10 +361,6 @@ def _goes_on(job_id: int) -> str:
         f"stopped following job {job_id}; robotd goes on with it (robotctl cancel {job_id}"
         f" stops it, robotctl wait {job_id} follows it again)"
     )
-
-
-def _fmt_ratio(r: float | None) -> str:
-    return "-" if r is None else f"{r:.2f}"
 
 
 _COMMANDS = {

@@ -391,7 +391,7 @@ def test_status_says_the_link_is_down_once_the_robot_is_gone(tmp_path: Path) -> 
     """With the ARCOS emulator killed, `status` says the link is down as soon as the base
     knows (no SIP for its link_timeout_ms, 1 s: not the 2 s a snapshot takes to be stale),
     why, and how long since the last status; robotctl shows that, not a healthy base."""
-    from robotd.robotctl import _base_line
+    from robotd.status_view import base_line
 
     stack = Stack(tmp_path)
     try:
@@ -415,8 +415,8 @@ def test_status_says_the_link_is_down_once_the_robot_is_gone(tmp_path: Path) -> 
         stack.close()
     assert ("up", "down", True) == (up["link"], down["link"], down["status_age_s"] < 2.0)
     assert f"LINK DOWN (link to the robot on {url.split('//')[1]} is down (reconnecting)): " in (
-        _base_line(down)
-    ), _base_line(down)
+        base_line(down)
+    ), base_line(down)
 
 
 def test_unreachable_worker_with_curve_hints_at_the_keys(tmp_path: Path) -> None:

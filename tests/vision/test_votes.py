@@ -98,7 +98,7 @@ def test_a_heading_is_refined_again_once_its_votes_moved_to_another_turn(db, pan
 def test_visit_matches_keeps_each_visits_matches_in_frame_order() -> None:
     """Frames' matches of interleaved visits: each visit's rays are its own, in the order
     the frames and their matches came, however often they are asked for between frames."""
-    from vision.votes import VisitMatches
+    from vision.visit_matches import VisitMatches
 
     rng = np.random.default_rng(3)
     vm, frames = VisitMatches(), []

@@ -1,0 +1,91 @@
+"""`robotctl status` in words (robotd.commands' status reply), and the mark of a job cut
+short that `status` and `jobs` show. A line says what is wrong where something is: a base
+link down and since when, a worker that has not answered the running job for a while."""
+
+from __future__ import annotations
+
+from typing import Any
+
+# A worker answers a frame in well under a second (docs/bench.md): this long is news.
+QUIET_WORKER_S = 2.0
+
+
+def status_lines(r: dict[str, Any]) -> list[str]:
+    """`robotctl status` in words: robotd, its job (and one waiting for its worker), the
+    base, the camera, the worker and the last decision."""
+    out: list[str] = []
+    b = r["base"]
+    job = r.get("job")
+    out.append(f"robotd: {r['state']}, up {r['uptime_s']:.0f} s, {r['queued']} queued")
+    if job:
+        out.append(
+            f"job {job['id']} {job['kind']} ({job['progress'].get('frames_sent', 0)} frames"
+            f"{', ' + again if (again := resumed(job)) else ''})"
+        )
+    w = r.get("waiting")
+    if w:
+        out.append(
+            f"job {w['job_id']} waiting for the offload worker (try {w['attempt']} of "
+            f"{w['max_attempts']} failed; robotd tries again in {w['retry_in_s']} s, the "
+            f"frames so far are kept): {w['reason']}"
+        )
+        for link in w.get("link") or []:
+            out.append(f"  {link['endpoint']}: {link['error']}")
+    out.append(base_line(b))
+    out.append(f"camera: {r['camera']['url']}")
+    out.append(worker_line(r["worker"]))
+    d = r.get("last_decision")
+    if d:
+        out.append(
+            f"last decision: {d.get('best_place')} ratio {_ratio(d.get('ratio'))}"
+            f" ({d.get('status')})"
+        )
+    return out
+
+
+def worker_line(w: dict[str, Any]) -> str:
+    """The worker's line of `status`: where a running job's requests have waited for an
+    answer longer than a working worker takes, how long, and the tries left."""
+    line = f"worker: {', '.join(w['endpoints'])}{' (INSECURE)' if w['insecure'] else ''}"
+    u = w.get("unanswered")
+    if not u or u["silent_s"] < QUIET_WORKER_S:
+        return line
+    if u["end"] and not u["failed_tries"]:
+        return f"{line}; the sweep's end sent {u['silent_s']:.0f} s ago, the worker on it"
+    return (
+        f"{line}; NO ANSWER from {u['endpoint']} for {u['silent_s']:.0f} s ({u['unanswered']}"
+        f" requests waiting; try {u['failed_tries'] + 1} of {u['tries']}, then the job waits"
+        " for the worker)"
+    )
+
+
+def base_line(b: dict[str, Any]) -> str:
+    """The base's line of `status`: a link that is down says so, and since when, rather
+    than show its last pose and battery as if they were now."""
+    if "heading_deg" not in b:  # no snapshot at all
+        return f"base: {b['url']} link down: {b.get('error')}"
+    age = b.get("status_age_s")
+    line = (
+        f"heading {b['heading_deg']:.1f} deg, battery {b['battery_v']} V,"
+        f" {'moving' if b['moving'] else 'still'}, fault: {b['safety_fault'] or 'none'}"
+    )
+    if b.get("link", "up") == "down":
+        why = f" ({b['error']})" if b.get("error") else ""
+        return f"base: {b['url']} LINK DOWN{why}: no status for {age} s (as of then: {line})"
+    return f"base: {b['url']} {line}"
+
+
+def resumed(job: dict[str, Any]) -> str:
+    """How often a job was interrupted (robotd stopped or crashed, or the worker was away)
+    and resumed from its spooled frames, e.g. "resumed 2x"; "" for a job never cut short.
+    Only a job running or succeeded was resumed after each: one failed or cancelled may
+    have ended at its last (jobs.on_interrupted = fail, a cancel while it waited)."""
+    n = int(job.get("interruptions") or 0)
+    if not n:
+        return ""
+    what = "resumed" if job["state"] in ("running", "succeeded") else "interrupted"
+    return f"{what}{f' {n}x' if n > 1 else ''}"
+
+
+def _ratio(r: float | None) -> str:
+    return "-" if r is None else f"{r:.2f}"
