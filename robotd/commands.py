@@ -75,15 +75,10 @@ def _status(d: Daemon, req: dict[str, Any]) -> dict[str, Any]:
             "insecure": d.s.worker.insecure,
             # a running job's requests the worker has not answered yet, and for how long:
             # a worker gone quiet shows here before the tries run out (job_waiting)
-            "unanswered": _unanswered(d) if current is not None else None,
+            "unanswered": d.link.waiting() if current is not None else None,
         },
         "last_decision": d.executor.last_decision or None,
     }
-
-
-def _unanswered(d: Daemon) -> dict[str, Any] | None:
-    waiting = getattr(d.link, "waiting", None)  # a stand-in link in tests may lack it
-    return waiting() if callable(waiting) else None
 
 
 def _base_status(d: Daemon) -> dict[str, Any]:

@@ -67,6 +67,9 @@ class OffloadLink(Protocol):
 
     def resume(self, sweep_id: str) -> Any: ...
 
+    # robotd's status reads it from the control thread: what waits for the worker now
+    def waiting(self) -> dict[str, Any] | None: ...
+
     # The daemon's: give up a failed sweep, and drop a client before making a new one.
     def abandon(self, sweep_id: str) -> Any: ...
 
