@@ -30,6 +30,8 @@ from rich.progress import (
 from rich.table import Table
 from rich.text import Text
 
+from robotd.status_view import fmt_ratio, waiting_head, waiting_lines
+
 OK, FAILED, CANCELLED, TIMEOUT, NOT_SURE, INTERRUPTED = 0, 1, 4, 5, 6, 7
 
 
@@ -49,11 +51,8 @@ def follow(
     progressed = job.get("progress") or {}
     # a job already under way (robotctl wait): its bar starts where the job is
     total = int(job["params"].get("frames") or progressed.get("frames_planned") or 0) or None
-    console = Console(stderr=False)
-    # Not a terminal (a pipe, a log file): rich would draw the live bar once, at the end, cut
-    # to the 80 columns it assumes, and wrap every other line there. Whole lines instead.
+    console = plain_console()
     live = console.is_terminal and not console.is_dumb_terminal
-    console.soft_wrap = not live
     quiet = args.json
     shown = not quiet and job["kind"] != "rotate"
     columns = (
@@ -97,7 +96,7 @@ def follow(
                 ratio, agreement = ev.get("ratio"), ev.get("agreement")
                 best = (
                     f"best {ev.get('best_place')}  ratio "
-                    f"{'-' if ratio is None else f'{ratio:.2f}'}"
+                    f"{fmt_ratio(ratio)}"
                     + (
                         ""
                         if agreement is None
@@ -161,10 +160,7 @@ def report(
     if args.json:
         print(json.dumps({"event": "job_finished", "job": job}), flush=True)
     else:
-        if console is None:
-            console = Console()
-            console.soft_wrap = not (console.is_terminal and not console.is_dumb_terminal)
-        _report(console, job, decision)
+        _report(console or plain_console(), job, decision)
     if job["state"] == "cancelled":
         return CANCELLED
     if job["state"] != "succeeded":
@@ -177,6 +173,15 @@ def report(
     return OK
 
 
+def plain_console() -> Console:
+    """robotctl's console on stdout. Not a terminal (a pipe, a log file): rich would draw a
+    live bar once, at the end, cut to the 80 columns it assumes, and wrap every other line
+    there; so no line is wrapped there (soft_wrap), and a follower prints whole lines."""
+    console = Console(stderr=False)
+    console.soft_wrap = not (console.is_terminal and not console.is_dumb_terminal)
+    return console
+
+
 def _line(columns: tuple[ProgressColumn, ...], task: Task) -> Text:
     """The live bar's columns but the bar, as one line: what a log gets for each frame."""
     parts = [column.render(task) for column in columns]
@@ -184,16 +189,18 @@ def _line(columns: tuple[ProgressColumn, ...], task: Task) -> Text:
 
 
 def waiting_line(job_id: int, ev: dict[str, Any]) -> str:
-    """What robotctl says while robotd waits for the offload worker to retry a job."""
-    why = "".join(
-        f"\n  {escape(str(link.get('endpoint')))}: {escape(str(link.get('error')))}"
-        for link in ev.get("link") or []
+    """What robotctl says while robotd waits for the offload worker to retry a job (a
+    `job_waiting` event): status's words (robotd.status_view), the head in yellow."""
+    lines = waiting_lines(
+        job_id,
+        ev.get("attempt"),
+        ev.get("max_attempts"),
+        ev.get("retry_after_s"),
+        ev.get("reason"),
+        ev.get("link") or [],
     )
-    return (
-        f"[yellow]job {job_id} waiting for the offload worker[/] (try {ev.get('attempt')} of "
-        f"{ev.get('max_attempts')} failed; robotd tries again in {ev.get('retry_after_s')} s,"
-        f" the frames so far are kept): {escape(str(ev.get('reason')))}{why}"
-    )
+    text, head = "\n".join(lines), waiting_head(job_id)
+    return f"[yellow]{escape(head)}[/]{escape(text[len(head) :])}"
 
 
 def _sure(d: dict[str, Any]) -> bool:
@@ -296,7 +303,7 @@ def _report(console: Console, job: dict[str, Any], last: dict[str, Any]) -> None
         sweep = "the best guess's stored sweep"
     console.print(
         f"[bold]decision: {said}, ratio "
-        f"{'-' if ratio is None else f'{ratio:.2f}'}, after {res.get('frames')} of "
+        f"{fmt_ratio(ratio)}, after {res.get('frames')} of "
         f"{res.get('frames_planned')} frames"
         f"{_stopped(res, d)}"
         + ("" if heading is None else f", heading {heading:.0f} deg vs {sweep}")
@@ -306,7 +313,7 @@ def _report(console: Console, job: dict[str, Any], last: dict[str, Any]) -> None
         console.print(
             f"area: {d['area']} ({'sure' if d.get('area_safe') else 'not sure'}; "
             f"best place outside it / best "
-            f"{'-' if ratio_a is None else f'{ratio_a:.2f}'})"
+            f"{fmt_ratio(ratio_a)})"
         )
     agreement, view = d.get("agreement"), d.get("view_deg")
     if agreement is not None and view is not None:

@@ -24,20 +24,21 @@ def status_lines(r: dict[str, Any]) -> list[str]:
         )
     w = r.get("waiting")
     if w:
-        out.append(
-            f"job {w['job_id']} waiting for the offload worker (try {w['attempt']} of "
-            f"{w['max_attempts']} failed; robotd tries again in {w['retry_in_s']} s, the "
-            f"frames so far are kept): {w['reason']}"
+        out += waiting_lines(
+            w["job_id"],
+            w["attempt"],
+            w["max_attempts"],
+            w["retry_in_s"],
+            w["reason"],
+            w.get("link") or [],
         )
-        for link in w.get("link") or []:
-            out.append(f"  {link['endpoint']}: {link['error']}")
     out.append(base_line(b))
     out.append(f"camera: {r['camera']['url']}")
     out.append(worker_line(r["worker"]))
     d = r.get("last_decision")
     if d:
         out.append(
-            f"last decision: {d.get('best_place')} ratio {_ratio(d.get('ratio'))}"
+            f"last decision: {d.get('best_place')} ratio {fmt_ratio(d.get('ratio'))}"
             f" ({d.get('status')})"
         )
     return out
@@ -87,5 +88,27 @@ def resumed(job: dict[str, Any]) -> str:
     return f"{what}{f' {n}x' if n > 1 else ''}"
 
 
-def _ratio(r: float | None) -> str:
+def waiting_head(job_id: int) -> str:
+    return f"job {job_id} waiting for the offload worker"
+
+
+def waiting_lines(
+    job_id: int,
+    attempt: object,
+    max_attempts: object,
+    retry_s: object,
+    reason: object,
+    links: list[dict[str, Any]],
+) -> list[str]:
+    """A job waiting for its worker between tries, as `status` and a follower of the job
+    say it: the try that failed, when robotd tries again, why, and each endpoint's why."""
+    return [
+        f"{waiting_head(job_id)} (try {attempt} of {max_attempts} failed; robotd tries again"
+        f" in {retry_s} s, the frames so far are kept): {reason}",
+        *(f"  {link.get('endpoint')}: {link.get('error')}" for link in links),
+    ]
+
+
+def fmt_ratio(r: float | None) -> str:
+    """A next-best/best ratio as robotctl shows it ("-" before there is one)."""
     return "-" if r is None else f"{r:.2f}"

@@ -17,10 +17,8 @@ import time
 from pathlib import Path
 from typing import Any
 
-from rich.console import Console
-
 from robotd.control_client import ControlClient
-from robotd.progress import INTERRUPTED, follow, report, waiting_line
+from robotd.progress import INTERRUPTED, follow, plain_console, report, waiting_line
 
 FAILED, UNREACHABLE = 1, 3
 RECONNECT_S = 0.5  # how often to knock while robotd is away: systemd restarts it in ~1 s
@@ -29,13 +27,14 @@ RECONNECT_S = 0.5  # how often to knock while robotd is away: systemd restarts i
 def cmd_wait(args: argparse.Namespace) -> int:
     """Raises ConnectionError where robotd is not reachable at the start (exit 3)."""
     deadline = time.monotonic() + args.timeout
-    away, seen = False, [False]
+    # not reachable at all: robotctl's usual exit 3, not a long wait; from here on, robotd
+    # going away is waited out
+    ControlClient(Path(args.socket)).close()
+    away = False
     while True:
         try:
-            rc = _follow_once(args, deadline, seen)
+            rc = _follow_once(args, deadline)
         except ConnectionError as err:
-            if not seen[0]:
-                raise  # not reachable at all: robotctl's usual exit 3, not a long wait
             if not away and time.monotonic() < deadline:
                 # robotd went away (killed, restarted): its next start resumes the job
                 _say(args, "robotd_away", err, f"{err} during job {args.id}")
@@ -55,11 +54,10 @@ def cmd_wait(args: argparse.Namespace) -> int:
         away = False  # back: a later going away is said again
 
 
-def _follow_once(args: argparse.Namespace, deadline: float, seen: list[bool]) -> int | None:
+def _follow_once(args: argparse.Namespace, deadline: float) -> int | None:
     """Follow the job on one connection: its exit code, or None where robotd is stopping
-    and the job resumes at its next start. `seen[0]` is set once robotd has been reached."""
+    and the job resumes at its next start."""
     with ControlClient(Path(args.socket)) as events:
-        seen[0] = True  # robotd is there: from now on, its going away is waited out
         # Subscribe before reading the job, so no event after the read is missed.
         events.subscribe()
         stream = events.events(timeout_s=0.5)
@@ -85,7 +83,7 @@ def _follow_once(args: argparse.Namespace, deadline: float, seen: list[bool]) ->
             if args.json:
                 print(json.dumps(ev), flush=True)
             else:
-                Console(soft_wrap=True).print(waiting_line(args.id, ev))
+                plain_console().print(waiting_line(args.id, ev))
         rc = follow(args, job, stream, deadline, resumes=True)
         return None if rc == INTERRUPTED else rc
 
