@@ -13,7 +13,6 @@ class VisitMatches:
 
     def __init__(self) -> None:
         self._parts: dict[int, list[tuple[np.ndarray, np.ndarray]]] = {}
-        self._count: dict[int, int] = {}
 
     def add(self, vi: np.ndarray, b_q: np.ndarray, b_s: np.ndarray) -> None:
         """One frame's matches: visit, query ray and stored ray of each."""
@@ -23,10 +22,9 @@ class VisitMatches:
         visits, starts = np.unique(vi[order], return_index=True)
         for v, rows in zip(visits.tolist(), np.split(order, starts[1:]), strict=True):
             self._parts.setdefault(v, []).append((b_q[rows], b_s[rows]))
-            self._count[v] = self._count.get(v, 0) + rows.size
 
     def count(self, v: int) -> int:
-        return self._count.get(v, 0)
+        return sum(q.shape[0] for q, _ in self._parts.get(v, []))
 
     def of(self, v: int) -> tuple[np.ndarray, np.ndarray]:
         """Visit v's query and stored rays, every frame so far ((0, 3) arrays for none)."""
