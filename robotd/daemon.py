@@ -78,11 +78,11 @@ class Daemon:
         self.camera.open(timeout_s=self.s.camera.open_timeout_s)
         recovered = self.store.recover(self.s.jobs.on_interrupted, self.s.jobs.max_attempts)
         for j in recovered:
-            if j.state == "failed" and "sweep_id" in j.params:
+            if j.state == "failed" and j.sweep_id:
                 # failed by on_interrupted = "fail": nothing will resume it, so its
                 # spooled frames go, as those of any sweep that ends without success
                 with contextlib.suppress(Exception):
-                    self.link.abandon(j.params["sweep_id"])
+                    self.link.abandon(j.sweep_id)
         orphans = self._drop_orphan_spools()
         log.info(
             "robotd_started",
@@ -122,7 +122,7 @@ class Daemon:
         spool = Spool(self.s.spool_dir)
         for job_id in job_ids:
             with contextlib.suppress(JobError):
-                sweep_id = self.store.get(job_id).params.get("sweep_id")
+                sweep_id = self.store.get(job_id).sweep_id
                 if sweep_id:
                     spool.drop(sweep_id)
 
@@ -199,7 +199,6 @@ class Daemon:
                 with contextlib.suppress(Exception):
                     self.base.stop()
                 self._current = None
-            sweep_id = job.params.get("sweep_id")
             # Only a shutdown's abort leaves the job to resume: a stop or cancel before or
             # during it ends the job, or the robot moves again at the next start.
             stopping = self._shutdown.is_set() and self.abort.resumable
@@ -256,6 +255,7 @@ class Daemon:
                     )
                 return True
             done = self.store.finish(job.id, state, result, error)
+            sweep_id = done.sweep_id  # the one it ended on: a lost base link starts anew
             if sweep_id:
                 # Recorded: nothing will resume it. A succeeded sweep's spool was kept past
                 # the worker's final (keep_final_spool) so that a crash before this line

@@ -56,6 +56,13 @@ class Job:
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
 
+    @property
+    def sweep_id(self) -> str | None:
+        """The sweep the job is on now: its params' one, or the one it started again under
+        after its base link was lost (robotd.base_link); None for a rotate."""
+        sweep_id = self.progress.get("sweep_id") or self.params.get("sweep_id")
+        return sweep_id if isinstance(sweep_id, str) else None
+
 
 def _row_to_job(row: sqlite3.Row) -> Job:
     return Job(
@@ -330,10 +337,10 @@ class JobStore:
 
         def fn(db: sqlite3.Connection) -> set[str]:
             rows = db.execute(
-                "SELECT params FROM jobs WHERE state IN ('queued', 'running', 'interrupted')"
+                "SELECT * FROM jobs WHERE state IN ('queued', 'running', 'interrupted')"
             )
-            out = {json.loads(r["params"]).get("sweep_id") for r in rows}
-            return {s for s in out if isinstance(s, str)}
+            out = {_row_to_job(r).sweep_id for r in rows}
+            return {s for s in out if s is not None}
 
         return self._tx(fn)
 

@@ -115,6 +115,11 @@ def follow(
                     print(json.dumps(ev), flush=True)
                 else:
                     progress.console.print(waiting_line(job_id, ev))
+            elif kind in ("base_link_lost", "sweep_restarted"):
+                if quiet:
+                    print(json.dumps(ev), flush=True)
+                else:
+                    progress.console.print(base_link_line(job_id, ev))
             elif kind == "job_interrupted" and ev.get("state") == "interrupted":
                 interrupted = ev
                 break
@@ -201,6 +206,19 @@ def waiting_line(job_id: int, ev: dict[str, Any]) -> str:
     )
     text, head = "\n".join(lines), waiting_head(job_id)
     return f"[yellow]{escape(head)}[/]{escape(text[len(head) :])}"
+
+
+def base_link_line(job_id: int, ev: dict[str, Any]) -> str:
+    """What robotctl says of a sweep whose base link went down (robotd.base_link)."""
+    if ev["event"] == "base_link_lost":
+        return (
+            f"[yellow]job {job_id}: the base link is down[/] ({escape(str(ev.get('reason')))});"
+            f" the sweep waits up to {ev.get('wait_s'):g} s for it, then starts again"
+        )
+    return (
+        f"[yellow]job {job_id}: the base link is back[/]: the sweep starts again from its "
+        f"first frame (restart {ev.get('restarts')} of at most {ev.get('max_restarts')})"
+    )
 
 
 def _sure(d: dict[str, Any]) -> bool:

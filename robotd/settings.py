@@ -44,6 +44,11 @@ class BaseSettingsSection(_Section):
     rotate_timeout_s: float = Field(15.0, gt=0)
     # at least what rotate_by takes: the firmware takes headings in whole degrees
     tolerance_deg: float = Field(1.5, ge=MIN_TOLERANCE_DEG, le=10)
+    # A sweep whose base link goes down (a cable, a controller reset) waits this long for
+    # the driver to reconnect, then starts again from its first frame (robotd.base_link);
+    # 0 fails it at once. A link that keeps going fails the job after `link_restarts`.
+    link_wait_s: float = Field(30.0, ge=0)
+    link_restarts: int = Field(3, ge=0, le=100)
 
 
 class CameraSection(_Section):

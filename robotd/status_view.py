@@ -78,14 +78,20 @@ def base_line(b: dict[str, Any]) -> str:
 
 def resumed(job: dict[str, Any]) -> str:
     """How often a job was interrupted (robotd stopped or crashed, or the worker was away)
-    and resumed from its spooled frames, e.g. "resumed 2x"; "" for a job never cut short.
+    and resumed from its spooled frames, e.g. "resumed 2x", and how often its sweep started
+    again for a lost base link; "" for a job never cut short.
     Only a job running or succeeded was resumed after each: one failed or cancelled may
     have ended at its last (jobs.on_interrupted = fail, a cancel while it waited)."""
     n = int(job.get("interruptions") or 0)
-    if not n:
-        return ""
-    what = "resumed" if job["state"] in ("running", "succeeded") else "interrupted"
-    return f"{what}{f' {n}x' if n > 1 else ''}"
+    marks = []
+    if n:
+        what = "resumed" if job["state"] in ("running", "succeeded") else "interrupted"
+        marks.append(f"{what}{f' {n}x' if n > 1 else ''}")
+    # a sweep started again from its first frame after its base link went (base_link)
+    k = int((job.get("progress") or {}).get("link_restarts") or 0)
+    if k:
+        marks.append(f"restarted{f' {k}x' if k > 1 else ''}: base link lost")
+    return ", ".join(marks)
 
 
 def waiting_head(job_id: int) -> str:

@@ -113,6 +113,16 @@ class Base(Device):
         closed), or None: `status()` then still gives the last snapshot, which is old."""
         return None
 
+    def link_losses(self) -> int:
+        """How often the link has gone down since connect (the backend reconnecting each
+        time): a change says the odometry may have started again, as a new session's can."""
+        return 0
+
+    def link_recovers(self) -> bool:
+        """Whether a link that goes down comes back by itself (the backend reconnects), so a
+        job may wait for it rather than fail."""
+        return False
+
     def rotate_by(
         self, angle_deg: float, timeout_s: float = 30.0, tolerance_deg: float = 1.5
     ) -> BaseStatus:

@@ -337,6 +337,12 @@ class ArcosBase(ArcosSession, ArcosTurn, Base):
             return f"link to the robot on {self.cfg.where} is down ({what})"
         return None
 
+    def link_losses(self) -> int:
+        return self.reconnects
+
+    def link_recovers(self) -> bool:
+        return bool(self.cfg.reconnect) and not self._closed
+
     def _require_up(self) -> None:
         why = self.link_down()
         if why is not None:

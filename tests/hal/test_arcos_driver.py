@@ -9,7 +9,7 @@ import pytest
 from hal.arcos import Cmd
 from hal.base import wait_until
 from hal.base.arcos import ArcosBase
-from robotd.errors import DeviceNotFoundError, HalTimeoutError
+from robotd.errors import DeviceNotFoundError, HalError, HalTimeoutError
 
 
 def _cmds(emu) -> list[int]:  # type: ignore[no-untyped-def]
@@ -323,3 +323,33 @@ def test_reconnect_after_baud_switch(make_emulator, make_base) -> None:  # type:
     emu.inject_disconnect(0.8)
     assert wait_until(lambda: base.reconnects == 1 and base._up, 8.0)
     assert (38400, False) == (base.baud, base.rotate_by(10, timeout_s=5).moving)
+
+
+@pytest.mark.parametrize("reconnect", ["1", "0"])
+def test_a_link_lost_and_back_is_told_to_a_sweep(make_emulator, make_base, reconnect: str) -> None:  # type: ignore[no-untyped-def]
+    """The driver counts its link losses, so robotd's sweep learns of one that came and went
+    while no call of its own failed (robotd.base_link), and knows whether to wait for the
+    link: with reconnect=0 it does not come back, and the error is the sweep's to fail on."""
+    from robotd.base_link import BaseLinkLost, check_link, lost_link
+
+    emu = make_emulator()
+    base = make_base(
+        f"arcos://{emu.start_pty()}?baud=9600&link_timeout_ms=300&reconnect={reconnect}"
+    )
+    base.connect(timeout_s=10)
+    before = base.link_losses()
+    check_link(base, before)  # nothing lost: no error
+    emu.inject_disconnect(0.6)
+    assert wait_until(lambda: base.link_down() is not None, 5.0)
+    if reconnect == "0":
+        err = HalError(base.link_down() or "")
+        assert (False, None) == (base.link_recovers(), lost_link(base, err))
+        return
+    assert wait_until(lambda: base.link_down() is None, 8.0)
+    with pytest.raises(BaseLinkLost, match="went down and came back") as lost:
+        check_link(base, before)
+    assert (1, True, str(lost.value)) == (
+        base.link_losses() - before,
+        base.link_recovers(),
+        lost_link(base, lost.value),
+    )

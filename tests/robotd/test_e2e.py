@@ -5,6 +5,7 @@ place; queries are put down elsewhere (another visit's spot, a random heading)."
 from __future__ import annotations
 
 import json
+import os
 import random
 import subprocess
 import sys
@@ -301,3 +302,103 @@ def test_a_sweep_that_looks_round_coarse_first_names_the_place(
     want = [0, 30, 60, 90, 120, 150, 180, 210, 240, 270, 300, 330, 10, 40]
     assert all(abs((h - w + 180) % 360 - 180) < 1.0 for h, w in zip(headings, want, strict=False))
     assert 36 == len(headings)
+
+
+def test_lost_base_link_starts_the_sweep_again(
+    stack: Stack, taught: tuple[Stack, str], world: Any
+) -> None:
+    """The ARCOS emulator killed mid-sweep and started again where the robot stands, its
+    odometry back at zero as a controller reset's (or AMRISim's new session's): the sweep
+    waits for the link, starts again from its first frame under a new id, and ends with
+    every frame of one sweep. `robotctl wait` follows it through and `jobs` says so."""
+    lab = world.place("lab")
+    b, ref = lab.panorama("B"), lab.panoramas[0]
+    port = free_port()
+    fast = ["--rot-vel-max", "200", "--rot-accel", "400"]
+    url, pose = stack.emulator(port, "lab", b.x_m - ref.x_m, b.y_m - ref.y_m, 77.0, extra=fast)
+    cfg = stack.robotd_config(
+        "robotd", url, f"sim://?pose_file={pose}", taught[1], sweep={"settle_s": 0.05}
+    )
+    sock = stack.robotd(cfg)
+    # the whole turn in 24 frames 15 deg apart, followed by robotctl
+    job = request(sock, {"cmd": "sweep", "full": True, "frames": 24, "step_deg": 15.0})["job"]
+    wait = ["wait", str(job["id"]), "--json", "--socket", str(sock)]
+    follow = subprocess.Popen(
+        [sys.executable, "-m", "robotd.robotctl", *wait],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        wait_for(
+            lambda: (
+                (request(sock, {"cmd": "status"})["job"] or {})
+                .get("progress", {})
+                .get("frames_sent", 0)
+                >= 4
+            ),
+            60.0,
+            "4 frames",
+        )
+        stack.kill("emulator")
+        true = _true_pose(pose)
+        # the robot stands where it was; its controller counts from zero again
+        stack.emulator(port, "lab", true["x_m"], true["y_m"], true["heading_deg"], extra=fast)
+        out, _ = follow.communicate(timeout=120)
+    finally:
+        follow.kill()
+    events = _lines(out)
+    job = events[-1]["job"]
+    r = job["result"]
+    kinds = [e.get("event") for e in events]
+    # the place named from the frames of one whole sweep, none of those before the loss
+    assert (0, "succeeded", 24, 24, "lab", 1, r["sweep_id"]) == (
+        follow.returncode,
+        job["state"],
+        r["frames"],
+        r["decision"]["frame_count"],
+        r["decision"]["best_place"],
+        r["link_restarts"],
+        f"{job['params']['sweep_id']}-1",
+    ), events[-1]
+    assert {"base_link_lost", "sweep_restarted"} <= set(kinds), kinds
+    # neither sweep's frames are left spooled: the first went at the restart, the second
+    # with the job's end
+    assert [] == list((stack.root / "robotd-state" / "spool").iterdir())
+    listed = subprocess.run(
+        [sys.executable, "-m", "robotd.robotctl", "jobs", "--socket", str(sock)],
+        capture_output=True,
+        text=True,
+        env={**os.environ, "COLUMNS": "200"},  # the state column whole on one line
+    )
+    assert "succeeded (restarted: base link lost)" in listed.stdout, listed.stdout
+
+
+def test_base_link_that_stays_down_fails_the_sweep_named(
+    stack: Stack, taught: tuple[Stack, str]
+) -> None:
+    """With the robot gone for good, the sweep fails after base.link_wait_s, saying so."""
+    url, pose = stack.emulator(free_port(), "hallway", 0.0, 0.0, 10.0)
+    cfg = stack.robotd_config(
+        "robotd",
+        url,
+        f"sim://?pose_file={pose}",
+        taught[1],
+        sweep={"settle_s": 0.05},
+        base={"url": url, "link_wait_s": 1.0},
+    )
+    sock = stack.robotd(cfg)
+    job = request(sock, {"cmd": "sweep", "full": True, "frames": 12})["job"]
+    wait_for(
+        lambda: (
+            request(sock, {"cmd": "job", "id": job["id"]})["job"]["progress"].get("frames_sent", 0)
+            >= 2
+        ),
+        60.0,
+        "2 frames",
+    )
+    stack.kill("emulator")
+    done = wait_job(sock, job["id"], 30.0)
+    assert ("failed", True) == (
+        done["state"],
+        "did not come back within 1 s (base.link_wait_s)" in done["error"],
+    ), done
