@@ -218,6 +218,7 @@ class Daemon:
                         "attempt": done.attempts,
                         "max_attempts": self.s.jobs.max_attempts,
                         "retry_at_s": retry_at_s,
+                        "checking": True,  # the link check's reasons are yet to come
                     }
                     # said from now: the link check below takes up to 2 s (LINK_CHECK_S),
                     # in which status said idle with the job only counted as queued
@@ -240,7 +241,7 @@ class Daemon:
                             max_attempts=self.s.jobs.max_attempts,
                         )
                         self._renew_link()
-                        self._waiting = {**waiting, "link": why}
+                        self._waiting = {**waiting, "link": why, "checking": False}
                         # the check was part of the wait
                         self._shutdown.wait(max(0.0, retry_at_s - self._clock()))
                     finally:
@@ -337,7 +338,8 @@ class Daemon:
     @property
     def waiting(self) -> dict[str, Any] | None:
         """The job waiting for its worker between two tries (`job_id`, `reason`, `link`,
-        `attempt`, `max_attempts`, `retry_in_s`), or None."""
+        `attempt`, `max_attempts`, `retry_in_s`; `checking` while the link check that
+        fills `link` runs), or None."""
         w = self._waiting
         if w is None:
             return None

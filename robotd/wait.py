@@ -77,8 +77,10 @@ def _follow_once(args: argparse.Namespace, deadline: float) -> int | None:
         if job["state"] == "queued" and running and not args.json:
             # nothing comes from a queued job until it runs: say what it waits behind
             print(f"job {args.id} is queued behind job {running['id']} ({running['kind']})")
-        if waiting and waiting.get("job_id") == args.id:
+        if waiting and waiting.get("job_id") == args.id and not waiting.get("checking"):
             # between two tries: nothing comes from the job until the next, so say why now
+            # (while robotd checks the link, its job_waiting event with the reasons is yet
+            # to come, and the follower says that one)
             ev = {**waiting, "event": "job_waiting", "retry_after_s": waiting["retry_in_s"]}
             if args.json:
                 print(json.dumps(ev), flush=True)

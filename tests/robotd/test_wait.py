@@ -207,3 +207,27 @@ def test_wait_for_a_robotd_stopped_for_good_ends_at_its_timeout(tmp_path: Path) 
             " start (robotctl wait 1 follows it then)\n"
         ),
     ), out + err
+
+
+def test_wait_started_during_the_link_check_says_the_wait_once(tmp_path: Path) -> None:
+    """`wait` started while robotd checks why the worker did not answer (up to 2 s, status
+    `checking`) says the job waits once, with the check's reasons, not once without them
+    and again with them."""
+    from tests.robotd.test_robotctl import _no_worker
+
+    stack = Stack(tmp_path)
+    try:
+        sock = stack.robotd(_no_worker(stack, retry_after_s=60.0))
+        _ctl("sweep", "--no-wait", "--socket", str(sock))
+        wait_for(
+            lambda: (request(sock, {"cmd": "status"}).get("waiting") or {}).get("checking"),
+            30.0,
+            "the link check",
+            0.02,
+        )
+        proc = _wait(sock, "1", "--timeout", "4")
+        out, err = proc.communicate(timeout=30)
+    finally:
+        stack.close()
+    said = out.count("job 1 waiting for the offload worker")
+    assert (5, 1, True) == (proc.returncode, said, "unavailable" in out), out + err
