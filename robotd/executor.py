@@ -26,11 +26,11 @@ import cv2
 import structlog
 
 from hal.base import Base
-from hal.camera import Camera
+from hal.camera import Camera, Frame
 from offload.spool import Spool
 from robotd.abort import Abort, Aborted
 from robotd.base_link import await_link, check_link, lost_link
-from robotd.errors import HalError, JobError, SafetyStopError
+from robotd.errors import HalError, HalTimeoutError, JobError, SafetyStopError
 from robotd.headings import turned_deg, turned_so_far_deg, wrap_deg
 from robotd.jobs import Job, JobStore
 from robotd.order import sweep_order
@@ -377,7 +377,7 @@ class Executor:
 
     def _grab_and_send(self, job: Job, sweep_id: str, seq: int, h0: float, losses: int) -> None:
         st = self.base.status()
-        frame = self.camera.grab(timeout_s=self.s.camera.grab_timeout_s, not_before_s=st.stamp_s)
+        frame = self._grab(job, seq, st.stamp_s)
         check_link(self.base, losses)  # the link went while it waited: no heading to give
         ok, buf = cv2.imencode(
             ".jpg", frame.image, [cv2.IMWRITE_JPEG_QUALITY, self.s.camera.jpeg_quality]
@@ -398,6 +398,31 @@ class Executor:
         self.publish(
             "frame", job_id=job.id, sweep_id=sweep_id, seq=seq, heading_deg=round(heading, 2)
         )
+
+    def _grab(self, job: Job, seq: int, not_before_s: float) -> Frame:
+        """A frame taken after `not_before_s`; a camera that stops delivering (unplugged, its
+        backend reopening it) is waited for up to camera.lost_wait_s, the robot still."""
+        c = self.s.camera
+        deadline = self.clock() + c.lost_wait_s
+        said = False
+        while True:
+            try:
+                return self.camera.grab(timeout_s=c.grab_timeout_s, not_before_s=not_before_s)
+            except HalTimeoutError as err:
+                if not c.lost_wait_s:
+                    raise
+                if self.clock() >= deadline:
+                    raise HalTimeoutError(
+                        f"{err}; no frame came within camera.lost_wait_s ({c.lost_wait_s:g} s)"
+                    ) from err
+                if not said:
+                    log.warning("sweep_camera_lost", seq=seq, error=str(err), wait_s=c.lost_wait_s)
+                    self.publish(
+                        "camera_lost", job_id=job.id, seq=seq, reason=str(err),
+                        wait_s=c.lost_wait_s,
+                    )  # fmt: skip
+                    said = True
+                self._check(job)
 
     def _drain(
         self, job: Job, sweep_id: str, decision: dict[str, Any], timeout_s: float

@@ -115,11 +115,11 @@ def follow(
                     print(json.dumps(ev), flush=True)
                 else:
                     progress.console.print(waiting_line(job_id, ev))
-            elif kind in ("base_link_lost", "sweep_restarted"):
+            elif kind in ("base_link_lost", "sweep_restarted", "camera_lost"):
                 if quiet:
                     print(json.dumps(ev), flush=True)
                 else:
-                    progress.console.print(base_link_line(job_id, ev))
+                    progress.console.print(device_line(job_id, ev))
             elif kind == "job_interrupted" and ev.get("state") == "interrupted":
                 interrupted = ev
                 break
@@ -208,8 +208,14 @@ def waiting_line(job_id: int, ev: dict[str, Any]) -> str:
     return f"[yellow]{escape(head)}[/]{escape(text[len(head) :])}"
 
 
-def base_link_line(job_id: int, ev: dict[str, Any]) -> str:
-    """What robotctl says of a sweep whose base link went down (robotd.base_link)."""
+def device_line(job_id: int, ev: dict[str, Any]) -> str:
+    """What robotctl says of a sweep whose base link went down (robotd.base_link), or whose
+    camera stopped giving frames."""
+    if ev["event"] == "camera_lost":
+        return (
+            f"[yellow]job {job_id}: no frame from the camera[/] ({escape(str(ev.get('reason')))})"
+            f"; the robot stands still and waits up to {ev.get('wait_s'):g} s for it"
+        )
     if ev["event"] == "base_link_lost":
         return (
             f"[yellow]job {job_id}: the base link is down[/] ({escape(str(ev.get('reason')))});"

@@ -57,6 +57,10 @@ class CameraSection(_Section):
     url: str = "v4l2:///dev/video0?width=640&height=480"
     open_timeout_s: float = Field(5.0, gt=0)
     grab_timeout_s: float = Field(2.0, gt=0)
+    # A grab that times out mid-sweep (a USB camera dropped and reconnecting: the v4l2
+    # backend reopens it) is tried again for this long; the robot stands still meanwhile,
+    # so the frame it gets is the one it would have had. 0: the sweep fails at once.
+    lost_wait_s: float = Field(30.0, ge=0)
     jpeg_quality: int = Field(90, ge=10, le=100)
 
 

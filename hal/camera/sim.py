@@ -7,7 +7,9 @@ Options (all optional): world (demo or a world folder; default: the pose's own w
 width (640), height (480), hfov (48.8 deg), fps (15), seed (0), imperfect (robot | none:
 the preset the options below start from), noise (grey levels sd), exposure (sd, stops),
 wb (white-balance sd), blur (px while moving), jpeg (quality, 0 = off), tilt and roll
-(sd of the fixed mount error, deg), env (0 | 1: the environment-changed scene).
+(sd of the fixed mount error, deg), env (0 | 1: the environment-changed scene), and
+for drills outage_after (frames) with outage_s (3): after that many frames no frame comes
+for outage_s seconds, once, as from a USB camera unplugged and back (grab times out).
 
 Frames come on a clock of `fps` from open(); grab(not_before_s) waits for the first frame
 instant at or after max(now, not_before_s), samples the true pose then (so a frame is
@@ -38,7 +40,8 @@ from robotd.errors import DatasetError, DeviceNotFoundError, HalError, HalTimeou
 
 _FORMAT = (
     "sim://?robot=NAME or sim://?pose_file=PATH, options world, width, height, hfov, fps, "
-    "seed, imperfect=robot|none, noise, exposure, wb, blur, jpeg, tilt, roll, env"
+    "seed, imperfect=robot|none, noise, exposure, wb, blur, jpeg, tilt, roll, env, "
+    "outage_after, outage_s"
 )
 _IMPERFECTION_KEYS = {
     "noise": "noise_sd", "exposure": "exposure_sd_ev", "wb": "white_balance_sd",
@@ -55,6 +58,8 @@ _KEYS = {
     "seed",
     "imperfect",
     "env",
+    "outage_after",
+    "outage_s",
 }
 
 
@@ -70,6 +75,8 @@ class SimCameraOptions:
     seed: int
     env: bool
     imperfections: Imperfections
+    outage_after: int | None = None
+    outage_s: float = 3.0
 
 
 def parse_camera_url(url: str) -> SimCameraOptions:
@@ -121,6 +128,10 @@ def parse_camera_url(url: str) -> SimCameraOptions:
         camera = CameraModel(width, height, hfov)
     except ValueError as err:
         raise UrlError(f"bad width, height or hfov in {url!r}: {err}") from None
+    outage_after = int(number("outage_after", 0, integer=True)) if "outage_after" in given else None
+    outage_s = number("outage_s", 3.0)
+    if (outage_after is not None and outage_after < 0) or outage_s < 0:
+        raise UrlError(f"options outage_after and outage_s in {url!r} must be >= 0")
     base = Imperfections() if preset == "robot" else Imperfections.none()
     upd = {
         name: number(key, 0, integer=name == "jpeg_quality")
@@ -144,6 +155,8 @@ def parse_camera_url(url: str) -> SimCameraOptions:
         seed=seed,
         env=env == "1",
         imperfections=imperfections,
+        outage_after=outage_after,
+        outage_s=outage_s,
     )
 
 
@@ -159,6 +172,7 @@ class SimCamera(Camera):
         self._source: sim_pose.PoseSource | None = None
         self._seq = 0
         self._t0 = 0.0
+        self._outage_until: float | None = None  # once begun (outage_after), its end
         self._rng = np.random.default_rng(self.opts.seed)
         # The mount's tilt and roll are fixed for this camera: drawn once from the seed.
         imp = self._imp
@@ -192,6 +206,7 @@ class SimCamera(Camera):
             raise HalError("sim camera is not open: open() first")
         now = time.monotonic()
         deadline = now + timeout_s
+        self._outage(now, deadline)
         wanted = max(now, not_before_s if not_before_s is not None else now)
         period = 1.0 / self.opts.fps
         instant = self._t0 + math.ceil((wanted - self._t0) / period - 1e-9) * period
@@ -207,6 +222,21 @@ class SimCamera(Camera):
             image = self._render(pose)
             self._seq += 1
             return Frame(image=image, stamp_s=instant, seq=self._seq)
+
+    def _outage(self, now: float, deadline: float) -> None:
+        """HalTimeoutError, at the grab's deadline, within the one outage of `outage_after`."""
+        after = self.opts.outage_after
+        if after is None:
+            return
+        if self._outage_until is None and self._seq >= after:
+            self._outage_until = now + self.opts.outage_s
+        if self._outage_until is not None and now < self._outage_until:
+            time.sleep(max(0.0, min(deadline, self._outage_until) - now))
+            if time.monotonic() < self._outage_until:
+                raise HalTimeoutError(
+                    f"sim camera: no frame (an outage of {self.opts.outage_s:g} s after "
+                    f"{after} frames: outage_after)"
+                )
 
     def _close(self) -> None:
         self._renderers.clear()

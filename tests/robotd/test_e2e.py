@@ -16,6 +16,7 @@ from typing import Any
 import pytest
 
 from robotd.inprocess import InProcess, settings_for, sim_url
+from robotd.settings import load_settings
 from robotd.stack import Stack, free_port, request, wait_for, wait_job
 
 pytestmark = pytest.mark.timeout(240)
@@ -402,3 +403,52 @@ def test_base_link_that_stays_down_fails_the_sweep_named(
         done["state"],
         "did not come back within 1 s (base.link_wait_s)" in done["error"],
     ), done
+
+
+def test_a_camera_that_drops_out_is_waited_for_with_the_robot_still(
+    stack: Stack, taught: tuple[Stack, str], world: Any
+) -> None:
+    """The sim camera gives no frame for 3 s after its 4th (a USB camera unplugged and
+    back): the sweep waits with the robot still, takes every frame and names the place;
+    robotctl says it waits for the camera."""
+    camera = "sim://?robot=sim&outage_after=4&outage_s=3"
+    cfg = stack.robotd_config(
+        "robotd", sim_url(world, "lab", "B", 77.0), camera, taught[1], sweep={"settle_s": 0.0}
+    )
+    sock = stack.robotd(cfg)
+    out = _robotctl(sock, "sweep", "--full")
+    done = request(sock, {"cmd": "job", "id": 1})["job"]
+    text = " ".join(out.stdout.split())
+    assert (0, "succeeded", 36, "lab") == (
+        out.returncode,
+        done["state"],
+        done["result"]["frames"],
+        done["result"]["decision"]["best_place"],
+    ), out.stdout + out.stderr
+    assert "job 1: no frame from the camera (sim camera: no frame (an outage of 3 s" in text
+    assert "the robot stands still and waits up to 30 s for it" in text
+
+
+def test_a_camera_gone_for_longer_than_camera_lost_wait_s_fails_the_sweep(
+    tmp_path: Path, world: Any
+) -> None:
+    """No frame for longer than camera.lost_wait_s: the sweep fails, saying so."""
+    stack = Stack(tmp_path)
+    cfg = stack.robotd_config(
+        "robotd",
+        "sim://",
+        "sim://?robot=sim&outage_after=2&outage_s=6",
+        f"tcp://127.0.0.1:{free_port()}",
+        insecure=True,
+        camera={"lost_wait_s": 1.0},
+        sweep={"settle_s": 0.0},
+    )
+    rp = InProcess(load_settings(cfg), sim_url(world, "lab", "B", 0.0))
+    try:
+        job = rp.run("localise", full=True, frames=6)
+    finally:
+        rp.close()
+    assert ("failed", True) == (
+        job.state,
+        job.error.endswith("no frame came within camera.lost_wait_s (1 s)"),
+    ), job.error

@@ -154,6 +154,8 @@ def test_grab_after_close_is_refused(robot: Robot) -> None:
         ("sim://?width=abc", "option width"),
         ("sim://?robot=", "option robot"),
         ("sim://?pose_file=", "option pose_file"),
+        ("sim://?outage_after=-1", "options outage_after and outage_s"),
+        ("sim://?outage_after=2&outage_s=x", "option outage_s"),
     ],
 )
 def test_bad_option_is_refused_naming_it(url: str, words: str) -> None:
@@ -188,3 +190,18 @@ def test_a_bad_value_in_the_pose_file_is_a_hal_error(
         cam.open()
         with pytest.raises(HalError, match=f"{key} must be a finite number"):
             cam.grab(2.0)
+
+
+def test_an_outage_times_grabs_out_once_then_frames_come_again(robot: Robot) -> None:
+    """outage_after=2&outage_s=0.4: two frames, then grabs time out for 0.4 s (a USB camera
+    unplugged and back), then frames again, and no second outage."""
+    with open_camera(URL + "&outage_after=2&outage_s=0.4") as cam:
+        cam.open()
+        cam.grab(1.0), cam.grab(1.0)
+        t0 = time.monotonic()
+        with pytest.raises(HalTimeoutError, match="an outage of 0.4 s after 2 frames"):
+            cam.grab(0.1)
+        cam.grab(1.0)  # waited out within its timeout
+        late = time.monotonic() - t0
+        shapes = [cam.grab(0.5).image.shape for _ in range(3)]
+    assert (True, [(120, 160, 3)] * 3) == (0.35 < late < 1.0, shapes)
