@@ -197,9 +197,10 @@ def test_an_outage_times_grabs_out_once_then_frames_come_again(robot: Robot) -> 
     unplugged and back), then frames again, and no second outage."""
     with open_camera(URL + "&outage_after=2&outage_s=0.4") as cam:
         cam.open()
-        cam.grab(1.0), cam.grab(1.0)
+        cam.grab(1.0)
+        cam.grab(1.0)
         t0 = time.monotonic()
-        with pytest.raises(HalTimeoutError, match="an outage of 0.4 s after 2 frames"):
+        with pytest.raises(HalTimeoutError, match=re.escape("an outage of 0.4 s after 2 frames")):
             cam.grab(0.1)
         cam.grab(1.0)  # waited out within its timeout
         late = time.monotonic() - t0
