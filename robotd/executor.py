@@ -1,92 +1,33 @@
-"""The executor: runs one claimed job on the base, the camera and the offload link.
-
-A sweep turns by the step, lets the robot settle, grabs a frame taken after the turn,
-encodes it as JPEG and hands it to the offload client (which spools it durably, then sends).
-Decisions are read between steps; a localise sweep stops as soon as the worker's decision is
-``safe`` (the worker owns the rule: its vision configuration's decide settings) once
-``sweep.min_frames`` frames are in, unless the job asks for the full turn. Learn sweeps always
-take every frame. Motion stops on e-stop, stall or bumper (the base raises SafetyStopError),
-on ``robotctl stop`` (the abort event) and at the end; the daemon also stops it on any error.
-
-Durable progress (frames spooled, the sweep's start heading) is written to the job store
-after every frame, so a job cut short by a crash resumes from its last spooled frame: the
-client replays the spool to the worker and the turn continues from the robot's odometry.
-A rotate keeps its start heading the same way, so a resumed one turns only what is left,
-and the turn made once it is made, so a crash before its result is recorded turns nothing
-again.
+"""The executor: runs one claimed job on the base, the camera and the offload link: a
+sweep (robotd.sweep) or a rotate. Motion stops on e-stop, stall or bumper (the base raises
+SafetyStopError), on ``robotctl stop`` (the abort event) and at the end; the daemon also
+stops it on any error. A rotate keeps its start heading in the job store, so a resumed one
+turns only what is left, and the turn made once it is made, so a crash before its result
+is recorded turns nothing again.
 """
 
 from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from typing import Any, Protocol, cast
+from typing import Any
 
-import cv2
 import structlog
 
 from hal.base import Base
-from hal.camera import Camera, Frame
-from offload.spool import Spool
-from robotd.abort import Abort, Aborted
-from robotd.base_link import await_link, check_link, lost_link
-from robotd.errors import HalError, HalTimeoutError, JobError, SafetyStopError
-from robotd.headings import turned_deg, turned_so_far_deg, wrap_deg
+from hal.camera import Camera
+from robotd.abort import Abort
+from robotd.errors import JobError
+from robotd.headings import turned_deg, turned_so_far_deg
 from robotd.jobs import Job, JobStore
-from robotd.order import sweep_order
+from robotd.offload_link import OffloadLink
 from robotd.settings import Settings
+from robotd.sweep import Sweeps
 
 log = structlog.get_logger("robotd.executor")
 
 
-class OffloadLink(Protocol):
-    """What the executor needs of offload.client.OffloadClient."""
-
-    cancelled: Callable[[], bool]  # asked while a call waits for the worker
-
-    def start_sweep(
-        self, sweep_id: str, mode: str, place: str | None = None, visit: str | None = None
-    ) -> Any: ...
-
-    def send_frame(
-        self,
-        sweep_id: str,
-        seq: int,
-        heading_deg: float,
-        odometry: tuple[float, float, float] | None,
-        jpeg_bytes: bytes,
-        width: int,
-        height: int,
-        capture_time: float,
-    ) -> Any: ...
-
-    def decisions(self, timeout_s: float) -> Any: ...
-
-    def decision_for(self, sweep_id: str, seq: int, timeout_s: float) -> Any: ...
-
-    def end_sweep(self, sweep_id: str, timeout_s: float) -> Any: ...
-
-    def resume(self, sweep_id: str) -> Any: ...
-
-    # robotd's status reads it from the control thread: what waits for the worker now
-    def waiting(self) -> dict[str, Any] | None: ...
-
-    # The daemon's: give up a failed sweep, and drop a client before making a new one.
-    def abandon(self, sweep_id: str) -> Any: ...
-
-    def close(self) -> Any: ...
-
-
-def as_dict(obj: Any) -> dict[str, Any]:
-    """A decision (pydantic model or dict) as a plain dict."""
-    if obj is None:
-        return {}
-    if isinstance(obj, dict):
-        return obj
-    return cast(dict[str, Any], obj.model_dump(mode="json"))
-
-
-class Executor:
+class Executor(Sweeps):
     """Runs jobs. `publish(event, **fields)` feeds the event stream; `heartbeat()` is called
     between steps (the systemd watchdog)."""
 
@@ -122,27 +63,6 @@ class Executor:
             return self._sweep(job)
         raise JobError(f"unknown job kind {job.kind!r}")
 
-    # --- steps ----------------------------------------------------------------------
-    def _check(self, job: Job) -> None:
-        self.abort.check()
-        if self.store.cancel_requested(job.id):
-            raise Aborted("cancelled by robotctl cancel")
-        fault = self.base.status().safety_fault
-        if fault:
-            raise SafetyStopError(fault)
-        self.heartbeat()
-
-    def _turn(self, angle_deg: float) -> None:
-        if abs(angle_deg) < 0.05:
-            return
-        self.base.rotate_by(
-            angle_deg,
-            timeout_s=self.s.base.rotate_timeout_s,
-            tolerance_deg=self.s.base.tolerance_deg,
-        )
-        # A stop during the turn makes rotate_by return early; do not grab that frame.
-        self.abort.check()
-
     def _rotate(self, job: Job) -> dict[str, Any]:
         angle = float(job.params["angle_deg"])
         self._check(job)
@@ -171,297 +91,5 @@ class Executor:
         self.store.set_progress(job.id, {"start_heading_deg": before, **result})
         return result
 
-    def _sweep(self, job: Job) -> dict[str, Any]:
-        p = job.params
-        mode = job.kind
-        # `is None`, not `or`: a 0 in the params is an error to show, not the setting
-        step = float(self.s.sweep.step_deg if p.get("step_deg") is None else p["step_deg"])
-        frames = int(self.s.sweep.frames if p.get("frames") is None else p["frames"])
-        if frames < 1 or step <= 0:
-            raise JobError(f"sweep of {frames} frames {step:g} deg apart: nothing to turn")
-        early = mode == "localise" and self.s.sweep.early_stop and not p.get("full", False)
-        stop_on = p.get("stop_on") or self.s.sweep.stop_on
-        progress = dict(job.progress)
-        resumed = "start_heading_deg" in progress
-        # the sweep it is on: the params' one, or the one a lost base link started anew
-        sweep_id: str = progress.get("sweep_id") or p["sweep_id"]
-        progress["frames_planned"] = frames  # for a robotctl that follows it midway
-        if mode == "localise" and not resumed:
-            coarse = p.get("coarse_deg")
-            progress["coarse_deg"] = float(self.s.sweep.coarse_deg if coarse is None else coarse)
-        # the order it began with: a resumed sweep goes on in it whatever the settings now
-        order = sweep_order(frames, step, float(progress.get("coarse_deg") or 0.0))
-        t0 = self.clock()
-        self._check(job)
-        sent = self._resume(job, sweep_id, progress) if resumed else 0
-        while True:
-            losses = self.base.link_losses()  # the frames before and after one do not join
-            if sent == 0 and not resumed:
-                self.link.start_sweep(sweep_id, mode, p.get("place"), p.get("visit"))
-                progress["start_heading_deg"] = self.base.status().pose.heading_deg
-                self.store.set_progress(job.id, progress)
-            self.publish(
-                "sweep_started",
-                job_id=job.id,
-                sweep_id=sweep_id,
-                mode=mode,
-                frames=frames,
-                step_deg=step,
-                coarse_deg=progress.get("coarse_deg", 0.0),
-                resumed_at=sent,
-                place=p.get("place"),
-                visit=p.get("visit"),
-            )
-            try:
-                self._frames(job, sweep_id, progress, order, step, early, stop_on, losses)
-                break
-            except HalError as err:
-                why = lost_link(self.base, err)
-                restarts = int(progress.get("link_restarts", 0))
-                if why is None or progress.get("ending"):
-                    raise
-                self._await_base(job, why, restarts)
-                # Started again from its first frame under a new id (robotd.base_link);
-                # the frames sent so far go, on the worker with the sweep it holds. The
-                # new id is recorded first: a crash from here starts the new sweep afresh.
-                old, sweep_id = sweep_id, f"{p['sweep_id']}-{restarts + 1}"
-                keep = ("frames_planned", "coarse_deg")
-                progress = {k: progress[k] for k in keep if k in progress}
-                progress.update(sweep_id=sweep_id, link_restarts=restarts + 1)
-                self.store.set_progress(job.id, progress)
-                self.link.abandon(old)
-                sent, resumed = 0, False
-                self.publish(
-                    "sweep_restarted", job_id=job.id, sweep_id=sweep_id, reason=why,
-                    restarts=restarts + 1, max_restarts=self.s.base.link_restarts,
-                )  # fmt: skip
-        self._stop_after_frames()
-        # The worker may take a while (a learn end stores and prunes the visit): tell the
-        # watchdog this wait is expected.
-        w = self.s.worker
-        self.heartbeat(grace_s=w.decision_timeout_s * (w.retries + 1) + 10.0)
-        # From here the frames are all taken: a resume only ends the sweep. (The spool goes
-        # once the job's result is recorded, or with the final for a client not keeping it.)
-        progress["ending"] = True
-        self.store.set_progress(job.id, progress)
-        final = self.link.end_sweep(sweep_id, timeout_s=w.decision_timeout_s)
-        final_d = as_dict(final)
-        decision = self._drain(job, sweep_id, dict(progress.get("decision") or {}), 0.0)
-        done = int(progress.get("frames_sent", 0))
-        result: dict[str, Any] = {
-            "mode": mode,
-            "sweep_id": sweep_id,
-            "frames": done,
-            "frames_planned": frames,
-            "frames_saved": frames - done,
-            "stopped_early": bool(progress.get("stopped_early", False)),
-            "resumed": "start_heading_deg" in job.progress,
-            "elapsed_s": round(self.clock() - t0, 2),
-        }
-        if progress.get("link_restarts"):
-            result["link_restarts"] = progress["link_restarts"]
-        if mode == "localise":
-            result["decision"] = final_d.get("decision", final_d) or decision
-            result["stop_on"] = stop_on
-        else:
-            result["place"], result["visit"] = p.get("place"), p.get("visit")
-            result["stored"] = final_d.get("visit", final_d)
-        return result
 
-    def _resume(self, job: Job, sweep_id: str, progress: dict[str, Any]) -> int:
-        """Reopen a sweep robotd was stopped under, from its spool; returns the frames sent."""
-        p = job.params
-        # The spool, not the job row, is the truth: a frame is spooled (fsynced) before it
-        # is sent, and the job row is updated just after.
-        spool = Spool(self.s.spool_dir)
-        if progress.get("ending") and not spool.has(sweep_id):
-            # The spool goes (its sweep.json first) only when the worker's final answer has
-            # come: robotd stopped after it and before the job's result was written.
-            raise JobError(
-                f"sweep {sweep_id}: robotd stopped after the worker answered the sweep's "
-                "end and before its result was recorded; the result is lost"
-                + (
-                    f" (the worker stored {p.get('place')}/{p.get('visit')}: "
-                    "`offload db` shows it; do not learn it again)"
-                    if job.kind == "learn"
-                    else " (sweep again)"
-                )
-            )
-        # (a damaged file fails this job there, named, before anything is replayed)
-        seqs = list(self.link.resume(sweep_id))
-        if seqs != list(range(len(seqs))):
-            raise JobError(f"sweep {sweep_id}: spooled frames {seqs} are not 0..n-1")
-        progress["frames_sent"] = len(seqs)
-        log.info("sweep_resumed", frames_spooled=len(seqs), frames=progress["frames_planned"])
-        return len(seqs)
-
-    def _frames(
-        self,
-        job: Job,
-        sweep_id: str,
-        progress: dict[str, Any],
-        order: list[int],
-        step: float,
-        early: bool,
-        stop_on: str,
-        losses: int,
-    ) -> None:
-        """Turn and take the sweep's frames from `progress`'s frames_sent on, until the last
-        or an early stop; `progress` (kept in the job row) has the newest decision."""
-        h0 = float(progress["start_heading_deg"])
-        decision: dict[str, Any] = dict(progress.get("decision") or {})
-        sent = int(progress.get("frames_sent", 0))
-        # A sweep whose end had begun took every frame it was going to: resumed, it only
-        # ends (its last stored decision may lag its last frame's, and would turn again).
-        todo = range(0) if progress.get("ending") else range(sent, len(order))
-        for seq in todo:
-            if early and self._safe(decision, stop_on):
-                progress["stopped_early"] = True
-                break
-            self._check(job)
-            check_link(self.base, losses)
-            # Turn to the frame's nominal heading from the odometry, so a resumed sweep
-            # (or a turn that over- or undershot) does not accumulate error.
-            now = self.base.status().pose.heading_deg
-            self._turn(wrap_deg(h0 + order[seq] * step - now))
-            decision = self._drain(job, sweep_id, decision, 0.0)
-            if early and self._safe(decision, stop_on):
-                progress["stopped_early"] = True
-                break
-            if self.s.sweep.settle_s and self.abort.event.wait(self.s.sweep.settle_s):
-                self.abort.check()
-            self._grab_and_send(job, sweep_id, seq, h0, losses)
-            progress.update(frames_sent=seq + 1, decision=decision)
-            self.store.set_progress(job.id, progress)
-            if early and seq + 1 >= self.s.sweep.min_frames:
-                # Once a stop is possible, wait for this frame's decision before the next
-                # turn: a turn made while the answer is already safe is a wasted frame.
-                self.link.decision_for(sweep_id, seq, timeout_s=self.s.worker.reply_timeout_s)
-            decision = self._drain(job, sweep_id, decision, 0.0)
-        progress["decision"] = decision
-
-    def _stop_after_frames(self) -> None:
-        try:
-            self.base.stop()
-        except HalError as err:
-            why = lost_link(self.base, err)
-            if why is None:
-                raise
-            # Every frame is taken: the sweep ends. The driver sent STOP as the link went.
-            log.warning("sweep_end_base_link_down", why=why)
-
-    def _await_base(self, job: Job, why: str, restarts: int) -> None:
-        """Wait for a lost base link to come back (robotd.base_link); HalError where it does
-        not within base.link_wait_s, or the sweep has started again as often as it may."""
-        b = self.s.base
-        if restarts >= b.link_restarts:
-            raise HalError(
-                f"{why}; the sweep started again {restarts} times for a lost base link "
-                f"(base.link_restarts) and does not again"
-            )
-        log.warning("sweep_base_link_lost", why=why, wait_s=b.link_wait_s, restarts=restarts)
-        self.publish("base_link_lost", job_id=job.id, reason=why, wait_s=b.link_wait_s)
-        if not await_link(self.base, b.link_wait_s, lambda: self._check(job), self.clock):
-            raise HalError(
-                f"{why}; it did not come back within {b.link_wait_s:g} s (base.link_wait_s)"
-            )
-
-    def _safe(self, decision: dict[str, Any], stop_on: str) -> bool:
-        if not decision or int(decision.get("frame_count", 0)) < self.s.sweep.min_frames:
-            return False
-        if stop_on == "area" and decision.get("area_safe"):
-            return True
-        if self.s.sweep.require_safe:
-            return bool(decision.get("safe"))
-        return decision.get("status") == "confident"
-
-    def _grab_and_send(self, job: Job, sweep_id: str, seq: int, h0: float, losses: int) -> None:
-        st = self.base.status()
-        frame = self._grab(job, seq, st.stamp_s)
-        check_link(self.base, losses)  # the link went while it waited: no heading to give
-        ok, buf = cv2.imencode(
-            ".jpg", frame.image, [cv2.IMWRITE_JPEG_QUALITY, self.s.camera.jpeg_quality]
-        )
-        if not ok:
-            raise HalError(f"JPEG encoding failed for frame {seq}")
-        heading = wrap_deg(st.pose.heading_deg - h0) % 360.0
-        self.link.send_frame(
-            sweep_id,
-            seq,
-            heading,
-            (st.pose.x_mm, st.pose.y_mm, st.pose.heading_deg),
-            buf.tobytes(),
-            frame.width,
-            frame.height,
-            time.time(),
-        )
-        self.publish(
-            "frame", job_id=job.id, sweep_id=sweep_id, seq=seq, heading_deg=round(heading, 2)
-        )
-
-    def _grab(self, job: Job, seq: int, not_before_s: float) -> Frame:
-        """A frame taken after `not_before_s`; a camera that stops delivering (unplugged, its
-        backend reopening it) is waited for up to camera.lost_wait_s, the robot still."""
-        c = self.s.camera
-        deadline = self.clock() + c.lost_wait_s
-        said = False
-        while True:
-            try:
-                return self.camera.grab(timeout_s=c.grab_timeout_s, not_before_s=not_before_s)
-            except HalTimeoutError as err:
-                if not c.lost_wait_s:
-                    raise
-                if self.clock() >= deadline:
-                    raise HalTimeoutError(
-                        f"{err}; no frame came within camera.lost_wait_s ({c.lost_wait_s:g} s)"
-                    ) from err
-                if not said:
-                    log.warning("sweep_camera_lost", seq=seq, error=str(err), wait_s=c.lost_wait_s)
-                    self.publish(
-                        "camera_lost", job_id=job.id, seq=seq, reason=str(err),
-                        wait_s=c.lost_wait_s,
-                    )  # fmt: skip
-                    said = True
-                self._check(job)
-
-    def _drain(
-        self, job: Job, sweep_id: str, decision: dict[str, Any], timeout_s: float
-    ) -> dict[str, Any]:
-        """Read the decisions that have arrived; return the newest of `sweep_id`'s."""
-        got = self.link.decisions(timeout_s=timeout_s) or []
-        if not isinstance(got, (list, tuple)):
-            got = [got]
-        for d in got:
-            dd = as_dict(d)
-            if "frame_count" not in dd:
-                continue  # a learn frame's "stored" answer carries no decision
-            if dd.get("sweep_id", sweep_id) != sweep_id:
-                continue  # the sweep a lost base link started anew: received, not read
-            if int(dd.get("frame_count", 0)) >= int(decision.get("frame_count", 0)):
-                decision = dd
-            self.last_decision = dd
-            self.publish("decision", job_id=job.id, **_brief(dd))
-        return decision
-
-
-def _brief(d: dict[str, Any]) -> dict[str, Any]:
-    keys = (
-        "sweep_id",
-        "seq",
-        "frame_count",
-        "scores",
-        "ranking",
-        "best_place",
-        "ratio",
-        "status",
-        "safe",
-        "confidence",
-        "heading_deg",
-        "agreement",
-        "view_deg",
-        "area",
-        "area_ratio",
-        "area_safe",
-        "timings_ms",
-    )
-    return {k: d.get(k) for k in keys if k in d}
+__all__ = ["Executor", "OffloadLink"]

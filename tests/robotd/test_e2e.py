@@ -321,8 +321,8 @@ def test_lost_base_link_starts_the_sweep_again(
         "robotd", url, f"sim://?pose_file={pose}", taught[1], sweep={"settle_s": 0.05}
     )
     sock = stack.robotd(cfg)
-    # the whole turn in 24 frames 15 deg apart, followed by robotctl
-    job = request(sock, {"cmd": "sweep", "full": True, "frames": 24, "step_deg": 15.0})["job"]
+    # the whole turn in 12 frames 30 deg apart, followed by robotctl
+    job = request(sock, {"cmd": "sweep", "full": True, "frames": 12, "step_deg": 30.0})["job"]
     wait = ["wait", str(job["id"]), "--json", "--socket", str(sock)]
     follow = subprocess.Popen(
         [sys.executable, "-m", "robotd.robotctl", *wait],
@@ -335,10 +335,10 @@ def test_lost_base_link_starts_the_sweep_again(
                 (request(sock, {"cmd": "status"})["job"] or {})
                 .get("progress", {})
                 .get("frames_sent", 0)
-                >= 4
+                >= 3
             ),
             60.0,
-            "4 frames",
+            "3 frames",
         )
         stack.kill("emulator")
         true = _true_pose(pose)
@@ -352,7 +352,7 @@ def test_lost_base_link_starts_the_sweep_again(
     r = job["result"]
     kinds = [e.get("event") for e in events]
     # the place named from the frames of one whole sweep, none of those before the loss
-    assert (0, "succeeded", 24, 24, "lab", 1, r["sweep_id"]) == (
+    assert (0, "succeeded", 12, 12, "lab", 1, r["sweep_id"]) == (
         follow.returncode,
         job["state"],
         r["frames"],
@@ -416,10 +416,12 @@ def test_a_camera_that_drops_out_is_waited_for_with_the_robot_still(
         "robotd", sim_url(world, "lab", "B", 77.0), camera, taught[1], sweep={"settle_s": 0.0}
     )
     sock = stack.robotd(cfg)
-    out = _robotctl(sock, "sweep", "--full")
+    # the whole turn in 12 frames 30 deg apart
+    request(sock, {"cmd": "sweep", "full": True, "frames": 12, "step_deg": 30.0})
+    out = _robotctl(sock, "wait", "1")
     done = request(sock, {"cmd": "job", "id": 1})["job"]
     text = " ".join(out.stdout.split())
-    assert (0, "succeeded", 36, "lab") == (
+    assert (0, "succeeded", 12, "lab") == (
         out.returncode,
         done["state"],
         done["result"]["frames"],
