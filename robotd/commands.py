@@ -69,7 +69,7 @@ def _status(d: Daemon, req: dict[str, Any]) -> dict[str, Any]:
         ),
         "uptime_s": round(d.uptime_s, 1),
         "base": _base_status(d),
-        "camera": {"url": d.s.camera.url},
+        "camera": _camera_status(d),
         "worker": {
             "endpoints": d.s.worker.endpoints,
             "insecure": d.s.worker.insecure,
@@ -79,6 +79,15 @@ def _status(d: Daemon, req: dict[str, Any]) -> dict[str, Any]:
         },
         "last_decision": d.executor.last_decision or None,
     }
+
+
+def _camera_status(d: Daemon) -> dict[str, Any]:
+    """The camera's URL; while a sweep waits for it to give a frame again, for how long."""
+    since = d.executor.camera_lost_since
+    out: dict[str, Any] = {"url": d.s.camera.url}
+    if since is not None:
+        out.update(no_frame_s=round(d.executor.clock() - since, 1), wait_s=d.s.camera.lost_wait_s)
+    return out
 
 
 def _base_status(d: Daemon) -> dict[str, Any]:

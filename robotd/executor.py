@@ -53,6 +53,7 @@ class Executor(Sweeps):
         self.heartbeat = heartbeat
         self.clock = clock
         self.last_decision: dict[str, Any] = {}
+        self.camera_lost_since: float | None = None
 
     def run(self, job: Job) -> dict[str, Any]:
         """Run `job` to its end and return its result. Raises Aborted, SafetyStopError,

@@ -33,7 +33,7 @@ def status_lines(r: dict[str, Any]) -> list[str]:
             w.get("link") or [],
         )
     out.append(base_line(b))
-    out.append(f"camera: {r['camera']['url']}")
+    out.append(camera_line(r["camera"]))
     out.append(worker_line(r["worker"]))
     d = r.get("last_decision")
     if d:
@@ -57,6 +57,16 @@ def worker_line(w: dict[str, Any]) -> str:
         f"{line}; NO ANSWER from {u['endpoint']} for {u['silent_s']:.0f} s ({u['unanswered']}"
         f" requests waiting; try {u['failed_tries'] + 1} of {u['tries']}, then the job waits"
         " for the worker)"
+    )
+
+
+def camera_line(c: dict[str, Any]) -> str:
+    """The camera's line of `status`: one a sweep waits for says so."""
+    if c.get("no_frame_s") is None:
+        return f"camera: {c['url']}"
+    return (
+        f"camera: {c['url']} NO FRAME for {c['no_frame_s']:.0f} s (the sweep waits up to"
+        f" {c['wait_s']:g} s for it, the robot still)"
     )
 
 

@@ -52,6 +52,7 @@ class Sweeps:
     heartbeat: Callable[..., None]
     clock: Callable[[], float]
     last_decision: dict[str, Any]
+    camera_lost_since: float | None  # while a grab waits for a camera that gave no frame
 
     # --- steps ----------------------------------------------------------------------
     def _check(self, job: Job) -> None:
@@ -306,26 +307,30 @@ class Sweeps:
         """A frame taken after `not_before_s`; a camera that stops delivering (unplugged, its
         backend reopening it) is waited for up to camera.lost_wait_s, the robot still."""
         c = self.s.camera
-        deadline = self.clock() + c.lost_wait_s
-        said = False
-        while True:
-            try:
-                return self.camera.grab(timeout_s=c.grab_timeout_s, not_before_s=not_before_s)
-            except HalTimeoutError as err:
-                if not c.lost_wait_s:
-                    raise
-                if self.clock() >= deadline:
-                    raise HalTimeoutError(
-                        f"{err}; no frame came within camera.lost_wait_s ({c.lost_wait_s:g} s)"
-                    ) from err
-                if not said:
-                    log.warning("sweep_camera_lost", seq=seq, error=str(err), wait_s=c.lost_wait_s)
-                    self.publish(
-                        "camera_lost", job_id=job.id, seq=seq, reason=str(err),
-                        wait_s=c.lost_wait_s,
-                    )  # fmt: skip
-                    said = True
-                self._check(job)
+        started = self.clock()
+        try:
+            while True:
+                try:
+                    return self.camera.grab(timeout_s=c.grab_timeout_s, not_before_s=not_before_s)
+                except HalTimeoutError as err:
+                    if not c.lost_wait_s:
+                        raise
+                    if self.clock() >= started + c.lost_wait_s:
+                        raise HalTimeoutError(
+                            f"{err}; no frame came within camera.lost_wait_s ({c.lost_wait_s:g} s)"
+                        ) from err
+                    if self.camera_lost_since is None:
+                        log.warning(
+                            "sweep_camera_lost", seq=seq, error=str(err), wait_s=c.lost_wait_s
+                        )
+                        self.publish(
+                            "camera_lost", job_id=job.id, seq=seq, reason=str(err),
+                            wait_s=c.lost_wait_s,
+                        )  # fmt: skip
+                        self.camera_lost_since = started  # for status (robotd.commands)
+                    self._check(job)
+        finally:
+            self.camera_lost_since = None
 
     def _drain(
         self, job: Job, sweep_id: str, decision: dict[str, Any], timeout_s: float

@@ -418,17 +418,30 @@ def test_a_camera_that_drops_out_is_waited_for_with_the_robot_still(
     sock = stack.robotd(cfg)
     # the whole turn in 12 frames 30 deg apart
     request(sock, {"cmd": "sweep", "full": True, "frames": 12, "step_deg": 30.0})
-    out = _robotctl(sock, "wait", "1")
+    wait = [sys.executable, "-m", "robotd.robotctl", "wait", "1", "--socket", str(sock)]
+    follow = subprocess.Popen(wait, stdout=subprocess.PIPE, text=True)
+    try:
+        wait_for(
+            lambda: request(sock, {"cmd": "status"})["camera"].get("no_frame_s") is not None,
+            30.0,
+            "the outage",
+        )
+        status = _robotctl(sock, "status").stdout
+        stdout, _ = follow.communicate(timeout=60)
+    finally:
+        follow.kill()
     done = request(sock, {"cmd": "job", "id": 1})["job"]
-    text = " ".join(out.stdout.split())
+    text = " ".join(stdout.split())
     assert (0, "succeeded", 12, "lab") == (
-        out.returncode,
+        follow.returncode,
         done["state"],
         done["result"]["frames"],
         done["result"]["decision"]["best_place"],
-    ), out.stdout + out.stderr
+    ), stdout
     assert "job 1: no frame from the camera (sim camera: no frame (an outage of 3 s" in text
     assert "the robot stands still and waits up to 30 s for it" in text
+    assert f"camera: {camera} NO FRAME for " in status, status
+    assert "s (the sweep waits up to 30 s for it, the robot still)" in status, status
 
 
 def test_a_camera_gone_for_longer_than_camera_lost_wait_s_fails_the_sweep(
