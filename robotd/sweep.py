@@ -97,6 +97,11 @@ class Sweeps:
         order = sweep_order(frames, step, float(progress.get("coarse_deg") or 0.0))
         t0 = self.clock()
         self._check(job)
+        if resumed and progress.get("link_lost"):
+            # robotd stopped while the sweep waited for its base link: the odometry may count
+            # from zero again, so its spooled frames do not join those to come
+            sweep_id, progress = self._restart(job, sweep_id, progress, progress["link_lost"])
+            resumed = False
         sent = self._resume(job, sweep_id, progress) if resumed else 0
         while True:
             losses = self.base.link_losses()  # the frames before and after one do not join
@@ -121,24 +126,13 @@ class Sweeps:
                 break
             except HalError as err:
                 why = lost_link(self.base, err)
-                restarts = int(progress.get("link_restarts", 0))
                 if why is None or progress.get("ending"):
                     raise
-                self._await_base(job, why, restarts)
-                # Started again from its first frame under a new id (robotd.base_link);
-                # the frames sent so far go, on the worker with the sweep it holds. The
-                # new id is recorded first: a crash from here starts the new sweep afresh.
-                old, sweep_id = sweep_id, f"{p['sweep_id']}-{restarts + 1}"
-                keep = ("frames_planned", "coarse_deg")
-                progress = {k: progress[k] for k in keep if k in progress}
-                progress.update(sweep_id=sweep_id, link_restarts=restarts + 1)
+                # recorded first: robotd stopped while it waits starts the sweep again too
+                progress["link_lost"] = why
                 self.store.set_progress(job.id, progress)
-                self.link.abandon(old)
+                sweep_id, progress = self._restart(job, sweep_id, progress, why)
                 sent, resumed = 0, False
-                self.publish(
-                    "sweep_restarted", job_id=job.id, sweep_id=sweep_id, reason=why,
-                    restarts=restarts + 1, max_restarts=self.s.base.link_restarts,
-                )  # fmt: skip
         self._stop_after_frames()
         # The worker may take a while (a learn end stores and prunes the visit): tell the
         # watchdog this wait is expected.
@@ -253,6 +247,27 @@ class Sweeps:
                 raise
             # Every frame is taken: the sweep ends. The driver sent STOP as the link went.
             log.warning("sweep_end_base_link_down", why=why)
+
+    def _restart(
+        self, job: Job, sweep_id: str, progress: dict[str, Any], why: str
+    ) -> tuple[str, dict[str, Any]]:
+        """Wait for the lost base link, then start the sweep again from its first frame
+        under a new id (robotd.base_link); returns the new id and progress. The frames sent
+        so far go, on the worker with the sweep it holds."""
+        restarts = int(progress.get("link_restarts", 0))
+        self._await_base(job, why, restarts)
+        new = f"{job.params['sweep_id']}-{restarts + 1}"
+        keep = ("frames_planned", "coarse_deg")
+        progress = {k: progress[k] for k in keep if k in progress}
+        progress.update(sweep_id=new, link_restarts=restarts + 1)
+        # The new id is recorded first: a crash from here starts the new sweep afresh.
+        self.store.set_progress(job.id, progress)
+        self.link.abandon(sweep_id)
+        self.publish(
+            "sweep_restarted", job_id=job.id, sweep_id=new, reason=why,
+            restarts=restarts + 1, max_restarts=self.s.base.link_restarts,
+        )  # fmt: skip
+        return new, progress
 
     def _await_base(self, job: Job, why: str, restarts: int) -> None:
         """Wait for a lost base link to come back (robotd.base_link); HalError where it does

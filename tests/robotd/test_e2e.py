@@ -374,6 +374,47 @@ def test_lost_base_link_starts_the_sweep_again(
     assert "succeeded (restarted: base link lost)" in listed.stdout, listed.stdout
 
 
+def test_robotd_killed_while_the_sweep_waits_for_the_base_link_starts_it_again(
+    stack: Stack, taught: tuple[Stack, str], world: Any
+) -> None:
+    """robotd SIGKILLed while its sweep waits for a lost base link, the robot's controller
+    back counting from zero: at the next start the sweep starts again from its first frame
+    under a new id, not resumed from its spool across the two odometries."""
+    lab = world.place("lab")
+    b, ref = lab.panorama("B"), lab.panoramas[0]
+    port = free_port()
+    fast = ["--rot-vel-max", "200", "--rot-accel", "400"]
+    url, pose = stack.emulator(port, "lab", b.x_m - ref.x_m, b.y_m - ref.y_m, 77.0, extra=fast)
+    cfg = stack.robotd_config(
+        "robotd", url, f"sim://?pose_file={pose}", taught[1], sweep={"settle_s": 0.05}
+    )
+    sock = stack.robotd(cfg)
+    job = request(sock, {"cmd": "sweep", "full": True, "frames": 12, "step_deg": 30.0})["job"]
+    wait_for(
+        lambda: (
+            request(sock, {"cmd": "job", "id": job["id"]})["job"]["progress"].get("frames_sent", 0)
+            >= 3
+        ),
+        60.0,
+        "3 frames",
+    )
+    stack.kill("emulator")
+    wait_for(lambda: "sweep_base_link_lost" in stack.log_text("robotd"), 20.0, "the wait")
+    stack.kill("robotd")
+    true = _true_pose(pose)
+    stack.emulator(port, "lab", true["x_m"], true["y_m"], true["heading_deg"], extra=fast)
+    sock = stack.robotd(cfg)
+    done = wait_job(sock, job["id"], 120.0)
+    r = done["result"]
+    assert ("succeeded", 12, 1, f"{job['params']['sweep_id']}-1", []) == (
+        done["state"],
+        r["frames"],
+        r.get("link_restarts"),
+        r["sweep_id"],
+        list((stack.root / "robotd-state" / "spool").iterdir()),
+    ), done
+
+
 def test_base_link_that_stays_down_fails_the_sweep_named(
     stack: Stack, taught: tuple[Stack, str]
 ) -> None:
