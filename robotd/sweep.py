@@ -278,6 +278,8 @@ class Sweeps:
                 f"{why}; the sweep started again {restarts} times for a lost base link "
                 f"(base.link_restarts) and does not again"
             )
+        if not b.link_wait_s:
+            raise HalError(f"{why}; the sweep does not wait for it (base.link_wait_s = 0)")
         log.warning("sweep_base_link_lost", why=why, wait_s=b.link_wait_s, restarts=restarts)
         self.publish("base_link_lost", job_id=job.id, reason=why, wait_s=b.link_wait_s)
         if not await_link(self.base, b.link_wait_s, lambda: self._check(job), self.clock):

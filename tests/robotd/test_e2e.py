@@ -446,6 +446,39 @@ def test_base_link_that_stays_down_fails_the_sweep_named(
     ), done
 
 
+def test_base_link_wait_of_0_fails_the_sweep_at_once(
+    stack: Stack, taught: tuple[Stack, str]
+) -> None:
+    """base.link_wait_s = 0: a lost base link fails the sweep at once, saying so, and
+    robotctl is not told that the sweep waits for it."""
+    url, pose = stack.emulator(free_port(), "hallway", 0.0, 0.0, 10.0)
+    cfg = stack.robotd_config(
+        "robotd",
+        url,
+        f"sim://?pose_file={pose}",
+        taught[1],
+        sweep={"settle_s": 0.05},
+        base={"url": url, "link_wait_s": 0.0},
+    )
+    sock = stack.robotd(cfg)
+    job = request(sock, {"cmd": "sweep", "full": True, "frames": 12})["job"]
+    wait_for(
+        lambda: (
+            request(sock, {"cmd": "job", "id": job["id"]})["job"]["progress"].get("frames_sent", 0)
+            >= 2
+        ),
+        60.0,
+        "2 frames",
+    )
+    stack.kill("emulator")
+    done = wait_job(sock, job["id"], 30.0)
+    assert ("failed", True, False) == (
+        done["state"],
+        done["error"].endswith("; the sweep does not wait for it (base.link_wait_s = 0)"),
+        "sweep_base_link_lost" in stack.log_text("robotd"),
+    ), done
+
+
 def test_a_camera_that_drops_out_is_waited_for_with_the_robot_still(
     stack: Stack, taught: tuple[Stack, str], world: Any
 ) -> None:
