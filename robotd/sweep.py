@@ -274,9 +274,10 @@ class Sweeps:
         not within base.link_wait_s, or the sweep has started again as often as it may."""
         b = self.s.base
         if restarts >= b.link_restarts:
+            times = "once" if restarts == 1 else f"{restarts} times"
             raise HalError(
-                f"{why}; the sweep started again {restarts} times for a lost base link "
-                f"(base.link_restarts) and does not again"
+                f"{why}; the sweep has started again {times} for a lost base link, as often "
+                f"as base.link_restarts allows"
             )
         if not b.link_wait_s:
             raise HalError(f"{why}; the sweep does not wait for it (base.link_wait_s = 0)")

@@ -415,10 +415,22 @@ def test_robotd_killed_while_the_sweep_waits_for_the_base_link_starts_it_again(
     ), done
 
 
+@pytest.mark.parametrize(
+    ("base", "said"),
+    [
+        ({"link_wait_s": 1.0}, "; it did not come back within 1 s (base.link_wait_s)"),
+        (
+            {"link_restarts": 0},
+            "; the sweep has started again 0 times for a lost base link, as often as "
+            "base.link_restarts allows",
+        ),
+    ],
+)
 def test_base_link_that_stays_down_fails_the_sweep_named(
-    stack: Stack, taught: tuple[Stack, str]
+    stack: Stack, taught: tuple[Stack, str], base: dict[str, Any], said: str
 ) -> None:
-    """With the robot gone for good, the sweep fails after base.link_wait_s, saying so."""
+    """With the robot gone for good, the sweep fails after base.link_wait_s, and with no
+    restart left at once, saying which setting ended it."""
     url, pose = stack.emulator(free_port(), "hallway", 0.0, 0.0, 10.0)
     cfg = stack.robotd_config(
         "robotd",
@@ -426,7 +438,7 @@ def test_base_link_that_stays_down_fails_the_sweep_named(
         f"sim://?pose_file={pose}",
         taught[1],
         sweep={"settle_s": 0.05},
-        base={"url": url, "link_wait_s": 1.0},
+        base={"url": url, **base},
     )
     sock = stack.robotd(cfg)
     job = request(sock, {"cmd": "sweep", "full": True, "frames": 12})["job"]
@@ -440,10 +452,7 @@ def test_base_link_that_stays_down_fails_the_sweep_named(
     )
     stack.kill("emulator")
     done = wait_job(sock, job["id"], 30.0)
-    assert ("failed", True) == (
-        done["state"],
-        "did not come back within 1 s (base.link_wait_s)" in done["error"],
-    ), done
+    assert ("failed", True) == (done["state"], said in done["error"]), done
 
 
 def test_base_link_wait_of_0_fails_the_sweep_at_once(
