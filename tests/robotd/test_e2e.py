@@ -416,21 +416,24 @@ def test_robotd_killed_while_the_sweep_waits_for_the_base_link_starts_it_again(
 
 
 @pytest.mark.parametrize(
-    ("base", "said"),
+    ("base", "said", "waited"),
     [
-        ({"link_wait_s": 1.0}, "; it did not come back within 1 s (base.link_wait_s)"),
+        ({"link_wait_s": 1.0}, "; it did not come back within 1 s (base.link_wait_s)", True),
         (
             {"link_restarts": 0},
             "; the sweep has started again 0 times for a lost base link, as often as "
             "base.link_restarts allows",
+            False,
         ),
+        ({"link_wait_s": 0.0}, "; the sweep does not wait for it (base.link_wait_s = 0)", False),
     ],
 )
 def test_base_link_that_stays_down_fails_the_sweep_named(
-    stack: Stack, taught: tuple[Stack, str], base: dict[str, Any], said: str
+    stack: Stack, taught: tuple[Stack, str], base: dict[str, Any], said: str, waited: bool
 ) -> None:
-    """With the robot gone for good, the sweep fails after base.link_wait_s, and with no
-    restart left at once, saying which setting ended it."""
+    """With the robot gone for good, the sweep fails after base.link_wait_s; with no
+    restart left, or link_wait_s = 0, at once, and robotctl is not told that it waits.
+    The error says which setting ended it."""
     url, pose = stack.emulator(free_port(), "hallway", 0.0, 0.0, 10.0)
     cfg = stack.robotd_config(
         "robotd",
@@ -452,38 +455,9 @@ def test_base_link_that_stays_down_fails_the_sweep_named(
     )
     stack.kill("emulator")
     done = wait_job(sock, job["id"], 30.0)
-    assert ("failed", True) == (done["state"], said in done["error"]), done
-
-
-def test_base_link_wait_of_0_fails_the_sweep_at_once(
-    stack: Stack, taught: tuple[Stack, str]
-) -> None:
-    """base.link_wait_s = 0: a lost base link fails the sweep at once, saying so, and
-    robotctl is not told that the sweep waits for it."""
-    url, pose = stack.emulator(free_port(), "hallway", 0.0, 0.0, 10.0)
-    cfg = stack.robotd_config(
-        "robotd",
-        url,
-        f"sim://?pose_file={pose}",
-        taught[1],
-        sweep={"settle_s": 0.05},
-        base={"url": url, "link_wait_s": 0.0},
-    )
-    sock = stack.robotd(cfg)
-    job = request(sock, {"cmd": "sweep", "full": True, "frames": 12})["job"]
-    wait_for(
-        lambda: (
-            request(sock, {"cmd": "job", "id": job["id"]})["job"]["progress"].get("frames_sent", 0)
-            >= 2
-        ),
-        60.0,
-        "2 frames",
-    )
-    stack.kill("emulator")
-    done = wait_job(sock, job["id"], 30.0)
-    assert ("failed", True, False) == (
+    assert ("failed", True, waited) == (
         done["state"],
-        done["error"].endswith("; the sweep does not wait for it (base.link_wait_s = 0)"),
+        done["error"].endswith(said),
         "sweep_base_link_lost" in stack.log_text("robotd"),
     ), done
 
