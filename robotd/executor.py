@@ -73,6 +73,7 @@ class Executor(Sweeps):
             log.info("rotate_already_made", turned_deg=progress["turned_deg"])
             return {"angle_deg": angle, "turned_deg": progress["turned_deg"],
                     "heading_deg": progress["heading_deg"]}  # fmt: skip
+        self._link_first(job)
         now = self.base.status().pose.heading_deg
         if "start_heading_deg" in progress:
             # resumed: only what is left of the turn, from the odometry (as a sweep does)

@@ -219,7 +219,7 @@ def device_line(job_id: int, ev: dict[str, Any]) -> str:
     if ev["event"] == "base_link_lost":
         return (
             f"[yellow]job {job_id}: the base link is down[/] ({escape(str(ev.get('reason')))});"
-            f" the sweep waits up to {ev.get('wait_s'):g} s for it, then starts again"
+            f" robotd waits up to {ev.get('wait_s'):g} s for it"
         )
     return (
         f"[yellow]job {job_id}: the base link is back[/]: the sweep starts again from its "

@@ -97,6 +97,8 @@ class Sweeps:
         order = sweep_order(frames, step, float(progress.get("coarse_deg") or 0.0))
         t0 = self.clock()
         self._check(job)
+        if not resumed:
+            self._link_first(job)
         if resumed and progress.get("link_lost"):
             # robotd stopped while the sweep waited for its base link: the odometry may count
             # from zero again, so its spooled frames do not join those to come
@@ -247,6 +249,19 @@ class Sweeps:
                 raise
             # Every frame is taken: the sweep ends. The driver sent STOP as the link went.
             log.warning("sweep_end_base_link_down", why=why)
+
+    def _link_first(self, job: Job) -> None:
+        """A job about to move, whose base link is down and coming back, waits for it up to
+        base.link_wait_s (nothing has turned: no frame to give up); HalError after that.
+        A link that does not come back by itself fails at the job's first motion."""
+        why = self.base.link_down()
+        wait_s = self.s.base.link_wait_s
+        if why is None or not self.base.link_recovers() or not wait_s:
+            return
+        log.warning("job_waits_for_base_link", why=why, wait_s=wait_s)
+        self.publish("base_link_lost", job_id=job.id, reason=why, wait_s=wait_s)
+        if not await_link(self.base, wait_s, lambda: self._check(job), self.clock):
+            raise HalError(f"{why}; it did not come back within {wait_s:g} s (base.link_wait_s)")
 
     def _restart(
         self, job: Job, sweep_id: str, progress: dict[str, Any], why: str

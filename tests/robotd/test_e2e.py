@@ -524,3 +524,31 @@ def test_a_camera_gone_for_longer_than_camera_lost_wait_s_fails_the_sweep(
         job.state,
         job.error.endswith("no frame came within camera.lost_wait_s (1 s)"),
     ), job.error
+
+
+def test_a_turn_asked_while_the_base_link_is_down_waits_for_it(stack: Stack) -> None:
+    """`robotctl rotate 90` with the robot's controller gone (the emulator killed) and back
+    1.5 s later: the turn waits for the link, then turns 90 deg from where the robot is."""
+    port = free_port()
+    url, pose = stack.emulator(port, "hallway", 0.0, 0.0, 10.0)
+    cfg = stack.robotd_config("robotd", url, f"sim://?pose_file={pose}", "tcp://127.0.0.1:1")
+    sock = stack.robotd(cfg)
+    stack.kill("emulator")
+    wait_for(lambda: request(sock, {"cmd": "status"})["base"]["link"] == "down", 10.0, "down")
+    turn = subprocess.Popen(
+        [sys.executable, "-m", "robotd.robotctl", "rotate", "90", "--socket", str(sock)],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        time.sleep(1.5)
+        stack.emulator(port, "hallway", 0.0, 0.0, 10.0)
+        out, _ = turn.communicate(timeout=60)
+    finally:
+        turn.kill()
+    text = " ".join(out.split())
+    assert (0, True, True) == (
+        turn.returncode,
+        "job 1: the base link is down (" in text and "robotd waits up to 30 s for it" in text,
+        text.endswith("heading 90.0 deg") or "turned 90" in text,
+    ), out
