@@ -36,7 +36,7 @@ from pathlib import Path
 from typing import Any
 
 from robotd.control_client import ControlClient
-from robotd.status_view import resumed, status_lines
+from robotd.status_view import outcome, resumed, status_lines
 from robotd.wait import cmd_wait
 
 OK, FAILED, USAGE, UNREACHABLE, CANCELLED, TIMEOUT, NOT_SURE = 0, 1, 2, 3, 4, 5, 6
@@ -218,8 +218,7 @@ def cmd_jobs(args: argparse.Namespace) -> int:
                 if "angle_deg" in p
                 else ("full" if p.get("full") else "")
             )
-            dec = res.get("decision") or {}
-            out = j.get("error") or (dec and f"{dec.get('best_place')} ({dec.get('status')})") or ""
+            out = j.get("error") or outcome(j["kind"], res)
             t.add_row(
                 str(j["id"]),
                 j["kind"],

@@ -86,6 +86,21 @@ def base_line(b: dict[str, Any]) -> str:
     return f"base: {b['url']} {line}"
 
 
+def outcome(kind: str, result: dict[str, Any]) -> str:
+    """A finished job's result in a few words, for `robotctl jobs`: the place a localise
+    named and how sure, the visit a learn stored (and the place it looked like), the turn
+    a rotate made; "" for a job with no result."""
+    if kind == "localise" and result.get("decision"):
+        d = result["decision"]
+        return f"{d.get('best_place')} ({d.get('status')})"
+    if kind == "learn" and result.get("stored") is not None:
+        other = (result["stored"] or {}).get("lookalike")
+        return f"stored{f', looks like {other}' if other else ''}"
+    if kind == "rotate" and result.get("turned_deg") is not None:
+        return f"turned {result['turned_deg']:+.1f} deg"
+    return ""
+
+
 def resumed(job: dict[str, Any]) -> str:
     """How often a job was interrupted (robotd stopped or crashed, or the worker was away)
     and resumed from its spooled frames, e.g. "resumed 2x", and how often its sweep started

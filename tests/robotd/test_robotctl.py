@@ -448,3 +448,40 @@ def test_a_terminal_keeps_the_live_progress_line(tmp_path: Path) -> None:
         os.close(master)
     text = b"".join(chunks).decode(errors="replace")
     assert (0, True, True) == (rc, "\x1b[?25l" in text, "\x1b[2K" in text), text
+
+
+def test_jobs_says_what_each_finished_job_did(tmp_path: Path) -> None:
+    """`robotctl jobs`'s result column: the place a localise named, the visit a learn
+    stored (and its look-alike), the turn a rotate made, a failed job's error."""
+    jobs = [
+        {"id": 1, "kind": "learn", "state": "succeeded", "params": {"place": "lab", "visit": "A"},
+         "progress": {}, "result": {"frames": 36, "stored": {"lookalike": "office"}}},
+        {"id": 2, "kind": "localise", "state": "succeeded", "params": {"full": False},
+         "progress": {}, "result": {"frames": 3, "decision": {"best_place": "lab",
+                                                            "status": "confident"}}},
+        {"id": 3, "kind": "rotate", "state": "succeeded", "params": {"angle_deg": 90.0},
+         "progress": {}, "result": {"turned_deg": 89.6}},
+        {"id": 4, "kind": "rotate", "state": "failed", "params": {"angle_deg": 90.0},
+         "progress": {}, "error": "safety stop: e-stop pressed"},
+    ]  # fmt: skip
+    srv = ControlServer(tmp_path / "c.sock", lambda r: {"jobs": jobs}, EventBus(), group=None)
+    srv.start()
+    try:
+        r = subprocess.run(
+            [sys.executable, "-m", "robotd.robotctl", "jobs", "--socket", str(srv.path)],
+            capture_output=True,
+            text=True,
+            timeout=60,
+            cwd=ROOT,
+            env={**os.environ, "COLUMNS": "200"},
+        )
+    finally:
+        srv.close()
+    rows = [" ".join(line.split()) for line in r.stdout.splitlines()]
+    said = [next((x for x in rows if x.startswith(f"│ {i} ")), "") for i in (1, 2, 3, 4)]
+    assert [
+        "│ 1 │ learn │ succeeded │ lab/A │ 36 │ stored, looks like office │",
+        "│ 2 │ localise │ succeeded │ │ 3 │ lab (confident) │",
+        "│ 3 │ rotate │ succeeded │ +90 deg │ │ turned +89.6 deg │",
+        "│ 4 │ rotate │ failed │ +90 deg │ │ safety stop: e-stop pressed │",
+    ] == said, r.stdout + r.stderr
