@@ -38,6 +38,8 @@ from robotd.settings import Settings
 
 log = structlog.get_logger("robotd.executor")
 
+RETRY_GRAB_S = 0.25  # a grab's timeout while the sweep waits for a camera gone quiet
+
 
 class Sweeps:
     """Runs sweep jobs; mixed into robotd.executor.Executor, which sets these."""
@@ -341,10 +343,11 @@ class Sweeps:
         backend reopening it) is waited for up to camera.lost_wait_s, the robot still."""
         c = self.s.camera
         started = self.clock()
+        timeout_s = c.grab_timeout_s
         try:
             while True:
                 try:
-                    return self.camera.grab(timeout_s=c.grab_timeout_s, not_before_s=not_before_s)
+                    return self.camera.grab(timeout_s=timeout_s, not_before_s=not_before_s)
                 except HalTimeoutError as err:
                     if not c.lost_wait_s:
                         raise
@@ -361,6 +364,8 @@ class Sweeps:
                             wait_s=c.lost_wait_s,
                         )  # fmt: skip
                         self.camera_lost_since = started  # for status (robotd.commands)
+                        # shorter tries from here: a stop or cancel is seen between them
+                        timeout_s = min(timeout_s, RETRY_GRAB_S)
                     self._check(job)
         finally:
             self.camera_lost_since = None

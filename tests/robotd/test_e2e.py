@@ -9,6 +9,7 @@ import os
 import random
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -552,3 +553,37 @@ def test_a_turn_asked_while_the_base_link_is_down_waits_for_it(stack: Stack) -> 
         "job 1: the base link is down (" in text and "robotd waits up to 30 s for it" in text,
         text.endswith("heading 90.0 deg") or "turned 90" in text,
     ), out
+
+
+def test_a_stop_while_the_sweep_waits_for_its_camera_ends_it_at_once(
+    tmp_path: Path, world: Any
+) -> None:
+    """`stop` while the camera gives no frame ends the sweep within a second, not after the
+    grab's timeout (5 s here): the wait tries in short grabs, checking between them."""
+    stack = Stack(tmp_path)
+    cfg = stack.robotd_config(
+        "robotd",
+        "sim://",
+        "sim://?robot=sim&outage_after=2&outage_s=20",
+        f"tcp://127.0.0.1:{free_port()}",
+        insecure=True,
+        camera={"grab_timeout_s": 5.0},
+        sweep={"settle_s": 0.0},
+        worker={"reply_timeout_s": 30.0},
+    )
+    rp = InProcess(load_settings(cfg), sim_url(world, "lab", "B", 0.0))
+    job = rp.store.enqueue("localise", {"full": True, "frames": 6})
+    t = threading.Thread(target=rp.daemon.run_once)
+    t.start()
+    try:
+        wait_for(lambda: rp.daemon.executor.camera_lost_since is not None, 30.0, "the wait")
+        t0 = time.monotonic()
+        rp.daemon.handle({"cmd": "stop"})
+        t.join(10.0)
+        ended_s = time.monotonic() - t0
+        state = rp.store.get(job.id).state
+    finally:
+        rp.daemon.shutdown("test over")
+        t.join(10.0)
+        rp.close()
+    assert ("cancelled", True) == (state, ended_s < 2.0), ended_s
