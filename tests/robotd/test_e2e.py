@@ -306,6 +306,37 @@ def test_a_sweep_that_looks_round_coarse_first_names_the_place(
     assert 36 == len(headings)
 
 
+FAST = ["--rot-vel-max", "200", "--rot-accel", "400"]  # the emulator's robot turns briskly
+
+
+def _lab_sweep_on_the_emulator(
+    stack: Stack, endpoint: str, world: Any
+) -> tuple[int, Path, Path, Path, dict[str, Any]]:
+    """The ARCOS emulator at lab's B spot over TCP, robotd on it, and a localise of the
+    whole turn in 12 frames 30 deg apart queued: (port, true-pose file, robotd's config,
+    its socket, the job)."""
+    lab = world.place("lab")
+    b, ref = lab.panorama("B"), lab.panoramas[0]
+    port = free_port()
+    url, pose = stack.emulator(port, "lab", b.x_m - ref.x_m, b.y_m - ref.y_m, 77.0, extra=FAST)
+    cfg = stack.robotd_config(
+        "robotd", url, f"sim://?pose_file={pose}", endpoint, sweep={"settle_s": 0.05}
+    )
+    sock = stack.robotd(cfg)
+    job = request(sock, {"cmd": "sweep", "full": True, "frames": 12, "step_deg": 30.0})["job"]
+    return port, pose, cfg, sock, job
+
+
+def _frames_sent(sock: Path, job_id: int, n: int) -> None:
+    """Wait until job `job_id` has sent `n` frames."""
+
+    def sent() -> int:
+        job = request(sock, {"cmd": "job", "id": job_id})["job"]
+        return int(job["progress"].get("frames_sent", 0))
+
+    wait_for(lambda: sent() >= n, 60.0, f"{n} frames")
+
+
 def test_lost_base_link_starts_the_sweep_again(
     stack: Stack, taught: tuple[Stack, str], world: Any
 ) -> None:
@@ -313,17 +344,7 @@ def test_lost_base_link_starts_the_sweep_again(
     odometry back at zero as a controller reset's (or AMRISim's new session's): the sweep
     waits for the link, starts again from its first frame under a new id, and ends with
     every frame of one sweep. `robotctl wait` follows it through and `jobs` says so."""
-    lab = world.place("lab")
-    b, ref = lab.panorama("B"), lab.panoramas[0]
-    port = free_port()
-    fast = ["--rot-vel-max", "200", "--rot-accel", "400"]
-    url, pose = stack.emulator(port, "lab", b.x_m - ref.x_m, b.y_m - ref.y_m, 77.0, extra=fast)
-    cfg = stack.robotd_config(
-        "robotd", url, f"sim://?pose_file={pose}", taught[1], sweep={"settle_s": 0.05}
-    )
-    sock = stack.robotd(cfg)
-    # the whole turn in 12 frames 30 deg apart, followed by robotctl
-    job = request(sock, {"cmd": "sweep", "full": True, "frames": 12, "step_deg": 30.0})["job"]
+    port, pose, _cfg, sock, job = _lab_sweep_on_the_emulator(stack, taught[1], world)
     wait = ["wait", str(job["id"]), "--json", "--socket", str(sock)]
     follow = subprocess.Popen(
         [sys.executable, "-m", "robotd.robotctl", *wait],
@@ -331,20 +352,11 @@ def test_lost_base_link_starts_the_sweep_again(
         text=True,
     )
     try:
-        wait_for(
-            lambda: (
-                (request(sock, {"cmd": "status"})["job"] or {})
-                .get("progress", {})
-                .get("frames_sent", 0)
-                >= 3
-            ),
-            60.0,
-            "3 frames",
-        )
+        _frames_sent(sock, job["id"], 3)
         stack.kill("emulator")
         true = _true_pose(pose)
         # the robot stands where it was; its controller counts from zero again
-        stack.emulator(port, "lab", true["x_m"], true["y_m"], true["heading_deg"], extra=fast)
+        stack.emulator(port, "lab", true["x_m"], true["y_m"], true["heading_deg"], extra=FAST)
         out, _ = follow.communicate(timeout=120)
     finally:
         follow.kill()
@@ -381,29 +393,13 @@ def test_robotd_killed_while_the_sweep_waits_for_the_base_link_starts_it_again(
     """robotd SIGKILLed while its sweep waits for a lost base link, the robot's controller
     back counting from zero: at the next start the sweep starts again from its first frame
     under a new id, not resumed from its spool across the two odometries."""
-    lab = world.place("lab")
-    b, ref = lab.panorama("B"), lab.panoramas[0]
-    port = free_port()
-    fast = ["--rot-vel-max", "200", "--rot-accel", "400"]
-    url, pose = stack.emulator(port, "lab", b.x_m - ref.x_m, b.y_m - ref.y_m, 77.0, extra=fast)
-    cfg = stack.robotd_config(
-        "robotd", url, f"sim://?pose_file={pose}", taught[1], sweep={"settle_s": 0.05}
-    )
-    sock = stack.robotd(cfg)
-    job = request(sock, {"cmd": "sweep", "full": True, "frames": 12, "step_deg": 30.0})["job"]
-    wait_for(
-        lambda: (
-            request(sock, {"cmd": "job", "id": job["id"]})["job"]["progress"].get("frames_sent", 0)
-            >= 3
-        ),
-        60.0,
-        "3 frames",
-    )
+    port, pose, cfg, sock, job = _lab_sweep_on_the_emulator(stack, taught[1], world)
+    _frames_sent(sock, job["id"], 3)
     stack.kill("emulator")
     wait_for(lambda: "sweep_base_link_lost" in stack.log_text("robotd"), 20.0, "the wait")
     stack.kill("robotd")
     true = _true_pose(pose)
-    stack.emulator(port, "lab", true["x_m"], true["y_m"], true["heading_deg"], extra=fast)
+    stack.emulator(port, "lab", true["x_m"], true["y_m"], true["heading_deg"], extra=FAST)
     sock = stack.robotd(cfg)
     done = wait_job(sock, job["id"], 120.0)
     r = done["result"]
@@ -502,21 +498,28 @@ def test_a_camera_that_drops_out_is_waited_for_with_the_robot_still(
     assert "s (the sweep waits up to 30 s for it, the robot still)" in status, status
 
 
+def _dark_after_2_frames(
+    tmp_path: Path, world: Any, outage_s: float, **sections: dict[str, Any]
+) -> InProcess:
+    """robotd in-process at lab's B spot, its sim camera giving no frame for `outage_s`
+    after its second, its worker endpoint one nobody listens on; `sections` besides."""
+    cfg = Stack(tmp_path).robotd_config(
+        "robotd",
+        "sim://",
+        f"sim://?robot=sim&outage_after=2&outage_s={outage_s}",
+        f"tcp://127.0.0.1:{free_port()}",
+        insecure=True,
+        sweep={"settle_s": 0.0},
+        **sections,
+    )
+    return InProcess(load_settings(cfg), sim_url(world, "lab", "B", 0.0))
+
+
 def test_a_camera_gone_for_longer_than_camera_lost_wait_s_fails_the_sweep(
     tmp_path: Path, world: Any
 ) -> None:
     """No frame for longer than camera.lost_wait_s: the sweep fails, saying so."""
-    stack = Stack(tmp_path)
-    cfg = stack.robotd_config(
-        "robotd",
-        "sim://",
-        "sim://?robot=sim&outage_after=2&outage_s=6",
-        f"tcp://127.0.0.1:{free_port()}",
-        insecure=True,
-        camera={"lost_wait_s": 1.0},
-        sweep={"settle_s": 0.0},
-    )
-    rp = InProcess(load_settings(cfg), sim_url(world, "lab", "B", 0.0))
+    rp = _dark_after_2_frames(tmp_path, world, 6.0, camera={"lost_wait_s": 1.0})
     try:
         job = rp.run("localise", full=True, frames=6)
     finally:
@@ -560,18 +563,9 @@ def test_a_stop_while_the_sweep_waits_for_its_camera_ends_it_at_once(
 ) -> None:
     """`stop` while the camera gives no frame ends the sweep within a second, not after the
     grab's timeout (5 s here): the wait tries in short grabs, checking between them."""
-    stack = Stack(tmp_path)
-    cfg = stack.robotd_config(
-        "robotd",
-        "sim://",
-        "sim://?robot=sim&outage_after=2&outage_s=20",
-        f"tcp://127.0.0.1:{free_port()}",
-        insecure=True,
-        camera={"grab_timeout_s": 5.0},
-        sweep={"settle_s": 0.0},
-        worker={"reply_timeout_s": 30.0},
+    rp = _dark_after_2_frames(
+        tmp_path, world, 20.0, camera={"grab_timeout_s": 5.0}, worker={"reply_timeout_s": 30.0}
     )
-    rp = InProcess(load_settings(cfg), sim_url(world, "lab", "B", 0.0))
     job = rp.store.enqueue("localise", {"full": True, "frames": 6})
     t = threading.Thread(target=rp.daemon.run_once)
     t.start()
