@@ -257,13 +257,8 @@ class Sweeps:
         base.link_wait_s (nothing has turned: no frame to give up); HalError after that.
         A link that does not come back by itself fails at the job's first motion."""
         why = self.base.link_down()
-        wait_s = self.s.base.link_wait_s
-        if why is None or not self.base.link_recovers() or not wait_s:
-            return
-        log.warning("job_waits_for_base_link", why=why, wait_s=wait_s)
-        self.publish("base_link_lost", job_id=job.id, reason=why, wait_s=wait_s)
-        if not await_link(self.base, wait_s, lambda: self._check(job), self.clock):
-            raise HalError(f"{why}; it did not come back within {wait_s:g} s (base.link_wait_s)")
+        if why is not None and self.base.link_recovers() and self.s.base.link_wait_s:
+            self._wait_out(job, why)
 
     def _restart(
         self, job: Job, sweep_id: str, progress: dict[str, Any], why: str
@@ -298,12 +293,15 @@ class Sweeps:
             )
         if not b.link_wait_s:
             raise HalError(f"{why}; the sweep does not wait for it (base.link_wait_s = 0)")
-        log.warning("sweep_base_link_lost", why=why, wait_s=b.link_wait_s, restarts=restarts)
-        self.publish("base_link_lost", job_id=job.id, reason=why, wait_s=b.link_wait_s)
-        if not await_link(self.base, b.link_wait_s, lambda: self._check(job), self.clock):
-            raise HalError(
-                f"{why}; it did not come back within {b.link_wait_s:g} s (base.link_wait_s)"
-            )
+        self._wait_out(job, why)
+
+    def _wait_out(self, job: Job, why: str) -> None:
+        """Say the job waits for its base link, and wait up to base.link_wait_s."""
+        wait_s = self.s.base.link_wait_s
+        log.warning("base_link_wait", why=why, wait_s=wait_s)
+        self.publish("base_link_lost", job_id=job.id, reason=why, wait_s=wait_s)
+        if not await_link(self.base, wait_s, lambda: self._check(job), self.clock):
+            raise HalError(f"{why}; it did not come back within {wait_s:g} s (base.link_wait_s)")
 
     def _safe(self, decision: dict[str, Any], stop_on: str) -> bool:
         if not decision or int(decision.get("frame_count", 0)) < self.s.sweep.min_frames:

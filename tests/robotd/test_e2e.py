@@ -396,7 +396,7 @@ def test_robotd_killed_while_the_sweep_waits_for_the_base_link_starts_it_again(
     port, pose, cfg, sock, job = _lab_sweep_on_the_emulator(stack, taught[1], world)
     _frames_sent(sock, job["id"], 3)
     stack.kill("emulator")
-    wait_for(lambda: "sweep_base_link_lost" in stack.log_text("robotd"), 20.0, "the wait")
+    wait_for(lambda: "base_link_wait" in stack.log_text("robotd"), 20.0, "the wait")
     stack.kill("robotd")
     true = _true_pose(pose)
     stack.emulator(port, "lab", true["x_m"], true["y_m"], true["heading_deg"], extra=FAST)
@@ -455,7 +455,7 @@ def test_base_link_that_stays_down_fails_the_sweep_named(
     assert ("failed", True, waited) == (
         done["state"],
         done["error"].endswith(said),
-        "sweep_base_link_lost" in stack.log_text("robotd"),
+        "base_link_wait" in stack.log_text("robotd"),
     ), done
 
 
