@@ -195,6 +195,10 @@ class Daemon:
             self.bus.publish("job_started", job=job.to_dict())
             try:
                 state, result, error = self._execute(job)
+                if state == "retry":
+                    # said before the job stops being the current one: status said idle in
+                    # between, while the store recorded the interruption
+                    self._waiting = self._waiting_entry(job, error)
             finally:
                 with contextlib.suppress(Exception):
                     self.base.stop()
@@ -207,22 +211,15 @@ class Daemon:
                 # job and its spooled frames, to resume next start or after a pause. Not
                 # job_finished: the job is not over, and robotctl goes on following it
                 # (job_waiting) or says it resumes at the next start (job_interrupted).
-                done = self.store.interrupt(job.id, error)
-                self._summary(done, self._clock() - t0)
+                try:
+                    done = self.store.interrupt(job.id, error)
+                    self._summary(done, self._clock() - t0)
+                except BaseException:
+                    self._waiting = None
+                    raise
                 if state == "retry":
-                    retry_at_s = self._clock() + self.s.jobs.retry_after_s
-                    waiting: dict[str, Any] = {
-                        "job_id": job.id,
-                        "reason": error,
-                        "link": [],
-                        "attempt": done.attempts,
-                        "max_attempts": self.s.jobs.max_attempts,
-                        "retry_at_s": retry_at_s,
-                        "checking": True,  # the link check's reasons are yet to come
-                    }
-                    # said from now: the link check below takes up to 2 s (LINK_CHECK_S),
-                    # in which status said idle with the job only counted as queued
-                    self._waiting = waiting
+                    waiting = self._waiting or self._waiting_entry(job, error)
+                    retry_at_s = waiting["retry_at_s"]
                     try:
                         why = why_unreachable(self.s, self.s.jobs.retry_after_s)
                         log.warning(
@@ -266,6 +263,20 @@ class Daemon:
             self._summary(done, self._clock() - t0)
             self.bus.publish("job_finished", job=done.to_dict())
         return True
+
+    def _waiting_entry(self, job: Job, error: str | None) -> dict[str, Any]:
+        """What `status` says of `job` waiting for its worker until its next try: from the
+        failed try on, through the link check (up to 2 s, LINK_CHECK_S: `checking` until
+        its reasons are in `link`), to the next try."""
+        return {
+            "job_id": job.id,
+            "reason": error,
+            "link": [],
+            "attempt": job.attempts,
+            "max_attempts": self.s.jobs.max_attempts,
+            "retry_at_s": self._clock() + self.s.jobs.retry_after_s,
+            "checking": True,
+        }
 
     def _execute(self, job: Job) -> tuple[str, dict[str, Any] | None, str | None]:
         """Run `job`: (state, result, error), state "retry" when the worker is away."""
