@@ -189,8 +189,8 @@ class Daemon:
             self._current = job
         t0 = self._clock()
         ids = {"job_id": job.id, "job_kind": job.kind}
-        if "sweep_id" in job.params:
-            ids["sweep_id"] = job.params["sweep_id"]
+        if job.sweep_id:
+            ids["sweep_id"] = job.sweep_id  # the one it is on (a lost base link starts anew)
         with structlog.contextvars.bound_contextvars(**ids):
             self.bus.publish("job_started", job=job.to_dict())
             try:
@@ -214,43 +214,18 @@ class Daemon:
                 try:
                     done = self.store.interrupt(job.id, error)
                     self._summary(done, self._clock() - t0)
-                except BaseException:
-                    self._waiting = None
-                    raise
-                if state == "retry":
-                    waiting = self._waiting or self._waiting_entry(job, error)
-                    retry_at_s = waiting["retry_at_s"]
-                    try:
-                        why = why_unreachable(self.s, self.s.jobs.retry_after_s)
-                        log.warning(
-                            "job_waiting_for_worker",
-                            error=error,
-                            retry_after_s=self.s.jobs.retry_after_s,
-                            link=why,
-                        )
+                    if state == "retry":
+                        self._wait_for_worker(done, error)
+                    else:
                         self.bus.publish(
-                            "job_waiting",
+                            "job_interrupted",
                             job_id=job.id,
+                            state=done.state,
                             reason=error,
-                            link=why,
-                            retry_after_s=self.s.jobs.retry_after_s,
-                            attempt=done.attempts,
-                            max_attempts=self.s.jobs.max_attempts,
+                            frames_sent=done.progress.get("frames_sent", 0),
                         )
-                        self._renew_link()
-                        self._waiting = {**waiting, "link": why, "checking": False}
-                        # the check was part of the wait
-                        self._shutdown.wait(max(0.0, retry_at_s - self._clock()))
-                    finally:
-                        self._waiting = None
-                else:
-                    self.bus.publish(
-                        "job_interrupted",
-                        job_id=job.id,
-                        state=done.state,
-                        reason=error,
-                        frames_sent=done.progress.get("frames_sent", 0),
-                    )
+                finally:
+                    self._waiting = None
                 return True
             done = self.store.finish(job.id, state, result, error)
             sweep_id = done.sweep_id  # the one it ended on: a lost base link starts anew
@@ -263,6 +238,33 @@ class Daemon:
             self._summary(done, self._clock() - t0)
             self.bus.publish("job_finished", job=done.to_dict())
         return True
+
+    def _wait_for_worker(self, job: Job, error: str | None) -> None:
+        """Wait until `job`'s next try (its worker away), checking the link within the wait
+        to say why; `_waiting` (status) is set from the failed try on and gains the check's
+        reasons when they are in."""
+        waiting = self._waiting
+        assert waiting is not None, "set at the failed try (run_once)"
+        why = why_unreachable(self.s, self.s.jobs.retry_after_s)
+        log.warning(
+            "job_waiting_for_worker",
+            error=error,
+            retry_after_s=self.s.jobs.retry_after_s,
+            link=why,
+        )
+        self.bus.publish(
+            "job_waiting",
+            job_id=job.id,
+            reason=error,
+            link=why,
+            retry_after_s=self.s.jobs.retry_after_s,
+            attempt=job.attempts,
+            max_attempts=self.s.jobs.max_attempts,
+        )
+        self._renew_link()
+        self._waiting = {**waiting, "link": why, "checking": False}
+        # the check was part of the wait
+        self._shutdown.wait(max(0.0, waiting["retry_at_s"] - self._clock()))
 
     def _waiting_entry(self, job: Job, error: str | None) -> dict[str, Any]:
         """What `status` says of `job` waiting for its worker until its next try: from the

@@ -101,7 +101,7 @@ class Sweeps:
         self._check(job)
         if not resumed:
             self._link_first(job)
-        if resumed and progress.get("link_lost"):
+        elif progress.get("link_lost"):
             # robotd stopped while the sweep waited for its base link: the odometry may count
             # from zero again, so its spooled frames do not join those to come
             sweep_id, progress = self._restart(job, sweep_id, progress, progress["link_lost"])
