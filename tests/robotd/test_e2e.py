@@ -310,11 +310,11 @@ FAST = ["--rot-vel-max", "200", "--rot-accel", "400"]  # the emulator's robot tu
 
 
 def _lab_sweep_on_the_emulator(
-    stack: Stack, endpoint: str, world: Any
+    stack: Stack, endpoint: str, world: Any, frames: int = 12
 ) -> tuple[int, Path, Path, Path, dict[str, Any]]:
     """The ARCOS emulator at lab's B spot over TCP, robotd on it, and a localise of the
-    whole turn in 12 frames 30 deg apart queued: (port, true-pose file, robotd's config,
-    its socket, the job)."""
+    whole turn in `frames` frames queued: (port, true-pose file, robotd's config, its
+    socket, the job)."""
     lab = world.place("lab")
     b, ref = lab.panorama("B"), lab.panoramas[0]
     port = free_port()
@@ -323,7 +323,8 @@ def _lab_sweep_on_the_emulator(
         "robotd", url, f"sim://?pose_file={pose}", endpoint, sweep={"settle_s": 0.05}
     )
     sock = stack.robotd(cfg)
-    job = request(sock, {"cmd": "sweep", "full": True, "frames": 12, "step_deg": 30.0})["job"]
+    whole_turn = {"full": True, "frames": frames, "step_deg": 360.0 / frames}
+    job = request(sock, {"cmd": "sweep", **whole_turn})["job"]
     return port, pose, cfg, sock, job
 
 
@@ -344,7 +345,8 @@ def test_lost_base_link_starts_the_sweep_again(
     odometry back at zero as a controller reset's (or AMRISim's new session's): the sweep
     waits for the link, starts again from its first frame under a new id, and ends with
     every frame of one sweep. `robotctl wait` follows it through and `jobs` says so."""
-    port, pose, _cfg, sock, job = _lab_sweep_on_the_emulator(stack, taught[1], world)
+    # 24 frames: at 12, 30 deg apart, lab was now and then named without confidence
+    port, pose, _cfg, sock, job = _lab_sweep_on_the_emulator(stack, taught[1], world, 24)
     wait = ["wait", str(job["id"]), "--json", "--socket", str(sock)]
     follow = subprocess.Popen(
         [sys.executable, "-m", "robotd.robotctl", *wait],
@@ -365,7 +367,7 @@ def test_lost_base_link_starts_the_sweep_again(
     r = job["result"]
     kinds = [e.get("event") for e in events]
     # the place named from the frames of one whole sweep, none of those before the loss
-    assert (0, "succeeded", 12, 12, "lab", 1, r["sweep_id"]) == (
+    assert (0, "succeeded", 24, 24, "lab", 1, r["sweep_id"]) == (
         follow.returncode,
         job["state"],
         r["frames"],
