@@ -15,6 +15,7 @@ from __future__ import annotations
 import math
 from typing import cast
 
+import cv2
 import numpy as np
 
 THETA_BINS = 180  # 2 degrees
@@ -35,31 +36,53 @@ def rays(xy: np.ndarray, heading_deg: np.ndarray, size: np.ndarray, hfov_deg: fl
 
 def _epipolar(
     ux: np.ndarray, uy: np.ndarray, uz: np.ndarray, sx: np.ndarray, sy: np.ndarray, sz: np.ndarray
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Per match and turn (arrays of any one shape): the epipolar plane through the turned
-    query ray u and the stored ray b_s, and the horizontal translation direction t in it
-    that puts the point in front of both cameras.
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per match and turn (arrays that broadcast): the horizontal part (nx, ny) of the
+    normal n = u x b_s of the epipolar plane through the turned query ray u and the stored
+    ray b_s, and det = ux sy - sx uy. The horizontal translation direction t in the plane
+    is orthogonal to n: t = +-(-ny, nx) / |n_xy|, phi = atan2(nx, -ny) or the opposite."""
+    return uy * sz - uz * sy, uz * sx - ux * sz, ux * sy - sx * uy
 
-    n = u x b_s; t = (cos phi, sin phi, 0) is orthogonal to n, phi = atan2(nx, -ny) or the
-    opposite. The depths come from the horizontal components, lam_s b_s - lam_q u = t:
-    lam_s = (ux ty - uy tx) / det, lam_q = (sx ty - sy tx) / det, det = ux sy - sx uy. Both
-    positive, or both negative and t is the opposite direction: `front` where they share a
-    sign, `flip` where t is the opposite. No trigonometry: t = (-ny, nx) / |n_xy|.
-    Returns nx, ny, |n_xy|, det, front, flip."""
-    nx = uy * sz - uz * sy
-    ny = uz * sx - ux * sz
-    nxy = np.hypot(nx, ny)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        tx, ty = -ny / nxy, nx / nxy
-    det = ux * sy - sx * uy
-    a = ux * ty - uy * tx  # lam_s * det
-    b = sx * ty - sy * tx  # lam_q * det
-    return nx, ny, nxy, det, a * b > 0, a * det < 0
+
+def _front_flip(uz: np.ndarray, sz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Where a match can be seen in front of both cameras, and where its t is the
+    opposite of (-ny, nx): neither depends on the turn.
+
+    The depths come from the horizontal components, lam_s b_s - lam_q u = t, so with
+    t = (-ny, nx) / |n_xy|: lam_s det = (ux nx + uy ny) / |n_xy| = -uz det / |n_xy| and
+    lam_q det = (sx nx + sy ny) / |n_xy| = -sz det / |n_xy| (expand n). Both depths share
+    a sign where uz sz > 0 (a point above, or below, the horizon in both views), and they
+    are negative, so t is the opposite direction, where uz > 0. (Computed from the turned
+    rays these were eight array operations per match and turn; the votes' hottest path.)"""
+    return uz * sz > 0, uz > 0
 
 
 def _phi(nx: np.ndarray, ny: np.ndarray, flip: np.ndarray) -> np.ndarray:
     """The translation direction (radians) of `_epipolar`'s t."""
     return cast(np.ndarray, np.arctan2(nx, -ny) + np.where(flip, math.pi, 0.0))
+
+
+# OpenCV's phase is good to about 0.3 deg (its documentation): a bin it puts within this
+# many bins (0.5 deg) of an edge is taken from np.arctan2 (see _phi_bins)
+_PHI_EXACT_BINS = 0.5 * PHI_BINS / 360.0
+
+
+def _phi_bins(nx: np.ndarray, ny: np.ndarray, flip: np.ndarray) -> np.ndarray:
+    """The PHI_BINS bin of `_phi`'s direction: floor(mod(phi, 2 pi) / 2 pi * PHI_BINS),
+    the bin np.arctan2 gives. Why not arctan2 alone: on the votes' tens of thousands of
+    (match, turn) pairs a frame it was their costliest step, and cv2.phase is some 50x
+    faster; only the few pairs near a bin's edge need it exact."""
+    if nx.size == 0:
+        return np.zeros(0, np.int64)
+    fast = cast(np.ndarray, cv2.phase(-ny, nx)).reshape(-1)  # atan2(nx, -ny), in [0, 2 pi]
+    x = (fast + flip * np.float32(math.pi)) * np.float32(PHI_BINS / (2 * math.pi))
+    out: np.ndarray = x.astype(np.int64)  # x >= 0: the floor
+    out[out >= PHI_BINS] -= PHI_BINS
+    near = np.flatnonzero(np.abs(x - np.rint(x)) < _PHI_EXACT_BINS)
+    if near.size:
+        phi = np.mod(_phi(nx[near], ny[near], flip[near]), 2 * math.pi)
+        out[near] = np.floor(phi / (2 * math.pi) * PHI_BINS).astype(np.int64) % PHI_BINS
+    return out
 
 
 def votes(
@@ -85,14 +108,16 @@ def votes(
     # pure turn: u close to b_s
     cos_tol = math.cos(math.radians(rot_tol_deg))
     turn = (ux * sx + uy * sy + uz * sz) > cos_tol
-    nx, ny, nxy, det, front, flip = _epipolar(ux, uy, uz, sx, sy, sz)
-    ok = (nxy > min_sin_el) & ~turn & front & (np.abs(det) > 1e-6)
-    mi, ti = np.nonzero(ok)
-    phi = _phi(nx[mi, ti], ny[mi, ti], flip[mi, ti])
-    phi_bin = np.floor(np.mod(phi, 2 * math.pi) / (2 * math.pi) * PHI_BINS).astype(np.int64)
-    ri, rti = np.nonzero(turn)
+    nx, ny, det = _epipolar(ux, uy, uz, sx, sy, sz)
+    front, flip = _front_flip(uz[:, 0], sz[:, 0])
+    ok = (np.hypot(nx, ny) > min_sin_el) & ~turn & front[:, None] & (np.abs(det) > 1e-6)
+    # flatnonzero and divmod: np.nonzero of a 2-D mask takes ten times as long
+    voting = np.flatnonzero(ok)
+    mi, ti = np.divmod(voting, bins.size)
+    phi_bin = _phi_bins(nx.ravel()[voting], ny.ravel()[voting], flip[mi])
+    ri, rti = np.divmod(np.flatnonzero(turn), bins.size)
     theta_out = bins[np.concatenate([ti, rti])]
-    phi_bins = np.concatenate([phi_bin % PHI_BINS, np.full(rti.size, -1, np.int64)])
+    phi_bins = np.concatenate([phi_bin, np.full(rti.size, -1, np.int64)])
     match_idx = np.concatenate([mi, ri])
     return theta_out, phi_bins, match_idx
 
@@ -126,8 +151,10 @@ class PlanarAccumulator:
         self, visit: np.ndarray, theta_bins: np.ndarray, phi_bins: np.ndarray, weight: np.ndarray
     ) -> None:
         sel = phi_bins >= 0
-        np.add.at(self.acc, (visit[sel], theta_bins[sel], phi_bins[sel]), weight[sel])
-        np.add.at(self.turn, (visit[~sel], theta_bins[~sel]), weight[~sel])
+        # by flat index: np.add.at on one index array is some five times faster than on three
+        cell = (visit[sel] * THETA_BINS + theta_bins[sel]) * PHI_BINS + phi_bins[sel]
+        np.add.at(self.acc.reshape(-1), cell, weight[sel])
+        np.add.at(self.turn.reshape(-1), visit[~sel] * THETA_BINS + theta_bins[~sel], weight[~sel])
         self._stale[visit] = True
 
     def windowed(self) -> np.ndarray:
@@ -216,9 +243,8 @@ def fit_counts(b_q: np.ndarray, b_s: np.ndarray, theta: np.ndarray, tol_deg: flo
 
     For one turn, a match fits the directions within w of the phi where the plane holds,
     sin w = tol |t x u| / |(u x b_s)_xy| (|t x u| taken at the arc's middle): an arc. The
-    best direction is where most arcs overlap, counted in PHI_FINE_DEG bins on a doubled
-    circle (an arc that wraps past 360 is whole on it), so a turn costs one pass over the
-    matches, not one per direction."""
+    best direction is where most arcs overlap, counted in PHI_FINE_DEG bins, so a turn
+    costs one pass over the matches, not one per direction."""
     n_t, n = theta.size, b_q.shape[0]
     if n == 0:
         return np.zeros(n_t, np.int64)
@@ -228,30 +254,32 @@ def fit_counts(b_q: np.ndarray, b_s: np.ndarray, theta: np.ndarray, tol_deg: flo
     sx, sy, sz = b_s[None, :, 0], b_s[None, :, 1], b_s[None, :, 2]
     ux, uy = c * qx - s * qy, s * qx + c * qy
     pure = (ux * sx + uy * sy + qz * sz) > math.cos(2.0 * tol)
-    nx, ny, nxy, _, front, flip = _epipolar(ux, uy, qz, sx, sy, sz)
-    arc = ~pure & front & (nxy > 1e-9)
-    ti, mi = np.nonzero(arc)
-    nx, ny, nxy = nx[ti, mi], ny[ti, mi], nxy[ti, mi]
-    phi = _phi(nx, ny, flip[ti, mi])
+    nx, ny, _ = _epipolar(ux, uy, qz, sx, sy, sz)
+    nxy = np.hypot(nx, ny)
+    front, flip = _front_flip(b_q[:, 2], b_s[:, 2])
+    arc = np.flatnonzero(~pure & front[None, :] & (nxy > 1e-9))
+    ti, mi = np.divmod(arc, n)
+    nx, ny, nxy = nx.ravel()[arc], ny.ravel()[arc], nxy.ravel()[arc]
+    phi = _phi(nx, ny, flip[mi])
     # |t x u| at the arc's middle: t there is (-ny, nx) / |n_xy| up to its sign
-    tu = (nx * uy[ti, mi] - ny * ux[ti, mi]) / nxy
+    tu = (nx * uy.ravel()[arc] - ny * ux.ravel()[arc]) / nxy
     w = np.arcsin(np.clip(tol * np.sqrt(np.maximum(0.0, 1.0 - tu * tu)) / nxy, 0.0, 1.0))
     bins = round(360.0 / PHI_FINE_DEG)
     step = math.radians(PHI_FINE_DEG)
     start = np.floor(np.mod(phi - w, 2 * math.pi) / step).astype(np.int64)
     start %= bins
-    length = np.floor(2.0 * w / step).astype(np.int64) + 1
-    width = 2 * bins + bins // 2 + 2  # an arc is at most half the circle long
+    length = np.floor(2.0 * w / step).astype(np.int64) + 1  # at most half the circle
+    end = start + length
+    wraps = end > bins
+    # +1 where an arc starts, -1 after it ends (an arc past 360 split in two, its second
+    # part from 0): the cumulative sum is how many arcs cover each bin
+    width = bins + 1
     base = ti * width
-    # +1 where an arc starts, -1 after it ends, each arc twice: cumsum = arcs over a bin
-    idx = np.concatenate(
-        [base + start, base + start + length, base + start + bins, base + start + bins + length]
-    )
-    val = np.concatenate([np.ones(ti.size), -np.ones(ti.size), np.ones(ti.size), -np.ones(ti.size)])
-    cover = np.cumsum(np.bincount(idx, val, n_t * width).reshape(n_t, width), axis=1)
-    return cast(
-        np.ndarray, np.rint(cover[:, : 2 * bins].max(axis=1)).astype(np.int64) + pure.sum(axis=1)
-    )
+    up = np.concatenate([base + start, base[wraps]])
+    down = np.concatenate([base + np.minimum(end, bins), base[wraps] + end[wraps] - bins])
+    steps = np.bincount(up, minlength=n_t * width) - np.bincount(down, minlength=n_t * width)
+    cover = np.cumsum(steps.reshape(n_t, width), axis=1)
+    return cast(np.ndarray, cover[:, :bins].max(axis=1) + pure.sum(axis=1))
 
 
 def refine_turn(

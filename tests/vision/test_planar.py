@@ -6,7 +6,12 @@ import numpy as np
 import pytest
 
 from vision.planar import (
+    PHI_BINS,
     PlanarAccumulator,
+    _epipolar,
+    _front_flip,
+    _phi,
+    _phi_bins,
     agreeing,
     fit_counts,
     refine_among,
@@ -214,3 +219,34 @@ def test_accumulator_keeps_the_windowed_votes_of_every_visit_up_to_date():
     a = whole.acc + whole.turn[:, :, None]
     want = sum(np.roll(np.roll(a, i, 1), j, 2) for i in (-1, 0, 1) for j in (-1, 0, 1))
     assert np.allclose(whole.windowed(), want, atol=1e-3)
+
+
+def test_in_front_and_flip_are_those_of_the_solved_depths():
+    """`_front_flip` reads both from the rays' elevations alone: here the depths are
+    solved (lam_s b_s - lam_q u = t in the horizontal plane) for t = (-ny, nx) / |n_xy|."""
+    rng = np.random.default_rng(3)
+    u, s = _unit(rng.normal(size=(2000, 3))), _unit(rng.normal(size=(2000, 3)))
+    nx, ny, det = _epipolar(u[:, 0], u[:, 1], u[:, 2], s[:, 0], s[:, 1], s[:, 2])
+    t = np.stack([-ny, nx], axis=1) / np.hypot(nx, ny)[:, None]
+    a = np.stack([s[:, :2], -u[:, :2]], axis=2)
+    lam = np.linalg.solve(a, t[..., None])[..., 0]
+    front, flip = _front_flip(u[:, 2], s[:, 2])
+    assert np.array_equal(front, lam[:, 0] * lam[:, 1] > 0)
+    assert np.array_equal(flip[front], lam[front, 0] < 0)
+    assert np.abs(det).min() > 0  # no degenerate pair among them
+
+
+def test_phi_bins_are_the_bins_of_arctan2_at_and_beside_every_edge():
+    """cv2.phase is only good to 0.3 deg: directions near a bin's edge take arctan2's bin."""
+    edges = np.radians(np.arange(0.0, 360.0, 360.0 / PHI_BINS))
+    ang = np.concatenate(
+        [edges + d for d in np.radians([-0.4, -0.01, -1e-5, 0.0, 1e-5, 0.01, 0.4, 5.0])]
+    )
+    ang = np.concatenate([ang, np.random.default_rng(4).uniform(0, 2 * math.pi, 5000)])
+    # phi = atan2(nx, -ny) (+ pi where flipped)
+    nx, ny = np.sin(ang).astype(np.float32), -np.cos(ang).astype(np.float32)
+    for flip in (np.zeros(ang.size, bool), np.ones(ang.size, bool)):
+        phi = np.mod(_phi(nx, ny, flip), 2 * math.pi)
+        exact = np.floor(phi / (2 * math.pi) * PHI_BINS).astype(np.int64) % PHI_BINS
+        assert np.array_equal(_phi_bins(nx, ny, flip), exact)
+    assert _phi_bins(nx[:0], ny[:0], flip[:0]).size == 0
