@@ -65,12 +65,15 @@ def run_protocol(
     coarse_deg: float = 0.0,
 ) -> list[dict[str, Any]]:
     """One run per entry of `pruned`, in lockstep. Matching time is measured honestly on
-    the first `timing_frames` frames of each run, where each run matches on its own, each
-    frame read and extracted just before it is matched (the baseline it is compared with,
-    on the same frames at the same moment: the machine's load moves both alike); after
-    them the runs share the work: the thesis model's pairs are found ahead for a whole
-    query sweep (vision.bench_pairs), and a scorer that takes products gets each frame's
-    products with the unpruned database, computed once and sliced for the pruned one."""
+    about `timing_frames` frames of each run, spread evenly over all its queries' frames
+    (every room, early and late in a sweep, where a sweep's matches have piled up: the
+    first frames alone were one or two queries' start), where each run matches on its
+    own, each frame read and extracted just before it is matched (the baseline it is
+    compared with, on the same frames at the same moment: the machine's load moves both
+    alike); the other frames share the work: the thesis model's pairs are found ahead for
+    a whole query sweep (vision.bench_pairs), and a scorer that takes products gets each
+    frame's products with the unpruned database, computed once and sliced for the pruned
+    one."""
     cfgs = {
         p: config.model_copy(update={"score": config.score.model_copy(update={"use_pruned": p})})
         for p in pruned
@@ -81,6 +84,11 @@ def run_protocol(
     extract_ms: dict[bool, list[float]] = {p: [] for p in pruned}
     base_flag = min(pruned)  # the unpruned database holds every row of the pruned one
     protocol_folds = folds(corpus.visits, protocol)
+    # every stride-th frame of the run is timed
+    frames_of = {(v.place, v.visit): len(v.frames) for v in corpus.visits}
+    run_frames = sum(frames_of[q] for f in protocol_folds for q in f.queries)
+    stride = max(1, run_frames // timing_frames) if timing_frames else 0
+    frame_no = 0
     visit_pairs = None
     if config.score.model == "thesis" and not base_flag:  # found ahead (vision.bench_pairs)
         uses = ((q, s) for f in protocol_folds for q in f.queries for s in f.db)
@@ -101,15 +109,17 @@ def run_protocol(
             # once for every run
             images = [cache(partial(read_frame, path)) for _, path in vd.frames]
             known = None
-            if visit_pairs is not None and min(map(len, match_ms.values())) >= timing_frames:
+            if visit_pairs is not None:
                 known = share(models, base, cols, visit_pairs.sweep(q, base))
             sweeps = {p: Sweep(models[p], cfgs[p]) for p in pruned}
             rows: dict[bool, list[dict[str, Any]]] = {p: [] for p in pruned}
             for i in order:
                 f, h = corpus.features[q][i], headings[i]
                 shared = None
+                timed = stride > 0 and frame_no % stride == 0 and frame_no // stride < timing_frames
+                frame_no += 1
                 for p in pruned:
-                    if len(match_ms[p]) < timing_frames:
+                    if timed:
                         # read and extracted as a worker does (the features are those
                         # extracted ahead: the same)
                         t0 = time.perf_counter()
