@@ -61,13 +61,14 @@ def run_protocol(
     config: VisionConfig,
     protocol: str,
     pruned: Sequence[bool] = (False, True),
-    timing_frames: int = 72,
+    timing_frames: int = 360,
     coarse_deg: float = 0.0,
 ) -> list[dict[str, Any]]:
     """One run per entry of `pruned`, in lockstep. Matching time is measured honestly on
     about `timing_frames` frames of each run, spread evenly over all its queries' frames
     (every room, early and late in a sweep, where a sweep's matches have piled up: the
-    first frames alone were one or two queries' start), where each run matches on its
+    first frames alone were one or two queries' start; fewer than some 300 could not tell
+    a 1 ms change of a 6 ms step from the machine's noise), where each run matches on its
     own, each frame read and extracted just before it is matched (the baseline it is
     compared with, on the same frames at the same moment: the machine's load moves both
     alike); the other frames share the work: the thesis model's pairs are found ahead for
