@@ -53,6 +53,9 @@ RESULTS = HERE / "results"
 CACHE = HERE / "cache"
 SIZE = (320, 240)
 COARSE_DEG = 30.0  # the coarse-first sweep benched beside the one-step one (robotd.order)
+# frames of a run timed (vision.bench.run_protocol): 72, `offload bench`'s default, could
+# not tell a 1 ms change of the worker's 6 ms from a 2-core machine's noise
+TIMED_FRAMES = 360
 WORKERS = os.cpu_count() or 1  # render processes
 console = Console()
 T = TypeVar("T")
@@ -88,10 +91,11 @@ def dataset(
 
 def bench(phases: Phases, ds: Path, name: str, protocols: list[str]) -> dict[str, Any]:
     def both() -> dict[str, Any]:
-        result = run_benchmark(ds, ("thesis", "default"), protocols, (False, True))
+        run = partial(run_benchmark, ds, protocols=protocols, timed_frames=TIMED_FRAMES)
+        result = run(("thesis", "default"), pruned=(False, True))
         # cautious differs from default only in when it decides: its own (pruned) database
-        extra = run_benchmark(ds, ("cautious",), protocols, (True,))
-        coarse = run_benchmark(ds, ("default", "cautious"), protocols, (True,), COARSE_DEG)
+        extra = run(("cautious",), pruned=(True,))
+        coarse = run(("default", "cautious"), pruned=(True,), coarse_deg=COARSE_DEG)
         for more in (extra, coarse):
             result["configs"] += more["configs"]
             result["extract_seconds"] += more["extract_seconds"]

@@ -41,16 +41,26 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         help="take each query's frames coarse first, every DEG deg round, then in between, "
         "as `robotctl sweep --coarse DEG` turns (robotd.order); 0 = one step at a time",
     )
+    b.add_argument(
+        "--timed-frames",
+        type=int,
+        metavar="N",
+        help="frames of each run timed as a worker spends them, spread over the run, each "
+        "read and extracted again (default: 72, vision.bench.TIMED_FRAMES; make bench "
+        "times 360: more is steadier on a busy machine)",
+    )
     b.add_argument("--json", type=Path, help="write the full results as JSON here")
     b.add_argument("--report", type=Path, help="write PNG plots into this folder")
     b.set_defaults(func=_bench)
 
 
 def _bench(args: argparse.Namespace) -> int:
-    from vision.bench import run_benchmark
+    from vision.bench import TIMED_FRAMES, run_benchmark
     from vision.bench_report import print_table, unplotted, write_report
 
     # refused before a minutes-long run, not after it
+    if args.timed_frames is not None and args.timed_frames < 0:
+        raise ConfigError(f"--timed-frames {args.timed_frames}: expected 0 or more frames")
     if args.json is not None:
         if args.json.is_dir():
             raise ConfigError(f"--json {args.json}: a folder; give the file to write")
@@ -65,6 +75,7 @@ def _bench(args: argparse.Namespace) -> int:
         protocols=[p.strip() for p in args.protocol.split(",") if p.strip()],
         pruned={"both": (False, True), "unpruned": (False,), "pruned": (True,)}[args.db],
         coarse_deg=args.coarse,
+        timed_frames=TIMED_FRAMES if args.timed_frames is None else args.timed_frames,
         # on stderr: stdout is the table (and a pipe's, `> results.txt`)
         status=lambda line: print(f"offload bench: {line}", file=sys.stderr, flush=True),
     )

@@ -56,19 +56,24 @@ def _frame_row(d: Decision, h: float, index: int, sweep: Sweep) -> dict[str, Any
     }
 
 
+# frames timed per run (`offload bench --timed-frames`): each is read and extracted again
+TIMED_FRAMES = 72
+
+
 def run_protocol(
     corpus: Corpus,
     config: VisionConfig,
     protocol: str,
     pruned: Sequence[bool] = (False, True),
-    timing_frames: int = 360,
+    timing_frames: int = TIMED_FRAMES,
     coarse_deg: float = 0.0,
 ) -> list[dict[str, Any]]:
     """One run per entry of `pruned`, in lockstep. Matching time is measured honestly on
     about `timing_frames` frames of each run, spread evenly over all its queries' frames
     (every room, early and late in a sweep, where a sweep's matches have piled up: the
-    first frames alone were one or two queries' start; fewer than some 300 could not tell
-    a 1 ms change of a 6 ms step from the machine's noise), where each run matches on its
+    first frames alone were one or two queries' start; `make bench` times 360: 72 could
+    not tell a 1 ms change of a 6 ms step from a 2-core machine's noise), where each run
+    matches on its
     own, each frame read and extracted just before it is matched (the baseline it is
     compared with, on the same frames at the same moment: the machine's load moves both
     alike); the other frames share the work: the thesis model's pairs are found ahead for
@@ -159,6 +164,7 @@ def run_protocol(
         summary = summarise(results[p], db_rows)
         summary["match_ms_per_frame"] = float(np.mean(match_ms[p])) if match_ms[p] else None
         summary["extract_ms_per_frame"] = float(np.mean(extract_ms[p])) if extract_ms[p] else None
+        summary["timed_frames"] = len(match_ms[p])
         if summary["match_ms_per_frame"] is not None and summary["extract_ms_per_frame"]:
             # the worker's per-frame time (extract + match + score) over extraction alone
             summary["worker_over_extract"] = (
@@ -272,13 +278,15 @@ def run_benchmark(
     pruned: Sequence[bool] = (False, True),
     coarse_deg: float = 0.0,
     status: Callable[[str], None] | None = None,
+    timed_frames: int = TIMED_FRAMES,
 ) -> dict[str, Any]:
     """Every (configuration, protocol, pruned) run on the dataset at `root`, as one dict
     (the JSON schema of docs/bench.md). With `coarse_deg` the queries' frames are taken
     coarse first (robotd.order), and each configuration is named with it
     ("default@coarse30"). Everything asked is checked first (`check_request`). `status`
     is told, in a line, when extraction is done and as each run starts (a run takes
-    minutes, and an extraction bar only shows on a terminal)."""
+    minutes, and an extraction bar only shows on a terminal). `timed_frames`: how many
+    frames of each run are timed (`run_protocol`)."""
     from rich.progress import Progress
 
     cfgs = check_request(root, configs, protocols, coarse_deg)
@@ -310,7 +318,7 @@ def run_benchmark(
         for j, protocol in enumerate(protocols):
             say(f"running {name} {protocol} ({k * len(protocols) + j + 1}/{total})")
             t0 = time.perf_counter()
-            for run in run_protocol(corpus, cfg, protocol, pruned, coarse_deg=coarse_deg):
+            for run in run_protocol(corpus, cfg, protocol, pruned, timed_frames, coarse_deg):
                 run["seconds"] = time.perf_counter() - t0
                 runs.append(run)
         out_cfgs.append(
@@ -350,6 +358,7 @@ def pool(results: Sequence[dict[str, Any]], name: str) -> dict[str, Any]:
         for key in ("extract_ms_per_frame", "match_ms_per_frame", "worker_over_extract"):
             values = [r["summary"][key] for r in parts if r["summary"].get(key) is not None]
             summary[key] = float(np.mean(values)) if values else None
+        summary["timed_frames"] = sum(r["summary"]["timed_frames"] for r in parts)
         configs.setdefault(config, []).append(
             {
                 "protocol": protocol,

@@ -175,4 +175,5 @@ def summarise(results: list[dict[str, Any]], db_keypoints: int) -> dict[str, Any
         "extract_ms_per_frame": None,
         "match_ms_per_frame": None,
         "worker_over_extract": None,  # where a run timed frames (`run_protocol`)
+        "timed_frames": 0,  # how many
     }

@@ -132,23 +132,19 @@ def test_a_loo_without_queries_says_why(tmp_path, dataset, capsys):
 
 def test_cli_writes_json_and_plots(tmp_path, dataset, capsys):
     """`offload bench --json --report` writes the results file (into a folder it makes)
-    and PNG plots, each whole: no partial file is left beside them."""
+    and PNG plots, each whole: no partial file is left beside them. It times as many
+    frames of a run as `--timed-frames` says; fewer than none is refused, naming it."""
     out, rep = tmp_path / "new" / "r.json", tmp_path / "rep"
-    assert 0 == offload(
-        [
-            "bench",
-            str(dataset),
-            "--config",
-            "default",
-            "--db",
-            "pruned",
-            "--json",
-            str(out),
-            "--report",
-            str(rep),
-        ]
-    )
-    assert "placerec-bench/1" == json.loads(out.read_text())["schema"]
+    argv = ["bench", str(dataset), "--config", "default", "--db", "pruned", "--json", str(out)]
+    assert 2 == offload([*argv, "--timed-frames", "-1"])
+    assert "--timed-frames -1: expected 0 or more frames" in capsys.readouterr().err
+    assert not out.exists()
+    assert 0 == offload([*argv, "--timed-frames", "5", "--report", str(rep)])
+    result = json.loads(out.read_text())
+    assert "placerec-bench/1" == result["schema"]
+    summary = result["configs"][0]["runs"][0]["summary"]
+    assert 5 == summary["timed_frames"]
+    assert summary["worker_over_extract"] > 1.0
     assert 4 == len(list(rep.glob("*.png")))
     assert [] == [p for p in tmp_path.rglob("*") if "partial" in p.name]
 
