@@ -64,6 +64,7 @@ SUMMARY = {
     *("wrong_answer_taught_nearer", "nearest_place_top1", "area_top1"),
     *("area_confident_right", "area_confident_wrong", "area_frames_to_decision_median"),
     *("db_keypoints", "extract_ms_per_frame", "match_ms_per_frame", "worker_over_extract"),
+    "timed_frames",
 }
 QUERY = {
     *("fold", "place", "visit", "correct", "final_ranking", "ratio", "confident"),
@@ -83,10 +84,11 @@ def test_a_run_without_queries_has_every_documented_summary_field(once):
     result = run_benchmark(once, ("thesis",), ("loo",), (True,))
     s = result["configs"][0]["runs"][0]["summary"]
     assert SUMMARY == set(s)
-    assert (None, None, None) == (
+    assert (None, None, None, 0) == (
         s["worker_over_extract"],
         s["match_ms_per_frame"],
         s["wrong_answer_taught_nearer"],
+        s["timed_frames"],
     )
 
 
