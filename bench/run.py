@@ -55,7 +55,7 @@ SIZE = (320, 240)
 COARSE_DEG = 30.0  # the coarse-first sweep benched beside the one-step one (robotd.order)
 # frames of a run timed (vision.bench.run_protocol): 72, `offload bench`'s default, could
 # not tell a 1 ms change of the worker's 6 ms from a 2-core machine's noise
-TIMED_FRAMES = 360
+BENCH_TIMED_FRAMES = 360
 WORKERS = os.cpu_count() or 1  # render processes
 console = Console()
 T = TypeVar("T")
@@ -91,7 +91,7 @@ def dataset(
 
 def bench(phases: Phases, ds: Path, name: str, protocols: list[str]) -> dict[str, Any]:
     def both() -> dict[str, Any]:
-        run = partial(run_benchmark, ds, protocols=protocols, timed_frames=TIMED_FRAMES)
+        run = partial(run_benchmark, ds, protocols=protocols, timed_frames=BENCH_TIMED_FRAMES)
         result = run(("thesis", "default"), pruned=(False, True))
         # cautious differs from default only in when it decides: its own (pruned) database
         extra = run(("cautious",), pruned=(True,))

@@ -73,13 +73,12 @@ def run_protocol(
     (every room, early and late in a sweep, where a sweep's matches have piled up: the
     first frames alone were one or two queries' start; `make bench` times 360: 72 could
     not tell a 1 ms change of a 6 ms step from a 2-core machine's noise), where each run
-    matches on its
-    own, each frame read and extracted just before it is matched (the baseline it is
-    compared with, on the same frames at the same moment: the machine's load moves both
-    alike); the other frames share the work: the thesis model's pairs are found ahead for
-    a whole query sweep (vision.bench_pairs), and a scorer that takes products gets each
-    frame's products with the unpruned database, computed once and sliced for the pruned
-    one."""
+    matches on its own, each frame read and extracted just before it is matched (the
+    baseline it is compared with, on the same frames at the same moment: the machine's
+    load moves both alike); the other frames share the work: the thesis model's pairs are
+    found ahead for a whole query sweep (vision.bench_pairs), and a scorer that takes
+    products gets each frame's products with the unpruned database, computed once and
+    sliced for the pruned one."""
     cfgs = {
         p: config.model_copy(update={"score": config.score.model_copy(update={"use_pruned": p})})
         for p in pruned
@@ -91,8 +90,7 @@ def run_protocol(
     base_flag = min(pruned)  # the unpruned database holds every row of the pruned one
     protocol_folds = folds(corpus.visits, protocol)
     # every stride-th frame of the run is timed
-    frames_of = {(v.place, v.visit): len(v.frames) for v in corpus.visits}
-    run_frames = sum(frames_of[q] for f in protocol_folds for q in f.queries)
+    run_frames = sum(len(corpus.features[q]) for f in protocol_folds for q in f.queries)
     stride = max(1, run_frames // timing_frames) if timing_frames else 0
     frame_no = 0
     visit_pairs = None
