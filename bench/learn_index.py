@@ -1,6 +1,7 @@
 """A learn's cost to the worker's HNSW graph: extended by the new visit (vision.hnsw.extend,
-what a worker does) against built anew (what it did before), as the database grows; and a
-worker's start with the graph kept in its file (vision.hnsw_file) against building it.
+what a worker does) against built anew (what it did before), as the database grows; a
+worker's start with the graph kept in its file (vision.hnsw_file) against building it; and
+the memory a worker's model and graph hold, at a start and at a learn.
 
     python -m bench.learn_index [DATASET] [--copies 1,4,16] [--out bench/results/learn_index.json]
 
@@ -8,6 +9,9 @@ The database is `copies` copies of the dataset's visits (a copy's descriptors ji
 copies are distinct features as other houses' would be) less the last visit, which is then
 learned. Both graphs are checked against exact search: of 500 stored descriptors with
 noise added, how many of their 32 exact nearest rows each graph returns (recall@32).
+The memory is measured in a fresh process per size (`--memory-of`), as its resident set
+grows over the records it holds throughout: the model and graph of a start, their peak,
+and the same after a learn (the last model dropped, as a worker does once its sweeps end).
 """
 
 from __future__ import annotations
@@ -15,20 +19,22 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
-from vision.alloc import tune_for_frames
+from vision.alloc import release_free, tune_for_frames
 from vision.bench_corpus import load_corpus
 from vision.config import VisionConfig, preset
 from vision.hnsw import RowIndex, extend, row_index
 from vision.hnsw_file import load, save
 from vision.match import unit_descriptors
-from vision.session import Model, build_model
+from vision.session import Model, build_model, make_scorer
 from vision.visits import SetRecord
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -128,6 +134,54 @@ def _kept(fresh: Model, old: Model, records: list[SetRecord], cfg: VisionConfig)
     }
 
 
+def _memory_mb() -> tuple[float, float]:
+    """This process's resident and peak resident memory (Linux's /proc), in MB."""
+    field = dict(ln.split(":", 1) for ln in Path("/proc/self/status").read_text().splitlines())
+    kb = {k: int(field[k].split()[0]) for k in ("VmRSS", "VmHWM")}  # "  1234 kB"
+    return kb["VmRSS"] / 1024, kb["VmHWM"] / 1024
+
+
+def _reset_peak() -> None:
+    """Start the peak resident memory again from now (Linux 4.0's clear_refs 5)."""
+    Path("/proc/self/clear_refs").write_text("5")
+
+
+def memory(base: list[SetRecord], copies: int, cfg: VisionConfig) -> dict[str, Any]:
+    """A worker's memory for its model and graph (module docstring), in this process: a
+    fresh one, so that nothing measured before is in it. In MB over the records' own."""
+    records = _records(base, copies)
+    last = (records[-1].place, records[-1].visit)
+    release_free()
+    held, _ = _memory_mb()
+    _reset_peak()
+    old = build_model([r for r in records if (r.place, r.visit) != last], cfg)
+    make_scorer(old, cfg)  # the graph and what the votes derive, as a worker's start
+    release_free()
+    start, start_peak = _memory_mb()
+    _reset_peak()
+    grown = build_model(records, cfg)
+    extend(old, grown, cfg.votes)
+    make_scorer(grown, cfg)
+    del old
+    release_free()
+    learned, learn_peak = _memory_mb()
+    return {
+        "rows": int(grown.desc.shape[0]),
+        "descriptors_mb": round(grown.desc.nbytes / 2**20, 1),
+        "start_mb": round(start - held, 1),
+        "start_peak_mb": round(start_peak - held, 1),
+        "learned_mb": round(learned - held, 1),
+        "learn_peak_mb": round(learn_peak - held, 1),
+    }
+
+
+def _memory_apart(dataset: Path, copies: int) -> dict[str, Any]:
+    """`memory` at `copies` in a process of its own."""
+    cmd = [sys.executable, "-m", "bench.learn_index", str(dataset), "--memory-of", str(copies)]
+    done = subprocess.run(cmd, capture_output=True, text=True, check=True)
+    return cast("dict[str, Any]", json.loads(done.stdout.splitlines()[-1]))
+
+
 def main(argv: list[str] | None = None) -> int:
     # the first paragraph: its first line alone stops mid-sentence
     description = " ".join(__doc__.split("\n\n")[0].split())
@@ -145,14 +199,27 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument(
         "--out", type=Path, default=ROOT / "bench/results/learn_index.json", help="results file"
     )
+    p.add_argument(
+        "--memory-of",
+        type=int,
+        metavar="COPIES",
+        help="only the memory at this many copies, measured in this process, as a JSON line "
+        "(what each size runs in a process of its own)",
+    )
     args = p.parse_args(argv)
-    if not (args.dataset / "dataset.json").exists():
+    if not args.dataset.is_dir():
         raise SystemExit(f"no dataset at {args.dataset}: `make bench` renders it (bench/cache)")
-    tune_for_frames()
+    tune_for_frames()  # as a worker (offload.cli)
     cfg = preset("default")
     corpus = load_corpus(args.dataset, cfg)
     base = [r for k in corpus.records for r in corpus.records[k]]
+    if args.memory_of is not None:
+        del corpus
+        print(json.dumps(memory(base, args.memory_of, cfg)))
+        return 0
     rows = [measure(base, int(c), cfg) for c in args.copies.split(",")]
+    for r in rows:
+        r["memory"] = _memory_apart(args.dataset, r["copies"])
     print(f"learn: HNSW graph extended vs built anew ({args.dataset.name})")
     head = "rows|visits|extend s|build s|x|recall ext|recall new|file MB|read s|same|read+learn s"
     widths = (9, 6, 9, 8, 5, 10, 10, 8, 7, 5, 12)
@@ -164,6 +231,14 @@ def main(argv: list[str] | None = None) -> int:
             f"{r['file_mb']:>8.1f} {r['read_s']:>7.3f} "
             f"{'yes' if r['read_same_neighbours'] else 'NO':>5} "
             f"{r['read_after_learn_s']:>12.3f}"
+        )
+    print("a worker's model and graph, MB: the descriptors, at a start and after a learn")
+    print(" ".join(f"{h:>9}" for h in ("rows", "descr.", "start", "peak", "learned", "peak")))
+    for r in rows:
+        m = r["memory"]
+        print(
+            f"{m['rows']:>9,} {m['descriptors_mb']:>9.0f} {m['start_mb']:>9.0f} "
+            f"{m['start_peak_mb']:>9.0f} {m['learned_mb']:>9.0f} {m['learn_peak_mb']:>9.0f}"
         )
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps({"dataset": str(args.dataset), "k": K, "rows": rows}, indent=1))

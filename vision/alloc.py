@@ -8,12 +8,18 @@ of ZInD's 320x240 frames took 19-21 -> 12 ms a frame (36 frames, a fresh process
 same peak memory (83 MB). glibc raises its mmap threshold by itself once it frees a large
 mmapped block, which a faiss index build does: a worker that had built an HNSW graph
 extracted at 12 ms, one that had not (the thesis model) at 19-21.
+
+A model's load is the other way round: it reads every set's keypoints into many small
+arrays, joins them and frees them, and the holes they leave in the heap stay the process's
+(165 MB of a worker's 818 MB at 488,000 rows). `release_free` gives them back once a model
+is built.
 """
 
 from __future__ import annotations
 
 import ctypes
 import ctypes.util
+from typing import Any
 
 # mallopt parameters (malloc.h)
 _M_TRIM_THRESHOLD = -1
@@ -22,15 +28,28 @@ MMAP_THRESHOLD = 32 * 2**20  # above a 640x480 frame's largest scale-space image
 TRIM_THRESHOLD = 128 * 2**20  # at most this much freed memory is kept from the system
 
 
+def _libc(function: str) -> Any:
+    """The C library's `function`, or None where it has none (macOS, musl)."""
+    name = ctypes.util.find_library("c")
+    return None if name is None else getattr(ctypes.CDLL(name), function, None)
+
+
 def tune_for_frames() -> bool:
     """Raise glibc's mmap and trim thresholds for this process; False where the C library
     has no mallopt (macOS, musl), which changes nothing."""
-    name = ctypes.util.find_library("c")
-    if name is None:
-        return False
-    mallopt = getattr(ctypes.CDLL(name), "mallopt", None)
+    mallopt = _libc("mallopt")
     if mallopt is None:
         return False
     return bool(mallopt(_M_MMAP_THRESHOLD, MMAP_THRESHOLD)) and bool(
         mallopt(_M_TRIM_THRESHOLD, TRIM_THRESHOLD)
     )
+
+
+def release_free() -> bool:
+    """Give the heap's free pages back to the system (glibc's malloc_trim, a few ms after a
+    model's load); False where the C library has none, which changes nothing."""
+    trim = _libc("malloc_trim")
+    if trim is None:
+        return False
+    trim(ctypes.c_size_t(0))  # its answer, whether there was any, is not needed
+    return True

@@ -5,6 +5,10 @@ It is built once per model, and when a visit is learned the next model takes the
 one's graph extended by the new visit's rows instead of building its own: a build grows
 with the database (0.45 s at 43,000 rows, 14-16 s at 690,000), an extension with the
 visit and the copy (0.07 and 2.1 s there; bench.learn_index).
+
+Once a model's graph holds all its rows, the graph's ids are its rows (a learned visit's,
+added last, put in place) and the model's descriptors are the graph's own vectors, not a
+second copy: at 488,000 rows that is 238 MB of a worker's memory (docs/offload.md).
 """
 
 from __future__ import annotations
@@ -22,9 +26,8 @@ if TYPE_CHECKING:
 
 @dataclass(frozen=True)
 class RowIndex:
-    """The graph and, per graph id, the model row it holds (graph ids are in insertion
-    order; model rows in (place, visit, heading) order, so a learned visit's rows fall
-    between the others')."""
+    """The graph and, per graph id, the model row it holds: the same number once the graph
+    is its model's (`_lend`); else another model's graph (`share`)."""
 
     index: Any  # faiss.IndexHNSWFlat
     rows: np.ndarray
@@ -60,7 +63,7 @@ def row_index(model: Model, cfg: VoteConfig) -> RowIndex:
         index = faiss.IndexHNSWFlat(model.desc.shape[1], cfg.hnsw_m, faiss.METRIC_INNER_PRODUCT)
         index.hnsw.efConstruction = 2 * cfg.hnsw_m
         index.add(model.desc)
-        model.derived[k] = RowIndex(index, np.arange(model.desc.shape[0], dtype=np.int64))
+        _lend(model, index, np.arange(model.desc.shape[0], dtype=np.int64), cfg)
     built: RowIndex = model.derived[k]
     built.index.hnsw.efSearch = cfg.ef_search
     return built
@@ -150,7 +153,41 @@ def graft(
     index = faiss.clone_index(built.index) if copy else built.index
     if rows.size:
         index.add(new.desc[rows])
-    new.derived[key(cfg)] = RowIndex(index, np.concatenate([moved[built.rows], rows]))
+    _lend(new, index, np.concatenate([moved[built.rows], rows]), cfg)
+
+
+class _Vectors:
+    """A graph's vectors as numpy reads an array (its `__array_interface__`), read-only:
+    an array made of it holds the graph, so the vectors live as long as any view of them."""
+
+    def __init__(self, index: Any, rows: int) -> None:
+        import faiss
+
+        self.index = index
+        storage: Any = faiss.downcast_index(index.storage)  # an IndexFlat: its vectors
+        self.__array_interface__ = {
+            "version": 3,
+            "shape": (rows, index.d),
+            "typestr": "<f4",
+            "data": (int(storage.get_xb()), True),  # SWIG's pointer, as a number
+        }
+
+
+def _lend(model: Model, index: Any, rows: np.ndarray, cfg: VoteConfig) -> None:
+    """Make `index`, which holds every row of `model` (graph id i holding row `rows[i]`),
+    the model's graph with its ids in row order, and the model's descriptors its vectors
+    (the model's own array freed). Nothing may add to the graph after this: faiss would
+    move its vectors. A learn adds to a copy (`extend`), a start before lending (hnsw_file)."""
+    n = rows.size
+    if not n:  # an empty graph has no vectors to point at
+        model.derived[key(cfg)] = RowIndex(index, rows)
+        return
+    if not np.array_equal(rows, np.arange(n)):
+        order = np.empty(n, np.int64)
+        order[rows] = np.arange(n)  # the new id r: the old one holding row r
+        index.permute_entries(order)
+    model.desc = np.asarray(_Vectors(index, n))
+    model.derived[key(cfg)] = RowIndex(index, np.arange(n, dtype=np.int64))
 
 
 def moved_rows(kept: list[tuple[int, int, int]], n: int, new: Model) -> np.ndarray:

@@ -32,14 +32,21 @@ BLOCK_CELLS = 1 << 19
 # Query rows per block: many frames matched at once share each database block (a taller
 # product runs about twice as fast per row as one frame's).
 QUERY_ROWS = 1024
+# Rows normalised at a time (8 MB of float32).
+UNIT_ROWS = 1 << 14
 
 
 def unit_descriptors(desc: np.ndarray) -> np.ndarray:
-    """float32 rows of length 1 (OpenCV's uint8 SIFT rows have length ~512)."""
-    d = np.asarray(desc, dtype=np.float32)
-    norms = np.linalg.norm(d, axis=1, keepdims=True)
-    norms[norms == 0] = 1.0
-    return np.ascontiguousarray(d / norms)
+    """float32 rows of length 1 (OpenCV's uint8 SIFT rows have length ~512), a new array.
+    A model's half a million rows are one copy, divided in place a block at a time: the
+    norms' squares of all of them at once would be a second (238 MB at 488,000 rows)."""
+    d = np.array(desc, dtype=np.float32, order="C")
+    for a in range(0, d.shape[0], UNIT_ROWS):
+        block = d[a : a + UNIT_ROWS]
+        norms = np.linalg.norm(block, axis=1, keepdims=True)
+        norms[norms == 0] = 1.0
+        block /= norms
+    return d
 
 
 def cos_threshold(threshold: float) -> float:

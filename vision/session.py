@@ -19,6 +19,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from robotd.errors import DatabaseError, DatasetError
+from vision.alloc import release_free
 from vision.config import VisionConfig, preset
 from vision.database import KeypointDB
 from vision.decide import Decision, decide
@@ -180,22 +181,25 @@ class Localiser:
         self.reload()
 
     def reload(self) -> None:
+        """The model loaded again, in use only once whole (on an error the last one stays)."""
         old = getattr(self, "model", None)
-        self.model = load_model(self.db, self.config)
-        if self.model.places and self.config.votes.search == "hnsw":
+        model = load_model(self.db, self.config)
+        if model.places and self.config.votes.search == "hnsw":
             if old is not None:
                 from vision.hnsw import extend
 
                 # after a learn: the last graph with the new visit's rows, not a new one
-                extend(old, self.model, self.config.votes)
+                extend(old, model, self.config.votes)
             elif self.graph_file is not None:
                 from vision.hnsw_file import attach
 
-                self.graph = attach(self.graph_file, self.model, self.config.votes)
-        if self.model.places:
+                self.graph = attach(self.graph_file, model, self.config.votes)
+        if model.places:
             # build what the scorer derives once per model (an HNSW graph takes seconds)
             # now, not on the first frame of the next sweep
-            make_scorer(self.model, self.config)
+            make_scorer(model, self.config)
+        self.model = model
+        release_free()  # the load's many small arrays, freed (vision.alloc)
 
     def start(self) -> Sweep:
         if not self.model.places:

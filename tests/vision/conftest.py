@@ -129,3 +129,21 @@ def three_visits(path: Path) -> Path:
         db.add_visit("room0", "B", sweep_frames(visit_of(pano, 37.0, 1), (160, 120)))
         db.add_visit("room1", "A", sweep_frames(make_pano(101), (160, 120)))
     return path
+
+
+def graph_holds_the_descriptors(model: Any) -> bool:
+    """Whether `model`'s descriptors are its graph's own vectors, in its rows' order (one
+    copy, read-only)."""
+    import faiss
+
+    from vision.config import preset
+    from vision.hnsw import row_index
+
+    built = row_index(model, preset("default").votes)
+    storage = faiss.downcast_index(built.index.storage)
+    vectors = faiss.rev_swig_ptr(storage.get_xb(), storage.ntotal * storage.d)
+    return (
+        np.array_equal(built.rows, np.arange(model.desc.shape[0]))
+        and np.shares_memory(model.desc, vectors)
+        and not model.desc.flags.writeable
+    )

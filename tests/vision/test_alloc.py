@@ -1,4 +1,5 @@
-"""The allocator tuning the worker starts with (vision.alloc)."""
+"""The allocator tuning the worker starts with, and the memory a model's load frees given
+back (vision.alloc)."""
 
 import platform
 import subprocess
@@ -33,3 +34,30 @@ def test_the_allocator_is_tuned_and_extraction_is_unchanged():
     ok, n = tuned.stdout.split()
     assert "True" == ok
     assert n == plain.stdout.split()[1]
+
+
+# a model's load in small: many small arrays, one in ten kept (as the model's own are), the
+# rest freed; the resident memory before and after release_free, in MB
+LOAD = """
+import numpy as np
+from vision.alloc import release_free, tune_for_frames
+def rss():
+    return int(open("/proc/self/status").read().split("VmRSS:")[1].split()[0]) // 1024
+tune_for_frames()
+parts = [np.ones(5000, np.float32) for _ in range(40000)]
+kept = parts[::10]
+del parts
+before = rss()
+print(release_free(), before, rss())
+"""
+
+
+@pytest.mark.skipif(platform.libc_ver()[0] != "glibc", reason="malloc_trim is glibc's")
+def test_memory_freed_by_a_load_goes_back_to_the_system():
+    """800 MB in 20 kB arrays, nine in ten freed: the heap keeps their pages (the tuned
+    trim threshold, and the kept tenth between them) until release_free gives them back."""
+    out = subprocess.run([sys.executable, "-c", LOAD], capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    ok, before, after = out.stdout.split()
+    assert "True" == ok
+    assert int(before) - int(after) > 400, out.stdout

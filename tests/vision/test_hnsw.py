@@ -1,14 +1,22 @@
 """The HNSW graph carried from one model to the next when a visit is learned."""
 
+import gc
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import faiss
 import numpy as np
 import pytest
 
 from hal.world.equirect import render_view
+from vision.bench_corpus import load_corpus
 from vision.config import preset
 from vision.hnsw import extend, row_index, share
 from vision.session import Localiser, build_model
 
-from .conftest import make_pano, sweep_frames, visit_of
+from .conftest import graph_holds_the_descriptors, make_pano, sweep_frames, visit_of
 
 CFG = preset("default")
 
@@ -27,26 +35,28 @@ def _found(model, rows: np.ndarray) -> np.ndarray:
 
 def test_a_learned_visit_extends_the_graph_and_every_row_is_found_where_it_now_is(db, panos):
     """room1 is learned between room0 and room2: its rows fall between theirs in the new
-    model, room2's move up; the graph grows by room1's rows (not rebuilt) and returns every
-    descriptor at its new row, old and new."""
+    model, room2's move up; the graph grows by room1's rows (not rebuilt), its ids put in
+    the new rows' order, and returns every descriptor at its new row, old and new."""
     loc = Localiser(db, CFG)
-    before = row_index(loc.model, CFG.votes)
+    old = loc.model
+    before = row_index(old, CFG.votes)
+    kept = old.desc.copy()
     db.add_visit("room1", "A", sweep_frames(panos["room1"]), CFG)
     loc.reload()
     after = row_index(loc.model, CFG.votes)
     m = loc.model
     assert after.index is not before.index  # a copy: sweeps begun on the old one go on
-    assert (
-        after.index.ntotal
-        == m.desc.shape[0]
-        == before.index.ntotal + int(m.visit_rows[1, 1] - m.visit_rows[1, 0])
-    )
-    # extended, not rebuilt: the old graph ids first, room2's now after room1's rows
-    assert np.array_equal(np.arange(*m.visit_rows[1]), after.rows[before.index.ntotal :])
-    assert np.array_equal(
-        np.arange(*m.visit_rows[2]),
-        after.rows[m.visit_rows[0, 1] :][: int(m.visit_rows[2, 1] - m.visit_rows[2, 0])],
-    )
+    assert np.array_equal(old.desc, kept) and before.index.ntotal == kept.shape[0]
+    n1 = int(m.visit_rows[1, 1] - m.visit_rows[1, 0])
+    assert after.index.ntotal == m.desc.shape[0] == before.index.ntotal + n1
+    assert np.array_equal(np.arange(m.desc.shape[0]), after.rows)
+    # extended, not rebuilt: each old node keeps the level it was drawn (a build in the new
+    # order would draw room2's nodes' levels after room1's)
+    levels = faiss.vector_to_array(before.index.hnsw.levels)
+    now = faiss.vector_to_array(after.index.hnsw.levels)
+    a0, b0 = m.visit_rows[0]
+    assert np.array_equal(now[a0:b0], levels[a0:b0])
+    assert np.array_equal(now[m.visit_rows[2, 0] : m.visit_rows[2, 1]], levels[b0:])
     sample = np.arange(0, m.desc.shape[0], 7)
     found = _found(m, sample)
     # HNSW is approximate: a row is found, or another row with the same descriptor
@@ -58,6 +68,25 @@ def test_a_learned_visit_extends_the_graph_and_every_row_is_found_where_it_now_i
     for i in range(6):
         sweep.add_frame(render_view(seen, 10.0 * i, 320, 240), 10.0 * i)
     assert "room1" == sweep.finish().best_place
+
+
+def test_the_graph_holds_the_models_descriptors_built_or_extended(db, panos):
+    """A worker keeps one copy of its descriptors: the graph's. They are the rows a model
+    without a graph holds, built or after a learn, and a view of them taken from a model
+    stays whole after the model and its graph are dropped."""
+    loc = Localiser(db, CFG)
+    plain = Localiser(db, preset("default+votes.search=exact")).model
+    assert graph_holds_the_descriptors(loc.model)
+    assert np.array_equal(loc.model.desc, plain.desc)
+    db.add_visit("room1", "A", sweep_frames(panos["room1"]), CFG)
+    loc.reload()
+    plain = Localiser(db, preset("default+votes.search=exact")).model
+    assert graph_holds_the_descriptors(loc.model)
+    assert np.array_equal(loc.model.desc, plain.desc)
+    part = loc.model.desc[100:110]
+    del loc
+    gc.collect()
+    assert np.array_equal(part, plain.desc[100:110])
 
 
 def test_a_visit_changed_behind_the_workers_back_gets_a_graph_of_its_own(db, panos):
@@ -112,10 +141,25 @@ def test_the_learn_benchmark_extends_and_finds_what_exact_search_finds(dataset):
     """bench.learn_index on the tests' dataset twice over: the graph is extended, and it
     returns nearly all of the 32 exact nearest rows, as a graph built anew does."""
     from bench.learn_index import measure
-    from vision.bench_corpus import load_corpus
 
     corpus = load_corpus(dataset, CFG)
     base = [r for k in corpus.records for r in corpus.records[k]]
     row = measure(base, 2, CFG)
     assert (True, 12) == (row["extended"], row["visits"])
     assert row["recall_extended"] > 0.9 and row["recall_built"] > 0.9
+
+
+@pytest.mark.skipif(not Path("/proc/self/clear_refs").exists(), reason="needs Linux's /proc")
+def test_the_learn_benchmark_measures_a_workers_memory_in_a_process_of_its_own(dataset):
+    """`--memory-of` prints one JSON line: the rows of the database it was told, and the
+    memory of its model and graph, which holds the descriptors once (not twice)."""
+    cmd = [sys.executable, "-m", "bench.learn_index", str(dataset), "--memory-of", "40"]
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    got = json.loads(done.stdout.splitlines()[-1])
+    corpus = load_corpus(dataset, CFG)
+    rows = sum(int(r.keep.sum()) for k in corpus.records for r in corpus.records[k])
+    assert got["rows"] == 40 * rows
+    assert 0 < got["descriptors_mb"] <= got["start_mb"] <= got["start_peak_mb"]
+    assert got["start_mb"] < 2 * got["descriptors_mb"]
+    assert got["learned_mb"] <= got["learn_peak_mb"]

@@ -12,7 +12,7 @@ from vision.hnsw import row_index
 from vision.hnsw_file import graph_path, next_start
 from vision.session import Localiser
 
-from .conftest import make_pano, sweep_frames, visit_of
+from .conftest import graph_holds_the_descriptors, make_pano, sweep_frames, visit_of
 
 CFG = preset("default")
 
@@ -38,6 +38,7 @@ def test_a_start_reads_the_graph_the_last_start_built_and_finds_the_same_neighbo
     assert path.exists() and path.stat().st_size < first.model.desc.nbytes  # links, no vectors
     second = Localiser(db, CFG, path)
     assert ("loaded", True) == (second.graph.source, second.graph.saved)
+    assert graph_holds_the_descriptors(first.model) and graph_holds_the_descriptors(second.model)
     queries = first.model.desc[::5] + np.float32(0.01)
     assert np.array_equal(_neighbours(first, queries), _neighbours(second, queries))
 
@@ -52,6 +53,9 @@ def test_a_visit_learned_since_is_added_to_the_read_graph(db, panos):
     loc = Localiser(db, CFG, path)
     assert ("extended", True) == (loc.graph.source, loc.graph.saved)
     m = loc.model
+    # one copy of the descriptors, the graph's, the rows a model without a graph holds
+    assert graph_holds_the_descriptors(m)
+    assert np.array_equal(m.desc, Localiser(db, preset("default+votes.search=exact")).model.desc)
     sample = np.arange(0, m.desc.shape[0], 7)
     found = _neighbours(loc, m.desc[sample])[:, 0]
     # HNSW is approximate: a row is found, or another row with the same descriptor
