@@ -213,8 +213,14 @@ def load(
     # the graph's vectors, in its ids' order, from the model rows that hold them now
     storage = faiss.IndexFlatIP(index.d)
     where_now = moved_rows(old, rows.size, model)[rows]
-    for chunk in np.array_split(where_now, max(1, rows.size // 65536)):  # a bounded copy
-        storage.add(model.desc[chunk])
+    if np.array_equal(where_now, np.arange(model.desc.shape[0])):
+        # the common start (the file holds the model, in its order): one add, the vectors'
+        # memory taken once, where adds a chunk at a time grow it by copying (+100 MB at a
+        # start's peak at 488,000 rows)
+        storage.add(model.desc)
+    else:
+        for chunk in np.array_split(where_now, max(1, rows.size // 65536)):  # a bounded copy
+            storage.add(model.desc[chunk])
     # the graph owns it, and frees it with itself (SWIG's ownership, not in the stubs)
     storage.this.disown()  # type: ignore[attr-defined]
     index.storage = storage

@@ -39,6 +39,7 @@ def test_a_start_reads_the_graph_the_last_start_built_and_finds_the_same_neighbo
     second = Localiser(db, CFG, path)
     assert ("loaded", True) == (second.graph.source, second.graph.saved)
     assert graph_holds_the_descriptors(first.model) and graph_holds_the_descriptors(second.model)
+    assert np.array_equal(first.model.desc, second.model.desc)
     queries = first.model.desc[::5] + np.float32(0.01)
     assert np.array_equal(_neighbours(first, queries), _neighbours(second, queries))
 
