@@ -7,7 +7,9 @@ every run.
 
 from __future__ import annotations
 
+import hashlib
 import json
+import tempfile
 import time
 from collections import Counter
 from collections.abc import Callable, Sequence
@@ -23,6 +25,7 @@ from vision.bench_corpus import (
     PROTOCOLS,
     PROTOCOLS_SAID,
     Corpus,
+    Fold,
     folds,
     load_corpora,
     read_frame,
@@ -34,7 +37,7 @@ from vision.dataset import dataset_areas, dataset_json, scan
 from vision.decide import Decision
 from vision.extract import extract
 from vision.match import unit_descriptors
-from vision.session import Sweep, build_model
+from vision.session import Model, Sweep, build_model
 
 SCHEMA = "placerec-bench/1"
 
@@ -67,6 +70,7 @@ def run_protocol(
     pruned: Sequence[bool] = (False, True),
     timing_frames: int = TIMED_FRAMES,
     coarse_deg: float = 0.0,
+    graphs: Path | None = None,
 ) -> list[dict[str, Any]]:
     """One run per entry of `pruned`, in lockstep. Matching time is measured honestly on
     about `timing_frames` frames of each run, spread evenly over all its queries' frames
@@ -78,7 +82,8 @@ def run_protocol(
     load moves both alike); the other frames share the work: the thesis model's pairs are
     found ahead for a whole query sweep (vision.bench_pairs), and a scorer that takes
     products gets each frame's products with the unpruned database, computed once and
-    sliced for the pruned one."""
+    sliced for the pruned one. `graphs`: a folder where each fold's HNSW graph is kept
+    (`fold_graph`) for the runs after this one."""
     cfgs = {
         p: config.model_copy(update={"score": config.score.model_copy(update={"use_pruned": p})})
         for p in pruned
@@ -100,6 +105,9 @@ def run_protocol(
     for fold in protocol_folds:
         records = [r for k in fold.db for r in corpus.records[k]]
         models = {p: build_model(records, cfgs[p], corpus.areas) for p in pruned}
+        if graphs is not None and config.score.model == "votes" and config.votes.search == "hnsw":
+            for p in pruned:
+                fold_graph(graphs, fold, models[p], cfgs[p])
         base = models[base_flag]
         cols = {p: np.searchsorted(base.source_rows, models[p].source_rows) for p in pruned}
         correct = dict.fromkeys(pruned, 0)
@@ -269,6 +277,20 @@ def _once(what: str, given: Sequence[str]) -> None:
         raise ConfigError(f"{what} {twice[0]!r} is given twice: name each once")
 
 
+def fold_graph(graphs: Path, fold: Fold, model: Model, config: VisionConfig) -> str:
+    """Give a fold's `model` its HNSW graph from the file kept in `graphs` for the fold's
+    database, pruned or not, else built and kept there (vision.hnsw_file; what it did, as
+    `Attached.source`). Why: `default`, `cautious` and their coarse-first runs match the
+    same rows, and a fold's graph build was most of a run's time (18.8 of 30 s of ZInD's
+    leave-one-visit-out). The file's visit digests make a graph of other rows rebuilt, and
+    a build is deterministic, so a kept graph is the one the run would have built."""
+    from vision.hnsw_file import attach
+
+    key = json.dumps([sorted(fold.db), config.score.use_pruned, config.votes.hnsw_m])
+    name = hashlib.blake2b(key.encode(), digest_size=8).hexdigest()
+    return attach(graphs / f"{name}.hnsw", model, config.votes).source
+
+
 def run_benchmark(
     root: str | Path,
     configs: Sequence[str] = ("thesis", "default"),
@@ -277,6 +299,7 @@ def run_benchmark(
     coarse_deg: float = 0.0,
     status: Callable[[str], None] | None = None,
     timed_frames: int = TIMED_FRAMES,
+    graphs: Path | None = None,
 ) -> dict[str, Any]:
     """Every (configuration, protocol, pruned) run on the dataset at `root`, as one dict
     (the JSON schema of docs/bench.md). With `coarse_deg` the queries' frames are taken
@@ -284,8 +307,15 @@ def run_benchmark(
     ("default@coarse30"). Everything asked is checked first (`check_request`). `status`
     is told, in a line, when extraction is done and as each run starts (a run takes
     minutes, and an extraction bar only shows on a terminal). `timed_frames`: how many
-    frames of each run are timed (`run_protocol`)."""
+    frames of each run are timed (`run_protocol`). `graphs`: the folder where the folds'
+    HNSW graphs are kept between runs (`fold_graph`), else one of its own for this call."""
     from rich.progress import Progress
+
+    if graphs is None:
+        with tempfile.TemporaryDirectory(prefix="placerec-graphs-") as kept:
+            return run_benchmark(
+                root, configs, protocols, pruned, coarse_deg, status, timed_frames, Path(kept)
+            )
 
     cfgs = check_request(root, configs, protocols, coarse_deg)
     say = status or (lambda _: None)
@@ -316,7 +346,8 @@ def run_benchmark(
         for j, protocol in enumerate(protocols):
             say(f"running {name} {protocol} ({k * len(protocols) + j + 1}/{total})")
             t0 = time.perf_counter()
-            for run in run_protocol(corpus, cfg, protocol, pruned, timed_frames, coarse_deg):
+            runs_of = run_protocol(corpus, cfg, protocol, pruned, timed_frames, coarse_deg, graphs)
+            for run in runs_of:
                 run["seconds"] = time.perf_counter() - t0
                 runs.append(run)
         out_cfgs.append(

@@ -222,3 +222,43 @@ def test_the_votes_take_the_field_of_view_the_dataset_was_rendered_with(tmp_path
     (tmp_path / "dataset.json").write_text("{not json")
     with pytest.raises(DatasetError, match=r"dataset\.json: unreadable"):
         for_camera(cfg, tmp_path)
+
+
+def test_a_folds_graph_is_kept_for_the_runs_after_and_gives_the_same_answers(dataset, tmp_path):
+    """`default` builds each fold's graph and keeps it (one file per fold and database);
+    `cautious` on the same pruned database reads them, and a fold's kept graph returns what
+    a graph built for it returns. The answers are those of runs that build their own."""
+    import numpy as np
+
+    from vision.bench import fold_graph
+    from vision.bench_corpus import load_corpus
+    from vision.config import preset
+    from vision.hnsw import row_index
+    from vision.session import build_model
+
+    graphs = tmp_path / "graphs"
+    graphs.mkdir()
+    kept = run_benchmark(dataset, ("default", "cautious"), ("loo",), (True,), graphs=graphs)
+    fs = folds(scan(dataset), "loo")
+    assert len(fs) == len(list(graphs.iterdir()))
+    alone = run_benchmark(dataset, ("default", "cautious"), ("loo",), (True,))
+
+    def frames(result):
+        return [f for c in result["configs"] for q in c["runs"][0]["queries"] for f in q["frames"]]
+
+    fk, fa = frames(kept), frames(alone)
+    assert [(f["best"], f["status"], f["ratio"], f["scores"]) for f in fk] == [
+        (f["best"], f["status"], f["ratio"], f["scores"]) for f in fa
+    ]
+    # the heading to 1e-6 deg, as two runs of the same code agree
+    heading = [[f["heading_est_deg"] for f in fs] for fs in (fk, fa)]
+    assert np.allclose(heading[0], heading[1], rtol=0, atol=1e-6)
+    cfg = preset("cautious")
+    cfg = cfg.model_copy(update={"score": cfg.score.model_copy(update={"use_pruned": True})})
+    corpus = load_corpus(dataset, cfg)
+    records = [r for k in fs[0].db for r in corpus.records[k]]
+    read, built = build_model(records, cfg), build_model(records, cfg)
+    assert "loaded" == fold_graph(graphs, fs[0], read, cfg)
+    q = built.desc[::3]
+    ids = [row_index(m, cfg.votes).index.search(q, 8)[1] for m in (read, built)]
+    assert np.array_equal(ids[0], ids[1])
