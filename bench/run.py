@@ -92,21 +92,22 @@ def dataset(
 
 def bench(phases: Phases, ds: Path, name: str, protocols: list[str]) -> dict[str, Any]:
     def both() -> dict[str, Any]:
-        # on disk beside the renders, not in a /tmp that may be memory (ZInD's: 700 MB)
+        # the folds' graphs built by the first runs are read by the later (vision.bench
+        # fold_graph): the pruned database's by four configurations. On disk beside the
+        # renders, not in a /tmp that may be memory (ZInD's: 700 MB)
         CACHE.mkdir(parents=True, exist_ok=True)
         with tempfile.TemporaryDirectory(prefix="graphs-", dir=CACHE) as graphs:
-            return runs(Path(graphs))
-
-    def runs(graphs: Path) -> dict[str, Any]:
-        # the folds' graphs built by the first runs are read by the later (vision.bench
-        # fold_graph): the pruned database's by four configurations
-        run = partial(
-            run_benchmark, ds, protocols=protocols, timed_frames=BENCH_TIMED_FRAMES, graphs=graphs
-        )
-        result = run(("thesis", "default"), pruned=(False, True))
-        # cautious differs from default only in when it decides: its own (pruned) database
-        extra = run(("cautious",), pruned=(True,))
-        coarse = run(("default", "cautious"), pruned=(True,), coarse_deg=COARSE_DEG)
+            run = partial(
+                run_benchmark,
+                ds,
+                protocols=protocols,
+                timed_frames=BENCH_TIMED_FRAMES,
+                graphs=Path(graphs),
+            )
+            result = run(("thesis", "default"), pruned=(False, True))
+            # cautious differs from default only in when it decides: its own (pruned) database
+            extra = run(("cautious",), pruned=(True,))
+            coarse = run(("default", "cautious"), pruned=(True,), coarse_deg=COARSE_DEG)
         for more in (extra, coarse):
             result["configs"] += more["configs"]
             result["extract_seconds"] += more["extract_seconds"]

@@ -105,7 +105,7 @@ def run_protocol(
     for fold in protocol_folds:
         records = [r for k in fold.db for r in corpus.records[k]]
         models = {p: build_model(records, cfgs[p], corpus.areas) for p in pruned}
-        if graphs is not None and config.score.model == "votes" and config.votes.search == "hnsw":
+        if graphs is not None and config.searches_graph:
             for p in pruned:
                 fold_graph(graphs, fold, models[p], cfgs[p])
         base = models[base_flag]
@@ -314,7 +314,14 @@ def run_benchmark(
     if graphs is None:
         with tempfile.TemporaryDirectory(prefix="placerec-graphs-") as kept:
             return run_benchmark(
-                root, configs, protocols, pruned, coarse_deg, status, timed_frames, Path(kept)
+                root,
+                configs,
+                protocols,
+                pruned,
+                coarse_deg=coarse_deg,
+                status=status,
+                timed_frames=timed_frames,
+                graphs=Path(kept),
             )
 
     cfgs = check_request(root, configs, protocols, coarse_deg)

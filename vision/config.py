@@ -164,6 +164,11 @@ class VisionConfig(BaseModel):
         """Whether headings come from turns measured between frames (vision.turns)."""
         return self.score.model == "votes" and self.votes.visual_turns
 
+    @property
+    def searches_graph(self) -> bool:
+        """Whether matching searches an HNSW graph of the model's rows (vision.hnsw)."""
+        return self.score.model == "votes" and self.votes.search == "hnsw"
+
 
 def _thesis() -> VisionConfig:
     return VisionConfig(name="thesis")

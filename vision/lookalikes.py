@@ -103,8 +103,7 @@ def check_visits(
     if places:
         visits = [v for v in visits if v[0][0] in places]
     # one search graph, of every visit, searched without those each check leaves out
-    graph = config.score.model == "votes" and config.votes.search == "hnsw"
-    full = build_model(records, config, areas) if graph else None
+    full = build_model(records, config, areas) if config.searches_graph else None
 
     def model_of(kept: list[SetRecord]) -> Model:
         model = build_model(kept, config, areas)
