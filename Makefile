@@ -15,10 +15,11 @@ $(STAMP): pyproject.toml
 demo: $(STAMP)
 	$(BIN)/python -m robotd.demo
 
-# Two workers, one test file each (--dist loadfile keeps a module's fixtures in one
-# process): the suite is CPU-bound on one core otherwise (11.7 -> 7.7 min on 2 cores).
+# Three workers, one test file each (--dist loadfile keeps a module's fixtures in one
+# process). On 2 cores a third fills the time the tests wait on sockets, timeouts and
+# processes of their own (a quarter of two workers' time): 11.4 -> 9.2 min, same session.
 test: $(STAMP)
-	$(BIN)/python -m pytest -q -n 2 --dist loadfile
+	$(BIN)/python -m pytest -q -n 3 --dist loadfile
 
 bench: $(STAMP)
 	$(BIN)/python -m bench.run

@@ -49,7 +49,7 @@ def test_sim_sweep_through_robotd_finds_the_place(
     stack: Stack, taught: tuple[Stack, str], world: Any
 ) -> None:
     """robotd on the sim HAL, driven by robotctl sweep --json, names the right place."""
-    base = sim_url(world, "bedroom", "B", 123.0)
+    base = sim_url(world, "bedroom", "B", 123.0, seed=5)
     cfg = stack.robotd_config(
         "robotd", base, "sim://?robot=sim", taught[1], sweep={"settle_s": 0.0}
     )
@@ -100,7 +100,8 @@ def test_early_stop_saves_frames_and_is_never_wrong(
     try:
         for place in world.places:
             for pano in ("B", "C"):
-                rp.put_down(sim_url(world, place.id, pano, rng.uniform(0, 360)))
+                start, seed = rng.uniform(0, 360), rng.randrange(10_000)
+                rp.put_down(sim_url(world, place.id, pano, start, seed=seed))
                 r = rp.run("localise").result
                 outcomes.append(
                     (place.id, r["decision"]["best_place"], r["frames"], r["stopped_early"])
@@ -466,10 +467,16 @@ def test_a_camera_that_drops_out_is_waited_for_with_the_robot_still(
 ) -> None:
     """The sim camera gives no frame for 3 s after its 4th (a USB camera unplugged and
     back): the sweep waits with the robot still, takes every frame and names the place;
-    robotctl says it waits for the camera."""
+    robotctl says it waits for the camera. The base's turn errors seeded: with some (1974,
+    one of 49 seeds tried) the whole turn's last frames leave lab's lead unsafe and the
+    sweep ends unknown, as it should; the outage is what this test is about."""
     camera = "sim://?robot=sim&outage_after=4&outage_s=3"
     cfg = stack.robotd_config(
-        "robotd", sim_url(world, "lab", "B", 77.0), camera, taught[1], sweep={"settle_s": 0.0}
+        "robotd",
+        sim_url(world, "lab", "B", 77.0, seed=5),
+        camera,
+        taught[1],
+        sweep={"settle_s": 0.0},
     )
     sock = stack.robotd(cfg)
     # the whole turn in 12 frames 30 deg apart

@@ -152,14 +152,15 @@ def test_the_learn_benchmark_extends_and_finds_what_exact_search_finds(dataset):
 @pytest.mark.skipif(not Path("/proc/self/clear_refs").exists(), reason="needs Linux's /proc")
 def test_the_learn_benchmark_measures_a_workers_memory_in_a_process_of_its_own(dataset):
     """`--memory-of` prints one JSON line: the rows of the database it was told, and the
-    memory of its model and graph, which holds the descriptors once (not twice)."""
-    cmd = [sys.executable, "-m", "bench.learn_index", str(dataset), "--memory-of", "40"]
+    memory of its model and graph, which holds the descriptors once (not twice). Ten copies
+    (150,090 rows) make the descriptors most of it, as forty did, in a quarter of the time."""
+    cmd = [sys.executable, "-m", "bench.learn_index", str(dataset), "--memory-of", "10"]
     done = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr
     got = json.loads(done.stdout.splitlines()[-1])
     corpus = load_corpus(dataset, CFG)
     rows = sum(int(r.keep.sum()) for k in corpus.records for r in corpus.records[k])
-    assert got["rows"] == 40 * rows
+    assert got["rows"] == 10 * rows
     assert 0 < got["descriptors_mb"] <= got["start_mb"] <= got["start_peak_mb"]
     assert got["start_mb"] < 2 * got["descriptors_mb"]
     assert got["learned_mb"] <= got["learn_peak_mb"]

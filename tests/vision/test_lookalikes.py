@@ -1,6 +1,7 @@
 """offload db lookalikes: every stored visit localised against the others."""
 
 import json
+import shutil
 
 import pytest
 
@@ -48,17 +49,25 @@ def test_a_visit_is_told_what_the_benchmark_tells_it(imported, dataset):
     assert [] == lookalikes(checks, {})
 
 
-@pytest.fixture
-def twins(tmp_path, panos):
+@pytest.fixture(scope="module")
+def twins_file(tmp_path_factory, panos):
     """room0 taught twice, room1 once, and `annex`: room0's walls seen again, taught once
-    as another place (an open plan's other end, a look-alike)."""
-    path = tmp_path / "k.sqlite"
+    as another place (an open plan's other end, a look-alike). Extracted once (4-5 s)."""
+    path = tmp_path_factory.mktemp("twins") / "k.sqlite"
     with KeypointDB(path) as db:
         room0 = panos["room0"]
         db.add_visit("room0", "A", sweep_frames(room0))
         db.add_visit("room0", "B", sweep_frames(visit_of(room0, 37.0, seed=1)))
         db.add_visit("room1", "A", sweep_frames(panos["room1"]))
         db.add_visit("annex", "A", sweep_frames(visit_of(room0, -80.0, seed=2)))
+    return path
+
+
+@pytest.fixture
+def twins(tmp_path, twins_file):
+    """`twins_file`'s copy for a test, which may change it (`db area`)."""
+    path = tmp_path / "k.sqlite"
+    shutil.copy(twins_file, path)
     return path
 
 
@@ -152,7 +161,6 @@ def test_the_area_command_pastes_as_it_is_printed(twins, tmp_path, capsys):
     """A database named with a space: the suggested `offload db area` command is quoted
     for a shell, so it splits into the very arguments it names, and runs."""
     import shlex
-    import shutil
 
     db = tmp_path / "my lab.sqlite"
     shutil.copy(twins, db)
