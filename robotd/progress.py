@@ -332,6 +332,12 @@ def _report(console: Console, job: dict[str, Any], last: dict[str, Any]) -> None
         f"{_stopped(res, d)}"
         + ("" if heading is None else f", heading {heading:.0f} deg vs {sweep}")
     )
+    was = res.get("safe_part_way")
+    if was and not _sure(d):
+        console.print(
+            f"{was.get('best_place')} was safe after {was.get('frame_count')} frames; the "
+            "frames after weakened its lead, and the decision is the whole turn's"
+        )
     if d.get("area"):
         ratio_a = d.get("area_ratio")
         console.print(

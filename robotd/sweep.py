@@ -148,7 +148,7 @@ class Sweeps:
         self.store.set_progress(job.id, progress)
         final = self.link.end_sweep(sweep_id, timeout_s=w.decision_timeout_s)
         final_d = as_dict(final)
-        decision = self._drain(job, sweep_id, dict(progress.get("decision") or {}), 0.0)
+        decision = self._drain(job, sweep_id, dict(progress.get("decision") or {}), 0.0, progress)
         done = int(progress.get("frames_sent", 0))
         result: dict[str, Any] = {
             "mode": mode,
@@ -165,6 +165,10 @@ class Sweeps:
         if mode == "localise":
             result["decision"] = final_d.get("decision", final_d) or decision
             result["stop_on"] = stop_on
+            if progress.get("safe_at") and not result["decision"].get("safe"):
+                # the whole turn's decision is not sure, though a frame's was: said, so a
+                # lab is not left wondering at a SAFE line before an unknown place
+                result["safe_part_way"] = progress["safe_at"]
         else:
             result["place"], result["visit"] = p.get("place"), p.get("visit")
             result["stored"] = final_d.get("visit", final_d)
@@ -226,7 +230,7 @@ class Sweeps:
             # (or a turn that over- or undershot) does not accumulate error.
             now = self.base.status().pose.heading_deg
             self._turn(wrap_deg(h0 + order[seq] * step - now))
-            decision = self._drain(job, sweep_id, decision, 0.0)
+            decision = self._drain(job, sweep_id, decision, 0.0, progress)
             if early and self._safe(decision, stop_on):
                 progress["stopped_early"] = True
                 break
@@ -239,7 +243,7 @@ class Sweeps:
                 # Once a stop is possible, wait for this frame's decision before the next
                 # turn: a turn made while the answer is already safe is a wasted frame.
                 self.link.decision_for(sweep_id, seq, timeout_s=self.s.worker.reply_timeout_s)
-            decision = self._drain(job, sweep_id, decision, 0.0)
+            decision = self._drain(job, sweep_id, decision, 0.0, progress)
         progress["decision"] = decision
 
     def _stop_after_frames(self) -> None:
@@ -369,9 +373,15 @@ class Sweeps:
             self.camera_lost_since = None
 
     def _drain(
-        self, job: Job, sweep_id: str, decision: dict[str, Any], timeout_s: float
+        self,
+        job: Job,
+        sweep_id: str,
+        decision: dict[str, Any],
+        timeout_s: float,
+        progress: dict[str, Any],
     ) -> dict[str, Any]:
-        """Read the decisions that have arrived; return the newest of `sweep_id`'s."""
+        """Read the decisions that have arrived; return the newest of `sweep_id`'s. The
+        first safe one's frame count and place go in `progress` (safe_at)."""
         got = self.link.decisions(timeout_s=timeout_s) or []
         if not isinstance(got, (list, tuple)):
             got = [got]
@@ -383,6 +393,8 @@ class Sweeps:
                 continue  # the sweep a lost base link started anew: received, not read
             if int(dd.get("frame_count", 0)) >= int(decision.get("frame_count", 0)):
                 decision = dd
+            if dd.get("safe") and "safe_at" not in progress:
+                progress["safe_at"] = {k: dd.get(k) for k in ("frame_count", "best_place")}
             self.last_decision = dd
             self.publish("decision", job_id=job.id, **_brief(dd))
         return decision

@@ -507,6 +507,32 @@ def test_a_camera_that_drops_out_is_waited_for_with_the_robot_still(
     assert "s (the sweep waits up to 30 s for it, the robot still)" in status, status
 
 
+def test_a_whole_turn_that_weakens_a_safe_lead_ends_unknown_and_says_so(
+    stack: Stack, taught: tuple[Stack, str], world: Any
+) -> None:
+    """A full sweep's decision is the whole turn's. Put down at lab's B spot with the
+    base's turn errors of seed 1974, lab is safe part-way and the last frames weaken its
+    lead: the sweep ends unknown (robotctl exits 6), and robotctl and the job's result say
+    that lab was safe after that many frames. (Another seed, or a change to the vision,
+    may keep lab safe to the end: this test then needs a seed that does not.)"""
+    cfg = stack.robotd_config(
+        "robotd",
+        sim_url(world, "lab", "B", 77.0, seed=1974),
+        "sim://?robot=sim",
+        taught[1],
+        sweep={"settle_s": 0.0},
+    )
+    sock = stack.robotd(cfg)
+    request(sock, {"cmd": "sweep", "full": True, "frames": 12, "step_deg": 30.0})
+    out = _robotctl(sock, "wait", "1")
+    res = request(sock, {"cmd": "job", "id": 1})["job"]["result"]
+    was = res["safe_part_way"]
+    assert (6, "unknown", "lab") == (out.returncode, res["decision"]["status"], was["best_place"])
+    assert 2 <= was["frame_count"] < 12
+    text = " ".join(out.stdout.split())
+    assert f"lab was safe after {was['frame_count']} frames; the frames after weakened" in text
+
+
 def _dark_after_2_frames(
     tmp_path: Path, world: Any, outage_s: float, **sections: dict[str, Any]
 ) -> InProcess:
