@@ -37,7 +37,6 @@ from typing import Any
 
 from robotd.control_client import ControlClient
 from robotd.status_view import outcome, resumed, status_lines
-from robotd.wait import cmd_wait
 
 OK, FAILED, USAGE, UNREACHABLE, CANCELLED, TIMEOUT, NOT_SURE = 0, 1, 2, 3, 4, 5, 6
 INTERRUPTED = 7
@@ -360,6 +359,14 @@ def _goes_on(job_id: int) -> str:
         f"stopped following job {job_id}; robotd goes on with it (robotctl cancel {job_id}"
         f" stops it, robotctl wait {job_id} follows it again)"
     )
+
+
+def cmd_wait(args: argparse.Namespace) -> int:
+    # imported here: `wait` draws with rich, which would double every other command's start
+    # (robotctl stop's on a slow robot PC most of all)
+    from robotd.wait import cmd_wait as wait
+
+    return wait(args)
 
 
 _COMMANDS = {

@@ -381,7 +381,7 @@ class Sweeps:
         progress: dict[str, Any],
     ) -> dict[str, Any]:
         """Read the decisions that have arrived; return the newest of `sweep_id`'s. The
-        first safe one's frame count and place go in `progress` (safe_at)."""
+        earliest safe one's frame count and place go in `progress` (safe_at)."""
         got = self.link.decisions(timeout_s=timeout_s) or []
         if not isinstance(got, (list, tuple)):
             got = [got]
@@ -393,8 +393,9 @@ class Sweeps:
                 continue  # the sweep a lost base link started anew: received, not read
             if int(dd.get("frame_count", 0)) >= int(decision.get("frame_count", 0)):
                 decision = dd
-            if dd.get("safe") and "safe_at" not in progress:
-                progress["safe_at"] = {k: dd.get(k) for k in ("frame_count", "best_place")}
+            n = int(dd.get("frame_count", 0))
+            if dd.get("safe") and n < int(progress.get("safe_at", {}).get("frame_count", n + 1)):
+                progress["safe_at"] = {"frame_count": n, "best_place": dd.get("best_place")}
             self.last_decision = dd
             self.publish("decision", job_id=job.id, **_brief(dd))
         return decision
