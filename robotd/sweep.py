@@ -391,10 +391,11 @@ class Sweeps:
                 continue  # a learn frame's "stored" answer carries no decision
             if dd.get("sweep_id", sweep_id) != sweep_id:
                 continue  # the sweep a lost base link started anew: received, not read
-            if int(dd.get("frame_count", 0)) >= int(decision.get("frame_count", 0)):
-                decision = dd
             n = int(dd.get("frame_count", 0))
-            if dd.get("safe") and n < int(progress.get("safe_at", {}).get("frame_count", n + 1)):
+            if n >= int(decision.get("frame_count", 0)):
+                decision = dd
+            first = progress.get("safe_at")
+            if dd.get("safe") and (first is None or n < first["frame_count"]):
                 progress["safe_at"] = {"frame_count": n, "best_place": dd.get("best_place")}
             self.last_decision = dd
             self.publish("decision", job_id=job.id, **_brief(dd))
