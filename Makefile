@@ -18,8 +18,12 @@ demo: $(STAMP)
 # Three workers, one test file each (--dist loadfile keeps a module's fixtures in one
 # process). On 2 cores a third fills the time the tests wait on sockets, timeouts and
 # processes of their own (a quarter of two workers' time): 11.4 -> 9.2 min, same session.
+# Every process's OpenMP (faiss), OpenBLAS and OpenCV pools at one thread: three workers
+# and their subprocesses already fill both cores, and idle pool threads spin on, taking
+# the CPU from the others: 7.2 -> 6.3 min wall, 24 % less CPU, same session, twice each.
+TEST_THREADS := OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 OPENCV_FOR_THREADS_NUM=1
 test: $(STAMP)
-	$(BIN)/python -m pytest -q -n 3 --dist loadfile
+	$(TEST_THREADS) $(BIN)/python -m pytest -q -n 3 --dist loadfile
 
 bench: $(STAMP)
 	$(BIN)/python -m bench.run

@@ -32,9 +32,12 @@ def test_a_worker_stopped_while_it_stores_a_learn(
     key_dir: Path,
     query_frames: list,
 ) -> None:
-    """Stopped 0.05 s into a learn's end for 3 s (the broker drops it after 1 s): the robot's
-    final comes from the other worker; woken, the worker finds the visit stored (answered
-    `already_stored`, to no one), the visit is stored once, and the pool serves on."""
+    """Stopped 0.05 s into a learn's end for 3 s (the broker drops it after 1 s of missed
+    heartbeats): the robot's final comes from the other worker; woken, the worker finds the
+    visit stored (answered `already_stored`, to no one), the visit is stored once, and the
+    pool serves on. The final's time is bounded by half the end's 30 s timeout, no tighter:
+    after the broker's word the other worker extracts all 36 frames again, about 2 s on an
+    idle machine and 5.1 s in a loaded CI run, where a 6 s bound failed."""
     with (
         joined_pool(db_copy, key_dir, tmp_path) as (ep, procs),
         client(ep, key_dir, "r1", tmp_path / "s1", timeout_s=30.0, retries=0) as c1,
@@ -59,7 +62,7 @@ def test_a_worker_stopped_while_it_stores_a_learn(
             c2.send_frame("q", seq, h, None, jpeg, W, H)
         q = c2.end_sweep("q", timeout_s=10.0)
     assert (True, True, "kitchen", [("bedroom", "A"), ("kitchen", "A"), ("office", "A")]) == (
-        final.worker != ack.worker and took_s < 6.0,
+        final.worker != ack.worker and took_s < 15.0,
         woke,
         q.decision.best_place if q.decision else None,
         visit_rows(db_copy),
