@@ -144,16 +144,74 @@ def graft(
     """Give model `new` the graph `built` (copied where `copy`) plus the rows of its visits
     not in `kept`: (first row, end row) of each visit the graph holds, in the rows `built`
     maps to, with that visit's index in `new`, whose rows hold the same descriptors."""
-    import faiss
 
     moved = moved_rows(kept, built.rows.size, new)
     held = {nv for _, _, nv in kept}
     added = [np.arange(*new.visit_rows[v]) for v in range(len(new.visit_names)) if v not in held]
     rows = np.concatenate(added) if added else np.zeros(0, np.int64)
-    index = faiss.clone_index(built.index) if copy else built.index
+    index = _copy_with_room(built.index, rows.size) if copy else built.index
     if rows.size:
         index.add(new.desc[rows])
     _lend(new, index, np.concatenate([moved[built.rows], rows]), cfg)
+
+
+def _copy_with_room(index: Any, extra: int) -> Any:
+    """A copy of graph `index` whose vectors' memory already has room for `extra` rows
+    more. Why: faiss grows it by reallocating, which at an add holds the old and the
+    doubled buffer at once (a learn's peak at 685,616 rows: 1,699 MB, 310 of it that)."""
+    import faiss
+
+    n, d = int(index.ntotal), int(index.d)
+    storage: Any = faiss.IndexFlatIP(d)  # SWIG's `this` and codes are not in faiss's stubs
+    storage.codes.resize((n + extra) * d * 4)  # float32 rows: IndexFlat's codes are bytes
+    vectors(storage, n)[:] = vectors(faiss.downcast_index(index.storage), n)
+    storage.ntotal = n  # the room past it is what the add fills, without growing
+    # SWIG's constructor without arguments (not in the stubs): no storage, it takes this one
+    copy = faiss.IndexHNSWFlat()  # type: ignore[call-arg]
+    copy.d, copy.metric_type, copy.is_trained = d, index.metric_type, True
+    copy.hnsw = index.hnsw  # SWIG assigns the struct by value: the links copied
+    copy.ntotal = n
+    copy.storage = storage
+    storage.this.disown()  # the copy owns it, and frees it with itself
+    copy.own_fields = True
+    return copy
+
+
+def vectors(storage: Any, n: int) -> np.ndarray:
+    """The first `n` vectors of an IndexFlat, as a writable (n, d) view of its memory."""
+    import faiss
+
+    return faiss.rev_swig_ptr(storage.get_xb(), n * storage.d).reshape(n, storage.d)
+
+
+def _put_in_row_order(index: Any, rows: np.ndarray) -> None:
+    """Renumber graph `index` so that id r holds row r (id i held `rows[i]`). A learned
+    visit's rows, added last, go before the rows after them: the vectors of those are
+    moved up in bounded chunks, where faiss's own renumbering copies all of them (a
+    learn's peak at 685,616 rows: 1,730 MB, 335 of it that). Any other order (a start's
+    older graph file) is renumbered by faiss."""
+    import faiss
+
+    n = rows.size
+    order = np.empty(n, np.int64)
+    order[rows] = np.arange(n)  # the new id r: the old one holding row r
+    p = int(np.argmax(rows != np.arange(n)))  # the first id out of place
+    k = int(rows[p]) - p  # the rows a block of the last ids holds, from row p on
+    block = k > 0 and np.array_equal(
+        order, np.concatenate([np.arange(p), np.arange(n - k, n), np.arange(p, n - k)])
+    )
+    if not block:
+        index.permute_entries(order)
+        return
+    v = vectors(faiss.downcast_index(index.storage), n)
+    tail = v[n - k :].copy()
+    end = n - k
+    while end > p:  # from the top down, so each chunk moves into rows already moved
+        start = max(p, end - 65536)
+        v[start + k : end + k] = v[start:end]  # numpy copies an overlapping chunk first
+        end = start
+    v[p : p + k] = tail
+    index.hnsw.permute_entries(faiss.swig_ptr(order))  # the links alone
 
 
 class _Vectors:
@@ -183,9 +241,7 @@ def _lend(model: Model, index: Any, rows: np.ndarray, cfg: VoteConfig) -> None:
         model.derived[key(cfg)] = RowIndex(index, rows)
         return
     if not np.array_equal(rows, np.arange(n)):
-        order = np.empty(n, np.int64)
-        order[rows] = np.arange(n)  # the new id r: the old one holding row r
-        index.permute_entries(order)
+        _put_in_row_order(index, rows)
     model.desc = np.asarray(_Vectors(index, n))
     model.derived[key(cfg)] = RowIndex(index, np.arange(n, dtype=np.int64))
 

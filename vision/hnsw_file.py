@@ -32,7 +32,7 @@ from typing import TYPE_CHECKING, Any, BinaryIO, Literal
 import numpy as np
 from pydantic import BaseModel
 
-from vision.hnsw import RowIndex, graft, kept_visits, key, moved_rows, row_index
+from vision.hnsw import RowIndex, graft, kept_visits, key, moved_rows, row_index, vectors
 
 if TYPE_CHECKING:
     from vision.config import VoteConfig
@@ -210,19 +210,17 @@ def load(
         np.sort(rows), np.arange(rows.size)
     ):
         return "stale"
-    # the graph's vectors, in its ids' order, from the model rows that hold them now
-    storage = faiss.IndexFlatIP(index.d)
+    # the graph's vectors, in its ids' order, from the model rows that hold them now, in
+    # memory taken once with room for the visits learned since: faiss's adds grow it by
+    # copying (+100 MB at a start's peak at 488,000 rows)
+    storage: Any = faiss.IndexFlatIP(index.d)  # SWIG's `this` and codes: not in the stubs
+    storage.codes.resize(model.desc.shape[0] * index.d * 4)  # float32 rows, as bytes
     where_now = moved_rows(old, rows.size, model)[rows]
-    if np.array_equal(where_now, np.arange(model.desc.shape[0])):
-        # the common start (the file holds the model, in its order): one add, the vectors'
-        # memory taken once, where adds a chunk at a time grow it by copying (+100 MB at a
-        # start's peak at 488,000 rows)
-        storage.add(model.desc)
-    else:
-        for chunk in np.array_split(where_now, max(1, rows.size // 65536)):  # a bounded copy
-            storage.add(model.desc[chunk])
-    # the graph owns it, and frees it with itself (SWIG's ownership, not in the stubs)
-    storage.this.disown()  # type: ignore[attr-defined]
+    room = vectors(storage, rows.size)
+    for a in range(0, rows.size, 65536):  # each chunk gathered straight into its place
+        np.take(model.desc, where_now[a : a + 65536], axis=0, out=room[a : a + 65536])
+    storage.ntotal = rows.size  # the room past it is what graft's add fills
+    storage.this.disown()  # the graph owns it, and frees it with itself
     index.storage = storage
     index.own_fields = True
     index.hnsw.efConstruction = 2 * cfg.hnsw_m

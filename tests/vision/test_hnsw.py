@@ -13,7 +13,7 @@ import pytest
 from hal.world.equirect import render_view
 from vision.bench_corpus import load_corpus
 from vision.config import preset
-from vision.hnsw import extend, row_index, share
+from vision.hnsw import _put_in_row_order, extend, row_index, share
 from vision.session import Localiser, build_model
 
 from .conftest import graph_holds_the_descriptors, make_pano, sweep_frames, visit_of
@@ -68,6 +68,31 @@ def test_a_learned_visit_extends_the_graph_and_every_row_is_found_where_it_now_i
     for i in range(6):
         sweep.add_frame(render_view(seen, 10.0 * i, 320, 240), 10.0 * i)
     assert "room1" == sweep.finish().best_place
+
+
+def test_a_learned_visits_graph_is_the_one_faiss_would_copy_grow_and_renumber(db, panos):
+    """A learn copies the graph with room for the new visit's rows and puts them in place
+    by moving the later rows up a chunk at a time (vision/hnsw.py: a learn's peak at
+    685,616 rows 1,714 -> 1,476 MB): the graph is byte for byte the one faiss's own copy,
+    add and renumbering give. Any other order (an older graph file) faiss renumbers."""
+    loc = Localiser(db, CFG)
+    ref = faiss.clone_index(row_index(loc.model, CFG.votes).index)
+    db.add_visit("room1", "A", sweep_frames(panos["room1"]), CFG)
+    loc.reload()
+    m = loc.model
+    (a, b), n = m.visit_rows[1], m.desc.shape[0]
+    ref.add(m.desc[a:b])
+    order = np.concatenate([np.arange(a), np.arange(n - (b - a), n), np.arange(a, n - (b - a))])
+    ref.permute_entries(order)
+    got = row_index(m, CFG.votes).index
+    assert np.array_equal(faiss.serialize_index(ref), faiss.serialize_index(got))
+    rows = np.random.default_rng(3).permutation(n)
+    order = np.empty(n, np.int64)
+    order[rows] = np.arange(n)
+    mine = faiss.clone_index(got)
+    _put_in_row_order(mine, rows)
+    got.permute_entries(order)
+    assert np.array_equal(faiss.serialize_index(got), faiss.serialize_index(mine))
 
 
 def test_the_graph_holds_the_models_descriptors_built_or_extended(db, panos):
