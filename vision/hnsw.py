@@ -49,6 +49,10 @@ class RowIndex:
         return cast("tuple[np.ndarray, np.ndarray]", self.index.search(q, k, params=params))
 
 
+# rows copied at a time where vectors are moved or gathered: a bounded temporary (32 MB)
+CHUNK_ROWS = 65536
+
+
 def key(cfg: VoteConfig) -> tuple[str, int]:
     """Where a model keeps its graph (`model.derived`): one per graph degree."""
     return ("hnsw", cfg.hnsw_m)
@@ -162,22 +166,37 @@ def _copy_with_room(index: Any, extra: int) -> Any:
     import faiss
 
     n, d = int(index.ntotal), int(index.d)
-    storage: Any = faiss.IndexFlatIP(d)  # SWIG's `this` and codes are not in faiss's stubs
-    storage.codes.resize((n + extra) * d * 4)  # float32 rows: IndexFlat's codes are bytes
-    vectors(storage, n)[:] = vectors(faiss.downcast_index(index.storage), n)
-    storage.ntotal = n  # the room past it is what the add fills, without growing
+    storage, held = flat_with_room(d, n, n + extra)
+    held[:] = _vectors_of(faiss.downcast_index(index.storage), n)
     # SWIG's constructor without arguments (not in the stubs): no storage, it takes this one
     copy = faiss.IndexHNSWFlat()  # type: ignore[call-arg]
     copy.d, copy.metric_type, copy.is_trained = d, index.metric_type, True
     copy.hnsw = index.hnsw  # SWIG assigns the struct by value: the links copied
     copy.ntotal = n
-    copy.storage = storage
-    storage.this.disown()  # the copy owns it, and frees it with itself
-    copy.own_fields = True
+    give_storage(copy, storage)
     return copy
 
 
-def vectors(storage: Any, n: int) -> np.ndarray:
+def flat_with_room(d: int, n: int, room: int) -> tuple[Any, np.ndarray]:
+    """An IndexFlatIP of `n` vectors whose memory is taken once for `room` (>= n): adds
+    into the room do not grow it (faiss grows it by copying, the old and the doubled buffer
+    at once). Returned with a writable (n, d) view of the `n`, for the caller to fill."""
+    import faiss
+
+    storage: Any = faiss.IndexFlatIP(d)  # SWIG's `this` and codes are not in faiss's stubs
+    storage.codes.resize(room * d * 4)  # float32 rows: IndexFlat's codes are bytes
+    storage.ntotal = n
+    return storage, _vectors_of(storage, n)
+
+
+def give_storage(index: Any, storage: Any) -> None:
+    """Make `storage` graph `index`'s vectors, owned by the graph and freed with it."""
+    index.storage = storage
+    storage.this.disown()  # SWIG's ownership: Python's object no longer frees it
+    index.own_fields = True
+
+
+def _vectors_of(storage: Any, n: int) -> np.ndarray:
     """The first `n` vectors of an IndexFlat, as a writable (n, d) view of its memory."""
     import faiss
 
@@ -203,11 +222,11 @@ def _put_in_row_order(index: Any, rows: np.ndarray) -> None:
     if not block:
         index.permute_entries(order)
         return
-    v = vectors(faiss.downcast_index(index.storage), n)
+    v = _vectors_of(faiss.downcast_index(index.storage), n)
     tail = v[n - k :].copy()
     end = n - k
     while end > p:  # from the top down, so each chunk moves into rows already moved
-        start = max(p, end - 65536)
+        start = max(p, end - CHUNK_ROWS)
         v[start + k : end + k] = v[start:end]  # numpy copies an overlapping chunk first
         end = start
     v[p : p + k] = tail

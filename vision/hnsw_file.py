@@ -32,7 +32,17 @@ from typing import TYPE_CHECKING, Any, BinaryIO, Literal
 import numpy as np
 from pydantic import BaseModel
 
-from vision.hnsw import RowIndex, graft, kept_visits, key, moved_rows, row_index, vectors
+from vision.hnsw import (
+    CHUNK_ROWS,
+    RowIndex,
+    flat_with_room,
+    give_storage,
+    graft,
+    kept_visits,
+    key,
+    moved_rows,
+    row_index,
+)
 
 if TYPE_CHECKING:
     from vision.config import VoteConfig
@@ -189,7 +199,6 @@ def load(
     `save` takes it): "loaded" (as it was), "extended" (with the visits learned since),
     "absent" or "stale" (the model has no graph from it: none, or none that fits). Never
     raises for what the file holds."""
-    import faiss
 
     got = _read(path, cfg, int(model.desc.shape[1]))
     if isinstance(got, str):
@@ -213,16 +222,12 @@ def load(
     # the graph's vectors, in its ids' order, from the model rows that hold them now, in
     # memory taken once with room for the visits learned since: faiss's adds grow it by
     # copying (+100 MB at a start's peak at 488,000 rows)
-    storage: Any = faiss.IndexFlatIP(index.d)  # SWIG's `this` and codes: not in the stubs
-    storage.codes.resize(model.desc.shape[0] * index.d * 4)  # float32 rows, as bytes
+    storage, room = flat_with_room(index.d, rows.size, model.desc.shape[0])
     where_now = moved_rows(old, rows.size, model)[rows]
-    room = vectors(storage, rows.size)
-    for a in range(0, rows.size, 65536):  # each chunk gathered straight into its place
-        np.take(model.desc, where_now[a : a + 65536], axis=0, out=room[a : a + 65536])
-    storage.ntotal = rows.size  # the room past it is what graft's add fills
-    storage.this.disown()  # the graph owns it, and frees it with itself
-    index.storage = storage
-    index.own_fields = True
+    for a in range(0, rows.size, CHUNK_ROWS):  # each chunk gathered straight into its place
+        b = a + CHUNK_ROWS
+        np.take(model.desc, where_now[a:b], axis=0, out=room[a:b])
+    give_storage(index, storage)  # the room past its rows is what graft's add fills
     index.hnsw.efConstruction = 2 * cfg.hnsw_m
     graft(RowIndex(index, rows), old, model, cfg, copy=False)
     return "loaded" if len(old) == len(model.visit_names) else "extended"
