@@ -8,7 +8,9 @@ visit and the copy (0.07 and 2.1 s there; bench.learn_index).
 
 Once a model's graph holds all its rows, the graph's ids are its rows (a learned visit's,
 added last, put in place) and the model's descriptors are the graph's own vectors, not a
-second copy: at 488,000 rows that is 238 MB of a worker's memory (docs/offload.md).
+second copy: at 488,000 rows that is 238 MB of a worker's memory (docs/offload.md). A
+model made for a graph makes its descriptors in memory the graph then takes as its vectors
+(`rows_for_graph`), so they are not held twice while the graph is made either.
 """
 
 from __future__ import annotations
@@ -64,8 +66,16 @@ def row_index(model: Model, cfg: VoteConfig) -> RowIndex:
     if k not in model.derived:
         import faiss
 
-        index = faiss.IndexHNSWFlat(model.desc.shape[1], cfg.hnsw_m, faiss.METRIC_INNER_PRODUCT)
+        d = model.desc.shape[1]
+        index = faiss.IndexHNSWFlat(d, cfg.hnsw_m, faiss.METRIC_INNER_PRODUCT)
+        room = take_room(model.desc)
+        if room is not None:  # the model's descriptors become the graph's vectors in place
+            empty: Any = faiss.downcast_index(index.storage)  # the one faiss made
+            give_storage(index, room)
+            empty.this.acquire()  # Python's now: freed with this name
         index.hnsw.efConstruction = 2 * cfg.hnsw_m
+        # with the room, faiss copies each vector onto itself (IndexFlat's memcpy, source
+        # and destination the same bytes): the same graph as from a copy (a test)
         index.add(model.desc)
         _lend(model, index, np.arange(model.desc.shape[0], dtype=np.int64), cfg)
     built: RowIndex = model.derived[k]
@@ -153,10 +163,65 @@ def graft(
     held = {nv for _, _, nv in kept}
     added = [np.arange(*new.visit_rows[v]) for v in range(len(new.visit_names)) if v not in held]
     rows = np.concatenate(added) if added else np.zeros(0, np.int64)
-    index = _copy_with_room(built.index, rows.size) if copy else built.index
-    if rows.size:
-        index.add(new.desc[rows])
-    _lend(new, index, np.concatenate([moved[built.rows], rows]), cfg)
+    ids_rows = np.concatenate([moved[built.rows], rows])  # the grown graph's, per id
+    index = _copy_in_room(built.index, new.desc, ids_rows) if copy else None
+    if index is not None:
+        if rows.size:  # the room's last rows, the added ones moved there
+            index.add(new.desc[built.rows.size :])
+    else:
+        index = _copy_with_room(built.index, rows.size) if copy else built.index
+        if rows.size:
+            index.add(new.desc[rows])
+    _lend(new, index, ids_rows, cfg)
+
+
+def _copy_in_room(index: Any, desc: np.ndarray, ids_rows: np.ndarray) -> Any | None:
+    """A copy of graph `index` whose vectors are the memory of the grown model's
+    descriptors `desc` (`rows_for_graph`'s), where the graph grown by the rows it lacks
+    holds `desc`'s rows in order but for one block moved last (`ids_rows`, per id, the row
+    it holds: a visit learned); else None. The rows of `desc` are put in the graph's order
+    (the block moved last, the rows after it moved down), for the caller to add the last
+    ones and `_lend` to put them back; `desc` reads other rows until then. Why: the
+    learn's copy of the vectors was a third of its peak (1,473 MB at 685,616 rows)."""
+    import faiss
+
+    n, old = ids_rows.size, int(index.ntotal)
+    block = _block_moved_last(ids_rows)
+    if block is None or n != desc.shape[0]:
+        return None
+    storage = take_room(desc)
+    if storage is None:
+        return None
+    p, k = block
+    if k:
+        moving = desc[p : p + k].copy()
+        for start in range(p + k, n, CHUNK_ROWS):  # front to back: each chunk moves down
+            end = min(n, start + CHUNK_ROWS)
+            desc[start - k : end - k] = desc[start:end]  # numpy copies an overlapping chunk
+        desc[n - k :] = moving
+    storage.ntotal = old
+    # SWIG's constructor without arguments (not in the stubs): no storage, it takes this one
+    copy = faiss.IndexHNSWFlat()  # type: ignore[call-arg]
+    copy.d, copy.metric_type, copy.is_trained = index.d, index.metric_type, True
+    copy.hnsw = index.hnsw  # SWIG assigns the struct by value: the links copied
+    copy.ntotal = old
+    give_storage(copy, storage)
+    return copy
+
+
+def _block_moved_last(ids_rows: np.ndarray) -> tuple[int, int] | None:
+    """(p, k) where graph id i holds row `ids_rows[i]` in row order but for rows p..p+k-1,
+    held by the last k ids (k = 0: all in order); None for any other order."""
+    n = ids_rows.size
+    out = np.nonzero(ids_rows != np.arange(n))[0]
+    if not out.size:
+        return 0, 0
+    p = int(out[0])
+    k = int(ids_rows[p]) - p  # the rows the block of the last ids holds, from row p on
+    if k <= 0:
+        return None
+    expect = np.concatenate([np.arange(p), np.arange(p + k, n), np.arange(p, p + k)])
+    return (p, k) if np.array_equal(ids_rows, expect) else None
 
 
 def _copy_with_room(index: Any, extra: int) -> Any:
@@ -175,6 +240,29 @@ def _copy_with_room(index: Any, extra: int) -> Any:
     copy.ntotal = n
     give_storage(copy, storage)
     return copy
+
+
+def rows_for_graph(n: int, d: int) -> np.ndarray:
+    """A writable float32 (n, d) array whose memory is the vectors' storage a graph of
+    it can take over (`row_index`, hnsw_file.load): a model's descriptors are made in it,
+    so its graph does not hold them a second time while it is built (a start's peak at
+    685,616 rows: 976 MB, 335 of it that). Freed with the array where no graph takes it."""
+    storage, _ = flat_with_room(d, 0, n)
+    return np.asarray(_Vectors(storage, storage, n, writable=True))
+
+
+def take_room(desc: np.ndarray) -> Any | None:
+    """The storage whose memory `desc` is, for a graph to take (`give_storage`), where
+    `desc` is a `rows_for_graph` array (the whole of it) no graph has taken; else None."""
+    room = desc.base
+    if not isinstance(room, _Vectors) or not room.writable or room.taken:
+        return None
+    if desc.shape != room.__array_interface__["shape"] or not desc.flags.c_contiguous:
+        return None
+    if desc.__array_interface__["data"][0] != room.__array_interface__["data"][0]:
+        return None
+    room.taken = True
+    return room.owner
 
 
 def flat_with_room(d: int, n: int, room: int) -> tuple[Any, np.ndarray]:
@@ -214,13 +302,12 @@ def _put_in_row_order(index: Any, rows: np.ndarray) -> None:
     n = rows.size
     order = np.empty(n, np.int64)
     order[rows] = np.arange(n)  # the new id r: the old one holding row r
-    p = int(np.argmax(rows != np.arange(n)))  # the first id out of place
-    k = int(rows[p]) - p  # the rows a block of the last ids holds, from row p on
-    block = k > 0 and np.array_equal(
-        order, np.concatenate([np.arange(p), np.arange(n - k, n), np.arange(p, n - k)])
-    )
-    if not block:
+    block = _block_moved_last(rows)
+    if block is None:
         index.permute_entries(order)
+        return
+    p, k = block
+    if not k:
         return
     v = _vectors_of(faiss.downcast_index(index.storage), n)
     tail = v[n - k :].copy()
@@ -234,19 +321,19 @@ def _put_in_row_order(index: Any, rows: np.ndarray) -> None:
 
 
 class _Vectors:
-    """A graph's vectors as numpy reads an array (its `__array_interface__`), read-only:
-    an array made of it holds the graph, so the vectors live as long as any view of them."""
+    """The first `rows` vectors of an IndexFlat `storage` as numpy reads an array (its
+    `__array_interface__`): an array made of it holds `owner` (the graph, or the storage
+    itself before a graph takes it), so the vectors live as long as any view of them.
+    Read-only unless `writable` (a `rows_for_graph` array, made before its graph)."""
 
-    def __init__(self, index: Any, rows: int) -> None:
-        import faiss
-
-        self.index = index
-        storage: Any = faiss.downcast_index(index.storage)  # an IndexFlat: its vectors
+    def __init__(self, owner: Any, storage: Any, rows: int, writable: bool = False) -> None:
+        self.owner, self.writable = owner, writable
+        self.taken = False  # a `rows_for_graph` array's storage given to a graph
         self.__array_interface__ = {
             "version": 3,
-            "shape": (rows, index.d),
+            "shape": (rows, storage.d),
             "typestr": "<f4",
-            "data": (int(storage.get_xb()), True),  # SWIG's pointer, as a number
+            "data": (int(storage.get_xb()), not writable),  # SWIG's pointer, as a number
         }
 
 
@@ -261,7 +348,9 @@ def _lend(model: Model, index: Any, rows: np.ndarray, cfg: VoteConfig) -> None:
         return
     if not np.array_equal(rows, np.arange(n)):
         _put_in_row_order(index, rows)
-    model.desc = np.asarray(_Vectors(index, n))
+    import faiss
+
+    model.desc = np.asarray(_Vectors(index, faiss.downcast_index(index.storage), n))
     model.derived[key(cfg)] = RowIndex(index, np.arange(n, dtype=np.int64))
 
 

@@ -42,6 +42,7 @@ from vision.hnsw import (
     key,
     moved_rows,
     row_index,
+    take_room,
 )
 
 if TYPE_CHECKING:
@@ -222,11 +223,16 @@ def load(
     # the graph's vectors, in its ids' order, from the model rows that hold them now, in
     # memory taken once with room for the visits learned since: faiss's adds grow it by
     # copying (+100 MB at a start's peak at 488,000 rows)
-    storage, room = flat_with_room(index.d, rows.size, model.desc.shape[0])
     where_now = moved_rows(old, rows.size, model)[rows]
-    for a in range(0, rows.size, CHUNK_ROWS):  # each chunk gathered straight into its place
-        b = a + CHUNK_ROWS
-        np.take(model.desc, where_now[a:b], axis=0, out=room[a:b])
+    in_order = rows.size == model.desc.shape[0] and np.array_equal(where_now, np.arange(rows.size))
+    storage = take_room(model.desc) if in_order else None
+    if storage is not None:  # the model's own descriptors, where they lie (no copy)
+        storage.ntotal = rows.size
+    else:
+        storage, room = flat_with_room(index.d, rows.size, model.desc.shape[0])
+        for a in range(0, rows.size, CHUNK_ROWS):  # each chunk gathered into its place
+            b = a + CHUNK_ROWS
+            np.take(model.desc, where_now[a:b], axis=0, out=room[a:b])
     give_storage(index, storage)  # the room past its rows is what graft's add fills
     index.hnsw.efConstruction = 2 * cfg.hnsw_m
     graft(RowIndex(index, rows), old, model, cfg, copy=False)

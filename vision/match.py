@@ -40,7 +40,11 @@ def unit_descriptors(desc: np.ndarray) -> np.ndarray:
     """float32 rows of length 1 (OpenCV's uint8 SIFT rows have length ~512), a new array.
     A model's half a million rows are one copy, divided in place a block at a time: the
     norms' squares of all of them at once would be a second (238 MB at 488,000 rows)."""
-    d = np.array(desc, dtype=np.float32, order="C")
+    return to_unit_length(np.array(desc, dtype=np.float32, order="C"))
+
+
+def to_unit_length(d: np.ndarray) -> np.ndarray:
+    """Float rows `d` divided by their lengths in place (rows of zeros left), returned."""
     for a in range(0, d.shape[0], UNIT_ROWS):
         block = d[a : a + UNIT_ROWS]
         norms = np.linalg.norm(block, axis=1, keepdims=True)

@@ -24,7 +24,8 @@ from vision.config import VisionConfig, preset
 from vision.database import KeypointDB
 from vision.decide import Decision, decide
 from vision.extract import Features, extract
-from vision.match import Pairs, unit_descriptors
+from vision.hnsw import rows_for_graph
+from vision.match import Pairs, to_unit_length, unit_descriptors
 from vision.phase_turn import ImageSource
 from vision.visits import SetRecord
 
@@ -103,7 +104,7 @@ def build_model(
         set_heading.append(r.heading_deg)
         set_k.append(d.shape[0])
         set_size.append((r.width, r.height))
-    desc = unit_descriptors(np.concatenate(descs)) if descs else np.zeros((0, 128), np.float32)
+    desc = _unit_rows(descs, config.searches_graph)
     if config.measures_turns:
         set_heading = _measured_headings(records, config.votes.hfov_deg)
     model = Model(
@@ -122,6 +123,19 @@ def build_model(
         areas={p: a for p, a in (areas or {}).items() if p in pindex},
     )
     return model
+
+
+def _unit_rows(descs: list[np.ndarray], for_graph: bool) -> np.ndarray:
+    """The sets' descriptors as one float32 array of unit rows; where the model will have
+    a graph, made in memory the graph takes over (vision.hnsw.rows_for_graph)."""
+    n = sum(d.shape[0] for d in descs)
+    if not n:
+        return np.zeros((0, descs[0].shape[1] if descs else 128), np.float32)
+    if not for_graph:
+        return unit_descriptors(np.concatenate(descs))
+    desc = rows_for_graph(n, descs[0].shape[1])
+    np.concatenate(descs, out=desc)  # uint8 (or float) rows cast as they are copied
+    return to_unit_length(desc)
 
 
 def _measured_headings(records: Sequence[SetRecord], hfov_deg: float) -> list[float]:

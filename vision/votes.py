@@ -62,6 +62,10 @@ def bearings(
     return az, el
 
 
+# rows of stored keypoints whose rays or bearings are computed at a time
+STORED_ROWS = 65536
+
+
 @overload
 def _stored(model: Model, kind: Literal["rays"], hfov_deg: float) -> np.ndarray: ...
 @overload
@@ -73,18 +77,25 @@ def _stored(model: Model, kind: str, hfov_deg: float) -> np.ndarray | tuple[np.n
     against the same database shares them)."""
     key = (kind, hfov_deg)
     if key not in model.derived:
-        args = (
-            model.kp_xy.astype(np.float64),
-            model.set_heading[model.kp_set],
-            model.set_size[model.kp_set],
-            hfov_deg,
-        )
-        if kind == "rays":
-            from vision.planar import rays
+        from vision.planar import rays
 
-            model.derived[key] = rays(*args)
-        else:
-            model.derived[key] = bearings(*args)
+        n = model.kp_set.size
+        out = np.empty((n, 3)) if kind == "rays" else np.empty((2, n))
+        # a block of rows at a time: the float64 temporaries of all of them at once were
+        # most of a start's peak (170 MB at 685,616 rows)
+        for a in range(0, n, STORED_ROWS):
+            b = min(n, a + STORED_ROWS)
+            args = (
+                model.kp_xy[a:b].astype(np.float64),
+                model.set_heading[model.kp_set[a:b]],
+                model.set_size[model.kp_set[a:b]],
+                hfov_deg,
+            )
+            if kind == "rays":
+                out[a:b] = rays(*args)
+            else:
+                out[:, a:b] = bearings(*args)
+        model.derived[key] = out if kind == "rays" else (out[0], out[1])
     stored: np.ndarray | tuple[np.ndarray, np.ndarray] = model.derived[key]
     return stored
 

@@ -14,7 +14,7 @@ from hal.world.equirect import render_view
 from vision.bench_corpus import load_corpus
 from vision.config import preset
 from vision.hnsw import _put_in_row_order, extend, row_index, share
-from vision.session import Localiser, build_model
+from vision.session import Localiser, build_model, load_model
 
 from .conftest import graph_holds_the_descriptors, make_pano, sweep_frames, visit_of
 
@@ -71,10 +71,10 @@ def test_a_learned_visit_extends_the_graph_and_every_row_is_found_where_it_now_i
 
 
 def test_a_learned_visits_graph_is_the_one_faiss_would_copy_grow_and_renumber(db, panos):
-    """A learn copies the graph with room for the new visit's rows and puts them in place
-    by moving the later rows up a chunk at a time (vision/hnsw.py: a learn's peak at
-    685,616 rows 1,714 -> 1,476 MB): the graph is byte for byte the one faiss's own copy,
-    add and renumbering give. Any other order (an older graph file) faiss renumbers."""
+    """A learn copies the graph and puts the new visit's rows in place by moving the later
+    rows up a chunk at a time (vision/hnsw.py): the graph is byte for byte the one faiss's
+    own copy, add and renumbering give. Any other order (an older graph file) faiss
+    renumbers."""
     loc = Localiser(db, CFG)
     ref = faiss.clone_index(row_index(loc.model, CFG.votes).index)
     db.add_visit("room1", "A", sweep_frames(panos["room1"]), CFG)
@@ -93,6 +93,39 @@ def test_a_learned_visits_graph_is_the_one_faiss_would_copy_grow_and_renumber(db
     _put_in_row_order(mine, rows)
     got.permute_entries(order)
     assert np.array_equal(faiss.serialize_index(got), faiss.serialize_index(mine))
+
+
+def _address(a: np.ndarray) -> int:
+    return int(a.__array_interface__["data"][0])
+
+
+def _graph_bytes(model) -> np.ndarray:
+    return faiss.serialize_index(row_index(model, CFG.votes).index)
+
+
+def test_a_graph_is_made_of_its_models_descriptors_where_they_lie_at_a_start_and_a_learn(db, panos):
+    """A model searched by a graph makes its descriptors in memory its graph takes over:
+    the graph holds them where the model made them, not in a copy (a start's peak at
+    685,616 rows 976 -> 653 MB, a learn's 1,473 -> 1,162), and it is byte for byte the graph
+    faiss builds, or extends, from a copy. A learned visit between two others (room1) is
+    moved to the end of that memory for the graph's add and back into its rows' place."""
+    old = load_model(db, CFG)
+    at, plain = _address(old.desc), np.array(old.desc)
+    ref = faiss.IndexHNSWFlat(plain.shape[1], CFG.votes.hnsw_m, faiss.METRIC_INNER_PRODUCT)
+    ref.hnsw.efConstruction = 2 * CFG.votes.hnsw_m
+    ref.add(plain)
+    ref.hnsw.efSearch = CFG.votes.ef_search  # as row_index sets it
+    assert np.array_equal(_graph_bytes(old), faiss.serialize_index(ref))
+    assert _address(old.desc) == at and np.array_equal(old.desc, plain)
+
+    db.add_visit("room1", "A", sweep_frames(panos["room1"]), CFG)
+    new, copied = load_model(db, CFG), load_model(db, CFG)
+    at, copied.desc = _address(new.desc), np.array(copied.desc)  # a copy: faiss's own path
+    assert extend(old, new, CFG.votes) and extend(old, copied, CFG.votes)
+    assert _address(new.desc) == at
+    assert np.array_equal(_graph_bytes(new), _graph_bytes(copied))
+    exact = load_model(db, preset("default+votes.search=exact"))
+    assert np.array_equal(new.desc, exact.desc) and np.array_equal(copied.desc, exact.desc)
 
 
 def test_the_graph_holds_the_models_descriptors_built_or_extended(db, panos):

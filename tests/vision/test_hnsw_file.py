@@ -9,8 +9,8 @@ import pytest
 from hal.world.equirect import render_view
 from vision.config import preset
 from vision.hnsw import row_index
-from vision.hnsw_file import graph_path, next_start
-from vision.session import Localiser
+from vision.hnsw_file import graph_path, load, next_start
+from vision.session import Localiser, load_model
 
 from .conftest import graph_holds_the_descriptors, make_pano, sweep_frames, visit_of
 
@@ -42,6 +42,22 @@ def test_a_start_reads_the_graph_the_last_start_built_and_finds_the_same_neighbo
     assert np.array_equal(first.model.desc, second.model.desc)
     queries = first.model.desc[::5] + np.float32(0.01)
     assert np.array_equal(_neighbours(first, queries), _neighbours(second, queries))
+
+
+def test_a_start_reading_the_file_gives_the_graph_the_models_descriptors_where_they_lie(db):
+    """The file holds links, not vectors: a start that reads it in the model's row order
+    gives the read graph the memory the model made its descriptors in (no copy), and its
+    neighbours are those of the graph built from them."""
+    path = graph_path(db.path)
+    built = Localiser(db, CFG, path)
+    model = load_model(db, CFG)
+    at = model.desc.__array_interface__["data"][0]
+    assert load(path, model, CFG.votes) == "loaded"
+    assert model.desc.__array_interface__["data"][0] == at
+    assert graph_holds_the_descriptors(model)
+    queries = built.model.desc[::5] + np.float32(0.01)
+    _, ids = row_index(model, CFG.votes).index.search(queries, 32)
+    assert np.array_equal(_neighbours(built, queries), ids)
 
 
 def test_a_visit_learned_since_is_added_to_the_read_graph(db, panos):
