@@ -58,9 +58,17 @@ def unregister(name: str, source: PoseSource | None = None) -> None:
 
 def lookup(name: str) -> PoseSource:
     with _lock:
-        src = _registry.get(name)
+        src, names = _registry.get(name), sorted(_registry)
     if src is None:
-        raise HalError(f"no sim base named {name!r} in this process (start the sim base first)")
+        here = ", ".join(map(repr, names))
+        raise HalError(
+            f"no sim base named {name!r} in this process "
+            + (
+                f"(sim bases here: {here}; the camera's robot= names the base URL's robot=)"
+                if names
+                else "(start the sim base first)"
+            )
+        )
     return src
 
 

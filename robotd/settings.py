@@ -9,6 +9,7 @@ Built once in ``main()`` and passed down; nothing else reads the environment.
 from __future__ import annotations
 
 import json
+import math
 import os
 from functools import partial
 from pathlib import Path
@@ -131,6 +132,15 @@ class SweepSection(_Section):
     def _min_frames_fit(self) -> SweepSection:
         if self.min_frames > self.frames:
             raise ValueError(f"min_frames ({self.min_frames}) exceeds frames ({self.frames})")
+        turn = self.frames * self.step_deg
+        if turn > 360.0 + 1e-6:
+            # past the start every heading is seen again, and a learn of it is refused
+            # by the worker only once the robot is round (a heading stored twice)
+            raise ValueError(
+                f"frames ({self.frames}) x step_deg ({self.step_deg:g}) turns {turn:g} deg: a "
+                f"sweep turns at most once round (at step_deg {self.step_deg:g}, frames <= "
+                f"{math.floor(360.0 / self.step_deg + 1e-9)})"
+            )
         sweep_order(self.frames, self.step_deg, self.coarse_deg)  # a multiple of the step
         return self
 

@@ -28,7 +28,7 @@ from hal import sim_pose
 from hal.base import Base, BaseInfo, BaseStatus, Pose
 from hal.device import check_no_location, url_options
 from hal.kinematics import DiffDriveModel, ErrorModel, MotionLimits, wrap_deg
-from robotd.errors import HalError, HalTimeoutError, SafetyStopError, UrlError
+from robotd.errors import DatasetError, HalError, HalTimeoutError, SafetyStopError, UrlError
 
 _DEFAULTS: dict[str, str] = {
     "world": "demo", "place": "", "x": "0.0", "y": "0.0", "heading": "37.0", "seed": "1",
@@ -95,9 +95,24 @@ def parse_sim_url(url: str) -> SimOptions:
         raise UrlError(f"option rot_sd_deg in {url!r} must be >= 0, got {floats['rot_sd_deg']}")
     if not raw["robot"]:
         raise UrlError(f"option robot in {url!r} must name the base (the sim camera's robot=)")
+    _check_place(url, raw["world"], raw["place"])
     # the keys are _DEFAULTS', each converted as SimOptions says
     strings = {k: raw[k] for k in ("world", "place", "robot", "pose_file")}
     return cast(SimOptions, {**strings, **floats, "seed": seed})
+
+
+def _check_place(url: str, world_ref: str, place: str) -> None:
+    """The URL's world loads and holds its place (its manifest only, a millisecond): a
+    typo fails where the URL is parsed (robotd's start, --print-config), not at the first
+    sweep's first frame, when the sim camera renders there."""
+    from hal.world.manifest import load_world
+
+    try:
+        world = load_world(world_ref)
+        if place:
+            world.place(place)
+    except DatasetError as err:
+        raise UrlError(f"option world or place in {url!r}: {err}") from None
 
 
 class SimBase(Base):

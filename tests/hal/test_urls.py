@@ -59,6 +59,40 @@ def test_sim_unknown_option_lists_valid_ones() -> None:
         parse_sim_url("sim://?headng=10")
 
 
+@pytest.mark.parametrize(
+    ("url", "words"),
+    [
+        ("sim://?world=demo&place=nowhere", "has no place 'nowhere'; known: bedroom"),
+        ("sim://?world=/nonexistent&place=x", "/nonexistent/world.json: no world manifest"),
+    ],
+)
+def test_a_sim_place_or_world_that_is_not_there_is_refused_when_parsed(
+    url: str, words: str
+) -> None:
+    """A typo in the sim base's place or world fails where the URL is parsed (robotd's
+    start and --print-config check it), naming the option and what the world holds, not
+    at the first sweep's first frame."""
+    with pytest.raises(UrlError, match=re.escape(words)) as err:
+        parse_sim_url(url)
+    assert "option world or place" in str(err.value)
+    assert "kitchen" == parse_sim_url("sim://?world=demo&place=kitchen")["place"]
+
+
+def test_a_sim_camera_naming_another_robot_is_told_the_bases_name() -> None:
+    """The sim camera's robot= must name the sim base's robot=: where it does not, the
+    error names the bases there are, not 'start the sim base first'."""
+    from hal import sim_pose
+    from hal.base.sim import SimBase
+
+    base = SimBase("sim://?robot=walker")
+    base.connect(timeout_s=1.0)
+    try:
+        with pytest.raises(Exception, match=re.escape("sim bases here: 'walker'")):
+            sim_pose.lookup("nosuch")
+    finally:
+        base.close()
+
+
 def test_unknown_scheme() -> None:
     """An unknown scheme names the supported URL forms."""
     with pytest.raises(UrlError, match=re.escape("arcos+tcp://HOST:8101")):

@@ -313,7 +313,14 @@ def test_a_name_the_worker_would_refuse_is_refused_when_asked(
         ({"frames": "many"}, "sweep: frames: Input should be a valid integer"),
         ({"step_deg": 0}, "sweep: step_deg: Input should be greater than 0"),
         ({"coarse_deg": 360}, "sweep: coarse_deg: Input should be less than 360"),
-        ({"step_deg": 20}, "coarse_deg 30 is not a multiple of the sweep's step 20"),
+        ({"step_deg": 20, "frames": 18}, "coarse_deg 30 is not a multiple of the sweep's step 20"),
+        (
+            {"step_deg": 20, "coarse_deg": 60},
+            "frames (36) x step_deg (20) turns 720 deg: a sweep turns at most once round "
+            "(at step_deg 20, frames <= 18)",
+        ),
+        ({"place": "k", "visit": "A", "frames": 40}, "turns 400 deg"),
+        ({"frames": 25, "step_deg": 15, "coarse_deg": 0}, "turns 375 deg"),
     ],
 )
 def test_a_sweeps_frames_and_steps_are_checked_by_the_settings_rule(
@@ -330,7 +337,8 @@ def test_a_short_sweep_and_a_learn_with_its_own_step_are_allowed(rp: Any) -> Non
     """Fewer frames than sweep.min_frames is a short sweep, not an error; a learn's step is
     not held to the localise's coarse_deg."""
     short = rp.daemon.handle({"cmd": "sweep", "frames": 2})["job"]
-    learn = rp.daemon.handle({"cmd": "sweep", "place": "k", "visit": "A", "step_deg": 20})["job"]
+    req = {"cmd": "sweep", "place": "k", "visit": "A", "step_deg": 20, "frames": 18}
+    learn = rp.daemon.handle(req)["job"]
     assert (2, 20.0, None) == (
         short["params"]["frames"],
         learn["params"]["step_deg"],

@@ -165,6 +165,16 @@ def test_missing_explicit_config_is_an_error(tmp_path: Path) -> None:
         load_settings(tmp_path / "nope.toml")
 
 
+def test_a_sweep_that_would_turn_past_its_start_is_an_error(tmp_path: Path) -> None:
+    """36 frames at step_deg 20 turn 720 deg: refused at start (and by --print-config),
+    naming both and the most frames that fit, not found by the worker once a learn is
+    round (a heading stored twice). 18 at 20 is one turn."""
+    with pytest.raises(ConfigError, match=re.escape("turns 720 deg: a sweep turns at most")):
+        load_settings(_toml(tmp_path, "[sweep]\nstep_deg = 20\ncoarse_deg = 60\n"))
+    s = load_settings(_toml(tmp_path, "[sweep]\nstep_deg = 20\ncoarse_deg = 60\nframes = 18\n"))
+    assert 360 == s.sweep.frames * s.sweep.step_deg
+
+
 def test_min_frames_above_frames_is_an_error(tmp_path: Path) -> None:
     """min_frames larger than frames is rejected."""
     with pytest.raises(ConfigError, match="min_frames"):
@@ -202,6 +212,20 @@ def test_robotd_exits_2_naming_the_key(tmp_path: Path) -> None:
         timeout=30,
     )
     assert (2, True) == (r.returncode, "sweep.step_dg" in r.stderr)
+
+
+def test_print_config_refuses_a_sim_place_the_world_does_not_hold(tmp_path: Path) -> None:
+    """A sim base put down in a place its world lacks is refused by --print-config (and
+    so at start), exit 2, naming the key and the places there are."""
+    cfg = _toml(tmp_path, '[base]\nurl = "sim://?world=demo&place=nowhere"\n')
+    r = subprocess.run(
+        [sys.executable, "-m", "robotd.main", "--config", str(cfg), "--print-config"],
+        capture_output=True,
+        text=True,
+        timeout=30,
+    )
+    assert 2 == r.returncode
+    assert "base.url: option world or place" in r.stderr and "known: bedroom" in r.stderr
 
 
 def test_example_config_is_valid() -> None:

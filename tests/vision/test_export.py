@@ -69,6 +69,7 @@ def test_a_sweep_that_is_not_the_whole_turn_is_refused_and_nothing_is_written(
     assert 2 == offload(args)
     err = capsys.readouterr().err
     assert "hall/short: its 12 frames are not one at each of 0, 10, ... 350 deg" in err
+    assert "`offload db remove PLACE/VISIT --db DB` takes a visit out" in err  # lab/A's way
     assert [] == list(tmp_path.glob("*export*"))  # nor a partial folder
     out.mkdir()
     assert 2 == offload(args)
