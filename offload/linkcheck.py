@@ -145,7 +145,8 @@ def diagnose(
         return "unauthorised", (
             f"{endpoint} refused this robot's key at the CURVE handshake (ZAP status "
             f"{status}): authorise the robot on the worker's host: `offload keys add DIR "
-            "NAME` there, this robot given NAME.key_secret (docs/offload.md); or, where it is "
+            "NAME` there, this robot given NAME.key_secret (docs/offload.md), or, for a robot "
+            "revoked, DIR/NAME.key copied back into DIR/robots/; or, where it is "
             "a pool broker's --backend port, which takes workers only, give the robot its "
             "--frontend"
         )

@@ -188,8 +188,7 @@ def _rotate(d: Daemon, req: dict[str, Any]) -> dict[str, Any]:
 
 
 def _jobs(d: Daemon, req: dict[str, Any]) -> dict[str, Any]:
-    limit = int(req.get("limit", 20))
-    return {"jobs": [j.to_dict() for j in d.store.list(limit=limit)]}
+    return {"jobs": [j.to_dict() for j in d.store.list(limit=_limit(req, 20))]}
 
 
 def _job(d: Daemon, req: dict[str, Any]) -> dict[str, Any]:
@@ -201,7 +200,16 @@ def _cancel(d: Daemon, req: dict[str, Any]) -> dict[str, Any]:
 
 
 def _logs(d: Daemon, req: dict[str, Any]) -> dict[str, Any]:
-    return {"lines": d.bus.recent(int(req.get("limit", 100)), event="log")}
+    return {"lines": d.bus.recent(_limit(req, 100), event="log")}
+
+
+def _limit(req: dict[str, Any], default: int) -> int:
+    """The request's `limit`, the newest so many: a whole number above 0 (0 read as none
+    and -1 as all, one command each way, before); ValueError naming it otherwise."""
+    limit = req.get("limit", default)
+    if isinstance(limit, bool) or not isinstance(limit, int) or limit < 1:
+        raise ValueError(f"limit must be a whole number above 0, got {limit!r}")
+    return limit
 
 
 def _worker(d: Daemon, req: dict[str, Any]) -> dict[str, Any]:

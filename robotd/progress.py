@@ -2,7 +2,9 @@
 best place and its next-best/best ratio), then a table of the places' scores and the decision.
 With --json: one object per decision, then one for the finished job. Where stdout is no
 terminal (`robotctl sweep | tee log`), a whole line per frame instead of the live bar, and
-no line wrapped at rich's 80-column fallback.
+no line wrapped at rich's 80-column fallback. On a narrow terminal the live line keeps the
+job id, the frame count, the best place, its ratio and SAFE and the timer whole, and cuts
+the free text (robotd.live_line).
 
 A job whose offload worker is unreachable is not over: robotd keeps it (interrupted, its
 frames spooled) and tries again (`job_waiting`), so robotctl says it waits and goes on
@@ -19,7 +21,6 @@ from typing import Any, cast
 from rich.console import Console
 from rich.markup import escape
 from rich.progress import (
-    BarColumn,
     MofNCompleteColumn,
     Progress,
     ProgressColumn,
@@ -30,6 +31,7 @@ from rich.progress import (
 from rich.table import Table
 from rich.text import Text
 
+from robotd.live_line import LiveLine, said
 from robotd.status_view import fmt_ratio, waiting_head, waiting_lines
 
 OK, FAILED, CANCELLED, TIMEOUT, NOT_SURE, INTERRUPTED = 0, 1, 4, 5, 6, 7
@@ -41,37 +43,37 @@ def follow(
     stream: Iterator[dict[str, Any] | None],
     deadline: float,
     resumes: bool = False,
+    console: Console | None = None,
 ) -> int:
-    """Show `job`'s events from `stream` until it ends or `deadline` (time.monotonic()).
-    `resumes`: the caller follows the job again once robotd is back (robotctl wait), so an
-    interruption says robotctl waits rather than how to follow it later."""
+    """Show `job`'s events from `stream` until it ends or `deadline` (time.monotonic()),
+    on `console` (default: plain_console()). `resumes`: the caller follows the job again
+    once robotd is back (robotctl wait), so an interruption says robotctl waits rather than
+    how to follow it later."""
     import time
 
     job_id = job["id"]
     progressed = job.get("progress") or {}
     # a job already under way (robotctl wait): its bar starts where the job is
     total = int(job["params"].get("frames") or progressed.get("frames_planned") or 0) or None
-    console = plain_console()
+    console = console or plain_console()
     live = console.is_terminal and not console.is_dumb_terminal
     quiet = args.json
     shown = not quiet and job["kind"] != "rotate"
+    # the piped line's columns (a whole line a frame, `_line`); a terminal gets LiveLine
     columns = (
         TextColumn("[bold]{task.description}"),
         MofNCompleteColumn(),
         TextColumn("{task.fields[best]}"),
         TimeElapsedColumn(),
     )
-    progress = Progress(
-        *columns[:1],
-        BarColumn(),
-        *columns[1:],
-        console=console,
-        transient=False,
-        disable=not (shown and live),
-    )
+    progress = Progress(LiveLine(), console=console, transient=False, disable=not (shown and live))
     what = job["kind"] if job["kind"] != "learn" else f"learn {job['params'].get('place')}"
     task = progress.add_task(
-        f"job {job_id} {what}", total=total, completed=progressed.get("frames_sent", 0), best=""
+        f"job {job_id} {what}",
+        total=total,
+        completed=progressed.get("frames_sent", 0),
+        job=f"job {job_id}",
+        **said({}),
     )
     decision: dict[str, Any] = {}
     finished: dict[str, Any] | None = None
@@ -93,23 +95,7 @@ def follow(
                 decision = ev
                 if quiet:
                     print(json.dumps(ev), flush=True)
-                ratio, agreement = ev.get("ratio"), ev.get("agreement")
-                best = (
-                    f"best {ev.get('best_place')}  ratio "
-                    f"{fmt_ratio(ratio)}"
-                    + (
-                        ""
-                        if agreement is None
-                        else f"  agree {100 * agreement:.0f}% over {ev['view_deg']:.0f} deg"
-                    )
-                    + ("  SAFE" if ev.get("safe") else "")
-                    + (
-                        f"  area {ev['area']}{' SAFE' if ev.get('area_safe') else ''}"
-                        if ev.get("area")
-                        else ""
-                    )
-                )
-                progress.update(task, best=best)
+                progress.update(task, **said(ev))
             elif kind == "job_waiting":
                 if quiet:
                     print(json.dumps(ev), flush=True)

@@ -9,13 +9,15 @@
     robotctl cancel ID
     robotctl wait ID [--timeout S]                          follow a job to its end, through
                                                             robotd restarts
-    robotctl logs [--follow]
+    robotctl logs [--follow] [--limit N]
     robotctl worker [--timeout S]                           can robotd reach each worker?
 
-Exit codes: 0 done; 1 the job failed or robotd refused the request; 2 usage; 3 robotd is not
-reachable; 4 the job was cancelled or stopped; 5 timed out waiting; 6 a localise sweep ended
-without a safe decision (the place is not known for sure; with --stop-on area, nor its
-area); 7 robotd stopped (shut down) during the job, which resumes when robotd starts again;
+Exit codes: 0 done; 1 the job failed or robotd refused the request; 2 usage (a --timeout,
+--frames or --limit of 0 too); 3 robotd is not reachable or does not answer; 4 the job was
+cancelled or stopped; 5 timed out waiting for the job (--timeout), which goes on; 6 a
+localise sweep ended without a safe decision (the place is not known for sure; with
+--stop-on area, nor its area); 7 robotd stopped (shut down) during the job, which resumes
+when robotd starts again;
 141 the reader of robotctl's output went away (`robotctl jobs | head`), as a process killed
 by SIGPIPE; 130 Ctrl-C (a job it followed goes on in robotd: robotctl says so and how to
 cancel it). `robotctl worker` exits 0 when every endpoint of worker.endpoints answered, 1
@@ -29,9 +31,12 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import math
 import os
+import stat
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -43,6 +48,38 @@ INTERRUPTED = 7
 CLOSED_STDOUT = 128 + 13  # 141: a shell's code for a process killed by SIGPIPE
 CTRL_C = 128 + 2  # 130: a shell's code for a process ended by Ctrl-C (SIGINT)
 DEFAULT_SOCKET = "/run/robotd/control.sock"
+WORKER_MAX_TIMEOUT_S = 60.0  # robotd.workercheck.MAX_TIMEOUT_S: importing it takes 0.5 s (ZeroMQ)
+
+
+def _seconds(most_s: float = math.inf) -> Callable[[str], float]:
+    """An argparse type: a finite number of seconds above 0 and at most `most_s`, so a
+    timeout of 0 is a usage error naming its option, not a job queued and left at once."""
+
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not a number of seconds") from None
+        if not (math.isfinite(value) and 0 < value <= most_s):
+            most = "" if math.isinf(most_s) else f" and at most {most_s:g}"
+            raise argparse.ArgumentTypeError(
+                f"must be a number of seconds above 0{most}, got {text}"
+            )
+        return value
+
+    return parse
+
+
+def _count(text: str) -> int:
+    """An argparse type: a whole number above 0 (robotd reads a --limit of 0 or less as
+    none, or all)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be a whole number above 0, got {text}")
+    return value
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -72,7 +109,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="stop early once sure of the place (default) or of its area, where one is "
         "declared (default: robotd's sweep.stop_on)",
     )
-    sw.add_argument("--frames", type=int, help="frames in the sweep (default: the setting)")
+    sw.add_argument(
+        "--frames", type=_count, metavar="N", help="frames in the sweep (default: the setting)"
+    )
     sw.add_argument(
         "--coarse",
         type=float,
@@ -81,14 +120,20 @@ def build_parser() -> argparse.ArgumentParser:
         "one step at a time; default: robotd's sweep.coarse_deg)",
     )
     sw.add_argument("--no-wait", action="store_true", help="queue the job and return")
-    sw.add_argument("--timeout", type=float, default=900.0, help="seconds to wait (900)")
+    sw.add_argument(
+        "--timeout", type=_seconds(), default=900.0, metavar="S", help="seconds to wait (900)"
+    )
     rot = sub.add_parser("rotate", parents=[common], help="turn on the spot by DEG (CCW +)")
     rot.add_argument("deg", type=float)
     rot.add_argument("--no-wait", action="store_true")
-    rot.add_argument("--timeout", type=float, default=120.0)
+    rot.add_argument(
+        "--timeout", type=_seconds(), default=120.0, metavar="S", help="seconds to wait (120)"
+    )
     sub.add_parser("stop", parents=[common], help="stop the robot now, cancel waiting jobs")
     jobs = sub.add_parser("jobs", parents=[common], help="the queue and its history")
-    jobs.add_argument("--limit", type=int, default=20)
+    jobs.add_argument(
+        "--limit", type=_count, default=20, metavar="N", help="the newest N jobs (20)"
+    )
     can = sub.add_parser("cancel", parents=[common], help="cancel a job")
     can.add_argument("id", type=int)
     wt = sub.add_parser(
@@ -101,9 +146,13 @@ def build_parser() -> argparse.ArgumentParser:
         "come back and follow the resumed job.",
     )
     wt.add_argument("id", type=int)
-    wt.add_argument("--timeout", type=float, default=900.0, help="seconds to wait (900)")
+    wt.add_argument(
+        "--timeout", type=_seconds(), default=900.0, metavar="S", help="seconds to wait (900)"
+    )
     lg = sub.add_parser("logs", parents=[common], help="robotd's recent log lines")
-    lg.add_argument("--limit", type=int, default=50)
+    lg.add_argument(
+        "--limit", type=_count, default=50, metavar="N", help="the newest N log lines (50)"
+    )
     lg.add_argument("-f", "--follow", action="store_true", help="keep printing new lines")
     wk = sub.add_parser(
         "worker",
@@ -116,10 +165,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     wk.add_argument(
         "--timeout",
-        type=float,
+        type=_seconds(WORKER_MAX_TIMEOUT_S),
         default=2.0,
         metavar="S",
-        help="seconds to wait for each endpoint (2, at most 60)",
+        help=f"seconds to wait for each endpoint (2, at most {WORKER_MAX_TIMEOUT_S:g})",
     )
     return p
 
@@ -139,11 +188,14 @@ def main(argv: list[str] | None = None) -> int:
             os.dup2(devnull, sys.stdout.fileno())
         return CLOSED_STDOUT
     except ConnectionError as err:
-        _err(args, "unreachable", str(err))
+        _err(args, "unreachable", _not_a_socket(Path(args.socket)) or str(err))
         return UNREACHABLE
     except TimeoutError as err:
-        _err(args, "timeout", f"robotd did not answer in time: {err}")
-        return TIMEOUT
+        # A robotd that took the connection but does not answer (stopped, hung, or another
+        # program on its socket) is as good as unreachable: 3, which a watchdog checks for;
+        # 5 is for a job that goes on past --timeout.
+        _err(args, "not_answering", f"robotd did not answer in time: {err}")
+        return UNREACHABLE
     except KeyboardInterrupt:
         if args.command in ("sweep", "rotate"):
             # between the request and robotd's answer: the job may be queued all the same
@@ -156,6 +208,19 @@ def main(argv: list[str] | None = None) -> int:
         elif args.command == "wait":
             _err(args, "interrupted", _goes_on(args.id))
         return CTRL_C
+
+
+def _not_a_socket(path: Path) -> str | None:
+    """Why robotd is not listening on `path`, where it is there but not a socket (connecting
+    to a file says only "Connection refused"); None where it is a socket, or absent."""
+    try:
+        mode = path.stat().st_mode
+    except OSError:
+        return None
+    if stat.S_ISSOCK(mode):
+        return None
+    what = "a folder, not" if stat.S_ISDIR(mode) else "a file, not" if stat.S_ISREG(mode) else "not"
+    return f"robotd is not listening on {path}: it is {what} a socket (is --socket right?)"
 
 
 def _err(args: argparse.Namespace, code: str, msg: str) -> None:

@@ -346,6 +346,21 @@ def test_a_short_sweep_and_a_learn_with_its_own_step_are_allowed(rp: Any) -> Non
     )
 
 
+@pytest.mark.parametrize("cmd", ["jobs", "logs"])
+@pytest.mark.parametrize("limit", [0, -1, "5", 2.5, True])
+def test_a_listing_limit_is_a_whole_number_above_zero(rp: Any, cmd: str, limit: Any) -> None:
+    """jobs' and logs' `limit` is the newest so many: 0 or below is refused naming it (0
+    listed no jobs and the whole log, -1 every job), as is anything but a whole number."""
+    with pytest.raises(
+        ValueError, match=re.escape(f"limit must be a whole number above 0, got {limit!r}")
+    ):
+        rp.daemon.handle({"cmd": cmd, "limit": limit})
+    rp.daemon.handle({"cmd": "sweep", "frames": 2})
+    rp.daemon.handle({"cmd": "sweep", "frames": 2})
+    listed = rp.daemon.handle({"cmd": cmd, "limit": 1})["jobs" if cmd == "jobs" else "lines"]
+    assert len(listed) <= 1 and (cmd == "logs" or len(listed) == 1)
+
+
 def test_a_sweep_of_zero_frames_is_not_turned_into_the_default(rp: Any) -> None:
     """frames 0 in a job's params fails the job by name, not a 36-frame sweep; the job's
     error is what a user reads (robotctl), without the Python class it was raised as."""

@@ -2,9 +2,16 @@
 
 from __future__ import annotations
 
+import argparse
+import io
+import re
+import time
+from typing import Any
+
+import pytest
 from rich.console import Console
 
-from robotd.progress import _report
+from robotd.progress import _report, follow
 
 
 def _printed(job: dict, last: dict | None = None) -> str:
@@ -96,3 +103,92 @@ def test_the_waiting_line_says_why_each_endpoint_failed() -> None:
     }
     lines = waiting_line(29, ev).splitlines()
     assert ["  tcp://laptop:5555: refused"] == lines[1:]
+
+
+LONG_PLACE = "second-floor-east-wing-corridor-by-the-lifts-opposite-the-seminar-room"
+# the user walk's decision: `robotctl sweep --stop-on area` on an 80-column terminal
+KITCHEN: dict[str, Any] = {"best_place": "kitchen", "ratio": 0.16, "agreement": 1.0}
+KITCHEN.update(view_deg=63.0, safe=True, area="ground floor", area_safe=True)
+LOCALISE: dict[str, Any] = {"id": 29, "kind": "localise", "params": {}}
+
+
+def _followed(job: dict[str, Any], decision: dict[str, Any] | None, console: Console) -> None:
+    """follow() of `job` on `console`: 36 frames planned, `decision` after the sixth, then
+    the seventh, and the job's end."""
+    jid = job["id"]
+    events = [{"event": "sweep_started", "job_id": jid, "frames": 36}]
+    events += [{"event": "frame", "job_id": jid, "seq": i} for i in range(6)]
+    events += [] if decision is None else [{"event": "decision", "job_id": jid, **decision}]
+    events += [{"event": "frame", "job_id": jid, "seq": 6}]
+    events += [{"event": "job_finished", "job": {**job, "state": "failed", "error": "x"}}]
+    follow(
+        argparse.Namespace(json=False), job, iter(events), time.monotonic() + 30, console=console
+    )
+
+
+def _live_line(job: dict[str, Any], decision: dict[str, Any] | None, width: int) -> str:
+    """The live line follow() leaves on a terminal `width` columns wide (its last redraw)."""
+    out = io.StringIO()
+    console = Console(file=out, width=width, force_terminal=True, color_system=None)
+    _followed(job, decision, console)
+    last = out.getvalue().split("\x1b[2K")[-1]  # each redraw begins by erasing the line
+    return re.sub(r"\x1b\[[0-9;?]*[A-Za-z]", "", last).splitlines()[0]
+
+
+@pytest.mark.parametrize("width", [60, 80, 120])
+def test_the_live_line_keeps_job_frames_place_ratio_safe_and_time(width: int) -> None:
+    """At 60, 80 and 120 columns the live line has the job id, frames 7/36, the best place,
+    its ratio, SAFE and the timer, and is no wider than the terminal."""
+    line = _live_line(LOCALISE, KITCHEN, width)
+    assert (True, True, True, True, True) == (
+        line.startswith("job 29 "),
+        " 7/36 " in line,
+        "best kitchen  ratio 0.16  SAFE" in line,
+        re.search(r" \d:\d\d:\d\d$", line) is not None,
+        len(line) <= width,
+    ), line
+
+
+def test_the_live_line_cuts_the_free_text_first() -> None:
+    """The area and agreement are what a narrow terminal cuts: whole at 120 columns, gone
+    at 80 (where rich kept `area ground fl…` and cut the frame count and the timer)."""
+    wide, narrow = _live_line(LOCALISE, KITCHEN, 120), _live_line(LOCALISE, KITCHEN, 80)
+    detail = "SAFE  area ground floor SAFE  agree 100% over 63 deg 0:00:"
+    assert (True, False) == (detail in wide, "agree" in narrow), (wide, narrow)
+
+
+def test_the_live_line_cuts_a_long_place_name_not_its_ratio() -> None:
+    """A best place whose name does not fit is cut with an ellipsis; its ratio and the
+    timer stay."""
+    long = {**KITCHEN, "best_place": LONG_PLACE, "safe": False}
+    line = _live_line(LOCALISE, long, 60)
+    assert (True, True, True) == (
+        "best second-floor-" in line and "…  ratio 0.16" in line,
+        line.startswith("job 29 ") and " 7/36 " in line,
+        re.search(r" \d:\d\d:\d\d$", line) is not None,
+    ), line
+
+
+def test_the_live_line_cuts_a_learns_place_name_after_the_job_id() -> None:
+    """A learn of a long place name at 80 columns: its description is cut (with an ellipsis)
+    so that the frame count and timer stay (they were what rich cut)."""
+    learn = {"id": 1, "kind": "learn", "params": {"place": LONG_PLACE}}
+    line = _live_line(learn, None, 80)
+    assert (True, True, True) == (
+        line.startswith("job 1 learn second-floor-") and "…" in line,
+        " 7/36 " in line,
+        re.search(r" \d:\d\d:\d\d$", line) is not None,
+    ), line
+
+
+def test_a_pipe_gets_the_decision_in_its_line_as_before() -> None:
+    """Where stdout is no terminal, each frame's line is the job, M/N, the decision's words
+    in their old order (agreement, SAFE, area) and the time, two spaces apart, unwrapped."""
+    out = io.StringIO()
+    console = Console(file=out, width=80, force_terminal=False, soft_wrap=True)
+    _followed(LOCALISE, KITCHEN, console)
+    lines = [line for line in out.getvalue().splitlines() if line.startswith("job 29 loc")]
+    assert (
+        "job 29 localise   7/36  best kitchen  ratio 0.16  agree 100% over 63 deg  SAFE  area"
+        " ground floor SAFE  H:MM:SS"
+    ) == re.sub(r"\d:\d\d:\d\d$", "H:MM:SS", lines[-1]), out.getvalue()

@@ -67,6 +67,84 @@ def test_a_socket_under_a_file_is_unreachable_with_a_message(tmp_path: Path) -> 
     ), r.stderr
 
 
+def test_a_socket_path_that_is_a_file_says_it_is_no_socket(tmp_path: Path) -> None:
+    """`--socket` naming a plain file exits 3 saying it is a file, not a socket (it said
+    only "Connection refused")."""
+    (tmp_path / "file").write_text("")
+    r = _ctl("status", "--socket", str(tmp_path / "file"))
+    want = (
+        f"robotctl: robotd is not listening on {tmp_path / 'file'}: it is a file, not a socket"
+        " (is --socket right?)"
+    )
+    assert (3, want) == (r.returncode, r.stderr.strip())
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["sweep", "--timeout", "0"],
+        ["sweep", "--timeout", "-5"],
+        ["sweep", "--timeout", "nan"],
+        ["rotate", "90", "--timeout", "0"],
+        ["wait", "1", "--timeout", "0"],
+        ["worker", "--timeout", "0"],
+        ["worker", "--timeout", "61"],
+        ["sweep", "--frames", "0"],
+        ["jobs", "--limit", "0"],
+        ["jobs", "--limit", "-1"],
+        ["logs", "--limit", "0"],
+    ],
+)
+def test_a_timeout_or_count_out_of_range_is_a_usage_error_before_anything_is_asked(
+    argv: list[str], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A --timeout, --frames or --limit of 0 or less (a --timeout of the worker check over
+    60 s) exits 2 naming the option, and robotd is asked nothing: no job is queued."""
+    asked: list[dict[str, Any]] = []
+
+    def ask(req: dict[str, Any]) -> dict[str, Any]:
+        asked.append(req)
+        return {}
+
+    srv = ControlServer(tmp_path / "c.sock", ask, EventBus(), group=None)
+    srv.start()
+    try:
+        with pytest.raises(SystemExit) as exited:
+            main([*argv, "--socket", str(srv.path)])
+    finally:
+        srv.close()
+    err = capsys.readouterr().err
+    assert (2, True, []) == (exited.value.code, f"error: argument {argv[-2]}: " in err, asked), err
+
+
+def test_the_worker_checks_longest_timeout_is_robotds() -> None:
+    """robotctl refuses a `worker --timeout` over robotd's own bound, no other."""
+    from robotd.robotctl import WORKER_MAX_TIMEOUT_S
+    from robotd.workercheck import MAX_TIMEOUT_S
+
+    assert MAX_TIMEOUT_S == WORKER_MAX_TIMEOUT_S
+
+
+def test_a_robotd_that_does_not_answer_is_unreachable(tmp_path: Path) -> None:
+    """robotd stopped (SIGSTOP): `robotctl status` exits 3, as for a robotd not reachable
+    (it exited 5, the code of a job that goes on past --timeout), saying it did not answer."""
+    stack = Stack(tmp_path)
+    cfg = stack.robotd_config(
+        "robotd", "sim://", "sim://?robot=sim", "tcp://127.0.0.1:1", insecure=True
+    )
+    try:
+        sock = stack.robotd(cfg)
+        stack.procs["robotd"].send_signal(signal.SIGSTOP)
+        try:
+            r = _ctl("status", "--socket", str(sock))
+        finally:
+            stack.procs["robotd"].send_signal(signal.SIGCONT)
+    finally:
+        stack.close()
+    want = "robotctl: robotd did not answer in time: no reply to 'status' within 5.0 s"
+    assert (3, want) == (r.returncode, r.stderr.strip())
+
+
 @pytest.fixture
 def open_dir() -> Iterator[Path]:
     """A folder any user may enter (pytest's tmp_path is its owner's only)."""
@@ -421,11 +499,17 @@ def test_a_pipe_gets_a_whole_progress_line_per_frame(tmp_path: Path) -> None:
     ), text
 
 
-def test_a_terminal_keeps_the_live_progress_line(tmp_path: Path) -> None:
-    """On a terminal the progress is rich's live bar, redrawn in place (cursor codes)."""
+def _learning_on_a_terminal(tmp_path: Path, columns: int | None = None) -> tuple[int, str]:
+    """`_learning_a_long_name` with its stdout a pseudo-terminal (`columns` wide, where
+    given: as `stty cols`); its exit code and all it wrote there."""
+    import fcntl
     import pty
+    import struct
+    import termios
 
     master, slave = pty.openpty()
+    if columns is not None:
+        fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", 24, columns, 0, 0))
     chunks: list[bytes] = []
 
     def read() -> None:
@@ -446,8 +530,34 @@ def test_a_terminal_keeps_the_live_progress_line(tmp_path: Path) -> None:
         os.close(slave)
         reader.join(10)
         os.close(master)
-    text = b"".join(chunks).decode(errors="replace")
+    return rc, b"".join(chunks).decode(errors="replace")
+
+
+def test_a_terminal_keeps_the_live_progress_line(tmp_path: Path) -> None:
+    """On a terminal the progress is rich's live bar, redrawn in place (cursor codes)."""
+    rc, text = _learning_on_a_terminal(tmp_path)
     assert (0, True, True) == (rc, "\x1b[?25l" in text, "\x1b[2K" in text), text
+
+
+def test_an_80_column_terminal_keeps_the_frame_count_and_the_timer(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A learn of a long place name on an 80-column terminal: the live line's last redraw
+    has the job id, frames 3/3 and the elapsed time, the place name cut to make room (rich
+    cut the frame count and the timer), and is no wider than the terminal."""
+    import re
+
+    monkeypatch.delenv("COLUMNS", raising=False)  # rich would take it over the terminal's
+    rc, text = _learning_on_a_terminal(tmp_path, columns=80)
+    drawn = [re.sub(r"\x1b\[[0-9;?]*[A-Za-z]", "", x) for x in text.split("\x1b[2K")]
+    last = [x.splitlines()[0] for x in drawn if x.startswith("job 1 learn")][-1]
+    assert (0, True, True, True, True) == (
+        rc,
+        last.startswith("job 1 learn second-floor-") and "…" in last,
+        " 3/3 " in last,
+        re.search(r" \d:\d\d:\d\d$", last) is not None,
+        len(last) <= 80,
+    ), last
 
 
 def test_jobs_says_what_each_finished_job_did(tmp_path: Path) -> None:
