@@ -108,7 +108,7 @@ def _check_place(url: str, world_ref: str, place: str) -> None:
     from hal.world.manifest import load_world
 
     try:
-        world = load_world(world_ref)
+        world = load_world(world_ref, check_files=False)
         if place:
             world.place(place)
     except DatasetError as err:

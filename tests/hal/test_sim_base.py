@@ -43,10 +43,10 @@ def test_no_error_model_tracks_exactly() -> None:
 
 def test_registers_for_the_sim_camera() -> None:
     """A connected sim base is found by its robot name, at its true start pose."""
-    with open_base("sim://?robot=cam-test&place=hall&heading=12.5") as base:
+    with open_base("sim://?robot=cam-test&place=hallway&heading=12.5") as base:
         base.connect()
         pose = sim_pose.lookup("cam-test").true_pose()
-    assert ("hall", 12.5) == (pose.place, pose.heading_deg)
+    assert ("hallway", 12.5) == (pose.place, pose.heading_deg)
 
 
 def test_writes_pose_file(tmp_path) -> None:  # type: ignore[no-untyped-def]

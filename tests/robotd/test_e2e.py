@@ -406,13 +406,16 @@ def test_robotd_killed_while_the_sweep_waits_for_the_base_link_starts_it_again(
     sock = stack.robotd(cfg)
     done = wait_job(sock, job["id"], 120.0)
     r = done["result"]
-    assert ("succeeded", 12, 1, f"{job['params']['sweep_id']}-1", []) == (
+    assert ("succeeded", 12, 1, f"{job['params']['sweep_id']}-1") == (
         done["state"],
         r["frames"],
         r.get("link_restarts"),
         r["sweep_id"],
-        list((stack.root / "robotd-state" / "spool").iterdir()),
     ), done
+    # the spool goes just after the job is recorded done (kept until then: a crash before
+    # resumes it), so a loaded machine may list it for a moment
+    spool = stack.root / "robotd-state" / "spool"
+    wait_for(lambda: not list(spool.iterdir()), 10.0, "the spool emptied")
 
 
 @pytest.mark.parametrize(
