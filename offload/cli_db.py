@@ -157,6 +157,9 @@ def _export(args: argparse.Namespace) -> int:
 
     check_writable("--out", args.out, args.out.parent)
     with KeypointDB(args.db, create=False) as db:
+        # Reads miss damage in pages they do not touch (the visits are read from an index
+        # alone): an export of a damaged file is refused, not written with rows missing.
+        db.check_intact()
         hfov = worker_config(db, preset(args.config)).votes.hfov_deg
         visits = db.visit_headings()
         if not visits:
@@ -179,6 +182,7 @@ def _export(args: argparse.Namespace) -> int:
 def _remove(args: argparse.Namespace) -> int:
     from robotd.errors import DatabaseError
     from vision.database import KeypointDB
+    from vision.db_file import is_damaged
 
     with KeypointDB(args.db, create=False) as db:
         gone = db.remove(args.names)
@@ -192,6 +196,8 @@ def _remove(args: argparse.Namespace) -> int:
         try:
             before, after = db.compact()
         except DatabaseError as err:
+            if is_damaged(err):  # met reading the whole file: it needs restoring, not compacting
+                raise
             print(f"{err}; the removal stands")
         else:
             print(f"{args.db}: {before / 1e6:.1f} -> {after / 1e6:.1f} MB on disk")

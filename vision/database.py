@@ -30,12 +30,14 @@ from vision.db_file import (
     check_kind,
     check_path,
     connect,
+    damaged_error,
     is_busy,
     wal_path,
     writable,
 )
 from vision.extract import decode, extract
 from vision.hnsw_file import graph_path
+from vision.names import AREA_RULE, is_area_name
 from vision.prune import keep_masks
 from vision.schema import MIGRATIONS, SCHEMA_VERSION
 from vision.visits import (
@@ -120,7 +122,10 @@ class KeypointDB:
 
     Opened read-only where the file or its folder cannot be written (a read-only mount):
     the reading commands work, a write is refused naming the file. Every error is a
-    DatabaseError naming the file and what is wrong."""
+    DatabaseError naming the file and what is wrong; damage SQLite finds in the file, at
+    whichever statement or row, is `vision.db_file.damaged_error` (what SQLite said, and
+    to restore the file or move it aside). Damage in pages a command does not read goes
+    unseen unless it calls `check_intact`."""
 
     def __init__(self, path: str | Path, *, create: bool = True) -> None:
         self.path = Path(path)
@@ -230,12 +235,31 @@ class KeypointDB:
                 (config.extract.model_dump_json(),),
             )
 
+    def check_intact(self) -> None:
+        """Refuse a file SQLite's integrity check finds damaged (`damaged_error`, its
+        first problem named). It reads every page: 6-7 s for a 680 MB file not in the page
+        cache, 0.3 s for one that is, so it is for commands that read or write the whole
+        file anyway (export, import), not a worker's start. An integrity check rather than
+        a quick_check: the export reads its visits from the indexes alone, and only it
+        finds an index that disagrees with its table (rows that would go missing)."""
+        found = [r[0] for r in self._conn.execute("PRAGMA integrity_check(1)")]
+        if found != ["ok"]:
+            problems = [
+                line
+                for row in found
+                for line in row.splitlines()
+                if line.strip() and not line.startswith("*** in database")
+            ]
+            raise damaged_error(self.path, f"SQLite's integrity check: {'; '.join(problems)}")
+
     def check_import(
         self, config: VisionConfig, visits: Sequence[tuple[str, str]], replace: bool
     ) -> None:
         """Refuse before anything is extracted what `write_visits` of these (place, visit)
-        would refuse after: another extraction, visits already stored (unless `replace`),
-        a file read-only or locked by another process. Raises DatabaseError."""
+        would refuse after, or should not write into: a damaged file (`check_intact`),
+        another extraction, visits already stored (unless `replace`), a file read-only or
+        locked by another process. Raises DatabaseError."""
+        self.check_intact()
         self.check_extracted(config)
         taken = [f"{p}/{v}" for p, v in sorted(set(visits) & set(self.visits()))]
         if taken and not replace:
@@ -474,6 +498,9 @@ class KeypointDB:
     def _set_area(self, area: str | None, places: Sequence[str]) -> None:
         if area is not None and not area.strip():
             raise DatabaseError("an area needs a name (or none, to take places out of theirs)")
+        if area is not None and not is_area_name(area):
+            # an area's name is shown in robotctl's line a frame and a dataset's JSON
+            raise DatabaseError(f"bad area name {area!r}: {AREA_RULE}")
         c = self._conn
         known = {r[0] for r in c.execute("SELECT name FROM places")}
         unknown = sorted(set(places) - known)

@@ -1,15 +1,19 @@
 """The SQLite file under a keypoint database: whether a path can hold one, opening it
 (read-only where it cannot be written), telling ours from another program's file before
-anything is written into it, and transactions that name a lock held elsewhere.
+anything is written into it, transactions that name a lock held elsewhere, and a file
+SQLite finds damaged (any statement, any row read: `damaged_error`).
 `vision.database.KeypointDB` is built on these; every error is a DatabaseError naming the
 file and what is wrong."""
 
 from __future__ import annotations
 
+import functools
 import os
 import sqlite3
+from collections.abc import Callable
 from pathlib import Path
 from types import TracebackType
+from typing import Any, TypeVar, cast
 
 from robotd.errors import DatabaseError
 
@@ -62,16 +66,103 @@ def locked_error(path: Path, waited_s: float = BUSY_TIMEOUT_S) -> DatabaseError:
     )
 
 
+def is_damaged(err: BaseException) -> bool:
+    """Whether SQLite found the file damaged (SQLITE_CORRUPT and its extended codes:
+    "database disk image is malformed"): its own error, or the DatabaseError a statement
+    raised from it (`damaged_error`)."""
+    said = err.__cause__ if isinstance(err, DatabaseError) else err
+    return (
+        isinstance(said, sqlite3.DatabaseError)
+        and getattr(said, "sqlite_errorcode", 0) & 0xFF == sqlite3.SQLITE_CORRUPT
+    )
+
+
+def damaged_error(path: Path, found: str) -> DatabaseError:
+    """The refusal of a file SQLite found damaged; `found` is what it said."""
+    return DatabaseError(
+        f"the keypoint database {path} is damaged ({found}): with no worker serving it, "
+        "restore it from a backup or an export (`offload db import EXPORT --db NEW`), or "
+        "move it aside (`offload serve` then starts an empty one)"
+    )
+
+
+def _raise_if_damaged(err: sqlite3.DatabaseError, path: Path) -> None:
+    if is_damaged(err):
+        raise damaged_error(path, f"SQLite: {err}") from err
+
+
+_Method = TypeVar("_Method", bound=Callable[..., Any])
+
+
+def _naming_damage(method: _Method) -> _Method:
+    """`method` of a cursor, with SQLite finding the file damaged turned into
+    `damaged_error`; every other error (a lock held elsewhere: OperationalError) is left
+    as it is, for its own handling."""
+
+    @functools.wraps(method)
+    def call(self: _Cursor, *args: Any) -> Any:
+        try:
+            return method(self, *args)
+        except sqlite3.DatabaseError as err:
+            _raise_if_damaged(err, self.path)
+            raise
+
+    return cast("_Method", call)
+
+
+class _Cursor(sqlite3.Cursor):
+    """A cursor whose statements and rows read name a damaged file (`_naming_damage`)."""
+
+    path: Path
+    execute = _naming_damage(sqlite3.Cursor.execute)
+    executemany = _naming_damage(sqlite3.Cursor.executemany)
+    executescript = _naming_damage(sqlite3.Cursor.executescript)
+    fetchone = _naming_damage(sqlite3.Cursor.fetchone)
+    fetchmany = _naming_damage(sqlite3.Cursor.fetchmany)
+    fetchall = _naming_damage(sqlite3.Cursor.fetchall)
+    __next__ = _naming_damage(sqlite3.Cursor.__next__)
+
+
+class _Connection(sqlite3.Connection):
+    """A connection to the keypoint database at `path` whose `execute`, `executemany` and
+    `executescript` run on a `_Cursor`: the one place where SQLite finding the file
+    damaged, at whichever statement or row, becomes a DatabaseError naming the file."""
+
+    path: Path
+
+    def _cursor(self) -> _Cursor:
+        cur = self.cursor(_Cursor)  # as cursor() makes one: the row factory copied
+        cur.path = self.path
+        return cur
+
+    def execute(self, sql: str, parameters: Any = (), /) -> sqlite3.Cursor:
+        return self._cursor().execute(sql, parameters)
+
+    def executemany(self, sql: str, parameters: Any, /) -> sqlite3.Cursor:
+        return self._cursor().executemany(sql, parameters)
+
+    def executescript(self, sql_script: str, /) -> sqlite3.Cursor:
+        return self._cursor().executescript(sql_script)
+
+
 def connect(path: Path, read_only: bool) -> sqlite3.Connection:
-    """A connection to `path`: read-write, or read-only where it cannot be written."""
+    """A connection to `path`: read-write, or read-only where it cannot be written. A
+    statement or row that SQLite finds damaged raises `damaged_error`."""
     if not read_only:
-        return sqlite3.connect(path, isolation_level=None, timeout=BUSY_TIMEOUT_S)
-    # A WAL file's readers share its -shm beside it. Where the folder is read-only and
-    # holds no -wal, no process can have written the file since it was last closed nor
-    # write it now (a writer needs the -wal), so it is read as immutable: no -shm needed
-    immutable = not os.access(path.parent, os.W_OK) and not wal_path(path).exists()
-    uri = path.resolve().as_uri() + "?mode=ro" + ("&immutable=1" if immutable else "")
-    return sqlite3.connect(uri, uri=True, isolation_level=None, timeout=BUSY_TIMEOUT_S)
+        conn = sqlite3.connect(
+            path, isolation_level=None, timeout=BUSY_TIMEOUT_S, factory=_Connection
+        )
+    else:
+        # A WAL file's readers share its -shm beside it. Where the folder is read-only and
+        # holds no -wal, no process can have written the file since it was last closed nor
+        # write it now (a writer needs the -wal), so it is read as immutable: no -shm needed
+        immutable = not os.access(path.parent, os.W_OK) and not wal_path(path).exists()
+        uri = path.resolve().as_uri() + "?mode=ro" + ("&immutable=1" if immutable else "")
+        conn = sqlite3.connect(
+            uri, uri=True, isolation_level=None, timeout=BUSY_TIMEOUT_S, factory=_Connection
+        )
+    conn.path = path
+    return conn
 
 
 def check_kind(conn: sqlite3.Connection, path: Path, read_only: bool) -> bool:
@@ -87,6 +178,8 @@ def check_kind(conn: sqlite3.Connection, path: Path, read_only: bool) -> bool:
         }
     except sqlite3.DatabaseError as err:
         if err.sqlite_errorcode == sqlite3.SQLITE_NOTADB:
+            if _has_sqlite_magic(path):  # an SQLite file past its first 16 bytes: damaged
+                raise damaged_error(path, f"SQLite: {err}") from err
             raise DatabaseError(f"{path} is not a keypoint database (not an SQLite file)") from err
         if read_only and err.sqlite_errorcode & 0xFF == sqlite3.SQLITE_CANTOPEN:
             raise DatabaseError(
@@ -106,6 +199,14 @@ def check_kind(conn: sqlite3.Connection, path: Path, read_only: bool) -> bool:
             "name another file, or a new one"
         )
     return False
+
+
+def _has_sqlite_magic(path: Path) -> bool:
+    try:
+        with path.open("rb") as f:
+            return f.read(16) == b"SQLite format 3\x00"
+    except OSError:
+        return False
 
 
 class Transaction:

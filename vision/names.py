@@ -30,3 +30,16 @@ def check_name(name: str, what: str = "name") -> str:
     if not is_name(name):
         raise ValueError(f"bad {what} name {name!r}: {NAME_RULE}")
     return name
+
+
+# An area (an open-plan space, `offload db area`) is a name for people, not a folder: words
+# with spaces, shown in robotctl's line a frame and kept in a dataset's JSON, so one line.
+AREA_RULE = (
+    f"1-{MAX_NAME_CHARS} printable characters (spaces between words: 'ground floor'), no "
+    "line break or tab, none at either end"
+)
+
+
+def is_area_name(area: str) -> bool:
+    """Whether `area` follows AREA_RULE."""
+    return 0 < len(area) <= MAX_NAME_CHARS and area.isprintable() and area == area.strip()

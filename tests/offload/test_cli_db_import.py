@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 from tests.offload.conftest import run_offload
-from tests.vision.conftest import make_pano, sweep_frames
+from tests.vision.conftest import damage, make_pano, sweep_frames
 from tests.vision.test_database_locks import held
 from vision.config import preset
 from vision.database import KeypointDB
@@ -106,3 +106,22 @@ def test_the_checks_pass_a_database_that_takes_the_import(tmp_path, dataset, sto
     with KeypointDB(db, create=False) as kdb:
         assert [("room0", "A"), ("room1", "A")] == kdb.visits()
         assert preset("default").extract == kdb.extract_config()
+
+
+def test_a_damaged_database_is_refused_before_extracting(
+    tmp_path: Path, dataset: Path, stored: Path
+) -> None:
+    """Damaged frames, which nothing read before the write would meet: the integrity check
+    refuses the file before minutes of extraction, naming it and the damaged page."""
+    db = tmp_path / "k.sqlite"
+    shutil.copyfile(stored, db)
+    page = damage(db, "frames")
+    before = db.read_bytes()
+    run = run_offload("db", "import", dataset, "--db", db, "--replace")
+    assert 2 == run.returncode
+    assert run.stderr.startswith(
+        f"offload: error: the keypoint database {db} is damaged (SQLite's integrity check: "
+        f"Page {page}: "
+    )
+    assert 1 == len(run.stderr.splitlines()) and "Traceback" not in run.stderr
+    assert before == db.read_bytes()

@@ -15,9 +15,10 @@ from typing import Any
 import pytest
 
 from offload.codec import decode, encode, pack
-from offload.protocol import End, Frame
+from offload.protocol import End, Frame, Hello
 from offload.worker import Worker
 from tests.offload.conftest import H, W, render
+from tests.vision.conftest import damage
 
 Frames = list[tuple[float, bytes]]
 
@@ -165,6 +166,36 @@ def test_a_locked_database_at_the_end_is_busy_and_the_sweep_kept(
         other.close()
         w.close()
     assert ("busy", "final", 6) == (busy.code, final.kind, final.visit["sets"])
+
+
+def test_a_learn_into_a_damaged_database_answers_db_error_naming_it_and_serves_on(
+    tmp_path: Path, lab: Frames
+) -> None:
+    """Damaged frames, which a start does not read: the learn's write meets the damage
+    and answers db_error saying so (not `internal`), and the worker answers on."""
+    db = tmp_path / "db.sqlite"
+    first = Worker(db)
+    try:
+        _send(first, "teach", lab)
+        assert "final" == _end(first, "teach", 6).kind
+    finally:
+        first.close()
+    damage(db, "frames")
+    w = Worker(db)
+    try:
+        frames = [_ask(w, _frame("b", seq, h, d, visit="B")) for seq, (h, d) in enumerate(lab)]
+        reply = _end(w, "b", 6)
+        welcome = _ask(w, [pack(Hello())])
+    finally:
+        w.close()
+    assert ["stored"] * 6 == [f.kind for f in frames]
+    assert ("db_error", True) == (
+        reply.code,
+        reply.message.startswith(
+            f"the keypoint database {db} is damaged (SQLite: database disk image is malformed)"
+        ),
+    )
+    assert ["lab"] == welcome.places
 
 
 def test_a_learn_end_extracts_nothing(

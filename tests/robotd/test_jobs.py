@@ -186,6 +186,7 @@ def test_a_damaged_job_store_is_refused_at_open(tmp_path: Path) -> None:
     with pytest.raises(DatabaseError) as err:
         JobStore(path)
     assert str(err.value).startswith(f"the job store {path} is damaged ("), str(err.value)
+    assert "\n" not in str(err.value)  # one line, as a log line or robotctl shows it
 
 
 @pytest.mark.parametrize(

@@ -2,11 +2,15 @@
 
 Each place is a seeded panorama of shapes and text; a second visit of a place is the same
 panorama turned (rolled) and re-exposed with noise, as a robot put down again would see it.
+Keypoint database files made of them (`three_visits`), and damaged on disk (`damage`).
 """
 
 from __future__ import annotations
 
+import contextlib
+import random
 import shutil
+import sqlite3
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -129,6 +133,39 @@ def three_visits(path: Path) -> Path:
         db.add_visit("room0", "B", sweep_frames(visit_of(pano, 37.0, 1), (160, 120)))
         db.add_visit("room1", "A", sweep_frames(make_pano(101), (160, 120)))
     return path
+
+
+def damage(path: Path, table: str, last_leaf: bool = False) -> int:
+    """Overwrite one page of `table` in the keypoint database file `path` with random bytes
+    (seeded by the table's name), as `dd if=/dev/urandom ... conv=notrunc` over it would:
+    its root page, or with `last_leaf` the leaf holding its last rows (found with SQLite's
+    dbstat table; the test is skipped where SQLite lacks it). Returns the page's number;
+    SQLite's quick_check then finds the file damaged."""
+    with contextlib.closing(sqlite3.connect(path)) as c:
+        size = c.execute("PRAGMA page_size").fetchone()[0]
+        if last_leaf:
+            try:
+                (page,) = c.execute(
+                    "SELECT pageno FROM dbstat WHERE name=? AND pagetype='leaf'"
+                    " ORDER BY path DESC LIMIT 1",
+                    (table,),
+                ).fetchone()
+            except sqlite3.OperationalError as err:
+                pytest.skip(f"this SQLite has no dbstat table: {err}")
+        else:
+            (page,) = c.execute(
+                "SELECT rootpage FROM sqlite_master WHERE name=?", (table,)
+            ).fetchone()
+    with path.open("r+b") as f:
+        f.seek((page - 1) * size)
+        f.write(random.Random(table).randbytes(size))
+    with contextlib.closing(sqlite3.connect(path)) as c:
+        try:
+            found = c.execute("PRAGMA quick_check").fetchall()
+        except sqlite3.DatabaseError:  # too damaged for the check to walk
+            found = []
+        assert [("ok",)] != found
+    return int(page)
 
 
 def graph_holds_the_descriptors(model: Any) -> bool:

@@ -1,6 +1,7 @@
 """Areas: places of one open-plan space, declared in the database, answered by decisions."""
 
 import json
+import re
 import shutil
 import sqlite3
 
@@ -40,6 +41,17 @@ def test_an_unknown_place_is_refused_and_nothing_is_written(db):
     assert {} == db.areas()
     with pytest.raises(DatabaseError, match="an area needs a name"):
         db.set_area(" ", ["room0"])
+
+
+@pytest.mark.parametrize("area", ["a\nb", "tab\there", " lead", "trail ", "x" * 129, "bell\x07"])
+def test_an_area_name_that_would_break_a_line_is_refused(db, area):
+    """An area's name is shown in robotctl's line a frame: a line break, tab, control
+    character, space at either end or over 128 characters is refused naming it, nothing
+    written; words with spaces are a name ('ground floor')."""
+    with pytest.raises(DatabaseError, match=re.escape(f"bad area name {area!r}: 1-128 printable")):
+        db.set_area(area, ["room0"])
+    assert {} == db.areas()
+    assert {"room0": "ground floor"} == db.set_area("ground floor", ["room0"])
 
 
 def test_a_schema_2_file_gains_areas(tmp_path, panos):
