@@ -188,16 +188,22 @@ def test_a_coarse_step_must_be_a_multiple_of_the_step(tmp_path: Path) -> None:
         load_settings(_toml(tmp_path, "[sweep]\ncoarse_deg = 25\n"))
 
 
-def test_print_config_round_trips(tmp_path: Path) -> None:
-    """`robotd --print-config` prints TOML that loads back to the same settings."""
-    cfg = _toml(tmp_path, "[sweep]\nframes = 12\n[worker]\ninsecure = true\n")
-    out = subprocess.run(
+def _print_config(cfg: Path) -> subprocess.CompletedProcess[str]:
+    """`robotd --config CFG --print-config`, run as a lab runs it."""
+    return subprocess.run(
         [sys.executable, "-m", "robotd.main", "--config", str(cfg), "--print-config"],
         capture_output=True,
         text=True,
         timeout=30,
-        check=True,
-    ).stdout
+    )
+
+
+def test_print_config_round_trips(tmp_path: Path) -> None:
+    """`robotd --print-config` prints TOML that loads back to the same settings."""
+    cfg = _toml(tmp_path, "[sweep]\nframes = 12\n[worker]\ninsecure = true\n")
+    r = _print_config(cfg)
+    assert 0 == r.returncode, r.stderr
+    out = r.stdout
     again = load_settings(_toml(tmp_path, out))
     assert load_settings(cfg).model_dump() == again.model_dump()
 
@@ -205,12 +211,7 @@ def test_print_config_round_trips(tmp_path: Path) -> None:
 def test_robotd_exits_2_naming_the_key(tmp_path: Path) -> None:
     """robotd with a typo in its config exits 2 and names the key on stderr."""
     cfg = _toml(tmp_path, "[sweep]\nstep_dg = 5\n")
-    r = subprocess.run(
-        [sys.executable, "-m", "robotd.main", "--config", str(cfg), "--print-config"],
-        capture_output=True,
-        text=True,
-        timeout=30,
-    )
+    r = _print_config(cfg)
     assert (2, True) == (r.returncode, "sweep.step_dg" in r.stderr)
 
 
@@ -218,12 +219,7 @@ def test_print_config_refuses_a_sim_place_the_world_does_not_hold(tmp_path: Path
     """A sim base put down in a place its world lacks is refused by --print-config (and
     so at start), exit 2, naming the key and the places there are."""
     cfg = _toml(tmp_path, '[base]\nurl = "sim://?world=demo&place=nowhere"\n')
-    r = subprocess.run(
-        [sys.executable, "-m", "robotd.main", "--config", str(cfg), "--print-config"],
-        capture_output=True,
-        text=True,
-        timeout=30,
-    )
+    r = _print_config(cfg)
     assert 2 == r.returncode
     assert "base.url: option world or place" in r.stderr and "known: bedroom" in r.stderr
 

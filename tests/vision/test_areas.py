@@ -43,13 +43,14 @@ def test_an_unknown_place_is_refused_and_nothing_is_written(db):
         db.set_area(" ", ["room0"])
 
 
-@pytest.mark.parametrize("area", ["a\nb", "tab\there", " lead", "trail ", "x" * 129, "bell\x07"])
-def test_an_area_name_that_would_break_a_line_is_refused(db, area):
+def test_an_area_name_that_would_break_a_line_is_refused(db):
     """An area's name is shown in robotctl's line a frame: a line break, tab, control
     character, space at either end or over 128 characters is refused naming it, nothing
     written; words with spaces are a name ('ground floor')."""
-    with pytest.raises(DatabaseError, match=re.escape(f"bad area name {area!r}: 1-128 printable")):
-        db.set_area(area, ["room0"])
+    for area in ["a\nb", "tab\there", " lead", "trail ", "x" * 129, "bell\x07"]:
+        rule = re.escape(f"bad area name {area!r}: 1-128 printable")
+        with pytest.raises(DatabaseError, match=rule):
+            db.set_area(area, ["room0"])
     assert {} == db.areas()
     assert {"room0": "ground floor"} == db.set_area("ground floor", ["room0"])
 
