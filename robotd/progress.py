@@ -67,6 +67,9 @@ def follow(
         TimeElapsedColumn(),
     )
     progress = Progress(LiveLine(), console=console, transient=False, disable=not (shown and live))
+    # piped, a localise's line is printed with each frame's decision (a learn's, which gets
+    # none until its end, with each frame sent)
+    piped_decisions = shown and not live and job["kind"] == "localise"
     what = job["kind"] if job["kind"] != "learn" else f"learn {job['params'].get('place')}"
     task = progress.add_task(
         f"job {job_id} {what}",
@@ -88,14 +91,21 @@ def follow(
             if kind == "sweep_started":
                 progress.update(task, total=ev["frames"], completed=ev.get("resumed_at", 0))
             elif kind == "frame":
-                progress.update(task, completed=ev["seq"] + 1)
-                if shown and not live:
+                if not piped_decisions:
+                    progress.update(task, completed=ev["seq"] + 1)
+                if shown and not live and not piped_decisions:
                     console.print(_line(columns, progress.tasks[0]))
             elif kind == "decision":
                 decision = ev
                 if quiet:
                     print(json.dumps(ev), flush=True)
                 progress.update(task, **said(ev))
+                if piped_decisions:
+                    # the frames it was made from, with its words: a line on each frame sent
+                    # showed the decision of the frame before, which comes back later
+                    done = int(ev.get("frame_count") or progress.tasks[0].completed)
+                    progress.update(task, completed=done)
+                    console.print(_line(columns, progress.tasks[0]))
             elif kind == "job_waiting":
                 if quiet:
                     print(json.dumps(ev), flush=True)

@@ -182,13 +182,25 @@ def test_the_live_line_cuts_a_learns_place_name_after_the_job_id() -> None:
 
 
 def test_a_pipe_gets_the_decision_in_its_line_as_before() -> None:
-    """Where stdout is no terminal, each frame's line is the job, M/N, the decision's words
-    in their old order (agreement, SAFE, area) and the time, two spaces apart, unwrapped."""
+    """Where stdout is no terminal, a localise's line comes with each frame's decision: the
+    job, the frames the decision was made from (M/N), its words in their old order
+    (agreement, SAFE, area) and the time, two spaces apart, unwrapped. It is not printed
+    with the next frame sent, which showed the decision of the frame before (the walk's
+    last line '36/36 ... ratio 0.53' then a result of ratio 0.68)."""
     out = io.StringIO()
     console = Console(file=out, width=80, force_terminal=False, soft_wrap=True)
-    _followed(LOCALISE, KITCHEN, console)
+    _followed(LOCALISE, {**KITCHEN, "frame_count": 6}, console)
     lines = [line for line in out.getvalue().splitlines() if line.startswith("job 29 loc")]
-    assert (
-        "job 29 localise   7/36  best kitchen  ratio 0.16  agree 100% over 63 deg  SAFE  area"
+    assert [
+        "job 29 localise   6/36  best kitchen  ratio 0.16  agree 100% over 63 deg  SAFE  area"
         " ground floor SAFE  H:MM:SS"
-    ) == re.sub(r"\d:\d\d:\d\d$", "H:MM:SS", lines[-1]), out.getvalue()
+    ] == [re.sub(r"\d:\d\d:\d\d$", "H:MM:SS", line) for line in lines], out.getvalue()
+
+
+def test_a_piped_learn_gets_a_line_per_frame_sent() -> None:
+    """A learn has no decision until its end: piped, its line comes with each frame sent."""
+    out = io.StringIO()
+    console = Console(file=out, width=80, force_terminal=False, soft_wrap=True)
+    _followed({"id": 30, "kind": "learn", "params": {"place": "lab"}}, None, console)
+    lines = [line for line in out.getvalue().splitlines() if line.startswith("job 30 learn")]
+    assert [f"{n}/36" for n in range(1, 8)] == [line.split()[4] for line in lines], lines
