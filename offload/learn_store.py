@@ -353,4 +353,6 @@ def _told_before(visit: Any, config: Any, localiser: Any) -> dict[str, Any]:
             frame=t.frame,
             hint="offload db lookalikes",
         )
-    return {"told_before": asdict(t), "lookalike": lookalike}
+    # the look-alike's area, where it has one: the hint then names it (put this place in it)
+    area = localiser.model.areas.get(lookalike) if lookalike is not None else None
+    return {"told_before": asdict(t), "lookalike": lookalike, "lookalike_area": area}

@@ -262,14 +262,22 @@ def _told_before(console: Console, place: str | None, stored: dict[str, Any]) ->
     t = stored.get("told_before")
     if not t:
         return  # the first place taught, or an older worker
-    other = stored.get("lookalike")
+    other, area = stored.get("lookalike"), stored.get("lookalike_area")
     if other:
+        # where the look-alike is in an area already, this place joins it (naming the
+        # look-alike again with another area would take it out of its own)
+        join = (
+            f"`offload db area --db DB {place} --area {escape(json.dumps(area))}` ({other} is in"
+            f" {escape(area)} already)"
+            if area
+            else f"`offload db area --db DB {place} {other} --area NAME`"
+        )
         console.print(
             f"[bold yellow]look-alike[/]: against the places taught before, this sweep was"
             f" told {other} with confidence after {t.get('frame')} frames: from here {place}"
-            f" looks like {other}. If they are one open space, `offload db area --db DB"
-            f" {place} {other} --area NAME` on the worker's database DB; otherwise teach"
-            f" {place} from more spots (`offload db lookalikes --db DB` checks every visit)"
+            f" looks like {other}. If they are one open space, {join} on the worker's"
+            f" database DB; otherwise teach {place} from more spots (`offload db lookalikes"
+            f" --db DB` checks every visit)"
         )
     elif t.get("confident") == place:
         console.print(

@@ -250,6 +250,12 @@ def test_a_learn_says_what_its_sweep_was_told_before_it_was_stored(
     assert "look-alike: against the places taught before, this sweep was told kitchen" in out
     # runnable as printed, given the worker's database (--db is required)
     assert "`offload db area --db DB pantry kitchen --area NAME` on the worker's database" in out
+    # a look-alike in an area already: this place joins it (naming the look-alike with
+    # another area would take it out of its own)
+    assert twin["lookalike_area"] is None  # none declared in this database
+    joined = printed("pantry", {**twin, "lookalike_area": "ground floor"})
+    want = '`offload db area --db DB pantry --area "ground floor"` (kitchen is in ground floor'
+    assert want in joined, joined
     with thread_worker(tmp_path / "new.sqlite") as ep, dealer(ep) as s:
         first = _final(s, _learn_parts("first", kitchen_b, place="kitchen")).visit
     assert "told_before" not in first and "lookalike" not in first
