@@ -78,6 +78,9 @@ def follow(
         job=f"job {job_id}",
         **said({}),
     )
+    started = job.get("started_s")
+    if started:  # a job under way (robotctl wait): its timer counts from the job's start
+        progress.tasks[0].start_time = progress.get_time() - max(0.0, time.time() - started)
     decision: dict[str, Any] = {}
     finished: dict[str, Any] | None = None
     interrupted: dict[str, Any] | None = None

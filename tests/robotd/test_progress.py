@@ -204,3 +204,14 @@ def test_a_piped_learn_gets_a_line_per_frame_sent() -> None:
     _followed({"id": 30, "kind": "learn", "params": {"place": "lab"}}, None, console)
     lines = [line for line in out.getvalue().splitlines() if line.startswith("job 30 learn")]
     assert [f"{n}/36" for n in range(1, 8)] == [line.split()[4] for line in lines], lines
+
+
+def test_a_job_under_way_is_timed_from_its_start() -> None:
+    """`robotctl wait` of a job that started 65 s ago: its line's timer reads 0:01:05 or
+    so, not 0:00:00 (the walk: wait restarted it)."""
+    out = io.StringIO()
+    console = Console(file=out, width=120, force_terminal=False, soft_wrap=True)
+    job = {**LOCALISE, "started_s": time.time() - 65.0}
+    _followed(job, {**KITCHEN, "frame_count": 6}, console)
+    line = next(x for x in out.getvalue().splitlines() if x.startswith("job 29 loc"))
+    assert re.search(r" 0:01:0[5-9]$", line), line
