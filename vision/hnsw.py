@@ -68,10 +68,8 @@ def row_index(model: Model, cfg: VoteConfig) -> RowIndex:
 
         d = model.desc.shape[1]
         index = faiss.IndexHNSWFlat(d, cfg.hnsw_m, faiss.METRIC_INNER_PRODUCT)
-        room = take_room(model.desc)
-        if room is not None:  # the model's descriptors become the graph's vectors in place
-            empty: Any = faiss.downcast_index(index.storage)  # the one faiss made
-            give_storage(index, room)
+        empty: Any = faiss.downcast_index(index.storage)  # the storage faiss made
+        if give_room(model.desc, index, 0):  # the model's descriptors, where they lie
             empty.this.acquire()  # Python's now: freed with this name
         index.hnsw.efConstruction = 2 * cfg.hnsw_m
         # with the room, faiss copies each vector onto itself (IndexFlat's memcpy, source
@@ -187,10 +185,7 @@ def _copy_in_room(index: Any, desc: np.ndarray, ids_rows: np.ndarray) -> Any | N
 
     n, old = ids_rows.size, int(index.ntotal)
     block = _block_moved_last(ids_rows)
-    if block is None or n != desc.shape[0]:
-        return None
-    storage = take_room(desc)
-    if storage is None:
+    if block is None or n != desc.shape[0] or _room_of(desc) is None:
         return None
     p, k = block
     if k:
@@ -199,13 +194,12 @@ def _copy_in_room(index: Any, desc: np.ndarray, ids_rows: np.ndarray) -> Any | N
             end = min(n, start + CHUNK_ROWS)
             desc[start - k : end - k] = desc[start:end]  # numpy copies an overlapping chunk
         desc[n - k :] = moving
-    storage.ntotal = old
     # SWIG's constructor without arguments (not in the stubs): no storage, it takes this one
     copy = faiss.IndexHNSWFlat()  # type: ignore[call-arg]
     copy.d, copy.metric_type, copy.is_trained = index.d, index.metric_type, True
     copy.hnsw = index.hnsw  # SWIG assigns the struct by value: the links copied
     copy.ntotal = old
-    give_storage(copy, storage)
+    give_room(desc, copy, old)
     return copy
 
 
@@ -251,9 +245,23 @@ def rows_for_graph(n: int, d: int) -> np.ndarray:
     return np.asarray(_Vectors(storage, storage, n, writable=True))
 
 
-def take_room(desc: np.ndarray) -> Any | None:
-    """The storage whose memory `desc` is, for a graph to take (`give_storage`), where
-    `desc` is a `rows_for_graph` array (the whole of it) no graph has taken; else None."""
+def give_room(desc: np.ndarray, index: Any, rows: int) -> bool:
+    """Make the memory of `desc`, a `rows_for_graph` array no graph has taken, the vectors
+    of graph `index`, its first `rows` filled; False (nothing done) for any other array.
+    Every array made of `desc` then holds the graph, which frees the memory: a view taken
+    before lives as long as the graph does, as one taken after (`_lend`)."""
+    room = _room_of(desc)
+    if room is None:
+        return False
+    storage = room.owner
+    storage.ntotal = rows
+    give_storage(index, storage)
+    room.owner, room.taken = index, True
+    return True
+
+
+def _room_of(desc: np.ndarray) -> _Vectors | None:
+    """The `rows_for_graph` memory that `desc` is the whole of, where no graph has it."""
     room = desc.base
     if not isinstance(room, _Vectors) or not room.writable or room.taken:
         return None
@@ -261,8 +269,7 @@ def take_room(desc: np.ndarray) -> Any | None:
         return None
     if desc.__array_interface__["data"][0] != room.__array_interface__["data"][0]:
         return None
-    room.taken = True
-    return room.owner
+    return room
 
 
 def flat_with_room(d: int, n: int, room: int) -> tuple[Any, np.ndarray]:

@@ -36,13 +36,13 @@ from vision.hnsw import (
     CHUNK_ROWS,
     RowIndex,
     flat_with_room,
+    give_room,
     give_storage,
     graft,
     kept_visits,
     key,
     moved_rows,
     row_index,
-    take_room,
 )
 
 if TYPE_CHECKING:
@@ -225,15 +225,13 @@ def load(
     # copying (+100 MB at a start's peak at 488,000 rows)
     where_now = moved_rows(old, rows.size, model)[rows]
     in_order = rows.size == model.desc.shape[0] and np.array_equal(where_now, np.arange(rows.size))
-    storage = take_room(model.desc) if in_order else None
-    if storage is not None:  # the model's own descriptors, where they lie (no copy)
-        storage.ntotal = rows.size
-    else:
+    # the model's own descriptors, where they lie (no copy), where they are in its order
+    if not (in_order and give_room(model.desc, index, rows.size)):
         storage, room = flat_with_room(index.d, rows.size, model.desc.shape[0])
         for a in range(0, rows.size, CHUNK_ROWS):  # each chunk gathered into its place
             b = a + CHUNK_ROWS
             np.take(model.desc, where_now[a:b], axis=0, out=room[a:b])
-    give_storage(index, storage)  # the room past its rows is what graft's add fills
+        give_storage(index, storage)  # the room past its rows is what graft's add fills
     index.hnsw.efConstruction = 2 * cfg.hnsw_m
     graft(RowIndex(index, rows), old, model, cfg, copy=False)
     return "loaded" if len(old) == len(model.visit_names) else "extended"

@@ -111,6 +111,7 @@ def test_a_graph_is_made_of_its_models_descriptors_where_they_lie_at_a_start_and
     moved to the end of that memory for the graph's add and back into its rows' place."""
     old = load_model(db, CFG)
     at, plain = _address(old.desc), np.array(old.desc)
+    early = old.desc[5:9]  # a view from before the graph: it holds the graph after
     ref = faiss.IndexHNSWFlat(plain.shape[1], CFG.votes.hnsw_m, faiss.METRIC_INNER_PRODUCT)
     ref.hnsw.efConstruction = 2 * CFG.votes.hnsw_m
     ref.add(plain)
@@ -126,6 +127,9 @@ def test_a_graph_is_made_of_its_models_descriptors_where_they_lie_at_a_start_and
     assert np.array_equal(_graph_bytes(new), _graph_bytes(copied))
     exact = load_model(db, preset("default+votes.search=exact"))
     assert np.array_equal(new.desc, exact.desc) and np.array_equal(copied.desc, exact.desc)
+    del old, new, copied
+    gc.collect()
+    assert np.array_equal(early, plain[5:9])  # its memory not freed with the models
 
 
 def test_the_graph_holds_the_models_descriptors_built_or_extended(db, panos):
