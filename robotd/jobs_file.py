@@ -13,7 +13,7 @@ import sqlite3
 from pathlib import Path
 
 from robotd.errors import DatabaseBusyError, DatabaseError
-from vision.db_file import BUSY_TIMEOUT_S, is_busy
+from vision.db_file import BUSY_TIMEOUT_S, is_busy, one_line
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS jobs (
@@ -89,11 +89,7 @@ def _check_file(db: sqlite3.Connection, path: Path) -> None:
     finds damaged, or one a newer robotd made (its rows may mean something else)."""
     found = db.execute("PRAGMA quick_check").fetchone()[0]
     if found != "ok":
-        # its first problem, on one line (SQLite's verdict holds a line each)
-        lines = [x.strip() for x in found.splitlines() if x.strip() and not x.startswith("***")]
-        raise DatabaseError(
-            f"the job store {path} is damaged ({'; '.join(lines) or found}): {_MOVE_ASIDE}"
-        )
+        raise DatabaseError(f"the job store {path} is damaged ({one_line([found])}): {_MOVE_ASIDE}")
     version = int(db.execute("PRAGMA user_version").fetchone()[0])
     if version > SCHEMA_VERSION:
         raise DatabaseError(

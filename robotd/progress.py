@@ -96,8 +96,8 @@ def follow(
             elif kind == "frame":
                 if not piped_decisions:
                     progress.update(task, completed=ev["seq"] + 1)
-                if shown and not live and not piped_decisions:
-                    console.print(_line(columns, progress.tasks[0]))
+                    if shown and not live:
+                        console.print(_line(columns, progress.tasks[0]))
             elif kind == "decision":
                 decision = ev
                 if quiet:

@@ -32,6 +32,7 @@ from vision.db_file import (
     connect,
     damaged_error,
     is_busy,
+    one_line,
     wal_path,
     writable,
 )
@@ -244,13 +245,7 @@ class KeypointDB:
         finds an index that disagrees with its table (rows that would go missing)."""
         found = [r[0] for r in self._conn.execute("PRAGMA integrity_check(1)")]
         if found != ["ok"]:
-            problems = [
-                line
-                for row in found
-                for line in row.splitlines()
-                if line.strip() and not line.startswith("*** in database")
-            ]
-            raise damaged_error(self.path, f"SQLite's integrity check: {'; '.join(problems)}")
+            raise damaged_error(self.path, f"SQLite's integrity check: {one_line(found)}")
 
     def check_import(
         self, config: VisionConfig, visits: Sequence[tuple[str, str]], replace: bool

@@ -10,7 +10,7 @@ from __future__ import annotations
 import functools
 import os
 import sqlite3
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from pathlib import Path
 from types import TracebackType
 from typing import Any, TypeVar, cast
@@ -84,6 +84,14 @@ def damaged_error(path: Path, found: str) -> DatabaseError:
         "restore it from a backup or an export (`offload db import EXPORT --db NEW`), or "
         "move it aside (`offload serve` then starts an empty one)"
     )
+
+
+def one_line(verdict: Iterable[str]) -> str:
+    """SQLite's integrity_check or quick_check rows (each may hold several lines) as one
+    line: its problems joined by '; ', without its '*** in database main ***' headings."""
+    rows = list(verdict)
+    lines = [x.strip() for row in rows for x in row.splitlines()]
+    return "; ".join(x for x in lines if x and not x.startswith("***")) or "; ".join(rows)
 
 
 def _raise_if_damaged(err: sqlite3.DatabaseError, path: Path) -> None:

@@ -181,7 +181,6 @@ def _copy_in_room(index: Any, desc: np.ndarray, ids_rows: np.ndarray) -> Any | N
     (the block moved last, the rows after it moved down), for the caller to add the last
     ones and `_lend` to put them back; `desc` reads other rows until then. Why: the
     learn's copy of the vectors was a third of its peak (1,473 MB at 685,616 rows)."""
-    import faiss
 
     n, old = ids_rows.size, int(index.ntotal)
     block = _block_moved_last(ids_rows)
@@ -194,11 +193,7 @@ def _copy_in_room(index: Any, desc: np.ndarray, ids_rows: np.ndarray) -> Any | N
             end = min(n, start + CHUNK_ROWS)
             desc[start - k : end - k] = desc[start:end]  # numpy copies an overlapping chunk
         desc[n - k :] = moving
-    # SWIG's constructor without arguments (not in the stubs): no storage, it takes this one
-    copy = faiss.IndexHNSWFlat()  # type: ignore[call-arg]
-    copy.d, copy.metric_type, copy.is_trained = index.d, index.metric_type, True
-    copy.hnsw = index.hnsw  # SWIG assigns the struct by value: the links copied
-    copy.ntotal = old
+    copy = _links_of(index)
     give_room(desc, copy, old)
     return copy
 
@@ -227,12 +222,21 @@ def _copy_with_room(index: Any, extra: int) -> Any:
     n, d = int(index.ntotal), int(index.d)
     storage, held = flat_with_room(d, n, n + extra)
     held[:] = _vectors_of(faiss.downcast_index(index.storage), n)
-    # SWIG's constructor without arguments (not in the stubs): no storage, it takes this one
-    copy = faiss.IndexHNSWFlat()  # type: ignore[call-arg]
-    copy.d, copy.metric_type, copy.is_trained = d, index.metric_type, True
-    copy.hnsw = index.hnsw  # SWIG assigns the struct by value: the links copied
-    copy.ntotal = n
+    copy = _links_of(index)
     give_storage(copy, storage)
+    return copy
+
+
+def _links_of(index: Any) -> Any:
+    """A copy of graph `index`'s links without vectors, for `give_storage` (or
+    `give_room`) to give it memory of its own."""
+    import faiss
+
+    # SWIG's constructor without arguments (not in the stubs): no storage, it takes one
+    copy = faiss.IndexHNSWFlat()  # type: ignore[call-arg]
+    copy.d, copy.metric_type, copy.is_trained = index.d, index.metric_type, True
+    copy.hnsw = index.hnsw  # SWIG assigns the struct by value: the links copied
+    copy.ntotal = index.ntotal
     return copy
 
 
