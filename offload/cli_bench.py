@@ -47,7 +47,8 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         metavar="N",
         help="frames of each run timed as a worker spends them, spread over the run, each "
         "read and extracted again (default: 72, vision.bench.TIMED_FRAMES; make bench "
-        "times 360: more is steadier on a busy machine)",
+        "times 360: more is steadier on a busy machine); 0 times none: the table then has "
+        "no time columns and the JSON's times are null",
     )
     b.add_argument("--json", type=Path, help="write the full results as JSON here")
     b.add_argument("--report", type=Path, help="write PNG plots into this folder")

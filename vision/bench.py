@@ -15,7 +15,7 @@ from collections import Counter
 from collections.abc import Callable, Sequence
 from functools import cache, partial
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -26,6 +26,7 @@ from vision.bench_corpus import (
     PROTOCOLS_SAID,
     Corpus,
     Fold,
+    askable,
     folds,
     load_corpora,
     read_frame,
@@ -228,19 +229,30 @@ def dataset_meta(root: str | Path) -> dict[str, object]:
     return info
 
 
+class Request(NamedTuple):
+    """What a benchmark run runs, checked (`check_request`)."""
+
+    configs: list[VisionConfig]  # each for the dataset's camera
+    protocols: list[str]  # those that ask a query, in the order given
+    skipped: dict[str, str]  # protocol: why it would ask none
+
+
 def check_request(
     root: str | Path,
     configs: Sequence[str],
     protocols: Sequence[str],
     coarse_deg: float,
-) -> list[VisionConfig]:
+) -> Request:
     """The configurations of a benchmark run, each for the dataset's camera
-    (`for_camera`), once every part of the request is checked against the dataset:
+    (`for_camera`), and the protocols that ask a query, with those that would ask none
+    (vision.bench_corpus.askable), once every part of the request is checked against the
+    dataset:
     ConfigError naming a missing or unknown configuration or protocol or a coarse step
     out of range; DatasetError naming a malformed dataset.json, a dataset folder
     `offload db import` refuses (vision.dataset.scan), areas naming places the dataset
-    lacks, or a protocol the dataset's visits cannot hold (one place; k-fold on uneven
-    visits or visits named apart). All of it before anything is extracted."""
+    lacks, a protocol the dataset's visits cannot hold (one place; k-fold on uneven
+    visits or visits named apart), or only protocols that would ask nothing (loo where
+    every place is taught once). All of it before anything is extracted."""
     if not configs:
         raise ConfigError(
             "no vision configuration given: expected one or more, comma-separated, each a "
@@ -264,9 +276,8 @@ def check_request(
     sweep_order(round(360.0 / step), step, coarse_deg)  # a multiple of the step
     visits = scan(root, int(step))
     dataset_areas(root, visits)
-    for protocol in protocols:
-        folds(visits, protocol)
-    return cfgs
+    asked, skipped = askable(visits, protocols)
+    return Request(cfgs, asked, skipped)
 
 
 def _once(what: str, given: Sequence[str]) -> None:
@@ -304,11 +315,13 @@ def run_benchmark(
     """Every (configuration, protocol, pruned) run on the dataset at `root`, as one dict
     (the JSON schema of docs/bench.md). With `coarse_deg` the queries' frames are taken
     coarse first (robotd.order), and each configuration is named with it
-    ("default@coarse30"). Everything asked is checked first (`check_request`). `status`
-    is told, in a line, when extraction is done and as each run starts (a run takes
-    minutes, and an extraction bar only shows on a terminal). `timed_frames`: how many
-    frames of each run are timed (`run_protocol`). `graphs`: the folder where the folds'
-    HNSW graphs are kept between runs (`fold_graph`), else one of its own for this call."""
+    ("default@coarse30"). Everything asked is checked first (`check_request`); a
+    protocol that would ask nothing is skipped, beside others that ask. `status` is
+    told, in a line, which were skipped, when extraction is done and as each run starts
+    (a run takes minutes, and an extraction bar only shows on a terminal).
+    `timed_frames`: how many frames of each run are timed (`run_protocol`). `graphs`: the
+    folder where the folds' HNSW graphs are kept between runs (`fold_graph`), else one of
+    its own for this call."""
     from rich.progress import Progress
 
     if graphs is None:
@@ -324,8 +337,10 @@ def run_benchmark(
                 graphs=Path(kept),
             )
 
-    cfgs = check_request(root, configs, protocols, coarse_deg)
+    cfgs, protocols, skipped = check_request(root, configs, protocols, coarse_deg)
     say = status or (lambda _: None)
+    for protocol, why in skipped.items():  # said before the minutes of extraction
+        say(f"{protocol} skipped, no query to ask: {why}")
     t0 = time.perf_counter()
     with Progress(transient=True) as progress:
         task = progress.add_task("extracting", total=None)

@@ -183,6 +183,33 @@ def folds(visits: Sequence[VisitDir], protocol: str) -> list[Fold]:
     raise ConfigError(f"unknown protocol {protocol!r}: expected {PROTOCOLS_SAID}")
 
 
+def askable(
+    visits: Sequence[VisitDir], protocols: Sequence[str]
+) -> tuple[list[str], dict[str, str]]:
+    """The `protocols` that ask a query of these visits, in their order, and those that
+    would ask none, with why (`nothing_to_ask`): a run of nothing printed 0/0 rows after
+    every frame was extracted. DatasetError naming why where none asks anything. Raises
+    what `folds` raises for a protocol the visits cannot hold."""
+    skipped = {p: why for p in protocols if (why := nothing_to_ask(visits, p)) is not None}
+    if len(skipped) == len(protocols):
+        said = "; ".join(f"{p} has no query to ask: {why}" for p, why in skipped.items())
+        # lopo asks every place, taught once or not: what such a dataset can measure
+        raise DatasetError(f"{said} (--protocol lopo asks each place as if never taught)")
+    return [p for p in protocols if p not in skipped], skipped
+
+
+def nothing_to_ask(visits: Sequence[VisitDir], protocol: str) -> str | None:
+    """Why `protocol` would ask no query of these visits, or None where it asks one."""
+    if any(f.queries for f in folds(visits, protocol)):
+        return None
+    if protocol == "loo":
+        return (
+            "every place is taught once, and leave-one-visit-out asks each visit of a "
+            "place against the place's other visits: teach a place again from another spot"
+        )
+    return "none of its folds holds a visit"
+
+
 def _alike(out: list[Fold], later: str | None) -> list[Fold]:
     """The k-fold folds, where each is a visit name several places share; else
     DatasetError naming one that is not: visits named apart (a robot names a visit by

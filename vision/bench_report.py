@@ -8,12 +8,14 @@ and accuracy against frames seen.
 from __future__ import annotations
 
 import os
+from collections.abc import Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 if TYPE_CHECKING:
+    from matplotlib.axes import Axes
     from matplotlib.figure import Figure
 
 
@@ -91,22 +93,31 @@ def _fmt(v: float | None) -> str:
     return "-" if v is None else f"{v:.1f}"
 
 
+def filled(header: list[str], rows: list[list[str]]) -> tuple[list[str], list[list[str]]]:
+    """The table without the columns that are "-" in every row (a robot's own export, no
+    truth.json: its distances and headings; a dataset without areas: its area columns), but
+    those that name a run: six of seventeen columns of nothing made the table wrap."""
+    keep = [i for i, h in enumerate(header) if h in IDENTIFYING or any(r[i] != "-" for r in rows)]
+    return [header[i] for i in keep], [[r[i] for i in keep] for r in rows]
+
+
 def print_table(result: dict[str, Any]) -> None:
     """The summary table on stdout, as wide as COLUMNS where set, else the terminal, else
-    (a file, a pipe) 170 characters; what names a run (config, protocol, db) is never cut
-    short, nor any value: the headers wrap between words where the table would be wider,
-    and a table that cannot fit even so is printed wider than asked."""
+    (a file, a pipe) 170 characters, without the columns no run has a value for
+    (`filled`); what names a run (config, protocol, db) is never cut short, nor any
+    value: the headers wrap between words where the table would be wider, and a table
+    that cannot fit even so is printed wider than asked."""
     from rich.console import Console
     from rich.measure import Measurement
 
     console = Console()
     if not console.is_terminal and not os.environ.get("COLUMNS", "").isdigit():
         console = Console(width=170)
-    rows = summary_rows(result)
-    t = _table(result, rows, narrow=False)
+    header, rows = filled(HEADER, summary_rows(result))
+    t = _table(result, header, rows, narrow=False)
     unlimited = console.options.update_width(10_000)
     if Measurement.get(console, unlimited, t).maximum > console.width:
-        t = _table(result, rows, narrow=True)
+        t = _table(result, header, rows, narrow=True)
         need = Measurement.get(console, unlimited, t).minimum
         if need > console.width:
             console = Console(width=need)
@@ -124,7 +135,7 @@ def print_table(result: dict[str, Any]) -> None:
                 )
 
 
-def _table(result: dict[str, Any], rows: list[list[str]], narrow: bool) -> Any:
+def _table(result: dict[str, Any], header: list[str], rows: list[list[str]], narrow: bool) -> Any:
     """The summary as a rich Table: each column as wide as its widest cell (and header),
     or, `narrow`, its widest cell and header word, the headers wrapped between words."""
     from rich.cells import cell_len
@@ -132,7 +143,7 @@ def _table(result: dict[str, Any], rows: list[list[str]], narrow: bool) -> Any:
     from rich.text import Text
 
     t = Table(title=f"offload bench {result['dataset']}")
-    for i, h in enumerate(HEADER):
+    for i, h in enumerate(header):
         ident = h in IDENTIFYING  # one line each, whatever the width
         head = max(cell_len(w) for w in h.split()) if narrow and not ident else cell_len(h)
         width = max([head, *(cell_len(row[i]) for row in rows)])
@@ -182,87 +193,143 @@ def write_report(result: dict[str, Any], out: Path) -> list[Path]:
 
 def _draw(result: dict[str, Any], out: Path) -> list[Path]:
     """`write_report`'s plots, drawn into `out` (made where there is one)."""
+    written: list[Path] = []
+    for name, fig in figures(result):
+        out.mkdir(parents=True, exist_ok=True)
+        written.append(_save(fig, out / name))
+    return written
+
+
+def figures(result: dict[str, Any]) -> Iterator[tuple[str, Figure]]:
+    """Each plot of `write_report` as (file name, figure), drawn as it is asked for (one
+    figure at a time, not every run's held at once); runs without queries have none
+    (`unplotted`: an empty matrix has no maximum). The caller closes each figure."""
     import matplotlib
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    written: list[Path] = []
     places = result["places"]
     for cfg in result["configs"]:
         for run in cfg["runs"]:
-            tag = run_tag(cfg, run)
-            qs = run["queries"]
-            if not qs:  # nothing to draw (`unplotted`); an empty matrix has no maximum
+            tag, qs = run_tag(cfg, run), run["queries"]
+            if not qs:
                 continue
-            out.mkdir(parents=True, exist_ok=True)
-            # fig. 4: percentual place scores, one column per query
-            m = np.zeros((len(places), len(qs)))
-            for j, q in enumerate(qs):
-                sc = q["frames"][-1]["scores"]
-                tot = sum(sc.values()) or 1.0
-                for i, p in enumerate(places):
-                    m[i, j] = sc.get(p, 0.0) / tot
-            fig, ax = plt.subplots(figsize=(max(6, len(qs) * 0.35), max(4, len(places) * 0.3)))
-            ax.imshow(
-                m, aspect="auto", cmap="gray", origin="lower", vmin=0, vmax=max(m.max(), 1e-9)
-            )
-            for j, q in enumerate(qs):
-                ax.plot(j, int(np.argmax(m[:, j])), "o", color="lime", ms=4)
-                ax.plot(j, places.index(q["place"]), "x", color="red", ms=4)
-            ax.set_xticks(
-                range(len(qs)), [f"{q['place']}/{q['visit']}" for q in qs], rotation=90, fontsize=6
-            )
-            ax.set_yticks(range(len(places)), places, fontsize=6)
-            ax.set_title(f"percentual place scores ({tag}); o = best, x = true")
-            fig.tight_layout()
-            written.append(_save(fig, out / f"{tag}-scores.png"))
-            # fig. 8: next-best/best ratio per query
-            fig, ax = plt.subplots(figsize=(8, 3))
-            ratios = [q["ratio"] if q["ratio"] is not None else 1.0 for q in qs]
-            colours = ["tab:green" if q["correct"] else "tab:red" for q in qs]
-            ax.scatter(range(len(qs)), ratios, c=colours)
-            ax.axhline(0.6, ls="--", color="gray")
-            ax.set_ylim(0, 1.05)
-            ax.set_ylabel("next-best / best")
-            ax.set_title(f"final ratio per query ({tag}); green = correct")
-            fig.tight_layout()
-            written.append(_save(fig, out / f"{tag}-ratio.png"))
-            # fig. 6: cumulative score progress of the first query
-            q = qs[0]
-            fig, ax = plt.subplots(figsize=(7, 4))
-            for p in places:
-                ys = [f["scores"].get(p, 0.0) for f in q["frames"]]
-                ax.plot(
-                    range(1, len(ys) + 1),
-                    ys,
-                    lw=2.5 if p == q["place"] else 0.8,
-                    label=p if p == q["place"] else None,
-                )
-            ax.set_xlabel("frames")
-            ax.set_ylabel("cumulative place score")
-            ax.set_title(f"score progress of {q['place']}/{q['visit']} ({tag})")
-            ax.legend()
-            fig.tight_layout()
-            written.append(_save(fig, out / f"{tag}-progress.png"))
-            # ours: accuracy vs frames, and frames to a confident decision
-            n_frames = max(len(q["frames"]) for q in qs)
-            acc = [
-                np.mean([q["frames"][k]["best"] == q["place"] for q in qs]) for k in range(n_frames)
-            ]
-            fig, (a1, a2) = plt.subplots(1, 2, figsize=(10, 3.5))
-            a1.plot(range(1, n_frames + 1), acc)
-            a1.set_ylim(0, 1.02)
-            a1.set_xlabel("frames seen")
-            a1.set_ylabel("top-1 accuracy")
-            ftd = run["summary"]["frames_to_decision"]
-            a2.hist(ftd, bins=range(1, n_frames + 2))
-            a2.set_xlabel("frames to a confident decision")
-            a2.set_title(f"{len(ftd)}/{len(qs)} confident")
-            fig.suptitle(tag)
-            fig.tight_layout()
-            written.append(_save(fig, out / f"{tag}-frames.png"))
-    return written
+            yield f"{tag}-scores.png", _scores_figure(places, qs, tag)
+            yield f"{tag}-ratio.png", _ratio_figure(qs, tag, decide_ratio(cfg))
+            yield f"{tag}-progress.png", _progress_figure(places, qs[0], tag)
+            yield f"{tag}-frames.png", _frames_figure(qs, run["summary"], tag)
+
+
+def decide_ratio(cfg: dict[str, Any]) -> float | None:
+    """The next-best/best ratio below which the configuration decides (its
+    `decide.max_ratio`: the thesis's 0.6, `default`'s 0.3); None where its settings are
+    not in the result."""
+    ratio = cfg.get("settings", {}).get("decide", {}).get("max_ratio")
+    return None if ratio is None else float(ratio)
+
+
+def _wrapped(fig: Figure, text: str, size: float = 12.0) -> str:
+    """`text` wrapped to the width of `fig` in a `size`-point font (a title's, by
+    default): a long configuration's tag in a title ran off the figure's edges."""
+    import textwrap
+
+    # a character is about 0.6 of the font's size wide, at 72 points an inch; a title is
+    # centred on its axes, which the y axis's labels push right
+    chars = max(20, int(0.85 * fig.get_figwidth() * 72 / (0.6 * size)))
+    return textwrap.fill(text, chars)
+
+
+def _query_ticks(ax: Axes, qs: list[dict[str, Any]], most: int = 50) -> None:
+    """Name the queries along the x axis (place/visit, upright text read sideways), every
+    one where there are at most `most`, else every k-th (they would overlap)."""
+    every = -(-len(qs) // most)  # ceil
+    at = range(0, len(qs), every)
+    ax.set_xticks(at, [f"{qs[j]['place']}/{qs[j]['visit']}" for j in at], rotation=90, fontsize=6)
+
+
+def _scores_figure(places: list[str], qs: list[dict[str, Any]], tag: str) -> Figure:
+    """fig. 4: percentual place scores after the last frame, one column per query."""
+    import matplotlib.pyplot as plt
+
+    m = np.zeros((len(places), len(qs)))
+    for j, q in enumerate(qs):
+        sc = q["frames"][-1]["scores"]
+        tot = sum(sc.values()) or 1.0
+        for i, p in enumerate(places):
+            m[i, j] = sc.get(p, 0.0) / tot
+    fig, ax = plt.subplots(figsize=(max(6, len(qs) * 0.35), max(4, len(places) * 0.3)))
+    ax.imshow(m, aspect="auto", cmap="gray", origin="lower", vmin=0, vmax=max(m.max(), 1e-9))
+    for j, q in enumerate(qs):
+        ax.plot(j, int(np.argmax(m[:, j])), "o", color="lime", ms=4)
+        ax.plot(j, places.index(q["place"]), "x", color="red", ms=4)
+    _query_ticks(ax, qs, most=len(qs))  # the figure widens with the queries
+    ax.set_yticks(range(len(places)), places, fontsize=6)
+    ax.set_title(_wrapped(fig, f"{tag}: place scores, % (o best, x true)"))
+    fig.tight_layout()
+    return fig
+
+
+def _ratio_figure(qs: list[dict[str, Any]], tag: str, decides_below: float | None) -> Figure:
+    """fig. 8: the final next-best/best ratio of each query, with the line the
+    configuration decides below (the thesis's figure draws its own 0.6)."""
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(8, 3.5))
+    ratios = [q["ratio"] if q["ratio"] is not None else 1.0 for q in qs]
+    colours = ["tab:green" if q["correct"] else "tab:red" for q in qs]
+    ax.scatter(range(len(qs)), ratios, c=colours)
+    if decides_below is not None:
+        label = f"decides below {decides_below:g} (decide.max_ratio)"
+        ax.axhline(decides_below, ls="--", color="gray", label=label)
+        ax.legend(fontsize=7)  # where it hides fewest queries
+    ax.set_ylim(0, 1.05)
+    ax.set_ylabel("next-best / best")
+    _query_ticks(ax, qs)
+    ax.set_title(_wrapped(fig, f"{tag}: final ratio per query (green right, red wrong)"))
+    fig.tight_layout()
+    return fig
+
+
+def _progress_figure(places: list[str], q: dict[str, Any], tag: str) -> Figure:
+    """fig. 6: the cumulative score of every place over the query's frames, its own place
+    drawn thick, the others thin and grey under one legend entry."""
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4))
+    others = [p for p in places if p != q["place"]]
+    for k, p in enumerate(others):
+        ax.plot(*_progress(q, p), lw=0.8, color="gray", label=None if k else "other places")
+    ax.plot(*_progress(q, q["place"]), lw=2.5, color="tab:blue", label=f"{q['place']} (true)")
+    ax.set_xlabel("frames")
+    ax.set_ylabel("cumulative place score")
+    ax.set_title(_wrapped(fig, f"{tag}: score progress of {q['place']}/{q['visit']}"))
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    return fig
+
+
+def _progress(q: dict[str, Any], place: str) -> tuple[range, list[float]]:
+    ys = [f["scores"].get(place, 0.0) for f in q["frames"]]
+    return range(1, len(ys) + 1), ys
+
+
+def _frames_figure(qs: list[dict[str, Any]], summary: dict[str, Any], tag: str) -> Figure:
+    """Ours: top-1 accuracy against frames seen, and frames to a confident decision."""
+    import matplotlib.pyplot as plt
+
+    n_frames = max(len(q["frames"]) for q in qs)
+    acc = [np.mean([q["frames"][k]["best"] == q["place"] for q in qs]) for k in range(n_frames)]
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(10, 3.5))
+    a1.plot(range(1, n_frames + 1), acc)
+    a1.set_ylim(0, 1.02)
+    a1.set_xlabel("frames seen")
+    a1.set_ylabel("top-1 accuracy")
+    ftd = summary["frames_to_decision"]
+    a2.hist(ftd, bins=range(1, n_frames + 2))
+    a2.set_xlabel("frames to a confident decision")
+    a2.set_title(f"{len(ftd)}/{len(qs)} confident")
+    fig.suptitle(_wrapped(fig, tag))
+    fig.tight_layout()
+    return fig
 
 
 def _save(fig: Figure, path: Path) -> Path:

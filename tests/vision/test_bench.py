@@ -116,9 +116,9 @@ def test_several_homes_pool_into_one_summary(result, tmp_path):
     assert write_report(pooled, tmp_path / "rep")
 
 
-def test_a_loo_without_queries_says_why(tmp_path, dataset, capsys):
-    """Places taught once each: leave-one-visit-out has nothing to query, and says so
-    rather than print a table of 0/0 as if it were a result."""
+@pytest.fixture
+def once(tmp_path, dataset):
+    """The dataset with each place taught once (its B visits gone)."""
     import shutil
 
     once = tmp_path / "once"
@@ -126,8 +126,37 @@ def test_a_loo_without_queries_says_why(tmp_path, dataset, capsys):
     for room in once.iterdir():
         if (room / "B").is_dir():
             shutil.rmtree(room / "B")
-    assert 0 == offload(["bench", str(once), "--config", "default", "--db", "pruned"])
-    assert "loo: no queries, no place holds two or more visits" in capsys.readouterr().out
+    return once
+
+
+def test_a_loo_with_nothing_to_ask_is_refused_before_extraction(once, capsys):
+    """Places taught once each: leave-one-visit-out has nothing to ask, so it is refused
+    (exit 2) before a frame is extracted, saying why and what to do, where it extracted
+    every frame to print a table of 0/0."""
+    assert 2 == offload(["bench", str(once), "--config", "default", "--db", "pruned"])
+    out, err = capsys.readouterr()
+    assert "" == out.strip()  # no table
+    assert "extracted" not in err
+    said = (
+        "offload: error: loo has no query to ask: every place is taught once, and "
+        "leave-one-visit-out asks each visit of a place against the place's other visits: "
+        "teach a place again from another spot (--protocol lopo asks each place as if "
+        "never taught)\n"
+    )
+    assert said == err
+
+
+def test_a_protocol_with_nothing_to_ask_is_skipped_beside_one_that_asks(once, capsys):
+    """`--protocol loo,lopo` where every place is taught once: lopo runs, loo is said to
+    be skipped (before extraction, with why) and has no row of 0/0."""
+    argv = ["bench", str(once), "--config", "default", "--db", "pruned", "--protocol", "loo,lopo"]
+    assert 0 == offload(argv)
+    out, err = capsys.readouterr()
+    lines = [line.removeprefix("offload bench: ") for line in err.splitlines()]
+    assert lines[0].startswith("loo skipped, no query to ask: every place is taught once")
+    assert lines[1].startswith("extracted ")
+    rows = [line.split("│")[1:3] for line in out.splitlines() if line.startswith("│")]
+    assert [["default", "lopo"]] == [[cell.strip() for cell in row] for row in rows]
 
 
 def test_cli_writes_json_and_plots(tmp_path, dataset, capsys):

@@ -184,7 +184,13 @@ def test_a_malformed_dataset_json_is_refused_by_name(tmp_path, dataset, capsys, 
 
 
 def _result(configs: list[str]) -> dict:
+    """Runs of `configs` with a value in every column (a column without one is left out)."""
     s = summarise([], 123_456)
+    s |= dict.fromkeys(("nearest_place_top1", "wrong_answer_taught_nearer", "area_top1"), 0)
+    s |= dict.fromkeys(("area_confident_right", "area_confident_wrong"), 0)
+    s |= dict.fromkeys(("heading_error_median_deg", "heading_error_at_decision_median_deg"), 1.0)
+    s |= dict.fromkeys(("frames_to_decision_median", "extract_ms_per_frame"), 1.0)
+    s |= {"match_ms_per_frame": 1.0}
     runs = [
         {"protocol": p, "pruned": pr, "summary": s, "queries": [{}], "folds": []}
         for p in ("robustness", "lopo")

@@ -77,12 +77,21 @@ FRAME = {
 }
 
 
+def _no_queries(once: Path) -> dict:
+    """The thesis's loo run on places taught once each (run_benchmark refuses to run it):
+    a run without queries, as `pool` or an old result may hold."""
+    from vision.bench import run_protocol
+    from vision.bench_corpus import load_corpus
+    from vision.config import preset
+
+    return run_protocol(load_corpus(once, preset("thesis")), preset("thesis"), "loo", (True,))[0]
+
+
 def test_a_run_without_queries_has_every_documented_summary_field(once):
     """Places taught once each: loo has no queries, and its summary still holds every
     field docs/bench.md lists, those it cannot measure null (worker_over_extract was
     missing)."""
-    result = run_benchmark(once, ("thesis",), ("loo",), (True,))
-    s = result["configs"][0]["runs"][0]["summary"]
+    s = _no_queries(once)["summary"]
     assert SUMMARY == set(s)
     assert (None, None, None, 0) == (
         s["worker_over_extract"],
@@ -124,14 +133,29 @@ def test_without_positions_no_mistake_is_counted_as_taught_nearer():
     assert "-" == summary_rows(result)[0][5]
 
 
-def test_a_report_of_runs_without_queries_says_so_and_draws_nothing(tmp_path, once, capsys):
-    """`--report` where loo has no queries (places taught once): the command ends well,
-    says which run has no plots and why, and makes no folder of empty axes (it raised
-    after the whole run: an empty score matrix has no maximum)."""
+def test_a_report_of_runs_without_queries_draws_nothing(tmp_path, once):
+    """A run without queries (loo on places taught once) gets no plots, and no folder of
+    empty axes is made for it (it raised: an empty score matrix has no maximum); it is
+    named as unplotted."""
+    from vision.bench_report import unplotted, write_report
+
+    result = {"places": ["room0", "room1"]}
+    result["configs"] = [{"config": "thesis", "runs": [_no_queries(once)]}]
     rep = tmp_path / "rep"
-    rc = offload(["bench", str(once), "--config", "thesis", "--db", "pruned", "--report", str(rep)])
-    assert (0, False) == (rc, rep.exists())
-    assert "no plots for thesis-loo-pruned: no queries" in capsys.readouterr().out
+    assert ([], False) == (write_report(result, rep), rep.exists())
+    assert ["thesis-loo-pruned"] == unplotted(result)
+
+
+def test_a_report_beside_a_skipped_protocol_plots_the_one_run(tmp_path, once, capsys):
+    """`--protocol loo,lopo --report` on places taught once: loo is skipped, lopo's four
+    plots are written, and nothing is said to be unplotted."""
+    rep = tmp_path / "rep"
+    argv = ["bench", str(once), "--config", "thesis", "--db", "pruned", "--report", str(rep)]
+    assert 0 == offload([*argv, "--protocol", "loo,lopo"])
+    names = sorted(p.name.removeprefix("thesis-lopo-pruned-") for p in rep.iterdir())
+    assert ["frames.png", "progress.png", "ratio.png", "scores.png"] == names
+    out, err = capsys.readouterr()
+    assert ("no plots" not in out, "loo skipped" in err) == (True, True)
 
 
 def test_hidden_and_os_files_are_skipped_everywhere(tmp_path):
@@ -186,6 +210,25 @@ def test_a_dataset_of_one_place_is_refused_by_every_protocol(tmp_path, protocol)
     ds = _layout(tmp_path / "ds", {"hall": ["A", "B"]})
     with pytest.raises(DatasetError, match=f"{protocol} needs two or more places: .*'hall'"):
         folds(scan(ds), protocol)
+
+
+def test_a_request_of_nothing_to_ask_is_refused_before_a_frame_is_read(tmp_path):
+    """Places taught once each, `loo` alone: refused naming why and what to do, before a
+    frame is read (the placeholder frames would be refused as undecodable)."""
+    ds = _layout(tmp_path / "ds", {"hall": ["A"], "lab": ["A"]})
+    with pytest.raises(DatasetError, match=r"^loo has no query to ask: every place is taught"):
+        run_benchmark(ds, ("default",), ("loo",), (True,))
+
+
+def test_a_protocol_with_nothing_to_ask_is_skipped_with_why(tmp_path):
+    """Beside a protocol that asks something, one that asks nothing is skipped, with why;
+    the others keep their order."""
+    from vision.bench_corpus import askable
+
+    visits = scan(_layout(tmp_path / "ds", {"hall": ["A"], "lab": ["A"]}))
+    asked, skipped = askable(visits, ["lopo", "loo"])
+    assert (["lopo"], ["loo"]) == (asked, list(skipped))
+    assert skipped["loo"].endswith("teach a place again from another spot")
 
 
 def test_kfold_on_visits_named_apart_is_refused(tmp_path):
