@@ -41,6 +41,7 @@ from offload import keys
 from offload.client import OffloadClient
 from offload.connection import HANDSHAKE_FAILED
 from robotd.errors import OffloadError, WorkerUnavailableError
+from robotd.words import counted
 
 Problem = Literal[
     "no_listener",
@@ -168,8 +169,8 @@ def diagnose(
     tries = sum(1 for e, _ in events if e == zmq.EVENT_CONNECT_RETRIED)
     return "no_listener", (
         f"nothing accepted a TCP connection at {endpoint} within {timeout_s:g} s "
-        f"({tries} tries): is `offload serve` running there on that port, and does no "
-        "firewall stop it?"
+        f"({counted(tries, 'try', 'tries')}): is `offload serve` running there on that port, "
+        "and does no firewall stop it?"
     )
 
 

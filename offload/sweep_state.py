@@ -30,6 +30,7 @@ from robotd.errors import (
     WorkerUnavailableError,
     field_errors,
 )
+from robotd.words import counted
 
 END = -1  # the request (sweep, END) is the sweep's end message
 MAX_REPLAYS = 10  # per sweep: a worker that keeps forgetting it is a bug, not a glitch
@@ -197,7 +198,8 @@ class SweepBook:
         if self.failures > self.retries:
             # a try ends by its reply timeout, a dropped connection or a pool without worker
             raise self.unavailable(
-                f"{self.failures} tries in a row without a new answer, {self.timeout_s:g} s "
+                f"{counted(self.failures, 'try', 'tries')} in a row without a new answer, "
+                f"{self.timeout_s:g} s "
                 "a reply timeout"
             )
 

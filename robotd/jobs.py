@@ -28,6 +28,7 @@ from typing import Any, TypeVar
 
 from robotd.errors import DatabaseError, JobError
 from robotd.jobs_file import open_jobs_db
+from robotd.words import counted
 
 _T = TypeVar("_T")
 
@@ -175,32 +176,42 @@ class JobStore:
     def recover(
         self, on_interrupted: str = "resume", max_attempts: int | None = None
     ) -> builtins.list[Job]:
-        """At start-up: every job left `running` by a crash becomes `interrupted`; with
-        on_interrupted == "fail", or once it has had `max_attempts` tries (a job that
-        brings robotd down each time would otherwise be resumed, and crash it, for ever),
-        it is then failed with the reason (the caller drops a failed sweep's spool).
-        Returns those jobs."""
+        """At start-up: every job left `running` by a crash becomes `interrupted`. With
+        on_interrupted == "fail" every interrupted job is then failed with the reason, the
+        ones a stop or shutdown left `interrupted` too (a reboot through systemd is a
+        SIGTERM: the odometry may restart all the same); a crashed one also once it has
+        had `max_attempts` tries (a job that brings robotd down each time would otherwise
+        be resumed, and crash it, for ever). The caller drops a failed sweep's spool.
+        Returns the crashed jobs and the failed ones."""
 
         def fn(db: sqlite3.Connection) -> list[Job]:
-            ids = [r["id"] for r in db.execute("SELECT id FROM jobs WHERE state = 'running'")]
-            for job_id in ids:
+            crashed = [r["id"] for r in db.execute("SELECT id FROM jobs WHERE state = 'running'")]
+            stopped = [
+                r["id"] for r in db.execute("SELECT id FROM jobs WHERE state = 'interrupted'")
+            ]
+            for job_id in crashed:
                 db.execute(
                     "UPDATE jobs SET state = 'interrupted', interruptions = interruptions + 1 "
                     "WHERE id = ?",
                     (job_id,),
                 )
+            ids = sorted(crashed + stopped)
+            for job_id in ids:
                 job = self._get(db, job_id)
                 # a sweep's frames sent (the executor's progress key); a turn has none
+                sent = job.progress.get("frames_sent", 0)
                 done = (
-                    "mid-turn"
-                    if job.kind == "rotate"
-                    else f"after {job.progress.get('frames_sent', 0)} frames sent"
+                    "mid-turn" if job.kind == "rotate" else f"after {counted(sent, 'frame')} sent"
                 )
+                how = "a crash or reboot" if job_id in crashed else "robotd's shutdown or a reboot"
                 if on_interrupted == "fail":
-                    why = f"interrupted by a crash or reboot {done} (jobs.on_interrupted = fail)"
+                    why = f"interrupted by {how} {done} (jobs.on_interrupted = fail)"
+                elif job_id in stopped:
+                    continue  # resumed, as it was left to be: a shutdown is no crash to count
                 elif max_attempts is not None and job.attempts >= max_attempts:
                     why = (
-                        f"interrupted by a crash or reboot on its last of {job.attempts} tries "
+                        "interrupted by a crash or reboot on its last of "
+                        f"{counted(job.attempts, 'try', 'tries')} "
                         f"(jobs.max_attempts), {done}: not resumed again"
                     )
                 else:
@@ -209,7 +220,10 @@ class JobStore:
                     "UPDATE jobs SET state = 'failed', finished_s = ?, error = ? WHERE id = ?",
                     (self._clock(), why, job_id),
                 )
-            return [self._get(db, i) for i in ids]
+            # the crashed, and the shut-down ones failed here (the others were reported
+            # interrupted as robotd shut down)
+            jobs = [self._get(db, i) for i in ids]
+            return [j for j in jobs if j.id in crashed or j.state == "failed"]
 
         return self._tx(fn)
 

@@ -32,7 +32,8 @@ from rich.table import Table
 from rich.text import Text
 
 from robotd.live_line import LiveLine, said
-from robotd.status_view import fmt_ratio, waiting_head, waiting_lines
+from robotd.status_view import fmt_ratio, fmt_score, waiting_head, waiting_lines
+from robotd.words import counted
 
 OK, FAILED, CANCELLED, TIMEOUT, NOT_SURE, INTERRUPTED = 0, 1, 4, 5, 6, 7
 
@@ -134,7 +135,7 @@ def follow(
             rest = (
                 "with the rest of its turn"
                 if job["kind"] == "rotate"
-                else f"from its {interrupted.get('frames_sent', 0)} frames"
+                else f"from its {counted(interrupted.get('frames_sent', 0), 'frame')}"
             )
             then = "robotctl waits for it" if resumes else f"robotctl wait {job_id} follows it then"
             console.print(
@@ -277,14 +278,16 @@ def _told_before(console: Console, place: str | None, stored: dict[str, Any]) ->
         )
         console.print(
             f"[bold yellow]look-alike[/]: against the places taught before, this sweep was"
-            f" told {other} with confidence after {t.get('frame')} frames: from here {place}"
+            f" told {other} with confidence after {counted(t.get('frame'), 'frame')}: from"
+            f" here {place}"
             f" looks like {other}. If they are one open space, {join} on the worker's"
             f" database DB; otherwise teach {place} from more spots (`offload db lookalikes"
             f" --db DB` checks every visit)"
         )
     elif t.get("confident") == place:
         console.print(
-            f"before it was stored, this sweep was told {place} after {t.get('frame')} frames"
+            f"before it was stored, this sweep was told {place} after "
+            f"{counted(t.get('frame'), 'frame')}"
         )
     else:
         console.print(
@@ -311,7 +314,8 @@ def _report(console: Console, job: dict[str, Any], last: dict[str, Any]) -> None
         return
     if job["kind"] == "learn":
         console.print(
-            f"learnt {res.get('place')}/{res.get('visit')} from {res.get('frames')} frames"
+            f"learnt {res.get('place')}/{res.get('visit')} from "
+            f"{counted(res.get('frames', 0), 'frame')}"
         )
         _camera(console, res.get("stored") or {})
         _told_before(console, res.get("place"), res.get("stored") or {})
@@ -321,7 +325,7 @@ def _report(console: Console, job: dict[str, Any], last: dict[str, Any]) -> None
     total = sum(scores.values()) or 1.0
     t = Table("place", "score", "share", title="place scores")
     for place in sorted(scores, key=lambda k: -scores[k]):
-        t.add_row(place, f"{scores[place]:.3f}", f"{100 * scores[place] / total:.1f}%")
+        t.add_row(place, fmt_score(scores[place]), f"{100 * scores[place] / total:.1f}%")
     console.print(t)
     ratio = d.get("ratio")
     heading = d.get("heading_deg")
@@ -342,7 +346,8 @@ def _report(console: Console, job: dict[str, Any], last: dict[str, Any]) -> None
     was = res.get("safe_part_way")
     if was and not _sure(d):
         console.print(
-            f"{was.get('best_place')} was safe after {was.get('frame_count')} frames; the "
+            f"{was.get('best_place')} was safe after "
+            f"{counted(was.get('frame_count'), 'frame')}; the "
             "frames after weakened its lead, and the decision is the whole turn's"
         )
     if d.get("area"):

@@ -6,6 +6,7 @@
     robotctl rotate DEG
     robotctl stop                                           immediate, bypasses the queue
     robotctl jobs [--limit N]
+    robotctl job ID                                         one job, its error whole
     robotctl cancel ID
     robotctl wait ID [--timeout S]                          follow a job to its end, through
                                                             robotd restarts
@@ -41,7 +42,8 @@ from pathlib import Path
 from typing import Any
 
 from robotd.control_client import ControlClient
-from robotd.status_view import outcome, resumed, status_lines
+from robotd.status_view import outcome, resumed, short_error, status_lines
+from robotd.words import counted
 
 OK, FAILED, USAGE, UNREACHABLE, CANCELLED, TIMEOUT, NOT_SURE = 0, 1, 2, 3, 4, 5, 6
 INTERRUPTED = 7
@@ -134,6 +136,8 @@ def build_parser() -> argparse.ArgumentParser:
     jobs.add_argument(
         "--limit", type=_count, default=20, metavar="N", help="the newest N jobs (20)"
     )
+    one = sub.add_parser("job", parents=[common], help="one job: its state, result and whole error")
+    one.add_argument("id", type=int)
     can = sub.add_parser("cancel", parents=[common], help="cancel a job")
     can.add_argument("id", type=int)
     wt = sub.add_parser(
@@ -275,25 +279,53 @@ def cmd_jobs(args: argparse.Namespace) -> int:
         from rich.table import Table
 
         t = Table("id", "kind", "state", "what", "frames", "result")
+        cut = False
         for j in r["jobs"]:
-            p, res = j["params"], j.get("result") or {}
-            what = (p.get("place") and f"{p['place']}/{p.get('visit')}") or (
-                f"{p['angle_deg']:+.0f} deg"
-                if "angle_deg" in p
-                else ("full" if p.get("full") else "")
-            )
-            out = j.get("error") or outcome(j["kind"], res)
-            t.add_row(
-                str(j["id"]),
-                j["kind"],
-                j["state"] + (f" ({again})" if (again := resumed(j)) else ""),
-                what,
-                str(res.get("frames", j["progress"].get("frames_sent", ""))),
-                str(out),
-            )
+            out = j.get("error") or outcome(j["kind"], j.get("result") or {})
+            cut = cut or short_error(out) != out
+            t.add_row(str(j["id"]), j["kind"], _state(j), _what(j), _frames(j), short_error(out))
         Console().print(t)
+        if cut:
+            print("(errors cut short: robotctl job ID says a job's whole error)")
 
     return _simple(args, {"cmd": "jobs", "limit": args.limit}, show)
+
+
+def cmd_job(args: argparse.Namespace) -> int:
+    def show(r: dict[str, Any]) -> None:
+        j = r["job"]
+        told = (
+            ("what", _what(j)),
+            ("frames", _frames(j)),
+            ("result", outcome(j["kind"], j.get("result") or {})),
+            ("error", j.get("error")),  # whole, where `jobs` cuts it short
+        )
+        print(f"job {j['id']} {j['kind']}: {_state(j)}")
+        for label, value in told:
+            if value:
+                print(f"{label}: {value}")
+
+    return _simple(args, {"cmd": "job", "id": args.id}, show)
+
+
+def _state(j: dict[str, Any]) -> str:
+    """A job's state with how often it was cut short: `succeeded (resumed)`."""
+    return f"{j['state']}{f' ({again})' if (again := resumed(j)) else ''}"
+
+
+def _what(j: dict[str, Any]) -> str:
+    """What a job was asked: a learn's place/visit, a rotate's turn, a localise's `full`."""
+    p = j["params"]
+    if p.get("place"):
+        return f"{p['place']}/{p.get('visit')}"
+    if "angle_deg" in p:
+        return f"{p['angle_deg']:+.0f} deg"
+    return "full" if p.get("full") else ""
+
+
+def _frames(j: dict[str, Any]) -> str:
+    """The frames a sweep's result was made from, else those sent so far."""
+    return str((j.get("result") or {}).get("frames", j["progress"].get("frames_sent", "")))
 
 
 def cmd_cancel(args: argparse.Namespace) -> int:
@@ -348,7 +380,7 @@ def _worker_line(e: dict[str, Any]) -> str:
         return f"{e['endpoint']}: FAILED ({e['kind']}): {e['error']}"
     places = e["places"]
     return (
-        f"{e['endpoint']}: ok, worker {e['worker']}, {len(places)} places"
+        f"{e['endpoint']}: ok, worker {e['worker']}, {counted(len(places), 'place')}"
         f"{' (' + ', '.join(places) + ')' if places else ''}, images up to "
         f"{e['max_image_bytes'] / 1e6:.1f} MB, answered in {e['answered_ms']:.0f} ms"
     )
@@ -440,6 +472,7 @@ _COMMANDS = {
     "rotate": cmd_rotate,
     "stop": cmd_stop,
     "jobs": cmd_jobs,
+    "job": cmd_job,
     "cancel": cmd_cancel,
     "logs": cmd_logs,
     "worker": cmd_worker,

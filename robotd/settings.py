@@ -11,30 +11,57 @@ from __future__ import annotations
 import json
 import math
 import os
+import tomllib
 from functools import partial
 from pathlib import Path
-from typing import Annotated, Any, Literal, cast, get_args, get_origin
+from typing import Annotated, Any, ClassVar, Literal, cast, get_args, get_origin
 
-from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import (
+    AfterValidator,
+    BaseModel,
+    BeforeValidator,
+    ConfigDict,
+    Field,
+    ValidationError,
+    model_validator,
+)
 from pydantic_settings import (
     BaseSettings,
+    InitSettingsSource,
     PydanticBaseSettingsSource,
     SettingsConfigDict,
-    TomlConfigSettingsSource,
 )
 
 from hal.base import MIN_TOLERANCE_DEG
 from offload import client_defaults as client
 from offload.endpoints import check_endpoint
-from robotd.errors import ConfigError, field_errors
+from robotd.errors import ConfigError
 from robotd.order import sweep_order
+from robotd.settings_errors import Sources, describe
 
 DEFAULT_CONFIG = Path("/etc/robotd/robotd.toml")
 ENV_PREFIX = "ROBOTD_"
 
 
 class _Section(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    # no NaN or infinity: `settle_s = nan` passes no bound check ("less than or equal to
+    # 10" said of it), and an infinite timeout is a hang
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+
+
+def _not_empty(value: Any) -> Any:
+    # pydantic reads "" as Path("."): `ROBOTD_STATE_DIR=` would put the job store and the
+    # spool in whatever folder robotd was started in, without a word
+    if isinstance(value, str) and not value.strip():
+        raise ValueError(
+            f"an empty path ({value!r}) would be the folder robotd is started in: give a "
+            "path, or leave the setting out for its default"
+        )
+    return value
+
+
+# Every path setting: an empty one is refused by name, in the file and the environment alike.
+SettingPath = Annotated[Path, BeforeValidator(_not_empty)]
 
 
 class BaseSettingsSection(_Section):
@@ -76,8 +103,8 @@ class WorkerSection(_Section):
     )
     # From `offload keys init DIR`: DIR/worker.key (the worker's public key) and
     # DIR/robot.key_secret (this robot's pair). Not read with insecure = true.
-    server_public_key: Path = Path("/etc/robotd/keys/worker.key")
-    client_key: Path = Path("/etc/robotd/keys/robot.key_secret")
+    server_public_key: SettingPath = Path("/etc/robotd/keys/worker.key")
+    client_key: SettingPath = Path("/etc/robotd/keys/robot.key_secret")
     insecure: bool = False
     # The link's defaults are OffloadClient's own (offload.client_defaults).
     max_in_flight: int = Field(client.MAX_IN_FLIGHT, ge=1, le=64)
@@ -87,7 +114,9 @@ class WorkerSection(_Section):
     retries: int = Field(client.RETRIES, ge=0, le=100)
     # the end of a sweep (a learn stores it)
     decision_timeout_s: float = Field(client.END_TIMEOUT_S, gt=0)
-    spool_dir: Path | None = None  # default: <state_dir>/spool
+    # default: <state_dir>/spool. Checked before the union: inside it, "" would also be
+    # refused by the None branch, in a second error of pydantic's words.
+    spool_dir: Annotated[Path | None, BeforeValidator(_not_empty)] = None
     # ZeroMQ heartbeats on the link: a ping every heartbeat_ivl_s; a link silent for
     # heartbeat_timeout_s after one is dropped, a try as a worker gone is: a network gone
     # silent (no reset ever comes) is seen within their sum, not after a reply timeout.
@@ -173,10 +202,13 @@ class Settings(BaseSettings):
         extra="forbid",
         frozen=True,
         case_sensitive=False,
+        allow_inf_nan=False,
     )
+    # the TOML file's settings, read (and its syntax checked) by load_settings
+    toml_data: ClassVar[dict[str, Any]] = {}
 
-    state_dir: Path = Path("/var/lib/robotd")
-    control_socket: Path = Path("/run/robotd/control.sock")
+    state_dir: SettingPath = Path("/var/lib/robotd")
+    control_socket: SettingPath = Path("/run/robotd/control.sock")
     control_group: str | None = "robotd"  # socket group; None keeps the process's group
     watchdog_s: float = Field(0.0, ge=0)  # 0: use WATCHDOG_USEC from systemd if set
     base: BaseSettingsSection = BaseSettingsSection()
@@ -195,11 +227,10 @@ class Settings(BaseSettings):
         dotenv_settings: PydanticBaseSettingsSource,
         file_secret_settings: PydanticBaseSettingsSource,
     ) -> tuple[PydanticBaseSettingsSource, ...]:
-        sources: list[PydanticBaseSettingsSource] = [init_settings, env_settings]
-        toml_file = settings_cls.model_config.get("toml_file")
-        if toml_file:
-            sources.append(TomlConfigSettingsSource(settings_cls, toml_file=toml_file))
-        return tuple(sources)
+        # the file as load_settings read it, once (TomlConfigSettingsSource would read it
+        # again: a pipe, `--config <(...)`, is empty the second time)
+        toml = cast(type[Settings], settings_cls).toml_data
+        return init_settings, env_settings, InitSettingsSource(settings_cls, toml)
 
     @property
     def spool_dir(self) -> Path:
@@ -208,10 +239,6 @@ class Settings(BaseSettings):
     @property
     def jobs_db(self) -> Path:
         return self.state_dir / "jobs.sqlite"
-
-
-def _describe(err: ValidationError, origin: str) -> str:
-    return f"invalid settings ({origin}): {field_errors(err, plain=True)}"
 
 
 def _check_env_keys() -> None:
@@ -264,40 +291,63 @@ def _check_env_key(name: str, value: str) -> None:
 
 def load_settings(config: str | os.PathLike[str] | None = None, **overrides: Any) -> Settings:
     """The effective settings from `config` (default /etc/robotd/robotd.toml, skipped when
-    absent), the environment and `overrides`. Raises ConfigError naming the bad key."""
+    absent), the environment and `overrides`. Raises ConfigError naming the bad key, the
+    value given and where it was given (the file, or the ROBOTD_ variable)."""
     _check_env_keys()
-    path = Path(config) if config is not None else DEFAULT_CONFIG
-    if config is not None and not path.is_file():
-        raise ConfigError(f"config file {path} does not exist")
-    toml_file = path if path.is_file() else None
-    origin = f"{toml_file} and {ENV_PREFIX}* environment" if toml_file else "environment"
-    cls = type(
-        "Settings",
-        (Settings,),
-        {"model_config": {**Settings.model_config, "toml_file": toml_file}, "__doc__": None},
-    )
+    toml_file = _config_file(config)
+    toml = _read_toml(toml_file) if toml_file is not None else {}
+    cls = type("Settings", (Settings,), {"toml_data": toml, "__doc__": None})
     try:
         settings: Settings = cls(**overrides)
     except ValidationError as err:
-        raise ConfigError(_describe(err, origin)) from err
-    except ValueError as err:  # tomllib.TOMLDecodeError is a ValueError
-        twice = _key_set_twice(toml_file, err)
-        if twice:
-            raise ConfigError(f"cannot read settings ({toml_file}): {twice}") from err
-        raise ConfigError(f"cannot read settings ({origin}): {err}") from err
+        raise ConfigError(describe(err, Sources(ENV_PREFIX, toml_file, toml, overrides))) from err
+    except ValueError as err:  # the file is read: pydantic-settings' own, of a variable
+        raise ConfigError(f"cannot read settings ({ENV_PREFIX}* environment): {err}") from err
     return settings
 
 
-def _key_set_twice(toml_file: Path | None, err: ValueError) -> str | None:
+def _config_file(config: str | os.PathLike[str] | None) -> Path | None:
+    """The TOML file to read: `config`, else the default where there is one. Raises
+    ConfigError where `config` is missing, or either is a folder."""
+    path = Path(config) if config is not None else DEFAULT_CONFIG
+    if path.is_dir():  # a folder is not "missing": say what it is
+        raise ConfigError(
+            f"config file {path} is a folder, not a file: name the TOML file in it "
+            f"(e.g. {path / DEFAULT_CONFIG.name})"
+        )
+    if path.exists():  # a file, or a pipe (`--config <(...)`), read once
+        return path
+    if config is not None:
+        raise ConfigError(f"config file {path} does not exist")
+    return None
+
+
+def _read_toml(path: Path) -> dict[str, Any]:
+    """The file's settings. A syntax error is the file's alone, so it is named alone (the
+    environment is not read yet): ConfigError with the file and tomllib's line."""
+    try:
+        data = path.read_bytes()
+    except OSError as err:
+        raise ConfigError(f"cannot read settings ({path}): {err.strerror}") from err
+    try:
+        return tomllib.loads(data.decode())
+    except UnicodeDecodeError as err:
+        raise ConfigError(f"cannot read settings ({path}): not UTF-8 text: {err}") from err
+    except tomllib.TOMLDecodeError as err:
+        said = _key_set_twice(data.decode(), err) or str(err)
+        raise ConfigError(f"cannot read settings ({path}): {said}") from err
+
+
+def _key_set_twice(text: str, err: ValueError) -> str | None:
     """tomllib's "Cannot overwrite a value (at line 4, column 10)" says where, not which
     key: tomlkit's parser names it ('Key "url" already exists. at line 4 col 0')."""
-    if toml_file is None or not str(err).startswith("Cannot overwrite a value"):
+    if not str(err).startswith("Cannot overwrite a value"):
         return None
     import tomlkit
     from tomlkit.exceptions import ParseError
 
     try:
-        tomlkit.parse(toml_file.read_text())
+        tomlkit.parse(text)
     except ParseError as named:
         return str(named)
     return None

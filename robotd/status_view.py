@@ -4,7 +4,10 @@ link down and since when, a worker that has not answered the running job for a w
 
 from __future__ import annotations
 
+import re
 from typing import Any
+
+from robotd.words import counted
 
 # A worker answers a frame in well under a second (docs/bench.md): this long is news.
 QUIET_WORKER_S = 2.0
@@ -19,7 +22,8 @@ def status_lines(r: dict[str, Any]) -> list[str]:
     out.append(f"robotd: {r['state']}, up {r['uptime_s']:.0f} s, {r['queued']} queued")
     if job:
         out.append(
-            f"job {job['id']} {job['kind']} ({job['progress'].get('frames_sent', 0)} frames"
+            f"job {job['id']} {job['kind']}"
+            f" ({counted(job['progress'].get('frames_sent', 0), 'frame')}"
             f"{', ' + again if (again := resumed(job)) else ''})"
         )
     w = r.get("waiting")
@@ -54,9 +58,9 @@ def worker_line(w: dict[str, Any]) -> str:
     if u["end"] and not u["failed_tries"]:
         return f"{line}; the sweep's end sent {u['silent_s']:.0f} s ago, the worker on it"
     return (
-        f"{line}; NO ANSWER from {u['endpoint']} for {u['silent_s']:.0f} s ({u['unanswered']}"
-        f" requests waiting; try {u['failed_tries'] + 1} of {u['tries']}, then the job waits"
-        " for the worker)"
+        f"{line}; NO ANSWER from {u['endpoint']} for {u['silent_s']:.0f} s"
+        f" ({counted(u['unanswered'], 'request')} waiting; try {u['failed_tries'] + 1} of"
+        f" {u['tries']}, then the job waits for the worker)"
     )
 
 
@@ -106,12 +110,15 @@ def resumed(job: dict[str, Any]) -> str:
     and resumed from its spooled frames, e.g. "resumed 2x", and how often its sweep started
     again for a lost base link; "" for a job never cut short.
     Only a job running or succeeded was resumed after each: one failed or cancelled may
-    have ended at its last (jobs.on_interrupted = fail, a cancel while it waited)."""
+    have ended at its last (jobs.on_interrupted = fail, a cancel while it waited). One
+    interrupted now was resumed after each but this one, which its state says."""
     n = int(job.get("interruptions") or 0)
+    ended = job["state"] in ("failed", "cancelled")
+    if job["state"] == "interrupted":
+        n -= 1  # "interrupted (interrupted)" said it twice
     marks = []
-    if n:
-        what = "resumed" if job["state"] in ("running", "succeeded") else "interrupted"
-        marks.append(f"{what}{f' {n}x' if n > 1 else ''}")
+    if n > 0:
+        marks.append(f"{'interrupted' if ended else 'resumed'}{f' {n}x' if n > 1 else ''}")
     # a sweep started again from its first frame after its base link went (base_link)
     k = int((job.get("progress") or {}).get("link_restarts") or 0)
     if k:
@@ -140,6 +147,32 @@ def waiting_lines(
     ]
 
 
+# a job's error in `robotctl jobs`: a worker away's is a paragraph, which a table column
+# wraps into dozens of rows; `robotctl job ID` has it whole
+SHORT_ERROR_CHARS = 80
+
+
+def short_error(error: str) -> str:
+    """`error`'s first sentence (or line), cut at a word to SHORT_ERROR_CHARS with "…"."""
+    first = error.split("\n", 1)[0]
+    # a sentence ends before a capital (not at "e.g. the"), a clause at "; "
+    end = re.search(r"[.?!](?= [A-Z])|;(?= )", first)
+    first = first[: end.end()].rstrip(";") if end else first
+    if len(first) <= SHORT_ERROR_CHARS:
+        return first
+    # the room for "…"; a word cut in two is dropped, one whole to the cut kept
+    cut = first[: SHORT_ERROR_CHARS - 1]
+    if first[len(cut)] != " " and " " in cut:
+        cut = cut.rsplit(" ", 1)[0]
+    return cut.rstrip(" ,:;") + "…"
+
+
 def fmt_ratio(r: float | None) -> str:
     """A next-best/best ratio as robotctl shows it ("-" before there is one)."""
     return "-" if r is None else f"{r:.2f}"
+
+
+def fmt_score(score: float) -> str:
+    """A place's score as robotctl's score table shows it: a whole number without decimals
+    ("617", where "617.000" claimed a precision it has not), others to 3 places."""
+    return f"{score:.0f}" if float(score).is_integer() else f"{score:.3f}"

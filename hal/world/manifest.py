@@ -164,9 +164,10 @@ class World:
         try:
             return self._by_id[place_id]
         except KeyError:
-            known = ", ".join(sorted(self._by_id)[:10])
+            ids = sorted(self._by_id)
+            known = ", ".join(ids[:10]) + (f" and {len(ids) - 10} more" if len(ids) > 10 else "")
             raise DatasetError(
-                f"world {self.name!r} ({self.root}) has no place {place_id!r}; known: {known} ..."
+                f"world {self.name!r} ({self.root}) has no place {place_id!r}; known: {known}"
             ) from None
 
     def pano_path(self, pano: Panorama) -> Path:

@@ -5,6 +5,7 @@ damaged or full spool, cancel and stop of a job that was interrupted."""
 from __future__ import annotations
 
 import os
+import re
 import threading
 import time
 from pathlib import Path
@@ -15,7 +16,7 @@ import pytest
 from offload.spool import Spool
 from robotd.headings import wrap_deg
 from robotd.inprocess import InProcess
-from robotd.jobs import JobStore
+from robotd.jobs import Job, JobStore
 from robotd.settings import Settings, load_settings
 from robotd.stack import Stack, free_port
 
@@ -198,18 +199,24 @@ def test_a_rotate_made_before_its_result_was_recorded_is_not_turned_again(s: Set
     assert ("succeeded", 0) == (state, round(moved))
 
 
+def _turning(rp: InProcess) -> tuple[Job, threading.Thread]:
+    """A rotate 300 queued and run in a thread, returned once the robot turns."""
+    job = rp.store.enqueue("rotate", {"angle_deg": 300.0})
+    t = threading.Thread(target=rp.daemon.run_once)
+    t.start()
+    deadline = time.monotonic() + 20
+    while not rp.daemon.base.status().moving:
+        assert time.monotonic() < deadline
+        time.sleep(0.005)
+    return job, t
+
+
 def test_a_stop_followed_by_a_shutdown_cancels_the_job(s: Settings) -> None:
     """`robotctl stop` and then SIGTERM while the stopped turn ends: the job is cancelled,
     not left interrupted to move the robot again at the next start."""
     rp = InProcess(s, KITCHEN)
     try:
-        job = rp.store.enqueue("rotate", {"angle_deg": 300.0})
-        t = threading.Thread(target=rp.daemon.run_once)
-        t.start()
-        deadline = time.monotonic() + 20
-        while not rp.daemon.base.status().moving:
-            assert time.monotonic() < deadline
-            time.sleep(0.005)
+        job, t = _turning(rp)
         rp.daemon.handle({"cmd": "stop"})
         rp.daemon.shutdown("signal SIGTERM")
         t.join(5)
@@ -217,6 +224,56 @@ def test_a_stop_followed_by_a_shutdown_cancels_the_job(s: Settings) -> None:
     finally:
         rp.close()
     assert "cancelled" == state
+
+
+def test_with_on_interrupted_fail_a_job_a_shutdown_interrupted_is_failed_at_the_next_start(
+    tmp_path: Path,
+) -> None:
+    """jobs.on_interrupted = fail covers a job robotd's shutdown (SIGTERM: systemctl stop or a
+    reboot) left interrupted, as it does one a crash left running: failed at the next
+    start, saying so, and the robot does not turn again."""
+    s = _settings(tmp_path, jobs={"on_interrupted": "fail"})
+    rp = InProcess(s, KITCHEN)
+    try:
+        job, t = _turning(rp)
+        rp.daemon.shutdown("signal SIGTERM")
+        t.join(5)
+        left = rp.store.get(job.id).state
+    finally:
+        rp.close()
+    again = InProcess(s, KITCHEN)
+    try:
+        h0 = again.daemon.base.status().pose.heading_deg
+        again.daemon.run_once()
+        moved = again.daemon.base.status().pose.heading_deg - h0
+        got = again.store.get(job.id)
+    finally:
+        again.close()
+    assert ("interrupted", "failed", 0) == (left, got.state, round(moved))
+    assert "interrupted by robotd's shutdown or a reboot mid-turn (jobs.on_interrupted = fail)" == (
+        got.error
+    )
+
+
+def test_with_on_interrupted_fail_a_sweep_waiting_for_its_worker_is_failed_and_unspooled(
+    tmp_path: Path,
+) -> None:
+    """A sweep left interrupted while it waited for its worker, robotd then restarted with
+    on_interrupted = fail: failed, and its spooled frames removed."""
+    s = _settings(tmp_path)
+    job_id = _interrupted_sweep(s)
+    failing = _settings(tmp_path, jobs={"on_interrupted": "fail"})
+    rp = InProcess(failing, KITCHEN)
+    try:
+        got = rp.store.get(job_id)
+    finally:
+        rp.close()
+    assert ("failed", []) == (got.state, Spool(failing.spool_dir).folders())
+    assert re.fullmatch(
+        r"interrupted by robotd's shutdown or a reboot after \d+ frames sent "
+        r"\(jobs.on_interrupted = fail\)",
+        got.error or "",
+    )
 
 
 # --- a learn's end ---------------------------------------------------------------------------

@@ -147,16 +147,16 @@ def test_a_key_set_twice_in_other_shapes_is_named(tmp_path: Path, text: str, key
         load_settings(_toml(tmp_path, text))
 
 
-def test_other_toml_syntax_errors_keep_tomllib_message(tmp_path: Path) -> None:
-    """A TOML syntax error other than a duplicate is tomllib's message, the file named."""
+def test_other_toml_syntax_errors_keep_tomllib_message(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A TOML syntax error other than a duplicate is tomllib's message with its line, the
+    file alone named: the environment (set here too) has no part in it."""
+    monkeypatch.setenv("ROBOTD_SWEEP__FRAMES", "12")
     cfg = _toml(tmp_path, "[sweep]\nframes = \n")
     with pytest.raises(ConfigError) as err:
         load_settings(cfg)
-    want = (
-        f"cannot read settings ({cfg} and ROBOTD_* environment): "
-        "Invalid value (at line 2, column 10)"
-    )
-    assert want == str(err.value)
+    assert f"cannot read settings ({cfg}): Invalid value (at line 2, column 10)" == str(err.value)
 
 
 def test_missing_explicit_config_is_an_error(tmp_path: Path) -> None:
@@ -245,7 +245,7 @@ def test_a_heartbeat_timeout_not_above_its_interval_is_refused_naming_both(
 
 def test_a_heartbeat_interval_of_zero_is_refused_naming_it(tmp_path: Path) -> None:
     """worker.heartbeat_ivl_s = 0 (ZeroMQ's "no heartbeats") is refused naming the key."""
-    with pytest.raises(ConfigError, match=r"worker\.heartbeat_ivl_s: Input should be greater"):
+    with pytest.raises(ConfigError, match=r"worker\.heartbeat_ivl_s = 0: Input should be greater"):
         load_settings(_toml(tmp_path, "[worker]\nheartbeat_ivl_s = 0\n"))
 
 
@@ -441,3 +441,202 @@ def test_the_worker_defaults_are_the_offload_clients() -> None:
         w.heartbeat_ivl_s,
         w.heartbeat_timeout_s,
     ]
+
+
+PATH_SETTINGS = [
+    ("ROBOTD_STATE_DIR", "state_dir", 'state_dir = ""\n'),
+    ("ROBOTD_CONTROL_SOCKET", "control_socket", 'control_socket = ""\n'),
+    ("ROBOTD_WORKER__SPOOL_DIR", "worker.spool_dir", '[worker]\nspool_dir = ""\n'),
+    (
+        "ROBOTD_WORKER__SERVER_PUBLIC_KEY",
+        "worker.server_public_key",
+        '[worker]\nserver_public_key = ""\n',
+    ),
+    ("ROBOTD_WORKER__CLIENT_KEY", "worker.client_key", '[worker]\nclient_key = ""\n'),
+]
+
+
+def test_every_path_setting_is_in_the_empty_path_list() -> None:
+    """The cases below cover each Path-typed setting, so a new one is not left out."""
+    from robotd.settings import Settings
+
+    paths = {
+        f"{name}.{sub}" if sub else name
+        for name, f in Settings.model_fields.items()
+        for sub, g in (getattr(f.annotation, "model_fields", None) or {"": f}).items()
+        if "Path" in str(g.annotation)
+    }
+    assert paths == {key for _, key, _ in PATH_SETTINGS}
+
+
+@pytest.mark.parametrize(("var", "key", "_text"), PATH_SETTINGS)
+def test_an_empty_path_in_the_environment_is_refused_naming_it(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, var: str, key: str, _text: str
+) -> None:
+    """`ROBOTD_STATE_DIR=` (and every path setting's variable) is refused naming the
+    variable and the key, where it meant the folder robotd was started in."""
+    monkeypatch.setenv(var, "")
+    with pytest.raises(ConfigError) as err:
+        load_settings(_toml(tmp_path, ""))
+    assert str(err.value).startswith(
+        f"invalid settings ({var} in the environment): {key}: an empty path ('') would be "
+        "the folder robotd is started in"
+    )
+
+
+@pytest.mark.parametrize(("_var", "key", "text"), PATH_SETTINGS)
+def test_an_empty_path_in_the_file_is_refused_naming_it(
+    tmp_path: Path, _var: str, key: str, text: str
+) -> None:
+    """An empty path in the TOML file is refused as in the environment, the file named."""
+    cfg = _toml(tmp_path, text)
+    with pytest.raises(ConfigError) as err:
+        load_settings(cfg)
+    assert str(err.value).startswith(f"invalid settings ({cfg}): {key}: an empty path ('')")
+
+
+def test_a_blank_state_dir_is_refused_and_a_dot_kept(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Spaces only are as empty; "." asks for the current folder in so many words."""
+    monkeypatch.setenv("ROBOTD_STATE_DIR", "  ")
+    with pytest.raises(ConfigError, match=re.escape("state_dir: an empty path ('  ')")):
+        load_settings(_toml(tmp_path, ""))
+    monkeypatch.setenv("ROBOTD_STATE_DIR", ".")
+    assert Path(".") == load_settings(_toml(tmp_path, "")).state_dir
+
+
+def test_print_config_with_an_empty_state_dir_exits_2_and_prints_nothing(tmp_path: Path) -> None:
+    """`ROBOTD_STATE_DIR= robotd --print-config` exits 2 naming it; it printed
+    `state_dir = "."`."""
+    import os
+
+    env = {**os.environ, "ROBOTD_STATE_DIR": "", "ROBOTD_WORKER__INSECURE": "true"}
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "robotd.main",
+            "--config",
+            str(_toml(tmp_path, "")),
+            "--print-config",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=30,
+        env=env,
+    )
+    assert (2, "", True) == (
+        r.returncode,
+        r.stdout,
+        r.stderr.startswith("robotd: invalid settings (ROBOTD_STATE_DIR in the environment)"),
+    ), r.stderr
+
+
+def test_a_config_that_is_a_folder_says_it_is_a_folder(tmp_path: Path) -> None:
+    """`--config DIR` says DIR is a folder and names the file meant, not "does not exist"."""
+    with pytest.raises(ConfigError) as err:
+        load_settings(tmp_path)
+    want = (
+        f"config file {tmp_path} is a folder, not a file: name the TOML file in it "
+        f"(e.g. {tmp_path / 'robotd.toml'})"
+    )
+    assert want == str(err.value)
+
+
+def test_a_config_from_a_pipe_is_read(tmp_path: Path) -> None:
+    """`robotd --config /dev/stdin` (or `<(...)`): a pipe is read once, its settings kept."""
+    r = subprocess.run(
+        [sys.executable, "-m", "robotd.main", "--config", "/dev/stdin", "--print-config"],
+        input="[sweep]\nframes = 12\n[worker]\ninsecure = true\n",
+        capture_output=True,
+        text=True,
+        timeout=30,
+    )
+    assert (0, 12) == (r.returncode, tomllib.loads(r.stdout)["sweep"]["frames"]), r.stderr
+
+
+@pytest.mark.parametrize("value", ["nan", "inf", "-inf"])
+def test_a_number_that_is_not_finite_is_refused_saying_so(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, value: str
+) -> None:
+    """`ROBOTD_SWEEP__SETTLE_S=nan` is "a finite number" wanted, not "less than or equal to
+    10" (NaN passes no bound); an infinite timeout too."""
+    monkeypatch.setenv("ROBOTD_SWEEP__SETTLE_S", value)
+    with pytest.raises(ConfigError) as err:
+        load_settings(_toml(tmp_path, ""))
+    want = (
+        "invalid settings (ROBOTD_SWEEP__SETTLE_S in the environment): "
+        f"sweep.settle_s = '{value}': Input should be a finite number"
+    )
+    assert want == str(err.value)
+
+
+def test_a_nan_in_the_file_is_refused_naming_the_file(tmp_path: Path) -> None:
+    """TOML's own nan (and inf) for a timeout is refused with the file named."""
+    cfg = _toml(tmp_path, "[worker]\nreply_timeout_s = inf\n")
+    with pytest.raises(ConfigError) as err:
+        load_settings(cfg)
+    want = (
+        f"invalid settings ({cfg}): worker.reply_timeout_s = inf: Input should be a finite number"
+    )
+    assert want == str(err.value)
+
+
+def test_a_bad_value_in_the_file_is_echoed_with_the_file_named(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """`frames = "abc"` in the file: the key, the value and the file, and not the
+    environment, which set something else."""
+    monkeypatch.setenv("ROBOTD_SWEEP__STEP_DEG", "5")
+    cfg = _toml(tmp_path, '[sweep]\nframes = "abc"\n')
+    with pytest.raises(ConfigError) as err:
+        load_settings(cfg)
+    want = (
+        f"invalid settings ({cfg}): sweep.frames = 'abc': Input should be a valid integer, "
+        "unable to parse string as an integer"
+    )
+    assert want == str(err.value)
+
+
+def test_the_environment_is_named_for_a_value_it_overrides_in_the_file(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A bad ROBOTD_SWEEP__FRAMES over a good `frames` in the file is the variable's."""
+    monkeypatch.setenv("ROBOTD_SWEEP__FRAMES", "abc")
+    with pytest.raises(ConfigError) as err:
+        load_settings(_toml(tmp_path, "[sweep]\nframes = 12\n"))
+    assert str(err.value).startswith(
+        "invalid settings (ROBOTD_SWEEP__FRAMES in the environment): sweep.frames = 'abc': "
+    )
+
+
+def test_bad_values_from_both_sources_are_each_named_with_theirs(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """One bad value in the file, another in the environment: each says where it was."""
+    monkeypatch.setenv("ROBOTD_CAMERA__JPEG_QUALITY", "500")
+    cfg = _toml(tmp_path, '[sweep]\nframes = "abc"\n')
+    with pytest.raises(ConfigError) as err:
+        load_settings(cfg)
+    assert [
+        "invalid settings: camera.jpeg_quality = '500': Input should be less than or equal to "
+        "100 (ROBOTD_CAMERA__JPEG_QUALITY in the environment)",
+        f" sweep.frames = 'abc': Input should be a valid integer, unable to parse string as an "
+        f"integer ({cfg})",
+    ] == str(err.value).split(";")
+
+
+def test_a_sections_check_names_the_sources_of_its_keys(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """min_frames from the file over frames from the environment: both are named."""
+    monkeypatch.setenv("ROBOTD_SWEEP__FRAMES", "2")
+    cfg = _toml(tmp_path, "[sweep]\nmin_frames = 3\n")
+    with pytest.raises(ConfigError) as err:
+        load_settings(cfg)
+    want = (
+        f"invalid settings ({cfg} and ROBOTD_SWEEP__FRAMES in the environment): sweep: "
+        "min_frames (3) exceeds frames (2)"
+    )
+    assert want == str(err.value)

@@ -1,0 +1,77 @@
+"""How a bad setting of robotd's is said (robotd.settings): the key, the value given and
+where it was given (the TOML file, the ROBOTD_ variable, which wins, or load_settings'
+arguments), one line for every bad setting."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any
+
+from pydantic import ValidationError
+from pydantic_core import ErrorDetails
+
+
+class Sources:
+    """Where a setting's value came from, to name it in an error: the ROBOTD_ variable
+    (which wins), the TOML file, or load_settings' arguments."""
+
+    def __init__(
+        self, prefix: str, toml_file: Path | None, toml: dict[str, Any], given: dict[str, Any]
+    ):
+        self.toml_file, self.toml, self.given = toml_file, toml, given
+        self.env = {
+            name: tuple(name[len(prefix) :].lower().split("__"))
+            for name in sorted(os.environ)
+            if name.upper().startswith(prefix)
+        }
+
+    def of(self, loc: tuple[int | str, ...]) -> str:
+        """Who gave the value at `loc`; for a section's own check (loc a section), each
+        that gave any of it."""
+        path = tuple(str(p) for p in loc if isinstance(p, str))  # list items: the list's
+        setting = [n for n, p in self.env.items() if path[: len(p)] == p]
+        if setting:  # the environment wins over the file
+            return _in_env(setting)
+        inside = [n for n, p in self.env.items() if p[: len(path)] == path]
+        said = [str(self.toml_file)] if self.toml_file and _holds(self.toml, path) else []
+        said += ["arguments"] if _holds(self.given, path) else []
+        said += [_in_env(inside)] if inside else []
+        return " and ".join(said) or "defaults"
+
+
+def _in_env(names: list[str]) -> str:
+    return f"{', '.join(names)} in the environment"
+
+
+def _holds(tree: dict[str, Any], path: tuple[str, ...]) -> bool:
+    node: Any = tree
+    for part in path:
+        if not isinstance(node, dict) or part not in node:
+            return False
+        node = node[part]
+    return True
+
+
+def describe(err: ValidationError, sources: Sources) -> str:
+    """Each bad setting with the value given and its source: one source said once in front,
+    several each after its setting."""
+    said = [(sources.of(e["loc"]), _error_line(e)) for e in err.errors()]
+    origins = {origin for origin, _ in said}
+    if len(origins) == 1:
+        return f"invalid settings ({origins.pop()}): {'; '.join(line for _, line in said)}"
+    return "invalid settings: " + "; ".join(f"{line} ({origin})" for origin, line in said)
+
+
+def _error_line(e: ErrorDetails) -> str:
+    """One error: `sweep.frames = 'abc': Input should be a valid integer ...`. Our own
+    validators' messages say the value themselves where it matters (and a section's is
+    no value), and an unknown key's value is beside the point: those are not echoed."""
+    key = "".join(f"[{p}]" if isinstance(p, int) else f".{p}" for p in e["loc"])
+    key = key.removeprefix(".")
+    if e["type"] == "extra_forbidden":
+        return f"{key}: unknown key (typo?)"
+    if e["type"] == "value_error" and "error" in e.get("ctx", {}):
+        return f"{key}: {e['ctx']['error']}"
+    shown = "" if isinstance(e["input"], dict) else f" = {e['input']!r}"
+    return f"{key}{shown}: {e['msg']}"

@@ -1,0 +1,9 @@
+"""Counts in the words robotctl, robotd and offload print."""
+
+from __future__ import annotations
+
+
+def counted(n: int, word: str, plural: str = "") -> str:
+    """`n` and `word` in the plural (`plural`, else word + "s") where n is not 1: "1 place",
+    "2 places", "0 places", "3 tries"."""
+    return f"{n} {word if n == 1 else plural or word + 's'}"
