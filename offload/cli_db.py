@@ -1,4 +1,4 @@
-"""`offload db import|export|stats|prune|reextract|area|camera|lookalikes|remove`: manage a
+"""`offload db import|export|backup|stats|prune|reextract|area|camera|lookalikes|remove`: manage a
 keypoint database file."""
 
 from __future__ import annotations
@@ -11,6 +11,7 @@ from typing import TYPE_CHECKING
 
 from offload.cli_lookalikes import add_parser as add_lookalikes_parser
 from offload.cli_paths import check_writable
+from robotd.words import counted
 from vision.config import SPEC_HELP
 
 if TYPE_CHECKING:
@@ -45,7 +46,22 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         help=SPEC_HELP + " (its votes.hfov_deg, or the one the sweeps agree on, goes into "
         "dataset.json, as a worker would read them)",
     )
+    ex.add_argument(
+        "--skip-part-turns",
+        action="store_true",
+        help="leave out (and name) the visits that are not a frame every 10 deg all the way "
+        "round (a --frames 18 learn), where the export refuses them otherwise",
+    )
     ex.set_defaults(func=_export)
+
+    bk = dsub.add_parser(
+        "backup",
+        help="copy the database into a new file while workers serve it (every learn "
+        "committed when it begins; a cp of the file can miss the latest, in its -wal)",
+    )
+    bk.add_argument("--db", type=Path, required=True)
+    bk.add_argument("--out", type=Path, required=True, help="a new file")
+    bk.set_defaults(func=_backup)
 
     st = dsub.add_parser(
         "stats",
@@ -142,7 +158,8 @@ def _import(args: argparse.Namespace) -> int:
     kp = sum(i.keypoints for i in infos)
     kept = sum(i.keypoints_pruned for i in infos)
     print(
-        f"imported {len(infos)} visits of {len({i.place for i in infos})} places into "
+        f"imported {counted(len(infos), 'visit')} of "
+        f"{counted(len({i.place for i in infos}), 'place')} into "
         f"{args.db}: {kp} keypoints, {kept} after pruning"
     )
     return 0
@@ -164,6 +181,8 @@ def _export(args: argparse.Namespace) -> int:
         visits = db.visit_headings()
         if not visits:
             raise DatabaseError(f"{args.db} holds no visits to export: teach or import some first")
+        if args.skip_part_turns:
+            visits = _whole_turns(args.db, visits)
         info = {
             "source": f"offload db export of {args.db}",
             "hfov_deg": hfov,
@@ -174,9 +193,50 @@ def _export(args: argparse.Namespace) -> int:
             "headings": "nominal",
         }
         write_dataset(args.out, visits, db.visit_frames, info)
-    places = len({p for p, _, _ in visits})
-    print(f"{args.out}: {len(visits)} visits of {places} places, field of view {hfov:g} deg")
+    places = counted(len({p for p, _, _ in visits}), "place")
+    print(f"{args.out}: {counted(len(visits), 'visit')} of {places}, field of view {hfov:g} deg")
     return 0
+
+
+def _backup(args: argparse.Namespace) -> int:
+    from robotd.errors import DatabaseError
+    from vision.database import KeypointDB
+
+    if args.out.exists():  # before the integrity check's read of the whole file
+        raise DatabaseError(f"{args.out}: already exists (back up into a new file)")
+    if not args.out.parent.is_dir():
+        raise DatabaseError(f"{args.out}: no folder {args.out.parent} to back up into")
+    check_writable("--out", args.out, args.out.parent)
+    with KeypointDB(args.db, create=False) as db:
+        db.backup(args.out)
+    with KeypointDB(args.out, create=False) as copy:
+        got = copy.stats()
+    print(
+        f"{args.out}: {counted(got.visits, 'visit')} of {counted(got.places, 'place')}, "
+        f"{args.out.stat().st_size / 1e6:.1f} MB (a worker on it builds its search graph at "
+        "its first start)"
+    )
+    return 0
+
+
+def _whole_turns(
+    db: Path, visits: list[tuple[str, str, list[float]]]
+) -> list[tuple[str, str, list[float]]]:
+    """The visits that are whole turns (`--skip-part-turns`), the others named on stderr."""
+    from robotd.errors import DatabaseError
+    from vision.dataset import nominal_headings
+
+    whole = [(p, v, hs) for p, v, hs in visits if nominal_headings(hs) is not None]
+    part = [f"{p}/{v}" for p, v, hs in visits if nominal_headings(hs) is None]
+    if part:
+        s = "" if len(part) == 1 else "s"
+        print(
+            f"offload db export: left out {len(part)} part turn{s}: {', '.join(part)}",
+            file=sys.stderr,
+        )
+    if not whole:
+        raise DatabaseError(f"{db} holds no whole turn to export, only part turns")
+    return whole
 
 
 def _remove(args: argparse.Namespace) -> int:
@@ -188,9 +248,9 @@ def _remove(args: argparse.Namespace) -> int:
         gone = db.remove(args.names)
         left = db.stats()
         print(
-            f"removed {len(gone)} visit{'' if len(gone) == 1 else 's'} from {args.db}: "
-            f"{', '.join(f'{p}/{v}' for p, v in gone)}; {left.visits} visits of {left.places}"
-            " places left (workers reload at their next sweep)"
+            f"removed {counted(len(gone), 'visit')} from {args.db}: "
+            f"{', '.join(f'{p}/{v}' for p, v in gone)}; {counted(left.visits, 'visit')} of "
+            f"{counted(left.places, 'place')} left (workers reload at their next sweep)"
         )
         # the removal is committed: a file that cannot be compacted now only stays as large
         try:

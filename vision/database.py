@@ -27,6 +27,7 @@ from vision.dataset import frame_encoding
 from vision.db_file import (
     BUSY_TIMEOUT_S,
     Transaction,
+    backup,
     check_kind,
     check_path,
     connect,
@@ -558,6 +559,16 @@ class KeypointDB:
             " other process closes it)"
         )
         return before, self._bytes_on_disk()
+
+    def backup(self, out: Path) -> None:
+        """A copy of the file at `out` (a new file), taken while workers serve and learn
+        into it (vision.db_file.backup); refused where the file is damaged, as an
+        export is, so a backup is never a damaged one mistaken for good."""
+        self.check_intact()
+        try:
+            backup(self._conn, out)
+        except FileExistsError as err:
+            raise DatabaseError(f"{out}: already exists (back up into a new file)") from err
 
     def _checkpoint(self, outcome: str) -> None:
         busy, _, _ = self._conn.execute("PRAGMA wal_checkpoint(TRUNCATE)").fetchone()

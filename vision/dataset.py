@@ -271,8 +271,10 @@ def write_dataset(
             named.append((place, visit, names))
     if problems:
         rule = f" (a name is {NAME_RULE})" if misnamed else ""
-        if len(problems) < len(visits):  # the way to export the others
+        if len(problems) < len(visits):  # the ways to export the others
             rule += "; `offload db remove PLACE/VISIT --db DB` takes a visit out"
+            if not misnamed:
+                rule += ", or `offload db export --skip-part-turns` leaves the part turns out"
         raise DatasetError("cannot export: " + "; ".join(problems) + rule)
     partial = out.with_name(f".{out.name}.partial-{os.getpid()}")
     try:

@@ -1,7 +1,7 @@
 """The SQLite file under a keypoint database: whether a path can hold one, opening it
 (read-only where it cannot be written), telling ours from another program's file before
-anything is written into it, transactions that name a lock held elsewhere, and a file
-SQLite finds damaged (any statement, any row read: `damaged_error`).
+anything is written into it, transactions that name a lock held elsewhere, a copy taken
+while it is served, and a file SQLite finds damaged (any statement, any row read: `damaged_error`).
 `vision.database.KeypointDB` is built on these; every error is a DatabaseError naming the
 file and what is wrong."""
 
@@ -171,6 +171,24 @@ def connect(path: Path, read_only: bool) -> sqlite3.Connection:
         )
     conn.path = path
     return conn
+
+
+def backup(conn: sqlite3.Connection, out: Path) -> None:
+    """A copy of `conn`'s database at `out` as it stood at one moment (SQLite's online
+    backup, in one step: a worker may learn into the file meanwhile, and its write-ahead
+    log, which a `cp` of the file alone leaves behind, is in the copy). Written beside
+    `out` and linked into place, so a copy cut short leaves nothing and an `out` made
+    meanwhile is not overwritten (FileExistsError)."""
+    staging = out.with_name(f".{out.name}.partial-{os.getpid()}")
+    try:
+        dest = sqlite3.connect(staging)
+        try:
+            conn.backup(dest)
+        finally:
+            dest.close()
+        os.link(staging, out)
+    finally:
+        staging.unlink(missing_ok=True)
 
 
 def check_kind(conn: sqlite3.Connection, path: Path, read_only: bool) -> bool:

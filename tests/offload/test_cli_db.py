@@ -13,24 +13,15 @@ from pathlib import Path
 import pytest
 
 from tests.offload.conftest import run_offload
-from tests.vision.conftest import three_visits
 from tests.vision.test_database_locks import held
 from vision.database import KeypointDB
 
 ROOT = Path(__file__).resolve().parents[2]
 
 
-@pytest.fixture(scope="module")
-def built(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """room0/A, room0/B and room1/A (small frames: quick)."""
-    path = tmp_path_factory.mktemp("cli-db") / "k.sqlite"
-    return three_visits(path)
-
-
 @pytest.fixture
-def db(tmp_path: Path, built: Path) -> Path:
-    shutil.copyfile(built, tmp_path / "k.sqlite")
-    return tmp_path / "k.sqlite"
+def db(three_visits_copy: Path) -> Path:
+    return three_visits_copy
 
 
 def test_stats_of_another_programs_sqlite_file_is_refused_and_the_file_left_as_it_was(tmp_path):
@@ -175,13 +166,13 @@ def _can_mount_read_only(tmp_path: Path) -> bool:
     return probe.returncode == 0
 
 
-def test_a_database_on_a_read_only_mount_is_read_and_refuses_writes(tmp_path, built):
+def test_a_database_on_a_read_only_mount_is_read_and_refuses_writes(tmp_path, three_visits_file):
     """stats and export read it; a write is refused as read-only, nothing written there."""
     if not _can_mount_read_only(tmp_path):
         pytest.skip("no private read-only mount here (unshare -rm)")
     ro = tmp_path / "ro"
     ro.mkdir()
-    shutil.copyfile(built, ro / "k.sqlite")
+    shutil.copyfile(three_visits_file, ro / "k.sqlite")
     stats = _read_only(ro, "db", "stats", "--db", ro / "k.sqlite", "--json")
     assert 0 == stats.returncode, stats.stderr
     assert {"room0": ["A", "B"], "room1": ["A"]} == json.loads(stats.stdout)["place_visits"]
@@ -196,14 +187,14 @@ def test_a_database_on_a_read_only_mount_is_read_and_refuses_writes(tmp_path, bu
     assert ["k.sqlite"] == [p.name for p in ro.iterdir()]
 
 
-def test_an_export_into_a_read_only_folder_is_refused_naming_out(tmp_path, built):
+def test_an_export_into_a_read_only_folder_is_refused_naming_out(tmp_path, three_visits_file):
     """--out in a folder that cannot be written exits 2 naming --out and the folder, not
     an OSError naming the hidden folder the export would have been written in."""
     if not _can_mount_read_only(tmp_path):
         pytest.skip("no private read-only mount here (unshare -rm)")
     ro = tmp_path / "ro"
     ro.mkdir()
-    export = _read_only(ro, "db", "export", "--db", built, "--out", ro / "mine")
+    export = _read_only(ro, "db", "export", "--db", three_visits_file, "--out", ro / "mine")
     said = f"offload: error: --out {ro / 'mine'}: cannot write into {ro} (Read-only file system)"
     assert (2, said, []) == (export.returncode, export.stderr.strip(), list(ro.iterdir()))
 
@@ -217,14 +208,16 @@ os._exit(0)  # no close: the write stays in the -wal
 """
 
 
-def test_a_read_only_mount_reads_a_log_left_behind_or_says_what_it_lacks(tmp_path, built):
+def test_a_read_only_mount_reads_a_log_left_behind_or_says_what_it_lacks(
+    tmp_path, three_visits_file
+):
     """A process that died left its write in the -wal: read where the -shm is there too,
     refused naming both where it is not (reading the log needs it)."""
     if not _can_mount_read_only(tmp_path):
         pytest.skip("no private read-only mount here (unshare -rm)")
     ro = tmp_path / "ro"
     ro.mkdir()
-    shutil.copyfile(built, ro / "k.sqlite")
+    shutil.copyfile(three_visits_file, ro / "k.sqlite")
     subprocess.run([sys.executable, "-c", _CRASH, str(ro / "k.sqlite")], check=True, timeout=60)
     assert (ro / "k.sqlite-wal").stat().st_size > 0
     stats = _read_only(ro, "db", "stats", "--db", ro / "k.sqlite", "--json")

@@ -5,13 +5,12 @@ writes nothing, even where its own reads would not meet the damage."""
 
 from __future__ import annotations
 
-import shutil
 from pathlib import Path
 
 import pytest
 
 from tests.offload.conftest import free_port, run_offload
-from tests.vision.conftest import damage, three_visits
+from tests.vision.conftest import damage
 from vision.database import KeypointDB
 
 WHAT_TO_DO = (
@@ -24,16 +23,9 @@ def refusal(db: Path, said: str = "SQLite: database disk image is malformed") ->
     return f"offload: error: the keypoint database {db} is damaged ({said}){WHAT_TO_DO}\n"
 
 
-@pytest.fixture(scope="module")
-def built(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """room0/A, room0/B and room1/A (small frames: quick)."""
-    return three_visits(tmp_path_factory.mktemp("cli-damaged") / "k.sqlite")
-
-
 @pytest.fixture
-def db(tmp_path: Path, built: Path) -> Path:
-    shutil.copyfile(built, tmp_path / "k.sqlite")
-    return tmp_path / "k.sqlite"
+def db(three_visits_copy: Path) -> Path:
+    return three_visits_copy
 
 
 # a command and the table whose damage it meets

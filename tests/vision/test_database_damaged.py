@@ -6,7 +6,6 @@ do, whichever command reads it; the integrity check finds damage no read meets."
 from __future__ import annotations
 
 import re
-import shutil
 import sqlite3
 from collections.abc import Callable
 from pathlib import Path
@@ -18,7 +17,7 @@ from robotd.errors import DatabaseError
 from vision.database import KeypointDB
 from vision.db_file import is_damaged
 
-from .conftest import damage, three_visits
+from .conftest import damage
 
 WHAT_TO_DO = (
     ": with no worker serving it, restore it from a backup or an export (`offload db "
@@ -34,15 +33,9 @@ def damaged(path: Path, said: str) -> str:
 MALFORMED = "SQLite: database disk image is malformed"
 
 
-@pytest.fixture(scope="module")
-def built(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return three_visits(tmp_path_factory.mktemp("damaged") / "k.sqlite")
-
-
 @pytest.fixture
-def path(tmp_path: Path, built: Path) -> Path:
-    shutil.copyfile(built, tmp_path / "k.sqlite")
-    return tmp_path / "k.sqlite"
+def path(three_visits_copy: Path) -> Path:
+    return three_visits_copy
 
 
 # a read, the table it reads and whether the damage is in its last rows' page (met when

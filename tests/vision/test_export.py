@@ -70,10 +70,34 @@ def test_a_sweep_that_is_not_the_whole_turn_is_refused_and_nothing_is_written(
     err = capsys.readouterr().err
     assert "hall/short: its 12 frames are not one at each of 0, 10, ... 350 deg" in err
     assert "`offload db remove PLACE/VISIT --db DB` takes a visit out" in err  # lab/A's way
+    assert "or `offload db export --skip-part-turns` leaves the part turns out" in err
     assert [] == list(tmp_path.glob("*export*"))  # nor a partial folder
     out.mkdir()
     assert 2 == offload(args)
     assert f"{out}: already exists" in capsys.readouterr().err
+
+
+def test_part_turns_skipped_are_named_and_the_whole_turns_exported(tmp_path, panos, capsys):
+    """`--skip-part-turns`: the part turns named on stderr and left out, the others written;
+    a database holding only part turns is refused, nothing written."""
+    with KeypointDB(tmp_path / "k.sqlite") as db:
+        db.add_visit("lab", "A", sweep_frames(panos["room0"]))
+        db.add_visit("hall", "short", sweep_frames(panos["room1"])[:12])
+        db.add_visit("hall", "half", sweep_frames(panos["room1"])[:18])
+    out = tmp_path / "export"
+    args = ["db", "export", "--db", str(tmp_path / "k.sqlite"), "--out", str(out)]
+    assert 0 == offload([*args, "--skip-part-turns"])
+    said = capsys.readouterr()
+    assert "offload db export: left out 2 part turns: hall/half, hall/short\n" == said.err
+    assert f"{out}: 1 visit of 1 place" in said.out
+    assert [("lab", "A")] == [(v.place, v.visit) for v in scan(out)]
+    assert 1 == json.loads((out / "dataset.json").read_text())["visits"]
+    with KeypointDB(tmp_path / "short.sqlite") as db:
+        db.add_visit("hall", "short", sweep_frames(panos["room1"])[:12])
+    only = ["db", "export", "--db", str(tmp_path / "short.sqlite"), "--out", str(tmp_path / "o")]
+    assert 2 == offload([*only, "--skip-part-turns"])
+    assert "short.sqlite holds no whole turn to export, only part turns" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()
 
 
 def test_nominal_headings():
