@@ -74,11 +74,16 @@ def lookup(name: str) -> PoseSource:
 
 def write_pose_file(path: str | os.PathLike[str], pose: TruePose) -> None:
     """Replace `path` atomically with `pose` as JSON (readers never see half a file)."""
+    write_json(path, asdict(pose))
+
+
+def write_json(path: str | os.PathLike[str], data: object) -> None:
+    """Replace `path` atomically with `data` as JSON."""
     p = Path(path)
     fd, tmp = tempfile.mkstemp(dir=p.parent, prefix=p.name, suffix=".tmp")
     try:
         with os.fdopen(fd, "w") as f:
-            json.dump(asdict(pose), f)
+            json.dump(data, f)
         os.replace(tmp, p)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)  # no temporary files left beside it

@@ -7,9 +7,10 @@ robot only times out: without this the worker's log said nothing of it. The moni
 no peer address (its endpoint is the bound one), so the log says what kind of client it
 was and what to change. A client without CURVE may close before the server has read
 its greeting (it sees the mismatch too): ZeroMQ then reports a handshake broken off, with
-no detail, and that is logged as most likely such a client. A refused client reconnects
-every 0.1 s, so each kind is logged at once and then at most every QUIET_S, with how many
-were refused in between.
+no detail, and that is logged as such a client, or one that gave up on a server that could
+not answer (a worker stopped with SIGSTOP, as a lab's user walk found: its robot had
+CURVE). A refused client reconnects every 0.1 s, so each kind is logged at once and then
+at most every QUIET_S, with how many were refused in between.
 """
 
 from __future__ import annotations
@@ -42,9 +43,10 @@ _WHY: dict[int, tuple[str, str]] = {
 }
 _BROKEN_OFF = (
     "handshake_broken_off",
-    "a {client} closed its connection during the handshake: most likely "
+    "a {client} closed its connection during the handshake: one "
     + _NO_CURVE.removeprefix("a {client} connected ")
-    + " (or a port check)",
+    + "; or one that gave up waiting while this {server} could not answer (stopped, SIGSTOP,"
+    " or too busy), which then connects again; or a port check",
 )
 
 

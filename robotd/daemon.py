@@ -30,7 +30,7 @@ from robotd.errors import JobError, RobotdError, SafetyStopError, WorkerUnavaila
 from robotd.executor import Executor, OffloadLink
 from robotd.jobs import Job, JobStore
 from robotd.settings import Settings
-from robotd.unreachable import unavailable, why_unreachable
+from robotd.unreachable import unavailable, why_unreachable, with_link
 
 log = structlog.get_logger("robotd")
 
@@ -246,6 +246,10 @@ class Daemon:
         waiting = self._waiting
         assert waiting is not None, "set at the failed try (run_once)"
         why = why_unreachable(self.s, self.s.jobs.retry_after_s)
+        told = with_link(self.s, error or "", why)
+        if error and told != error:
+            job, error = self.store.note_error(job.id, told), told
+            waiting = {**waiting, "reason": told}
         log.warning(
             "job_waiting_for_worker",
             error=error,

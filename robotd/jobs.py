@@ -301,6 +301,18 @@ class JobStore:
 
         return self._tx(fn)
 
+    def note_error(self, job_id: int, reason: str) -> Job:
+        """Replace an interrupted job's reason (`interrupt`'s) with what was learnt since."""
+
+        def fn(db: sqlite3.Connection) -> Job:
+            db.execute(
+                "UPDATE jobs SET error = ? WHERE id = ? AND state = 'interrupted'",
+                (reason, job_id),
+            )
+            return self._get(db, job_id)
+
+        return self._tx(fn)
+
     def cancel_all_waiting(self, reason: str) -> builtins.list[int]:
         """Cancel every queued or interrupted job (a stop means: nothing moves next)."""
 

@@ -30,12 +30,31 @@ def unavailable(s: Settings, err: WorkerUnavailableError) -> str:
     # A CURVE key that does not match looks just like a worker that is down: the
     # handshake fails without a word to either side. This hint names the settings, so
     # it replaces the client's general one.
+    return f"offload worker unavailable: {err.reason}; is `offload serve` running there?" + (
+        _key_hint(s)
+    )
+
+
+def _key_hint(s: Settings) -> str:
     return (
-        f"offload worker unavailable: {err.reason}; is `offload serve` running there? "
-        "If it is, check worker.server_public_key "
+        " If it is, check worker.server_public_key "
         f"({s.worker.server_public_key}) matches the worker's worker.key and that "
         "the worker authorises this robot's key (offload keys add)"
     )
+
+
+# what the link check finds where no key was tried: nothing listening, no such host, a
+# pool broker without workers
+NOT_THERE = frozenset({"no_listener", "no_host", "no_worker"})
+
+
+def with_link(s: Settings, error: str, link: list[dict[str, Any]]) -> str:
+    """A try's error once the link check is in (`why_unreachable`): without its key hint
+    where the check found no endpoint that could have refused a key, so that robotctl
+    does not send the lab to its keys while the check says nothing listens."""
+    if link and all(r["kind"] in NOT_THERE for r in link):
+        return error.removesuffix(_key_hint(s))
+    return error
 
 
 def why_unreachable(s: Settings, budget_s: float) -> list[dict[str, Any]]:

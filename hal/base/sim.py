@@ -7,9 +7,12 @@ camera where it truly is (hal.sim_pose), so a sweep renders what a real robot wo
 Options (all optional): world (demo), place (""), x, y (metres from the place's reference
 panorama, 0), heading (true start heading in degrees, 37: deliberately not a multiple of
 10), seed (1), robot (name the sim camera looks up, "sim"), pose_file (also publish the
-true pose there, for a camera in another process), speed (time scale, 1.0; 4 runs four
-times faster than real time), rot_vel (deg/s, 100), rot_accel (deg/s^2, 300),
-rot_sd_deg and rot_bias_deg (true-vs-odometry turn error per 10 degrees, 1.0 and 0.2).
+true pose there, for a camera in another process), state (keep the robot's true pose and
+odometry in this file, so a base made again with the same placing options, robotd
+restarted or crashed, finds the robot where it was, as a real one stays put), speed
+(time scale, 1.0; 4 runs four times faster than real time), rot_vel (deg/s, 100),
+rot_accel (deg/s^2, 300), rot_sd_deg and rot_bias_deg (true-vs-odometry turn error per 10
+degrees, 1.0 and 0.2).
 
 Time advances lazily: each call integrates the motion since the previous one, so no
 thread runs and the same calls at the same times give the same result.
@@ -18,9 +21,11 @@ thread runs and the same calls at the same times give the same result.
 from __future__ import annotations
 
 import contextlib
+import json
 import math
 import threading
 import time
+from pathlib import Path
 from typing import TypedDict, cast
 from urllib.parse import urlsplit
 
@@ -32,8 +37,8 @@ from robotd.errors import DatasetError, HalError, HalTimeoutError, SafetyStopErr
 
 _DEFAULTS: dict[str, str] = {
     "world": "demo", "place": "", "x": "0.0", "y": "0.0", "heading": "37.0", "seed": "1",
-    "robot": "sim", "pose_file": "", "speed": "1.0", "rot_vel": "100", "rot_accel": "300",
-    "rot_sd_deg": "1.0", "rot_bias_deg": "0.2",
+    "robot": "sim", "pose_file": "", "state": "", "speed": "1.0", "rot_vel": "100",
+    "rot_accel": "300", "rot_sd_deg": "1.0", "rot_bias_deg": "0.2",
 }  # fmt: skip
 _FLOATS = ("x", "y", "heading", "speed", "rot_vel", "rot_accel", "rot_sd_deg", "rot_bias_deg")
 STEP_S = 0.005  # integration step (simulated seconds)
@@ -47,6 +52,7 @@ class SimOptions(TypedDict):
     place: str
     robot: str
     pose_file: str
+    state: str
     x: float
     y: float
     heading: float
@@ -97,7 +103,7 @@ def parse_sim_url(url: str) -> SimOptions:
         raise UrlError(f"option robot in {url!r} must name the base (the sim camera's robot=)")
     _check_place(url, raw["world"], raw["place"])
     # the keys are _DEFAULTS', each converted as SimOptions says
-    strings = {k: raw[k] for k in ("world", "place", "robot", "pose_file")}
+    strings = {k: raw[k] for k in ("world", "place", "robot", "pose_file", "state")}
     return cast(SimOptions, {**strings, **floats, "seed": seed})
 
 
@@ -141,6 +147,9 @@ class SimBase(Base):
         self.bumper = 0
         self._pose_written = 0.0
         self._pose_published: sim_pose.TruePose | None = None
+        self._kept = SimState(o) if o["state"] else None
+        if self._kept is not None:
+            self._kept.restore(self.model)
 
     # --- simulation -----------------------------------------------------------------------
     def _advance(self) -> None:
@@ -152,7 +161,7 @@ class SimBase(Base):
                 dt = min(STEP_S, sim_dt)
                 self.model.step(dt)
                 sim_dt -= dt
-            if self.opts["pose_file"]:
+            if self.opts["pose_file"] or self._kept is not None:
                 pose = self._true_pose()
                 # A pose at rest goes out at once: the camera in the other process renders
                 # it right after a turn returns, when no further call may come to write it.
@@ -162,14 +171,17 @@ class SimBase(Base):
                     self._publish(pose, now)
 
     def _publish(self, pose: sim_pose.TruePose, now: float) -> None:
-        """Write `pose` to the pose file. HalError naming the file where it cannot be."""
+        """Write `pose` to the pose file, and the state to its file. HalError naming the
+        file where it cannot be."""
         path = str(self.opts["pose_file"])
         try:
-            sim_pose.write_pose_file(path, pose)
+            if path:
+                sim_pose.write_pose_file(path, pose)
+            if self._kept is not None:
+                path = str(self._kept.path)
+                self._kept.save(self.model)
         except OSError as err:
-            raise HalError(
-                f"sim base: cannot write the pose file {path}: {err.strerror or err}"
-            ) from err
+            raise HalError(f"sim base: cannot write {path}: {err.strerror or err}") from err
         self._pose_written = now
         self._pose_published = pose
 
@@ -223,7 +235,7 @@ class SimBase(Base):
         with self._lock:
             self._advance()
             self.model.hold()  # zero velocity on (re)connect, as the real driver does
-            if self.opts["pose_file"]:
+            if self.opts["pose_file"] or self._kept is not None:
                 self._publish(self._true_pose(), time.monotonic())
             self.motors_enabled = not self.estop
             self._connected = True
@@ -315,9 +327,53 @@ class SimBase(Base):
                 with contextlib.suppress(HalError):
                     self._advance()
                 self.model.hold()
-                if self.opts["pose_file"]:
+                if self.opts["pose_file"] or self._kept is not None:
                     with contextlib.suppress(HalError):
                         self._publish(self._true_pose(), time.monotonic())
             self.motors_enabled = False
         # only this base's own entry: another base of the name may have connected since
         sim_pose.unregister(str(self.opts["robot"]), self)
+
+
+# what puts the robot down: a base made with other values of these starts afresh (the
+# robot carried elsewhere), one with the same finds it where the last left it
+_PLACING = ("world", "place", "x", "y", "heading", "seed")
+# the model's motion state kept in the file (unwrapped headings, millimetres)
+_KEPT = ("true_heading_deg", "odo_heading_deg", "true_x_mm", "true_y_mm", "odo_x_mm", "odo_y_mm")
+
+
+class SimState:
+    """The sim robot's true pose and odometry in the `state` file, across the bases made
+    of one URL: a robotd restarted mid-sweep (its crash, SIGTERM, systemd) resumes on a
+    robot that stayed where it was with its odometry counting on, as ARCOS firmware's does
+    across a reconnect. Without it the robot started again at its URL's heading with its
+    odometry at zero, and a resumed sweep's frames were placed wrongly without a word."""
+
+    def __init__(self, opts: SimOptions) -> None:
+        self.path = Path(opts["state"])
+        self.placing = {k: opts[k] for k in _PLACING}  # type: ignore[literal-required]
+
+    def restore(self, model: DiffDriveModel) -> None:
+        """The model where the file says, if it was written for this placing. HalError
+        naming the file where it is not one this base writes."""
+        try:
+            raw = json.loads(self.path.read_text())
+        except FileNotFoundError:
+            return
+        except (OSError, ValueError) as err:
+            raise HalError(f"sim base: cannot read its state file {self.path}: {err}") from err
+        values = raw.get("kept") if isinstance(raw, dict) else None
+        if not isinstance(values, dict) or not all(
+            isinstance(values.get(k), (int, float)) and math.isfinite(values[k]) for k in _KEPT
+        ):
+            raise HalError(
+                f"sim base: {self.path} is not a sim robot's state file (remove it, and the "
+                "robot starts at its URL's place)"
+            )
+        if raw.get("placing") == self.placing:
+            for k in _KEPT:
+                setattr(model, k, float(values[k]))
+
+    def save(self, model: DiffDriveModel) -> None:
+        kept = {k: float(getattr(model, k)) for k in _KEPT}
+        sim_pose.write_json(self.path, {"placing": self.placing, "kept": kept})

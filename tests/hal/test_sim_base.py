@@ -179,3 +179,46 @@ def test_a_turn_after_a_released_estop_enables_the_motors() -> None:
         base.inject_fault("clear")  # type: ignore[attr-defined]
         st = base.rotate_by(10)
     assert (True, 10.0) == (st.motors_enabled, round(st.pose.heading_deg, 6))
+
+
+def _poses(url: str, turn_deg: float) -> tuple[float, float]:
+    """A base of `url` connected, turned by `turn_deg` and closed: (odometry, true) heading."""
+    with open_base(url) as base:
+        base.connect()
+        if turn_deg:
+            base.rotate_by(turn_deg)
+        odo = base.status().pose.heading_deg
+        return odo, base.true_pose().heading_deg  # type: ignore[attr-defined]
+
+
+def test_with_state_a_base_made_again_finds_the_robot_where_it_was(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """`state=F`: a second base of the same URL (robotd restarted) starts at the first's
+    true heading with its odometry counting on, as a real robot stays put and ARCOS keeps
+    counting; without it, at the URL's heading and odometry 0."""
+    url = f"sim://?speed=8&heading=37&seed=4&robot=st&state={tmp_path / 'robot.json'}"
+    first = _poses(url, 90)
+    again = _poses(url, 0)
+    fresh = _poses("sim://?speed=8&heading=37&seed=4&robot=st", 0)
+    assert first == again
+    assert (0.0, 37.0) == fresh
+    assert 90 == round(first[0])  # the turn was made, and kept
+
+
+def test_with_state_a_robot_put_down_elsewhere_starts_afresh(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """Another place (or x, y, heading, seed) in the URL is the robot carried elsewhere:
+    its state file is not for it, and is written anew."""
+    state = tmp_path / "robot.json"
+    _poses(f"sim://?speed=8&place=kitchen&heading=0&robot=st&state={state}", 90)
+    moved = _poses(f"sim://?speed=8&place=office&heading=0&robot=st&state={state}", 0)
+    assert (0.0, 0.0) == moved
+    assert "office" in state.read_text()
+
+
+def test_a_state_file_the_base_did_not_write_is_refused_naming_it(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    state = tmp_path / "robot.json"
+    state.write_text('{"placing": {}, "kept": {"true_heading_deg": "north"}}')
+    with pytest.raises(HalError, match=re.escape(f"{state} is not a sim robot's state file")):
+        SimBase(f"sim://?state={state}")
+    state.write_text("{")
+    with pytest.raises(HalError, match=re.escape(f"cannot read its state file {state}")):
+        SimBase(f"sim://?state={state}")

@@ -471,6 +471,43 @@ def test_unreachable_worker_with_curve_hints_at_the_keys(tmp_path: Path) -> None
     assert (job.error or "").startswith("offload worker unavailable: no offload worker answered")
 
 
+def test_the_key_hint_goes_once_the_link_check_finds_nothing_listening(tmp_path: Path) -> None:
+    """Over CURVE, once the check within the wait finds nothing listening at the endpoint
+    (no key was tried), the waiting job's reason, in robotctl's events and the job store,
+    no longer sends the lab to its keys."""
+    stack = Stack(tmp_path)
+    cfg = stack.robotd_config(
+        "k",
+        "sim://",
+        "sim://?robot=sim",
+        f"tcp://127.0.0.1:{free_port()}",
+        worker={"reply_timeout_s": 0.3, "retries": 0},
+        jobs={"retry_after_s": 30.0, "max_attempts": 2},
+        sweep={"settle_s": 0.0},
+    )
+    rp = InProcess(load_settings(cfg), "sim://?world=demo&place=kitchen&speed=8")
+    try:
+        q = rp.bus.subscribe()
+        job = rp.store.enqueue("localise")
+        t = threading.Thread(target=rp.daemon.run_once)
+        t.start()
+        waiting: list[dict[str, Any]] = []
+        deadline = time.monotonic() + 20
+        while not waiting:
+            assert time.monotonic() < deadline
+            waiting = [e for e in _events(q) if e.get("event") == "job_waiting"]
+            time.sleep(0.05)
+        stored = rp.store.get(job.id)
+        rp.daemon.shutdown("signal SIGTERM")
+        t.join(10)
+    finally:
+        rp.close()
+    (event,) = waiting
+    assert ["no_listener"] == [r["kind"] for r in event["link"]]
+    assert event["reason"].endswith("; is `offload serve` running there?"), event["reason"]
+    assert (event["reason"], "interrupted") == (stored.error, stored.state)
+
+
 def test_a_sweep_failed_after_a_crash_says_its_frames_and_leaves_no_spool(tmp_path: Path) -> None:
     """With jobs.on_interrupted = "fail", a sweep a crash left running is failed at start
     with the frames it had sent, and its spooled frames are removed."""

@@ -184,6 +184,42 @@ def test_a_rotate_resumed_after_a_shutdown_turns_only_what_was_left(tmp_path: Pa
     assert ("succeeded", -60) == (state, round(wrap_deg(end - h0) / 5) * 5)
 
 
+def test_on_the_sim_base_with_state_a_rotate_resumed_after_a_shutdown_turns_what_was_left(
+    tmp_path: Path,
+) -> None:
+    """The sim base's `state=` keeps the robot where it was across robotd's restart (its
+    odometry counting on, as ARCOS firmware's does): a rotate 300 stopped by SIGTERM's
+    shutdown after about 100 deg ends 300 deg from where it began, truly too."""
+    state = tmp_path / "robot.json"  # no drift: the truth turns as the odometry says
+    url = f"sim://?world=demo&place=kitchen&speed=8&heading=0&rot_sd_deg=0&rot_bias_deg=0&state={state}"
+    s = _settings(tmp_path)
+    rp = InProcess(s, url)
+    try:
+        h0 = rp.daemon.base.status().pose.heading_deg
+        t0 = rp.daemon.base.true_pose().heading_deg  # type: ignore[attr-defined]
+        job = rp.store.enqueue("rotate", {"angle_deg": 300.0})
+        t = threading.Thread(target=rp.daemon.run_once)
+        t.start()
+        deadline = time.monotonic() + 20
+        while wrap_deg(rp.daemon.base.status().pose.heading_deg - h0) < 100:
+            assert time.monotonic() < deadline
+            time.sleep(0.005)
+        rp.daemon.shutdown("signal SIGTERM")
+        t.join(5)
+    finally:
+        rp.close()
+    again = InProcess(s, url)
+    try:
+        again.daemon.run_once()
+        end = again.daemon.base.status().pose.heading_deg
+        true_end = again.daemon.base.true_pose().heading_deg  # type: ignore[attr-defined]
+        state = again.store.get(job.id).state
+    finally:
+        again.close()
+    assert ("succeeded", -60) == (state, round(wrap_deg(end - h0) / 5) * 5)
+    assert -60 == round(wrap_deg(true_end - t0) / 5) * 5
+
+
 def test_a_rotate_made_before_its_result_was_recorded_is_not_turned_again(s: Settings) -> None:
     """A rotate that turned and was killed before its end was written succeeds at the next
     start without turning the robot again."""
