@@ -442,20 +442,26 @@ def test_status_says_the_link_is_down_once_the_robot_is_gone(tmp_path: Path) -> 
     ), base_line(down)
 
 
-def test_unreachable_worker_with_curve_hints_at_the_keys(tmp_path: Path) -> None:
-    """Over CURVE, a worker that does not answer may be one whose keys do not match: the
-    job's reason says which settings to check."""
-    stack = Stack(tmp_path)
+def _curve_robotd(stack: Stack, retry_after_s: float) -> InProcess:
+    """robotd in-process over CURVE, its worker endpoint one nobody listens on, each try
+    0.3 s, a job tried twice `retry_after_s` apart."""
     cfg = stack.robotd_config(
         "k",
         "sim://",
         "sim://?robot=sim",
         f"tcp://127.0.0.1:{free_port()}",
         worker={"reply_timeout_s": 0.3, "retries": 0},
-        jobs={"retry_after_s": 0.0, "max_attempts": 2},
+        jobs={"retry_after_s": retry_after_s, "max_attempts": 2},
         sweep={"settle_s": 0.0},
     )
-    rp = InProcess(load_settings(cfg), "sim://?world=demo&place=kitchen&speed=8")
+    return InProcess(load_settings(cfg), "sim://?world=demo&place=kitchen&speed=8")
+
+
+def test_unreachable_worker_with_curve_hints_at_the_keys(tmp_path: Path) -> None:
+    """Over CURVE, a worker that does not answer may be one whose keys do not match: the
+    job's reason says which settings to check."""
+    stack = Stack(tmp_path)
+    rp = _curve_robotd(stack, retry_after_s=0.0)
     try:
         job = rp.run("localise")
     finally:
@@ -475,17 +481,7 @@ def test_the_key_hint_goes_once_the_link_check_finds_nothing_listening(tmp_path:
     """Over CURVE, once the check within the wait finds nothing listening at the endpoint
     (no key was tried), the waiting job's reason, in robotctl's events and the job store,
     no longer sends the lab to its keys."""
-    stack = Stack(tmp_path)
-    cfg = stack.robotd_config(
-        "k",
-        "sim://",
-        "sim://?robot=sim",
-        f"tcp://127.0.0.1:{free_port()}",
-        worker={"reply_timeout_s": 0.3, "retries": 0},
-        jobs={"retry_after_s": 30.0, "max_attempts": 2},
-        sweep={"settle_s": 0.0},
-    )
-    rp = InProcess(load_settings(cfg), "sim://?world=demo&place=kitchen&speed=8")
+    rp = _curve_robotd(Stack(tmp_path), retry_after_s=30.0)
     try:
         q = rp.bus.subscribe()
         job = rp.store.enqueue("localise")

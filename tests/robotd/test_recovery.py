@@ -158,50 +158,27 @@ def test_a_rotate_resumed_after_a_shutdown_turns_only_what_was_left(tmp_path: Pa
             free_port(), "kitchen", extra=["--rot-vel-max", "200", "--rot-accel", "400"]
         )
         s = _settings(tmp_path, camera={"url": f"sim://?pose_file={pose}"}, base={"url": url})
-        rp = InProcess(s, url)
-        try:
-            job = rp.store.enqueue("rotate", {"angle_deg": 300.0})
-            h0 = rp.daemon.base.status().pose.heading_deg
-            t = threading.Thread(target=rp.daemon.run_once)
-            t.start()
-            deadline = time.monotonic() + 20
-            while wrap_deg(rp.daemon.base.status().pose.heading_deg - h0) < 100:
-                assert time.monotonic() < deadline
-                time.sleep(0.005)
-            rp.daemon.shutdown("signal SIGTERM")
-            t.join(5)
-        finally:
-            rp.close()
-        again = InProcess(s, url)
-        try:
-            again.daemon.run_once()
-            end = again.daemon.base.status().pose.heading_deg
-            state = again.store.get(job.id).state
-        finally:
-            again.close()
+        state, turned, _ = _rotate_300_shut_down_and_resumed(s, url)
     finally:
         stack.close()
-    assert ("succeeded", -60) == (state, round(wrap_deg(end - h0) / 5) * 5)
+    assert ("succeeded", -60) == (state, round(turned / 5) * 5)
 
 
-def test_on_the_sim_base_with_state_a_rotate_resumed_after_a_shutdown_turns_what_was_left(
-    tmp_path: Path,
-) -> None:
-    """The sim base's `state=` keeps the robot where it was across robotd's restart (its
-    odometry counting on, as ARCOS firmware's does): a rotate 300 stopped by SIGTERM's
-    shutdown after about 100 deg ends 300 deg from where it began, truly too."""
-    state = tmp_path / "robot.json"  # no drift: the truth turns as the odometry says
-    url = f"sim://?world=demo&place=kitchen&speed=8&heading=0&rot_sd_deg=0&rot_bias_deg=0&state={state}"
-    s = _settings(tmp_path)
+def _rotate_300_shut_down_and_resumed(s: Settings, url: str) -> tuple[str, float, float]:
+    """A rotate 300 on the base at `url`, shut down (SIGTERM's) once its odometry has
+    turned 100 deg, and resumed by a robotd started again: the job's state and how far the
+    odometry and (on the sim base) the truth turned in all, wrapped; the truth 0 where the
+    base does not tell it."""
     rp = InProcess(s, url)
     try:
-        h0 = rp.daemon.base.status().pose.heading_deg
-        t0 = rp.daemon.base.true_pose().heading_deg  # type: ignore[attr-defined]
+        base = rp.daemon.base
+        h0 = base.status().pose.heading_deg
+        t0 = base.true_pose().heading_deg if hasattr(base, "true_pose") else 0.0
         job = rp.store.enqueue("rotate", {"angle_deg": 300.0})
         t = threading.Thread(target=rp.daemon.run_once)
         t.start()
         deadline = time.monotonic() + 20
-        while wrap_deg(rp.daemon.base.status().pose.heading_deg - h0) < 100:
+        while wrap_deg(base.status().pose.heading_deg - h0) < 100:
             assert time.monotonic() < deadline
             time.sleep(0.005)
         rp.daemon.shutdown("signal SIGTERM")
@@ -211,13 +188,28 @@ def test_on_the_sim_base_with_state_a_rotate_resumed_after_a_shutdown_turns_what
     again = InProcess(s, url)
     try:
         again.daemon.run_once()
-        end = again.daemon.base.status().pose.heading_deg
-        true_end = again.daemon.base.true_pose().heading_deg  # type: ignore[attr-defined]
+        base = again.daemon.base
+        end = base.status().pose.heading_deg
+        true_end = base.true_pose().heading_deg if hasattr(base, "true_pose") else 0.0
         state = again.store.get(job.id).state
     finally:
         again.close()
-    assert ("succeeded", -60) == (state, round(wrap_deg(end - h0) / 5) * 5)
-    assert -60 == round(wrap_deg(true_end - t0) / 5) * 5
+    return state, wrap_deg(end - h0), wrap_deg(true_end - t0)
+
+
+def test_on_the_sim_base_with_state_a_rotate_resumed_after_a_shutdown_turns_what_was_left(
+    tmp_path: Path,
+) -> None:
+    """The sim base's `state=` keeps the robot where it was across robotd's restart (its
+    odometry counting on, as ARCOS firmware's does): a rotate 300 stopped by SIGTERM's
+    shutdown after about 100 deg ends 300 deg from where it began, truly too."""
+    kept = tmp_path / "robot.json"  # no drift: the truth turns as the odometry says
+    url = (
+        "sim://?world=demo&place=kitchen&speed=8&heading=0&rot_sd_deg=0&rot_bias_deg=0"
+        f"&state={kept}"
+    )
+    state, turned, truly = _rotate_300_shut_down_and_resumed(_settings(tmp_path), url)
+    assert ("succeeded", -60, -60) == (state, round(turned / 5) * 5, round(truly / 5) * 5)
 
 
 def test_a_rotate_made_before_its_result_was_recorded_is_not_turned_again(s: Settings) -> None:
