@@ -71,6 +71,9 @@ def follow(
     # piped, a localise's line is printed with each frame's decision (a learn's, which gets
     # none until its end, with each frame sent)
     piped_decisions = shown and not live and job["kind"] == "localise"
+    # a job resumed from its spool (robotctl wait): the frames sent before are sent again,
+    # and their decisions come again; piped, their lines restarted the count at 1/N
+    replayed = int(progressed.get("frames_sent", 0))
     what = job["kind"] if job["kind"] != "learn" else f"learn {job['params'].get('place')}"
     task = progress.add_task(
         f"job {job_id} {what}",
@@ -104,10 +107,10 @@ def follow(
                 if quiet:
                     print(json.dumps(ev), flush=True)
                 progress.update(task, **said(ev))
-                if piped_decisions:
+                done = int(ev.get("frame_count") or progress.tasks[0].completed)
+                if piped_decisions and done > replayed:
                     # the frames it was made from, with its words: a line on each frame sent
                     # showed the decision of the frame before, which comes back later
-                    done = int(ev.get("frame_count") or progress.tasks[0].completed)
                     progress.update(task, completed=done)
                     console.print(_line(columns, progress.tasks[0]))
             elif kind == "job_waiting":

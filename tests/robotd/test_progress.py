@@ -215,3 +215,23 @@ def test_a_job_under_way_is_timed_from_its_start() -> None:
     _followed(job, {**KITCHEN, "frame_count": 6}, console)
     line = next(x for x in out.getvalue().splitlines() if x.startswith("job 29 loc"))
     assert re.search(r" 0:01:0[5-9]$", line), line
+
+
+def test_a_piped_resumed_localise_prints_no_line_for_its_replayed_frames() -> None:
+    """`robotctl wait` of a localise resumed after 4 frames: the spool's replay brings
+    their decisions again; piped, the lines go on from 5/36, not again from 1/36."""
+    out = io.StringIO()
+    console = Console(file=out, width=120, force_terminal=False, soft_wrap=True)
+    job = {**LOCALISE, "progress": {"frames_sent": 4}}
+    jid = job["id"]
+    events: list[dict[str, Any]] = [
+        {"event": "decision", "job_id": jid, **KITCHEN, "frame_count": n} for n in (1, 2, 3, 4)
+    ]
+    events += [{"event": "sweep_started", "job_id": jid, "frames": 36, "resumed_at": 4}]
+    events += [{"event": "decision", "job_id": jid, **KITCHEN, "frame_count": n} for n in (5, 6)]
+    events += [{"event": "job_finished", "job": {**job, "state": "failed", "error": "x"}}]
+    follow(
+        argparse.Namespace(json=False), job, iter(events), time.monotonic() + 30, console=console
+    )
+    lines = [x for x in out.getvalue().splitlines() if x.startswith("job 29 loc")]
+    assert ["5/36", "6/36"] == [line.split()[3] for line in lines], lines
