@@ -235,7 +235,7 @@ def test_the_votes_take_the_field_of_view_the_dataset_was_rendered_with(tmp_path
     """A dataset rendered at 60 deg is scored with bearings of a 60 deg camera; without a
     dataset.json, or with the same field of view, the configuration is left as it is."""
     from robotd.errors import DatasetError
-    from vision.bench import for_camera
+    from vision.bench_request import for_camera
     from vision.config import preset
 
     cfg = preset("default")
