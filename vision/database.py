@@ -34,6 +34,7 @@ from vision.db_file import (
     damaged_error,
     is_busy,
     one_line,
+    use_wal,
     wal_path,
     writable,
 )
@@ -143,7 +144,7 @@ class KeypointDB:
             if self.read_only:
                 self._check_read_only(fresh)
             else:
-                self._conn.execute("PRAGMA journal_mode=WAL")
+                use_wal(self._conn, self.path)
             self._conn.execute("PRAGMA foreign_keys=ON")
             self._migrate()
         except sqlite3.DatabaseError as err:
@@ -172,12 +173,19 @@ class KeypointDB:
                 f"{self.path} has schema version {version}, newer than this program's "
                 f"{SCHEMA_VERSION}: upgrade the program"
             )
-        for v in range(version, SCHEMA_VERSION):
+        while version < SCHEMA_VERSION:
             with self._tx():
-                for stmt in MIGRATIONS[v].split(";"):
+                # read again under the write lock: another process opening the file at the
+                # same moment (two workers started together on a new database) may have
+                # migrated it since, and the same migration again would fail on its tables
+                version = self._conn.execute("PRAGMA user_version").fetchone()[0]
+                if version >= SCHEMA_VERSION:
+                    break
+                for stmt in MIGRATIONS[version].split(";"):
                     if stmt.strip():
                         self._conn.execute(stmt)
-                self._conn.execute(f"PRAGMA user_version = {v + 1}")
+                self._conn.execute(f"PRAGMA user_version = {version + 1}")
+            version += 1
 
     def _tx(self, wait_s: float = BUSY_TIMEOUT_S) -> Transaction:
         if self.read_only:

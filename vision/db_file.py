@@ -10,6 +10,7 @@ from __future__ import annotations
 import functools
 import os
 import sqlite3
+import time
 from collections.abc import Callable, Iterable
 from pathlib import Path
 from types import TracebackType
@@ -189,6 +190,25 @@ def backup(conn: sqlite3.Connection, out: Path) -> None:
         os.link(staging, out)
     finally:
         staging.unlink(missing_ok=True)
+
+
+def use_wal(conn: sqlite3.Connection, path: Path) -> None:
+    """Put the file in write-ahead-log mode (readers and one writer at once). Switching a
+    new file takes its exclusive lock, and SQLite answers "locked" at once, without waiting
+    the busy timeout, where another process opening it too holds a lock: two workers
+    started together on a new database. So it is tried again for BUSY_TIMEOUT_S, then
+    `locked_error`."""
+    deadline = time.monotonic() + BUSY_TIMEOUT_S
+    while True:
+        try:
+            conn.execute("PRAGMA journal_mode=WAL")
+            return
+        except sqlite3.OperationalError as err:
+            if not is_busy(err):
+                raise
+            if time.monotonic() > deadline:
+                raise locked_error(path) from err
+            time.sleep(0.02)
 
 
 def check_kind(conn: sqlite3.Connection, path: Path, read_only: bool) -> bool:
