@@ -159,7 +159,8 @@ def main(argv: list[str] | None = None) -> int:
         e = report["error"]
         print(f"FAILED at '{e['step']}': {e['message']}", file=sys.stderr)
     else:
-        print("all checks passed")
+        # a base alone is a whole check only if it says so: no line said the camera was left
+        print("all checks passed" + ("" if args.camera else " (the base only: no --camera given)"))
     return 0 if ok else 1
 
 

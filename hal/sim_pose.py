@@ -66,7 +66,8 @@ def lookup(name: str) -> PoseSource:
             + (
                 f"(sim bases here: {here}; the camera's robot= names the base URL's robot=)"
                 if names
-                else "(start the sim base first)"
+                else "(start the sim base first; beside an ARCOS base or the emulator, "
+                "the sim camera reads the emulator's --pose-file: sim://?pose_file=PATH)"
             )
         )
     return src

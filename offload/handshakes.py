@@ -38,8 +38,14 @@ _WHY: dict[int, tuple[str, str]] = {
     zmq.PROTOCOL_ERROR_ZMTP_CRYPTOGRAPHIC: (
         "wrong_server_key",
         "a {client} connected with another server key than this {server}'s: give it this "
-        "{server}'s public key (worker.key: robotd's worker.server_public_key)",
+        "{server}'s public key ({key_setting})",
     ),
+}
+# where each kind of client is given its server's public key
+_KEY_SETTING = {
+    "robot": "worker.key: robotd's worker.server_public_key",
+    "worker": "the broker's worker.key in the worker's --keys folder; and the worker's own "
+    "public key in this broker's workers/ folder",
 }
 _BROKEN_OFF = (
     "handshake_broken_off",
@@ -88,7 +94,9 @@ class RefusedHandshakes:
                 code=hex(code),
                 endpoint=event["endpoint"].decode(errors="replace"),
                 refused=self._since.pop(kind),
-                consequence=why.format(client=self._client, server=self._server)
+                consequence=why.format(
+                    client=self._client, server=self._server, key_setting=_KEY_SETTING[self._client]
+                )
                 + f"; logged again at most every {QUIET_S:g} s",
             )
             self._logged_at[kind] = now

@@ -45,7 +45,7 @@ def said(ev: dict[str, Any]) -> Said:
     safe = "  SAFE" if ev.get("safe") else ""
     area = f"area {ev['area']}{' SAFE' if ev.get('area_safe') else ''}" if ev.get("area") else ""
     ratio = f"ratio {fmt_ratio(ev.get('ratio'))}"
-    place = str(ev.get("best_place"))
+    place = str(ev.get("best_place") or "-")  # none before a frame matches anything
     return Said(
         best="  ".join(x for x in (f"best {place}", ratio, agree) if x)
         + safe

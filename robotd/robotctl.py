@@ -314,13 +314,15 @@ def _state(j: dict[str, Any]) -> str:
 
 
 def _what(j: dict[str, Any]) -> str:
-    """What a job was asked: a learn's place/visit, a rotate's turn, a localise's `full`."""
+    """What a job was asked: a learn's place/visit, a rotate's turn, a localise's `full`
+    or `stop on area`."""
     p = j["params"]
     if p.get("place"):
         return f"{p['place']}/{p.get('visit')}"
     if "angle_deg" in p:
         return f"{p['angle_deg']:+.0f} deg"
-    return "full" if p.get("full") else ""
+    asked = ["full" if p.get("full") else "", f"stop on {p['stop_on']}" if p.get("stop_on") else ""]
+    return ", ".join(a for a in asked if a)
 
 
 def _frames(j: dict[str, Any]) -> str:

@@ -96,7 +96,14 @@ def outcome(kind: str, result: dict[str, Any]) -> str:
     a rotate made; "" for a job with no result."""
     if kind == "localise" and result.get("decision"):
         d = result["decision"]
-        return f"{d.get('best_place')} ({d.get('status')})"
+        # an unknown place is the answer, its best guess no more ("kitchen (unknown)" read
+        # as kitchen); a sweep stopped on its area (--stop-on area) is sure of that
+        said = (
+            f"{d.get('best_place')} ({d.get('status')})"
+            if d.get("status") == "confident"
+            else f"{d.get('status')} (best guess {d.get('best_place')})"
+        )
+        return said + (f", area {d['area']} sure" if d.get("area") and d.get("area_safe") else "")
     if kind == "learn" and result.get("stored") is not None:
         other = (result["stored"] or {}).get("lookalike")
         return f"stored{f', looks like {other}' if other else ''}"

@@ -509,8 +509,11 @@ class KeypointDB:
         known = {r[0] for r in c.execute("SELECT name FROM places")}
         unknown = sorted(set(places) - known)
         if unknown:
+            held = sorted(known)
+            shown = ", ".join(held[:10]) + (f" and {len(held) - 10} more" if len(held) > 10 else "")
             raise DatabaseError(
                 f"no place {', '.join(map(repr, unknown))} in {self.path}: teach it first"
+                f" (it holds {shown or 'no place yet'})"
             )
         c.executemany("UPDATE places SET area=? WHERE name=?", [(area, p) for p in places])
 

@@ -17,7 +17,7 @@ import structlog
 
 from hal.arcos_emulator.robot import ArcosEmulator, EmulatorOptions
 from hal.kinematics import MotionLimits
-from robotd.errors import HalError
+from robotd.errors import DatasetError, HalError
 
 
 def _host_port(text: str) -> tuple[str, int]:
@@ -76,6 +76,20 @@ def build_parser() -> argparse.ArgumentParser:
     return p  # fmt: skip
 
 
+def _check_world(parser: argparse.ArgumentParser, world: str, place: str) -> None:
+    """A usage error (exit 2) for a world that does not load or a place it lacks, at the
+    start, as the sim base's URL is checked: the camera found `--place kitchn` only at its
+    first frame, the emulator long up and the robot turned."""
+    from hal.world.manifest import load_world
+
+    try:
+        found = load_world(world, check_files=False)
+        if place:
+            found.place(place)
+    except DatasetError as err:
+        parser.error(f"--world {world} --place {place or '(none)'}: {err}")
+
+
 def options_from(args: argparse.Namespace) -> EmulatorOptions:
     return EmulatorOptions(
         name=args.name, subclass=args.subclass, firmware=args.firmware, baud=args.baud,
@@ -92,7 +106,9 @@ def options_from(args: argparse.Namespace) -> EmulatorOptions:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    _check_world(parser, args.world, args.place)
     # stdout carries only the address line; logs go to stderr.
     structlog.configure(logger_factory=structlog.PrintLoggerFactory(sys.stderr))
     emu = ArcosEmulator(options_from(args))

@@ -87,3 +87,26 @@ def test_unwritable_out_fails_before_the_turn(tmp_path: Path) -> None:
     rep = json.loads(res.stdout)
     assert (1, f"save {tmp_path / 'x.xyz'}", False) == (
         res.returncode, rep["error"]["step"], "turns" in rep)  # fmt: skip
+
+
+def test_a_check_without_a_camera_says_it_checked_the_base_only() -> None:
+    res = _run("--base", "sim://?speed=8")
+    assert (0, "all checks passed (the base only: no --camera given)") == (
+        res.returncode,
+        res.stdout.splitlines()[-1],
+    )
+
+
+def test_the_emulator_refuses_a_place_its_world_lacks_at_its_start() -> None:
+    """`--place kitchn` is a usage error naming the world's places, before it serves."""
+    res = subprocess.run(
+        [sys.executable, "-m", "hal.arcos_emulator", "--tcp", "127.0.0.1:0", "--place", "kitchn"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert (2, "", True) == (
+        res.returncode,
+        res.stdout,
+        "has no place 'kitchn'; known: bedroom, hallway, kitchen" in res.stderr,
+    )

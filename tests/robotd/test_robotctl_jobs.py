@@ -103,6 +103,33 @@ def test_job_prints_one_job_whole(canned: Path) -> None:
     ]) == (r.returncode, r.stdout.splitlines()), r.stderr  # fmt: skip
 
 
+def test_job_says_a_sweep_stopped_on_its_area_and_an_unknown_place_as_unknown(
+    tmp_path: Path,
+) -> None:
+    """`robotctl job` of a `--stop-on area` localise that stopped sure of the area, not of
+    the place: what it was asked says stop on area, its result the area and that the
+    place is unknown, its best guess no more (the walk read "kitchen (unknown)")."""
+    decision = {"best_place": "kitchen", "status": "unknown", "area": "ground floor"}
+    job = _job(8, "succeeded", 0, params={"full": False, "stop_on": "area"})
+    job["result"] = {"decision": {**decision, "area_safe": True}, "frames": 4}
+
+    def answer(req: dict[str, Any]) -> dict[str, Any]:
+        return {"job": job}
+
+    srv = ControlServer(tmp_path / "c.sock", answer, EventBus(), group=None)
+    srv.start()
+    try:
+        r = _ctl(srv.path, "job", "8")
+    finally:
+        srv.close()
+    assert [
+        "job 8 localise: succeeded",
+        "what: stop on area",
+        "frames: 4",
+        "result: unknown (best guess kitchen), area ground floor sure",
+    ] == r.stdout.splitlines(), r.stderr
+
+
 def test_job_of_a_job_robotd_does_not_hold_exits_1(canned: Path) -> None:
     """`robotctl job 99` of an unknown job says robotd's refusal and exits 1."""
     r = _ctl(canned, "job", "99")

@@ -36,7 +36,8 @@ def test_places_are_put_in_an_area_and_taken_out(db):
 
 
 def test_an_unknown_place_is_refused_and_nothing_is_written(db):
-    with pytest.raises(DatabaseError, match=r"no place 'kitchen' in .*: teach it first"):
+    said = r"no place 'kitchen' in .*: teach it first \(it holds room0, room1, room2\)$"
+    with pytest.raises(DatabaseError, match=said):
         db.set_area("open", ["room0", "kitchen"])
     assert {} == db.areas()
     with pytest.raises(DatabaseError, match="an area needs a name"):
