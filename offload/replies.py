@@ -167,9 +167,11 @@ class Replies:
                 book.failed_try()
             return
         what = "end" if err.seq is None else f"frame {err.seq}"
+        # the worker's reason first: robotctl jobs shows a reason's first 80 characters,
+        # which the worker's name and the sweep's 32-digit id took
         st.error = OffloadError(
-            f"worker {err.worker} rejected {what} of sweep {err.sweep_id}: "
-            f"{err.code}: {err.message}"
+            f"{err.code}: {err.message} (worker {err.worker} rejected {what} of sweep "
+            f"{err.sweep_id})"
         )
         book.forget(err.sweep_id)
 

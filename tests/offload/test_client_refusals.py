@@ -74,7 +74,7 @@ def test_an_error_naming_no_sweep_fails_the_oldest_frame(tmp_path: Path, big_png
         c.start_sweep("s", "localise")
         c.send_frame("s", 0, 7.0, None, big_png, W, H, encoding="png")
         msg = _error(lambda: c.decision_for("s", 0, timeout_s=3))
-    assert f"worker old rejected frame 0 of sweep s: bad_version: {text}" == msg
+    assert f"bad_version: {text} (worker old rejected frame 0 of sweep s)" == msg
 
 
 def test_a_hello_refused_by_an_error_naming_no_sweep_says_so(tmp_path: Path) -> None:
