@@ -353,6 +353,13 @@ def _told_before(visit: Any, config: Any, localiser: Any) -> dict[str, Any]:
             frame=t.frame,
             hint="offload db lookalikes",
         )
-    # the look-alike's area, where it has one: the hint then names it (put this place in it)
-    area = localiser.model.areas.get(lookalike) if lookalike is not None else None
-    return {"told_before": asdict(t), "lookalike": lookalike, "lookalike_area": area}
+    # the look-alike's area and this place's (a place taught again may be in one), where
+    # they have one: the hint then puts the one in no area into the other's
+    areas = localiser.model.areas
+    area = areas.get(lookalike) if lookalike is not None else None
+    return {
+        "told_before": asdict(t),
+        "lookalike": lookalike,
+        "lookalike_area": area,
+        "place_area": areas.get(visit.place),
+    }

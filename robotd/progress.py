@@ -263,6 +263,14 @@ def _camera(console: Console, stored: dict[str, Any]) -> None:
         )
 
 
+def _join(place: str | None, area: str, member: str | None) -> str:
+    """The command that puts `place` in `area`, where `member` is already."""
+    return (
+        f"`offload db area --db DB {place} --area {escape(json.dumps(area))}` ({member} is in"
+        f" {escape(area)} already)"
+    )
+
+
 def _told_before(console: Console, place: str | None, stored: dict[str, Any]) -> None:
     """What the learn sweep was told against the places taught before it: where another
     place with confidence, a robot put down here would have been told that one."""
@@ -271,14 +279,15 @@ def _told_before(console: Console, place: str | None, stored: dict[str, Any]) ->
         return  # the first place taught, or an older worker
     other, area = stored.get("lookalike"), stored.get("lookalike_area")
     if other:
-        # where the look-alike is in an area already, this place joins it (naming the
-        # look-alike again with another area would take it out of its own)
-        join = (
-            f"`offload db area --db DB {place} --area {escape(json.dumps(area))}` ({other} is in"
-            f" {escape(area)} already)"
-            if area
-            else f"`offload db area --db DB {place} {other} --area NAME`"
-        )
+        # where one of the two is in an area already, the other joins it (naming both with
+        # another area would take that one out of its own)
+        mine = stored.get("place_area")
+        if area:
+            join = _join(place, area, other)
+        elif mine:
+            join = _join(other, mine, place)
+        else:
+            join = f"`offload db area --db DB {place} {other} --area NAME`"
         console.print(
             f"[bold yellow]look-alike[/]: against the places taught before, this sweep was"
             f" told {other} with confidence after {counted(t.get('frame'), 'frame')}: from"

@@ -256,6 +256,12 @@ def test_a_learn_says_what_its_sweep_was_told_before_it_was_stored(
     joined = printed("pantry", {**twin, "lookalike_area": "ground floor"})
     want = '`offload db area --db DB pantry --area "ground floor"` (kitchen is in ground floor'
     assert want in joined, joined
+    # this place taught again, in an area already, its look-alike in none: the look-alike
+    # joins this place's area (naming both with a new one took this place out of its own)
+    assert twin["place_area"] is None
+    joins = printed("pantry", {**twin, "place_area": "ground floor"})
+    want = '`offload db area --db DB kitchen --area "ground floor"` (pantry is in ground floor'
+    assert want in joins, joins
     with thread_worker(tmp_path / "new.sqlite") as ep, dealer(ep) as s:
         first = _final(s, _learn_parts("first", kitchen_b, place="kitchen")).visit
     assert "told_before" not in first and "lookalike" not in first
