@@ -226,14 +226,15 @@ def _whole_turns(
     from robotd.errors import DatabaseError
     from vision.dataset import nominal_headings
 
-    whole = [(p, v, hs) for p, v, hs in visits if nominal_headings(hs) is not None]
-    part = [f"{p}/{v}" for p, v, hs in visits if nominal_headings(hs) is None]
+    whole, part = [], []
+    for p, v, hs in visits:
+        if nominal_headings(hs) is None:
+            part.append(f"{p}/{v}")
+        else:
+            whole.append((p, v, hs))
     if part:
-        s = "" if len(part) == 1 else "s"
-        print(
-            f"offload db export: left out {len(part)} part turn{s}: {', '.join(part)}",
-            file=sys.stderr,
-        )
+        said = f"{counted(len(part), 'part turn')}: {', '.join(part)}"
+        print(f"offload db export: left out {said}", file=sys.stderr)
     if not whole:
         raise DatabaseError(f"{db} holds no whole turn to export, only part turns")
     return whole

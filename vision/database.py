@@ -22,6 +22,7 @@ import numpy as np
 from pydantic import BaseModel
 
 from robotd.errors import DatabaseError
+from robotd.words import listed
 from vision.config import PRESETS, ExtractConfig, VisionConfig, preset
 from vision.dataset import frame_encoding
 from vision.db_file import (
@@ -270,10 +271,7 @@ class KeypointDB:
             if len(taken) == 1:
                 what, them = f"visit {taken[0]} is", "it"
             else:
-                shown = ", ".join(taken[:5]) + (
-                    f" and {len(taken) - 5} more" if len(taken) > 5 else ""
-                )
-                what, them = f"{len(taken)} visits ({shown}) are", "them"
+                what, them = f"{len(taken)} visits ({listed(taken, 5)}) are", "them"
             names = " ".join(taken) if len(taken) <= 5 else "PLACE/VISIT ..."
             raise DatabaseError(
                 f"{what} already in {self.path}: import with --replace to replace {them}, or "
@@ -509,11 +507,9 @@ class KeypointDB:
         known = {r[0] for r in c.execute("SELECT name FROM places")}
         unknown = sorted(set(places) - known)
         if unknown:
-            held = sorted(known)
-            shown = ", ".join(held[:10]) + (f" and {len(held) - 10} more" if len(held) > 10 else "")
             raise DatabaseError(
                 f"no place {', '.join(map(repr, unknown))} in {self.path}: teach it first"
-                f" (it holds {shown or 'no place yet'})"
+                f" (it holds {listed(sorted(known), 10) or 'no place yet'})"
             )
         c.executemany("UPDATE places SET area=? WHERE name=?", [(area, p) for p in places])
 

@@ -17,6 +17,7 @@ from types import TracebackType
 from typing import Any, TypeVar, cast
 
 from robotd.errors import DatabaseError
+from robotd.words import listed
 
 # the tables of every schema version: a file lacking one is some other program's
 KEYPOINT_TABLES = frozenset({"meta", "places", "visits", "sets", "frames"})
@@ -238,8 +239,7 @@ def check_kind(conn: sqlite3.Connection, path: Path, read_only: bool) -> bool:
     if version == 0 and not tables:
         return True
     if not KEYPOINT_TABLES.issubset(tables):
-        held = sorted(tables)
-        shown = ", ".join(held[:6]) + (f" and {len(held) - 6} more" if len(held) > 6 else "")
+        shown = listed(sorted(tables), 6)
         raise DatabaseError(
             f"{path} is not a keypoint database (it holds tables {shown}): "
             "name another file, or a new one"

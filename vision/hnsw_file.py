@@ -32,6 +32,7 @@ from typing import TYPE_CHECKING, Any, BinaryIO, Literal
 import numpy as np
 from pydantic import BaseModel
 
+from robotd.words import counted, listed
 from vision.hnsw import (
     CHUNK_ROWS,
     RowIndex,
@@ -313,13 +314,8 @@ def _head(path: Path) -> _Head | str | None:
         return "its header is damaged"
 
 
-def _visits(n: int) -> str:
-    return f"{n} visit{'' if n == 1 else 's'}"
-
-
-def _names(names: list[tuple[str, str]], most: int = 5) -> str:
-    shown = ", ".join(f"{p}/{v}" for p, v in names[:most])
-    return shown + (f" and {len(names) - most} more" if len(names) > most else "")
+def _names(names: list[tuple[str, str]]) -> str:
+    return listed([f"{p}/{v}" for p, v in names], 5)
 
 
 def _verdict(
@@ -346,8 +342,8 @@ def _verdict(
         return "rebuilt", f"visits with other keypoints now (pruned, replaced): {_names(other)}"
     new = sorted(set(visit_rows) - {name for name, _, _ in head.held})
     if new:
-        return "extended", f"{_visits(len(new))} learned since: {_names(new)}"
-    return "loaded", f"it holds the database's {_visits(len(head.held))}"
+        return "extended", f"{counted(len(new), 'visit')} learned since: {_names(new)}"
+    return "loaded", f"it holds the database's {counted(len(head.held), 'visit')}"
 
 
 def next_start(path: Path, visit_rows: dict[tuple[str, str], int], cfg: VoteConfig) -> GraphFile:

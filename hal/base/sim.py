@@ -150,6 +150,8 @@ class SimBase(Base):
         self._kept = SimState(o) if o["state"] else None
         if self._kept is not None:
             self._kept.restore(self.model)
+        # the pose goes out to a file: the camera's pose file, the state file, or both
+        self._publishes = bool(o["pose_file"]) or self._kept is not None
 
     # --- simulation -----------------------------------------------------------------------
     def _advance(self) -> None:
@@ -161,7 +163,7 @@ class SimBase(Base):
                 dt = min(STEP_S, sim_dt)
                 self.model.step(dt)
                 sim_dt -= dt
-            if self.opts["pose_file"] or self._kept is not None:
+            if self._publishes:
                 pose = self._true_pose()
                 # A pose at rest goes out at once: the camera in the other process renders
                 # it right after a turn returns, when no further call may come to write it.
@@ -235,7 +237,7 @@ class SimBase(Base):
         with self._lock:
             self._advance()
             self.model.hold()  # zero velocity on (re)connect, as the real driver does
-            if self.opts["pose_file"] or self._kept is not None:
+            if self._publishes:
                 self._publish(self._true_pose(), time.monotonic())
             self.motors_enabled = not self.estop
             self._connected = True
@@ -327,7 +329,7 @@ class SimBase(Base):
                 with contextlib.suppress(HalError):
                     self._advance()
                 self.model.hold()
-                if self.opts["pose_file"] or self._kept is not None:
+                if self._publishes:
                     with contextlib.suppress(HalError):
                         self._publish(self._true_pose(), time.monotonic())
             self.motors_enabled = False

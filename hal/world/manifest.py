@@ -25,6 +25,7 @@ from typing import Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from robotd.errors import DatasetError
+from robotd.words import listed
 from vision.names import NAME_RE
 
 MANIFEST_NAME = "world.json"
@@ -164,8 +165,7 @@ class World:
         try:
             return self._by_id[place_id]
         except KeyError:
-            ids = sorted(self._by_id)
-            known = ", ".join(ids[:10]) + (f" and {len(ids) - 10} more" if len(ids) > 10 else "")
+            known = listed(sorted(self._by_id), 10)
             raise DatasetError(
                 f"world {self.name!r} ({self.root}) has no place {place_id!r}; known: {known}"
             ) from None
