@@ -22,6 +22,7 @@ from typing import Any
 
 import structlog
 
+from hal.arcos.url import TCP_FORM
 from hal.base import check_base_url, open_base
 from hal.camera import check_camera_url, open_camera
 from robotd.errors import RobotdError
@@ -136,7 +137,7 @@ def main(argv: list[str] | None = None) -> int:
     sub = parser.add_subparsers(dest="command", required=True)
     c = sub.add_parser("check", help="connect, report, turn 10 deg and back, grab a frame")
     c.add_argument(
-        "--base", required=True, help="arcos:///dev/ttyS0?baud=auto, arcos+tcp://HOST:8101, sim://"
+        "--base", required=True, help=f"arcos:///dev/ttyS0?baud=auto, {TCP_FORM}, sim://"
     )
     c.add_argument("--camera", default=None, help="v4l2:///dev/video0, file:///x.mp4, sim://")
     c.add_argument("--out", default="hal-check.jpg", help="where to save the frame")

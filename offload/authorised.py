@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import threading
 import time
+from collections import OrderedDict
 from collections.abc import Callable
 from pathlib import Path
 
@@ -29,6 +30,8 @@ from robotd.errors import ConfigError
 log = structlog.get_logger("offload.keys")
 # how often, at most, a folder is looked at: a revocation takes effect within about this
 CHECK_S = 1.0
+# refused keys remembered for `refused_within`: anyone may try a handshake, so bounded
+MAX_REFUSED = 64
 
 Listing = tuple[tuple[str, int, int, int], ...]
 
@@ -68,6 +71,8 @@ class AuthorisedKeys:
         self._due = clock() + CHECK_S
         self._reported = ""  # the error last logged, so a lasting one is logged once
         self._told: set[bytes] = set()  # revoked keys whose messages were logged as dropped
+        # key -> when last refused (`clock`), least recently first: for `refused_within`
+        self._refused: OrderedDict[bytes, float] = OrderedDict()
         if not self._keys:
             self._warn_empty()
 
@@ -93,6 +98,8 @@ class AuthorisedKeys:
         not one per message, so each is logged."""
         if self.allows(key):
             return True
+        with self._lock:
+            self._note_refused(key)
         log.warning(
             f"{self.domain.rstrip('s')}_refused",
             key=key[:8].decode(errors="replace"),
@@ -111,6 +118,7 @@ class AuthorisedKeys:
         with self._lock:
             first = key.encode() not in self._told
             self._told.add(key.encode())
+            self._note_refused(key.encode())
         if first:
             log.warning(
                 f"{self.domain.rstrip('s')}_revoked",
@@ -119,6 +127,27 @@ class AuthorisedKeys:
                 consequence="its messages are dropped unanswered",
             )
         return False
+
+    def refused_within(self, window_s: float) -> list[str]:
+        """The keys (their first 8 characters) refused in the last `window_s` seconds, at a
+        handshake or on a message, and not authorised now; the most recent first. A pool
+        broker's `no_worker` tells from it workers that run and are refused, for whom
+        starting a worker would not help (offload.pool_members)."""
+        with self._lock:
+            self._refresh()
+            since = self._clock() - window_s
+            return [
+                k[:8].decode(errors="replace")
+                for k, at in reversed(self._refused.items())
+                if at >= since and k not in self._keys
+            ]
+
+    def _note_refused(self, key: bytes) -> None:
+        """Remember `key` refused now (the caller holds the lock)."""
+        self._refused[key] = self._clock()
+        self._refused.move_to_end(key)
+        while len(self._refused) > MAX_REFUSED:
+            self._refused.popitem(last=False)
 
     def _refresh(self) -> None:
         """Re-read the folder if due and its listing changed (the caller holds the lock)."""

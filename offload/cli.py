@@ -17,7 +17,7 @@ import threading
 from collections.abc import Iterator
 from pathlib import Path
 
-from robotd.errors import RobotdError
+from robotd.errors import DatabaseBusyError, RobotdError
 
 # One module a command group; each defines register(subparsers).
 _GROUPS = (
@@ -28,8 +28,30 @@ _GROUPS = (
 )
 
 
+# A script tells "try again later" (75, EX_TEMPFAIL of sysexits.h) from "the command is
+# wrong" (2) and "the system refused" (1); systemd restarts offload-worker.service on 1 and
+# 75, not on 2 (RestartPreventExitStatus=2). docs/offload.md lists them too.
+EXIT_BUSY = 75
+EXIT_CODES = f"""exit codes:
+  0    done
+  1    the system refused: a full disk, a file or folder that cannot be read or
+       written, ZeroMQ (an address in use)
+  2    the command is wrong: usage, a missing, foreign or damaged file, a name the
+       database does not hold (no place 'nowhere'), a database of a newer offload;
+       it fails the same way again until it is changed
+  {EXIT_BUSY}   busy: a keypoint database locked by another process (a worker storing a
+       learn, another offload db command); nothing was changed: try again later
+  130  interrupted (Ctrl-C, or SIGTERM but to offload serve and pool, which stop cleanly)
+  141  the reader of its output went away (offload db stats --json | head)"""
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="offload", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(
+        prog="offload",
+        description=__doc__.splitlines()[0],
+        epilog=EXIT_CODES,
+        formatter_class=argparse.RawDescriptionHelpFormatter,  # the epilog's lines kept
+    )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name in _GROUPS:
         importlib.import_module(name).register(sub)
@@ -37,10 +59,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Run one command. Exit 2 with its message for the project's errors (RobotdError: a
-    bad input, named); exit 1 with a message for what the system refused (OSError, ZeroMQ,
-    SQLite's operational errors: a full disk, a locked or read-only file); any other
-    exception is a bug and keeps its traceback."""
+    """Run one command. Exit 75 (EXIT_BUSY) with its message for a database another
+    process holds locked (DatabaseBusyError, SQLite's busy: try again later); exit 2 for
+    the project's other errors (RobotdError: a bad input, named); exit 1 with a message
+    for what the system refused (OSError, ZeroMQ, SQLite's other operational errors: a
+    full disk, a read-only file); any other exception is a bug and keeps its traceback
+    (EXIT_CODES, `offload --help`)."""
     from vision.alloc import tune_for_frames
 
     args = build_parser().parse_args(argv)
@@ -51,6 +75,9 @@ def main(argv: list[str] | None = None) -> int:
             rc = int(args.func(args) or 0)
         sys.stdout.flush()  # a closed pipe raises here, where it is caught, not at exit
         return rc
+    except DatabaseBusyError as err:  # before RobotdError, its parent
+        print(f"offload: error: {err}", file=sys.stderr)
+        return EXIT_BUSY
     except RobotdError as err:
         print(f"offload: error: {err}", file=sys.stderr)
         return 2
@@ -69,10 +96,12 @@ def main(argv: list[str] | None = None) -> int:
     except sqlite3.OperationalError as err:
         # locked, read-only, unopenable, full, I/O error: the file's state, not a bug
         # (vision.database translates what it expects; this is the backstop)
+        from vision.db_file import is_busy
+
         db = getattr(args, "db", None)  # the file of a command that has one
         where = f"{db}: " if isinstance(db, Path) else ""
         print(f"offload: error: {where}{err}", file=sys.stderr)
-        return 1
+        return EXIT_BUSY if is_busy(err) else 1
     except Exception as err:
         zmq = sys.modules.get("zmq")  # not imported: the error cannot be ZeroMQ's
         if zmq is None or not isinstance(err, zmq.ZMQError):

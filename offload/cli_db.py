@@ -9,10 +9,12 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from offload.cli_camera import add_parser as add_camera_parser
 from offload.cli_lookalikes import add_parser as add_lookalikes_parser
 from offload.cli_paths import check_writable
 from robotd.words import counted
 from vision.config import SPEC_HELP
+from vision.schema import SCHEMA_VERSION, upgraded
 
 if TYPE_CHECKING:
     from vision.config import VisionConfig
@@ -57,7 +59,8 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     bk = dsub.add_parser(
         "backup",
         help="copy the database into a new file while workers serve it (every learn "
-        "committed when it begins; a cp of the file can miss the latest, in its -wal)",
+        "committed when it begins; a cp of the file can miss the latest, in its -wal), as "
+        "it is: an older schema is kept, for the program before an upgrade",
     )
     bk.add_argument("--db", type=Path, required=True)
     bk.add_argument("--out", type=Path, required=True, help="a new file")
@@ -102,13 +105,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     which.add_argument("--none", action="store_true", help="take the places out of their area")
     ar.set_defaults(func=_area)
 
-    cam = dsub.add_parser(
-        "camera", help="measure the camera's field of view from every stored visit's turn"
-    )
-    cam.add_argument("--db", type=Path, required=True)
-    cam.add_argument("--config", default="default", help=SPEC_HELP)
-    cam.add_argument("--json", action="store_true")
-    cam.set_defaults(func=_camera)
+    add_camera_parser(dsub)
 
     rm = dsub.add_parser(
         "remove",
@@ -122,13 +119,24 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     add_lookalikes_parser(dsub)
 
 
+def writing(path: Path, create: bool = True) -> KeypointDB:
+    """The database a command writes, opened (and migrated: a write needs this program's
+    schema); a file it upgraded is said on stderr, once, since the older program a lab
+    may roll back to cannot open it then."""
+    from vision.database import KeypointDB
+
+    db = KeypointDB(path, create=create)
+    if db.migrated is not None:
+        print(f"offload: {upgraded(path, *db.migrated)}", file=sys.stderr)
+    return db
+
+
 def _import(args: argparse.Namespace) -> int:
     from contextlib import ExitStack
 
     from rich.progress import Progress
 
     from vision.config import preset
-    from vision.database import KeypointDB
     from vision.dataset import dataset_areas, scan
     from vision.db_file import check_path
     from vision.visits import prepare_visit
@@ -140,7 +148,7 @@ def _import(args: argparse.Namespace) -> int:
         # refused now. A new file is only created once the visits are ready (a failed
         # import leaves none behind).
         check_path(args.db)
-        db = stack.enter_context(KeypointDB(args.db)) if args.db.exists() else None
+        db = stack.enter_context(writing(args.db)) if args.db.exists() else None
         visits = scan(args.dataset, int(cfg.score.step_deg))  # refuses a bad folder up front
         areas = dataset_areas(args.dataset, visits)
         if db is not None:
@@ -153,7 +161,7 @@ def _import(args: argparse.Namespace) -> int:
                 prepared.append(prepare_visit(v.place, v.visit, v.load(), cfg, names))
                 progress.advance(task)
         if db is None:
-            db = stack.enter_context(KeypointDB(args.db))
+            db = stack.enter_context(writing(args.db))
         infos = db.write_visits(prepared, cfg, replace=args.replace, areas=areas)
     kp = sum(i.keypoints for i in infos)
     kept = sum(i.keypoints_pruned for i in infos)
@@ -173,7 +181,7 @@ def _export(args: argparse.Namespace) -> int:
     from vision.dataset import write_dataset
 
     check_writable("--out", args.out, args.out.parent)
-    with KeypointDB(args.db, create=False) as db:
+    with KeypointDB(args.db, create=False, read_only=True) as db:
         # Reads miss damage in pages they do not touch (the visits are read from an index
         # alone): an export of a damaged file is refused, not written with rows missing.
         db.check_intact()
@@ -207,14 +215,18 @@ def _backup(args: argparse.Namespace) -> int:
     if not args.out.parent.is_dir():
         raise DatabaseError(f"{args.out}: no folder {args.out.parent} to back up into")
     check_writable("--out", args.out, args.out.parent)
-    with KeypointDB(args.db, create=False) as db:
+    # read only: the copy a lab takes before an upgrade must be the file as it was, which
+    # the program it may roll back to can open
+    with KeypointDB(args.db, create=False, read_only=True) as db:
         db.backup(args.out)
-    with KeypointDB(args.out, create=False) as copy:
+    with KeypointDB(args.out, create=False, read_only=True) as copy:
         got = copy.stats()
+        version = copy.schema_version()
+    kept = "" if version == SCHEMA_VERSION else f", schema version {version} as the file was"
     print(
         f"{args.out}: {counted(got.visits, 'visit')} of {counted(got.places, 'place')}, "
-        f"{args.out.stat().st_size / 1e6:.1f} MB (a worker on it builds its search graph at "
-        "its first start)"
+        f"{args.out.stat().st_size / 1e6:.1f} MB{kept} (a worker on it builds its search "
+        "graph at its first start)"
     )
     return 0
 
@@ -242,10 +254,9 @@ def _whole_turns(
 
 def _remove(args: argparse.Namespace) -> int:
     from robotd.errors import DatabaseError
-    from vision.database import KeypointDB
     from vision.db_file import is_damaged
 
-    with KeypointDB(args.db, create=False) as db:
+    with writing(args.db, create=False) as db:
         gone = db.remove(args.names)
         left = db.stats()
         print(
@@ -266,101 +277,19 @@ def _remove(args: argparse.Namespace) -> int:
 
 
 def _area(args: argparse.Namespace) -> int:
-    from vision.database import KeypointDB
 
-    with KeypointDB(args.db, create=False) as db:
+    with writing(args.db, create=False) as db:
+        before = db.areas()
         areas = db.set_area(None if args.none else args.area, args.places)
+    if args.none:
+        # nothing to take out: said, where the lab may have meant another place or database
+        for place in sorted(set(args.places)):
+            if place not in before:
+                print(f"{place} was in no area")
     for area in sorted(set(areas.values())):
         print(f"{area}: {', '.join(sorted(p for p, a in areas.items() if a == area))}")
     if not areas:
         print("no areas")
-    return 0
-
-
-def _camera(args: argparse.Namespace) -> int:
-    import statistics
-    from itertools import groupby
-
-    from vision.camera import camera_differs, estimate_hfov, stored_choice
-    from vision.config import preset
-    from vision.database import KeypointDB
-
-    assumed = preset(args.config).votes.hfov_deg
-    rows = []
-    with KeypointDB(args.db, create=False) as db:
-        stored = {(p, v): h for p, v, h, _ in db.cameras()}
-        for (place, visit), sets in groupby(db.sets(), key=lambda r: (r.place, r.visit)):
-            est = estimate_hfov(sorted(sets, key=lambda r: r.heading_deg), assumed)
-            rows.append(
-                {
-                    "place": place,
-                    "visit": visit,
-                    "hfov_deg": None if est is None else est.hfov_deg,
-                    "steps": None if est is None else est.steps,
-                    "closed": None if est is None else est.closed,
-                    # what the visit measured when it was written: what a worker reads
-                    "stored_hfov_deg": stored.get((place, visit)),
-                }
-            )
-        # what a worker not told its camera reads the sweeps at (offload.worker): the
-        # estimates stored with the visits, not these measured afresh
-        choice = stored_choice(db, assumed)
-    found = [r["hfov_deg"] for r in rows if r["hfov_deg"] is not None]
-    median = statistics.median(found) if found else None
-    unstored = [r for r in rows if r["hfov_deg"] is not None and r["stored_hfov_deg"] is None]
-    if args.json:
-        json.dump(
-            {
-                "assumed_deg": assumed,
-                "median_deg": median,
-                "worker_reads_at_deg": choice.hfov_deg,
-                "closed_agree": choice.agree,
-                "visits_without_stored_estimate": len(unstored),
-                "visits": rows,
-            },
-            sys.stdout,
-        )
-        print()
-        return 0
-    for r in rows:
-        got = (
-            "too few steps measured"
-            if r["hfov_deg"] is None
-            else (
-                f"{r['hfov_deg']:.1f} deg from {r['steps']} steps"
-                + (", the circle closed" if r["closed"] else "")
-            )
-        )
-        if r["stored_hfov_deg"] is not None:
-            got += f"; stored with the visit {r['stored_hfov_deg']:.1f}"
-        elif r["hfov_deg"] is not None:
-            got += " (none stored with the visit)"
-        print(f"{r['place']}/{r['visit']}: {got}")
-    if unstored:
-        print(
-            f"{len(unstored)} visits hold no estimate of their own (written before the"
-            " database stored them): a worker does not count them; `offload db reextract`"
-            " stores them"
-        )
-    if median is None:
-        print("no visit measured the field of view")
-        return 0
-    print(f"median {median:.1f} deg over {len(found)} visits; {args.config} assumes {assumed:.1f}")
-    if choice.adopted:
-        print(
-            f"a worker served with --config {args.config} reads the sweeps at "
-            f"{choice.hfov_deg:.1f} deg: its {choice.closed} closed sweeps agree on it"
-        )
-    elif not choice.agree:
-        print(
-            f"the closed sweeps disagree (different cameras?): a worker reads them at "
-            f"{assumed:.1f} unless served with --config {args.config}+votes.hfov_deg=N"
-        )
-    elif camera_differs(median, assumed):
-        print(
-            f"the camera differs: serve with --config {args.config}+votes.hfov_deg={median:.1f}"
-            " (no sweep closed its circle, so the worker does not choose it itself)"
-        )
     return 0
 
 
@@ -420,7 +349,7 @@ def _stats(args: argparse.Namespace) -> int:
     from vision.config import preset
     from vision.database import KeypointDB
 
-    with KeypointDB(args.db, create=False) as db:
+    with KeypointDB(args.db, create=False, read_only=True) as db:
         _print_stats(db.stats(), args.json, _graph(db, preset(args.config)), args.config)
     return 0
 
@@ -435,10 +364,9 @@ def _graph(db: KeypointDB, cfg: VisionConfig) -> GraphFile:
 
 def _prune(args: argparse.Namespace) -> int:
     from vision.config import preset
-    from vision.database import KeypointDB
 
     cfg = preset(args.config)
-    with KeypointDB(args.db, create=False) as db:
+    with writing(args.db, create=False) as db:
         stats = db.prune(cfg.match.threshold, cfg.score.step_deg)
         _print_stats(stats, args.json, _graph(db, cfg), args.config)
     return 0
@@ -446,9 +374,8 @@ def _prune(args: argparse.Namespace) -> int:
 
 def _reextract(args: argparse.Namespace) -> int:
     from vision.config import preset
-    from vision.database import KeypointDB
 
     cfg = preset(args.config)
-    with KeypointDB(args.db, create=False) as db:
+    with writing(args.db, create=False) as db:
         _print_stats(db.reextract(cfg), args.json, _graph(db, cfg), args.config)
     return 0

@@ -47,7 +47,7 @@ def _lookalikes(args: argparse.Namespace) -> int:
     from vision.database import KeypointDB
     from vision.lookalikes import check_visits, lookalikes
 
-    with KeypointDB(args.db, create=False) as db:
+    with KeypointDB(args.db, create=False, read_only=True) as db:
         config = worker_config(db, preset(args.config))
         with Progress(transient=True) as progress:
             task = progress.add_task("localising each visit", total=None)
@@ -114,9 +114,16 @@ def _lookalikes(args: argparse.Namespace) -> int:
                 f"    one area already ({areas[a]}): the robot is sure of the area, not the place"
             )
         elif p.mistaken:
+            # told the other place though its own was taught: the likelier cause is a visit
+            # taught with the robot in the other room, so that is asked first
+            them = "it" if len(p.mistaken) == 1 else "them"
+            remove = " ".join(quote(v) for v in p.mistaken)
+            print(f"    the robot would be told the wrong one there. {_asks(p.mistaken, p.places)}")
             print(
-                f"    the robot would be told the wrong one there: one open space? {area};"
-                " otherwise teach each a visit from where the robot will be put down"
+                f"    If not, `offload db remove {remove} --db {quote(str(args.db))}` takes"
+                f" {them} out (teach {them} again in the room named); if so and they are one"
+                f" open space, {area}; otherwise teach each a visit from where the robot will"
+                " be put down"
             )
         else:
             seen = " or ".join(sorted({v.split("/")[0] for v in p.visits}))
@@ -125,6 +132,16 @@ def _lookalikes(args: argparse.Namespace) -> int:
                 f" other: teach it from more spots, or {area} if they are one open space"
             )
     return 0
+
+
+def _asks(visits: tuple[str, ...], places: tuple[str, str]) -> str:
+    """Whether the robot was where each of `visits` (told the other of `places`) says."""
+    asks = []
+    for v in visits:
+        own = v.split("/")[0]
+        other = places[1] if own == places[0] else places[0]
+        asks.append(f"Was the robot in {own} when {v} was taught? It looks like {other}.")
+    return " ".join(asks)
 
 
 def _told(t: Told) -> str:

@@ -328,8 +328,12 @@ def _prepare(st: HeldSweep, config: Any) -> Any:
 def _told_before(visit: Any, config: Any, localiser: Any) -> dict[str, Any]:
     """What the learn sweep was told against the places stored before it (vision.
     lookalikes): told another place with confidence, the robot put down here would
-    have been told that one (`lookalike`)."""
-    if not localiser.model.places:
+    have been told that one (`lookalike`); and against how many places (`places_before`:
+    against one, nothing is told with confidence: no runner-up) and this place's
+    visits among them (`place_visits`: told another place though taught here, the robot
+    is likelier not where it was told it is)."""
+    model = localiser.model
+    if not model.places:
         return {}
     from vision.extract import decode
     from vision.lookalikes import told
@@ -344,6 +348,7 @@ def _told_before(visit: Any, config: Any, localiser: Any) -> dict[str, Any]:
         log.exception("learn_check_failed", place=visit.place, visit=visit.visit)
         return {}
     lookalike = t.confident if t.confident not in (None, visit.place) else None
+    place_visits = sum(p == visit.place for p, _ in model.visit_names)
     if lookalike is not None:
         log.warning(
             "learn_sweep_told_another_place",
@@ -351,15 +356,20 @@ def _told_before(visit: Any, config: Any, localiser: Any) -> dict[str, Any]:
             visit=visit.visit,
             told=lookalike,
             frame=t.frame,
-            hint="offload db lookalikes",
+            hint=f"is the robot in {visit.place}? (if not: offload db remove"
+            f" {visit.place}/{visit.visit})"
+            if place_visits
+            else "offload db lookalikes",
         )
     # the look-alike's area and this place's (a place taught again may be in one), where
     # they have one: the hint then puts the one in no area into the other's
-    areas = localiser.model.areas
+    areas = model.areas
     area = areas.get(lookalike) if lookalike is not None else None
     return {
         "told_before": asdict(t),
         "lookalike": lookalike,
         "lookalike_area": area,
         "place_area": areas.get(visit.place),
+        "places_before": len(model.places),
+        "place_visits": place_visits,
     }

@@ -18,7 +18,10 @@ answers or refuses the hello tests/offload/test_linkcheck.py):
   it): CONNECTED alone;
 - a worker or broker that completes the handshake but does not answer: CONNECTED,
   HANDSHAKE_SUCCEEDED;
-- a pool broker with no worker joined answers the hello `no_worker` (`no_worker`);
+- a pool broker with no worker joined answers the hello `no_worker` (`no_worker`), its
+  message saying whether workers were refused lately (their key revoked) or none tried;
+  a pool broker with workers passes the hello on to one, whose welcome it sends on with
+  the pool's workers (`pool`);
 - a host name that does not resolve (a typo, `laptop.local` without mDNS): CONNECT_RETRIED,
   as nothing listening, so the name is looked up once the wait is over (`no_host`).
 
@@ -40,6 +43,7 @@ import zmq
 from offload import keys
 from offload.client import OffloadClient
 from offload.connection import HANDSHAKE_FAILED
+from offload.protocol import NO_WORKER_MESSAGE
 from robotd.errors import OffloadError, WorkerUnavailableError
 from robotd.words import counted
 
@@ -60,7 +64,9 @@ Kind = Literal["ok", "refused", Problem]
 class LinkReport:
     """What one endpoint answered: `ok` with the worker's name, its places (sorted) and
     image limit and how soon it answered (ms), or `kind` and `error` saying why not.
-    `events` names the monitor events seen, each once, in the order first seen."""
+    `pool` is set where the endpoint is a pool broker (the worker named is the one that
+    answered): its `workers_up` and their names, `workers`. `events` names the monitor
+    events seen, each once, in the order first seen."""
 
     endpoint: str
     ok: bool
@@ -69,6 +75,7 @@ class LinkReport:
     places: list[str] = field(default_factory=list)
     max_image_bytes: int | None = None
     answered_ms: float | None = None
+    pool: dict[str, Any] | None = None
     error: str | None = None
     events: list[str] = field(default_factory=list)
 
@@ -106,10 +113,10 @@ def check_link(
         except WorkerUnavailableError:
             refusal = c.refusal
             if refusal is not None and refusal.code == "no_worker":
-                error = (
-                    f"{endpoint} is a pool broker with no worker joined ({refusal.message}): "
-                    "start `offload serve --connect` on a worker host"
-                )
+                said = refusal.message
+                if said == NO_WORKER_MESSAGE:  # an older broker's, which says no more
+                    said += ": start `offload serve --connect` on a worker host"
+                error = f"{endpoint} is a pool broker, which answered: {said}"
                 return LinkReport(
                     endpoint, False, "no_worker", error=error, events=_names(c.link_events)
                 )
@@ -130,6 +137,7 @@ def check_link(
             places=sorted(welcome.places),
             max_image_bytes=welcome.max_image_bytes,
             answered_ms=round((time.monotonic() - t0) * 1000, 1),
+            pool=None if welcome.pool is None else welcome.pool.model_dump(),
             events=_names(c.link_events),
         )
 

@@ -24,7 +24,11 @@ extracts a large frame) is dropped with its pins. The broker keeps which request
 pinned sweep its worker has not answered yet, and answers every sweep so left waiting
 `unknown_sweep` itself when the worker is dropped: the robot replays the sweep from its
 spool on another worker at once, instead of waiting out its timeout (a learn's end: a
-minute). With no worker at all the broker answers `no_worker` at once.
+minute). With no worker at all the broker answers `no_worker` at once, saying whether
+workers tried to join and were refused (their key not in `workers/`: revoked), where
+starting one would not help. A worker's welcome goes to the robot with what the broker
+knows of the pool (`Welcome.pool`: the workers up, by name), so `robotctl worker` does not
+take the one that answered for the only one.
 
 Which workers are live, the pins, each worker's load and what it has not answered are
 offload.pool_members'; this module is the broker's sockets and loop: each side's messages
@@ -48,7 +52,7 @@ from offload.authorised import AuthorisedKeys
 from offload.codec import WireError, pack, unpack_header
 from offload.endpoints import check_endpoint
 from offload.handshakes import RefusedHandshakes
-from offload.pool_members import END, Member, Members, ident_name
+from offload.pool_members import END, Member, Members, ident_name, no_worker_message, with_pool
 from offload.protocol import HEARTBEAT, SWEEP_ID_RE, Error, ErrorCode
 from offload.transport import bind_socket, peer_of, server_socket, start_auth
 from robotd.errors import UrlError
@@ -111,6 +115,7 @@ class Broker:
         # these, including those reached with no message in hand (a worker lost).
         self._front: zmq.SyncSocket | None = None  # robots
         self._back: zmq.SyncSocket | None = None  # workers
+        self._workers: AuthorisedKeys | None = None  # the worker keys authorised (CURVE)
 
     def run(
         self, stop: threading.Event | None = None, ready: Callable[[str, str], Any] | None = None
@@ -139,6 +144,7 @@ class Broker:
             front.maxmsgsize = self.max_message_bytes  # workers give too_large; this stops absurd
             eps = bind_socket(front, self.frontend_addr), bind_socket(back, self.backend_addr)
             self._front, self._back = front, back  # for the handlers; closed here
+            self._workers = allowed.get("workers")
             log.info(
                 "pool_serving", frontend=eps[0], backend=eps[1], secure=self.keys_dir is not None
             )
@@ -246,6 +252,8 @@ class Broker:
                     _typed(reply, "code", str),
                     _typed(reply, "seq", int),
                 )
+            if kind == "welcome":
+                header = with_pool(header, self.members)
             self._front.send_multipart([client, header])
 
     def _from_client(self, msg: list[bytes], peer: str) -> None:
@@ -259,11 +267,7 @@ class Broker:
             if m is None:
                 # only values the strict Error model takes: the id a worker would take or none
                 self._answer(
-                    client,
-                    "no_worker",
-                    "no offload worker has joined the pool",
-                    valid_sweep(sweep),
-                    seq,
+                    client, "no_worker", no_worker_message(self._workers), valid_sweep(sweep), seq
                 )
                 return
             sent = self._send_worker(m.ident, [client, peer.encode(), *parts])

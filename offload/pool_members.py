@@ -6,7 +6,9 @@ yet ended) and, for each, the requests it was sent and has not answered (`Waitin
 the broker (offload.pool) answers itself when the worker is lost (`drop`). `Members.pins`
 pins a sweep, (peer, sweep_id), to the worker first given it, so its frames and end go
 where its state is (`choose`); at most `max_pins` are kept, the least recently used going
-first, and pins idle for long are dropped (`unpin_idle`).
+first, and pins idle for long are dropped (`unpin_idle`). What the broker tells robots of
+its workers is here too: the pool added to a worker's welcome (`with_pool`), and the
+`no_worker` answer's message, which says so where workers were refused (`no_worker_message`).
 """
 
 from __future__ import annotations
@@ -16,8 +18,17 @@ from collections import OrderedDict
 from dataclasses import dataclass, field
 
 import structlog
+from pydantic import ValidationError
+
+from offload.authorised import AuthorisedKeys
+from offload.codec import MAX_HEADER_BYTES, WireError, pack, unpack_header
+from offload.protocol import MAX_POOL_NAMES, NO_WORKER_MESSAGE, PoolInfo, Welcome
+from robotd.words import listed
 
 log = structlog.get_logger("offload.pool")
+# A worker refused this recently counts as one trying to join: a refused worker connects
+# again after its backoff (at most 32 s) plus its missed heartbeats (offload.pool_worker)
+REFUSED_RECENT_S = 90.0
 
 # A sweep's requests a worker was sent and has not answered: frames by seq, the end as
 # END. At most MAX_WAITING a sweep are kept (the lowest is the one the robot waits on).
@@ -167,3 +178,31 @@ class Members(dict[bytes, Member]):
         # least recently used first: the expired ones are at the front
         while self.pins and now - next(iter(self.pins.values()))[1] > ttl_s:
             self.unpin(next(iter(self.pins)))
+
+
+def no_worker_message(workers: AuthorisedKeys | None) -> str:
+    """The `no_worker` answer's message: where workers were refused lately (their key not
+    in `workers/`, revoked), that, and the folder; else to start one."""
+    if workers is None or not (refused := workers.refused_within(REFUSED_RECENT_S)):
+        return f"{NO_WORKER_MESSAGE}: start `offload serve --connect` on a worker host"
+    return (
+        f"{NO_WORKER_MESSAGE}, but workers tried to join and this broker refused them "
+        f"within the last {REFUSED_RECENT_S:g} s: their key ({listed(refused, 3)}) is not "
+        f"in {workers.folder} (revoked, or never copied there). The workers run: copy "
+        f"their public key (worker.key of their --keys folder) into {workers.folder}"
+    )
+
+
+def with_pool(header: bytes, members: Members) -> bytes:
+    """A worker's welcome `header` with what the broker knows of the pool (`Welcome.pool`:
+    the workers up, the first MAX_POOL_NAMES by name); any other header as it is."""
+    try:
+        welcome = Welcome.model_validate(unpack_header(header))
+    except (WireError, ValidationError):  # not a welcome, or not one we can read: as sent
+        return header
+    names = sorted(ident_name(i) for i in members)
+    pool = PoolInfo(workers_up=len(names), workers=names[:MAX_POOL_NAMES])
+    out = pack(welcome.model_copy(update={"pool": pool}))
+    if len(out) > MAX_HEADER_BYTES:  # long names beside 400 long places: the count alone
+        out = pack(welcome.model_copy(update={"pool": PoolInfo(workers_up=len(names))}))
+    return out

@@ -15,7 +15,16 @@ from __future__ import annotations
 import re
 from typing import Annotated, Any, Literal
 
-from pydantic import AfterValidator, BaseModel, BeforeValidator, ConfigDict, Field, model_validator
+from pydantic import (
+    AfterValidator,
+    BaseModel,
+    BeforeValidator,
+    ConfigDict,
+    Field,
+    SerializerFunctionWrapHandler,
+    model_serializer,
+    model_validator,
+)
 
 from vision.names import check_name
 
@@ -46,6 +55,9 @@ ErrorCode = Literal[
     # send the same end again after a pause
     "internal",  # a bug in the worker; it stays up
 ]
+# A pool broker's `no_worker` message begins so; an older broker's is this alone, a newer
+# one adds why and what to do (offload.pool, said by offload.linkcheck)
+NO_WORKER_MESSAGE = "no offload worker has joined the pool"
 
 
 def _to_tuple(value: Any) -> Any:
@@ -106,13 +118,36 @@ class End(_Msg):
 
 
 # --- worker -> robot ------------------------------------------------------------------
+# a welcome's places take up to ~52 KiB of its 64 KiB: the pool's names fit beside them
+MAX_POOL_NAMES = 16
+
+
+class PoolInfo(BaseModel):
+    """What a pool broker knows of its workers, added to the welcome one of them gave."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid", strict=True)
+    workers_up: int = Field(ge=0)
+    workers: list[str] = Field(default_factory=list, max_length=MAX_POOL_NAMES)  # sorted
+
+
 class Welcome(_Msg):
-    """Answer to `Hello`: who answered and its limits."""
+    """Answer to `Hello`: who answered and its limits; through a pool broker, `pool` too.
+    A welcome without `pool` (a worker's own, or an older broker's) reads as before."""
 
     kind: Literal["welcome"] = "welcome"
     worker: str
     max_image_bytes: int
     places: list[str] = Field(default_factory=list)
+    pool: PoolInfo | None = None
+
+    @model_serializer(mode="wrap")
+    def _no_pool_key(self, to_dict: SerializerFunctionWrapHandler) -> dict[str, Any]:
+        # A robot of before `pool` refuses an unknown field: a worker's own welcome (no
+        # pool) must stay the map it was, with no `pool: nil`.
+        out: dict[str, Any] = to_dict(self)
+        if out.get("pool") is None:
+            out.pop("pool", None)
+        return out
 
 
 class DecisionFields(BaseModel):

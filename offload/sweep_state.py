@@ -214,8 +214,14 @@ class SweepBook:
         """`item` went out and waits `timeout_s` for its reply."""
         if not self.in_flight and not self.failures:
             self.since_s = time.monotonic()  # the first request after an answer, or idle
+        waiting = bool(self.in_flight) and self.deadline is not None
         self.in_flight[item] = timeout_s
-        self.arm()
+        # The reply clock runs from the first request unanswered (or the last reply), not
+        # from the last one sent: restarted at every send, it ran out only once the window
+        # was full, so a worker answering nothing (a robot revoked) was seen 12 s into a
+        # sweep, not 5. An end's own, longer wait starts when it is sent.
+        if not waiting or timeout_s > self.timeout_s:
+            self.arm()
 
     def arm(self) -> None:
         """Set the reply deadline for what is in flight (none: no deadline)."""

@@ -123,6 +123,19 @@ class Worker:
         self.max_learn_bytes = max_learn_bytes
         self.sweep_ttl_s = sweep_ttl_s
         self.db = KeypointDB(Path(db_path))
+        if self.db.migrated is not None:
+            from vision.schema import upgraded
+
+            # once, by the worker that upgraded it: the older worker a lab may roll back
+            # to cannot open the file any more
+            old, new = self.db.migrated
+            log.warning(
+                "db_schema_upgraded",
+                db=str(db_path),
+                from_version=old,
+                to_version=new,
+                said=upgraded(Path(db_path), old, new),
+            )
         # what the localise path reads: swapped in whole (_apply), never seen half-updated
         first = self.loads.first(self.db)
         self.config, self.localiser, self._catalogue = (

@@ -16,12 +16,13 @@ from typing import TYPE_CHECKING, Any
 
 from pydantic import ValidationError
 
-from robotd.errors import HalError, JobError, field_errors
+from robotd.errors import HalError, JobEndedError, JobError, NoSuchJobError, field_errors
 from robotd.settings import STOP_ON, SweepSection
 from vision.names import NAME_RULE, check_name
 
 if TYPE_CHECKING:
     from robotd.daemon import Daemon
+    from robotd.jobs import Job
 
 # A base snapshot older than this means its link is down (ARCOS: a SIP every 100 ms).
 STALE_STATUS_S = 2.0
@@ -77,8 +78,25 @@ def _status(d: Daemon, req: dict[str, Any]) -> dict[str, Any]:
             # a worker gone quiet shows here before the tries run out (job_waiting)
             "unanswered": d.link.waiting() if current is not None else None,
         },
-        "last_decision": d.executor.last_decision or None,
+        "last_decision": _last_decision(d, job),
     }
+
+
+def _last_decision(d: Daemon, running: Job | None) -> dict[str, Any] | None:
+    """The decision `status` shows, with the job it came from (`job_id`): the running
+    localise's newest, else the final one of the newest localise that succeeded. Not the
+    executor's newest frame decision once the job has ended: a sweep's end may decide
+    otherwise (a --full turn's `unknown`, where its last frame said `not_yet`)."""
+    newest = d.executor.last_decision
+    # the executor's is the sweep before's until the running one's first decision comes
+    if running is not None and newest and newest.get("sweep_id") == running.sweep_id:
+        return {**newest, "job_id": running.id}
+    # the newest few: a lab's queue is mostly sweeps, and this runs on every status
+    for job in d.store.list(limit=50, states=("succeeded",)):
+        decision = (job.result or {}).get("decision") if job.kind == "localise" else None
+        if decision:
+            return {**decision, "job_id": job.id}
+    return None
 
 
 def _camera_status(d: Daemon) -> dict[str, Any]:
@@ -191,12 +209,27 @@ def _jobs(d: Daemon, req: dict[str, Any]) -> dict[str, Any]:
     return {"jobs": [j.to_dict() for j in d.store.list(limit=_limit(req, 20))]}
 
 
+def _held(d: Daemon, job_id: int) -> Job:
+    """The job `job_id`. Raises NoSuchJobError where robotd holds none (the store's only
+    JobError on a read), so that a script can tell it from one ended already."""
+    try:
+        return d.store.get(job_id)
+    except JobError as err:
+        raise NoSuchJobError(str(err)) from err
+
+
 def _job(d: Daemon, req: dict[str, Any]) -> dict[str, Any]:
-    return {"job": d.store.get(int(req["id"])).to_dict()}
+    return {"job": _held(d, int(req["id"])).to_dict()}
 
 
 def _cancel(d: Daemon, req: dict[str, Any]) -> dict[str, Any]:
-    return {"job": d.cancel(int(req["id"])).to_dict()}
+    job_id = int(req["id"])
+    _held(d, job_id)
+    try:
+        return {"job": d.cancel(job_id).to_dict()}
+    except JobError as err:
+        # held, so the store refused it for having ended ("job 9 already cancelled")
+        raise JobEndedError(str(err)) from err
 
 
 def _logs(d: Daemon, req: dict[str, Any]) -> dict[str, Any]:

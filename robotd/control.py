@@ -1,7 +1,8 @@
 """The control API: newline-delimited JSON over a local Unix socket, plus an event stream.
 
 A request is one JSON object on one line, ``{"cmd": "status"}``; the reply is one line,
-``{"ok": true, ...}`` or ``{"ok": false, "error": "...", "code": "bad_request"}``. A malformed
+``{"ok": true, ...}`` or ``{"ok": false, "error": "...", "code": "bad_request"}`` (the codes:
+docs/robotd.md "The control protocol"). A malformed
 or oversized line gets an error reply, never a crash. ``{"cmd": "subscribe"}`` turns the
 connection into an event stream: the server then writes one event object a line
 (``{"event": "decision", ...}``) until the client hangs up.
@@ -223,7 +224,7 @@ class ControlServer:
         try:
             return {"ok": True, **self._handler(req)}
         except JobError as err:
-            return _error("job", str(err))
+            return _error(err.code, str(err))  # "no_such_job", "already_ended", "job"
         except (ValueError, TypeError, KeyError) as err:
             return _error("bad_request", str(err))
         except RobotdError as err:

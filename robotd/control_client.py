@@ -3,7 +3,9 @@
 `ControlClient` sends a request as one JSON line and reads the one-line reply, or, once
 subscribed, the event stream, every receive bounded by a timeout. When robotd cannot be
 reached the ConnectionError says why in words a user can act on (`_connect_failure`): not
-listening, a group to join, a folder on the path that is a file.
+listening, a group to join, a folder on the path that is a file. Not listening is a
+`NotListeningError`, which `robotctl wait` waits out (robotd restarting) and the other
+commands do not.
 """
 
 from __future__ import annotations
@@ -13,12 +15,31 @@ import grp
 import json
 import os
 import socket
+import stat
 import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any, cast
 
 from robotd.control import MAX_LINE
+
+
+class NotListeningError(ConnectionError):
+    """Nothing listens on the socket (no socket there, or none accepting): robotd is not
+    running, or not yet, as while systemd restarts it."""
+
+
+def _not_a_socket(path: Path) -> str | None:
+    """Why robotd is not listening on `path`, where it is there but not a socket (connecting
+    to a file says only "Connection refused"); None where it is a socket, or absent."""
+    try:
+        mode = path.stat().st_mode
+    except OSError:
+        return None
+    if stat.S_ISSOCK(mode):
+        return None
+    what = "a folder, not" if stat.S_ISDIR(mode) else "a file, not" if stat.S_ISREG(mode) else "not"
+    return f"robotd is not listening on {path}: it is {what} a socket (is --socket right?)"
 
 
 def _connect_failure(path: Path, err: OSError) -> str:
@@ -51,7 +72,10 @@ class ControlClient:
             self._sock.connect(str(path))
         except OSError as err:
             self._sock.close()
-            raise ConnectionError(_connect_failure(Path(path), err)) from None
+            wrong = _not_a_socket(Path(path))
+            if wrong is None and isinstance(err, (FileNotFoundError, ConnectionRefusedError)):
+                raise NotListeningError(_connect_failure(Path(path), err)) from None
+            raise ConnectionError(wrong or _connect_failure(Path(path), err)) from None
         self._buf = b""
         self._subscribed = False
 

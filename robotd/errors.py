@@ -82,7 +82,22 @@ class WorkerBusyError(WorkerUnavailableError):
 
 
 class JobError(RobotdError, RuntimeError):
-    """A job could not be queued, run or cancelled."""
+    """A job could not be queued, run or cancelled. `code` is the control reply's."""
+
+    code = "job"
+
+
+class NoSuchJobError(JobError, LookupError):
+    """robotd holds no job with that id (never queued, or pruned from the history)."""
+
+    code = "no_such_job"
+
+
+class JobEndedError(JobError):
+    """The job has ended already (succeeded, failed or cancelled): there is nothing left to
+    cancel."""
+
+    code = "already_ended"
 
 
 def field_errors(err: Exception, plain: bool = False) -> str:

@@ -27,7 +27,7 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 from robotd.errors import DatabaseError, JobError
-from robotd.jobs_file import open_jobs_db
+from robotd.jobs_file import not_understood, open_jobs_db
 from robotd.words import counted
 
 _T = TypeVar("_T")
@@ -181,8 +181,10 @@ class JobStore:
         ones a stop or shutdown left `interrupted` too (a reboot through systemd is a
         SIGTERM: the odometry may restart all the same); a crashed one also once it has
         had `max_attempts` tries (a job that brings robotd down each time would otherwise
-        be resumed, and crash it, for ever). The caller drops a failed sweep's spool.
-        Returns the crashed jobs and the failed ones."""
+        be resumed, and crash it, for ever). A job waiting to run or resume whose kind or
+        params this robotd does not know (a newer one queued it: PARAMS) is failed with the
+        reason rather than run otherwise than asked. The caller drops a failed sweep's
+        spool. Returns the crashed jobs and the failed ones."""
 
         def fn(db: sqlite3.Connection) -> list[Job]:
             crashed = [r["id"] for r in db.execute("SELECT id FROM jobs WHERE state = 'running'")]
@@ -196,8 +198,11 @@ class JobStore:
                     (job_id,),
                 )
             ids = sorted(crashed + stopped)
+            foreign = self._fail_not_understood(db)
             for job_id in ids:
                 job = self._get(db, job_id)
+                if job.state == "failed":
+                    continue  # not understood (above)
                 # a sweep's frames sent (the executor's progress key); a turn has none
                 sent = job.progress.get("frames_sent", 0)
                 done = (
@@ -222,10 +227,33 @@ class JobStore:
                 )
             # the crashed, and the shut-down ones failed here (the others were reported
             # interrupted as robotd shut down)
-            jobs = [self._get(db, i) for i in ids]
+            jobs = [self._get(db, i) for i in sorted(set(ids) | set(foreign))]
             return [j for j in jobs if j.id in crashed or j.state == "failed"]
 
         return self._tx(fn)
+
+    def _fail_not_understood(self, db: sqlite3.Connection) -> builtins.list[int]:
+        """Fail every job waiting to run or resume whose kind or params this robotd does
+        not know (`not_understood`: a newer robotd queued it); returns their ids."""
+        failed = []
+        rows = db.execute(
+            "SELECT * FROM jobs WHERE state IN ('queued', 'running', 'interrupted') ORDER BY id"
+        ).fetchall()
+        for job in map(_row_to_job, rows):
+            why = not_understood(job.kind, job.params)
+            if why is None:
+                continue
+            db.execute(
+                "UPDATE jobs SET state = 'failed', finished_s = ?, error = ? WHERE id = ?",
+                (
+                    self._clock(),
+                    f"not run: {why} (queued by a newer robotd?): run that robotd to"
+                    " finish it, or queue it again with this one",
+                    job.id,
+                ),
+            )
+            failed.append(job.id)
+        return failed
 
     def claim_next(self) -> Job | None:
         """Mark the next job running and return it: interrupted jobs first (they resume),

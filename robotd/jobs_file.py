@@ -4,13 +4,16 @@
 acknowledged state change survives a power cut; before anything is written it refuses, with
 a DatabaseError naming the file and what to do, one SQLite finds damaged (``quick_check``),
 one a newer robotd made (``PRAGMA user_version`` above SCHEMA_VERSION) and one whose jobs
-table lacks this robotd's columns. robotd.jobs (JobStore) keeps the connection.
+table lacks this robotd's columns; and which jobs' params this robotd can run (PARAMS; a
+newer robotd's new kinds and keys are refused, `not_understood`, as the schema is not
+bumped for them). robotd.jobs (JobStore) keeps the connection.
 """
 
 from __future__ import annotations
 
 import sqlite3
 from pathlib import Path
+from typing import Any
 
 from robotd.errors import DatabaseBusyError, DatabaseError
 from vision.db_file import BUSY_TIMEOUT_S, is_busy, one_line
@@ -39,6 +42,28 @@ _COLUMNS = {
     "interruptions", "cancel_requested", "progress", "result", "error",
 }  # fmt: skip
 _MOVE_ASIDE = "stop robotd and move it aside (robotd then starts an empty queue)"
+
+# The params each kind is run by (robotd.commands makes them; robotd.sweep and
+# robotd.executor read them). A job left queued or interrupted by a newer robotd, before a
+# rollback, may hold a key this one does not know (a new sweep order, say): run by this
+# one it would not be what was asked, without a word, so `recover` fails it, naming why.
+PARAMS = {
+    "learn": frozenset({"sweep_id", "full", "frames", "step_deg", "place", "visit"}),
+    "localise": frozenset({"sweep_id", "full", "frames", "step_deg", "coarse_deg", "stop_on"}),
+    "rotate": frozenset({"angle_deg"}),
+}
+
+
+def not_understood(kind: str, params: dict[str, Any]) -> str | None:
+    """Why this robotd cannot run a job of `kind` with `params` as it was asked (a kind or
+    a key a newer robotd queued it with), or None."""
+    if kind not in PARAMS:
+        return f"a {kind!r} job, which this robotd does not know (expected {', '.join(PARAMS)})"
+    unknown = sorted(set(params) - PARAMS[kind])
+    if not unknown:
+        return None
+    keys = ", ".join(unknown)
+    return f"its params hold {keys}, which this robotd's {kind} does not know"
 
 
 def open_jobs_db(path: str | Path) -> sqlite3.Connection:

@@ -31,11 +31,12 @@ from rich.progress import (
 from rich.table import Table
 from rich.text import Text
 
+from robotd.ctl_console import OutputConsole
+from robotd.exit_codes import CANCELLED, FAILED, INTERRUPTED, NOT_SURE, OK, TIMEOUT
+from robotd.learn_told import told_before
 from robotd.live_line import LiveLine, said
 from robotd.status_view import fmt_ratio, fmt_score, waiting_head, waiting_lines
 from robotd.words import counted
-
-OK, FAILED, CANCELLED, TIMEOUT, NOT_SURE, INTERRUPTED = 0, 1, 4, 5, 6, 7
 
 
 def follow(
@@ -185,7 +186,7 @@ def plain_console() -> Console:
     """robotctl's console on stdout. Not a terminal (a pipe, a log file): rich would draw a
     live bar once, at the end, cut to the 80 columns it assumes, and wrap every other line
     there; so no line is wrapped there (soft_wrap), and a follower prints whole lines."""
-    console = Console(stderr=False)
+    console = OutputConsole(stderr=False)  # a closed pipe raises BrokenPipeError (exit 141)
     console.soft_wrap = not (console.is_terminal and not console.is_dumb_terminal)
     return console
 
@@ -263,51 +264,6 @@ def _camera(console: Console, stored: dict[str, Any]) -> None:
         )
 
 
-def _join(place: str | None, area: str, member: str | None) -> str:
-    """The command that puts `place` in `area`, where `member` is already."""
-    return (
-        f"`offload db area --db DB {place} --area {escape(json.dumps(area))}` ({member} is in"
-        f" {escape(area)} already)"
-    )
-
-
-def _told_before(console: Console, place: str | None, stored: dict[str, Any]) -> None:
-    """What the learn sweep was told against the places taught before it: where another
-    place with confidence, a robot put down here would have been told that one."""
-    t = stored.get("told_before")
-    if not t:
-        return  # the first place taught, or an older worker
-    other, area = stored.get("lookalike"), stored.get("lookalike_area")
-    if other:
-        # where one of the two is in an area already, the other joins it (naming both with
-        # another area would take that one out of its own)
-        mine = stored.get("place_area")
-        if area:
-            join = _join(place, area, other)
-        elif mine:
-            join = _join(other, mine, place)
-        else:
-            join = f"`offload db area --db DB {place} {other} --area NAME`"
-        console.print(
-            f"[bold yellow]look-alike[/]: against the places taught before, this sweep was"
-            f" told {other} with confidence after {counted(t.get('frame'), 'frame')}: from"
-            f" here {place}"
-            f" looks like {other}. If they are one open space, {join} on the worker's"
-            f" database DB; otherwise teach {place} from more spots (`offload db lookalikes"
-            f" --db DB` checks every visit)"
-        )
-    elif t.get("confident") == place:
-        console.print(
-            f"before it was stored, this sweep was told {place} after "
-            f"{counted(t.get('frame'), 'frame')}"
-        )
-    else:
-        console.print(
-            "no place taught before was told with confidence from this sweep"
-            + ("" if t.get("answer") is None else f" (best {t['answer']})")
-        )
-
-
 def _stopped(res: dict[str, Any], d: dict[str, Any]) -> str:
     if not res.get("stopped_early"):
         return ""
@@ -330,7 +286,7 @@ def _report(console: Console, job: dict[str, Any], last: dict[str, Any]) -> None
             f"{counted(res.get('frames', 0), 'frame')}"
         )
         _camera(console, res.get("stored") or {})
-        _told_before(console, res.get("place"), res.get("stored") or {})
+        told_before(console, res.get("place"), res.get("stored") or {})
         return
     d = res.get("decision") or last
     scores: dict[str, float] = d.get("scores") or {}
@@ -361,6 +317,12 @@ def _report(console: Console, job: dict[str, Any], last: dict[str, Any]) -> None
             f"{was.get('best_place')} was safe after "
             f"{counted(was.get('frame_count'), 'frame')}; the "
             "frames after weakened its lead, and the decision is the whole turn's"
+        )
+    if len(scores) == 1 and not _sure(d):
+        # the worker decides nothing with confidence against one place (vision.decide)
+        console.print(
+            f"only one place is taught ({next(iter(scores))}): with no runner-up to compare"
+            " it with, no sweep is told it with confidence; teach a second place"
         )
     if d.get("area"):
         ratio_a = d.get("area_ratio")

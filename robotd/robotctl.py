@@ -13,18 +13,9 @@
     robotctl logs [--follow] [--limit N]
     robotctl worker [--timeout S]                           can robotd reach each worker?
 
-Exit codes: 0 done; 1 the job failed or robotd refused the request; 2 usage (a --timeout,
---frames or --limit of 0 too); 3 robotd is not reachable or does not answer; 4 the job was
-cancelled or stopped; 5 timed out waiting for the job (--timeout), which goes on; 6 a
-localise sweep ended without a safe decision (the place is not known for sure; with
---stop-on area, nor its area); 7 robotd stopped (shut down) during the job, which resumes
-when robotd starts again;
-141 the reader of robotctl's output went away (`robotctl jobs | head`), as a process killed
-by SIGPIPE; 130 Ctrl-C (a job it followed goes on in robotd: robotctl says so and how to
-cancel it). `robotctl worker` exits 0 when every endpoint of worker.endpoints answered, 1
-when one did not (its line says why), 3 when robotd is unreachable. While the offload
+The exit codes are robotd.exit_codes' table (every --help ends with it). While the offload
 worker is unreachable robotd keeps the job and retries it: robotctl says so and goes on
-following it.
+following it. The parser is robotd.ctl_args.
 """
 
 from __future__ import annotations
@@ -32,167 +23,54 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
-import math
 import os
-import stat
 import sys
 import time
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 from robotd.control_client import ControlClient
+from robotd.ctl_args import WORKER_MAX_TIMEOUT_S, build_parser, parse
+from robotd.exit_codes import (
+    CLOSED_STDOUT,
+    CTRL_C,
+    FAILED,
+    OK,
+    UNREACHABLE,
+    USAGE,
+    goes_on,
+)
 from robotd.status_view import outcome, resumed, short_error, status_lines
 from robotd.words import counted
 
-OK, FAILED, USAGE, UNREACHABLE, CANCELLED, TIMEOUT, NOT_SURE = 0, 1, 2, 3, 4, 5, 6
-INTERRUPTED = 7
-CLOSED_STDOUT = 128 + 13  # 141: a shell's code for a process killed by SIGPIPE
-CTRL_C = 128 + 2  # 130: a shell's code for a process ended by Ctrl-C (SIGINT)
-DEFAULT_SOCKET = "/run/robotd/control.sock"
-WORKER_MAX_TIMEOUT_S = 60.0  # robotd.workercheck.MAX_TIMEOUT_S: importing it takes 0.5 s (ZeroMQ)
-
-
-def _seconds(most_s: float = math.inf) -> Callable[[str], float]:
-    """An argparse type: a finite number of seconds above 0 and at most `most_s`, so a
-    timeout of 0 is a usage error naming its option, not a job queued and left at once."""
-
-    def parse(text: str) -> float:
-        try:
-            value = float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{text!r} is not a number of seconds") from None
-        if not (math.isfinite(value) and 0 < value <= most_s):
-            most = "" if math.isinf(most_s) else f" and at most {most_s:g}"
-            raise argparse.ArgumentTypeError(
-                f"must be a number of seconds above 0{most}, got {text}"
-            )
-        return value
-
-    return parse
-
-
-def _count(text: str) -> int:
-    """An argparse type: a whole number above 0 (robotd reads a --limit of 0 or less as
-    none, or all)."""
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be a whole number above 0, got {text}")
-    return value
-
-
-def build_parser() -> argparse.ArgumentParser:
-    top = argparse.ArgumentParser(add_help=False)
-    top.add_argument("--json", action="store_true", help="machine-readable output")
-    top.add_argument(
-        "--socket",
-        default=os.environ.get("ROBOTD_CONTROL_SOCKET", DEFAULT_SOCKET),
-        help=f"robotd's control socket (default $ROBOTD_CONTROL_SOCKET or {DEFAULT_SOCKET})",
-    )
-    # The same options after the command; SUPPRESS, so `robotctl --json status` keeps them.
-    common = argparse.ArgumentParser(add_help=False)
-    common.add_argument(
-        "--json", action="store_true", default=argparse.SUPPRESS, help="machine-readable output"
-    )
-    common.add_argument("--socket", default=argparse.SUPPRESS, help="robotd's control socket")
-    p = argparse.ArgumentParser(prog="robotctl", description="Drive robotd.", parents=[top])
-    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    sub.add_parser("status", parents=[common], help="daemon, base and current job")
-    sw = sub.add_parser("sweep", parents=[common], help="turn and localise (or learn a place)")
-    sw.add_argument("--learn", metavar="PLACE", help="learn PLACE instead of localising")
-    sw.add_argument("--visit", metavar="V", help="visit name for --learn (default: a timestamp)")
-    sw.add_argument("--full", action="store_true", help="turn all the way (no early stop)")
-    sw.add_argument(
-        "--stop-on",
-        choices=("place", "area"),
-        help="stop early once sure of the place (default) or of its area, where one is "
-        "declared (default: robotd's sweep.stop_on)",
-    )
-    sw.add_argument(
-        "--frames", type=_count, metavar="N", help="frames in the sweep (default: the setting)"
-    )
-    sw.add_argument(
-        "--coarse",
-        type=float,
-        metavar="DEG",
-        help="look round every DEG deg first, then in between (a multiple of the step; 0: "
-        "one step at a time; default: robotd's sweep.coarse_deg)",
-    )
-    sw.add_argument("--no-wait", action="store_true", help="queue the job and return")
-    sw.add_argument(
-        "--timeout", type=_seconds(), default=900.0, metavar="S", help="seconds to wait (900)"
-    )
-    rot = sub.add_parser("rotate", parents=[common], help="turn on the spot by DEG (CCW +)")
-    rot.add_argument("deg", type=float)
-    rot.add_argument("--no-wait", action="store_true")
-    rot.add_argument(
-        "--timeout", type=_seconds(), default=120.0, metavar="S", help="seconds to wait (120)"
-    )
-    sub.add_parser("stop", parents=[common], help="stop the robot now, cancel waiting jobs")
-    jobs = sub.add_parser("jobs", parents=[common], help="the queue and its history")
-    jobs.add_argument(
-        "--limit", type=_count, default=20, metavar="N", help="the newest N jobs (20)"
-    )
-    one = sub.add_parser("job", parents=[common], help="one job: its state, result and whole error")
-    one.add_argument("id", type=int)
-    can = sub.add_parser("cancel", parents=[common], help="cancel a job")
-    can.add_argument("id", type=int)
-    wt = sub.add_parser(
-        "wait",
-        parents=[common],
-        help="follow a job to its end (one queued with --no-wait, or resumed after a restart)",
-        description="Follow job ID from where it is to its end, with the live progress and "
-        "answer `robotctl sweep` shows, and exit with its code; a job that has ended is "
-        "shown at once. Where robotd goes away meanwhile (restarted, killed), wait for it to "
-        "come back and follow the resumed job.",
-    )
-    wt.add_argument("id", type=int)
-    wt.add_argument(
-        "--timeout", type=_seconds(), default=900.0, metavar="S", help="seconds to wait (900)"
-    )
-    lg = sub.add_parser("logs", parents=[common], help="robotd's recent log lines")
-    lg.add_argument(
-        "--limit", type=_count, default=50, metavar="N", help="the newest N log lines (50)"
-    )
-    lg.add_argument("-f", "--follow", action="store_true", help="keep printing new lines")
-    wk = sub.add_parser(
-        "worker",
-        parents=[common],
-        help="ping each worker endpoint: who answered, or why not",
-        description="Ping each of robotd's worker.endpoints with robotd's keys: the worker's "
-        "name, places and image limit, or why it did not answer (nothing listening, this "
-        "robot's key not authorised, a failed handshake, no answer). Exit 0 when every "
-        "endpoint answered, 1 when one did not, 3 when robotd is unreachable.",
-    )
-    wk.add_argument(
-        "--timeout",
-        type=_seconds(WORKER_MAX_TIMEOUT_S),
-        default=2.0,
-        metavar="S",
-        help=f"seconds to wait for each endpoint (2, at most {WORKER_MAX_TIMEOUT_S:g})",
-    )
-    return p
+__all__ = ["WORKER_MAX_TIMEOUT_S", "build_parser", "main"]
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    if sys.stdout is None:
+        # started with stdout closed (`robotctl sweep >&-`): no answer could be said, and a
+        # socket opened now would take stdout's descriptor; so nothing is asked of robotd
+        _stderr(
+            "stdout is closed (>&-), where robotctl says its answer: nothing was asked of"
+            " robotd; to discard the answer, send it to /dev/null (> /dev/null)"
+        )
+        return USAGE
+    args = parse(argv)
     try:
         rc = int(_COMMANDS[args.command](args))
         sys.stdout.flush()  # a closed stdout shows here, not at exit
         return rc
     except BrokenPipeError:
         # Our stdout's reader went away: ControlClient raises a plain ConnectionError for
-        # the socket, so a BrokenPipeError here is stdout's. Quietly, and without Python's
-        # own complaint when it flushes stdout at exit.
+        # the socket, so a BrokenPipeError here is stdout's (robotd.ctl_console makes rich's
+        # one too). Quietly, and without Python's own complaint when it flushes stdout at
+        # exit; a job robotctl followed has said it goes on (_submit, robotd.wait).
         with contextlib.suppress(OSError, ValueError):
             devnull = os.open(os.devnull, os.O_WRONLY)
             os.dup2(devnull, sys.stdout.fileno())
         return CLOSED_STDOUT
     except ConnectionError as err:
-        _err(args, "unreachable", _not_a_socket(Path(args.socket)) or str(err))
+        _err(args, "unreachable", str(err))
         return UNREACHABLE
     except TimeoutError as err:
         # A robotd that took the connection but does not answer (stopped, hung, or another
@@ -210,21 +88,14 @@ def main(argv: list[str] | None = None) -> int:
                 " (robotctl jobs shows it, robotctl cancel ID stops it)",
             )
         elif args.command == "wait":
-            _err(args, "interrupted", _goes_on(args.id))
+            _err(args, "interrupted", goes_on(args.id))
         return CTRL_C
 
 
-def _not_a_socket(path: Path) -> str | None:
-    """Why robotd is not listening on `path`, where it is there but not a socket (connecting
-    to a file says only "Connection refused"); None where it is a socket, or absent."""
-    try:
-        mode = path.stat().st_mode
-    except OSError:
-        return None
-    if stat.S_ISSOCK(mode):
-        return None
-    what = "a folder, not" if stat.S_ISDIR(mode) else "a file, not" if stat.S_ISREG(mode) else "not"
-    return f"robotd is not listening on {path}: it is {what} a socket (is --socket right?)"
+def _stderr(msg: str) -> None:
+    """`msg` on stderr, where there is one (print's file=None would be stdout)."""
+    if sys.stderr is not None:
+        print(f"robotctl: {msg}", file=sys.stderr, flush=True)
 
 
 def _err(args: argparse.Namespace, code: str, msg: str) -> None:
@@ -275,8 +146,9 @@ def cmd_stop(args: argparse.Namespace) -> int:
 
 def cmd_jobs(args: argparse.Namespace) -> int:
     def show(r: dict[str, Any]) -> None:
-        from rich.console import Console
         from rich.table import Table
+
+        from robotd.ctl_console import OutputConsole
 
         t = Table("id", "kind", "state", "what", "frames", "result")
         cut = False
@@ -284,7 +156,7 @@ def cmd_jobs(args: argparse.Namespace) -> int:
             out = j.get("error") or outcome(j["kind"], j.get("result") or {})
             cut = cut or short_error(out) != out
             t.add_row(str(j["id"]), j["kind"], _state(j), _what(j), _frames(j), short_error(out))
-        Console().print(t)
+        OutputConsole().print(t)
         if cut:
             print("(errors cut short: robotctl job ID says a job's whole error)")
 
@@ -382,9 +254,24 @@ def _worker_line(e: dict[str, Any]) -> str:
         return f"{e['endpoint']}: FAILED ({e['kind']}): {e['error']}"
     places = e["places"]
     return (
-        f"{e['endpoint']}: ok, worker {e['worker']}, {counted(len(places), 'place')}"
+        f"{e['endpoint']}: ok, {_who(e)}{counted(len(places), 'place')}"
         f"{' (' + ', '.join(places) + ')' if places else ''}, images up to "
         f"{e['max_image_bytes'] / 1e6:.1f} MB, answered in {e['answered_ms']:.0f} ms"
+    )
+
+
+def _who(e: dict[str, Any]) -> str:
+    """Who answered, before its places: the worker, or the pool broker and its workers, the
+    one that answered (whose places and limit follow) being one of them."""
+    pool = e.get("pool")  # absent from a robotd of before pools were told apart
+    if pool is None:
+        return f"worker {e['worker']}, "
+    up, names = pool["workers_up"], pool["workers"]
+    more = up - len(names)  # a pool of many: the broker names the first few
+    named = ", ".join(names) + (f" and {more} more" if more > 0 else "")
+    return (
+        f"pool broker, {counted(up, 'worker')} up{f' ({named})' if names else ''}; "
+        f"worker {e['worker']} answered: "
     )
 
 
@@ -395,21 +282,17 @@ def cmd_rotate(args: argparse.Namespace) -> int:
 def cmd_sweep(args: argparse.Namespace) -> int:
     for flag, given in (("--learn", args.learn), ("--visit", args.visit)):
         if given is not None and not given:
-            print(f"robotctl: {flag} needs a name, got an empty one", file=sys.stderr)
-            return USAGE
+            return _usage(args, f"{flag} needs a name, got an empty one")
     if args.visit is not None and args.learn is None:
-        print("robotctl: --visit needs --learn PLACE", file=sys.stderr)
-        return USAGE
+        return _usage(args, "--visit needs --learn PLACE")
     req: dict[str, Any] = {"cmd": "sweep", "full": args.full, "frames": args.frames}
     if args.learn is not None:
         for flag, given in (("--stop-on", args.stop_on), ("--coarse", args.coarse)):
             if given is not None:
-                print(
-                    f"robotctl: {flag} is for localising (a learn turns a step at a time, all"
-                    " the way)",
-                    file=sys.stderr,
+                return _usage(
+                    args,
+                    f"{flag} is for localising (a learn turns a step at a time, all the way)",
                 )
-                return USAGE
         req.update(place=args.learn, visit=args.visit)
     else:
         if args.stop_on:
@@ -417,6 +300,15 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         if args.coarse is not None:
             req["coarse_deg"] = args.coarse
     return _submit(args, req)
+
+
+def _usage(args: argparse.Namespace, msg: str) -> int:
+    """A usage error robotctl finds after argparse: said as argparse's are (on stderr,
+    and with --json also as a JSON object, code "usage"); USAGE."""
+    if args.json:
+        print(json.dumps({"ok": False, "code": "usage", "error": msg}))
+    _stderr(msg)
+    return USAGE
 
 
 def _submit(args: argparse.Namespace, req: dict[str, Any]) -> int:
@@ -436,6 +328,12 @@ def _submit(args: argparse.Namespace, req: dict[str, Any]) -> int:
 
         try:
             return follow(args, job, stream, time.monotonic() + args.timeout)
+        except BrokenPipeError:
+            # stdout's reader went away (`robotctl sweep | head -1`): robotctl stops
+            # following and exits 141 (main), robotd goes on with the job; said where it
+            # can still be read, as the robot keeps turning
+            _stderr(f"output closed: {goes_on(job['id'])}")
+            raise
         except ConnectionError as err:
             # robotd gone mid-job (killed, crashed): say what becomes of the job
             _err(
@@ -448,16 +346,8 @@ def _submit(args: argparse.Namespace, req: dict[str, Any]) -> int:
             return UNREACHABLE
         except KeyboardInterrupt:
             # Ctrl-C ends robotctl, not the job: a user may think the robot stops, so say.
-            _err(args, "interrupted", _goes_on(job["id"]))
+            _err(args, "interrupted", goes_on(job["id"]))
             return CTRL_C
-
-
-def _goes_on(job_id: int) -> str:
-    """What Ctrl-C of robotctl following a job says: the job goes on without it."""
-    return (
-        f"stopped following job {job_id}; robotd goes on with it (robotctl cancel {job_id}"
-        f" stops it, robotctl wait {job_id} follows it again)"
-    )
 
 
 def cmd_wait(args: argparse.Namespace) -> int:

@@ -37,7 +37,7 @@ from offload import client_defaults as client
 from offload.endpoints import check_endpoint
 from robotd.errors import ConfigError
 from robotd.order import sweep_order
-from robotd.settings_errors import Sources, describe
+from robotd.settings_errors import UNKNOWN, Sources, closest, describe
 
 DEFAULT_CONFIG = Path("/etc/robotd/robotd.toml")
 ENV_PREFIX = "ROBOTD_"
@@ -249,10 +249,13 @@ def _check_env_keys() -> None:
         if name.upper().startswith(ENV_PREFIX):
             head = name[len(ENV_PREFIX) :].split("__", 1)[0].upper()
             if head not in known:
-                raise ConfigError(
-                    f"invalid settings (environment): {name}: unknown key (typo?); "
-                    f"known: {', '.join(sorted(ENV_PREFIX + k for k in known))}"
+                close = closest(head, known)
+                why = (
+                    f"closest known key: {ENV_PREFIX}{close}"
+                    if close
+                    else f"known: {', '.join(sorted(ENV_PREFIX + k for k in known))}"
                 )
+                raise ConfigError(f"invalid settings (environment): {name}: {UNKNOWN}; {why}")
             _check_env_key(name, os.environ[name])
 
 
@@ -269,9 +272,12 @@ def _check_env_key(name: str, value: str) -> None:
         if fields is None:
             return  # below a value that is no section: pydantic says what is wrong
         if part not in fields:
+            # the closest as a variable: that is where the user corrects it
+            close = closest(part, fields)
+            var = "__".join([*path[:depth], close]).upper() if close else ""
+            said = f"{UNKNOWN}; closest known key: {ENV_PREFIX}{var}" if close else UNKNOWN
             raise ConfigError(
-                f"invalid settings (environment): {name}: {'.'.join(path[: depth + 1])}: "
-                "unknown key (typo?)"
+                f"invalid settings (environment): {name}: {'.'.join(path[: depth + 1])}: {said}"
             )
         annotation = fields[part].annotation
         model = annotation
@@ -300,7 +306,8 @@ def load_settings(config: str | os.PathLike[str] | None = None, **overrides: Any
     try:
         settings: Settings = cls(**overrides)
     except ValidationError as err:
-        raise ConfigError(describe(err, Sources(ENV_PREFIX, toml_file, toml, overrides))) from err
+        sources = Sources(ENV_PREFIX, toml_file, toml, overrides)
+        raise ConfigError(describe(err, sources, Settings)) from err
     except ValueError as err:  # the file is read: pydantic-settings' own, of a variable
         raise ConfigError(f"cannot read settings ({ENV_PREFIX}* environment): {err}") from err
     return settings

@@ -41,11 +41,19 @@ def status_lines(r: dict[str, Any]) -> list[str]:
     out.append(worker_line(r["worker"]))
     d = r.get("last_decision")
     if d:
-        out.append(
-            f"last decision: {d.get('best_place')} ratio {fmt_ratio(d.get('ratio'))}"
-            f" ({d.get('status')})"
-        )
+        out.append(decision_line(d, running=job is not None and job["id"] == d.get("job_id")))
     return out
+
+
+def decision_line(d: dict[str, Any], running: bool) -> str:
+    """`status`'s last decision: a finished sweep's final one (its whole turn's), else the
+    running sweep's newest, in `jobs`' words, with the job it came from."""
+    of = f"job {d['job_id']}" if d.get("job_id") is not None else "a sweep"
+    return (
+        f"last decision: {outcome('localise', {'decision': d})}, ratio"
+        f" {fmt_ratio(d.get('ratio'))}, after {counted(d.get('frame_count') or 0, 'frame')}"
+        f" ({of}{', running' if running else ''})"
+    )
 
 
 def worker_line(w: dict[str, Any]) -> str:

@@ -5,7 +5,10 @@ A lab queues a sweep with `--no-wait`, or its `robotctl sweep` ended when robotd
 the job from where it is (its live progress, or its answer if it has ended already) and
 exits with the job's own code, as `robotctl sweep` would have. Where robotd goes away
 under it, `wait` waits for robotd to come back, until its timeout, and follows the resumed
-job: a restart is not the job's end.
+job: a restart is not the job's end. Where robotd is not listening when `wait` starts (as
+while systemd restarts it, which `robotctl sweep` says to follow with `wait`), `wait` says
+so once and waits for it the same way; a socket it may not use (a group to join, a file)
+is exit 3 at once.
 """
 
 from __future__ import annotations
@@ -17,41 +20,68 @@ import time
 from pathlib import Path
 from typing import Any
 
-from robotd.control_client import ControlClient
-from robotd.progress import INTERRUPTED, follow, plain_console, report, waiting_line
+from robotd.control_client import ControlClient, NotListeningError
+from robotd.exit_codes import FAILED, INTERRUPTED, UNREACHABLE, goes_on
+from robotd.progress import follow, plain_console, report, waiting_line
 
-FAILED, UNREACHABLE = 1, 3
 RECONNECT_S = 0.5  # how often to knock while robotd is away: systemd restarts it in ~1 s
 
 
 def cmd_wait(args: argparse.Namespace) -> int:
-    """Raises ConnectionError where robotd is not reachable at the start (exit 3)."""
+    """Raises ConnectionError where robotd's socket cannot be used at the start (permission,
+    not a socket: exit 3); one nobody listens on yet is waited for."""
     deadline = time.monotonic() + args.timeout
-    # not reachable at all: robotctl's usual exit 3, not a long wait; from here on, robotd
-    # going away is waited out
-    ControlClient(Path(args.socket)).close()
+    try:
+        ControlClient(Path(args.socket)).close()
+    except NotListeningError as err:
+        # robotd restarting (or not started yet): wait for it, within --timeout
+        _say(
+            args,
+            err,
+            f"{err}; waiting up to {args.timeout:g} s for robotd to come up and follow job"
+            f" {args.id}",
+        )
+        if not _back(Path(args.socket), deadline):
+            return _unreachable(
+                args, f"robotd did not come up within --timeout ({args.timeout:g} s): {err}"
+            )
     away = False
     while True:
         try:
             rc = _follow_once(args, deadline)
+        except BrokenPipeError:
+            # stdout's reader went away (a ConnectionError too, but not robotd's): exit 141
+            # (robotctl.main), and robotd goes on with the job
+            if sys.stderr is not None:
+                print(f"robotctl: output closed: {goes_on(args.id)}", file=sys.stderr)
+            raise
         except ConnectionError as err:
             if not away and time.monotonic() < deadline:
                 # robotd went away (killed, restarted): its next start resumes the job
-                _say(args, "robotd_away", err, f"{err} during job {args.id}")
+                _say(
+                    args,
+                    err,
+                    f"{err} during job {args.id}; waiting for robotd to come back and resume it",
+                )
             rc, away = None, True
         if rc is not None:
             return rc
         if not _back(Path(args.socket), deadline):
-            msg = (
+            return _unreachable(
+                args,
                 f"robotd did not come back within the timeout; job {args.id} resumes at its"
-                f" next start (robotctl wait {args.id} follows it then)"
+                f" next start (robotctl wait {args.id} follows it then)",
             )
-            if args.json:
-                print(json.dumps({"ok": False, "code": "unreachable", "error": msg}))
-            else:
-                print(f"robotctl: {msg}", file=sys.stderr)
-            return UNREACHABLE
         away = False  # back: a later going away is said again
+
+
+def _unreachable(args: argparse.Namespace, msg: str) -> int:
+    """Say why robotd was not reached within --timeout (`msg`): UNREACHABLE."""
+    if args.json:
+        print(json.dumps({"ok": False, "code": "unreachable", "error": msg}))
+    else:
+        print(f"robotctl: {msg}", file=sys.stderr)
+    return UNREACHABLE
 
 
 def _follow_once(args: argparse.Namespace, deadline: float) -> int | None:
@@ -103,12 +133,12 @@ def _back(sock: Path, deadline: float) -> bool:
     return False
 
 
-def _say(args: argparse.Namespace, event: str, err: object, msg: str) -> None:
+def _say(args: argparse.Namespace, err: object, msg: str) -> None:
+    """Say, once, that robotd is away (`err`) and wait waits for it (`msg`, in words; with
+    --json, a `robotd_away` object)."""
     if args.json:
-        print(json.dumps({"event": event, "job_id": args.id, "error": str(err)}), flush=True)
-    else:
         print(
-            f"robotctl: {msg}; waiting for robotd to come back and resume it (Ctrl-C stops "
-            "waiting, not the job)",
-            flush=True,
+            json.dumps({"event": "robotd_away", "job_id": args.id, "error": str(err)}), flush=True
         )
+    else:
+        print(f"robotctl: {msg} (Ctrl-C stops waiting, not the job)", flush=True)

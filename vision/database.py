@@ -34,6 +34,7 @@ from vision.db_file import (
     connect,
     damaged_error,
     is_busy,
+    locked_error,
     one_line,
     use_wal,
     wal_path,
@@ -43,7 +44,7 @@ from vision.extract import decode, extract
 from vision.hnsw_file import graph_path
 from vision.names import AREA_RULE, is_area_name
 from vision.prune import keep_masks
-from vision.schema import MIGRATIONS, SCHEMA_VERSION
+from vision.schema import MIGRATIONS, SCHEMA_VERSION, newer, read_as_current
 from vision.visits import (
     MeasuredHeadings,
     PreparedVisit,
@@ -124,56 +125,67 @@ class VisitInfo(BaseModel):
 class KeypointDB:
     """The keypoint database in one SQLite file. A context manager.
 
-    Opened read-only where the file or its folder cannot be written (a read-only mount):
-    the reading commands work, a write is refused naming the file. Every error is a
-    DatabaseError naming the file and what is wrong; damage SQLite finds in the file, at
-    whichever statement or row, is `vision.db_file.damaged_error` (what SQLite said, and
-    to restore the file or move it aside). Damage in pages a command does not read goes
-    unseen unless it calls `check_intact`."""
+    Opened read-only where the file or its folder cannot be written (a read-only mount),
+    or where asked (`read_only`: the commands that only read): the reading commands work,
+    a file of an older schema is read without being migrated, a write is refused naming
+    the file. Every error is a DatabaseError naming the file and what is wrong (another
+    process's lock a DatabaseBusyError); damage SQLite finds in the file, at whichever
+    statement or row, is `vision.db_file.damaged_error` (what SQLite said, and to restore
+    the file or move it aside). Damage in pages a command does not read goes unseen
+    unless it calls `check_intact`."""
 
-    def __init__(self, path: str | Path, *, create: bool = True) -> None:
+    def __init__(self, path: str | Path, *, create: bool = True, read_only: bool = False) -> None:
+        """Open (or, with `create`, make) the file and migrate it to this program's schema,
+        `migrated` then saying from which version to which. With `read_only` (a command
+        that only reads) it is never written: a file of an older schema is read as it is
+        (vision.schema.read_as_current), so the older program can still open it."""
         self.path = Path(path)
         check_path(self.path, create)
-        self.read_only = not writable(self.path)
+        mounted_ro = not writable(self.path)  # a read-only mount, file or folder
+        self.read_only = read_only or mounted_ro
+        self.migrated: tuple[int, int] | None = None
         try:
-            self._conn = connect(self.path, self.read_only)
+            self._conn = connect(self.path, mounted_ro)
         except sqlite3.Error as err:
             raise DatabaseError(f"{self.path}: cannot open it: {err}") from err
         try:
             # before anything is written into a foreign file
-            fresh = check_kind(self._conn, self.path, self.read_only)
+            fresh = check_kind(self._conn, self.path, mounted_ro)
+            version = self._conn.execute("PRAGMA user_version").fetchone()[0]
+            if version > SCHEMA_VERSION:
+                raise DatabaseError(newer(self.path, version))
             if self.read_only:
-                self._check_read_only(fresh)
+                self._read_as_is(fresh, version, chosen=not mounted_ro)
             else:
                 use_wal(self._conn, self.path)
             self._conn.execute("PRAGMA foreign_keys=ON")
-            self._migrate()
+            if not self.read_only:
+                self._migrate()
         except sqlite3.DatabaseError as err:
             self.close()
+            if is_busy(err):  # a lock another process holds, met reading: it may end
+                raise locked_error(self.path) from err
             raise DatabaseError(f"{self.path}: not a usable keypoint database: {err}") from err
         except BaseException:
             self.close()
             raise
 
-    def _check_read_only(self, fresh: bool) -> None:
-        version = self._conn.execute("PRAGMA user_version").fetchone()[0]
+    def _read_as_is(self, fresh: bool, version: int, chosen: bool) -> None:
+        """Read the file as it is: older schemas through views, never migrated; where
+        reading only was `chosen` (not forced by a read-only mount) SQLite refuses writes."""
         if fresh:
-            raise DatabaseError(f"{self.path} is empty and read-only here: nothing to read")
+            where = "" if chosen else " and read-only here"
+            raise DatabaseError(f"{self.path} is empty{where}: nothing to read")
         if version < SCHEMA_VERSION:
-            raise DatabaseError(
-                f"{self.path} has schema version {version}, older than this program's "
-                f"{SCHEMA_VERSION}, and is read-only here: open it once where it is writable "
-                "(it is migrated then)"
-            )
+            read_as_current(self._conn, version)
+        if chosen:
+            # SQLite itself then refuses any write (the views above are made before it)
+            self._conn.execute("PRAGMA query_only = ON")
 
     # --- schema ---------------------------------------------------------------------
     def _migrate(self) -> None:
-        version = self._conn.execute("PRAGMA user_version").fetchone()[0]
-        if version > SCHEMA_VERSION:
-            raise DatabaseError(
-                f"{self.path} has schema version {version}, newer than this program's "
-                f"{SCHEMA_VERSION}: upgrade the program"
-            )
+        # 0: a new file, made rather than upgraded (nothing older held it): nothing to say
+        first = version = self._conn.execute("PRAGMA user_version").fetchone()[0]
         while version < SCHEMA_VERSION:
             with self._tx():
                 # read again under the write lock: another process opening the file at the
@@ -186,9 +198,14 @@ class KeypointDB:
                     if stmt.strip():
                         self._conn.execute(stmt)
                 self._conn.execute(f"PRAGMA user_version = {version + 1}")
+            if first > 0:
+                start = version if self.migrated is None else self.migrated[0]
+                self.migrated = (start, version + 1)
             version += 1
 
     def _tx(self, wait_s: float = BUSY_TIMEOUT_S) -> Transaction:
+        if self.read_only and writable(self.path):
+            raise DatabaseError(f"{self.path} is opened for reading only: nothing was changed")
         if self.read_only:
             raise DatabaseError(
                 f"{self.path} is read-only here (its folder or the file cannot be written):"
@@ -591,6 +608,11 @@ class KeypointDB:
     def _bytes_on_disk(self) -> int:
         files = (self.path, wal_path(self.path))
         return sum(f.stat().st_size for f in files if f.exists())
+
+    def schema_version(self) -> int:
+        """The file's own schema version (PRAGMA user_version), older than SCHEMA_VERSION
+        where it was opened `read_only` and not migrated."""
+        return int(self._conn.execute("PRAGMA user_version").fetchone()[0])
 
     def extract_config(self) -> ExtractConfig | None:
         row = self._conn.execute("SELECT value FROM meta WHERE key='extract_config'").fetchone()

@@ -16,7 +16,7 @@ from pathlib import Path
 from types import TracebackType
 from typing import Any, TypeVar, cast
 
-from robotd.errors import DatabaseError
+from robotd.errors import DatabaseBusyError, DatabaseError
 from robotd.words import listed
 
 # the tables of every schema version: a file lacking one is some other program's
@@ -60,8 +60,10 @@ def is_busy(err: sqlite3.Error) -> bool:
     return getattr(err, "sqlite_errorcode", 0) & 0xFF == sqlite3.SQLITE_BUSY
 
 
-def locked_error(path: Path, waited_s: float = BUSY_TIMEOUT_S) -> DatabaseError:
-    return DatabaseError(
+def locked_error(path: Path, waited_s: float = BUSY_TIMEOUT_S) -> DatabaseBusyError:
+    """Another process held the file's lock past `waited_s`: a DatabaseBusyError, which
+    `offload` exits 75 for (try again later), not 2 (the command is wrong)."""
+    return DatabaseBusyError(
         f"{path} is locked by another process (waited {waited_s:g} s for its write lock:"
         " a worker storing a learn, another `offload db` command?): nothing was changed; try"
         " again when it is done"

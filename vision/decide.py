@@ -2,7 +2,8 @@
 
 A decision is `confident` once the rule of `DecideConfig` holds; until then `not_yet`; a
 sweep that ends without a confident decision answers `unknown` (never a guess the robot
-would act on).
+would act on). A database of one place tells nothing with confidence: a ratio needs a
+runner-up.
 
 Where the best place belongs to an area (places of one open-plan space, declared with
 `offload db area`), the same rule is also applied to the area: its ratio is the best place
@@ -97,9 +98,10 @@ def decide(
     asks = rule.min_agreement > 0 or rule.min_view_deg > 0
     asked: list[Evidence | None] = []  # the evidence, once it was asked for
 
-    def holds(r: float | None) -> bool:
+    def holds(r: float | None, rival: bool) -> bool:
         ok = (
-            best is not None
+            rival
+            and best is not None
             and frame_count >= rule.min_frames
             and r is not None
             and r < rule.max_ratio
@@ -112,8 +114,14 @@ def decide(
             ok = _holds(rule, asked[0], r)
         return ok
 
-    place_holds = holds(ratio)
-    area_holds = area is not None and (place_holds or holds(area_ratio))
+    # A ratio needs a runner-up. Against a single place (or an area holding every place)
+    # next-best/best is 0 whatever the robot sees, and the cross-place ratio test of the
+    # matches has no other place either: shown another demo room, a sweep against one room
+    # taught alone was told it with confidence 63 times in 90 (docs/bench.md 'One place
+    # taught'). So nothing is told with confidence there; the best guess stays.
+    place_holds = holds(ratio, len(scores) > 1)
+    beyond = any((areas or {}).get(p) != area for p in scores)
+    area_holds = area is not None and (place_holds or holds(area_ratio, beyond))
     p = previous
     held = _streak(place_holds, best, p.best_place if p else None, p.held_frames if p else 0)
     area_held = _streak(area_holds, area, p.area if p else None, p.area_held_frames if p else 0)

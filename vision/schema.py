@@ -1,7 +1,13 @@
-"""The keypoint database's schema (vision.database): its migrations, in order. A file's
-PRAGMA user_version says how many it has had; a new one is appended, never edited."""
+"""The keypoint database's schema (vision.database): its migrations, in order, what each
+added (to read an older file as it is, without migrating it), and what is said when a file
+is migrated or is newer than this program. A file's PRAGMA user_version says how many
+migrations it has had; a new one is appended, never edited."""
 
 from __future__ import annotations
+
+import sqlite3
+from pathlib import Path
+from typing import NamedTuple
 
 # Each entry migrates from version i to i+1; PRAGMA user_version holds the version.
 MIGRATIONS: tuple[str, ...] = (
@@ -49,3 +55,65 @@ MIGRATIONS: tuple[str, ...] = (
     """,
 )
 SCHEMA_VERSION = len(MIGRATIONS)
+
+
+class Added(NamedTuple):
+    """What one migration added: columns of tables that were there (`columns`, each
+    (table, column)) and tables (`tables`, their CREATE statements)."""
+
+    columns: tuple[tuple[str, str], ...] = ()
+    tables: tuple[str, ...] = ()
+
+
+# Each migration's additions, by version as MIGRATIONS, for reading a file of an older
+# version as it is (offload db stats, export, backup ... only read): a command that only
+# reads must not migrate the file, since an older program, the one a lab rolls back to,
+# then cannot open it. A new migration adds its entry here too (tests/vision/test_schema.py
+# checks that an old file then reads with the current schema's columns).
+ADDED: tuple[Added, ...] = (
+    Added(),  # the first made every table a file of any version has
+    Added(tables=(MIGRATIONS[1],)),
+    Added(columns=(("places", "area"),)),
+    Added(columns=(("visits", "camera_hfov_deg"), ("visits", "camera_closed"))),
+)
+
+
+def read_as_current(conn: sqlite3.Connection, version: int) -> None:
+    """Show the connection's file, of schema `version`, as the current schema, without
+    writing to it: temporary views over its tables with the columns added since as NULL
+    (what a migrated file holds for the rows written before), and the tables made since,
+    empty. SQLite looks up a name in the temp schema first, so every query reads them
+    unchanged. The views live in the connection's memory; the file is not touched."""
+    later = ADDED[version:]
+    columns: dict[str, list[str]] = {}
+    for table, name in (c for added in later for c in added.columns):
+        columns.setdefault(table, []).append(name)
+    for table, names in columns.items():
+        nulls = ", ".join(f"NULL AS {name}" for name in names)
+        conn.execute(f"CREATE TEMP VIEW {table} AS SELECT *, {nulls} FROM main.{table}")
+    for added in later:
+        for sql in added.tables:
+            conn.executescript(sql.replace("CREATE TABLE", "CREATE TEMP TABLE"))
+
+
+def upgraded(path: Path, old: int, new: int) -> str:
+    """What a program that migrated `path` from schema `old` to `new` says, once: a lab
+    rolling back must know the older program cannot open the file now, and how to go back."""
+    return (
+        f"{path}: keypoint database upgraded from schema version {old} to {new}; an offload"
+        f" of schema {old} cannot open it now. To roll back: `offload db export --db {path}"
+        " --out DIR` with this offload, `offload db import DIR --db NEW` with the older one;"
+        f" before an upgrade, keep a copy: `offload db backup --db {path} --out COPY`"
+    )
+
+
+def newer(path: Path, version: int) -> str:
+    """The refusal of a file a newer program wrote, with both ways out: forward (that
+    program) and back (what was kept before the upgrade, or an export read by this one)."""
+    return (
+        f"{path} has schema version {version}, newer than this program's {SCHEMA_VERSION}"
+        " (a newer offload upgraded it): upgrade this program, or, to roll back, restore"
+        " the backup taken before the upgrade (`offload db backup`), or export the file"
+        f" with the newer offload (`offload db export --db {path} --out DIR`) and import"
+        " that with this one (`offload db import DIR --db NEW`)"
+    )

@@ -2,6 +2,7 @@
 
     arcos:///dev/ttyS0?baud=auto&switch_baud=38400
     arcos+tcp://127.0.0.1:8101?pulse_ms=300
+    arcos+tcp://HOST              port 8101 (TCP_PORT: MobileSim's and AMRISim's)
 
 Options (all optional): baud (auto, or one of 9600 19200 38400 57600 115200; serial only),
 switch_baud (serial only: ask the robot to change to this rate after connecting, when its
@@ -22,6 +23,9 @@ from hal.device import url_options
 from robotd.errors import UrlError
 
 BAUDS = (9600, 19200, 38400, 57600, 115200)
+# the port arcos+tcp://HOST means: the one MobileSim and AMRISim serve their robot on
+TCP_PORT = 8101
+TCP_FORM = f"arcos+tcp://HOST[:PORT] (port {TCP_PORT} if none)"
 FORMAT = "arcos:///dev/ttyS0?baud=auto or arcos+tcp://HOST:8101"
 OPTIONS = (
     "baud", "switch_baud", "pulse_ms", "link_timeout_ms", "sync_timeout_ms", "rot_vel",
@@ -78,7 +82,7 @@ def parse_arcos_url(url: str) -> ArcosUrl:
         if not parts.hostname:
             raise UrlError(f"no host in {url!r}; expected arcos+tcp://HOST:8101")
         try:
-            port = parts.port or 8101
+            port = parts.port or TCP_PORT
         except ValueError:
             raise UrlError(f"bad port in {url!r}; expected arcos+tcp://HOST:8101") from None
         where = f"{parts.hostname}:{port}"

@@ -23,10 +23,12 @@ v4l2 device that stops delivering (unplugged) is released and reopened when it c
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import threading
 import time
+from collections.abc import Iterator
 from typing import TypeVar
 from urllib.parse import unquote, urlsplit
 
@@ -43,6 +45,9 @@ log = structlog.get_logger(__name__)
 _V4L2_OPTS = ("width", "height", "fps", "exposure", "fourcc")
 _FILE_OPTS = ("loop", "fps")
 FAILS_BEFORE_REOPEN = 10
+# OpenCV's log level is the whole process's: one open at a time sets and restores it, so
+# two cameras (or a grabber's reopen beside an open) cannot restore each other's level
+_CV_LOG_LOCK = threading.Lock()
 
 
 _Num = TypeVar("_Num", int, float)
@@ -58,6 +63,20 @@ def _number(url: str, opts: dict[str, str], name: str, kind: type[_Num]) -> _Num
     except ValueError:
         what = "a whole number" if kind is int else "a number"
         raise UrlError(f"option {name} in {url!r} must be {what}, got {opts[name]!r}") from None
+
+
+@contextlib.contextmanager
+def _opencv_quiet() -> Iterator[None]:
+    """OpenCV's own log silenced, its level as it was afterwards. Opening a path that is no
+    capture device, cv2 prints `[ WARN:0@...] ... can't be used to capture by name` above
+    the error we raise, which names the device and says what to check."""
+    with _CV_LOG_LOCK:
+        old = cv2.utils.logging.getLogLevel()
+        cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)
+        try:
+            yield
+        finally:
+            cv2.utils.logging.setLogLevel(old)
 
 
 class V4l2Camera(Camera):
@@ -133,11 +152,13 @@ class V4l2Camera(Camera):
             raise DeviceBusyError(
                 f"{self.path} is not a regular file: file:// replays video files only"
             )
-        if self.kind == "file":
-            cap = cv2.VideoCapture(self.path)
-        else:
-            cap = cv2.VideoCapture(self.path, cv2.CAP_V4L2)
-        if not cap.isOpened():
+        with _opencv_quiet():
+            if self.kind == "file":
+                cap = cv2.VideoCapture(self.path)
+            else:
+                cap = cv2.VideoCapture(self.path, cv2.CAP_V4L2)
+            opened = cap.isOpened()
+        if not opened:
             cap.release()
             raise DeviceBusyError(
                 f"{self.path} exists but OpenCV cannot open it "

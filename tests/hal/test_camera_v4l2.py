@@ -108,6 +108,20 @@ def test_non_camera_device_is_busy_error(tmp_path: Path) -> None:
         cam.open(timeout_s=1)
 
 
+def test_a_device_opencv_cannot_open_leaves_only_our_error(
+    tmp_path: Path, capfd: pytest.CaptureFixture[str]
+) -> None:
+    """OpenCV's own `[ WARN:0@...]` lines are silenced while it opens (ours names the
+    device), and its log level is as it was afterwards."""
+    fake = tmp_path / "video9"
+    fake.write_text("not a camera")
+    before = cv2.utils.logging.getLogLevel()
+    cam = open_camera(f"v4l2://{fake}")
+    with pytest.raises(DeviceBusyError, match=f"{fake} exists but OpenCV cannot open it"):
+        cam.open(timeout_s=1)
+    assert ("", before) == (capfd.readouterr().err, cv2.utils.logging.getLogLevel())
+
+
 def test_unknown_option_lists_valid() -> None:
     """A misspelt option is an error that lists the valid ones."""
     with pytest.raises(UrlError, match="valid options: width, height, fps, exposure"):

@@ -74,6 +74,17 @@ def test_a_bad_camera_is_found_before_the_robot_moves(tmp_path: Path) -> None:
             (1, "open camera", True, False), (1, "first frame", True, False)] == got  # fmt: skip
 
 
+def test_a_device_that_is_no_camera_fails_with_our_line_alone() -> None:
+    """`--camera v4l2:///dev/null`: stderr is our FAILED line naming the device, without
+    OpenCV's `[ WARN:0@...]` lines above it."""
+    res = _run("--base", "sim://?speed=8", "--camera", "v4l2:///dev/null")
+    want = (
+        "FAILED at 'open camera': /dev/null exists but OpenCV cannot open it"
+        " (busy in another program, or not a capture device)\n"
+    )
+    assert (1, want) == (res.returncode, res.stderr)
+
+
 def test_bad_timeout_is_a_usage_error() -> None:
     """--timeout 0 is refused by the argument parser (status 2), before anything connects."""
     res = _run("--base", "sim://?speed=8", "--timeout", "0", "--json")

@@ -3,10 +3,13 @@
 from __future__ import annotations
 
 import re
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
 
-from hal.arcos.url import BAUDS, parse_arcos_url
+from hal.arcos.url import BAUDS, TCP_PORT, parse_arcos_url
 from hal.base import open_base
 from hal.base.sim import parse_sim_url
 from robotd.errors import UrlError
@@ -21,6 +24,27 @@ def test_serial_url_auto_baud() -> None:
 def test_tcp_url_default_port() -> None:
     """arcos+tcp://host goes to socket://host:8101."""
     assert "socket://sim.local:8101" == parse_arcos_url("arcos+tcp://sim.local").port_url
+
+
+def test_the_default_tcp_port_is_told_where_url_forms_are_listed() -> None:
+    """`python -m hal check --help` and docs/hal.md's URL table say the port an
+    arcos+tcp URL without one dials, and it is the one the parser takes."""
+    root = Path(__file__).resolve().parents[2]
+    run = subprocess.run(
+        [sys.executable, "-m", "hal", "check", "--help"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        cwd=root,
+    )
+    rows = [r for r in (root / "docs" / "hal.md").read_text().splitlines() if "| base |" in r]
+    tcp_row = next(r for r in rows if "arcos+tcp://" in r)
+    assert (0, True, True, f"socket://h:{TCP_PORT}") == (
+        run.returncode,
+        f"(port {TCP_PORT} if none)" in " ".join(run.stdout.split()),
+        f"`arcos+tcp://HOST`, no port, is port {TCP_PORT}" in tcp_row,
+        parse_arcos_url("arcos+tcp://h").port_url,
+    )
 
 
 def test_unknown_option_lists_valid_ones() -> None:

@@ -117,9 +117,10 @@ def test_a_directory_says_it_is_one(tmp_path):
     "command", [["area", "room0", "--area", "open"], ["remove", "room0/B"]], ids=lambda c: c[0]
 )
 def test_a_locked_database_is_refused_naming_it(db, command):
+    """Exit 75 (busy: try again later), not 2 (the command is wrong)."""
     with held(db, "BEGIN IMMEDIATE"):
         run = run_offload("db", *command, "--db", db)
-    assert 2 == run.returncode
+    assert 75 == run.returncode
     assert f"offload: error: {db} is locked by another process" in run.stderr
     assert "Traceback" not in run.stderr
 

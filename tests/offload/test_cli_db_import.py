@@ -78,7 +78,7 @@ def test_a_locked_database_is_refused_before_extracting(tmp_path, dataset, store
     shutil.copyfile(stored, db)
     with held(db, "BEGIN IMMEDIATE"):
         run = run_offload("db", "import", dataset, "--db", db, "--replace")
-    assert 2 == run.returncode
+    assert 75 == run.returncode  # busy: try again later
     assert f"{db} is locked by another process" in run.stderr
 
 

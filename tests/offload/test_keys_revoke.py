@@ -134,3 +134,28 @@ def test_a_missing_folder_is_refused_at_start(tmp_path: Path) -> None:
     """At start a missing folder is an error naming it, as before."""
     with pytest.raises(ConfigError, match=f"no authorised-key folder {tmp_path / 'robots'}"):
         AuthorisedKeys("robots", tmp_path / "robots")
+
+
+def test_refused_keys_are_told_within_their_window_until_authorised(key_dir: Path) -> None:
+    """A key refused at a handshake (`callback`) or on a message (`admits`, revoked) is
+    told by `refused_within` while in the window, not after it, nor once authorised again:
+    what a pool broker's `no_worker` says of workers that run and are refused."""
+    clock = Clock()
+    allowed = AuthorisedKeys("robots", key_dir / "robots", clock)
+    r1, r2 = _key(key_dir, "r1"), _key(key_dir, "r2")
+    keys.revoke_robot(key_dir, "r1")
+    keys.revoke_robot(key_dir, "r2")
+    clock.now += CHECK_S
+    allowed.callback("robots", r1)
+    clock.now += 10
+    allowed.admits(r2.decode())
+    both = allowed.refused_within(30)
+    window = allowed.refused_within(5)
+    shutil.copy(key_dir / "r1.key", key_dir / "robots")
+    clock.now += CHECK_S
+    back = allowed.refused_within(30)
+    assert ([r2[:8].decode(), r1[:8].decode()], [r2[:8].decode()], [r2[:8].decode()]) == (
+        both,
+        window,
+        back,
+    )

@@ -226,9 +226,6 @@ def test_a_learn_says_what_its_sweep_was_told_before_it_was_stored(
     that place; the same sweep taught as a new place is told the old one: a look-alike,
     which robotctl names with the area command. The first learn of a database has no
     places to be told."""
-    from rich.console import Console
-
-    from robotd.progress import _report
     from tests.offload.conftest import render, thread_worker
 
     kitchen_b = render("kitchen_B", list(range(0, 360, 10)))
@@ -239,12 +236,7 @@ def test_a_learn_says_what_its_sweep_was_told_before_it_was_stored(
     assert again["told_before"]["frame"] <= 8
     assert "kitchen" == twin["lookalike"] == twin["told_before"]["confident"]
 
-    def printed(place: str, stored: dict) -> str:
-        console = Console(record=True, width=300)
-        result = {"place": place, "visit": "A", "frames": 36, "stored": stored}
-        _report(console, {"id": 1, "state": "succeeded", "kind": "learn", "result": result}, {})
-        return console.export_text()
-
+    printed = _printed
     assert "before it was stored, this sweep was told kitchen after" in printed("kitchen", again)
     out = printed("pantry", twin)
     assert "look-alike: against the places taught before, this sweep was told kitchen" in out
@@ -266,6 +258,98 @@ def test_a_learn_says_what_its_sweep_was_told_before_it_was_stored(
         first = _final(s, _learn_parts("first", kitchen_b, place="kitchen")).visit
     assert "told_before" not in first and "lookalike" not in first
     assert "told" not in printed("kitchen", first)
+
+
+def _printed(place: str, stored: dict[str, Any]) -> str:
+    """What robotctl prints of a learn of `place` whose worker's reply is `stored`."""
+    from rich.console import Console
+
+    from robotd.progress import _report
+
+    console = Console(record=True, width=300)
+    result = {"place": place, "visit": stored.get("visit"), "frames": 36, "stored": stored}
+    _report(console, {"id": 1, "state": "succeeded", "kind": "learn", "result": result}, {})
+    return console.export_text()
+
+
+def test_a_place_taught_again_told_another_asks_whether_the_robot_is_there(
+    db_copy: Path,
+) -> None:
+    """office taught again (it holds office/A) from a sweep of the kitchen is told kitchen
+    with confidence: the likelier cause is a robot not in the office, so the learn asks
+    that first, with the command that takes this visit out, and only then the area."""
+    from tests.offload.conftest import render, thread_worker
+
+    kitchen_b = render("kitchen_B", list(range(0, 360, 10)))
+    with thread_worker(db_copy) as ep, dealer(ep) as s:
+        parts = _learn_parts("wrong-room", kitchen_b, place="office", visit="B")
+        stored = _final(s, parts).visit
+    assert ("kitchen", 1, 2) == (
+        stored["lookalike"],
+        stored["place_visits"],
+        stored["places_before"],
+    )
+    said = " ".join(_printed("office", stored).split())  # whole, however it wrapped
+    asked = said.index("is the robot in office? the sweep looked like kitchen: ")
+    remove = said.index("`offload db remove office/B --db DB` on the worker's database DB")
+    area = said.index("`offload db area --db DB office kitchen --area NAME`")
+    assert (True, False) == (asked < remove < area, "look-alike:" in said), said
+
+
+def test_a_learn_against_one_place_says_nothing_can_be_told_against_it(
+    tmp_path: Path, learn_frames: dict[str, Any]
+) -> None:
+    """Against kitchen alone there is no runner-up (the ratio is 0 whenever it scores), so
+    nothing is told with confidence (vision.decide): neither the hallway's sweep nor the
+    kitchen seen from another spot, taught as a new place, both of which were told kitchen
+    before; the learn says why by name, where it said only 'no place ... (best kitchen)'."""
+    import shutil
+
+    from tests.offload.conftest import render, thread_worker
+    from vision.config import preset
+    from vision.database import KeypointDB
+
+    one = tmp_path / "one.sqlite"
+    with KeypointDB(one) as db:
+        db.add_visit("kitchen", "A", learn_frames["kitchen"], config=preset("default"))
+    other, alone = tmp_path / "other.sqlite", tmp_path / "alone.sqlite"
+    shutil.copy(one, other)
+    shutil.copy(one, alone)  # the learns below store their visits: kitchen stays alone here
+    sweep = [10.0 * i for i in range(36)]
+    with thread_worker(one) as ep, dealer(ep) as s:
+        hall = _final(s, _learn_parts("hall", render("hallway_A", sweep), place="hallway")).visit
+    with thread_worker(other) as ep, dealer(ep) as s:
+        twin = _final(s, _learn_parts("twin", render("kitchen_B", sweep), place="pantry")).visit
+    for visit, place in ((hall, "hallway"), (twin, "pantry")):
+        t = visit["told_before"]
+        assert (1, "kitchen", 0.0, None, None) == (
+            visit["places_before"], t["answer"], t["ratio"], t["confident"], visit["lookalike"]
+        )  # fmt: skip
+        said = " ".join(_printed(place, visit).split())
+        want = (
+            "against kitchen alone, the only place taught before, no sweep is told anything"
+            " with confidence (one place has no runner-up to compare it with)"
+        )
+        assert want in said, said
+    # a localise there turns the whole sweep, kitchen its best guess; robotctl says why
+    kitchen_b = render("kitchen_B", sweep)
+    with thread_worker(alone) as ep, dealer(ep) as s:
+        d = _final(s, _sweep_parts("where", kitchen_b, "localise")).decision
+    assert ("unknown", "kitchen", 36) == (d.status, d.best_place, d.frame_count)
+    said = " ".join(_localised(d.model_dump()).split())
+    assert "only one place is taught (kitchen)" in said, said
+
+
+def _localised(decision: dict[str, Any]) -> str:
+    """What robotctl prints of a localise whose worker's final decision is `decision`."""
+    from rich.console import Console
+
+    from robotd.progress import _report
+
+    console = Console(record=True, width=300)
+    result = {"decision": decision, "frames": 36, "frames_planned": 36}
+    _report(console, {"id": 1, "state": "succeeded", "kind": "localise", "result": result}, {})
+    return console.export_text()
 
 
 def test_a_serving_worker_forgets_a_place_removed_behind_it(db_copy: Path, query_frames) -> None:

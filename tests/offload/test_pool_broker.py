@@ -270,3 +270,48 @@ def test_a_worker_identity_is_named_as_text_or_hex() -> None:
 
     assert "laptop-4021" == ident_name(b"laptop-4021")
     assert "0x00e7c13c69" == ident_name(b"\x00\xe7\xc1\x3c\x69")
+
+
+def test_a_welcome_through_a_pool_names_the_pool_and_its_workers(tmp_path: Path) -> None:
+    """A hello through a broker with two workers joined: the welcome of the one that
+    answered, with the pool added (2 up, both named), so the link check says it reached a
+    pool, not the only worker."""
+    from offload.linkcheck import check_link
+
+    db = tmp_path / "p.sqlite"
+    with (
+        broker_thread() as (broker, front, back),
+        joined_worker(broker, back, db, name="laptop-a"),
+        joined_worker(broker, back, db, name="laptop-b"),
+    ):
+        deadline = time.monotonic() + 10
+        while len(broker.members) < 2 and time.monotonic() < deadline:
+            time.sleep(0.02)
+        report = check_link(front, 5.0, insecure=True)
+    want = {"workers_up": 2, "workers": ["laptop-a", "laptop-b"]}
+    assert (True, want, True) == (report.ok, report.pool, report.worker in want["workers"])
+
+
+def test_a_workers_own_welcome_has_no_pool_field(tmp_path: Path) -> None:
+    """A worker reached directly answers a welcome without `pool` (no `pool: nil` either,
+    which a robot of before pools would refuse as an unknown field), read as no pool."""
+    from offload.linkcheck import check_link
+    from tests.offload.conftest import thread_worker
+
+    with thread_worker(tmp_path / "p.sqlite") as ep:
+        with dealer(ep) as s:
+            header = ask(s, [pack(Hello())])
+        report = check_link(ep, 5.0, insecure=True)
+    assert (False, True, None) == ("pool" in (header or {}), report.ok, report.pool), header
+
+
+def test_the_link_check_of_a_pool_no_worker_tried_says_to_start_one() -> None:
+    """A broker no worker has tried to join: its `no_worker` says to start one."""
+    from offload.linkcheck import check_link
+
+    with broker_thread(None) as (_, front, _):
+        report = check_link(front, 5.0, insecure=True)
+    assert (
+        f"{front} is a pool broker, which answered: no offload worker has joined the pool: "
+        "start `offload serve --connect` on a worker host"
+    ) == report.error

@@ -272,3 +272,71 @@ def test_a_robot_key_never_authorised_is_refused_and_logged_naming_it(
         refused = [e["key"] for e in _events(log, "robot_refused")]
     stranger_key = keys.load_public(key_dir / "stranger.key").decode()
     assert ((None, "welcome"), [stranger_key[:8]]) == (answers, refused)
+
+
+def test_a_pool_whose_workers_are_refused_says_so_not_to_start_one(
+    tmp_path: Path, key_dir: Path
+) -> None:
+    """Every worker's key revoked (workers/worker.key removed) while a real `offload serve
+    --connect` serves: the broker drops it, the link check's `no_worker` says workers tried
+    to join and were refused, naming the key and the folder, not to start a worker."""
+    from offload.linkcheck import check_link
+
+    pair = keys.load_keypair(key_dir / "r1.key_secret")
+    server = keys.load_public(key_dir / "worker.key")
+    with lone_broker(key_dir) as (b, front, back):
+        args = ["serve", "--db", str(tmp_path / "p.sqlite"), "--connect", back]
+        proc = spawn([*args, "--keys", str(key_dir), "--heartbeat-s", "0.2"], tmp_path / "w.log")
+        try:
+            joined = members_after(b, 1, 30)
+            (key_dir / keys.WORKERS_DIR / "worker.key").unlink()
+            dropped = members_after(b, 0, 5)
+            report = check_link(front, 2.0, server_public_key=server, client_keys=pair)
+        finally:
+            kill(proc)
+    folder = key_dir / keys.WORKERS_DIR
+    said = report.error or ""
+    assert (1, 0, "no_worker") == (joined, dropped, report.kind), said
+    assert (True, True, False) == (
+        f"this broker refused them within the last 90 s: their key ({server.decode()[:8]}) "
+        f"is not in {folder}" in said,
+        f"copy their public key (worker.key of their --keys folder) into {folder}" in said,
+        "start `offload serve" in said,
+    ), said
+
+
+def test_a_revoked_robots_client_gives_up_a_reply_timeout_after_its_first_frame(
+    tmp_path: Path, key_dir: Path, query_frames: list[tuple[float, bytes]]
+) -> None:
+    """r1 revoked while connected, its frames dropped unanswered: its client's try ends
+    one reply timeout after the first frame, the frames sent meanwhile not pushing it
+    back (before, the clock restarted at each send: it ran out only once the window of 4
+    was full, a timeout after the last frame, 12 s into a robotd sweep, not 5)."""
+    from offload.client import OffloadClient
+    from robotd.errors import WorkerUnavailableError
+    from tests.offload.conftest import H, W
+
+    timeout_s, gap_s = 2.0, 0.4  # four frames 0.4 s apart: the window full at 1.2 s
+    with thread_worker(tmp_path / "p.sqlite", key_dir, insecure=False) as ep:
+        c = OffloadClient(
+            [ep],
+            tmp_path / "spool",
+            server_public_key=key_dir / "worker.key",
+            client_keys=key_dir / "r1.key_secret",
+            timeout_s=timeout_s,
+            retries=0,
+        )
+        try:
+            c.ping(5.0)  # connected and served
+            keys.revoke_robot(key_dir, "r1")
+            time.sleep(SEEN_S)
+            c.start_sweep("s", "localise")
+            t0 = time.monotonic()
+            with pytest.raises(WorkerUnavailableError):
+                for seq in range(6):
+                    c.send_frame("s", seq, query_frames[seq][0], None, query_frames[seq][1], W, H)
+                    time.sleep(gap_s)
+            took_s = time.monotonic() - t0
+        finally:
+            c.close()
+    assert timeout_s <= took_s < timeout_s + 0.6, took_s

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -247,3 +248,65 @@ def test_a_job_queued_on_a_full_disk_is_refused_saying_so(store: JobStore) -> No
             store.enqueue("localise", {"note": "x" * 3000})
             queued += 1
     assert queued == len(store.list(limit=1000))
+
+
+def _queued_by_a_newer_robotd(path: Path, kind: str, params: dict[str, Any], state: str) -> int:
+    """A job row as a newer robotd leaves it: a kind or params key this one lacks."""
+    import json
+    import sqlite3
+
+    JobStore(path).close()
+    with sqlite3.connect(path) as db:
+        cur = db.execute(
+            "INSERT INTO jobs (kind, params, state, created_s) VALUES (?, ?, ?, 0)",
+            (kind, json.dumps(params), state),
+        )
+    db.close()
+    return int(cur.lastrowid or 0)
+
+
+@pytest.mark.parametrize("state", ["queued", "interrupted", "running"])
+def test_a_job_with_params_this_robotd_does_not_know_is_failed_at_recovery(
+    tmp_path: Path, state: str
+) -> None:
+    """A sweep a newer robotd queued or left interrupted with a key this one lacks is
+    failed naming the key, not run otherwise than asked; it is not claimed."""
+    path = tmp_path / "jobs.sqlite"
+    params = {"sweep_id": "s1", "full": True, "spiral_deg": 30}
+    job_id = _queued_by_a_newer_robotd(path, "localise", params, state)
+    s = JobStore(path)
+    recovered = s.recover()
+    got = s.get(job_id)
+    assert ([job_id], "failed", None) == ([j.id for j in recovered], got.state, s.claim_next())
+    assert (
+        "not run: its params hold spiral_deg, which this robotd's localise does not know"
+        " (queued by a newer robotd?): run that robotd to finish it, or queue it again with"
+        " this one"
+    ) == got.error
+
+
+def test_a_job_of_a_kind_this_robotd_does_not_know_is_failed_at_recovery(tmp_path: Path) -> None:
+    """A newer robotd's new kind of job is failed naming the kind, not left queued for ever."""
+    path = tmp_path / "jobs.sqlite"
+    job_id = _queued_by_a_newer_robotd(path, "dock", {}, "queued")
+    s = JobStore(path)
+    s.recover()
+    got = s.get(job_id)
+    assert ("failed", True) == (
+        got.state,
+        "a 'dock' job, which this robotd does not" in (got.error or ""),
+    )
+
+
+def test_jobs_this_robotd_queued_are_left_to_run_at_recovery(tmp_path: Path) -> None:
+    """Every key robotd's own requests put in a job's params is known: nothing is failed."""
+    s = JobStore(tmp_path / "jobs.sqlite")
+    ids = [
+        s.enqueue("learn", {"place": "P", "visit": "A", "full": False, "frames": 3,
+                            "step_deg": 10.0}).id,
+        s.enqueue("localise", {"full": True, "frames": 6, "step_deg": 10.0,
+                               "coarse_deg": 30.0, "stop_on": "area"}).id,
+        s.enqueue("rotate", {"angle_deg": 10.0}).id,
+    ]  # fmt: skip
+    s.recover()
+    assert ["queued"] * 3 == [s.get(i).state for i in ids]

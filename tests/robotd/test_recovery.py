@@ -23,6 +23,7 @@ from robotd.stack import Stack, free_port
 pytestmark = pytest.mark.timeout(60)
 
 KITCHEN = "sim://?world=demo&place=kitchen&speed=8&heading=0&seed=3"
+OFFICE = "sim://?world=demo&place=office&speed=8&heading=0&seed=3"
 
 
 def _settings(tmp_path: Path, endpoint: str | None = None, **sections: Any) -> Settings:
@@ -338,11 +339,13 @@ def test_an_early_stopped_sweep_killed_in_its_end_only_ends_when_resumed(
     try:
         endpoint = stack.worker(tmp_path / "places.sqlite", free_port(), insecure=True)
         s = _settings(tmp_path, endpoint, worker={"reply_timeout_s": 5.0, "retries": 2})
-        taught = InProcess(s, KITCHEN)
-        try:
-            taught.run("learn", place="kitchen", visit="A")
-        finally:
-            taught.close()
+        # two places: against one alone nothing is told with confidence (vision.decide)
+        for url, place in ((OFFICE, "office"), (KITCHEN, "kitchen")):
+            taught = InProcess(s, url)
+            try:
+                taught.run("learn", place=place, visit="A")
+            finally:
+                taught.close()
         job_id, first = _killed_before_finish(s, "localise")  # the sweep killed while ending
         rp = InProcess(s, KITCHEN)
         try:
@@ -527,3 +530,56 @@ def test_a_job_that_crashes_robotd_on_every_try_is_failed_not_resumed_for_ever(
     finally:
         rp.close()
     assert ("failed", True) == (got.state, "on its last of 3 tries" in (got.error or ""))
+
+
+# --- a rollback: jobs a newer robotd left -----------------------------------------------------
+def test_a_sweep_a_newer_robotd_left_interrupted_with_a_key_this_one_lacks_is_failed_unturned(
+    s: Settings,
+) -> None:
+    """After a rollback, an interrupted sweep whose params hold a key this robotd does not
+    know is failed at its start naming the key, its spooled frames dropped, the robot not
+    turned: resumed, it would be taken otherwise than asked, without a word."""
+    import json
+    import sqlite3
+
+    job_id, sweep_id = _crashed_sweep(s)
+    with sqlite3.connect(s.jobs_db) as db:  # as a newer robotd, with a new key, queued it
+        db.execute(
+            "UPDATE jobs SET params = ? WHERE id = ?",
+            (json.dumps({"sweep_id": sweep_id, "full": True, "spiral_deg": 30}), job_id),
+        )
+    db.close()
+    rp = InProcess(s, KITCHEN)
+    try:
+        h0 = rp.daemon.base.status().pose.heading_deg
+        ran = rp.daemon.run_once()
+        moved = abs(wrap_deg(rp.daemon.base.status().pose.heading_deg - h0))
+        got = rp.store.get(job_id)
+    finally:
+        rp.close()
+    assert ("failed", False, 0, []) == (got.state, ran, round(moved), Spool(s.spool_dir).folders())
+    assert (got.error or "").startswith(
+        "not run: its params hold spiral_deg, which this robotd's localise does not know"
+    )
+
+
+def test_every_job_robotds_requests_make_is_still_run_after_a_restart(s: Settings) -> None:
+    """The params robotd's own requests give a job (every sweep option, a learn, a
+    rotate) are all known to it: a restart fails none of them."""
+    rp = InProcess(s, KITCHEN)
+    try:
+        for req in (
+            {"cmd": "sweep", "full": True, "frames": 6, "step_deg": 10, "coarse_deg": 30,
+             "stop_on": "area"},
+            {"cmd": "sweep", "place": "kitchen", "visit": "B", "frames": 3, "step_deg": 10},
+            {"cmd": "rotate", "angle_deg": 10},
+        ):  # fmt: skip
+            rp.daemon.handle(req)
+    finally:
+        rp.close()
+    again = InProcess(s, KITCHEN)
+    try:
+        states = [j.state for j in again.store.list()]
+    finally:
+        again.close()
+    assert ["queued"] * 3 == states

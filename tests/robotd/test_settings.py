@@ -65,6 +65,61 @@ def test_typo_in_file_names_the_key(tmp_path: Path) -> None:
         load_settings(_toml(tmp_path, "[sweep]\nstep_dg = 5\n"))
 
 
+def test_an_unknown_key_may_be_a_newer_robotds_and_names_the_closest_known_one(
+    tmp_path: Path,
+) -> None:
+    """A key this robotd does not know is said to be a typo or a newer robotd's setting
+    (a rollback meets those), with the closest known key of its section."""
+    with pytest.raises(ConfigError) as err:
+        load_settings(_toml(tmp_path, "[base]\nlink_wait_secs = 5\n"))
+    assert (
+        f"invalid settings ({tmp_path / 'robotd.toml'}): base.link_wait_secs: unknown key (a"
+        " typo, or a setting of a newer robotd?); closest known key: base.link_wait_s"
+    ) == str(err.value)
+
+
+def test_an_unknown_key_like_no_known_one_names_none(tmp_path: Path) -> None:
+    """A key close to no known one (a newer robotd's new setting) is not given a guess."""
+    with pytest.raises(ConfigError) as err:
+        load_settings(_toml(tmp_path, "[sweep]\nspiral = true\n"))
+    said = str(err.value)
+    assert (True, False) == (
+        said.endswith("sweep.spiral: unknown key (a typo, or a setting of a newer robotd?)"),
+        "closest" in said,
+    )
+
+
+def test_an_unknown_section_names_the_closest_section(tmp_path: Path) -> None:
+    """[bse] names base."""
+    with pytest.raises(ConfigError, match=r"bse: unknown key .*; closest known key: base$"):
+        load_settings(_toml(tmp_path, '[bse]\nurl = "sim://"\n'))
+
+
+def test_an_unknown_variable_names_the_closest_known_variable(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """ROBOTD_STATEDIR names ROBOTD_STATE_DIR (as a variable: where it is corrected)."""
+    monkeypatch.setenv("ROBOTD_STATEDIR", "/tmp/x")
+    with pytest.raises(ConfigError) as err:
+        load_settings(_toml(tmp_path, ""))
+    assert (
+        "invalid settings (environment): ROBOTD_STATEDIR: unknown key (a typo, or a setting"
+        " of a newer robotd?); closest known key: ROBOTD_STATE_DIR"
+    ) == str(err.value)
+
+
+def test_a_newer_robotds_settings_file_stops_robotd_with_exit_2_naming_the_key(
+    tmp_path: Path,
+) -> None:
+    """robotd started on a file with a key it does not know exits 2 (not restarted by
+    systemd), saying the key may be a newer robotd's."""
+    r = _print_config(_toml(tmp_path, "[sweep]\nspiral_deg = 5\n"))
+    assert (2, True) == (
+        r.returncode,
+        "sweep.spiral_deg: unknown key (a typo, or a setting of a newer robotd?)" in r.stderr,
+    )
+
+
 def test_bad_value_names_the_key(tmp_path: Path) -> None:
     """An out-of-range value is a ConfigError naming the key."""
     with pytest.raises(ConfigError, match=r"camera\.jpeg_quality"):
@@ -115,7 +170,10 @@ def test_nested_typo_in_environment_names_the_variable_not_the_file(
     monkeypatch.setenv("ROBOTD_SWEEP__FRAMS", "3")
     with pytest.raises(ConfigError) as err:
         load_settings(_toml(tmp_path, ""))
-    want = "invalid settings (environment): ROBOTD_SWEEP__FRAMS: sweep.frams: unknown key (typo?)"
+    want = (
+        "invalid settings (environment): ROBOTD_SWEEP__FRAMS: sweep.frams: unknown key (a"
+        " typo, or a setting of a newer robotd?); closest known key: ROBOTD_SWEEP__FRAMES"
+    )
     assert want == str(err.value)
 
 

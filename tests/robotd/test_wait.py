@@ -113,10 +113,66 @@ def test_wait_on_a_queued_job_says_what_it_waits_behind(tmp_path: Path) -> None:
     ), r.stdout + r.stderr
 
 
-def test_wait_without_robotd_is_unreachable_at_once(tmp_path: Path) -> None:
-    """No robotd on the socket: exit 3 with robotctl's usual words, not a wait of 900 s."""
-    r = _ctl("wait", "1", "--socket", str(tmp_path / "none.sock"))
-    assert (3, True) == (r.returncode, "robotd is not listening on" in r.stderr), r.stderr
+def test_wait_for_a_robotd_that_never_comes_exits_3_at_its_timeout(tmp_path: Path) -> None:
+    """No robotd on the socket: wait says once that it waits for robotd, and exits 3 at
+    its --timeout saying robotd did not come up; `status` still exits 3 at once."""
+    sock = tmp_path / "none.sock"
+    t0 = time.monotonic()
+    r = _ctl("wait", "1", "--timeout", "1.5", "--socket", str(sock))
+    took_s = time.monotonic() - t0
+    status = _ctl("status", "--socket", str(sock))
+    away = f"robotd is not listening on {sock}: No such file or directory"
+    assert (
+        3,
+        f"robotctl: {away}; waiting up to 1.5 s for robotd to come up and follow job 1 (Ctrl-C"
+        " stops waiting, not the job)",
+        f"robotctl: robotd did not come up within --timeout (1.5 s): {away}",
+        True,
+        (3, f"robotctl: {away}"),
+    ) == (
+        r.returncode,
+        r.stdout.strip(),
+        r.stderr.strip(),
+        1.5 <= took_s < 10,
+        (status.returncode, status.stderr.strip()),
+    ), r.stdout + r.stderr
+
+
+def test_wait_started_while_robotd_restarts_follows_the_resumed_job(tmp_path: Path) -> None:
+    """`robotctl rotate` exits 7 as robotd stops ("robotctl wait 1 follows it then"); a
+    `wait 1` started while robotd is down says so once, waits for it, and follows the
+    resumed turn to its end: exit 0 (it exited 3 at once)."""
+    stack = Stack(tmp_path)
+    proc = None
+    try:
+        sock = stack.robotd(_turning(stack, 1))
+        rotate = subprocess.Popen(
+            [sys.executable, "-m", "robotd.robotctl", "rotate", "300", "--socket", str(sock)],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            cwd=ROOT,
+        )
+        wait_for(lambda: request(sock, {"cmd": "status"})["base"]["moving"], 30.0, "the turn", 0.02)
+        time.sleep(1.0)  # robotctl has its reply and follows the turn
+        stack.stop("robotd")
+        rotated = rotate.communicate(timeout=30)[0]
+        proc = _wait(sock, "1", "--timeout", "60")
+        time.sleep(1.5)  # wait is up and knocking on the socket of nobody
+        stack.robotd(_turning(stack, 1))
+        out, err = proc.communicate(timeout=60)
+    finally:
+        if proc is not None and proc.poll() is None:
+            proc.kill()
+        stack.close()
+    said = " ".join(out.split())
+    assert (7, True, 0, 1, True) == (
+        rotate.returncode,
+        "robotctl wait 1 follows it then" in " ".join(rotated.split()),
+        proc.returncode,
+        said.count("waiting up to 60 s for robotd to come up and follow job 1"),
+        "turned " in said,
+    ), out + err
 
 
 def test_wait_follows_a_turn_through_a_robotd_restart(tmp_path: Path) -> None:

@@ -19,7 +19,13 @@ from offload import keys
 from robotd.inprocess import InProcess
 from robotd.settings import load_settings
 from robotd.stack import Stack, free_port
-from tests.offload.conftest import broker_thread, render, thread_worker
+from tests.offload.conftest import (
+    broker_thread,
+    joined_worker,
+    members_after,
+    render,
+    thread_worker,
+)
 
 pytestmark = pytest.mark.timeout(120)
 ROOT = Path(__file__).resolve().parents[2]
@@ -291,3 +297,32 @@ def test_a_pool_brokers_backend_port_says_to_give_its_frontend(
         reply, _ = _check(tmp_path, [back], key_dir, key_dir)
     e = reply["endpoints"][0]
     assert ("unauthorised", True) == (e["kind"], "give the robot its --frontend" in e["error"]), e
+
+
+def test_robotctl_worker_behind_a_pool_says_it_reached_the_pool(
+    tmp_path: Path, lab: tuple[Path, str]
+) -> None:
+    """`robotctl worker` against a pool broker with two workers: its line says it reached
+    a pool broker, how many workers are up and their names, and which one answered, not
+    that worker as if it were the only one; --json has them as `pool`."""
+    key_dir, _ = lab
+    with (
+        broker_thread(key_dir) as (broker, front, back),
+        joined_worker(broker, back, tmp_path / "p.sqlite", keys_dir=key_dir, name="laptop-a"),
+        joined_worker(broker, back, tmp_path / "p.sqlite", keys_dir=key_dir, name="laptop-b"),
+    ):
+        members_after(broker, 2, 10)
+        stack, sock = _robotd_process(tmp_path, front, key_dir)
+        try:
+            r = _ctl(sock)
+            rj = _ctl(sock, "--json")
+        finally:
+            stack.close()
+    head = f"{front}: ok, pool broker, 2 workers up (laptop-a, laptop-b); worker laptop-"
+    pool = json.loads(rj.stdout)["endpoints"][0]["pool"]
+    assert (0, True, True, {"workers_up": 2, "workers": ["laptop-a", "laptop-b"]}) == (
+        r.returncode,
+        r.stdout.startswith(head),
+        " answered: 0 places, images up to " in r.stdout,
+        pool,
+    ), (r.stdout, r.stderr)

@@ -2,7 +2,8 @@
 
 Each place is a seeded panorama of shapes and text; a second visit of a place is the same
 panorama turned (rolled) and re-exposed with noise, as a robot put down again would see it.
-Keypoint database files made of them (`three_visits`), and damaged on disk (`damage`).
+Keypoint database files made of them (`three_visits`), copied into an older schema
+(`old_schema_copy`), and damaged on disk (`damage`).
 """
 
 from __future__ import annotations
@@ -133,6 +134,26 @@ def three_visits(path: Path) -> Path:
         db.add_visit("room0", "B", sweep_frames(visit_of(pano, 37.0, 1), (160, 120)))
         db.add_visit("room1", "A", sweep_frames(make_pano(101), (160, 120)))
     return path
+
+
+def old_schema_copy(src: Path, dst: Path, version: int) -> Path:
+    """A new file at `dst` of schema `version`, made as the program of that version made
+    its files (that version's migrations run, its user_version set, WAL), holding the rows
+    of the keypoint database `src` in the columns that version has."""
+    from vision.schema import MIGRATIONS
+
+    with contextlib.closing(sqlite3.connect(dst, isolation_level=None)) as c:
+        c.execute("PRAGMA journal_mode=WAL")
+        for sql in MIGRATIONS[:version]:
+            c.executescript(sql)
+        c.execute(f"PRAGMA user_version = {version}")
+        c.execute("ATTACH ? AS src", (str(src),))
+        tables = [r[0] for r in c.execute("SELECT name FROM main.sqlite_master WHERE type='table'")]
+        for t in tables:
+            cols = ", ".join(r[1] for r in c.execute(f"PRAGMA main.table_info({t})"))
+            c.execute(f"INSERT INTO main.{t} ({cols}) SELECT {cols} FROM src.{t}")
+        c.execute("DETACH src")
+    return dst
 
 
 def damage(path: Path, table: str, last_leaf: bool = False) -> int:

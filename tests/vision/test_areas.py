@@ -81,6 +81,16 @@ def test_the_command_line_groups_and_lists(db, capsys):
     assert "no areas" in capsys.readouterr().out
 
 
+def test_taking_out_a_place_in_no_area_says_so(db, capsys):
+    """`db area P --none` for a place in no area succeeds (exit 0) and says P was in none,
+    where it said nothing of P; one taken out of its area is not said to be in none."""
+    path = str(db.path)
+    assert 0 == offload(["db", "area", "room0", "--area", "hall", "--db", path])
+    capsys.readouterr()
+    assert 0 == offload(["db", "area", "room1", "room0", "--none", "--db", path])
+    assert "room1 was in no area\nno areas\n" == capsys.readouterr().out
+
+
 def test_a_decision_names_the_area_of_its_place(db, panos):
     """A sweep in room1 of the area {room0, room1}: its decisions carry the area, and a
     sure place is a sure area."""

@@ -160,3 +160,34 @@ def test_a_place_without_an_area_answers_none_and_a_sure_place_is_a_sure_area():
     assert ("confident", None, False) == (d.status, d.area, d.area_safe)
     d = decide({"kitchen": 100.0, "hall": 20.0}, 3, RULE, evidence=lambda: WIDE, areas=AREAS)
     assert ("confident", "open plan", True) == (d.status, d.area, d.area_safe)
+
+
+@pytest.mark.parametrize("config", ["default", "cautious", "thesis"])
+def test_nothing_is_told_with_confidence_against_one_place(config: str) -> None:
+    """Against kitchen alone the ratio is 0 whatever the robot sees (no next-best): every
+    frame, the last too, says not yet or unknown, with kitchen its best guess. The demo
+    world's rooms shown to another taught alone were told it 63 times in 90 before."""
+    rule = preset(config).decide
+    d = None
+    for frame in range(1, 37):
+        d = decide({"kitchen": 10.0 * frame}, frame, rule, evidence=lambda: WIDE, previous=d)
+        assert ("not_yet", False, "kitchen", 0.0) == (d.status, d.safe, d.best_place, d.ratio)
+    last = decide({"kitchen": 400.0}, 36, rule, final=True, evidence=lambda: WIDE)
+    assert ("unknown", "kitchen") == (last.status, last.best_place)
+    # one rival, however weak, is a runner-up
+    two = {"kitchen": 400.0, "hall": 4.0}
+    d = decide(two, 35, rule, evidence=lambda: WIDE)
+    d = decide(two, 36, rule, evidence=lambda: WIDE, previous=d)
+    assert ("confident", "kitchen") == (d.status, d.best_place)
+
+
+def test_an_area_holding_every_place_is_never_sure() -> None:
+    """kitchen and dining, the only places, both in one open plan: no place outside the area
+    to compare with, so the area is not sure however the votes fall; the place itself still
+    has its runner-up."""
+    scores = {"kitchen": 100.0, "dining": 10.0}
+    d = decide(scores, 3, RULE, evidence=lambda: WIDE, areas=AREAS)
+    assert ("confident", "open plan", True) == (d.status, d.area, d.area_safe)  # sure of kitchen
+    split = {"kitchen": 100.0, "dining": 80.0}
+    d = decide(split, 3, RULE, evidence=lambda: WIDE, areas=AREAS)
+    assert ("not_yet", "open plan", 0.0, False) == (d.status, d.area, d.area_ratio, d.area_safe)

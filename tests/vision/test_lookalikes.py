@@ -171,3 +171,27 @@ def test_the_area_command_pastes_as_it_is_printed(twins, tmp_path, capsys):
     assert ["annex", "room0", "--area", "NAME", "--db", str(db)] == args
     assert 0 == offload(["db", "area", *args[:2], "--area", "open plan", "--db", args[-1]])
     assert "open plan: annex, room0" in capsys.readouterr().out
+
+
+def test_a_visit_told_another_place_though_its_own_was_taught_asks_where_it_was(
+    tmp_path, panos, capsys
+):
+    """room1/B taught with the robot in room0: told room0 even with room1/A taught. The
+    likelier cause is the room, so `lookalikes` asks that first and prints the removal
+    (runnable as printed), then the area."""
+    import shlex
+
+    path = tmp_path / "k.sqlite"
+    with KeypointDB(path) as db:
+        db.add_visit("room0", "A", sweep_frames(panos["room0"]))
+        db.add_visit("room1", "A", sweep_frames(panos["room1"]))
+        db.add_visit("room1", "B", sweep_frames(visit_of(panos["room0"], 37.0, seed=1)))
+    assert 0 == offload(["db", "lookalikes", "--db", str(path)])
+    out = capsys.readouterr().out
+    asked = "Was the robot in room1 when room1/B was taught? It looks like room0.\n"
+    assert asked in out, out
+    remove = out.split("If not, `offload db remove ")[1].split("`")[0]
+    assert f"`offload db area room0 room1 --area NAME --db {path}`" in out
+    assert 0 == offload(["db", "remove", *shlex.split(remove)])
+    with KeypointDB(path, create=False) as db:
+        assert [("room0", "A"), ("room1", "A")] == db.visits()
