@@ -79,8 +79,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"offload: error: {err}", file=sys.stderr)
         return EXIT_BUSY
     except RobotdError as err:
+        from vision.db_file import is_full
+
         print(f"offload: error: {err}", file=sys.stderr)
-        return 2
+        return 1 if is_full(err) else 2  # a full disk: the system refused, not the command
     except KeyboardInterrupt:
         print("offload: interrupted", file=sys.stderr)
         return 130

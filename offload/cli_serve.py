@@ -169,6 +169,7 @@ def _serve(args: argparse.Namespace) -> int:
     from offload.pool_worker import serve_connect
     from offload.transport import max_message_bytes, router, serve_on
     from offload.worker import Worker
+    from offload.worker_frames import read_only_here
     from vision.config import changed_settings, preset
     from vision.hnsw_file import graph_path
 
@@ -177,7 +178,7 @@ def _serve(args: argparse.Namespace) -> int:
     max_image_bytes = int(args.max_image_mb * 2**20)
 
     def worker() -> Worker:
-        return Worker(
+        w = Worker(
             args.db,
             config,
             max_image_bytes=max_image_bytes,
@@ -187,6 +188,9 @@ def _serve(args: argparse.Namespace) -> int:
             camera_auto="votes.hfov_deg" not in changed_settings(args.config),
             graph_file=None if args.no_graph_file else graph_path(args.db),
         )
+        if w.db.read_only:  # besides the log's db_read_only: whoever started it sees it
+            print(f"offload: warning: {read_only_here(args.db)}", file=sys.stderr)
+        return w
 
     if args.bind:
         # bound, its keys read, before the database is opened: a port in use or a bad key

@@ -25,6 +25,7 @@ from offload.learn_store import (
     Loads,
     is_locked,
     open_db,
+    passes,
     store_learn,
 )
 from offload.learner import Learner
@@ -115,11 +116,12 @@ class LearnEnds:
 
     def _finish(self, sweep_id: str, st: HeldSweep, outcome: LearnOutcome) -> bytes:
         """On the serving loop: a learn job's outcome applied (the database as it left it
-        swapped in) and answered; raises as `handle` answers (a refusal kept for good, a
-        locked database `busy` with the sweep kept for the same end again)."""
+        swapped in) and answered; raises as `handle` answers (a refusal kept for good; a
+        database locked elsewhere or a full disk `busy`, the sweep kept for the same end
+        again: offload.learn_store.passes)."""
         if outcome.error is not None:
             err = outcome.error
-            if isinstance(err, RobotdError) and not is_locked(err):
+            if isinstance(err, RobotdError) and not passes(err):
                 raise st.refuse(str(err)) from err
             raise err
         if outcome.loaded is not None:

@@ -21,7 +21,7 @@ from typing import TYPE_CHECKING, Any
 import structlog
 
 from robotd.errors import DatabaseError
-from vision.db_file import BUSY_TIMEOUT_S
+from vision.db_file import BUSY_TIMEOUT_S, full_error, is_full
 
 if TYPE_CHECKING:
     from offload.worker_sweeps import HeldSweep
@@ -72,6 +72,15 @@ def is_locked(err: BaseException) -> bool:
 
     cause = err.__cause__
     return isinstance(err, DatabaseError) and isinstance(cause, sqlite3.Error) and is_busy(cause)
+
+
+def passes(err: BaseException) -> bool:
+    """Whether a DatabaseError refuses a learn for a while, not for good: another process's
+    lock (`is_locked`), or a disk with no room for it (vision.db_file.full_error: nothing
+    was written). The worker answers it `busy` and keeps the sweep, so the robot's end sent
+    again (its client's backoff, then robotd's job retried later) stores it; a refusal for
+    good (`db_error`) would fail the job and drop the robot's frames."""
+    return is_locked(err) or (isinstance(err, DatabaseError) and is_full(err))
 
 
 def catalogue(db: KeypointDB) -> tuple[list[tuple[str, str]], dict[str, str]]:
@@ -236,6 +245,7 @@ def store_learn(
     (`extract_held`) and `prepared`: the sweep takes no frame while it ends. The database
     as the learn leaves it comes back as `loaded`."""
     try:
+        db.check_writable()  # read-only at the start, writable since: opened again to write
         visit, loaded = _write_visit(db, job, loads, wait_s)
         return LearnOutcome(visit=visit, loaded=loaded)
     except Exception as err:
@@ -259,6 +269,10 @@ def _write_visit(
     try:
         info = db.write_visits([visit], config, wait_s=wait_s)[0]
     except DatabaseError as err:
+        if is_full(err):  # said as the learn's (robotctl's job error); is_full still
+            then = "the robot's next try stores it: this worker keeps the learn's frames"
+            what = f"cannot store the learn of {st.place}/{st.visit}"
+            raise DatabaseError(f"{what}: {full_error(db.path, then)}") from err.__cause__
         # Stored meanwhile: by this sweep, where a worker died between its commit and
         # its reply (or another worker still storing it), if every frame is the same.
         if is_locked(err) or not _is_stored(db, st):

@@ -26,7 +26,9 @@ new visit into a database read-only here is refused at seq 0, and so is one of a
 another robot is teaching here right now (told apart by their CURVE keys; behind a pool
 or without CURVE the second to end is refused at its end, the visit taken). A refusal of a
 learn is kept: every later request of that sweep gets it again, nothing recomputed. A
-database locked by another process answers `busy`, the sweep kept for the same `end` again.
+database locked by another process, or a disk too full to store the learn, answers `busy`,
+the sweep kept for the same `end` again. A database read-only here is said at the start
+(`db_read_only`) and checked again at each learn, so one made writable needs no restart.
 
 Where a learn is stored: on a learn thread of its own once the serving loop started it
 (`start_learner`), the loop answering frames meanwhile (offload.learn_ends); what the
@@ -63,7 +65,7 @@ from offload.codec import (
 from offload.learn_ends import LearnEnds
 from offload.learn_store import LearnJob, Loaded, Loads, catalogue
 from offload.protocol import DecisionFields, End, Final, Frame, Hello, Welcome
-from offload.worker_frames import check_frame, open_learn, take_frame
+from offload.worker_frames import check_frame, open_learn, read_only_here, take_frame
 from offload.worker_replies import decision_fields, error, reply_for
 from offload.worker_sweeps import HeldSweep, HeldSweeps, short
 
@@ -136,6 +138,8 @@ class Worker:
                 to_version=new,
                 said=upgraded(Path(db_path), old, new),
             )
+        if self.db.read_only:  # said once here; each learn refused says it again
+            log.warning("db_read_only", db=str(db_path), said=read_only_here(Path(db_path)))
         # what the localise path reads: swapped in whole (_apply), never seen half-updated
         first = self.loads.first(self.db)
         self.config, self.localiser, self._catalogue = (

@@ -12,6 +12,7 @@ refusal (`HeldSweep.refuse`).
 from __future__ import annotations
 
 import time
+from pathlib import Path
 from typing import Any
 
 import structlog
@@ -29,6 +30,16 @@ log = structlog.get_logger("offload.worker")
 LEARN_UNDER_WAY_S = 60.0
 
 
+def read_only_here(path: Path) -> str:
+    """What a worker serving `path` where it cannot be written says: at its start (logged,
+    and printed by `offload serve`) and in each learn it refuses."""
+    return (
+        f"{path} is read-only here (its folder or the file cannot be written): learns are"
+        " refused until it is writable (checked again at each learn, no restart needed), or"
+        " serve a writable copy"
+    )
+
+
 def open_learn(st: HeldSweep, peer: str, f: Frame, db: Any, sweeps: HeldSweeps) -> None:
     """A learn's seq 0 from `peer`, before its frame is checked: `st.stored` is set to the
     stored visit's headings (None: a new visit), and a new visit is refused now where its
@@ -43,12 +54,11 @@ def open_learn(st: HeldSweep, peer: str, f: Frame, db: Any, sweeps: HeldSweeps) 
                 f"visit {f.place}/{f.visit} is being taught right now by another "
                 f"robot (its sweep {other}): teach this place under another visit name"
             )
-        if db.read_only:
-            raise st.refuse(
-                f"cannot learn {f.place}/{f.visit}: {db.path} is read-only here"
-                " (its folder or the file cannot be written): serve a writable copy"
-                " to learn"
-            )
+        was_read_only = db.read_only
+        if not db.check_writable():  # at each learn: a folder made writable since is seen
+            raise st.refuse(f"cannot learn {f.place}/{f.visit}: {read_only_here(db.path)}")
+        if was_read_only:
+            log.info("db_writable", db=str(db.path), said="learns are stored from now on")
 
 
 def check_frame(

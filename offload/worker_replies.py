@@ -3,11 +3,11 @@ wire carries it.
 
 An exception answering a request becomes an `error` reply (`reply_for`): a `WireError`
 is the request's fault and answers its own code; a `RobotdError` is the database or
-vision refusing (`busy` where another process holds the database's write lock, else
-`db_error`); anything else is a bug, answered `internal` and logged with its traceback,
-and the worker goes on serving. A vision Decision becomes the wire's DecisionFields
-(`decision_fields`). The worker (offload.worker) and its learn ends (offload.learn_ends)
-answer with these.
+vision refusing (`busy` for a while: another process holds the database's write lock, or
+the disk holding it is full; else `db_error`); anything else is a bug, answered `internal`
+and logged with its traceback, and the worker goes on serving. A vision Decision becomes
+the wire's DecisionFields (`decision_fields`). The worker (offload.worker) and its learn
+ends (offload.learn_ends) answer with these.
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ from typing import Any
 import structlog
 
 from offload.codec import WireError, pack
-from offload.learn_store import is_locked
+from offload.learn_store import passes
 from offload.protocol import DecisionFields, Error, ErrorCode
 from robotd.errors import RobotdError
 
@@ -36,7 +36,7 @@ def reply_for(worker: str, err: Exception, sweep_id: str | None, seq: int | None
         log.warning("rejected", code=err.code, error=str(err), sweep=sweep_id, seq=seq)
         return error(worker, err.code, str(err), sweep_id, seq)
     if isinstance(err, RobotdError):  # the database or vision refused
-        code: ErrorCode = "busy" if is_locked(err) else "db_error"
+        code: ErrorCode = "busy" if passes(err) else "db_error"
         log.error(code, error=str(err), sweep=sweep_id, seq=seq)
         return error(worker, code, str(err), sweep_id, seq)
     # a bug: answer, log it, and keep serving

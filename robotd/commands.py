@@ -59,10 +59,13 @@ def _status(d: Daemon, req: dict[str, Any]) -> dict[str, Any]:
             job = d.store.get(current.id)
     # between a try that found no worker and the next the loop is not idle: it waits
     waiting = d.waiting
+    held = d.disk.status  # a full disk holds the jobs (robotd.held)
+    idle = "disk_full" if held else "idle"
     return {
-        "state": "running" if current else ("waiting" if waiting else "idle"),
+        "state": "running" if current else ("waiting" if waiting else idle),
         "job": job.to_dict() if job else None,
         "waiting": waiting,
+        "disk_full": held,
         # the jobs that wait their turn: not the one waiting for its worker (said above)
         "queued": sum(
             j.id != (waiting or {}).get("job_id")
@@ -233,7 +236,10 @@ def _cancel(d: Daemon, req: dict[str, Any]) -> dict[str, Any]:
 
 
 def _logs(d: Daemon, req: dict[str, Any]) -> dict[str, Any]:
-    return {"lines": d.bus.recent(_limit(req, 100), event="log")}
+    kept, dropped = d.bus.kept
+    # `kept` and `dropped` tell robotctl why it got fewer lines than asked (robotctl logs)
+    lines = d.bus.recent(_limit(req, 100), event="log")
+    return {"lines": lines, "kept_events": kept, "dropped": dropped}
 
 
 def _limit(req: dict[str, Any], default: int) -> int:

@@ -88,6 +88,13 @@ class EventBus:
             items = [e for e in self._history if event is None or e["event"] == event]
         return items[-limit:]
 
+    @property
+    def kept(self) -> tuple[int, bool]:
+        """The events the history keeps, of every kind together (frames, decisions and
+        log lines share it), and whether older ones were dropped to keep no more."""
+        with self._lock:
+            return self._history.maxlen or 0, len(self._history) == self._history.maxlen
+
 
 def bus_log_processor(bus: EventBus) -> Callable[[Any, str, EventDict], EventDict]:
     """A structlog processor copying each log line to the bus (for `robotctl logs`)."""

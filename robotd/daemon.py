@@ -22,14 +22,23 @@ import structlog
 
 from hal.base import Base
 from hal.camera import Camera
-from offload.spool import Spool
 from robotd import commands
 from robotd.abort import Abort, Aborted
 from robotd.control import EventBus
-from robotd.errors import JobError, RobotdError, SafetyStopError, WorkerUnavailableError
+from robotd.diskspace import is_disk_full
+from robotd.errors import (
+    DiskFullError,
+    JobError,
+    RobotdError,
+    SafetyStopError,
+    WorkerUnavailableError,
+)
 from robotd.executor import Executor, OffloadLink
+from robotd.held import DiskFull, held_reason
 from robotd.jobs import Job, JobStore
+from robotd.logs import job_summary
 from robotd.settings import Settings
+from robotd.spool_care import drop_orphan_spools, drop_spools
 from robotd.unreachable import unavailable, why_unreachable, with_link
 
 log = structlog.get_logger("robotd")
@@ -66,6 +75,7 @@ class Daemon:
         self._current: Job | None = None
         # the job waiting for its worker between tries, for `status` to say why (or None)
         self._waiting: dict[str, Any] | None = None
+        self.disk = DiskFull((settings.state_dir, settings.spool_dir), bus.publish, clock)
         self.executor = Executor(
             settings, self.base, camera, self.link, store, bus.publish, self.abort, heartbeat, clock
         )
@@ -83,7 +93,7 @@ class Daemon:
                 # spooled frames go, as those of any sweep that ends without success
                 with contextlib.suppress(Exception):
                     self.link.abandon(j.sweep_id)
-        orphans = self._drop_orphan_spools()
+        orphans = drop_orphan_spools(self.s.spool_dir, self.store)
         log.info(
             "robotd_started",
             base=info.name,
@@ -100,31 +110,6 @@ class Daemon:
                 frames_sent=j.progress.get("frames_sent", 0),
             )
         return recovered
-
-    def _drop_orphan_spools(self) -> list[str]:
-        """Remove the spooled sweeps no queued or interrupted job will resume (a crash
-        between a job's end and its spool's removal leaves one); returns their ids.
-        Anything in the spool not named like a sweep is not robotd's and is left."""
-        try:
-            spool = Spool(self.s.spool_dir)
-            keep = self.store.unfinished_sweeps()
-            orphans = [d for d in spool.folders() if d not in keep]
-        except OSError as err:
-            log.warning("spool_unreadable", spool_dir=str(self.s.spool_dir), error=str(err))
-            return []
-        for sweep_id in orphans:
-            spool.drop(sweep_id)
-        return orphans
-
-    def _drop_spools(self, job_ids: list[int]) -> None:
-        """Remove the spooled frames of sweeps just cancelled while not running (nothing
-        will resume them). The loop's client does not hold them: only a running job's."""
-        spool = Spool(self.s.spool_dir)
-        for job_id in job_ids:
-            with contextlib.suppress(JobError):
-                sweep_id = self.store.get(job_id).sweep_id
-                if sweep_id:
-                    spool.drop(sweep_id)
 
     def _connect_base(self) -> Any:
         info = self.base.connect(timeout_s=self.s.base.connect_timeout_s)
@@ -178,11 +163,16 @@ class Daemon:
                 self._wake.clear()
 
     def run_once(self) -> bool:
-        """Claim and run one job. Returns False when there was nothing to run."""
-        if self._shutdown.is_set():
+        """Claim and run one job. Returns False when there was nothing to run (or a full
+        disk holds the jobs: robotd.held)."""
+        if self._shutdown.is_set() or not self.disk.clear():
             return False
         with self._lock:
-            job = self.store.claim_next()
+            try:
+                job = self.store.claim_next()
+            except DiskFullError as err:
+                self.disk.hold(None, str(err), None)
+                return False
             if job is None:
                 return False
             self.abort.clear()
@@ -203,41 +193,60 @@ class Daemon:
                 with contextlib.suppress(Exception):
                     self.base.stop()
                 self._current = None
-            # Only a shutdown's abort leaves the job to resume: a stop or cancel before or
-            # during it ends the job, or the robot moves again at the next start.
-            stopping = self._shutdown.is_set() and self.abort.resumable
-            if state == "retry" or (state == "cancelled" and stopping):
-                # Shutting down (systemctl stop, reboot) or the network is gone: keep the
-                # job and its spooled frames, to resume next start or after a pause. Not
-                # job_finished: the job is not over, and robotctl goes on following it
-                # (job_waiting) or says it resumes at the next start (job_interrupted).
-                try:
-                    done = self.store.interrupt(job.id, error)
-                    self._summary(done, self._clock() - t0)
-                    if state == "retry":
-                        self._wait_for_worker(done, error)
-                    else:
-                        self.bus.publish(
-                            "job_interrupted",
-                            job_id=job.id,
-                            state=done.state,
-                            reason=error,
-                            frames_sent=done.progress.get("frames_sent", 0),
-                        )
-                finally:
-                    self._waiting = None
+            if state == "held":
+                # the disk is full: the job resumes from its spool once there is room; the
+                # client forgets the sweep it had open, as after a worker away
+                self._renew_link()
+                self.disk.hold(job.id, error or "", lambda: self.store.interrupt(job.id, error))
                 return True
-            done = self.store.finish(job.id, state, result, error)
-            sweep_id = done.sweep_id  # the one it ended on: a lost base link starts anew
-            if sweep_id:
-                # Recorded: nothing will resume it. A succeeded sweep's spool was kept past
-                # the worker's final (keep_final_spool) so that a crash before this line
-                # resumes the sweep and asks the worker again rather than losing the result.
-                with contextlib.suppress(Exception):
-                    self.link.abandon(sweep_id)
-            self._summary(done, self._clock() - t0)
-            self.bus.publish("job_finished", job=done.to_dict())
+            try:
+                self._record(job, state, result, error, t0)
+            except DiskFullError as err:
+                # the end is known, the disk would not take it: kept, and written once it does
+                self.disk.hold(
+                    job.id, str(err), lambda: self._record(job, state, result, error, t0)
+                )
         return True
+
+    def _record(
+        self, job: Job, state: str, result: dict[str, Any] | None, error: str | None, t0: float
+    ) -> None:
+        """Write how `job` ended (or that it waits to resume) and say it. Raises
+        DiskFullError, with nothing written, where the disk is full."""
+        # Only a shutdown's abort leaves the job to resume: a stop or cancel before or
+        # during it ends the job, or the robot moves again at the next start.
+        stopping = self._shutdown.is_set() and self.abort.resumable
+        if state == "retry" or (state == "cancelled" and stopping):
+            # Shutting down (systemctl stop, reboot) or the network is gone: keep the
+            # job and its spooled frames, to resume next start or after a pause. Not
+            # job_finished: the job is not over, and robotctl goes on following it
+            # (job_waiting) or says it resumes at the next start (job_interrupted).
+            try:
+                done = self.store.interrupt(job.id, error)
+                job_summary(done, self._clock() - t0)
+                if state == "retry":
+                    self._wait_for_worker(done, error)
+                else:
+                    self.bus.publish(
+                        "job_interrupted",
+                        job_id=job.id,
+                        state=done.state,
+                        reason=error,
+                        frames_sent=done.progress.get("frames_sent", 0),
+                    )
+            finally:
+                self._waiting = None
+            return
+        done = self.store.finish(job.id, state, result, error)
+        sweep_id = done.sweep_id  # the one it ended on: a lost base link starts anew
+        if sweep_id:
+            # Recorded: nothing will resume it. A succeeded sweep's spool was kept past
+            # the worker's final (keep_final_spool) so that a crash before this line
+            # resumes the sweep and asks the worker again rather than losing the result.
+            with contextlib.suppress(Exception):
+                self.link.abandon(sweep_id)
+        job_summary(done, self._clock() - t0)
+        self.bus.publish("job_finished", job=done.to_dict())
 
     def _wait_for_worker(self, job: Job, error: str | None) -> None:
         """Wait until `job`'s next try (its worker away), checking the link within the wait
@@ -295,6 +304,10 @@ class Daemon:
                 # A stop or shutdown interrupted a motion call (the base raises then), or
                 # the wait for the worker's answer.
                 return "cancelled", None, self._cancelled(job, self.abort.reason)
+            if isinstance(err, DiskFullError) or is_disk_full(err):
+                # not the job's fault, and it clears: held to resume, up to its tries
+                held = job.attempts < self.s.jobs.max_attempts and not self._shutdown.is_set()
+                return ("held" if held else "failed"), None, held_reason(self.s, job, err, held)
             if isinstance(err, WorkerUnavailableError):  # or WorkerBusyError: a retry too
                 retry = job.attempts < self.s.jobs.max_attempts and not self._shutdown.is_set()
                 return ("retry" if retry else "failed"), None, unavailable(self.s, err)
@@ -324,24 +337,6 @@ class Daemon:
             f"{name}` takes it out)"
         )
 
-    def _summary(self, job: Job, elapsed_s: float) -> None:
-        r = job.result or {}
-        d = r.get("decision") or {}
-        fields = dict(
-            state=job.state,
-            elapsed_s=round(elapsed_s, 2),
-            error=job.error,
-            frames=r.get("frames"),
-            frames_saved=r.get("frames_saved"),
-            stopped_early=r.get("stopped_early"),
-            best_place=d.get("best_place"),
-            ratio=d.get("ratio"),
-            status=d.get("status"),
-            attempts=job.attempts,
-            interruptions=job.interruptions,
-        )
-        log.info("job_summary", **{k: v for k, v in fields.items() if v is not None})
-
     # --- what the control commands do (robotd.commands) ------------------------------
     def handle(self, req: dict[str, Any]) -> dict[str, Any]:
         """Answer one control request (robotd.commands). Raises ValueError, JobError."""
@@ -369,7 +364,9 @@ class Daemon:
         return self._clock() - self._started
 
     def enqueue(self, kind: str, params: dict[str, Any]) -> Job:
-        """Queue a job of checked `params`; an idle loop starts it at once."""
+        """Queue a job of checked `params`; an idle loop starts it at once. Raises
+        DiskFullJobError while a full disk holds robotd's jobs (robotd.held)."""
+        self.disk.refuse()
         job = self.store.enqueue(kind, params)
         self._wake.set()
         self.bus.publish("job_queued", job=job.to_dict())
@@ -389,7 +386,7 @@ class Daemon:
             self.abort.set("stopped by robotctl stop")
             job = self._current
         cancelled = self.store.cancel_all_waiting("cancelled by robotctl stop")
-        self._drop_spools(cancelled)
+        drop_spools(self.s.spool_dir, self.store, cancelled)
         log.warning("stop_requested", running_job=job.id if job else None, cancelled=cancelled)
         self.bus.publish("stopped", job_id=job.id if job else None, cancelled=cancelled)
         return job, cancelled
@@ -408,7 +405,9 @@ class Daemon:
             with contextlib.suppress(Exception):
                 self.base.emergency_stop()
         if job.state == "cancelled":
-            self._drop_spools([job_id])  # an interrupted sweep's frames, spooled for nothing
+            drop_spools(
+                self.s.spool_dir, self.store, [job_id]
+            )  # an interrupted sweep's frames, spooled for nothing
         return job
 
 

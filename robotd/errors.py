@@ -32,6 +32,17 @@ class DatabaseBusyError(DatabaseError):
     clear by itself, so it is worth trying again."""
 
 
+class DiskFullError(DatabaseError):
+    """The disk holding the job store is full: unlike a damaged file, this clears once
+    space is freed, so robotd holds its job and goes on (or exits 1, to be started again),
+    and never says to move the file aside."""
+
+
+class StorePermissionError(DatabaseError):
+    """The job store (or its -wal or -shm companion, or its folder) may not be written by
+    the user robotd runs as: a human must fix the permission (exit 2), not move it aside."""
+
+
 # --- hardware -----------------------------------------------------------------------------
 class HalError(RobotdError, RuntimeError):
     """A device failed or refused."""
@@ -98,6 +109,12 @@ class JobEndedError(JobError):
     cancel."""
 
     code = "already_ended"
+
+
+class DiskFullJobError(JobError):
+    """A job refused while the disk holding robotd's state is full (until space returns)."""
+
+    code = "disk_full"
 
 
 def field_errors(err: Exception, plain: bool = False) -> str:

@@ -26,8 +26,8 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, TypeVar
 
-from robotd.errors import DatabaseError, JobError
-from robotd.jobs_file import not_understood, open_jobs_db
+from robotd.errors import JobError
+from robotd.jobs_file import not_understood, open_jobs_db, store_error
 from robotd.words import counted
 
 _T = TypeVar("_T")
@@ -117,7 +117,7 @@ class JobStore:
                     raise
                 return out
             except sqlite3.Error as err:
-                raise DatabaseError(f"job store {self.path}: {err}") from err
+                raise store_error(self.path, err) from err
 
     def _get(self, db: sqlite3.Connection, job_id: int) -> Job:
         row = db.execute("SELECT * FROM jobs WHERE id = ?", (job_id,)).fetchone()

@@ -11,11 +11,13 @@ bumped for them). robotd.jobs (JobStore) keeps the connection.
 
 from __future__ import annotations
 
+import contextlib
 import sqlite3
 from pathlib import Path
 from typing import Any
 
-from robotd.errors import DatabaseBusyError, DatabaseError
+from robotd.diskspace import full_message, is_disk_full, is_read_only, read_only_message
+from robotd.errors import DatabaseBusyError, DatabaseError, DiskFullError, StorePermissionError
 from vision.db_file import BUSY_TIMEOUT_S, is_busy, one_line
 
 _SCHEMA = """
@@ -69,7 +71,10 @@ def not_understood(kind: str, params: dict[str, Any]) -> str | None:
 def open_jobs_db(path: str | Path) -> sqlite3.Connection:
     """The job store at `path` (``:memory:`` for none on disk), its folder made, the schema
     in place: rows as sqlite3.Row, autocommit (the store begins its own transactions), for
-    any thread (the store locks). Raises DatabaseError naming the file."""
+    any thread (the store locks). Raises DatabaseError naming the file: DiskFullError where
+    the disk holding it is full, StorePermissionError where it may not be written."""
+    companions = [Path(f"{path}-wal"), Path(f"{path}-shm")]
+    had = [p.exists() for p in companions]
     try:
         if str(path) != ":memory:":
             Path(path).parent.mkdir(parents=True, exist_ok=True)
@@ -77,6 +82,8 @@ def open_jobs_db(path: str | Path) -> sqlite3.Connection:
             str(path), isolation_level=None, check_same_thread=False, timeout=BUSY_TIMEOUT_S
         )
     except (OSError, sqlite3.Error) as err:
+        if is_disk_full(err, Path(path).parent):
+            raise DiskFullError(full_message(Path(path), f"cannot open {path}: {err}")) from err
         raise DatabaseError(f"cannot open the job store {path}: {err}") from err
     try:
         db.row_factory = sqlite3.Row
@@ -103,10 +110,42 @@ def open_jobs_db(path: str | Path) -> sqlite3.Connection:
         ):
             # SQLite's own verdict, met before quick_check could give one
             raise DatabaseError(f"the job store {path} is damaged ({err}): {_MOVE_ASIDE}") from err
+        if is_disk_full(err, Path(path).parent):
+            # clears once space is freed: exit 1 (systemd starts robotd again), the queue kept
+            raise DiskFullError(
+                full_message(Path(path), f"cannot open the job store {path}: {err}")
+            ) from err
+        if is_read_only(err):
+            _drop_new_companions(companions, had)
+            raise StorePermissionError(read_only_message(Path(path), str(err))) from err
         raise DatabaseError(
             f"cannot open the job store {path}: {err}; if it is damaged, {_MOVE_ASIDE}"
         ) from err
     return db
+
+
+def store_error(path: Path, err: sqlite3.Error) -> DatabaseError:
+    """A write or read of the open job store at `path` that failed, as robotd's error: a
+    full disk (DiskFullError: robotd holds the job and goes on) and a file made read-only
+    under it (StorePermissionError) said as such, anything else naming the file."""
+    if is_disk_full(err, path.parent):
+        return DiskFullError(full_message(path, f"job store {path}: {err}"))
+    if is_read_only(err):
+        return StorePermissionError(read_only_message(path, str(err)))
+    return DatabaseError(f"job store {path}: {err}")
+
+
+def _drop_new_companions(companions: list[Path], had: list[bool]) -> None:
+    """Remove the -wal and -shm files this failed open made (SQLite gives them the mode of
+    the read-only file, so they would stay read-only once the file is fixed). Only an empty
+    -wal, with its -shm, goes: nothing was written to it, and -shm is rebuilt from it."""
+    wal, shm = companions
+    if had[0] or had[1] or not wal.exists() or wal.stat().st_size:
+        return
+    for f in (wal, shm):
+        # a folder robotd may not write keeps them: the message names them all the same
+        with contextlib.suppress(OSError):
+            f.unlink()
 
 
 def _check_file(db: sqlite3.Connection, path: Path) -> None:

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import os
 import sys
-from typing import TextIO
+from typing import Any, TextIO
 
 import structlog
 
@@ -36,3 +36,25 @@ def configure(
     if extra:
         processors = list(structlog.get_config()["processors"])
         structlog.configure(processors=[*processors[:-1], *extra, processors[-1]])
+
+
+def job_summary(job: Any, elapsed_s: float) -> None:
+    """The one `job_summary` line a job logs at its end (a robotd.jobs.Job)."""
+    r = job.result or {}
+    d = r.get("decision") or {}
+    fields = dict(
+        state=job.state,
+        elapsed_s=round(elapsed_s, 2),
+        error=job.error,
+        frames=r.get("frames"),
+        frames_saved=r.get("frames_saved"),
+        stopped_early=r.get("stopped_early"),
+        best_place=d.get("best_place"),
+        ratio=d.get("ratio"),
+        status=d.get("status"),
+        attempts=job.attempts,
+        interruptions=job.interruptions,
+    )
+    structlog.get_logger("robotd").info(
+        "job_summary", **{k: v for k, v in fields.items() if v is not None}
+    )

@@ -3,8 +3,10 @@
     robotd [--config /etc/robotd/robotd.toml] [--print-config]
 
 Start-up: settings and the base and camera URLs (a typo or bad value exits 2 naming the
-key), logging, the state directory's lock (another robotd on it: exit 1 naming its pid), the
-job store (damaged or foreign: exit 2; locked by another process: exit 1), the devices
+key), logging, the state and spool folders (a probe file made and removed in each: one robotd
+may not write exits 2 naming it and the user), the state directory's lock (another robotd on
+it: exit 1 naming its pid), the job store (damaged, foreign or not writable: exit 2; locked
+by another process or on a full disk: exit 1, as both clear by themselves), the devices
 (motors stopped), crash recovery, the control socket, then READY=1. SIGTERM and SIGINT only
 set flags; the loop stops the robot, marks a running job interrupted (it resumes at the next
 start), sends STOPPING=1 and exits 0.
@@ -13,6 +15,7 @@ start), sends STOPPING=1 and exits 0.
 from __future__ import annotations
 
 import argparse
+import errno
 import signal
 import sys
 from types import FrameType
@@ -23,7 +26,15 @@ import tomli_w
 
 from robotd import logs
 from robotd.control import ControlServer, EventBus, bus_log_processor
-from robotd.errors import ConfigError, DatabaseBusyError, DatabaseError, RobotdError, UrlError
+from robotd.diskspace import check_writable, full_message, is_disk_full, not_writable
+from robotd.errors import (
+    ConfigError,
+    DatabaseBusyError,
+    DatabaseError,
+    DiskFullError,
+    RobotdError,
+    UrlError,
+)
 from robotd.notify import Heartbeat, Notifier, watchdog_interval_s
 from robotd.settings import Settings, effective_toml, load_settings
 from robotd.statelock import StateLock
@@ -128,6 +139,29 @@ def check_urls(s: Settings) -> None:
             raise ConfigError(f"{key}: {err}") from err
 
 
+def check_folders(s: Settings, make: bool) -> None:
+    """Check that robotd can write in state_dir and the spool folder by making and removing
+    a probe file in each (with `make`, making them first, as start-up does; without, as
+    --print-config does, only those that exist: systemd's StateDirectory= makes
+    /var/lib/robotd at the service's first start). Raises ConfigError (exit 2: a human must
+    fix it) naming the folder and the user, DiskFullError (exit 1) for a full disk."""
+    for key, folder in (("state_dir", s.state_dir), ("worker.spool_dir", s.spool_dir)):
+        try:
+            if make:
+                folder.mkdir(parents=True, exist_ok=True)
+            elif not folder.is_dir():
+                continue
+            check_writable(key, folder)
+        except ConfigError:
+            raise
+        except OSError as err:
+            if is_disk_full(err):
+                raise DiskFullError(full_message(folder, f"cannot write in it: {err}")) from err
+            if err.errno in (errno.EACCES, errno.EPERM, errno.EROFS):
+                raise ConfigError(not_writable(key, folder, err)) from err
+            raise ConfigError(f"{key}: cannot make {folder}: {err}") from err
+
+
 def run(s: Settings) -> int:
     from hal.base import open_base
     from hal.camera import open_camera
@@ -148,10 +182,7 @@ def run(s: Settings) -> int:
 
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
-    try:
-        s.state_dir.mkdir(parents=True, exist_ok=True)
-    except OSError as err:
-        raise ConfigError(f"state_dir: cannot make {s.state_dir}: {err}") from err
+    check_folders(s, make=True)
     # Held for the process's life, taken before the job store is recovered or the control
     # socket touched: a second robotd here would run this one's job and take its socket.
     lock = StateLock(s.state_dir)
@@ -160,13 +191,14 @@ def run(s: Settings) -> int:
     heartbeat = Heartbeat(notifier, watchdog_interval_s(s.watchdog_s))
     try:
         store = JobStore(s.jobs_db, history_keep=s.jobs.history_keep)
-    except DatabaseBusyError:
-        # locked by another process: that may end, so exit 1 (systemd starts it again)
+    except (DatabaseBusyError, DiskFullError):
+        # locked by another process, or a full disk: both clear, so exit 1 (systemd starts
+        # robotd again) and the queue is kept
         lock.release()
         raise
     except DatabaseError as err:
-        # damaged, foreign or a newer robotd's: the same at every restart, so exit 2 (no
-        # restart loop under systemd) until it is moved aside
+        # damaged, foreign, a newer robotd's, or one robotd may not write: the same at every
+        # restart, so exit 2 (no restart loop under systemd) until a human sees to it
         lock.release()
         raise ConfigError(str(err)) from err
     bus = _BUS
@@ -219,6 +251,11 @@ def main(argv: list[str] | None = None) -> int:
         check_urls(s)
         if args.print_config and not s.worker.insecure:
             check_keys(s)  # the install's check step catches what start-up would refuse
+        if args.print_config:
+            check_folders(s, make=False)
+    except DiskFullError as err:
+        print(f"robotd: {err}", file=sys.stderr)
+        return 1
     except ConfigError as err:
         print(f"robotd: {err}", file=sys.stderr)
         return 2
@@ -231,6 +268,10 @@ def main(argv: list[str] | None = None) -> int:
     except ConfigError as err:
         log.error("robotd_config_error", error=str(err))
         return 2
+    except DiskFullError as err:
+        # exit 1, not 2: systemd's Restart=on-failure starts robotd again until there is room
+        log.error("robotd_disk_full", error=f"{err} (exit 1: systemd starts robotd again)")
+        return 1
     except RobotdError as err:
         log.error("robotd_failed", error=str(err), error_type=type(err).__name__)
         return 1

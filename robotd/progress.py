@@ -119,7 +119,7 @@ def follow(
                     print(json.dumps(ev), flush=True)
                 else:
                     progress.console.print(waiting_line(job_id, ev))
-            elif kind in ("base_link_lost", "sweep_restarted", "camera_lost"):
+            elif kind in ("base_link_lost", "sweep_restarted", "camera_lost", "job_held"):
                 if quiet:
                     print(json.dumps(ev), flush=True)
                 else:
@@ -214,7 +214,9 @@ def waiting_line(job_id: int, ev: dict[str, Any]) -> str:
 
 def device_line(job_id: int, ev: dict[str, Any]) -> str:
     """What robotctl says of a sweep whose base link went down (robotd.base_link), or whose
-    camera stopped giving frames."""
+    camera stopped giving frames, or which a full disk holds (robotd.held)."""
+    if ev["event"] == "job_held":
+        return f"[yellow]job {job_id} held: the disk is full[/] ({escape(str(ev.get('reason')))})"
     if ev["event"] == "camera_lost":
         return (
             f"[yellow]job {job_id}: no frame from the camera[/] ({escape(str(ev.get('reason')))})"

@@ -40,7 +40,15 @@ from robotd.exit_codes import (
     USAGE,
     goes_on,
 )
-from robotd.status_view import outcome, resumed, short_error, status_lines
+from robotd.status_view import (
+    clock,
+    fewer_lines,
+    job_times,
+    outcome,
+    resumed,
+    short_error,
+    status_lines,
+)
 from robotd.words import counted
 
 __all__ = ["WORKER_MAX_TIMEOUT_S", "build_parser", "main"]
@@ -150,12 +158,17 @@ def cmd_jobs(args: argparse.Namespace) -> int:
 
         from robotd.ctl_console import OutputConsole
 
-        t = Table("id", "kind", "state", "what", "frames", "result")
+        # local times, created-ended: after days of jobs, what tells one row from the next
+        t = Table("id", "kind", "state", "when", "what", "frames", "result")
         cut = False
         for j in r["jobs"]:
             out = j.get("error") or outcome(j["kind"], j.get("result") or {})
             cut = cut or short_error(out) != out
-            t.add_row(str(j["id"]), j["kind"], _state(j), _what(j), _frames(j), short_error(out))
+            ended = clock(j.get("finished_s"), since=j.get("created_s"))
+            when = clock(j.get("created_s")) + (f"-{ended}" if ended else "")
+            t.add_row(
+                str(j["id"]), j["kind"], _state(j), when, _what(j), _frames(j), short_error(out)
+            )
         OutputConsole().print(t)
         if cut:
             print("(errors cut short: robotctl job ID says a job's whole error)")
@@ -167,6 +180,7 @@ def cmd_job(args: argparse.Namespace) -> int:
     def show(r: dict[str, Any]) -> None:
         j = r["job"]
         told = (
+            *job_times(j, time.time()),
             ("what", _what(j)),
             ("frames", _frames(j)),
             ("result", outcome(j["kind"], j.get("result") or {})),
@@ -232,6 +246,8 @@ def cmd_logs(args: argparse.Namespace) -> int:
             return FAILED
         for e in reply["lines"]:
             print(line(e), flush=True)
+        if len(reply["lines"]) < args.limit:
+            print(fewer_lines(len(reply["lines"]), args.limit, reply), file=sys.stderr)
         if args.follow:
             for e in c.events(timeout_s=1.0):
                 if e is not None and e.get("event") == "log":

@@ -10,11 +10,13 @@ process ends, however it ends, so a crash leaves no stale lock behind.
 from __future__ import annotations
 
 import contextlib
+import errno
 import fcntl
 import os
 from pathlib import Path
 
-from robotd.errors import RobotdError
+from robotd.diskspace import full_message, is_disk_full, not_writable
+from robotd.errors import ConfigError, DiskFullError, RobotdError
 
 LOCK_NAME = "robotd.lock"
 
@@ -33,11 +35,21 @@ class StateLock:
 
     def acquire(self) -> None:
         """Take the lock and write this process's pid into the lock file. Raises
-        StateDirLocked when another process holds it, RobotdError when the file cannot be
-        opened (no permission on state_dir)."""
+        StateDirLocked when another process holds it, ConfigError (exit 2) when robotd may
+        not write state_dir, DiskFullError (exit 1) on a full disk."""
         try:
             fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o640)
         except OSError as err:
+            if err.errno in (errno.EACCES, errno.EPERM, errno.EROFS):
+                # a human must fix it: exit 2, not systemd trying again every RestartSec
+                raise ConfigError(
+                    not_writable("state_dir", self.path.parent, err)
+                    + f" (robotd could not open its lock file {self.path})"
+                ) from err
+            if is_disk_full(err):
+                raise DiskFullError(
+                    full_message(self.path, f"cannot make {self.path}: {err}")
+                ) from err
             raise RobotdError(f"state_dir: cannot open the lock file {self.path}: {err}") from err
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -48,8 +60,11 @@ class StateLock:
                 f"another robotd (pid {holder}) is running on state_dir "
                 f"{self.path.parent} (it holds {self.path}): one robotd per state_dir"
             ) from None
-        os.ftruncate(fd, 0)
-        os.write(fd, f"{os.getpid()}\n".encode())
+        # The pid is for the message a second robotd gives; the lock is the flock. A full
+        # disk may refuse the few bytes, and robotd must not exit for that.
+        with contextlib.suppress(OSError):
+            os.ftruncate(fd, 0)
+            os.write(fd, f"{os.getpid()}\n".encode())
         self._fd = fd
 
     def release(self) -> None:

@@ -5,6 +5,7 @@ link down and since when, a worker that has not answered the running job for a w
 from __future__ import annotations
 
 import re
+import time
 from typing import Any
 
 from robotd.words import counted
@@ -36,6 +37,8 @@ def status_lines(r: dict[str, Any]) -> list[str]:
             w["reason"],
             w.get("link") or [],
         )
+    if r.get("disk_full"):
+        out.append(held_line(r["disk_full"]))
     out.append(base_line(b))
     out.append(camera_line(r["camera"]))
     out.append(worker_line(r["worker"]))
@@ -43,6 +46,15 @@ def status_lines(r: dict[str, Any]) -> list[str]:
     if d:
         out.append(decision_line(d, running=job is not None and job["id"] == d.get("job_id")))
     return out
+
+
+def held_line(h: dict[str, Any]) -> str:
+    """A full disk holding robotd's jobs (robotd.held), as `status` says it."""
+    job = f"job {h['job_id']} held, " if h.get("job_id") is not None else ""
+    return (
+        f"DISK FULL for {h['held_s']:.0f} s: {job}no new job until {h['room_bytes'] // 1024}"
+        f" kB are free on {' and '.join(dict.fromkeys(h['folders']))}: {h['reason']}"
+    )
 
 
 def decision_line(d: dict[str, Any], running: bool) -> str:
@@ -191,3 +203,53 @@ def fmt_score(score: float) -> str:
     """A place's score as robotctl's score table shows it: a whole number without decimals
     ("617", where "617.000" claimed a precision it has not), others to 3 places."""
     return f"{score:.0f}" if float(score).is_integer() else f"{score:.3f}"
+
+
+def clock(t: object, since: object = None) -> str:
+    """Time `t` (seconds since the epoch) in local time, compact: `12-25 14:03`, or just
+    `14:05` where it falls on the day of `since`; "" for none (a job not ended yet)."""
+    if not isinstance(t, int | float):
+        return ""
+    at = time.localtime(t)
+    if isinstance(since, int | float) and time.localtime(since)[:3] == at[:3]:
+        return time.strftime("%H:%M", at)
+    return time.strftime("%m-%d %H:%M", at)
+
+
+def took(seconds: float) -> str:
+    """A duration as a person says it: `12 s`, `1 min 52 s`, `3 h 5 min`."""
+    s = max(0, round(seconds))
+    if s < 60:
+        return f"{s} s"
+    if s < 3600:
+        return f"{s // 60} min {s % 60} s"
+    return f"{s // 3600} h {s % 3600 // 60} min"
+
+
+def job_times(j: dict[str, Any], now_s: float) -> list[tuple[str, str]]:
+    """When job `j` was created and ran, and how long, as `robotctl job ID` says it."""
+    created, started, ended = j.get("created_s"), j.get("started_s"), j.get("finished_s")
+    out = [("created", clock(created))] if created is not None else []
+    if started is not None and ended is not None:
+        ran = f"{clock(started)} to {clock(ended, since=started)} ({took(ended - started)})"
+        out.append(("ran", ran))
+    elif started is not None:
+        out.append(("started", f"{clock(started)}, {took(now_s - started)} ago (not ended)"))
+    elif ended is not None:
+        out.append(("ended", f"{clock(ended)} (never started)"))
+    return out
+
+
+def fewer_lines(got: int, asked: int, reply: dict[str, Any]) -> str:
+    """Why `robotctl logs` printed fewer lines than --limit asked: robotd keeps no more."""
+    kept = reply.get("kept_events")
+    why = (
+        f"robotd keeps only its last {kept} events of every kind (frames, decisions and log"
+        " lines together), so older lines were dropped"
+        if reply.get("dropped")
+        else "robotd has logged no more since it started"
+    )
+    return (
+        f"robotctl: {counted(got, 'line')} of the {asked} asked: {why}; the older lines are"
+        " in the journal (journalctl -u robotd)"
+    )

@@ -33,7 +33,9 @@ from vision.db_file import (
     check_path,
     connect,
     damaged_error,
+    full_error,
     is_busy,
+    is_full,
     locked_error,
     one_line,
     use_wal,
@@ -143,6 +145,7 @@ class KeypointDB:
         check_path(self.path, create)
         mounted_ro = not writable(self.path)  # a read-only mount, file or folder
         self.read_only = read_only or mounted_ro
+        self._asked_read_only = read_only
         self.migrated: tuple[int, int] | None = None
         try:
             self._conn = connect(self.path, mounted_ro)
@@ -165,6 +168,8 @@ class KeypointDB:
             self.close()
             if is_busy(err):  # a lock another process holds, met reading: it may end
                 raise locked_error(self.path) from err
+            if is_full(err):  # its -shm not grown, a migration not written: a full disk
+                raise full_error(self.path) from err
             raise DatabaseError(f"{self.path}: not a usable keypoint database: {err}") from err
         except BaseException:
             self.close()
@@ -202,6 +207,18 @@ class KeypointDB:
                 start = version if self.migrated is None else self.migrated[0]
                 self.migrated = (start, version + 1)
             version += 1
+
+    def check_writable(self) -> bool:
+        """Whether the file can be written here now (two access() calls). One opened
+        read-only because it could not be (a read-only mount or folder; not `read_only`
+        asked for) that now can is opened again read-write in place, on the calling thread:
+        a worker whose folder was made writable stores its next learn without a restart.
+        Raises as the constructor."""
+        if self.read_only and not self._asked_read_only and writable(self.path):
+            again = KeypointDB(self.path, create=False)
+            self.close()
+            self._conn, self.read_only, self.migrated = again._conn, False, again.migrated
+        return not self.read_only and writable(self.path)
 
     def _tx(self, wait_s: float = BUSY_TIMEOUT_S) -> Transaction:
         if self.read_only and writable(self.path):
@@ -575,6 +592,8 @@ class KeypointDB:
         try:
             self._conn.execute("VACUUM")
         except sqlite3.OperationalError as err:
+            if is_full(err):  # VACUUM writes a whole copy of the file first
+                raise full_error(self.path) from err
             if not is_busy(err):
                 raise
             raise self._busy_error(kept) from err

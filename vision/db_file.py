@@ -1,12 +1,13 @@
 """The SQLite file under a keypoint database: whether a path can hold one, opening it
 (read-only where it cannot be written), telling ours from another program's file before
-anything is written into it, transactions that name a lock held elsewhere, a copy taken
-while it is served, and a file SQLite finds damaged (any statement, any row read: `damaged_error`).
-`vision.database.KeypointDB` is built on these; every error is a DatabaseError naming the
-file and what is wrong."""
+anything is written into it, transactions that name a lock held elsewhere or a full disk
+(`full_error`), a copy taken while it is served, and a file SQLite finds damaged (any
+statement, any row read: `damaged_error`). `vision.database.KeypointDB` is built on these;
+every error is a DatabaseError naming the file and what is wrong."""
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import os
 import sqlite3
@@ -67,6 +68,27 @@ def locked_error(path: Path, waited_s: float = BUSY_TIMEOUT_S) -> DatabaseBusyEr
         f"{path} is locked by another process (waited {waited_s:g} s for its write lock:"
         " a worker storing a learn, another `offload db` command?): nothing was changed; try"
         " again when it is done"
+    )
+
+
+def is_full(err: BaseException) -> bool:
+    """Whether the disk holding the file is full: SQLITE_FULL ("database or disk is full",
+    a write that found no space) or SQLITE_IOERR_SHMSIZE (the -shm beside a WAL file could
+    not be grown: opening it on a full disk), SQLite's own error or the DatabaseError
+    raised from it (`full_error`)."""
+    said = err.__cause__ if isinstance(err, DatabaseError) else err
+    code = getattr(said, "sqlite_errorcode", 0) if isinstance(said, sqlite3.Error) else 0
+    return code & 0xFF == sqlite3.SQLITE_FULL or code == sqlite3.SQLITE_IOERR_SHMSIZE
+
+
+def full_error(path: Path, then: str = "try again") -> DatabaseError:
+    """The refusal of a write the disk holding `path` has no room for, saying to free space
+    and `then`. SQLite rolled the transaction back whole, so the file is as it was: a
+    refusal for a while (`is_full`), not for good; the worker answers it `busy` and keeps
+    the learn for its robot's retry."""
+    return DatabaseError(
+        f"the disk holding the keypoint database {path} is full: nothing was written (the"
+        f" database is as it was); free space on it (df {path.parent}) and {then}"
     )
 
 
@@ -258,9 +280,10 @@ def _has_sqlite_magic(path: Path) -> bool:
 
 
 class Transaction:
-    """BEGIN IMMEDIATE ... COMMIT, or ROLLBACK on any exception; another process's lock
-    held past `wait_s` (the connection's BUSY_TIMEOUT_S unless given) is a DatabaseError
-    naming the file."""
+    """BEGIN IMMEDIATE ... COMMIT, or ROLLBACK on any exception, which goes on as it was
+    raised; another process's lock held past `wait_s` (the connection's BUSY_TIMEOUT_S
+    unless given) is `locked_error`, and a disk with no room for the write, at any
+    statement or at COMMIT, `full_error`: DatabaseErrors naming the file."""
 
     def __init__(
         self, conn: sqlite3.Connection, path: Path, wait_s: float = BUSY_TIMEOUT_S
@@ -280,6 +303,8 @@ class Transaction:
         except sqlite3.OperationalError as err:
             if is_busy(err):
                 raise locked_error(self.path, self.wait_s) from err
+            if is_full(err):
+                raise full_error(self.path) from err
             raise
         finally:
             if other:
@@ -290,13 +315,25 @@ class Transaction:
         self, et: type[BaseException] | None, ev: BaseException | None, tb: TracebackType | None
     ) -> None:
         if et is not None:
-            self.conn.execute("ROLLBACK")
+            self._rollback()
+            if isinstance(ev, sqlite3.Error) and is_full(ev):
+                raise full_error(self.path) from ev
             return
         try:
             self.conn.execute("COMMIT")
         except sqlite3.OperationalError as err:
-            if self.conn.in_transaction:
-                self.conn.execute("ROLLBACK")
+            self._rollback()
             if is_busy(err):
                 raise locked_error(self.path) from err
+            if is_full(err):
+                raise full_error(self.path) from err
             raise
+
+    def _rollback(self) -> None:
+        # SQLite rolls the whole transaction back itself after some errors (SQLITE_FULL,
+        # SQLITE_IOERR, SQLITE_NOMEM ...): a second ROLLBACK then raises "no transaction
+        # is active", which would replace the error that said why. So only an open one is
+        # rolled back, and a rollback that fails does not hide that error either.
+        if self.conn.in_transaction:
+            with contextlib.suppress(sqlite3.Error):
+                self.conn.execute("ROLLBACK")

@@ -441,9 +441,10 @@ def _full_disk_at(path: Path) -> None:
     os.symlink("/dev/full", path.with_name(f".{path.name}.tmp"))
 
 
-def test_a_frame_spooled_on_a_full_disk_fails_the_job_saying_so(s: Settings) -> None:
-    """A sweep whose first frame meets a full disk fails with `the disk is full`, not an
-    internal error, and its spool folder goes."""
+def test_a_frame_spooled_on_a_full_disk_holds_the_job_to_resume_saying_so(s: Settings) -> None:
+    """A sweep whose first frame meets a full disk is held (interrupted, its spool folder
+    kept) with `the disk is full` and that robotd resumes it, not failed or an internal
+    error; robotd goes on (tests/robotd/test_disk_full.py fills a real disk)."""
     store = JobStore(s.jobs_db)
     job = store.enqueue("localise")
     store.close()
@@ -454,11 +455,12 @@ def test_a_frame_spooled_on_a_full_disk_fails_the_job_saying_so(s: Settings) -> 
         got = rp.store.get(job.id)
     finally:
         rp.close()
-    assert ("failed", True, []) == (
+    error = got.error or ""
+    assert ("interrupted", True, [job.params["sweep_id"]]) == (
         got.state,
-        "cannot spool" in (got.error or "") and "(the disk is full)" in (got.error or ""),
+        "(the disk is full)" in error and "resumes it by itself once there is room" in error,
         Spool(s.spool_dir).folders(),
-    ), got.error
+    ), error
 
 
 def test_a_write_to_a_full_disk_leaves_no_temporary_file(tmp_path: Path) -> None:

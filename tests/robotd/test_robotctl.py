@@ -589,9 +589,9 @@ def test_jobs_says_what_each_finished_job_did(tmp_path: Path) -> None:
         srv.close()
     rows = [" ".join(line.split()) for line in r.stdout.splitlines()]
     said = [next((x for x in rows if x.startswith(f"│ {i} ")), "") for i in (1, 2, 3, 4)]
-    assert [
-        "│ 1 │ learn │ succeeded │ lab/A │ 36 │ stored, looks like office │",
-        "│ 2 │ localise │ succeeded │ │ 3 │ lab (confident) │",
-        "│ 3 │ rotate │ succeeded │ +90 deg │ │ turned +89.6 deg │",
-        "│ 4 │ rotate │ failed │ +90 deg │ │ safety stop: e-stop pressed │",
+    assert [  # no times in these canned jobs: their `when` is empty
+        "│ 1 │ learn │ succeeded │ │ lab/A │ 36 │ stored, looks like office │",
+        "│ 2 │ localise │ succeeded │ │ │ 3 │ lab (confident) │",
+        "│ 3 │ rotate │ succeeded │ │ +90 deg │ │ turned +89.6 deg │",
+        "│ 4 │ rotate │ failed │ │ +90 deg │ │ safety stop: e-stop pressed │",
     ] == said, r.stdout + r.stderr

@@ -152,8 +152,8 @@ def _no_worker(stack: Stack) -> Path:
 
 def test_a_worker_aways_reason_is_cut_short_in_jobs_and_whole_in_job(tmp_path: Path) -> None:
     """A job waiting for its worker: at 80 columns its row in `robotctl jobs` is a few
-    lines (it was 20, the whole reason wrapped), the table says where the whole error is,
-    and `robotctl job 1` and `jobs --json` have it whole."""
+    lines (it was 20, the whole reason wrapped; 5 beside the `when` column), the table
+    says where the whole error is, and `robotctl job 1` and `jobs --json` have it whole."""
     stack = Stack(tmp_path)
     try:
         sock = stack.robotd(_no_worker(stack))
@@ -167,7 +167,7 @@ def test_a_worker_aways_reason_is_cut_short_in_jobs_and_whole_in_job(tmp_path: P
     lines = table.stdout.splitlines()
     rows = [line for line in lines if line.startswith("│")]
     assert (True, True, True, f"error: {whole}") == (
-        len(rows) <= 3,
+        len(rows) <= 5,
         lines[-1] == "(errors cut short: robotctl job ID says a job's whole error)",
         "│ 1  │ localise │ interrupted │" in rows[0],
         one.stdout.splitlines()[-1],
@@ -232,3 +232,108 @@ def test_a_whole_score_is_shown_without_decimals() -> None:
 def test_resumed_counts_the_interruptions_before_this_one() -> None:
     """Interrupted a third time: resumed twice before."""
     assert "resumed 2x" == resumed(_job(1, "interrupted", 3))
+
+
+# --- when a job ran ------------------------------------------------------------------------
+def _at(text: str) -> float:
+    """`text` (%Y-%m-%d %H:%M:%S) as seconds since the epoch in UTC (the tests' TZ)."""
+    import calendar
+    import time
+
+    return float(calendar.timegm(time.strptime(text, "%Y-%m-%d %H:%M:%S")))
+
+
+@pytest.fixture
+def timed(tmp_path: Path) -> Iterator[Path]:
+    """A control socket answering `jobs` and `job` with jobs that carry their times."""
+    created, started, ended = (_at(f"2026-12-25 {t}") for t in ("14:01:00", "14:03:10", "14:05:02"))
+    jobs = [
+        _job(2, "succeeded", 0, created_s=created, started_s=started, finished_s=ended),
+        _job(1, "cancelled", 0, created_s=_at("2026-12-24 09:00:00"), started_s=None,
+             finished_s=ended),
+    ]  # fmt: skip
+
+    def answer(req: dict[str, Any]) -> dict[str, Any]:
+        if req["cmd"] == "job":
+            return {"job": next(j for j in jobs if j["id"] == req["id"])}
+        return {"jobs": jobs}
+
+    srv = ControlServer(tmp_path / "c.sock", answer, EventBus(), group=None)
+    srv.start()
+    try:
+        yield srv.path
+    finally:
+        srv.close()
+
+
+def _utc(sock: Path, *args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "robotd.robotctl", *args, "--socket", str(sock)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        cwd=ROOT,
+        env={**os.environ, "COLUMNS": "200", "TZ": "UTC"},
+    )
+
+
+def test_jobs_says_when_each_job_was_created_and_ended_in_local_time(timed: Path) -> None:
+    """`robotctl jobs` has when each job was created and ended (MM-DD HH:MM; the end's day
+    left out where it is the created one's)."""
+    out = _utc(timed, "jobs").stdout
+    rows = {
+        int(cells[0]): cells[3]
+        for line in out.splitlines()
+        if (cells := [c.strip() for c in line.split("│")[1:-1]]) and cells[0].isdigit()
+    }
+    assert {2: "12-25 14:01-14:05", 1: "12-24 09:00-12-25 14:05"} == rows, out
+
+
+def test_job_says_when_it_was_created_and_ran_and_for_how_long(timed: Path) -> None:
+    """`robotctl job 2` says when it was created, when it ran and how long it took."""
+    r = _utc(timed, "job", "2")
+    assert [
+        "job 2 localise: succeeded",
+        "created: 12-25 14:01",
+        "ran: 12-25 14:03 to 14:05 (1 min 52 s)",
+        "frames: 3",
+    ] == r.stdout.splitlines(), r.stderr
+
+
+# --- robotctl logs: fewer lines than asked -------------------------------------------------
+@pytest.fixture
+def busy_bus(tmp_path: Path) -> Iterator[Path]:
+    """robotd's control server and event history after a run of frames and decisions (500
+    events of every kind kept), its `logs` answered by robotd's own command."""
+    from types import SimpleNamespace
+
+    from robotd import commands
+
+    bus = EventBus()
+    for i in range(700):
+        bus.publish("log", message=f"line {i}") if i % 4 == 0 else bus.publish("frame", seq=i)
+    d = SimpleNamespace(bus=bus)  # `logs` reads only robotd's event history
+    srv = ControlServer(tmp_path / "c.sock", lambda req: commands.handle(d, req), bus, None)  # type: ignore[arg-type]
+    srv.start()
+    try:
+        yield srv.path
+    finally:
+        srv.close()
+
+
+def test_logs_says_on_stderr_why_it_printed_fewer_lines_than_asked(busy_bus: Path) -> None:
+    """`robotctl logs --limit 1000` that gets 125 lines says on stderr that robotd keeps
+    its last 500 events of every kind, and that the journal has the older lines."""
+    r = _ctl(busy_bus, "logs", "--limit", "1000")
+    assert (0, 125, True, True) == (
+        r.returncode,
+        len(r.stdout.splitlines()),
+        "125 lines of the 1000 asked: robotd keeps only its last 500 events" in r.stderr,
+        "journalctl -u robotd" in r.stderr,
+    ), r.stderr
+
+
+def test_logs_that_got_all_it_asked_says_nothing_more(busy_bus: Path) -> None:
+    """`robotctl logs --limit 10` prints 10 lines and nothing on stderr."""
+    r = _ctl(busy_bus, "logs", "--limit", "10")
+    assert (10, "") == (len(r.stdout.splitlines()), r.stderr), r.stderr

@@ -5,6 +5,7 @@ killed, to the resumed job's end."""
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 import time
@@ -66,7 +67,9 @@ def _restarted_under_a_turn(tmp_path: Path, how: str, **sections: Any) -> tuple[
             stack.kill("robotd")
         sock = stack.robotd(_turning(stack, 1, **sections))
         out, err = proc.communicate(timeout=60)
-        jobs = _ctl("jobs", "--socket", str(sock)).stdout
+        # wide: the table's columns are not what this reads (its `when` wraps at 80)
+        wide = {**os.environ, "COLUMNS": "200"}
+        jobs = _ctl("jobs", "--socket", str(sock), env=wide).stdout
     finally:
         if proc is not None and proc.poll() is None:
             proc.kill()
