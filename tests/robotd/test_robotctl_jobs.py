@@ -56,6 +56,13 @@ def canned(tmp_path: Path) -> Iterator[Path]:
         _job(4, "succeeded", 1),
     ]
 
+    yield from _serving(tmp_path, jobs)
+
+
+def _serving(tmp_path: Path, jobs: list[dict[str, Any]]) -> Iterator[Path]:
+    """A control socket answering `jobs` with `jobs` and `job` with one of them: its path,
+    for a fixture to yield from."""
+
     def answer(req: dict[str, Any]) -> dict[str, Any]:
         if req["cmd"] == "job":
             found = [j for j in jobs if j["id"] == req["id"]]
@@ -253,17 +260,7 @@ def timed(tmp_path: Path) -> Iterator[Path]:
              finished_s=ended),
     ]  # fmt: skip
 
-    def answer(req: dict[str, Any]) -> dict[str, Any]:
-        if req["cmd"] == "job":
-            return {"job": next(j for j in jobs if j["id"] == req["id"])}
-        return {"jobs": jobs}
-
-    srv = ControlServer(tmp_path / "c.sock", answer, EventBus(), group=None)
-    srv.start()
-    try:
-        yield srv.path
-    finally:
-        srv.close()
+    yield from _serving(tmp_path, jobs)
 
 
 def _utc(sock: Path, *args: str) -> subprocess.CompletedProcess[str]:
