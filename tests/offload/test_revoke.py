@@ -316,7 +316,10 @@ def test_a_revoked_robots_client_gives_up_a_reply_timeout_after_its_first_frame(
     from robotd.errors import WorkerUnavailableError
     from tests.offload.conftest import H, W
 
-    timeout_s, gap_s = 2.0, 0.4  # four frames 0.4 s apart: the window full at 1.2 s
+    # four frames 0.6 s apart fill the window at 1.8 s; the fifth send, at 2.4 s, finds the
+    # first frame's 2 s gone by. The old clock ran out at 3.8 s (1.8 + 2): the bound below
+    # leaves 0.6 s for a loaded machine on either side
+    timeout_s, gap_s = 2.0, 0.6
     with thread_worker(tmp_path / "p.sqlite", key_dir, insecure=False) as ep:
         c = OffloadClient(
             [ep],
@@ -339,4 +342,4 @@ def test_a_revoked_robots_client_gives_up_a_reply_timeout_after_its_first_frame(
             took_s = time.monotonic() - t0
         finally:
             c.close()
-    assert timeout_s <= took_s < timeout_s + 0.6, took_s
+    assert timeout_s <= took_s < timeout_s + 1.2, took_s
