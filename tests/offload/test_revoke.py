@@ -9,9 +9,11 @@ import contextlib
 import json
 import shutil
 import signal
+import subprocess
 import time
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 import zmq
@@ -229,21 +231,31 @@ def test_a_revoked_pool_worker_process_rejoins_once_restored_and_stops(
     it and refuses its reconnections; its key copied back, it joins again by itself (its
     sends never block on a connection the broker refused), and SIGTERM stops it (exit 0).
     Before, its first send after the refused handshake blocked for ever, even SIGTERM."""
-    with lone_broker(key_dir) as (b, _, back):
+    with _worker_revoked(tmp_path, key_dir) as (b, _, proc, joined, dropped):
+        time.sleep(2.0)  # its handshakes refused meanwhile
+        shutil.copy(key_dir / "worker.key", key_dir / keys.WORKERS_DIR)
+        again = members_after(b, 1, 20)
+        proc.send_signal(signal.SIGTERM)
+        code = proc.wait(10)
+    assert (1, 0, 1, 0) == (joined, dropped, again, code)
+
+
+@contextlib.contextmanager
+def _worker_revoked(
+    tmp_path: Path, key_dir: Path
+) -> Iterator[tuple[Any, str, subprocess.Popen[bytes], int, int]]:
+    """A real `offload serve --connect` joined to a broker, then its key removed from the
+    broker's workers/: (broker, its frontend, the worker's process, the workers joined
+    before, and after the removal). The worker is killed at the end."""
+    with lone_broker(key_dir) as (b, front, back):
         args = ["serve", "--db", str(tmp_path / "p.sqlite"), "--connect", back]
         proc = spawn([*args, "--keys", str(key_dir), "--heartbeat-s", "0.2"], tmp_path / "w.log")
         try:
             joined = members_after(b, 1, 30)
             (key_dir / keys.WORKERS_DIR / "worker.key").unlink()
-            dropped = members_after(b, 0, 5)
-            time.sleep(2.0)  # its handshakes refused meanwhile
-            shutil.copy(key_dir / "worker.key", key_dir / keys.WORKERS_DIR)
-            again = members_after(b, 1, 20)
-            proc.send_signal(signal.SIGTERM)
-            code = proc.wait(10)
+            yield b, front, proc, joined, members_after(b, 0, 5)
         finally:
             kill(proc)
-    assert (1, 0, 1, 0) == (joined, dropped, again, code)
 
 
 def test_a_revocation_is_logged_while_no_robot_speaks(tmp_path: Path, key_dir: Path) -> None:
@@ -284,16 +296,8 @@ def test_a_pool_whose_workers_are_refused_says_so_not_to_start_one(
 
     pair = keys.load_keypair(key_dir / "r1.key_secret")
     server = keys.load_public(key_dir / "worker.key")
-    with lone_broker(key_dir) as (b, front, back):
-        args = ["serve", "--db", str(tmp_path / "p.sqlite"), "--connect", back]
-        proc = spawn([*args, "--keys", str(key_dir), "--heartbeat-s", "0.2"], tmp_path / "w.log")
-        try:
-            joined = members_after(b, 1, 30)
-            (key_dir / keys.WORKERS_DIR / "worker.key").unlink()
-            dropped = members_after(b, 0, 5)
-            report = check_link(front, 2.0, server_public_key=server, client_keys=pair)
-        finally:
-            kill(proc)
+    with _worker_revoked(tmp_path, key_dir) as (_, front, _, joined, dropped):
+        report = check_link(front, 2.0, server_public_key=server, client_keys=pair)
     folder = key_dir / keys.WORKERS_DIR
     said = report.error or ""
     assert (1, 0, "no_worker") == (joined, dropped, report.kind), said
