@@ -16,7 +16,7 @@ from typing import TYPE_CHECKING, Any
 
 from pydantic import ValidationError
 
-from robotd.errors import HalError, JobEndedError, JobError, NoSuchJobError, field_errors
+from robotd.errors import HalError, JobError, field_errors
 from robotd.settings import STOP_ON, SweepSection
 from vision.names import NAME_RULE, check_name
 
@@ -212,27 +212,14 @@ def _jobs(d: Daemon, req: dict[str, Any]) -> dict[str, Any]:
     return {"jobs": [j.to_dict() for j in d.store.list(limit=_limit(req, 20))]}
 
 
-def _held(d: Daemon, job_id: int) -> Job:
-    """The job `job_id`. Raises NoSuchJobError where robotd holds none (the store's only
-    JobError on a read), so that a script can tell it from one ended already."""
-    try:
-        return d.store.get(job_id)
-    except JobError as err:
-        raise NoSuchJobError(str(err)) from err
-
-
 def _job(d: Daemon, req: dict[str, Any]) -> dict[str, Any]:
-    return {"job": _held(d, int(req["id"])).to_dict()}
+    # the store's NoSuchJobError (`no_such_job`) tells a script a job not held from one
+    # that ended (its cancel: JobEndedError, `already_ended`)
+    return {"job": d.store.get(int(req["id"])).to_dict()}
 
 
 def _cancel(d: Daemon, req: dict[str, Any]) -> dict[str, Any]:
-    job_id = int(req["id"])
-    _held(d, job_id)
-    try:
-        return {"job": d.cancel(job_id).to_dict()}
-    except JobError as err:
-        # held, so the store refused it for having ended ("job 9 already cancelled")
-        raise JobEndedError(str(err)) from err
+    return {"job": d.cancel(int(req["id"])).to_dict()}
 
 
 def _logs(d: Daemon, req: dict[str, Any]) -> dict[str, Any]:

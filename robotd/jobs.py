@@ -15,7 +15,6 @@ SQLite's ``quick_check``, is refused at open with a DatabaseError naming the fil
 from __future__ import annotations
 
 import builtins
-import contextlib
 import json
 import sqlite3
 import threading
@@ -26,9 +25,10 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, TypeVar
 
-from robotd.errors import JobError
+from robotd.errors import JobEndedError, JobError, NoSuchJobError
 from robotd.jobs_file import not_understood, open_jobs_db, store_error
 from robotd.words import counted
+from vision.db_file import rollback
 
 _T = TypeVar("_T")
 
@@ -108,12 +108,7 @@ class JobStore:
                     out = fn(self._db)
                     self._db.execute("COMMIT")
                 except BaseException:
-                    # SQLite has already rolled back after some errors (a full disk): a
-                    # second ROLLBACK would fail and hide the error that matters. After a
-                    # failed COMMIT it has not, and the next BEGIN would fail for ever.
-                    if self._db.in_transaction:
-                        with contextlib.suppress(sqlite3.Error):
-                            self._db.execute("ROLLBACK")
+                    rollback(self._db)
                     raise
                 return out
             except sqlite3.Error as err:
@@ -125,11 +120,11 @@ class JobStore:
             # AUTOINCREMENT: ids are never reused, so one below the last given was pruned
             last = db.execute("SELECT seq FROM sqlite_sequence WHERE name = 'jobs'").fetchone()
             if last is not None and 0 < job_id <= last["seq"]:
-                raise JobError(
+                raise NoSuchJobError(
                     f"job {job_id} is no longer in robotd's history: it keeps the newest "
                     f"{self._history_keep} finished jobs (jobs.history_keep)"
                 )
-            raise JobError(f"no job with id {job_id}")
+            raise NoSuchJobError(f"no job with id {job_id}")
         return _row_to_job(row)
 
     # --- API ------------------------------------------------------------------------
@@ -362,12 +357,13 @@ class JobStore:
 
     def cancel(self, job_id: int) -> Job:
         """Cancel a queued or interrupted job at once; a running one is asked to stop (the
-        executor sees `cancel_requested` between steps). Raises JobError for a finished job."""
+        executor sees `cancel_requested` between steps). Raises NoSuchJobError for a job not
+        held, JobEndedError for a finished one."""
 
         def fn(db: sqlite3.Connection) -> Job:
             job = self._get(db, job_id)
             if job.state in FINISHED:
-                raise JobError(f"job {job_id} already {job.state}")
+                raise JobEndedError(f"job {job_id} already {job.state}")
             if job.state == "running":
                 db.execute("UPDATE jobs SET cancel_requested = 1 WHERE id = ?", (job_id,))
             else:

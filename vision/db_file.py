@@ -315,25 +315,28 @@ class Transaction:
         self, et: type[BaseException] | None, ev: BaseException | None, tb: TracebackType | None
     ) -> None:
         if et is not None:
-            self._rollback()
+            rollback(self.conn)
             if isinstance(ev, sqlite3.Error) and is_full(ev):
                 raise full_error(self.path) from ev
             return
         try:
             self.conn.execute("COMMIT")
         except sqlite3.OperationalError as err:
-            self._rollback()
+            rollback(self.conn)
             if is_busy(err):
                 raise locked_error(self.path) from err
             if is_full(err):
                 raise full_error(self.path) from err
             raise
 
-    def _rollback(self) -> None:
-        # SQLite rolls the whole transaction back itself after some errors (SQLITE_FULL,
-        # SQLITE_IOERR, SQLITE_NOMEM ...): a second ROLLBACK then raises "no transaction
-        # is active", which would replace the error that said why. So only an open one is
-        # rolled back, and a rollback that fails does not hide that error either.
-        if self.conn.in_transaction:
-            with contextlib.suppress(sqlite3.Error):
-                self.conn.execute("ROLLBACK")
+
+def rollback(conn: sqlite3.Connection) -> None:
+    """Roll back `conn`'s transaction after an error, leaving that error to say why.
+    SQLite rolls the whole transaction back itself after some errors (SQLITE_FULL,
+    SQLITE_IOERR, SQLITE_NOMEM ...): a second ROLLBACK then raises "no transaction is
+    active", which would replace it. So only an open one is rolled back (after a failed
+    COMMIT it is still open, and the next BEGIN would fail for ever), and a rollback that
+    fails is not raised either. The job store (robotd.jobs) uses it too."""
+    if conn.in_transaction:
+        with contextlib.suppress(sqlite3.Error):
+            conn.execute("ROLLBACK")
