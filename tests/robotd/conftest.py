@@ -4,6 +4,8 @@ world's places by learn sweeps through the real Daemon on the sim base."""
 from __future__ import annotations
 
 import random
+import subprocess
+import sys
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -11,6 +13,20 @@ from typing import Any
 import pytest
 
 from robotd.stack import Stack, free_port
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def robotctl(*args: str, **kw: Any) -> subprocess.CompletedProcess[str]:
+    """`python -m robotd.robotctl ARGS` run from the checkout, its output captured as text."""
+    return subprocess.run(
+        [sys.executable, "-m", "robotd.robotctl", *args],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        cwd=ROOT,
+        **kw,
+    )
 
 
 @pytest.fixture(scope="session")

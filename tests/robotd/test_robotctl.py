@@ -22,20 +22,10 @@ import pytest
 from robotd.control import ControlServer, EventBus
 from robotd.robotctl import main
 from robotd.stack import Stack, free_port, request, wait_for
+from tests.robotd.conftest import robotctl
 
 pytestmark = pytest.mark.timeout(120)
 ROOT = Path(__file__).resolve().parents[2]
-
-
-def _ctl(*args: str, **kw: Any) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", "robotd.robotctl", *args],
-        capture_output=True,
-        text=True,
-        timeout=60,
-        cwd=ROOT,
-        **kw,
-    )
 
 
 def test_an_empty_place_or_visit_name_is_a_usage_error(
@@ -59,7 +49,7 @@ def test_an_empty_place_or_visit_name_is_a_usage_error(
 def test_a_socket_under_a_file_is_unreachable_with_a_message(tmp_path: Path) -> None:
     """A socket path under a file (not a folder) exits 3 with a message, no traceback."""
     (tmp_path / "file").write_text("")
-    r = _ctl("status", "--socket", str(tmp_path / "file" / "control.sock"))
+    r = robotctl("status", "--socket", str(tmp_path / "file" / "control.sock"))
     assert (3, True, False) == (
         r.returncode,
         "a folder on that path is a file" in r.stderr,
@@ -71,7 +61,7 @@ def test_a_socket_path_that_is_a_file_says_it_is_no_socket(tmp_path: Path) -> No
     """`--socket` naming a plain file exits 3 saying it is a file, not a socket (it said
     only "Connection refused")."""
     (tmp_path / "file").write_text("")
-    r = _ctl("status", "--socket", str(tmp_path / "file"))
+    r = robotctl("status", "--socket", str(tmp_path / "file"))
     want = (
         f"robotctl: robotd is not listening on {tmp_path / 'file'}: it is a file, not a socket"
         " (is --socket right?)"
@@ -136,7 +126,7 @@ def test_a_robotd_that_does_not_answer_is_unreachable(tmp_path: Path) -> None:
         sock = stack.robotd(cfg)
         stack.procs["robotd"].send_signal(signal.SIGSTOP)
         try:
-            r = _ctl("status", "--socket", str(sock))
+            r = robotctl("status", "--socket", str(sock))
         finally:
             stack.procs["robotd"].send_signal(signal.SIGCONT)
     finally:
@@ -298,7 +288,7 @@ def test_robotctl_says_a_job_waits_for_the_worker_in_words(tmp_path: Path) -> No
     cfg = _no_worker(stack, retry_after_s=0.0)
     try:
         sock = stack.robotd(cfg)
-        r = _ctl("sweep", "--socket", str(sock))
+        r = robotctl("sweep", "--socket", str(sock))
     finally:
         stack.close()
     assert (1, True, True) == (
@@ -315,9 +305,9 @@ def test_robotctl_status_says_a_job_waits_for_the_worker_and_why(tmp_path: Path)
     cfg = _no_worker(stack, retry_after_s=60.0)
     try:
         sock = stack.robotd(cfg)
-        _ctl("sweep", "--no-wait", "--socket", str(sock))
+        robotctl("sweep", "--no-wait", "--socket", str(sock))
         wait_for(lambda: request(sock, {"cmd": "status"})["state"] == "waiting", 30.0, "the wait")
-        r = _ctl("status", "--socket", str(sock))
+        r = robotctl("status", "--socket", str(sock))
     finally:
         stack.close()
     first = r.stdout.splitlines()[:2]
@@ -339,7 +329,7 @@ def test_robotd_status_is_waiting_from_the_failed_try_on(tmp_path: Path) -> None
     states: list[str] = []
     try:
         sock = stack.robotd(cfg)
-        _ctl("sweep", "--no-wait", "--socket", str(sock))
+        robotctl("sweep", "--no-wait", "--socket", str(sock))
         deadline = time.monotonic() + 30
         while "waiting" not in states[-1:] and time.monotonic() < deadline:
             states.append(request(sock, {"cmd": "status"})["state"])

@@ -6,8 +6,6 @@ final one, with its job), and a localise's result JSON as docs/robotd.md describ
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 from typing import Any
 
@@ -15,27 +13,18 @@ import pytest
 
 from robotd.exit_codes import EXIT_CODES, epilog, markdown_table
 from robotd.stack import Stack, free_port, request, wait_job
+from tests.robotd.conftest import robotctl
 
 pytestmark = pytest.mark.timeout(240)
 ROOT = Path(__file__).resolve().parents[2]
 COMMANDS = ("status", "sweep", "rotate", "stop", "jobs", "job", "cancel", "wait", "logs", "worker")
 
 
-def _ctl(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", "robotd.robotctl", *args],
-        capture_output=True,
-        text=True,
-        timeout=60,
-        cwd=ROOT,
-    )
-
-
 @pytest.mark.parametrize("command", ["", *COMMANDS])
 def test_every_help_ends_with_the_exit_codes(command: str) -> None:
     """`robotctl --help` and each command's --help end with the exit codes, each of
     0-7, 130 and 141 on a line of its own."""
-    r = _ctl(*([command] if command else []), "--help")
+    r = robotctl(*([command] if command else []), "--help")
     listed = [int(line.split()[0]) for line in epilog().splitlines()[1:] if line[:6].strip()]
     assert (0, True, [0, 1, 2, 3, 4, 5, 6, 7, 130, 141]) == (
         r.returncode,
@@ -57,7 +46,7 @@ def test_the_docs_list_the_exit_codes_robotctl_has() -> None:
 def test_every_argument_has_help(command: str, argument: str) -> None:
     """The arguments a user reads --help for say what they are (`rotate`'s deg said
     nothing)."""
-    text = _ctl(command, "--help").stdout
+    text = robotctl(command, "--help").stdout
     line = next(x for x in text.splitlines() if x.startswith(f"  {argument} "))
     assert len(line.strip()) > len(argument) + 10, text
 
@@ -87,8 +76,8 @@ def test_json_errors_tell_no_such_job_from_one_ended(office: Any) -> None:
     already_ended (both were "job"), each exit 1."""
     _, sock = office
     wait_job(sock, request(sock, {"cmd": "rotate", "angle_deg": 10.0})["job"]["id"], 30.0)
-    unknown = _ctl("--json", "job", "999", "--socket", str(sock))
-    ended = _ctl("--json", "cancel", "1", "--socket", str(sock))
+    unknown = robotctl("--json", "job", "999", "--socket", str(sock))
+    ended = robotctl("--json", "cancel", "1", "--socket", str(sock))
     assert (
         (1, {"ok": False, "code": "no_such_job", "error": "no job with id 999"}),
         (1, {"ok": False, "code": "already_ended", "error": "job 1 already succeeded"}),
@@ -103,13 +92,13 @@ def test_status_shows_the_final_decision_of_a_sweep_that_ended_unknown(office: A
     say not_yet and its end unknown; `status` shows the end's, with its job (it showed the
     last frame's not_yet, job_id None)."""
     _, sock = office
-    learn = _ctl(
+    learn = robotctl(
         "sweep", "--learn", "office", "--visit", "A", "--frames", "6", "--socket", str(sock)
     )
-    localise = _ctl("--json", "sweep", "--full", "--frames", "6", "--socket", str(sock))
+    localise = robotctl("--json", "sweep", "--full", "--frames", "6", "--socket", str(sock))
     events = [json.loads(line) for line in localise.stdout.splitlines()]
     status = request(sock, {"cmd": "status"})["last_decision"]
-    text = _ctl("status", "--socket", str(sock)).stdout.splitlines()[-1]
+    text = robotctl("status", "--socket", str(sock)).stdout.splitlines()[-1]
     assert (0, 6, "not_yet", "unknown", ("unknown", 2, "office")) == (
         learn.returncode,
         localise.returncode,
@@ -145,14 +134,14 @@ def test_a_localise_result_reads_as_the_docs_say(tmp_path: Path) -> None:
     try:
         sock = at("place=office&heading=40", "teacher")
         taught = [
-            _ctl("sweep", "--learn", p, "--socket", str(sock)).returncode for p in ("office",)
+            robotctl("sweep", "--learn", p, "--socket", str(sock)).returncode for p in ("office",)
         ]
         stack.stop("teacher")
         sock = at("place=kitchen&heading=10", "kitchen")
-        taught.append(_ctl("sweep", "--learn", "kitchen", "--socket", str(sock)).returncode)
+        taught.append(robotctl("sweep", "--learn", "kitchen", "--socket", str(sock)).returncode)
         stack.stop("kitchen")
         sock = at("place=office&x=0.2&heading=150", "robotd")
-        r = _ctl("--json", "sweep", "--full", "--socket", str(sock))
+        r = robotctl("--json", "sweep", "--full", "--socket", str(sock))
         true_deg = json.loads(pose.read_text())["heading_deg"]
     finally:
         stack.close()
