@@ -9,7 +9,8 @@ from pathlib import Path
 import pytest
 
 from robotd.stack import Stack, free_port, request, wait_for
-from tests.robotd.test_robotctl import _ctl, _in_the_office
+from tests.robotd.conftest import robotctl
+from tests.robotd.test_robotctl import _in_the_office
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -23,7 +24,7 @@ def test_status_says_the_worker_has_not_answered_for_a_while(tmp_path: Path) -> 
     try:
         stack.worker(stack.root / "empty.sqlite", port, insecure=True)
         sock = stack.robotd(cfg)
-        _ctl("sweep", "--learn", "office", "--frames", "12", "--no-wait", "--socket", str(sock))
+        robotctl("sweep", "--learn", "office", "--frames", "12", "--no-wait", "--socket", str(sock))
 
         def sent() -> int:
             job = request(sock, {"cmd": "job", "id": 1})["job"]
@@ -43,7 +44,7 @@ def test_status_says_the_worker_has_not_answered_for_a_while(tmp_path: Path) -> 
                 30.0,
                 "the worker's silence",
             )
-            quiet = _ctl("status", "--socket", str(sock))
+            quiet = robotctl("status", "--socket", str(sock))
         finally:
             worker.send_signal(signal.SIGCONT)
         wait_for(
@@ -51,7 +52,7 @@ def test_status_says_the_worker_has_not_answered_for_a_while(tmp_path: Path) -> 
             60.0,
             "the learn",
         )
-        after = _ctl("status", "--socket", str(sock))
+        after = robotctl("status", "--socket", str(sock))
     finally:
         stack.close()
     (line,) = [x for x in quiet.stdout.splitlines() if x.startswith("worker: ")]

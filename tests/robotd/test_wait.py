@@ -15,7 +15,8 @@ from typing import Any
 import pytest
 
 from robotd.stack import Stack, free_port, request, wait_for
-from tests.robotd.test_robotctl import ROOT, _ctl, _in_the_office, _lines, _next_event
+from tests.robotd.conftest import ROOT, robotctl
+from tests.robotd.test_robotctl import _in_the_office, _lines, _next_event
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -46,7 +47,7 @@ def _waiting_on_a_turn(stack: Stack, cfg: Path, *wait_args: str) -> tuple[Path, 
     """robotd started with `cfg`, a `rotate 300` queued and turning, and `robotctl wait 1
     WAIT_ARGS` following it (1 s in, of the 3 s turn): robotd's socket and robotctl."""
     sock = stack.robotd(cfg)
-    _ctl("rotate", "300", "--no-wait", "--socket", str(sock))
+    robotctl("rotate", "300", "--no-wait", "--socket", str(sock))
     wait_for(lambda: request(sock, {"cmd": "status"})["base"]["moving"], 30.0, "the turn", 0.02)
     proc = _wait(sock, "1", *wait_args)
     time.sleep(1.0)  # robotctl is up and follows the turn
@@ -69,7 +70,7 @@ def _restarted_under_a_turn(tmp_path: Path, how: str, **sections: Any) -> tuple[
         out, err = proc.communicate(timeout=60)
         # wide: the table's columns are not what this reads (its `when` wraps at 80)
         wide = {**os.environ, "COLUMNS": "200"}
-        jobs = _ctl("jobs", "--socket", str(sock), env=wide).stdout
+        jobs = robotctl("jobs", "--socket", str(sock), env=wide).stdout
     finally:
         if proc is not None and proc.poll() is None:
             proc.kill()
@@ -83,10 +84,10 @@ def test_wait_follows_a_queued_job_and_shows_an_ended_one_at_once(tmp_path: Path
     stack = Stack(tmp_path)
     try:
         sock = stack.robotd(_turning(stack, 8))
-        _ctl("rotate", "90", "--no-wait", "--socket", str(sock))
-        first = _ctl("wait", "1", "--socket", str(sock))
-        again = _ctl("wait", "1", "--socket", str(sock))
-        unknown = _ctl("wait", "9", "--socket", str(sock))
+        robotctl("rotate", "90", "--no-wait", "--socket", str(sock))
+        first = robotctl("wait", "1", "--socket", str(sock))
+        again = robotctl("wait", "1", "--socket", str(sock))
+        unknown = robotctl("wait", "9", "--socket", str(sock))
     finally:
         stack.close()
     assert (0, True, 0, first.stdout, 1, "robotctl: no job with id 9") == (
@@ -104,9 +105,9 @@ def test_wait_on_a_queued_job_says_what_it_waits_behind(tmp_path: Path) -> None:
     stack = Stack(tmp_path)
     try:
         sock = stack.robotd(_turning(stack, 1))
-        _ctl("rotate", "360", "--no-wait", "--socket", str(sock))  # 3.6 s: wait comes first
-        _ctl("rotate", "90", "--no-wait", "--socket", str(sock))
-        r = _ctl("wait", "2", "--socket", str(sock))
+        robotctl("rotate", "360", "--no-wait", "--socket", str(sock))  # 3.6 s: wait comes first
+        robotctl("rotate", "90", "--no-wait", "--socket", str(sock))
+        r = robotctl("wait", "2", "--socket", str(sock))
     finally:
         stack.close()
     assert (0, "job 2 is queued behind job 1 (rotate)", True) == (
@@ -121,9 +122,9 @@ def test_wait_for_a_robotd_that_never_comes_exits_3_at_its_timeout(tmp_path: Pat
     its --timeout saying robotd did not come up; `status` still exits 3 at once."""
     sock = tmp_path / "none.sock"
     t0 = time.monotonic()
-    r = _ctl("wait", "1", "--timeout", "1.5", "--socket", str(sock))
+    r = robotctl("wait", "1", "--timeout", "1.5", "--socket", str(sock))
     took_s = time.monotonic() - t0
-    status = _ctl("status", "--socket", str(sock))
+    status = robotctl("status", "--socket", str(sock))
     away = f"robotd is not listening on {sock}: No such file or directory"
     assert (
         3,
@@ -203,7 +204,7 @@ def test_wait_follows_a_sweep_through_robotd_killed(tmp_path: Path) -> None:
         stack.worker(stack.root / "empty.sqlite", port, insecure=True)
         sock = stack.robotd(cfg)
         cmd = ["sweep", "--learn", "office", "--visit", "W", "--frames", "10", "--no-wait"]
-        _ctl(*cmd, "--socket", str(sock))
+        robotctl(*cmd, "--socket", str(sock))
         proc = _wait(sock, "1", "--json")
         lines = _lines(proc)
         time.sleep(1.0)  # robotctl is up and follows the job
@@ -277,7 +278,7 @@ def test_wait_started_during_the_link_check_says_the_wait_once(tmp_path: Path) -
     stack = Stack(tmp_path)
     try:
         sock = stack.robotd(_no_worker(stack, retry_after_s=60.0))
-        _ctl("sweep", "--no-wait", "--socket", str(sock))
+        robotctl("sweep", "--no-wait", "--socket", str(sock))
         wait_for(
             lambda: (request(sock, {"cmd": "status"}).get("waiting") or {}).get("checking"),
             30.0,
