@@ -274,7 +274,7 @@ class OffloadClient:
         if got.welcome is None and got.refusal is not None:
             r = got.refusal
             if r.code == "no_worker":  # a pool broker, up, with no worker joined
-                raise self._book.unavailable(f"the pool broker answered: {r.message}")
+                raise self._book.unavailable("the pool broker answered `no_worker`")
             raise OffloadError(f"worker {r.worker} refused hello: {r.code}: {r.message}")
         if got.welcome is None and conn.handshake_failed:
             raise self._book.unavailable("the handshake failed")
@@ -394,7 +394,7 @@ class OffloadClient:
             log.warning(
                 "connection_dropped", endpoint=self.endpoint, unanswered=len(book.in_flight)
             )
-            book.note = f" (the connection to {self.endpoint} dropped before an answer)"
+            book.tried("dropped", f" (the connection to {self.endpoint} dropped before an answer)")
             self._reconnect()
 
     def _fill(self) -> None:

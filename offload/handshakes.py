@@ -10,7 +10,9 @@ its greeting (it sees the mismatch too): ZeroMQ then reports a handshake broken 
 no detail, and that is logged as such a client, or one that gave up on a server that could
 not answer (a worker stopped with SIGSTOP, as a lab's user walk found: its robot had
 CURVE). A refused client reconnects every 0.1 s, so each kind is logged at once and then
-at most every QUIET_S, with how many were refused in between.
+at most every QUIET_S, with how many were refused in between. When each kind was last
+refused is kept (`refused_within`): a pool broker's `no_worker` says from it that workers
+run and fail their handshake, where starting one would not help (offload.pool_members).
 """
 
 from __future__ import annotations
@@ -74,6 +76,7 @@ class RefusedHandshakes:
         self._client, self._server, self._clock = client, server, clock
         self._logged_at: dict[str, float] = {}
         self._since: Counter[str] = Counter()
+        self._last: dict[str, float] = {}  # kind -> when last refused (`clock`)
 
     def drain(self) -> None:
         """Log the refusals the monitor holds (at once; then each kind once a QUIET_S)."""
@@ -86,6 +89,7 @@ class RefusedHandshakes:
                 kind, why = _WHY.get(code, ("protocol_error", "a {client}'s handshake failed"))
             self._since[kind] += 1
             now = self._clock()
+            self._last[kind] = now
             if now - self._logged_at.get(kind, -math.inf) < QUIET_S:
                 continue
             log.warning(
@@ -100,6 +104,15 @@ class RefusedHandshakes:
                 + f"; logged again at most every {QUIET_S:g} s",
             )
             self._logged_at[kind] = now
+
+    def refused_within(self, window_s: float) -> list[str]:
+        """The kinds of refusal (`no_curve`, `wrong_server_key`, `handshake_broken_off`,
+        `protocol_error`) seen in the last `window_s` seconds, the most recent first; the
+        monitor drained first."""
+        self.drain()
+        since = self._clock() - window_s
+        recent = [(at, kind) for kind, at in self._last.items() if at >= since]
+        return [kind for _, kind in sorted(recent, reverse=True)]
 
     def close(self) -> None:
         self._sock.disable_monitor()

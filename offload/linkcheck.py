@@ -26,12 +26,19 @@ answers or refuses the hello tests/offload/test_linkcheck.py):
   as nothing listening, so the name is looked up once the wait is over (`no_host`).
 
 A failed handshake ends the check at once; the others wait out `timeout_s`.
+
+A robot's key refused says nothing of who refused it: a worker and a pool broker's
+frontend fail the handshake alike, and behind a pool the robot keys are the broker's, not
+the workers'. So the endpoints that answered a check as a pool broker (a welcome with
+`pool`, or `no_worker`) are remembered for the process's life (`answered_as_pool`), and an
+`unauthorised` says the broker's host where one did, both hosts where none did.
 """
 
 from __future__ import annotations
 
 import socket
 import tempfile
+import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
@@ -58,6 +65,25 @@ Problem = Literal[
 ]
 RESOLVE_TIMEOUT_S = 2.0  # a name lookup that takes longer says nothing either way
 Kind = Literal["ok", "refused", Problem]
+# the endpoints that answered a check in this process as a pool broker (robotd checks its
+# endpoints on threads of their own, robotd.workercheck)
+_POOLS: set[str] = set()
+_POOLS_LOCK = threading.Lock()
+
+
+def answered_as_pool(endpoint: str) -> bool:
+    """Whether `endpoint` answered a check of this process as a pool broker."""
+    with _POOLS_LOCK:
+        return endpoint in _POOLS
+
+
+def _pool_answered(endpoint: str, pool: bool) -> None:
+    """Remember whether `endpoint` answered as a pool broker (a worker there now: not)."""
+    with _POOLS_LOCK:
+        if pool:
+            _POOLS.add(endpoint)
+        else:
+            _POOLS.discard(endpoint)
 
 
 @dataclass(frozen=True)
@@ -117,6 +143,7 @@ def check_link(
                 if said == NO_WORKER_MESSAGE:  # an older broker's, which says no more
                     said += ": start `offload serve --connect` on a worker host"
                 error = f"{endpoint} is a pool broker, which answered: {said}"
+                _pool_answered(endpoint, True)
                 return LinkReport(
                     endpoint, False, "no_worker", error=error, events=_names(c.link_events)
                 )
@@ -129,6 +156,7 @@ def check_link(
             return LinkReport(
                 endpoint, False, "refused", error=str(err), events=_names(c.link_events)
             )
+        _pool_answered(endpoint, welcome.pool is not None)
         return LinkReport(
             endpoint,
             True,
@@ -153,11 +181,7 @@ def diagnose(
         status = next(v for e, v in failed if e == zmq.EVENT_HANDSHAKE_FAILED_AUTH)
         return "unauthorised", (
             f"{endpoint} refused this robot's key at the CURVE handshake (ZAP status "
-            f"{status}): authorise the robot on the worker's host: `offload keys add DIR "
-            "NAME` there, this robot given NAME.key_secret (docs/offload.md), or, for a robot "
-            "revoked, DIR/NAME.key copied back into DIR/robots/; or, where it is "
-            "a pool broker's --backend port, which takes workers only, give the robot its "
-            "--frontend"
+            f"{status}): {_authorise(endpoint)}"
         )
     if failed:
         return "handshake_failed", (
@@ -179,6 +203,27 @@ def diagnose(
         f"nothing accepted a TCP connection at {endpoint} within {timeout_s:g} s "
         f"({counted(tries, 'try', 'tries')}): is `offload serve` running there on that port, "
         "and does no firewall stop it?"
+    )
+
+
+def _authorise(endpoint: str) -> str:
+    """Where and how to authorise this robot at `endpoint`, which refused its key: the
+    robot keys of a pool are its broker's, so the broker's host where `endpoint` answered
+    as a pool broker, else both that and a worker's (a robot cannot tell them apart)."""
+    how = (
+        "`offload keys add DIR NAME` there, this robot given NAME.key_secret (docs/offload.md), "
+        "or, for a robot revoked, DIR/NAME.key copied back into DIR/robots/"
+    )
+    if answered_as_pool(endpoint):
+        return (
+            "it answered as a pool broker before, and a pool's robot keys are its "
+            f"broker's (its workers hold none): authorise the robot on the broker's host: {how}"
+        )
+    return (
+        "authorise the robot where this endpoint's robot keys are: on the worker's host, or, "
+        "where it is a pool broker's --frontend, on the broker's host (a pool's workers hold "
+        f"no robot keys): {how}; or, where it is a pool broker's --backend port, which takes "
+        "workers only, give the robot its --frontend"
     )
 
 
@@ -208,4 +253,4 @@ def _names(events: list[tuple[zmq.Event, int]]) -> list[str]:
     return list(dict.fromkeys(n.removeprefix("EVENT_") for n in names))
 
 
-__all__ = ["LinkReport", "check_link", "diagnose"]
+__all__ = ["LinkReport", "answered_as_pool", "check_link", "diagnose"]

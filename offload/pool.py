@@ -25,7 +25,8 @@ pinned sweep its worker has not answered yet, and answers every sweep so left wa
 `unknown_sweep` itself when the worker is dropped: the robot replays the sweep from its
 spool on another worker at once, instead of waiting out its timeout (a learn's end: a
 minute). With no worker at all the broker answers `no_worker` at once, saying whether
-workers tried to join and were refused (their key not in `workers/`: revoked), where
+workers tried to join and were refused (their key not in `workers/`: revoked; or their
+CURVE handshake failed before any key was seen: another broker key, no CURVE), where
 starting one would not help. A worker's welcome goes to the robot with what the broker
 knows of the pool (`Welcome.pool`: the workers up, by name), so `robotctl worker` does not
 take the one that answered for the only one.
@@ -52,7 +53,15 @@ from offload.authorised import AuthorisedKeys
 from offload.codec import WireError, pack, unpack_header
 from offload.endpoints import check_endpoint
 from offload.handshakes import RefusedHandshakes
-from offload.pool_members import END, Member, Members, ident_name, no_worker_message, with_pool
+from offload.pool_members import (
+    END,
+    REFUSED_RECENT_S,
+    Member,
+    Members,
+    ident_name,
+    no_worker_message,
+    with_pool,
+)
 from offload.protocol import HEARTBEAT, SWEEP_ID_RE, Error, ErrorCode
 from offload.transport import bind_socket, peer_of, server_socket, start_auth
 from robotd.errors import UrlError
@@ -116,6 +125,8 @@ class Broker:
         self._front: zmq.SyncSocket | None = None  # robots
         self._back: zmq.SyncSocket | None = None  # workers
         self._workers: AuthorisedKeys | None = None  # the worker keys authorised (CURVE)
+        # the backend's handshakes refused before a key was seen (CURVE), while serving
+        self._refused_workers: RefusedHandshakes | None = None
 
     def run(
         self, stop: threading.Event | None = None, ready: Callable[[str, str], Any] | None = None
@@ -183,6 +194,8 @@ class Broker:
             for sock, client, keys in ((front, "robot", robots), (back, "worker", workers))
             if keys is not None
         ]
+        if workers is not None:
+            self._refused_workers = refused[-1]
         try:
             while stop is None or not stop.is_set():
                 for authorised in (robots, workers):  # a change applied and logged at once
@@ -202,6 +215,7 @@ class Broker:
                 for r in refused:
                     r.drain()
         finally:
+            self._refused_workers = None
             for r in refused:
                 r.close()
 
@@ -266,9 +280,7 @@ class Broker:
             m = self.members.choose(pin, opens=kind == "frame" and seq == 0)
             if m is None:
                 # only values the strict Error model takes: the id a worker would take or none
-                self._answer(
-                    client, "no_worker", no_worker_message(self._workers), valid_sweep(sweep), seq
-                )
+                self._answer(client, "no_worker", self._no_worker(), valid_sweep(sweep), seq)
                 return
             sent = self._send_worker(m.ident, [client, peer.encode(), *parts])
             if sent is None:  # the robot sends it again after a pause, as for a locked db
@@ -287,6 +299,13 @@ class Broker:
                 elif pin is not None and seq is not None:
                     m.sent(pin, client, seq)
                 return
+
+    def _no_worker(self) -> str:
+        """The `no_worker` message: whether workers were refused lately, by key or at the
+        CURVE handshake, and what to change (offload.pool_members)."""
+        refused = self._refused_workers
+        handshakes = [] if refused is None else refused.refused_within(REFUSED_RECENT_S)
+        return no_worker_message(self._workers, handshakes)
 
     def _answer(
         self,

@@ -8,7 +8,8 @@ pins a sweep, (peer, sweep_id), to the worker first given it, so its frames and 
 where its state is (`choose`); at most `max_pins` are kept, the least recently used going
 first, and pins idle for long are dropped (`unpin_idle`). What the broker tells robots of
 its workers is here too: the pool added to a worker's welcome (`with_pool`), and the
-`no_worker` answer's message, which says so where workers were refused (`no_worker_message`).
+`no_worker` answer's message, which says so where workers were refused, by key or at their
+CURVE handshake (`no_worker_message`).
 """
 
 from __future__ import annotations
@@ -180,17 +181,67 @@ class Members(dict[bytes, Member]):
             self.unpin(next(iter(self.pins)))
 
 
-def no_worker_message(workers: AuthorisedKeys | None) -> str:
+# Why a worker's CURVE handshake failed (offload.handshakes' kinds), said in `no_worker`;
+# ZeroMQ names neither the worker's address nor its key there, so neither is said.
+_HANDSHAKE_WHY = {
+    "wrong_server_key": "one failed its CURVE handshake holding another broker key than "
+    "this broker's (its --keys folder is another `offload keys init`'s)",
+    "no_curve": "one connected without CURVE (`offload serve --connect --insecure`)",
+    "protocol_error": "one's CURVE handshake failed on a protocol error",
+}
+_HANDSHAKE_FIX = {
+    "wrong_server_key": "give each worker this broker's worker.key and worker.key_secret "
+    "in its --keys folder",
+    "no_curve": "start each worker with --keys (this broker's worker.key and "
+    "worker.key_secret), or run this broker --insecure too",
+    "protocol_error": "give each worker this broker's worker.key and worker.key_secret in "
+    "its --keys folder",
+}
+_BROKEN_OFF = (
+    "something connected to this broker's backend and closed during the CURVE handshake: "
+    "a worker started without CURVE (give it --keys, this broker's worker.key and "
+    "worker.key_secret), one that gave up waiting on this broker, or a port check; a "
+    "worker that runs and does not join logs `broker_silent`"
+)
+
+
+def no_worker_message(
+    workers: AuthorisedKeys | None, handshakes: list[str] | tuple[str, ...] = ()
+) -> str:
     """The `no_worker` answer's message: where workers were refused lately (their key not
-    in `workers/`, revoked), that, and the folder; else to start one."""
-    if workers is None or not (refused := workers.refused_within(REFUSED_RECENT_S)):
-        return f"{NO_WORKER_MESSAGE}: start `offload serve --connect` on a worker host"
-    return (
-        f"{NO_WORKER_MESSAGE}, but workers tried to join and this broker refused them "
-        f"within the last {REFUSED_RECENT_S:g} s: their key ({listed(refused, 3)}) is not "
-        f"in {workers.folder} (revoked, or never copied there). The workers run: copy "
-        f"their public key (worker.key of their --keys folder) into {workers.folder}"
-    )
+    in `workers/`, revoked, or their CURVE handshake failed before a key was seen:
+    `handshakes`, the kinds offload.handshakes tells, the most recent first), that and
+    what to change; else to start one. Only what the broker saw is said: a refused
+    handshake gives no address, a handshake broken off no cause."""
+    keys = [] if workers is None else workers.refused_within(REFUSED_RECENT_S)
+    failed = [h for h in handshakes if h in _HANDSHAKE_WHY]
+    why, fix = [], []
+    if keys:
+        assert workers is not None
+        why.append(
+            f"their key ({listed(keys, 3)}) is not in {workers.folder} (revoked, or never "
+            "copied there)"
+        )
+        fix.append(
+            f"copy their public key (worker.key of their --keys folder) into {workers.folder}"
+        )
+    for h in failed:
+        why.append(_HANDSHAKE_WHY[h])
+        fix.append(_HANDSHAKE_FIX[h])
+    if why:
+        # a handshake broken off beside these is most likely one of them (a worker without
+        # CURVE closes as soon as it reads this broker's greeting): not said again
+        return (
+            f"{NO_WORKER_MESSAGE}, but workers tried to join and this broker refused them "
+            f"within the last {REFUSED_RECENT_S:g} s: {'; '.join(why)}. The workers run: "
+            f"{'; '.join(dict.fromkeys(fix))}"
+        )
+    if "handshake_broken_off" in handshakes:
+        return (
+            f"{NO_WORKER_MESSAGE}; within the last {REFUSED_RECENT_S:g} s {_BROKEN_OFF}; "
+            "where none runs, start `offload serve --connect` on a worker host"
+        )
+    return f"{NO_WORKER_MESSAGE}: start `offload serve --connect` on a worker host"
 
 
 def with_pool(header: bytes, members: Members) -> bytes:

@@ -67,7 +67,10 @@ class Replies:
             # The broker is up but has no worker: not progress, so the budget still runs,
             # but the next try comes after a backoff rather than the whole timeout (a learn's
             # end: a minute), so a worker that rejoins (restarted by systemd) is used at once.
-            book.note = f" (broker {self._endpoint()}: no worker available)"
+            book.tried(
+                "broker",
+                f" (broker {self._endpoint()}: no worker available; it said: {msg.message})",
+            )
             if not book.in_flight:
                 self.refusal = msg  # the answer to ping's hello: said there
             if book.deadline is not None:
@@ -163,7 +166,7 @@ class Replies:
                 worker=err.worker,
             )
             if stalled and err.code == "unknown_sweep" and err.worker == BROKER:
-                book.note = f" (broker {self._endpoint()}: {err.message})"
+                book.tried("broker", f" (broker {self._endpoint()}: {err.message})")
                 book.failed_try()
             return
         what = "end" if err.seq is None else f"frame {err.seq}"

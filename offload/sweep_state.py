@@ -6,6 +6,10 @@ connection, by a pool broker's `no_worker`, or by a pool worker lost again befor
 sweep moved on (offload.replies); the answers a replay gets again are not new, nor are
 the `unknown_sweep` and `out_of_order` that start one (`is_progress`). After `retries`
 such tries in a row, WorkerUnavailableError; any new answer starts the count again.
+The error says what the last try heard (`note`, `heard`: a broker without a worker, a
+connection that took the keys and dropped) and only then what to check: a try that heard
+nothing asks whether the worker runs and holds this robot's key (SILENT_HINT), one that
+was answered does not send the lab to the keys it got past.
 A replay puts the sweep's spooled frames, then its end if it was asked for, ahead of
 everything else (`requeue`); a sweep replayed more than MAX_REPLAYS times fails.
 """
@@ -36,6 +40,14 @@ END = -1  # the request (sweep, END) is the sweep's end message
 MAX_REPLAYS = 10  # per sweep: a worker that keeps forgetting it is a bug, not a glitch
 Ack = DecisionMsg | Stored
 Item = tuple[str, int]  # (sweep_id, seq or END)
+# The hint of a WorkerUnavailableError whose last try heard nothing: a CURVE key that does
+# not match is silent too (robotd replaces it with the settings to check)
+SILENT_HINT = "is `offload serve` running there, and does it hold this robot's key?"
+_HEARD_HINT = {
+    "broker": "",  # its `no_worker` message (in the note) says what to do
+    "dropped": "it took this robot's key at the handshake, then dropped the connection: "
+    "did it crash or restart? (its log says)",
+}
 
 
 @dataclass
@@ -140,7 +152,10 @@ class SweepBook:
         # tries in a row that brought no new answer: timeouts, dropped connections and workers
         # a broker lost; answers that only repeat (a replay's) do not reset it
         self.failures = 0
-        self.note = ""  # why the last tries failed, for the error message
+        self.note = ""  # why the last try failed, for the error message
+        # what the last try heard: "" nothing, "broker" a pool broker's answer, "dropped" a
+        # connection that took the keys and dropped; with `note`, reset after each try
+        self.heard = ""
         # since when the client waits for a new answer: the last new answer, or the first
         # request after one (for robotctl status, read from another thread: `waiting`)
         self.since_s = time.monotonic()
@@ -173,7 +188,7 @@ class SweepBook:
     # --- tries --------------------------------------------------------------------------
     def progress(self) -> None:
         """A new answer: the tries start again."""
-        self.failures, self.note = 0, ""
+        self.failures, self.note, self.heard = 0, "", ""
         self.since_s = time.monotonic()
 
     def waiting(self) -> dict[str, Any] | None:
@@ -202,11 +217,19 @@ class SweepBook:
                 f"{self.timeout_s:g} s "
                 "a reply timeout"
             )
+        # the next try says what it hears: an earlier try's is not its error
+        self.note, self.heard = "", ""
+
+    def tried(self, heard: str, note: str) -> None:
+        """What this try heard (`heard`: "broker", "dropped"), said in its error as `note`."""
+        self.heard, self.note = heard, note
 
     def unavailable(self, detail: str) -> WorkerUnavailableError:
+        """The error of tries that brought no new answer (`detail`), saying what the last
+        one heard and a hint fitting it (module docstring)."""
         return WorkerUnavailableError(
             f"no offload worker answered at {', '.join(self.endpoints)} ({detail}){self.note}",
-            "is `offload serve` running there, and does it hold this robot's key?",
+            _HEARD_HINT.get(self.heard, SILENT_HINT),
         )
 
     # --- requests -----------------------------------------------------------------------

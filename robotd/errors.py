@@ -85,6 +85,7 @@ class WorkerUnavailableError(OffloadError, TimeoutError):
     def __init__(self, reason: str, hint: str = "") -> None:
         super().__init__(f"{reason}: {hint}" if hint else reason)
         self.reason = reason
+        self.hint = hint
 
 
 class WorkerBusyError(WorkerUnavailableError):

@@ -8,6 +8,7 @@ from typing import Any
 
 import structlog
 
+from offload.sweep_state import SILENT_HINT
 from robotd.errors import RobotdError, WorkerBusyError, WorkerUnavailableError
 from robotd.settings import Settings
 
@@ -20,12 +21,15 @@ MIN_LINK_CHECK_S = 0.2
 
 def unavailable(s: Settings, err: WorkerUnavailableError) -> str:
     """Why a try found no worker, as the job's error: a busy worker's reason, else the
-    client's, and over CURVE the key settings to check."""
+    client's, and over CURVE, where the try's last connection heard nothing, the key
+    settings to check. It is the try's own: where its last connection was answered (a pool
+    broker without a worker, a worker that took the keys and dropped the connection) the
+    keys matched, and no hint of an earlier try's silence is kept."""
     if isinstance(err, WorkerBusyError):
         # It answered: its database was locked. The sweep is kept (spooled here, held
         # there), so the job is retried like one whose worker is away; no key hint.
         return f"offload worker busy: {err.reason}"
-    if s.worker.insecure:
+    if s.worker.insecure or err.hint != SILENT_HINT:
         return f"offload worker unavailable: {err}"
     # A CURVE key that does not match looks just like a worker that is down: the
     # handshake fails without a word to either side. This hint names the settings, so
@@ -39,7 +43,8 @@ def _key_hint(s: Settings) -> str:
     return (
         " If it is, check worker.server_public_key "
         f"({s.worker.server_public_key}) matches the worker's worker.key and that "
-        "the worker authorises this robot's key (offload keys add)"
+        "the worker authorises this robot's key (offload keys add); behind a pool broker "
+        "both are the broker's (its host's keys folder)"
     )
 
 
