@@ -219,7 +219,11 @@ def _job(d: Daemon, req: dict[str, Any]) -> dict[str, Any]:
 
 
 def _cancel(d: Daemon, req: dict[str, Any]) -> dict[str, Any]:
-    return {"job": d.cancel(int(req["id"])).to_dict()}
+    job, recorded = d.cancel(int(req["id"]))
+    # a job held for a full disk (robotd.held): `recorded` false while its cancel is kept
+    # in robotd's memory only, for the job store to take once there is room
+    held = recorded is not None
+    return {"job": job.to_dict(), "held": held, "recorded": recorded is not False}
 
 
 def _logs(d: Daemon, req: dict[str, Any]) -> dict[str, Any]:

@@ -5,13 +5,13 @@ A full disk clears by itself once someone frees space, so robotd goes on (robotd
 and, where it must exit (a job store it cannot even open), exits 1 for systemd to start it
 again; its words never say to move the queue aside. A folder or file robotd may not write
 needs a human, so start-up exits 2 (RestartPreventExitStatus), naming the folder or file
-and the user robotd runs as. SQLite reports a full disk as SQLITE_FULL, but one that cannot
-even grow its -shm file as a disk I/O error: `is_disk_full` also asks the file system.
+and the user robotd runs as. Whether an error is a full disk is vision.db_file.is_full's
+rule, the keypoint database's too (given the folder, it also asks the file system: SQLite
+says some writes a full disk refused as disk I/O errors).
 """
 
 from __future__ import annotations
 
-import contextlib
 import errno
 import os
 import pwd
@@ -19,13 +19,11 @@ import sqlite3
 from pathlib import Path
 
 from robotd.errors import ConfigError
+from vision.db_file import file_system, free_bytes
 
 # Room a held job waits for before it resumes: a few frames' worth (a 640x480 JPEG is
 # 30-60 kB), so that it does not turn one step, fill the disk again and be held again.
 ROOM_BYTES = 1 << 20
-# Below this a SQLite I/O error is taken for a full disk (a page or two of the WAL).
-NEARLY_FULL_BYTES = 64 << 10
-_FULL_ERRNOS = (errno.ENOSPC, errno.EDQUOT)
 _PERMISSION_ERRNOS = (errno.EACCES, errno.EPERM, errno.EROFS)
 
 
@@ -43,47 +41,19 @@ def user() -> str:
     return f"{user_name()} (uid {os.geteuid()})"
 
 
-def free_bytes(path: Path) -> int | None:
-    """Bytes an unprivileged user may still write on the file system holding `path` (or
-    its nearest existing parent); None where it cannot be asked."""
-    for p in (Path(path), *Path(path).parents):
-        with contextlib.suppress(OSError):
-            st = os.statvfs(p)
-            return st.f_bavail * st.f_frsize
-    return None
-
-
 def has_room(*paths: Path) -> bool:
-    """Whether every file system holding `paths` has ROOM_BYTES free (and inodes left)."""
+    """Whether every file system holding `paths` (or their nearest existing parents) has
+    ROOM_BYTES free and an inode left; one that cannot be asked is not held against it.
+    One os.statvfs a path."""
     for p in paths:
-        free = free_bytes(p)
-        if free is not None and free < ROOM_BYTES:
+        st = file_system(p)
+        if st is None:
+            continue
+        if st.f_bavail * st.f_frsize < ROOM_BYTES:
             return False
-        with contextlib.suppress(OSError):
-            st = os.statvfs(p)
-            if st.f_files and st.f_favail == 0:  # 0 f_files: the fs does not count inodes
-                return False
+        if st.f_files and st.f_favail == 0:  # 0 f_files: the fs does not count inodes
+            return False
     return True
-
-
-def is_disk_full(err: BaseException, path: Path | None = None) -> bool:
-    """Whether `err` (or an error it was raised from) is a full disk: ENOSPC or EDQUOT,
-    SQLITE_FULL, or a SQLite I/O error on the file system holding `path` with next to no
-    space left."""
-    seen: BaseException | None = err
-    while seen is not None:
-        if isinstance(seen, OSError) and seen.errno in _FULL_ERRNOS:
-            return True
-        if isinstance(seen, sqlite3.Error):
-            code = getattr(seen, "sqlite_errorcode", 0) & 0xFF
-            if code == sqlite3.SQLITE_FULL:
-                return True
-            if code == sqlite3.SQLITE_IOERR and path is not None:
-                free = free_bytes(path)
-                if free is not None and free < NEARLY_FULL_BYTES:
-                    return True
-        seen = seen.__cause__ or seen.__context__
-    return False
 
 
 def is_read_only(err: BaseException) -> bool:

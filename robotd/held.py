@@ -5,22 +5,26 @@ nothing: the job is held (kept to resume from its spooled frames, as after a cra
 job store write it still owes (its interruption, or its end) is tried again on every turn
 of the loop, and robotd refuses new jobs with a 'disk full' error until the write is in
 and the disk has room again (robotd.diskspace.ROOM_BYTES), then resumes the job by itself.
-Without it robotd exited 1 on the failed write, and at the next start, the disk still full,
-exited 2, which systemd does not restart.
+`robotctl cancel` of the held job ends it there: the cancel replaces the write it owed, is
+kept in memory until the job store takes it, and the job does not resume (robotd still
+takes no new job until there is room). Without the hold robotd exited 1 on the failed write, and
+at the next start, the disk still full, exited 2, which systemd does not restart.
 """
 
 from __future__ import annotations
 
+import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
 import structlog
 
-from robotd.diskspace import ROOM_BYTES, free_bytes, has_room
-from robotd.errors import DiskFullError, DiskFullJobError
+from robotd.diskspace import ROOM_BYTES, has_room
+from robotd.errors import DiskFullError, DiskFullJobError, JobEndedError
+from vision.db_file import free_bytes
 
 log = structlog.get_logger("robotd")
 
@@ -31,11 +35,14 @@ class _Held:
     reason: str
     since_s: float
     write: Callable[[], object] | None  # the job store write still owed
+    ended: str | None = None  # how the job ended, where `write` records that (not resumed)
+    cancelled: int | None = None  # the held job robotctl cancelled (job_id is None then)
 
 
 class DiskFull:
     """robotd's full-disk state: `hold()` a job, `clear()` on each turn of the loop (True
-    once nothing is held), `refuse()` a new job meanwhile."""
+    once nothing is held), `refuse()` a new job meanwhile, `cancel()` the held one. The
+    loop holds and clears, the control server's threads cancel: a lock keeps them apart."""
 
     def __init__(
         self,
@@ -47,14 +54,45 @@ class DiskFull:
         self._publish = publish
         self._clock = clock
         self._held: _Held | None = None
+        self._lock = threading.Lock()
 
-    def hold(self, job_id: int | None, reason: str, write: Callable[[], object] | None) -> None:
+    def hold(
+        self,
+        job_id: int | None,
+        reason: str,
+        write: Callable[[], object] | None,
+        ended: str | None = None,
+    ) -> None:
         """Hold job `job_id` (its frames stay spooled) for a full disk; `write` is the job
-        store write it owes, tried now and on each `clear()` until it is in."""
-        self._held = _Held(job_id, reason, self._clock(), write)
-        log.warning("disk_full_job_held", held_job_id=job_id, error=reason)
-        self._publish("job_held", job_id=job_id, reason=reason)
-        self._write()
+        store write it owes, tried now and on each `clear()` until it is in: its end, where
+        it `ended` (succeeded, failed, cancelled), else its interruption, to resume."""
+        with self._lock:
+            self._held = _Held(job_id, reason, self._clock(), write, ended)
+            log.warning("disk_full_job_held", held_job_id=job_id, error=reason)
+            self._publish("job_held", job_id=job_id, reason=reason)
+            self._write()
+
+    def cancel(self, job_id: int, write: Callable[[], object]) -> bool | None:
+        """robotctl cancel of `job_id` where it is the held job: it is not to resume, and
+        `write` (the job store's record of the cancel) replaces the write it owed, tried now
+        and on each `clear()` until it is in. Returns whether it is in (False: kept in
+        memory meanwhile); None where `job_id` is not held (nor cancelled, unrecorded).
+        Raises JobEndedError where the held job has ended, its end not yet written."""
+        with self._lock:
+            h = self._held
+            if h is None or job_id not in (h.job_id, h.cancelled):
+                return None
+            if h.job_id == job_id and h.ended is not None:
+                raise JobEndedError(
+                    f"job {job_id} already {h.ended} (robotd writes that to the job store once"
+                    " the disk has room)"
+                )
+            if h.cancelled == job_id and h.write is None:
+                return None  # recorded: the store says it has ended
+            if h.job_id == job_id:
+                h.job_id, h.cancelled, h.write = None, job_id, write
+                log.warning("disk_full_held_job_cancelled", cancelled_job_id=job_id)
+            return self._write()
 
     def _write(self) -> bool:
         h = self._held
@@ -71,12 +109,13 @@ class DiskFull:
     def clear(self) -> bool:
         """Whether nothing is held: the owed write is in and every folder has room again
         (then the held job resumes as the next claim)."""
-        h = self._held
-        if h is None:
-            return True
-        if not self._write() or not has_room(*self._folders):
-            return False
-        self._held = None
+        with self._lock:
+            h = self._held
+            if h is None:
+                return True
+            if not self._write() or not has_room(*self._folders):
+                return False
+            self._held = None
         log.info(
             "disk_space_back",
             held_job_id=h.job_id,
@@ -87,10 +126,16 @@ class DiskFull:
 
     def refuse(self) -> None:
         """Raise DiskFullJobError while a full disk holds robotd's jobs."""
-        h = self._held
-        if h is None:
-            return
+        with self._lock:
+            h = self._held
+            if h is None:
+                return
+            h = replace(h)  # a copy: a cancel may change it meanwhile
         job = f"; job {h.job_id} is held and resumes then" if h.job_id is not None else ""
+        if h.ended is not None:
+            job = f"; job {h.job_id} {h.ended}, written then"
+        if h.cancelled is not None:
+            job = f"; job {h.cancelled} was cancelled while held"
         raise DiskFullJobError(
             f"disk full: robotd takes no new job until there is room "
             f"({ROOM_BYTES // 1024} kB free) on {self._where()}{job}: {h.reason}"
@@ -102,16 +147,20 @@ class DiskFull:
     @property
     def status(self) -> dict[str, Any] | None:
         """What `status` says of it: the held job, why, for how long, the room it waits
-        for; None when nothing is held."""
-        h = self._held
-        if h is None:
-            return None
+        for, the held job cancelled meanwhile and whether the owed write is in; None when
+        nothing is held."""
+        with self._lock:
+            h = self._held
+            if h is None:
+                return None
+            h = replace(h)  # a copy: a cancel may change it meanwhile
         return {
             "job_id": h.job_id,
             "reason": h.reason,
             "held_s": round(self._clock() - h.since_s, 1),
             "folders": [str(f) for f in self._folders],
             "room_bytes": ROOM_BYTES,
+            "cancelled_job_id": h.cancelled,
             "recorded": h.write is None,
         }
 

@@ -16,9 +16,9 @@ import sqlite3
 from pathlib import Path
 from typing import Any
 
-from robotd.diskspace import full_message, is_disk_full, is_read_only, read_only_message
+from robotd.diskspace import full_message, is_read_only, read_only_message
 from robotd.errors import DatabaseBusyError, DatabaseError, DiskFullError, StorePermissionError
-from vision.db_file import BUSY_TIMEOUT_S, is_busy, one_line
+from vision.db_file import BUSY_TIMEOUT_S, is_busy, is_full, one_line
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS jobs (
@@ -82,7 +82,7 @@ def open_jobs_db(path: str | Path) -> sqlite3.Connection:
             str(path), isolation_level=None, check_same_thread=False, timeout=BUSY_TIMEOUT_S
         )
     except (OSError, sqlite3.Error) as err:
-        if is_disk_full(err, Path(path).parent):
+        if is_full(err, Path(path).parent):
             raise DiskFullError(full_message(Path(path), f"cannot open {path}: {err}")) from err
         raise DatabaseError(f"cannot open the job store {path}: {err}") from err
     try:
@@ -110,7 +110,7 @@ def open_jobs_db(path: str | Path) -> sqlite3.Connection:
         ):
             # SQLite's own verdict, met before quick_check could give one
             raise DatabaseError(f"the job store {path} is damaged ({err}): {_MOVE_ASIDE}") from err
-        if is_disk_full(err, Path(path).parent):
+        if is_full(err, Path(path).parent):
             # clears once space is freed: exit 1 (systemd starts robotd again), the queue kept
             raise DiskFullError(
                 full_message(Path(path), f"cannot open the job store {path}: {err}")
@@ -128,7 +128,7 @@ def store_error(path: Path, err: sqlite3.Error) -> DatabaseError:
     """A write or read of the open job store at `path` that failed, as robotd's error: a
     full disk (DiskFullError: robotd holds the job and goes on) and a file made read-only
     under it (StorePermissionError) said as such, anything else naming the file."""
-    if is_disk_full(err, path.parent):
+    if is_full(err, path.parent):
         return DiskFullError(full_message(path, f"job store {path}: {err}"))
     if is_read_only(err):
         return StorePermissionError(read_only_message(path, str(err)))

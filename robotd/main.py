@@ -26,7 +26,7 @@ import tomli_w
 
 from robotd import logs
 from robotd.control import ControlServer, EventBus, bus_log_processor
-from robotd.diskspace import check_writable, full_message, is_disk_full, not_writable
+from robotd.diskspace import check_writable, full_message, not_writable
 from robotd.errors import (
     ConfigError,
     DatabaseBusyError,
@@ -38,6 +38,7 @@ from robotd.errors import (
 from robotd.notify import Heartbeat, Notifier, watchdog_interval_s
 from robotd.settings import Settings, effective_toml, load_settings
 from robotd.statelock import StateLock
+from vision.db_file import is_full
 
 log = structlog.get_logger("robotd")
 
@@ -155,7 +156,7 @@ def check_folders(s: Settings, make: bool) -> None:
         except ConfigError:
             raise
         except OSError as err:
-            if is_disk_full(err):
+            if is_full(err):
                 raise DiskFullError(full_message(folder, f"cannot write in it: {err}")) from err
             if err.errno in (errno.EACCES, errno.EPERM, errno.EROFS):
                 raise ConfigError(not_writable(key, folder, err)) from err

@@ -217,14 +217,19 @@ def _frames(j: dict[str, Any]) -> str:
 
 
 def cmd_cancel(args: argparse.Namespace) -> int:
-    return _simple(
-        args,
-        {"cmd": "cancel", "id": args.id},
-        lambda r: print(
-            f"job {r['job']['id']}: {r['job']['state']}"
-            f"{' (stopping)' if r['job']['cancel_requested'] else ''}"
-        ),
-    )
+    def show(r: dict[str, Any]) -> None:
+        j = r["job"]
+        said = f"job {j['id']}: {j['state']}{' (stopping)' if j['cancel_requested'] else ''}"
+        if r.get("held"):  # held for a full disk (robotd.held): the robot is still
+            said += "; it was held for a full disk and does not resume"
+            if not r.get("recorded"):
+                said += (
+                    " (robotd keeps the cancel in memory and writes it to the job store once"
+                    " the disk has room: a restart of robotd before then resumes the job)"
+                )
+        print(said)
+
+    return _simple(args, {"cmd": "cancel", "id": args.id}, show)
 
 
 def cmd_logs(args: argparse.Namespace) -> int:

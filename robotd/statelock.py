@@ -15,8 +15,9 @@ import fcntl
 import os
 from pathlib import Path
 
-from robotd.diskspace import full_message, is_disk_full, not_writable
+from robotd.diskspace import full_message, not_writable
 from robotd.errors import ConfigError, DiskFullError, RobotdError
+from vision.db_file import is_full
 
 LOCK_NAME = "robotd.lock"
 
@@ -46,7 +47,7 @@ class StateLock:
                     not_writable("state_dir", self.path.parent, err)
                     + f" (robotd could not open its lock file {self.path})"
                 ) from err
-            if is_disk_full(err):
+            if is_full(err):
                 raise DiskFullError(
                     full_message(self.path, f"cannot make {self.path}: {err}")
                 ) from err

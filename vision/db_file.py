@@ -3,11 +3,14 @@
 anything is written into it, transactions that name a lock held elsewhere or a full disk
 (`full_error`), a copy taken while it is served, and a file SQLite finds damaged (any
 statement, any row read: `damaged_error`). `vision.database.KeypointDB` is built on these;
-every error is a DatabaseError naming the file and what is wrong."""
+every error is a DatabaseError naming the file and what is wrong. `is_full` is the one rule
+for a full disk, for the keypoint database and offload's exit codes as for robotd's job
+store, state and spool (robotd.diskspace says and checks the rest)."""
 
 from __future__ import annotations
 
 import contextlib
+import errno
 import functools
 import os
 import sqlite3
@@ -17,7 +20,7 @@ from pathlib import Path
 from types import TracebackType
 from typing import Any, TypeVar, cast
 
-from robotd.errors import DatabaseBusyError, DatabaseError
+from robotd.errors import DatabaseBusyError, DatabaseError, DiskFullError
 from robotd.words import listed
 
 # the tables of every schema version: a file lacking one is some other program's
@@ -27,6 +30,10 @@ KEYPOINT_TABLES = frozenset({"meta", "places", "visits", "sets", "frames"})
 # room to spare; a longer holder (an import writing, a reextract, a stray BEGIN) would keep
 # a command silent for as long, so after this it is refused naming the file instead.
 BUSY_TIMEOUT_S = 5.0
+# Below this a SQLite I/O error on the file's file system is taken for a full disk (a page
+# or two of the WAL).
+NEARLY_FULL_BYTES = 64 << 10
+_FULL_ERRNOS = (errno.ENOSPC, errno.EDQUOT)
 
 
 def check_path(path: Path, create: bool = True) -> None:
@@ -71,14 +78,50 @@ def locked_error(path: Path, waited_s: float = BUSY_TIMEOUT_S) -> DatabaseBusyEr
     )
 
 
-def is_full(err: BaseException) -> bool:
-    """Whether the disk holding the file is full: SQLITE_FULL ("database or disk is full",
-    a write that found no space) or SQLITE_IOERR_SHMSIZE (the -shm beside a WAL file could
-    not be grown: opening it on a full disk), SQLite's own error or the DatabaseError
-    raised from it (`full_error`)."""
-    said = err.__cause__ if isinstance(err, DatabaseError) else err
-    code = getattr(said, "sqlite_errorcode", 0) if isinstance(said, sqlite3.Error) else 0
-    return code & 0xFF == sqlite3.SQLITE_FULL or code == sqlite3.SQLITE_IOERR_SHMSIZE
+def file_system(path: Path) -> os.statvfs_result | None:
+    """os.statvfs of the file system holding `path` (or its nearest existing parent, for a
+    file yet to be made); None where it cannot be asked."""
+    for p in (Path(path), *Path(path).parents):
+        with contextlib.suppress(OSError):
+            return os.statvfs(p)
+    return None
+
+
+def free_bytes(path: Path) -> int | None:
+    """Bytes an unprivileged user may still write on the file system holding `path` (or
+    its nearest existing parent); None where it cannot be asked."""
+    st = file_system(path)
+    return None if st is None else st.f_bavail * st.f_frsize
+
+
+def is_full(err: BaseException, path: Path | None = None) -> bool:
+    """Whether `err`, or an error down its chain (what it was raised from, or while
+    handling, unless raised `from None`), is a full disk: a DiskFullError (robotd's, said
+    already), ENOSPC or EDQUOT, SQLITE_FULL ("database or disk is full": a write that
+    found no space), SQLITE_IOERR_SHMSIZE (the -shm beside a WAL file could not be grown:
+    opening it on a full disk), or, given the `path` written, any other SQLite I/O error
+    while the file system holding it has less than NEARLY_FULL_BYTES free. The one rule
+    for both sides: the keypoint database (`full_error`, which offload answers busy or exits
+    1 for) and robotd's job store, state and spool (robotd holds the job)."""
+    seen: set[int] = set()
+    at: BaseException | None = err
+    while at is not None and id(at) not in seen:  # a chain set by hand may loop
+        seen.add(id(at))
+        if isinstance(at, DiskFullError):
+            return True
+        if isinstance(at, OSError) and at.errno in _FULL_ERRNOS:
+            return True
+        if isinstance(at, sqlite3.Error):
+            code = getattr(at, "sqlite_errorcode", 0)
+            if code & 0xFF == sqlite3.SQLITE_FULL or code == sqlite3.SQLITE_IOERR_SHMSIZE:
+                return True
+            if code & 0xFF == sqlite3.SQLITE_IOERR and path is not None:
+                free = free_bytes(path)
+                if free is not None and free < NEARLY_FULL_BYTES:
+                    return True
+        suppressed = at.__cause__ is None and at.__suppress_context__
+        at = None if suppressed else (at.__cause__ or at.__context__)
+    return False
 
 
 def full_error(path: Path, then: str = "try again") -> DatabaseError:
