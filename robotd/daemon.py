@@ -13,6 +13,7 @@ and no further step starts.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import threading
 import time
 from collections.abc import Callable
@@ -25,7 +26,6 @@ from hal.camera import Camera
 from robotd import commands
 from robotd.abort import Abort, Aborted
 from robotd.control import EventBus
-from robotd.diskspace import is_disk_full
 from robotd.errors import (
     DiskFullError,
     JobError,
@@ -40,6 +40,7 @@ from robotd.logs import job_summary
 from robotd.settings import Settings
 from robotd.spool_care import drop_orphan_spools, drop_spools
 from robotd.unreachable import unavailable, why_unreachable, with_link
+from vision.db_file import is_full
 
 log = structlog.get_logger("robotd")
 
@@ -203,8 +204,13 @@ class Daemon:
                 self._record(job, state, result, error, t0)
             except DiskFullError as err:
                 # the end is known, the disk would not take it: kept, and written once it does
+                # (a worker-away retry, or a shutdown's cancel, is an interruption: it resumes)
+                resumes = state == "retry" or self._shutdown.is_set()
                 self.disk.hold(
-                    job.id, str(err), lambda: self._record(job, state, result, error, t0)
+                    job.id,
+                    str(err),
+                    lambda: self._record(job, state, result, error, t0),
+                    ended=None if resumes else state,
                 )
         return True
 
@@ -304,13 +310,18 @@ class Daemon:
                 # A stop or shutdown interrupted a motion call (the base raises then), or
                 # the wait for the worker's answer.
                 return "cancelled", None, self._cancelled(job, self.abort.reason)
-            if isinstance(err, DiskFullError) or is_disk_full(err):
+            if is_full(err):  # the job store's DiskFullError, a spool's ENOSPC ...
                 # not the job's fault, and it clears: held to resume, up to its tries
                 held = job.attempts < self.s.jobs.max_attempts and not self._shutdown.is_set()
                 return ("held" if held else "failed"), None, held_reason(self.s, job, err, held)
             if isinstance(err, WorkerUnavailableError):  # or WorkerBusyError: a retry too
                 retry = job.attempts < self.s.jobs.max_attempts and not self._shutdown.is_set()
-                return ("retry" if retry else "failed"), None, unavailable(self.s, err)
+                why = unavailable(self.s, err)
+                return (
+                    ("retry", None, why)
+                    if retry
+                    else ("failed", None, self._sent_end(job, why, cancelled=False))
+                )
             if isinstance(err, SafetyStopError):
                 return "failed", None, f"safety stop: {err}"
             if isinstance(err, RobotdError):
@@ -325,16 +336,32 @@ class Daemon:
         also that the worker may store the visit all the same (it was asked to; nothing
         tells it otherwise), and how to take it out, as the lab would otherwise think it
         untaught. A shutdown's abort resumes the job instead: `reason` alone."""
-        if job.kind != "learn" or self.abort.resumable:
+        if self.abort.resumable:
+            return reason
+        return self._sent_end(job, reason, cancelled=True)
+
+    def _sent_end(self, job: Job, reason: str, cancelled: bool) -> str:
+        """`reason` a learn ends with; where its end was sent, also that the worker may
+        store the visit all the same (it was asked to; nothing tells it otherwise), and how
+        to take it out: cancelled then, or failed with the worker unreachable (its answer
+        lost on a dropped Wi-Fi link, a lab's walk found, though it had stored the visit)."""
+        if job.kind != "learn":
             return reason
         with contextlib.suppress(JobError):
             if not self.store.get(job.id).progress.get("ending"):
                 return reason
         name = f"{job.params.get('place')}/{job.params.get('visit')}"
+        how = (
+            f"(`offload db stats` on the worker shows it; `offload db remove {name}` takes it out)"
+        )
+        if cancelled:
+            return (
+                f"{reason} after the sweep's end was sent: the worker may store {name} all "
+                f"the same {how}"
+            )
         return (
-            f"{reason} after the sweep's end was sent: the worker may store {name} all "
-            f"the same (`offload db stats` on the worker shows it; `offload db remove "
-            f"{name}` takes it out)"
+            f"{reason}. The sweep's end was sent before: the worker may have stored {name} "
+            f"and its answer been lost; learn it again only if it did not {how}"
         )
 
     # --- what the control commands do (robotd.commands) ------------------------------
@@ -391,10 +418,22 @@ class Daemon:
         self.bus.publish("stopped", job_id=job.id if job else None, cancelled=cancelled)
         return job, cancelled
 
-    def cancel(self, job_id: int) -> Job:
+    def cancel(self, job_id: int) -> tuple[Job, bool | None]:
         """robotctl cancel: a waiting job is cancelled at once, the running one is stopped
-        (a turn in progress ends at once; the job ends cancelled). Raises JobError for a
-        job unknown or already finished."""
+        (a turn in progress ends at once; the job ends cancelled). A job held for a full
+        disk (robotd.held), the robot still, ends cancelled and does not resume; where the
+        job store cannot take that yet, robotd keeps it in memory and writes it once it
+        can. Returns the job as robotd holds it and, for a held one, whether the job store
+        says so yet (None for any other). Raises JobError for a job unknown or already
+        finished."""
+        why = "cancelled by robotctl cancel while held for a full disk"
+        recorded = self.disk.cancel(job_id, lambda: self._end_cancelled(job_id, why))
+        if recorded is not None:
+            job = self.store.get(job_id)
+            if not recorded:  # ended for its followers (robotctl sweep, wait) all the same
+                job = dataclasses.replace(job, state="cancelled", error=why)
+                self.bus.publish("job_finished", job=job.to_dict())
+            return job, recorded
         job = self.store.cancel(job_id)
         current = self._current
         if current is not None and current.id == job_id:
@@ -408,7 +447,15 @@ class Daemon:
             drop_spools(
                 self.s.spool_dir, self.store, [job_id]
             )  # an interrupted sweep's frames, spooled for nothing
-        return job
+        return job, None
+
+    def _end_cancelled(self, job_id: int, why: str) -> None:
+        """Write that the held job `job_id` was cancelled (robotd.held owes it until the
+        disk takes it: raises DiskFullError, nothing written, till then), then drop its
+        spooled frames and say it ended."""
+        done = self.store.finish(job_id, "cancelled", None, why)
+        drop_spools(self.s.spool_dir, self.store, [job_id])
+        self.bus.publish("job_finished", job=done.to_dict())
 
 
 __all__ = ["Daemon"]

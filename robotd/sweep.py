@@ -107,6 +107,8 @@ class Sweeps:
             sweep_id, progress = self._restart(job, sweep_id, progress, progress["link_lost"])
             resumed = False
         sent = self._resume(job, sweep_id, progress) if resumed else 0
+        if sent and not progress.get("ending"):
+            self._replay_answered(job, sweep_id, sent)
         while True:
             losses = self.base.link_losses()  # the frames before and after one do not join
             if sent == 0 and not resumed:
@@ -245,6 +247,16 @@ class Sweeps:
                 self.link.decision_for(sweep_id, seq, timeout_s=self.s.worker.reply_timeout_s)
             decision = self._drain(job, sweep_id, decision, 0.0, progress)
         progress["decision"] = decision
+
+    def _replay_answered(self, job: Job, sweep_id: str, sent: int) -> None:
+        """Wait, the robot still, until the worker has answered the last of the `sent`
+        frames a resumed sweep replayed; WorkerUnavailableError where it does not within the
+        client's tries. Turning on at once took a frame more on every try of a job whose
+        worker was still away (a lab's walk over a dropped Wi-Fi link: frames spooled 20,
+        21, 22, 23 over four tries, the robot 10 deg further each time), frames the job
+        then failed with; and a localise's replay may be safe already."""
+        while self.link.decision_for(sweep_id, sent - 1, self.s.worker.reply_timeout_s) is None:
+            self._check(job)  # a cancel or a stop while it waits; the watchdog fed
 
     def _stop_after_frames(self) -> None:
         try:
