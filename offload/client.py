@@ -348,6 +348,42 @@ class OffloadClient:
             "reconnect", was=old, now=self.endpoint, attempt=self._book.failures, resend=resend
         )
 
+    def _timed_out(self) -> None:
+        """No reply within the reply timeout: a try, said as what the connection did.
+
+        A TCP connection accepted whose handshake is still under way is not silence from
+        a worker but a slow link (about four round trips: 14 s at a 4 s round trip), a
+        path that passes nothing on, or a worker stopped: a new connection would start the
+        handshake over, so where it would be to the same endpoint the try is counted and
+        the connection kept, the requests queued on it (ZeroMQ ends a handshake itself
+        after its handshake_ivl, 30 s, and connects again)."""
+        book, link, ep = self._book, self._link, self.endpoint
+        under_way_s = link.handshaking_s
+        took_s = link.handshake_took_s
+        if under_way_s is not None:
+            book.tried(
+                "handshake",
+                f" (the TCP connection to {ep} was accepted, but its ZeroMQ handshake was "
+                f"still under way {under_way_s:.1f} s later)",
+            )
+            if link.one_endpoint:
+                book.failed_try()
+                book.arm()
+                log.warning(
+                    "handshake_under_way",
+                    endpoint=ep,
+                    under_way_s=round(under_way_s, 1),
+                    attempt=book.failures,
+                )
+                return
+        elif link.up and took_s is not None and took_s > book.timeout_s:
+            book.tried(
+                "slow",
+                f" (the link to {ep} is slow: its handshake took {took_s:.1f} s, and no reply "
+                f"came within {book.timeout_s:g} s)",
+            )
+        self._reconnect()
+
     def _pump(self, deadline: float | None, done: Callable[[], bool]) -> None:
         """Send what the window allows and handle replies until `done()` or `deadline`.
 
@@ -369,7 +405,7 @@ class OffloadClient:
                 self._receive(0)
                 return
             if book.deadline is not None and now >= book.deadline:
-                self._reconnect()
+                self._timed_out()
                 continue
             ends = [t for t in (deadline, book.deadline) if t is not None]
             ends += [when for when, _ in book.later[:1]]

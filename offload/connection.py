@@ -22,22 +22,28 @@ its handshakes went, and `handshake_failed` ends a ping at once (see offload.lin
 the events each failure gives). A sweep's connection leaves them unwatched: a retry's
 monitor message every ~0.15 s would queue up unread while robotd waits between tries, and
 a full monitor queue drops events, the HANDSHAKE_SUCCEEDED its timeouts wait for among them.
+A sweep's connection does watch CONNECTED (once per TCP connection accepted, never per
+retry), so that the client can tell a handshake under way (`handshaking_s`: a slow link
+takes about four round trips for a CURVE handshake) from nothing accepted; a reply, which
+only a handshake done lets through, counts as one succeeded where its event was lost.
 """
 
 from __future__ import annotations
+
+import time
 
 import zmq
 from zmq.utils.monitor import recv_monitor_message
 
 from offload import keys
 
-_WATCHED = zmq.EVENT_HANDSHAKE_SUCCEEDED | zmq.EVENT_DISCONNECTED
+_WATCHED = zmq.EVENT_CONNECTED | zmq.EVENT_HANDSHAKE_SUCCEEDED | zmq.EVENT_DISCONNECTED
 HANDSHAKE_FAILED = (
     zmq.EVENT_HANDSHAKE_FAILED_AUTH
     | zmq.EVENT_HANDSHAKE_FAILED_PROTOCOL
     | zmq.EVENT_HANDSHAKE_FAILED_NO_DETAIL
 )
-_DIAGNOSED = _WATCHED | zmq.EVENT_CONNECTED | zmq.EVENT_CONNECT_RETRIED | HANDSHAKE_FAILED
+_DIAGNOSED = _WATCHED | zmq.EVENT_CONNECT_RETRIED | HANDSHAKE_FAILED
 MAX_EVENTS = 1000  # a diagnosing connection's record: a 60 s check's retries (~7/s) fit
 
 
@@ -72,6 +78,10 @@ class Connection:
         self._poller.register(self.sock, zmq.POLLIN)
         self._poller.register(self._monitor, zmq.POLLIN)
         self.up = False  # a handshake succeeded and its connection has not dropped since
+        # when (time.monotonic) the current TCP connection was accepted, while its handshake
+        # is under way; how long the last handshake that succeeded took (s)
+        self._accepted_at: float | None = None
+        self.handshake_took_s: float | None = None
 
     def wait(self, timeout_ms: int) -> tuple[bool, bool]:
         """Wait up to `timeout_ms` for a reply or a connection event: (a reply is waiting,
@@ -84,11 +94,32 @@ class Connection:
                 event = msg["event"]
                 if self._diagnose and len(self.events) < MAX_EVENTS:
                     self.events.append((zmq.Event(event), int(msg["value"])))
-                if event == zmq.EVENT_HANDSHAKE_SUCCEEDED:
-                    self.up = True
-                elif event == zmq.EVENT_DISCONNECTED and self.up:
-                    self.up, dropped = False, True
-        return self.sock in events, dropped
+                if event == zmq.EVENT_CONNECTED and not self.up:
+                    self._accepted_at = time.monotonic()
+                elif event == zmq.EVENT_HANDSHAKE_SUCCEEDED:
+                    self._succeeded()
+                elif event & HANDSHAKE_FAILED:
+                    self._accepted_at = None
+                elif event == zmq.EVENT_DISCONNECTED:
+                    self._accepted_at = None
+                    if self.up:
+                        self.up, dropped = False, True
+        replied = self.sock in events
+        if replied and not self.up:
+            self._succeeded()  # its HANDSHAKE_SUCCEEDED dropped by a full monitor queue
+        return replied, dropped
+
+    def _succeeded(self) -> None:
+        if self._accepted_at is not None:
+            self.handshake_took_s = time.monotonic() - self._accepted_at
+        self.up, self._accepted_at = True, None
+
+    @property
+    def handshaking_s(self) -> float | None:
+        """How long the handshake of the TCP connection accepted has been under way (s);
+        None where no connection is accepted, or its handshake is over."""
+        at = self._accepted_at
+        return None if at is None else time.monotonic() - at
 
     @property
     def handshake_failed(self) -> bool:

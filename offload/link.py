@@ -2,9 +2,10 @@
 time, CURVE or not, moved round the client's endpoints when a try fails.
 
 The client (offload.client) decides when to move on, on a reply timeout or a dropped
-connection, and what to send again then; this holds what each new connection needs (the
-keys, the heartbeats, whether to diagnose) and which endpoint is current, and sends
-without ever blocking.
+connection, and what to send again then (not while a handshake is under way with the one
+endpoint there is: a new connection would start it over, `handshaking_s`); this holds
+what each new connection needs (the keys, the heartbeats, whether to diagnose) and which
+endpoint is current, and sends without ever blocking.
 """
 
 from __future__ import annotations
@@ -106,6 +107,22 @@ class Link:
     def up(self) -> bool:
         """Whether the current connection's handshake succeeded and it has not dropped."""
         return self._conn is not None and self._conn.up
+
+    @property
+    def handshaking_s(self) -> float | None:
+        """How long the current connection's handshake has been under way (s): its TCP
+        connection accepted, no handshake done yet; None otherwise."""
+        return None if self._conn is None else self._conn.handshaking_s
+
+    @property
+    def handshake_took_s(self) -> float | None:
+        """How long the current connection's last handshake that succeeded took (s)."""
+        return None if self._conn is None else self._conn.handshake_took_s
+
+    @property
+    def one_endpoint(self) -> bool:
+        """Whether `fail_over` would connect to the endpoint it leaves (one endpoint)."""
+        return len(set(self.endpoints)) == 1
 
     @property
     def events(self) -> list[tuple[zmq.Event, int]]:

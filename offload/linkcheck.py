@@ -14,8 +14,14 @@ answers or refuses the hello tests/offload/test_linkcheck.py):
 - `server_public_key` not the worker's key, or a CURVE robot and an insecure worker (or
   the other way round): CONNECTED, HANDSHAKE_FAILED_NO_DETAIL (now and then
   HANDSHAKE_FAILED_PROTOCOL, a mechanism mismatch), DISCONNECTED, CONNECT_RETRIED, again;
+  the NO_DETAIL's value is EPIPE (the worker closed the connection, having read it);
+- a forwarder that accepts and closes at once, its far end down (an SSH tunnel, socat,
+  docker-proxy, a TCP proxy): the same, but its values ECONNRESET now and then (closed
+  unread: a reset), which a worker never gives; so one reset says no worker is there, and
+  a close alone lists the keys and such a forwarder (`handshake_failed`);
 - a port that accepts and never speaks ZMTP (a worker SIGSTOPped: the kernel accepts for
-  it): CONNECTED alone;
+  it; a forwarder or tunnel whose far path passes nothing on, a Wi-Fi dead zone), or a
+  slow link still in its handshake (about four round trips for CURVE): CONNECTED alone;
 - a worker or broker that completes the handshake but does not answer: CONNECTED,
   HANDSHAKE_SUCCEEDED;
 - a pool broker with no worker joined answers the hello `no_worker` (`no_worker`), its
@@ -25,7 +31,9 @@ answers or refuses the hello tests/offload/test_linkcheck.py):
 - a host name that does not resolve (a typo, `laptop.local` without mDNS): CONNECT_RETRIED,
   as nothing listening, so the name is looked up once the wait is over (`no_host`).
 
-A failed handshake ends the check at once; the others wait out `timeout_s`.
+A failed handshake ends the check at once; the others wait out `timeout_s`. A reset before
+any handshake is `no_handshake` (no ZeroMQ peer there), not `handshake_failed`, whose
+advice is the keys.
 
 A robot's key refused says nothing of who refused it: a worker and a pool broker's
 frontend fail the handshake alike, and behind a pool the robot keys are the broker's, not
@@ -36,6 +44,7 @@ the workers'. So the endpoints that answered a check as a pool broker (a welcome
 
 from __future__ import annotations
 
+import errno
 import socket
 import tempfile
 import threading
@@ -183,10 +192,26 @@ def diagnose(
             f"{endpoint} refused this robot's key at the CURVE handshake (ZAP status "
             f"{status}): {_authorise(endpoint)}"
         )
+    protocol = any(e == zmq.EVENT_HANDSHAKE_FAILED_PROTOCOL for e, _ in failed)
+    if not protocol and any(v == errno.ECONNRESET for _, v in failed):
+        return "no_handshake", (
+            f"{endpoint} accepted the TCP connection and reset it before any ZeroMQ "
+            "handshake: not a worker, which closes a connection whose keys it cannot read "
+            "rather than reset it, but a forwarder (an SSH tunnel, socat, docker-proxy) "
+            "whose far end is down, or another program's port"
+        )
+    if protocol:
+        return "handshake_failed", (
+            f"the handshake with {endpoint} failed (HANDSHAKE_FAILED_PROTOCOL): one side uses "
+            "CURVE and the other is insecure, or it is no ZeroMQ peer of this version"
+        )
     if failed:
         return "handshake_failed", (
-            f"the handshake with {endpoint} failed ({_names(failed)[0]}): the worker's public "
-            "key given is not that worker's, or one side uses CURVE and the other is insecure"
+            f"{endpoint} closed the connection during the handshake ({_names(failed)[0]}): "
+            "the worker's public key given is not that worker's (a worker closes a "
+            "connection whose keys it cannot read), one side uses CURVE and the other is "
+            "insecure, or a forwarder in front of it (an SSH tunnel, socat, docker-proxy) "
+            "whose far end is down"
         )
     if zmq.EVENT_HANDSHAKE_SUCCEEDED in seen:
         return "no_welcome", (
@@ -195,8 +220,12 @@ def diagnose(
         )
     if zmq.EVENT_CONNECTED in seen:
         return "no_handshake", (
-            f"{endpoint} accepted the TCP connection but no ZeroMQ handshake came within "
-            f"{timeout_s:g} s: a worker stopped (SIGSTOP), or not an offload worker's port"
+            f"{endpoint} accepted the TCP connection but no ZeroMQ handshake finished within "
+            f"{timeout_s:g} s: a slow link (a CURVE handshake takes about four round trips: "
+            "a longer check, robotctl worker --timeout 30, tells), a network path that "
+            "passes nothing on (a Wi-Fi dead zone behind a forwarder or tunnel that accepted "
+            "the connection), a worker stopped (SIGSTOP), or not an offload worker's port; "
+            "not the keys, which fail a handshake at once"
         )
     tries = sum(1 for e, _ in events if e == zmq.EVENT_CONNECT_RETRIED)
     return "no_listener", (

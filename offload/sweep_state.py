@@ -9,7 +9,10 @@ such tries in a row, WorkerUnavailableError; any new answer starts the count aga
 The error says what the last try heard (`note`, `heard`: a broker without a worker, a
 connection that took the keys and dropped) and only then what to check: a try that heard
 nothing asks whether the worker runs and holds this robot's key (SILENT_HINT), one that
-was answered does not send the lab to the keys it got past.
+was answered does not send the lab to the keys it got past, nor does one whose TCP
+connection was accepted and whose handshake was still under way (a slow link, a dead
+path, a worker stopped: a key refused fails the handshake at once), or one answered
+after a handshake that took longer than the reply timeout (a slow link).
 A replay puts the sweep's spooled frames, then its end if it was asked for, ahead of
 everything else (`requeue`); a sweep replayed more than MAX_REPLAYS times fails.
 """
@@ -47,6 +50,13 @@ _HEARD_HINT = {
     "broker": "",  # its `no_worker` message (in the note) says what to do
     "dropped": "it took this robot's key at the handshake, then dropped the connection: "
     "did it crash or restart? (its log says)",
+    # a TCP connection accepted whose handshake never ended: a key refused ends it at once
+    "handshake": "a slow link (a CURVE handshake takes about four round trips: with a round "
+    "trip near timeout_s, robotd's worker.reply_timeout_s, raise it), a network path that "
+    "passes nothing on (a Wi-Fi dead zone behind a forwarder or tunnel that accepted the "
+    "connection), or a worker stopped (SIGSTOP); not the keys, which fail a handshake at once",
+    "slow": "the link is slow: a reply takes a round trip at least (about a quarter of the "
+    "handshake's time); give timeout_s, robotd's worker.reply_timeout_s, more than that",
 }
 
 
@@ -221,7 +231,8 @@ class SweepBook:
         self.note, self.heard = "", ""
 
     def tried(self, heard: str, note: str) -> None:
-        """What this try heard (`heard`: "broker", "dropped"), said in its error as `note`."""
+        """What this try heard (`heard`: "broker", "dropped", "handshake" under way,
+        "slow" link), said in its error as `note`."""
         self.heard, self.note = heard, note
 
     def unavailable(self, detail: str) -> WorkerUnavailableError:
@@ -250,7 +261,9 @@ class SweepBook:
         """Set the reply deadline for what is in flight (none: no deadline)."""
         # The reply clock restarts on every reply, so a slow but working worker is fine.
         # An end's long timeout is for a worker working on it: with no connection up (the
-        # worker gone, not back yet) none is, and the frame timeout applies until one is.
+        # worker gone, not back yet, or its handshake not done) none is, and the frame
+        # timeout applies until one is. A handshake under way when that runs out is a try
+        # but is not cut (offload.client `_timed_out`).
         if not self.in_flight:
             self.deadline = None
             return

@@ -38,8 +38,10 @@ def _with_setting(s: Settings, r: LinkReport) -> LinkReport:
             "robot (give worker.server_public_key and worker.client_key, or serve it --insecure)"
         )
     else:
+        # where no forwarder stands between: a closed handshake is a key or CURVE mismatch
         hint = (
             f"check that worker.server_public_key ({s.worker.server_public_key}) is that "
-            "worker's worker.key, and that it does not serve --insecure"
+            "worker's worker.key, and that it does not serve --insecure (or, behind a "
+            "forwarder such as an SSH tunnel, that its far end is up)"
         )
     return dataclasses.replace(r, error=f"{r.error}; {hint}")
