@@ -70,7 +70,10 @@ class LiveLine(ProgressColumn):
     place's ratio and SAFE are always whole, and what room is left goes, in turn, to the
     best place's name (cut to no fewer than PLACE_MIN cells), the job's kind (a learn's
     place name), BAR_MIN cells of bar, the free text (area, agreement) and the rest of the
-    bar. The task's fields: `job` ("job 12") and said()'s."""
+    bar. A `note` (a worker that does not answer, robotd.follow_quiet) comes after the best
+    place: its words before " (" always whole (`NO ANSWER for 7 s`), the rest where room is
+    left after the place's name and the job's kind. The task's fields: `job` ("job 12"),
+    `note` and said()'s."""
 
     def render(self, task: Task) -> _Fitted:
         return _Fitted(task)
@@ -97,7 +100,12 @@ class _Fitted:
         detail = Text(f"  {f['detail']}") if f["detail"] else Text()
         best = len(f"best   {lead}") + 1 if lead else 0  # and the place's name
         place_w = min(place.cell_len, PLACE_MIN) if lead else 0
+        note = (
+            Text(f"  {f['note']}" if lead else f["note"], style="yellow") if f.get("note") else None
+        )
+        note_w = len(note.plain.split(" (")[0]) if note else 0  # never cut
         left = width - (head + 1 + frames.cell_len + 1 + elapsed.cell_len + best + place_w)
+        left -= note_w + (0 if lead or not note else 1)
 
         def take(most: int, least: int = 0) -> int:
             """Up to `most` cells of what is left; none where fewer than `least` are."""
@@ -108,6 +116,7 @@ class _Fitted:
 
         place_w += take(place.cell_len - place_w) if lead else 0
         desc_w = head + take(desc.cell_len - head)
+        note_w += take(note.cell_len - note_w) if note else 0
         bar_w = take(BAR_MIN + 1, BAR_MIN + 1)  # its space before it included
         detail_w = take(detail.cell_len, DETAIL_MIN + 2) if detail else 0
         bar_w += take(BAR_MAX - BAR_MIN) if bar_w else 0
@@ -120,10 +129,16 @@ class _Fitted:
         if lead:
             place.truncate(place_w, overflow="ellipsis")
             best_text = Text.assemble("best ", place, f"  {lead}")
+            if note:
+                note.truncate(note_w, overflow="ellipsis")
+                best_text.append_text(note)
             if detail_w:
                 detail.truncate(detail_w, overflow="ellipsis")
                 best_text.append_text(detail)
             line.append(best_text)
+        elif note:
+            note.truncate(note_w, overflow="ellipsis")
+            line.append(note)
         return [*line, elapsed]
 
     def __rich_measure__(self, console: Console, options: ConsoleOptions) -> Measurement:

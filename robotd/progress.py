@@ -8,14 +8,22 @@ the free text (robotd.live_line).
 
 A job whose offload worker is unreachable is not over: robotd keeps it (interrupted, its
 frames spooled) and tries again (`job_waiting`), so robotctl says it waits and goes on
-following it. A job robotd leaves because it is shutting down (`job_interrupted`) resumes
-at robotd's next start: robotctl says so and exits 7."""
+following it. Before that, while the worker does not answer within its link tries, robotd
+sends no event: robotctl reads robotd's status about once a second and says what status
+says (robotd.follow_quiet), then that the worker answers again. A job robotd leaves
+because it is shutting down (`job_interrupted`) resumes at robotd's next start: robotctl
+says so and exits 7.
+
+A sweep resumed from its spool (after a worker away, or robotd's restart) has its frames
+sent again, and their decisions come again: those shown before are not shown again, so its
+count goes on from where it was rather than run from 1/N once more."""
 
 from __future__ import annotations
 
 import argparse
 import json
 from collections.abc import Iterator
+from pathlib import Path
 from typing import Any, cast
 
 from rich.console import Console
@@ -33,9 +41,10 @@ from rich.text import Text
 
 from robotd.ctl_console import OutputConsole
 from robotd.exit_codes import CANCELLED, FAILED, INTERRUPTED, NOT_SURE, OK, TIMEOUT
+from robotd.follow_quiet import WorkerQuiet
 from robotd.learn_told import told_before
 from robotd.live_line import LiveLine, said
-from robotd.status_view import fmt_ratio, fmt_score, waiting_head, waiting_lines
+from robotd.status_view import fmt_ratio, fmt_score, guess, waiting_head, waiting_lines
 from robotd.words import counted
 
 
@@ -81,6 +90,7 @@ def follow(
         total=total,
         completed=progressed.get("frames_sent", 0),
         job=f"job {job_id}",
+        note="",
         **said({}),
     )
     started = job.get("started_s")
@@ -89,47 +99,73 @@ def follow(
     decision: dict[str, Any] = {}
     finished: dict[str, Any] | None = None
     interrupted: dict[str, Any] | None = None
+    # the newest decision shown, per sweep: a resumed sweep's decisions come again
+    shown_upto: dict[str, int] = {}
+    # the worker's silence, which no event says until the link's tries run out: read from
+    # robotd's status and said in words (--json prints robotd's events alone, as before)
+    socket = getattr(args, "socket", None)
+    silence = WorkerQuiet(Path(socket) if socket and shown else None, job_id)
+
+    def say(lines: list[str]) -> None:
+        progress.update(task, note=silence.note)
+        for line in lines:
+            progress.console.print(f"[yellow]{escape(line)}[/]")
+
     with progress:
-        for ev in stream:
-            if time.monotonic() > deadline:
-                break
-            if ev is None or _job_of(ev) != job_id:
-                continue
-            kind = ev["event"]
-            if kind == "sweep_started":
-                progress.update(task, total=ev["frames"], completed=ev.get("resumed_at", 0))
-            elif kind == "frame":
-                if not piped_decisions:
-                    progress.update(task, completed=ev["seq"] + 1)
-                    if shown and not live:
+        try:
+            for ev in stream:
+                if time.monotonic() > deadline:
+                    break
+                say(silence.poll())
+                if ev is None or _job_of(ev) != job_id:
+                    continue
+                kind = ev["event"]
+                if kind == "sweep_started":
+                    progress.update(task, total=ev["frames"], completed=ev.get("resumed_at", 0))
+                elif kind == "frame":
+                    if not piped_decisions:
+                        progress.update(task, completed=ev["seq"] + 1)
+                        if shown and not live:
+                            console.print(_line(columns, progress.tasks[0]))
+                elif kind == "decision":
+                    decision = ev
+                    if quiet:
+                        print(json.dumps(ev), flush=True)
+                    say(silence.answered())
+                    sweep, n = str(ev.get("sweep_id")), int(ev.get("frame_count") or 0)
+                    if n and n <= shown_upto.get(sweep, 0):
+                        # a resumed sweep's frames' decisions, shown before: on, from there
+                        continue
+                    shown_upto[sweep] = n
+                    progress.update(task, **said(ev))
+                    done = n or int(progress.tasks[0].completed)
+                    if piped_decisions and done > replayed:
+                        # the frames it was made from, with its words: a line on each frame
+                        # sent showed the decision of the frame before, which comes later
+                        progress.update(task, completed=done)
                         console.print(_line(columns, progress.tasks[0]))
-            elif kind == "decision":
-                decision = ev
-                if quiet:
-                    print(json.dumps(ev), flush=True)
-                progress.update(task, **said(ev))
-                done = int(ev.get("frame_count") or progress.tasks[0].completed)
-                if piped_decisions and done > replayed:
-                    # the frames it was made from, with its words: a line on each frame sent
-                    # showed the decision of the frame before, which comes back later
-                    progress.update(task, completed=done)
-                    console.print(_line(columns, progress.tasks[0]))
-            elif kind == "job_waiting":
-                if quiet:
-                    print(json.dumps(ev), flush=True)
-                else:
-                    progress.console.print(waiting_line(job_id, ev))
-            elif kind in ("base_link_lost", "sweep_restarted", "camera_lost", "job_held"):
-                if quiet:
-                    print(json.dumps(ev), flush=True)
-                else:
-                    progress.console.print(device_line(job_id, ev))
-            elif kind == "job_interrupted" and ev.get("state") == "interrupted":
-                interrupted = ev
-                break
-            elif kind == "job_finished":
-                finished = ev["job"]
-                break
+                elif kind == "job_waiting":
+                    silence.waiting()
+                    say([])
+                    if quiet:
+                        print(json.dumps(ev), flush=True)
+                    else:
+                        progress.console.print(waiting_line(job_id, ev))
+                elif kind in ("base_link_lost", "sweep_restarted", "camera_lost", "job_held"):
+                    if kind == "sweep_restarted":
+                        replayed = 0  # a new sweep from its first frame: counted from 1
+                    if quiet:
+                        print(json.dumps(ev), flush=True)
+                    else:
+                        progress.console.print(device_line(job_id, ev))
+                elif kind == "job_interrupted" and ev.get("state") == "interrupted":
+                    interrupted = ev
+                    break
+                elif kind == "job_finished":
+                    finished = ev["job"]
+                    break
+        finally:
+            silence.close()
     if interrupted is not None:
         if quiet:
             print(json.dumps(interrupted), flush=True)
@@ -304,7 +340,7 @@ def _report(console: Console, job: dict[str, Any], last: dict[str, Any]) -> None
         said, sweep = f"{d.get('best_place')}[/] ({d.get('status')}, safe)", "the stored sweep"
     else:
         what = "unknown place" if d.get("status") == "unknown" else "not yet sure of the place"
-        said = f"{what}[/] (best guess {d.get('best_place')}, not safe)"
+        said = f"{what}[/] ({guess(d)}, not safe)"
         sweep = "the best guess's stored sweep"
     console.print(
         f"[bold]decision: {said}, ratio "

@@ -72,15 +72,26 @@ def worker_line(w: dict[str, Any]) -> str:
     """The worker's line of `status`: where a running job's requests have waited for an
     answer longer than a working worker takes, how long, and the tries left."""
     line = f"worker: {', '.join(w['endpoints'])}{' (INSECURE)' if w['insecure'] else ''}"
-    u = w.get("unanswered")
+    said = worker_quiet(w.get("unanswered"))
+    return f"{line}; {said}" if said else line
+
+
+def worker_quiet(u: dict[str, Any] | None) -> str:
+    """What status (and a follower of the job, robotd.follow_quiet) says of a worker that
+    has not answered the running job for QUIET_WORKER_S or more (`worker.unanswered`);
+    "" before then. The count is of the requests (frames, a sweep's end) not answered yet:
+    those sent, at most worker.max_in_flight, and those queued behind them (the next frame;
+    after a reconnect or a resume, the spooled frames sent again), so it may exceed
+    max_in_flight. The try is the link's (worker.retries + 1 a job's attempt), not the
+    job's attempt (jobs.max_attempts, `waiting_lines`)."""
     if not u or u["silent_s"] < QUIET_WORKER_S:
-        return line
+        return ""
     if u["end"] and not u["failed_tries"]:
-        return f"{line}; the sweep's end sent {u['silent_s']:.0f} s ago, the worker on it"
+        return f"the sweep's end sent {u['silent_s']:.0f} s ago, the worker on it"
     return (
-        f"{line}; NO ANSWER from {u['endpoint']} for {u['silent_s']:.0f} s"
-        f" ({counted(u['unanswered'], 'request')} waiting; try {u['failed_tries'] + 1} of"
-        f" {u['tries']}, then the job waits for the worker)"
+        f"NO ANSWER from {u['endpoint']} for {u['silent_s']:.0f} s"
+        f" ({counted(u['unanswered'], 'request')} unanswered, sent or queued to send; link try"
+        f" {u['failed_tries'] + 1} of {u['tries']}, then the job waits for the worker)"
     )
 
 
@@ -121,7 +132,7 @@ def outcome(kind: str, result: dict[str, Any]) -> str:
         said = (
             f"{d.get('best_place')} ({d.get('status')})"
             if d.get("status") == "confident"
-            else f"{d.get('status')} (best guess {d.get('best_place')})"
+            else f"{d.get('status')} ({guess(d)})"
         )
         return said + (f", area {d['area']} sure" if d.get("area") and d.get("area_safe") else "")
     if kind == "learn" and result.get("stored") is not None:
@@ -130,6 +141,15 @@ def outcome(kind: str, result: dict[str, Any]) -> str:
     if kind == "rotate" and result.get("turned_deg") is not None:
         return f"turned {result['turned_deg']:+.1f} deg"
     return ""
+
+
+def guess(d: dict[str, Any]) -> str:
+    """A decision's best guess in words: "best guess kitchen", or, where no frame has
+    matched anything yet (best_place null), "no place matched" ("best guess None" before)."""
+    place = d.get("best_place")
+    if place is not None:
+        return f"best guess {place}"
+    return "no place matched yet" if d.get("status") == "not_yet" else "no place matched"
 
 
 def resumed(job: dict[str, Any]) -> str:
@@ -166,9 +186,10 @@ def waiting_lines(
     links: list[dict[str, Any]],
 ) -> list[str]:
     """A job waiting for its worker between tries, as `status` and a follower of the job
-    say it: the try that failed, when robotd tries again, why, and each endpoint's why."""
+    say it: the job's attempt that failed (jobs.max_attempts; each of its link tries, the
+    worker line's, had failed), when robotd tries again, why, and each endpoint's why."""
     return [
-        f"{waiting_head(job_id)} (try {attempt} of {max_attempts} failed; robotd tries again"
+        f"{waiting_head(job_id)} (attempt {attempt} of {max_attempts} failed; robotd tries again"
         f" in {retry_s} s, the frames so far are kept): {reason}",
         *(f"  {link.get('endpoint')}: {link.get('error')}" for link in links),
     ]

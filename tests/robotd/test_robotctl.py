@@ -293,7 +293,7 @@ def test_robotctl_says_a_job_waits_for_the_worker_in_words(tmp_path: Path) -> No
         stack.close()
     assert (1, True, True) == (
         r.returncode,
-        "waiting for the offload worker (try 1 of 2 failed" in r.stdout,
+        "waiting for the offload worker (attempt 1 of 2 failed" in r.stdout,
         "job 1 failed" in r.stdout,
     ), r.stdout + r.stderr
 
@@ -315,7 +315,7 @@ def test_robotctl_status_says_a_job_waits_for_the_worker_and_why(tmp_path: Path)
         r.returncode,
         first[0].startswith("robotd: waiting, up ") and first[0].endswith(" s, 0 queued"),
         first[1].startswith(
-            "job 1 waiting for the offload worker (try 1 of 2 failed; robotd tries again in "
+            "job 1 waiting for the offload worker (attempt 1 of 2 failed; robotd tries again in "
         ),
         "the frames so far are kept): offload worker unavailable: " in first[1],
     ), r.stdout + r.stderr

@@ -58,6 +58,7 @@ def test_status_says_the_worker_has_not_answered_for_a_while(tmp_path: Path) -> 
     (line,) = [x for x in quiet.stdout.splitlines() if x.startswith("worker: ")]
     assert (True, True, "NO ANSWER" in after.stdout) == (
         f"; NO ANSWER from tcp://127.0.0.1:{port} for " in line,
-        " requests waiting; try " in line and " of 4, then the job waits for the worker)" in line,
+        " requests unanswered, sent or queued to send; link try " in line
+        and " of 4, then the job waits for the worker)" in line,
         False,
     ), quiet.stdout + after.stdout
