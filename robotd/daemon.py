@@ -28,6 +28,7 @@ from robotd.abort import Abort, Aborted
 from robotd.control import EventBus
 from robotd.errors import (
     DiskFullError,
+    JobEndedError,
     JobError,
     RobotdError,
     SafetyStopError,
@@ -412,6 +413,12 @@ class Daemon:
         with self._lock:
             self.abort.set("stopped by robotctl stop")
             job = self._current
+        # A job held for a full disk is no waiting job of the store's (it says running,
+        # its interruption owed): cancelled as robotctl cancel does, or it resumed once the
+        # disk had room and turned the robot after the stop.
+        held: int | None = (self.disk.status or {}).get("job_id")
+        if held is not None:
+            self._cancel_held(held, "stopped by robotctl stop while held for a full disk")
         cancelled = self.store.cancel_all_waiting("cancelled by robotctl stop")
         drop_spools(self.s.spool_dir, self.store, cancelled)
         log.warning("stop_requested", running_job=job.id if job else None, cancelled=cancelled)
@@ -448,6 +455,11 @@ class Daemon:
                 self.s.spool_dir, self.store, [job_id]
             )  # an interrupted sweep's frames, spooled for nothing
         return job, None
+
+    def _cancel_held(self, job_id: int, why: str) -> None:
+        """The held job `job_id` not to resume (robotd.held), unless it has ended."""
+        with contextlib.suppress(JobEndedError):
+            self.disk.cancel(job_id, lambda: self._end_cancelled(job_id, why))
 
     def _end_cancelled(self, job_id: int, why: str) -> None:
         """Write that the held job `job_id` was cancelled (robotd.held owes it until the

@@ -128,3 +128,23 @@ def test_a_job_whose_end_waits_for_the_disk_cannot_be_cancelled(tmpfs: Path) -> 
         cleared,
         got,
     ), refused.value
+
+
+def test_a_stop_while_a_job_is_held_on_a_full_disk_cancels_it_for_good(
+    held: tuple[InProcess, ControlServer, int, Path],
+) -> None:
+    """`robotctl stop` while a full disk holds a job (the store still says running) ends
+    the held job as a cancel does: once space is freed it is written cancelled and the
+    robot does not turn again (it resumed and turned all the way)."""
+    rp, srv, job_id, fill = held
+    heading = rp.true_heading_deg()
+    robotctl("--socket", str(srv.path), "stop")
+    fill.unlink()
+    for _ in range(3):
+        rp.daemon.run_once()
+    got = rp.store.get(job_id)
+    assert ("cancelled", "stopped by robotctl stop while held for a full disk", heading) == (
+        got.state,
+        got.error,
+        rp.true_heading_deg(),
+    ), got
