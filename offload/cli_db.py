@@ -6,14 +6,18 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 from offload.cli_camera import add_parser as add_camera_parser
 from offload.cli_lookalikes import add_parser as add_lookalikes_parser
 from offload.cli_paths import check_writable
+from offload.cli_serve import _positive as positive
 from robotd.words import counted
 from vision.config import SPEC_HELP
+from vision.dataset import MAX_PIXELS
 from vision.schema import SCHEMA_VERSION, upgraded
 
 if TYPE_CHECKING:
@@ -33,6 +37,13 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     imp.add_argument("--db", type=Path, required=True, help="database file (created if absent)")
     imp.add_argument("--config", default="default", help=SPEC_HELP + " (default: default)")
     imp.add_argument("--replace", action="store_true", help="replace visits already stored")
+    imp.add_argument(
+        "--max-pixels",
+        type=positive(int),
+        default=MAX_PIXELS,
+        help="largest frame, width x height, as offload serve's (default: 1920x1080 = "
+        f"{MAX_PIXELS}): a larger one is refused before anything is extracted",
+    )
     imp.set_defaults(func=_import)
 
     ex = dsub.add_parser(
@@ -134,10 +145,8 @@ def writing(path: Path, create: bool = True) -> KeypointDB:
 def _import(args: argparse.Namespace) -> int:
     from contextlib import ExitStack
 
-    from rich.progress import Progress
-
     from vision.config import preset
-    from vision.dataset import dataset_areas, scan
+    from vision.dataset import dataset_areas, frame_sizes, mixed_sizes, scan
     from vision.db_file import check_path
     from vision.visits import prepare_visit
 
@@ -153,13 +162,17 @@ def _import(args: argparse.Namespace) -> int:
         areas = dataset_areas(args.dataset, visits)
         if db is not None:
             db.check_import(cfg, [(v.place, v.visit) for v in visits], args.replace)
+        # every frame's header, a few bytes each: too large, or cut short, before extraction
+        sizes = frame_sizes(visits, args.max_pixels, "--max-pixels N")
+        mixed = mixed_sizes(sizes)
+        if mixed is not None:
+            print(f"offload db import: {mixed}", file=sys.stderr)
         prepared = []
-        with Progress(transient=True) as progress:
-            task = progress.add_task("extracting", total=len(visits))
+        with _visits_done(len(visits)) as done:
             for v in visits:
                 names = [str(p) for _, p in v.frames]
                 prepared.append(prepare_visit(v.place, v.visit, v.load(), cfg, names))
-                progress.advance(task)
+                done(f"{v.place}/{v.visit}")
         if db is None:
             db = stack.enter_context(writing(args.db))
         infos = db.write_visits(prepared, cfg, replace=args.replace, areas=areas)
@@ -171,6 +184,36 @@ def _import(args: argparse.Namespace) -> int:
         f"{args.db}: {kp} keypoints, {kept} after pruning"
     )
     return 0
+
+
+@contextmanager
+def _visits_done(total: int) -> Iterator[Callable[[str], None]]:
+    """A callable to tell as each of `total` visits is extracted: a bar on a terminal's
+    stderr; elsewhere (a log, a pipe, a job runner) a line on stderr per visit, since a bar
+    there showed nothing but an empty line for the minutes an import takes."""
+    import time
+
+    if sys.stderr.isatty():
+        from rich.console import Console
+        from rich.progress import Progress
+
+        with Progress(console=Console(stderr=True), transient=True) as progress:
+            task = progress.add_task("extracting", total=total)
+            yield lambda _: progress.advance(task)
+        return
+    t0 = time.monotonic()
+    count = 0
+
+    def line(name: str) -> None:
+        nonlocal count
+        count += 1
+        print(
+            f"offload db import: extracted {name} ({count}/{total}, {time.monotonic() - t0:.0f} s)",
+            file=sys.stderr,
+            flush=True,
+        )
+
+    yield line
 
 
 def _export(args: argparse.Namespace) -> int:

@@ -22,6 +22,7 @@ from pathlib import Path
 from offload.logs import LEVELS
 from robotd.errors import ConfigError
 from vision.config import SPEC_HELP
+from vision.dataset import MAX_PIXELS
 
 
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -38,8 +39,8 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument(
         "--max-pixels",
         type=_positive(int),
-        default=1920 * 1080,
-        help="largest frame, width x height (default: 1920x1080 = 2073600)",
+        default=MAX_PIXELS,
+        help=f"largest frame, width x height (default: 1920x1080 = {MAX_PIXELS})",
     )
     p.add_argument(
         "--max-learn-mb",

@@ -68,10 +68,11 @@ from offload.protocol import DecisionFields, End, Final, Frame, Hello, Welcome
 from offload.worker_frames import check_frame, open_learn, read_only_here, take_frame
 from offload.worker_replies import decision_fields, error, reply_for
 from offload.worker_sweeps import HeldSweep, HeldSweeps, short
+from vision.dataset import MAX_PIXELS
 
 log = structlog.get_logger("offload.worker")
 
-DEFAULT_MAX_PIXELS = 1920 * 1080  # a frame's width x height; SIFT time and memory grow with it
+DEFAULT_MAX_PIXELS = MAX_PIXELS  # a frame's width x height: the one limit import takes too
 DEFAULT_MAX_LEARN_BYTES = 512 * 2**20  # learn frames (and their features) held, all sweeps
 # a sweep: one frame a degree all the way round, the most robotd's `sweep.frames` takes
 DEFAULT_MAX_FRAMES_PER_SWEEP = 360

@@ -19,6 +19,7 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -28,6 +29,9 @@ from vision.dataset import VisitDir, dataset_areas, scan
 from vision.extract import Features, decode, extract_all
 from vision.prune import keep_masks
 from vision.visits import SetRecord, visit_records
+
+if TYPE_CHECKING:  # vision.camera imports vision.visits
+    from vision.camera import FovEstimate
 
 PROTOCOLS = ("loo", "lopo", "kfold", "robustness")
 PROTOCOLS_SAID = f"{', '.join(PROTOCOLS[:-1])} or {PROTOCOLS[-1]}"
@@ -84,6 +88,25 @@ def load_corpora(
             i = settings.index(c.extract)
             corpora[_corpus_key(c)] = _corpus(visits, [fs[i] for fs in feats], c, areas)
     return [corpora[_corpus_key(c)] for c in configs]
+
+
+def measure_visit(visit: VisitDir, config: VisionConfig, workers: int = 2) -> FovEstimate | None:
+    """The field of view one visit's frames measure, extracted, pruned and measured as
+    `offload db import` stores it with the visit (vision.visits.prepare_extracted:
+    vision.camera.estimate_hfov from `config`'s field of view); None where too few steps
+    are measured. DatasetError naming a frame that does not decode."""
+    from vision.camera import estimate_hfov
+
+    paths = [p for _, p in visit.frames]
+    with ThreadPoolExecutor(workers) as pool:
+        feats = list(pool.map(lambda p: extract_all(read_frame(p), [config.extract])[0], paths))
+    headings = [float(h) for h, _ in visit.frames]
+    masks = keep_masks(
+        [f.descriptors for f in feats], headings, config.match.threshold, config.score.step_deg
+    )
+    images = [partial(read_frame, path) for path in paths]
+    records = visit_records(visit.place, visit.visit, headings, images, feats, masks)
+    return estimate_hfov(records, config.votes.hfov_deg)
 
 
 def _corpus_key(config: VisionConfig) -> tuple[object, ...]:

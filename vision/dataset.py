@@ -1,12 +1,15 @@
 """The dataset layout: DATASET/<place>/<visit>/<heading>.jpg|png, heading in whole degrees.
 
-`scan` checks the whole folder before anything is extracted or written: a bad name, a
-missing heading, an unreadable file or one frame file in two visits (a symlinked or
-hard-linked copy: a visit benched against itself) is refused with an error naming the file.
-What file managers leave behind (hidden files such as .DS_Store, Thumbs.db, desktop.ini)
-is skipped at every level. A visit
+`scan` checks the whole folder's layout before anything is extracted or written: a bad
+name, a missing heading, an unreadable file or one frame file in two visits (a symlinked or
+hard-linked copy: a visit benched against itself) is refused with an error naming the file
+and how to put it right. What file managers leave behind (hidden files such as .DS_Store,
+Thumbs.db, desktop.ini) is skipped at every level, and so are notes (.txt, .md). A visit
 folder may also hold `truth.json` (ground truth written by the renderer, see docs/world.md),
-and DATASET/dataset.json the renderer's settings and the places' `areas`.
+and DATASET/dataset.json the renderer's settings and the places' `areas`. `frame_sizes`
+then reads every frame's header (its size, and that the file is whole), a few bytes a
+frame: a frame larger than a worker takes, or one cut short, is refused before minutes of
+extraction; a frame whose data is damaged within is found only as it is decoded.
 """
 
 from __future__ import annotations
@@ -16,10 +19,12 @@ import math
 import os
 import re
 import shutil
+import struct
+import unicodedata
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, TypedDict
+from typing import Any, BinaryIO, TypedDict
 
 from robotd.errors import DatasetError
 from vision.names import NAME_RULE, is_name
@@ -28,6 +33,12 @@ FRAME_RE = re.compile(r"^(\d{1,3})\.(jpg|jpeg|png)$", re.IGNORECASE)
 EXTRA_FILES = {"truth.json"}
 # what Windows' Explorer writes beside images (macOS's .DS_Store is hidden, skipped as such)
 OS_FILES = {"thumbs.db", "desktop.ini"}
+# a lab's notes, skipped at every level (and dataset.json, manifests, at the top)
+NOTE_SUFFIXES = (".md", ".txt")
+# The largest frame, width x height, a worker takes unless told otherwise (offload serve
+# --max-pixels and offload.worker.DEFAULT_MAX_PIXELS take this number): SIFT's time and memory
+# grow with the pixels (a visit of 12-megapixel photos took 436 s and 4.25 GB to import).
+MAX_PIXELS = 1920 * 1080
 
 
 class Truth(TypedDict, total=False):
@@ -75,12 +86,14 @@ def scan(root: str | Path, step_deg: int = 10) -> list[VisitDir]:
     visits: list[VisitDir] = []
     for place_dir in _entries(root):
         if not place_dir.is_dir():
-            if place_dir.suffix.lower() in (".json", ".md", ".txt"):
+            if place_dir.suffix.lower() in (".json", *NOTE_SUFFIXES):
                 continue  # dataset-level notes and manifests
             raise DatasetError(f"{place_dir}: expected a place folder, found a file")
         _check_name(place_dir, "place")
         for visit_dir in _entries(place_dir):
             if not visit_dir.is_dir():
+                if visit_dir.suffix.lower() in NOTE_SUFFIXES:
+                    continue  # a place's notes
                 raise DatasetError(f"{visit_dir}: expected a visit folder, found a file")
             _check_name(visit_dir, "visit")
             visits.append(_scan_visit(place_dir.name, visit_dir, expected))
@@ -119,8 +132,23 @@ def _check_distinct(visits: Sequence[VisitDir]) -> None:
 
 
 def _check_name(path: Path, what: str) -> None:
+    """DatasetError naming a folder whose name breaks the rule (it travels in a learn's
+    frames and becomes a folder again on export), with a spelling that keeps it."""
     if not is_name(path.name):
-        raise DatasetError(f"{path}: bad {what} name {path.name!r} ({NAME_RULE})")
+        said = f"{path}: bad {what} name {path.name!r} ({NAME_RULE}): rename the folder"
+        allowed = allowed_spelling(path.name)
+        if allowed is not None:
+            said += f", e.g. {allowed!r}"
+        raise DatasetError(said)
+
+
+def allowed_spelling(name: str) -> str | None:
+    """`name` spelled by the rule, where it can be (accents dropped, spaces and other
+    characters as '-'): 'Room 101' -> 'Room-101', 'küche' -> 'kuche'; None where nothing of
+    it is left."""
+    ascii_name = unicodedata.normalize("NFKD", name).encode("ascii", "ignore").decode()
+    spelled = re.sub(r"[^A-Za-z0-9_.\-]+", "-", ascii_name).strip("-_.")
+    return spelled if spelled and is_name(spelled) else None
 
 
 def _scan_visit(place: str, visit_dir: Path, expected: set[int]) -> VisitDir:
@@ -135,14 +163,20 @@ def _scan_visit(place: str, visit_dir: Path, expected: set[int]) -> VisitDir:
                 raise DatasetError(f"{f}: not valid JSON: {err}") from err
             truth_file = f
             continue
+        if f.suffix.lower() in NOTE_SUFFIXES and not f.is_dir():
+            continue  # a visit's notes
         m = FRAME_RE.match(f.name)
         if not m:
+            last = max(expected)
             raise DatasetError(
-                f"{f}: bad frame name (expected <heading>.jpg|png, heading in whole degrees)"
+                f"{f}: bad frame name: a frame is named by its heading in whole degrees, "
+                f"000.jpg, {min(expected - {0}, default=0):03d}.jpg ... {last:03d}.jpg "
+                "(.jpeg or .png too; notes .txt or .md): rename a camera's IMG_0000.JPG ... "
+                "by the heading each was taken at"
             )
         heading = int(m.group(1))
         if heading not in expected:
-            raise DatasetError(f"{f}: heading {heading} is not one of 0, 10, ... 350")
+            raise DatasetError(_off_grid(f, heading, expected))
         if heading in frames:
             raise DatasetError(f"{f}: heading {heading} appears twice ({frames[heading].name})")
         frames[heading] = f
@@ -157,6 +191,30 @@ def _scan_visit(place: str, visit_dir: Path, expected: set[int]) -> VisitDir:
     if truth_file is not None:
         _check_truth(truth_file, truth, len(frames))
     return VisitDir(place, visit_dir.name, visit_dir, tuple(sorted(frames.items())), truth)
+
+
+def _off_grid(f: Path, heading: int, expected: set[int]) -> str:
+    """Why a frame's heading is refused, and the way forward: a sweep at a finer step
+    (72 frames at 5 deg) keeps every n-th frame, or is taken with the finer step
+    throughout (score.step_deg, which the worker and robotd's sweep.step_deg must share)."""
+    step = min(expected - {0}, default=360)
+    said = f"{f}: heading {heading} is not one of 0, {step}, ... {max(expected)}"
+    headings = [
+        int(m.group(1)) for p in _entries(f.parent) if (m := FRAME_RE.match(p.name)) is not None
+    ]
+    finer = math.gcd(step, *headings)
+    if finer < step and sorted(set(headings)) == list(range(0, 360, finer)):
+        every = step // finer
+        said += (
+            f": the visit holds a frame every {finer} deg ({len(headings)} frames), a sweep "
+            f"one every {step}: keep every {every}{'nd' if every == 2 else 'th'} frame (000, "
+            f"{step:03d}, ... {max(expected):03d}) and move the others out, or take every visit "
+            f"at {finer} deg and use --config default+score.step_deg={finer} (a worker served "
+            f"with it; robotd's sweep.step_deg {finer}, sweep.frames {360 // finer})"
+        )
+    else:
+        said += f" (a frame every {step} deg)"
+    return said
 
 
 def _number(v: object) -> bool:
@@ -291,3 +349,159 @@ def write_dataset(
         shutil.rmtree(partial, ignore_errors=True)
         raise
     return out
+
+
+# JPEG start-of-frame markers (every coding process; not DHT C4, JPG C8, DAC CC), as
+# offload.codec reads them from a frame's bytes
+_SOF = frozenset({0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF})
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+_PNG_END = b"\x00\x00\x00\x00IEND\xaeB`\x82"
+_MAX_JPEG_SEGMENTS = 256
+
+
+def frame_size(path: Path) -> tuple[int, int]:
+    """(width, height) of a frame file as it decodes (a JPEG's EXIF orientation turning
+    it upright), read from its header: a few bytes, nothing decoded. A file whose header
+    cannot be read, or that does not end as a whole JPEG or PNG does (cut short, or with
+    bytes after its end), is decoded to tell (vision.extract.decode): DatasetError naming
+    it where it does not decode, as extraction would."""
+    try:
+        with path.open("rb") as f:
+            head = f.read(8)
+            got = _png_size(f) if head == _PNG_SIGNATURE else _jpeg_size(f)
+            f.seek(-min(12, f.seek(0, os.SEEK_END)), os.SEEK_END)
+            tail = f.read()
+    except OSError as err:
+        raise DatasetError(f"{path}: unreadable ({err.strerror})") from err
+    whole = tail.endswith(_PNG_END if head == _PNG_SIGNATURE else b"\xff\xd9")
+    if got is not None and whole and got[0] > 0 and got[1] > 0:
+        return got
+    from vision.extract import decode  # OpenCV, only for a file the header cannot tell
+
+    image = decode(path.read_bytes(), str(path))
+    return image.shape[1], image.shape[0]
+
+
+def _png_size(f: BinaryIO) -> tuple[int, int] | None:
+    f.seek(12)
+    ihdr = f.read(12)
+    if len(ihdr) < 12 or ihdr[:4] != b"IHDR":
+        return None
+    width, height = struct.unpack(">II", ihdr[4:12])
+    return width, height
+
+
+def _jpeg_size(f: BinaryIO) -> tuple[int, int] | None:
+    """A JPEG's size from its start of frame, turned as its EXIF orientation says."""
+    f.seek(0)
+    if f.read(3) != b"\xff\xd8\xff":
+        return None
+    f.seek(2)
+    turned = False
+    for _ in range(_MAX_JPEG_SEGMENTS):
+        b = f.read(1)
+        if b != b"\xff":
+            return None
+        while b == b"\xff":  # the marker, after any fill bytes
+            b = f.read(1)
+        if not b:
+            return None
+        marker = b[0]
+        if marker == 0x01 or 0xD0 <= marker <= 0xD7:  # no length follows
+            continue
+        if marker in (0xD9, 0xDA):  # end of image, or scan data before any frame header
+            return None
+        raw = f.read(2)
+        if len(raw) < 2 or int.from_bytes(raw, "big") < 2:
+            return None
+        length = int.from_bytes(raw, "big") - 2
+        if marker in _SOF:
+            body = f.read(5)
+            if len(body) < 5:
+                return None
+            height, width = struct.unpack(">HH", body[1:5])
+            return (height, width) if turned else (width, height)
+        if marker == 0xE1:  # APP1: EXIF, whose orientation 5-8 turns the picture a quarter
+            body = f.read(length)
+            turned = turned or _exif_orientation(body) in (5, 6, 7, 8)
+        else:
+            f.seek(length, os.SEEK_CUR)
+    return None
+
+
+def _exif_orientation(app1: bytes) -> int | None:
+    """The Orientation (0x0112) of an APP1 segment's EXIF IFD0, where it holds one."""
+    if not app1.startswith(b"Exif\x00\x00") or len(app1) < 14:
+        return None
+    tiff = app1[6:]
+    order = {b"II": "<", b"MM": ">"}.get(tiff[:2])
+    if order is None:
+        return None
+    (ifd,) = struct.unpack(order + "I", tiff[4:8])
+    if ifd + 2 > len(tiff):
+        return None
+    (count,) = struct.unpack(order + "H", tiff[ifd : ifd + 2])
+    for k in range(count):
+        at = ifd + 2 + 12 * k
+        if at + 12 > len(tiff):
+            return None
+        tag, _, _, value = struct.unpack(order + "HHIH", tiff[at : at + 10])
+        if tag == 0x0112:
+            return int(value)
+    return None
+
+
+FrameSizes = dict[tuple[str, str], list[tuple[int, int]]]
+
+
+def frame_sizes(
+    visits: Sequence[VisitDir], max_pixels: int = MAX_PIXELS, raise_with: str | None = None
+) -> FrameSizes:
+    """Every frame's (width, height), (place, visit) -> heading order, read from the
+    headers (`frame_size`). DatasetError naming the first frame above `max_pixels` (width
+    x height), its size and the way forward: downscale, or `raise_with` (the command's
+    option that raises the limit, e.g. "--max-pixels N"), where given."""
+    sizes: FrameSizes = {}
+    for v in visits:
+        got = sizes[(v.place, v.visit)] = []
+        for _, path in v.frames:
+            w, h = frame_size(path)
+            if w * h > max_pixels:
+                more = (
+                    f", or raise the limit with {raise_with} here and on the worker that "
+                    "serves them"
+                    if raise_with
+                    else ""
+                )
+                raise DatasetError(
+                    f"{path}: {w}x{h} is {w * h:,} pixels, more than the {max_pixels:,} a "
+                    "worker takes (offload serve --max-pixels): downscale the photos (a "
+                    f"robot's camera gives 640x480){more}"
+                )
+            got.append((w, h))
+    return sizes
+
+
+def mixed_sizes(sizes: FrameSizes) -> str | None:
+    """A line naming the places whose frames are not all one size, each visit with its
+    sizes, or None: a sweep matched against one of another size finds fewer of its
+    features at their scale, which costs answers (not refused: some labs mix cameras)."""
+    by_place: dict[str, dict[str, list[tuple[int, int]]]] = {}
+    for (place, visit), got in sizes.items():
+        by_place.setdefault(place, {})[visit] = got
+    said = []
+    for place, visits in by_place.items():
+        if len({s for got in visits.values() for s in got}) < 2:
+            continue
+        shown = ", ".join(
+            f"{visit} " + "+".join(f"{w}x{h}" for w, h in dict.fromkeys(got))
+            for visit, got in visits.items()
+        )
+        said.append(f"{place} ({shown})")
+    if not said:
+        return None
+    return (
+        f"frames of different sizes within a place: {'; '.join(said)}; a sweep matched "
+        "against another size finds fewer features alike, which costs answers: take every "
+        "visit with the robot's camera at one size"
+    )
