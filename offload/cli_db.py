@@ -14,7 +14,7 @@ from typing import TYPE_CHECKING
 from offload.cli_camera import add_parser as add_camera_parser
 from offload.cli_lookalikes import add_parser as add_lookalikes_parser
 from offload.cli_paths import check_writable
-from offload.cli_serve import _positive as positive
+from offload.cli_serve import positive
 from robotd.words import counted
 from vision.config import SPEC_HELP
 from vision.dataset import MAX_PIXELS

@@ -34,22 +34,22 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--db", required=True, type=Path, help="keypoint database (SQLite; created)")
     p.add_argument("--config", default="default", help=SPEC_HELP + " (default: default)")
     p.add_argument(
-        "--max-image-mb", type=_positive(float), default=4.0, help="largest image part (MB)"
+        "--max-image-mb", type=positive(float), default=4.0, help="largest image part (MB)"
     )
     p.add_argument(
         "--max-pixels",
-        type=_positive(int),
+        type=positive(int),
         default=MAX_PIXELS,
         help=f"largest frame, width x height (default: 1920x1080 = {MAX_PIXELS})",
     )
     p.add_argument(
         "--max-learn-mb",
-        type=_positive(float),
+        type=positive(float),
         default=512.0,
         help="learn frames held in memory, all sweeps together (MB; default 512)",
     )
     p.add_argument(
-        "--heartbeat-s", type=_positive(float), default=1.0, help="pool heartbeat interval"
+        "--heartbeat-s", type=positive(float), default=1.0, help="pool heartbeat interval"
     )
     p.add_argument(
         "--no-graph-file",
@@ -63,10 +63,10 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("pool", help="run a sticky load balancer in front of several workers")
     p.add_argument("--frontend", default="tcp://*:5555", help="where robots connect")
     p.add_argument("--backend", default="tcp://*:5556", help="where workers connect")
-    p.add_argument("--heartbeat-s", type=_positive(float), default=1.0, help="heartbeat interval")
+    p.add_argument("--heartbeat-s", type=positive(float), default=1.0, help="heartbeat interval")
     p.add_argument(
         "--liveness",
-        type=_positive(int),
+        type=positive(int),
         default=10,
         help="missed heartbeats before a worker is dropped",
     )
@@ -104,7 +104,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     q.set_defaults(func=_keys_revoke)
 
 
-def _positive(kind: type[float] | type[int]) -> Callable[[str], float]:
+def positive(kind: type[float] | type[int]) -> Callable[[str], float]:
     """An argparse type: a finite number above 0 of `kind`."""
 
     def parse(text: str) -> float:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import re
 import tempfile
 import time
 from collections import Counter
@@ -19,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from robotd.errors import ConfigError
 from robotd.order import sweep_order
 from vision.bench_corpus import (
     Corpus,
@@ -31,6 +33,7 @@ from vision.bench_judge import query_result, summarise
 from vision.bench_pairs import VisitPairs, share
 from vision.bench_request import check_request
 from vision.config import VisionConfig
+from vision.dataset import MAX_PIXELS
 from vision.decide import Decision
 from vision.extract import extract
 from vision.match import unit_descriptors
@@ -68,8 +71,10 @@ def run_protocol(
     timing_frames: int = TIMED_FRAMES,
     coarse_deg: float = 0.0,
     graphs: Path | None = None,
+    on_query: Callable[[int, int], None] | None = None,
 ) -> list[dict[str, Any]]:
-    """One run per entry of `pruned`, in lockstep. Matching time is measured honestly on
+    """One run per entry of `pruned`, in lockstep; `on_query(done, queries)` is told as
+    each query sweep is done (a run takes minutes). Matching time is measured honestly on
     about `timing_frames` frames of each run, spread evenly over all its queries' frames
     (every room, early and late in a sweep, where a sweep's matches have piled up: the
     first frames alone were one or two queries' start; `make bench` times 360: 72 could
@@ -95,6 +100,9 @@ def run_protocol(
     run_frames = sum(len(corpus.features[q]) for f in protocol_folds for q in f.queries)
     stride = max(1, run_frames // timing_frames) if timing_frames else 0
     frame_no = 0
+    queries_done, n_queries = 0, sum(len(f.queries) for f in protocol_folds)
+    if on_query is not None:  # the run's pace is timed from here
+        on_query(0, n_queries)
     visit_pairs = None
     if config.score.model == "thesis" and not base_flag:  # found ahead (vision.bench_pairs)
         uses = ((q, s) for f in protocol_folds for q in f.queries for s in f.db)
@@ -154,6 +162,9 @@ def run_protocol(
                 res = query_result(corpus, fold, q, sweeps[p], rows[p], models[p])
                 correct[p] += res["correct"]
                 results[p].append(res)
+            queries_done += 1
+            if on_query is not None:
+                on_query(queries_done, n_queries)
         for p in pruned:
             per_fold[p].append(
                 {"fold": fold.name, "queries": len(fold.queries), "top1": correct[p]}
@@ -208,6 +219,38 @@ def fold_graph(graphs: Path, fold: Fold, model: Model, config: VisionConfig) -> 
     return attach(graphs / f"{name}.hnsw", model, config.votes).source
 
 
+# a configuration's coarse-first step, as its runs are named ("default@coarse30")
+_COARSE = re.compile(r"(?P<spec>.*?)@coarse(?P<deg>[0-9]+(?:\.[0-9]+)?)")
+
+# what a benchmark is told as it works: (what, done, total, unit), "extracting" frames,
+# then each run's query sweeps ("default loo (2/4)")
+Progress = Callable[[str, int, int, str], None]
+
+
+def split_coarse(spec: str, coarse_deg: float) -> tuple[str, float]:
+    """A configuration as `--config` names it, "default+votes.hfov_deg=60@coarse30" (the
+    name runs are given with `coarse_deg`), as (spec, coarse step in deg): the step its
+    `@coarseN` says, else `coarse_deg`. Raises ConfigError for an `@` of any other form."""
+    m = _COARSE.fullmatch(spec.strip())
+    if m:
+        return m["spec"].strip(), float(m["deg"])
+    if "@" in spec:
+        raise ConfigError(
+            f"{spec!r}: expected a vision configuration, or one taken coarse first as "
+            "NAME@coarseDEG (e.g. default@coarse30, as --coarse 30 names its runs)"
+        )
+    return spec.strip(), coarse_deg
+
+
+def run_name(spec: str, coarse_deg: float) -> str:
+    """What a configuration's runs are called: its spec, with "@coarseN" where coarse first."""
+    return f"{spec}@coarse{coarse_deg:g}" if coarse_deg else spec
+
+
+def _told(tell: Progress, what: str, done: int, total: int) -> None:
+    tell(what, done, total, "queries")
+
+
 def run_benchmark(
     root: str | Path,
     configs: Sequence[str] = ("thesis", "default"),
@@ -217,19 +260,23 @@ def run_benchmark(
     status: Callable[[str], None] | None = None,
     timed_frames: int = TIMED_FRAMES,
     graphs: Path | None = None,
+    progress: Progress | None = None,
+    max_pixels: int = MAX_PIXELS,
+    raise_pixels_with: str | None = None,
 ) -> dict[str, Any]:
     """Every (configuration, protocol, pruned) run on the dataset at `root`, as one dict
     (the JSON schema of docs/bench.md). With `coarse_deg` the queries' frames are taken
     coarse first (robotd.order), and each configuration is named with it
-    ("default@coarse30"). Everything asked is checked first (`check_request`); a
-    protocol that would ask nothing is skipped, beside others that ask. `status` is
-    told, in a line, which were skipped, when extraction is done and as each run starts
-    (a run takes minutes, and an extraction bar only shows on a terminal).
-    `timed_frames`: how many frames of each run are timed (`run_protocol`). `graphs`: the
-    folder where the folds' HNSW graphs are kept between runs (`fold_graph`), else one of
-    its own for this call."""
-    from rich.progress import Progress
-
+    ("default@coarse30"); a configuration named so ("default@coarse30", `split_coarse`)
+    is taken coarse first at its own step, so one run compares both orders. Everything
+    asked is checked first (`check_request`); a protocol that would ask nothing is
+    skipped, beside others that ask. `status` is told, in a line, which were skipped,
+    what will run, when extraction is done and as each run starts; `progress` as each
+    frame is extracted and each query sweep done (without it, a bar of the extraction
+    on a terminal). `timed_frames`: how many frames of each run are timed
+    (`run_protocol`). `graphs`: the folder where the folds' HNSW graphs are kept between
+    runs (`fold_graph`), else one of its own for this call. `max_pixels`: the largest
+    frame taken (`check_request`; `raise_pixels_with` the option that raises it)."""
     if graphs is None:
         with tempfile.TemporaryDirectory(prefix="placerec-graphs-") as kept:
             return run_benchmark(
@@ -241,18 +288,57 @@ def run_benchmark(
                 status=status,
                 timed_frames=timed_frames,
                 graphs=Path(kept),
+                progress=progress,
+                max_pixels=max_pixels,
+                raise_pixels_with=raise_pixels_with,
             )
 
-    cfgs, protocols, skipped = check_request(root, configs, protocols, coarse_deg)
+    asked = [split_coarse(c, coarse_deg) for c in configs]
+    names = [run_name(spec, deg) for spec, deg in asked]
+    twice = sorted({n for n in names if names.count(n) > 1})
+    if twice:  # "default@coarse30" beside "default" with --coarse 30
+        raise ConfigError(f"configuration {twice[0]!r} is given twice: name each once")
+    specs = list(dict.fromkeys(spec for spec, _ in asked))
+    by_spec: dict[str, VisionConfig] = {}
     say = status or (lambda _: None)
+    for i, deg in enumerate(dict.fromkeys(deg for _, deg in asked) or [coarse_deg]):
+        # each step checked against the dataset (a multiple of its sweeps' step); what the
+        # check says of the frames and the camera said once
+        cfgs_of, asked_protocols, skipped = check_request(
+            root,
+            specs,
+            protocols,
+            deg,
+            say=say if i == 0 else None,
+            max_pixels=max_pixels,
+            raise_pixels_with=raise_pixels_with,
+        )
+        by_spec = dict(zip(specs, cfgs_of, strict=True))
+    protocols = asked_protocols
+    cfgs = [by_spec[spec] for spec, _ in asked]
     for protocol, why in skipped.items():  # said before the minutes of extraction
         say(f"{protocol} skipped, no query to ask: {why}")
-    t0 = time.perf_counter()
-    with Progress(transient=True) as progress:
-        task = progress.add_task("extracting", total=None)
-        corpora = load_corpora(
-            root, cfgs, progress=lambda i, n: progress.update(task, completed=i, total=n)
+    slow = [n for n, c in zip(names, cfgs, strict=True) if c.score.model == "thesis"]
+    if slow:  # said before its minutes (a lab's: 9.5 of 15.7)
+        say(
+            f"{len(cfgs) * len(protocols)} runs ({', '.join(names)}; {', '.join(protocols)}); "
+            f"{', '.join(slow)} matches every frame with every stored keypoint: its runs take "
+            "ten or more times as long as default's (a lab's 10 rooms: 430-500 ms a frame "
+            "against 30; leave it out of --config for a quicker run)"
         )
+    total = len(cfgs) * len(protocols)
+    tell = progress or (lambda *_: None)
+    t0 = time.perf_counter()
+    if progress is None:
+        from rich.progress import Progress as Bar
+
+        with Bar(transient=True) as bar:
+            task = bar.add_task("extracting", total=None)
+            corpora = load_corpora(
+                root, cfgs, progress=lambda i, n: bar.update(task, completed=i, total=n)
+            )
+    else:
+        corpora = load_corpora(root, cfgs, progress=lambda i, n: tell("extracting", i, n, "frames"))
     extract_seconds = time.perf_counter() - t0
     say(
         f"extracted {sum(len(v.frames) for v in corpora[0].visits)} frames of "
@@ -267,14 +353,24 @@ def run_benchmark(
             " two visits of a place: teach each again from another spot)"
         )
     out_cfgs = []
-    total = len(cfgs) * len(protocols)
-    for k, (cfg, corpus) in enumerate(zip(cfgs, corpora, strict=True)):
-        name = f"{cfg.name}@coarse{coarse_deg:g}" if coarse_deg else cfg.name
+    for k, (cfg, corpus, name, (_, deg)) in enumerate(
+        zip(cfgs, corpora, names, asked, strict=True)
+    ):
         runs = []
         for j, protocol in enumerate(protocols):
-            say(f"running {name} {protocol} ({k * len(protocols) + j + 1}/{total})")
+            what = f"{name} {protocol} ({k * len(protocols) + j + 1}/{total})"
+            say(f"running {what}")
             t0 = time.perf_counter()
-            runs_of = run_protocol(corpus, cfg, protocol, pruned, timed_frames, coarse_deg, graphs)
+            runs_of = run_protocol(
+                corpus,
+                cfg,
+                protocol,
+                pruned,
+                timed_frames,
+                deg,
+                graphs,
+                on_query=partial(_told, tell, what),
+            )
             for run in runs_of:
                 run["seconds"] = time.perf_counter() - t0
                 runs.append(run)
@@ -282,7 +378,7 @@ def run_benchmark(
             {
                 "config": name,
                 "settings": cfg.model_dump(),
-                "coarse_deg": coarse_deg,
+                "coarse_deg": deg,
                 "runs": runs,
                 "keypoints_per_place": keypoint_counts(corpus),
             }

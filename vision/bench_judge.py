@@ -177,3 +177,53 @@ def summarise(results: list[dict[str, Any]], db_keypoints: int) -> dict[str, Any
         "worker_over_extract": None,  # where a run timed frames (`run_protocol`)
         "timed_frames": 0,  # how many
     }
+
+
+# the normal quantile of a two-sided 95 % interval
+Z95 = 1.959963984540054
+
+
+def wilson(k: int, n: int, z: float = Z95) -> tuple[float, float] | None:
+    """The Wilson score interval (95 % by default) of a rate seen as `k` of `n`: where the
+    true rate lies, given so few queries (16 queries seeing 8 right: 0.28-0.72). Unlike
+    k/n +- z*sd it stays within 0-1 and is not empty at 0 or n. None for no queries."""
+    if n <= 0:
+        return None
+    p = k / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z / (1 + z * z / n) * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n))
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def median_interval(values: list[float], level: float = 0.95) -> tuple[float, float] | None:
+    """A distribution-free interval of the median (at least `level` sure) from the values'
+    order statistics: the k-th smallest and the k-th largest, k the largest with
+    P(Binomial(n, 1/2) < k) <= (1 - level) / 2. None where there are too few values for
+    one (below 6 at 95 %: even the smallest and largest are not that sure)."""
+    n = len(values)
+    tail = (1 - level) / 2
+    below, k = 0.0, 0  # P(B < k+1), accumulated
+    while k < n:
+        below += math.comb(n, k) / 2**n
+        if below > tail:
+            break
+        k += 1
+    if k == 0:
+        return None
+    xs = sorted(values)
+    return xs[k - 1], xs[n - k]
+
+
+def told_apart(
+    a: tuple[float, tuple[float, float]], b: tuple[float, tuple[float, float]]
+) -> bool | None:
+    """Whether two runs' rates (each `(rate, its 95 % interval)`) differ beyond what their
+    queries allow: True where the intervals do not overlap (a difference the counts
+    show), False where each rate lies within the other's interval (the counts cannot
+    tell them apart), None in between (neither is safe to say)."""
+    (ra, (la, ha)), (rb, (lb, hb)) = a, b
+    if ha < lb or hb < la:
+        return True
+    if la <= rb <= ha and lb <= ra <= hb:
+        return False
+    return None

@@ -7,12 +7,16 @@ and accuracy against frames seen.
 
 from __future__ import annotations
 
+import json
 import os
+import statistics
 from collections.abc import Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
+
+from vision.bench_judge import median_interval, told_apart, wilson
 
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
@@ -122,6 +126,14 @@ def print_table(result: dict[str, Any]) -> None:
         if need > console.width:
             console = Console(width=need)
     console.print(t)
+    import textwrap
+
+    from rich.text import Text
+
+    for line in key_lines(result, header) + how_sure_lines(result):
+        indent = " " * (len(line) - len(line.lstrip()) + 2)
+        # names are text, never rich markup
+        console.print(Text(textwrap.fill(line, console.width, subsequent_indent=indent)))
     runs = [r for c in result["configs"] for r in c["runs"]]
     if any(r["protocol"] == "loo" and not r["queries"] for r in runs):  # not a 0/0 result
         console.print("loo: no queries, no place holds two or more visits (teach one twice)")
@@ -133,6 +145,140 @@ def print_table(result: dict[str, Any]) -> None:
                     f"{cfg['config']} {run['protocol']} "
                     f"{'pruned' if run['pruned'] else 'unpruned'} per fold: {folds}"
                 )
+
+
+# what each column means, said under the table for the columns it shows
+KEY = {
+    "top-1": "queries whose best place after all their frames is their own (the thesis's "
+    "measure; '-' under lopo, where no answer but unknown is right)",
+    "nearest taught (reference)": "queries whose nearest taught visit (truth.json) is of "
+    "their own place: what position alone would answer, a reference",
+    "wrong, taught nearer": "top-1 mistakes naming a place taught at least as near as "
+    "the query's own",
+    "conf. right": "queries whose first confident answer (the one the robot acts on) "
+    "named their place; conf. wrong: another place; unknown: none came in all their frames",
+    "frames (median)": "frames seen before that first confident answer, median over the "
+    "queries that gave one",
+    "heading err (deg)": "heading error after the last frame, median over the queries "
+    "answered right; at decision: at the first confident answer",
+    "area top-1": "top-1 judged by area (dataset.json areas); area sure right / wrong: the "
+    "first answer sure of its area",
+    "db keypoints": "stored keypoints the run's database matches against",
+}
+KEY_LOPO = (
+    "lopo (each place untaught in turn): the only right answer is unknown, so conf. wrong "
+    "counts false alarms and frames (median) is over the false alarms only"
+)
+
+
+def key_lines(result: dict[str, Any], header: list[str]) -> list[str]:
+    """What the table's columns mean (those of `header`), per protocol where they differ,
+    and that its times move with the machine's load: compare within a row."""
+    # each named by its first words (the header's own, as wrapped, stays the table's)
+    out = [f"{h.split(' (')[0]}: {KEY[h]}" for h in header if h in KEY]
+    runs = [(c, r) for c in result["configs"] for r in c["runs"]]
+    if any(r["protocol"] == "lopo" for _, r in runs):
+        out.append(KEY_LOPO)
+    if "extract ms" in header:
+        out.append(
+            "extract ms: reading and extracting a timed frame; per frame ms: all a worker "
+            "does with it after (match, score, decide); means over the timed frames. Both "
+            f"move with the machine's load{_load_seen(runs)}: compare per frame ms with "
+            "extract ms within a row, not rows or runs with each other"
+        )
+    return ["Key: " + out[0], *(f"  {line}" for line in out[1:])] if out else []
+
+
+def _load_seen(runs: list[tuple[dict[str, Any], dict[str, Any]]]) -> str:
+    """The widest spread of extract ms between rows that extract alike (the same
+    frames, the same work: only the load differs), where one is more than a tenth."""
+    by_setting: dict[str, list[float]] = {}
+    for cfg, run in runs:
+        ms = run["summary"]["extract_ms_per_frame"]
+        if ms is not None:
+            key = json.dumps(cfg.get("settings", {}).get("extract"), sort_keys=True)
+            by_setting.setdefault(key, []).append(ms)
+    spreads = [(max(v) / min(v), min(v), max(v)) for v in by_setting.values() if min(v) > 0]
+    if not spreads or max(spreads)[0] < 1.1:
+        return ""
+    _, low, high = max(spreads)
+    return f" (here {low:.1f} to {high:.1f} ms between rows extracting alike)"
+
+
+def _pct(interval: tuple[float, float]) -> str:
+    return f"{100 * interval[0]:.0f}-{100 * interval[1]:.0f} %"
+
+
+def _measures(
+    run: dict[str, Any],
+) -> dict[str, tuple[str, tuple[float, tuple[float, float]] | None]]:
+    """A run's rates for `how_sure_lines`: name: (as said, (rate, its 95 % interval) or
+    None where there is none)."""
+    s, n = run["summary"], run["summary"]["queries"]
+    out: dict[str, tuple[str, tuple[float, tuple[float, float]] | None]] = {}
+    counts = (
+        [("false alarms", s["confident_wrong"])]
+        if run["protocol"] == "lopo"
+        else [("top-1", s["top1"]), ("confident right", s["confident_right"])]
+    )
+    for name, k in counts:
+        ci = wilson(k, n)
+        out[name] = (f"{k}/{n} ({_pct(ci)})" if ci else f"{k}/{n}", (k / n, ci) if ci else None)
+    frames = s["frames_to_decision"]
+    if frames:
+        med, ci_m = statistics.median(frames), median_interval(frames)
+        said = (
+            f"{med:g} ({ci_m[0]:g}-{ci_m[1]:g})" if ci_m else f"{med:g} (too few for an interval)"
+        )
+        out["frames"] = (said, (med, ci_m) if ci_m else None)
+    return out
+
+
+def how_sure_lines(result: dict[str, Any]) -> list[str]:
+    """How sure the counts are: each run's rates with their 95 % intervals (Wilson; the
+    median frames' from order statistics), and, for two configurations run alike (same
+    protocol and database), which measures their queries tell apart (intervals apart)
+    and which not (each within the other's interval)."""
+    runs = [(c["config"], r) for c in result["configs"] for r in c["runs"] if r["queries"]]
+    if not runs:
+        return []
+    out = [
+        "How sure, from this many queries (95 % intervals: Wilson's for the counts, the "
+        "order statistics' for the median frames):"
+    ]
+    measured = {}
+    for name, run in runs:
+        m = measured[(name, run["protocol"], run["pruned"])] = _measures(run)
+        db = "pruned" if run["pruned"] else "unpruned"
+        out.append(
+            f"  {name} {run['protocol']} {db}: " + ", ".join(f"{k} {v[0]}" for k, v in m.items())
+        )
+    for i, (a, run) in enumerate(runs):
+        for b, other in runs[i + 1 :]:
+            if (other["protocol"], other["pruned"]) != (run["protocol"], run["pruned"]):
+                continue
+            ma, mb = (
+                measured[(a, run["protocol"], run["pruned"])],
+                measured[(b, run["protocol"], run["pruned"])],
+            )
+            said: dict[bool, list[str]] = {True: [], False: []}
+            for k in ma.keys() & mb.keys():
+                ra, rb = ma[k][1], mb[k][1]
+                verdict = None if ra is None or rb is None else told_apart(ra, rb)
+                if verdict is not None:
+                    said[verdict].append(k)
+            parts = [
+                f"{'apart' if v else 'not told apart'}: {', '.join(k for k in ma if k in said[v])}"
+                for v in (True, False)
+                if said[v]
+            ]
+            if parts:
+                db = "pruned" if run["pruned"] else "unpruned"
+                n = run["summary"]["queries"]
+                out.append(
+                    f"  {a} vs {b}, {run['protocol']} {db}, {n} queries: " + "; ".join(parts)
+                )
+    return out
 
 
 def _table(result: dict[str, Any], header: list[str], rows: list[list[str]], narrow: bool) -> Any:
@@ -215,8 +361,10 @@ def figures(result: dict[str, Any]) -> Iterator[tuple[str, Figure]]:
                 continue
             yield f"{tag}-scores.png", _scores_figure(places, qs, tag)
             yield f"{tag}-ratio.png", _ratio_figure(qs, tag, decide_ratio(cfg))
-            yield f"{tag}-progress.png", _progress_figure(places, qs[0], tag)
-            yield f"{tag}-frames.png", _frames_figure(qs, run["summary"], tag)
+            untaught = run["protocol"] == "lopo"
+            q, why = shown_query(qs, untaught)
+            yield f"{tag}-progress.png", _progress_figure(places, q, tag, why, untaught)
+            yield f"{tag}-frames.png", _frames_figure(qs, run["summary"], tag, untaught)
 
 
 def decide_ratio(cfg: dict[str, Any]) -> float | None:
@@ -289,19 +437,45 @@ def _ratio_figure(qs: list[dict[str, Any]], tag: str, decides_below: float | Non
     return fig
 
 
-def _progress_figure(places: list[str], q: dict[str, Any], tag: str) -> Figure:
-    """fig. 6: the cumulative score of every place over the query's frames, its own place
-    drawn thick, the others thin and grey under one legend entry."""
+def shown_query(qs: list[dict[str, Any]], untaught: bool) -> tuple[dict[str, Any], str]:
+    """The query a run's progress plot shows, and why: its first confident mistake (under
+    lopo, its first false alarm), the one worth seeing, else its first query."""
+    mistake = "false alarm" if untaught else "confident mistake"
+    for q in qs:
+        c = q.get("confident")
+        if c is not None and not c["correct"]:
+            return q, f"first {mistake}: {c['place']} at frame {c['frame']}"
+    return qs[0], f"first query; no {mistake} in the run"
+
+
+def _progress_figure(
+    places: list[str], q: dict[str, Any], tag: str, why: str, untaught: bool
+) -> Figure:
+    """fig. 6: the cumulative score of every place over the query's frames: the places
+    that led it (its first confident answer, the last frame's best) named and coloured,
+    its own place drawn thick (not under lopo: untaught, it has no score), the others
+    thin and grey under one legend entry. The title says which query and why it."""
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(7, 4))
-    others = [p for p in places if p != q["place"]]
+    c = q.get("confident")
+    led = {}  # place: its label
+    if c is not None and c["place"] != q["place"]:
+        led[c["place"]] = f"{c['place']} (answered at frame {c['frame']})"
+    final = q["frames"][-1]["best"]
+    if final is not None and final != q["place"] and final not in led:
+        led[final] = f"{final} (best at the last frame)"
+    others = [p for p in places if p != q["place"] and p not in led]
     for k, p in enumerate(others):
         ax.plot(*_progress(q, p), lw=0.8, color="gray", label=None if k else "other places")
-    ax.plot(*_progress(q, q["place"]), lw=2.5, color="tab:blue", label=f"{q['place']} (true)")
+    for p, colour in zip(led, ("tab:red", "tab:orange"), strict=False):
+        ax.plot(*_progress(q, p), lw=2.0, color=colour, label=led[p])
+    if not untaught:
+        ax.plot(*_progress(q, q["place"]), lw=2.5, color="tab:blue", label=f"{q['place']} (true)")
     ax.set_xlabel("frames")
     ax.set_ylabel("cumulative place score")
-    ax.set_title(_wrapped(fig, f"{tag}: score progress of {q['place']}/{q['visit']}"))
+    said = f"{q['place']}/{q['visit']}" + (" (untaught)" if untaught else "")
+    ax.set_title(_wrapped(fig, f"{tag}: score progress of {said}, {why}", 10.0), fontsize=10)
     ax.legend(fontsize=8)
     fig.tight_layout()
     return fig
@@ -312,21 +486,39 @@ def _progress(q: dict[str, Any], place: str) -> tuple[range, list[float]]:
     return range(1, len(ys) + 1), ys
 
 
-def _frames_figure(qs: list[dict[str, Any]], summary: dict[str, Any], tag: str) -> Figure:
-    """Ours: top-1 accuracy against frames seen, and frames to a confident decision."""
+def _frames_figure(
+    qs: list[dict[str, Any]], summary: dict[str, Any], tag: str, untaught: bool
+) -> Figure:
+    """Ours: top-1 accuracy against frames seen (under lopo, where top-1 means nothing,
+    the queries that have given a false alarm by then), and frames to a confident
+    decision (under lopo, to a false alarm)."""
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import MaxNLocator
 
     n_frames = max(len(q["frames"]) for q in qs)
-    acc = [np.mean([q["frames"][k]["best"] == q["place"] for q in qs]) for k in range(n_frames)]
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(10, 3.5))
-    a1.plot(range(1, n_frames + 1), acc)
-    a1.set_ylim(0, 1.02)
+    seen = range(1, n_frames + 1)
+    if untaught:
+        alarms = [
+            sum(1 for q in qs if q["confident"] and q["confident"]["frame"] <= k) for k in seen
+        ]
+        a1.step(seen, alarms, where="post", color="tab:red")
+        a1.set_ylim(0, len(qs) + 0.5)
+        a1.set_ylabel(f"false alarms (of {len(qs)} queries)")
+    else:
+        acc = [np.mean([q["frames"][k - 1]["best"] == q["place"] for q in qs]) for k in seen]
+        a1.plot(seen, acc)
+        a1.set_ylim(0, 1.02)
+        a1.set_ylabel("top-1 accuracy")
     a1.set_xlabel("frames seen")
-    a1.set_ylabel("top-1 accuracy")
+    for ax in (a1, a2) if untaught else (a2,):  # counts of queries
+        ax.yaxis.set_major_locator(MaxNLocator(integer=True))
     ftd = summary["frames_to_decision"]
-    a2.hist(ftd, bins=range(1, n_frames + 2))
-    a2.set_xlabel("frames to a confident decision")
-    a2.set_title(f"{len(ftd)}/{len(qs)} confident")
+    a2.hist(ftd, bins=range(1, n_frames + 2), color="tab:red" if untaught else None)
+    a2.set_xlabel("frames to a false alarm" if untaught else "frames to a confident decision")
+    a2.set_title(
+        f"{len(ftd)}/{len(qs)} false alarms" if untaught else f"{len(ftd)}/{len(qs)} confident"
+    )
     fig.suptitle(_wrapped(fig, tag))
     fig.tight_layout()
     return fig

@@ -109,10 +109,6 @@ def test_bench_scores_a_lab_camera_at_the_field_of_view_its_sweeps_measure(tmp_p
     assert abs(hfov - 60.0) < 0.5
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="needs vision/bench.py run_benchmark to pass its status to check_request (say=)",
-)
 def test_bench_says_the_camera_it_measured_on_stderr(tmp_path, lab):
     """`offload bench: dataset.json gives no hfov_deg; the camera measured ...` on stderr."""
     run = run_offload(
@@ -121,3 +117,17 @@ def test_bench_says_the_camera_it_measured_on_stderr(tmp_path, lab):
     )  # fmt: skip
     assert 0 == run.returncode, run.stderr
     assert "offload bench: dataset.json gives no hfov_deg; the camera measured" in run.stderr
+
+
+def test_bench_refuses_a_frame_above_its_max_pixels_naming_the_option(tmp_path, lab):
+    """`offload bench --max-pixels` is the import's: a frame above it is refused before
+    anything is extracted, naming the file and the option that raises it."""
+    run = run_offload(
+        "bench", lab, "--config", "default", "--protocol", "lopo", "--db", "pruned",
+        "--max-pixels", "1000", "--timed-frames", "0", timeout_s=300,
+    )  # fmt: skip
+    assert (2, True, True) == (
+        run.returncode,
+        "pixels, more than the 1,000" in run.stderr,
+        "--max-pixels N" in run.stderr,
+    ), run.stderr

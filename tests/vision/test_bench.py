@@ -153,6 +153,8 @@ def test_a_protocol_with_nothing_to_ask_is_skipped_beside_one_that_asks(once, ca
     assert 0 == offload(argv)
     out, err = capsys.readouterr()
     lines = [line.removeprefix("offload bench: ") for line in err.splitlines()]
+    # after what the check says of the camera (this dataset.json gives no hfov_deg)
+    lines = [line for line in lines if not line.startswith("dataset.json gives no hfov_deg")]
     assert lines[0].startswith("loo skipped, no query to ask: every place is taught once")
     assert lines[1].startswith("extracted ")
     rows = [line.split("│")[1:3] for line in out.splitlines() if line.startswith("│")]

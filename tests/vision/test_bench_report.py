@@ -97,7 +97,9 @@ def test_the_ratio_plot_names_its_queries(drawn):
 def test_the_progress_plot_labels_the_other_places(drawn):
     """`*-progress.png`'s legend names the true place and, once, the other places."""
     legend = drawn["thesis-loo-pruned-progress.png"].axes[0].get_legend()
-    assert ["other places", "room0 (true)"] == [t.get_text() for t in legend.get_texts()]
+    assert ["other places", "room1 (answered at frame 1)", "room0 (true)"] == [
+        t.get_text() for t in legend.get_texts()
+    ]
 
 
 def test_every_title_fits_its_figure(drawn):
