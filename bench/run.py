@@ -47,7 +47,8 @@ from hal.world.render import CameraModel
 from hal.world.zind import import_zind, zind_dir, zind_tours
 from vision.alloc import tune_for_frames
 from vision.bench import pool, run_benchmark
-from vision.bench_report import print_table, write_report
+from vision.bench_plots import write_report
+from vision.bench_table import print_table
 
 HERE = Path(__file__).resolve().parent
 RESULTS = HERE / "results"

@@ -74,7 +74,8 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
 
 def _bench(args: argparse.Namespace) -> int:
     from vision.bench import TIMED_FRAMES, run_benchmark
-    from vision.bench_report import print_table, unplotted, write_report
+    from vision.bench_plots import unplotted, write_report
+    from vision.bench_table import print_table
 
     # refused before a minutes-long run, not after it
     if args.timed_frames is not None and args.timed_frames < 0:

@@ -102,7 +102,7 @@ def test_an_exports_table_leaves_out_the_columns_it_has_no_values_for(
     """A robot's own export has no truth.json nor areas: the table leaves out the six
     columns that would be "-" in every row (nearest taught, taught nearer, both headings,
     both areas), so it is 11 columns, not 17, and keeps the times."""
-    from vision.bench_report import HEADER
+    from vision.bench_table import HEADER
 
     monkeypatch.setenv("COLUMNS", "400")  # each header on one line
     assert 0 == offload(["bench", str(exported), "--config", "thesis", "--db", "pruned"])

@@ -51,7 +51,7 @@ def test_lopo_folds_leave_every_visit_of_a_place_out(dataset):
 def test_a_robot_in_an_untaught_room_is_not_told_it_is_elsewhere(dataset):
     """lopo on rooms that share nothing: `default` names no place with confidence (all six
     queries end unknown); the table has no top-1 for it (no answer but unknown is right)."""
-    from vision.bench_report import summary_rows
+    from vision.bench_table import summary_rows
 
     result = run_benchmark(dataset, ("default",), ("lopo",), (True,))
     s = result["configs"][0]["runs"][0]["summary"]
@@ -94,7 +94,7 @@ def test_several_homes_pool_into_one_summary(result, tmp_path):
     together, so two homes' counts add and the rates stay those of the queries; the
     pooled result is written and plotted like any other."""
     from vision.bench import pool
-    from vision.bench_report import write_report
+    from vision.bench_plots import write_report
 
     pooled = pool([result, result], "two homes")
     runs = {(c["config"], r["pruned"]): r for c in pooled["configs"] for r in c["runs"]}

@@ -18,7 +18,7 @@ import pytest
 from offload.cli import main as offload
 from tests.vision.conftest import sweep_frames, visit_of
 from vision.bench_judge import summarise
-from vision.bench_report import print_table
+from vision.bench_table import print_table
 
 ROOT = Path(__file__).resolve().parents[2]
 

@@ -15,7 +15,7 @@ from tests.vision.conftest import make_pano, sweep_frames, visit_of
 from vision.bench import run_benchmark
 from vision.bench_corpus import PROTOCOLS, folds
 from vision.bench_judge import summarise
-from vision.bench_report import summary_rows
+from vision.bench_table import summary_rows
 from vision.dataset import scan
 
 
@@ -137,7 +137,7 @@ def test_a_report_of_runs_without_queries_draws_nothing(tmp_path, once):
     """A run without queries (loo on places taught once) gets no plots, and no folder of
     empty axes is made for it (it raised: an empty score matrix has no maximum); it is
     named as unplotted."""
-    from vision.bench_report import unplotted, write_report
+    from vision.bench_plots import unplotted, write_report
 
     result = {"places": ["room0", "room1"]}
     result["configs"] = [{"config": "thesis", "runs": [_no_queries(once)]}]
@@ -261,7 +261,7 @@ def test_kfold_runs_on_visits_named_alike(tmp_path):
 def test_a_report_stopped_while_drawing_leaves_nothing(tmp_path):
     """A report that fails (or is stopped) after its first run's plots: no plots folder,
     nor the hidden one they were drawn in (the first run's four plots stayed)."""
-    from vision.bench_report import write_report
+    from vision.bench_plots import write_report
 
     frame = {"scores": {"hall": 2.0, "lab": 1.0}, "best": "hall"}
     query = {"place": "hall", "visit": "B", "ratio": 0.5, "correct": True, "frames": [frame]}

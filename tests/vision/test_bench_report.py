@@ -11,7 +11,8 @@ import pytest
 
 from offload.cli import main as offload
 from vision.bench import run_benchmark
-from vision.bench_report import HEADER, figures, filled
+from vision.bench_plots import figures
+from vision.bench_table import HEADER, filled
 
 # the columns of a dataset without truth.json or areas (the test rooms), without times
 UNTIMED = [

@@ -16,7 +16,9 @@ from robotd.errors import ConfigError
 from tests.vision.conftest import make_pano, sweep_frames, visit_of
 from vision.bench import run_benchmark
 from vision.bench_judge import median_interval, told_apart, wilson
-from vision.bench_report import _load_seen, figures, how_sure_lines, key_lines, shown_query
+from vision.bench_plots import figures, shown_query
+from vision.bench_sure import how_sure_lines
+from vision.bench_table import _load_seen, key_lines
 
 
 def _write(root: Path, place: str, visit: str, pano: Any) -> None:
@@ -292,7 +294,7 @@ def test_a_lopo_frames_plot_counts_false_alarms_not_top1(walk, tmp_path):
     """lopo's frames plot draws the false alarms given by each frame (ending at the run's
     count), not a top-1 accuracy that means nothing there; loo's keeps top-1. The PNGs
     are written."""
-    from vision.bench_report import write_report
+    from vision.bench_plots import write_report
 
     result, _ = walk
     files = {p.name: p for p in write_report(result, tmp_path / "rep")}

@@ -1,0 +1,86 @@
+"""How sure the benchmark's counts are: each run's rates with their 95 % intervals, and
+which measures two configurations run alike tell apart (printed under the table).
+"""
+
+from __future__ import annotations
+
+import statistics
+from typing import Any
+
+from vision.bench_judge import median_interval, told_apart, wilson
+
+
+def _pct(interval: tuple[float, float]) -> str:
+    return f"{100 * interval[0]:.0f}-{100 * interval[1]:.0f} %"
+
+
+def _measures(
+    run: dict[str, Any],
+) -> dict[str, tuple[str, tuple[float, tuple[float, float]] | None]]:
+    """A run's rates for `how_sure_lines`: name: (as said, (rate, its 95 % interval) or
+    None where there is none)."""
+    s, n = run["summary"], run["summary"]["queries"]
+    out: dict[str, tuple[str, tuple[float, tuple[float, float]] | None]] = {}
+    counts = (
+        [("false alarms", s["confident_wrong"])]
+        if run["protocol"] == "lopo"
+        else [("top-1", s["top1"]), ("confident right", s["confident_right"])]
+    )
+    for name, k in counts:
+        ci = wilson(k, n)
+        out[name] = (f"{k}/{n} ({_pct(ci)})" if ci else f"{k}/{n}", (k / n, ci) if ci else None)
+    frames = s["frames_to_decision"]
+    if frames:
+        med, ci_m = statistics.median(frames), median_interval(frames)
+        said = (
+            f"{med:g} ({ci_m[0]:g}-{ci_m[1]:g})" if ci_m else f"{med:g} (too few for an interval)"
+        )
+        out["frames"] = (said, (med, ci_m) if ci_m else None)
+    return out
+
+
+def how_sure_lines(result: dict[str, Any]) -> list[str]:
+    """How sure the counts are: each run's rates with their 95 % intervals (Wilson; the
+    median frames' from order statistics), and, for two configurations run alike (same
+    protocol and database), which measures their queries tell apart (intervals apart)
+    and which not (each within the other's interval)."""
+    runs = [(c["config"], r) for c in result["configs"] for r in c["runs"] if r["queries"]]
+    if not runs:
+        return []
+    out = [
+        "How sure, from this many queries (95 % intervals: Wilson's for the counts, the "
+        "order statistics' for the median frames):"
+    ]
+    measured = {}
+    for name, run in runs:
+        m = measured[(name, run["protocol"], run["pruned"])] = _measures(run)
+        db = "pruned" if run["pruned"] else "unpruned"
+        out.append(
+            f"  {name} {run['protocol']} {db}: " + ", ".join(f"{k} {v[0]}" for k, v in m.items())
+        )
+    for i, (a, run) in enumerate(runs):
+        for b, other in runs[i + 1 :]:
+            if (other["protocol"], other["pruned"]) != (run["protocol"], run["pruned"]):
+                continue
+            ma, mb = (
+                measured[(a, run["protocol"], run["pruned"])],
+                measured[(b, run["protocol"], run["pruned"])],
+            )
+            said: dict[bool, list[str]] = {True: [], False: []}
+            for k in ma.keys() & mb.keys():
+                ra, rb = ma[k][1], mb[k][1]
+                verdict = None if ra is None or rb is None else told_apart(ra, rb)
+                if verdict is not None:
+                    said[verdict].append(k)
+            parts = [
+                f"{'apart' if v else 'not told apart'}: {', '.join(k for k in ma if k in said[v])}"
+                for v in (True, False)
+                if said[v]
+            ]
+            if parts:
+                db = "pruned" if run["pruned"] else "unpruned"
+                n = run["summary"]["queries"]
+                out.append(
+                    f"  {a} vs {b}, {run['protocol']} {db}, {n} queries: " + "; ".join(parts)
+                )
+    return out
