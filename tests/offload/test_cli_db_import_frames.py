@@ -9,19 +9,10 @@ import json
 from pathlib import Path
 
 import cv2
-import numpy as np
 import pytest
 
-from hal.world.equirect import render_view
 from tests.offload.conftest import run_offload
-
-PANOS = Path(__file__).resolve().parents[2] / "hal" / "world" / "demo" / "panos"
-
-
-def _sweep(folder: Path, pano: np.ndarray, size=(160, 120), hfov_deg=60.0) -> None:
-    folder.mkdir(parents=True)
-    for h in range(0, 360, 10):
-        cv2.imwrite(str(folder / f"{h:03d}.jpg"), render_view(pano, h, *size, hfov_deg))
+from tests.vision.test_lab_frames import PANOS, lab_sweep
 
 
 @pytest.fixture(scope="module")
@@ -30,7 +21,7 @@ def lab(tmp_path_factory: pytest.TempPathFactory) -> Path:
     root = tmp_path_factory.mktemp("lab")
     for place in ("kitchen", "bedroom"):
         for visit in ("A", "B"):
-            _sweep(root / place / visit, cv2.imread(str(PANOS / f"{place}_{visit}.jpg")))
+            lab_sweep(root / place / visit, cv2.imread(str(PANOS / f"{place}_{visit}.jpg")))
     return root
 
 
@@ -88,7 +79,7 @@ def test_import_says_frames_of_different_sizes_in_a_place(tmp_path, lab):
     ds = tmp_path / "ds"
     (ds / "kitchen").mkdir(parents=True)
     (ds / "kitchen" / "A").symlink_to(lab / "kitchen" / "A")
-    _sweep(ds / "kitchen" / "B", cv2.imread(str(PANOS / "kitchen_B.jpg")), (320, 240))
+    lab_sweep(ds / "kitchen" / "B", cv2.imread(str(PANOS / "kitchen_B.jpg")), (320, 240))
     run = run_offload("db", "import", ds, "--db", tmp_path / "k.sqlite")
     assert 0 == run.returncode, run.stderr
     assert run.stderr.startswith(

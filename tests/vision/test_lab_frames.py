@@ -22,7 +22,7 @@ from vision.dataset import MAX_PIXELS, frame_size, scan
 PANOS = Path(__file__).resolve().parents[2] / "hal" / "world" / "demo" / "panos"
 
 
-def _sweep(folder: Path, pano: np.ndarray, size=(160, 120), hfov_deg=60.0) -> None:
+def lab_sweep(folder: Path, pano: np.ndarray, size=(160, 120), hfov_deg=60.0) -> None:
     """36 frames of `pano` at `hfov_deg`, as a lab's own camera takes them (no truth.json)."""
     folder.mkdir(parents=True)
     for h in range(0, 360, 10):
@@ -34,7 +34,7 @@ def lab60(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """Two places, one visit each, taken at 60 deg, no dataset.json."""
     root = tmp_path_factory.mktemp("lab60")
     for place in ("kitchen", "bedroom"):
-        _sweep(root / place / "A", cv2.imread(str(PANOS / f"{place}_A.jpg")))
+        lab_sweep(root / place / "A", cv2.imread(str(PANOS / f"{place}_A.jpg")))
     return root
 
 
@@ -113,7 +113,7 @@ def test_frames_of_different_sizes_in_a_place_are_said_in_a_line(tmp_path, lab60
     (ds / "kitchen" / "A").symlink_to(lab60 / "kitchen" / "A")
     (ds / "bedroom").mkdir()
     (ds / "bedroom" / "A").symlink_to(lab60 / "bedroom" / "A")
-    _sweep(ds / "kitchen" / "B", cv2.imread(str(PANOS / "kitchen_B.jpg")), (320, 240))
+    lab_sweep(ds / "kitchen" / "B", cv2.imread(str(PANOS / "kitchen_B.jpg")), (320, 240))
     (ds / "dataset.json").write_text('{"hfov_deg": 60}')
     said: list[str] = []
     check_request(ds, ["default"], ["loo"], 0.0, say=said.append)
