@@ -32,6 +32,7 @@ from robotd.errors import (
     JobError,
     RobotdError,
     SafetyStopError,
+    WorkerBusyError,
     WorkerUnavailableError,
 )
 from robotd.executor import Executor, OffloadLink
@@ -318,11 +319,12 @@ class Daemon:
             if isinstance(err, WorkerUnavailableError):  # or WorkerBusyError: a retry too
                 retry = job.attempts < self.s.jobs.max_attempts and not self._shutdown.is_set()
                 why = unavailable(self.s, err)
-                return (
-                    ("retry", None, why)
-                    if retry
-                    else ("failed", None, self._sent_end(job, why, cancelled=False))
-                )
+                if retry:
+                    return "retry", None, why
+                # A worker that answered `busy` to the end (its database locked) stored
+                # nothing; one that did not answer may have, its answer lost.
+                said = isinstance(err, WorkerBusyError)
+                return "failed", None, why if said else self._sent_end(job, why, cancelled=False)
             if isinstance(err, SafetyStopError):
                 return "failed", None, f"safety stop: {err}"
             if isinstance(err, RobotdError):

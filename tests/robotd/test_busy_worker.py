@@ -58,3 +58,40 @@ def test_a_learn_whose_end_finds_the_database_locked_keeps_its_frames(
         done.state,
         done.result["stored"]["sets"],  # type: ignore[index]
     )
+
+
+def test_a_learn_failed_on_a_busy_end_does_not_say_the_worker_may_have_stored_it(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A learn whose last try's end was answered busy (the database locked: nothing was
+    stored) fails saying busy, not that the worker may have stored the visit (a lab's walk
+    read that during a long `offload db reextract`)."""
+    monkeypatch.setattr("vision.db_file.BUSY_TIMEOUT_S", 0.2)
+    db = tmp_path / "places.sqlite"
+    with thread_worker(db) as ep:
+        cfg = Stack(tmp_path).robotd_config(
+            "d",
+            "sim://",
+            "sim://?robot=sim",
+            ep,
+            insecure=True,
+            worker={"reply_timeout_s": 2.0, "retries": 0, "decision_timeout_s": 10.0},
+            sweep={"settle_s": 0.0},
+            jobs={"retry_after_s": 0.0, "max_attempts": 1},
+        )
+        rp = InProcess(load_settings(cfg), KITCHEN)
+        try:
+            other = sqlite3.connect(db, isolation_level=None)
+            other.execute("BEGIN IMMEDIATE")
+            try:
+                job = rp.run("learn", place="lab", visit="A", frames=6, step_deg=60.0)
+            finally:
+                other.execute("ROLLBACK")
+                other.close()
+        finally:
+            rp.close()
+    assert ("failed", True, False) == (
+        job.state,
+        (job.error or "").startswith("offload worker busy: "),
+        "may have stored" in (job.error or ""),
+    ), job.error
