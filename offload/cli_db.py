@@ -15,7 +15,7 @@ from offload.cli_camera import add_parser as add_camera_parser
 from offload.cli_lookalikes import add_parser as add_lookalikes_parser
 from offload.cli_paths import check_writable
 from offload.cli_serve import positive
-from robotd.words import counted
+from robotd.words import counted, listed
 from vision.config import SPEC_HELP
 from vision.dataset import MAX_PIXELS
 from vision.schema import SCHEMA_VERSION, upgraded
@@ -37,6 +37,12 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     imp.add_argument("--db", type=Path, required=True, help="database file (created if absent)")
     imp.add_argument("--config", default="default", help=SPEC_HELP + " (default: default)")
     imp.add_argument("--replace", action="store_true", help="replace visits already stored")
+    imp.add_argument(
+        "--move-areas",
+        action="store_true",
+        help="let the dataset's dataset.json areas move places already stored to another area"
+        " (without it such an import is refused before anything is written)",
+    )
     imp.add_argument(
         "--max-pixels",
         type=positive(int),
@@ -161,7 +167,10 @@ def _import(args: argparse.Namespace) -> int:
         visits = scan(args.dataset, int(cfg.score.step_deg))  # refuses a bad folder up front
         areas = dataset_areas(args.dataset, visits)
         if db is not None:
-            db.check_import(cfg, [(v.place, v.visit) for v in visits], args.replace)
+            pairs = [(v.place, v.visit) for v in visits]
+            db.check_import(cfg, pairs, args.replace)
+            _say_shared(db, pairs)
+            db.check_area_moves(areas, args.move_areas)  # its places said first: which rooms
         # every frame's header, a few bytes each: too large, or cut short, before extraction
         sizes = frame_sizes(visits, args.max_pixels, "--max-pixels N")
         mixed = mixed_sizes(sizes)
@@ -175,7 +184,9 @@ def _import(args: argparse.Namespace) -> int:
                 done(f"{v.place}/{v.visit}")
         if db is None:
             db = stack.enter_context(writing(args.db))
-        infos = db.write_visits(prepared, cfg, replace=args.replace, areas=areas)
+        infos = db.write_visits(
+            prepared, cfg, replace=args.replace, areas=areas, move_areas=args.move_areas
+        )
     kp = sum(i.keypoints for i in infos)
     kept = sum(i.keypoints_pruned for i in infos)
     print(
@@ -184,6 +195,24 @@ def _import(args: argparse.Namespace) -> int:
         f"{args.db}: {kp} keypoints, {kept} after pruning"
     )
     return 0
+
+
+def _say_shared(db: KeypointDB, visits: list[tuple[str, str]]) -> None:
+    """Say on stderr, before anything is written, the places already stored that the
+    import's `visits` (place, visit) add visits to: another lab's of that name may be
+    another room."""
+    shared = db.shared_places(visits)
+    if shared:
+        said = listed(
+            [f"{p} ({', '.join(n)} beside {', '.join(o)})" for p, (n, o) in shared.items()], 5
+        )
+        print(
+            f"offload db import: adds visits to places already stored in {db.path}: {said}:"
+            " the same rooms? (if another lab's is another room, stop now and rename its"
+            " folder in the dataset)",
+            file=sys.stderr,
+            flush=True,
+        )
 
 
 @contextmanager
@@ -410,7 +439,7 @@ def _prune(args: argparse.Namespace) -> int:
 
     cfg = preset(args.config)
     with writing(args.db, create=False) as db:
-        stats = db.prune(cfg.match.threshold, cfg.score.step_deg)
+        stats = db.prune(cfg.match.threshold, cfg.score.step_deg, say=_said("prune"))
         _print_stats(stats, args.json, _graph(db, cfg), args.config)
     return 0
 
@@ -420,5 +449,11 @@ def _reextract(args: argparse.Namespace) -> int:
 
     cfg = preset(args.config)
     with writing(args.db, create=False) as db:
-        _print_stats(db.reextract(cfg), args.json, _graph(db, cfg), args.config)
+        stats = db.reextract(cfg, say=_said("reextract"))
+        _print_stats(stats, args.json, _graph(db, cfg), args.config)
     return 0
+
+
+def _said(command: str) -> Callable[[str], None]:
+    """A line on stderr for a visit a whole-file command met changed by a learn."""
+    return lambda what: print(f"offload db {command}: {what}", file=sys.stderr, flush=True)

@@ -14,6 +14,8 @@ from __future__ import annotations
 import copy
 import functools
 import sqlite3
+import threading
+import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -36,7 +38,7 @@ class Loaded:
 
     config: Any  # vision.config.VisionConfig, at the camera's field of view
     localiser: Any  # vision.session.Localiser
-    catalogue: tuple[list[tuple[str, str]], dict[str, str]]  # catalogue()
+    catalogue: Catalogue  # catalogue(), read before the model was
 
 
 @dataclass(frozen=True)
@@ -83,9 +85,30 @@ def passes(err: BaseException) -> bool:
     return is_locked(err) or (isinstance(err, DatabaseError) and is_full(err))
 
 
-def catalogue(db: KeypointDB) -> tuple[list[tuple[str, str]], dict[str, str]]:
-    """What the loaded model depends on besides the rows: the visits and the areas."""
-    return db.visits(), db.areas()
+# the visits, the areas, and each visit's stored id, creation time, sets and keypoints
+Catalogue = tuple[list[tuple[str, str]], dict[str, str], list[tuple[Any, ...]]]
+
+
+def catalogue(db: KeypointDB) -> Catalogue:
+    """What the loaded model was read from, as far as counting tells without reading a
+    descriptor: the visits, the areas, and each visit's row id, creation time, sets and
+    keypoints (all and kept). A visit replaced differs (a new id and time), and so does one
+    pruned or re-extracted to other counts; one re-extracted or pruned to the same counts
+    does not: `data_version` tells the serving loop that (offload.worker)."""
+    detail = db._conn.execute(
+        "SELECT v.id, v.created_at, count(s.id), sum(s.n_keypoints), sum(s.n_kept)"
+        " FROM visits v LEFT JOIN sets s ON s.visit_id=v.id GROUP BY v.id ORDER BY v.id"
+    ).fetchall()
+    return db.visits(), db.areas(), [tuple(r) for r in detail]
+
+
+def data_version(db: KeypointDB) -> tuple[int, int]:
+    """`db`'s connection and its SQLite `PRAGMA data_version`: the number changes once
+    another connection (another process, or this one's learn thread) committed to the
+    file since it was last asked, and never for this connection's own commits; it is
+    compared only as read from the same connection. About 20 us (docs/offload.md)."""
+    conn = db._conn
+    return id(conn), int(conn.execute("PRAGMA data_version").fetchone()[0])
 
 
 def taken(db: KeypointDB, place: str, visit: str) -> str:
@@ -149,13 +172,19 @@ class Loads:
         self.configured = configured
         self.camera_auto = camera_auto and configured.measures_turns
         self.graph_file = graph_file  # the search graph kept between starts (vision.hnsw_file)
+        # a reload's graph written to graph_file on a thread of its own, newest only
+        self._saving = threading.Lock()
+        self._saves = 0  # graphs handed to a save thread so far
+        self._saver: threading.Thread | None = None
 
     def first(self, db: KeypointDB) -> Loaded:
         """The database as the worker starts on it."""
         config = self.camera_config(db, self.configured.votes.hfov_deg)
+        # read before the rows: a change committed in between is seen at the next check
+        cat = catalogue(db)
         localiser = self._localiser(db, config)
         self.store_adopted_headings(db, config)
-        return Loaded(config, localiser, catalogue(db))
+        return Loaded(config, localiser, cat)
 
     def _localiser(self, db: KeypointDB, config: Any) -> Any:
         """A new model of `db`, its search graph read from the graph file where one fits."""
@@ -179,6 +208,7 @@ class Loads:
         process's learn or areas), at the camera's field of view as it stands now: a new
         model beside `localiser`'s, which is not touched (sweeps under way keep it)."""
         new_config = self.camera_config(db, config.votes.hfov_deg)
+        cat = catalogue(db)  # before the rows, as `first`
         if new_config.votes.hfov_deg != config.votes.hfov_deg:
             # every stored bearing moves: a new model, not the last one extended
             new = self._localiser(db, new_config)
@@ -187,7 +217,61 @@ class Loads:
             new = copy.copy(localiser)  # its model kept as the one to extend
             new.db = db
             new.reload()
-        return Loaded(new_config, new, catalogue(db))
+            graph = new.graph
+            if graph is not None and not graph.saved and new.graph_file is not None:
+                rows = int(new.model.desc.shape[0])
+                log.info("search_graph", source=graph.source, rows=rows, s=round(graph.seconds, 2))
+                self.save_graph(new.graph_file, new.model, new.config.votes)
+        return Loaded(new_config, new, cat)
+
+    def save_graph(self, path: Path, model: Any, cfg: Any) -> None:
+        """Write `model`'s graph to the graph file `path` (vision.hnsw_file.save: whole,
+        renamed into place) on a thread of its own, so the loop answers meanwhile: a
+        reload that extended or rebuilt the graph keeps it for the next start. Saves run
+        one at a time, and one overtaken by a newer graph is not written. `wait_saved`
+        waits for it."""
+        with self._saving:
+            self._saves += 1
+            number = self._saves
+        t = threading.Thread(
+            target=self._save, args=(path, model, cfg, number), name="graph-save", daemon=True
+        )
+        self._saver = t
+        t.start()
+
+    def _save(self, path: Path, model: Any, cfg: Any, number: int) -> None:
+        from vision.hnsw_file import save
+
+        with self._saving:
+            if number != self._saves:  # a newer graph is on its way to the file
+                return
+            t0 = time.perf_counter()
+            try:
+                save(path, model, cfg)
+            except OSError as err:
+                log.warning(
+                    "search_graph_not_saved",
+                    error=f"{path}: {err.strerror or err}",
+                    hint="the next start builds the graph again (offload serve --no-graph-file)",
+                )
+                return
+            except Exception:  # a cache: never the worker's end
+                log.exception("search_graph_not_saved", path=str(path))
+                return
+            log.info(
+                "search_graph_saved",
+                rows=int(model.desc.shape[0]),
+                s=round(time.perf_counter() - t0, 2),
+            )
+
+    def wait_saved(self, timeout_s: float = 120.0) -> bool:
+        """Wait up to `timeout_s` for the last graph handed to `save_graph` to be written;
+        whether it was (or there was none)."""
+        t = self._saver
+        if t is None:
+            return True
+        t.join(timeout_s)
+        return not t.is_alive()
 
     def store_adopted_headings(self, db: KeypointDB, config: Any) -> None:
         """At an adopted field of view, store the visits' headings measured at it (the

@@ -63,7 +63,7 @@ from offload.codec import (
     peek_ids,
 )
 from offload.learn_ends import LearnEnds
-from offload.learn_store import LearnJob, Loaded, Loads, catalogue
+from offload.learn_store import LearnJob, Loaded, Loads, catalogue, data_version
 from offload.protocol import DecisionFields, End, Final, Frame, Hello, Welcome
 from offload.worker_frames import check_frame, open_learn, read_only_here, take_frame
 from offload.worker_replies import decision_fields, error, reply_for
@@ -141,7 +141,9 @@ class Worker:
             )
         if self.db.read_only:  # said once here; each learn refused says it again
             log.warning("db_read_only", db=str(db_path), said=read_only_here(Path(db_path)))
-        # what the localise path reads: swapped in whole (_apply), never seen half-updated
+        # what the localise path reads: swapped in whole (_apply), never seen half-updated;
+        # the connection's data_version read before it (`_behind`)
+        self._version: tuple[int, int] | None = data_version(self.db)
         first = self.loads.first(self.db)
         self.config, self.localiser, self._catalogue = (
             first.config,
@@ -152,9 +154,11 @@ class Worker:
         self.sweeps = HeldSweeps()
 
     def close(self) -> None:
-        """Stop the learn thread (`stop_learner`) and close the database (safe to call
-        twice)."""
+        """Stop the learn thread (`stop_learner`), wait up to 60 s for the search graph a
+        reload is writing to its file (Loads.save_graph), and close the database (safe to
+        call twice)."""
         self.stop_learner()
+        self.loads.wait_saved(60.0)
         self.db.close()
 
     # --- the learn thread (offload.learn_ends) ---------------------------------------
@@ -272,13 +276,15 @@ class Worker:
         st = HeldSweep(mode=f.mode, place=f.place, visit=f.visit)
         t0 = time.perf_counter()
         if f.mode == "learn":
-            open_learn(st, peer, f, self.db, self.sweeps)
+            open_learn(st, peer, f, self.db, self.sweeps, self.config)
         img, data = self._check(st, f, image)
         if f.mode == "localise":
             # another worker or process taught or grouped; a learn being stored here
             # brings the database as it leaves it (offload.learn_ends)
-            if not self.learning and catalogue(self.db) != self._catalogue:
-                self._apply(self.loads.again(self.db, self.localiser, self.config))
+            now = None if self.learning else self._behind()
+            if now is not None:  # the stamp moves on once the load is in (an error: again)
+                self._swap(self.loads.again(self.db, self.localiser, self.config))
+                self._version = now
             st.vsweep = self.localiser.start()
         if len(self.sweeps) >= self.max_sweeps:
             self.sweeps.evict_for(peer)
@@ -349,7 +355,30 @@ class Worker:
             ),
         )
 
+    def _behind(self) -> tuple[int, int] | None:
+        """The connection's data_version where another connection committed to the
+        database since the model was read (SQLite's data_version: every commit, a visit
+        replaced, pruned or re-extracted as well as learned; about 20 us a sweep), else
+        None. After a learn's load, read on the learn thread's own connection, the
+        catalogue tells instead whether the database is the one that load read
+        (learn_store.catalogue)."""
+        version = data_version(self.db)  # before the catalogue: a later commit is seen next
+        if self._version is None:
+            behind = catalogue(self.db) != self._catalogue
+        else:
+            behind = version != self._version
+        if not behind:
+            self._version = version
+            return None
+        return version
+
     def _apply(self, loaded: Loaded) -> None:
+        """Swap in a learn's load (read on the learn thread's connection, whose commits
+        this connection's data_version counts): `_behind` compares catalogues next."""
+        self._swap(loaded)
+        self._version = None
+
+    def _swap(self, loaded: Loaded) -> None:
         """Swap in what the localise path reads, whole (on the serving loop)."""
         loaded.localiser.db = self.db  # the loop's connection: a later reload runs here
         self.config, self.localiser, self._catalogue = (

@@ -22,6 +22,7 @@ from offload.learn_store import extract_held, same_frame, stored_headings, taken
 from offload.protocol import DecisionMsg, Frame, Stored
 from offload.worker_replies import decision_fields
 from offload.worker_sweeps import HeldSweep, HeldSweeps
+from vision.db_read import extract_mismatch
 
 log = structlog.get_logger("offload.worker")
 
@@ -40,11 +41,15 @@ def read_only_here(path: Path) -> str:
     )
 
 
-def open_learn(st: HeldSweep, peer: str, f: Frame, db: Any, sweeps: HeldSweeps) -> None:
+def open_learn(
+    st: HeldSweep, peer: str, f: Frame, db: Any, sweeps: HeldSweeps, config: Any
+) -> None:
     """A learn's seq 0 from `peer`, before its frame is checked: `st.stored` is set to the
     stored visit's headings (None: a new visit), and a new visit is refused now where its
-    end would be, after the whole turn: one another robot is teaching here right now, or
-    one into a database read-only here. Raises WireError (`HeldSweep.refuse`)."""
+    end would be, after the whole turn: one another robot is teaching here right now, one
+    into a database read-only here, or one into a database extracted with other settings
+    than the worker's `config` (a `reextract` run while it serves: the robot turned all 36
+    frames before the end refused it). Raises WireError (`HeldSweep.refuse`)."""
     assert f.place is not None and f.visit is not None
     st.stored = stored_headings(db, f.place, f.visit)
     if st.stored is None:
@@ -59,6 +64,9 @@ def open_learn(st: HeldSweep, peer: str, f: Frame, db: Any, sweeps: HeldSweeps) 
             raise st.refuse(f"cannot learn {f.place}/{f.visit}: {read_only_here(db.path)}")
         if was_read_only:
             log.info("db_writable", db=str(db.path), said="learns are stored from now on")
+        stored = db.extract_config()
+        if stored is not None and stored != config.extract:
+            raise st.refuse(extract_mismatch(db.path, stored, config))
 
 
 def check_frame(

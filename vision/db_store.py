@@ -39,6 +39,10 @@ class VisitInfo(BaseModel):
     camera_differs: bool = False  # by more than a sweep's measurement can be off
 
 
+def _in(area: str | None) -> str:
+    return "in no area" if area is None else f'in "{area}"'
+
+
 class StoreDB(EditDB):
     """A keypoint database that stores visits."""
 
@@ -62,13 +66,16 @@ class StoreDB(EditDB):
         replace: bool = False,
         areas: dict[str, str] | None = None,
         wait_s: float = BUSY_TIMEOUT_S,
+        move_areas: bool = False,
     ) -> list[VisitInfo]:
         """Store prepared visits and the `areas` (place -> area) of their places, all in
         one transaction (all or nothing), waiting up to `wait_s` for another process's
-        write lock (DatabaseError after)."""
+        write lock (DatabaseError after); `areas` that would move a place already stored
+        to another area (`area_moves`) are refused, nothing written, unless `move_areas`."""
         infos = []
         with self._tx(wait_s):
             self._check_extract_config(config)
+            self.check_area_moves(areas or {}, move_areas)
             for pv in visits:
                 infos.append(self._insert_visit(pv, replace))
             for area in sorted(set((areas or {}).values())):
@@ -82,13 +89,60 @@ class StoreDB(EditDB):
                 (config.extract.model_dump_json(),),
             )
 
+    def area_moves(self, areas: dict[str, str]) -> list[tuple[str, str | None, str]]:
+        """(place, its area here or None, the area `areas` gives it) for each place already
+        stored that `areas` (place -> area) would put in another area, by place."""
+        here, stored = self.areas(), set(self.places())
+        return [
+            (p, here.get(p), a)
+            for p, a in sorted(areas.items())
+            if p in stored and here.get(p) != a
+        ]
+
+    def check_area_moves(self, areas: dict[str, str], move_areas: bool = False) -> None:
+        """Refuse, unless `move_areas`, `areas` (place -> area, an import's) that would move
+        a place already stored to another area (`area_moves`), naming each. Raises
+        DatabaseError."""
+        moves = [] if move_areas else self.area_moves(areas)
+        if not moves:
+            return
+        said = listed([f'{p} ({_in(old)} here, "{new}" in the import)' for p, old, new in moves], 5)
+        what, them = ("a place", "it") if len(moves) == 1 else (f"{len(moves)} places", "them")
+        raise DatabaseError(
+            f"the import would move {what} already stored in {self.path} to another area:"
+            f" {said}; nothing was written: import with --move-areas to move {them}, or take"
+            f" {them} out of the import's dataset.json `areas` (a place of another lab's that is"
+            " another room: rename its folder in the dataset)"
+        )
+
+    def shared_places(
+        self, visits: Sequence[tuple[str, str]]
+    ) -> dict[str, tuple[list[str], list[str]]]:
+        """place -> (its visits among `visits`, its stored visits they leave beside them) for
+        each place already stored that `visits` (place, visit) would add visits to, keeping
+        some of its own: another lab's place of the same name may be another room. A place
+        whose every stored visit `visits` replace is not one."""
+        stored: dict[str, list[str]] = {}
+        for p, v in self.visits():
+            stored.setdefault(p, []).append(v)
+        coming: dict[str, list[str]] = {}
+        for p, v in sorted(set(visits)):
+            coming.setdefault(p, []).append(v)
+        out = {}
+        for p, new in coming.items():
+            beside = [v for v in stored.get(p, []) if v not in new]
+            if beside:
+                out[p] = (new, beside)
+        return out
+
     def check_import(
         self, config: VisionConfig, visits: Sequence[tuple[str, str]], replace: bool
     ) -> None:
         """Refuse before anything is extracted what `write_visits` of these (place, visit)
         would refuse after, or should not write into: a damaged file (`check_intact`),
         another extraction, visits already stored (unless `replace`), a file read-only or
-        locked by another process. Raises DatabaseError."""
+        locked by another process (the import's areas: `check_area_moves`). Raises
+        DatabaseError."""
         self.check_intact()
         self.check_extracted(config)
         taken = [f"{p}/{v}" for p, v in sorted(set(visits) & set(self.visits()))]

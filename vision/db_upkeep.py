@@ -5,6 +5,8 @@ removals, and a backup taken while workers serve it."""
 from __future__ import annotations
 
 import sqlite3
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -18,59 +20,111 @@ from vision.extract import decode, extract
 from vision.prune import keep_masks
 from vision.visits import held, measure_headings, visit_records
 
+# rounds of the visits learned (or replaced) while a pass ran: each is shorter than the
+# last, so a worker would have to learn as fast as a visit is extracted to outrun them
+_ROUNDS = 10
+
+
+@dataclass(frozen=True)
+class _Visit:
+    """A stored visit as read: a learn that replaces it stores another `created_at` (its id
+    may be the same, SQLite reusing the largest rowid)."""
+
+    visit_id: int
+    created_at: float
+    place: str
+    visit: str
+
+    @property
+    def name(self) -> str:
+        return f"{self.place}/{self.visit}"
+
 
 class UpkeepDB(StoreDB):
     """A keypoint database's whole-file commands."""
 
-    def prune(self, threshold: float = 0.35, step_deg: float = 10.0) -> DbStats:
-        """Recompute every set's pruning flags (one transaction)."""
-        with self._tx():
-            for visit_id in [r[0] for r in self._conn.execute("SELECT id FROM visits")]:
-                rows = self._conn.execute(
-                    "SELECT id, heading_deg, descriptors FROM sets WHERE visit_id=?"
-                    " ORDER BY heading_deg",
-                    (visit_id,),
+    def prune(
+        self,
+        threshold: float = 0.35,
+        step_deg: float = 10.0,
+        say: Callable[[str], None] | None = None,
+    ) -> DbStats:
+        """Recompute every set's pruning flags: each visit's descriptors read and matched
+        outside any write transaction (a worker goes on storing learns meanwhile), its
+        flags written in a transaction of its own, where its descriptors are still those
+        read. A visit removed meanwhile is skipped and said to `say`; one replaced (or
+        learned) meanwhile is pruned as now stored. Raises DatabaseError where another
+        process holds the write lock over BUSY_TIMEOUT_S (the visits written by then
+        stay pruned: running it again finishes it)."""
+
+        def one(v: _Visit) -> bool:
+            rows = self._conn.execute(
+                "SELECT id, heading_deg, descriptors FROM sets WHERE visit_id=?"
+                " ORDER BY heading_deg",
+                (v.visit_id,),
+            ).fetchall()
+            descs = [np.frombuffer(r[2], np.uint8).reshape(-1, 128) for r in rows]
+            masks = keep_masks(descs, [r[1] for r in rows], threshold, step_deg)
+            with self._tx():
+                now = self._conn.execute(
+                    "SELECT s.id, s.heading_deg, s.descriptors FROM sets s JOIN visits v"
+                    " ON v.id=s.visit_id WHERE v.id=? AND v.created_at=? ORDER BY s.heading_deg",
+                    (v.visit_id, v.created_at),
                 ).fetchall()
-                descs = [np.frombuffer(r[2], np.uint8).reshape(-1, 128) for r in rows]
-                masks = keep_masks(descs, [r[1] for r in rows], threshold, step_deg)
+                if now != rows:
+                    return False
                 for (set_id, _, _), m in zip(rows, masks, strict=True):
                     self._conn.execute(
                         "UPDATE sets SET keep=?, n_kept=? WHERE id=?",
                         (m.astype(np.uint8).tobytes(), int(m.sum()), set_id),
                     )
+            return True
+
+        self._each_visit(one, "pruned", say)
         return self.stats()
 
-    def reextract(self, config: VisionConfig) -> DbStats:
+    def reextract(self, config: VisionConfig, say: Callable[[str], None] | None = None) -> DbStats:
         """Re-extract every set from its stored frame with `config`, and measure each
-        visit's headings again (one transaction)."""
-        with self._tx():
-            # measured from the old keypoints
-            self._conn.execute("DELETE FROM measured_headings")
-            visits = self._conn.execute(
-                "SELECT v.id, p.name, v.name FROM visits v JOIN places p ON p.id=v.place_id"
-            ).fetchall()
-            for visit_id, place, visit in visits:
-                rows = self._conn.execute(
-                    "SELECT s.id, s.heading_deg, f.data FROM sets s JOIN frames f ON f.set_id=s.id"
-                    " WHERE s.visit_id=? ORDER BY s.heading_deg",
-                    (visit_id,),
-                ).fetchall()
-                images = [decode(r[2], f"set {r[0]}") for r in rows]
-                feats = [extract(img, config.extract) for img in images]
-                masks = keep_masks(
-                    [f.descriptors for f in feats],
-                    [r[1] for r in rows],
-                    config.match.threshold,
-                    config.score.step_deg,
-                )
-                if config.measures_turns:
-                    from vision.camera import estimate_hfov  # it imports vision.database
+        visit's headings again. Each visit's frames are read, decoded, extracted, pruned
+        and measured outside any write transaction (a worker goes on storing learns
+        meanwhile), then written in a transaction of its own, where it is still the visit
+        read: one removed meanwhile is skipped and said to `say`, one replaced (or
+        learned) meanwhile re-extracted as now stored. The extraction settings are
+        written last, once every visit is re-extracted, so a file where it was stopped
+        (killed, or the lock held by another process over BUSY_TIMEOUT_S: DatabaseError)
+        still names the old ones; running it again finishes it."""
 
-                    headings = [r[1] for r in rows]
-                    loaders = [held(img) for img in images]
-                    records = visit_records(place, visit, headings, loaders, feats, masks)
-                    self._store_measured(visit_id, measure_headings(records, config.votes.hfov_deg))
-                    self._store_camera(visit_id, estimate_hfov(records, config.votes.hfov_deg))
+        def one(v: _Visit) -> bool:
+            rows = self._conn.execute(
+                "SELECT s.id, s.heading_deg, f.data FROM sets s JOIN frames f ON f.set_id=s.id"
+                " WHERE s.visit_id=? ORDER BY s.heading_deg",
+                (v.visit_id,),
+            ).fetchall()
+            images = [decode(r[2], f"set {r[0]}") for r in rows]
+            feats = [extract(img, config.extract) for img in images]
+            headings = [r[1] for r in rows]
+            masks = keep_masks(
+                [f.descriptors for f in feats],
+                headings,
+                config.match.threshold,
+                config.score.step_deg,
+            )
+            measured = camera = None
+            if config.measures_turns:
+                from vision.camera import estimate_hfov  # it imports vision.database
+
+                loaders = [held(img) for img in images]
+                records = visit_records(v.place, v.visit, headings, loaders, feats, masks)
+                measured = measure_headings(records, config.votes.hfov_deg)
+                camera = estimate_hfov(records, config.votes.hfov_deg)
+            with self._tx():
+                if self._set_ids(v) != [r[0] for r in rows]:
+                    return False
+                # measured from the old keypoints
+                self._conn.execute("DELETE FROM measured_headings WHERE visit_id=?", (v.visit_id,))
+                if measured is not None:
+                    self._store_measured(v.visit_id, measured)
+                    self._store_camera(v.visit_id, camera)
                 for r, f, m in zip(rows, feats, masks, strict=True):
                     self._conn.execute(
                         "UPDATE sets SET n_keypoints=?, n_kept=?, keypoints=?, descriptors=?,"
@@ -84,11 +138,67 @@ class UpkeepDB(StoreDB):
                             r[0],
                         ),
                     )
-            self._conn.execute(
-                "INSERT OR REPLACE INTO meta VALUES ('extract_config', ?)",
-                (config.extract.model_dump_json(),),
-            )
+            return True
+
+        def settings(done: set[tuple[int, float]]) -> bool:
+            with self._tx():
+                if {(v.visit_id, v.created_at) for v in self._visits_now()} - done:
+                    return False  # learned since the last round: another round
+                self._conn.execute(
+                    "INSERT OR REPLACE INTO meta VALUES ('extract_config', ?)",
+                    (config.extract.model_dump_json(),),
+                )
+            return True
+
+        self._each_visit(one, "re-extracted", say, settings)
         return self.stats()
+
+    def _each_visit(
+        self,
+        one: Callable[[_Visit], bool],
+        done_word: str,
+        say: Callable[[str], None] | None,
+        last: Callable[[set[tuple[int, float]]], bool] | None = None,
+    ) -> None:
+        """`one` on every stored visit (False: it changed since it was read), in rounds
+        until none is left that was not done as now stored, then `last` (False: visits
+        were learned since; another round)."""
+        done: set[tuple[int, float]] = set()
+        for _ in range(_ROUNDS):
+            todo = [v for v in self._visits_now() if (v.visit_id, v.created_at) not in done]
+            for v in todo:
+                if one(v):
+                    done.add((v.visit_id, v.created_at))
+                elif say is not None:
+                    if v.name in {w.name for w in self._visits_now()}:
+                        say(f"visit {v.name} was stored again meanwhile: {done_word} as now stored")
+                    else:
+                        say(f"visit {v.name} was removed meanwhile: skipped")
+            if not todo and (last is None or last(done)):
+                return
+        raise DatabaseError(
+            f"{self.path}: visits were learned faster than they were {done_word} ({_ROUNDS}"
+            " rounds): the visits done stay so; run it again when fewer learns come"
+        )
+
+    def _visits_now(self) -> list[_Visit]:
+        return [
+            _Visit(*r)
+            for r in self._conn.execute(
+                "SELECT v.id, v.created_at, p.name, v.name FROM visits v"
+                " JOIN places p ON p.id=v.place_id ORDER BY v.id"
+            )
+        ]
+
+    def _set_ids(self, v: _Visit) -> list[int]:
+        return [
+            r[0]
+            for r in self._conn.execute(
+                "SELECT s.id FROM sets s JOIN visits v ON v.id=s.visit_id"
+                " WHERE v.id=? AND v.created_at=? ORDER BY s.heading_deg",
+                (v.visit_id, v.created_at),
+            )
+        ]
 
     def compact(self) -> tuple[int, int]:
         """Give the pages freed by removals back to the file system (VACUUM, then the

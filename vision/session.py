@@ -195,15 +195,24 @@ class Localiser:
         self.reload()
 
     def reload(self) -> None:
-        """The model loaded again, in use only once whole (on an error the last one stays)."""
+        """The model loaded again, in use only once whole (on an error the last one stays).
+        A reload with a graph file gives `graph` the graph's "extended" or "rebuilt",
+        `saved` False: the file is not written here (the caller writes it, off the path
+        that answers: offload.learn_store)."""
         old = getattr(self, "model", None)
         model = load_model(self.db, self.config)
+        graph = None
+        t0 = time.perf_counter()
         if model.places and self.config.votes.search == "hnsw":
             if old is not None:
                 from vision.hnsw import extend
 
                 # after a learn: the last graph with the new visit's rows, not a new one
-                extend(old, model, self.config.votes)
+                extended = extend(old, model, self.config.votes)
+                # the same visits (areas changed, say): the same graph, the file as it was
+                added = len(model.visit_names) != len(old.visit_names)
+                if self.graph_file is not None and (added or not extended):
+                    graph = "extended" if extended else "rebuilt"
             elif self.graph_file is not None:
                 from vision.hnsw_file import attach
 
@@ -212,6 +221,10 @@ class Localiser:
             # build what the scorer derives once per model (an HNSW graph takes seconds)
             # now, not on the first frame of the next sweep
             make_scorer(model, self.config)
+        if graph is not None:
+            from vision.hnsw_file import Attached
+
+            self.graph = Attached(graph, time.perf_counter() - t0, saved=False)
         self.model = model
         release_free()  # the load's many small arrays, freed (vision.alloc)
 
