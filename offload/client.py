@@ -310,9 +310,18 @@ class OffloadClient:
         return self._replies.keep_final_spool
 
     def waiting(self) -> dict[str, Any] | None:
-        """What waits for the worker now (SweepBook.waiting), and at which endpoint."""
+        """What waits for the worker now (SweepBook.waiting), at which endpoint, and for how
+        long the connection's CURVE handshake has been under way (`handshake_s`; None once
+        it is up): a slow link's, which status tells from a worker gone quiet."""
         got = self._book.waiting()
-        return got and {**got, "endpoint": self.endpoint}
+        if not got:
+            return None
+        hs = self._link.handshaking_s
+        return {
+            **got,
+            "endpoint": self.endpoint,
+            "handshake_s": None if hs is None else round(hs, 1),
+        }
 
     @property
     def endpoint(self) -> str:

@@ -88,6 +88,14 @@ def worker_quiet(u: dict[str, Any] | None) -> str:
         return ""
     if u["end"] and not u["failed_tries"]:
         return f"the sweep's end sent {u['silent_s']:.0f} s ago, the worker on it"
+    hs = u.get("handshake_s")
+    if hs is not None and hs >= QUIET_WORKER_S:  # not up yet: no answer could have come
+        return (
+            f"NO ANSWER from {u['endpoint']} for {u['silent_s']:.0f} s: the connection's"
+            f" CURVE handshake under way for {hs:.0f} s (a slow link, a path that passes"
+            " nothing on, or a worker stopped; not the keys; link try"
+            f" {u['failed_tries'] + 1} of {u['tries']})"
+        )
     return (
         f"NO ANSWER from {u['endpoint']} for {u['silent_s']:.0f} s"
         f" ({counted(u['unanswered'], 'request')} unanswered, sent or queued to send; link try"

@@ -249,3 +249,25 @@ def test_a_worker_stopped_at_the_end_gets_the_reply_timeout_a_try(
     # heartbeats 1.2 s, then three tries of 1 s on a connection accepted but not handshaken
     assert took_s < 7.0, took_s
     assert "its ZeroMQ handshake was still under way" in str(got.value), got.value
+
+
+def test_status_tells_a_handshake_under_way_from_a_worker_gone_quiet(
+    key_dir: Path, tmp_path: Path, query_frames: list
+) -> None:
+    """While the connection's handshake is under way (a dead path behind a forwarder) the
+    client's `waiting` gives its seconds, and status's line says no answer could have come
+    and that it is not the keys, rather than a worker that does not answer."""
+    from robotd.status_view import worker_quiet
+
+    with (
+        Forwarder(None) as fw,
+        _client(fw.endpoint, key_dir, tmp_path / "spool", timeout_s=5.0, retries=1) as c,
+    ):
+        c.start_sweep("s", "localise")
+        h, jpeg = query_frames[0]
+        c.send_frame("s", 0, h, None, jpeg, W, H)
+        c.decision_for("s", 0, 2.5)  # no answer: the handshake never ends
+        u = c.waiting()
+    assert u is not None and u["handshake_s"] is not None and u["handshake_s"] >= 2.0, u
+    line = worker_quiet(u)
+    assert "CURVE handshake under way for" in line and "not the keys" in line, line
