@@ -21,6 +21,7 @@ from robotd.inprocess import InProcess
 from robotd.jobs import JobStore
 from robotd.settings import Settings, load_settings
 from robotd.stack import Stack, free_port
+from tests.tmpfs import mounted_tmpfs
 
 pytestmark = pytest.mark.timeout(90)
 
@@ -31,21 +32,8 @@ KITCHEN = "sim://?world=demo&place=kitchen&speed=8&heading=0&seed=3"
 @pytest.fixture
 def tmpfs(tmp_path: Path) -> Iterator[Path]:
     """A 2 MB tmpfs mounted for the test (unmounted after it)."""
-    mnt = tmp_path / "tmpfs"
-    mnt.mkdir()
-    if os.geteuid() != 0:
-        pytest.skip("a real full disk needs a tmpfs mount, which needs root")
-    done = subprocess.run(
-        ["mount", "-t", "tmpfs", "-o", "size=2m", "tmpfs", str(mnt)],
-        capture_output=True,
-        text=True,
-    )
-    if done.returncode != 0:
-        pytest.skip(f"cannot mount a tmpfs here: {done.stderr.strip()}")
-    try:
+    with mounted_tmpfs(tmp_path / "tmpfs", "size=2m") as mnt:
         yield mnt
-    finally:
-        subprocess.run(["umount", "-l", str(mnt)], check=False)
 
 
 def _fill(folder: Path, leave_bytes: int = 0) -> Path:

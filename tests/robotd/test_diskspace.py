@@ -5,7 +5,6 @@ mounting is allowed; skipped otherwise)."""
 from __future__ import annotations
 
 import os
-import subprocess
 import sys
 from collections.abc import Iterator
 from pathlib import Path
@@ -16,30 +15,16 @@ import pytest
 
 from robotd.diskspace import ROOM_BYTES, has_room
 from tests.robotd.test_disk_full import _fill
+from tests.tmpfs import mounted_tmpfs
 
 pytestmark = pytest.mark.timeout(60)
-
-
-def _mount(mnt: Path, options: str) -> None:
-    mnt.mkdir()
-    if os.geteuid() != 0:
-        pytest.skip("a real full disk needs a tmpfs mount, which needs root")
-    done = subprocess.run(
-        ["mount", "-t", "tmpfs", "-o", options, "tmpfs", str(mnt)], capture_output=True, text=True
-    )
-    if done.returncode != 0:
-        pytest.skip(f"cannot mount a tmpfs here: {done.stderr.strip()}")
 
 
 @pytest.fixture
 def tmpfs(tmp_path: Path) -> Iterator[Path]:
     """A 2 MB tmpfs of 64 inodes mounted for the test (unmounted after it)."""
-    mnt = tmp_path / "tmpfs"
-    _mount(mnt, "size=2m,nr_inodes=64")
-    try:
+    with mounted_tmpfs(tmp_path / "tmpfs", "size=2m,nr_inodes=64") as mnt:
         yield mnt
-    finally:
-        subprocess.run(["umount", "-l", str(mnt)], check=False)
 
 
 def test_one_page_short_of_a_megabyte_is_no_room_and_a_megabyte_is(tmpfs: Path) -> None:

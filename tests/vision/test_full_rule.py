@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import os
 import sqlite3
-import subprocess
 import uuid
 from collections.abc import Iterator
 from pathlib import Path
@@ -15,6 +14,7 @@ import pytest
 
 from offload.spool import Spool
 from robotd.errors import DatabaseError, DiskFullError, OffloadError
+from tests.tmpfs import mounted_tmpfs
 from vision.db_file import full_error, is_full
 
 pytestmark = pytest.mark.timeout(60)
@@ -24,18 +24,7 @@ pytestmark = pytest.mark.timeout(60)
 def disk(tmp_path: Path) -> Iterator[Path]:
     """A 1 MB tmpfs holding `wal.sqlite` (a WAL database, its -wal and -shm removed) and
     then a file filling it to the last block."""
-    mnt = tmp_path / "tmpfs"
-    mnt.mkdir()
-    if os.geteuid() != 0:
-        pytest.skip("a real full disk needs a tmpfs mount, which needs root")
-    done = subprocess.run(
-        ["mount", "-t", "tmpfs", "-o", "size=1m", "tmpfs", str(mnt)],
-        capture_output=True,
-        text=True,
-    )
-    if done.returncode != 0:
-        pytest.skip(f"cannot mount a tmpfs here: {done.stderr.strip()}")
-    try:
+    with mounted_tmpfs(tmp_path / "tmpfs", "size=1m") as mnt:
         conn = sqlite3.connect(mnt / "wal.sqlite")
         conn.execute("PRAGMA journal_mode=WAL")
         conn.execute("CREATE TABLE t (x BLOB)")
@@ -49,8 +38,6 @@ def disk(tmp_path: Path) -> Iterator[Path]:
         finally:
             os.close(fd)
         yield mnt
-    finally:
-        subprocess.run(["umount", "-l", str(mnt)], check=False)
 
 
 def _raised(make: object) -> BaseException:
