@@ -7,7 +7,6 @@ every failure is a `WireError` whose ``code`` is the protocol error code to answ
 
 from __future__ import annotations
 
-import struct
 from collections.abc import Sequence
 from typing import Any, cast
 
@@ -26,6 +25,7 @@ from offload.protocol import (
     Message,
 )
 from robotd.errors import ProtocolError, field_errors
+from vision.image_header import HeaderError, header_size
 
 # a decision names at most MAX_WIRE_PLACES places (offload.worker_replies), so it stays far below
 MAX_HEADER_BYTES = 64 * 1024
@@ -148,55 +148,15 @@ def encode_image(image: np.ndarray, encoding: str = "jpeg", quality: int = 90) -
     return buf.tobytes()
 
 
-PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
-JPEG_MAGIC = b"\xff\xd8\xff"
-# JPEG start-of-frame markers (every coding process; not DHT C4, JPG C8, DAC CC)
-_SOF = frozenset({0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF})
-# a real JPEG has a dozen segments before its SOF; garbage made of tiny ones is not read on
-_MAX_JPEG_SEGMENTS = 256
-
-
 def image_size(data: bytes, encoding: str) -> tuple[int, int]:
     """(width, height) as a JPEG's start of frame or a PNG's IHDR says, read from a few
-    bytes without decoding anything. Raises WireError("bad_image") for bytes that are
-    not of `encoding` (checked by its magic bytes) or whose header cannot be read."""
-    if encoding == "png":
-        if not data.startswith(PNG_SIGNATURE):
-            raise WireError("bad_image", "not a PNG: its bytes do not start with the signature")
-        if len(data) < 24 or data[12:16] != b"IHDR":
-            raise WireError("bad_image", "PNG without an IHDR chunk first")
-        width, height = struct.unpack(">II", data[16:24])
-        return width, height
-    if encoding != "jpeg":
-        raise ValueError(f"image_size reads jpeg or png, not {encoding}")
-    if not data.startswith(JPEG_MAGIC):
-        raise WireError("bad_image", "not a JPEG: its bytes do not start with FF D8 FF")
-    pos = 2
-    for _ in range(_MAX_JPEG_SEGMENTS):
-        if pos >= len(data) or data[pos] != 0xFF:  # not at a marker: not a JPEG after all
-            break
-        while pos < len(data) and data[pos] == 0xFF:  # the marker, after any fill bytes
-            pos += 1
-        if pos >= len(data):
-            break
-        marker = data[pos]
-        pos += 1
-        if marker == 0x01 or 0xD0 <= marker <= 0xD7:  # no length follows
-            continue
-        if marker in (0xD9, 0xDA):  # end of image, or scan data before any frame header
-            break
-        if pos + 2 > len(data):
-            break
-        (length,) = struct.unpack(">H", data[pos : pos + 2])
-        if marker in _SOF:
-            if length < 7 or pos + 7 > len(data):
-                break
-            height, width = struct.unpack(">HH", data[pos + 3 : pos + 7])
-            return width, height
-        if length < 2:
-            break
-        pos += length
-    raise WireError("bad_image", "JPEG without a readable frame header (SOF) before its scan")
+    bytes without decoding anything (vision.image_header). Raises WireError("bad_image")
+    for bytes that are not of `encoding` (checked by its magic bytes) or whose header
+    cannot be read."""
+    try:
+        return header_size(data, encoding)
+    except HeaderError as err:
+        raise WireError("bad_image", str(err)) from None
 
 
 def decode_image(data: bytes, encoding: str, width: int, height: int) -> np.ndarray:

@@ -19,14 +19,14 @@ import math
 import os
 import re
 import shutil
-import struct
 import unicodedata
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, BinaryIO, TypedDict
+from typing import Any, TypedDict
 
 from robotd.errors import DatasetError
+from vision.image_header import JPEG_END, PNG_END, PNG_SIGNATURE, HeaderError, header_size
 from vision.names import NAME_RULE, is_name
 
 FRAME_RE = re.compile(r"^(\d{1,3})\.(jpg|jpeg|png)$", re.IGNORECASE)
@@ -351,104 +351,28 @@ def write_dataset(
     return out
 
 
-# JPEG start-of-frame markers (every coding process; not DHT C4, JPG C8, DAC CC), as
-# offload.codec reads them from a frame's bytes
-_SOF = frozenset({0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF})
-_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
-_PNG_END = b"\x00\x00\x00\x00IEND\xaeB`\x82"
-_MAX_JPEG_SEGMENTS = 256
-
-
 def frame_size(path: Path) -> tuple[int, int]:
     """(width, height) of a frame file as it decodes (a JPEG's EXIF orientation turning
-    it upright), read from its header: a few bytes, nothing decoded. A file whose header
-    cannot be read, or that does not end as a whole JPEG or PNG does (cut short, or with
-    bytes after its end), is decoded to tell (vision.extract.decode): DatasetError naming
-    it where it does not decode, as extraction would."""
+    it upright), read from its header (vision.image_header): nothing decoded. A file whose
+    header cannot be read, or that does not end as a whole JPEG or PNG does (cut short, or
+    with bytes after its end), is decoded to tell (vision.extract.decode): DatasetError
+    naming it where it does not decode, as extraction would."""
     try:
-        with path.open("rb") as f:
-            head = f.read(8)
-            got = _png_size(f) if head == _PNG_SIGNATURE else _jpeg_size(f)
-            f.seek(-min(12, f.seek(0, os.SEEK_END)), os.SEEK_END)
-            tail = f.read()
+        data = path.read_bytes()
     except OSError as err:
         raise DatasetError(f"{path}: unreadable ({err.strerror})") from err
-    whole = tail.endswith(_PNG_END if head == _PNG_SIGNATURE else b"\xff\xd9")
+    png = data.startswith(PNG_SIGNATURE)
+    try:
+        got: tuple[int, int] | None = header_size(data, "png" if png else "jpeg", upright=True)
+    except HeaderError:
+        got = None
+    whole = data.endswith(PNG_END if png else JPEG_END)
     if got is not None and whole and got[0] > 0 and got[1] > 0:
         return got
     from vision.extract import decode  # OpenCV, only for a file the header cannot tell
 
-    image = decode(path.read_bytes(), str(path))
+    image = decode(data, str(path))
     return image.shape[1], image.shape[0]
-
-
-def _png_size(f: BinaryIO) -> tuple[int, int] | None:
-    f.seek(12)
-    ihdr = f.read(12)
-    if len(ihdr) < 12 or ihdr[:4] != b"IHDR":
-        return None
-    width, height = struct.unpack(">II", ihdr[4:12])
-    return width, height
-
-
-def _jpeg_size(f: BinaryIO) -> tuple[int, int] | None:
-    """A JPEG's size from its start of frame, turned as its EXIF orientation says."""
-    f.seek(0)
-    if f.read(3) != b"\xff\xd8\xff":
-        return None
-    f.seek(2)
-    turned = False
-    for _ in range(_MAX_JPEG_SEGMENTS):
-        b = f.read(1)
-        if b != b"\xff":
-            return None
-        while b == b"\xff":  # the marker, after any fill bytes
-            b = f.read(1)
-        if not b:
-            return None
-        marker = b[0]
-        if marker == 0x01 or 0xD0 <= marker <= 0xD7:  # no length follows
-            continue
-        if marker in (0xD9, 0xDA):  # end of image, or scan data before any frame header
-            return None
-        raw = f.read(2)
-        if len(raw) < 2 or int.from_bytes(raw, "big") < 2:
-            return None
-        length = int.from_bytes(raw, "big") - 2
-        if marker in _SOF:
-            body = f.read(5)
-            if len(body) < 5:
-                return None
-            height, width = struct.unpack(">HH", body[1:5])
-            return (height, width) if turned else (width, height)
-        if marker == 0xE1:  # APP1: EXIF, whose orientation 5-8 turns the picture a quarter
-            body = f.read(length)
-            turned = turned or _exif_orientation(body) in (5, 6, 7, 8)
-        else:
-            f.seek(length, os.SEEK_CUR)
-    return None
-
-
-def _exif_orientation(app1: bytes) -> int | None:
-    """The Orientation (0x0112) of an APP1 segment's EXIF IFD0, where it holds one."""
-    if not app1.startswith(b"Exif\x00\x00") or len(app1) < 14:
-        return None
-    tiff = app1[6:]
-    order = {b"II": "<", b"MM": ">"}.get(tiff[:2])
-    if order is None:
-        return None
-    (ifd,) = struct.unpack(order + "I", tiff[4:8])
-    if ifd + 2 > len(tiff):
-        return None
-    (count,) = struct.unpack(order + "H", tiff[ifd : ifd + 2])
-    for k in range(count):
-        at = ifd + 2 + 12 * k
-        if at + 12 > len(tiff):
-            return None
-        tag, _, _, value = struct.unpack(order + "HHIH", tiff[at : at + 10])
-        if tag == 0x0112:
-            return int(value)
-    return None
 
 
 FrameSizes = dict[tuple[str, str], list[tuple[int, int]]]
