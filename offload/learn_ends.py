@@ -8,6 +8,10 @@ learn is stored on the loop before its `end` is answered. The job (offload.learn
 reads the configuration and model it was handed and changes only its own sweep, which
 takes no frame meanwhile; what the localise path reads (configuration, model, catalogue)
 the worker swaps in whole on the loop (`apply`, given the `Loaded` a learn left).
+
+The same thread loads the database again after another process committed to it (`reload`:
+an import of sixty visits takes tens of seconds to read, which on the loop kept every
+robot's frames waiting); sweeps opened meanwhile are answered from the model in use.
 """
 
 from __future__ import annotations
@@ -23,9 +27,11 @@ from offload.learn_store import (
     LearnOutcome,
     Loaded,
     Loads,
+    ReloadJob,
     is_locked,
     open_db,
     passes,
+    reload_db,
     store_learn,
 )
 from offload.learner import Learner
@@ -46,9 +52,15 @@ class LearnEnds:
     `start` and stopped by `stop`; the worker's `start_learner`, `learning`, `finished`
     and `stop_learner` are these."""
 
-    def __init__(self, worker: str, db: Any, loads: Loads, apply: Callable[[Loaded], None]) -> None:
+    def __init__(
+        self,
+        worker: str,
+        db: Any,
+        loads: Loads,
+        apply: Callable[[Loaded, tuple[int, int] | None], None],
+    ) -> None:
         self.worker, self.db, self.loads, self._apply = worker, db, loads, apply
-        self.learner: Learner[LearnJob] | None = None
+        self.learner: Learner[LearnJob | ReloadJob] | None = None
         # until when (time.monotonic()) a learn waits only briefly for the write lock: one
         # just found it held (`_store`; read and set by whichever thread stores learns)
         self._locked_until = 0.0
@@ -57,12 +69,23 @@ class LearnEnds:
         """Store learns on a thread of their own from now on (`end` with a route)."""
         if self.learner is None:
             path = self.db.path
-            self.learner = Learner(lambda: open_db(path), self._store)
+            self.learner = Learner(lambda: open_db(path), self._run)
 
     @property
     def busy(self) -> bool:
-        """Whether the learn thread holds a learn whose reply `finished()` has not given."""
+        """Whether the learn thread holds a job (a learn, a reload) whose outcome
+        `finished()` has not taken."""
         return self.learner is not None and self.learner.busy
+
+    def reload(self, job: ReloadJob) -> bool:
+        """Load the database again on the learn thread, behind the jobs it holds (their
+        commits are in the load); False where there is no learn thread (the caller loads
+        it itself). Its outcome is applied by `finished()`."""
+        if self.learner is None:
+            return False
+        log.info("reload_started", reason="another process changed the database")
+        self.learner.submit(job)
+        return True
 
     def finished(self) -> list[tuple[Any, bytes]]:
         """(route, reply) for every request waiting on a learn stored since the last call;
@@ -81,6 +104,8 @@ class LearnEnds:
         learner, self.learner = self.learner, None
         finished, abandoned = learner.stop(timeout_s, tick, tick_s)
         for job in abandoned:
+            if isinstance(job, ReloadJob):  # the next start reads the database anyway
+                continue
             job.st.ending, job.st.waiters = False, []
             log.warning("learn_not_stored", sweep=job.sweep_id, reason="worker stopping")
         return self._answer(finished)
@@ -100,9 +125,12 @@ class LearnEnds:
             st.waiters.append(route)
         return None
 
-    def _answer(self, finished: list[tuple[LearnJob, Any]]) -> list[tuple[Any, bytes]]:
+    def _answer(self, finished: list[tuple[LearnJob | ReloadJob, Any]]) -> list[tuple[Any, bytes]]:
         out = []
         for job, outcome in finished:
+            if isinstance(job, ReloadJob):
+                self._reloaded(job, outcome)
+                continue
             st = job.st
             # idle from its answer on, however long it queued (HeldSweeps.expire)
             st.ending, st.touched = False, time.monotonic()
@@ -125,7 +153,7 @@ class LearnEnds:
                 raise st.refuse(str(err)) from err
             raise err
         if outcome.loaded is not None:
-            self._apply(outcome.loaded)
+            self._apply(outcome.loaded, None)
         assert outcome.visit is not None
         st.frames, st.features, st.held_bytes, st.prepared = [], [], 0, None
         return st.finish(
@@ -137,6 +165,24 @@ class LearnEnds:
                 visit=outcome.visit,
             )
         )
+
+    def _reloaded(self, job: ReloadJob, outcome: LearnOutcome) -> None:
+        """On the serving loop: a reload's model swapped in, or its error logged (the model
+        in use stays, and the next sweep tries again: the stamp did not move)."""
+        if outcome.loaded is not None:
+            self._apply(outcome.loaded, job.version)
+            return
+        log.error(
+            "reload_failed",
+            error=str(outcome.error),
+            hint="sweeps are answered from the database as it was; the next sweep tries again",
+        )
+
+    def _run(self, db: Any, job: LearnJob | ReloadJob) -> LearnOutcome:
+        """What the learn thread runs for a job (`Learner`'s `run`)."""
+        if isinstance(job, ReloadJob):
+            return reload_db(db, job, self.loads)
+        return self._store(db, job)
 
     def _store(self, db: Any, job: LearnJob) -> LearnOutcome:
         """Store a learn in `db` (the learn thread's connection, or the loop's own without

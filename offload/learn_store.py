@@ -52,6 +52,18 @@ class LearnJob:
 
 
 @dataclass(frozen=True)
+class ReloadJob:
+    """The database loaded again after another process committed to it: read on the learn
+    thread beside `localiser` (at `config`), so the loop answers meanwhile. `version` is
+    the loop connection's data_version read before the job was handed over: every commit
+    it counts is in the load (offload.worker `_behind`)."""
+
+    localiser: Any
+    config: Any
+    version: tuple[int, int]
+
+
+@dataclass(frozen=True)
 class LearnOutcome:
     """A learn job's result: the final's `visit` and the database it left, or the error."""
 
@@ -334,6 +346,19 @@ def store_learn(
         return LearnOutcome(visit=visit, loaded=loaded)
     except Exception as err:
         return LearnOutcome(error=err)
+
+
+def reload_db(db: KeypointDB, job: ReloadJob, loads: Loads) -> LearnOutcome:
+    """The database loaded again from `db` (`Loads.again`) for a `ReloadJob`; never raises:
+    a load that failed comes back as the outcome's error, the model in use kept."""
+    t0 = time.perf_counter()
+    try:
+        loaded = loads.again(db, job.localiser, job.config)
+    except Exception as err:
+        return LearnOutcome(error=err)
+    visits = len(loaded.localiser.model.visit_names)
+    log.info("reloaded", visits=visits, s=round(time.perf_counter() - t0, 2))
+    return LearnOutcome(loaded=loaded)
 
 
 def _write_visit(

@@ -33,7 +33,9 @@ the sweep kept for the same `end` again. A database read-only here is said at th
 Where a learn is stored: on a learn thread of its own once the serving loop started it
 (`start_learner`), the loop answering frames meanwhile (offload.learn_ends); what the
 localise path reads (configuration, model, catalogue) is swapped in whole on the loop
-(`_apply`).
+(`_apply`). A localise's seq 0 checks whether another process committed to the database
+(`_behind`); if so the learn thread loads it again, and sweeps opened before that load is
+in are answered from the model in use (the loop is never held up by a reload).
 
 The camera: every learn measures the camera's field of view from its sweep
 (vision.camera). Unless its configuration was given one (`camera_auto=False`; `offload
@@ -63,7 +65,7 @@ from offload.codec import (
     peek_ids,
 )
 from offload.learn_ends import LearnEnds
-from offload.learn_store import LearnJob, Loaded, Loads, catalogue, data_version
+from offload.learn_store import LearnJob, Loaded, Loads, ReloadJob, catalogue, data_version
 from offload.protocol import DecisionFields, End, Final, Frame, Hello, Welcome
 from offload.worker_frames import check_frame, open_learn, read_only_here, take_frame
 from offload.worker_replies import decision_fields, error, reply_for
@@ -170,7 +172,8 @@ class Worker:
 
     @property
     def learning(self) -> bool:
-        """Whether the learn thread holds a learn whose reply `finished()` has not given."""
+        """Whether the learn thread holds a job (a learn to store, the database to load
+        again) whose outcome `finished()` has not taken: the loop polls for it often."""
         return self.learns.busy
 
     def finished(self) -> list[tuple[Any, bytes]]:
@@ -279,12 +282,13 @@ class Worker:
             open_learn(st, peer, f, self.db, self.sweeps, self.config)
         img, data = self._check(st, f, image)
         if f.mode == "localise":
-            # another worker or process taught or grouped; a learn being stored here
-            # brings the database as it leaves it (offload.learn_ends)
+            # another worker or process taught or grouped; a learn being stored here, or
+            # a reload under way, brings the database as it leaves it (offload.learn_ends)
             now = None if self.learning else self._behind()
-            if now is not None:  # the stamp moves on once the load is in (an error: again)
-                self._swap(self.loads.again(self.db, self.localiser, self.config))
-                self._version = now
+            if now is not None and not self.learns.reload(
+                ReloadJob(self.localiser, self.config, now)
+            ):  # no learn thread: loaded here (an error: again at the next sweep)
+                self._apply(self.loads.again(self.db, self.localiser, self.config), now)
             st.vsweep = self.localiser.start()
         if len(self.sweeps) >= self.max_sweeps:
             self.sweeps.evict_for(peer)
@@ -372,11 +376,13 @@ class Worker:
             return None
         return version
 
-    def _apply(self, loaded: Loaded) -> None:
-        """Swap in a learn's load (read on the learn thread's connection, whose commits
-        this connection's data_version counts): `_behind` compares catalogues next."""
+    def _apply(self, loaded: Loaded, version: tuple[int, int] | None) -> None:
+        """Swap in a load. A reload's `version` is the data_version read before it: the
+        stamp moves on to it. A learn's load (None: read on the learn thread's connection,
+        whose commits this connection's data_version counts) has `_behind` compare
+        catalogues next."""
         self._swap(loaded)
-        self._version = None
+        self._version = version
 
     def _swap(self, loaded: Loaded) -> None:
         """Swap in what the localise path reads, whole (on the serving loop)."""

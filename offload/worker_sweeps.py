@@ -83,13 +83,30 @@ class HeldSweeps(dict[tuple[str, str], HeldSweep]):
     def evict_for(self, peer: str) -> None:
         """Make room for a sweep `peer` opens: drop the least recently used sweep of the
         robot holding the most (the opener counting its new one), so a robot that opens
-        sweeps without ending them drops its own, not another robot's live one. A sweep
-        being stored is not dropped: the learn thread answers it. Without CURVE every
-        robot is the peer "", and this is the least recently used sweep of all."""
+        sweeps without ending them drops its own, not another robot's live one. A finished
+        sweep goes first (it is kept only to answer a repeated end, which a replay answers
+        as well), and a sweep being stored never: the learn thread answers it. Without
+        CURVE every robot is the peer "", and this is the least recently used sweep of all.
+        Only a live sweep dropped is a warning: its robot has to replay it."""
         held = Counter(k[0] for k in self)
         held[peer] += 1
-        victim = min(self, key=lambda k: (self[k].ending, -held[k[0]], self[k].touched))
-        log.warning("sweep_evicted", sweep=victim[1], robot=short(victim[0]), reason="max_sweeps")
+        victim = min(
+            self,
+            key=lambda k: (
+                self[k].ending,
+                self[k].final is None,
+                -held[k[0]],
+                self[k].touched,
+            ),
+        )
+        finished = self[victim].final is not None
+        (log.info if finished else log.warning)(
+            "sweep_evicted",
+            sweep=victim[1],
+            robot=short(victim[0]),
+            reason="max_sweeps",
+            finished=finished,
+        )
         del self[victim]
 
     def teaching(self, peer: str, place: str, visit: str, within_s: float) -> str | None:

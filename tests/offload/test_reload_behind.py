@@ -1,5 +1,6 @@
 """A serving worker answers from the database as another process left it: a visit replaced
-(`offload db import --replace`, a real process) is in its next sweep, and the graph that
+(`offload db import --replace`, a real process) is in its sweeps once the learn thread has
+loaded it again (the loop answering from the model in use meanwhile), and the graph that
 reload rebuilt is written back to the graph file for the next start."""
 
 from __future__ import annotations
@@ -62,11 +63,11 @@ def _scores(d: dict[str, Any]) -> dict[str, float]:
     return {p: round(s, 6) for p, s in d["scores"].items()}
 
 
-def test_a_visit_replaced_by_another_process_is_in_the_next_sweep(
+def test_a_visit_replaced_by_another_process_is_in_the_sweeps_after_its_reload(
     db_copy: Path, tmp_path: Path, query_frames: list, office_as_kitchen: Path
 ) -> None:
-    """`offload db import --replace` while the worker serves: its next sweep scores as a
-    worker started on the replaced database does."""
+    """`offload db import --replace` while the worker serves: within seconds its sweeps
+    score as a worker started on the replaced database does."""
     frames = query_frames[:4]
     with (
         thread_worker(db_copy, graph_file=graph_path(db_copy)) as ep,
@@ -75,10 +76,79 @@ def test_a_visit_replaced_by_another_process_is_in_the_next_sweep(
         before = _final(c, "s1", frames)
         run = run_offload("db", "import", office_as_kitchen, "--db", db_copy, "--replace")
         assert 0 == run.returncode, run.stderr
-        after = _final(c, "s2", frames)
-    fresh = _fresh(db_copy, frames)
+        fresh = _fresh(db_copy, frames)
+        deadline = time.monotonic() + 30
+        after = _final(c, "s2", frames)  # opens the reload; may be answered before it is in
+        n = 3
+        while _scores(after) != _scores(fresh) and time.monotonic() < deadline:
+            time.sleep(0.2)
+            after = _final(c, f"s{n}", frames)
+            n += 1
     assert _scores(before) != _scores(fresh)  # the replace changes the answer
     assert _scores(fresh) == _scores(after)
+
+
+def _other_commit(db: Path) -> None:
+    """Another connection's commit: a visit's kept keypoints rewritten (the bytes reversed)."""
+    conn = sqlite3.connect(db)
+    with conn:
+        set_id, keep = conn.execute("SELECT id, keep FROM sets ORDER BY id").fetchone()
+        conn.execute("UPDATE sets SET keep=? WHERE id=?", (bytes(keep)[::-1], set_id))
+    conn.close()
+
+
+def _wait_idle(w: Worker, timeout_s: float = 60.0) -> None:
+    """Collect the learn thread's outcomes until it holds no job."""
+    deadline = time.monotonic() + timeout_s
+    while w.learning and time.monotonic() < deadline:
+        assert [] == w.finished()  # a reload answers no one
+        time.sleep(0.02)
+    assert not w.learning
+
+
+def test_a_reload_runs_on_the_learn_thread_the_loop_answering_meanwhile(
+    db_copy: Path, query_frames: list
+) -> None:
+    """A sweep opened after another process's commit is answered at once from the model in
+    use; the learn thread loads the database, the loop swaps it in when it collects the
+    outcome, and the sweep after that loads nothing again."""
+    w = Worker(db_copy)
+    try:
+        w.start_learner()
+        _open_localise(w, "s1", query_frames[0])
+        first = w.localiser
+        _other_commit(db_copy)
+        _open_localise(w, "s2", query_frames[0])  # answered; the load handed over
+        assert first is w.localiser and w.learning
+        _open_localise(w, "s3", query_frames[0])  # no second reload while one is under way
+        assert first is w.localiser
+        _wait_idle(w)
+        reloaded = w.localiser
+        assert first is not reloaded
+        assert reloaded.db is w.db  # the loop's own connection, as at the start
+        _open_localise(w, "s4", query_frames[0])
+        assert reloaded is w.localiser and not w.learning
+    finally:
+        w.close()
+
+
+def test_a_commit_during_a_reload_is_loaded_by_the_next(db_copy: Path, query_frames: list) -> None:
+    """A commit made while the learn thread loads is not lost: the stamp the reload moves
+    to was read before it was handed over, so the next sweep loads again."""
+    w = Worker(db_copy)
+    try:
+        w.start_learner()
+        _other_commit(db_copy)
+        _open_localise(w, "s1", query_frames[0])
+        _other_commit(db_copy)  # may land before or after the thread's read: either way
+        _wait_idle(w)
+        second = w.localiser
+        _open_localise(w, "s2", query_frames[0])
+        assert w.learning
+        _wait_idle(w)
+        assert second is not w.localiser
+    finally:
+        w.close()
 
 
 def test_the_graph_a_reload_rebuilt_is_written_to_the_graph_file(
@@ -114,15 +184,11 @@ def test_a_commit_that_changes_no_count_is_noticed(db_copy: Path, query_frames: 
     """Another connection's commit the catalogue's counts cannot see (a visit's kept
     keypoints rewritten as they were: a prune or re-extraction to the same counts) is
     reloaded at the next sweep."""
-    w = Worker(db_copy)
+    w = Worker(db_copy)  # no learn thread: loaded on the spot
     try:
         _open_localise(w, "s1", query_frames[0])
         first = w.localiser
-        conn = sqlite3.connect(db_copy)
-        with conn:  # other keypoints kept, as many (the bytes reversed)
-            set_id, keep = conn.execute("SELECT id, keep FROM sets ORDER BY id").fetchone()
-            conn.execute("UPDATE sets SET keep=? WHERE id=?", (bytes(keep)[::-1], set_id))
-        conn.close()
+        _other_commit(db_copy)  # other keypoints kept, as many
         _open_localise(w, "s2", query_frames[0])
         assert first is not w.localiser
     finally:

@@ -169,3 +169,21 @@ def test_a_robot_opening_sweeps_drops_its_own_not_another_robots(
     finally:
         w.close()
     assert (("decision", 2), "unknown_sweep") == ((mine.kind, mine.frame_count), first.code)
+
+
+def test_a_finished_sweep_is_dropped_before_a_live_one(db_copy: Path, query_frames: list) -> None:
+    """At max_sweeps a finished sweep (kept only to answer its end again) is dropped before
+    any live sweep, even the opener's own older one: no robot has to replay."""
+    w = Worker(db_copy, max_sweeps=2)
+    try:
+        w.handle(_parts("live", 0, query_frames[0][1]), "robot-a")
+        w.handle(_parts("done", 0, query_frames[0][1]), "robot-b")
+        end = decode([w.handle([pack(End(sweep_id="done", frame_count=1))], "robot-b")])[0]
+        w.handle(_parts("new", 0, query_frames[0][1]), "robot-a")
+        live = decode([w.handle(_parts("live", 1, query_frames[1][1]), "robot-a")])[0]
+        again = decode([w.handle([pack(End(sweep_id="done", frame_count=1))], "robot-b")])[0]
+    finally:
+        w.close()
+    assert "final" == end.kind
+    assert ("decision", 2) == (live.kind, live.frame_count)
+    assert "unknown_sweep" == again.code  # the finished one went; a replay answers it
