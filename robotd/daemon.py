@@ -26,8 +26,10 @@ from hal.camera import Camera
 from robotd import commands
 from robotd.abort import Abort, Aborted
 from robotd.control import EventBus
+from robotd.diskspace import cancel_refused
 from robotd.errors import (
     DiskFullError,
+    DiskFullJobError,
     JobEndedError,
     JobError,
     RobotdError,
@@ -72,12 +74,17 @@ class Daemon:
         self.abort = Abort()
         self.link = self._new_link()
         self._shutdown = threading.Event()
+        # ends the wait for the worker early: a shutdown, or a stop or cancel of the job
+        self._wait_over = threading.Event()
         self._wake = threading.Event()  # set when a job is queued, so it starts at once
         self._clock = clock
         self._started = clock()
         self._current: Job | None = None
         # the job waiting for its worker between tries, for `status` to say why (or None)
         self._waiting: dict[str, Any] | None = None
+        # a stop's cancel of the waiting jobs a full disk would not take: (ids, why), kept
+        # here and written before any job is claimed, so nothing moves after the stop
+        self._owed_stop: tuple[list[int], str] | None = None
         self.disk = DiskFull((settings.state_dir, settings.spool_dir), bus.publish, clock)
         self.executor = Executor(
             settings, self.base, camera, self.link, store, bus.publish, self.abort, heartbeat, clock
@@ -147,6 +154,7 @@ class Daemon:
     def shutdown(self, reason: str = "shutdown") -> None:
         """Ask the loop to end; a running job is stopped and left to resume next start."""
         self._shutdown.set()
+        self._wait_over.set()
         self._wake.set()
         self.abort.set(reason, resumable=True)
         with contextlib.suppress(Exception):
@@ -171,6 +179,8 @@ class Daemon:
         if self._shutdown.is_set() or not self.disk.clear():
             return False
         with self._lock:
+            if not self._stop_written():
+                return False
             try:
                 job = self.store.claim_next()
             except DiskFullError as err:
@@ -191,6 +201,9 @@ class Daemon:
                 if state == "retry":
                     # said before the job stops being the current one: status said idle in
                     # between, while the store recorded the interruption
+                    self._wait_over.clear()
+                    if self._shutdown.is_set():  # set before the clear: not lost to it
+                        self._wait_over.set()
                     self._waiting = self._waiting_entry(job, error)
             finally:
                 with contextlib.suppress(Exception):
@@ -262,15 +275,22 @@ class Daemon:
         reasons when they are in."""
         waiting = self._waiting
         assert waiting is not None, "set at the failed try (run_once)"
-        why = why_unreachable(self.s, self.s.jobs.retry_after_s)
+        wait_s = waiting["retry_wait_s"]
+        why = why_unreachable(self.s, wait_s)
+        if self._waiting is None:
+            return  # stopped or cancelled during the check (`_end_wait`): nothing to try
         told = with_link(self.s, error or "", why)
         if error and told != error:
             job, error = self.store.note_error(job.id, told), told
             waiting = {**waiting, "reason": told}
+        # what is left of the wait once the check is done (up to 2 s of it): a follower
+        # says it as the time to the next try, as status says its retry_in_s
+        left_s = round(max(0.0, waiting["retry_at_s"] - self._clock()), 1)
         log.warning(
             "job_waiting_for_worker",
             error=error,
-            retry_after_s=self.s.jobs.retry_after_s,
+            retry_after_s=left_s,
+            retry_wait_s=wait_s,
             link=why,
         )
         self.bus.publish(
@@ -278,26 +298,31 @@ class Daemon:
             job_id=job.id,
             reason=error,
             link=why,
-            retry_after_s=self.s.jobs.retry_after_s,
+            retry_after_s=left_s,
+            retry_wait_s=wait_s,
             attempt=job.attempts,
             max_attempts=self.s.jobs.max_attempts,
         )
         self._renew_link()
-        self._waiting = {**waiting, "link": why, "checking": False}
+        if self._waiting is not None:  # not ended meanwhile by a stop or cancel
+            self._waiting = {**waiting, "link": why, "checking": False}
         # the check was part of the wait
-        self._shutdown.wait(max(0.0, waiting["retry_at_s"] - self._clock()))
+        self._wait_over.wait(max(0.0, waiting["retry_at_s"] - self._clock()))
 
     def _waiting_entry(self, job: Job, error: str | None) -> dict[str, Any]:
         """What `status` says of `job` waiting for its worker until its next try: from the
         failed try on, through the link check (up to 2 s, LINK_CHECK_S: `checking` until
-        its reasons are in `link`), to the next try."""
+        its reasons are in `link`), to the next try, `retry_wait_s` after the failed one
+        (jobs.retry_after_s, growing by jobs.retry_backoff a try up to jobs.retry_max_s)."""
+        wait_s = self.s.jobs.retry_wait_s(job.attempts)
         return {
             "job_id": job.id,
             "reason": error,
             "link": [],
             "attempt": job.attempts,
             "max_attempts": self.s.jobs.max_attempts,
-            "retry_at_s": self._clock() + self.s.jobs.retry_after_s,
+            "retry_wait_s": wait_s,
+            "retry_at_s": self._clock() + wait_s,
             "checking": True,
         }
 
@@ -380,8 +405,9 @@ class Daemon:
     @property
     def waiting(self) -> dict[str, Any] | None:
         """The job waiting for its worker between two tries (`job_id`, `reason`, `link`,
-        `attempt`, `max_attempts`, `retry_in_s`; `checking` while the link check that
-        fills `link` runs), or None."""
+        `attempt`, `max_attempts`, `retry_wait_s` (this wait, backed off), `retry_in_s`
+        (what is left of it); `checking` while the link check that fills `link` runs), or
+        None."""
         w = self._waiting
         if w is None:
             return None
@@ -412,20 +438,72 @@ class Daemon:
         # claimed meanwhile (a claim clears it) is stopped too.
         self.abort.set("stopped by robotctl stop")
         self.base.emergency_stop()
-        with self._lock:
-            self.abort.set("stopped by robotctl stop")
-            job = self._current
         # A job held for a full disk is no waiting job of the store's (it says running,
         # its interruption owed): cancelled as robotctl cancel does, or it resumed once the
         # disk had room and turned the robot after the stop.
         held: int | None = (self.disk.status or {}).get("job_id")
         if held is not None:
             self._cancel_held(held, "stopped by robotctl stop while held for a full disk")
-        cancelled = self.store.cancel_all_waiting("cancelled by robotctl stop")
-        drop_spools(self.s.spool_dir, self.store, cancelled)
-        log.warning("stop_requested", running_job=job.id if job else None, cancelled=cancelled)
-        self.bus.publish("stopped", job_id=job.id if job else None, cancelled=cancelled)
+        with self._lock:
+            self.abort.set("stopped by robotctl stop")
+            job = self._current
+            # under the lock: no claim comes between the stop and the cancel of the rest
+            cancelled, recorded = self._cancel_waiting("cancelled by robotctl stop", held)
+            self._end_wait(cancelled)
+        log.warning(
+            "stop_requested",
+            running_job=job.id if job else None,
+            cancelled=cancelled,
+            recorded=recorded,
+        )
+        self.bus.publish(
+            "stopped", job_id=job.id if job else None, cancelled=cancelled, recorded=recorded
+        )
         return job, cancelled
+
+    def _cancel_waiting(self, why: str, held: int | None) -> tuple[list[int], bool]:
+        """Cancel every waiting job for a stop, whatever the disk: the ids, and whether the
+        job store has it yet. It needs no new space (robotd.jobs_file: the WAL is reused);
+        where the disk refuses all the same, the cancelled sweeps' spooled frames go first
+        (room, and nothing resumes them), and where it still refuses, the cancel is owed:
+        kept in memory and written before any claim (`_stop_written`). The job `held`
+        for a full disk is left out there: its cancel is robotd.held's, in its words."""
+        try:
+            cancelled = self.store.cancel_all_waiting(why)
+        except DiskFullError as err:
+            owed = self._owed_stop[0] if self._owed_stop else []
+            waiting = self.store.list(limit=-1, states=("queued", "interrupted"))  # -1: all
+            ids = sorted({*owed, *(j.id for j in waiting)} - {held})
+            drop_spools(self.s.spool_dir, self.store, ids)
+            self._owed_stop = (ids, why)
+            if not self._stop_written():
+                log.warning("stop_not_recorded", cancelled=ids, error=str(err))
+                return ids, False
+            return ids, True
+        drop_spools(self.s.spool_dir, self.store, cancelled)
+        return cancelled, True
+
+    def _end_wait(self, cancelled: list[int]) -> None:
+        """The wait for the worker ends where its job is among `cancelled`: status no longer
+        says it waits to try again, and the loop goes on to the next job."""
+        waiting = self._waiting
+        if waiting is not None and waiting["job_id"] in cancelled:
+            self._waiting = None
+            self._wait_over.set()
+
+    def _stop_written(self) -> bool:
+        """Whether no stop's cancel is owed (`_cancel_waiting`): writes the owed one, True
+        once it is in; False while the disk still refuses it. Under `_lock`."""
+        if self._owed_stop is None:
+            return True
+        ids, why = self._owed_stop
+        try:
+            self.store.cancel_all_waiting(why, only=ids)
+        except DiskFullError:
+            return False
+        self._owed_stop = None
+        log.info("stop_recorded", cancelled=ids)
+        return True
 
     def cancel(self, job_id: int) -> tuple[Job, bool | None]:
         """robotctl cancel: a waiting job is cancelled at once, the running one is stopped
@@ -443,7 +521,15 @@ class Daemon:
                 job = dataclasses.replace(job, state="cancelled", error=why)
                 self.bus.publish("job_finished", job=job.to_dict())
             return job, recorded
-        job = self.store.cancel(job_id)
+        try:
+            job = self.store.cancel(job_id)
+        except DiskFullError as err:
+            # not "robotd resumes by itself": once there is room the job would run
+            was = self.store.get(job_id).state
+            what = f"job store {self.store.path}: {err.__cause__ or err}"
+            raise DiskFullJobError(cancel_refused(job_id, was, self.store.path, what)) from err
+        if job.state == "cancelled":
+            self._end_wait([job_id])
         current = self._current
         if current is not None and current.id == job_id:
             self.abort.set("cancelled by robotctl cancel")

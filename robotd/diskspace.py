@@ -25,6 +25,9 @@ from vision.db_file import file_system, free_bytes
 # 30-60 kB), so that it does not turn one step, fill the disk again and be held again.
 ROOM_BYTES = 1 << 20
 _PERMISSION_ERRNOS = (errno.EACCES, errno.EPERM, errno.EROFS)
+# Room a cancel needs where the job store's WAL must grow for it: it writes 2-4 pages of
+# 4 kB (the job's row, the state index), each a WAL frame; 16 pages leave a margin.
+CANCEL_ROOM_BYTES = 64 << 10
 
 
 def user_name() -> str:
@@ -75,6 +78,20 @@ def full_message(path: Path, what: str) -> str:
         f"the disk holding {folder} is full{left} ({what}): free space on it (`df -h "
         f"{folder}` shows it); robotd resumes by itself once there is room, and no queued "
         "job or spooled frame is lost"
+    )
+
+
+def cancel_refused(job_id: int, state: str, db: Path, what: str) -> str:
+    """The job store `db` on a full disk could not take the cancel of job `job_id` (still
+    `state`): that it is not cancelled, what to free, and the way that needs no room."""
+    folder = db.parent
+    free = free_bytes(folder)
+    left = f", {free // 1024} kB free" if free is not None else ""
+    return (
+        f"job {job_id} is not cancelled, it is still {state}: the disk holding {folder} is "
+        f"full{left} ({what}): free at least {CANCEL_ROOM_BYTES // 1024} kB on it (`df -h "
+        f"{folder}` shows it), then cancel it again; `robotctl stop` cancels it, and every "
+        "other waiting job, whatever the disk"
     )
 
 

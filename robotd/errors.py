@@ -33,9 +33,10 @@ class DatabaseBusyError(DatabaseError):
 
 
 class DiskFullError(DatabaseError):
-    """The disk holding the job store is full: unlike a damaged file, this clears once
-    space is freed, so robotd holds its job and goes on (or exits 1, to be started again),
-    and never says to move the file aside."""
+    """The disk holding the job store (or the keypoint database: vision.db_file.full_error)
+    is full: unlike a damaged file, this clears once space is freed, so robotd holds its
+    job and goes on (or exits 1, to be started again), the worker answers a learn `busy`,
+    and neither says to move the file aside."""
 
 
 class StorePermissionError(DatabaseError):

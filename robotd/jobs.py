@@ -336,20 +336,23 @@ class JobStore:
 
         return self._tx(fn)
 
-    def cancel_all_waiting(self, reason: str) -> builtins.list[int]:
-        """Cancel every queued or interrupted job (a stop means: nothing moves next)."""
+    def cancel_all_waiting(
+        self, reason: str, only: Iterable[int] | None = None
+    ) -> builtins.list[int]:
+        """Cancel every queued or interrupted job (a stop means: nothing moves next), or
+        those of them in `only` (a stop written late: not a job queued since). Returns
+        the ids cancelled."""
 
         def fn(db: sqlite3.Connection) -> list[int]:
-            ids = [
-                r["id"]
-                for r in db.execute(
-                    "SELECT id FROM jobs WHERE state IN ('queued', 'interrupted') ORDER BY id"
-                )
-            ]
-            db.execute(
-                "UPDATE jobs SET state = 'cancelled', finished_s = ?, error = ? "
-                "WHERE state IN ('queued', 'interrupted')",
-                (self._clock(), reason),
+            rows = db.execute(
+                "SELECT id FROM jobs WHERE state IN ('queued', 'interrupted') ORDER BY id"
+            )
+            ids = [r["id"] for r in rows]
+            if only is not None:
+                ids = sorted(set(ids) & set(only))
+            db.executemany(
+                "UPDATE jobs SET state = 'cancelled', finished_s = ?, error = ? WHERE id = ?",
+                [(self._clock(), reason, i) for i in ids],
             )
             return ids
 

@@ -90,6 +90,11 @@ def open_jobs_db(path: str | Path) -> sqlite3.Connection:
         db.execute("PRAGMA journal_mode=WAL")
         # FULL: an acknowledged state change survives a power cut, not just a crash.
         db.execute("PRAGMA synchronous=FULL")
+        # A checkpoint after every commit (SQLite's own, passive: a failed one is left for the
+        # next) keeps the file whole and the WAL read to its end, so the next write starts the
+        # WAL again over blocks it already has: a cancel or stop on a full disk then needs no
+        # new space (it used to fail, the WAL growing by every write until 1000 pages).
+        db.execute("PRAGMA wal_autocheckpoint=1")
         _check_file(db, Path(path))
         db.executescript(_SCHEMA)
         db.execute(f"PRAGMA user_version = {SCHEMA_VERSION}")

@@ -174,6 +174,9 @@ class SweepSection(_Section):
         return self
 
 
+DEFAULT_RETRY_MAX_S = 60.0  # jobs.retry_max_s unset: the longest wait between tries
+
+
 class JobsSection(_Section):
     """The durable job queue."""
 
@@ -186,6 +189,39 @@ class JobsSection(_Section):
     # tries it fails. Spooled frames are kept between tries, so a lost network costs no work.
     max_attempts: int = Field(5, ge=1)
     retry_after_s: float = Field(10.0, ge=0)
+    # The wait after each failed try is the one before times retry_backoff (1: a fixed
+    # wait), at most retry_max_s: a blip is tried again soon, a long outage not every 10 s,
+    # and the tries last longer into one (docs/robotd.md "Lost network" says how long).
+    retry_backoff: float = Field(2.0, ge=1, le=10)
+    # unset: 60 s, or retry_after_s where that is longer (a robotd.toml from before the
+    # back-off, retry_after_s = 120 say, keeps its wait rather than being refused)
+    retry_max_s: float | None = Field(None, ge=0)
+
+    @model_validator(mode="after")
+    def _retry_max_covers_the_first_wait(self) -> JobsSection:
+        if self.retry_max_s is not None and self.retry_max_s < self.retry_after_s:
+            raise ValueError(
+                f"retry_max_s ({self.retry_max_s:g}) is below retry_after_s "
+                f"({self.retry_after_s:g}): it caps the waits that grow from retry_after_s"
+            )
+        return self
+
+    def retry_wait_s(self, attempt: int) -> float:
+        """Seconds robotd waits after a job's try number `attempt` (from 1) found no worker:
+        retry_after_s, times retry_backoff for each try before, at most `retry_cap_s`."""
+        wait_s, cap_s = self.retry_after_s, self.retry_cap_s
+        for _ in range(attempt - 1):
+            if wait_s >= cap_s:
+                break  # capped: the loop ends however many tries (and no float overflow)
+            wait_s *= self.retry_backoff
+        return min(wait_s, cap_s)
+
+    @property
+    def retry_cap_s(self) -> float:
+        """The longest wait between tries: retry_max_s, unset 60 s or retry_after_s."""
+        if self.retry_max_s is not None:
+            return self.retry_max_s
+        return max(DEFAULT_RETRY_MAX_S, self.retry_after_s)
 
 
 class LogSection(_Section):

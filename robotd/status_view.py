@@ -195,10 +195,14 @@ def waiting_lines(
 ) -> list[str]:
     """A job waiting for its worker between tries, as `status` and a follower of the job
     say it: the job's attempt that failed (jobs.max_attempts; each of its link tries, the
-    worker line's, had failed), when robotd tries again, why, and each endpoint's why."""
+    worker line's, had failed), when robotd tries again (in `retry_s` seconds, and at what
+    local time: the waits grow, jobs.retry_backoff), why, and each endpoint's why."""
+    at = ""
+    if isinstance(retry_s, (int, float)):
+        at = f", at {time.strftime('%H:%M:%S', time.localtime(time.time() + retry_s))}"
     return [
         f"{waiting_head(job_id)} (attempt {attempt} of {max_attempts} failed; robotd tries again"
-        f" in {retry_s} s, the frames so far are kept): {reason}",
+        f" in {retry_s} s{at}, the frames so far are kept): {reason}",
         *(f"  {link.get('endpoint')}: {link.get('error')}" for link in links),
     ]
 

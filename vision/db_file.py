@@ -96,13 +96,13 @@ def free_bytes(path: Path) -> int | None:
 
 def is_full(err: BaseException, path: Path | None = None) -> bool:
     """Whether `err`, or an error down its chain (what it was raised from, or while
-    handling, unless raised `from None`), is a full disk: a DiskFullError (robotd's, said
-    already), ENOSPC or EDQUOT, SQLITE_FULL ("database or disk is full": a write that
-    found no space), SQLITE_IOERR_SHMSIZE (the -shm beside a WAL file could not be grown:
-    opening it on a full disk), or, given the `path` written, any other SQLite I/O error
-    while the file system holding it has less than NEARLY_FULL_BYTES free. The one rule
-    for both sides: the keypoint database (`full_error`, which offload answers busy or exits
-    1 for) and robotd's job store, state and spool (robotd holds the job)."""
+    handling, unless raised `from None`), is a full disk: a DiskFullError (robotd's, or
+    `full_error`'s: said already), ENOSPC or EDQUOT, SQLITE_FULL ("database or disk is
+    full": a write that found no space), SQLITE_IOERR_SHMSIZE (the -shm beside a WAL file
+    could not be grown: opening it on a full disk), or, given the `path` written, any other
+    SQLite I/O error while the file system holding it has less than NEARLY_FULL_BYTES free.
+    The one rule for both sides: the keypoint database (`full_error`, which offload answers
+    busy or exits 1 for) and robotd's job store, state and spool (robotd holds the job)."""
     seen: set[int] = set()
     at: BaseException | None = err
     while at is not None and id(at) not in seen:  # a chain set by hand may loop
@@ -124,12 +124,13 @@ def is_full(err: BaseException, path: Path | None = None) -> bool:
     return False
 
 
-def full_error(path: Path, then: str = "try again") -> DatabaseError:
+def full_error(path: Path, then: str = "try again") -> DiskFullError:
     """The refusal of a write the disk holding `path` has no room for, saying to free space
     and `then`. SQLite rolled the transaction back whole, so the file is as it was: a
-    refusal for a while (`is_full`), not for good; the worker answers it `busy` and keeps
-    the learn for its robot's retry."""
-    return DatabaseError(
+    refusal for a while, not for good; the worker answers it `busy` and keeps the learn for
+    its robot's retry. A DiskFullError (a DatabaseError), so a caller tells it by its type
+    (`is_full` does too) rather than by its chain."""
+    return DiskFullError(
         f"the disk holding the keypoint database {path} is full: nothing was written (the"
         f" database is as it was); free space on it (df {path.parent}) and {then}"
     )
@@ -326,7 +327,8 @@ class Transaction:
     """BEGIN IMMEDIATE ... COMMIT, or ROLLBACK on any exception, which goes on as it was
     raised; another process's lock held past `wait_s` (the connection's BUSY_TIMEOUT_S
     unless given) is `locked_error`, and a disk with no room for the write, at any
-    statement or at COMMIT, `full_error`: DatabaseErrors naming the file."""
+    statement or at COMMIT, `full_error` (a DiskFullError): DatabaseErrors naming the
+    file."""
 
     def __init__(
         self, conn: sqlite3.Connection, path: Path, wait_s: float = BUSY_TIMEOUT_S

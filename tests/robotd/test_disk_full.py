@@ -8,6 +8,7 @@ from __future__ import annotations
 import contextlib
 import os
 import shutil
+import sqlite3
 import subprocess
 import sys
 from collections.abc import Iterator
@@ -154,15 +155,23 @@ def test_a_job_held_for_a_full_disk_outlasts_a_restart_and_resumes(
     tmp_path: Path, tmpfs: Path
 ) -> None:
     """A job queued before the disk filled, whose claim the disk refuses, is held; its robotd
-    stopped meanwhile, the next robotd runs it, not lost, once there is room."""
+    stopped meanwhile, the next robotd runs it, not lost, once there is room. (A reader left
+    in a transaction, a `sqlite3` shell, makes the claim need new space: else the job
+    store writes it over its WAL's own blocks, tests/robotd/test_full_disk_cancel.py.)"""
     s = load_settings(_config(tmp_path, tmpfs / "state"))
     rp = InProcess(s, KITCHEN)
+    reader = sqlite3.connect(s.jobs_db, isolation_level=None)
     try:
         job = rp.store.enqueue("rotate", {"angle_deg": 30.0})
+        reader.execute("PRAGMA wal_autocheckpoint=0")  # its write is left in the WAL
+        reader.execute("UPDATE jobs SET progress = progress")
+        reader.execute("BEGIN")
+        reader.execute("SELECT count(*) FROM jobs").fetchone()
         fill = _fill(tmpfs)  # full before its claim's write
         rp.daemon.run_once()  # held, not raised
         held = rp.daemon.disk.status
     finally:
+        reader.close()
         rp.close()
     fill.unlink()
     rp = InProcess(s, KITCHEN)

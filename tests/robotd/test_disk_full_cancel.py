@@ -5,6 +5,7 @@ allowed), robotd in-process with its control socket, robotctl as a process."""
 from __future__ import annotations
 
 import os
+import sqlite3
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -27,9 +28,12 @@ tmpfs = full.tmpfs  # the 2 MB tmpfs, mounted for the test
 
 @pytest.fixture
 def held(tmp_path: Path, tmpfs: Path) -> Iterator[tuple[InProcess, ControlServer, int, Path]]:
-    """robotd with a learn held for a full disk a frame or two in (its interruption not
-    written: the job store still says running), its control socket served; and the file
-    filling the disk."""
+    """robotd with a learn held for a full disk a frame or two in (its interruption written
+    or not, as the bytes left allow: the job store says interrupted or running), its control
+    socket served; and the file filling the disk to its last byte. A reader holds a
+    snapshot of the job store meanwhile (a `sqlite3` shell left in a transaction), so that
+    its WAL must grow for every write: else the store writes over the WAL's own blocks and
+    takes a cancel on the full disk (tests/robotd/test_full_disk_cancel.py)."""
     stack = Stack(tmp_path / "w")
     try:
         endpoint = stack.worker(tmp_path / "places.sqlite", free_port(), insecure=True)
@@ -37,13 +41,20 @@ def held(tmp_path: Path, tmpfs: Path) -> Iterator[tuple[InProcess, ControlServer
         rp = InProcess(s, full.KITCHEN)
         srv = ControlServer(tmp_path / "c.sock", rp.daemon.handle, rp.bus, None)
         srv.start()
+        reader = sqlite3.connect(s.jobs_db, isolation_level=None)
         try:
-            fill = full._fill(tmpfs, leave_bytes=60_000)
             job = rp.store.enqueue("learn", {"place": "kitchen", "visit": "A"})
+            reader.execute("PRAGMA wal_autocheckpoint=0")  # its write is left in the WAL
+            reader.execute("UPDATE jobs SET progress = progress")
+            reader.execute("BEGIN")
+            reader.execute("SELECT count(*) FROM jobs").fetchone()
+            fill = full._fill(tmpfs, leave_bytes=60_000)
             rp.daemon.run_once()
             assert job.id == (rp.daemon.disk.status or {}).get("job_id")
+            full._fill(tmpfs)  # the bytes the held job left: its cancel must not fit
             yield rp, srv, job.id, fill
         finally:
+            reader.close()
             srv.close()
             rp.close()
     finally:
@@ -67,12 +78,15 @@ def test_a_held_job_cancelled_on_a_full_disk_does_not_resume_and_is_written_once
         rp.daemon.run_once()
     got = rp.store.get(job_id)
     spool = rp.daemon.s.spool_dir / str(got.sweep_id)
-    assert (0, True, True, "running", ["cancelled"]) == (
-        done.returncode,
-        done.stdout.startswith(f"job {job_id}: cancelled; it was held for a full disk"),
-        "keeps the cancel in memory" in done.stdout,
-        during,
-        ended[:1],
+    assert (
+        (0, True, True, True, ["cancelled"])
+        == (
+            done.returncode,
+            done.stdout.startswith(f"job {job_id}: cancelled; it was held for a full disk"),
+            "keeps the cancel in memory" in done.stdout,
+            during in ("running", "interrupted"),  # not cancelled: the store cannot say it yet
+            ended[:1],
+        )
     ), done.stdout + done.stderr
     assert ("cancelled", "while held for a full disk", False, heading) == (
         got.state,
