@@ -214,6 +214,18 @@ def median_interval(values: list[float], level: float = 0.95) -> tuple[float, fl
     return xs[k - 1], xs[n - k]
 
 
+def mcnemar(only_a: int, only_b: int) -> float:
+    """McNemar's exact test of two configurations run on the same queries: the two-sided
+    p-value that queries right under one only (`only_a`, `only_b`: the discordant pairs)
+    split this unevenly where both were as good (each discordant query a fair coin). Paired,
+    so sharper than comparing two intervals: 14 against 0 gives 2 / 2**14 = 0.00012, 3
+    against 1 gives 0.625, no query right under one only 1."""
+    n, k = only_a + only_b, min(only_a, only_b)
+    if n == 0:
+        return 1.0
+    return min(1.0, 2 * sum(math.comb(n, i) for i in range(k + 1)) / 2**n)
+
+
 def told_apart(
     a: tuple[float, tuple[float, float]], b: tuple[float, tuple[float, float]]
 ) -> bool | None:

@@ -7,7 +7,7 @@ from __future__ import annotations
 import statistics
 from typing import Any
 
-from vision.bench_judge import median_interval, told_apart, wilson
+from vision.bench_judge import mcnemar, median_interval, told_apart, wilson
 
 
 def _pct(interval: tuple[float, float]) -> str:
@@ -77,10 +77,49 @@ def how_sure_lines(result: dict[str, Any]) -> list[str]:
                 for v in (True, False)
                 if said[v]
             ]
-            if parts:
+            paired = paired_line(a, run, b, other)
+            if parts or paired:
                 db = "pruned" if run["pruned"] else "unpruned"
                 n = run["summary"]["queries"]
-                out.append(
-                    f"  {a} vs {b}, {run['protocol']} {db}, {n} queries: " + "; ".join(parts)
-                )
+                verdicts = "; ".join(parts) or "the intervals say neither apart nor not told apart"
+                out.append(f"  {a} vs {b}, {run['protocol']} {db}, {n} queries: {verdicts}")
+            if paired:
+                out.append(paired)
     return out
+
+
+def _hits(run: dict[str, Any]) -> dict[str, dict[tuple[str, str, str], bool]]:
+    """Per query (fold, place, visit), whether each counted measure holds for it: top-1 and
+    confident right, or under lopo a false alarm (any confident answer: the place is not
+    taught)."""
+    qs = {(q["fold"], q["place"], q["visit"]): q for q in run["queries"]}
+    if run["protocol"] == "lopo":
+        return {"false alarms": {k: q["confident"] is not None for k, q in qs.items()}}
+    return {
+        "top-1": {k: bool(q["correct"]) for k, q in qs.items()},
+        "confident right": {
+            k: q["confident"] is not None and bool(q["confident"]["correct"]) for k, q in qs.items()
+        },
+    }
+
+
+def paired_line(a: str, run: dict[str, Any], b: str, other: dict[str, Any]) -> str | None:
+    """Two configurations' runs on the same queries compared query by query (McNemar's
+    exact test: how many each gets and the other not, and the chance of so uneven a split
+    were they as good); None where their queries are not the same."""
+    ha, hb = _hits(run), _hits(other)
+    said = []
+    for name, by_a in ha.items():
+        by_b = hb[name]
+        if by_a.keys() != by_b.keys():
+            return None
+        only_a = sum(by_a[k] and not by_b[k] for k in by_a)
+        only_b = sum(by_b[k] and not by_a[k] for k in by_a)
+        if only_a + only_b == 0:
+            said.append(f"{name} the same on every query")
+            continue
+        p = mcnemar(only_a, only_b)
+        shown = "p < 0.001" if p < 0.001 else f"p = {p:.3f}".rstrip("0").rstrip(".")
+        verdict = "apart" if p < 0.05 else "not told apart"
+        said.append(f"{name} {only_a} only {a}, {only_b} only {b}, {shown} ({verdict})")
+    return "    paired, query by query (McNemar's exact test): " + "; ".join(said)

@@ -15,9 +15,9 @@ from offload.cli_bench import Ticker
 from robotd.errors import ConfigError
 from tests.vision.conftest import make_pano, sweep_frames, visit_of
 from vision.bench import run_benchmark
-from vision.bench_judge import median_interval, told_apart, wilson
+from vision.bench_judge import mcnemar, median_interval, told_apart, wilson
 from vision.bench_plots import figures, shown_query
-from vision.bench_sure import how_sure_lines
+from vision.bench_sure import how_sure_lines, paired_line
 from vision.bench_table import _load_seen, key_lines
 
 
@@ -322,3 +322,52 @@ def test_a_lopo_frames_plot_counts_false_alarms_not_top1(walk, tmp_path):
     finally:
         for fig in figs.values():
             plt.close(fig)
+
+
+def test_mcnemar_of_hand_computed_splits():
+    """The exact two-sided p of a discordant split, by hand: 14 against 0 is 2 / 2**14;
+    3 against 1 is 2 (1 + 4) / 16 = 0.625; 6 against 1 is 2 (1 + 7) / 128 = 0.125; an
+    even split or none at all is 1."""
+    assert (2 / 2**14, 0.625, 0.125, 1.0, 1.0) == (
+        mcnemar(14, 0),
+        mcnemar(1, 3),
+        mcnemar(6, 1),
+        mcnemar(4, 4),
+        mcnemar(0, 0),
+    )
+
+
+def _loo(hits: list[tuple[bool, bool]]) -> dict[str, Any]:
+    """A loo run whose queries are (top-1 right, confident and right) as given."""
+    queries = [
+        {
+            "fold": f"p{i}/A",
+            "place": f"p{i}",
+            "visit": "A",
+            "correct": top1,
+            "confident": {"place": f"p{i}", "frame": 3, "correct": True} if sure else None,
+        }
+        for i, (top1, sure) in enumerate(hits)
+    ]
+    return {"protocol": "loo", "pruned": True, "queries": queries}
+
+
+def test_two_runs_on_the_same_queries_are_compared_query_by_query():
+    """A pair of configurations on the same 16 queries, compared query by query: 8 of 16
+    confident right against 0, all 8 under the first only, is apart (2 / 2**8 = 0.008),
+    though top-1 is the same on every query; 2 against 1 right under one only is not told
+    apart (p = 1); runs on other queries are not paired."""
+    a = _loo([(True, True)] * 8 + [(False, False)] * 8)
+    b = _loo([(True, False)] * 8 + [(False, False)] * 8)
+    assert paired_line("x", a, "y", b) == (
+        "    paired, query by query (McNemar's exact test): top-1 the same on every query; "
+        "confident right 8 only x, 0 only y, p = 0.008 (apart)"
+    )
+    c = _loo([(True, False)] * 2 + [(False, False)] * 14)
+    d = _loo([(False, False)] * 2 + [(True, False)] * 1 + [(False, False)] * 13)
+    assert paired_line("x", c, "y", d) == (
+        "    paired, query by query (McNemar's exact test): top-1 2 only x, 1 only y, p = 1 "
+        "(not told apart); confident right the same on every query"
+    )
+    other = _loo([(True, True)] * 17)
+    assert paired_line("x", a, "y", other) is None
