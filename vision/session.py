@@ -225,6 +225,8 @@ class Localiser:
             from vision.hnsw_file import Attached
 
             self.graph = Attached(graph, time.perf_counter() - t0, saved=False)
+        elif old is not None:  # the graph as it was (the file holds it): nothing to write
+            self.graph = None
         self.model = model
         release_free()  # the load's many small arrays, freed (vision.alloc)
 

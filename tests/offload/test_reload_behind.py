@@ -230,3 +230,26 @@ def test_a_learn_here_is_not_loaded_again_by_the_next_sweep(
         assert ("hall", "A") in learned.model.visit_names
     finally:
         w.close()
+
+
+def test_a_reload_that_changes_no_graph_writes_no_graph_file(
+    db_copy: Path, query_frames: list
+) -> None:
+    """After a reload that rebuilt the graph and wrote it to its file, a commit that leaves
+    every row as it was (an area set) reloads without writing the file again (it logged
+    the last reload's graph again and rewrote the file at each such commit)."""
+    w = Worker(db_copy, graph_file=graph_path(db_copy))
+    try:
+        w.start_learner()
+        _other_commit(db_copy)  # a set's kept keypoints: the graph rebuilt, written
+        _open_localise(w, "s1", query_frames[0])
+        _wait_idle(w)
+        assert w.loads.wait_saved(60) and 1 == w.loads._saves
+        with KeypointDB(db_copy) as kdb:
+            kdb.set_area("downstairs", [kdb.places()[0]])
+        _open_localise(w, "s2", query_frames[0])
+        _wait_idle(w)
+        assert w.localiser.graph is None and 1 == w.loads._saves
+        assert "downstairs" in w.localiser.model.areas.values()
+    finally:
+        w.close()
