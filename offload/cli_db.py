@@ -98,13 +98,21 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     st.add_argument("--json", action="store_true")
     st.set_defaults(func=_stats)
 
-    pr = dsub.add_parser("prune", help="recompute the pruning flags (thesis section 3.3)")
+    pr = dsub.add_parser(
+        "prune",
+        help="recompute the pruning flags (thesis section 3.3); stopped midway, run it again"
+        " with the same --config: it resumes",
+    )
     pr.add_argument("--db", type=Path, required=True)
     pr.add_argument("--config", default="default", help=SPEC_HELP)
     pr.add_argument("--json", action="store_true")
     pr.set_defaults(func=_prune)
 
-    rx = dsub.add_parser("reextract", help="re-extract every set from its stored frame")
+    rx = dsub.add_parser(
+        "reextract",
+        help="re-extract every set from its stored frame; stopped midway, run it again with"
+        " the same --config: it resumes",
+    )
     rx.add_argument("--db", type=Path, required=True)
     rx.add_argument("--config", default="default", help=SPEC_HELP)
     rx.add_argument("--json", action="store_true")
