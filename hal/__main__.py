@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import os
 import sys
 import time
 from typing import Any
@@ -52,6 +53,23 @@ def degrees(text: str) -> float:
     return value
 
 
+def _check_writable(out: str) -> None:
+    """OSError unless `out` can be written now: tried by opening it, since permission bits
+    alone miss a read-only file system and say nothing of a folder that is missing. A file
+    made for the try is removed; one already there is left as it was."""
+    existed = os.path.lexists(out)
+    try:
+        with open(out, "ab"):
+            pass
+    except OSError as err:
+        raise OSError(
+            f"cannot write {out}: {err.strerror or err} (pick an --out in a folder you may "
+            "write; nothing has moved)"
+        ) from err
+    if not existed:
+        os.unlink(out)
+
+
 def _check(args: argparse.Namespace, report: dict[str, Any], say: Any) -> None:
     step = "base URL"
     try:
@@ -66,6 +84,7 @@ def _check(args: argparse.Namespace, report: dict[str, Any], say: Any) -> None:
 
             if not cv2.haveImageWriter(args.out):
                 raise OSError(f"OpenCV has no image writer for {args.out} (try .jpg or .png)")
+            _check_writable(args.out)
         step = "open base"
         with open_base(args.base) as base, contextlib.ExitStack() as devices:
             step = "connect base"

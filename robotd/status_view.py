@@ -115,13 +115,16 @@ def camera_line(c: dict[str, Any]) -> str:
 
 def base_line(b: dict[str, Any]) -> str:
     """The base's line of `status`: a link that is down says so, and since when, rather
-    than show its last pose and battery as if they were now."""
+    than show its last pose and battery as if they were now; motors off say so."""
     if "heading_deg" not in b:  # no snapshot at all
         return f"base: {b['url']} link down: {b.get('error')}"
     age = b.get("status_age_s")
+    # motors off (the MOTORS button, the power switch) is no fault, but no turn can start
+    # while it lasts: said here, not only in the JSON
+    motors = ", motors OFF" if b.get("motors_enabled") is False else ""
     line = (
         f"heading {b['heading_deg']:.1f} deg, battery {b['battery_v']} V,"
-        f" {'moving' if b['moving'] else 'still'}, fault: {b['safety_fault'] or 'none'}"
+        f" {'moving' if b['moving'] else 'still'}{motors}, fault: {b['safety_fault'] or 'none'}"
     )
     if b.get("link", "up") == "down":
         why = f" ({b['error']})" if b.get("error") else ""

@@ -41,6 +41,10 @@ from robotd.errors import HalError, HalTimeoutError, ProtocolError, SafetyStopEr
 
 log = structlog.get_logger(__name__)
 
+#: While a reconnect keeps failing the same way, arcos.reconnect_failed is logged this
+#: often (seconds), with the count since the last line; a new error is logged at once.
+RECONNECT_LOG_EVERY_S = 60.0
+
 _shutdown = threading.Event()
 _live: weakref.WeakSet[ArcosBase] = weakref.WeakSet()
 
@@ -98,6 +102,13 @@ class ArcosBase(ArcosSession, ArcosTurn, Base):
         self._dying: threading.Thread | None = None
         self._fw_heading_deg = 0.0
         self._estops = 0  # emergency stops so far: a turn they end repeats E_STOP last
+        # Why the link is down (link_down() says it), and reconnect_failed's log state.
+        self._down_why = ""
+        self._failed_tries = 0
+        self._failed_logged = ""
+        self._failed_since = self._failed_log_at = 0.0
+        self._failed_repeats = 0
+        self.reconnect_log_every_s = RECONNECT_LOG_EVERY_S  # tests: shorter
 
     # --- connect --------------------------------------------------------------------------
     def _connect(self, timeout_s: float) -> BaseInfo:
@@ -166,8 +177,16 @@ class ArcosBase(ArcosSession, ArcosTurn, Base):
                     self._establish(first_deadline if first else time.monotonic() + 5.0)
                     with self._cond:
                         self._up = True
+                        self._down_why = ""
                         self._cond.notify_all()
                     backoff = 0.2
+                    if self._failed_tries:
+                        log.info(
+                            "arcos.reconnected",
+                            port=self.cfg.where,
+                            failed_tries=self._failed_tries,
+                        )
+                    self._failed_tries, self._failed_logged = 0, ""
                     if first:
                         self._connected_once.set()
                     first = False
@@ -179,11 +198,31 @@ class ArcosBase(ArcosSession, ArcosTurn, Base):
                         self._connect_error = self._connect_failure(err)
                         self._connected_once.set()
                         return
-                    log.warning("arcos.reconnect_failed", port=self.cfg.where, error=str(err))
+                    self._reconnect_failed(str(err))
                     self._stop_io.wait(backoff)
                     backoff = min(backoff * 2, 2.0)
                 continue
             self._pump()
+
+    def _reconnect_failed(self, error: str) -> None:
+        """Keep why the last reconnect failed (link_down() says it), and log it when it
+        changes, then once every reconnect_log_every_s with a count: a robot left unplugged
+        fails a try every 2 s, which would be 43,000 lines a day."""
+        now = time.monotonic()
+        self._failed_tries += 1
+        self._down_why = error
+        if error != self._failed_logged:
+            self._failed_logged, self._failed_since, self._failed_repeats = error, now, 0
+            self._failed_log_at = now
+            log.warning("arcos.reconnect_failed", port=self.cfg.where, error=error)
+            return
+        self._failed_repeats += 1
+        if now - self._failed_log_at >= self.reconnect_log_every_s:
+            log.warning(
+                "arcos.reconnect_failed", port=self.cfg.where, error=error,
+                repeats=self._failed_repeats, since_s=round(now - self._failed_since),
+            )  # fmt: skip
+            self._failed_log_at, self._failed_repeats = now, 0
 
     def _connect_failure(self, err: Exception) -> HalError:
         """`err` as a robotd error: foreign exceptions from the port are translated."""
@@ -213,6 +252,7 @@ class ArcosBase(ArcosSession, ArcosTurn, Base):
     def _link_lost(self, why: str) -> None:
         with self._cond:
             self._up = False
+            self._down_why = f"lost: {why}"  # until a reconnect try says more
             self._cond.notify_all()
         log.error("arcos.link_lost", port=self.cfg.where, why=why, reconnect=self.cfg.reconnect)
         # SIPs stopped, but our commands may still reach the robot (a failed RX line, a
@@ -334,7 +374,11 @@ class ArcosBase(ArcosSession, ArcosTurn, Base):
             return f"base {self.cfg.where} is closed{why}"
         if not self._up:
             what = "reconnecting" if self.cfg.reconnect else "reconnect=0, so it stays down"
-            return f"link to the robot on {self.cfg.where} is down ({what})"
+            # Why, since an unplugged cable and a robot switched off read alike otherwise:
+            # the last reconnect try's error ("no serial port ..." or "no reply to SYNC0
+            # ...: is the robot on?"), or before the first, what ended the link.
+            why = f": {self._down_why}" if self._down_why else ""
+            return f"link to the robot on {self.cfg.where} is down ({what}){why}"
         return None
 
     def link_losses(self) -> int:

@@ -8,6 +8,7 @@ reconnect.
 from __future__ import annotations
 
 import contextlib
+import errno
 import time
 from typing import TYPE_CHECKING, Any
 
@@ -19,6 +20,7 @@ from hal.arcos.commands import HOSTBAUD_CODES
 from hal.arcos.config import CONFIG_TYPE, ArcosConfig, parse_config
 from hal.arcos.handshake import SessionOpen, read_packet, sync
 from hal.arcos.sip import SIP_TYPES
+from hal.base import serial_ports
 from robotd.errors import (
     DeviceBusyError,
     DeviceNotFoundError,
@@ -80,19 +82,28 @@ class ArcosSession:
         except serial.SerialException as err:
             text = str(err)
             no = getattr(err, "errno", None)
-            if no == 2 or "No such file" in text:
-                raise DeviceNotFoundError(f"no serial port {self.cfg.where}: {text}") from err
-            if no in (13, 16) or "lock" in text or "Permission" in text or "busy" in text:
-                raise DeviceBusyError(
-                    f"serial port {self.cfg.where} is busy or not permitted "
-                    f"(is another driver using it? are you in the dialout group?): {text}"
-                ) from err
+            where = self.cfg.where
             if self.cfg.tcp:
                 raise DeviceNotFoundError(
-                    f"cannot connect to {self.cfg.where}: {text} "
+                    f"cannot connect to {where}: {text} "
                     "(is MobileSim/AMRISim or the emulator running?)"
                 ) from err
-            raise HalError(f"cannot open {self.cfg.where}: {text}") from err
+            if no == errno.ENOENT or "No such file" in text:
+                # A USB-serial adapter unplugged, or back under another name: say which
+                # ports there are, so the right one (or its by-id name) can be picked.
+                # pyserial's text only repeats the path twice more: it is left out.
+                raise DeviceNotFoundError(
+                    f"no serial port {where} ({serial_ports.not_found_hint(where)})"
+                ) from err
+            if no in serial_ports.BUSY_ERRNOS or "lock" in text:
+                raise DeviceBusyError(
+                    f"serial port {where} is {serial_ports.busy_hint(where)}: {text}"
+                ) from err
+            if no in serial_ports.DENIED_ERRNOS or "Permission" in text:
+                raise DeviceBusyError(
+                    f"serial port {where} refused: {serial_ports.denied_hint(where)}: {text}"
+                ) from err
+            raise HalError(f"cannot open {where}: {text}") from err
 
     def _candidate_bauds(self) -> list[int]:
         """Rates to try, the last one that worked first: after a HOSTBAUD switch, a
@@ -234,14 +245,27 @@ class ArcosSession:
             self._send_open()
         return payload
 
+    def _no_sip(self) -> HalTimeoutError:
+        return HalTimeoutError(
+            f"no SIP after OPEN from the robot on {self.cfg.where} within the connect "
+            f"timeout of {self._connect_timeout_s or 5.0} s (OPEN sent {self._opens_sent} "
+            "times): is the link noisy, or one-way?"
+        )
+
     def _await_config(self, port: serial.SerialBase, deadline: float) -> ArcosConfig | None:
+        """The CONFIG reply, or None (old firmware) once SIPs flow and 1 s has passed.
+        Until the first SIP the wait is the connect deadline's: a robot whose session
+        starts late (SIPs seconds behind OPEN) is slow, not absent."""
         backlog: list[bytes] = []
         start = time.monotonic()
         end = start + 1.0  # ARIA waits 1 s; P2OS before 1.4 never answers
         asked_again = False
-        while end - time.monotonic() > 0:
+        while self._last_sip is None or time.monotonic() < end:
+            if self._last_sip is None and time.monotonic() >= deadline:
+                raise self._no_sip()
             self._past(deadline, "waiting for the CONFIG reply")
-            payload = self._session_packet(port, backlog, min(end, deadline))
+            until = deadline if self._last_sip is None else min(end, deadline)
+            payload = self._session_packet(port, backlog, until)
             if not asked_again and time.monotonic() - start > 0.5:
                 self._write(Cmd.CONFIG, 1)  # the request or its reply may have been lost
                 asked_again = True
@@ -256,25 +280,27 @@ class ArcosSession:
         return None
 
     def _await_motors(self, port: serial.SerialBase, deadline: float) -> None:
+        """Wait for a SIP showing the motors on: 1 s from the first SIP (which may come
+        as late as the connect deadline), ENABLE re-sent every 0.3 s."""
         backlog: list[bytes] = []
-        end = min(deadline, time.monotonic() + 1.0)
+        end = deadline if self._last_sip is None else min(deadline, time.monotonic() + 1.0)
         asked = time.monotonic()
         while end - time.monotonic() > 0:
+            had_sip = self._last_sip is not None
             payload = self._session_packet(port, backlog, end)
             if payload is not None:
                 self._dispatch(payload)
             sip = self._last_sip
             if sip is not None and sip.motors_enabled:
                 return
+            if sip is not None and not had_sip:  # the first SIP: from now, 1 s for ENABLE
+                end = min(deadline, time.monotonic() + 1.0)
             if time.monotonic() - asked > 0.3:  # ENABLE lost on a noisy line: ask again
                 self._write(Cmd.ENABLE, 1)
                 asked = time.monotonic()
         sip = self._last_sip
         if sip is None:
-            raise HalTimeoutError(
-                f"no SIP after OPEN from the robot on {self.cfg.where} "
-                f"(OPEN sent {self._opens_sent} times): is the link noisy, or one-way?"
-            )
+            raise self._no_sip()
         # Connected all the same: status() shows the motors off, and rotate_by says why.
         why = "e-stop pressed" if sip.estop else "no SIP shows them on"
         log.warning("arcos.motors_not_enabled", port=self.cfg.where, why=why)

@@ -57,8 +57,10 @@ class ArcosTurn:
         _estops: int
         _sip_seq: int
         _last_sip_at: float
+        _closed: bool
 
         def _require_up(self) -> None: ...
+        def link_down(self) -> str | None: ...
         def _next_sip(self, seq: int, timeout_s: float) -> int: ...
         def _heading(self) -> tuple[float, BaseStatus, float]: ...
         def _check_safe(self, st: BaseStatus) -> None: ...
@@ -116,7 +118,7 @@ class ArcosTurn:
         patience = max(0.4, 4 * self._sip_s())
         while True:
             seq = self._next_sip(seq, min(0.3, deadline - time.monotonic()))
-            self._require_up()
+            self._up_while_turning(angle_deg, start, sent_at > -math.inf)
             now_heading, st, fw_heading = self._heading()
             self._check_safe(st)
             if self._interrupted_since(mark):
@@ -147,6 +149,28 @@ class ArcosTurn:
                     )
                 self._move(mark, Cmd.HEAD, head)
                 sent_at = now
+
+    def _up_while_turning(self, angle_deg: float, start_deg: float, sent: bool) -> None:
+        """HalError where the link went down mid-turn: the STOP sent after it may never
+        reach the robot (a cable pulled), and ARCOS goes on to the commanded heading until
+        its watchdog stops it for want of a packet (ARCOS.md 2.4)."""
+        why = self.link_down()
+        if why is None:
+            return
+        if not sent or self._closed:  # close() itself sends STOP, ENABLE 0 and CLOSE
+            raise HalError(why)
+        turned, _, _ = self._heading()
+        wd_ms = (self.config.watchdog_ms if self.config else None) or 2000
+        after = (
+            f"the robot may go on turning until its watchdog (about {wd_ms / 1000:g} s) stops it"
+        )
+        if self.cfg.tcp:  # a serial bridge's robot has its watchdog, a simulator none
+            after += "; MobileSim/AMRISim, which have none, finish the turn"
+        raise HalError(
+            f"{why}; the turn of {angle_deg:+.1f} deg was cut off"
+            f" {turned - start_deg:+.1f} deg in, and the STOP sent may not have reached"
+            f" the robot: {after}"
+        )
 
     def _enable_motors(self, mark: int, seq: int, deadline: float) -> tuple[int, BaseStatus]:
         """ENABLE 1 and wait a few SIPs for FLAGS bit 0. Raises HalError naming the likely

@@ -413,7 +413,8 @@ def test_status_shows_the_link_and_the_running_jobs_frames_now(tmp_path: Path) -
 def test_status_says_the_link_is_down_once_the_robot_is_gone(tmp_path: Path) -> None:
     """With the ARCOS emulator killed, `status` says the link is down as soon as the base
     knows (no SIP for its link_timeout_ms, 1 s: not the 2 s a snapshot takes to be stale),
-    why, and how long since the last status; robotctl shows that, not a healthy base."""
+    why (the link's loss, then the last reconnect try's error), and how long since the last
+    status; robotctl shows that, not a healthy base."""
     from robotd.status_view import base_line
 
     stack = Stack(tmp_path)
@@ -437,7 +438,7 @@ def test_status_says_the_link_is_down_once_the_robot_is_gone(tmp_path: Path) -> 
     finally:
         stack.close()
     assert ("up", "down", True) == (up["link"], down["link"], down["status_age_s"] < 2.0)
-    assert f"LINK DOWN (link to the robot on {url.split('//')[1]} is down (reconnecting)): " in (
+    assert f"LINK DOWN (link to the robot on {url.split('//')[1]} is down (reconnecting): " in (
         base_line(down)
     ), base_line(down)
 
