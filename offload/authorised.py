@@ -10,6 +10,10 @@ modification times) compared, and the keys re-read only when it changed. A folde
 cannot be read, or a file in it that is not a certificate, keeps the last good set (an
 error logged once, naming it), as a worker refuses to start on one: ZeroMQ's own loader
 would then have authorised none of the folder's keys.
+
+Each key is known by its file's name too (robots/NAME.key, from `offload keys add NAME`),
+so the logs name a robot as the lab does (`name_of`); `KeyNames` names keys by a folder
+for a process that does not authorise by it (a pool worker, offload.pool_worker).
 """
 
 from __future__ import annotations
@@ -17,7 +21,7 @@ from __future__ import annotations
 import threading
 import time
 from collections import OrderedDict
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from pathlib import Path
 
 import structlog
@@ -51,6 +55,21 @@ def _listing(folder: Path) -> Listing:
     return tuple(found)
 
 
+def _names(found: Mapping[Path, bytes]) -> dict[bytes, str]:
+    """Key -> NAME for each NAME.key of `keys.authorised_keys`; a key in two files (a copy)
+    keeps the first file's name, by name."""
+    names: dict[bytes, str] = {}
+    for path in sorted(found):
+        names.setdefault(found[path], path.stem)
+    return names
+
+
+def label(names: Mapping[bytes, str], key: str) -> str:
+    """A robot as the logs name it: the NAME of its NAME.key in `names`, else its key's
+    first 8 characters (a key with no file: revoked since); "" without CURVE (key "")."""
+    return names.get(key.encode(), key[:8])
+
+
 class AuthorisedKeys:
     """The public keys (Z85) authorised in `folder` for ZAP `domain` ("robots",
     "workers"), kept current while serving (module docstring); thread-safe, as the ZAP
@@ -67,10 +86,12 @@ class AuthorisedKeys:
         self.domain, self.folder, self._clock = domain, folder, clock
         self._lock = threading.Lock()
         self._listing = _listing(folder)
-        self._keys = frozenset(keys.authorised_keys(folder).values())
+        self._names = _names(keys.authorised_keys(folder))
+        self._keys = frozenset(self._names)
         self._due = clock() + CHECK_S
         self._reported = ""  # the error last logged, so a lasting one is logged once
         self._told: set[bytes] = set()  # revoked keys whose messages were logged as dropped
+        self._gone: dict[bytes, str] = {}  # names of keys removed since (`name_of`)
         # key -> when last refused (`clock`), least recently first: for `refused_within`
         self._refused: OrderedDict[bytes, float] = OrderedDict()
         if not self._keys:
@@ -89,6 +110,14 @@ class AuthorisedKeys:
         with self._lock:
             self._refresh()
             return key in self._keys
+
+    def name_of(self, key: str) -> str:
+        """The name `key` (Z85) is known by here (`label`): its NAME.key's NAME, as of
+        the folder's last reading; a key removed since keeps the name it had (a revoked
+        robot's last lines name it)."""
+        with self._lock:
+            self._refresh()
+            return self._names.get(key.encode()) or label(self._gone, key)
 
     def callback(self, domain: str, key: bytes) -> bool:
         """pyzmq's CURVE credentials provider (`configure_curve_callback`): at a handshake.
@@ -159,7 +188,7 @@ class AuthorisedKeys:
             listing = _listing(self.folder)
             if listing == self._listing:
                 return
-            found = frozenset(keys.authorised_keys(self.folder).values())
+            names = _names(keys.authorised_keys(self.folder))
         except ConfigError as err:
             # the listing is left as it was: the folder is read again at each look until fixed
             if str(err) != self._reported:
@@ -173,6 +202,13 @@ class AuthorisedKeys:
                 )
             return
         self._listing = listing
+        found = frozenset(names)
+        self._gone.update((k, n) for k, n in self._names.items() if k not in names)
+        for k in names:
+            self._gone.pop(k, None)
+        if len(self._gone) > MAX_REFUSED:  # bounded as the refused: oldest removed first
+            self._gone = dict(list(self._gone.items())[-MAX_REFUSED:])
+        self._names = names
         if found != self._keys or self._reported:
             log.info(
                 "authorised_keys_reloaded",
@@ -194,6 +230,40 @@ class AuthorisedKeys:
             folder=str(self.folder),
             consequence=f"no {self.domain.rstrip('s')} can connect",
         )
+
+
+class KeyNames:
+    """Key -> NAME by the NAME.key files of `folder`, for naming robots in the logs of a
+    process that does not authorise them itself: a pool worker, whose broker authorised
+    them and tells it their keys. Re-read as AuthorisedKeys is (at most every CHECK_S,
+    when its listing changed); while the folder is missing or a file in it unreadable, the
+    names read last are kept (none at first: `label` gives the keys' first characters)
+    and it is read again at each look. Thread-safe."""
+
+    def __init__(self, folder: Path, clock: Callable[[], float] = time.monotonic) -> None:
+        self.folder, self._clock = folder, clock
+        self._lock = threading.Lock()
+        self._listing: Listing | None = None
+        self._names: dict[bytes, str] = {}
+        self._due = clock()
+
+    def name_of(self, key: str) -> str:
+        """The name `key` (Z85) is known by (`label`), the folder looked at first if due."""
+        with self._lock:
+            now = self._clock()
+            if now >= self._due:
+                self._due = now + CHECK_S
+                self._read()
+            return label(self._names, key)
+
+    def _read(self) -> None:
+        try:
+            listing = _listing(self.folder)
+            if listing != self._listing:
+                self._names = _names(keys.authorised_keys(self.folder))
+        except ConfigError:  # names are for the logs only: the last ones read are kept
+            return
+        self._listing = listing
 
 
 def start_authenticator(

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import re
 import signal
 import sys
 import threading
@@ -47,6 +48,21 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         type=positive(float),
         default=512.0,
         help="learn frames held in memory, all sweeps together (MB; default 512)",
+    )
+    p.add_argument(
+        "--max-sweeps",
+        type=positive(int),
+        default=64,
+        help="sweeps held in memory at once, all robots together; beyond, a finished one "
+        "(else the least recently used of the robot holding the most) is dropped and its "
+        "robot replays it (default 64)",
+    )
+    p.add_argument(
+        "--name",
+        type=worker_name_arg,
+        default=None,
+        help="this worker's name in its replies and in a pool broker's lines, kept across "
+        "restarts (letters, digits, . - _; default: HOST-PID, new at each start)",
     )
     p.add_argument(
         "--heartbeat-s", type=positive(float), default=1.0, help="pool heartbeat interval"
@@ -119,6 +135,22 @@ def positive(kind: type[float] | type[int]) -> Callable[[str], float]:
     return parse
 
 
+# a worker's name is its ZeroMQ identity behind a pool (at most 255 bytes, never starting
+# with a zero byte) and is shown in robotctl and in logs: printable, short, no spaces
+_WORKER_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,63}")
+
+
+def worker_name_arg(text: str) -> str:
+    """An argparse type: a worker's name (`--name`), 1 to 64 letters, digits, . - _,
+    beginning with a letter or digit."""
+    if not _WORKER_NAME.fullmatch(text):
+        raise argparse.ArgumentTypeError(
+            f"{text!r}: a worker name is 1 to 64 letters, digits, '.', '-' or '_', "
+            "beginning with a letter or digit (e.g. laptop-1)"
+        )
+    return text
+
+
 def _security_args(p: argparse.ArgumentParser) -> None:
     g = p.add_mutually_exclusive_group()
     g.add_argument("--keys", type=Path, help="key folder from `offload keys init` (CURVE)")
@@ -182,6 +214,8 @@ def _serve(args: argparse.Namespace) -> int:
         w = Worker(
             args.db,
             config,
+            name=args.name,
+            max_sweeps=int(args.max_sweeps),
             max_image_bytes=max_image_bytes,
             max_pixels=int(args.max_pixels),
             max_learn_bytes=int(args.max_learn_mb * 2**20),

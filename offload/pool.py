@@ -63,7 +63,7 @@ from offload.pool_members import (
     with_pool,
 )
 from offload.protocol import HEARTBEAT, SWEEP_ID_RE, Error, ErrorCode
-from offload.transport import bind_socket, peer_of, server_socket, start_auth
+from offload.transport import bind_socket, peer_of, server_socket, start_auth, zmq_reason
 from robotd.errors import UrlError
 
 log = structlog.get_logger("offload.pool")
@@ -196,6 +196,8 @@ class Broker:
         ]
         if workers is not None:
             self._refused_workers = refused[-1]
+        if robots is not None:  # pins and losses name robots as `offload keys add` did
+            self.members.robot_name = robots.name_of
         try:
             while stop is None or not stop.is_set():
                 for authorised in (robots, workers):  # a change applied and logged at once
@@ -340,7 +342,17 @@ class Broker:
         except zmq.Again:
             return None
         except zmq.ZMQError as err:
-            self._drop(ident, f"send failed: {err}")
+            # EHOSTUNREACH (ZeroMQ's "Host unreachable") is ROUTER_MANDATORY's word for a
+            # peer without a connection: here a worker whose process exited (even on this
+            # host) or whose TCP link dropped, not a host off the network
+            gone = err.errno == zmq.EHOSTUNREACH
+            self._drop(
+                ident,
+                f"worker {ident_name(ident)}'s connection is gone (its process exited, or "
+                "its link dropped)"
+                if gone
+                else f"send failed: {zmq_reason(err)}",
+            )
             return False
 
     def _drop(self, ident: bytes, why: str) -> None:
@@ -353,19 +365,19 @@ class Broker:
         the oldest request the robot waits on (one answer a sweep: the client replays it
         whole on the first), so it replays there and then rather than on its timeout."""
         name = ident_name(m.ident)
-        for (_, sweep), w in m.waiting.items():
+        for (peer, sweep), w in m.waiting.items():
             frames = sorted(s for s in w.seqs if s != END)
             try:
                 self._answer(
                     w.client,
                     "unknown_sweep",
-                    f"worker {name} was lost ({why}) before it answered: replay the sweep "
+                    f"worker {name} was lost before it answered: {why}; replay the sweep "
                     "from seq 0",
                     sweep,
                     frames[0] if frames else None,
                 )
             except zmq.ZMQError:  # the robot is gone or its queue full: its timeout is left
-                log.warning("lost_answer_failed", sweep=sweep)
+                log.warning("lost_answer_failed", sweep=sweep, robot=self.members.robot_name(peer))
 
     def _purge(self, now: float) -> None:
         for ident in self.members.expired(now):

@@ -16,12 +16,13 @@ from __future__ import annotations
 
 import time
 from collections import OrderedDict
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import structlog
 from pydantic import ValidationError
 
-from offload.authorised import AuthorisedKeys
+from offload.authorised import AuthorisedKeys, label
 from offload.codec import MAX_HEADER_BYTES, WireError, pack, unpack_header
 from offload.protocol import MAX_POOL_NAMES, NO_WORKER_MESSAGE, PoolInfo, Welcome
 from robotd.words import listed
@@ -98,6 +99,9 @@ class Members(dict[bytes, Member]):
     def __init__(self, max_pins: int) -> None:
         super().__init__()
         self.max_pins = max_pins
+        # a robot's key (z85, "" insecure) as the lines name it: the broker gives it the
+        # authorised robots' names (AuthorisedKeys.name_of); else its first characters
+        self.robot_name: Callable[[str], str] = lambda key: label({}, key)
         # (peer, sweep) -> (worker, last used), least recently used first
         self.pins: OrderedDict[tuple[str, str], tuple[bytes, float]] = OrderedDict()
         self._rr = 0
@@ -141,7 +145,7 @@ class Members(dict[bytes, Member]):
         log.info(
             "sweep_pinned",
             sweep=sweep[1],
-            robot=sweep[0][:8] or None,
+            robot=self.robot_name(sweep[0]),
             worker=ident_name(m.ident),
         )
         return m
@@ -165,6 +169,7 @@ class Members(dict[bytes, Member]):
             worker=ident_name(ident),
             why=why,
             sweeps=sorted(s for _, s in m.sweeps),
+            robots=sorted({self.robot_name(p) for p, _ in m.sweeps}),
             waiting=len(m.waiting),
             workers=len(self),
         )

@@ -5,6 +5,10 @@ connects to the broker's backend ROUTER (offload.pool), says READY, answers each
 the broker forwards with `Worker.handle` and exchanges heartbeats; a broker silent for
 `liveness` beats is connected to again, with exponential backoff. The frames are
 offload.protocol's (READY, HEARTBEAT) and docs/protocol.md's "Pool backend".
+
+The broker tells the worker each request's robot by its CURVE key (the `peer` part); the
+worker's lines name it by the robots/NAME.key files of its own --keys folder where it has
+them (a copy of the broker's), else by the key's first characters.
 """
 
 from __future__ import annotations
@@ -17,6 +21,7 @@ import structlog
 import zmq
 
 from offload import keys
+from offload.authorised import KeyNames
 from offload.codec import pack
 from offload.endpoints import check_endpoint
 from offload.protocol import HEARTBEAT, READY, Error
@@ -44,6 +49,8 @@ def serve_connect(
     UrlError naming `connect` where it is no endpoint to connect to.
     """
     check_endpoint(connect, bind=False)
+    if keys_dir is not None:  # names only: the broker authorised the robots
+        worker.sweeps.robot_name = KeyNames(keys_dir / keys.ROBOTS_DIR).name_of
     ctx = zmq.Context()
 
     def open_socket() -> zmq.SyncSocket:

@@ -2,7 +2,8 @@
 CURVE server socket and its ZAP handler, and `offload serve --bind`'s loop that puts an
 offload.worker.Worker behind a ROUTER (offload.pool_worker puts one behind a pool broker). With
 CURVE the loop serves a message only while its sender's key is authorised
-(offload.authorised): a robot revoked while connected gets no more answers."""
+(offload.authorised): a robot revoked while connected gets no more answers; its lines name
+each robot by the NAME of its robots/NAME.key (`AuthorisedKeys.name_of`)."""
 
 from __future__ import annotations
 
@@ -161,6 +162,8 @@ def serve_on(
     `ready`, if given, is called with the bound endpoint."""
     endpoint = sock.getsockopt_string(zmq.LAST_ENDPOINT)
     refused = None if robots is None else RefusedHandshakes(sock, "robot", "worker")
+    if robots is not None:  # the sweeps' lines name robots as `offload keys add` did
+        worker.sweeps.robot_name = robots.name_of
     try:
         log.info(
             "serving",

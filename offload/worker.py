@@ -69,7 +69,7 @@ from offload.learn_store import LearnJob, Loaded, Loads, ReloadJob, catalogue, d
 from offload.protocol import DecisionFields, End, Final, Frame, Hello, Welcome
 from offload.worker_frames import check_frame, open_learn, read_only_here, take_frame
 from offload.worker_replies import decision_fields, error, reply_for
-from offload.worker_sweeps import HeldSweep, HeldSweeps, short
+from offload.worker_sweeps import HeldSweep, HeldSweeps
 from vision.dataset import MAX_PIXELS
 
 log = structlog.get_logger("offload.worker")
@@ -276,7 +276,9 @@ class Worker:
     def _open(self, peer: str, f: Frame, image: bytes) -> bytes:
         """Seq 0: the sweep is registered (evicting the least recently used one) only once
         its frame passed every check, so a refused frame leaves nothing behind."""
-        st = HeldSweep(mode=f.mode, place=f.place, visit=f.visit)
+        st = HeldSweep(
+            mode=f.mode, place=f.place, visit=f.visit, robot=self.sweeps.robot_name(peer)
+        )
         t0 = time.perf_counter()
         if f.mode == "learn":
             open_learn(st, peer, f, self.db, self.sweeps, self.config)
@@ -296,7 +298,7 @@ class Worker:
         log.info(
             "sweep_open",
             sweep=f.sweep_id,
-            robot=short(peer),
+            robot=st.robot,
             mode=f.mode,
             place=f.place,
             visit=f.visit,

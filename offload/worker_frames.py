@@ -142,6 +142,7 @@ def take_frame(
         log.info(
             "stored",
             sweep=f.sweep_id,
+            robot=st.robot,
             seq=f.seq,
             place=f.place,
             visit=f.visit,
@@ -165,6 +166,7 @@ def take_frame(
         log.info(
             "decision",
             sweep=f.sweep_id,
+            robot=st.robot,
             seq=f.seq,
             best=d.best_place,
             ratio=d.ratio,

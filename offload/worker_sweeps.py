@@ -4,13 +4,15 @@
 the replies given, a learn's frames and features held, a refusal or a final kept to
 answer again. `HeldSweeps` maps (peer, sweep_id) to them and keeps the table within the
 worker's limits: the learn bytes held over all sweeps, room made for a new sweep
-(`evict_for`), and the idle ones dropped (`expire`).
+(`evict_for`), and the idle ones dropped (`expire`). Its lines name the robot as the lab
+does (`robot=`: the NAME of its robots/NAME.key, `HeldSweeps.robot_name`).
 """
 
 from __future__ import annotations
 
 import time
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -30,6 +32,7 @@ class HeldSweep:
     mode: str
     place: str | None
     visit: str | None
+    robot: str = ""  # as the logs name it (HeldSweeps.robot_name), "" without CURVE
     next_seq: int = 0
     replies: dict[int, bytes] = field(default_factory=dict)
     frames: list[tuple[float, bytes]] = field(default_factory=list)  # learn
@@ -62,6 +65,7 @@ class HeldSweep:
         log.info(
             "sweep_final",
             sweep=final.sweep_id,
+            robot=self.robot,
             mode=self.mode,
             frames=self.next_seq,
             best=final.decision.best_place if final.decision else None,
@@ -74,7 +78,13 @@ class HeldSweep:
 
 class HeldSweeps(dict[tuple[str, str], HeldSweep]):
     """(peer, sweep_id) -> HeldSweep: the peer is the robot's authenticated CURVE key
-    (z85), "" without CURVE, so a robot never reaches another's sweep by its id."""
+    (z85), "" without CURVE, so a robot never reaches another's sweep by its id.
+    `robot_name` names a peer in the logs: `short` until the serving loop gives it the
+    authorised keys' names (offload.authorised `name_of`)."""
+
+    def __init__(self, robot_name: Callable[[str], str] | None = None) -> None:
+        super().__init__()
+        self.robot_name: Callable[[str], str] = robot_name or short
 
     def held_bytes(self) -> int:
         """The learn frames and features held over all sweeps, in bytes."""
@@ -103,7 +113,7 @@ class HeldSweeps(dict[tuple[str, str], HeldSweep]):
         (log.info if finished else log.warning)(
             "sweep_evicted",
             sweep=victim[1],
-            robot=short(victim[0]),
+            robot=self[victim].robot,
             reason="max_sweeps",
             finished=finished,
         )
@@ -135,10 +145,11 @@ class HeldSweeps(dict[tuple[str, str], HeldSweep]):
         now = time.monotonic()
         idle = [k for k, st in self.items() if not st.ending and now - st.touched > ttl_s]
         for key in idle:
-            log.info("sweep_expired", sweep=key[1], robot=short(key[0]))
+            log.info("sweep_expired", sweep=key[1], robot=self[key].robot)
             del self[key]
 
 
-def short(peer: str) -> str | None:
-    """A peer's key as logged: its first 8 characters (enough to tell robots apart)."""
-    return peer[:8] or None
+def short(peer: str) -> str:
+    """A peer's key as logged where no name is known: its first 8 characters (enough to
+    tell robots apart), "" without CURVE."""
+    return peer[:8]
