@@ -6,6 +6,11 @@ down (`Base.link_down()`). A sweep cannot go on from where it was: the new sessi
 odometry may start again at zero (AMRISim's does; a controller reset does), so the frames
 after it could not be told apart from a turn. The sweep starts again from its first frame
 instead, under a new sweep id (the worker answers a seq it holds with the reply it gave).
+
+The same holds across a robotd restart: a robot power-cycled (or pushed round by hand)
+while robotd was down counts from zero again, and a resumed sweep's frames would be stored
+off their true headings by the jump, without a word. `odometry_gap` tells it from the
+spooled frames' odometry, and the sweep starts again (robotd.sweep).
 """
 
 from __future__ import annotations
@@ -15,6 +20,15 @@ from collections.abc import Callable
 
 from hal.base import Base
 from robotd.errors import HalError, SafetyStopError
+from robotd.headings import wrap_deg
+
+Pose = tuple[float, float, float]  # odometry (x_mm, y_mm, heading_deg)
+
+# Beyond the turn's tolerance: a turn robotd was killed in is ended by the firmware alone
+# (a heading command it holds), and a few SIPs' rounding. A power cycle jumps by far more.
+ODOMETRY_SLACK_DEG = 2.0
+# The robot only turns on the spot in a sweep: its x/y drift by a few mm a turn at most.
+ODOMETRY_MOVED_MM = 50.0
 
 
 class BaseLinkLost(HalError):
@@ -55,3 +69,52 @@ def await_link(
         if clock() >= deadline:
             return False
         time.sleep(min(poll_s, max(0.0, deadline - clock())))
+
+
+def odometry_gap(
+    now: Pose,
+    last: Pose | None,
+    last_heading_deg: float,
+    next_heading_deg: float | None,
+    tolerance_deg: float,
+    what: str,
+) -> str | None:
+    """Why the base's odometry `now` does not carry on from the resumed sweep's newest
+    spooled frame (`what`, e.g. "frame 13"), or None where it does. The robot is where
+    that frame was taken (`last`, or only its heading `last_heading_deg` where the spool
+    holds no odometry), or on its turn towards the next frame's heading `next_heading_deg`
+    (None: no frame is left to take), within `tolerance_deg` + ODOMETRY_SLACK_DEG; it has
+    not moved ODOMETRY_MOVED_MM; and it does not read (0, 0, 0) where that frame did not,
+    as a controller booted again does before it turns."""
+    x, y, heading = now
+    off_deg = _off_arc_deg(heading, last_heading_deg, next_heading_deg)
+    moved_mm = 0.0 if last is None else ((x - last[0]) ** 2 + (y - last[1]) ** 2) ** 0.5
+    booted = now == (0.0, 0.0, 0.0) and last is not None and last != (0.0, 0.0, 0.0)
+    if (
+        off_deg <= tolerance_deg + ODOMETRY_SLACK_DEG
+        and moved_mm <= ODOMETRY_MOVED_MM
+        and not booted
+    ):
+        return None
+    was = (
+        f"heading {last_heading_deg:.1f} deg"
+        if last is None
+        else f"x {last[0]:.0f} mm, y {last[1]:.0f} mm, heading {last[2]:.1f} deg"
+    )
+    return (
+        "the robot's odometry does not continue the spooled frames (power-cycled, or moved"
+        f" by hand?): it reads x {x:.0f} mm, y {y:.0f} mm, heading {heading:.1f} deg; {what}"
+        f" was taken at {was}"
+        + ("" if next_heading_deg is None else f", the next at heading {next_heading_deg:.1f} deg")
+    )
+
+
+def _off_arc_deg(heading_deg: float, from_deg: float, to_deg: float | None) -> float:
+    """How far (deg) `heading_deg` is from the shorter arc between `from_deg` and `to_deg`
+    (the way a sweep's turn goes, robotd.sweep turning by the wrapped difference); from
+    `from_deg` alone where `to_deg` is None. 0 on it."""
+    span = 0.0 if to_deg is None else wrap_deg(to_deg - from_deg)
+    d = wrap_deg(heading_deg - from_deg)
+    if min(0.0, span) <= d <= max(0.0, span):
+        return 0.0
+    return min(abs(d), abs(wrap_deg(d - span)))

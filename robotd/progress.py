@@ -151,8 +151,14 @@ def follow(
                         print(json.dumps(ev), flush=True)
                     else:
                         progress.console.print(waiting_line(job_id, ev))
-                elif kind in ("base_link_lost", "sweep_restarted", "camera_lost", "job_held"):
-                    if kind == "sweep_restarted":
+                elif kind in (
+                    "base_link_lost",
+                    "sweep_restarted",
+                    "sweep_odometry_restarted",
+                    "camera_lost",
+                    "job_held",
+                ):
+                    if kind in ("sweep_restarted", "sweep_odometry_restarted"):
                         replayed = 0  # a new sweep from its first frame: counted from 1
                     if quiet:
                         print(json.dumps(ev), flush=True)
@@ -250,13 +256,19 @@ def waiting_line(job_id: int, ev: dict[str, Any]) -> str:
 
 def device_line(job_id: int, ev: dict[str, Any]) -> str:
     """What robotctl says of a sweep whose base link went down (robotd.base_link), or whose
-    camera stopped giving frames, or which a full disk holds (robotd.held)."""
+    camera stopped giving frames, or which a full disk holds (robotd.held), or which a
+    resume starts again because the robot's odometry does not carry on its frames."""
     if ev["event"] == "job_held":
         return f"[yellow]job {job_id} held: the disk is full[/] ({escape(str(ev.get('reason')))})"
     if ev["event"] == "camera_lost":
         return (
             f"[yellow]job {job_id}: no frame from the camera[/] ({escape(str(ev.get('reason')))})"
             f"; the robot stands still and waits up to {ev.get('wait_s'):g} s for it"
+        )
+    if ev["event"] == "sweep_odometry_restarted":  # a resume whose robot moved meanwhile
+        return (
+            f"[yellow]job {job_id}: the sweep starts again from its first frame[/]"
+            f" ({escape(str(ev.get('reason')))})"
         )
     if ev["event"] == "base_link_lost":
         return (

@@ -7,9 +7,12 @@ always take every frame.
 
 Durable progress (frames spooled, the sweep's start heading) is written to the job store
 after every frame, so a job cut short by a crash resumes from its last spooled frame: the
-client replays the spool to the worker and the turn continues from the robot's odometry. A
-base link lost under the sweep starts it again (robotd.base_link); a camera that stops
-giving frames is waited for, the robot still.
+client replays the spool to the worker and the turn continues from the robot's odometry,
+where that carries on from the last spooled frame; one that does not (the robot power-cycled
+or moved by hand while robotd was down) starts the sweep again from its first frame, as a
+base link lost under the sweep does (robotd.base_link). A camera that stops giving frames is
+waited for, the robot still; while the robot's link is waited for, the worker's replies are
+read (status would show it as not answering).
 
 `Sweeps` is robotd.executor.Executor's part that runs them; it also has the steps a rotate
 shares (`_check`, `_turn`).
@@ -28,7 +31,7 @@ from hal.base import Base
 from hal.camera import Camera, Frame
 from offload.spool import Spool
 from robotd.abort import Abort, Aborted
-from robotd.base_link import await_link, check_link, lost_link
+from robotd.base_link import await_link, check_link, lost_link, odometry_gap
 from robotd.errors import HalError, HalTimeoutError, JobError, SafetyStopError
 from robotd.headings import wrap_deg
 from robotd.jobs import Job, JobStore
@@ -106,7 +109,16 @@ class Sweeps:
             # from zero again, so its spooled frames do not join those to come
             sweep_id, progress = self._restart(job, sweep_id, progress, progress["link_lost"])
             resumed = False
+        elif not progress.get("ending"):
+            # robotd started with the robot away: its odometry is compared once it is back,
+            # and before the replay is queued (the wait reads the worker's replies and drops
+            # them, `_hear_worker`)
+            self._link_first(job)
         sent = self._resume(job, sweep_id, progress) if resumed else 0
+        gap = self._odometry_gap(sweep_id, progress, order, step) if resumed else None
+        if gap is not None:
+            sweep_id, progress = self._restart(job, sweep_id, progress, gap, odometry=True)
+            sent, resumed = 0, False
         if sent and not progress.get("ending"):
             self._replay_answered(job, sweep_id, sent)
         while True:
@@ -162,8 +174,9 @@ class Sweeps:
             "resumed": "start_heading_deg" in job.progress,
             "elapsed_s": round(self.clock() - t0, 2),
         }
-        if progress.get("link_restarts"):
-            result["link_restarts"] = progress["link_restarts"]
+        for k in ("link_restarts", "odometry_restarts", "odometry_restarted"):
+            if progress.get(k):
+                result[k] = progress[k]
         if mode == "localise":
             result["decision"] = final_d.get("decision", final_d) or decision
             result["stop_on"] = stop_on
@@ -202,6 +215,35 @@ class Sweeps:
         progress["frames_sent"] = len(seqs)
         log.info("sweep_resumed", frames_spooled=len(seqs), frames=progress["frames_planned"])
         return len(seqs)
+
+    def _odometry_gap(
+        self, sweep_id: str, progress: dict[str, Any], order: list[int], step: float
+    ) -> str | None:
+        """Why the base's odometry does not carry on from the resumed sweep's spooled frames
+        (robotd.base_link.odometry_gap), or None where it does or the frames are all taken:
+        a sweep only ending turns no more."""
+        if progress.get("ending"):
+            return None
+        h0, sent = float(progress["start_heading_deg"]), int(progress.get("frames_sent", 0))
+        last: tuple[float, float, float] | None = None
+        last_heading, what = h0, "its start"
+        if sent:
+            frame, _ = Spool(self.s.spool_dir).get(sweep_id, sent - 1)
+            last, what = frame.odometry, f"frame {sent - 1}"
+            last_heading = h0 + frame.heading_deg if last is None else last[2]
+        then = h0 + order[sent] * step if sent < len(order) else None
+        pose = self.base.status().pose
+        gap = odometry_gap(
+            (pose.x_mm, pose.y_mm, pose.heading_deg),
+            last,
+            last_heading,
+            then,
+            self.s.base.tolerance_deg,
+            what,
+        )
+        if gap is not None:
+            log.warning("sweep_odometry_jump", why=gap, frames_spooled=sent)
+        return gap
 
     def _frames(
         self,
@@ -277,24 +319,40 @@ class Sweeps:
             self._wait_out(job, why)
 
     def _restart(
-        self, job: Job, sweep_id: str, progress: dict[str, Any], why: str
+        self, job: Job, sweep_id: str, progress: dict[str, Any], why: str, odometry: bool = False
     ) -> tuple[str, dict[str, Any]]:
         """Wait for the lost base link, then start the sweep again from its first frame
         under a new id (robotd.base_link); returns the new id and progress. The frames sent
-        so far go, on the worker with the sweep it holds."""
+        so far go, on the worker with the sweep it holds. With `odometry`, the link is up
+        but the odometry does not continue the spooled frames (`_odometry_gap`): no wait,
+        and not counted against base.link_restarts."""
         restarts = int(progress.get("link_restarts", 0))
-        self._await_base(job, why, restarts)
-        new = f"{job.params['sweep_id']}-{restarts + 1}"
-        keep = ("frames_planned", "coarse_deg")
+        jumps = int(progress.get("odometry_restarts", 0))
+        if not odometry:
+            self._await_base(job, why, restarts)
+        # numbered over both kinds: a sweep id the worker held answers with its old replies
+        new = f"{job.params['sweep_id']}-{restarts + jumps + 1}"
+        keep = ("frames_planned", "coarse_deg", "link_restarts", "odometry_restarts")
         progress = {k: progress[k] for k in keep if k in progress}
-        progress.update(sweep_id=new, link_restarts=restarts + 1)
+        progress.update(sweep_id=new)
+        if odometry:
+            progress.update(odometry_restarts=jumps + 1, odometry_restarted=why)
+        else:
+            progress.update(link_restarts=restarts + 1)
         # The new id is recorded first: a crash from here starts the new sweep afresh.
         self.store.set_progress(job.id, progress)
         self.link.abandon(sweep_id)
-        self.publish(
-            "sweep_restarted", job_id=job.id, sweep_id=new, reason=why,
-            restarts=restarts + 1, max_restarts=self.s.base.link_restarts,
-        )  # fmt: skip
+        if odometry:
+            # its own event: robotctl's sweep_restarted line says the base link is back
+            self.publish(
+                "sweep_odometry_restarted", job_id=job.id, sweep_id=new, reason=why,
+                restarts=jumps + 1,
+            )  # fmt: skip
+        else:
+            self.publish(
+                "sweep_restarted", job_id=job.id, sweep_id=new, reason=why,
+                restarts=restarts + 1, max_restarts=self.s.base.link_restarts,
+            )  # fmt: skip
         return new, progress
 
     def _await_base(self, job: Job, why: str, restarts: int) -> None:
@@ -316,8 +374,22 @@ class Sweeps:
         wait_s = self.s.base.link_wait_s
         log.warning("base_link_wait", why=why, wait_s=wait_s)
         self.publish("base_link_lost", job_id=job.id, reason=why, wait_s=wait_s)
-        if not await_link(self.base, wait_s, lambda: self._check(job), self.clock):
+
+        def check() -> None:
+            self._check(job)
+            self._hear_worker()
+
+        if not await_link(self.base, wait_s, check, self.clock):
             raise HalError(f"{why}; it did not come back within {wait_s:g} s (base.link_wait_s)")
+
+    def _hear_worker(self) -> None:
+        """Read the worker's replies that came while the job waits for its base: the client
+        reads only when it is called, and replies left in its socket showed status a worker
+        that had answered as one not answering (`NO ANSWER ... for 9 s`, then `answers
+        again`). Dropped: the wait comes before a sweep's first frame, or before it starts
+        again from it, so they are the replies of frames given up."""
+        if self.link.waiting() is not None:
+            self.link.decisions(timeout_s=0.0)
 
     def _safe(self, decision: dict[str, Any], stop_on: str) -> bool:
         if not decision or int(decision.get("frame_count", 0)) < self.s.sweep.min_frames:
@@ -330,7 +402,7 @@ class Sweeps:
 
     def _grab_and_send(self, job: Job, sweep_id: str, seq: int, h0: float, losses: int) -> None:
         st = self.base.status()
-        frame = self._grab(job, seq, st.stamp_s)
+        frame = self._grab(job, sweep_id, seq, st.stamp_s)
         check_link(self.base, losses)  # the link went while it waited: no heading to give
         ok, buf = cv2.imencode(
             ".jpg", frame.image, [cv2.IMWRITE_JPEG_QUALITY, self.s.camera.jpeg_quality]
@@ -352,9 +424,10 @@ class Sweeps:
             "frame", job_id=job.id, sweep_id=sweep_id, seq=seq, heading_deg=round(heading, 2)
         )
 
-    def _grab(self, job: Job, seq: int, not_before_s: float) -> Frame:
+    def _grab(self, job: Job, sweep_id: str, seq: int, not_before_s: float) -> Frame:
         """A frame taken after `not_before_s`; a camera that stops delivering (unplugged, its
-        backend reopening it) is waited for up to camera.lost_wait_s, the robot still."""
+        backend reopening it) is waited for up to camera.lost_wait_s, the robot still, the
+        worker's replies read meanwhile (kept for `_drain`), as in a wait for the base."""
         c = self.s.camera
         started = self.clock()
         timeout_s = c.grab_timeout_s
@@ -381,6 +454,8 @@ class Sweeps:
                         # shorter tries from here: a stop or cancel is seen between them
                         timeout_s = min(timeout_s, RETRY_GRAB_S)
                     self._check(job)
+                    if seq:
+                        self.link.decision_for(sweep_id, seq - 1, timeout_s=0.0)
         finally:
             self.camera_lost_since = None
 
