@@ -107,7 +107,9 @@ class LearnEnds:
             if isinstance(job, ReloadJob):  # the next start reads the database anyway
                 continue
             job.st.ending, job.st.waiters = False, []
-            log.warning("learn_not_stored", sweep=job.sweep_id, reason="worker stopping")
+            log.warning(
+                "learn_not_stored", sweep=job.sweep_id, robot=job.st.robot, reason="worker stopping"
+            )
         return self._answer(finished)
 
     def end(self, job: LearnJob, route: Any) -> bytes | None:

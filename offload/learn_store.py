@@ -409,7 +409,7 @@ def _write_visit(
 
 
 def _already_stored(st: HeldSweep) -> dict[str, Any]:
-    log.info("visit_already_stored", place=st.place, visit=st.visit)
+    log.info("visit_already_stored", place=st.place, visit=st.visit, robot=st.robot)
     return {
         "place": st.place,
         "visit": st.visit,
