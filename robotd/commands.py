@@ -16,6 +16,7 @@ from typing import TYPE_CHECKING, Any
 
 from pydantic import ValidationError
 
+from robotd.base_connect import RETRY_S
 from robotd.errors import HalError, JobError, field_errors
 from robotd.settings import STOP_ON, SweepSection
 from vision.names import NAME_RULE, check_name
@@ -61,15 +62,21 @@ def _status(d: Daemon, req: dict[str, Any]) -> dict[str, Any]:
     waiting = d.waiting
     held = d.disk.status  # a full disk holds the jobs (robotd.held)
     idle = "disk_full" if held else "idle"
+    pending = d.stop_pending  # read before the store: the loop may write it meanwhile
+    cancelled = set(pending[0]) if pending else set()
     return {
         "state": "running" if current else ("waiting" if waiting else idle),
         "job": job.to_dict() if job else None,
         "waiting": waiting,
         "disk_full": held,
-        # the jobs that wait their turn: not the one waiting for its worker (said above)
+        # the jobs that wait their turn: not the one waiting for its worker (said above),
+        # nor those a stop cancelled that the full disk has not taken yet (claimed never)
         "queued": sum(
-            j.id != (waiting or {}).get("job_id")
+            j.id != (waiting or {}).get("job_id") and j.id not in cancelled
             for j in d.store.list(limit=1000, states=("queued", "interrupted"))
+        ),
+        "stop_pending": (
+            {"job_ids": pending[0], "reason": pending[1], "recorded": False} if pending else None
         ),
         "uptime_s": round(d.uptime_s, 1),
         "base": _base_status(d),
@@ -113,8 +120,20 @@ def _camera_status(d: Daemon) -> dict[str, Any]:
 
 def _base_status(d: Daemon) -> dict[str, Any]:
     """The base's newest snapshot and how old it is: a base whose link is down keeps
-    its last one (ARCOS sends a SIP every 100 ms), which must not read as healthy."""
+    its last one (ARCOS sends a SIP every 100 ms), which must not read as healthy. A base
+    not connected since start-up (robotd.base_connect) says why, `connected` false."""
     out: dict[str, Any] = {"url": d.s.base.url}
+    absent = d.base_not_connected
+    if absent is not None:  # absent or silent since start-up: robotd tries again
+        wait_s = d.s.base.link_wait_s
+        return {
+            **out,
+            "link": "down",
+            "connected": False,
+            "error": f"not connected: {absent} (robotd tries again every {RETRY_S:g} s; a job"
+            f" waits up to {wait_s:g} s for it, base.link_wait_s)",
+        }
+    out["connected"] = True
     try:
         st = d.base.status()
     except HalError as err:
@@ -209,16 +228,39 @@ def _rotate(d: Daemon, req: dict[str, Any]) -> dict[str, Any]:
 
 
 def _jobs(d: Daemon, req: dict[str, Any]) -> dict[str, Any]:
-    return {"jobs": [j.to_dict() for j in d.store.list(limit=_limit(req, 20))]}
+    pending = d.stop_pending  # read before the store: the loop may write it meanwhile
+    return {"jobs": [_as_robotd_holds(j, pending) for j in d.store.list(limit=_limit(req, 20))]}
 
 
 def _job(d: Daemon, req: dict[str, Any]) -> dict[str, Any]:
     # the store's NoSuchJobError (`no_such_job`) tells a script a job not held from one
     # that ended (its cancel: JobEndedError, `already_ended`)
-    return {"job": d.store.get(int(req["id"])).to_dict()}
+    pending = d.stop_pending
+    return {"job": _as_robotd_holds(d.store.get(int(req["id"])), pending)}
+
+
+def _as_robotd_holds(job: Job, pending: tuple[list[int], str] | None) -> dict[str, Any]:
+    """`job` as robotd holds it: one a stop cancelled whose cancel the full disk has not
+    taken yet (Daemon.stop_pending: robotd claims none of them, and writes it before any
+    claim) is cancelled, `recorded` false, though the job store still says it waits."""
+    out = job.to_dict()
+    if pending and job.id in pending[0] and job.state in ("queued", "interrupted"):
+        out.update(
+            state="cancelled",
+            error=f"{pending[1]} (not yet written: the disk is full)",
+            recorded=False,
+        )
+    return out
 
 
 def _cancel(d: Daemon, req: dict[str, Any]) -> dict[str, Any]:
+    pending = d.stop_pending
+    if pending and int(req["id"]) in pending[0]:
+        # a stop cancelled it already, kept in memory: a cancel of its own would be
+        # refused for the full disk, saying it is still queued
+        owed = _as_robotd_holds(d.store.get(int(req["id"])), pending)
+        if owed["state"] == "cancelled":
+            return {"job": owed, "held": False, "recorded": owed.get("recorded", True)}
     job, recorded = d.cancel(int(req["id"]))
     # a job held for a full disk (robotd.held): `recorded` false while its cancel is kept
     # in robotd's memory only, for the job store to take once there is room

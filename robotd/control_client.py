@@ -45,7 +45,11 @@ def _not_a_socket(path: Path) -> str | None:
 def _connect_failure(path: Path, err: OSError) -> str:
     """Why robotctl cannot reach robotd at `path`, in words a user can act on."""
     if isinstance(err, (FileNotFoundError, ConnectionRefusedError)):
-        return f"robotd is not listening on {path}: {err.strerror or err}"
+        # where to look: robotctl's own `logs` asks robotd, so it cannot say why not
+        return (
+            f"robotd is not listening on {path}: {err.strerror or err} (is it running?"
+            " `systemctl status robotd` and `journalctl -u robotd -n 20` say why not)"
+        )
     if isinstance(err, PermissionError):
         group = "robotd"
         for p in (path, path.parent):  # the socket, or the folder that keeps us out

@@ -4,16 +4,15 @@
 tests drive it without threads; `run()` repeats it until `shutdown()`. A job whose worker is
 away waits, interrupted, and is tried again; within the wait the link is checked, to say why
 (robotd.workercheck). Control requests come from the control server's threads through
-`handle()`, which robotd.commands answers with `enqueue()`, `stop()` and `cancel()`. `stop`
-bypasses the queue: from the calling thread it e-stops the base (which ends a turn in
-progress in the loop thread) and sets the abort flag, so the running job ends as cancelled
-and no further step starts.
+`handle()`, which robotd.commands answers with `enqueue()`, `stop()` and `cancel()`; the
+last two are robotd.stop_jobs'. `stop` bypasses the queue: from the calling thread it sets
+the abort flag and e-stops the base (which ends a turn in progress in the loop thread), so
+the running job ends as cancelled and no further step starts.
 """
 
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import threading
 import time
 from collections.abc import Callable
@@ -25,13 +24,11 @@ from hal.base import Base
 from hal.camera import Camera
 from robotd import commands
 from robotd.abort import Abort, Aborted
+from robotd.base_connect import BaseConnector, waits_for
 from robotd.control import EventBus
-from robotd.diskspace import cancel_refused
 from robotd.errors import (
     DiskFullError,
-    DiskFullJobError,
-    JobEndedError,
-    JobError,
+    HalError,
     RobotdError,
     SafetyStopError,
     WorkerBusyError,
@@ -42,14 +39,15 @@ from robotd.held import DiskFull, held_reason
 from robotd.jobs import Job, JobStore
 from robotd.logs import job_summary
 from robotd.settings import Settings
-from robotd.spool_care import drop_orphan_spools, drop_spools
+from robotd.spool_care import drop_orphan_spools
+from robotd.stop_jobs import StopJobs
 from robotd.unreachable import unavailable, why_unreachable, with_link
 from vision.db_file import is_full
 
 log = structlog.get_logger("robotd")
 
 
-class Daemon:
+class Daemon(StopJobs):
     """robotd's core. Devices are connected by `start()` and released by `close()`."""
 
     def __init__(
@@ -80,11 +78,10 @@ class Daemon:
         self._clock = clock
         self._started = clock()
         self._current: Job | None = None
+        # connects a base absent or silent at start once it answers (robotd.base_connect)
+        self._connector: BaseConnector | None = None
         # the job waiting for its worker between tries, for `status` to say why (or None)
         self._waiting: dict[str, Any] | None = None
-        # a stop's cancel of the waiting jobs a full disk would not take: (ids, why), kept
-        # here and written before any job is claimed, so nothing moves after the stop
-        self._owed_stop: tuple[list[int], str] | None = None
         self.disk = DiskFull((settings.state_dir, settings.spool_dir), bus.publish, clock)
         self.executor = Executor(
             settings, self.base, camera, self.link, store, bus.publish, self.abort, heartbeat, clock
@@ -93,8 +90,9 @@ class Daemon:
     # --- lifecycle ------------------------------------------------------------------
     def start(self) -> list[Job]:
         """Connect the base (and stop it: nothing moves until a job says so), open the camera,
-        and recover jobs a crash left running. Returns the recovered jobs."""
-        info = self._connect_base()
+        and recover jobs a crash left running. Returns the recovered jobs. A base absent or
+        silent is connected later (robotd.base_connect); any other failure raises."""
+        info = self._first_connect()
         self.camera.open(timeout_s=self.s.camera.open_timeout_s)
         recovered = self.store.recover(self.s.jobs.on_interrupted, self.s.jobs.max_attempts)
         for j in recovered:
@@ -106,8 +104,9 @@ class Daemon:
         orphans = drop_orphan_spools(self.s.spool_dir, self.store)
         log.info(
             "robotd_started",
-            base=info.name,
+            base=info.name if info else None,
             base_url=self.s.base.url,
+            base_not_connected=self.base_not_connected,
             camera_url=self.s.camera.url,
             recovered=[j.id for j in recovered],
             orphan_spools_removed=orphans,
@@ -125,6 +124,32 @@ class Daemon:
         info = self.base.connect(timeout_s=self.s.base.connect_timeout_s)
         self.base.stop()  # nothing moves until a job says so
         return info
+
+    def _first_connect(self) -> Any:
+        """The base's info, or None where it is absent or silent: a BaseConnector then
+        connects it once it answers (robotd.base_connect). Raises HalError otherwise."""
+        try:
+            return self._connect_base()
+        except HalError as err:
+            if not waits_for(self.base, err):
+                raise
+            self._connector = BaseConnector(
+                self.s.base.url, self._late_connect, str(err), self._shutdown
+            )
+            self._connector.start()
+            return None
+
+    def _late_connect(self) -> None:
+        # No stop() after it, as at start: a job waiting for the base (base.link_wait_s)
+        # starts its turn once the link is up, and a STOP then would end that turn. The
+        # driver sends zero velocity right after OPEN (hal.base.arcos): nothing moves.
+        self.base.connect(timeout_s=self.s.base.connect_timeout_s)
+
+    @property
+    def base_not_connected(self) -> str | None:
+        """Why the base has not been connected since start-up (absent or silent: robotd
+        tries again, robotd.base_connect), or None once it has been."""
+        return self._connector.why if self._connector else None
 
     def reopen_base(self) -> None:
         """Close the base and open a new session from `make_base` (motors stopped): after a
@@ -161,9 +186,12 @@ class Daemon:
             self.base.emergency_stop()
 
     def close(self) -> None:
+        self._shutdown.set()  # a base not connected yet is not tried again on a closed base
         for dev in (self.base, self.camera, self.link):
             with contextlib.suppress(Exception):
                 dev.close()
+        if self._connector is not None:
+            self._connector.close()
 
     # --- the loop -------------------------------------------------------------------
     def run(self, heartbeat: Callable[..., None] = lambda grace_s=0.0: None) -> None:
@@ -329,6 +357,7 @@ class Daemon:
     def _execute(self, job: Job) -> tuple[str, dict[str, Any] | None, str | None]:
         """Run `job`: (state, result, error), state "retry" when the worker is away."""
         try:
+            self._await_base(job)
             return "succeeded", self.executor.run(job), None
         except Aborted as err:
             return "cancelled", None, self._cancelled(job, err.reason)
@@ -359,38 +388,19 @@ class Daemon:
             log.exception("job_crashed")  # a bug: record it, and the motors are stopped
             return "failed", None, f"internal error: {type(err).__name__}: {err}"
 
-    def _cancelled(self, job: Job, reason: str) -> str:
-        """Why `job` was cancelled; for a learn stopped or cancelled once its end was sent,
-        also that the worker may store the visit all the same (it was asked to; nothing
-        tells it otherwise), and how to take it out, as the lab would otherwise think it
-        untaught. A shutdown's abort resumes the job instead: `reason` alone."""
-        if self.abort.resumable:
-            return reason
-        return self._sent_end(job, reason, cancelled=True)
+    def _await_base(self, job: Job) -> None:
+        """Where the base has not been connected since start-up, wait for it as after a
+        lost link (robotd.base_connect); the executor's own checks read its status."""
+        if self._connector is None:
+            return
 
-    def _sent_end(self, job: Job, reason: str, cancelled: bool) -> str:
-        """`reason` a learn ends with; where its end was sent, also that the worker may
-        store the visit all the same (it was asked to; nothing tells it otherwise), and how
-        to take it out: cancelled then, or failed with the worker unreachable (its answer
-        lost on a dropped Wi-Fi link, a lab's walk found, though it had stored the visit)."""
-        if job.kind != "learn":
-            return reason
-        with contextlib.suppress(JobError):
-            if not self.store.get(job.id).progress.get("ending"):
-                return reason
-        name = f"{job.params.get('place')}/{job.params.get('visit')}"
-        how = (
-            f"(`offload db stats` on the worker shows it; `offload db remove {name}` takes it out)"
-        )
-        if cancelled:
-            return (
-                f"{reason} after the sweep's end was sent: the worker may store {name} all "
-                f"the same {how}"
-            )
-        return (
-            f"{reason}. The sweep's end was sent before: the worker may have stored {name} "
-            f"and its answer been lost; learn it again only if it did not {how}"
-        )
+        def check() -> None:
+            self.abort.check()
+            if self.store.cancel_requested(job.id):
+                raise Aborted("cancelled by robotctl cancel")
+            self.executor.heartbeat()
+
+        self._connector.wait(self.base, self.s.base.link_wait_s, check, self.bus.publish, job.id)
 
     # --- what the control commands do (robotd.commands) ------------------------------
     def handle(self, req: dict[str, Any]) -> dict[str, Any]:
@@ -427,135 +437,6 @@ class Daemon:
         self._wake.set()
         self.bus.publish("job_queued", job=job.to_dict())
         return job
-
-    def stop(self) -> tuple[Job | None, list[int]]:
-        """robotctl stop: end the running job (cancelled) and cancel every waiting one.
-        Returns the job that was running, or None, and the ids of those cancelled."""
-        # The flag first, then the e-stop: a turn in progress in the loop thread ends at
-        # once (the base raises SafetyStopError there), and the job reads that as this stop
-        # only with the flag already set; the other way round it was now and then recorded
-        # as failed (a clean clone's e2e test, once). The flag again under the lock: a job
-        # claimed meanwhile (a claim clears it) is stopped too.
-        self.abort.set("stopped by robotctl stop")
-        self.base.emergency_stop()
-        # A job held for a full disk is no waiting job of the store's (it says running,
-        # its interruption owed): cancelled as robotctl cancel does, or it resumed once the
-        # disk had room and turned the robot after the stop.
-        held: int | None = (self.disk.status or {}).get("job_id")
-        if held is not None:
-            self._cancel_held(held, "stopped by robotctl stop while held for a full disk")
-        with self._lock:
-            self.abort.set("stopped by robotctl stop")
-            job = self._current
-            # under the lock: no claim comes between the stop and the cancel of the rest
-            cancelled, recorded = self._cancel_waiting("cancelled by robotctl stop", held)
-            self._end_wait(cancelled)
-        log.warning(
-            "stop_requested",
-            running_job=job.id if job else None,
-            cancelled=cancelled,
-            recorded=recorded,
-        )
-        self.bus.publish(
-            "stopped", job_id=job.id if job else None, cancelled=cancelled, recorded=recorded
-        )
-        return job, cancelled
-
-    def _cancel_waiting(self, why: str, held: int | None) -> tuple[list[int], bool]:
-        """Cancel every waiting job for a stop, whatever the disk: the ids, and whether the
-        job store has it yet. It needs no new space (robotd.jobs_file: the WAL is reused);
-        where the disk refuses all the same, the cancelled sweeps' spooled frames go first
-        (room, and nothing resumes them), and where it still refuses, the cancel is owed:
-        kept in memory and written before any claim (`_stop_written`). The job `held`
-        for a full disk is left out there: its cancel is robotd.held's, in its words."""
-        try:
-            cancelled = self.store.cancel_all_waiting(why)
-        except DiskFullError as err:
-            owed = self._owed_stop[0] if self._owed_stop else []
-            waiting = self.store.list(limit=-1, states=("queued", "interrupted"))  # -1: all
-            ids = sorted({*owed, *(j.id for j in waiting)} - {held})
-            drop_spools(self.s.spool_dir, self.store, ids)
-            self._owed_stop = (ids, why)
-            if not self._stop_written():
-                log.warning("stop_not_recorded", cancelled=ids, error=str(err))
-                return ids, False
-            return ids, True
-        drop_spools(self.s.spool_dir, self.store, cancelled)
-        return cancelled, True
-
-    def _end_wait(self, cancelled: list[int]) -> None:
-        """The wait for the worker ends where its job is among `cancelled`: status no longer
-        says it waits to try again, and the loop goes on to the next job."""
-        waiting = self._waiting
-        if waiting is not None and waiting["job_id"] in cancelled:
-            self._waiting = None
-            self._wait_over.set()
-
-    def _stop_written(self) -> bool:
-        """Whether no stop's cancel is owed (`_cancel_waiting`): writes the owed one, True
-        once it is in; False while the disk still refuses it. Under `_lock`."""
-        if self._owed_stop is None:
-            return True
-        ids, why = self._owed_stop
-        try:
-            self.store.cancel_all_waiting(why, only=ids)
-        except DiskFullError:
-            return False
-        self._owed_stop = None
-        log.info("stop_recorded", cancelled=ids)
-        return True
-
-    def cancel(self, job_id: int) -> tuple[Job, bool | None]:
-        """robotctl cancel: a waiting job is cancelled at once, the running one is stopped
-        (a turn in progress ends at once; the job ends cancelled). A job held for a full
-        disk (robotd.held), the robot still, ends cancelled and does not resume; where the
-        job store cannot take that yet, robotd keeps it in memory and writes it once it
-        can. Returns the job as robotd holds it and, for a held one, whether the job store
-        says so yet (None for any other). Raises JobError for a job unknown or already
-        finished."""
-        why = "cancelled by robotctl cancel while held for a full disk"
-        recorded = self.disk.cancel(job_id, lambda: self._end_cancelled(job_id, why))
-        if recorded is not None:
-            job = self.store.get(job_id)
-            if not recorded:  # ended for its followers (robotctl sweep, wait) all the same
-                job = dataclasses.replace(job, state="cancelled", error=why)
-                self.bus.publish("job_finished", job=job.to_dict())
-            return job, recorded
-        try:
-            job = self.store.cancel(job_id)
-        except DiskFullError as err:
-            # not "robotd resumes by itself": once there is room the job would run
-            was = self.store.get(job_id).state
-            what = f"job store {self.store.path}: {err.__cause__ or err}"
-            raise DiskFullJobError(cancel_refused(job_id, was, self.store.path, what)) from err
-        if job.state == "cancelled":
-            self._end_wait([job_id])
-        current = self._current
-        if current is not None and current.id == job_id:
-            self.abort.set("cancelled by robotctl cancel")
-            # and a turn in progress ends now, as with stop, not at the next step: a
-            # rotate 360 cancelled mid-turn turned all the way, then said cancelled. The
-            # flag is set first, so the turn's SafetyStopError reads as this cancel.
-            with contextlib.suppress(Exception):
-                self.base.emergency_stop()
-        if job.state == "cancelled":
-            drop_spools(
-                self.s.spool_dir, self.store, [job_id]
-            )  # an interrupted sweep's frames, spooled for nothing
-        return job, None
-
-    def _cancel_held(self, job_id: int, why: str) -> None:
-        """The held job `job_id` not to resume (robotd.held), unless it has ended."""
-        with contextlib.suppress(JobEndedError):
-            self.disk.cancel(job_id, lambda: self._end_cancelled(job_id, why))
-
-    def _end_cancelled(self, job_id: int, why: str) -> None:
-        """Write that the held job `job_id` was cancelled (robotd.held owes it until the
-        disk takes it: raises DiskFullError, nothing written, till then), then drop its
-        spooled frames and say it ended."""
-        done = self.store.finish(job_id, "cancelled", None, why)
-        drop_spools(self.s.spool_dir, self.store, [job_id])
-        self.bus.publish("job_finished", job=done.to_dict())
 
 
 __all__ = ["Daemon"]

@@ -7,7 +7,9 @@ key), logging, the state and spool folders (a probe file made and removed in eac
 may not write exits 2 naming it and the user), the state directory's lock (another robotd on
 it: exit 1 naming its pid), the job store (damaged, foreign or not writable: exit 2; locked
 by another process or on a full disk: exit 1, as both clear by themselves), the devices
-(motors stopped), crash recovery, the control socket, then READY=1. SIGTERM and SIGINT only
+(motors stopped; a base absent or silent, as a robot switched off, does not stop robotd: it
+is connected once it answers, robotd.base_connect, while any other failure to open it
+exits 1), crash recovery, the control socket, then READY=1. SIGTERM and SIGINT only
 set flags; the loop stops the robot, marks a running job interrupted (it resumes at the next
 start), sends STOPPING=1 and exits 0.
 """
@@ -227,7 +229,9 @@ def run(s: Settings) -> int:
         notifier.status("connecting to the base and camera")
         daemon.start()
         server.start()
-        notifier.ready(f"listening on {s.control_socket}")
+        # said as of start-up: systemctl status shows it, `robotctl status` what is now
+        absent = "; base not connected at start" if daemon.base_not_connected else ""
+        notifier.ready(f"listening on {s.control_socket}{absent}")
         log.info("robotd_ready", control_socket=str(s.control_socket))
         daemon.run(heartbeat)
         notifier.stopping()

@@ -125,7 +125,10 @@ def test_wait_for_a_robotd_that_never_comes_exits_3_at_its_timeout(tmp_path: Pat
     r = robotctl("wait", "1", "--timeout", "1.5", "--socket", str(sock))
     took_s = time.monotonic() - t0
     status = robotctl("status", "--socket", str(sock))
-    away = f"robotd is not listening on {sock}: No such file or directory"
+    away = (
+        f"robotd is not listening on {sock}: No such file or directory (is it running?"
+        " `systemctl status robotd` and `journalctl -u robotd -n 20` say why not)"
+    )
     assert (
         3,
         f"robotctl: {away}; waiting up to 1.5 s for robotd to come up and follow job 1 (Ctrl-C"
