@@ -39,6 +39,13 @@ def status_lines(r: dict[str, Any]) -> list[str]:
         )
     if r.get("disk_full"):
         out.append(held_line(r["disk_full"]))
+    pending = r.get("stop_pending")
+    if pending:  # a stop's cancel robotd holds in memory until the disk takes it
+        ids = ", ".join(map(str, pending["job_ids"]))
+        out.append(
+            f"jobs {ids} cancelled by robotctl stop (not yet written: the disk is full):"
+            " robotd claims none of them"
+        )
     out.append(base_line(b))
     out.append(camera_line(r["camera"]))
     out.append(worker_line(r["worker"]))
@@ -117,6 +124,9 @@ def base_line(b: dict[str, Any]) -> str:
     """The base's line of `status`: a link that is down says so, and since when, rather
     than show its last pose and battery as if they were now; motors off say so."""
     if "heading_deg" not in b:  # no snapshot at all
+        if b.get("connected") is False:  # never connected since robotd started
+            why = str(b.get("error") or "").removeprefix("not connected: ")
+            return f"base: {b['url']} NOT CONNECTED: {why}"
         return f"base: {b['url']} link down: {b.get('error')}"
     age = b.get("status_age_s")
     # motors off (the MOTORS button, the power switch) is no fault, but no turn can start

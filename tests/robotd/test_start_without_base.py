@@ -61,7 +61,7 @@ def test_robotd_listens_without_its_base_and_status_says_why(
         done.returncode,
         base["connected"],
         base["link"],
-        line.startswith(f"base: arcos://{port}?baud=9600 link down: not connected: no serial port"),
+        line.startswith(f"base: arcos://{port}?baud=9600 NOT CONNECTED: no serial port"),
         "robotd tries again every 2 s" in line,
     ), done.stdout + done.stderr
 

@@ -54,7 +54,11 @@ def test_status_counts_no_job_a_stop_cancelled_on_the_full_disk_as_queued(
         {"job_ids": [1, 2, 3], "reason": "cancelled by robotctl stop", "recorded": False},
         ["queued"] * 3,
     ) == (
-        text.stdout.startswith("robotd: idle, up ") and ", 0 queued" in text.stdout,
+        text.stdout.startswith("robotd: idle, up ")
+        and ", 0 queued" in text.stdout
+        and "jobs 1, 2, 3 cancelled by robotctl stop (not yet written: the disk is full):"
+        " robotd claims none of them"
+        in text.stdout,
         reply["queued"],
         reply["stop_pending"],
         [rp.store.get(i).state for i in (1, 2, 3)],
