@@ -3,7 +3,11 @@ world's places by learn sweeps through the real Daemon on the sim base."""
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
+import os
 import random
+import sqlite3
 import subprocess
 import sys
 from collections.abc import Iterator
@@ -12,7 +16,7 @@ from typing import Any
 
 import pytest
 
-from robotd.stack import Stack, free_port
+from robotd.stack import Stack, free_port, wait_for
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -36,18 +40,60 @@ def world() -> Any:
     return load_world("demo")
 
 
+@contextlib.contextmanager
+def _locked(path: Path) -> Iterator[None]:
+    """An exclusive flock on `path` (made if need be) while the block runs."""
+    with path.open("a") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
+
+
 @pytest.fixture(scope="session")
 def taught(tmp_path_factory: pytest.TempPathFactory, world: Any) -> Iterator[tuple[Stack, str]]:
-    """A running worker whose database holds visit A of every demo place."""
+    """A running worker whose database holds visit A of every demo place.
+
+    Taught once per run: the first xdist worker to need it teaches its worker through the
+    Daemon and leaves a snapshot of the database in the run's shared temporary folder; the
+    others serve a copy of that (a teach is 24 s of CPU, done by each of `make test`'s 3
+    processes that needed it)."""
     from robotd.inprocess import teach_in_process
 
     stack = Stack(tmp_path_factory.mktemp("stack"))
-    endpoint = stack.worker(stack.root / "places.sqlite", free_port())
+    db = stack.root / "places.sqlite"
+    # the folder above each xdist worker's basetemp is this run's; a run without xdist
+    # keeps no snapshot (that folder is shared by every run)
+    xdist = "PYTEST_XDIST_WORKER" in os.environ
+    shared = tmp_path_factory.getbasetemp().parent if xdist else None
     try:
-        teach_in_process(stack, endpoint, world, visits=("A",), rng=random.Random(7))
+        with contextlib.ExitStack() as held:
+            if shared is not None:
+                held.enter_context(_locked(shared / "taught.lock"))
+            snapshot = None if shared is None else shared / "taught.sqlite"
+            if snapshot is not None and snapshot.exists():
+                _copy_db(snapshot, db)
+                endpoint = stack.worker(db, free_port())
+                wait_for(lambda: '"serving"' in stack.log_text("worker"), 60.0, "the worker")
+            else:
+                endpoint = stack.worker(db, free_port())
+                teach_in_process(stack, endpoint, world, visits=("A",), rng=random.Random(7))
+                if snapshot is not None:
+                    _copy_db(db, snapshot.with_suffix(".part"))
+                    snapshot.with_suffix(".part").rename(snapshot)  # whole or not there
         yield stack, endpoint
     finally:
         stack.close()
+
+
+def _copy_db(src: Path, dst: Path) -> None:
+    """A consistent copy of the SQLite file `src` at `dst`, though a worker serves `src`."""
+    with (
+        contextlib.closing(sqlite3.connect(src)) as s,
+        contextlib.closing(sqlite3.connect(dst)) as d,
+    ):
+        s.backup(d)
 
 
 @pytest.fixture

@@ -19,11 +19,22 @@ from vision.session import Localiser
 from .conftest import sweep_frames, visit_of
 
 
+@pytest.fixture(scope="module")
+def db_file(tmp_path_factory, panos):
+    """Visit A of each test room, extracted once for the module (108 frames) and copied for
+    each test: the tests change its areas."""
+    path = tmp_path_factory.mktemp("areas") / "k.sqlite"
+    with KeypointDB(path) as kdb:
+        for place, pano in panos.items():
+            kdb.add_visit(place, "A", sweep_frames(pano))
+    return path
+
+
 @pytest.fixture
-def db(tmp_path, panos):
+def db(tmp_path, db_file):
+    for part in db_file.parent.glob("k.sqlite*"):  # with any -wal beside it
+        shutil.copy(part, tmp_path / part.name)
     kdb = KeypointDB(tmp_path / "k.sqlite")
-    for place, pano in panos.items():
-        kdb.add_visit(place, "A", sweep_frames(pano))
     yield kdb
     kdb.close()
 
@@ -126,10 +137,13 @@ def test_the_benchmark_judges_areas_where_the_dataset_has_them(tmp_path, dataset
     copy = tmp_path / "ds"
     shutil.copytree(dataset, copy)
     (copy / "dataset.json").write_text(json.dumps({"areas": {"room0": "open", "room1": "open"}}))
-    run = run_benchmark(copy, ("default",), ("loo",), (True,))["configs"][0]["runs"][0]
+    # nothing timed: the answers are the same, and each timed frame is extracted again
+    run = run_benchmark(copy, ("default",), ("loo",), (True,), timed_frames=0)
+    run = run["configs"][0]["runs"][0]
     s = run["summary"]
     assert s["top1"] <= s["area_top1"] == s["queries"]
     assert s["confident_right"] <= s["area_confident_right"] and 0 == s["area_confident_wrong"]
     assert all(q["area_correct"] for q in run["queries"])
-    plain = run_benchmark(dataset, ("default",), ("loo",), (True,))["configs"][0]["runs"][0]
+    plain = run_benchmark(dataset, ("default",), ("loo",), (True,), timed_frames=0)
+    plain = plain["configs"][0]["runs"][0]
     assert (None, None) == (plain["summary"]["area_top1"], plain["queries"][0]["area_correct"])

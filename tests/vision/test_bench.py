@@ -53,7 +53,8 @@ def test_a_robot_in_an_untaught_room_is_not_told_it_is_elsewhere(dataset):
     queries end unknown); the table has no top-1 for it (no answer but unknown is right)."""
     from vision.bench_table import summary_rows
 
-    result = run_benchmark(dataset, ("default",), ("lopo",), (True,))
+    # nothing timed: the answers are the same, and each timed frame is extracted again
+    result = run_benchmark(dataset, ("default",), ("lopo",), (True,), timed_frames=0)
     s = result["configs"][0]["runs"][0]["summary"]
     assert (6, 0, 6) == (s["queries"], s["confident_wrong"], s["unknown"])
     row = summary_rows(result)[0][:9]
@@ -68,7 +69,10 @@ def test_unknown_protocol_is_refused(dataset):
 
 @pytest.fixture(scope="module")
 def result(dataset):
-    return run_benchmark(dataset, ("thesis", "default"), ("loo",), (False, True))
+    # 4 frames of each run timed, not 72 (each is extracted again, 288 extractions more
+    # than the dataset's 216): enough for the times test_several_homes_pool_into_one_summary
+    # pools
+    return run_benchmark(dataset, ("thesis", "default"), ("loo",), (False, True), timed_frames=4)
 
 
 def test_default_finds_every_place(result):
@@ -150,7 +154,7 @@ def test_a_protocol_with_nothing_to_ask_is_skipped_beside_one_that_asks(once, ca
     """`--protocol loo,lopo` where every place is taught once: lopo runs, loo is said to
     be skipped (before extraction, with why) and has no row of 0/0."""
     argv = ["bench", str(once), "--config", "default", "--db", "pruned", "--protocol", "loo,lopo"]
-    assert 0 == offload(argv)
+    assert 0 == offload([*argv, "--timed-frames", "0"])  # timing is not what is asked here
     out, err = capsys.readouterr()
     lines = [line.removeprefix("offload bench: ") for line in err.splitlines()]
     # after what the check says of the camera (this dataset.json gives no hfov_deg)
@@ -186,7 +190,7 @@ def test_a_coarse_first_sweep_is_benched_in_its_order(tmp_path, dataset, capsys)
     still finds every place; a step that is no multiple of the dataset's is refused."""
     out = tmp_path / "r.json"
     argv = ["bench", str(dataset), "--config", "default", "--db", "pruned", "--json", str(out)]
-    assert 0 == offload([*argv, "--coarse", "30"])
+    assert 0 == offload([*argv, "--coarse", "30", "--timed-frames", "0"])  # order, not time
     cfg = json.loads(out.read_text())["configs"][0]
     assert ("default@coarse30", 30.0) == (cfg["config"], cfg["coarse_deg"])
     run = cfg["runs"][0]
@@ -219,7 +223,7 @@ def test_the_heading_is_judged_by_where_the_robot_truly_points(tmp_path, panos):
                 (d / f"{k * 10:03d}.jpg").write_bytes(buf.tobytes())
             truth = {"start_heading_deg": start, "headings_deg": [h % 360 for h in true]}
             (d / "truth.json").write_text(json.dumps(truth))
-    res = run_benchmark(tmp_path / "ds", ("default",), ("loo",), (True,))
+    res = run_benchmark(tmp_path / "ds", ("default",), ("loo",), (True,), timed_frames=0)
     queries = res["configs"][0]["runs"][0]["queries"]
     assert len(queries) == 4 and all(q["correct"] for q in queries)
     final = [q["heading_error_deg"] for q in queries]
@@ -269,10 +273,14 @@ def test_a_folds_graph_is_kept_for_the_runs_after_and_gives_the_same_answers(dat
 
     graphs = tmp_path / "graphs"
     graphs.mkdir()
-    kept = run_benchmark(dataset, ("default", "cautious"), ("loo",), (True,), graphs=graphs)
+    # nothing timed in either run (each timed frame is extracted again): the answers
+    # compared do not depend on it
+    kept = run_benchmark(
+        dataset, ("default", "cautious"), ("loo",), (True,), graphs=graphs, timed_frames=0
+    )
     fs = folds(scan(dataset), "loo")
     assert len(fs) == len(list(graphs.iterdir()))
-    alone = run_benchmark(dataset, ("default", "cautious"), ("loo",), (True,))
+    alone = run_benchmark(dataset, ("default", "cautious"), ("loo",), (True,), timed_frames=0)
 
     def frames(result):
         return [f for c in result["configs"] for q in c["runs"][0]["queries"] for f in q["frames"]]

@@ -35,6 +35,7 @@ def test_an_imported_dataset_comes_back_byte_for_byte_and_benches_alike(tmp_path
     assert ({"room0": "open", "room1": "open"}, 48.8) == (meta["areas"], meta["hfov_deg"])
     answers = []
     bench = ["--config", "default", "--db", "pruned", "--json", str(tmp_path / "r.json")]
+    bench += ["--timed-frames", "0"]  # answers compared, not times: none re-extracted
     for root in (dataset, out):
         assert 0 == offload(["bench", str(root), *bench])
         run = json.loads((tmp_path / "r.json").read_text())["configs"][0]["runs"][0]

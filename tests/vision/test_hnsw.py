@@ -199,12 +199,17 @@ def test_a_graph_is_shared_only_with_a_model_of_the_same_rows(db, panos):
         share(full, build_model(db.sets(), CFG), CFG.votes)
 
 
-def test_the_learn_benchmark_extends_and_finds_what_exact_search_finds(dataset):
+@pytest.fixture(scope="module")
+def corpus(dataset):
+    """The tests' dataset extracted with CFG once for the module (216 frames), only read."""
+    return load_corpus(dataset, CFG)
+
+
+def test_the_learn_benchmark_extends_and_finds_what_exact_search_finds(corpus):
     """bench.learn_index on the tests' dataset twice over: the graph is extended, and it
     returns nearly all of the 32 exact nearest rows, as a graph built anew does."""
     from bench.learn_index import measure
 
-    corpus = load_corpus(dataset, CFG)
     base = [r for k in corpus.records for r in corpus.records[k]]
     row = measure(base, 2, CFG)
     assert (True, 12) == (row["extended"], row["visits"])
@@ -212,7 +217,7 @@ def test_the_learn_benchmark_extends_and_finds_what_exact_search_finds(dataset):
 
 
 @pytest.mark.skipif(not Path("/proc/self/clear_refs").exists(), reason="needs Linux's /proc")
-def test_the_learn_benchmark_measures_a_workers_memory_in_a_process_of_its_own(dataset):
+def test_the_learn_benchmark_measures_a_workers_memory_in_a_process_of_its_own(dataset, corpus):
     """`--memory-of` prints one JSON line: the rows of the database it was told, and the
     memory of its model and graph, which holds the descriptors once (not twice). Ten copies
     (150,090 rows) make the descriptors most of it, as forty did, in a quarter of the time."""
@@ -220,7 +225,6 @@ def test_the_learn_benchmark_measures_a_workers_memory_in_a_process_of_its_own(d
     done = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr
     got = json.loads(done.stdout.splitlines()[-1])
-    corpus = load_corpus(dataset, CFG)
     rows = sum(int(r.keep.sum()) for k in corpus.records for r in corpus.records[k])
     assert got["rows"] == 10 * rows
     assert 0 < got["descriptors_mb"] <= got["start_mb"] <= got["start_peak_mb"]

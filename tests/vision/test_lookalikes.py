@@ -34,7 +34,8 @@ def test_a_visit_is_told_what_the_benchmark_tells_it(imported, dataset):
     corpus = load_corpus(dataset, config)
     assert len(checks) == 6
     for protocol, told in (("loo", lambda c: c.taught), ("lopo", lambda c: c.untaught)):
-        runs = run_protocol(corpus, config, protocol, pruned=(True,))
+        # nothing timed: the answers are the same, and each timed frame is extracted again
+        runs = run_protocol(corpus, config, protocol, pruned=(True,), timing_frames=0)
         bench = {(q["place"], q["visit"]): q for q in runs[0]["queries"]}
         for c in checks:
             q, t = bench[(c.place, c.visit)], told(c)
