@@ -15,49 +15,43 @@ waited for, the robot still; while the robot's link is waited for, the worker's 
 read (status would show it as not answering).
 
 `Sweeps` is robotd.executor.Executor's part that runs them; it also has the steps a rotate
-shares (`_check`, `_turn`).
+shares (`_check`, `_turn`). Taking a frame and reading the decisions is robotd.sweep_frames,
+the checks of a resumed sweep robotd.sweep_resume.
 """
 
 from __future__ import annotations
 
-import time
 from collections.abc import Callable
 from typing import Any
 
-import cv2
 import structlog
 
 from hal.base import Base
-from hal.camera import Camera, Frame
-from offload.spool import Spool
 from robotd.abort import Abort, Aborted
-from robotd.base_link import await_link, check_link, lost_link, odometry_gap
-from robotd.errors import HalError, HalTimeoutError, JobError, SafetyStopError
+from robotd.base_link import await_link, check_link, lost_link
+from robotd.errors import HalError, JobError, SafetyStopError
 from robotd.headings import wrap_deg
 from robotd.jobs import Job, JobStore
 from robotd.offload_link import OffloadLink, as_dict
 from robotd.order import sweep_order
 from robotd.settings import Settings
+from robotd.sweep_frames import SweepFrames
+from robotd.sweep_resume import SweepResume
 
 log = structlog.get_logger("robotd.executor")
 
-RETRY_GRAB_S = 0.25  # a grab's timeout while the sweep waits for a camera gone quiet
 
-
-class Sweeps:
+class Sweeps(SweepFrames, SweepResume):
     """Runs sweep jobs; mixed into robotd.executor.Executor, which sets these."""
 
     s: Settings
     base: Base
-    camera: Camera
     link: OffloadLink
     store: JobStore
     publish: Callable[..., None]
     abort: Abort
     heartbeat: Callable[..., None]
     clock: Callable[[], float]
-    last_decision: dict[str, Any]
-    camera_lost_since: float | None  # while a grab waits for a camera that gave no frame
 
     # --- steps ----------------------------------------------------------------------
     def _check(self, job: Job) -> None:
@@ -189,62 +183,6 @@ class Sweeps:
             result["stored"] = final_d.get("visit", final_d)
         return result
 
-    def _resume(self, job: Job, sweep_id: str, progress: dict[str, Any]) -> int:
-        """Reopen a sweep robotd was stopped under, from its spool; returns the frames sent."""
-        p = job.params
-        # The spool, not the job row, is the truth: a frame is spooled (fsynced) before it
-        # is sent, and the job row is updated just after.
-        spool = Spool(self.s.spool_dir)
-        if progress.get("ending") and not spool.has(sweep_id):
-            # The spool goes (its sweep.json first) only when the worker's final answer has
-            # come: robotd stopped after it and before the job's result was written.
-            raise JobError(
-                f"sweep {sweep_id}: robotd stopped after the worker answered the sweep's "
-                "end and before its result was recorded; the result is lost"
-                + (
-                    f" (the worker stored {p.get('place')}/{p.get('visit')}: "
-                    "`offload db` shows it; do not learn it again)"
-                    if job.kind == "learn"
-                    else " (sweep again)"
-                )
-            )
-        # (a damaged file fails this job there, named, before anything is replayed)
-        seqs = list(self.link.resume(sweep_id))
-        if seqs != list(range(len(seqs))):
-            raise JobError(f"sweep {sweep_id}: spooled frames {seqs} are not 0..n-1")
-        progress["frames_sent"] = len(seqs)
-        log.info("sweep_resumed", frames_spooled=len(seqs), frames=progress["frames_planned"])
-        return len(seqs)
-
-    def _odometry_gap(
-        self, sweep_id: str, progress: dict[str, Any], order: list[int], step: float
-    ) -> str | None:
-        """Why the base's odometry does not carry on from the resumed sweep's spooled frames
-        (robotd.base_link.odometry_gap), or None where it does or the frames are all taken:
-        a sweep only ending turns no more."""
-        if progress.get("ending"):
-            return None
-        h0, sent = float(progress["start_heading_deg"]), int(progress.get("frames_sent", 0))
-        last: tuple[float, float, float] | None = None
-        last_heading, what = h0, "its start"
-        if sent:
-            frame, _ = Spool(self.s.spool_dir).get(sweep_id, sent - 1)
-            last, what = frame.odometry, f"frame {sent - 1}"
-            last_heading = h0 + frame.heading_deg if last is None else last[2]
-        then = h0 + order[sent] * step if sent < len(order) else None
-        pose = self.base.status().pose
-        gap = odometry_gap(
-            (pose.x_mm, pose.y_mm, pose.heading_deg),
-            last,
-            last_heading,
-            then,
-            self.s.base.tolerance_deg,
-            what,
-        )
-        if gap is not None:
-            log.warning("sweep_odometry_jump", why=gap, frames_spooled=sent)
-        return gap
-
     def _frames(
         self,
         job: Job,
@@ -289,16 +227,6 @@ class Sweeps:
                 self.link.decision_for(sweep_id, seq, timeout_s=self.s.worker.reply_timeout_s)
             decision = self._drain(job, sweep_id, decision, 0.0, progress)
         progress["decision"] = decision
-
-    def _replay_answered(self, job: Job, sweep_id: str, sent: int) -> None:
-        """Wait, the robot still, until the worker has answered the last of the `sent`
-        frames a resumed sweep replayed; WorkerUnavailableError where it does not within the
-        client's tries. Turning on at once took a frame more on every try of a job whose
-        worker was still away (a lab's walk over a dropped Wi-Fi link: frames spooled 20,
-        21, 22, 23 over four tries, the robot 10 deg further each time), frames the job
-        then failed with; and a localise's replay may be safe already."""
-        while self.link.decision_for(sweep_id, sent - 1, self.s.worker.reply_timeout_s) is None:
-            self._check(job)  # a cancel or a stop while it waits; the watchdog fed
 
     def _stop_after_frames(self) -> None:
         try:
@@ -399,114 +327,3 @@ class Sweeps:
         if self.s.sweep.require_safe:
             return bool(decision.get("safe"))
         return decision.get("status") == "confident"
-
-    def _grab_and_send(self, job: Job, sweep_id: str, seq: int, h0: float, losses: int) -> None:
-        st = self.base.status()
-        frame = self._grab(job, sweep_id, seq, st.stamp_s)
-        check_link(self.base, losses)  # the link went while it waited: no heading to give
-        ok, buf = cv2.imencode(
-            ".jpg", frame.image, [cv2.IMWRITE_JPEG_QUALITY, self.s.camera.jpeg_quality]
-        )
-        if not ok:
-            raise HalError(f"JPEG encoding failed for frame {seq}")
-        heading = wrap_deg(st.pose.heading_deg - h0) % 360.0
-        self.link.send_frame(
-            sweep_id,
-            seq,
-            heading,
-            (st.pose.x_mm, st.pose.y_mm, st.pose.heading_deg),
-            buf.tobytes(),
-            frame.width,
-            frame.height,
-            time.time(),
-        )
-        self.publish(
-            "frame", job_id=job.id, sweep_id=sweep_id, seq=seq, heading_deg=round(heading, 2)
-        )
-
-    def _grab(self, job: Job, sweep_id: str, seq: int, not_before_s: float) -> Frame:
-        """A frame taken after `not_before_s`; a camera that stops delivering (unplugged, its
-        backend reopening it) is waited for up to camera.lost_wait_s, the robot still, the
-        worker's replies read meanwhile (kept for `_drain`), as in a wait for the base."""
-        c = self.s.camera
-        started = self.clock()
-        timeout_s = c.grab_timeout_s
-        try:
-            while True:
-                try:
-                    return self.camera.grab(timeout_s=timeout_s, not_before_s=not_before_s)
-                except HalTimeoutError as err:
-                    if not c.lost_wait_s:
-                        raise
-                    if self.clock() >= started + c.lost_wait_s:
-                        raise HalTimeoutError(
-                            f"{err}; no frame came within camera.lost_wait_s ({c.lost_wait_s:g} s)"
-                        ) from err
-                    if self.camera_lost_since is None:
-                        log.warning(
-                            "sweep_camera_lost", seq=seq, error=str(err), wait_s=c.lost_wait_s
-                        )
-                        self.publish(
-                            "camera_lost", job_id=job.id, seq=seq, reason=str(err),
-                            wait_s=c.lost_wait_s,
-                        )  # fmt: skip
-                        self.camera_lost_since = started  # for status (robotd.commands)
-                        # shorter tries from here: a stop or cancel is seen between them
-                        timeout_s = min(timeout_s, RETRY_GRAB_S)
-                    self._check(job)
-                    if seq:
-                        self.link.decision_for(sweep_id, seq - 1, timeout_s=0.0)
-        finally:
-            self.camera_lost_since = None
-
-    def _drain(
-        self,
-        job: Job,
-        sweep_id: str,
-        decision: dict[str, Any],
-        timeout_s: float,
-        progress: dict[str, Any],
-    ) -> dict[str, Any]:
-        """Read the decisions that have arrived; return the newest of `sweep_id`'s. The
-        earliest safe one's frame count and place go in `progress` (safe_at)."""
-        got = self.link.decisions(timeout_s=timeout_s) or []
-        if not isinstance(got, (list, tuple)):
-            got = [got]
-        for d in got:
-            dd = as_dict(d)
-            if "frame_count" not in dd:
-                continue  # a learn frame's "stored" answer carries no decision
-            if dd.get("sweep_id", sweep_id) != sweep_id:
-                continue  # the sweep a lost base link started anew: received, not read
-            n = int(dd.get("frame_count", 0))
-            if n >= int(decision.get("frame_count", 0)):
-                decision = dd
-            first = progress.get("safe_at")
-            if dd.get("safe") and (first is None or n < first["frame_count"]):
-                progress["safe_at"] = {"frame_count": n, "best_place": dd.get("best_place")}
-            self.last_decision = dd
-            self.publish("decision", job_id=job.id, **_brief(dd))
-        return decision
-
-
-def _brief(d: dict[str, Any]) -> dict[str, Any]:
-    keys = (
-        "sweep_id",
-        "seq",
-        "frame_count",
-        "scores",
-        "ranking",
-        "best_place",
-        "ratio",
-        "status",
-        "safe",
-        "confidence",
-        "heading_deg",
-        "agreement",
-        "view_deg",
-        "area",
-        "area_ratio",
-        "area_safe",
-        "timings_ms",
-    )
-    return {k: d.get(k) for k in keys if k in d}

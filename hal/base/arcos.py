@@ -8,12 +8,13 @@ AMRISim (or hal.arcos_emulator) over TCP, both through pyserial's serial_for_url
 detection, CLOSE and re-sync of a still-open session), then reads SIPs, sends a PULSE
 every ~300 ms, and when SIPs stop (unplugged cable, dropped TCP, controller reset) it
 reconnects - sending STOP before every SYNC0 and zero velocity right after OPEN, so the
-firmware's "resume the last motion" cannot send the robot off. After OPEN it asks for
-CONFIG (watchdog period, firmware), picks conversion factors from the subclass, and
-ENABLEs the motors (they are off after every connect). Turning (hal.base.arcos_turn) is
-DHEAD, then HEAD corrections, while watching odometry. `close()` sends STOP, ENABLE 0 and
-CLOSE; `install_signal_handlers()` makes SIGTERM do the same from the I/O thread (the
-handler itself only sets a flag).
+firmware's "resume the last motion" cannot send the robot off (hal.base.arcos_link keeps
+why the link is down and logs the reconnect tries). After OPEN it asks for CONFIG (watchdog
+period, firmware), picks conversion factors from the subclass, and ENABLEs the motors (they
+are off after every connect). Turning (hal.base.arcos_turn) is DHEAD, then HEAD
+corrections, while watching odometry. `close()` sends STOP, ENABLE 0 and CLOSE;
+`install_signal_handlers()` makes SIGTERM do the same from the I/O thread (the handler
+itself only sets a flag).
 """
 
 from __future__ import annotations
@@ -35,15 +36,12 @@ from hal.arcos.handshake import drain
 from hal.arcos.sip import SIP_TYPES, Identity, parse_sip
 from hal.arcos.url import parse_arcos_url
 from hal.base import Base, BaseInfo, BaseStatus, Pose
+from hal.base.arcos_link import ArcosLink
 from hal.base.arcos_session import ArcosSession
 from hal.base.arcos_turn import ArcosTurn
 from robotd.errors import HalError, HalTimeoutError, ProtocolError, SafetyStopError
 
 log = structlog.get_logger(__name__)
-
-#: While a reconnect keeps failing the same way, arcos.reconnect_failed is logged this
-#: often (seconds), with the count since the last line; a new error is logged at once.
-RECONNECT_LOG_EVERY_S = 60.0
 
 _shutdown = threading.Event()
 _live: weakref.WeakSet[ArcosBase] = weakref.WeakSet()
@@ -69,7 +67,7 @@ def _close_all() -> None:
             base.close()
 
 
-class ArcosBase(ArcosSession, ArcosTurn, Base):
+class ArcosBase(ArcosSession, ArcosTurn, ArcosLink, Base):
     """An ARCOS robot. Thread-safe: status() from anywhere, one motion call at a time."""
 
     def __init__(self, url: str) -> None:
@@ -102,13 +100,6 @@ class ArcosBase(ArcosSession, ArcosTurn, Base):
         self._dying: threading.Thread | None = None
         self._fw_heading_deg = 0.0
         self._estops = 0  # emergency stops so far: a turn they end repeats E_STOP last
-        # Why the link is down (link_down() says it), and reconnect_failed's log state.
-        self._down_why = ""
-        self._failed_tries = 0
-        self._failed_logged = ""
-        self._failed_since = self._failed_log_at = 0.0
-        self._failed_repeats = 0
-        self.reconnect_log_every_s = RECONNECT_LOG_EVERY_S  # tests: shorter
 
     # --- connect --------------------------------------------------------------------------
     def _connect(self, timeout_s: float) -> BaseInfo:
@@ -175,18 +166,8 @@ class ArcosBase(ArcosSession, ArcosTurn, Base):
             if not self._up:
                 try:
                     self._establish(first_deadline if first else time.monotonic() + 5.0)
-                    with self._cond:
-                        self._up = True
-                        self._down_why = ""
-                        self._cond.notify_all()
+                    self._link_up()
                     backoff = 0.2
-                    if self._failed_tries:
-                        log.info(
-                            "arcos.reconnected",
-                            port=self.cfg.where,
-                            failed_tries=self._failed_tries,
-                        )
-                    self._failed_tries, self._failed_logged = 0, ""
                     if first:
                         self._connected_once.set()
                     first = False
@@ -204,36 +185,6 @@ class ArcosBase(ArcosSession, ArcosTurn, Base):
                 continue
             self._pump()
 
-    def _reconnect_failed(self, error: str) -> None:
-        """Keep why the last reconnect failed (link_down() says it), and log it when it
-        changes, then once every reconnect_log_every_s with a count: a robot left unplugged
-        fails a try every 2 s, which would be 43,000 lines a day."""
-        now = time.monotonic()
-        self._failed_tries += 1
-        self._down_why = error
-        if error != self._failed_logged:
-            self._failed_logged, self._failed_since, self._failed_repeats = error, now, 0
-            self._failed_log_at = now
-            log.warning("arcos.reconnect_failed", port=self.cfg.where, error=error)
-            return
-        self._failed_repeats += 1
-        if now - self._failed_log_at >= self.reconnect_log_every_s:
-            log.warning(
-                "arcos.reconnect_failed", port=self.cfg.where, error=error,
-                repeats=self._failed_repeats, since_s=round(now - self._failed_since),
-            )  # fmt: skip
-            self._failed_log_at, self._failed_repeats = now, 0
-
-    def _connect_failure(self, err: Exception) -> HalError:
-        """`err` as a robotd error: foreign exceptions from the port are translated."""
-        if self._closed or self._stop_io.is_set():
-            return HalError(f"connect to {self.cfg.where} cancelled: the base was closed")
-        if isinstance(err, HalError):
-            return err
-        out = HalError(f"connecting to the robot on {self.cfg.where} failed: {err}")
-        out.__cause__ = err
-        return out
-
     def _pump(self) -> None:
         port = self._port
         try:
@@ -248,23 +199,6 @@ class ArcosBase(ArcosSession, ArcosTurn, Base):
                 raise HalError(f"no SIP from the robot for {self.cfg.link_timeout_ms} ms")
         except (serial.SerialException, OSError, HalError, AssertionError) as err:
             self._link_lost(str(err))
-
-    def _link_lost(self, why: str) -> None:
-        with self._cond:
-            self._up = False
-            self._down_why = f"lost: {why}"  # until a reconnect try says more
-            self._cond.notify_all()
-        log.error("arcos.link_lost", port=self.cfg.where, why=why, reconnect=self.cfg.reconnect)
-        # SIPs stopped, but our commands may still reach the robot (a failed RX line, a
-        # noisy link): stop whatever it was doing before giving the link up.
-        self._quiet_stop()
-        if not self.cfg.reconnect:
-            self._stop_io.set()
-        self.reconnects += 1
-        if self.cfg.tcp:
-            self._close_port()
-        if self._odo is not None:
-            self._odo.reset()
 
     def _dispatch(self, payload: bytes) -> None:
         kind = payload[0]
