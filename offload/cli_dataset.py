@@ -17,6 +17,8 @@ if TYPE_CHECKING:
     from rich.console import Console
     from rich.progress import Progress
 
+    from hal.world.imperfect import Imperfections
+
 
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     """Add the `dataset` and `world` command groups to `sub`."""
@@ -37,6 +39,14 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     r.add_argument("--seed", type=int, default=0)
     r.add_argument("--jpeg-quality", type=int, default=90, metavar="Q")
     r.add_argument("--perfect", action="store_true", help="thesis mode without robot imperfections")
+    r.add_argument(
+        "--exposure-ev",
+        type=float,
+        default=0.0,
+        metavar="EV",
+        help="thesis mode: every frame's exposure offset in stops, before the clip "
+        "(-2: a quarter of the light, +2: bright enough to clip; default 0)",
+    )
     r.add_argument("--json", action="store_true", help="print the summary as JSON")
     r.set_defaults(func=_render)
 
@@ -100,9 +110,26 @@ def _console() -> Console:
     return Console(stderr=True)
 
 
+def _imperfections(args: argparse.Namespace) -> Imperfections:
+    """The robot's imperfections (none with --perfect), shifted by --exposure-ev. Raises
+    ConfigError for an offset real mode cannot apply or one out of range."""
+    from pydantic import ValidationError
+
+    from hal.world.imperfect import Imperfections
+
+    ev = args.exposure_ev
+    if ev and args.mode != "thesis":
+        # real mode writes each panorama's own views, with no camera in between
+        raise ConfigError(f"--exposure-ev needs --mode thesis, got --mode {args.mode}")
+    base = Imperfections.none() if args.perfect else Imperfections()
+    try:
+        return Imperfections.model_validate({**base.model_dump(), "exposure_ev": ev})
+    except ValidationError:
+        raise ConfigError(f"--exposure-ev must be a number from -10 to 10, got {ev}") from None
+
+
 def _render(args: argparse.Namespace) -> int:
     from hal.world.dataset_render import RenderOptions, check_new_out, plan_size, render_dataset
-    from hal.world.imperfect import Imperfections
     from hal.world.manifest import load_world
     from hal.world.render import CameraModel
 
@@ -114,6 +141,7 @@ def _render(args: argparse.Namespace) -> int:
         camera = CameraModel(width, height, args.hfov)
     except ValueError as err:
         raise ConfigError(f"--hfov/--size: {err}") from err
+    imperfections = _imperfections(args)
     check_new_out(args.out)  # before the world is loaded and the progress bar drawn
     check_writable("--out", args.out, args.out.parent)
     world = load_world(args.world)
@@ -122,7 +150,7 @@ def _render(args: argparse.Namespace) -> int:
         camera=camera,
         seed=args.seed,
         jpeg_quality=args.jpeg_quality,
-        imperfections=Imperfections.none() if args.perfect else Imperfections(),
+        imperfections=imperfections,
     )
     total = plan_size(world, args.mode)
     with _progress(f"rendering {world.name} ({args.mode})") as bar:

@@ -118,6 +118,7 @@ class Sweeps(SweepFrames, SweepResume):
         while True:
             losses = self.base.link_losses()  # the frames before and after one do not join
             if sent == 0 and not resumed:
+                self._hold_exposure(job.id)
                 self.link.start_sweep(sweep_id, mode, p.get("place"), p.get("visit"))
                 progress["start_heading_deg"] = self.base.status().pose.heading_deg
                 self.store.set_progress(job.id, progress)
@@ -237,6 +238,16 @@ class Sweeps(SweepFrames, SweepResume):
                 raise
             # Every frame is taken: the sweep ends. The driver sent STOP as the link went.
             log.warning("sweep_end_base_link_down", why=why)
+
+    def _hold_exposure(self, job_id: int) -> None:
+        """Before a sweep's first frame, the robot still: a camera that locks its exposure
+        for a sweep (v4l2 `exposure=lock`) settles and locks it now, so the sweep's frames
+        share one exposure. A camera gone meanwhile is not this sweep's end: its first
+        grab waits for it (`_grab`), on auto exposure."""
+        try:
+            self.camera.begin_sweep(timeout_s=self.s.camera.open_timeout_s)
+        except HalError as err:
+            log.warning("sweep_exposure_not_locked", job_id=job_id, error=str(err))
 
     def _link_first(self, job: Job) -> None:
         """A job about to move, whose base link is down and coming back, waits for it up to

@@ -1,7 +1,8 @@
 """The camera contract, and `open_camera(url)` which picks a backend by URL scheme.
 
 Backends (imported lazily):
-- ``v4l2:///dev/video0?width=640&height=480&fps=15``  a V4L2 camera through OpenCV (hal.camera.v4l2)
+- ``v4l2:///dev/video0?width=640&height=480&fps=15``  a V4L2 camera through OpenCV (hal.camera.v4l2;
+  ``exposure=lock`` holds one exposure a sweep: `begin_sweep`)
 - ``file:///path/video.mp4``                           frames from a video file (tests, replays)
 - ``sim://?robot=sim`` or ``sim://?pose_file=PATH``     renders the sim world at the sim
   base's true pose (hal.camera.sim)
@@ -56,6 +57,25 @@ class Camera(Device):
         if not timeout_s > 0:
             raise ValueError(f"timeout_s must be > 0, got {timeout_s}")
         return self._grab(timeout_s, not_before_s)
+
+    def begin_sweep(self, timeout_s: float = 5.0) -> None:
+        """Called before a sweep's first frame, the robot still. A camera that holds its
+        exposure for a sweep (v4l2 ``exposure=lock``) lets auto exposure settle, then locks
+        exposure, gain and white balance until the next begin_sweep, so a sweep's frames
+        share one exposure; others do nothing. Returns within `timeout_s`; a camera that
+        will not lock stays on auto exposure with a warning (no error). Raises HalError
+        when the camera is not open."""
+        if not timeout_s > 0:
+            raise ValueError(f"timeout_s must be > 0, got {timeout_s}")
+        self._begin_sweep(timeout_s)
+
+    def notes(self) -> list[str]:
+        """What became of the camera's settings, for a bring-up check to print (a setting
+        the driver refused, the exposure a lock holds); none by default."""
+        return []
+
+    def _begin_sweep(self, timeout_s: float) -> None:
+        return None
 
     @abstractmethod
     def _open(self, timeout_s: float) -> None: ...

@@ -5,11 +5,13 @@
 
 Options (all optional): world (demo or a world folder; default: the pose's own world),
 width (640), height (480), hfov (48.8 deg), fps (15), seed (0), imperfect (robot | none:
-the preset the options below start from), noise (grey levels sd), exposure (sd, stops),
-wb (white-balance sd), blur (px while moving), jpeg (quality, 0 = off), tilt and roll
-(sd of the fixed mount error, deg), env (0 | 1: the environment-changed scene), and
-for drills outage_after (frames) with outage_s (3): after that many frames no frame comes
-for outage_s seconds, once, as from a USB camera unplugged and back (grab times out).
+the preset the options below start from), noise (grey levels sd), exposure (sd, stops:
+a jitter per frame), exposure_ev (a constant offset, stops: -2 a room in a quarter of the
+light, +2 one bright enough to clip), wb (white-balance sd), blur (px while moving), jpeg
+(quality, 0 = off), tilt and roll (sd of the fixed mount error, deg), env (0 | 1: the
+environment-changed scene), and for drills outage_after (frames) with outage_s (3): after
+that many frames no frame comes for outage_s seconds, once, as from a USB camera unplugged
+and back (grab times out).
 
 Frames come on a clock of `fps` from open(); grab(not_before_s) waits for the first frame
 instant at or after max(now, not_before_s), samples the true pose then (so a frame is
@@ -40,11 +42,12 @@ from robotd.errors import DatasetError, DeviceNotFoundError, HalError, HalTimeou
 
 _FORMAT = (
     "sim://?robot=NAME or sim://?pose_file=PATH, options world, width, height, hfov, fps, "
-    "seed, imperfect=robot|none, noise, exposure, wb, blur, jpeg, tilt, roll, env, "
+    "seed, imperfect=robot|none, noise, exposure, exposure_ev, wb, blur, jpeg, tilt, roll, env, "
     "outage_after, outage_s"
 )
 _IMPERFECTION_KEYS = {
-    "noise": "noise_sd", "exposure": "exposure_sd_ev", "wb": "white_balance_sd",
+    "noise": "noise_sd", "exposure": "exposure_sd_ev", "exposure_ev": "exposure_ev",
+    "wb": "white_balance_sd",
     "blur": "motion_blur_px", "jpeg": "jpeg_quality", "tilt": "tilt_sd_deg", "roll": "roll_sd_deg",
 }  # fmt: skip
 _KEYS = {

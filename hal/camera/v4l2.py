@@ -1,14 +1,26 @@
 """V4L2 cameras through OpenCV (CAP_V4L2), and video files for tests and replays.
 
     v4l2:///dev/video0?width=640&height=480&fps=15&exposure=auto
-    v4l2:///dev/video0?exposure=150&fourcc=MJPG
+    v4l2:///dev/video0?width=640&height=480&exposure=lock
+    v4l2:///dev/video0?exposure=150&wb=4600&gain=0&fourcc=MJPG
     file:///path/to/video.avi?loop=1&fps=15
 
-v4l2 options: width, height, fps, exposure (``auto``, or an absolute value in the
-driver's units, typically 100 us), fourcc (e.g. MJPG, YUYV). file options: loop (1: start
-again at the end, 0: end), fps (pace playback; default the file's own rate). Sizes and
-rates must be > 0, and an option given twice is an error. A file:// path must be a
-regular file: a FIFO or device would block the open with no timeout.
+v4l2 options: width, height, fps, exposure (``auto``, ``lock``, or an absolute value in
+the driver's units, typically 100 us), wb (``auto``, ``lock`` or kelvin), gain (``lock`` or
+the driver's units), fourcc (e.g. MJPG, YUYV); hal.camera.v4l2_controls says what each
+sets. file options: loop (1: start again at the end, 0: end), fps (pace playback; default
+the file's own rate). Sizes and rates must be > 0, and an option given twice is an error.
+A file:// path must be a regular file: a FIFO or device would block the open with no
+timeout.
+
+Every setting is read back after it is set, and one the driver refused or changed is
+logged once (`camera.setting_refused`, with the value wanted and the one it reads) and
+listed by `notes()` (for `python -m hal check`). exposure=lock: at open, and again at each
+`begin_sweep()`, auto exposure (and auto white balance) run until the picture's brightness
+settles (0.5 to 3 s), then exposure, gain and white balance are read and set manually, so
+every frame of a sweep has one exposure. A camera that refuses the manual exposure, reports
+none, or whose picture the lock changes by more than a stop (one that reports an exposure
+it does not use) stays on auto exposure, with a warning: a lock never fails an open.
 
 A grabber thread takes every frame from the driver as it comes (cv2's grab: V4L2's
 DQBUF), so the driver's buffers never hold old frames, and stamps each with
@@ -23,12 +35,13 @@ v4l2 device that stops delivering (unplugged) is released and reopened when it c
 
 from __future__ import annotations
 
-import contextlib
 import math
 import os
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable
+from concurrent.futures import Future
+from concurrent.futures import TimeoutError as FutureTimeout
 from typing import TypeVar
 from urllib.parse import unquote, urlsplit
 
@@ -37,20 +50,20 @@ import numpy as np
 import structlog
 
 from hal.camera import Camera, Frame
+from hal.camera.v4l2_controls import Setting, light_plan, opencv_quiet, parse_light
+from hal.camera.v4l2_lock import ExposureLock, LockState
 from hal.device import url_options
 from robotd.errors import DeviceBusyError, DeviceNotFoundError, HalError, HalTimeoutError, UrlError
 
 log = structlog.get_logger(__name__)
 
-_V4L2_OPTS = ("width", "height", "fps", "exposure", "fourcc")
+_V4L2_OPTS = ("width", "height", "fps", "exposure", "wb", "gain", "fourcc")
 _FILE_OPTS = ("loop", "fps")
 FAILS_BEFORE_REOPEN = 10
-# OpenCV's log level is the whole process's: one open at a time sets and restores it, so
-# two cameras (or a grabber's reopen beside an open) cannot restore each other's level
-_CV_LOG_LOCK = threading.Lock()
 
 
 _Num = TypeVar("_Num", int, float)
+_T = TypeVar("_T")
 
 
 def _number(url: str, opts: dict[str, str], name: str, kind: type[_Num]) -> _Num | None:
@@ -65,21 +78,7 @@ def _number(url: str, opts: dict[str, str], name: str, kind: type[_Num]) -> _Num
         raise UrlError(f"option {name} in {url!r} must be {what}, got {opts[name]!r}") from None
 
 
-@contextlib.contextmanager
-def _opencv_quiet() -> Iterator[None]:
-    """OpenCV's own log silenced, its level as it was afterwards. Opening a path that is no
-    capture device, cv2 prints `[ WARN:0@...] ... can't be used to capture by name` above
-    the error we raise, which names the device and says what to check."""
-    with _CV_LOG_LOCK:
-        old = cv2.utils.logging.getLogLevel()
-        cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)
-        try:
-            yield
-        finally:
-            cv2.utils.logging.setLogLevel(old)
-
-
-class V4l2Camera(Camera):
+class V4l2Camera(ExposureLock, Camera):
     """A camera read through cv2.VideoCapture: a V4L2 device or a video file."""
 
     def __init__(self, url: str) -> None:
@@ -110,15 +109,7 @@ class V4l2Camera(Camera):
         if opts.get("loop", "1") not in ("0", "1"):
             raise UrlError(f"option loop={opts['loop']!r} in {url!r} must be 0 or 1")
         self.loop = opts.get("loop", "1") == "1"
-        self.exposure = opts.get("exposure", "auto")
-        self.exposure_value: float | None = None
-        if self.exposure != "auto":
-            try:
-                self.exposure_value = float(self.exposure)
-            except ValueError:
-                raise UrlError(f"exposure in {url!r} must be auto or a number") from None
-            if not math.isfinite(self.exposure_value):
-                raise UrlError(f"exposure in {url!r} must be auto or a number")
+        self.light = parse_light(url, opts)
         self.fourcc = opts.get("fourcc")
         if self.fourcc is not None and len(self.fourcc) != 4:
             raise UrlError(f"fourcc in {url!r} must be 4 characters, e.g. MJPG")
@@ -135,6 +126,12 @@ class V4l2Camera(Camera):
         self._period_s = 1.0 / 15
         self.reopens = 0
         self.decoded = 0  # frames decoded (retrieved): the first at open, then one a grab()
+        # calls the grabber thread makes on the capture between frames: it alone uses it
+        self._requests: list[tuple[Callable[[cv2.VideoCapture], object], Future[object]]] = []
+        self._held: list[Setting] = []  # what a lock set, set again on a reopen
+        self._refused: dict[str, str] = {}  # property -> what was wanted and read, logged once
+        self._warned: set[str] = set()
+        self.lock_state: LockState | None = None
 
     # --- opening ----------------------------------------------------------------------------
     def _make_capture(self) -> cv2.VideoCapture:
@@ -152,7 +149,7 @@ class V4l2Camera(Camera):
             raise DeviceBusyError(
                 f"{self.path} is not a regular file: file:// replays video files only"
             )
-        with _opencv_quiet():
+        with opencv_quiet():
             if self.kind == "file":
                 cap = cv2.VideoCapture(self.path)
             else:
@@ -178,28 +175,64 @@ class V4l2Camera(Camera):
         self._period_s = 1.0 / (fps if 0 < fps < 1000 else 15.0)
         return cap
 
-    def _configure(self, cap: cv2.VideoCapture) -> None:
+    def settings_plan(self) -> list[Setting]:
+        """What an open sets, in order: format, size, rate, one driver buffer, then the
+        light options (auto where a lock will read), then what a lock holds."""
+        plan = []
         if self.fourcc:
-            cap.set(cv2.CAP_PROP_FOURCC, cv2.VideoWriter.fourcc(*self.fourcc))
-        if self.width:
-            cap.set(cv2.CAP_PROP_FRAME_WIDTH, self.width)
-        if self.height:
-            cap.set(cv2.CAP_PROP_FRAME_HEIGHT, self.height)
-        if self.fps:
-            cap.set(cv2.CAP_PROP_FPS, self.fps)
-        cap.set(cv2.CAP_PROP_BUFFERSIZE, 1)  # fewer frames queued in the driver
-        # V4L2 auto exposure: 3 = aperture priority (auto), 1 = manual.
-        if self.exposure_value is None:
-            cap.set(cv2.CAP_PROP_AUTO_EXPOSURE, 3)
-        else:
-            cap.set(cv2.CAP_PROP_AUTO_EXPOSURE, 1)
-            cap.set(cv2.CAP_PROP_EXPOSURE, self.exposure_value)
+            plan.append(Setting("fourcc", float(cv2.VideoWriter.fourcc(*self.fourcc))))
+        plan += [
+            Setting(name, float(value))
+            for name, value in (("width", self.width), ("height", self.height), ("fps", self.fps))
+            if value
+        ]
+        plan.append(Setting("buffersize", 1.0))  # fewer frames queued in the driver
+        return plan + light_plan(self.light) + self._held
+
+    def _configure(self, cap: cv2.VideoCapture) -> None:
+        applied = self._apply(cap, self.settings_plan())
+        log.info(
+            "camera.settings",
+            device=self.path,
+            applied=[a.describe() for a in applied if a.accepted],
+            refused=[a.describe() for a in applied if not a.accepted],
+        )
+
+    def _on_grabber(self, fn: Callable[[cv2.VideoCapture], _T], timeout_s: float) -> _T:
+        """fn(capture), called by the grabber thread between two frames (it alone touches
+        the capture). HalTimeoutError when it is not done within `timeout_s`, HalError
+        while the device is lost."""
+        fut: Future[object] = Future()
+        with self._cond:
+            self._requests.append((fn, fut))
+        try:
+            return fut.result(max(timeout_s, 0.01))  # type: ignore[return-value]
+        except FutureTimeout:
+            with self._cond:
+                if (fn, fut) in self._requests:
+                    self._requests.remove((fn, fut))
+            raise HalTimeoutError(
+                f"camera {self.path}: the grabber took no request within {timeout_s:g} s"
+            ) from None
+
+    def _serve(self, cap: cv2.VideoCapture | None) -> None:
+        with self._cond:
+            todo, self._requests = self._requests, []
+        for fn, fut in todo:
+            if cap is None:
+                fut.set_exception(HalError(f"camera {self.path} is lost (reconnecting)"))
+                continue
+            try:
+                fut.set_result(fn(cap))
+            except Exception as err:  # handed to the caller, who raises it
+                fut.set_exception(err)
 
     def _open(self, timeout_s: float) -> None:
         if self._closed:
             raise HalError(f"camera {self.url} is closed")
         if self._thread is not None:
             return
+        deadline = time.monotonic() + timeout_s
         self._cap = self._make_capture()
         self._thread = threading.Thread(
             target=self._grabber, name=f"camera {self.path}", daemon=True
@@ -217,6 +250,9 @@ class V4l2Camera(Camera):
                     )
             finally:
                 self._waiting.remove(-math.inf)
+        if self.light.locks and self.kind == "v4l2":
+            # what is left of the open's time; a lock never fails the open
+            self._lock(max(deadline - time.monotonic(), 0.01))
 
     # --- the grabber thread -----------------------------------------------------------------
     def _grabber(self) -> None:
@@ -224,6 +260,7 @@ class V4l2Camera(Camera):
         next_at = time.monotonic()
         while not self._stop.is_set():
             cap = self._cap
+            self._serve(cap)
             if cap is None:
                 self._reopen()
                 continue

@@ -4,8 +4,11 @@ Geometric (per sweep): a start heading that is not a multiple of 10 deg, a per-s
 rotation error (normal, `rotation_sd_deg`, plus a constant `rotation_bias_deg`: a real
 base under- or over-turns consistently), a small fixed camera tilt and roll (the mount).
 Photometric (per frame): exposure and white-balance changes, sensor noise, motion blur
-while moving, JPEG compression. `Imperfections.none()` turns everything off; the
-defaults are what a Pioneer with a cheap webcam shows.
+while moving, JPEG compression; and a constant exposure offset (`exposure_ev`, stops: a
+dark or bright room, or a camera whose exposure was locked in other light), applied
+before the 0-255 clip, so a brightened frame clips as a real sensor does.
+`Imperfections.none()` turns everything off; the defaults are what a Pioneer with a cheap
+webcam shows.
 
 Everything random comes from a numpy Generator seeded by the caller, so runs repeat.
 """
@@ -31,6 +34,8 @@ class Imperfections(BaseModel):
     tilt_sd_deg: float = Field(default=0.7, ge=0)  # camera pitch, drawn once per sweep
     roll_sd_deg: float = Field(default=0.7, ge=0)
     exposure_sd_ev: float = Field(default=0.15, ge=0)  # per frame, in stops
+    # every frame, in stops (-3: 1/8 the light); 0 leaves the frames as they were
+    exposure_ev: float = Field(default=0.0, ge=-10, le=10)
     white_balance_sd: float = Field(default=0.03, ge=0)  # per-channel gain spread
     noise_sd: float = Field(default=2.0, ge=0)  # grey levels (of 255), Gaussian
     motion_blur_px: float = Field(default=9.0, ge=0)  # horizontal blur length while moving
@@ -96,10 +101,13 @@ def plan_sweep(
 def apply_photometric(
     img: np.ndarray, rng: np.random.Generator, imp: Imperfections, moving: bool = False
 ) -> np.ndarray:
-    """`img` (BGR uint8) as the camera delivers it: exposure, white balance, motion blur
-    (only when `moving`), noise, then a JPEG round trip."""
+    """`img` (BGR uint8) as the camera delivers it: exposure (the offset and the jitter),
+    white balance, motion blur (only when `moving`), noise, the clip to 0-255, then a JPEG
+    round trip."""
     out = img.astype(np.float32)
     gain = np.ones(3, dtype=np.float32)
+    if imp.exposure_ev:  # draws nothing: the random stream is that of an offset of 0
+        gain *= np.float32(2.0**imp.exposure_ev)
     if imp.exposure_sd_ev:
         gain *= np.float32(2.0 ** rng.normal(0.0, imp.exposure_sd_ev))
     if imp.white_balance_sd:
