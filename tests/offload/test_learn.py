@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 from typing import Any
 
@@ -353,13 +354,20 @@ def _localised(decision: dict[str, Any]) -> str:
 
 
 def test_a_serving_worker_forgets_a_place_removed_behind_it(db_copy: Path, query_frames) -> None:
-    """`offload db remove` while a worker serves: its next sweep scores only what is left."""
+    """`offload db remove` while a worker serves: once its learn thread has loaded the
+    database again (the sweep that noticed the change is answered from the database as it
+    was), its sweeps score only what is left."""
     from offload.cli import main as offload
     from tests.offload.conftest import thread_worker
 
     with thread_worker(db_copy) as ep, dealer(ep) as s:
         before = _final(s, _sweep_parts("before", query_frames, "localise")).decision
         assert 0 == offload(["db", "remove", "office", "--db", str(db_copy)])
-        after = _final(s, _sweep_parts("after", query_frames, "localise")).decision
+        deadline, n = time.monotonic() + 30, 0
+        while True:
+            n += 1
+            after = _final(s, _sweep_parts(f"after{n}", query_frames, "localise")).decision
+            if "office" not in after.scores or time.monotonic() > deadline:
+                break
     assert {"kitchen", "office"} == set(before.scores)
     assert ["kitchen"] == list(after.scores) and "kitchen" == after.best_place
