@@ -142,9 +142,41 @@ def _check(args: argparse.Namespace, report: dict[str, Any], say: Any) -> None:
                                     "height": frame.height, "saved": args.out,
                                     "age_s": age_s}  # fmt: skip
                 say(f"camera    {frame.width}x{frame.height} frame saved to {args.out}")
+                step = "exposure"
+                report["camera"]["exposure"] = _exposure(frame.image, say)
+                # what became of the camera's settings (a V4L2 control the driver refused,
+                # the exposure a lock holds): a lab sees it before a sweep relies on it
+                notes = cam.notes()
+                report["camera"]["notes"] = notes
+                for note in notes:
+                    say(f"camera    {note}")
     except _FAILURES as err:
         report["error"] = {"step": step, "message": str(err), "type": type(err).__name__}
         raise
+
+
+def _exposure(image: Any, say: Any) -> dict[str, Any]:
+    """The frame's mean grey, clipped and crushed shares and SIFT keypoints (vision.
+    exposure), said, with a WARN where they are too dark, clipped or bare to localise
+    from (a lens cap on, the gain far off): the check still passes, the camera works."""
+    from vision.exposure import frame_exposure
+    from vision.extract import extract
+
+    seen = frame_exposure(image, len(extract(image)))
+    problem = seen.problem()
+    say(
+        f"exposure  mean grey {seen.mean_grey:.0f}, {100 * seen.clipped:.1f} % clipped,"
+        f" {100 * seen.crushed:.1f} % black, {seen.keypoints} SIFT keypoints"
+    )
+    if problem is not None:
+        say(f"WARN      the frame is too {problem} to localise from: {seen.advice()}")
+    return {
+        "mean_grey": round(seen.mean_grey, 1),
+        "clipped": round(seen.clipped, 4),
+        "crushed": round(seen.crushed, 4),
+        "keypoints": seen.keypoints,
+        "warn": problem,
+    }
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -180,7 +212,13 @@ def main(argv: list[str] | None = None) -> int:
         print(f"FAILED at '{e['step']}': {e['message']}", file=sys.stderr)
     else:
         # a base alone is a whole check only if it says so: no line said the camera was left
-        print("all checks passed" + ("" if args.camera else " (the base only: no --camera given)"))
+        warn = (report.get("camera") or {}).get("exposure", {}).get("warn")
+        said = f", but WARN: the frame is too {warn} (above)" if warn else ""
+        print(
+            "all checks passed"
+            + ("" if args.camera else " (the base only: no --camera given)")
+            + said
+        )
     return 0 if ok else 1
 
 

@@ -9,7 +9,7 @@ import sys
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from offload.cli_camera import add_parser as add_camera_parser
 from offload.cli_lookalikes import add_parser as add_lookalikes_parser
@@ -24,6 +24,7 @@ if TYPE_CHECKING:
     from vision.config import VisionConfig
     from vision.database import DbStats, KeypointDB
     from vision.hnsw_file import GraphFile
+    from vision.visits import PreparedVisit
 
 
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -202,7 +203,21 @@ def _import(args: argparse.Namespace) -> int:
         f"{counted(len({i.place for i in infos}), 'place')} into "
         f"{args.db}: {kp} keypoints, {kept} after pruning"
     )
+    _say_exposure(prepared)
     return 0
+
+
+def _say_exposure(prepared: list[PreparedVisit]) -> None:
+    """A line on stderr for each visit imported too dark, clipped or bare to localise from
+    (vision.exposure): imported all the same, since a lab may want it, but said, where a
+    black sweep imports without an error otherwise."""
+    from vision.exposure import visit_exposure
+
+    for v in prepared:
+        got = visit_exposure(v.frames, [len(f) for f in v.features])
+        said = None if got is None else got.said(f"{v.place}/{v.visit}")
+        if said:
+            print(f"offload db import: warning: {said}", file=sys.stderr, flush=True)
 
 
 def _say_shared(db: KeypointDB, visits: list[tuple[str, str]]) -> None:
@@ -373,11 +388,13 @@ def _area(args: argparse.Namespace) -> int:
     return 0
 
 
-def _print_stats(stats: DbStats, as_json: bool, graph: GraphFile, config: str) -> None:
+def _print_stats(
+    stats: DbStats, as_json: bool, graph: GraphFile, config: str, more: dict[str, Any] | None = None
+) -> None:
     """`stats`, and the search graph file as a start configured `config` sees it (after a
-    prune or re-extraction: rebuilt)."""
+    prune or re-extraction: rebuilt); `more` keys are added to the JSON."""
     if as_json:
-        got = stats.model_dump() | {"graph_file": graph.model_dump()}
+        got = stats.model_dump() | {"graph_file": graph.model_dump()} | (more or {})
         json.dump(got, sys.stdout, indent=2)
         print()
         return
@@ -428,9 +445,21 @@ def _graph_file(graph: GraphFile) -> str:
 def _stats(args: argparse.Namespace) -> int:
     from vision.config import preset
     from vision.database import KeypointDB
+    from vision.exposure import stored_exposures
 
     with KeypointDB(args.db, create=False, read_only=True) as db:
-        _print_stats(db.stats(), args.json, _graph(db, preset(args.config)), args.config)
+        graph = _graph(db, preset(args.config))
+        exposures = stored_exposures(db)
+        if args.json:
+            got = {f"{p}/{v}": e.as_dict() for (p, v), e in exposures.items()}
+            _print_stats(db.stats(), True, graph, args.config, {"exposure": got})
+            return 0
+        _print_stats(db.stats(), False, graph, args.config)
+    # per visit, too dark, clipped or bare to localise from (vision.exposure)
+    for (p, v), e in exposures.items():
+        said = e.said(f"{p}/{v}")
+        if said:
+            print(f"warning: {said}")
     return 0
 
 

@@ -394,6 +394,7 @@ def _write_visit(
     now = loaded.config.votes.hfov_deg
     # what the worker reads the sweeps at from now on
     out = {**info.model_dump(), "assumed_hfov_deg": now, **before}
+    out["exposure"] = _exposure(visit)
     out["camera_differs"] = camera_differs(info.camera_hfov_deg, now)
     if now != was and now != loads.configured.votes.hfov_deg:
         out["adopted_hfov_deg"] = now
@@ -406,6 +407,20 @@ def _write_visit(
             f"{info.camera_hfov_deg:.1f} (the stored sweeps are read at it)",
         )
     return out, loaded
+
+
+def _exposure(visit: Any) -> dict[str, Any] | None:
+    """The sweep's exposure (vision.exposure) for the final's `visit.exposure`, warned of
+    in the log where it is too dark, clipped or bare to localise from."""
+    from vision.exposure import visit_exposure
+
+    seen = visit_exposure(visit.frames, [len(f) for f in visit.features])
+    if seen is None:
+        return None
+    said = seen.said(f"{visit.place}/{visit.visit}")
+    if said:
+        log.warning("learn_sweep_exposure", place=visit.place, visit=visit.visit, said=said)
+    return seen.as_dict()
 
 
 def _already_stored(st: HeldSweep) -> dict[str, Any]:

@@ -19,7 +19,10 @@ from robotd.words import counted
 
 
 def told_before(console: Console, place: str | None, stored: dict[str, Any]) -> None:
-    """Print what the learn sweep of `place` (the visit the worker `stored`) was told."""
+    """Print what the learn sweep of `place` (the visit the worker `stored`) was told; a
+    sweep too dark, clipped or bare to localise from (the worker's `exposure`) is warned
+    of first, and then nothing told from it is said as if it were good news."""
+    warned = _exposure(console, place, stored)
     t = stored.get("told_before")
     if not t:
         return  # the first place taught, or an older worker
@@ -36,6 +39,8 @@ def told_before(console: Console, place: str | None, stored: dict[str, Any]) -> 
         )
     elif t.get("confident") == place:
         console.print(f"before it was stored, this sweep was told {place} {after}")
+    elif warned:
+        return  # told nothing: from frames with nothing to tell, not a place unlike others
     elif stored.get("places_before") == 1 and t.get("answer") is not None:
         console.print(_alone(place, t["answer"]))
     else:
@@ -46,6 +51,23 @@ def told_before(console: Console, place: str | None, stored: dict[str, Any]) -> 
 
 
 _CHECK = " (`offload db lookalikes --db DB` checks every visit)"
+
+
+def _exposure(console: Console, place: str | None, stored: dict[str, Any]) -> bool:
+    """Warn of a sweep too dark, clipped or bare to localise from (vision.exposure, the
+    worker's `exposure`; an older worker sends none); whether it warned."""
+    from vision.exposure import SweepExposure
+
+    name = f"{place}/{stored.get('visit')}"
+    seen = SweepExposure.from_dict(stored.get("exposure"))
+    said = None if seen is None else seen.said(name)
+    if said:
+        console.print(
+            f"[bold yellow]warning[/]: {escape(said)}. `offload db remove {escape(name)} --db DB`"
+            " on the worker's database DB takes this visit out: teach it again once the"
+            " frames are fit"
+        )
+    return bool(said)
 
 
 def _not_here(place: str | None, other: str, after: str, stored: dict[str, Any]) -> str:
