@@ -176,7 +176,8 @@ def guess(d: dict[str, Any]) -> str:
 def resumed(job: dict[str, Any]) -> str:
     """How often a job was interrupted (robotd stopped or crashed, or the worker was away)
     and resumed from its spooled frames, e.g. "resumed 2x", and how often its sweep started
-    again for a lost base link; "" for a job never cut short.
+    again for a lost base link or an odometry that did not carry on; "" for a job never
+    cut short.
     Only a job running or succeeded was resumed after each: one failed or cancelled may
     have ended at its last (jobs.on_interrupted = fail, a cancel while it waited). One
     interrupted now was resumed after each but this one, which its state says."""
@@ -191,6 +192,12 @@ def resumed(job: dict[str, Any]) -> str:
     k = int((job.get("progress") or {}).get("link_restarts") or 0)
     if k:
         marks.append(f"restarted{f' {k}x' if k > 1 else ''}: base link lost")
+    # ... or after a resume whose robot's odometry did not carry on its spooled frames
+    j = int((job.get("progress") or {}).get("odometry_restarts") or 0)
+    if j:
+        marks.append(
+            f"restarted{f' {j}x' if j > 1 else ''}: the odometry did not continue (power cycle?)"
+        )
     return ", ".join(marks)
 
 

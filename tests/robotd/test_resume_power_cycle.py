@@ -253,3 +253,12 @@ def test_robotctl_says_why_a_resumed_sweep_starts_again() -> None:
         "[yellow]job 7: the sweep starts again from its first frame[/]"
         " (the robot's odometry does not continue)"
     )
+
+
+def test_status_and_jobs_say_a_sweep_started_again_for_its_odometry() -> None:
+    """`robotctl status`/`jobs`/`job` mark a job whose resumed sweep started again because
+    the odometry did not carry on, as they mark one restarted for its base link."""
+    from robotd.status_view import resumed
+
+    job = {"state": "succeeded", "interruptions": 1, "progress": {"odometry_restarts": 1}}
+    assert "resumed, restarted: the odometry did not continue (power cycle?)" == resumed(job)
