@@ -123,6 +123,17 @@ def data_version(db: KeypointDB) -> tuple[int, int]:
     return id(conn), int(conn.execute("PRAGMA data_version").fetchone()[0])
 
 
+def check_schema(db: KeypointDB) -> None:
+    """Refuse a database a newer offload upgraded since this worker opened it (a newer
+    worker sharing the file: the upgrade walk's): reading or writing it as this schema
+    could damage what the newer one added. A DatabaseError naming both versions."""
+    from vision.schema import SCHEMA_VERSION, newer
+
+    version = int(db._conn.execute("PRAGMA user_version").fetchone()[0])
+    if version > SCHEMA_VERSION:
+        raise DatabaseError(newer(db.path, version))
+
+
 def taken(db: KeypointDB, place: str, visit: str) -> str:
     """The refusal of a learn of a visit the database holds already."""
     return (
@@ -219,6 +230,7 @@ class Loads:
         """The database loaded again from `db` after it changed (a learn here, or another
         process's learn or areas), at the camera's field of view as it stands now: a new
         model beside `localiser`'s, which is not touched (sweeps under way keep it)."""
+        check_schema(db)  # upgraded behind this worker: the model in use stays
         new_config = self.camera_config(db, config.votes.hfov_deg)
         cat = catalogue(db)  # before the rows, as `first`
         if new_config.votes.hfov_deg != config.votes.hfov_deg:
@@ -341,6 +353,7 @@ def store_learn(
     (`extract_held`) and `prepared`: the sweep takes no frame while it ends. The database
     as the learn leaves it comes back as `loaded`."""
     try:
+        check_schema(db)  # a newer offload upgraded the file meanwhile: not written
         db.check_writable()  # read-only at the start, writable since: opened again to write
         visit, loaded = _write_visit(db, job, loads, wait_s)
         return LearnOutcome(visit=visit, loaded=loaded)

@@ -253,3 +253,35 @@ def test_a_reload_that_changes_no_graph_writes_no_graph_file(
         assert "downstairs" in w.localiser.model.areas.values()
     finally:
         w.close()
+
+
+def test_a_database_a_newer_offload_upgraded_is_neither_loaded_nor_written(
+    db_copy: Path, query_frames: list, learn_frames: dict
+) -> None:
+    """A newer offload sharing the file upgrades its schema while this worker serves: the
+    reload is refused (the model in use answers on) and a learn's end is refused, naming
+    both versions, rather than written into a file of a schema this worker does not know."""
+    from vision.schema import SCHEMA_VERSION
+
+    w = Worker(db_copy)
+    try:
+        w.start_learner()
+        first = w.localiser
+        conn = sqlite3.connect(db_copy)
+        conn.execute(f"PRAGMA user_version={SCHEMA_VERSION + 1}")
+        conn.close()
+        _open_localise(w, "s1", query_frames[0])
+        _wait_idle(w)
+        assert first is w.localiser  # the reload failed: the model in use kept
+        for seq, shot in enumerate(learn_frames["office"][:4]):
+            assert w.handle(frame_parts("L", seq, shot, "learn", place="hall", visit="A"))
+        assert w.handle([pack(End(sweep_id="L", frame_count=4))], route="r") is None
+        deadline, done = time.monotonic() + 60, []
+        while not done and time.monotonic() < deadline:
+            done = w.finished()
+            time.sleep(0.05)
+        reply = decode_msg([done[0][1]])[0]
+    finally:
+        w.close()
+    assert ("error", "db_error") == (reply.kind, reply.code)
+    assert f"schema version {SCHEMA_VERSION + 1}, newer than this program's" in reply.message
