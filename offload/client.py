@@ -55,7 +55,7 @@ from offload.protocol import (
     Mode,
     Welcome,
 )
-from offload.replies import Replies
+from offload.replies import ProtocolMismatchError, Replies
 from offload.spool import Spool
 from offload.sweep_state import END, Ack, SweepBook, SweepState
 from robotd.errors import ConfigError, OffloadError
@@ -260,17 +260,26 @@ class OffloadClient:
 
     def ping(self, timeout_s: float = 2.0) -> Welcome:
         """Ask any worker who it is; WorkerUnavailableError if none answers in `timeout_s`,
-        OffloadError with the worker's message if it refused the hello (bad_version). With
-        `diagnose`, a failed handshake raises WorkerUnavailableError at once."""
+        ProtocolMismatchError (an OffloadError) naming both versions if it speaks another
+        protocol version (it answered `bad_version`, or in its version), OffloadError with
+        the worker's message if it refused the hello otherwise. With `diagnose`, a failed
+        handshake raises WorkerUnavailableError at once."""
         self._check_open("ping")
         got = self._replies
-        got.welcome = got.refusal = None
+        got.welcome = got.refusal = got.mismatch = None
         conn = self._link.conn  # a ping sends no sweep's request, so nothing reconnects it
         self._link.send([pack(Hello(client=f"robot-{os.getpid()}"))])
         self._pump(
             time.monotonic() + timeout_s,
-            lambda: got.welcome is not None or got.refusal is not None or conn.handshake_failed,
+            lambda: (
+                got.welcome is not None
+                or got.refusal is not None
+                or got.mismatch is not None
+                or conn.handshake_failed
+            ),
         )
+        if got.welcome is None and got.mismatch is not None:
+            raise got.mismatch
         if got.welcome is None and got.refusal is not None:
             r = got.refusal
             if r.code == "no_worker":  # a pool broker, up, with no worker joined
@@ -287,6 +296,12 @@ class OffloadClient:
         """The error the last `ping`'s hello was answered with (bad_version, a pool's
         no_worker), or None."""
         return self._replies.refusal
+
+    @property
+    def mismatch(self) -> ProtocolMismatchError | None:
+        """Where the worker was last heard speaking another protocol version, the error
+        saying so (both versions), else None."""
+        return self._replies.mismatch
 
     @property
     def link_events(self) -> list[tuple[zmq.Event, int]]:

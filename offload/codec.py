@@ -2,11 +2,15 @@
 
 A message is ``[header]`` or, for a frame, ``[header, image]``; the header is a msgpack map.
 Unpacking is bounded (``max_buffer_size``, ``strict_map_key``) and never executes anything;
-every failure is a `WireError` whose ``code`` is the protocol error code to answer with.
+every failure is a `WireError` whose ``code`` is the protocol error code to answer with; a
+header of another integer ``v`` is a `VersionMismatchError` carrying the peer's version, so
+the worker can answer it in that version. A peer's own `bad_version` error is read whatever
+its ``v`` (`VersionRefusal`): an older worker answers in its version, not ours.
 """
 
 from __future__ import annotations
 
+import re
 from collections.abc import Sequence
 from typing import Any, cast
 
@@ -20,6 +24,7 @@ from offload.protocol import (
     PROTOCOL_VERSION,
     REQUEST_KINDS,
     SWEEP_ID_RE,
+    Error,
     ErrorCode,
     Frame,
     Message,
@@ -39,6 +44,56 @@ class WireError(ProtocolError):
     def __init__(self, code: ErrorCode, message: str) -> None:
         super().__init__(message)
         self.code: ErrorCode = code
+
+
+class VersionMismatchError(WireError):
+    """A header whose ``v`` is an integer other than PROTOCOL_VERSION: `peer_version`."""
+
+    def __init__(self, peer_version: int) -> None:
+        super().__init__(
+            "bad_version", f"protocol version {peer_version}, this side speaks {PROTOCOL_VERSION}"
+        )
+        self.peer_version = peer_version
+
+
+class VersionRefusal(Error):
+    """A peer's `bad_version` error, read whatever its ``v`` (which is kept: the peer's, or
+    ours where a newer peer answered in the requester's version, as ours does)."""
+
+    v: int  # type: ignore[assignment]
+
+
+# every worker since version 1 says "protocol version X, this side speaks Y"
+_SPEAKS_RE = re.compile(r"\bspeaks (?:protocol )?(\d{1,9})\b")
+
+
+def peer_version(refusal: Error) -> int | None:
+    """The protocol version of the peer that sent `refusal` (a bad_version error): its
+    header's ``v`` where that is not ours, else the version its message says it speaks;
+    None where neither tells."""
+    if refusal.v != PROTOCOL_VERSION:
+        return refusal.v
+    said = _SPEAKS_RE.search(refusal.message)
+    return int(said.group(1)) if said else None
+
+
+def _version_refusal(obj: dict[str, Any]) -> VersionRefusal:
+    """A bad_version error header as VersionRefusal: the fields every version's error has,
+    each dropped where mistyped, the rest ignored (a peer of another version may add some)."""
+
+    def typed(key: str, kind: type) -> Any:
+        value = obj.get(key)
+        return value if type(value) is kind else None  # `is`: a msgpack bool is no int
+
+    version = obj.get("v")
+    return VersionRefusal(
+        v=version if type(version) is int else PROTOCOL_VERSION,
+        code="bad_version",
+        message=(typed("message", str) or "")[:MAX_HEADER_BYTES],
+        sweep_id=typed("sweep_id", str),
+        seq=typed("seq", int),
+        worker=typed("worker", str) or "",
+    )
 
 
 def pack(msg: Message) -> bytes:
@@ -98,18 +153,25 @@ def decode(
 ) -> tuple[Message, bytes | None]:
     """Parse ZeroMQ parts into (message, image or None).
 
-    Raises WireError with code bad_message, bad_version or too_large. With
-    `requests_only` (the worker side) only hello, frame and end are accepted.
+    Raises WireError with code bad_message, bad_version or too_large; for a ``v`` that is
+    another integer, VersionMismatchError (a bad_version with the peer's version). With
+    `requests_only` (the worker side) only hello, frame and end are accepted; without it, a
+    peer's bad_version error is a VersionRefusal whatever its ``v``.
     """
     if not parts:
         raise WireError("bad_message", "empty message")
     obj = unpack_header(parts[0])
-    version = obj.get("v")
+    version, kind = obj.get("v"), obj.get("kind")
+    if not requests_only and kind == "error" and obj.get("code") == "bad_version":
+        if len(parts) != 1:
+            raise WireError("bad_message", f"an error message has 1 part(s), got {len(parts)}")
+        return _version_refusal(obj), None
+    if type(version) is int and version != PROTOCOL_VERSION:
+        raise VersionMismatchError(version)
     if version != PROTOCOL_VERSION:
         raise WireError(
             "bad_version", f"protocol version {version!r}, this side speaks {PROTOCOL_VERSION}"
         )
-    kind = obj.get("kind")
     allowed = REQUEST_KINDS if requests_only else KINDS.keys()
     if not isinstance(kind, str) or kind not in allowed:
         raise WireError("bad_message", f"unknown kind {kind!r}; expected one of {sorted(allowed)}")

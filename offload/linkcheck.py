@@ -24,6 +24,8 @@ answers or refuses the hello tests/offload/test_linkcheck.py):
   slow link still in its handshake (about four round trips for CURVE): CONNECTED alone;
 - a worker or broker that completes the handshake but does not answer: CONNECTED,
   HANDSHAKE_SUCCEEDED;
+- a worker of another protocol version answers the hello `bad_version` (an older one in
+  its own version, which the codec reads all the same): `refused`, naming both versions;
 - a pool broker with no worker joined answers the hello `no_worker` (`no_worker`), its
   message saying whether workers were refused lately (their key revoked) or none tried;
   a pool broker with workers passes the hello on to one, whose welcome it sends on with
@@ -59,7 +61,8 @@ import zmq
 from offload import keys
 from offload.client import OffloadClient
 from offload.connection import HANDSHAKE_FAILED
-from offload.protocol import NO_WORKER_MESSAGE
+from offload.protocol import NO_WORKER_MESSAGE, PROTOCOL_VERSION
+from offload.replies import UPGRADE, ProtocolMismatchError
 from robotd.errors import OffloadError, WorkerUnavailableError
 from robotd.words import counted
 
@@ -161,7 +164,17 @@ def check_link(
             if unresolved is not None:
                 kind, error = "no_host", unresolved
             return LinkReport(endpoint, False, kind, error=error, events=_names(c.link_events))
-        except OffloadError as err:  # the hello refused (bad_version)
+        except ProtocolMismatchError as err:  # it speaks another protocol version
+            who = f"worker {err.worker}" if err.worker else "the worker"
+            peer = "another" if err.peer_version is None else err.peer_version
+            error = (
+                f"{who} refused: protocol version {peer} (this robotd speaks "
+                f"{PROTOCOL_VERSION}): {UPGRADE}"
+            )
+            if err.peer_version is None:
+                error += f"; it said: {err.said}"
+            return LinkReport(endpoint, False, "refused", error=error, events=_names(c.link_events))
+        except OffloadError as err:  # the hello refused otherwise
             return LinkReport(
                 endpoint, False, "refused", error=str(err), events=_names(c.link_events)
             )

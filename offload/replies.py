@@ -9,8 +9,11 @@ again after a backoff, up to `retries` times in a row, then WorkerBusyError: the
 stays spooled and open, and the next call tries again. A pool broker's `no_worker` is a
 try without a new answer that is tried again after a backoff rather than the whole reply
 timeout. An error naming no sweep (too_large, bad_version ...) is the answer to the
-oldest request in flight, or, with nothing in flight, to a hello. Which answers count as
-new, and the tries, are offload.sweep_state's.
+oldest request in flight, or, with nothing in flight, to a hello. A `bad_version` (read
+whatever its header's version: an older worker answers in its own) or a reply in another
+protocol version is a ProtocolMismatchError for every open sweep at once, never retried:
+no try of this robot's would ever be answered. Which answers count as new, and the tries,
+are offload.sweep_state's.
 """
 
 from __future__ import annotations
@@ -21,8 +24,8 @@ from collections.abc import Callable
 
 import structlog
 
-from offload.codec import WireError, decode
-from offload.protocol import DecisionMsg, Error, Final, Stored, Welcome
+from offload.codec import VersionMismatchError, WireError, decode, peer_version
+from offload.protocol import PROTOCOL_VERSION, DecisionMsg, Error, Final, Stored, Welcome
 from offload.sweep_state import END, MAX_REPLAYS, Item, SweepBook, SweepState, is_progress
 from robotd.errors import OffloadError, WorkerBusyError
 
@@ -35,6 +38,26 @@ BUSY = "busy"
 # The name a pool broker answers in for itself (offload.pool): its `unknown_sweep` says the
 # worker holding the sweep was lost, the pool's counterpart of a dropped connection.
 BROKER = "broker"
+UPGRADE = "upgrade robotd and the workers together (docs/offload.md, Upgrading)"
+
+
+class ProtocolMismatchError(OffloadError):
+    """The worker at `endpoint` speaks protocol `peer_version` (None: it did not say which),
+    not this robotd's: permanent, as no try would be answered. `said` is its message."""
+
+    def __init__(self, endpoint: str, peer_version: int | None, worker: str, said: str) -> None:
+        speaks = (
+            f"speaks protocol {peer_version}, this robotd {PROTOCOL_VERSION}"
+            if peer_version is not None
+            else f"speaks another protocol than this robotd's {PROTOCOL_VERSION} (it said: {said})"
+        )
+        super().__init__(f"the worker at {endpoint} {speaks}: {UPGRADE}")
+        self.endpoint, self.peer_version, self.worker, self.said = (
+            endpoint,
+            peer_version,
+            worker,
+            said,
+        )
 
 
 class Replies:
@@ -53,6 +76,7 @@ class Replies:
         self.welcome: Welcome | None = None
         self.max_image_bytes: int | None = None  # the last Welcome's limit
         self.refusal: Error | None = None  # an error answering nothing in flight (a hello)
+        self.mismatch: ProtocolMismatchError | None = None  # the peer speaks another version
 
     def take(self, parts: list[bytes]) -> None:
         """Apply one reply (its frames as received). Raises WorkerUnavailableError where
@@ -60,8 +84,16 @@ class Replies:
         book = self.book
         try:
             msg, _ = decode(parts)
+        except VersionMismatchError as err:  # a reply in another version: the same as refused
+            self._on_mismatch(err.peer_version, "", str(err))
+            return
         except WireError as err:
             log.warning("bad_reply", error=str(err))
+            return
+        if isinstance(msg, Error) and msg.code == "bad_version":
+            if not book.in_flight:
+                self.refusal = msg  # the answer to ping's hello
+            self._on_mismatch(peer_version(msg), msg.worker, msg.message)
             return
         if isinstance(msg, Error) and msg.code == "no_worker":
             # The broker is up but has no worker: not progress, so the budget still runs,
@@ -118,6 +150,25 @@ class Replies:
                 )
         elif isinstance(msg, Error):
             self._on_error(msg, st)
+
+    def _on_mismatch(self, version: int | None, worker: str, said: str) -> None:
+        """The peer speaks protocol `version`: every open sweep not answered fails with it,
+        at once (retrying, as for a worker away, would never be answered)."""
+        book = self.book
+        err = ProtocolMismatchError(self._endpoint(), version, worker, said)
+        self.mismatch = err
+        log.error(
+            "protocol_mismatch",
+            endpoint=err.endpoint,
+            peer_version=version,
+            this_version=PROTOCOL_VERSION,
+            worker=worker,
+            said=said,
+        )
+        for sweep_id, st in book.open.items():
+            if st.final is None and st.error is None:
+                st.error = err
+                book.forget(sweep_id)
 
     def _on_refusal(self, err: Error) -> None:
         """An error naming no sweep: the answer to the oldest request in flight."""

@@ -2,21 +2,24 @@
 wire carries it.
 
 An exception answering a request becomes an `error` reply (`reply_for`): a `WireError`
-is the request's fault and answers its own code; a `RobotdError` is the database or
-vision refusing (`busy` for a while: another process holds the database's write lock, or
-the disk holding it is full; else `db_error`); anything else is a bug, answered `internal`
-and logged with its traceback, and the worker goes on serving. A vision Decision becomes
-the wire's DecisionFields (`decision_fields`). The worker (offload.worker) and its learn
-ends (offload.learn_ends) answer with these.
+is the request's fault and answers its own code (a `bad_version` in the requester's own
+protocol version, with only the fields every version's error has, so an older robot reads
+it); a `RobotdError` is the database or vision refusing (`busy` for a while: another
+process holds the database's write lock, or the disk holding it is full; else
+`db_error`); anything else is a bug, answered `internal` and logged with its traceback,
+and the worker goes on serving. A vision Decision becomes the wire's DecisionFields
+(`decision_fields`). The worker (offload.worker) and its learn ends (offload.learn_ends)
+answer with these.
 """
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, cast
 
+import msgpack
 import structlog
 
-from offload.codec import WireError, pack
+from offload.codec import VersionMismatchError, WireError, pack
 from offload.learn_store import passes
 from offload.protocol import DecisionFields, Error, ErrorCode
 from robotd.errors import RobotdError
@@ -34,6 +37,8 @@ def reply_for(worker: str, err: Exception, sweep_id: str | None, seq: int | None
     (logged)."""
     if isinstance(err, WireError):
         log.warning("rejected", code=err.code, error=str(err), sweep=sweep_id, seq=seq)
+        if isinstance(err, VersionMismatchError):
+            return version_error(worker, err.peer_version, str(err), sweep_id, seq)
         return error(worker, err.code, str(err), sweep_id, seq)
     if isinstance(err, RobotdError):  # the database or vision refused
         code: ErrorCode = "busy" if passes(err) else "db_error"
@@ -65,6 +70,24 @@ def error(
             worker=worker,
         )
     )
+
+
+def version_error(
+    worker: str, version: int, message: str, sweep_id: str | None, seq: int | None
+) -> bytes:
+    """A `bad_version` error from `worker` in protocol `version` (the requester's), with
+    only the fields an error has had since version 1, so a robot of `version` reads it."""
+    header = {
+        "v": version,
+        "kind": "error",
+        "code": "bad_version",
+        "message": message[:MAX_ERROR_CHARS],
+        "sweep_id": sweep_id,
+        "seq": seq,
+        "expected_seq": None,
+        "worker": worker,
+    }
+    return cast(bytes, msgpack.packb(header, use_bin_type=True))
 
 
 def decision_fields(d: Any) -> dict[str, Any]:

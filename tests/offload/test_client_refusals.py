@@ -33,8 +33,8 @@ def big_png() -> bytes:
 
 
 def bare_refuser(code: str, message: str) -> contextlib.AbstractContextManager[str]:
-    """A ROUTER answering every request with an error naming no sweep (as a worker of
-    another protocol version does); its endpoint."""
+    """A ROUTER answering every request with an error naming no sweep (as a worker refusing
+    a header it could not read does); its endpoint."""
     reply = pack(Error(code=code, message=message, worker="old"))  # type: ignore[arg-type]
     return fake_worker(lambda parts: reply)
 
@@ -66,25 +66,29 @@ def test_an_image_over_the_workers_limit_fails_the_frame_with_its_message(
 
 def test_an_error_naming_no_sweep_fails_the_oldest_frame(tmp_path: Path, big_png: bytes) -> None:
     """An error reply without sweep_id or seq fails the frame in flight with its message."""
-    text = "protocol version 2, this side speaks 3"
+    text = "header of 70000 bytes > 65536"
     with (
-        bare_refuser("bad_version", text) as ep,
+        bare_refuser("too_large", text) as ep,
         OffloadClient([ep], tmp_path / "spool", insecure=True, timeout_s=1.0, retries=2) as c,
     ):
         c.start_sweep("s", "localise")
         c.send_frame("s", 0, 7.0, None, big_png, W, H, encoding="png")
         msg = _error(lambda: c.decision_for("s", 0, timeout_s=3))
-    assert f"bad_version: {text} (worker old rejected frame 0 of sweep s)" == msg
+    assert f"too_large: {text} (worker old rejected frame 0 of sweep s)" == msg
 
 
 def test_a_hello_refused_by_an_error_naming_no_sweep_says_so(tmp_path: Path) -> None:
-    """A ping answered only by an error naming no sweep raises that error's message."""
+    """A ping answered `bad_version` in this robot's version (a newer worker) raises the
+    mismatch, both versions named: the worker's as its message says."""
     with (
         bare_refuser("bad_version", "protocol version 2, this side speaks 3") as ep,
         OffloadClient([ep], tmp_path / "spool", insecure=True, timeout_s=0.5, retries=1) as c,
     ):
         msg = _error(lambda: c.ping(timeout_s=2))
-    assert "worker old refused hello: bad_version: protocol version 2, this side speaks 3" == msg
+    assert (
+        f"the worker at {ep} speaks protocol 3, this robotd 2: upgrade robotd and the workers"
+        " together (docs/offload.md, Upgrading)"
+    ) == msg
 
 
 def test_a_frame_over_the_welcomes_limit_is_refused_before_it_is_spooled(

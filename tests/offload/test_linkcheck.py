@@ -25,11 +25,14 @@ def test_a_worker_that_never_answers_the_hello_is_no_welcome() -> None:
 
 def test_a_worker_that_refuses_the_hello_is_refused_with_its_words() -> None:
     """A worker of another protocol version answers the hello `bad_version`: `refused`, at
-    once, the worker's name and message in the report."""
+    once, the worker's name and both versions in the report (the worker's as it says)."""
     said = Error(code="bad_version", message="this worker speaks protocol 9", worker="old")
     with fake_worker(lambda parts: pack(said)) as ep:
         t0 = time.monotonic()
         report = check_link(ep, 5.0, insecure=True)
         took_s = time.monotonic() - t0
     assert (False, "refused", True) == (report.ok, report.kind, took_s < 2.5), (report, took_s)
-    assert "worker old refused hello: bad_version: this worker speaks protocol 9" == report.error
+    assert (
+        "worker old refused: protocol version 9 (this robotd speaks 2): upgrade robotd and the"
+        " workers together (docs/offload.md, Upgrading)"
+    ) == report.error
