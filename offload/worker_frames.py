@@ -65,7 +65,7 @@ def open_learn(
         if was_read_only:
             log.info("db_writable", db=str(db.path), said="learns are stored from now on")
         stored = db.extract_config()
-        if stored is not None and stored != config.extract:
+        if stored is not None and not stored.matches(config.extract):
             raise st.refuse(extract_mismatch(db.path, stored, config))
 
 

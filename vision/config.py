@@ -16,6 +16,10 @@ from robotd.errors import ConfigError, field_errors
 _FROZEN = ConfigDict(frozen=True, extra="forbid")
 
 
+# the extraction settings a database's features may differ in (ExtractConfig.matches)
+NORMALISE_KEYS = frozenset({"normalise", "dark_high_grey", "dark_mean_grey"})
+
+
 class ExtractConfig(BaseModel):
     """SIFT through OpenCV (Lowe 2004: sigma 1.6, 3 layers per octave)."""
 
@@ -30,6 +34,31 @@ class ExtractConfig(BaseModel):
     )
     root_sift: bool = Field(False, description="RootSIFT (Hellinger) descriptors")
     max_side_px: int = Field(0, ge=0, description="downscale larger frames first; 0 = never")
+    normalise: Literal["none", "stretch", "dark"] = Field(
+        "none",
+        description="before SIFT (whose contrast threshold is absolute), stretch the "
+        "frame's 0.5th-99.5th percentile grey linearly to 0-255: never, every frame, or "
+        "only a dark frame (docs/bench.md 'Light changes')",
+    )
+    # Two stops under a well-exposed frame; a bare wall of one mid grey is not dark (at
+    # 128 / 60, 108 of ZInD's 1,152 frames, 0.5th-99.5th percentile 115-126, were
+    # stretched into noise: docs/bench.md 'Light changes').
+    dark_high_grey: int = Field(
+        64, ge=1, le=256, description="dark: a frame whose 99.5th percentile grey is below this"
+    )
+    dark_mean_grey: float = Field(
+        40.0, ge=0, le=256, description="dark: or whose mean grey is below this"
+    )
+
+    def matches(self, other: ExtractConfig) -> bool:
+        """Whether features extracted with `other` can be stored beside and matched against
+        features extracted with these settings. The normalisation is left out: it changes
+        which keypoints a dark frame gives, not what a descriptor means, so a database
+        extracted before it (`none`) serves and takes learns of `default`'s `dark` as it
+        is (a lab's upgrade needs no reextract; `offload db reextract` makes its dark
+        frames' keypoints as a new learn's)."""
+        loose = set(NORMALISE_KEYS)
+        return self.model_dump(exclude=loose) == other.model_dump(exclude=loose)
 
 
 class MatchConfig(BaseModel):
@@ -183,7 +212,7 @@ VIEW_WAIVED_BELOW = 0.15
 def _default() -> VisionConfig:
     return VisionConfig(
         name="default",
-        extract=ExtractConfig(upright=True),
+        extract=ExtractConfig(upright=True, normalise="dark"),
         score=ScoreConfig(model="votes", use_pruned=True),
         votes=VoteConfig(geometry="planar", search="hnsw", refine_heading=True, visual_turns=True),
         decide=DecideConfig(

@@ -15,7 +15,7 @@ import numpy as np
 from pydantic import BaseModel
 
 from robotd.errors import DatabaseError
-from vision.config import PRESETS, ExtractConfig, VisionConfig, preset
+from vision.config import NORMALISE_KEYS, PRESETS, ExtractConfig, VisionConfig, preset
 from vision.db_open import OpenDB
 from vision.extract import decode
 from vision.hnsw_file import graph_path
@@ -27,14 +27,16 @@ def extract_mismatch(path: Path, stored: ExtractConfig, config: VisionConfig) ->
     that differ, and a configuration that extracts as the file was (a preset, if one does),
     for every command that refuses such a file to say alike."""
     keys = [
-        k for k in ExtractConfig.model_fields if getattr(stored, k) != getattr(config.extract, k)
+        k
+        for k in ExtractConfig.model_fields
+        if k not in NORMALISE_KEYS and getattr(stored, k) != getattr(config.extract, k)
     ]
     diff = ", ".join(
         f"extract.{k} is {getattr(stored, k)!r} there, {getattr(config.extract, k)!r} in "
         f"{config.name}"
         for k in keys
     )
-    same = [name for name in PRESETS if preset(name).extract == stored]
+    same = [name for name in PRESETS if preset(name).extract.matches(stored)]
     spec = (
         same[0]
         if same
@@ -122,7 +124,7 @@ class ReadDB(OpenDB):
         DatabaseError (`extract_mismatch`) where they are not how `config` extracts, for
         every command that stores or matches features to refuse alike."""
         stored = self.extract_config()
-        if stored is not None and stored != config.extract:
+        if stored is not None and not stored.matches(config.extract):
             raise DatabaseError(extract_mismatch(self.path, stored, config))
         return stored
 

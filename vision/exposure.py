@@ -30,8 +30,12 @@ CRUSHED_GREY = 5  # at or below it, black
 # stops mean grey 18-20, 0 keypoints (2 of 6 places told); at a gain of 0.03 mean grey 4,
 # 0 keypoints; at +1.5 stops 66-84 % clipped (three times the frames to a safe decision),
 # at +2.5 stops 89-99 % (1 of 6 places safe), x6 93 %.
-# Under a mean grey of 25 is -2.5 stops or darker.
-DARK_MEAN_GREY = 25.0
+# -3 stops (mean grey 18-20) is recognised once `default` stretches dark frames before
+# SIFT (extract.normalise = dark: 18 of 18 places, 17 confident; docs/bench.md "Light
+# changes"), so only a mean under 10, four stops under or darker, is too dark: stretched,
+# such a frame is mostly its sensor noise (a gain of 0.03: 630 "keypoints" a frame). A
+# sweep at -3 stops extracted without the stretch (`thesis`) is still said, as too bare.
+DARK_MEAN_GREY = 10.0
 # More than 30 % of the pixels white is over +1 stop (well exposed: 0.0 %, with the sim's
 # exposure jitter 7 %): a third of the view has nothing left to match.
 CLIPPED_SHARE = 0.30

@@ -95,17 +95,65 @@ def extract(image: np.ndarray, cfg: ExtractConfig | None = None) -> Features:
 
 def extract_all(image: np.ndarray, cfgs: Sequence[ExtractConfig]) -> list[Features]:
     """`extract(image, cfg)` for each of `cfgs`, detecting once for all configurations that
-    differ only in how keypoints are described (`upright`, `root_sift`): detection is
-    about two thirds of the time."""
+    differ only in how keypoints are described (`upright`, `root_sift`), or in
+    `normalise` where it leaves this frame as it is: detection is about two thirds of the
+    time."""
     gray = to_gray(image)
+    seen: dict[tuple[str, int, float], np.ndarray] = {}
     found: dict[ExtractConfig, tuple[np.ndarray, float, tuple[cv2.KeyPoint, ...]]] = {}
     out = []
     for cfg in cfgs:
-        detector = cfg.model_copy(update={"upright": False, "root_sift": False})
+        how = (cfg.normalise, cfg.dark_high_grey, cfg.dark_mean_grey)
+        if how not in seen:
+            seen[how] = normalise(gray, cfg)
+        # a frame left as it is detects as without `normalise` (`thesis` beside `default`)
+        plain = _PLAIN if seen[how] is gray else {}
+        detector = cfg.model_copy(update={"upright": False, "root_sift": False, **plain})
         if detector not in found:
-            found[detector] = _detect(gray, cfg)
+            found[detector] = _detect(seen[how], cfg)
         out.append(_describe(*found[detector], cfg, gray.shape))
     return out
+
+
+_PLAIN = {k: getattr(ExtractConfig(), k) for k in ("normalise", "dark_high_grey", "dark_mean_grey")}
+
+
+def grey_stats(gray: np.ndarray) -> tuple[int, int, float]:
+    """The 0.5th and 99.5th percentile grey of a uint8 image and its mean grey, from a
+    256-bin histogram (about 0.2 ms a 320x240 frame): the q-th percentile is the least
+    grey g with at least a share q of the pixels at g or darker."""
+    hist = np.bincount(gray.ravel(), minlength=256)
+    n = int(gray.size)
+    cdf = np.cumsum(hist)
+    lo, hi = (int(np.searchsorted(cdf, q * n)) for q in (0.005, 0.995))
+    mean = float(hist @ np.arange(256)) / n
+    return lo, hi, mean
+
+
+def is_dark(gray: np.ndarray, cfg: ExtractConfig) -> bool:
+    """Whether `extract.normalise` 'dark' stretches this uint8 frame: its 99.5th percentile
+    grey below `dark_high_grey`, or its mean below `dark_mean_grey`."""
+    _, hi, mean = grey_stats(gray)
+    return _dark(hi, mean, cfg)
+
+
+def _dark(hi: int, mean: float, cfg: ExtractConfig) -> bool:
+    return hi < cfg.dark_high_grey or mean < cfg.dark_mean_grey
+
+
+def normalise(gray: np.ndarray, cfg: ExtractConfig) -> np.ndarray:
+    """The uint8 frame SIFT is given under `cfg.normalise`: as it is ('none', or 'dark'
+    for a frame that is not dark), or its 0.5th-99.5th percentile grey stretched linearly
+    to 0-255, clipped beyond ('stretch', or 'dark' for a dark frame). SIFT's contrast
+    threshold is absolute, so three stops under-exposed it finds no keypoints at all; a
+    frame of one grey is left as it is."""
+    if cfg.normalise == "none":
+        return gray
+    lo, hi, mean = grey_stats(gray)
+    if hi <= lo or (cfg.normalise == "dark" and not _dark(hi, mean, cfg)):
+        return gray
+    lut = np.clip(np.rint((np.arange(256) - lo) * (255.0 / (hi - lo))), 0, 255).astype(np.uint8)
+    return cv2.LUT(gray, lut)
 
 
 def _detect(

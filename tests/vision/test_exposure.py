@@ -1,6 +1,7 @@
-"""vision.exposure on real demo views: a well exposed sweep is fit, one at -3 stops or a
-gain of 0.03 too dark, one at +2.5 stops or x6 too clipped, and `python -m hal check`
-warns of a dark camera on the sim base and still passes."""
+"""vision.exposure on real demo views: a well exposed sweep is fit, one at -4.5 stops or
+a gain of 0.03 too dark (-3 stops fit where dark frames are stretched, else too bare), one
+at +2.5 stops or x6 too clipped, and `python -m hal check` warns of a dark camera on the
+sim base and still passes."""
 
 from __future__ import annotations
 
@@ -49,11 +50,30 @@ def test_a_well_exposed_sweep_is_fit(views: list[bytes]) -> None:
     assert (None, None, 0) == (got.problem, got.said("kitchen/A"), got.bad)
 
 
-@pytest.mark.parametrize("gain", [2.0**-3, 0.03])
-def test_a_sweep_at_minus_3_stops_or_darker_is_too_dark(views: list[bytes], gain: float) -> None:
-    """-3 stops (the walk's: 2 of 6 places told) and a gain of 0.03 say too dark."""
+@pytest.mark.parametrize("gain", [2.0**-4.5, 0.03])
+def test_a_sweep_at_minus_4_5_stops_or_darker_is_too_dark(views: list[bytes], gain: float) -> None:
+    """-4.5 stops and a gain of 0.03 (the walk's black sweep) say too dark; -3 stops, which
+    `default` recognises once it stretches dark frames, is not (below)."""
     got = _verdict([scaled(d, gain) for d in views])
     assert ("dark", 12) == (got.problem, got.bad)
+
+
+def test_minus_3_stops_is_fit_where_dark_frames_are_stretched_else_bare(
+    views: list[bytes],
+) -> None:
+    """-3 stops (mean grey about 18): with `default`'s extraction, which stretches a dark
+    frame before SIFT, its keypoints come back and nothing is said; without the stretch
+    (`thesis`'s) SIFT finds next to none and the sweep is too bare."""
+    from vision.config import preset
+
+    dark = [scaled(d, 2.0**-3) for d in views]
+    said = {}
+    for name in ("default", "thesis"):
+        cfg = preset(name).extract
+        got = visit_exposure(dark, [len(extract(decode(d), cfg)) for d in dark])
+        assert got is not None
+        said[name] = got.problem
+    assert {"default": None, "thesis": "bare"} == said
 
 
 @pytest.mark.parametrize("gain", [2.0**2.5, 6.0])
