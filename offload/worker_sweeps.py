@@ -97,7 +97,8 @@ class HeldSweeps(dict[tuple[str, str], HeldSweep]):
         sweep goes first (it is kept only to answer a repeated end, which a replay answers
         as well), and a sweep being stored never: the learn thread answers it. Without
         CURVE every robot is the peer "", and this is the least recently used sweep of all.
-        Only a live sweep dropped is a warning: its robot has to replay it."""
+        Only a live sweep dropped is a warning (its robot has to replay it); a finished one
+        dropped is a debug line."""
         held = Counter(k[0] for k in self)
         held[peer] += 1
         victim = min(
@@ -110,7 +111,9 @@ class HeldSweeps(dict[tuple[str, str], HeldSweep]):
             ),
         )
         finished = self[victim].final is not None
-        (log.info if finished else log.warning)(
+        # a finished sweep's eviction is routine once max_sweeps are held (a soak: 702 an
+        # hour at info), a live one's costs its robot a replay
+        (log.debug if finished else log.warning)(
             "sweep_evicted",
             sweep=victim[1],
             robot=self[victim].robot,
