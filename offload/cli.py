@@ -17,6 +17,7 @@ import threading
 from collections.abc import Iterator
 from pathlib import Path
 
+from robotd.ctl_args import VersionAction
 from robotd.errors import DatabaseBusyError, RobotdError
 
 # One module a command group; each defines register(subparsers).
@@ -52,6 +53,7 @@ def build_parser() -> argparse.ArgumentParser:
         epilog=EXIT_CODES,
         formatter_class=argparse.RawDescriptionHelpFormatter,  # the epilog's lines kept
     )
+    parser.add_argument("--version", action=VersionAction)  # the release, protocol, schemas
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name in _GROUPS:
         importlib.import_module(name).register(sub)

@@ -147,13 +147,13 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
 
 def writing(path: Path, create: bool = True) -> KeypointDB:
     """The database a command writes, opened (and migrated: a write needs this program's
-    schema); a file it upgraded is said on stderr, once, since the older program a lab
-    may roll back to cannot open it then."""
+    schema); a file it upgraded is said on stderr, once, with the copy kept of it as it
+    was, since the older program a lab may roll back to cannot open it then."""
     from vision.database import KeypointDB
 
     db = KeypointDB(path, create=create)
     if db.migrated is not None:
-        print(f"offload: {upgraded(path, *db.migrated)}", file=sys.stderr)
+        print(f"offload: {upgraded(path, *db.migrated, found=db.kept_found)}", file=sys.stderr)
     return db
 
 
@@ -450,17 +450,32 @@ def _stats(args: argparse.Namespace) -> int:
     with KeypointDB(args.db, create=False, read_only=True) as db:
         graph = _graph(db, preset(args.config))
         exposures = stored_exposures(db)
+        version = db.schema_version()  # the file's own: read only, never migrated here
         if args.json:
             got = {f"{p}/{v}": e.as_dict() for (p, v), e in exposures.items()}
-            _print_stats(db.stats(), True, graph, args.config, {"exposure": got})
+            more = {"exposure": got, "schema_version": version}
+            _print_stats(db.stats(), True, graph, args.config, more)
             return 0
         _print_stats(db.stats(), False, graph, args.config)
+    print(f"keypoint database: {schema_said(version)}")
     # per visit, too dark, clipped or bare to localise from (vision.exposure)
     for (p, v), e in exposures.items():
         said = e.said(f"{p}/{v}")
         if said:
             print(f"warning: {said}")
     return 0
+
+
+def schema_said(version: int) -> str:
+    """A file's schema `version` as `offload db stats` says it: where it is older than this
+    program's, what the next command that writes does to it, which a lab rolling back must
+    know before it runs one."""
+    if version >= SCHEMA_VERSION:
+        return f"schema {version}"
+    return (
+        f"schema {version} (this offload writes {SCHEMA_VERSION}: the next command that writes"
+        f" migrates it, after which an offload of schema {version} cannot open it)"
+    )
 
 
 def _graph(db: KeypointDB, cfg: VisionConfig) -> GraphFile:

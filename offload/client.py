@@ -252,9 +252,16 @@ class OffloadClient:
         log.info("sweep_resume", sweep=sweep_id, frames=len(seqs))
         return seqs
 
+    def take_link_counts(self, sweep_id: str) -> dict[str, int]:
+        """What the link cost the sweep since the last call: `reconnects` (a dropped or
+        silent connection, reopened) and `frames_replayed` (sent again from the spool to a
+        worker that did not know the sweep: one restarted), where not 0."""
+        return self._replies.link_counts.pop(sweep_id, {})
+
     def abandon(self, sweep_id: str) -> None:
         """Forget a sweep and delete its spooled frames (e.g. the job was cancelled)."""
         self._book.open.pop(sweep_id, None)
+        self._replies.link_counts.pop(sweep_id, None)
         self._book.forget(sweep_id)
         self.spool.drop(sweep_id)
 
@@ -368,6 +375,8 @@ class OffloadClient:
         self._book.failed_try()
         old = self._link.fail_over()
         resend = self._book.resend_unanswered()
+        for sweep_id in self._book.open:
+            self._replies.count(sweep_id, "reconnects")
         log.warning(
             "reconnect", was=old, now=self.endpoint, attempt=self._book.failures, resend=resend
         )

@@ -77,6 +77,13 @@ class Replies:
         self.max_image_bytes: int | None = None  # the last Welcome's limit
         self.refusal: Error | None = None  # an error answering nothing in flight (a hello)
         self.mismatch: ProtocolMismatchError | None = None  # the peer speaks another version
+        # per sweep: `reconnects` (the client's) and `frames_replayed`, for robotd's record
+        self.link_counts: dict[str, dict[str, int]] = {}
+
+    def count(self, sweep_id: str, key: str, n: int = 1) -> None:
+        """Add `n` to the sweep's `key` in `link_counts`."""
+        counts = self.link_counts.setdefault(sweep_id, {})
+        counts[key] = counts.get(key, 0) + n
 
     def take(self, parts: list[bytes]) -> None:
         """Apply one reply (its frames as received). Raises WorkerUnavailableError where
@@ -208,6 +215,7 @@ class Replies:
             start = err.expected_seq if err.code == "out_of_order" and err.expected_seq else 0
             book.forget(err.sweep_id)
             todo = book.requeue(err.sweep_id, st, start)
+            self.count(err.sweep_id, "frames_replayed", todo - (st.frame_count is not None))
             log.warning(
                 "replay",
                 sweep=err.sweep_id,

@@ -10,6 +10,7 @@ through the daemon's `enqueue`, `stop` and `cancel`, which are safe against its 
 from __future__ import annotations
 
 import contextlib
+import math
 import time
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
@@ -18,6 +19,7 @@ from pydantic import ValidationError
 
 from robotd.base_connect import RETRY_S
 from robotd.errors import HalError, JobError, field_errors
+from robotd.jobs import KINDS, STATES
 from robotd.settings import STOP_ON, SweepSection
 from vision.names import NAME_RULE, check_name
 
@@ -228,8 +230,34 @@ def _rotate(d: Daemon, req: dict[str, Any]) -> dict[str, Any]:
 
 
 def _jobs(d: Daemon, req: dict[str, Any]) -> dict[str, Any]:
+    """The newest `limit` jobs, only those in `states`, of `kinds` and created at or after
+    `since_s` (seconds since the epoch) where the request gives them."""
+    states = _among(req, "states", STATES)
+    kinds = _among(req, "kinds", KINDS)
+    since_s = req.get("since_s")
+    if since_s is not None and (
+        isinstance(since_s, bool)
+        or not isinstance(since_s, (int, float))
+        or not math.isfinite(since_s)
+    ):
+        raise ValueError(f"since_s must be a time in seconds since the epoch, got {since_s!r}")
     pending = d.stop_pending  # read before the store: the loop may write it meanwhile
-    return {"jobs": [_as_robotd_holds(j, pending) for j in d.store.list(limit=_limit(req, 20))]}
+    listed = d.store.list(limit=_limit(req, 20), states=states, kinds=kinds, since_s=since_s)
+    return {"jobs": [_as_robotd_holds(j, pending) for j in listed]}
+
+
+def _among(req: dict[str, Any], key: str, allowed: tuple[str, ...]) -> tuple[str, ...] | None:
+    """The request's `key`, a list of names each in `allowed`, or None where it gives none;
+    ValueError naming the value and what is allowed otherwise."""
+    given = req.get(key)
+    if given is None:
+        return None
+    if not isinstance(given, list) or not given:
+        raise ValueError(f"{key} must be a list of {', '.join(allowed)}, got {given!r}")
+    wrong = [v for v in given if v not in allowed]
+    if wrong:
+        raise ValueError(f"{key}: unknown {wrong[0]!r}: expected one of {', '.join(allowed)}")
+    return tuple(given)
 
 
 def _job(d: Daemon, req: dict[str, Any]) -> dict[str, Any]:

@@ -1,7 +1,7 @@
 """robotctl's command line: its parser, its argument types, and its usage errors, which
 with --json are also a JSON error object (`code` "usage") on stdout, so a script that reads
 robotctl's JSON gets an answer on every exit 2. Each command's --help ends with the exit
-codes (robotd.exit_codes).
+codes (robotd.exit_codes). Also the --version that robotd, robotctl and offload share.
 """
 
 from __future__ import annotations
@@ -10,14 +10,24 @@ import argparse
 import json
 import math
 import os
+import re
 import sys
+import time
 from collections.abc import Callable, Sequence
+from datetime import datetime
 from typing import NoReturn
 
 from robotd.exit_codes import epilog
 
 DEFAULT_SOCKET = "/run/robotd/control.sock"
+DISTRIBUTION = "robot-placerec"  # pyproject's [project] name: the release installed
 WORKER_MAX_TIMEOUT_S = 60.0  # robotd.workercheck.MAX_TIMEOUT_S: importing it takes 0.5 s (ZeroMQ)
+# robotd.jobs' STATES and KINDS (a test holds them equal): importing it opens vision's modules
+JOB_STATES = ("queued", "running", "interrupted", "succeeded", "failed", "cancelled")
+JOB_KINDS = ("learn", "localise", "rotate")
+_UNIT_S = {"d": 86400.0, "h": 3600.0, "m": 60.0, "s": 1.0}
+_DURATION = re.compile(r"(?:\d+(?:\.\d+)?[dhms])+")
+_SINCE_FORMS = "a duration (2h, 30m, 1h30m, 45s, 1d), an ISO time (2026-12-25T14:00) or HH:MM today"
 
 
 class _Parser(argparse.ArgumentParser):
@@ -30,6 +40,52 @@ class _Parser(argparse.ArgumentParser):
         if self.json_usage:
             print(json.dumps({"ok": False, "code": "usage", "error": f"{self.prog}: {message}"}))
         super().error(message)  # the plain text on stderr, and exit 2, as always
+
+
+def version_said(prog: str) -> str:
+    """`prog --version`'s line: the release installed (its package's version), the wire
+    protocol robotd and the workers speak (a peer of another is answered `bad_version`),
+    the keypoint database schema offload writes (an offload of an older one cannot open a
+    file this one wrote to) and robotd's job store schema: what a lab compares across its
+    robots and laptops before and after an upgrade (docs/offload.md section 6)."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    from offload.protocol import PROTOCOL_VERSION
+    from robotd.jobs_file import SCHEMA_VERSION as JOBS_SCHEMA_VERSION
+    from vision.schema import SCHEMA_VERSION
+
+    try:
+        release = version(DISTRIBUTION)
+    except PackageNotFoundError:
+        release = f"unknown ({DISTRIBUTION} not installed: run from a source tree)"
+    return (
+        f"{prog} {release}: wire protocol {PROTOCOL_VERSION}, keypoint database schema"
+        f" {SCHEMA_VERSION}, job store schema {JOBS_SCHEMA_VERSION}"
+    )
+
+
+class VersionAction(argparse.Action):
+    """`--version`: print `version_said` and exit 0, importing what it reads only then (a
+    command that is not asked for it starts as fast as before)."""
+
+    def __init__(self, option_strings: Sequence[str], dest: str = argparse.SUPPRESS) -> None:
+        super().__init__(
+            option_strings,
+            dest,
+            nargs=0,
+            default=argparse.SUPPRESS,
+            help="print the release, wire protocol and schema versions, and exit",
+        )
+
+    def __call__(
+        self,
+        parser: argparse.ArgumentParser,
+        namespace: argparse.Namespace,
+        values: str | Sequence[object] | None,
+        option_string: str | None = None,
+    ) -> NoReturn:
+        print(version_said(parser.prog))
+        parser.exit()
 
 
 def wants_json(argv: Sequence[str]) -> bool:
@@ -74,6 +130,57 @@ def _count(text: str) -> int:
     return value
 
 
+def _names(what: str, allowed: tuple[str, ...]) -> Callable[[str], list[str]]:
+    """An argparse type: one or more of `allowed`, comma-separated (`failed,interrupted`);
+    a name not among them is a usage error naming it and what is allowed."""
+
+    def parse(text: str) -> list[str]:
+        names = [n.strip() for n in text.split(",")]
+        for name in names:
+            if name not in allowed:
+                got = f"{name!r}" if name else f"an empty {what} in {text!r}"
+                raise argparse.ArgumentTypeError(
+                    f"unknown {what} {got}: expected one or more of {', '.join(allowed)},"
+                    " comma-separated"
+                )
+        return list(dict.fromkeys(names))
+
+    return parse
+
+
+def since_s(text: str, now_s: float | None = None) -> float:
+    """`--since WHEN` as seconds since the epoch: a duration back from `now_s` (default
+    now: `2h`, `30m`, `1h30m`, `45s`, `1d`), an ISO time (`2026-12-25T14:00`, local time
+    where it names no zone) or `HH:MM` (or HH:MM:SS) today, local time. Raises
+    argparse.ArgumentTypeError naming `text` and the forms taken, also for a time of day
+    later than now (one of yesterday's needs its date)."""
+    now = time.time() if now_s is None else now_s
+    word = text.strip()
+    if _DURATION.fullmatch(word):
+        parts = re.findall(r"(\d+(?:\.\d+)?)([dhms])", word)
+        return now - sum(float(n) * _UNIT_S[unit] for n, unit in parts)
+    today = re.fullmatch(r"(\d{1,2}):(\d{2})(?::(\d{2}))?", word)
+    try:
+        if today:
+            hour, minute, second = (int(g or 0) for g in today.groups())
+            when = datetime.fromtimestamp(now).replace(
+                hour=hour, minute=minute, second=second, microsecond=0
+            )
+        else:
+            when = datetime.fromisoformat(word)
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"{text!r} is not a time: expected {_SINCE_FORMS}"
+        ) from None
+    at_s = when.timestamp()  # a naive time is local
+    if today and at_s > now:
+        raise argparse.ArgumentTypeError(
+            f"{text!r} today is later than now: give yesterday's with its date"
+            f" ({datetime.fromtimestamp(at_s - 86400):%Y-%m-%dT%H:%M})"
+        )
+    return at_s
+
+
 def build_parser(json_usage: bool = False) -> argparse.ArgumentParser:
     """robotctl's parser; with `json_usage`, a usage error is also printed as JSON."""
     top = argparse.ArgumentParser(add_help=False)
@@ -96,6 +203,7 @@ def build_parser(json_usage: bool = False) -> argparse.ArgumentParser:
         epilog=epilog(),
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
+    p.add_argument("--version", action=VersionAction)
     sub: argparse._SubParsersAction[_Parser] = p.add_subparsers(
         dest="command", required=True, metavar="COMMAND"
     )
@@ -153,6 +261,24 @@ def build_parser(json_usage: bool = False) -> argparse.ArgumentParser:
     jobs = command("jobs", "the queue and its history")
     jobs.add_argument(
         "--limit", type=_count, default=20, metavar="N", help="the newest N jobs (20)"
+    )
+    jobs.add_argument(
+        "--state",
+        type=_names("state", JOB_STATES),
+        metavar="STATE[,STATE]",
+        help=f"only jobs in these states: {', '.join(JOB_STATES)}",
+    )
+    jobs.add_argument(
+        "--kind",
+        type=_names("kind", JOB_KINDS),
+        metavar="KIND[,KIND]",
+        help=f"only jobs of these kinds: {', '.join(JOB_KINDS)}",
+    )
+    jobs.add_argument(
+        "--since",
+        type=since_s,
+        metavar="WHEN",
+        help=f"only jobs queued since WHEN: {_SINCE_FORMS}",
     )
     one = command("job", "one job: its state, result and whole error")
     one.add_argument("id", type=int, help="the job's id (robotctl jobs lists them)")

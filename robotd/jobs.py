@@ -34,6 +34,7 @@ _T = TypeVar("_T")
 
 KINDS = ("learn", "localise", "rotate")
 FINISHED = ("succeeded", "failed", "cancelled")
+STATES = ("queued", "running", "interrupted", *FINISHED)
 
 
 @dataclass(frozen=True)
@@ -150,20 +151,31 @@ class JobStore:
         """The job `job_id`. Raises JobError when there is none."""
         return self._tx(lambda db: self._get(db, job_id))
 
-    def list(self, limit: int = 50, states: tuple[str, ...] | None = None) -> list[Job]:
-        """The newest `limit` jobs, newest first, optionally only in `states`."""
+    def list(
+        self,
+        limit: int = 50,
+        states: tuple[str, ...] | None = None,
+        kinds: tuple[str, ...] | None = None,
+        since_s: float | None = None,
+    ) -> builtins.list[Job]:
+        """The newest `limit` jobs, newest first, optionally only those in `states`, of
+        `kinds` and created at or after `since_s` (seconds, the store's clock)."""
+        where: builtins.list[str] = []
+        args: builtins.list[Any] = []
+        for column, values in (("state", states), ("kind", kinds)):
+            if values:
+                where.append(f"{column} IN ({','.join('?' * len(values))})")
+                args.extend(values)
+        if since_s is not None:
+            where.append("created_s >= ?")
+            args.append(since_s)
+        sql = "SELECT * FROM jobs"
+        if where:
+            sql += " WHERE " + " AND ".join(where)
+        sql += " ORDER BY id DESC LIMIT ?"
 
-        def fn(db: sqlite3.Connection) -> list[Job]:
-            rows: Iterable[sqlite3.Row]
-            if states:
-                marks = ",".join("?" * len(states))
-                rows = db.execute(
-                    f"SELECT * FROM jobs WHERE state IN ({marks}) ORDER BY id DESC LIMIT ?",
-                    (*states, limit),
-                ).fetchall()
-            else:
-                rows = db.execute("SELECT * FROM jobs ORDER BY id DESC LIMIT ?", (limit,))
-            return [_row_to_job(r) for r in rows]
+        def fn(db: sqlite3.Connection) -> builtins.list[Job]:
+            return [_row_to_job(r) for r in db.execute(sql, (*args, limit)).fetchall()]
 
         return self._tx(fn)
 

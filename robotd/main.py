@@ -1,6 +1,6 @@
 """`robotd`: the robot daemon (systemd service). Usage::
 
-    robotd [--config /etc/robotd/robotd.toml] [--print-config]
+    robotd [--config /etc/robotd/robotd.toml] [--print-config] [--version]
 
 Start-up: settings and the base and camera URLs (a typo or bad value exits 2 naming the
 key), logging, the state and spool folders (a probe file made and removed in each: one robotd
@@ -28,6 +28,7 @@ import tomli_w
 
 from robotd import logs
 from robotd.control import ControlServer, EventBus, bus_log_processor
+from robotd.ctl_args import VersionAction
 from robotd.diskspace import check_writable, full_message, not_writable
 from robotd.errors import (
     ConfigError,
@@ -38,7 +39,7 @@ from robotd.errors import (
     UrlError,
 )
 from robotd.notify import Heartbeat, Notifier, watchdog_interval_s
-from robotd.settings import Settings, effective_toml, load_settings
+from robotd.settings import DEFAULT_RETRY_MAX_S, Settings, effective_toml, load_settings
 from robotd.statelock import StateLock
 from vision.db_file import is_full
 
@@ -51,7 +52,26 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--print-config", action="store_true", help="print the effective settings and exit"
     )
+    p.add_argument("--version", action=VersionAction)
     return p
+
+
+def config_text(s: Settings) -> str:
+    """The effective settings as --print-config prints them: TOML that loads back to the
+    same settings, and each setting left unset (None, which TOML cannot hold, so it would
+    be left out and a lab not know it is there) as a comment at the end of its section
+    with the value it takes."""
+    lines = tomli_w.dumps(effective_toml(s)).splitlines()
+    unset = []
+    if s.jobs.retry_max_s is None:
+        said = f"unset: {DEFAULT_RETRY_MAX_S:g} s, or retry_after_s if longer"
+        unset.append(("jobs", f"# retry_max_s = {s.jobs.retry_cap_s!r}   # {said}"))
+    for section, line in unset:
+        at = lines.index(f"[{section}]") + 1
+        while at < len(lines) and lines[at] and not lines[at].startswith("["):
+            at += 1  # past the section's keys, to the blank line before the next one
+        lines.insert(at, line)
+    return "\n".join(lines) + "\n"
 
 
 def make_link(s: Settings) -> Any:
@@ -265,7 +285,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"robotd: {err}", file=sys.stderr)
         return 2
     if args.print_config:
-        sys.stdout.write(tomli_w.dumps(effective_toml(s)))
+        sys.stdout.write(config_text(s))
         return 0
     logs.configure(s.log.format, s.log.level, extra=[bus_log_processor(_BUS)])
     try:

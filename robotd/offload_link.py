@@ -36,6 +36,9 @@ class OffloadLink(Protocol):
 
     def resume(self, sweep_id: str) -> Any: ...
 
+    # the sweep's reconnects and frames replayed since the last call (the job's record)
+    def take_link_counts(self, sweep_id: str) -> dict[str, int]: ...
+
     # robotd's status reads it from the control thread: what waits for the worker now
     def waiting(self) -> dict[str, Any] | None: ...
 

@@ -5,7 +5,7 @@
                                                             live progress, then scores + decision
     robotctl rotate DEG
     robotctl stop                                           immediate, bypasses the queue
-    robotctl jobs [--limit N]
+    robotctl jobs [--limit N] [--state S[,S]] [--kind K[,K]] [--since WHEN]
     robotctl job ID                                         one job, its error whole
     robotctl cancel ID
     robotctl wait ID [--timeout S]                          follow a job to its end, through
@@ -153,6 +153,13 @@ def cmd_stop(args: argparse.Namespace) -> int:
 
 
 def cmd_jobs(args: argparse.Namespace) -> int:
+    # only the filters given: a request without them lists every job, as before
+    asked = {
+        k: v
+        for k, v in (("states", args.state), ("kinds", args.kind), ("since_s", args.since))
+        if v is not None
+    }
+
     def show(r: dict[str, Any]) -> None:
         from rich.table import Table
 
@@ -169,11 +176,29 @@ def cmd_jobs(args: argparse.Namespace) -> int:
             t.add_row(
                 str(j["id"]), j["kind"], _state(j), when, _what(j), _frames(j), short_error(out)
             )
-        OutputConsole().print(t)
+        if not r["jobs"] and asked:
+            print(f"no job matches: {_filters(args)}")
+            return
+        # piped: one line a job, however wide (robotd.ctl_console)
+        OutputConsole(unbounded_when_piped=True).print(t)
         if cut:
             print("(errors cut short: robotctl job ID says a job's whole error)")
 
-    return _simple(args, {"cmd": "jobs", "limit": args.limit}, show)
+    return _simple(args, {"cmd": "jobs", "limit": args.limit, **asked}, show)
+
+
+def _filters(args: argparse.Namespace) -> str:
+    """What `robotctl jobs` was asked to list: `state failed or interrupted, kind
+    localise, queued since 2026-12-25 14:00:00` (local time)."""
+    said = []
+    if args.state:
+        said.append(f"state {' or '.join(args.state)}")
+    if args.kind:
+        said.append(f"kind {' or '.join(args.kind)}")
+    if args.since is not None:
+        since = time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(args.since))
+        said.append(f"queued since {since}")
+    return ", ".join(said)
 
 
 def cmd_job(args: argparse.Namespace) -> int:
@@ -183,6 +208,7 @@ def cmd_job(args: argparse.Namespace) -> int:
             *job_times(j, time.time()),
             ("what", _what(j)),
             ("frames", _frames(j)),
+            ("worker link", _link_cost(j)),
             ("result", outcome(j["kind"], j.get("result") or {})),
             ("error", j.get("error")),  # whole, where `jobs` cuts it short
         )
@@ -214,6 +240,18 @@ def _what(j: dict[str, Any]) -> str:
 def _frames(j: dict[str, Any]) -> str:
     """The frames a sweep's result was made from, else those sent so far."""
     return str((j.get("result") or {}).get("frames", j["progress"].get("frames_sent", "")))
+
+
+def _link_cost(j: dict[str, Any]) -> str:
+    """What the worker link cost a sweep (robotd.sweep_frames records it): `2 reconnects,
+    13 frames sent again`; empty where it cost nothing (a job that looks clean was)."""
+    p = j.get("progress") or {}
+    said = []
+    if p.get("reconnects"):
+        said.append(counted(int(p["reconnects"]), "reconnect"))
+    if p.get("frames_replayed"):
+        said.append(f"{counted(int(p['frames_replayed']), 'frame')} sent again")
+    return ", ".join(said)
 
 
 def cmd_cancel(args: argparse.Namespace) -> int:

@@ -271,7 +271,14 @@ class Sweeps(SweepFrames, SweepResume):
             self._await_base(job, why, restarts)
         # numbered over both kinds: a sweep id the worker held answers with its old replies
         new = f"{job.params['sweep_id']}-{restarts + jumps + 1}"
-        keep = ("frames_planned", "coarse_deg", "link_restarts", "odometry_restarts")
+        keep = (
+            "frames_planned",
+            "coarse_deg",
+            "link_restarts",
+            "odometry_restarts",
+            "reconnects",  # what the worker link cost before the restart stays counted
+            "frames_replayed",
+        )
         progress = {k: progress[k] for k in keep if k in progress}
         progress.update(sweep_id=new)
         if odometry:

@@ -20,7 +20,7 @@ from hal.camera import Camera, Frame
 from robotd.base_link import check_link
 from robotd.errors import HalError, HalTimeoutError
 from robotd.headings import wrap_deg
-from robotd.jobs import Job
+from robotd.jobs import Job, JobStore
 from robotd.offload_link import OffloadLink, as_dict
 from robotd.settings import Settings
 
@@ -36,6 +36,7 @@ class SweepFrames:
     base: Base
     camera: Camera
     link: OffloadLink
+    store: JobStore
     publish: Callable[..., None]
     clock: Callable[[], float]
     last_decision: dict[str, Any]
@@ -113,8 +114,15 @@ class SweepFrames:
         progress: dict[str, Any],
     ) -> dict[str, Any]:
         """Read the decisions that have arrived; return the newest of `sweep_id`'s. The
-        earliest safe one's frame count and place go in `progress` (safe_at)."""
+        earliest safe one's frame count and place go in `progress` (safe_at), and what the
+        link cost the sweep meanwhile (reconnects, frames_replayed) is added to it and
+        recorded: the job's record, where a worker restarted mid-sweep shows."""
         got = self.link.decisions(timeout_s=timeout_s) or []
+        costs = self.link.take_link_counts(sweep_id)
+        for key, n in costs.items():
+            progress[key] = int(progress.get(key, 0)) + n
+        if costs:
+            self.store.set_progress(job.id, progress)
         if not isinstance(got, (list, tuple)):
             got = [got]
         for d in got:

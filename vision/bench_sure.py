@@ -92,14 +92,15 @@ def _hits(run: dict[str, Any]) -> dict[str, dict[tuple[str, str, str], bool]]:
     """Per query (fold, place, visit), whether each counted measure holds for it: top-1 and
     confident right, or under lopo a false alarm (any confident answer: the place is not
     taught)."""
-    qs = {(q["fold"], q["place"], q["visit"]): q for q in run["queries"]}
+    qs = {(q.get("fold"), q.get("place"), q.get("visit")): q for q in run["queries"]}
+    if len(qs) != len(run["queries"]):  # queries not told apart by name: nothing to pair
+        return {}
+    sure = {k: q.get("confident") for k, q in qs.items()}
     if run["protocol"] == "lopo":
-        return {"false alarms": {k: q["confident"] is not None for k, q in qs.items()}}
+        return {"false alarms": {k: c is not None for k, c in sure.items()}}
     return {
-        "top-1": {k: bool(q["correct"]) for k, q in qs.items()},
-        "confident right": {
-            k: q["confident"] is not None and bool(q["confident"]["correct"]) for k, q in qs.items()
-        },
+        "top-1": {k: bool(q.get("correct")) for k, q in qs.items()},
+        "confident right": {k: c is not None and bool(c.get("correct")) for k, c in sure.items()},
     }
 
 
@@ -108,6 +109,8 @@ def paired_line(a: str, run: dict[str, Any], b: str, other: dict[str, Any]) -> s
     exact test: how many each gets and the other not, and the chance of so uneven a split
     were they as good); None where their queries are not the same."""
     ha, hb = _hits(run), _hits(other)
+    if not ha or not hb:
+        return None
     said = []
     for name, by_a in ha.items():
         by_b = hb[name]

@@ -1,21 +1,24 @@
 """A keypoint database file opened as this program reads it, the base of
 vision.database.KeypointDB: the connection made (read-only where the file or its folder
 cannot be written, or where asked), ours told from another program's file before anything
-is written into it, the schema migrated (or an older one read as it is, through views),
-the transactions every write runs in (refused by name where the file is read-only), and
-SQLite's integrity check of the whole file."""
+is written into it, the schema migrated, a copy of the file as it was kept first (or an
+older one read as it is, through views), the transactions every write runs in (refused by
+name where the file is read-only), and SQLite's integrity check of the whole file."""
 
 from __future__ import annotations
 
+import shutil
 import sqlite3
 from pathlib import Path
 from types import TracebackType
 from typing import Self
 
-from robotd.errors import DatabaseError
+from robotd.errors import DatabaseError, DiskFullError
 from vision.db_file import (
     BUSY_TIMEOUT_S,
+    NEARLY_FULL_BYTES,
     Transaction,
+    backup,
     check_kind,
     check_path,
     connect,
@@ -28,7 +31,7 @@ from vision.db_file import (
     use_wal,
     writable,
 )
-from vision.schema import MIGRATIONS, SCHEMA_VERSION, newer, read_as_current
+from vision.schema import MIGRATIONS, SCHEMA_VERSION, backup_path, newer, read_as_current
 
 
 class OpenDB:
@@ -37,7 +40,10 @@ class OpenDB:
 
     def __init__(self, path: str | Path, *, create: bool = True, read_only: bool = False) -> None:
         """Open (or, with `create`, make) the file and migrate it to this program's schema,
-        `migrated` then saying from which version to which. With `read_only` (a command
+        `migrated` then saying from which version to which and `kept` where the copy of
+        the file as it was is (`_keep_copy`; `kept_found`: it was there already). Raises
+        DiskFullError, the file left as it was, where the disk has no room for that copy.
+        With `read_only` (a command
         that only reads) it is never written: a file of an older schema is read as it is
         (vision.schema.read_as_current), so the older program can still open it."""
         self.path = Path(path)
@@ -46,6 +52,8 @@ class OpenDB:
         self.read_only = read_only or mounted_ro
         self._asked_read_only = read_only
         self.migrated: tuple[int, int] | None = None
+        self.kept: Path | None = None
+        self.kept_found = False
         try:
             self._conn = connect(self.path, mounted_ro)
         except sqlite3.Error as err:
@@ -89,6 +97,7 @@ class OpenDB:
     def _migrate(self) -> None:
         # 0: a new file, made rather than upgraded (nothing older held it): nothing to say
         first = version = self._conn.execute("PRAGMA user_version").fetchone()[0]
+        stepped = False
         while version < SCHEMA_VERSION:
             with self._tx():
                 # read again under the write lock: another process opening the file at the
@@ -97,6 +106,11 @@ class OpenDB:
                 version = self._conn.execute("PRAGMA user_version").fetchone()[0]
                 if version >= SCHEMA_VERSION:
                     break
+                if version > 0 and not stepped:
+                    # under the write lock, so the copy is the file as the older program
+                    # left it, not one another process is migrating meanwhile
+                    self._keep_copy(version)
+                stepped = True
                 for stmt in MIGRATIONS[version].split(";"):
                     if stmt.strip():
                         self._conn.execute(stmt)
@@ -105,6 +119,52 @@ class OpenDB:
                 start = version if self.migrated is None else self.migrated[0]
                 self.migrated = (start, version + 1)
             version += 1
+
+    def _keep_copy(self, version: int) -> None:
+        """Before the first migration step of a file of schema `version`, copy it whole as
+        it stands (SQLite's online backup, its write-ahead log in it, read by a second
+        connection: this one holds the write lock, which SQLite's backup refuses to read
+        through) to `backup_path`, the file an offload of that schema opens: a lab that
+        upgraded without a backup can still roll back. One there already is kept, not
+        overwritten (`kept_found`). A disk without room for it: DiskFullError naming the
+        space needed, before anything is migrated."""
+        out = backup_path(self.path, version)
+        self.kept = out
+        if out.exists():
+            self.kept_found = True
+            return
+        pages, size = (
+            self._conn.execute(f"PRAGMA {name}").fetchone()[0]
+            for name in ("page_count", "page_size")
+        )
+        needed = pages * size + NEARLY_FULL_BYTES  # the copy, and the migration's few pages
+        free = shutil.disk_usage(self.path.parent).free
+        if free < needed:
+            raise self._no_room(version, out, needed, free)
+        reader = sqlite3.connect(self.path.resolve().as_uri() + "?mode=ro", uri=True)
+        try:
+            backup(reader, out)
+        except FileExistsError:  # an older program's copy, made meanwhile: kept
+            self.kept_found = True
+        except (sqlite3.Error, OSError) as err:
+            if is_full(err):
+                raise self._no_room(version, out, needed, free) from err
+            raise DatabaseError(
+                f"{self.path}: not upgraded from schema {version} to {SCHEMA_VERSION}: the"
+                f" copy of it as it was, {out}, could not be written ({err}); the file is as"
+                " it was"
+            ) from err
+        finally:
+            reader.close()
+
+    def _no_room(self, version: int, out: Path, needed: int, free: int) -> DiskFullError:
+        return DiskFullError(
+            f"{self.path}: not upgraded from schema {version} to {SCHEMA_VERSION}: the copy of"
+            f" it as it was, {out}, kept before a migration, needs {needed / 1e6:.1f} MB and"
+            f" the disk holding it has {free / 1e6:.1f} MB free (df {self.path.parent}); free"
+            f" space and start again (the file is as it was: an offload of schema {version}"
+            " still opens it)"
+        )
 
     def check_writable(self) -> bool:
         """Whether the file can be written here now (two access() calls). One opened
@@ -116,6 +176,7 @@ class OpenDB:
             again = OpenDB(self.path, create=False)
             self.close()
             self._conn, self.read_only, self.migrated = again._conn, False, again.migrated
+            self.kept, self.kept_found = again.kept, again.kept_found
         return not self.read_only and writable(self.path)
 
     def _tx(self, wait_s: float = BUSY_TIMEOUT_S) -> Transaction:

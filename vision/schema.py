@@ -96,14 +96,30 @@ def read_as_current(conn: sqlite3.Connection, version: int) -> None:
             conn.executescript(sql.replace("CREATE TABLE", "CREATE TEMP TABLE"))
 
 
-def upgraded(path: Path, old: int, new: int) -> str:
+def backup_path(path: Path, version: int) -> Path:
+    """Where the program that migrates `path` from schema `version` first keeps a copy of
+    it as it was (vision.db_open): `places.sqlite.schema3.bak`, named after the old version,
+    so the copy an older offload opens is found beside the file without a lab's backup."""
+    return path.with_name(f"{path.name}.schema{version}.bak")
+
+
+def upgraded(path: Path, old: int, new: int, *, found: bool = False) -> str:
     """What a program that migrated `path` from schema `old` to `new` says, once: a lab
-    rolling back must know the older program cannot open the file now, and how to go back."""
+    rolling back must know the older program cannot open the file now, where the copy of
+    it as it was is kept (`backup_path`; `found`: one was there already, not overwritten),
+    and how to go back."""
+    kept = backup_path(path, old)
+    when = (
+        "there before this upgrade, not overwritten: it may be older"
+        if found
+        else "copied before the first step"
+    )
     return (
         f"{path}: keypoint database upgraded from schema version {old} to {new}; an offload"
-        f" of schema {old} cannot open it now. To roll back: `offload db export --db {path}"
-        " --out DIR` with this offload, `offload db import DIR --db NEW` with the older one;"
-        f" before an upgrade, keep a copy: `offload db backup --db {path} --out COPY`"
+        f" of schema {old} cannot open it now. The file as it was is kept in {kept} ({when})."
+        f" To roll back: stop its workers and put {kept} back as {path} (what was learned"
+        f" since is lost), or `offload db export --db {path} --out DIR` with this offload,"
+        " `offload db import DIR --db NEW` with the older one"
     )
 
 

@@ -147,6 +147,8 @@ def _connect_as(uid: int, url: str) -> str:
         capture_output=True, text=True, timeout=30, cwd=ROOT,
         env={**os.environ, "PYTHONPATH": str(ROOT)},
     )  # fmt: skip
+    if "ModuleNotFoundError" in res.stderr:  # a checkout in a 0700 folder (mktemp -d)
+        pytest.skip(f"nobody cannot read the checkout at {ROOT}: no child as another user")
     return res.stdout.strip() or res.stderr
 
 

@@ -75,7 +75,7 @@ def test_stats_says_what_the_next_start_does_with_the_search_graph_file(db):
         f"{rows:,} rows",
         "next start (offload serve --config default): loaded, reads the graph from the file (it"
         " holds the database's 3 visits)",
-    ] == text.splitlines()[-2:]
+    ] == text.splitlines()[-3:-1]  # the file's schema last
 
 
 def test_a_prune_says_the_next_start_builds_the_search_graph_anew(db):

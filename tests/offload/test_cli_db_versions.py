@@ -85,8 +85,8 @@ def test_a_backup_of_an_older_file_is_that_file_as_it_was(old: Path, tmp_path: P
 
 def test_a_command_that_writes_upgrades_an_older_file_saying_so_once(old: Path) -> None:
     """`offload db area` migrates it (a write needs this schema) and says, on stderr, from
-    which version to which and that the older program cannot open it now; the next
-    command has nothing to say."""
+    which version to which, that the older program cannot open it now and where the copy
+    of it as it was is kept; the next command has nothing to say."""
     first = run_offload("db", "area", "room1", "--area", "upstairs", "--db", old)
     again = run_offload("db", "area", "room1", "--area", "attic", "--db", old)
     assert (0, 0, SCHEMA_VERSION, "") == (
@@ -99,7 +99,7 @@ def test_a_command_that_writes_upgrades_an_older_file_saying_so_once(old: Path) 
         f"offload: {old}: keypoint database upgraded from schema version {OLD} to "
         f"{SCHEMA_VERSION}; an offload of schema {OLD} cannot open it now."
     )
-    assert f"`offload db backup --db {old} --out COPY`" in first.stderr
+    assert f" The file as it was is kept in {old}.schema{OLD}.bak (" in first.stderr
 
 
 def test_a_worker_that_upgrades_an_older_file_logs_it(old: Path, tmp_path: Path) -> None:
