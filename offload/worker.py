@@ -139,7 +139,7 @@ class Worker:
                 db=str(db_path),
                 from_version=old,
                 to_version=new,
-                said=upgraded(Path(db_path), old, new),
+                said=upgraded(Path(db_path), old, new, found=self.db.kept_found),
             )
         if self.db.read_only:  # said once here; each learn refused says it again
             log.warning("db_read_only", db=str(db_path), said=read_only_here(Path(db_path)))
