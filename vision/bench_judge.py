@@ -64,6 +64,9 @@ def query_result(
         **nearest_taught(corpus, fold, q, final.best_place),
         "final_ranking": final.ranking,
         "ratio": final.ratio,
+        # the sweep's last word: a sweep sure part way may end unknown (`confident` is its
+        # first sure frame)
+        "final_status": final.status,
         "confident": None
         if first is None
         else {
@@ -141,6 +144,10 @@ def summarise(results: list[dict[str, Any]], db_keypoints: int) -> dict[str, Any
     ]
     placed = [r for r in results if r.get("nearest_place") is not None]
     positioned = placed or [r for r in results if r.get("nearest_own_m") is not None]
+    # the answer after every frame, where the sweep went on turning after a first sure one
+    # (`robotctl sweep --full`): judged again on all of them, a sweep may end unknown
+    ended = [r for r in results if r.get("final_status") is not None]
+    ended_sure = [r for r in ended if r["final_status"] == "confident"]
     in_areas = [r for r in results if r.get("area_correct") is not None]
     sure = [r["area_confident"] for r in in_areas if r["area_confident"]]
     return {
@@ -151,6 +158,8 @@ def summarise(results: list[dict[str, Any]], db_keypoints: int) -> dict[str, Any
         "confident_wrong": wrong,
         "unknown": n - right - wrong,
         "confident_rate": (right + wrong) / n if n else None,
+        "full_sweep_confident_right": sum(r["correct"] for r in ended_sure) if ended else None,
+        "full_sweep_confident_wrong": sum(not r["correct"] for r in ended_sure) if ended else None,
         "frames_to_decision": frames_needed,
         "frames_to_decision_median": statistics.median(frames_needed) if frames_needed else None,
         "heading_error_median_deg": statistics.median(herr) if herr else None,

@@ -31,6 +31,7 @@ def summary_rows(result: dict[str, Any]) -> list[list[str]]:
                     f"{s['confident_right']}",
                     f"{s['confident_wrong']}",
                     f"{s['unknown']}",
+                    _full_sure(s),
                     _fmt(s["frames_to_decision_median"]),
                     _fmt(s["heading_error_median_deg"]),
                     _fmt(s.get("heading_error_at_decision_median_deg")),
@@ -54,6 +55,7 @@ HEADER = [
     "conf. right",
     "conf. wrong",
     "unknown",
+    "all frames sure right / wrong",
     "frames (median)",
     "heading err (deg)",
     "at decision (deg)",
@@ -80,6 +82,12 @@ def _areas_sure(s: dict[str, Any]) -> str:
     if s.get("area_confident_right") is None:
         return "-"
     return f"{s['area_confident_right']} / {s['area_confident_wrong']}"
+
+
+def _full_sure(s: dict[str, Any]) -> str:
+    if s.get("full_sweep_confident_right") is None:  # results written before it was kept
+        return "-"
+    return f"{s['full_sweep_confident_right']} / {s['full_sweep_confident_wrong']}"
 
 
 def _fmt(v: float | None) -> str:
@@ -170,6 +178,9 @@ KEY = {
     "the query's own",
     "conf. right": "queries whose first confident answer (the one the robot acts on) "
     "named their place; conf. wrong: another place; unknown: none came in all their frames",
+    "all frames sure right / wrong": "the answer after all the frames (a sweep turned all "
+    "the way round, `robotctl sweep --full`), judged again on every one of them: sure of "
+    "its place / of another (false alarms under lopo); a sweep sure part way may end unknown",
     "frames (median)": "frames seen before that first confident answer, median over the "
     "queries that gave one",
     "heading err (deg)": "heading error after the last frame, median over the queries "

@@ -101,13 +101,13 @@ def test_an_exports_table_leaves_out_the_columns_it_has_no_values_for(
 ):
     """A robot's own export has no truth.json nor areas: the table leaves out the six
     columns that would be "-" in every row (nearest taught, taught nearer, both headings,
-    both areas), so it is 11 columns, not 17, and keeps the times."""
+    both areas), so it is 12 columns, not 18, and keeps the times."""
     from vision.bench_table import HEADER
 
     monkeypatch.setenv("COLUMNS", "400")  # each header on one line
     assert 0 == offload(["bench", str(exported), "--config", "thesis", "--db", "pruned"])
     line = next(ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("┃"))
-    gone = [HEADER[i] for i in (4, 5, 10, 11, 12, 13)]
+    gone = [HEADER[i] for i in (4, 5, 11, 12, 13, 14)]
     assert [h for h in HEADER if h not in gone] == [c.strip() for c in line.strip("┃").split("┃")]
 
 

@@ -15,7 +15,7 @@ from tests.vision.conftest import make_pano, sweep_frames, visit_of
 from vision.bench import run_benchmark
 from vision.bench_corpus import PROTOCOLS, folds
 from vision.bench_judge import summarise
-from vision.bench_table import summary_rows
+from vision.bench_table import HEADER, summary_rows
 from vision.dataset import scan
 
 
@@ -60,6 +60,7 @@ def once(tmp_path_factory: pytest.TempPathFactory) -> Path:
 SUMMARY = {
     *("queries", "top1", "top1_rate", "confident_right", "confident_wrong", "unknown"),
     *("confident_rate", "frames_to_decision", "frames_to_decision_median"),
+    *("full_sweep_confident_right", "full_sweep_confident_wrong"),
     *("heading_error_median_deg", "heading_error_at_decision_median_deg"),
     *("wrong_answer_taught_nearer", "nearest_place_top1", "area_top1"),
     *("area_confident_right", "area_confident_wrong", "area_frames_to_decision_median"),
@@ -67,7 +68,8 @@ SUMMARY = {
     "timed_frames",
 }
 QUERY = {
-    *("fold", "place", "visit", "correct", "final_ranking", "ratio", "confident"),
+    *("fold", "place", "visit", "correct", "final_ranking", "ratio", "final_status"),
+    "confident",
     *("heading_error_deg", "heading_error_at_decision_deg", "nearest_own_m"),
     *("nearest_answer_m", "nearest_place", "area_correct", "area_confident", "frames"),
 }
@@ -131,6 +133,42 @@ def test_without_positions_no_mistake_is_counted_as_taught_nearer():
     result = {"configs": [{"config": "default", "runs": [{"protocol": "loo", "pruned": True}]}]}
     result["configs"][0]["runs"][0]["summary"] = {**s, "db_keypoints": 0}
     assert "-" == summary_rows(result)[0][5]
+
+
+def _ended(correct: bool, first_sure: bool | None, final: str) -> dict:
+    """A query's result: its last answer right or not, its first sure one (None: none;
+    True or False: whether it was right), its status after every frame."""
+    return {
+        "correct": correct,
+        "confident": None if first_sure is None else {"frame": 3, "correct": first_sure},
+        "final_status": final,
+        "heading_error_deg": None,
+        "nearest_own_m": None,
+        "nearest_answer_m": None,
+    }
+
+
+def test_a_sweep_sure_part_way_may_end_unknown_and_is_counted_so():
+    """The first sure answer and the answer after every frame (robotctl sweep --full) are
+    counted apart: sure part way and unknown at the end counts only as the first; sure of
+    the right place at the end counts right, of another wrong, in the table as "2 / 1"."""
+    results = [
+        _ended(True, True, "confident"),
+        _ended(True, True, "unknown"),
+        _ended(True, None, "confident"),  # sure only once every frame was in
+        _ended(False, False, "confident"),
+        _ended(False, False, "unknown"),
+    ]
+    s = summarise(results, 0)
+    assert (2, 2, 2, 1) == (
+        s["confident_right"],
+        s["confident_wrong"],
+        s["full_sweep_confident_right"],
+        s["full_sweep_confident_wrong"],
+    )
+    result = {"configs": [{"config": "default", "runs": [{"protocol": "loo", "pruned": True}]}]}
+    result["configs"][0]["runs"][0]["summary"] = {**s, "db_keypoints": 0}
+    assert "2 / 1" == summary_rows(result)[0][HEADER.index("all frames sure right / wrong")]
 
 
 def test_a_report_of_runs_without_queries_draws_nothing(tmp_path, once):

@@ -17,7 +17,7 @@ from vision.bench_table import HEADER, filled
 # the columns of a dataset without truth.json or areas (the test rooms), without times
 UNTIMED = [
     *("config", "protocol", "db", "top-1", "conf. right", "conf. wrong", "unknown"),
-    *("frames (median)", "db keypoints"),
+    *("all frames sure right / wrong", "frames (median)", "db keypoints"),
 ]
 LONG = "default+decide.max_ratio=0.25+votes.ef_search=48"  # a long tag, its own ratio
 
