@@ -129,7 +129,7 @@ def check_schema(db: KeypointDB) -> None:
     could damage what the newer one added. A DatabaseError naming both versions."""
     from vision.schema import SCHEMA_VERSION, newer
 
-    version = int(db._conn.execute("PRAGMA user_version").fetchone()[0])
+    version = db.schema_version()
     if version > SCHEMA_VERSION:
         raise DatabaseError(newer(db.path, version))
 

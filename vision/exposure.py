@@ -73,10 +73,10 @@ class FrameExposure:
 
 def frame_exposure(image: np.ndarray, keypoints: int | None = None) -> FrameExposure:
     """The exposure of a uint8 grey, BGR or BGRA `image` (cost: one 256-bin histogram)."""
-    if image.ndim == 3:
-        code = cv2.COLOR_BGR2GRAY if image.shape[2] == 3 else cv2.COLOR_BGRA2GRAY
-        image = cv2.cvtColor(image, code)
-    hist = cv2.calcHist([image], [0], None, [256], [0, 256]).ravel()
+    from vision.extract import to_gray
+
+    gray = to_gray(image)
+    hist = cv2.calcHist([gray], [0], None, [256], [0, 256]).ravel()
     total = float(hist.sum()) or 1.0
     return FrameExposure(
         mean_grey=float(hist @ np.arange(256)) / total,

@@ -80,14 +80,7 @@ def _cli(*args: str) -> list[str]:
 def _one_go(path: Path, command: str, config: str) -> Path:
     """A copy of `path` the command ran on in one go."""
     done = Path(shutil.copyfile(path, path.parent / f"one-go-{command}.sqlite"))
-    run = subprocess.run(
-        _cli(command, "--config", config, "--db", str(done)),
-        capture_output=True,
-        text=True,
-        timeout=300,
-        cwd=ROOT,
-    )
-    assert (0, "") == (run.returncode, run.stderr)
+    assert "" == _rerun(done, command, config)
     return done
 
 
